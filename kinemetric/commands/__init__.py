@@ -1,0 +1,1 @@
+"""Library subcommands of the ``kinemetric`` CLI."""

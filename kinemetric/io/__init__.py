@@ -1,0 +1,1 @@
+"""kinemetric.io."""

@@ -1,0 +1,1 @@
+"""The Kinemetric retrieval service (FastAPI)."""

@@ -1,0 +1,1 @@
+"""The job-queue worker: ingest and train jobs."""
