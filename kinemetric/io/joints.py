@@ -1,0 +1,456 @@
+"""The project's own joint-array format, for clients that already have joint positions.
+
+Two encodings carry the same keys:
+
+- **NPZ** (``numpy.savez``): arrays ``positions`` (n_frames, n_joints, 3) float, ``joint_names``
+  (str, n_joints), ``parents`` (int, n_joints; ``-1`` marks a root), ``fps`` (scalar), and the
+  optional 0-d string arrays ``units`` (``"m"`` default, ``"cm"``, ``"mm"``) and ``up_axis``
+  (``"y"`` default, ``"z"``).
+- **JSON**: ``{"positions": [[[x, y, z], ...], ...], "joint_names": [...], "parents": [...],
+  "fps": 30, "units": "m", "up_axis": "y"}``.
+
+Reading never unpickles (``allow_pickle=False``), and every NPZ member's ``.npy`` header is
+checked against the member's byte size before any array is allocated, so a crafted header cannot
+make the reader allocate more memory than the file justifies.
+
+Examples
+--------
+>>> import numpy as np
+>>> from kinemetric.io.motion import Motion
+>>> m = Motion(np.zeros((2, 2, 3)), ("a", "b"), (-1, 0), 30.0, "joints")
+>>> read_joint_array(write_joint_array_json(m)).parents
+(-1, 0)
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+import zlib
+
+import numpy as np
+
+from kinemetric.errors import JointArrayParseError
+from kinemetric.io.motion import Motion
+
+__all__ = [
+    "MAX_MEMBER_BYTES",
+    "read_joint_array",
+    "write_joint_array_json",
+    "write_joint_array_npz",
+]
+
+#: Largest uncompressed size accepted for one NPZ member (bytes).
+MAX_MEMBER_BYTES = 1 << 30
+
+#: Deflate cannot expand more than about 1032:1; a member claiming more is lying.
+_MAX_DEFLATE_RATIO = 1100
+
+_UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+_UP_AXES = ("y", "z")
+_REQUIRED = ("positions", "joint_names", "parents", "fps")
+_OPTIONAL = ("units", "up_axis")
+_ZIP_MAGIC = b"PK\x03\x04"
+# What zipfile and numpy's .npy header parser raise on corrupt input.
+_ZIP_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    OSError,
+    EOFError,
+    ValueError,
+    NotImplementedError,
+    RuntimeError,
+    KeyError,
+    OverflowError,
+    SyntaxError,
+)
+_EMPTY_ZIP_MAGIC = b"PK\x05\x06"
+
+
+def read_joint_array(data: bytes, *, path: str | None = None) -> Motion:
+    """Read a joint-array file (NPZ or JSON, sniffed from the bytes).
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file.
+    path : str, optional
+        File name used in error messages and for ``Motion.name``.
+
+    Returns
+    -------
+    Motion
+        ``positions`` of shape (n_frames, n_joints, 3) in metres, Y-up, right-handed;
+        ``format == "joints"``; ``source_units`` and ``up_axis`` as the file declared them.
+
+    Raises
+    ------
+    JointArrayParseError
+        If the bytes are neither NPZ nor JSON, a key is missing, or any value is invalid
+        (shapes, lengths, a cyclic ``parents``, non-finite positions, ``fps <= 0``, no frames).
+    """
+    where = path if path is not None else "<bytes>"
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise JointArrayParseError(f"expected bytes, got {type(data).__name__}", path=where)
+    data = bytes(data)
+    if data.startswith((_ZIP_MAGIC, _EMPTY_ZIP_MAGIC)):
+        fields = _read_npz_fields(data, where)
+    elif data.lstrip(b"\xef\xbb\xbf \t\r\n").startswith(b"{"):
+        fields = _read_json_fields(data, where)
+    else:
+        raise JointArrayParseError(
+            "not a joint-array file: expected an NPZ (zip) archive or a JSON object", path=where
+        )
+    return _build_motion(fields, where, path)
+
+
+def write_joint_array_npz(motion: Motion) -> bytes:
+    """Encode a motion as a joint-array NPZ (metres, Y-up).
+
+    Parameters
+    ----------
+    motion : Motion
+        Any parsed motion; its positions are written as float64.
+
+    Returns
+    -------
+    bytes
+        A compressed NPZ archive that :func:`read_joint_array` reads back exactly.
+    """
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        positions=np.asarray(motion.positions, dtype=np.float64),
+        joint_names=np.asarray(motion.joint_names, dtype=str),
+        parents=np.asarray(motion.parents, dtype=np.int64),
+        fps=np.float64(motion.fps),
+        units=np.asarray("m"),
+        up_axis=np.asarray("y"),
+    )
+    return buf.getvalue()
+
+
+def write_joint_array_json(motion: Motion) -> bytes:
+    """Encode a motion as joint-array JSON (metres, Y-up, UTF-8).
+
+    Parameters
+    ----------
+    motion : Motion
+        Any parsed motion.
+
+    Returns
+    -------
+    bytes
+        A JSON object; floats are written with Python's shortest round-trip repr, so
+        :func:`read_joint_array` reads the positions back exactly.
+    """
+    doc = {
+        "positions": np.asarray(motion.positions, dtype=np.float64).tolist(),
+        "joint_names": [str(n) for n in motion.joint_names],
+        "parents": [int(p) for p in motion.parents],
+        "fps": float(motion.fps),
+        "units": "m",
+        "up_axis": "y",
+    }
+    return json.dumps(doc, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------
+# NPZ
+
+
+def _read_npz_fields(data: bytes, where: str) -> dict[str, object]:
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except _ZIP_ERRORS as exc:
+        raise JointArrayParseError(f"corrupt NPZ archive: {exc}", path=where) from exc
+    fields: dict[str, object] = {}
+    with archive:
+        members = {}
+        for info in archive.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            members[key] = info
+        missing = [k for k in _REQUIRED if k not in members]
+        if missing:
+            raise JointArrayParseError(
+                f"NPZ lacks required array(s) {', '.join(missing)} "
+                f"(has: {', '.join(sorted(members)) or 'nothing'})",
+                path=where,
+            )
+        for key in (*_REQUIRED, *_OPTIONAL):
+            if key in members:
+                fields[key] = _read_npy_member(archive, members[key], key, where)
+    return fields
+
+
+def _read_npy_member(
+    archive: zipfile.ZipFile, info: zipfile.ZipInfo, key: str, where: str
+) -> np.ndarray:
+    """Read one ``.npy`` member after checking its header against its size."""
+    size = info.file_size
+    if size > MAX_MEMBER_BYTES:
+        raise JointArrayParseError(
+            f"NPZ member {info.filename!r} claims {size} bytes, over the limit of "
+            f"{MAX_MEMBER_BYTES}",
+            path=where,
+        )
+    if info.compress_type != zipfile.ZIP_STORED and size > _MAX_DEFLATE_RATIO * max(
+        info.compress_size, 1
+    ):
+        raise JointArrayParseError(
+            f"NPZ member {info.filename!r} claims {size} bytes from {info.compress_size} "
+            "compressed bytes, more than compression allows",
+            path=where,
+        )
+    try:
+        with archive.open(info) as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            else:
+                raise ValueError(f"unsupported .npy version {version}")
+            header_bytes = fh.tell()
+            if dtype.hasobject:
+                raise JointArrayParseError(
+                    f"NPZ array {key!r} has object dtype {dtype}; pickled data is never loaded",
+                    path=where,
+                )
+            n_items = 1
+            for dim in shape:
+                n_items *= int(dim)
+            need = n_items * dtype.itemsize
+            if need > size - header_bytes:
+                raise JointArrayParseError(
+                    f"NPZ array {key!r}: header declares shape {shape} of {dtype} "
+                    f"({need} bytes) but the member holds only {size - header_bytes} bytes",
+                    path=where,
+                )
+            raw = fh.read(need)
+    except JointArrayParseError:
+        raise
+    except _ZIP_ERRORS as exc:
+        raise JointArrayParseError(
+            f"NPZ array {key!r} is not a valid .npy member: {exc}", path=where
+        ) from exc
+    if len(raw) != need:
+        raise JointArrayParseError(
+            f"NPZ array {key!r} is truncated: {len(raw)} of {need} bytes", path=where
+        )
+    order = "F" if fortran else "C"
+    return np.frombuffer(raw, dtype=dtype, count=n_items).reshape(shape, order=order).copy()
+
+
+# --------------------------------------------------------------------------------------------
+# JSON
+
+
+def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise JointArrayParseError(f"JSON is not UTF-8: {exc}", path=where) from exc
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise JointArrayParseError(
+            f"invalid JSON: {exc.msg}", path=where, line=exc.lineno, column=exc.colno
+        ) from exc
+    except RecursionError as exc:
+        raise JointArrayParseError("JSON is nested too deeply", path=where) from exc
+    if not isinstance(doc, dict):
+        raise JointArrayParseError(
+            f"JSON top level must be an object, got {type(doc).__name__}", path=where
+        )
+    missing = [k for k in _REQUIRED if k not in doc]
+    if missing:
+        raise JointArrayParseError(f"JSON lacks required key(s) {', '.join(missing)}", path=where)
+    fields: dict[str, object] = {}
+    positions = doc["positions"]
+    if not isinstance(positions, list):
+        raise JointArrayParseError("'positions' must be a nested list", path=where)
+    try:
+        fields["positions"] = np.array(positions, dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise JointArrayParseError(
+            "'positions' must be a rectangular list of [x, y, z] numbers per joint per frame: "
+            f"{exc}",
+            path=where,
+        ) from exc
+    names = doc["joint_names"]
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise JointArrayParseError("'joint_names' must be a list of strings", path=where)
+    fields["joint_names"] = np.array(names, dtype=str) if names else np.zeros(0, dtype="<U1")
+    parents = doc["parents"]
+    if not isinstance(parents, list) or not all(
+        isinstance(p, int) and not isinstance(p, bool) for p in parents
+    ):
+        raise JointArrayParseError("'parents' must be a list of integers", path=where)
+    fields["parents"] = np.array(parents, dtype=np.int64)
+    fps = doc["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, int | float):
+        raise JointArrayParseError(f"'fps' must be a number, got {fps!r}", path=where)
+    fields["fps"] = np.float64(fps)
+    for key in _OPTIONAL:
+        if key in doc:
+            if not isinstance(doc[key], str):
+                raise JointArrayParseError(f"{key!r} must be a string", path=where)
+            fields[key] = np.asarray(doc[key])
+    return fields
+
+
+# --------------------------------------------------------------------------------------------
+# Validation shared by both encodings
+
+
+def _scalar_str(value: object, key: str, default: str, where: str) -> str:
+    if value is None:
+        return default
+    arr = np.asarray(value)
+    if arr.ndim != 0 or arr.dtype.kind not in "US":
+        raise JointArrayParseError(f"{key!r} must be a single string", path=where)
+    item = arr.item()
+    text = item.decode("ascii", "replace") if isinstance(item, bytes) else str(item)
+    return text.strip().lower()
+
+
+def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Motion:
+    positions = np.asarray(fields["positions"])
+    if positions.dtype.kind not in "fiu":
+        raise JointArrayParseError(
+            f"'positions' must be real numbers, got dtype {positions.dtype}", path=where
+        )
+    if positions.ndim != 3 or positions.shape[2] != 3:
+        raise JointArrayParseError(
+            f"'positions' must have shape (n_frames, n_joints, 3), got {positions.shape}",
+            path=where,
+        )
+    n_frames, n_joints = positions.shape[:2]
+    if n_frames < 1:
+        raise JointArrayParseError("'positions' has no frames", path=where)
+    if n_joints < 1:
+        raise JointArrayParseError("'positions' has no joints", path=where)
+    positions = positions.astype(np.float64)
+    bad = ~np.isfinite(positions)
+    if bad.any():
+        frame, joint, _ = (int(i) for i in np.argwhere(bad)[0])
+        raise JointArrayParseError(
+            f"'positions' has {int(bad.sum())} non-finite value(s), first at frame {frame}, "
+            f"joint {joint}",
+            path=where,
+            frame=frame,
+        )
+
+    names_arr = np.asarray(fields["joint_names"])
+    if names_arr.ndim != 1 or (names_arr.dtype.kind not in "US" and names_arr.size):
+        raise JointArrayParseError(
+            f"'joint_names' must be a 1-D string array, got shape {names_arr.shape} of "
+            f"{names_arr.dtype}",
+            path=where,
+        )
+    names = tuple(
+        n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n) for n in names_arr
+    )
+    if len(names) != n_joints:
+        raise JointArrayParseError(
+            f"'joint_names' has {len(names)} names for {n_joints} joints in 'positions'",
+            path=where,
+        )
+    if any(not n.strip() for n in names):
+        raise JointArrayParseError("'joint_names' has an empty name", path=where)
+    seen: set[str] = set()
+    for n in names:
+        if n in seen:
+            raise JointArrayParseError(f"joint name {n!r} appears twice", path=where)
+        seen.add(n)
+
+    parents_arr = np.asarray(fields["parents"])
+    if parents_arr.ndim != 1 or parents_arr.dtype.kind not in "iu":
+        raise JointArrayParseError(
+            f"'parents' must be a 1-D integer array, got shape {parents_arr.shape} of "
+            f"{parents_arr.dtype}",
+            path=where,
+        )
+    if len(parents_arr) != n_joints:
+        raise JointArrayParseError(
+            f"'parents' has {len(parents_arr)} entries for {n_joints} joints", path=where
+        )
+    parents = tuple(int(p) for p in parents_arr)
+    for j, p in enumerate(parents):
+        if p < -1 or p >= n_joints or p == j:
+            raise JointArrayParseError(
+                f"parent of joint {j} ({names[j]!r}) is {p}: must be -1 or another joint index "
+                f"in [0, {n_joints})",
+                path=where,
+            )
+    order = _topological_order(parents, names, where)
+
+    fps_arr = np.asarray(fields["fps"])
+    if fps_arr.size != 1 or fps_arr.dtype.kind not in "fiu":
+        raise JointArrayParseError("'fps' must be a single number", path=where)
+    fps = float(fps_arr.reshape(()))
+    if not np.isfinite(fps) or fps <= 0:
+        raise JointArrayParseError(f"'fps' must be finite and > 0, got {fps}", path=where)
+
+    units = _scalar_str(fields.get("units"), "units", "m", where)
+    if units not in _UNIT_TO_M:
+        raise JointArrayParseError(
+            f"'units' must be one of {', '.join(_UNIT_TO_M)}, got {units!r}", path=where
+        )
+    up_axis = _scalar_str(fields.get("up_axis"), "up_axis", "y", where)
+    if up_axis not in _UP_AXES:
+        raise JointArrayParseError(f"'up_axis' must be 'y' or 'z', got {up_axis!r}", path=where)
+
+    diagnostics: list[str] = []
+    if order != list(range(n_joints)):
+        new_index = {old: new for new, old in enumerate(order)}
+        positions = positions[:, order]
+        names = tuple(names[i] for i in order)
+        parents = tuple(-1 if parents[i] < 0 else new_index[parents[i]] for i in order)
+        diagnostics.append("joints reordered so that every parent precedes its children")
+    positions = positions * _UNIT_TO_M[units]
+    if up_axis == "z":
+        positions = _z_up_to_y_up(positions)
+    return Motion(
+        positions=np.ascontiguousarray(positions),
+        joint_names=names,
+        parents=parents,
+        fps=fps,
+        format="joints",
+        source_units=units,
+        up_axis=up_axis,
+        diagnostics=tuple(diagnostics),
+        name=os.path.basename(path) if path else None,
+    )
+
+
+def _topological_order(parents: tuple[int, ...], names: tuple[str, ...], where: str) -> list[int]:
+    """Return joint indices with parents first (stable), or raise on a cycle."""
+    children: list[list[int]] = [[] for _ in parents]
+    roots = []
+    for j, p in enumerate(parents):
+        (roots if p < 0 else children[p]).append(j)
+    order: list[int] = []
+    stack = list(reversed(roots))
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children[j]))
+    if len(order) != len(parents):
+        cyclic = sorted(set(range(len(parents))) - set(order))
+        raise JointArrayParseError(
+            "'parents' has a cycle through joint(s) "
+            + ", ".join(f"{j} ({names[j]!r})" for j in cyclic[:5]),
+            path=where,
+        )
+    if all(p < j for j, p in enumerate(parents)):
+        return list(range(len(parents)))
+    return order
+
+
+def _z_up_to_y_up(positions: np.ndarray) -> np.ndarray:
+    """Rotate Z-up right-handed coordinates to Y-up right-handed: (x, y, z) -> (x, z, -y)."""
+    return np.stack([positions[..., 0], positions[..., 2], -positions[..., 1]], axis=-1)
