@@ -1,0 +1,694 @@
+"""Repositories: the queries of the service, over a caller's :class:`~sqlalchemy.orm.Session`.
+
+A repository builds ``select``/``update`` statements, flushes when it needs a generated key, and
+never commits: the use case that calls it owns ``with session.begin():``. Times are passed in
+(``now``) so that callers with an injected clock stay deterministic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any, Final
+
+import numpy as np
+from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.orm import Session
+
+from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
+
+__all__ = [
+    "UNSET",
+    "CatalogRepository",
+    "ClipRepository",
+    "ClipUpdate",
+    "JobRepository",
+    "ModelRepository",
+    "ReadyClip",
+    "TrainingCounts",
+]
+
+
+class _Unset:
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+#: Marker of an argument left out, where ``None`` is a meaningful value (``label=None`` clears).
+UNSET: Final = _Unset()
+
+
+@dataclass(frozen=True)
+class ClipUpdate:
+    """What :meth:`ClipRepository.update` changed.
+
+    Attributes
+    ----------
+    label_changed, name_changed : bool
+        Whether the label (which feeds search filters and training) or the name changed.
+    """
+
+    label_changed: bool
+    name_changed: bool
+
+    @property
+    def affects_search(self) -> bool:
+        """Whether search results change (labels and names are shown in them)."""
+        return self.label_changed or self.name_changed
+
+
+@dataclass(frozen=True, eq=False)
+class ReadyClip:
+    """A ready clip and its stored features, as read for the index or a training snapshot.
+
+    Attributes
+    ----------
+    id : int
+        Internal primary key.
+    public_id, name : str
+        The clip's public id and name.
+    label : str or None
+        Its label, None when unlabeled.
+    vgpd : ndarray of shape (n_features,)
+        Raw VGPD, float64.
+    sketch : ndarray of shape (n_levels, n_features)
+        Frame sketch, float32.
+    n_frames_used : int
+        Frames after resampling (weight in merged percentiles).
+    """
+
+    id: int
+    public_id: str
+    name: str
+    label: str | None
+    vgpd: np.ndarray
+    sketch: np.ndarray
+    n_frames_used: int
+
+
+@dataclass(frozen=True)
+class TrainingCounts:
+    """Ready, live clips available to a training job.
+
+    Attributes
+    ----------
+    n_labeled, n_unlabeled, n_classes : int
+        Labeled clips, unlabeled clips and distinct labels.
+    """
+
+    n_labeled: int
+    n_unlabeled: int
+    n_classes: int
+
+
+class ClipRepository:
+    """Queries on clips and their features.
+
+    Parameters
+    ----------
+    session : Session
+        The caller's session (the caller commits).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def get(self, clip_id: int, *, include_deleted: bool = False) -> Clip | None:
+        """Return the clip of primary key ``clip_id``, or None."""
+        clip = self.session.get(Clip, clip_id)
+        if clip is None or (clip.is_deleted and not include_deleted):
+            return None
+        return clip
+
+    def get_by_public_id(self, public_id: str, *, include_deleted: bool = False) -> Clip | None:
+        """Return the clip whose public id is ``public_id`` (``"c_…"``), or None."""
+        stmt = select(Clip).where(Clip.public_id == public_id)
+        if not include_deleted:
+            stmt = stmt.where(Clip.deleted_at.is_(None))
+        return self.session.scalars(stmt).one_or_none()
+
+    def get_many_by_public_id(self, public_ids: Sequence[str]) -> dict[str, Clip]:
+        """Return the live clips among ``public_ids``, keyed by public id."""
+        if not public_ids:
+            return {}
+        stmt = select(Clip).where(Clip.public_id.in_(public_ids), Clip.deleted_at.is_(None))
+        return {clip.public_id: clip for clip in self.session.scalars(stmt)}
+
+    def get_by_sha256(self, sha256: str) -> Clip | None:
+        """Return the live clip holding the bytes of hash ``sha256``, or None."""
+        stmt = select(Clip).where(Clip.sha256 == sha256, Clip.deleted_at.is_(None))
+        return self.session.scalars(stmt).one_or_none()
+
+    def add(
+        self,
+        *,
+        name: str,
+        format: str,
+        sha256: str,
+        size_bytes: int,
+        now: datetime,
+        label: str | None = None,
+        skeleton_sha256: str | None = None,
+    ) -> Clip:
+        """Insert a new ``queued`` clip and flush it, so its ids are set.
+
+        Raises
+        ------
+        sqlalchemy.exc.IntegrityError
+            When a live clip already holds ``sha256`` (a concurrent upload of the same bytes);
+            the caller rolls back and returns the existing clip as a duplicate.
+        """
+        clip = Clip(
+            name=name,
+            label=label,
+            format=format,
+            sha256=sha256,
+            size_bytes=size_bytes,
+            skeleton_sha256=skeleton_sha256,
+            status="queued",
+            created_at=now,
+            updated_at=now,
+        )
+        self.session.add(clip)
+        self.session.flush()
+        return clip
+
+    def page(
+        self,
+        *,
+        limit: int = 100,
+        after_id: int | None = None,
+        label: str | None = None,
+        status: str | None = None,
+    ) -> tuple[list[Clip], int | None]:
+        """Return one page of live clips in creation order.
+
+        Parameters
+        ----------
+        limit : int
+            Page size.
+        after_id : int, optional
+            Internal id of the last clip of the previous page (decoded from the cursor).
+        label, status : str, optional
+            Filters.
+
+        Returns
+        -------
+        clips : list of Clip
+            At most ``limit`` clips.
+        next_after_id : int or None
+            The ``after_id`` of the next page, None on the last page.
+        """
+        stmt = select(Clip).where(Clip.deleted_at.is_(None))
+        if after_id is not None:
+            stmt = stmt.where(Clip.id > after_id)
+        if label is not None:
+            stmt = stmt.where(Clip.label == label)
+        if status is not None:
+            stmt = stmt.where(Clip.status == status)
+        rows = list(self.session.scalars(stmt.order_by(Clip.id).limit(limit + 1)))
+        if len(rows) > limit:
+            return rows[:limit], rows[limit - 1].id
+        return rows, None
+
+    def mark_processing(self, clip: Clip, *, now: datetime) -> None:
+        """Set ``clip`` to ``processing`` (clearing an earlier error)."""
+        clip.status, clip.error, clip.updated_at = "processing", None, now
+
+    def mark_ready(
+        self,
+        clip: Clip,
+        *,
+        frames: int,
+        fps: float,
+        duration_s: float,
+        skeleton: Mapping[str, Any],
+        now: datetime,
+    ) -> None:
+        """Set ``clip`` to ``ready`` with what its file told."""
+        clip.status, clip.error = "ready", None
+        clip.frames, clip.fps, clip.duration_s = int(frames), float(fps), float(duration_s)
+        clip.skeleton = dict(skeleton)
+        clip.updated_at = now
+
+    def mark_failed(self, clip: Clip, error: str, *, now: datetime) -> None:
+        """Set ``clip`` to ``failed`` with a message a person can act on."""
+        clip.status, clip.error, clip.updated_at = "failed", error, now
+
+    def update(
+        self,
+        clip: Clip,
+        *,
+        now: datetime,
+        label: str | None | _Unset = UNSET,
+        name: str | _Unset = UNSET,
+    ) -> ClipUpdate:
+        """Change the label and/or the name of ``clip``; an argument left out is kept."""
+        label_changed = not isinstance(label, _Unset) and label != clip.label
+        name_changed = not isinstance(name, _Unset) and name != clip.name
+        if label_changed:
+            clip.label = label  # type: ignore[assignment]
+        if name_changed:
+            clip.name = name  # type: ignore[assignment]
+        if label_changed or name_changed:
+            clip.updated_at = now
+        return ClipUpdate(label_changed=label_changed, name_changed=name_changed)
+
+    def soft_delete(self, clip: Clip, *, now: datetime) -> None:
+        """Mark ``clip`` deleted; it leaves listings and search, its blob stays (shared)."""
+        clip.deleted_at, clip.updated_at = now, now
+
+    def count_by_status(self) -> dict[str, int]:
+        """Return the number of live clips per status."""
+        stmt = (
+            select(Clip.status, func.count()).where(Clip.deleted_at.is_(None)).group_by(Clip.status)
+        )
+        return {status: int(n) for status, n in self.session.execute(stmt)}
+
+    def upsert_features(
+        self,
+        clip_id: int,
+        *,
+        vgpd: np.ndarray,
+        sketch: np.ndarray,
+        n_frames_used: int,
+        body_size_m: float,
+        config_version: str,
+        now: datetime,
+    ) -> None:
+        """Insert or replace the features of a clip (one row per clip, whatever the retries).
+
+        Parameters
+        ----------
+        clip_id : int
+            Internal id of the clip.
+        vgpd : ndarray of shape (n_features,)
+            Raw VGPD; stored as float64.
+        sketch : ndarray of shape (n_levels, n_features)
+            Frame sketch; stored as float32.
+        n_frames_used : int
+            Frames after resampling.
+        body_size_m : float
+            Body size used for scaling, in metres.
+        config_version : str
+            Identifies the feature configuration that produced them.
+        now : datetime
+            Time of the write.
+        """
+        vgpd = np.ascontiguousarray(vgpd, dtype="<f8").reshape(-1)
+        sketch = np.ascontiguousarray(sketch, dtype="<f4")
+        if sketch.ndim != 2 or sketch.shape[1] != vgpd.shape[0]:
+            raise ValueError(
+                f"sketch of shape {sketch.shape} does not match vgpd of shape {vgpd.shape}"
+            )
+        values = {
+            "clip_id": clip_id,
+            "vgpd": vgpd.tobytes(),
+            "sketch": sketch.tobytes(),
+            "n_levels": int(sketch.shape[0]),
+            "n_features": int(vgpd.shape[0]),
+            "n_frames_used": int(n_frames_used),
+            "body_size_m": float(body_size_m),
+            "config_version": config_version,
+            "created_at": now,
+        }
+        dialect = self.session.get_bind().dialect.name
+        insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+        stmt = insert(ClipFeatures).values(**values)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=[ClipFeatures.clip_id],
+            set_={k: stmt.excluded[k] for k in values if k != "clip_id"},
+        )
+        self.session.execute(stmt)
+        existing = self.session.identity_map.get(
+            self.session.identity_key(ClipFeatures, (clip_id,))  # type: ignore[arg-type]
+        )
+        if existing is not None:
+            self.session.expire(existing)
+
+    def get_features(self, clip_id: int) -> ClipFeatures | None:
+        """Return the stored features of a clip, or None."""
+        return self.session.get(ClipFeatures, clip_id)
+
+    def ready_clips(self, *, label: str | None = None) -> list[ReadyClip]:
+        """Return every live ``ready`` clip with its features, in id order.
+
+        This is the snapshot the k-NN index and a training job read.
+        """
+        stmt = (
+            select(Clip.id, Clip.public_id, Clip.name, Clip.label, ClipFeatures)
+            .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+            .where(Clip.status == "ready", Clip.deleted_at.is_(None))
+            .order_by(Clip.id)
+        )
+        if label is not None:
+            stmt = stmt.where(Clip.label == label)
+        return [
+            ReadyClip(
+                id=cid,
+                public_id=pid,
+                name=name,
+                label=lab,
+                vgpd=feat.vgpd_array(),
+                sketch=feat.sketch_array(),
+                n_frames_used=feat.n_frames_used,
+            )
+            for cid, pid, name, lab, feat in self.session.execute(stmt)
+        ]
+
+    def training_counts(self) -> TrainingCounts:
+        """Count the labeled and unlabeled ready clips and the distinct labels among them."""
+        stmt = select(
+            func.count(Clip.label),
+            func.count() - func.count(Clip.label),
+            func.count(func.distinct(Clip.label)),
+        ).where(Clip.status == "ready", Clip.deleted_at.is_(None))
+        n_labeled, n_unlabeled, n_classes = self.session.execute(stmt).one()
+        return TrainingCounts(int(n_labeled), int(n_unlabeled), int(n_classes))
+
+
+class JobRepository:
+    """Statements of the job queue (STYLE.md sec. 7).
+
+    Every state change after the claim is fenced by ``worker_id``: it changes 0 rows, and
+    returns False, when the job's lease went to another worker.
+
+    Parameters
+    ----------
+    session : Session
+        The caller's session (the caller commits).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def enqueue(
+        self,
+        kind: str,
+        payload: Mapping[str, Any],
+        *,
+        now: datetime,
+        max_attempts: int = 3,
+        run_after: datetime | None = None,
+        clip_id: int | None = None,
+    ) -> Job:
+        """Insert a ``queued`` job and flush it, so its ids are set.
+
+        Raises
+        ------
+        sqlalchemy.exc.IntegrityError
+            For a ``train`` job while another is queued or running.
+        """
+        job = Job(
+            kind=kind,
+            payload=dict(payload),
+            status="queued",
+            attempts=0,
+            max_attempts=max_attempts,
+            run_after=run_after or now,
+            clip_id=clip_id,
+            progress=0.0,
+            created_at=now,
+        )
+        self.session.add(job)
+        self.session.flush()
+        return job
+
+    def get(self, job_id: int) -> Job | None:
+        """Return the job of primary key ``job_id``, or None."""
+        return self.session.get(Job, job_id)
+
+    def get_by_public_id(self, public_id: str) -> Job | None:
+        """Return the job whose public id is ``public_id`` (``"j_…"``), or None."""
+        return self.session.scalars(select(Job).where(Job.public_id == public_id)).one_or_none()
+
+    def pending_train(self) -> Job | None:
+        """Return the training job that is queued or running, if any."""
+        stmt = select(Job).where(Job.kind == "train", Job.status.in_(("queued", "running")))
+        return self.session.scalars(stmt).first()
+
+    def claim(self, worker_id: str, *, now: datetime, lease_s: float) -> Job | None:
+        """Claim the next due job, or reclaim one whose lease expired, in one statement.
+
+        On Postgres the candidate row is locked ``FOR UPDATE SKIP LOCKED``; on SQLite the
+        caller must run this first in a ``BEGIN IMMEDIATE`` transaction (see
+        :class:`service.db.queue.JobQueue`), which serialises writers.
+
+        Parameters
+        ----------
+        worker_id : str
+            The claiming worker.
+        now : datetime
+            The current time.
+        lease_s : float
+            Length of the lease.
+
+        Returns
+        -------
+        Job or None
+            The claimed job (``running``, attempts incremented), or None when nothing is due.
+        """
+        due = or_(
+            and_(Job.status == "queued", Job.run_after <= now),
+            and_(Job.status == "running", Job.lease_until < now),
+        )
+        pick = select(Job.id).where(due).order_by(Job.run_after, Job.id).limit(1)
+        if self.session.get_bind().dialect.name == "postgresql":
+            pick = pick.with_for_update(skip_locked=True)
+        stmt = (
+            update(Job)
+            .where(Job.id == pick.scalar_subquery())
+            .values(
+                status="running",
+                worker_id=worker_id,
+                attempts=Job.attempts + 1,
+                lease_until=now + timedelta(seconds=lease_s),
+                started_at=now,
+                last_error=case((Job.status == "running", "lease expired"), else_=Job.last_error),
+            )
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none()
+
+    def _fenced(self, job_id: int, worker_id: str, **values: Any) -> bool:
+        stmt = (
+            update(Job)
+            .where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+            .values(**values)
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none() is not None
+
+    def heartbeat(self, job_id: int, worker_id: str, *, now: datetime, lease_s: float) -> bool:
+        """Extend the lease of a job this worker holds; False when the lease was lost."""
+        return self._fenced(job_id, worker_id, lease_until=now + timedelta(seconds=lease_s))
+
+    def set_progress(
+        self, job_id: int, worker_id: str, progress: float, message: str | None = None
+    ) -> bool:
+        """Record progress (clipped to 0..1) of a job this worker holds."""
+        value = min(max(float(progress), 0.0), 1.0)
+        return self._fenced(job_id, worker_id, progress=value, progress_message=message)
+
+    def complete(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
+        """Mark the job ``done``; False (and nothing changed) when the lease was lost."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status="done",
+            progress=1.0,
+            lease_until=None,
+            finished_at=now,
+        )
+
+    def retry(
+        self, job_id: int, worker_id: str, error: str, *, now: datetime, delay_s: float
+    ) -> bool:
+        """Queue the job again after ``delay_s`` seconds, keeping its error."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status="queued",
+            worker_id=None,
+            lease_until=None,
+            last_error=error,
+            run_after=now + timedelta(seconds=delay_s),
+        )
+
+    def fail(self, job_id: int, worker_id: str, error: str, *, now: datetime) -> bool:
+        """End the job ``failed`` with its error."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status="failed",
+            lease_until=None,
+            last_error=error,
+            finished_at=now,
+        )
+
+    def release(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
+        """Give a job back to the queue at once, not counting the interrupted attempt."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status="queued",
+            worker_id=None,
+            lease_until=None,
+            run_after=now,
+            attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
+        )
+
+    def counts(self) -> dict[tuple[str, str], int]:
+        """Return the number of jobs per ``(kind, status)``."""
+        stmt = select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status)
+        return {(kind, status): int(n) for kind, status, n in self.session.execute(stmt)}
+
+
+class ModelRepository:
+    """Queries on trained models.
+
+    Parameters
+    ----------
+    session : Session
+        The caller's session (the caller commits).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def next_version(self) -> int:
+        """Return the version a new model gets (1 for the first)."""
+        return int(self.session.scalar(select(func.coalesce(func.max(Model.version), 0)))) + 1
+
+    def create(
+        self,
+        *,
+        now: datetime,
+        params: Mapping[str, Any] | None = None,
+        job_id: int | None = None,
+        version: int | None = None,
+    ) -> Model:
+        """Insert a ``training`` model with the next version and flush it.
+
+        Raises
+        ------
+        sqlalchemy.exc.IntegrityError
+            When a concurrent transaction took the same version; retry the use case.
+        """
+        model = Model(
+            version=version if version is not None else self.next_version(),
+            status="training",
+            active=False,
+            params=dict(params or {}),
+            job_id=job_id,
+            created_at=now,
+        )
+        self.session.add(model)
+        self.session.flush()
+        return model
+
+    def get(self, version: int) -> Model | None:
+        """Return the model of ``version``, or None."""
+        return self.session.scalars(select(Model).where(Model.version == version)).one_or_none()
+
+    def list(self) -> list[Model]:
+        """Return every model, newest version first."""
+        return list(self.session.scalars(select(Model).order_by(Model.version.desc())))
+
+    def active(self) -> Model | None:
+        """Return the active model, or None when search is Euclidean."""
+        return self.session.scalars(select(Model).where(Model.active.is_(True))).one_or_none()
+
+    def mark_ready(
+        self,
+        model: Model,
+        *,
+        params: Mapping[str, Any],
+        metrics: Mapping[str, Any],
+        n_labeled: int,
+        n_unlabeled: int,
+        n_classes: int,
+        file_path: str,
+        now: datetime,
+    ) -> None:
+        """Record a finished training."""
+        model.status, model.error = "ready", None
+        model.params, model.metrics = dict(params), dict(metrics)
+        model.n_labeled, model.n_unlabeled, model.n_classes = n_labeled, n_unlabeled, n_classes
+        model.file_path, model.finished_at = file_path, now
+
+    def mark_failed(self, model: Model, error: str, *, now: datetime) -> None:
+        """Record a failed training; the model never becomes active."""
+        model.status, model.error, model.finished_at = "failed", error, now
+        model.active = False
+
+    def activate(self, model: Model, *, now: datetime, note: str | None = None) -> bool:
+        """Make ``model`` the only active model.
+
+        Returns
+        -------
+        bool
+            True when the active model changed (bump the catalog version then).
+
+        Raises
+        ------
+        ValueError
+            When the model is not ``ready``.
+        """
+        if model.status != "ready":
+            raise ValueError(f"model {model.version} is {model.status}, not ready: cannot activate")
+        if note is not None:
+            model.activation_note = note
+        if model.active:
+            return False
+        self.session.execute(
+            update(Model)
+            .where(Model.active.is_(True), Model.id != model.id)
+            .values(active=False)
+            .execution_options(synchronize_session="fetch")
+        )
+        model.active, model.activated_at = True, now
+        self.session.flush()
+        return True
+
+
+class CatalogRepository:
+    """The single-row catalog version that API replicas watch.
+
+    Parameters
+    ----------
+    session : Session
+        The caller's session (the caller commits).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def version(self) -> int:
+        """Return the current catalog version (0 before the first change)."""
+        value = self.session.scalar(select(CatalogState.version).where(CatalogState.id == 1))
+        return int(value or 0)
+
+    def bump(self, *, now: datetime) -> int:
+        """Increment the catalog version in the caller's transaction and return the new value."""
+        stmt = (
+            update(CatalogState)
+            .where(CatalogState.id == 1)
+            .values(version=CatalogState.version + 1, updated_at=now)
+            .returning(CatalogState.version)
+            .execution_options(synchronize_session=False)
+        )
+        value = self.session.execute(stmt).scalar_one_or_none()
+        if value is None:  # a schema made by create_all rather than the migration
+            self.session.add(CatalogState(id=1, version=1, updated_at=now))
+            self.session.flush()
+            return 1
+        return int(value)

@@ -1,0 +1,207 @@
+"""Service configuration, read from the environment (``KINEMETRIC_*`` and ``DATABASE_URL``).
+
+Nothing here runs at import time: the app and the worker build a :class:`Settings` when they start,
+and tests pass their own. API.md lists the public variables; the worker and search knobs below are
+operational extras with safe defaults.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import AliasChoices, Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+__all__ = ["Settings", "ensure_admin_token", "ADMIN_TOKEN_FILE", "MIN_SECRET_LENGTH"]
+
+log = logging.getLogger(__name__)
+
+ADMIN_TOKEN_FILE = "admin_token"
+MIN_SECRET_LENGTH = 16
+_WEAK_SECRETS = frozenset(
+    {"admin", "changeme", "change-me", "default", "dev", "password", "secret", "test", "token"}
+)
+
+
+def _is_weak(secret: str) -> bool:
+    return len(secret) < MIN_SECRET_LENGTH or secret.strip().lower() in _WEAK_SECRETS
+
+
+class Settings(BaseSettings):
+    """Configuration of the API process and of the worker.
+
+    Every field reads ``KINEMETRIC_<FIELD>`` from the environment, except ``database_url``, which
+    reads the conventional unprefixed ``DATABASE_URL``.
+
+    Attributes
+    ----------
+    env : {"dev", "test", "prod"}
+        Deployment kind. Outside ``dev`` a weak or well-known secret is refused at start.
+    database_url : str
+        SQLAlchemy URL. ``postgresql://`` is served through psycopg 3.
+    data_dir : Path
+        Folder of the blob store (``blobs/``), model files (``models/``) and the generated admin
+        token.
+    admin_token : str or None
+        Bearer token of ``/v1/admin/*``; when unset, :func:`ensure_admin_token` generates one.
+    api_keys : tuple of str
+        Keys accepted in ``X-API-Key``; empty means the API is open. Comma-separated in the
+        environment.
+    max_upload_bytes : int
+        Largest upload accepted, in bytes.
+    embedded_worker : bool
+        Run the job worker inside the API process. Defaults to on with SQLite, off otherwise.
+    worker_poll_s : float
+        Seconds a worker waits when the queue is empty.
+    worker_lease_s : float
+        Seconds a claimed job stays leased; the heartbeat renews it every third of that.
+    job_max_attempts : int
+        Attempts a job gets before it ends ``failed``.
+    job_backoff_s, job_backoff_max_s : float
+        Retry delay after attempt ``n`` is ``min(job_backoff_s * 2 ** (n - 1), job_backoff_max_s)``.
+    search_default_k, search_max_k : int
+        Default and largest ``k`` of a search.
+    train_min_labeled : int
+        Labeled ready clips needed before a training job is accepted.
+    train_min_classes : int
+        Distinct labels needed before a training job is accepted.
+    """
+
+    model_config = SettingsConfigDict(
+        env_prefix="KINEMETRIC_", extra="ignore", populate_by_name=True, validate_default=True
+    )
+
+    env: Literal["dev", "test", "prod"] = "dev"
+    database_url: str = Field(
+        default="sqlite:///./var/kinemetric.db",
+        validation_alias=AliasChoices("DATABASE_URL", "KINEMETRIC_DATABASE_URL", "database_url"),
+    )
+    data_dir: Path = Path("./var")
+    admin_token: str | None = Field(default=None, repr=False)
+    api_keys: Annotated[tuple[str, ...], NoDecode] = Field(default=(), repr=False)
+    max_upload_bytes: int = Field(default=67_108_864, gt=0)
+    embedded_worker: bool | None = None
+
+    worker_poll_s: float = Field(default=1.0, gt=0)
+    worker_lease_s: float = Field(default=60.0, gt=0)
+    job_max_attempts: int = Field(default=3, ge=1)
+    job_backoff_s: float = Field(default=2.0, ge=0)
+    job_backoff_max_s: float = Field(default=300.0, ge=0)
+
+    search_default_k: int = Field(default=10, ge=1)
+    search_max_k: int = Field(default=1000, ge=1)
+    train_min_labeled: int = Field(default=8, ge=2)
+    train_min_classes: int = Field(default=2, ge=2)
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(key.strip() for key in value.split(",") if key.strip())
+        return value
+
+    @field_validator("admin_token", mode="before")
+    @classmethod
+    def _empty_token_is_unset(cls, value: object) -> object:
+        if isinstance(value, str) and not value.strip():
+            return None
+        return value
+
+    @model_validator(mode="after")
+    def _resolve_and_check(self) -> Settings:
+        if self.embedded_worker is None:
+            self.embedded_worker = self.is_sqlite
+        if self.env != "dev":
+            if self.admin_token is not None and _is_weak(self.admin_token):
+                raise ValueError(
+                    f"admin_token is weak or a well-known default; with env={self.env!r} use "
+                    f"at least {MIN_SECRET_LENGTH} random characters, or leave it unset so "
+                    "one is generated"
+                )
+            weak = [i for i, key in enumerate(self.api_keys) if _is_weak(key)]
+            if weak:
+                raise ValueError(
+                    f"api_keys at positions {weak} are weak or well-known defaults; with "
+                    f"env={self.env!r} each key needs at least {MIN_SECRET_LENGTH} random "
+                    "characters"
+                )
+        return self
+
+    @property
+    def is_sqlite(self) -> bool:
+        """Whether ``database_url`` names a SQLite database."""
+        return self.database_url.split(":", 1)[0].split("+", 1)[0] == "sqlite"
+
+    @property
+    def blob_dir(self) -> Path:
+        """Folder of the content-addressed blob store."""
+        return self.data_dir / "blobs"
+
+    @property
+    def model_dir(self) -> Path:
+        """Folder of the model files (``<version>.npz``)."""
+        return self.data_dir / "models"
+
+    def backoff_s(self, attempts: int) -> float:
+        """Delay before retrying a job that has failed ``attempts`` times.
+
+        Parameters
+        ----------
+        attempts : int
+            Attempts made so far (at least 1).
+
+        Returns
+        -------
+        float
+            Seconds: ``job_backoff_s`` doubled per earlier attempt, capped at
+            ``job_backoff_max_s``.
+        """
+        exponent = max(attempts - 1, 0)
+        return float(min(self.job_backoff_s * 2.0 ** min(exponent, 60), self.job_backoff_max_s))
+
+
+def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:
+    """Return the admin token, generating and storing one when the settings have none.
+
+    A generated token is written to ``$data_dir/admin_token`` with mode 0600, created exclusively
+    so that two processes starting together agree on one token; later starts read it back.
+
+    Parameters
+    ----------
+    settings : Settings
+        The service settings.
+
+    Returns
+    -------
+    token : str
+        The bearer token of the admin endpoints.
+    path : Path or None
+        The file holding the token, or None when it came from ``KINEMETRIC_ADMIN_TOKEN``.
+    """
+    if settings.admin_token is not None:
+        return settings.admin_token, None
+    path = settings.data_dir / ADMIN_TOKEN_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(32)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        existing = path.read_text(encoding="utf-8").strip()
+        if existing:
+            if path.stat().st_mode & 0o077:
+                os.chmod(path, 0o600)
+                log.warning("admin token file %s was readable by others; set to mode 0600", path)
+            return existing, path
+        # An empty file is a start that crashed between create and write: replace it.
+        fd = os.open(path, os.O_WRONLY | os.O_TRUNC, 0o600)
+        os.chmod(path, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as fh:
+        fh.write(token + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    log.warning("generated the admin token; it is stored in %s", path)
+    return token, path
