@@ -1,0 +1,156 @@
+"""Every error the HTTP layer can answer with, mapped to a status code in one place.
+
+Use cases raise the :class:`ServiceError` subclasses below (or let the library's
+:class:`~kinemetric.errors.MotionParseError` through); :func:`install_error_handlers` turns them
+into API.md's shape ``{"detail": "<message a person can act on>"}``. Nothing else in the service
+builds an error response, so the mapping stays consistent and a bad input never becomes a 500.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from kinemetric.errors import FormatError, MotionParseError
+
+__all__ = [
+    "BadRequest",
+    "Conflict",
+    "Forbidden",
+    "NotFound",
+    "PayloadTooLarge",
+    "ServiceError",
+    "ServiceUnavailable",
+    "Unauthorized",
+    "UnprocessableEntity",
+    "UnsupportedFormat",
+    "install_error_handlers",
+]
+
+log = logging.getLogger(__name__)
+
+
+class ServiceError(Exception):
+    """An error with an HTTP status and a message for the client.
+
+    Parameters
+    ----------
+    detail : str
+        What went wrong and what to do about it; sent as ``{"detail": detail}``.
+    headers : dict of str to str, optional
+        Extra response headers (``WWW-Authenticate`` for 401).
+    """
+
+    status_code = 500
+
+    def __init__(self, detail: str, *, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.headers = headers
+
+
+class BadRequest(ServiceError):
+    """400: the request cannot be understood at all (a broken multipart body)."""
+
+    status_code = 400
+
+
+class Unauthorized(ServiceError):
+    """401: a missing or wrong credential."""
+
+    status_code = 401
+
+
+class Forbidden(ServiceError):
+    """403: the credential is valid but not enough."""
+
+    status_code = 403
+
+
+class NotFound(ServiceError):
+    """404: no such clip, model or job."""
+
+    status_code = 404
+
+
+class Conflict(ServiceError):
+    """409: the resource is in a state that forbids the call (clip not ready, training running)."""
+
+    status_code = 409
+
+
+class PayloadTooLarge(ServiceError):
+    """413: an upload over ``max_upload_bytes``, or a zip over its entry or size limits."""
+
+    status_code = 413
+
+
+class UnsupportedFormat(ServiceError):
+    """415: the bytes are not a motion format the service knows (decided by content)."""
+
+    status_code = 415
+
+
+class UnprocessableEntity(ServiceError):
+    """422: well-formed request with wrong values (bad params, too few labeled clips)."""
+
+    status_code = 422
+
+
+class ServiceUnavailable(ServiceError):
+    """503: a dependency (the database, its schema) is not ready."""
+
+    status_code = 503
+
+
+def _json(status: int, detail: object, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"detail": detail}, headers=headers)
+
+
+def _format_validation(exc: RequestValidationError) -> str:
+    """One readable sentence from pydantic's error list: ``body.k: Input should be ...``."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
+        parts.append(f"{loc}: {err.get('msg', 'invalid value')}")
+    return "; ".join(parts) or "invalid request"
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers that map every known error to its status code.
+
+    Parameters
+    ----------
+    app : FastAPI
+        The application to configure.
+    """
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return _json(exc.status_code, exc.detail, exc.headers)
+
+    @app.exception_handler(FormatError)
+    async def _format_error(request: Request, exc: FormatError) -> JSONResponse:
+        return _json(415, str(exc))
+
+    @app.exception_handler(MotionParseError)
+    async def _parse_error(request: Request, exc: MotionParseError) -> JSONResponse:
+        return _json(422, str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return _json(422, _format_validation(exc))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _json(exc.status_code, exc.detail, getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        # A bug, not a bad input: logged with its traceback, answered without one.
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _json(500, "internal error; the server log has the details")

@@ -1,0 +1,558 @@
+"""In-memory exact k-NN search over clip embeddings.
+
+The service keeps one immutable :class:`ExactIndex` per (model version, metric). An index is built
+once from ``(ids, vectors, labels)`` and never mutated afterwards, so a request that holds a
+reference to it computes its whole answer under one consistent state, whatever a concurrent refresh
+does. :class:`VectorIndex` is the small interface the rest of the service relies on, so a different
+implementation (an approximate index, a GPU one) can replace the exact search without touching the
+routes.
+
+Ranking rule (API.md, METHOD.md sec 9): increasing Euclidean distance, ties broken by increasing id.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Collection, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from kinemetric.features.gpd import N_GPD_FEATURES
+from service.db.models import Clip, ClipFeatures
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+
+__all__ = [
+    "ExactIndex",
+    "IndexSnapshot",
+    "LoadedModel",
+    "ModelLoader",
+    "SearchIndex",
+    "VectorIndex",
+]
+
+log = logging.getLogger(__name__)
+
+
+@runtime_checkable
+class VectorIndex(Protocol):
+    """What the search routes need from a k-NN index."""
+
+    @property
+    def size(self) -> int:
+        """Number of vectors in the index."""
+        ...
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the vectors."""
+        ...
+
+    def build(
+        self, ids: Sequence[str], vectors: np.ndarray, labels: Sequence[str | None]
+    ) -> VectorIndex:
+        """Load ``vectors`` (n_clips, dim) under ``ids`` with their ``labels``; return ``self``."""
+        ...
+
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        label: str | None = None,
+        exclude: Collection[str] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return the ids and distances of the ``k`` nearest vectors to ``query``."""
+        ...
+
+
+class ExactIndex:
+    """Exact float32 Euclidean k-NN with precomputed squared norms.
+
+    Distances are ranked with ``|x|^2 - 2 x.q + |q|^2`` (one matrix-vector product over the
+    index), the ``k`` best found with :func:`numpy.argpartition` and only those sorted. Every
+    vector tied with the k-th distance is kept before sorting, so ties are broken by id exactly,
+    and the distances returned are recomputed directly as ``|x - q|`` in float64 for the few
+    results, so they do not carry the cancellation error of the expanded form.
+
+    Rows are stored sorted by id: position order is id order, which makes "ties by id" a
+    property of the position.
+    """
+
+    def __init__(self) -> None:
+        self._ids: np.ndarray = np.empty(0, dtype=np.str_)
+        self._pos: dict[str, int] = {}
+        self._vectors = np.empty((0, 0), dtype=np.float32)
+        self._sq_norms = np.empty(0, dtype=np.float32)
+        self._labels: tuple[str | None, ...] = ()
+        self._label_rows: dict[str | None, np.ndarray] = {}
+
+    @property
+    def size(self) -> int:
+        """Number of vectors in the index."""
+        return int(self._ids.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the vectors (0 for an empty index)."""
+        return int(self._vectors.shape[1])
+
+    @property
+    def ids(self) -> np.ndarray:
+        """The ids in index order (increasing), str array of shape (n_clips,)."""
+        return self._ids
+
+    def build(
+        self, ids: Sequence[str], vectors: np.ndarray, labels: Sequence[str | None]
+    ) -> ExactIndex:
+        """Load the vectors; replaces whatever the index held.
+
+        Parameters
+        ----------
+        ids : sequence of str
+            Unique public clip ids (``c_…``), one per row of ``vectors``.
+        vectors : ndarray of shape (n_clips, dim)
+            Embedded clips; copied to C-contiguous float32.
+        labels : sequence of str or None
+            The label of each clip (``None`` when unlabeled), used by the ``label`` filter.
+
+        Returns
+        -------
+        ExactIndex
+            ``self``, for chaining.
+
+        Raises
+        ------
+        ValueError
+            When the lengths disagree, ``vectors`` is not 2-D or not finite, or ids repeat.
+        """
+        ids_arr = np.asarray(list(ids), dtype=np.str_).reshape(-1)
+        vecs = np.asarray(vectors)
+        if vecs.ndim != 2:
+            raise ValueError(f"vectors must be 2-D (n_clips, dim), got shape {vecs.shape}")
+        if vecs.shape[0] != ids_arr.shape[0] or len(labels) != ids_arr.shape[0]:
+            raise ValueError(
+                f"ids ({ids_arr.shape[0]}), vectors ({vecs.shape[0]}) and labels "
+                f"({len(labels)}) must have the same length"
+            )
+        order = np.argsort(ids_arr, kind="stable")
+        ids_sorted = ids_arr[order]
+        if ids_sorted.size > 1 and bool(np.any(ids_sorted[1:] == ids_sorted[:-1])):
+            raise ValueError("ids must be unique")
+        vecs32 = np.ascontiguousarray(vecs[order], dtype=np.float32)
+        if not np.all(np.isfinite(vecs32)):
+            raise ValueError("vectors must be finite")
+        labels_sorted = tuple(labels[i] for i in order)
+        by_label: dict[str | None, list[int]] = {}
+        for row, lab in enumerate(labels_sorted):
+            by_label.setdefault(lab, []).append(row)
+        self._ids = ids_sorted
+        self._pos = {str(clip_id): row for row, clip_id in enumerate(ids_sorted.tolist())}
+        self._vectors = vecs32
+        self._sq_norms = np.einsum("ij,ij->i", vecs32, vecs32)  # (n_clips,)
+        self._labels = labels_sorted
+        self._label_rows = {lab: np.asarray(r, dtype=np.int64) for lab, r in by_label.items()}
+        return self
+
+    def position(self, clip_id: str) -> int | None:
+        """Row of ``clip_id`` in the index, or ``None`` when it is not indexed."""
+        return self._pos.get(clip_id)
+
+    def vector(self, clip_id: str) -> np.ndarray | None:
+        """Return the stored vector of ``clip_id`` (a read-only view), or ``None``."""
+        pos = self.position(clip_id)
+        if pos is None:
+            return None
+        view = self._vectors[pos]
+        view.flags.writeable = False
+        return view
+
+    def label_of(self, clip_id: str) -> str | None:
+        """Return the label held for ``clip_id`` (``None`` when unlabeled or absent)."""
+        pos = self.position(clip_id)
+        return None if pos is None else self._labels[pos]
+
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        label: str | None = None,
+        exclude: Collection[str] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Find the ``k`` nearest indexed vectors to ``query``.
+
+        Parameters
+        ----------
+        query : ndarray of shape (dim,)
+            The embedded query.
+        k : int
+            How many results at most (``k >= 1``).
+        label : str, optional
+            Only consider clips with this label.
+        exclude : collection of str, optional
+            Clip ids never returned (the query clip itself for ``exclude_self``).
+
+        Returns
+        -------
+        ids : ndarray of shape (n_results,)
+            Public clip ids (str), nearest first, ties by increasing id;
+            ``n_results = min(k, candidates)``.
+        distances : ndarray of shape (n_results,)
+            Euclidean distances, float64, non-decreasing.
+
+        Raises
+        ------
+        ValueError
+            When ``k < 1`` or the query has the wrong dimension.
+        """
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got k={k}")
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        if self.size and q.shape[0] != self.dim:
+            raise ValueError(f"query has dimension {q.shape[0]}, the index holds {self.dim}")
+        rows = None
+        if label is not None:
+            rows = self._label_rows.get(label)
+            if rows is None:
+                return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        vecs = self._vectors if rows is None else self._vectors[rows]
+        norms = self._sq_norms if rows is None else self._sq_norms[rows]
+        if vecs.shape[0] == 0:
+            return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        d2 = norms - 2.0 * (vecs @ q)  # (n_candidates,) |x|^2 - 2 x.q; |q|^2 is a constant
+        n_excluded = 0
+        if exclude:
+            ex = sorted({p for p in (self.position(str(c)) for c in exclude) if p is not None})
+            if rows is not None:
+                ex = [int(i) for i in np.flatnonzero(np.isin(rows, ex))]
+            d2[ex] = np.inf
+            n_excluded = len(ex)
+        kk = min(k, d2.shape[0] - n_excluded)
+        if kk == 0:
+            return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        if kk < d2.shape[0]:
+            part = np.argpartition(d2, kk - 1)[:kk]
+            kth = d2[part].max()
+            cand = np.flatnonzero(d2 <= kth)  # every vector tied with the k-th, in row order
+        else:
+            cand = np.flatnonzero(np.isfinite(d2))
+        diff = vecs[cand].astype(np.float64) - q.astype(np.float64)
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # exact distances of the candidates
+        order = np.lexsort((cand, dist))[:kk]  # by distance, then row (= id order)
+        best = cand[order]
+        global_rows = best if rows is None else rows[best]
+        return self._ids[global_rows].copy(), dist[order]
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedModel:
+    """The arrays of one trained metric.
+
+    Parameters
+    ----------
+    version : int
+        Model version.
+    components : ndarray of shape (n_components, n_features)
+        W transposed: ``y = (vgpd * feature_scale) @ components.T``.
+    feature_scale : ndarray of shape (n_features,)
+        Per-feature scale of the raw VGPD (METHOD.md sec 3).
+    """
+
+    version: int
+    components: np.ndarray
+    feature_scale: np.ndarray
+
+
+class IndexSnapshot:
+    """Everything one search answer needs, frozen at one catalog version.
+
+    A snapshot is never modified after it is published (the Euclidean index is built on first
+    use, once, under the snapshot's own lock, from features that do not change), so a request
+    that took a reference answers wholly under the model version it names.
+
+    Parameters
+    ----------
+    catalog_version : int
+        The catalog counter the snapshot reflects.
+    model : LoadedModel or None
+        The active model, or None (then search is Euclidean with ``feature_scale`` fitted on the
+        ready clips).
+    feature_scale : ndarray of shape (n_features,)
+        The scale of both metrics: the model's, or the fitted one.
+    learned : ExactIndex or None
+        Clips embedded by the model (``None`` without a model).
+    euclidean : ExactIndex or None
+        Clips as ``vgpd * feature_scale``, when already built.
+    names, labels : dict of str to str
+        Name and label of each indexed clip (by public id).
+    load_vgpd : callable, optional
+        ``load_vgpd(public_ids) -> ndarray (n, n_features)`` used to build the Euclidean index
+        lazily.
+    """
+
+    def __init__(
+        self,
+        *,
+        catalog_version: int,
+        model: LoadedModel | None,
+        feature_scale: np.ndarray,
+        learned: ExactIndex | None,
+        euclidean: ExactIndex | None,
+        names: dict[str, str],
+        labels: dict[str, str | None],
+        load_vgpd: Callable[[Sequence[str]], np.ndarray] | None = None,
+    ) -> None:
+        self.catalog_version = catalog_version
+        self.model = model
+        self.feature_scale = np.asarray(feature_scale, dtype=np.float64)
+        self.learned = learned
+        self._euclidean = euclidean
+        self.names = names
+        self.labels = labels
+        self._load_vgpd = load_vgpd
+        self._lock = threading.Lock()
+
+    @property
+    def model_version(self) -> int | None:
+        """Version of the model the snapshot uses, ``None`` without one."""
+        return None if self.model is None else self.model.version
+
+    @property
+    def size(self) -> int:
+        """Number of ready clips indexed."""
+        return len(self.names)
+
+    def __contains__(self, clip_id: object) -> bool:
+        return clip_id in self.names
+
+    def euclidean(self) -> ExactIndex:
+        """Return the Euclidean index (``vgpd * feature_scale``), built on first use."""
+        if self._euclidean is not None:
+            return self._euclidean
+        with self._lock:
+            if self._euclidean is None:
+                ids = list(self.names)
+                if self._load_vgpd is None:
+                    raise RuntimeError("snapshot has no Euclidean index and no way to build it")
+                vgpd = self._load_vgpd(ids) if ids else np.empty((0, self.feature_scale.shape[0]))
+                self._euclidean = ExactIndex().build(
+                    ids, vgpd * self.feature_scale, [self.labels[i] for i in ids]
+                )
+            return self._euclidean
+
+    def embed(self, vgpd: np.ndarray, metric: str) -> np.ndarray:
+        """Embed raw VGPD vectors under ``metric`` with this snapshot's model.
+
+        Parameters
+        ----------
+        vgpd : ndarray of shape (n_features,) or (n_clips, n_features)
+            Raw VGPD.
+        metric : {"learned", "euclidean"}
+            ``learned`` needs a model; callers fall back to ``euclidean`` without one.
+
+        Returns
+        -------
+        ndarray of shape (dim,) or (n_clips, dim)
+            float32 vectors comparable with the index of that metric.
+        """
+        x = np.asarray(vgpd, dtype=np.float64) * self.feature_scale
+        if metric == "learned":
+            if self.model is None:
+                raise ValueError("no model: the learned metric is not available")
+            x = x @ self.model.components.T
+        return x.astype(np.float32)
+
+    def index_for(self, metric: str) -> ExactIndex:
+        """Return the index of ``metric`` (``learned`` needs a model)."""
+        if metric == "learned":
+            if self.learned is None:
+                raise ValueError("no model: the learned metric is not available")
+            return self.learned
+        return self.euclidean()
+
+
+ModelLoader = Callable[[Any], LoadedModel]
+"""``load(model_row) -> LoadedModel``: reads the arrays of an active :class:`Model` row."""
+
+_FETCH_CHUNK = 500
+
+
+def _vgpd_by_clip_id(session: Session, clip_ids: Sequence[int]) -> dict[int, np.ndarray]:
+    """Raw VGPD of the given clips (internal ids), read in chunks."""
+    out: dict[int, np.ndarray] = {}
+    for start in range(0, len(clip_ids), _FETCH_CHUNK):
+        chunk = list(clip_ids[start : start + _FETCH_CHUNK])
+        stmt = select(ClipFeatures.clip_id, ClipFeatures.vgpd).where(
+            ClipFeatures.clip_id.in_(chunk)
+        )
+        for cid, blob in session.execute(stmt):
+            out[int(cid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+    return out
+
+
+def _ready_rows(session: Session) -> list[tuple[int, str, str, str | None]]:
+    """``(id, public_id, name, label)`` of every live ready clip that has features."""
+    stmt = (
+        select(Clip.id, Clip.public_id, Clip.name, Clip.label)
+        .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+        .where(Clip.status == "ready", Clip.deleted_at.is_(None))
+        .order_by(Clip.id)
+    )
+    return [(int(i), str(p), str(n), lab) for i, p, n, lab in session.execute(stmt)]
+
+
+def _fit_scale_on_ready(session: Session) -> np.ndarray:
+    """Fit the ``global_robust`` scale on every ready clip's sketch (no model yet)."""
+    from kinemetric.features.normalize import fit_scale
+
+    clips = ClipRepository(session).ready_clips()
+    if not clips:
+        return np.zeros(N_GPD_FEATURES, dtype=np.float64)
+    sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
+    counts = np.asarray([c.n_frames_used for c in clips], dtype=np.int64)
+    scale, _lo, _hi = fit_scale(sketches, counts, "global_robust")
+    return np.asarray(scale, dtype=np.float64)
+
+
+class SearchIndex:
+    """The replica's current :class:`IndexSnapshot`, kept in step with the database.
+
+    Every call of :meth:`current` reads the catalog version (one indexed single-row query) and,
+    when it differs from the snapshot's, builds a new snapshot and swaps it in atomically; so
+    replicas agree, and a deleted or relabeled clip leaves results at once. A rebuild reuses the
+    embedded vectors of clips already indexed under the same model and reads the features of
+    the new clips only.
+
+    Parameters
+    ----------
+    session_factory : sessionmaker
+        Opens sessions on the service database.
+    load_model : callable
+        Reads the arrays of an active model row (see :data:`ModelLoader`).
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session], load_model: ModelLoader) -> None:
+        self._session_factory = session_factory
+        self._load_model = load_model
+        self._snapshot: IndexSnapshot | None = None
+        self._lock = threading.Lock()
+        self._model_cache: LoadedModel | None = None
+
+    def peek(self) -> IndexSnapshot | None:
+        """Return the snapshot in use without checking the database (``None`` at first)."""
+        return self._snapshot
+
+    def install(self, snapshot: IndexSnapshot) -> None:
+        """Publish ``snapshot`` as the current one (benchmarks, tests)."""
+        with self._lock:
+            self._snapshot = snapshot
+
+    def current(self) -> IndexSnapshot:
+        """Return a snapshot at the database's current catalog version, rebuilding if needed."""
+        with self._session_factory() as session:
+            version = CatalogRepository(session).version()
+        snap = self._snapshot
+        if snap is not None and snap.catalog_version == version:
+            return snap
+        with self._lock:
+            snap = self._snapshot
+            if snap is not None and snap.catalog_version >= version:
+                return snap
+            snap = self._rebuild(snap)
+            self._snapshot = snap
+            return snap
+
+    def _model_for(self, row: Any) -> LoadedModel:
+        cached = self._model_cache
+        if cached is not None and cached.version == row.version:
+            return cached
+        loaded = self._load_model(row)
+        self._model_cache = loaded
+        return loaded
+
+    def _loader(self) -> Callable[[Sequence[str]], np.ndarray]:
+        factory = self._session_factory
+
+        def load(public_ids: Sequence[str]) -> np.ndarray:
+            with factory() as session:
+                stmt = select(Clip.public_id, Clip.id).where(Clip.public_id.in_(list(public_ids)))
+                key = {str(p): int(i) for p, i in session.execute(stmt)}
+                vgpd = _vgpd_by_clip_id(session, [key[p] for p in public_ids])
+            return np.stack([vgpd[key[p]] for p in public_ids])
+
+        return load
+
+    def _rebuild(self, previous: IndexSnapshot | None) -> IndexSnapshot:
+        started = time.perf_counter()
+        with self._session_factory() as session, session.begin():
+            if session.get_bind().dialect.name == "postgresql":
+                session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+            version = CatalogRepository(session).version()  # read first: data is at least this new
+            active = ModelRepository(session).active()
+            rows = _ready_rows(session)
+            ids = [r[1] for r in rows]
+            names = {r[1]: r[2] for r in rows}
+            labels = {r[1]: r[3] for r in rows}
+            if active is None:
+                scale = _fit_scale_on_ready(session)
+                raw = _vgpd_by_clip_id(session, [r[0] for r in rows])
+                vectors = (
+                    np.stack([raw[r[0]] for r in rows]) * scale
+                    if rows
+                    else np.empty((0, scale.shape[0]))
+                )
+                euclid = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
+                snapshot = IndexSnapshot(
+                    catalog_version=version,
+                    model=None,
+                    feature_scale=scale,
+                    learned=None,
+                    euclidean=euclid,
+                    names=names,
+                    labels=labels,
+                    load_vgpd=self._loader(),
+                )
+            else:
+                model = self._model_for(active)
+                reuse = (
+                    previous is not None
+                    and previous.model is not None
+                    and previous.model.version == model.version
+                    and previous.learned is not None
+                )
+                dim = model.components.shape[0]
+                vectors = np.empty((len(rows), dim), dtype=np.float32)
+                missing: list[int] = []
+                for row_no, (_cid, pid, _name, _label) in enumerate(rows):
+                    old = previous.learned.vector(pid) if reuse else None  # type: ignore[union-attr]
+                    if old is None:
+                        missing.append(row_no)
+                    else:
+                        vectors[row_no] = old
+                if missing:
+                    raw = _vgpd_by_clip_id(session, [rows[m][0] for m in missing])
+                    block = np.stack([raw[rows[m][0]] for m in missing])
+                    vectors[missing] = (block * model.feature_scale) @ model.components.T
+                learned = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
+                snapshot = IndexSnapshot(
+                    catalog_version=version,
+                    model=model,
+                    feature_scale=model.feature_scale,
+                    learned=learned,
+                    euclidean=None,
+                    names=names,
+                    labels=labels,
+                    load_vgpd=self._loader(),
+                )
+        log.info(
+            "search index at catalog version %d: %d clips, model %s, built in %.3f s",
+            snapshot.catalog_version,
+            snapshot.size,
+            snapshot.model_version,
+            time.perf_counter() - started,
+        )
+        return snapshot

@@ -1,0 +1,278 @@
+"""Pydantic models of the HTTP API (API.md): what goes in and what comes out.
+
+Output models read ORM rows with ``from_attributes=True``; public ids are the opaque strings
+(``c_…``, ``j_…``) the tables carry in ``public_id``, never the integer keys.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+__all__ = [
+    "ActivateMode",
+    "ClipOut",
+    "ClipPatch",
+    "ClipItems",
+    "HealthOut",
+    "JobOut",
+    "MetricName",
+    "ModelItems",
+    "ModelOut",
+    "Page",
+    "ReadyOut",
+    "RetrainIn",
+    "RetrainOut",
+    "SearchHit",
+    "SearchIn",
+    "SearchOut",
+    "SearchQuery",
+    "SkeletonOut",
+]
+
+T = TypeVar("T")
+MetricName = Literal["learned", "euclidean"]
+ActivateMode = Literal["auto", "always", "never"]
+MAX_K = 1000
+MAX_TEXT = 255
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class SkeletonOut(_Out):
+    """How the file's skeleton maps onto the 15 canonical joints."""
+
+    source_joints: int = Field(description="Joints (or marker groups) of the file's own skeleton.")
+    mapped: dict[str, str] = Field(description="Canonical joint name -> source joint name.")
+
+
+class ClipOut(_Out):
+    """One uploaded motion file (API.md ``Clip``)."""
+
+    id: str = Field(description="Opaque clip id, `c_…`.", examples=["c_3k9x0q1v7m2a8d4f"])
+    name: str = Field(description="Display name; by default the uploaded file name.")
+    label: str | None = Field(description="Class label used for training, or null.")
+    format: str = Field(description="`bvh`, `amc`, `c3d` or `joints` (sniffed from content).")
+    sha256: str = Field(description="SHA-256 of the uploaded bytes (hex).")
+    status: Literal["queued", "processing", "ready", "failed"]
+    error: str | None = Field(description="When `failed`: what is wrong and where (line or frame).")
+    frames: int | None = Field(description="Frames in the file, once ingested.")
+    fps: float | None = Field(description="Frame rate of the file, once ingested.")
+    duration_s: float | None = Field(description="Duration in seconds, once ingested.")
+    skeleton: SkeletonOut | None = Field(description="Skeleton mapping, once ingested.")
+    created_at: datetime
+    updated_at: datetime
+    duplicate: bool = Field(
+        default=False,
+        description="True when the upload's bytes were already stored: this is the earlier clip.",
+    )
+
+    @classmethod
+    def from_row(cls, row: Any, *, duplicate: bool = False) -> ClipOut:
+        """Build from a :class:`service.db.models.Clip` row."""
+        return cls(
+            id=row.public_id,
+            name=row.name,
+            label=row.label,
+            format=row.format,
+            sha256=row.sha256,
+            status=row.status,
+            error=row.error,
+            frames=row.frames,
+            fps=row.fps,
+            duration_s=row.duration_s,
+            skeleton=SkeletonOut.model_validate(row.skeleton) if row.skeleton else None,
+            created_at=row.created_at,
+            updated_at=row.updated_at,
+            duplicate=duplicate,
+        )
+
+
+class Page(_Out, Generic[T]):
+    """One page of a listing."""
+
+    items: list[T]
+    next_cursor: str | None = Field(
+        description="Pass as `cursor` to get the next page; null on the last page."
+    )
+
+
+class ClipItems(_Out):
+    """The clips created from one zip upload."""
+
+    items: list[ClipOut]
+
+
+def _clean_text(value: str | None, field: str) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if not value:
+        raise ValueError(f"{field} must not be empty or blank")
+    if len(value) > MAX_TEXT:
+        raise ValueError(f"{field} may hold at most {MAX_TEXT} characters, got {len(value)}")
+    if any(not ch.isprintable() for ch in value):
+        raise ValueError(f"{field} must not contain control characters")
+    return value
+
+
+class ClipPatch(BaseModel):
+    """Fields of a clip a client may change; absent fields stay as they are."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label: str | None = Field(
+        default=None, description="New label, or null to remove it. Feeds the next training."
+    )
+    name: str | None = Field(default=None, description="New display name (not null).")
+
+    @field_validator("label")
+    @classmethod
+    def _label(cls, value: str | None) -> str | None:
+        return _clean_text(value, "label")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        if value is None:
+            raise ValueError("name cannot be null; leave it out to keep the current name")
+        return _clean_text(value, "name")
+
+
+class SearchIn(BaseModel):
+    """A k-NN search by a stored clip."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None}
+            ]
+        },
+    )
+
+    clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
+    k: int = Field(default=10, ge=1, le=MAX_K, description="Number of results, 1..1000.")
+    metric: MetricName = Field(
+        default="learned",
+        description="`learned`: the active model (falls back to `euclidean` when none exists); "
+        "`euclidean`: identity metric on the same normalised VGPD vectors.",
+    )
+    label: str | None = Field(default=None, description="Only return clips with this label.")
+    exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+
+
+class SearchHit(BaseModel):
+    """One result of a search."""
+
+    clip_id: str
+    distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
+    label: str | None
+    name: str
+
+
+class SearchQuery(BaseModel):
+    """What the answer was computed for: a stored clip or an uploaded file."""
+
+    clip_id: str | None = None
+    name: str | None = None
+
+
+class SearchOut(BaseModel):
+    """A search answer, computed wholly under the model version it names."""
+
+    model_version: int | None = Field(
+        description="The model whose scale (and W for `learned`) was used; null when no model "
+        "exists yet (then the scale is fitted on all ready clips)."
+    )
+    metric: MetricName = Field(description="The metric actually used.")
+    query: SearchQuery
+    results: list[SearchHit]
+
+
+class ModelOut(_Out):
+    """One trained metric (API.md ``Model``)."""
+
+    version: int
+    status: Literal["training", "ready", "failed"]
+    active: bool
+    created_at: datetime
+    finished_at: datetime | None
+    params: dict[str, Any]
+    n_labeled: int | None
+    n_unlabeled: int | None
+    n_classes: int | None
+    metrics: dict[str, Any] | None = Field(
+        description="`validation` and `euclidean_baseline` scores (R-precision, mAP, 1-NN)."
+    )
+    error: str | None
+    activation_note: str | None = Field(
+        default=None, description="Why the training job did or did not activate this model."
+    )
+
+
+class ModelItems(_Out):
+    """Every model, newest first."""
+
+    items: list[ModelOut]
+
+
+class RetrainIn(BaseModel):
+    """Options of a training run."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"params": {"n_components": 50}, "activate": "auto"}]},
+    )
+
+    params: dict[str, Any] | None = Field(
+        default=None,
+        description="Learner parameters overriding the model-selection grid; unknown names and "
+        "out-of-range values are refused with 422.",
+    )
+    activate: ActivateMode = Field(
+        default="auto",
+        description="`auto`: activate when training succeeds and validation R-precision is not "
+        "below the active model's; `always`; `never`.",
+    )
+
+
+class RetrainOut(BaseModel):
+    """The accepted training job and the version it will write."""
+
+    job_id: str
+    model_version: int
+
+
+class JobOut(_Out):
+    """A background job (ingest or train)."""
+
+    id: str
+    kind: Literal["ingest", "train"]
+    status: Literal["queued", "running", "done", "failed"]
+    attempts: int
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    progress: float = Field(ge=0.0, le=1.0)
+    message: str | None = Field(default=None, description="What the job is doing now.")
+    clip_id: str | None = Field(default=None, description="The clip an ingest job reads.")
+    model_version: int | None = Field(default=None, description="The model a train job writes.")
+
+
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: Literal["ok"] = "ok"
+
+
+class ReadyOut(BaseModel):
+    """Readiness: the database answers and its schema is at the newest migration."""
+
+    status: Literal["ready"] = "ready"
+    schema_revision: str | None = None

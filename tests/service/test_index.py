@@ -1,0 +1,131 @@
+"""The exact k-NN index: agrees with brute force, breaks ties by id, filters and excludes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.index import ExactIndex, IndexSnapshot, LoadedModel, VectorIndex
+
+
+def _ids(n: int) -> list[str]:
+    return [f"c_{i:05d}" for i in range(n)]
+
+
+def _brute(vectors, ids, query, k):
+    d = np.sqrt(((vectors.astype(np.float64) - query.astype(np.float64)) ** 2).sum(axis=1))
+    order = sorted(range(len(ids)), key=lambda i: (d[i], ids[i]))[:k]
+    return [ids[i] for i in order], d[order]
+
+
+def test_exact_index_satisfies_the_protocol():
+    assert isinstance(ExactIndex(), VectorIndex)
+
+
+@pytest.mark.parametrize("k", [1, 7, 50, 300])
+def test_results_match_brute_force(k):
+    rng = np.random.default_rng(1)
+    vectors = rng.standard_normal((300, 12)).astype(np.float32)
+    ids = _ids(300)
+    shuffled = rng.permutation(300)  # build order must not matter
+    index = ExactIndex().build([ids[i] for i in shuffled], vectors[shuffled], [None] * 300)
+    for q in vectors[:5]:
+        got_ids, got_d = index.search(q, k)
+        want_ids, want_d = _brute(vectors, ids, q, k)
+        assert list(got_ids) == want_ids
+        np.testing.assert_allclose(got_d, want_d, rtol=1e-6, atol=1e-6)
+        assert np.all(np.diff(got_d) >= 0)
+
+
+def test_ties_are_broken_by_increasing_id_even_at_the_cut():
+    # Five identical vectors at distance 1 from the query; k=3 must keep the three smallest ids,
+    # whatever argpartition picked among the tied ones.
+    ids = ["c_e", "c_b", "c_d", "c_a", "c_c", "c_z"]
+    vectors = np.array([[1.0, 0], [1, 0], [1, 0], [1, 0], [1, 0], [5, 0]], dtype=np.float32)
+    index = ExactIndex().build(ids, vectors, [None] * 6)
+    got, dist = index.search(np.zeros(2, dtype=np.float32), 3)
+    assert list(got) == ["c_a", "c_b", "c_c"]
+    np.testing.assert_allclose(dist, [1.0, 1.0, 1.0])
+
+
+def test_label_filter_and_exclude():
+    rng = np.random.default_rng(2)
+    vectors = rng.standard_normal((40, 4)).astype(np.float32)
+    ids = _ids(40)
+    labels = ["walk" if i % 2 else "run" for i in range(40)]
+    index = ExactIndex().build(ids, vectors, labels)
+    got, _ = index.search(vectors[1], 40, label="walk", exclude={ids[1], ids[2]})
+    assert ids[1] not in got
+    assert len(got) == 19
+    assert all(labels[int(g[2:])] == "walk" for g in got)
+    want, _ = _brute(vectors[1::2], ids[1::2], vectors[1], 40)
+    assert list(got) == [w for w in want if w != ids[1]]
+    assert index.search(vectors[1], 5, label="jump")[0].size == 0
+
+
+def test_k_larger_than_the_index_returns_everything_but_the_excluded():
+    vectors = np.eye(3, dtype=np.float32)
+    index = ExactIndex().build(["a", "b", "c"], vectors, [None] * 3)
+    got, _ = index.search(vectors[0], 10, exclude={"a", "unknown"})
+    assert sorted(got) == ["b", "c"]
+    assert index.search(vectors[0], 10, exclude={"a", "b", "c"})[0].size == 0
+
+
+def test_empty_index_answers_empty():
+    index = ExactIndex().build([], np.empty((0, 5)), [])
+    ids, dist = index.search(np.zeros(5), 3)
+    assert ids.size == 0 and dist.size == 0
+
+
+def test_bad_input_is_refused():
+    index = ExactIndex().build(["a"], np.ones((1, 3)), [None])
+    with pytest.raises(ValueError, match="k must be at least 1"):
+        index.search(np.ones(3), 0)
+    with pytest.raises(ValueError, match="dimension 4"):
+        index.search(np.ones(4), 1)
+    with pytest.raises(ValueError, match="unique"):
+        ExactIndex().build(["a", "a"], np.ones((2, 3)), [None, None])
+    with pytest.raises(ValueError, match="finite"):
+        ExactIndex().build(["a"], np.full((1, 3), np.nan), [None])
+    with pytest.raises(ValueError, match="same length"):
+        ExactIndex().build(["a", "b"], np.ones((1, 3)), [None])
+
+
+def test_stored_vectors_are_read_only():
+    index = ExactIndex().build(["a"], np.ones((1, 3)), ["x"])
+    view = index.vector("a")
+    assert view is not None and index.vector("b") is None
+    with pytest.raises(ValueError):
+        view[0] = 2.0
+    assert index.label_of("a") == "x"
+
+
+def test_snapshot_embeds_with_the_model_and_builds_euclidean_lazily():
+    rng = np.random.default_rng(3)
+    vgpd = rng.random((6, 8))
+    scale = rng.random(8)
+    components = rng.standard_normal((3, 8))
+    ids = _ids(6)
+    model = LoadedModel(version=2, components=components, feature_scale=scale)
+    learned = ExactIndex().build(ids, (vgpd * scale) @ components.T, [None] * 6)
+    calls = []
+
+    def load(public_ids):
+        calls.append(list(public_ids))
+        return vgpd[[ids.index(p) for p in public_ids]]
+
+    snap = IndexSnapshot(
+        catalog_version=4,
+        model=model,
+        feature_scale=scale,
+        learned=learned,
+        euclidean=None,
+        names={i: i for i in ids},
+        labels={i: None for i in ids},
+        load_vgpd=load,
+    )
+    assert snap.model_version == 2 and snap.size == 6 and ids[0] in snap
+    np.testing.assert_allclose(snap.embed(vgpd[0], "learned"), learned.vector(ids[0]), rtol=1e-5)
+    euclid = snap.index_for("euclidean")
+    assert snap.index_for("euclidean") is euclid and len(calls) == 1  # built once
+    np.testing.assert_allclose(euclid.vector(ids[3]), vgpd[3] * scale, rtol=1e-6)
