@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import secrets
+import tempfile
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -167,8 +168,9 @@ class Settings(BaseSettings):
 def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:
     """Return the admin token, generating and storing one when the settings have none.
 
-    A generated token is written to ``$data_dir/admin_token`` with mode 0600, created exclusively
-    so that two processes starting together agree on one token; later starts read it back.
+    A generated token is written to ``$data_dir/admin_token`` with mode 0600. The file appears
+    whole and only once (written under a temporary name, then hard-linked), so processes starting
+    together agree on one token; later starts read it back.
 
     Parameters
     ----------
@@ -186,22 +188,33 @@ def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:
         return settings.admin_token, None
     path = settings.data_dir / ADMIN_TOKEN_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    token = secrets.token_urlsafe(32)
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except FileExistsError:
-        existing = path.read_text(encoding="utf-8").strip()
-        if existing:
+    for _ in range(3):
+        if path.exists():
+            existing = path.read_text(encoding="utf-8").strip()
+            if not existing:
+                raise RuntimeError(
+                    f"admin token file {path} is empty: delete it to generate a new token, "
+                    "or set KINEMETRIC_ADMIN_TOKEN"
+                )
             if path.stat().st_mode & 0o077:
                 os.chmod(path, 0o600)
                 log.warning("admin token file %s was readable by others; set to mode 0600", path)
             return existing, path
-        # An empty file is a start that crashed between create and write: replace it.
-        fd = os.open(path, os.O_WRONLY | os.O_TRUNC, 0o600)
-        os.chmod(path, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        fh.write(token + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    log.warning("generated the admin token; it is stored in %s", path)
-    return token, path
+        token = secrets.token_urlsafe(32)
+        # Written whole under a temporary name, then linked to the final name: link fails when
+        # another process got there first, and that process's token is read back instead.
+        fd, tmp = tempfile.mkstemp(prefix=f".{ADMIN_TOKEN_FILE}-", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(token + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                continue
+        finally:
+            os.unlink(tmp)
+        log.warning("generated the admin token; it is stored in %s", path)
+        return token, path
+    raise RuntimeError(f"could not create or read the admin token file {path}")
