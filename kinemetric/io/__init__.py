@@ -1,1 +1,130 @@
-"""kinemetric.io."""
+"""Reading motion files: one entry point over every format, and the canonical skeleton.
+
+:func:`load_motion` takes a path or bytes, tells the format from the content (:func:`sniff_format`)
+unless told, and returns a :class:`Motion` in metres, Y-up. :func:`to_canonical` maps it onto the
+15 joints of METHOD.md section 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from kinemetric.errors import AMCParseError, FormatError
+from kinemetric.io.motion import Motion
+from kinemetric.io.skeleton import (
+    CANONICAL_JOINTS,
+    CANONICAL_PARENTS,
+    CanonicalMotion,
+    to_canonical,
+)
+from kinemetric.io.sniff import FORMATS, sniff_format
+
+__all__ = [
+    "CANONICAL_JOINTS",
+    "CANONICAL_PARENTS",
+    "FORMATS",
+    "CanonicalMotion",
+    "Motion",
+    "load_motion",
+    "sniff_format",
+    "to_canonical",
+]
+
+Source = str | os.PathLike | bytes | bytearray | memoryview
+
+
+def _read_source(source: Source, what: str) -> tuple[bytes, str | None]:
+    if isinstance(source, bytes | bytearray | memoryview):
+        return bytes(source), None
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        return path.read_bytes(), str(path)
+    raise TypeError(f"{what} must be a path or bytes, got {type(source).__name__}")
+
+
+def load_motion(
+    source: Source,
+    format: str | None = None,
+    skeleton: Source | None = None,
+    *,
+    fps: float | None = None,
+    name: str | None = None,
+) -> Motion:
+    """Read a motion file of any supported format.
+
+    Parameters
+    ----------
+    source : str, path-like or bytes
+        The clip: a file path or the file's bytes.
+    format : {"bvh", "amc", "c3d", "joints"}, optional
+        The format; told from the content when not given (the extension is not trusted).
+    skeleton : str, path-like or bytes, optional
+        The ASF skeleton, required for an AMC clip.
+    fps : float, optional
+        Frame rate. Needed for AMC (which has none; 120 is assumed otherwise, a diagnostic);
+        for the other formats it overrides the file's rate, noted in the diagnostics.
+    name : str, optional
+        Clip name; the file name when ``source`` is a path.
+
+    Returns
+    -------
+    Motion
+        World joint positions of the file's skeleton, metres, Y-up.
+
+    Raises
+    ------
+    FormatError
+        When the format cannot be told, is unknown, or is an ASF skeleton given as the clip.
+    MotionParseError
+        The format's own subclass for malformed content.
+    OSError
+        When a path cannot be read.
+    """
+    data, path = _read_source(source, "source")
+    where = path if path is not None else (name or "<bytes>")
+    if name is None and path is not None:
+        name = Path(path).name
+    if fps is not None and not (isinstance(fps, int | float) and fps > 0 and fps != float("inf")):
+        raise ValueError(f"fps={fps!r}: expected a positive number")
+    fmt = format.lower() if format is not None else sniff_format(data, path=where)
+    if fmt not in FORMATS:
+        raise FormatError(f"unknown format {format!r}: expected one of {FORMATS}", path=where)
+    if fmt == "asf":
+        raise FormatError(
+            "this is an ASF skeleton, not a clip: load its AMC motion and pass the ASF as "
+            "skeleton=",
+            path=where,
+        )
+    if fmt == "bvh":
+        from kinemetric.io.bvh import read_bvh
+
+        motion = read_bvh(data, path=where, name=name)
+    elif fmt == "amc":
+        from kinemetric.io.asfamc import read_amc, read_asf
+
+        if skeleton is None:
+            raise AMCParseError(
+                "an AMC clip needs its ASF skeleton: pass skeleton=<path or bytes of the .asf>",
+                path=where,
+            )
+        asf_data, asf_path = _read_source(skeleton, "skeleton")
+        asf = read_asf(asf_data, path=asf_path if asf_path is not None else "<skeleton bytes>")
+        return read_amc(data, asf, path=where, fps=fps, name=name)
+    elif fmt == "c3d":
+        from kinemetric.io.c3d import read_c3d
+
+        motion = read_c3d(data, path=where)
+    else:
+        from kinemetric.io.joints import read_joint_array
+
+        motion = read_joint_array(data, path=where)
+    changes: dict = {}
+    if motion.name is None and name is not None:
+        changes["name"] = name
+    if fps is not None and fps != motion.fps:
+        changes["fps"] = float(fps)
+        note = f"frame rate {fps:g} fps given by the caller overrides the file's {motion.fps:g} fps"
+        changes["diagnostics"] = (*motion.diagnostics, note)
+    return dataclasses.replace(motion, **changes) if changes else motion

@@ -1,0 +1,533 @@
+"""BVH reader: hierarchy, channels, motion block and forward kinematics.
+
+What this reader decides
+------------------------
+- **Joints.** Every ``ROOT`` and ``JOINT`` becomes a joint of :class:`~kinemetric.io.motion.Motion`;
+  ``End Site`` blocks are kept out of the joint list (their offsets only enter the unit heuristic).
+  A file may hold several ``ROOT`` trees: each root gets parent ``-1``.
+- **Channels.** Any subset of ``Xposition Yposition Zposition Xrotation Yrotation Zrotation`` in any
+  order, per joint. Rotations compose in the listed order, ``R = R(c1) @ R(c2) @ R(c3)`` (column
+  vectors). Position channels are honoured on every joint, not only the root: a position channel
+  *replaces* that component of the joint's ``OFFSET`` (the Bandai Namco files repeat the offset in
+  their position channels; the root's position channels are its world translation).
+- **Forward kinematics** start at each file root and chain through every joint, vectorised over
+  frames: ``R_j = R_parent @ R_local`` and ``p_j = p_parent + R_parent @ t_local``.
+- **Units.** Output is metres. Without ``units=``, the unit is guessed from the span of the rest
+  skeleton (the longest path through the tree of offsets, End Sites included), which is about
+  1.5-2.5 for a person in metres, 40-100 in inches, 100-300 in centimetres; the guess is a
+  diagnostic on the motion.
+- **Axes.** Output is Y-up. Without ``up_axis=``, a file whose rigid bones span more than twice as
+  much along Z as along Y (median over frames) is taken as Z-up (a diagnostic) and turned into
+  Y-up by the right-handed map ``(x, y, z) -> (x, z, -y)``.
+- **Frame rate.** ``fps = 1 / Frame Time``, snapped to the nearest whole number when within
+  0.05 % of it (``0.0333333`` is 30 fps, ``0.008333`` is 120 fps).
+- **Memory.** Nothing is allocated from the header's frame count: arrays are sized by the data
+  lines present, and a count that disagrees with them is an error.
+"""
+
+from __future__ import annotations
+
+import re
+from itertools import chain
+from pathlib import PurePath
+
+import numpy as np
+
+from kinemetric.errors import BVHParseError
+from kinemetric.io.motion import Motion
+from kinemetric.io.rotations import axis_rotation
+
+__all__ = ["UNIT_SCALES_M", "read_bvh", "read_bvh_text"]
+
+UNIT_SCALES_M: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
+"""Metres per file unit for each accepted ``units=`` value."""
+
+_CHANNEL_NAMES = {
+    "xposition": "Xposition",
+    "yposition": "Yposition",
+    "zposition": "Zposition",
+    "xrotation": "Xrotation",
+    "yrotation": "Yrotation",
+    "zrotation": "Zrotation",
+}
+_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+_MOTION = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
+_Z_UP_RATIO = 2.0
+_FPS_SNAP = 5e-4  # 'Frame Time: 0.0333333' is 30 fps, not 30.00003
+
+
+def read_bvh(
+    data: bytes,
+    *,
+    path: str | None = None,
+    units: str | None = None,
+    up_axis: str | None = None,
+    name: str | None = None,
+) -> Motion:
+    """Read a BVH file from its bytes.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file. UTF-8 (with or without BOM) or, failing that, Latin-1.
+    path : str, optional
+        File name for error messages; ``"<bytes>"`` when not given.
+    units : {"m", "cm", "mm", "inch"}, optional
+        The file's length unit. Guessed from the skeleton size when not given (a diagnostic).
+    up_axis : {"y", "z"}, optional
+        The file's up axis. Guessed from the motion when not given.
+    name : str, optional
+        Clip name; the file name of ``path`` when not given.
+
+    Returns
+    -------
+    Motion
+        ``positions`` of shape (n_frames, n_joints, 3): world joint origins in metres, Y-up.
+
+    Raises
+    ------
+    BVHParseError
+        For any malformed input, with ``path``, ``line`` and what was expected.
+    """
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise TypeError(f"read_bvh expects bytes, got {type(data).__name__}")
+    raw = bytes(data)
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    return read_bvh_text(text, path=path, units=units, up_axis=up_axis, name=name)
+
+
+def read_bvh_text(
+    text: str,
+    *,
+    path: str | None = None,
+    units: str | None = None,
+    up_axis: str | None = None,
+    name: str | None = None,
+) -> Motion:
+    """Read a BVH file from its decoded text; see :func:`read_bvh` for the parameters."""
+    where = path if path is not None else "<bytes>"
+    if units is not None and units not in UNIT_SCALES_M:
+        raise ValueError(f"units={units!r}: expected one of {sorted(UNIT_SCALES_M)}")
+    if up_axis is not None and up_axis not in ("y", "z"):
+        raise ValueError(f"up_axis={up_axis!r}: expected 'y' or 'z'")
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    match = _MOTION.search(text)
+    if match is None:
+        n_lines = text.count("\n") + 1
+        raise BVHParseError("no MOTION section: expected a line 'MOTION'", path=where, line=n_lines)
+    header = text[: match.start()]
+    motion_line = header.count("\n") + 1
+    skeleton = _parse_hierarchy(header, where)
+    values, fps = _parse_motion(text[match.end() :], motion_line, skeleton, where)
+
+    diagnostics: list[str] = []
+    scale, unit_name = _length_scale(skeleton, units, diagnostics)
+    positions = _forward_kinematics(skeleton, values)  # (n_frames, n_joints, 3), file units
+    positions *= scale
+    up = up_axis or _guess_up_axis(positions, skeleton.parents, diagnostics)
+    if up == "z":
+        positions = np.stack([positions[..., 0], positions[..., 2], -positions[..., 1]], axis=-1)
+    if name is None and path is not None:
+        name = PurePath(path).name
+    orders = {
+        joint: "".join(ch[0] for ch in chans if ch.endswith("rotation"))
+        for joint, chans in zip(skeleton.names, skeleton.channels, strict=True)
+    }
+    return Motion(
+        positions=np.ascontiguousarray(positions),
+        joint_names=tuple(skeleton.names),
+        parents=tuple(skeleton.parents),
+        fps=fps,
+        format="bvh",
+        source_units=unit_name,
+        up_axis=up,
+        channel_orders=orders,
+        diagnostics=tuple(diagnostics),
+        name=name,
+    )
+
+
+class _Skeleton:
+    """The parsed HIERARCHY: joints in file order (parents before children)."""
+
+    def __init__(self) -> None:
+        self.names: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[tuple[float, float, float]] = []
+        self.channels: list[tuple[str, ...]] = []
+        self.end_sites: list[tuple[int, tuple[float, float, float]]] = []
+
+    @property
+    def n_channels(self) -> int:
+        return sum(len(c) for c in self.channels)
+
+
+def _tokenize(header: str) -> tuple[list[str], list[int]]:
+    tokens: list[str] = []
+    lines: list[int] = []
+    for lineno, line in enumerate(header.split("\n"), start=1):
+        found = _TOKEN.findall(line)
+        tokens.extend(found)
+        lines.extend([lineno] * len(found))
+    return tokens, lines
+
+
+def _parse_hierarchy(header: str, where: str) -> _Skeleton:
+    tokens, token_lines = _tokenize(header)
+    n_tokens = len(tokens)
+    last_line = header.count("\n") + 1
+
+    def line_at(i: int) -> int:
+        return token_lines[i] if i < n_tokens else last_line
+
+    def fail(message: str, i: int) -> BVHParseError:
+        return BVHParseError(message, path=where, line=line_at(i))
+
+    def expect(i: int, word: str, context: str) -> int:
+        if i >= n_tokens or tokens[i] != word:
+            got = repr(tokens[i]) if i < n_tokens else "the MOTION line"
+            raise fail(f"expected '{word}' {context}, got {got}", i)
+        return i + 1
+
+    def read_offset(i: int, owner: str) -> tuple[tuple[float, float, float], int]:
+        values = []
+        for k in range(3):
+            if i + k >= n_tokens:
+                raise fail(f"OFFSET of {owner}: expected 3 numbers, the header ended", i + k)
+            try:
+                v = float(tokens[i + k])
+            except ValueError as exc:
+                msg = f"OFFSET of {owner}: expected a number, got {tokens[i + k]!r}"
+                raise fail(msg, i + k) from exc
+            if not np.isfinite(v):
+                raise fail(f"OFFSET of {owner}: non-finite value {tokens[i + k]!r}", i + k)
+            values.append(v)
+        return (values[0], values[1], values[2]), i + 3
+
+    skel = _Skeleton()
+    i = expect(0, "HIERARCHY", "as the first word of a BVH file")
+    # Stack entries: joint index, or -1 for an open End Site block.
+    stack: list[int] = []
+    has_offset: dict[int, bool] = {}
+    seen_names: set[str] = set()
+    while i < n_tokens:
+        tok = tokens[i]
+        if tok in ("ROOT", "JOINT"):
+            if tok == "ROOT" and stack:
+                raise fail("ROOT inside another joint's block: expected JOINT or '}'", i)
+            if tok == "JOINT" and (not stack or stack[-1] < 0):
+                where_ = "outside any ROOT" if not stack else "inside an End Site"
+                raise fail(f"JOINT {where_}: expected ROOT", i)
+            line = token_lines[i]
+            j = i + 1
+            name_parts: list[str] = []
+            while j < n_tokens and token_lines[j] == line and tokens[j] != "{":
+                name_parts.append(tokens[j])
+                j += 1
+            if not name_parts:
+                raise fail(f"expected a joint name after {tok}", i)
+            joint_name = " ".join(name_parts)
+            if joint_name in seen_names:
+                raise fail(f"joint name {joint_name!r} is used twice", i)
+            j = expect(j, "{", f"after {tok} {joint_name}")
+            index = len(skel.names)
+            seen_names.add(joint_name)
+            skel.names.append(joint_name)
+            skel.parents.append(stack[-1] if stack else -1)
+            skel.offsets.append((0.0, 0.0, 0.0))
+            skel.channels.append(())
+            has_offset[index] = False
+            stack.append(index)
+            i = j
+        elif tok == "End":
+            if not stack or stack[-1] < 0:
+                raise fail("End Site outside a joint block", i)
+            owner = skel.names[stack[-1]]
+            j = expect(i + 1, "Site", "after 'End'")
+            j = expect(j, "{", f"after End Site of {owner}")
+            j = expect(j, "OFFSET", f"in the End Site of {owner}")
+            offset, j = read_offset(j, f"the End Site of {owner}")
+            j = expect(j, "}", f"to close the End Site of {owner}")
+            skel.end_sites.append((stack[-1], offset))
+            i = j
+        elif tok == "OFFSET":
+            if not stack:
+                raise fail("OFFSET outside a joint block", i)
+            index = stack[-1]
+            if has_offset[index]:
+                raise fail(f"second OFFSET for joint {skel.names[index]!r}", i)
+            skel.offsets[index], i = read_offset(i + 1, skel.names[index])
+            has_offset[index] = True
+        elif tok == "CHANNELS":
+            if not stack:
+                raise fail("CHANNELS outside a joint block", i)
+            index = stack[-1]
+            owner = skel.names[index]
+            if skel.channels[index]:
+                raise fail(f"second CHANNELS line for joint {owner!r}", i)
+            if i + 1 >= n_tokens:
+                raise fail(f"CHANNELS of {owner}: expected a channel count", i + 1)
+            count_tok = tokens[i + 1]
+            if not count_tok.isdigit() or int(count_tok) > 6:
+                raise fail(f"CHANNELS of {owner}: expected a count 0-6, got {count_tok!r}", i + 1)
+            count = int(count_tok)
+            names: list[str] = []
+            for k in range(count):
+                t = i + 2 + k
+                got = tokens[t] if t < n_tokens else None
+                canonical = _CHANNEL_NAMES.get(got.lower()) if got is not None else None
+                if canonical is None:
+                    shown = repr(got) if got is not None else "the end of the header"
+                    raise fail(
+                        f"CHANNELS of {owner}: expected {count} channel names "
+                        f"(Xposition ... Zrotation), got {shown} as name {k + 1}",
+                        t,
+                    )
+                if canonical in names:
+                    raise fail(f"CHANNELS of {owner}: {canonical} listed twice", t)
+                names.append(canonical)
+            skel.channels[index] = tuple(names)
+            i += 2 + count
+        elif tok == "}":
+            if not stack:
+                raise fail("'}' without an open joint block", i)
+            index = stack.pop()
+            if not has_offset[index]:
+                raise fail(f"joint {skel.names[index]!r} has no OFFSET", i)
+            i += 1
+        else:
+            raise fail(
+                f"unexpected {tok!r}: expected ROOT, JOINT, End Site, OFFSET, CHANNELS or '}}'", i
+            )
+    if stack:
+        open_name = skel.names[stack[-1]]
+        raise fail(f"block of joint {open_name!r} is not closed: expected '}}' before MOTION", i)
+    if not skel.names:
+        raise fail("HIERARCHY holds no ROOT joint", i)
+    return skel
+
+
+def _parse_motion(
+    body: str, motion_line: int, skel: _Skeleton, where: str
+) -> tuple[np.ndarray, float]:
+    lines = body.split("\n")  # lines[0] is the rest of the MOTION line
+    n_channels = skel.n_channels
+    header_values: dict[str, tuple[str, int]] = {}
+    k = 0
+    for label in ("Frames", "Frame Time"):
+        while k < len(lines) and not lines[k].strip():
+            k += 1
+        lineno = motion_line + k
+        if k >= len(lines):
+            raise BVHParseError(f"expected '{label}:' after MOTION", path=where, line=lineno)
+        key, sep, value = lines[k].partition(":")
+        if not sep or " ".join(key.split()).lower() != label.lower():
+            raise BVHParseError(
+                f"expected '{label}: ...', got {lines[k].strip()[:40]!r}", path=where, line=lineno
+            )
+        header_values[label] = (value.strip(), lineno)
+        k += 1
+
+    frames_text, frames_line = header_values["Frames"]
+    if not frames_text.isdigit():
+        raise BVHParseError(
+            f"Frames: expected a whole number, got {frames_text!r}", path=where, line=frames_line
+        )
+    n_frames = int(frames_text)
+    if n_frames == 0:
+        raise BVHParseError(
+            "Frames: 0: a clip needs at least one frame", path=where, line=frames_line
+        )
+    time_text, time_line = header_values["Frame Time"]
+    try:
+        frame_time_s = float(time_text)
+    except ValueError as exc:
+        raise BVHParseError(
+            f"Frame Time: expected seconds per frame, got {time_text!r}", path=where, line=time_line
+        ) from exc
+    if not (np.isfinite(frame_time_s) and frame_time_s > 0):
+        raise BVHParseError(
+            f"Frame Time: expected a positive number of seconds, got {time_text!r}",
+            path=where,
+            line=time_line,
+        )
+
+    first = k
+    rows = [line.split() for line in lines[first:]]
+    numbered = [(first + r, row) for r, row in enumerate(rows) if row]  # (index in lines, tokens)
+    for count, (r, row) in enumerate(numbered):
+        if count >= n_frames:
+            raise BVHParseError(
+                f"more frame lines than the {n_frames} given by 'Frames:'",
+                path=where,
+                line=motion_line + r,
+                frame=count,
+            )
+        if len(row) != n_channels:
+            raise BVHParseError(
+                f"expected {n_channels} channel values, got {len(row)}",
+                path=where,
+                line=motion_line + r,
+                frame=count,
+            )
+    if len(numbered) < n_frames:
+        raise BVHParseError(
+            f"'Frames:' gives {n_frames} frames but the data has {len(numbered)} lines "
+            "(file truncated?)",
+            path=where,
+            line=motion_line + len(lines) - 1,
+        )
+    flat = list(chain.from_iterable(row for _, row in numbered))
+    try:
+        values = np.array(flat, dtype=np.float64)
+    except ValueError:
+        values = None
+    if values is None or not np.isfinite(values).all():
+        _raise_bad_value(numbered, motion_line, where)
+    return values.reshape(n_frames, n_channels), _fps_from_frame_time(frame_time_s)
+
+
+def _fps_from_frame_time(frame_time_s: float) -> float:
+    """Frames per second; snapped to a whole number when the printed frame time was rounded."""
+    fps = 1.0 / frame_time_s
+    nearest = round(fps)
+    if nearest > 0 and abs(fps - nearest) <= _FPS_SNAP * fps:
+        return float(nearest)
+    return fps
+
+
+def _raise_bad_value(numbered: list[tuple[int, list[str]]], motion_line: int, where: str) -> None:
+    """Find the first value that is not a finite number and raise at its line (slow path)."""
+    for count, (r, row) in enumerate(numbered):
+        for column, tok in enumerate(row, start=1):
+            try:
+                v = float(tok)
+            except ValueError:
+                problem = "is not a number"
+            else:
+                if np.isfinite(v):
+                    continue
+                problem = "is not finite"
+            raise BVHParseError(
+                f"channel value {column} {tok[:30]!r} {problem}",
+                path=where,
+                line=motion_line + r,
+                frame=count,
+            )
+    raise BVHParseError("motion data holds a value that is not a number", path=where)
+
+
+def _length_scale(skel: _Skeleton, units: str | None, diagnostics: list[str]) -> tuple[float, str]:
+    if units is not None:
+        return UNIT_SCALES_M[units], units
+    span = _skeleton_span(skel)
+    if span <= 0:
+        diagnostics.append("skeleton has zero size: length unit assumed to be metres")
+        return 1.0, "m"
+    if span <= 8.0:
+        unit = "m"
+    elif span <= 100.0:
+        unit = "inch"
+    elif span <= 800.0:
+        unit = "cm"
+    else:
+        unit = "mm"
+    names = {"m": "metres", "inch": "inches", "cm": "centimetres", "mm": "millimetres"}
+    diagnostics.append(
+        f"length unit guessed as {names[unit]} from the skeleton span of {span:.4g} file units; "
+        "pass units= to override"
+    )
+    return UNIT_SCALES_M[unit], unit
+
+
+def _skeleton_span(skel: _Skeleton) -> float:
+    """Longest path through the rest skeleton (offset lengths), End Sites included."""
+    parents = list(skel.parents)
+    lengths = [float(np.linalg.norm(o)) for o in skel.offsets]
+    for parent, offset in skel.end_sites:
+        parents.append(parent)
+        lengths.append(float(np.linalg.norm(offset)))
+    total = len(parents)
+    children_best = [[0.0, 0.0] for _ in range(total)]  # two longest downward paths per node
+    best = 0.0
+    for node in range(total - 1, -1, -1):  # children come after parents (end sites after all)
+        down = max(children_best[node])
+        a, b = children_best[node]
+        best = max(best, a + b)
+        parent = parents[node]
+        if parent >= 0:
+            length = lengths[node] + down
+            pb = children_best[parent]
+            if length > pb[0]:
+                pb[0], pb[1] = length, pb[0]
+            elif length > pb[1]:
+                pb[1] = length
+    return best
+
+
+def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
+    n_frames = values.shape[0]
+    n_joints = len(skel.names)
+    positions = np.empty((n_frames, n_joints, 3))
+    rotations: list[np.ndarray | None] = []  # global rotation per joint, None = identity
+    column = 0
+    for j in range(n_joints):
+        translation = np.broadcast_to(np.asarray(skel.offsets[j]), (n_frames, 3))
+        local: np.ndarray | None = None
+        for channel in skel.channels[j]:
+            axis = channel[0]
+            if channel.endswith("position"):
+                if not translation.flags.writeable:
+                    translation = translation.copy()
+                translation[:, "XYZ".index(axis)] = values[:, column]
+            else:
+                r = axis_rotation(axis, np.deg2rad(values[:, column]))
+                local = r if local is None else local @ r
+            column += 1
+        parent = skel.parents[j]
+        if parent < 0:
+            positions[:, j] = translation
+            rotations.append(local)
+            continue
+        parent_rot = rotations[parent]
+        if parent_rot is None:
+            positions[:, j] = positions[:, parent] + translation
+        else:
+            positions[:, j] = positions[:, parent] + (parent_rot @ translation[..., None])[..., 0]
+        if local is None:
+            rotations.append(parent_rot)
+        else:
+            rotations.append(local if parent_rot is None else parent_rot @ local)
+    return positions
+
+
+def _guess_up_axis(positions: np.ndarray, parents: list[int], diagnostics: list[str]) -> str:
+    """``"z"`` when the rigid bones of the skeleton mostly span Z rather than Y, else ``"y"``.
+
+    Per frame, the absolute Y and Z extents of every rigid bone (one whose length varies by at
+    most 1 % over the clip; a root translation is not one) are summed; a person standing or
+    walking has legs and spine along the up axis. Z-up is guessed when the median Z sum exceeds
+    twice the median Y sum.
+    """
+    children = [j for j, p in enumerate(parents) if p >= 0]
+    if not children:
+        return "y"
+    parent_index = [parents[j] for j in children]
+    bones = positions[:, children] - positions[:, parent_index]  # (n_frames, n_bones, 3)
+    lengths = np.linalg.norm(bones, axis=2)
+    spread = lengths.max(axis=0) - lengths.min(axis=0)
+    rigid = spread <= 0.01 * np.maximum(lengths.mean(axis=0), 1e-12)
+    if not rigid.any():
+        return "y"
+    sums = np.abs(bones[:, rigid]).sum(axis=1)  # (n_frames, 3)
+    median = np.median(sums, axis=0)
+    if median[2] > _Z_UP_RATIO * median[1]:
+        diagnostics.append(
+            f"up axis guessed as Z (bones span {median[2]:.3g} m along z, {median[1]:.3g} m "
+            "along y); converted to Y-up; pass up_axis='y' to keep the file's axes"
+        )
+        return "z"
+    return "y"
