@@ -359,11 +359,12 @@ def evaluate_within_groups(
     d_groups: ArrayLike,
     *,
     distances: ArrayLike | None = None,
-) -> dict[Hashable, RetrievalScores]:
-    """Score each group's queries against that group's part of the database only.
+) -> RetrievalScores:
+    """Score every query against the part of the database in its own group only.
 
     With ``groups`` the source of each clip this is the within-source figure of METHOD.md sec 10.3:
-    the skeleton or studio cannot help, only the motion can.
+    the skeleton or studio cannot help, only the motion can. Split the result by source with
+    ``breakdown(scores, q_groups)``.
 
     Parameters
     ----------
@@ -374,24 +375,34 @@ def evaluate_within_groups(
     q_groups, d_groups : array-like
         Group (for example source) of the queries (n_queries,) and database clips (n_db,).
     distances : array-like of shape (n_queries, n_db), optional
-        Precomputed distances, restricted to each group's block.
+        Precomputed distances; each query uses its group's columns.
 
     Returns
     -------
-    dict
-        Group -> scores of its queries within its database part, for the groups that have queries.
+    RetrievalScores
+        Per-query values in the order of the queries; ``N_q`` counts relevant clips of the query's
+        group only.
     """
     q_labels, d_labels = np.asarray(q_labels), np.asarray(d_labels)
     q_groups, d_groups = np.asarray(q_groups), np.asarray(d_groups)
     dist = _distances(Q, D, distances)
-    out: dict[Hashable, RetrievalScores] = {}
+    n_q = q_labels.shape[0]
+    rp, ap, nn1 = (np.full(n_q, np.nan) for _ in range(3))
+    pr = np.full((n_q, N_PR_POINTS), np.nan)
+    n_rel = np.zeros(n_q, dtype=np.int64)
     for group in _sorted_unique(q_groups):
         qi = np.flatnonzero(q_groups == group)
         di = np.flatnonzero(d_groups == group)
-        out[_plain(group)] = evaluate_retrieval(
+        part = evaluate_retrieval(
             None, q_labels[qi], None, d_labels[di], distances=dist[np.ix_(qi, di)]
         )
-    return out
+        rp[qi], ap[qi], nn1[qi] = (
+            part.query_r_precision,
+            part.query_average_precision,
+            part.query_nn1,
+        )
+        pr[qi], n_rel[qi] = part.query_pr, part.n_relevant
+    return _from_per_query(rp, ap, nn1, pr, n_rel)
 
 
 def breakdown(scores: RetrievalScores, keys: ArrayLike) -> dict[Hashable, RetrievalScores]:

@@ -50,8 +50,9 @@ class SeedResult:
         Every query against the whole database.
     query_labels, query_groups, query_sources : ndarray of shape (n_queries,)
         Class, ``"labeled"``/``"unlabeled_only"`` group and source of each query.
-    within_source : dict
-        Source -> scores of that source's queries against that source's database clips.
+    within_source : RetrievalScores
+        Every query against the database clips of its own source only (per-query values in the
+        order of the queries).
     fit_seconds : float
         Time to fit the method on the training clips.
     embed_dims : int or None
@@ -64,7 +65,7 @@ class SeedResult:
     query_labels: NDArray
     query_groups: NDArray
     query_sources: NDArray
-    within_source: dict[str, RetrievalScores]
+    within_source: RetrievalScores
     fit_seconds: float
     embed_dims: int | None = None
 
@@ -134,11 +135,12 @@ def render_markdown(report: Mapping[str, Any], *, title: str = "Retrieval evalua
     lines += ["", "## All queries", ""]
     header = ["method", *[_METRIC_TITLES[m] for m in METRICS]]
     header += [f"R-prec {g.replace('_', '-')}" for g in GROUPS]
-    header += ["fit s"]
+    header += ["R-prec within source", "fit s"]
     rows = []
     for name, entry in methods.items():
         row = [name, *[_pm(entry[m]) for m in METRICS]]
         row += [_pm(entry["groups"][g]["r_precision"]) for g in GROUPS]
+        row += [_pm(entry["within_source"]["r_precision"])]
         row += [f"{entry['fit_seconds']['mean']:.2f}"]
         rows.append(row)
     lines += _table(header, rows)
@@ -149,19 +151,34 @@ def render_markdown(report: Mapping[str, Any], *, title: str = "Retrieval evalua
             for name, entry in methods.items()
         ]
         lines += _table(["method", *[_METRIC_TITLES[m] for m in METRICS]], rows)
-    for key, heading in (
-        ("per_source", "R-precision per source (queries of a source against the whole database)"),
-        ("within_source", "R-precision within source (database restricted to the query's source)"),
-    ):
-        sources = sorted({s for e in methods.values() for s in e[key]})
-        if not sources:
-            continue
-        lines += ["", f"## {heading}", ""]
+    sources = sorted({src for e in methods.values() for src in e["per_source"]})
+    if sources:
+        lines += [
+            "",
+            "## R-precision per source (queries of a source against the whole database)",
+            "",
+        ]
         rows = [
-            [name, *[_pm(entry[key].get(s, {}).get("r_precision")) for s in sources]]
+            [name, *[_pm(entry["per_source"].get(src, {}).get("r_precision")) for src in sources]]
             for name, entry in methods.items()
         ]
         lines += _table(["method", *sources], rows)
+        lines += [
+            "",
+            "## Within source (each query against the database clips of its own source only)",
+            "",
+        ]
+        header = ["method", *[_METRIC_TITLES[m] for m in METRICS]]
+        header += [f"R-prec {g.replace('_', '-')}" for g in GROUPS]
+        header += [f"R-prec {src}" for src in sources]
+        rows = []
+        for name, entry in methods.items():
+            within = entry["within_source"]
+            row = [name, *[_pm(within[m]) for m in METRICS]]
+            row += [_pm(within["groups"][g]["r_precision"]) for g in GROUPS]
+            row += [_pm(within["per_source"].get(src, {}).get("r_precision")) for src in sources]
+            rows.append(row)
+        lines += _table(header, rows)
     classes = sorted({c for e in methods.values() for c in e["per_class"]})
     if classes:
         lines += ["", "## R-precision per class (mean over seeds)", ""]
@@ -274,7 +291,12 @@ def _method_entry(runs: Sequence[SeedResult]) -> dict[str, Any]:
     entry["groups"] = {g: _stats_block([b.get(g) for b in by_group]) for g in GROUPS}
     by_source = [breakdown(r.scores, r.query_sources) for r in runs]
     entry["per_source"] = _keyed_blocks(by_source)
-    entry["within_source"] = _keyed_blocks([r.within_source for r in runs])
+    within_groups = [breakdown(r.within_source, r.query_groups) for r in runs]
+    entry["within_source"] = {
+        **_stats_block([r.within_source for r in runs]),
+        "groups": {g: _stats_block([b.get(g) for b in within_groups]) for g in GROUPS},
+        "per_source": _keyed_blocks([breakdown(r.within_source, r.query_sources) for r in runs]),
+    }
     by_class = [breakdown(r.scores, r.query_labels) for r in runs]
     per_class = _keyed_blocks(by_class)
     for cls, block in per_class.items():

@@ -182,10 +182,22 @@ def test_within_groups_restricts_the_database_to_the_group():
     Q = np.array([[0.0]])
     D = np.array([[0.01], [1.0]])
     within = evaluate_within_groups(Q, ["a"], ["s2"], D, ["b", "a"], ["s1", "s2"])
-    assert set(within) == {"s2"}
-    assert within["s2"].nn1 == 1.0
+    assert within.nn1 == 1.0
+    assert set(breakdown(within, ["s2"])) == {"s2"}
     overall = evaluate_retrieval(Q, ["a"], D, ["b", "a"])
     assert overall.nn1 == 0.0
+
+
+def test_within_groups_keeps_query_order_and_counts_relevant_clips_per_group():
+    Q = np.array([[0.0], [0.0], [0.0]])
+    D = np.array([[1.0], [2.0], [3.0], [4.0]])
+    within = evaluate_within_groups(
+        Q, ["a", "a", "b"], ["s1", "s2", "s1"], D, ["a", "a", "b", "a"], ["s1", "s2", "s2", "s2"]
+    )
+    np.testing.assert_array_equal(within.n_relevant, [1, 2, 0])
+    np.testing.assert_array_equal(within.query_nn1[:2], [1.0, 1.0])
+    assert np.isnan(within.query_nn1[2])
+    assert within.n_scored == 2
 
 
 def test_summary_is_plain_json():

@@ -51,7 +51,9 @@ def test_report_json_has_the_required_shape(results):
             assert set(entry[metric]) >= {"mean", "std"}
             for group in ("labeled", "unlabeled_only"):
                 assert set(entry["groups"][group][metric]) >= {"mean", "std"}
-        assert set(entry["within_source"]) == {"s1", "s2"}
+        assert set(entry["within_source"]["per_source"]) == {"s1", "s2"}
+        assert set(entry["within_source"]["groups"]) == {"labeled", "unlabeled_only"}
+        assert set(entry["within_source"]["r_precision"]) >= {"mean", "std"}
         assert set(entry["per_class"]) == {"a", "b", "c", "d"}
         assert len(entry["pr_curve"]["overall"]) == 11
     lda = report["methods"]["lda"]
@@ -71,7 +73,7 @@ def test_methods_must_share_seeds(results):
 def test_markdown_lists_every_method_and_group(results):
     text = render_markdown(build_report(results))
     assert "| lda | 1.000 ± 0.000" in text
-    for heading in ("labeled classes", "unlabeled-only classes", "within source", "per class"):
+    for heading in ("labeled classes", "unlabeled-only classes", "Within source", "per class"):
         assert heading in text
 
 
