@@ -38,14 +38,10 @@ import numpy as np
 from kinemetric.errors import C3DParseError
 from kinemetric.io.markersets import MARKER_SETS, closest_marker_set, match_marker_set
 from kinemetric.io.motion import Motion
+from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 
 __all__ = ["marker_set_mapping", "read_c3d"]
 
-_CANONICAL_JOINTS = (
-    "root", "neck", "head", "lsho", "lelb", "lwri", "rsho", "relb", "rwri",
-    "lhip", "lknee", "lank", "rhip", "rknee", "rank",
-)  # fmt: skip
-_CANONICAL_PARENTS = (-1, 0, 1, 1, 3, 4, 1, 6, 7, 0, 9, 10, 0, 12, 13)
 
 _UNIT_TO_M = {"mm": 0.001, "cm": 0.01, "dm": 0.1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
 
@@ -135,13 +131,13 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
             continue
         markers[key] = trajectory * _UNIT_TO_M[units]
     joints = marker_set.compute(markers)
-    positions = np.stack([joints[j] for j in _CANONICAL_JOINTS], axis=1)  # (n_frames, 15, 3)
+    positions = np.stack([joints[j] for j in CANONICAL_JOINTS], axis=1)  # (n_frames, 15, 3)
     positions, up_axis, note = _to_y_up(positions)
     diagnostics.append(note)
     return Motion(
         positions=np.ascontiguousarray(positions, dtype=np.float64),
-        joint_names=_CANONICAL_JOINTS,
-        parents=_CANONICAL_PARENTS,
+        joint_names=CANONICAL_JOINTS,
+        parents=CANONICAL_PARENTS,
         fps=fps,
         format="c3d",
         source_units=units,

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kinemetric.io.skeleton import CANONICAL_JOINTS
+
 __all__ = [
     "MARKER_SETS",
     "MarkerSet",
@@ -63,10 +65,6 @@ __all__ = [
     "normalize_label",
 ]
 
-_CANONICAL_JOINTS = (
-    "root", "neck", "head", "lsho", "lelb", "lwri", "rsho", "relb", "rwri",
-    "lhip", "lknee", "lank", "rhip", "rknee", "rank",
-)  # fmt: skip
 
 Trajectories = Mapping[str, np.ndarray]
 
@@ -310,14 +308,14 @@ for _side, _word in (("L", "LEFT"), ("R", "RIGHT")):
 
 
 def _canonical_compute(m: Trajectories) -> dict[str, np.ndarray]:
-    return {j: m[j] for j in _CANONICAL_JOINTS}
+    return {j: m[j] for j in CANONICAL_JOINTS}
 
 
 _CANONICAL = MarkerSet(
     name="canonical",
-    required={j: _CANONICAL_ALIASES[j] for j in _CANONICAL_JOINTS},
+    required={j: _CANONICAL_ALIASES[j] for j in CANONICAL_JOINTS},
     compute=_canonical_compute,
-    groups={j: f"point {j}" for j in _CANONICAL_JOINTS},
+    groups={j: f"point {j}" for j in CANONICAL_JOINTS},
 )
 _PLUG_IN_GAIT = MarkerSet(
     name="plug-in-gait",

@@ -244,3 +244,13 @@ def test_truncated_or_mutated_files_parse_or_raise_parse_error(cut, flips):
     else:
         assert motion.positions.shape[1:] == (15, 3)
         assert motion.n_frames * 100 <= len(data)
+
+
+def test_load_motion_sniffs_c3d_and_maps_to_canonical():
+    from kinemetric.io import load_motion, to_canonical
+
+    data = write_c3d(moving(STANDING_PIG, 4))
+    motion = load_motion(data)
+    assert motion.format == "c3d"
+    canonical = to_canonical(motion)
+    np.testing.assert_array_equal(canonical.positions, read_c3d(data).positions)
