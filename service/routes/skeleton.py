@@ -1,0 +1,322 @@
+"""The motion of a clip as canonical joint positions, for drawing it (the web UI's stick figures).
+
+- ``GET /v1/clips/{id}/skeleton?fps=30&max_frames=900`` reads the clip's stored file (and ASF)
+  again and answers the 15 canonical joints per frame, resampled to ``fps``.
+- ``POST /v1/skeleton`` does the same for an uploaded file that is not stored (the query of a
+  search by upload), multipart ``file`` (+ ``skeleton`` for an AMC), ``fps``, ``max_frames``.
+
+A clip longer than ``max_frames`` frames at ``fps`` is thinned evenly to ``max_frames`` frames and
+the answer's ``fps`` says the rate actually sent, so playing it at that rate keeps real time.
+Coordinates are rounded to millimetres. Answers are cached per content (a clip's bytes never
+change), in memory and through ``ETag``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request, Response
+from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
+
+from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
+from service.db.repositories import ClipRepository
+from service.deps import BlobsDep, SessionDep, require_api_key
+from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.routes._forms import multipart_body, read_form
+from service.services.clips import prepare_upload
+
+__all__ = [
+    "DEFAULT_FPS",
+    "DEFAULT_MAX_FRAMES",
+    "MAX_FPS",
+    "MAX_FRAMES_LIMIT",
+    "SkeletonCache",
+    "SkeletonFramesOut",
+    "router",
+    "skeleton_frames",
+]
+
+DEFAULT_FPS = 30.0
+MAX_FPS = 120.0
+DEFAULT_MAX_FRAMES = 900
+MAX_FRAMES_LIMIT = 3600
+DECIMALS = 3
+CACHE_ENTRIES = 64
+_VERSION = "1"  # bump when the answer for the same bytes changes, to invalidate ETags
+
+router = APIRouter(prefix="/v1", tags=["clips"], dependencies=[Depends(require_api_key)])
+
+
+class SkeletonFramesOut(BaseModel):
+    """Canonical joint positions of a clip, frame by frame."""
+
+    clip_id: str | None = Field(description="The clip, or null for an uploaded file.")
+    name: str | None = Field(default=None, description="The clip's or the uploaded file's name.")
+    fps: float = Field(
+        description="Frame rate of `frames`: the requested fps, or less when thinned."
+    )
+    duration_s: float = Field(description="Duration of the motion in seconds.")
+    joints: list[str] = Field(description="The 15 canonical joint names, in order.")
+    parents: list[int] = Field(description="Parent index of each joint, -1 for the root.")
+    frames: list[list[list[float]]] = Field(
+        description="(n_frames, 15, 3): joint positions in metres, Y-up, rounded to millimetres."
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Frames:
+    positions: np.ndarray  # (n_frames, 15, 3) float32, metres, rounded
+    fps: float
+    duration_s: float
+
+
+def skeleton_frames(
+    data: bytes,
+    *,
+    format: str,
+    skeleton: bytes | None,
+    fps: float,
+    max_frames: int,
+    name: str | None = None,
+) -> tuple[np.ndarray, float, float]:
+    """Compute the canonical joint positions of a motion file, ready to send.
+
+    Parameters
+    ----------
+    data : bytes
+        The motion file.
+    format : str
+        Its format (``"bvh"``, ``"amc"``, ``"c3d"``, ``"joints"``).
+    skeleton : bytes or None
+        The ASF skeleton of an AMC.
+    fps : float
+        Frame rate to resample to.
+    max_frames : int
+        Most frames to return; a longer motion is thinned evenly.
+    name : str, optional
+        The clip's name, for the parser's messages.
+
+    Returns
+    -------
+    positions : ndarray of shape (n_frames, 15, 3)
+        float32 joint positions in metres, Y-up, rounded to millimetres, ``n_frames <= max_frames``.
+    fps : float
+        Frame rate of ``positions``.
+    duration_s : float
+        Duration of the motion in seconds.
+
+    Raises
+    ------
+    kinemetric.errors.MotionParseError
+        When the file does not parse (the HTTP layer answers 422 with the message).
+    """
+    from kinemetric.pipeline import canonical_positions
+
+    positions = np.asarray(
+        canonical_positions(data, format=format, skeleton=skeleton, name=name, fps=fps)
+    )  # (n_frames, 15, 3)
+    n_frames = int(positions.shape[0])
+    duration_s = n_frames / fps
+    if n_frames > max_frames:
+        keep = np.round(np.linspace(0, n_frames - 1, max_frames)).astype(np.intp)
+        positions = positions[keep]
+        fps = max_frames / duration_s
+    positions = np.round(positions, DECIMALS).astype(np.float32)
+    positions[~np.isfinite(positions)] = 0.0  # JSON has no NaN; a lost joint sits at the origin
+    return positions, float(fps), float(duration_s)
+
+
+class SkeletonCache:
+    """A small thread-safe LRU of computed positions, keyed by content and parameters.
+
+    Parameters
+    ----------
+    entries : int
+        Most answers kept (a 30 s clip at 30 fps is about 160 KB).
+    """
+
+    def __init__(self, entries: int = CACHE_ENTRIES) -> None:
+        self._entries = entries
+        self._items: OrderedDict[str, _Frames] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: str) -> _Frames | None:
+        """Return the cached answer for ``key``, or None."""
+        with self._lock:
+            hit = self._items.get(key)
+            if hit is not None:
+                self._items.move_to_end(key)
+            return hit
+
+    def put(self, key: str, value: _Frames) -> None:
+        """Keep ``value`` under ``key``, dropping the least recently used entry when full."""
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._entries:
+                self._items.popitem(last=False)
+
+
+def _cache(request: Request) -> SkeletonCache:
+    # The cache lives on app.state beside the app's other objects, created on first use so that
+    # create_app needs to know nothing about it.
+    state = request.app.state
+    cache = getattr(state, "skeleton_cache", None)
+    if cache is None:
+        cache = state.skeleton_cache = SkeletonCache()
+    return cache
+
+
+def _key(*parts: object) -> str:
+    return hashlib.sha256(":".join(str(p) for p in (_VERSION, *parts)).encode()).hexdigest()
+
+
+def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> SkeletonFramesOut:
+    return SkeletonFramesOut(
+        clip_id=clip_id,
+        name=name,
+        fps=round(frames.fps, 6),
+        duration_s=round(frames.duration_s, 6),
+        joints=list(CANONICAL_JOINTS),
+        parents=list(CANONICAL_PARENTS),
+        frames=frames.positions.tolist(),
+    )
+
+
+FpsQuery = Annotated[
+    float, Query(gt=0, le=MAX_FPS, description="Frame rate to resample the motion to.")
+]
+MaxFramesQuery = Annotated[
+    int,
+    Query(ge=2, le=MAX_FRAMES_LIMIT, description="Most frames to send; longer clips are thinned."),
+]
+
+
+@router.get(
+    "/clips/{clip_id}/skeleton",
+    response_model=SkeletonFramesOut,
+    responses={
+        304: {"description": "Not modified (the `ETag` matched)."},
+        404: {"description": "No such clip."},
+        409: {"description": "The clip is not `ready`."},
+    },
+)
+def read_clip_skeleton(
+    clip_id: str,
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    blobs: BlobsDep,
+    fps: FpsQuery = DEFAULT_FPS,
+    max_frames: MaxFramesQuery = DEFAULT_MAX_FRAMES,
+) -> SkeletonFramesOut | Response:
+    """Return the clip's 15 canonical joints per frame, computed from its stored file."""
+    with session.begin():
+        clip = ClipRepository(session).get_by_public_id(clip_id)
+        if clip is None:
+            raise NotFound(f"no clip {clip_id!r}")
+        if clip.status != "ready":
+            hint = f": {clip.error}" if clip.status == "failed" and clip.error else ""
+            raise Conflict(
+                f"clip {clip_id!r} is {clip.status!r}{hint}; its motion can be drawn once it is "
+                "'ready'"
+            )
+        sha256, skeleton_sha256 = clip.sha256, clip.skeleton_sha256
+        fmt, name = clip.format, clip.name
+    key = _key(sha256, skeleton_sha256, fps, max_frames)
+    caching = {"ETag": f'"{key[:32]}"', "Cache-Control": "private, no-cache"}
+    response.headers.update(caching)
+    if caching["ETag"] in {t.strip() for t in request.headers.get("if-none-match", "").split(",")}:
+        return Response(status_code=304, headers=caching)
+    cache = _cache(request)
+    frames = cache.get(key)
+    if frames is None:
+        data = blobs.read_bytes(sha256)
+        skeleton = blobs.read_bytes(skeleton_sha256) if skeleton_sha256 else None
+        positions, used_fps, duration_s = skeleton_frames(
+            data, format=fmt, skeleton=skeleton, fps=fps, max_frames=max_frames, name=name
+        )
+        frames = _Frames(positions, used_fps, duration_s)
+        cache.put(key, frames)
+    return _answer(frames, clip_id=clip_id, name=name)
+
+
+def _form_number(value: str | None, field: str, default: float, low: float, high: float) -> float:
+    if value is None or not value.strip():
+        return default
+    try:
+        number = float(value)
+    except ValueError as exc:
+        raise UnprocessableEntity(
+            f"{field} must be a number in ({low}, {high}], got {value!r}"
+        ) from exc
+    if not low < number <= high:
+        raise UnprocessableEntity(f"{field} must be a number in ({low}, {high}], got {number}")
+    return number
+
+
+_UPLOAD_BODY = multipart_body(
+    {
+        "file": {
+            "type": "string",
+            "format": "binary",
+            "description": "The motion: BVH, AMC (with `skeleton`), C3D or joint arrays.",
+        },
+        "skeleton": {
+            "type": "string",
+            "format": "binary",
+            "description": "The .asf skeleton of an AMC `file`.",
+        },
+        "fps": {"type": "number", "description": f"Frame rate (default {DEFAULT_FPS:g})."},
+        "max_frames": {
+            "type": "integer",
+            "description": f"Most frames to send (default {DEFAULT_MAX_FRAMES}).",
+        },
+    },
+    ["file"],
+)
+
+
+@router.post(
+    "/skeleton",
+    openapi_extra=_UPLOAD_BODY,
+    responses={
+        413: {"description": "The upload is too large."},
+        415: {"description": "Not a recognised motion format."},
+        422: {"description": "Form fields wrong, or the file does not parse."},
+    },
+)
+async def read_upload_skeleton(request: Request) -> SkeletonFramesOut:
+    """Return the 15 canonical joints per frame of an uploaded file, which is not stored.
+
+    Multipart form: ``file`` (required), ``skeleton`` (the ASF of an AMC), ``fps`` (default 30),
+    ``max_frames`` (default 900).
+    """
+    form = await read_form(request)
+    fps = _form_number(form.text("fps"), "fps", DEFAULT_FPS, 0.0, MAX_FPS)
+    max_frames_value = _form_number(
+        form.text("max_frames"), "max_frames", DEFAULT_MAX_FRAMES, 1.0, MAX_FRAMES_LIMIT
+    )
+    if max_frames_value != int(max_frames_value) or max_frames_value < 2:
+        raise UnprocessableEntity(
+            f"max_frames must be an integer in 2..{MAX_FRAMES_LIMIT}, got {max_frames_value}"
+        )
+    upload = prepare_upload(
+        form.file("file", required=True), form.file("skeleton"), label=None, name=None
+    )
+    positions, used_fps, duration_s = await run_in_threadpool(
+        skeleton_frames,
+        upload.data,
+        format=upload.format,
+        skeleton=upload.skeleton,
+        fps=fps,
+        max_frames=int(max_frames_value),
+        name=upload.name,
+    )
+    return _answer(_Frames(positions, used_fps, duration_s), clip_id=None, name=upload.name)

@@ -1,0 +1,502 @@
+// Search by example: a stored clip (POST /v1/search) or a dropped file (POST /v1/search/upload);
+// the k nearest clips as stick figures playing in sync with the query, under the learned or the
+// Euclidean metric. Both answers are fetched, so the switch is instant and each result says
+// where the other metric ranks it.
+
+import { api } from "../api.js";
+import { fmtNumber, h, notice, replace } from "../dom.js";
+import { filesFromDrop, filesFromInput, planUploads } from "../files.js";
+import { clock, loadSkeleton, StickFigure } from "../figure.js";
+
+const METRICS = ["learned", "euclidean"];
+const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
+const SPEEDS = [0.25, 0.5, 1, 2];
+
+/** Mount the search view; returns its cleanup function. */
+export function mount(container, params, { navigate }) {
+  const state = {
+    mode: params.get("clip") || !params.get("mode") ? "clip" : "file",
+    clipId: params.get("clip") ?? "",
+    queryClip: null,
+    upload: null, // {file, skeleton, path} when searching with a file
+    metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
+    answers: null, // {learned, euclidean}
+  };
+  const cleanups = [];
+
+  // ----- the query form -----
+  const clipInput = h("input", {
+    type: "search",
+    id: "query-clip",
+    placeholder: "clip name or id",
+    list: "ready-clips",
+    autocomplete: "off",
+    value: state.clipId,
+  });
+  const readyClips = h("datalist", { id: "ready-clips" });
+  const fileInput = h("input", { type: "file", id: "query-file", multiple: true, hidden: true });
+  const fileName = h("div.query-file-name", { id: "query-file-name", text: "No file chosen." });
+  const fileZone = h(
+    "div.dropzone.small",
+    { id: "query-dropzone", tabindex: 0, role: "button" },
+    h("div", { text: "Drop a motion file (an .amc with its .asf)" }),
+    h("button", { type: "button", text: "Choose…", onclick: () => fileInput.click() }),
+    fileName,
+  );
+  const kInput = h("input", { type: "number", id: "k", min: 1, max: 100, value: params.get("k") || 10 });
+  const labelInput = h("input", {
+    type: "text",
+    id: "only-label",
+    placeholder: "any",
+    autocomplete: "off",
+  });
+  const excludeSelf = h("input", { type: "checkbox", id: "exclude-self", checked: true });
+  const metricButtons = METRICS.map((m) =>
+    h("button.segment", {
+      type: "button",
+      role: "radio",
+      dataset: { metric: m },
+      "aria-checked": String(m === state.metric),
+      text: METRIC_NAMES[m],
+      onclick: () => setMetric(m),
+    }),
+  );
+  const modeButtons = ["clip", "file"].map((m) =>
+    h("button.segment", {
+      type: "button",
+      role: "radio",
+      dataset: { mode: m },
+      "aria-checked": String(m === state.mode),
+      text: m === "clip" ? "A stored clip" : "A file",
+      onclick: () => setMode(m),
+    }),
+  );
+  const clipField = h(
+    "div.field",
+    { id: "clip-field" },
+    h("label", { for: "query-clip", text: "Query clip" }),
+    clipInput,
+    readyClips,
+  );
+  const fileField = h("div.field", { id: "file-field" }, fileZone, fileInput);
+  const searchButton = h("button.primary", { type: "submit", id: "search-button", text: "Search" });
+  const form = h(
+    "form.query-form",
+    { id: "search-form" },
+    h("div.segmented", { role: "radiogroup", "aria-label": "Query" }, modeButtons),
+    clipField,
+    fileField,
+    h(
+      "div.field-row",
+      null,
+      h("div.field", null, h("label", { for: "k", text: "Results (k)" }), kInput),
+      h("div.field", null, h("label", { for: "only-label", text: "Only label" }), labelInput),
+    ),
+    h("label.check", null, excludeSelf, " leave the query clip out"),
+    h(
+      "div.field",
+      null,
+      h("span.field-label", { id: "metric-label", text: "Metric" }),
+      h(
+        "div.segmented",
+        { role: "radiogroup", "aria-labelledby": "metric-label", id: "metric-switch" },
+        metricButtons,
+      ),
+    ),
+    searchButton,
+  );
+
+  // ----- the player and the results -----
+  const playButton = h("button", { type: "button", id: "play-pause" });
+  const restartButton = h("button", {
+    type: "button",
+    title: "Back to the first frame",
+    text: "⏮",
+    "aria-label": "Restart",
+    onclick: () => clock.restart(),
+  });
+  const speedSelect = h(
+    "select",
+    { "aria-label": "Speed", id: "speed" },
+    SPEEDS.map((s) => h("option", { value: s, text: `${s}×`, selected: s === clock.speed })),
+  );
+  const scrubber = h("input", {
+    type: "range",
+    id: "scrubber",
+    min: 0,
+    max: 1,
+    step: 0.001,
+    value: 0,
+    "aria-label": "Time",
+  });
+  const timeLabel = h("span.time", { id: "time-label", text: "0.00 s" });
+  const player = h(
+    "div.player",
+    { hidden: true },
+    playButton,
+    restartButton,
+    speedSelect,
+    scrubber,
+    timeLabel,
+  );
+  const message = h("div.message");
+  const header = h("div.results-head", { id: "results-head" });
+  const queryBox = h("div.query-card-box");
+  const grid = h("div.results", { id: "results" });
+
+  replace(
+    container,
+    h(
+      "section.view.view-search",
+      null,
+      h("div.view-head", null, h("h1", { text: "Search by example" })),
+      h(
+        "div.search-layout",
+        null,
+        h("div.search-side", null, form, queryBox),
+        h("div.search-main", null, message, header, player, grid),
+      ),
+    ),
+  );
+
+  // ----- behaviour -----
+  function setMode(mode) {
+    state.mode = mode;
+    for (const b of modeButtons) b.setAttribute("aria-checked", String(b.dataset.mode === mode));
+    clipField.hidden = mode !== "clip";
+    fileField.hidden = mode !== "file";
+    excludeSelf.closest("label").hidden = mode !== "clip";
+  }
+
+  function setMetric(metric) {
+    state.metric = metric;
+    for (const b of metricButtons) b.setAttribute("aria-checked", String(b.dataset.metric === metric));
+    if (state.answers) renderResults();
+  }
+
+  function chooseFiles(files) {
+    const { uploads } = planUploads(files);
+    const upload = uploads[0];
+    if (!upload) {
+      replace(fileName, "That is not a motion file.");
+      state.upload = null;
+      return;
+    }
+    if (upload.problem) {
+      replace(fileName, upload.problem);
+      state.upload = null;
+      return;
+    }
+    state.upload = upload;
+    replace(
+      fileName,
+      h("code", { text: upload.file.name }),
+      upload.skeleton ? [" with ", h("code", { text: upload.skeleton.name })] : "",
+    );
+  }
+
+  fileInput.addEventListener("change", () => {
+    chooseFiles(filesFromInput(fileInput));
+    fileInput.value = "";
+  });
+  fileZone.addEventListener("dragover", (e) => (e.preventDefault(), fileZone.classList.add("over")));
+  fileZone.addEventListener("dragleave", () => fileZone.classList.remove("over"));
+  fileZone.addEventListener("drop", async (event) => {
+    event.preventDefault();
+    fileZone.classList.remove("over");
+    chooseFiles(await filesFromDrop(event.dataTransfer));
+  });
+
+  /** The clip id typed or picked: an id as such, or the id of a ready clip with that name. */
+  function resolveClipId() {
+    const typed = clipInput.value.trim();
+    const option = Array.from(readyClips.options).find(
+      (o) => o.value === typed || o.dataset.name === typed,
+    );
+    return option ? option.dataset.id : typed;
+  }
+
+  form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    run();
+  });
+
+  let generation = 0;
+  async function run() {
+    const mine = ++generation;
+    const k = Math.max(1, Math.min(1000, Number(kInput.value) || 10));
+    const label = labelInput.value.trim() || null;
+    replace(message);
+    let requests;
+    let queryMotion;
+    if (state.mode === "clip") {
+      const clipId = resolveClipId();
+      if (!clipId) {
+        replace(message, notice("error", "Pick a clip to search with, or switch to a file."));
+        return;
+      }
+      state.clipId = clipId;
+      history.replaceState(
+        null,
+        "",
+        `#/search?clip=${encodeURIComponent(clipId)}&metric=${state.metric}&k=${k}`,
+      );
+      try {
+        state.queryClip = await api.getClip(clipId);
+      } catch (err) {
+        replace(message, notice("error", `No such clip: ${err.message}`));
+        return;
+      }
+      const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
+      requests = METRICS.map((metric) => api.search({ ...body, metric }));
+      queryMotion = loadSkeleton(clipId, (id) => api.skeleton(id));
+    } else {
+      if (!state.upload) {
+        replace(message, notice("error", "Drop or choose a motion file to search with."));
+        return;
+      }
+      state.queryClip = null;
+      const makeForm = (extra) => {
+        const data = new FormData();
+        data.append("file", state.upload.file, state.upload.file.name);
+        if (state.upload.skeleton) {
+          data.append("skeleton", state.upload.skeleton, state.upload.skeleton.name);
+        }
+        for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
+        return data;
+      };
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label })));
+      queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
+    }
+    searchButton.disabled = true;
+    container.querySelector(".search-main").classList.add("loading");
+    try {
+      const [learned, euclidean] = await Promise.all(requests);
+      if (mine !== generation) return;
+      state.answers = { learned, euclidean };
+      renderQuery(queryMotion);
+      renderResults();
+    } catch (err) {
+      if (mine !== generation) return;
+      state.answers = null;
+      replace(header);
+      replace(grid);
+      player.hidden = true;
+      replace(message, notice("error", `The search failed: ${err.message}`));
+    } finally {
+      searchButton.disabled = false;
+      container.querySelector(".search-main").classList.remove("loading");
+    }
+  }
+
+  let queryFigure = null;
+  function renderQuery(motionPromise) {
+    const clip = state.queryClip;
+    const answer = state.answers.learned;
+    const name = clip ? clip.name : (answer.query?.name ?? state.upload.file.name);
+    const canvas = h("canvas.figure", { width: 240, height: 280, id: "query-canvas" });
+    const box = h("div.figure-box", null, canvas);
+    replace(
+      queryBox,
+      h(
+        "div.card.query-card",
+        { id: "query-card" },
+        h("div.card-title", null, h("span.rank", { text: "Query" }), h("strong", { text: name })),
+        h(
+          "div.card-meta",
+          null,
+          clip?.label ? h("span.chip", { text: clip.label }) : h("span.muted", { text: "no label" }),
+          clip ? h("code.muted", { text: clip.id }) : h("span.muted", { text: "uploaded file" }),
+        ),
+        box,
+      ),
+    );
+    queryFigure = null;
+    clock.restart();
+    player.hidden = false;
+    motionPromise
+      .then((motion) => {
+        if (!canvas.isConnected) return;
+        queryFigure = new StickFigure(canvas, motion);
+        scrubber.max = String(queryFigure.duration);
+        clock.add(queryFigure);
+        clock.restart();
+      })
+      .catch((err) => replace(box, notice("error", `No motion to show: ${err.message}`)));
+  }
+
+  function labelScore(results, label) {
+    return results.filter((r) => r.label === label).length;
+  }
+
+  function renderResults() {
+    const answer = state.answers[state.metric];
+    const other = state.answers[state.metric === "learned" ? "euclidean" : "learned"];
+    const otherRank = new Map(other.results.map((r, i) => [r.clip_id, i + 1]));
+    const queryLabel = state.queryClip?.label ?? null;
+    const fellBack = state.metric === "learned" && answer.metric !== "learned";
+
+    const summary = [];
+    summary.push(
+      h("span.metric-used", { id: "metric-used", dataset: { metric: answer.metric } }, [
+        `${METRIC_NAMES[answer.metric] ?? answer.metric} metric`,
+        answer.model_version != null ? ` · model v${answer.model_version}` : "",
+        ` · ${answer.results.length} result${answer.results.length === 1 ? "" : "s"}`,
+      ]),
+    );
+    if (queryLabel && !fellBack) {
+      const l = labelScore(state.answers.learned.results, queryLabel);
+      const e = labelScore(state.answers.euclidean.results, queryLabel);
+      summary.push(
+        h("span.label-score", { id: "label-score" }, [
+          "Same label as the query (",
+          h("span.chip", { text: queryLabel }),
+          `): learned ${l}/${state.answers.learned.results.length}, `,
+          `Euclidean ${e}/${state.answers.euclidean.results.length}`,
+        ]),
+      );
+    }
+    replace(
+      header,
+      summary,
+      fellBack
+        ? notice(
+            "info",
+            "No model is active yet, so the learned metric is the Euclidean one. ",
+            h("a", { href: "#/models", text: "Train a model" }),
+            " once enough clips have labels.",
+          )
+        : null,
+    );
+
+    if (!answer.results.length) {
+      replace(grid, h("div.empty", { text: "No ready clip to compare with (or none with that label)." }));
+      return;
+    }
+    replace(
+      grid,
+      answer.results.map((result, i) => resultCard(result, i + 1, otherRank, queryLabel)),
+    );
+  }
+
+  function resultCard(result, rank, otherRank, queryLabel) {
+    const canvas = h("canvas.figure", { width: 170, height: 200 });
+    const box = h("div.figure-box", null, canvas);
+    const other = otherRank.get(result.clip_id);
+    const otherName = state.metric === "learned" ? "Euclidean" : "learned";
+    let move = null;
+    if (!state.answers.learned || state.answers.learned.metric === state.answers.euclidean.metric) {
+      move = null;
+    } else if (other === undefined) {
+      move = h("span.rank-move.new", { text: `not in ${otherName} top ${otherRank.size}` });
+    } else if (other !== rank) {
+      move = h("span.rank-move", { text: `#${other} under ${otherName}` });
+    }
+    const card = h(
+      "article.card.result-card",
+      { dataset: { clipId: result.clip_id, rank } },
+      h(
+        "div.card-title",
+        null,
+        h("span.rank", { text: `#${rank}` }),
+        h("strong", { text: result.name ?? result.clip_id, title: result.name ?? "" }),
+      ),
+      h(
+        "div.card-meta",
+        null,
+        result.label
+          ? h(`span.chip${queryLabel && result.label === queryLabel ? ".match" : ""}`, {
+              text: result.label,
+            })
+          : h("span.muted", { text: "no label" }),
+        h("span.distance", { title: "Distance to the query", text: `d = ${fmtNumber(result.distance, 3)}` }),
+      ),
+      box,
+      h(
+        "div.card-foot",
+        null,
+        move,
+        h("button.link.small", {
+          type: "button",
+          text: "search from this",
+          onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
+        }),
+      ),
+    );
+    loadSkeleton(result.clip_id, (id) => api.skeleton(id))
+      .then((motion) => {
+        if (canvas.isConnected) clock.add(new StickFigure(canvas, motion));
+      })
+      .catch((err) => replace(box, h("div.figure-placeholder", { text: err.message })));
+    return card;
+  }
+
+  // ----- the player -----
+  const showPlaying = () => {
+    replace(playButton, clock.playing ? "❚❚ Pause" : "▶ Play");
+  };
+  playButton.addEventListener("click", () => {
+    if (clock.playing) clock.pause();
+    else clock.play();
+    showPlaying();
+  });
+  speedSelect.addEventListener("change", () => {
+    clock.speed = Number(speedSelect.value);
+  });
+  let scrubbing = false;
+  scrubber.addEventListener("input", () => {
+    scrubbing = true;
+    clock.seek(Number(scrubber.value));
+  });
+  scrubber.addEventListener("change", () => {
+    scrubbing = false;
+  });
+  cleanups.push(
+    clock.onTick((t) => {
+      if (!queryFigure) return;
+      const local = t % queryFigure.duration;
+      if (!scrubbing) scrubber.value = String(local);
+      replace(
+        timeLabel,
+        `${local.toFixed(2)} s / ${queryFigure.duration.toFixed(2)} s · frame ${queryFigure.frameAt(t) + 1}`,
+      );
+    }),
+  );
+  showPlaying();
+
+  // ----- start -----
+  async function loadReadyClips() {
+    try {
+      let cursor = null;
+      let total = 0;
+      do {
+        const page = await api.listClips({ status: "ready", limit: 1000, cursor });
+        for (const clip of page.items) {
+          const text = clip.label ? `${clip.name} — ${clip.label}` : clip.name;
+          readyClips.append(h("option", { value: clip.id, text, dataset: { id: clip.id, name: clip.name } }));
+        }
+        total += page.items.length;
+        cursor = page.next_cursor;
+      } while (cursor && total < 5000);
+    } catch {
+      // The list only helps typing; a search by id still works without it.
+    }
+  }
+
+  setMode(state.mode);
+  loadReadyClips();
+  if (state.mode === "clip" && state.clipId) run();
+  else if (!state.answers) {
+    replace(
+      message,
+      notice(
+        "info",
+        "Pick a clip (or drop a file) and press Search: the nearest clips play beside the query.",
+      ),
+    );
+  }
+  return () => {
+    generation += 1;
+    for (const cleanup of cleanups) cleanup();
+  };
+}
