@@ -14,7 +14,13 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    disable_created_metrics,
+)
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.exposition import generate_latest
 from prometheus_client.registry import Collector
@@ -144,6 +150,7 @@ class ServiceMetrics:
     """
 
     def __init__(self, read_stats: Callable[[], CatalogStats] | None = None) -> None:
+        disable_created_metrics()  # no *_created series: they double the output for nothing
         self.registry = CollectorRegistry(auto_describe=False)
         self.requests = Counter(
             "kinemetric_http_requests",
@@ -172,7 +179,17 @@ class ServiceMetrics:
 
 
 def route_template(scope: dict[str, Any]) -> str:
-    """Return the matched route's path template, or ``<unmatched>`` (unknown paths)."""
+    """Return the matched route's full path template, or ``<unmatched>`` (unknown paths).
+
+    FastAPI >= 0.120 keeps included routes un-prefixed and records the effective (prefixed) route
+    in ``scope["fastapi"]``; older versions put the prefixed route in ``scope["route"]``.
+    """
+    extra = scope.get("fastapi")
+    if isinstance(extra, dict):
+        for value in extra.values():
+            path = getattr(value, "path_format", None)
+            if isinstance(path, str) and path:
+                return path
     route = scope.get("route")
     path = getattr(route, "path_format", None) or getattr(route, "path", None)
     return str(path) if path else _UNMATCHED

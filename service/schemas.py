@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
 
 __all__ = [
     "ActivateMode",
@@ -176,10 +176,16 @@ class SearchHit(BaseModel):
 
 
 class SearchQuery(BaseModel):
-    """What the answer was computed for: a stored clip or an uploaded file."""
+    """What the answer was computed for: ``{"clip_id": …}`` or ``{"name": …}`` of an upload."""
 
-    clip_id: str | None = None
-    name: str | None = None
+    model_config = ConfigDict(json_schema_extra={"examples": [{"clip_id": "c_3k9x0q1v7m2a8d4f"}]})
+
+    clip_id: str | None = Field(default=None, description="The stored query clip.")
+    name: str | None = Field(default=None, description="The uploaded query file's name.")
+
+    @model_serializer(mode="wrap")
+    def _drop_unset(self, handler: Any) -> dict[str, Any]:
+        return {k: v for k, v in handler(self).items() if v is not None}
 
 
 class SearchOut(BaseModel):

@@ -1,0 +1,200 @@
+"""The FastAPI application: :func:`create_app` wires settings, database, stores and index.
+
+Nothing is built at import time. ``service.app:app`` (what ``uvicorn service.app:app`` loads) is
+created on first attribute access from ``Settings()``, through the module ``__getattr__``; tests
+call :func:`create_app` with their own settings.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Depends, FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+
+from service.blobstore import BlobStore
+from service.db.engine import make_engine, make_session_factory
+from service.deps import require_api_key
+from service.errors import install_error_handlers
+from service.index import LoadedModel, SearchIndex
+from service.metrics import MetricsMiddleware, ServiceMetrics
+from service.modelstore import ModelStore
+from service.routes import admin, clips, health, jobs, models, search, skeleton, ui
+from service.services.ops import read_catalog_stats
+from service.settings import Settings, ensure_admin_token
+
+__all__ = ["create_app", "API_DESCRIPTION"]
+
+log = logging.getLogger(__name__)
+
+_WORKER_STOP_TIMEOUT_S = 30.0
+
+API_DESCRIPTION = """
+Find motion-capture clips by what they mean. Upload BVH, ASF/AMC, C3D or joint-array clips,
+label some of them, train a learned distance, and search by a stored clip or an uploaded file.
+
+**Typical session**
+1. `POST /v1/clips` (multipart: `file`, optional `label`, `skeleton` for an AMC) → a clip in
+   status `queued`; poll `GET /v1/clips/{id}` until `ready` (or `failed` with an `error`).
+2. `POST /v1/search` `{"clip_id": "c_…", "k": 10}` → nearest clips. Without a trained model the
+   answer uses the Euclidean metric on normalised VGPD vectors (`"metric": "euclidean"`).
+3. `POST /v1/admin/retrain` (bearer admin token) → a train job; follow `GET /v1/jobs/{id}`.
+   When it finishes the new model becomes active (`activate: auto`) and `learned` searches
+   use it.
+
+**Credentials.** When the server sets `KINEMETRIC_API_KEYS`, every `/v1` call needs the
+`X-API-Key` header. `/v1/admin/*` needs `Authorization: Bearer <admin token>`: the value of
+`KINEMETRIC_ADMIN_TOKEN`, or the `admin_token` file in the data folder when it was generated.
+Use **Authorize** above to set both.
+
+Errors are `{"detail": "<message>"}` with the status codes listed per endpoint.
+"""
+
+_TAGS = [
+    {"name": "clips", "description": "Upload and manage motion clips."},
+    {"name": "search", "description": "k-nearest-neighbour search under the learned metric."},
+    {"name": "models", "description": "Trained metrics and the active one."},
+    {"name": "admin", "description": "Training and activation (admin token)."},
+    {"name": "jobs", "description": "Background ingest and train jobs."},
+    {"name": "operations", "description": "Health, readiness and Prometheus metrics."},
+]
+
+
+def _model_loader(store: ModelStore, data_dir: Path):
+    def load(row: Any) -> LoadedModel:
+        source: int | Path = row.version
+        if row.file_path:
+            path = Path(row.file_path)
+            source = path if path.is_absolute() else data_dir / path
+        stored = store.load(source)
+        return LoadedModel(
+            version=int(row.version),
+            components=stored.components,
+            feature_scale=stored.feature_scale,
+        )
+
+    return load
+
+
+def _cors_origins(settings: Settings) -> tuple[str, ...]:
+    value = getattr(settings, "cors_origins", None)
+    if not value:
+        return ()
+    if isinstance(value, str):
+        return tuple(o.strip() for o in value.split(",") if o.strip())
+    return tuple(value)
+
+
+def _start_worker(app: FastAPI, settings: Settings) -> tuple[threading.Thread, threading.Event]:
+    from worker.loop import Worker  # lazy: the worker never imports the routes
+
+    stop = threading.Event()
+    worker = Worker(settings, session_factory=app.state.session_factory)
+    thread = threading.Thread(
+        target=worker.run, args=(stop,), name="kinemetric-embedded-worker", daemon=True
+    )
+    thread.start()
+    log.info("embedded worker started")
+    return thread, stop
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """Build the application for ``settings``.
+
+    The engine, session factory, blob and model stores, search index, metrics registry and the
+    admin token go on ``app.state``. The lifespan starts the embedded worker thread when
+    ``settings.embedded_worker`` is on, and stops it (and disposes of the engine) on shutdown.
+
+    Parameters
+    ----------
+    settings : Settings
+        The configuration (tests pass their own).
+
+    Returns
+    -------
+    FastAPI
+        The application.
+    """
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        worker = _start_worker(app, settings) if settings.embedded_worker else None
+        try:
+            yield
+        finally:
+            if worker is not None:
+                thread, stop = worker
+                stop.set()
+                thread.join(timeout=_WORKER_STOP_TIMEOUT_S)
+                if thread.is_alive():
+                    log.warning(
+                        "embedded worker did not stop within %.0f s", _WORKER_STOP_TIMEOUT_S
+                    )
+            app.state.engine.dispose()
+
+    app = FastAPI(
+        title="Kinemetric",
+        version="1",
+        summary="Motion-capture retrieval under a learned semi-supervised distance.",
+        description=API_DESCRIPTION,
+        openapi_tags=_TAGS,
+        lifespan=lifespan,
+    )
+    engine = make_engine(settings.database_url)
+    session_factory = make_session_factory(engine)
+    model_store = ModelStore(settings.model_dir)
+    index = SearchIndex(session_factory, _model_loader(model_store, settings.data_dir))
+    token, token_path = ensure_admin_token(settings)
+    if token_path is not None:
+        log.warning("admin token: see %s", token_path)
+
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.session_factory = session_factory
+    app.state.blobs = BlobStore(settings.blob_dir)
+    app.state.models = model_store
+    app.state.index = index
+    app.state.admin_token = token
+    app.state.admin_token_path = token_path
+    app.state.metrics = ServiceMetrics(lambda: read_catalog_stats(session_factory, index))
+
+    install_error_handlers(app)
+    app.include_router(health.router)
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)])
+    for module in (clips, search, models, admin, jobs):
+        v1.include_router(module.router)
+    app.include_router(v1)
+    app.include_router(skeleton.router)  # /v1/clips/{id}/skeleton (its own API-key dependency)
+    app.include_router(ui.router)
+
+    origins = _cors_origins(settings)
+    if origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(origins),
+            allow_methods=["GET", "POST", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "X-API-Key"],
+            expose_headers=["Location"],
+        )
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    return app
+
+
+_app: FastAPI | None = None
+_app_lock = threading.Lock()
+
+
+def __getattr__(name: str) -> Any:
+    """Build ``app`` from ``Settings()`` on first access (``uvicorn service.app:app``)."""
+    global _app
+    if name != "app":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    with _app_lock:
+        if _app is None:
+            _app = create_app(Settings())
+        return _app

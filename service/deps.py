@@ -1,0 +1,121 @@
+"""FastAPI dependencies: the app's shared objects, sessions, repositories and credentials.
+
+Routes declare what they need with the ``Annotated`` aliases below (``SessionDep``, ``IndexDep``…);
+everything lives on ``app.state`` (built by :func:`service.app.create_app`), so tests that build
+their own app with their own :class:`~service.settings.Settings` get their own objects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.auth import API_KEY_HEADER, check_admin_token, check_api_key
+from service.blobstore import BlobStore
+from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.index import SearchIndex
+from service.settings import Settings
+
+__all__ = [
+    "AdminDep",
+    "BlobsDep",
+    "ClipRepoDep",
+    "IndexDep",
+    "JobRepoDep",
+    "ModelRepoDep",
+    "SessionDep",
+    "SessionFactoryDep",
+    "SettingsDep",
+    "get_session",
+    "require_admin",
+    "require_api_key",
+]
+
+
+def get_settings(request: Request) -> Settings:
+    """Return the app's settings."""
+    return request.app.state.settings
+
+
+def get_session_factory(request: Request) -> sessionmaker[Session]:
+    """Return the app's session factory."""
+    return request.app.state.session_factory
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """Open a session for one request and close it afterwards (the use case commits)."""
+    with request.app.state.session_factory() as session:
+        yield session
+
+
+def get_index(request: Request) -> SearchIndex:
+    """Return the app's search index."""
+    return request.app.state.index
+
+
+def get_blobs(request: Request) -> BlobStore:
+    """Return the app's blob store."""
+    return request.app.state.blobs
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_session_factory)]
+SessionDep = Annotated[Session, Depends(get_session)]
+IndexDep = Annotated[SearchIndex, Depends(get_index)]
+BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+
+
+def get_clip_repo(session: SessionDep) -> ClipRepository:
+    """Return a clip repository on the request's session."""
+    return ClipRepository(session)
+
+
+def get_job_repo(session: SessionDep) -> JobRepository:
+    """Return a job repository on the request's session."""
+    return JobRepository(session)
+
+
+def get_model_repo(session: SessionDep) -> ModelRepository:
+    """Return a model repository on the request's session."""
+    return ModelRepository(session)
+
+
+ClipRepoDep = Annotated[ClipRepository, Depends(get_clip_repo)]
+JobRepoDep = Annotated[JobRepository, Depends(get_job_repo)]
+ModelRepoDep = Annotated[ModelRepository, Depends(get_model_repo)]
+
+
+_api_key_scheme = APIKeyHeader(
+    name=API_KEY_HEADER,
+    auto_error=False,
+    scheme_name="ApiKey",
+    description="Needed on every /v1 call when the server sets KINEMETRIC_API_KEYS.",
+)
+_admin_scheme = HTTPBearer(
+    auto_error=False,
+    scheme_name="AdminToken",
+    description="The admin token: KINEMETRIC_ADMIN_TOKEN, or the admin_token file in the data "
+    "folder when it was generated.",
+)
+
+
+def require_api_key(
+    request: Request, _key: Annotated[str | None, Security(_api_key_scheme)] = None
+) -> None:
+    """Refuse the call when API keys are configured and ``X-API-Key`` holds none of them."""
+    check_api_key(request, request.app.state.settings.api_keys)
+
+
+def require_admin(
+    request: Request,
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_admin_scheme)] = None,
+) -> None:
+    """Refuse the call without ``Authorization: Bearer <admin token>``."""
+    check_admin_token(request.headers.get("authorization"), request.app.state.admin_token)
+
+
+AdminDep = Annotated[None, Depends(require_admin)]

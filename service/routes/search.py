@@ -1,0 +1,76 @@
+"""``/v1/search``: k nearest clips by a stored clip or by an uploaded file."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+
+from service.deps import IndexDep, SessionFactoryDep
+from service.routes._forms import multipart_body, read_form
+from service.schemas import SearchIn, SearchOut
+from service.services import clips, search
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/search", tags=["search"])
+
+
+@router.post(
+    "",
+    summary="Search by a stored clip",
+    responses={
+        404: {"description": "Unknown clip."},
+        409: {"description": "The query clip is not `ready`."},
+        422: {"description": "Bad body."},
+    },
+)
+def search_clip(body: SearchIn, index: IndexDep, session_factory: SessionFactoryDep) -> SearchOut:
+    """Return the `k` nearest ready clips, by increasing distance (ties by id).
+
+    `metric: learned` uses the active model; with none yet, the answer says
+    `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
+    the `model_version` it names.
+    """
+    return search.search_by_clip(index, session_factory, body)
+
+
+_SEARCH_UPLOAD_BODY = multipart_body(
+    {
+        "file": {"type": "string", "format": "binary", "description": "The query motion."},
+        "skeleton": {"type": "string", "format": "binary", "description": "ASF of an AMC."},
+        "k": {"type": "integer", "minimum": 1, "maximum": 1000, "default": 10},
+        "metric": {"type": "string", "enum": ["learned", "euclidean"], "default": "learned"},
+        "label": {"type": "string", "description": "Only return clips with this label."},
+    },
+    ["file"],
+)
+
+
+@router.post(
+    "/upload",
+    summary="Search by an uploaded file",
+    openapi_extra=_SEARCH_UPLOAD_BODY,
+    responses={
+        413: {"description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES."},
+        415: {"description": "Not a recognised motion format."},
+        422: {"description": "The file does not parse (the parser's message), or bad fields."},
+    },
+)
+async def search_upload(request: Request, index: IndexDep) -> SearchOut:
+    """Parse and embed the uploaded motion on the fly (it is not stored), then search.
+
+    Same answer as `POST /v1/search`, with `"query": {"name": …}`.
+    """
+    form = await read_form(request)
+    k, metric, label = search.parse_search_form(
+        form.text("k"), form.text("metric"), form.text("label")
+    )
+    upload = clips.prepare_upload(
+        form.file("file", required=True),  # type: ignore[arg-type]
+        form.file("skeleton"),
+        label=None,
+        name=form.text("name"),
+    )
+    return await run_in_threadpool(
+        search.search_by_upload, index, upload, k=k, metric=metric, label=label
+    )

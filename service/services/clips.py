@@ -1,0 +1,471 @@
+"""Use cases of clips: upload (single file or zip), read, list, relabel, delete, download.
+
+Each use case does its reads and writes inside one ``with session.begin():`` block. An upload
+stores its bytes in the blob store *before* the transaction that inserts the clip and its ingest
+job, so a worker never sees a clip without its file; a blob left behind by a failed insert is
+harmless (content-addressed, shared by identical uploads).
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hashlib
+import logging
+import re
+from dataclasses import dataclass
+
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from kinemetric.errors import FormatError
+from kinemetric.io import sniff_format
+from service.blobstore import BlobNotFound, BlobStore
+from service.db.base import utcnow
+from service.db.models import Clip
+from service.db.repositories import UNSET, CatalogRepository, ClipRepository, JobRepository
+from service.errors import NotFound, UnprocessableEntity, UnsupportedFormat
+from service.schemas import ClipOut, ClipPatch
+from service.settings import Settings
+from service.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
+
+__all__ = [
+    "CLIP_FORMATS",
+    "ClipUpload",
+    "StoredFile",
+    "clip_file",
+    "decode_cursor",
+    "delete_clip",
+    "encode_cursor",
+    "get_clip",
+    "list_clips",
+    "patch_clip",
+    "prepare_upload",
+    "prepare_uploads",
+    "prepare_zip_upload",
+    "store_upload",
+]
+
+log = logging.getLogger(__name__)
+
+CLIP_FORMATS = ("bvh", "amc", "c3d", "joints")
+_EXTENSIONS = {"bvh": ".bvh", "amc": ".amc", "c3d": ".c3d", "joints": ".npz"}
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_CURSOR_PREFIX = "k1:"
+
+
+@dataclass(frozen=True)
+class ClipUpload:
+    """One clip about to be stored: its bytes, sniffed format and form fields."""
+
+    data: bytes
+    format: str
+    name: str
+    label: str | None
+    skeleton: bytes | None = None
+
+
+@dataclass(frozen=True)
+class StoredFile:
+    """The original bytes of a clip and a safe download name."""
+
+    data: bytes
+    filename: str
+
+
+def clean_label(value: str | None) -> str | None:
+    """Normalise a form ``label``: blank means none; control characters are refused."""
+    if value is None or not value.strip():
+        return None
+    return _checked_text(value.strip(), "label")
+
+
+def _checked_text(value: str, field: str) -> str:
+    if len(value) > 255:
+        raise UnprocessableEntity(f"{field} may hold at most 255 characters, got {len(value)}")
+    if any(not ch.isprintable() for ch in value):
+        raise UnprocessableEntity(f"{field} must not contain control characters")
+    return value
+
+
+def _default_name(filename: str | None, fmt: str) -> str:
+    if filename:
+        stem = filename.rsplit(".", 1)[0] if "." in filename[1:] else filename
+        return _checked_text(stem.strip() or filename, "name")[:255]
+    return f"upload.{fmt}"
+
+
+def _sniff(data: bytes, what: str) -> str:
+    if not data:
+        raise UnprocessableEntity(f"the {what} is empty")
+    try:
+        return sniff_format(data)
+    except FormatError as exc:
+        raise UnsupportedFormat(
+            f"the {what} is not a recognised motion format (BVH, ASF/AMC, C3D or joint "
+            f"arrays, decided by content): {exc}"
+        ) from exc
+
+
+def prepare_upload(
+    file: UploadedFile,
+    skeleton: UploadedFile | None,
+    *,
+    label: str | None,
+    name: str | None,
+) -> ClipUpload:
+    """Check one uploaded motion file (not a zip) and decide its format by content.
+
+    Parameters
+    ----------
+    file : UploadedFile
+        The ``file`` part.
+    skeleton : UploadedFile or None
+        The ``skeleton`` part (an ASF), needed by an AMC.
+    label, name : str or None
+        The form fields.
+
+    Returns
+    -------
+    ClipUpload
+        What :func:`store_upload` stores.
+
+    Raises
+    ------
+    UnsupportedFormat
+        When the bytes are no known format (415).
+    UnprocessableEntity
+        For an ASF sent alone, an AMC without (or with a wrong) skeleton, or a skeleton sent
+        with a format that has its skeleton inside.
+    """
+    fmt = _sniff(file.data, "file")
+    label = clean_label(label)
+    display = _checked_text(name.strip(), "name") if name and name.strip() else None
+    if fmt == "asf":
+        raise UnprocessableEntity(
+            "an ASF file is a skeleton, not a clip: send the .amc as 'file' and the .asf as "
+            "'skeleton', or upload a zip holding both"
+        )
+    skel_bytes = None
+    if fmt == "amc":
+        if skeleton is None:
+            raise UnprocessableEntity(
+                "an AMC motion needs its skeleton: add the .asf as a second file part named "
+                "'skeleton', or upload a zip holding the .asf and its .amc files"
+            )
+        skel_fmt = _sniff(skeleton.data, "skeleton")
+        if skel_fmt != "asf":
+            raise UnprocessableEntity(
+                f"the 'skeleton' part must be an ASF skeleton, it reads as {skel_fmt!r}"
+            )
+        skel_bytes = skeleton.data
+    elif skeleton is not None:
+        raise UnprocessableEntity(
+            f"a {fmt!r} file carries its own skeleton: leave out the 'skeleton' part"
+        )
+    if fmt not in CLIP_FORMATS:
+        raise UnsupportedFormat(f"the format {fmt!r} cannot be stored as a clip")
+    return ClipUpload(
+        data=file.data,
+        format=fmt,
+        name=display or _default_name(file.filename, fmt),
+        label=label,
+        skeleton=skel_bytes,
+    )
+
+
+def prepare_uploads(
+    file: UploadedFile,
+    skeleton: UploadedFile | None,
+    *,
+    label: str | None,
+    name: str | None,
+    zip_limits: ZipLimits,
+) -> tuple[list[ClipUpload], bool]:
+    """Turn the parts of ``POST /v1/clips`` into the clips to store.
+
+    Returns
+    -------
+    uploads : list of ClipUpload
+        One clip, or one per AMC of a zip.
+    from_zip : bool
+        Whether the file was a zip of ASF/AMC files (the answer is then ``{"items": [...]}``).
+    """
+    if is_zip(file.data):
+        try:
+            fmt = sniff_format(file.data)
+        except FormatError:
+            fmt = None
+        if fmt != "joints":  # an NPZ joint array is a zip too; anything else is an AMC bundle
+            if skeleton is not None:
+                raise UnprocessableEntity(
+                    "a zip upload carries its own .asf: leave out the 'skeleton' part"
+                )
+            if name is not None and name.strip():
+                raise UnprocessableEntity(
+                    "'name' cannot be given for a zip upload: each clip is named after its .amc"
+                )
+            return prepare_zip_upload(file.data, label=label, limits=zip_limits), True
+    return [prepare_upload(file, skeleton, label=label, name=name)], False
+
+
+def prepare_zip_upload(data: bytes, *, label: str | None, limits: ZipLimits) -> list[ClipUpload]:
+    """Read a zip of one ASF and its AMC files into one :class:`ClipUpload` per AMC.
+
+    Raises
+    ------
+    UnprocessableEntity
+        When the archive is not one ``.asf`` plus ``.amc`` files, or a member does not read as
+        the format its extension says.
+    PayloadTooLarge
+        When the archive exceeds ``limits``.
+    """
+    label = clean_label(label)
+    members = read_amc_zip(data, limits)
+    asf_fmt = _sniff(members[0].asf, f"zip member {members[0].asf_name!r}")
+    if asf_fmt != "asf":
+        raise UnprocessableEntity(
+            f"the zip member {members[0].asf_name!r} is not an ASF skeleton (reads as {asf_fmt!r})"
+        )
+    uploads = []
+    for member in members:
+        fmt = _sniff(member.amc, f"zip member {member.name!r}")
+        if fmt != "amc":
+            raise UnprocessableEntity(
+                f"the zip member {member.name!r} is not an AMC motion (reads as {fmt!r})"
+            )
+        uploads.append(
+            ClipUpload(
+                data=member.amc,
+                format="amc",
+                name=_default_name(member.name, "amc"),
+                label=label,
+                skeleton=member.asf,
+            )
+        )
+    return uploads
+
+
+def store_upload(
+    session: Session, blobs: BlobStore, settings: Settings, upload: ClipUpload
+) -> tuple[ClipOut, bool]:
+    """Store one clip and enqueue its ingest job, or find the clip that holds the same bytes.
+
+    Parameters
+    ----------
+    session : Session
+        A fresh session; the use case opens and commits its own transaction.
+    blobs : BlobStore
+        Where the bytes (and the skeleton) go.
+    settings : Settings
+        For the job's attempt budget.
+    upload : ClipUpload
+        From :func:`prepare_upload` or :func:`prepare_zip_upload`.
+
+    Returns
+    -------
+    clip : ClipOut
+        The new clip (``queued``), or the earlier one with ``duplicate`` true.
+    created : bool
+        False for a duplicate.
+    """
+    sha256 = hashlib.sha256(upload.data).hexdigest()
+    with session.begin():
+        existing = ClipRepository(session).get_by_sha256(sha256)
+        if existing is not None:
+            return ClipOut.from_row(existing, duplicate=True), False
+    blobs.put_bytes(upload.data)
+    skeleton_sha = blobs.put_bytes(upload.skeleton)[0] if upload.skeleton is not None else None
+    now = utcnow()
+    try:
+        with session.begin():
+            clip = ClipRepository(session).add(
+                name=upload.name,
+                format=upload.format,
+                sha256=sha256,
+                size_bytes=len(upload.data),
+                now=now,
+                label=upload.label,
+                skeleton_sha256=skeleton_sha,
+            )
+            JobRepository(session).enqueue(
+                "ingest",
+                {"clip_id": clip.id},
+                now=now,
+                max_attempts=settings.job_max_attempts,
+                clip_id=clip.id,
+            )
+            out = ClipOut.from_row(clip)
+    except IntegrityError:
+        # A concurrent upload of the same bytes won the unique index: answer with its clip.
+        with session.begin():
+            existing = ClipRepository(session).get_by_sha256(sha256)
+            if existing is None:
+                raise
+            return ClipOut.from_row(existing, duplicate=True), False
+    log.info(
+        "clip %s stored (%s, %d bytes), ingest queued", out.id, upload.format, len(upload.data)
+    )
+    return out, True
+
+
+def _get_live(session: Session, clip_id: str) -> Clip:
+    clip = ClipRepository(session).get_by_public_id(clip_id)
+    if clip is None:
+        raise NotFound(f"no clip {clip_id!r}")
+    return clip
+
+
+def get_clip(session: Session, clip_id: str) -> ClipOut:
+    """Return one live clip.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has that id.
+    """
+    with session.begin():
+        return ClipOut.from_row(_get_live(session, clip_id))
+
+
+def encode_cursor(after_id: int) -> str:
+    """Encode the position after which the next page starts as an opaque string."""
+    raw = f"{_CURSOR_PREFIX}{after_id}".encode("ascii")
+    return base64.urlsafe_b64encode(raw).decode("ascii").rstrip("=")
+
+
+def decode_cursor(cursor: str) -> int:
+    """Decode a cursor made by :func:`encode_cursor`.
+
+    Raises
+    ------
+    UnprocessableEntity
+        When the cursor was not made by this server.
+    """
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode("ascii")
+    except (binascii.Error, UnicodeDecodeError, ValueError):
+        raw = ""
+    if not raw.startswith(_CURSOR_PREFIX) or not raw[len(_CURSOR_PREFIX) :].isdigit():
+        raise UnprocessableEntity("cursor is not valid: pass the next_cursor of a previous page")
+    return int(raw[len(_CURSOR_PREFIX) :])
+
+
+def list_clips(
+    session: Session,
+    *,
+    limit: int,
+    cursor: str | None = None,
+    label: str | None = None,
+    status: str | None = None,
+    sha256: str | None = None,
+) -> tuple[list[ClipOut], str | None]:
+    """Return one page of live clips in upload order.
+
+    Parameters
+    ----------
+    session : Session
+        The request's session.
+    limit : int
+        Page size (1..1000).
+    cursor : str, optional
+        ``next_cursor`` of the previous page.
+    label, status : str, optional
+        Filters.
+    sha256 : str, optional
+        Only the clip holding these bytes (what ``kinemetric import`` uses to resume).
+
+    Returns
+    -------
+    items : list of ClipOut
+        The page.
+    next_cursor : str or None
+        Cursor of the next page, None on the last.
+    """
+    after_id = decode_cursor(cursor) if cursor else None
+    with session.begin():
+        repo = ClipRepository(session)
+        if sha256 is not None:
+            digest = sha256.strip().lower()
+            if not _SHA256.fullmatch(digest):
+                raise UnprocessableEntity("sha256 must be 64 hexadecimal digits")
+            clip = repo.get_by_sha256(digest)
+            keep = (
+                clip is not None
+                and (label is None or clip.label == label)
+                and (status is None or clip.status == status)
+                and (after_id is None or clip.id > after_id)
+            )
+            return ([ClipOut.from_row(clip)] if keep else []), None  # type: ignore[arg-type]
+        rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
+        items = [ClipOut.from_row(row) for row in rows]
+    return items, (encode_cursor(next_after) if next_after is not None else None)
+
+
+def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
+    """Change a clip's label and/or name; search sees the change at once.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has that id.
+    """
+    fields = patch.model_fields_set
+    with session.begin():
+        clip = _get_live(session, clip_id)
+        now = utcnow()
+        change = ClipRepository(session).update(
+            clip,
+            now=now,
+            label=patch.label if "label" in fields else UNSET,
+            name=patch.name if "name" in fields and patch.name is not None else UNSET,
+        )
+        if change.affects_search and clip.status == "ready":
+            CatalogRepository(session).bump(now=now)
+        session.flush()
+        return ClipOut.from_row(clip)
+
+
+def delete_clip(session: Session, clip_id: str) -> None:
+    """Delete a clip: it leaves listings and search results at once.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has that id.
+    """
+    with session.begin():
+        clip = _get_live(session, clip_id)
+        now = utcnow()
+        was_ready = clip.status == "ready"
+        ClipRepository(session).soft_delete(clip, now=now)
+        if was_ready:
+            CatalogRepository(session).bump(now=now)
+    log.info("clip %s deleted", clip_id)
+
+
+def _download_name(name: str, fmt: str, data: bytes) -> str:
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "clip"
+    ext = _EXTENSIONS.get(fmt, "")
+    if fmt == "joints" and not is_zip(data):
+        ext = ".json"
+    return safe if safe.lower().endswith(ext) else safe + ext
+
+
+def clip_file(session: Session, blobs: BlobStore, clip_id: str) -> StoredFile:
+    """Return the original bytes of a clip.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has that id, or its file is missing from the blob store.
+    """
+    with session.begin():
+        clip = _get_live(session, clip_id)
+        sha256, name, fmt = clip.sha256, clip.name, clip.format
+    try:
+        data = blobs.read_bytes(sha256)
+    except BlobNotFound as exc:
+        log.error("clip %s: blob %s is missing from the store", clip_id, sha256)
+        raise NotFound(f"the file of clip {clip_id!r} is missing from the store") from exc
+    return StoredFile(data=data, filename=_download_name(name, fmt, data))

@@ -1,0 +1,146 @@
+"""Use cases of search: k-NN by a stored clip, or by an uploaded file embedded on the fly.
+
+Both take one :class:`~service.index.IndexSnapshot` at the start and compute the whole answer
+from it, so the ``model_version`` an answer names is the one that produced every distance in it,
+whatever model switch happens meanwhile.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db.repositories import ClipRepository
+from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.index import IndexSnapshot, SearchIndex
+from service.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
+from service.services.clips import ClipUpload
+
+__all__ = ["effective_metric", "search_by_clip", "search_by_upload", "parse_search_form"]
+
+
+def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
+    """Return the metric an answer uses: ``learned`` falls back to ``euclidean`` without model."""
+    if requested == "learned" and snapshot.model is None:
+        return "euclidean"
+    return requested
+
+
+def _answer(
+    snapshot: IndexSnapshot,
+    metric: str,
+    vector: np.ndarray,
+    *,
+    k: int,
+    label: str | None,
+    exclude: Collection[str] | None,
+    query: SearchQuery,
+) -> SearchOut:
+    ids, distances = snapshot.index_for(metric).search(vector, k, label=label, exclude=exclude)
+    hits = [
+        SearchHit(
+            clip_id=str(cid),
+            distance=float(dist),
+            label=snapshot.labels.get(str(cid)),
+            name=snapshot.names.get(str(cid), ""),
+        )
+        for cid, dist in zip(ids, distances, strict=True)
+    ]
+    return SearchOut(model_version=snapshot.model_version, metric=metric, query=query, results=hits)  # type: ignore[arg-type]
+
+
+def search_by_clip(
+    index: SearchIndex, session_factory: sessionmaker[Session], request: SearchIn
+) -> SearchOut:
+    """Find the clips nearest to a stored, ready clip.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has the id.
+    Conflict
+        When the clip exists but is not ``ready`` (queued, processing or failed).
+    """
+    snapshot = index.current()
+    if request.clip_id not in snapshot:
+        with session_factory() as session, session.begin():
+            clip = ClipRepository(session).get_by_public_id(request.clip_id)
+            if clip is None:
+                raise NotFound(f"no clip {request.clip_id!r}")
+            status, error = clip.status, clip.error
+        if status != "ready":
+            hint = f": {error}" if status == "failed" and error else "; retry once it is ready"
+            raise Conflict(f"clip {request.clip_id!r} is {status}, not ready{hint}")
+        snapshot = index.current()  # it became ready after the snapshot was taken
+        if request.clip_id not in snapshot:
+            raise Conflict(f"clip {request.clip_id!r} is ready but not indexed yet; retry")
+    metric = effective_metric(snapshot, request.metric)
+    vector = snapshot.index_for(metric).vector(request.clip_id)
+    if vector is None:  # pragma: no cover - names and indexes are built from the same rows
+        raise Conflict(f"clip {request.clip_id!r} is not indexed; retry")
+    return _answer(
+        snapshot,
+        metric,
+        vector,
+        k=request.k,
+        label=request.label,
+        exclude={request.clip_id} if request.exclude_self else None,
+        query=SearchQuery(clip_id=request.clip_id),
+    )
+
+
+def parse_search_form(
+    k: str | None, metric: str | None, label: str | None
+) -> tuple[int, str, str | None]:
+    """Validate the text fields of ``POST /v1/search/upload``.
+
+    Raises
+    ------
+    UnprocessableEntity
+        When ``k`` is not an integer in 1..1000 or ``metric`` is unknown.
+    """
+    if k is None or not k.strip():
+        k_value = 10
+    else:
+        try:
+            k_value = int(k.strip())
+        except ValueError as exc:
+            raise UnprocessableEntity(f"k must be an integer in 1..{MAX_K}, got {k!r}") from exc
+        if not 1 <= k_value <= MAX_K:
+            raise UnprocessableEntity(f"k must be an integer in 1..{MAX_K}, got {k_value}")
+    metric_value = (metric or "learned").strip()
+    if metric_value not in ("learned", "euclidean"):
+        raise UnprocessableEntity(f"metric must be 'learned' or 'euclidean', got {metric_value!r}")
+    label_value = label.strip() if label and label.strip() else None
+    return k_value, metric_value, label_value
+
+
+def search_by_upload(
+    index: SearchIndex, upload: ClipUpload, *, k: int, metric: str, label: str | None
+) -> SearchOut:
+    """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
+
+    Raises
+    ------
+    kinemetric.errors.MotionParseError
+        When the file cannot be parsed (mapped to 422 with the parser's message).
+    """
+    from kinemetric.pipeline import extract_features
+
+    features = extract_features(
+        upload.data, format=upload.format, skeleton=upload.skeleton, name=upload.name
+    )
+    snapshot = index.current()
+    used = effective_metric(snapshot, metric)
+    vector = snapshot.embed(features.vgpd, used)
+    return _answer(
+        snapshot,
+        used,
+        vector,
+        k=k,
+        label=label,
+        exclude=None,
+        query=SearchQuery(name=upload.name),
+    )

@@ -1,0 +1,288 @@
+"""Use cases of models, training and jobs.
+
+``POST /v1/admin/retrain`` inserts, in one transaction, the ``training`` model row (so the answer
+can name the version it will write) and the ``train`` job whose payload names that version, the
+params and the activation mode; the worker's train handler does the rest. A partial unique index
+keeps at most one train job queued or running, so two replicas cannot both accept a retrain.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.db.base import utcnow
+from service.db.models import Clip, Job, Model
+from service.db.repositories import CatalogRepository, JobRepository, ModelRepository
+from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.schemas import JobOut, ModelOut, RetrainIn, RetrainOut
+from service.settings import Settings
+
+__all__ = [
+    "MIN_CLIPS_PER_CLASS",
+    "PARAM_RULES",
+    "activate_model",
+    "active_model",
+    "get_job",
+    "job_out",
+    "list_models",
+    "request_retrain",
+    "validate_params",
+]
+
+log = logging.getLogger(__name__)
+
+MIN_CLIPS_PER_CLASS = 2
+"""Labeled clips a class needs before it counts for training (one to fit, one to validate)."""
+
+_FEATURES = 1683
+_NORMS = ("global_robust", "theoretical", "none", "per_clip")
+
+# name -> (kind, low, high) for numbers, or ("enum", choices) for strings.
+PARAM_RULES: dict[str, tuple[Any, ...]] = {
+    "n_components": ("int", 1, _FEATURES - 1, True),
+    "beta_s": ("float", 0.0, 1e3, False),
+    "beta_g": ("float", 0.0, 1e3, False),
+    "beta_sr": ("float", 0.0, 1e3, False),
+    "gamma": ("float", 0.0, 10.0, False),
+    "ridge": ("float", 0.0, 10.0, False),
+    "rho_g": ("float", 0.0, 1.0, False),
+    "rho_s": ("float", 0.0, 1.0, False),
+    "max_iter": ("int", 1, 10_000, False),
+    "tol": ("float", 0.0, 1.0, False),
+    "random_state": ("int", 0, 2**32 - 1, True),
+    "norm": ("enum", _NORMS),
+    "residuals": ("enum", ("debiased", "paper")),
+    "term_scaling": ("enum", ("mean", "sum")),
+    "positive": ("bool",),
+}
+"""Learner parameters a retrain accepts, with their types and ranges (exclusive lower bound
+for positive floats such as ``gamma``)."""
+
+_POSITIVE = {"gamma", "ridge", "rho_g", "rho_s", "tol"}
+
+
+def _known_names() -> set[str]:
+    names = set(PARAM_RULES)
+    try:  # the learner's own parameter names, when the library provides it
+        from kinemetric.learn import SemiSupervisedTraceRatio  # type: ignore[attr-defined]
+    except ImportError:
+        return names
+    return names | set(SemiSupervisedTraceRatio().get_params())
+
+
+def validate_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Check training parameters by name, type and range.
+
+    Parameters
+    ----------
+    params : mapping or None
+        As sent in ``POST /v1/admin/retrain``.
+
+    Returns
+    -------
+    dict
+        The parameters, numbers normalised (``1.0`` for an int-valued float is kept as float).
+
+    Raises
+    ------
+    UnprocessableEntity
+        Naming the parameter and the value it got.
+    """
+    if not params:
+        return {}
+    known = _known_names()
+    out: dict[str, Any] = {}
+    for name, value in params.items():
+        if name not in known:
+            raise UnprocessableEntity(
+                f"unknown training parameter {name!r}; known: {', '.join(sorted(known))}"
+            )
+        rule = PARAM_RULES.get(name)
+        if rule is None:  # a learner parameter without a rule here: plain scalars only
+            if value is not None and not isinstance(value, str | int | float | bool):
+                raise UnprocessableEntity(f"params.{name} must be a number, string or boolean")
+            out[name] = value
+            continue
+        kind = rule[0]
+        if kind == "enum":
+            if value not in rule[1]:
+                raise UnprocessableEntity(
+                    f"params.{name}={value!r} is not one of {', '.join(rule[1])}"
+                )
+        elif kind == "bool":
+            if not isinstance(value, bool):
+                raise UnprocessableEntity(f"params.{name}={value!r} must be true or false")
+        else:
+            _, low, high, nullable = rule
+            if value is None and nullable:
+                out[name] = None
+                continue
+            is_number = isinstance(value, int | float) and not isinstance(value, bool)
+            if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
+                raise UnprocessableEntity(f"params.{name}={value!r} must be an integer")
+            if not is_number or not math.isfinite(value):
+                raise UnprocessableEntity(f"params.{name}={value!r} must be a finite number")
+            low_ok = value > low if name in _POSITIVE else value >= low
+            if not low_ok or value > high:
+                bound = f"> {low}" if name in _POSITIVE else f">= {low}"
+                raise UnprocessableEntity(
+                    f"params.{name}={value!r} is out of range (must be {bound} and <= {high})"
+                )
+        out[name] = value
+    return out
+
+
+def _label_counts(session: Session) -> dict[str, int]:
+    stmt = (
+        select(Clip.label, func.count())
+        .where(Clip.status == "ready", Clip.deleted_at.is_(None), Clip.label.is_not(None))
+        .group_by(Clip.label)
+    )
+    return {str(label): int(n) for label, n in session.execute(stmt)}
+
+
+def _check_enough_labels(counts: Mapping[str, int], settings: Settings) -> None:
+    n_labeled = sum(counts.values())
+    usable = {lab: n for lab, n in counts.items() if n >= MIN_CLIPS_PER_CLASS}
+    n_usable = sum(usable.values())
+    need_labeled = max(settings.train_min_labeled, settings.train_min_classes * MIN_CLIPS_PER_CLASS)
+    if n_usable >= need_labeled and len(usable) >= settings.train_min_classes:
+        return
+    raise UnprocessableEntity(
+        f"too few labeled clips to train: need at least {need_labeled} labeled ready clips in "
+        f"at least {settings.train_min_classes} labels with {MIN_CLIPS_PER_CLASS} or more clips "
+        f"each; there are {n_labeled} labeled ready clips in {len(counts)} labels "
+        f"({len(usable)} labels with {MIN_CLIPS_PER_CLASS} or more, holding {n_usable} clips). "
+        "Label more clips with PATCH /v1/clips/{id} or upload labeled clips"
+    )
+
+
+def request_retrain(session: Session, settings: Settings, request: RetrainIn) -> RetrainOut:
+    """Accept a training run: a ``training`` model row and a queued ``train`` job.
+
+    Raises
+    ------
+    UnprocessableEntity
+        Bad params, or too few labeled clips (the message says how many are needed).
+    Conflict
+        When a training job is already queued or running.
+    """
+    params = validate_params(request.params)
+    try:
+        with session.begin():
+            jobs = JobRepository(session)
+            pending = jobs.pending_train()
+            if pending is not None:
+                raise Conflict(
+                    f"training job {pending.public_id} is already {pending.status}; wait for it "
+                    f"(GET /v1/jobs/{pending.public_id})"
+                )
+            _check_enough_labels(_label_counts(session), settings)
+            now = utcnow()
+            models = ModelRepository(session)
+            version = models.next_version()
+            job = jobs.enqueue(
+                "train",
+                {"model_version": version, "params": params, "activate": request.activate},
+                now=now,
+                max_attempts=settings.job_max_attempts,
+            )
+            models.create(now=now, params=params, job_id=job.id, version=version)
+            out = RetrainOut(job_id=job.public_id, model_version=version)
+    except IntegrityError as exc:  # another replica enqueued a train job (or took the version)
+        raise Conflict("a training job is already queued or running; wait for it") from exc
+    log.info("training job %s queued for model version %d", out.job_id, out.model_version)
+    return out
+
+
+def list_models(session: Session) -> list[ModelOut]:
+    """Return every model, newest first."""
+    with session.begin():
+        return [ModelOut.model_validate(m) for m in ModelRepository(session).list()]
+
+
+def active_model(session: Session) -> ModelOut:
+    """Return the active model.
+
+    Raises
+    ------
+    NotFound
+        When no model is active yet (search is then Euclidean).
+    """
+    with session.begin():
+        model = ModelRepository(session).active()
+        if model is None:
+            raise NotFound("no model is active yet: search uses the Euclidean metric")
+        return ModelOut.model_validate(model)
+
+
+def activate_model(session: Session, version: int) -> ModelOut:
+    """Make model ``version`` the active one (rollback); search switches atomically.
+
+    Raises
+    ------
+    NotFound
+        When there is no such model.
+    Conflict
+        When the model is not ``ready`` (still training, or failed).
+    """
+    with session.begin():
+        repo = ModelRepository(session)
+        model = repo.get(version)
+        if model is None:
+            raise NotFound(f"no model version {version}")
+        if model.status != "ready":
+            raise Conflict(f"model {version} is {model.status}, only a ready model can be active")
+        now = utcnow()
+        if repo.activate(model, now=now, note="activated by an admin"):
+            CatalogRepository(session).bump(now=now)
+        session.flush()
+        out = ModelOut.model_validate(model)
+    log.info("model %d activated by an admin", version)
+    return out
+
+
+def job_out(job: Job, clip_public_id: str | None, model: Model | None) -> JobOut:
+    """Build the API view of a job row."""
+    return JobOut(
+        id=job.public_id,
+        kind=job.kind,  # type: ignore[arg-type]
+        status=job.status,  # type: ignore[arg-type]
+        attempts=job.attempts,
+        error=job.last_error if job.status != "done" else None,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        progress=min(max(float(job.progress or 0.0), 0.0), 1.0),
+        message=job.progress_message,
+        clip_id=clip_public_id,
+        model_version=model.version if model is not None else None,
+    )
+
+
+def get_job(session: Session, job_id: str) -> JobOut:
+    """Return one job.
+
+    Raises
+    ------
+    NotFound
+        When there is no such job.
+    """
+    with session.begin():
+        job = JobRepository(session).get_by_public_id(job_id)
+        if job is None:
+            raise NotFound(f"no job {job_id!r}")
+        clip_pid = None
+        if job.clip_id is not None:
+            clip_pid = session.scalar(select(Clip.public_id).where(Clip.id == job.clip_id))
+        model = None
+        if job.kind == "train":
+            model = session.scalars(select(Model).where(Model.job_id == job.id)).first()
+        return job_out(job, clip_pid, model)
