@@ -475,10 +475,10 @@ class JobRepository:
         )
         return result.scalars().one_or_none()
 
-    def _fenced(self, job_id: int, worker_id: str, **values: Any) -> bool:
+    def _fenced(self, job_id: int, holder: str, **values: Any) -> bool:
         stmt = (
             update(Job)
-            .where(Job.id == job_id, Job.worker_id == worker_id, Job.status == "running")
+            .where(Job.id == job_id, Job.worker_id == holder, Job.status == "running")
             .values(**values)
             .returning(Job)
         )
