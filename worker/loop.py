@@ -1,0 +1,226 @@
+"""The job loop: claim, run under a heartbeat, then complete, retry or fail (STYLE.md sec. 7)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import uuid
+from collections.abc import Mapping
+from datetime import datetime
+
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db.base import utcnow
+from service.db.engine import make_engine, make_session_factory
+from service.db.queue import ClaimedJob, Clock, JobQueue
+from service.settings import Settings
+from worker.heartbeat import Heartbeat
+from worker.jobs import (
+    FatalJobError,
+    Handler,
+    JobContext,
+    JobInterrupted,
+    LeaseLost,
+    RetryLater,
+    default_handlers,
+)
+
+__all__ = ["Worker", "default_worker_id"]
+
+log = logging.getLogger(__name__)
+
+_MAX_ERROR_CHARS = 4000
+
+
+def default_worker_id() -> str:
+    """Return an id naming this process: ``host:pid:random``."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    if not isinstance(exc, FatalJobError | RetryLater):
+        text = f"{type(exc).__name__}: {text}"
+    return text[:_MAX_ERROR_CHARS]
+
+
+class Worker:
+    """Runs jobs from the database queue until told to stop.
+
+    Parameters
+    ----------
+    settings : Settings
+        Database URL, data folder and the worker knobs (``worker_poll_s``, ``worker_lease_s``,
+        ``job_backoff_s``…).
+    session_factory : sessionmaker, optional
+        Sessions on the service database; by default the worker builds its own engine from
+        ``settings.database_url`` and disposes of it when :meth:`run` returns.
+    worker_id : str, optional
+        The id written into claimed jobs; :func:`default_worker_id` by default.
+    handlers : mapping, optional
+        Handler per job kind; :func:`worker.jobs.default_handlers` by default.
+    clock : callable, optional
+        Current time (aware); tests freeze it.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        session_factory: sessionmaker[Session] | None = None,
+        worker_id: str | None = None,
+        *,
+        handlers: Mapping[str, Handler] | None = None,
+        clock: Clock = utcnow,
+    ) -> None:
+        self.settings = settings
+        self._engine: Engine | None = None
+        if session_factory is None:
+            self._engine = make_engine(settings.database_url)
+            session_factory = make_session_factory(self._engine)
+        self.session_factory = session_factory
+        self.worker_id = worker_id or default_worker_id()
+        self.clock = clock
+        self.queue = JobQueue(
+            session_factory,
+            clock=clock,
+            lease_s=settings.worker_lease_s,
+            backoff=settings.backoff_s,
+        )
+        self._handlers = dict(handlers) if handlers is not None else None
+        self.stop_event = threading.Event()
+
+    @property
+    def handlers(self) -> dict[str, Handler]:
+        """The handler per job kind (the product's handlers are imported on first use)."""
+        if self._handlers is None:
+            self._handlers = default_handlers()
+        return self._handlers
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Process jobs until ``stop`` is set.
+
+        When the queue is empty the worker waits ``worker_poll_s`` on the event, so setting it
+        ends the wait at once. A job in progress when ``stop`` is set either finishes, or, when
+        its handler checks for interruption (training does, between steps), goes back to the
+        queue unfinished and without counting the attempt.
+
+        Parameters
+        ----------
+        stop : threading.Event, optional
+            Set it to stop the loop; :attr:`stop_event` by default.
+        """
+        stop = stop if stop is not None else self.stop_event
+        log.info("worker %s started", self.worker_id)
+        try:
+            while not stop.is_set():
+                try:
+                    worked = self.run_once(stop)
+                except Exception:  # a database outage must not end the loop
+                    log.exception("worker %s: turn failed; waiting", self.worker_id)
+                    worked = False
+                if not worked:
+                    stop.wait(self.settings.worker_poll_s)
+        finally:
+            log.info("worker %s stopped", self.worker_id)
+            self.close()
+
+    def close(self) -> None:
+        """Dispose of the engine this worker built (if any)."""
+        if self._engine is not None:
+            self._engine.dispose()
+            self._engine = None
+
+    def run_once(self, stop: threading.Event | None = None) -> bool:
+        """Claim one job and run it to its end.
+
+        Parameters
+        ----------
+        stop : threading.Event, optional
+            Passed to the handler's context; :attr:`stop_event` by default.
+
+        Returns
+        -------
+        bool
+            True when a job was claimed, False when nothing was due.
+        """
+        job = self.queue.claim(self.worker_id)
+        if job is None:
+            return False
+        log.info("job %s (%s) claimed, attempt %d", job.public_id, job.kind, job.attempts)
+        self._process(job, stop if stop is not None else self.stop_event)
+        return True
+
+    def _process(self, job: ClaimedJob, stop: threading.Event) -> None:
+        handler = self.handlers.get(job.kind)
+        if handler is None:
+            self.queue.fail(job, f"no handler for job kind {job.kind!r}")
+            return
+        if job.attempts > job.max_attempts:
+            # Reclaimed after its lease expired with every attempt used: the workers that ran it
+            # died (killed, out of memory) before settling it. Running it again would loop.
+            self._fail(
+                handler,
+                job,
+                f"gave up after {job.max_attempts} attempt(s): the lease expired each time "
+                "(the worker running it stopped without finishing)",
+            )
+            return
+        ctx = JobContext(
+            job=job,
+            settings=self.settings,
+            session_factory=self.session_factory,
+            queue=self.queue,
+            clock=self.clock,
+            stop=stop,
+        )
+        every_s = self.settings.worker_lease_s / 3
+        with Heartbeat(self.queue, job, every_s=every_s, lost=ctx.lease_lost):
+            try:
+                apply = handler.run(ctx)
+                if ctx.lease_lost.is_set():
+                    raise LeaseLost(f"job {job.public_id}: lease lost")
+                if self.queue.complete(job, apply):
+                    log.info("job %s done", job.public_id)
+            except LeaseLost:
+                log.warning("job %s: lease lost; its work is dropped", job.public_id)
+            except JobInterrupted:
+                if self.queue.release(job):
+                    log.info("job %s released: the worker is stopping", job.public_id)
+            except FatalJobError as exc:
+                self._fail(handler, job, _describe(exc))
+            except Exception as exc:
+                error = _describe(exc)
+                if job.attempts < job.max_attempts:
+                    log.exception(
+                        "job %s: attempt %d/%d failed; retrying",
+                        job.public_id,
+                        job.attempts,
+                        job.max_attempts,
+                    )
+                    delay = exc.delay_s if isinstance(exc, RetryLater) else None
+                    self.queue.retry(job, error, delay_s=delay)
+                else:
+                    log.exception(
+                        "job %s: attempt %d/%d failed; giving up",
+                        job.public_id,
+                        job.attempts,
+                        job.max_attempts,
+                    )
+                    self._fail(handler, job, error)
+
+    def _fail(self, handler: Handler, job: ClaimedJob, error: str) -> None:
+        def apply(session: Session, now: datetime) -> None:
+            handler.on_failed(session, job, error, now)
+
+        try:
+            ended = self.queue.fail(job, error, apply=apply)
+        except Exception:
+            log.exception(
+                "job %s: recording the failure failed; failing the job alone", job.public_id
+            )
+            ended = self.queue.fail(job, error)
+        if ended:
+            log.warning("job %s failed: %s", job.public_id, error)
