@@ -390,8 +390,9 @@ def _plane_normals(P: np.ndarray) -> np.ndarray:
     return filled
 
 
-# Frames per block of work: keeps each temporary (3, 406, chunk) inside the L2 cache.
-_CHUNK = 128
+# Frames per block of work: keeps each temporary (3, 406, chunk) in the L2 cache (measured:
+# 64 frames is about 1.7x faster than one 600-frame block, and blocks of 16 pay Python overhead).
+_CHUNK = 64
 
 
 def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, inv: float) -> None:

@@ -1,0 +1,293 @@
+"""From a motion file to what ingestion stores per clip (ARCHITECTURE.md "Per-clip features").
+
+``extract_features`` parses the clip, maps it onto the 15 canonical joints, resamples it to 30 fps
+by frame decimation, computes the raw (body-size scaled) GPD of every kept frame, and keeps two
+things: the VGPD vector and the clip's quantile sketch. Normalisation is a per-feature scale fitted
+later on the sketches (:func:`kinemetric.features.normalize.fit_scale`), so the frames are never
+needed again.
+
+Examples
+--------
+>>> resample_indices(9, 120.0).tolist()          # every 4th frame of a 120 fps clip
+[0, 4, 8]
+>>> resample_indices(5, 25.0).tolist()           # below 30 fps every frame is kept
+[0, 1, 2, 3, 4]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinemetric.errors import MotionParseError
+from kinemetric.features.gpd import compute_gpd, estimate_body_size
+from kinemetric.features.sketch import compute_sketch
+from kinemetric.features.vgpd import compute_vgpd
+from kinemetric.io import CanonicalMotion, load_motion, to_canonical
+
+__all__ = [
+    "ClipFeatures",
+    "FeatureConfig",
+    "canonical_positions",
+    "extract_features",
+    "features_from_canonical",
+    "resample_indices",
+]
+
+Source = str | os.PathLike | bytes | bytearray | memoryview
+
+# A body size below this (metres) means the mapped joints collapse: body scaling is impossible.
+_MIN_BODY_SIZE_M = 1e-6
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How a clip is turned into features.
+
+    Parameters
+    ----------
+    fps : float, default 30.0
+        Target frame rate; faster clips are decimated to it (METHOD.md sec 1), slower ones keep
+        every frame.
+    body_scale : bool, default True
+        Divide every length feature by the clip's body size H (METHOD.md sec 3).
+    """
+
+    fps: float = 30.0
+    body_scale: bool = True
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.fps, int | float) and math.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"fps={self.fps!r} must be a positive finite number")
+
+    def to_dict(self) -> dict[str, object]:
+        """Return the fields as a plain dict (for JSON and NPZ metadata)."""
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class ClipFeatures:
+    """What ingestion stores for one clip.
+
+    Parameters
+    ----------
+    vgpd : ndarray of shape (n_features,)
+        float64 population variance over time of the raw GPD (body-size scaled when
+        ``config.body_scale``), after resampling to ``config.fps``.
+    sketch : ndarray of shape (n_levels, n_features)
+        float32 per-feature quantiles of the raw GPD over the kept frames at ``SKETCH_LEVELS``
+        (level 0 = min, last = max).
+    n_frames_used : int
+        Frames after resampling (the clip's weight in merged percentiles).
+    frames : int
+        Frames in the file.
+    fps : float
+        Frame rate of the file.
+    format : str
+        Format name (``"bvh"``, ``"amc"``, ``"c3d"``, ``"joints"``).
+    mapping : dict of str to str
+        Canonical joint name -> source joint name.
+    source_joints : int
+        Number of joints of the file's own skeleton.
+    body_size_m : float
+        Body size H in metres (median over the kept frames), whether or not it was applied.
+    """
+
+    vgpd: np.ndarray
+    sketch: np.ndarray
+    n_frames_used: int
+    frames: int
+    fps: float
+    format: str
+    mapping: dict[str, str]
+    source_joints: int
+    body_size_m: float
+
+
+def resample_indices(n_frames: int, fps: float, target_fps: float = 30.0) -> np.ndarray:
+    """Frames kept when resampling a clip to ``target_fps`` by decimation.
+
+    Parameters
+    ----------
+    n_frames : int
+        Frames in the clip.
+    fps : float
+        The clip's frame rate.
+    target_fps : float, default 30.0
+        The rate to reach.
+
+    Returns
+    -------
+    ndarray of shape (n_kept,)
+        Increasing frame indices. At or below ``target_fps`` every frame is kept. Above it, the
+        frame nearest to each instant ``k / target_fps`` (``k = 0, 1, ...`` within the clip) is
+        kept, ties going to the later frame; for an integer ratio this is exactly every
+        ``fps / target_fps``-th frame (120 -> 30 fps: frames 0, 4, 8, ...).
+    """
+    if n_frames < 0:
+        raise ValueError(f"n_frames={n_frames!r} must be >= 0")
+    for name, value in (("fps", fps), ("target_fps", target_fps)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name}={value!r} must be a positive finite number")
+    if fps <= target_fps or n_frames == 0:
+        return np.arange(n_frames)
+    ratio = fps / target_fps
+    n_kept = int(math.floor((n_frames - 1) / ratio + 1e-9)) + 1
+    idx = np.floor(np.arange(n_kept) * ratio + 0.5).astype(np.intp)
+    return np.minimum(idx, n_frames - 1)
+
+
+def _resampled(canonical: CanonicalMotion, fps: float, target_fps: float) -> np.ndarray:
+    return canonical.positions[resample_indices(canonical.n_frames, fps, target_fps)]
+
+
+def features_from_canonical(
+    canonical: CanonicalMotion, config: FeatureConfig = FeatureConfig()
+) -> ClipFeatures:
+    """Compute a clip's stored features from its canonical joints.
+
+    Parameters
+    ----------
+    canonical : CanonicalMotion
+        The clip on the 15 canonical joints (from :func:`kinemetric.io.to_canonical`).
+    config : FeatureConfig, optional
+        Resampling and body-size scaling.
+
+    Returns
+    -------
+    ClipFeatures
+        VGPD, sketch and the clip's metadata.
+
+    Raises
+    ------
+    MotionParseError
+        When the clip has no frames or its joints collapse to a point (no body size).
+    """
+    source = canonical.source
+    where = source.name or "<clip>"
+    if canonical.n_frames == 0:
+        raise MotionParseError("the clip has no frames", path=where)
+    positions = _resampled(canonical, canonical.fps, config.fps)  # (n_kept, 15, 3)
+    body_size = estimate_body_size(positions)
+    if config.body_scale and not body_size >= _MIN_BODY_SIZE_M:
+        raise MotionParseError(
+            f"body size {body_size:.3g} m: the canonical joints collapse to a point, so the "
+            "lengths cannot be body-scaled (map the skeleton with mapping= or turn off body_scale)",
+            path=where,
+        )
+    gpd = compute_gpd(positions, length_scale_m=body_size if config.body_scale else 1.0)
+    return ClipFeatures(
+        vgpd=compute_vgpd(gpd),
+        sketch=compute_sketch(gpd),
+        n_frames_used=int(positions.shape[0]),
+        frames=canonical.n_frames,
+        fps=float(canonical.fps),
+        format=source.format,
+        mapping=dict(canonical.mapping),
+        source_joints=source.n_joints,
+        body_size_m=float(body_size),
+    )
+
+
+def _load_canonical(
+    source: Source,
+    *,
+    format: str | None,
+    skeleton: Source | None,
+    mapping: Mapping[str, str] | None,
+    name: str | None,
+    fps: float | None,
+) -> CanonicalMotion:
+    motion = load_motion(source, format, skeleton, fps=fps, name=name)
+    return to_canonical(motion, mapping)
+
+
+def extract_features(
+    source: Source,
+    *,
+    format: str | None = None,
+    skeleton: Source | None = None,
+    mapping: Mapping[str, str] | None = None,
+    name: str | None = None,
+    fps: float | None = None,
+    config: FeatureConfig = FeatureConfig(),
+) -> ClipFeatures:
+    """Parse a clip and compute what ingestion stores for it.
+
+    Parameters
+    ----------
+    source : str, path-like or bytes
+        The motion file.
+    format : {"bvh", "amc", "c3d", "joints"}, optional
+        Told from the content when not given.
+    skeleton : str, path-like or bytes, optional
+        The ASF skeleton of an AMC clip.
+    mapping : mapping of str to str, optional
+        Canonical joint name -> source joint name, overriding the name search.
+    name : str, optional
+        Clip name for messages (the file name when ``source`` is a path).
+    fps : float, optional
+        The file's frame rate, when the file has none (AMC: 120 is assumed) or it is wrong.
+    config : FeatureConfig, optional
+        Resampling and body-size scaling.
+
+    Returns
+    -------
+    ClipFeatures
+        VGPD, sketch and metadata (ARCHITECTURE.md "Per-clip features").
+
+    Raises
+    ------
+    MotionParseError
+        The format's own subclass for malformed content, ``SkeletonMappingError`` when the 15
+        joints cannot be found, or a clip without frames or body size.
+    OSError
+        When a path cannot be read.
+    """
+    canonical = _load_canonical(
+        source, format=format, skeleton=skeleton, mapping=mapping, name=name, fps=fps
+    )
+    return features_from_canonical(canonical, config)
+
+
+def canonical_positions(
+    source: Source,
+    *,
+    format: str | None = None,
+    skeleton: Source | None = None,
+    mapping: Mapping[str, str] | None = None,
+    name: str | None = None,
+    fps: float = 30.0,
+    file_fps: float | None = None,
+) -> CanonicalMotion:
+    """Load the 15 canonical joints of a clip, decimated to ``fps``: what a viewer draws.
+
+    Parameters
+    ----------
+    source : str, path-like or bytes
+        The motion file.
+    format, skeleton, mapping, name
+        As for :func:`extract_features`.
+    fps : float, default 30.0
+        Rate to decimate to (slower clips keep every frame).
+    file_fps : float, optional
+        The file's frame rate, when the file has none or it is wrong.
+
+    Returns
+    -------
+    CanonicalMotion
+        ``positions`` (n_kept, 15, 3) in metres, Y-up, and the resulting ``fps``.
+    """
+    canonical = _load_canonical(
+        source, format=format, skeleton=skeleton, mapping=mapping, name=name, fps=file_fps
+    )
+    positions = _resampled(canonical, canonical.fps, fps)
+    kept_fps = min(canonical.fps, fps) if canonical.n_frames > 1 else canonical.fps
+    return dataclasses.replace(
+        canonical, positions=np.ascontiguousarray(positions), fps=float(kept_fps)
+    )
