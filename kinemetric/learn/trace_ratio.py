@@ -1,0 +1,807 @@
+"""The trace-ratio problem ``max_{W'W = I} tr(W'AW) / tr(W'BW)`` (METHOD.md sec 7).
+
+The optimum ``rho*`` is the root of ``f(lam) = sum of the d' largest eigenvalues of A - lam B``,
+which falls strictly when ``B`` is positive definite; Newton's method on ``f`` is the iterative
+trace-ratio (ITR) update ``lam <- tr(W'AW) / tr(W'BW)`` of Wang et al. (CVPR 2007). Bisection on
+the sign of ``f`` is the fallback when Newton does not settle. The optimal ``W`` spans the top
+``d'`` eigenvectors of ``A - rho* B``; inside a degenerate eigenspace the basis is made
+deterministic (ordered by the unregularised ``B`` form, then by the data variance), so rankings do
+not depend on the LAPACK path or the number of BLAS threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import numbers
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.utils.validation import validate_data
+
+from kinemetric.learn.base import (
+    NORM_MODES,
+    MahalanobisMixin,
+    fit_feature_scale,
+    report,
+    split_labeled,
+)
+from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
+
+__all__ = [
+    "SemiSupervisedTraceRatio",
+    "TraceRatioResult",
+    "add_ridge",
+    "reduce_to_span",
+    "trace_ratio",
+]
+
+log = logging.getLogger(__name__)
+
+_INITS = ("zero", "ratio_trace")
+_TIE_RTOL = 1e-9  # eigenvalues closer than this (relative to the spectrum) form one eigenspace
+_NULL_RTOL = 1e-10  # eigenvalues of B below this (relative) count as its null space
+_ROOT_RTOL = 1e-8  # |f(rho*)| must be below this times tr(W'AW)
+_EXTRA_EIGS = 16  # eigenpairs computed past d' to see a degenerate eigenspace crossing the cut
+
+
+@dataclass(frozen=True, eq=False)
+class TraceRatioResult:
+    """Solution of one trace-ratio problem.
+
+    Attributes
+    ----------
+    components : ndarray of shape (r, n_components)
+        ``W`` with orthonormal columns, best direction first.
+    ratio : float
+        ``rho* = tr(W'AW) / tr(W'BW)``; ``inf`` for the null-space solution.
+    n_iter : int
+        Newton (ITR) iterations, plus bisection steps when the fallback ran.
+    lambdas : ndarray of shape (n_lambdas,)
+        The Newton iterates, starting with the initial value.
+    method : {"newton", "bisection", "nullspace"}
+        How the root was found.
+    f_root : float
+        ``f(rho*)``, the sum of the top ``n_components`` eigenvalues of ``A - rho* B``.
+    converged : bool
+        Whether the stopping rule was met and ``|f(rho*)|`` passed its check.
+    """
+
+    components: np.ndarray
+    ratio: float
+    n_iter: int
+    lambdas: np.ndarray
+    method: str
+    f_root: float
+    converged: bool
+
+
+def reduce_to_span(X: np.ndarray, rtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal basis of the span of the training clips, by thin SVD of the uncentred data.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n_clips, n_features)
+        Normalised training clips, not centred (the residual terms are not translation
+        invariant, so the whole data span is kept).
+    rtol : float, default=1e-10
+        Singular values at most ``rtol * sigma_1`` are dropped.
+
+    Returns
+    -------
+    basis : ndarray of shape (n_features, r)
+        ``P``, orthonormal columns, ``r <= min(n_clips, n_features)``.
+    singular_values : ndarray of shape (r,)
+    """
+    _, s, vt = scipy.linalg.svd(X, full_matrices=False, lapack_driver="gesdd")
+    if s.size == 0 or s[0] <= 0.0:
+        return np.zeros((X.shape[1], 0)), s[:0]
+    r = int(np.count_nonzero(s > rtol * s[0]))
+    return vt[:r].T.copy(), s[:r]
+
+
+def add_ridge(B: np.ndarray, gamma: float) -> tuple[np.ndarray, float]:
+    """Return ``B + mu I`` with ``mu = gamma * tr(B) / r`` (METHOD.md 7.3).
+
+    Parameters
+    ----------
+    B : ndarray of shape (r, r)
+    gamma : float
+        Relative ridge; ``gamma=0`` returns ``B`` unchanged.
+
+    Returns
+    -------
+    regularised : ndarray of shape (r, r)
+    mu : float
+    """
+    mu = gamma * float(np.trace(B)) / B.shape[0]
+    return B + mu * np.eye(B.shape[0]), mu
+
+
+def _top_eigh(M: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Top ``k`` eigenpairs of symmetric ``M``, in descending order."""
+    r = M.shape[0]
+    vals, vecs = scipy.linalg.eigh(M, subset_by_index=[r - k, r - 1], driver="evr")
+    return vals[::-1], vecs[:, ::-1]
+
+
+def _f(A: np.ndarray, B: np.ndarray, lam: float, k: int) -> float:
+    r = A.shape[0]
+    vals = scipy.linalg.eigh(A - lam * B, eigvals_only=True, subset_by_index=[r - k, r - 1])
+    return float(vals.sum())
+
+
+def _ratio(A: np.ndarray, B: np.ndarray, W: np.ndarray) -> float:
+    return float(np.sum(W * (A @ W)) / np.sum(W * (B @ W)))
+
+
+def _clusters(vals: np.ndarray, scale: float) -> list[np.ndarray]:
+    """Split descending ``vals`` into runs of neighbours at most ``_TIE_RTOL * scale`` apart."""
+    if vals.size == 0:
+        return []
+    breaks = np.flatnonzero(np.abs(np.diff(vals)) > _TIE_RTOL * scale) + 1
+    return np.split(np.arange(vals.size), breaks)
+
+
+def _order_within(V: np.ndarray, B_unreg: np.ndarray | None, data: np.ndarray | None):
+    """Deterministic basis of span(V): ascending ``B_unreg`` form, then descending data variance."""
+    if B_unreg is not None:
+        scale_b = max(float(np.max(np.abs(np.diag(B_unreg)))), np.finfo(float).tiny)
+        h_vals, h_vecs = scipy.linalg.eigh(V.T @ B_unreg @ V)  # ascending
+        V = V @ h_vecs
+        groups = _clusters(h_vals, scale_b)
+    else:
+        groups = [np.arange(V.shape[1])]
+    if data is not None:
+        pieces = []
+        for g in groups:
+            block = V[:, g]
+            if len(g) > 1:
+                projected = data @ block  # (n_clips, len(g)), centred data
+                v_vals, v_vecs = scipy.linalg.eigh(projected.T @ projected)
+                block = block @ v_vecs[:, ::-1]  # descending variance
+            pieces.append(block)
+        V = np.hstack(pieces)
+    return V
+
+
+def _fix_signs(W: np.ndarray) -> np.ndarray:
+    """Make the largest-magnitude entry of each column positive (distances are unaffected)."""
+    if W.size == 0:
+        return W
+    idx = np.argmax(np.abs(W), axis=0)
+    signs = np.sign(W[idx, np.arange(W.shape[1])])
+    signs[signs == 0] = 1.0
+    return W * signs
+
+
+def _deterministic_top(
+    M: np.ndarray, k: int, B_unreg: np.ndarray | None, data: np.ndarray | None
+) -> np.ndarray:
+    """Top-``k`` eigenvectors of ``M`` with a deterministic basis inside tied eigenspaces."""
+    r = M.shape[0]
+    n_eigs = min(r, k + _EXTRA_EIGS)
+    vals, vecs = _top_eigh(M, n_eigs)
+    scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
+    groups = _clusters(vals, scale)
+    crossing = next(g for g in groups if g[-1] >= k - 1)
+    if crossing[-1] == n_eigs - 1 and n_eigs < r:
+        # The eigenspace at the cut may continue past the computed eigenpairs: take them all.
+        vals, vecs = scipy.linalg.eigh(M)
+        vals, vecs = vals[::-1], vecs[:, ::-1]
+        scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
+        groups = _clusters(vals, scale)
+    columns = []
+    for g in groups:
+        if g[0] >= k:
+            break
+        block = vecs[:, g]
+        if len(g) > 1:
+            block = _order_within(block, B_unreg, data)
+        columns.append(block)
+    W = np.hstack(columns)[:, :k]
+    return _fix_signs(W)
+
+
+def _check(A: np.ndarray, B: np.ndarray, n_components: int) -> None:
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape != B.shape:
+        raise ValueError(f"A and B must be square and of one shape, got {A.shape} and {B.shape}")
+    r = A.shape[0]
+    if not 0 < n_components < r:
+        raise ValueError(
+            f"n_components={n_components} must satisfy 0 < n_components < r={r} "
+            "(the dimension of the reduced problem)"
+        )
+
+
+def _nullspace_solution(A, B_unreg, n_components, data) -> np.ndarray | None:
+    vals, vecs = scipy.linalg.eigh(B_unreg)
+    null = vals <= _NULL_RTOL * max(float(vals[-1]), np.finfo(float).tiny)
+    if np.count_nonzero(null) < n_components:
+        return None
+    N = vecs[:, null]  # (r, n_null)
+    inner = _deterministic_top(N.T @ A @ N, n_components, None, None if data is None else data @ N)
+    return _fix_signs(N @ inner)
+
+
+def trace_ratio(
+    A: np.ndarray,
+    B: np.ndarray,
+    n_components: int,
+    *,
+    init: str = "zero",
+    tol: float = 1e-10,
+    max_iter: int = 100,
+    B_unreg: np.ndarray | None = None,
+    data: np.ndarray | None = None,
+    nullspace_first: bool = False,
+) -> TraceRatioResult:
+    """Solve ``max_{W'W = I} tr(W'AW) / tr(W'BW)`` by Newton (ITR) iteration.
+
+    Parameters
+    ----------
+    A : ndarray of shape (r, r)
+        Symmetric positive semi-definite numerator matrix.
+    B : ndarray of shape (r, r)
+        Symmetric positive definite denominator matrix (already regularised).
+    n_components : int
+        ``d'``, with ``0 < d' < r``.
+    init : {"zero", "ratio_trace"}, default="zero"
+        Start from ``lam = 0``, or from the ratio of the orthonormalised top-``d'`` generalised
+        eigenvectors of ``(A, B)``. The optimum does not depend on it.
+    tol : float, default=1e-10
+        Stop when ``|lam_new - lam| <= tol * max(1, |lam_new|)``.
+    max_iter : int, default=100
+        Newton iterations before the bisection fallback.
+    B_unreg : ndarray of shape (r, r), optional
+        ``B`` without its ridge: orders the basis inside degenerate eigenspaces (ascending), and
+        defines the null space for ``nullspace_first``.
+    data : ndarray of shape (n_clips, r), optional
+        Centred training data in the reduced coordinates: breaks remaining ties by descending
+        variance.
+    nullspace_first : bool, default=False
+        If ``B_unreg`` has a null space of dimension at least ``d'``, return the top-``d'``
+        eigenvectors of ``A`` restricted to it (the "ratio = inf" regime).
+
+    Returns
+    -------
+    TraceRatioResult
+
+    Warns
+    -----
+    RuntimeWarning
+        When ``lam`` decreases after the first step (only round-off can cause it).
+    ConvergenceWarning
+        When ``|f(rho*)|`` fails its check.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> A = np.diag([3.0, 2.0, 1.0]); B = np.eye(3)
+    >>> res = trace_ratio(A, B, 1)
+    >>> round(res.ratio, 12), res.method
+    (3.0, 'newton')
+    """
+    _check(A, B, n_components)
+    if init not in _INITS:
+        raise ValueError(f"init={init!r} must be one of {_INITS}")
+    A = 0.5 * (A + A.T)
+    B = 0.5 * (B + B.T)
+    b_min = scipy.linalg.eigh(B, eigvals_only=True, subset_by_index=[0, 0])[0]
+    if not b_min > 0.0:
+        raise ValueError(
+            f"B must be positive definite on the search space, its smallest eigenvalue is "
+            f"{b_min:.3g}; increase the ridge"
+        )
+    if nullspace_first:
+        if B_unreg is None:
+            raise ValueError("nullspace_first=True needs B_unreg, the unregularised B")
+        W = _nullspace_solution(A, 0.5 * (B_unreg + B_unreg.T), n_components, data)
+        if W is not None:
+            log.info(
+                "trace ratio: null space of B holds d'=%d directions: ratio = inf", n_components
+            )
+            return TraceRatioResult(W, np.inf, 0, np.zeros(0), "nullspace", np.nan, True)
+
+    if init == "zero":
+        lam = 0.0
+    else:
+        vals, vecs = scipy.linalg.eigh(A, B)
+        W0, _ = np.linalg.qr(vecs[:, ::-1][:, :n_components])
+        lam = _ratio(A, B, W0)
+    lambdas = [lam]
+    converged = False
+    non_monotone = 0
+    n_iter = 0
+    for t in range(1, max_iter + 1):
+        n_iter = t
+        _, W = _top_eigh(A - lam * B, n_components)
+        lam_new = _ratio(A, B, W)
+        lambdas.append(lam_new)
+        if abs(lam_new - lam) <= tol * max(1.0, abs(lam_new)):
+            lam = lam_new
+            converged = True
+            break
+        if t >= 2 and lam_new < lam - 1e-12 * abs(lam):
+            non_monotone += 1
+            warnings.warn(
+                f"trace-ratio iteration is non-monotone at step {t}: {lam_new!r} < {lam!r}",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            if non_monotone >= 2:
+                break
+        lam = lam_new
+    method = "newton"
+    if not converged:
+        log.info(
+            "trace ratio: Newton did not settle after %d steps (%d non-monotone); bisection",
+            n_iter,
+            non_monotone,
+        )
+        a_max = scipy.linalg.eigh(A, eigvals_only=True, subset_by_index=[len(A) - 1, len(A) - 1])
+        lam, steps = _bisection(A, B, n_components, 0.0, max(float(a_max[0]), 0.0) / b_min, tol)
+        n_iter += steps
+        method = "bisection"
+        converged = True
+
+    W = _deterministic_top(A - lam * B, n_components, B_unreg, data)
+    ratio = _ratio(A, B, W)
+    f_root = _f(A, B, ratio, n_components)
+    scale = abs(float(np.sum(W * (A @ W))))
+    if abs(f_root) > _ROOT_RTOL * max(scale, np.finfo(float).tiny):
+        converged = False
+        warnings.warn(
+            f"trace ratio: f(rho*)={f_root:.3g} is not ~0 (tr(W'AW)={scale:.3g})",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+    return TraceRatioResult(W, ratio, n_iter, np.asarray(lambdas), method, f_root, converged)
+
+
+def _bisection(
+    A: np.ndarray, B: np.ndarray, k: int, lo: float, hi: float, tol: float
+) -> tuple[float, int]:
+    """Root of ``f`` in ``[lo, hi]`` by bisection on its sign (``f(lo) >= 0 >= f(hi)``)."""
+    steps = 0
+    while hi - lo > tol * max(1.0, abs(hi)) and steps < 200:
+        mid = 0.5 * (lo + hi)
+        if _f(A, B, mid, k) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+        steps += 1
+    return 0.5 * (lo + hi), steps
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator
+# --------------------------------------------------------------------------------------------
+
+_TERM_SCALINGS = ("mean", "sum")
+_SR_DICTIONARIES = ("unlabeled", "all")
+_EXTRA_COMPONENTS = 40  # default d' = N_L - 1 + 40 (METHOD.md 7.5)
+
+
+class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
+    """Semi-supervised trace-ratio metric on VGPD vectors ([LS14], METHOD.md secs 5-7).
+
+    Learns ``W`` (n_features x n_components, ``W'W = I``) maximising ``tr(W'AW) / tr(W'BW)``,
+    where ``A`` is the mean different-class pair scatter of the labeled clips and ``B`` the
+    weighted sum of the mean same-class pair scatter, the group-lasso residual scatter of the
+    labeled classes rebuilt from unlabeled clips, and the sparse-coding residual scatter of the
+    unlabeled clips rebuilt from each other, plus a ridge. Everything is computed in the span of
+    the training clips (thin SVD of the uncentred data), so no d x d matrix is formed.
+
+    Parameters
+    ----------
+    n_components : int or None, default=None
+        ``d'``. ``None`` gives ``min(N_L - 1 + 40, r - 1)`` with ``N_L`` the labeled clips and
+        ``r`` the rank of the training data; an explicit value must be below ``r``.
+    beta_s : float, default=1.0
+        Weight of the same-class pair scatter in ``B``.
+    beta_g : float, default=0.3
+        Weight of the group-lasso residual scatter. ``0`` skips the group lasso.
+    beta_sr : float, default=0.03
+        Weight of the sparse-coding residual scatter. ``0`` skips the sparse coding.
+        ``beta_g = beta_sr = 0`` is the supervised-only baseline B3.
+    rho_g, rho_s : float, default=0.1
+        Group-lasso and sparse-coding penalties as fractions of ``alpha_max`` (per class and per
+        target).
+    ridge : float, default=1e-2
+        ``gamma``: ``mu = gamma * tr(B~) / r`` is added to the reduced ``B~``.
+    residuals : {"debiased", "paper"}, default="debiased"
+        Residuals of the least-squares refit on the selected atoms, or of the shrunk lasso
+        solution as the paper writes it.
+    term_scaling : {"mean", "sum"}, default="mean"
+        ``"mean"`` divides each term by its pair or residual count; ``"sum"`` uses raw sums. The
+        paper-literal configuration is ``term_scaling="sum", beta_g=1, beta_sr=1,
+        residuals="paper"``.
+    norm : {"global_robust", "theoretical", "none"}, default="global_robust"
+        Feature normalisation learned in ``fit`` from ``frame_sketches`` (METHOD.md sec 3);
+        without sketches ``"global_robust"`` takes ``X`` as already normalised.
+    sr_dictionary : {"unlabeled", "all"}, default="unlabeled"
+        Targets and dictionary of the sparse coding: the unlabeled clips (the paper), or all
+        training clips (the RDSR-like baseline B4). A clip never codes itself.
+    sr_exclude_group_atoms : bool, default=False
+        Also drop from the sparse-coding targets the unlabeled clips used by the group lasso.
+    positive : bool, default=False
+        Non-negative sparse codes.
+    nullspace_first : bool, default=False
+        When the unregularised ``B~`` has a null space of dimension ``>= d'``, take the top
+        directions of ``A`` inside it (``ratio_ = inf``).
+    init : {"zero", "ratio_trace"}, default="zero"
+        Start of the Newton iteration.
+    tol : float, default=1e-10
+        Relative stopping tolerance of the Newton iteration.
+    max_iter : int, default=100
+        Newton iterations before the bisection fallback.
+    progress : callable or None, default=None
+        ``progress(fraction, message)`` is called as the fit advances.
+
+    Attributes
+    ----------
+    components_ : ndarray of shape (n_components, n_features)
+        ``W'``; rows are orthonormal. The learned distance is Euclidean after ``transform``.
+    feature_scale_ : ndarray of shape (n_features,)
+        Normalisation, ``x_norm = x_raw * feature_scale_``.
+    n_components_ : int
+        The ``d'`` used.
+    ratio_ : float
+        The optimal trace ratio ``rho*``.
+    n_iter_ : int
+        Solver iterations.
+    solver_ : str
+        ``"newton"``, ``"bisection"`` or ``"nullspace"``.
+    classes_ : ndarray of shape (n_classes,)
+        Labels of the labeled clips.
+    rank_ : int
+        ``r``, the dimension of the training data span.
+    ridge_mu_ : float
+        The ridge ``mu`` added to ``B~``.
+    semi_supervised_ : bool
+        False when the fit fell back to supervised-only (no unlabeled clips).
+    term_traces_ : dict of str to float
+        Traces of the weighted terms of ``A`` and ``B`` in the reduced space (``"A"``,
+        ``"S_sim"``, ``"S_G"``, ``"S_Sr"``, ``"ridge"``).
+    projected_traces_ : dict of str to float
+        The same terms after projection, ``tr(W' term W)``: which term dominates the solution.
+    n_nonzero_ : dict of str to float or ndarray
+        ``"group_rows"`` (non-zero rows per labeled class), ``"group_rows_mean"``,
+        ``"sparse_nnz_mean"`` (mean non-zeros per sparse code), ``"sparse_targets"``.
+    timings_ : dict of str to float
+        Seconds per step: ``"normalise"``, ``"svd"``, ``"group_lasso"``, ``"sparse_coding"``,
+        ``"products"``, ``"trace_ratio"``.
+    n_features_in_ : int
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> X = np.abs(rng.normal(size=(60, 8))) + np.repeat(np.eye(3, 8) * 3, 20, axis=0)
+    >>> y = np.repeat([0, 1, 2], 20); y[::2] = -1
+    >>> model = SemiSupervisedTraceRatio(n_components=2, norm="none").fit(X, y)
+    >>> model.transform(X).shape
+    (60, 2)
+    """
+
+    def __init__(
+        self,
+        n_components=None,
+        *,
+        beta_s=1.0,
+        beta_g=0.3,
+        beta_sr=0.03,
+        rho_g=0.1,
+        rho_s=0.1,
+        ridge=1e-2,
+        residuals="debiased",
+        term_scaling="mean",
+        norm="global_robust",
+        sr_dictionary="unlabeled",
+        sr_exclude_group_atoms=False,
+        positive=False,
+        nullspace_first=False,
+        init="zero",
+        tol=1e-10,
+        max_iter=100,
+        progress=None,
+    ):
+        self.n_components = n_components
+        self.beta_s = beta_s
+        self.beta_g = beta_g
+        self.beta_sr = beta_sr
+        self.rho_g = rho_g
+        self.rho_s = rho_s
+        self.ridge = ridge
+        self.residuals = residuals
+        self.term_scaling = term_scaling
+        self.norm = norm
+        self.sr_dictionary = sr_dictionary
+        self.sr_exclude_group_atoms = sr_exclude_group_atoms
+        self.positive = positive
+        self.nullspace_first = nullspace_first
+        self.init = init
+        self.tol = tol
+        self.max_iter = max_iter
+        self.progress = progress
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True
+        tags.input_tags.allow_nan = False
+        return tags
+
+    def _validate_params(self) -> None:
+        for name in ("beta_s", "beta_g", "beta_sr", "ridge"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}={value!r} must be a finite number >= 0")
+        if not self.beta_s > 0:
+            raise ValueError(f"beta_s={self.beta_s!r} must be > 0: B needs the same-class term")
+        for name in ("rho_g", "rho_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and 0 < value < 1):
+                raise ValueError(f"{name}={value!r} must lie in (0, 1)")
+        choices = {
+            "residuals": ("debiased", "paper"),
+            "term_scaling": _TERM_SCALINGS,
+            "norm": NORM_MODES,
+            "sr_dictionary": _SR_DICTIONARIES,
+            "init": _INITS,
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
+        n = self.n_components
+        if n is not None and (isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1):
+            raise ValueError(f"n_components={n!r} must be a positive integer or None")
+        if not (isinstance(self.max_iter, numbers.Integral) and self.max_iter >= 1):
+            raise ValueError(f"max_iter={self.max_iter!r} must be a positive integer")
+        if not (isinstance(self.tol, numbers.Real) and self.tol > 0):
+            raise ValueError(f"tol={self.tol!r} must be > 0")
+        if self.progress is not None and not callable(self.progress):
+            raise ValueError(f"progress={self.progress!r} must be callable or None")
+
+    def fit(self, X, y, frame_sketches=None, frame_counts=None):
+        """Learn the metric from labeled and unlabeled training clips.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_clips, n_features)
+            Raw VGPD of the training clips.
+        y : array-like of shape (n_clips,)
+            Class labels (integers or strings); ``-1`` or ``"-1"`` marks an unlabeled clip.
+        frame_sketches : ndarray of shape (n_clips, n_levels, n_features), optional
+            Per-clip quantile sketches of the raw GPD, for the normalisation.
+        frame_counts : ndarray of shape (n_clips,), optional
+            Frames behind each sketch.
+
+        Returns
+        -------
+        self : SemiSupervisedTraceRatio
+            The fitted estimator.
+
+        Raises
+        ------
+        ValueError
+            For invalid hyper-parameters, non-finite ``X``, fewer than two labeled classes, no
+            same-class pair, or ``n_components`` not below the rank of the data.
+
+        Warns
+        -----
+        UserWarning
+            When ``beta_g`` or ``beta_sr`` is positive but fewer than two clips are unlabeled:
+            the fit falls back to supervised-only (``semi_supervised_ = False``).
+        ConvergenceWarning
+            When a reconstruction or the trace-ratio solver does not converge.
+        """
+        self._validate_params()
+        X, y = validate_data(self, X, y, ensure_min_samples=2, dtype=np.float64)
+        progress = self.progress
+        timings: dict[str, float] = {}
+        clock = time.perf_counter()
+        labeled, codes, classes = split_labeled(y)
+        n_labeled = int(labeled.sum())
+        n_unlabeled = X.shape[0] - n_labeled
+        if len(classes) < 2:
+            raise ValueError(
+                f"y holds {len(classes)} labeled class(es); the different-class term needs "
+                "at least 2"
+            )
+        class_sizes = np.bincount(codes[labeled], minlength=len(classes))
+        n_same_pairs = int(np.sum(class_sizes * (class_sizes - 1) // 2))
+        if n_same_pairs == 0:
+            raise ValueError(
+                f"too few labeled clips: the {n_labeled} labeled clips are all in different "
+                "classes, so there is no same-class pair"
+            )
+        use_g, use_sr = self.beta_g > 0, self.beta_sr > 0
+        semi = True
+        if (use_g or (use_sr and self.sr_dictionary == "unlabeled")) and n_unlabeled < 2:
+            warnings.warn(
+                f"beta_g={self.beta_g} and beta_sr={self.beta_sr} need unlabeled clips, but "
+                f"y has {n_unlabeled}; fitting the supervised-only metric instead",
+                UserWarning,
+                stacklevel=2,
+            )
+            use_g = False
+            use_sr = use_sr and self.sr_dictionary == "all"
+            semi = False
+
+        report(progress, 0.0, "normalising features")
+        scale = fit_feature_scale(X, self.norm, frame_sketches, frame_counts)
+        Xn = X * scale  # (n_clips, n_features)
+        timings["normalise"] = time.perf_counter() - clock
+
+        report(progress, 0.02, "reducing to the data span")
+        clock = time.perf_counter()
+        basis, _ = reduce_to_span(Xn)  # (n_features, r)
+        r = basis.shape[1]
+        reduced = Xn @ basis  # (n_clips, r): the clips in the span's coordinates
+        timings["svd"] = time.perf_counter() - clock
+        n_components = self._resolve_n_components(X.shape[1], r, n_labeled)
+
+        lab_idx, unl_idx = np.flatnonzero(labeled), np.flatnonzero(~labeled)
+        lab_codes = codes[lab_idx]
+        self.n_nonzero_ = {}
+        clock = time.perf_counter()
+        group_codes = None
+        if use_g:
+            report(progress, 0.1, "group lasso over the unlabeled clips")
+            result = group_lasso_codes(
+                Xn[unl_idx],
+                Xn[lab_idx],
+                lab_codes,
+                rho=self.rho_g,
+                residuals=self.residuals,
+                progress=_sub_progress(progress, 0.1, 0.4, "group lasso"),
+            )
+            group_codes = result.codes  # (n_unlabeled, n_labeled)
+            self.n_nonzero_["group_rows"] = result.nnz
+            self.n_nonzero_["group_rows_mean"] = float(result.nnz.mean())
+            log.info(
+                "group lasso: %d classes, non-zero rows per class mean %.1f (min %d, max %d)",
+                len(result.nnz),
+                result.nnz.mean(),
+                result.nnz.min(),
+                result.nnz.max(),
+            )
+        timings["group_lasso"] = time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        sparse_result = None
+        if use_sr:
+            report(progress, 0.4, "sparse coding")
+            if self.sr_dictionary == "all":
+                atom_idx = np.arange(X.shape[0])
+                target_idx = atom_idx
+            else:
+                atom_idx = unl_idx
+                keep = np.ones(len(unl_idx), dtype=bool)
+                if self.sr_exclude_group_atoms and group_codes is not None:
+                    keep = np.asarray(group_codes.getnnz(axis=1) == 0)
+                target_idx = unl_idx[keep]
+            self_atom = np.searchsorted(atom_idx, target_idx)
+            sparse_result = sparse_codes(
+                Xn[atom_idx],
+                Xn[target_idx],
+                self_atom,
+                rho=self.rho_s,
+                residuals=self.residuals,
+                positive=self.positive,
+                progress=_sub_progress(progress, 0.4, 0.8, "sparse coding"),
+            )
+            nnz_mean = float(sparse_result.nnz.mean()) if len(target_idx) else 0.0
+            self.n_nonzero_["sparse_nnz_mean"] = nnz_mean
+            self.n_nonzero_["sparse_targets"] = int(len(target_idx))
+            log.info("sparse coding: %d targets, mean nnz %.1f", len(target_idx), nnz_mean)
+        timings["sparse_coding"] = time.perf_counter() - clock
+
+        report(progress, 0.8, "building A and B")
+        clock = time.perf_counter()
+        mean = self.term_scaling == "mean"
+        lab = reduced[lab_idx]  # (n_labeled, r)
+        centred = lab - _class_means(lab, lab_codes, len(classes))[lab_codes]
+        f_sim = np.sqrt(class_sizes[lab_codes])[:, None] * centred  # (n_labeled, r)
+        f_tot = np.sqrt(n_labeled) * (lab - lab.mean(axis=0))
+        s_sim = f_sim.T @ f_sim  # (r, r)
+        s_dis = f_tot.T @ f_tot - s_sim
+        n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
+        A = s_dis / n_diff_pairs if mean else s_dis
+        terms = {"S_sim": self.beta_s * (s_sim / n_same_pairs if mean else s_sim)}
+        if group_codes is not None:
+            res_g = lab - group_codes.T @ reduced[unl_idx]  # (n_labeled, r)
+            terms["S_G"] = self.beta_g * (res_g.T @ res_g) / (n_labeled if mean else 1)
+        if sparse_result is not None and len(target_idx):
+            res_s = reduced[target_idx] - sparse_result.codes.T @ reduced[atom_idx]
+            terms["S_Sr"] = self.beta_sr * (res_s.T @ res_s) / (len(target_idx) if mean else 1)
+        B_unreg = sum(terms.values())
+        B, mu = add_ridge(B_unreg, self.ridge)
+        timings["products"] = time.perf_counter() - clock
+
+        report(progress, 0.85, "solving the trace ratio")
+        clock = time.perf_counter()
+        data = reduced - reduced.mean(axis=0)
+        result = trace_ratio(
+            A,
+            B,
+            n_components,
+            init=self.init,
+            tol=self.tol,
+            max_iter=self.max_iter,
+            B_unreg=B_unreg,
+            data=data,
+            nullspace_first=self.nullspace_first,
+        )
+        timings["trace_ratio"] = time.perf_counter() - clock
+        W = result.components  # (r, n_components)
+
+        self.components_ = (basis @ W).T  # (n_components, n_features)
+        self.feature_scale_ = scale
+        self.n_components_ = n_components
+        self.ratio_ = result.ratio
+        self.n_iter_ = result.n_iter
+        self.solver_ = result.method
+        self.classes_ = classes
+        self.rank_ = r
+        self.ridge_mu_ = mu
+        self.semi_supervised_ = semi
+        self.timings_ = timings
+        self.term_traces_ = {"A": float(np.trace(A))}
+        self.projected_traces_ = {"A": float(np.sum(W * (A @ W)))}
+        for name, term in terms.items():
+            self.term_traces_[name] = float(np.trace(term))
+            self.projected_traces_[name] = float(np.sum(W * (term @ W)))
+        self.term_traces_["ridge"] = mu * r
+        self.projected_traces_["ridge"] = mu * n_components
+        log.info(
+            "trace ratio: r=%d d'=%d rho*=%.6g in %d %s steps; %s",
+            r,
+            n_components,
+            result.ratio,
+            result.n_iter,
+            result.method,
+            ", ".join(f"{k} {v:.3g}s" for k, v in timings.items()),
+        )
+        report(progress, 1.0, "done")
+        return self
+
+    def _resolve_n_components(self, n_features: int, r: int, n_labeled: int) -> int:
+        if r < 2:
+            raise ValueError(
+                f"the training data span has rank r={r} (n_features={n_features}); the "
+                "metric needs r >= 2"
+            )
+        if self.n_components is None:
+            return int(min(n_labeled - 1 + _EXTRA_COMPONENTS, r - 1))
+        if self.n_components > n_features:
+            raise ValueError(f"n_components={self.n_components} exceeds n_features={n_features}")
+        if self.n_components >= r:
+            raise ValueError(
+                f"n_components={self.n_components} must be below the rank r={r} of the "
+                f"training data (n_features={n_features}): W needs d' < r"
+            )
+        return int(self.n_components)
+
+
+def _class_means(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
+    """Per-class means of the rows of ``X``; shape (n_classes, n_columns)."""
+    sums = np.zeros((n_classes, X.shape[1]))
+    np.add.at(sums, codes, X)
+    return sums / np.bincount(codes, minlength=n_classes)[:, None]
+
+
+def _sub_progress(progress, start: float, stop: float, what: str):
+    """Map a sub-step's own (fraction, message) onto ``[start, stop]`` of the whole fit."""
+    if progress is None:
+        return None
+
+    def forward(fraction: float, message: str) -> None:
+        report(progress, start + (stop - start) * fraction, message)
+
+    return forward
