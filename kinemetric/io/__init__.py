@@ -51,6 +51,8 @@ def load_motion(
     *,
     fps: float | None = None,
     name: str | None = None,
+    units: str | None = None,
+    up_axis: str | None = None,
 ) -> Motion:
     """Read a motion file of any supported format.
 
@@ -67,6 +69,10 @@ def load_motion(
         for the other formats it overrides the file's rate, noted in the diagnostics.
     name : str, optional
         Clip name; the file name when ``source`` is a path.
+    units : {"m", "cm", "mm", "inch"}, optional
+        BVH only: the file's length unit, instead of the guess from the skeleton size.
+    up_axis : {"y", "z"}, optional
+        BVH only: the file's up axis, instead of the guess from the motion.
 
     Returns
     -------
@@ -97,10 +103,12 @@ def load_motion(
             "skeleton=",
             path=where,
         )
+    if fmt != "bvh" and (units is not None or up_axis is not None):
+        raise ValueError(f"units= and up_axis= apply to BVH files only, not to {fmt!r}")
     if fmt == "bvh":
         from kinemetric.io.bvh import read_bvh
 
-        motion = read_bvh(data, path=where, name=name)
+        motion = read_bvh(data, path=where, name=name, units=units, up_axis=up_axis)
     elif fmt == "amc":
         from kinemetric.io.asfamc import read_amc, read_asf
 

@@ -469,38 +469,66 @@ def _skeleton_span(skel: _Skeleton) -> float:
 
 
 def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
+    """World joint positions, shape (n_frames, n_joints, 3), in file units.
+
+    Vectorised over frames and, within one depth of the tree, over joints: local rotations are
+    built per group of joints sharing a rotation-channel order, then composed level by level.
+    """
     n_frames = values.shape[0]
     n_joints = len(skel.names)
-    positions = np.empty((n_frames, n_joints, 3))
-    rotations: list[np.ndarray | None] = []  # global rotation per joint, None = identity
+    translation = np.empty((n_frames, n_joints, 3))
+    translation[:] = np.asarray(skel.offsets, dtype=np.float64)
+    pos_joint: list[int] = []
+    pos_axis: list[int] = []
+    pos_column: list[int] = []
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
     column = 0
-    for j in range(n_joints):
-        translation = np.broadcast_to(np.asarray(skel.offsets[j]), (n_frames, 3))
-        local: np.ndarray | None = None
-        for channel in skel.channels[j]:
-            axis = channel[0]
+    for j, channels in enumerate(skel.channels):
+        axes, cols = "", []
+        for channel in channels:
             if channel.endswith("position"):
-                if not translation.flags.writeable:
-                    translation = translation.copy()
-                translation[:, "XYZ".index(axis)] = values[:, column]
+                pos_joint.append(j)
+                pos_axis.append("XYZ".index(channel[0]))
+                pos_column.append(column)
             else:
-                r = axis_rotation(axis, np.deg2rad(values[:, column]))
-                local = r if local is None else local @ r
+                axes += channel[0]
+                cols.append(column)
             column += 1
-        parent = skel.parents[j]
-        if parent < 0:
-            positions[:, j] = translation
-            rotations.append(local)
-            continue
-        parent_rot = rotations[parent]
-        if parent_rot is None:
-            positions[:, j] = positions[:, parent] + translation
-        else:
-            positions[:, j] = positions[:, parent] + (parent_rot @ translation[..., None])[..., 0]
-        if local is None:
-            rotations.append(parent_rot)
-        else:
-            rotations.append(local if parent_rot is None else parent_rot @ local)
+        if axes:
+            members, member_cols = groups.setdefault(axes, ([], []))
+            members.append(j)
+            member_cols.append(cols)
+    if pos_joint:
+        translation[:, pos_joint, pos_axis] = values[:, pos_column]
+
+    local = np.empty((n_frames, n_joints, 3, 3))
+    local[:] = np.eye(3)
+    for axes, (members, member_cols) in groups.items():
+        angles = np.deg2rad(values[:, np.asarray(member_cols)])  # (n_frames, n_members, n_axes)
+        rot = axis_rotation(axes[0], angles[..., 0])
+        for k in range(1, len(axes)):
+            rot = rot @ axis_rotation(axes[k], angles[..., k])
+        local[:, members] = rot
+
+    depth = [0] * n_joints
+    for j, parent in enumerate(skel.parents):
+        depth[j] = depth[parent] + 1 if parent >= 0 else 0
+    levels: dict[int, list[int]] = {}
+    for j, d in enumerate(depth):
+        levels.setdefault(d, []).append(j)
+    positions = np.empty((n_frames, n_joints, 3))
+    world = np.empty((n_frames, n_joints, 3, 3))
+    roots = levels[0]
+    positions[:, roots] = translation[:, roots]
+    world[:, roots] = local[:, roots]
+    for d in range(1, len(levels)):
+        joints = levels[d]
+        parents = [skel.parents[j] for j in joints]
+        parent_world = world[:, parents]  # (n_frames, n_level, 3, 3)
+        positions[:, joints] = positions[:, parents] + np.einsum(
+            "fkij,fkj->fki", parent_world, translation[:, joints]
+        )
+        world[:, joints] = parent_world @ local[:, joints]
     return positions
 
 
