@@ -14,6 +14,7 @@ const SIN_E = Math.sin(ELEVATION);
 const GRID_STEP_M = 0.5;
 const GRID_RADIUS_M = 1.5;
 const MARGIN_PX = 8;
+const HEAD_RADIUS_M = 0.1;
 
 const COLORS = {
   left: "#2f6fde",
@@ -56,6 +57,8 @@ export class StickFigure {
     this.head = motion.joints.indexOf("head");
     this.neck = motion.joints.indexOf("neck");
     this.lastFrame = -1;
+    canvas.dataset.fps = String(this.fps);
+    canvas.dataset.frames = String(this.nFrames);
     this.context = canvas.getContext("2d");
     this._size();
     this._fit();
@@ -94,7 +97,9 @@ export class StickFigure {
         maxY = Math.max(maxY, y);
       }
     }
-    // The ground grid near the feet should show too: leave room for its front edge.
+    // Room for the head's circle above the top joint, and for the ground grid's front edge.
+    maxY += HEAD_RADIUS_M;
+    maxAbsX += HEAD_RADIUS_M / 2;
     minY = Math.min(minY, -0.35);
     const usableW = this.width - 2 * MARGIN_PX;
     const usableH = this.height - 2 * MARGIN_PX;
@@ -151,7 +156,7 @@ export class StickFigure {
     if (this.head >= 0 && this.neck >= 0) {
       const [hx, hy] = screen[this.head];
       const [nx, ny] = screen[this.neck];
-      const radius = Math.max(3, Math.hypot(hx - nx, hy - ny) * 0.55);
+      const radius = Math.max(3, Math.min(Math.hypot(hx - nx, hy - ny) * 0.55, HEAD_RADIUS_M * this.scale));
       ctx.lineWidth = lineWidth * 0.8;
       ctx.strokeStyle = COLORS.centre;
       ctx.fillStyle = "#ffffff";

@@ -6,7 +6,7 @@ import { badge, fmtNumber, fmtTime, h, notice, replace, sleep } from "../dom.js"
 import { clock, loadSkeleton, StickFigure } from "../figure.js";
 
 const STATUSES = ["queued", "processing", "ready", "failed"];
-const PAGE_SIZES = [25, 50, 100];
+const PAGE_SIZES = [10, 25, 50, 100];
 const POLL_MS = 1500;
 
 /** Mount the library view; returns its cleanup function. */

@@ -1,0 +1,346 @@
+"""The web UI in a real browser: Debian's Chromium, driven by Playwright, on a real server.
+
+The tests run in file order on one server: the library and upload views first, then search
+(before any model exists, so the learned metric falls back to Euclidean), then training, then a
+search under the trained model. Each view is saved as a screenshot in the test's tmp_path.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.ui.conftest import Seed, Server
+
+pytestmark = [pytest.mark.realdata, pytest.mark.slow]
+
+TRAIN_TIMEOUT_MS = 300_000
+INGEST_TIMEOUT_MS = 180_000
+UNSEEN_SQUAT = 5  # rank by length of a squat that is not among the five seeded ones
+
+
+def _open(page, server: Server, hash_: str = "") -> None:
+    page.goto(f"{server.url}/ui/{hash_}")
+
+
+def _row(page, clip_id: str):
+    return page.locator(f'#clips-table tbody tr[data-clip-id="{clip_id}"]')
+
+
+def _row_ids(page) -> list[str]:
+    return page.eval_on_selector_all(
+        "#clips-table tbody tr[data-clip-id]", "rows => rows.map(r => r.dataset.clipId)"
+    )
+
+
+def _canvas_images(page, selector: str) -> list[str]:
+    return page.eval_on_selector_all(selector, "cs => cs.map(c => c.toDataURL())")
+
+
+def _canvas_frames(page, selector: str) -> list[dict[str, float]]:
+    return page.eval_on_selector_all(
+        selector,
+        "cs => cs.map(c => ({frame: Number(c.dataset.frame), fps: Number(c.dataset.fps),"
+        " frames: Number(c.dataset.frames)}))",
+    )
+
+
+def _api_clip(server: Server, clip_id: str) -> dict:
+    with server.client() as client:
+        return client.get(f"/v1/clips/{clip_id}").json()
+
+
+def _manifest_row(rows: list[dict[str, str]], label: str, rank: int) -> dict[str, str]:
+    return sorted((r for r in rows if r["label"] == label), key=lambda r: int(r["frames"]))[rank]
+
+
+# ----- library -----
+
+
+def test_library_lists_pages_and_filters_clips(page, ui_server: Server, seeded: Seed, shots):
+    page.goto(f"{ui_server.url}/ui")  # the redirect to /ui/
+    assert page.url.endswith("/ui/")
+    page.wait_for_selector("#clips-table tbody tr[data-clip-id]")
+    assert page.locator(".tabs a[aria-current=page]").inner_text() == "Library"
+    assert len(_row_ids(page)) == len(seeded.clips)
+    ready = page.locator('#clips-table tbody tr[data-status="ready"]')
+    assert ready.count() == len(seeded.clips)
+    first = ready.first
+    assert first.locator(".badge").inner_text() == "ready"
+    shots(page, "library")
+
+    page.select_option("#page-size", "10")
+    page.wait_for_function("document.querySelectorAll('#clips-table tbody tr').length === 10")
+    page_one = _row_ids(page)
+    page.click("#page-next")
+    page.wait_for_function("document.querySelector('#page-info').textContent.startsWith('Page 2')")
+    page_two = _row_ids(page)
+    assert len(page_two) == 10 and not set(page_one) & set(page_two)
+    page.click("#page-prev")
+    page.wait_for_function("document.querySelector('#page-info').textContent.startsWith('Page 1')")
+    assert _row_ids(page) == page_one
+    assert page.locator("#page-prev").is_disabled()
+
+    page.fill("#filter-label", "squat")
+    page.press("#filter-label", "Enter")
+    page.wait_for_function(
+        "[...document.querySelectorAll('#clips-table tbody tr')].every("
+        "r => r.querySelector('.label')?.textContent === 'squat')"
+    )
+    assert sorted(_row_ids(page)) == seeded.ids_with_label("squat")
+    assert "label=squat" in page.url
+
+
+def test_failed_clip_shows_its_error(page, ui_server: Server, failed_clip: dict, shots):
+    _open(page, ui_server, "#/library?status=failed")
+    row = _row(page, failed_clip["id"])
+    row.wait_for()
+    assert row.locator(".badge").inner_text() == "failed"
+    assert row.locator(".clip-error").inner_text() == failed_clip["error"]
+    assert row.locator("button", has_text="Similar").is_disabled()
+    row.locator(".clip-name").click()
+    assert failed_clip["error"] in page.locator("#clip-preview .notice-error").inner_text()
+    shots(page, "library-failed")
+
+
+def test_label_is_edited_in_place(page, ui_server: Server, seeded: Seed):
+    (clip_id,) = [i for i in seeded.clips if i not in seeded.labels]  # the unlabeled clip
+    _open(page, ui_server, "#/library")
+    row = _row(page, clip_id)
+    row.locator(".label-edit").click()
+    page.keyboard.type("sprint")
+    page.keyboard.press("Enter")
+    row.locator(".label", has_text="sprint").wait_for()
+    assert _api_clip(ui_server, clip_id)["label"] == "sprint"
+
+    row.locator(".label-edit").click()  # Escape leaves it as it was
+    page.keyboard.type("not this")
+    page.keyboard.press("Escape")
+    assert row.locator(".label").inner_text() == "sprint"
+    assert _api_clip(ui_server, clip_id)["label"] == "sprint"
+
+    page.reload()  # what the page shows came from the server
+    row = _row(page, clip_id)
+    assert row.locator(".label").inner_text() == "sprint"
+    row.locator(".label-edit").click()  # clearing it removes the label
+    page.keyboard.press("Control+a")
+    page.keyboard.press("Delete")
+    page.keyboard.press("Enter")
+    row.locator(".no-label").wait_for()
+    assert _api_clip(ui_server, clip_id)["label"] is None
+
+
+def test_preview_animates_the_selected_clip(page, ui_server: Server, seeded: Seed):
+    clip_id = seeded.ids_with_label("kick_front")[0]
+    _open(page, ui_server, f"#/library?clip={clip_id}")
+    page.wait_for_selector("#preview-canvas[data-frame]")
+    before = _canvas_frames(page, "#preview-canvas")[0]["frame"]
+    image = _canvas_images(page, "#preview-canvas")[0]
+    page.wait_for_timeout(400)
+    assert _canvas_frames(page, "#preview-canvas")[0]["frame"] != before
+    assert _canvas_images(page, "#preview-canvas")[0] != image
+    assert clip_id in page.locator("#clip-preview").inner_text()
+
+
+# ----- upload -----
+
+
+def test_upload_pairs_amc_with_asf_and_follows_the_clips_until_ready(
+    page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], mocap_dev, shots
+):
+    bvh = Path(_manifest_row(dev_manifest, "run", 1)["path"])
+    hop = _manifest_row(dev_manifest, "hop_both_legs", 0)
+    amc, asf = Path(hop["path"]), Path(hop["skeleton"])
+    readme = mocap_dev / "README.md"
+    _open(page, ui_server, "#/upload")
+    page.fill("#upload-label", "")
+    page.set_input_files("#file-input", [str(bvh), str(amc), str(asf), str(readme)])
+
+    rows = page.locator("#uploads-table tbody tr")
+    rows.nth(1).wait_for()
+    assert rows.count() == 2  # the ASF travels with its AMC; the README is not sent
+    amc_row = page.locator(f'#uploads-table tr[data-path="{amc.name}"]')
+    assert amc_row.locator("td").nth(1).inner_text() == asf.name
+    assert "1 file(s) not sent" in page.locator(".skipped-list summary").inner_text()
+    page.wait_for_function(
+        "document.querySelectorAll('#uploads-table tr[data-state=ready]').length === 2",
+        timeout=INGEST_TIMEOUT_MS,
+    )
+    values = page.eval_on_selector_all("#uploads-table progress", "ps => ps.map(p => p.value)")
+    assert values == [1, 1]
+    assert "2 queued" in page.locator("#upload-summary").inner_text()
+
+    # The same bytes dropped again are a duplicate; bytes of no motion format are refused.
+    drop = page.evaluate_handle(
+        """([name, text]) => {
+            const dt = new DataTransfer();
+            dt.items.add(new File([text], name));
+            dt.items.add(new File(["these are no motion data\\n"], "junk.bvh"));
+            return dt;
+        }""",
+        [bvh.name, bvh.read_text(encoding="latin-1")],
+    )
+    page.dispatch_event("#dropzone", "drop", {"dataTransfer": drop})
+    page.wait_for_selector("#uploads-table tr[data-state=duplicate]")
+    refused = page.locator("#uploads-table tr[data-state=error]")
+    refused.wait_for()
+    assert refused.locator(".answer-error").inner_text().startswith("415:")
+    assert "already stored as" in page.locator("tr[data-state=duplicate]").inner_text()
+    shots(page, "upload")
+
+    names = {c["name"] for c in _list_all(ui_server)}
+    assert {bvh.stem, amc.stem} <= names
+
+
+def _list_all(server: Server) -> list[dict]:
+    with server.client() as client:
+        return client.get("/v1/clips", params={"limit": 1000}).json()["items"]
+
+
+# ----- search -----
+
+
+def _wait_for_results(page, k: int) -> None:
+    page.wait_for_function(
+        f"document.querySelectorAll('.result-card canvas[data-frame]').length === {k}"
+        " && document.querySelector('#query-canvas[data-frame]') !== null",
+        timeout=60_000,
+    )
+
+
+def test_search_shows_k_animated_results_in_sync(page, ui_server: Server, seeded: Seed, shots):
+    query = seeded.ids_with_label("walk")[0]
+    _open(page, ui_server, f"#/search?clip={query}")
+    _wait_for_results(page, 10)
+    cards = page.locator(".result-card")
+    assert cards.count() == 10
+    assert query not in page.eval_on_selector_all(
+        ".result-card", "cs => cs.map(c => c.dataset.clipId)"
+    )
+    distances = [float(t.split("=")[1]) for t in cards.locator(".distance").all_inner_texts()]
+    assert distances == sorted(distances)
+    assert page.locator(".result-card .chip.match").count() >= 1  # other walks are found
+
+    # Every figure moves...
+    selector = "#query-canvas, .result-card canvas"
+    frames_before = _canvas_frames(page, selector)
+    images_before = _canvas_images(page, selector)
+    page.wait_for_timeout(500)
+    frames_after = _canvas_frames(page, selector)
+    images_after = _canvas_images(page, selector)
+    assert all(a["frame"] != b["frame"] for a, b in zip(frames_before, frames_after, strict=True))
+    changed = sum(a != b for a, b in zip(images_before, images_after, strict=True))
+    assert changed >= 0.8 * len(images_before), f"only {changed} canvases changed"
+    shots(page, "search")
+
+    # ...on one clock: paused and sent to t = 1 s, each shows its frame of that instant.
+    page.click("#play-pause")
+    page.click("[aria-label=Restart]")
+    assert {f["frame"] for f in _canvas_frames(page, selector)} == {0}
+    page.eval_on_selector(
+        "#scrubber", "s => { s.value = '1'; s.dispatchEvent(new Event('input')); }"
+    )
+    for figure in _canvas_frames(page, selector):
+        assert figure["frame"] == int(1.0 * figure["fps"]) % figure["frames"]
+    paused = _canvas_images(page, selector)
+    page.wait_for_timeout(300)
+    assert _canvas_images(page, selector) == paused
+    page.click("#play-pause")
+
+    # The metric switch shows the other answer, and says how it ranks the same clips.
+    assert page.locator("#metric-used").get_attribute("data-metric") == "euclidean"  # no model
+    assert "No model is active yet" in page.locator("#results-head").inner_text()
+    page.click("#metric-switch [data-metric=euclidean]")
+    assert (
+        page.locator("#metric-switch [data-metric=euclidean]").get_attribute("aria-checked")
+        == "true"
+    )
+    assert page.locator("#metric-used").get_attribute("data-metric") == "euclidean"
+    _wait_for_results(page, 10)
+
+    page.fill("#k", "4")
+    page.click("#search-button")
+    _wait_for_results(page, 4)
+
+
+def test_search_by_an_uploaded_amc_with_its_asf(
+    page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], shots
+):
+    row = _manifest_row(dev_manifest, "squat", UNSEEN_SQUAT)
+    amc, asf = Path(row["path"]), Path(row["skeleton"])
+    _open(page, ui_server, "#/search?mode=file")
+    assert page.locator("#file-field").is_visible()
+    page.set_input_files("#query-file", [str(amc), str(asf)])
+    assert page.locator("#query-file-name").inner_text() == f"{amc.name} with {asf.name}"
+    page.click("#search-button")
+    _wait_for_results(page, 10)
+    assert amc.stem in page.locator("#query-card").inner_text()
+    squats = page.locator(".result-card .chip", has_text="squat").count()
+    assert squats >= 3, "an unseen squat finds the stored squats first"
+    before = _canvas_frames(page, "#query-canvas")[0]["frame"]
+    page.wait_for_timeout(300)
+    assert _canvas_frames(page, "#query-canvas")[0]["frame"] != before
+    shots(page, "search-upload")
+
+
+# ----- models -----
+
+
+def test_retrain_needs_the_token_and_shows_the_jobs_progress(
+    page, ui_server: Server, seeded: Seed, shots
+):
+    _open(page, ui_server, "#/models")
+    page.wait_for_selector("#models-table tbody tr")
+    assert "No model yet" in page.locator("#models-table").inner_text()
+    assert page.locator("#retrain").is_disabled()
+
+    page.fill("#admin-token", "not-the-token")
+    page.click("#token-form button[type=submit]")
+    page.click("#retrain")
+    page.locator(".admin-panel .notice-error", has_text="refused").wait_for()
+
+    page.fill("#admin-token", ui_server.admin_token)
+    page.click("#token-form button[type=submit]")
+    assert page.evaluate("sessionStorage.getItem('kinemetric.adminToken')") == ui_server.admin_token
+    assert page.evaluate("Object.keys(localStorage).length") == 0
+    page.click("#retrain")
+    page.wait_for_selector("#job-progress")
+    shots(page, "models-training")
+    page.wait_for_selector("#job[data-status=done]", timeout=TRAIN_TIMEOUT_MS)
+    row = page.locator('#models-table tr[data-version="1"]')
+    row.wait_for()
+    assert row.locator(".badge", has_text="active").count() == 1
+    assert row.locator('.score[data-score="r_precision"] strong').inner_text() != "—"
+    page.locator("#model-status", has_text="model v1").wait_for()
+    shots(page, "models")
+
+    # A second model, not activated, then activated by hand.
+    page.select_option("#retrain-activate", "never")
+    page.click("#retrain")
+    deadline = time.monotonic() + TRAIN_TIMEOUT_MS / 1000
+    while page.locator('#models-table tr[data-version="2"] .badge', has_text="ready").count() == 0:
+        assert time.monotonic() < deadline, "model v2 did not finish training"
+        page.wait_for_timeout(500)
+    second = page.locator('#models-table tr[data-version="2"]')
+    assert second.locator(".badge", has_text="active").count() == 0
+    second.locator("button.activate").click()
+    page.locator('#models-table tr[data-version="2"] .badge', has_text="active").wait_for()
+    page.locator("#model-status", has_text="model v2").wait_for()
+
+
+def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, shots):
+    query = seeded.ids_with_label("squat")[0]
+    _open(page, ui_server, f"#/search?clip={query}&metric=learned")
+    _wait_for_results(page, 10)
+    used = page.locator("#metric-used")
+    assert used.get_attribute("data-metric") == "learned"
+    assert "model v2" in used.inner_text()
+    assert "learned" in page.locator("#label-score").inner_text()
+    page.click("#metric-switch [data-metric=euclidean]")
+    assert used.get_attribute("data-metric") == "euclidean"
+    page.click("#metric-switch [data-metric=learned]")
+    assert page.locator("#metric-used").get_attribute("data-metric") == "learned"
+    page.wait_for_timeout(600)  # let the figures move into their motions
+    shots(page, "search-learned", full_page=False)
