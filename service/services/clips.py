@@ -23,7 +23,8 @@ from kinemetric.io import sniff_format
 from service.blobstore import BlobNotFound, BlobStore
 from service.db.base import utcnow
 from service.db.models import Clip
-from service.db.repositories import UNSET, CatalogRepository, ClipRepository, JobRepository
+from service.db.queue import begin_write, enqueue_ingest
+from service.db.repositories import UNSET, CatalogRepository, ClipRepository
 from service.errors import NotFound, UnprocessableEntity, UnsupportedFormat
 from service.schemas import ClipOut, ClipPatch
 from service.settings import Settings
@@ -278,7 +279,7 @@ def store_upload(
     skeleton_sha = blobs.put_bytes(upload.skeleton)[0] if upload.skeleton is not None else None
     now = utcnow()
     try:
-        with session.begin():
+        with begin_write(session):
             clip = ClipRepository(session).add(
                 name=upload.name,
                 format=upload.format,
@@ -288,13 +289,7 @@ def store_upload(
                 label=upload.label,
                 skeleton_sha256=skeleton_sha,
             )
-            JobRepository(session).enqueue(
-                "ingest",
-                {"clip_id": clip.id},
-                now=now,
-                max_attempts=settings.job_max_attempts,
-                clip_id=clip.id,
-            )
+            enqueue_ingest(session, clip, now=now, max_attempts=settings.job_max_attempts)
             out = ClipOut.from_row(clip)
     except IntegrityError:
         # A concurrent upload of the same bytes won the unique index: answer with its clip.
@@ -411,7 +406,7 @@ def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
         When no live clip has that id.
     """
     fields = patch.model_fields_set
-    with session.begin():
+    with begin_write(session):
         clip = _get_live(session, clip_id)
         now = utcnow()
         change = ClipRepository(session).update(
@@ -434,7 +429,7 @@ def delete_clip(session: Session, clip_id: str) -> None:
     NotFound
         When no live clip has that id.
     """
-    with session.begin():
+    with begin_write(session):
         clip = _get_live(session, clip_id)
         now = utcnow()
         was_ready = clip.status == "ready"

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from service.db.base import utcnow
 from service.db.models import Clip, Job, Model
+from service.db.queue import begin_write, enqueue_training
 from service.db.repositories import CatalogRepository, JobRepository, ModelRepository
 from service.errors import Conflict, NotFound, UnprocessableEntity
 from service.schemas import JobOut, ModelOut, RetrainIn, RetrainOut
@@ -176,26 +177,18 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
     """
     params = validate_params(request.params)
     try:
-        with session.begin():
-            jobs = JobRepository(session)
-            pending = jobs.pending_train()
+        with begin_write(session):
+            pending = JobRepository(session).pending_train()
             if pending is not None:
                 raise Conflict(
                     f"training job {pending.public_id} is already {pending.status}; wait for it "
                     f"(GET /v1/jobs/{pending.public_id})"
                 )
             _check_enough_labels(_label_counts(session), settings)
-            now = utcnow()
-            models = ModelRepository(session)
-            version = models.next_version()
-            job = jobs.enqueue(
-                "train",
-                {"model_version": version, "params": params, "activate": request.activate},
-                now=now,
-                max_attempts=settings.job_max_attempts,
+            job, model = enqueue_training(
+                session, now=utcnow(), params=params, activate=request.activate
             )
-            models.create(now=now, params=params, job_id=job.id, version=version)
-            out = RetrainOut(job_id=job.public_id, model_version=version)
+            out = RetrainOut(job_id=job.public_id, model_version=model.version)
     except IntegrityError as exc:  # another replica enqueued a train job (or took the version)
         raise Conflict("a training job is already queued or running; wait for it") from exc
     log.info("training job %s queued for model version %d", out.job_id, out.model_version)
@@ -233,7 +226,7 @@ def activate_model(session: Session, version: int) -> ModelOut:
     Conflict
         When the model is not ``ready`` (still training, or failed).
     """
-    with session.begin():
+    with begin_write(session):
         repo = ModelRepository(session)
         model = repo.get(version)
         if model is None:

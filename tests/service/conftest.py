@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from kinemetric.features.sketch import SKETCH_LEVELS
 from service.app import create_app
 from service.db.base import utcnow
 from service.db.migrate import upgrade
@@ -19,7 +20,6 @@ from service.settings import Settings
 
 ADMIN_TOKEN = "test-admin-token-0123456789abcdef"
 N_FEATURES = 1683
-N_LEVELS = 5
 
 TINY_BVH = b"""HIERARCHY
 ROOT Hips
@@ -90,7 +90,7 @@ def make_ready(app, clip_id: str, vgpd: np.ndarray, sketch: np.ndarray | None = 
     if sketch is None:
         lo = np.zeros(N_FEATURES, dtype=np.float32)
         hi = np.sqrt(np.maximum(vgpd, 0)).astype(np.float32) * 4 + 1.0
-        sketch = np.linspace(lo, hi, N_LEVELS)
+        sketch = np.linspace(lo, hi, len(SKETCH_LEVELS))  # (n_levels, n_features), monotone
     with app.state.session_factory() as session, session.begin():
         repo = ClipRepository(session)
         clip = repo.get_by_public_id(clip_id)
@@ -121,3 +121,42 @@ def make_zip(members: dict[str, bytes]) -> bytes:
         for name, data in members.items():
             zf.writestr(name, data)
     return buf.getvalue()
+
+
+def install_model(app, components: np.ndarray, scale: np.ndarray, *, activate: bool = True) -> int:
+    """Do what a finished train job does: write the model file and a ready row (and activate)."""
+    from service.db.repositories import ModelRepository
+
+    with app.state.session_factory() as session, session.begin():
+        repo = ModelRepository(session)
+        now = utcnow()
+        model = repo.create(now=now, params={"n_components": int(components.shape[0])})
+        path = app.state.models.save(model.version, components=components, feature_scale=scale)
+        repo.mark_ready(
+            model,
+            params={"n_components": int(components.shape[0])},
+            metrics={"validation": {"r_precision": 0.5}},
+            n_labeled=4,
+            n_unlabeled=0,
+            n_classes=2,
+            file_path=str(path),
+            now=now,
+        )
+        if activate and repo.activate(model, now=now):
+            CatalogRepository(session).bump(now=now)
+        return model.version
+
+
+@pytest.fixture
+def ready_clips(client, app):
+    """Six ready clips in two labels with known VGPD vectors; returns (ids, vgpd, labels)."""
+    rng = np.random.default_rng(7)
+    vgpd = rng.random((6, N_FEATURES))
+    labels = ["walk", "walk", "walk", "run", "run", None]
+    ids = []
+    for i, lab in enumerate(labels):
+        fields = {"label": lab} if lab else {}
+        clip = upload(client, bvh_bytes(100 + i), filename=f"c{i}.bvh", **fields).json()
+        make_ready(app, clip["id"], vgpd[i])
+        ids.append(clip["id"])
+    return ids, vgpd, labels
