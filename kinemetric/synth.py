@@ -233,14 +233,15 @@ def make_skeleton(
         if not 0.5 <= value <= 1.5:
             raise ValueError(f"proportions[{key!r}]={value} is outside [0.5, 1.5]")
     # Segment lengths as fractions of height (anthropometric averages), then scaled.
-    thigh, shank, ankle_h = 0.245 * p["legs"], 0.246 * p["legs"], _ANKLE_HEIGHT
+    thigh, shank, ankle_h = 0.245 * p["legs"], 0.235 * p["legs"], _ANKLE_HEIGHT
     spine = np.array([0.060, 0.100, 0.130]) * p["torso"]
     neck, head = 0.036, 0.036
     upper_arm, forearm, hand = 0.186 * p["arms"], 0.146 * p["arms"], 0.050 * p["arms"]
     shoulder_x = 0.105 * p["shoulders"]
     hip_x, hip_drop = 0.052, 0.030
-    head_top = 1.0 - (ankle_h + shank + thigh + hip_drop + spine.sum() + neck + head)
-    head_top = max(head_top, 0.06)
+    head_top = 0.089  # skull base to the top of the head
+    # The fractions above sum to about 1; rescale so that the standing height is exact.
+    total = ankle_h + shank + thigh + hip_drop + spine.sum() + neck + head + head_top
     hips_y = ankle_h + shank + thigh + hip_drop
     o = {
         "Hips": (0.0, hips_y, 0.0),
@@ -263,7 +264,7 @@ def make_skeleton(
         if name.startswith("Left"):
             x, y, z = o[name]
             o["Right" + name[4:]] = (-x, y, z)
-    h = body_height_m
+    h = body_height_m / total
     offsets = np.array([o[n] for n in JOINT_NAMES], dtype=np.float64) * h
     ends = {
         "Head": (0.0, head_top, 0.012),
@@ -273,7 +274,7 @@ def make_skeleton(
         "RightToeBase": (0.0, 0.0, 0.045),
     }
     end_sites = np.array([ends[n] for n in _LEAVES], dtype=np.float64) * h
-    return SyntheticSkeleton(offsets, end_sites, float(h), dict(p))
+    return SyntheticSkeleton(offsets, end_sites, float(body_height_m), dict(p))
 
 
 # --------------------------------------------------------------------------------------------
@@ -997,7 +998,10 @@ def generate(
     root[:, 1] = skeleton.offsets[0, 1]
     probe = SyntheticMotion(kind, skeleton, rotations, root, float(fps))
     pos, rot = probe._fk
-    heel = np.array([0.0, -_ANKLE_HEIGHT, -0.02]) * body_height_m  # sole under the ankle
+    ankle_height = skeleton.offsets[
+        [_J[n] for n in ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot")], 1
+    ]
+    heel = np.array([0.0, -ankle_height.sum(), -0.02 * body_height_m])  # sole under the ankle
     feet = [pos[:, _J[f"{side}ToeBase"], 1] for side in ("Left", "Right")]
     feet += [probe.end_site_positions()[:, i, 1] for i in (3, 4)]  # toe tips
     for side in ("Left", "Right"):
