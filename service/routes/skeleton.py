@@ -96,7 +96,7 @@ def skeleton_frames(
     skeleton : bytes or None
         The ASF skeleton of an AMC.
     fps : float
-        Frame rate to resample to.
+        Frame rate to decimate to (a clip recorded slower keeps its own rate).
     max_frames : int
         Most frames to return; a longer motion is thinned evenly.
     name : str, optional
@@ -107,7 +107,8 @@ def skeleton_frames(
     positions : ndarray of shape (n_frames, 15, 3)
         float32 joint positions in metres, Y-up, rounded to millimetres, ``n_frames <= max_frames``.
     fps : float
-        Frame rate of ``positions``.
+        Frame rate of ``positions``: ``fps``, the file's own rate when lower, or less when
+        thinned to ``max_frames``.
     duration_s : float
         Duration of the motion in seconds.
 
@@ -118,11 +119,11 @@ def skeleton_frames(
     """
     from kinemetric.pipeline import canonical_positions
 
-    positions = np.asarray(
-        canonical_positions(data, format=format, skeleton=skeleton, name=name, fps=fps)
-    )  # (n_frames, 15, 3)
+    canonical = canonical_positions(data, format=format, skeleton=skeleton, name=name, fps=fps)
+    positions = canonical.positions  # (n_frames, 15, 3); a slower clip keeps its own rate
+    fps = float(canonical.fps)
     n_frames = int(positions.shape[0])
-    duration_s = n_frames / fps
+    duration_s = n_frames / fps if fps > 0 else 0.0
     if n_frames > max_frames:
         keep = np.round(np.linspace(0, n_frames - 1, max_frames)).astype(np.intp)
         positions = positions[keep]
@@ -185,7 +186,8 @@ def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> Skelet
         duration_s=round(frames.duration_s, 6),
         joints=list(CANONICAL_JOINTS),
         parents=list(CANONICAL_PARENTS),
-        frames=frames.positions.tolist(),
+        # float32 keeps the cache small; back in float64 each value prints with 3 decimals
+        frames=np.round(frames.positions.astype(np.float64), DECIMALS).tolist(),
     )
 
 
