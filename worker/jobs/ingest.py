@@ -1,0 +1,131 @@
+"""Ingest job: a stored upload becomes a ``ready`` clip with its features, or a ``failed`` one.
+
+Payload: ``{"clip_id": <internal clip id>}`` (a public ``"c_…"`` id is accepted too); the job's
+``clip_id`` column names the same clip. The handler reads the raw blob (and, for AMC, the ASF
+skeleton blob), calls :func:`kinemetric.pipeline.extract_features`, and returns the write that the
+worker runs with the job's completion: the features row (an upsert keyed by the clip, so running a
+clip twice never duplicates its vectors), the clip ``ready`` with frames, fps, duration and the
+skeleton mapping, and a catalog version bump so API replicas rebuild their index.
+
+A file that does not parse (:class:`~kinemetric.errors.MotionParseError`) is final: the job and
+the clip end ``failed`` with the parser's message, which says where (line, column or frame).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from datetime import datetime
+
+from sqlalchemy.orm import Session
+
+from kinemetric.errors import MotionParseError
+from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
+from service.blobstore import BlobNotFound
+from service.db.models import Clip
+from service.db.queue import Apply, ClaimedJob, begin_write
+from service.db.repositories import CatalogRepository, ClipRepository
+from worker.jobs import FatalJobError, JobContext
+
+__all__ = ["FEATURE_CONFIG", "HANDLER", "IngestHandler", "feature_config_version"]
+
+log = logging.getLogger(__name__)
+
+#: The feature configuration of the service (every stored vector is comparable).
+FEATURE_CONFIG = FeatureConfig()
+
+
+def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
+    """Return a short stable name of a feature configuration, stored beside each vector.
+
+    Parameters
+    ----------
+    config : FeatureConfig
+        The configuration.
+
+    Returns
+    -------
+    str
+        ``"fc-"`` and 12 hex digits of the hash of its fields.
+    """
+    text = json.dumps(config.to_dict(), sort_keys=True)
+    return "fc-" + hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _clip_for(session: Session, job: ClaimedJob) -> Clip | None:
+    ref = job.payload.get("clip_id", job.clip_id)
+    repo = ClipRepository(session)
+    if isinstance(ref, str) and ref.startswith("c_"):
+        return repo.get_by_public_id(ref)
+    if ref is None:
+        raise FatalJobError(f"ingest job {job.public_id} names no clip (payload {job.payload})")
+    return repo.get(int(ref))
+
+
+class IngestHandler:
+    """Turns a clip's stored file into its features."""
+
+    def run(self, ctx: JobContext) -> Apply | None:
+        """Parse the clip and extract its features; return the write of the results."""
+        with ctx.session_factory() as session, begin_write(session):
+            clip = _clip_for(session, ctx.job)
+            if clip is None:
+                log.info("job %s: the clip was deleted; nothing to ingest", ctx.job.public_id)
+                return None
+            clip_id, name, fmt = clip.id, clip.name, clip.format
+            sha256, skeleton_sha = clip.sha256, clip.skeleton_sha256
+            if clip.status in ("queued", "failed"):  # a ready clip stays searchable meanwhile
+                ClipRepository(session).mark_processing(clip, now=ctx.clock())
+        try:
+            data = ctx.blobs.read_bytes(sha256)
+            skeleton = ctx.blobs.read_bytes(skeleton_sha) if skeleton_sha else None
+        except BlobNotFound as exc:
+            raise FatalJobError(f"the stored file of clip {name!r} is missing: {exc}") from exc
+        if fmt == "amc" and skeleton is None:
+            raise FatalJobError(f"{name}: an AMC clip needs its ASF skeleton, and none was stored")
+        try:
+            features = extract_features(
+                data, format=fmt, skeleton=skeleton, name=name, config=FEATURE_CONFIG
+            )
+        except MotionParseError as exc:
+            raise FatalJobError(str(exc)) from exc
+        ctx.check_interrupted()
+        return _writer(clip_id, features)
+
+    def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
+        """Mark the clip ``failed`` with the error, unless it is ready from an earlier run."""
+        clip = _clip_for(session, job)
+        if clip is not None and clip.status != "ready":
+            ClipRepository(session).mark_failed(clip, error, now=now)
+
+
+def _writer(clip_id: int, features: ClipFeatures) -> Apply:
+    def apply(session: Session, now: datetime) -> None:
+        clips = ClipRepository(session)
+        clip = clips.get(clip_id)
+        if clip is None:  # deleted while it was being parsed
+            return
+        clips.upsert_features(
+            clip_id,
+            vgpd=features.vgpd,
+            sketch=features.sketch,
+            n_frames_used=features.n_frames_used,
+            body_size_m=features.body_size_m,
+            config_version=feature_config_version(),
+            now=now,
+        )
+        clips.mark_ready(
+            clip,
+            frames=features.frames,
+            fps=features.fps,
+            duration_s=features.frames / features.fps if features.fps > 0 else 0.0,
+            skeleton={"source_joints": features.source_joints, "mapped": dict(features.mapping)},
+            now=now,
+        )
+        CatalogRepository(session).bump(now=now)
+
+    return apply
+
+
+HANDLER = IngestHandler()
