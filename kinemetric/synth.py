@@ -780,9 +780,8 @@ def _program(kind: str, prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.nda
             "flex",
             _keyed(u, [(0, 0), (0.25, 22), (0.38, -35), (0.6, -15), (0.82, 20), (0.92, 4)]),
         )
-        for side in ("Right",):
-            for part in ("Leg", "UpLeg", "Foot"):
-                pose.add(f"{side}{part}", "flex", pose.angles[(f"Left{part}", "flex")])
+        for part in ("Leg", "UpLeg", "Foot"):  # both legs alike
+            pose.add(f"Right{part}", "flex", pose.angles[(f"Left{part}", "flex")])
         pose.add(
             "Spine", "flex", _keyed(u, [(0, 0), (0.25, 25 * a), (0.4, -4), (0.82, 20), (0.92, 4)])
         )
@@ -808,14 +807,14 @@ def _program(kind: str, prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.nda
         u = prog.cycle(2.6)
         down = _keyed(u, [(0, 0), (0.1, 0), (0.45, 1), (0.55, 1), (0.9, 0)]) / _DEG
         for side in ("Left", "Right"):
-            pose.add(f"{side}Leg", "flex", (5 + 100 * a * down) * _DEG)
+            pose.add(f"{side}Leg", "flex", (5 + 115 * a * down) * _DEG)
             pose.add(f"{side}UpLeg", "flex", (5 + 85 * a * down) * _DEG)
             pose.add(f"{side}Foot", "flex", 28 * a * down * _DEG)
             pose.add(f"{side}Arm", "flex", 85 * down * _DEG)
         pose.add("Spine", "flex", 18 * a * down * _DEG)
         pose.add("Hips", "flex", 15 * a * down * _DEG)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}UpLeg", "flex", -15 * a * down * _DEG)
+        for side in ("Left", "Right"):  # the thighs follow the pelvis tilt back to forward
+            pose.add(f"{side}UpLeg", "flex", 15 * a * down * _DEG)
     elif kind == "kick":
         u = prog.cycle(1.6)
         pose.add(
@@ -894,7 +893,8 @@ def _program(kind: str, prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.nda
             pose.add(f"{side}Leg", "flex", (5 + 45 * a * lift_leg) * _DEG)
             pose.add(f"{side}Arm", "abd", 8 * _DEG)
             pose.add(f"{side}ForeArm", "flex", 20 * _DEG)
-        pose.add("Neck", "twist", 0.25 * np.gradient(yaw) * prog.speed * 30)
+        lead = np.clip((prog.t + 0.3) / duration, 0.0, 1.0)  # the head looks 0.3 s ahead
+        pose.add("Neck", "twist", 0.5 * (total * (3 * lead**2 - 2 * lead**3) - yaw))
     else:  # pragma: no cover - generate() validates kind first
         raise ValueError(kind)
     return travel, lift
@@ -1002,10 +1002,10 @@ def generate(
         [_J[n] for n in ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot")], 1
     ]
     heel = np.array([0.0, -ankle_height.sum(), -0.02 * body_height_m])  # sole under the ankle
-    feet = [pos[:, _J[f"{side}ToeBase"], 1] for side in ("Left", "Right")]
+    feet = [pos[:, _J[f"{foot}ToeBase"], 1] for foot in ("Left", "Right")]
     feet += [probe.end_site_positions()[:, i, 1] for i in (3, 4)]  # toe tips
-    for side in ("Left", "Right"):
-        j = _J[f"{side}Foot"]
+    for foot in ("Left", "Right"):
+        j = _J[f"{foot}Foot"]
         feet.append(pos[:, j, 1] + (rot[:, j] @ heel)[:, 1])
     ground = np.min(feet, axis=0)
     root[:, 1] += lift - ground

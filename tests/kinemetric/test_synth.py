@@ -178,3 +178,9 @@ def test_dataset_is_labelled_varied_and_separable_by_vgpd():
 def test_bad_parameters_raise_value_error(kwargs, message):
     with pytest.raises(ValueError, match=message):
         generate(**kwargs)
+
+
+def test_side_is_drawn_from_the_seed_when_not_given():
+    sides = {generate("kick", seed=s, n_frames=2).params["side"] for s in range(12)}
+    assert sides == {"Left", "Right"}
+    assert generate("kick", seed=0, n_frames=2, side="Right").params["side"] == "Right"
