@@ -81,7 +81,8 @@ def fit_feature_scale(
         ``"none"`` gives a scale of ones. The other modes call
         ``kinemetric.features.normalize.fit_scale(frame_sketches, frame_counts, norm)`` on the
         training clips' per-frame quantile sketches. Without sketches, ``"global_robust"`` treats
-        ``X`` as already normalised (scale of ones) and logs that it did.
+        ``X`` as already normalised (scale of ones) and logs that it did, and ``"theoretical"``
+        (data-free) uses its fixed scale.
     frame_sketches : ndarray of shape (n_clips, n_levels, n_features) or None
         Per-clip quantile sketches of the raw GPD.
     frame_counts : ndarray of shape (n_clips,) or None
@@ -97,11 +98,13 @@ def fit_feature_scale(
         raise ValueError(f"norm={norm!r} must be one of {NORM_MODES}")
     if norm == "none":
         return np.ones(n_features)
+    from kinemetric.features.normalize import fit_scale  # lazy: features is another part
+
     if frame_sketches is None:
         if norm == "global_robust":
             log.info("norm='global_robust' without frame_sketches: X is taken as normalised")
             return np.ones(n_features)
-        raise ValueError(f"norm={norm!r} needs frame_sketches and frame_counts")
+        return _checked_scale(fit_scale(None, None, norm), n_features)
     sketches = np.asarray(frame_sketches)
     if sketches.ndim != 3 or sketches.shape[0] != n_clips or sketches.shape[2] != n_features:
         raise ValueError(
@@ -113,12 +116,16 @@ def fit_feature_scale(
     counts = np.asarray(frame_counts)
     if counts.shape != (n_clips,):
         raise ValueError(f"frame_counts has shape {counts.shape}, expected ({n_clips},)")
-    from kinemetric.features.normalize import fit_scale  # lazy: features is another part
+    return _checked_scale(fit_scale(sketches, counts, norm), n_features)
 
-    scale, _, _ = fit_scale(sketches, counts, norm)
-    scale = np.asarray(scale, dtype=np.float64)
+
+def _checked_scale(fitted, n_features: int) -> np.ndarray:
+    scale = np.asarray(fitted[0], dtype=np.float64)
     if scale.shape != (n_features,) or not np.all(np.isfinite(scale)):
-        raise ValueError(f"fit_scale returned a scale of shape {scale.shape} or non-finite values")
+        raise ValueError(
+            f"the normalisation scale has shape {scale.shape} or non-finite values; "
+            f"expected ({n_features},) finite values"
+        )
     return scale
 
 

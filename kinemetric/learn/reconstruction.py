@@ -444,17 +444,84 @@ def _lasso_working_set(
             )
         z[:] = 0.0
         z[working] = coef
-        support = np.flatnonzero(z)
-        grad = c - gram[:, support] @ z[support]  # (n_atoms,) correlation with the residual
+        grad = _lasso_gradient(gram, c, z)
         excess = grad if positive else np.abs(grad)
+        inside = np.zeros(n_atoms, dtype=bool)
+        inside[working] = True
+        if np.any((excess > threshold) & inside):
+            # LARS can stop short on nearly collinear atoms (notably with positive=True):
+            # polish the working-set problem by coordinate descent from its solution.
+            z[working] = _gram_coordinate_descent(
+                gram[np.ix_(working, working)],
+                c[working],
+                threshold / (1.0 + _KKT_RTOL),
+                z[working],
+                positive,
+            )
+            grad = _lasso_gradient(gram, c, z)
+            excess = grad if positive else np.abs(grad)
         violation = (excess > threshold) & allowed
         if not violation.any():
             return z, True
-        outside = violation.copy()
-        outside[working] = False
+        outside = violation & ~inside
         if not outside.any():
             return z, False  # the working-set solve itself is not optimal
         new = np.flatnonzero(outside)
         new = new[np.argsort(-excess[new], kind="stable")]
         working = np.concatenate([working, new[:_WORKING_SET]])
     return z, False
+
+
+def _lasso_gradient(gram: np.ndarray, c: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``c - G z``: the correlation of every atom with the residual, shape (n_atoms,)."""
+    support = np.flatnonzero(z)
+    return c - gram[:, support] @ z[support]
+
+
+def _gram_coordinate_descent(
+    gram: np.ndarray,
+    c: np.ndarray,
+    penalty: float,
+    start: np.ndarray,
+    positive: bool,
+    max_sweeps: int = 10000,
+) -> np.ndarray:
+    """Minimise ``1/2 z'Gz - c'z + penalty ||z||_1`` by cyclic coordinate descent on ``G``.
+
+    Parameters
+    ----------
+    gram : ndarray of shape (k, k)
+    c : ndarray of shape (k,)
+    penalty : float
+    start : ndarray of shape (k,)
+        Warm start.
+    positive : bool
+        Constrain ``z >= 0``.
+    max_sweeps : int, default=10000
+
+    Returns
+    -------
+    z : ndarray of shape (k,)
+        Stops when a sweep changes no coordinate by more than 1e-12 of the largest.
+    """
+    z = start.astype(np.float64, copy=True)
+    grad = c - gram @ z  # kept equal to c - G z
+    diag = np.diag(gram)
+    for _ in range(max_sweeps):
+        biggest = 0.0
+        for j in range(len(z)):
+            if diag[j] <= 0.0:
+                continue
+            rho = grad[j] + diag[j] * z[j]
+            if positive:
+                new = max(rho - penalty, 0.0) / diag[j]
+            else:
+                new = np.sign(rho) * max(abs(rho) - penalty, 0.0) / diag[j]
+            delta = new - z[j]
+            if delta != 0.0:
+                grad -= gram[:, j] * delta
+                z[j] = new
+                biggest = max(biggest, abs(delta))
+        if biggest <= 1e-12 * max(np.abs(z).max(initial=0.0), np.finfo(float).tiny):
+            break
+    return z
