@@ -247,11 +247,14 @@ def sketch_quantiles(
             up = g_mid >= target
             hi, g_hi = np.where(up, mid, hi), np.where(up, g_mid, g_hi)
             lo, g_lo = np.where(up, lo, mid), np.where(up, g_lo, g_mid)
-        # G is linear inside the final bracket unless a knot lies in it: interpolate.
+        # G is linear inside the final bracket unless a knot (a jump) lies in it: interpolate,
+        # and where the interpolated point falls short of the target (a jump), take the upper end,
+        # which is still the exact maximum when the answer is the largest value.
         span = g_hi - g_lo
         frac = np.where(span > 0, (target - g_lo) / np.where(span > 0, span, 1.0), 1.0)
         interp = lo + np.clip(frac, 0.0, 1.0) * (hi - lo)
-        out[:, cols] = np.where(done, ans, interp)
+        short = count(interp) < target - 1e-9 * t.sum()
+        out[:, cols] = np.where(done, ans, np.where(short, hi, interp))
     return out
 
 

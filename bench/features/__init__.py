@@ -1,0 +1,1 @@
+"""Feature benchmarks: ``python -m bench.features`` (speed) and ``.sketch_accuracy``."""
