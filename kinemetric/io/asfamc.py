@@ -475,8 +475,8 @@ def read_amc(
     channels, angle_unit = _parse_amc(_lines(data), skeleton, where)
     positions = _amc_forward_kinematics(skeleton, channels, angle_unit)
     positions *= _INCH_M / skeleton.length_unit
-    if name is None and path is not None:
-        name = PurePath(path).name
+    if name is None and path is not None and not path.startswith("<"):
+        name = PurePath(path).name  # "<bytes>" is a placeholder, not a file name
     names = ("root", *(b.name for b in skeleton.bones))
     index = {n: i for i, n in enumerate(names)}
     parents = (-1, *(index[b.parent] for b in skeleton.bones))

@@ -12,8 +12,8 @@ What this reader decides
   their position channels; the root's position channels are its world translation).
 - **Forward kinematics** start at each file root and chain through every joint, vectorised over
   frames: ``R_j = R_parent @ R_local`` and ``p_j = p_parent + R_parent @ t_local``.
-- **Units.** Output is metres. Without ``units=``, the unit is guessed from the span of the rest
-  skeleton (the longest path through the tree of offsets, End Sites included), which is about
+- **Units.** Output is metres. Without ``units=``, the unit is guessed from the span of the
+  skeleton (the longest path through its rigid bones, End Sites included), which is about
   1.5-2.5 for a person in metres, 40-100 in inches, 100-300 in centimetres; the guess is a
   diagnostic on the motion.
 - **Axes.** Output is Y-up. Without ``up_axis=``, a file whose rigid bones span more than twice as
@@ -124,14 +124,14 @@ def read_bvh_text(
     values, fps = _parse_motion(text[match.end() :], motion_line, skeleton, where)
 
     diagnostics: list[str] = []
-    scale, unit_name = _length_scale(skeleton, units, diagnostics)
     positions = _forward_kinematics(skeleton, values)  # (n_frames, n_joints, 3), file units
+    scale, unit_name = _length_scale(skeleton, positions, units, diagnostics)
     positions *= scale
     up = up_axis or _guess_up_axis(positions, skeleton.parents, diagnostics)
     if up == "z":
         positions = np.stack([positions[..., 0], positions[..., 2], -positions[..., 1]], axis=-1)
-    if name is None and path is not None:
-        name = PurePath(path).name
+    if name is None and path is not None and not path.startswith("<"):
+        name = PurePath(path).name  # "<bytes>" is a placeholder, not a file name
     orders = {
         joint: "".join(ch[0] for ch in chans if ch.endswith("rotation"))
         for joint, chans in zip(skeleton.names, skeleton.channels, strict=True)
@@ -420,10 +420,12 @@ def _raise_bad_value(numbered: list[tuple[int, list[str]]], motion_line: int, wh
     raise BVHParseError("motion data holds a value that is not a number", path=where)
 
 
-def _length_scale(skel: _Skeleton, units: str | None, diagnostics: list[str]) -> tuple[float, str]:
+def _length_scale(
+    skel: _Skeleton, positions: np.ndarray, units: str | None, diagnostics: list[str]
+) -> tuple[float, str]:
     if units is not None:
         return UNIT_SCALES_M[units], units
-    span = _skeleton_span(skel)
+    span = _skeleton_span(skel, positions)
     if span <= 0:
         diagnostics.append("skeleton has zero size: length unit assumed to be metres")
         return 1.0, "m"
@@ -443,10 +445,23 @@ def _length_scale(skel: _Skeleton, units: str | None, diagnostics: list[str]) ->
     return UNIT_SCALES_M[unit], unit
 
 
-def _skeleton_span(skel: _Skeleton) -> float:
-    """Longest path through the rest skeleton (offset lengths), End Sites included."""
+def _skeleton_span(skel: _Skeleton, positions: np.ndarray) -> float:
+    """Longest path through the skeleton's rigid bones, End Sites included (file units).
+
+    A bone is a joint's segment from its parent in the FK positions; one whose length varies
+    by more than 1 % over the clip is a translation (a root moving away from a ``joint_Root``
+    at the origin), not a bone, and does not count.
+    """
     parents = list(skel.parents)
-    lengths = [float(np.linalg.norm(o)) for o in skel.offsets]
+    lengths = [0.0] * len(parents)
+    children = [j for j, p in enumerate(parents) if p >= 0]
+    if children:
+        segment = positions[:, children] - positions[:, [parents[j] for j in children]]
+        seg_len = np.linalg.norm(segment, axis=2)  # (n_frames, n_children)
+        mean = seg_len.mean(axis=0)
+        rigid = np.ptp(seg_len, axis=0) <= 0.01 * np.maximum(mean, 1e-12)
+        for j, length, keep in zip(children, mean, rigid, strict=True):
+            lengths[j] = float(length) if keep else 0.0
     for parent, offset in skel.end_sites:
         parents.append(parent)
         lengths.append(float(np.linalg.norm(offset)))

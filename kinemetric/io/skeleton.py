@@ -269,7 +269,8 @@ def to_canonical(motion: Motion, mapping: Mapping[str, str] | None = None) -> Ca
     Returns
     -------
     CanonicalMotion
-        ``positions`` of shape (n_frames, 15, 3), metres, Y-up.
+        ``positions`` of shape (n_frames, 15, 3), metres, Y-up. For a C3D motion (whose joints
+        are already canonical) ``mapping`` names the marker group of each joint.
 
     Raises
     ------
@@ -280,4 +281,10 @@ def to_canonical(motion: Motion, mapping: Mapping[str, str] | None = None) -> Ca
     index = {n: i for i, n in enumerate(motion.joint_names)}
     columns = [index[result[c]] for c in CANONICAL_JOINTS]
     positions = np.ascontiguousarray(motion.positions[:, columns, :])  # (n_frames, 15, 3)
+    if motion.format == "c3d" and mapping is None:
+        from kinemetric.io.c3d import marker_set_mapping  # C3D joints are marker-group centres
+
+        groups = marker_set_mapping(motion)
+        if groups:
+            result = {c: groups.get(c, s) for c, s in result.items()}
     return CanonicalMotion(positions=positions, fps=motion.fps, mapping=result, source=motion)

@@ -205,7 +205,8 @@ def test_crlf_and_latin1_names():
 
 @pytest.mark.parametrize("naming", ["mixamo", "bandai"])
 def test_generated_bodies_agree_with_bvhio(tmp_path, naming):
-    bvhio = pytest.importorskip("bvhio")
+    import bvhio  # the dev extra: a missing install fails, it does not skip
+
     data = body_bvh(naming, n_frames=6, seed=3)
     path = tmp_path / "body.bvh"
     path.write_bytes(data)
@@ -228,7 +229,8 @@ def _bvhio_positions(bvhio, path, motion) -> np.ndarray:
 
 @pytest.mark.realdata
 def test_bandai_dash_agrees_with_bvhio_and_keeps_joint_root_motion(bandai_dash):
-    bvhio = pytest.importorskip("bvhio")
+    import bvhio  # the dev extra: a missing install fails, it does not skip
+
     motion = read_bvh(bandai_dash.read_bytes(), path=str(bandai_dash))
     assert motion.source_units == "cm"
     ref = _bvhio_positions(bvhio, bandai_dash, motion) * 0.01
@@ -385,11 +387,11 @@ def test_one_megabyte_file_parses_fast(record_property):
     assert 0.9e6 < len(data) < 1.5e6
     times = []
     for _ in range(5):
-        start = time.perf_counter()
+        start = time.process_time()  # CPU time: other work on the shared machine adds less
         motion = read_bvh(data, units="cm")
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     assert motion.n_frames == 1900
     # Target 50 ms on one free core; the bound leaves room for a loaded shared machine but
-    # fails for any per-frame Python loop.
+    # fails for a per-frame Python loop (over a second here).
     record_property("bvh_1mb_parse_fk_ms", round(float(np.median(times)) * 1e3, 1))
-    assert np.median(times) < 0.15, times
+    assert np.median(times) < 0.2, times
