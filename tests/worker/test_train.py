@@ -1,0 +1,253 @@
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+
+from kinemetric import synth
+from kinemetric.pipeline import extract_features
+from service.db.base import utcnow
+from service.db.models import Job, Model
+from service.db.queue import enqueue_training
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.modelstore import ModelStore
+from worker.jobs import FunctionHandler
+from worker.jobs.train import TrainHandler, decide_activation
+from worker.loop import Worker
+
+FAST = TrainHandler(grid=[{"beta_g": 0.3, "beta_sr": 0.03}])
+KINDS = ("walk", "jump", "wave", "squat")
+
+
+@pytest.fixture(scope="module")
+def library():
+    motions = synth.generate_dataset(5, kinds=KINDS, seed=0, n_frames=40)
+    out = []
+    for i, m in enumerate(motions):
+        f = extract_features(m.to_bvh().encode(), format="bvh", name=f"{m.kind}_{i}")
+        out.append((f"{m.kind}_{i}", m.kind if i % 3 else None, f))
+    return out
+
+
+@pytest.fixture
+def ready_library(session_factory, library):
+    _add_ready_clips(session_factory, library)
+    return library
+
+
+def _add_ready_clips(session_factory, library):
+    now = utcnow()
+    with session_factory() as s, s.begin():
+        clips = ClipRepository(s)
+        for i, (name, label, f) in enumerate(library):
+            clip = clips.add(
+                name=name, format="bvh", sha256=f"{i:064x}", size_bytes=1, label=label, now=now
+            )
+            clips.upsert_features(
+                clip.id,
+                vgpd=f.vgpd,
+                sketch=f.sketch,
+                n_frames_used=f.n_frames_used,
+                body_size_m=f.body_size_m,
+                config_version="fc-test",
+                now=now,
+            )
+            clips.mark_ready(
+                clip,
+                frames=f.frames,
+                fps=f.fps,
+                duration_s=1.0,
+                skeleton={"source_joints": f.source_joints, "mapped": f.mapping},
+                now=now,
+            )
+
+
+def _retrain(session_factory, activate="auto", params=None) -> tuple[str, int]:
+    with session_factory() as s, s.begin():
+        job, model = enqueue_training(s, now=utcnow(), activate=activate, params=params)
+        return job.public_id, model.version
+
+
+def _work(settings, session_factory, handler=FAST, stop=None):
+    worker = Worker(settings, session_factory, "w1", handlers={"train": handler})
+    while worker.run_once(stop):
+        pass
+
+
+def _model(session_factory, version) -> Model:
+    with session_factory() as s:
+        return ModelRepository(s).get(version)
+
+
+def _job(session_factory, public_id) -> Job:
+    with session_factory() as s:
+        return s.scalars(sa.select(Job).where(Job.public_id == public_id)).one()
+
+
+def test_first_model_is_trained_stored_and_activated(settings, session_factory, ready_library):
+    with session_factory() as s:
+        catalog_before = CatalogRepository(s).version()
+    job_id, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert job.status == "done", job.last_error
+    assert job.progress == 1.0 and job.progress_message.startswith(f"model {version} written")
+    assert (model.status, model.active, model.error) == ("ready", True, None)
+    assert (model.n_labeled, model.n_unlabeled, model.n_classes) == (13, 7, 4)
+    assert set(model.params) >= {"beta_g", "beta_sr"}
+    val = model.metrics["validation"]["r_precision"]
+    assert 0.0 <= val <= 1.0 and "r_precision" in model.metrics["euclidean_baseline"]
+    assert model.activation_note.startswith("activated")
+    assert model.finished_at is not None and model.activated_at is not None
+    stored = ModelStore(settings.model_dir).load(model.file_path)
+    assert stored.components.shape[1] == 1683 and stored.feature_scale.shape == (1683,)
+    assert stored.params == model.params
+    with session_factory() as s:
+        assert CatalogRepository(s).version() == catalog_before + 1
+
+
+def test_never_keeps_the_previous_model_active(settings, session_factory, ready_library):
+    _, first = _retrain(session_factory, activate="always")
+    _work(settings, session_factory)
+    _, second = _retrain(session_factory, activate="never")
+    _work(settings, session_factory)
+    assert _model(session_factory, first).active is True
+    model = _model(session_factory, second)
+    assert (model.status, model.active) == ("ready", False)
+    assert "activate='never'" in model.activation_note
+
+
+def test_auto_does_not_replace_a_better_active_model(settings, session_factory, ready_library):
+    _, first = _retrain(session_factory, activate="always")
+    _work(settings, session_factory)
+    with session_factory() as s, s.begin():  # pretend the active model scored higher
+        m = ModelRepository(s).get(first)
+        m.metrics = {**m.metrics, "validation": {**m.metrics["validation"], "r_precision": 1.5}}
+    with session_factory() as s:
+        catalog_before = CatalogRepository(s).version()
+    _, second = _retrain(session_factory, activate="auto")
+    _work(settings, session_factory)
+    assert _model(session_factory, first).active is True
+    model = _model(session_factory, second)
+    assert model.status == "ready" and model.active is False
+    assert f"below that of the active model {first}" in model.activation_note
+    with session_factory() as s:
+        assert CatalogRepository(s).version() == catalog_before  # search did not change
+
+
+def test_too_few_labels_fails_the_model_with_the_reason(settings, session_factory, library):
+    now = utcnow()
+    with session_factory() as s, s.begin():
+        clips = ClipRepository(s)
+        for i, (name, _, f) in enumerate(library[:4]):
+            clip = clips.add(
+                name=name,
+                format="bvh",
+                sha256=f"{i:064x}",
+                size_bytes=1,
+                label="walk" if i == 0 else None,
+                now=now,
+            )
+            clips.upsert_features(
+                clip.id,
+                vgpd=f.vgpd,
+                sketch=f.sketch,
+                n_frames_used=40,
+                body_size_m=1.7,
+                config_version="fc-test",
+                now=now,
+            )
+            clips.mark_ready(clip, frames=40, fps=30, duration_s=1.0, skeleton={}, now=now)
+    job_id, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert job.status == "failed" and job.attempts == 1
+    assert model.status == "failed" and model.active is False
+    assert model.error == job.last_error and "label" in model.error
+
+
+def test_no_ready_clips_fails_the_model(settings, session_factory):
+    _, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    model = _model(session_factory, version)
+    assert model.status == "failed" and "no ready clips" in model.error
+
+
+def test_stopping_releases_the_training_job(settings, session_factory, ready_library):
+    job_id, version = _retrain(session_factory)
+    stop = threading.Event()
+
+    class StopDuringFit(TrainHandler):
+        def run(self, ctx):
+            stop.set()  # SIGTERM while the snapshot is taken
+            return super().run(ctx)
+
+    worker = Worker(settings, session_factory, "w1", handlers={"train": StopDuringFit()})
+    assert worker.run_once(stop) is True
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert (job.status, job.attempts) == ("queued", 0)
+    assert model.status == "training"  # the next worker trains it
+    assert not ModelStore(settings.model_dir).exists(version)
+
+
+def test_a_lost_lease_writes_no_model_row(settings, session_factory, ready_library):
+    job_id, version = _retrain(session_factory)
+
+    def steal(ctx):
+        apply = FAST.run(ctx)
+        with session_factory() as s, s.begin():  # another worker took the job meanwhile
+            s.execute(sa.update(Job).values(worker_id="w2"))
+        return apply
+
+    _work(settings, session_factory, FunctionHandler(steal, failed=FAST.on_failed))
+    model = _model(session_factory, version)
+    assert (model.status, model.active) == ("training", False)
+
+
+@pytest.mark.parametrize(
+    ("rule", "val", "base", "active_val", "expected"),
+    [
+        ("auto", 0.6, 0.5, None, True),
+        ("auto", 0.6, 0.5, 0.6, True),  # "not below" the active model: a tie activates
+        ("auto", 0.6, 0.5, 0.7, False),
+        ("auto", 0.49, 0.5, None, False),  # loses to Euclidean: never
+        ("always", 0.1, 0.5, 0.9, True),
+        ("never", 0.9, 0.1, None, False),
+    ],
+)
+def test_activation_rules(rule, val, base, active_val, expected):
+    metrics = {"validation": {"r_precision": val}, "euclidean_baseline": {"r_precision": base}}
+    active = None
+    if active_val is not None:
+        active = Model(version=1, metrics={"validation": {"r_precision": active_val}})
+    activate, note = decide_activation(rule, metrics, active)
+    assert activate is expected
+    assert note.startswith("activated" if expected else "not activated")
+    if rule == "auto" and val < base:
+        assert "Euclidean baseline" in note
+
+
+@pytest.mark.slow
+def test_the_default_grid_trains_too(tmp_path, library):
+    from service.db.engine import make_engine, make_session_factory
+    from service.db.migrate import upgrade
+    from service.settings import Settings
+    from worker.jobs.train import HANDLER
+
+    url = f"sqlite:///{tmp_path / 'k.db'}"  # one backend is enough for the full grid
+    upgrade(url)
+    settings = Settings(database_url=url, data_dir=tmp_path / "var")
+    engine = make_engine(url)
+    try:
+        factory = make_session_factory(engine)
+        _add_ready_clips(factory, library)
+        job_id, version = _retrain(factory)
+        _work(settings, factory, HANDLER)
+        model = _model(factory, version)
+    finally:
+        engine.dispose()
+    assert model.status == "ready", model.error
+    assert len(model.metrics["grid"]) == 9
+    assert np.isfinite(model.metrics["validation"]["r_precision"])

@@ -1,0 +1,236 @@
+"""Train job: fit a learned metric on the ready clips, store it, and maybe make it active.
+
+Payload: ``{"model_version": int, "params": {...}, "activate": "auto" | "always" | "never"}``;
+the ``training`` model row of that version exists already (see
+:func:`service.db.queue.enqueue_training`). The handler
+
+1. snapshots every live ready clip, labeled and unlabeled (raw VGPD, sketches, frame counts);
+2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
+   the job (which also stops the work when the worker is stopping or lost its lease);
+3. writes ``models/<version>.npz`` (components, feature scale, params) atomically;
+4. returns the write that the worker runs with the job's completion: the model row ``ready``
+   with params, metrics and counts, then the activation decision (:func:`decide_activation`),
+   recorded in ``activation_note``, and a catalog version bump when the active model changed.
+
+The previously active model keeps serving until that transaction commits. When the job fails,
+the model row ends ``failed`` with the error and never becomes active.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from kinemetric.evaluate.selection import (
+    DEFAULT_GRID,
+    InsufficientLabelsError,
+    SelectionResult,
+    fit_with_validation,
+)
+from service.db.models import Model
+from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from worker.jobs import FatalJobError, JobContext
+
+__all__ = ["HANDLER", "TrainHandler", "decide_activation"]
+
+log = logging.getLogger(__name__)
+
+UNLABELED = "-1"
+# Share of the job's progress bar: snapshot, model selection, writing the file.
+_SNAPSHOT, _FIT_END = 0.05, 0.9
+
+
+def decide_activation(
+    rule: str, metrics: Mapping[str, Any], active: Model | None
+) -> tuple[bool, str]:
+    """Decide whether a freshly trained model becomes active, and say why.
+
+    Parameters
+    ----------
+    rule : {"auto", "always", "never"}
+        The retrain request's ``activate``. ``"auto"`` activates when the validation
+        R-precision is not below the active model's and, per METHOD.md sec. 5.4, not below the
+        Euclidean baseline measured on the same validation clips.
+    metrics : mapping
+        The new model's metrics (``validation`` and ``euclidean_baseline`` with
+        ``r_precision``).
+    active : Model or None
+        The model active now.
+
+    Returns
+    -------
+    activate : bool
+        Whether to activate it.
+    note : str
+        The reason, for the model's ``activation_note``.
+    """
+    if rule == "never":
+        return False, "not activated: the retrain asked for activate='never'"
+    if rule == "always":
+        return True, "activated: the retrain asked for activate='always'"
+    if rule != "auto":
+        raise ValueError(f"activate={rule!r}: use one of {', '.join(ACTIVATE_RULES)}")
+    val = float(metrics["validation"]["r_precision"])
+    base = float(metrics["euclidean_baseline"]["r_precision"])
+    if val < base:
+        return False, (
+            f"not activated: validation R-precision {val:.4f} is below the Euclidean baseline "
+            f"{base:.4f} on the same clips, so the learned metric would make search worse"
+        )
+    if active is not None:
+        current = ((active.metrics or {}).get("validation") or {}).get("r_precision")
+        if current is not None and val < float(current):
+            return False, (
+                f"not activated: validation R-precision {val:.4f} is below that of the active "
+                f"model {active.version} ({float(current):.4f})"
+            )
+        return True, (
+            f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f}; "
+            f"model {active.version} had "
+            f"{'none' if current is None else format(float(current), '.4f')})"
+        )
+    return True, f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f})"
+
+
+class TrainHandler:
+    """Fits, stores and activates models.
+
+    Parameters
+    ----------
+    grid : sequence of mappings, optional
+        Configurations tried by model selection; the library's ``DEFAULT_GRID`` by default.
+    validation_fraction : float
+        Share of each labeled class held back for validation.
+    random_state : int
+        Seed of the hold-out draw.
+    """
+
+    def __init__(
+        self,
+        grid: Sequence[Mapping[str, Any]] = DEFAULT_GRID,
+        *,
+        validation_fraction: float = 0.25,
+        random_state: int = 0,
+    ) -> None:
+        self.grid = tuple(dict(g) for g in grid)
+        self.validation_fraction = validation_fraction
+        self.random_state = random_state
+
+    def run(self, ctx: JobContext) -> Apply | None:
+        """Snapshot, fit and store the model; return the write of its row and activation."""
+        payload = ctx.job.payload
+        try:
+            version = int(payload["model_version"])
+        except (KeyError, TypeError, ValueError):
+            raise FatalJobError(f"train job payload names no model_version: {payload}") from None
+        params = dict(payload.get("params") or {})
+        rule = payload.get("activate", "auto")
+        if rule not in ACTIVATE_RULES:
+            raise FatalJobError(f"activate={rule!r}: use one of {', '.join(ACTIVATE_RULES)}")
+
+        with ctx.session_factory() as session:
+            model = ModelRepository(session).get(version)
+            if model is None:
+                raise FatalJobError(f"model {version} does not exist")
+            if model.status != "training":
+                log.info("model %d is already %s; nothing to train", version, model.status)
+                return None
+            clips = ClipRepository(session).ready_clips()
+        if not clips:
+            raise FatalJobError("no ready clips to train on: upload and label clips first")
+        shapes = {c.sketch.shape for c in clips}
+        if len(shapes) != 1:
+            raise FatalJobError(f"ready clips have sketches of different shapes {sorted(shapes)}")
+        X = np.stack([c.vgpd for c in clips])  # (n_clips, n_features)
+        sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
+        counts = np.array([c.n_frames_used for c in clips], dtype=np.int64)
+        y = np.array([UNLABELED if c.label is None else c.label for c in clips], dtype=str)
+        labeled = [c.label for c in clips if c.label is not None]
+        n_labeled, n_classes = len(labeled), len(set(labeled))
+        n_unlabeled = len(clips) - n_labeled
+        ctx.progress(
+            _SNAPSHOT,
+            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} unlabeled",
+        )
+
+        def report(fraction: float, message: str) -> None:
+            ctx.progress(_SNAPSHOT + (_FIT_END - _SNAPSHOT) * float(fraction), message)
+
+        try:
+            result = fit_with_validation(
+                X,
+                y,
+                sketches,
+                counts,
+                params=params,
+                grid=self.grid,
+                validation_fraction=self.validation_fraction,
+                random_state=self.random_state,
+                progress=report,
+            )
+        except InsufficientLabelsError as exc:
+            raise FatalJobError(str(exc)) from exc
+        except (ValueError, TypeError) as exc:  # bad params: the same data fails the same way
+            raise FatalJobError(f"training failed with params {params}: {exc}") from exc
+        ctx.check_interrupted()
+
+        estimator = result.estimator
+        components = np.asarray(estimator.components_, dtype=np.float64)
+        scale = np.asarray(
+            getattr(estimator, "feature_scale_", np.ones(X.shape[1])), dtype=np.float64
+        )
+        path = ctx.models.save(
+            version, components=components, feature_scale=scale, params=result.params
+        )
+        ctx.progress(0.95, f"model {version} written ({components.shape[0]} components)")
+        counts_by_kind = {
+            "n_labeled": n_labeled,
+            "n_unlabeled": n_unlabeled,
+            "n_classes": n_classes,
+        }
+        return _writer(version, rule, result, str(path), counts_by_kind)
+
+    def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
+        """Mark the model ``failed`` with the error (it never becomes active)."""
+        version = job.payload.get("model_version")
+        if version is None:
+            return
+        models = ModelRepository(session)
+        model = models.get(int(version))
+        if model is not None and model.status == "training":
+            models.mark_failed(model, error, now=now)
+
+
+def _writer(
+    version: int, rule: str, result: SelectionResult, path: str, counts: Mapping[str, int]
+) -> Apply:
+    def apply(session: Session, now: datetime) -> None:
+        models = ModelRepository(session)
+        model = models.get(version)
+        if model is None or model.status != "training":
+            log.warning("model %d vanished or was settled meanwhile; result dropped", version)
+            return
+        models.mark_ready(
+            model,
+            params=result.params,
+            metrics=result.metrics,
+            file_path=path,
+            now=now,
+            **counts,
+        )
+        activate, note = decide_activation(rule, result.metrics, models.active())
+        model.activation_note = note
+        log.info("model %d: %s", version, note)
+        if activate and models.activate(model, now=now):
+            CatalogRepository(session).bump(now=now)
+
+    return apply
+
+
+HANDLER = TrainHandler()
