@@ -24,7 +24,7 @@ from .conftest import NAMINGS, body_bvh, expected_body_mapping
 def test_contract_constants():
     expected = ("root", "neck", "head", "lsho", "lelb", "lwri", "rsho", "relb", "rwri",
                 "lhip", "lknee", "lank", "rhip", "rknee", "rank")  # fmt: skip
-    assert CANONICAL_JOINTS == expected
+    assert expected == CANONICAL_JOINTS
     assert CANONICAL_PARENTS == (-1, 0, 1, 1, 3, 4, 1, 6, 7, 0, 9, 10, 0, 12, 13)
 
 
