@@ -36,8 +36,14 @@ Joint centres, the same rule for every marker-based set (all offsets in metres):
   along the pelvis's left-right axis by half a typical joint width plus a marker radius
   (knee 100 mm + 14 mm marker: 57 mm; ankle 70 mm + 14 mm: 42 mm).
 - **elbows**: the midpoint of lateral and medial epicondyle markers when ``LELM``/``LMEL`` is
-  labelled; otherwise ``LELB`` moved medially along the thorax's left-right axis
-  (``RSHO − LSHO``) by (70 mm + 14 mm) / 2 = 42 mm.
+  labelled; otherwise a hinge rule: the centre E lies d = (70 mm + 14 mm) / 2 = 42 mm from
+  ``LELB`` along the flexion axis, which is perpendicular to the upper arm (shoulder centre S to
+  E) and to the forearm (E to wrist centre W): ``(LELB − E)·(E − S) = 0``,
+  ``(LELB − E)·(W − E) = 0``, ``|LELB − E| = d``. Of the two solutions, the medial one is on the
+  side of ``(E − S) × (W − E)`` for the left arm (the elbow bends one way only) and of its
+  opposite for the right; with a nearly straight arm both coincide. This holds for any arm
+  orientation (overhead, across the body); where the equations have no solution (a marker
+  closer to the arm axis than d) the closest point is taken.
 - **wrists**: the midpoint of ``LWRA`` and ``LWRB``.
 - **shoulders**: ``LSHO`` moved 50 mm down the trunk axis (from the neck towards the root), the
   usual distance from the acromion marker to the gleno-humeral centre.
@@ -212,6 +218,36 @@ _ELBOW_OFFSET_M = 0.042
 _SHOULDER_DROP_M = 0.050
 
 
+def _hinge_centre(
+    lateral: np.ndarray, proximal: np.ndarray, distal: np.ndarray, offset: float, side: str
+) -> np.ndarray:
+    """Centre E of a hinge from its lateral marker L, at ``offset`` along the flexion axis.
+
+    Solves ``v·(L − S) = −d²``, ``v·(L − W) = −d²``, ``|v| = d`` for ``v = E − L`` per frame
+    (``S`` proximal and ``W`` distal joint centres, arrays of shape (n_frames, 3)).
+    """
+    a, b = lateral - proximal, lateral - distal
+    d2 = offset * offset
+    aa, bb, ab = (np.einsum("ij,ij->i", x, y) for x, y in ((a, a), (b, b), (a, b)))
+    det = aa * bb - ab * ab
+    ok = det > 1e-12 * np.maximum(aa * bb, 1e-30)
+    det = np.where(ok, det, 1.0)
+    alpha = -d2 * (bb - ab) / det
+    beta = -d2 * (aa - ab) / det
+    v0 = alpha[:, None] * a + beta[:, None] * b  # the solution's part in the plane (S, L, W)
+    c = np.cross(a, b)
+    cc = np.einsum("ij,ij->i", c, c)
+    gamma = np.sqrt(np.maximum(d2 - np.einsum("ij,ij->i", v0, v0), 0.0) / np.maximum(cc, 1e-30))
+    sign = -1.0 if side == "L" else 1.0  # medial is along -(a x b) on the left, +(a x b) right
+    centre = lateral + v0 + sign * gamma[:, None] * c
+    # Degenerate frames (S, L and W in a line): step from L towards the S-W axis instead.
+    axis = _unit(distal - proximal)
+    rel = lateral - proximal
+    towards = -(rel - np.einsum("ij,ij->i", rel, axis)[:, None] * axis)
+    fallback = lateral + offset * _unit(towards)
+    return np.where(ok[:, None], centre, fallback)
+
+
 def _marker_joint_centres(m: Trajectories, pelvis: tuple[str, str, str, str | None]) -> dict:
     """Joint centres shared by every marker-based set; ``pelvis`` names the markers to use."""
     lasi_key, rasi_key, lpsi_key, rpsi_key = pelvis
@@ -223,7 +259,6 @@ def _marker_joint_centres(m: Trajectories, pelvis: tuple[str, str, str, str | No
     neck = 0.5 * (m["C7"] + m["CLAV"])
     head = 0.25 * (m["LFHD"] + m["RFHD"] + m["LBHD"] + m["RBHD"])
     trunk_down = _unit(root - neck)
-    thorax_right = _unit(m["RSHO"] - m["LSHO"])
 
     def centre(lateral: str, medial: str, right_axis: np.ndarray, offset: float, side: str):
         if medial in m:
@@ -235,8 +270,13 @@ def _marker_joint_centres(m: Trajectories, pelvis: tuple[str, str, str, str | No
     for side in "LR":
         s = side.lower()
         out[f"{s}sho"] = m[f"{side}SHO"] + _SHOULDER_DROP_M * trunk_down
-        out[f"{s}elb"] = centre(f"{side}ELB", f"{side}ELBMED", thorax_right, _ELBOW_OFFSET_M, side)
         out[f"{s}wri"] = 0.5 * (m[f"{side}WRA"] + m[f"{side}WRB"])
+        if f"{side}ELBMED" in m:
+            out[f"{s}elb"] = 0.5 * (m[f"{side}ELB"] + m[f"{side}ELBMED"])
+        else:
+            out[f"{s}elb"] = _hinge_centre(
+                m[f"{side}ELB"], out[f"{s}sho"], out[f"{s}wri"], _ELBOW_OFFSET_M, side
+            )
         out[f"{s}knee"] = centre(f"{side}KNE", f"{side}KNEMED", pelvis_right, _KNEE_OFFSET_M, side)
         out[f"{s}ank"] = centre(f"{side}ANK", f"{side}ANKMED", pelvis_right, _ANKLE_OFFSET_M, side)
     return out

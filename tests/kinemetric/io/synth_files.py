@@ -150,3 +150,55 @@ def write_c3d(
         warnings.simplefilter("ignore")
         writer.write(buf)
     return buf.getvalue()
+
+
+def virtual_markers(motion, *, pelvis: str = "pig") -> dict[str, np.ndarray]:
+    """Plug-in Gait style markers (Y-up metres) rigidly attached to a synthetic motion's segments.
+
+    Markers sit where the reader's joint-centre rules invert exactly for the hips (Harrington),
+    wrists, neck and head, and approximately (lateral offsets turned with the limb) for knees,
+    ankles, elbows and shoulders. ``pelvis``: ``"pig"`` (ASIS/PSIS), ``"sacr"`` (ASIS + SACR) or
+    ``"hdm05"`` (LFWT RFWT LBWT RBWT).
+    """
+    from kinemetric.synth import JOINT_NAMES
+
+    j = {n: i for i, n in enumerate(JOINT_NAMES)}
+    pos, rot = motion._fk  # world positions and orientations of every joint
+
+    def attach(joint: str, frame_joint: str, offset) -> np.ndarray:
+        return pos[:, j[joint]] + rot[:, j[frame_joint]] @ np.asarray(offset, dtype=float)
+
+    skel = motion.skeleton
+    hip = skel.offsets[j["LeftUpLeg"]]  # left hip centre in the pelvis (Hips) frame
+    lateral = hip[0]
+    width = (lateral - 0.0073) / 0.33
+    depth = 0.16
+    ap, vertical = -0.24 * depth - 0.0099, -0.30 * width - 0.0109
+    origin = hip - np.array([lateral, vertical, ap])  # mid-ASIS in the Hips frame
+    ex, ez = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    pelvis_points = {
+        "LASI": origin + 0.5 * width * ex,
+        "RASI": origin - 0.5 * width * ex,
+        "LPSI": origin - depth * ez + 0.045 * ex,
+        "RPSI": origin - depth * ez - 0.045 * ex,
+    }
+    markers = {k: attach("Hips", "Hips", v) for k, v in pelvis_points.items()}
+    if pelvis == "sacr":
+        markers["SACR"] = 0.5 * (markers.pop("LPSI") + markers.pop("RPSI"))
+    elif pelvis == "hdm05":
+        markers = {HDM05_PELVIS[k]: v for k, v in markers.items()}
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        s = "Left" if side == "L" else "Right"
+        markers[f"{side}KNE"] = attach(f"{s}Leg", f"{s}UpLeg", (sign * 0.057, 0, 0))
+        markers[f"{side}ANK"] = attach(f"{s}Foot", f"{s}Leg", (sign * 0.042, 0, 0))
+        markers[f"{side}ELB"] = attach(f"{s}ForeArm", f"{s}Arm", (sign * 0.042, 0, 0))
+        markers[f"{side}WRA"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, 0.02))
+        markers[f"{side}WRB"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, -0.02))
+        markers[f"{side}SHO"] = attach(f"{s}Arm", f"{s}Shoulder", (0, 0.05, 0))
+        markers[f"{side}FHD"] = attach("Head", "Head", (sign * 0.07, 0.0, 0.09))
+        markers[f"{side}BHD"] = attach("Head", "Head", (sign * 0.07, 0.0, -0.09))
+        markers[f"{side}TOE"] = attach(f"{s}ToeBase", f"{s}ToeBase", (0, 0, 0.03))
+    markers["C7"] = attach("Neck", "Spine1", (0, 0, -0.08))
+    markers["CLAV"] = attach("Neck", "Spine1", (0, 0, 0.08))
+    markers["T10"] = attach("Spine1", "Spine", (0, 0, -0.12))
+    return markers

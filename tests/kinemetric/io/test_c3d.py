@@ -51,7 +51,16 @@ def test_plug_in_gait_joint_centres_follow_the_documented_rules():
     # Lateral markers move 57 mm (knee) and 42 mm (ankle, elbow) towards the midline.
     np.testing.assert_allclose(p0[_index("lknee")], np.add(STANDING_PIG["LKNE"], (-0.057, 0, 0)))
     np.testing.assert_allclose(p0[_index("rank")], np.add(STANDING_PIG["RANK"], (0.042, 0, 0)))
-    np.testing.assert_allclose(p0[_index("lelb")], np.add(STANDING_PIG["LELB"], (-0.042, 0, 0)))
+    # The elbow is 42 mm from LELB on the flexion axis, normal to the upper arm and forearm.
+    for side, joint in (("L", "lelb"), ("R", "relb")):
+        elbow, marker = p0[_index(joint)], np.asarray(STANDING_PIG[f"{side}ELB"])
+        upper = elbow - p0[_index(f"{side.lower()}sho")]
+        fore = p0[_index(f"{side.lower()}wri")] - elbow
+        axis = marker - elbow
+        assert np.linalg.norm(axis) == pytest.approx(0.042, abs=1e-6)
+        assert abs(axis @ upper) < 1e-6 and abs(axis @ fore) < 1e-6
+        lateral_sign = 1.0 if side == "L" else -1.0
+        assert lateral_sign * axis[0] > 0.03  # the marker is lateral of the centre
     # The shoulder sits 50 mm below the acromion marker, along the neck -> root axis.
     trunk = p0[_index("root")] - p0[_index("neck")]
     expected_lsho = np.add(STANDING_PIG["LSHO"], 0.05 * trunk / np.linalg.norm(trunk))
@@ -254,3 +263,24 @@ def test_load_motion_sniffs_c3d_and_maps_to_canonical():
     assert motion.format == "c3d"
     canonical = to_canonical(motion)
     np.testing.assert_array_equal(canonical.positions, read_c3d(data).positions)
+
+
+@pytest.mark.parametrize(
+    ("kind", "pelvis"),
+    [("walk", "pig"), ("turn", "sacr"), ("run", "hdm05"), ("wave", "pig"), ("kick", "pig"),
+     ("raise_hand", "hdm05"), ("bow", "pig")],
+)  # fmt: skip
+def test_markers_on_a_moving_synthetic_body_give_its_joint_centres(kind, pelvis):
+    from kinemetric.synth import generate
+
+    from .synth_files import virtual_markers
+
+    body = generate(kind, seed=3, n_frames=45, noise=0.02)
+    motion = read_c3d(write_c3d(virtual_markers(body, pelvis=pelvis), fps=body.fps))
+    truth = body.canonical_positions()
+    hips = truth[:, [_index("lhip"), _index("rhip")]]
+    truth[:, 0] = hips.mean(axis=1)  # the C3D root is the midpoint of the hip centres
+    exact = [_index(n) for n in ("root", "lhip", "rhip", "neck", "head", "lwri", "rwri")]
+    np.testing.assert_allclose(motion.positions[:, exact], truth[:, exact], atol=1e-4)
+    error = np.linalg.norm(motion.positions - truth, axis=-1)  # (n_frames, 15)
+    assert error.max() < 0.03  # offset rules for knees, ankles, elbows (hinge) and shoulders
