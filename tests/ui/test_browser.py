@@ -1,6 +1,7 @@
 """The web UI in a real browser: Debian's Chromium, driven by Playwright, on a real server.
 
-The tests run in file order on one server: the library and upload views first, then search
+The page's Content-Security-Policy forbids eval, so every wait_for_function gets a function
+(Playwright runs those without eval). The tests run in file order on one server: the library and upload views first, then search
 (before any model exists, so the learned metric falls back to Euclidean), then training, then a
 search under the trained model. Each view is saved as a screenshot in the test's tmp_path.
 """
@@ -72,21 +73,25 @@ def test_library_lists_pages_and_filters_clips(page, ui_server: Server, seeded: 
     shots(page, "library")
 
     page.select_option("#page-size", "10")
-    page.wait_for_function("document.querySelectorAll('#clips-table tbody tr').length === 10")
+    page.wait_for_function("() => document.querySelectorAll('#clips-table tbody tr').length === 10")
     page_one = _row_ids(page)
     page.click("#page-next")
-    page.wait_for_function("document.querySelector('#page-info').textContent.startsWith('Page 2')")
+    page.wait_for_function(
+        "() => document.querySelector('#page-info').textContent.startsWith('Page 2')"
+    )
     page_two = _row_ids(page)
     assert len(page_two) == 10 and not set(page_one) & set(page_two)
     page.click("#page-prev")
-    page.wait_for_function("document.querySelector('#page-info').textContent.startsWith('Page 1')")
+    page.wait_for_function(
+        "() => document.querySelector('#page-info').textContent.startsWith('Page 1')"
+    )
     assert _row_ids(page) == page_one
     assert page.locator("#page-prev").is_disabled()
 
     page.fill("#filter-label", "squat")
     page.press("#filter-label", "Enter")
     page.wait_for_function(
-        "[...document.querySelectorAll('#clips-table tbody tr')].every("
+        "() => [...document.querySelectorAll('#clips-table tbody tr')].every("
         "r => r.querySelector('.label')?.textContent === 'squat')"
     )
     assert sorted(_row_ids(page)) == seeded.ids_with_label("squat")
@@ -165,7 +170,7 @@ def test_upload_pairs_amc_with_asf_and_follows_the_clips_until_ready(
     assert amc_row.locator("td").nth(1).inner_text() == asf.name
     assert "1 file(s) not sent" in page.locator(".skipped-list summary").inner_text()
     page.wait_for_function(
-        "document.querySelectorAll('#uploads-table tr[data-state=ready]').length === 2",
+        "() => document.querySelectorAll('#uploads-table tr[data-state=ready]').length === 2",
         timeout=INGEST_TIMEOUT_MS,
     )
     values = page.eval_on_selector_all("#uploads-table progress", "ps => ps.map(p => p.value)")
@@ -204,7 +209,7 @@ def _list_all(server: Server) -> list[dict]:
 
 def _wait_for_results(page, k: int) -> None:
     page.wait_for_function(
-        f"document.querySelectorAll('.result-card canvas[data-frame]').length === {k}"
+        f"() => document.querySelectorAll('.result-card canvas[data-frame]').length === {k}"
         " && document.querySelector('#query-canvas[data-frame]') !== null",
         timeout=60_000,
     )
@@ -237,7 +242,7 @@ def test_search_shows_k_animated_results_in_sync(page, ui_server: Server, seeded
 
     # ...on one clock: paused and sent to t = 1 s, each shows its frame of that instant.
     page.click("#play-pause")
-    page.click("[aria-label=Restart]")
+    page.click("#restart")
     assert {f["frame"] for f in _canvas_frames(page, selector)} == {0}
     page.eval_on_selector(
         "#scrubber", "s => { s.value = '1'; s.dispatchEvent(new Event('input')); }"

@@ -94,7 +94,8 @@ def test_skeleton_of_a_ready_clip_gives_the_canonical_joints_per_frame(
     # 120 fps resampled to 30 fps: a quarter of the frames, the same duration.
     assert frames.shape[0] == pytest.approx(clip["frames"] / 4, abs=2)
     assert body["duration_s"] == pytest.approx(clip["duration_s"], abs=0.1)
-    assert not re.search(r"\d\.\d{4}", response.text)  # millimetres, nothing longer
+    frames_text = response.text.split('"frames":', 1)[1]
+    assert not re.search(r"\d\.\d{4}", frames_text)  # millimetres, nothing longer
     # A person, Y-up, in metres: the head is above the ankles by about a body height.
     head, ankle = CANONICAL_JOINTS.index("head"), CANONICAL_JOINTS.index("lank")
     height = np.median(frames[:, head, 1] - frames[:, ankle, 1])

@@ -110,9 +110,9 @@ export function mount(container, params, { navigate }) {
   const playButton = h("button", { type: "button", id: "play-pause" });
   const restartButton = h("button", {
     type: "button",
-    title: "Back to the first frame",
-    text: "⏮",
-    "aria-label": "Restart",
+    title: "Every figure back to its first frame",
+    text: "Restart",
+    id: "restart",
     onclick: () => clock.restart(),
   });
   const speedSelect = h(
@@ -138,6 +138,14 @@ export function mount(container, params, { navigate }) {
     speedSelect,
     scrubber,
     timeLabel,
+    h(
+      "span.legend",
+      { title: "Limb colours of the stick figures" },
+      h("span.swatch.swatch-left"),
+      "left ",
+      h("span.swatch.swatch-right"),
+      "right",
+    ),
   );
   const message = h("div.message");
   const header = h("div.results-head", { id: "results-head" });
