@@ -684,7 +684,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
                 atom_idx = unl_idx
                 keep = np.ones(len(unl_idx), dtype=bool)
                 if self.sr_exclude_group_atoms and group_codes is not None:
-                    keep = np.asarray(group_codes.getnnz(axis=1) == 0)
+                    keep = np.diff(group_codes.tocsr().indptr) == 0  # unused atoms
                 target_idx = unl_idx[keep]
             self_atom = np.searchsorted(atom_idx, target_idx)
             sparse_result = sparse_codes(

@@ -144,7 +144,7 @@ def test_debiased_group_residual_is_orthogonal_to_the_chosen_atoms(atoms_targets
     for c in np.unique(groups):
         members = np.flatnonzero(groups == c)
         rows = np.flatnonzero(np.any(codes[:, members] != 0, axis=1))
-        assert 0 < rows.size
+        assert rows.size > 0
         residual = targets[members] - codes[:, members].T @ atoms  # (n_c, n_features)
         assert np.abs(atoms[rows] @ residual.T).max() < 1e-8 * np.sum(targets[members] ** 2)
 
