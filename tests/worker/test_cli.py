@@ -1,0 +1,113 @@
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from kinemetric import synth
+from service.blobstore import BlobStore
+from service.db.base import utcnow
+from service.db.engine import make_engine, make_session_factory
+from service.db.migrate import upgrade
+from service.db.models import Clip
+from service.db.queue import enqueue_ingest
+from service.db.repositories import ClipRepository
+from worker.cli import register
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _env(url: str, data_dir: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("KINEMETRIC_")}
+    env.update(
+        DATABASE_URL=url,
+        KINEMETRIC_DATA_DIR=str(data_dir),
+        KINEMETRIC_WORKER_POLL_S="0.05",
+        PYTHONPATH=str(REPO),
+    )
+    return env
+
+
+def test_register_adds_the_worker_subcommand():
+    parser = argparse.ArgumentParser(prog="kinemetric")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["worker", "--once", "--worker-id", "w9", "--poll-s", "0.5"])
+    assert (args.once, args.worker_id, args.poll_s, args.migrate) == (True, "w9", 0.5, False)
+    assert callable(args.func)
+
+
+def test_the_entry_point_is_declared():
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())
+    commands = meta["project"]["entry-points"]["kinemetric.commands"]
+    assert commands["worker"] == "worker.cli:register"
+
+
+def test_once_ingests_the_queued_clips_and_exits(tmp_path):
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    upgrade(url)
+    data = synth.generate("wave", seed=3, n_frames=30).to_bvh().encode()
+    sha, size = BlobStore(tmp_path / "var" / "blobs").put_bytes(data)
+    engine = make_engine(url)
+    try:
+        factory = make_session_factory(engine)
+        with factory() as s, s.begin():
+            clip = ClipRepository(s).add(
+                name="wave", format="bvh", sha256=sha, size_bytes=size, now=utcnow()
+            )
+            enqueue_ingest(s, clip, now=utcnow())
+            clip_id = clip.id
+        done = subprocess.run(
+            [sys.executable, "-m", "worker", "--once"],
+            env=_env(url, tmp_path / "var"),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode == 0, done.stderr
+        with factory() as s:
+            assert s.get(Clip, clip_id).status == "ready"
+    finally:
+        engine.dispose()
+
+
+def test_refuses_an_unmigrated_database_and_migrate_fixes_it(tmp_path):
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    env = _env(url, tmp_path / "var")
+    cmd = [sys.executable, "-m", "worker", "--once"]
+    refused = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2
+    assert "--migrate" in refused.stderr
+    ok = subprocess.run(cmd + ["--migrate"], env=env, capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_the_idle_worker_cleanly(tmp_path, signum):
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    upgrade(url)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "worker", "-v"],
+        env=_env(url, tmp_path / "var"),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        line = ""
+        while "started" not in line and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+        assert "started" in line
+        proc.send_signal(signum)
+        assert proc.wait(timeout=30) == 0
+        assert "stopping" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
