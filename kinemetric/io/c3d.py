@@ -123,11 +123,18 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
         diagnostics.append("POINT:UNITS missing; assumed mm")
     markers = {}
     for key, col in columns.items():
-        trajectory = _fill_gaps(raw[:, col], labels[col], max_gap_frames, where, diagnostics)
-        if trajectory is None:  # an optional marker that is unusable
+        label = labels[col]
+        try:
+            trajectory = _fill_gaps(raw[:, col], label, max_gap_frames, where, diagnostics)
+        except C3DParseError as err:
             if key in marker_set.required:
-                raise C3DParseError(f"marker {labels[col]!r} is never visible", path=where)
-            diagnostics.append(f"optional marker {labels[col]!r} never visible; ignored")
+                raise
+            diagnostics.append(f"optional marker {label!r} ignored: {err.message}")
+            continue
+        if trajectory is None:
+            if key in marker_set.required:
+                raise C3DParseError(f"marker {label!r} is never visible", path=where)
+            diagnostics.append(f"optional marker {label!r} never visible; ignored")
             continue
         markers[key] = trajectory * _UNIT_TO_M[units]
     joints = marker_set.compute(markers)
@@ -284,6 +291,7 @@ def _fill_gaps(
         return None
     out = xyz.copy()
     valid = np.flatnonzero(~missing)
+    filled = []
     for start, stop in _runs(missing):
         length = stop - start
         edge = "leading " if start == 0 else "trailing " if stop == n else ""
@@ -294,7 +302,11 @@ def _fill_gaps(
                 path=where,
                 frame=start,
             )
-        diagnostics.append(f"filled {edge}gap of {label!r} in frames {start}-{stop - 1}")
+        filled.append(f"{start}-{stop - 1}" + (f" ({edge.strip()})" if edge else ""))
+    shown = ", ".join(filled[:5]) + (f" and {len(filled) - 5} more" if len(filled) > 5 else "")
+    diagnostics.append(
+        f"filled {len(filled)} gap(s) of {label!r} ({int(missing.sum())} frames): {shown}"
+    )
     frames = np.arange(n)
     for axis in range(3):  # np.interp holds the end values beyond the first/last valid sample
         out[:, axis] = np.interp(frames, valid, xyz[valid, axis])
@@ -303,8 +315,9 @@ def _fill_gaps(
 
 def _to_y_up(positions: np.ndarray) -> tuple[np.ndarray, str, str]:
     """Rotate so that the data's up axis (ankles -> head) becomes +Y, keeping right-handedness."""
-    ankles = 0.5 * (positions[:, 11] + positions[:, 14])
-    up = np.mean(positions[:, 2] - ankles, axis=0)
+    index = {name: i for i, name in enumerate(CANONICAL_JOINTS)}
+    ankles = 0.5 * (positions[:, index["lank"]] + positions[:, index["rank"]])
+    up = np.mean(positions[:, index["head"]] - ankles, axis=0)
     axis = int(np.argmax(np.abs(up)))
     sign = 1.0 if up[axis] >= 0 else -1.0
     name = ("x", "y", "z")[axis]

@@ -70,6 +70,16 @@ def test_plug_in_gait_joint_centres_follow_the_documented_rules():
     assert marker_set_mapping(motion)["lhip"].startswith("Harrington")
 
 
+def test_optional_marker_with_a_long_gap_is_ignored():
+    standing = dict(STANDING_PIG, LKNM=(0.05, 0.52, 0.0))
+    n = 30
+    missing = {"LKNM": np.arange(n) < 20}
+    motion = read_c3d(write_c3d(moving(standing, n), missing=missing))
+    plain = read_c3d(write_c3d(moving(STANDING_PIG, n)))
+    np.testing.assert_allclose(motion.positions, plain.positions, atol=1e-6)
+    assert any(d.startswith("optional marker 'LKNM' ignored") for d in motion.diagnostics)
+
+
 def test_medial_markers_give_midpoints():
     standing = dict(STANDING_PIG, LKNM=(0.05, 0.52, 0.0), RMED=(-0.06, 0.08, -0.02))
     motion = read_c3d(write_c3d(moving(standing, 3)))
@@ -148,9 +158,9 @@ def test_short_gaps_are_filled_linearly_and_held_at_the_ends():
     # C7 is held at its frame-3 value, so the neck (mid C7-CLAV) moves at half speed there.
     neck = motion.positions[:, _index("neck")]
     np.testing.assert_allclose(neck[0] - neck[3], [0, 0, -0.5 * 1.2 * 0.03], atol=1e-5)
-    assert any("leading gap of 'C7' in frames 0-2" in d for d in motion.diagnostics)
-    assert any("trailing gap of 'RKNE' in frames 28-29" in d for d in motion.diagnostics)
-    assert any("gap of 'LWRA' in frames 10-19" in d for d in motion.diagnostics)
+    assert "filled 1 gap(s) of 'C7' (3 frames): 0-2 (leading)" in motion.diagnostics
+    assert "filled 1 gap(s) of 'RKNE' (2 frames): 28-29 (trailing)" in motion.diagnostics
+    assert "filled 1 gap(s) of 'LWRA' (10 frames): 10-19" in motion.diagnostics
 
 
 def test_nan_and_all_zero_samples_are_gaps():
@@ -161,7 +171,7 @@ def test_nan_and_all_zero_samples_are_gaps():
     motion = read_c3d(write_c3d(tr))
     full = read_c3d(write_c3d(moving(STANDING_PIG, 8)))
     np.testing.assert_allclose(motion.positions, full.positions, atol=1e-5)
-    assert sum("gap of 'LWRB'" in d for d in motion.diagnostics) == 2
+    assert "filled 2 gap(s) of 'LWRB' (2 frames): 2-2, 5-5" in motion.diagnostics
 
 
 @pytest.mark.parametrize(
