@@ -1,0 +1,147 @@
+"""/v1/models, /v1/admin/retrain, /v1/admin/models/{v}/activate and /v1/jobs/{id}."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.db.base import utcnow
+from service.db.repositories import ModelRepository
+from tests.service.conftest import bvh_bytes, install_model, make_ready, upload
+
+
+def _labeled(client, app, labels):
+    rng = np.random.default_rng(11)
+    ids = []
+    for i, lab in enumerate(labels):
+        clip = upload(client, bvh_bytes(300 + i), label=lab).json()
+        make_ready(app, clip["id"], rng.random(1683))
+        ids.append(clip["id"])
+    return ids
+
+
+def test_models_empty_and_no_active(client):
+    assert client.get("/v1/models").json() == {"items": []}
+    r = client.get("/v1/models/active")
+    assert r.status_code == 404 and "Euclidean" in r.json()["detail"]
+
+
+def test_models_list_and_active(client, app):
+    v1 = install_model(app, np.ones((2, 1683)), np.ones(1683))
+    v2 = install_model(app, np.ones((3, 1683)), np.ones(1683), activate=False)
+    items = client.get("/v1/models").json()["items"]
+    assert [m["version"] for m in items] == [v2, v1]
+    assert [m["active"] for m in items] == [False, True]
+    model = client.get("/v1/models/active").json()
+    assert model["version"] == v1 and model["status"] == "ready"
+    assert model["params"] == {"n_components": 2}
+    assert model["metrics"]["validation"]["r_precision"] == 0.5
+    assert {"created_at", "finished_at", "n_labeled", "n_unlabeled", "n_classes", "error"} <= set(
+        model
+    )
+
+
+@pytest.mark.parametrize(
+    "headers",
+    [{}, {"Authorization": "Bearer wrong-token"}, {"Authorization": "Basic abc"}],
+)
+def test_admin_endpoints_need_the_token(client, app, headers):
+    install_model(app, np.ones((2, 1683)), np.ones(1683))
+    r = client.post("/v1/admin/retrain", json={}, headers=headers)
+    assert r.status_code == 401
+    assert "www-authenticate" in {k.lower() for k in r.headers}
+    assert client.post("/v1/admin/models/1/activate", headers=headers).status_code == 401
+
+
+def test_retrain_with_too_few_labels_says_how_many_are_needed(client, app, admin):
+    _labeled(client, app, ["walk", "walk", "run", None])
+    r = client.post("/v1/admin/retrain", json={}, headers=admin)
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert "need at least 8 labeled" in detail and "there are 3 labeled" in detail
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ({"n_compnents": 5}, "unknown training parameter 'n_compnents'"),
+        ({"n_components": 0}, "out of range"),
+        ({"n_components": 2.5}, "must be an integer"),
+        ({"beta_g": -1}, "out of range"),
+        ({"beta_g": "lots"}, "finite number"),
+        ({"gamma": 0}, "out of range"),
+        ({"norm": "minmax"}, "not one of"),
+    ],
+)
+def test_retrain_refuses_bad_params(client, admin, params, message):
+    r = client.post("/v1/admin/retrain", json={"params": params}, headers=admin)
+    assert r.status_code == 422 and message in r.json()["detail"]
+
+
+def test_retrain_refuses_bad_activate_and_unknown_fields(client, admin):
+    assert (
+        client.post("/v1/admin/retrain", json={"activate": "sometimes"}, headers=admin).status_code
+        == 422
+    )
+    assert client.post("/v1/admin/retrain", json={"colour": 1}, headers=admin).status_code == 422
+
+
+def test_retrain_queues_a_job_then_409_while_it_is_pending(client, app, admin):
+    _labeled(client, app, ["walk"] * 5 + ["run"] * 5 + [None] * 2)
+    r = client.post(
+        "/v1/admin/retrain",
+        json={"params": {"n_components": 4, "beta_g": 0.3}, "activate": "never"},
+        headers=admin,
+    )
+    assert r.status_code == 202
+    body = r.json()
+    assert body["model_version"] == 1 and body["job_id"].startswith("j_")
+    job = client.get(f"/v1/jobs/{body['job_id']}").json()
+    assert job["kind"] == "train" and job["status"] == "queued" and job["model_version"] == 1
+    assert job["progress"] == 0.0 and job["attempts"] == 0
+    models = client.get("/v1/models").json()["items"]
+    assert [(m["version"], m["status"], m["active"]) for m in models] == [(1, "training", False)]
+    again = client.post("/v1/admin/retrain", headers=admin)
+    assert again.status_code == 409 and body["job_id"] in again.json()["detail"]
+
+
+def test_activate_for_rollback(client, app, admin, ready_clips):
+    ids = ready_clips[0]
+    v1 = install_model(app, np.random.default_rng(1).standard_normal((2, 1683)), np.ones(1683))
+    v2 = install_model(app, np.random.default_rng(2).standard_normal((2, 1683)), np.ones(1683))
+    assert client.post("/v1/search", json={"clip_id": ids[0]}).json()["model_version"] == v2
+    r = client.post(f"/v1/admin/models/{v1}/activate", headers=admin)
+    assert r.status_code == 200 and r.json()["version"] == v1 and r.json()["active"] is True
+    assert client.get("/v1/models/active").json()["version"] == v1
+    assert client.post("/v1/search", json={"clip_id": ids[0]}).json()["model_version"] == v1
+    assert client.post("/v1/admin/models/99/activate", headers=admin).status_code == 404
+    assert client.post("/v1/admin/models/0/activate", headers=admin).status_code == 422
+
+
+def test_activating_a_model_that_is_not_ready_is_409(client, app, admin):
+    with app.state.session_factory() as session, session.begin():
+        version = ModelRepository(session).create(now=utcnow()).version
+    r = client.post(f"/v1/admin/models/{version}/activate", headers=admin)
+    assert r.status_code == 409 and "training" in r.json()["detail"]
+
+
+def test_ingest_job_view_and_unknown_job(client, app):
+    clip = upload(client, bvh_bytes(700)).json()
+    from service.db.models import Job
+
+    with app.state.session_factory() as session:
+        job_id = session.query(Job).one().public_id
+    job = client.get(f"/v1/jobs/{job_id}").json()
+    assert job["kind"] == "ingest" and job["clip_id"] == clip["id"]
+    assert set(job) >= {
+        "id",
+        "kind",
+        "status",
+        "attempts",
+        "error",
+        "created_at",
+        "started_at",
+        "finished_at",
+        "progress",
+    }
+    assert client.get("/v1/jobs/j_unknown").status_code == 404
