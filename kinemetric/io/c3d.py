@@ -105,7 +105,10 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
         match = match_marker_set(labels)
         if match is None:
             closest, missing = closest_marker_set(labels)
-            shown = ", ".join(label for label in labels if label)
+            named = [label for label in labels if label]
+            shown = ", ".join(named[:40]) + (
+                f" and {len(named) - 40} more" if len(named) > 40 else ""
+            )
             raise C3DParseError(
                 f"markers fit no supported marker set; closest is {closest.name!r}, which "
                 f"lacks {', '.join(missing)} (labels in file: {shown or 'none'})",
@@ -229,31 +232,27 @@ def _open(data: bytes, where: str):
 def _labels(reader, n_points: int) -> list[str]:
     """Point labels from ``POINT:LABELS``, ``LABELS2``… (files with more than 255 points)."""
     labels: list[str] = []
-    for name in ["POINT:LABELS", *(f"POINT:LABELS{k}" for k in range(2, 100))]:
+    for name in ("POINT:LABELS", *(f"POINT:LABELS{k}" for k in range(2, 100))):
         param = reader.get(name)
-        if param is None:
-            if name != "POINT:LABELS":
-                break
-            continue
-        values = param.string_array
-        labels.extend(str(v).strip() for v in np.ravel(values))
-        if len(labels) >= n_points:
+        if param is None or len(labels) >= n_points:
             break
+        labels.extend(str(v).strip() for v in np.ravel(param.string_array))
     labels = labels[:n_points]
-    labels.extend("" for _ in range(n_points - len(labels)))
+    labels.extend("" for _ in range(n_points - len(labels)))  # unlabelled points match nothing
     return labels
 
 
 def _read_columns(reader, columns: dict[str, int], n_frames: int, where: str) -> np.ndarray:
-    """Read the xyz of the used points, NaN where the sample is missing."""
-    cols = sorted(set(columns.values()))
-    out = np.full((n_frames, max(cols) + 1, 3), np.nan)  # indexed by point column
-    keep = np.array(cols)
+    """Read the xyz of the used points: (n_frames, n_points, 3), NaN where a sample is missing.
+
+    Only the columns named in ``columns`` are filled; the others stay NaN and are never read.
+    """
+    keep = np.array(sorted(set(columns.values())))
+    out = np.full((n_frames, int(keep.max()) + 1, 3), np.nan)  # at most 3x the frame bytes
     count = 0
     try:
-        for count, (_, points, _) in enumerate(
-            reader.read_frames(copy=False, analog_transform=False, check_nan=True), start=1
-        ):
+        frames = reader.read_frames(copy=False, analog_transform=False, check_nan=True)
+        for count, (_, points, _) in enumerate(frames, start=1):
             if count > n_frames:
                 break
             sel = points[keep]
@@ -263,7 +262,7 @@ def _read_columns(reader, columns: dict[str, int], n_frames: int, where: str) ->
             out[count - 1, keep] = xyz
     except _LIBRARY_ERRORS as exc:
         raise C3DParseError(
-            f"malformed frame data near frame {count}: {exc}", path=where, frame=count
+            f"malformed frame data at frame {count}: {exc}", path=where, frame=count
         ) from exc
     if count < n_frames:
         raise C3DParseError(
