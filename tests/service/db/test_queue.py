@@ -6,6 +6,8 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 
+from service.db.engine import make_engine, make_session_factory
+from service.db.migrate import upgrade
 from service.db.models import Clip, Job
 from service.db.queue import JobQueue, begin_write, enqueue_training
 from service.db.repositories import JobRepository
@@ -161,20 +163,24 @@ def test_only_one_training_job_can_be_pending(session_factory, clock):
         enqueue_training(s, now=clock.now, activate="sometimes")
 
 
-def test_sqlite_claim_takes_the_write_lock_at_begin(session_factory, clock, engine):
-    if engine.dialect.name != "sqlite":
-        pytest.skip("SQLite only")
+def test_sqlite_claim_takes_the_write_lock_at_begin(tmp_path, clock):
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    upgrade(url)
+    engine = make_engine(url)
     statements = []
     sa.event.listen(
         engine, "before_cursor_execute", lambda c, cur, stmt, *a: statements.append(stmt)
     )
-    queue = JobQueue(session_factory, clock=clock)
-    queue.enqueue("ingest", {})
-    statements.clear()
-    queue.claim("w1")
+    try:
+        queue = JobQueue(make_session_factory(engine), clock=clock)
+        queue.enqueue("ingest", {})
+        statements.clear()
+        assert queue.claim("w1") is not None
+    finally:
+        engine.dispose()
     assert statements[0] == "BEGIN IMMEDIATE"
     assert statements[1].lstrip().upper().startswith("UPDATE JOB")
-    assert len([s for s in statements if not s.startswith(("BEGIN", "COMMIT"))]) == 1
+    assert [s for s in statements if not s.startswith(("BEGIN", "COMMIT"))] == [statements[1]]
 
 
 def test_begin_write_commits_and_rolls_back(session_factory):
