@@ -1,9 +1,10 @@
 """The web UI in a real browser: Debian's Chromium, driven by Playwright, on a real server.
 
-The page's Content-Security-Policy forbids eval, so every wait_for_function gets a function
-(Playwright runs those without eval). The tests run in file order on one server: the library and upload views first, then search
+The tests run in file order on one server: the library and upload views first, then search
 (before any model exists, so the learned metric falls back to Euclidean), then training, then a
-search under the trained model. Each view is saved as a screenshot in the test's tmp_path.
+search under the trained model. Each view is saved as a screenshot in the test's tmp_path. The
+page's Content-Security-Policy forbids eval, so every wait_for_function gets a function (which
+Playwright runs without eval).
 """
 
 from __future__ import annotations
@@ -137,9 +138,11 @@ def test_label_is_edited_in_place(page, ui_server: Server, seeded: Seed):
     assert _api_clip(ui_server, clip_id)["label"] is None
 
 
-def test_preview_animates_the_selected_clip(page, ui_server: Server, seeded: Seed):
+def test_preview_animates_the_clip_and_downloads_its_file(
+    page, ui_server: Server, seeded: Seed, tmp_path: Path
+):
     clip_id = seeded.ids_with_label("kick_front")[0]
-    _open(page, ui_server, f"#/library?clip={clip_id}")
+    _open(page, ui_server, f"#/library?clip={clip_id}&limit=10")  # a clip of the second page
     page.wait_for_selector("#preview-canvas[data-frame]")
     before = _canvas_frames(page, "#preview-canvas")[0]["frame"]
     image = _canvas_images(page, "#preview-canvas")[0]
@@ -147,6 +150,16 @@ def test_preview_animates_the_selected_clip(page, ui_server: Server, seeded: See
     assert _canvas_frames(page, "#preview-canvas")[0]["frame"] != before
     assert _canvas_images(page, "#preview-canvas")[0] != image
     assert clip_id in page.locator("#clip-preview").inner_text()
+    assert _row(page, clip_id).count() == 0  # shown though it is not on this page
+
+    with page.expect_download() as info:
+        page.click("#clip-preview button:text('Download')")
+    saved = tmp_path / "download"
+    info.value.save_as(saved)
+    with ui_server.client() as client:
+        original = client.get(f"/v1/clips/{clip_id}/file").content
+    assert saved.read_bytes() == original
+    assert info.value.suggested_filename == f"{seeded.clips[clip_id]['name']}.amc"
 
 
 # ----- upload -----

@@ -139,8 +139,26 @@ export function uploadForm(path, form, onProgress) {
   return { promise, abort: () => xhr.abort() };
 }
 
-/** GET a file as a Blob, with the same credentials and errors as `request`. */
-async function blob(path) {
+/** The file name of a Content-Disposition header (RFC 6266 `filename*` first), or null. */
+export function dispositionFilename(header) {
+  if (!header) return null;
+  const extended = /filename\*\s*=\s*UTF-8''([^;]+)/i.exec(header);
+  if (extended) {
+    try {
+      return decodeURIComponent(extended[1].trim());
+    } catch {
+      // fall through to the plain parameter
+    }
+  }
+  const plain = /filename\s*=\s*"?([^";]+)"?/i.exec(header);
+  return plain ? plain[1].trim() : null;
+}
+
+/**
+ * GET a file, with the same credentials and errors as `request`.
+ * @returns {Promise<{blob: Blob, filename: string|null}>}
+ */
+async function download(path) {
   let response;
   try {
     response = await fetch(new URL(path, window.location.origin), { headers: headers() });
@@ -152,7 +170,10 @@ async function blob(path) {
     const detail = data && typeof data === "object" ? data.detail : data;
     throw new ApiError(response.status, describeDetail(detail, response.status), data);
   }
-  return response.blob();
+  return {
+    blob: await response.blob(),
+    filename: dispositionFilename(response.headers.get("Content-Disposition")),
+  };
 }
 
 /** The calls of API.md the page uses, by name. */
@@ -161,7 +182,7 @@ export const api = {
   getClip: (id) => request("GET", `/v1/clips/${encodeURIComponent(id)}`),
   patchClip: (id, changes) =>
     request("PATCH", `/v1/clips/${encodeURIComponent(id)}`, { body: changes }),
-  clipFile: (id) => blob(`/v1/clips/${encodeURIComponent(id)}/file`),
+  clipFile: (id) => download(`/v1/clips/${encodeURIComponent(id)}/file`),
   deleteClip: (id) => request("DELETE", `/v1/clips/${encodeURIComponent(id)}`),
   skeleton: (id, fps = 30, signal) =>
     request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),

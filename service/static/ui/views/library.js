@@ -320,9 +320,10 @@ export function mount(container, params, { navigate }) {
       rememberLabels(page.items);
       if (quiet) refreshRows(page);
       else render(page);
-      if (!quiet && state.selected) {
+      if (!quiet && state.selected && previewFor !== state.selected) {
         const row = state.rows.get(state.selected);
         if (row) showPreview(row.clip);
+        else select(state.selected); // a clip of another page: fetched by itself
       }
     } catch (err) {
       if (err.name === "AbortError") return;
@@ -341,8 +342,11 @@ export function mount(container, params, { navigate }) {
     state.selected = clipId;
     for (const { clip, tr } of state.rows.values()) tr.classList.toggle("selected", clip.id === clipId);
     const row = state.rows.get(clipId);
-    const clip = row ? row.clip : await api.getClip(clipId);
-    showPreview(clip);
+    try {
+      showPreview(row ? row.clip : await api.getClip(clipId));
+    } catch (err) {
+      replace(message, notice("error", `Could not show clip ${clipId}: ${err.message}`));
+    }
   }
 
   let previewFor = null;
@@ -387,7 +391,9 @@ export function mount(container, params, { navigate }) {
         h("dt", { text: "Format" }),
         h("dd", { text: clip.format ?? "—" }),
         h("dt", { text: "Frames" }),
-        h("dd", { text: `${fmtNumber(clip.frames, 0)} at ${fmtNumber(clip.fps, 2)} fps` }),
+        h("dd", {
+          text: clip.frames == null ? "—" : `${fmtNumber(clip.frames, 0)} at ${fmtNumber(clip.fps, 2)} fps`,
+        }),
         h("dt", { text: "Joints" }),
         h(
           "dd",
@@ -419,8 +425,11 @@ export function mount(container, params, { navigate }) {
           title: "The original file, as uploaded",
           onclick: async () => {
             try {
-              const blob = await api.clipFile(clip.id);
-              const link = h("a", { href: URL.createObjectURL(blob), download: clip.name });
+              const { blob, filename } = await api.clipFile(clip.id);
+              const link = h("a", {
+                href: URL.createObjectURL(blob),
+                download: filename ?? `${clip.name}.${clip.format}`,
+              });
               link.click();
               setTimeout(() => URL.revokeObjectURL(link.href), 10_000);
             } catch (err) {

@@ -393,12 +393,18 @@ export function mount(container, params, { navigate }) {
     const other = otherRank.get(result.clip_id);
     const otherName = state.metric === "learned" ? "Euclidean" : "learned";
     let move = null;
-    if (!state.answers.learned || state.answers.learned.metric === state.answers.euclidean.metric) {
-      move = null;
+    if (state.answers.learned.metric === state.answers.euclidean.metric) {
+      move = null; // no model yet: both answers are the Euclidean one
     } else if (other === undefined) {
-      move = h("span.rank-move.new", { text: `not in ${otherName} top ${otherRank.size}` });
+      move = h("span.rank-move.new", {
+        text: `${otherName}: not in top ${otherRank.size}`,
+        title: `The ${otherName} metric does not rank this clip among its ${otherRank.size} nearest`,
+      });
     } else if (other !== rank) {
-      move = h("span.rank-move", { text: `#${other} under ${otherName}` });
+      move = h("span.rank-move", {
+        text: `${otherName}: #${other}`,
+        title: `The ${otherName} metric ranks this clip #${other}`,
+      });
     }
     const card = h(
       "article.card.result-card",
@@ -426,7 +432,8 @@ export function mount(container, params, { navigate }) {
         move,
         h("button.link.small", {
           type: "button",
-          text: "search from this",
+          text: "similar →",
+          title: "Search with this clip as the query",
           onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
         }),
       ),

@@ -270,7 +270,7 @@ export function mount(container, _params, { navigate }) {
     return h(
       "div.answer-clip",
       { dataset: { clipId: clip.id } },
-      h("span.answer-kind", { text: duplicate ? "duplicate" : "queued" }),
+      h("span.answer-kind", { text: duplicate ? "duplicate" : "new clip" }),
       " ",
       badge(clip.status),
       " ",
