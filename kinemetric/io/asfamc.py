@@ -472,9 +472,18 @@ def read_amc(
         diagnostics.append(f"AMC has no frame rate: {DEFAULT_AMC_FPS:g} fps assumed; pass fps=")
     elif not (np.isfinite(fps) and fps > 0):
         raise ValueError(f"fps={fps!r}: expected a positive number")
-    channels, angle_unit = _parse_amc(_lines(data), skeleton, where)
-    positions = _amc_forward_kinematics(skeleton, channels, angle_unit)
-    positions *= _INCH_M / skeleton.length_unit
+    channels, angle_unit, frame_numbers = _parse_amc(_lines(data), skeleton, where)
+    with np.errstate(over="ignore", invalid="ignore"):
+        positions = _amc_forward_kinematics(skeleton, channels, angle_unit)
+        positions *= _INCH_M / skeleton.length_unit
+    finite = np.isfinite(positions).all(axis=(1, 2))
+    if not finite.all():
+        frame = frame_numbers[int(np.argmin(finite))]
+        raise AMCParseError(
+            f"frame {frame}: values so large that the joint positions overflow",
+            path=where,
+            frame=frame,
+        )
     if name is None and path is not None and not path.startswith("<"):
         name = PurePath(path).name  # "<bytes>" is a placeholder, not a file name
     names = ("root", *(b.name for b in skeleton.bones))
@@ -500,8 +509,8 @@ def read_amc(
 
 def _parse_amc(
     lines: list[str], skeleton: ASFSkeleton, where: str
-) -> tuple[dict[str, np.ndarray], str]:
-    """Channel values per bone, shape (n_frames, n_dofs) each, and the angle unit in force."""
+) -> tuple[dict[str, np.ndarray], str, list[int]]:
+    """Channel values per bone, shape (n_frames, n_dofs) each, the angle unit, frame numbers."""
     width = {"root": len(skeleton.root_order)} | {b.name: len(b.dofs) for b in skeleton.bones}
     required = ["root", *(b.name for b in skeleton.bones if b.dofs)]
     values: dict[str, list[str]] = {n: [] for n in width}
@@ -539,7 +548,11 @@ def _parse_amc(
             elif keyword == ":RADIANS":
                 angle_unit = "rad"
             continue
-        if line.isdigit():
+        if line.isascii() and line.isdigit():
+            if len(line) > 18:
+                raise AMCParseError(
+                    f"frame number {line[:20]}... is too large", path=where, line=lineno
+                )
             number = int(line)
             check_complete(lineno)
             if frame is not None and number != frame + 1:
@@ -596,8 +609,11 @@ def _parse_amc(
     for bone_name in required:
         try:
             array = np.array(values[bone_name], dtype=np.float64)
-        except ValueError:
-            array = None
+        except ValueError:  # numpy refused a token: try Python's float, token by token
+            try:
+                array = np.array([float(t) for t in values[bone_name]], dtype=np.float64)
+            except ValueError:
+                array = None
         if array is None or not np.isfinite(array).all():
             _raise_bad_amc_value(
                 bone_name,
@@ -608,7 +624,7 @@ def _parse_amc(
                 where,
             )
         arrays[bone_name] = array.reshape(n_frames, width[bone_name])
-    return arrays, angle_unit
+    return arrays, angle_unit, frame_numbers
 
 
 def _raise_bad_amc_value(

@@ -121,10 +121,20 @@ def read_bvh_text(
     header = text[: match.start()]
     motion_line = header.count("\n") + 1
     skeleton = _parse_hierarchy(header, where)
-    values, fps = _parse_motion(text[match.end() :], motion_line, skeleton, where)
+    values, fps, frame_lines = _parse_motion(text[match.end() :], motion_line, skeleton, where)
 
     diagnostics: list[str] = []
-    positions = _forward_kinematics(skeleton, values)  # (n_frames, n_joints, 3), file units
+    with np.errstate(over="ignore", invalid="ignore"):
+        positions = _forward_kinematics(skeleton, values)  # (n_frames, n_joints, 3), file units
+    finite = np.isfinite(positions).all(axis=(1, 2))
+    if not finite.all():
+        bad = int(np.argmin(finite))
+        raise BVHParseError(
+            "offsets or positions so large that the joint positions overflow",
+            path=where,
+            line=frame_lines[bad],
+            frame=bad,
+        )
     scale, unit_name = _length_scale(skeleton, positions, units, diagnostics)
     positions *= scale
     up = up_axis or _guess_up_axis(positions, skeleton.parents, diagnostics)
@@ -271,9 +281,13 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
             if i + 1 >= n_tokens:
                 raise fail(f"CHANNELS of {owner}: expected a channel count", i + 1)
             count_tok = tokens[i + 1]
-            if not count_tok.isdigit() or int(count_tok) > 6:
+            if not (count_tok.isascii() and count_tok.isdigit()) or int(count_tok[-3:]) > 6:
                 raise fail(f"CHANNELS of {owner}: expected a count 0-6, got {count_tok!r}", i + 1)
-            count = int(count_tok)
+            count = int(count_tok[-3:])
+            if len(count_tok.lstrip("0")) > 1:
+                raise fail(
+                    f"CHANNELS of {owner}: expected a count 0-6, got {count_tok[:20]!r}", i + 1
+                )
             names: list[str] = []
             for k in range(count):
                 t = i + 2 + k
@@ -312,7 +326,7 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
 
 def _parse_motion(
     body: str, motion_line: int, skel: _Skeleton, where: str
-) -> tuple[np.ndarray, float]:
+) -> tuple[np.ndarray, float, list[int]]:
     lines = body.split("\n")  # lines[0] is the rest of the MOTION line
     n_channels = skel.n_channels
     header_values: dict[str, tuple[str, int]] = {}
@@ -332,7 +346,7 @@ def _parse_motion(
         k += 1
 
     frames_text, frames_line = header_values["Frames"]
-    if not frames_text.isdigit():
+    if not (frames_text.isascii() and frames_text.isdigit()) or len(frames_text) > 18:
         raise BVHParseError(
             f"Frames: expected a whole number, got {frames_text!r}", path=where, line=frames_line
         )
@@ -384,10 +398,28 @@ def _parse_motion(
     try:
         values = np.array(flat, dtype=np.float64)
     except ValueError:
-        values = None
-    if values is None or not np.isfinite(values).all():
+        values = _slow_values(numbered, motion_line, where)
+    if not np.isfinite(values).all():
         _raise_bad_value(numbered, motion_line, where)
-    return values.reshape(n_frames, n_channels), _fps_from_frame_time(frame_time_s)
+    frame_lines = [motion_line + r for r, _ in numbered]
+    return values.reshape(n_frames, n_channels), _fps_from_frame_time(frame_time_s), frame_lines
+
+
+def _slow_values(numbered: list[tuple[int, list[str]]], motion_line: int, where: str) -> np.ndarray:
+    """Convert token by token with ``float`` (numpy refused one); raise at the first bad one."""
+    out: list[float] = []
+    for count, (r, row) in enumerate(numbered):
+        for column, tok in enumerate(row, start=1):
+            try:
+                out.append(float(tok))
+            except ValueError as exc:
+                raise BVHParseError(
+                    f"channel value {column} {tok[:30]!r} is not a number",
+                    path=where,
+                    line=motion_line + r,
+                    frame=count,
+                ) from exc
+    return np.array(out, dtype=np.float64)
 
 
 def _fps_from_frame_time(frame_time_s: float) -> float:

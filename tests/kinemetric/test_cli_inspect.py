@@ -1,0 +1,84 @@
+"""``kinemetric inspect``: text and JSON descriptions, and errors on stderr with exit code 1."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pytest
+
+from kinemetric.commands.inspect import register
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def run(argv: list[str]) -> int:
+    """Parse ``argv`` with a parser holding only ``inspect`` and run it."""
+    parser = argparse.ArgumentParser(prog="kinemetric")
+    register(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_text_output_of_a_bvh(capsys):
+    assert run(["inspect", str(DATA / "tiny.bvh")]) == 0
+    out = capsys.readouterr().out
+    assert "format:      bvh" in out
+    assert "joints:      4: Hips Spine Head LeftLeg" in out
+    assert "units:       cm" in out and "fps:         25" in out and "frames:      3" in out
+    assert "duration:    0.120 s" in out
+    assert "ZXY x1" in out and "centimetres" in out
+    # tiny.bvh is no full body: the mapping says what is missing.
+    assert "mapping:     none:" in out and "lsho" in out
+
+
+def test_json_output_of_an_amc(capsys):
+    code = run(["inspect", str(DATA / "tiny.amc"), "--skeleton", str(DATA / "tiny.asf"), "--json"])
+    assert code == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["format"] == "amc" and info["frames"] == 3 and info["fps"] == 120.0
+    assert info["joints"] == ["root", "lowerback", "lfemur", "head", "ltibia"]
+    assert info["units"] == "inch*0.45" and info["up_axis"] == "y"
+    assert info["mapping"] is None and "lsho" in info["mapping_missing"]
+    assert any("120 fps" in d for d in info["diagnostics"])
+
+
+@pytest.mark.realdata
+def test_real_clip_shows_the_canonical_mapping(capsys, mocap_dev):
+    path = mocap_dev / "bandai_namco" / "dash" / "dataset-1_dash_normal_001.bvh"
+    assert run(["inspect", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_joints"] == 22 and info["frames"] == 20 and info["fps"] == 30.0
+    assert info["mapping"]["lsho"] == "UpperArm_L" and info["mapping"]["root"] == "Hips"
+
+
+def test_parse_error_goes_to_stderr_with_exit_code_1(capsys, tmp_path):
+    bad = tmp_path / "bad.bvh"
+    bad.write_bytes((DATA / "tiny.bvh").read_bytes().replace(b"Frames: 3", b"Frames: 4"))
+    assert run(["inspect", str(bad)]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert "bad.bvh" in captured.err and "4 frames" in captured.err
+
+
+def test_unknown_format_and_missing_file_exit_1(capsys, tmp_path):
+    junk = tmp_path / "notes.txt"
+    junk.write_text("hello")
+    assert run(["inspect", str(junk)]) == 1
+    assert "unknown motion format" in capsys.readouterr().err
+    assert run(["inspect", str(tmp_path / "missing.bvh")]) == 1
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_amc_without_skeleton_exit_1(capsys):
+    assert run(["inspect", str(DATA / "tiny.amc")]) == 1
+    assert "skeleton" in capsys.readouterr().err
+
+
+def test_through_the_kinemetric_command(capsys):
+    from kinemetric.cli import main
+
+    assert main(["inspect", str(DATA / "tiny.bvh"), "--json", "--units", "m"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["units"] == "m" and info["diagnostics"] == []
