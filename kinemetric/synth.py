@@ -18,7 +18,10 @@ facing +Z at rest with its left side on +X). The exports describe exactly the sa
   ltoes … lowerback upperback thorax lowerneck upperneck head lclavicle lhumerus lradius lwrist
   lhand …``), ``:units length`` (0.45 as HDM05 by default) and ``angle deg``, a per-bone ``axis``
   (zero, or random for tests);
-- :meth:`SyntheticMotion.to_joint_array`: the project's NPZ/JSON joint arrays.
+- :meth:`SyntheticMotion.to_joint_array`: the project's NPZ/JSON joint arrays;
+- :meth:`SyntheticMotion.marker_trajectories` and :meth:`SyntheticMotion.to_c3d`: markers of the
+  Plug-in Gait or HDM05/CMU sets (:mod:`kinemetric.io.markersets`) rigidly attached to the
+  segments, written as C3D.
 
 Read back through :func:`kinemetric.io.load_motion` and mapped by
 :func:`kinemetric.io.to_canonical`, the BVH and the ASF/AMC give
@@ -610,6 +613,116 @@ class SyntheticMotion:
             for bone, angles in per_bone.items():
                 amc.append(f"{bone} " + " ".join(f"{v:.9f}" for v in angles[f]))
         return "\n".join(asf) + "\n", "\n".join(amc) + "\n"
+
+    # ----------------------------------------------------------------------------------------
+    # Markers and C3D
+
+    def marker_trajectories(self, marker_set: str = "plug-in-gait") -> dict[str, np.ndarray]:
+        """Markers rigidly attached to the segments, as a motion-capture system would see them.
+
+        Parameters
+        ----------
+        marker_set : {"plug-in-gait", "plug-in-gait-sacr", "hdm05-cmu", "canonical"}
+            Which labels and pelvis markers to produce; ``"canonical"`` gives one point per
+            canonical joint, labelled with its canonical name, at the skeleton joint.
+
+        Returns
+        -------
+        dict of str to ndarray of shape (n_frames, 3)
+            Marker label -> world position in metres, Y-up.
+
+        Notes
+        -----
+        The markers are placed so that the joint-centre rules of :mod:`kinemetric.io.markersets`
+        invert exactly for the hips (Harrington, with a pelvis depth of 0.16 m), wrists, neck
+        and head, and up to the limb's rotation for knees, ankles, elbows (42-57 mm lateral of
+        the joint in the proximal segment's frame) and shoulders (50 mm above, in the clavicle's
+        frame). The C3D root is the midpoint of the hip centres, not ``Hips``.
+        """
+        pos, rot = self._fk
+        if marker_set == "canonical":
+            return {c: pos[:, _J[j]].copy() for c, j in CANONICAL_SOURCE_JOINTS.items()}
+        pelvis_names = {
+            "plug-in-gait": ("LASI", "RASI", "LPSI", "RPSI"),
+            "plug-in-gait-sacr": ("LASI", "RASI", "LPSI", "RPSI"),
+            "hdm05-cmu": ("LFWT", "RFWT", "LBWT", "RBWT"),
+        }.get(marker_set)
+        if pelvis_names is None:
+            raise ValueError(
+                f"marker_set={marker_set!r}: expected 'plug-in-gait', 'plug-in-gait-sacr', "
+                "'hdm05-cmu' or 'canonical'"
+            )
+
+        def attach(joint: str, frame_joint: str, offset) -> np.ndarray:
+            return pos[:, _J[joint]] + rot[:, _J[frame_joint]] @ np.asarray(offset, dtype=float)
+
+        hip = self.skeleton.offsets[_J["LeftUpLeg"]]  # left hip centre in the Hips frame
+        lateral = hip[0]
+        width = (lateral - 0.0073) / 0.33  # Harrington's z = 0.33 PW + 7.3 mm, inverted
+        depth = 0.16
+        ap, vertical = -0.24 * depth - 0.0099, -0.30 * width - 0.0109
+        origin = hip - np.array([lateral, vertical, ap])  # mid-ASIS in the Hips frame
+        ex, ez = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
+        pelvis = (
+            origin + 0.5 * width * ex,
+            origin - 0.5 * width * ex,
+            origin - depth * ez + 0.045 * ex,
+            origin - depth * ez - 0.045 * ex,
+        )
+        markers = {n: attach("Hips", "Hips", p) for n, p in zip(pelvis_names, pelvis, strict=True)}
+        if marker_set == "plug-in-gait-sacr":
+            markers["SACR"] = 0.5 * (markers.pop("LPSI") + markers.pop("RPSI"))
+        for side, sign in (("L", 1.0), ("R", -1.0)):
+            s = "Left" if side == "L" else "Right"
+            markers[f"{side}KNE"] = attach(f"{s}Leg", f"{s}UpLeg", (sign * 0.057, 0, 0))
+            markers[f"{side}ANK"] = attach(f"{s}Foot", f"{s}Leg", (sign * 0.042, 0, 0))
+            markers[f"{side}ELB"] = attach(f"{s}ForeArm", f"{s}Arm", (sign * 0.042, 0, 0))
+            markers[f"{side}WRA"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, 0.02))
+            markers[f"{side}WRB"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, -0.02))
+            markers[f"{side}SHO"] = attach(f"{s}Arm", f"{s}Shoulder", (0, 0.05, 0))
+            markers[f"{side}FHD"] = attach("Head", "Head", (sign * 0.07, 0.0, 0.09))
+            markers[f"{side}BHD"] = attach("Head", "Head", (sign * 0.07, 0.0, -0.09))
+            markers[f"{side}TOE"] = attach(f"{s}ToeBase", f"{s}ToeBase", (0, 0, 0.03))
+            markers[f"{side}HEE"] = attach(f"{s}Foot", f"{s}Foot", (0, -0.03, -0.05))
+            markers[f"{side}FIN"] = attach(f"{s}HandIndex1", f"{s}HandIndex1", (0, -0.03, 0))
+        markers["C7"] = attach("Neck", "Spine1", (0, 0, -0.08))
+        markers["CLAV"] = attach("Neck", "Spine1", (0, 0, 0.08))
+        markers["T10"] = attach("Spine1", "Spine", (0, 0, -0.12))
+        markers["STRN"] = attach("Spine1", "Spine", (0, 0, 0.12))
+        return markers
+
+    def to_c3d(
+        self,
+        *,
+        marker_set: str = "plug-in-gait",
+        units: str = "mm",
+        up_axis: str = "z",
+        subject: str | None = None,
+    ) -> bytes:
+        """Write :meth:`marker_trajectories` as a C3D file.
+
+        Parameters
+        ----------
+        marker_set : str, default "plug-in-gait"
+            See :meth:`marker_trajectories`.
+        units : {"mm", "cm", "m"}, default "mm"
+            ``POINT:UNITS`` of the stored coordinates.
+        up_axis : {"z", "y"}, default "z"
+            Store Z-up (as most C3D files are) or Y-up.
+        subject : str, optional
+            Prefix every label with ``"<subject>:"``, as Vicon Nexus does.
+
+        Returns
+        -------
+        bytes
+            A C3D file that :func:`kinemetric.io.c3d.read_c3d` reads back.
+        """
+        from kinemetric.io.c3d import write_c3d
+
+        markers = self.marker_trajectories(marker_set)
+        if subject:
+            markers = {f"{subject}:{k}": v for k, v in markers.items()}
+        return write_c3d(markers, fps=self.fps, units=units, up_axis=up_axis)
 
     def _segment(self, end: str) -> tuple[np.ndarray, int]:
         """Rest vector (metres) of the segment ending at ``end``, and its start joint index."""

@@ -32,6 +32,7 @@ import io
 import os
 import struct
 import warnings
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -40,7 +41,7 @@ from kinemetric.io.markersets import MARKER_SETS, closest_marker_set, match_mark
 from kinemetric.io.motion import Motion
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 
-__all__ = ["marker_set_mapping", "read_c3d"]
+__all__ = ["marker_set_mapping", "read_c3d", "write_c3d"]
 
 
 _UNIT_TO_M = {"mm": 0.001, "cm": 0.01, "dm": 0.1, "m": 1.0, "in": 0.0254, "inch": 0.0254}
@@ -155,6 +156,93 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
         diagnostics=tuple(diagnostics),
         name=os.path.basename(path) if path else None,
     )
+
+
+def write_c3d(
+    trajectories: Mapping[str, np.ndarray],
+    *,
+    fps: float,
+    units: str = "mm",
+    up_axis: str = "z",
+    missing: Mapping[str, np.ndarray] | None = None,
+    point_scale: float = -1.0,
+    analog_channels: int = 0,
+) -> bytes:
+    """Encode labelled marker trajectories as a C3D file (through py-c3d's writer).
+
+    Parameters
+    ----------
+    trajectories : mapping of str to ndarray of shape (n_frames, 3)
+        Marker label -> positions in metres, Y-up, right-handed; every array has the same
+        ``n_frames``.
+    fps : float
+        Frame rate, written to ``POINT:RATE``.
+    units : {"mm", "cm", "m"}, default "mm"
+        The unit of the stored coordinates (``POINT:UNITS``).
+    up_axis : {"z", "y"}, default "z"
+        Store Z-up (``(x, y, z) -> (x, -z, y)``, the inverse of the reader's rotation) or Y-up.
+    missing : mapping of str to ndarray of shape (n_frames,) of bool, optional
+        Samples to write as invalid (residual -1, coordinates 0), as a gap in the capture.
+    point_scale : float, default -1.0
+        ``POINT:SCALE``: negative stores floats, positive stores int16 steps of that size.
+    analog_channels : int, default 0
+        Analog channels per frame, filled with zeros, at the point rate.
+
+    Returns
+    -------
+    bytes
+        An Intel-format C3D file that :func:`read_c3d` reads back.
+    """
+    import c3d
+
+    if units not in ("mm", "cm", "m"):
+        raise ValueError(f"units={units!r}: expected 'mm', 'cm' or 'm'")
+    if up_axis not in ("z", "y"):
+        raise ValueError(f"up_axis={up_axis!r}: expected 'z' or 'y'")
+    if not trajectories:
+        raise ValueError("trajectories is empty: a C3D file needs at least one marker")
+    labels = list(trajectories)
+    xyz = np.stack([np.asarray(trajectories[k], dtype=np.float64) for k in labels], axis=1)
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.shape[0] < 1:
+        raise ValueError(f"trajectories must be (n_frames, 3) arrays, got stacked {xyz.shape}")
+    xyz = xyz / _UNIT_TO_M[units]
+    if up_axis == "z":
+        xyz = np.stack([xyz[..., 0], -xyz[..., 2], xyz[..., 1]], axis=-1)
+    invalid = np.zeros(xyz.shape[:2], dtype=bool)  # (n_frames, n_markers)
+    for label, mask in (missing or {}).items():
+        invalid[:, labels.index(label)] = np.asarray(mask, dtype=bool)
+    invalid |= ~np.isfinite(xyz).all(axis=2)
+    if point_scale > 0:
+        largest = float(np.abs(np.where(invalid[..., None], 0.0, xyz)).max())
+        if largest / point_scale > 32767:
+            raise ValueError(
+                f"point_scale={point_scale}: a coordinate of {largest:.6g} {units} does not fit "
+                "in int16 steps; use a larger scale or float storage (point_scale < 0)"
+            )
+    elif point_scale == 0:
+        raise ValueError("point_scale=0: use a negative value (floats) or a positive step")
+    writer = c3d.Writer(
+        point_rate=float(fps),
+        analog_rate=float(fps) if analog_channels else 0.0,
+        point_scale=float(point_scale),
+        point_units=units.ljust(4),
+    )
+    writer.set_point_labels(labels)
+    if analog_channels:
+        writer.set_analog_labels([f"A{i}" for i in range(analog_channels)])
+    frames = []
+    analog = np.zeros((analog_channels, 1), dtype=np.float32)
+    for f in range(xyz.shape[0]):
+        points = np.zeros((len(labels), 5), dtype=np.float32)  # x, y, z, residual, cameras
+        points[:, :3] = np.where(invalid[f, :, None], 0.0, xyz[f])
+        points[invalid[f], 3] = -1.0
+        frames.append((points, analog))
+    writer.add_frames(frames)
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # py-c3d warns about optional parameters it fills in
+        writer.write(buf)
+    return buf.getvalue()
 
 
 def marker_set_mapping(motion: Motion) -> dict[str, str] | None:

@@ -184,3 +184,17 @@ def test_side_is_drawn_from_the_seed_when_not_given():
     sides = {generate("kick", seed=s, n_frames=2).params["side"] for s in range(12)}
     assert sides == {"Left", "Right"}
     assert generate("kick", seed=0, n_frames=2, side="Right").params["side"] == "Right"
+
+
+def test_marker_trajectories_are_rigid_on_their_segments():
+    motion = generate("kick", seed=2, n_frames=30, noise=0.03)
+    markers = motion.marker_trajectories("hdm05-cmu")
+    assert {"LFWT", "RFWT", "LBWT", "RBWT", "LKNE", "RWRB", "C7", "CLAV"} <= set(markers)
+    knee = motion.positions[:, J["LeftLeg"]]
+    hip = motion.positions[:, J["LeftUpLeg"]]
+    # LKNE rides on the thigh: its distances to the hip and knee centres never change.
+    for centre in (knee, hip):
+        distance = np.linalg.norm(markers["LKNE"] - centre, axis=-1)
+        np.testing.assert_allclose(distance, distance[0], atol=1e-9)
+    with pytest.raises(ValueError, match="marker_set"):
+        motion.marker_trajectories("qualisys")

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import io
-import warnings
-
-import c3d
 import numpy as np
+
+from kinemetric.io.c3d import write_c3d as c3d_writer
 
 # Standing pose, Y-up metres, facing +z, the subject's left on +x.
 # The pelvis is level: PSIS at ASIS height, so the Harrington frame is the world frame.
@@ -102,103 +100,28 @@ def write_c3d(
     *,
     fps: float = 100.0,
     units: str = "mm",
-    scale_to_units: float = 1000.0,
     z_up: bool = True,
     missing: dict[str, np.ndarray] | None = None,
     point_scale: float = -1.0,
     n_analog: int = 0,
 ) -> bytes:
-    """Encode Y-up metre trajectories as a C3D file through py-c3d's writer.
+    """:func:`kinemetric.io.c3d.write_c3d` with test defaults; any 4-letter ``units`` label.
 
-    Parameters
-    ----------
-    trajectories : label -> (n_frames, 3) positions in metres, Y-up.
-    units : the POINT:UNITS string written; ``scale_to_units`` converts metres to it.
-    z_up : store the coordinates Z-up (as most C3D files are).
-    missing : label -> boolean mask (n_frames,) of samples written as invalid (residual -1).
-    point_scale : negative for float storage, positive for int16 storage with that scale.
-    n_analog : analog channels per frame (filled with zeros), to exercise frame layouts.
+    A label the writer does not know (``"furl"``) is written over ``mm`` in the parameter
+    section, so the reader's unit check can be tested.
     """
-    labels = list(trajectories)
-    n_frames = len(next(iter(trajectories.values())))
-    xyz = np.stack([trajectories[k] for k in labels], axis=1) * scale_to_units
-    if z_up:
-        xyz = y_up_to_z_up(xyz)
-    writer = c3d.Writer(
-        point_rate=fps,
-        analog_rate=fps if n_analog else 0.0,
+    known = units if units in ("mm", "cm", "m") else "mm"
+    data = c3d_writer(
+        trajectories,
+        fps=fps,
+        units=known,
+        up_axis="z" if z_up else "y",
+        missing=missing,
         point_scale=point_scale,
-        point_units=units.ljust(4),
+        analog_channels=n_analog,
     )
-    writer.set_point_labels(labels)
-    if n_analog:
-        writer.set_analog_labels([f"A{i}" for i in range(n_analog)])
-    frames = []
-    for f in range(n_frames):
-        points = np.zeros((len(labels), 5), dtype=np.float32)
-        points[:, :3] = xyz[f]
-        points[:, 3] = 0.0  # residual 0: a valid (modelled) sample
-        for k, mask in (missing or {}).items():
-            if mask[f]:
-                points[labels.index(k), :3] = 0.0
-                points[labels.index(k), 3] = -1.0
-        analog = np.zeros((n_analog, 1), dtype=np.float32)
-        frames.append((points, analog))
-    writer.add_frames(frames)
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        writer.write(buf)
-    return buf.getvalue()
-
-
-def virtual_markers(motion, *, pelvis: str = "pig") -> dict[str, np.ndarray]:
-    """Plug-in Gait style markers (Y-up metres) rigidly attached to a synthetic motion's segments.
-
-    Markers sit where the reader's joint-centre rules invert exactly for the hips (Harrington),
-    wrists, neck and head, and approximately (lateral offsets turned with the limb) for knees,
-    ankles, elbows and shoulders. ``pelvis``: ``"pig"`` (ASIS/PSIS), ``"sacr"`` (ASIS + SACR) or
-    ``"hdm05"`` (LFWT RFWT LBWT RBWT).
-    """
-    from kinemetric.synth import JOINT_NAMES
-
-    j = {n: i for i, n in enumerate(JOINT_NAMES)}
-    pos, rot = motion._fk  # world positions and orientations of every joint
-
-    def attach(joint: str, frame_joint: str, offset) -> np.ndarray:
-        return pos[:, j[joint]] + rot[:, j[frame_joint]] @ np.asarray(offset, dtype=float)
-
-    skel = motion.skeleton
-    hip = skel.offsets[j["LeftUpLeg"]]  # left hip centre in the pelvis (Hips) frame
-    lateral = hip[0]
-    width = (lateral - 0.0073) / 0.33
-    depth = 0.16
-    ap, vertical = -0.24 * depth - 0.0099, -0.30 * width - 0.0109
-    origin = hip - np.array([lateral, vertical, ap])  # mid-ASIS in the Hips frame
-    ex, ez = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
-    pelvis_points = {
-        "LASI": origin + 0.5 * width * ex,
-        "RASI": origin - 0.5 * width * ex,
-        "LPSI": origin - depth * ez + 0.045 * ex,
-        "RPSI": origin - depth * ez - 0.045 * ex,
-    }
-    markers = {k: attach("Hips", "Hips", v) for k, v in pelvis_points.items()}
-    if pelvis == "sacr":
-        markers["SACR"] = 0.5 * (markers.pop("LPSI") + markers.pop("RPSI"))
-    elif pelvis == "hdm05":
-        markers = {HDM05_PELVIS[k]: v for k, v in markers.items()}
-    for side, sign in (("L", 1.0), ("R", -1.0)):
-        s = "Left" if side == "L" else "Right"
-        markers[f"{side}KNE"] = attach(f"{s}Leg", f"{s}UpLeg", (sign * 0.057, 0, 0))
-        markers[f"{side}ANK"] = attach(f"{s}Foot", f"{s}Leg", (sign * 0.042, 0, 0))
-        markers[f"{side}ELB"] = attach(f"{s}ForeArm", f"{s}Arm", (sign * 0.042, 0, 0))
-        markers[f"{side}WRA"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, 0.02))
-        markers[f"{side}WRB"] = attach(f"{s}Hand", f"{s}ForeArm", (0, 0, -0.02))
-        markers[f"{side}SHO"] = attach(f"{s}Arm", f"{s}Shoulder", (0, 0.05, 0))
-        markers[f"{side}FHD"] = attach("Head", "Head", (sign * 0.07, 0.0, 0.09))
-        markers[f"{side}BHD"] = attach("Head", "Head", (sign * 0.07, 0.0, -0.09))
-        markers[f"{side}TOE"] = attach(f"{s}ToeBase", f"{s}ToeBase", (0, 0, 0.03))
-    markers["C7"] = attach("Neck", "Spine1", (0, 0, -0.08))
-    markers["CLAV"] = attach("Neck", "Spine1", (0, 0, 0.08))
-    markers["T10"] = attach("Spine1", "Spine", (0, 0, -0.12))
-    return markers
+    if known != units:
+        data_start = 512 * (data[16] + 256 * data[17] - 1)  # header word 9: first data block
+        at = data.find(b"mm  ", 512, data_start)
+        data = data[:at] + units.ljust(4)[:4].encode() + data[at + 4 :]
+    return data

@@ -115,10 +115,10 @@ def test_canonical_set_is_tried_before_marker_sets():
     assert "marker set 'canonical'" in motion.diagnostics
 
 
-@pytest.mark.parametrize(("units", "scale"), [("mm", 1000.0), ("cm", 100.0), ("m", 1.0)])
-def test_units_are_converted_to_metres(units, scale):
+@pytest.mark.parametrize("units", ["mm", "cm", "m"])
+def test_units_are_converted_to_metres(units):
     tr = moving(CANONICAL_STANDING, 2)
-    motion = read_c3d(write_c3d(tr, units=units, scale_to_units=scale))
+    motion = read_c3d(write_c3d(tr, units=units))
     np.testing.assert_allclose(motion.positions[0, 0], CANONICAL_STANDING["root"], atol=1e-6)
     assert motion.source_units == units
 
@@ -276,17 +276,18 @@ def test_load_motion_sniffs_c3d_and_maps_to_canonical():
 
 
 @pytest.mark.parametrize(
-    ("kind", "pelvis"),
-    [("walk", "pig"), ("turn", "sacr"), ("run", "hdm05"), ("wave", "pig"), ("kick", "pig"),
-     ("raise_hand", "hdm05"), ("bow", "pig")],
+    ("kind", "marker_set"),
+    [("walk", "plug-in-gait"), ("turn", "plug-in-gait-sacr"), ("run", "hdm05-cmu"),
+     ("wave", "plug-in-gait"), ("kick", "plug-in-gait"), ("raise_hand", "hdm05-cmu"),
+     ("bow", "plug-in-gait")],
 )  # fmt: skip
-def test_markers_on_a_moving_synthetic_body_give_its_joint_centres(kind, pelvis):
+def test_markers_on_a_moving_synthetic_body_give_its_joint_centres(kind, marker_set):
     from kinemetric.synth import generate
 
-    from .synth_files import virtual_markers
-
     body = generate(kind, seed=3, n_frames=45, noise=0.02)
-    motion = read_c3d(write_c3d(virtual_markers(body, pelvis=pelvis), fps=body.fps))
+    motion = read_c3d(body.to_c3d(marker_set=marker_set, subject="Actor01"))
+    assert f"marker set {marker_set!r}" in motion.diagnostics
+    assert motion.fps == body.fps
     truth = body.canonical_positions()
     hips = truth[:, [_index("lhip"), _index("rhip")]]
     truth[:, 0] = hips.mean(axis=1)  # the C3D root is the midpoint of the hip centres
@@ -294,3 +295,24 @@ def test_markers_on_a_moving_synthetic_body_give_its_joint_centres(kind, pelvis)
     np.testing.assert_allclose(motion.positions[:, exact], truth[:, exact], atol=1e-4)
     error = np.linalg.norm(motion.positions - truth, axis=-1)  # (n_frames, 15)
     assert error.max() < 0.03  # offset rules for knees, ankles, elbows (hinge) and shoulders
+
+
+def test_canonical_points_of_a_synthetic_body_read_back_exactly():
+    from kinemetric.synth import generate
+
+    body = generate("punch", seed=1, n_frames=20)
+    for units, up_axis in (("m", "y"), ("cm", "z")):
+        motion = read_c3d(body.to_c3d(marker_set="canonical", units=units, up_axis=up_axis))
+        np.testing.assert_allclose(motion.positions, body.canonical_positions(), atol=1e-5)
+
+
+def test_writer_refuses_what_it_cannot_store():
+    from kinemetric.io.c3d import write_c3d
+
+    tr = moving(CANONICAL_STANDING, 2)
+    with pytest.raises(ValueError, match="int16"):
+        write_c3d(tr, fps=100, point_scale=0.01)  # 1.65 m = 165000 steps of 0.01 mm
+    with pytest.raises(ValueError, match="units"):
+        write_c3d(tr, fps=100, units="inch")
+    with pytest.raises(ValueError, match="empty"):
+        write_c3d({}, fps=100)
