@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from kinemetric.errors import BVHParseError
@@ -203,6 +206,49 @@ def test_crlf_and_latin1_names():
 # ------------------------------------------------------------------------ independent library
 
 
+ORDERS = ["".join(p) for p in itertools.permutations("XYZ")]
+
+
+@st.composite
+def random_skeletons(draw):
+    """A random tree with a random rotation order (and sometimes positions) per joint."""
+    n_joints = draw(st.integers(1, 7))
+    joints = []
+    for j in range(n_joints):
+        parent = -1 if j == 0 else draw(st.integers(0, j - 1))
+        order = draw(st.sampled_from(ORDERS))
+        rotations = tuple(f"{a}rotation" for a in order[: draw(st.integers(0, 3))])
+        positions = ("Xposition", "Yposition", "Zposition") if j == 0 or draw(st.booleans()) else ()
+        channels = positions + rotations if draw(st.booleans()) else rotations + positions
+        offset = tuple(draw(st.floats(-50, 50)) for _ in range(3))
+        joints.append(BVHJoint(f"j{j}", parent, offset, channels, end_site=(0.0, 5.0, 0.0)))
+    n_frames = draw(st.integers(1, 4))
+    n_channels = sum(len(j.channels) for j in joints)
+    values = np.array(
+        draw(
+            st.lists(
+                st.floats(-180, 180), min_size=n_frames * n_channels, max_size=n_frames * n_channels
+            )
+        )  # fmt: skip
+    ).reshape(n_frames, n_channels)
+    return joints, values
+
+
+@settings(max_examples=60, deadline=None)
+@given(skeleton=random_skeletons())
+def test_written_random_skeleton_reads_back_as_independent_fk(skeleton):
+    joints, values = skeleton
+    text = bvh_text(joints, values)
+    names, ref = reference_fk(text)
+    motion = read_bvh_text(text, units="m", up_axis="y")
+    assert list(motion.joint_names) == names
+    assert motion.channel_orders == {
+        j.name: "".join(c[0] for c in j.channels if c.endswith("rotation")) for j in joints
+    }
+    np.testing.assert_allclose(motion.positions, ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")  # bvhio's own import of glm
 @pytest.mark.parametrize("naming", ["mixamo", "bandai"])
 def test_generated_bodies_agree_with_bvhio(tmp_path, naming):
     import bvhio  # the dev extra: a missing install fails, it does not skip
@@ -227,6 +273,7 @@ def _bvhio_positions(bvhio, path, motion) -> np.ndarray:
     return out
 
 
+@pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")
 @pytest.mark.realdata
 def test_bandai_dash_agrees_with_bvhio_and_keeps_joint_root_motion(bandai_dash):
     import bvhio  # the dev extra: a missing install fails, it does not skip
