@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from kinemetric.io import load_motion, to_canonical
 from kinemetric.io.joints import read_joint_array
@@ -198,3 +200,21 @@ def test_marker_trajectories_are_rigid_on_their_segments():
         np.testing.assert_allclose(distance, distance[0], atol=1e-9)
     with pytest.raises(ValueError, match="marker_set"):
         motion.marker_trajectories("qualisys")
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    kind=st.sampled_from(MOTION_KINDS),
+    seed=st.integers(0, 2**31 - 1),
+    order_seed=st.integers(0, 1000),
+    speed=st.floats(0.5, 2.0),
+    style=st.floats(-1.0, 1.0),
+)
+def test_random_motions_round_trip_through_both_exports(kind, seed, order_seed, speed, style):
+    motion = generate(kind, seed=seed, n_frames=12, speed=speed, style=style, noise=0.05)
+    truth = motion.canonical_positions()
+    bvh = load_motion(motion.to_bvh(channel_order="random", seed=order_seed).encode())
+    np.testing.assert_allclose(to_canonical(bvh).positions, truth, atol=1e-6)
+    asf, amc = motion.to_asf_amc(random_axes=True, seed=order_seed)
+    amc_motion = load_motion(amc.encode(), skeleton=asf.encode(), fps=motion.fps)
+    np.testing.assert_allclose(to_canonical(amc_motion).positions, truth, atol=1e-6)

@@ -252,3 +252,30 @@ def test_truncated_or_mutated_files_parse_or_raise_parse_error(which, cut, flips
     else:
         assert np.isfinite(motion.positions).all()
         assert motion.positions.shape[1] == len(motion.joint_names)
+
+
+@st.composite
+def _forests(draw):
+    n_joints = draw(st.integers(1, 8))
+    parents = [-1] + [draw(st.integers(-1, j - 1)) for j in range(1, n_joints)]
+    n_frames = draw(st.integers(1, 6))
+    values = draw(
+        st.lists(
+            st.floats(-1e3, 1e3, allow_nan=False, width=64),
+            min_size=n_frames * n_joints * 3,
+            max_size=n_frames * n_joints * 3,
+        )
+    )
+    positions = np.array(values).reshape(n_frames, n_joints, 3)
+    fps = draw(st.floats(0.5, 1000.0))
+    return Motion(positions, tuple(f"j{i}" for i in range(n_joints)), tuple(parents), fps, "x")
+
+
+@settings(max_examples=60, deadline=None)
+@given(motion=_forests(), encoding=st.sampled_from(["npz", "json"]))
+def test_round_trip_property(motion, encoding):
+    writer = write_joint_array_npz if encoding == "npz" else write_joint_array_json
+    back = read_joint_array(writer(motion))
+    np.testing.assert_array_equal(back.positions, motion.positions)
+    assert back.parents == motion.parents and back.joint_names == motion.joint_names
+    assert back.fps == motion.fps
