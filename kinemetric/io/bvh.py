@@ -35,7 +35,7 @@ import numpy as np
 
 from kinemetric.errors import BVHParseError
 from kinemetric.io.motion import Motion
-from kinemetric.io.rotations import axis_rotation
+from kinemetric.io.rotations import euler_matrices
 
 __all__ = ["UNIT_SCALES_M", "read_bvh", "read_bvh_text"]
 
@@ -552,10 +552,7 @@ def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
     local[:] = np.eye(3)
     for axes, (members, member_cols) in groups.items():
         angles = np.deg2rad(values[:, np.asarray(member_cols)])  # (n_frames, n_members, n_axes)
-        rot = axis_rotation(axes[0], angles[..., 0])
-        for k in range(1, len(axes)):
-            rot = rot @ axis_rotation(axes[k], angles[..., k])
-        local[:, members] = rot
+        local[:, members] = euler_matrices(angles, axes)
 
     depth = [0] * n_joints
     for j, parent in enumerate(skel.parents):

@@ -56,19 +56,74 @@ def euler_matrices(angles_rad: np.ndarray, order: str) -> np.ndarray:
 
     Parameters
     ----------
-    angles_rad : ndarray of shape (n_frames, len(order))
-        Angle about each axis of ``order``, in radians, column ``i`` for ``order[i]``.
+    angles_rad : ndarray of shape (..., len(order))
+        Angle about each axis of ``order``, in radians, last-axis column ``i`` for ``order[i]``.
+        The leading shape is typically (n_frames,) or (n_frames, n_joints).
     order : str
         Axis letters, e.g. ``"ZXY"``; repeated axes are allowed; ``""`` gives the identity.
 
     Returns
     -------
-    ndarray of shape (n_frames, 3, 3)
-        ``R = R(order[0]) @ R(order[1]) @ ...`` per frame.
+    ndarray of shape (..., 3, 3)
+        ``R = R(order[0]) @ R(order[1]) @ ...`` for each leading index.
+
+    Notes
+    -----
+    The product is formed entry by entry on whole arrays, skipping the zeros and ones of the
+    axis rotations, which is several times faster than batched 3x3 ``matmul``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> r = euler_matrices(np.array([[np.pi / 2, np.pi / 2]]), "ZX")
+    >>> np.round(r[0] @ np.array([0.0, 1.0, 0.0]), 12).tolist()
+    [-0.0, 0.0, 1.0]
     """
     angles = np.asarray(angles_rad, dtype=np.float64)
-    n_frames = angles.shape[0]
-    result = np.broadcast_to(np.eye(3), (n_frames, 3, 3)).copy()
+    lead = angles.shape[:-1]
+    if angles.shape[-1] != len(order):
+        raise ValueError(f"angles have {angles.shape[-1]} columns for order {order!r}")
+    product: list[list[np.ndarray | float]] = [
+        [1.0 if i == j else 0.0 for j in range(3)] for i in range(3)
+    ]
     for column, axis in enumerate(order):
-        result = result @ axis_rotation(axis, angles[:, column])
-    return result
+        product = _times(product, _axis_entries(axis, angles[..., column]))
+    out = np.empty((*lead, 3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[..., i, j] = product[i][j]
+    return out
+
+
+def _axis_entries(axis: str, angle: np.ndarray) -> list[list[np.ndarray | float]]:
+    c, s = np.cos(angle), np.sin(angle)
+    i = _AXIS_INDEX[axis.upper()]
+    j, k = (i + 1) % 3, (i + 2) % 3
+    m: list[list[np.ndarray | float]] = [[0.0] * 3 for _ in range(3)]
+    m[i][i] = 1.0
+    m[j][j] = c
+    m[k][k] = c
+    m[j][k] = -s
+    m[k][j] = s
+    return m
+
+
+def _times(a: list[list], b: list[list]) -> list[list]:
+    """3x3 product of matrices whose entries are arrays or the constants 0.0 and 1.0."""
+    out: list[list] = [[0.0] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(3):
+            total: np.ndarray | float = 0.0
+            for m in range(3):
+                x, y = a[i][m], b[m][j]
+                if isinstance(x, float) and x == 0.0 or isinstance(y, float) and y == 0.0:
+                    continue
+                if isinstance(x, float) and x == 1.0:
+                    term = y
+                elif isinstance(y, float) and y == 1.0:
+                    term = x
+                else:
+                    term = x * y
+                total = term if isinstance(total, float) and total == 0.0 else total + term
+            out[i][j] = total
+    return out
