@@ -17,9 +17,12 @@ import json
 import sys
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from kinemetric.errors import MotionParseError, SkeletonMappingError
+
+if TYPE_CHECKING:
+    from kinemetric.io.motion import Motion
 
 __all__ = ["describe", "register", "run"]
 
@@ -51,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def describe(motion) -> dict[str, Any]:
+def describe(motion: Motion) -> dict[str, Any]:
     """Summarise a motion, with its canonical mapping, as plain JSON-ready values.
 
     Parameters

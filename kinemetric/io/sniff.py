@@ -22,6 +22,7 @@ FORMATS = ("bvh", "amc", "asf", "c3d", "joints")
 """Every name :func:`sniff_format` can return."""
 
 _HEAD_BYTES = 4096
+_ASF_HEAD_BYTES = 65536  # an ASF's :documentation may run long before :root
 _ASF_KEYS = re.compile(rb"^[ \t]*:(bonedata|hierarchy|root)\b", re.MULTILINE | re.IGNORECASE)
 _AMC_KEYS = re.compile(
     rb"^[ \t]*:(fully-specified|degrees|radians)\b", re.MULTILINE | re.IGNORECASE
@@ -68,7 +69,7 @@ def sniff_format(data: bytes, *, path: str | None = None) -> str:
         return "bvh"
     if text.startswith(b"{") and b'"positions"' in data:
         return "joints"
-    if _ASF_KEYS.search(head):
+    if _ASF_KEYS.search(data[:_ASF_HEAD_BYTES]):
         return "asf"
     if _AMC_KEYS.search(head) or _AMC_FRAME.search(head):
         return "amc"

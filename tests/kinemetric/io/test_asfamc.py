@@ -215,6 +215,15 @@ def test_bad_lines_name_line_and_frame(old, new, fragment, frame):
     assert err.line == line
 
 
+def test_one_frame_parses():
+    one = AMC_TEXT.split("\n2\n")[0] + "\n"
+    motion = read_amc(one.encode("latin-1"), read_asf(TINY_ASF))
+    assert motion.n_frames == 1
+    np.testing.assert_allclose(
+        motion.positions[0], read_amc(TINY_AMC, read_asf(TINY_ASF)).positions[0]
+    )
+
+
 def test_no_frames_is_an_error():
     err = _amc_error(":FULLY-SPECIFIED\n:DEGREES\n")
     assert "no frames" in err.message
