@@ -270,7 +270,7 @@ def _featurise(task: tuple[int, ManifestRow, Any]) -> tuple[int, Any, str | None
         features = extract_features(
             row.file, format=row.format, skeleton=row.skeleton, config=config
         )
-    except (KinemetricError, OSError, ValueError) as err:
+    except Exception as err:  # a batch keeps going: every failure is reported with its clip
         return index, None, f"{type(err).__name__}: {err}"
     return index, features, None
 
