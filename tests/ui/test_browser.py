@@ -188,7 +188,7 @@ def test_upload_pairs_amc_with_asf_and_follows_the_clips_until_ready(
     )
     values = page.eval_on_selector_all("#uploads-table progress", "ps => ps.map(p => p.value)")
     assert values == [1, 1]
-    assert "2 queued" in page.locator("#upload-summary").inner_text()
+    assert "2 new" in page.locator("#upload-summary").inner_text()
 
     # The same bytes dropped again are a duplicate; bytes of no motion format are refused.
     drop = page.evaluate_handle(
@@ -362,3 +362,85 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
     assert page.locator("#metric-used").get_attribute("data-metric") == "learned"
     page.wait_for_timeout(600)  # let the figures move into their motions
     shots(page, "search-learned", full_page=False)
+
+
+# ----- the page's own logic, run in the browser -----
+
+
+def test_amc_files_find_their_asf_by_folder_then_name(page, ui_server: Server):
+    _open(page, ui_server, "#/upload")
+    plan = page.evaluate(
+        """async () => {
+            const { planUploads } = await import('/ui/files.js');
+            const f = (path) => ({ file: new File(['x'], path.split('/').pop()), path });
+            const result = planUploads([
+                f('hdm05/squat/HDM_bd_squat_001.amc'),
+                f('hdm05/squat/HDM_dg_squat_002.amc'),
+                f('hdm05/asf/HDM_bd.asf'),
+                f('hdm05/asf/HDM_dg.asf'),
+                f('cmu/86/86_01.amc'),
+                f('cmu/86/86.asf'),
+                f('lone/HDM_xx_walk.amc'),
+                f('walks/walk.bvh'),
+                f('walks/notes.txt'),
+                f('walks/.DS_Store'),
+                f('spare/other.asf'),
+            ]);
+            return {
+                uploads: result.uploads.map(u => [u.path, u.skeletonPath, u.problem !== null]),
+                skipped: result.skipped.map(s => [s.path, s.reason]),
+            };
+        }"""
+    )
+    assert plan["uploads"] == [
+        ["cmu/86/86_01.amc", "cmu/86/86.asf", False],  # the .asf of its own folder
+        ["hdm05/squat/HDM_bd_squat_001.amc", "hdm05/asf/HDM_bd.asf", False],  # by name prefix
+        ["hdm05/squat/HDM_dg_squat_002.amc", "hdm05/asf/HDM_dg.asf", False],
+        ["lone/HDM_xx_walk.amc", None, True],  # several .asf, none of them its own
+        ["walks/walk.bvh", None, False],
+    ]
+    assert sorted(plan["skipped"]) == [
+        ["spare/other.asf", "skeleton without an AMC"],
+        ["walks/.DS_Store", "not a motion file"],
+        ["walks/notes.txt", "not a motion file"],
+    ]
+
+
+def test_a_dropped_folder_is_uploaded_with_labels_from_its_subfolders(
+    page, ui_server: Server, dev_manifest: list[dict[str, str]], tmp_path: Path
+):
+    row = _manifest_row(dev_manifest, "elbow_to_knee", 0)
+    amc, asf = Path(row["path"]), Path(row["skeleton"])
+    folder = tmp_path / "takes"
+    (folder / "elbow_to_knee").mkdir(parents=True)
+    (folder / "skeletons").mkdir()
+    (folder / "elbow_to_knee" / amc.name).write_bytes(amc.read_bytes())
+    (folder / "skeletons" / asf.name).write_bytes(asf.read_bytes())
+    _open(page, ui_server, "#/upload")
+    page.check("#label-from-folder")
+    page.set_input_files("#folder-input", str(folder))
+    upload = page.locator("#uploads-table tbody tr")
+    upload.wait_for()
+    assert upload.count() == 1
+    assert upload.locator("td").nth(1).inner_text() == f"takes/skeletons/{asf.name}"
+    assert upload.locator("td").nth(3).inner_text() == "elbow_to_knee"
+    page.wait_for_selector("#uploads-table tr[data-state=ready]", timeout=INGEST_TIMEOUT_MS)
+    clip_id = upload.locator(".answer-clip").get_attribute("data-clip-id")
+    clip = _api_clip(ui_server, clip_id)
+    assert (clip["label"], clip["format"], clip["name"]) == ("elbow_to_knee", "amc", amc.stem)
+
+
+def test_content_disposition_names_are_read_as_the_server_writes_them(page, ui_server: Server):
+    _open(page, ui_server, "#/upload")
+    names = page.evaluate(
+        """async () => {
+            const { dispositionFilename } = await import('/ui/api.js');
+            return [
+                dispositionFilename('attachment; filename="walk_01.bvh"'),
+                dispositionFilename("attachment; filename=x.amc; filename*=UTF-8''s%C3%A4tze.amc"),
+                dispositionFilename('attachment'),
+                dispositionFilename(null),
+            ];
+        }"""
+    )
+    assert names == ["walk_01.bvh", "sätze.amc", None, None]

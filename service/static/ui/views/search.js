@@ -179,6 +179,10 @@ export function mount(container, params, { navigate }) {
   function setMetric(metric) {
     state.metric = metric;
     for (const b of metricButtons) b.setAttribute("aria-checked", String(b.dataset.metric === metric));
+    if (state.mode === "clip" && state.clipId) {
+      const query = new URLSearchParams({ clip: state.clipId, metric, k: kInput.value });
+      history.replaceState(null, "", `#/search?${query}`);
+    }
     if (state.answers) renderResults();
   }
 
@@ -244,11 +248,8 @@ export function mount(container, params, { navigate }) {
         return;
       }
       state.clipId = clipId;
-      history.replaceState(
-        null,
-        "",
-        `#/search?clip=${encodeURIComponent(clipId)}&metric=${state.metric}&k=${k}`,
-      );
+      const query = new URLSearchParams({ clip: clipId, metric: state.metric, k });
+      history.replaceState(null, "", `#/search?${query}`);
       try {
         state.queryClip = await api.getClip(clipId);
       } catch (err) {

@@ -203,7 +203,7 @@ export function mount(container, _params, { navigate }) {
   }
 
   function updateSummary() {
-    const parts = [`${counts.sent} sent`, `${counts.queued} queued`];
+    const parts = [`${counts.sent} sent`, `${counts.queued} new`];
     if (counts.duplicate) parts.push(`${counts.duplicate} duplicate`);
     if (counts.error) parts.push(`${counts.error} refused`);
     const waiting = queue.length + active;
