@@ -1,0 +1,283 @@
+"""Run retrieval methods over the seeds of the protocol and collect their scores.
+
+For each seed the stratified split of :mod:`kinemetric.evaluate.protocol` is drawn once and shared
+by every method, so the methods see the same queries, database and training labels (METHOD.md sec
+11). A method is fitted on the training clips only (plus the database clips, unlabeled, when
+``transductive``); the normalisation scale comes from the clips it is fitted on. Each query then
+ranks the whole database, and also (within-source figures) the database clips of its own source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.distance import cdist
+
+from kinemetric.evaluate import _lapack
+from kinemetric.evaluate.metrics import (
+    evaluate_retrieval,
+    evaluate_within_groups,
+    labeled_groups,
+)
+from kinemetric.evaluate.protocol import PAPER_SEEDS, Split, encode_labels, stratified_split
+from kinemetric.evaluate.report import SeedResult
+from kinemetric.features.normalize import per_clip_vgpd
+from kinemetric.learn import MahalanobisMixin, make_learner
+
+__all__ = [
+    "METHODS",
+    "FeatureSet",
+    "MethodSpec",
+    "SeedResult",
+    "parse_method_specs",
+    "run_evaluation",
+    "run_method",
+]
+
+log = logging.getLogger(__name__)
+_lapack.install()
+
+METHODS: tuple[str, ...] = (
+    "euclidean",
+    "b1_relational",
+    "vjrd_afs",
+    "supervised",
+    "rdsr",
+    "semi_supervised",
+    "nca",
+    "lda",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureSet:
+    """Per-clip features of a labeled collection, as ``kinemetric features`` writes them.
+
+    Attributes
+    ----------
+    vgpd : ndarray of shape (n_clips, n_features)
+        Raw VGPD of every clip.
+    sketch : ndarray of shape (n_clips, n_levels, n_features)
+        Per-clip quantile sketches of the raw GPD (for the normalisation scale).
+    n_frames : ndarray of shape (n_clips,)
+        Frames behind each sketch, after resampling.
+    labels : ndarray of str, shape (n_clips,)
+        Class of every clip.
+    sources : ndarray of str, shape (n_clips,)
+        Collection each clip comes from (for per-source and within-source figures).
+    paths : ndarray of str, shape (n_clips,)
+        Where each clip was read from.
+    """
+
+    vgpd: NDArray[np.float64]
+    sketch: NDArray
+    n_frames: NDArray[np.int64]
+    labels: NDArray[np.str_]
+    sources: NDArray[np.str_]
+    paths: NDArray[np.str_]
+
+    @property
+    def n_clips(self) -> int:
+        """Number of clips."""
+        return int(self.vgpd.shape[0])
+
+    def per_clip(self) -> FeatureSet:
+        """Return a copy whose VGPD is normalised per clip (METHOD.md sec 3, option ``per_clip``).
+
+        Each clip's GPD is rescaled by its own min/max (sketch levels 0 and -1), so its variance
+        describes only the shape of each feature's time course. The paper-literal ablation: fit
+        the learners on it with ``norm="none"``.
+
+        Returns
+        -------
+        FeatureSet
+        """
+        return dataclasses.replace(self, vgpd=per_clip_vgpd(self.vgpd, self.sketch))
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method to evaluate: a learner name, a display name and its parameters.
+
+    Attributes
+    ----------
+    name : str
+        Display name, unique in a run: the learner name, optionally with a ``#variant`` suffix
+        (``semi_supervised#no_g``) to compare several settings of one learner.
+    learner : str
+        Name for :func:`kinemetric.learn.make_learner`.
+    params : dict
+        Keyword arguments of the learner.
+    """
+
+    name: str
+    learner: str
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+def parse_method_specs(
+    names: Iterable[str], params: Mapping[str, Mapping[str, Any]] | None = None
+) -> list[MethodSpec]:
+    """Build method specs from names (``learner`` or ``learner#variant``) and per-name params.
+
+    Parameters
+    ----------
+    names : iterable of str
+        Method display names, in report order.
+    params : mapping, optional
+        Display name -> learner keyword arguments. Parameters given for a plain learner name also
+        apply to its variants unless the variant sets them itself.
+
+    Returns
+    -------
+    list of MethodSpec
+
+    Raises
+    ------
+    ValueError
+        For an unknown learner, a repeated name, or parameters of a method not in ``names``.
+    """
+    params = {k: dict(v) for k, v in (params or {}).items()}
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ValueError(f"methods repeat a name: {names}")
+    unknown_params = set(params) - set(names) - {n.partition("#")[0] for n in names}
+    if unknown_params:
+        raise ValueError(
+            f"--params name methods that are not evaluated: {sorted(unknown_params)}; "
+            f"methods are {names}"
+        )
+    specs = []
+    for name in names:
+        learner = name.partition("#")[0]
+        if learner not in METHODS:
+            raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHODS)}")
+        inherited = params.get(learner, {}) if "#" in name else {}
+        specs.append(MethodSpec(name, learner, {**inherited, **params.get(name, {})}))
+    return specs
+
+
+def run_method(
+    spec: MethodSpec, data: FeatureSet, split: Split, *, transductive: bool = False
+) -> SeedResult:
+    """Fit one method on a split's training clips and score its queries against the database.
+
+    Parameters
+    ----------
+    spec : MethodSpec
+        The method.
+    data : FeatureSet
+        Features of every clip.
+    split : Split
+        The seed's split.
+    transductive : bool, default=False
+        Fit on the training clips plus the database clips (unlabeled).
+
+    Returns
+    -------
+    SeedResult
+    """
+    classes, codes = encode_labels(data.labels)
+    fit_idx = split.training_indices(transductive=transductive)
+    y = split.training_targets(codes, transductive=transductive)
+    start = time.perf_counter()
+    estimator = make_learner(spec.learner, **spec.params)
+    estimator.fit(
+        data.vgpd[fit_idx],
+        y,
+        frame_sketches=data.sketch[fit_idx],
+        frame_counts=data.n_frames[fit_idx],
+    )
+    fit_seconds = time.perf_counter() - start
+    q_in, d_in = data.vgpd[split.query], data.vgpd[split.database]
+    if isinstance(estimator, MahalanobisMixin):  # Euclidean after an embedding
+        Q, D = estimator.transform(q_in), estimator.transform(d_in)
+        distances = cdist(Q, D, "sqeuclidean")  # pairwise: identical rows tie exactly
+        embed_dims = int(Q.shape[1])
+    else:  # a query-dependent distance (vjrd_afs)
+        distances = np.asarray(estimator.pairwise_distances(q_in, d_in), dtype=np.float64)
+        embed_dims = None
+    q_labels = codes[split.query]
+    d_labels = codes[split.database]
+    scores = evaluate_retrieval(None, q_labels, None, d_labels, distances=distances)
+    within = evaluate_within_groups(
+        None,
+        q_labels,
+        data.sources[split.query],
+        None,
+        d_labels,
+        data.sources[split.database],
+        distances=distances,
+    )
+    return SeedResult(
+        method=spec.name,
+        seed=split.seed,
+        scores=scores,
+        query_labels=classes[q_labels],
+        query_groups=labeled_groups(classes[q_labels], split.labeled_classes),
+        query_sources=data.sources[split.query],
+        within_source=within,
+        fit_seconds=fit_seconds,
+        embed_dims=embed_dims,
+    )
+
+
+def run_evaluation(
+    data: FeatureSet,
+    specs: Sequence[MethodSpec],
+    *,
+    seeds: Sequence[int] = PAPER_SEEDS,
+    transductive: bool = False,
+    query_fraction: float = 0.1,
+    on_result: Callable[[SeedResult], None] | None = None,
+) -> tuple[list[SeedResult], list[Split]]:
+    """Evaluate every method on every seed's split.
+
+    Parameters
+    ----------
+    data : FeatureSet
+        Features of every clip.
+    specs : sequence of MethodSpec
+        Methods, in report order.
+    seeds : sequence of int, default=(0, 1, 2, 3, 4)
+        Seeds of the splits.
+    transductive : bool, default=False
+        Fit on training plus database clips (METHOD.md sec 5.4, "trans").
+    query_fraction : float, default=0.1
+        Per-class share of queries.
+    on_result : callable, optional
+        Called with each :class:`SeedResult` as it is ready (progress bars).
+
+    Returns
+    -------
+    results : list of SeedResult
+        Seed-major, methods in ``specs`` order.
+    splits : list of Split
+        The split of each seed.
+    """
+    results: list[SeedResult] = []
+    splits: list[Split] = []
+    for seed in seeds:
+        split = stratified_split(data.labels, seed, query_fraction=query_fraction)
+        splits.append(split)
+        log.info("seed %d: %s", seed, split.describe())
+        for spec in specs:
+            result = run_method(spec, data, split, transductive=transductive)
+            log.info(
+                "seed %d %s: R-precision %.4f (%.1f s)",
+                seed,
+                spec.name,
+                result.scores.r_precision,
+                result.fit_seconds,
+            )
+            results.append(result)
+            if on_result is not None:
+                on_result(result)
+    return results, splits

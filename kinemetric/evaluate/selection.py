@@ -1,0 +1,358 @@
+"""Model selection for the training job: pick the learner's configuration on held-back labels.
+
+METHOD.md sec 5.4: the paper's residual terms help only at small weights, and by a few points; so
+the training job fits a small grid of configurations (``beta_g``, ``beta_sr`` in {0, 0.03, 0.3}, 0
+meaning that term is off), scores each by validation R-precision on labeled clips it held back, and
+reports the Euclidean baseline on the same clips beside it, so that the caller never activates a
+model that loses to Euclidean without knowing it.
+
+Validation protocol:
+
+- per labeled class with ``n_c >= 2`` clips, ``min(n_c - 1, max(1, round(f n_c)))`` clips are held
+  back (``f = validation_fraction``); classes with one clip keep it for fitting; if no class would
+  keep two clips (the learner needs a same-class pair), the largest class keeps two;
+- every configuration is fitted on the other clips (labeled and unlabeled) and embeds them;
+- each held-back clip queries the fitted clips. The unlabeled clips are ranked too, but their
+  relevance is unknown, so they are dropped from the ranked list before scoring (a condensed list):
+  counting an unlabeled clip of the right class as a miss would penalise exactly the methods that
+  pull unlabeled clips towards their class;
+- the best configuration (highest R-precision, then mAP, then earliest in the grid) is refitted on
+  all clips.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from sklearn.utils import check_random_state
+
+from kinemetric.errors import KinemetricError
+from kinemetric.evaluate import _lapack
+from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
+from kinemetric.learn import make_learner
+
+__all__ = [
+    "DEFAULT_GRID",
+    "DEFAULT_LEARNER",
+    "InsufficientLabelsError",
+    "SelectionResult",
+    "fit_with_validation",
+    "is_unlabeled",
+    "validation_split",
+]
+
+log = logging.getLogger(__name__)
+_lapack.install()
+
+DEFAULT_LEARNER = "semi_supervised"
+_BETAS = (0.0, 0.03, 0.3)
+DEFAULT_GRID: tuple[dict[str, float], ...] = tuple(
+    {"beta_g": bg, "beta_sr": bs} for bg in _BETAS for bs in _BETAS
+)
+MIN_LABELED_CLASSES = 2
+MIN_CLIPS_PER_CLASS = 2
+
+Progress = Callable[[float, str], None]
+
+
+class InsufficientLabelsError(KinemetricError, ValueError):
+    """Too few labeled clips to fit and validate a learned distance.
+
+    Parameters
+    ----------
+    message : str
+        What is missing, for a person.
+    n_labeled : int
+        Labeled clips given.
+    n_more_needed : int
+        The fewest further labeled clips that would make selection possible.
+    """
+
+    def __init__(self, message: str, *, n_labeled: int, n_more_needed: int) -> None:
+        super().__init__(message)
+        self.message = message
+        self.n_labeled = n_labeled
+        self.n_more_needed = n_more_needed
+
+
+@dataclass(frozen=True, eq=False)
+class SelectionResult:
+    """What :func:`fit_with_validation` returns.
+
+    Attributes
+    ----------
+    estimator : estimator
+        The chosen configuration refitted on every clip; ``transform`` embeds VGPD vectors.
+    params : dict
+        The parameters the estimator was built with (grid entry, then user overrides).
+    metrics : dict
+        ``validation`` (scores of the chosen configuration), ``euclidean_baseline`` (Euclidean on
+        the same normalised vectors), ``grid`` (one entry per configuration), ``beats_euclidean``
+        (bool: the chosen configuration's validation R-precision is above the baseline's),
+        ``margin_over_euclidean`` and ``n_labeled``/``n_validation``/``n_fit`` counts. Plain
+        Python values, JSON-ready.
+    """
+
+    estimator: Any
+    params: dict[str, Any]
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def beats_euclidean(self) -> bool:
+        """Whether the chosen model's validation R-precision is above Euclidean's."""
+        return bool(self.metrics.get("beats_euclidean", False))
+
+
+def is_unlabeled(y: ArrayLike) -> NDArray[np.bool_]:
+    """Mark the unlabeled entries of a target vector (``-1`` or ``"-1"``).
+
+    Parameters
+    ----------
+    y : array-like, shape (n_clips,)
+        Labels, integers or strings.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_clips,)
+    """
+    y = np.asarray(y)
+    if y.dtype.kind in "iuf":
+        return y == -1
+    return np.array([str(v) == "-1" for v in y.tolist()], dtype=bool)
+
+
+def validation_split(
+    y: ArrayLike, *, validation_fraction: float = 0.25, random_state: Any = 0
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Hold back a stratified part of the labeled clips.
+
+    Parameters
+    ----------
+    y : array-like, shape (n_clips,)
+        Labels with ``-1`` (or ``"-1"``) for unlabeled clips.
+    validation_fraction : float, default=0.25
+        Share of each labeled class held back.
+    random_state : int, RandomState or None, default=0
+        Seed of the draw.
+
+    Returns
+    -------
+    fit_index : ndarray of int
+        Sorted indices of the clips the candidates are fitted on (all unlabeled clips included).
+    validation_index : ndarray of int
+        Sorted indices of the held-back labeled clips.
+
+    Raises
+    ------
+    InsufficientLabelsError
+        With fewer than 2 labeled classes of at least 2 clips each.
+    """
+    if not 0.0 < validation_fraction < 1.0:
+        raise ValueError(f"validation_fraction={validation_fraction} must be in (0, 1)")
+    y = np.asarray(y)
+    unlabeled = is_unlabeled(y)
+    _check_enough_labels(y[~unlabeled])
+    rng = check_random_state(random_state)
+    labeled_index = np.flatnonzero(~unlabeled)
+    keys = y[labeled_index].astype(str)
+    classes = np.unique(keys)
+    members = [rng.permutation(labeled_index[keys == cls]) for cls in classes]
+    sizes = np.array([m.size for m in members])
+    share = np.floor(validation_fraction * sizes + 0.5)  # rounded half up
+    n_hold = np.where(
+        sizes >= MIN_CLIPS_PER_CLASS, np.minimum(sizes - 1, np.maximum(1, share)), 0
+    ).astype(int)
+    if not np.any(sizes - n_hold >= 2):
+        # The fit needs one same-class pair: the largest class keeps two clips (with 2 classes
+        # of 2 clips each, one class keeps both and the other gives the only query).
+        big = int(np.argmax(sizes))
+        n_hold[big] = max(0, sizes[big] - 2)
+    held = [m[:k] for m, k in zip(members, n_hold, strict=True)]
+    validation_index = np.sort(np.concatenate(held))
+    fit_index = np.setdiff1d(np.arange(y.size), validation_index)
+    return fit_index, validation_index
+
+
+def fit_with_validation(
+    X: ArrayLike,
+    y: ArrayLike,
+    frame_sketches: ArrayLike | None = None,
+    frame_counts: ArrayLike | None = None,
+    *,
+    params: Mapping[str, Any] | None = None,
+    grid: Sequence[Mapping[str, Any]] = DEFAULT_GRID,
+    validation_fraction: float = 0.25,
+    random_state: Any = 0,
+    progress: Progress | None = None,
+    learner: str = DEFAULT_LEARNER,
+) -> SelectionResult:
+    """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
+
+    Parameters
+    ----------
+    X : array-like of shape (n_clips, n_features)
+        Raw VGPD of every training clip.
+    y : array-like, shape (n_clips,)
+        Labels, ``-1`` (or ``"-1"``) for unlabeled clips.
+    frame_sketches : array-like of shape (n_clips, n_levels, n_features), optional
+        Per-clip quantile sketches; when given, the learners fit their normalisation scale on the
+        clips they are fitted on (``global_robust``); when None, ``X`` is taken as normalised.
+    frame_counts : array-like of shape (n_clips,), optional
+        Frames behind each sketch (weights of the merged percentiles).
+    params : mapping, optional
+        User parameters; they override the grid's values for every configuration.
+    grid : sequence of mappings, default=DEFAULT_GRID
+        Candidate parameter sets for the learner, in order of preference on ties.
+    validation_fraction : float, default=0.25
+        Share of each labeled class held back for validation.
+    random_state : int, RandomState or None, default=0
+        Seed of the hold-out draw.
+    progress : callable, optional
+        ``progress(fraction, message)`` with ``fraction`` in [0, 1], called as work advances.
+    learner : str, default="semi_supervised"
+        Name for :func:`kinemetric.learn.make_learner`.
+
+    Returns
+    -------
+    SelectionResult
+        The refitted estimator, its parameters and the validation metrics.
+
+    Raises
+    ------
+    InsufficientLabelsError
+        With fewer than 2 labeled classes of at least 2 clips each; the message says how many more
+        labeled clips are needed.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    y = np.asarray(y)
+    if X.ndim != 2 or X.shape[0] != y.shape[0]:
+        raise ValueError(f"X has shape {X.shape} but y has {y.shape[0]} labels")
+    sketches = None if frame_sketches is None else np.asarray(frame_sketches)
+    counts = None if frame_counts is None else np.asarray(frame_counts)
+    if not grid:
+        raise ValueError("grid is empty: give at least one configuration")
+    report = progress or (lambda fraction, message: None)
+    user = dict(params or {})
+    fit_idx, val_idx = validation_split(
+        y, validation_fraction=validation_fraction, random_state=random_state
+    )
+    codes = _codes(y)
+    fit_known = fit_idx[codes[fit_idx] >= 0]  # labeled fitted clips: the condensed database
+    n_steps = len(grid) + 2  # baseline, every configuration, the final refit
+    report(0.0, f"model selection: {len(grid)} configurations, {val_idx.size} validation clips")
+
+    def _fit_and_score(name: str, cfg: dict[str, Any]) -> tuple[RetrievalScores, float]:
+        start = time.perf_counter()
+        est = _fit(name, cfg, X, y, sketches, counts, fit_idx)
+        scores = evaluate_retrieval(
+            est.transform(X[val_idx]), codes[val_idx], est.transform(X[fit_known]), codes[fit_known]
+        )
+        return scores, time.perf_counter() - start
+
+    baseline, base_s = _fit_and_score("euclidean", {})
+    report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
+    rows: list[dict[str, Any]] = []
+    for i, entry in enumerate(grid):
+        cfg = {**dict(entry), **user}
+        scores, seconds = _fit_and_score(learner, cfg)
+        rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
+        report(
+            (i + 2) / n_steps,
+            f"configuration {i + 1}/{len(grid)} {_describe(cfg)}: "
+            f"R-precision {scores.r_precision:.3f}",
+        )
+    best = max(range(len(rows)), key=lambda i: (rows[i]["r_precision"], rows[i]["map"], -i))
+    chosen = {**dict(grid[best]), **user}
+    start = time.perf_counter()
+    estimator = _fit(learner, chosen, X, y, sketches, counts, np.arange(y.size))
+    refit_s = time.perf_counter() - start
+    margin = rows[best]["r_precision"] - baseline.r_precision
+    beats = bool(margin > 0)
+    if not beats:
+        log.warning(
+            "the best configuration %s does not beat Euclidean on validation "
+            "(R-precision %.4f vs %.4f)",
+            _describe(chosen),
+            rows[best]["r_precision"],
+            baseline.r_precision,
+        )
+    report(1.0, f"chosen {_describe(chosen)}; margin over Euclidean {margin:+.3f}")
+    metrics = {
+        "validation": {**_scores_json_row(rows[best]), "params": _jsonable(chosen)},
+        "euclidean_baseline": {**_scores_json(baseline), "fit_seconds": base_s},
+        "grid": rows,
+        "chosen_index": int(best),
+        "beats_euclidean": beats,
+        "margin_over_euclidean": float(margin),
+        "learner": learner,
+        "n_labeled": int(np.count_nonzero(codes >= 0)),
+        "n_validation": int(val_idx.size),
+        "n_fit": int(fit_idx.size),
+        "refit_seconds": refit_s,
+    }
+    return SelectionResult(estimator=estimator, params=_jsonable(chosen), metrics=metrics)
+
+
+def _fit(name, cfg, X, y, sketches, counts, index):
+    est = make_learner(name, **cfg)
+    return est.fit(
+        X[index],
+        y[index],
+        frame_sketches=None if sketches is None else sketches[index],
+        frame_counts=None if counts is None else counts[index],
+    )
+
+
+def _check_enough_labels(labeled_y: NDArray) -> None:
+    keys, counts = np.unique(labeled_y.astype(str), return_counts=True)
+    top = np.sort(counts)[::-1][:MIN_LABELED_CLASSES].tolist()
+    top += [0] * (MIN_LABELED_CLASSES - len(top))
+    n_more = sum(max(0, MIN_CLIPS_PER_CLASS - c) for c in top)
+    if n_more == 0:
+        return
+    n_ok = int(np.count_nonzero(counts >= MIN_CLIPS_PER_CLASS))
+    raise InsufficientLabelsError(
+        f"training needs at least {MIN_LABELED_CLASSES} labeled classes with at least "
+        f"{MIN_CLIPS_PER_CLASS} labeled clips each (at least "
+        f"{MIN_LABELED_CLASSES * MIN_CLIPS_PER_CLASS} labeled clips); got {labeled_y.size} "
+        f"labeled clips in {keys.size} classes, {n_ok} of them with {MIN_CLIPS_PER_CLASS} or "
+        f"more: label at least {n_more} more clip{'s' if n_more != 1 else ''}",
+        n_labeled=int(labeled_y.size),
+        n_more_needed=int(n_more),
+    )
+
+
+def _codes(y: NDArray) -> NDArray[np.int64]:
+    """Integer class codes, -1 for unlabeled clips."""
+    unlabeled = is_unlabeled(y)
+    codes = np.full(y.shape[0], -1, dtype=np.int64)
+    _, inverse = np.unique(y[~unlabeled].astype(str), return_inverse=True)
+    codes[~unlabeled] = inverse
+    return codes
+
+
+def _scores_json(scores: RetrievalScores) -> dict[str, float]:
+    return {
+        "r_precision": float(scores.r_precision),
+        "map": float(scores.map),
+        "nn1": float(scores.nn1),
+        "n_queries": scores.n_scored,
+    }
+
+
+def _scores_json_row(row: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: row[k] for k in ("r_precision", "map", "nn1", "n_queries", "fit_seconds")}
+
+
+def _jsonable(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in cfg.items()}
+
+
+def _describe(cfg: Mapping[str, Any]) -> str:
+    return "(" + ", ".join(f"{k}={v}" for k, v in cfg.items()) + ")" if cfg else "(defaults)"

@@ -1,0 +1,129 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinemetric.errors import KinemetricError
+from kinemetric.evaluate.selection import (
+    DEFAULT_GRID,
+    InsufficientLabelsError,
+    fit_with_validation,
+    validation_split,
+)
+
+
+def _noisy_problem(seed=0, n_classes=4, per_class=12, n_features=40, n_signal=3, label_share=0.5):
+    """Classes differ in a few features; many high-variance noise features drown them."""
+    rng = np.random.default_rng(seed)
+    labels = np.repeat(np.arange(n_classes), per_class)
+    X = rng.normal(scale=1.0, size=(labels.size, n_features))
+    centres = rng.normal(scale=3.0, size=(n_classes, n_signal))
+    X[:, :n_signal] = centres[labels] + rng.normal(scale=0.3, size=(labels.size, n_signal))
+    X[:, n_signal:] *= 4.0
+    X = X - X.min() + 0.1  # non-negative, like VGPD
+    y = labels.copy()
+    hidden = rng.random(labels.size) > label_share
+    y[hidden] = -1
+    return X, y, labels
+
+
+def test_selection_picks_a_grid_config_that_beats_euclidean_on_a_noisy_problem():
+    X, y, _ = _noisy_problem()
+    calls = []
+    result = fit_with_validation(X, y, progress=lambda f, m: calls.append((f, m)))
+    m = result.metrics
+    assert set(m) >= {"validation", "euclidean_baseline", "grid"}
+    assert len(m["grid"]) == len(DEFAULT_GRID)
+    assert {k: result.params[k] for k in ("beta_g", "beta_sr")} in [dict(g) for g in DEFAULT_GRID]
+    assert m["validation"]["r_precision"] == max(row["r_precision"] for row in m["grid"])
+    assert m["validation"]["r_precision"] > m["euclidean_baseline"]["r_precision"]
+    assert m["beats_euclidean"] is True and result.beats_euclidean
+    Z = result.estimator.transform(X)
+    assert Z.shape[0] == X.shape[0]
+    fractions = [f for f, _ in calls]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
+    assert all(isinstance(msg, str) and msg for _, msg in calls)
+
+
+def test_a_model_that_cannot_beat_euclidean_says_so():
+    # Perfectly separated classes: Euclidean is already perfect, a learner can at best tie.
+    rng = np.random.default_rng(1)
+    labels = np.repeat(np.arange(3), 8)
+    X = np.eye(3)[labels] * 10.0 + rng.normal(scale=0.01, size=(labels.size, 3)) + 1.0
+    y = labels.copy()
+    y[::3] = -1
+    result = fit_with_validation(X, y, grid=[{"beta_g": 0.0, "beta_sr": 0.0}])
+    m = result.metrics
+    assert m["euclidean_baseline"]["r_precision"] == 1.0
+    assert m["beats_euclidean"] is False
+    assert m["margin_over_euclidean"] <= 0.0
+
+
+def test_user_params_override_every_grid_entry():
+    X, y, _ = _noisy_problem(seed=2)
+    result = fit_with_validation(
+        X, y, params={"n_components": 5}, grid=[{"beta_g": 0.0, "beta_sr": 0.0}, {"beta_g": 0.3}]
+    )
+    assert result.params["n_components"] == 5
+    assert all(row["params"]["n_components"] == 5 for row in result.metrics["grid"])
+    assert result.estimator.transform(X).shape == (X.shape[0], 5)
+
+
+def test_string_labels_with_minus_one_strings_work():
+    X, y, _ = _noisy_problem(seed=3)
+    ys = np.array(["-1" if v == -1 else f"class_{v}" for v in y], dtype=object)
+    result = fit_with_validation(X, ys, grid=[{"beta_g": 0.0, "beta_sr": 0.0}])
+    assert result.metrics["n_labeled"] == int(np.count_nonzero(y >= 0))
+
+
+@pytest.mark.parametrize(
+    ("y", "needed"),
+    [
+        ([-1, -1, -1, -1], 4),
+        ([0, -1, -1, -1], 3),
+        ([0, 0, 0, -1], 2),
+        ([0, 0, 1, -1], 1),
+        ([0, 1, 2, 3], 2),
+    ],
+)
+def test_too_few_labels_raise_a_clear_error(y, needed):
+    X = np.random.default_rng(0).random((len(y), 5))
+    with pytest.raises(InsufficientLabelsError) as info:
+        fit_with_validation(X, np.array(y))
+    err = info.value
+    assert isinstance(err, KinemetricError)
+    assert err.n_more_needed == needed
+    assert "at least 2 labeled classes with at least 2 labeled clips each" in str(err)
+    assert f"label at least {needed} more clip" in str(err)
+
+
+def test_smallest_possible_library_trains():
+    X = (
+        np.random.default_rng(0).random((6, 5))
+        + np.repeat(np.eye(2), 3, axis=0)[:, [0, 1] * 2 + [0]]
+    )
+    y = np.array([0, 0, 1, 1, -1, -1])
+    result = fit_with_validation(X, y, grid=[{"beta_g": 0.0, "beta_sr": 0.0}])
+    assert result.metrics["n_validation"] == 1
+    assert result.metrics["n_fit"] == 5
+    assert result.estimator.transform(X).shape[0] == 6
+
+
+def test_validation_split_is_stratified_and_keeps_one_clip_per_class():
+    y = np.array([0] * 8 + [1] * 2 + [2] + [-1] * 5)
+    fit_idx, val_idx = validation_split(y, validation_fraction=0.25, random_state=0)
+    assert np.intersect1d(fit_idx, val_idx).size == 0
+    assert fit_idx.size + val_idx.size == y.size
+    held = y[val_idx]
+    assert np.count_nonzero(held == 0) == 2 and np.count_nonzero(held == 1) == 1
+    assert not np.any(held == 2) and not np.any(held == -1)
+    again = validation_split(y, validation_fraction=0.25, random_state=0)
+    np.testing.assert_array_equal(again[1], val_idx)
+
+
+def test_two_classes_of_two_clips_keep_a_same_class_pair_for_fitting():
+    y = np.array([0, 0, 1, 1, -1])
+    fit_idx, val_idx = validation_split(y)
+    assert val_idx.size == 1
+    fit_labels = y[fit_idx][y[fit_idx] >= 0]
+    assert np.max(np.bincount(fit_labels)) == 2
