@@ -92,7 +92,10 @@ def test_c3d_dispatches_to_the_c3d_reader():
     data = write_c3d(moving(STANDING_PIG, 5))
     motion = load_motion(data, name="walk.c3d")
     assert motion.format == "c3d" and motion.n_frames == 5
-    assert to_canonical(motion).positions.shape == (5, 15, 3)
+    canonical = to_canonical(motion)
+    assert canonical.positions.shape == (5, 15, 3)
+    # C3D joints are marker-group centres: the mapping describes each group.
+    assert "LFHD" in canonical.mapping["head"] and "LWRA" in canonical.mapping["lwri"]
     with pytest.raises(C3DParseError):
         load_motion(data[:600], format="c3d")
 
