@@ -117,12 +117,13 @@ class ASFSkeleton:
     bones: tuple[ASFBone, ...]
     diagnostics: tuple[str, ...] = ()
     path: str = "<bytes>"
-    _index: dict[str, int] = field(default_factory=dict, repr=False)
+    _index: dict[str, int] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_index", {b.name: i for i, b in enumerate(self.bones)})
 
     def bone(self, name: str) -> ASFBone:
         """Return the bone called ``name``; ``KeyError`` when there is none."""
-        if not self._index:
-            self._index.update({b.name: i for i, b in enumerate(self.bones)})
         return self.bones[self._index[name]]
 
 
