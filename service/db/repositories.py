@@ -645,6 +645,12 @@ class ModelRepository:
         """
         if model.status != "ready":
             raise ValueError(f"model {model.version} is {model.status}, not ready: cannot activate")
+        # Serialise activations on the catalog row (Postgres; SQLite writers are serial anyway):
+        # a concurrent activation waits here, then sees this one's result instead of tripping
+        # the one-active index.
+        self.session.execute(
+            select(CatalogState.id).where(CatalogState.id == 1).with_for_update()
+        ).all()
         if note is not None:
             model.activation_note = note
         if model.active:

@@ -8,6 +8,7 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError, StatementError
 
 from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
+from service.db.queue import begin_write
 from service.db.repositories import (
     UNSET,
     CatalogRepository,
@@ -299,3 +300,41 @@ def test_job_counts_and_pending_train(session_factory):
         assert jobs.counts() == {("ingest", "queued"): 2, ("train", "queued"): 1}
     with pytest.raises(IntegrityError), session_factory() as s, s.begin():
         s.add(Job(kind="export", payload={}, run_after=NOW))
+
+
+def test_concurrent_activations_serialise_instead_of_failing(session_factory):
+    import threading
+
+    with session_factory() as s, s.begin():
+        models = ModelRepository(s)
+        for _ in range(3):
+            models.create(now=NOW).status = "ready"
+        models.activate(models.get(1), now=NOW)
+    first = session_factory()
+    first_txn = begin_write(first)  # how use cases write (BEGIN IMMEDIATE on SQLite)
+    first_txn.__enter__()
+    ModelRepository(first).activate(ModelRepository(first).get(2), now=NOW)  # holds the lock
+    errors, done = [], threading.Event()
+
+    def activate_third():
+        try:
+            with session_factory() as s, begin_write(s):
+                ModelRepository(s).activate(ModelRepository(s).get(3), now=NOW)
+        except Exception as exc:  # reported below
+            errors.append(exc)
+        done.set()
+
+    thread = threading.Thread(target=activate_third)
+    thread.start()
+    finished_early = done.wait(0.5)
+    first_txn.__exit__(None, None, None)
+    first.close()
+    thread.join(timeout=30)
+    assert errors == []
+    with session_factory() as s:
+        assert [(m.version, m.active) for m in ModelRepository(s).list()] == [
+            (3, True),
+            (2, False),
+            (1, False),
+        ]
+    assert not finished_early  # it waited for the first activation's commit
