@@ -11,9 +11,6 @@ import pytest
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from tests.ui.conftest import Seed, Server, truncated_bvh
 
-pytestmark = pytest.mark.realdata
-
-
 # ----- static files -----
 
 
@@ -77,6 +74,7 @@ def _a_seeded_clip(seed: Seed, label: str) -> dict:
     return seed.clips[seed.ids_with_label(label)[0]]
 
 
+@pytest.mark.realdata
 def test_skeleton_of_a_ready_clip_gives_the_canonical_joints_per_frame(
     ui_server: Server, seeded: Seed
 ) -> None:
@@ -102,6 +100,7 @@ def test_skeleton_of_a_ready_clip_gives_the_canonical_joints_per_frame(
     assert 1.0 < height < 2.2
 
 
+@pytest.mark.realdata
 def test_long_clip_is_thinned_to_max_frames_at_a_lower_rate(
     ui_server: Server, seeded: Seed
 ) -> None:
@@ -116,6 +115,7 @@ def test_long_clip_is_thinned_to_max_frames_at_a_lower_rate(
     assert thin["frames"][-1] == full["frames"][-1]
 
 
+@pytest.mark.realdata
 def test_skeleton_answers_304_when_the_etag_matches(ui_server: Server, seeded: Seed) -> None:
     clip = _a_seeded_clip(seeded, "bow")
     url = f"/v1/clips/{clip['id']}/skeleton"
@@ -136,6 +136,7 @@ def test_skeleton_of_an_unknown_clip_is_404(ui_server: Server) -> None:
     assert "c_doesnotexist" in response.json()["detail"]
 
 
+@pytest.mark.realdata
 @pytest.mark.parametrize("params", [{"fps": 0}, {"fps": 500}, {"max_frames": 1}, {"fps": "x"}])
 def test_skeleton_refuses_bad_parameters_with_422(
     ui_server: Server, seeded: Seed, params: dict
@@ -147,6 +148,7 @@ def test_skeleton_refuses_bad_parameters_with_422(
     assert response.json()["detail"]
 
 
+@pytest.mark.realdata
 def test_skeleton_of_a_clip_that_is_not_ready_is_409(ui_server: Server, failed_clip: dict) -> None:
     with ui_server.client() as client:
         response = client.get(f"/v1/clips/{failed_clip['id']}/skeleton")
@@ -157,6 +159,7 @@ def test_skeleton_of_a_clip_that_is_not_ready_is_409(ui_server: Server, failed_c
 # ----- POST /v1/skeleton -----
 
 
+@pytest.mark.realdata
 def test_uploaded_amc_with_its_asf_gives_its_skeleton(
     ui_server: Server, dev_manifest: list[dict[str, str]]
 ) -> None:
@@ -181,6 +184,7 @@ def test_uploaded_amc_with_its_asf_gives_its_skeleton(
     assert frames.shape[0] == pytest.approx(int(row["frames"]) * 24 / 120, abs=2)
 
 
+@pytest.mark.realdata
 def test_uploaded_skeleton_errors_say_what_is_wrong(
     ui_server: Server, dev_manifest: list[dict[str, str]]
 ) -> None:
@@ -199,6 +203,7 @@ def test_uploaded_skeleton_errors_say_what_is_wrong(
     assert bad_fps.status_code == 422 and "fps" in bad_fps.json()["detail"]
 
 
+@pytest.mark.realdata
 def test_uploaded_file_that_does_not_parse_is_422_with_the_parser_message(
     ui_server: Server, dev_manifest: list[dict[str, str]]
 ) -> None:
@@ -208,7 +213,7 @@ def test_uploaded_file_that_does_not_parse_is_422_with_the_parser_message(
             "/v1/skeleton", files={"file": ("broken.bvh", truncated_bvh(source))}
         )
     assert response.status_code == 422
-    assert "broken" in response.json()["detail"] or "line" in response.json()["detail"]
+    assert re.match(r"broken:\d+: ", response.json()["detail"])  # where: the name and the line
 
 
 def test_skeleton_routes_need_the_api_key_when_keys_are_set(tmp_path: Path) -> None:
