@@ -137,14 +137,15 @@ def _build_tables() -> dict[str, np.ndarray]:
         "plane_c": planes[:, 2],
         "jl_line": jl_a[:, 0],
         "jl_joint": jl_a[:, 1],
-        "jl_anchor": lines[jl_a[:, 0], 0],
+        "jl_flat": jl_a[:, 0] * N_JOINTS + jl_a[:, 1],  # row in the (29 x 15) broadcast
         "ll_l": ll_a[:, 0],
         "ll_m": ll_a[:, 1],
         "jp_plane": jp_a[:, 0],
         "jp_joint": jp_a[:, 1],
-        "jp_anchor": planes[jp_a[:, 0], 0],
+        "jp_flat": jp_a[:, 0] * N_JOINTS + jp_a[:, 1],  # row in the (10 x 15) broadcast
         "lp_plane": lp_a[:, 0],
         "lp_line": lp_a[:, 1],
+        "lp_flat": lp_a[:, 1] * len(PLANES) + lp_a[:, 0],  # row in the (29 x 10) broadcast
         "pp_k": pp_a[:, 0],
         "pp_m": pp_a[:, 1],
     }
@@ -390,7 +391,7 @@ def _plane_normals(P: np.ndarray) -> np.ndarray:
     return filled
 
 
-# Frames per block of work: keeps each temporary (3, 406, chunk) in the L2 cache (measured:
+# Frames per block of work: keeps each temporary (3, 435, chunk) in the L2 cache (measured:
 # 64 frames is about 1.7x faster than one 600-frame block, and blocks of 16 pay Python overhead).
 _CHUNK = 64
 
@@ -408,16 +409,26 @@ def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, in
     # Lines.
     d_line = P[:, t["line_b"]] - P[:, t["line_a"]]  # (3, 29, chunk)
     U = _unit(d_line, _norm(d_line))
-    w = P[:, t["jl_joint"]] - P[:, t["jl_anchor"]]  # (3, 377, chunk)
-    u = U[:, t["jl_line"]]
+    # Every joint against every line by broadcasting (29 x 15 = 435 pairs, no gathers), then the
+    # 377 pairs without the line's own joints are picked from the distances.
+    w = P[:, None, :, :] - P[:, t["line_a"], None, :]  # (3, 29, 15, chunk)
+    u = U[:, :, None, :]
     w -= _dot(w, u)[None] * u  # the part of w orthogonal to the line
-    np.multiply(_norm(w), inv, out=out[_SL["JL_d"]])
+    dist_jl = _norm(w).reshape(-1, w.shape[-1])  # (435, chunk)
+    np.take(dist_jl, t["jl_flat"], axis=0, out=out[_SL["JL_d"]])
+    if inv != 1.0:
+        out[_SL["JL_d"]] *= inv
     _angle(U[:, t["ll_l"]], U[:, t["ll_m"]], out[_SL["LL_a"]])
 
     # Planes.
-    rel = P[:, t["jp_joint"]] - P[:, t["jp_anchor"]]  # (3, 120, chunk)
-    np.multiply(_dot(rel, N[:, t["jp_plane"]]), inv, out=out[_SL["JP_d"]])
-    _angle(U[:, t["lp_line"]], N[:, t["lp_plane"]], out[_SL["LP_a"]])
+    rel = P[:, None, :, :] - P[:, t["plane_a"], None, :]  # (3, 10, 15, chunk), all pairs
+    jp = _dot(rel, N[:, :, None, :]).reshape(-1, rel.shape[-1])  # (150, chunk)
+    np.take(jp, t["jp_flat"], axis=0, out=out[_SL["JP_d"]])
+    if inv != 1.0:
+        out[_SL["JP_d"]] *= inv
+    lp = np.empty((len(LINES), len(PLANES), U.shape[-1]))  # (29, 10, chunk), all pairs
+    _angle(U[:, :, None, :], N[:, None, :, :], lp)
+    np.take(lp.reshape(-1, U.shape[-1]), t["lp_flat"], axis=0, out=out[_SL["LP_a"]])
     _angle(N[:, t["pp_k"]], N[:, t["pp_m"]], out[_SL["PP_a"]])
 
 
