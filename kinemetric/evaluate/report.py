@@ -32,6 +32,8 @@ __all__ = [
 ]
 
 METRICS: tuple[str, ...] = ("r_precision", "map", "nn1")
+PAIRED_BASELINES: tuple[str, ...] = ("euclidean", "supervised")
+_PAIRED_PARTS: tuple[str, ...] = ("overall", "labeled", "unlabeled_only", "within_source")
 GROUPS: tuple[str, ...] = ("labeled", "unlabeled_only")
 _METRIC_TITLES = {"r_precision": "R-precision", "map": "mAP", "nn1": "1-NN"}
 
@@ -107,6 +109,15 @@ def build_report(
         "methods": {name: _method_entry(runs) for name, runs in methods.items()},
         "config": dict(config or {}),
     }
+    report["paired"] = {
+        base: {
+            name: _paired(report["methods"][name], report["methods"][base])
+            for name in methods
+            if name != base
+        }
+        for base in PAIRED_BASELINES
+        if base in methods
+    }
     return _json_clean(report)
 
 
@@ -178,6 +189,18 @@ def render_markdown(report: Mapping[str, Any], *, title: str = "Retrieval evalua
             row += [_pm(within["groups"][g]["r_precision"]) for g in GROUPS]
             row += [_pm(within["per_source"].get(src, {}).get("r_precision")) for src in sources]
             rows.append(row)
+        lines += _table(header, rows)
+    for base, rows_by_method in report.get("paired", {}).items():
+        lines += [
+            "",
+            f"## R-precision minus {base}'s, paired by seed (mean ± std; wins/ties/losses)",
+            "",
+        ]
+        header = ["method", *[part.replace("_", "-") for part in _PAIRED_PARTS]]
+        rows = [
+            [name, *[_paired_cell(diff[part]) for part in _PAIRED_PARTS]]
+            for name, diff in rows_by_method.items()
+        ]
         lines += _table(header, rows)
     classes = sorted({c for e in methods.values() for c in e["per_class"]})
     if classes:
@@ -319,11 +342,39 @@ def _method_entry(runs: Sequence[SeedResult]) -> dict[str, Any]:
             "seed": r.seed,
             **{m: float(getattr(r.scores, m)) for m in METRICS},
             "groups": {g: {m: _value(by_group[i].get(g), m) for m in METRICS} for g in GROUPS},
+            "within_source": {m: float(getattr(r.within_source, m)) for m in METRICS},
             "fit_seconds": r.fit_seconds,
         }
         for i, r in enumerate(runs)
     ]
     return entry
+
+
+def _paired(entry: Mapping[str, Any], base: Mapping[str, Any]) -> dict[str, Any]:
+    """Per-seed R-precision differences ``entry - base`` on the same splits."""
+    out = {}
+    for part in _PAIRED_PARTS:
+        diffs = []
+        for mine, theirs in zip(entry["per_seed"], base["per_seed"], strict=True):
+            a, b = _part_value(mine, part), _part_value(theirs, part)
+            if a is not None and b is not None and math.isfinite(a) and math.isfinite(b):
+                diffs.append(a - b)
+        d = np.asarray(diffs)
+        out[part] = {
+            **_stat(diffs),
+            "wins": int(np.sum(d > 1e-12)),
+            "ties": int(np.sum(np.abs(d) <= 1e-12)),
+            "losses": int(np.sum(d < -1e-12)),
+        }
+    return out
+
+
+def _part_value(seed_entry: Mapping[str, Any], part: str) -> float | None:
+    if part == "overall":
+        return seed_entry["r_precision"]
+    if part == "within_source":
+        return seed_entry["within_source"]["r_precision"]
+    return seed_entry["groups"][part]["r_precision"]
 
 
 def _stats_block(scores: Sequence[RetrievalScores | None]) -> dict[str, Any]:
@@ -384,6 +435,14 @@ def _pm(stat: Mapping[str, Any] | None) -> str:
     if not stat or stat.get("mean") is None:
         return "–"
     return f"{stat['mean']:.3f} ± {stat['std']:.3f}"
+
+
+def _paired_cell(stat: Mapping[str, Any]) -> str:
+    if stat.get("mean") is None:
+        return "–"
+    return (
+        f"{stat['mean']:+.3f} ± {stat['std']:.3f} ({stat['wins']}/{stat['ties']}/{stat['losses']})"
+    )
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:

@@ -82,3 +82,15 @@ def test_write_report_writes_three_files(results, tmp_path):
     assert {p.name for p in paths.values()} == {"report.json", "report.md", "pr_curves.png"}
     assert paths["plot"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads(paths["json"].read_text())["seeds"] == [0, 1, 2]
+
+
+def test_paired_differences_count_wins_per_seed(results):
+    report = build_report(results)
+    diff = report["paired"]["euclidean"]["lda"]["overall"]
+    eu = [s["r_precision"] for s in report["methods"]["euclidean"]["per_seed"]]
+    lda = [s["r_precision"] for s in report["methods"]["lda"]["per_seed"]]
+    assert diff["mean"] == pytest.approx(np.mean(np.subtract(lda, eu)))
+    assert diff["wins"] + diff["ties"] + diff["losses"] == 3
+    assert diff["wins"] == sum(a > b for a, b in zip(lda, eu, strict=True))
+    assert "supervised" not in report["paired"]  # only baselines that ran are compared
+    assert "minus euclidean's" in render_markdown(report)
