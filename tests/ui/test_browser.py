@@ -283,6 +283,19 @@ def test_search_shows_k_animated_results_in_sync(page, ui_server: Server, seeded
     _wait_for_results(page, 4)
 
 
+def test_query_clip_can_be_typed_by_name(page, ui_server: Server, seeded: Seed):
+    clip_id = seeded.ids_with_label("bow")[0]
+    name = str(seeded.clips[clip_id]["name"])
+    _open(page, ui_server, "#/search")
+    page.wait_for_selector(f'#ready-clips option[data-id="{clip_id}"]', state="attached")
+    page.fill("#query-clip", name)
+    page.fill("#k", "3")
+    page.click("#search-button")
+    _wait_for_results(page, 3)
+    assert name in page.locator("#query-card").inner_text()
+    assert f"clip={clip_id}" in page.url
+
+
 def test_search_by_an_uploaded_amc_with_its_asf(
     page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], shots
 ):
@@ -428,6 +441,23 @@ def test_a_dropped_folder_is_uploaded_with_labels_from_its_subfolders(
     clip_id = upload.locator(".answer-clip").get_attribute("data-clip-id")
     clip = _api_clip(ui_server, clip_id)
     assert (clip["label"], clip["format"], clip["name"]) == ("elbow_to_knee", "amc", amc.stem)
+
+    # Its link opens it in the library, where it can be deleted (after a confirmation).
+    upload.locator(".answer-clip a").click()
+    page.wait_for_selector("#preview-canvas[data-frame]")
+    questions: list[str] = []
+
+    def confirm(dialog) -> None:
+        questions.append(dialog.message)
+        dialog.accept()
+
+    page.once("dialog", confirm)
+    page.click("#clip-preview button:text('Delete')")
+    page.wait_for_selector("#clip-preview", state="hidden")
+    assert questions and amc.stem in questions[0]
+    with ui_server.client() as client:
+        assert client.get(f"/v1/clips/{clip_id}").status_code == 404
+    assert _row(page, clip_id).count() == 0
 
 
 def test_content_disposition_names_are_read_as_the_server_writes_them(page, ui_server: Server):
