@@ -376,6 +376,7 @@ def import_items(
     wait: bool = False,
     timeout_s: float = 120.0,
     progress: bool = True,
+    client: Any = None,
 ) -> ImportSummary:
     """Upload items to a server, skipping what it already holds.
 
@@ -395,6 +396,9 @@ def import_items(
         Timeout of each request, seconds.
     progress : bool
         Show tqdm progress bars (on stderr).
+    client : httpx.Client, optional
+        A client to use instead of one built from ``url`` and the credentials (tests pass a
+        ``TestClient``).
 
     Returns
     -------
@@ -411,7 +415,9 @@ def import_items(
         headers["Authorization"] = f"Bearer {token}"
     items = list(items)
     summary = ImportSummary()
-    with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
+    if client is None:
+        client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
+    with client:
         with (
             ThreadPoolExecutor(max_workers=max(1, jobs)) as pool,
             tqdm(total=len(items), desc="uploading", unit="clip", disable=not progress) as bar,

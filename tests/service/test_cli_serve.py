@@ -1,0 +1,41 @@
+"""``kinemetric serve``: migrates the embedded SQLite, refuses a Postgres schema that is behind."""
+
+from __future__ import annotations
+
+import pytest
+
+from kinemetric.cli import build_parser
+from service.cli import _prepare_database, main_serve
+from service.db.migrate import current_revision, head_revision, upgrade
+from service.settings import Settings
+
+
+def test_embedded_sqlite_is_created_and_migrated(tmp_path):
+    url = f"sqlite:///{tmp_path / 'new' / 'dir' / 'k.db'}"
+    settings = Settings(database_url=url, data_dir=tmp_path / "d")
+    assert _prepare_database(settings) is None
+    assert current_revision(url) == head_revision()
+
+
+@pytest.mark.postgres
+def test_postgres_behind_is_refused_with_a_clear_message(
+    postgres_url, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setenv("DATABASE_URL", postgres_url)
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "d"))
+    args = build_parser().parse_args(["serve", "--port", "1"])
+    assert main_serve(args) == 2
+    err = capsys.readouterr().err
+    assert "schema is at revision none" in err and "run the migrations" in err
+    assert current_revision(postgres_url) is None  # serve did not migrate a server database
+    upgrade(postgres_url)
+    assert _prepare_database(Settings()) is None
+
+
+def test_unreachable_database_is_reported(tmp_path):
+    settings = Settings(
+        database_url="postgresql+psycopg://nobody@127.0.0.1:1/none?connect_timeout=1",
+        data_dir=tmp_path / "d",
+    )
+    problem = _prepare_database(settings)
+    assert problem is not None and problem.startswith("cannot reach the database")
