@@ -24,6 +24,8 @@ from kinemetric.io.sniff import sniff_format
 
 from .conftest import BANDAI_DASH, HDM05_SQUAT, HDM05_SQUAT_ASF, TINY_AMC, TINY_ASF, TINY_BVH
 
+pytestmark = pytest.mark.timeout(120)  # a hang is a failure, not a stuck run
+
 FUZZ = settings(
     max_examples=150,
     deadline=None,
