@@ -208,6 +208,12 @@ def test_upload_pairs_amc_with_asf_and_follows_the_clips_until_ready(
     assert "already stored as" in page.locator("tr[data-state=duplicate]").inner_text()
     shots(page, "upload")
 
+    # The uploads belong to the page, not the view: they are still there after a visit elsewhere.
+    page.click(".tabs a[data-view=library]")
+    page.wait_for_selector("#clips-table")
+    page.click(".tabs a[data-view=upload]")
+    assert page.locator("#uploads-table tbody tr").count() == 4
+
     names = {c["name"] for c in _list_all(ui_server)}
     assert {bvh.stem, amc.stem} <= names
 

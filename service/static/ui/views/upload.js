@@ -10,9 +10,28 @@ const PARALLEL_UPLOADS = 2;
 const STATUS_POLL_MS = 1500;
 const STATUS_POLLS_PER_ROUND = 20;
 
+// Uploads go on when another view is shown: the view and its queue live for the whole page,
+// and mounting the view again shows them as they are.
+let session = null;
+
 /** Mount the upload view; returns its cleanup function. */
 export function mount(container, _params, { navigate }) {
-  const stop = new AbortController();
+  session ??= createSession(navigate);
+  replace(container, session);
+  // A file dropped outside the zone must not replace the page (and end the uploads).
+  const guard = (event) => event.preventDefault();
+  window.addEventListener("dragover", guard);
+  window.addEventListener("drop", guard);
+  return () => {
+    window.removeEventListener("dragover", guard);
+    window.removeEventListener("drop", guard);
+  };
+}
+
+/** Build the view, its queue and its status follower; returns the view's element. */
+function createSession(navigate) {
+  const stop = new AbortController(); // aborted only when the page goes away
+  window.addEventListener("pagehide", () => stop.abort());
   const queue = []; // rows waiting to be sent
   const following = new Map(); // clip id -> row, until ready or failed
   let active = 0;
@@ -74,26 +93,23 @@ export function mount(container, _params, { navigate }) {
     tbody,
   );
 
-  replace(
-    container,
+  const view = h(
+    "section.view.view-upload",
+    null,
+    h("div.view-head", null, h("h1", { text: "Upload" })),
     h(
-      "section.view.view-upload",
+      "div.upload-options",
       null,
-      h("div.view-head", null, h("h1", { text: "Upload" })),
-      h(
-        "div.upload-options",
-        null,
-        h("label", { for: "upload-label", text: "Label for these files" }),
-        labelInput,
-        h("label.check", null, folderLabels, " or label each file by its folder’s name"),
-      ),
-      dropZone,
-      fileInput,
-      folderInput,
-      summary,
-      skippedBox,
-      table,
+      h("label", { for: "upload-label", text: "Label for these files" }),
+      labelInput,
+      h("label.check", null, folderLabels, " or label each file by its folder’s name"),
     ),
+    dropZone,
+    fileInput,
+    folderInput,
+    summary,
+    skippedBox,
+    table,
   );
 
   const over = (event) => {
@@ -120,10 +136,6 @@ export function mount(container, _params, { navigate }) {
       input.value = "";
     });
   }
-  // A file dropped outside the zone must not replace the page.
-  const guard = (event) => event.preventDefault();
-  window.addEventListener("dragover", guard);
-  window.addEventListener("drop", guard);
 
   function labelFor(path) {
     if (folderLabels.checked) return folderLabel(path) || labelInput.value.trim();
@@ -313,9 +325,5 @@ export function mount(container, _params, { navigate }) {
   }
 
   follow();
-  return () => {
-    stop.abort();
-    window.removeEventListener("dragover", guard);
-    window.removeEventListener("drop", guard);
-  };
+  return view;
 }
