@@ -47,11 +47,14 @@ def _resolve(relative: str) -> Path:
     Raises
     ------
     NotFound
-        When the path leaves the folder, names a hidden file or folder, has an extension that
-        is not served, or is no file.
+        When the path leaves the folder, names a hidden file or folder, holds a control
+        character or a backslash, ends with a slash, has an extension that is not served, or
+        is no file.
     """
     parts = [p for p in relative.split("/") if p]
-    if any(p.startswith(".") or "\\" in p for p in parts):
+    if (relative and relative.endswith("/")) or any(
+        p.startswith(".") or "\\" in p or not p.isprintable() for p in parts
+    ):
         raise NotFound(f"no UI file {relative!r}")
     root = STATIC_DIR.resolve()
     candidate = root.joinpath(*parts).resolve() if parts else root / "index.html"

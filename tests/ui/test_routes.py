@@ -58,6 +58,11 @@ def test_unchanged_file_answers_304_to_its_etag(ui_server: Server) -> None:
         "/ui/views/../../routes/ui.py",
         "/ui/.hidden.js",
         "/ui/views",
+        "/ui/views/",
+        "/ui/app.js/",
+        "/ui/a%00.js",
+        "/ui/%5C..%5Cpyproject.toml",
+        "/ui//etc/passwd",
     ],
 )
 def test_nothing_outside_the_ui_files_is_served(ui_server: Server, path: str) -> None:
