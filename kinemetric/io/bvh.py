@@ -520,23 +520,21 @@ def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
 
     Vectorised over frames and, within one depth of the tree, over joints: local rotations are
     built per group of joints sharing a rotation-channel order, then composed level by level.
+    Arrays are joint-major inside (``(n_joints, n_frames, ...)``) so that taking the parents of
+    a level copies whole blocks.
     """
     n_frames = values.shape[0]
     n_joints = len(skel.names)
-    translation = np.empty((n_frames, n_joints, 3))
-    translation[:] = np.asarray(skel.offsets, dtype=np.float64)
-    pos_joint: list[int] = []
-    pos_axis: list[int] = []
-    pos_column: list[int] = []
-    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    translation = np.empty((n_joints, n_frames, 3))
+    translation[:] = np.asarray(skel.offsets, dtype=np.float64)[:, None, :]
+    local = np.empty((n_joints, n_frames, 3, 3))
     column = 0
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
     for j, channels in enumerate(skel.channels):
         axes, cols = "", []
         for channel in channels:
             if channel.endswith("position"):
-                pos_joint.append(j)
-                pos_axis.append("XYZ".index(channel[0]))
-                pos_column.append(column)
+                translation[j, :, "XYZ".index(channel[0])] = values[:, column]
             else:
                 axes += channel[0]
                 cols.append(column)
@@ -545,14 +543,12 @@ def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
             members, member_cols = groups.setdefault(axes, ([], []))
             members.append(j)
             member_cols.append(cols)
-    if pos_joint:
-        translation[:, pos_joint, pos_axis] = values[:, pos_column]
-
-    local = np.empty((n_frames, n_joints, 3, 3))
-    local[:] = np.eye(3)
+        else:
+            local[j] = np.eye(3)
+    values_t = np.deg2rad(values.T)  # (n_channels, n_frames)
     for axes, (members, member_cols) in groups.items():
-        angles = np.deg2rad(values[:, np.asarray(member_cols)])  # (n_frames, n_members, n_axes)
-        local[:, members] = euler_matrices(angles, axes)
+        angles = values_t[np.asarray(member_cols)]  # (n_members, n_axes, n_frames)
+        local[members] = euler_matrices(np.moveaxis(angles, 1, 2), axes)
 
     depth = [0] * n_joints
     for j, parent in enumerate(skel.parents):
@@ -560,20 +556,20 @@ def _forward_kinematics(skel: _Skeleton, values: np.ndarray) -> np.ndarray:
     levels: dict[int, list[int]] = {}
     for j, d in enumerate(depth):
         levels.setdefault(d, []).append(j)
-    positions = np.empty((n_frames, n_joints, 3))
-    world = np.empty((n_frames, n_joints, 3, 3))
+    positions = np.empty((n_joints, n_frames, 3))
+    world = np.empty((n_joints, n_frames, 3, 3))
     roots = levels[0]
-    positions[:, roots] = translation[:, roots]
-    world[:, roots] = local[:, roots]
+    positions[roots] = translation[roots]
+    world[roots] = local[roots]
     for d in range(1, len(levels)):
         joints = levels[d]
         parents = [skel.parents[j] for j in joints]
-        parent_world = world[:, parents]  # (n_frames, n_level, 3, 3)
-        positions[:, joints] = positions[:, parents] + np.einsum(
-            "fkij,fkj->fki", parent_world, translation[:, joints]
+        parent_world = world[parents]  # (n_level, n_frames, 3, 3)
+        positions[joints] = positions[parents] + np.einsum(
+            "kfij,kfj->kfi", parent_world, translation[joints]
         )
-        world[:, joints] = parent_world @ local[:, joints]
-    return positions
+        world[joints] = parent_world @ local[joints]
+    return np.ascontiguousarray(positions.transpose(1, 0, 2))
 
 
 def _guess_up_axis(positions: np.ndarray, parents: list[int], diagnostics: list[str]) -> str:
