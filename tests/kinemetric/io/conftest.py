@@ -176,9 +176,3 @@ def bandai_dash(mocap_dev: Path) -> Path:
 def hdm05_squat(mocap_dev: Path) -> tuple[Path, Path]:
     """One HDM05 AMC clip and its ASF."""
     return mocap_dev / HDM05_SQUAT, mocap_dev / HDM05_SQUAT_ASF
-
-
-@pytest.fixture(scope="session")
-def real_bvh_paths(dev_manifest: list[dict[str, str]]) -> list[Path]:
-    """Every dev BVH clip."""
-    return [Path(r["path"]) for r in dev_manifest if r["format"] == "bvh"]
