@@ -76,10 +76,12 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-@pytest.fixture(scope="session")
-def ui_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """A real uvicorn serving ``create_app`` with the UI, on a free port; stopped afterwards."""
-    root = tmp_path_factory.mktemp("ui-server")
+@contextlib.contextmanager
+def running_server(root: Path, **settings: str) -> Iterator[Server]:
+    """Run uvicorn on a free port with its data in ``root``; ``settings`` are extra env values.
+
+    The database is migrated first; the server is stopped (terminate, then kill) on exit.
+    """
     database_url = f"sqlite:///{root / 'kinemetric.db'}"
     token = "ui-test-" + secrets.token_urlsafe(24)
     env = {
@@ -91,6 +93,7 @@ def ui_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         "KINEMETRIC_WORKER_POLL_S": "0.2",
         "KINEMETRIC_API_KEYS": "",
         "PYTHONUNBUFFERED": "1",
+        **settings,
     }
     from service.db.migrate import upgrade
 
@@ -139,6 +142,25 @@ def ui_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(timeout=5)
+
+
+@pytest.fixture(scope="session")
+def ui_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A real uvicorn serving ``create_app`` with the UI, open (no API keys)."""
+    with running_server(tmp_path_factory.mktemp("ui-server")) as server:
+        yield server
+
+
+API_KEY = "ui-test-key-" + "5f0c2a9e" * 3
+
+
+@pytest.fixture(scope="session")
+def keyed_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A second server whose /v1 calls need ``X-API-Key: API_KEY``."""
+    with running_server(
+        tmp_path_factory.mktemp("keyed-server"), KINEMETRIC_API_KEYS=API_KEY
+    ) as server:
+        yield server
 
 
 def upload_clip(

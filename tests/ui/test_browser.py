@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ui.conftest import Seed, Server
+from tests.ui.conftest import API_KEY, Seed, Server
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -480,3 +480,35 @@ def test_content_disposition_names_are_read_as_the_server_writes_them(page, ui_s
         }"""
     )
     assert names == ["walk_01.bvh", "sätze.amc", None, None]
+
+
+# ----- a server that needs an API key -----
+
+
+def test_the_page_asks_for_the_api_key_and_sends_it_everywhere(
+    page, keyed_server: Server, dev_manifest: list[dict[str, str]], shots
+):
+    _open(page, keyed_server, "#/library")
+    page.locator("#model-status", has_text="API key needed").wait_for()
+    page.locator(".view-library .notice-error", has_text="Could not list the clips").wait_for()
+    shots(page, "api-key-needed")
+
+    page.click(".key-menu summary")
+    page.fill("#api-key", API_KEY)
+    page.click("#api-key-form button[type=submit]")
+    page.locator("#clips-table tr.empty", has_text="No clips yet").wait_for()
+    page.locator("#model-status", has_text="no model yet").wait_for()
+    assert page.evaluate("sessionStorage.getItem('kinemetric.apiKey')") == API_KEY
+
+    bvh = Path(_manifest_row(dev_manifest, "wave_left_hand", 0)["path"])
+    page.click(".tabs a[data-view=upload]")
+    page.set_input_files("#file-input", [str(bvh)])  # XMLHttpRequest, with the key
+    page.wait_for_selector("#uploads-table tr[data-state=ready]", timeout=INGEST_TIMEOUT_MS)
+    clip_id = page.locator(".answer-clip").get_attribute("data-clip-id")
+
+    _open(page, keyed_server, f"#/library?clip={clip_id}")
+    page.reload()  # the key is the tab's: a reload keeps it
+    page.wait_for_selector("#preview-canvas[data-frame]")  # the skeleton came with the key
+    with page.expect_download() as info:
+        page.click("#clip-preview button:text('Download')")
+    assert info.value.suggested_filename == f"{bvh.stem}.bvh"
