@@ -8,8 +8,9 @@ Names are compared after normalisation: lower case, any namespace up to the last
 (``mixamorig:LeftArm``), a leading ``mixamorig`` dropped, and every character that is not a letter
 or a digit removed (``UpperArm_L`` -> ``upperarml``). A sided joint matches ``left<part>``,
 ``l<part>``, ``<part>left`` or ``<part>l`` exactly (right alike), so ``lowerleg`` never reads as a
-left ``owerleg``. For each canonical joint the parts are tried in order, and the first part some
-source joint has wins:
+left ``owerleg``. A joint named exactly like a canonical joint (``lsho``) is that joint; otherwise,
+for each canonical joint the parts are tried in order, and the first part some source joint has
+wins:
 
 ========  ====================================================================
 root      hips, hip, pelvis, root
@@ -139,7 +140,11 @@ def _auto_mapping(joint_names: tuple[str, ...]) -> tuple[dict[str, str], list[st
         normalized.setdefault(_normalize(joint), joint)
     found: dict[str, str] = {}
     missing: list[str] = []
+    exact = set(joint_names)
     for canonical in CANONICAL_JOINTS:
+        if canonical in exact:  # a joint named like the canonical joint is that joint
+            found[canonical] = canonical
+            continue
         for names in _candidates(canonical):
             hit = next((normalized[n] for n in sorted(names) if n in normalized), None)
             if hit is not None:

@@ -100,6 +100,10 @@ def test_canonical_names_map_to_themselves():
     canonical = to_canonical(motion)
     assert canonical.mapping == {c: c for c in CANONICAL_JOINTS}
     np.testing.assert_array_equal(canonical.positions, positions)
+    # A partial override keeps the identity for the other joints (and still checks topology).
+    with pytest.raises(SkeletonMappingError):
+        to_canonical(motion, mapping={"lelb": "lwri", "lwri": "lelb"})
+    assert to_canonical(motion, mapping={"head": "head"}).mapping["lsho"] == "lsho"
 
 
 # --------------------------------------------------------------------------------- real data
