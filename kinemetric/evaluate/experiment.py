@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial.distance import cdist
 
 from kinemetric.evaluate import _lapack
+from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import (
     evaluate_retrieval,
     evaluate_within_groups,
@@ -165,7 +166,12 @@ def parse_method_specs(
 
 
 def run_method(
-    spec: MethodSpec, data: FeatureSet, split: Split, *, transductive: bool = False
+    spec: MethodSpec,
+    data: FeatureSet,
+    split: Split,
+    *,
+    transductive: bool = False,
+    scales: ScaleCache | None = None,
 ) -> SeedResult:
     """Fit one method on a split's training clips and score its queries against the database.
 
@@ -179,6 +185,9 @@ def run_method(
         The seed's split.
     transductive : bool, default=False
         Fit on the training clips plus the database clips (unlabeled).
+    scales : ScaleCache, optional
+        Normalisation scales of this split's fitted clips, shared between methods (built here
+        when not given); ``fit_seconds`` then leaves out the shared normalisation.
 
     Returns
     -------
@@ -187,16 +196,17 @@ def run_method(
     classes, codes = encode_labels(data.labels)
     fit_idx = split.training_indices(transductive=transductive)
     y = split.training_targets(codes, transductive=transductive)
+    if scales is None:
+        scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
+    fit_in = scales.fit_inputs(spec.learner, spec.params)
     start = time.perf_counter()
-    estimator = make_learner(spec.learner, **spec.params)
+    estimator = make_learner(spec.learner, **fit_in.params)
     estimator.fit(
-        data.vgpd[fit_idx],
-        y,
-        frame_sketches=data.sketch[fit_idx],
-        frame_counts=data.n_frames[fit_idx],
+        fit_in.X, y, frame_sketches=fit_in.frame_sketches, frame_counts=fit_in.frame_counts
     )
     fit_seconds = time.perf_counter() - start
-    q_in, d_in = data.vgpd[split.query], data.vgpd[split.database]
+    q_in = fit_in.prepare(data.vgpd[split.query])
+    d_in = fit_in.prepare(data.vgpd[split.database])
     if isinstance(estimator, MahalanobisMixin):  # Euclidean after an embedding
         Q, D = estimator.transform(q_in), estimator.transform(d_in)
         distances = cdist(Q, D, "sqeuclidean")  # pairwise: identical rows tie exactly
@@ -268,8 +278,10 @@ def run_evaluation(
         split = stratified_split(data.labels, seed, query_fraction=query_fraction)
         splits.append(split)
         log.info("seed %d: %s", seed, split.describe())
+        fit_idx = split.training_indices(transductive=transductive)
+        scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
         for spec in specs:
-            result = run_method(spec, data, split, transductive=transductive)
+            result = run_method(spec, data, split, transductive=transductive, scales=scales)
             log.info(
                 "seed %d %s: R-precision %.4f (%.1f s)",
                 seed,

@@ -34,6 +34,7 @@ from sklearn.utils import check_random_state
 
 from kinemetric.errors import KinemetricError
 from kinemetric.evaluate import _lapack
+from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
 from kinemetric.learn import make_learner
 
@@ -237,7 +238,7 @@ def fit_with_validation(
     counts = None if frame_counts is None else np.asarray(frame_counts)
     if not grid:
         raise ValueError("grid is empty: give at least one configuration")
-    report = progress or (lambda fraction, message: None)
+    report = _monotone(progress)
     user = dict(params or {})
     fit_idx, val_idx = validation_split(
         y, validation_fraction=validation_fraction, random_state=random_state
@@ -247,20 +248,38 @@ def fit_with_validation(
     n_steps = len(grid) + 2  # baseline, every configuration, the final refit
     report(0.0, f"model selection: {len(grid)} configurations, {val_idx.size} validation clips")
 
-    def _fit_and_score(name: str, cfg: dict[str, Any]) -> tuple[RetrievalScores, float]:
+    # The candidates share one normalisation scale of the fitted clips (see _prescale).
+    scales = ScaleCache(
+        X[fit_idx],
+        None if sketches is None else sketches[fit_idx],
+        None if counts is None else counts[fit_idx],
+    )
+
+    def _fit_and_score(name: str, cfg: dict[str, Any], step: int) -> tuple[RetrievalScores, float]:
         start = time.perf_counter()
-        est = _fit(name, cfg, X, y, sketches, counts, fit_idx)
+        fit_in = scales.fit_inputs(name, cfg)
+        est_params = _with_progress(name, fit_in.params, report, step / n_steps, 1 / n_steps)
+        est = make_learner(name, **est_params).fit(
+            fit_in.X,
+            y[fit_idx],
+            frame_sketches=fit_in.frame_sketches,
+            frame_counts=fit_in.frame_counts,
+        )
         scores = evaluate_retrieval(
-            est.transform(X[val_idx]), codes[val_idx], est.transform(X[fit_known]), codes[fit_known]
+            est.transform(fit_in.prepare(X[val_idx])),
+            codes[val_idx],
+            est.transform(fit_in.prepare(X[fit_known])),
+            codes[fit_known],
         )
         return scores, time.perf_counter() - start
 
-    baseline, base_s = _fit_and_score("euclidean", {})
+    baseline_cfg = {"norm": user["norm"]} if "norm" in user else {}
+    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0)
     report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
     rows: list[dict[str, Any]] = []
     for i, entry in enumerate(grid):
         cfg = {**dict(entry), **user}
-        scores, seconds = _fit_and_score(learner, cfg)
+        scores, seconds = _fit_and_score(learner, cfg, i + 1)
         rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
         report(
             (i + 2) / n_steps,
@@ -270,7 +289,12 @@ def fit_with_validation(
     best = max(range(len(rows)), key=lambda i: (rows[i]["r_precision"], rows[i]["map"], -i))
     chosen = {**dict(grid[best]), **user}
     start = time.perf_counter()
-    estimator = _fit(learner, chosen, X, y, sketches, counts, np.arange(y.size))
+    refit_params = _with_progress(learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps)
+    estimator = make_learner(learner, **refit_params).fit(
+        X, y, frame_sketches=sketches, frame_counts=counts
+    )
+    if "progress" in refit_params:
+        estimator.set_params(progress=None)  # the stored model keeps no callback
     refit_s = time.perf_counter() - start
     margin = rows[best]["r_precision"] - baseline.r_precision
     beats = bool(margin > 0)
@@ -299,14 +323,31 @@ def fit_with_validation(
     return SelectionResult(estimator=estimator, params=_jsonable(chosen), metrics=metrics)
 
 
-def _fit(name, cfg, X, y, sketches, counts, index):
-    est = make_learner(name, **cfg)
-    return est.fit(
-        X[index],
-        y[index],
-        frame_sketches=None if sketches is None else sketches[index],
-        frame_counts=None if counts is None else counts[index],
-    )
+def _monotone(progress: Progress | None) -> Progress:
+    """Wrap ``progress`` so the fractions it sees never go down (sub-steps may round back)."""
+    last = 0.0
+
+    def report(fraction: float, message: str) -> None:
+        nonlocal last
+        last = max(last, min(float(fraction), 1.0))
+        if progress is not None:
+            progress(last, message)
+
+    return report
+
+
+def _with_progress(
+    name: str, params: Mapping[str, Any], report: Progress, start: float, width: float
+) -> dict[str, Any]:
+    """Pass a sub-range of the progress to learners that report their own fit's progress."""
+    params = dict(params)
+    if "progress" in make_learner(name).get_params() and params.get("progress") is None:
+
+        def forward(fraction: float, message: str) -> None:
+            report(start + width * min(max(fraction, 0.0), 1.0), message)
+
+        params["progress"] = forward
+    return params
 
 
 def _check_enough_labels(labeled_y: NDArray) -> None:
