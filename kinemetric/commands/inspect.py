@@ -7,7 +7,8 @@
 
 Prints the format, the joints (count and names), units, up axis, frame rate, frames, duration, a
 summary of the rotation orders, the reader's diagnostics and the 15-joint canonical mapping (or
-why there is none). A file that cannot be read prints its error on stderr and exits with 1.
+why there is none). An ASF skeleton alone is described as a skeleton (units, bones and their
+dofs). A file that cannot be read prints its error on stderr and exits with 1.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from kinemetric.errors import MotionParseError, SkeletonMappingError
 if TYPE_CHECKING:
     from kinemetric.io.motion import Motion
 
-__all__ = ["describe", "register", "run"]
+__all__ = ["describe", "describe_skeleton", "register", "run"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -40,7 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="describe a motion file: format, joints, units, fps, frames, canonical mapping",
         description="Read one motion file and describe what the library makes of it.",
     )
-    p.add_argument("file", type=Path, metavar="FILE", help="BVH, AMC, C3D, NPZ or JSON clip")
+    p.add_argument(
+        "file", type=Path, metavar="FILE", help="BVH, AMC, C3D, NPZ or JSON clip, or an ASF"
+    )
     p.add_argument("--skeleton", type=Path, metavar="ASF", help="the ASF skeleton of an AMC")
     p.add_argument(
         "--format",
@@ -135,9 +138,12 @@ def run(args: argparse.Namespace) -> int:
     int
         0 when the file was read, 1 when it could not be.
     """
-    from kinemetric.io import load_motion
+    from kinemetric.io import load_motion, sniff_format
 
     try:
+        data = args.file.read_bytes()
+        if args.format is None and sniff_format(data, path=str(args.file)) == "asf":
+            return _show(describe_skeleton(args.file), args.json)
         motion = load_motion(
             args.file,
             args.format,
@@ -155,9 +161,62 @@ def run(args: argparse.Namespace) -> int:
     except OSError as err:
         sys.stderr.write(f"kinemetric inspect: cannot read {err.filename}: {err.strerror}\n")
         return 1
-    info = describe(motion)
-    if args.json:
+    return _show(describe(motion), args.json)
+
+
+def _show(info: dict[str, Any], as_json: bool) -> int:
+    if as_json:
         sys.stdout.write(json.dumps(info, indent=2) + "\n")
+    elif info["format"] == "asf":
+        sys.stdout.write(_skeleton_text(info))
     else:
         sys.stdout.write(_text(info))
     return 0
+
+
+def describe_skeleton(path: Path) -> dict[str, Any]:
+    """Summarise an ASF skeleton file (a skeleton alone is not a clip).
+
+    Parameters
+    ----------
+    path : Path
+        The ``.asf`` file.
+
+    Returns
+    -------
+    dict
+        ``format`` (``"asf"``), ``name``, ``units`` (length unit as in a motion's
+        ``source_units``), ``angle_unit``, ``root_order``, ``n_bones``, ``bones`` (name -> dofs),
+        and ``diagnostics``.
+
+    Raises
+    ------
+    ASFParseError
+        When the file is malformed.
+    """
+    from kinemetric.io.asfamc import read_asf
+
+    skeleton = read_asf(path.read_bytes(), path=str(path))
+    return {
+        "format": "asf",
+        "name": skeleton.name,
+        "units": f"inch*{skeleton.length_unit:g}",
+        "angle_unit": skeleton.angle_unit,
+        "root_order": " ".join(skeleton.root_order),
+        "n_bones": len(skeleton.bones),
+        "bones": {b.name: " ".join(b.dofs) for b in skeleton.bones},
+        "diagnostics": list(skeleton.diagnostics),
+    }
+
+
+def _skeleton_text(info: dict[str, Any]) -> str:
+    lines = [
+        "format:      asf (a skeleton: pass it as --skeleton with its AMC clips)",
+        f"name:        {info['name']}",
+        f"units:       {info['units']}, angles {info['angle_unit']}",
+        f"root order:  {info['root_order']}",
+        f"bones:       {info['n_bones']}",
+    ]
+    lines.extend(f"  {name:<12} {dofs or '-'}" for name, dofs in info["bones"].items())
+    lines.append("diagnostics: " + ("; ".join(info["diagnostics"]) or "none"))
+    return "\n".join(lines) + "\n"

@@ -53,6 +53,16 @@ def test_real_clip_shows_the_canonical_mapping(capsys, mocap_dev):
     assert info["mapping"]["lsho"] == "UpperArm_L" and info["mapping"]["root"] == "Hips"
 
 
+def test_asf_alone_is_described_as_a_skeleton(capsys):
+    assert run(["inspect", str(DATA / "tiny.asf")]) == 0
+    out = capsys.readouterr().out
+    assert "format:      asf" in out and "bones:       4" in out
+    assert "lfemur" in out and "rx ry rz" in out and "inch*0.45" in out
+    assert run(["inspect", str(DATA / "tiny.asf"), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["bones"]["ltibia"] == "rx" and info["angle_unit"] == "deg"
+
+
 def test_parse_error_goes_to_stderr_with_exit_code_1(capsys, tmp_path):
     bad = tmp_path / "bad.bvh"
     bad.write_bytes((DATA / "tiny.bvh").read_bytes().replace(b"Frames: 3", b"Frames: 4"))
