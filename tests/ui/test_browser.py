@@ -493,7 +493,8 @@ def test_the_page_asks_for_the_api_key_and_sends_it_everywhere(
     page.locator(".view-library .notice-error", has_text="Could not list the clips").wait_for()
     shots(page, "api-key-needed")
 
-    page.click(".key-menu summary")
+    assert page.locator("#api-key").is_visible()  # the key form opens by itself
+    assert page.locator("#page-next").is_disabled()
     page.fill("#api-key", API_KEY)
     page.click("#api-key-form button[type=submit]")
     page.locator("#clips-table tr.empty", has_text="No clips yet").wait_for()

@@ -60,6 +60,11 @@ export async function refreshModelStatus() {
   } catch (err) {
     replace(el, err.status === 401 ? "API key needed" : "API unreachable");
     el.dataset.state = "error";
+    if (err.status === 401) {
+      // Open the key form so that the person sees where the key goes.
+      document.querySelector(".key-menu").open = true;
+      document.getElementById("api-key").focus();
+    }
   }
 }
 

@@ -62,8 +62,13 @@ export function mount(container, params, { navigate }) {
     ),
     tbody,
   );
-  const prevButton = h("button", { type: "button", id: "page-prev", text: "← Previous" });
-  const nextButton = h("button", { type: "button", id: "page-next", text: "Next →" });
+  const prevButton = h("button", {
+    type: "button",
+    id: "page-prev",
+    text: "← Previous",
+    disabled: true,
+  });
+  const nextButton = h("button", { type: "button", id: "page-next", text: "Next →", disabled: true });
   const pageInfo = h("span.page-info", { id: "page-info" });
   const preview = h("aside.preview", { id: "clip-preview", hidden: true });
 
