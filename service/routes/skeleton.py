@@ -59,7 +59,8 @@ class SkeletonFramesOut(BaseModel):
     clip_id: str | None = Field(description="The clip, or null for an uploaded file.")
     name: str | None = Field(default=None, description="The clip's or the uploaded file's name.")
     fps: float = Field(
-        description="Frame rate of `frames`: the requested fps, or less when thinned."
+        description="Frame rate of `frames`: the requested fps, the file's own when lower, "
+        "or less when the clip was thinned to `max_frames`."
     )
     duration_s: float = Field(description="Duration of the motion in seconds.")
     joints: list[str] = Field(description="The 15 canonical joint names, in order.")
@@ -231,8 +232,9 @@ def read_clip_skeleton(
             )
         sha256, skeleton_sha256 = clip.sha256, clip.skeleton_sha256
         fmt, name = clip.format, clip.name
-    key = _key(sha256, skeleton_sha256, fps, max_frames)
-    caching = {"ETag": f'"{key[:32]}"', "Cache-Control": "private, no-cache"}
+    key = _key(sha256, skeleton_sha256, fps, max_frames)  # the frames: fixed by the bytes
+    etag = _key(key, name)[:32]  # the answer: the name can change (PATCH)
+    caching = {"ETag": f'"{etag}"', "Cache-Control": "private, no-cache"}
     response.headers.update(caching)
     if caching["ETag"] in {t.strip() for t in request.headers.get("if-none-match", "").split(",")}:
         return Response(status_code=304, headers=caching)

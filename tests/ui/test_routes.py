@@ -132,6 +132,13 @@ def test_skeleton_answers_304_when_the_etag_matches(ui_server: Server, seeded: S
         )
     assert again.status_code == 304
     assert other_rate.status_code == 200
+    with ui_server.client() as client:  # a new name is a new answer
+        client.patch(f"/v1/clips/{clip['id']}", json={"name": "bow renamed"})
+        renamed = client.get(url, headers={"If-None-Match": first.headers["etag"]})
+        client.patch(f"/v1/clips/{clip['id']}", json={"name": clip["name"]})
+    assert renamed.status_code == 200
+    assert renamed.json()["name"] == "bow renamed"
+    assert renamed.json()["frames"] == first.json()["frames"]
 
 
 def test_skeleton_of_an_unknown_clip_is_404(ui_server: Server) -> None:
