@@ -69,12 +69,21 @@ def _install_fk_timers() -> bool:
 
 
 def _median_s(fn, repeat: int) -> float:
-    times = []
+    return _medians_s(fn, repeat)[0]
+
+
+def _medians_s(fn, repeat: int) -> tuple[float, float]:
+    """Median wall time (perf_counter) and median CPU time (process_time) of ``fn()``.
+
+    On a shared machine the CPU time is what one core spends; the wall time adds the waits.
+    """
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 def per_format(rows) -> dict[str, dict[str, float]]:
@@ -143,24 +152,32 @@ def main() -> None:
     rows = dev_rows()
     split_ok = _install_fk_timers()
     print(f"dev set: {len(rows)} clips at {MOCAP_DEV}; OMP/OpenBLAS threads = 1")
+    print("load average at start (1, 5, 15 min): " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
 
     from kinemetric.synth import generate
 
     p600 = generate("walk", seed=0, fps=30.0, n_frames=600).canonical_positions()
     compute_vgpd(compute_gpd(p600))  # warm up
-    t_gpd = _median_s(lambda: compute_gpd(p600), args.repeat)
-    t_both = _median_s(lambda: compute_vgpd(compute_gpd(p600)), args.repeat)
-    print(f"600-frame clip: GPD {t_gpd * 1e3:.1f} ms, GPD + VGPD {t_both * 1e3:.1f} ms (median)")
+    t_gpd, c_gpd = _medians_s(lambda: compute_gpd(p600), args.repeat)
+    t_both, c_both = _medians_s(lambda: compute_vgpd(compute_gpd(p600)), args.repeat)
+    print(
+        f"600-frame clip, median of {args.repeat}: GPD {t_gpd * 1e3:.1f} ms wall "
+        f"({c_gpd * 1e3:.1f} ms CPU), GPD + VGPD {t_both * 1e3:.1f} ms wall "
+        f"({c_both * 1e3:.1f} ms CPU)"
+    )
 
     data = one_mb_bvh(rows)
     _FK_SECONDS[0] = 0.0
-    t_mb = _median_s(lambda: load_motion(data, format="bvh"), max(5, args.repeat // 3))
+    t_mb, c_mb = _medians_s(lambda: load_motion(data, format="bvh"), max(5, args.repeat // 3))
     n_mb = load_motion(data, format="bvh").n_frames
-    print(f"1 MB BVH ({len(data) / 1e6:.2f} MB, {n_mb} frames): load_motion {t_mb * 1e3:.0f} ms")
+    print(
+        f"1 MB BVH ({len(data) / 1e6:.2f} MB, {n_mb} frames): load_motion (parse + FK) "
+        f"{t_mb * 1e3:.0f} ms wall ({c_mb * 1e3:.0f} ms CPU), median"
+    )
 
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     stats = per_format(rows)
-    serial = time.perf_counter() - t0
+    serial, serial_cpu = time.perf_counter() - t0, time.process_time() - c0
     print(
         "| format | clips | frames (file) | frames at 30 fps | parse fps | FK fps | "
         "canonical+resample fps | GPD fps | VGPD fps | sketch fps |"
@@ -176,7 +193,9 @@ def main() -> None:
             f"| {a['frames_used'] / a['sketch']:,.0f} |"
         )
     print("(parse and FK fps count the file's frames; GPD, VGPD and sketch the 30 fps frames)")
-    print(f"all {len(rows)} dev clips, serial, one process: {serial:.1f} s")
+    print(
+        f"all {len(rows)} dev clips, serial, one process: {serial:.1f} s ({serial_cpu:.1f} s CPU)"
+    )
 
     where, peak_mb = peak_memory_of_largest(rows)
     print(f"peak traced memory of extract_features on {where}: {peak_mb:.1f} MB")
@@ -198,6 +217,7 @@ def main() -> None:
         print(f"kinemetric features --manifest (262 clips) --jobs 2: {wall:.1f} s, exit {code}")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS of this process: {rss_mb:.0f} MB")
+    print("load average at end (1, 5, 15 min): " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
 
 
 if __name__ == "__main__":
