@@ -3,20 +3,31 @@
 from __future__ import annotations
 
 import collections
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
+import pytest
 import sqlalchemy as sa
 
+from kinemetric import synth
+from service.blobstore import BlobStore
 from service.db.base import utcnow
 from service.db.engine import make_engine, make_session_factory
-from service.db.models import Job
-from service.db.queue import JobQueue
+from service.db.migrate import upgrade
+from service.db.models import ClipFeatures, Job
+from service.db.queue import JobQueue, enqueue_ingest
+from service.db.repositories import ClipRepository
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
 
 N_JOBS = 120
 N_WORKERS = 4
+N_PROC_JOBS = 30
 
 
 def _run_workers(settings, handler, n_workers, until):
@@ -96,3 +107,63 @@ def test_a_killed_workers_job_is_claimed_again(settings):
         assert queue.complete(killed) is False  # a late completion from the dead one is fenced
     finally:
         engine.dispose()
+
+
+@pytest.mark.postgres
+@pytest.mark.slow
+def test_worker_processes_share_the_queue_without_double_claims(postgres_url, tmp_path):
+    """Three `python -m worker` processes ingest 30 clips: every job is claimed exactly once."""
+    upgrade(postgres_url)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("KINEMETRIC_")}
+    env.update(
+        DATABASE_URL=postgres_url,
+        KINEMETRIC_DATA_DIR=str(tmp_path / "var"),
+        KINEMETRIC_WORKER_POLL_S="0.05",
+        PYTHONPATH=str(Path(__file__).resolve().parents[2]),
+    )
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "worker", "-v", "--worker-id", f"proc{i}"],
+            env=env,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(3)
+    ]
+    engine = make_engine(postgres_url)
+    try:
+        for proc in procs:  # all three are polling before any job exists
+            line = ""
+            while "started" not in line:
+                line = proc.stderr.readline()
+                assert line or proc.poll() is None, "worker exited before starting"
+        factory = make_session_factory(engine)
+        blobs = BlobStore(tmp_path / "var" / "blobs")
+        with factory() as s, s.begin():
+            for i in range(N_PROC_JOBS):
+                bvh = synth.generate("walk", seed=i, n_frames=20).to_bvh()
+                sha, size = blobs.put_bytes(bvh.encode())
+                clip = ClipRepository(s).add(
+                    name=f"walk{i}", format="bvh", sha256=sha, size_bytes=size, now=utcnow()
+                )
+                enqueue_ingest(s, clip, now=utcnow())
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            statuses = _statuses(factory)
+            if statuses.get("done", 0) + statuses.get("failed", 0) == N_PROC_JOBS:
+                break
+            time.sleep(0.1)
+        with factory() as s:
+            jobs = s.execute(sa.select(Job.status, Job.attempts, Job.worker_id)).all()
+            n_features = s.scalar(sa.select(sa.func.count()).select_from(ClipFeatures))
+    finally:
+        for proc in procs:
+            proc.send_signal(signal.SIGTERM)
+        codes = [proc.wait(timeout=30) for proc in procs]
+        for proc in procs:
+            proc.stderr.close()
+        engine.dispose()
+    assert codes == [0, 0, 0]
+    assert {(status, attempts) for status, attempts, _ in jobs} == {("done", 1)}
+    assert len(jobs) == N_PROC_JOBS and n_features == N_PROC_JOBS
+    assert len({worker for _, _, worker in jobs}) >= 2  # the work was really shared
