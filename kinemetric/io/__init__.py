@@ -8,6 +8,7 @@ unless told, and returns a :class:`Motion` in metres, Y-up. :func:`to_canonical`
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
@@ -42,6 +43,16 @@ def _read_source(source: Source, what: str) -> tuple[bytes, str | None]:
         path = Path(source)
         return path.read_bytes(), str(path)
     raise TypeError(f"{what} must be a path or bytes, got {type(source).__name__}")
+
+
+def _positive_fps(fps: object) -> float:
+    try:
+        value = float(fps)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"fps={fps!r}: expected a positive number") from exc
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"fps={fps!r}: expected a positive number")
+    return value
 
 
 def load_motion(
@@ -87,13 +98,16 @@ def load_motion(
         The format's own subclass for malformed content.
     OSError
         When a path cannot be read.
+    ValueError
+        When ``fps``, ``units`` or ``up_axis`` is not a valid value, or ``units``/``up_axis`` is
+        given for a format other than BVH.
     """
     data, path = _read_source(source, "source")
     where = path if path is not None else (name or "<bytes>")
     if name is None and path is not None:
         name = Path(path).name
-    if fps is not None and not (isinstance(fps, int | float) and fps > 0 and fps != float("inf")):
-        raise ValueError(f"fps={fps!r}: expected a positive number")
+    if fps is not None:
+        fps = _positive_fps(fps)
     fmt = format.lower() if format is not None else sniff_format(data, path=where)
     if fmt not in FORMATS:
         raise FormatError(f"unknown format {format!r}: expected one of {FORMATS}", path=where)

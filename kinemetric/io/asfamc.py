@@ -465,6 +465,8 @@ def read_amc(
     AMCParseError
         For malformed input or input that does not fit the skeleton, with ``path``, ``line`` and
         ``frame`` (the AMC's own frame number).
+    ValueError
+        When ``fps`` is not a positive number.
     """
     where = path if path is not None else "<bytes>"
     diagnostics = list(skeleton.diagnostics)

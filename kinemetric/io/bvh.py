@@ -88,6 +88,8 @@ def read_bvh(
     ------
     BVHParseError
         For any malformed input, with ``path``, ``line`` and what was expected.
+    ValueError
+        When ``units`` or ``up_axis`` is not one of the accepted values.
     """
     if not isinstance(data, bytes | bytearray | memoryview):
         raise TypeError(f"read_bvh expects bytes, got {type(data).__name__}")

@@ -66,8 +66,10 @@ def test_fps_override_of_a_bvh_is_a_diagnostic():
     motion = load_motion(TINY_BVH, fps=50)
     assert motion.fps == 50.0
     assert any("overrides" in d for d in motion.diagnostics)
-    with pytest.raises(ValueError):
-        load_motion(TINY_BVH, fps=-1)
+    assert load_motion(TINY_BVH, fps=np.int64(30)).fps == 30.0
+    for bad in (-1, 0, float("nan"), float("inf"), "fast"):
+        with pytest.raises(ValueError):
+            load_motion(TINY_BVH, fps=bad)
 
 
 def test_bvh_units_and_up_axis_arguments():
