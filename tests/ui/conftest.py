@@ -106,8 +106,7 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
                 sys.executable,
                 "-m",
                 "uvicorn",
-                "--factory",
-                "tests.ui._app:build_app",
+                "service.app:app",  # the real entry point: create_app(Settings()) from the env
                 "--host",
                 "127.0.0.1",
                 "--port",
