@@ -252,5 +252,15 @@ def test_many_nested_joints_cost_what_their_bytes_justify():
 
     peak = _peak_bytes(parse)
     assert result["motion"].n_joints == n_joints  # deep nesting: no recursion limit
-    # Positions and rotations are a few hundred bytes per joint per frame: bounded by the input.
-    assert peak < 400 * len(data), (peak, len(data))
+    # About 21 bytes per input byte here (tokens, joint records, FK arrays), whatever the depth.
+    assert peak < 40 * len(data), (peak, len(data))
+
+
+@pytest.mark.realdata
+def test_real_files_cost_a_small_multiple_of_their_size(mocap_dev, real_asf):
+    bvh = (mocap_dev / "bandai_namco/walk/dataset-1_walk_not-confident_001.bvh").read_bytes()
+    amc = (mocap_dev / HDM05_SQUAT).read_bytes()
+    skeleton = read_asf(real_asf)
+    # Measured: about 12x for this 0.6 MB BVH and 10x for the AMC.
+    assert _peak_bytes(lambda: read_bvh(bvh)) < 25 * len(bvh) + 1_000_000
+    assert _peak_bytes(lambda: read_amc(amc, skeleton)) < 25 * len(amc) + 1_000_000
