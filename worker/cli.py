@@ -20,6 +20,11 @@ __all__ = ["add_arguments", "main", "register", "run"]
 
 log = logging.getLogger(__name__)
 
+_DESCRIPTION = (
+    "Run the background job worker (ingest, train) against DATABASE_URL. SIGTERM or SIGINT "
+    "stops it: the current job finishes, or goes back to the queue when it is a training."
+)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the worker's options to ``parser``."""
@@ -44,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "worker",
         help="run the background job worker (ingest, train)",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description=_DESCRIPTION,
     )
     add_arguments(parser)
     parser.set_defaults(func=run)
@@ -100,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m worker``."""
-    parser = argparse.ArgumentParser(prog="python -m worker", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m worker", description=_DESCRIPTION)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     add_arguments(parser)
     args = parser.parse_args(argv)

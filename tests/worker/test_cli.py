@@ -111,3 +111,10 @@ def test_a_signal_stops_the_idle_worker_cleanly(tmp_path, signum):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_kinemetric_command_finds_the_worker_through_its_entry_point():
+    from kinemetric.cli import build_parser
+
+    args = build_parser().parse_args(["worker", "--once"])
+    assert args.once and args.func.__module__ == "worker.cli"
