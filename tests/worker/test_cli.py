@@ -10,6 +10,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+import sqlalchemy as sa
 
 from kinemetric import synth
 from service.blobstore import BlobStore
@@ -118,3 +119,66 @@ def test_kinemetric_command_finds_the_worker_through_its_entry_point():
 
     args = build_parser().parse_args(["worker", "--once"])
     assert args.once and args.func.__module__ == "worker.cli"
+
+
+def test_sigterm_during_training_gives_the_job_back(tmp_path):
+    from kinemetric.pipeline import extract_features
+    from service.db.models import Job, Model
+    from service.db.queue import enqueue_training
+
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    upgrade(url)
+    engine = make_engine(url)
+    try:
+        factory = make_session_factory(engine)
+        now = utcnow()
+        with factory() as s, s.begin():
+            clips = ClipRepository(s)
+            for i, m in enumerate(synth.generate_dataset(4, kinds=("walk", "jump"), n_frames=30)):
+                f = extract_features(m.to_bvh().encode(), format="bvh")
+                clip = clips.add(
+                    name=f"c{i}",
+                    format="bvh",
+                    sha256=f"{i:064x}",
+                    size_bytes=1,
+                    label=m.kind,
+                    now=now,
+                )
+                clips.upsert_features(
+                    clip.id,
+                    vgpd=f.vgpd,
+                    sketch=f.sketch,
+                    n_frames_used=30,
+                    body_size_m=1.7,
+                    config_version="fc",
+                    now=now,
+                )
+                clips.mark_ready(clip, frames=30, fps=30, duration_s=1, skeleton={}, now=now)
+            enqueue_training(s, now=now)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "worker", "-v"],
+            env=_env(url, tmp_path / "var"),
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            line = ""
+            while "claimed" not in line:
+                line = proc.stderr.readline()
+                assert line or proc.poll() is None, "worker exited before claiming"
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=60) == 0
+            log = proc.stderr.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            proc.stderr.close()
+        assert "released" in log
+        with factory() as s:
+            job = s.scalars(sa.select(Job)).one()
+            model = s.scalars(sa.select(Model)).one()
+        assert (job.status, job.attempts, job.worker_id) == ("queued", 0, None)
+        assert model.status == "training"
+    finally:
+        engine.dispose()
