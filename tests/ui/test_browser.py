@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ui.conftest import API_KEY, Seed, Server
+from tests.ui.conftest import API_KEY, Seed, Server, truncated_bvh
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -320,6 +320,21 @@ def test_search_by_an_uploaded_amc_with_its_asf(
     page.wait_for_timeout(300)
     assert _canvas_frames(page, "#query-canvas")[0]["frame"] != before
     shots(page, "search-upload")
+
+
+def test_search_by_a_file_that_does_not_parse_says_why(
+    page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], tmp_path: Path
+):
+    broken = tmp_path / "broken.bvh"
+    broken.write_bytes(truncated_bvh(Path(_manifest_row(dev_manifest, "bye", 0)["path"])))
+    _open(page, ui_server, "#/search?mode=file")
+    page.set_input_files("#query-file", str(broken))
+    page.click("#search-button")
+    error = page.locator(".search-main .notice-error")
+    error.wait_for()
+    assert error.inner_text().startswith("The search failed: broken:")
+    assert page.locator(".result-card").count() == 0
+    assert page.locator(".player").is_hidden()
 
 
 # ----- models -----

@@ -11,6 +11,7 @@ import { clock, loadSkeleton, StickFigure } from "../figure.js";
 const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
+const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
 
 /** Mount the search view; returns its cleanup function. */
 export function mount(container, params, { navigate }) {
@@ -43,7 +44,13 @@ export function mount(container, params, { navigate }) {
     h("button", { type: "button", text: "Choose…", onclick: () => fileInput.click() }),
     fileName,
   );
-  const kInput = h("input", { type: "number", id: "k", min: 1, max: 100, value: params.get("k") || 10 });
+  const kInput = h("input", {
+    type: "number",
+    id: "k",
+    min: 1,
+    max: MAX_K,
+    value: params.get("k") || 10,
+  });
   const labelInput = h("input", {
     type: "text",
     id: "only-label",
@@ -236,7 +243,8 @@ export function mount(container, params, { navigate }) {
   let generation = 0;
   async function run() {
     const mine = ++generation;
-    const k = Math.max(1, Math.min(1000, Number(kInput.value) || 10));
+    const k = Math.max(1, Math.min(MAX_K, Math.round(Number(kInput.value)) || 10));
+    kInput.value = String(k);
     const label = labelInput.value.trim() || null;
     replace(message);
     let requests;
@@ -277,6 +285,7 @@ export function mount(container, params, { navigate }) {
       requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
+    queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
     searchButton.disabled = true;
     container.querySelector(".search-main").classList.add("loading");
     try {
