@@ -1,0 +1,238 @@
+"""Ingest benchmark: clips per second through the HTTP API and the job worker.
+
+Run ``.venv/bin/python -m bench.ingest`` (``--help`` for options). It starts ``kinemetric serve``
+on 127.0.0.1 with a fresh SQLite database, either with its embedded worker or with
+``--workers N`` separate ``kinemetric worker`` processes, uploads the clips of a manifest
+(default: the real dev clips, ``../shared/data/mocap-dev/manifest.csv``; ``--synthetic M`` for
+procedural BVH clips instead) from ``--jobs`` client threads, and measures
+
+- **upload rate**: clips accepted (202) per second of upload wall time;
+- **end to end**: clips per second from the first upload until every clip is ``ready``
+  (parse, canonical skeleton, GPD, VGPD, sketch, database write);
+- the rate of the worker alone: clips per second from the end of the uploads until the last one
+  is ready, when ingestion lags behind the uploads.
+
+``--write-docs`` replaces the "## Ingest" section of docs/BENCHMARKS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEV_MANIFEST = REPO.parent / "shared" / "data" / "mocap-dev" / "manifest.csv"
+ADMIN = "bench-ingest-admin-token-0123456789"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _items(manifest: Path | None, synthetic: int, workdir: Path):
+    from service.cli import collect_items
+
+    if synthetic:
+        from kinemetric.synth import MOTION_KINDS, generate
+
+        folder = workdir / "synthetic"
+        folder.mkdir()
+        for i in range(synthetic):
+            kind = MOTION_KINDS[i % len(MOTION_KINDS)]
+            (folder / f"{kind}_{i:04d}.bvh").write_text(generate(kind, seed=i).to_bvh())
+        return collect_items(folder)
+    return collect_items(manifest)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[str, float]:
+    """Upload every clip, wait until all are ready, and return the rates."""
+    import httpx
+
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = Path(tmp)
+        items = _items(manifest, synthetic, workdir)
+        size = sum(
+            i.path.stat().st_size + (i.skeleton.stat().st_size if i.skeleton else 0) for i in items
+        )
+        port = _free_port()
+        env = os.environ | {
+            "DATABASE_URL": f"sqlite:///{workdir / 'k.db'}",
+            "KINEMETRIC_DATA_DIR": str(workdir / "data"),
+            "KINEMETRIC_ADMIN_TOKEN": ADMIN,
+            "KINEMETRIC_WORKER_POLL_S": "0.05",
+            "KINEMETRIC_EMBEDDED_WORKER": "0" if workers else "1",
+        }
+        kinemetric = [sys.executable, "-m", "kinemetric.cli"]
+        server = subprocess.Popen(
+            [*kinemetric, "serve", "--port", str(port), "--log-level", "warning"],
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+        )
+        procs = [server]
+        base = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if server.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("kinemetric serve did not start")
+                time.sleep(0.2)
+            for w in range(workers):
+                procs.append(
+                    subprocess.Popen(
+                        [*kinemetric, "worker", "--worker-id", f"bench{w}"],
+                        env=env,
+                        cwd=REPO,
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )
+                )
+
+            def upload(item) -> str:
+                files = {"file": (item.path.name, item.path.read_bytes())}
+                if item.skeleton is not None:
+                    files["skeleton"] = (item.skeleton.name, item.skeleton.read_bytes())
+                data = {"label": item.label} if item.label else {}
+                with httpx.Client(base_url=base, timeout=60) as c:
+                    r = c.post("/v1/clips", files=files, data=data)
+                if r.status_code not in (200, 202):
+                    raise RuntimeError(f"{item.path}: {r.status_code} {r.text[:200]}")
+                return r.json()["id"]
+
+            t0 = time.perf_counter()
+            with ThreadPoolExecutor(max_workers=jobs) as pool:
+                ids = list(pool.map(upload, items))
+            t_uploaded = time.perf_counter()
+            with httpx.Client(base_url=base, timeout=60) as c:
+                while True:
+                    statuses = {}
+                    cursor = None
+                    while True:
+                        params = {"limit": 1000} | ({"cursor": cursor} if cursor else {})
+                        page = c.get("/v1/clips", params=params).json()
+                        for clip in page["items"]:
+                            statuses[clip["id"]] = clip["status"]
+                        cursor = page["next_cursor"]
+                        if cursor is None:
+                            break
+                    pending = [i for i in ids if statuses.get(i) in ("queued", "processing")]
+                    if not pending:
+                        break
+                    if time.perf_counter() - t0 > 1800:
+                        raise RuntimeError(f"{len(pending)} clips still pending after 30 min")
+                    time.sleep(0.05)
+            t_ready = time.perf_counter()
+            failed = sum(1 for i in ids if statuses.get(i) == "failed")
+        finally:
+            for proc in reversed(procs):
+                _stop(proc)
+    n = len(ids)
+    return {
+        "clips": n,
+        "megabytes": size / 1e6,
+        "failed": failed,
+        "workers": workers or "embedded",
+        "upload_jobs": jobs,
+        "upload_s": t_uploaded - t0,
+        "upload_clips_per_s": n / (t_uploaded - t0),
+        "end_to_end_s": t_ready - t0,
+        "end_to_end_clips_per_s": n / (t_ready - t0),
+        "worker_tail_s": t_ready - t_uploaded,
+    }
+
+
+def _section(results: list[dict], command: str, source: str) -> str:
+    lines = [
+        "## Ingest",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs (shared with other jobs while "
+        f"measured), Python {platform.python_version()}. Clips: {source}. `kinemetric serve` "
+        "(uvicorn, SQLite in WAL mode) on 127.0.0.1; uploads from client threads; a clip counts "
+        "when `GET /v1/clips` shows it `ready` (parsed, mapped to the 15 joints, GPD, VGPD and "
+        "sketch computed and stored).",
+        "",
+        "| worker(s) | clips (MB) | failed | upload (clips/s) | end to end (s) "
+        "| end to end (clips/s) | worker tail after the last upload (s) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        who = "embedded thread" if r["workers"] == "embedded" else f"{r['workers']} processes"
+        lines.append(
+            f"| {who} | {r['clips']} ({r['megabytes']:.1f}) | {r['failed']} "
+            f"| {r['upload_clips_per_s']:.1f} | {r['end_to_end_s']:.1f} "
+            f"| {r['end_to_end_clips_per_s']:.1f} | {r['worker_tail_s']:.1f} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark."""
+    from bench.query import write_docs
+
+    parser = argparse.ArgumentParser(prog="python -m bench.ingest", description=__doc__)
+    parser.add_argument("--manifest", type=Path, default=DEV_MANIFEST)
+    parser.add_argument("--synthetic", type=int, default=0, help="M procedural BVH clips instead")
+    parser.add_argument(
+        "--workers", default="0,2", help="comma-separated worker process counts (0 = embedded)"
+    )
+    parser.add_argument("--jobs", type=int, default=4, help="client upload threads")
+    parser.add_argument("--write-docs", action="store_true", help="update docs/BENCHMARKS.md")
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "ingest.json")
+    args = parser.parse_args(argv)
+    if not args.synthetic and not args.manifest.is_file():
+        print(f"no manifest at {args.manifest}; use --synthetic M", file=sys.stderr)
+        return 2
+    results = []
+    for workers in (int(w) for w in args.workers.split(",")):
+        row = run(None if args.synthetic else args.manifest, args.synthetic, workers, args.jobs)
+        print(json.dumps(row))
+        results.append(row)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    source = (
+        f"{args.synthetic} synthetic BVH clips (kinemetric.synth, 30 fps)"
+        if args.synthetic
+        else "the real dev set (HDM05 ASF/AMC at 120 fps and Bandai-Namco BVH at 30 fps)"
+    )
+    command = "python -m bench.ingest " + " ".join(
+        a for a in (argv if argv is not None else sys.argv[1:]) if a != "--write-docs"
+    )
+    section = _section(results, command.strip(), source)
+    print(section)
+    if args.write_docs:
+        write_docs(section, heading="## Ingest")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
