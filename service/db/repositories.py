@@ -200,7 +200,14 @@ class ClipRepository:
             At most ``limit`` clips.
         next_after_id : int or None
             The ``after_id`` of the next page, None on the last page.
+
+        Raises
+        ------
+        ValueError
+            When ``limit`` is below 1.
         """
+        if limit < 1:
+            raise ValueError(f"limit={limit} must be at least 1")
         stmt = select(Clip).where(Clip.deleted_at.is_(None))
         if after_id is not None:
             stmt = stmt.where(Clip.id > after_id)

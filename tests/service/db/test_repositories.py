@@ -338,3 +338,8 @@ def test_concurrent_activations_serialise_instead_of_failing(session_factory):
             (1, False),
         ]
     assert not finished_early  # it waited for the first activation's commit
+
+
+def test_a_page_needs_a_positive_limit(session_factory):
+    with pytest.raises(ValueError, match="limit=0"), session_factory() as s:
+        ClipRepository(s).page(limit=0)
