@@ -53,7 +53,7 @@ class Settings(BaseSettings):
         Keys accepted in ``X-API-Key``; empty means the API is open. Comma-separated in the
         environment.
     max_upload_bytes : int
-        Largest upload accepted, in bytes.
+        Largest upload accepted, in bytes (below 2 GiB: the size is stored as a 32-bit integer).
     embedded_worker : bool
         Run the job worker inside the API process. Defaults to on with SQLite, off otherwise.
     worker_poll_s : float
@@ -84,7 +84,7 @@ class Settings(BaseSettings):
     data_dir: Path = Path("./var")
     admin_token: str | None = Field(default=None, repr=False)
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(default=(), repr=False)
-    max_upload_bytes: int = Field(default=67_108_864, gt=0)
+    max_upload_bytes: int = Field(default=67_108_864, gt=0, le=2**31 - 1)  # clip.size_bytes
     embedded_worker: bool | None = None
 
     worker_poll_s: float = Field(default=1.0, gt=0)

@@ -126,3 +126,9 @@ def test_an_empty_token_file_is_an_error_that_says_what_to_do(tmp_path):
     (tmp_path / "admin_token").write_text("")
     with pytest.raises(RuntimeError, match="delete it"):
         ensure_admin_token(Settings(data_dir=tmp_path))
+
+
+def test_upload_limit_must_fit_the_stored_size():
+    with pytest.raises(ValidationError, match="max_upload_bytes"):
+        Settings(max_upload_bytes=2**31)
+    assert Settings(max_upload_bytes=2**31 - 1).max_upload_bytes == 2**31 - 1
