@@ -56,7 +56,7 @@ export function mount(container, params, { navigate }) {
         "tr",
         null,
         ["Name", "Label", "Status", "Frames", "FPS", "Duration", "Format", "Added", ""].map((t) =>
-          h("th", { scope: "col", text: t }),
+          h(["Frames", "FPS", "Duration"].includes(t) ? "th.num" : "th", { scope: "col", text: t }),
         ),
       ),
     ),

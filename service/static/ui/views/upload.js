@@ -86,7 +86,7 @@ function createSession(navigate) {
         "tr",
         null,
         ["File", "Skeleton", "Size", "Label", "Progress", "Answer"].map((t) =>
-          h("th", { scope: "col", text: t }),
+          h(t === "Size" ? "th.num" : "th", { scope: "col", text: t }),
         ),
       ),
     ),
