@@ -32,8 +32,8 @@ export function navigate(name, params = {}) {
 function route() {
   const [name, params] = parseHash();
   for (const link of document.querySelectorAll(".tabs a")) {
-    link.toggleAttribute("aria-current", link.dataset.view === name);
     if (link.dataset.view === name) link.setAttribute("aria-current", "page");
+    else link.removeAttribute("aria-current");
   }
   document.title = `${TITLES[name]} · Kinemetric`;
   if (unmount) unmount();
