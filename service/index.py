@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from kinemetric.features.gpd import N_GPD_FEATURES
 from service.db.models import Clip, ClipFeatures
-from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.db.repositories import CatalogRepository, ModelRepository
 
 __all__ = [
     "ExactIndex",
@@ -405,15 +405,54 @@ def _ready_rows(session: Session) -> list[tuple[int, str, str, str | None]]:
     return [(int(i), str(p), str(n), lab) for i, p, n, lab in session.execute(stmt)]
 
 
-def _fit_scale_on_ready(session: Session) -> np.ndarray:
-    """Fit the ``global_robust`` scale on every ready clip's sketch (no model yet)."""
-    from kinemetric.features.normalize import fit_scale
+_EXACT_SCALE_MAX_CLIPS = 512
+_SCALE_CHUNK = 128
 
-    clips = ClipRepository(session).ready_clips()
-    if not clips:
+
+def _fit_scale_on_ready(session: Session) -> np.ndarray:
+    """Fit the ``global_robust`` scale on every ready clip's sketch (no model yet).
+
+    Sketches are read in chunks; up to 512 clips are passed to ``fit_scale`` as they are, and
+    beyond that each chunk of 128 is first collapsed into one weighted sketch
+    (``merge_sketches``), so memory stays bounded whatever the size of the library.
+    """
+    from kinemetric.features.normalize import fit_scale
+    from kinemetric.features.sketch import merge_sketches
+
+    stmt = (
+        select(
+            ClipFeatures.sketch,
+            ClipFeatures.n_levels,
+            ClipFeatures.n_features,
+            ClipFeatures.n_frames_used,
+        )
+        .join(Clip, ClipFeatures.clip_id == Clip.id)
+        .where(Clip.status == "ready", Clip.deleted_at.is_(None))
+        .order_by(Clip.id)
+        .execution_options(yield_per=_SCALE_CHUNK)
+    )
+    merged: list[tuple[np.ndarray, int]] = []  # collapsed chunks
+    pending: list[tuple[np.ndarray, int]] = []  # sketches not collapsed yet
+    n_seen = 0
+
+    def collapse(rows: list[tuple[np.ndarray, int]]) -> tuple[np.ndarray, int]:
+        return merge_sketches(np.stack([r[0] for r in rows]), [r[1] for r in rows])
+
+    for blob, n_levels, n_features, n_frames in session.execute(stmt):
+        sketch = np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features)
+        pending.append((sketch, int(n_frames)))
+        n_seen += 1
+        if n_seen > _EXACT_SCALE_MAX_CLIPS and len(pending) >= _SCALE_CHUNK:
+            merged.append(collapse(pending))
+            pending = []
+    if n_seen > _EXACT_SCALE_MAX_CLIPS and pending:
+        merged.append(collapse(pending))
+        pending = []
+    rows = merged + pending
+    if not rows:
         return np.zeros(N_GPD_FEATURES, dtype=np.float64)
-    sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
-    counts = np.asarray([c.n_frames_used for c in clips], dtype=np.int64)
+    sketches = np.stack([r[0] for r in rows])  # (n_clips, n_levels, n_features)
+    counts = np.asarray([r[1] for r in rows], dtype=np.int64)
     scale, _lo, _hi = fit_scale(sketches, counts, "global_robust")
     return np.asarray(scale, dtype=np.float64)
 

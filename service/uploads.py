@@ -294,10 +294,13 @@ class ZipLimits:
         Most members (directories included).
     max_total_bytes : int
         Most uncompressed bytes over all members read.
+    max_member_bytes : int
+        Most uncompressed bytes of one member (one clip is never larger than a direct upload).
     """
 
     max_entries: int = 2000
-    max_total_bytes: int = 512 * 1024 * 1024
+    max_total_bytes: int = 256 * 1024 * 1024
+    max_member_bytes: int = 64 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -369,20 +372,26 @@ def read_amc_zip(data: bytes, limits: ZipLimits = ZipLimits()) -> list[ZipClip]:
                 continue
             if info.flag_bits & 0x1:
                 raise UnprocessableEntity(f"the zip member {info.filename!r} is encrypted")
+            if info.file_size > limits.max_member_bytes:
+                raise PayloadTooLarge(
+                    f"the zip member {info.filename!r} unpacks to more than "
+                    f"{limits.max_member_bytes} bytes"
+                )
             if info.file_size > budget:
                 raise PayloadTooLarge(
                     f"the zip unpacks to more than {limits.max_total_bytes} bytes"
                 )
+            cap = min(budget, limits.max_member_bytes)
             try:
                 with archive.open(info) as member:
-                    content = member.read(budget + 1)  # the header's size may lie: bound the read
+                    content = member.read(cap + 1)  # the header's size may lie: bound the read
             except (zipfile.BadZipFile, NotImplementedError, OSError, EOFError) as exc:
                 raise UnprocessableEntity(
                     f"the zip member {info.filename!r} cannot be read: {exc}"
                 ) from exc
-            if len(content) > budget:
+            if len(content) > cap:
                 raise PayloadTooLarge(
-                    f"the zip unpacks to more than {limits.max_total_bytes} bytes"
+                    f"the zip member {info.filename!r} unpacks to more than {cap} bytes"
                 )
             budget -= len(content)
             (asf if ext == ".asf" else amc).append((base, content))

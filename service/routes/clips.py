@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated, Literal
 from urllib.parse import quote
 
@@ -75,12 +76,18 @@ async def upload_clip(request: Request) -> Response:
     """
     form = await read_form(request)
     settings = request.app.state.settings
-    uploads, from_zip = clips.prepare_uploads(
-        form.file("file", required=True),  # type: ignore[arg-type]
-        form.file("skeleton"),
-        label=form.text("label"),
-        name=form.text("name"),
-        zip_limits=ZipLimits(max_total_bytes=max(settings.max_upload_bytes * 8, 1 << 20)),
+    limits = ZipLimits(
+        max_total_bytes=4 * settings.max_upload_bytes, max_member_bytes=settings.max_upload_bytes
+    )
+    uploads, from_zip = await run_in_threadpool(  # sniffing and unzipping are CPU work
+        partial(
+            clips.prepare_uploads,
+            form.file("file", required=True),  # type: ignore[arg-type]
+            form.file("skeleton"),
+            label=form.text("label"),
+            name=form.text("name"),
+            zip_limits=limits,
+        )
     )
 
     def store() -> list[tuple[ClipOut, bool]]:

@@ -65,12 +65,14 @@ async def search_upload(request: Request, index: IndexDep) -> SearchOut:
     k, metric, label = search.parse_search_form(
         form.text("k"), form.text("metric"), form.text("label")
     )
-    upload = clips.prepare_upload(
-        form.file("file", required=True),  # type: ignore[arg-type]
+    file, skeleton, name = (
+        form.file("file", required=True),
         form.file("skeleton"),
-        label=None,
-        name=form.text("name"),
+        form.text("name"),
     )
-    return await run_in_threadpool(
-        search.search_by_upload, index, upload, k=k, metric=metric, label=label
-    )
+
+    def run() -> SearchOut:
+        upload = clips.prepare_upload(file, skeleton, label=None, name=name)  # type: ignore[arg-type]
+        return search.search_by_upload(index, upload, k=k, metric=metric, label=label)
+
+    return await run_in_threadpool(run)

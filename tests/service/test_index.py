@@ -129,3 +129,23 @@ def test_snapshot_embeds_with_the_model_and_builds_euclidean_lazily():
     euclid = snap.index_for("euclidean")
     assert snap.index_for("euclidean") is euclid and len(calls) == 1  # built once
     np.testing.assert_allclose(euclid.vector(ids[3]), vgpd[3] * scale, rtol=1e-6)
+
+
+def test_scale_without_model_matches_fit_scale_and_stays_close_when_chunked(
+    app, ready_clips, monkeypatch
+):
+    from kinemetric.features.normalize import fit_scale
+    from service import index as index_module
+    from service.db.repositories import ClipRepository
+
+    with app.state.session_factory() as session:
+        clips = ClipRepository(session).ready_clips()
+        exact = index_module._fit_scale_on_ready(session)
+        monkeypatch.setattr(index_module, "_EXACT_SCALE_MAX_CLIPS", 2)
+        monkeypatch.setattr(index_module, "_SCALE_CHUNK", 2)
+        chunked = index_module._fit_scale_on_ready(session)
+    sketches = np.stack([c.sketch for c in clips])
+    want, _, _ = fit_scale(sketches, [c.n_frames_used for c in clips], "global_robust")
+    np.testing.assert_allclose(exact, want)
+    assert not np.allclose(chunked, 0)
+    np.testing.assert_allclose(chunked, want, rtol=0.15)  # chunks of 2: the coarsest merge
