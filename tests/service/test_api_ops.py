@@ -164,3 +164,41 @@ def test_bad_input_never_gives_500(client, ready_clips):
         r = getattr(client, method)(url, **kwargs)
         assert 400 <= r.status_code < 500, (url, r.status_code, r.text)
         assert isinstance(r.json()["detail"], str)
+
+
+def test_module_app_is_built_on_first_access_from_the_environment(tmp_path, monkeypatch):
+    import service.app as app_module
+
+    monkeypatch.setenv("DATABASE_URL", f"sqlite:///{tmp_path / 'lazy.db'}")
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "lazy"))
+    monkeypatch.setenv("KINEMETRIC_ADMIN_TOKEN", ADMIN_TOKEN)
+    monkeypatch.setattr(app_module, "_app", None)
+    assert not (tmp_path / "lazy").exists()  # importing built nothing
+    built = app_module.app
+    assert app_module.app is built
+    assert built.state.settings.data_dir == tmp_path / "lazy"
+    try:
+        app_module.no_such_name  # noqa: B018
+    except AttributeError:
+        pass
+    else:
+        raise AssertionError("unknown attributes must raise AttributeError")
+
+
+def test_lifespan_runs_the_embedded_worker_and_stops_it(settings):
+    import threading
+    import time
+
+    from kinemetric.synth import generate
+
+    embedded = settings.model_copy(update={"embedded_worker": True, "worker_poll_s": 0.05})
+    app = create_app(embedded)
+    with TestClient(app) as c:
+        names = {t.name for t in threading.enumerate()}
+        assert "kinemetric-embedded-worker" in names
+        clip = upload(c, generate("walk", seed=0, n_frames=30).to_bvh().encode()).json()
+        deadline = time.monotonic() + 30
+        while c.get(f"/v1/clips/{clip['id']}").json()["status"] != "ready":
+            assert time.monotonic() < deadline, "the embedded worker did not ingest the clip"
+            time.sleep(0.05)
+    assert "kinemetric-embedded-worker" not in {t.name for t in threading.enumerate()}
