@@ -77,8 +77,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--methods",
         default=",".join(METHODS),
         help=(
-            "comma-separated methods, of: " + ", ".join(METHODS) + "; a '#variant' suffix "
-            "(semi_supervised#no_g) evaluates a second setting of one learner"
+            "comma-separated methods, of: " + ", ".join(METHODS) + "; also 'selected' (what "
+            "the training job activates: fit_with_validation over its grid, Euclidean when the "
+            "choice loses); a '#variant' suffix (semi_supervised#no_g) evaluates a second "
+            "setting of one learner"
         ),
     )
     p.add_argument(

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial.distance import cdist
 
 from kinemetric.evaluate import _lapack
-from kinemetric.evaluate._prescale import ScaleCache
+from kinemetric.evaluate._prescale import FitInputs, ScaleCache
 from kinemetric.evaluate.metrics import (
     evaluate_retrieval,
     evaluate_within_groups,
@@ -29,11 +29,13 @@ from kinemetric.evaluate.metrics import (
 )
 from kinemetric.evaluate.protocol import PAPER_SEEDS, Split, encode_labels, stratified_split
 from kinemetric.evaluate.report import SeedResult
+from kinemetric.evaluate.selection import DEFAULT_LEARNER, fit_with_validation
 from kinemetric.features.normalize import per_clip_vgpd
 from kinemetric.learn import MahalanobisMixin, make_learner
 
 __all__ = [
     "METHODS",
+    "SELECTED",
     "FeatureSet",
     "MethodSpec",
     "SeedResult",
@@ -55,6 +57,7 @@ METHODS: tuple[str, ...] = (
     "nca",
     "lda",
 )
+SELECTED = "selected"  # the training job's choice: fit_with_validation, Euclidean if it loses
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,8 +161,10 @@ def parse_method_specs(
     specs = []
     for name in names:
         learner = name.partition("#")[0]
-        if learner not in METHODS:
-            raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHODS)}")
+        if learner not in (*METHODS, SELECTED):
+            raise ValueError(
+                f"unknown method {name!r}; known methods: {', '.join((*METHODS, SELECTED))}"
+            )
         inherited = params.get(learner, {}) if "#" in name else {}
         specs.append(MethodSpec(name, learner, {**inherited, **params.get(name, {})}))
     return specs
@@ -198,12 +203,16 @@ def run_method(
     y = split.training_targets(codes, transductive=transductive)
     if scales is None:
         scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
-    fit_in = scales.fit_inputs(spec.learner, spec.params)
     start = time.perf_counter()
-    estimator = make_learner(spec.learner, **fit_in.params)
-    estimator.fit(
-        fit_in.X, y, frame_sketches=fit_in.frame_sketches, frame_counts=fit_in.frame_counts
-    )
+    details: dict[str, Any] = {}
+    if spec.learner == SELECTED:
+        fit_in, estimator, details = _fit_selected(spec, scales, y)
+    else:
+        fit_in = scales.fit_inputs(spec.learner, spec.params)
+        estimator = make_learner(spec.learner, **fit_in.params)
+        estimator.fit(
+            fit_in.X, y, frame_sketches=fit_in.frame_sketches, frame_counts=fit_in.frame_counts
+        )
     fit_seconds = time.perf_counter() - start
     q_in = fit_in.prepare(data.vgpd[split.query])
     d_in = fit_in.prepare(data.vgpd[split.database])
@@ -236,7 +245,30 @@ def run_method(
         within_source=within,
         fit_seconds=fit_seconds,
         embed_dims=embed_dims,
+        details=details,
     )
+
+
+def _fit_selected(
+    spec: MethodSpec, scales: ScaleCache, y: NDArray
+) -> tuple[FitInputs, Any, dict[str, Any]]:
+    """Fit what the training job would activate: the validated choice, or Euclidean if it loses.
+
+    ``spec.params`` override every grid entry (as the job's user parameters do); the learner is
+    ``semi_supervised``.
+    """
+    fit_in = scales.fit_inputs(DEFAULT_LEARNER, spec.params)
+    result = fit_with_validation(fit_in.X, y, params=fit_in.params)
+    details = {
+        "chosen": result.params,
+        "beats_euclidean": result.beats_euclidean,
+        "validation_r_precision": result.metrics["validation"]["r_precision"],
+        "validation_euclidean": result.metrics["euclidean_baseline"]["r_precision"],
+    }
+    if result.beats_euclidean:
+        return fit_in, result.estimator, details
+    base = scales.fit_inputs("euclidean", {})
+    return base, make_learner("euclidean", **base.params).fit(base.X, y), details
 
 
 def run_evaluation(

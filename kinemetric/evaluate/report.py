@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,8 @@ class SeedResult:
         Time to fit the method on the training clips.
     embed_dims : int or None
         Dimension of the embedding the ranking used (None for query-dependent distances).
+    details : dict
+        Method-specific facts of the fit (JSON-ready), reported per seed.
     """
 
     method: str
@@ -70,6 +72,7 @@ class SeedResult:
     within_source: RetrievalScores
     fit_seconds: float
     embed_dims: int | None = None
+    details: dict[str, Any] = field(default_factory=dict)
 
 
 def build_report(
@@ -344,6 +347,7 @@ def _method_entry(runs: Sequence[SeedResult]) -> dict[str, Any]:
             "groups": {g: {m: _value(by_group[i].get(g), m) for m in METRICS} for g in GROUPS},
             "within_source": {m: float(getattr(r.within_source, m)) for m in METRICS},
             "fit_seconds": r.fit_seconds,
+            **({"details": r.details} if r.details else {}),
         }
         for i, r in enumerate(runs)
     ]

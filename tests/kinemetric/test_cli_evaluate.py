@@ -123,7 +123,7 @@ def test_evaluate_writes_the_three_reports(tiny_manifest: Path, tmp_path: Path):
             "--seeds",
             "2",
             "--methods",
-            "euclidean,supervised,semi_supervised,semi_supervised#no_g",
+            "euclidean,supervised,semi_supervised,semi_supervised#no_g,selected",
             "--params",
             "semi_supervised#no_g.beta_g=0",
             "--no-progress",
@@ -140,6 +140,7 @@ def test_evaluate_writes_the_three_reports(tiny_manifest: Path, tmp_path: Path):
         "supervised",
         "semi_supervised",
         "semi_supervised#no_g",
+        "selected",
     ]
     for entry in report["methods"].values():
         for metric in ("r_precision", "map", "nn1"):
@@ -149,6 +150,8 @@ def test_evaluate_writes_the_three_reports(tiny_manifest: Path, tmp_path: Path):
                 assert {"mean", "std"} <= set(entry["groups"][group][metric])
         assert set(entry["within_source"]["per_source"]) == {"studio_a", "studio_b"}
     assert report["config"]["methods"]["semi_supervised#no_g"]["params"] == {"beta_g": 0}
+    for seed_entry in report["methods"]["selected"]["per_seed"]:
+        assert {"chosen", "beats_euclidean"} <= set(seed_entry["details"])
     md = (out / "report.md").read_text()
     assert "| semi_supervised#no_g |" in md
     assert (out / "pr_curves.png").read_bytes()[:4] == b"\x89PNG"
