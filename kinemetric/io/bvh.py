@@ -53,6 +53,7 @@ _CHANNEL_NAMES = {
 _TOKEN = re.compile(r"[{}]|[^\s{}]+")
 _MOTION = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
 _Z_UP_RATIO = 2.0
+_HEURISTIC_FRAMES = 256  # frames sampled evenly for the unit and up-axis guesses
 _FPS_SNAP = 5e-4  # 'Frame Time: 0.0333333' is 30 fps, not 30.00003
 
 
@@ -137,9 +138,12 @@ def read_bvh_text(
             line=frame_lines[bad],
             frame=bad,
         )
-    scale, unit_name = _length_scale(skeleton, positions, units, diagnostics)
+    # Frames sampled evenly are enough for the unit and up-axis guesses.
+    sample = positions[:: max(1, len(positions) // _HEURISTIC_FRAMES)].copy()
+    scale, unit_name = _length_scale(skeleton, sample, units, diagnostics)
     positions *= scale
-    up = up_axis or _guess_up_axis(positions, skeleton.parents, diagnostics)
+    sample *= scale
+    up = up_axis or _guess_up_axis(sample, skeleton.parents, diagnostics)
     if up == "z":
         positions = np.stack([positions[..., 0], positions[..., 2], -positions[..., 1]], axis=-1)
     if name is None and path is not None and not path.startswith("<"):
