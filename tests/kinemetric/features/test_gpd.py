@@ -6,6 +6,9 @@ from itertools import combinations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from kinemetric.features.gpd import (
     BLOCK_OFFSETS,
@@ -348,3 +351,31 @@ def test_rejects_bad_shapes_non_finite_values_and_bad_scale():
         compute_gpd(np.zeros((2, 15, 3)), length_scale_m=0.0)
     with pytest.raises(ValueError, match="block"):
         block_slice("XX")
+
+
+# --- hostile geometry -------------------------------------------------------------------------
+
+ANGLES = ("LL_a", "LP_a", "PP_a")
+DISTANCES = ("JJ_d", "JL_d")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(
+        np.float64,
+        (3, 15, 3),
+        # few distinct values: coincident joints, collinear limbs, vertical hips, flat planes
+        elements=st.sampled_from([0.0, 1.0, -1.0, 1e-12, 0.5, 1e3]),
+    )
+)
+def test_any_finite_pose_gives_finite_values_in_range(p):
+    g = compute_gpd(p)
+    assert np.isfinite(g).all()
+    for name in ANGLES:
+        a = block(g, name)
+        assert np.all((a >= 0.0) & (a <= np.pi))
+    for name in DISTANCES:
+        assert np.all(block(g, name) >= 0.0)
+    jj_o = block(g, "JJ_o").reshape(len(p), 105, 3)
+    norms = np.linalg.norm(jj_o, axis=-1)
+    assert np.all((np.abs(norms - 1.0) < 1e-12) | (norms == 0.0))
