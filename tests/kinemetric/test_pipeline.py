@@ -160,3 +160,13 @@ def test_every_dev_clip_yields_finite_features(dev_manifest):
         body_sizes.append(f.body_size_m)
     assert len(body_sizes) == len(dev_manifest) == 262
     assert min(body_sizes) > 0.9 and max(body_sizes) < 2.0  # people, in metres
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("fmt", ["amc", "bvh"])
+def test_real_clips_have_the_left_hip_on_plus_x_of_the_body_frame(dev_manifest, fmt):
+    row = next(r for r in dev_manifest if r["format"] == fmt)
+    c = canonical_positions(row["path"], skeleton=row["skeleton"] or None)
+    jc = compute_gpd(c.positions)[:, block_slice("J_c")].reshape(-1, 15, 3)
+    assert np.all(jc[:, 9, 0] > 0) and np.all(jc[:, 12, 0] < 0)  # lhip +x, rhip -x
+    assert np.all(jc[:, 2, 1] > jc[:, 0, 1])  # the head above the root
