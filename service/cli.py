@@ -150,7 +150,8 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
         "import",
         help="upload a folder or a manifest of clips to a running server",
         description="Upload clips to a Kinemetric server. SOURCE is a folder (every .bvh, .amc, "
-        ".c3d, .npz and .json file below it; an AMC takes the .asf of its folder) or a CSV "
+        ".c3d, .npz and .json file below it; an AMC takes the only .asf of its folder, else the "
+        ".asf whose name begins the AMC's, as HDM_bd.asf for HDM_bd_*.amc) or a CSV "
         "manifest with columns path, label and skeleton (paths relative to the manifest). "
         "Clips the server already holds (same SHA-256) are skipped, so an interrupted import "
         "can simply be run again.",
@@ -214,9 +215,20 @@ class ImportSummary:
         return not self.failed and not self.ingest_failed
 
 
-def _folder_skeleton(path: Path) -> Path | None:
-    candidates = sorted(p for p in path.parent.iterdir() if p.suffix.lower() == ".asf")
-    return candidates[0] if len(candidates) == 1 else None
+def _folder_skeleton(path: Path, all_asf: Sequence[Path]) -> Path | None:
+    """Find the ASF of an AMC: the only one in its folder, else the one whose name starts it.
+
+    The second rule covers the HDM05 layout, where ``HDM_bd_kick…amc`` takes
+    ``asf/HDM_bd.asf``; the longest matching name wins.
+    """
+    here = [p for p in all_asf if p.parent == path.parent]
+    if len(here) == 1:
+        return here[0]
+    stem = path.stem.lower()
+    matches = [p for p in all_asf if stem.startswith(p.stem.lower())]
+    if not matches:
+        return None
+    return max(matches, key=lambda p: (len(p.stem), str(p)))
 
 
 def collect_items(
@@ -245,11 +257,14 @@ def collect_items(
         When the source does not exist or the manifest lacks a ``path`` column.
     """
     if source.is_dir():
+        files = sorted(p for p in source.rglob("*") if p.is_file() and not p.name.startswith("."))
+        all_asf = [p for p in files if p.suffix.lower() == ".asf"]
         items = []
-        for path in sorted(p for p in source.rglob("*") if p.is_file()):
-            if path.suffix.lower() not in MOTION_EXTENSIONS or path.name.startswith("."):
+        for path in files:
+            if path.suffix.lower() not in MOTION_EXTENSIONS:
                 continue
-            skeleton = _folder_skeleton(path) if path.suffix.lower() == ".amc" else None
+            amc = path.suffix.lower() == ".amc"
+            skeleton = _folder_skeleton(path, all_asf) if amc else None
             lab = label or (path.parent.name if label_from_folder else None)
             items.append(ImportItem(path=path, label=lab, skeleton=skeleton))
         return items

@@ -46,6 +46,19 @@ def test_collect_items_from_a_folder_pairs_amc_with_its_asf(library):
     assert all(i.label == "x" for i in collect_items(library, label="x"))
 
 
+def test_collect_items_finds_hdm05_style_skeletons_by_name(tmp_path):
+    root = tmp_path / "hdm"
+    for folder in ("asf", "kick", "walk"):
+        (root / folder).mkdir(parents=True)
+    for actor in ("HDM_bd", "HDM_b"):
+        (root / "asf" / f"{actor}.asf").write_text(":version 1.10\n")
+    (root / "kick" / "HDM_bd_kick_001_120.amc").write_text(":FULLY-SPECIFIED\n")
+    (root / "walk" / "HDM_bk_walk_001_120.amc").write_text(":FULLY-SPECIFIED\n")
+    items = {i.path.name: i for i in collect_items(root)}
+    assert items["HDM_bd_kick_001_120.amc"].skeleton == root / "asf" / "HDM_bd.asf"  # longest
+    assert items["HDM_bk_walk_001_120.amc"].skeleton == root / "asf" / "HDM_b.asf"
+
+
 def test_collect_items_from_a_manifest(library):
     manifest = _write_manifest(
         library,
