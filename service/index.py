@@ -517,11 +517,18 @@ class SearchIndex:
         factory = self._session_factory
 
         def load(public_ids: Sequence[str]) -> np.ndarray:
+            found: dict[str, np.ndarray] = {}
             with factory() as session:
-                stmt = select(Clip.public_id, Clip.id).where(Clip.public_id.in_(list(public_ids)))
-                key = {str(p): int(i) for p, i in session.execute(stmt)}
-                vgpd = _vgpd_by_clip_id(session, [key[p] for p in public_ids])
-            return np.stack([vgpd[key[p]] for p in public_ids])
+                for start in range(0, len(public_ids), _FETCH_CHUNK):
+                    chunk = list(public_ids[start : start + _FETCH_CHUNK])
+                    stmt = (
+                        select(Clip.public_id, ClipFeatures.vgpd)
+                        .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+                        .where(Clip.public_id.in_(chunk))
+                    )
+                    for pid, blob in session.execute(stmt):
+                        found[str(pid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+            return np.stack([found[p] for p in public_ids])
 
         return load
 
