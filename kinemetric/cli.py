@@ -1,9 +1,9 @@
 """The ``kinemetric`` command.
 
-Library subcommands live here; the service and worker add theirs (``serve``, ``worker``, ``import``…)
-through the entry-point group ``kinemetric.commands``: each entry point names a function
-``register(subparsers)`` that adds one subparser and sets ``func`` on it. So this module never imports
-the service, and the dependency keeps pointing one way.
+Library subcommands live here; the service and worker add theirs (``serve``, ``worker``,
+``import``…) through the entry-point group ``kinemetric.commands``: each entry point names a
+function ``register(subparsers)`` that adds one subparser and sets ``func`` on it. So this module
+never imports the service, and the dependency keeps pointing one way.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Shared fixtures: where the real data lives, and the Postgres server.
 
-On a developer's machine a missing ``../shared`` or Postgres skips the tests that need it, with the
-reason shown by ``-ra``. Under ``CI=true`` the same absence fails the run instead, so CI always runs them.
+On a developer's machine a missing ``../shared`` or Postgres skips the tests that need it, with
+the reason shown by ``-ra``. Under ``CI=true`` the same absence fails the run instead, so CI always
+runs them.
 """
 
 from __future__ import annotations
