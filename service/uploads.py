@@ -77,6 +77,21 @@ class MultipartForm:
     files: dict[str, list[UploadedFile]] = field(default_factory=dict)
     fields: dict[str, list[str]] = field(default_factory=dict)
 
+    def reject_unknown(self, allowed: tuple[str, ...]) -> None:
+        """Refuse parts whose names are not in ``allowed`` (a typo should not pass silently).
+
+        Raises
+        ------
+        UnprocessableEntity
+            Naming the unknown parts and the accepted ones.
+        """
+        unknown = sorted((set(self.files) | set(self.fields)) - set(allowed))
+        if unknown:
+            raise UnprocessableEntity(
+                f"unknown form field(s) {', '.join(map(repr, unknown))}; this endpoint accepts "
+                f"{', '.join(allowed)}"
+            )
+
     def file(self, name: str, *, required: bool = False) -> UploadedFile | None:
         """Return the single file part ``name``.
 

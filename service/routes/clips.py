@@ -75,6 +75,7 @@ async def upload_clip(request: Request) -> Response:
     that clip and `"duplicate": true`.
     """
     form = await read_form(request)
+    form.reject_unknown(("file", "skeleton", "label", "name"))
     settings = request.app.state.settings
     limits = ZipLimits(
         max_total_bytes=4 * settings.max_upload_bytes, max_member_bytes=settings.max_upload_bytes

@@ -41,6 +41,7 @@ _SEARCH_UPLOAD_BODY = multipart_body(
         "k": {"type": "integer", "minimum": 1, "maximum": 1000, "default": 10},
         "metric": {"type": "string", "enum": ["learned", "euclidean"], "default": "learned"},
         "label": {"type": "string", "description": "Only return clips with this label."},
+        "name": {"type": "string", "description": "Name echoed in `query` (default: file name)."},
     },
     ["file"],
 )
@@ -62,6 +63,7 @@ async def search_upload(request: Request, index: IndexDep) -> SearchOut:
     Same answer as `POST /v1/search`, with `"query": {"name": …}`.
     """
     form = await read_form(request)
+    form.reject_unknown(("file", "skeleton", "k", "metric", "label", "name"))
     k, metric, label = search.parse_search_form(
         form.text("k"), form.text("metric"), form.text("label")
     )

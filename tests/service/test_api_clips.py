@@ -86,6 +86,11 @@ def test_unknown_format_is_415_by_content_not_extension(client):
     assert "not a recognised motion format" in r.json()["detail"]
 
 
+def test_unknown_form_fields_are_422(client):
+    r = upload(client, bvh_bytes(8), labels="walk")
+    assert r.status_code == 422 and "'labels'" in r.json()["detail"]
+
+
 def test_empty_file_and_missing_file_are_422(client):
     assert upload(client, b"", filename="empty.bvh").status_code == 422
     r = client.post("/v1/clips", data={"label": "x"})
