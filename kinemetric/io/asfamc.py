@@ -377,7 +377,8 @@ class _ASFParser:
                     order.append(kid)
                     nxt.append(kid)
             frontier = nxt
-        unreached = [b for b in self.bones if b not in set(order)]
+        reached = set(order)
+        unreached = [b for b in self.bones if b not in reached]
         if unreached:
             raise self.fail(
                 f"bones not connected to the root in :hierarchy: {', '.join(unreached[:10])}",
