@@ -6,6 +6,7 @@ import contextlib
 import tracemalloc
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -264,3 +265,31 @@ def test_real_files_cost_a_small_multiple_of_their_size(mocap_dev, real_asf):
     # Measured: about 12x for this 0.6 MB BVH and 10x for the AMC.
     assert _peak_bytes(lambda: read_bvh(bvh)) < 25 * len(bvh) + 1_000_000
     assert _peak_bytes(lambda: read_amc(amc, skeleton)) < 25 * len(amc) + 1_000_000
+
+
+def test_many_asf_bones_cost_what_their_bytes_justify():
+    n_bones = 1_200  # deeper than the recursion limit: the reader must not recurse
+    bones = "".join(
+        f"begin\nid {k}\nname b{k}\ndirection 0 1 0\nlength 1\naxis 0 0 0 XYZ\ndof rx\nend\n"
+        for k in range(n_bones)
+    )
+    links = "root b0\n" + "".join(f"b{k} b{k + 1}\n" for k in range(n_bones - 1))
+    asf = (
+        f":units\nlength 1\nangle deg\n:root\norder TX TY TZ RX RY RZ\naxis XYZ\n:bonedata\n{bones}"
+    )
+    asf += f":hierarchy\nbegin\n{links}end\n"
+    frame = "1\nroot 0 0 0 0 0 0\n" + "".join(f"b{k} 1\n" for k in range(n_bones))
+    result = {}
+
+    def parse():
+        result["motion"] = read_amc(frame.encode(), read_asf(asf.encode()), fps=30)
+
+    peak = _peak_bytes(parse)
+    motion = result["motion"]
+    assert motion.n_joints == n_bones + 1
+    # A chain of 1-inch bones, each bent 1 degree more about x: the last joint sits at
+    # sum over m of 1 inch * (0, cos m deg, sin m deg), m = 1 .. n_bones - 1.
+    m = np.deg2rad(np.arange(1, n_bones))
+    expected = 0.0254 * np.array([0.0, np.cos(m).sum(), np.sin(m).sum()])
+    np.testing.assert_allclose(motion.positions[0, -1], expected, atol=1e-9)
+    assert peak < 60 * (len(asf) + len(frame)), peak
