@@ -8,6 +8,7 @@ call :func:`create_app` with their own settings.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -90,6 +91,22 @@ def _cors_origins(settings: Settings) -> tuple[str, ...]:
     return tuple(value)
 
 
+def _limit_blas_threads() -> Any | None:
+    """Run BLAS single-threaded in the API process, unless the environment says otherwise.
+
+    A search is one matrix-vector product, memory-bound: more BLAS threads barely speed it up,
+    and under concurrent requests (or on a busy machine) OpenBLAS's thread hand-off made a
+    100k-clip search 5-10x slower (15 ms instead of 1.7 ms, measured). Requests already run in
+    parallel on the server's thread pool. ``OPENBLAS_NUM_THREADS`` or ``OMP_NUM_THREADS`` in the
+    environment win over this default.
+    """
+    if os.environ.get("OPENBLAS_NUM_THREADS") or os.environ.get("OMP_NUM_THREADS"):
+        return None
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _start_worker(app: FastAPI, settings: Settings) -> tuple[threading.Thread, threading.Event]:
     from worker.loop import Worker  # lazy: the worker never imports the routes
 
@@ -107,7 +124,8 @@ def create_app(settings: Settings) -> FastAPI:
     """Build the application for ``settings``.
 
     The engine, session factory, blob and model stores, search index, metrics registry and the
-    admin token go on ``app.state``. The lifespan starts the embedded worker thread when
+    admin token go on ``app.state``. The lifespan runs BLAS single-threaded (see
+    :func:`_limit_blas_threads`), starts the embedded worker thread when
     ``settings.embedded_worker`` is on, and stops it (and disposes of the engine) on shutdown.
 
     Parameters
@@ -123,10 +141,13 @@ def create_app(settings: Settings) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        blas_limits = _limit_blas_threads()
         worker = _start_worker(app, settings) if settings.embedded_worker else None
         try:
             yield
         finally:
+            if blas_limits is not None:
+                blas_limits.restore_original_limits()
             if worker is not None:
                 thread, stop = worker
                 stop.set()
