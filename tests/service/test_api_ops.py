@@ -202,3 +202,18 @@ def test_lifespan_runs_the_embedded_worker_and_stops_it(settings):
             assert time.monotonic() < deadline, "the embedded worker did not ingest the clip"
             time.sleep(0.05)
     assert "kinemetric-embedded-worker" not in {t.name for t in threading.enumerate()}
+
+
+def test_blas_runs_single_threaded_while_the_app_runs(settings, monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    before = blas_threads()
+    with TestClient(create_app(settings)):
+        assert blas_threads() == {1}
+    assert blas_threads() == before
