@@ -203,12 +203,13 @@ def run_method(
     y = split.training_targets(codes, transductive=transductive)
     if scales is None:
         scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
-    start = time.perf_counter()
     details: dict[str, Any] = {}
+    if spec.learner != SELECTED:
+        fit_in = scales.fit_inputs(spec.learner, spec.params)  # shared scale: not timed
+    start = time.perf_counter()
     if spec.learner == SELECTED:
         fit_in, estimator, details = _fit_selected(spec, scales, y)
     else:
-        fit_in = scales.fit_inputs(spec.learner, spec.params)
         estimator = make_learner(spec.learner, **fit_in.params)
         estimator.fit(
             fit_in.X, y, frame_sketches=fit_in.frame_sketches, frame_counts=fit_in.frame_counts

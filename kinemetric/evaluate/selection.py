@@ -1,8 +1,9 @@
 """Model selection for the training job: pick the learner's configuration on held-back labels.
 
 METHOD.md sec 5.4: the paper's residual terms help only at small weights, and by a few points; so
-the training job fits a small grid of configurations (``beta_g``, ``beta_sr`` in {0, 0.03, 0.3}, 0
-meaning that term is off), scores each by validation R-precision on labeled clips it held back, and
+the training job fits a small grid of configurations (``beta_g`` in {0, 0.03, 0.3} and ``beta_sr``
+in {0, 0.03, 0.1, 0.3}, 0 meaning that term is off; the dev-set favourite ``beta_g = 0.03,
+beta_sr = 0.1`` first), scores each by validation R-precision on labeled clips it held back, and
 reports the Euclidean baseline on the same clips beside it, so that the caller never activates a
 model that loses to Euclidean without knowing it.
 
@@ -16,8 +17,9 @@ Validation protocol:
   relevance is unknown, so they are dropped from the ranked list before scoring (a condensed list):
   counting an unlabeled clip of the right class as a miss would penalise exactly the methods that
   pull unlabeled clips towards their class;
-- the best configuration (highest R-precision, then mAP, then earliest in the grid) is refitted on
-  all clips.
+- the chosen configuration is refitted on all clips: the first (preferred) grid entry unless the
+  best one (highest R-precision, then mAP, then earliest) beats it by more than one standard error
+  of the per-query differences (``rule="one_se"``), or simply the best (``rule="best"``).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from kinemetric.learn import make_learner
 __all__ = [
     "DEFAULT_GRID",
     "DEFAULT_LEARNER",
+    "PREFERRED",
     "InsufficientLabelsError",
     "SelectionResult",
     "fit_with_validation",
@@ -52,10 +55,19 @@ log = logging.getLogger(__name__)
 _lapack.install()
 
 DEFAULT_LEARNER = "semi_supervised"
-_BETAS = (0.0, 0.03, 0.3)
-DEFAULT_GRID: tuple[dict[str, float], ...] = tuple(
-    {"beta_g": bg, "beta_sr": bs} for bg in _BETAS for bs in _BETAS
+PREFERRED: dict[str, float] = {"beta_g": 0.03, "beta_sr": 0.1}  # best on the dev set (RESULTS.md)
+_BETAS_G = (0.0, 0.03, 0.3)
+_BETAS_SR = (0.0, 0.03, 0.1, 0.3)
+DEFAULT_GRID: tuple[dict[str, float], ...] = (
+    PREFERRED,
+    *(
+        {"beta_g": bg, "beta_sr": bs}
+        for bg in _BETAS_G
+        for bs in _BETAS_SR
+        if {"beta_g": bg, "beta_sr": bs} != PREFERRED
+    ),
 )
+SELECTION_RULES = ("one_se", "best")
 MIN_LABELED_CLASSES = 2
 MIN_CLIPS_PER_CLASS = 2
 
@@ -192,6 +204,7 @@ def fit_with_validation(
     random_state: Any = 0,
     progress: Progress | None = None,
     learner: str = DEFAULT_LEARNER,
+    rule: str = "one_se",
 ) -> SelectionResult:
     """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
 
@@ -218,6 +231,11 @@ def fit_with_validation(
         ``progress(fraction, message)`` with ``fraction`` in [0, 1], called as work advances.
     learner : str, default="semi_supervised"
         Name for :func:`kinemetric.learn.make_learner`.
+    rule : {"one_se", "best"}, default="one_se"
+        ``"best"`` takes the highest validation R-precision. ``"one_se"`` keeps the grid's first
+        (preferred) configuration unless the best one beats it by more than one standard error of
+        their per-query differences: with a few dozen validation queries, the plain maximum mostly
+        picks noise (RESULTS.md, "Model selection").
 
     Returns
     -------
@@ -276,17 +294,29 @@ def fit_with_validation(
     baseline_cfg = {"norm": user["norm"]} if "norm" in user else {}
     baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0)
     report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
+    if rule not in SELECTION_RULES:
+        raise ValueError(f"rule={rule!r} must be one of {SELECTION_RULES}")
     rows: list[dict[str, Any]] = []
+    per_query: list[NDArray[np.float64]] = []
     for i, entry in enumerate(grid):
         cfg = {**dict(entry), **user}
         scores, seconds = _fit_and_score(learner, cfg, i + 1)
+        per_query.append(scores.query_r_precision)
         rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
         report(
             (i + 2) / n_steps,
             f"configuration {i + 1}/{len(grid)} {_describe(cfg)}: "
             f"R-precision {scores.r_precision:.3f}",
         )
-    best = max(range(len(rows)), key=lambda i: (rows[i]["r_precision"], rows[i]["map"], -i))
+    top = max(range(len(rows)), key=lambda i: (rows[i]["r_precision"], rows[i]["map"], -i))
+    best, gain, se = top, 0.0, 0.0
+    if rule == "one_se" and top != 0:
+        diff = per_query[top] - per_query[0]
+        diff = diff[np.isfinite(diff)]
+        gain = float(diff.mean()) if diff.size else 0.0
+        se = float(diff.std(ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else float("inf")
+        if gain <= se:
+            best = 0
     chosen = {**dict(grid[best]), **user}
     start = time.perf_counter()
     refit_params = _with_progress(learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps)
@@ -312,6 +342,10 @@ def fit_with_validation(
         "euclidean_baseline": {**_scores_json(baseline), "fit_seconds": base_s},
         "grid": rows,
         "chosen_index": int(best),
+        "rule": rule,
+        "best_index": int(top),
+        "best_gain_over_preferred": gain,
+        "best_gain_standard_error": se,
         "beats_euclidean": beats,
         "margin_over_euclidean": float(margin),
         "learner": learner,

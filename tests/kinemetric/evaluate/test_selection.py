@@ -30,7 +30,7 @@ def _noisy_problem(seed=0, n_classes=4, per_class=12, n_features=40, n_signal=3,
 def test_selection_picks_a_grid_config_that_beats_euclidean_on_a_noisy_problem():
     X, y, _ = _noisy_problem()
     calls = []
-    result = fit_with_validation(X, y, progress=lambda f, m: calls.append((f, m)))
+    result = fit_with_validation(X, y, progress=lambda f, m: calls.append((f, m)), rule="best")
     m = result.metrics
     assert set(m) >= {"validation", "euclidean_baseline", "grid"}
     assert len(m["grid"]) == len(DEFAULT_GRID)
@@ -43,6 +43,27 @@ def test_selection_picks_a_grid_config_that_beats_euclidean_on_a_noisy_problem()
     fractions = [f for f, _ in calls]
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
     assert all(isinstance(msg, str) and msg for _, msg in calls)
+
+
+def test_one_se_rule_keeps_the_preferred_config_unless_another_is_clearly_better():
+    X, y, _ = _noisy_problem(seed=5, n_classes=6, n_signal=5, per_class=14)
+    clear = fit_with_validation(
+        X,
+        y,
+        grid=[
+            {"beta_g": 0.0, "beta_sr": 0.0, "n_components": 1},
+            {"beta_g": 0.0, "beta_sr": 0.0, "n_components": 5},
+        ],
+    )
+    m = clear.metrics
+    assert m["rule"] == "one_se" and m["best_index"] == 1
+    assert m["best_gain_over_preferred"] > m["best_gain_standard_error"]
+    assert m["chosen_index"] == 1 and clear.params["n_components"] == 5
+    default = fit_with_validation(X, y)
+    m = default.metrics
+    assert m["grid"][0]["params"]["beta_g"] == 0.03 and m["grid"][0]["params"]["beta_sr"] == 0.1
+    keep = m["best_index"] == 0 or m["best_gain_over_preferred"] <= m["best_gain_standard_error"]
+    assert m["chosen_index"] == (0 if keep else m["best_index"])
 
 
 def test_a_model_that_cannot_beat_euclidean_says_so():
