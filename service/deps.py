@@ -1,5 +1,9 @@
 """FastAPI dependencies: the app's shared objects, sessions, repositories and credentials.
 
+The dependencies that only read ``app.state`` or compare headers are ``async``, so FastAPI runs
+them on the event loop instead of handing each one to the thread pool (a thread hand-off per
+dependency cost milliseconds per request on a busy machine).
+
 Routes declare what they need with the ``Annotated`` aliases below (``SessionDep``, ``IndexDep``…);
 everything lives on ``app.state`` (built by :func:`service.app.create_app`), so tests that build
 their own app with their own :class:`~service.settings.Settings` get their own objects.
@@ -36,12 +40,12 @@ __all__ = [
 ]
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """Return the app's settings."""
     return request.app.state.settings
 
 
-def get_session_factory(request: Request) -> sessionmaker[Session]:
+async def get_session_factory(request: Request) -> sessionmaker[Session]:
     """Return the app's session factory."""
     return request.app.state.session_factory
 
@@ -52,12 +56,12 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_index(request: Request) -> SearchIndex:
+async def get_index(request: Request) -> SearchIndex:
     """Return the app's search index."""
     return request.app.state.index
 
 
-def get_blobs(request: Request) -> BlobStore:
+async def get_blobs(request: Request) -> BlobStore:
     """Return the app's blob store."""
     return request.app.state.blobs
 
@@ -103,14 +107,14 @@ _admin_scheme = HTTPBearer(
 )
 
 
-def require_api_key(
+async def require_api_key(
     request: Request, _key: Annotated[str | None, Security(_api_key_scheme)] = None
 ) -> None:
     """Refuse the call when API keys are configured and ``X-API-Key`` holds none of them."""
     check_api_key(request, request.app.state.settings.api_keys)
 
 
-def require_admin(
+async def require_admin(
     request: Request,
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_admin_scheme)] = None,
 ) -> None:
