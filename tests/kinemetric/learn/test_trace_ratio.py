@@ -46,10 +46,9 @@ def test_laplacian_form_equals_the_pair_sum():
     assert np.abs(15 * centred @ centred.T - closed - X_L @ L_d @ X_L.T).max() < 1e-10
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_newton_is_monotone_and_finds_the_root(seed):
+@pytest.mark.parametrize(("seed", "k"), [(0, 8), (1, 8), (2, 30)])  # k > r/2: complement path
+def test_newton_is_monotone_and_finds_the_root(seed, k):
     A, B = _problem(seed=seed)
-    k = 8
     res = trace_ratio(A, B, k)
     assert res.method == "newton" and res.converged
     assert 2 <= res.n_iter <= 30
