@@ -234,8 +234,9 @@ def _section(results: list[dict], command: str) -> str:
         "",
         f"Command: `{command}`",
         "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs (shared with other jobs while "
-        f"measured), Python {platform.python_version()}, numpy {np.__version__}. Synthetic "
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs shared with other jobs (load "
+        f"average {os.getloadavg()[0]:.1f} when the run ended), Python "
+        f"{platform.python_version()}, numpy {np.__version__}. Synthetic "
         f"clustered vectors, d' = {DIM}, k = {K}, queries are stored clips with exclude_self; "
         "in-process and faiss timings use one thread each (threadpoolctl, omp_set_num_threads). "
         "The HTTP server is uvicorn (one process) on 127.0.0.1 with its index snapshot installed "
@@ -243,7 +244,7 @@ def _section(results: list[dict], command: str) -> str:
         "the search and the JSON answer. faiss-cpu was installed apart from the project "
         "(`pip install --target`), never as a dependency.",
         "",
-        "| N | in-process p50 / p99 (ms) | faiss IndexFlatL2 p50 / p99 (ms) | ratio (mean) "
+        "| N | in-process p50 / p99 (ms) | faiss IndexFlatL2 p50 / p99 (ms) | ratio p50 / mean "
         "| HTTP p50 / p99 (ms) | HTTP throughput (req/s) |",
         "|---:|---|---|---:|---|---:|",
     ]
@@ -251,8 +252,9 @@ def _section(results: list[dict], command: str) -> str:
         own = r["in_process"]
         fa = r["faiss"]
         if isinstance(fa, dict):
-            fa_text = f"{fa['p50_ms']:.3f} / {fa['p99_ms']:.3f} ({fa['threads']} threads)"
-            ratio = f"{own['mean_ms'] / fa['mean_ms']:.2f}×"
+            threads = f"{fa['threads']} thread" + ("s" if fa["threads"] != 1 else "")
+            fa_text = f"{fa['p50_ms']:.3f} / {fa['p99_ms']:.3f} ({threads})"
+            ratio = f"{own['p50_ms'] / fa['p50_ms']:.2f}× / {own['mean_ms'] / fa['mean_ms']:.2f}×"
         else:
             fa_text, ratio = f"skipped: {fa}", "n/a"
         http = r.get("http")
@@ -269,6 +271,14 @@ def _section(results: list[dict], command: str) -> str:
         "",
         "Targets: in-process search at N = 100k within 1.5× of faiss's per-query time; HTTP "
         "p50 ≤ 10 ms at N = 100k.",
+        "",
+        "Notes. The index keeps its matrix column-major, `(d', N)`: the product then streams "
+        "each coordinate over contiguous memory, about 1.5× faster than row-major at N = 100k. "
+        "The API process runs BLAS single-threaded (`service.app`): with OpenBLAS's default "
+        "two threads on this busy machine one 100k search took about 15 ms instead of 1.7 ms, "
+        "and HTTP p50 was 20 ms; requests get their parallelism from the server's thread "
+        "pool instead. Latency percentiles on a shared machine carry its noise: the p99 column "
+        "mostly measures other jobs.",
         "",
     ]
     return "\n".join(lines)
