@@ -174,8 +174,9 @@ def _section(results: list[dict], command: str, source: str) -> str:
         "",
         f"Command: `{command}`",
         "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs (shared with other jobs while "
-        f"measured), Python {platform.python_version()}. Clips: {source}. `kinemetric serve` "
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPUs shared with other jobs (load "
+        f"average {os.getloadavg()[0]:.1f} when the run ended), Python "
+        f"{platform.python_version()}. Clips: {source}. `kinemetric serve` "
         "(uvicorn, SQLite in WAL mode) on 127.0.0.1; uploads from client threads; a clip counts "
         "when `GET /v1/clips` shows it `ready` (parsed, mapped to the 15 joints, GPD, VGPD and "
         "sketch computed and stored).",
@@ -191,7 +192,14 @@ def _section(results: list[dict], command: str, source: str) -> str:
             f"| {r['upload_clips_per_s']:.1f} | {r['end_to_end_s']:.1f} "
             f"| {r['end_to_end_clips_per_s']:.1f} | {r['worker_tail_s']:.1f} |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "With 2 CPUs the two worker processes compete with the API and the uploading client for "
+        "the same cores, so they do not beat the embedded thread here; on more cores, workers "
+        "scale out (`docker-compose up --scale worker=N`), each claiming jobs with `FOR UPDATE "
+        "SKIP LOCKED` on Postgres.",
+        "",
+    ]
     return "\n".join(lines)
 
 
