@@ -132,7 +132,9 @@ def load_motion(
                 path=where,
             )
         asf_data, asf_path = _read_source(skeleton, "skeleton")
-        asf = read_asf(asf_data, path=asf_path if asf_path is not None else "<skeleton bytes>")
+        if asf_path is None:  # name the clip the skeleton belongs to, so a message says where
+            asf_path = f"skeleton of {name}" if name else "<skeleton bytes>"
+        asf = read_asf(asf_data, path=asf_path)
         return read_amc(data, asf, path=where, fps=fps, name=name)
     elif fmt == "c3d":
         from kinemetric.io.c3d import read_c3d
