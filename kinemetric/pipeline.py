@@ -166,13 +166,21 @@ def features_from_canonical(
     Raises
     ------
     MotionParseError
-        When the clip has no frames or its joints collapse to a point (no body size).
+        When the clip has fewer than 2 frames after resampling (a single pose has no motion)
+        or its joints collapse to a point (no body size).
     """
     source = canonical.source
     where = source.name or "<clip>"
     if canonical.n_frames == 0:
         raise MotionParseError("the clip has no frames", path=where)
     positions = _resampled(canonical, canonical.fps, config.fps)  # (n_kept, 15, 3)
+    if positions.shape[0] < 2:  # one pose has no motion: its VGPD would be all zeros
+        raise MotionParseError(
+            f"the clip has {canonical.n_frames} frame(s) at {canonical.fps:g} fps, "
+            f"{positions.shape[0]} after resampling to {config.fps:g} fps: a motion needs at "
+            "least 2",
+            path=where,
+        )
     body_size = estimate_body_size(positions)
     if config.body_scale and not body_size >= _MIN_BODY_SIZE_M:
         raise MotionParseError(
