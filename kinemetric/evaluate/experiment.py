@@ -263,10 +263,11 @@ def _fit_selected(
     details = {
         "chosen": result.params,
         "beats_euclidean": result.beats_euclidean,
+        "loses_to_euclidean": result.loses_to_euclidean,
         "validation_r_precision": result.metrics["validation"]["r_precision"],
         "validation_euclidean": result.metrics["euclidean_baseline"]["r_precision"],
     }
-    if result.beats_euclidean:
+    if not result.loses_to_euclidean:
         return fit_in, result.estimator, details
     base = scales.fit_inputs("euclidean", {})
     return base, make_learner("euclidean", **base.params).fit(base.X, y), details

@@ -108,8 +108,10 @@ class SelectionResult:
         ``validation`` (scores of the chosen configuration), ``euclidean_baseline`` (Euclidean on
         the same normalised vectors), ``grid`` (one entry per configuration), ``beats_euclidean``
         (bool: the chosen configuration's validation R-precision is above the baseline's),
-        ``margin_over_euclidean`` and ``n_labeled``/``n_validation``/``n_fit`` counts. Plain
-        Python values, JSON-ready.
+        ``loses_to_euclidean`` (below it: do not activate), ``margin_over_euclidean``, the
+        selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
+        over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
+        ``n_fit`` counts. Plain Python values, JSON-ready.
     """
 
     estimator: Any
@@ -120,6 +122,16 @@ class SelectionResult:
     def beats_euclidean(self) -> bool:
         """Whether the chosen model's validation R-precision is above Euclidean's."""
         return bool(self.metrics.get("beats_euclidean", False))
+
+    @property
+    def loses_to_euclidean(self) -> bool:
+        """Whether the chosen model's validation R-precision is below Euclidean's.
+
+        The condition under which a model should not be activated. A tie is not a loss: on a
+        validation set of a few dozen clips ties are common, and the learned model is then still
+        the better bet on unseen clips (RESULTS.md, "Model selection").
+        """
+        return bool(self.metrics.get("loses_to_euclidean", False))
 
 
 def is_unlabeled(y: ArrayLike) -> NDArray[np.bool_]:
@@ -328,9 +340,9 @@ def fit_with_validation(
     refit_s = time.perf_counter() - start
     margin = rows[best]["r_precision"] - baseline.r_precision
     beats = bool(margin > 0)
-    if not beats:
+    if margin < 0:
         log.warning(
-            "the best configuration %s does not beat Euclidean on validation "
+            "the chosen configuration %s loses to Euclidean on validation "
             "(R-precision %.4f vs %.4f)",
             _describe(chosen),
             rows[best]["r_precision"],
@@ -347,6 +359,7 @@ def fit_with_validation(
         "best_gain_over_preferred": gain,
         "best_gain_standard_error": se,
         "beats_euclidean": beats,
+        "loses_to_euclidean": bool(margin < 0),
         "margin_over_euclidean": float(margin),
         "learner": learner,
         "n_labeled": int(np.count_nonzero(codes >= 0)),

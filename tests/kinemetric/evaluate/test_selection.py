@@ -38,6 +38,7 @@ def test_selection_picks_a_grid_config_that_beats_euclidean_on_a_noisy_problem()
     assert m["validation"]["r_precision"] == max(row["r_precision"] for row in m["grid"])
     assert m["validation"]["r_precision"] > m["euclidean_baseline"]["r_precision"]
     assert m["beats_euclidean"] is True and result.beats_euclidean
+    assert m["loses_to_euclidean"] is False and not result.loses_to_euclidean
     Z = result.estimator.transform(X)
     assert Z.shape[0] == X.shape[0]
     fractions = [f for f, _ in calls]
@@ -78,6 +79,7 @@ def test_a_model_that_cannot_beat_euclidean_says_so():
     assert m["euclidean_baseline"]["r_precision"] == 1.0
     assert m["beats_euclidean"] is False
     assert m["margin_over_euclidean"] <= 0.0
+    assert result.loses_to_euclidean is (m["margin_over_euclidean"] < 0)
 
 
 def test_user_params_override_every_grid_entry():
