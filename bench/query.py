@@ -26,6 +26,7 @@ import os
 import platform
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -59,6 +60,11 @@ def _percentiles(samples_s: list[float]) -> dict[str, float]:
         "p99_ms": float(np.percentile(ms, 99)),
         "mean_ms": float(ms.mean()),
     }
+
+
+def _median_round(rounds: list[dict[str, float]]) -> dict[str, float]:
+    """Per statistic, the median over rounds (the machine's load varies between rounds)."""
+    return {key: float(statistics.median(r[key] for r in rounds)) for key in rounds[0]}
 
 
 def bench_in_process(ids, vectors, labels, n_queries: int) -> dict[str, float]:
@@ -157,7 +163,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_http(n: int, n_requests: int, n_threads: int) -> dict[str, float]:
+def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> dict[str, float]:
     """Latency (sequential) and throughput (threads) of POST /v1/search over HTTP."""
     import httpx
 
@@ -184,13 +190,16 @@ def bench_http(n: int, n_requests: int, n_threads: int) -> dict[str, float]:
             with httpx.Client(base_url=base, timeout=30) as client:
                 for cid in picks[:50]:  # warm up
                     client.post("/v1/search", json={"clip_id": cid, "k": K})
-                times = []
-                for cid in picks:
-                    t0 = time.perf_counter()
-                    r = client.post("/v1/search", json={"clip_id": cid, "k": K})
-                    times.append(time.perf_counter() - t0)
-                    if r.status_code != 200 or len(r.json()["results"]) != K:
-                        raise RuntimeError(f"bad answer: {r.status_code} {r.text[:200]}")
+                rounds = []
+                for _ in range(n_rounds):
+                    times = []
+                    for cid in picks:
+                        t0 = time.perf_counter()
+                        r = client.post("/v1/search", json={"clip_id": cid, "k": K})
+                        times.append(time.perf_counter() - t0)
+                        if r.status_code != 200 or len(r.json()["results"]) != K:
+                            raise RuntimeError(f"bad answer: {r.status_code} {r.text[:200]}")
+                    rounds.append(_percentiles(times))
             per_thread = n_requests // n_threads
             errors: list[str] = []
 
@@ -220,7 +229,8 @@ def bench_http(n: int, n_requests: int, n_threads: int) -> dict[str, float]:
                 proc.kill()
                 proc.wait()
     return {
-        **_percentiles(times),
+        **_median_round(rounds),
+        "rounds": n_rounds,
         "requests": n_requests,
         "throughput_rps": per_thread * n_threads / wall,
         "threads": n_threads,
@@ -239,6 +249,7 @@ def _section(results: list[dict], command: str) -> str:
         f"{platform.python_version()}, numpy {np.__version__}. Synthetic "
         f"clustered vectors, d' = {DIM}, k = {K}, queries are stored clips with exclude_self; "
         "in-process and faiss timings use one thread each (threadpoolctl, omp_set_num_threads). "
+        "Each figure is the median over the rounds of the command. "
         "The HTTP server is uvicorn (one process) on 127.0.0.1 with its index snapshot installed "
         "from the vectors; every request runs validation, the catalog-version check in SQLite, "
         "the search and the JSON answer. faiss-cpu was installed apart from the project "
@@ -252,7 +263,8 @@ def _section(results: list[dict], command: str) -> str:
         own = r["in_process"]
         fa = r["faiss"]
         if isinstance(fa, dict):
-            threads = f"{fa['threads']} thread" + ("s" if fa["threads"] != 1 else "")
+            n_threads = int(fa["threads"])
+            threads = f"{n_threads} thread" + ("s" if n_threads != 1 else "")
             fa_text = f"{fa['p50_ms']:.3f} / {fa['p99_ms']:.3f} ({threads})"
             ratio = f"{own['p50_ms'] / fa['p50_ms']:.2f}× / {own['mean_ms'] / fa['mean_ms']:.2f}×"
         else:
@@ -308,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queries", type=int, default=500, help="in-process queries per N")
     parser.add_argument("--requests", type=int, default=1000, help="HTTP requests per N")
     parser.add_argument("--threads", type=int, default=4, help="client threads for throughput")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds per measurement (median)")
     parser.add_argument("--no-http", action="store_true", help="skip the HTTP part")
     parser.add_argument("--faiss-path", help="folder holding faiss (pip install --target)")
     parser.add_argument("--write-docs", action="store_true", help="update docs/BENCHMARKS.md")
@@ -324,11 +337,16 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for n in (int(s) for s in args.sizes.split(",")):
         ids, vectors, labels = synthetic_vectors(n)
-        row = {"n": n, "in_process": bench_in_process(ids, vectors, labels, args.queries)}
-        row["faiss"] = bench_faiss(vectors, args.queries)
+        own_rounds, faiss_rounds = [], []
+        for _ in range(args.rounds):  # interleaved, so both see the same load
+            own_rounds.append(bench_in_process(ids, vectors, labels, args.queries))
+            faiss_rounds.append(bench_faiss(vectors, args.queries))
+        row = {"n": n, "in_process": _median_round(own_rounds), "rounds": args.rounds}
+        ok = [f for f in faiss_rounds if isinstance(f, dict)]
+        row["faiss"] = _median_round(ok) if ok else faiss_rounds[0]
         del ids, vectors, labels
         if not args.no_http:
-            row["http"] = bench_http(n, args.requests, args.threads)
+            row["http"] = bench_http(n, args.requests, args.threads, args.rounds)
         results.append(row)
         print(json.dumps(row))
     args.out.parent.mkdir(parents=True, exist_ok=True)
