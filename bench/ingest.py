@@ -194,10 +194,10 @@ def _section(results: list[dict], command: str, source: str) -> str:
         )
     lines += [
         "",
-        "With 2 CPUs the two worker processes compete with the API and the uploading client for "
-        "the same cores, so they do not beat the embedded thread here; on more cores, workers "
-        "scale out (`docker-compose up --scale worker=N`), each claiming jobs with `FOR UPDATE "
-        "SKIP LOCKED` on Postgres.",
+        "The embedded worker shares the API process (and its GIL) with the uploads; worker "
+        "processes do not, and scale out (`docker-compose up --scale worker=N`, each claiming "
+        "jobs with `FOR UPDATE SKIP LOCKED` on Postgres). On this 2-CPU machine shared with "
+        "other jobs the rates vary by up to 2× between runs of the same command.",
         "",
     ]
     return "\n".join(lines)
