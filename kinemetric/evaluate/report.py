@@ -250,7 +250,7 @@ def plot_pr_curves(report: Mapping[str, Any], path: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     panels = (("overall", "all queries"), *((g, f"{g.replace('_', '-')} classes") for g in GROUPS))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.2), sharey=True)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.8), sharey=True)
     try:
         for ax, (key, title) in zip(axes, panels, strict=True):
             for name, entry in report["methods"].items():
@@ -265,9 +265,12 @@ def plot_pr_curves(report: Mapping[str, Any], path: str | Path) -> Path:
             ax.set_ylim(0, 1.02)
             ax.grid(alpha=0.3)
         axes[0].set_ylabel("interpolated precision")
-        axes[-1].legend(loc="upper right", fontsize=8)
+        handles, names = axes[0].get_legend_handles_labels()
+        n_cols = min(len(names), 6) or 1
+        fig.legend(handles, names, loc="lower center", ncol=n_cols, fontsize=8, frameon=False)
         fig.suptitle(f"11-point interpolated P-R, mean over seeds {report['seeds']}")
-        fig.tight_layout()
+        n_rows = -(-len(names) // n_cols) if names else 0
+        fig.tight_layout(rect=(0, 0.05 + 0.04 * n_rows, 1, 1))
         path = Path(path)
         fig.savefig(path, dpi=120)
     finally:
