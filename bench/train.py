@@ -7,16 +7,18 @@ interpreter, the libraries and the data are included; the RSS before the fit is 
 it). ``--write-docs`` replaces the "## Training" section of docs/BENCHMARKS.md with the results,
 leaving the other sections as they are.
 
-The synthetic data imitate VGPD: non-negative, highly correlated vectors (pairwise cosine above
-0.9) from a low-rank non-negative mixture with class structure, per-feature scales spread over
-two decades, and non-negative noise; 52 classes, 40 of them with 40% of their clips labeled
-(about 30% of all clips), as in METHOD.md sec 10.1.
+The synthetic data imitate normalised VGPD: non-negative, highly correlated vectors (pairwise
+cosine above 0.9) from a low-rank non-negative mixture with class structure plus non-negative
+noise, each feature rescaled to a maximum between 0.008 and 0.25 (variances of values in
+[0, 1]); 52 classes, 40 of them with 40% of their clips labeled (about 30% of all clips), as in
+METHOD.md sec 10.1.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import re
 import resource
@@ -57,13 +59,16 @@ def synthetic_vgpd(
         The true class of every clip.
     """
     rng = np.random.default_rng(seed)
-    feature_scale = 10.0 ** rng.uniform(-1.0, 1.0, size=n_features)
+    feature_scale = 10.0 ** rng.uniform(-1.0, 1.0, size=n_features)  # spread before the rescale
     basis = rng.gamma(2.0, 1.0, size=(rank, n_features)) * feature_scale
     proto = rng.gamma(1.0, 1.0, size=(n_classes, rank))
     classes = rng.permutation(np.arange(n_clips) % n_classes)
     coef = proto[classes] * rng.uniform(0.6, 1.4, size=(n_clips, rank))
     noise = 0.3 * rng.gamma(1.0, 1.0, size=(n_clips, n_features)) * feature_scale
     X = coef @ basis + noise
+    # like normalised VGPD (variances of values in [0, 1], so at most 0.25), with features that
+    # barely move beside features that move a lot
+    X *= (0.25 / X.max(axis=0)) * 10.0 ** rng.uniform(-1.5, 0.0, size=n_features)
     labeled_classes = rng.permutation(n_classes)[:n_labeled_classes]
     labeled = np.isin(classes, labeled_classes) & (rng.random(n_clips) < labeled_fraction)
     y = np.where(labeled, classes, -1)
@@ -96,18 +101,24 @@ def _child(spec: dict) -> dict:
         value = getattr(model, name, None)
         if value is not None:
             out[name] = {k: float(v) for k, v in value.items() if np.ndim(v) == 0}
-    for name in ("ratio_", "n_iter_", "rank_"):
+    for name in ("ratio_", "n_iter_", "rank_"):  # n_iter_: Newton steps, or NCA's L-BFGS
         if hasattr(model, name):
             out[name] = float(getattr(model, name))
     return out
 
 
-def run_fit(n: int, learner: str, params: dict, seed: int = 0) -> dict:
+def run_fit(
+    n: int, learner: str, params: dict, seed: int = 0, blas_threads: int | None = None
+) -> dict:
     """Fit in a fresh subprocess and return its measurements."""
     spec = {"n": n, "learner": learner, "params": params, "seed": seed}
+    env = dict(os.environ)
+    if blas_threads is not None:
+        env.update({k: str(blas_threads) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")})
     proc = subprocess.run(
         [sys.executable, "-m", "bench.train", "--child", json.dumps(spec)],
         cwd=REPO,
+        env=env,
         capture_output=True,
         text=True,
         check=False,
@@ -126,7 +137,7 @@ def _slope(ns: list[int], values: list[float]) -> float:
     return float(np.polyfit(x, v, 1)[0])
 
 
-def render(results: list[dict], command: str, nca_max_iter: int) -> str:
+def render(results: list[dict], command: str, nca_max_iter: int, blas_threads: int | None) -> str:
     """The "## Training" section as markdown."""
     ours = [r for r in results if r["learner"] == "semi_supervised"]
     by = {(r["learner"], r["n"]): r for r in results}
@@ -134,7 +145,8 @@ def render(results: list[dict], command: str, nca_max_iter: int) -> str:
         SECTION,
         "",
         f"Command: `{command}` (one run; {platform.machine()}, "
-        f"{_cpu_count()} cores shared with other work, numpy {np.__version__}). "
+        f"{_cpu_count()} cores shared with other work, numpy {np.__version__}, BLAS threads "
+        f"{blas_threads or 'default'}). "
         "Each fit runs in its own subprocess; memory is that process's peak resident set "
         "size (`getrusage` `ru_maxrss`: interpreter, libraries and data included; the RSS "
         "before the fit is in brackets). Synthetic VGPD-like data at d = 1683 (see "
@@ -189,14 +201,20 @@ def render(results: list[dict], command: str, nca_max_iter: int) -> str:
     exps = [_slope(ns, [r.get("timings_", {}).get(s, 0.0) for r in ours]) for s in STEPS]
     total_exp = _slope(ns, [r["seconds"] for r in ours])
     lines.append("| b | " + " | ".join(f"{e:.2f}" for e in exps) + f" | total {total_exp:.2f} | |")
+    loads = [x for r in results for x in r.get("load", ())]
+    if loads:
+        lines += [
+            "",
+            f"1-minute load average of the machine during the fits: {min(loads):.1f} to "
+            f"{max(loads):.1f} (2 cores; other engineers' jobs ran at the same time, so times "
+            "are upper bounds for an idle machine).",
+        ]
     warned = sorted({w for r in results for w in r.get("warnings", [])})
     lines += ["", "Warnings during the fits: " + ("; ".join(warned) if warned else "none") + "."]
     return "\n".join(lines) + "\n"
 
 
 def _cpu_count() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
@@ -216,6 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", type=int, nargs="+", default=list(DEFAULT_SIZES))
     parser.add_argument("--learners", nargs="+", default=["semi_supervised", "nca", "lda"])
     parser.add_argument("--nca-max-iter", type=int, default=50)
+    parser.add_argument(
+        "--blas-threads",
+        type=int,
+        default=None,
+        help="OPENBLAS_NUM_THREADS for the fits (default: the library's own choice)",
+    )
     parser.add_argument("--write-docs", action="store_true", help=f"update {DOCS.name}")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -229,19 +253,21 @@ def main(argv: list[str] | None = None) -> int:
             params: dict = {"norm": "none"}
             if learner == "nca":
                 params.update(n_components=d_prime, max_iter=args.nca_max_iter)
-            res = run_fit(n, learner, params)
-            res.update(n=n, learner=learner)
+            load_before = os.getloadavg()[0]
+            res = run_fit(n, learner, params, blas_threads=args.blas_threads)
+            res.update(n=n, learner=learner, load=(load_before, os.getloadavg()[0]))
             if learner == "semi_supervised":
                 d_prime = res["n_components"]
             results.append(res)
             print(
                 f"N={n:5d} {learner:16s} {res['seconds']:8.2f} s  peak RSS "
                 f"{res['peak_rss_mib']:7.0f} MiB  d'={res['n_components']}  "
+                f"n_iter={res.get('n_iter_', float('nan')):.0f}  "
                 + " ".join(f"{k}={v:.2f}" for k, v in res.get("timings_", {}).items()),
                 flush=True,
             )
     command = ".venv/bin/python -m bench.train " + " ".join(argv or sys.argv[1:])
-    section = render(results, command.strip(), args.nca_max_iter)
+    section = render(results, command.strip(), args.nca_max_iter, args.blas_threads)
     print(section)
     if args.write_docs:
         write_section(DOCS, section)

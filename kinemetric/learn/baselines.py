@@ -383,7 +383,10 @@ class LabeledNCA(MahalanobisMixin, TransformerMixin, BaseEstimator):
     clips by PCA first (NCA's cost per iteration grows with ``n_features * n_components``); the
     stored ``components_`` is then the product of the two maps. PCA's centring is left out of
     ``transform``, which shifts every embedding by one constant vector and leaves distances as
-    they are.
+    they are. At the trace ratio's default ``d' = N_L - 1 + 40`` a PCA of the labeled clips
+    (at most ``N_L`` dimensions) cannot keep ``d'`` dimensions, so the comparison at the same
+    ``d'`` runs without it; docs/BENCHMARKS.md ("## Training") has the measured cost at
+    ``d = 1683``.
 
     Parameters
     ----------

@@ -333,7 +333,8 @@ def sparse_codes(
     targets : ndarray of shape (n_targets, n_features)
         Clips to code.
     self_atom : ndarray of int of shape (n_targets,) or None
-        Index of each target's own row in ``atoms`` (left out of its dictionary), or -1.
+        Index of each target's own row in ``atoms`` (left out of its dictionary), or -1. A
+        target with an index must equal that atom.
     rho : float, default=0.1
         ``alpha = rho * alpha_max`` with ``alpha_max = max_k |d_k' x| / n_features`` over the
         allowed atoms (positive part only when ``positive``).
@@ -360,7 +361,10 @@ def sparse_codes(
     normed, norms = unit_norm_atoms(atoms)
     allowed_all = norms > 0
     gram = normed @ normed.T  # (n_atoms, n_atoms); zero rows for zero atoms
-    corr = normed @ targets.T  # (n_atoms, n_targets)
+    # when every target is an atom, its correlations are a Gram column: no second product
+    corr = (
+        gram[:, self_atom] * norms[self_atom] if np.all(self_atom >= 0) else normed @ targets.T
+    )  # (n_atoms, n_targets)
     rows, cols, vals = [], [], []
     nnz = np.zeros(n_targets, dtype=np.int64)
     alphas = np.zeros(n_targets)
@@ -450,12 +454,14 @@ def _lasso_working_set(
         inside[working] = True
         if np.any((excess > threshold) & inside):
             # LARS can stop short on nearly collinear atoms (notably with positive=True):
-            # polish the working-set problem by coordinate descent from its solution.
-            z[working] = _gram_coordinate_descent(
-                gram[np.ix_(working, working)],
-                c[working],
+            # polish by coordinate descent from its solution, over its support and the atoms
+            # that violate the KKT conditions (the others stay at 0).
+            polish = working[(z[working] != 0.0) | (excess[working] > threshold)]
+            z[polish] = _gram_coordinate_descent(
+                gram[np.ix_(polish, polish)],
+                c[polish],
                 threshold / (1.0 + _KKT_RTOL),
-                z[working],
+                z[polish],
                 positive,
             )
             grad = _lasso_gradient(gram, c, z)
@@ -484,7 +490,7 @@ def _gram_coordinate_descent(
     penalty: float,
     start: np.ndarray,
     positive: bool,
-    max_sweeps: int = 10000,
+    max_sweeps: int = 5000,
 ) -> np.ndarray:
     """Minimise ``1/2 z'Gz - c'z + penalty ||z||_1`` by cyclic coordinate descent on ``G``.
 
@@ -497,18 +503,19 @@ def _gram_coordinate_descent(
         Warm start.
     positive : bool
         Constrain ``z >= 0``.
-    max_sweeps : int, default=10000
+    max_sweeps : int, default=5000
 
     Returns
     -------
     z : ndarray of shape (k,)
-        Stops when a sweep changes no coordinate by more than 1e-12 of the largest.
+        Stops as soon as the KKT conditions hold to the relative tolerance of the working-set
+        check (``_KKT_RTOL``), or after ``max_sweeps`` sweeps.
     """
     z = start.astype(np.float64, copy=True)
     grad = c - gram @ z  # kept equal to c - G z
     diag = np.diag(gram)
+    slack = _KKT_RTOL * penalty
     for _ in range(max_sweeps):
-        biggest = 0.0
         for j in range(len(z)):
             if diag[j] <= 0.0:
                 continue
@@ -521,7 +528,9 @@ def _gram_coordinate_descent(
             if delta != 0.0:
                 grad -= gram[:, j] * delta
                 z[j] = new
-                biggest = max(biggest, abs(delta))
-        if biggest <= 1e-12 * max(np.abs(z).max(initial=0.0), np.finfo(float).tiny):
+        active = z != 0.0
+        stationary = grad[active] - penalty * np.sign(z[active])
+        at_zero = grad[~active] if positive else np.abs(grad[~active])
+        if np.all(np.abs(stationary) <= slack) and np.all(at_zero <= penalty + slack):
             break
     return z
