@@ -25,6 +25,7 @@ from service.errors import install_error_handlers
 from service.index import LoadedModel, SearchIndex
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.modelstore import ModelStore
+from service.openapi import document_errors
 from service.routes import admin, clips, health, jobs, models, search, skeleton, ui
 from service.services.ops import read_catalog_stats
 from service.settings import Settings, ensure_admin_token
@@ -192,6 +193,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(v1)
     app.include_router(skeleton.router)  # /v1/clips/{id}/skeleton (its own API-key dependency)
     app.include_router(ui.router)
+    document_errors(app)  # 401/400 and the {"detail": str} shape of every error, in /openapi.json
 
     origins = _cors_origins(settings)
     if origins:
