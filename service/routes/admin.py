@@ -48,6 +48,6 @@ def retrain(
     summary="Activate a model (rollback)",
     responses={404: {"description": "No such model."}, 409: {"description": "Not ready."}},
 )
-def activate(version: Annotated[int, Path(ge=1)], session: SessionDep) -> ModelOut:
+def activate(version: Annotated[int, Path(ge=1, le=2**31 - 1)], session: SessionDep) -> ModelOut:
     """Make model `version` the active one; searches switch to it atomically."""
     return training.activate_model(session, version)
