@@ -21,6 +21,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -179,9 +180,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     except (ValueError, KinemetricError, OSError) as exc:
-        log.error("%s", exc)
-        print(f"kinemetric evaluate: error: {exc}")  # noqa: T201
-        return 2
+        return _fail(exc)
     if args.feature_norm == "per_clip":
         data = data.per_clip()
         specs = [dataclasses.replace(s, params={"norm": "none", **s.params}) for s in specs]
@@ -198,14 +197,17 @@ def run(args: argparse.Namespace) -> int:
             )
             bar.update(1)
 
-        results, splits = run_evaluation(
-            data,
-            specs,
-            seeds=seeds,
-            transductive=args.transductive,
-            query_fraction=args.query_fraction,
-            on_result=_advance,
-        )
+        try:
+            results, splits = run_evaluation(
+                data,
+                specs,
+                seeds=seeds,
+                transductive=args.transductive,
+                query_fraction=args.query_fraction,
+                on_result=_advance,
+            )
+        except (ValueError, KinemetricError) as exc:  # a learner refusing its parameters
+            return _fail(exc)
     config = {
         "manifest": str(args.manifest),
         "n_clips": data.n_clips,
@@ -225,6 +227,11 @@ def run(args: argparse.Namespace) -> int:
     for path in paths.values():
         print(path)  # noqa: T201
     return 0
+
+
+def _fail(exc: BaseException) -> int:
+    print(f"kinemetric evaluate: error: {exc}", file=sys.stderr)  # noqa: T201
+    return 2
 
 
 def parse_seeds(text: str) -> list[int]:

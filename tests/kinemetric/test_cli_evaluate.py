@@ -177,4 +177,50 @@ def test_bad_method_name_is_a_usage_error(tiny_manifest: Path, tmp_path: Path, c
          "--out", str(tmp_path / "x")]
     )  # fmt: skip
     assert code == 2
-    assert "unknown method 'magic'" in capsys.readouterr().out
+    assert "unknown method 'magic'" in capsys.readouterr().err
+
+
+def test_learner_refusing_its_parameters_is_a_clean_error(tiny_manifest: Path, tmp_path, capsys):
+    code = main(
+        ["evaluate", "--manifest", str(tiny_manifest), "--methods", "semi_supervised", "--seeds",
+         "1", "--params", "semi_supervised.beta_s=0", "--no-progress", "--out", str(tmp_path / "x")]
+    )  # fmt: skip
+    assert code == 2
+    assert "beta_s=0" in capsys.readouterr().err
+
+
+def test_params_and_seeds_parsing():
+    from kinemetric.commands.evaluate import parse_params, parse_seeds
+
+    assert parse_seeds("3") == [0, 1, 2]
+    assert parse_seeds("5, 9") == [5, 9]
+    with pytest.raises(ValueError, match="distinct"):
+        parse_seeds("1,1")
+    with pytest.raises(ValueError, match="at least 1"):
+        parse_seeds("0")
+    assert parse_params(['{"lda": {"n_components": 3}}', "lda.solver=eigen,nca.max_iter=5"]) == {
+        "lda": {"n_components": 3, "solver": "eigen"},
+        "nca": {"max_iter": 5},
+    }
+    assert parse_params(["a#v.x=[1,2],a#v.y=true"]) == {"a#v": {"x": [1, 2], "y": True}}
+    with pytest.raises(ValueError, match="METHOD.key=value"):
+        parse_params(["beta_g=0.3"])
+
+
+def test_sources_come_from_details_then_column_then_folder(tmp_path: Path):
+    from kinemetric.commands.evaluate import read_sources
+
+    manifest = tmp_path / "manifest.csv"
+    manifest.write_text("path,label\n")
+    rows = [{"path": "studio_a/x/1.bvh", "label": "x"}, {"path": "studio_b/y/2.bvh", "label": "y"}]
+    assert read_sources(manifest, rows).tolist() == ["studio_a", "studio_b"]
+    with_column = [{**r, "source": "col"} for r in rows]
+    assert read_sources(manifest, with_column).tolist() == ["col", "col"]
+    (tmp_path / "clip_details.csv").write_text(
+        "path,source\nstudio_a/x/1.bvh,A\nstudio_b/y/2.bvh,B\n"
+    )
+    assert read_sources(manifest, with_column).tolist() == ["A", "B"]
+    assert read_sources(manifest, with_column, source_from="folder").tolist() == [
+        "studio_a",
+        "studio_b",
+    ]
