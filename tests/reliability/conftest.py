@@ -134,3 +134,37 @@ def postgres_service(postgres_server: str, tmp_path_factory) -> Iterator[Service
     for url in _postgres_database(postgres_server):
         with running_service(url, tmp / "data") as svc:
             yield svc
+
+
+# ------------------------------------------------------------------ real processes (crash, load)
+# The crash, load and backup tests run the service as real processes through bench.load's
+# Deployment; every process a test starts is stopped at teardown, also when the test fails.
+
+
+@pytest.fixture
+def deployments(tmp_path: Path):
+    """Factory ``make(database_url, **options)`` of migrated :class:`bench.load.Deployment`."""
+    from bench.load import Deployment
+
+    made: list[Deployment] = []
+
+    def make(database_url: str, **options) -> Deployment:
+        deployment = Deployment(tmp_path / f"deployment{len(made)}", database_url, **options)
+        made.append(deployment)
+        deployment.migrate()
+        return deployment
+
+    try:
+        yield make
+    finally:
+        for deployment in made:
+            deployment.close()
+
+
+@pytest.fixture(scope="session")
+def big_bvh(tmp_path_factory) -> bytes:
+    """A long synthetic BVH (16,000 frames at 120 fps, about 15 MB): a few seconds to ingest."""
+    path = tmp_path_factory.mktemp("big") / "long_walk.bvh"
+    data = synth.generate("walk", seed=7, fps=120, n_frames=16_000).to_bvh().encode()
+    path.write_bytes(data)
+    return data
