@@ -269,3 +269,22 @@ def test_file_download_returns_original_bytes_with_safe_name(client):
     assert '"; name' not in disposition and "/" not in disposition.split("filename*=")[0]
     assert 'filename="evil_name_.._.._x.bvh"' in disposition
     assert client.get("/v1/clips/c_missing/file").status_code == 404
+
+
+def test_concurrent_upload_of_the_same_bytes_answers_the_winner_as_duplicate(client, monkeypatch):
+    from service.db.repositories import ClipRepository
+
+    data = bvh_bytes(70)
+    first = upload(client, data).json()
+    real = ClipRepository.get_by_sha256
+    calls = {"n": 0}
+
+    def miss_once(self, sha256):
+        calls["n"] += 1
+        return None if calls["n"] == 1 else real(self, sha256)  # the pre-check lost the race
+
+    monkeypatch.setattr(ClipRepository, "get_by_sha256", miss_once)
+    r = upload(client, data)
+    assert r.status_code == 200 and r.json()["duplicate"] is True
+    assert r.json()["id"] == first["id"]
+    assert len(client.get("/v1/clips").json()["items"]) == 1
