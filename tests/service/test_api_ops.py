@@ -217,3 +217,15 @@ def test_blas_runs_single_threaded_while_the_app_runs(settings, monkeypatch):
     with TestClient(create_app(settings)):
         assert blas_threads() == {1}
     assert blas_threads() == before
+
+
+def test_cors_answers_only_configured_origins(settings):
+    # Settings has no cors_origins field yet: the app reads it when present (see service.app).
+    configured = settings.model_copy(
+        update={"cors_origins": "https://ui.example, https://b.example"}
+    )
+    with TestClient(create_app(configured)) as c:
+        ok = c.get("/healthz", headers={"Origin": "https://ui.example"})
+        assert ok.headers["access-control-allow-origin"] == "https://ui.example"
+        other = c.get("/healthz", headers={"Origin": "https://evil.example"})
+        assert "access-control-allow-origin" not in {k.lower() for k in other.headers}
