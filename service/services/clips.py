@@ -53,6 +53,7 @@ CLIP_FORMATS = ("bvh", "amc", "c3d", "joints")
 _EXTENSIONS = {"bvh": ".bvh", "amc": ".amc", "c3d": ".c3d", "joints": ".npz"}
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _CURSOR_PREFIX = "k1:"
+_MAX_ID = 2**31 - 1  # clip.id is a 32-bit INTEGER column
 
 
 @dataclass(frozen=True)
@@ -341,9 +342,13 @@ def decode_cursor(cursor: str) -> int:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode("ascii")
     except (binascii.Error, UnicodeDecodeError, ValueError):
         raw = ""
-    if not raw.startswith(_CURSOR_PREFIX) or not raw[len(_CURSOR_PREFIX) :].isdigit():
+    digits = raw[len(_CURSOR_PREFIX) :]
+    # A cursor past the 32-bit id column was a 500 (OverflowError on SQLite, DataError on
+    # Postgres); no page can start there, so it is as invalid as any other forged cursor.
+    valid = raw.startswith(_CURSOR_PREFIX) and digits.isdigit() and len(digits) <= 10
+    if not valid or int(digits) > _MAX_ID:
         raise UnprocessableEntity("cursor is not valid: pass the next_cursor of a previous page")
-    return int(raw[len(_CURSOR_PREFIX) :])
+    return int(digits)
 
 
 def list_clips(
