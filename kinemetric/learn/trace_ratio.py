@@ -125,6 +125,9 @@ def add_ridge(B: np.ndarray, gamma: float) -> tuple[np.ndarray, float]:
 def _top_eigh(M: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Top ``k`` eigenpairs of symmetric ``M``, in descending order."""
     r = M.shape[0]
+    if k > r // 2:  # measured: beyond about half the spectrum a full decomposition is cheaper
+        vals, vecs = scipy.linalg.eigh(M, driver="evr")
+        return vals[::-1][:k], vecs[:, ::-1][:, :k]
     vals, vecs = scipy.linalg.eigh(M, subset_by_index=[r - k, r - 1], driver="evr")
     return vals[::-1], vecs[:, ::-1]
 
@@ -207,6 +210,8 @@ def _deterministic_top(
     """Top-``k`` eigenvectors of ``M`` with a deterministic basis inside tied eigenspaces."""
     r = M.shape[0]
     n_eigs = min(r, k + _EXTRA_EIGS)
+    if n_eigs > r // 2:
+        n_eigs = r  # _top_eigh computes all of them anyway
     vals, vecs = _top_eigh(M, n_eigs)
     scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
     groups = _clusters(vals, scale)
