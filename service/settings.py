@@ -70,6 +70,9 @@ class Settings(BaseSettings):
         Labeled ready clips needed before a training job is accepted.
     train_min_classes : int
         Distinct labels needed before a training job is accepted.
+    cors_origins : tuple of str
+        Browser origins allowed to call the API from other sites (CORS); empty, the default,
+        sends no ``Access-Control-Allow-Origin`` at all. Comma-separated in the environment.
     """
 
     model_config = SettingsConfigDict(
@@ -97,8 +100,9 @@ class Settings(BaseSettings):
     search_max_k: int = Field(default=1000, ge=1)
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
+    cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
 
-    @field_validator("api_keys", mode="before")
+    @field_validator("api_keys", "cors_origins", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):
