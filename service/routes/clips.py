@@ -163,7 +163,7 @@ def read_clip_file(clip_id: str, session: SessionDep, blobs: BlobsDep) -> Respon
     """Return the bytes as uploaded (for an AMC, the .amc; its skeleton is not included)."""
     stored = clips.clip_file(session, blobs, clip_id)
     disposition = f"attachment; filename=\"{stored.filename}\"; filename*=UTF-8''" + quote(
-        stored.filename
+        stored.filename_utf8 or stored.filename, safe=""
     )
     return Response(
         content=stored.data,

@@ -73,6 +73,7 @@ class StoredFile:
 
     data: bytes
     filename: str
+    filename_utf8: str = ""  # the name with its non-ASCII letters, for ``filename*``
 
 
 def clean_label(value: str | None) -> str | None:
@@ -444,8 +445,11 @@ def delete_clip(session: Session, clip_id: str) -> None:
     log.info("clip %s deleted", clip_id)
 
 
-def _download_name(name: str, fmt: str, data: bytes) -> str:
-    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "clip"
+def _download_name(name: str, fmt: str, data: bytes, *, ascii_only: bool = True) -> str:
+    # ASCII: letters, digits and ._- only. UTF-8: any letter, but never a path separator, a
+    # quote, a control character or a leading dot.
+    unsafe = r"[^A-Za-z0-9._-]+" if ascii_only else r"[\\/\"\x00-\x1f\x7f-\x9f;]+"
+    safe = re.sub(unsafe, "_", name).strip("._ ") or "clip"
     ext = _EXTENSIONS.get(fmt, "")
     if fmt == "joints" and not is_zip(data):
         ext = ".json"
@@ -468,4 +472,8 @@ def clip_file(session: Session, blobs: BlobStore, clip_id: str) -> StoredFile:
     except BlobNotFound as exc:
         log.error("clip %s: blob %s is missing from the store", clip_id, sha256)
         raise NotFound(f"the file of clip {clip_id!r} is missing from the store") from exc
-    return StoredFile(data=data, filename=_download_name(name, fmt, data))
+    return StoredFile(
+        data=data,
+        filename=_download_name(name, fmt, data),
+        filename_utf8=_download_name(name, fmt, data, ascii_only=False),
+    )
