@@ -480,6 +480,7 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
         and time.time() - t_load < config.duration_s + config.settle_timeout_s
     ):
         time.sleep(0.2)
+    time.sleep(1.0)  # answers under the last model, too
     stop.set()
     for t in threads:
         t.join(timeout=120)

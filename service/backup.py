@@ -531,6 +531,12 @@ def create_backup(
         raise BackupError(f"{out} is a folder: give the archive's file name")
     if not out.parent.is_dir():
         raise BackupError(f"folder {out.parent} does not exist")
+    if settings.is_sqlite and not _sqlite_file(settings.database_url).is_file():
+        # Checked before anything connects: connecting would create an empty database.
+        raise BackupError(
+            f"no SQLite database at {_sqlite_file(settings.database_url)} "
+            f"(DATABASE_URL={_safe_url(settings.database_url)}): check the URL"
+        )
     counts, revision = _counts(settings.database_url)
     created_at = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     with tempfile.TemporaryDirectory(prefix=".kinemetric-backup-", dir=out.parent) as work:

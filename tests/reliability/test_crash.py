@@ -195,7 +195,7 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
         worker = d.start_worker("w-first")
         wait_for("the clips to be ingested", lambda: settled(database_url, accepted), every_s=0.3)
 
-        def train(expect_done: bool = True) -> tuple[str, int]:
+        def train() -> tuple[str, int]:
             r = client.post("/v1/admin/retrain", json={"activate": "always"}, headers=ADMIN)
             assert r.status_code == 202, r.text
             return r.json()["job_id"], r.json()["model_version"]

@@ -1,0 +1,418 @@
+"""``kinemetric backup`` / ``kinemetric restore``: round trips on SQLite and Postgres, and failures.
+
+The round trip ingests real dev clips (BVH and ASF/AMC, so skeleton blobs too), trains two
+models (one active, one not), backs up through the CLI, restores through the CLI into a fresh
+database and data folder, moves the original data folder away, and compares every clip's row,
+blob SHA-256 and raw feature bytes, every model's row, file and active flag, and search answers
+under both metrics. The other tests pin what a backup refuses or detects: a missing, truncated,
+corrupt or tampered archive, an unreachable database, a non-empty target without ``--force``,
+and a backup taken while uploads run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import tarfile
+import threading
+from contextlib import ExitStack
+from pathlib import Path
+
+import httpx
+import pytest
+import sqlalchemy as sa
+from fastapi.testclient import TestClient
+
+from bench.load import PostgresDatabase, synthetic_clip, upload
+from service.app import create_app
+from service.backup import MANIFEST_NAME, read_manifest
+from service.db.engine import make_engine
+from service.db.migrate import upgrade
+from service.settings import Settings
+from tests.conftest import PG_ADMIN_URL
+from worker.loop import Worker
+
+pytestmark = pytest.mark.slow
+
+ADMIN = "backup-test-admin-token-0123456789"
+REPO = Path(__file__).resolve().parents[2]
+
+
+def cli(*args: str, database_url: str, data_dir: Path) -> subprocess.CompletedProcess:
+    env = os.environ | {"DATABASE_URL": database_url, "KINEMETRIC_DATA_DIR": str(data_dir)}
+    return subprocess.run(
+        [sys.executable, "-m", "kinemetric.cli", *args],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+@pytest.fixture
+def kin(capsys):
+    """The same commands in this process (no interpreter start-up), through kinemetric.cli.main."""
+    from kinemetric.cli import main
+
+    def run(*args: str, database_url: str, data_dir: Path) -> subprocess.CompletedProcess:
+        command, *rest = args
+        argv = [command, "--database-url", database_url, "--data-dir", str(data_dir), *rest]
+        capsys.readouterr()
+        code = main(argv)
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(argv, code, out, err)
+
+    return run
+
+
+def settings_for(url: str, data_dir: Path) -> Settings:
+    return Settings(
+        database_url=url, data_dir=data_dir, admin_token=ADMIN, embedded_worker=False, env="test"
+    )
+
+
+def pick_clips(dev_manifest: list[dict[str, str]]) -> list[dict[str, str]]:
+    bvh = sorted({r["label"] for r in dev_manifest if r["format"] == "bvh"})[:3]
+    amc = sorted({r["label"] for r in dev_manifest if r["format"] == "amc"})[:2]
+    out = []
+    for label in bvh + amc:
+        out += [r for r in dev_manifest if r["label"] == label][:5]
+    return out
+
+
+def state(url: str, data_dir: Path) -> dict:
+    """Everything a restore must give back, read straight from the database and the files."""
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            clips = conn.execute(
+                sa.text(
+                    "SELECT c.public_id, c.name, c.label, c.format, c.sha256, c.skeleton_sha256, "
+                    "c.status, c.frames, c.fps, f.vgpd, f.sketch, f.n_levels, f.n_frames_used "
+                    "FROM clip c LEFT JOIN clip_features f ON f.clip_id = c.id ORDER BY c.id"
+                )
+            ).all()
+            models = conn.execute(
+                sa.text(
+                    "SELECT version, status, active, params, metrics, n_labeled "
+                    "FROM model ORDER BY version"
+                )
+            ).all()
+            catalog = conn.execute(sa.text("SELECT version FROM catalog_state")).scalar()
+    finally:
+        engine.dispose()
+    blobs = {}
+    for c in clips:
+        for sha in (c.sha256, c.skeleton_sha256):
+            if sha:
+                blobs[sha] = hashlib.sha256((data_dir / "blobs" / sha[:2] / sha).read_bytes())
+    model_files = {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted((data_dir / "models").glob("*.npz"))
+    }
+    return {
+        "clips": [tuple(c) for c in clips],
+        "models": [
+            (m.version, m.status, bool(m.active), _json(m.params), _json(m.metrics), m.n_labeled)
+            for m in models
+        ],
+        "catalog": catalog,
+        "blobs": {sha: digest.hexdigest() for sha, digest in blobs.items()},
+        "model_files": model_files,
+    }
+
+
+def _json(value):
+    return json.loads(value) if isinstance(value, str) else value
+
+
+def searches(client: TestClient, clip_ids: list[str]) -> list[dict]:
+    out = []
+    for clip_id in clip_ids:
+        for metric in ("learned", "euclidean"):
+            r = client.post("/v1/search", json={"clip_id": clip_id, "k": 8, "metric": metric})
+            assert r.status_code == 200, r.text
+            out.append(r.json())
+    return out
+
+
+def build_installation(url: str, data_dir: Path, rows: list[dict[str, str]]) -> tuple[list, dict]:
+    """Ingest ``rows`` and train two models (the first active); return the clip ids, searches."""
+    upgrade(url)
+    settings = settings_for(url, data_dir)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        worker = Worker(settings, app.state.session_factory, "w-backup")
+        ids = []
+        for row in rows:
+            files = {"file": (Path(row["path"]).name, Path(row["path"]).read_bytes())}
+            if row["skeleton"]:
+                files["skeleton"] = (Path(row["skeleton"]).name, Path(row["skeleton"]).read_bytes())
+            r = client.post("/v1/clips", files=files, data={"label": row["label"]})
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        while worker.run_once():
+            pass
+        admin = {"Authorization": f"Bearer {ADMIN}"}
+        for rule in ("always", "never"):
+            r = client.post("/v1/admin/retrain", json={"activate": rule}, headers=admin)
+            assert r.status_code == 202, r.text
+            while worker.run_once():
+                pass
+        models = client.get("/v1/models").json()["items"]
+        assert sorted((m["version"], m["status"], m["active"]) for m in models) == [
+            (1, "ready", True),
+            (2, "ready", False),
+        ]
+        answers = searches(client, ids[::4])
+    assert all(a["model_version"] == 1 for a in answers if a["metric"] == "learned")
+    return ids, answers
+
+
+@pytest.fixture
+def target_url(database_url, tmp_path):
+    """A second, empty database of the same kind as ``database_url``."""
+    if database_url.startswith("sqlite"):
+        yield f"sqlite:///{tmp_path / 'restored' / 'kinemetric.db'}"
+        return
+    with PostgresDatabase(PG_ADMIN_URL) as url:
+        yield url
+
+
+@pytest.mark.realdata
+def test_backup_and_restore_round_trip_gives_back_every_clip_feature_model_and_answer(
+    database_url, target_url, tmp_path, dev_manifest
+):
+    source_dir = tmp_path / "source-data"
+    ids, answers = build_installation(database_url, source_dir, pick_clips(dev_manifest))
+    before = state(database_url, source_dir)
+    assert len(before["clips"]) == len(ids) and all(c[6] == "ready" for c in before["clips"])
+    assert any(c[5] for c in before["clips"])  # AMC clips: their skeleton blobs are included
+    assert set(before["model_files"]) == {"1.npz", "2.npz"}
+
+    archive = tmp_path / "backups" / "kinemetric.tar.gz"
+    archive.parent.mkdir()
+    done = cli("backup", str(archive), database_url=database_url, data_dir=source_dir)
+    assert done.returncode == 0, done.stderr
+    assert f"backup written to {archive}" in done.stdout
+    assert sorted(p.name for p in archive.parent.iterdir()) == ["kinemetric.tar.gz"]
+    manifest = read_manifest(archive)
+    assert manifest.counts["clip"] == len(ids) and manifest.counts["model"] == 2
+    assert len(manifest.files) == len(before["blobs"]) + 2
+
+    os.rename(source_dir, tmp_path / "moved-away")  # the restore must not lean on the original
+    restored_dir = tmp_path / "restored-data"
+    done = cli("restore", str(archive), database_url=target_url, data_dir=restored_dir)
+    assert done.returncode == 0, done.stderr
+    assert "restored" in done.stdout
+    after = state(target_url, restored_dir)
+    assert after == {**before, "blobs": after["blobs"]} and after["blobs"] == before["blobs"]
+    assert all(sha == digest for sha, digest in after["blobs"].items())
+
+    upgrade(target_url)  # what `kinemetric serve` does; a no-op at the same revision
+    app = create_app(settings_for(target_url, restored_dir))
+    with TestClient(app) as client:
+        assert client.get("/v1/models/active").json()["version"] == 1
+        assert searches(client, ids[::4]) == answers
+        r = client.get(f"/v1/clips/{ids[0]}/file")
+        assert hashlib.sha256(r.content).hexdigest() == before["clips"][0][4]
+
+    again = cli("restore", str(archive), database_url=target_url, data_dir=restored_dir)
+    assert again.returncode == 1 and "not empty" in again.stderr and "--force" in again.stderr
+    forced = cli("restore", str(archive), "--force", database_url=target_url, data_dir=restored_dir)
+    assert forced.returncode == 0, forced.stderr
+    assert state(target_url, restored_dir) == after
+
+
+# ----------------------------------------------------------------------------------- failures
+@pytest.fixture
+def small_installation(tmp_path, kin):
+    """A SQLite installation with three ingested synthetic clips, and its backup archive."""
+    url = f"sqlite:///{tmp_path / 'src.db'}"
+    data_dir = tmp_path / "src-data"
+    upgrade(url)
+    settings = settings_for(url, data_dir)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        for i in range(3):
+            name, data, label = synthetic_clip(i)
+            assert upload(client, name, data, label).status_code == 202
+        worker = Worker(settings, app.state.session_factory, "w-small")
+        while worker.run_once():
+            pass
+    archive = tmp_path / "small.tar.gz"
+    done = kin("backup", str(archive), database_url=url, data_dir=data_dir)
+    assert done.returncode == 0, done.stderr
+    return url, data_dir, archive
+
+
+def restore_into(
+    kin, tmp_path: Path, archive: Path, name: str
+) -> tuple[subprocess.CompletedProcess, Path]:
+    target = tmp_path / name
+    done = kin(
+        "restore",
+        str(archive),
+        database_url=f"sqlite:///{target / 'k.db'}",
+        data_dir=target / "data",
+    )
+    return done, target
+
+
+def assert_nothing_restored(target: Path) -> None:
+    assert not (target / "k.db").exists()
+    assert not any((target / "data").rglob("*.npz")) if (target / "data").exists() else True
+    blobs = target / "data" / "blobs"
+    assert not blobs.exists() or not any(p.is_file() for p in blobs.rglob("*"))
+
+
+def test_restore_refuses_a_missing_truncated_or_corrupt_archive(kin, small_installation, tmp_path):
+    _url, _data, archive = small_installation
+    done, target = restore_into(kin, tmp_path, tmp_path / "nope.tar.gz", "t-missing")
+    assert done.returncode == 1 and "not found" in done.stderr
+    assert_nothing_restored(target)
+
+    data = archive.read_bytes()
+    truncated = tmp_path / "truncated.tar.gz"
+    truncated.write_bytes(data[: len(data) // 2])
+    done, target = restore_into(kin, tmp_path, truncated, "t-truncated")
+    assert done.returncode == 1 and "kinemetric restore:" in done.stderr
+    assert "truncated or corrupt" in done.stderr or "incomplete" in done.stderr
+    assert "Traceback" not in done.stderr
+    assert_nothing_restored(target)
+
+    flipped = bytearray(data)
+    for i in range(len(data) // 3, len(data) // 3 + 64):
+        flipped[i] ^= 0xFF
+    corrupt = tmp_path / "corrupt.tar.gz"
+    corrupt.write_bytes(bytes(flipped))
+    done, target = restore_into(kin, tmp_path, corrupt, "t-corrupt")
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    assert_nothing_restored(target)
+
+    not_tar = tmp_path / "not-a-backup.tar.gz"
+    not_tar.write_bytes(b"hello, this is not an archive\n")
+    done, target = restore_into(kin, tmp_path, not_tar, "t-not-tar")
+    assert done.returncode == 1 and "not a readable backup archive" in done.stderr
+
+
+def test_restore_detects_a_member_whose_hash_differs_from_the_manifest(
+    kin, small_installation, tmp_path
+):
+    _url, _data, archive = small_installation
+    tampered = tmp_path / "tampered.tar.gz"
+    with tarfile.open(archive) as src, tarfile.open(tampered, "w:gz") as dst:
+        changed = None
+        for member in src:
+            content = src.extractfile(member).read()
+            if changed is None and member.name.startswith("data/blobs/"):
+                content = content.replace(b"Frame Time", b"Frame time", 1)  # same size, other hash
+                changed = member.name
+            info = tarfile.TarInfo(member.name)
+            info.size = len(content)
+            dst.addfile(info, io.BytesIO(content))
+    assert changed is not None
+    done, target = restore_into(kin, tmp_path, tampered, "t-tampered")
+    assert done.returncode == 1 and f"{changed} is corrupt" in done.stderr
+    assert_nothing_restored(target)
+    verify = kin(
+        "restore", "--verify-only", str(tampered), database_url="sqlite://", data_dir=tmp_path
+    )
+    assert verify.returncode == 1 and "is corrupt" in verify.stderr
+    ok = kin("restore", "--verify-only", str(archive), database_url="sqlite://", data_dir=tmp_path)
+    assert ok.returncode == 0 and "OK" in ok.stdout
+
+
+def test_backup_reports_an_unreachable_database_and_leaves_no_file(kin, tmp_path):
+    out = tmp_path / "out" / "b.tar.gz"
+    out.parent.mkdir()
+    down = "postgresql+psycopg://postgres@127.0.0.1:1/kinemetric"
+    done = kin("backup", str(out), database_url=down, data_dir=tmp_path / "data")
+    assert done.returncode == 1 and "cannot read the database" in done.stderr
+    assert "Traceback" not in done.stderr
+    missing = kin(
+        "backup", str(out), database_url=f"sqlite:///{tmp_path / 'no.db'}", data_dir=tmp_path
+    )
+    assert missing.returncode == 1 and "no SQLite database" in missing.stderr
+    assert not (tmp_path / "no.db").exists()  # the check did not create an empty database
+    assert list(out.parent.iterdir()) == []
+
+
+def test_backup_refuses_to_overwrite_an_archive_and_restore_refuses_a_non_empty_target(
+    kin, small_installation, tmp_path
+):
+    url, data_dir, archive = small_installation
+    size = archive.stat().st_size
+    again = kin("backup", str(archive), database_url=url, data_dir=data_dir)
+    assert again.returncode == 1 and "exists" in again.stderr and archive.stat().st_size == size
+    into_source = kin("restore", str(archive), database_url=url, data_dir=data_dir)
+    assert into_source.returncode == 1 and "not empty" in into_source.stderr
+    other_db = kin(
+        "restore", str(archive), database_url=f"sqlite:///{tmp_path / 'new.db'}", data_dir=data_dir
+    )
+    assert other_db.returncode == 1 and "already holds blobs" in other_db.stderr
+    wrong_kind = kin("restore", str(archive), database_url=PG_ADMIN_URL, data_dir=tmp_path / "d")
+    assert wrong_kind.returncode == 1 and "holds a sqlite database" in wrong_kind.stderr
+
+
+def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
+    deployments, kin, tmp_path
+):
+    d = deployments(f"sqlite:///{tmp_path / 'live.db'}", embedded_worker=True, poll_s=0.05)
+    d.start_api()
+    stop = threading.Event()
+    accepted: list[str] = []
+
+    def uploader() -> None:
+        with httpx.Client(base_url=d.base_url, timeout=60) as client:
+            i = 0
+            while not stop.is_set() and i < 200:
+                name, data, label = synthetic_clip(1000 + i)
+                r = upload(client, name, data, label)
+                assert r.status_code == 202, r.text
+                accepted.append(r.json()["id"])
+                i += 1
+
+    thread = threading.Thread(target=uploader)
+    thread.start()
+    archives = []
+    with ExitStack() as cleanup:
+        cleanup.callback(thread.join, 60)
+        cleanup.callback(stop.set)
+        for n in range(2):
+            while len(accepted) < 5 * (n + 1):
+                assert thread.is_alive()
+                threading.Event().wait(0.05)
+            archive = tmp_path / f"live{n}.tar.gz"
+            done = kin("backup", str(archive), database_url=d.database_url, data_dir=d.data_dir)
+            assert done.returncode == 0, done.stderr
+            archives.append(archive)
+    assert len(accepted) > 10
+    for n, archive in enumerate(archives):
+        target = tmp_path / f"live-restored{n}"
+        url = f"sqlite:///{target / 'k.db'}"
+        done = kin("restore", str(archive), database_url=url, data_dir=target / "data")
+        assert done.returncode == 0, done.stderr
+        conn = sqlite3.connect(target / "k.db")
+        try:
+            assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+            clips = conn.execute("SELECT sha256, status, id FROM clip").fetchall()
+            features = {r[0] for r in conn.execute("SELECT clip_id FROM clip_features")}
+            jobs = conn.execute("SELECT count(*) FROM job WHERE kind = 'ingest'").fetchone()[0]
+        finally:
+            conn.close()
+        assert clips and jobs == len(clips)  # each clip came with its ingest job
+        for sha, status, clip_id in clips:
+            blob = target / "data" / "blobs" / sha[:2] / sha
+            assert hashlib.sha256(blob.read_bytes()).hexdigest() == sha
+            assert (clip_id in features) == (status == "ready")
+        manifest = read_manifest(archive)
+        assert manifest.counts["clip"] == len(clips)
+        with tarfile.open(archive) as tar:
+            assert tar.getmembers()[0].name == MANIFEST_NAME
