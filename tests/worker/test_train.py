@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -101,11 +102,30 @@ def test_first_model_is_trained_stored_and_activated(settings, session_factory, 
     assert 0.0 <= val <= 1.0 and "r_precision" in model.metrics["euclidean_baseline"]
     assert model.activation_note.startswith("activated")
     assert model.finished_at is not None and model.activated_at is not None
-    stored = ModelStore(settings.model_dir).load(model.file_path)
+    assert model.file_path == f"models/{version}.npz"  # relative to the data folder
+    stored = ModelStore(settings.model_dir).load(settings.data_dir / model.file_path)
     assert stored.components.shape[1] == 1683 and stored.feature_scale.shape == (1683,)
     assert stored.params == model.params
     with session_factory() as s:
         assert CatalogRepository(s).version() == catalog_before + 1
+
+
+def test_relative_data_dir_model_loads_through_the_app(
+    settings, session_factory, ready_library, tmp_path, monkeypatch
+):
+    # The default KINEMETRIC_DATA_DIR is the relative ./var: the recorded file path must not
+    # carry it a second time (it once read var/var/models/1.npz and every search was a 500).
+    from service.app import _model_loader
+
+    monkeypatch.chdir(tmp_path)
+    relative = settings.model_copy(update={"data_dir": Path("var")})
+    _, version = _retrain(session_factory)
+    _work(relative, session_factory)
+    model = _model(session_factory, version)
+    assert model.status == "ready", model.error
+    assert model.file_path == f"models/{version}.npz"
+    loaded = _model_loader(ModelStore(relative.model_dir), relative.data_dir)(model)
+    assert loaded.version == version and loaded.components.shape[1] == 1683
 
 
 def test_never_keeps_the_previous_model_active(settings, session_factory, ready_library):

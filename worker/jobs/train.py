@@ -194,7 +194,10 @@ class TrainHandler:
             "n_unlabeled": n_unlabeled,
             "n_classes": n_classes,
         }
-        return _writer(version, rule, result, str(path), counts_by_kind)
+        # Recorded relative to the data folder (as the API and restore read it), so a relative
+        # KINEMETRIC_DATA_DIR (the default ./var) is not applied twice.
+        recorded = path.relative_to(ctx.settings.data_dir).as_posix()
+        return _writer(version, rule, result, recorded, counts_by_kind)
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the model ``failed`` with the error (it never becomes active)."""
