@@ -221,20 +221,12 @@ def test_options_change_the_objective_as_documented(semi_data):
 
 def test_global_robust_uses_the_sketches(semi_data):
     from kinemetric.features.normalize import fit_scale
+    from kinemetric.features.sketch import SKETCH_LEVELS
 
     X, y, _ = semi_data
     rng = np.random.default_rng(0)
-    n_levels = 5
-    sketches = np.sort(rng.normal(size=(len(X), n_levels, X.shape[1])), axis=1)
-    counts = np.full(len(X), 100)
-    try:
-        expected = fit_scale(sketches, counts, "global_robust", levels=np.linspace(0, 1, 5))[0]
-    except TypeError:
-        pytest.skip("fit_scale takes no levels argument")
-    del expected  # the learner uses the default sketch levels of the features package
-    from kinemetric.features.sketch import SKETCH_LEVELS
-
     sketches = np.sort(rng.normal(size=(len(X), len(SKETCH_LEVELS), X.shape[1])), axis=1)
+    counts = np.full(len(X), 100)
     expected = fit_scale(sketches, counts, "global_robust")[0]
     model = SemiSupervisedTraceRatio().fit(X, y, frame_sketches=sketches, frame_counts=counts)
     np.testing.assert_allclose(model.feature_scale_, expected)
