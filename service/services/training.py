@@ -43,7 +43,7 @@ MIN_CLIPS_PER_CLASS = 2
 """Labeled clips a class needs before it counts for training (one to fit, one to validate)."""
 
 _FEATURES = 1683
-_NORMS = ("global_robust", "theoretical", "none", "per_clip")
+_NORMS = ("global_robust", "theoretical", "none")
 
 # name -> (kind, low, high) for numbers, or ("enum", choices) for strings.
 PARAM_RULES: dict[str, tuple[Any, ...]] = {
@@ -51,22 +51,25 @@ PARAM_RULES: dict[str, tuple[Any, ...]] = {
     "beta_s": ("float", 0.0, 1e3, False),
     "beta_g": ("float", 0.0, 1e3, False),
     "beta_sr": ("float", 0.0, 1e3, False),
-    "gamma": ("float", 0.0, 10.0, False),
     "ridge": ("float", 0.0, 10.0, False),
     "rho_g": ("float", 0.0, 1.0, False),
     "rho_s": ("float", 0.0, 1.0, False),
     "max_iter": ("int", 1, 10_000, False),
     "tol": ("float", 0.0, 1.0, False),
-    "random_state": ("int", 0, 2**32 - 1, True),
     "norm": ("enum", _NORMS),
     "residuals": ("enum", ("debiased", "paper")),
     "term_scaling": ("enum", ("mean", "sum")),
     "positive": ("bool",),
+    "sr_dictionary": ("enum", ("unlabeled", "all")),
+    "sr_exclude_group_atoms": ("bool",),
+    "nullspace_first": ("bool",),
+    "init": ("enum", ("zero", "ratio_trace")),
 }
 """Learner parameters a retrain accepts, with their types and ranges (exclusive lower bound
-for positive floats such as ``gamma``)."""
+for positive floats such as ``ridge``, the γ of METHOD.md sec 7.3)."""
 
-_POSITIVE = {"gamma", "ridge", "rho_g", "rho_s", "tol"}
+_POSITIVE = {"ridge", "rho_g", "rho_s", "tol"}
+_NOT_PARAMS = {"progress"}  # learner arguments a client cannot set
 
 
 def _known_names() -> set[str]:
@@ -75,7 +78,7 @@ def _known_names() -> set[str]:
         from kinemetric.learn import SemiSupervisedTraceRatio  # type: ignore[attr-defined]
     except ImportError:
         return names
-    return names | set(SemiSupervisedTraceRatio().get_params())
+    return (names | set(SemiSupervisedTraceRatio().get_params())) - _NOT_PARAMS
 
 
 def validate_params(params: Mapping[str, Any] | None) -> dict[str, Any]:

@@ -69,7 +69,10 @@ def test_retrain_with_too_few_labels_says_how_many_are_needed(client, app, admin
         ({"n_components": 2.5}, "must be an integer"),
         ({"beta_g": -1}, "out of range"),
         ({"beta_g": "lots"}, "finite number"),
-        ({"gamma": 0}, "out of range"),
+        ({"ridge": 0}, "out of range"),
+        ({"gamma": 0.01}, "unknown training parameter"),
+        ({"progress": None}, "unknown training parameter"),
+        ({"norm": "per_clip"}, "is not one of"),
         ({"norm": "minmax"}, "not one of"),
     ],
 )
@@ -145,3 +148,19 @@ def test_ingest_job_view_and_unknown_job(client, app):
         "progress",
     }
     assert client.get("/v1/jobs/j_unknown").status_code == 404
+
+
+def test_every_retrain_rule_names_a_learner_parameter():
+    # A rule for a name the learner does not take would pass validation and then fail the job.
+    from kinemetric.learn import SemiSupervisedTraceRatio
+    from service.services.training import PARAM_RULES
+
+    learner_params = set(SemiSupervisedTraceRatio().get_params())
+    assert set(PARAM_RULES) <= learner_params
+    rng = np.random.default_rng(0)
+    X = rng.random((24, 1683))
+    y = np.array([0] * 6 + [1] * 6 + [2] * 6 + [-1] * 6)
+    for name, rule in PARAM_RULES.items():
+        if rule[0] == "enum":  # every allowed value is one the learner's fit accepts
+            for value in rule[1]:
+                SemiSupervisedTraceRatio(n_components=4, **{name: value}).fit(X, y)
