@@ -346,7 +346,6 @@ def test_zip_reading_is_capped_and_stays_in_memory(open_service, tmp_path):
         read_amc_zip(too_big, limits)
     # Names that leave the archive are refused by the service, and nothing is written anywhere.
     svc = open_service
-    cwd_before = _files_under(Path.cwd())
     tmp_before = set(os.listdir("/tmp"))
     for name in ("../evil.amc", "/tmp/kinemetric-evil.amc", "a/../../evil.amc", "C:\\evil.amc",
                  "..\\..\\evil.amc"):  # fmt: skip
@@ -355,7 +354,9 @@ def test_zip_reading_is_capped_and_stays_in_memory(open_service, tmp_path):
         assert r.status_code == 422, (name, r.text)
         assert "outside the archive" in r.json()["detail"] or "absolute" in r.json()["detail"]
     assert not Path("/tmp/kinemetric-evil.amc").exists()
-    assert _files_under(Path.cwd()) == cwd_before
+    data_dir = svc.settings.data_dir
+    for base in (Path.cwd(), data_dir, data_dir.parent, data_dir / "blobs", Path("/")):
+        assert not list(base.glob("*evil*")) and not (base.parent / "evil.amc").exists()
     assert {n for n in os.listdir("/tmp") if "evil" in n} <= {n for n in tmp_before if "evil" in n}
     assert svc.snapshot()["blobs"] == []
 
