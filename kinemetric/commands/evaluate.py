@@ -9,7 +9,8 @@
 
 Features are extracted once per manifest and feature configuration and cached in an NPZ file
 (``--features-cache``, default ``OUT/features.npz``), keyed by the content of the manifest (and of
-``clip_details.csv`` beside it) and the feature configuration; a stale cache is rebuilt.
+``clip_details.csv`` beside it), the feature configuration and the source of the readers and the
+feature pipeline; a stale cache is rebuilt.
 """
 
 from __future__ import annotations
@@ -388,7 +389,7 @@ def load_feature_set(
     key = _cache_key(manifest, options)
     arrays = _read_cache(cache, key) if cache is not None else None
     if arrays is None:
-        arrays = _extract(manifest, rows, options, progress=progress)
+        arrays = _extract(manifest, options, progress=progress)
         if cache is not None:
             _write_cache(cache, key, arrays)
     labels = np.array([r["label"] for r in rows])
@@ -406,23 +407,27 @@ def load_feature_set(
     )
 
 
-def _extract(manifest: Path, rows, options: Mapping[str, Any], *, progress: bool) -> dict:
-    """Extract every manifest clip with ``kinemetric.pipeline.extract_features``."""
+def _extract(manifest: Path, options: Mapping[str, Any], *, progress: bool) -> dict:
+    """Extract every manifest clip as ``kinemetric features --manifest`` does.
+
+    The manifest is read and checked by :func:`kinemetric.commands.features.read_manifest` and each
+    clip goes through :func:`kinemetric.pipeline.extract_features`, so the cache holds the same
+    numbers as that command's NPZ. Unlike that command, a clip that fails stops the evaluation:
+    the protocol's splits need every labeled clip.
+    """
+    from kinemetric.commands.features import read_manifest
     from kinemetric.pipeline import extract_features
 
     config = _feature_config(options)
-    base = manifest.parent
+    clips = read_manifest(manifest)
     vgpd, sketch, n_frames = [], [], []
-    for row in tqdm(rows, desc="features", unit="clip", disable=not progress):
-        path = base / row["path"]
-        skeleton = base / row["skeleton"] if row.get("skeleton") else None
-        fps = float(row["fps"]) if row.get("fps") else None
+    for clip in tqdm(clips, desc="features", unit="clip", disable=not progress):
         try:
             feats = extract_features(
-                path, format=row.get("format") or None, skeleton=skeleton, fps=fps, config=config
+                clip.file, format=clip.format, skeleton=clip.skeleton, config=config
             )
         except KinemetricError as exc:
-            raise KinemetricError(f"{manifest}: clip {row['path']}: {exc}") from exc
+            raise KinemetricError(f"{manifest}: clip {clip.path}: {exc}") from exc
         vgpd.append(feats.vgpd)
         sketch.append(feats.sketch)
         n_frames.append(feats.n_frames_used)
@@ -430,8 +435,8 @@ def _extract(manifest: Path, rows, options: Mapping[str, Any], *, progress: bool
         "vgpd": np.stack(vgpd).astype(np.float64),
         "sketch": np.stack(sketch),
         "n_frames_used": np.asarray(n_frames, dtype=np.int64),
-        "labels": np.array([r["label"] for r in rows]),
-        "paths": np.array([r["path"] for r in rows]),
+        "labels": np.array([c.label for c in clips]),
+        "paths": np.array([c.path for c in clips]),
     }
 
 
@@ -453,6 +458,20 @@ def _cache_key(manifest: Path, options: Mapping[str, Any]) -> str:
     if details.is_file():
         h.update(details.read_bytes())
     h.update(json.dumps(_feature_config_dict(options), sort_keys=True, default=str).encode())
+    h.update(_feature_code_fingerprint().encode())
+    return h.hexdigest()
+
+
+def _feature_code_fingerprint() -> str:
+    """Hash of the source of the readers and the feature pipeline: new code, new cache."""
+    import kinemetric
+
+    root = Path(kinemetric.__file__).parent
+    h = hashlib.sha256()
+    for path in sorted([root / "pipeline.py", *root.glob("features/*.py"), *root.glob("io/*.py")]):
+        if path.is_file():
+            h.update(path.relative_to(root).as_posix().encode())
+            h.update(path.read_bytes())
     return h.hexdigest()
 
 
