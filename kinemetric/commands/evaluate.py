@@ -64,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="score retrieval methods on a labeled manifest (R-precision, mAP, 1-NN, P-R)",
         description=(
             "Run the split protocol of METHOD.md sec 10 (stratified queries / database / "
-            "training, 77%% of classes labeled, 40%% of their training clips labeled) for each "
+            "training, 77% of classes labeled, 40% of their training clips labeled) for each "
             "seed and method; write report.json, report.md and pr_curves.png into --out."
         ),
     )
