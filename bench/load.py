@@ -302,6 +302,9 @@ class LoadReport:
     upload_p99_ms: float = 0.0
     search_p50_ms: float = 0.0
     search_p99_ms: float = 0.0
+    search_max_ms: float = 0.0
+    failed_searches_at_s: list[float] = field(default_factory=list)
+    activations_at_s: dict[int, float] = field(default_factory=dict)
     search_rate_per_s: float = 0.0
     upload_rate_per_s: float = 0.0
     wall_s: float = 0.0
@@ -522,6 +525,12 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
         _percentile_ms(all_searches, 50),
         _percentile_ms(all_searches, 99),
     )
+    ok_searches = [s.t1 - s.t0 for s in all_searches if s.status == 200]
+    report.search_max_ms = round(max(ok_searches, default=0.0) * 1000, 1)
+    report.failed_searches_at_s = [
+        round(s.t0 - t_load, 1) for s in all_searches if s.status != 200
+    ][:50]
+    report.activations_at_s = {ver: round(at - t_load, 1) for ver, at in history}
     report.search_rate_per_s = round(len(all_searches) / max(t_end - t_load, 1e-9), 1)
     report.upload_rate_per_s = round(len(uploads) / max(t_uploaded - t_load, 1e-9), 1)
     windows = [(r["t0"], r["t1"]) for r in report.retrains if "t0" in r]

@@ -736,6 +736,8 @@ def _check_member(
         while chunk := fh.read(_CHUNK_BYTES):
             digest.update(chunk)
             size += len(chunk)
+            if size > entry.size:  # stop early: a forged member must not fill the disk
+                break
             if out is not None:
                 out.write(chunk)
         if out is not None:
