@@ -20,7 +20,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.distance import cdist
 
-from kinemetric.evaluate import _lapack
 from kinemetric.evaluate._prescale import FitInputs, ScaleCache
 from kinemetric.evaluate.metrics import (
     evaluate_retrieval,
@@ -45,7 +44,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-_lapack.install()
 
 METHODS: tuple[str, ...] = (
     "euclidean",

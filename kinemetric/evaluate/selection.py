@@ -35,7 +35,6 @@ from numpy.typing import ArrayLike, NDArray
 from sklearn.utils import check_random_state
 
 from kinemetric.errors import KinemetricError
-from kinemetric.evaluate import _lapack
 from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
 from kinemetric.learn import make_learner
@@ -52,7 +51,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-_lapack.install()
 
 DEFAULT_LEARNER = "semi_supervised"
 PREFERRED: dict[str, float] = {"beta_g": 0.03, "beta_sr": 0.1}  # best on the dev set (RESULTS.md)

@@ -18,11 +18,11 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.utils.validation import validate_data
 
+from kinemetric.learn import _linalg
 from kinemetric.learn.base import (
     NORM_MODES,
     MahalanobisMixin,
@@ -126,9 +126,9 @@ def _top_eigh(M: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Top ``k`` eigenpairs of symmetric ``M``, in descending order."""
     r = M.shape[0]
     if k > r // 2:  # measured: beyond about half the spectrum a full decomposition is cheaper
-        vals, vecs = scipy.linalg.eigh(M, driver="evr")
+        vals, vecs = _linalg.eigh(M, driver="evr")
         return vals[::-1][:k], vecs[:, ::-1][:, :k]
-    vals, vecs = scipy.linalg.eigh(M, subset_by_index=[r - k, r - 1], driver="evr")
+    vals, vecs = _linalg.eigh(M, subset_by_index=[r - k, r - 1], driver="evr")
     return vals[::-1], vecs[:, ::-1]
 
 
@@ -136,10 +136,10 @@ def _f(A: np.ndarray, B: np.ndarray, lam: float, k: int) -> float:
     r = A.shape[0]
     M = A - lam * B
     if k <= r // 2:
-        vals = scipy.linalg.eigh(M, eigvals_only=True, subset_by_index=[r - k, r - 1])
+        vals = _linalg.eigh(M, eigvals_only=True, subset_by_index=[r - k, r - 1])
         return float(vals.sum())
     # the top k are the trace minus the bottom r - k: fewer eigenvalues to compute
-    vals = scipy.linalg.eigh(M, eigvals_only=True, subset_by_index=[0, r - k - 1])
+    vals = _linalg.eigh(M, eigvals_only=True, subset_by_index=[0, r - k - 1])
     return float(np.trace(M) - vals.sum())
 
 
@@ -153,7 +153,7 @@ def _top_traces(A: np.ndarray, B: np.ndarray, lam: float, k: int) -> tuple[float
     if k <= r // 2:
         _, W = _top_eigh(A - lam * B, k)
         return float(np.sum(W * (A @ W))), float(np.sum(W * (B @ W)))
-    _, V = scipy.linalg.eigh(A - lam * B, subset_by_index=[0, r - k - 1], driver="evr")
+    _, V = _linalg.eigh(A - lam * B, subset_by_index=[0, r - k - 1], driver="evr")
     return (
         float(np.trace(A) - np.sum(V * (A @ V))),
         float(np.trace(B) - np.sum(V * (B @ V))),
@@ -176,7 +176,7 @@ def _order_within(V: np.ndarray, B_unreg: np.ndarray | None, data: np.ndarray | 
     """Deterministic basis of span(V): ascending ``B_unreg`` form, then descending data variance."""
     if B_unreg is not None:
         scale_b = max(float(np.max(np.abs(np.diag(B_unreg)))), np.finfo(float).tiny)
-        h_vals, h_vecs = scipy.linalg.eigh(V.T @ B_unreg @ V)  # ascending
+        h_vals, h_vecs = _linalg.eigh(V.T @ B_unreg @ V)  # ascending
         V = V @ h_vecs
         groups = _clusters(h_vals, scale_b)
     else:
@@ -187,7 +187,7 @@ def _order_within(V: np.ndarray, B_unreg: np.ndarray | None, data: np.ndarray | 
             block = V[:, g]
             if len(g) > 1:
                 projected = data @ block  # (n_clips, len(g)), centred data
-                v_vals, v_vecs = scipy.linalg.eigh(projected.T @ projected)
+                v_vals, v_vecs = _linalg.eigh(projected.T @ projected)
                 block = block @ v_vecs[:, ::-1]  # descending variance
             pieces.append(block)
         V = np.hstack(pieces)
@@ -218,7 +218,7 @@ def _deterministic_top(
     crossing = next(g for g in groups if g[-1] >= k - 1)
     if crossing[-1] == n_eigs - 1 and n_eigs < r:
         # The eigenspace at the cut may continue past the computed eigenpairs: take them all.
-        vals, vecs = scipy.linalg.eigh(M)
+        vals, vecs = _linalg.eigh(M)
         vals, vecs = vals[::-1], vecs[:, ::-1]
         scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
         groups = _clusters(vals, scale)
@@ -246,7 +246,7 @@ def _check(A: np.ndarray, B: np.ndarray, n_components: int) -> None:
 
 
 def _nullspace_solution(A, B_unreg, n_components, data) -> np.ndarray | None:
-    vals, vecs = scipy.linalg.eigh(B_unreg)
+    vals, vecs = _linalg.eigh(B_unreg)
     null = vals <= _NULL_RTOL * max(float(vals[-1]), np.finfo(float).tiny)
     if np.count_nonzero(null) < n_components:
         return None
@@ -318,7 +318,7 @@ def trace_ratio(
         raise ValueError(f"init={init!r} must be one of {_INITS}")
     A = 0.5 * (A + A.T)
     B = 0.5 * (B + B.T)
-    b_min = scipy.linalg.eigh(B, eigvals_only=True, subset_by_index=[0, 0])[0]
+    b_min = _linalg.eigh(B, eigvals_only=True, subset_by_index=[0, 0])[0]
     if not b_min > 0.0:
         raise ValueError(
             f"B must be positive definite on the search space, its smallest eigenvalue is "
@@ -337,7 +337,7 @@ def trace_ratio(
     if init == "zero":
         lam = 0.0
     else:
-        vals, vecs = scipy.linalg.eigh(A, B)
+        vals, vecs = _linalg.eigh(A, B)
         W0, _ = np.linalg.qr(vecs[:, ::-1][:, :n_components])
         lam = _ratio(A, B, W0)
     lambdas = [lam]
@@ -370,7 +370,7 @@ def trace_ratio(
             n_iter,
             non_monotone,
         )
-        a_max = scipy.linalg.eigh(A, eigvals_only=True, subset_by_index=[len(A) - 1, len(A) - 1])
+        a_max = _linalg.eigh(A, eigvals_only=True, subset_by_index=[len(A) - 1, len(A) - 1])
         lam, steps = _bisection(A, B, n_components, 0.0, max(float(a_max[0]), 0.0) / b_min, tol)
         n_iter += steps
         method = "bisection"
@@ -431,9 +431,9 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         ``r`` the rank of the training data; an explicit value must be below ``r``.
     beta_s : float, default=1.0
         Weight of the same-class pair scatter in ``B``.
-    beta_g : float, default=0.3
+    beta_g : float, default=0.03
         Weight of the group-lasso residual scatter. ``0`` skips the group lasso.
-    beta_sr : float, default=0.03
+    beta_sr : float, default=0.1
         Weight of the sparse-coding residual scatter. ``0`` skips the sparse coding.
         ``beta_g = beta_sr = 0`` is the supervised-only baseline B3.
     rho_g, rho_s : float, default=0.1
@@ -521,8 +521,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         n_components=None,
         *,
         beta_s=1.0,
-        beta_g=0.3,
-        beta_sr=0.03,
+        beta_g=0.03,
+        beta_sr=0.1,
         rho_g=0.1,
         rho_s=0.1,
         ridge=1e-2,

@@ -1,12 +1,10 @@
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 import scipy.linalg
 
-from kinemetric.evaluate import _lapack
+from kinemetric.learn import _linalg
 
 
 def test_robust_eigh_matches_scipy_when_the_subset_call_works():
@@ -14,7 +12,7 @@ def test_robust_eigh_matches_scipy_when_the_subset_call_works():
     A = rng.normal(size=(12, 12))
     A = A + A.T
     want = scipy.linalg.eigh(A, subset_by_index=[8, 11])
-    got = _lapack.robust_eigh(A, subset_by_index=[8, 11])
+    got = _linalg.eigh(A, subset_by_index=[8, 11])
     np.testing.assert_allclose(got[0], want[0])
     np.testing.assert_allclose(np.abs(got[1]), np.abs(want[1]), atol=1e-10)
 
@@ -32,20 +30,10 @@ def test_robust_eigh_falls_back_to_a_full_decomposition(monkeypatch):
         return real(a, b, **kwargs)
 
     monkeypatch.setattr(scipy.linalg, "eigh", flaky)
-    vals, vecs = _lapack.robust_eigh(A, subset_by_index=[7, 9], driver="evr")
+    vals, vecs = _linalg.eigh(A, subset_by_index=[7, 9], driver="evr")
     np.testing.assert_allclose(vals, full_vals[7:])
     np.testing.assert_allclose(np.abs(vecs), np.abs(full_vecs[:, 7:]), atol=1e-10)
-    only = _lapack.robust_eigh(A, eigvals_only=True, subset_by_index=[0, 1])
+    only = _linalg.eigh(A, eigvals_only=True, subset_by_index=[0, 1])
     np.testing.assert_allclose(only, full_vals[:2])
     with pytest.raises(np.linalg.LinAlgError):
-        _lapack.robust_eigh(A, np.eye(10), subset_by_index=[0, 1])  # no fallback for (A, B)
-
-
-def test_install_gives_the_solver_the_proxy_once():
-    _lapack.install()
-    module = sys.modules["kinemetric.learn.trace_ratio"]
-    proxy = module.scipy
-    _lapack.install()
-    assert module.scipy is proxy
-    assert module.scipy.linalg.eigh is _lapack.robust_eigh
-    assert module.scipy.linalg.svd is scipy.linalg.svd  # everything else is scipy's own
+        _linalg.eigh(A, np.eye(10), subset_by_index=[0, 1])  # no fallback for (A, B)
