@@ -125,6 +125,8 @@ def test_body_scaling_removes_the_actors_size(walk120):
 def test_clip_without_frames_or_body_is_refused():
     with pytest.raises(MotionParseError, match="no frames"):
         features_from_canonical(canonical_of(np.zeros((0, 15, 3))))
+    with pytest.raises(MotionParseError, match="1 after resampling"):
+        features_from_canonical(canonical_of(np.ones((3, 15, 3)), fps=120.0))  # keeps frame 0
     with pytest.raises(MotionParseError, match="body size"):
         features_from_canonical(canonical_of(np.ones((4, 15, 3))))
     # Without body scaling a collapsed clip is just a clip whose features are all constant.
