@@ -14,7 +14,9 @@ Outcomes are counted per seed format: ``ok`` (parsed and featurised), ``parse_er
 (any other exception) and ``slow`` (over ``--timeout`` seconds). Every distinct escape or slow
 input is written under ``--out`` (default ``bench/out/fuzz``) as the mutated file (and its
 skeleton) plus a ``.txt`` with the traceback and a one-line reproducer; ``report.json`` holds
-the counts. The exit code is 1 when anything escaped or was slow.
+the counts. The process's address space is capped (``--max-memory-gb``), so an input that
+balloons memory raises ``MemoryError`` and is reported like any escape instead of taking the
+machine down. The exit code is 1 when anything escaped or was slow.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import hashlib
 import json
 import random
 import re
+import resource
 import signal
 import sys
 import time
@@ -129,11 +132,13 @@ def mutate(data: bytes, rng: random.Random, other: bytes) -> tuple[bytes, str]:
         k = rng.randrange(len(lines))
         op = rng.choice(["repeat", "drop", "long", "swap"])
         if op == "repeat":
-            lines[k:k] = [lines[k]] * rng.randint(2, 200)
+            times = min(rng.randint(2, 200), MAX_INPUT_BYTES // max(len(lines[k]), 1))
+            lines[k:k] = [lines[k]] * times
         elif op == "drop":
             del lines[k : k + rng.randint(1, 20)]
         elif op == "long":
-            lines[k] = lines[k] * rng.randint(100, 5000)
+            times = min(rng.randint(100, 5000), MAX_INPUT_BYTES // max(len(lines[k]), 1))
+            lines[k] = lines[k] * times
         else:
             j = rng.randrange(len(lines))
             lines[k], lines[j] = lines[j], lines[k]
@@ -255,8 +260,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="real dev clips used as seeds when present (default 24)")  # fmt: skip
     parser.add_argument("--timeout", type=float, default=10.0,
                         help="seconds before an input counts as slow (default 10)")  # fmt: skip
+    parser.add_argument("--max-memory-gb", type=float, default=4.0,
+                        help="address-space cap: a larger allocation is a MemoryError, reported "
+                        "as escaped, instead of the OOM killer (default 4)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "fuzz")
     args = parser.parse_args(argv)
+    cap = int(args.max_memory_gb * 2**30)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, resource.getrlimit(resource.RLIMIT_AS)[1]))
     signal.signal(signal.SIGALRM, _alarm)
     with contextlib.suppress(KeyboardInterrupt):
         report = fuzz(args.minutes, args.seed, args.real, args.out, args.timeout)
