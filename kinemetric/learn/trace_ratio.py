@@ -411,7 +411,7 @@ def _bisection(
 
 _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
-_EXTRA_COMPONENTS = 40  # default d' = N_L - 1 + 40 (METHOD.md 7.5)
+_EXTRA_COMPONENTS = 40  # default d' = min(N_L - 1 + 40, r // 2): METHOD.md 7.5, capped (RESULTS.md)
 
 
 class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
@@ -427,8 +427,12 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
     Parameters
     ----------
     n_components : int or None, default=None
-        ``d'``. ``None`` gives ``min(N_L - 1 + 40, r - 1)`` with ``N_L`` the labeled clips and
-        ``r`` the rank of the training data; an explicit value must be below ``r``.
+        ``d'``. ``None`` gives ``min(N_L - 1 + 40, r // 2)`` with ``N_L`` the labeled clips and
+        ``r`` the rank of the training data; an explicit value must be below ``r``. METHOD.md 7.5
+        caps the default at ``r - 1``; the tighter cap keeps the metric from degenerating into a
+        rotation of the Euclidean one when most training clips are labeled (then
+        ``N_L - 1 + 40 >= r``): on the dev set it is worth +0.12 R-precision with every training
+        clip labeled and changes nothing (+0.001) under the paper's split (docs/RESULTS.md).
     beta_s : float, default=1.0
         Weight of the same-class pair scatter in ``B``.
     beta_g : float, default=0.03
@@ -805,7 +809,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
                 "metric needs r >= 2"
             )
         if self.n_components is None:
-            return int(min(n_labeled - 1 + _EXTRA_COMPONENTS, r - 1))
+            return int(max(1, min(n_labeled - 1 + _EXTRA_COMPONENTS, r // 2)))
         if self.n_components > n_features:
             raise ValueError(f"n_components={self.n_components} exceeds n_features={n_features}")
         if self.n_components >= r:

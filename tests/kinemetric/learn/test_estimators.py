@@ -46,13 +46,23 @@ def test_split_labeled_accepts_ints_and_strings():
     assert labeled.tolist() == [True, False, True] and classes.tolist() == ["jump", "kick"]
 
 
+def test_default_n_components_leaves_half_the_span_out_when_everything_is_labeled():
+    # N_L - 1 + 40 >= r here: METHOD's r - 1 cap would keep almost the whole data span, and the
+    # projection would be little more than a rotation of the Euclidean metric.
+    rng = np.random.default_rng(3)
+    X = rng.random((30, 60))
+    y = np.repeat(np.arange(3), 10)
+    model = SemiSupervisedTraceRatio(norm="none").fit(X, y)
+    assert model.rank_ == 30 and model.n_components_ == 15
+
+
 def test_fit_learns_an_orthonormal_map_and_records_diagnostics(semi_data):
     X, y, _ = semi_data
     messages = []
     model = SemiSupervisedTraceRatio(norm="none", progress=lambda f, m: messages.append((f, m)))
     model.fit(X, y)
     n_labeled = int(np.sum(y != -1))
-    assert model.n_components_ == min(n_labeled - 1 + 40, model.rank_ - 1)
+    assert model.n_components_ == min(n_labeled - 1 + 40, model.rank_ // 2)
     assert model.components_.shape == (model.n_components_, X.shape[1])
     np.testing.assert_allclose(
         model.components_ @ model.components_.T, np.eye(model.n_components_), atol=1e-10
