@@ -416,3 +416,50 @@ def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
         assert manifest.counts["clip"] == len(clips)
         with tarfile.open(archive) as tar:
             assert tar.getmembers()[0].name == MANIFEST_NAME
+
+
+def _rewrite(archive: Path, out: Path, edit_manifest=None, extra: dict[str, bytes] | None = None):
+    with tarfile.open(archive) as src, tarfile.open(out, "w:gz") as dst:
+        for member in src:
+            content = src.extractfile(member).read()
+            if member.name == MANIFEST_NAME and edit_manifest is not None:
+                doc = json.loads(content)
+                edit_manifest(doc)
+                content = json.dumps(doc).encode()
+            info = tarfile.TarInfo(member.name)
+            info.size = len(content)
+            dst.addfile(info, io.BytesIO(content))
+        for name, content in (extra or {}).items():
+            info = tarfile.TarInfo(name)
+            info.size = len(content)
+            dst.addfile(info, io.BytesIO(content))
+
+
+def test_restore_refuses_members_outside_the_layout_or_the_manifest(
+    kin, small_installation, tmp_path
+):
+    _url, _data, archive = small_installation
+
+    def escape(doc):
+        doc["files"][0]["path"] = "data/blobs/../../../outside"
+
+    escaping = tmp_path / "escaping.tar.gz"
+    _rewrite(archive, escaping, edit_manifest=escape)
+    done, target = restore_into(kin, tmp_path, escaping, "t-escape")
+    assert done.returncode == 1 and "outside the layout" in done.stderr
+    assert not (tmp_path / "outside").exists()
+    assert_nothing_restored(target)
+
+    smuggled = tmp_path / "smuggled.tar.gz"
+    _rewrite(archive, smuggled, extra={"data/models/9.npz": b"not in the manifest"})
+    done, target = restore_into(kin, tmp_path, smuggled, "t-smuggled")
+    assert done.returncode == 1 and "'data/models/9.npz' is not in the manifest" in done.stderr
+    assert_nothing_restored(target)
+
+    def newer(doc):
+        doc["format_version"] = 99
+
+    future = tmp_path / "future.tar.gz"
+    _rewrite(archive, future, edit_manifest=newer)
+    done, target = restore_into(kin, tmp_path, future, "t-future")
+    assert done.returncode == 1 and "format version 99 is not supported" in done.stderr
