@@ -254,7 +254,6 @@ def test_chunked_body_over_the_limit_gets_413_and_stores_nothing(server):
         pass
     finally:
         conn.close()
-    assert "Content-Length" not in str(conn)  # (the request was chunked: no length was sent)
     if status is not None:
         assert status == 413 and "larger than the limit of 200000 bytes" in text
     assert httpx.get(f"{base}/v1/clips", headers=key).json()["items"] == listed
