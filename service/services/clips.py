@@ -276,7 +276,11 @@ def store_upload(
     with session.begin():
         existing = ClipRepository(session).get_by_sha256(sha256)
         if existing is not None:
-            return ClipOut.from_row(existing, duplicate=True), False
+            if not _new_skeleton_for_failed(existing, upload):
+                return ClipOut.from_row(existing, duplicate=True), False
+            existing_id = existing.id
+    if existing is not None:
+        return _requeue_with_skeleton(session, blobs, settings, existing_id, upload.skeleton)
     blobs.put_bytes(upload.data)
     skeleton_sha = blobs.put_bytes(upload.skeleton)[0] if upload.skeleton is not None else None
     now = utcnow()
@@ -303,6 +307,37 @@ def store_upload(
     log.info(
         "clip %s stored (%s, %d bytes), ingest queued", out.id, upload.format, len(upload.data)
     )
+    return out, True
+
+
+def _new_skeleton_for_failed(clip: Clip, upload: ClipUpload) -> bool:
+    """Whether ``upload`` retries a failed AMC clip with another skeleton than it had."""
+    if clip.status != "failed" or upload.skeleton is None:
+        return False
+    return hashlib.sha256(upload.skeleton).hexdigest() != clip.skeleton_sha256
+
+
+def _requeue_with_skeleton(
+    session: Session, blobs: BlobStore, settings: Settings, clip_id: int, skeleton: bytes | None
+) -> tuple[ClipOut, bool]:
+    """Give a failed AMC clip the skeleton it was sent again with, and queue its ingest again.
+
+    Uploads are deduplicated by the motion file's hash, so without this an AMC that failed with
+    the wrong ASF answered ``duplicate`` (the failed clip) when sent again with the right one.
+    """
+    skeleton_sha = blobs.put_bytes(skeleton)[0]  # type: ignore[arg-type]
+    now = utcnow()
+    with begin_write(session):
+        clip = ClipRepository(session).get(clip_id)
+        if clip is None:  # deleted meanwhile: nothing left to retry
+            raise NotFound("the clip this upload duplicates was deleted meanwhile; upload again")
+        if clip.status != "failed":  # another upload retried it first
+            return ClipOut.from_row(clip, duplicate=True), False
+        clip.skeleton_sha256 = skeleton_sha
+        clip.status, clip.error, clip.updated_at = "queued", None, now
+        enqueue_ingest(session, clip, now=now, max_attempts=settings.job_max_attempts)
+        out = ClipOut.from_row(clip)
+    log.info("clip %s queued again with another skeleton", out.id)
     return out, True
 
 
