@@ -156,3 +156,36 @@ def test_a_broken_multipart_stream_leaves_the_api_up(sqlite_service):
     assert 400 <= r.status_code < 500 and r.json()["detail"]
     assert sqlite_service.snapshot() == before
     sqlite_service.good_upload(950)
+
+
+def test_an_amc_that_failed_with_the_wrong_asf_can_be_sent_again_with_the_right_one(
+    sqlite_service,
+):
+    """Uploads are deduplicated by the motion's hash; a failed AMC sent again with another
+    skeleton is retried (202, same clip) instead of answering the failed duplicate."""
+    from kinemetric import synth
+
+    svc = sqlite_service
+    asf, amc = (t.encode() for t in synth.generate("kick", seed=31, n_frames=30).to_asf_amc())
+    wrong = CORPUS["amc-with-wrong-asf"].files["skeleton"][1]
+    first = svc.client.post(
+        "/v1/clips", files={"file": ("k.amc", amc), "skeleton": ("w.asf", wrong)}
+    )
+    assert first.status_code == 202
+    svc.drain()
+    clip_id = first.json()["id"]
+    assert svc.client.get(f"/v1/clips/{clip_id}").json()["status"] == "failed"
+    same = svc.client.post(
+        "/v1/clips", files={"file": ("k.amc", amc), "skeleton": ("w.asf", wrong)}
+    )
+    assert same.status_code == 200 and same.json()["duplicate"] is True  # nothing new: duplicate
+    again = svc.client.post("/v1/clips", files={"file": ("k.amc", amc), "skeleton": ("k.asf", asf)})
+    assert again.status_code == 202, again.text
+    assert again.json()["id"] == clip_id and again.json()["status"] == "queued"
+    svc.drain()
+    clip = svc.client.get(f"/v1/clips/{clip_id}").json()
+    assert clip["status"] == "ready" and clip["error"] is None
+    ready = svc.client.post(
+        "/v1/clips", files={"file": ("k.amc", amc), "skeleton": ("w.asf", wrong)}
+    )
+    assert ready.status_code == 200 and ready.json()["status"] == "ready"  # a ready clip stays
