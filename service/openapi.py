@@ -3,9 +3,10 @@
 FastAPI documents every 422 with its own ``HTTPValidationError`` schema (``detail`` as a list of
 objects), while :mod:`service.errors` answers every error in API.md's shape
 ``{"detail": "<message>"}``. It also cannot know that the API-key dependency answers 401 on every
-``/v1`` route, or that a JSON body that does not parse gets 400. :func:`document_errors` corrects
-the generated document once, when it is first built, so clients and contract tests
-(schemathesis) read the truth.
+``/v1`` route, that a JSON body that does not parse gets 400, or that an admin route needs the
+API key *and* the admin token (FastAPI lists its two dependencies as alternatives).
+:func:`document_errors` corrects the generated document once, when it is first built, so
+clients and contract tests (schemathesis) read the truth.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ def _patch(doc: dict[str, Any]) -> None:
         for operation in path_item.values():
             responses = operation.setdefault("responses", {})
             names = {name for req in operation.get("security", []) for name in req}
+            if {"ApiKey", "AdminToken"} <= names:  # both are needed, not either (a list is OR)
+                operation["security"] = [{"ApiKey": [], "AdminToken": []}]
             if "ApiKey" in names and "401" not in responses:
                 responses["401"] = {"description": _API_KEY_401}
             body = operation.get("requestBody", {}).get("content", {})
@@ -53,7 +56,8 @@ def document_errors(app: FastAPI) -> None:
 
     Adds the ``Error`` schema (``{"detail": str}``) to every 4xx/5xx response that has no
     content, makes ``HTTPValidationError`` that same shape, documents 401 on operations that
-    take the API key, and 400 on operations with a JSON body.
+    take the API key and 400 on operations with a JSON body, and makes the admin operations
+    require the API key and the admin token together.
 
     Parameters
     ----------
