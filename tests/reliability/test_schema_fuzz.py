@@ -106,3 +106,26 @@ def test_api_conforms_to_its_schema(api_schema, method, path, mode):
         case.call_and_validate(headers=AUTH, checks=CHECKS)
 
     run()
+
+
+def test_the_document_states_the_error_shape_and_both_admin_credentials(fuzzed_app):
+    doc = fuzzed_app.openapi()
+    assert doc["components"]["schemas"]["HTTPValidationError"]["properties"]["detail"] == {
+        "type": "string",
+        "title": "Detail",
+        "description": "What went wrong, where.",
+    }
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            for code, response in op["responses"].items():
+                if code[0] in "45":
+                    schema = response["content"]["application/json"]["schema"]
+                    assert schema.get("$ref", "").endswith(("/Error", "/HTTPValidationError")), (
+                        method,
+                        path,
+                        code,
+                    )
+            if path.startswith("/v1/admin/"):
+                assert op["security"] == [{"ApiKey": [], "AdminToken": []}], path
+            elif path.startswith("/v1/"):
+                assert "401" in op["responses"], (method, path)
