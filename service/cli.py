@@ -127,6 +127,7 @@ def main_serve(args: argparse.Namespace) -> int:
     base = f"http://{args.host}:{args.port}"
     _out(f"Kinemetric API on {base}")
     _out(f"  interactive docs: {base}/docs")
+    _out(f"  web UI:           {base}/ui/")
     if token_path is not None:
         _out(f"  admin token:      in {token_path} (send it as 'Authorization: Bearer <token>')")
     else:

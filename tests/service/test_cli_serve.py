@@ -39,3 +39,22 @@ def test_unreachable_database_is_reported(tmp_path):
     )
     problem = _prepare_database(settings)
     assert problem is not None and problem.startswith("cannot reach the database")
+
+
+def test_serve_prints_where_everything_is_then_runs_uvicorn(tmp_path, monkeypatch, capsys):
+    import uvicorn
+
+    monkeypatch.setenv("DATABASE_URL", f"sqlite:///{tmp_path / 'k.db'}")
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "var"))
+    monkeypatch.delenv("KINEMETRIC_ADMIN_TOKEN", raising=False)
+    ran = {}
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: ran.update(kw, app=app))
+    args = build_parser().parse_args(["serve", "--port", "8123"])
+    assert main_serve(args) == 0
+    out = capsys.readouterr().out
+    assert "http://127.0.0.1:8123/docs" in out and "http://127.0.0.1:8123/ui/" in out
+    assert str(tmp_path / "var" / "admin_token") in out
+    token = (tmp_path / "var" / "admin_token").read_text().strip()
+    assert token and token not in out  # the path is shown, never the token
+    assert (ran["host"], ran["port"]) == ("127.0.0.1", 8123)
+    assert current_revision(f"sqlite:///{tmp_path / 'k.db'}") == head_revision()
