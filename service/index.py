@@ -296,6 +296,9 @@ class IndexSnapshot:
     load_vgpd : callable, optional
         ``load_vgpd(public_ids) -> ndarray (n, n_features)`` used to build the Euclidean index
         lazily.
+    scale_clips : int, default=0
+        Without a model: how many ready clips there were when ``feature_scale`` was fitted
+        (0 with a model).
     """
 
     def __init__(
@@ -309,8 +312,10 @@ class IndexSnapshot:
         names: dict[str, str],
         labels: dict[str, str | None],
         load_vgpd: Callable[[Sequence[str]], np.ndarray] | None = None,
+        scale_clips: int = 0,
     ) -> None:
         self.catalog_version = catalog_version
+        self.scale_clips = int(scale_clips)
         self.model = model
         self.feature_scale = np.asarray(feature_scale, dtype=np.float64)
         self.learned = learned
@@ -409,56 +414,52 @@ def _ready_rows(session: Session) -> list[tuple[int, str, str, str | None]]:
     return [(int(i), str(p), str(n), lab) for i, p, n, lab in session.execute(stmt)]
 
 
-_EXACT_SCALE_MAX_CLIPS = 512
-_SCALE_CHUNK = 128
+_SCALE_SAMPLE_CLIPS = 512
+"""Ready clips whose sketches fit the no-model scale; a larger library uses an even sample."""
+_SCALE_REFIT_GROWTH = 1.25
+"""The no-model scale is refitted once the ready set has grown or shrunk by this factor."""
 
 
-def _fit_scale_on_ready(session: Session) -> np.ndarray:
-    """Fit the ``global_robust`` scale on every ready clip's sketch (no model yet).
+def _fit_scale_on_ready(session: Session, clip_ids: Sequence[int]) -> np.ndarray:
+    """Fit the ``global_robust`` scale on the ready clips' sketches (no model yet).
 
-    Sketches are read in chunks; up to 512 clips are passed to ``fit_scale`` as they are, and
-    beyond that each chunk of 128 is first collapsed into one weighted sketch
-    (``merge_sketches``), so memory stays bounded whatever the size of the library.
+    Up to ``_SCALE_SAMPLE_CLIPS`` clips are used as they are; a larger library uses that many
+    clips evenly spaced in id order (upload order), so the cost of a fit stays bounded (about
+    2.5 s for 512 clips on one core) whatever the size of the library. The no-model scale only
+    sets the Euclidean metric shown before the first training: a sample of 512 clips' percentiles
+    is close to that of all, and the first model refits the scale on its training clips anyway.
     """
     from kinemetric.features.normalize import fit_scale
-    from kinemetric.features.sketch import merge_sketches
 
-    stmt = (
-        select(
+    ids = np.asarray(clip_ids, dtype=np.int64)
+    if len(ids) == 0:
+        return np.zeros(N_GPD_FEATURES, dtype=np.float64)
+    if len(ids) > _SCALE_SAMPLE_CLIPS:
+        ids = ids[np.unique(np.linspace(0, len(ids) - 1, _SCALE_SAMPLE_CLIPS).round().astype(int))]
+    sketches, counts = [], []
+    for start in range(0, len(ids), _FETCH_CHUNK):
+        chunk = [int(i) for i in ids[start : start + _FETCH_CHUNK]]
+        stmt = select(
             ClipFeatures.sketch,
             ClipFeatures.n_levels,
             ClipFeatures.n_features,
             ClipFeatures.n_frames_used,
-        )
-        .join(Clip, ClipFeatures.clip_id == Clip.id)
-        .where(Clip.status == "ready", Clip.deleted_at.is_(None))
-        .order_by(Clip.id)
-        .execution_options(yield_per=_SCALE_CHUNK)
-    )
-    merged: list[tuple[np.ndarray, int]] = []  # collapsed chunks
-    pending: list[tuple[np.ndarray, int]] = []  # sketches not collapsed yet
-    n_seen = 0
-
-    def collapse(rows: list[tuple[np.ndarray, int]]) -> tuple[np.ndarray, int]:
-        return merge_sketches(np.stack([r[0] for r in rows]), [r[1] for r in rows])
-
-    for blob, n_levels, n_features, n_frames in session.execute(stmt):
-        sketch = np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features)
-        pending.append((sketch, int(n_frames)))
-        n_seen += 1
-        if n_seen > _EXACT_SCALE_MAX_CLIPS and len(pending) >= _SCALE_CHUNK:
-            merged.append(collapse(pending))
-            pending = []
-    if n_seen > _EXACT_SCALE_MAX_CLIPS and pending:
-        merged.append(collapse(pending))
-        pending = []
-    rows = merged + pending
-    if not rows:
-        return np.zeros(N_GPD_FEATURES, dtype=np.float64)
-    sketches = np.stack([r[0] for r in rows])  # (n_clips, n_levels, n_features)
-    counts = np.asarray([r[1] for r in rows], dtype=np.int64)
-    scale, _lo, _hi = fit_scale(sketches, counts, "global_robust")
+        ).where(ClipFeatures.clip_id.in_(chunk))
+        for blob, n_levels, n_features, n_frames in session.execute(stmt):
+            sketches.append(np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features))
+            counts.append(int(n_frames))
+    scale, _lo, _hi = fit_scale(np.stack(sketches), np.asarray(counts), "global_robust")
     return np.asarray(scale, dtype=np.float64)
+
+
+def _reusable_scale(previous: IndexSnapshot | None, n_clips: int) -> np.ndarray | None:
+    """Return the previous no-model scale while the ready set is about the same size."""
+    if previous is None or previous.model is not None or previous.scale_clips == 0:
+        return None
+    ratio = n_clips / previous.scale_clips
+    if 1 / _SCALE_REFIT_GROWTH <= ratio <= _SCALE_REFIT_GROWTH:
+        return previous.feature_scale
+    return None
 
 
 class SearchIndex:
@@ -548,7 +549,12 @@ class SearchIndex:
             names = {r[1]: r[2] for r in rows}
             labels = {r[1]: r[3] for r in rows}
             if active is None:
-                scale = _fit_scale_on_ready(session)
+                # Refitting the scale on every newly ready clip made each search of a library
+                # being ingested pay a full sketch merge (minutes past a few hundred clips).
+                scale = _reusable_scale(previous, len(rows))
+                scale_clips = previous.scale_clips if scale is not None else len(rows)
+                if scale is None:
+                    scale = _fit_scale_on_ready(session, [r[0] for r in rows])
                 raw = _vgpd_by_clip_id(session, [r[0] for r in rows])
                 vectors = (
                     np.stack([raw[r[0]] for r in rows]) * scale
@@ -565,6 +571,7 @@ class SearchIndex:
                     names=names,
                     labels=labels,
                     load_vgpd=self._loader(),
+                    scale_clips=scale_clips,
                 )
             else:
                 model = self._model_for(active)

@@ -131,7 +131,7 @@ def test_snapshot_embeds_with_the_model_and_builds_euclidean_lazily():
     np.testing.assert_allclose(euclid.vector(ids[3]), vgpd[3] * scale, rtol=1e-6)
 
 
-def test_scale_without_model_matches_fit_scale_and_stays_close_when_chunked(
+def test_scale_without_model_matches_fit_scale_and_samples_a_large_library(
     app, ready_clips, monkeypatch
 ):
     from kinemetric.features.normalize import fit_scale
@@ -140,12 +140,49 @@ def test_scale_without_model_matches_fit_scale_and_stays_close_when_chunked(
 
     with app.state.session_factory() as session:
         clips = ClipRepository(session).ready_clips()
-        exact = index_module._fit_scale_on_ready(session)
-        monkeypatch.setattr(index_module, "_EXACT_SCALE_MAX_CLIPS", 2)
-        monkeypatch.setattr(index_module, "_SCALE_CHUNK", 2)
-        chunked = index_module._fit_scale_on_ready(session)
+        clip_ids = [c.id for c in clips]
+        exact = index_module._fit_scale_on_ready(session, clip_ids)
+        monkeypatch.setattr(index_module, "_SCALE_SAMPLE_CLIPS", 3)
+        sampled = index_module._fit_scale_on_ready(session, clip_ids)
     sketches = np.stack([c.sketch for c in clips])
-    want, _, _ = fit_scale(sketches, [c.n_frames_used for c in clips], "global_robust")
+    frames = [c.n_frames_used for c in clips]
+    want, _, _ = fit_scale(sketches, frames, "global_robust")
     np.testing.assert_allclose(exact, want)
-    assert not np.allclose(chunked, 0)
-    np.testing.assert_allclose(chunked, want, rtol=0.15)  # chunks of 2: the coarsest merge
+    picked = [0, 2, 5]  # 3 of 6 clips, evenly spaced in id order, first and last included
+    want3, _, _ = fit_scale(sketches[picked], [frames[i] for i in picked], "global_robust")
+    np.testing.assert_allclose(sampled, want3)
+
+
+def test_no_model_scale_is_kept_while_the_library_grows_a_little(
+    app, client, ready_clips, monkeypatch
+):
+    # Refitting on every newly ready clip made each search during a bulk import pay a whole
+    # sketch merge; the scale is refitted only once the ready set has grown by 25 %.
+    from service import index as index_module
+
+    from .conftest import bvh_bytes, make_ready, upload
+
+    fits = []
+    real_fit = index_module._fit_scale_on_ready
+
+    def counting_fit(session, clip_ids):
+        fits.append(len(clip_ids))
+        return real_fit(session, clip_ids)
+
+    monkeypatch.setattr(index_module, "_fit_scale_on_ready", counting_fit)
+    index = app.state.index
+    first = index.current()
+    assert fits == [6] and first.scale_clips == 6 and first.size == 6
+    rng = np.random.default_rng(11)
+
+    def add_clip(seed: int) -> None:
+        clip = upload(client, bvh_bytes(500 + seed), filename=f"g{seed}.bvh").json()
+        make_ready(app, clip["id"], rng.random(first.feature_scale.shape[0]))
+
+    add_clip(0)  # 7 clips: within 25 % of 6, the scale is reused
+    second = index.current()
+    assert second.size == 7 and fits == [6]
+    assert second.feature_scale is first.feature_scale and second.scale_clips == 6
+    add_clip(1)  # 8 clips: more than 1.25 x 6, refitted on all
+    third = index.current()
+    assert third.size == 8 and fits == [6, 8] and third.scale_clips == 8
