@@ -251,6 +251,7 @@ def test_activation_rules(rule, val, base, active_val, expected):
 
 @pytest.mark.slow
 def test_the_default_grid_trains_too(tmp_path, library):
+    from kinemetric.evaluate.selection import DEFAULT_GRID
     from service.db.engine import make_engine, make_session_factory
     from service.db.migrate import upgrade
     from service.settings import Settings
@@ -269,5 +270,5 @@ def test_the_default_grid_trains_too(tmp_path, library):
     finally:
         engine.dispose()
     assert model.status == "ready", model.error
-    assert len(model.metrics["grid"]) == 9
+    assert len(model.metrics["grid"]) == len(DEFAULT_GRID) == 12
     assert np.isfinite(model.metrics["validation"]["r_precision"])
