@@ -155,8 +155,8 @@ def render(results: list[dict], command: str, nca_max_iter: int, blas_threads: i
         'labeled), `norm="none"`.',
         "",
         "`semi_supervised` is `SemiSupervisedTraceRatio` with its defaults (beta_s 1, beta_G "
-        "0.3, beta_S 0.03, rho 0.1, debiased residuals, gamma 1e-2, d' = min(N_L - 1 + 40, "
-        f"r - 1)). NCA runs at the same d' on the labeled clips (L-BFGS capped at "
+        "0.03, beta_S 0.1, rho 0.1, debiased residuals, gamma 1e-2, d' = min(N_L - 1 + 40, "
+        f"r // 2)). NCA runs at the same d' on the labeled clips (L-BFGS capped at "
         f"max_iter={nca_max_iter}); LDA has at most C_L - 1 = 39 directions, so it runs at 39.",
         "",
         "| N | N_L | d' | semi_supervised s | peak RSS MiB | NCA s (ratio) | NCA MiB | "
