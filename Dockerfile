@@ -17,10 +17,10 @@ RUN groupadd --system --gid 10001 kinemetric \
 WORKDIR /app
 
 # Dependencies first, so that a code change does not reinstall them.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 RUN mkdir -p kinemetric service worker \
     && touch kinemetric/__init__.py service/__init__.py worker/__init__.py \
-    && pip install . \
+    && pip install -c constraints.txt . \
     && pip uninstall -y kinemetric
 
 # The code, installed in place: migrations/ and alembic.ini stay beside the packages, where

@@ -2,6 +2,9 @@
 #
 #   POSTGRES_PASSWORD=... KINEMETRIC_ADMIN_TOKEN=... docker-compose up -d --scale api=2 --scale worker=2
 #
+# Set POSTGRES_PASSWORD: without it the database password is "kinemetric". The database port is
+# not published outside the compose network, but a real deployment should still set its own.
+#
 # The API answers on host ports 8000-8003 (one per replica; put a load balancer in front for one
 # address). Uploaded files and model files live in the `kinemetric-data` volume, shared by every
 # API replica and worker; the database in `postgres-data`. Without KINEMETRIC_ADMIN_TOKEN the
@@ -13,7 +16,7 @@ x-kinemetric: &kinemetric
   build: .
   restart: unless-stopped
   environment: &kinemetric-env
-    DATABASE_URL: postgresql+psycopg://kinemetric:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@db:5432/kinemetric
+    DATABASE_URL: postgresql+psycopg://kinemetric:${POSTGRES_PASSWORD:-kinemetric}@db:5432/kinemetric
     KINEMETRIC_DATA_DIR: /data
     KINEMETRIC_ENV: prod
     KINEMETRIC_ADMIN_TOKEN: ${KINEMETRIC_ADMIN_TOKEN:-}
@@ -30,7 +33,7 @@ services:
     environment:
       POSTGRES_DB: kinemetric
       POSTGRES_USER: kinemetric
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-kinemetric}
     volumes:
       - postgres-data:/var/lib/postgresql/data
     healthcheck:
