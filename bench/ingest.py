@@ -22,7 +22,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,15 +29,11 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from bench.load import free_port
+
 REPO = Path(__file__).resolve().parents[1]
 DEV_MANIFEST = REPO.parent / "shared" / "data" / "mocap-dev" / "manifest.csv"
 ADMIN = "bench-ingest-admin-token-0123456789"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _items(manifest: Path | None, synthetic: int, workdir: Path):
@@ -76,7 +71,7 @@ def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[
         size = sum(
             i.path.stat().st_size + (i.skeleton.stat().st_size if i.skeleton else 0) for i in items
         )
-        port = _free_port()
+        port = free_port()
         env = os.environ | {
             "DATABASE_URL": f"sqlite:///{workdir / 'k.db'}",
             "KINEMETRIC_DATA_DIR": str(workdir / "data"),

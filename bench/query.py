@@ -25,7 +25,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -35,6 +34,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.load import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DIM = 50
@@ -157,17 +158,11 @@ def serve(n: int, port: int, workdir: Path) -> None:
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> dict[str, float]:
     """Latency (sequential) and throughput (threads) of POST /v1/search over HTTP."""
     import httpx
 
-    port = _free_port()
+    port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "bench.query", "--serve", str(n), "--port", str(port)]
         cmd += ["--workdir", tmp]

@@ -13,7 +13,6 @@ import logging
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ import httpx
 import numpy as np
 import pytest
 
+from bench.load import free_port
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
 from tests.reliability.conftest import ADMIN_TOKEN, API_KEY, running_service
@@ -166,12 +166,6 @@ def test_tokens_reach_no_log_no_error_and_no_row(keyed):
     assert ADMIN_TOKEN not in rows and API_KEY not in rows
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 LIMIT = 200_000
 
 
@@ -179,7 +173,7 @@ LIMIT = 200_000
 def server(tmp_path_factory):
     """``kinemetric serve --log-level debug`` with a generated admin token and an API key."""
     tmp = tmp_path_factory.mktemp("serve")
-    port = _free_port()
+    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("KINEMETRIC_")} | {
         "DATABASE_URL": f"sqlite:///{tmp / 'k.db'}",
         "KINEMETRIC_DATA_DIR": str(tmp / "data"),

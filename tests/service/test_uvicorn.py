@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from bench.load import free_port
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
 
@@ -25,16 +25,10 @@ ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("serve")
-    port = _free_port()
+    port = free_port()
     env = os.environ | {
         "DATABASE_URL": f"sqlite:///{tmp / 'k.db'}",
         "KINEMETRIC_DATA_DIR": str(tmp / "data"),

@@ -16,7 +16,6 @@ import contextlib
 import os
 import secrets
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from bench.load import free_port
 from tests.conftest import REPO, skip_or_fail
 
 CHROMIUM = Path(os.environ.get("KINEMETRIC_CHROMIUM", "/usr/bin/chromium"))
@@ -70,12 +70,6 @@ class Server:
         return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 @contextlib.contextmanager
 def running_server(root: Path, **settings: str) -> Iterator[Server]:
     """Run uvicorn on a free port with its data in ``root``; ``settings`` are extra env values.
@@ -98,7 +92,7 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
     from service.db.migrate import upgrade
 
     upgrade(database_url)
-    port = _free_port()
+    port = free_port()
     log = root / "server.log"
     with log.open("wb") as out:
         process = subprocess.Popen(
