@@ -7,6 +7,7 @@ __all__ = [
     "ASFParseError",
     "BVHParseError",
     "C3DParseError",
+    "ClipTooLongError",
     "FormatError",
     "JointArrayParseError",
     "KinemetricError",
@@ -102,6 +103,16 @@ class JointArrayParseError(MotionParseError):
     """A joint-array file (NPZ or JSON) is malformed."""
 
     format_name = "joints"
+
+
+class ClipTooLongError(MotionParseError):
+    """A clip has more frames than the caller allows (``FeatureConfig.max_frames``).
+
+    Its features would need memory in proportion to its frames, so it is refused before they are
+    computed; the message names the limit and the clip's frame count.
+    """
+
+    format_name = "motion"
 
 
 class SkeletonMappingError(MotionParseError):

@@ -1,10 +1,18 @@
 """From a motion file to what ingestion stores per clip (ARCHITECTURE.md "Per-clip features").
 
 ``extract_features`` parses the clip, maps it onto the 15 canonical joints, resamples it to 30 fps
-by frame decimation, computes the raw (body-size scaled) GPD of every kept frame, and keeps two
-things: the VGPD vector and the clip's quantile sketch. Normalisation is a per-feature scale fitted
-later on the sketches (:func:`kinemetric.features.normalize.fit_scale`), so the frames are never
-needed again.
+by frame decimation, computes the raw (body-size scaled) GPD of every kept frame in bounded chunks
+(:mod:`kinemetric.features.stats`), and keeps: the raw vector of the configured clip descriptor
+(:mod:`kinemetric.features.descriptor`), the VGPD, and the clip's quantile sketch. Normalisation is
+a per-feature scale fitted later on the training clips
+(:func:`kinemetric.features.descriptor.fit_descriptor_scale`), so the frames are never needed
+again.
+
+Every clip is checked before its features are computed: joint positions must be finite and within
+:data:`MAX_ABS_POSITION_M` of the origin (a larger value is a corrupt file, not a capture), the clip
+must move (identical frames have no motion, like a single frame), and it must fit the frame budget
+(``FeatureConfig.max_frames``, :class:`~kinemetric.errors.ClipTooLongError`). The stored vector must
+be finite and within float32 range, since the search index holds float32.
 
 Examples
 --------
@@ -24,13 +32,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinemetric.errors import MotionParseError
-from kinemetric.features.gpd import compute_gpd, estimate_body_size
-from kinemetric.features.sketch import compute_sketch
-from kinemetric.features.vgpd import compute_vgpd
+from kinemetric.errors import ClipTooLongError, MotionParseError
+from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, compute_descriptor, get_descriptor
+from kinemetric.features.gpd import estimate_body_size
+from kinemetric.features.stats import frame_statistics
 from kinemetric.io import CanonicalMotion, load_motion, to_canonical
 
 __all__ = [
+    "MAX_ABS_POSITION_M",
     "ClipFeatures",
     "FeatureConfig",
     "canonical_positions",
@@ -44,6 +53,15 @@ Source = str | os.PathLike | bytes | bytearray | memoryview
 # A body size below this (metres) means the mapped joints collapse: body scaling is impossible.
 _MIN_BODY_SIZE_M = 1e-6
 
+#: Largest joint coordinate accepted, in metres (a capture volume is tens of metres; 100 km is a
+#: corrupt or hostile file, and its squares would overflow float32 in the index).
+MAX_ABS_POSITION_M = 1e5
+
+# Largest absolute value of a stored vector: float32's range, with a margin for the scale.
+_MAX_ABS_FEATURE = 1e30
+# A clip whose joints move less than this (metres) over all its frames does not move.
+_MIN_MOTION_M = 1e-9
+
 
 @dataclass(frozen=True)
 class FeatureConfig:
@@ -56,14 +74,31 @@ class FeatureConfig:
         every frame.
     body_scale : bool, default True
         Divide every length feature by the clip's body size H (METHOD.md sec 3).
+    descriptor : str, default DEFAULT_DESCRIPTOR
+        Name of the clip descriptor to compute (:data:`kinemetric.features.descriptor.DESCRIPTORS`).
+    max_frames : int or None, default None
+        Most frames accepted after resampling; a longer clip raises
+        :class:`~kinemetric.errors.ClipTooLongError`. None: no limit.
     """
 
     fps: float = 30.0
     body_scale: bool = True
+    descriptor: str = DEFAULT_DESCRIPTOR
+    max_frames: int | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.fps, int | float) and math.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"fps={self.fps!r} must be a positive finite number")
+        get_descriptor(self.descriptor)  # raises for an unknown name
+        if self.max_frames is not None and not (
+            isinstance(self.max_frames, int) and self.max_frames >= 2
+        ):
+            raise ValueError(f"max_frames={self.max_frames!r} must be an integer >= 2 or None")
+
+    @property
+    def descriptor_key(self) -> str:
+        """``"name@version"`` of the descriptor."""
+        return get_descriptor(self.descriptor).key
 
     def to_dict(self) -> dict[str, object]:
         """Return the fields as a plain dict (for JSON and NPZ metadata)."""
@@ -76,6 +111,11 @@ class ClipFeatures:
 
     Parameters
     ----------
+    descriptor : str
+        Key (``"name@version"``) of the descriptor of ``vector``.
+    vector : ndarray of shape (n_descriptor_features,)
+        float64 raw descriptor vector (:func:`kinemetric.features.descriptor.compute_descriptor`);
+        for ``vgpd`` it equals ``vgpd``.
     vgpd : ndarray of shape (n_features,)
         float64 population variance over time of the raw GPD (body-size scaled when
         ``config.body_scale``), after resampling to ``config.fps``.
@@ -98,6 +138,8 @@ class ClipFeatures:
         Body size H in metres (median over the kept frames), whether or not it was applied.
     """
 
+    descriptor: str
+    vector: np.ndarray
     vgpd: np.ndarray
     sketch: np.ndarray
     n_frames_used: int
@@ -156,24 +198,35 @@ def features_from_canonical(
     canonical : CanonicalMotion
         The clip on the 15 canonical joints (from :func:`kinemetric.io.to_canonical`).
     config : FeatureConfig, optional
-        Resampling and body-size scaling.
+        Resampling, body-size scaling, descriptor and frame budget.
 
     Returns
     -------
     ClipFeatures
-        VGPD, sketch and the clip's metadata.
+        Descriptor vector, VGPD, sketch and the clip's metadata.
 
     Raises
     ------
+    ClipTooLongError
+        When the clip has more than ``config.max_frames`` frames after resampling.
     MotionParseError
-        When the clip has fewer than 2 frames after resampling (a single pose has no motion)
-        or its joints collapse to a point (no body size).
+        When the clip has fewer than 2 frames after resampling (a single pose has no motion), its
+        frames are all the same pose, a joint position is not finite or absurdly far (naming the
+        frame), its joints collapse to a point (no body size), or its vector leaves float32 range.
     """
     source = canonical.source
     where = source.name or "<clip>"
     if canonical.n_frames == 0:
         raise MotionParseError("the clip has no frames", path=where)
-    positions = _resampled(canonical, canonical.fps, config.fps)  # (n_kept, 15, 3)
+    kept = resample_indices(canonical.n_frames, canonical.fps, config.fps)
+    if config.max_frames is not None and kept.size > config.max_frames:
+        raise ClipTooLongError(
+            f"the clip has {kept.size} frames after resampling to {config.fps:g} fps "
+            f"({canonical.n_frames} at {canonical.fps:g} fps); at most {config.max_frames} are "
+            "accepted: cut it into shorter clips",
+            path=where,
+        )
+    positions = canonical.positions[kept]  # (n_kept, 15, 3)
     if positions.shape[0] < 2:  # one pose has no motion: its VGPD would be all zeros
         raise MotionParseError(
             f"the clip has {canonical.n_frames} frame(s) at {canonical.fps:g} fps, "
@@ -181,6 +234,7 @@ def features_from_canonical(
             "least 2",
             path=where,
         )
+    _check_positions(positions, kept, where)
     body_size = estimate_body_size(positions)
     if config.body_scale and not body_size >= _MIN_BODY_SIZE_M:
         raise MotionParseError(
@@ -188,10 +242,25 @@ def features_from_canonical(
             "lengths cannot be body-scaled (map the skeleton with mapping= or turn off body_scale)",
             path=where,
         )
-    gpd = compute_gpd(positions, length_scale_m=body_size if config.body_scale else 1.0)
+    scale = body_size if config.body_scale else 1.0
+    stats = frame_statistics(positions, length_scale_m=scale)
+    kept_fps = min(float(canonical.fps), float(config.fps))
+    desc = get_descriptor(config.descriptor)
+    vector = compute_descriptor(desc, stats, positions, scale, kept_fps)
+    for name, values in (("descriptor", vector), ("VGPD", stats.variance)):
+        bad = ~(np.abs(values) <= _MAX_ABS_FEATURE)  # also catches NaN
+        if bad.any():
+            raise MotionParseError(
+                f"the clip's {name} has {int(bad.sum())} value(s) that are not finite or beyond "
+                f"{_MAX_ABS_FEATURE:g} (feature {int(np.argmax(bad))}): the joint positions are "
+                "inconsistent",
+                path=where,
+            )
     return ClipFeatures(
-        vgpd=compute_vgpd(gpd),
-        sketch=compute_sketch(gpd),
+        descriptor=desc.key,
+        vector=vector,
+        vgpd=stats.variance,
+        sketch=stats.sketch,
         n_frames_used=int(positions.shape[0]),
         frames=canonical.n_frames,
         fps=float(canonical.fps),
@@ -200,6 +269,27 @@ def features_from_canonical(
         source_joints=source.n_joints,
         body_size_m=float(body_size),
     )
+
+
+def _check_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> None:
+    """Refuse non-finite or absurd joint positions (naming the file's frame) and still clips."""
+    bad = ~(np.abs(positions) <= MAX_ABS_POSITION_M)  # (n, 15, 3); NaN compares False
+    if bad.any():
+        i = int(np.argmax(bad.any(axis=(1, 2))))
+        value = float(positions[i][bad[i]][0])
+        raise MotionParseError(
+            f"a joint position is {value:g} m, which is not finite or beyond "
+            f"{MAX_ABS_POSITION_M:g} m from the origin: the file is corrupt",
+            path=where,
+            frame=int(kept[i]),
+        )
+    spread = positions.max(axis=0) - positions.min(axis=0)  # (15, 3)
+    if not float(spread.max()) > _MIN_MOTION_M:
+        raise MotionParseError(
+            f"all {positions.shape[0]} frames hold the same pose: a still clip has no motion to "
+            "describe (a motion needs at least 2 different frames)",
+            path=where,
+        )
 
 
 def _load_canonical(

@@ -45,7 +45,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 _DETAILS_FILE = "clip_details.csv"
 
 
@@ -58,6 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         The ``kinemetric`` command's subparsers.
     """
     from kinemetric.evaluate.experiment import METHODS
+    from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, DESCRIPTORS
 
     p = subparsers.add_parser(
         "evaluate",
@@ -93,6 +94,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=(
             "learner parameters, METHOD.key=value[,...] (values parsed as JSON when they can be) "
             'or a JSON object {"METHOD": {"key": value}}; repeatable'
+        ),
+    )
+    p.add_argument(
+        "--descriptor",
+        choices=sorted(DESCRIPTORS),
+        default=DEFAULT_DESCRIPTOR,
+        help=(
+            f"clip descriptor every method is fitted on (default {DEFAULT_DESCRIPTOR}; vgpd is "
+            "the paper's; b1_relational and vjrd_afs always use the VGPD)"
         ),
     )
     p.add_argument(
@@ -170,6 +180,9 @@ def run(args: argparse.Namespace) -> int:
         feature_options = parse_params([f"features.{o}" for o in args.feature_option]).get(
             "features", {}
         )
+        if "descriptor" in feature_options and feature_options["descriptor"] != args.descriptor:
+            raise ValueError("give the descriptor with --descriptor, not --feature-option")
+        feature_options["descriptor"] = args.descriptor
         out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
         cache = args.features_cache or out / "features.npz"
@@ -218,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         "transductive": bool(args.transductive),
         "query_fraction": args.query_fraction,
         "feature_options": feature_options,
+        "descriptor": data.descriptor,
         "feature_norm": args.feature_norm,
         "blas_threads": args.blas_threads,
         "splits": [{"seed": s.seed, **s.describe()} for s in splits],
@@ -404,6 +418,8 @@ def load_feature_set(
         labels=labels,
         sources=read_sources(manifest, rows, source_from=source_from),
         paths=np.array([r["path"] for r in rows]),
+        vectors=np.asarray(arrays["vectors"], dtype=np.float64),
+        descriptor=str(arrays["descriptor"]),
     )
 
 
@@ -420,7 +436,7 @@ def _extract(manifest: Path, options: Mapping[str, Any], *, progress: bool) -> d
 
     config = _feature_config(options)
     clips = read_manifest(manifest)
-    vgpd, sketch, n_frames = [], [], []
+    vgpd, vectors, sketch, n_frames = [], [], [], []
     for clip in tqdm(clips, desc="features", unit="clip", disable=not progress):
         try:
             feats = extract_features(
@@ -429,10 +445,13 @@ def _extract(manifest: Path, options: Mapping[str, Any], *, progress: bool) -> d
         except KinemetricError as exc:
             raise KinemetricError(f"{manifest}: clip {clip.path}: {exc}") from exc
         vgpd.append(feats.vgpd)
+        vectors.append(feats.vector)
         sketch.append(feats.sketch)
         n_frames.append(feats.n_frames_used)
     return {
         "vgpd": np.stack(vgpd).astype(np.float64),
+        "vectors": np.stack(vectors).astype(np.float64),
+        "descriptor": np.array(config.descriptor_key),
         "sketch": np.stack(sketch),
         "n_frames_used": np.asarray(n_frames, dtype=np.int64),
         "labels": np.array([c.label for c in clips]),

@@ -1,26 +1,31 @@
-"""``kinemetric features``: VGPD features of one clip, or of every clip of a manifest.
+"""``kinemetric features``: the clip descriptor of one clip, or of every clip of a manifest.
 
 ::
 
     kinemetric features walk.bvh
     kinemetric features HDM_bd_walk_001_120.amc --skeleton HDM_bd.asf --json
-    kinemetric features --manifest clips.csv --out features.npz --jobs 2
+    kinemetric features --manifest clips.csv --out features.npz --jobs 2 --descriptor vgpd
 
-One file prints its frames, frame rate, the number of features and a per-block summary of the VGPD
-vector; with ``--json`` exactly ``{"frames", "fps", "dims", "vgpd"}`` (``vgpd``: 1683 floats). A
-file that cannot be read prints its error on stderr and exits with 1.
+``--descriptor NAME`` picks the clip descriptor (:mod:`kinemetric.features.descriptor`; default
+``motion``, ``vgpd`` is the paper's). One file prints its frames, frame rate, the descriptor, the
+number of features and a per-block summary of the vector; with ``--json`` exactly
+``{"frames", "fps", "descriptor", "dims", "vector", "vgpd"}`` (``vector``: ``dims`` floats, the raw
+descriptor; ``vgpd``: 1683 floats). A file that cannot be read prints its error on stderr and exits
+with 1.
 
 A manifest is a CSV with the columns ``path`` and ``label`` (and optionally ``skeleton``, the ASF
 of an AMC clip, and ``format``); paths are relative to the manifest's folder. Every clip is
 featurised (in ``--jobs`` worker processes), with a progress bar on stderr, and the NPZ written to
 ``--out`` holds, row for row over the clips that succeeded:
 
-``vgpd`` (n_clips, 1683) float64, ``sketch`` (n_clips, n_levels, 1683) float32, ``n_frames_used``,
-``frames``, ``fps``, ``body_size_m``, ``formats``, ``labels`` and ``paths`` (as the manifest
-writes them), plus ``levels`` (the sketch levels), ``config`` (the FeatureConfig as JSON) and
-``failed`` (paths of the clips that failed). Clips that fail are listed on stderr with their error
-and the exit code is 1, but the others are still written. A manifest that cannot be used (missing
-file, missing columns, a listed file that does not exist) exits with 2 before any work.
+``vectors`` (n_clips, dims) float64 raw descriptor vectors, ``descriptor`` (its key, e.g.
+``motion@1``), ``vgpd`` (n_clips, 1683) float64, ``sketch`` (n_clips, n_levels, 1683) float32,
+``n_frames_used``, ``frames``, ``fps``, ``body_size_m``, ``formats``, ``labels`` and ``paths`` (as
+the manifest writes them), plus ``levels`` (the sketch levels), ``config`` (the FeatureConfig as
+JSON) and ``failed`` (paths of the clips that failed). Clips that fail are listed on stderr with
+their error and the exit code is 1, but the others are still written. A manifest that cannot be
+used (missing file, missing columns, a listed file that does not exist) exits with 2 before any
+work.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from kinemetric.errors import KinemetricError
+from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, DESCRIPTORS
 
 __all__ = ["ManifestError", "ManifestRow", "read_manifest", "register", "run"]
 
@@ -105,6 +111,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-body-scale", action="store_true", help="keep lengths in metres (no body scaling)"
     )
+    p.add_argument(
+        "--descriptor",
+        choices=sorted(DESCRIPTORS),
+        default=DEFAULT_DESCRIPTOR,
+        help=f"clip descriptor (default {DEFAULT_DESCRIPTOR}; vgpd is the paper's VGPD)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(func=run)
 
@@ -128,7 +140,9 @@ def run(args: argparse.Namespace) -> int:
         _err("kinemetric features: give either FILE or --manifest CSV")
         return 2
     try:
-        config = FeatureConfig(fps=args.target_fps, body_scale=not args.no_body_scale)
+        config = FeatureConfig(
+            fps=args.target_fps, body_scale=not args.no_body_scale, descriptor=args.descriptor
+        )
     except ValueError as err:
         _err(f"kinemetric features: {err}")
         return 2
@@ -165,7 +179,9 @@ def _run_one(args: argparse.Namespace, config) -> int:
         payload = {
             "frames": features.frames,
             "fps": features.fps,
-            "dims": int(features.vgpd.shape[0]),
+            "descriptor": features.descriptor,
+            "dims": int(features.vector.shape[0]),
+            "vector": features.vector.tolist(),
             "vgpd": features.vgpd.tolist(),
         }
         sys.stdout.write(json.dumps(payload) + "\n")
@@ -175,6 +191,7 @@ def _run_one(args: argparse.Namespace, config) -> int:
 
 
 def _summary(path: Path, features, config) -> str:
+    from kinemetric.features.descriptor import get_descriptor
     from kinemetric.features.gpd import BLOCK_OFFSETS
 
     unit = "H^2" if config.body_scale else "m^2"
@@ -186,10 +203,18 @@ def _summary(path: Path, features, config) -> str:
         f"frames used: {features.n_frames_used} (at {config.fps:g} fps)",
         f"body size:   {features.body_size_m:.3f} m"
         + ("" if config.body_scale else " (not applied)"),
-        f"dims:        {features.vgpd.shape[0]}",
-        "raw VGPD per block (mean / max; lengths in "
-        f"{unit}, directions unitless, angles in rad^2):",
+        f"descriptor:  {features.descriptor}",
+        f"dims:        {features.vector.shape[0]}",
+        "descriptor blocks (mean / max of the raw values):",
     ]
+    for name, sl in get_descriptor(features.descriptor).block_slices().items():
+        block = features.vector[sl]
+        count = sl.stop - sl.start
+        lines.append(f"  {name:<11} {count:>4}  {block.mean():.4g} / {block.max():.4g}")
+    lines.append(
+        f"raw VGPD per GPD family (mean / max; lengths in {unit}, directions unitless, angles "
+        "in rad^2):"
+    )
     for name, (off, count) in BLOCK_OFFSETS.items():
         block = features.vgpd[off : off + count]
         lines.append(f"  {name:<5} {count:>4}  {block.mean():.4g} / {block.max():.4g}")
@@ -311,11 +336,15 @@ def _run_manifest(rows: list[ManifestRow], out: Path, config, *, jobs: int, prog
 
 
 def _write_npz(out: Path, rows, feats, config, errors: dict[int, str], all_rows) -> None:
+    from kinemetric.features.descriptor import get_descriptor
     from kinemetric.features.gpd import N_GPD_FEATURES
     from kinemetric.features.sketch import SKETCH_LEVELS
 
     n = len(feats)
+    dims = get_descriptor(config.descriptor).n_features
     arrays = {
+        "vectors": np.stack([f.vector for f in feats]) if n else np.zeros((0, dims)),
+        "descriptor": np.array(config.descriptor_key),
         "vgpd": np.stack([f.vgpd for f in feats]) if n else np.zeros((0, N_GPD_FEATURES)),
         "sketch": (
             np.stack([f.sketch for f in feats])

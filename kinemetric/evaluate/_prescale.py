@@ -1,13 +1,16 @@
 """Fit the normalisation scale once and share it between the fits that use the same clips.
 
 Every learner learns its ``feature_scale_`` in ``fit`` from the training clips' sketches
-(``norm="global_robust"``). That merge of sketches is the most expensive step of a fit at the
-dev set's size (seconds) and of a library of a thousand clips (tens of seconds), and it is the same
-for every method and configuration fitted on the same clips. So the evaluation computes it once per
-clip set and norm with :func:`kinemetric.learn.fit_feature_scale` and fits the learners on
+(``norm="global_robust"``), for the VGPD; a richer clip descriptor needs the scale of
+:func:`kinemetric.features.descriptor.fit_descriptor_scale`, which only this pre-scaling applies.
+That merge of sketches is the most expensive step of a fit at the dev set's size (seconds) and of
+a library of a thousand clips (tens of seconds), and it is the same for every method and
+configuration fitted on the same clips. So the evaluation computes it once per clip set and norm
+with :func:`~kinemetric.features.descriptor.fit_descriptor_scale` and fits the learners on
 ``X * scale`` with ``norm="none"``, which gives bit-identical embeddings: the learner would
-compute ``X * scale`` itself. Only fits whose models are thrown away after scoring use this; a model
-that is kept is fitted the ordinary way, so its ``feature_scale_`` is stored with it.
+compute ``X * scale`` itself. A model that is kept (the training job's refit) is fitted the same way
+and then carries the scale: :meth:`FitInputs.adopt` sets its ``feature_scale_`` to ``scale``, so
+``transform`` takes raw descriptor vectors.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from kinemetric.learn import fit_feature_scale, make_learner
+from kinemetric.features.descriptor import Descriptor, fit_descriptor_scale, get_descriptor
+from kinemetric.learn import make_learner
 
 __all__ = ["FitInputs", "ScaleCache"]
 
@@ -31,7 +35,7 @@ class FitInputs:
     Attributes
     ----------
     X : ndarray of shape (n_clips, n_features)
-        Training VGPD, pre-scaled when ``scale`` is set.
+        Training descriptor vectors, pre-scaled when ``scale`` is set.
     params : dict
         Learner parameters (``norm="none"`` when pre-scaled).
     frame_sketches, frame_counts : ndarray or None
@@ -52,7 +56,7 @@ class FitInputs:
         Parameters
         ----------
         X : ndarray of shape (n_clips, n_features)
-            Raw VGPD.
+            Raw descriptor vectors.
 
         Returns
         -------
@@ -61,6 +65,27 @@ class FitInputs:
         X = np.asarray(X, dtype=np.float64)
         return X if self.scale is None else X * self.scale
 
+    def adopt(self, estimator: Any, norm: str | None) -> Any:
+        """Make an estimator fitted on these inputs embed raw vectors itself.
+
+        Parameters
+        ----------
+        estimator : fitted learner
+            Fitted on ``self.X`` with ``self.params``.
+        norm : str or None
+            The norm the caller asked for, restored in the estimator's parameters.
+
+        Returns
+        -------
+        estimator
+            The same object, with ``feature_scale_`` multiplied by ``scale``.
+        """
+        if self.scale is not None:
+            estimator.feature_scale_ = np.asarray(estimator.feature_scale_) * self.scale
+            if norm is not None:
+                estimator.set_params(norm=norm)
+        return estimator
+
 
 class ScaleCache:
     """Normalisation scales of one set of training clips, by norm mode.
@@ -68,11 +93,13 @@ class ScaleCache:
     Parameters
     ----------
     X : ndarray of shape (n_clips, n_features)
-        Raw VGPD of the clips the learners are fitted on.
-    frame_sketches : ndarray of shape (n_clips, n_levels, n_features) or None
-        Their sketches.
+        Raw descriptor vectors of the clips the learners are fitted on.
+    frame_sketches : ndarray of shape (n_clips, n_levels, 1683) or None
+        Their GPD sketches.
     frame_counts : ndarray of shape (n_clips,) or None
         Frames behind each sketch.
+    descriptor : str or Descriptor, default "vgpd"
+        The descriptor of ``X`` (:func:`kinemetric.features.descriptor.fit_descriptor_scale`).
     """
 
     def __init__(
@@ -80,7 +107,9 @@ class ScaleCache:
         X: NDArray[np.float64],
         frame_sketches: NDArray | None,
         frame_counts: NDArray | None,
+        descriptor: str | Descriptor = "vgpd",
     ) -> None:
+        self.descriptor = get_descriptor(descriptor)
         self.X = X
         self.frame_sketches = frame_sketches
         self.frame_counts = frame_counts
@@ -114,14 +143,14 @@ class ScaleCache:
         Parameters
         ----------
         norm : str
-            A norm mode of :func:`kinemetric.learn.fit_feature_scale`.
+            A norm mode of :func:`kinemetric.features.descriptor.fit_descriptor_scale`.
 
         Returns
         -------
         ndarray of shape (n_features,)
         """
         if norm not in self._scales:
-            self._scales[norm] = fit_feature_scale(
-                self.X, norm, self.frame_sketches, self.frame_counts
+            self._scales[norm] = fit_descriptor_scale(
+                self.descriptor, self.X, self.frame_sketches, self.frame_counts, norm
             )
         return self._scales[norm]

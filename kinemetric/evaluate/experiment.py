@@ -56,6 +56,12 @@ METHODS: tuple[str, ...] = (
     "lda",
 )
 SELECTED = "selected"  # the training job's choice: fit_with_validation, Euclidean if it loses
+#: Baselines defined on GPD feature blocks: they always run on the VGPD.
+VGPD_ONLY: frozenset[str] = frozenset({"b1_relational", "vjrd_afs"})
+
+
+def _scale_cache(data: FeatureSet, idx: NDArray) -> ScaleCache:
+    return ScaleCache(data.X[idx], data.sketch[idx], data.n_frames[idx], data.descriptor)
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,8 +70,9 @@ class FeatureSet:
 
     Attributes
     ----------
-    vgpd : ndarray of shape (n_clips, n_features)
-        Raw VGPD of every clip.
+    vgpd : ndarray of shape (n_clips, 1683)
+        Raw VGPD of every clip (what the VGPD-specific baselines ``b1_relational`` and
+        ``vjrd_afs`` use, whatever the descriptor).
     sketch : ndarray of shape (n_clips, n_levels, n_features)
         Per-clip quantile sketches of the raw GPD (for the normalisation scale).
     n_frames : ndarray of shape (n_clips,)
@@ -76,6 +83,10 @@ class FeatureSet:
         Collection each clip comes from (for per-source and within-source figures).
     paths : ndarray of str, shape (n_clips,)
         Where each clip was read from.
+    vectors : ndarray of shape (n_clips, n_descriptor_features) or None
+        Raw descriptor vectors of every clip; None means the VGPD itself (``descriptor`` vgpd).
+    descriptor : str
+        Key of the descriptor of ``vectors``.
     """
 
     vgpd: NDArray[np.float64]
@@ -84,6 +95,13 @@ class FeatureSet:
     labels: NDArray[np.str_]
     sources: NDArray[np.str_]
     paths: NDArray[np.str_]
+    vectors: NDArray[np.float64] | None = None
+    descriptor: str = "vgpd@1"
+
+    @property
+    def X(self) -> NDArray[np.float64]:
+        """The descriptor vectors the learners are fitted on."""
+        return self.vgpd if self.vectors is None else self.vectors
 
     @property
     def n_clips(self) -> int:
@@ -95,13 +113,22 @@ class FeatureSet:
 
         Each clip's GPD is rescaled by its own min/max (sketch levels 0 and -1), so its variance
         describes only the shape of each feature's time course. The paper-literal ablation: fit
-        the learners on it with ``norm="none"``.
+        the learners on it with ``norm="none"``. Defined for the ``vgpd`` descriptor only.
 
         Returns
         -------
         FeatureSet
+
+        Raises
+        ------
+        ValueError
+            For another descriptor.
         """
-        return dataclasses.replace(self, vgpd=per_clip_vgpd(self.vgpd, self.sketch))
+        if not self.descriptor.startswith("vgpd@"):
+            raise ValueError(
+                f"per-clip normalisation is defined for the vgpd descriptor, not {self.descriptor}"
+            )
+        return dataclasses.replace(self, vgpd=per_clip_vgpd(self.vgpd, self.sketch), vectors=None)
 
 
 @dataclass(frozen=True)
@@ -199,8 +226,11 @@ def run_method(
     classes, codes = encode_labels(data.labels)
     fit_idx = split.training_indices(transductive=transductive)
     y = split.training_targets(codes, transductive=transductive)
-    if scales is None:
+    X = data.vgpd if spec.learner in VGPD_ONLY else data.X
+    if spec.learner in VGPD_ONLY:  # its feature blocks index the VGPD
         scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
+    elif scales is None:
+        scales = _scale_cache(data, fit_idx)
     details: dict[str, Any] = {}
     if spec.learner != SELECTED:
         fit_in = scales.fit_inputs(spec.learner, spec.params)  # shared scale: not timed
@@ -213,8 +243,8 @@ def run_method(
             fit_in.X, y, frame_sketches=fit_in.frame_sketches, frame_counts=fit_in.frame_counts
         )
     fit_seconds = time.perf_counter() - start
-    q_in = fit_in.prepare(data.vgpd[split.query])
-    d_in = fit_in.prepare(data.vgpd[split.database])
+    q_in = fit_in.prepare(X[split.query])
+    d_in = fit_in.prepare(X[split.database])
     if isinstance(estimator, MahalanobisMixin):  # Euclidean after an embedding
         Q, D = estimator.transform(q_in), estimator.transform(d_in)
         distances = cdist(Q, D, "sqeuclidean")  # pairwise: identical rows tie exactly
@@ -257,7 +287,7 @@ def _fit_selected(
     ``semi_supervised``.
     """
     fit_in = scales.fit_inputs(DEFAULT_LEARNER, spec.params)
-    result = fit_with_validation(fit_in.X, y, params=fit_in.params)
+    result = fit_with_validation(fit_in.X, y, params=fit_in.params, descriptor=scales.descriptor)
     details = {
         "chosen": result.params,
         "beats_euclidean": result.beats_euclidean,
@@ -311,7 +341,7 @@ def run_evaluation(
         splits.append(split)
         log.info("seed %d: %s", seed, split.describe())
         fit_idx = split.training_indices(transductive=transductive)
-        scales = ScaleCache(data.vgpd[fit_idx], data.sketch[fit_idx], data.n_frames[fit_idx])
+        scales = _scale_cache(data, fit_idx)
         for spec in specs:
             result = run_method(spec, data, split, transductive=transductive, scales=scales)
             log.info(

@@ -37,6 +37,7 @@ from sklearn.utils import check_random_state
 from kinemetric.errors import KinemetricError
 from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
+from kinemetric.features.descriptor import get_descriptor
 from kinemetric.learn import make_learner
 
 __all__ = [
@@ -99,7 +100,8 @@ class SelectionResult:
     Attributes
     ----------
     estimator : estimator
-        The chosen configuration refitted on every clip; ``transform`` embeds VGPD vectors.
+        The chosen configuration refitted on every clip; ``transform`` embeds raw descriptor
+        vectors (its ``feature_scale_`` includes the descriptor's normalisation).
     params : dict
         The parameters the estimator was built with (grid entry, then user overrides).
     metrics : dict
@@ -109,12 +111,15 @@ class SelectionResult:
         ``loses_to_euclidean`` (below it: do not activate), ``margin_over_euclidean``, the
         selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
         over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
-        ``n_fit`` counts. Plain Python values, JSON-ready.
+        ``n_fit`` counts, and the ``descriptor`` key. Plain Python values, JSON-ready.
+    descriptor : str
+        Key (``"name@version"``) of the descriptor the estimator embeds.
     """
 
     estimator: Any
     params: dict[str, Any]
     metrics: dict[str, Any] = field(default_factory=dict)
+    descriptor: str = "vgpd@1"
 
     @property
     def beats_euclidean(self) -> bool:
@@ -215,18 +220,20 @@ def fit_with_validation(
     progress: Progress | None = None,
     learner: str = DEFAULT_LEARNER,
     rule: str = "one_se",
+    descriptor: str = "vgpd",
 ) -> SelectionResult:
     """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
 
     Parameters
     ----------
     X : array-like of shape (n_clips, n_features)
-        Raw VGPD of every training clip.
+        Raw descriptor vectors of every training clip.
     y : array-like, shape (n_clips,)
         Labels, ``-1`` (or ``"-1"``) for unlabeled clips.
-    frame_sketches : array-like of shape (n_clips, n_levels, n_features), optional
-        Per-clip quantile sketches; when given, the learners fit their normalisation scale on the
-        clips they are fitted on (``global_robust``); when None, ``X`` is taken as normalised.
+    frame_sketches : array-like of shape (n_clips, n_levels, 1683), optional
+        Per-clip GPD quantile sketches; when given, the normalisation scale is fitted on the
+        clips each model is fitted on (``global_robust``); when None, the GPD blocks of ``X`` are
+        taken as normalised.
     frame_counts : array-like of shape (n_clips,), optional
         Frames behind each sketch (weights of the merged percentiles).
     params : mapping, optional
@@ -246,6 +253,9 @@ def fit_with_validation(
         (preferred) configuration unless the best one beats it by more than one standard error of
         their per-query differences: with a few dozen validation queries, the plain maximum mostly
         picks noise (RESULTS.md, "Model selection").
+    descriptor : str, default="vgpd"
+        Name or key of the descriptor of ``X``
+        (:func:`kinemetric.features.descriptor.fit_descriptor_scale` gives the scale).
 
     Returns
     -------
@@ -281,6 +291,7 @@ def fit_with_validation(
         X[fit_idx],
         None if sketches is None else sketches[fit_idx],
         None if counts is None else counts[fit_idx],
+        descriptor,
     )
 
     def _fit_and_score(name: str, cfg: dict[str, Any], step: int) -> tuple[RetrievalScores, float]:
@@ -330,9 +341,10 @@ def fit_with_validation(
     chosen = {**dict(grid[best]), **user}
     start = time.perf_counter()
     refit_params = _with_progress(learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps)
-    estimator = make_learner(learner, **refit_params).fit(
-        X, y, frame_sketches=sketches, frame_counts=counts
-    )
+    # The refit on every clip: the same pre-scaling, then the scale moves into the model.
+    final = ScaleCache(X, sketches, counts, descriptor).fit_inputs(learner, refit_params)
+    estimator = make_learner(learner, **final.params).fit(final.X, y)
+    final.adopt(estimator, refit_params.get("norm", make_learner(learner).get_params()["norm"]))
     if "progress" in refit_params:
         estimator.set_params(progress=None)  # the stored model keeps no callback
     refit_s = time.perf_counter() - start
@@ -365,7 +377,13 @@ def fit_with_validation(
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
     }
-    return SelectionResult(estimator=estimator, params=_jsonable(chosen), metrics=metrics)
+    metrics["descriptor"] = get_descriptor(descriptor).key
+    return SelectionResult(
+        estimator=estimator,
+        params=_jsonable(chosen),
+        metrics=metrics,
+        descriptor=get_descriptor(descriptor).key,
+    )
 
 
 def _monotone(progress: Progress | None) -> Progress:

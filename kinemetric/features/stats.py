@@ -1,0 +1,185 @@
+"""Per-clip statistics of the per-frame GPD, computed in bounded memory.
+
+Every clip descriptor of :mod:`kinemetric.features.descriptor` needs only a few summaries of the
+per-frame GPD: its mean and variance over time, the means over the segments of a temporal pyramid,
+and the quantile sketch that the normalisation merges (:mod:`kinemetric.features.sketch`). The GPD
+itself is 1683 float64 values a frame, 13 KB, so a long clip (or a small crafted file that asks
+for millions of frames) must never hold it whole. :func:`frame_statistics` therefore computes the
+GPD in chunks of ``chunk_frames`` frames and merges the chunks' sums:
+
+- the variance by Chan's pairwise update (each chunk's mean and centred sum of squares), so a large
+  offset cancels no digits;
+- the segment means by summing each chunk's rows into the segments they fall in;
+- the sketch from at most ``sketch_frames`` evenly spaced frames when the clip is longer (exact
+  quantiles of those frames; the sketch's accuracy is then that of a sample of ``sketch_frames``
+  frames, far below the 33-level grid's own resolution for the normalisation's 0.1/99.9
+  percentiles).
+
+A clip of at most ``chunk_frames`` frames (every clip of the dev set) is computed in one piece,
+exactly as :func:`~kinemetric.features.vgpd.compute_vgpd` and
+:func:`~kinemetric.features.sketch.compute_sketch` compute it. GPD falls back to the previous
+frame's heading or plane normal where a frame's own is degenerate (a straight arm has no arm
+plane), so each chunk is computed with :data:`LOOKBACK_FRAMES` frames of the previous one in front:
+the result differs from one piece only where a heading or a plane stays degenerate for longer than
+that (and then by the choice of fallback frame).
+
+Peak memory is about ``8 * 1683 * (chunk_frames + sketch_frames)`` bytes (55 MB + 110 MB at the
+defaults), whatever the clip's length.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinemetric.features.gpd import N_GPD_FEATURES, compute_gpd
+from kinemetric.features.sketch import compute_sketch
+from kinemetric.features.vgpd import compute_vgpd
+
+__all__ = [
+    "CHUNK_FRAMES",
+    "LOOKBACK_FRAMES",
+    "PYRAMID_LEVELS",
+    "SKETCH_FRAMES",
+    "FrameStatistics",
+    "frame_statistics",
+    "pyramid_edges",
+]
+
+#: Frames of GPD computed at a time (55 MB of float64).
+CHUNK_FRAMES = 4096
+#: Frames of the previous chunk recomputed before each chunk (the degenerate-frame fallbacks).
+LOOKBACK_FRAMES = 256
+#: Frames behind the sketch of a longer clip (evenly spaced).
+SKETCH_FRAMES = 8192
+#: Segments per level of the temporal pyramid: the clip in halves, then in thirds.
+PYRAMID_LEVELS: tuple[int, ...] = (2, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameStatistics:
+    """Summaries over time of a clip's per-frame GPD.
+
+    Attributes
+    ----------
+    n_frames : int
+        Frames summarised.
+    mean : ndarray of shape (1683,)
+        float64 mean over frames.
+    variance : ndarray of shape (1683,)
+        float64 population variance over frames (the VGPD).
+    segment_means : ndarray of shape (sum(PYRAMID_LEVELS), 1683)
+        float64 mean over the frames of each pyramid segment, level by level, in time order
+        (:func:`pyramid_edges`).
+    sketch : ndarray of shape (n_levels, 1683)
+        float32 per-feature quantiles (:func:`~kinemetric.features.sketch.compute_sketch`).
+    """
+
+    n_frames: int
+    mean: np.ndarray
+    variance: np.ndarray
+    segment_means: np.ndarray
+    sketch: np.ndarray
+
+
+def pyramid_edges(n_frames: int, levels: tuple[int, ...] = PYRAMID_LEVELS) -> list[tuple[int, int]]:
+    """Frame ranges ``[start, stop)`` of the temporal pyramid's segments.
+
+    Parameters
+    ----------
+    n_frames : int
+        Frames in the clip, ``>= 1``.
+    levels : tuple of int, default PYRAMID_LEVELS
+        Segments per level.
+
+    Returns
+    -------
+    list of (int, int)
+        ``sum(levels)`` ranges, level by level; each level splits ``[0, n_frames)`` into near-equal
+        parts, and a part is never empty (a clip shorter than a level's count repeats frames).
+
+    Examples
+    --------
+    >>> pyramid_edges(6)
+    [(0, 3), (3, 6), (0, 2), (2, 4), (4, 6)]
+    >>> pyramid_edges(2, (3,))
+    [(0, 1), (0, 1), (1, 2)]
+    """
+    if n_frames < 1:
+        raise ValueError(f"n_frames={n_frames!r} must be >= 1")
+    out = []
+    for count in levels:
+        edges = np.floor(np.linspace(0, n_frames, count + 1) + 0.5).astype(int)
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            a = min(int(a), n_frames - 1)
+            out.append((a, max(int(b), a + 1)))
+    return out
+
+
+def frame_statistics(
+    positions: np.ndarray,
+    length_scale_m: float = 1.0,
+    *,
+    chunk_frames: int = CHUNK_FRAMES,
+    sketch_frames: int = SKETCH_FRAMES,
+    levels: tuple[int, ...] = PYRAMID_LEVELS,
+) -> FrameStatistics:
+    """Compute the GPD of every frame in chunks and keep only its summaries.
+
+    Parameters
+    ----------
+    positions : ndarray of shape (n_frames, 15, 3)
+        Canonical joint positions in metres, Y-up, ``n_frames >= 1``.
+    length_scale_m : float, default 1.0
+        Lengths are divided by it (the body size H for body-size scaling).
+    chunk_frames : int, default CHUNK_FRAMES
+        Frames of GPD held at a time.
+    sketch_frames : int, default SKETCH_FRAMES
+        Most frames behind the sketch.
+    levels : tuple of int, default PYRAMID_LEVELS
+        Segments per pyramid level.
+
+    Returns
+    -------
+    FrameStatistics
+    """
+    p = np.asarray(positions, dtype=np.float64)
+    n = p.shape[0]
+    if n < 1:
+        raise ValueError("positions has no frames")
+    if chunk_frames < 1 or sketch_frames < 1:
+        raise ValueError("chunk_frames and sketch_frames must be >= 1")
+    segments = pyramid_edges(n, levels)
+    if n <= chunk_frames:  # one piece: exactly compute_vgpd and compute_sketch
+        gpd = compute_gpd(p, length_scale_m=length_scale_m)
+        seg = np.stack([gpd[a:b].mean(axis=0) for a, b in segments])
+        return FrameStatistics(n, gpd.mean(axis=0), compute_vgpd(gpd), seg, compute_sketch(gpd))
+
+    mean = np.zeros(N_GPD_FEATURES)
+    m2 = np.zeros(N_GPD_FEATURES)
+    seg_sum = np.zeros((len(segments), N_GPD_FEATURES))
+    seen = 0
+    for start in range(0, n, chunk_frames):
+        stop = min(start + chunk_frames, n)
+        # Each chunk starts LOOKBACK frames early, so that a frame whose heading or plane is
+        # degenerate takes its fallback from the frames before it, as in one piece.
+        first = max(start - LOOKBACK_FRAMES, 0)
+        gpd = compute_gpd(p[first:stop], length_scale_m=length_scale_m)[start - first :]
+        k = stop - start
+        chunk_mean = gpd.mean(axis=0)
+        chunk_m2 = compute_vgpd(gpd) * k
+        delta = chunk_mean - mean
+        total = seen + k
+        mean += delta * (k / total)
+        m2 += chunk_m2 + delta * delta * (seen * k / total)
+        seen = total
+        for i, (a, b) in enumerate(segments):
+            lo, hi = max(a, start), min(b, stop)
+            if lo < hi:
+                seg_sum[i] += gpd[lo - start : hi - start].sum(axis=0)
+        del gpd
+    sizes = np.array([b - a for a, b in segments], dtype=np.float64)
+    keep = np.unique(np.floor(np.linspace(0, n - 1, min(n, sketch_frames)) + 0.5).astype(np.intp))
+    sketch = compute_sketch(compute_gpd(p[keep], length_scale_m=length_scale_m))
+    return FrameStatistics(n, mean, m2 / n, seg_sum / sizes[:, None], sketch)
