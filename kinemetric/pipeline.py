@@ -36,15 +36,17 @@ from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, compute_descriptor, get_descriptor
 from kinemetric.features.gpd import estimate_body_size
 from kinemetric.features.stats import frame_statistics
-from kinemetric.io import CanonicalMotion, load_motion, to_canonical
+from kinemetric.io import CanonicalMotion, load_motion, sniff_format, to_canonical
 
 __all__ = [
     "MAX_ABS_POSITION_M",
+    "MAX_DECIMATION",
     "ClipFeatures",
     "FeatureConfig",
     "canonical_positions",
     "extract_features",
     "features_from_canonical",
+    "frames_upper_bound",
     "resample_indices",
 ]
 
@@ -59,6 +61,10 @@ MAX_ABS_POSITION_M = 1e5
 
 # Largest absolute value of a stored vector: float32's range, with a margin for the scale.
 _MAX_ABS_FEATURE = 1e30
+#: With ``FeatureConfig.max_frames`` set, a text file holding more than ``max_frames`` times this
+#: many frames is refused before parsing (a 120 fps file decimated to 30 fps keeps every 4th).
+MAX_DECIMATION = 4
+
 # A clip whose joints move less than this (metres) over all its frames does not move.
 _MIN_MOTION_M = 1e-9
 
@@ -78,7 +84,9 @@ class FeatureConfig:
         Name of the clip descriptor to compute (:data:`kinemetric.features.descriptor.DESCRIPTORS`).
     max_frames : int or None, default None
         Most frames accepted after resampling; a longer clip raises
-        :class:`~kinemetric.errors.ClipTooLongError`. None: no limit.
+        :class:`~kinemetric.errors.ClipTooLongError`, and :func:`extract_features` refuses a BVH
+        or AMC file that can hold more than ``MAX_DECIMATION * max_frames`` frames before parsing
+        it (:func:`frames_upper_bound`), so that memory stays bounded. None: no limit.
     """
 
     fps: float = 30.0
@@ -292,6 +300,36 @@ def _check_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> Non
         )
 
 
+def frames_upper_bound(data: bytes, format: str | None = None) -> int | None:
+    """Most frames a motion file's bytes can hold, counted without parsing them.
+
+    Text formats can spend as little as two bytes a frame (a one-channel skeleton), so a small
+    file can ask for millions of frames, each of which the reader turns into a pose of every joint.
+    This bound lets a caller refuse such a file before the reader allocates anything.
+
+    Parameters
+    ----------
+    data : bytes
+        The file.
+    format : str, optional
+        Its format (told from the content when not given).
+
+    Returns
+    -------
+    int or None
+        For BVH the lines after the ``MOTION`` keyword, for AMC the file's lines (every frame
+        starts a line): at least the number of frames. None for the binary and array formats,
+        whose frames cost at least a float per coordinate of every joint.
+    """
+    fmt = format or sniff_format(data)
+    if fmt == "bvh":
+        at = data.find(b"MOTION")
+        return None if at < 0 else data.count(b"\n", at) + 1
+    if fmt == "amc":
+        return data.count(b"\n") + 1
+    return None
+
+
 def _load_canonical(
     source: Source,
     *,
@@ -300,7 +338,23 @@ def _load_canonical(
     mapping: Mapping[str, str] | None,
     name: str | None,
     fps: float | None,
+    max_frames: int | None = None,
 ) -> CanonicalMotion:
+    if max_frames is not None:
+        data = source if isinstance(source, bytes | bytearray | memoryview) else None
+        if data is None:
+            with open(source, "rb") as fh:
+                data = fh.read()
+        bound = frames_upper_bound(bytes(data), format)
+        if bound is not None and bound > max_frames * MAX_DECIMATION:
+            where = name or (os.fspath(source) if data is not source else "<bytes>")
+            raise ClipTooLongError(
+                f"the file holds up to {bound} frames; at most {max_frames} are accepted after "
+                f"resampling to 30 fps ({max_frames * MAX_DECIMATION} in the file at 120 fps): "
+                "cut it into shorter clips",
+                path=where,
+            )
+        source = data
     motion = load_motion(source, format, skeleton, fps=fps, name=name)
     return to_canonical(motion, mapping)
 
@@ -348,7 +402,13 @@ def extract_features(
         When a path cannot be read.
     """
     canonical = _load_canonical(
-        source, format=format, skeleton=skeleton, mapping=mapping, name=name, fps=fps
+        source,
+        format=format,
+        skeleton=skeleton,
+        mapping=mapping,
+        name=name,
+        fps=fps,
+        max_frames=config.max_frames,
     )
     return features_from_canonical(canonical, config)
 
