@@ -3,7 +3,8 @@
     .venv/bin/python -m bench.features [--repeat 30] [--skip-cli]
 
 Measures, per format (BVH, AMC), frames per second of parsing, forward kinematics (FK), GPD, VGPD
-and the sketch, each separately; the median time of GPD + VGPD on a 600-frame clip; the median
+and the sketch, each separately; the median time of GPD + VGPD on a 600-frame clip, and of each
+clip descriptor (everything ingestion computes after parsing); the median
 parse time of a 1 MB BVH; the peak memory; and the wall time of featurising all 262 dev clips,
 serially and through ``kinemetric features --manifest --jobs 2``.
 
@@ -37,11 +38,17 @@ import kinemetric.io.asfamc as _asfamc  # noqa: E402
 import kinemetric.io.bvh as _bvh  # noqa: E402
 from bench.features.common import MOCAP_DEV, dev_rows  # noqa: E402
 from kinemetric.cli import main as cli_main  # noqa: E402
+from kinemetric.features.descriptor import DESCRIPTORS, get_descriptor  # noqa: E402
 from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
 from kinemetric.features.sketch import compute_sketch  # noqa: E402
 from kinemetric.features.vgpd import compute_vgpd  # noqa: E402
 from kinemetric.io import load_motion, to_canonical  # noqa: E402
-from kinemetric.pipeline import extract_features, resample_indices  # noqa: E402
+from kinemetric.pipeline import (  # noqa: E402
+    FeatureConfig,
+    extract_features,
+    features_from_canonical,
+    resample_indices,
+)
 
 _FK_SECONDS = [0.0]
 
@@ -165,6 +172,19 @@ def main() -> None:
         f"({c_gpd * 1e3:.1f} ms CPU), GPD + VGPD {t_both * 1e3:.1f} ms wall "
         f"({c_both * 1e3:.1f} ms CPU)"
     )
+
+    canonical600 = to_canonical(generate("walk", seed=0, fps=30.0, n_frames=600).to_motion())
+    for name in sorted(DESCRIPTORS):
+        config = FeatureConfig(descriptor=name)
+        features_from_canonical(canonical600, config)  # warm up
+        t_d, c_d = _medians_s(
+            lambda c=config: features_from_canonical(canonical600, c), args.repeat
+        )
+        print(
+            f"600-frame clip, median of {args.repeat}: descriptor {config.descriptor_key} "
+            f"({get_descriptor(name).n_features} values; GPD statistics, blocks, sketch and "
+            f"checks, from the canonical joints) {t_d * 1e3:.1f} ms wall ({c_d * 1e3:.1f} ms CPU)"
+        )
 
     data = one_mb_bvh(rows)
     _FK_SECONDS[0] = 0.0
