@@ -81,7 +81,7 @@ def _child(spec: dict) -> dict:
 
     from kinemetric.learn import make_learner
 
-    X, y, _ = synthetic_vgpd(spec["n"], seed=spec["seed"])
+    X, y, _ = synthetic_vgpd(spec["n"], spec.get("n_features", N_FEATURES), seed=spec["seed"])
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     model = make_learner(spec["learner"], **spec["params"])
     with warnings.catch_warnings(record=True) as caught:
@@ -108,10 +108,15 @@ def _child(spec: dict) -> dict:
 
 
 def run_fit(
-    n: int, learner: str, params: dict, seed: int = 0, blas_threads: int | None = None
+    n: int,
+    learner: str,
+    params: dict,
+    seed: int = 0,
+    blas_threads: int | None = None,
+    n_features: int = N_FEATURES,
 ) -> dict:
     """Fit in a fresh subprocess and return its measurements."""
-    spec = {"n": n, "learner": learner, "params": params, "seed": seed}
+    spec = {"n": n, "learner": learner, "params": params, "seed": seed, "n_features": n_features}
     env = dict(os.environ)
     if blas_threads is not None:
         env.update({k: str(blas_threads) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")})
@@ -137,7 +142,13 @@ def _slope(ns: list[int], values: list[float]) -> float:
     return float(np.polyfit(x, v, 1)[0])
 
 
-def render(results: list[dict], command: str, nca_max_iter: int, blas_threads: int | None) -> str:
+def render(
+    results: list[dict],
+    command: str,
+    nca_max_iter: int,
+    blas_threads: int | None,
+    n_features: int = N_FEATURES,
+) -> str:
     """The "## Training" section as markdown."""
     ours = [r for r in results if r["learner"] == "semi_supervised"]
     by = {(r["learner"], r["n"]): r for r in results}
@@ -149,7 +160,7 @@ def render(results: list[dict], command: str, nca_max_iter: int, blas_threads: i
         f"{blas_threads or 'default'}). "
         "Each fit runs in its own subprocess; memory is that process's peak resident set "
         "size (`getrusage` `ru_maxrss`: interpreter, libraries and data included; the RSS "
-        "before the fit is in brackets). Synthetic VGPD-like data at d = 1683 (see "
+        f"before the fit is in brackets). Synthetic VGPD-like data at d = {n_features} (see "
         "`bench/train.py`: non-negative low-rank mixture with class structure plus noise, "
         "pairwise cosine > 0.9), 52 classes, 40 of them 40% labeled (about 30% of the clips "
         'labeled), `norm="none"`.',
@@ -240,6 +251,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="OPENBLAS_NUM_THREADS for the fits (default: the library's own choice)",
     )
+    parser.add_argument(
+        "--features",
+        type=int,
+        default=N_FEATURES,
+        help=f"length of the clip vectors (default {N_FEATURES}, the VGPD; 3655 is motion@1)",
+    )
     parser.add_argument("--write-docs", action="store_true", help=f"update {DOCS.name}")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -254,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
             if learner == "nca":
                 params.update(n_components=d_prime, max_iter=args.nca_max_iter)
             load_before = os.getloadavg()[0]
-            res = run_fit(n, learner, params, blas_threads=args.blas_threads)
+            res = run_fit(
+                n, learner, params, blas_threads=args.blas_threads, n_features=args.features
+            )
             res.update(n=n, learner=learner, load=(load_before, os.getloadavg()[0]))
             if learner == "semi_supervised":
                 d_prime = res["n_components"]
@@ -267,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     command = ".venv/bin/python -m bench.train " + " ".join(argv or sys.argv[1:])
-    section = render(results, command.strip(), args.nca_max_iter, args.blas_threads)
+    section = render(results, command.strip(), args.nca_max_iter, args.blas_threads, args.features)
     print(section)
     if args.write_docs:
         write_section(DOCS, section)
