@@ -151,6 +151,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "min/max (methods then get norm='none' unless --params sets it)"
         ),
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="worker processes, one seed each at a time (default 1; results do not depend on it)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -219,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
                 transductive=args.transductive,
                 query_fraction=args.query_fraction,
                 on_result=_advance,
+                jobs=args.jobs,
+                blas_threads=args.blas_threads if args.blas_threads > 0 else None,
             )
         except (ValueError, KinemetricError) as exc:  # a learner refusing its parameters
             return _fail(exc)
@@ -234,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
         "descriptor": data.descriptor,
         "feature_norm": args.feature_norm,
         "blas_threads": args.blas_threads,
+        "jobs": args.jobs,
         "splits": [{"seed": s.seed, **s.describe()} for s in splits],
     }
     paths = write_report(

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinemetric.features.descriptor import Descriptor, fit_descriptor_scale, get_descriptor
-from kinemetric.learn import make_learner
+from kinemetric.learn import fit_feature_scale, make_learner
 
 __all__ = ["FitInputs", "ScaleCache"]
 
@@ -98,8 +98,10 @@ class ScaleCache:
         Their GPD sketches.
     frame_counts : ndarray of shape (n_clips,) or None
         Frames behind each sketch.
-    descriptor : str or Descriptor, default "vgpd"
-        The descriptor of ``X`` (:func:`kinemetric.features.descriptor.fit_descriptor_scale`).
+    descriptor : str, Descriptor or None, default None
+        The descriptor of ``X`` (:func:`kinemetric.features.descriptor.fit_descriptor_scale`);
+        None for any other features, scaled as the learners would
+        (:func:`kinemetric.learn.fit_feature_scale`).
     """
 
     def __init__(
@@ -107,9 +109,9 @@ class ScaleCache:
         X: NDArray[np.float64],
         frame_sketches: NDArray | None,
         frame_counts: NDArray | None,
-        descriptor: str | Descriptor = "vgpd",
+        descriptor: str | Descriptor | None = None,
     ) -> None:
-        self.descriptor = get_descriptor(descriptor)
+        self.descriptor = None if descriptor is None else get_descriptor(descriptor)
         self.X = X
         self.frame_sketches = frame_sketches
         self.frame_counts = frame_counts
@@ -150,7 +152,11 @@ class ScaleCache:
         ndarray of shape (n_features,)
         """
         if norm not in self._scales:
-            self._scales[norm] = fit_descriptor_scale(
-                self.descriptor, self.X, self.frame_sketches, self.frame_counts, norm
-            )
+            if self.descriptor is None:
+                scale = fit_feature_scale(self.X, norm, self.frame_sketches, self.frame_counts)
+            else:
+                scale = fit_descriptor_scale(
+                    self.descriptor, self.X, self.frame_sketches, self.frame_counts, norm
+                )
+            self._scales[norm] = scale
         return self._scales[norm]

@@ -287,7 +287,7 @@ def _fit_selected(
     ``semi_supervised``.
     """
     fit_in = scales.fit_inputs(DEFAULT_LEARNER, spec.params)
-    result = fit_with_validation(fit_in.X, y, params=fit_in.params, descriptor=scales.descriptor)
+    result = fit_with_validation(fit_in.X, y, params=fit_in.params)  # pre-scaled: norm none
     details = {
         "chosen": result.params,
         "beats_euclidean": result.beats_euclidean,
@@ -301,6 +301,47 @@ def _fit_selected(
     return base, make_learner("euclidean", **base.params).fit(base.X, y), details
 
 
+def _run_seed(
+    data: FeatureSet,
+    specs: Sequence[MethodSpec],
+    seed: int,
+    transductive: bool,
+    query_fraction: float,
+) -> tuple[list[SeedResult], Split]:
+    """Every method on one seed's split (a unit of work of :func:`run_evaluation`)."""
+    split = stratified_split(data.labels, seed, query_fraction=query_fraction)
+    log.info("seed %d: %s", seed, split.describe())
+    fit_idx = split.training_indices(transductive=transductive)
+    scales = _scale_cache(data, fit_idx)
+    results = []
+    for spec in specs:
+        result = run_method(spec, data, split, transductive=transductive, scales=scales)
+        log.info(
+            "seed %d %s: R-precision %.4f (%.1f s)",
+            seed,
+            spec.name,
+            result.scores.r_precision,
+            result.fit_seconds,
+        )
+        results.append(result)
+    return results, split
+
+
+_WORKER_DATA: list[FeatureSet] = []  # the data of a worker process of run_evaluation
+
+
+def _init_worker(data: FeatureSet) -> None:
+    _WORKER_DATA[:] = [data]
+
+
+def _limited_seed(args: tuple) -> tuple[list[SeedResult], Split]:
+    from threadpoolctl import threadpool_limits
+
+    *work, blas_threads = args
+    with threadpool_limits(limits=blas_threads):
+        return _run_seed(_WORKER_DATA[0], *work)
+
+
 def run_evaluation(
     data: FeatureSet,
     specs: Sequence[MethodSpec],
@@ -309,6 +350,8 @@ def run_evaluation(
     transductive: bool = False,
     query_fraction: float = 0.1,
     on_result: Callable[[SeedResult], None] | None = None,
+    jobs: int = 1,
+    blas_threads: int | None = 1,
 ) -> tuple[list[SeedResult], list[Split]]:
     """Evaluate every method on every seed's split.
 
@@ -326,6 +369,10 @@ def run_evaluation(
         Per-class share of queries.
     on_result : callable, optional
         Called with each :class:`SeedResult` as it is ready (progress bars).
+    jobs : int, default=1
+        Worker processes, one seed at a time each; the results do not depend on it.
+    blas_threads : int or None, default=1
+        BLAS threads inside each worker process (``jobs > 1`` only; None: the library default).
 
     Returns
     -------
@@ -334,24 +381,33 @@ def run_evaluation(
     splits : list of Split
         The split of each seed.
     """
-    results: list[SeedResult] = []
-    splits: list[Split] = []
-    for seed in seeds:
-        split = stratified_split(data.labels, seed, query_fraction=query_fraction)
-        splits.append(split)
-        log.info("seed %d: %s", seed, split.describe())
-        fit_idx = split.training_indices(transductive=transductive)
-        scales = _scale_cache(data, fit_idx)
-        for spec in specs:
-            result = run_method(spec, data, split, transductive=transductive, scales=scales)
-            log.info(
-                "seed %d %s: R-precision %.4f (%.1f s)",
-                seed,
-                spec.name,
-                result.scores.r_precision,
-                result.fit_seconds,
-            )
-            results.append(result)
-            if on_result is not None:
-                on_result(result)
-    return results, splits
+    if jobs < 1:
+        raise ValueError(f"jobs={jobs!r} must be >= 1")
+    per_seed: dict[int, tuple[list[SeedResult], Split]] = {}
+    if jobs == 1:
+        for seed in seeds:
+            results, split = _run_seed(data, specs, seed, transductive, query_fraction)
+            per_seed[seed] = (results, split)
+            for result in results:
+                if on_result is not None:
+                    on_result(result)
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(
+            max_workers=jobs, initializer=_init_worker, initargs=(data,)
+        ) as pool:
+            futures = {
+                pool.submit(
+                    _limited_seed, (specs, seed, transductive, query_fraction, blas_threads)
+                ): seed
+                for seed in seeds
+            }
+            for future in as_completed(futures):
+                results, split = future.result()
+                per_seed[futures[future]] = (results, split)
+                for result in results:
+                    if on_result is not None:
+                        on_result(result)
+    ordered = [per_seed[seed] for seed in seeds]
+    return [r for results, _ in ordered for r in results], [split for _, split in ordered]

@@ -112,14 +112,14 @@ class SelectionResult:
         selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
         over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
         ``n_fit`` counts, and the ``descriptor`` key. Plain Python values, JSON-ready.
-    descriptor : str
-        Key (``"name@version"``) of the descriptor the estimator embeds.
+    descriptor : str or None
+        Key (``"name@version"``) of the descriptor the estimator embeds (None: other features).
     """
 
     estimator: Any
     params: dict[str, Any]
     metrics: dict[str, Any] = field(default_factory=dict)
-    descriptor: str = "vgpd@1"
+    descriptor: str | None = None
 
     @property
     def beats_euclidean(self) -> bool:
@@ -220,7 +220,7 @@ def fit_with_validation(
     progress: Progress | None = None,
     learner: str = DEFAULT_LEARNER,
     rule: str = "one_se",
-    descriptor: str = "vgpd",
+    descriptor: str | None = None,
 ) -> SelectionResult:
     """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
 
@@ -253,9 +253,11 @@ def fit_with_validation(
         (preferred) configuration unless the best one beats it by more than one standard error of
         their per-query differences: with a few dozen validation queries, the plain maximum mostly
         picks noise (RESULTS.md, "Model selection").
-    descriptor : str, default="vgpd"
-        Name or key of the descriptor of ``X``
-        (:func:`kinemetric.features.descriptor.fit_descriptor_scale` gives the scale).
+    descriptor : str, optional
+        Name or key of the clip descriptor of ``X``
+        (:func:`kinemetric.features.descriptor.fit_descriptor_scale` gives the scale); None for
+        other features, which the learner's own ``norm`` scales (VGPD-sized ``X`` with sketches,
+        or features taken as normalised).
 
     Returns
     -------
@@ -377,12 +379,10 @@ def fit_with_validation(
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
     }
-    metrics["descriptor"] = get_descriptor(descriptor).key
+    key = None if descriptor is None else get_descriptor(descriptor).key
+    metrics["descriptor"] = key
     return SelectionResult(
-        estimator=estimator,
-        params=_jsonable(chosen),
-        metrics=metrics,
-        descriptor=get_descriptor(descriptor).key,
+        estimator=estimator, params=_jsonable(chosen), metrics=metrics, descriptor=key
     )
 
 
