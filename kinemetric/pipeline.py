@@ -242,7 +242,7 @@ def features_from_canonical(
             "least 2",
             path=where,
         )
-    _check_positions(positions, kept, where)
+    _check_finite_positions(positions, kept, where)
     body_size = estimate_body_size(positions)
     if config.body_scale and not body_size >= _MIN_BODY_SIZE_M:
         raise MotionParseError(
@@ -250,6 +250,7 @@ def features_from_canonical(
             "lengths cannot be body-scaled (map the skeleton with mapping= or turn off body_scale)",
             path=where,
         )
+    _check_moves(positions, where)
     scale = body_size if config.body_scale else 1.0
     stats = frame_statistics(positions, length_scale_m=scale)
     kept_fps = min(float(canonical.fps), float(config.fps))
@@ -279,8 +280,8 @@ def features_from_canonical(
     )
 
 
-def _check_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> None:
-    """Refuse non-finite or absurd joint positions (naming the file's frame) and still clips."""
+def _check_finite_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> None:
+    """Refuse non-finite or absurd joint positions, naming the file's frame."""
     bad = ~(np.abs(positions) <= MAX_ABS_POSITION_M)  # (n, 15, 3); NaN compares False
     if bad.any():
         i = int(np.argmax(bad.any(axis=(1, 2))))
@@ -291,6 +292,10 @@ def _check_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> Non
             path=where,
             frame=int(kept[i]),
         )
+
+
+def _check_moves(positions: np.ndarray, where: str) -> None:
+    """Refuse a clip whose frames all hold the same pose (a T-pose: no motion to describe)."""
     spread = positions.max(axis=0) - positions.min(axis=0)  # (15, 3)
     if not float(spread.max()) > _MIN_MOTION_M:
         raise MotionParseError(

@@ -34,20 +34,34 @@ def write_manifest(path, rows, header="path,label,skeleton"):
     return path
 
 
-def test_single_file_json_has_exactly_frames_fps_dims_vgpd(clips, capsys):
+def test_single_file_json_has_exactly_frames_fps_descriptor_dims_vector_vgpd(clips, capsys):
     assert main(["features", str(clips / "walk.bvh"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"frames", "fps", "dims", "vgpd"}
-    assert (out["frames"], out["fps"], out["dims"]) == (49, 120.0, 1683)
-    want = extract_features(clips / "walk.bvh").vgpd
-    assert len(out["vgpd"]) == 1683
-    np.testing.assert_allclose(out["vgpd"], want, rtol=1e-15)
+    assert set(out) == {"frames", "fps", "descriptor", "dims", "vector", "vgpd"}
+    assert (out["frames"], out["fps"], out["descriptor"], out["dims"]) == (
+        49,
+        120.0,
+        "motion@1",
+        3655,
+    )
+    want = extract_features(clips / "walk.bvh")
+    assert len(out["vgpd"]) == 1683 and len(out["vector"]) == 3655
+    np.testing.assert_allclose(out["vgpd"], want.vgpd, rtol=1e-15)
+    np.testing.assert_allclose(out["vector"], want.vector, rtol=1e-15)
+
+
+def test_descriptor_flag_picks_the_papers_vgpd(clips, capsys):
+    assert main(["features", str(clips / "walk.bvh"), "--json", "--descriptor", "vgpd"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (out["descriptor"], out["dims"]) == ("vgpd@1", 1683)
+    assert out["vector"] == out["vgpd"]
 
 
 def test_single_file_text_summary(clips, capsys):
     assert main(["features", str(clips / "squat.amc"), "--skeleton", str(clips / "squat.asf")]) == 0
     text = capsys.readouterr().out
-    assert "frames:      40" in text and "dims:        1683" in text
+    assert "frames:      40" in text and "dims:        3655" in text
+    assert "descriptor:  motion@1" in text and "root_motion" in text
     assert "frames used: 10 (at 30 fps)" in text
     for block in ("J_c", "JJ_d", "LL_a", "PP_a"):
         assert f"  {block} " in text
@@ -77,7 +91,13 @@ def test_manifest_with_a_broken_clip_writes_the_others_and_exits_1(clips, tmp_pa
         assert z["n_frames_used"].tolist() == [13, 30, 10]
         assert z["formats"].tolist() == ["bvh", "bvh", "amc"]
         np.testing.assert_array_equal(z["levels"], SKETCH_LEVELS)
-        assert json.loads(str(z["config"])) == {"fps": 30.0, "body_scale": True}
+        assert json.loads(str(z["config"])) == {
+            "fps": 30.0,
+            "body_scale": True,
+            "descriptor": "motion",
+            "max_frames": None,
+        }
+        assert str(z["descriptor"]) == "motion@1" and z["vectors"].shape[1] == 3655
         want = extract_features(clips / "sub" / "wave.bvh")
         np.testing.assert_array_equal(z["vgpd"][1], want.vgpd)
         np.testing.assert_array_equal(z["sketch"][1], want.sketch)

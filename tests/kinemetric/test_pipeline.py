@@ -129,8 +129,12 @@ def test_clip_without_frames_or_body_is_refused():
         features_from_canonical(canonical_of(np.ones((3, 15, 3)), fps=120.0))  # keeps frame 0
     with pytest.raises(MotionParseError, match="body size"):
         features_from_canonical(canonical_of(np.ones((4, 15, 3))))
-    # Without body scaling a collapsed clip is just a clip whose features are all constant.
-    f = features_from_canonical(canonical_of(np.ones((4, 15, 3))), FeatureConfig(body_scale=False))
+    # Without body scaling a collapsed clip is a clip whose pose features are all constant; it is
+    # refused only when it does not move at all (a still clip, like a single frame).
+    with pytest.raises(MotionParseError, match="same pose"):
+        features_from_canonical(canonical_of(np.ones((4, 15, 3))), FeatureConfig(body_scale=False))
+    gliding = np.ones((4, 15, 3)) + np.arange(4.0)[:, None, None] * [0.1, 0.0, 0.0]
+    f = features_from_canonical(canonical_of(gliding), FeatureConfig(body_scale=False))
     assert np.all(f.vgpd == 0.0)
 
 
