@@ -22,18 +22,40 @@ What this reader decides
 - **Frame rate.** ``fps = 1 / Frame Time``, snapped to the nearest whole number when within
   0.05 % of it (``0.0333333`` is 30 fps, ``0.008333`` is 120 fps).
 - **Memory.** Nothing is allocated from the header's frame count: arrays are sized by the data
-  lines present, and a count that disagrees with them is an error.
+  lines present, and a count that disagrees with them is an error. Frame lines are read one at
+  a time and converted in batches, and forward kinematics runs over batches of frames, so the
+  cost is about the text plus the float64 values and positions.
+- **Bounds** (:mod:`kinemetric.io.limits`). Numbers follow a strict decimal grammar (no ``_``,
+  ``inf``, ``nan``, hex or non-ASCII digits) and are at most ``1e9`` in magnitude; joint
+  positions are at most ``1e6`` m after unit conversion; ``Frame Time`` is 0.0001-10 s
+  (0.1-10,000 fps); at most 2,048 joints, 1,000,000 frames, 20,000,000 channel values and
+  10,000,000 joint positions; a joint name holds no control character. Anything else is a
+  :class:`~kinemetric.errors.BVHParseError` with its line.
 """
 
 from __future__ import annotations
 
 import re
-from itertools import chain
 from pathlib import PurePath
 
 import numpy as np
 
 from kinemetric.errors import BVHParseError
+from kinemetric.io.limits import (
+    MAX_FPS,
+    MAX_FRAMES,
+    MAX_JOINT_FRAMES,
+    MAX_JOINTS,
+    MAX_VALUES,
+    MIN_FPS,
+    bulk_numbers_ok,
+    check_positions,
+    fps_problem,
+    name_problem,
+    number_problem,
+    position_problem,
+    values_within_bounds,
+)
 from kinemetric.io.motion import Motion
 from kinemetric.io.rotations import euler_matrices
 
@@ -50,11 +72,14 @@ _CHANNEL_NAMES = {
     "yrotation": "Yrotation",
     "zrotation": "Zrotation",
 }
-_TOKEN = re.compile(r"[{}]|[^\s{}]+")
+_TOKEN = re.compile(r"[{}]|[^ \t\n\r\f\v{}]+")
 _MOTION = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
 _Z_UP_RATIO = 2.0
 _HEURISTIC_FRAMES = 256  # frames sampled evenly for the unit and up-axis guesses
 _FPS_SNAP = 5e-4  # 'Frame Time: 0.0333333' is 30 fps, not 30.00003
+_MAX_HEADER_TOKENS = 64 * MAX_JOINTS  # a joint and its End Site take about 30 words
+_BATCH_VALUES = 1 << 16  # channel values converted at a time
+_FK_BATCH = 1 << 18  # joint positions (frames x joints) of one forward-kinematics batch
 
 
 def read_bvh(
@@ -124,25 +149,33 @@ def read_bvh_text(
     header = text[: match.start()]
     motion_line = header.count("\n") + 1
     skeleton = _parse_hierarchy(header, where)
-    values, fps, frame_lines = _parse_motion(text[match.end() :], motion_line, skeleton, where)
+    values, fps, frame_lines = _parse_motion(text, match.end(), motion_line, skeleton, where)
 
     diagnostics: list[str] = []
-    with np.errstate(over="ignore", invalid="ignore"):
-        positions = _forward_kinematics(skeleton, values)  # (n_frames, n_joints, 3), file units
-    finite = np.isfinite(positions).all(axis=(1, 2))
-    if not finite.all():
-        bad = int(np.argmin(finite))
-        raise BVHParseError(
-            "offsets or positions so large that the joint positions overflow",
-            path=where,
-            line=frame_lines[bad],
-            frame=bad,
+    # Values and offsets are bounded (kinemetric.io.limits), so these sums cannot overflow.
+    # Batches of frames keep the rotation matrices of forward kinematics small.
+    n_frames, n_joints = values.shape[0], len(skeleton.names)
+    positions = np.empty((n_frames, n_joints, 3))  # file units
+    step = max(1, _FK_BATCH // n_joints)
+    for first in range(0, n_frames, step):
+        positions[first : first + step] = _forward_kinematics(
+            skeleton, values[first : first + step]
         )
     # Frames sampled evenly are enough for the unit and up-axis guesses.
     sample = positions[:: max(1, len(positions) // _HEURISTIC_FRAMES)].copy()
     scale, unit_name = _length_scale(skeleton, sample, units, diagnostics)
     positions *= scale
     sample *= scale
+    bad = check_positions(positions)
+    if bad is not None:
+        frame, joint, value = bad
+        raise BVHParseError(
+            f"joint {skeleton.names[joint]!r}: {position_problem(value)} "
+            f"(after converting {unit_name} to metres)",
+            path=where,
+            line=frame_lines[frame],
+            frame=frame,
+        )
     up = up_axis or _guess_up_axis(sample, skeleton.parents, diagnostics)
     if up == "z":
         positions = np.stack([positions[..., 0], positions[..., 2], -positions[..., 1]], axis=-1)
@@ -181,30 +214,46 @@ class _Skeleton:
         return sum(len(c) for c in self.channels)
 
 
-def _tokenize(header: str) -> tuple[list[str], list[int]]:
+def _tokenize(header: str, where: str) -> tuple[list[str], list[int]]:
+    """Tokens of the HIERARCHY and the character offset of each, at most ``_MAX_HEADER_TOKENS``.
+
+    Only ASCII whitespace separates tokens, so a control character stays inside its token (and
+    is refused there). The scan stops one token past the limit: a header of millions of tokens
+    costs nothing beyond its text.
+    """
     tokens: list[str] = []
-    lines: list[int] = []
-    for lineno, line in enumerate(header.split("\n"), start=1):
-        found = _TOKEN.findall(line)
-        tokens.extend(found)
-        lines.extend([lineno] * len(found))
-    return tokens, lines
+    offsets: list[int] = []
+    for match in _TOKEN.finditer(header):
+        if len(tokens) >= _MAX_HEADER_TOKENS:
+            line = header.count("\n", 0, match.start()) + 1
+            raise BVHParseError(
+                f"HIERARCHY holds more than {_MAX_HEADER_TOKENS} words: more than a skeleton of "
+                f"{MAX_JOINTS} joints needs",
+                path=where,
+                line=line,
+            )
+        tokens.append(match.group())
+        offsets.append(match.start())
+    return tokens, offsets
 
 
 def _parse_hierarchy(header: str, where: str) -> _Skeleton:
-    tokens, token_lines = _tokenize(header)
+    tokens, offsets = _tokenize(header, where)
     n_tokens = len(tokens)
     last_line = header.count("\n") + 1
 
     def line_at(i: int) -> int:
-        return token_lines[i] if i < n_tokens else last_line
+        return header.count("\n", 0, offsets[i]) + 1 if i < n_tokens else last_line
+
+    def same_line(i: int, j: int) -> bool:
+        return "\n" not in header[offsets[i] : offsets[j]]
 
     def fail(message: str, i: int) -> BVHParseError:
         return BVHParseError(message, path=where, line=line_at(i))
 
     def expect(i: int, word: str, context: str) -> int:
         if i >= n_tokens or tokens[i] != word:
-            got = repr(tokens[i]) if i < n_tokens else "the MOTION line"
+            got = repr(tokens[i][:40]) if i < n_tokens else "the MOTION line"
             raise fail(f"expected '{word}' {context}, got {got}", i)
         return i + 1
 
@@ -213,14 +262,14 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
         for k in range(3):
             if i + k >= n_tokens:
                 raise fail(f"OFFSET of {owner}: expected 3 numbers, the header ended", i + k)
-            try:
-                v = float(tokens[i + k])
-            except ValueError as exc:
-                msg = f"OFFSET of {owner}: expected a number, got {tokens[i + k]!r}"
-                raise fail(msg, i + k) from exc
-            if not np.isfinite(v):
-                raise fail(f"OFFSET of {owner}: non-finite value {tokens[i + k]!r}", i + k)
-            values.append(v)
+            problem = number_problem(tokens[i + k])
+            if problem is not None:
+                raise fail(
+                    f"OFFSET of {owner}: expected a number, got {tokens[i + k][:30]!r}, which "
+                    f"{problem}",
+                    i + k,
+                )
+            values.append(float(tokens[i + k]))
         return (values[0], values[1], values[2]), i + 3
 
     skel = _Skeleton()
@@ -237,15 +286,19 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
             if tok == "JOINT" and (not stack or stack[-1] < 0):
                 where_ = "outside any ROOT" if not stack else "inside an End Site"
                 raise fail(f"JOINT {where_}: expected ROOT", i)
-            line = token_lines[i]
+            if len(skel.names) >= MAX_JOINTS:
+                raise fail(f"the skeleton has more than {MAX_JOINTS} joints", i)
             j = i + 1
             name_parts: list[str] = []
-            while j < n_tokens and token_lines[j] == line and tokens[j] != "{":
+            while j < n_tokens and same_line(i, j) and tokens[j] != "{":
                 name_parts.append(tokens[j])
                 j += 1
             if not name_parts:
                 raise fail(f"expected a joint name after {tok}", i)
             joint_name = " ".join(name_parts)
+            problem = name_problem(joint_name)
+            if problem is not None:
+                raise fail(f"joint name {joint_name[:40]!r} {problem}", i)
             if joint_name in seen_names:
                 raise fail(f"joint name {joint_name!r} is used twice", i)
             j = expect(j, "{", f"after {tok} {joint_name}")
@@ -261,6 +314,8 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
         elif tok == "End":
             if not stack or stack[-1] < 0:
                 raise fail("End Site outside a joint block", i)
+            if len(skel.end_sites) >= MAX_JOINTS:
+                raise fail(f"the skeleton has more than {MAX_JOINTS} End Sites", i)
             owner = skel.names[stack[-1]]
             j = expect(i + 1, "Site", "after 'End'")
             j = expect(j, "{", f"after End Site of {owner}")
@@ -288,7 +343,9 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
                 raise fail(f"CHANNELS of {owner}: expected a channel count", i + 1)
             count_tok = tokens[i + 1]
             if not (count_tok.isascii() and count_tok.isdigit()) or int(count_tok[-3:]) > 6:
-                raise fail(f"CHANNELS of {owner}: expected a count 0-6, got {count_tok!r}", i + 1)
+                raise fail(
+                    f"CHANNELS of {owner}: expected a count 0-6, got {count_tok[:20]!r}", i + 1
+                )
             count = int(count_tok[-3:])
             if len(count_tok.lstrip("0")) > 1:
                 raise fail(
@@ -300,7 +357,7 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
                 got = tokens[t] if t < n_tokens else None
                 canonical = _CHANNEL_NAMES.get(got.lower()) if got is not None else None
                 if canonical is None:
-                    shown = repr(got) if got is not None else "the end of the header"
+                    shown = repr(got[:40]) if got is not None else "the end of the header"
                     raise fail(
                         f"CHANNELS of {owner}: expected {count} channel names "
                         f"(Xposition ... Zrotation), got {shown} as name {k + 1}",
@@ -320,7 +377,9 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
             i += 1
         else:
             raise fail(
-                f"unexpected {tok!r}: expected ROOT, JOINT, End Site, OFFSET, CHANNELS or '}}'", i
+                f"unexpected {tok[:40]!r}: expected ROOT, JOINT, End Site, OFFSET, CHANNELS or "
+                "'}'",
+                i,
             )
     if stack:
         open_name = skel.names[stack[-1]]
@@ -330,102 +389,151 @@ def _parse_hierarchy(header: str, where: str) -> _Skeleton:
     return skel
 
 
+def _lines_from(text: str, start: int):
+    """Yield each line of ``text`` from offset ``start``, lazily."""
+    n = len(text)
+    pos = start
+    while pos <= n:
+        stop = text.find("\n", pos)
+        if stop < 0:
+            stop = n
+        yield text[pos:stop]
+        pos = stop + 1
+
+
 def _parse_motion(
-    body: str, motion_line: int, skel: _Skeleton, where: str
+    text: str, body_start: int, motion_line: int, skel: _Skeleton, where: str
 ) -> tuple[np.ndarray, float, list[int]]:
-    lines = body.split("\n")  # lines[0] is the rest of the MOTION line
+    """Read ``Frames:``, ``Frame Time:`` and the frame lines after the MOTION keyword.
+
+    Lines are read one at a time and converted in batches, so the cost is the text plus the
+    array of values; every count is checked against its bound before the data is read.
+    """
     n_channels = skel.n_channels
+    lines = _lines_from(text, body_start)  # the first line is the rest of the MOTION line
+    lineno = motion_line - 1
     header_values: dict[str, tuple[str, int]] = {}
-    k = 0
     for label in ("Frames", "Frame Time"):
-        while k < len(lines) and not lines[k].strip():
-            k += 1
-        lineno = motion_line + k
-        if k >= len(lines):
+        line = ""
+        for line in lines:
+            lineno += 1
+            if line.strip():
+                break
+        else:
             raise BVHParseError(f"expected '{label}:' after MOTION", path=where, line=lineno)
-        key, sep, value = lines[k].partition(":")
+        key, sep, value = line.partition(":")
         if not sep or " ".join(key.split()).lower() != label.lower():
             raise BVHParseError(
-                f"expected '{label}: ...', got {lines[k].strip()[:40]!r}", path=where, line=lineno
+                f"expected '{label}: ...', got {line.strip()[:40]!r}", path=where, line=lineno
             )
         header_values[label] = (value.strip(), lineno)
-        k += 1
 
     frames_text, frames_line = header_values["Frames"]
     if not (frames_text.isascii() and frames_text.isdigit()) or len(frames_text) > 18:
         raise BVHParseError(
-            f"Frames: expected a whole number, got {frames_text!r}", path=where, line=frames_line
+            f"Frames: expected a whole number, got {frames_text[:40]!r}",
+            path=where,
+            line=frames_line,
         )
     n_frames = int(frames_text)
     if n_frames == 0:
         raise BVHParseError(
             "Frames: 0: a clip needs at least one frame", path=where, line=frames_line
         )
+    n_joints = len(skel.names)
+    for count, limit, what in (
+        (n_frames, MAX_FRAMES, "frames"),
+        (n_frames * n_channels, MAX_VALUES, "channel values"),
+        (n_frames * n_joints, MAX_JOINT_FRAMES, "joint positions"),
+    ):
+        if count > limit:
+            raise BVHParseError(
+                f"Frames: {n_frames} frames of {n_channels} channels and {n_joints} joints make "
+                f"{count} {what}, more than the {limit} a clip may have",
+                path=where,
+                line=frames_line,
+            )
     time_text, time_line = header_values["Frame Time"]
-    try:
-        frame_time_s = float(time_text)
-    except ValueError as exc:
+    problem = number_problem(time_text)
+    if problem is not None:
         raise BVHParseError(
-            f"Frame Time: expected seconds per frame, got {time_text!r}", path=where, line=time_line
-        ) from exc
-    if not (np.isfinite(frame_time_s) and frame_time_s > 0):
+            f"Frame Time: expected seconds per frame, but {time_text[:40]!r} {problem}",
+            path=where,
+            line=time_line,
+        )
+    frame_time_s = float(time_text)
+    if not (1.0 / MAX_FPS <= frame_time_s <= 1.0 / MIN_FPS):
         raise BVHParseError(
-            f"Frame Time: expected a positive number of seconds, got {time_text!r}",
+            f"Frame Time: {time_text} s per frame is outside {1.0 / MAX_FPS:g}-"
+            f"{1.0 / MIN_FPS:g} s: {fps_problem(0.0)}",
             path=where,
             line=time_line,
         )
 
-    first = k
-    rows = [line.split() for line in lines[first:]]
-    numbered = [(first + r, row) for r, row in enumerate(rows) if row]  # (index in lines, tokens)
-    for count, (r, row) in enumerate(numbered):
+    frame_lines: list[int] = []
+    batches: list[np.ndarray] = []
+    batch: list[str] = []
+    batch_start = 0  # index in frame_lines of the batch's first frame
+    for line in lines:
+        lineno += 1
+        row = line.split()
+        if not row:
+            continue
+        count = len(frame_lines)
         if count >= n_frames:
             raise BVHParseError(
                 f"more frame lines than the {n_frames} given by 'Frames:'",
                 path=where,
-                line=motion_line + r,
+                line=lineno,
                 frame=count,
             )
         if len(row) != n_channels:
             raise BVHParseError(
                 f"expected {n_channels} channel values, got {len(row)}",
                 path=where,
-                line=motion_line + r,
+                line=lineno,
                 frame=count,
             )
-    if len(numbered) < n_frames:
+        frame_lines.append(lineno)
+        batch.extend(row)
+        if len(batch) >= _BATCH_VALUES:
+            batches.append(_convert(batch, frame_lines, batch_start, n_channels, where))
+            batch, batch_start = [], len(frame_lines)
+    if len(frame_lines) < n_frames:
         raise BVHParseError(
-            f"'Frames:' gives {n_frames} frames but the data has {len(numbered)} lines "
+            f"'Frames:' gives {n_frames} frames but the data has {len(frame_lines)} lines "
             "(file truncated?)",
             path=where,
-            line=motion_line + len(lines) - 1,
+            line=lineno,
         )
-    flat = list(chain.from_iterable(row for _, row in numbered))
-    try:
-        values = np.array(flat, dtype=np.float64)
-    except ValueError:
-        values = _slow_values(numbered, motion_line, where)
-    if not np.isfinite(values).all():
-        _raise_bad_value(numbered, motion_line, where)
-    frame_lines = [motion_line + r for r, _ in numbered]
+    batches.append(_convert(batch, frame_lines, batch_start, n_channels, where))
+    values = np.concatenate(batches) if len(batches) > 1 else batches[0]
     return values.reshape(n_frames, n_channels), _fps_from_frame_time(frame_time_s), frame_lines
 
 
-def _slow_values(numbered: list[tuple[int, list[str]]], motion_line: int, where: str) -> np.ndarray:
-    """Convert token by token with ``float`` (numpy refused one); raise at the first bad one."""
-    out: list[float] = []
-    for count, (r, row) in enumerate(numbered):
-        for column, tok in enumerate(row, start=1):
-            try:
-                out.append(float(tok))
-            except ValueError as exc:
-                raise BVHParseError(
-                    f"channel value {column} {tok[:30]!r} is not a number",
-                    path=where,
-                    line=motion_line + r,
-                    frame=count,
-                ) from exc
-    return np.array(out, dtype=np.float64)
+def _convert(
+    tokens: list[str], frame_lines: list[int], first_frame: int, n_channels: int, where: str
+) -> np.ndarray:
+    """Convert a batch of whole frames' tokens to float64, or raise at the first bad token."""
+    if bulk_numbers_ok(tokens):
+        try:
+            values = np.array(tokens, dtype=np.float64)
+        except ValueError:
+            pass
+        else:
+            if values_within_bounds(values):
+                return values
+    for k, tok in enumerate(tokens):
+        problem = number_problem(tok)
+        if problem is not None:
+            frame = first_frame + k // n_channels
+            raise BVHParseError(
+                f"channel value {k % n_channels + 1} {tok[:30]!r} {problem}",
+                path=where,
+                line=frame_lines[frame],
+                frame=frame,
+            )
+    raise BVHParseError("motion data holds a value that is not a number", path=where)
 
 
 def _fps_from_frame_time(frame_time_s: float) -> float:
@@ -435,27 +543,6 @@ def _fps_from_frame_time(frame_time_s: float) -> float:
     if nearest > 0 and abs(fps - nearest) <= _FPS_SNAP * fps:
         return float(nearest)
     return fps
-
-
-def _raise_bad_value(numbered: list[tuple[int, list[str]]], motion_line: int, where: str) -> None:
-    """Find the first value that is not a finite number and raise at its line (slow path)."""
-    for count, (r, row) in enumerate(numbered):
-        for column, tok in enumerate(row, start=1):
-            try:
-                v = float(tok)
-            except ValueError:
-                problem = "is not a number"
-            else:
-                if np.isfinite(v):
-                    continue
-                problem = "is not finite"
-            raise BVHParseError(
-                f"channel value {column} {tok[:30]!r} {problem}",
-                path=where,
-                line=motion_line + r,
-                frame=count,
-            )
-    raise BVHParseError("motion data holds a value that is not a number", path=where)
 
 
 def _length_scale(

@@ -355,7 +355,7 @@ def test_more_frames_than_declared_is_an_error():
     [
         ("HIERARCHY", "HIERARCH", "expected 'HIERARCHY'"),
         ("MOTION", "MOTIONS", "no MOTION section"),
-        ("Frame Time: 0.04", "Frame Time: 0", "positive"),
+        ("Frame Time: 0.04", "Frame Time: 0", "between 0.1 and 10000 fps"),
         ("Frame Time: 0.04", "Frame Time: fast", "seconds per frame"),
         ("Frames: 3", "Frames: three", "whole number"),
         (
@@ -379,7 +379,7 @@ def test_more_frames_than_declared_is_an_error():
             "channel names",
         ),
         ("OFFSET 0 20 0", "OFFSET 0 twenty 0", "expected a number"),
-        ("OFFSET 0 20 0", "OFFSET 0 nan 0", "non-finite"),
+        ("OFFSET 0 20 0", "OFFSET 0 nan 0", "not finite"),
         ("JOINT LeftLeg", "JOINT Spine", "used twice"),
         ("JOINT LeftLeg", "ROOT LeftLeg", "ROOT inside"),
         ("JOINT Spine\n", "JOINT\n", "joint name"),
