@@ -30,12 +30,26 @@ endings mixed freely.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import PurePath
 
 import numpy as np
 
 from kinemetric.errors import AMCParseError, ASFParseError
+from kinemetric.io.limits import (
+    MAX_FRAMES,
+    MAX_JOINT_FRAMES,
+    MAX_JOINTS,
+    MAX_VALUES,
+    bulk_numbers_ok,
+    check_fps,
+    check_positions,
+    name_problem,
+    number_problem,
+    position_problem,
+    values_within_bounds,
+)
 from kinemetric.io.motion import Motion
 from kinemetric.io.rotations import euler_matrices
 
@@ -48,6 +62,10 @@ _INCH_M = 0.0254
 _ROTATION_DOFS = ("rx", "ry", "rz")
 _BONE_DOFS = ("rx", "ry", "rz", "tx", "ty", "tz", "l")
 _ROOT_CHANNELS = ("TX", "TY", "TZ", "RX", "RY", "RZ")
+_MIN_LENGTH_UNIT = 1e-6  # ':units length': file lengths are inches times this
+_MAX_LENGTH_UNIT = 1e6
+_BATCH_FRAMES = 4096  # AMC frames whose values are converted at a time
+_FK_BATCH = 1 << 18  # joint positions (frames x joints) of one forward-kinematics batch
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,11 +145,6 @@ class ASFSkeleton:
         return self.bones[self._index[name]]
 
 
-def _lines(data: bytes | str) -> list[str]:
-    text = data if isinstance(data, str) else bytes(data).decode("latin-1")
-    return text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-
-
 def _axis_order(token: str) -> str | None:
     order = token.upper()
     return order if sorted(order) == ["X", "Y", "Z"] else None
@@ -169,13 +182,12 @@ def read_asf(data: bytes | str, *, path: str | None = None) -> ASFSkeleton:
         For malformed input, with ``path`` and ``line``.
     """
     where = path if path is not None else "<bytes>"
-    lines = _lines(data)
-    parser = _ASFParser(lines, where)
+    parser = _ASFParser(_iter_lines(data), where)
     return parser.parse()
 
 
 class _ASFParser:
-    def __init__(self, lines: list[str], where: str) -> None:
+    def __init__(self, lines: Iterator[str], where: str) -> None:
         self.lines = lines
         self.where = where
         self.units: dict[str, str] = {}
@@ -194,13 +206,10 @@ class _ASFParser:
         return ASFParseError(message, path=self.where, line=line)
 
     def number(self, token: str, what: str, line: int) -> float:
-        try:
-            value = float(token)
-        except ValueError as exc:
-            raise self.fail(f"{what}: expected a number, got {token[:30]!r}", line) from exc
-        if not np.isfinite(value):
-            raise self.fail(f"{what}: non-finite value {token[:30]!r}", line)
-        return value
+        problem = number_problem(token)
+        if problem is not None:
+            raise self.fail(f"{what}: expected a number, got {token[:30]!r}, which {problem}", line)
+        return float(token)
 
     def vector(self, tokens: list[str], what: str, line: int) -> tuple[float, float, float]:
         if len(tokens) < 3:
@@ -212,7 +221,8 @@ class _ASFParser:
         section = None
         bone: dict | None = None
         in_hierarchy_block = False
-        for lineno, raw in enumerate(self.lines, start=1):
+        lineno = 0
+        for lineno, raw in enumerate(self.lines, start=1):  # noqa: B007 (used after the loop)
             line = raw.split("#", 1)[0].strip()
             if not line:
                 continue
@@ -249,7 +259,7 @@ class _ASFParser:
                     lineno,
                 )
             # other sections (:documentation, :skin, :version ...) carry nothing we need
-        last = len(self.lines)
+        last = lineno
         if bone is not None:
             raise self.fail(f"bone {bone.get('name', '?')!r}: 'end' expected", last)
         for required in (":root", ":bonedata", ":hierarchy"):
@@ -263,8 +273,12 @@ class _ASFParser:
         key, value = tokens[0].lower(), tokens[1].lower()
         if key == "length":
             length = self.number(value, "units length", lineno)
-            if length <= 0:
-                raise self.fail(f"units length must be positive, got {value!r}", lineno)
+            if not _MIN_LENGTH_UNIT <= length <= _MAX_LENGTH_UNIT:
+                raise self.fail(
+                    f"units length must be positive, between {_MIN_LENGTH_UNIT:g} and "
+                    f"{_MAX_LENGTH_UNIT:g} (file lengths are inches times it), got {value!r}",
+                    lineno,
+                )
         elif key == "angle" and value not in ("deg", "rad"):
             raise self.fail(f"units angle: expected 'deg' or 'rad', got {value!r}", lineno)
         elif key == "mass":
@@ -314,6 +328,9 @@ class _ASFParser:
         if key == "name":
             if len(tokens) < 2:
                 raise self.fail("bone name missing", lineno)
+            problem = name_problem(tokens[1])
+            if problem is not None:
+                raise self.fail(f"bone name {tokens[1][:40]!r} {problem}", lineno)
             bone["name"] = tokens[1]
         elif key == "direction":
             bone["direction"] = self.vector(tokens[1:], "bone direction", lineno)
@@ -352,6 +369,8 @@ class _ASFParser:
         name = bone["name"]
         if name in self.bones or name == "root":
             raise self.fail(f"bone name {name!r} is used twice", lineno)
+        if len(self.bones) >= MAX_JOINTS - 1:  # the root is a joint too
+            raise self.fail(f"the skeleton has more than {MAX_JOINTS - 1} bones", lineno)
         self.bones[name] = bone
         self.bone_lines[name] = bone["line"]
 
@@ -474,23 +493,29 @@ def read_amc(
     if fps is None:
         fps = DEFAULT_AMC_FPS
         diagnostics.append(f"AMC has no frame rate: {DEFAULT_AMC_FPS:g} fps assumed; pass fps=")
-    elif not (np.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps={fps!r}: expected a positive number")
-    channels, angle_unit, frame_numbers = _parse_amc(_lines(data), skeleton, where)
-    with np.errstate(over="ignore", invalid="ignore"):
-        positions = _amc_forward_kinematics(skeleton, channels, angle_unit)
+    else:
+        fps = check_fps(fps)
+    channels, angle_unit, frame_numbers, frame_lines = _parse_amc(data, skeleton, where)
+    n_frames, n_joints = len(frame_numbers), 1 + len(skeleton.bones)
+    positions = np.empty((n_frames, n_joints, 3))
+    step = max(1, _FK_BATCH // n_joints)  # batches of frames keep the rotation matrices small
+    with np.errstate(over="ignore", invalid="ignore"):  # a tiny length unit may overflow
+        for first in range(0, n_frames, step):
+            batch = {bone: values[first : first + step] for bone, values in channels.items()}
+            positions[first : first + step] = _amc_forward_kinematics(skeleton, batch, angle_unit)
         positions *= _INCH_M / skeleton.length_unit
-    finite = np.isfinite(positions).all(axis=(1, 2))
-    if not finite.all():
-        frame = frame_numbers[int(np.argmin(finite))]
+    names = ("root", *(b.name for b in skeleton.bones))
+    bad = check_positions(positions)
+    if bad is not None:
+        row, joint, value = bad
         raise AMCParseError(
-            f"frame {frame}: values so large that the joint positions overflow",
+            f"frame {frame_numbers[row]}: joint {names[joint]!r}: {position_problem(value)}",
             path=where,
-            frame=frame,
+            line=frame_lines[row],
+            frame=frame_numbers[row],
         )
     if name is None and path is not None and not path.startswith("<"):
         name = PurePath(path).name  # "<bytes>" is a placeholder, not a file name
-    names = ("root", *(b.name for b in skeleton.bones))
     index = {n: i for i, n in enumerate(names)}
     parents = (-1, *(index[b.parent] for b in skeleton.bones))
     orders = {"root": skeleton.root_axis_order} | {
@@ -511,17 +536,45 @@ def read_amc(
     )
 
 
+def _iter_lines(data: bytes | str):
+    """Yield the lines of a file (decoded as Latin-1) one at a time, any line ending."""
+    text = data if isinstance(data, str) else bytes(data).decode("latin-1")
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    n = len(text)
+    pos = 0
+    while pos <= n:
+        stop = text.find("\n", pos)
+        if stop < 0:
+            stop = n
+        yield text[pos:stop]
+        pos = stop + 1
+
+
 def _parse_amc(
-    lines: list[str], skeleton: ASFSkeleton, where: str
-) -> tuple[dict[str, np.ndarray], str, list[int]]:
-    """Channel values per bone, shape (n_frames, n_dofs) each, the angle unit, frame numbers."""
+    data: bytes | str, skeleton: ASFSkeleton, where: str
+) -> tuple[dict[str, np.ndarray], str, list[int], list[int]]:
+    """Parse an AMC's frames against its skeleton.
+
+    Returns the channel values per bone (shape (n_frames, n_dofs) each), the angle unit, the
+    frame numbers and the line of each frame number. Lines are read one at a time and the
+    values converted every few thousand frames, and every count is checked against its bound
+    (:mod:`kinemetric.io.limits`) as it grows.
+    """
     width = {"root": len(skeleton.root_order)} | {b.name: len(b.dofs) for b in skeleton.bones}
     required = ["root", *(b.name for b in skeleton.bones if b.dofs)]
-    values: dict[str, list[str]] = {n: [] for n in width}
-    value_lines: dict[str, list[int]] = {n: [] for n in width}
+    values_per_frame = sum(width[b] for b in required)
+    n_joints = 1 + len(skeleton.bones)
+    max_frames = min(
+        MAX_FRAMES, MAX_VALUES // max(values_per_frame, 1), MAX_JOINT_FRAMES // n_joints
+    )
+    pending: dict[str, list[str]] = {n: [] for n in width}  # tokens not yet converted
+    converted: dict[str, list[np.ndarray]] = {n: [] for n in required}
+    value_lines: dict[str, list[int]] = {n: [] for n in width}  # lines of the pending tokens
     angle_unit = skeleton.angle_unit
     frame: int | None = None
     frame_numbers: list[int] = []
+    frame_lines: list[int] = []
+    flushed = 0  # frames converted so far
     seen: set[str] = set()
 
     def check_complete(lineno: int) -> None:
@@ -537,7 +590,21 @@ def _parse_amc(
                     frame=frame,
                 )
 
-    for lineno, raw in enumerate(lines, start=1):
+    def flush() -> None:
+        nonlocal flushed
+        numbers = frame_numbers[flushed:]
+        for bone_name in required:
+            tokens = pending[bone_name]
+            array = _amc_values(tokens, bone_name, width[bone_name], value_lines[bone_name],
+                                numbers, where)  # fmt: skip
+            converted[bone_name].append(array.reshape(len(numbers), width[bone_name]))
+            tokens.clear()
+            value_lines[bone_name].clear()
+        flushed = len(frame_numbers)
+
+    lineno = 0
+    for raw in _iter_lines(data):
+        lineno += 1
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -567,8 +634,20 @@ def _parse_amc(
                     line=lineno,
                     frame=number,
                 )
+            if len(frame_numbers) >= max_frames:
+                raise AMCParseError(
+                    f"frame {number}: more than {max_frames} frames; a clip may have at most "
+                    f"{MAX_FRAMES} frames, {MAX_VALUES} values and {MAX_JOINT_FRAMES} joint "
+                    f"positions ({values_per_frame} values and {n_joints} joints per frame here)",
+                    path=where,
+                    line=lineno,
+                    frame=number,
+                )
+            if len(frame_numbers) - flushed >= _BATCH_FRAMES:
+                flush()
             frame = number
             frame_numbers.append(number)
+            frame_lines.append(lineno)
             seen = set()
             continue
         parts = line.split()
@@ -602,52 +681,40 @@ def _parse_amc(
                 line=lineno,
                 frame=frame,
             )
-        values[bone_name].extend(parts[1:])
+        pending[bone_name].extend(parts[1:])
         value_lines[bone_name].append(lineno)
-    check_complete(len(lines))
+    check_complete(lineno)
     if frame is None:
-        raise AMCParseError("no frames: expected a frame number line", path=where, line=len(lines))
-
-    n_frames = len(frame_numbers)
-    arrays: dict[str, np.ndarray] = {}
-    for bone_name in required:
-        try:
-            array = np.array(values[bone_name], dtype=np.float64)
-        except ValueError:  # numpy refused a token: try Python's float, token by token
-            try:
-                array = np.array([float(t) for t in values[bone_name]], dtype=np.float64)
-            except ValueError:
-                array = None
-        if array is None or not np.isfinite(array).all():
-            _raise_bad_amc_value(
-                bone_name,
-                values[bone_name],
-                width[bone_name],
-                value_lines[bone_name],
-                frame_numbers,
-                where,
-            )
-        arrays[bone_name] = array.reshape(n_frames, width[bone_name])
-    return arrays, angle_unit, frame_numbers
+        raise AMCParseError("no frames: expected a frame number line", path=where, line=lineno)
+    flush()
+    arrays = {
+        bone_name: np.concatenate(parts) if len(parts) > 1 else parts[0]
+        for bone_name, parts in converted.items()
+    }
+    return arrays, angle_unit, frame_numbers, frame_lines
 
 
-def _raise_bad_amc_value(
-    bone_name: str,
+def _amc_values(
     tokens: list[str],
+    bone_name: str,
     n_dofs: int,
     lines: list[int],
     frame_numbers: list[int],
     where: str,
-) -> None:
-    for k, tok in enumerate(tokens):
+) -> np.ndarray:
+    """Convert one bone's tokens of a batch of frames, or raise at the first bad one."""
+    if bulk_numbers_ok(tokens):
         try:
-            finite = np.isfinite(float(tok))
+            array = np.array(tokens, dtype=np.float64)
         except ValueError:
-            problem = "is not a number"
+            pass
         else:
-            if finite:
-                continue
-            problem = "is not finite"
+            if values_within_bounds(array):
+                return array
+    for k, tok in enumerate(tokens):
+        problem = number_problem(tok)
+        if problem is None:
+            continue
         row = k // n_dofs
         raise AMCParseError(
             f"frame {frame_numbers[row]}: bone {bone_name!r} value {k % n_dofs + 1} "

@@ -130,7 +130,7 @@ def number_problem(token: str) -> str | None:
     Examples
     --------
     >>> number_problem("0.0_3")
-    'is not a decimal number (digits, an optional fraction and exponent)'
+    'is not a number (expected decimal digits, an optional fraction and exponent)'
     >>> number_problem("-1.5e3") is None
     True
     """
@@ -139,7 +139,7 @@ def number_problem(token: str) -> str | None:
     if _NUMBER.fullmatch(token) is None:
         if _NON_FINITE.fullmatch(token):
             return "is not finite"
-        return "is not a decimal number (digits, an optional fraction and exponent)"
+        return "is not a number (expected decimal digits, an optional fraction and exponent)"
     value = float(token)
     if not abs(value) <= MAX_ABS_FILE_VALUE:  # also catches 1e999, which float() makes inf
         return f"is larger in magnitude than {MAX_ABS_FILE_VALUE:g}"
