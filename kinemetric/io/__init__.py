@@ -8,11 +8,11 @@ unless told, and returns a :class:`Motion` in metres, Y-up. :func:`to_canonical`
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from pathlib import Path
 
 from kinemetric.errors import AMCParseError, FormatError
+from kinemetric.io.limits import check_fps
 from kinemetric.io.motion import Motion
 from kinemetric.io.skeleton import (
     CANONICAL_JOINTS,
@@ -45,16 +45,6 @@ def _read_source(source: Source, what: str) -> tuple[bytes, str | None]:
     raise TypeError(f"{what} must be a path or bytes, got {type(source).__name__}")
 
 
-def _positive_fps(fps: object) -> float:
-    try:
-        value = float(fps)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"fps={fps!r}: expected a positive number") from exc
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"fps={fps!r}: expected a positive number")
-    return value
-
-
 def load_motion(
     source: Source,
     format: str | None = None,
@@ -76,8 +66,9 @@ def load_motion(
     skeleton : str, path-like or bytes, optional
         The ASF skeleton, required for an AMC clip.
     fps : float, optional
-        Frame rate. Needed for AMC (which has none; 120 is assumed otherwise, a diagnostic);
-        for the other formats it overrides the file's rate, noted in the diagnostics.
+        Frame rate, 0.1-10,000 fps. Needed for AMC (which has none; 120 is assumed otherwise, a
+        diagnostic); for the other formats it overrides the file's rate, noted in the
+        diagnostics.
     name : str, optional
         Clip name; the file name when ``source`` is a path.
     units : {"m", "cm", "mm", "inch"}, optional
@@ -107,7 +98,7 @@ def load_motion(
     if name is None and path is not None:
         name = Path(path).name
     if fps is not None:
-        fps = _positive_fps(fps)
+        fps = check_fps(fps)
     fmt = format.lower() if format is not None else sniff_format(data, path=where)
     if fmt not in FORMATS:
         raise FormatError(f"unknown format {format!r}: expected one of {FORMATS}", path=where)

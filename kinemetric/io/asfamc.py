@@ -486,7 +486,7 @@ def read_amc(
         For malformed input or input that does not fit the skeleton, with ``path``, ``line`` and
         ``frame`` (the AMC's own frame number).
     ValueError
-        When ``fps`` is not a positive number.
+        When ``fps`` is not a number between 0.1 and 10,000.
     """
     where = path if path is not None else "<bytes>"
     diagnostics = list(skeleton.diagnostics)

@@ -37,6 +37,13 @@ from collections.abc import Mapping
 import numpy as np
 
 from kinemetric.errors import C3DParseError
+from kinemetric.io.limits import (
+    MAX_FRAMES,
+    check_positions,
+    fps_problem,
+    position_problem,
+    sanitize_name,
+)
 from kinemetric.io.markersets import MARKER_SETS, closest_marker_set, match_marker_set
 from kinemetric.io.motion import Motion
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
@@ -140,9 +147,27 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
                 raise C3DParseError(f"marker {label!r} is never visible", path=where)
             diagnostics.append(f"optional marker {label!r} never visible; ignored")
             continue
-        markers[key] = trajectory * _UNIT_TO_M[units]
-    joints = marker_set.compute(markers)
+        trajectory = trajectory * _UNIT_TO_M[units]
+        bad = check_positions(trajectory[:, None, :])
+        if bad is not None:
+            frame, _, value = bad
+            raise C3DParseError(
+                f"marker {label!r} at frame {frame}: {position_problem(value)}",
+                path=where,
+                frame=frame,
+            )
+        markers[key] = trajectory
+    with np.errstate(over="ignore", invalid="ignore"):
+        joints = marker_set.compute(markers)
     positions = np.stack([joints[j] for j in CANONICAL_JOINTS], axis=1)  # (n_frames, 15, 3)
+    bad = check_positions(positions)
+    if bad is not None:  # markers within bounds, joint centres far out: degenerate geometry
+        frame, joint, value = bad
+        raise C3DParseError(
+            f"joint {CANONICAL_JOINTS[joint]!r} at frame {frame}: {position_problem(value)}",
+            path=where,
+            frame=frame,
+        )
     positions, up_axis, note = _to_y_up(positions)
     diagnostics.append(note)
     return Motion(
@@ -294,8 +319,13 @@ def _open(data: bytes, where: str):
         raise C3DParseError(f"file has no frames (frame count {n_frames})", path=where)
     if not np.isfinite(scale) or scale == 0:
         raise C3DParseError(f"POINT:SCALE is {scale}, which is unusable", path=where)
-    if not np.isfinite(fps) or fps <= 0:
-        raise C3DParseError(f"POINT:RATE is {fps}; the frame rate must be > 0", path=where)
+    problem = fps_problem(fps)
+    if problem is not None:
+        raise C3DParseError(f"POINT:RATE is {fps}: {problem}", path=where)
+    if n_frames > MAX_FRAMES:
+        raise C3DParseError(
+            f"header claims {n_frames} frames; a clip has at most {MAX_FRAMES}", path=where
+        )
     word = 4 if scale < 0 else 2
     frame_bytes = (4 * n_points + analog_words) * word
     available = len(data) - data_start
@@ -324,7 +354,7 @@ def _labels(reader, n_points: int) -> list[str]:
         param = reader.get(name)
         if param is None or len(labels) >= n_points:
             break
-        labels.extend(str(v).strip() for v in np.ravel(param.string_array))
+        labels.extend(sanitize_name(str(v)) for v in np.ravel(param.string_array))
     labels = labels[:n_points]
     labels.extend("" for _ in range(n_points - len(labels)))  # unlabelled points match nothing
     return labels

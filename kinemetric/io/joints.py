@@ -16,7 +16,17 @@ make the reader allocate more memory than the file justifies.
 Examples
 --------
 >>> import numpy as np
->>> from kinemetric.io.motion import Motion
+>>> from kinemetric.io.limits import (
+    MAX_FRAMES,
+    MAX_JOINT_FRAMES,
+    MAX_JOINTS,
+    MAX_NUMBER_CHARS,
+    check_positions,
+    fps_problem,
+    name_problem,
+    position_problem,
+)
+from kinemetric.io.motion import Motion
 >>> m = Motion(np.zeros((2, 2, 3)), ("a", "b"), (-1, 0), 30.0, "joints")
 >>> read_joint_array(write_joint_array_json(m)).parents
 (-1, 0)
@@ -26,16 +36,29 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
+import re
 import zipfile
 import zlib
 
 import numpy as np
 
 from kinemetric.errors import JointArrayParseError
+from kinemetric.io.limits import (
+    MAX_FRAMES,
+    MAX_JOINT_FRAMES,
+    MAX_JOINTS,
+    MAX_NUMBER_CHARS,
+    check_positions,
+    fps_problem,
+    name_problem,
+    position_problem,
+)
 from kinemetric.io.motion import Motion
 
 __all__ = [
+    "MAX_JSON_VALUES",
     "MAX_MEMBER_BYTES",
     "read_joint_array",
     "write_joint_array_json",
@@ -44,6 +67,9 @@ __all__ = [
 
 #: Largest uncompressed size accepted for one NPZ member (bytes).
 MAX_MEMBER_BYTES = 1 << 30
+
+#: Most numbers a JSON joint array may hold (a million joint positions); NPZ carries more.
+MAX_JSON_VALUES = 3_000_000
 
 #: Deflate cannot expand more than about 1032:1; a member claiming more is lying.
 _MAX_DEFLATE_RATIO = 1100
@@ -67,6 +93,8 @@ _ZIP_ERRORS = (
     SyntaxError,
 )
 _EMPTY_ZIP_MAGIC = b"PK\x05\x06"
+# Most items of each NPZ array other than 'positions' (whose shape is checked as a clip's).
+_MAX_ITEMS = {"joint_names": MAX_JOINTS, "parents": MAX_JOINTS, "fps": 1, "units": 1, "up_axis": 1}
 
 
 def read_joint_array(data: bytes, *, path: str | None = None) -> Motion:
@@ -229,6 +257,14 @@ def _read_npy_member(
                     f"({need} bytes) but the member holds only {size - header_bytes} bytes",
                     path=where,
                 )
+            if key == "positions" and len(shape) == 3 and shape[2] == 3:
+                _check_shape(shape, where)
+            elif n_items > _MAX_ITEMS.get(key, 3 * MAX_JOINT_FRAMES):
+                raise JointArrayParseError(
+                    f"NPZ array {key!r} has shape {shape}: at most "
+                    f"{_MAX_ITEMS.get(key, 3 * MAX_JOINT_FRAMES)} items",
+                    path=where,
+                )
             raw = fh.read(need)
     except JointArrayParseError:
         raise
@@ -253,8 +289,25 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise JointArrayParseError(f"JSON is not UTF-8: {exc}", path=where) from exc
+    n_commas = text.count(",")
+    if n_commas > MAX_JSON_VALUES:
+        raise JointArrayParseError(
+            f"JSON holds more than {MAX_JSON_VALUES} values ({n_commas} commas): a JSON joint "
+            f"array has at most {MAX_JSON_VALUES // 3} joint positions; send an NPZ for more",
+            path=where,
+        )
     try:
-        doc = json.loads(text)
+        doc = json.loads(
+            text, parse_int=_json_int, parse_float=_json_float, parse_constant=_json_constant
+        )
+    except _JSONNumberError as exc:
+        line, column = _locate(text, exc.token)
+        raise JointArrayParseError(
+            f"JSON number {exc.token[:30]!r}{'...' if len(exc.token) > 30 else ''} {exc.problem}",
+            path=where,
+            line=line,
+            column=column,
+        ) from None
     except json.JSONDecodeError as exc:
         raise JointArrayParseError(
             f"invalid JSON: {exc.msg}", path=where, line=exc.lineno, column=exc.colno
@@ -289,10 +342,23 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
         isinstance(p, int) and not isinstance(p, bool) for p in parents
     ):
         raise JointArrayParseError("'parents' must be a list of integers", path=where)
+    if len(parents) > MAX_JOINTS:
+        raise JointArrayParseError(
+            f"'parents' has {len(parents)} entries; a skeleton has at most {MAX_JOINTS} joints",
+            path=where,
+        )
+    for j, p in enumerate(parents):
+        if not -1 <= p < MAX_JOINTS:  # before int64: 2**63 would overflow it
+            raise JointArrayParseError(
+                f"parent of joint {j} is {p}: must be -1 or a joint index below {MAX_JOINTS}",
+                path=where,
+            )
     fields["parents"] = np.array(parents, dtype=np.int64)
     fps = doc["fps"]
     if isinstance(fps, bool) or not isinstance(fps, int | float):
-        raise JointArrayParseError(f"'fps' must be a number, got {fps!r}", path=where)
+        raise JointArrayParseError(f"'fps' must be a number, got {str(fps)[:40]!r}", path=where)
+    if fps_problem(float(fps)) is not None:  # ints are at most 64 digits: float() is safe
+        raise JointArrayParseError(f"'fps' is {fps}: {fps_problem(float(fps))}", path=where)
     fields["fps"] = np.float64(fps)
     for key in _OPTIONAL:
         if key in doc:
@@ -300,6 +366,48 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
                 raise JointArrayParseError(f"{key!r} must be a string", path=where)
             fields[key] = np.asarray(doc[key])
     return fields
+
+
+class _JSONNumberError(ValueError):
+    """A JSON number or constant the reader refuses (raised from inside ``json.loads``)."""
+
+    def __init__(self, token: str, problem: str) -> None:
+        super().__init__(token)
+        self.token, self.problem = token, problem
+
+
+def _json_int(token: str) -> int:
+    # json would call int() itself, which raises a bare ValueError past 4300 digits.
+    if len(token) > MAX_NUMBER_CHARS:
+        raise _JSONNumberError(
+            token, f"has {len(token)} characters; a number has at most {MAX_NUMBER_CHARS}"
+        )
+    return int(token)
+
+
+def _json_float(token: str) -> float:
+    if len(token) > MAX_NUMBER_CHARS:
+        raise _JSONNumberError(
+            token, f"has {len(token)} characters; a number has at most {MAX_NUMBER_CHARS}"
+        )
+    value = float(token)
+    if not math.isfinite(value):
+        raise _JSONNumberError(token, "overflows to infinity")
+    return value
+
+
+def _json_constant(token: str) -> float:
+    raise _JSONNumberError(token, "is not finite: NaN and Infinity are not JSON numbers")
+
+
+def _locate(text: str, token: str) -> tuple[int | None, int | None]:
+    """1-based line and column of ``token`` used as a JSON value, or ``(None, None)``."""
+    match = re.search(r"(?<![\w.+-])" + re.escape(token) + r"(?![\w.+-])", text)
+    if match is None:
+        return None, None
+    start = match.start()
+    line = text.count("\n", 0, start) + 1
+    return line, start - (text.rfind("\n", 0, start) + 1) + 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -333,6 +441,7 @@ def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Mo
         raise JointArrayParseError("'positions' has no frames", path=where)
     if n_joints < 1:
         raise JointArrayParseError("'positions' has no joints", path=where)
+    _check_shape(positions.shape, where)
     positions = positions.astype(np.float64)
     bad = ~np.isfinite(positions)
     if bad.any():
@@ -361,6 +470,10 @@ def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Mo
         )
     if any(not n.strip() for n in names):
         raise JointArrayParseError("'joint_names' has an empty name", path=where)
+    for j, n in enumerate(names):
+        problem = name_problem(n)
+        if problem is not None:
+            raise JointArrayParseError(f"'joint_names': name {j} {n[:40]!r} {problem}", path=where)
     seen: set[str] = set()
     for n in names:
         if n in seen:
@@ -392,8 +505,9 @@ def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Mo
     if fps_arr.size != 1 or fps_arr.dtype.kind not in "fiu":
         raise JointArrayParseError("'fps' must be a single number", path=where)
     fps = float(fps_arr.reshape(()))
-    if not np.isfinite(fps) or fps <= 0:
-        raise JointArrayParseError(f"'fps' must be finite and > 0, got {fps}", path=where)
+    problem = fps_problem(fps)
+    if problem is not None:
+        raise JointArrayParseError(f"'fps' is {fps}: {problem}", path=where)
 
     units = _scalar_str(fields.get("units"), "units", "m", where)
     if units not in _UNIT_TO_M:
@@ -412,6 +526,15 @@ def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Mo
         parents = tuple(-1 if parents[i] < 0 else new_index[parents[i]] for i in order)
         diagnostics.append("joints reordered so that every parent precedes its children")
     positions = positions * _UNIT_TO_M[units]
+    bad = check_positions(positions)
+    if bad is not None:
+        frame, joint, value = bad
+        raise JointArrayParseError(
+            f"'positions' at frame {frame}, joint {joint} ({names[joint]!r}): "
+            f"{position_problem(value)}",
+            path=where,
+            frame=frame,
+        )
     if up_axis == "z":
         positions = _z_up_to_y_up(positions)
     return Motion(
@@ -425,6 +548,22 @@ def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Mo
         diagnostics=tuple(diagnostics),
         name=os.path.basename(path) if path else None,
     )
+
+
+def _check_shape(shape: tuple[int, ...], where: str) -> None:
+    """Refuse a ``positions`` shape (n_frames, n_joints, 3) beyond the reader's counts."""
+    n_frames, n_joints = int(shape[0]), int(shape[1])
+    for count, limit, what in (
+        (n_frames, MAX_FRAMES, "frames"),
+        (n_joints, MAX_JOINTS, "joints"),
+        (n_frames * n_joints, MAX_JOINT_FRAMES, "joint positions"),
+    ):
+        if count > limit:
+            raise JointArrayParseError(
+                f"'positions' of shape {tuple(shape)} has {count} {what}; a clip has at most "
+                f"{limit}",
+                path=where,
+            )
 
 
 def _topological_order(parents: tuple[int, ...], names: tuple[str, ...], where: str) -> list[int]:

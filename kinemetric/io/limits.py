@@ -70,6 +70,7 @@ __all__ = [
     "number_problem",
     "parse_number",
     "position_problem",
+    "sanitize_name",
     "values_within_bounds",
 ]
 
@@ -213,6 +214,36 @@ def name_problem(name: str) -> str | None:
             kind = "control" if category == "Cc" else "format or private-use"
             return f"holds the {kind} character U+{ord(char):04X}"
     return None
+
+
+def sanitize_name(name: str) -> str:
+    r"""Return a name with padding NULs and blanks stripped and other bad characters replaced.
+
+    For labels that are only matched, never stored as joint names (C3D marker labels): a label
+    with a control character then matches no marker set and cannot corrupt a message.
+
+    Parameters
+    ----------
+    name : str
+        The label as the file spells it.
+
+    Returns
+    -------
+    str
+        The label without leading or trailing NULs and blanks, every remaining control, format or
+        private-use character replaced by U+FFFD, cut to :data:`MAX_NAME_CHARS` characters.
+
+    Examples
+    --------
+    >>> sanitize_name("LASI\x00\x00")
+    'LASI'
+    >>> sanitize_name("L\x1bASI")
+    'L�ASI'
+    """
+    name = name.strip(" \t\r\n\x00")[:MAX_NAME_CHARS]
+    if name.isprintable():
+        return name
+    return "".join("\ufffd" if unicodedata.category(c) in _BAD_NAME_CATEGORIES else c for c in name)
 
 
 def fps_problem(fps: float) -> str | None:

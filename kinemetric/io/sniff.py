@@ -4,7 +4,9 @@ Text formats are recognised by their keywords (a BVH starts with ``HIERARCHY``; 
 ``:bonedata``/``:hierarchy``/``:root`` sections; an AMC has ``:FULLY-SPECIFIED``, ``:DEGREES`` or
 ``:RADIANS``, or a frame-number line followed by a ``root`` line), the JSON joint format by a
 top-level object holding ``"positions"``, NPZ by a zip archive with a ``positions…`` member, and C3D
-by the parameter-section signature (byte 2 is ``0x50``) of a binary file.
+by its header: the key byte ``0x50`` at byte 2, a parameter-section pointer of at least block 2
+that lies inside the file, and there a parameter header with at least one block and a known
+processor type (Intel, DEC or MIPS).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ _ASF_KEYS = re.compile(rb"^[ \t]*:(bonedata|hierarchy|root)\b", re.MULTILINE | r
 _AMC_KEYS = re.compile(
     rb"^[ \t]*:(fully-specified|degrees|radians)\b", re.MULTILINE | re.IGNORECASE
 )
+_C3D_PROCESSORS = (84, 85, 86)  # Intel, DEC, MIPS (SGI): byte 4 of the parameter section
 _AMC_FRAME = re.compile(rb"^[ \t]*\d+[ \t]*\r?\n[ \t]*root[ \t]", re.MULTILINE)
 
 
@@ -73,17 +76,33 @@ def sniff_format(data: bytes, *, path: str | None = None) -> str:
         return "asf"
     if _AMC_KEYS.search(head) or _AMC_FRAME.search(head):
         return "amc"
-    if len(data) >= 2 and data[1] == 0x50 and not _looks_like_text(data[:1]):
+    if _looks_like_c3d(data):
         return "c3d"
     raise FormatError(
         f"unknown motion format: the file starts with {data[:24]!r}; expected a BVH "
-        "('HIERARCHY'), an ASF or AMC, a C3D (byte 2 = 0x50), or an NPZ/JSON joint array",
+        "('HIERARCHY'), an ASF or AMC, a C3D (a 512-byte header with key byte 0x50 and a "
+        "parameter section), or an NPZ/JSON joint array",
         path=where,
     )
 
 
-def _looks_like_text(first: bytes) -> bool:
-    return first.isalpha() or first in (b"#", b":", b"{", b"[")
+def _looks_like_c3d(data: bytes) -> bool:
+    """Whether the bytes start like a C3D file: header, key byte and parameter section header.
+
+    Byte 1 of a C3D is the key ``0x50`` and byte 0 the 512-byte block where the parameter
+    section starts (2 or more: block 1 is the header). That section's own header holds, at its
+    bytes 2 and 3, the number of parameter blocks (at least 1) and the processor type: 84
+    (Intel), 85 (DEC) or 86 (MIPS). A PNG, JPEG, PDF, gzip or ELF file may have 0x50 at byte 1
+    by chance, but not this structure.
+    """
+    if len(data) < 512 or data[1] != 0x50:
+        return False
+    block = data[0]
+    start = (block - 1) * 512
+    if block < 2 or len(data) < start + 512:
+        return False
+    n_blocks, processor = data[start + 2], data[start + 3]
+    return n_blocks >= 1 and processor in _C3D_PROCESSORS
 
 
 def _sniff_zip(data: bytes, where: str) -> str:

@@ -141,13 +141,13 @@ def test_json_invalid_values_raise(change, message):
     assert str(info.value).startswith("bad.json: ")
 
 
-def test_json_non_finite_positions_name_the_frame():
+def test_json_non_finite_positions_name_line_and_column():
     text = (
         b'{"positions": [[[0,0,0]],[[NaN,0,0]]], "joint_names": ["r"], "parents": [-1], "fps": 30}'
     )
-    with pytest.raises(JointArrayParseError, match="non-finite") as info:
+    with pytest.raises(JointArrayParseError, match="'NaN' is not finite") as info:
         read_joint_array(text)
-    assert info.value.frame == 1
+    assert (info.value.line, info.value.column) == (1, 28)
 
 
 def test_json_syntax_error_has_line_and_column():
