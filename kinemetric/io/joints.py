@@ -16,17 +16,7 @@ make the reader allocate more memory than the file justifies.
 Examples
 --------
 >>> import numpy as np
->>> from kinemetric.io.limits import (
-    MAX_FRAMES,
-    MAX_JOINT_FRAMES,
-    MAX_JOINTS,
-    MAX_NUMBER_CHARS,
-    check_positions,
-    fps_problem,
-    name_problem,
-    position_problem,
-)
-from kinemetric.io.motion import Motion
+>>> from kinemetric.io.motion import Motion
 >>> m = Motion(np.zeros((2, 2, 3)), ("a", "b"), (-1, 0), 30.0, "joints")
 >>> read_joint_array(write_joint_array_json(m)).parents
 (-1, 0)
