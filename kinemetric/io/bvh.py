@@ -35,6 +35,7 @@ What this reader decides
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import PurePath
 
@@ -454,7 +455,7 @@ def _parse_motion(
                 line=frames_line,
             )
     time_text, time_line = header_values["Frame Time"]
-    problem = number_problem(time_text)
+    problem = number_problem(time_text, max_abs=math.inf)  # the range is checked below
     if problem is not None:
         raise BVHParseError(
             f"Frame Time: expected seconds per frame, but {time_text[:40]!r} {problem}",

@@ -114,13 +114,16 @@ _NOT_NUMBER_CHAR = re.compile(r"[^0-9eE.+\- \t]")  # anything else cannot be par
 _BAD_NAME_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Co"})
 
 
-def number_problem(token: str) -> str | None:
+def number_problem(token: str, max_abs: float = MAX_ABS_FILE_VALUE) -> str | None:
     """Say why ``token`` is not an accepted number, or return ``None`` when it is.
 
     Parameters
     ----------
     token : str
         One whitespace-free token of a text file.
+    max_abs : float, default MAX_ABS_FILE_VALUE
+        Largest magnitude accepted; a caller with a narrower range of its own (a frame time)
+        passes ``inf`` and checks the range itself.
 
     Returns
     -------
@@ -141,9 +144,11 @@ def number_problem(token: str) -> str | None:
         if _NON_FINITE.fullmatch(token):
             return "is not finite"
         return "is not a number (expected decimal digits, an optional fraction and exponent)"
+    if math.isinf(max_abs):
+        return None
     value = float(token)
-    if not abs(value) <= MAX_ABS_FILE_VALUE:  # also catches 1e999, which float() makes inf
-        return f"is larger in magnitude than {MAX_ABS_FILE_VALUE:g}"
+    if not abs(value) <= max_abs:  # also catches 1e999, which float() makes inf
+        return f"is larger in magnitude than {max_abs:g}"
     return None
 
 

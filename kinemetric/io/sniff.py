@@ -5,8 +5,9 @@ Text formats are recognised by their keywords (a BVH starts with ``HIERARCHY``; 
 ``:RADIANS``, or a frame-number line followed by a ``root`` line), the JSON joint format by a
 top-level object holding ``"positions"``, NPZ by a zip archive with a ``positions…`` member, and C3D
 by its header: the key byte ``0x50`` at byte 2, a parameter-section pointer of at least block 2
-that lies inside the file, and there a parameter header with at least one block and a known
-processor type (Intel, DEC or MIPS).
+that lies inside the file, there a parameter header with at least one block and a known processor
+type (Intel, DEC or MIPS), a data block after the parameters, and a first parameter-group record
+with an ASCII name.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ _AMC_KEYS = re.compile(
     rb"^[ \t]*:(fully-specified|degrees|radians)\b", re.MULTILINE | re.IGNORECASE
 )
 _C3D_PROCESSORS = (84, 85, 86)  # Intel, DEC, MIPS (SGI): byte 4 of the parameter section
+_C3D_NAME = re.compile(rb"[A-Za-z0-9_]+")
 _AMC_FRAME = re.compile(rb"^[ \t]*\d+[ \t]*\r?\n[ \t]*root[ \t]", re.MULTILINE)
 
 
@@ -87,13 +89,15 @@ def sniff_format(data: bytes, *, path: str | None = None) -> str:
 
 
 def _looks_like_c3d(data: bytes) -> bool:
-    """Whether the bytes start like a C3D file: header, key byte and parameter section header.
+    """Whether the bytes start like a C3D file: header, key byte and parameter section.
 
     Byte 1 of a C3D is the key ``0x50`` and byte 0 the 512-byte block where the parameter
-    section starts (2 or more: block 1 is the header). That section's own header holds, at its
-    bytes 2 and 3, the number of parameter blocks (at least 1) and the processor type: 84
-    (Intel), 85 (DEC) or 86 (MIPS). A PNG, JPEG, PDF, gzip or ELF file may have 0x50 at byte 1
-    by chance, but not this structure.
+    section starts (2 or more: block 1 is the header). That section's 4-byte header holds, at
+    its bytes 2 and 3, the number of parameter blocks (at least 1) and the processor type: 84
+    (Intel), 85 (DEC) or 86 (MIPS). The header's data-block pointer (word 9) lies after the
+    parameter blocks, and the first group or parameter record that follows has a name of 1-127
+    ASCII letters, digits or underscores and a non-zero group id. A PNG (whose byte 1 is ``P``),
+    JPEG, PDF, gzip or ELF file may have 0x50 at byte 1 by chance, but not this structure.
     """
     if len(data) < 512 or data[1] != 0x50:
         return False
@@ -102,7 +106,15 @@ def _looks_like_c3d(data: bytes) -> bool:
     if block < 2 or len(data) < start + 512:
         return False
     n_blocks, processor = data[start + 2], data[start + 3]
-    return n_blocks >= 1 and processor in _C3D_PROCESSORS
+    if n_blocks < 1 or processor not in _C3D_PROCESSORS:
+        return False
+    order = ">" if processor == 86 else "<"  # MIPS is big-endian
+    (data_block,) = struct.unpack_from(order + "H", data, 16)
+    if data_block < block + n_blocks:
+        return False
+    name_length, group_id = struct.unpack_from("bb", data, start + 4)
+    name = data[start + 6 : start + 6 + abs(name_length)]
+    return group_id != 0 and name_length != 0 and _C3D_NAME.fullmatch(name) is not None
 
 
 def _sniff_zip(data: bytes, where: str) -> str:
