@@ -712,7 +712,7 @@ def _amc_values(
             if values_within_bounds(array):
                 return array
     for k, tok in enumerate(tokens):
-        problem = number_problem(tok)
+        problem = number_problem(tok, max_chars=None)
         if problem is None:
             continue
         row = k // n_dofs

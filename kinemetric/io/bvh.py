@@ -525,7 +525,7 @@ def _convert(
             if values_within_bounds(values):
                 return values
     for k, tok in enumerate(tokens):
-        problem = number_problem(tok)
+        problem = number_problem(tok, max_chars=None)
         if problem is not None:
             frame = first_frame + k // n_channels
             raise BVHParseError(

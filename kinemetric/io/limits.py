@@ -110,11 +110,13 @@ digits)."""
 
 _NUMBER = re.compile(NUMBER_PATTERN, re.ASCII)
 _NON_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
-_NOT_NUMBER_CHAR = re.compile(r"[^0-9eE.+\- \t]")  # anything else cannot be part of a number
+_NUMBER_ALPHABET = b"0123456789.eE+-"  # every character a number token may hold
 _BAD_NAME_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Co"})
 
 
-def number_problem(token: str, max_abs: float = MAX_ABS_FILE_VALUE) -> str | None:
+def number_problem(
+    token: str, max_abs: float = MAX_ABS_FILE_VALUE, max_chars: int | None = MAX_NUMBER_CHARS
+) -> str | None:
     """Say why ``token`` is not an accepted number, or return ``None`` when it is.
 
     Parameters
@@ -124,6 +126,9 @@ def number_problem(token: str, max_abs: float = MAX_ABS_FILE_VALUE) -> str | Non
     max_abs : float, default MAX_ABS_FILE_VALUE
         Largest magnitude accepted; a caller with a narrower range of its own (a frame time)
         passes ``inf`` and checks the range itself.
+    max_chars : int or None, default MAX_NUMBER_CHARS
+        Longest token accepted; ``None`` for frame data, whose tokens :func:`bulk_numbers_ok`
+        does not measure.
 
     Returns
     -------
@@ -138,8 +143,8 @@ def number_problem(token: str, max_abs: float = MAX_ABS_FILE_VALUE) -> str | Non
     >>> number_problem("-1.5e3") is None
     True
     """
-    if len(token) > MAX_NUMBER_CHARS:
-        return f"is {len(token)} characters long; a number has at most {MAX_NUMBER_CHARS}"
+    if max_chars is not None and len(token) > max_chars:
+        return f"is {len(token)} characters long; a number has at most {max_chars}"
     if _NUMBER.fullmatch(token) is None:
         if _NON_FINITE.fullmatch(token):
             return "is not finite"
@@ -171,15 +176,16 @@ def parse_number(token: str) -> float | None:
 def bulk_numbers_ok(tokens: list[str]) -> bool:
     """Whether a batch of tokens may be handed to numpy's float conversion as they are.
 
-    True when no token is longer than :data:`MAX_NUMBER_CHARS` and no character outside the
-    number grammar's alphabet occurs. numpy then refuses exactly the malformed ones (``1e``,
-    ``--1``), like :func:`number_problem`; the magnitude is checked on the array afterwards.
+    True when every character is in the number grammar's alphabet (ASCII digits, ``.``, ``e``,
+    ``E``, ``+``, ``-``). numpy then refuses exactly the malformed tokens (``1e``, ``--1``), like
+    :func:`number_problem`, and the magnitude is checked on the array afterwards. The length of
+    each token is not checked here: a long run of digits is only slow to convert, and its value
+    is bounded like any other.
     """
-    if not tokens:
-        return True
-    if max(map(len, tokens)) > MAX_NUMBER_CHARS:
+    joined = "".join(tokens)
+    if not joined.isascii():
         return False
-    return _NOT_NUMBER_CHAR.search(" ".join(tokens)) is None
+    return not joined.encode("ascii").translate(None, _NUMBER_ALPHABET)
 
 
 def values_within_bounds(values: np.ndarray) -> bool:

@@ -332,21 +332,23 @@ def test_c3d_labels_padded_with_nul_still_match():
 
 
 def _fast_and_small(fn, error, *, seconds=5.0, peak_bytes=64 << 20):
-    """``fn`` raises ``error`` within ``seconds`` (traced), its traced peak under ``peak_bytes``.
+    """``fn`` raises ``error`` within ``seconds``, and under ``peak_bytes`` traced memory.
 
     The inputs are at most 20 MB of text; before the bounds, the 100k-joint BVH and the
     2000-bone AMC built arrays of hundreds of MB, and the JSON and NPZ cases raised bare
     ``ValueError``/``OverflowError`` or allocated the claimed shape.
     """
-    tracemalloc.start()
     start = time.perf_counter()
+    with pytest.raises(error) as info:
+        fn()
+    assert time.perf_counter() - start < seconds
+    tracemalloc.start()  # tracing slows allocation down several times: measured on its own
     try:
-        with pytest.raises(error) as info:
+        with pytest.raises(error):
             fn()
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert time.perf_counter() - start < seconds
     assert peak < peak_bytes, peak
     return info.value
 
