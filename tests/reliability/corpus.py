@@ -11,7 +11,9 @@ from __future__ import annotations
 import io
 import math
 import re
+import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -440,6 +442,138 @@ def build_corpus(max_upload_bytes: int) -> list[BadUpload]:
             {"file": ("big.bvh", bvh + b" " * (max_upload_bytes + 1))},
             status=(413,),
             reject=r"larger than the limit of \d+ bytes",
+        ),
+        *bounded_number_cases(),
+    ]
+
+
+def png(width: int = 16, height: int = 16) -> bytes:
+    """A real PNG of random pixels: its byte 1 is ``P`` (0x50), like a C3D's key byte."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        crc = zlib.crc32(kind + body) & 0xFFFFFFFF
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
+
+    rng = np.random.default_rng(6)
+    rows = b"".join(b"\x00" + rng.bytes(width * 3) for _ in range(height))
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows))
+            + chunk(b"IEND", b""))  # fmt: skip
+
+
+def joints_json(
+    positions: str | None = None, names: str = '["root", "tip"]', parents: str = "[-1, 0]",
+    fps: str = "30",
+) -> bytes:  # fmt: skip
+    """A two-joint JSON joint array (three frames) with any of its fields replaced as text."""
+    if positions is None:
+        positions = "[[[0,1,0],[0,2,0]],[[0,1,0.1],[0,2,0.1]],[[0,1,0.2],[0,2,0.2]]]"
+    return (
+        f'{{"positions": {positions}, "joint_names": {names}, "parents": {parents}, "fps": {fps}}}'
+    ).encode()
+
+
+def set_frame_time(bvh: bytes, value: bytes) -> tuple[bytes, int]:
+    """Replace the BVH's frame time; return the bytes and the 1-based line of ``Frame Time``."""
+    lines = _lines(bvh)
+    k = _motion_start(lines) - 1
+    lines[k] = b"Frame Time: " + value
+    return b"\n".join(lines), k + 1
+
+
+def replace_first(data: bytes, pattern: bytes, repl: bytes) -> tuple[bytes, int]:
+    """Replace the first match of ``pattern``; return the bytes and the match's 1-based line."""
+    match = re.search(pattern, data, re.MULTILINE)
+    assert match is not None, pattern
+    line = data[: match.start()].count(b"\n") + 1
+    return data[: match.start()] + repl + data[match.end() :], line
+
+
+def bounded_number_cases() -> list[BadUpload]:
+    """Hostile values for the readers' bounds (kinemetric.io.limits), each failing with a place.
+
+    Frame rates that made ``duration_s`` infinite or raised ``OverflowError``, numbers Python's
+    ``float`` accepts but no motion file holds, magnitudes that overflowed the body size, a NUL
+    in a joint name, JSON numbers that raised bare exceptions, and a PNG read as a C3D.
+    """
+    bvh = walk_bvh()
+    asf, amc = kick_asf_amc()
+    tiny_ft, ft_line = set_frame_time(bvh, b"1e-310")
+    huge_ft, _ = set_frame_time(bvh, b"1e308")
+    under_ft, _ = set_frame_time(bvh, b"0.0_3")
+    big_offset, offset_line = replace_first(bvh, rb"OFFSET [-0-9.e]+", b"OFFSET 1e200")
+    far_root, far_line = replace_frame_value(bvh, 6, b"1e25")
+    nul_name, nul_line = replace_first(bvh, rb"(?<=JOINT )\w+", b"Sp\x00ine")
+    bonedata = re.search(rb":bonedata[^:]*?\blength [0-9.]+", asf, re.MULTILINE)
+    assert bonedata is not None
+    long_asf = asf[: bonedata.end()] + b"e200" + asf[bonedata.end() :]  # the first bone's length
+    length_line = asf[: bonedata.end()].count(b"\n") + 1
+    return [
+        BadUpload(
+            "bvh-frame-time-1e-310",  # 1 / 1e-310 overflowed: OverflowError, a 500 on search
+            {"file": ("walk.bvh", tiny_ft)},
+            fail=rf"^walk:{ft_line}: Frame Time: .*between 0\.1 and 10000 fps",
+        ),
+        BadUpload(
+            "bvh-frame-time-1e308",  # ingested with duration_s = inf
+            {"file": ("walk.bvh", huge_ft)},
+            fail=rf"^walk:{ft_line}: Frame Time: .*between 0\.1 and 10000 fps",
+        ),
+        BadUpload(
+            "bvh-frame-time-underscore",  # float('0.0_3') is 0.03: read as 33.3 fps
+            {"file": ("walk.bvh", under_ft)},
+            fail=rf"^walk:{ft_line}: Frame Time: .*'0\.0_3' is not a number",
+        ),
+        BadUpload(
+            "bvh-offset-1e200",  # the body size overflowed to inf
+            {"file": ("walk.bvh", big_offset)},
+            fail=rf"^walk:{offset_line}: OFFSET of .*larger in magnitude than 1e\+09",
+        ),
+        BadUpload(
+            "bvh-root-at-1e25",  # finite in float64, inf in float32 once indexed
+            {"file": ("walk.bvh", far_root)},
+            fail=rf"^walk:{far_line}: frame 6: channel value 4 '1e25' is larger in magnitude",
+        ),
+        BadUpload(
+            "bvh-nul-in-joint-name",
+            {"file": ("walk.bvh", nul_name)},
+            fail=rf"^walk:{nul_line}: joint name 'Sp\\x00ine' holds the control character U\+0000",
+        ),
+        BadUpload(
+            "asf-bone-length-1e200",
+            {"file": ("kick3.amc", amc + b"\n\n"), "skeleton": ("kick.asf", long_asf)},
+            fail=rf"^skeleton of kick3:{length_line}: bone length: .*larger in magnitude",
+        ),
+        BadUpload(
+            "json-fps-5e-324",  # ingested with duration_s = inf
+            {"file": ("arm.json", joints_json(fps="5e-324"))},
+            fail=r"^arm: 'fps' is 5e-324: the frame rate must be between 0\.1 and 10000 fps",
+        ),
+        BadUpload(
+            "json-5000-digit-number",  # int() refused it with a bare ValueError
+            {"file": ("arm.json", joints_json(positions="[[[0,1," + "7" * 5000 + "]]]"))},
+            fail=r"^arm:1:\d+: JSON number '7+'\.\.\. has 5000 characters",
+        ),
+        BadUpload(
+            "json-parent-beyond-int64",  # OverflowError building the int64 array
+            {"file": ("arm.json", joints_json(parents=f"[-1, {2**63}]"))},
+            fail=r"^arm: parent of joint 1 is 9223372036854775808",
+        ),
+        BadUpload(
+            "json-positions-1e200",  # the body size overflowed to inf
+            {"file": ("arm.json", joints_json(positions="[[[0,1,0],[0,1e200,0]]]"))},
+            fail=r"^arm(:\d+)*: 'positions' at frame 0, joint 1 .*beyond the 1e\+06 m",
+        ),
+        BadUpload(
+            "json-nested-10k-deep",
+            {"file": ("arm.json", joints_json(positions="[" * 10_000 + "]" * 10_000))},
+            fail=r"^arm: JSON is nested too deeply",
+        ),
+        BadUpload(
+            "png-named-c3d",  # byte 1 of a PNG is 0x50: it was read as a C3D, then failed
+            {"file": ("photo.c3d", png())},
+            status=(415,),
+            reject=r"not a recognised motion format",
         ),
     ]
 

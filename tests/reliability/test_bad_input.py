@@ -7,12 +7,19 @@ database or the blob store changes, and the next good upload is still ingested.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
 from tests.reliability.conftest import MAX_UPLOAD, Service
-from tests.reliability.corpus import BOUNDARY, BadUpload, build_corpus, multipart
+from tests.reliability.corpus import (
+    BOUNDARY,
+    BadUpload,
+    bounded_number_cases,
+    build_corpus,
+    multipart,
+)
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -189,3 +196,24 @@ def test_an_amc_that_failed_with_the_wrong_asf_can_be_sent_again_with_the_right_
         "/v1/clips", files={"file": ("k.amc", amc), "skeleton": ("w.asf", wrong)}
     )
     assert ready.status_code == 200 and ready.json()["status"] == "ready"  # a ready clip stays
+
+
+@pytest.mark.parametrize(("route", "tag"), [("/v1/search/upload", 960), ("/v1/skeleton", 962)])
+def test_readers_bounds_give_415_or_422_where_files_are_parsed_on_the_fly(
+    sqlite_service, route, tag
+):
+    """The bounded-number cases (frame rates, magnitudes, strict numbers, a NUL in a name, JSON
+    numbers, a PNG) were 500s on the two routes that parse in the API process."""
+    svc = sqlite_service
+    svc.good_upload(tag)
+    svc.good_upload(tag + 1)
+    for case in bounded_number_cases():
+        before = svc.snapshot()
+        files = {k: (fn, data) for k, (fn, data) in case.files.items()}
+        data = {"k": "3"} if route == "/v1/search/upload" else {}
+        r = svc.client.post(route, files=files, data=data, headers=svc.headers)
+        assert r.status_code in (415, 422), (case.name, r.status_code, r.text)
+        detail = r.json()["detail"]
+        pattern = case.fail if r.status_code == 422 and case.fail else case.reject
+        assert pattern is not None and re.search(pattern.lstrip("^"), detail), (case.name, detail)
+        assert svc.snapshot() == before
