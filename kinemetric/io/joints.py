@@ -29,6 +29,7 @@ import json
 import math
 import os
 import re
+import sys
 import zipfile
 import zlib
 
@@ -39,7 +40,6 @@ from kinemetric.io.limits import (
     MAX_FRAMES,
     MAX_JOINT_FRAMES,
     MAX_JOINTS,
-    MAX_NUMBER_CHARS,
     check_positions,
     fps_problem,
     name_problem,
@@ -83,6 +83,9 @@ _ZIP_ERRORS = (
     SyntaxError,
 )
 _EMPTY_ZIP_MAGIC = b"PK\x05\x06"
+_LONG_INT = re.compile(  # an integer longer than int() converts
+    r"(?<![0-9.eE+-])-?[0-9]{" + str(sys.get_int_max_str_digits() + 1) + r",}(?![0-9.eE])"
+)
 # Most items of each NPZ array other than 'positions' (whose shape is checked as a clip's).
 _MAX_ITEMS = {"joint_names": MAX_JOINTS, "parents": MAX_JOINTS, "fps": 1, "units": 1, "up_axis": 1}
 
@@ -287,9 +290,7 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
             path=where,
         )
     try:
-        doc = json.loads(
-            text, parse_int=_json_int, parse_float=_json_float, parse_constant=_json_constant
-        )
+        doc = json.loads(text, parse_constant=_json_constant)  # no per-number hook: C speed
     except _JSONNumberError as exc:
         line, column = _locate(text, exc.token)
         raise JointArrayParseError(
@@ -304,6 +305,19 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
         ) from exc
     except RecursionError as exc:
         raise JointArrayParseError("JSON is nested too deeply", path=where) from exc
+    except ValueError as exc:  # int() refuses more than sys.get_int_max_str_digits() digits
+        match = _LONG_INT.search(text)
+        if match is None:
+            raise JointArrayParseError(f"invalid JSON number: {exc}", path=where) from exc
+        line = text.count("\n", 0, match.start()) + 1
+        column = match.start() - (text.rfind("\n", 0, match.start()) + 1) + 1
+        raise JointArrayParseError(
+            f"JSON number {match.group()[:30]!r}... has {len(match.group())} digits, more than "
+            f"the {sys.get_int_max_str_digits()} an integer may have",
+            path=where,
+            line=line,
+            column=column,
+        ) from None
     if not isinstance(doc, dict):
         raise JointArrayParseError(
             f"JSON top level must be an object, got {type(doc).__name__}", path=where
@@ -317,6 +331,13 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
         raise JointArrayParseError("'positions' must be a nested list", path=where)
     try:
         fields["positions"] = np.array(positions, dtype=np.float64)
+    except OverflowError as exc:  # an integer beyond float64
+        frame = next((f for f, rows in enumerate(positions) if _overflows(rows)), None)
+        raise JointArrayParseError(
+            "'positions' holds an integer beyond the float64 range",
+            path=where,
+            frame=frame,
+        ) from exc
     except (ValueError, TypeError) as exc:
         raise JointArrayParseError(
             "'positions' must be a rectangular list of [x, y, z] numbers per joint per frame: "
@@ -347,8 +368,12 @@ def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
     fps = doc["fps"]
     if isinstance(fps, bool) or not isinstance(fps, int | float):
         raise JointArrayParseError(f"'fps' must be a number, got {str(fps)[:40]!r}", path=where)
-    if fps_problem(float(fps)) is not None:  # ints are at most 64 digits: float() is safe
-        raise JointArrayParseError(f"'fps' is {fps}: {fps_problem(float(fps))}", path=where)
+    try:
+        problem = fps_problem(float(fps))
+    except OverflowError:  # an int over 1e308
+        problem = fps_problem(math.inf)
+    if problem is not None:
+        raise JointArrayParseError(f"'fps' is {str(fps)[:40]}: {problem}", path=where)
     fields["fps"] = np.float64(fps)
     for key in _OPTIONAL:
         if key in doc:
@@ -366,24 +391,15 @@ class _JSONNumberError(ValueError):
         self.token, self.problem = token, problem
 
 
-def _json_int(token: str) -> int:
-    # json would call int() itself, which raises a bare ValueError past 4300 digits.
-    if len(token) > MAX_NUMBER_CHARS:
-        raise _JSONNumberError(
-            token, f"has {len(token)} characters; a number has at most {MAX_NUMBER_CHARS}"
-        )
-    return int(token)
-
-
-def _json_float(token: str) -> float:
-    if len(token) > MAX_NUMBER_CHARS:
-        raise _JSONNumberError(
-            token, f"has {len(token)} characters; a number has at most {MAX_NUMBER_CHARS}"
-        )
-    value = float(token)
-    if not math.isfinite(value):
-        raise _JSONNumberError(token, "overflows to infinity")
-    return value
+def _overflows(rows: object) -> bool:
+    """Whether converting one frame of JSON positions to float64 overflows."""
+    try:
+        np.array(rows, dtype=np.float64)
+    except OverflowError:
+        return True
+    except (ValueError, TypeError):
+        return False
+    return False
 
 
 def _json_constant(token: str) -> float:

@@ -552,7 +552,7 @@ def bounded_number_cases() -> list[BadUpload]:
         BadUpload(
             "json-5000-digit-number",  # int() refused it with a bare ValueError
             {"file": ("arm.json", joints_json(positions="[[[0,1," + "7" * 5000 + "]]]"))},
-            fail=r"^arm:1:\d+: JSON number '7+'\.\.\. has 5000 characters",
+            fail=r"^arm:1:\d+: JSON number '7+'\.\.\. has 5000 digits",
         ),
         BadUpload(
             "json-parent-beyond-int64",  # OverflowError building the int64 array

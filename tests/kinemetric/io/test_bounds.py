@@ -142,14 +142,26 @@ def test_amc_numbers_follow_the_strict_grammar(token):
 
 
 @pytest.mark.parametrize(
-    "token", ["NaN", "Infinity", "-Infinity", "1e999", "1" * 65, "1" * 5000, "1_0", "0x10"]
+    ("token", "place"),
+    [
+        ("NaN", "line"),
+        ("Infinity", "line"),
+        ("-Infinity", "line"),
+        ("1_0", "line"),
+        ("0x10", "line"),
+        ("1" * 5000, "line"),  # int() raised a bare ValueError past 4300 digits
+        ("1e999", "frame"),
+        ("1" * 400, "frame"),
+        ("1e200", "frame"),
+    ],  # fmt: skip
 )
-def test_json_numbers_follow_the_strict_grammar(token):
+def test_json_numbers_follow_the_strict_grammar(token, place):
     data = _json(positions=f"[[[0,0,0],[0,1,0]],[[0,0,0],[0,{token},1]]]")
     err = _raises(
-        JointArrayParseError, lambda: read_joint_array(data, path="t.json"), path="t.json"
-    )
-    assert err.line == 1 and err.column is not None, err
+        JointArrayParseError, lambda: read_joint_array(data, path="t.json"), path="t.json",
+        place=place,
+    )  # fmt: skip
+    assert err.line == 1 and err.column is not None if place == "line" else err.frame == 1, err
 
 
 @pytest.mark.parametrize("token", ["+5", "1.", ".5", "-.5e-3", "1E+2", "007"])
