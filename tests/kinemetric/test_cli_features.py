@@ -70,7 +70,8 @@ def test_single_file_text_summary(clips, capsys):
 def test_single_unreadable_file_exits_1_with_the_parse_error(clips, capsys):
     assert main(["features", str(clips / "broken.bvh")]) == 1
     err = capsys.readouterr().err
-    assert "broken.bvh:145:" in err and "after MOTION" in err  # path, line and message
+    # path, line (the end of the file: its last line, "Frames: x", is line 143) and message
+    assert "broken.bvh:144:" in err and "after MOTION" in err
 
 
 def test_manifest_with_a_broken_clip_writes_the_others_and_exits_1(clips, tmp_path, capsys):
