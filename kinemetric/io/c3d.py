@@ -21,7 +21,10 @@ What the reader does, in order:
    (residual < 0), or its coordinates are all zero or not finite. Gaps of at most
    ``max_gap_frames`` are filled: linearly inside the clip, by holding the nearest sample at
    its start or end; a longer gap is an error naming the marker and the frames.
-5. Scale by ``POINT:UNITS`` to metres, compute joint centres (see
+5. Scale by ``POINT:UNITS`` to metres (a marker or joint farther than 1e6 m from the origin is
+   an error naming it and the frame; ``POINT:RATE`` must be 0.1-10,000 fps; labels have
+   padding NULs stripped and other control characters replaced by U+FFFD, see
+   :mod:`kinemetric.io.limits`), compute joint centres (see
    :mod:`kinemetric.io.markersets`), and rotate so that the up axis guessed from the data
    (ankles to head) becomes +Y, right-handed, recorded as a diagnostic.
 """

@@ -10,8 +10,13 @@ Two encodings carry the same keys:
   "fps": 30, "units": "m", "up_axis": "y"}``.
 
 Reading never unpickles (``allow_pickle=False``), and every NPZ member's ``.npy`` header is
-checked against the member's byte size before any array is allocated, so a crafted header cannot
-make the reader allocate more memory than the file justifies.
+checked against the member's byte size and the reader's bounds before any array is allocated, so
+a crafted header cannot make the reader allocate more memory than the file justifies.
+
+Bounds (:mod:`kinemetric.io.limits`): 0.1-10,000 fps; positions at most 1e6 m after unit
+conversion; at most 2,048 joints, 1,000,000 frames and 10,000,000 joint positions; names
+without control characters; JSON without ``NaN``/``Infinity``, with integers of at most 4,300
+digits and at most :data:`MAX_JSON_VALUES` numbers; ``parents`` in ``[-1, n_joints)``.
 
 Examples
 --------
