@@ -19,15 +19,16 @@ from fastapi import APIRouter, Depends, FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from service.blobstore import BlobStore
+from service.bodylimit import BodyLimitMiddleware, multipart_operations
 from service.db.engine import make_engine, make_session_factory
-from service.deps import require_api_key
+from service.deps import refuse_control_characters, require_api_key
 from service.errors import install_error_handlers
 from service.index import LoadedModel, SearchIndex
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.modelstore import ModelStore
 from service.openapi import document_errors
 from service.routes import admin, clips, health, jobs, models, search, skeleton, ui
-from service.services.ops import read_catalog_stats
+from service.services.ops import read_catalog_stats, remove_stale_temporaries
 from service.settings import Settings, ensure_admin_token
 
 __all__ = ["create_app", "API_DESCRIPTION"]
@@ -121,13 +122,36 @@ def _start_worker(app: FastAPI, settings: Settings) -> tuple[threading.Thread, t
     return thread, stop
 
 
+def _start_sweeper(app: FastAPI, settings: Settings) -> tuple[threading.Thread, threading.Event]:
+    """Remove stale store temporaries now and every ``stale_temp_sweep_s`` seconds after."""
+    stop = threading.Event()
+
+    def sweep() -> None:
+        while True:
+            try:
+                remove_stale_temporaries(
+                    app.state.blobs, app.state.models, older_than_s=settings.stale_temp_age_s
+                )
+            except OSError:  # a store folder gone or unreadable: try again next time
+                log.warning("sweeping stale temporaries failed", exc_info=True)
+            if stop.wait(settings.stale_temp_sweep_s):
+                return
+
+    thread = threading.Thread(target=sweep, name="kinemetric-temp-sweeper", daemon=True)
+    thread.start()
+    return thread, stop
+
+
 def create_app(settings: Settings) -> FastAPI:
     """Build the application for ``settings``.
 
     The engine, session factory, blob and model stores, search index, metrics registry and the
     admin token go on ``app.state``. The lifespan runs BLAS single-threaded (see
-    :func:`_limit_blas_threads`), starts the embedded worker thread when
-    ``settings.embedded_worker`` is on, and stops it (and disposes of the engine) on shutdown.
+    :func:`_limit_blas_threads`), starts a thread that removes stale store temporaries (at start
+    and every ``stale_temp_sweep_s``), starts the embedded worker thread when
+    ``settings.embedded_worker`` is on, and stops them (and disposes of the engine) on shutdown.
+    Every route refuses control characters in its query and path parameters, and every body
+    that is not a multipart upload is limited to ``max_json_bytes``.
 
     Parameters
     ----------
@@ -143,10 +167,13 @@ def create_app(settings: Settings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         blas_limits = _limit_blas_threads()
+        sweeper, sweeper_stop = _start_sweeper(app, settings)
         worker = _start_worker(app, settings) if settings.embedded_worker else None
         try:
             yield
         finally:
+            sweeper_stop.set()
+            sweeper.join(timeout=_WORKER_STOP_TIMEOUT_S)
             if blas_limits is not None:
                 blas_limits.restore_original_limits()
             if worker is not None:
@@ -166,6 +193,7 @@ def create_app(settings: Settings) -> FastAPI:
         description=API_DESCRIPTION,
         openapi_tags=_TAGS,
         lifespan=lifespan,
+        dependencies=[Depends(refuse_control_characters)],
     )
     engine = make_engine(settings.database_url)
     session_factory = make_session_factory(engine)
@@ -204,7 +232,12 @@ def create_app(settings: Settings) -> FastAPI:
             allow_headers=["Authorization", "Content-Type", "X-API-Key"],
             expose_headers=["Location"],
         )
-    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=settings.max_json_bytes,
+        uploads=lambda: multipart_operations(app.openapi()),
+    )
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)  # outermost: counts a 413
     return app
 
 

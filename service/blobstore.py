@@ -12,12 +12,14 @@ import contextlib
 import hashlib
 import os
 import re
+import stat
 import tempfile
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["BlobNotFound", "BlobStore", "BlobTooLarge", "DEFAULT_CHUNK_BYTES"]
+__all__ = ["BlobNotFound", "BlobStore", "BlobTooLarge", "DEFAULT_CHUNK_BYTES", "remove_old_files"]
 
 DEFAULT_CHUNK_BYTES = 1 << 20
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -183,14 +185,61 @@ class BlobStore:
             return False
         return True
 
-    def remove_stale_temporaries(self) -> int:
-        """Remove temporary files left by a crashed process; return how many were removed."""
-        removed = 0
-        for tmp in self.root.glob(_TMP_PREFIX + "*"):
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-                removed += 1
-        return removed
+    def remove_stale_temporaries(
+        self, older_than_s: float | None = None, *, now: float | None = None
+    ) -> int:
+        """Remove temporary files left by a killed process; return how many were removed.
+
+        Parameters
+        ----------
+        older_than_s : float, optional
+            Remove only temporaries last modified more than this many seconds ago, so that a
+            write in progress in another process (another API replica) is left alone. Without
+            it every temporary goes: call it so only while no process writes.
+        now : float, optional
+            The current time as a Unix timestamp (tests pass their own); default the clock.
+
+        Returns
+        -------
+        int
+            Temporaries removed.
+        """
+        return remove_old_files(self.root.glob(_TMP_PREFIX + "*"), older_than_s, now=now)
+
+
+def remove_old_files(
+    paths: Iterable[Path], older_than_s: float | None, *, now: float | None = None
+) -> int:
+    """Remove the regular files among ``paths`` not modified for ``older_than_s`` seconds.
+
+    Parameters
+    ----------
+    paths : iterable of Path
+        Candidates (a glob of a store's temporary names).
+    older_than_s : float or None
+        Minimum age in seconds, by modification time; None removes every candidate.
+    now : float, optional
+        The current time as a Unix timestamp; default the clock.
+
+    Returns
+    -------
+    int
+        Files removed (one that vanished meanwhile, or is not a regular file, is skipped).
+    """
+    cutoff = None if older_than_s is None else (time.time() if now is None else now) - older_than_s
+    removed = 0
+    for path in paths:
+        try:
+            info = path.lstat()
+            if not stat.S_ISREG(info.st_mode):
+                continue
+            if cutoff is not None and info.st_mtime > cutoff:
+                continue  # young: maybe another process's write in progress
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        removed += 1
+    return removed
 
 
 def _iter_file(fileobj: BinaryIO, chunk_bytes: int) -> Iterator[bytes]:

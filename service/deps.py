@@ -21,7 +21,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.auth import API_KEY_HEADER, check_admin_token, check_api_key
 from service.blobstore import BlobStore
 from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.errors import UnprocessableEntity
 from service.index import SearchIndex
+from service.inputs import has_control_characters, shown
 from service.settings import Settings
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "SessionFactoryDep",
     "SettingsDep",
     "get_session",
+    "refuse_control_characters",
     "require_admin",
     "require_api_key",
 ]
@@ -123,3 +126,24 @@ async def require_admin(
 
 
 AdminDep = Annotated[None, Depends(require_admin)]
+
+
+async def refuse_control_characters(request: Request) -> None:
+    """Refuse a query or path parameter holding a control character (NUL, newline…) with 422.
+
+    Every route depends on this (``create_app`` installs it on the whole app), so no filter,
+    cursor or id with such a character reaches a use case or the database: Postgres cannot
+    hold NUL in text and answered 500.
+    """
+    for where, params in (
+        ("query", request.query_params.multi_items()),
+        ("path", request.path_params.items()),
+    ):
+        for name, value in params:
+            if has_control_characters(name) or (
+                isinstance(value, str) and has_control_characters(value)
+            ):
+                raise UnprocessableEntity(
+                    f"the {where} parameter {shown(name)} must not contain control characters "
+                    f"(NUL, tabs, line breaks…), got {shown(value)}"
+                )

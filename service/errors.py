@@ -16,6 +16,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from kinemetric.errors import FormatError, MotionParseError
+from service.inputs import MAX_DETAIL_CHARS, shorten, shown
 
 __all__ = [
     "BadRequest",
@@ -108,15 +109,37 @@ class ServiceUnavailable(ServiceError):
 
 
 def _json(status: int, detail: object, headers: dict[str, str] | None = None) -> JSONResponse:
+    if isinstance(detail, str):  # a last bound on what any message can echo of a request
+        detail = shorten(detail, MAX_DETAIL_CHARS)
     return JSONResponse(status_code=status, content={"detail": detail}, headers=headers)
 
 
-def _format_validation(exc: RequestValidationError) -> str:
-    """One readable sentence from pydantic's error list: ``body.k: Input should be ...``."""
+def _is_json(content_type: str | None) -> bool:
+    media = (content_type or "").split(";", 1)[0].strip().lower()
+    return media == "application/json" or media.endswith("+json")
+
+
+def _format_validation(exc: RequestValidationError, content_type: str | None = None) -> str:
+    """One readable sentence from pydantic's error list: ``body.k: Input should be ...``.
+
+    A JSON body sent without a JSON ``Content-Type`` is read as bytes and fails as "not an
+    object"; the sentence then says what to send instead.
+    """
     parts = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
-        parts.append(f"{loc}: {err.get('msg', 'invalid value')}")
+        msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+        # a validator's own message already names its field: "label must not be empty"
+        parts.append(msg if msg.startswith((f"{loc} ", f"{loc}.")) else f"{loc}: {msg}")
+        if (
+            tuple(err.get("loc", ())) == ("body",)
+            and err.get("type") in ("model_attributes_type", "dict_type")
+            and not _is_json(content_type)
+        ):
+            parts[-1] = (
+                "the body must be a JSON object sent with 'Content-Type: application/json' "
+                f"(got Content-Type {shown(content_type or 'none')})"
+            )
     return "; ".join(parts) or "invalid request"
 
 
@@ -143,7 +166,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return _json(422, _format_validation(exc))
+        return _json(422, _format_validation(exc, request.headers.get("content-type")))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

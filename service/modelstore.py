@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from service.blobstore import remove_old_files
+
 __all__ = ["FORMAT_VERSION", "ModelFileError", "ModelStore", "StoredModel"]
 
 #: Layout version written into every file, checked on load.
@@ -183,6 +185,26 @@ class ModelStore:
                 raise
             raise ModelFileError(f"{path}: not a readable model file ({exc})") from exc
         return StoredModel(components=components, feature_scale=feature_scale, params=params)
+
+    def remove_stale_temporaries(
+        self, older_than_s: float | None = None, *, now: float | None = None
+    ) -> int:
+        """Remove model files left half-written by a killed process; return how many.
+
+        Parameters
+        ----------
+        older_than_s : float, optional
+            Remove only temporaries not modified for this many seconds (a training process may
+            be writing a younger one); without it every temporary goes.
+        now : float, optional
+            The current time as a Unix timestamp; default the clock.
+
+        Returns
+        -------
+        int
+            Temporaries removed.
+        """
+        return remove_old_files(self.root.glob(".[0-9]*-*.npz"), older_than_s, now=now)
 
     def delete(self, version: int) -> bool:
         """Remove the file of model ``version``; return whether it existed."""

@@ -28,6 +28,7 @@ ERROR_SCHEMA: dict[str, Any] = {
 _ERROR_REF = {"$ref": "#/components/schemas/Error"}
 _API_KEY_401 = "Missing or wrong `X-API-Key` (only when the server sets KINEMETRIC_API_KEYS)."
 _BAD_JSON_400 = "The body is not valid JSON."
+_BODY_413 = "The body is larger than KINEMETRIC_MAX_JSON_BYTES."
 
 
 def _patch(doc: dict[str, Any]) -> None:
@@ -46,6 +47,8 @@ def _patch(doc: dict[str, Any]) -> None:
             body = operation.get("requestBody", {}).get("content", {})
             if "application/json" in body and "400" not in responses:
                 responses["400"] = {"description": _BAD_JSON_400}
+            if "application/json" in body and "413" not in responses:
+                responses["413"] = {"description": _BODY_413}
             for code, response in responses.items():
                 if code[0] in "45" and "content" not in response:
                     response["content"] = {"application/json": {"schema": _ERROR_REF}}
@@ -56,7 +59,7 @@ def document_errors(app: FastAPI) -> None:
 
     Adds the ``Error`` schema (``{"detail": str}``) to every 4xx/5xx response that has no
     content, makes ``HTTPValidationError`` that same shape, documents 401 on operations that
-    take the API key and 400 on operations with a JSON body, and makes the admin operations
+    take the API key and 400 and 413 on operations with a JSON body, and makes the admin operations
     require the API key and the admin token together.
 
     Parameters

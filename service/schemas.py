@@ -11,6 +11,8 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
 
+from service.inputs import has_control_characters
+
 __all__ = [
     "ActivateMode",
     "ClipOut",
@@ -115,9 +117,29 @@ def _clean_text(value: str | None, field: str) -> str | None:
         raise ValueError(f"{field} must not be empty or blank")
     if len(value) > MAX_TEXT:
         raise ValueError(f"{field} may hold at most {MAX_TEXT} characters, got {len(value)}")
-    if any(not ch.isprintable() for ch in value):
+    if has_control_characters(value):
         raise ValueError(f"{field} must not contain control characters")
     return value
+
+
+def _printable(value: str | None, field: str) -> str | None:
+    """Refuse text with a control character (NUL breaks Postgres; see service.inputs)."""
+    if value is not None and has_control_characters(value):
+        raise ValueError(f"{field} must not contain control characters (NUL, tabs, line breaks…)")
+    return value
+
+
+def _printable_json(value: Any, where: str) -> None:
+    """Refuse a control character in any key or string of a JSON value, naming where it is."""
+    if isinstance(value, str):
+        _printable(value, where)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _printable(str(key), f"{where} key")
+            _printable_json(item, f"{where}.{key}")
+    elif isinstance(value, list):
+        for pos, item in enumerate(value):
+            _printable_json(item, f"{where}[{pos}]")
 
 
 class ClipPatch(BaseModel):
@@ -164,6 +186,11 @@ class SearchIn(BaseModel):
     )
     label: str | None = Field(default=None, description="Only return clips with this label.")
     exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+
+    @field_validator("clip_id", "label")
+    @classmethod
+    def _text(cls, value: str | None, info: Any) -> str | None:
+        return _printable(value, info.field_name)
 
 
 class SearchHit(BaseModel):
@@ -245,6 +272,12 @@ class RetrainIn(BaseModel):
         description="`auto`: activate when training succeeds and validation R-precision is not "
         "below the active model's; `always`; `never`.",
     )
+
+    @field_validator("params")
+    @classmethod
+    def _params_text(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        _printable_json(value, "params")
+        return value
 
 
 class RetrainOut(BaseModel):

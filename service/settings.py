@@ -54,6 +54,15 @@ class Settings(BaseSettings):
         environment.
     max_upload_bytes : int
         Largest upload accepted, in bytes (below 2 GiB: the size is stored as a 32-bit integer).
+    max_json_bytes : int
+        Largest body of a request that is not a multipart upload (the JSON bodies), in bytes;
+        a larger one is refused with 413.
+    stale_temp_age_s : float
+        Seconds after which a temporary file of the blob or model store (a write that never
+        finished: its process was killed) is removed. Another replica may be writing a younger
+        one, so this must exceed the longest write (an upload is stored in seconds).
+    stale_temp_sweep_s : float
+        Seconds between two sweeps of stale temporaries by an API process (one at start-up).
     embedded_worker : bool
         Run the job worker inside the API process. Defaults to on with SQLite, off otherwise.
     worker_poll_s : float
@@ -88,6 +97,9 @@ class Settings(BaseSettings):
     admin_token: str | None = Field(default=None, repr=False)
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(default=(), repr=False)
     max_upload_bytes: int = Field(default=67_108_864, gt=0, le=2**31 - 1)  # clip.size_bytes
+    max_json_bytes: int = Field(default=1 << 20, gt=0)
+    stale_temp_age_s: float = Field(default=3600.0, ge=60)
+    stale_temp_sweep_s: float = Field(default=900.0, gt=0)
     embedded_worker: bool | None = None
 
     worker_poll_s: float = Field(default=1.0, gt=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import secrets
 from datetime import UTC, datetime
 from typing import Any
@@ -11,7 +12,21 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["Base", "UTCDateTime", "new_public_id", "utcnow", "NAMING_CONVENTION"]
+__all__ = [
+    "Base",
+    "NAMING_CONVENTION",
+    "PUBLIC_ID_ALPHABET",
+    "PUBLIC_ID_LENGTH",
+    "UTCDateTime",
+    "is_public_id",
+    "new_public_id",
+    "public_id_format",
+    "utcnow",
+]
+
+PUBLIC_ID_ALPHABET = "0123456789abcdefghijklmnopqrstuvwxyz"
+PUBLIC_ID_LENGTH = 16
+_PUBLIC_ID = re.compile(rf"[a-z]_[0-9a-z]{{{PUBLIC_ID_LENGTH}}}")
 
 NAMING_CONVENTION = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",
@@ -40,8 +55,38 @@ def new_public_id(prefix: str) -> str:
     str
         ``prefix``, an underscore and 16 random characters of ``[0-9a-z]`` (80 bits).
     """
-    alphabet = "0123456789abcdefghijklmnopqrstuvwxyz"
-    return prefix + "_" + "".join(secrets.choice(alphabet) for _ in range(16))
+    chars = (secrets.choice(PUBLIC_ID_ALPHABET) for _ in range(PUBLIC_ID_LENGTH))
+    return prefix + "_" + "".join(chars)
+
+
+def is_public_id(value: object, prefix: str) -> bool:
+    """Whether ``value`` has the form :func:`new_public_id` gives for ``prefix``.
+
+    Lookups check this before any query: a value of another form names no row, and sending it
+    to the database is what made a NUL in an id a 500 on Postgres.
+
+    Parameters
+    ----------
+    value : object
+        What a client sent as an id.
+    prefix : str
+        ``"c"`` for clips, ``"j"`` for jobs.
+
+    Returns
+    -------
+    bool
+        True for ``prefix``, ``_`` and 16 characters of ``[0-9a-z]``.
+    """
+    return (
+        isinstance(value, str)
+        and value.startswith(prefix + "_")
+        and _PUBLIC_ID.fullmatch(value) is not None
+    )
+
+
+def public_id_format(prefix: str) -> str:
+    """Describe the id format for messages: ``"c_ and 16 characters of [0-9a-z]"``."""
+    return f"{prefix}_ and {PUBLIC_ID_LENGTH} characters of [0-9a-z]"
 
 
 class UTCDateTime(TypeDecorator[datetime]):

@@ -17,9 +17,11 @@ from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
+from service.db.base import is_public_id
 from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
 
 __all__ = [
+    "DELETED_DURING_INGEST",
     "UNSET",
     "CatalogRepository",
     "ClipRepository",
@@ -38,6 +40,9 @@ class _Unset:
 
 #: Marker of an argument left out, where ``None`` is a meaningful value (``label=None`` clears).
 UNSET: Final = _Unset()
+
+#: The error of a clip deleted before its ingestion finished (its final status is ``failed``).
+DELETED_DURING_INGEST: Final = "deleted before its ingestion finished"
 
 
 @dataclass(frozen=True)
@@ -123,7 +128,12 @@ class ClipRepository:
         return clip
 
     def get_by_public_id(self, public_id: str, *, include_deleted: bool = False) -> Clip | None:
-        """Return the clip whose public id is ``public_id`` (``"c_…"``), or None."""
+        """Return the clip whose public id is ``public_id`` (``"c_…"``), or None.
+
+        A value that is not of the public-id form names no clip and is not sent to the database.
+        """
+        if not is_public_id(public_id, "c"):
+            return None
         stmt = select(Clip).where(Clip.public_id == public_id)
         if not include_deleted:
             stmt = stmt.where(Clip.deleted_at.is_(None))
@@ -131,6 +141,7 @@ class ClipRepository:
 
     def get_many_by_public_id(self, public_ids: Sequence[str]) -> dict[str, Clip]:
         """Return the live clips among ``public_ids``, keyed by public id."""
+        public_ids = [pid for pid in public_ids if is_public_id(pid, "c")]
         if not public_ids:
             return {}
         stmt = select(Clip).where(Clip.public_id.in_(public_ids), Clip.deleted_at.is_(None))
@@ -264,8 +275,31 @@ class ClipRepository:
         return ClipUpdate(label_changed=label_changed, name_changed=name_changed)
 
     def soft_delete(self, clip: Clip, *, now: datetime) -> None:
-        """Mark ``clip`` deleted; it leaves listings and search, its blob stays (shared)."""
+        """Mark ``clip`` deleted; it leaves listings and search, its blob stays (shared).
+
+        A clip still ``queued`` or ``processing`` is settled at once (see
+        :meth:`settle_deleted`), so a deleted row never keeps a status that promises work.
+        """
         clip.deleted_at, clip.updated_at = now, now
+        self.settle_deleted(clip, now=now)
+
+    def settle_deleted(self, clip: Clip, *, now: datetime) -> bool:
+        """Give a deleted clip that was waiting for or in its ingestion a final status.
+
+        A clip deleted while ``queued`` or ``processing`` becomes ``failed`` with
+        :data:`DELETED_DURING_INGEST`; ``ready`` and ``failed`` stay. The ingest job calls
+        this too when it finds its clip deleted, since a worker that was already processing
+        it may have written ``processing`` after the delete.
+
+        Returns
+        -------
+        bool
+            Whether the status changed.
+        """
+        if not clip.is_deleted or clip.status not in ("queued", "processing"):
+            return False
+        clip.status, clip.error, clip.updated_at = "failed", DELETED_DURING_INGEST, now
+        return True
 
     def count_by_status(self) -> dict[str, int]:
         """Return the number of live clips per status."""
@@ -428,7 +462,12 @@ class JobRepository:
         return self.session.get(Job, job_id)
 
     def get_by_public_id(self, public_id: str) -> Job | None:
-        """Return the job whose public id is ``public_id`` (``"j_…"``), or None."""
+        """Return the job whose public id is ``public_id`` (``"j_…"``), or None.
+
+        A value that is not of the public-id form names no job and is not sent to the database.
+        """
+        if not is_public_id(public_id, "j"):
+            return None
         return self.session.scalars(select(Job).where(Job.public_id == public_id)).one_or_none()
 
     def pending_train(self) -> Job | None:

@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Depends, Path
 
 from service.deps import SessionDep, SettingsDep, require_admin
+from service.inputs import AsciiInt
 from service.schemas import ModelOut, RetrainIn, RetrainOut
 from service.services import training
 
@@ -48,6 +49,8 @@ def retrain(
     summary="Activate a model (rollback)",
     responses={404: {"description": "No such model."}, 409: {"description": "Not ready."}},
 )
-def activate(version: Annotated[int, Path(ge=1, le=2**31 - 1)], session: SessionDep) -> ModelOut:
+def activate(
+    version: Annotated[AsciiInt, Path(ge=1, le=2**31 - 1)], session: SessionDep
+) -> ModelOut:
     """Make model `version` the active one; searches switch to it atomically."""
     return training.activate_model(session, version)

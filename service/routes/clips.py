@@ -11,6 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
 
 from service.deps import BlobsDep, SessionDep
+from service.inputs import AsciiInt
 from service.routes._forms import multipart_body, read_form
 from service.schemas import ClipItems, ClipOut, ClipPatch, Page
 from service.services import clips
@@ -114,7 +115,7 @@ def read_clips(
         Literal["queued", "processing", "ready", "failed"] | None,
         Query(description="Only clips in this status."),
     ] = None,
-    limit: Annotated[int, Query(ge=1, le=1000, description="Page size.")] = 100,
+    limit: Annotated[AsciiInt, Query(ge=1, le=1000, description="Page size.")] = 100,
     cursor: Annotated[str | None, Query(description="`next_cursor` of the previous page.")] = None,
     sha256: Annotated[
         str | None,

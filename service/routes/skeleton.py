@@ -28,6 +28,7 @@ from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from service.db.repositories import ClipRepository
 from service.deps import BlobsDep, SessionDep, require_api_key
 from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.inputs import AsciiFloat, AsciiInt, parse_ascii_float, parse_ascii_int, shown
 from service.routes._forms import multipart_body, read_form
 from service.services.clips import prepare_upload
 
@@ -193,10 +194,10 @@ def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> Skelet
 
 
 FpsQuery = Annotated[
-    float, Query(gt=0, le=MAX_FPS, description="Frame rate to resample the motion to.")
+    AsciiFloat, Query(gt=0, le=MAX_FPS, description="Frame rate to resample the motion to.")
 ]
 MaxFramesQuery = Annotated[
-    int,
+    AsciiInt,
     Query(ge=2, le=MAX_FRAMES_LIMIT, description="Most frames to send; longer clips are thinned."),
 ]
 
@@ -223,12 +224,12 @@ def read_clip_skeleton(
     with session.begin():
         clip = ClipRepository(session).get_by_public_id(clip_id)
         if clip is None:
-            raise NotFound(f"no clip {clip_id!r}")
+            raise NotFound(f"no clip {shown(clip_id)}")
         if clip.status != "ready":
             hint = f": {clip.error}" if clip.status == "failed" and clip.error else ""
             raise Conflict(
-                f"clip {clip_id!r} is {clip.status!r}{hint}; its motion can be drawn once it is "
-                "'ready'"
+                f"clip {shown(clip_id)} is {clip.status!r}{hint}; its motion can be drawn once "
+                "it is 'ready'"
             )
         sha256, skeleton_sha256 = clip.sha256, clip.skeleton_sha256
         fmt, name = clip.format, clip.name
@@ -255,14 +256,21 @@ def _form_number(value: str | None, field: str, default: float, low: float, high
     if value is None or not value.strip():
         return default
     try:
-        number = float(value)
+        number = parse_ascii_float(value, field)
     except ValueError as exc:
-        raise UnprocessableEntity(
-            f"{field} must be a number in ({low}, {high}], got {value!r}"
-        ) from exc
+        raise UnprocessableEntity(f"{exc} (a number in ({low}, {high}])") from exc
     if not low < number <= high:
         raise UnprocessableEntity(f"{field} must be a number in ({low}, {high}], got {number}")
     return number
+
+
+def _form_int(value: str | None, field: str, default: int) -> int:
+    if value is None or not value.strip():
+        return default
+    try:
+        return parse_ascii_int(value, field)
+    except ValueError as exc:
+        raise UnprocessableEntity(f"{exc} (in 2..{MAX_FRAMES_LIMIT})") from exc
 
 
 _UPLOAD_BODY = multipart_body(
@@ -304,10 +312,8 @@ async def read_upload_skeleton(request: Request) -> SkeletonFramesOut:
     """
     form = await read_form(request)
     fps = _form_number(form.text("fps"), "fps", DEFAULT_FPS, 0.0, MAX_FPS)
-    max_frames_value = _form_number(
-        form.text("max_frames"), "max_frames", DEFAULT_MAX_FRAMES, 1.0, MAX_FRAMES_LIMIT
-    )
-    if max_frames_value != int(max_frames_value) or max_frames_value < 2:
+    max_frames_value = _form_int(form.text("max_frames"), "max_frames", DEFAULT_MAX_FRAMES)
+    if not 2 <= max_frames_value <= MAX_FRAMES_LIMIT:
         raise UnprocessableEntity(
             f"max_frames must be an integer in 2..{MAX_FRAMES_LIMIT}, got {max_frames_value}"
         )

@@ -26,6 +26,7 @@ from service.db.models import Clip
 from service.db.queue import begin_write, enqueue_ingest
 from service.db.repositories import UNSET, CatalogRepository, ClipRepository
 from service.errors import NotFound, UnprocessableEntity, UnsupportedFormat
+from service.inputs import has_control_characters, shown
 from service.schemas import ClipOut, ClipPatch
 from service.settings import Settings
 from service.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
@@ -54,6 +55,7 @@ _EXTENSIONS = {"bvh": ".bvh", "amc": ".amc", "c3d": ".c3d", "joints": ".npz"}
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _CURSOR_PREFIX = "k1:"
 _MAX_ID = 2**31 - 1  # clip.id is a 32-bit INTEGER column
+MAX_NAME_CHARS = 255  # clip.name and clip.label columns
 
 
 @dataclass(frozen=True)
@@ -84,17 +86,28 @@ def clean_label(value: str | None) -> str | None:
 
 
 def _checked_text(value: str, field: str) -> str:
-    if len(value) > 255:
-        raise UnprocessableEntity(f"{field} may hold at most 255 characters, got {len(value)}")
-    if any(not ch.isprintable() for ch in value):
+    if len(value) > MAX_NAME_CHARS:
+        raise UnprocessableEntity(
+            f"{field} may hold at most {MAX_NAME_CHARS} characters, got {len(value)}"
+        )
+    if has_control_characters(value):
         raise UnprocessableEntity(f"{field} must not contain control characters")
     return value
 
 
 def _default_name(filename: str | None, fmt: str) -> str:
+    """Name a clip after its file when the client gave no ``name``: the file name's stem.
+
+    The file name is the client's software's, not a value the client typed, so it is made to
+    fit rather than refused: control characters are dropped and a stem over
+    :data:`MAX_NAME_CHARS` characters is cut (it was a 422 for names over 255 characters).
+    """
     if filename:
-        stem = filename.rsplit(".", 1)[0] if "." in filename[1:] else filename
-        return _checked_text(stem.strip() or filename, "name")[:255]
+        cleaned = "".join(ch for ch in filename if not has_control_characters(ch)).strip()
+        stem = cleaned.rsplit(".", 1)[0] if "." in cleaned[1:] else cleaned
+        name = (stem.strip() or cleaned)[:MAX_NAME_CHARS].strip()
+        if name:
+            return name
     return f"upload.{fmt}"
 
 
@@ -344,7 +357,7 @@ def _requeue_with_skeleton(
 def _get_live(session: Session, clip_id: str) -> Clip:
     clip = ClipRepository(session).get_by_public_id(clip_id)
     if clip is None:
-        raise NotFound(f"no clip {clip_id!r}")
+        raise NotFound(f"no clip {shown(clip_id)}")
     return clip
 
 
@@ -381,7 +394,12 @@ def decode_cursor(cursor: str) -> int:
     digits = raw[len(_CURSOR_PREFIX) :]
     # A cursor past the 32-bit id column was a 500 (OverflowError on SQLite, DataError on
     # Postgres); no page can start there, so it is as invalid as any other forged cursor.
-    valid = raw.startswith(_CURSOR_PREFIX) and digits.isdigit() and len(digits) <= 10
+    valid = (
+        raw.startswith(_CURSOR_PREFIX)
+        and digits.isascii()
+        and digits.isdigit()
+        and len(digits) <= 10
+    )
     if not valid or int(digits) > _MAX_ID:
         raise UnprocessableEntity("cursor is not valid: pass the next_cursor of a previous page")
     return int(digits)
@@ -506,7 +524,7 @@ def clip_file(session: Session, blobs: BlobStore, clip_id: str) -> StoredFile:
         data = blobs.read_bytes(sha256)
     except BlobNotFound as exc:
         log.error("clip %s: blob %s is missing from the store", clip_id, sha256)
-        raise NotFound(f"the file of clip {clip_id!r} is missing from the store") from exc
+        raise NotFound(f"the file of clip {shown(clip_id)} is missing from the store") from exc
     return StoredFile(
         data=data,
         filename=_download_name(name, fmt, data),

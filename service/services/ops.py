@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import functools
+import logging
 
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import Engine, text
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.blobstore import BlobStore
 from service.db.migrate import head_revision
 from service.db.repositories import ClipRepository, JobRepository, ModelRepository
-from service.index import SearchIndex
+from service.index import IndexSnapshot, SearchIndex
 from service.metrics import CatalogStats
+from service.modelstore import ModelStore
 
-__all__ = ["check_ready", "read_catalog_stats", "schema_head"]
+__all__ = ["check_ready", "read_catalog_stats", "remove_stale_temporaries", "schema_head"]
+
+log = logging.getLogger(__name__)
 
 
 @functools.lru_cache(maxsize=1)
@@ -64,10 +69,49 @@ def read_catalog_stats(session_factory: sessionmaker[Session], index: SearchInde
         clips = ClipRepository(session).count_by_status()
         active = ModelRepository(session).active()
         version = active.version if active is not None else None
-    snapshot = index.peek()
+    try:
+        # Brought up to the catalog version first: the gauge used to show the size as of the
+        # last search, so it stayed stale (0 after a start) until someone searched.
+        snapshot: IndexSnapshot | None = index.current()
+    except Exception:  # a failed rebuild must not hide the other gauges; searches report it
+        log.warning("search index could not be brought up to date for /metrics", exc_info=True)
+        snapshot = index.peek()
     return CatalogStats(
         jobs=jobs,
         clips=clips,
         active_model_version=version,
         index_size=snapshot.size if snapshot is not None else 0,
     )
+
+
+def remove_stale_temporaries(
+    blobs: BlobStore, models: ModelStore, *, older_than_s: float, now: float | None = None
+) -> int:
+    """Remove the blob and model store temporaries a killed process left behind.
+
+    Uploads are held in memory until they are stored, so these two stores' temporaries
+    (``blobs/.incoming-*`` and ``models/.<version>-*.npz``) are the only files a killed API or
+    worker leaves. Only files older than ``older_than_s`` go: another replica's write in
+    progress is younger.
+
+    Parameters
+    ----------
+    blobs : BlobStore
+        The upload store.
+    models : ModelStore
+        The model store.
+    older_than_s : float
+        Minimum age in seconds (``KINEMETRIC_STALE_TEMP_AGE_S``).
+    now : float, optional
+        The current time as a Unix timestamp; default the clock.
+
+    Returns
+    -------
+    int
+        Files removed.
+    """
+    removed = blobs.remove_stale_temporaries(older_than_s, now=now)
+    removed += models.remove_stale_temporaries(older_than_s, now=now)
+    if removed:
+        log.info("removed %d stale temporary file(s) older than %.0f s", removed, older_than_s)
+    return removed

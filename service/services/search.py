@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.db.repositories import ClipRepository
 from service.errors import Conflict, NotFound, UnprocessableEntity
 from service.index import IndexSnapshot, SearchIndex
+from service.inputs import has_control_characters, parse_ascii_int, shown
 from service.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.services.clips import ClipUpload
 
@@ -68,18 +69,18 @@ def search_by_clip(
         with session_factory() as session, session.begin():
             clip = ClipRepository(session).get_by_public_id(request.clip_id)
             if clip is None:
-                raise NotFound(f"no clip {request.clip_id!r}")
+                raise NotFound(f"no clip {shown(request.clip_id)}")
             status, error = clip.status, clip.error
         if status != "ready":
             hint = f": {error}" if status == "failed" and error else "; retry once it is ready"
-            raise Conflict(f"clip {request.clip_id!r} is {status}, not ready{hint}")
+            raise Conflict(f"clip {shown(request.clip_id)} is {status}, not ready{hint}")
         snapshot = index.current()  # it became ready after the snapshot was taken
         if request.clip_id not in snapshot:
-            raise Conflict(f"clip {request.clip_id!r} is ready but not indexed yet; retry")
+            raise Conflict(f"clip {shown(request.clip_id)} is ready but not indexed yet; retry")
     metric = effective_metric(snapshot, request.metric)
     vector = snapshot.index_for(metric).vector(request.clip_id)
     if vector is None:  # pragma: no cover - names and indexes are built from the same rows
-        raise Conflict(f"clip {request.clip_id!r} is not indexed; retry")
+        raise Conflict(f"clip {shown(request.clip_id)} is not indexed; retry")
     return _answer(
         snapshot,
         metric,
@@ -99,21 +100,26 @@ def parse_search_form(
     Raises
     ------
     UnprocessableEntity
-        When ``k`` is not an integer in 1..1000 or ``metric`` is unknown.
+        When ``k`` is not an integer in 1..1000 written in ASCII digits, ``metric`` is unknown,
+        or ``label`` holds a control character.
     """
     if k is None or not k.strip():
         k_value = 10
     else:
         try:
-            k_value = int(k.strip())
+            k_value = parse_ascii_int(k, "k")
         except ValueError as exc:
-            raise UnprocessableEntity(f"k must be an integer in 1..{MAX_K}, got {k!r}") from exc
+            raise UnprocessableEntity(f"{exc} (an integer in 1..{MAX_K})") from exc
         if not 1 <= k_value <= MAX_K:
             raise UnprocessableEntity(f"k must be an integer in 1..{MAX_K}, got {k_value}")
     metric_value = (metric or "learned").strip()
     if metric_value not in ("learned", "euclidean"):
-        raise UnprocessableEntity(f"metric must be 'learned' or 'euclidean', got {metric_value!r}")
+        raise UnprocessableEntity(
+            f"metric must be 'learned' or 'euclidean', got {shown(metric_value)}"
+        )
     label_value = label.strip() if label and label.strip() else None
+    if label_value is not None and has_control_characters(label_value):
+        raise UnprocessableEntity("label must not contain control characters")
     return k_value, metric_value, label_value
 
 

@@ -22,6 +22,7 @@ from service.db.models import Clip, Job, Model
 from service.db.queue import begin_write, enqueue_training
 from service.db.repositories import CatalogRepository, JobRepository, ModelRepository
 from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.inputs import shown
 from service.schemas import JobOut, ModelOut, RetrainIn, RetrainOut
 from service.settings import Settings
 
@@ -274,7 +275,7 @@ def get_job(session: Session, job_id: str) -> JobOut:
     with session.begin():
         job = JobRepository(session).get_by_public_id(job_id)
         if job is None:
-            raise NotFound(f"no job {job_id!r}")
+            raise NotFound(f"no job {shown(job_id)}")
         clip_pid = None
         if job.clip_id is not None:
             clip_pid = session.scalar(select(Clip.public_id).where(Clip.id == job.clip_id))

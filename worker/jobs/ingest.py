@@ -53,14 +53,14 @@ def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
     return "fc-" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def _clip_for(session: Session, job: ClaimedJob) -> Clip | None:
+def _clip_for(session: Session, job: ClaimedJob, *, include_deleted: bool = False) -> Clip | None:
     ref = job.payload.get("clip_id", job.clip_id)
     repo = ClipRepository(session)
     if isinstance(ref, str) and ref.startswith("c_"):
-        return repo.get_by_public_id(ref)
+        return repo.get_by_public_id(ref, include_deleted=include_deleted)
     if ref is None:
         raise FatalJobError(f"ingest job {job.public_id} names no clip (payload {job.payload})")
-    return repo.get(int(ref))
+    return repo.get(int(ref), include_deleted=include_deleted)
 
 
 class IngestHandler:
@@ -69,8 +69,10 @@ class IngestHandler:
     def run(self, ctx: JobContext) -> Apply | None:
         """Parse the clip and extract its features; return the write of the results."""
         with ctx.session_factory() as session, begin_write(session):
-            clip = _clip_for(session, ctx.job)
-            if clip is None:
+            clip = _clip_for(session, ctx.job, include_deleted=True)
+            if clip is None or clip.is_deleted:
+                if clip is not None:
+                    ClipRepository(session).settle_deleted(clip, now=ctx.clock())
                 log.info("job %s: the clip was deleted; nothing to ingest", ctx.job.public_id)
                 return None
             clip_id, name, fmt = clip.id, clip.name, clip.format
@@ -95,7 +97,7 @@ class IngestHandler:
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the clip ``failed`` with the error, unless it is ready from an earlier run."""
-        clip = _clip_for(session, job)
+        clip = _clip_for(session, job, include_deleted=True)
         if clip is not None and clip.status != "ready":
             ClipRepository(session).mark_failed(clip, error, now=now)
 
@@ -103,8 +105,10 @@ class IngestHandler:
 def _writer(clip_id: int, features: ClipFeatures) -> Apply:
     def apply(session: Session, now: datetime) -> None:
         clips = ClipRepository(session)
-        clip = clips.get(clip_id)
-        if clip is None:  # deleted while it was being parsed
+        clip = clips.get(clip_id, include_deleted=True)
+        if clip is None or clip.is_deleted:  # deleted while it was being parsed
+            if clip is not None:
+                clips.settle_deleted(clip, now=now)
             return
         clips.upsert_features(
             clip_id,
