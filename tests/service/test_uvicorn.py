@@ -136,6 +136,31 @@ def test_chunked_upload_over_the_limit_gets_413_over_http(server):
     assert httpx.get(f"{base}/v1/clips").json()["items"] == before  # nothing was stored
 
 
+def test_chunked_json_body_over_the_limit_gets_413_over_http(server):
+    """No Content-Length: the JSON limit (1 MiB by default) is counted as the body arrives."""
+    base, _proc, _tmp = server
+
+    def body():
+        yield b'{"clip_id": "c_'
+        for _ in range(300):  # 2.4 MB of id
+            yield b"a" * 8192
+        yield b'"}'
+
+    try:
+        r = httpx.post(
+            f"{base}/v1/search", content=body(), headers={"Content-Type": "application/json"}
+        )
+    except httpx.RemoteProtocolError:  # the server may close before the client stops sending
+        status, detail = None, ""
+    else:
+        status, detail = r.status_code, r.json()["detail"]
+        assert len(r.content) < 400  # the id is not echoed
+    assert status in (413, None)
+    if status == 413:
+        assert "1048576 bytes" in detail and "KINEMETRIC_MAX_JSON_BYTES" in detail
+    assert httpx.get(f"{base}/healthz").status_code == 200
+
+
 def test_server_stops_cleanly_on_sigint(server):
     base, proc, tmp = server
     assert httpx.get(f"{base}/healthz").status_code == 200
