@@ -13,7 +13,7 @@ from service.blobstore import BlobStore
 from service.db.base import utcnow
 from service.db.models import Clip, ClipFeatures, Job
 from service.db.queue import enqueue_ingest
-from service.db.repositories import CatalogRepository, ClipRepository
+from service.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
 from worker.jobs import ingest
 from worker.loop import Worker
 
@@ -151,7 +151,8 @@ def test_a_deleted_clip_is_skipped(settings, session_factory, walk_bvh):
     assert _job(session_factory, job_id).status == "done"
     with session_factory() as s:
         assert s.get(ClipFeatures, clip_id) is None
-        assert s.get(Clip, clip_id).status == "queued"
+        deleted = s.get(Clip, clip_id)  # a final status, not "queued" forever
+        assert (deleted.status, deleted.error) == ("failed", DELETED_DURING_INGEST)
 
 
 @pytest.mark.realdata
