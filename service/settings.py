@@ -17,11 +17,20 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["Settings", "ensure_admin_token", "ADMIN_TOKEN_FILE", "MIN_SECRET_LENGTH"]
+__all__ = [
+    "ADMIN_TOKEN_FILE",
+    "DATABASE_FILE",
+    "MIN_SECRET_LENGTH",
+    "Settings",
+    "default_database_url",
+    "ensure_admin_token",
+]
 
 log = logging.getLogger(__name__)
 
 ADMIN_TOKEN_FILE = "admin_token"
+#: File name of the default SQLite database inside the data folder.
+DATABASE_FILE = "kinemetric.db"
 MIN_SECRET_LENGTH = 16
 _WEAK_SECRETS = frozenset(
     {"admin", "changeme", "change-me", "default", "dev", "password", "secret", "test", "token"}
@@ -43,10 +52,15 @@ class Settings(BaseSettings):
     env : {"dev", "test", "prod"}
         Deployment kind. Outside ``dev`` a weak or well-known secret is refused at start.
     database_url : str
-        SQLAlchemy URL. ``postgresql://`` is served through psycopg 3.
+        SQLAlchemy URL. ``postgresql://`` is served through psycopg 3. When unset, the SQLite
+        file ``kinemetric.db`` inside ``data_dir``, so the database moves with the data.
     data_dir : Path
-        Folder of the blob store (``blobs/``), model files (``models/``) and the generated admin
-        token.
+        Folder of the blob store (``blobs/``), model files (``models/``), the generated admin
+        token and the ``installation_id`` file.
+    adopt_data_dir : bool
+        Accept a database and a data folder whose installation ids differ (or of which one has
+        none), and write the database's id into the data folder (see
+        :mod:`service.installation`). Off by default: such a start is refused.
     admin_token : str or None
         Bearer token of ``/v1/admin/*``; when unset, :func:`ensure_admin_token` generates one.
     api_keys : tuple of str
@@ -73,6 +87,13 @@ class Settings(BaseSettings):
         Attempts a job gets before it ends ``failed``.
     job_backoff_s, job_backoff_max_s : float
         Retry delay after attempt ``n`` is ``min(job_backoff_s * 2 ** (n - 1), job_backoff_max_s)``.
+    ingest_timeout_s, train_timeout_s, job_timeout_s : float
+        Seconds one attempt of an ingest job, of a train job, or of a job of any other kind may
+        run; a job running longer ends ``failed`` with a message naming the setting.
+    worker_kinds : tuple of str
+        Job kinds a separate worker process claims (``KINEMETRIC_WORKER_KINDS=ingest``); empty,
+        the default, means every kind. The embedded worker ignores it: it always runs two lanes,
+        one for training and one for every other kind.
     search_default_k, search_max_k : int
         Default and largest ``k`` of a search.
     train_min_labeled : int
@@ -90,10 +111,11 @@ class Settings(BaseSettings):
 
     env: Literal["dev", "test", "prod"] = "dev"
     database_url: str = Field(
-        default="sqlite:///./var/kinemetric.db",
+        default="",
         validation_alias=AliasChoices("DATABASE_URL", "KINEMETRIC_DATABASE_URL", "database_url"),
     )
     data_dir: Path = Path("./var")
+    adopt_data_dir: bool = False
     admin_token: str | None = Field(default=None, repr=False)
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(default=(), repr=False)
     max_upload_bytes: int = Field(default=67_108_864, gt=0, le=2**31 - 1)  # clip.size_bytes
@@ -107,6 +129,10 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(default=3, ge=1)
     job_backoff_s: float = Field(default=2.0, ge=0)
     job_backoff_max_s: float = Field(default=300.0, ge=0)
+    ingest_timeout_s: float = Field(default=300.0, gt=0)
+    train_timeout_s: float = Field(default=7200.0, gt=0)
+    job_timeout_s: float = Field(default=3600.0, gt=0)
+    worker_kinds: Annotated[tuple[str, ...], NoDecode] = ()
 
     search_default_k: int = Field(default=10, ge=1)
     search_max_k: int = Field(default=1000, ge=1)
@@ -114,7 +140,7 @@ class Settings(BaseSettings):
     train_min_classes: int = Field(default=2, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
 
-    @field_validator("api_keys", "cors_origins", mode="before")
+    @field_validator("api_keys", "cors_origins", "worker_kinds", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):
@@ -130,6 +156,8 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _resolve_and_check(self) -> Settings:
+        if not self.database_url.strip():
+            self.database_url = default_database_url(self.data_dir)
         if self.embedded_worker is None:
             self.embedded_worker = self.is_sqlite
         if self.env != "dev":
@@ -163,6 +191,24 @@ class Settings(BaseSettings):
         """Folder of the model files (``<version>.npz``)."""
         return self.data_dir / "models"
 
+    def timeout_s(self, kind: str) -> tuple[float, str]:
+        """Return how long one attempt of a job of ``kind`` may run, and the setting saying so.
+
+        Parameters
+        ----------
+        kind : str
+            The job kind (``"ingest"``, ``"train"``…).
+
+        Returns
+        -------
+        seconds : float
+            ``ingest_timeout_s``, ``train_timeout_s``, or ``job_timeout_s`` for other kinds.
+        variable : str
+            The environment variable of that setting, for messages.
+        """
+        field = {"ingest": "ingest_timeout_s", "train": "train_timeout_s"}.get(kind, "job_timeout_s")
+        return float(getattr(self, field)), f"KINEMETRIC_{field.upper()}"
+
     def backoff_s(self, attempts: int) -> float:
         """Delay before retrying a job that has failed ``attempts`` times.
 
@@ -179,6 +225,23 @@ class Settings(BaseSettings):
         """
         exponent = max(attempts - 1, 0)
         return float(min(self.job_backoff_s * 2.0 ** min(exponent, 60), self.job_backoff_max_s))
+
+
+def default_database_url(data_dir: Path) -> str:
+    """Return the SQLite URL of the database kept inside ``data_dir`` (``kinemetric.db``).
+
+    Parameters
+    ----------
+    data_dir : Path
+        The data folder (relative paths stay relative: SQLite reads them from the working
+        directory, as ``data_dir`` is).
+
+    Returns
+    -------
+    str
+        ``sqlite:///<data_dir>/kinemetric.db``.
+    """
+    return f"sqlite:///{Path(data_dir) / DATABASE_FILE}"
 
 
 def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:

@@ -6,8 +6,9 @@ import logging
 import os
 import socket
 import threading
+import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from datetime import datetime
 
 from sqlalchemy import Engine
@@ -15,7 +16,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.base import utcnow
 from service.db.engine import make_engine, make_session_factory
-from service.db.queue import ClaimedJob, Clock, JobQueue
+from service.db.queue import Apply, ClaimedJob, Clock, JobQueue
+from service.db.repositories import JobRepository
 from service.settings import Settings
 from worker.heartbeat import Heartbeat
 from worker.jobs import (
@@ -33,6 +35,10 @@ __all__ = ["Worker", "default_worker_id"]
 log = logging.getLogger(__name__)
 
 _MAX_ERROR_CHARS = 4000
+#: Longest wait of the worker thread between two looks at its running job (seconds).
+_WATCH_S = 0.25
+#: Longest time a handler gets to stop by itself once its job was settled without it.
+_GRACE_MAX_S = 5.0
 
 
 def default_worker_id() -> str:
@@ -64,6 +70,19 @@ class Worker:
         Handler per job kind; :func:`worker.jobs.default_handlers` by default.
     clock : callable, optional
         Current time (aware); tests freeze it.
+    kinds : collection of str, optional
+        The job kinds this worker claims (its lane); every kind when None. The embedded worker
+        runs one lane for ``train`` and one for every other kind, so a long training never holds
+        up ingestion.
+
+    Notes
+    -----
+    Each job's handler runs in a thread of its own while the worker's thread watches it: when
+    the job has run longer than its kind's timeout (``Settings.timeout_s``), or when it was
+    cancelled or taken over (the heartbeat's fenced update fails), the worker settles it (a
+    timeout ends ``failed`` with a message naming the setting), gives the handler a short grace
+    to stop at its next check, and moves on. A handler that hangs without ever checking is left
+    behind in its (daemon) thread; whatever it returns later is never written.
     """
 
     def __init__(
@@ -74,6 +93,7 @@ class Worker:
         *,
         handlers: Mapping[str, Handler] | None = None,
         clock: Clock = utcnow,
+        kinds: Collection[str] | None = None,
     ) -> None:
         self.settings = settings
         self._engine: Engine | None = None
@@ -90,7 +110,10 @@ class Worker:
             backoff=settings.backoff_s,
         )
         self._handlers = dict(handlers) if handlers is not None else None
+        self.kinds = tuple(kinds) if kinds is not None else None
         self.stop_event = threading.Event()
+        #: Handler threads left running after their job was settled without them.
+        self.abandoned: list[threading.Thread] = []
 
     @property
     def handlers(self) -> dict[str, Handler]:
@@ -146,7 +169,7 @@ class Worker:
         bool
             True when a job was claimed, False when nothing was due.
         """
-        job = self.queue.claim(self.worker_id)
+        job = self.queue.claim(self.worker_id, kinds=self.kinds)
         if job is None:
             return False
         log.info("job %s (%s) claimed, attempt %d", job.public_id, job.kind, job.attempts)
@@ -178,14 +201,17 @@ class Worker:
         )
         every_s = self.settings.worker_lease_s / 3
         with Heartbeat(self.queue, job, every_s=every_s, lost=ctx.lease_lost):
+            run = _HandlerRun(handler, ctx)
+            if not self._watch(handler, job, ctx, run):
+                return
             try:
-                apply = handler.run(ctx)
+                apply = run.outcome()
                 if ctx.lease_lost.is_set():
                     raise LeaseLost(f"job {job.public_id}: lease lost")
                 if self.queue.complete(job, apply):
                     log.info("job %s done", job.public_id)
             except LeaseLost:
-                log.warning("job %s: lease lost; its work is dropped", job.public_id)
+                self._log_lost(job)
             except JobInterrupted:
                 if self.queue.release(job):
                     log.info("job %s released: the worker is stopping", job.public_id)
@@ -211,6 +237,55 @@ class Worker:
                     )
                     self._fail(handler, job, error)
 
+    def _watch(self, handler: Handler, job: ClaimedJob, ctx: JobContext, run: _HandlerRun) -> bool:
+        """Run the handler and wait for it; False when the job was settled without it.
+
+        The handler has ``Settings.timeout_s(job.kind)`` seconds. Past that, the job ends
+        ``failed`` with a message naming the setting. When the lease is lost meanwhile (the job
+        was cancelled or taken over), the worker stops waiting as well. Either way the handler
+        gets a short grace to stop at its next check, then is left behind.
+        """
+        limit_s, variable = self.settings.timeout_s(job.kind)
+        deadline = time.monotonic() + limit_s
+        run.start()
+        while not run.done.wait(min(max(deadline - time.monotonic(), 0.0), _WATCH_S)):
+            if ctx.lease_lost.is_set():
+                self._log_lost(job)
+                break
+            if time.monotonic() >= deadline:
+                ctx.lease_lost.set()  # the job is no longer this handler's: its checks raise
+                self._fail(
+                    handler,
+                    job,
+                    f"timed out: still running after {limit_s:g} s, the limit of a {job.kind} "
+                    f"job ({variable}={limit_s:g})",
+                )
+                break
+        else:
+            return True
+        grace_s = min(_GRACE_MAX_S, self.settings.worker_lease_s / 3)
+        if not run.done.wait(grace_s):
+            log.warning(
+                "job %s: the handler did not stop within %.1f s; left behind (its result "
+                "will not be written)",
+                job.public_id,
+                grace_s,
+            )
+            self.abandoned = [t for t in self.abandoned if t.is_alive()] + [run.thread]
+        return False
+
+    def _log_lost(self, job: ClaimedJob) -> None:
+        try:
+            with self.session_factory() as session:
+                row = JobRepository(session).get(job.id)
+                status = None if row is None else row.status
+        except Exception:  # only for the log line
+            status = None
+        if status == "cancelled":
+            log.warning("job %s was cancelled; its work is dropped", job.public_id)
+        else:
+            log.warning("job %s: lease lost; its work is dropped", job.public_id)
+
     def _fail(self, handler: Handler, job: ClaimedJob, error: str) -> None:
         def apply(session: Session, now: datetime) -> None:
             handler.on_failed(session, job, error, now)
@@ -224,3 +299,34 @@ class Worker:
             ended = self.queue.fail(job, error)
         if ended:
             log.warning("job %s failed: %s", job.public_id, error)
+
+
+class _HandlerRun:
+    """One call of ``handler.run(ctx)`` in a daemon thread, keeping its result or exception."""
+
+    def __init__(self, handler: Handler, ctx: JobContext) -> None:
+        self.handler, self.ctx = handler, ctx
+        self.done = threading.Event()
+        self._result: Apply | None = None
+        self._error: BaseException | None = None
+        self.thread = threading.Thread(
+            target=self._run, name=f"job-{ctx.job.public_id}", daemon=True
+        )
+
+    def start(self) -> None:
+        """Start the handler."""
+        self.thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._result = self.handler.run(self.ctx)
+        except BaseException as exc:  # handed to the worker's thread by outcome()
+            self._error = exc
+        finally:
+            self.done.set()
+
+    def outcome(self) -> Apply | None:
+        """Return what the handler returned, or raise what it raised."""
+        if self._error is not None:
+            raise self._error
+        return self._result

@@ -42,7 +42,7 @@ __all__ = [
 
 CLIP_STATUSES = ("queued", "processing", "ready", "failed")
 JOB_KINDS = ("ingest", "train")
-JOB_STATUSES = ("queued", "running", "done", "failed")
+JOB_STATUSES = ("queued", "running", "done", "failed", "cancelled")
 MODEL_STATUSES = ("training", "ready", "failed")
 
 
@@ -253,6 +253,9 @@ class CatalogState(Base):
     It increments when a clip becomes ready, is deleted or relabeled, and when the active model
     changes, in the same transaction as the change, so API replicas rebuild their index when
     the number they hold differs.
+
+    ``installation_id`` names the installation the database belongs to; the data folder holds the
+    same id in its ``installation_id`` file (see :mod:`service.installation`).
     """
 
     __tablename__ = "catalog_state"
@@ -261,3 +264,4 @@ class CatalogState(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True, default=1)
     version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+    installation_id: Mapped[str | None] = mapped_column(String(64))

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Literal
@@ -173,8 +173,17 @@ class JobQueue:
             )
             return job.public_id
 
-    def claim(self, worker_id: str) -> ClaimedJob | None:
+    def claim(
+        self, worker_id: str, *, kinds: Collection[str] | None = None
+    ) -> ClaimedJob | None:
         """Claim the next due job (or one whose lease expired) for ``worker_id``.
+
+        Parameters
+        ----------
+        worker_id : str
+            The claiming worker.
+        kinds : collection of str, optional
+            Only jobs of these kinds (the worker's lane); every kind when None.
 
         Returns
         -------
@@ -182,7 +191,9 @@ class JobQueue:
             None when nothing is due.
         """
         with self.session_factory() as session, begin_write(session):
-            job = JobRepository(session).claim(worker_id, now=self.clock(), lease_s=self.lease_s)
+            job = JobRepository(session).claim(
+                worker_id, now=self.clock(), lease_s=self.lease_s, kinds=kinds
+            )
             return None if job is None else ClaimedJob.from_row(job)
 
     def heartbeat(self, job: ClaimedJob) -> bool:

@@ -7,7 +7,7 @@ never commits: the use case that calls it owns ``with session.begin():``. Times 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Final
@@ -475,7 +475,14 @@ class JobRepository:
         stmt = select(Job).where(Job.kind == "train", Job.status.in_(("queued", "running")))
         return self.session.scalars(stmt).first()
 
-    def claim(self, worker_id: str, *, now: datetime, lease_s: float) -> Job | None:
+    def claim(
+        self,
+        worker_id: str,
+        *,
+        now: datetime,
+        lease_s: float,
+        kinds: Collection[str] | None = None,
+    ) -> Job | None:
         """Claim the next due job, or reclaim one whose lease expired, in one statement.
 
         On Postgres the candidate row is locked ``FOR UPDATE SKIP LOCKED``; on SQLite the
@@ -490,6 +497,8 @@ class JobRepository:
             The current time.
         lease_s : float
             Length of the lease.
+        kinds : collection of str, optional
+            Claim only jobs of these kinds (a worker lane); every kind when None.
 
         Returns
         -------
@@ -500,6 +509,8 @@ class JobRepository:
             and_(Job.status == "queued", Job.run_after <= now),
             and_(Job.status == "running", Job.lease_until < now),
         )
+        if kinds is not None:  # the worker's lane (see worker.loop.Worker)
+            due = and_(due, Job.kind.in_(tuple(kinds)))
         pick = select(Job.id).where(due).order_by(Job.run_after, Job.id).limit(1)
         if self.session.get_bind().dialect.name == "postgresql":
             pick = pick.with_for_update(skip_locked=True)
@@ -591,6 +602,28 @@ class JobRepository:
             run_after=now,
             attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
         )
+
+    def cancel(self, job_id: int, error: str, *, now: datetime) -> Job | None:
+        """End a queued or running job ``cancelled``, whoever holds it.
+
+        The worker running it notices at its next heartbeat or progress report (every fenced
+        update needs ``status = 'running'``), stops, and writes nothing.
+
+        Returns
+        -------
+        Job or None
+            The cancelled job, or None when it was not queued or running (any more).
+        """
+        stmt = (
+            update(Job)
+            .where(Job.id == job_id, Job.status.in_(("queued", "running")))
+            .values(status="cancelled", lease_until=None, last_error=error, finished_at=now)
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none()
 
     def counts(self) -> dict[tuple[str, str], int]:
         """Return the number of jobs per ``(kind, status)``."""

@@ -21,7 +21,7 @@ def clean_env(monkeypatch):
 
 def test_defaults_follow_the_api_contract():
     s = Settings()
-    assert s.database_url == "sqlite:///./var/kinemetric.db"
+    assert s.database_url == "sqlite:///var/kinemetric.db"  # inside the data folder
     assert str(s.data_dir) == "var"
     assert s.admin_token is None and s.api_keys == ()
     assert s.max_upload_bytes == 67_108_864

@@ -235,7 +235,7 @@ def test_database_errors_do_not_end_the_loop(settings, clock):
     calls = []
 
     class BrokenQueue:
-        def claim(self, worker_id):
+        def claim(self, worker_id, **_lane):
             calls.append(worker_id)
             if len(calls) == 1:
                 raise sa.exc.OperationalError("SELECT", {}, Exception("server closed"))

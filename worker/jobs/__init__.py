@@ -91,7 +91,8 @@ class JobContext:
     stop : threading.Event
         Set when the worker is asked to stop.
     lease_lost : threading.Event
-        Set by the heartbeat when another worker took the job.
+        Set when the job is no longer this handler's: the heartbeat's fenced update failed
+        (another worker took it over, or an admin cancelled it), or it ran past its timeout.
     """
 
     job: ClaimedJob
@@ -118,7 +119,7 @@ class JobContext:
         Raises
         ------
         LeaseLost
-            When another worker holds the job.
+            When the job is no longer this worker's (taken over, cancelled or timed out).
         JobInterrupted
             When the worker is stopping.
         """
