@@ -21,6 +21,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from service.blobstore import BlobStore
 from service.bodylimit import BodyLimitMiddleware, multipart_operations
 from service.db.engine import make_engine, make_session_factory
+from service.db.models import JOB_KINDS
 from service.deps import refuse_control_characters, require_api_key
 from service.errors import install_error_handlers
 from service.index import LoadedModel, SearchIndex
@@ -31,7 +32,7 @@ from service.routes import admin, clips, health, jobs, models, search, skeleton,
 from service.services.ops import read_catalog_stats, remove_stale_temporaries
 from service.settings import Settings, ensure_admin_token
 
-__all__ = ["create_app", "API_DESCRIPTION"]
+__all__ = ["API_DESCRIPTION", "TRAIN_LANE", "create_app", "embedded_lanes"]
 
 log = logging.getLogger(__name__)
 
@@ -109,17 +110,40 @@ def _limit_blas_threads() -> Any | None:
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _start_worker(app: FastAPI, settings: Settings) -> tuple[threading.Thread, threading.Event]:
+#: The embedded worker's lanes: training alone, and every other kind (ingest…) beside it.
+TRAIN_LANE = ("train",)
+
+
+def embedded_lanes() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Return the job kinds of the embedded worker's two lanes: training, and the rest.
+
+    Returns
+    -------
+    train, other : tuple of str
+        ``("train",)``, and every other kind of :data:`service.db.models.JOB_KINDS`.
+    """
+    return TRAIN_LANE, tuple(kind for kind in JOB_KINDS if kind not in TRAIN_LANE)
+
+
+def _start_worker(
+    app: FastAPI, settings: Settings
+) -> tuple[list[threading.Thread], threading.Event]:
     from worker.loop import Worker  # lazy: the worker never imports the routes
 
     stop = threading.Event()
-    worker = Worker(settings, session_factory=app.state.session_factory)
-    thread = threading.Thread(
-        target=worker.run, args=(stop,), name="kinemetric-embedded-worker", daemon=True
-    )
-    thread.start()
-    log.info("embedded worker started")
-    return thread, stop
+    threads = []
+    for lane in embedded_lanes():
+        worker = Worker(settings, session_factory=app.state.session_factory, kinds=lane)
+        thread = threading.Thread(
+            target=worker.run,
+            args=(stop,),
+            name=f"kinemetric-embedded-worker-{'-'.join(lane)}",
+            daemon=True,
+        )
+        thread.start()
+        threads.append(thread)
+    log.info("embedded worker started: lanes %s", " | ".join(",".join(k) for k in embedded_lanes()))
+    return threads, stop
 
 
 def _start_sweeper(app: FastAPI, settings: Settings) -> tuple[threading.Thread, threading.Event]:
@@ -148,10 +172,11 @@ def create_app(settings: Settings) -> FastAPI:
     The engine, session factory, blob and model stores, search index, metrics registry and the
     admin token go on ``app.state``. The lifespan runs BLAS single-threaded (see
     :func:`_limit_blas_threads`), starts a thread that removes stale store temporaries (at start
-    and every ``stale_temp_sweep_s``), starts the embedded worker thread when
-    ``settings.embedded_worker`` is on, and stops them (and disposes of the engine) on shutdown.
-    Every route refuses control characters in its query and path parameters, and every body
-    that is not a multipart upload is limited to ``max_json_bytes``.
+    and every ``stale_temp_sweep_s``), starts the embedded worker when ``settings.embedded_worker``
+    is on (two threads: a training lane and a lane for every other kind, so that uploads are
+    ingested while a model trains; see :func:`embedded_lanes`), and stops them (and disposes of
+    the engine) on shutdown. Every route refuses control characters in its query and path
+    parameters, and every body that is not a multipart upload is limited to ``max_json_bytes``.
 
     Parameters
     ----------
@@ -177,13 +202,16 @@ def create_app(settings: Settings) -> FastAPI:
             if blas_limits is not None:
                 blas_limits.restore_original_limits()
             if worker is not None:
-                thread, stop = worker
+                threads, stop = worker
                 stop.set()
-                thread.join(timeout=_WORKER_STOP_TIMEOUT_S)
-                if thread.is_alive():
-                    log.warning(
-                        "embedded worker did not stop within %.0f s", _WORKER_STOP_TIMEOUT_S
-                    )
+                for thread in threads:
+                    thread.join(timeout=_WORKER_STOP_TIMEOUT_S)
+                    if thread.is_alive():
+                        log.warning(
+                            "embedded worker %s did not stop within %.0f s",
+                            thread.name,
+                            _WORKER_STOP_TIMEOUT_S,
+                        )
             app.state.engine.dispose()
 
     app = FastAPI(

@@ -292,7 +292,7 @@ class JobOut(_Out):
 
     id: str
     kind: Literal["ingest", "train"]
-    status: Literal["queued", "running", "done", "failed"]
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
     attempts: int
     error: str | None
     created_at: datetime

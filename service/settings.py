@@ -206,7 +206,9 @@ class Settings(BaseSettings):
         variable : str
             The environment variable of that setting, for messages.
         """
-        field = {"ingest": "ingest_timeout_s", "train": "train_timeout_s"}.get(kind, "job_timeout_s")
+        field = {"ingest": "ingest_timeout_s", "train": "train_timeout_s"}.get(
+            kind, "job_timeout_s"
+        )
         return float(getattr(self, field)), f"KINEMETRIC_{field.upper()}"
 
     def backoff_s(self, attempts: int) -> float:

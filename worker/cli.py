@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         help="seconds to wait when the queue is empty (KINEMETRIC_WORKER_POLL_S)",
     )
+    parser.add_argument(
+        "--kinds",
+        help="comma-separated job kinds this worker takes, e.g. 'ingest' or 'train' "
+        "(KINEMETRIC_WORKER_KINDS; default every kind)",
+    )
     parser.add_argument("--once", action="store_true", help="run the jobs that are due, then exit")
     parser.add_argument(
         "--migrate",
@@ -64,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings()
     if args.poll_s is not None:
         settings = settings.model_copy(update={"worker_poll_s": args.poll_s})
+    kinds = _kinds(args.kinds, settings.worker_kinds)
+    if isinstance(kinds, str):
+        log.error("%s", kinds)
+        return 2
     if args.migrate:
         migrate.upgrade(settings.database_url)
     current, head = migrate.current_revision(settings.database_url), migrate.head_revision()
@@ -76,7 +85,9 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
 
-    worker = Worker(settings, worker_id=args.worker_id)
+    worker = Worker(settings, worker_id=args.worker_id, kinds=kinds)
+    if kinds is not None:
+        log.info("worker %s takes %s jobs only", worker.worker_id, ", ".join(kinds))
     if args.once:
         try:
             while worker.run_once():
@@ -101,6 +112,26 @@ def run(args: argparse.Namespace) -> int:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     return 0
+
+
+def _kinds(option: str | None, setting: tuple[str, ...]) -> tuple[str, ...] | None | str:
+    """Return the kinds a worker takes (None: every kind), or a message naming a bad one."""
+    from service.db.models import JOB_KINDS
+
+    if option is not None:
+        kinds = tuple(k.strip() for k in option.split(",") if k.strip())
+        where = "--kinds"
+    else:
+        kinds, where = setting, "KINEMETRIC_WORKER_KINDS"
+    if not kinds:
+        return None
+    unknown = [k for k in kinds if k not in JOB_KINDS]
+    if unknown:
+        return (
+            f"{where}: unknown job kind(s) {', '.join(map(repr, unknown))}; the kinds are "
+            f"{', '.join(JOB_KINDS)}"
+        )
+    return kinds
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -42,7 +42,8 @@ def _rebuild_job_status_check(statuses: str) -> None:
         batch.create_check_constraint(op.f("ck_job_status"), statuses)
     for model_id, job_id in links:
         bind.execute(
-            sa.text("UPDATE model SET job_id = :job WHERE id = :id"), {"job": job_id, "id": model_id}
+            sa.text("UPDATE model SET job_id = :job WHERE id = :id"),
+            {"job": job_id, "id": model_id},
         )
 
 

@@ -173,9 +173,7 @@ class JobQueue:
             )
             return job.public_id
 
-    def claim(
-        self, worker_id: str, *, kinds: Collection[str] | None = None
-    ) -> ClaimedJob | None:
+    def claim(self, worker_id: str, *, kinds: Collection[str] | None = None) -> ClaimedJob | None:
         """Claim the next due job (or one whose lease expired) for ``worker_id``.
 
         Parameters

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 
-from service.deps import SessionDep
+from service.deps import SessionDep, require_admin
 from service.schemas import JobOut
-from service.services import training
+from service.services import jobs, training
 
 __all__ = ["router"]
 
@@ -24,3 +24,23 @@ def read_job(job_id: str, session: SessionDep) -> JobOut:
     A train job also names the `model_version` it writes; an ingest job the `clip_id` it reads.
     """
     return training.get_job(session, job_id)
+
+
+@router.post(
+    "/{job_id}/cancel",
+    summary="Cancel a job (admin)",
+    dependencies=[Depends(require_admin)],
+    responses={
+        401: {"description": "Missing or wrong admin token."},
+        404: {"description": "No such job."},
+        409: {"description": "The job has ended already (done, failed or cancelled)."},
+    },
+)
+def cancel_job(job_id: str, session: SessionDep) -> JobOut:
+    """Cancel a queued or running job (`Authorization: Bearer <admin token>`).
+
+    The job ends `cancelled` at once. A train job's model ends `failed` and never becomes
+    active; an ingest job's clip ends `failed` (unless it was already ready). A running job's
+    worker stops at its next heartbeat or progress report and writes nothing.
+    """
+    return jobs.cancel_job(session, job_id)

@@ -27,7 +27,9 @@ from service.schemas import JobOut, ModelOut, RetrainIn, RetrainOut
 from service.settings import Settings
 
 __all__ = [
+    "MAX_ITER",
     "MIN_CLIPS_PER_CLASS",
+    "MIN_TOL",
     "PARAM_RULES",
     "activate_model",
     "active_model",
@@ -46,6 +48,12 @@ MIN_CLIPS_PER_CLASS = 2
 _FEATURES = 1683
 _NORMS = ("global_robust", "theoretical", "none")
 
+MAX_ITER = 1000
+"""Largest ``max_iter`` a retrain accepts: beyond it a fit only burns the training lane."""
+MIN_TOL = 1e-12
+"""Smallest ``tol`` a retrain accepts: below it the stopping test cannot pass in float64, so
+every fit would run to ``max_iter``."""
+
 # name -> (kind, low, high) for numbers, or ("enum", choices) for strings.
 PARAM_RULES: dict[str, tuple[Any, ...]] = {
     "n_components": ("int", 1, _FEATURES - 1, True),
@@ -55,8 +63,8 @@ PARAM_RULES: dict[str, tuple[Any, ...]] = {
     "ridge": ("float", 0.0, 10.0, False),
     "rho_g": ("float", 0.0, 1.0, False),
     "rho_s": ("float", 0.0, 1.0, False),
-    "max_iter": ("int", 1, 10_000, False),
-    "tol": ("float", 0.0, 1.0, False),
+    "max_iter": ("int", 1, MAX_ITER, False),
+    "tol": ("float", MIN_TOL, 1.0, False),
     "norm": ("enum", _NORMS),
     "residuals": ("enum", ("debiased", "paper")),
     "term_scaling": ("enum", ("mean", "sum")),
@@ -67,9 +75,10 @@ PARAM_RULES: dict[str, tuple[Any, ...]] = {
     "init": ("enum", ("zero", "ratio_trace")),
 }
 """Learner parameters a retrain accepts, with their types and ranges (exclusive lower bound
-for positive floats such as ``ridge``, the γ of METHOD.md sec 7.3)."""
+for positive floats such as ``ridge``, the γ of METHOD.md sec 7.3; ``max_iter`` and ``tol`` are
+bounded so that one request cannot hold the training lane for hours)."""
 
-_POSITIVE = {"ridge", "rho_g", "rho_s", "tol"}
+_POSITIVE = {"ridge", "rho_g", "rho_s"}
 _NOT_PARAMS = {"progress"}  # learner arguments a client cannot set
 
 

@@ -74,6 +74,9 @@ def test_retrain_with_too_few_labels_says_how_many_are_needed(client, app, admin
         ({"progress": None}, "unknown training parameter"),
         ({"norm": "per_clip"}, "is not one of"),
         ({"norm": "minmax"}, "not one of"),
+        ({"max_iter": 10_000}, "params.max_iter=10000 is out of range (must be >= 1 and <= 1000)"),
+        ({"tol": 1e-300}, "params.tol=1e-300 is out of range (must be >= 1e-12 and <= 1.0)"),
+        ({"tol": 0}, "out of range"),
     ],
 )
 def test_retrain_refuses_bad_params(client, admin, params, message):
@@ -164,3 +167,12 @@ def test_every_retrain_rule_names_a_learner_parameter():
         if rule[0] == "enum":  # every allowed value is one the learner's fit accepts
             for value in rule[1]:
                 SemiSupervisedTraceRatio(n_components=4, **{name: value}).fit(X, y)
+
+
+def test_training_parameters_at_their_bounds_are_accepted():
+    from service.services.training import MAX_ITER, MIN_TOL, validate_params
+
+    assert validate_params({"max_iter": MAX_ITER, "tol": MIN_TOL}) == {
+        "max_iter": 1000,
+        "tol": 1e-12,
+    }

@@ -182,3 +182,34 @@ def test_sigterm_during_training_gives_the_job_back(tmp_path):
         assert model.status == "training"
     finally:
         engine.dispose()
+
+
+def test_kinds_limits_what_the_worker_takes_and_unknown_kinds_are_refused(
+    tmp_path, monkeypatch, caplog
+):
+    from service.db.queue import JobQueue
+    from service.db.repositories import JobRepository
+    from worker.cli import main
+
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    upgrade(url)
+    for name, value in _env(url, tmp_path / "var").items():
+        monkeypatch.setenv(name, value)
+    engine = make_engine(url)
+    try:
+        factory = make_session_factory(engine)
+        job_id = JobQueue(factory).enqueue("ingest", {"clip_id": 12345})
+        assert main(["--once", "--kinds", "train"]) == 0
+        with factory() as s:
+            assert JobRepository(s).get_by_public_id(job_id).status == "queued"
+        monkeypatch.setenv("KINEMETRIC_WORKER_KINDS", "train")
+        assert main(["--once"]) == 0
+        with factory() as s:
+            assert JobRepository(s).get_by_public_id(job_id).status == "queued"
+        assert main(["--once", "--kinds", "ingest,trian"]) == 2
+        assert "--kinds: unknown job kind(s) 'trian'; the kinds are ingest, train" in caplog.text
+        monkeypatch.setenv("KINEMETRIC_WORKER_KINDS", "nope")
+        assert main(["--once"]) == 2
+        assert "KINEMETRIC_WORKER_KINDS: unknown job kind(s) 'nope'" in caplog.text
+    finally:
+        engine.dispose()

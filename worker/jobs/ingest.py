@@ -25,8 +25,8 @@ from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
 from service.blobstore import BlobNotFound
 from service.db.models import Clip
 from service.db.queue import Apply, ClaimedJob, begin_write
-from service.db.repositories import CatalogRepository, ClipRepository
-from worker.jobs import FatalJobError, JobContext
+from service.db.repositories import CatalogRepository, ClipRepository, JobRepository
+from worker.jobs import FatalJobError, JobContext, LeaseLost
 
 __all__ = ["FEATURE_CONFIG", "HANDLER", "IngestHandler", "feature_config_version"]
 
@@ -69,6 +69,12 @@ class IngestHandler:
     def run(self, ctx: JobContext) -> Apply | None:
         """Parse the clip and extract its features; return the write of the results."""
         with ctx.session_factory() as session, begin_write(session):
+            # Fenced, and in the transaction that marks the clip processing: a job cancelled
+            # just after its claim must not leave its clip processing for ever.
+            if not JobRepository(session).set_progress(
+                ctx.job.id, ctx.job.worker_id, 0.0, "reading the file"
+            ):
+                raise LeaseLost(f"job {ctx.job.public_id}: no longer held (cancelled?)")
             clip = _clip_for(session, ctx.job, include_deleted=True)
             if clip is None or clip.is_deleted:
                 if clip is not None:

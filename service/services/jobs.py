@@ -1,0 +1,84 @@
+"""Use cases of jobs that change them: cancelling a queued or running job.
+
+Reading a job is :func:`service.services.training.get_job`.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db.base import utcnow
+from service.db.models import Clip, Model
+from service.db.queue import begin_write
+from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.errors import Conflict, NotFound
+from service.schemas import JobOut
+from service.services.training import job_out
+
+__all__ = ["CANCELLED_BY_ADMIN", "cancel_job"]
+
+log = logging.getLogger(__name__)
+
+#: Error recorded on a cancelled job, and on the clip or model it leaves ``failed``.
+CANCELLED_BY_ADMIN = "cancelled by an admin"
+
+
+def cancel_job(session: Session, job_id: str) -> JobOut:
+    """Cancel a queued or running job, and fail what it was making.
+
+    The job ends ``cancelled`` at once, in one transaction with its consequences: the model
+    row of a train job ends ``failed`` (it never becomes active) and the clip of an ingest job
+    ends ``failed`` (unless it is ``ready`` from an earlier run), both with
+    :data:`CANCELLED_BY_ADMIN`. A queued job is then never claimed. The worker running a running
+    job notices at its next heartbeat or progress report (its fenced updates need ``running``),
+    stops, and writes nothing.
+
+    Parameters
+    ----------
+    session : Session
+        A fresh session; the use case opens and commits its own transaction.
+    job_id : str
+        Public id (``"j_…"``).
+
+    Returns
+    -------
+    JobOut
+        The job, ``cancelled``.
+
+    Raises
+    ------
+    NotFound
+        When there is no such job.
+    Conflict
+        When the job has ended already (done, failed or cancelled).
+    """
+    with begin_write(session):
+        jobs = JobRepository(session)
+        job = jobs.get_by_public_id(job_id)
+        if job is None:
+            raise NotFound(f"no job {job_id!r}")
+        was = job.status
+        now = utcnow()
+        cancelled = jobs.cancel(job.id, CANCELLED_BY_ADMIN, now=now)
+        if cancelled is None:
+            session.refresh(job)
+            raise Conflict(
+                f"job {job_id} is already {job.status}: only a queued or running job can be "
+                "cancelled"
+            )
+        model = session.scalars(select(Model).where(Model.job_id == job.id)).first()
+        if model is not None and model.status == "training":
+            ModelRepository(session).mark_failed(model, CANCELLED_BY_ADMIN, now=now)
+        clip_pid = None
+        if cancelled.clip_id is not None:
+            clip = session.get(Clip, cancelled.clip_id)
+            if clip is not None:
+                clip_pid = clip.public_id
+                if clip.status != "ready" and clip.deleted_at is None:
+                    ClipRepository(session).mark_failed(clip, CANCELLED_BY_ADMIN, now=now)
+        out = job_out(cancelled, clip_pid, model)
+    log.warning("job %s (%s, was %s) cancelled by an admin", job_id, out.kind, was)
+    return out
