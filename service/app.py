@@ -25,6 +25,7 @@ from service.db.models import JOB_KINDS
 from service.deps import refuse_control_characters, require_api_key
 from service.errors import install_error_handlers
 from service.index import LoadedModel, SearchIndex
+from service.installation import InstallationMismatch, bind_installation
 from service.metrics import MetricsMiddleware, ServiceMetrics
 from service.modelstore import ModelStore
 from service.openapi import document_errors
@@ -169,8 +170,10 @@ def _start_sweeper(app: FastAPI, settings: Settings) -> tuple[threading.Thread, 
 def create_app(settings: Settings) -> FastAPI:
     """Build the application for ``settings``.
 
-    The engine, session factory, blob and model stores, search index, metrics registry and the
-    admin token go on ``app.state``. The lifespan runs BLAS single-threaded (see
+    The database and the data folder are first checked to belong together
+    (:func:`service.installation.bind_installation`; at first start they are tied). The engine,
+    session factory, blob and model stores, search index, metrics registry and the admin token
+    go on ``app.state``. The lifespan runs BLAS single-threaded (see
     :func:`_limit_blas_threads`), starts a thread that removes stale store temporaries (at start
     and every ``stale_temp_sweep_s``), starts the embedded worker when ``settings.embedded_worker``
     is on (two threads: a training lane and a lane for every other kind, so that uploads are
@@ -187,6 +190,11 @@ def create_app(settings: Settings) -> FastAPI:
     -------
     FastAPI
         The application.
+
+    Raises
+    ------
+    service.installation.InstallationMismatch
+        When the database and the data folder are of different installations.
     """
 
     @asynccontextmanager
@@ -224,6 +232,11 @@ def create_app(settings: Settings) -> FastAPI:
         dependencies=[Depends(refuse_control_characters)],
     )
     engine = make_engine(settings.database_url)
+    try:
+        app_installation = bind_installation(settings, engine)
+    except InstallationMismatch:
+        engine.dispose()
+        raise
     session_factory = make_session_factory(engine)
     model_store = ModelStore(settings.model_dir)
     index = SearchIndex(session_factory, _model_loader(model_store, settings.data_dir))
@@ -232,6 +245,7 @@ def create_app(settings: Settings) -> FastAPI:
         log.warning("admin token: see %s", token_path)
 
     app.state.settings = settings
+    app.state.installation_id = app_installation
     app.state.engine = engine
     app.state.session_factory = session_factory
     app.state.blobs = BlobStore(settings.blob_dir)

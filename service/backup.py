@@ -41,17 +41,19 @@ import subprocess
 import tarfile
 import tempfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from sqlalchemy import text
+from sqlalchemy import JSON, TextClause, bindparam, text
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import SQLAlchemyError
 
+from service.db.base import UTCDateTime, new_public_id
 from service.db.engine import make_engine, normalize_url
+from service.installation import INSTALLATION_FILE, read_database_id, write_installation_file
 from service.settings import Settings
 
 __all__ = [
@@ -242,11 +244,14 @@ class RestoreSummary:
         Where the database went (password hidden).
     data_dir : Path
         Where the files went.
+    requeued : int
+        Clips found ``queued`` or ``processing`` without an ingest job, and queued again.
     """
 
     manifest: Manifest
     database_url: str
     data_dir: Path
+    requeued: int = 0
 
 
 def _entry_dict(entry: ArchiveEntry) -> dict[str, Any]:
@@ -298,22 +303,26 @@ def _sqlite_connect(path: Path) -> sqlite3.Connection:
     return conn
 
 
-def _sqlite_copy(source: Path, target: Path) -> None:
-    """Copy one SQLite database into another through the online backup API.
+def _sqlite_copy_from(src: sqlite3.Connection, target: Path) -> None:
+    """Copy the database of connection ``src`` into the file ``target`` (online backup API).
 
-    The copy is taken in one step under a read transaction, so it is one consistent state of the
-    source even while other connections write; the target ends self-contained (rollback
-    journal, no ``-wal`` file beside it).
+    When ``src`` has a read transaction open, the copy is of that transaction's state; the
+    target ends self-contained (rollback journal, no ``-wal`` file beside it).
     """
+    dst = _sqlite_connect(target)
+    try:
+        src.backup(dst)
+        dst.execute("PRAGMA journal_mode = DELETE")
+        dst.commit()
+    finally:
+        dst.close()
+
+
+def _sqlite_copy(source: Path, target: Path) -> None:
+    """Copy one SQLite database file into another, in one step (one consistent state)."""
     src = _sqlite_connect(source)
     try:
-        dst = _sqlite_connect(target)
-        try:
-            src.backup(dst)
-            dst.execute("PRAGMA journal_mode = DELETE")
-            dst.commit()
-        finally:
-            dst.close()
+        _sqlite_copy_from(src, target)
     finally:
         src.close()
 
@@ -357,27 +366,46 @@ def _run_pg_tool(args: list[str], env: dict[str, str], what: str) -> None:
         raise BackupError(f"{what}: {tool} failed: {message}")
 
 
-def _counts(url: str | URL) -> tuple[dict[str, int], str | None]:
-    """Rows per table and the Alembic revision; raises BackupError when the database is down."""
-    engine = make_engine(url)
-    try:
-        with engine.connect() as conn:
-            counts = {}
-            for table in ("clip", "clip_features", "job", "model"):
-                counts[table] = int(conn.execute(text(f"SELECT count(*) FROM {table}")).scalar())
-            revision = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
-    except SQLAlchemyError as exc:
-        raise BackupError(
-            f"cannot read the database {_safe_url(url)}: {type(exc).__name__}: "
-            f"{str(exc).splitlines()[0]} (is it running, and migrated?)"
-        ) from exc
-    finally:
-        engine.dispose()
-    return counts, revision
+_COUNTED_TABLES = ("clip", "clip_features", "job", "model")
 
 
-def _dump_database(settings: Settings, target: Path) -> str:
-    """Write the database copy to ``target``; return the archive member name."""
+def _counts(scalar: Callable[[TextClause], Any]) -> tuple[dict[str, int], str | None]:
+    """Rows per table and the Alembic revision, read through ``scalar(statement)``.
+
+    ``scalar`` runs in the snapshot's transaction, so the counts describe exactly the database
+    copy of the archive.
+    """
+    counts = {
+        table: int(scalar(text(f"SELECT count(*) FROM {table}"))) for table in _COUNTED_TABLES
+    }
+    revision = scalar(text("SELECT version_num FROM alembic_version"))
+    return counts, None if revision is None else str(revision)
+
+
+def _cannot_read(url: str | URL, exc: Exception) -> BackupError:
+    return BackupError(
+        f"cannot read the database {_safe_url(url)}: {type(exc).__name__}: "
+        f"{str(exc).splitlines()[0]} (is it running, and migrated?)"
+    )
+
+
+def _dump_database(settings: Settings, target: Path) -> tuple[str, dict[str, int], str | None]:
+    """Copy the database to ``target`` as one snapshot, with the counts of that snapshot.
+
+    SQLite: one read transaction on the source connection holds the counts and the whole copy
+    (the online backup API uses a read transaction already open on its source connection).
+    Postgres: a ``REPEATABLE READ`` transaction reads the counts and exports its snapshot, and
+    ``pg_dump --snapshot`` dumps exactly that state while the transaction stays open.
+
+    Returns
+    -------
+    member : str
+        The archive member name of the copy.
+    counts : dict
+        Rows per table in the copy.
+    revision : str or None
+        Its Alembic revision.
+    """
     url = settings.database_url
     if settings.is_sqlite:
         source = _sqlite_file(url)
@@ -386,21 +414,49 @@ def _dump_database(settings: Settings, target: Path) -> str:
                 f"no SQLite database at {source} (DATABASE_URL={_safe_url(url)}): check the URL"
             )
         try:
-            _sqlite_copy(source, target)
+            src = _sqlite_connect(source)
         except sqlite3.DatabaseError as exc:
-            raise BackupError(f"cannot copy the SQLite database {source}: {exc}") from exc
+            raise BackupError(f"cannot open the SQLite database {source}: {exc}") from exc
+        try:
+            src.isolation_level = None  # transactions by hand: BEGIN below, COMMIT after the copy
+            try:
+                src.execute("BEGIN")
+                counts, revision = _counts(lambda stmt: src.execute(stmt.text).fetchone()[0])
+            except sqlite3.DatabaseError as exc:
+                raise _cannot_read(url, exc) from exc
+            try:
+                _sqlite_copy_from(src, target)
+            except sqlite3.DatabaseError as exc:
+                raise BackupError(f"cannot copy the SQLite database {source}: {exc}") from exc
+            src.execute("COMMIT")
+        finally:
+            src.close()
         problem = _sqlite_integrity(target)
         if problem != "ok":
             raise BackupError(f"the copy of {source} fails its integrity check: {problem}")
-        return _SQLITE_MEMBER
-    conninfo, env = _libpq_command(url)
-    _run_pg_tool(
-        ["pg_dump", "--format=custom", "--no-owner", "--no-privileges", "--file", str(target)]
-        + ["--dbname", conninfo],
-        env,
-        f"dumping {_safe_url(url)}",
-    )
-    return _PGDUMP_MEMBER
+        return _SQLITE_MEMBER, counts, revision
+    engine = make_engine(url, isolation_level="REPEATABLE READ")
+    try:
+        try:
+            conn = engine.connect()
+        except SQLAlchemyError as exc:
+            raise _cannot_read(url, exc) from exc
+        with conn, conn.begin():
+            try:
+                snapshot = conn.execute(text("SELECT pg_export_snapshot()")).scalar()
+                counts, revision = _counts(lambda stmt: conn.execute(stmt).scalar())
+            except SQLAlchemyError as exc:
+                raise _cannot_read(url, exc) from exc
+            conninfo, env = _libpq_command(url)
+            _run_pg_tool(
+                ["pg_dump", "--format=custom", "--no-owner", "--no-privileges"]
+                + ["--snapshot", str(snapshot), "--file", str(target), "--dbname", conninfo],
+                env,
+                f"dumping {_safe_url(url)}",
+            )
+    finally:
+        engine.dispose()
+    return _PGDUMP_MEMBER, counts, revision
 
 
 def _database_is_empty(settings: Settings) -> bool:
@@ -472,6 +528,77 @@ def _relative_model_paths(settings: Settings) -> None:
         engine.dispose()
 
 
+_ORPHAN_CLIPS = text(
+    "SELECT id FROM clip WHERE status IN ('queued', 'processing') AND deleted_at IS NULL "
+    "AND id NOT IN (SELECT clip_id FROM job WHERE kind = 'ingest' "
+    "AND status IN ('queued', 'running') AND clip_id IS NOT NULL) ORDER BY id"
+)
+_REQUEUE = text(
+    "INSERT INTO job (public_id, kind, payload, status, attempts, max_attempts, run_after, "
+    "progress, clip_id, created_at) VALUES (:public_id, 'ingest', :payload, 'queued', 0, "
+    ":max_attempts, :now, 0, :clip_id, :now)"
+).bindparams(bindparam("payload", type_=JSON), bindparam("now", type_=UTCDateTime))
+
+
+def _requeue_orphan_clips(settings: Settings) -> int:
+    """Queue an ingest job for every live clip left ``queued`` or ``processing`` without one.
+
+    A consistent snapshot has none; an archive of an earlier version (whose copy was not one
+    snapshot) could, and such a clip would wait for ever. Plain SQL on the columns of the first
+    schema revision, so that an archive of an older schema is repaired too.
+
+    Returns
+    -------
+    int
+        The clips queued again.
+    """
+    engine = make_engine(settings.database_url)
+    try:
+        with engine.begin() as conn:
+            orphans = [int(r[0]) for r in conn.execute(_ORPHAN_CLIPS)]
+            now = datetime.now(UTC)
+            for clip_id in orphans:
+                conn.execute(
+                    _REQUEUE,
+                    {
+                        "public_id": new_public_id("j"),
+                        "payload": {"clip_id": clip_id},
+                        "max_attempts": settings.job_max_attempts,
+                        "clip_id": clip_id,
+                        "now": now,
+                    },
+                )
+    finally:
+        engine.dispose()
+    if orphans:
+        log.warning(
+            "restore: %d clip(s) were queued or processing without an ingest job in the archive; "
+            "queued again (clip ids %s)",
+            len(orphans),
+            ", ".join(map(str, orphans[:20])) + (" …" if len(orphans) > 20 else ""),
+        )
+    return len(orphans)
+
+
+def _restore_installation_id(settings: Settings) -> None:
+    """Write the restored database's installation id into the data folder (or drop a stale one).
+
+    A database restored from an archive older than the id has none: the file is removed, and
+    the first start ties the two (see :mod:`service.installation`).
+    """
+    engine = make_engine(settings.database_url)
+    try:
+        installation_id = read_database_id(engine)
+    except SQLAlchemyError:
+        installation_id = None  # the archive's schema predates the id
+    finally:
+        engine.dispose()
+    if installation_id is not None:
+        write_installation_file(settings.data_dir, installation_id)
+    else:
+        (settings.data_dir / INSTALLATION_FILE).unlink(missing_ok=True)
+
+
 # ------------------------------------------------------------------------------------ archives
 def _data_files(settings: Settings) -> Iterator[tuple[str, Path]]:
     """Yield ``(member name, path)`` of every final-named blob and model file, sorted."""
@@ -537,11 +664,10 @@ def create_backup(
             f"no SQLite database at {_sqlite_file(settings.database_url)} "
             f"(DATABASE_URL={_safe_url(settings.database_url)}): check the URL"
         )
-    counts, revision = _counts(settings.database_url)
     created_at = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     with tempfile.TemporaryDirectory(prefix=".kinemetric-backup-", dir=out.parent) as work:
         dump = Path(work) / "database"
-        member = _dump_database(settings, dump)
+        member, counts, revision = _dump_database(settings, dump)
         db_sha, db_size = _hash_file(dump)
         files = []
         for name, path in _data_files(settings):
@@ -823,6 +949,8 @@ def restore_backup(
                 )
         _load_database(settings, staged_db, force=force)
         _relative_model_paths(settings)
+        requeued = _requeue_orphan_clips(settings)
+        _restore_installation_id(settings)
         for entry in manifest.files:
             target = settings.data_dir / entry.path.removeprefix("data/")
             target.parent.mkdir(parents=True, exist_ok=True)
@@ -844,5 +972,8 @@ def restore_backup(
         settings.data_dir,
     )
     return RestoreSummary(
-        manifest=manifest, database_url=_safe_url(settings.database_url), data_dir=settings.data_dir
+        manifest=manifest,
+        database_url=_safe_url(settings.database_url),
+        data_dir=settings.data_dir,
+        requeued=requeued,
     )

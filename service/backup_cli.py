@@ -144,4 +144,9 @@ def main_restore(args: argparse.Namespace) -> int:
         f"{len(m.files)} files) into {summary.database_url} and {summary.data_dir}; the schema "
         f"is at revision {m.schema_revision} (`kinemetric serve` migrates SQLite to the newest)"
     )
+    if summary.requeued:
+        _out(
+            f"  {summary.requeued} clip(s) were queued or processing without an ingest job in "
+            "the archive: their ingest was queued again"
+        )
     return 0

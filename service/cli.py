@@ -111,6 +111,7 @@ def main_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.app import create_app
+    from service.installation import InstallationMismatch
     from service.settings import Settings, ensure_admin_token
 
     try:
@@ -123,7 +124,11 @@ def main_serve(args: argparse.Namespace) -> int:
         _out(f"kinemetric serve: {problem}", err=True)
         return 2
     _token, token_path = ensure_admin_token(settings)
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except InstallationMismatch as exc:
+        _out(f"kinemetric serve: {exc}", err=True)
+        return 2
     base = f"http://{args.host}:{args.port}"
     _out(f"Kinemetric API on {base}")
     _out(f"  interactive docs: {base}/docs")

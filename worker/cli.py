@@ -85,6 +85,18 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
 
+    from service.db.engine import make_engine
+    from service.installation import InstallationMismatch, bind_installation
+
+    engine = make_engine(settings.database_url)
+    try:
+        bind_installation(settings, engine)
+    except InstallationMismatch as exc:
+        log.error("%s", exc)
+        return 2
+    finally:
+        engine.dispose()
+
     worker = Worker(settings, worker_id=args.worker_id, kinds=kinds)
     if kinds is not None:
         log.info("worker %s takes %s jobs only", worker.worker_id, ", ".join(kinds))

@@ -19,8 +19,6 @@ import sqlite3
 import subprocess
 import sys
 import tarfile
-import threading
-from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
@@ -361,61 +359,124 @@ def test_backup_refuses_to_overwrite_an_archive_and_restore_refuses_a_non_empty_
     assert wrong_kind.returncode == 1 and "holds a sqlite database" in wrong_kind.stderr
 
 
+def _restored_rows(url: str) -> dict[str, list[tuple]]:
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            return {
+                "clips": [
+                    tuple(r)
+                    for r in conn.execute(sa.text("SELECT sha256, status, id, public_id FROM clip"))
+                ],
+                "features": [
+                    r[0] for r in conn.execute(sa.text("SELECT clip_id FROM clip_features"))
+                ],
+                "ingest_jobs": [
+                    tuple(r)
+                    for r in conn.execute(
+                        sa.text("SELECT clip_id, status FROM job WHERE kind = 'ingest'")
+                    )
+                ],
+            }
+    finally:
+        engine.dispose()
+
+
 def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
-    deployments, kin, tmp_path
+    database_url, target_url, deployments, kin, tmp_path, monkeypatch
 ):
-    d = deployments(f"sqlite:///{tmp_path / 'live.db'}", embedded_worker=True, poll_s=0.05)
+    """Uploads commit inside the backup's snapshot, at a point fixed by a hook (no timing)."""
+    import service.backup as backup
+
+    d = deployments(database_url, embedded_worker=True, poll_s=0.05)
     d.start_api()
-    stop = threading.Event()
-    accepted: list[str] = []
+    before, during = [], []
+    with httpx.Client(base_url=d.base_url, timeout=60) as client:
+        for i in range(5):
+            r = upload(client, *synthetic_clip(1000 + i))
+            assert r.status_code == 202, r.text
+            before.append(r.json()["id"])
+        counts_in_snapshot = backup._counts
 
-    def uploader() -> None:
-        with httpx.Client(base_url=d.base_url, timeout=60) as client:
-            i = 0
-            while not stop.is_set() and i < 200:
-                name, data, label = synthetic_clip(1000 + i)
-                r = upload(client, name, data, label)
+        def counts_then_uploads(*args, **kwargs):
+            counted = counts_in_snapshot(*args, **kwargs)
+            for i in range(4):  # committed (202) after the counts, before the copy
+                r = upload(client, *synthetic_clip(2000 + i))
                 assert r.status_code == 202, r.text
-                accepted.append(r.json()["id"])
-                i += 1
+                during.append(r.json()["id"])
+            return counted
 
-    thread = threading.Thread(target=uploader)
-    thread.start()
-    archives = []
-    with ExitStack() as cleanup:
-        cleanup.callback(thread.join, 60)
-        cleanup.callback(stop.set)
-        for n in range(2):
-            while len(accepted) < 5 * (n + 1):
-                assert thread.is_alive()
-                threading.Event().wait(0.05)
-            archive = tmp_path / f"live{n}.tar.gz"
-            done = kin("backup", str(archive), database_url=d.database_url, data_dir=d.data_dir)
-            assert done.returncode == 0, done.stderr
-            archives.append(archive)
-    assert len(accepted) > 10
-    for n, archive in enumerate(archives):
-        target = tmp_path / f"live-restored{n}"
-        url = f"sqlite:///{target / 'k.db'}"
-        done = kin("restore", str(archive), database_url=url, data_dir=target / "data")
+        monkeypatch.setattr(backup, "_counts", counts_then_uploads)
+        archive = tmp_path / "live.tar.gz"
+        done = kin("backup", str(archive), database_url=d.database_url, data_dir=d.data_dir)
         assert done.returncode == 0, done.stderr
-        conn = sqlite3.connect(target / "k.db")
+    assert len(during) == 4
+    target = tmp_path / "live-restored"
+    done = kin("restore", str(archive), database_url=target_url, data_dir=target / "data")
+    assert done.returncode == 0, done.stderr
+    rows = _restored_rows(target_url)
+    manifest = read_manifest(archive)
+    # One snapshot: the counts, the rows and the files agree, and the clips committed after the
+    # snapshot began are not in the archive at all.
+    assert sorted(c[3] for c in rows["clips"]) == sorted(before)
+    assert manifest.counts["clip"] == len(rows["clips"]) == 5
+    assert manifest.counts["job"] == len(rows["ingest_jobs"]) == 5
+    assert manifest.counts["clip_features"] == len(rows["features"])
+    assert sorted(cid for cid, _ in rows["ingest_jobs"]) == sorted(c[2] for c in rows["clips"])
+    for sha, status, clip_id, _ in rows["clips"]:
+        blob = target / "data" / "blobs" / sha[:2] / sha
+        assert hashlib.sha256(blob.read_bytes()).hexdigest() == sha
+        assert (clip_id in rows["features"]) == (status == "ready")
+    if target_url.startswith("sqlite"):
+        conn = sqlite3.connect(sa.engine.make_url(target_url).database)
         try:
             assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
-            clips = conn.execute("SELECT sha256, status, id FROM clip").fetchall()
-            features = {r[0] for r in conn.execute("SELECT clip_id FROM clip_features")}
-            jobs = conn.execute("SELECT count(*) FROM job WHERE kind = 'ingest'").fetchone()[0]
         finally:
             conn.close()
-        assert clips and jobs == len(clips)  # each clip came with its ingest job
-        for sha, status, clip_id in clips:
-            blob = target / "data" / "blobs" / sha[:2] / sha
-            assert hashlib.sha256(blob.read_bytes()).hexdigest() == sha
-            assert (clip_id in features) == (status == "ready")
-        manifest = read_manifest(archive)
-        assert manifest.counts["clip"] == len(clips)
-        with tarfile.open(archive) as tar:
-            assert tar.getmembers()[0].name == MANIFEST_NAME
+    with tarfile.open(archive) as tar:
+        assert tar.getmembers()[0].name == MANIFEST_NAME
+
+
+def test_restore_queues_again_a_clip_the_archive_left_without_its_ingest_job(
+    database_url, target_url, kin, tmp_path
+):
+    source = tmp_path / "src-data"
+    upgrade(database_url)
+    settings = settings_for(database_url, source)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        orphan = upload(client, *synthetic_clip(7)).json()["id"]
+        kept = upload(client, *synthetic_clip(8)).json()["id"]
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:  # what an archive of the unfixed backup could hold
+            conn.execute(
+                sa.text(
+                    "DELETE FROM job WHERE clip_id = (SELECT id FROM clip WHERE public_id = :p)"
+                ),
+                {"p": orphan},
+            )
+    finally:
+        engine.dispose()
+    archive = tmp_path / "orphan.tar.gz"
+    assert kin("backup", str(archive), database_url=database_url, data_dir=source).returncode == 0
+    restored = tmp_path / "restored-data"
+    done = kin("restore", str(archive), database_url=target_url, data_dir=restored)
+    assert done.returncode == 0, done.stderr
+    assert "1 clip(s) were queued or processing without an ingest job" in done.stdout
+    rows = _restored_rows(target_url)
+    by_public = {c[3]: c[2] for c in rows["clips"]}
+    assert sorted(rows["ingest_jobs"]) == sorted(
+        [(by_public[orphan], "queued"), (by_public[kept], "queued")]
+    )
+    target_settings = settings_for(target_url, restored)
+    app = create_app(target_settings)
+    with TestClient(app) as client:
+        worker = Worker(target_settings, app.state.session_factory, "w-restored")
+        while worker.run_once():
+            pass
+        assert client.get(f"/v1/clips/{orphan}").json()["status"] == "ready"
+        assert client.get(f"/v1/clips/{kept}").json()["status"] == "ready"
 
 
 def _rewrite(archive: Path, out: Path, edit_manifest=None, extra: dict[str, bytes] | None = None):
