@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import pytest
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
@@ -66,5 +67,37 @@ def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path):
             assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
             assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
             assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+    finally:
+        engine.dispose()
+
+
+def test_0002_allows_cancelled_and_keeps_the_model_job_links(database_url):
+    migrate.upgrade(database_url, "0001")
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                sa.text(
+                    "INSERT INTO job (id, public_id, kind, payload, status) "
+                    "VALUES (1, 'j_1', 'train', '{}', 'done')"
+                )
+            )
+            conn.execute(
+                sa.text("INSERT INTO model (id, version, params, job_id) VALUES (1, 1, '{}', 1)")
+            )
+        with pytest.raises(sa.exc.IntegrityError), engine.begin() as conn:
+            conn.execute(sa.text("UPDATE job SET status = 'cancelled'"))
+        migrate.upgrade(database_url, "0002_worker")
+        with engine.begin() as conn:
+            # the SQLite table rebuild would have run ON DELETE SET NULL on model.job_id
+            assert conn.execute(sa.text("SELECT job_id FROM model")).scalar() == 1
+            conn.execute(sa.text("UPDATE job SET status = 'cancelled'"))
+            assert conn.execute(sa.text("SELECT installation_id FROM catalog_state")).all() == [
+                (None,)
+            ]
+        migrate.downgrade(database_url, "0001")
+        with engine.connect() as conn:
+            assert conn.execute(sa.text("SELECT status FROM job")).scalar() == "failed"
+            assert conn.execute(sa.text("SELECT job_id FROM model")).scalar() == 1
     finally:
         engine.dispose()
