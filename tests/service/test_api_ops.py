@@ -193,15 +193,18 @@ def test_lifespan_runs_the_embedded_worker_and_stops_it(settings):
 
     embedded = settings.model_copy(update={"embedded_worker": True, "worker_poll_s": 0.05})
     app = create_app(embedded)
-    with TestClient(app) as c:
+    def lanes():
         names = {t.name for t in threading.enumerate()}
-        assert "kinemetric-embedded-worker" in names
+        return {n for n in names if n.startswith("kinemetric-embedded-worker-")}
+
+    with TestClient(app) as c:
+        assert "kinemetric-embedded-worker-train" in lanes() and len(lanes()) == 2
         clip = upload(c, generate("walk", seed=0, n_frames=30).to_bvh().encode()).json()
         deadline = time.monotonic() + 30
         while c.get(f"/v1/clips/{clip['id']}").json()["status"] != "ready":
             assert time.monotonic() < deadline, "the embedded worker did not ingest the clip"
             time.sleep(0.05)
-    assert "kinemetric-embedded-worker" not in {t.name for t in threading.enumerate()}
+    assert lanes() == set()
 
 
 def test_blas_runs_single_threaded_while_the_app_runs(settings, monkeypatch):
