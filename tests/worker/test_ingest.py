@@ -178,3 +178,27 @@ def test_real_clips_ingest(settings, session_factory, dev_manifest):
         assert clip.status == "ready", f"{fmt}: {clip.error}"
         assert clip.frames == int(row["frames"])
         assert clip.fps == pytest.approx(float(row["fps"]))
+
+
+def test_a_job_cancelled_right_after_its_claim_leaves_its_clip_failed_not_processing(
+    settings, session_factory, walk_bvh
+):
+    from service.db.repositories import JobRepository
+    from worker.jobs import FunctionHandler
+
+    clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk")
+
+    def cancel_then_ingest(ctx):
+        with session_factory() as s, s.begin():  # what POST /v1/jobs/{id}/cancel writes
+            JobRepository(s).cancel(ctx.job.id, "cancelled by an admin", now=utcnow())
+            clip = ClipRepository(s).get(clip_id)
+            ClipRepository(s).mark_failed(clip, "cancelled by an admin", now=utcnow())
+        return ingest.HANDLER.run(ctx)
+
+    handler = FunctionHandler(cancel_then_ingest, failed=ingest.HANDLER.on_failed)
+    Worker(settings, session_factory, "w1", handlers={"ingest": handler}).run_once()
+    clip = _clip(session_factory, clip_id)
+    assert (clip.status, clip.error) == ("failed", "cancelled by an admin")
+    with session_factory() as s:
+        assert s.scalar(sa.select(sa.func.count()).select_from(ClipFeatures)) == 0
+        assert JobRepository(s).get_by_public_id(job_id).status == "cancelled"
