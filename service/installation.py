@@ -145,10 +145,10 @@ def bind_installation(settings: Settings, engine: Engine) -> str | None:
         )
         return None
     file_id = _read_file(path)
-    if settings.adopt_data_dir and db_id != file_id:
-        return _adopt(engine, settings, db_id, file_id, where)
     if db_id is not None and file_id == db_id:
         return db_id
+    if settings.adopt_data_dir:
+        return _adopt(engine, settings, db_id, file_id, where)
     if db_id is not None and file_id is not None:
         raise InstallationMismatch(
             f"the {where} belongs to installation {db_id}, but the data folder "

@@ -193,6 +193,7 @@ def test_lifespan_runs_the_embedded_worker_and_stops_it(settings):
 
     embedded = settings.model_copy(update={"embedded_worker": True, "worker_poll_s": 0.05})
     app = create_app(embedded)
+
     def lanes():
         names = {t.name for t in threading.enumerate()}
         return {n for n in names if n.startswith("kinemetric-embedded-worker-")}

@@ -111,6 +111,15 @@ def test_an_older_installation_without_ids_is_refused_when_its_blobs_are_elsewhe
     (data / INSTALLATION_FILE).unlink()
     with pytest.raises(InstallationMismatch, match="holds 1 clip"):
         _start(_settings(database_url, tmp_path / "empty"))
+    adopted = _start(_settings(database_url, tmp_path / "adopted", adopt_data_dir=True))
+    assert adopted.state.installation_id == _db_id(database_url)  # the override ties them
+    assert (tmp_path / "adopted" / INSTALLATION_FILE).read_text().strip() == _db_id(database_url)
+    engine = make_engine(database_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(sa.text("UPDATE catalog_state SET installation_id = NULL"))
+    finally:
+        engine.dispose()
     assert _start(_settings(database_url, data)).state.installation_id == _db_id(database_url)
 
 

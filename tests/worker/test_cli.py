@@ -157,7 +157,9 @@ def test_sigterm_during_training_gives_the_job_back(tmp_path):
             enqueue_training(s, now=now)
         proc = subprocess.Popen(
             [sys.executable, "-m", "worker", "-v"],
-            env=_env(url, tmp_path / "var"),
+            # The clips above have features but no stored file: without the override the
+            # installation check refuses a database of clips beside a folder of no blob.
+            env=_env(url, tmp_path / "var") | {"KINEMETRIC_ADOPT_DATA_DIR": "true"},
             stderr=subprocess.PIPE,
             text=True,
         )

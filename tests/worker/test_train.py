@@ -272,3 +272,34 @@ def test_the_default_grid_trains_too(tmp_path, library):
     assert model.status == "ready", model.error
     assert len(model.metrics["grid"]) == len(DEFAULT_GRID) == 12
     assert np.isfinite(model.metrics["validation"]["r_precision"])
+
+
+def test_a_training_cancelled_mid_fit_stops_and_its_model_ends_failed(
+    settings, session_factory, ready_library
+):
+    from service.services.jobs import cancel_job
+
+    job_id, version = _retrain(session_factory)
+    reports = []
+
+    class CancelDuringFit(TrainHandler):
+        def run(self, ctx):
+            progress = ctx.progress
+
+            def report(fraction, message=None):
+                reports.append(fraction)
+                if len(reports) == 2:  # the admin cancels once the fit has begun
+                    with session_factory() as s:
+                        cancel_job(s, job_id)
+                progress(fraction, message)
+
+            ctx.progress = report
+            return super().run(ctx)
+
+    handler = CancelDuringFit(grid=FAST.grid)
+    Worker(settings, session_factory, "w1", handlers={"train": handler}).run_once()
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert (job.status, job.last_error) == ("cancelled", "cancelled by an admin")
+    assert (model.status, model.error, model.active) == ("failed", "cancelled by an admin", False)
+    assert len(reports) == 2  # it stopped at the report after the cancel
+    assert not ModelStore(settings.model_dir).exists(version)
