@@ -257,8 +257,8 @@ class Worker:
                 self._fail(
                     handler,
                     job,
-                    f"timed out: still running after {limit_s:g} s, the limit of a {job.kind} "
-                    f"job ({variable}={limit_s:g})",
+                    f"timed out: still running after {limit_s:g} s, the limit for {job.kind} "
+                    f"jobs ({variable}={limit_s:g})",
                 )
                 break
         else:

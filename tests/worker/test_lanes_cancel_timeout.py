@@ -117,7 +117,7 @@ def test_a_hanging_handler_is_failed_at_its_kinds_timeout_and_its_result_dropped
         assert worker.run_once() is True  # returns although the handler still hangs
         row = _row(session_factory, public_id)
         message = (
-            "timed out: still running after 0.3 s, the limit of a ingest job "
+            "timed out: still running after 0.3 s, the limit for ingest jobs "
             "(KINEMETRIC_INGEST_TIMEOUT_S=0.3)"
         )
         assert (row.status, row.attempts, row.last_error) == ("failed", 1, message)
