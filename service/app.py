@@ -150,8 +150,8 @@ def create_app(settings: Settings) -> FastAPI:
     :func:`_limit_blas_threads`), starts a thread that removes stale store temporaries (at start
     and every ``stale_temp_sweep_s``), starts the embedded worker thread when
     ``settings.embedded_worker`` is on, and stops them (and disposes of the engine) on shutdown.
-    Every route refuses control characters in its query and path parameters, and every body
-    that is not a multipart upload is limited to ``max_json_bytes``.
+    Every ``/v1`` route refuses control characters in its query and path parameters, and every
+    body that is not a multipart upload is limited to ``max_json_bytes``.
 
     Parameters
     ----------
@@ -193,7 +193,6 @@ def create_app(settings: Settings) -> FastAPI:
         description=API_DESCRIPTION,
         openapi_tags=_TAGS,
         lifespan=lifespan,
-        dependencies=[Depends(refuse_control_characters)],
     )
     engine = make_engine(settings.database_url)
     session_factory = make_session_factory(engine)
@@ -215,11 +214,15 @@ def create_app(settings: Settings) -> FastAPI:
 
     install_error_handlers(app)
     app.include_router(health.router)
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)])
+    # After the credential check, every /v1 route refuses control characters in its path and
+    # query parameters (422): ids, filters and cursors with NUL were 500s on Postgres.
+    text_check = Depends(refuse_control_characters)
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key), text_check])
     for module in (clips, search, models, admin, jobs):
         v1.include_router(module.router)
     app.include_router(v1)
-    app.include_router(skeleton.router)  # /v1/clips/{id}/skeleton (its own API-key dependency)
+    # /v1/clips/{id}/skeleton and /v1/skeleton (with their own API-key dependency)
+    app.include_router(skeleton.router, dependencies=[text_check])
     app.include_router(ui.router)
     document_errors(app)  # 401/400 and the {"detail": str} shape of every error, in /openapi.json
 

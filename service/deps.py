@@ -131,9 +131,9 @@ AdminDep = Annotated[None, Depends(require_admin)]
 async def refuse_control_characters(request: Request) -> None:
     """Refuse a query or path parameter holding a control character (NUL, newline…) with 422.
 
-    Every route depends on this (``create_app`` installs it on the whole app), so no filter,
-    cursor or id with such a character reaches a use case or the database: Postgres cannot
-    hold NUL in text and answered 500.
+    Every ``/v1`` route depends on this (``create_app`` adds it to the routers, after the API
+    key check), so no filter, cursor or id with such a character reaches a use case or the
+    database: Postgres cannot hold NUL in text and answered 500.
     """
     for where, params in (
         ("query", request.query_params.multi_items()),
