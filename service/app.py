@@ -178,7 +178,7 @@ def create_app(settings: Settings) -> FastAPI:
     and every ``stale_temp_sweep_s``), starts the embedded worker when ``settings.embedded_worker``
     is on (two threads: a training lane and a lane for every other kind, so that uploads are
     ingested while a model trains; see :func:`embedded_lanes`), and stops them (and disposes of
-    the engine) on shutdown. Every route refuses control characters in its query and path
+    the engine) on shutdown. Every ``/v1`` route refuses control characters in its query and path
     parameters, and every body that is not a multipart upload is limited to ``max_json_bytes``.
 
     Parameters
@@ -229,7 +229,6 @@ def create_app(settings: Settings) -> FastAPI:
         description=API_DESCRIPTION,
         openapi_tags=_TAGS,
         lifespan=lifespan,
-        dependencies=[Depends(refuse_control_characters)],
     )
     engine = make_engine(settings.database_url)
     try:
@@ -257,11 +256,15 @@ def create_app(settings: Settings) -> FastAPI:
 
     install_error_handlers(app)
     app.include_router(health.router)
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key)])
+    # After the credential check, every /v1 route refuses control characters in its path and
+    # query parameters (422): ids, filters and cursors with NUL were 500s on Postgres.
+    text_check = Depends(refuse_control_characters)
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key), text_check])
     for module in (clips, search, models, admin, jobs):
         v1.include_router(module.router)
     app.include_router(v1)
-    app.include_router(skeleton.router)  # /v1/clips/{id}/skeleton (its own API-key dependency)
+    # /v1/clips/{id}/skeleton and /v1/skeleton (with their own API-key dependency)
+    app.include_router(skeleton.router, dependencies=[text_check])
     app.include_router(ui.router)
     document_errors(app)  # 401/400 and the {"detail": str} shape of every error, in /openapi.json
 
