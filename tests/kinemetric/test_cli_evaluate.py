@@ -224,3 +224,28 @@ def test_sources_come_from_details_then_column_then_folder(tmp_path: Path):
         "studio_a",
         "studio_b",
     ]
+
+
+def test_jobs_and_descriptor_options(tiny_manifest: Path, tmp_path: Path):
+    reports = {}
+    for jobs, descriptor in ((1, "motion"), (2, "motion"), (1, "vgpd")):
+        out = tmp_path / f"eval-{jobs}-{descriptor}"
+        args = ["evaluate", "--manifest", str(tiny_manifest), "--seeds", "3", "--methods"]
+        args += ["euclidean,supervised", "--no-progress", "--out", str(out)]
+        args += ["--jobs", str(jobs), "--descriptor", descriptor]
+        args += ["--features-cache", str(tmp_path / f"cache-{descriptor}.npz")]
+        assert main(args) == 0
+        reports[jobs, descriptor] = json.loads((out / "report.json").read_text())
+    one, two, vgpd = reports[1, "motion"], reports[2, "motion"], reports[1, "vgpd"]
+    assert one["config"]["descriptor"] == "motion@1" and vgpd["config"]["descriptor"] == "vgpd@1"
+    for method in ("euclidean", "supervised"):
+        assert one["methods"][method]["per_seed"] == [
+            {**row, "fit_seconds": a["fit_seconds"]}
+            for row, a in zip(
+                two["methods"][method]["per_seed"],
+                one["methods"][method]["per_seed"],
+                strict=True,
+            )
+        ]
+    assert one["methods"]["euclidean"]["embed_dims"]["mean"] == 3655
+    assert vgpd["methods"]["euclidean"]["embed_dims"]["mean"] == 1683
