@@ -185,6 +185,28 @@ class BlobStore:
             return False
         return True
 
+    def iter_blobs(self) -> Iterator[tuple[str, int, float]]:
+        """Yield every final-named blob of the store (temporaries and stray names are skipped).
+
+        Yields
+        ------
+        sha256 : str
+            The blob's name (its content hash).
+        size : int
+            Its size in bytes.
+        mtime : float
+            When it was last written, in seconds since the epoch.
+        """
+        for path in sorted(self.root.glob("??/*")):
+            name = path.name
+            if path.parent.name != name[:2] or not _SHA256.fullmatch(name):
+                continue
+            try:
+                info = path.stat()
+            except FileNotFoundError:  # removed meanwhile
+                continue
+            yield name, info.st_size, info.st_mtime
+
     def remove_stale_temporaries(
         self, older_than_s: float | None = None, *, now: float | None = None
     ) -> int:

@@ -15,6 +15,7 @@ from service.inputs import has_control_characters
 
 __all__ = [
     "ActivateMode",
+    "BlobCollectionOut",
     "ClipOut",
     "ClipPatch",
     "ClipItems",
@@ -315,3 +316,14 @@ class ReadyOut(BaseModel):
 
     status: Literal["ready"] = "ready"
     schema_revision: str | None = None
+
+
+class BlobCollectionOut(BaseModel):
+    """What one collection of unreferenced blobs did (``POST /v1/admin/blobs/gc``)."""
+
+    checked: int = Field(ge=0, description="Blobs looked at.")
+    deleted: int = Field(ge=0, description="Blobs removed: no live clip or pending job names them.")
+    bytes_freed: int = Field(ge=0, description="Their total size in bytes.")
+    kept_young: int = Field(
+        ge=0, description="Unreferenced blobs kept because they are younger than `grace_s`."
+    )

@@ -103,6 +103,22 @@ class Settings(BaseSettings):
     cors_origins : tuple of str
         Browser origins allowed to call the API from other sites (CORS); empty, the default,
         sends no ``Access-Control-Allow-Origin`` at all. Comma-separated in the environment.
+    max_zip_inflated_bytes : int
+        Most bytes the members of one zip upload may unpack to, in total, counted while they
+        are read (the sizes a zip header announces are not trusted); over it the upload is
+        refused with 413 and nothing is stored.
+    max_zip_ratio : float
+        Largest compression ratio (unpacked bytes over packed bytes) of a zip member once it
+        unpacks past 1 MiB; a member over it is refused with 413 (real ASF/AMC files pack 3-5:1,
+        a member of blank lines about 1000:1).
+    max_clips_per_upload : int
+        Most clips one request may create (the ``.amc`` members of a zip); more is refused
+        with 413 before any member is unpacked.
+    blob_gc_grace_s : float
+        Seconds an unreferenced blob is kept after it was last written before a full blob
+        collection (``kinemetric gc``, ``POST /v1/admin/blobs/gc``) removes it. Correctness
+        does not depend on it (uploads and the collector share a lock); it spares uploads that
+        are still storing their files from writing them again.
     """
 
     model_config = SettingsConfigDict(
@@ -139,6 +155,16 @@ class Settings(BaseSettings):
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
+
+    # Zips, blobs and fair ingest (docs/RELIABILITY.md).
+    max_zip_inflated_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
+    """Most bytes one zip upload may unpack to (``KINEMETRIC_MAX_ZIP_INFLATED_BYTES``)."""
+    max_zip_ratio: float = Field(default=50.0, gt=1)
+    """Largest compression ratio of a zip member past 1 MiB (``KINEMETRIC_MAX_ZIP_RATIO``)."""
+    max_clips_per_upload: int = Field(default=500, ge=1)
+    """Most clips one request may create (``KINEMETRIC_MAX_CLIPS_PER_UPLOAD``)."""
+    blob_gc_grace_s: float = Field(default=3600.0, ge=0)
+    """A full collection keeps younger unreferenced blobs (``KINEMETRIC_BLOB_GC_GRACE_S``)."""
 
     @field_validator("api_keys", "cors_origins", "worker_kinds", mode="before")
     @classmethod

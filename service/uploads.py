@@ -311,11 +311,22 @@ class ZipLimits:
         Most uncompressed bytes over all members read.
     max_member_bytes : int
         Most uncompressed bytes of one member (one clip is never larger than a direct upload).
+    max_clips : int
+        Most ``.amc`` members (each becomes a clip); counted before anything is unpacked.
+    max_ratio : float
+        Largest ratio of a member's uncompressed bytes to its compressed bytes, checked once
+        the member has unpacked past ``ratio_floor_bytes``.
+    ratio_floor_bytes : int
+        Members that unpack to no more than this are never refused for their ratio (a small
+        file of repeated lines packs well and costs nothing).
     """
 
     max_entries: int = 2000
     max_total_bytes: int = 256 * 1024 * 1024
     max_member_bytes: int = 64 * 1024 * 1024
+    max_clips: int = 500
+    max_ratio: float = 50.0
+    ratio_floor_bytes: int = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -335,6 +346,72 @@ def _check_member_name(name: str) -> None:
         raise UnprocessableEntity(f"the zip member {name!r} has an absolute path")
     if ".." in parts:
         raise UnprocessableEntity(f"the zip member {name!r} points outside the archive ('..')")
+
+
+_READ_CHUNK_BYTES = 64 * 1024
+
+
+def _inflate_member(
+    archive: zipfile.ZipFile, info: zipfile.ZipInfo, limits: ZipLimits, budget: int, packed: int
+) -> bytes:
+    """Unpack one member chunk by chunk, refusing it as soon as it passes a limit.
+
+    Parameters
+    ----------
+    archive : zipfile.ZipFile
+        The open archive.
+    info : zipfile.ZipInfo
+        The member.
+    limits : ZipLimits
+        The caps.
+    budget : int
+        Uncompressed bytes the archive may still unpack to (what ``max_total_bytes`` leaves).
+    packed : int
+        Compressed bytes the member can consume: its header's size, but never more than the
+        archive itself (so a header that lies upwards cannot hide a high ratio).
+
+    Returns
+    -------
+    bytes
+        The content.
+
+    Raises
+    ------
+    PayloadTooLarge
+        When the member passes ``max_member_bytes``, the archive's remaining budget, or the
+        compression ratio; counted on the bytes actually unpacked, never on the header's sizes.
+    UnprocessableEntity
+        When the member cannot be read (bad CRC, unknown method, truncated data).
+    """
+    chunks: list[bytes] = []
+    size = 0
+    ratio_cap = max(limits.ratio_floor_bytes, limits.max_ratio * max(packed, 1))
+    try:
+        with archive.open(info) as member:
+            while chunk := member.read(_READ_CHUNK_BYTES):
+                size += len(chunk)
+                if size > limits.max_member_bytes:
+                    raise PayloadTooLarge(
+                        f"the zip member {info.filename!r} unpacks to more than "
+                        f"{limits.max_member_bytes} bytes (KINEMETRIC_MAX_UPLOAD_BYTES)"
+                    )
+                if size > budget:
+                    raise PayloadTooLarge(
+                        f"the zip unpacks to more than {limits.max_total_bytes} bytes in all "
+                        "(KINEMETRIC_MAX_ZIP_INFLATED_BYTES)"
+                    )
+                if size > ratio_cap:
+                    raise PayloadTooLarge(
+                        f"the zip member {info.filename!r} unpacks more than "
+                        f"{limits.max_ratio:g} times its packed size of {packed} bytes "
+                        "(KINEMETRIC_MAX_ZIP_RATIO): motion files do not compress that well"
+                    )
+                chunks.append(chunk)
+    except (zipfile.BadZipFile, NotImplementedError, OSError, EOFError) as exc:
+        raise UnprocessableEntity(
+            f"the zip member {info.filename!r} cannot be read: {exc}"
+        ) from exc
+    return b"".join(chunks)
 
 
 def read_amc_zip(data: bytes, limits: ZipLimits = ZipLimits()) -> list[ZipClip]:
@@ -358,7 +435,8 @@ def read_amc_zip(data: bytes, limits: ZipLimits = ZipLimits()) -> list[ZipClip]:
         When the archive is broken or encrypted, a member name leaves the archive, it holds
         other files than one ``.asf`` and ``.amc`` files, or no AMC at all.
     PayloadTooLarge
-        When it holds too many members or too many uncompressed bytes.
+        When it holds too many members or ``.amc`` motions, too many uncompressed bytes, or a
+        member that unpacks more than ``limits.max_ratio`` times its packed size.
     """
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
@@ -369,6 +447,13 @@ def read_amc_zip(data: bytes, limits: ZipLimits = ZipLimits()) -> list[ZipClip]:
         if len(infos) > limits.max_entries:
             raise PayloadTooLarge(
                 f"the zip holds {len(infos)} members; at most {limits.max_entries} are accepted"
+            )
+        n_amc = sum(1 for i in infos if i.filename.lower().endswith(".amc") and not i.is_dir())
+        if n_amc > limits.max_clips:
+            raise PayloadTooLarge(
+                f"the zip holds {n_amc} .amc motions; one request may create at most "
+                f"{limits.max_clips} clips (KINEMETRIC_MAX_CLIPS_PER_UPLOAD): split it into "
+                "several zips"
             )
         asf: list[tuple[str, bytes]] = []
         amc: list[tuple[str, bytes]] = []
@@ -387,27 +472,20 @@ def read_amc_zip(data: bytes, limits: ZipLimits = ZipLimits()) -> list[ZipClip]:
                 continue
             if info.flag_bits & 0x1:
                 raise UnprocessableEntity(f"the zip member {info.filename!r} is encrypted")
+            # The header's sizes are only used to refuse early; the limits that count are
+            # checked on the bytes actually unpacked, while they stream (_inflate_member).
             if info.file_size > limits.max_member_bytes:
                 raise PayloadTooLarge(
                     f"the zip member {info.filename!r} unpacks to more than "
-                    f"{limits.max_member_bytes} bytes"
+                    f"{limits.max_member_bytes} bytes (KINEMETRIC_MAX_UPLOAD_BYTES)"
                 )
             if info.file_size > budget:
                 raise PayloadTooLarge(
-                    f"the zip unpacks to more than {limits.max_total_bytes} bytes"
+                    f"the zip unpacks to more than {limits.max_total_bytes} bytes in all "
+                    "(KINEMETRIC_MAX_ZIP_INFLATED_BYTES)"
                 )
-            cap = min(budget, limits.max_member_bytes)
-            try:
-                with archive.open(info) as member:
-                    content = member.read(cap + 1)  # the header's size may lie: bound the read
-            except (zipfile.BadZipFile, NotImplementedError, OSError, EOFError) as exc:
-                raise UnprocessableEntity(
-                    f"the zip member {info.filename!r} cannot be read: {exc}"
-                ) from exc
-            if len(content) > cap:
-                raise PayloadTooLarge(
-                    f"the zip member {info.filename!r} unpacks to more than {cap} bytes"
-                )
+            packed = min(info.compress_size, len(data))
+            content = _inflate_member(archive, info, limits, budget, packed)
             budget -= len(content)
             (asf if ext == ".asf" else amc).append((base, content))
     if others:

@@ -165,6 +165,12 @@ class Job(Base):
 
     At most one training job is queued or running at any time (a partial unique index), so two
     API replicas cannot both accept a retrain.
+
+    ``batch_id`` names the request that queued the job (every clip of one zip shares it) and
+    ``batch_rank`` orders the claim fairly across requests: a request's jobs get consecutive
+    ranks starting at the lowest rank still waiting, and the claim takes the lowest rank first,
+    so requests are served round-robin whatever their size (see
+    :meth:`~service.db.repositories.JobRepository.next_rank`).
     """
 
     __tablename__ = "job"
@@ -173,6 +179,7 @@ class Job(Base):
         CheckConstraint(_in("status", JOB_STATUSES), name="status"),
         CheckConstraint("progress >= 0 AND progress <= 1", name="progress"),
         Index("ix_job_claim", "status", "run_after", "id"),
+        Index("ix_job_fair_claim", "status", "batch_rank", "run_after", "id"),
         Index(
             "uq_job_one_pending_train",
             "kind",
@@ -201,6 +208,8 @@ class Job(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
     started_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
+    batch_id: Mapped[str | None] = mapped_column(String(32))
+    batch_rank: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
     def __repr__(self) -> str:
         return f"Job({self.public_id!r}, kind={self.kind!r}, status={self.status!r})"

@@ -160,9 +160,15 @@ class JobQueue:
         max_attempts: int = 3,
         run_after: datetime | None = None,
         clip_id: int | None = None,
+        batch_id: str | None = None,
+        batch_rank: int | None = None,
     ) -> str:
-        """Insert a queued job in a transaction of its own and return its public id."""
-        with self.session_factory() as session, session.begin():
+        """Insert a queued job in a transaction of its own and return its public id.
+
+        ``batch_id`` and ``batch_rank`` are those of :meth:`JobRepository.enqueue` (by default
+        the job is a request of its own, ranked at :meth:`JobRepository.next_rank`).
+        """
+        with self.session_factory() as session, begin_write(session):
             job = JobRepository(session).enqueue(
                 kind,
                 payload,
@@ -170,6 +176,8 @@ class JobQueue:
                 max_attempts=max_attempts,
                 run_after=run_after,
                 clip_id=clip_id,
+                batch_id=batch_id,
+                batch_rank=batch_rank,
             )
             return job.public_id
 
@@ -270,14 +278,30 @@ class JobQueue:
         return True
 
 
-def enqueue_ingest(session: Session, clip: Clip, *, now: datetime, max_attempts: int = 3) -> Job:
+def enqueue_ingest(
+    session: Session,
+    clip: Clip,
+    *,
+    now: datetime,
+    max_attempts: int = 3,
+    batch_id: str | None = None,
+    batch_rank: int | None = None,
+) -> Job:
     """Queue the ingest job of a new clip, in the caller's transaction.
 
     The payload is ``{"clip_id": clip.id}`` (the internal id) and the job's ``clip_id`` column
-    names the clip as well.
+    names the clip as well. The clips of one request share ``batch_id`` and take consecutive
+    ``batch_rank`` values from :meth:`JobRepository.next_rank`, so that the claim serves
+    requests round-robin; left out, the job is a request of its own.
     """
     return JobRepository(session).enqueue(
-        "ingest", {"clip_id": clip.id}, now=now, max_attempts=max_attempts, clip_id=clip.id
+        "ingest",
+        {"clip_id": clip.id},
+        now=now,
+        max_attempts=max_attempts,
+        clip_id=clip.id,
+        batch_id=batch_id,
+        batch_rank=batch_rank,
     )
 
 

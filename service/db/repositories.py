@@ -17,7 +17,7 @@ from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
-from service.db.base import is_public_id
+from service.db.base import is_public_id, new_public_id
 from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
 
 __all__ = [
@@ -301,6 +301,47 @@ class ClipRepository:
         clip.status, clip.error, clip.updated_at = "failed", DELETED_DURING_INGEST, now
         return True
 
+    def referenced_blobs(self, candidates: Collection[str] | None = None) -> set[str]:
+        """Return the blob hashes that a clip still needs (its file or its skeleton).
+
+        A clip needs its blobs while it is live, and also after it was deleted while an ingest
+        job of it is still ``queued`` or ``running`` (the job may be reading them).
+
+        Parameters
+        ----------
+        candidates : collection of str, optional
+            Only look at these hashes (the blobs of a deleted clip); every reference when left
+            out.
+
+        Returns
+        -------
+        set of str
+            The referenced hashes (among ``candidates`` when given).
+        """
+        pending = select(Job.clip_id).where(
+            Job.status.in_(("queued", "running")), Job.clip_id.is_not(None)
+        )
+        needed = or_(Clip.deleted_at.is_(None), Clip.id.in_(pending))
+        if candidates is None:
+            files = select(Clip.sha256).where(needed)
+            skeletons = select(Clip.skeleton_sha256).where(
+                needed, Clip.skeleton_sha256.is_not(None)
+            )
+            return set(self.session.scalars(files)) | set(self.session.scalars(skeletons))
+        found: set[str] = set()
+        wanted = sorted(set(candidates))
+        for start in range(0, len(wanted), 500):  # bounded IN lists
+            part = wanted[start : start + 500]
+            found.update(
+                self.session.scalars(select(Clip.sha256).where(needed, Clip.sha256.in_(part)))
+            )
+            found.update(
+                self.session.scalars(
+                    select(Clip.skeleton_sha256).where(needed, Clip.skeleton_sha256.in_(part))
+                )
+            )
+        return found
+
     def count_by_status(self) -> dict[str, int]:
         """Return the number of live clips per status."""
         stmt = (
@@ -434,8 +475,31 @@ class JobRepository:
         max_attempts: int = 3,
         run_after: datetime | None = None,
         clip_id: int | None = None,
+        batch_id: str | None = None,
+        batch_rank: int | None = None,
     ) -> Job:
         """Insert a ``queued`` job and flush it, so its ids are set.
+
+        Parameters
+        ----------
+        kind : str
+            ``"ingest"`` or ``"train"``.
+        payload : mapping
+            What the job is about.
+        now : datetime
+            The current time.
+        max_attempts : int
+            Attempt budget.
+        run_after : datetime, optional
+            Not claimed before (default ``now``).
+        clip_id : int, optional
+            The clip of an ingest job.
+        batch_id : str, optional
+            The request that queued the job (one id for all the clips of a zip); a new id when
+            left out (the job is a request of its own).
+        batch_rank : int, optional
+            Its place in the fair order; :meth:`next_rank` when left out. A request of several
+            jobs passes ``next_rank() + i`` for its ``i``-th job.
 
         Raises
         ------
@@ -452,10 +516,34 @@ class JobRepository:
             clip_id=clip_id,
             progress=0.0,
             created_at=now,
+            batch_id=batch_id or new_public_id("b"),
+            batch_rank=self.next_rank(now=now) if batch_rank is None else int(batch_rank),
         )
         self.session.add(job)
         self.session.flush()
         return job
+
+    def next_rank(self, *, now: datetime) -> int:
+        """Return the rank the first job of a new request gets: the lowest rank still waiting.
+
+        The claim takes jobs by ``(batch_rank, run_after, id)``. A request of ``n`` jobs takes
+        ranks ``r, r + 1, …, r + n - 1`` from ``r = next_rank()``, so a request queued behind a
+        large one is interleaved with it, one job each, instead of waiting for all of it
+        (start-time fair queuing with one unit per job). With nothing waiting the rank is 0.
+
+        Parameters
+        ----------
+        now : datetime
+            The current time: jobs waiting for a retry later than this do not count.
+
+        Returns
+        -------
+        int
+            The lowest ``batch_rank`` of the due ``queued`` jobs, or 0 when there are none.
+        """
+        stmt = select(func.min(Job.batch_rank)).where(Job.status == "queued", Job.run_after <= now)
+        value = self.session.scalar(stmt)
+        return int(value) if value is not None else 0
 
     def get(self, job_id: int) -> Job | None:
         """Return the job of primary key ``job_id``, or None."""
@@ -511,7 +599,8 @@ class JobRepository:
         )
         if kinds is not None:  # the worker's lane (see worker.loop.Worker)
             due = and_(due, Job.kind.in_(tuple(kinds)))
-        pick = select(Job.id).where(due).order_by(Job.run_after, Job.id).limit(1)
+        # Lowest rank first (round-robin across requests, see next_rank), then the old order.
+        pick = select(Job.id).where(due).order_by(Job.batch_rank, Job.run_after, Job.id).limit(1)
         if self.session.get_bind().dialect.name == "postgresql":
             pick = pick.with_for_update(skip_locked=True)
         stmt = (

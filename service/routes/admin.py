@@ -1,15 +1,16 @@
-"""``/v1/admin``: training and model activation, behind the admin bearer token."""
+"""``/v1/admin``: training, model activation and blob collection, behind the admin token."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Depends, Path
+from fastapi import APIRouter, Body, Depends, Path, Query
 
-from service.deps import SessionDep, SettingsDep, require_admin
+from service.deps import BlobsDep, SessionDep, SettingsDep, require_admin
 from service.inputs import AsciiInt
-from service.schemas import ModelOut, RetrainIn, RetrainOut
+from service.schemas import BlobCollectionOut, ModelOut, RetrainIn, RetrainOut
 from service.services import training
+from service.services.blobs import collect_blobs
 
 __all__ = ["router"]
 
@@ -54,3 +55,28 @@ def activate(
 ) -> ModelOut:
     """Make model `version` the active one; searches switch to it atomically."""
     return training.activate_model(session, version)
+
+
+@router.post("/blobs/gc", summary="Remove stored files no clip needs")
+def collect_unreferenced_blobs(
+    session: SessionDep,
+    settings: SettingsDep,
+    blobs: BlobsDep,
+    grace_s: Annotated[
+        float | None,
+        Query(
+            ge=0,
+            le=10**9,
+            description="Keep unreferenced blobs written less than this many seconds ago "
+            "(default KINEMETRIC_BLOB_GC_GRACE_S).",
+        ),
+    ] = None,
+) -> BlobCollectionOut:
+    """Delete every blob that no live clip, and no pending ingest job, names.
+
+    Deleting a clip already removes its files; this also collects what a crashed upload left
+    (a zip cut before its transaction committed stores no clip, but may have stored blobs).
+    Safe while uploads run: they share a lock with the collection.
+    """
+    grace = settings.blob_gc_grace_s if grace_s is None else grace_s
+    return BlobCollectionOut(**collect_blobs(session, blobs, grace_s=grace).to_dict())

@@ -15,7 +15,6 @@ from service.inputs import AsciiInt
 from service.routes._forms import multipart_body, read_form
 from service.schemas import ClipItems, ClipOut, ClipPatch, Page
 from service.services import clips
-from service.uploads import ZipLimits
 
 __all__ = ["router"]
 
@@ -62,7 +61,15 @@ def _clip_response(clip: ClipOut, created: bool) -> JSONResponse:
             "model": ClipOut | ClipItems,
             "description": "Stored and queued for ingestion (`{items}` for a zip).",
         },
-        413: {"description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES."},
+        409: {
+            "description": "An AMC sent with another skeleton than the queued or processing "
+            "clip that holds it (the message names the clip)."
+        },
+        413: {
+            "description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES, or a zip over "
+            "KINEMETRIC_MAX_ZIP_INFLATED_BYTES, KINEMETRIC_MAX_ZIP_RATIO or "
+            "KINEMETRIC_MAX_CLIPS_PER_UPLOAD."
+        },
         415: {"description": "Not a recognised motion format (decided by content)."},
         422: {"description": "Form fields wrong (missing file, AMC without skeleton, …)."},
     },
@@ -78,9 +85,7 @@ async def upload_clip(request: Request) -> Response:
     form = await read_form(request)
     form.reject_unknown(("file", "skeleton", "label", "name"))
     settings = request.app.state.settings
-    limits = ZipLimits(
-        max_total_bytes=4 * settings.max_upload_bytes, max_member_bytes=settings.max_upload_bytes
-    )
+    limits = clips.zip_limits(settings)
     uploads, from_zip = await run_in_threadpool(  # sniffing and unzipping are CPU work
         partial(
             clips.prepare_uploads,
@@ -92,12 +97,9 @@ async def upload_clip(request: Request) -> Response:
         )
     )
 
-    def store() -> list[tuple[ClipOut, bool]]:
-        out = []
-        for upload in uploads:
-            with request.app.state.session_factory() as session:
-                out.append(clips.store_upload(session, request.app.state.blobs, settings, upload))
-        return out
+    def store() -> list[tuple[ClipOut, bool]]:  # all the clips of a zip, or none
+        with request.app.state.session_factory() as session:
+            return clips.store_uploads(session, request.app.state.blobs, settings, uploads)
 
     stored = await run_in_threadpool(store)
     if not from_zip:
@@ -145,9 +147,13 @@ def update_clip(clip_id: str, patch: ClipPatch, session: SessionDep) -> ClipOut:
 
 
 @router.delete("/{clip_id}", status_code=204, summary="Delete a clip", responses=_NOT_FOUND)
-def remove_clip(clip_id: str, session: SessionDep) -> Response:
-    """Delete a clip; it leaves listings and search results at once."""
-    clips.delete_clip(session, clip_id)
+def remove_clip(clip_id: str, session: SessionDep, blobs: BlobsDep) -> Response:
+    """Delete a clip; it leaves listings and search results at once, and its stored files go.
+
+    The file (and an AMC's skeleton) is removed from the store unless another clip holds the
+    same bytes.
+    """
+    clips.delete_clip(session, clip_id, blobs)
     return Response(status_code=204)
 
 

@@ -1,9 +1,10 @@
 """Use cases of clips: upload (single file or zip), read, list, relabel, delete, download.
 
 Each use case does its reads and writes inside one ``with session.begin():`` block. An upload
-stores its bytes in the blob store *before* the transaction that inserts the clip and its ingest
-job, so a worker never sees a clip without its file; a blob left behind by a failed insert is
-harmless (content-addressed, shared by identical uploads).
+stores its bytes in the blob store *before* the transaction that inserts its clips and their
+ingest jobs (all the clips of a zip in one transaction), so a worker never sees a clip without
+its file; the transaction checks the blobs again under the blob lock, and blobs that no clip
+names (a failed insert, a deleted clip) are collected by :mod:`service.services.blobs`.
 """
 
 from __future__ import annotations
@@ -13,21 +14,29 @@ import binascii
 import hashlib
 import logging
 import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from kinemetric.errors import FormatError
 from kinemetric.io import sniff_format
 from service.blobstore import BlobNotFound, BlobStore
-from service.db.base import utcnow
+from service.db.base import new_public_id, utcnow
 from service.db.models import Clip
 from service.db.queue import begin_write, enqueue_ingest
-from service.db.repositories import UNSET, CatalogRepository, ClipRepository
-from service.errors import NotFound, UnprocessableEntity, UnsupportedFormat
+from service.db.repositories import UNSET, CatalogRepository, ClipRepository, JobRepository
+from service.errors import (
+    Conflict,
+    NotFound,
+    PayloadTooLarge,
+    UnprocessableEntity,
+    UnsupportedFormat,
+)
 from service.inputs import has_control_characters, shown
 from service.schemas import ClipOut, ClipPatch
+from service.services.blobs import collect_blobs, ensure_blobs, lock_blobs
 from service.settings import Settings
 from service.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
 
@@ -46,6 +55,8 @@ __all__ = [
     "prepare_uploads",
     "prepare_zip_upload",
     "store_upload",
+    "store_uploads",
+    "zip_limits",
 ]
 
 log = logging.getLogger(__name__)
@@ -262,96 +273,253 @@ def prepare_zip_upload(data: bytes, *, label: str | None, limits: ZipLimits) -> 
     return uploads
 
 
+def zip_limits(settings: Settings) -> ZipLimits:
+    """Return the caps of a zip upload under ``settings``.
+
+    Parameters
+    ----------
+    settings : Settings
+        ``max_upload_bytes`` (one member), ``max_zip_inflated_bytes`` (all members),
+        ``max_zip_ratio`` and ``max_clips_per_upload``.
+
+    Returns
+    -------
+    ZipLimits
+        What :func:`prepare_uploads` checks while it unpacks.
+    """
+    return ZipLimits(
+        max_entries=max(ZipLimits.max_entries, settings.max_clips_per_upload + 64),
+        max_total_bytes=settings.max_zip_inflated_bytes,
+        max_member_bytes=settings.max_upload_bytes,
+        max_clips=settings.max_clips_per_upload,
+        max_ratio=settings.max_zip_ratio,
+    )
+
+
+@dataclass(frozen=True)
+class _Planned:
+    """One upload with its hashes."""
+
+    upload: ClipUpload
+    sha256: str
+    skeleton_sha256: str | None
+
+
 def store_upload(
     session: Session, blobs: BlobStore, settings: Settings, upload: ClipUpload
 ) -> tuple[ClipOut, bool]:
     """Store one clip and enqueue its ingest job, or find the clip that holds the same bytes.
 
-    Parameters
-    ----------
-    session : Session
-        A fresh session; the use case opens and commits its own transaction.
-    blobs : BlobStore
-        Where the bytes (and the skeleton) go.
-    settings : Settings
-        For the job's attempt budget.
-    upload : ClipUpload
-        From :func:`prepare_upload` or :func:`prepare_zip_upload`.
+    See :func:`store_uploads`, of which this is the one-clip case.
 
     Returns
     -------
     clip : ClipOut
-        The new clip (``queued``), or the earlier one with ``duplicate`` true.
+        The new clip (``queued``), the failed clip queued again with a new skeleton, or the
+        earlier one with ``duplicate`` true.
     created : bool
         False for a duplicate.
     """
-    sha256 = hashlib.sha256(upload.data).hexdigest()
-    with session.begin():
-        existing = ClipRepository(session).get_by_sha256(sha256)
-        if existing is not None:
-            if not _new_skeleton_for_failed(existing, upload):
-                return ClipOut.from_row(existing, duplicate=True), False
-            existing_id = existing.id
-    if existing is not None:
-        return _requeue_with_skeleton(session, blobs, settings, existing_id, upload.skeleton)
-    blobs.put_bytes(upload.data)
-    skeleton_sha = blobs.put_bytes(upload.skeleton)[0] if upload.skeleton is not None else None
-    now = utcnow()
-    try:
-        with begin_write(session):
-            clip = ClipRepository(session).add(
-                name=upload.name,
-                format=upload.format,
-                sha256=sha256,
-                size_bytes=len(upload.data),
-                now=now,
-                label=upload.label,
-                skeleton_sha256=skeleton_sha,
-            )
-            enqueue_ingest(session, clip, now=now, max_attempts=settings.job_max_attempts)
-            out = ClipOut.from_row(clip)
-    except IntegrityError:
-        # A concurrent upload of the same bytes won the unique index: answer with its clip.
-        with session.begin():
-            existing = ClipRepository(session).get_by_sha256(sha256)
-            if existing is None:
-                raise
-            return ClipOut.from_row(existing, duplicate=True), False
-    log.info(
-        "clip %s stored (%s, %d bytes), ingest queued", out.id, upload.format, len(upload.data)
-    )
-    return out, True
+    return store_uploads(session, blobs, settings, [upload])[0]
 
 
-def _new_skeleton_for_failed(clip: Clip, upload: ClipUpload) -> bool:
-    """Whether ``upload`` retries a failed AMC clip with another skeleton than it had."""
-    if clip.status != "failed" or upload.skeleton is None:
-        return False
-    return hashlib.sha256(upload.skeleton).hexdigest() != clip.skeleton_sha256
+def store_uploads(
+    session: Session, blobs: BlobStore, settings: Settings, uploads: Sequence[ClipUpload]
+) -> list[tuple[ClipOut, bool]]:
+    """Store the clips of one request, all of them or none, and queue their ingest fairly.
 
+    Every blob is stored first (outside any transaction); then one write transaction takes
+    the blob lock shared (:func:`service.services.blobs.lock_blobs`), stores again any blob a
+    collector removed meanwhile, and inserts every clip and its ingest job. A crash or an error
+    before the commit leaves no clip and no job; the blobs this call wrote are removed again
+    when it fails (and by ``kinemetric gc`` after a crash). The jobs share one batch id and
+    take consecutive ranks of the fair order (:meth:`JobRepository.next_rank`).
 
-def _requeue_with_skeleton(
-    session: Session, blobs: BlobStore, settings: Settings, clip_id: int, skeleton: bytes | None
-) -> tuple[ClipOut, bool]:
-    """Give a failed AMC clip the skeleton it was sent again with, and queue its ingest again.
+    Sending again bytes a live clip holds (the dedup key is the motion's hash; for an AMC the
+    skeleton decides what happens):
 
-    Uploads are deduplicated by the motion file's hash, so without this an AMC that failed with
-    the wrong ASF answered ``duplicate`` (the failed clip) when sent again with the right one.
+    - same skeleton (or a format without one): 200, that clip with ``duplicate`` true;
+    - another skeleton, the clip ``failed``: the clip is queued again with the new skeleton
+      (202, same id);
+    - another skeleton, the clip ``queued`` or ``processing``: 409 naming the clip and the
+      skeleton it will be ingested with (its outcome is not known yet: send again once it is
+      ``failed`` to retry it with this skeleton);
+    - another skeleton, the clip ``ready``: 200 duplicate (a ready clip stays as it is; delete
+      it first to ingest the motion with another skeleton).
+
+    Parameters
+    ----------
+    session : Session
+        A fresh session; the use case opens and commits its own transactions.
+    blobs : BlobStore
+        Where the bytes (and the skeletons) go.
+    settings : Settings
+        The job attempt budget and ``max_clips_per_upload``.
+    uploads : sequence of ClipUpload
+        From :func:`prepare_upload` or :func:`prepare_zip_upload`.
+
+    Returns
+    -------
+    list of (ClipOut, bool)
+        Per upload, in order: the clip and whether this call created or requeued it.
+
+    Raises
+    ------
+    PayloadTooLarge
+        For more than ``max_clips_per_upload`` uploads.
+    Conflict
+        When an AMC is sent with another skeleton than the pending clip that holds it; nothing
+        of the request is stored.
     """
-    skeleton_sha = blobs.put_bytes(skeleton)[0]  # type: ignore[arg-type]
+    if len(uploads) > settings.max_clips_per_upload:
+        raise PayloadTooLarge(
+            f"the request holds {len(uploads)} clips; one request may create at most "
+            f"{settings.max_clips_per_upload} (KINEMETRIC_MAX_CLIPS_PER_UPLOAD)"
+        )
+    planned = [
+        _Planned(
+            upload=u,
+            sha256=hashlib.sha256(u.data).hexdigest(),
+            skeleton_sha256=(
+                hashlib.sha256(u.skeleton).hexdigest() if u.skeleton is not None else None
+            ),
+        )
+        for u in uploads
+    ]
+    contents: dict[str, bytes] = {}
+    for p in planned:
+        contents.setdefault(p.sha256, p.upload.data)
+        if p.skeleton_sha256 is not None:
+            contents.setdefault(p.skeleton_sha256, p.upload.skeleton)  # type: ignore[arg-type]
+    written = []
+    try:
+        for sha256, data in contents.items():
+            if not blobs.exists(sha256):
+                blobs.put_bytes(data)
+                written.append(sha256)
+        for attempt in range(_INSERT_ATTEMPTS):
+            try:
+                stored, replaced = _insert_clips(session, blobs, settings, planned, contents)
+                break
+            except IntegrityError:
+                # A concurrent upload of the same bytes won the unique index: the next attempt
+                # finds its clip and answers it as the duplicate.
+                if attempt + 1 == _INSERT_ATTEMPTS:
+                    raise
+    except BaseException:
+        _collect_quietly(session, blobs, written)  # nothing of the request stays behind
+        raise
+    if replaced:
+        _collect_quietly(session, blobs, replaced)
+    n_new = sum(1 for _, created in stored if created)
+    log.info(
+        "%d clip(s) stored or requeued, %d duplicate(s), ingest queued",
+        n_new,
+        len(stored) - n_new,
+    )
+    return stored
+
+
+_INSERT_ATTEMPTS = 3
+
+
+def _insert_clips(
+    session: Session,
+    blobs: BlobStore,
+    settings: Settings,
+    planned: Sequence[_Planned],
+    contents: Mapping[str, bytes],
+) -> tuple[list[tuple[ClipOut, bool]], list[str]]:
+    """Insert the clips and jobs of one request in one transaction (see :func:`store_uploads`).
+
+    Returns
+    -------
+    stored : list of (ClipOut, bool)
+        Per upload, the clip and whether it was created or requeued.
+    replaced : list of str
+        Skeleton blobs that requeued clips no longer name (to collect after the commit).
+    """
     now = utcnow()
+    batch_id = new_public_id("b")
+    results: list[tuple[Clip, bool]] = []
+    replaced: list[str] = []
     with begin_write(session):
-        clip = ClipRepository(session).get(clip_id)
-        if clip is None:  # deleted meanwhile: nothing left to retry
-            raise NotFound("the clip this upload duplicates was deleted meanwhile; upload again")
-        if clip.status != "failed":  # another upload retried it first
-            return ClipOut.from_row(clip, duplicate=True), False
-        clip.skeleton_sha256 = skeleton_sha
-        clip.status, clip.error, clip.updated_at = "queued", None, now
-        enqueue_ingest(session, clip, now=now, max_attempts=settings.job_max_attempts)
-        out = ClipOut.from_row(clip)
-    log.info("clip %s queued again with another skeleton", out.id)
-    return out, True
+        lock_blobs(session, exclusive=False)
+        repo = ClipRepository(session)
+        rank = JobRepository(session).next_rank(now=now)
+        needed: dict[str, bytes] = {}
+        in_request: dict[str, Clip] = {}
+        for p in planned:
+            existing = in_request.get(p.sha256) or repo.get_by_sha256(p.sha256)
+            if existing is None:
+                clip = repo.add(
+                    name=p.upload.name,
+                    format=p.upload.format,
+                    sha256=p.sha256,
+                    size_bytes=len(p.upload.data),
+                    now=now,
+                    label=p.upload.label,
+                    skeleton_sha256=p.skeleton_sha256,
+                )
+            elif _is_retry(existing, p):
+                clip = existing
+                if clip.skeleton_sha256 is not None:
+                    replaced.append(clip.skeleton_sha256)
+                clip.skeleton_sha256 = p.skeleton_sha256
+                clip.status, clip.error, clip.updated_at = "queued", None, now
+            else:
+                results.append((existing, False))
+                continue
+            enqueue_ingest(
+                session,
+                clip,
+                now=now,
+                max_attempts=settings.job_max_attempts,
+                batch_id=batch_id,
+                batch_rank=rank,
+            )
+            rank += 1
+            in_request[p.sha256] = clip
+            needed[p.sha256] = contents[p.sha256]
+            if p.skeleton_sha256 is not None:
+                needed[p.skeleton_sha256] = contents[p.skeleton_sha256]
+            results.append((clip, True))
+        session.flush()
+        ensure_blobs(blobs, needed)
+        stored = [(ClipOut.from_row(c, duplicate=not created), created) for c, created in results]
+    return stored, [sha for sha in replaced if sha not in needed]
+
+
+def _is_retry(clip: Clip, p: _Planned) -> bool:
+    """Whether ``p`` queues ``clip`` again with another skeleton (see :func:`store_uploads`).
+
+    Raises
+    ------
+    Conflict
+        When the skeleton differs and the clip is still ``queued`` or ``processing``.
+    """
+    if p.skeleton_sha256 is None or p.skeleton_sha256 == clip.skeleton_sha256:
+        return False
+    if clip.status == "failed":
+        return True
+    if clip.status in ("queued", "processing"):
+        raise Conflict(
+            f"clip {clip.public_id} ({clip.name!r}) holds the AMC {p.upload.name!r} with "
+            f"another skeleton (ASF sha256 {clip.skeleton_sha256}) and is still {clip.status}: "
+            "it will be ingested with that skeleton. Send the AMC again once the clip is "
+            "failed to retry it with this skeleton, or DELETE the clip first"
+        )
+    return False  # ready: the motion is searchable already; it keeps its skeleton
+
+
+def _collect_quietly(session: Session, blobs: BlobStore, shas: Sequence[str]) -> None:
+    """Collect ``shas`` if unreferenced; a failure is logged (``kinemetric gc`` retries it)."""
+    if not shas:
+        return
+    try:
+        collect_blobs(session, blobs, only=shas)
+    except (OSError, SQLAlchemyError):
+        log.exception("could not collect %d unreferenced blob(s); `kinemetric gc` will", len(shas))
 
 
 def _get_live(session: Session, clip_id: str) -> Clip:
@@ -480,8 +648,18 @@ def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
         return ClipOut.from_row(clip)
 
 
-def delete_clip(session: Session, clip_id: str) -> None:
+def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) -> None:
     """Delete a clip: it leaves listings and search results at once.
+
+    Parameters
+    ----------
+    session : Session
+        A fresh session.
+    clip_id : str
+        The clip's public id.
+    blobs : BlobStore, optional
+        When given, the clip's file and skeleton blobs are removed after the delete commits,
+        unless another clip (or a pending ingest job of this one) still needs them.
 
     Raises
     ------
@@ -492,10 +670,13 @@ def delete_clip(session: Session, clip_id: str) -> None:
         clip = _get_live(session, clip_id)
         now = utcnow()
         was_ready = clip.status == "ready"
+        shas = [sha for sha in (clip.sha256, clip.skeleton_sha256) if sha is not None]
         ClipRepository(session).soft_delete(clip, now=now)
         if was_ready:
             CatalogRepository(session).bump(now=now)
     log.info("clip %s deleted", clip_id)
+    if blobs is not None:
+        _collect_quietly(session, blobs, shas)
 
 
 def _download_name(name: str, fmt: str, data: bytes, *, ascii_only: bool = True) -> str:
