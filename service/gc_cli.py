@@ -34,8 +34,8 @@ def register_gc(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "gc",
         help="remove stored uploads and skeletons that no clip needs",
-        description="Delete every blob of the data folder that no live clip (and no queued or "
-        "running ingest job) names: files of deleted clips, and what an upload that crashed "
+        description="Delete every blob of the data folder that no live clip (and no running ingest "
+        "job) names: files of deleted clips, and what an upload that crashed "
         "before it committed left behind. Safe while the service runs.",
     )
     parser.add_argument(

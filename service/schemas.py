@@ -322,7 +322,7 @@ class BlobCollectionOut(BaseModel):
     """What one collection of unreferenced blobs did (``POST /v1/admin/blobs/gc``)."""
 
     checked: int = Field(ge=0, description="Blobs looked at.")
-    deleted: int = Field(ge=0, description="Blobs removed: no live clip or pending job names them.")
+    deleted: int = Field(ge=0, description="Blobs removed: no live clip or running job names them.")
     bytes_freed: int = Field(ge=0, description="Their total size in bytes.")
     kept_young: int = Field(
         ge=0, description="Unreferenced blobs kept because they are younger than `grace_s`."

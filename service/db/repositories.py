@@ -305,7 +305,9 @@ class ClipRepository:
         """Return the blob hashes that a clip still needs (its file or its skeleton).
 
         A clip needs its blobs while it is live, and also after it was deleted while an ingest
-        job of it is still ``queued`` or ``running`` (the job may be reading them).
+        job of it is ``running`` (the worker may be reading them). A ``queued`` job of a
+        deleted clip does not need them: the ingest handler drops a deleted clip's job before
+        it reads anything.
 
         Parameters
         ----------
@@ -318,10 +320,8 @@ class ClipRepository:
         set of str
             The referenced hashes (among ``candidates`` when given).
         """
-        pending = select(Job.clip_id).where(
-            Job.status.in_(("queued", "running")), Job.clip_id.is_not(None)
-        )
-        needed = or_(Clip.deleted_at.is_(None), Clip.id.in_(pending))
+        reading = select(Job.clip_id).where(Job.status == "running", Job.clip_id.is_not(None))
+        needed = or_(Clip.deleted_at.is_(None), Clip.id.in_(reading))
         if candidates is None:
             files = select(Clip.sha256).where(needed)
             skeletons = select(Clip.skeleton_sha256).where(

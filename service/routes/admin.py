@@ -72,7 +72,7 @@ def collect_unreferenced_blobs(
         ),
     ] = None,
 ) -> BlobCollectionOut:
-    """Delete every blob that no live clip, and no pending ingest job, names.
+    """Delete every blob that no live clip, and no running ingest job, names.
 
     Deleting a clip already removes its files; this also collects what a crashed upload left
     (a zip cut before its transaction committed stores no clip, but may have stored blobs).

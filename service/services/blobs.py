@@ -3,7 +3,7 @@
 Blobs are content-addressed and shared: two clips with the same ASF skeleton name one skeleton
 blob, and a deleted clip's bytes may be uploaded again. A blob is *referenced* while a live
 clip names it (``sha256`` or ``skeleton_sha256``), or a deleted clip whose ingest job is still
-``queued`` or ``running`` (:meth:`~service.db.repositories.ClipRepository.referenced_blobs`);
+``running`` (:meth:`~service.db.repositories.ClipRepository.referenced_blobs`);
 :func:`collect_blobs` removes the others.
 
 The race to close is "an upload stores (or finds) a blob, then commits a clip naming it" against
@@ -166,17 +166,19 @@ def collect_blobs(
             except FileNotFoundError:
                 continue
             found.append((sha256, stat.st_size, stat.st_mtime))
-    old = [(sha, size) for sha, size, mtime in found if now_s - mtime >= grace_s]
-    n_young = len(found) - len(old)
-    n_deleted = freed = 0
-    if old:
+    n_young = n_deleted = freed = 0
+    if found:
         with begin_write(session):
             lock_blobs(session, exclusive=True)
             referenced = ClipRepository(session).referenced_blobs(
-                None if only is None else [sha for sha, _ in old]
+                None if only is None else [sha for sha, _, _ in found]
             )
-            for sha256, size in old:
-                if sha256 not in referenced and blobs.delete(sha256):
+            for sha256, size, mtime in found:
+                if sha256 in referenced:
+                    continue
+                if now_s - mtime < grace_s:
+                    n_young += 1
+                elif blobs.delete(sha256):
                     n_deleted += 1
                     freed += size
     result = BlobCollection(

@@ -659,7 +659,7 @@ def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) 
         The clip's public id.
     blobs : BlobStore, optional
         When given, the clip's file and skeleton blobs are removed after the delete commits,
-        unless another clip (or a pending ingest job of this one) still needs them.
+        unless another clip (or a running ingest job of this one) still needs them.
 
     Raises
     ------
