@@ -104,7 +104,7 @@ def make_settings(url: str, data_dir: Path, **extra) -> Settings:
         embedded_worker=False,
         env="test",
         max_upload_bytes=MAX_UPLOAD,
-        **extra,
+        **({"max_zip_inflated_bytes": 4 * MAX_UPLOAD} | extra),  # the corpus's wide zip bomb
     )
 
 
