@@ -406,7 +406,7 @@ def store_uploads(
                 # finds its clip and answers it as the duplicate.
                 if attempt + 1 == _INSERT_ATTEMPTS:
                     raise
-    except BaseException:
+    except Exception:  # a kill gets no cleanup: `kinemetric gc` collects what it left
         _collect_quietly(session, blobs, written)  # nothing of the request stays behind
         raise
     if replaced:
