@@ -24,19 +24,96 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from kinemetric.features.gpd import N_GPD_FEATURES
+from service.db.base import utcnow
 from service.db.models import Clip, ClipFeatures
-from service.db.repositories import CatalogRepository, ModelRepository
+from service.db.queue import begin_write
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 
 __all__ = [
+    "FLOAT32_MAX",
     "ExactIndex",
     "IndexSnapshot",
     "LoadedModel",
     "ModelLoader",
     "SearchIndex",
     "VectorIndex",
+    "finite_rows",
+    "row_problem",
 ]
 
 log = logging.getLogger(__name__)
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+"""Largest float32 (about 3.4e38): the index stores and multiplies vectors in float32."""
+_MAX_SQ_NORM = FLOAT32_MAX / 4
+"""Largest squared norm of an indexed vector. Two vectors within it have ``|x - q|^2 <=
+2 |x|^2 + 2 |q|^2 <= FLOAT32_MAX / 2``: every term of the ranking stays finite in float32."""
+_CHECK_ROWS = 4096  # rows checked at a time: the temporaries stay small whatever the library size
+
+
+def finite_rows(vectors: np.ndarray) -> np.ndarray:
+    """Tell which rows the float32 index can hold.
+
+    A row is kept when every value is finite, within float32 range, and its squared norm is at
+    most ``FLOAT32_MAX / 4`` (so the distances of any two kept rows are finite in float32). A
+    real clip's vectors are many orders of magnitude inside these bounds; a row outside them
+    comes from an absurd coordinate in its file (one root position of ``1e25`` gives a VGPD of
+    ``1e43``), and would make every distance of every search ``inf`` or ``nan``.
+
+    Parameters
+    ----------
+    vectors : ndarray of shape (n_clips, dim) or (dim,)
+        Raw, scaled or embedded vectors, any float dtype.
+
+    Returns
+    -------
+    ndarray of shape (n_clips,)
+        bool, True for a row the index can hold (a 1-D input is one row).
+    """
+    x = np.asarray(vectors)
+    if x.ndim == 1:
+        x = x[None, :]
+    ok = np.ones(x.shape[0], dtype=bool)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for start in range(0, x.shape[0], _CHECK_ROWS):
+            block = np.asarray(x[start : start + _CHECK_ROWS], dtype=np.float64)
+            sq = np.einsum("ij,ij->i", block, block)  # inf or nan when a value is
+            ok[start : start + block.shape[0]] = np.isfinite(sq) & (sq <= _MAX_SQ_NORM)
+    return ok
+
+
+def row_problem(vector: np.ndarray) -> str | None:
+    """Say why one vector cannot be indexed (see :func:`finite_rows`), or ``None`` when it can.
+
+    Parameters
+    ----------
+    vector : ndarray of shape (dim,)
+        The vector.
+
+    Returns
+    -------
+    str or None
+        For example ``"feature 7 is nan"`` or ``"feature 12 is 4.76e+43, beyond float32
+        (3.4e+38)"``.
+    """
+    x = np.asarray(vector, dtype=np.float64).reshape(-1)
+    if bool(finite_rows(x)[0]):
+        return None
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        return f"feature {int(bad[0])} is {x[bad[0]]} ({bad.size} value(s) not finite)"
+    big = np.flatnonzero(np.abs(x) > FLOAT32_MAX)
+    if big.size:
+        return (
+            f"feature {int(big[0])} is {x[big[0]]:.3g}, beyond float32 ({FLOAT32_MAX:.2g}; "
+            f"{big.size} value(s) out of range)"
+        )
+    peak = int(np.argmax(np.abs(x)))
+    return (
+        f"its norm is {float(np.sqrt(np.sum(x * x))):.3g} (feature {peak} is {x[peak]:.3g}), "
+        f"too large for float32 distances (at most {np.sqrt(_MAX_SQ_NORM):.2g})"
+    )
 
 
 @runtime_checkable
@@ -348,9 +425,17 @@ class IndexSnapshot:
                 if self._load_vgpd is None:
                     raise RuntimeError("snapshot has no Euclidean index and no way to build it")
                 vgpd = self._load_vgpd(ids) if ids else np.empty((0, self.feature_scale.shape[0]))
-                self._euclidean = ExactIndex().build(
-                    ids, vgpd * self.feature_scale, [self.labels[i] for i in ids]
-                )
+                with np.errstate(over="ignore", invalid="ignore"):  # screened next
+                    vectors = vgpd * self.feature_scale  # (n_clips, n_features)
+                ok = finite_rows(vectors)
+                if not ok.all():  # screened at the rebuild already: only a safety net
+                    log.warning(
+                        "%d clip(s) left out of the Euclidean index: scaled VGPD not finite",
+                        int((~ok).sum()),
+                    )
+                    ids = [i for i, good in zip(ids, ok, strict=True) if good]
+                    vectors = vectors[ok]
+                self._euclidean = ExactIndex().build(ids, vectors, [self.labels[i] for i in ids])
             return self._euclidean
 
     def embed(self, vgpd: np.ndarray, metric: str) -> np.ndarray:
@@ -446,8 +531,13 @@ def _fit_scale_on_ready(session: Session, clip_ids: Sequence[int]) -> np.ndarray
             ClipFeatures.n_frames_used,
         ).where(ClipFeatures.clip_id.in_(chunk))
         for blob, n_levels, n_features, n_frames in session.execute(stmt):
-            sketches.append(np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features))
+            sketch = np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features)
+            if not np.isfinite(sketch).all():  # one inf would zero the scale of its features
+                continue
+            sketches.append(sketch)
             counts.append(int(n_frames))
+    if not sketches:
+        return np.zeros(N_GPD_FEATURES, dtype=np.float64)
     scale, _lo, _hi = fit_scale(np.stack(sketches), np.asarray(counts), "global_robust")
     return np.asarray(scale, dtype=np.float64)
 
@@ -485,6 +575,7 @@ class SearchIndex:
         self._snapshot: IndexSnapshot | None = None
         self._lock = threading.Lock()
         self._model_cache: LoadedModel | None = None
+        self._excluded: set[int] = set()
 
     def peek(self) -> IndexSnapshot | None:
         """Return the snapshot in use without checking the database (``None`` at first)."""
@@ -537,30 +628,40 @@ class SearchIndex:
 
         return load
 
+    @property
+    def excluded_clips(self) -> int:
+        """Distinct clips this replica has left out of its index because of their vectors."""
+        return len(self._excluded)
+
     def _rebuild(self, previous: IndexSnapshot | None) -> IndexSnapshot:
         started = time.perf_counter()
+        left_out: list[_LeftOut] = []
         with self._session_factory() as session, session.begin():
             if session.get_bind().dialect.name == "postgresql":
                 session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
             version = CatalogRepository(session).version()  # read first: data is at least this new
             active = ModelRepository(session).active()
             rows = _ready_rows(session)
-            ids = [r[1] for r in rows]
-            names = {r[1]: r[2] for r in rows}
-            labels = {r[1]: r[3] for r in rows}
             if active is None:
+                raw = _vgpd_by_clip_id(session, [r[0] for r in rows])
+                block = (
+                    np.stack([raw[r[0]] for r in rows]) if rows else np.empty((0, N_GPD_FEATURES))
+                )  # (n_clips, n_features)
+                ok = _screen(rows, block, "its stored VGPD", raw, left_out)
+                rows, block = [r for r, good in zip(rows, ok, strict=True) if good], block[ok]
                 # Refitting the scale on every newly ready clip made each search of a library
                 # being ingested pay a full sketch merge (minutes past a few hundred clips).
                 scale = _reusable_scale(previous, len(rows))
-                scale_clips = previous.scale_clips if scale is not None else len(rows)
+                scale_clips = previous.scale_clips if scale is not None else len(rows)  # type: ignore[union-attr]
                 if scale is None:
                     scale = _fit_scale_on_ready(session, [r[0] for r in rows])
-                raw = _vgpd_by_clip_id(session, [r[0] for r in rows])
-                vectors = (
-                    np.stack([raw[r[0]] for r in rows]) * scale
-                    if rows
-                    else np.empty((0, scale.shape[0]))
+                with np.errstate(over="ignore", invalid="ignore"):  # screened next
+                    vectors = block * scale
+                ok = _screen(
+                    rows, vectors, "its VGPD scaled for the Euclidean metric", raw, left_out
                 )
+                rows, vectors = [r for r, good in zip(rows, ok, strict=True) if good], vectors[ok]
+                ids, names, labels = _catalog_of(rows)
                 euclid = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
                 snapshot = IndexSnapshot(
                     catalog_version=version,
@@ -590,11 +691,32 @@ class SearchIndex:
                         missing.append(row_no)
                     else:
                         vectors[row_no] = old
+                keep = np.ones(len(rows), dtype=bool)
                 if missing:
                     raw = _vgpd_by_clip_id(session, [rows[m][0] for m in missing])
+                    todo = np.asarray(missing, dtype=np.intp)
                     block = np.stack([raw[rows[m][0]] for m in missing])
-                    vectors[missing] = (block * model.feature_scale) @ model.components.T
-                learned = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
+                    stages = (
+                        ("its stored VGPD", lambda b: b),
+                        (
+                            f"its VGPD scaled by model {model.version}",
+                            lambda b: b * model.feature_scale,
+                        ),
+                        (
+                            f"its embedding under model {model.version}",
+                            lambda b: b @ model.components.T,
+                        ),
+                    )
+                    for what, step in stages:
+                        with np.errstate(over="ignore", invalid="ignore"):  # screened next
+                            block = step(block)
+                        ok = _screen([rows[m] for m in todo], block, what, raw, left_out)
+                        keep[todo[~ok]] = False
+                        todo, block = todo[ok], block[ok]
+                    vectors[todo] = block
+                rows = [r for r, good in zip(rows, keep, strict=True) if good]
+                ids, names, labels = _catalog_of(rows)
+                learned = ExactIndex().build(ids, vectors[keep], [labels[i] for i in ids])
                 snapshot = IndexSnapshot(
                     catalog_version=version,
                     model=model,
@@ -605,6 +727,8 @@ class SearchIndex:
                     labels=labels,
                     load_vgpd=self._loader(),
                 )
+        if left_out:
+            self._settle_left_out(snapshot, left_out)
         log.info(
             "search index at catalog version %d: %d clips, model %s, built in %.3f s",
             snapshot.catalog_version,
@@ -613,3 +737,81 @@ class SearchIndex:
             time.perf_counter() - started,
         )
         return snapshot
+
+    def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:
+        """Mark the clips left out of ``snapshot`` ``failed``, in a short transaction of its own.
+
+        A clip is failed only while it is still ready with the very vector that was judged (a
+        clip re-ingested meanwhile keeps its new state), and the catalog is bumped so every
+        replica drops it. When that bump is the only change since the snapshot's version, the
+        snapshot already shows the new catalog and is relabelled rather than rebuilt. A failure
+        to write is logged: the snapshot serves anyway, without the clips.
+        """
+        self._excluded.update(item.clip_id for item in left_out)
+        for item in left_out:
+            log.warning(
+                "clip %s (%s) left out of search: %s", item.public_id, item.name, item.reason
+            )
+        try:
+            with self._session_factory() as session, begin_write(session):
+                repo = ClipRepository(session)
+                failed = 0
+                for item in left_out:
+                    clip = repo.get(item.clip_id)
+                    features = repo.get_features(item.clip_id)
+                    if (
+                        clip is None
+                        or clip.status != "ready"
+                        or features is None
+                        or bytes(features.vgpd) != item.vgpd
+                    ):
+                        continue
+                    repo.mark_failed(clip, f"{item.name}: {item.reason}", now=utcnow())
+                    failed += 1
+                if failed:
+                    new_version = CatalogRepository(session).bump(now=utcnow())
+                    if new_version == snapshot.catalog_version + 1:
+                        snapshot.catalog_version = new_version
+        except Exception:  # the database may be read-only or down: search still answers
+            log.exception("could not mark %d clip(s) left out of search failed", len(left_out))
+
+
+@dataclass(frozen=True)
+class _LeftOut:
+    """A ready clip whose vector the index cannot hold, and why."""
+
+    clip_id: int
+    public_id: str
+    name: str
+    vgpd: bytes  # the stored bytes that were judged
+    reason: str
+
+
+def _catalog_of(
+    rows: Sequence[tuple[int, str, str, str | None]],
+) -> tuple[list[str], dict[str, str], dict[str, str | None]]:
+    """Public ids, names and labels of the indexed rows."""
+    return [r[1] for r in rows], {r[1]: r[2] for r in rows}, {r[1]: r[3] for r in rows}
+
+
+def _screen(
+    rows: Sequence[tuple[int, str, str, str | None]],
+    vectors: np.ndarray,
+    what: str,
+    raw: dict[int, np.ndarray],
+    left_out: list[_LeftOut],
+) -> np.ndarray:
+    """Check ``vectors`` (n_rows, dim) with :func:`finite_rows`; record the rows that fail.
+
+    Returns the bool mask of the rows kept, shape (n_rows,).
+    """
+    ok = finite_rows(vectors)
+    for i in np.flatnonzero(~ok):
+        cid, pid, name, _label = rows[i]
+        reason = (
+            f"left out of search: {what} cannot be indexed ({row_problem(vectors[i])}); the "
+            "file most likely holds an absurd coordinate: correct it and upload it again"
+        )
+        stored = np.ascontiguousarray(raw[cid], dtype="<f8").tobytes()
+        left_out.append(_LeftOut(cid, pid, name, stored, reason))
+    return ok

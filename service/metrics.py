@@ -21,7 +21,7 @@ from prometheus_client import (
     Histogram,
     disable_created_metrics,
 )
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.exposition import generate_latest
 from prometheus_client.registry import Collector
 
@@ -68,6 +68,9 @@ class CatalogStats:
         The active model, ``None`` when there is none.
     index_size : int
         Clips in this replica's current search index.
+    index_excluded : int, default 0
+        Distinct clips this replica left out of its index since it started because their
+        vectors are not finite or beyond float32 (each is also marked ``failed``).
     """
 
     def __init__(
@@ -76,11 +79,13 @@ class CatalogStats:
         clips: dict[str, int],
         active_model_version: int | None,
         index_size: int,
+        index_excluded: int = 0,
     ) -> None:
         self.jobs = jobs
         self.clips = clips
         self.active_model_version = active_model_version
         self.index_size = index_size
+        self.index_excluded = index_excluded
 
 
 class CatalogCollector(Collector):
@@ -101,8 +106,8 @@ class CatalogCollector(Collector):
         """Describe nothing up front, so registering does not read the database."""
         return []
 
-    def collect(self) -> Iterator[GaugeMetricFamily]:
-        """Yield the job, clip, model and index gauges."""
+    def collect(self) -> Iterator[GaugeMetricFamily | CounterMetricFamily]:
+        """Yield the job, clip, model and index gauges, and the excluded-clips counter."""
         try:
             stats = self._read_stats()
         except Exception:  # the database may be down; /metrics must still answer
@@ -138,6 +143,13 @@ class CatalogCollector(Collector):
         )
         size.add_metric([], float(stats.index_size))
         yield size
+        excluded = CounterMetricFamily(
+            "kinemetric_index_excluded_clips",
+            "Clips this replica left out of its search index (vectors not finite or beyond "
+            "float32; each is marked failed)",
+        )
+        excluded.add_metric([], float(stats.index_excluded))
+        yield excluded
 
 
 class ServiceMetrics:

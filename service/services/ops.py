@@ -81,6 +81,7 @@ def read_catalog_stats(session_factory: sessionmaker[Session], index: SearchInde
         clips=clips,
         active_model_version=version,
         index_size=snapshot.size if snapshot is not None else 0,
+        index_excluded=index.excluded_clips,
     )
 
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.repositories import ClipRepository
 from service.errors import Conflict, NotFound, UnprocessableEntity
-from service.index import IndexSnapshot, SearchIndex
+from service.index import IndexSnapshot, SearchIndex, row_problem
 from service.inputs import has_control_characters, parse_ascii_int, shown
 from service.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.services.clips import ClipUpload
@@ -132,6 +132,8 @@ def search_by_upload(
     ------
     kinemetric.errors.MotionParseError
         When the file cannot be parsed (mapped to 422 with the parser's message).
+    UnprocessableEntity
+        When the query's vector is not finite or beyond float32 (it could not be ranked).
     """
     from kinemetric.pipeline import extract_features
 
@@ -140,7 +142,14 @@ def search_by_upload(
     )
     snapshot = index.current()
     used = effective_metric(snapshot, metric)
-    vector = snapshot.embed(features.vgpd, used)
+    with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+        vector = snapshot.embed(features.vgpd, used)
+    problem = row_problem(features.vgpd) or row_problem(vector)
+    if problem is not None:
+        raise UnprocessableEntity(
+            f"{upload.name}: the motion's features cannot be searched ({problem}); the file "
+            "most likely holds an absurd coordinate"
+        )
     return _answer(
         snapshot,
         used,

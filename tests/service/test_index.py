@@ -186,3 +186,27 @@ def test_no_model_scale_is_kept_while_the_library_grows_a_little(
     add_clip(1)  # 8 clips: more than 1.25 x 6, refitted on all
     third = index.current()
     assert third.size == 8 and fits == [6, 8] and third.scale_clips == 8
+
+
+def test_finite_rows_keeps_what_float32_distances_can_rank(monkeypatch):
+    import service.index
+    from service.index import FLOAT32_MAX, finite_rows, row_problem
+
+    monkeypatch.setattr(service.index, "_CHECK_ROWS", 2)  # several chunks
+    x = np.random.default_rng(0).random((7, 5))
+    x[1, 3] = np.nan
+    x[2, 0] = np.inf
+    x[3, 4] = 4.76e43  # finite float64, beyond float32
+    x[4] = 1e19  # each value a float32, but |x|^2 = 5e38 overflows float32
+    x[5] = 4e18  # |x|^2 = 8e37: just inside FLOAT32_MAX / 4
+    assert finite_rows(x).tolist() == [True, False, False, False, False, True, True]
+    assert finite_rows(x[0]).tolist() == [True]
+    assert finite_rows(np.empty((0, 5))).shape == (0,)
+    assert row_problem(x[0]) is None
+    assert row_problem(x[1]) == "feature 3 is nan (1 value(s) not finite)"
+    assert row_problem(x[3]).startswith("feature 4 is 4.76e+43, beyond float32")
+    assert "too large for float32 distances" in row_problem(x[4])
+    assert np.isfinite(np.float32(FLOAT32_MAX))
+    # Any two kept rows have a finite float32 squared distance.
+    a, b = np.float32(4e18) * np.ones(5, np.float32), np.float32(-4e18) * np.ones(5, np.float32)
+    assert np.isfinite(np.sum((a - b) ** 2, dtype=np.float32))

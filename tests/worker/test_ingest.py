@@ -202,3 +202,44 @@ def test_a_job_cancelled_right_after_its_claim_leaves_its_clip_failed_not_proces
     with session_factory() as s:
         assert s.scalar(sa.select(sa.func.count()).select_from(ClipFeatures)) == 0
         assert JobRepository(s).get_by_public_id(job_id).status == "cancelled"
+
+
+@pytest.mark.parametrize(
+    ("what", "value", "message"),
+    [
+        ("vgpd", 4.76e43, "beyond float32"),  # a root coordinate of 1e25: finite in float64
+        ("vgpd", np.inf, "not finite"),  # 1e160 and above
+        ("vgpd", np.nan, "not finite"),
+        ("sketch", 1e39, "frame sketch is not finite in float32"),
+    ],
+)
+def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
+    settings, session_factory, walk_bvh, monkeypatch, what, value, message
+):
+    """The ingest job double-checks what it stores, whatever the library let through."""
+    import dataclasses
+
+    real = ingest.extract_features
+
+    def poisoned(*args, **kwargs):
+        features = real(*args, **kwargs)
+        if what == "vgpd":
+            vgpd = features.vgpd.copy()
+            vgpd[42] = value
+            return dataclasses.replace(features, vgpd=vgpd)
+        sketch = features.sketch.astype(np.float64)
+        sketch[-1, 42] = value
+        return dataclasses.replace(features, sketch=sketch)
+
+    monkeypatch.setattr(ingest, "extract_features", poisoned)
+    clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk_bad")
+    before = _catalog(session_factory)
+    _work(settings, session_factory)
+    clip, job = _clip(session_factory, clip_id), _job(session_factory, job_id)
+    assert clip.status == "failed" and job.status == "failed" and job.attempts == 1
+    assert clip.error.startswith("walk_bad: ") and message in clip.error, clip.error
+    if what == "vgpd":
+        assert "feature 42" in clip.error
+    with session_factory() as s:
+        assert s.get(ClipFeatures, clip_id) is None  # nothing stored
+    assert _catalog(session_factory) == before

@@ -303,3 +303,37 @@ def test_a_training_cancelled_mid_fit_stops_and_its_model_ends_failed(
     assert (model.status, model.error, model.active) == ("failed", "cancelled by an admin", False)
     assert len(reports) == 2  # it stopped at the report after the cancel
     assert not ModelStore(settings.model_dir).exists(version)
+
+
+@pytest.mark.parametrize("bad_value", [4.76e43, np.inf])
+def test_a_clip_with_unusable_features_is_left_out_of_training(
+    settings, session_factory, ready_library, bad_value
+):
+    """Issue 10 item 1: one row beyond float32 (or inf) made training fail for everyone."""
+    _, _, f = ready_library[0]
+    vgpd = f.vgpd.copy()
+    vgpd[17] = bad_value  # what a root coordinate of 1e25 (or 1e160) in one frame gives
+    with session_factory() as s, s.begin():
+        clips = ClipRepository(s)
+        now = utcnow()
+        clip = clips.add(
+            name="poisoned", format="bvh", sha256="f" * 64, size_bytes=1, label="walk", now=now
+        )
+        clips.upsert_features(
+            clip.id,
+            vgpd=vgpd,
+            sketch=f.sketch * np.float32(1e30),  # beyond float32 once squared by the scale fit
+            n_frames_used=f.n_frames_used,
+            body_size_m=f.body_size_m,
+            config_version="fc-old",
+            now=now,
+        )
+        clips.mark_ready(clip, frames=40, fps=30.0, duration_s=1.0, skeleton={}, now=now)
+        bad_id = clip.public_id
+    job_id, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert job.status == "done", job.last_error
+    assert model.status == "ready" and model.active
+    assert (model.n_labeled, model.n_unlabeled) == (13, 7)  # the poisoned clip is not counted
+    assert "left out 1 clip(s)" in job.progress_message and bad_id in job.progress_message

@@ -18,6 +18,7 @@ import json
 import logging
 from datetime import datetime
 
+import numpy as np
 from sqlalchemy.orm import Session
 
 from kinemetric.errors import MotionParseError
@@ -26,9 +27,16 @@ from service.blobstore import BlobNotFound
 from service.db.models import Clip
 from service.db.queue import Apply, ClaimedJob, begin_write
 from service.db.repositories import CatalogRepository, ClipRepository, JobRepository
+from service.index import row_problem
 from worker.jobs import FatalJobError, JobContext, LeaseLost
 
-__all__ = ["FEATURE_CONFIG", "HANDLER", "IngestHandler", "feature_config_version"]
+__all__ = [
+    "FEATURE_CONFIG",
+    "HANDLER",
+    "IngestHandler",
+    "check_storable",
+    "feature_config_version",
+]
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +106,7 @@ class IngestHandler:
             )
         except MotionParseError as exc:
             raise FatalJobError(str(exc)) from exc
+        check_storable(features, name)
         ctx.check_interrupted()
         return _writer(clip_id, features)
 
@@ -106,6 +115,41 @@ class IngestHandler:
         clip = _clip_for(session, job, include_deleted=True)
         if clip is not None and clip.status != "ready":
             ClipRepository(session).mark_failed(clip, error, now=now)
+
+
+def check_storable(features: ClipFeatures, name: str) -> None:
+    """Refuse features the search index could not hold, so the clip fails instead of poisoning.
+
+    A vector outside float32 range (a root coordinate of ``1e25`` in one frame gives a VGPD of
+    about ``1e43``, finite in float64) would otherwise be stored ``ready`` and break every
+    search; :func:`service.index.finite_rows` gives the bounds.
+
+    Parameters
+    ----------
+    features : ClipFeatures
+        What :func:`~kinemetric.pipeline.extract_features` returned.
+    name : str
+        The clip's name, for the message.
+
+    Raises
+    ------
+    FatalJobError
+        Naming the vector and the first bad value.
+    """
+    problem = row_problem(features.vgpd)
+    if problem is not None:
+        raise FatalJobError(
+            f"{name}: the clip's VGPD cannot be searched: {problem}; the file most likely "
+            "holds an absurd coordinate or offset"
+        )
+    with np.errstate(over="ignore", invalid="ignore"):
+        sketch = np.asarray(features.sketch, dtype=np.float32)
+    if not np.isfinite(sketch).all():
+        raise FatalJobError(
+            f"{name}: the clip's frame sketch is not finite in float32 (its features reach "
+            f"{float(np.nanmax(np.abs(np.asarray(features.sketch, dtype=np.float64)))):.3g}); "
+            "the file most likely holds an absurd coordinate or offset"
+        )
 
 
 def _writer(clip_id: int, features: ClipFeatures) -> Apply:

@@ -4,7 +4,9 @@ Payload: ``{"model_version": int, "params": {...}, "activate": "auto" | "always"
 the ``training`` model row of that version exists already (see
 :func:`service.db.queue.enqueue_training`). The handler
 
-1. snapshots every live ready clip, labeled and unlabeled (raw VGPD, sketches, frame counts);
+1. snapshots every live ready clip, labeled and unlabeled (raw VGPD, sketches, frame counts),
+   leaving out (and naming in its progress message) any whose features are not finite or
+   beyond float32;
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
    the job (which also stops the work when the worker is stopping or lost its lease);
 3. writes ``models/<version>.npz`` (components, feature scale, params) atomically;
@@ -34,7 +36,13 @@ from kinemetric.evaluate.selection import (
 )
 from service.db.models import Model
 from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob
-from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.db.repositories import (
+    CatalogRepository,
+    ClipRepository,
+    ModelRepository,
+    ReadyClip,
+)
+from service.index import finite_rows
 from worker.jobs import FatalJobError, JobContext
 
 __all__ = ["HANDLER", "TrainHandler", "decide_activation"]
@@ -142,6 +150,7 @@ class TrainHandler:
                 log.info("model %d is already %s; nothing to train", version, model.status)
                 return None
             clips = ClipRepository(session).ready_clips()
+        clips, dropped = _trainable(clips)
         if not clips:
             raise FatalJobError("no ready clips to train on: upload and label clips first")
         shapes = {c.sketch.shape for c in clips}
@@ -154,9 +163,17 @@ class TrainHandler:
         labeled = [c.label for c in clips if c.label is not None]
         n_labeled, n_classes = len(labeled), len(set(labeled))
         n_unlabeled = len(clips) - n_labeled
+        note = ""
+        if dropped:
+            shown = ", ".join(dropped[:5]) + (" …" if len(dropped) > 5 else "")
+            note = (
+                f"; left out {len(dropped)} clip(s) whose stored features are not finite or "
+                f"beyond float32: {shown}"
+            )
         ctx.progress(
             _SNAPSHOT,
-            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} unlabeled",
+            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} unlabeled"
+            + note,
         )
 
         def report(fraction: float, message: str) -> None:
@@ -188,7 +205,7 @@ class TrainHandler:
         path = ctx.models.save(
             version, components=components, feature_scale=scale, params=result.params
         )
-        ctx.progress(0.95, f"model {version} written ({components.shape[0]} components)")
+        ctx.progress(0.95, f"model {version} written ({components.shape[0]} components){note}")
         counts_by_kind = {
             "n_labeled": n_labeled,
             "n_unlabeled": n_unlabeled,
@@ -208,6 +225,28 @@ class TrainHandler:
         model = models.get(int(version))
         if model is not None and model.status == "training":
             models.mark_failed(model, error, now=now)
+
+
+def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
+    """Split the snapshot into clips fit to train on and the public ids of the others.
+
+    A clip is left out when its VGPD is not finite or beyond float32 (see
+    :func:`service.index.finite_rows`) or its sketch is not finite: one such row makes the
+    training data rank-deficient ("the training data span has rank r=1") and the fit fails.
+    Written by an older version, such a clip is marked ``failed`` by the search index build.
+    """
+    if not clips:
+        return [], []
+    ok = finite_rows(np.stack([c.vgpd for c in clips]))  # (n_clips,)
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok &= np.array([bool(np.isfinite(c.sketch).all()) for c in clips])
+    kept = [c for c, good in zip(clips, ok, strict=True) if good]
+    dropped = [c.public_id for c, good in zip(clips, ok, strict=True) if not good]
+    if dropped:
+        log.warning(
+            "training leaves out %d clip(s) with unusable features: %s", len(dropped), dropped
+        )
+    return kept, dropped
 
 
 def _writer(
