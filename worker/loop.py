@@ -217,6 +217,16 @@ class Worker:
                     log.info("job %s released: the worker is stopping", job.public_id)
             except FatalJobError as exc:
                 self._fail(handler, job, _describe(exc))
+            except MemoryError:
+                # The same input asks for the same memory again: retrying only blocks the worker
+                # (three attempts of a memory bomb held it for two minutes).
+                log.exception("job %s ran out of memory; not retried", job.public_id)
+                self._fail(
+                    handler,
+                    job,
+                    "ran out of memory: the job needs more memory than this worker has; it is "
+                    "not retried",
+                )
             except Exception as exc:
                 error = _describe(exc)
                 if job.attempts < job.max_attempts:

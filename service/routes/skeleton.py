@@ -27,7 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from service.db.repositories import ClipRepository
 from service.deps import BlobsDep, SessionDep, require_api_key
-from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.inputs import AsciiFloat, AsciiInt, parse_ascii_float, parse_ascii_int, shown
 from service.routes._forms import multipart_body, read_form
 from service.services.clips import prepare_upload
@@ -118,10 +118,21 @@ def skeleton_frames(
     ------
     kinemetric.errors.MotionParseError
         When the file does not parse (the HTTP layer answers 422 with the message).
+    PayloadTooLarge
+        When reading the motion runs out of memory (413).
     """
     from kinemetric.pipeline import canonical_positions
 
-    canonical = canonical_positions(data, format=format, skeleton=skeleton, name=name, fps=fps)
+    out_of_memory = False
+    try:
+        canonical = canonical_positions(data, format=format, skeleton=skeleton, name=name, fps=fps)
+    except MemoryError:
+        out_of_memory = True  # answered below, once the failed attempt's arrays are freed
+    if out_of_memory:
+        raise PayloadTooLarge(
+            f"{name or 'the clip'}: reading the motion of this {len(data):,}-byte {format} file "
+            "ran out of memory on the server; send a shorter clip"
+        )
     positions = canonical.positions  # (n_frames, 15, 3); a slower clip keeps its own rate
     fps = float(canonical.fps)
     n_frames = int(positions.shape[0])

@@ -13,13 +13,19 @@ import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.repositories import ClipRepository
-from service.errors import Conflict, NotFound, UnprocessableEntity
+from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.index import IndexSnapshot, SearchIndex, row_problem
 from service.inputs import has_control_characters, parse_ascii_int, shown
 from service.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.services.clips import ClipUpload
 
-__all__ = ["effective_metric", "search_by_clip", "search_by_upload", "parse_search_form"]
+__all__ = [
+    "effective_metric",
+    "out_of_memory_message",
+    "parse_search_form",
+    "search_by_clip",
+    "search_by_upload",
+]
 
 
 def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
@@ -123,6 +129,14 @@ def parse_search_form(
     return k_value, metric_value, label_value
 
 
+def out_of_memory_message(upload: ClipUpload) -> str:
+    """Return the 413 message for an uploaded clip whose features ran out of memory."""
+    return (
+        f"{upload.name}: computing the features of this {len(upload.data):,}-byte "
+        f"{upload.format} file ran out of memory on the server; send a shorter clip"
+    )
+
+
 def search_by_upload(
     index: SearchIndex, upload: ClipUpload, *, k: int, metric: str, label: str | None
 ) -> SearchOut:
@@ -134,12 +148,20 @@ def search_by_upload(
         When the file cannot be parsed (mapped to 422 with the parser's message).
     UnprocessableEntity
         When the query's vector is not finite or beyond float32 (it could not be ranked).
+    PayloadTooLarge
+        When computing its features runs out of memory.
     """
     from kinemetric.pipeline import extract_features
 
-    features = extract_features(
-        upload.data, format=upload.format, skeleton=upload.skeleton, name=upload.name
-    )
+    out_of_memory = False
+    try:
+        features = extract_features(
+            upload.data, format=upload.format, skeleton=upload.skeleton, name=upload.name
+        )
+    except MemoryError:
+        out_of_memory = True  # answered below, once the failed attempt's arrays are freed
+    if out_of_memory:
+        raise PayloadTooLarge(out_of_memory_message(upload))
     snapshot = index.current()
     used = effective_metric(snapshot, metric)
     with np.errstate(over="ignore", invalid="ignore"):  # checked just below

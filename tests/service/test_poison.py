@@ -188,3 +188,20 @@ def test_a_clip_reingested_meanwhile_is_not_failed(app, client, ready_clips, mon
     monkeypatch.setattr(service.index.SearchIndex, "_settle_left_out", settle)
     r = client.post("/v1/search", json={"clip_id": ids[0], "k": 50})
     assert bad_id in {h["clip_id"] for h in r.json()["results"]}
+
+
+def test_running_out_of_memory_on_the_upload_routes_is_413(client, ready_clips, monkeypatch):
+    """Issue 10 item 2: /v1/search/upload answered 500 after 35 s on a MemoryError."""
+    import kinemetric.pipeline
+
+    def too_big(*args, **kwargs):
+        raise MemoryError("Unable to allocate 5.02 GiB for an array")
+
+    monkeypatch.setattr(kinemetric.pipeline, "extract_features", too_big)
+    monkeypatch.setattr(kinemetric.pipeline, "canonical_positions", too_big)
+    query = synth_bvh(seed=5).encode()
+    r = _search_upload(client, query)
+    assert r.status_code == 413 and "ran out of memory" in r.json()["detail"], r.text
+    files = {"file": ("query.bvh", query, "application/octet-stream")}
+    r = client.post("/v1/skeleton", files=files)
+    assert r.status_code == 413 and "ran out of memory" in r.json()["detail"], r.text

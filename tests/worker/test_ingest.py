@@ -243,3 +243,18 @@ def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
     with session_factory() as s:
         assert s.get(ClipFeatures, clip_id) is None  # nothing stored
     assert _catalog(session_factory) == before
+
+
+def test_running_out_of_memory_fails_the_clip_at_once(
+    settings, session_factory, walk_bvh, monkeypatch
+):
+    def too_big(*args, **kwargs):
+        raise MemoryError("Unable to allocate 5.02 GiB for an array with shape (400000, 1683)")
+
+    monkeypatch.setattr(ingest, "extract_features", too_big)
+    clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="bomb")
+    _work(settings, session_factory)
+    clip, job = _clip(session_factory, clip_id), _job(session_factory, job_id)
+    assert (clip.status, job.status, job.attempts) == ("failed", "failed", 1)
+    assert clip.error.startswith("bomb: ran out of memory") and "not retried" in clip.error
+    assert "KINEMETRIC_MAX_FRAMES" in clip.error

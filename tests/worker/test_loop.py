@@ -251,3 +251,21 @@ def test_database_errors_do_not_end_the_loop(settings, clock):
 def test_default_worker_id_names_host_and_process(settings, session_factory):
     worker = Worker(settings, session_factory)
     assert f":{os.getpid()}:" in worker.worker_id
+
+
+def test_running_out_of_memory_fails_at_once_without_a_retry(settings, session_factory, clock):
+    """Issue 10 item 2: a MemoryError was retried 3 times, blocking the worker ~2 minutes."""
+    public_id = _enqueue(session_factory, clock, max_attempts=3)
+    failures = []
+
+    def handle(ctx):
+        raise MemoryError("Unable to allocate 5.02 GiB for an array")
+
+    handler = FunctionHandler(handle, failed=lambda s, job, err, now: failures.append(err))
+    worker = _worker(settings, session_factory, clock, ingest=handler)
+    worker.run_once()
+    assert worker.run_once() is False  # nothing queued for a retry
+    row = _row(session_factory, public_id)
+    assert (row.status, row.attempts) == ("failed", 1)
+    assert row.last_error.startswith("ran out of memory") and "not retried" in row.last_error
+    assert failures == [row.last_error]

@@ -8,7 +8,10 @@ clip twice never duplicates its vectors), the clip ``ready`` with frames, fps, d
 skeleton mapping, and a catalog version bump so API replicas rebuild their index.
 
 A file that does not parse (:class:`~kinemetric.errors.MotionParseError`) is final: the job and
-the clip end ``failed`` with the parser's message, which says where (line, column or frame).
+the clip end ``failed`` with the parser's message, which says where (line, column or frame). So is
+a clip over ``KINEMETRIC_MAX_FRAMES`` (``ClipTooLongError``), one whose extraction runs out of
+memory (never retried: the same file asks for the same memory), and one whose features the search
+index could not hold (:func:`check_storable`).
 """
 
 from __future__ import annotations
@@ -100,12 +103,21 @@ class IngestHandler:
             raise FatalJobError(f"the stored file of clip {name!r} is missing: {exc}") from exc
         if fmt == "amc" and skeleton is None:
             raise FatalJobError(f"{name}: an AMC clip needs its ASF skeleton, and none was stored")
+        out_of_memory = False
         try:
             features = extract_features(
                 data, format=fmt, skeleton=skeleton, name=name, config=FEATURE_CONFIG
             )
-        except MotionParseError as exc:
+        except MotionParseError as exc:  # ClipTooLongError too: over KINEMETRIC_MAX_FRAMES
             raise FatalJobError(str(exc)) from exc
+        except MemoryError:
+            out_of_memory = True  # raised below, once the failed attempt's arrays are freed
+        if out_of_memory:
+            raise FatalJobError(
+                f"{name}: ran out of memory computing the features of this "
+                f"{len(data):,}-byte {fmt} file; it is not retried (send a shorter clip, or "
+                f"lower KINEMETRIC_MAX_FRAMES, now {ctx.settings.max_frames:,})"
+            )
         check_storable(features, name)
         ctx.check_interrupted()
         return _writer(clip_id, features)
