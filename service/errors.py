@@ -15,7 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from kinemetric.errors import FormatError, MotionParseError
+from kinemetric.errors import ClipTooLongError, FormatError, MotionParseError
 from service.inputs import MAX_DETAIL_CHARS, shorten, shown
 
 __all__ = [
@@ -85,7 +85,12 @@ class Conflict(ServiceError):
 
 
 class PayloadTooLarge(ServiceError):
-    """413: an upload over ``max_upload_bytes``, or a zip over its entry or size limits."""
+    """413: an upload, zip or clip too large for the server.
+
+    An upload over ``max_upload_bytes``, a zip over its entry or size limits, or a clip whose
+    features ran out of memory. A clip over ``max_frames`` is the library's
+    :class:`~kinemetric.errors.ClipTooLongError`, also answered 413.
+    """
 
     status_code = 413
 
@@ -159,6 +164,11 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(FormatError)
     async def _format_error(request: Request, exc: FormatError) -> JSONResponse:
         return _json(415, str(exc))
+
+    @app.exception_handler(ClipTooLongError)
+    async def _too_long(request: Request, exc: ClipTooLongError) -> JSONResponse:
+        # More frames than KINEMETRIC_MAX_FRAMES: the message names the limit and the clip's.
+        return _json(413, f"{exc} (KINEMETRIC_MAX_FRAMES)")
 
     @app.exception_handler(MotionParseError)
     async def _parse_error(request: Request, exc: MotionParseError) -> JSONResponse:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
-from service.deps import IndexDep, SessionFactoryDep
+from service.deps import IndexDep, SessionFactoryDep, SettingsDep
 from service.routes._forms import multipart_body, read_form
 from service.schemas import SearchIn, SearchOut
 from service.services import clips, search
@@ -52,12 +52,15 @@ _SEARCH_UPLOAD_BODY = multipart_body(
     summary="Search by an uploaded file",
     openapi_extra=_SEARCH_UPLOAD_BODY,
     responses={
-        413: {"description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES."},
+        413: {
+            "description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES, more frames than "
+            "KINEMETRIC_MAX_FRAMES, or more memory than the server gives one request."
+        },
         415: {"description": "Not a recognised motion format."},
         422: {"description": "The file does not parse (the parser's message), or bad fields."},
     },
 )
-async def search_upload(request: Request, index: IndexDep) -> SearchOut:
+async def search_upload(request: Request, index: IndexDep, settings: SettingsDep) -> SearchOut:
     """Parse and embed the uploaded motion on the fly (it is not stored), then search.
 
     Same answer as `POST /v1/search`, with `"query": {"name": …}`.
@@ -75,6 +78,8 @@ async def search_upload(request: Request, index: IndexDep) -> SearchOut:
 
     def run() -> SearchOut:
         upload = clips.prepare_upload(file, skeleton, label=None, name=name)  # type: ignore[arg-type]
-        return search.search_by_upload(index, upload, k=k, metric=metric, label=label)
+        return search.search_by_upload(
+            index, upload, k=k, metric=metric, label=label, max_frames=settings.max_frames
+        )
 
     return await run_in_threadpool(run)

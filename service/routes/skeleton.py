@@ -24,6 +24,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
+from kinemetric.errors import ClipTooLongError
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from service.db.repositories import ClipRepository
 from service.deps import BlobsDep, SessionDep, require_api_key
@@ -86,6 +87,7 @@ def skeleton_frames(
     fps: float,
     max_frames: int,
     name: str | None = None,
+    max_clip_frames: int | None = None,
 ) -> tuple[np.ndarray, float, float]:
     """Compute the canonical joint positions of a motion file, ready to send.
 
@@ -103,6 +105,9 @@ def skeleton_frames(
         Most frames to return; a longer motion is thinned evenly.
     name : str, optional
         The clip's name, for the parser's messages.
+    max_clip_frames : int, optional
+        Most frames the clip may have after resampling to 30 fps (``KINEMETRIC_MAX_FRAMES``, as
+        for ingestion); None: no cap.
 
     Returns
     -------
@@ -116,12 +121,14 @@ def skeleton_frames(
 
     Raises
     ------
+    kinemetric.errors.ClipTooLongError
+        When the clip has more than ``max_clip_frames`` frames at 30 fps (413, naming the limit).
     kinemetric.errors.MotionParseError
         When the file does not parse (the HTTP layer answers 422 with the message).
     PayloadTooLarge
         When reading the motion runs out of memory (413).
     """
-    from kinemetric.pipeline import canonical_positions
+    from kinemetric.pipeline import canonical_positions, resample_indices
 
     out_of_memory = False
     try:
@@ -132,6 +139,15 @@ def skeleton_frames(
         raise PayloadTooLarge(
             f"{name or 'the clip'}: reading the motion of this {len(data):,}-byte {format} file "
             "ran out of memory on the server; send a shorter clip"
+        )
+    source = canonical.source
+    n_30fps = int(resample_indices(source.n_frames, source.fps, 30.0).size)
+    if max_clip_frames is not None and n_30fps > max_clip_frames:
+        raise ClipTooLongError(
+            f"the clip has {n_30fps} frames after resampling to 30 fps ({source.n_frames} at "
+            f"{source.fps:g} fps); at most {max_clip_frames} are accepted: cut it into shorter "
+            "clips",
+            path=name or "<clip>",
         )
     positions = canonical.positions  # (n_frames, 15, 3); a slower clip keeps its own rate
     fps = float(canonical.fps)
@@ -256,7 +272,13 @@ def read_clip_skeleton(
         data = blobs.read_bytes(sha256)
         skeleton = blobs.read_bytes(skeleton_sha256) if skeleton_sha256 else None
         positions, used_fps, duration_s = skeleton_frames(
-            data, format=fmt, skeleton=skeleton, fps=fps, max_frames=max_frames, name=name
+            data,
+            format=fmt,
+            skeleton=skeleton,
+            fps=fps,
+            max_frames=max_frames,
+            name=name,
+            max_clip_frames=request.app.state.settings.max_frames,
         )
         frames = _Frames(positions, used_fps, duration_s)
         cache.put(key, frames)
@@ -310,7 +332,10 @@ _UPLOAD_BODY = multipart_body(
     "/skeleton",
     openapi_extra=_UPLOAD_BODY,
     responses={
-        413: {"description": "The upload is too large."},
+        413: {
+            "description": "The upload is too large, has more frames than "
+            "KINEMETRIC_MAX_FRAMES, or needs more memory than the server gives one request."
+        },
         415: {"description": "Not a recognised motion format."},
         422: {"description": "Form fields wrong, or the file does not parse."},
     },
@@ -339,5 +364,6 @@ async def read_upload_skeleton(request: Request) -> SkeletonFramesOut:
         fps=fps,
         max_frames=int(max_frames_value),
         name=upload.name,
+        max_clip_frames=request.app.state.settings.max_frames,
     )
     return _answer(_Frames(positions, used_fps, duration_s), clip_id=None, name=upload.name)

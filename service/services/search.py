@@ -138,12 +138,31 @@ def out_of_memory_message(upload: ClipUpload) -> str:
 
 
 def search_by_upload(
-    index: SearchIndex, upload: ClipUpload, *, k: int, metric: str, label: str | None
+    index: SearchIndex,
+    upload: ClipUpload,
+    *,
+    k: int,
+    metric: str,
+    label: str | None,
+    max_frames: int | None = None,
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
+    Parameters
+    ----------
+    index : SearchIndex
+        The replica's index.
+    upload : ClipUpload
+        The query file.
+    k, metric, label
+        As for :func:`search_by_clip`.
+    max_frames : int, optional
+        Most frames after resampling to 30 fps (``KINEMETRIC_MAX_FRAMES``); None: no cap.
+
     Raises
     ------
+    kinemetric.errors.ClipTooLongError
+        When the clip has more than ``max_frames`` frames (mapped to 413 naming the limit).
     kinemetric.errors.MotionParseError
         When the file cannot be parsed (mapped to 422 with the parser's message).
     UnprocessableEntity
@@ -151,12 +170,16 @@ def search_by_upload(
     PayloadTooLarge
         When computing its features runs out of memory.
     """
-    from kinemetric.pipeline import extract_features
+    from kinemetric.pipeline import FeatureConfig, extract_features
 
     out_of_memory = False
     try:
         features = extract_features(
-            upload.data, format=upload.format, skeleton=upload.skeleton, name=upload.name
+            upload.data,
+            format=upload.format,
+            skeleton=upload.skeleton,
+            name=upload.name,
+            config=FeatureConfig(max_frames=max_frames),
         )
     except MemoryError:
         out_of_memory = True  # answered below, once the failed attempt's arrays are freed

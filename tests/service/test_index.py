@@ -210,3 +210,23 @@ def test_finite_rows_keeps_what_float32_distances_can_rank(monkeypatch):
     # Any two kept rows have a finite float32 squared distance.
     a, b = np.float32(4e18) * np.ones(5, np.float32), np.float32(-4e18) * np.ones(5, np.float32)
     assert np.isfinite(np.sum((a - b) ** 2, dtype=np.float32))
+
+
+def test_the_lazy_euclidean_index_leaves_out_a_row_it_cannot_hold():
+    ids = _ids(4)
+    vgpd = np.random.default_rng(5).random((4, 8))
+    vgpd[2, 1] = 4.76e43  # a row that slipped past the rebuild's screening
+    snap = IndexSnapshot(
+        catalog_version=1,
+        model=LoadedModel(version=1, components=np.eye(3, 8), feature_scale=np.ones(8)),
+        feature_scale=np.ones(8),
+        learned=ExactIndex().build(ids, vgpd[:, :3] * 0, [None] * 4),
+        euclidean=None,
+        names={i: i for i in ids},
+        labels={i: None for i in ids},
+        load_vgpd=lambda public_ids: vgpd[[ids.index(p) for p in public_ids]],
+    )
+    euclid = snap.euclidean()  # before the fix: ValueError "vectors must be finite"
+    assert euclid.ids.tolist() == [ids[0], ids[1], ids[3]]
+    found, dist = euclid.search(vgpd[0], 3)
+    assert found.tolist()[0] == ids[0] and np.isfinite(dist).all()

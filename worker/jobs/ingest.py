@@ -16,6 +16,7 @@ index could not hold (:func:`check_storable`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -31,6 +32,7 @@ from service.db.models import Clip
 from service.db.queue import Apply, ClaimedJob, begin_write
 from service.db.repositories import CatalogRepository, ClipRepository, JobRepository
 from service.index import row_problem
+from service.settings import Settings
 from worker.jobs import FatalJobError, JobContext, LeaseLost
 
 __all__ = [
@@ -38,6 +40,7 @@ __all__ = [
     "HANDLER",
     "IngestHandler",
     "check_storable",
+    "feature_config",
     "feature_config_version",
 ]
 
@@ -62,6 +65,25 @@ def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
     """
     text = json.dumps(config.to_dict(), sort_keys=True)
     return "fc-" + hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def feature_config(settings: Settings) -> FeatureConfig:
+    """Return the service's feature configuration with the frame cap of ``settings``.
+
+    ``max_frames`` only refuses clips: it never changes the features of a clip it accepts, so
+    :func:`feature_config_version` stays that of :data:`FEATURE_CONFIG`.
+
+    Parameters
+    ----------
+    settings : Settings
+        Gives ``max_frames`` (``KINEMETRIC_MAX_FRAMES``).
+
+    Returns
+    -------
+    FeatureConfig
+        :data:`FEATURE_CONFIG` with ``max_frames=settings.max_frames``.
+    """
+    return dataclasses.replace(FEATURE_CONFIG, max_frames=settings.max_frames)
 
 
 def _clip_for(session: Session, job: ClaimedJob, *, include_deleted: bool = False) -> Clip | None:
@@ -106,7 +128,7 @@ class IngestHandler:
         out_of_memory = False
         try:
             features = extract_features(
-                data, format=fmt, skeleton=skeleton, name=name, config=FEATURE_CONFIG
+                data, format=fmt, skeleton=skeleton, name=name, config=feature_config(ctx.settings)
             )
         except MotionParseError as exc:  # ClipTooLongError too: over KINEMETRIC_MAX_FRAMES
             raise FatalJobError(str(exc)) from exc
