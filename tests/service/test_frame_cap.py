@@ -78,6 +78,7 @@ def test_a_stored_clip_over_the_cap_fails_once_naming_the_limit(client, app, set
     clip = client.get(f"/v1/clips/{too_long['id']}").json()
     assert clip["status"] == "failed"
     assert f"at most {CAP}" in clip["error"] and f"{CAP + 1} frames" in clip["error"]
+    assert clip["error"].endswith("(KINEMETRIC_MAX_FRAMES)")
     with app.state.session_factory() as s:
         internal = ClipRepository(s).get_by_public_id(too_long["id"]).id
         job = s.scalars(sa.select(Job).where(Job.clip_id == internal)).one()

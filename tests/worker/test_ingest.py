@@ -211,6 +211,7 @@ def test_a_job_cancelled_right_after_its_claim_leaves_its_clip_failed_not_proces
         ("vgpd", np.inf, "not finite"),  # 1e160 and above
         ("vgpd", np.nan, "not finite"),
         ("sketch", 1e39, "frame sketch is not finite in float32"),
+        ("vector", 4.76e43, "vector cannot be searched"),  # the descriptor's own vector
     ],
 )
 def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
@@ -223,10 +224,10 @@ def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
 
     def poisoned(*args, **kwargs):
         features = real(*args, **kwargs)
-        if what == "vgpd":
-            vgpd = features.vgpd.copy()
-            vgpd[42] = value
-            return dataclasses.replace(features, vgpd=vgpd)
+        if what in ("vgpd", "vector"):
+            vector = getattr(features, what).copy()
+            vector[42] = value
+            return dataclasses.replace(features, **{what: vector})
         sketch = features.sketch.astype(np.float64)
         sketch[-1, 42] = value
         return dataclasses.replace(features, sketch=sketch)
@@ -238,7 +239,7 @@ def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
     clip, job = _clip(session_factory, clip_id), _job(session_factory, job_id)
     assert clip.status == "failed" and job.status == "failed" and job.attempts == 1
     assert clip.error.startswith("walk_bad: ") and message in clip.error, clip.error
-    if what == "vgpd":
+    if what != "sketch":
         assert "feature 42" in clip.error
     with session_factory() as s:
         assert s.get(ClipFeatures, clip_id) is None  # nothing stored

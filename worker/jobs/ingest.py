@@ -25,7 +25,7 @@ from datetime import datetime
 import numpy as np
 from sqlalchemy.orm import Session
 
-from kinemetric.errors import MotionParseError
+from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
 from service.blobstore import BlobNotFound
 from service.db.models import Clip
@@ -130,7 +130,9 @@ class IngestHandler:
             features = extract_features(
                 data, format=fmt, skeleton=skeleton, name=name, config=feature_config(ctx.settings)
             )
-        except MotionParseError as exc:  # ClipTooLongError too: over KINEMETRIC_MAX_FRAMES
+        except ClipTooLongError as exc:
+            raise FatalJobError(f"{exc} (KINEMETRIC_MAX_FRAMES)") from exc
+        except MotionParseError as exc:
             raise FatalJobError(str(exc)) from exc
         except MemoryError:
             out_of_memory = True  # raised below, once the failed attempt's arrays are freed
@@ -170,12 +172,16 @@ def check_storable(features: ClipFeatures, name: str) -> None:
     FatalJobError
         Naming the vector and the first bad value.
     """
-    problem = row_problem(features.vgpd)
-    if problem is not None:
-        raise FatalJobError(
-            f"{name}: the clip's VGPD cannot be searched: {problem}; the file most likely "
-            "holds an absurd coordinate or offset"
-        )
+    for what, vector in (
+        ("VGPD", features.vgpd),
+        (f"{features.descriptor} vector", features.vector),
+    ):
+        problem = row_problem(vector)
+        if problem is not None:
+            raise FatalJobError(
+                f"{name}: the clip's {what} cannot be searched: {problem}; the file most likely "
+                "holds an absurd coordinate or offset"
+            )
     with np.errstate(over="ignore", invalid="ignore"):
         sketch = np.asarray(features.sketch, dtype=np.float32)
     if not np.isfinite(sketch).all():
