@@ -3,11 +3,12 @@
 Run ``.venv/bin/python -m bench.memory`` (``--help`` for options). Every case runs in its own
 subprocess whose address space is capped (``--cap-gib``, default 1.25), so a regression is a
 quick ``MemoryError`` instead of a machine swapping. The figure is that process's peak resident set
-(``resource.getrusage(RUSAGE_SELF).ru_maxrss``: interpreter, libraries and the file included);
-the RSS before the work is reported beside it. ``extract`` runs
-:func:`kinemetric.pipeline.extract_features` with the ingest job's configuration
-(:func:`worker.jobs.ingest.feature_config`, so ``KINEMETRIC_MAX_FRAMES`` applies); ``search``
-posts the file to ``/v1/search/upload`` of an app on a fresh SQLite database, in process.
+(``ru_maxrss`` or ``VmHWM``: interpreter, libraries and the file included); the RSS before the
+work is reported beside it. ``extract`` runs :func:`kinemetric.pipeline.extract_features` with
+the ingest job's configuration (:func:`worker.jobs.ingest.feature_config`, so
+``KINEMETRIC_MAX_FRAMES`` applies) in a child process; ``search`` starts the API (uvicorn, a
+fresh SQLite database) as a child and posts the file to ``/v1/search/upload`` from the parent,
+so the figure is the server's alone, as in production.
 
 The cases are crafted within the default upload limit (64 MiB), after issue 10 item 2 (a 200 KB
 file peaked at 2.7 GB RSS, an 802 KB one asked for 5 GiB):
@@ -27,6 +28,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -36,45 +38,46 @@ DEFAULT_CAP_GIB = 1.25
 
 _SCRIPT = r"""
 import json, resource, sys, time
-cap, mode, path, workdir = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+cap, path = int(sys.argv[1]), sys.argv[2]
 resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 from pathlib import Path
 from kinemetric.errors import MotionParseError
+from kinemetric.pipeline import extract_features
 from service.settings import Settings
+from worker.jobs.ingest import feature_config
 data = Path(path).read_bytes()
-settings = Settings(
-    database_url=f"sqlite:///{workdir}/kinemetric.db", data_dir=Path(workdir) / "data",
-    embedded_worker=False, env="test", admin_token="memory-bench-admin-token-0123456789",
-)
+config = feature_config(Settings(_env_file=None))  # the ingest job's, KINEMETRIC_MAX_FRAMES
 out = {}
-if mode == "extract":
-    from kinemetric.pipeline import extract_features
-    from worker.jobs.ingest import feature_config
-    base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    started = time.perf_counter()
-    try:
-        f = extract_features(data, format="bvh", name="bomb", config=feature_config(settings))
-        out["outcome"] = f"ready: {f.n_frames_used} frames"
-    except MotionParseError as exc:
-        out["outcome"] = f"refused: {type(exc).__name__}: {exc}"
-    except MemoryError as exc:
-        out["outcome"] = f"MemoryError: {exc}"
-else:
-    from fastapi.testclient import TestClient
-    from service.app import create_app
-    from service.db.migrate import upgrade
-    upgrade(settings.database_url)
-    with TestClient(create_app(settings)) as client:
-        base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        started = time.perf_counter()
-        r = client.post(
-            "/v1/search/upload", files={"file": ("bomb.bvh", data, "application/octet-stream")}
-        )
-        out["outcome"] = f"{r.status_code}: {r.text[:300]}"
+base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+started = time.perf_counter()
+try:
+    f = extract_features(data, format="bvh", name="bomb", config=config)
+    out["outcome"] = f"ready: {f.n_frames_used} frames"
+except MotionParseError as exc:
+    out["outcome"] = f"refused: {type(exc).__name__}: {exc}"
+except MemoryError as exc:
+    out["outcome"] = f"MemoryError: {exc}"
 out["seconds"] = round(time.perf_counter() - started, 2)
 out["base_mb"] = round(base_mb, 1)
 out["peak_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 print(json.dumps(out))
+"""
+
+_SERVER_SCRIPT = r"""
+import resource, sys
+cap, workdir, port = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+from pathlib import Path
+import uvicorn
+from service.app import create_app
+from service.db.migrate import upgrade
+from service.settings import Settings
+settings = Settings(
+    database_url=f"sqlite:///{workdir}/kinemetric.db", data_dir=Path(workdir) / "data",
+    embedded_worker=False, env="test", admin_token="memory-bench-admin-token-0123456789",
+)
+upgrade(settings.database_url)
+uvicorn.run(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
 """
 
 _CANONICAL_TREE = (
@@ -170,6 +173,66 @@ CASES: dict[str, tuple[Callable[[], bytes], str]] = {
 """Case name -> (builder of the file, expected start of the extraction outcome)."""
 
 
+def _peak_rss_mb(pid: int) -> float:
+    """Peak resident set of a live process (``VmHWM`` of ``/proc/<pid>/status``), MB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmHWM for process {pid}")
+
+
+def _search_on_a_server(
+    data: bytes, workdir: Path, env: dict[str, str], cap_bytes: int, timeout_s: float
+) -> dict[str, object]:
+    import httpx
+
+    from bench.load import free_port
+
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", _SERVER_SCRIPT, str(cap_bytes), str(workdir), str(port)],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the API server did not start:\n{server.communicate()[1]}")
+            time.sleep(0.2)
+        base_mb = _peak_rss_mb(server.pid)
+        started = time.perf_counter()
+        r = httpx.post(
+            f"{url}/v1/search/upload",
+            files={"file": ("bomb.bvh", data, "application/octet-stream")},
+            timeout=timeout_s,
+        )
+        seconds = time.perf_counter() - started
+        peak_mb = _peak_rss_mb(server.pid)
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+    return {
+        "outcome": f"{r.status_code}: {r.text[:300]}",
+        "seconds": round(seconds, 2),
+        "base_mb": round(base_mb, 1),
+        "peak_mb": round(peak_mb, 1),
+    }
+
+
 def measure(
     mode: str,
     data: bytes,
@@ -180,6 +243,10 @@ def measure(
 ) -> dict[str, object]:
     """Run one extraction (``"extract"``) or search-by-upload (``"search"``) in a subprocess.
 
+    ``extract`` runs in a child of its own; ``search`` starts an API server (uvicorn, SQLite) as
+    a child, posts the file to it from this process (so the client's copies of the body are not
+    counted), and reads the server's peak RSS (``VmHWM``) before and after the request.
+
     Parameters
     ----------
     mode : {"extract", "search"}
@@ -189,9 +256,9 @@ def measure(
     workdir : Path
         Folder for the file, and the database of ``search``.
     cap_bytes : int
-        Address-space cap of the subprocess (``RLIMIT_AS``).
+        Address-space cap of the child (``RLIMIT_AS``).
     timeout_s : float
-        Seconds before the subprocess is killed.
+        Seconds before the work is given up.
 
     Returns
     -------
@@ -200,11 +267,13 @@ def measure(
         and body), ``seconds``, ``base_mb`` (RSS before the work) and ``peak_mb``.
     """
     workdir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    if mode == "search":
+        return _search_on_a_server(data, workdir, env, cap_bytes, timeout_s)
     path = workdir / "clip.bvh"
     path.write_bytes(data)
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     proc = subprocess.run(
-        [sys.executable, "-c", _SCRIPT, str(cap_bytes), mode, str(path), str(workdir)],
+        [sys.executable, "-c", _SCRIPT, str(cap_bytes), str(path)],
         capture_output=True,
         text=True,
         timeout=timeout_s,
@@ -213,7 +282,7 @@ def measure(
         check=False,
     )
     if proc.returncode != 0:
-        raise RuntimeError(f"the {mode} subprocess failed:\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"the extraction subprocess failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
