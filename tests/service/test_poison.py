@@ -76,7 +76,7 @@ def test_a_bvh_with_an_absurd_root_coordinate_fails_and_search_still_answers(
     clip = client.get(f"/v1/clips/{bad_id}").json()
     assert clip["status"] == "failed"
     assert clip["error"].startswith("poisoned") and re.search(
-        r"finite|float32|range|absurd", clip["error"]
+        r"finite|float32|range|absurd|magnitude", clip["error"]
     ), clip["error"]
     query = synth_bvh(seed=5).encode()
     _assert_everyone_else_is_served(client, good_ids, bad_id, query)
@@ -86,7 +86,7 @@ def test_a_bvh_with_an_absurd_root_coordinate_fails_and_search_still_answers(
     # The poisoned file as a query is refused with a reason, not a 500.
     r = _search_upload(client, poisoned.encode())
     assert r.status_code == 422, r.text
-    assert re.search(r"finite|float32|range|absurd", r.json()["detail"])
+    assert re.search(r"finite|float32|range|absurd|magnitude", r.json()["detail"])
     r = client.post("/v1/search", json={"clip_id": bad_id})
     assert r.status_code == 409 and "failed" in r.json()["detail"]
 
