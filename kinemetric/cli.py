@@ -22,6 +22,7 @@ _LIBRARY_COMMANDS: tuple[str, ...] = (
     "kinemetric.commands.inspect:register",
     "kinemetric.commands.features:register",
     "kinemetric.commands.evaluate:register",
+    "kinemetric.commands.remote:register",
 )
 
 

@@ -11,18 +11,29 @@ server already holds (same SHA-256) are skipped.
 from __future__ import annotations
 
 import argparse
-import csv
-import hashlib
 import logging
 import sys
-import time
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from kinemetric.client import (
+    MOTION_EXTENSIONS,
+    Client,
+    ClientError,
+    ImportItem,
+    ImportSummary,
+    collect_items,
+)
+from kinemetric.commands.remote import (
+    add_connection_args,
+    follow_job,
+    report_training,
+    resolve_admin_token,
+)
+
 __all__ = [
+    "MOTION_EXTENSIONS",
     "ImportItem",
     "ImportSummary",
     "collect_items",
@@ -34,10 +45,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-MOTION_EXTENSIONS = (".bvh", ".amc", ".c3d", ".npz", ".json")
-_RETRY_STATUSES = {429, 502, 503, 504}
-_ATTEMPTS = 4
 
 
 def _out(text: str = "", *, err: bool = False) -> None:
@@ -160,12 +167,11 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
         ".asf whose name begins the AMC's, as HDM_bd.asf for HDM_bd_*.amc) or a CSV "
         "manifest with columns path, label and skeleton (paths relative to the manifest). "
         "Clips the server already holds (same SHA-256) are skipped, so an interrupted import "
-        "can simply be run again.",
+        "can simply be run again. The server is checked first (GET /healthz), and the import "
+        "stops after a few files in a row find it unreachable.",
     )
     parser.add_argument("source", type=Path, metavar="DIR|MANIFEST")
-    parser.add_argument("--url", required=True, help="server base URL, e.g. http://127.0.0.1:8000")
-    parser.add_argument("--api-key", help="X-API-Key, when the server requires one")
-    parser.add_argument("--token", help="admin token; needed with --retrain")
+    add_connection_args(parser, admin=True)
     parser.add_argument("--label", help="label every clip (a folder import has no labels)")
     parser.add_argument(
         "--label-from-folder",
@@ -174,217 +180,24 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--jobs", type=int, default=4, help="parallel uploads (default 4)")
     parser.add_argument(
-        "--wait", action="store_true", help="wait until the server has ingested every clip"
+        "--wait",
+        action="store_true",
+        help="wait until the server has ingested every clip (and, with --retrain, trained)",
     )
     parser.add_argument(
-        "--retrain", action="store_true", help="queue a training job afterwards (needs --token)"
+        "--retrain",
+        action="store_true",
+        help="queue a training job afterwards (admin token: --token, $KINEMETRIC_ADMIN_TOKEN "
+        "or the server's admin_token file)",
     )
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
+    parser.add_argument(
+        "--max-connection-errors",
+        type=int,
+        default=3,
+        help="stop after this many files in a row find the server unreachable (default 3)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.set_defaults(func=main_import)
-
-
-@dataclass(frozen=True)
-class ImportItem:
-    """One clip to upload: its file, optional ASF skeleton and label."""
-
-    path: Path
-    label: str | None = None
-    skeleton: Path | None = None
-
-
-@dataclass
-class ImportSummary:
-    """What an import did.
-
-    Attributes
-    ----------
-    uploaded, skipped, relabeled : int
-        New clips, clips the server already had, and existing clips whose label was updated.
-    failed : list of (str, str)
-        ``(file, reason)`` per failure.
-    clip_ids : list of str
-        Ids of every clip uploaded or found.
-    ingest_failed : list of (str, str)
-        With ``--wait``: ``(clip id, error)`` of clips whose ingestion failed.
-    """
-
-    uploaded: int = 0
-    skipped: int = 0
-    relabeled: int = 0
-    failed: list[tuple[str, str]] = field(default_factory=list)
-    clip_ids: list[str] = field(default_factory=list)
-    ingest_failed: list[tuple[str, str]] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        """Whether nothing failed."""
-        return not self.failed and not self.ingest_failed
-
-
-def _folder_skeleton(path: Path, all_asf: Sequence[Path]) -> Path | None:
-    """Find the ASF of an AMC: the only one in its folder, else the one whose name starts it.
-
-    The second rule covers the HDM05 layout, where ``HDM_bd_kick…amc`` takes
-    ``asf/HDM_bd.asf``; the longest matching name wins.
-    """
-    here = [p for p in all_asf if p.parent == path.parent]
-    if len(here) == 1:
-        return here[0]
-    stem = path.stem.lower()
-    matches = [p for p in all_asf if stem.startswith(p.stem.lower())]
-    if not matches:
-        return None
-    return max(matches, key=lambda p: (len(p.stem), str(p)))
-
-
-def collect_items(
-    source: Path, *, label: str | None = None, label_from_folder: bool = False
-) -> list[ImportItem]:
-    """List the clips of a folder or a manifest.
-
-    Parameters
-    ----------
-    source : Path
-        A folder, or a CSV manifest with a ``path`` column (and optional ``label``,
-        ``skeleton``).
-    label : str, optional
-        Label for every clip (overrides the manifest's).
-    label_from_folder : bool
-        Folder import: label each clip with its parent folder's name.
-
-    Returns
-    -------
-    list of ImportItem
-        In a stable order (manifest order, or sorted paths).
-
-    Raises
-    ------
-    ValueError
-        When the source does not exist or the manifest lacks a ``path`` column.
-    """
-    if source.is_dir():
-        files = sorted(p for p in source.rglob("*") if p.is_file() and not p.name.startswith("."))
-        all_asf = [p for p in files if p.suffix.lower() == ".asf"]
-        items = []
-        for path in files:
-            if path.suffix.lower() not in MOTION_EXTENSIONS:
-                continue
-            amc = path.suffix.lower() == ".amc"
-            skeleton = _folder_skeleton(path, all_asf) if amc else None
-            lab = label or (path.parent.name if label_from_folder else None)
-            items.append(ImportItem(path=path, label=lab, skeleton=skeleton))
-        return items
-    if not source.is_file():
-        raise ValueError(f"{source} is neither a folder nor a manifest file")
-    with source.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not reader.fieldnames or "path" not in reader.fieldnames:
-            raise ValueError(f"{source}: a manifest needs a 'path' column")
-        rows = list(reader)
-    base = source.parent
-    items = []
-    for row in rows:
-        skel = (row.get("skeleton") or "").strip()
-        lab = label or (row.get("label") or "").strip() or None
-        items.append(
-            ImportItem(path=base / row["path"], label=lab, skeleton=base / skel if skel else None)
-        )
-    return items
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _detail(response: Any) -> str:
-    try:
-        detail = response.json().get("detail")
-    except ValueError:
-        detail = None
-    return f"HTTP {response.status_code}: {detail or response.text[:200]}"
-
-
-def _request(client: Any, method: str, url: str, **kwargs: Any) -> Any:
-    """Send with retries on connection errors and 429/502/503/504 (exponential backoff)."""
-    import httpx
-
-    for attempt in range(1, _ATTEMPTS + 1):
-        try:
-            response = client.request(method, url, **kwargs)
-        except httpx.TransportError:
-            if attempt == _ATTEMPTS:
-                raise
-        else:
-            if response.status_code not in _RETRY_STATUSES or attempt == _ATTEMPTS:
-                return response
-        time.sleep(0.5 * 2 ** (attempt - 1))
-    raise AssertionError("unreachable")  # pragma: no cover
-
-
-def _import_one(client: Any, item: ImportItem) -> tuple[str, str | None, bool]:
-    """Upload one item unless the server has it; return (outcome, clip id, relabeled)."""
-    sha = _sha256(item.path)
-    found = _request(client, "GET", "/v1/clips", params={"sha256": sha})
-    if found.status_code != 200:
-        raise RuntimeError(_detail(found))
-    existing = found.json()["items"]
-    if existing:
-        clip = existing[0]
-        if item.label is not None and clip.get("label") != item.label:
-            patched = _request(
-                client, "PATCH", f"/v1/clips/{clip['id']}", json={"label": item.label}
-            )
-            if patched.status_code != 200:
-                raise RuntimeError(_detail(patched))
-            return "skipped", clip["id"], True
-        return "skipped", clip["id"], False
-    files: dict[str, tuple[str, bytes, str]] = {
-        "file": (item.path.name, item.path.read_bytes(), "application/octet-stream")
-    }
-    if item.skeleton is not None:
-        files["skeleton"] = (
-            item.skeleton.name,
-            item.skeleton.read_bytes(),
-            "application/octet-stream",
-        )
-    data = {"label": item.label} if item.label else {}
-    response = _request(client, "POST", "/v1/clips", files=files, data=data)
-    if response.status_code not in (200, 202):
-        raise RuntimeError(_detail(response))
-    body = response.json()
-    if "items" in body:  # a zip: several clips
-        return ("uploaded" if response.status_code == 202 else "skipped"), None, False
-    return ("uploaded" if response.status_code == 202 else "skipped"), body["id"], False
-
-
-def _wait_for_ingest(client: Any, clip_ids: Sequence[str], summary: ImportSummary) -> None:
-    from tqdm import tqdm
-
-    pending = list(clip_ids)
-    with tqdm(total=len(pending), desc="ingesting", unit="clip") as bar:
-        while pending:
-            still = []
-            for cid in pending:
-                response = _request(client, "GET", f"/v1/clips/{cid}")
-                if response.status_code != 200:
-                    summary.ingest_failed.append((cid, _detail(response)))
-                    bar.update(1)
-                    continue
-                clip = response.json()
-                if clip["status"] == "ready":
-                    bar.update(1)
-                elif clip["status"] == "failed":
-                    summary.ingest_failed.append((f"{cid} ({clip['name']})", clip["error"] or ""))
-                    bar.update(1)
-                else:
-                    still.append(cid)
-            pending = still
-            if pending:
-                time.sleep(0.5)
 
 
 def import_items(
@@ -398,8 +211,11 @@ def import_items(
     timeout_s: float = 120.0,
     progress: bool = True,
     client: Any = None,
+    max_connection_errors: int = 3,
 ) -> ImportSummary:
     """Upload items to a server, skipping what it already holds.
+
+    A thin wrapper of :meth:`kinemetric.client.Client.import_items` with tqdm progress bars.
 
     Parameters
     ----------
@@ -418,58 +234,61 @@ def import_items(
     progress : bool
         Show tqdm progress bars (on stderr).
     client : httpx.Client, optional
-        A client to use instead of one built from ``url`` and the credentials (tests pass a
-        ``TestClient``).
+        A transport to use instead of one built from ``url`` (tests pass a ``TestClient``).
+    max_connection_errors : int
+        Consecutive unreachable-server failures that stop the import.
 
     Returns
     -------
     ImportSummary
         Counts and failures.
     """
-    import httpx
     from tqdm import tqdm
 
-    headers = {}
-    if api_key:
-        headers["X-API-Key"] = api_key
-    if token:
-        headers["Authorization"] = f"Bearer {token}"
     items = list(items)
-    summary = ImportSummary()
-    if client is None:
-        client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
-    with client:
-        with (
-            ThreadPoolExecutor(max_workers=max(1, jobs)) as pool,
-            tqdm(total=len(items), desc="uploading", unit="clip", disable=not progress) as bar,
-        ):
-            futures = {pool.submit(_import_one, client, item): item for item in items}
-            for future in as_completed(futures):
-                item = futures[future]
-                try:
-                    outcome, clip_id, relabeled = future.result()
-                except (OSError, RuntimeError, httpx.HTTPError) as exc:
-                    summary.failed.append((str(item.path), str(exc) or type(exc).__name__))
-                else:
-                    if outcome == "uploaded":
-                        summary.uploaded += 1
-                    else:
-                        summary.skipped += 1
-                    summary.relabeled += int(relabeled)
-                    if clip_id is not None:
-                        summary.clip_ids.append(clip_id)
-                bar.update(1)
-        if wait and summary.clip_ids:
-            _wait_for_ingest(client, summary.clip_ids, summary)
+    with Client(url, api_key=api_key, admin_token=token, timeout_s=timeout_s, http=client) as km:
+        with tqdm(total=len(items), desc="uploading", unit="clip", disable=not progress) as bar:
+            summary = km.import_items(
+                items,
+                jobs=jobs,
+                max_connection_errors=max_connection_errors,
+                progress=lambda _item, _outcome: bar.update(1),
+            )
+        if wait and summary.clip_ids and summary.aborted is None:
+            _wait_for_ingest(km, summary, progress=progress)
     return summary
 
 
-def main_import(args: argparse.Namespace) -> int:
-    """Run ``kinemetric import``; return 0 when every clip made it, 1 otherwise."""
-    import httpx
+def _wait_for_ingest(km: Client, summary: ImportSummary, *, progress: bool) -> None:
+    from tqdm import tqdm
 
-    if args.retrain and not args.token:
-        _out("kinemetric import: --retrain needs --token (the admin token)", err=True)
+    with tqdm(
+        total=len(set(summary.clip_ids)), desc="ingesting", unit="clip", disable=not progress
+    ) as bar:
+
+        def show(done: int, _total: int) -> None:
+            bar.n = done
+            bar.refresh()
+
+        final = km.wait_for_clips(summary.clip_ids, progress=show)
+    for cid, clip in final.items():
+        if clip["status"] == "failed":
+            summary.ingest_failed.append((f"{cid} ({clip['name']})", clip.get("error") or ""))
+
+
+def main_import(args: argparse.Namespace) -> int:
+    """Run ``kinemetric import``; return 0 when every clip made it, 1 otherwise, 2 on bad use.
+
+    The server is checked first (``GET /healthz``): nothing answering, or something that is not
+    a Kinemetric server (a 404), is one message and exit 2 before any file is read.
+    """
+    token = resolve_admin_token(args.token)
+    if args.retrain and not token:
+        _out(
+            "kinemetric import: --retrain needs the admin token: pass --token, set "
+            "KINEMETRIC_ADMIN_TOKEN, or run where the server's data folder is",
+            err=True,
+        )
         return 2
     try:
         items = collect_items(
@@ -481,35 +300,65 @@ def main_import(args: argparse.Namespace) -> int:
     if not items:
         _out(f"kinemetric import: no motion files found in {args.source}", err=True)
         return 2
+    with Client(args.url, api_key=args.api_key, admin_token=token, timeout_s=args.timeout) as km:
+        try:
+            health = km.health()
+        except ClientError as exc:
+            _out(f"kinemetric import: {exc.detail}", err=True)
+            return 2
+        version = health.get("version")
+        _out(f"server {args.url} is up" + (f" (kinemetric {version})" if version else ""))
     summary = import_items(
         items,
         url=args.url,
         api_key=args.api_key,
-        token=args.token,
+        token=token,
         jobs=args.jobs,
         wait=args.wait,
         timeout_s=args.timeout,
+        progress=not args.no_progress,
+        max_connection_errors=args.max_connection_errors,
     )
+    _print_summary(len(items), summary, wait=args.wait)
+    if summary.aborted is not None:
+        return 1
+    if args.retrain:
+        with Client(
+            args.url, api_key=args.api_key, admin_token=token, timeout_s=args.timeout
+        ) as km:
+            try:
+                job = km.retrain()
+            except ClientError as exc:
+                _out(f"retrain refused: {exc}", err=True)
+                return 1
+            _out(f"training queued: job {job['job_id']}, model version {job['model_version']}")
+            if args.wait:
+                try:
+                    ended = follow_job(km, job["job_id"], bar=not args.no_progress)
+                    if report_training(km, ended) != 0:
+                        return 1
+                except (ClientError, TimeoutError) as exc:
+                    _out(f"kinemetric import: while waiting for the training: {exc}", err=True)
+                    return 1
+    return 0 if summary.ok else 1
+
+
+def _print_summary(n_items: int, summary: ImportSummary, *, wait: bool) -> None:
+    """Print the counts, the failures grouped by reason, then each failure."""
     _out(
-        f"{len(items)} files: {summary.uploaded} uploaded, {summary.skipped} already on the "
+        f"{n_items} files: {summary.uploaded} uploaded, {summary.skipped} already on the "
         f"server ({summary.relabeled} relabeled), {len(summary.failed)} failed"
+        + (f", {summary.not_tried} not tried" if summary.not_tried else "")
     )
+    if summary.aborted is not None:
+        _out(f"import stopped: {summary.aborted}", err=True)
+        return
     for path, reason in summary.failed:
         _out(f"  FAILED {path}: {reason}")
-    if args.wait:
+    if summary.failed:
+        counts = ", ".join(f"{n} x {reason}" for reason, n in summary.failure_counts().items())
+        _out(f"failures by reason: {counts}")
+    if wait:
         _out(f"ingestion: {len(summary.ingest_failed)} clips failed")
         for clip, reason in summary.ingest_failed:
             _out(f"  FAILED {clip}: {reason}")
-    if args.retrain:
-        with httpx.Client(base_url=args.url.rstrip("/"), timeout=args.timeout) as client:
-            headers = {"Authorization": f"Bearer {args.token}"}
-            if args.api_key:
-                headers["X-API-Key"] = args.api_key
-            response = client.post("/v1/admin/retrain", json={}, headers=headers)
-        if response.status_code == 202:
-            job = response.json()
-            _out(f"training queued: job {job['job_id']}, model version {job['model_version']}")
-        else:
-            _out(f"retrain refused: {_detail(response)}", err=True)
-            return 1
-    return 0 if summary.ok else 1

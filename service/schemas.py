@@ -20,6 +20,7 @@ __all__ = [
     "ClipPatch",
     "ClipItems",
     "HealthOut",
+    "JobItems",
     "JobOut",
     "MetricName",
     "ModelItems",
@@ -305,10 +306,19 @@ class JobOut(_Out):
     model_version: int | None = Field(default=None, description="The model a train job writes.")
 
 
+class JobItems(_Out):
+    """The newest jobs, newest first."""
+
+    items: list[JobOut]
+
+
 class HealthOut(BaseModel):
     """Liveness."""
 
     status: Literal["ok"] = "ok"
+    version: str | None = Field(
+        default=None, description="The server's package version (`kinemetric` on PyPI terms)."
+    )
 
 
 class ReadyOut(BaseModel):

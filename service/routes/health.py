@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _package_version
+
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
@@ -14,11 +17,16 @@ __all__ = ["router"]
 
 router = APIRouter(tags=["operations"])
 
+try:
+    SERVICE_VERSION: str | None = _package_version("kinemetric")
+except PackageNotFoundError:  # running from a tree that was never installed
+    SERVICE_VERSION = None
+
 
 @router.get("/healthz", summary="Liveness: the process runs")
 def healthz() -> HealthOut:
-    """Answer 200 `{"status": "ok"}` while the process runs; it checks nothing else."""
-    return HealthOut()
+    """Answer 200 `{"status": "ok", "version": "…"}` while the process runs; checks nothing else."""
+    return HealthOut(version=SERVICE_VERSION)
 
 
 @router.get(

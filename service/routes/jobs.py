@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query
 
 from service.deps import SessionDep, require_admin
-from service.schemas import JobOut
-from service.services import jobs, training
+from service.schemas import JobItems, JobOut
+from service.services import job_listing, jobs, training
 
 __all__ = ["router"]
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+
+@router.get("", summary="List the newest jobs")
+def read_jobs(
+    session: SessionDep,
+    kind: Annotated[
+        str | None, Query(description="Only jobs of this kind (`ingest`, `train`).")
+    ] = None,
+    status: Annotated[str | None, Query(description="Only jobs in this status.")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000, description="At most this many.")] = 20,
+) -> JobItems:
+    """Return the newest jobs first, each as `GET /v1/jobs/{id}` answers it."""
+    return JobItems(items=job_listing.list_jobs(session, kind=kind, status=status, limit=limit))
 
 
 @router.get(

@@ -13,7 +13,9 @@ from tests.service.conftest import ADMIN_TOKEN, bvh_bytes, upload
 
 
 def test_healthz(client):
-    assert client.get("/healthz").json() == {"status": "ok"}
+    from importlib.metadata import version
+
+    assert client.get("/healthz").json() == {"status": "ok", "version": version("kinemetric")}
 
 
 def test_readyz_when_migrated(client):

@@ -78,7 +78,7 @@ def test_collect_items_from_a_manifest(library):
         bad = library / "bad.csv"
         bad.write_text("file,label\nx,y\n")
         collect_items(bad)
-    with pytest.raises(ValueError, match="neither a folder nor a manifest"):
+    with pytest.raises(ValueError, match="missing does not exist"):
         collect_items(library / "missing")
 
 
@@ -126,6 +126,7 @@ def test_main_import_exit_codes(tmp_path, capsys):
         ["import", str(empty), "--url", "http://127.0.0.1:9", "--timeout", "0.5"]
     )
     assert isinstance(args, argparse.Namespace)
-    assert main_import(args) == 1  # nothing listens on port 9: the upload fails
-    out = capsys.readouterr().out
-    assert "1 failed" in out and "FAILED" in out
+    assert main_import(args) == 2  # nothing listens on port 9: one message, before any upload
+    captured = capsys.readouterr()
+    assert "cannot reach the Kinemetric server at http://127.0.0.1:9" in captured.err
+    assert "FAILED" not in captured.out

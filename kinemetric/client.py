@@ -1,0 +1,848 @@
+"""A Python client of the Kinemetric HTTP API (docs/API.md), on httpx.
+
+>>> from kinemetric.client import Client
+>>> with Client("http://127.0.0.1:8000", admin_token="…") as km:  # doctest: +SKIP
+...     clip = km.upload("walk_01.bvh", label="walk")
+...     km.wait_for_clips([clip["id"]])
+...     job = km.wait_for_job(km.retrain()["job_id"], progress=print)
+...     hits = km.search(clip["id"], k=5)["results"]
+
+Every call retries on a connection error, a timeout, and the answers that mean "try again"
+(429, 502, 503, 504), with exponential backoff (honouring ``Retry-After``), and raises
+:class:`ClientError` with the HTTP status and the service's ``detail`` otherwise. The API key
+goes with every call; the admin token only with ``/v1/admin/*`` calls.
+
+This module is part of the pure library: it imports httpx, never the service.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TypedDict
+
+import httpx
+
+from kinemetric.errors import KinemetricError
+
+__all__ = [
+    "MOTION_EXTENSIONS",
+    "Client",
+    "ClientError",
+    "ImportItem",
+    "ImportSummary",
+    "ServerUnreachable",
+    "collect_items",
+    "find_skeleton",
+]
+
+MOTION_EXTENSIONS = (".bvh", ".amc", ".c3d", ".npz", ".json")
+"""File extensions a folder import uploads (the server decides the format by content)."""
+
+RETRY_STATUSES = frozenset({429, 502, 503, 504})
+"""Answers retried with backoff: the server is busy, restarting or behind a proxy that is."""
+
+JOB_DONE_STATUSES = frozenset({"done", "failed", "cancelled"})
+"""Job statuses that do not change any more."""
+
+FileArg = str | Path | tuple[str, bytes]
+"""A file to send: a path, or ``(file name, bytes)``."""
+
+Metric = Literal["learned", "euclidean"]
+
+
+class Job(TypedDict, total=False):
+    """A job as ``GET /v1/jobs/{id}`` answers it (docs/API.md, "Models and training")."""
+
+    id: str
+    kind: str
+    status: str
+    attempts: int
+    error: str | None
+    progress: float
+    message: str | None
+    clip_id: str | None
+    model_version: int | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+
+
+class SearchHit(TypedDict):
+    """One result of a search: a stored clip and its distance to the query."""
+
+    clip_id: str
+    distance: float
+    label: str | None
+    name: str
+
+
+class SearchAnswer(TypedDict):
+    """A search answer: the model version and metric it was computed under, and the hits."""
+
+    model_version: int | None
+    metric: str
+    query: dict[str, Any]
+    results: list[SearchHit]
+
+
+class ClientError(KinemetricError):
+    """The server refused a call, or could not be reached.
+
+    Parameters
+    ----------
+    message : str
+        The service's ``detail`` (or what went wrong on the way).
+    status : int, optional
+        The HTTP status; None when no answer came (see :class:`ServerUnreachable`).
+    method, path : str
+        The call, e.g. ``"POST"``, ``"/v1/search"``.
+    """
+
+    def __init__(
+        self, message: str, *, status: int | None = None, method: str = "", path: str = ""
+    ):
+        super().__init__(message)
+        self.detail, self.status, self.method, self.path = message, status, method, path
+
+    def __str__(self) -> str:  # "HTTP 404 on GET /v1/clips/c_x: no clip 'c_x'"
+        where = f" on {self.method} {self.path}" if self.method else ""
+        head = f"HTTP {self.status}" if self.status is not None else "no answer"
+        return f"{head}{where}: {self.detail}"
+
+
+class ServerUnreachable(ClientError):
+    """No answer after every retry: connection refused, DNS failure or timeouts."""
+
+
+@dataclass(frozen=True)
+class ImportItem:
+    """One clip to upload: its file, optional ASF skeleton and label."""
+
+    path: Path
+    label: str | None = None
+    skeleton: Path | None = None
+
+
+@dataclass
+class ImportSummary:
+    """What an import did.
+
+    Attributes
+    ----------
+    uploaded, skipped, relabeled : int
+        New clips, clips the server already had, and existing clips whose label was updated.
+    failed : list of (str, str)
+        ``(file, reason)`` per failure.
+    clip_ids : list of str
+        Ids of every clip uploaded or found.
+    ingest_failed : list of (str, str)
+        After :meth:`Client.wait_for_clips`: ``(clip, error)`` of clips whose ingestion failed.
+    aborted : str or None
+        Why the import stopped before the end (the server became unreachable), or None.
+    not_tried : int
+        Files left unsent because the import stopped.
+    """
+
+    uploaded: int = 0
+    skipped: int = 0
+    relabeled: int = 0
+    failed: list[tuple[str, str]] = field(default_factory=list)
+    clip_ids: list[str] = field(default_factory=list)
+    ingest_failed: list[tuple[str, str]] = field(default_factory=list)
+    aborted: str | None = None
+    not_tried: int = 0
+
+    @property
+    def ok(self) -> bool:
+        """Whether every file made it."""
+        return not self.failed and not self.ingest_failed and self.aborted is None
+
+    def failure_counts(self) -> dict[str, int]:
+        """Count the failures by reason (``"HTTP 415"``, ``"file not found"``…), most first."""
+        counts: dict[str, int] = {}
+        for _, reason in self.failed:
+            key = (
+                reason.split(":", 1)[0]
+                if reason.startswith(("HTTP ", "server unreachable"))
+                else reason
+            )
+            key = key.split(" on ", 1)[0]
+            counts[key] = counts.get(key, 0) + 1
+        return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def find_skeleton(amc: Path, candidates: Sequence[Path]) -> Path | None:
+    """Find the ASF of an AMC: the only one in its folder, else the one whose name starts it.
+
+    The second rule covers the HDM05 layout, where ``HDM_bd_kick…amc`` takes
+    ``asf/HDM_bd.asf``; the longest matching name wins.
+
+    Parameters
+    ----------
+    amc : Path
+        The motion file.
+    candidates : sequence of Path
+        The ASF files to choose from.
+
+    Returns
+    -------
+    Path or None
+        The skeleton, or None when no rule finds one.
+    """
+    here = [p for p in candidates if p.parent == amc.parent]
+    if len(here) == 1:
+        return here[0]
+    stem = amc.stem.lower()
+    matches = [p for p in candidates if stem.startswith(p.stem.lower())]
+    if not matches:
+        return None
+    return max(matches, key=lambda p: (len(p.stem), str(p)))
+
+
+def collect_items(
+    source: Path, *, label: str | None = None, label_from_folder: bool = False
+) -> list[ImportItem]:
+    """List the clips of a folder or a manifest.
+
+    Parameters
+    ----------
+    source : Path
+        A folder (every motion file below it; an AMC takes its ASF by :func:`find_skeleton`),
+        or a CSV manifest with a ``path`` column (and optional ``label``, ``skeleton``; paths
+        relative to the manifest).
+    label : str, optional
+        Label for every clip (overrides the manifest's).
+    label_from_folder : bool
+        Folder import: label each clip with its parent folder's name.
+
+    Returns
+    -------
+    list of ImportItem
+        In a stable order (manifest order, or sorted paths).
+
+    Raises
+    ------
+    ValueError
+        When the source does not exist or the manifest lacks a ``path`` column.
+    """
+    source = Path(source)
+    if source.is_dir():
+        files = sorted(p for p in source.rglob("*") if p.is_file() and not p.name.startswith("."))
+        all_asf = [p for p in files if p.suffix.lower() == ".asf"]
+        items = []
+        for path in files:
+            if path.suffix.lower() not in MOTION_EXTENSIONS:
+                continue
+            amc = path.suffix.lower() == ".amc"
+            skeleton = find_skeleton(path, all_asf) if amc else None
+            lab = label or (path.parent.name if label_from_folder else None)
+            items.append(ImportItem(path=path, label=lab, skeleton=skeleton))
+        return items
+    if not source.exists():
+        raise ValueError(f"{source} does not exist (give a folder of clips or a manifest CSV)")
+    if not source.is_file():
+        raise ValueError(f"{source} is neither a folder nor a manifest file")
+    with source.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        if not reader.fieldnames or "path" not in reader.fieldnames:
+            raise ValueError(f"{source}: a manifest needs a 'path' column")
+        rows = list(reader)
+    base = source.parent
+    items = []
+    for row in rows:
+        skel = (row.get("skeleton") or "").strip()
+        lab = label or (row.get("label") or "").strip() or None
+        items.append(
+            ImportItem(path=base / row["path"], label=lab, skeleton=base / skel if skel else None)
+        )
+    return items
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _file_part(arg: FileArg) -> tuple[str, bytes, str]:
+    if isinstance(arg, tuple):
+        name, data = arg
+        return name, data, "application/octet-stream"
+    path = Path(arg)
+    return path.name, path.read_bytes(), "application/octet-stream"
+
+
+def _detail(response: httpx.Response) -> str:
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    detail = body.get("detail") if isinstance(body, dict) else None
+    if isinstance(detail, str) and detail:
+        return detail
+    if detail is not None:
+        return str(detail)
+    return response.text[:200] or response.reason_phrase or "no detail"
+
+
+class Client:
+    """A client of one Kinemetric server.
+
+    Parameters
+    ----------
+    url : str
+        Server base URL, e.g. ``"http://127.0.0.1:8000"``.
+    api_key : str, optional
+        Sent as ``X-API-Key`` with every call (servers with ``KINEMETRIC_API_KEYS``).
+    admin_token : str, optional
+        Sent as ``Authorization: Bearer …`` with the ``/v1/admin/*`` calls only.
+    timeout_s : float
+        Timeout of each request (connect, read, write), seconds.
+    retries : int
+        Extra attempts after a connection error, a timeout or a 429/502/503/504.
+    backoff_s : float
+        Delay before the first retry, seconds; doubled after each (at most 30 s, or the
+        server's ``Retry-After``).
+    http : httpx.Client, optional
+        The transport to use instead of one built from ``url`` (tests pass FastAPI's
+        ``TestClient``); the caller keeps ownership of it.
+    """
+
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        *,
+        api_key: str | None = None,
+        admin_token: str | None = None,
+        timeout_s: float = 60.0,
+        retries: int = 3,
+        backoff_s: float = 0.5,
+        http: httpx.Client | None = None,
+    ) -> None:
+        if retries < 0:
+            raise ValueError(f"retries={retries} must be >= 0")
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s={timeout_s} must be > 0")
+        self.url = url.rstrip("/")
+        self.api_key = api_key
+        self.admin_token = admin_token
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.backoff_s = backoff_s
+        self._owns_http = http is None
+        self._http = (
+            http if http is not None else httpx.Client(base_url=self.url, timeout=timeout_s)
+        )
+        self._sleep: Callable[[float], None] = time.sleep
+
+    # ------------------------------------------------------------------------------ plumbing
+    def close(self) -> None:
+        """Close the connection pool (when this client made it)."""
+        if self._owns_http:
+            self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _headers(self, path: str) -> dict[str, str]:
+        headers = {}
+        if self.api_key:
+            headers["X-API-Key"] = self.api_key
+        if self.admin_token and path.startswith("/v1/admin/"):
+            headers["Authorization"] = f"Bearer {self.admin_token}"
+        return headers
+
+    def _delay(self, attempt: int, response: httpx.Response | None) -> float:
+        delay = min(self.backoff_s * 2**attempt, 30.0)
+        if response is not None:
+            with contextlib.suppress(ValueError):
+                delay = min(max(delay, float(response.headers.get("Retry-After", 0))), 30.0)
+        return delay
+
+    def request(
+        self,
+        method: str,
+        path: str,
+        *,
+        ok: Iterable[int] = (200,),
+        files: dict[str, FileArg] | None = None,
+        **kwargs: Any,
+    ) -> httpx.Response:
+        """Send one call with retries; return the answer when its status is in ``ok``.
+
+        Parameters
+        ----------
+        method, path : str
+            E.g. ``"GET"``, ``"/v1/clips"``.
+        ok : iterable of int
+            Statuses that are a success.
+        files : dict, optional
+            Multipart file parts (read again on every attempt).
+        **kwargs
+            Passed to :meth:`httpx.Client.request` (``json``, ``data``, ``params``).
+
+        Returns
+        -------
+        httpx.Response
+            The answer.
+
+        Raises
+        ------
+        ServerUnreachable
+            When no answer came after every retry.
+        ClientError
+            When the answer's status is not in ``ok``, with the service's ``detail``.
+        """
+        ok = frozenset(ok)
+        response: httpx.Response | None = None
+        for attempt in range(self.retries + 1):
+            parts = {name: _file_part(arg) for name, arg in files.items()} if files else None
+            try:
+                response = self._http.request(
+                    method,
+                    path,
+                    headers=self._headers(path),
+                    files=parts,
+                    **kwargs,
+                )
+            except httpx.TransportError as exc:
+                if attempt == self.retries:
+                    reason = str(exc) or type(exc).__name__
+                    raise ServerUnreachable(
+                        f"cannot reach the Kinemetric server at {self.url or 'the test client'} "
+                        f"({reason}) after {attempt + 1} attempts; is it running "
+                        "(kinemetric serve), and is the URL right?",
+                        method=method,
+                        path=path,
+                    ) from exc
+                self._sleep(self._delay(attempt, None))
+                continue
+            if response.status_code in RETRY_STATUSES and attempt < self.retries:
+                self._sleep(self._delay(attempt, response))
+                continue
+            break
+        assert response is not None  # the loop either returns, raises or sets it
+        if response.status_code not in ok:
+            raise ClientError(
+                _detail(response), status=response.status_code, method=method, path=path
+            )
+        return response
+
+    def _json(self, method: str, path: str, **kwargs: Any) -> Any:
+        return self.request(method, path, **kwargs).json()
+
+    # ------------------------------------------------------------------------- operations
+    def health(self) -> dict[str, Any]:
+        """Check that a Kinemetric server answers at the URL (``GET /healthz``).
+
+        Returns
+        -------
+        dict
+            ``{"status": "ok", "version": "…"}`` (``version`` from servers that send it).
+
+        Raises
+        ------
+        ServerUnreachable
+            When nothing answers.
+        ClientError
+            When something answers that is not a Kinemetric server (a 404 on ``/healthz``
+            means a wrong URL: another service, or a path prefix that does not belong).
+        """
+        try:
+            body = self._json("GET", "/healthz")
+        except ServerUnreachable:
+            raise
+        except ClientError as exc:
+            raise ClientError(
+                f"{self.url or 'the server'} answered HTTP {exc.status} to GET /healthz: this is "
+                "not a Kinemetric server, or not its base URL (give the URL without /v1 or "
+                "/ui, e.g. http://127.0.0.1:8000)",
+                status=exc.status,
+                method="GET",
+                path="/healthz",
+            ) from exc
+        except ValueError as exc:
+            raise ClientError(
+                f"{self.url} answered GET /healthz with something that is not JSON: this is "
+                "not a Kinemetric server",
+                status=200,
+                method="GET",
+                path="/healthz",
+            ) from exc
+        if not isinstance(body, dict) or body.get("status") != "ok":
+            raise ClientError(
+                f"{self.url} answered GET /healthz with {body!r}, not a Kinemetric health answer",
+                status=200,
+                method="GET",
+                path="/healthz",
+            )
+        return body
+
+    def ready(self) -> dict[str, Any]:
+        """``GET /readyz``: the database answers and its schema is current (else 503, raised)."""
+        return self._json("GET", "/readyz")
+
+    # ------------------------------------------------------------------------------ clips
+    def upload(
+        self,
+        file: FileArg,
+        *,
+        label: str | None = None,
+        skeleton: FileArg | None = None,
+        name: str | None = None,
+    ) -> dict[str, Any]:
+        """Upload one motion file (``POST /v1/clips``).
+
+        Parameters
+        ----------
+        file : path or (name, bytes)
+            BVH, AMC, C3D, joint arrays (NPZ/JSON), or a zip of one ASF and its AMCs.
+        label : str, optional
+            The clip's label.
+        skeleton : path or (name, bytes), optional
+            The ASF of an AMC.
+        name : str, optional
+            The clip's name (default: the file name without its extension).
+
+        Returns
+        -------
+        dict
+            The ``Clip`` (``"duplicate": true`` when the bytes were stored before), or
+            ``{"items": [Clip, …]}`` for a zip.
+        """
+        files: dict[str, FileArg] = {"file": file}
+        if skeleton is not None:
+            files["skeleton"] = skeleton
+        data = {k: v for k, v in (("label", label), ("name", name)) if v}
+        return self._json("POST", "/v1/clips", ok=(200, 202), files=files, data=data)
+
+    def clip(self, clip_id: str) -> dict[str, Any]:
+        """``GET /v1/clips/{id}``: one clip."""
+        return self._json("GET", f"/v1/clips/{clip_id}")
+
+    def find_clip(self, sha256: str) -> dict[str, Any] | None:
+        """Return the clip holding the bytes with this SHA-256 (hex), or None."""
+        items = self._json("GET", "/v1/clips", params={"sha256": sha256})["items"]
+        return items[0] if items else None
+
+    def clips(
+        self, *, label: str | None = None, status: str | None = None, page_size: int = 500
+    ) -> Iterator[dict[str, Any]]:
+        """Every clip, in upload order, following ``next_cursor`` page by page."""
+        params: dict[str, Any] = {"limit": page_size}
+        if label is not None:
+            params["label"] = label
+        if status is not None:
+            params["status"] = status
+        while True:
+            page = self._json("GET", "/v1/clips", params=params)
+            yield from page["items"]
+            if not page.get("next_cursor"):
+                return
+            params["cursor"] = page["next_cursor"]
+
+    def update_clip(self, clip_id: str, **fields: str | None) -> dict[str, Any]:
+        """``PATCH /v1/clips/{id}`` with ``label`` and/or ``name``."""
+        return self._json("PATCH", f"/v1/clips/{clip_id}", json=fields)
+
+    def delete_clip(self, clip_id: str) -> None:
+        """``DELETE /v1/clips/{id}``."""
+        self.request("DELETE", f"/v1/clips/{clip_id}", ok=(204,))
+
+    def wait_for_clips(
+        self,
+        clip_ids: Sequence[str],
+        *,
+        progress: Callable[[int, int], None] | None = None,
+        poll_s: float = 0.5,
+        timeout_s: float | None = None,
+    ) -> dict[str, dict[str, Any]]:
+        """Wait until every clip is ``ready`` or ``failed``.
+
+        Parameters
+        ----------
+        clip_ids : sequence of str
+            The clips.
+        progress : callable (done, total), optional
+            Called whenever more clips have finished.
+        poll_s : float
+            Seconds between polls.
+        timeout_s : float, optional
+            Give up after this many seconds (``TimeoutError``).
+
+        Returns
+        -------
+        dict
+            Clip id to its final ``Clip``.
+        """
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        final: dict[str, dict[str, Any]] = {}
+        pending = list(dict.fromkeys(clip_ids))
+        total = len(pending)
+        while pending:
+            still = []
+            for cid in pending:
+                clip = self.clip(cid)
+                if clip["status"] in ("ready", "failed"):
+                    final[cid] = clip
+                else:
+                    still.append(cid)
+            if progress is not None and len(still) != len(pending):
+                progress(total - len(still), total)
+            pending = still
+            if pending:
+                if deadline is not None and time.monotonic() > deadline:
+                    raise TimeoutError(f"{len(pending)} of {total} clips still not ingested")
+                self._sleep(poll_s)
+        return final
+
+    def import_items(
+        self,
+        items: Iterable[ImportItem],
+        *,
+        jobs: int = 4,
+        max_connection_errors: int = 3,
+        progress: Callable[[ImportItem, str], None] | None = None,
+    ) -> ImportSummary:
+        """Upload clips, skipping (and relabelling) those the server already holds.
+
+        Resumable: a clip whose bytes the server has (same SHA-256) is not sent again, only
+        relabelled when its label differs. Stops early, with ``summary.aborted`` set, after
+        ``max_connection_errors`` consecutive files found the server unreachable.
+
+        Parameters
+        ----------
+        items : iterable of ImportItem
+            From :func:`collect_items`.
+        jobs : int
+            Parallel uploads.
+        max_connection_errors : int
+            Consecutive unreachable-server failures that stop the import.
+        progress : callable (item, outcome), optional
+            Called after each file with ``"uploaded"``, ``"skipped"`` or ``"failed"``.
+
+        Returns
+        -------
+        ImportSummary
+            Counts and failures.
+        """
+        items = list(items)
+        summary = ImportSummary()
+        stop = threading.Event()
+        consecutive = 0
+
+        def one(item: ImportItem) -> tuple[str, str | None, bool] | None:
+            if stop.is_set():
+                return None
+            return self._import_one(item)
+
+        with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+            futures = {pool.submit(one, item): item for item in items}
+            for future in as_completed(futures):
+                item = futures[future]
+                if future.cancelled():  # counted in not_tried below
+                    continue
+                try:
+                    result = future.result()
+                except ServerUnreachable as exc:
+                    consecutive += 1
+                    summary.failed.append((str(item.path), f"server unreachable: {exc.detail}"))
+                    outcome = "failed"
+                    if consecutive >= max_connection_errors and not stop.is_set():
+                        stop.set()
+                        summary.aborted = (
+                            f"stopped after {consecutive} files in a row found the server "
+                            f"unreachable: {exc.detail}"
+                        )
+                        for other in futures:
+                            other.cancel()
+                except (OSError, ClientError) as exc:
+                    consecutive = 0
+                    reason = (
+                        "file not found"
+                        if isinstance(exc, FileNotFoundError)
+                        else str(exc) or type(exc).__name__
+                    )
+                    if isinstance(exc, ClientError):
+                        reason = f"HTTP {exc.status}: {exc.detail}"
+                    summary.failed.append((str(item.path), reason))
+                    outcome = "failed"
+                else:
+                    if result is None:  # skipped because the import stopped
+                        summary.not_tried += 1
+                        continue
+                    consecutive = 0
+                    kind, clip_id, relabeled = result
+                    outcome = kind
+                    if kind == "uploaded":
+                        summary.uploaded += 1
+                    else:
+                        summary.skipped += 1
+                    summary.relabeled += int(relabeled)
+                    if clip_id is not None:
+                        summary.clip_ids.append(clip_id)
+                if progress is not None:
+                    progress(item, outcome)
+            summary.not_tried += sum(1 for f in futures if f.cancelled())
+        return summary
+
+    def _import_one(self, item: ImportItem) -> tuple[str, str | None, bool]:
+        existing = self.find_clip(_sha256(item.path))
+        if existing is not None:
+            if item.label is not None and existing.get("label") != item.label:
+                self.update_clip(existing["id"], label=item.label)
+                return "skipped", existing["id"], True
+            return "skipped", existing["id"], False
+        if item.skeleton is not None and not item.skeleton.is_file():
+            raise FileNotFoundError(f"skeleton {item.skeleton} not found")
+        body = self.upload(item.path, label=item.label, skeleton=item.skeleton)
+        if "items" in body:  # a zip: several clips
+            new = any(not c.get("duplicate") for c in body["items"])
+            return ("uploaded" if new else "skipped"), None, False
+        return ("skipped" if body.get("duplicate") else "uploaded"), body["id"], False
+
+    def import_path(
+        self,
+        source: str | Path,
+        *,
+        label: str | None = None,
+        label_from_folder: bool = False,
+        jobs: int = 4,
+    ) -> ImportSummary:
+        """Import a folder or a manifest CSV (:func:`collect_items`, then :meth:`import_items`)."""
+        items = collect_items(Path(source), label=label, label_from_folder=label_from_folder)
+        return self.import_items(items, jobs=jobs)
+
+    # ----------------------------------------------------------------------------- search
+    def search(
+        self,
+        clip_id: str,
+        *,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        exclude_self: bool = True,
+    ) -> SearchAnswer:
+        """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``)."""
+        body: dict[str, Any] = {"clip_id": clip_id, "k": k, "metric": metric}
+        if label is not None:
+            body["label"] = label
+        if not exclude_self:
+            body["exclude_self"] = False
+        return self._json("POST", "/v1/search", json=body)
+
+    def search_by_file(
+        self,
+        file: FileArg,
+        *,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        skeleton: FileArg | None = None,
+    ) -> SearchAnswer:
+        """Find the ``k`` stored clips nearest to a file not stored (``/v1/search/upload``)."""
+        files: dict[str, FileArg] = {"file": file}
+        if skeleton is not None:
+            files["skeleton"] = skeleton
+        data: dict[str, Any] = {"k": str(k), "metric": metric}
+        if label is not None:
+            data["label"] = label
+        return self._json("POST", "/v1/search/upload", files=files, data=data)
+
+    # ------------------------------------------------------------------ models and jobs
+    def models(self) -> list[dict[str, Any]]:
+        """Every model, newest version first (``GET /v1/models``)."""
+        return self._json("GET", "/v1/models")["items"]
+
+    def active_model(self) -> dict[str, Any] | None:
+        """Return the active model, or None when search is still Euclidean."""
+        try:
+            return self._json("GET", "/v1/models/active")
+        except ClientError as exc:
+            if exc.status == 404:
+                return None
+            raise
+
+    def retrain(
+        self,
+        *,
+        params: dict[str, Any] | None = None,
+        activate: Literal["auto", "always", "never"] = "auto",
+    ) -> dict[str, Any]:
+        """Queue a training job (admin); return ``{"job_id", "model_version"}``."""
+        body: dict[str, Any] = {"activate": activate}
+        if params:
+            body["params"] = params
+        return self._json("POST", "/v1/admin/retrain", ok=(202,), json=body)
+
+    def activate(self, version: int) -> dict[str, Any]:
+        """Make a ready model the active one (admin; for rollback)."""
+        return self._json("POST", f"/v1/admin/models/{version}/activate")
+
+    def job(self, job_id: str) -> Job:
+        """``GET /v1/jobs/{id}``: one job."""
+        return self._json("GET", f"/v1/jobs/{job_id}")
+
+    def jobs(
+        self, *, kind: str | None = None, status: str | None = None, limit: int = 20
+    ) -> list[Job]:
+        """List the newest jobs first (``GET /v1/jobs``), optionally of one kind and status."""
+        params: dict[str, Any] = {"limit": limit}
+        if kind is not None:
+            params["kind"] = kind
+        if status is not None:
+            params["status"] = status
+        return self._json("GET", "/v1/jobs", params=params)["items"]
+
+    def wait_for_job(
+        self,
+        job_id: str,
+        *,
+        progress: Callable[[Job], None] | None = None,
+        poll_s: float = 0.5,
+        timeout_s: float | None = None,
+    ) -> Job:
+        """Poll a job until it ends (``done``, ``failed`` or ``cancelled``).
+
+        Parameters
+        ----------
+        job_id : str
+            The job (``"j_…"``).
+        progress : callable (job), optional
+            Called with every poll's job (``progress`` 0..1 and ``message`` say where it is).
+        poll_s : float
+            Seconds between polls.
+        timeout_s : float, optional
+            Give up after this many seconds (``TimeoutError``; the job goes on).
+
+        Returns
+        -------
+        Job
+            The job as it ended; check ``status`` (a failed job carries ``error``).
+        """
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            job = self.job(job_id)
+            if progress is not None:
+                progress(job)
+            if job["status"] in JOB_DONE_STATUSES:
+                return job
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"job {job_id} still {job['status']} after {timeout_s:g} s "
+                    f"({job.get('message') or 'no message'})"
+                )
+            self._sleep(poll_s)

@@ -1,0 +1,72 @@
+"""Use case behind ``GET /v1/jobs``: the most recent jobs, newest first.
+
+Kept apart from :mod:`service.services.training` (which reads one job) so that the listing
+only adds a module; it reuses :func:`service.services.training.job_out` for the view.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db.models import JOB_KINDS, JOB_STATUSES, Clip, Job, Model
+from service.errors import UnprocessableEntity
+from service.schemas import JobOut
+from service.services.training import job_out
+
+__all__ = ["list_jobs"]
+
+
+def list_jobs(
+    session: Session, *, kind: str | None = None, status: str | None = None, limit: int = 20
+) -> list[JobOut]:
+    """Return the newest jobs, optionally of one kind and status.
+
+    Parameters
+    ----------
+    session : Session
+        A fresh session; the use case opens its own transaction.
+    kind : str, optional
+        Only jobs of this kind (one of ``JOB_KINDS``).
+    status : str, optional
+        Only jobs in this status (one of ``JOB_STATUSES``).
+    limit : int
+        At most this many jobs (the route bounds it to 1..1000).
+
+    Returns
+    -------
+    list of JobOut
+        Newest first (by creation, then id).
+
+    Raises
+    ------
+    UnprocessableEntity
+        When ``kind`` or ``status`` is not one the service knows.
+    """
+    if kind is not None and kind not in JOB_KINDS:
+        raise UnprocessableEntity(f"kind: must be one of {', '.join(JOB_KINDS)}, got {kind!r}")
+    if status is not None and status not in JOB_STATUSES:
+        raise UnprocessableEntity(
+            f"status: must be one of {', '.join(JOB_STATUSES)}, got {status!r}"
+        )
+    with session.begin():
+        query = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
+        if kind is not None:
+            query = query.where(Job.kind == kind)
+        if status is not None:
+            query = query.where(Job.status == status)
+        rows = list(session.scalars(query))
+        clip_ids = {j.clip_id for j in rows if j.clip_id is not None}
+        clips: dict[int, str] = {}
+        if clip_ids:
+            for clip_id, public_id in session.execute(
+                select(Clip.id, Clip.public_id).where(Clip.id.in_(clip_ids))
+            ):
+                clips[clip_id] = public_id
+        train_ids = [j.id for j in rows if j.kind == "train"]
+        models = (
+            {m.job_id: m for m in session.scalars(select(Model).where(Model.job_id.in_(train_ids)))}
+            if train_ids
+            else {}
+        )
+        return [job_out(j, clips.get(j.clip_id), models.get(j.id)) for j in rows]

@@ -1,0 +1,198 @@
+"""``kinemetric.client.Client``: retries, backoff, timeouts, credentials and typed errors.
+
+The transport is an ``httpx.MockTransport`` here (no server); the calls against the real
+service are in ``tests/service/test_client_api.py``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import httpx
+import pytest
+
+from kinemetric.client import (
+    Client,
+    ClientError,
+    ImportItem,
+    ServerUnreachable,
+    collect_items,
+)
+
+
+def _client(handler, **kw) -> Client:
+    http = httpx.Client(base_url="http://km.test", transport=httpx.MockTransport(handler))
+    client = Client("http://km.test", http=http, **kw)
+    client._sleep = lambda s: client.slept.append(s)  # type: ignore[attr-defined]
+    client.slept = []  # type: ignore[attr-defined]
+    return client
+
+
+def test_connection_errors_are_retried_with_backoff_then_raise_server_unreachable():
+    calls = []
+
+    def refuse(request):
+        calls.append(request.url.path)
+        raise httpx.ConnectError("Connection refused", request=request)
+
+    client = _client(refuse, retries=3, backoff_s=0.5)
+    with pytest.raises(ServerUnreachable) as info:
+        client.health()
+    assert len(calls) == 4
+    assert client.slept == [0.5, 1.0, 2.0]
+    assert info.value.status is None
+    assert "cannot reach the Kinemetric server at http://km.test" in str(info.value)
+    assert "Connection refused" in str(info.value)
+
+
+def test_503_is_retried_and_retry_after_is_honoured():
+    answers = [httpx.Response(503, headers={"Retry-After": "3"}, json={"detail": "busy"})] * 2
+    answers.append(httpx.Response(200, json={"items": []}))
+
+    def handler(request):
+        return answers.pop(0)
+
+    client = _client(handler, backoff_s=0.1)
+    assert client.models() == []
+    assert client.slept == [3.0, 3.0]
+
+
+def test_a_503_that_lasts_raises_client_error_with_the_detail():
+    client = _client(lambda r: httpx.Response(503, json={"detail": "schema behind"}), retries=1)
+    with pytest.raises(ClientError) as info:
+        client.ready()
+    assert (info.value.status, info.value.detail) == (503, "schema behind")
+    assert str(info.value) == "HTTP 503 on GET /readyz: schema behind"
+
+
+def test_timeouts_are_retried_as_connection_errors():
+    seen = []
+
+    def slow(request):
+        seen.append(request.extensions["timeout"])
+        raise httpx.ReadTimeout("timed out", request=request)
+
+    client = Client(
+        "http://km.test",
+        timeout_s=1.5,
+        retries=1,
+        http=None,
+    )
+    client._http = httpx.Client(
+        base_url="http://km.test", timeout=1.5, transport=httpx.MockTransport(slow)
+    )
+    client._sleep = lambda s: None
+    with pytest.raises(ServerUnreachable, match="timed out"):
+        client.job("j_x")
+    assert len(seen) == 2 and seen[0]["read"] == 1.5
+
+
+def test_4xx_is_not_retried_and_carries_status_and_detail():
+    calls = []
+
+    def handler(request):
+        calls.append(1)
+        return httpx.Response(404, json={"detail": "no clip 'c_x'"})
+
+    client = _client(handler)
+    with pytest.raises(ClientError) as info:
+        client.search("c_x")
+    assert len(calls) == 1
+    assert (info.value.status, info.value.detail, info.value.path) == (
+        404,
+        "no clip 'c_x'",
+        "/v1/search",
+    )
+
+
+def test_api_key_goes_everywhere_and_the_admin_token_only_to_admin_calls():
+    seen = {}
+
+    def handler(request):
+        seen[request.url.path] = dict(request.headers)
+        if request.url.path == "/v1/admin/retrain":
+            return httpx.Response(202, json={"job_id": "j_1", "model_version": 1})
+        return httpx.Response(200, json={"items": []})
+
+    client = _client(handler, api_key="key-1", admin_token="tok-1")
+    client.models()
+    client.retrain()
+    assert seen["/v1/models"]["x-api-key"] == "key-1"
+    assert "authorization" not in seen["/v1/models"]
+    assert seen["/v1/admin/retrain"]["authorization"] == "Bearer tok-1"
+    assert seen["/v1/admin/retrain"]["x-api-key"] == "key-1"
+
+
+def test_health_on_a_wrong_url_says_it_is_not_a_kinemetric_server():
+    client = _client(lambda r: httpx.Response(404, text="<html>Not Found</html>"))
+    with pytest.raises(ClientError) as info:
+        client.health()
+    assert info.value.status == 404
+    assert "not a Kinemetric server, or not its base URL" in info.value.detail
+
+
+def test_wait_for_job_reports_progress_until_the_job_ends():
+    states = [
+        {"id": "j_1", "status": "queued", "progress": 0.0, "message": None},
+        {"id": "j_1", "status": "running", "progress": 0.4, "message": "fitting 2/5"},
+        {"id": "j_1", "status": "done", "progress": 1.0, "message": "done"},
+    ]
+    client = _client(lambda r: httpx.Response(200, json=states.pop(0)))
+    seen = []
+    job = client.wait_for_job("j_1", progress=lambda j: seen.append(j["progress"]), poll_s=0.2)
+    assert job["status"] == "done" and seen == [0.0, 0.4, 1.0]
+    assert client.slept == [0.2, 0.2]
+
+
+def test_wait_for_job_times_out_with_the_jobs_message():
+    client = _client(
+        lambda r: httpx.Response(200, json={"status": "running", "message": "grid 1/9"})
+    )
+    with pytest.raises(TimeoutError, match="grid 1/9"):
+        client.wait_for_job("j_1", timeout_s=0.0)
+
+
+def test_import_stops_after_three_files_in_a_row_find_the_server_gone(tmp_path: Path):
+    files = []
+    for i in range(12):
+        path = tmp_path / f"c{i}.bvh"
+        path.write_bytes(b"HIERARCHY %d" % i)
+        files.append(ImportItem(path=path))
+    calls = []
+
+    def handler(request):
+        calls.append(request.url.path)
+        if len(calls) > 2:  # the server dies after the first clip
+            raise httpx.ConnectError("Connection refused", request=request)
+        if request.method == "GET":
+            return httpx.Response(200, json={"items": [], "next_cursor": None})
+        return httpx.Response(202, json={"id": "c_1", "duplicate": False})
+
+    client = _client(handler, retries=0)
+    summary = client.import_items(files, jobs=1, max_connection_errors=3)
+    assert summary.uploaded == 1
+    assert 3 <= len(summary.failed) <= 4  # one more may have started before the stop
+    assert summary.uploaded + len(summary.failed) + summary.not_tried == 12
+    assert summary.not_tried >= 7
+    assert summary.aborted is not None and "3 files in a row" in summary.aborted
+    assert not summary.ok
+    assert summary.failure_counts() == {"server unreachable": len(summary.failed)}
+
+
+def test_failure_counts_group_by_reason():
+    from kinemetric.client import ImportSummary
+
+    summary = ImportSummary(
+        failed=[
+            ("a", "HTTP 415: not a motion file"),
+            ("b", "HTTP 415: not a motion file either"),
+            ("c", "file not found"),
+            ("d", "HTTP 422: bad label"),
+        ]
+    )
+    assert summary.failure_counts() == {"HTTP 415": 2, "HTTP 422": 1, "file not found": 1}
+
+
+def test_collect_items_says_when_the_source_does_not_exist(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        collect_items(tmp_path / "nowhere" / "manifest.csv")
