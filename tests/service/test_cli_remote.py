@@ -1,0 +1,154 @@
+"""The CLI on a server: ``import`` fails fast; ``search``, ``retrain --wait``, ``jobs``, ``models``."""
+
+from __future__ import annotations
+
+import http.server
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+import kinemetric.commands.remote as remote
+from kinemetric.cli import build_parser, main
+from kinemetric.client import Client
+from kinemetric.synth import generate
+from service.cli import main_import
+from tests.service.conftest import ADMIN_TOKEN
+from worker.loop import Worker
+
+
+@pytest.fixture
+def folder(tmp_path):
+    root = tmp_path / "clips"
+    for kind in ("walk", "squat", "wave"):
+        (root / kind).mkdir(parents=True)
+        for seed in range(3):
+            bvh = generate(kind, seed=seed, n_frames=40).to_bvh()
+            (root / kind / f"{kind}_{seed}.bvh").write_text(bvh)
+    return root
+
+
+@pytest.fixture
+def not_kinemetric():
+    """An HTTP server on 127.0.0.1 that answers 404 to everything (a wrong --url)."""
+
+    class NotFound(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802
+            self.send_error(404)
+
+        do_POST = do_GET  # noqa: N815
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), NotFound)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+def test_import_with_the_server_down_is_one_message_in_seconds(folder, capsys):
+    args = build_parser().parse_args(["import", str(folder), "--url", "http://127.0.0.1:9"])
+    started = time.monotonic()
+    assert main_import(args) == 2
+    elapsed = time.monotonic() - started
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1, captured.err
+    assert "cannot reach the Kinemetric server at http://127.0.0.1:9" in captured.err
+    assert "Connection refused" in captured.err
+    assert elapsed < 10  # four attempts with backoff 0.5, 1, 2 s; not one per file
+
+
+def test_import_to_a_wrong_url_is_one_message(folder, not_kinemetric, capsys):
+    args = build_parser().parse_args(["import", str(folder), "--url", not_kinemetric])
+    assert main_import(args) == 2
+    captured = capsys.readouterr()
+    assert captured.err.count("\n") == 1, captured.err
+    assert "answered HTTP 404 to GET /healthz" in captured.err
+    assert "not a Kinemetric server" in captured.err
+    assert "FAILED" not in captured.out
+
+
+@pytest.fixture
+def wired(app, monkeypatch):
+    """Make the CLI's clients talk to ``app`` through a TestClient."""
+    with TestClient(app) as http:
+
+        def make(url, **kw):
+            kw.pop("timeout_s", None)
+            kw["http"] = http
+            return Client(url, **kw)
+
+        monkeypatch.setattr(remote, "Client", make)
+        monkeypatch.setattr("service.cli.Client", make)
+        yield http
+
+
+def _drain_in_background(app, settings, stop: threading.Event) -> threading.Thread:
+    def run():
+        worker = Worker(settings, session_factory=app.state.session_factory)
+        while not stop.is_set():
+            if not worker.run_once():
+                time.sleep(0.05)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_import_retrain_wait_then_search_jobs_models(app, settings, wired, folder, capsys):
+    (folder / "junk.bvh").write_bytes(b"this is not a motion file at all\n" * 4)
+    stop = threading.Event()
+    thread = _drain_in_background(app, settings, stop)
+    try:
+        code = main(
+            ["import", str(folder), "--url", "http://km", "--label-from-folder", "--token",
+             ADMIN_TOKEN, "--wait", "--retrain", "--no-progress"]
+        )  # fmt: skip
+        out = capsys.readouterr().out
+        assert code == 1, out  # junk.bvh failed: the import says so, the rest went through
+        assert "10 files: 9 uploaded, 0 already on the server (0 relabeled), 1 failed" in out
+        assert "failures by reason: 1 x HTTP 415" in out
+        assert "training queued: job j_" in out
+        assert "training done: model version 1" in out
+
+        assert main(["models", "--url", "http://km"]) == 0
+        out = capsys.readouterr().out
+        assert out.splitlines()[0].split()[:2] == ["version", "status"]
+        assert out.splitlines()[1].split()[:3] == ["1", "ready", "*"]
+
+        assert main(["jobs", "--url", "http://km", "--kind", "train"]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert len(lines) == 2 and "train" in lines[1] and "done" in lines[1]
+
+        query = str(folder / "wave" / "wave_1.bvh")
+        assert main(["search", query, "-k", "3", "--url", "http://km"]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("3 nearest clips, metric learned, model version 1")
+        assert "wave" in out.splitlines()[2]  # the nearest clip is the same file
+
+        assert main(["retrain", "--url", "http://km", "--token", ADMIN_TOKEN, "--wait",
+                     "--no-progress", "--activate", "never"]) == 0  # fmt: skip
+        out = capsys.readouterr().out
+        assert "training done: model version 2" in out
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+def test_retrain_without_any_token_says_where_to_find_one(wired, monkeypatch, tmp_path, capsys):
+    monkeypatch.delenv("KINEMETRIC_ADMIN_TOKEN", raising=False)
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "nothing"))
+    assert main(["retrain", "--url", "http://km"]) == 2
+    assert "no admin token: pass --token" in capsys.readouterr().err
+
+
+def test_retrain_reads_the_token_file_of_the_data_folder(wired, monkeypatch, tmp_path, capsys):
+    monkeypatch.delenv("KINEMETRIC_ADMIN_TOKEN", raising=False)
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path))
+    (tmp_path / "admin_token").write_text(ADMIN_TOKEN + "\n")
+    assert main(["retrain", "--url", "http://km"]) == 1  # the token is right; no clips yet
+    err = capsys.readouterr().err
+    assert "HTTP 422" in err and "labeled" in err
