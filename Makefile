@@ -4,7 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install serve test lint fmt bench clean
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: install serve demo test lint fmt bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,7 +18,11 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 serve: $(STAMP)
-	$(BIN)/kinemetric serve --host 127.0.0.1 --port 8000
+	$(BIN)/kinemetric serve --host $(HOST) --port $(PORT)
+
+# 70 synthetic clips, imported and trained on a server at HOST:PORT (started when none answers)
+demo: $(STAMP)
+	$(BIN)/kinemetric demo --url http://$(HOST):$(PORT)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

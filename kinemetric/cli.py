@@ -23,6 +23,7 @@ _LIBRARY_COMMANDS: tuple[str, ...] = (
     "kinemetric.commands.features:register",
     "kinemetric.commands.evaluate:register",
     "kinemetric.commands.remote:register",
+    "kinemetric.commands.demo:register",
 )
 
 

@@ -1,4 +1,4 @@
-"""The CLI on a server: ``import`` fails fast; ``search``, ``retrain --wait``, ``jobs``, ``models``."""
+"""The CLI on a server: `import` fails fast; `search`, `retrain --wait`, `jobs`, `models`."""
 
 from __future__ import annotations
 
