@@ -23,6 +23,7 @@ from service.bodylimit import BodyLimitMiddleware, multipart_operations
 from service.db.engine import make_engine, make_session_factory
 from service.db.models import JOB_KINDS
 from service.deps import refuse_control_characters, require_api_key
+from service.docs_pages import install_docs
 from service.errors import install_error_handlers
 from service.index import LoadedModel, SearchIndex
 from service.installation import InstallationMismatch, bind_installation
@@ -229,6 +230,8 @@ def create_app(settings: Settings) -> FastAPI:
         description=API_DESCRIPTION,
         openapi_tags=_TAGS,
         lifespan=lifespan,
+        docs_url=None,  # /docs and /redoc come from install_docs: no CDN
+        redoc_url=None,
     )
     engine = make_engine(settings.database_url)
     try:
@@ -266,6 +269,7 @@ def create_app(settings: Settings) -> FastAPI:
     # /v1/clips/{id}/skeleton and /v1/skeleton (with their own API-key dependency)
     app.include_router(skeleton.router, dependencies=[text_check])
     app.include_router(ui.router)
+    install_docs(app)
     document_errors(app)  # 401/400 and the {"detail": str} shape of every error, in /openapi.json
 
     origins = _cors_origins(settings)

@@ -113,6 +113,35 @@ def _prepare_database(settings: Any) -> str | None:
     return None
 
 
+def _port_problem(host: str, port: int) -> str | None:
+    """Say why ``host:port`` cannot be bound (busy, or not an address here), or None.
+
+    Checked before anything is printed, so that a busy port is one clear message rather than
+    the banner followed by uvicorn's ``[Errno 98]``.
+    """
+    import errno
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return f"cannot bind to {host!r}: {exc.strerror} (give --host an address of this machine)"
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return (
+                    f"port {port} on {host} is already in use (another kinemetric serve?); "
+                    f"stop it, or pick another port: kinemetric serve --port {port + 1} "
+                    f"(make serve PORT={port + 1})"
+                )
+            return f"cannot bind to {host}:{port}: {exc.strerror}"
+    return None
+
+
 def main_serve(args: argparse.Namespace) -> int:
     """Run ``kinemetric serve``; return the exit code."""
     import uvicorn
@@ -121,6 +150,10 @@ def main_serve(args: argparse.Namespace) -> int:
     from service.installation import InstallationMismatch
     from service.settings import Settings, ensure_admin_token
 
+    busy = _port_problem(args.host, args.port)
+    if busy:
+        _out(f"kinemetric serve: {busy}", err=True)
+        return 2
     try:
         settings = Settings()
     except ValueError as exc:

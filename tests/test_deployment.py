@@ -35,3 +35,13 @@ def test_compose_file_is_valid_without_any_environment(compose):
 def test_dockerfile_installs_the_project_and_runs_as_a_user():
     text = (REPO / "Dockerfile").read_text()
     assert "constraints.txt" in text and "USER" in text
+
+
+def test_package_metadata_uses_the_current_setuptools_forms():
+    """Installing printed `project.license as a TOML table is deprecated` three times."""
+    import tomllib
+
+    meta = tomllib.loads((REPO / "pyproject.toml").read_text())
+    assert meta["project"]["license"] == "Apache-2.0"  # an SPDX expression, not a table
+    requires = " ".join(meta["build-system"]["requires"])
+    assert "setuptools>=77" in requires  # the first setuptools that reads SPDX strings

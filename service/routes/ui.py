@@ -88,6 +88,13 @@ def _serve(request: Request, path: Path) -> Response:
     return FileResponse(path, media_type=CONTENT_TYPES[path.suffix], headers=headers)
 
 
+@router.api_route("/", methods=["GET", "HEAD"])
+def root_redirect(request: Request) -> RedirectResponse:
+    """Redirect the bare address to the web page (``/ui/``); 307, so it may change later."""
+    root = request.scope.get("root_path", "").rstrip("/")
+    return RedirectResponse(f"{root}/ui/", status_code=307)
+
+
 @router.api_route("/ui", methods=["GET", "HEAD"])
 def ui_redirect(request: Request) -> RedirectResponse:
     """Redirect ``/ui`` to ``/ui/``, so that the page's relative links resolve under it."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -235,3 +236,22 @@ def test_cors_answers_only_configured_origins(settings):
         assert ok.headers["access-control-allow-origin"] == "https://ui.example"
         other = c.get("/healthz", headers={"Origin": "https://evil.example"})
         assert "access-control-allow-origin" not in {k.lower() for k in other.headers}
+
+
+def test_root_redirects_to_the_web_page(client):
+    response = client.get("/", follow_redirects=False)
+    assert response.status_code == 307 and response.headers["location"] == "/ui/"
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_pages_load_their_assets_from_this_server(client, page):
+    import re
+
+    html = client.get(page).text
+    urls = re.findall(r"""(?:src|href)=["']([^"']+)["']""", html)
+    urls += re.findall(r"""url: ["']([^"']+)["']""", html)
+    assert urls and all(u.startswith("/") for u in urls), urls  # no CDN, no Google fonts
+    assert "https://" not in html and "http://" not in html
+    for url in urls:
+        if url.startswith("/docs-assets/"):
+            assert client.get(url).status_code == 200, url

@@ -58,3 +58,23 @@ def test_serve_prints_where_everything_is_then_runs_uvicorn(tmp_path, monkeypatc
     assert token and token not in out  # the path is shown, never the token
     assert (ran["host"], ran["port"]) == ("127.0.0.1", 8123)
     assert current_revision(f"sqlite:///{tmp_path / 'k.db'}") == head_revision()
+
+
+def test_a_busy_port_is_one_message_with_a_hint_before_the_banner(tmp_path, monkeypatch, capsys):
+    import socket
+
+    import uvicorn
+
+    monkeypatch.setenv("DATABASE_URL", f"sqlite:///{tmp_path / 'k.db'}")
+    monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "var"))
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: pytest.fail("uvicorn must not start"))
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        args = build_parser().parse_args(["serve", "--port", str(port)])
+        assert main_serve(args) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""  # no "Kinemetric API on ..." first
+    assert f"port {port} on 127.0.0.1 is already in use" in captured.err
+    assert f"--port {port + 1}" in captured.err and f"make serve PORT={port + 1}" in captured.err
