@@ -166,14 +166,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_one(args: argparse.Namespace, config) -> int:
+    from kinemetric.commands.common import as_flags, nearby_skeleton
     from kinemetric.pipeline import extract_features
 
+    skeleton = args.skeleton
+    if skeleton is None and args.file.suffix.lower() == ".amc":
+        skeleton = nearby_skeleton(args.file)
     try:
         features = extract_features(
-            args.file, format=args.format, skeleton=args.skeleton, fps=args.fps, config=config
+            args.file, format=args.format, skeleton=skeleton, fps=args.fps, config=config
         )
-    except (KinemetricError, OSError) as err:
-        _err(f"kinemetric features: {err}")
+    except (KinemetricError, OSError, ValueError) as err:
+        _err(f"kinemetric features: {as_flags(str(err))}")
         return 1
     if args.json:
         payload = {

@@ -138,25 +138,34 @@ def run(args: argparse.Namespace) -> int:
     int
         0 when the file was read, 1 when it could not be.
     """
+    from kinemetric.commands.common import as_flags, nearby_skeleton
     from kinemetric.io import load_motion, sniff_format
 
     try:
         data = args.file.read_bytes()
-        if args.format is None and sniff_format(data, path=str(args.file)) == "asf":
+        sniffed = args.format or sniff_format(data, path=str(args.file))
+        if args.format is None and sniffed == "asf":
             return _show(describe_skeleton(args.file), args.json)
+        skeleton = args.skeleton
+        if skeleton is None and sniffed == "amc":
+            skeleton = nearby_skeleton(args.file)
+            if skeleton is not None:
+                sys.stderr.write(
+                    f"skeleton: {skeleton} (found beside the AMC; --skeleton to choose)\n"
+                )
         motion = load_motion(
             args.file,
             args.format,
-            args.skeleton,
+            skeleton,
             fps=args.fps,
             units=args.units,
             up_axis=args.up_axis,
         )
     except MotionParseError as err:
-        sys.stderr.write(f"kinemetric inspect: {err}\n")
+        sys.stderr.write(f"kinemetric inspect: {as_flags(str(err))}\n")
         return 1
-    except ValueError as err:  # options that do not fit the file (units= on an AMC)
-        sys.stderr.write(f"kinemetric inspect: {err}\n")
+    except ValueError as err:  # options that do not fit the file (--units on an AMC)
+        sys.stderr.write(f"kinemetric inspect: {as_flags(str(err))}\n")
         return 1
     except OSError as err:
         sys.stderr.write(f"kinemetric inspect: cannot read {err.filename}: {err.strerror}\n")

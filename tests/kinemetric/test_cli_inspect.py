@@ -81,9 +81,40 @@ def test_unknown_format_and_missing_file_exit_1(capsys, tmp_path):
     assert "cannot read" in capsys.readouterr().err
 
 
-def test_amc_without_skeleton_exit_1(capsys):
-    assert run(["inspect", str(DATA / "tiny.amc")]) == 1
-    assert "skeleton" in capsys.readouterr().err
+def test_amc_without_any_asf_nearby_names_the_flag(capsys, tmp_path):
+    alone = tmp_path / "clips" / "tiny.amc"
+    alone.parent.mkdir()
+    alone.write_bytes((DATA / "tiny.amc").read_bytes())
+    assert run(["inspect", str(alone)]) == 1
+    err = capsys.readouterr().err
+    assert "pass --skeleton ASF" in err and "skeleton=" not in err
+
+
+def test_amc_finds_its_asf_beside_it_as_import_does(capsys):
+    assert run(["inspect", str(DATA / "tiny.amc"), "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["format"] == "amc"
+    assert f"skeleton: {DATA / 'tiny.asf'}" in captured.err
+
+
+def test_amc_finds_an_hdm05_style_asf_in_a_sibling_folder(capsys, tmp_path):
+    (tmp_path / "asf").mkdir()
+    (tmp_path / "squat").mkdir()
+    (tmp_path / "asf" / "HDM_bd.asf").write_bytes((DATA / "tiny.asf").read_bytes())
+    (tmp_path / "asf" / "HDM_b.asf").write_text(":version 1.10\n")  # shorter prefix: not chosen
+    amc = tmp_path / "squat" / "HDM_bd_squat_001_120.amc"
+    amc.write_bytes((DATA / "tiny.amc").read_bytes())
+    assert run(["inspect", str(amc)]) == 0
+    assert f"skeleton: {tmp_path / 'asf' / 'HDM_bd.asf'}" in capsys.readouterr().err
+
+
+def test_option_errors_name_the_flags_not_the_keyword_arguments(capsys):
+    assert run(["inspect", str(DATA / "tiny.amc"), "--units", "cm"]) == 1
+    err = capsys.readouterr().err
+    assert "--units and --up-axis apply to BVH files only" in err and "units=" not in err
+    assert run(["inspect", str(DATA / "tiny.bvh"), "--fps", "-3"]) == 1
+    err = capsys.readouterr().err
+    assert "--fps -3.0: expected a positive number" in err and "fps=" not in err
 
 
 def test_through_the_kinemetric_command(capsys):
