@@ -1,7 +1,8 @@
 """``/docs`` and ``/redoc`` render in a browser with the network cut: no CDN is needed.
 
 Every request the page makes to a host other than the server is aborted and recorded; the
-pages must render the API anyway, and must not even try to reach out.
+pages must render the API anyway, and must not even try to reach out (the pages'
+Content-Security-Policy keeps ReDoc from asking for its CDN logo).
 """
 
 from __future__ import annotations
