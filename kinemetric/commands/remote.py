@@ -120,14 +120,13 @@ def follow_job(client: Client, job_id: str, *, bar: bool = True, poll_s: float =
     from tqdm import tqdm
 
     with tqdm(
-        total=100, desc=job_id, unit="%", disable=not bar, bar_format="{l_bar}{bar}| {postfix}"
+        total=100, desc=job_id, disable=not bar, bar_format="{percentage:3.0f}%|{bar:24}| {desc}"
     ) as progress:
 
         def show(job: Job) -> None:
             progress.n = round(100 * float(job.get("progress") or 0.0))
-            progress.set_postfix_str(
-                f"{job['status']}: {job.get('message') or ''}"[:80], refresh=False
-            )
+            message = job.get("message") or ""
+            progress.set_description_str(f"{job_id} {job['status']}: {message}"[:90], refresh=False)
             progress.refresh()
 
         return client.wait_for_job(job_id, progress=show, poll_s=poll_s)
