@@ -127,6 +127,10 @@ def test_evaluate_writes_the_three_reports(tiny_manifest: Path, tmp_path: Path):
             "--params",
             "semi_supervised#no_g.beta_g=0",
             "--no-progress",
+            # The report's mechanics, on the cheaper descriptor (test_jobs_and_descriptor_options
+            # covers the default one).
+            "--descriptor",
+            "vgpd",
             "--out",
             str(out),
         ]
