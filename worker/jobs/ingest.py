@@ -46,8 +46,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The feature configuration of the service (every stored vector is comparable).
-FEATURE_CONFIG = FeatureConfig()
+#: The feature configuration of the service (every stored vector is comparable). The service stores
+#: and searches the VGPD (``vgpd@1``) until its clips can be reindexed for another descriptor.
+FEATURE_CONFIG = FeatureConfig(descriptor="vgpd")
 
 
 def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
