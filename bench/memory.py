@@ -14,9 +14,9 @@ The cases are crafted within the default upload limit (64 MiB), after issue 10 i
 file peaked at 2.7 GB RSS, an 802 KB one asked for 5 GiB):
 
 - ``bomb_2m``: the 15 canonical joints with one channel in all, 2,000,000 frames of 2 bytes
-  (4 MB), far over the default cap of 108,000 frames: refused;
-- ``bomb_cap``: the same skeleton, 108,000 frames (216 KB): exactly the cap, computed;
-- ``bomb_120fps``: 430,000 frames at 120 fps (860 KB), 107,500 at 30 fps: computed;
+  (4 MB), far over the default cap of 36,000 frames: refused;
+- ``bomb_cap``: the same skeleton, 36,000 frames (72 KB): exactly the cap, computed;
+- ``bomb_120fps``: 144,000 frames at 120 fps (288 KB), 36,000 at 30 fps: computed;
 - ``dense``: a 24-joint procedural walk, 36,000 frames at 30 fps (34 MB): computed.
 """
 
@@ -166,8 +166,8 @@ def dense_bvh(n_frames: int) -> bytes:
 
 CASES: dict[str, tuple[Callable[[], bytes], str]] = {
     "bomb_2m": (lambda: frame_bomb_bvh(2_000_000), "refused"),
-    "bomb_cap": (lambda: frame_bomb_bvh(108_000), "ready"),
-    "bomb_120fps": (lambda: frame_bomb_bvh(430_000, frame_time_s=1 / 120), "ready"),
+    "bomb_cap": (lambda: frame_bomb_bvh(36_000), "ready"),
+    "bomb_120fps": (lambda: frame_bomb_bvh(144_000, frame_time_s=1 / 120), "ready"),
     "dense": (lambda: dense_bvh(36_000), "ready"),
 }
 """Case name -> (builder of the file, expected start of the extraction outcome)."""

@@ -322,14 +322,20 @@ def frames_upper_bound(data: bytes, format: str | None = None) -> int | None:
     Returns
     -------
     int or None
-        For BVH the lines after the ``MOTION`` keyword, for AMC the file's lines (every frame
-        starts a line): at least the number of frames. None for the binary and array formats,
+        For BVH the lines after the ``Frame Time`` line (after ``MOTION`` when it is missing),
+        for AMC the file's lines (every frame starts a line): at least the number of frames. None for the binary and array formats,
         whose frames cost at least a float per coordinate of every joint.
     """
     fmt = format or sniff_format(data)
     if fmt == "bvh":
         at = data.find(b"MOTION")
-        return None if at < 0 else data.count(b"\n", at) + 1
+        if at < 0:
+            return None
+        header = data.find(b"Frame Time", at)  # frame lines start on the line after it
+        start = data.find(b"\n", header) if header >= 0 else at
+        if start < 0:
+            return 0
+        return data.count(b"\n", start + 1) + (0 if data.endswith(b"\n") else 1)
     if fmt == "amc":
         return data.count(b"\n") + 1
     return None

@@ -79,7 +79,7 @@ class Settings(BaseSettings):
         Seconds between two sweeps of stale temporaries by an API process (one at start-up).
     max_frames : int
         Most frames a clip may have after resampling to 30 fps, for ingestion and search by
-        upload (108,000: one hour). Memory and time grow with the frames, not the bytes: a
+        upload (36,000: 20 minutes at 30 fps; a 120 fps file may then hold 144,000 frames). Memory and time grow with the frames, not the bytes: a
         one-channel BVH holds a frame in 2 bytes. A longer clip is refused (413 on the upload
         routes, a ``failed`` clip for a stored upload) with a message naming the limit.
     embedded_worker : bool
@@ -143,7 +143,7 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(default=1 << 20, gt=0)
     stale_temp_age_s: float = Field(default=3600.0, ge=60)
     stale_temp_sweep_s: float = Field(default=900.0, gt=0)
-    max_frames: int = Field(default=108_000, ge=2)  # after resampling to 30 fps: 1 h
+    max_frames: int = Field(default=36_000, ge=2)  # after resampling to 30 fps: 20 min
     embedded_worker: bool | None = None
 
     worker_poll_s: float = Field(default=1.0, gt=0)

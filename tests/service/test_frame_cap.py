@@ -46,7 +46,7 @@ def _files(data: bytes) -> dict:
 
 
 def test_the_default_cap_is_one_hour_at_30_fps():
-    assert Settings().max_frames == 108_000
+    assert Settings().max_frames == 36_000
     assert Settings(_env_file=None, max_frames=2).max_frames == 2
     with pytest.raises(ValueError):
         Settings(max_frames=1)

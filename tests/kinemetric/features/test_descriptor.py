@@ -266,14 +266,14 @@ def test_a_text_file_with_too_many_frames_is_refused_before_parsing(monkeypatch)
     from kinemetric.pipeline import extract_features, frames_upper_bound
 
     bvh = synth.generate("walk", seed=11, fps=30.0, n_frames=120).to_bvh().encode()
-    assert 120 <= frames_upper_bound(bvh) <= 125
+    assert frames_upper_bound(bvh) == 120
     assert frames_upper_bound(bvh, "c3d") is None
 
     def no_parse(*args, **kwargs):
         raise AssertionError("the reader must not run")
 
     monkeypatch.setattr(pipeline, "load_motion", no_parse)
-    with pytest.raises(ClipTooLongError, match="up to 12[0-9] frames"):
+    with pytest.raises(ClipTooLongError, match="up to 120 frames"):
         extract_features(bvh, name="walk.bvh", config=FeatureConfig(max_frames=29))
     monkeypatch.undo()
     assert extract_features(bvh, config=FeatureConfig(max_frames=120)).n_frames_used == 120
