@@ -323,8 +323,9 @@ def frames_upper_bound(data: bytes, format: str | None = None) -> int | None:
     -------
     int or None
         For BVH the lines after the ``Frame Time`` line (after ``MOTION`` when it is missing),
-        for AMC the file's lines (every frame starts a line): at least the number of frames. None for the binary and array formats,
-        whose frames cost at least a float per coordinate of every joint.
+        for AMC the file's lines (every frame starts a line): at least the number of frames.
+        None for the binary and array formats, whose frames cost at least a float per coordinate
+        of every joint.
     """
     fmt = format or sniff_format(data)
     if fmt == "bvh":

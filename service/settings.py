@@ -79,8 +79,9 @@ class Settings(BaseSettings):
         Seconds between two sweeps of stale temporaries by an API process (one at start-up).
     max_frames : int
         Most frames a clip may have after resampling to 30 fps, for ingestion and search by
-        upload (36,000: 20 minutes at 30 fps; a 120 fps file may then hold 144,000 frames). Memory and time grow with the frames, not the bytes: a
-        one-channel BVH holds a frame in 2 bytes. A longer clip is refused (413 on the upload
+        upload (36,000: 20 minutes at 30 fps; a 120 fps file may then hold 144,000 frames).
+        Memory and time grow with the frames, not the bytes: a one-channel BVH holds a frame in 2
+        bytes. A longer clip is refused (413 on the upload
         routes, a ``failed`` clip for a stored upload) with a message naming the limit.
     embedded_worker : bool
         Run the job worker inside the API process. Defaults to on with SQLite, off otherwise.
