@@ -665,7 +665,13 @@ def create_backup(
             f"(DATABASE_URL={_safe_url(settings.database_url)}): check the URL"
         )
     created_at = datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
-    with tempfile.TemporaryDirectory(prefix=".kinemetric-backup-", dir=out.parent) as work:
+    from service.blobstore import BlobStore
+    from service.services.blobs import backup_running
+
+    with (
+        backup_running(BlobStore(settings.blob_dir)),  # no blob collection until the files are in
+        tempfile.TemporaryDirectory(prefix=".kinemetric-backup-", dir=out.parent) as work,
+    ):
         dump = Path(work) / "database"
         member, counts, revision = _dump_database(settings, dump)
         db_sha, db_size = _hash_file(dump)

@@ -24,10 +24,14 @@ before the collector read the references.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import tempfile
 import time
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 from sqlalchemy import text
 from sqlalchemy.orm import Session
@@ -36,7 +40,16 @@ from service.blobstore import BlobStore
 from service.db.queue import begin_write
 from service.db.repositories import ClipRepository
 
-__all__ = ["BLOB_LOCK_KEY", "BlobCollection", "collect_blobs", "ensure_blobs", "lock_blobs"]
+__all__ = [
+    "BACKUP_MARKER_MAX_AGE_S",
+    "BLOB_LOCK_KEY",
+    "BlobCollection",
+    "backup_running",
+    "backups_running",
+    "collect_blobs",
+    "ensure_blobs",
+    "lock_blobs",
+]
 
 log = logging.getLogger(__name__)
 
@@ -124,6 +137,53 @@ class BlobCollection:
         }
 
 
+#: A backup marker older than this (seconds) is from a backup that died: it no longer defers.
+BACKUP_MARKER_MAX_AGE_S = 24 * 3600
+_BACKUP_MARKER = ".backup-running-"
+
+
+@contextlib.contextmanager
+def backup_running(blobs: BlobStore) -> Iterator[Path]:
+    """Mark the blob store as being backed up for the duration of the ``with`` block.
+
+    A backup copies the database first and the blob files after; a blob deleted in between
+    would be missing from the archive although its database names it. While a marker exists
+    (and is younger than :data:`BACKUP_MARKER_MAX_AGE_S`), :func:`collect_blobs` deletes nothing.
+
+    Parameters
+    ----------
+    blobs : BlobStore
+        The store being backed up.
+
+    Yields
+    ------
+    Path
+        The marker file (removed on exit, also after an error).
+    """
+    fd, name = tempfile.mkstemp(prefix=_BACKUP_MARKER, dir=blobs.root)
+    os.close(fd)
+    marker = Path(name)
+    try:
+        yield marker
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            marker.unlink()
+
+
+def backups_running(blobs: BlobStore, *, now_s: float | None = None) -> list[str]:
+    """Names of the live backup markers of the store (see :func:`backup_running`)."""
+    now_s = time.time() if now_s is None else now_s
+    live = []
+    for path in blobs.root.glob(_BACKUP_MARKER + "*"):
+        try:
+            age = now_s - path.stat().st_mtime
+        except FileNotFoundError:
+            continue
+        if age < BACKUP_MARKER_MAX_AGE_S:
+            live.append(path.name)
+    return sorted(live)
+
+
 def collect_blobs(
     session: Session,
     blobs: BlobStore,
@@ -155,6 +215,10 @@ def collect_blobs(
         Counts of what was checked and removed.
     """
     now_s = time.time() if now_s is None else now_s
+    running = backups_running(blobs, now_s=now_s)
+    if running:  # the backup copies the files its database snapshot names: delete none now
+        log.info("blob collection deferred: a backup is running (%s)", ", ".join(running))
+        return BlobCollection(n_checked=0, n_deleted=0, bytes_freed=0, n_kept_young=0)
     if only is None:
         found = list(blobs.iter_blobs())
     else:

@@ -103,3 +103,30 @@ def test_stale_temporaries_are_removed(tmp_path):
     sha, _ = store.put_bytes(b"kept")
     assert store.remove_stale_temporaries() == 1
     assert _files(tmp_path) == [f"{sha[:2]}/{sha}"]
+
+
+def test_blob_collection_deletes_nothing_while_a_backup_runs(tmp_path):
+    """A backup copies the database, then the files it names: none may go in between."""
+    import os
+    import time
+
+    from service.services.blobs import BACKUP_MARKER_MAX_AGE_S, backup_running, collect_blobs
+
+    store = BlobStore(tmp_path / "blobs")
+    sha, _ = store.put_bytes(b"an unreferenced upload")
+
+    class NoSession:  # the deferral happens before any database access
+        def __getattr__(self, name):
+            raise AssertionError(f"the collection touched the database ({name})")
+
+    with backup_running(store) as marker:
+        assert marker.exists()
+        result = collect_blobs(NoSession(), store)
+        assert (result.n_checked, result.n_deleted) == (0, 0)
+        assert store.exists(sha)
+        old = time.time() - BACKUP_MARKER_MAX_AGE_S - 1
+        os.utime(marker, (old, old))  # a marker left by a backup that died no longer defers
+        from service.services.blobs import backups_running
+
+        assert backups_running(store) == []
+    assert not marker.exists()
