@@ -165,7 +165,7 @@ def test_evaluate_writes_the_three_reports(tiny_manifest: Path, tmp_path: Path):
     stamp = cache.stat().st_mtime_ns
     code = main(
         ["evaluate", "--manifest", str(tiny_manifest), "--seeds", "2", "--methods", "euclidean",
-         "--no-progress", "--out", str(out)]
+         "--no-progress", "--descriptor", "vgpd", "--out", str(out)]
     )  # fmt: skip
     assert code == 0
     assert cache.stat().st_mtime_ns == stamp
