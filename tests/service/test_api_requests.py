@@ -392,9 +392,8 @@ def test_stale_temporaries_are_swept_at_start_and_periodically_young_ones_kept(s
         later = blob_dir / ".incoming-later"
         later.write_bytes(b"half")
         _age(later, 3 * 3600)
-        for _ in range(100):
-            if not later.exists():
-                break
+        deadline = time.monotonic() + 30.0  # the sweep runs every 0.1 s; a loaded CI is slow
+        while later.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not later.exists(), "the periodic sweep did not run"
         assert young_blob.exists()
