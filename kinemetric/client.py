@@ -642,12 +642,27 @@ class Client:
         items = list(items)
         summary = ImportSummary()
         stop = threading.Event()
-        consecutive = 0
+        lock = threading.Lock()
+        streak = [0]  # files in a row that found the server unreachable, counted by the uploaders
 
         def one(item: ImportItem) -> tuple[str, str | None, bool] | None:
             if stop.is_set():
                 return None
-            return self._import_one(item)
+            try:
+                result = self._import_one(item)
+            except ServerUnreachable:
+                with lock:  # decided here, so that no upload starts after the streak is reached
+                    streak[0] += 1
+                    if streak[0] >= max_connection_errors:
+                        stop.set()
+                raise
+            except Exception:
+                with lock:
+                    streak[0] = 0
+                raise
+            with lock:
+                streak[0] = 0
+            return result
 
         with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
             futures = {pool.submit(one, item): item for item in items}
@@ -658,19 +673,16 @@ class Client:
                 try:
                     result = future.result()
                 except ServerUnreachable as exc:
-                    consecutive += 1
                     summary.failed.append((str(item.path), f"server unreachable: {exc.detail}"))
                     outcome = "failed"
-                    if consecutive >= max_connection_errors and not stop.is_set():
-                        stop.set()
+                    if stop.is_set() and summary.aborted is None:
                         summary.aborted = (
-                            f"stopped after {consecutive} files in a row found the server "
-                            f"unreachable: {exc.detail}"
+                            f"stopped after {max_connection_errors} files in a row found the "
+                            f"server unreachable: {exc.detail}"
                         )
                         for other in futures:
                             other.cancel()
                 except (OSError, ClientError) as exc:
-                    consecutive = 0
                     reason = (
                         "file not found"
                         if isinstance(exc, FileNotFoundError)
@@ -684,7 +696,6 @@ class Client:
                     if result is None:  # skipped because the import stopped
                         summary.not_tried += 1
                         continue
-                    consecutive = 0
                     kind, clip_id, relabeled = result
                     outcome = kind
                     if kind == "uploaded":

@@ -171,9 +171,8 @@ def test_import_stops_after_three_files_in_a_row_find_the_server_gone(tmp_path: 
     client = _client(handler, retries=0)
     summary = client.import_items(files, jobs=1, max_connection_errors=3)
     assert summary.uploaded == 1
-    assert 3 <= len(summary.failed) <= 4  # one more may have started before the stop
-    assert summary.uploaded + len(summary.failed) + summary.not_tried == 12
-    assert summary.not_tried >= 7
+    assert len(summary.failed) == 3  # one uploader: nothing starts after the third
+    assert summary.not_tried == 8
     assert summary.aborted is not None and "3 files in a row" in summary.aborted
     assert not summary.ok
     assert summary.failure_counts() == {"server unreachable": len(summary.failed)}
