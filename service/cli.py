@@ -224,6 +224,12 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
         "or the server's admin_token file)",
     )
     parser.add_argument(
+        "--activate",
+        choices=("auto", "always", "never"),
+        default="auto",
+        help="with --retrain: when the new model becomes active (default auto)",
+    )
+    parser.add_argument(
         "--max-connection-errors",
         type=int,
         default=3,
@@ -360,7 +366,7 @@ def main_import(args: argparse.Namespace) -> int:
             args.url, api_key=args.api_key, admin_token=token, timeout_s=args.timeout
         ) as km:
             try:
-                job = km.retrain()
+                job = km.retrain(activate=args.activate)
             except ClientError as exc:
                 _out(f"retrain refused: {exc}", err=True)
                 return 1

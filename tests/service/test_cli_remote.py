@@ -105,7 +105,7 @@ def test_import_retrain_wait_then_search_jobs_models(app, settings, wired, folde
     try:
         code = main(
             ["import", str(folder), "--url", "http://km", "--label-from-folder", "--token",
-             ADMIN_TOKEN, "--wait", "--retrain", "--no-progress"]
+             ADMIN_TOKEN, "--wait", "--retrain", "--activate", "always", "--no-progress"]
         )  # fmt: skip
         out = capsys.readouterr().out
         assert code == 1, out  # junk.bvh failed: the import says so, the rest went through
