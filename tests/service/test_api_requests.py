@@ -387,6 +387,9 @@ def test_stale_temporaries_are_swept_at_start_and_periodically_young_ones_kept(s
     _age(young_blob, 30 * 60)  # half an hour: maybe another replica's upload in progress
     fast = settings.model_copy(update={"stale_temp_sweep_s": 0.1})
     with TestClient(create_app(fast)) as c:
+        deadline = time.monotonic() + 30.0  # the start-up sweep runs in the sweeper's thread
+        while (old_blob.exists() or old_model.exists()) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert not old_blob.exists() and not old_model.exists()
         assert young_blob.exists()
         later = blob_dir / ".incoming-later"
