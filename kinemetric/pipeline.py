@@ -357,9 +357,10 @@ def _load_canonical(
         if data is None:
             with open(source, "rb") as fh:
                 data = fh.read()
+            name = name or os.path.basename(os.fspath(source))  # messages keep the file name
         bound = frames_upper_bound(bytes(data), format)
         if bound is not None and bound > max_frames * MAX_DECIMATION:
-            where = name or (os.fspath(source) if data is not source else "<bytes>")
+            where = name or "<bytes>"
             raise ClipTooLongError(
                 f"the file holds up to {bound} frames; at most {max_frames} are accepted after "
                 f"resampling to 30 fps ({max_frames * MAX_DECIMATION} in the file at 120 fps): "

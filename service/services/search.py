@@ -7,6 +7,7 @@ whatever model switch happens meanwhile.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Collection
 
 import numpy as np
@@ -170,7 +171,8 @@ def search_by_upload(
     PayloadTooLarge
         When computing its features runs out of memory.
     """
-    from kinemetric.pipeline import FeatureConfig, extract_features
+    from kinemetric.pipeline import extract_features
+    from service.features import FEATURE_CONFIG
 
     out_of_memory = False
     try:
@@ -179,7 +181,7 @@ def search_by_upload(
             format=upload.format,
             skeleton=upload.skeleton,
             name=upload.name,
-            config=FeatureConfig(max_frames=max_frames),
+            config=dataclasses.replace(FEATURE_CONFIG, max_frames=max_frames),
         )
     except MemoryError:
         out_of_memory = True  # answered below, once the failed attempt's arrays are freed

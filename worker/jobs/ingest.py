@@ -31,6 +31,7 @@ from service.blobstore import BlobNotFound
 from service.db.models import Clip
 from service.db.queue import Apply, ClaimedJob, begin_write
 from service.db.repositories import CatalogRepository, ClipRepository, JobRepository
+from service.features import FEATURE_CONFIG
 from service.index import row_problem
 from service.settings import Settings
 from worker.jobs import FatalJobError, JobContext, LeaseLost
@@ -45,10 +46,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: The feature configuration of the service (every stored vector is comparable). The service stores
-#: and searches the VGPD (``vgpd@1``) until its clips can be reindexed for another descriptor.
-FEATURE_CONFIG = FeatureConfig(descriptor="vgpd")
 
 
 def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
