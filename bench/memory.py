@@ -3,8 +3,9 @@
 Run ``.venv/bin/python -m bench.memory`` (``--help`` for options). Every case runs in its own
 subprocess whose address space is capped (``--cap-gib``, default 1.25), so a regression is a
 quick ``MemoryError`` instead of a machine swapping. The figure is that process's peak resident set
-(``ru_maxrss`` or ``VmHWM``: interpreter, libraries and the file included); the RSS before the
-work is reported beside it. ``extract`` runs :func:`kinemetric.pipeline.extract_features` with
+(``VmHWM``: interpreter, libraries and the file included; not ``ru_maxrss``, which Linux carries
+over fork + exec from the parent, so under a large pytest process it reported the parent's peak);
+the RSS before the work is reported beside it. ``extract`` runs :func:`kinemetric.pipeline.extract_features` with
 the ingest job's configuration (:func:`worker.jobs.ingest.feature_config`, so
 ``KINEMETRIC_MAX_FRAMES`` applies) in a child process; ``search`` starts the API (uvicorn, a
 fresh SQLite database) as a child and posts the file to ``/v1/search/upload`` from the parent,
@@ -48,7 +49,19 @@ from worker.jobs.ingest import feature_config
 data = Path(path).read_bytes()
 config = feature_config(Settings(_env_file=None))  # the ingest job's, KINEMETRIC_MAX_FRAMES
 out = {}
-base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+def peak_mb():
+    # VmHWM is this process's own high-water mark. ru_maxrss is not: Linux carries the parent's
+    # peak over fork + exec, so under a large pytest process it reported the parent's RSS.
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+base_mb = peak_mb()
 started = time.perf_counter()
 try:
     f = extract_features(data, format="bvh", name="bomb", config=config)
@@ -59,7 +72,7 @@ except MemoryError as exc:
     out["outcome"] = f"MemoryError: {exc}"
 out["seconds"] = round(time.perf_counter() - started, 2)
 out["base_mb"] = round(base_mb, 1)
-out["peak_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+out["peak_mb"] = round(peak_mb(), 1)
 print(json.dumps(out))
 """
 

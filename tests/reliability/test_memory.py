@@ -37,3 +37,15 @@ def test_search_by_upload_of_a_crafted_clip_peaks_under_512_mb(case, statuses, t
     if statuses != ("200",):
         assert "frames" in str(result["outcome"])  # the limit is named
     assert float(result["peak_mb"]) <= LIMIT_MB, result
+
+
+@pytest.mark.timeout(600)
+def test_the_figure_is_the_child_s_own_peak_not_its_parent_s(tmp_path):
+    # Linux carries ru_maxrss over fork + exec: under a long pytest run (548 MB in CI) every
+    # case "peaked" at the parent's size. The child's own high-water mark must not see this.
+    import numpy as np
+
+    ballast = np.ones(700 * 2**20 // 8)  # 700 MB resident in this (the parent) process
+    result = measure("extract", CASES["bomb_cap"][0](), tmp_path)
+    assert float(ballast[-1]) == 1.0
+    assert float(result["base_mb"]) < 400, result
