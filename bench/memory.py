@@ -5,9 +5,10 @@ subprocess whose address space is capped (``--cap-gib``, default 1.25), so a reg
 quick ``MemoryError`` instead of a machine swapping. The figure is that process's peak resident set
 (``VmHWM``: interpreter, libraries and the file included; not ``ru_maxrss``, which Linux carries
 over fork + exec from the parent, so under a large pytest process it reported the parent's peak);
-the RSS before the work is reported beside it. ``extract`` runs :func:`kinemetric.pipeline.extract_features` with
-the ingest job's configuration (:func:`worker.jobs.ingest.feature_config`, so
-``KINEMETRIC_MAX_FRAMES`` applies) in a child process; ``search`` starts the API (uvicorn, a
+the RSS before the work is reported beside it. ``extract`` runs
+:func:`kinemetric.pipeline.extract_features` with the ingest job's configuration
+(:func:`worker.jobs.ingest.feature_config`, so ``KINEMETRIC_MAX_FRAMES`` applies) in a child
+process; ``search`` starts the API (uvicorn, a
 fresh SQLite database) as a child and posts the file to ``/v1/search/upload`` from the parent,
 so the figure is the server's alone, as in production.
 
