@@ -142,11 +142,15 @@ def serve(n: int, port: int, workdir: Path) -> None:
         version = CatalogRepository(session).version()
     rng = np.random.default_rng(2)
     model = LoadedModel(
-        version=1, components=rng.standard_normal((DIM, 1683)), feature_scale=np.ones(1683)
+        version=1,
+        descriptor="vgpd@1",
+        components=rng.standard_normal((DIM, 1683)),
+        feature_scale=np.ones(1683),
     )
     app.state.index.install(
         IndexSnapshot(
             catalog_version=version,
+            descriptor=model.descriptor,
             model=model,
             feature_scale=model.feature_scale,
             learned=ExactIndex().build(ids, vectors, labels),

@@ -3,6 +3,12 @@
 The URL comes, in order, from ``config.attributes["connection"]`` (an open connection, for
 tests), ``config.attributes["url"]`` (what :mod:`service.db.migrate` passes), ``-x url=...`` on the
 command line, and finally ``Settings().database_url`` (the ``DATABASE_URL`` variable).
+
+On SQLite the foreign keys are turned off while the migrations run on a connection this file
+opens: a batch operation rebuilds a table by copying it and dropping the original, and with
+foreign keys on, dropping a table first deletes its rows and fires ``ON DELETE`` on the tables
+that reference it (rebuilding ``job`` would set every ``model.job_id`` to NULL). The pragma is a
+no-op inside a transaction, so it is set before the migration transaction begins.
 """
 
 from __future__ import annotations
@@ -41,6 +47,13 @@ def _configure(connection: Connection) -> None:
     )
 
 
+def _sqlite_foreign_keys(connection: Connection, on: bool) -> None:
+    if connection.dialect.name != "sqlite":
+        return
+    raw = connection.connection.driver_connection
+    raw.execute(f"PRAGMA foreign_keys = {'ON' if on else 'OFF'}")  # type: ignore[union-attr]
+
+
 def run_migrations_offline() -> None:
     """Emit the SQL of the migrations without a database."""
     context.configure(
@@ -65,9 +78,13 @@ def run_migrations_online() -> None:
     engine = make_engine(_url())
     try:
         with engine.connect() as connection:
-            _configure(connection)
-            with context.begin_transaction():
-                context.run_migrations()
+            _sqlite_foreign_keys(connection, False)
+            try:
+                _configure(connection)
+                with context.begin_transaction():
+                    context.run_migrations()
+            finally:
+                _sqlite_foreign_keys(connection, True)
     finally:
         engine.dispose()
 

@@ -79,6 +79,7 @@ def _model_loader(store: ModelStore, data_dir: Path):
         stored = store.load(source)
         return LoadedModel(
             version=int(row.version),
+            descriptor=stored.descriptor,
             components=stored.components,
             feature_scale=stored.feature_scale,
         )
@@ -238,7 +239,9 @@ def create_app(settings: Settings) -> FastAPI:
         raise
     session_factory = make_session_factory(engine)
     model_store = ModelStore(settings.model_dir)
-    index = SearchIndex(session_factory, _model_loader(model_store, settings.data_dir))
+    index = SearchIndex(
+        session_factory, _model_loader(model_store, settings.data_dir), settings.descriptor
+    )
     token, token_path = ensure_admin_token(settings)
     if token_path is not None:
         log.warning("admin token: see %s", token_path)

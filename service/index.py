@@ -8,6 +8,12 @@ implementation (an approximate index, a GPU one) can replace the exact search wi
 routes.
 
 Ranking rule (API.md, METHOD.md sec 9): increasing Euclidean distance, ties broken by increasing id.
+
+Which vectors a snapshot holds: those of the active model's descriptor (a model is never applied
+to the vectors of another descriptor); without a model, those of the catalog's Euclidean
+descriptor (``catalog_state.descriptor``, or the configured one while unset). Ready clips without
+a vector of that descriptor (a reindex has not reached them, or failed on them) are left out of
+search and counted in :attr:`IndexSnapshot.n_missing`.
 """
 
 from __future__ import annotations
@@ -23,9 +29,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from kinemetric.features.gpd import N_GPD_FEATURES
-from service.db.models import Clip, ClipFeatures
-from service.db.repositories import CatalogRepository, ModelRepository
+from service.db.models import Clip, ClipFeatures, ClipVector
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 
 __all__ = [
     "ExactIndex",
@@ -260,13 +265,16 @@ class LoadedModel:
     ----------
     version : int
         Model version.
+    descriptor : str
+        Key of the descriptor it was trained on (``"vgpd@1"``): it embeds only vectors of it.
     components : ndarray of shape (n_components, n_features)
-        W transposed: ``y = (vgpd * feature_scale) @ components.T``.
+        W transposed: ``y = (vector * feature_scale) @ components.T``.
     feature_scale : ndarray of shape (n_features,)
-        Per-feature scale of the raw VGPD (METHOD.md sec 3).
+        Per-feature scale of the raw descriptor vector (METHOD.md sec 3).
     """
 
     version: int
+    descriptor: str
     components: np.ndarray
     feature_scale: np.ndarray
 
@@ -282,6 +290,8 @@ class IndexSnapshot:
     ----------
     catalog_version : int
         The catalog counter the snapshot reflects.
+    descriptor : str
+        Key of the descriptor of every vector in the snapshot (the model's, when there is one).
     model : LoadedModel or None
         The active model, or None (then search is Euclidean with ``feature_scale`` fitted on the
         ready clips).
@@ -290,39 +300,50 @@ class IndexSnapshot:
     learned : ExactIndex or None
         Clips embedded by the model (``None`` without a model).
     euclidean : ExactIndex or None
-        Clips as ``vgpd * feature_scale``, when already built.
+        Clips as ``vector * feature_scale``, when already built.
     names, labels : dict of str to str
         Name and label of each indexed clip (by public id).
-    load_vgpd : callable, optional
-        ``load_vgpd(public_ids) -> ndarray (n, n_features)`` used to build the Euclidean index
-        lazily.
+    load_vectors : callable, optional
+        ``load_vectors(public_ids) -> ndarray (n, n_features)``, raw vectors of ``descriptor``,
+        used to build the Euclidean index lazily.
     scale_clips : int, default=0
         Without a model: how many ready clips there were when ``feature_scale`` was fitted
         (0 with a model).
+    n_missing : int, default=0
+        Ready clips left out because they have no vector of ``descriptor``.
     """
 
     def __init__(
         self,
         *,
         catalog_version: int,
+        descriptor: str,
         model: LoadedModel | None,
         feature_scale: np.ndarray,
         learned: ExactIndex | None,
         euclidean: ExactIndex | None,
         names: dict[str, str],
         labels: dict[str, str | None],
-        load_vgpd: Callable[[Sequence[str]], np.ndarray] | None = None,
+        load_vectors: Callable[[Sequence[str]], np.ndarray] | None = None,
         scale_clips: int = 0,
+        n_missing: int = 0,
     ) -> None:
+        if model is not None and model.descriptor != descriptor:
+            raise ValueError(
+                f"model {model.version} was trained on {model.descriptor}, not on the "
+                f"snapshot's {descriptor}: a model is never applied to another descriptor"
+            )
         self.catalog_version = catalog_version
+        self.descriptor = descriptor
         self.scale_clips = int(scale_clips)
+        self.n_missing = int(n_missing)
         self.model = model
         self.feature_scale = np.asarray(feature_scale, dtype=np.float64)
         self.learned = learned
         self._euclidean = euclidean
         self.names = names
         self.labels = labels
-        self._load_vgpd = load_vgpd
+        self._load_vectors = load_vectors
         self._lock = threading.Lock()
 
     @property
@@ -339,27 +360,27 @@ class IndexSnapshot:
         return clip_id in self.names
 
     def euclidean(self) -> ExactIndex:
-        """Return the Euclidean index (``vgpd * feature_scale``), built on first use."""
+        """Return the Euclidean index (``vector * feature_scale``), built on first use."""
         if self._euclidean is not None:
             return self._euclidean
         with self._lock:
             if self._euclidean is None:
                 ids = list(self.names)
-                if self._load_vgpd is None:
+                if self._load_vectors is None:
                     raise RuntimeError("snapshot has no Euclidean index and no way to build it")
-                vgpd = self._load_vgpd(ids) if ids else np.empty((0, self.feature_scale.shape[0]))
+                raw = self._load_vectors(ids) if ids else np.empty((0, self.feature_scale.shape[0]))
                 self._euclidean = ExactIndex().build(
-                    ids, vgpd * self.feature_scale, [self.labels[i] for i in ids]
+                    ids, raw * self.feature_scale, [self.labels[i] for i in ids]
                 )
             return self._euclidean
 
-    def embed(self, vgpd: np.ndarray, metric: str) -> np.ndarray:
-        """Embed raw VGPD vectors under ``metric`` with this snapshot's model.
+    def embed(self, vector: np.ndarray, metric: str) -> np.ndarray:
+        """Embed raw vectors of the snapshot's descriptor under ``metric``.
 
         Parameters
         ----------
-        vgpd : ndarray of shape (n_features,) or (n_clips, n_features)
-            Raw VGPD.
+        vector : ndarray of shape (n_features,) or (n_clips, n_features)
+            Raw vectors of :attr:`descriptor`.
         metric : {"learned", "euclidean"}
             ``learned`` needs a model; callers fall back to ``euclidean`` without one.
 
@@ -367,8 +388,19 @@ class IndexSnapshot:
         -------
         ndarray of shape (dim,) or (n_clips, dim)
             float32 vectors comparable with the index of that metric.
+
+        Raises
+        ------
+        ValueError
+            When the vectors do not have the descriptor's length (another descriptor's).
         """
-        x = np.asarray(vgpd, dtype=np.float64) * self.feature_scale
+        raw = np.asarray(vector, dtype=np.float64)
+        if raw.shape[-1] != self.feature_scale.shape[0]:
+            raise ValueError(
+                f"vectors of {raw.shape[-1]} features cannot be embedded by a snapshot of "
+                f"{self.descriptor} ({self.feature_scale.shape[0]} features)"
+            )
+        x = raw * self.feature_scale
         if metric == "learned":
             if self.model is None:
                 raise ValueError("no model: the learned metric is not available")
@@ -390,24 +422,38 @@ ModelLoader = Callable[[Any], LoadedModel]
 _FETCH_CHUNK = 500
 
 
-def _vgpd_by_clip_id(session: Session, clip_ids: Sequence[int]) -> dict[int, np.ndarray]:
-    """Raw VGPD of the given clips (internal ids), read in chunks."""
+def _vectors_by_clip_id(
+    session: Session, descriptor: str, clip_ids: Sequence[int]
+) -> dict[int, np.ndarray]:
+    """Raw vectors of ``descriptor`` of the given clips (internal ids), read in chunks."""
     out: dict[int, np.ndarray] = {}
     for start in range(0, len(clip_ids), _FETCH_CHUNK):
         chunk = list(clip_ids[start : start + _FETCH_CHUNK])
-        stmt = select(ClipFeatures.clip_id, ClipFeatures.vgpd).where(
-            ClipFeatures.clip_id.in_(chunk)
+        stmt = select(ClipVector.clip_id, ClipVector.vector).where(
+            ClipVector.descriptor == descriptor, ClipVector.clip_id.in_(chunk)
         )
         for cid, blob in session.execute(stmt):
             out[int(cid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
     return out
 
 
-def _ready_rows(session: Session) -> list[tuple[int, str, str, str | None]]:
-    """``(id, public_id, name, label)`` of every live ready clip that has features."""
+def _ready_rows(
+    session: Session, descriptor: str, n_features: int
+) -> list[tuple[int, str, str, str | None]]:
+    """``(id, public_id, name, label)`` of every live ready clip with a vector of ``descriptor``.
+
+    Vectors of another length than ``n_features`` (which one descriptor never stores) are left
+    out with the clips that have none.
+    """
     stmt = (
         select(Clip.id, Clip.public_id, Clip.name, Clip.label)
         .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+        .join(
+            ClipVector,
+            (ClipVector.clip_id == Clip.id)
+            & (ClipVector.descriptor == descriptor)
+            & (ClipVector.n_features == n_features),
+        )
         .where(Clip.status == "ready", Clip.deleted_at.is_(None))
         .order_by(Clip.id)
     )
@@ -420,41 +466,57 @@ _SCALE_REFIT_GROWTH = 1.25
 """The no-model scale is refitted once the ready set has grown or shrunk by this factor."""
 
 
-def _fit_scale_on_ready(session: Session, clip_ids: Sequence[int]) -> np.ndarray:
-    """Fit the ``global_robust`` scale on the ready clips' sketches (no model yet).
+def _fit_scale_on_ready(session: Session, descriptor: str, clip_ids: Sequence[int]) -> np.ndarray:
+    """Fit the ``global_robust`` scale of ``descriptor`` on the ready clips (no model yet).
 
     Up to ``_SCALE_SAMPLE_CLIPS`` clips are used as they are; a larger library uses that many
     clips evenly spaced in id order (upload order), so the cost of a fit stays bounded (about
     2.5 s for 512 clips on one core) whatever the size of the library. The no-model scale only
     sets the Euclidean metric shown before the first training: a sample of 512 clips' percentiles
     is close to that of all, and the first model refits the scale on its training clips anyway.
+    The clips' sketches and their vectors of ``descriptor`` go to
+    :func:`kinemetric.features.descriptor.fit_descriptor_scale`.
     """
-    from kinemetric.features.normalize import fit_scale
+    from kinemetric.features.descriptor import fit_descriptor_scale, get_descriptor
 
+    spec = get_descriptor(descriptor)
     ids = np.asarray(clip_ids, dtype=np.int64)
     if len(ids) == 0:
-        return np.zeros(N_GPD_FEATURES, dtype=np.float64)
+        return np.zeros(spec.n_features, dtype=np.float64)
     if len(ids) > _SCALE_SAMPLE_CLIPS:
         ids = ids[np.unique(np.linspace(0, len(ids) - 1, _SCALE_SAMPLE_CLIPS).round().astype(int))]
-    sketches, counts = [], []
+    vectors, sketches, counts = [], [], []
     for start in range(0, len(ids), _FETCH_CHUNK):
         chunk = [int(i) for i in ids[start : start + _FETCH_CHUNK]]
-        stmt = select(
-            ClipFeatures.sketch,
-            ClipFeatures.n_levels,
-            ClipFeatures.n_features,
-            ClipFeatures.n_frames_used,
-        ).where(ClipFeatures.clip_id.in_(chunk))
-        for blob, n_levels, n_features, n_frames in session.execute(stmt):
+        stmt = (
+            select(
+                ClipVector.vector,
+                ClipFeatures.sketch,
+                ClipFeatures.n_levels,
+                ClipFeatures.n_features,
+                ClipFeatures.n_frames_used,
+            )
+            .join(ClipVector, ClipVector.clip_id == ClipFeatures.clip_id)
+            .where(ClipVector.descriptor == descriptor, ClipFeatures.clip_id.in_(chunk))
+            .order_by(ClipFeatures.clip_id)
+        )
+        for vector, blob, n_levels, n_features, n_frames in session.execute(stmt):
+            vectors.append(np.frombuffer(vector, dtype="<f8"))
             sketches.append(np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features))
             counts.append(int(n_frames))
-    scale, _lo, _hi = fit_scale(np.stack(sketches), np.asarray(counts), "global_robust")
+    scale = fit_descriptor_scale(
+        spec, np.stack(vectors), np.stack(sketches), np.asarray(counts), norm="global_robust"
+    )
     return np.asarray(scale, dtype=np.float64)
 
 
-def _reusable_scale(previous: IndexSnapshot | None, n_clips: int) -> np.ndarray | None:
+def _reusable_scale(
+    previous: IndexSnapshot | None, n_clips: int, descriptor: str
+) -> np.ndarray | None:
     """Return the previous no-model scale while the ready set is about the same size."""
     if previous is None or previous.model is not None or previous.scale_clips == 0:
+        return None
+    if previous.descriptor != descriptor:
         return None
     ratio = n_clips / previous.scale_clips
     if 1 / _SCALE_REFIT_GROWTH <= ratio <= _SCALE_REFIT_GROWTH:
@@ -477,11 +539,20 @@ class SearchIndex:
         Opens sessions on the service database.
     load_model : callable
         Reads the arrays of an active model row (see :data:`ModelLoader`).
+    descriptor : str, default="vgpd@1"
+        The configured descriptor (``Settings.descriptor``): the no-model Euclidean search uses
+        it while the catalog has not pinned one.
     """
 
-    def __init__(self, session_factory: sessionmaker[Session], load_model: ModelLoader) -> None:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        load_model: ModelLoader,
+        descriptor: str = "vgpd@1",
+    ) -> None:
         self._session_factory = session_factory
         self._load_model = load_model
+        self._descriptor = descriptor
         self._snapshot: IndexSnapshot | None = None
         self._lock = threading.Lock()
         self._model_cache: LoadedModel | None = None
@@ -515,10 +586,15 @@ class SearchIndex:
         if cached is not None and cached.version == row.version:
             return cached
         loaded = self._load_model(row)
+        if loaded.descriptor != row.descriptor:
+            raise ValueError(
+                f"the file of model {row.version} holds a model of {loaded.descriptor}, its row "
+                f"says {row.descriptor}: refusing to apply it"
+            )
         self._model_cache = loaded
         return loaded
 
-    def _loader(self) -> Callable[[Sequence[str]], np.ndarray]:
+    def _loader(self, descriptor: str) -> Callable[[Sequence[str]], np.ndarray]:
         factory = self._session_factory
 
         def load(public_ids: Sequence[str]) -> np.ndarray:
@@ -527,9 +603,9 @@ class SearchIndex:
                 for start in range(0, len(public_ids), _FETCH_CHUNK):
                     chunk = list(public_ids[start : start + _FETCH_CHUNK])
                     stmt = (
-                        select(Clip.public_id, ClipFeatures.vgpd)
-                        .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
-                        .where(Clip.public_id.in_(chunk))
+                        select(Clip.public_id, ClipVector.vector)
+                        .join(ClipVector, ClipVector.clip_id == Clip.id)
+                        .where(ClipVector.descriptor == descriptor, Clip.public_id.in_(chunk))
                     )
                     for pid, blob in session.execute(stmt):
                         found[str(pid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
@@ -537,79 +613,120 @@ class SearchIndex:
 
         return load
 
+    def _euclidean_descriptor(self, catalog: CatalogRepository) -> str:
+        """Return the descriptor of the no-model search: the catalog's, else the configured one."""
+        from kinemetric.features.descriptor import get_descriptor
+
+        pinned = catalog.descriptor()
+        if pinned is None:
+            return self._descriptor
+        try:
+            get_descriptor(pinned)
+        except ValueError:
+            log.error(
+                "the catalog's Euclidean descriptor %s is not one this library computes; "
+                "searching with %s instead (run POST /v1/admin/reindex)",
+                pinned,
+                self._descriptor,
+            )
+            return self._descriptor
+        return pinned
+
     def _rebuild(self, previous: IndexSnapshot | None) -> IndexSnapshot:
         started = time.perf_counter()
         with self._session_factory() as session, session.begin():
             if session.get_bind().dialect.name == "postgresql":
                 session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
-            version = CatalogRepository(session).version()  # read first: data is at least this new
+            catalog = CatalogRepository(session)
+            version = catalog.version()  # read first: data is at least this new
             active = ModelRepository(session).active()
-            rows = _ready_rows(session)
-            ids = [r[1] for r in rows]
-            names = {r[1]: r[2] for r in rows}
-            labels = {r[1]: r[3] for r in rows}
             if active is None:
-                # Refitting the scale on every newly ready clip made each search of a library
-                # being ingested pay a full sketch merge (minutes past a few hundred clips).
-                scale = _reusable_scale(previous, len(rows))
-                scale_clips = previous.scale_clips if scale is not None else len(rows)
-                if scale is None:
-                    scale = _fit_scale_on_ready(session, [r[0] for r in rows])
-                raw = _vgpd_by_clip_id(session, [r[0] for r in rows])
-                vectors = (
-                    np.stack([raw[r[0]] for r in rows]) * scale
-                    if rows
-                    else np.empty((0, scale.shape[0]))
-                )
-                euclid = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
-                snapshot = IndexSnapshot(
-                    catalog_version=version,
-                    model=None,
-                    feature_scale=scale,
-                    learned=None,
-                    euclidean=euclid,
-                    names=names,
-                    labels=labels,
-                    load_vgpd=self._loader(),
-                    scale_clips=scale_clips,
+                snapshot = self._euclidean_snapshot(
+                    session, version, self._euclidean_descriptor(catalog), previous
                 )
             else:
-                model = self._model_for(active)
-                reuse = (
-                    previous is not None
-                    and previous.model is not None
-                    and previous.model.version == model.version
-                    and previous.learned is not None
-                )
-                dim = model.components.shape[0]
-                vectors = np.empty((len(rows), dim), dtype=np.float32)
-                missing: list[int] = []
-                for row_no, (_cid, pid, _name, _label) in enumerate(rows):
-                    old = previous.learned.vector(pid) if reuse else None  # type: ignore[union-attr]
-                    if old is None:
-                        missing.append(row_no)
-                    else:
-                        vectors[row_no] = old
-                if missing:
-                    raw = _vgpd_by_clip_id(session, [rows[m][0] for m in missing])
-                    block = np.stack([raw[rows[m][0]] for m in missing])
-                    vectors[missing] = (block * model.feature_scale) @ model.components.T
-                learned = ExactIndex().build(ids, vectors, [labels[i] for i in ids])
-                snapshot = IndexSnapshot(
-                    catalog_version=version,
-                    model=model,
-                    feature_scale=model.feature_scale,
-                    learned=learned,
-                    euclidean=None,
-                    names=names,
-                    labels=labels,
-                    load_vgpd=self._loader(),
-                )
+                snapshot = self._model_snapshot(session, version, active, previous)
         log.info(
-            "search index at catalog version %d: %d clips, model %s, built in %.3f s",
+            "search index at catalog version %d: %d clips of %s (%d ready clips without one), "
+            "model %s, built in %.3f s",
             snapshot.catalog_version,
             snapshot.size,
+            snapshot.descriptor,
+            snapshot.n_missing,
             snapshot.model_version,
             time.perf_counter() - started,
         )
         return snapshot
+
+    def _euclidean_snapshot(
+        self, session: Session, version: int, descriptor: str, previous: IndexSnapshot | None
+    ) -> IndexSnapshot:
+        from kinemetric.features.descriptor import get_descriptor
+
+        n_features = get_descriptor(descriptor).n_features
+        rows = _ready_rows(session, descriptor, n_features)
+        n_missing = ClipRepository(session).count_ready() - len(rows)
+        ids = [r[1] for r in rows]
+        labels = {r[1]: r[3] for r in rows}
+        # Refitting the scale on every newly ready clip made each search of a library being
+        # ingested pay a full sketch merge (minutes past a few hundred clips).
+        scale = _reusable_scale(previous, len(rows), descriptor)
+        scale_clips = previous.scale_clips if scale is not None else len(rows)  # type: ignore[union-attr]
+        if scale is None:
+            scale = _fit_scale_on_ready(session, descriptor, [r[0] for r in rows])
+        raw = _vectors_by_clip_id(session, descriptor, [r[0] for r in rows])
+        vectors = np.stack([raw[r[0]] for r in rows]) * scale if rows else np.empty((0, n_features))
+        return IndexSnapshot(
+            catalog_version=version,
+            descriptor=descriptor,
+            model=None,
+            feature_scale=scale,
+            learned=None,
+            euclidean=ExactIndex().build(ids, vectors, [labels[i] for i in ids]),
+            names={r[1]: r[2] for r in rows},
+            labels=labels,
+            load_vectors=self._loader(descriptor),
+            scale_clips=scale_clips,
+            n_missing=n_missing,
+        )
+
+    def _model_snapshot(
+        self, session: Session, version: int, active: Any, previous: IndexSnapshot | None
+    ) -> IndexSnapshot:
+        model = self._model_for(active)
+        descriptor = model.descriptor
+        rows = _ready_rows(session, descriptor, int(model.components.shape[1]))
+        n_missing = ClipRepository(session).count_ready() - len(rows)
+        ids = [r[1] for r in rows]
+        labels = {r[1]: r[3] for r in rows}
+        reuse = (
+            previous is not None
+            and previous.model is not None
+            and previous.model.version == model.version
+            and previous.learned is not None
+        )
+        dim = model.components.shape[0]
+        vectors = np.empty((len(rows), dim), dtype=np.float32)
+        missing: list[int] = []
+        for row_no, (_cid, pid, _name, _label) in enumerate(rows):
+            old = previous.learned.vector(pid) if reuse else None  # type: ignore[union-attr]
+            if old is None:
+                missing.append(row_no)
+            else:
+                vectors[row_no] = old
+        if missing:
+            raw = _vectors_by_clip_id(session, descriptor, [rows[m][0] for m in missing])
+            block = np.stack([raw[rows[m][0]] for m in missing])
+            vectors[missing] = (block * model.feature_scale) @ model.components.T
+        return IndexSnapshot(
+            catalog_version=version,
+            descriptor=descriptor,
+            model=model,
+            feature_scale=model.feature_scale,
+            learned=ExactIndex().build(ids, vectors, [labels[i] for i in ids]),
+            euclidean=None,
+            names={r[1]: r[2] for r in rows},
+            labels=labels,
+            load_vectors=self._loader(descriptor),
+            n_missing=n_missing,
+        )

@@ -68,6 +68,10 @@ class CatalogStats:
         The active model, ``None`` when there is none.
     index_size : int
         Clips in this replica's current search index.
+    index_missing : int, default=0
+        Ready clips left out of that index: no vector of the descriptor search uses.
+    index_descriptor : str or None, default=None
+        The descriptor of the index's vectors (None before the first search).
     """
 
     def __init__(
@@ -76,11 +80,15 @@ class CatalogStats:
         clips: dict[str, int],
         active_model_version: int | None,
         index_size: int,
+        index_missing: int = 0,
+        index_descriptor: str | None = None,
     ) -> None:
         self.jobs = jobs
         self.clips = clips
         self.active_model_version = active_model_version
         self.index_size = index_size
+        self.index_missing = index_missing
+        self.index_descriptor = index_descriptor
 
 
 class CatalogCollector(Collector):
@@ -138,6 +146,21 @@ class CatalogCollector(Collector):
         )
         size.add_metric([], float(stats.index_size))
         yield size
+        missing = GaugeMetricFamily(
+            "kinemetric_index_missing_vectors",
+            "Ready clips left out of this replica's search index: no vector of its descriptor "
+            "(a reindex has not reached them, or failed on them)",
+        )
+        missing.add_metric([], float(stats.index_missing))
+        yield missing
+        if stats.index_descriptor is not None:
+            descriptor = GaugeMetricFamily(
+                "kinemetric_index_descriptor",
+                "1 for the descriptor of this replica's search index",
+                labels=["descriptor"],
+            )
+            descriptor.add_metric([stats.index_descriptor], 1.0)
+            yield descriptor
 
 
 class ServiceMetrics:

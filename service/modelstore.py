@@ -1,4 +1,7 @@
-"""Model files: ``<root>/<version>.npz`` holding W and the feature scale, never pickled.
+"""Model files: ``<root>/<version>.npz`` holding W, the feature scale and the descriptor.
+
+Never pickled. ``descriptor`` (the key of the descriptor the model was trained on) was added
+without a new layout version: a file written before it holds a VGPD model, read as ``vgpd@1``.
 
 A file is written to a temporary name in the same folder, flushed with ``fsync`` and renamed, so
 a reader (an API replica loading the newly active model) sees the whole file or none.
@@ -20,10 +23,12 @@ import numpy as np
 
 from service.blobstore import remove_old_files
 
-__all__ = ["FORMAT_VERSION", "ModelFileError", "ModelStore", "StoredModel"]
+__all__ = ["FORMAT_VERSION", "LEGACY_DESCRIPTOR", "ModelFileError", "ModelStore", "StoredModel"]
 
 #: Layout version written into every file, checked on load.
 FORMAT_VERSION = 1
+#: Descriptor of a file that names none (written before descriptors had names).
+LEGACY_DESCRIPTOR = "vgpd@1"
 
 
 class ModelFileError(ValueError):
@@ -37,24 +42,27 @@ class StoredModel:
     Attributes
     ----------
     components : ndarray of shape (n_components, n_features)
-        W transposed; embed with ``(vgpd * feature_scale) @ components.T``.
+        W transposed; embed with ``(vector * feature_scale) @ components.T``.
     feature_scale : ndarray of shape (n_features,)
-        Per-feature normalisation factor applied to the raw VGPD.
+        Per-feature normalisation factor applied to the raw descriptor vector.
     params : dict
         The training parameters (JSON-compatible).
+    descriptor : str
+        Key of the descriptor the model was trained on (``"vgpd@1"``, ``"motion@1"``).
     """
 
     components: np.ndarray
     feature_scale: np.ndarray
     params: dict[str, Any] = field(default_factory=dict)
+    descriptor: str = LEGACY_DESCRIPTOR
 
     def transform(self, vgpd: np.ndarray) -> np.ndarray:
-        """Embed raw VGPD vectors.
+        """Embed raw descriptor vectors.
 
         Parameters
         ----------
         vgpd : ndarray of shape (n_clips, n_features) or (n_features,)
-            Raw VGPD.
+            Raw vectors of :attr:`descriptor`.
 
         Returns
         -------
@@ -93,6 +101,7 @@ class ModelStore:
         *,
         components: np.ndarray,
         feature_scale: np.ndarray,
+        descriptor: str,
         params: Mapping[str, Any] | None = None,
     ) -> Path:
         """Write the file of model ``version`` atomically and return its path.
@@ -105,6 +114,8 @@ class ModelStore:
             Learned projection.
         feature_scale : ndarray of shape (n_features,)
             Normalisation factor per feature.
+        descriptor : str
+            Key of the descriptor the model was trained on.
         params : mapping, optional
             JSON-compatible training parameters, stored as JSON text.
 
@@ -131,6 +142,7 @@ class ModelStore:
                     components=components,
                     feature_scale=feature_scale,
                     params_json=np.array(params_json),
+                    descriptor=np.array(str(descriptor)),
                     format_version=np.array(FORMAT_VERSION),
                 )
                 fh.flush()
@@ -178,13 +190,19 @@ class ModelStore:
                 components = np.array(npz["components"], dtype=np.float64)
                 feature_scale = np.array(npz["feature_scale"], dtype=np.float64)
                 params = json.loads(str(npz["params_json"]))
+                descriptor = str(npz["descriptor"]) if "descriptor" in npz else LEGACY_DESCRIPTOR
         except FileNotFoundError:
             raise ModelFileError(f"{path}: model file not found") from None
         except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             if isinstance(exc, ModelFileError):
                 raise
             raise ModelFileError(f"{path}: not a readable model file ({exc})") from exc
-        return StoredModel(components=components, feature_scale=feature_scale, params=params)
+        return StoredModel(
+            components=components,
+            feature_scale=feature_scale,
+            params=params,
+            descriptor=descriptor,
+        )
 
     def remove_stale_temporaries(
         self, older_than_s: float | None = None, *, now: float | None = None

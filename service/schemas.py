@@ -26,6 +26,7 @@ __all__ = [
     "ModelOut",
     "Page",
     "ReadyOut",
+    "ReindexOut",
     "RetrainIn",
     "RetrainOut",
     "SearchHit",
@@ -62,7 +63,11 @@ class ClipOut(_Out):
     format: str = Field(description="`bvh`, `amc`, `c3d` or `joints` (sniffed from content).")
     sha256: str = Field(description="SHA-256 of the uploaded bytes (hex).")
     status: Literal["queued", "processing", "ready", "failed"]
-    error: str | None = Field(description="When `failed`: what is wrong and where (line or frame).")
+    error: str | None = Field(
+        description="When `failed`: what is wrong and where (line or frame). On a `ready` clip: "
+        "why a reindex could not compute its vector of the configured descriptor (the clip "
+        "stays searchable under the descriptor it has)."
+    )
     frames: int | None = Field(description="Frames in the file, once ingested.")
     fps: float | None = Field(description="Frame rate of the file, once ingested.")
     duration_s: float | None = Field(description="Duration in seconds, once ingested.")
@@ -73,9 +78,16 @@ class ClipOut(_Out):
         default=False,
         description="True when the upload's bytes were already stored: this is the earlier clip.",
     )
+    descriptors: list[str] | None = Field(
+        default=None,
+        description="Descriptors (`name@version`) the clip has vectors of; given by "
+        "`GET /v1/clips/{id}`, null in listings.",
+    )
 
     @classmethod
-    def from_row(cls, row: Any, *, duplicate: bool = False) -> ClipOut:
+    def from_row(
+        cls, row: Any, *, duplicate: bool = False, descriptors: list[str] | None = None
+    ) -> ClipOut:
         """Build from a :class:`service.db.models.Clip` row."""
         return cls(
             id=row.public_id,
@@ -92,6 +104,7 @@ class ClipOut(_Out):
             created_at=row.created_at,
             updated_at=row.updated_at,
             duplicate=duplicate,
+            descriptors=descriptors,
         )
 
 
@@ -223,6 +236,11 @@ class SearchOut(BaseModel):
         description="The model whose scale (and W for `learned`) was used; null when no model "
         "exists yet (then the scale is fitted on all ready clips)."
     )
+    descriptor: str = Field(
+        description="The clip descriptor (`name@version`) of every vector compared: the model's, "
+        "or without one the library's Euclidean descriptor.",
+        examples=["vgpd@1"],
+    )
     metric: MetricName = Field(description="The metric actually used.")
     query: SearchQuery
     results: list[SearchHit]
@@ -234,6 +252,11 @@ class ModelOut(_Out):
     version: int
     status: Literal["training", "ready", "failed"]
     active: bool
+    descriptor: str = Field(
+        description="The clip descriptor (`name@version`) the model was trained on; searches "
+        "under it use the clips' vectors of that descriptor only.",
+        examples=["vgpd@1"],
+    )
     created_at: datetime
     finished_at: datetime | None
     params: dict[str, Any]
@@ -288,11 +311,21 @@ class RetrainOut(BaseModel):
     model_version: int
 
 
+class ReindexOut(BaseModel):
+    """The accepted reindex job."""
+
+    job_id: str
+    descriptor: str = Field(description="The descriptor (`name@version`) the job computes.")
+    clips: int = Field(
+        description="Ready clips without a vector of that descriptor, which the job computes."
+    )
+
+
 class JobOut(_Out):
-    """A background job (ingest or train)."""
+    """A background job (ingest, train or reindex)."""
 
     id: str
-    kind: Literal["ingest", "train"]
+    kind: Literal["ingest", "train", "reindex"]
     status: Literal["queued", "running", "done", "failed", "cancelled"]
     attempts: int
     error: str | None
@@ -303,6 +336,11 @@ class JobOut(_Out):
     message: str | None = Field(default=None, description="What the job is doing now.")
     clip_id: str | None = Field(default=None, description="The clip an ingest job reads.")
     model_version: int | None = Field(default=None, description="The model a train job writes.")
+    descriptor: str | None = Field(
+        default=None,
+        description="The descriptor (`name@version`) a reindex job computes, or a train job "
+        "trains on.",
+    )
 
 
 class HealthOut(BaseModel):

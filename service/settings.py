@@ -119,6 +119,11 @@ class Settings(BaseSettings):
         collection (``kinemetric gc``, ``POST /v1/admin/blobs/gc``) removes it. Correctness
         does not depend on it (uploads and the collector share a lock); it spares uploads that
         are still storing their files from writing them again.
+    descriptor : str
+        The clip descriptor of new ingests, new models and ``POST /v1/admin/reindex``: a name
+        (``"vgpd"``) or ``name@version``, stored as the key ``name@version``; by default the
+        library's :data:`~kinemetric.features.descriptor.DEFAULT_DESCRIPTOR`. Changing it does not
+        change search until a reindex to it finishes (ARCHITECTURE.md, "Service data").
     """
 
     model_config = SettingsConfigDict(
@@ -155,6 +160,17 @@ class Settings(BaseSettings):
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
+    descriptor: str = Field(default_factory=lambda: _default_descriptor())
+
+    @field_validator("descriptor", mode="after")
+    @classmethod
+    def _descriptor_key(cls, value: str) -> str:
+        from kinemetric.features.descriptor import get_descriptor
+
+        try:
+            return get_descriptor(value.strip()).key
+        except ValueError as exc:
+            raise ValueError(f"descriptor={value!r}: {exc}") from None
 
     # Zips, blobs and fair ingest (docs/RELIABILITY.md).
     max_zip_inflated_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
@@ -270,6 +286,12 @@ def default_database_url(data_dir: Path) -> str:
         ``sqlite:///<data_dir>/kinemetric.db``.
     """
     return f"sqlite:///{Path(data_dir) / DATABASE_FILE}"
+
+
+def _default_descriptor() -> str:
+    from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR
+
+    return DEFAULT_DESCRIPTOR
 
 
 def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:

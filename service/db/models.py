@@ -1,4 +1,4 @@
-"""The tables of the service: clips, their features, jobs, models and the catalog version.
+"""The tables of the service: clips, their features and vectors, jobs, models, the catalog.
 
 All timestamps are timezone-aware UTC (:class:`~service.db.base.UTCDateTime`). Statuses are short
 strings guarded by CHECK constraints, so the schema reads the same on SQLite and Postgres.
@@ -36,12 +36,13 @@ __all__ = [
     "CatalogState",
     "Clip",
     "ClipFeatures",
+    "ClipVector",
     "Job",
     "Model",
 ]
 
 CLIP_STATUSES = ("queued", "processing", "ready", "failed")
-JOB_KINDS = ("ingest", "train")
+JOB_KINDS = ("ingest", "train", "reindex")
 JOB_STATUSES = ("queued", "running", "done", "failed", "cancelled")
 MODEL_STATUSES = ("training", "ready", "failed")
 
@@ -104,6 +105,9 @@ class Clip(Base):
     features: Mapped[ClipFeatures | None] = relationship(
         back_populates="clip", cascade="all, delete-orphan", passive_deletes=True
     )
+    vectors: Mapped[list[ClipVector]] = relationship(
+        back_populates="clip", cascade="all, delete-orphan", passive_deletes=True
+    )
 
     @property
     def is_deleted(self) -> bool:
@@ -115,11 +119,12 @@ class Clip(Base):
 
 
 class ClipFeatures(Base):
-    """What search and training need of a ready clip, without its frames.
+    """What search and training need of a ready clip besides its descriptor vectors.
 
-    ``vgpd`` is the raw VGPD, 1683 little-endian float64; ``sketch`` the per-feature quantiles,
-    ``(n_levels, 1683)`` little-endian float32 in C order (see ARCHITECTURE.md, "Per-clip
-    features"). One row per clip: ingesting a clip again replaces it.
+    ``sketch`` holds the per-feature quantiles of the clip's raw GPD, ``(n_levels, 1683)``
+    little-endian float32 in C order (see ARCHITECTURE.md, "Per-clip features"); it does not
+    depend on the descriptor. The descriptor vectors live in :class:`ClipVector`, one row per
+    descriptor. One row per clip: ingesting a clip again replaces it.
     """
 
     __tablename__ = "clip_features"
@@ -127,7 +132,6 @@ class ClipFeatures(Base):
     clip_id: Mapped[int] = mapped_column(
         ForeignKey("clip.id", ondelete="CASCADE"), primary_key=True
     )
-    vgpd: Mapped[bytes] = mapped_column(LargeBinary)
     sketch: Mapped[bytes] = mapped_column(LargeBinary)
     n_levels: Mapped[int] = mapped_column(Integer)
     n_features: Mapped[int] = mapped_column(Integer)
@@ -137,16 +141,6 @@ class ClipFeatures(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
 
     clip: Mapped[Clip] = relationship(back_populates="features")
-
-    def vgpd_array(self) -> np.ndarray:
-        """Return the raw VGPD.
-
-        Returns
-        -------
-        ndarray of shape (n_features,)
-            float64 copy of the stored vector.
-        """
-        return np.frombuffer(self.vgpd, dtype="<f8").astype(np.float64)
 
     def sketch_array(self) -> np.ndarray:
         """Return the frame sketch.
@@ -160,11 +154,46 @@ class ClipFeatures(Base):
         return flat.reshape(self.n_levels, self.n_features)
 
 
+class ClipVector(Base):
+    """One clip's raw vector under one descriptor (``"vgpd@1"``, ``"motion@1"``…).
+
+    A clip holds one row per descriptor it was computed for, so the vectors of the old and the
+    new descriptor live side by side while a reindex runs (the searches keep using the old
+    ones). ``vector`` is ``n_features`` little-endian float64; ``descriptor`` is the descriptor's
+    key, ``name@version``. Every ingested clip also holds its ``vgpd@1`` vector (extraction
+    computes VGPD whatever the descriptor), so a model trained on VGPD can always be activated
+    again.
+    """
+
+    __tablename__ = "clip_vector"
+    __table_args__ = (Index("ix_clip_vector_descriptor", "descriptor", "clip_id"),)
+
+    clip_id: Mapped[int] = mapped_column(
+        ForeignKey("clip.id", ondelete="CASCADE"), primary_key=True
+    )
+    descriptor: Mapped[str] = mapped_column(String(64), primary_key=True)
+    vector: Mapped[bytes] = mapped_column(LargeBinary)
+    n_features: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+
+    clip: Mapped[Clip] = relationship(back_populates="vectors")
+
+    def array(self) -> np.ndarray:
+        """Return the raw vector.
+
+        Returns
+        -------
+        ndarray of shape (n_features,)
+            float64 copy of the stored vector.
+        """
+        return np.frombuffer(self.vector, dtype="<f8").astype(np.float64)
+
+
 class Job(Base):
     """One unit of background work, claimed by a worker under a lease (STYLE.md sec. 7).
 
-    At most one training job is queued or running at any time (a partial unique index), so two
-    API replicas cannot both accept a retrain.
+    At most one training job, and at most one reindex job, is queued or running at any time
+    (partial unique indexes), so two API replicas cannot both accept a retrain or a reindex.
 
     ``batch_id`` names the request that queued the job (every clip of one zip shares it) and
     ``batch_rank`` orders the claim fairly across requests: a request's jobs get consecutive
@@ -186,6 +215,13 @@ class Job(Base):
             unique=True,
             sqlite_where=text("kind = 'train' AND status IN ('queued', 'running')"),
             postgresql_where=text("kind = 'train' AND status IN ('queued', 'running')"),
+        ),
+        Index(
+            "uq_job_one_pending_reindex",
+            "kind",
+            unique=True,
+            sqlite_where=text("kind = 'reindex' AND status IN ('queued', 'running')"),
+            postgresql_where=text("kind = 'reindex' AND status IN ('queued', 'running')"),
         ),
     )
 
@@ -220,6 +256,8 @@ class Model(Base):
 
     ``version`` counts from 1. At most one model is active (a partial unique index on
     ``active``). ``activation_note`` says why the train job did or did not activate it.
+    ``descriptor`` is the key of the descriptor it was trained on (``"vgpd@1"``…): search under
+    the model reads only the clips' vectors of that descriptor.
     """
 
     __tablename__ = "model"
@@ -239,6 +277,7 @@ class Model(Base):
     version: Mapped[int] = mapped_column(Integer, unique=True)
     status: Mapped[str] = mapped_column(String(16), default="training", server_default="training")
     active: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
+    descriptor: Mapped[str] = mapped_column(String(64))
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     n_labeled: Mapped[int | None] = mapped_column(Integer)
@@ -259,9 +298,14 @@ class Model(Base):
 class CatalogState(Base):
     """The single-row counter of changes that affect search.
 
-    It increments when a clip becomes ready, is deleted or relabeled, and when the active model
-    changes, in the same transaction as the change, so API replicas rebuild their index when
-    the number they hold differs.
+    It increments when a clip becomes ready, is deleted or relabeled, when the active model
+    changes and when the Euclidean descriptor changes, in the same transaction as the change, so
+    API replicas rebuild their index when the number they hold differs.
+
+    ``descriptor`` is the descriptor of the Euclidean search while no model is active: pinned by
+    the first ingest to the configured one, moved only by the end of a reindex (so searches keep
+    answering from the old vectors until every clip has the new ones). None: the configured
+    descriptor.
 
     ``installation_id`` names the installation the database belongs to; the data folder holds the
     same id in its ``installation_id`` file (see :mod:`service.installation`).
@@ -272,5 +316,6 @@ class CatalogState(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, default=1)
     version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    descriptor: Mapped[str | None] = mapped_column(String(64))
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
     installation_id: Mapped[str | None] = mapped_column(String(64))

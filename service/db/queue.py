@@ -34,8 +34,13 @@ __all__ = [
     "JobQueue",
     "begin_write",
     "enqueue_ingest",
+    "enqueue_reindex",
     "enqueue_training",
+    "training_shortfall",
 ]
+
+MIN_CLIPS_PER_CLASS = 2
+"""Labeled clips a class needs before it counts for training (one to fit, one to validate)."""
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +87,7 @@ class ClaimedJob:
     public_id : str
         ``"j_…"``.
     kind : str
-        ``"ingest"`` or ``"train"``.
+        ``"ingest"``, ``"train"`` or ``"reindex"``.
     payload : dict
         What the job is about (see the handlers in ``worker.jobs``).
     attempts, max_attempts : int
@@ -305,17 +310,50 @@ def enqueue_ingest(
     )
 
 
+def training_shortfall(
+    counts: Mapping[str, int], *, min_labeled: int, min_classes: int
+) -> str | None:
+    """Say why the labeled clips are too few to train on, or return None when they suffice.
+
+    Parameters
+    ----------
+    counts : mapping of str to int
+        Ready labeled clips per label.
+    min_labeled, min_classes : int
+        ``Settings.train_min_labeled`` and ``Settings.train_min_classes``.
+
+    Returns
+    -------
+    str or None
+        The reason, naming how many clips are needed and how many there are.
+    """
+    n_labeled = sum(counts.values())
+    usable = {lab: n for lab, n in counts.items() if n >= MIN_CLIPS_PER_CLASS}
+    n_usable = sum(usable.values())
+    need_labeled = max(min_labeled, min_classes * MIN_CLIPS_PER_CLASS)
+    if n_usable >= need_labeled and len(usable) >= min_classes:
+        return None
+    return (
+        f"too few labeled clips to train: need at least {need_labeled} labeled ready clips in "
+        f"at least {min_classes} labels with {MIN_CLIPS_PER_CLASS} or more clips "
+        f"each; there are {n_labeled} labeled ready clips in {len(counts)} labels "
+        f"({len(usable)} labels with {MIN_CLIPS_PER_CLASS} or more, holding {n_usable} clips)"
+    )
+
+
 def enqueue_training(
     session: Session,
     *,
     now: datetime,
+    descriptor: str,
     params: Mapping[str, Any] | None = None,
     activate: Literal["auto", "always", "never"] = "auto",
     max_attempts: int = 1,
 ) -> tuple[Job, Model]:
     """Create the next model row (``training``) and its train job, in the caller's transaction.
 
-    The payload is ``{"model_version": int, "params": {...}, "activate": rule}``.
+    The payload is ``{"model_version": int, "params": {...}, "activate": rule}``; the model row
+    records ``descriptor`` (a key, ``"motion@1"``), the descriptor the job trains on.
 
     Raises
     ------
@@ -335,5 +373,25 @@ def enqueue_training(
         now=now,
         max_attempts=max_attempts,
     )
-    model = models.create(now=now, params=params, job_id=job.id, version=version)
+    model = models.create(
+        now=now, descriptor=descriptor, params=params, job_id=job.id, version=version
+    )
     return job, model
+
+
+def enqueue_reindex(
+    session: Session, *, now: datetime, descriptor: str, max_attempts: int = 3
+) -> Job:
+    """Queue a reindex to ``descriptor`` (a key), in the caller's transaction.
+
+    The payload is ``{"descriptor": key}``. Each attempt resumes where the last one stopped (the
+    clips still lacking a vector of the descriptor), so a crash costs one batch at most.
+
+    Raises
+    ------
+    sqlalchemy.exc.IntegrityError
+        When a reindex job is already queued or running (a partial unique index).
+    """
+    return JobRepository(session).enqueue(
+        "reindex", {"descriptor": descriptor}, now=now, max_attempts=max_attempts
+    )

@@ -18,7 +18,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 from service.db.base import is_public_id, new_public_id
-from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
+from service.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
 
 __all__ = [
     "DELETED_DURING_INGEST",
@@ -30,7 +30,12 @@ __all__ = [
     "ModelRepository",
     "ReadyClip",
     "TrainingCounts",
+    "VGPD_KEY",
 ]
+
+#: Key of the VGPD descriptor: every ingested clip stores this vector (extraction computes VGPD
+#: whatever the descriptor), and every vector of revision 0001 was one.
+VGPD_KEY: Final = "vgpd@1"
 
 
 class _Unset:
@@ -76,10 +81,10 @@ class ReadyClip:
         The clip's public id and name.
     label : str or None
         Its label, None when unlabeled.
-    vgpd : ndarray of shape (n_features,)
-        Raw VGPD, float64.
-    sketch : ndarray of shape (n_levels, n_features)
-        Frame sketch, float32.
+    vector : ndarray of shape (n_features,)
+        Raw vector of the descriptor asked for, float64.
+    sketch : ndarray of shape (n_levels, 1683)
+        Frame sketch of the raw GPD, float32.
     n_frames_used : int
         Frames after resampling (weight in merged percentiles).
     """
@@ -88,7 +93,7 @@ class ReadyClip:
     public_id: str
     name: str
     label: str | None
-    vgpd: np.ndarray
+    vector: np.ndarray
     sketch: np.ndarray
     n_frames_used: int
 
@@ -359,6 +364,7 @@ class ClipRepository:
         body_size_m: float,
         config_version: str,
         now: datetime,
+        vectors: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         """Insert or replace the features of a clip (one row per clip, whatever the retries).
 
@@ -366,9 +372,9 @@ class ClipRepository:
         ----------
         clip_id : int
             Internal id of the clip.
-        vgpd : ndarray of shape (n_features,)
-            Raw VGPD; stored as float64.
-        sketch : ndarray of shape (n_levels, n_features)
+        vgpd : ndarray of shape (1683,)
+            Raw VGPD; stored as the clip's ``vgpd@1`` vector (float64).
+        sketch : ndarray of shape (n_levels, 1683)
             Frame sketch; stored as float32.
         n_frames_used : int
             Frames after resampling.
@@ -378,6 +384,9 @@ class ClipRepository:
             Identifies the feature configuration that produced them.
         now : datetime
             Time of the write.
+        vectors : mapping of str to ndarray of shape (n_features,), optional
+            Raw vectors of other descriptors, by descriptor key (``"motion@1"``); each replaces
+            the clip's vector of that descriptor. Vectors of descriptors not named are kept.
         """
         vgpd = np.ascontiguousarray(vgpd, dtype="<f8").reshape(-1)
         sketch = np.ascontiguousarray(sketch, dtype="<f4")
@@ -387,26 +396,69 @@ class ClipRepository:
             )
         values = {
             "clip_id": clip_id,
-            "vgpd": vgpd.tobytes(),
             "sketch": sketch.tobytes(),
             "n_levels": int(sketch.shape[0]),
-            "n_features": int(vgpd.shape[0]),
+            "n_features": int(sketch.shape[1]),
             "n_frames_used": int(n_frames_used),
             "body_size_m": float(body_size_m),
             "config_version": config_version,
             "created_at": now,
         }
+        self._upsert(ClipFeatures, values, [ClipFeatures.clip_id])
+        self._forget(ClipFeatures, (clip_id,))
+        self.upsert_vector(clip_id, VGPD_KEY, vgpd, now=now)
+        for key, vector in (vectors or {}).items():
+            if key != VGPD_KEY:
+                self.upsert_vector(clip_id, key, vector, now=now)
+
+    def upsert_vector(
+        self, clip_id: int, descriptor: str, vector: np.ndarray, *, now: datetime
+    ) -> None:
+        """Insert or replace a clip's raw vector of one descriptor.
+
+        Parameters
+        ----------
+        clip_id : int
+            Internal id of the clip.
+        descriptor : str
+            The descriptor's key, ``name@version``.
+        vector : ndarray of shape (n_features,)
+            The raw vector; stored as little-endian float64.
+        now : datetime
+            Time of the write.
+
+        Raises
+        ------
+        ValueError
+            When the vector is empty or not finite (it would poison every distance).
+        """
+        arr = np.ascontiguousarray(vector, dtype="<f8").reshape(-1)
+        if arr.size == 0 or not np.all(np.isfinite(arr)):
+            raise ValueError(
+                f"the {descriptor} vector of clip {clip_id} is empty or not finite: not stored"
+            )
+        values = {
+            "clip_id": clip_id,
+            "descriptor": descriptor,
+            "vector": arr.tobytes(),
+            "n_features": int(arr.shape[0]),
+            "created_at": now,
+        }
+        self._upsert(ClipVector, values, [ClipVector.clip_id, ClipVector.descriptor])
+        self._forget(ClipVector, (clip_id, descriptor))
+
+    def _upsert(self, table: Any, values: dict[str, Any], keys: list[Any]) -> None:
         dialect = self.session.get_bind().dialect.name
         insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
-        stmt = insert(ClipFeatures).values(**values)
+        stmt = insert(table).values(**values)
+        names = {k.key for k in keys}
         stmt = stmt.on_conflict_do_update(
-            index_elements=[ClipFeatures.clip_id],
-            set_={k: stmt.excluded[k] for k in values if k != "clip_id"},
+            index_elements=keys, set_={k: stmt.excluded[k] for k in values if k not in names}
         )
         self.session.execute(stmt)
-        existing = self.session.identity_map.get(
-            self.session.identity_key(ClipFeatures, (clip_id,))  # type: ignore[arg-type]
-        )
+
+    def _forget(self, model: Any, key: tuple[Any, ...]) -> None:
+        existing = self.session.identity_map.get(self.session.identity_key(model, key))
         if existing is not None:
             self.session.expire(existing)
 
@@ -414,14 +466,29 @@ class ClipRepository:
         """Return the stored features of a clip, or None."""
         return self.session.get(ClipFeatures, clip_id)
 
-    def ready_clips(self, *, label: str | None = None) -> list[ReadyClip]:
-        """Return every live ``ready`` clip with its features, in id order.
+    def get_vector(self, clip_id: int, descriptor: str) -> np.ndarray | None:
+        """Return a clip's raw vector of ``descriptor`` (float64, (n_features,)), or None."""
+        row = self.session.get(ClipVector, (clip_id, descriptor))
+        return None if row is None else row.array()
 
-        This is the snapshot the k-NN index and a training job read.
+    def descriptors_of(self, clip_id: int) -> list[str]:
+        """Return the keys of the descriptors a clip has vectors of, sorted."""
+        stmt = select(ClipVector.descriptor).where(ClipVector.clip_id == clip_id)
+        return sorted(str(d) for d in self.session.scalars(stmt))
+
+    def ready_clips(self, *, descriptor: str, label: str | None = None) -> list[ReadyClip]:
+        """Return every live ``ready`` clip that has a vector of ``descriptor``, in id order.
+
+        This is the snapshot a training job reads; ready clips without a vector of the
+        descriptor are left out (:meth:`count_ready_without` counts them).
         """
         stmt = (
-            select(Clip.id, Clip.public_id, Clip.name, Clip.label, ClipFeatures)
+            select(Clip.id, Clip.public_id, Clip.name, Clip.label, ClipFeatures, ClipVector.vector)
             .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+            .join(
+                ClipVector,
+                and_(ClipVector.clip_id == Clip.id, ClipVector.descriptor == descriptor),
+            )
             .where(Clip.status == "ready", Clip.deleted_at.is_(None))
             .order_by(Clip.id)
         )
@@ -433,12 +500,67 @@ class ClipRepository:
                 public_id=pid,
                 name=name,
                 label=lab,
-                vgpd=feat.vgpd_array(),
+                vector=np.frombuffer(blob, dtype="<f8").astype(np.float64),
                 sketch=feat.sketch_array(),
                 n_frames_used=feat.n_frames_used,
             )
-            for cid, pid, name, lab, feat in self.session.execute(stmt)
+            for cid, pid, name, lab, feat, blob in self.session.execute(stmt)
         ]
+
+    def _ready(self) -> Any:
+        return and_(Clip.status == "ready", Clip.deleted_at.is_(None))
+
+    def _lacking(self, descriptor: str) -> Any:
+        has = select(ClipVector.clip_id).where(
+            ClipVector.clip_id == Clip.id, ClipVector.descriptor == descriptor
+        )
+        return ~has.exists()
+
+    def count_ready(self) -> int:
+        """Count the live ``ready`` clips."""
+        return int(self.session.scalar(select(func.count()).where(self._ready())) or 0)
+
+    def count_ready_without(self, descriptor: str) -> int:
+        """Count the live ``ready`` clips that have no vector of ``descriptor``."""
+        stmt = select(func.count()).where(self._ready(), self._lacking(descriptor))
+        return int(self.session.scalar(stmt) or 0)
+
+    def ready_without(self, descriptor: str, *, after_id: int = 0, limit: int = 32) -> list[Clip]:
+        """Return live ``ready`` clips lacking a vector of ``descriptor``, in id order.
+
+        Parameters
+        ----------
+        descriptor : str
+            The descriptor's key.
+        after_id : int
+            Only clips of a larger internal id (the cursor of a reindex run).
+        limit : int
+            At most this many.
+        """
+        stmt = (
+            select(Clip)
+            .where(self._ready(), self._lacking(descriptor), Clip.id > after_id)
+            .order_by(Clip.id)
+            .limit(limit)
+        )
+        return list(self.session.scalars(stmt))
+
+    def label_counts(self, *, descriptor: str | None = None) -> dict[str, int]:
+        """Return the number of live ready labeled clips per label.
+
+        Parameters
+        ----------
+        descriptor : str, optional
+            Count only clips that have a vector of this descriptor (what a training on it sees).
+        """
+        stmt = (
+            select(Clip.label, func.count())
+            .where(self._ready(), Clip.label.is_not(None))
+            .group_by(Clip.label)
+        )
+        if descriptor is not None:
+            stmt = stmt.where(~self._lacking(descriptor))
+        return {str(label): int(n) for label, n in self.session.execute(stmt)}
 
     def training_counts(self) -> TrainingCounts:
         """Count the labeled and unlabeled ready clips and the distinct labels among them."""
@@ -560,7 +682,11 @@ class JobRepository:
 
     def pending_train(self) -> Job | None:
         """Return the training job that is queued or running, if any."""
-        stmt = select(Job).where(Job.kind == "train", Job.status.in_(("queued", "running")))
+        return self.pending("train")
+
+    def pending(self, kind: str) -> Job | None:
+        """Return the job of ``kind`` that is queued or running, if any (train, reindex)."""
+        stmt = select(Job).where(Job.kind == kind, Job.status.in_(("queued", "running")))
         return self.session.scalars(stmt).first()
 
     def claim(
@@ -740,11 +866,14 @@ class ModelRepository:
         self,
         *,
         now: datetime,
+        descriptor: str,
         params: Mapping[str, Any] | None = None,
         job_id: int | None = None,
         version: int | None = None,
     ) -> Model:
         """Insert a ``training`` model with the next version and flush it.
+
+        ``descriptor`` is the key of the descriptor it is trained on (``"motion@1"``).
 
         Raises
         ------
@@ -755,6 +884,7 @@ class ModelRepository:
             version=version if version is not None else self.next_version(),
             status="training",
             active=False,
+            descriptor=descriptor,
             params=dict(params or {}),
             job_id=job_id,
             created_at=now,
@@ -850,6 +980,37 @@ class CatalogRepository:
         """Return the current catalog version (0 before the first change)."""
         value = self.session.scalar(select(CatalogState.version).where(CatalogState.id == 1))
         return int(value or 0)
+
+    def descriptor(self) -> str | None:
+        """Return the descriptor of the no-model Euclidean search, None when not pinned yet."""
+        value = self.session.scalar(select(CatalogState.descriptor).where(CatalogState.id == 1))
+        return None if value is None else str(value)
+
+    def set_descriptor(self, descriptor: str, *, only_if_unset: bool = False) -> bool:
+        """Set the descriptor of the no-model Euclidean search, in the caller's transaction.
+
+        Parameters
+        ----------
+        descriptor : str
+            The descriptor's key.
+        only_if_unset : bool
+            Change it only while it is unset (the first ingest pins the configured one).
+
+        Returns
+        -------
+        bool
+            Whether it changed (bump the catalog version then, when no model is active).
+        """
+        stmt = update(CatalogState).where(
+            CatalogState.id == 1,
+            or_(CatalogState.descriptor.is_(None), CatalogState.descriptor != descriptor),
+        )
+        if only_if_unset:
+            stmt = stmt.where(CatalogState.descriptor.is_(None))
+        result = self.session.execute(
+            stmt.values(descriptor=descriptor).execution_options(synchronize_session=False)
+        )
+        return bool(result.rowcount)
 
     def bump(self, *, now: datetime) -> int:
         """Increment the catalog version in the caller's transaction and return the new value."""

@@ -1,4 +1,4 @@
-"""``/v1/admin``: training, model activation and blob collection, behind the admin token."""
+"""``/v1/admin``: training, reindex, model activation and blob collection (admin token)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from fastapi import APIRouter, Body, Depends, Path, Query
 
 from service.deps import BlobsDep, SessionDep, SettingsDep, require_admin
 from service.inputs import AsciiInt
-from service.schemas import BlobCollectionOut, ModelOut, RetrainIn, RetrainOut
+from service.schemas import BlobCollectionOut, ModelOut, ReindexOut, RetrainIn, RetrainOut
 from service.services import training
 from service.services.blobs import collect_blobs
 
@@ -80,3 +80,22 @@ def collect_unreferenced_blobs(
     """
     grace = settings.blob_gc_grace_s if grace_s is None else grace_s
     return BlobCollectionOut(**collect_blobs(session, blobs, grace_s=grace).to_dict())
+
+
+@router.post(
+    "/reindex",
+    status_code=202,
+    summary="Recompute every clip's vector for the configured descriptor",
+    responses={409: {"description": "A reindex or a training job is already queued or running."}},
+)
+def reindex(session: SessionDep, settings: SettingsDep) -> ReindexOut:
+    """Queue a reindex job to the configured descriptor (`KINEMETRIC_DESCRIPTOR`).
+
+    The job recomputes, from each clip's stored file, the vector of the descriptor for every
+    ready clip that lacks one, in committed batches (a crash resumes where it stopped). Searches
+    keep answering from the old vectors and the active model meanwhile. When every clip is done,
+    the Euclidean search moves to the new descriptor and, when there are enough labels, a
+    training on it is queued (`activate: auto`): `learned` searches switch to the new
+    descriptor once that model is trained and activated. Follow it with `GET /v1/jobs/{job_id}`.
+    """
+    return training.request_reindex(session, settings)

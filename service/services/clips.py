@@ -530,7 +530,7 @@ def _get_live(session: Session, clip_id: str) -> Clip:
 
 
 def get_clip(session: Session, clip_id: str) -> ClipOut:
-    """Return one live clip.
+    """Return one live clip, with the descriptors it has vectors of.
 
     Raises
     ------
@@ -538,7 +538,9 @@ def get_clip(session: Session, clip_id: str) -> ClipOut:
         When no live clip has that id.
     """
     with session.begin():
-        return ClipOut.from_row(_get_live(session, clip_id))
+        clip = _get_live(session, clip_id)
+        descriptors = ClipRepository(session).descriptors_of(clip.id)
+        return ClipOut.from_row(clip, descriptors=descriptors)
 
 
 def encode_cursor(after_id: int) -> str:

@@ -81,6 +81,8 @@ def read_catalog_stats(session_factory: sessionmaker[Session], index: SearchInde
         clips=clips,
         active_model_version=version,
         index_size=snapshot.size if snapshot is not None else 0,
+        index_missing=snapshot.n_missing if snapshot is not None else 0,
+        index_descriptor=snapshot.descriptor if snapshot is not None else None,
     )
 
 

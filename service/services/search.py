@@ -49,7 +49,13 @@ def _answer(
         )
         for cid, dist in zip(ids, distances, strict=True)
     ]
-    return SearchOut(model_version=snapshot.model_version, metric=metric, query=query, results=hits)  # type: ignore[arg-type]
+    return SearchOut(
+        model_version=snapshot.model_version,
+        descriptor=snapshot.descriptor,
+        metric=metric,  # type: ignore[arg-type]
+        query=query,
+        results=hits,
+    )
 
 
 def search_by_clip(
@@ -76,7 +82,11 @@ def search_by_clip(
             raise Conflict(f"clip {shown(request.clip_id)} is {status}, not ready{hint}")
         snapshot = index.current()  # it became ready after the snapshot was taken
         if request.clip_id not in snapshot:
-            raise Conflict(f"clip {shown(request.clip_id)} is ready but not indexed yet; retry")
+            raise Conflict(
+                f"clip {shown(request.clip_id)} is ready but has no {snapshot.descriptor} "
+                "vector, the descriptor search uses now (a reindex has not reached it, or failed "
+                "on it: see the clip's error); retry later"
+            )
     metric = effective_metric(snapshot, request.metric)
     vector = snapshot.index_for(metric).vector(request.clip_id)
     if vector is None:  # pragma: no cover - names and indexes are built from the same rows
@@ -128,19 +138,37 @@ def search_by_upload(
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
+    The file's vector is computed for the descriptor of the snapshot that answers (the active
+    model's), so the query and the library are always compared under one descriptor.
+
     Raises
     ------
     kinemetric.errors.MotionParseError
         When the file cannot be parsed (mapped to 422 with the parser's message).
+    Conflict
+        When search uses a descriptor this version of the library cannot compute (a model
+        trained by an older version: reindex and retrain).
     """
-    from kinemetric.pipeline import extract_features
+    from kinemetric.features.descriptor import get_descriptor
+    from kinemetric.pipeline import FeatureConfig, extract_features
 
-    features = extract_features(
-        upload.data, format=upload.format, skeleton=upload.skeleton, name=upload.name
-    )
     snapshot = index.current()
+    try:
+        name = get_descriptor(snapshot.descriptor).name
+    except ValueError as exc:
+        raise Conflict(
+            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
+            f"for an uploaded file ({exc}); search by a stored clip, or reindex and retrain"
+        ) from exc
+    features = extract_features(
+        upload.data,
+        format=upload.format,
+        skeleton=upload.skeleton,
+        name=upload.name,
+        config=FeatureConfig(descriptor=name),
+    )
     used = effective_metric(snapshot, metric)
-    vector = snapshot.embed(features.vgpd, used)
+    vector = snapshot.embed(features.vector, used)
     return _answer(
         snapshot,
         used,

@@ -13,17 +13,28 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.db.base import utcnow
 from service.db.models import Clip, Job, Model
-from service.db.queue import begin_write, enqueue_training
-from service.db.repositories import CatalogRepository, JobRepository, ModelRepository
+from service.db.queue import (
+    MIN_CLIPS_PER_CLASS,
+    begin_write,
+    enqueue_reindex,
+    enqueue_training,
+    training_shortfall,
+)
+from service.db.repositories import (
+    CatalogRepository,
+    ClipRepository,
+    JobRepository,
+    ModelRepository,
+)
 from service.errors import Conflict, NotFound, UnprocessableEntity
 from service.inputs import shown
-from service.schemas import JobOut, ModelOut, RetrainIn, RetrainOut
+from service.schemas import JobOut, ModelOut, ReindexOut, RetrainIn, RetrainOut
 from service.settings import Settings
 
 __all__ = [
@@ -36,14 +47,13 @@ __all__ = [
     "get_job",
     "job_out",
     "list_models",
+    "request_reindex",
     "request_retrain",
     "validate_params",
 ]
 
 log = logging.getLogger(__name__)
 
-MIN_CLIPS_PER_CLASS = 2
-"""Labeled clips a class needs before it counts for training (one to fit, one to validate)."""
 
 _FEATURES = 1683
 _NORMS = ("global_robust", "theoretical", "none")
@@ -153,28 +163,24 @@ def validate_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
     return out
 
 
-def _label_counts(session: Session) -> dict[str, int]:
-    stmt = (
-        select(Clip.label, func.count())
-        .where(Clip.status == "ready", Clip.deleted_at.is_(None), Clip.label.is_not(None))
-        .group_by(Clip.label)
+def _label_counts(session: Session, descriptor: str) -> dict[str, int]:
+    return ClipRepository(session).label_counts(descriptor=descriptor)
+
+
+def _check_enough_labels(counts: Mapping[str, int], settings: Settings, n_without: int = 0) -> None:
+    shortfall = training_shortfall(
+        counts, min_labeled=settings.train_min_labeled, min_classes=settings.train_min_classes
     )
-    return {str(label): int(n) for label, n in session.execute(stmt)}
-
-
-def _check_enough_labels(counts: Mapping[str, int], settings: Settings) -> None:
-    n_labeled = sum(counts.values())
-    usable = {lab: n for lab, n in counts.items() if n >= MIN_CLIPS_PER_CLASS}
-    n_usable = sum(usable.values())
-    need_labeled = max(settings.train_min_labeled, settings.train_min_classes * MIN_CLIPS_PER_CLASS)
-    if n_usable >= need_labeled and len(usable) >= settings.train_min_classes:
+    if shortfall is None:
         return
+    if n_without:
+        raise UnprocessableEntity(
+            f"{shortfall} with a {settings.descriptor} vector, the configured descriptor; "
+            f"{n_without} ready clips have none yet: run POST /v1/admin/reindex, which queues "
+            "the training when it ends"
+        )
     raise UnprocessableEntity(
-        f"too few labeled clips to train: need at least {need_labeled} labeled ready clips in "
-        f"at least {settings.train_min_classes} labels with {MIN_CLIPS_PER_CLASS} or more clips "
-        f"each; there are {n_labeled} labeled ready clips in {len(counts)} labels "
-        f"({len(usable)} labels with {MIN_CLIPS_PER_CLASS} or more, holding {n_usable} clips). "
-        "Label more clips with PATCH /v1/clips/{id} or upload labeled clips"
+        f"{shortfall}. Label more clips with PATCH /v1/clips/{{id}} or upload labeled clips"
     )
 
 
@@ -191,20 +197,71 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
     params = validate_params(request.params)
     try:
         with begin_write(session):
-            pending = JobRepository(session).pending_train()
+            jobs = JobRepository(session)
+            pending = jobs.pending_train()
             if pending is not None:
                 raise Conflict(
                     f"training job {pending.public_id} is already {pending.status}; wait for it "
                     f"(GET /v1/jobs/{pending.public_id})"
                 )
-            _check_enough_labels(_label_counts(session), settings)
+            reindex = jobs.pending("reindex")
+            if reindex is not None:
+                raise Conflict(
+                    f"reindex job {reindex.public_id} is {reindex.status}: it queues a training "
+                    f"on the new vectors when it ends (GET /v1/jobs/{reindex.public_id})"
+                )
+            _check_enough_labels(
+                _label_counts(session, settings.descriptor),
+                settings,
+                ClipRepository(session).count_ready_without(settings.descriptor),
+            )
             job, model = enqueue_training(
-                session, now=utcnow(), params=params, activate=request.activate
+                session,
+                now=utcnow(),
+                descriptor=settings.descriptor,
+                params=params,
+                activate=request.activate,
             )
             out = RetrainOut(job_id=job.public_id, model_version=model.version)
     except IntegrityError as exc:  # another replica enqueued a train job (or took the version)
         raise Conflict("a training job is already queued or running; wait for it") from exc
     log.info("training job %s queued for model version %d", out.job_id, out.model_version)
+    return out
+
+
+def request_reindex(session: Session, settings: Settings) -> ReindexOut:
+    """Accept a reindex to the configured descriptor: a queued ``reindex`` job.
+
+    Raises
+    ------
+    Conflict
+        When a reindex is already queued or running, or a training job is (the reindex ends by
+        queueing a training on the new vectors, and only one can be pending).
+    """
+    key = settings.descriptor
+    try:
+        with begin_write(session):
+            jobs = JobRepository(session)
+            pending = jobs.pending("reindex")
+            if pending is not None:
+                raise Conflict(
+                    f"reindex job {pending.public_id} is already {pending.status}; follow it "
+                    f"(GET /v1/jobs/{pending.public_id})"
+                )
+            train = jobs.pending_train()
+            if train is not None:
+                raise Conflict(
+                    f"training job {train.public_id} is {train.status}; reindex once it ends "
+                    f"(GET /v1/jobs/{train.public_id})"
+                )
+            n_clips = ClipRepository(session).count_ready_without(key)
+            job = enqueue_reindex(
+                session, now=utcnow(), descriptor=key, max_attempts=settings.job_max_attempts
+            )
+            out = ReindexOut(job_id=job.public_id, descriptor=key, clips=n_clips)
+    except IntegrityError as exc:  # another replica enqueued a reindex meanwhile
+        raise Conflict("a reindex job is already queued or running; wait for it") from exc
+    log.info("reindex job %s queued: %d clips to %s", out.job_id, out.clips, key)
     return out
 
 
@@ -270,6 +327,11 @@ def job_out(job: Job, clip_public_id: str | None, model: Model | None) -> JobOut
         message=job.progress_message,
         clip_id=clip_public_id,
         model_version=model.version if model is not None else None,
+        descriptor=(
+            (job.payload or {}).get("descriptor")
+            if job.kind == "reindex"
+            else (model.descriptor if model is not None else None)
+        ),
     )
 
 

@@ -92,13 +92,19 @@ def state(url: str, data_dir: Path) -> dict:
             clips = conn.execute(
                 sa.text(
                     "SELECT c.public_id, c.name, c.label, c.format, c.sha256, c.skeleton_sha256, "
-                    "c.status, c.frames, c.fps, f.vgpd, f.sketch, f.n_levels, f.n_frames_used "
+                    "c.status, c.frames, c.fps, f.sketch, f.n_levels, f.n_frames_used "
                     "FROM clip c LEFT JOIN clip_features f ON f.clip_id = c.id ORDER BY c.id"
+                )
+            ).all()
+            vectors = conn.execute(
+                sa.text(
+                    "SELECT c.public_id, v.descriptor, v.vector FROM clip_vector v "
+                    "JOIN clip c ON c.id = v.clip_id ORDER BY c.id, v.descriptor"
                 )
             ).all()
             models = conn.execute(
                 sa.text(
-                    "SELECT version, status, active, params, metrics, n_labeled "
+                    "SELECT version, status, active, params, metrics, n_labeled, descriptor "
                     "FROM model ORDER BY version"
                 )
             ).all()
@@ -116,8 +122,17 @@ def state(url: str, data_dir: Path) -> dict:
     }
     return {
         "clips": [tuple(c) for c in clips],
+        "vectors": [tuple(v) for v in vectors],
         "models": [
-            (m.version, m.status, bool(m.active), _json(m.params), _json(m.metrics), m.n_labeled)
+            (
+                m.version,
+                m.status,
+                bool(m.active),
+                _json(m.params),
+                _json(m.metrics),
+                m.n_labeled,
+                m.descriptor,
+            )
             for m in models
         ],
         "catalog": catalog,

@@ -76,7 +76,7 @@ def check_case(svc: Service, case: BadUpload, tag: int) -> None:
         assert _without(after, "clip", lambda row: row[0] not in new_clip) == before["clip"]
         new_jobs = [row for row in after["job"] if row not in before["job"]]
         assert len(new_jobs) == 1 and len(after["job"]) == len(before["job"]) + 1
-        for table in ("clip_features", "model", "catalog_state"):
+        for table in ("clip_features", "clip_vector", "model", "catalog_state"):
             assert after[table] == before[table], f"{case.name}: {table} changed"
         assert set(before["blobs"]) <= set(after["blobs"])
         assert len(after["blobs"]) - len(before["blobs"]) <= 2  # the file and its skeleton

@@ -59,6 +59,7 @@ def settings(database_url: str, tmp_path: Path) -> Settings:
         embedded_worker=False,
         env="test",
         max_upload_bytes=1 << 20,
+        descriptor="vgpd",  # the tests store hand-made VGPD vectors (make_ready)
     )
 
 
@@ -123,15 +124,26 @@ def make_zip(members: dict[str, bytes]) -> bytes:
     return buf.getvalue()
 
 
-def install_model(app, components: np.ndarray, scale: np.ndarray, *, activate: bool = True) -> int:
+def install_model(
+    app,
+    components: np.ndarray,
+    scale: np.ndarray,
+    *,
+    activate: bool = True,
+    descriptor: str = "vgpd@1",
+) -> int:
     """Do what a finished train job does: write the model file and a ready row (and activate)."""
     from service.db.repositories import ModelRepository
 
     with app.state.session_factory() as session, session.begin():
         repo = ModelRepository(session)
         now = utcnow()
-        model = repo.create(now=now, params={"n_components": int(components.shape[0])})
-        path = app.state.models.save(model.version, components=components, feature_scale=scale)
+        model = repo.create(
+            now=now, descriptor=descriptor, params={"n_components": int(components.shape[0])}
+        )
+        path = app.state.models.save(
+            model.version, components=components, feature_scale=scale, descriptor=descriptor
+        )
         repo.mark_ready(
             model,
             params={"n_components": int(components.shape[0])},

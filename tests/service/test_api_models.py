@@ -126,7 +126,7 @@ def test_activate_for_rollback(client, app, admin, ready_clips):
 
 def test_activating_a_model_that_is_not_ready_is_409(client, app, admin):
     with app.state.session_factory() as session, session.begin():
-        version = ModelRepository(session).create(now=utcnow()).version
+        version = ModelRepository(session).create(now=utcnow(), descriptor="vgpd@1").version
     r = client.post(f"/v1/admin/models/{version}/activate", headers=admin)
     assert r.status_code == 409 and "training" in r.json()["detail"]
 

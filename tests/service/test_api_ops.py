@@ -97,6 +97,7 @@ def test_openapi_documents_every_endpoint(client):
         ("/v1/models/active", "get"),
         ("/v1/admin/retrain", "post"),
         ("/v1/admin/models/{version}/activate", "post"),
+        ("/v1/admin/reindex", "post"),
         ("/v1/jobs/{job_id}", "get"),
         ("/healthz", "get"),
         ("/readyz", "get"),

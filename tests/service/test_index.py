@@ -106,7 +106,7 @@ def test_snapshot_embeds_with_the_model_and_builds_euclidean_lazily():
     scale = rng.random(8)
     components = rng.standard_normal((3, 8))
     ids = _ids(6)
-    model = LoadedModel(version=2, components=components, feature_scale=scale)
+    model = LoadedModel(version=2, descriptor="vgpd@1", components=components, feature_scale=scale)
     learned = ExactIndex().build(ids, (vgpd * scale) @ components.T, [None] * 6)
     calls = []
 
@@ -116,13 +116,14 @@ def test_snapshot_embeds_with_the_model_and_builds_euclidean_lazily():
 
     snap = IndexSnapshot(
         catalog_version=4,
+        descriptor="vgpd@1",
         model=model,
         feature_scale=scale,
         learned=learned,
         euclidean=None,
         names={i: i for i in ids},
         labels={i: None for i in ids},
-        load_vgpd=load,
+        load_vectors=load,
     )
     assert snap.model_version == 2 and snap.size == 6 and ids[0] in snap
     np.testing.assert_allclose(snap.embed(vgpd[0], "learned"), learned.vector(ids[0]), rtol=1e-5)
@@ -139,11 +140,11 @@ def test_scale_without_model_matches_fit_scale_and_samples_a_large_library(
     from service.db.repositories import ClipRepository
 
     with app.state.session_factory() as session:
-        clips = ClipRepository(session).ready_clips()
+        clips = ClipRepository(session).ready_clips(descriptor="vgpd@1")
         clip_ids = [c.id for c in clips]
-        exact = index_module._fit_scale_on_ready(session, clip_ids)
+        exact = index_module._fit_scale_on_ready(session, "vgpd@1", clip_ids)
         monkeypatch.setattr(index_module, "_SCALE_SAMPLE_CLIPS", 3)
-        sampled = index_module._fit_scale_on_ready(session, clip_ids)
+        sampled = index_module._fit_scale_on_ready(session, "vgpd@1", clip_ids)
     sketches = np.stack([c.sketch for c in clips])
     frames = [c.n_frames_used for c in clips]
     want, _, _ = fit_scale(sketches, frames, "global_robust")
@@ -165,9 +166,9 @@ def test_no_model_scale_is_kept_while_the_library_grows_a_little(
     fits = []
     real_fit = index_module._fit_scale_on_ready
 
-    def counting_fit(session, clip_ids):
+    def counting_fit(session, descriptor, clip_ids):
         fits.append(len(clip_ids))
-        return real_fit(session, clip_ids)
+        return real_fit(session, descriptor, clip_ids)
 
     monkeypatch.setattr(index_module, "_fit_scale_on_ready", counting_fit)
     index = app.state.index

@@ -132,3 +132,19 @@ def test_upload_limit_must_fit_the_stored_size():
     with pytest.raises(ValidationError, match="max_upload_bytes"):
         Settings(max_upload_bytes=2**31)
     assert Settings(max_upload_bytes=2**31 - 1).max_upload_bytes == 2**31 - 1
+
+
+def test_descriptor_defaults_to_the_librarys_and_is_stored_as_its_key(monkeypatch):
+    from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, get_descriptor
+
+    assert Settings().descriptor == get_descriptor(DEFAULT_DESCRIPTOR).key
+    assert Settings(descriptor="vgpd").descriptor == "vgpd@1"
+    monkeypatch.setenv("KINEMETRIC_DESCRIPTOR", " vgpd@1 ")
+    assert Settings().descriptor == "vgpd@1"
+
+
+def test_an_unknown_descriptor_is_refused_naming_the_known_ones():
+    with pytest.raises(ValidationError, match="descriptor='nosuch'.*vgpd"):
+        Settings(descriptor="nosuch")
+    with pytest.raises(ValidationError, match="descriptor='vgpd@99'"):
+        Settings(descriptor="vgpd@99")

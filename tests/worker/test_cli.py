@@ -154,7 +154,7 @@ def test_sigterm_during_training_gives_the_job_back(tmp_path):
                     now=now,
                 )
                 clips.mark_ready(clip, frames=30, fps=30, duration_s=1, skeleton={}, now=now)
-            enqueue_training(s, now=now)
+            enqueue_training(s, now=now, descriptor="vgpd@1")
         proc = subprocess.Popen(
             [sys.executable, "-m", "worker", "-v"],
             # The clips above have features but no stored file: without the override the

@@ -8,10 +8,10 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric import synth
-from kinemetric.pipeline import extract_features
+from kinemetric.pipeline import FeatureConfig, extract_features
 from service.blobstore import BlobStore
 from service.db.base import utcnow
-from service.db.models import Clip, ClipFeatures, Job
+from service.db.models import Clip, ClipFeatures, ClipVector, Job
 from service.db.queue import enqueue_ingest
 from service.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
 from worker.jobs import ingest
@@ -78,10 +78,18 @@ def test_a_bvh_clip_becomes_ready_with_its_features(settings, session_factory, w
     assert clip.duration_s == pytest.approx(2.0)
     assert clip.skeleton["source_joints"] == 24
     assert set(clip.skeleton["mapped"]) >= {"root", "neck", "head", "lwri", "rank"}
-    expected = extract_features(walk_bvh, format="bvh", name="walk_1")
+    expected = extract_features(
+        walk_bvh, format="bvh", name="walk_1", config=FeatureConfig(descriptor=settings.descriptor)
+    )
+    assert expected.descriptor == settings.descriptor != "vgpd@1"
     with session_factory() as s:
         feats = s.get(ClipFeatures, clip_id)
-        np.testing.assert_array_equal(feats.vgpd_array(), expected.vgpd)
+        repo = ClipRepository(s)
+        assert repo.descriptors_of(clip_id) == sorted([settings.descriptor, "vgpd@1"])
+        np.testing.assert_array_equal(repo.get_vector(clip_id, "vgpd@1"), expected.vgpd)
+        np.testing.assert_array_equal(
+            repo.get_vector(clip_id, settings.descriptor), expected.vector
+        )
         np.testing.assert_array_equal(feats.sketch_array(), expected.sketch.astype(np.float32))
         assert feats.n_frames_used == expected.n_frames_used
         assert feats.body_size_m == pytest.approx(expected.body_size_m)
@@ -106,16 +114,20 @@ def test_ingesting_a_clip_twice_keeps_one_vector(settings, session_factory, walk
     clip_id, _ = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk")
     _work(settings, session_factory)
     with session_factory() as s:
-        first = s.get(ClipFeatures, clip_id).vgpd
+        first = s.get(ClipVector, (clip_id, settings.descriptor)).vector
     with session_factory() as s, s.begin():  # the same clip queued again (a retry, a re-run)
         enqueue_ingest(s, s.get(Clip, clip_id), now=_clip(session_factory, clip_id).updated_at)
     _work(settings, session_factory)
     with session_factory() as s:
         rows = s.scalars(sa.select(ClipFeatures)).all()
         assert [r.clip_id for r in rows] == [clip_id]
-        assert rows[0].vgpd == first
+        vectors = s.scalars(sa.select(ClipVector)).all()
+        assert sorted((v.clip_id, v.descriptor) for v in vectors) == sorted(
+            [(clip_id, settings.descriptor), (clip_id, "vgpd@1")]
+        )
+        assert s.get(ClipVector, (clip_id, settings.descriptor)).vector == first
         assert ClipRepository(s).get(clip_id).status == "ready"
-        assert len(ClipRepository(s).ready_clips()) == 1
+        assert len(ClipRepository(s).ready_clips(descriptor=settings.descriptor)) == 1
 
 
 def test_a_file_that_does_not_parse_fails_at_once_with_the_parser_message(

@@ -65,9 +65,11 @@ def _add_ready_clips(session_factory, library):
             )
 
 
-def _retrain(session_factory, activate="auto", params=None) -> tuple[str, int]:
+def _retrain(session_factory, activate="auto", params=None, descriptor="vgpd@1") -> tuple[str, int]:
     with session_factory() as s, s.begin():
-        job, model = enqueue_training(s, now=utcnow(), activate=activate, params=params)
+        job, model = enqueue_training(
+            s, now=utcnow(), descriptor=descriptor, activate=activate, params=params
+        )
         return job.public_id, model.version
 
 

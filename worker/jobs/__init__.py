@@ -181,6 +181,6 @@ class FunctionHandler:
 
 def default_handlers() -> dict[str, Handler]:
     """Return the handlers of the product's job kinds (imported here, on first use)."""
-    from worker.jobs import ingest, train
+    from worker.jobs import ingest, reindex, train
 
-    return {"ingest": ingest.HANDLER, "train": train.HANDLER}
+    return {"ingest": ingest.HANDLER, "train": train.HANDLER, "reindex": reindex.HANDLER}

@@ -2,12 +2,14 @@
 
 Payload: ``{"model_version": int, "params": {...}, "activate": "auto" | "always" | "never"}``;
 the ``training`` model row of that version exists already (see
-:func:`service.db.queue.enqueue_training`). The handler
+:func:`service.db.queue.enqueue_training`) and names the descriptor to train on. The handler
 
-1. snapshots every live ready clip, labeled and unlabeled (raw VGPD, sketches, frame counts);
+1. snapshots every live ready clip, labeled and unlabeled, that has a vector of that descriptor
+   (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
+   job's message;
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
    the job (which also stops the work when the worker is stopping or lost its lease);
-3. writes ``models/<version>.npz`` (components, feature scale, params) atomically;
+3. writes ``models/<version>.npz`` (components, feature scale, descriptor, params) atomically;
 4. returns the write that the worker runs with the job's completion: the model row ``ready``
    with params, metrics and counts, then the activation decision (:func:`decide_activation`),
    recorded in ``activation_note``, and a catalog version bump when the active model changed.
@@ -141,22 +143,37 @@ class TrainHandler:
             if model.status != "training":
                 log.info("model %d is already %s; nothing to train", version, model.status)
                 return None
-            clips = ClipRepository(session).ready_clips()
+            descriptor = model.descriptor
+            repo = ClipRepository(session)
+            clips = repo.ready_clips(descriptor=descriptor)
+            n_without = repo.count_ready_without(descriptor)
         if not clips:
-            raise FatalJobError("no ready clips to train on: upload and label clips first")
+            raise FatalJobError(
+                f"no ready clips with a {descriptor} vector to train on ({n_without} ready clips "
+                "lack one: run POST /v1/admin/reindex first); upload and label clips first"
+            )
         shapes = {c.sketch.shape for c in clips}
         if len(shapes) != 1:
             raise FatalJobError(f"ready clips have sketches of different shapes {sorted(shapes)}")
-        X = np.stack([c.vgpd for c in clips])  # (n_clips, n_features)
+        lengths = {c.vector.shape for c in clips}
+        if len(lengths) != 1:
+            raise FatalJobError(
+                f"ready clips have {descriptor} vectors of different lengths {sorted(lengths)}"
+            )
+        X = np.stack([c.vector for c in clips])  # (n_clips, n_features)
         sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
         counts = np.array([c.n_frames_used for c in clips], dtype=np.int64)
         y = np.array([UNLABELED if c.label is None else c.label for c in clips], dtype=str)
         labeled = [c.label for c in clips if c.label is not None]
         n_labeled, n_classes = len(labeled), len(set(labeled))
         n_unlabeled = len(clips) - n_labeled
+        left_out = (
+            f"; {n_without} ready clips left out (no {descriptor} vector yet)" if n_without else ""
+        )
         ctx.progress(
             _SNAPSHOT,
-            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} unlabeled",
+            f"snapshot on {descriptor}: {n_labeled} labeled clips in {n_classes} classes, "
+            f"{n_unlabeled} unlabeled{left_out}",
         )
 
         def report(fraction: float, message: str) -> None:
@@ -168,6 +185,7 @@ class TrainHandler:
                 y,
                 sketches,
                 counts,
+                descriptor=descriptor,
                 params=params,
                 grid=self.grid,
                 validation_fraction=self.validation_fraction,
@@ -186,9 +204,16 @@ class TrainHandler:
             getattr(estimator, "feature_scale_", np.ones(X.shape[1])), dtype=np.float64
         )
         path = ctx.models.save(
-            version, components=components, feature_scale=scale, params=result.params
+            version,
+            components=components,
+            feature_scale=scale,
+            descriptor=descriptor,
+            params=result.params,
         )
-        ctx.progress(0.95, f"model {version} written ({components.shape[0]} components)")
+        ctx.progress(
+            0.95,
+            f"model {version} written on {descriptor} ({components.shape[0]} components){left_out}",
+        )
         counts_by_kind = {
             "n_labeled": n_labeled,
             "n_unlabeled": n_unlabeled,

@@ -9,7 +9,7 @@ from service.db import migrate
 from service.db.base import Base
 from service.db.engine import make_engine
 
-TABLES = {"catalog_state", "clip", "clip_features", "job", "model"}
+TABLES = {"catalog_state", "clip", "clip_features", "clip_vector", "job", "model"}
 
 
 def _tables(url: str) -> set[str]:

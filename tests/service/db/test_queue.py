@@ -149,18 +149,18 @@ def test_release_gives_the_job_back_without_counting_the_attempt(queue, session_
 
 def test_only_one_training_job_can_be_pending(session_factory, clock):
     with session_factory() as s, s.begin():
-        job, model = enqueue_training(s, now=clock.now, params={"beta_g": 0.3})
+        job, model = enqueue_training(s, now=clock.now, descriptor="vgpd@1", params={"beta_g": 0.3})
         assert job.payload == {"model_version": 1, "params": {"beta_g": 0.3}, "activate": "auto"}
         assert (model.version, model.status, model.job_id) == (1, "training", job.id)
     with pytest.raises(IntegrityError), session_factory() as s, s.begin():
-        enqueue_training(s, now=clock.now)
+        enqueue_training(s, now=clock.now, descriptor="vgpd@1")
     with session_factory() as s, s.begin():  # once it ends, the next one is accepted
         s.execute(sa.update(Job).values(status="done"))
     with session_factory() as s, s.begin():
-        job, model = enqueue_training(s, now=clock.now, activate="never")
+        job, model = enqueue_training(s, now=clock.now, descriptor="vgpd@1", activate="never")
         assert model.version == 2 and job.payload["activate"] == "never"
     with pytest.raises(ValueError, match="activate='sometimes'"), session_factory() as s:
-        enqueue_training(s, now=clock.now, activate="sometimes")
+        enqueue_training(s, now=clock.now, descriptor="vgpd@1", activate="sometimes")
 
 
 def test_sqlite_claim_takes_the_write_lock_at_begin(tmp_path, clock):

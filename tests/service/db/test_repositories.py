@@ -7,7 +7,7 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError, StatementError
 
-from service.db.models import CatalogState, Clip, ClipFeatures, Job, Model
+from service.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
 from service.db.queue import begin_write
 from service.db.repositories import (
     UNSET,
@@ -175,12 +175,16 @@ def test_features_upsert_replaces_and_round_trips(session_factory):
     with session_factory() as s:
         rows = s.scalars(sa.select(ClipFeatures)).all()
         assert len(rows) == 1
-        np.testing.assert_array_equal(rows[0].vgpd_array(), vgpd)
+        vectors = s.scalars(sa.select(ClipVector)).all()
+        assert [(v.clip_id, v.descriptor, v.n_features) for v in vectors] == [
+            (clip_id, "vgpd@1", 1683)
+        ]
+        np.testing.assert_array_equal(vectors[0].array(), vgpd)
         np.testing.assert_array_equal(rows[0].sketch_array(), sketch)
         assert rows[0].n_frames_used == 41
-        snapshot = ClipRepository(s).ready_clips()
+        snapshot = ClipRepository(s).ready_clips(descriptor="vgpd@1")
         assert [c.id for c in snapshot] == [clip_id]
-        assert snapshot[0].sketch.shape == (5, 1683) and snapshot[0].vgpd.dtype == np.float64
+        assert snapshot[0].sketch.shape == (5, 1683) and snapshot[0].vector.dtype == np.float64
 
 
 def test_features_shape_mismatch_is_refused(session_factory):
@@ -210,9 +214,12 @@ def test_ready_snapshot_and_training_counts_skip_deleted_and_unready(session_fac
         ClipRepository(s).soft_delete(clips[4], now=NOW)
     with session_factory() as s:
         repo = ClipRepository(s)
-        snap = repo.ready_clips()
+        snap = repo.ready_clips(descriptor="vgpd@1")
         assert [c.name for c in snap] == ["clip0", "clip1", "clip2", "clip3"]
-        assert [c.name for c in repo.ready_clips(label="walk")] == ["clip0", "clip1"]
+        assert [c.name for c in repo.ready_clips(descriptor="vgpd@1", label="walk")] == [
+            "clip0",
+            "clip1",
+        ]
         counts = repo.training_counts()
         assert (counts.n_labeled, counts.n_unlabeled, counts.n_classes) == (3, 1, 2)
 
@@ -231,7 +238,10 @@ def test_model_versions_count_from_one_and_one_model_is_active(session_factory):
     with session_factory() as s, s.begin():
         models = ModelRepository(s)
         assert models.active() is None and models.next_version() == 1
-        first, second = models.create(now=NOW), models.create(now=NOW, params={"beta_g": 0.3})
+        first, second = (
+            models.create(now=NOW, descriptor="vgpd@1"),
+            models.create(now=NOW, descriptor="vgpd@1", params={"beta_g": 0.3}),
+        )
         assert (first.version, second.version) == (1, 2)
         with pytest.raises(ValueError, match="not ready"):
             models.activate(first, now=NOW)
@@ -245,8 +255,8 @@ def test_model_versions_count_from_one_and_one_model_is_active(session_factory):
 
 def test_the_database_refuses_two_active_models(session_factory):
     with session_factory() as s, s.begin():
-        ModelRepository(s).create(now=NOW)
-        ModelRepository(s).create(now=NOW)
+        ModelRepository(s).create(now=NOW, descriptor="vgpd@1")
+        ModelRepository(s).create(now=NOW, descriptor="vgpd@1")
     with pytest.raises(IntegrityError), session_factory() as s, s.begin():
         s.execute(sa.update(Model).values(active=True))
 
@@ -254,7 +264,7 @@ def test_the_database_refuses_two_active_models(session_factory):
 def test_failed_model_records_its_error(session_factory):
     with session_factory() as s, s.begin():
         models = ModelRepository(s)
-        model = models.create(now=NOW)
+        model = models.create(now=NOW, descriptor="vgpd@1")
         models.mark_failed(model, "too few labels", now=NOW)
         assert (model.status, model.error, model.active) == ("failed", "too few labels", False)
 
@@ -308,7 +318,7 @@ def test_concurrent_activations_serialise_instead_of_failing(session_factory):
     with session_factory() as s, s.begin():
         models = ModelRepository(s)
         for _ in range(3):
-            models.create(now=NOW).status = "ready"
+            models.create(now=NOW, descriptor="vgpd@1").status = "ready"
         models.activate(models.get(1), now=NOW)
     first = session_factory()
     first_txn = begin_write(first)  # how use cases write (BEGIN IMMEDIATE on SQLite)

@@ -1,0 +1,269 @@
+"""Reindex job: every ready clip gets its vector of a descriptor, recomputed from its stored file.
+
+Payload: ``{"descriptor": key}`` (``"motion@1"``), queued by ``POST /v1/admin/reindex`` with the
+configured descriptor (:func:`service.db.queue.enqueue_reindex`). The handler works in batches
+of :data:`BATCH_CLIPS` clips, taken in id order among the live ready clips that still lack a
+vector of the descriptor: it reads each clip's blob (and ASF skeleton), extracts its features
+under the descriptor, and commits the batch's vectors together with the job's progress, in one
+transaction fenced by the lease. So
+
+- a crash loses at most the batch in progress: the next attempt (the lease expires and another
+  worker reclaims the job, or an admin queues a new reindex) starts from the clips still lacking
+  the vector;
+- searches are untouched meanwhile: they use the active model's descriptor (or, without a model,
+  the catalog's Euclidean descriptor), whose vectors the reindex never changes;
+- a clip that fails (its file no longer parses under the new descriptor, its blob is missing) is
+  recorded in the clip's ``error`` and the batch goes on; the clip stays ``ready`` and searchable
+  under the old descriptor, and is left out of searches under the new one.
+
+When no clip is left, the completion (the worker's fenced transaction) moves the catalog's
+Euclidean descriptor to the new one, and, unless the active model already uses it, queues a
+train job on it (``activate="auto"``) when there are enough labels: search switches to the new
+descriptor when that model is trained and activated, and keeps the old model until then.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from kinemetric.errors import MotionParseError
+from kinemetric.pipeline import extract_features
+from service.blobstore import BlobNotFound
+from service.db.models import Clip, Job
+from service.db.queue import Apply, ClaimedJob, begin_write, enqueue_training, training_shortfall
+from service.db.repositories import (
+    CatalogRepository,
+    ClipRepository,
+    JobRepository,
+    ModelRepository,
+)
+from worker.jobs import FatalJobError, JobContext, LeaseLost
+from worker.jobs.ingest import FEATURE_CONFIG
+
+__all__ = ["BATCH_CLIPS", "HANDLER", "REINDEX_ERROR_PREFIX", "ReindexHandler"]
+
+log = logging.getLogger(__name__)
+
+BATCH_CLIPS = 32
+"""Clips per committed batch: a crash repeats at most this many extractions."""
+
+REINDEX_ERROR_PREFIX = "reindex to "
+"""Start of the error a reindex records on a ready clip it could not compute."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _ClipRef:
+    id: int
+    name: str
+    format: str
+    sha256: str
+    skeleton_sha256: str | None
+
+
+@dataclasses.dataclass
+class _Tally:
+    done: int = 0
+    failed: int = 0
+    total: int = 0
+
+
+class ReindexHandler:
+    """Computes the vectors of one descriptor for every ready clip, batch by batch.
+
+    Parameters
+    ----------
+    batch_size : int
+        Clips per committed batch (:data:`BATCH_CLIPS` by default).
+    """
+
+    def __init__(self, batch_size: int = BATCH_CLIPS) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size={batch_size} must be at least 1")
+        self.batch_size = batch_size
+
+    def run(self, ctx: JobContext) -> Apply | None:
+        """Reindex every ready clip lacking the vector; return the write of the final switch."""
+        from kinemetric.features.descriptor import get_descriptor
+
+        raw_key = ctx.job.payload.get("descriptor")
+        if not isinstance(raw_key, str) or not raw_key:
+            raise FatalJobError(f"reindex job payload names no descriptor: {ctx.job.payload}")
+        try:
+            spec = get_descriptor(raw_key)
+        except ValueError as exc:
+            raise FatalJobError(f"cannot reindex to {raw_key!r}: {exc}") from exc
+        key = spec.key
+        config = dataclasses.replace(FEATURE_CONFIG, descriptor=spec.name)
+        tally = _Tally()
+        with ctx.session_factory() as session:
+            clips = ClipRepository(session)
+            tally.total = clips.count_ready()
+            tally.done = tally.total - clips.count_ready_without(key)
+        ctx.progress(_fraction(tally), _message(key, tally))
+        cursor = 0
+        while True:
+            ctx.check_interrupted()
+            with ctx.session_factory() as session:
+                batch = [
+                    _ClipRef(c.id, c.name, c.format, c.sha256, c.skeleton_sha256)
+                    for c in ClipRepository(session).ready_without(
+                        key, after_id=cursor, limit=self.batch_size
+                    )
+                ]
+            if not batch:
+                break
+            results = {}
+            for ref in batch:
+                ctx.check_interrupted()
+                results[ref.id] = self._extract(ctx, ref, config, key)
+            cursor = batch[-1].id
+            self._commit(ctx, key, results, tally)
+        log.info(
+            "reindex to %s: %d of %d ready clips have the vector, %d failed",
+            key,
+            tally.done,
+            tally.total,
+            tally.failed,
+        )
+        return _finisher(ctx.job.id, key, tally, ctx.settings)
+
+    def _extract(self, ctx: JobContext, ref: _ClipRef, config: Any, key: str) -> np.ndarray | str:
+        """Return the clip's vector of ``key``, or why it could not be computed."""
+        try:
+            data = ctx.blobs.read_bytes(ref.sha256)
+            skeleton = ctx.blobs.read_bytes(ref.skeleton_sha256) if ref.skeleton_sha256 else None
+            if ref.format == "amc" and skeleton is None:
+                return f"{ref.name}: an AMC clip needs its ASF skeleton, and none was stored"
+            features = extract_features(
+                data, format=ref.format, skeleton=skeleton, name=ref.name, config=config
+            )
+        except BlobNotFound as exc:
+            return f"the stored file of clip {ref.name!r} is missing: {exc}"
+        except (MotionParseError, ValueError, MemoryError) as exc:
+            return str(exc) or type(exc).__name__
+        if features.descriptor != key:
+            return f"extraction gave a {features.descriptor} vector, not {key}"
+        return features.vector
+
+    def _commit(
+        self,
+        ctx: JobContext,
+        key: str,
+        results: Mapping[int, np.ndarray | str],
+        tally: _Tally,
+    ) -> None:
+        """Write one batch and the job's progress in one transaction, fenced by the lease."""
+        job = ctx.job
+        with ctx.session_factory() as session, begin_write(session):
+            clips = ClipRepository(session)
+            now = ctx.clock()
+            failed = 0
+            for clip_id, result in results.items():
+                clip = clips.get(clip_id)
+                if clip is None or clip.status != "ready":  # deleted or re-queued meanwhile
+                    continue
+                if isinstance(result, str):
+                    failed += 1
+                    clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: {result}"
+                    log.warning("reindex to %s: clip %s: %s", key, clip.public_id, result)
+                    continue
+                try:
+                    clips.upsert_vector(clip_id, key, result, now=now)
+                except ValueError as exc:  # not finite: it would poison every distance
+                    failed += 1
+                    clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: {exc}"
+                    continue
+                if _is_reindex_error(clip):
+                    clip.error = None
+            tally.total = clips.count_ready()
+            tally.done = tally.total - clips.count_ready_without(key)
+            tally.failed += failed
+            if _serving_descriptor(session, ctx.settings.descriptor) == key:
+                CatalogRepository(session).bump(now=now)  # search reads these very vectors
+            held = JobRepository(session).set_progress(
+                job.id, job.worker_id, _fraction(tally), _message(key, tally)
+            )
+            if not held:
+                ctx.lease_lost.set()
+                raise LeaseLost(f"job {job.public_id}: lease lost; batch not written")
+
+    def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
+        """Nothing to undo: the vectors written so far are kept, and search never used them."""
+
+
+def _serving_descriptor(session: Session, configured: str) -> str:
+    """Return the descriptor search uses now: the active model's, else the Euclidean one."""
+    active = ModelRepository(session).active()
+    if active is not None:
+        return active.descriptor
+    return CatalogRepository(session).descriptor() or configured
+
+
+def _fraction(tally: _Tally) -> float:
+    return 1.0 if tally.total == 0 else (tally.done + tally.failed) / tally.total
+
+
+def _message(key: str, tally: _Tally) -> str:
+    failed = f", {tally.failed} failed (see each clip's error)" if tally.failed else ""
+    return f"{tally.done}/{tally.total} ready clips have {key} vectors{failed}"
+
+
+def _finisher(job_id: int, key: str, tally: _Tally, settings: Any) -> Apply:
+    def apply(session: Session, now: datetime) -> None:
+        catalog = CatalogRepository(session)
+        active = ModelRepository(session).active()
+        notes = [_message(key, tally)]
+        if catalog.set_descriptor(key) and active is None:
+            catalog.bump(now=now)
+            notes.append(f"Euclidean search now uses {key}")
+        if active is not None and active.descriptor == key:
+            notes.append(f"the active model {active.version} already uses {key}")
+        else:
+            notes.append(_queue_training(session, key, settings, now))
+        job = session.get(Job, job_id)
+        if job is not None:
+            job.progress_message = "; ".join(notes)
+        log.info("reindex to %s done: %s", key, "; ".join(notes))
+
+    return apply
+
+
+def _queue_training(session: Session, key: str, settings: Any, now: datetime) -> str:
+    """Queue a train job on ``key`` when there are enough labels; say what happened."""
+    jobs = JobRepository(session)
+    pending = jobs.pending_train()
+    if pending is not None:
+        return (
+            f"no training queued: train job {pending.public_id} is {pending.status}; retrain "
+            f"on {key} once it ends (POST /v1/admin/retrain)"
+        )
+    counts = ClipRepository(session).label_counts(descriptor=key)
+    shortfall = training_shortfall(
+        counts, min_labeled=settings.train_min_labeled, min_classes=settings.train_min_classes
+    )
+    if shortfall is not None:
+        return f"no training queued: {shortfall}"
+    try:
+        with session.begin_nested():
+            job, model = enqueue_training(session, now=now, descriptor=key, activate="auto")
+    except IntegrityError:  # another replica queued a train job just now
+        return "no training queued: another train job was queued meanwhile"
+    return (
+        f"train job {job.public_id} queued for model {model.version} on {key} "
+        "(activate auto: search switches to it once it is trained and validated)"
+    )
+
+
+def _is_reindex_error(clip: Clip) -> bool:
+    return bool(clip.error and clip.error.startswith(REINDEX_ERROR_PREFIX))
+
+
+HANDLER = ReindexHandler()
