@@ -7,7 +7,6 @@ whatever model switch happens meanwhile.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Collection
 
 import numpy as np
@@ -56,7 +55,13 @@ def _answer(
         )
         for cid, dist in zip(ids, distances, strict=True)
     ]
-    return SearchOut(model_version=snapshot.model_version, metric=metric, query=query, results=hits)  # type: ignore[arg-type]
+    return SearchOut(
+        model_version=snapshot.model_version,
+        descriptor=snapshot.descriptor,
+        metric=metric,  # type: ignore[arg-type]
+        query=query,
+        results=hits,
+    )
 
 
 def search_by_clip(
@@ -83,7 +88,11 @@ def search_by_clip(
             raise Conflict(f"clip {shown(request.clip_id)} is {status}, not ready{hint}")
         snapshot = index.current()  # it became ready after the snapshot was taken
         if request.clip_id not in snapshot:
-            raise Conflict(f"clip {shown(request.clip_id)} is ready but not indexed yet; retry")
+            raise Conflict(
+                f"clip {shown(request.clip_id)} is ready but has no {snapshot.descriptor} "
+                "vector, the descriptor search uses now (a reindex has not reached it, or failed "
+                "on it: see the clip's error); retry later"
+            )
     metric = effective_metric(snapshot, request.metric)
     vector = snapshot.index_for(metric).vector(request.clip_id)
     if vector is None:  # pragma: no cover - names and indexes are built from the same rows
@@ -149,6 +158,10 @@ def search_by_upload(
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
+    The file's vector is computed for the descriptor of the snapshot that answers (the active
+    model's, else the catalog's Euclidean one), so the query and the library are always compared
+    under one descriptor.
+
     Parameters
     ----------
     index : SearchIndex
@@ -170,10 +183,21 @@ def search_by_upload(
         When the query's vector is not finite or beyond float32 (it could not be ranked).
     PayloadTooLarge
         When computing its features runs out of memory.
+    Conflict
+        When search uses a descriptor this version of the library cannot compute (a model
+        trained by an older version: reindex and retrain).
     """
     from kinemetric.pipeline import extract_features
-    from service.features import FEATURE_CONFIG
+    from service.features import feature_config
 
+    snapshot = index.current()
+    try:
+        config = feature_config(snapshot.descriptor, max_frames=max_frames)
+    except ValueError as exc:
+        raise Conflict(
+            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
+            f"for an uploaded file ({exc}); search by a stored clip, or reindex and retrain"
+        ) from exc
     out_of_memory = False
     try:
         features = extract_features(
@@ -181,17 +205,16 @@ def search_by_upload(
             format=upload.format,
             skeleton=upload.skeleton,
             name=upload.name,
-            config=dataclasses.replace(FEATURE_CONFIG, max_frames=max_frames),
+            config=config,
         )
     except MemoryError:
         out_of_memory = True  # answered below, once the failed attempt's arrays are freed
     if out_of_memory:
         raise PayloadTooLarge(out_of_memory_message(upload))
-    snapshot = index.current()
     used = effective_metric(snapshot, metric)
     with np.errstate(over="ignore", invalid="ignore"):  # checked just below
-        vector = snapshot.embed(features.vgpd, used)
-    problem = row_problem(features.vgpd) or row_problem(vector)
+        vector = snapshot.embed(features.vector, used)
+    problem = row_problem(features.vector) or row_problem(vector)
     if problem is not None:
         raise UnprocessableEntity(
             f"{upload.name}: the motion's features cannot be searched ({problem}); the file "

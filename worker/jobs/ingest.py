@@ -3,9 +3,15 @@
 Payload: ``{"clip_id": <internal clip id>}`` (a public ``"c_…"`` id is accepted too); the job's
 ``clip_id`` column names the same clip. The handler reads the raw blob (and, for AMC, the ASF
 skeleton blob), calls :func:`kinemetric.pipeline.extract_features`, and returns the write that the
-worker runs with the job's completion: the features row (an upsert keyed by the clip, so running a
-clip twice never duplicates its vectors), the clip ``ready`` with frames, fps, duration and the
-skeleton mapping, and a catalog version bump so API replicas rebuild their index.
+worker runs with the job's completion: the features row and the descriptor vectors (upserts keyed
+by the clip and the descriptor, so running a clip twice never duplicates its vectors), the clip
+``ready`` with frames, fps, duration and the skeleton mapping, and a catalog version bump so API
+replicas rebuild their index.
+
+Descriptors computed (:func:`descriptors_needed`): the configured one (``Settings.descriptor``),
+plus those search uses now when they differ (the active model's, the catalog's Euclidean one),
+so a clip uploaded while a reindex runs is searchable under the old model as well as the new. The
+``vgpd@1`` vector is always stored too: extraction computes VGPD whatever the descriptor.
 
 A file that does not parse (:class:`~kinemetric.errors.MotionParseError`) is final: the job and
 the clip end ``failed`` with the parser's message, which says where (line, column or frame). So is
@@ -16,10 +22,10 @@ index could not hold (:func:`check_storable`).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
+from collections.abc import Mapping
 from datetime import datetime
 
 import numpy as np
@@ -30,8 +36,15 @@ from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
 from service.blobstore import BlobNotFound
 from service.db.models import Clip
 from service.db.queue import Apply, ClaimedJob, begin_write
-from service.db.repositories import CatalogRepository, ClipRepository, JobRepository
+from service.db.repositories import (
+    VGPD_KEY,
+    CatalogRepository,
+    ClipRepository,
+    JobRepository,
+    ModelRepository,
+)
 from service.features import FEATURE_CONFIG
+from service.features import feature_config as descriptor_config
 from service.index import row_problem
 from service.settings import Settings
 from worker.jobs import FatalJobError, JobContext, LeaseLost
@@ -41,6 +54,8 @@ __all__ = [
     "HANDLER",
     "IngestHandler",
     "check_storable",
+    "descriptors_needed",
+    "extract_vectors",
     "feature_config",
     "feature_config_version",
 ]
@@ -59,13 +74,16 @@ def feature_config_version(config: FeatureConfig = FEATURE_CONFIG) -> str:
     Returns
     -------
     str
-        ``"fc-"`` and 12 hex digits of the hash of its fields.
+        ``"fc-"`` and 12 hex digits of the hash of the fields that shape the frames (fps and
+        body scaling): the descriptor is recorded with each vector instead, so the name of a
+        configuration stays what it was before descriptors had names.
     """
-    text = json.dumps(config.to_dict(), sort_keys=True)
+    fields = {k: v for k, v in config.to_dict().items() if k in ("fps", "body_scale")}
+    text = json.dumps(fields, sort_keys=True)
     return "fc-" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def feature_config(settings: Settings) -> FeatureConfig:
+def feature_config(settings: Settings, descriptor: str | None = None) -> FeatureConfig:
     """Return the service's feature configuration with the frame cap of ``settings``.
 
     ``max_frames`` only refuses clips: it never changes the features of a clip it accepts, so
@@ -74,14 +92,97 @@ def feature_config(settings: Settings) -> FeatureConfig:
     Parameters
     ----------
     settings : Settings
-        Gives ``max_frames`` (``KINEMETRIC_MAX_FRAMES``).
+        Gives ``max_frames`` (``KINEMETRIC_MAX_FRAMES``) and the configured descriptor.
+    descriptor : str, optional
+        The descriptor to compute; ``settings.descriptor`` (``KINEMETRIC_DESCRIPTOR``) by default.
 
     Returns
     -------
     FeatureConfig
-        :data:`FEATURE_CONFIG` with ``max_frames=settings.max_frames``.
+        :func:`service.features.feature_config` of that descriptor and
+        ``max_frames=settings.max_frames``.
     """
-    return dataclasses.replace(FEATURE_CONFIG, max_frames=settings.max_frames)
+    return descriptor_config(descriptor or settings.descriptor, max_frames=settings.max_frames)
+
+
+def descriptors_needed(session: Session, settings: Settings) -> list[str]:
+    """Return the keys of the descriptors a newly ingested clip needs, configured one first.
+
+    Parameters
+    ----------
+    session : Session
+        A session on the service database (read only).
+    settings : Settings
+        Gives the configured descriptor.
+
+    Returns
+    -------
+    list of str
+        ``settings.descriptor``, then the active model's descriptor and the catalog's Euclidean
+        descriptor when they differ from it (while a reindex migrates the library, searches
+        still use those).
+    """
+    keys = [settings.descriptor]
+    active = ModelRepository(session).active()
+    for key in (active.descriptor if active else None, CatalogRepository(session).descriptor()):
+        if key is not None and key not in keys:
+            keys.append(key)
+    return keys
+
+
+def extract_vectors(
+    data: bytes,
+    *,
+    format: str,
+    skeleton: bytes | None,
+    name: str,
+    descriptors: list[str],
+    max_frames: int | None = None,
+) -> tuple[ClipFeatures, dict[str, ClipFeatures | str]]:
+    """Extract a clip's features for each descriptor.
+
+    Parameters
+    ----------
+    data, skeleton : bytes
+        The clip's file, and the ASF of an AMC clip.
+    format, name : str
+        Format and display name.
+    descriptors : list of str
+        Descriptor keys; the first is the one that must succeed.
+    max_frames : int, optional
+        The frame cap (``KINEMETRIC_MAX_FRAMES``).
+
+    Returns
+    -------
+    first : ClipFeatures
+        Features of ``descriptors[0]``.
+    others : dict of str to ClipFeatures or str
+        For each further descriptor, its features, or why they could not be computed (a
+        descriptor of an older library version: the clip is then left out of searches under it).
+        ``vgpd@1`` is never among them: every extraction gives the VGPD (``first.vgpd``).
+
+    Raises
+    ------
+    MotionParseError
+        When the file does not parse (under the first descriptor).
+    ClipTooLongError
+        When the clip has more than ``max_frames`` frames.
+    """
+
+    def extract(key: str) -> ClipFeatures:
+        config = descriptor_config(key, max_frames=max_frames)
+        return extract_features(data, format=format, skeleton=skeleton, name=name, config=config)
+
+    first = extract(descriptors[0])
+    others: dict[str, ClipFeatures | str] = {}
+    for key in descriptors[1:]:
+        if key in (first.descriptor, VGPD_KEY):
+            continue
+        try:
+            others[key] = extract(key)
+        except (ValueError, MotionParseError) as exc:  # unknown descriptor, or it refuses
+            others[key] = f"{type(exc).__name__}: {exc}"
+    return first, others
 
 
 def _clip_for(session: Session, job: ClaimedJob, *, include_deleted: bool = False) -> Clip | None:
@@ -116,6 +217,7 @@ class IngestHandler:
             sha256, skeleton_sha = clip.sha256, clip.skeleton_sha256
             if clip.status in ("queued", "failed"):  # a ready clip stays searchable meanwhile
                 ClipRepository(session).mark_processing(clip, now=ctx.clock())
+            descriptors = descriptors_needed(session, ctx.settings)
         try:
             data = ctx.blobs.read_bytes(sha256)
             skeleton = ctx.blobs.read_bytes(skeleton_sha) if skeleton_sha else None
@@ -125,8 +227,13 @@ class IngestHandler:
             raise FatalJobError(f"{name}: an AMC clip needs its ASF skeleton, and none was stored")
         out_of_memory = False
         try:
-            features = extract_features(
-                data, format=fmt, skeleton=skeleton, name=name, config=feature_config(ctx.settings)
+            features, others = extract_vectors(
+                data,
+                format=fmt,
+                skeleton=skeleton,
+                name=name,
+                descriptors=descriptors,
+                max_frames=ctx.settings.max_frames,
             )
         except ClipTooLongError as exc:
             raise FatalJobError(f"{exc} (KINEMETRIC_MAX_FRAMES)") from exc
@@ -140,9 +247,15 @@ class IngestHandler:
                 f"{len(data):,}-byte {fmt} file; it is not retried (send a shorter clip, or "
                 f"lower KINEMETRIC_MAX_FRAMES, now {ctx.settings.max_frames:,})"
             )
-        check_storable(features, name)
+        vectors = {features.descriptor: features.vector}
+        for key, other in others.items():
+            if isinstance(other, str):
+                log.warning("clip %s: no %s vector: %s", name, key, other)
+            else:
+                vectors[key] = other.vector
+        check_storable(features, name, vectors)
         ctx.check_interrupted()
-        return _writer(clip_id, features)
+        return _writer(clip_id, features, vectors, ctx.settings.descriptor)
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the clip ``failed`` with the error, unless it is ready from an earlier run."""
@@ -151,7 +264,9 @@ class IngestHandler:
             ClipRepository(session).mark_failed(clip, error, now=now)
 
 
-def check_storable(features: ClipFeatures, name: str) -> None:
+def check_storable(
+    features: ClipFeatures, name: str, vectors: Mapping[str, np.ndarray] | None = None
+) -> None:
     """Refuse features the search index could not hold, so the clip fails instead of poisoning.
 
     A vector outside float32 range (a root coordinate of ``1e25`` in one frame gives a VGPD of
@@ -164,16 +279,19 @@ def check_storable(features: ClipFeatures, name: str) -> None:
         What :func:`~kinemetric.pipeline.extract_features` returned.
     name : str
         The clip's name, for the message.
+    vectors : mapping of str to ndarray of shape (n_features,), optional
+        The vectors of other descriptors about to be stored with it, by descriptor key.
 
     Raises
     ------
     FatalJobError
         Naming the vector and the first bad value.
     """
-    for what, vector in (
-        ("VGPD", features.vgpd),
-        (f"{features.descriptor} vector", features.vector),
-    ):
+    checked = [("VGPD", features.vgpd), (f"{features.descriptor} vector", features.vector)]
+    for key, vector in (vectors or {}).items():
+        if key not in (VGPD_KEY, features.descriptor):
+            checked.append((f"{key} vector", vector))
+    for what, vector in checked:
         problem = row_problem(vector)
         if problem is not None:
             raise FatalJobError(
@@ -190,7 +308,9 @@ def check_storable(features: ClipFeatures, name: str) -> None:
         )
 
 
-def _writer(clip_id: int, features: ClipFeatures) -> Apply:
+def _writer(
+    clip_id: int, features: ClipFeatures, vectors: dict[str, np.ndarray], configured: str
+) -> Apply:
     def apply(session: Session, now: datetime) -> None:
         clips = ClipRepository(session)
         clip = clips.get(clip_id, include_deleted=True)
@@ -206,7 +326,10 @@ def _writer(clip_id: int, features: ClipFeatures) -> Apply:
             body_size_m=features.body_size_m,
             config_version=feature_config_version(),
             now=now,
+            vectors=vectors,
         )
+        # The first clip pins the Euclidean descriptor; later, only a reindex moves it.
+        CatalogRepository(session).set_descriptor(configured, only_if_unset=True)
         clips.mark_ready(
             clip,
             frames=features.frames,

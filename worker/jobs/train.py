@@ -2,14 +2,14 @@
 
 Payload: ``{"model_version": int, "params": {...}, "activate": "auto" | "always" | "never"}``;
 the ``training`` model row of that version exists already (see
-:func:`service.db.queue.enqueue_training`). The handler
+:func:`service.db.queue.enqueue_training`) and names the descriptor to train on. The handler
 
-1. snapshots every live ready clip, labeled and unlabeled (raw VGPD, sketches, frame counts),
-   leaving out (and naming in its progress message) any whose features are not finite or
-   beyond float32;
+1. snapshots every live ready clip, labeled and unlabeled, that has a vector of that descriptor
+   (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
+   job's message, and so are (named) those whose features are not finite or beyond float32;
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
    the job (which also stops the work when the worker is stopping or lost its lease);
-3. writes ``models/<version>.npz`` (components, feature scale, params) atomically;
+3. writes ``models/<version>.npz`` (components, feature scale, descriptor, params) atomically;
 4. returns the write that the worker runs with the job's completion: the model row ``ready``
    with params, metrics and counts, then the activation decision (:func:`decide_activation`),
    recorded in ``activation_note``, and a catalog version bump when the active model changed.
@@ -149,31 +149,44 @@ class TrainHandler:
             if model.status != "training":
                 log.info("model %d is already %s; nothing to train", version, model.status)
                 return None
-            clips = ClipRepository(session).ready_clips()
+            descriptor = model.descriptor
+            repo = ClipRepository(session)
+            clips = repo.ready_clips(descriptor=descriptor)
+            n_without = repo.count_ready_without(descriptor)
         clips, dropped = _trainable(clips)
         if not clips:
-            raise FatalJobError("no ready clips to train on: upload and label clips first")
+            raise FatalJobError(
+                f"no ready clips with a {descriptor} vector to train on ({n_without} ready clips "
+                "lack one: run POST /v1/admin/reindex first); upload and label clips first"
+            )
         shapes = {c.sketch.shape for c in clips}
         if len(shapes) != 1:
             raise FatalJobError(f"ready clips have sketches of different shapes {sorted(shapes)}")
-        X = np.stack([c.vgpd for c in clips])  # (n_clips, n_features)
+        lengths = {c.vector.shape for c in clips}
+        if len(lengths) != 1:
+            raise FatalJobError(
+                f"ready clips have {descriptor} vectors of different lengths {sorted(lengths)}"
+            )
+        X = np.stack([c.vector for c in clips])  # (n_clips, n_features)
         sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
         counts = np.array([c.n_frames_used for c in clips], dtype=np.int64)
         y = np.array([UNLABELED if c.label is None else c.label for c in clips], dtype=str)
         labeled = [c.label for c in clips if c.label is not None]
         n_labeled, n_classes = len(labeled), len(set(labeled))
         n_unlabeled = len(clips) - n_labeled
-        note = ""
+        note = (
+            f"; {n_without} ready clips left out (no {descriptor} vector yet)" if n_without else ""
+        )
         if dropped:
             shown = ", ".join(dropped[:5]) + (" …" if len(dropped) > 5 else "")
-            note = (
+            note += (
                 f"; left out {len(dropped)} clip(s) whose stored features are not finite or "
                 f"beyond float32: {shown}"
             )
         ctx.progress(
             _SNAPSHOT,
-            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} unlabeled"
-            + note,
+            f"snapshot on {descriptor}: {n_labeled} labeled clips in {n_classes} classes, "
+            f"{n_unlabeled} unlabeled{note}",
         )
 
         def report(fraction: float, message: str) -> None:
@@ -185,6 +198,7 @@ class TrainHandler:
                 y,
                 sketches,
                 counts,
+                descriptor=descriptor,
                 params=params,
                 grid=self.grid,
                 validation_fraction=self.validation_fraction,
@@ -203,9 +217,16 @@ class TrainHandler:
             getattr(estimator, "feature_scale_", np.ones(X.shape[1])), dtype=np.float64
         )
         path = ctx.models.save(
-            version, components=components, feature_scale=scale, params=result.params
+            version,
+            components=components,
+            feature_scale=scale,
+            descriptor=descriptor,
+            params=result.params,
         )
-        ctx.progress(0.95, f"model {version} written ({components.shape[0]} components){note}")
+        ctx.progress(
+            0.95,
+            f"model {version} written on {descriptor} ({components.shape[0]} components){note}",
+        )
         counts_by_kind = {
             "n_labeled": n_labeled,
             "n_unlabeled": n_unlabeled,
@@ -230,14 +251,14 @@ class TrainHandler:
 def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
     """Split the snapshot into clips fit to train on and the public ids of the others.
 
-    A clip is left out when its VGPD is not finite or beyond float32 (see
+    A clip is left out when its descriptor vector is not finite or beyond float32 (see
     :func:`service.index.finite_rows`) or its sketch is not finite: one such row makes the
     training data rank-deficient ("the training data span has rank r=1") and the fit fails.
     Written by an older version, such a clip is marked ``failed`` by the search index build.
     """
     if not clips:
         return [], []
-    ok = finite_rows(np.stack([c.vgpd for c in clips]))  # (n_clips,)
+    ok = finite_rows(np.stack([c.vector for c in clips]))  # (n_clips,)
     with np.errstate(over="ignore", invalid="ignore"):
         ok &= np.array([bool(np.isfinite(c.sketch).all()) for c in clips])
     kept = [c for c, good in zip(clips, ok, strict=True) if good]
