@@ -17,6 +17,7 @@ from service.db.base import utcnow
 from service.db.migrate import upgrade
 from service.db.repositories import CatalogRepository, ClipRepository
 from service.settings import Settings
+from tests.service.poison import write_old_vector
 
 ADMIN_TOKEN = "test-admin-token-0123456789abcdef"
 N_FEATURES = 1683
@@ -92,19 +93,22 @@ def make_ready(app, clip_id: str, vgpd: np.ndarray, sketch: np.ndarray | None = 
         lo = np.zeros(N_FEATURES, dtype=np.float32)
         hi = np.sqrt(np.maximum(vgpd, 0)).astype(np.float32) * 4 + 1.0
         sketch = np.linspace(lo, hi, len(SKETCH_LEVELS))  # (n_levels, n_features), monotone
+    finite = bool(np.isfinite(vgpd).all())
     with app.state.session_factory() as session, session.begin():
         repo = ClipRepository(session)
         clip = repo.get_by_public_id(clip_id)
         now = utcnow()
         repo.upsert_features(
             clip.id,
-            vgpd=vgpd,
+            vgpd=vgpd if finite else np.zeros_like(vgpd),
             sketch=sketch,
             n_frames_used=60,
             body_size_m=1.7,
             config_version="test",
             now=now,
         )
+        if not finite:  # as an older version, without the finite checks, stored it
+            write_old_vector(session, clip.id, vgpd)
         repo.mark_ready(
             clip,
             frames=60,

@@ -9,7 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+from sqlalchemy import update
+from sqlalchemy.orm import Session
+
 from kinemetric import synth
+from service.db.models import ClipVector
+from service.db.repositories import VGPD_KEY
 
 DEV_BVH = "bandai_namco/bow/dataset-1_bow_active_001.bvh"
 """The dev clip the poisoned copies are made from (128 frames at 30 fps, 6 root channels)."""
@@ -54,3 +60,32 @@ def poison_bvh(text: str, value: float | str, *, frame: int = 5, channel: str = 
     values[column] = str(value)
     lines[row] = " ".join(values)
     return "\n".join(lines) + "\n"
+
+
+def write_old_vector(
+    session: Session, clip_id: int, vector: np.ndarray, descriptor: str = VGPD_KEY
+) -> None:
+    """Overwrite a stored clip vector's bytes, as a version without the finite checks wrote them.
+
+    ``ClipRepository.upsert_vector`` refuses a vector that is not finite; the rows of an older
+    version (before the checks of issue 10) may hold one, so the tests write its bytes directly.
+
+    Parameters
+    ----------
+    session : Session
+        In the caller's transaction; the clip already has a row of ``descriptor``.
+    clip_id : int
+        Internal id of the clip.
+    vector : ndarray of shape (n_features,)
+        Written as little-endian float64, whatever its values.
+    descriptor : str
+        Key of the row overwritten.
+    """
+    blob = np.ascontiguousarray(vector, dtype="<f8").tobytes()
+    stmt = (
+        update(ClipVector)
+        .where(ClipVector.clip_id == clip_id, ClipVector.descriptor == descriptor)
+        .values(vector=blob, n_features=int(np.asarray(vector).size))
+        .execution_options(synchronize_session=False)
+    )
+    assert session.execute(stmt).rowcount == 1

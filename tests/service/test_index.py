@@ -219,13 +219,16 @@ def test_the_lazy_euclidean_index_leaves_out_a_row_it_cannot_hold():
     vgpd[2, 1] = 4.76e43  # a row that slipped past the rebuild's screening
     snap = IndexSnapshot(
         catalog_version=1,
-        model=LoadedModel(version=1, components=np.eye(3, 8), feature_scale=np.ones(8)),
+        descriptor="vgpd@1",
+        model=LoadedModel(
+            version=1, descriptor="vgpd@1", components=np.eye(3, 8), feature_scale=np.ones(8)
+        ),
         feature_scale=np.ones(8),
         learned=ExactIndex().build(ids, vgpd[:, :3] * 0, [None] * 4),
         euclidean=None,
         names={i: i for i in ids},
         labels={i: None for i in ids},
-        load_vgpd=lambda public_ids: vgpd[[ids.index(p) for p in public_ids]],
+        load_vectors=lambda public_ids: vgpd[[ids.index(p) for p in public_ids]],
     )
     euclid = snap.euclidean()  # before the fix: ValueError "vectors must be finite"
     assert euclid.ids.tolist() == [ids[0], ids[1], ids[3]]

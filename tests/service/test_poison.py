@@ -131,7 +131,9 @@ def test_a_bad_vector_written_by_an_older_version_is_left_out_and_failed(
     _assert_everyone_else_is_served(client, ids, bad_id, query)
     clip = client.get(f"/v1/clips/{bad_id}").json()
     assert clip["status"] == "failed"
-    assert clip["error"].startswith("old: left out of search: its stored VGPD"), clip["error"]
+    assert clip["error"].startswith("old: left out of search: its stored vgpd@1 vector"), clip[
+        "error"
+    ]
     assert "feature" in clip["error"]
     assert _catalog(app) == before + 1  # one bump, so every replica drops it
     assert _excluded_metric(client) == 1.0

@@ -14,6 +14,7 @@ from service.db.models import Job, Model
 from service.db.queue import enqueue_training
 from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.modelstore import ModelStore
+from tests.service.poison import write_old_vector
 from worker.jobs import FunctionHandler
 from worker.jobs.train import TrainHandler, decide_activation
 from worker.loop import Worker
@@ -323,13 +324,14 @@ def test_a_clip_with_unusable_features_is_left_out_of_training(
         )
         clips.upsert_features(
             clip.id,
-            vgpd=vgpd,
+            vgpd=f.vgpd,
             sketch=f.sketch * np.float32(1e30),  # beyond float32 once squared by the scale fit
             n_frames_used=f.n_frames_used,
             body_size_m=f.body_size_m,
             config_version="fc-old",
             now=now,
         )
+        write_old_vector(s, clip.id, vgpd)  # as a version without the finite checks stored it
         clips.mark_ready(clip, frames=40, fps=30.0, duration_s=1.0, skeleton={}, now=now)
         bad_id = clip.public_id
     job_id, version = _retrain(session_factory)
