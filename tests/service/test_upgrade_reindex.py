@@ -1,6 +1,7 @@
-"""Upgrading a database made by revision 0001's code: the migration, then the reindex.
+"""Upgrading a database made by an older version's code: the migration, then the reindex.
 
-The database is created and filled by the code of main before descriptors (``rev0001``): clips
+The database is created and filled by the code of main before descriptors, at schema revision
+0001 and at 0003 (the version just before this one; ``tests/service/db/rev0001.py``): clips
 uploaded, ingested, one failed, one deleted, a model trained and active. Today's code then
 migrates it, checks that nothing was lost and that searches answer exactly as before, reindexes
 it to the configured descriptor while searches keep answering from the old model, and switches
@@ -20,7 +21,7 @@ from service.app import create_app
 from service.db import migrate
 from service.db.engine import make_engine
 from service.settings import Settings
-from tests.service.db.rev0001 import ADMIN_TOKEN, build_rev0001_database
+from tests.service.db.rev0001 import ADMIN_TOKEN, OLD_VERSIONS, build_old_database
 from worker.jobs import ingest
 from worker.jobs.reindex import ReindexHandler
 from worker.jobs.train import TrainHandler
@@ -84,14 +85,16 @@ def _search(client: TestClient, key: str) -> dict:
     return r.json()
 
 
-@pytest.fixture
-def rev0001(database_url: str, tmp_path: Path) -> tuple[str, Path, dict]:
+@pytest.fixture(params=sorted(OLD_VERSIONS))
+def old_db(request, database_url: str, tmp_path: Path) -> tuple[str, Path, dict]:
+    """A database made by the code of main at schema revision ``request.param``."""
     data_dir = tmp_path / "data"
-    return database_url, data_dir, build_rev0001_database(database_url, data_dir)
+    made = build_old_database(database_url, data_dir, request.param)
+    return database_url, data_dir, {**made, "revision": request.param}
 
 
-def test_a_rev0001_database_upgrades_with_nothing_lost(rev0001):
-    url, data_dir, made = rev0001
+def test_an_old_database_upgrades_with_nothing_lost(old_db):
+    url, data_dir, made = old_db
     before = _state(url)
     vgpd_before = _rows(url, "SELECT clip_id, vgpd FROM clip_features ORDER BY clip_id")
     assert len(vgpd_before) == len(made["ids"]) + 1  # the deleted clip keeps its features row
@@ -114,8 +117,8 @@ def test_a_rev0001_database_upgrades_with_nothing_lost(rev0001):
         (made["train_job"],)
     ]
 
-    migrate.downgrade(url, "0001")  # and back: the VGPD vectors return to clip_features
-    assert migrate.current_revision(url) == "0001"
+    migrate.downgrade(url, made["revision"])  # and back: the VGPD returns to clip_features
+    assert migrate.current_revision(url) == made["revision"]
     assert _state(url) == before
     assert _rows(url, "SELECT clip_id, vgpd FROM clip_features ORDER BY clip_id") == vgpd_before
     migrate.upgrade(url)
@@ -155,8 +158,8 @@ class _SearchingReindex(ReindexHandler):
             assert got["descriptor"] == "vgpd@1"
 
 
-def test_reindex_switches_search_only_once_a_model_on_the_new_descriptor_is_active(rev0001):
-    url, data_dir, made = rev0001
+def test_reindex_switches_search_only_once_a_model_on_the_new_descriptor_is_active(old_db):
+    url, data_dir, made = old_db
     migrate.upgrade(url)
     settings = Settings(
         database_url=url, data_dir=data_dir, admin_token=ADMIN_TOKEN, embedded_worker=False

@@ -1,7 +1,8 @@
-"""A database made by the code of revision 0001 itself (main before descriptors), for upgrades.
+"""A database made by the code of an older version itself (main before descriptors), for upgrades.
 
-:func:`build_rev0001_database` exports that code from git (:data:`REV0001_COMMIT`, the last
-commit of main at schema revision 0001) into a temporary folder and runs it in a subprocess: it
+:func:`build_old_database` exports that code from git (:data:`OLD_VERSIONS`: the last commit of
+main at schema revision 0001, and main at revision 0003 just before per-descriptor vectors, the
+version a deployment upgrades from today) into a temporary folder and runs it in a subprocess: it
 migrates the database, uploads synthetic clips through its API, ingests them with its worker,
 trains and activates a model with its train job, fails one clip and deletes another, and records
 the answers of its searches. The upgrade tests then run today's code on the same database.
@@ -22,6 +23,10 @@ from tests.conftest import REPO, skip_or_fail
 
 #: main at the last commit whose schema is revision 0001 (before per-descriptor vectors).
 REV0001_COMMIT = "e9271e4dc760e7b7cdc3dc2043d72261ece1bb74"
+#: main at schema revision 0003 just before per-descriptor vectors (it stores VGPD only).
+REV0003_COMMIT = "1c9b162a86ea9179bdaaeb6e06f09c99770a2a7d"
+#: Schema revision -> the commit of main whose code makes a database at it.
+OLD_VERSIONS = {"0001": REV0001_COMMIT, "0003_zips_fair_ingest": REV0003_COMMIT}
 ADMIN_TOKEN = "rev0001-admin-token-0123456789ab"
 
 _SCRIPT = r"""
@@ -88,7 +93,12 @@ Path(out_path).write_text(json.dumps(out))
 
 
 def build_rev0001_database(url: str, data_dir: Path) -> dict:
-    """Fill the empty database at ``url`` (and ``data_dir``) with the code of revision 0001.
+    """Fill the empty database at ``url`` with the code of revision 0001 (see below)."""
+    return build_old_database(url, data_dir, "0001")
+
+
+def build_old_database(url: str, data_dir: Path, revision: str) -> dict:
+    """Fill the empty database at ``url`` (and ``data_dir``) with the code of ``revision``.
 
     Parameters
     ----------
@@ -96,6 +106,8 @@ def build_rev0001_database(url: str, data_dir: Path) -> dict:
         An empty database (SQLite file or Postgres).
     data_dir : Path
         The service's data folder for that code (blobs, models).
+    revision : str
+        A key of :data:`OLD_VERSIONS`: the schema revision that code migrates to.
 
     Returns
     -------
@@ -103,22 +115,23 @@ def build_rev0001_database(url: str, data_dir: Path) -> dict:
         ``ids`` (the live ready clips), ``failed``, ``deleted`` (public ids), ``model_version``,
         ``train_job`` and ``searches`` (``"<clip id>/<metric>"`` -> the answer of that code).
     """
+    commit = OLD_VERSIONS[revision]
     git = shutil.which("git")
     if git is None or not (REPO / ".git").exists():
-        skip_or_fail("git or the repository history is not available to export revision 0001")
-    with tempfile.TemporaryDirectory(prefix="kinemetric-rev0001-") as tmp:
+        skip_or_fail(f"git or the repository history is not available to export {revision}")
+    with tempfile.TemporaryDirectory(prefix=f"kinemetric-rev{revision[:4]}-") as tmp:
         tree = Path(tmp) / "tree"
         tree.mkdir()
-        archive = Path(tmp) / "rev0001.tar"
+        archive = Path(tmp) / "old.tar"
         done = subprocess.run(
-            [git, "-C", str(REPO), "archive", "--format=tar", "-o", str(archive), REV0001_COMMIT]
+            [git, "-C", str(REPO), "archive", "--format=tar", "-o", str(archive), commit]
             + ["kinemetric", "service", "worker", "migrations", "alembic.ini"],
             capture_output=True,
             text=True,
             check=False,
         )
         if done.returncode != 0:
-            skip_or_fail(f"cannot export {REV0001_COMMIT[:12]} from git: {done.stderr.strip()}")
+            skip_or_fail(f"cannot export {commit[:12]} from git: {done.stderr.strip()}")
         with tarfile.open(archive) as tar:
             tar.extractall(tree, filter="data")
         out_path = Path(tmp) / "out.json"
@@ -133,8 +146,8 @@ def build_rev0001_database(url: str, data_dir: Path) -> dict:
             timeout=600,
             check=False,
         )
-        assert run.returncode == 0, f"revision 0001 code failed:\n{run.stderr[-4000:]}"
+        assert run.returncode == 0, f"revision {revision} code failed:\n{run.stderr[-4000:]}"
         out = json.loads(out_path.read_text())
         assert out["code"].startswith(str(tree)), f"ran the wrong code: {out['code']}"
-        assert out["revision"] == "0001"
+        assert out["revision"] == revision
         return out
