@@ -27,6 +27,7 @@ __all__ = [
     "ModelOut",
     "Page",
     "ReadyOut",
+    "ReindexIn",
     "ReindexOut",
     "RetrainIn",
     "RetrainOut",
@@ -297,6 +298,19 @@ class RetrainIn(BaseModel):
         description="`auto`: activate when training succeeds and validation R-precision is not "
         "below the active model's; `always`; `never`.",
     )
+    descriptor: str | None = Field(
+        default=None,
+        max_length=64,
+        description="The clip descriptor to train on, a name (`motion`, `vgpd`) or `name@version`; "
+        "by default the configured one (`KINEMETRIC_DESCRIPTOR`). The ready clips need vectors "
+        "of it (`POST /v1/admin/reindex`).",
+        examples=["motion"],
+    )
+
+    @field_validator("descriptor")
+    @classmethod
+    def _descriptor_text(cls, value: str | None) -> str | None:
+        return _printable(value, "descriptor")
 
     @field_validator("params")
     @classmethod
@@ -310,6 +324,28 @@ class RetrainOut(BaseModel):
 
     job_id: str
     model_version: int
+
+
+class ReindexIn(BaseModel):
+    """Options of a reindex."""
+
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"descriptor": "motion"}]}
+    )
+
+    descriptor: str | None = Field(
+        default=None,
+        max_length=64,
+        description="The clip descriptor to compute, a name (`motion`, `vgpd`) or `name@version`; "
+        "by default the configured one (`KINEMETRIC_DESCRIPTOR`). An unknown name is refused "
+        "with 422 naming the known ones.",
+        examples=["motion"],
+    )
+
+    @field_validator("descriptor")
+    @classmethod
+    def _descriptor_text(cls, value: str | None) -> str | None:
+        return _printable(value, "descriptor")
 
 
 class ReindexOut(BaseModel):

@@ -8,7 +8,14 @@ from fastapi import APIRouter, Body, Depends, Path, Query
 
 from service.deps import BlobsDep, SessionDep, SettingsDep, require_admin
 from service.inputs import AsciiInt
-from service.schemas import BlobCollectionOut, ModelOut, ReindexOut, RetrainIn, RetrainOut
+from service.schemas import (
+    BlobCollectionOut,
+    ModelOut,
+    ReindexIn,
+    ReindexOut,
+    RetrainIn,
+    RetrainOut,
+)
 from service.services import training
 from service.services.blobs import collect_blobs
 
@@ -27,7 +34,10 @@ router = APIRouter(
     summary="Train a new model",
     responses={
         409: {"description": "A training job is already queued or running."},
-        422: {"description": "Bad params, or too few labeled clips (says how many are needed)."},
+        422: {
+            "description": "Bad params, an unknown descriptor, or too few labeled clips with "
+            "vectors of the descriptor (says how many are needed)."
+        },
     },
 )
 def retrain(
@@ -36,6 +46,10 @@ def retrain(
     body: Annotated[RetrainIn | None, Body()] = None,
 ) -> RetrainOut:
     """Queue a training job on every ready clip (labeled and unlabeled).
+
+    It trains on `descriptor` (by default the configured one, `KINEMETRIC_DESCRIPTOR`), using
+    the ready clips that have vectors of it; the model records it and is only ever applied to
+    vectors of it.
 
     The job runs model selection (a small grid of the residual weights, scored by validation
     R-precision on held-back labeled clips against the Euclidean baseline), writes model
@@ -85,11 +99,18 @@ def collect_unreferenced_blobs(
 @router.post(
     "/reindex",
     status_code=202,
-    summary="Recompute every clip's vector for the configured descriptor",
-    responses={409: {"description": "A reindex or a training job is already queued or running."}},
+    summary="Recompute every clip's vector for a descriptor",
+    responses={
+        409: {"description": "A reindex or a training job is already queued or running."},
+        422: {"description": "An unknown descriptor (the message names the known ones)."},
+    },
 )
-def reindex(session: SessionDep, settings: SettingsDep) -> ReindexOut:
-    """Queue a reindex job to the configured descriptor (`KINEMETRIC_DESCRIPTOR`).
+def reindex(
+    session: SessionDep,
+    settings: SettingsDep,
+    body: Annotated[ReindexIn | None, Body()] = None,
+) -> ReindexOut:
+    """Queue a reindex job to `descriptor`, by default the configured one (`KINEMETRIC_DESCRIPTOR`).
 
     The job recomputes, from each clip's stored file, the vector of the descriptor for every
     ready clip that lacks one, in committed batches (a crash resumes where it stopped). Searches
@@ -98,4 +119,4 @@ def reindex(session: SessionDep, settings: SettingsDep) -> ReindexOut:
     training on it is queued (`activate: auto`): `learned` searches switch to the new
     descriptor once that model is trained and activated. Follow it with `GET /v1/jobs/{job_id}`.
     """
-    return training.request_reindex(session, settings)
+    return training.request_reindex(session, settings, body)

@@ -34,7 +34,7 @@ from service.db.repositories import (
 )
 from service.errors import Conflict, NotFound, UnprocessableEntity
 from service.inputs import shown
-from service.schemas import JobOut, ModelOut, ReindexOut, RetrainIn, RetrainOut
+from service.schemas import JobOut, ModelOut, ReindexIn, ReindexOut, RetrainIn, RetrainOut
 from service.settings import Settings
 
 __all__ = [
@@ -47,6 +47,7 @@ __all__ = [
     "get_job",
     "job_out",
     "list_models",
+    "descriptor_key",
     "request_reindex",
     "request_retrain",
     "validate_params",
@@ -167,15 +168,37 @@ def _label_counts(session: Session, descriptor: str) -> dict[str, int]:
     return ClipRepository(session).label_counts(descriptor=descriptor)
 
 
-def _check_enough_labels(counts: Mapping[str, int], settings: Settings, n_without: int = 0) -> None:
+def descriptor_key(requested: str | None, settings: Settings) -> str:
+    """Return the key (``name@version``) of a requested descriptor, the configured one by default.
+
+    Raises
+    ------
+    UnprocessableEntity
+        For a name the library does not compute (the message names the known ones) or another
+        version of a known one.
+    """
+    from kinemetric.features.descriptor import get_descriptor
+
+    if requested is None:
+        return settings.descriptor
+    try:
+        return get_descriptor(requested.strip()).key
+    except ValueError as exc:
+        raise UnprocessableEntity(f"descriptor: {exc}") from None
+
+
+def _check_enough_labels(
+    counts: Mapping[str, int], settings: Settings, key: str, n_without: int = 0
+) -> None:
     shortfall = training_shortfall(
         counts, min_labeled=settings.train_min_labeled, min_classes=settings.train_min_classes
     )
     if shortfall is None:
         return
     if n_without:
+        which = ", the configured descriptor" if key == settings.descriptor else ""
         raise UnprocessableEntity(
-            f"{shortfall} with a {settings.descriptor} vector, the configured descriptor; "
+            f"{shortfall} with a {key} vector{which}; "
             f"{n_without} ready clips have none yet: run POST /v1/admin/reindex, which queues "
             "the training when it ends"
         )
@@ -195,6 +218,7 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
         When a training job is already queued or running.
     """
     params = validate_params(request.params)
+    key = descriptor_key(request.descriptor, settings)
     try:
         with begin_write(session):
             jobs = JobRepository(session)
@@ -211,14 +235,15 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
                     f"on the new vectors when it ends (GET /v1/jobs/{reindex.public_id})"
                 )
             _check_enough_labels(
-                _label_counts(session, settings.descriptor),
+                _label_counts(session, key),
                 settings,
-                ClipRepository(session).count_ready_without(settings.descriptor),
+                key,
+                ClipRepository(session).count_ready_without(key),
             )
             job, model = enqueue_training(
                 session,
                 now=utcnow(),
-                descriptor=settings.descriptor,
+                descriptor=key,
                 params=params,
                 activate=request.activate,
             )
@@ -229,16 +254,20 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
     return out
 
 
-def request_reindex(session: Session, settings: Settings) -> ReindexOut:
-    """Accept a reindex to the configured descriptor: a queued ``reindex`` job.
+def request_reindex(
+    session: Session, settings: Settings, request: ReindexIn | None = None
+) -> ReindexOut:
+    """Accept a reindex: a queued ``reindex`` job to the requested or configured descriptor.
 
     Raises
     ------
+    UnprocessableEntity
+        For a descriptor the library does not compute (naming the known ones).
     Conflict
         When a reindex is already queued or running, or a training job is (the reindex ends by
         queueing a training on the new vectors, and only one can be pending).
     """
-    key = settings.descriptor
+    key = descriptor_key(request.descriptor if request is not None else None, settings)
     try:
         with begin_write(session):
             jobs = JobRepository(session)

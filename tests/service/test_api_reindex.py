@@ -139,3 +139,41 @@ def test_a_retrain_without_vectors_of_the_configured_descriptor_points_to_the_re
     detail = r.json()["detail"]
     assert f"with a {NEW.key} vector" in detail and "6 ready clips have none" in detail
     assert "POST /v1/admin/reindex" in detail
+
+
+def test_reindex_refuses_a_descriptor_it_cannot_compute(client, admin, ready_clips):
+    r = client.post("/v1/admin/reindex", json={"descriptor": "fancy"}, headers=admin)
+    assert r.status_code == 422
+    detail = r.json()["detail"]
+    assert "unknown descriptor 'fancy'" in detail and "motion, vgpd" in detail
+    r = client.post("/v1/admin/reindex", json={"descriptor": "motion@2"}, headers=admin)
+    assert r.status_code == 422 and f"computes {NEW.key} only" in r.json()["detail"]
+    r = client.post("/v1/admin/reindex", json={"descriptr": "motion"}, headers=admin)
+    assert r.status_code == 422 and "descriptr" in r.text
+    r = client.post("/v1/admin/reindex", json={"descriptor": "mo\x00tion"}, headers=admin)
+    assert r.status_code == 422 and "control characters" in r.text
+    r = client.post("/v1/admin/reindex", json={"descriptor": 3}, headers=admin)
+    assert r.status_code == 422
+    with client.app.state.session_factory() as session:  # nothing was queued
+        assert session.scalar(sa.text("SELECT count(*) FROM job WHERE kind = 'reindex'")) == 0
+
+
+def test_reindex_and_retrain_take_a_descriptor_by_name(client, admin, ready_clips, settings):
+    assert settings.descriptor == "vgpd@1"
+    r = client.post("/v1/admin/retrain", json={"descriptor": "fancy"}, headers=admin)
+    assert r.status_code == 422 and "known descriptors" in r.json()["detail"]
+    r = client.post("/v1/admin/reindex", json={"descriptor": NEW.name}, headers=admin)
+    assert r.status_code == 202, r.text
+    assert r.json() | {"job_id": None} == {"job_id": None, "descriptor": NEW.key, "clips": 6}
+    job = client.get(f"/v1/jobs/{r.json()['job_id']}").json()
+    assert job["kind"] == "reindex" and job["descriptor"] == NEW.key
+    with client.app.state.session_factory() as session, session.begin():
+        session.execute(sa.text("UPDATE job SET status = 'done' WHERE kind = 'reindex'"))
+    # the clips hold no motion@1 vectors (the job did not run): a training on it points there
+    r = client.post("/v1/admin/retrain", json={"descriptor": NEW.key}, headers=admin)
+    assert r.status_code == 422 and "POST /v1/admin/reindex" in r.json()["detail"]
+    assert "the configured descriptor" not in r.json()["detail"]
+    # every clip has its vgpd@1 vector: the only shortfall left is the labels (5 of 8)
+    r = client.post("/v1/admin/retrain", json={"descriptor": "vgpd"}, headers=admin)
+    assert r.status_code == 422 and "too few labeled clips" in r.json()["detail"]
+    assert "reindex" not in r.json()["detail"]
