@@ -303,3 +303,60 @@ def test_a_model_of_one_descriptor_never_embeds_the_vectors_of_another(
         CatalogRepository(s).bump(now=utcnow())
     with pytest.raises(ValueError, match="refusing to apply it"):
         SearchIndex(session_factory, wrong_file, settings.descriptor).current()
+
+
+def test_a_vector_the_index_cannot_hold_is_not_stored_by_the_reindex(
+    settings, session_factory, vgpd_library, monkeypatch
+):
+    """Issue 10's bound on the new vectors: a poisoned one is a failure, never a stored row."""
+    import dataclasses
+
+    with session_factory() as s:
+        poisoned = s.get(Clip, vgpd_library[1])
+        name, public_id = poisoned.name, poisoned.public_id
+    real = reindex_module.extract_features
+
+    def poisoning(data, **kw):
+        features = real(data, **kw)
+        if kw["name"] != name:
+            return features
+        vector = features.vector.copy()
+        vector[5] = 4.76e43  # finite in float64, beyond float32: what a 1e25 coordinate gives
+        return dataclasses.replace(features, vector=vector)
+
+    monkeypatch.setattr(reindex_module, "extract_features", poisoning)
+    job_id = _queue(session_factory, settings.descriptor)
+    Worker(settings, session_factory, "w1", handlers={"reindex": ReindexHandler()}).run_once()
+    job = _job(session_factory, job_id)
+    assert job.status == "done" and "1 failed" in job.progress_message, job.last_error
+    with session_factory() as s:
+        clip = ClipRepository(s).get_by_public_id(public_id)
+        assert clip.status == "ready" and clip.error.startswith(
+            f"reindex to {settings.descriptor} failed: {name}: its {settings.descriptor} vector "
+            "cannot be searched: feature 5 is 4.76e+43, beyond float32"
+        ), clip.error
+        assert ClipRepository(s).descriptors_of(clip.id) == ["vgpd@1"]
+    assert len(_with_vector(session_factory, settings.descriptor)) == N_CLIPS - 1
+
+
+def test_ingest_extracts_once_when_search_uses_vgpd(
+    settings, session_factory, vgpd_library, monkeypatch
+):
+    """Every extraction gives the VGPD: a clip needing motion@1 and vgpd@1 is parsed once."""
+    calls: list[str] = []
+    real = ingest.extract_features
+
+    def counting(data, **kw):
+        calls.append(kw["config"].descriptor)
+        return real(data, **kw)
+
+    monkeypatch.setattr(ingest, "extract_features", counting)
+    new_ids = _ingest_all(settings, session_factory, BlobStore(settings.blob_dir), n=1, start=7)
+    assert calls == [settings.descriptor.split("@")[0]]
+    with session_factory() as s:
+        repo = ClipRepository(s)
+        assert repo.descriptors_of(new_ids[0]) == sorted([settings.descriptor, "vgpd@1"])
+        clip = repo.get(new_ids[0])
+        blob = BlobStore(settings.blob_dir).read_bytes(clip.sha256)
+        want = extract_features(blob, format="bvh", config=FeatureConfig(descriptor="vgpd")).vgpd
+        np.testing.assert_array_equal(repo.get_vector(clip.id, "vgpd@1"), want)
