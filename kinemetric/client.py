@@ -792,12 +792,29 @@ class Client:
         *,
         params: dict[str, Any] | None = None,
         activate: Literal["auto", "always", "never"] = "auto",
+        descriptor: str | None = None,
     ) -> dict[str, Any]:
-        """Queue a training job (admin); return ``{"job_id", "model_version"}``."""
+        """Queue a training job (admin); return ``{"job_id", "model_version"}``.
+
+        ``descriptor`` (a name or ``name@version``) is what it trains on; the server's configured
+        one by default.
+        """
         body: dict[str, Any] = {"activate": activate}
         if params:
             body["params"] = params
+        if descriptor is not None:
+            body["descriptor"] = descriptor
         return self._json("POST", "/v1/admin/retrain", ok=(202,), json=body)
+
+    def reindex(self, *, descriptor: str | None = None) -> dict[str, Any]:
+        """Queue a reindex job (admin); return ``{"job_id", "descriptor", "clips"}``.
+
+        The job recomputes every ready clip's vector of ``descriptor`` (a name or
+        ``name@version``; the server's configured one by default) from its stored file; follow
+        it with :meth:`wait_for_job`.
+        """
+        body: dict[str, Any] = {} if descriptor is None else {"descriptor": descriptor}
+        return self._json("POST", "/v1/admin/reindex", ok=(202,), json=body)
 
     def activate(self, version: int) -> dict[str, Any]:
         """Make a ready model the active one (admin; for rollback)."""

@@ -1,4 +1,4 @@
-"""``kinemetric search``, ``retrain``, ``jobs`` and ``models``: commands on a running server.
+"""``kinemetric search``, ``retrain``, ``reindex``, ``jobs``, ``models``: commands on a server.
 
 They talk to the server through :class:`kinemetric.client.Client` only, so they belong to the
 library's CLI. The server is ``--url`` (default ``$KINEMETRIC_URL``, else
@@ -203,7 +203,9 @@ def _main_retrain(args: argparse.Namespace) -> int:
             )
             return 2
         try:
-            queued = client.retrain(params=params, activate=args.activate)
+            queued = client.retrain(
+                params=params, activate=args.activate, descriptor=args.descriptor
+            )
             _out(
                 f"training queued: job {queued['job_id']}, model version {queued['model_version']}"
             )
@@ -213,6 +215,33 @@ def _main_retrain(args: argparse.Namespace) -> int:
             return report_training(client, job)
         except (ClientError, TimeoutError) as exc:
             return _fail("retrain", exc)
+
+
+def _main_reindex(args: argparse.Namespace) -> int:
+    with make_client(args) as client:
+        if client.admin_token is None:
+            _out(
+                "kinemetric reindex: no admin token: pass --token, set KINEMETRIC_ADMIN_TOKEN, "
+                "or run where the server's data folder is (its admin_token file)",
+                err=True,
+            )
+            return 2
+        try:
+            queued = client.reindex(descriptor=args.descriptor)
+            _out(
+                f"reindex queued: job {queued['job_id']}, {queued['clips']} clip(s) to compute "
+                f"for {queued['descriptor']}"
+            )
+            if not args.wait:
+                return 0
+            job = follow_job(client, queued["job_id"], bar=not args.no_progress)
+        except (ClientError, TimeoutError) as exc:
+            return _fail("reindex", exc)
+    if job["status"] != "done":
+        _out(f"reindex {job['status']}: {job.get('error') or 'no error recorded'}", err=True)
+        return 1
+    _out(f"reindex done: {job.get('message') or ''}")
+    return 0
 
 
 def report_training(client: Client, job: Job) -> int:
@@ -291,6 +320,7 @@ def _main_models(args: argparse.Namespace) -> int:
         [
             str(m["version"]),
             m["status"] + (" *" if m.get("active") else ""),
+            str(m.get("descriptor") or "-"),
             _score(m.get("metrics"), "validation"),
             _score(m.get("metrics"), "euclidean_baseline"),
             f"{m.get('n_labeled') or 0}/{m.get('n_unlabeled') or 0}/{m.get('n_classes') or 0}",
@@ -301,14 +331,14 @@ def _main_models(args: argparse.Namespace) -> int:
     ]
     _table(
         rows,
-        ["version", "status", "R-prec", "Euclid", "lab/unl/cls", "created", "note"],
+        ["version", "status", "descriptor", "R-prec", "Euclid", "lab/unl/cls", "created", "note"],
     )
     _out("(* active; R-prec: validation R-precision, Euclid: the Euclidean baseline's)")
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``search``, ``retrain``, ``jobs`` and ``models`` to the CLI.
+    """Add ``search``, ``retrain``, ``reindex``, ``jobs`` and ``models`` to the CLI.
 
     Parameters
     ----------
@@ -341,9 +371,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     retrain.add_argument(
         "--params", help="JSON object of training parameters, e.g. '{\"beta_g\": 0.1}'"
     )
+    retrain.add_argument(
+        "--descriptor",
+        help="the clip descriptor to train on (default: the server's configured one)",
+    )
     retrain.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_connection_args(retrain, admin=True)
     retrain.set_defaults(func=_main_retrain)
+
+    reindex = subparsers.add_parser(
+        "reindex",
+        help="recompute every clip's vector for a clip descriptor (admin)",
+        description="Queue a reindex job on a running server: every ready clip's vector of the "
+        "descriptor is computed from its stored file, while searches keep answering; when it "
+        "ends, a training on the new vectors is queued. With --wait, follow it with a progress "
+        "bar. Exit 1 when it fails.",
+    )
+    reindex.add_argument(
+        "--descriptor", help="a name (motion, vgpd) or name@version; default: the server's"
+    )
+    reindex.add_argument("--wait", action="store_true", help="wait until the job ends")
+    reindex.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_connection_args(reindex, admin=True)
+    reindex.set_defaults(func=_main_reindex)
 
     jobs = subparsers.add_parser(
         "jobs",
@@ -352,7 +402,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "one job.",
     )
     jobs.add_argument("job_id", nargs="?", metavar="JOB_ID")
-    jobs.add_argument("--kind", help="only jobs of this kind (ingest, train)")
+    jobs.add_argument("--kind", help="only jobs of this kind (ingest, train, reindex)")
     jobs.add_argument("--status", help="only jobs in this status (queued, running, done, failed)")
     jobs.add_argument("--limit", type=int, default=20, help="at most this many (default 20)")
     jobs.add_argument("--wait", action="store_true", help="with JOB_ID: follow it until it ends")

@@ -1,4 +1,4 @@
-"""The CLI on a server: `import` fails fast; `search`, `retrain --wait`, `jobs`, `models`."""
+"""The CLI on a server: `import` fails fast; `search`, `retrain`, `reindex`, `jobs`, `models`."""
 
 from __future__ import annotations
 
@@ -133,6 +133,22 @@ def test_import_retrain_wait_then_search_jobs_models(app, settings, wired, folde
                      "--no-progress", "--activate", "never"]) == 0  # fmt: skip
         out = capsys.readouterr().out
         assert "training done: model version 2" in out
+
+        assert main(["reindex", "--url", "http://km", "--token", ADMIN_TOKEN,
+                     "--descriptor", "fancy"]) == 1  # fmt: skip
+        err = capsys.readouterr().err
+        assert "HTTP 422" in err and "known descriptors: motion, vgpd" in err
+        assert main(["reindex", "--url", "http://km", "--token", ADMIN_TOKEN, "--descriptor",
+                     "motion", "--wait", "--no-progress"]) == 0  # fmt: skip
+        out = capsys.readouterr().out
+        assert "reindex queued: job j_" in out and "9 clip(s) to compute for motion@1" in out
+        assert "reindex done: 9/9 ready clips have motion@1 vectors" in out
+        assert "queued for model 3 on motion@1" in out
+        assert main(["models", "--url", "http://km"]) == 0
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0].split()[:3] == ["version", "status", "descriptor"]
+        assert [line.split()[0] for line in lines[1:4]] == ["3", "2", "1"]
+        assert "motion@1" in lines[1] and "vgpd@1" in lines[3]
     finally:
         stop.set()
         thread.join(timeout=30)

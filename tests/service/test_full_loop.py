@@ -57,6 +57,7 @@ def _r_precision(client: TestClient, queries, truth, metric: str) -> tuple[float
             "/v1/search", json={"clip_id": clip_id, "k": relevant, "metric": metric}
         ).json()
         versions.add((body["metric"], body["model_version"]))
+        assert body["descriptor"] == "motion@1"  # the default, from the first clip on
         hits = [h["clip_id"] for h in body["results"]]
         assert clip_id not in hits and len(hits) == relevant
         scores.append(sum(truth[h] == truth[clip_id] for h in hits) / relevant)
@@ -117,6 +118,8 @@ def test_learned_metric_beats_euclidean_through_the_api(tmp_path: Path, dev_mani
         assert job["status"] == "done" and job["progress"] == 1.0, job
         model = client.get("/v1/models/active").json()
         assert model["version"] == version
+        # a new install trains and searches on the default descriptor from its first clip
+        assert model["descriptor"] == settings.descriptor == "motion@1"
         assert model["n_labeled"] + model["n_unlabeled"] == len(rows)
 
         learned, versions_l = _r_precision(client, unlabeled, truth, "learned")
