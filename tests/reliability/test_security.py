@@ -45,7 +45,13 @@ def _bvh(seed: int) -> bytes:
 def keyed(tmp_path):
     """A service with an API key and an explicit admin token (worker run by hand)."""
     url = f"sqlite:///{tmp_path / 'k.db'}"
-    with running_service(url, tmp_path / "data", api_keys=(API_KEY,), train_min_labeled=4) as svc:
+    with running_service(
+        url,
+        tmp_path / "data",
+        api_keys=(API_KEY,),
+        train_min_labeled=4,
+        descriptor="vgpd",  # the session stores hand-made VGPD vectors (make_ready)
+    ) as svc:
         yield svc
 
 
