@@ -1,13 +1,13 @@
 """Long fuzz run of every parser on mutated real and synthetic motion files.
 
 Run ``.venv/bin/python -m bench.fuzz --minutes 10`` (``--help`` for options). Seeds are
-procedural clips in every format (BVH with random rotation orders, ASF/AMC, C3D, joint arrays
-as NPZ and JSON) and, when ``../shared/data/mocap-dev`` is present, a sample of the real dev
-clips. Each round mutates one seed (truncation, byte runs replaced, inserted or deleted, tokens
-swapped for parser-hostile ones, header counts inflated, lines repeated, two files spliced) and
-feeds it to :func:`kinemetric.pipeline.extract_features` with the format sniffed, so sniffing,
-the reader, the canonical mapping and the features are all exercised (an AMC gets its ASF, which
-is mutated too in a fifth of the rounds).
+procedural clips in every format (BVH with random rotation orders, ASF/AMC, C3D, joint arrays as
+NPZ and JSON) and, when ``$KINEMETRIC_SHARED/data/mocap-dev`` is present, a sample of the real
+dev clips. Each round mutates one seed (truncation, byte runs replaced, inserted or deleted,
+tokens swapped for parser-hostile ones, header counts inflated, lines repeated, two files
+spliced) and feeds it to :func:`kinemetric.pipeline.extract_features` with the format sniffed,
+so sniffing, the reader, the canonical mapping and the features are all exercised (an AMC gets
+its ASF, which is mutated too in a fifth of the rounds).
 
 Outcomes are counted per seed format: ``ok`` (parsed and featurised), ``parse_error`` (a
 :class:`~kinemetric.errors.MotionParseError`, the only error bad input may raise), ``escaped``
@@ -38,12 +38,13 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+from bench.features.common import MOCAP_DEV
 from kinemetric import synth
 from kinemetric.errors import MotionParseError
 from kinemetric.pipeline import extract_features
 
 REPO = Path(__file__).resolve().parents[1]
-DEV = REPO.parent / "shared" / "data" / "mocap-dev"
+DEV = MOCAP_DEV
 EXTENSIONS = {"bvh": ".bvh", "amc": ".amc", "c3d": ".c3d", "npz": ".npz", "json": ".json"}
 
 NASTY = [b"", b"nan", b"inf", b"-inf", b"1e999", b"-1e308", b"-", b"+", b"{", b"}", b"JOINT",

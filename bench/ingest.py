@@ -3,8 +3,8 @@
 Run ``.venv/bin/python -m bench.ingest`` (``--help`` for options). It starts ``kinemetric serve``
 on 127.0.0.1 with a fresh SQLite database, either with its embedded worker or with
 ``--workers N`` separate ``kinemetric worker`` processes, uploads the clips of a manifest
-(default: the real dev clips, ``../shared/data/mocap-dev/manifest.csv``; ``--synthetic M`` for
-procedural BVH clips instead) from ``--jobs`` client threads, and measures
+(default: the real dev clips, ``$KINEMETRIC_SHARED/data/mocap-dev/manifest.csv``;
+``--synthetic M`` for procedural BVH clips instead) from ``--jobs`` client threads, and measures
 
 - **upload rate**: clips accepted (202) per second of upload wall time;
 - **end to end**: clips per second from the first upload until every clip is ``ready``
@@ -29,10 +29,11 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from bench.features.common import MOCAP_DEV
 from bench.load import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-DEV_MANIFEST = REPO.parent / "shared" / "data" / "mocap-dev" / "manifest.csv"
+DEV_MANIFEST = MOCAP_DEV / "manifest.csv"
 ADMIN = "bench-ingest-admin-token-0123456789"
 
 
@@ -63,7 +64,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[str, float]:
     """Upload every clip, wait until all are ready, and return the rates."""
-    import httpx
+    from kinemetric.client import Client
 
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
@@ -89,16 +90,8 @@ def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[
         procs = [server]
         base = f"http://127.0.0.1:{port}"
         try:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("kinemetric serve did not start")
-                time.sleep(0.2)
+            with Client(base) as probe:
+                probe.wait_until_up(timeout_s=120, poll_s=0.2, alive=lambda: server.poll() is None)
             for w in range(workers):
                 procs.append(
                     subprocess.Popen(
@@ -111,32 +104,16 @@ def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[
                 )
 
             def upload(item) -> str:
-                files = {"file": (item.path.name, item.path.read_bytes())}
-                if item.skeleton is not None:
-                    files["skeleton"] = (item.skeleton.name, item.skeleton.read_bytes())
-                data = {"label": item.label} if item.label else {}
-                with httpx.Client(base_url=base, timeout=60) as c:
-                    r = c.post("/v1/clips", files=files, data=data)
-                if r.status_code not in (200, 202):
-                    raise RuntimeError(f"{item.path}: {r.status_code} {r.text[:200]}")
-                return r.json()["id"]
+                with Client(base, retries=0) as c:  # one connection per upload, as a browser
+                    return c.upload(item.path, label=item.label, skeleton=item.skeleton)["id"]
 
             t0 = time.perf_counter()
             with ThreadPoolExecutor(max_workers=jobs) as pool:
                 ids = list(pool.map(upload, items))
             t_uploaded = time.perf_counter()
-            with httpx.Client(base_url=base, timeout=60) as c:
+            with Client(base) as c:
                 while True:
-                    statuses = {}
-                    cursor = None
-                    while True:
-                        params = {"limit": 1000} | ({"cursor": cursor} if cursor else {})
-                        page = c.get("/v1/clips", params=params).json()
-                        for clip in page["items"]:
-                            statuses[clip["id"]] = clip["status"]
-                        cursor = page["next_cursor"]
-                        if cursor is None:
-                            break
+                    statuses = {clip["id"]: clip["status"] for clip in c.clips(page_size=1000)}
                     pending = [i for i in ids if statuses.get(i) in ("queued", "processing")]
                     if not pending:
                         break

@@ -39,15 +39,17 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
+
+from kinemetric.client import Client, ClientError, ServerUnreachable
 
 REPO = Path(__file__).resolve().parents[1]
 ADMIN_TOKEN = "bench-load-admin-token-0123456789abcdef"
@@ -182,18 +184,21 @@ class Deployment:
             raise ValueError(f"command={command!r}: use 'uvicorn' or 'serve'")
         proc = self._spawn(f"api-{command}", argv)
         self.base_url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 120
-        while True:
+        with self.client(timeout_s=2.0) as probe:
             try:
-                if httpx.get(f"{self.base_url}/readyz", timeout=2).status_code == 200:
-                    return proc
-            except httpx.TransportError:
-                pass
-            if not proc.alive:
-                raise RuntimeError(f"the API exited at start:\n{proc.log()[-3000:]}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the API did not become ready:\n{proc.log()[-3000:]}")
-            time.sleep(0.1)
+                probe.wait_until_up(ready=True, timeout_s=120, alive=lambda: proc.alive)
+            except ServerUnreachable as exc:
+                raise RuntimeError(f"{exc.detail}:\n{proc.log()[-3000:]}") from exc
+        return proc
+
+    def client(self, *, retries: int = 0, timeout_s: float = 60.0) -> Client:
+        """A :class:`~kinemetric.client.Client` of the API, with the admin token.
+
+        No retries by default: the load and crash tests count every failed request.
+        """
+        if self.base_url is None:
+            raise RuntimeError("start_api() first")
+        return Client(self.base_url, admin_token=ADMIN_TOKEN, retries=retries, timeout_s=timeout_s)
 
     def start_worker(self, worker_id: str | None = None) -> Process:
         """Start one ``python -m worker`` process."""
@@ -224,33 +229,60 @@ def synthetic_clip(index: int, *, label_every: int = 2) -> tuple[str, bytes, str
     return f"{kind}_{index:05d}.bvh", motion.to_bvh().encode(), label
 
 
-def upload(client: httpx.Client, name: str, data: bytes, label: str | None) -> httpx.Response:
-    """POST one clip."""
-    return client.post(
-        "/v1/clips",
-        files={"file": (name, data, "application/octet-stream")},
-        data={"label": label} if label else {},
-    )
+def upload(client: Client, name: str, data: bytes, label: str | None) -> dict[str, Any]:
+    """Upload one clip; return the server's ``Clip`` (``"duplicate": true`` for known bytes)."""
+    return client.upload((name, data), label=label)
 
 
-def wait_settled(
-    client: httpx.Client, clip_ids: Sequence[str], *, timeout_s: float
-) -> dict[str, str]:
-    """Poll until every clip is ``ready`` or ``failed`` (or the deadline); return the statuses."""
+def upload_new(client: Client, name: str, data: bytes, label: str | None) -> str:
+    """Upload bytes the server has not seen before; return the new clip's id.
+
+    Raises
+    ------
+    RuntimeError
+        When the server already held the bytes (its answer was a duplicate, not a 202).
+    """
+    clip = upload(client, name, data, label)
+    if clip.get("duplicate"):
+        raise RuntimeError(f"{name}: the server already holds these bytes as {clip['id']}")
+    return clip["id"]
+
+
+def wait_settled(client: Client, clip_ids: Sequence[str], *, timeout_s: float) -> dict[str, str]:
+    """Poll until every clip is ``ready`` or ``failed`` (or the deadline); return the statuses.
+
+    A clip the server cannot answer for has the status ``"http <code>"``.
+    """
     statuses: dict[str, str] = {}
     deadline = time.monotonic() + timeout_s
     pending = set(clip_ids)
     while pending and time.monotonic() < deadline:
         for clip_id in list(pending):
-            r = client.get(f"/v1/clips/{clip_id}")
-            statuses[clip_id] = (
-                r.json()["status"] if r.status_code == 200 else f"http {r.status_code}"
-            )
+            try:
+                statuses[clip_id] = client.clip(clip_id)["status"]
+            except ClientError as exc:
+                statuses[clip_id] = f"http {exc.status}"
             if statuses[clip_id] in ("ready", "failed"):
                 pending.discard(clip_id)
         if pending:
             time.sleep(0.25)
     return statuses
+
+
+def timed(call: Callable[[], Any]) -> tuple[Sample, Any]:
+    """Run one client call; return its :class:`Sample` and its answer (or the exception).
+
+    A success counts as status 200 (202 for a new clip, judged by the caller); a refusal is
+    its HTTP status, and no answer at all is status 0.
+    """
+    t0 = time.time()
+    try:
+        answer = call()
+    except ServerUnreachable as exc:
+        return Sample(t0, time.time(), 0), exc
+    except ClientError as exc:
+        return Sample(t0, time.time(), exc.status or 0), exc
+    return Sample(t0, time.time(), 200), answer
 
 
 @dataclass
@@ -361,8 +393,6 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
     deployment.start_api()
     for w in range(config.workers):
         deployment.start_worker(f"load-worker-{w}")
-    base = deployment.base_url
-    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
     n_total = config.uploaders * config.clips_per_uploader
     with ThreadPoolExecutor(max_workers=2) as pool:  # BVH export is CPU work: done up front
         clips = list(
@@ -373,12 +403,11 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
         )
     seed, rest = clips[: config.seed_clips], clips[config.seed_clips :]
 
-    with httpx.Client(base_url=base, timeout=60) as client:
-        seed_ids = []
-        for name, data, _label in seed:
-            r = upload(client, name, data, name.split("_")[0])  # every seed clip labeled
-            r.raise_for_status()
-            seed_ids.append(r.json()["id"])
+    with deployment.client(retries=3) as client:
+        seed_ids = [
+            upload(client, name, data, name.split("_")[0])["id"]  # every seed clip labeled
+            for name, data, _label in seed
+        ]
         seed_status = wait_settled(client, seed_ids, timeout_s=config.settle_timeout_s)
         queries = [c for c in seed_ids if seed_status.get(c) == "ready"]
         if not queries:
@@ -393,68 +422,51 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
 
     def uploader(u: int) -> None:
         mine = rest[u * config.clips_per_uploader : (u + 1) * config.clips_per_uploader]
-        with httpx.Client(base_url=base, timeout=120) as c:
+        with deployment.client(timeout_s=120) as c:
             for name, data, label in mine:
-                t0 = time.time()
-                try:
-                    r = upload(c, name, data, label)
-                except httpx.TransportError as exc:
-                    with lock:
-                        uploads.append(Sample(t0, time.time(), 0))
-                        failures.append(f"upload {name}: {type(exc).__name__}: {exc}")
-                    continue
-                sample = Sample(t0, time.time(), r.status_code)
+                sample, answer = timed(partial(upload, c, name, data, label))
                 with lock:
                     uploads.append(sample)
-                    if r.status_code == 202:
-                        accepted.append(r.json()["id"])
-                    elif r.status_code == 200:
+                    if isinstance(answer, ClientError):
+                        failures.append(f"upload {name}: {answer}")
+                    elif answer.get("duplicate"):
                         report.duplicates += 1
                     else:
-                        failures.append(f"upload {name}: {r.status_code} {r.text[:200]}")
+                        sample.status = 202
+                        accepted.append(answer["id"])
 
     def searcher(s: int) -> None:
         rng = random.Random(s)
-        with httpx.Client(base_url=base, timeout=60) as c:
+        with deployment.client() as c:
             while not stop.is_set():
-                body = {"clip_id": rng.choice(queries), "k": 10}
-                t0 = time.time()
-                try:
-                    r = c.post("/v1/search", json=body)
-                except httpx.TransportError as exc:
-                    searches[s].append(Sample(t0, time.time(), 0))
+                query = rng.choice(queries)
+                sample, answer = timed(partial(c.search, query, k=10))
+                if isinstance(answer, ClientError):
                     with lock:
-                        failures.append(f"search: {type(exc).__name__}: {exc}")
-                    continue
-                sample = Sample(t0, time.time(), r.status_code)
-                if r.status_code == 200:
-                    answer = r.json()
-                    sample.version, sample.metric = answer["model_version"], answer["metric"]
+                        failures.append(f"search: {answer}")
                 else:
-                    with lock:
-                        failures.append(f"search: {r.status_code} {r.text[:200]}")
+                    sample.version, sample.metric = answer["model_version"], answer["metric"]
                 searches[s].append(sample)
 
     def retrainer() -> None:
         gap = config.duration_s / (config.retrains + 1)
-        with httpx.Client(base_url=base, timeout=60) as c:
+        with deployment.client() as c:
             for n in range(config.retrains):
                 if stop.wait(gap if n == 0 else max(0.0, gap - report.retrains[-1]["train_s"])):
                     return
                 t0 = time.time()
-                r = c.post("/v1/admin/retrain", json={"activate": "always"}, headers=admin)
-                if r.status_code != 202:
+                try:
+                    queued = c.retrain(activate="always")
+                except ClientError as exc:
                     with lock:
-                        failures.append(f"retrain: {r.status_code} {r.text[:300]}")
-                    report.retrains.append({"status": r.status_code, "train_s": 0.0})
+                        failures.append(f"retrain: {exc}")
+                    report.retrains.append({"status": exc.status, "train_s": 0.0})
                     continue
-                job_id, version = r.json()["job_id"], r.json()["model_version"]
-                deadline = time.monotonic() + config.settle_timeout_s
-                while time.monotonic() < deadline:
-                    job = c.get(f"/v1/jobs/{job_id}").json()
-                    if job["status"] in ("done", "failed"):
-                        break
-                    time.sleep(0.2)
+                job_id, version = queued["job_id"], queued["model_version"]
+                try:
+                    job = c.wait_for_job(job_id, poll_s=0.2, timeout_s=config.settle_timeout_s)
+                except TimeoutError:
+                    job = c.job(job_id)
                 report.retrains.append(
                     {
                         "version": version,
@@ -490,18 +502,11 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
     t_end = time.time()
 
     settle_start = time.monotonic()
-    with httpx.Client(base_url=base, timeout=60) as client:
+    with deployment.client(retries=3) as client:
         final = wait_settled(client, accepted, timeout_s=config.settle_timeout_s)
         listed: dict[str, int] = {}
-        cursor = None
-        while True:
-            params = {"limit": 1000} | ({"cursor": cursor} if cursor else {})
-            page = client.get("/v1/clips", params=params).json()
-            for item in page["items"]:
-                listed[item["id"]] = listed.get(item["id"], 0) + 1
-            cursor = page["next_cursor"]
-            if not cursor:
-                break
+        for item in client.clips(page_size=1000):
+            listed[item["id"]] = listed.get(item["id"], 0) + 1
     report.settle_s = round(time.monotonic() - settle_start, 1)
     history = _activation_history(deployment.database_url)
     deployment.close()

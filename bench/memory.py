@@ -198,9 +198,8 @@ def _peak_rss_mb(pid: int) -> float:
 def _search_on_a_server(
     data: bytes, workdir: Path, env: dict[str, str], cap_bytes: int, timeout_s: float
 ) -> dict[str, object]:
-    import httpx
-
     from bench.load import free_port
+    from kinemetric.client import Client, ClientError
 
     port = free_port()
     server = subprocess.Popen(
@@ -213,25 +212,21 @@ def _search_on_a_server(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
+        with Client(url, retries=0, timeout_s=timeout_s) as client:
             try:
-                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the API server did not start:\n{server.communicate()[1]}")
-            time.sleep(0.2)
-        base_mb = _peak_rss_mb(server.pid)
-        started = time.perf_counter()
-        r = httpx.post(
-            f"{url}/v1/search/upload",
-            files={"file": ("bomb.bvh", data, "application/octet-stream")},
-            timeout=timeout_s,
-        )
-        seconds = time.perf_counter() - started
-        peak_mb = _peak_rss_mb(server.pid)
+                client.wait_until_up(timeout_s=60, poll_s=0.2, alive=lambda: server.poll() is None)
+            except ClientError as exc:
+                raise RuntimeError(
+                    f"the API server did not start ({exc.detail}):\n{server.communicate()[1]}"
+                ) from exc
+            base_mb = _peak_rss_mb(server.pid)
+            started = time.perf_counter()
+            try:
+                outcome = f"200: {json.dumps(client.search_by_file(('bomb.bvh', data)))}"
+            except ClientError as exc:
+                outcome = f"{exc.status}: {exc.detail}"
+            seconds = time.perf_counter() - started
+            peak_mb = _peak_rss_mb(server.pid)
     finally:
         server.terminate()
         try:
@@ -240,7 +235,7 @@ def _search_on_a_server(
             server.kill()
             server.wait()
     return {
-        "outcome": f"{r.status_code}: {r.text[:300]}",
+        "outcome": outcome[:300],
         "seconds": round(seconds, 2),
         "base_mb": round(base_mb, 1),
         "peak_mb": round(peak_mb, 1),

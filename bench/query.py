@@ -160,7 +160,7 @@ def serve(n: int, port: int, workdir: Path) -> None:
 
 def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> dict[str, float]:
     """Latency (sequential) and throughput (threads) of POST /v1/search over HTTP."""
-    import httpx
+    from kinemetric.client import Client, ClientError
 
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -169,39 +169,32 @@ def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> di
         proc = subprocess.Popen(cmd, cwd=REPO)
         base = f"http://127.0.0.1:{port}"
         try:
-            deadline = time.monotonic() + 300
-            while True:
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("the benchmark server did not start")
-                time.sleep(0.2)
-            ids, _, _ = synthetic_vectors(n)
-            rng = np.random.default_rng(3)
-            picks = [ids[i] for i in rng.integers(0, n, size=n_requests)]
-            with httpx.Client(base_url=base, timeout=30) as client:
+            with Client(base, retries=0, timeout_s=30) as client:
+                client.wait_until_up(timeout_s=300, poll_s=0.2, alive=lambda: proc.poll() is None)
+                ids, _, _ = synthetic_vectors(n)
+                rng = np.random.default_rng(3)
+                picks = [ids[i] for i in rng.integers(0, n, size=n_requests)]
                 for cid in picks[:50]:  # warm up
-                    client.post("/v1/search", json={"clip_id": cid, "k": K})
+                    client.search(cid, k=K)
                 rounds = []
                 for _ in range(n_rounds):
                     times = []
                     for cid in picks:
                         t0 = time.perf_counter()
-                        r = client.post("/v1/search", json={"clip_id": cid, "k": K})
+                        answer = client.search(cid, k=K)
                         times.append(time.perf_counter() - t0)
-                        if r.status_code != 200 or len(r.json()["results"]) != K:
-                            raise RuntimeError(f"bad answer: {r.status_code} {r.text[:200]}")
+                        if len(answer["results"]) != K:
+                            raise RuntimeError(f"bad answer: {str(answer)[:200]}")
                     rounds.append(_percentiles(times))
             per_thread = n_requests // n_threads
             errors: list[str] = []
 
             def run(chunk: list[str]) -> None:
-                with httpx.Client(base_url=base, timeout=30) as c:
+                with Client(base, retries=0, timeout_s=30) as c:
                     for cid in chunk:
-                        if c.post("/v1/search", json={"clip_id": cid, "k": K}).status_code != 200:
+                        try:
+                            c.search(cid, k=K)
+                        except ClientError:
                             errors.append(cid)
 
             threads = [

@@ -495,6 +495,73 @@ class Client:
         """``GET /readyz``: the database answers and its schema is current (else 503, raised)."""
         return self._json("GET", "/readyz")
 
+    def wait_until_up(
+        self,
+        *,
+        ready: bool = False,
+        timeout_s: float = 120.0,
+        poll_s: float = 0.1,
+        alive: Callable[[], bool] | None = None,
+    ) -> dict[str, Any]:
+        """Wait for a server that is starting: poll until it answers ``/healthz`` (or ``/readyz``).
+
+        One try per poll, without this client's retries: a refused connection, a timeout or a
+        503 (``/readyz`` before the schema is current) means "not yet".
+
+        Parameters
+        ----------
+        ready : bool
+            Wait for ``GET /readyz`` (database reachable, schema current) instead of
+            ``GET /healthz`` (the process answers).
+        timeout_s : float
+            Give up after this many seconds.
+        poll_s : float
+            Seconds between tries.
+        alive : callable, optional
+            Whether the server's process still runs (e.g. ``lambda: proc.poll() is None``):
+            when it returns False the wait ends at once instead of at the deadline.
+
+        Returns
+        -------
+        dict
+            The answer's body.
+
+        Raises
+        ------
+        ServerUnreachable
+            When the deadline passes, or ``alive()`` says the process ended.
+        ClientError
+            When ``/healthz`` answers something that is not a Kinemetric server (see
+            :meth:`health`).
+        """
+        path = "/readyz" if ready else "/healthz"
+        deadline = time.monotonic() + timeout_s
+        probe = Client(self.url, api_key=self.api_key, retries=0, http=self._http)
+        last = "no answer yet"
+        while True:
+            if alive is not None and not alive():
+                raise ServerUnreachable(
+                    f"the server's process ended before it answered GET {path} at {self.url}",
+                    method="GET",
+                    path=path,
+                )
+            try:
+                return probe.ready() if ready else probe.health()
+            except ServerUnreachable as exc:
+                last = exc.detail
+            except ClientError as exc:
+                if not ready or exc.status != 503:
+                    raise
+                last = str(exc)
+            if time.monotonic() > deadline:
+                raise ServerUnreachable(
+                    f"the server at {self.url} did not answer GET {path} within "
+                    f"{timeout_s:g} s ({last})",
+                    method="GET",
+                    path=path,
+                )
+            self._sleep(poll_s)
+
     # ------------------------------------------------------------------------------ clips
     def upload(
         self,
@@ -532,6 +599,10 @@ class Client:
     def clip(self, clip_id: str) -> dict[str, Any]:
         """``GET /v1/clips/{id}``: one clip."""
         return self._json("GET", f"/v1/clips/{clip_id}")
+
+    def download(self, clip_id: str) -> bytes:
+        """``GET /v1/clips/{id}/file``: the bytes of the file as uploaded."""
+        return self.request("GET", f"/v1/clips/{clip_id}/file").content
 
     def find_clip(self, sha256: str) -> dict[str, Any] | None:
         """Return the clip holding the bytes with this SHA-256 (hex), or None."""

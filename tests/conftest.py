@@ -107,3 +107,27 @@ def database_url(request, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'kinemetric.db'}"
     return request.getfixturevalue("postgres_url")
+
+
+def wait_for_server(url: str, process, log: Path, timeout_s: float = 120.0) -> None:
+    """Wait until the server process at ``url`` answers ``GET /healthz``, or fail with its log.
+
+    Parameters
+    ----------
+    url : str
+        The server's base URL.
+    process : subprocess.Popen
+        Its process (the wait ends at once when it exits).
+    log : Path
+        Where it writes its output, shown on failure.
+    timeout_s : float
+        Seconds before giving up.
+    """
+    from kinemetric.client import Client, ServerUnreachable
+
+    with Client(url, retries=0, timeout_s=2.0) as probe:
+        try:
+            probe.wait_until_up(timeout_s=timeout_s, alive=lambda: process.poll() is None)
+        except ServerUnreachable as exc:
+            tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
+            pytest.fail(f"{exc.detail}:\n{tail}", pytrace=False)

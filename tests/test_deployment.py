@@ -45,3 +45,28 @@ def test_package_metadata_uses_the_current_setuptools_forms():
     assert meta["project"]["license"] == "Apache-2.0"  # an SPDX expression, not a table
     requires = " ".join(meta["build-system"]["requires"])
     assert "setuptools>=77" in requires  # the first setuptools that reads SPDX strings
+
+
+@pytest.mark.slow
+def test_the_editable_install_prints_no_setuptools_warning(tmp_path):
+    """`make install` printed setuptools' "Editable installation ... be careful" warning.
+
+    The flat layout made setuptools pick its meta-path finder, which warns at every install;
+    the root mapped as the package directory gives a plain ``.pth`` file, which does not.
+    """
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "-e", str(REPO)]
+        + ["--prefix", str(tmp_path / "prefix")],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    if out.returncode != 0 and "No matching distribution" in out.stderr:
+        skip_or_fail(f"the build dependencies cannot be installed here: {out.stderr[-300:]}")
+    assert out.returncode == 0, out.stderr
+    backend = [line for line in out.stderr.splitlines() if "Location '" not in line]
+    assert not any("Warning" in line for line in backend), "\n".join(backend)
+    pth = list((tmp_path / "prefix").glob("lib/python*/site-packages/__editable__.*.pth"))
+    assert [p.read_text().strip() for p in pth] == [str(REPO)]

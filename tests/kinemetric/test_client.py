@@ -195,3 +195,55 @@ def test_failure_counts_group_by_reason():
 def test_collect_items_says_when_the_source_does_not_exist(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         collect_items(tmp_path / "nowhere" / "manifest.csv")
+
+
+def test_wait_until_up_polls_once_per_try_until_the_server_answers():
+    answers: list[object] = ["refuse", "refuse", httpx.Response(200, json={"status": "ok"})]
+
+    def handler(request):
+        answer = answers.pop(0)
+        if answer == "refuse":
+            raise httpx.ConnectError("Connection refused", request=request)
+        return answer
+
+    client = _client(handler, retries=3, backoff_s=5.0)
+    assert client.wait_until_up(poll_s=0.25) == {"status": "ok"}
+    assert client.slept == [0.25, 0.25]  # the poll interval, never the client's backoff
+    assert answers == []
+
+
+def test_wait_until_up_ends_at_once_when_the_process_exits():
+    def refuse(request):
+        raise httpx.ConnectError("Connection refused", request=request)
+
+    client = _client(refuse)
+    with pytest.raises(ServerUnreachable, match="process ended before it answered GET /healthz"):
+        client.wait_until_up(timeout_s=600, alive=lambda: False)
+    assert client.slept == []
+
+
+def test_wait_until_up_ready_waits_through_503_and_names_the_last_problem_at_the_deadline():
+    def behind(request):
+        assert request.url.path == "/readyz"
+        return httpx.Response(503, json={"detail": "schema behind"})
+
+    client = _client(behind)
+    with pytest.raises(ServerUnreachable) as info:
+        client.wait_until_up(ready=True, timeout_s=0.0)
+    assert "did not answer GET /readyz within 0 s" in str(info.value)
+    assert "schema behind" in str(info.value)
+
+
+def test_wait_until_up_on_a_wrong_url_says_so_instead_of_waiting():
+    client = _client(lambda request: httpx.Response(404, json={"detail": "Not Found"}))
+    with pytest.raises(ClientError, match="not a Kinemetric server"):
+        client.wait_until_up(timeout_s=600)
+    assert client.slept == []
+
+
+def test_download_returns_the_stored_bytes():
+    def handler(request):
+        assert request.url.path == "/v1/clips/c_1/file"
+        return httpx.Response(200, content=b"HIERARCHY\n")
+
+    assert _client(handler).download("c_1") == b"HIERARCHY\n"

@@ -21,12 +21,12 @@ import sys
 import tarfile
 from pathlib import Path
 
-import httpx
 import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from bench.load import PostgresDatabase, synthetic_clip, upload
+from bench.load import PostgresDatabase, synthetic_clip, upload_new
+from kinemetric.client import Client
 from service.app import create_app
 from service.backup import MANIFEST_NAME, read_manifest
 from service.db.engine import make_engine
@@ -131,13 +131,12 @@ def _json(value):
 
 
 def searches(client: TestClient, clip_ids: list[str]) -> list[dict]:
-    out = []
-    for clip_id in clip_ids:
-        for metric in ("learned", "euclidean"):
-            r = client.post("/v1/search", json={"clip_id": clip_id, "k": 8, "metric": metric})
-            assert r.status_code == 200, r.text
-            out.append(r.json())
-    return out
+    km = Client(http=client)
+    return [
+        km.search(clip_id, k=8, metric=metric)
+        for clip_id in clip_ids
+        for metric in ("learned", "euclidean")
+    ]
 
 
 def build_installation(url: str, data_dir: Path, rows: list[dict[str, str]]) -> tuple[list, dict]:
@@ -146,24 +145,20 @@ def build_installation(url: str, data_dir: Path, rows: list[dict[str, str]]) -> 
     settings = settings_for(url, data_dir)
     app = create_app(settings)
     with TestClient(app) as client:
+        km = Client(http=client, admin_token=ADMIN)
         worker = Worker(settings, app.state.session_factory, "w-backup")
         ids = []
         for row in rows:
-            files = {"file": (Path(row["path"]).name, Path(row["path"]).read_bytes())}
-            if row["skeleton"]:
-                files["skeleton"] = (Path(row["skeleton"]).name, Path(row["skeleton"]).read_bytes())
-            r = client.post("/v1/clips", files=files, data={"label": row["label"]})
-            assert r.status_code == 202, r.text
-            ids.append(r.json()["id"])
+            clip = km.upload(row["path"], label=row["label"], skeleton=row["skeleton"] or None)
+            assert not clip.get("duplicate"), clip
+            ids.append(clip["id"])
         while worker.run_once():
             pass
-        admin = {"Authorization": f"Bearer {ADMIN}"}
         for rule in ("always", "never"):
-            r = client.post("/v1/admin/retrain", json={"activate": rule}, headers=admin)
-            assert r.status_code == 202, r.text
+            km.retrain(activate=rule)
             while worker.run_once():
                 pass
-        models = client.get("/v1/models").json()["items"]
+        models = km.models()
         assert sorted((m["version"], m["status"], m["active"]) for m in models) == [
             (1, "ready", True),
             (2, "ready", False),
@@ -239,8 +234,7 @@ def small_installation(tmp_path, kin):
     app = create_app(settings)
     with TestClient(app) as client:
         for i in range(3):
-            name, data, label = synthetic_clip(i)
-            assert upload(client, name, data, label).status_code == 202
+            upload_new(Client(http=client), *synthetic_clip(i))
         worker = Worker(settings, app.state.session_factory, "w-small")
         while worker.run_once():
             pass
@@ -391,19 +385,15 @@ def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
     d = deployments(database_url, embedded_worker=True, poll_s=0.05)
     d.start_api()
     before, during = [], []
-    with httpx.Client(base_url=d.base_url, timeout=60) as client:
+    with d.client() as client:
         for i in range(5):
-            r = upload(client, *synthetic_clip(1000 + i))
-            assert r.status_code == 202, r.text
-            before.append(r.json()["id"])
+            before.append(upload_new(client, *synthetic_clip(1000 + i)))
         counts_in_snapshot = backup._counts
 
         def counts_then_uploads(*args, **kwargs):
             counted = counts_in_snapshot(*args, **kwargs)
             for i in range(4):  # committed (202) after the counts, before the copy
-                r = upload(client, *synthetic_clip(2000 + i))
-                assert r.status_code == 202, r.text
-                during.append(r.json()["id"])
+                during.append(upload_new(client, *synthetic_clip(2000 + i)))
             return counted
 
         monkeypatch.setattr(backup, "_counts", counts_then_uploads)
@@ -445,8 +435,8 @@ def test_restore_queues_again_a_clip_the_archive_left_without_its_ingest_job(
     settings = settings_for(database_url, source)
     app = create_app(settings)
     with TestClient(app) as client:
-        orphan = upload(client, *synthetic_clip(7)).json()["id"]
-        kept = upload(client, *synthetic_clip(8)).json()["id"]
+        orphan = upload_new(Client(http=client), *synthetic_clip(7))
+        kept = upload_new(Client(http=client), *synthetic_clip(8))
     engine = make_engine(database_url)
     try:
         with engine.begin() as conn:  # what an archive of the unfixed backup could hold

@@ -28,12 +28,12 @@ import httpx
 import pytest
 import sqlalchemy as sa
 
-from bench.load import ADMIN_TOKEN, Deployment, synthetic_clip, upload
+from bench.load import Deployment, synthetic_clip, upload_new
+from kinemetric.client import Client, ClientError
 from service.db.engine import make_engine
 from service.modelstore import ModelStore
 
 LEASE_S = 3.0
-ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 BLOB_NAME = re.compile(r"[0-9a-f]{64}")
 
 pytestmark = pytest.mark.slow
@@ -102,13 +102,10 @@ def check_invariants(d: Deployment, accepted: list[str]) -> None:
         finally:
             conn.close()
     scan_blobs(d.data_dir / "blobs", {c[2] for c in clips})
-    with httpx.Client(base_url=d.base_url, timeout=60) as client:
-        listed = client.get("/v1/clips", params={"limit": 1000}).json()["items"]
-        assert sorted(c["id"] for c in listed) == sorted(accepted)
+    with d.client() as client:
+        assert sorted(c["id"] for c in client.clips(page_size=1000)) == sorted(accepted)
         for clip_id, _status, sha in clips:
-            r = client.get(f"/v1/clips/{clip_id}/file")
-            assert r.status_code == 200
-            assert hashlib.sha256(r.content).hexdigest() == sha
+            assert hashlib.sha256(client.download(clip_id)).hexdigest() == sha
 
 
 def scan_blobs(blob_dir: Path, clip_shas: set[str]) -> None:
@@ -128,12 +125,9 @@ def scan_blobs(blob_dir: Path, clip_shas: set[str]) -> None:
     assert clip_shas <= finals, f"clips without their blob: {clip_shas - finals}"
 
 
-def upload_small(client: httpx.Client, first: int, n: int, accepted: list[str]) -> None:
+def upload_small(client: Client, first: int, n: int, accepted: list[str]) -> None:
     for i in range(first, first + n):
-        name, data, label = synthetic_clip(i)
-        r = upload(client, name, data, label)
-        assert r.status_code == 202, r.text
-        accepted.append(r.json()["id"])
+        accepted.append(upload_new(client, *synthetic_clip(i)))
 
 
 # --------------------------------------------------------------------------------- worker kills
@@ -143,11 +137,9 @@ def test_worker_killed_mid_ingest_the_lease_expires_and_the_clip_ends_once(
     d = deployments(database_url, lease_s=LEASE_S)
     d.start_api()
     accepted: list[str] = []
-    with httpx.Client(base_url=d.base_url, timeout=120) as client:
+    with d.client(timeout_s=120) as client:
         upload_small(client, 0, 4, accepted)
-        r = upload(client, "long_walk.bvh", big_bvh, "walk")
-        assert r.status_code == 202, r.text
-        big = r.json()["id"]
+        big = upload_new(client, "long_walk.bvh", big_bvh, "walk")
         accepted.append(big)
 
         first = d.start_worker("w-first")
@@ -186,33 +178,30 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
     accepted: list[str] = []
     searches: list[tuple[float, int, int | None]] = []
     stop = threading.Event()
-    with httpx.Client(base_url=d.base_url, timeout=120) as client:
+    with d.client(timeout_s=120) as client:
         for row in picked:
             data = Path(row["path"]).read_bytes()
-            r = upload(client, Path(row["path"]).name, data, row["label"])
-            assert r.status_code == 202, r.text
-            accepted.append(r.json()["id"])
+            accepted.append(upload_new(client, Path(row["path"]).name, data, row["label"]))
         worker = d.start_worker("w-first")
         wait_for("the clips to be ingested", lambda: settled(database_url, accepted), every_s=0.3)
 
         def train() -> tuple[str, int]:
-            r = client.post("/v1/admin/retrain", json={"activate": "always"}, headers=ADMIN)
-            assert r.status_code == 202, r.text
-            return r.json()["job_id"], r.json()["model_version"]
+            queued = client.retrain(activate="always")
+            return queued["job_id"], queued["model_version"]
 
-        def job(job_id: str) -> dict:
-            return client.get(f"/v1/jobs/{job_id}").json()
-
+        job = client.job
         job1, v1 = train()
         wait_for("model 1", lambda: job(job1)["status"] == "done", every_s=0.3)
-        assert client.get("/v1/models/active").json()["version"] == v1
+        assert client.active_model()["version"] == v1
 
         def searcher() -> None:
-            with httpx.Client(base_url=d.base_url, timeout=60) as c:
+            with d.client() as c:
                 while not stop.is_set():
-                    r = c.post("/v1/search", json={"clip_id": accepted[0], "k": 5})
-                    version = r.json().get("model_version") if r.status_code == 200 else None
-                    searches.append((time.time(), r.status_code, version))
+                    try:
+                        version, status = c.search(accepted[0], k=5)["model_version"], 200
+                    except ClientError as exc:
+                        version, status = None, exc.status or 0
+                    searches.append((time.time(), status, version))
                     time.sleep(0.02)
 
         thread = threading.Thread(target=searcher)
@@ -230,11 +219,10 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
             d.start_worker("w-second")
             # The reclaimed training has used its only attempt: it ends failed, never active.
             wait_for("training 2 to be given up", lambda: job(job2)["status"] == "failed")
-            model2 = client.get("/v1/models").json()["items"]
-            model2 = next(m for m in model2 if m["version"] == v2)
+            model2 = next(m for m in client.models() if m["version"] == v2)
             assert model2["status"] == "failed" and not model2["active"]
             assert "lease expired" in model2["error"]
-            assert client.get("/v1/models/active").json()["version"] == v1
+            assert client.active_model()["version"] == v1
 
             job3, v3 = train()  # run again
             wait_for("model 3", lambda: job(job3)["status"] in ("done", "failed"), every_s=0.3)
@@ -302,16 +290,14 @@ def test_api_killed_mid_upload_and_mid_ingest_loses_nothing_it_accepted(
         except httpx.TransportError as exc:
             outcome.append(exc)
 
-    with httpx.Client(base_url=d.base_url, timeout=120) as client:
+    with d.client(timeout_s=120) as client:
         upload_small(client, 200, 3, accepted)
         wait_for("the first clips", lambda: settled(url, accepted), every_s=0.2)
         thread = threading.Thread(target=slow_upload)
         thread.start()
         try:
             assert sent.wait(60), "the slow upload did not get going"
-            r = upload(client, "long_walk.bvh", big_bvh, "walk")
-            assert r.status_code == 202, r.text
-            big = r.json()["id"]
+            big = upload_new(client, "long_walk.bvh", big_bvh, "walk")
             accepted.append(big)
             wait_for(
                 "the long clip's ingest", lambda: job_of(url, big)[::3] == ("running", "processing")

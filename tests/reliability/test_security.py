@@ -27,6 +27,7 @@ import pytest
 from bench.load import free_port
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
+from tests.conftest import wait_for_server
 from tests.reliability.conftest import ADMIN_TOKEN, API_KEY, running_service
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
 from tests.service.conftest import make_ready
@@ -188,18 +189,7 @@ def server(tmp_path_factory):
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=0.5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None:
-                break
-            time.sleep(0.1)
-        if proc.poll() is not None:
-            log.seek(0)
-            pytest.fail(f"server exited: {log.read()}")
+        wait_for_server(base, proc, tmp / "server.log", timeout_s=60)
         token = (tmp / "data" / "admin_token").read_text().strip()
         yield base, tmp, token, port
     finally:

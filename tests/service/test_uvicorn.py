@@ -11,7 +11,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -20,6 +19,7 @@ import pytest
 from bench.load import free_port
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
+from tests.conftest import wait_for_server
 
 ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
@@ -42,20 +42,7 @@ def server(tmp_path_factory):
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(200):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=0.5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None:
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail("server did not start")
-        if proc.poll() is not None:
-            log.seek(0)
-            pytest.fail(f"server exited: {log.read()}")
+        wait_for_server(base, proc, tmp / "server.log", timeout_s=60)
         yield base, proc, tmp
     finally:
         if proc.poll() is None:

@@ -18,7 +18,6 @@ import secrets
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,8 @@ import httpx
 import pytest
 
 from bench.load import free_port
-from tests.conftest import REPO, skip_or_fail
+from kinemetric.client import Client
+from tests.conftest import REPO, skip_or_fail, wait_for_server
 
 CHROMIUM = Path(os.environ.get("KINEMETRIC_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -115,18 +115,7 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
         )
     server = Server(f"http://127.0.0.1:{port}", token, log, root, process)
     try:
-        deadline = time.monotonic() + SERVER_START_S
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"the server exited with {process.returncode}:\n{server.log_tail()}")
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{server.url}/healthz", timeout=2.0).status_code == 200:
-                    break
-            if time.monotonic() > deadline:
-                pytest.fail(
-                    f"the server did not answer in {SERVER_START_S} s:\n{server.log_tail()}"
-                )
-            time.sleep(0.2)
+        wait_for_server(server.url, process, log, timeout_s=SERVER_START_S)
         yield server
     finally:
         process.terminate()
@@ -160,37 +149,18 @@ def upload_clip(
     client: httpx.Client, row: dict[str, str], *, label: str | None
 ) -> dict[str, object]:
     """Upload one manifest row (with its ASF for an AMC) and return the server's ``Clip``."""
-    path = Path(row["path"])
-    files = [("file", (path.name, path.read_bytes(), "application/octet-stream"))]
-    if row.get("skeleton"):
-        asf = Path(row["skeleton"])
-        files.append(("skeleton", (asf.name, asf.read_bytes(), "application/octet-stream")))
-    data = {"label": label} if label else {}
-    response = client.post("/v1/clips", files=files, data=data)
-    assert response.status_code in (200, 202), response.text
-    return response.json()
+    km = Client(http=client)
+    return km.upload(row["path"], label=label, skeleton=row.get("skeleton") or None)
 
 
 def wait_until_done(
     client: httpx.Client, clip_ids: list[str], server: Server, timeout_s: float = INGEST_TIMEOUT_S
 ) -> dict[str, dict[str, object]]:
     """Poll the clips until none is queued or processing; return them by id."""
-    deadline = time.monotonic() + timeout_s
-    pending = set(clip_ids)
-    done: dict[str, dict[str, object]] = {}
-    while pending:
-        for clip_id in sorted(pending):
-            clip = client.get(f"/v1/clips/{clip_id}").json()
-            if clip["status"] in ("ready", "failed"):
-                done[clip_id] = clip
-                pending.discard(clip_id)
-        if pending and time.monotonic() > deadline:
-            pytest.fail(
-                f"{len(pending)} clips still not ingested after {timeout_s} s:\n{server.log_tail()}"
-            )
-        if pending:
-            time.sleep(0.5)
-    return done
+    try:
+        return Client(http=client).wait_for_clips(clip_ids, timeout_s=timeout_s)
+    except TimeoutError as exc:
+        pytest.fail(f"{exc} after {timeout_s} s:\n{server.log_tail()}")
 
 
 def _shortest(rows: list[dict[str, str]], label: str, n: int) -> list[dict[str, str]]:
