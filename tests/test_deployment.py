@@ -58,7 +58,9 @@ def test_the_editable_install_prints_no_setuptools_warning(tmp_path):
 
     out = subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "-e", str(REPO)]
-        + ["--prefix", str(tmp_path / "prefix")],
+        # into a prefix of its own; --ignore-installed, or pip uninstalls the project's own
+        # editable install from the environment running the tests
+        + ["--prefix", str(tmp_path / "prefix"), "--ignore-installed"],
         capture_output=True,
         text=True,
         timeout=240,
@@ -70,3 +72,6 @@ def test_the_editable_install_prints_no_setuptools_warning(tmp_path):
     assert not any("Warning" in line for line in backend), "\n".join(backend)
     pth = list((tmp_path / "prefix").glob("lib/python*/site-packages/__editable__.*.pth"))
     assert [p.read_text().strip() for p in pth] == [str(REPO)]
+    from importlib.metadata import entry_points
+
+    assert "serve" in {e.name for e in entry_points(group="kinemetric.commands")}  # still there
