@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -27,6 +28,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypedDict
+from urllib.parse import quote, urlsplit
 
 import httpx
 
@@ -39,6 +41,7 @@ __all__ = [
     "ImportItem",
     "ImportSummary",
     "ServerUnreachable",
+    "check_url",
     "collect_items",
     "find_skeleton",
 ]
@@ -51,6 +54,9 @@ RETRY_STATUSES = frozenset({429, 502, 503, 504})
 
 JOB_DONE_STATUSES = frozenset({"done", "failed", "cancelled"})
 """Job statuses that do not change any more."""
+
+_NOT_BASE = frozenset({"v1", "ui", "docs", "redoc", "healthz"})
+"""Last path segments of a URL that is a page of the server rather than its base URL."""
 
 FileArg = str | Path | tuple[str, bytes]
 """A file to send: a path, or ``(file name, bytes)``."""
@@ -282,6 +288,57 @@ def _file_part(arg: FileArg) -> tuple[str, bytes, str]:
     return path.name, path.read_bytes(), "application/octet-stream"
 
 
+def check_url(url: str) -> str:
+    """Check a server base URL; return it, or raise ``ValueError`` saying what is wrong.
+
+    Parameters
+    ----------
+    url : str
+        E.g. ``"http://127.0.0.1:8000"``.
+
+    Returns
+    -------
+    str
+        The URL, unchanged.
+
+    Raises
+    ------
+    ValueError
+        When it is not ``http://`` or ``https://`` with a host, or carries a query, a fragment
+        or control characters.
+    """
+    if not isinstance(url, str) or any(ord(ch) < 32 or ord(ch) == 127 for ch in url):
+        raise ValueError(f"the server URL {url!r} holds control characters")
+    parts = urlsplit(url.strip())
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(
+            f"the server URL {url!r} is not an http:// or https:// URL with a host "
+            "(e.g. http://127.0.0.1:8000)"
+        )
+    try:
+        parts.port  # noqa: B018 (a port out of range or not a number raises here)
+    except ValueError as exc:
+        raise ValueError(f"the server URL {url!r} has a bad port: {exc}") from exc
+    if parts.query or parts.fragment:
+        raise ValueError(f"the server URL {url!r} must not carry a query or a fragment")
+    return url
+
+
+def _segment(value: object) -> str:
+    """One path segment of an id: ``?`` or ``#`` stay inside it; ``/`` or controls are refused."""
+    text = str(value)
+    if not text or "/" in text or text in (".", "..") or any(ord(c) < 32 for c in text):
+        raise ValueError(f"{text!r} is not an id (c_…, j_…, or a model version)")
+    return quote(text, safe="")
+
+
+def _check_k(k: object) -> int:
+    """Check ``k`` of a search before sending it (NaN is not even JSON)."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"k={k!r} must be a whole number >= 1")
+    return k
+
+
 def _detail(response: httpx.Response) -> str:
     try:
         body = response.json()
@@ -329,10 +386,14 @@ class Client:
         backoff_s: float = 0.5,
         http: httpx.Client | None = None,
     ) -> None:
-        if retries < 0:
-            raise ValueError(f"retries={retries} must be >= 0")
-        if timeout_s <= 0:
-            raise ValueError(f"timeout_s={timeout_s} must be > 0")
+        if not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"retries={retries!r} must be an integer >= 0")
+        if not (isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s={timeout_s!r} must be a finite number of seconds > 0")
+        if not (isinstance(backoff_s, int | float) and math.isfinite(backoff_s) and backoff_s >= 0):
+            raise ValueError(f"backoff_s={backoff_s!r} must be a finite number of seconds >= 0")
+        if http is None:
+            check_url(url)
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.admin_token = admin_token
@@ -436,9 +497,15 @@ class Client:
             break
         assert response is not None  # the loop either returns, raises or sets it
         if response.status_code not in ok:
-            raise ClientError(
-                _detail(response), status=response.status_code, method=method, path=path
-            )
+            detail = _detail(response)
+            last = urlsplit(self.url).path.rstrip("/").rsplit("/", 1)[-1]
+            if response.status_code == 404 and (detail == "Not Found" or last in _NOT_BASE):
+                detail = (  # no such route at all, or a URL that names a page of the server
+                    f"{detail}: the server at {self.url or 'this URL'} has no {path}; is the "
+                    "URL the Kinemetric server's base URL, without /v1 or /ui "
+                    "(e.g. http://127.0.0.1:8000)?"
+                )
+            raise ClientError(detail, status=response.status_code, method=method, path=path)
         return response
 
     def _json(self, method: str, path: str, **kwargs: Any) -> Any:
@@ -598,11 +665,11 @@ class Client:
 
     def clip(self, clip_id: str) -> dict[str, Any]:
         """``GET /v1/clips/{id}``: one clip."""
-        return self._json("GET", f"/v1/clips/{clip_id}")
+        return self._json("GET", f"/v1/clips/{_segment(clip_id)}")
 
     def download(self, clip_id: str) -> bytes:
         """``GET /v1/clips/{id}/file``: the bytes of the file as uploaded."""
-        return self.request("GET", f"/v1/clips/{clip_id}/file").content
+        return self.request("GET", f"/v1/clips/{_segment(clip_id)}/file").content
 
     def find_clip(self, sha256: str) -> dict[str, Any] | None:
         """Return the clip holding the bytes with this SHA-256 (hex), or None."""
@@ -627,11 +694,11 @@ class Client:
 
     def update_clip(self, clip_id: str, **fields: str | None) -> dict[str, Any]:
         """``PATCH /v1/clips/{id}`` with ``label`` and/or ``name``."""
-        return self._json("PATCH", f"/v1/clips/{clip_id}", json=fields)
+        return self._json("PATCH", f"/v1/clips/{_segment(clip_id)}", json=fields)
 
     def delete_clip(self, clip_id: str) -> None:
         """``DELETE /v1/clips/{id}``."""
-        self.request("DELETE", f"/v1/clips/{clip_id}", ok=(204,))
+        self.request("DELETE", f"/v1/clips/{_segment(clip_id)}", ok=(204,))
 
     def wait_for_clips(
         self,
@@ -819,7 +886,7 @@ class Client:
         exclude_self: bool = True,
     ) -> SearchAnswer:
         """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``)."""
-        body: dict[str, Any] = {"clip_id": clip_id, "k": k, "metric": metric}
+        body: dict[str, Any] = {"clip_id": clip_id, "k": _check_k(k), "metric": metric}
         if label is not None:
             body["label"] = label
         if not exclude_self:
@@ -839,7 +906,7 @@ class Client:
         files: dict[str, FileArg] = {"file": file}
         if skeleton is not None:
             files["skeleton"] = skeleton
-        data: dict[str, Any] = {"k": str(k), "metric": metric}
+        data: dict[str, Any] = {"k": str(_check_k(k)), "metric": metric}
         if label is not None:
             data["label"] = label
         return self._json("POST", "/v1/search/upload", files=files, data=data)
@@ -872,11 +939,11 @@ class Client:
 
     def activate(self, version: int) -> dict[str, Any]:
         """Make a ready model the active one (admin; for rollback)."""
-        return self._json("POST", f"/v1/admin/models/{version}/activate")
+        return self._json("POST", f"/v1/admin/models/{_segment(version)}/activate")
 
     def job(self, job_id: str) -> Job:
         """``GET /v1/jobs/{id}``: one job."""
-        return self._json("GET", f"/v1/jobs/{job_id}")
+        return self._json("GET", f"/v1/jobs/{_segment(job_id)}")
 
     def jobs(
         self, *, kind: str | None = None, status: str | None = None, limit: int = 20

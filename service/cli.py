@@ -25,6 +25,7 @@ from kinemetric.client import (
     ImportSummary,
     collect_items,
 )
+from kinemetric.commands.common import positive_int
 from kinemetric.commands.remote import (
     add_connection_args,
     follow_job,
@@ -211,7 +212,7 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="folder import: use each file's parent folder name as its label",
     )
-    parser.add_argument("--jobs", type=int, default=4, help="parallel uploads (default 4)")
+    parser.add_argument("--jobs", type=positive_int, default=4, help="parallel uploads (default 4)")
     parser.add_argument(
         "--wait",
         action="store_true",
@@ -231,7 +232,7 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--max-connection-errors",
-        type=int,
+        type=positive_int,
         default=3,
         help="stop after this many files in a row find the server unreachable (default 3)",
     )

@@ -1,11 +1,64 @@
-"""Helpers shared by the file commands (``inspect``, ``features``): flag names, ASF lookup."""
+"""Helpers shared by the commands: flag names, ASF lookup, argument types that refuse nonsense."""
 
 from __future__ import annotations
 
+import argparse
+import math
 import re
 from pathlib import Path
 
-__all__ = ["as_flags", "nearby_skeleton"]
+__all__ = ["as_flags", "nearby_skeleton", "positive_int", "seconds", "server_url"]
+
+
+def positive_int(text: str) -> int:
+    """Argument type: an integer >= 1 (``-k``, ``--limit``, ``--jobs``).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        Otherwise, so that argparse prints the usage and exits with 2.
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not >= 1")
+    return value
+
+
+def seconds(text: str) -> float:
+    """Argument type: a finite number of seconds > 0 (``--timeout``).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        For ``nan``, ``inf``, zero, negative numbers and non-numbers.
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number of seconds > 0")
+    return value
+
+
+def server_url(text: str) -> str:
+    """Argument type: a server base URL, ``http://`` or ``https://`` with a host (``--url``).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        With :func:`kinemetric.client.check_url`'s reason.
+    """
+    from kinemetric.client import check_url
+
+    try:
+        return check_url(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
 
 _FLAGS = {"skeleton": "--skeleton", "units": "--units", "fps": "--fps", "up_axis": "--up-axis"}
 _KEYWORD = re.compile(r"\b(skeleton|units|fps|up_axis)=")

@@ -21,6 +21,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from kinemetric.client import Client, ClientError, ServerUnreachable, collect_items
+from kinemetric.commands.common import positive_int, server_url
 from kinemetric.commands.remote import follow_job, report_training, resolve_admin_token
 
 __all__ = ["register", "write_library"]
@@ -233,13 +234,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "open. A server it started keeps running until Ctrl-C (--exit stops it).",
     )
     parser.add_argument(
-        "--url", default="http://127.0.0.1:8000", help="server (default http://127.0.0.1:8000)"
+        "--url",
+        type=server_url,
+        default="http://127.0.0.1:8000",
+        help="server (default http://127.0.0.1:8000)",
     )
     parser.add_argument(
         "--dir", type=Path, default=Path("var/demo"), help="where the clips go (var/demo)"
     )
     parser.add_argument(
-        "--per-kind", type=int, default=N_LABELED, help=f"labeled clips per kind ({N_LABELED})"
+        "--per-kind",
+        type=positive_int,
+        default=N_LABELED,
+        help=f"labeled clips per kind ({N_LABELED})",
     )
     parser.add_argument("--token", help="admin token of an already running server")
     parser.add_argument("--api-key", help="X-API-Key of an already running server")

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from kinemetric.client import Client, ClientError, Job
+from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url
+from kinemetric.errors import KinemetricError
 
 __all__ = [
     "DEFAULT_URL",
@@ -50,6 +52,7 @@ def add_connection_args(parser: argparse.ArgumentParser, *, admin: bool = False)
     """
     parser.add_argument(
         "--url",
+        type=server_url,
         default=os.environ.get("KINEMETRIC_URL", DEFAULT_URL),
         help=f"server base URL (default $KINEMETRIC_URL, else {DEFAULT_URL})",
     )
@@ -58,7 +61,7 @@ def add_connection_args(parser: argparse.ArgumentParser, *, admin: bool = False)
         default=os.environ.get("KINEMETRIC_API_KEY"),
         help="X-API-Key, when the server requires one (default $KINEMETRIC_API_KEY)",
     )
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
+    parser.add_argument("--timeout", type=seconds, default=120.0, help="seconds per request")
     if admin:
         parser.add_argument(
             "--token",
@@ -146,11 +149,22 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 # -------------------------------------------------------------------------------- search
 def _main_search(args: argparse.Namespace) -> int:
     query = Path(args.query)
+    skeleton = args.skeleton
+    if query.is_file() and skeleton is None and _is_amc(query):
+        skeleton = nearby_skeleton(query)
+        if skeleton is None:
+            _out(
+                f"kinemetric search: {query} is an AMC file and no ASF was found beside it: "
+                "pass its skeleton with --skeleton ASF",
+                err=True,
+            )
+            return 2
+        _out(f"skeleton: {skeleton} (found beside the AMC; --skeleton to choose)", err=True)
     try:
         with make_client(args) as client:
             if query.is_file():
                 answer = client.search_by_file(
-                    query, k=args.k, metric=args.metric, label=args.label, skeleton=args.skeleton
+                    query, k=args.k, metric=args.metric, label=args.label, skeleton=skeleton
                 )
             elif args.query.startswith("c_"):
                 if args.skeleton is not None:
@@ -163,7 +177,7 @@ def _main_search(args: argparse.Namespace) -> int:
                     err=True,
                 )
                 return 2
-    except (ClientError, OSError) as exc:
+    except (ClientError, OSError, ValueError) as exc:
         return _fail("search", exc)
     if args.json:
         _out(json.dumps(answer, indent=2))
@@ -180,6 +194,18 @@ def _main_search(args: argparse.Namespace) -> int:
     if rows:
         _table(rows, ["#", "distance", "label", "name", "clip"])
     return 0
+
+
+def _is_amc(path: Path) -> bool:
+    """Whether a query file is an AMC (by content, as the server decides; else by extension)."""
+    from kinemetric.io import sniff_format
+
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(1 << 16)
+        return sniff_format(head, path=str(path)) == "amc"
+    except (OSError, KinemetricError):  # unreadable or unknown: the server's answer says why
+        return path.suffix.lower() == ".amc"
 
 
 # ------------------------------------------------------------------------------- retrain
@@ -239,7 +265,7 @@ def _main_jobs(args: argparse.Namespace) -> int:
                 jobs = [job]
             else:
                 jobs = client.jobs(kind=args.kind, status=args.status, limit=args.limit)
-    except (ClientError, TimeoutError) as exc:
+    except (ClientError, TimeoutError, ValueError) as exc:
         return _fail("jobs", exc)
     if args.json:
         _out(json.dumps(jobs if not args.job_id else jobs[0], indent=2))
@@ -322,7 +348,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(c_…) or a motion file (not stored; an AMC needs --skeleton).",
     )
     search.add_argument("query", metavar="CLIP_ID|FILE")
-    search.add_argument("-k", type=int, default=10, help="how many clips (default 10)")
+    search.add_argument("-k", type=positive_int, default=10, help="how many clips (default 10)")
     search.add_argument("--metric", choices=("learned", "euclidean"), default="learned")
     search.add_argument("--label", help="only clips with this label")
     search.add_argument("--skeleton", type=Path, help="the ASF of an AMC query file")
@@ -354,7 +380,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     jobs.add_argument("job_id", nargs="?", metavar="JOB_ID")
     jobs.add_argument("--kind", help="only jobs of this kind (ingest, train)")
     jobs.add_argument("--status", help="only jobs in this status (queued, running, done, failed)")
-    jobs.add_argument("--limit", type=int, default=20, help="at most this many (default 20)")
+    jobs.add_argument(
+        "--limit", type=positive_int, default=20, help="at most this many (default 20)"
+    )
     jobs.add_argument("--wait", action="store_true", help="with JOB_ID: follow it until it ends")
     jobs.add_argument("--no-progress", action="store_true", help="no progress bar")
     jobs.add_argument("--json", action="store_true", help="print the server's answer")

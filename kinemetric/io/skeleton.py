@@ -251,8 +251,9 @@ def find_mapping(motion: Motion, mapping: Mapping[str, str] | None = None) -> di
         shown = ", ".join(names[:40]) + (" ..." if len(names) > 40 else "")
         raise SkeletonMappingError(
             f"cannot map the skeleton of {motion.name or 'the motion'} onto the canonical joints: "
-            f"no joint found for {', '.join(missing)} (joints: {shown}); pass mapping= to name "
-            "them",
+            f"no joint found for {', '.join(missing)} (joints: {shown}); rename the joints "
+            "after a supported naming (README, 'Motion formats'), or from Python pass "
+            "mapping= to name them",
             missing=tuple(missing),
             path=motion.name,
         )

@@ -123,3 +123,10 @@ def test_through_the_kinemetric_command(capsys):
     assert main(["inspect", str(DATA / "tiny.bvh"), "--json", "--units", "m"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["units"] == "m" and info["diagnostics"] == []
+
+
+def test_an_unmappable_skeleton_says_what_a_file_user_can_do(capsys):
+    # The reader's keyword (mapping=) is no option of the CLI or of the HTTP API.
+    assert run(["inspect", str(DATA / "tiny.bvh")]) == 0
+    out = capsys.readouterr().out
+    assert "rename the joints after a supported naming (README, 'Motion formats')" in out

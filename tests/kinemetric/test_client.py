@@ -247,3 +247,72 @@ def test_download_returns_the_stored_bytes():
         return httpx.Response(200, content=b"HIERARCHY\n")
 
     assert _client(handler).download("c_1") == b"HIERARCHY\n"
+
+
+@pytest.mark.parametrize(
+    ("url", "why"),
+    [
+        ("127.0.0.1:8000", "not an http:// or https:// URL"),
+        ("ftp://host", "not an http:// or https:// URL"),
+        ("http://", "not an http:// or https:// URL"),
+        ("http://host:99999", "bad port"),
+        ("http://host/?a=1", "query or a fragment"),
+        ("http://ho\x00st", "control characters"),
+    ],
+)
+def test_a_url_that_cannot_be_a_server_is_refused_at_once(url, why):
+    with pytest.raises(ValueError, match=why):
+        Client(url)
+
+
+@pytest.mark.parametrize("timeout", [0, -1, float("nan"), float("inf")])
+def test_a_timeout_must_be_finite_and_positive(timeout):
+    with pytest.raises(ValueError, match="finite number of seconds > 0"):
+        Client("http://km.test", timeout_s=timeout)
+
+
+@pytest.mark.parametrize("k", [0, -3, float("nan"), float("inf"), 2.5, True, "3"])
+def test_k_is_checked_before_sending(k):
+    client = _client(lambda request: pytest.fail("nothing may be sent"))
+    with pytest.raises(ValueError, match="must be a whole number >= 1"):
+        client.search("c_1", k=k)
+    with pytest.raises(ValueError, match="must be a whole number >= 1"):
+        client.search_by_file(("q.bvh", b"HIERARCHY"), k=k)
+
+
+def test_ids_stay_one_path_segment():
+    seen = []
+
+    def handler(request):
+        seen.append(request.url.raw_path)
+        return httpx.Response(404, json={"detail": "no job"})
+
+    client = _client(handler)
+    with pytest.raises(ClientError):
+        client.job("j_x?status=done#top")
+    assert seen == [b"/v1/jobs/j_x%3Fstatus%3Ddone%23top"]  # no query, no fragment
+    for bad in ("../../etc/passwd", "c_\x00", "..", ""):
+        with pytest.raises(ValueError, match="is not an id"):
+            client.clip(bad)
+    assert len(seen) == 1
+
+
+def test_a_404_of_no_route_says_the_url_may_not_be_the_base_url():
+    client = _client(lambda request: httpx.Response(404, json={"detail": "Not Found"}))
+    with pytest.raises(ClientError) as info:
+        client.models()
+    assert "is the URL the Kinemetric server's base URL, without /v1 or /ui" in str(info.value)
+    own = _client(lambda request: httpx.Response(404, json={"detail": "no clip 'c_x'"}))
+    with pytest.raises(ClientError) as info:
+        own.clip("c_x")
+    assert str(info.value) == "HTTP 404 on GET /v1/clips/c_x: no clip 'c_x'"  # the server's own
+
+
+def test_a_url_naming_a_page_of_the_server_gets_the_hint_too():
+    http = httpx.Client(
+        base_url="http://km.test/ui",
+        transport=httpx.MockTransport(lambda r: httpx.Response(404, json={"detail": "no file"})),
+    )
+    client = Client("http://km.test/ui", http=http)
+    with pytest.raises(ClientError, match="without /v1 or /ui"):
+        client.models()

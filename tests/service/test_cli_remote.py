@@ -152,3 +152,65 @@ def test_retrain_reads_the_token_file_of_the_data_folder(wired, monkeypatch, tmp
     assert main(["retrain", "--url", "http://km"]) == 1  # the token is right; no clips yet
     err = capsys.readouterr().err
     assert "HTTP 422" in err and "labeled" in err
+
+
+def test_search_by_an_amc_file_finds_its_asf_as_import_does(
+    app, settings, wired, folder, tmp_path, capsys
+):
+    stop = threading.Event()
+    thread = _drain_in_background(app, settings, stop)
+    try:
+        assert main(["import", str(folder), "--url", "http://km", "--wait", "--no-progress"]) == 0
+        capsys.readouterr()
+        kick = tmp_path / "kick"
+        (kick / "asf").mkdir(parents=True)
+        asf, amc = generate("kick", seed=5, n_frames=40).to_asf_amc()
+        (kick / "asf" / "HDM_xx.asf").write_text(asf)  # the HDM05 layout: a sibling folder
+        (kick / "amc").mkdir()
+        (kick / "amc" / "HDM_xx_kick_01.amc").write_text(amc)
+        assert main(["search", str(kick / "amc" / "HDM_xx_kick_01.amc"), "-k", "2",
+                     "--url", "http://km"]) == 0  # fmt: skip
+        captured = capsys.readouterr()
+        assert "skeleton: " in captured.err and "HDM_xx.asf (found beside the AMC" in captured.err
+        assert captured.out.startswith("2 nearest clips")
+        (kick / "asf" / "HDM_xx.asf").unlink()
+        assert main(["search", str(kick / "amc" / "HDM_xx_kick_01.amc"), "--url", "http://km"]) == 2
+        err = capsys.readouterr().err
+        assert "is an AMC file and no ASF was found beside it" in err and "--skeleton ASF" in err
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["search", "c_x", "-k", "0"], "argument -k: 0 is not >= 1"),
+        (["search", "c_x", "-k", "nan"], "argument -k: 'nan' is not a whole number"),
+        (["search", "c_x", "--timeout", "inf"], "argument --timeout: 'inf' is not a finite"),
+        (["search", "c_x", "--timeout", "-1"], "argument --timeout: '-1' is not a finite"),
+        (["models", "--url", "127.0.0.1:8000"], "argument --url: the server URL '127.0.0.1:8000'"),
+        (["jobs", "--limit", "-2"], "argument --limit: -2 is not >= 1"),
+        (["import", "x", "--jobs", "0"], "argument --jobs: 0 is not >= 1"),
+        (["demo", "--url", "ftp://x"], "argument --url: the server URL 'ftp://x'"),
+    ],
+)
+def test_nonsense_values_are_usage_errors_naming_the_flag(argv, flag, capsys):
+    with pytest.raises(SystemExit) as exited:
+        main(argv)
+    assert exited.value.code == 2
+    err = capsys.readouterr().err
+    assert flag in err, err
+    assert "Traceback" not in err
+
+
+def test_an_id_that_is_not_one_segment_is_refused_before_sending(wired, capsys):
+    assert main(["jobs", "../admin/retrain", "--url", "http://km"]) == 1
+    assert "'../admin/retrain' is not an id" in capsys.readouterr().err
+
+
+def test_a_url_with_v1_says_to_give_the_base_url(not_kinemetric, capsys):
+    assert main(["models", "--url", f"{not_kinemetric}/v1"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("kinemetric models: HTTP 404 on GET /v1/models")
+    assert "without /v1 or /ui" in err
