@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
@@ -20,9 +19,9 @@ from pathlib import Path
 import pytest
 
 from bench.load import free_port
-from kinemetric.client import Client, ServerUnreachable
+from kinemetric.client import Client
 from kinemetric.synth import generate
-from tests.conftest import REPO
+from tests.conftest import REPO, wait_for_server
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -77,18 +76,8 @@ def layout(postgres_url: str, tmp_path: Path) -> Iterator[list[str]]:
         for i in range(2):
             cmd = [sys.executable, "-m", "kinemetric.cli", "worker"]
             stack.callback(_stop, _spawn(cmd, env, tmp_path / f"worker{i}.log"))
-        for i, url in enumerate(urls):
-            with Client(url, retries=0, timeout_s=5) as probe:
-                deadline = time.monotonic() + 240  # four processes start at once, on 2 cores
-                while True:
-                    try:
-                        probe.health()
-                        break
-                    except ServerUnreachable:
-                        log = (tmp_path / f"api{i}.log").read_text()
-                        if time.monotonic() > deadline or apis[i].poll() is not None:
-                            pytest.fail(f"API {i} at {url} did not start: {log}")
-                        time.sleep(0.3)
+        for i, url in enumerate(urls):  # four processes start at once, on 2 cores
+            wait_for_server(url, apis[i], tmp_path / f"api{i}.log", timeout_s=240)
         yield urls
 
 

@@ -16,7 +16,6 @@ import csv
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -89,16 +88,15 @@ def _start_server(url: str, log_path: Path) -> subprocess.Popen:
 
 
 def _wait_until_up(client: Client, proc: subprocess.Popen, log_path: Path) -> str | None:
-    deadline = time.monotonic() + _START_TIMEOUT_S
-    while time.monotonic() < deadline:
+    try:
+        client.wait_until_up(
+            timeout_s=_START_TIMEOUT_S, poll_s=0.3, alive=lambda: proc.poll() is None
+        )
+    except ClientError as exc:
         if proc.poll() is not None:
             return f"the server exited (code {proc.returncode}):\n{log_path.read_text()}"
-        try:
-            client.health()
-            return None
-        except ServerUnreachable:
-            time.sleep(0.3)
-    return f"the server did not answer within {_START_TIMEOUT_S:.0f} s (log: {log_path})"
+        return f"{exc.detail} (log: {log_path})"
+    return None
 
 
 def _stop(proc: subprocess.Popen) -> None:
