@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,6 +75,22 @@ def write_library(folder: Path, *, n_labeled: int = N_LABELED, seed: int = 0) ->
         writer.writeheader()
         writer.writerows(rows)
     return manifest
+
+
+def command_name() -> str:
+    """How to type the ``kinemetric`` command that runs this code, from the current folder.
+
+    ``kinemetric`` when it is the one on ``PATH`` (an activated environment), else its path, e.g.
+    ``.venv/bin/kinemetric`` after ``make demo`` in the clone.
+    """
+    script = Path(sys.executable).parent / "kinemetric"
+    found = shutil.which("kinemetric")
+    if found is not None and Path(found).resolve() == script.resolve():
+        return "kinemetric"
+    if not script.exists():
+        return f"{sys.executable} -m kinemetric.cli"
+    relative = os.path.relpath(script)
+    return relative if not relative.startswith("..") else str(script)
 
 
 def _start_server(url: str, log_path: Path) -> subprocess.Popen:
@@ -209,7 +227,7 @@ def _run(args: argparse.Namespace, items: list, *, started: bool) -> int:
     base = args.url.rstrip("/")
     _out("")
     _out(f"open {base}/ui/ to search by example (and {base}/docs for the HTTP API)")
-    _out(f"try:  kinemetric search {query['id']} --url {base}")
+    _out(f"try:  {command_name()} search {query['id']} --url {base}")
     if not started:
         _out("(the server was already running; it keeps running)")
     return 0

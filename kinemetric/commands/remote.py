@@ -172,10 +172,12 @@ def _main_search(args: argparse.Namespace) -> int:
                     return 2
                 answer = client.search(args.query, k=args.k, metric=args.metric, label=args.label)
             else:
-                _out(
-                    f"kinemetric search: {args.query!r} is neither a clip id (c_…) nor a file",
-                    err=True,
+                what = (
+                    "a folder: give one motion file, or a clip id (c_…)"
+                    if query.is_dir()
+                    else "neither a clip id (c_…) nor a file"
                 )
+                _out(f"kinemetric search: {args.query!r} is {what}", err=True)
                 return 2
     except (ClientError, OSError, ValueError) as exc:
         return _fail("search", exc)

@@ -44,3 +44,23 @@ def test_demo_starts_a_server_imports_trains_and_searches(tmp_path):
     assert "(learned metric, model version 1)" in out.stdout
     assert f"open http://127.0.0.1:{port}/ui/" in out.stdout
     assert (tmp_path / "var" / "kinemetric.db").is_file()  # the default settings, in the cwd
+
+
+def test_the_command_to_try_is_printed_as_the_user_can_type_it(tmp_path, monkeypatch):
+    # The demo said "try: kinemetric search …", but after `make demo` the command is in
+    # .venv/bin, not on PATH: the line must work when pasted.
+    import kinemetric.commands.demo as demo
+
+    bin_dir = tmp_path / ".venv" / "bin"
+    bin_dir.mkdir(parents=True)
+    (bin_dir / "kinemetric").write_text("#!/bin/sh\n")
+    monkeypatch.setattr(demo.sys, "executable", str(bin_dir / "python"))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(demo.shutil, "which", lambda name: None)
+    assert demo.command_name() == ".venv/bin/kinemetric"
+    monkeypatch.setattr(demo.shutil, "which", lambda name: str(bin_dir / "kinemetric"))
+    assert demo.command_name() == "kinemetric"  # an activated environment
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    monkeypatch.setattr(demo.shutil, "which", lambda name: "/usr/bin/kinemetric")  # another one
+    assert demo.command_name() == str(bin_dir / "kinemetric")

@@ -214,3 +214,8 @@ def test_a_url_with_v1_says_to_give_the_base_url(not_kinemetric, capsys):
     err = capsys.readouterr().err
     assert err.startswith("kinemetric models: HTTP 404 on GET /v1/models")
     assert "without /v1 or /ui" in err
+
+
+def test_search_on_a_folder_says_it_is_a_folder(folder, capsys):
+    assert main(["search", str(folder), "--url", "http://127.0.0.1:9"]) == 2
+    assert "is a folder: give one motion file, or a clip id" in capsys.readouterr().err
