@@ -278,7 +278,9 @@ def _section(results: list[dict], command: str) -> str:
         "two threads on this busy machine one 100k search took about 15 ms instead of 1.7 ms, "
         "and HTTP p50 was 20 ms; requests get their parallelism from the server's thread "
         "pool instead. Latency percentiles on a shared machine carry its noise: the p99 column "
-        "mostly measures other jobs.",
+        "mostly measures other jobs. The HTTP requests go through `kinemetric.client.Client` "
+        "(no retries), whose own cost is within the noise (`python -m bench.client_overhead`: "
+        "client / raw-httpx p50 ratios 1.009, 1.052 and 0.984 in three runs).",
         "",
     ]
     return "\n".join(lines)
