@@ -152,7 +152,14 @@ def _main_demo(args: argparse.Namespace) -> int:
             _out(f"kinemetric demo: {problem}", err=True)
             return 1
     except ClientError as exc:
-        _out(f"kinemetric demo: {exc.detail}", err=True)
+        parts = urlsplit(args.url)
+        other = (parts.port or 8000) + 1
+        _out(
+            f"kinemetric demo: {exc.detail}; to run the demo on a port of its own: "
+            f"kinemetric demo --url {parts.scheme}://{parts.hostname}:{other} "
+            f"(make demo PORT={other})",
+            err=True,
+        )
         return 1
     finally:
         probe.close()

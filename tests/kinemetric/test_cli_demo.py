@@ -64,3 +64,29 @@ def test_the_command_to_try_is_printed_as_the_user_can_type_it(tmp_path, monkeyp
     monkeypatch.chdir(tmp_path / "elsewhere")
     monkeypatch.setattr(demo.shutil, "which", lambda name: "/usr/bin/kinemetric")  # another one
     assert demo.command_name() == str(bin_dir / "kinemetric")
+
+
+def test_a_port_held_by_another_service_is_one_message_with_a_free_port_to_use(tmp_path, capsys):
+    import http.server
+    import threading
+
+    from kinemetric.cli import main
+
+    class NotFound(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802
+            self.send_error(404)
+
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), NotFound)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = server.server_address[1]
+    try:
+        code = main(["demo", "--url", f"http://127.0.0.1:{port}", "--dir", str(tmp_path / "d")])
+    finally:
+        server.shutdown()
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "not a Kinemetric server" in err
+    assert f"make demo PORT={port + 1}" in err and err.count("\n") == 1
