@@ -237,7 +237,7 @@ def collect_items(
     Raises
     ------
     ValueError
-        When the source does not exist or the manifest lacks a ``path`` column.
+        When the source does not exist, is not a UTF-8 CSV, or lacks a ``path`` column.
     """
     source = Path(source)
     if source.is_dir():
@@ -256,11 +256,19 @@ def collect_items(
         raise ValueError(f"{source} does not exist (give a folder of clips or a manifest CSV)")
     if not source.is_file():
         raise ValueError(f"{source} is neither a folder nor a manifest file")
-    with source.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not reader.fieldnames or "path" not in reader.fieldnames:
-            raise ValueError(f"{source}: a manifest needs a 'path' column")
-        rows = list(reader)
+    try:
+        with source.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames or "path" not in reader.fieldnames:
+                raise ValueError(f"{source}: a manifest needs a 'path' column")
+            rows = list(reader)
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{source} is not a UTF-8 text file (byte {exc.start}: {exc.reason}); a manifest is "
+            "a CSV with a 'path' column (and optional 'label', 'skeleton')"
+        ) from None
+    except csv.Error as exc:
+        raise ValueError(f"{source}: not a readable CSV manifest: {exc}") from None
     base = source.parent
     items = []
     for row in rows:

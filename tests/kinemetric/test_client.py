@@ -316,3 +316,18 @@ def test_a_url_naming_a_page_of_the_server_gets_the_hint_too():
     client = Client("http://km.test/ui", http=http)
     with pytest.raises(ClientError, match="without /v1 or /ui"):
         client.models()
+
+
+def test_a_manifest_that_is_not_utf8_text_names_the_file(tmp_path):
+    bad = tmp_path / "clips.csv"
+    bad.write_bytes(b"path,label\n\xff\xfe.bvh,z\n")
+    with pytest.raises(ValueError, match=r"clips.csv is not a UTF-8 text file \(byte 11"):
+        collect_items(bad)
+
+
+def test_a_manifest_saved_with_a_byte_order_mark_reads_its_path_column(tmp_path):
+    # Spreadsheet programs write "\ufeffpath" as the first header: "needs a 'path' column".
+    manifest = tmp_path / "clips.csv"
+    manifest.write_bytes("path,label\nwalk.bvh,walk\n".encode("utf-8-sig"))
+    (item,) = collect_items(manifest)
+    assert item.path == tmp_path / "walk.bvh" and item.label == "walk"
