@@ -949,6 +949,22 @@ class Client:
         """Make a ready model the active one (admin; for rollback)."""
         return self._json("POST", f"/v1/admin/models/{_segment(version)}/activate")
 
+    def collect_blobs(self, *, grace_s: float | None = None) -> dict[str, Any]:
+        """Delete stored files no live clip references (admin, ``POST /v1/admin/blobs/gc``).
+
+        Parameters
+        ----------
+        grace_s : float, optional
+            Keep files younger than this many seconds (the server's default when None).
+
+        Returns
+        -------
+        dict
+            ``{"checked", "deleted", "bytes_freed", "kept_young"}``.
+        """
+        params = {} if grace_s is None else {"grace_s": grace_s}
+        return self._json("POST", "/v1/admin/blobs/gc", params=params)
+
     def job(self, job_id: str) -> Job:
         """``GET /v1/jobs/{id}``: one job."""
         return self._json("GET", f"/v1/jobs/{_segment(job_id)}")

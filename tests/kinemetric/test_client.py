@@ -331,3 +331,18 @@ def test_a_manifest_saved_with_a_byte_order_mark_reads_its_path_column(tmp_path)
     manifest.write_bytes("path,label\nwalk.bvh,walk\n".encode("utf-8-sig"))
     (item,) = collect_items(manifest)
     assert item.path == tmp_path / "walk.bvh" and item.label == "walk"
+
+
+def test_collect_blobs_is_an_admin_call_with_the_grace():
+    seen = []
+
+    def handler(request):
+        seen.append(
+            (request.url.path, dict(request.url.params), request.headers.get("authorization"))
+        )
+        return httpx.Response(
+            200, json={"checked": 3, "deleted": 1, "bytes_freed": 9, "kept_young": 0}
+        )
+
+    assert _client(handler, admin_token="tok").collect_blobs(grace_s=0)["deleted"] == 1
+    assert seen == [("/v1/admin/blobs/gc", {"grace_s": "0"}, "Bearer tok")]

@@ -15,7 +15,7 @@ import zipfile
 import httpx
 import pytest
 
-from tests.reliability.test_crash import ADMIN, rows, scan_blobs, upload_small, wait_for
+from tests.reliability.test_crash import rows, scan_blobs, upload_small, wait_for
 from tests.service.test_api_clips import ASF, amc_bytes
 
 pytestmark = pytest.mark.slow
@@ -54,7 +54,7 @@ def test_api_killed_while_storing_a_big_zip_leaves_no_clip_and_gc_removes_its_bl
         except httpx.TransportError as exc:
             outcome.append(exc)
 
-    with httpx.Client(base_url=d.base_url, timeout=120) as client:
+    with d.client(timeout_s=120) as client:
         upload_small(client, 0, 2, accepted)
         before = _n_blob_files(d)
         thread = threading.Thread(target=send)
@@ -73,9 +73,7 @@ def test_api_killed_while_storing_a_big_zip_leaves_no_clip_and_gc_removes_its_bl
         assert rows(database_url, "SELECT count(*) FROM job") == [(len(accepted),)]
 
         d.start_api()
-        r = client.post("/v1/admin/blobs/gc", params={"grace_s": 0}, headers=ADMIN)
-        assert r.status_code == 200, r.text
-        assert r.json()["deleted"] == n_orphans
+        assert client.collect_blobs(grace_s=0)["deleted"] == n_orphans
         shas = {sha for (sha,) in rows(database_url, "SELECT sha256 FROM clip")}
         scan_blobs(d.data_dir / "blobs", shas)
         assert _n_blob_files(d) == len(accepted)
