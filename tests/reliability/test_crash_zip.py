@@ -77,5 +77,4 @@ def test_api_killed_while_storing_a_big_zip_leaves_no_clip_and_gc_removes_its_bl
         shas = {sha for (sha,) in rows(database_url, "SELECT sha256 FROM clip")}
         scan_blobs(d.data_dir / "blobs", shas)
         assert _n_blob_files(d) == len(accepted)
-        listed = client.get("/v1/clips").json()["items"]
-        assert sorted(c["id"] for c in listed) == sorted(accepted)
+        assert sorted(c["id"] for c in client.clips()) == sorted(accepted)
