@@ -195,3 +195,154 @@ def test_failure_counts_group_by_reason():
 def test_collect_items_says_when_the_source_does_not_exist(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         collect_items(tmp_path / "nowhere" / "manifest.csv")
+
+
+def test_wait_until_up_polls_once_per_try_until_the_server_answers():
+    answers: list[object] = ["refuse", "refuse", httpx.Response(200, json={"status": "ok"})]
+
+    def handler(request):
+        answer = answers.pop(0)
+        if answer == "refuse":
+            raise httpx.ConnectError("Connection refused", request=request)
+        return answer
+
+    client = _client(handler, retries=3, backoff_s=5.0)
+    assert client.wait_until_up(poll_s=0.25) == {"status": "ok"}
+    assert client.slept == [0.25, 0.25]  # the poll interval, never the client's backoff
+    assert answers == []
+
+
+def test_wait_until_up_ends_at_once_when_the_process_exits():
+    def refuse(request):
+        raise httpx.ConnectError("Connection refused", request=request)
+
+    client = _client(refuse)
+    with pytest.raises(ServerUnreachable, match="process ended before it answered GET /healthz"):
+        client.wait_until_up(timeout_s=600, alive=lambda: False)
+    assert client.slept == []
+
+
+def test_wait_until_up_ready_waits_through_503_and_names_the_last_problem_at_the_deadline():
+    def behind(request):
+        assert request.url.path == "/readyz"
+        return httpx.Response(503, json={"detail": "schema behind"})
+
+    client = _client(behind)
+    with pytest.raises(ServerUnreachable) as info:
+        client.wait_until_up(ready=True, timeout_s=0.0)
+    assert "did not answer GET /readyz within 0 s" in str(info.value)
+    assert "schema behind" in str(info.value)
+
+
+def test_wait_until_up_on_a_wrong_url_says_so_instead_of_waiting():
+    client = _client(lambda request: httpx.Response(404, json={"detail": "Not Found"}))
+    with pytest.raises(ClientError, match="not a Kinemetric server"):
+        client.wait_until_up(timeout_s=600)
+    assert client.slept == []
+
+
+def test_download_returns_the_stored_bytes():
+    def handler(request):
+        assert request.url.path == "/v1/clips/c_1/file"
+        return httpx.Response(200, content=b"HIERARCHY\n")
+
+    assert _client(handler).download("c_1") == b"HIERARCHY\n"
+
+
+@pytest.mark.parametrize(
+    ("url", "why"),
+    [
+        ("127.0.0.1:8000", "not an http:// or https:// URL"),
+        ("ftp://host", "not an http:// or https:// URL"),
+        ("http://", "not an http:// or https:// URL"),
+        ("http://host:99999", "bad port"),
+        ("http://host/?a=1", "query or a fragment"),
+        ("http://ho\x00st", "control characters"),
+    ],
+)
+def test_a_url_that_cannot_be_a_server_is_refused_at_once(url, why):
+    with pytest.raises(ValueError, match=why):
+        Client(url)
+
+
+@pytest.mark.parametrize("timeout", [0, -1, float("nan"), float("inf")])
+def test_a_timeout_must_be_finite_and_positive(timeout):
+    with pytest.raises(ValueError, match="finite number of seconds > 0"):
+        Client("http://km.test", timeout_s=timeout)
+
+
+@pytest.mark.parametrize("k", [0, -3, float("nan"), float("inf"), 2.5, True, "3"])
+def test_k_is_checked_before_sending(k):
+    client = _client(lambda request: pytest.fail("nothing may be sent"))
+    with pytest.raises(ValueError, match="must be a whole number >= 1"):
+        client.search("c_1", k=k)
+    with pytest.raises(ValueError, match="must be a whole number >= 1"):
+        client.search_by_file(("q.bvh", b"HIERARCHY"), k=k)
+
+
+def test_ids_stay_one_path_segment():
+    seen = []
+
+    def handler(request):
+        seen.append(request.url.raw_path)
+        return httpx.Response(404, json={"detail": "no job"})
+
+    client = _client(handler)
+    with pytest.raises(ClientError):
+        client.job("j_x?status=done#top")
+    assert seen == [b"/v1/jobs/j_x%3Fstatus%3Ddone%23top"]  # no query, no fragment
+    for bad in ("../../etc/passwd", "c_\x00", "..", ""):
+        with pytest.raises(ValueError, match="is not an id"):
+            client.clip(bad)
+    assert len(seen) == 1
+
+
+def test_a_404_of_no_route_says_the_url_may_not_be_the_base_url():
+    client = _client(lambda request: httpx.Response(404, json={"detail": "Not Found"}))
+    with pytest.raises(ClientError) as info:
+        client.models()
+    assert "is the URL the Kinemetric server's base URL, without /v1 or /ui" in str(info.value)
+    own = _client(lambda request: httpx.Response(404, json={"detail": "no clip 'c_x'"}))
+    with pytest.raises(ClientError) as info:
+        own.clip("c_x")
+    assert str(info.value) == "HTTP 404 on GET /v1/clips/c_x: no clip 'c_x'"  # the server's own
+
+
+def test_a_url_naming_a_page_of_the_server_gets_the_hint_too():
+    http = httpx.Client(
+        base_url="http://km.test/ui",
+        transport=httpx.MockTransport(lambda r: httpx.Response(404, json={"detail": "no file"})),
+    )
+    client = Client("http://km.test/ui", http=http)
+    with pytest.raises(ClientError, match="without /v1 or /ui"):
+        client.models()
+
+
+def test_a_manifest_that_is_not_utf8_text_names_the_file(tmp_path):
+    bad = tmp_path / "clips.csv"
+    bad.write_bytes(b"path,label\n\xff\xfe.bvh,z\n")
+    with pytest.raises(ValueError, match=r"clips.csv is not a UTF-8 text file \(byte 11"):
+        collect_items(bad)
+
+
+def test_a_manifest_saved_with_a_byte_order_mark_reads_its_path_column(tmp_path):
+    # Spreadsheet programs write "\ufeffpath" as the first header: "needs a 'path' column".
+    manifest = tmp_path / "clips.csv"
+    manifest.write_bytes("path,label\nwalk.bvh,walk\n".encode("utf-8-sig"))
+    (item,) = collect_items(manifest)
+    assert item.path == tmp_path / "walk.bvh" and item.label == "walk"
+
+
+def test_collect_blobs_is_an_admin_call_with_the_grace():
+    seen = []
+
+    def handler(request):
+        seen.append(
+            (request.url.path, dict(request.url.params), request.headers.get("authorization"))
+        )
+        return httpx.Response(
+            200, json={"checked": 3, "deleted": 1, "bytes_freed": 9, "kept_young": 0}
+        )
+
+    assert _client(handler, admin_token="tok").collect_blobs(grace_s=0)["deleted"] == 1
+    assert seen == [("/v1/admin/blobs/gc", {"grace_s": "0"}, "Bearer tok")]
