@@ -357,6 +357,9 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     page.click("#token-form button[type=submit]")
     assert page.evaluate("sessionStorage.getItem('kinemetric.adminToken')") == ui_server.admin_token
     assert page.evaluate("Object.keys(localStorage).length") == 0
+    # "always": whether the grid beats Euclidean on a few synthetic clips is not what this tests
+    # (on motion@1, the default descriptor, "auto" kept the Euclidean metric here)
+    page.select_option("#retrain-activate", "always")
     page.click("#retrain")
     page.wait_for_selector("#job-progress")
     shots(page, "models-training")
