@@ -14,7 +14,7 @@ block           size   values
 ``root_motion``   19   root trajectory in the body frame (:data:`ROOT_MOTION_FEATURES`), in body
                        sizes and radians per second: signed forward / lateral / vertical speed,
                        yaw rate, height, their spread, net displacement and turn, direction of
-                       travel relative to the facing
+                       travel relative to the chest's facing
 ``joint_speed``   45   per joint, in the body frame: mean and spread of speed, mean acceleration
 ``order``        225   temporal pyramid: the mean of the 45 body-frame joint coordinates (GPD
                        ``J_c``) over each half and each third of the clip, minus the clip's mean
@@ -64,7 +64,13 @@ from types import MappingProxyType
 
 import numpy as np
 
-from kinemetric.features.gpd import N_GPD_FEATURES, N_JOINTS, _heading, block_slice
+from kinemetric.features.gpd import (
+    _SHOULDERS_FIRST,
+    N_GPD_FEATURES,
+    N_JOINTS,
+    _heading,
+    block_slice,
+)
 from kinemetric.features.normalize import MIN_RANGE, NORM_MODES, fit_scale
 from kinemetric.features.stats import PYRAMID_LEVELS, FrameStatistics
 
@@ -87,7 +93,9 @@ BLOCK_KINDS = ("variance", "linear", "robust")
 
 #: Names of the ``root_motion`` values, in order. Speeds are in body sizes per second, angles in
 #: radians (per second for rates); "forward" and "lateral" (positive to the body's left) are in
-#: each frame's own body frame, "net" values in the body frame of the first frame.
+#: each frame's own body frame (the hip line's, as GPD's), "net" values in the body frame of the
+#: first frame. ``travel_direction_cos`` / ``_sin`` are those of the mean velocity's angle to the
+#: chest's facing (the shoulder line), faded to 0 below a walking speed.
 ROOT_MOTION_FEATURES: tuple[str, ...] = (
     "forward_speed_mean",
     "lateral_speed_mean",
@@ -110,9 +118,13 @@ ROOT_MOTION_FEATURES: tuple[str, ...] = (
     "turn_per_body_size",
 )
 
-# Below this mean horizontal speed (body sizes / s) the direction of travel fades out: an in-place
-# motion has none, and its sign would be noise.
-_TRAVEL_FADE_SPEED = 0.2
+# The direction of travel fades in linearly between these mean horizontal speeds (body sizes / s,
+# H ~ 1.5 m: 0.22 and 0.52 m/s): an in-place motion has none, and its sign would be noise. The dev
+# set's in-place classes drift at most 0.13 (median over a class), its slowest walks go 0.45. A
+# fade from 0 to 0.2 gave a shuffle at 0.1 half its noisy direction (leave-one-out Euclidean
+# R-precision 0.676 -> 0.684 with this one, docs/RESULTS.md; fades 0.1-0.3 to 0.2-0.4 all measure
+# within 0.005).
+_TRAVEL_FADE_SPEEDS = (0.15, 0.35)
 # A path shorter than this (body sizes) counts as this long for the turn per distance.
 _MIN_PATH = 0.5
 # A block whose total variance over the training clips is below this carries no information.
@@ -285,10 +297,34 @@ def get_descriptor(name: str | Descriptor) -> Descriptor:
     return desc
 
 
-def _body_axes(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per frame the horizontal left axis ``(ax, az)`` and forward axis ``(fx, fz)``."""
-    ax, az = _heading(positions)
+def _body_axes(
+    positions: np.ndarray, pairs: tuple[tuple[int, int], ...] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame the horizontal left axis ``(ax, az)`` and forward axis ``(fx, fz)``.
+
+    The hip line's (GPD's body frame), or that of the joint ``pairs`` tried in order.
+    """
+    ax, az = _heading(positions) if pairs is None else _heading(positions, pairs)
     return ax, az, -az, ax
+
+
+def _travel_direction(v: np.ndarray, positions: np.ndarray) -> tuple[float, float]:
+    """Cosine and sine of the mean horizontal velocity's angle to the chest's facing, faded.
+
+    The chest (shoulder line) rather than the hips: a walk to one side with the chest kept to the
+    front, as actors play it, travels 26 +- 3 degrees off the shoulder line's facing but only
+    14 +- 4 off the hip line's (dev set, ``walk_left``; ``walk`` 1 +- 3 either way), since the hips
+    turn with the legs.
+    """
+    ax, az, fx, fz = _body_axes(positions, _SHOULDERS_FIRST)
+    mean_f = float((v[:, 0] * fx + v[:, 2] * fz).mean())
+    mean_l = float((v[:, 0] * ax + v[:, 2] * az).mean())
+    travel = math.hypot(mean_f, mean_l)
+    lo, hi = _TRAVEL_FADE_SPEEDS
+    fade = min(max((travel - lo) / (hi - lo), 0.0), 1.0)
+    if fade == 0.0:
+        return 0.0, 0.0
+    return mean_f / travel * fade, mean_l / travel * fade
 
 
 def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np.ndarray:
@@ -327,9 +363,7 @@ def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np
     net_lateral = (d[0] * ax[0] + d[2] * az[0]) / body_size / duration
     speed = np.hypot(forward, lateral)
     mean_f, mean_l = forward.mean(), lateral.mean()
-    travel = math.hypot(mean_f, mean_l)
-    fade = min(travel / _TRAVEL_FADE_SPEED, 1.0)
-    cos_t, sin_t = (mean_f / travel * fade, mean_l / travel * fade) if travel > 0 else (0.0, 0.0)
+    cos_t, sin_t = _travel_direction(v, p)
     path = speed.sum() / fps
     turn = yaw[-1] - yaw[0]
     return np.array(

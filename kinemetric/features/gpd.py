@@ -304,13 +304,24 @@ def _fill_index(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, valid.any(axis=0)
 
 
-def _heading(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: Joint pairs (left, right) whose line gives the heading, in order of preference: the hips, then
+#: the shoulders (METHOD.md sec 2.4).
+_HIPS_FIRST = ((_LHIP, _RHIP), (_LSHO, _RSHO))
+#: The chest's facing: the shoulders, then the hips.
+_SHOULDERS_FIRST = ((_LSHO, _RSHO), (_LHIP, _RHIP))
+
+
+def _heading(
+    p: np.ndarray, pairs: tuple[tuple[int, int], ...] = _HIPS_FIRST
+) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal body x axis per frame (METHOD.md sec 2.4).
 
-    Returns ``(ax, az)``, each of shape (n_frames,): the x and z components of the unit ``e_x``.
+    ``pairs`` gives the joint lines tried in order; a frame where none is usable takes the
+    previous (else the next) usable frame's axis. Returns ``(ax, az)``, each of shape (n_frames,):
+    the x and z components of the unit ``e_x``.
     """
     result = have = None
-    for left, right in ((_LHIP, _RHIP), (_LSHO, _RSHO)):
+    for left, right in pairs:
         d = p[:, left] - p[:, right]  # (n_frames, 3)
         horiz = np.hypot(d[:, 0], d[:, 2])
         width = np.linalg.norm(d, axis=-1)

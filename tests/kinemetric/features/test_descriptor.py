@@ -183,6 +183,56 @@ def test_root_motion_tells_the_walking_directions_apart():
     )
 
 
+def _root_motion(canonical) -> dict[str, float]:
+    sl = get_descriptor("motion").block_slices()["root_motion"]
+    values = features_from_canonical(canonical).vector[sl]
+    return dict(zip(ROOT_MOTION_FEATURES, values.tolist(), strict=True))
+
+
+def _chest_turned(canonical, angle: float):
+    """The clip with the joints above the root (neck to wrists) turned about the root's vertical."""
+    p = canonical.positions.copy()
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about +y
+    root = p[:, :1]
+    p[:, 1:9] = (p[:, 1:9] - root) @ rot.T + root  # neck, head, shoulders, elbows, wrists
+    return _with_positions(canonical, p)
+
+
+def test_travel_direction_is_relative_to_the_chest_not_the_hips():
+    # A walk with the chest kept turned 25 degrees to one side, as actors play a walk to the left:
+    # its travel leaves the chest's facing at 25 degrees, while the hips still face the travel.
+    walk = _canonical("walk", 5)
+    straight = _root_motion(walk)
+    assert straight["travel_direction_cos"] > 0.99
+    assert abs(straight["travel_direction_sin"]) < 0.05
+    for angle in (-0.44, 0.44):  # 25 degrees each way
+        turned = _root_motion(_chest_turned(walk, angle))
+        # a chest turned by +angle (counter-clockwise from above) sees the travel at -angle
+        assert turned["travel_direction_cos"] == pytest.approx(np.cos(angle), abs=0.03)
+        assert turned["travel_direction_sin"] == pytest.approx(-np.sin(angle), abs=0.05)
+        # the velocities in the hips' frame do not move
+        assert turned["lateral_speed_mean"] == pytest.approx(straight["lateral_speed_mean"])
+        assert turned["forward_speed_mean"] == pytest.approx(straight["forward_speed_mean"])
+
+
+def test_an_in_place_motion_drifting_slowly_has_no_travel_direction():
+    # 0.1 body sizes / s (about 0.17 m/s) is a shuffle, not a walk: its direction would be noise.
+    wave = _canonical("wave", 3)
+    body = features_from_canonical(wave).body_size_m
+    t = np.arange(wave.n_frames) / wave.fps
+    for speed in (0.1, 0.14):
+        p = wave.positions.copy()
+        p[..., 0] += speed * body * t[:, None]
+        rm = _root_motion(_with_positions(wave, p))
+        assert rm["horizontal_speed_mean"] > 0.05
+        assert rm["travel_direction_cos"] == 0.0 and rm["travel_direction_sin"] == 0.0
+    p = wave.positions.copy()
+    p[..., 0] += 0.6 * body * t[:, None]  # a walking speed: the full direction
+    rm = _root_motion(_with_positions(wave, p))
+    assert np.hypot(rm["travel_direction_cos"], rm["travel_direction_sin"]) == pytest.approx(1.0)
+
+
 def test_chunked_statistics_match_the_whole_clip():
     rng = np.random.default_rng(0)
     clip = _canonical("walk", 6, n_frames=700)
