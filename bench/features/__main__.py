@@ -38,9 +38,14 @@ import kinemetric.io.asfamc as _asfamc  # noqa: E402
 import kinemetric.io.bvh as _bvh  # noqa: E402
 from bench.features.common import MOCAP_DEV, dev_rows  # noqa: E402
 from kinemetric.cli import main as cli_main  # noqa: E402
-from kinemetric.features.descriptor import DESCRIPTORS, get_descriptor  # noqa: E402
+from kinemetric.features.descriptor import (  # noqa: E402
+    DESCRIPTORS,
+    compute_descriptor,
+    get_descriptor,
+)
 from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
 from kinemetric.features.sketch import compute_sketch  # noqa: E402
+from kinemetric.features.stats import frame_statistics  # noqa: E402
 from kinemetric.features.vgpd import compute_vgpd  # noqa: E402
 from kinemetric.io import load_motion, to_canonical  # noqa: E402
 from kinemetric.pipeline import (  # noqa: E402
@@ -91,6 +96,13 @@ def _medians_s(fn, repeat: int) -> tuple[float, float]:
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     return float(np.median(wall)), float(np.median(cpu))
+
+
+def descriptor_vector(positions: np.ndarray, descriptor: str) -> np.ndarray:
+    """The raw descriptor vector alone, as a query needs it: no sketch, no checks."""
+    body = estimate_body_size(positions)
+    stats = frame_statistics(positions, body, with_sketch=False)
+    return compute_descriptor(descriptor, stats, positions, body, 30.0)
 
 
 def per_format(rows) -> dict[str, dict[str, float]]:
@@ -184,6 +196,14 @@ def main() -> None:
             f"600-frame clip, median of {args.repeat}: descriptor {config.descriptor_key} "
             f"({get_descriptor(name).n_features} values; GPD statistics, blocks, sketch and "
             f"checks, from the canonical joints) {t_d * 1e3:.1f} ms wall ({c_d * 1e3:.1f} ms CPU)"
+        )
+        t_v, c_v = _medians_s(
+            lambda n=name: descriptor_vector(canonical600.positions, n), args.repeat
+        )
+        print(
+            f"600-frame clip, median of {args.repeat}: descriptor {config.descriptor_key} vector "
+            f"alone (GPD statistics without the sketch, blocks) {t_v * 1e3:.1f} ms wall "
+            f"({c_v * 1e3:.1f} ms CPU)"
         )
 
     data = one_mb_bvh(rows)

@@ -35,7 +35,7 @@ import numpy as np
 
 from kinemetric.features.gpd import N_GPD_FEATURES, compute_gpd
 from kinemetric.features.sketch import compute_sketch
-from kinemetric.features.vgpd import compute_vgpd
+from kinemetric.features.vgpd import _variance_about, compute_vgpd
 
 __all__ = [
     "CHUNK_FRAMES",
@@ -72,15 +72,16 @@ class FrameStatistics:
     segment_means : ndarray of shape (sum(PYRAMID_LEVELS), 1683)
         float64 mean over the frames of each pyramid segment, level by level, in time order
         (:func:`pyramid_edges`).
-    sketch : ndarray of shape (n_levels, 1683)
-        float32 per-feature quantiles (:func:`~kinemetric.features.sketch.compute_sketch`).
+    sketch : ndarray of shape (n_levels, 1683) or None
+        float32 per-feature quantiles (:func:`~kinemetric.features.sketch.compute_sketch`); None
+        when not asked for (``with_sketch=False``).
     """
 
     n_frames: int
     mean: np.ndarray
     variance: np.ndarray
     segment_means: np.ndarray
-    sketch: np.ndarray
+    sketch: np.ndarray | None
 
 
 def pyramid_edges(n_frames: int, levels: tuple[int, ...] = PYRAMID_LEVELS) -> list[tuple[int, int]]:
@@ -117,6 +118,23 @@ def pyramid_edges(n_frames: int, levels: tuple[int, ...] = PYRAMID_LEVELS) -> li
     return out
 
 
+def _segment_means(gpd: np.ndarray, segments: list[tuple[int, int]]) -> np.ndarray:
+    """Mean of ``gpd`` (n_frames, 1683) over each ``[start, stop)`` of ``segments``.
+
+    The segments' edges cut the clip into pieces; each piece is summed once and a segment adds
+    its pieces, so a pyramid of halves and thirds reads the frames once instead of 2.5 times
+    (the two differ by round-off only).
+    """
+    cuts = sorted({e for seg in segments for e in seg})
+    sums = np.stack([gpd[a:b].sum(axis=0) for a, b in zip(cuts[:-1], cuts[1:], strict=True)])
+    where = {e: i for i, e in enumerate(cuts)}
+    out = np.empty((len(segments), gpd.shape[1]))
+    for i, (a, b) in enumerate(segments):
+        np.sum(sums[where[a] : where[b]], axis=0, out=out[i])
+        out[i] /= b - a
+    return out
+
+
 def frame_statistics(
     positions: np.ndarray,
     length_scale_m: float = 1.0,
@@ -124,6 +142,7 @@ def frame_statistics(
     chunk_frames: int = CHUNK_FRAMES,
     sketch_frames: int = SKETCH_FRAMES,
     levels: tuple[int, ...] = PYRAMID_LEVELS,
+    with_sketch: bool = True,
 ) -> FrameStatistics:
     """Compute the GPD of every frame in chunks and keep only its summaries.
 
@@ -139,6 +158,10 @@ def frame_statistics(
         Most frames behind the sketch.
     levels : tuple of int, default PYRAMID_LEVELS
         Segments per pyramid level.
+    with_sketch : bool, default True
+        Compute the sketch. It is what the normalisation is fitted on, so every stored clip needs
+        it, but a query vector does not; it is the per-feature sort of every frame, about a fifth
+        of the time of a 600-frame clip (docs/BENCHMARKS.md).
 
     Returns
     -------
@@ -153,8 +176,10 @@ def frame_statistics(
     segments = pyramid_edges(n, levels)
     if n <= chunk_frames:  # one piece: exactly compute_vgpd and compute_sketch
         gpd = compute_gpd(p, length_scale_m=length_scale_m)
-        seg = np.stack([gpd[a:b].mean(axis=0) for a, b in segments])
-        return FrameStatistics(n, gpd.mean(axis=0), compute_vgpd(gpd), seg, compute_sketch(gpd))
+        mean = gpd.mean(axis=0)
+        variance = _variance_about(gpd, mean) if n >= 2 else np.zeros(N_GPD_FEATURES)
+        seg = _segment_means(gpd, segments)
+        return FrameStatistics(n, mean, variance, seg, compute_sketch(gpd) if with_sketch else None)
 
     mean = np.zeros(N_GPD_FEATURES)
     m2 = np.zeros(N_GPD_FEATURES)
@@ -180,6 +205,9 @@ def frame_statistics(
                 seg_sum[i] += gpd[lo - start : hi - start].sum(axis=0)
         del gpd
     sizes = np.array([b - a for a, b in segments], dtype=np.float64)
-    keep = np.unique(np.floor(np.linspace(0, n - 1, min(n, sketch_frames)) + 0.5).astype(np.intp))
-    sketch = compute_sketch(compute_gpd(p[keep], length_scale_m=length_scale_m))
+    sketch = None
+    if with_sketch:
+        spaced = np.floor(np.linspace(0, n - 1, min(n, sketch_frames)) + 0.5).astype(np.intp)
+        keep = np.unique(spaced)
+        sketch = compute_sketch(compute_gpd(p[keep], length_scale_m=length_scale_m))
     return FrameStatistics(n, mean, m2 / n, seg_sum / sizes[:, None], sketch)

@@ -45,8 +45,16 @@ def compute_vgpd(gpd: np.ndarray) -> np.ndarray:
         raise ValueError(f"gpd has shape {g.shape}, expected (n_frames, n_features)")
     if g.shape[0] < 2:
         return np.zeros(g.shape[1])
+    return _variance_about(g, g.mean(axis=0))  # two passes: the mean, then the centred squares
+
+
+def _variance_about(g: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """``mean over frames of (g - mean)^2`` for (n_frames >= 2, n_features) ``g``, float64.
+
+    With ``mean = g.mean(axis=0)`` this is :func:`compute_vgpd` bit for bit (a caller that has
+    the mean already saves its pass).
+    """
     n_frames, n_features = g.shape
-    mean = g.mean(axis=0)  # two passes: the mean, then the centred squares
     out = np.empty(n_features)
     # Centre a block of columns at a time into one small reused buffer, and let einsum sum the
     # squares: no frame-sized temporary (whose first touch alone cost 4 ms of page faults for

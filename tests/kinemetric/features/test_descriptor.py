@@ -254,6 +254,25 @@ def test_chunked_statistics_match_the_whole_clip():
     assert np.quantile(relative, 0.99) < 0.1
 
 
+@pytest.mark.parametrize("n_frames", [1, 2, 5, 601])
+def test_statistics_of_one_piece_are_the_direct_ones(n_frames):
+    p = _canonical("walk", 12, n_frames=max(n_frames, 2)).positions[:n_frames]
+    gpd = compute_gpd(p, length_scale_m=1.7)
+    stats = frame_statistics(p, 1.7)
+    np.testing.assert_array_equal(stats.variance, compute_vgpd(gpd))  # the VGPD bit for bit
+    np.testing.assert_array_equal(stats.mean, gpd.mean(axis=0))
+    direct = np.stack([gpd[a:b].mean(axis=0) for a, b in pyramid_edges(n_frames)])
+    np.testing.assert_allclose(stats.segment_means, direct, rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(stats.sketch, compute_sketch(gpd))
+    bare = frame_statistics(p, 1.7, with_sketch=False)
+    assert bare.sketch is None
+    np.testing.assert_array_equal(bare.variance, stats.variance)
+    np.testing.assert_array_equal(bare.segment_means, stats.segment_means)
+    chunked = frame_statistics(p, 1.7, chunk_frames=2, with_sketch=False)
+    assert chunked.sketch is None
+    np.testing.assert_allclose(chunked.variance, stats.variance, rtol=1e-9, atol=1e-12)
+
+
 def test_pyramid_edges_cover_the_clip_once_per_level():
     for n in (1, 2, 5, 600, 601):
         edges = pyramid_edges(n)
