@@ -21,6 +21,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from bench.descriptor_loo import loo_scores  # noqa: E402
 from bench.features.common import dev_rows, load_canonical  # noqa: E402
 from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
 from kinemetric.features.normalize import (  # noqa: E402
@@ -35,17 +36,7 @@ from kinemetric.pipeline import resample_indices  # noqa: E402
 
 def loo_r_precision(x: np.ndarray, labels: np.ndarray) -> float:
     """Leave-one-out R-precision with Euclidean distance, ties broken by index."""
-    sq = (x * x).sum(axis=1)
-    d = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)  # (n_clips, n_clips)
-    np.fill_diagonal(d, np.inf)
-    scores = []
-    for i in range(len(x)):
-        n_rel = int((labels == labels[i]).sum()) - 1
-        if n_rel == 0:
-            continue
-        order = np.argsort(d[i], kind="stable")[:n_rel]
-        scores.append(float((labels[order] == labels[i]).mean()))
-    return float(np.mean(scores))
+    return float(np.nanmean(loo_scores(x, labels)))
 
 
 def main() -> None:
