@@ -346,8 +346,16 @@ def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np
         that of every velocity.
     """
     p = np.asarray(positions, dtype=np.float64)
+    return _root_motion(p, body_size, fps, _body_axes(p))
+
+
+_Axes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _root_motion(p: np.ndarray, body_size: float, fps: float, axes: _Axes) -> np.ndarray:
+    """:func:`root_motion_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`)."""
     n = p.shape[0]
-    ax, az, fx, fz = _body_axes(p)
+    ax, az, fx, fz = axes
     root = p[:, _ROOT]
     v = np.gradient(root, axis=0) * (fps / body_size)  # (n, 3) body sizes / s
     forward = v[:, 0] * fx + v[:, 2] * fz
@@ -411,7 +419,12 @@ def joint_speed_block(positions: np.ndarray, body_size: float, fps: float) -> np
         the frame's own body frame.
     """
     p = np.asarray(positions, dtype=np.float64)
-    ax, az, fx, fz = _body_axes(p)
+    return _joint_speed(p, body_size, fps, _body_axes(p))
+
+
+def _joint_speed(p: np.ndarray, body_size: float, fps: float, axes: _Axes) -> np.ndarray:
+    """:func:`joint_speed_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`)."""
+    ax, az, fx, fz = axes
     q = p - p[:, :1]
     body = np.stack(
         [
@@ -456,16 +469,18 @@ def compute_descriptor(
         float64 raw values (unnormalised), blocks in the descriptor's order.
     """
     desc = get_descriptor(descriptor)
+    p = np.asarray(positions, dtype=np.float64)
+    axes = None  # the hip-line axes, computed once for the two blocks that use them
     parts = []
     for block in desc.blocks:
         if block.name == "vgpd":
             parts.append(stats.variance)
         elif block.name == "pose_mean":
             parts.append(stats.mean)
-        elif block.name == "root_motion":
-            parts.append(root_motion_block(positions, body_size, fps))
-        elif block.name == "joint_speed":
-            parts.append(joint_speed_block(positions, body_size, fps))
+        elif block.name in ("root_motion", "joint_speed"):
+            axes = _body_axes(p) if axes is None else axes
+            block_fn = _root_motion if block.name == "root_motion" else _joint_speed
+            parts.append(block_fn(p, body_size, fps, axes))
         else:  # order
             parts.append((stats.segment_means[:, _J_C] - stats.mean[_J_C]).ravel())
     return np.concatenate(parts).astype(np.float64, copy=False)
