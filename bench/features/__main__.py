@@ -3,8 +3,10 @@
     .venv/bin/python -m bench.features [--repeat 30] [--skip-cli]
 
 Measures, per format (BVH, AMC), frames per second of parsing, forward kinematics (FK), GPD, VGPD
-and the sketch, each separately; the median time of GPD + VGPD on a 600-frame clip, and of each
-clip descriptor (everything ingestion computes after parsing); the median
+and the sketch, each separately; the median time of GPD, GPD + VGPD, each clip descriptor
+(everything ingestion computes after parsing) and each descriptor's vector alone (what a query
+needs) on a 600-frame clip, timed in turn round by round, each with the median of its per-round
+ratio to GPD + VGPD (the load of a shared machine cancels in it); the median
 parse time of a 1 MB BVH; the peak memory; and the wall time of featurising all 262 dev clips,
 serially and through ``kinemetric features --manifest --jobs 2``.
 
@@ -105,6 +107,26 @@ def descriptor_vector(positions: np.ndarray, descriptor: str) -> np.ndarray:
     return compute_descriptor(descriptor, stats, positions, body, 30.0)
 
 
+def _interleaved_s(cases: dict, repeat: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Wall and CPU seconds of each case, ``repeat`` rounds, every case once per round.
+
+    On a shared machine the load changes between seconds; running the cases in turn lets a
+    per-round ratio cancel most of it, where cases timed one after the other would each see
+    another load.
+    """
+    for fn in cases.values():
+        fn()  # warm up
+    wall = {k: [] for k in cases}
+    cpu = {k: [] for k in cases}
+    for _ in range(repeat):
+        for k, fn in cases.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (np.array(wall[k]), np.array(cpu[k])) for k in cases}
+
+
 def per_format(rows) -> dict[str, dict[str, float]]:
     """Time parse, FK, canonical mapping, GPD, VGPD and sketch over every dev clip."""
     acc: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
@@ -176,34 +198,31 @@ def main() -> None:
     from kinemetric.synth import generate
 
     p600 = generate("walk", seed=0, fps=30.0, n_frames=600).canonical_positions()
-    compute_vgpd(compute_gpd(p600))  # warm up
-    t_gpd, c_gpd = _medians_s(lambda: compute_gpd(p600), args.repeat)
-    t_both, c_both = _medians_s(lambda: compute_vgpd(compute_gpd(p600)), args.repeat)
-    print(
-        f"600-frame clip, median of {args.repeat}: GPD {t_gpd * 1e3:.1f} ms wall "
-        f"({c_gpd * 1e3:.1f} ms CPU), GPD + VGPD {t_both * 1e3:.1f} ms wall "
-        f"({c_both * 1e3:.1f} ms CPU)"
-    )
-
     canonical600 = to_canonical(generate("walk", seed=0, fps=30.0, n_frames=600).to_motion())
+    cases = {
+        "GPD": lambda: compute_gpd(p600),
+        "GPD + VGPD": lambda: compute_vgpd(compute_gpd(p600)),
+    }
     for name in sorted(DESCRIPTORS):
         config = FeatureConfig(descriptor=name)
-        features_from_canonical(canonical600, config)  # warm up
-        t_d, c_d = _medians_s(
-            lambda c=config: features_from_canonical(canonical600, c), args.repeat
-        )
+        n_values = get_descriptor(name).n_features
+        cases[
+            f"descriptor {config.descriptor_key} ({n_values} values; GPD statistics, blocks, "
+            "sketch and checks, from the canonical joints)"
+        ] = lambda c=config: features_from_canonical(canonical600, c)
+        cases[
+            f"descriptor {config.descriptor_key} vector alone (GPD statistics without the "
+            "sketch, blocks)"
+        ] = lambda n=name: descriptor_vector(canonical600.positions, n)
+    rounds = _interleaved_s(cases, args.repeat)
+    base = rounds["GPD + VGPD"]
+    for label, (wall, cpu) in rounds.items():
+        ratio_wall = float(np.median(wall / base[0]))
+        ratio_cpu = float(np.median(cpu / base[1]))
         print(
-            f"600-frame clip, median of {args.repeat}: descriptor {config.descriptor_key} "
-            f"({get_descriptor(name).n_features} values; GPD statistics, blocks, sketch and "
-            f"checks, from the canonical joints) {t_d * 1e3:.1f} ms wall ({c_d * 1e3:.1f} ms CPU)"
-        )
-        t_v, c_v = _medians_s(
-            lambda n=name: descriptor_vector(canonical600.positions, n), args.repeat
-        )
-        print(
-            f"600-frame clip, median of {args.repeat}: descriptor {config.descriptor_key} vector "
-            f"alone (GPD statistics without the sketch, blocks) {t_v * 1e3:.1f} ms wall "
-            f"({c_v * 1e3:.1f} ms CPU)"
+            f"600-frame clip, median of {args.repeat}: {label} "
+            f"{np.median(wall) * 1e3:.1f} ms wall ({np.median(cpu) * 1e3:.1f} ms CPU); "
+            f"to GPD + VGPD in the same round: {ratio_wall:.2f} wall, {ratio_cpu:.2f} CPU"
         )
 
     data = one_mb_bvh(rows)
