@@ -122,8 +122,8 @@ ROOT_MOTION_FEATURES: tuple[str, ...] = (
 # H ~ 1.5 m: 0.22 and 0.52 m/s): an in-place motion has none, and its sign would be noise. The dev
 # set's in-place classes drift at most 0.13 (median over a class), its slowest walks go 0.45. A
 # fade from 0 to 0.2 gave a shuffle at 0.1 half its noisy direction (leave-one-out Euclidean
-# R-precision 0.676 -> 0.684 with this one, docs/RESULTS.md; fades 0.1-0.3 to 0.2-0.4 all measure
-# within 0.005).
+# R-precision 0.676 -> 0.684 with this one on the hip line, docs/RESULTS.md; fades 0.1-0.3 to
+# 0.2-0.4 all measure within 0.005).
 _TRAVEL_FADE_SPEEDS = (0.15, 0.35)
 # A path shorter than this (body sizes) counts as this long for the turn per distance.
 _MIN_PATH = 0.5
@@ -297,9 +297,11 @@ def get_descriptor(name: str | Descriptor) -> Descriptor:
     return desc
 
 
-def _body_axes(
-    positions: np.ndarray, pairs: tuple[tuple[int, int], ...] | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+# Per frame the horizontal left axis (ax, az) and forward axis (fx, fz), each (n_frames,).
+_Axes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _body_axes(positions: np.ndarray, pairs: tuple[tuple[int, int], ...] | None = None) -> _Axes:
     """Per frame the horizontal left axis ``(ax, az)`` and forward axis ``(fx, fz)``.
 
     The hip line's (GPD's body frame), or that of the joint ``pairs`` tried in order.
@@ -347,9 +349,6 @@ def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np
     """
     p = np.asarray(positions, dtype=np.float64)
     return _root_motion(p, body_size, fps, _body_axes(p))
-
-
-_Axes = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _root_motion(p: np.ndarray, body_size: float, fps: float, axes: _Axes) -> np.ndarray:
