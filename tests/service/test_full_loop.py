@@ -133,4 +133,5 @@ def test_learned_metric_beats_euclidean_through_the_api(tmp_path: Path, dev_mani
         f"{model['metrics']['validation'].get('r_precision')}; upload {t_upload:.1f} s, "
         f"ingested at {t_ingest:.1f} s, training {t_train:.1f} s"
     )
-    assert learned > euclid + 0.03, (learned, euclid)  # measured: 0.603 vs 0.477
+    # measured on motion@1: 0.730 vs 0.621 (on vgpd@1, before issue 9: 0.603 vs 0.477)
+    assert learned > euclid + 0.03, (learned, euclid)
