@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         x["config"].get("descriptor", p.parent.name) for x, p in ((first, args.first),
                                                                    (second, args.second))
     )  # fmt: skip
-    text = render(first, second, names)  # type: ignore[arg-type]
+    text = render(first, second, names)
     print(text)  # noqa: T201
     if args.out:
         args.out.write_text(text)

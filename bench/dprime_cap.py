@@ -35,7 +35,9 @@ def main() -> None:
     X, S, n = data["vgpd"], data["sketch"], data["n_frames_used"]
     labels = data["labels"].astype(str)
     codes = np.unique(labels, return_inverse=True)[1]
-    runs = {m: {"euclidean": [], "r-1": [], "r//2": []} for m in ("paper", "full")}
+    runs: dict[str, dict[str, list[float]]] = {
+        m: {"euclidean": [], "r-1": [], "r//2": []} for m in ("paper", "full")
+    }
     with threadpool_limits(1):
         for seed in range(args.seeds):
             split = stratified_split(labels, seed)

@@ -48,6 +48,7 @@ def _items(manifest: Path | None, synthetic: int, workdir: Path):
             kind = MOTION_KINDS[i % len(MOTION_KINDS)]
             (folder / f"{kind}_{i:04d}.bvh").write_text(generate(kind, seed=i).to_bvh())
         return collect_items(folder)
+    assert manifest is not None  # the caller passes one of manifest and synthetic
     return collect_items(manifest)
 
 

@@ -556,9 +556,9 @@ def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
         v.append(f"{len(missing)} accepted clips are not listed exactly once: {missing[:5]}")
     if report.failed_queries_during_retrain:
         v.append(f"{report.failed_queries_during_retrain} searches failed during a retrain")
-    for r in report.retrains:
-        if r.get("job_status") != "done":
-            v.append(f"a retrain did not finish: {r}")
+    for retrain in report.retrains:
+        if retrain.get("job_status") != "done":
+            v.append(f"a retrain did not finish: {retrain}")
     v.extend(_version_violations(searches, history))
     return report
 

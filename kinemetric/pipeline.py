@@ -353,8 +353,9 @@ def _load_canonical(
     max_frames: int | None = None,
 ) -> CanonicalMotion:
     if max_frames is not None:
-        data = source if isinstance(source, bytes | bytearray | memoryview) else None
-        if data is None:
+        if isinstance(source, bytes | bytearray | memoryview):
+            data = source
+        else:
             with open(source, "rb") as fh:
                 data = fh.read()
             name = name or os.path.basename(os.fspath(source))  # messages keep the file name

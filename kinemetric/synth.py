@@ -81,7 +81,7 @@ JOINT_NAMES = (
 )  # fmt: skip
 _J = {name: i for i, name in enumerate(JOINT_NAMES)}
 JOINT_PARENTS = tuple(
-    -1 if n == "Hips" else _J[p]
+    -1 if p is None else _J[p]  # only "Hips" has no parent
     for n, p in zip(
         JOINT_NAMES,
         (

@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 from sqlalchemy import JSON, TextClause, bindparam, text
 from sqlalchemy.engine import URL, make_url
@@ -465,13 +465,13 @@ def _database_is_empty(settings: Settings) -> bool:
         path = _sqlite_file(url)
         if not path.exists() or path.stat().st_size == 0:
             return True
-        conn = _sqlite_connect(path)
+        db = _sqlite_connect(path)
         try:
-            n = conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()
+            n = db.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()
         except sqlite3.DatabaseError as exc:
             raise BackupError(f"{path} exists and is not a SQLite database: {exc}") from exc
         finally:
-            conn.close()
+            db.close()
         return int(n[0]) == 0
     engine = make_engine(url)
     try:
@@ -616,11 +616,11 @@ def _data_files(settings: Settings) -> Iterator[tuple[str, Path]]:
                 yield name, path
 
 
-def _add_member(tar: tarfile.TarFile, name: str, fh: BinaryIO, size: int) -> None:
+def _add_member(tar: tarfile.TarFile, name: str, fh: BinaryIO | _Checked, size: int) -> None:
     info = tarfile.TarInfo(name)
     info.size, info.mode = size, 0o644
     info.mtime = int(datetime.now(UTC).timestamp())
-    tar.addfile(info, fh)
+    tar.addfile(info, cast(BinaryIO, fh))  # tarfile only calls read(), which _Checked has
 
 
 def create_backup(
@@ -829,15 +829,15 @@ def verify_archive(
         for member in tar:
             if member.name == MANIFEST_NAME:
                 continue
-            entry = expected.get(member.name)
-            if entry is None:
+            listed = expected.get(member.name)
+            if listed is None:
                 raise BackupError(f"{archive}: member {member.name!r} is not in the manifest")
             if member.name in seen:
                 raise BackupError(f"{archive}: member {member.name!r} appears twice")
             if not member.isfile():
                 raise BackupError(f"{archive}: member {member.name!r} is not a regular file")
             seen.add(member.name)
-            _check_member(tar, member, entry, archive, staging)
+            _check_member(tar, member, listed, archive, staging)
         missing = sorted(set(expected) - seen)
         if missing:
             shown = ", ".join(missing[:5]) + (" …" if len(missing) > 5 else "")

@@ -807,7 +807,7 @@ def _screen(
     """
     ok = finite_rows(vectors)
     for i in np.flatnonzero(~ok):
-        cid, pid, name, _label = rows[i]
+        cid, pid, name, _label = rows[int(i)]
         reason = (
             f"left out of search: {what} cannot be indexed ({row_problem(vectors[i])}); the "
             "file most likely holds an absurd coordinate: correct it and upload it again"

@@ -19,6 +19,7 @@ import posixpath
 import zipfile
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from typing import Literal, overload
 
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
@@ -91,6 +92,12 @@ class MultipartForm:
                 f"unknown form field(s) {', '.join(map(repr, unknown))}; this endpoint accepts "
                 f"{', '.join(allowed)}"
             )
+
+    @overload
+    def file(self, name: str, *, required: Literal[True]) -> UploadedFile: ...
+
+    @overload
+    def file(self, name: str, *, required: bool = False) -> UploadedFile | None: ...
 
     def file(self, name: str, *, required: bool = False) -> UploadedFile | None:
         """Return the single file part ``name``.

@@ -11,6 +11,7 @@ import csv
 import os
 import uuid
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -27,7 +28,7 @@ def in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
 
 
-def skip_or_fail(reason: str) -> None:
+def skip_or_fail(reason: str) -> NoReturn:
     """Skip with ``reason``, or fail under CI."""
     if in_ci():
         pytest.fail(f"CI=true and {reason}", pytrace=False)

@@ -54,13 +54,13 @@ def main() -> None:
     args = parser.parse_args()
 
     rows = dev_rows()
-    gpds, labels = [], []
+    gpds, label_list = [], []
     for row in rows:
         canonical = load_canonical(row)
         p = canonical.positions[resample_indices(canonical.n_frames, canonical.fps)]
         gpds.append(compute_gpd(p, length_scale_m=estimate_body_size(p)))
-        labels.append(row["label"])
-    labels = np.array(labels)
+        label_list.append(row["label"])
+    labels = np.array(label_list)
     n_frames = np.array([len(g) for g in gpds])
     vgpd = np.stack([compute_vgpd(g) for g in gpds])
     print(f"{len(gpds)} clips, {n_frames.sum()} frames at 30 fps")

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 from kinemetric.client import Client, ClientError, ServerUnreachable, collect_items
@@ -181,6 +182,7 @@ def _run(args: argparse.Namespace, items: list, *, started: bool) -> int:
                 "Euclidean metric"
             )
         else:
+            queued: dict[str, Any] | None
             try:
                 queued = km.retrain()
             except ClientError as exc:

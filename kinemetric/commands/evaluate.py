@@ -527,7 +527,8 @@ def _write_cache(path: str | Path, key: str, arrays: Mapping[str, np.ndarray]) -
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, cache_key=np.array(key), **arrays)
+    payload: dict[str, Any] = {"cache_key": np.array(key), **arrays}
+    np.savez(tmp, **payload)
     tmp.replace(path)
 
 

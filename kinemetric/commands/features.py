@@ -346,7 +346,7 @@ def _write_npz(out: Path, rows, feats, config, errors: dict[int, str], all_rows)
 
     n = len(feats)
     dims = get_descriptor(config.descriptor).n_features
-    arrays = {
+    arrays: dict[str, Any] = {
         "vectors": np.stack([f.vector for f in feats]) if n else np.zeros((0, dims)),
         "descriptor": np.array(config.descriptor_key),
         "vgpd": np.stack([f.vgpd for f in feats]) if n else np.zeros((0, N_GPD_FEATURES)),

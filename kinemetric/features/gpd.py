@@ -301,7 +301,7 @@ def _fill_index(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     np.maximum.accumulate(idx, axis=0, out=idx)
     first = np.argmax(valid, axis=0)  # first valid frame (0 when none)
     idx = np.where(idx < 0, first, idx)
-    return idx, valid.any(axis=0)
+    return idx, np.asarray(valid.any(axis=0))
 
 
 def _heading(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -309,7 +309,8 @@ def _heading(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Returns ``(ax, az)``, each of shape (n_frames,): the x and z components of the unit ``e_x``.
     """
-    result = have = None
+    result: np.ndarray | None = None
+    have: np.ndarray | None = None
     for left, right in ((_LHIP, _RHIP), (_LSHO, _RSHO)):
         d = p[:, left] - p[:, right]  # (n_frames, 3)
         horiz = np.hypot(d[:, 0], d[:, 2])
@@ -317,11 +318,12 @@ def _heading(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ok = (horiz >= _HEADING_MIN_FRACTION * width) & (horiz >= ZERO_LENGTH)
         safe = np.where(ok, horiz, 1.0)
         cand = np.stack([d[:, 0] / safe, d[:, 2] / safe], axis=-1)  # (n_frames, 2)
-        if result is None:
+        if result is None or have is None:
             result, have = cand, ok
         else:
             result = np.where((~have & ok)[:, None], cand, result)
             have = have | ok
+    assert result is not None and have is not None  # the loop ran at least once
     idx, any_valid = _fill_index(have)
     if not any_valid:  # no usable heading anywhere in the clip: keep the world x axis
         return np.ones(p.shape[0]), np.zeros(p.shape[0])

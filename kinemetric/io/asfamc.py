@@ -297,12 +297,12 @@ class _ASFParser:
                 )
             self.root_order = order
         elif key == "axis":
-            order = _axis_order(tokens[1]) if len(tokens) > 1 else None
-            if order is None:
+            axis = _axis_order(tokens[1]) if len(tokens) > 1 else None
+            if axis is None:
                 raise self.fail(
                     f"root axis: expected an order such as XYZ, got {_quoted(tokens)}", lineno
                 )
-            self.root_axis = order
+            self.root_axis = axis
         elif key == "orientation":
             self.root_orientation = self.vector(tokens[1:], "root orientation", lineno)
         elif key == "position":
@@ -769,7 +769,7 @@ def _amc_forward_kinematics(
         c = _orientation_matrix(bone.axis_rad, bone.axis_order)
         cols = {}
         if bone.dofs:
-            bone_values = channels.get(bone.name)
+            bone_values = channels[bone.name]
             cols = {d: bone_values[:, k] for k, d in enumerate(bone.dofs)}
         e = _rotation_from_dofs(cols, bone.axis_order, n_frames, to_rad)
         rot = parent_rot if e is None else parent_rot @ (c @ e @ c.T)

@@ -275,7 +275,7 @@ def _read_npy_member(
             f"NPZ array {key!r} is truncated: {len(raw)} of {need} bytes", path=where
         )
     order = "F" if fortran else "C"
-    return np.frombuffer(raw, dtype=dtype, count=n_items).reshape(shape, order=order).copy()
+    return np.frombuffer(raw, dtype=dtype, count=n_items).reshape(shape, order=order)  # type: ignore[call-overload]  # numpy stubs: order is a Literal.copy()
 
 
 # --------------------------------------------------------------------------------------------
@@ -580,7 +580,7 @@ def _check_shape(shape: tuple[int, ...], where: str) -> None:
 def _topological_order(parents: tuple[int, ...], names: tuple[str, ...], where: str) -> list[int]:
     """Return joint indices with parents first (stable), or raise on a cycle."""
     children: list[list[int]] = [[] for _ in parents]
-    roots = []
+    roots: list[int] = []
     for j, p in enumerate(parents):
         (roots if p < 0 else children[p]).append(j)
     order: list[int] = []

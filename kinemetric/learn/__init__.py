@@ -20,7 +20,9 @@ name                learner
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import MappingProxyType
+from typing import Any
 
 from sklearn.base import BaseEstimator
 
@@ -50,7 +52,7 @@ __all__ = [
     "trace_ratio",
 ]
 
-LEARNERS = MappingProxyType(
+LEARNERS: Mapping[str, tuple[type[BaseEstimator], dict[str, Any]]] = MappingProxyType(
     {
         "euclidean": (EuclideanMetric, {}),
         "b1_relational": (RelationalEuclidean, {}),

@@ -405,7 +405,7 @@ class ClipRepository:
         )
         self.session.execute(stmt)
         existing = self.session.identity_map.get(
-            self.session.identity_key(ClipFeatures, (clip_id,))  # type: ignore[arg-type]
+            self.session.identity_key(ClipFeatures, (clip_id,))
         )
         if existing is not None:
             self.session.expire(existing)
@@ -734,7 +734,7 @@ class ModelRepository:
 
     def next_version(self) -> int:
         """Return the version a new model gets (1 for the first)."""
-        return int(self.session.scalar(select(func.coalesce(func.max(Model.version), 0)))) + 1
+        return int(self.session.scalar(select(func.coalesce(func.max(Model.version), 0))) or 0) + 1
 
     def create(
         self,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Path, Query
 
@@ -14,7 +14,7 @@ from service.services.blobs import collect_blobs
 
 __all__ = ["router"]
 
-_AUTH = {401: {"description": "Missing or wrong admin token."}}
+_AUTH: dict[int | str, dict[str, Any]] = {401: {"description": "Missing or wrong admin token."}}
 
 router = APIRouter(
     prefix="/admin", tags=["admin"], dependencies=[Depends(require_admin)], responses=_AUTH

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from functools import partial
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 from urllib.parse import quote
 
 from fastapi import APIRouter, Query, Request
@@ -20,7 +20,7 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/clips", tags=["clips"])
 
-_NOT_FOUND = {404: {"description": "No such clip."}}
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"description": "No such clip."}}
 
 _UPLOAD_BODY = multipart_body(
     {
@@ -89,7 +89,7 @@ async def upload_clip(request: Request) -> Response:
     uploads, from_zip = await run_in_threadpool(  # sniffing and unzipping are CPU work
         partial(
             clips.prepare_uploads,
-            form.file("file", required=True),  # type: ignore[arg-type]
+            form.file("file", required=True),
             form.file("skeleton"),
             label=form.text("label"),
             name=form.text("name"),

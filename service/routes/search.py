@@ -77,7 +77,7 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
     )
 
     def run() -> SearchOut:
-        upload = clips.prepare_upload(file, skeleton, label=None, name=name)  # type: ignore[arg-type]
+        upload = clips.prepare_upload(file, skeleton, label=None, name=name)
         return search.search_by_upload(
             index, upload, k=k, metric=metric, label=label, max_frames=settings.max_frames
         )

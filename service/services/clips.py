@@ -618,7 +618,7 @@ def list_clips(
                 and (status is None or clip.status == status)
                 and (after_id is None or clip.id > after_id)
             )
-            return ([ClipOut.from_row(clip)] if keep else []), None  # type: ignore[arg-type]
+            return ([ClipOut.from_row(clip)] if keep else []), None
         rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
         items = [ClipOut.from_row(row) for row in rows]
     return items, (encode_cursor(next_after) if next_after is not None else None)

@@ -57,7 +57,7 @@ def list_jobs(
             query = query.where(Job.status == status)
         rows = list(session.scalars(query))
         clip_ids = {j.clip_id for j in rows if j.clip_id is not None}
-        clips: dict[int, str] = {}
+        clips: dict[int | None, str] = {}  # a job without a clip finds None
         if clip_ids:
             for clip_id, public_id in session.execute(
                 select(Clip.id, Clip.public_id).where(Clip.id.in_(clip_ids))

@@ -85,7 +85,7 @@ _NOT_PARAMS = {"progress"}  # learner arguments a client cannot set
 def _known_names() -> set[str]:
     names = set(PARAM_RULES)
     try:  # the learner's own parameter names, when the library provides it
-        from kinemetric.learn import SemiSupervisedTraceRatio  # type: ignore[attr-defined]
+        from kinemetric.learn import SemiSupervisedTraceRatio
     except ImportError:
         return names
     return (names | set(SemiSupervisedTraceRatio().get_params())) - _NOT_PARAMS

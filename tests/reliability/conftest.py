@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from kinemetric import synth
@@ -34,7 +35,7 @@ class Service:
     """An app with its embedded worker off, a client on it, and a worker to run by hand."""
 
     settings: Settings
-    app: object
+    app: FastAPI
     client: TestClient
     worker: Worker
     headers: dict[str, str]

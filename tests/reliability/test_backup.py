@@ -140,7 +140,9 @@ def searches(client: TestClient, clip_ids: list[str]) -> list[dict]:
     return out
 
 
-def build_installation(url: str, data_dir: Path, rows: list[dict[str, str]]) -> tuple[list, dict]:
+def build_installation(
+    url: str, data_dir: Path, rows: list[dict[str, str]]
+) -> tuple[list, list[dict]]:
     """Ingest ``rows`` and train two models (the first active); return the clip ids, searches."""
     upgrade(url)
     settings = settings_for(url, data_dir)
@@ -308,7 +310,9 @@ def test_restore_detects_a_member_whose_hash_differs_from_the_manifest(
     with tarfile.open(archive) as src, tarfile.open(tampered, "w:gz") as dst:
         changed = None
         for member in src:
-            content = src.extractfile(member).read()
+            fh = src.extractfile(member)
+            assert fh is not None, member.name
+            content = fh.read()
             if changed is None and member.name.startswith("data/blobs/"):
                 content = content.replace(b"Frame Time", b"Frame time", 1)  # same size, other hash
                 changed = member.name
@@ -482,7 +486,9 @@ def test_restore_queues_again_a_clip_the_archive_left_without_its_ingest_job(
 def _rewrite(archive: Path, out: Path, edit_manifest=None, extra: dict[str, bytes] | None = None):
     with tarfile.open(archive) as src, tarfile.open(out, "w:gz") as dst:
         for member in src:
-            content = src.extractfile(member).read()
+            fh = src.extractfile(member)
+            assert fh is not None, member.name
+            content = fh.read()
             if member.name == MANIFEST_NAME and edit_manifest is not None:
                 doc = json.loads(content)
                 edit_manifest(doc)

@@ -78,7 +78,7 @@ def fuzzed_app(database, tmp_path_factory):
         yield app
 
 
-def _operations() -> list[tuple[str, str]]:
+def _operations() -> list[tuple[str, str, GenerationMode]]:
     """``(method, path)`` of every operation, read from an app built on a throwaway folder."""
     with tempfile.TemporaryDirectory() as tmp:
         settings_ = Settings(

@@ -58,7 +58,10 @@ def open_service(tmp_path):
 # ------------------------------------------------------------------------------- credentials
 
 
-ADMIN_CALLS = [("POST", "/v1/admin/retrain", {}), ("POST", "/v1/admin/models/1/activate", None)]
+ADMIN_CALLS: list[tuple[str, str, dict | None]] = [
+    ("POST", "/v1/admin/retrain", {}),
+    ("POST", "/v1/admin/models/1/activate", None),
+]
 
 
 @pytest.mark.parametrize(("method", "path", "body"), ADMIN_CALLS)
@@ -366,7 +369,9 @@ ALLOWED_DYNAMIC_SQL = {
 }
 
 
-def _dynamic_sql_calls(root: Path, folders=("service", "worker")) -> list[tuple[str, int, str]]:
+def _dynamic_sql_calls(
+    root: Path, folders=("service", "worker")
+) -> list[tuple[str, int, str | None]]:
     """``(file, line, source)`` of SQL sinks whose first argument is built from strings."""
     found = []
     for folder in folders:

@@ -94,6 +94,7 @@ def make_ready(app, clip_id: str, vgpd: np.ndarray, sketch: np.ndarray | None = 
     with app.state.session_factory() as session, session.begin():
         repo = ClipRepository(session)
         clip = repo.get_by_public_id(clip_id)
+        assert clip is not None, clip_id
         now = utcnow()
         repo.upsert_features(
             clip.id,

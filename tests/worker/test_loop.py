@@ -15,7 +15,9 @@ from worker.loop import Worker
 
 def _row(session_factory, public_id) -> Job:
     with session_factory() as s:
-        return JobRepository(s).get_by_public_id(public_id)
+        row = JobRepository(s).get_by_public_id(public_id)
+        assert row is not None
+        return row
 
 
 def _worker(settings, session_factory, clock, worker_id="w1", **handlers):

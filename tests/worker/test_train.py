@@ -79,7 +79,9 @@ def _work(settings, session_factory, handler=FAST, stop=None):
 
 def _model(session_factory, version) -> Model:
     with session_factory() as s:
-        return ModelRepository(s).get(version)
+        row = ModelRepository(s).get(version)
+        assert row is not None
+        return row
 
 
 def _job(session_factory, public_id) -> Job:

@@ -81,7 +81,8 @@ def reference_gpd(p: np.ndarray) -> np.ndarray:
     last = usable[0] if usable else np.array([1.0, 0.0, 0.0])
     rows = []
     for t in range(n_frames):
-        last = heading[t] if heading[t] is not None else last
+        h = heading[t]
+        last = h if h is not None else last
         ex, ey = last, np.array([0.0, 1.0, 0.0])
         R = np.stack([ex, ey, np.cross(ex, ey)])
         o = np.array([p[t, 0, 0], 0.0, p[t, 0, 2]])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -21,10 +23,13 @@ def reference_amc(asf_text: str, amc_text: str) -> dict[str, np.ndarray]:
     Independent of the reader: its own tokenising, extrinsic scipy Euler angles for ``axis XYZ``
     and dofs, recursion over the hierarchy. Only what the test files use (XYZ orders, degrees).
     """
-    bones, parents, children = {}, {}, {}
+    bones: dict[str, dict[str, Any]] = {}
+    parents: dict[str, str] = {}
+    children: dict[str, list[str]] = {}
     lines = asf_text.replace("\r", "").split("\n")
     length_unit = 1.0
-    section, current = None, None
+    section: str | None = None
+    current: dict[str, Any] = {}
     for line in lines:
         tok = line.split()
         if not tok:

@@ -32,7 +32,10 @@ def reference_fk(text: str) -> tuple[list[str], np.ndarray]:
     the listed order (scipy's upper-case sequence). End Sites are skipped. Units as in the file.
     """
     tokens = text.split()
-    names, parents, offsets, channels = [], [], [], []
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[np.ndarray | None] = []
+    channels: list[list[str]] = []
     stack: list[int] = []
     i = 1
     while tokens[i] != "MOTION":

@@ -6,11 +6,13 @@ declared through sklearn's ``expected_failed_checks``; ``xfail_strict`` would tu
 passing expected failure into an error if one were ever added.
 """
 
+from typing import Any
+
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
 from kinemetric.learn import LEARNERS, make_learner
 
-SMALL = {
+SMALL: dict[str, dict[str, Any]] = {
     "b1_relational": {"blocks": ((0, 1), (1, 2))},
     "vjrd_afs": {"block": (0, 2)},
     "nca": {"max_iter": 10},

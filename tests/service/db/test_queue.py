@@ -20,7 +20,9 @@ def queue(session_factory, clock):
 
 def _job(session_factory, public_id) -> Job:
     with session_factory() as s:
-        return JobRepository(s).get_by_public_id(public_id)
+        row = JobRepository(s).get_by_public_id(public_id)
+        assert row is not None
+        return row
 
 
 def test_claim_takes_due_jobs_in_run_after_then_id_order(queue, clock):
