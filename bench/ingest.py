@@ -29,7 +29,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from bench.load import free_port
+from tests.harness import free_port, wait_healthy
 
 REPO = Path(__file__).resolve().parents[1]
 DEV_MANIFEST = REPO.parent / "shared" / "data" / "mocap-dev" / "manifest.csv"
@@ -90,16 +90,7 @@ def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[
         procs = [server]
         base = f"http://127.0.0.1:{port}"
         try:
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("kinemetric serve did not start")
-                time.sleep(0.2)
+            wait_healthy(base, server, timeout_s=120)
             for w in range(workers):
                 procs.append(
                     subprocess.Popen(

@@ -32,13 +32,9 @@ import json
 import os
 import platform
 import random
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -49,188 +45,17 @@ from typing import Any
 import httpx
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-ADMIN_TOKEN = "bench-load-admin-token-0123456789abcdef"
-PG_ADMIN_URL = os.environ.get(
-    "KINEMETRIC_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+from tests.harness import (
+    ADMIN_TOKEN,
+    PG_ADMIN_URL,
+    Deployment,
+    PostgresDatabase,
+    synthetic_clip,
+    upload,
 )
+
 #: Slack allowed between a model's activation time (taken before its commit) and the answers.
 ACTIVATION_SLACK_S = 2.0
-
-
-def free_port() -> int:
-    """Return a TCP port free on 127.0.0.1 now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class Process:
-    """A child process of a deployment, its log and how to end it."""
-
-    name: str
-    popen: subprocess.Popen
-    log_path: Path
-
-    @property
-    def alive(self) -> bool:
-        """Whether it still runs."""
-        return self.popen.poll() is None
-
-    def kill(self) -> None:
-        """SIGKILL it (no cleanup of any kind) and reap it."""
-        if self.alive:
-            self.popen.kill()
-        self.popen.wait(timeout=30)
-
-    def stop(self, timeout_s: float = 30.0) -> int | None:
-        """Ask it to stop (SIGTERM), SIGKILL after ``timeout_s``; return its exit code."""
-        if self.alive:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(timeout=30)
-        return self.popen.returncode
-
-    def log(self) -> str:
-        """Return what it wrote so far."""
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-
-class Deployment:
-    """An installation run as real processes: API server(s) and workers on one database.
-
-    Parameters
-    ----------
-    workdir : Path
-        Folder of the data dir (``data/``) and the process logs.
-    database_url : str
-        The database (migrated by :meth:`migrate`).
-    lease_s, poll_s : float
-        ``KINEMETRIC_WORKER_LEASE_S`` and ``KINEMETRIC_WORKER_POLL_S`` of every process.
-    embedded_worker : bool
-        Whether the API runs its own worker thread.
-    env : mapping, optional
-        More environment variables.
-    """
-
-    def __init__(
-        self,
-        workdir: Path,
-        database_url: str,
-        *,
-        lease_s: float = 60.0,
-        poll_s: float = 0.1,
-        embedded_worker: bool = False,
-        env: dict[str, str] | None = None,
-    ) -> None:
-        self.workdir = Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        self.database_url = database_url
-        self.data_dir = self.workdir / "data"
-        self.env = os.environ | {
-            "DATABASE_URL": database_url,
-            "KINEMETRIC_DATA_DIR": str(self.data_dir),
-            "KINEMETRIC_ADMIN_TOKEN": ADMIN_TOKEN,
-            "KINEMETRIC_WORKER_LEASE_S": str(lease_s),
-            "KINEMETRIC_WORKER_POLL_S": str(poll_s),
-            "KINEMETRIC_JOB_BACKOFF_S": "0.5",
-            "KINEMETRIC_EMBEDDED_WORKER": "1" if embedded_worker else "0",
-            "OPENBLAS_NUM_THREADS": "1",
-            "OMP_NUM_THREADS": "1",
-            "PYTHONUNBUFFERED": "1",
-        }
-        self.env.update(env or {})
-        self.processes: list[Process] = []
-        self.base_url: str | None = None
-        self._count = 0
-
-    def migrate(self) -> None:
-        """Upgrade the database to the newest migration."""
-        from service.db.migrate import upgrade
-
-        upgrade(self.database_url)
-
-    def _spawn(self, name: str, argv: Sequence[str]) -> Process:
-        self._count += 1
-        log_path = self.workdir / f"{self._count:02d}-{name}.log"
-        with log_path.open("w") as log:
-            popen = subprocess.Popen(
-                list(argv), env=self.env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT
-            )
-        proc = Process(name, popen, log_path)
-        self.processes.append(proc)
-        return proc
-
-    def start_api(self, *, command: str = "uvicorn", port: int | None = None) -> Process:
-        """Start the API (``uvicorn service.app:app`` or ``kinemetric serve``) and wait for it.
-
-        The port of the previous API is reused by default, so clients keep their base URL.
-        """
-        if port is None:
-            port = int(self.base_url.rsplit(":", 1)[1]) if self.base_url else free_port()
-        if command == "uvicorn":
-            argv = [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1"]
-            argv += ["--port", str(port), "--log-level", "warning", "--no-access-log"]
-        elif command == "serve":
-            argv = [sys.executable, "-m", "kinemetric.cli", "serve", "--port", str(port)]
-            argv += ["--log-level", "warning"]
-        else:
-            raise ValueError(f"command={command!r}: use 'uvicorn' or 'serve'")
-        proc = self._spawn(f"api-{command}", argv)
-        self.base_url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{self.base_url}/readyz", timeout=2).status_code == 200:
-                    return proc
-            except httpx.TransportError:
-                pass
-            if not proc.alive:
-                raise RuntimeError(f"the API exited at start:\n{proc.log()[-3000:]}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the API did not become ready:\n{proc.log()[-3000:]}")
-            time.sleep(0.1)
-
-    def start_worker(self, worker_id: str | None = None) -> Process:
-        """Start one ``python -m worker`` process."""
-        argv = [sys.executable, "-m", "worker"]
-        if worker_id:
-            argv += ["--worker-id", worker_id]
-        return self._spawn(f"worker-{worker_id or self._count}", argv)
-
-    def close(self) -> None:
-        """Stop every process still running (SIGTERM, then SIGKILL)."""
-        for proc in reversed(self.processes):
-            proc.stop(timeout_s=20)
-
-    def __enter__(self) -> Deployment:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def synthetic_clip(index: int, *, label_every: int = 2) -> tuple[str, bytes, str | None]:
-    """Return ``(name, BVH bytes, label or None)`` of distinct clip number ``index``."""
-    from kinemetric.synth import MOTION_KINDS, generate
-
-    kind = MOTION_KINDS[index % len(MOTION_KINDS)]
-    motion = generate(kind, seed=10_000 + index, noise=0.02, style=0.3)
-    label = kind if label_every and index % label_every == 0 else None
-    return f"{kind}_{index:05d}.bvh", motion.to_bvh().encode(), label
-
-
-def upload(client: httpx.Client, name: str, data: bytes, label: str | None) -> httpx.Response:
-    """POST one clip."""
-    return client.post(
-        "/v1/clips",
-        files={"file": (name, data, "application/octet-stream")},
-        data={"label": label} if label else {},
-    )
 
 
 def wait_settled(
@@ -600,38 +425,6 @@ def _version_violations(
     return problems[:20]
 
 
-class PostgresDatabase:
-    """A fresh Postgres database for one run, dropped on exit."""
-
-    def __init__(self, admin_url: str = PG_ADMIN_URL) -> None:
-        import sqlalchemy as sa
-
-        self.name = f"kinemetric_load_{uuid.uuid4().hex[:12]}"
-        self._admin = sa.create_engine(admin_url, isolation_level="AUTOCOMMIT")
-        self.url = sa.engine.make_url(admin_url).set(database=self.name).render_as_string(False)
-
-    def __enter__(self) -> str:
-        import sqlalchemy as sa
-
-        with self._admin.connect() as conn:
-            conn.execute(sa.text(f'CREATE DATABASE "{self.name}"'))
-        return self.url
-
-    def __exit__(self, *exc: object) -> None:
-        import sqlalchemy as sa
-
-        with self._admin.connect() as conn:
-            conn.execute(
-                sa.text(
-                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                    "WHERE datname = :n AND pid <> pg_backend_pid()"
-                ),
-                {"n": self.name},
-            )
-            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{self.name}"'))
-        self._admin.dispose()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the load test and print its report as JSON; exit 1 when an invariant failed."""
     import tempfile
@@ -665,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             url = f"sqlite:///{Path(tmp) / 'k.db'}"
             report = _run(Path(tmp), url, config)
         else:
-            with PostgresDatabase(args.pg_admin_url) as url:
+            with PostgresDatabase(args.pg_admin_url, prefix="kinemetric_load") as url:
                 report = _run(Path(tmp), url, config)
     doc = asdict(report) | {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, "

@@ -200,7 +200,7 @@ def _search_on_a_server(
 ) -> dict[str, object]:
     import httpx
 
-    from bench.load import free_port
+    from tests.harness import free_port, wait_healthy
 
     port = free_port()
     server = subprocess.Popen(
@@ -213,16 +213,11 @@ def _search_on_a_server(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the API server did not start:\n{server.communicate()[1]}")
-            time.sleep(0.2)
+        try:
+            wait_healthy(url, server, timeout_s=60)
+        except RuntimeError as exc:
+            server.kill()  # a server that hangs at start would block communicate()
+            raise RuntimeError(f"{exc}\n{server.communicate()[1]}") from None
         base_mb = _peak_rss_mb(server.pid)
         started = time.perf_counter()
         r = httpx.post(

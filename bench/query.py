@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.load import free_port
+from tests.harness import free_port, wait_healthy
 
 REPO = Path(__file__).resolve().parents[1]
 DIM = 50
@@ -169,16 +169,7 @@ def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> di
         proc = subprocess.Popen(cmd, cwd=REPO)
         base = f"http://127.0.0.1:{port}"
         try:
-            deadline = time.monotonic() + 300
-            while True:
-                try:
-                    if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("the benchmark server did not start")
-                time.sleep(0.2)
+            wait_healthy(base, proc, timeout_s=300)
             ids, _, _ = synthetic_vectors(n)
             rng = np.random.default_rng(3)
             picks = [ids[i] for i in rng.integers(0, n, size=n_requests)]

@@ -8,31 +8,12 @@ runs them.
 from __future__ import annotations
 
 import csv
-import os
-import uuid
+from collections.abc import Iterator
 from pathlib import Path
-from typing import NoReturn
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
-MOCAP_DEV = SHARED / "data" / "mocap-dev"
-PG_ADMIN_URL = os.environ.get(
-    "KINEMETRIC_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
-
-
-def in_ci() -> bool:
-    """Whether the suite runs under CI, where missing data or services are failures."""
-    return os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
-
-
-def skip_or_fail(reason: str) -> NoReturn:
-    """Skip with ``reason``, or fail under CI."""
-    if in_ci():
-        pytest.fail(f"CI=true and {reason}", pytrace=False)
-    pytest.skip(reason)
+from tests.harness import MOCAP_DEV, PG_ADMIN_URL, PostgresDatabase, skip_or_fail
 
 
 @pytest.fixture(scope="session")
@@ -78,28 +59,10 @@ def postgres_server() -> str:
 
 
 @pytest.fixture
-def postgres_url(postgres_server: str):
+def postgres_url(postgres_server: str) -> Iterator[str]:
     """A fresh, empty Postgres database for one test, dropped afterwards."""
-    import sqlalchemy as sa
-
-    name = f"kinemetric_test_{uuid.uuid4().hex[:12]}"
-    admin = sa.create_engine(postgres_server, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    url = sa.engine.make_url(postgres_server).set(database=name)
-    try:
-        yield url.render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(
-                sa.text(
-                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                    "WHERE datname = :n AND pid <> pg_backend_pid()"
-                ),
-                {"n": name},
-            )
-            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}"'))
-        admin.dispose()
+    with PostgresDatabase(postgres_server) as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

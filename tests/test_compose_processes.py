@@ -19,10 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from bench.load import free_port
 from kinemetric.client import Client, ServerUnreachable
 from kinemetric.synth import generate
-from tests.conftest import REPO
+from tests.harness import REPO, free_port
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
 

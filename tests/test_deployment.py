@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from tests.conftest import REPO, skip_or_fail
+from tests.harness import REPO, skip_or_fail
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,9 @@ import sys
 
 import pytest
 
-from bench.load import free_port
 from kinemetric.commands.demo import write_library
 from kinemetric.synth import MOTION_KINDS
-from tests.conftest import REPO
+from tests.harness import REPO, free_port
 
 
 def test_write_library_lists_labeled_and_unlabeled_clips(tmp_path):

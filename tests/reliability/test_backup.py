@@ -26,13 +26,12 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from bench.load import PostgresDatabase, synthetic_clip, upload
 from service.app import create_app
 from service.backup import MANIFEST_NAME, read_manifest
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.settings import Settings
-from tests.conftest import PG_ADMIN_URL
+from tests.harness import PG_ADMIN_URL, PostgresDatabase, synthetic_clip, upload
 from worker.loop import Worker
 
 pytestmark = pytest.mark.slow

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.conftest import MAX_UPLOAD, Service
 from tests.reliability.corpus import (
     BOUNDARY,
     BadUpload,
@@ -20,6 +19,7 @@ from tests.reliability.corpus import (
     build_corpus,
     multipart,
 )
+from tests.reliability.helpers import MAX_UPLOAD, Service
 
 pytestmark = pytest.mark.timeout(120)
 

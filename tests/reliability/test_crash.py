@@ -28,9 +28,9 @@ import httpx
 import pytest
 import sqlalchemy as sa
 
-from bench.load import ADMIN_TOKEN, Deployment, synthetic_clip, upload
 from service.db.engine import make_engine
 from service.modelstore import ModelStore
+from tests.harness import ADMIN_TOKEN, Deployment, synthetic_clip, upload
 
 LEASE_S = 3.0
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}

@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from tests.reliability.test_crash import ADMIN, rows, scan_blobs, upload_small, wait_for
-from tests.service.test_api_clips import ASF, amc_bytes
+from tests.service.helpers import ASF, amc_bytes
 
 pytestmark = pytest.mark.slow
 

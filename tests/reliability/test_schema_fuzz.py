@@ -28,8 +28,9 @@ from schemathesis.specs.openapi.checks import (
 
 from service.app import create_app
 from service.settings import Settings
-from tests.reliability.conftest import ADMIN_TOKEN, API_KEY, _postgres_database, make_settings
-from tests.service.conftest import bvh_bytes, make_ready
+from tests.harness import PostgresDatabase
+from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, make_settings
+from tests.service.helpers import bvh_bytes, make_ready
 
 MAX_EXAMPLES = 40
 CHECKS = [
@@ -54,7 +55,10 @@ def database(request, tmp_path_factory):
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path_factory.mktemp('schema-sqlite') / 'kinemetric.db'}"
         return
-    yield from _postgres_database(request.getfixturevalue("postgres_server"))
+    with PostgresDatabase(
+        request.getfixturevalue("postgres_server"), prefix="kinemetric_rel"
+    ) as url:
+        yield url
 
 
 @pytest.fixture(scope="module")

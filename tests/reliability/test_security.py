@@ -24,12 +24,12 @@ import httpx
 import numpy as np
 import pytest
 
-from bench.load import free_port
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
-from tests.reliability.conftest import ADMIN_TOKEN, API_KEY, running_service
+from tests.harness import free_port, stop_process, wait_healthy
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
-from tests.service.conftest import make_ready
+from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
+from tests.service.helpers import make_ready
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -191,28 +191,15 @@ def server(tmp_path_factory):
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=0.5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None:
-                break
-            time.sleep(0.1)
-        if proc.poll() is not None:
+        try:
+            wait_healthy(base, proc, timeout_s=60)
+        except RuntimeError as exc:
             log.seek(0)
-            pytest.fail(f"server exited: {log.read()}")
+            pytest.fail(f"{exc}\n{log.read()}")
         token = (tmp / "data" / "admin_token").read_text().strip()
         yield base, tmp, token, port
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
         log.close()
 
 

@@ -8,47 +8,7 @@ import numpy as np
 import pytest
 
 from service.db.models import Job
-from tests.service.conftest import bvh_bytes, make_ready, make_zip, upload
-
-ASF = b"""# tiny skeleton
-:version 1.10
-:name tiny
-:units
-  mass 1.0
-  length 0.45
-  angle deg
-:root
-  order TX TY TZ RX RY RZ
-  axis XYZ
-  position 0 0 0
-  orientation 0 0 0
-:bonedata
-  begin
-    id 1
-    name lfemur
-    direction 0 -1 0
-    length 7
-    axis 0 0 0 XYZ
-    dof rx ry rz
-  end
-:hierarchy
-  begin
-    root lfemur
-  end
-"""
-AMC = b""":FULLY-SPECIFIED
-:DEGREES
-1
-root 0 0 0 0 0 0
-lfemur 0 0 0
-2
-root 0 0 0 0 0 0
-lfemur 10 0 0
-"""
-
-
-def amc_bytes(tag: int) -> bytes:
-    return AMC.replace(b"lfemur 10", f"lfemur {10 + tag}".encode())
+from tests.service.helpers import AMC, ASF, amc_bytes, bvh_bytes, make_ready, make_zip, upload
 
 
 def test_upload_returns_202_with_location_and_queues_an_ingest_job(client, app):

@@ -8,7 +8,7 @@ import pytest
 from service.db.models import Clip, Job
 from service.db.queue import JobQueue
 from service.db.repositories import ModelRepository
-from tests.service.conftest import bvh_bytes, make_ready, upload
+from tests.service.helpers import bvh_bytes, make_ready, upload
 
 
 def _labeled(client, app):

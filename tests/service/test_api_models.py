@@ -7,7 +7,7 @@ import pytest
 
 from service.db.base import utcnow
 from service.db.repositories import ModelRepository
-from tests.service.conftest import bvh_bytes, install_model, make_ready, upload
+from tests.service.helpers import bvh_bytes, install_model, make_ready, upload
 
 
 def _labeled(client, app, labels):

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from tests.service.conftest import ADMIN_TOKEN, bvh_bytes, upload
+from tests.service.helpers import ADMIN_TOKEN, bvh_bytes, upload
 
 
 def test_healthz(client):

@@ -20,8 +20,7 @@ from service.app import create_app
 from service.db.models import Clip, Job
 from service.db.repositories import DELETED_DURING_INGEST
 from service.inputs import ECHO_CHARS
-from tests.service.conftest import ADMIN_TOKEN, bvh_bytes, make_zip, upload
-from tests.service.test_api_clips import ASF, amc_bytes
+from tests.service.helpers import ADMIN_TOKEN, ASF, amc_bytes, bvh_bytes, make_zip, upload
 from worker.jobs.ingest import HANDLER as INGEST
 from worker.loop import Worker
 

@@ -9,7 +9,7 @@ import numpy as np
 from kinemetric.synth import generate
 from service.db.base import utcnow
 from service.db.repositories import CatalogRepository, ModelRepository
-from tests.service.conftest import TINY_BVH, bvh_bytes, install_model, upload
+from tests.service.helpers import TINY_BVH, bvh_bytes, install_model, upload
 
 
 def _distances(vectors, q):

@@ -7,7 +7,7 @@ import os
 from kinemetric.cli import main
 from service.blobstore import BlobStore
 from service.services.clips import ClipUpload, store_upload
-from tests.service.conftest import bvh_bytes
+from tests.service.helpers import bvh_bytes
 
 
 def test_gc_removes_orphan_blobs_older_than_the_grace_and_keeps_referenced_ones(

@@ -14,7 +14,7 @@ from kinemetric.cli import build_parser, main
 from kinemetric.client import Client
 from kinemetric.synth import generate
 from service.cli import main_import
-from tests.service.conftest import ADMIN_TOKEN
+from tests.service.helpers import ADMIN_TOKEN
 from worker.loop import Worker
 
 

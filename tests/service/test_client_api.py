@@ -7,7 +7,7 @@ from fastapi.testclient import TestClient
 
 from kinemetric.client import Client, ClientError
 from kinemetric.synth import generate
-from tests.service.conftest import ADMIN_TOKEN
+from tests.service.helpers import ADMIN_TOKEN
 from worker.loop import Worker
 
 KINDS = ("walk", "squat", "wave", "jump")

@@ -14,7 +14,7 @@ from kinemetric import synth
 from service.db.models import Job
 from service.db.repositories import ClipRepository
 from service.settings import Settings
-from tests.service.conftest import ADMIN_TOKEN
+from tests.service.helpers import ADMIN_TOKEN
 from worker.jobs import ingest
 from worker.loop import Worker
 

@@ -159,8 +159,7 @@ def test_no_model_scale_is_kept_while_the_library_grows_a_little(
     # Refitting on every newly ready clip made each search during a bulk import pay a whole
     # sketch merge; the scale is refitted only once the ready set has grown by 25 %.
     from service import index as index_module
-
-    from .conftest import bvh_bytes, make_ready, upload
+    from tests.service.helpers import bvh_bytes, make_ready, upload
 
     fits = []
     real_fit = index_module._fit_scale_on_ready

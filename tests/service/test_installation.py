@@ -13,7 +13,7 @@ from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.installation import INSTALLATION_FILE, InstallationMismatch
 from service.settings import Settings
-from tests.service.conftest import ADMIN_TOKEN, bvh_bytes, upload
+from tests.service.helpers import ADMIN_TOKEN, bvh_bytes, upload
 
 
 def _settings(url, data_dir, **extra) -> Settings:

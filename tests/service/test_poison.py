@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from service.db.repositories import CatalogRepository
-from tests.service.conftest import N_FEATURES, bvh_bytes, install_model, make_ready, upload
+from tests.service.helpers import N_FEATURES, bvh_bytes, install_model, make_ready, upload
 from tests.service.poison import dev_bvh, poison_bvh, synth_bvh
 from worker.jobs import ingest
 from worker.loop import Worker

@@ -11,15 +11,14 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
-from bench.load import free_port
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
+from tests.harness import free_port, stop_process, wait_healthy
 
 ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
@@ -42,29 +41,14 @@ def server(tmp_path_factory):
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(200):
-            try:
-                if httpx.get(f"{base}/healthz", timeout=0.5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None:
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail("server did not start")
-        if proc.poll() is not None:
+        try:
+            wait_healthy(base, proc, timeout_s=60)
+        except RuntimeError as exc:
             log.seek(0)
-            pytest.fail(f"server exited: {log.read()}")
+            pytest.fail(f"{exc}\n{log.read()}")
         yield base, proc, tmp
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
         log.close()
 
 

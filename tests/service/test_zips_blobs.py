@@ -18,8 +18,7 @@ from service.db.queue import begin_write
 from service.db.repositories import ClipRepository
 from service.services import clips as clip_service
 from service.services.blobs import collect_blobs, lock_blobs
-from tests.service.conftest import bvh_bytes, make_zip, upload
-from tests.service.test_api_clips import ASF, amc_bytes
+from tests.service.helpers import ASF, amc_bytes, bvh_bytes, make_zip, upload
 
 ASF2 = ASF.replace(b"length 7", b"length 9")  # another skeleton, same shape
 

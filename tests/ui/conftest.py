@@ -26,8 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from bench.load import free_port
-from tests.conftest import REPO, skip_or_fail
+from tests.harness import REPO, free_port, skip_or_fail, stop_process, wait_healthy
 
 CHROMIUM = Path(os.environ.get("KINEMETRIC_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -115,26 +114,13 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
         )
     server = Server(f"http://127.0.0.1:{port}", token, log, root, process)
     try:
-        deadline = time.monotonic() + SERVER_START_S
-        while True:
-            if process.poll() is not None:
-                pytest.fail(f"the server exited with {process.returncode}:\n{server.log_tail()}")
-            with contextlib.suppress(httpx.HTTPError):
-                if httpx.get(f"{server.url}/healthz", timeout=2.0).status_code == 200:
-                    break
-            if time.monotonic() > deadline:
-                pytest.fail(
-                    f"the server did not answer in {SERVER_START_S} s:\n{server.log_tail()}"
-                )
-            time.sleep(0.2)
+        try:
+            wait_healthy(server.url, process, timeout_s=SERVER_START_S, log=server.log_tail)
+        except RuntimeError as exc:
+            pytest.fail(str(exc))
         yield server
     finally:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=5)
+        stop_process(process)
 
 
 @pytest.fixture(scope="session")

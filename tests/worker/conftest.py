@@ -7,7 +7,7 @@ import pytest
 from service.db.engine import make_engine, make_session_factory
 from service.db.migrate import upgrade
 from service.settings import Settings
-from tests.service.db.conftest import FrozenClock
+from tests.harness import FrozenClock
 
 
 @pytest.fixture

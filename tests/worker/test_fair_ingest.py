@@ -17,8 +17,7 @@ from service.blobstore import BlobStore
 from service.db.models import Job
 from service.db.queue import JobQueue
 from service.services.clips import ClipUpload, store_upload, store_uploads
-from tests.service.conftest import bvh_bytes
-from tests.service.test_api_clips import ASF, amc_bytes
+from tests.service.helpers import ASF, amc_bytes, bvh_bytes
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
 

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime, timedelta
-
 import pytest
 
 from service.db.engine import make_engine, make_session_factory
 from service.db.migrate import upgrade
+from tests.harness import FrozenClock
 
 
 @pytest.fixture
@@ -29,20 +28,6 @@ def engine(migrated_url: str):
 def session_factory(engine):
     """The service's session factory on the migrated database."""
     return make_session_factory(engine)
-
-
-class FrozenClock:
-    """A clock that moves only when told to (``advance``)."""
-
-    def __init__(self, start: datetime | None = None) -> None:
-        self.now = start or datetime(2026, 12, 13, 21, 0, tzinfo=UTC)
-
-    def __call__(self) -> datetime:
-        return self.now
-
-    def advance(self, seconds: float) -> datetime:
-        self.now += timedelta(seconds=seconds)
-        return self.now
 
 
 @pytest.fixture
