@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install serve demo test lint fmt bench clean
+.PHONY: install serve demo test test-fast lint fmt bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,16 +24,22 @@ serve: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/kinemetric demo --url http://$(HOST):$(PORT)
 
-test: $(STAMP)
-	$(BIN)/ruff check .
-	$(BIN)/ruff format --check .
-	$(BIN)/lint-imports
+test: lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# the edit-test loop: no browser, no Postgres, no server processes, nothing slow (markers set in
+# tests/conftest.py from what each test uses); PYTEST_ARGS narrows it, e.g. PYTEST_ARGS=tests/kinemetric
+FAST_MARKERS := not (browser or postgres or server or slow)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "$(FAST_MARKERS)" $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "test-fast: no test selected by -m '$(FAST_MARKERS)' $(PYTEST_ARGS)" >&2; exit 1; fi; \
+	exit $$rc
 
 lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
+	$(BIN)/mypy
 
 fmt: $(STAMP)
 	$(BIN)/ruff format .

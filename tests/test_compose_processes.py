@@ -23,7 +23,7 @@ from kinemetric.client import Client, ServerUnreachable
 from kinemetric.synth import generate
 from tests.harness import REPO, free_port
 
-pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.postgres, pytest.mark.server, pytest.mark.slow, pytest.mark.timeout(900)]
 
 ADMIN = "compose-test-admin-token-0123456789"
 KINDS = ("walk", "squat", "wave", "jump")

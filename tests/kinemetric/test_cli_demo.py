@@ -28,6 +28,7 @@ def test_write_library_lists_labeled_and_unlabeled_clips(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.server  # the demo starts an API server
 @pytest.mark.timeout(600)
 def test_demo_starts_a_server_imports_trains_and_searches(tmp_path):
     port = free_port()

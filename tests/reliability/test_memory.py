@@ -13,6 +13,9 @@ import pytest
 
 from bench.memory import CASES, LIMIT_MB, measure
 
+# every case runs in a child process; the search cases start an API server there
+pytestmark = pytest.mark.server
+
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("case", list(CASES))
