@@ -26,7 +26,7 @@ import pytest
 
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
-from tests.harness import free_port, stop_process, wait_healthy
+from tests.harness import free_port, stop_process, wait_for, wait_healthy
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
 from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
 from tests.service.helpers import make_ready
@@ -270,8 +270,10 @@ def test_tokens_never_reach_the_server_log(server):
         httpx.post(f"{base}/v1/clips", files={"file": ("x.bvh", b"\x00junk")}, headers=admin),
     ]
     assert [c.status_code for c in calls] == [422, 401, 404, 200, 401, 415]
-    time.sleep(0.3)  # let the access log flush
-    text = (tmp / "server.log").read_text()
+    access_line = '"POST /v1/admin/retrain HTTP/1.1" 422'
+    log = tmp / "server.log"
+    wait_for(lambda: access_line in log.read_text(), timeout_s=10, what="the access log line")
+    text = log.read_text()
     assert '"POST /v1/admin/retrain HTTP/1.1" 422' in text  # the access log is there
     assert token not in text and API_KEY not in text
     assert "admin_token" in text  # the generated token's path is logged, not its value

@@ -17,6 +17,7 @@ from service.blobstore import BlobStore
 from service.db.models import Job
 from service.db.queue import JobQueue
 from service.services.clips import ClipUpload, store_upload, store_uploads
+from tests.harness import wait_for
 from tests.service.helpers import ASF, amc_bytes, bvh_bytes
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
@@ -156,10 +157,13 @@ def test_workers_never_claim_a_job_twice_across_batches(settings, session_factor
     threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 60
-    while sum(runs.values()) < 90 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.2)  # a double claim would show up as a second run
+
+    def all_done():
+        with session_factory() as s:
+            return s.scalar(sa.select(sa.func.count()).where(Job.status == "done")) == 90
+
+    # once every job is done none can be claimed again: a double claim shows as a second run
+    wait_for(all_done, timeout_s=60, interval_s=0.05, what="90 ingest jobs done")
     stop.set()
     for t in threads:
         t.join(timeout=30)

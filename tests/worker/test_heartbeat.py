@@ -33,7 +33,8 @@ def test_beats_until_the_lease_is_lost():
     queue = FakeQueue([True, True, False, True])
     with Heartbeat(queue, JOB, every_s=0.01) as beat:
         assert beat.lost.wait(5)
-        time.sleep(0.05)
+        beat._thread.join(5)  # the beat ends by itself once the lease is lost
+        assert not beat._thread.is_alive()
     assert queue.calls == 3  # no beat after the loss
     assert beat.beats == 3
 

@@ -2,13 +2,13 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 
 import sqlalchemy as sa
 
 from service.db.models import Clip, Job
 from service.db.queue import JobQueue
 from service.db.repositories import JobRepository
+from tests.harness import wait_for
 from worker.jobs import FatalJobError, FunctionHandler, JobInterrupted, RetryLater
 from worker.loop import Worker
 
@@ -203,10 +203,12 @@ def test_heartbeat_keeps_a_long_job_leased(settings, session_factory):
     )
     leases = []
 
-    def handle(ctx):
-        for _ in range(5):
-            time.sleep(0.15)
-            leases.append(_row(session_factory, public_id).lease_until)
+    def renewed_three_times():
+        leases.append(_row(session_factory, public_id).lease_until)
+        return len(set(leases)) >= 3
+
+    def handle(ctx):  # a job that runs until its lease was renewed three times
+        wait_for(renewed_three_times, timeout_s=30, interval_s=0.05, what="3 lease renewals")
 
     worker = Worker(settings, session_factory, "w1", handlers={"ingest": FunctionHandler(handle)})
     worker.run_once()
