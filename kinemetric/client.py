@@ -267,11 +267,8 @@ def collect_items(
 
 
 def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
     with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+        return hashlib.file_digest(fh, "sha256").hexdigest()  # chunked: memory stays flat
 
 
 def _file_part(arg: FileArg) -> tuple[str, bytes, str]:

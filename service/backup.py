@@ -53,6 +53,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from service.db.base import UTCDateTime, new_public_id
 from service.db.engine import make_engine, normalize_url
+from service.fsutil import AtomicFile, fsync_dir, sha256_file
 from service.installation import INSTALLATION_FILE, read_database_id, write_installation_file
 from service.settings import Settings
 
@@ -266,23 +267,6 @@ def _entry_from(doc: dict[str, Any]) -> ArchiveEntry:
     if size < 0:
         raise ValueError(f"negative size for {doc.get('path')!r}")
     return ArchiveEntry(path=str(doc["path"]), size=size, sha256=sha)
-
-
-def _hash_file(path: Path) -> tuple[str, int]:
-    digest, size = hashlib.sha256(), 0
-    with path.open("rb") as fh:
-        while chunk := fh.read(_CHUNK_BYTES):
-            digest.update(chunk)
-            size += len(chunk)
-    return digest.hexdigest(), size
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _safe_url(url: str | URL) -> str:
@@ -674,10 +658,10 @@ def create_backup(
     ):
         dump = Path(work) / "database"
         member, counts, revision = _dump_database(settings, dump)
-        db_sha, db_size = _hash_file(dump)
+        db_sha, db_size = sha256_file(dump)
         files = []
         for name, path in _data_files(settings):
-            sha, size = _hash_file(path)
+            sha, size = sha256_file(path)
             if name.startswith("data/blobs/") and sha != path.name:
                 raise BackupError(
                     f"blob {path} does not hold the content its name says (sha256 {sha}): the "
@@ -693,27 +677,16 @@ def create_backup(
             files=tuple(entry for entry, _ in files),
             counts=counts,
         )
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
-        tmp = Path(tmp_name)
-        try:
-            with os.fdopen(fd, "wb") as raw:
-                with tarfile.open(fileobj=raw, mode="w:gz", compresslevel=6) as tar:
-                    doc = manifest.to_json()
-                    _add_member(tar, MANIFEST_NAME, io.BytesIO(doc), len(doc))
-                    with dump.open("rb") as fh:
-                        _add_member(tar, member, fh, db_size)
-                    for entry, path in files:
-                        with path.open("rb") as fh:
-                            _add_member(tar, entry.path, _Checked(fh, entry), entry.size)
-                raw.flush()
-                os.fsync(raw.fileno())
-            os.chmod(tmp, 0o600)  # the database holds the clips' labels and names
-            os.replace(tmp, out)
-            _fsync_dir(out.parent)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            raise
+        with AtomicFile(out.parent, prefix=f".{out.name}.", suffix=".partial") as tmp:
+            with tarfile.open(fileobj=tmp.file, mode="w:gz", compresslevel=6) as tar:
+                doc = manifest.to_json()
+                _add_member(tar, MANIFEST_NAME, io.BytesIO(doc), len(doc))
+                with dump.open("rb") as fh:
+                    _add_member(tar, member, fh, db_size)
+                for entry, path in files:
+                    with path.open("rb") as fh:
+                        _add_member(tar, entry.path, _Checked(fh, entry), entry.size)
+            tmp.commit(out, mode=0o600)  # the database holds the clips' labels and names
     summary = BackupSummary(path=out, size_bytes=out.stat().st_size, manifest=manifest)
     log.info(
         "backup %s: %s database, %d blobs, %d models, %d bytes",
@@ -968,7 +941,7 @@ def restore_backup(
             *((settings.data_dir / e.path.removeprefix("data/")).parent for e in manifest.files),
         }:
             if folder.is_dir():
-                _fsync_dir(folder)
+                fsync_dir(folder)
     log.info(
         "restored %s (%s, %d files) into %s and %s",
         archive,

@@ -8,16 +8,16 @@ that fails or exceeds its limit leaves nothing behind.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import re
 import stat
-import tempfile
 import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
+
+from service.fsutil import AtomicFile
 
 __all__ = ["BlobNotFound", "BlobStore", "BlobTooLarge", "DEFAULT_CHUNK_BYTES", "remove_old_files"]
 
@@ -44,14 +44,6 @@ class BlobTooLarge(ValueError):
 
 class BlobNotFound(FileNotFoundError):
     """No blob of that hash is stored."""
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class BlobStore:
@@ -111,32 +103,19 @@ class BlobStore:
         """
         digest = hashlib.sha256()
         size = 0
-        fd, tmp_name = tempfile.mkstemp(prefix=_TMP_PREFIX, dir=self.root)
-        tmp = Path(tmp_name)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                for chunk in chunks:
-                    size += len(chunk)
-                    if max_bytes is not None and size > max_bytes:
-                        raise BlobTooLarge(max_bytes, size)
-                    digest.update(chunk)
-                    fh.write(chunk)
-                fh.flush()
-                os.fsync(fh.fileno())
+        with AtomicFile(self.root, prefix=_TMP_PREFIX) as tmp:
+            for chunk in chunks:
+                size += len(chunk)
+                if max_bytes is not None and size > max_bytes:
+                    raise BlobTooLarge(max_bytes, size)
+                digest.update(chunk)
+                tmp.file.write(chunk)
             sha256 = digest.hexdigest()
             final = self.path(sha256)
             if final.is_file():
-                tmp.unlink()  # same content already stored
-                return sha256, size
+                return sha256, size  # same content already stored: the temporary file goes
             final.parent.mkdir(exist_ok=True)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, final)
-            _fsync_dir(final.parent)
-            _fsync_dir(self.root)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            raise
+            tmp.commit(final, mode=0o644, sync_dirs=(self.root,))
         return sha256, size
 
     def put_bytes(self, data: bytes, *, max_bytes: int | None = None) -> tuple[str, int]:

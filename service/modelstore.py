@@ -6,10 +6,8 @@ a reader (an API replica loading the newly active model) sees the whole file or 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -19,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from service.blobstore import remove_old_files
+from service.fsutil import AtomicFile
 
 __all__ = ["FORMAT_VERSION", "ModelFileError", "ModelStore", "StoredModel"]
 
@@ -123,30 +122,15 @@ class ModelStore:
             )
         params_json = json.dumps(dict(params or {}), sort_keys=True, default=_json_default)
         final = self.path(version)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{version}-", suffix=".npz", dir=self.root)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(
-                    fh,
-                    components=components,
-                    feature_scale=feature_scale,
-                    params_json=np.array(params_json),
-                    format_version=np.array(FORMAT_VERSION),
-                )
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.chmod(tmp_name, 0o644)
-            os.replace(tmp_name, final)
-            dir_fd = os.open(self.root, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-            try:
-                os.fsync(dir_fd)
-            finally:
-                os.close(dir_fd)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp_name)
-            raise
-        return final
+        with AtomicFile(self.root, prefix=f".{version}-", suffix=".npz") as tmp:
+            np.savez(
+                tmp.file,
+                components=components,
+                feature_scale=feature_scale,
+                params_json=np.array(params_json),
+                format_version=np.array(FORMAT_VERSION),
+            )
+            return tmp.commit(final, mode=0o644)
 
     def load(self, version_or_path: int | str | os.PathLike[str]) -> StoredModel:
         """Read a model file.

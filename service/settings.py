@@ -10,12 +10,13 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import tempfile
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from service.fsutil import AtomicFile
 
 __all__ = [
     "ADMIN_TOKEN_FILE",
@@ -317,18 +318,12 @@ def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:
         token = secrets.token_urlsafe(32)
         # Written whole under a temporary name, then linked to the final name: link fails when
         # another process got there first, and that process's token is read back instead.
-        fd, tmp = tempfile.mkstemp(prefix=f".{ADMIN_TOKEN_FILE}-", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(token + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
+        with AtomicFile(path.parent, prefix=f".{ADMIN_TOKEN_FILE}-") as tmp:
+            tmp.file.write(f"{token}\n".encode())
             try:
-                os.link(tmp, path)
+                tmp.commit(path, mode=0o600, replace=False)
             except FileExistsError:
                 continue
-        finally:
-            os.unlink(tmp)
         log.warning("generated the admin token; it is stored in %s", path)
         return token, path
     raise RuntimeError(f"could not create or read the admin token file {path}")

@@ -96,6 +96,7 @@ def check_invariants(d: Deployment, accepted: list[str]) -> None:
     assert ready_without == []
     if url.startswith("sqlite"):
         path = sa.engine.make_url(url).database
+        assert path is not None
         conn = sqlite3.connect(path)
         try:
             assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]

@@ -34,7 +34,7 @@ def reference_fk(text: str) -> tuple[list[str], np.ndarray]:
     tokens = text.split()
     names: list[str] = []
     parents: list[int] = []
-    offsets: list[np.ndarray | None] = []
+    offsets: list[np.ndarray] = []
     channels: list[list[str]] = []
     stack: list[int] = []
     i = 1
@@ -43,7 +43,7 @@ def reference_fk(text: str) -> tuple[list[str], np.ndarray]:
         if tok in ("ROOT", "JOINT"):
             names.append(tokens[i + 1])
             parents.append(stack[-1] if stack else -1)
-            offsets.append(None)
+            offsets.append(np.zeros(3))  # set by the joint's OFFSET line
             channels.append([])
             stack.append(len(names) - 1)
             i += 3
