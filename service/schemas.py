@@ -12,6 +12,7 @@ from typing import Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
 
 from service.inputs import has_control_characters
+from service.settings import MAX_SEARCH_K
 
 __all__ = [
     "ActivateMode",
@@ -39,7 +40,7 @@ __all__ = [
 T = TypeVar("T")
 MetricName = Literal["learned", "euclidean"]
 ActivateMode = Literal["auto", "always", "never"]
-MAX_K = 1000
+MAX_K = MAX_SEARCH_K
 MAX_TEXT = 255
 
 
@@ -180,7 +181,13 @@ class SearchIn(BaseModel):
     )
 
     clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
-    k: int = Field(default=10, ge=1, le=MAX_K, description="Number of results, 1..1000.")
+    k: int = Field(
+        default=10,
+        ge=1,
+        le=MAX_K,
+        description="Number of results, 1..1000; default `KINEMETRIC_SEARCH_DEFAULT_K` (10), at "
+        "most `KINEMETRIC_SEARCH_MAX_K` (1000).",
+    )
     metric: MetricName = Field(
         default="learned",
         description="`learned`: the active model (falls back to `euclidean` when none exists); "

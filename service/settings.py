@@ -21,11 +21,15 @@ from service.fsutil import AtomicFile
 __all__ = [
     "ADMIN_TOKEN_FILE",
     "DATABASE_FILE",
+    "MAX_SEARCH_K",
     "MIN_SECRET_LENGTH",
     "Settings",
     "default_database_url",
     "ensure_admin_token",
 ]
+
+#: Ceiling of ``k`` in a search: the schema's maximum; ``search_max_k`` may only lower it.
+MAX_SEARCH_K = 1000
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +106,8 @@ class Settings(BaseSettings):
         the default, means every kind. The embedded worker ignores it: it always runs two lanes,
         one for training and one for every other kind.
     search_default_k, search_max_k : int
-        Default and largest ``k`` of a search.
+        ``k`` of a search that names none, and the largest ``k`` accepted (a larger one is a 422
+        naming this cap); at most ``MAX_SEARCH_K`` (1000), the ceiling the API schema states.
     train_min_labeled : int
         Labeled ready clips needed before a training job is accepted.
     train_min_classes : int
@@ -158,8 +163,8 @@ class Settings(BaseSettings):
     job_timeout_s: float = Field(default=3600.0, gt=0)
     worker_kinds: Annotated[tuple[str, ...], NoDecode] = ()
 
-    search_default_k: int = Field(default=10, ge=1)
-    search_max_k: int = Field(default=1000, ge=1)
+    search_default_k: int = Field(default=10, ge=1, le=MAX_SEARCH_K)
+    search_max_k: int = Field(default=MAX_SEARCH_K, ge=1, le=MAX_SEARCH_K)
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
@@ -190,6 +195,11 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _resolve_and_check(self) -> Settings:
+        if self.search_default_k > self.search_max_k:
+            raise ValueError(
+                f"search_default_k={self.search_default_k} exceeds search_max_k="
+                f"{self.search_max_k} (KINEMETRIC_SEARCH_DEFAULT_K / KINEMETRIC_SEARCH_MAX_K)"
+            )
         if not self.database_url.strip():
             self.database_url = default_database_url(self.data_dir)
         if self.embedded_worker is None:

@@ -7,7 +7,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from service.deps import IndexDep, SessionFactoryDep, SettingsDep
 from service.routes._forms import multipart_body, read_form
-from service.schemas import SearchIn, SearchOut
+from service.schemas import MAX_K, SearchIn, SearchOut
 from service.services import clips, search
 
 __all__ = ["router"]
@@ -24,13 +24,18 @@ router = APIRouter(prefix="/search", tags=["search"])
         422: {"description": "Bad body."},
     },
 )
-def search_clip(body: SearchIn, index: IndexDep, session_factory: SessionFactoryDep) -> SearchOut:
+def search_clip(
+    body: SearchIn, index: IndexDep, session_factory: SessionFactoryDep, settings: SettingsDep
+) -> SearchOut:
     """Return the `k` nearest ready clips, by increasing distance (ties by id).
 
     `metric: learned` uses the active model; with none yet, the answer says
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
     the `model_version` it names.
     """
+    if "k" not in body.model_fields_set:
+        body = body.model_copy(update={"k": settings.search_default_k})
+    search.check_k(body.k, settings.search_max_k)
     return search.search_by_clip(index, session_factory, body)
 
 
@@ -38,7 +43,7 @@ _SEARCH_UPLOAD_BODY = multipart_body(
     {
         "file": {"type": "string", "format": "binary", "description": "The query motion."},
         "skeleton": {"type": "string", "format": "binary", "description": "ASF of an AMC."},
-        "k": {"type": "integer", "minimum": 1, "maximum": 1000, "default": 10},
+        "k": {"type": "integer", "minimum": 1, "maximum": MAX_K, "default": 10},
         "metric": {"type": "string", "enum": ["learned", "euclidean"], "default": "learned"},
         "label": {"type": "string", "description": "Only return clips with this label."},
         "name": {"type": "string", "description": "Name echoed in `query` (default: file name)."},
@@ -68,7 +73,11 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
     form = await read_form(request)
     form.reject_unknown(("file", "skeleton", "k", "metric", "label", "name"))
     k, metric, label = search.parse_search_form(
-        form.text("k"), form.text("metric"), form.text("label")
+        form.text("k"),
+        form.text("metric"),
+        form.text("label"),
+        default_k=settings.search_default_k,
+        max_k=settings.search_max_k,
     )
     file, skeleton, name = (
         form.file("file", required=True),

@@ -99,26 +99,37 @@ def search_by_clip(
     )
 
 
+def check_k(k: int, max_k: int) -> None:
+    """Refuse ``k`` outside 1..``max_k`` with a 422 that names the cap and its setting."""
+    if not 1 <= k <= max_k:
+        cap = f" (KINEMETRIC_SEARCH_MAX_K={max_k})" if max_k != MAX_K else ""
+        raise UnprocessableEntity(f"k must be an integer in 1..{max_k}{cap}, got {k}")
+
+
 def parse_search_form(
-    k: str | None, metric: str | None, label: str | None
+    k: str | None,
+    metric: str | None,
+    label: str | None,
+    *,
+    default_k: int = 10,
+    max_k: int = MAX_K,
 ) -> tuple[int, str, str | None]:
     """Validate the text fields of ``POST /v1/search/upload``.
 
     Raises
     ------
     UnprocessableEntity
-        When ``k`` is not an integer in 1..1000 written in ASCII digits, ``metric`` is unknown,
+        When ``k`` is not an integer in 1..``max_k`` written in ASCII digits, ``metric`` is unknown,
         or ``label`` holds a control character.
     """
     if k is None or not k.strip():
-        k_value = 10
+        k_value = default_k
     else:
         try:
             k_value = parse_ascii_int(k, "k")
         except ValueError as exc:
-            raise UnprocessableEntity(f"{exc} (an integer in 1..{MAX_K})") from exc
-        if not 1 <= k_value <= MAX_K:
-            raise UnprocessableEntity(f"k must be an integer in 1..{MAX_K}, got {k_value}")
+            raise UnprocessableEntity(f"{exc} (an integer in 1..{max_k})") from exc
+        check_k(k_value, max_k)
     metric_value = (metric or "learned").strip()
     if metric_value not in ("learned", "euclidean"):
         raise UnprocessableEntity(
