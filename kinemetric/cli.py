@@ -50,8 +50,29 @@ def build_parser() -> argparse.ArgumentParser:
         if register is not None:
             register(sub)
     for ep in sorted(entry_points(group="kinemetric.commands"), key=lambda e: e.name):
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except ModuleNotFoundError as exc:  # the library installed without the [service] extra
+            _register_missing(sub, ep.name, exc)
+            continue
+        register(sub)
     return parser
+
+
+def _register_missing(sub: argparse._SubParsersAction, name: str, exc: ModuleNotFoundError) -> None:
+    """Add command ``name`` that only says which extra it needs (its module did not import)."""
+    message = (
+        f"kinemetric {name}: needs {exc.name!r}, which is not installed: "
+        "pip install 'kinemetric[service]'"
+    )
+    parser = sub.add_parser(name, help="(needs the [service] extra)", add_help=False)
+    parser.add_argument("rest", nargs=argparse.REMAINDER)
+
+    def run(_args: argparse.Namespace) -> int:
+        print(message, file=sys.stderr)  # noqa: T201
+        return 2
+
+    parser.set_defaults(func=run)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -175,9 +175,17 @@ def run(args: argparse.Namespace) -> int:
     int
         Exit status: 0 on success, 2 on bad arguments or input.
     """
+    import importlib.util
+
     from kinemetric.evaluate.experiment import parse_method_specs, run_evaluation
     from kinemetric.evaluate.report import write_report
 
+    if importlib.util.find_spec("matplotlib") is None:  # checked before hours of work, not after
+        return _fail(
+            ModuleNotFoundError(
+                "the report's pr_curves.png needs matplotlib: pip install 'kinemetric[eval]'"
+            )
+        )
     try:
         seeds = parse_seeds(args.seeds)
         params = parse_params(args.params)
