@@ -27,6 +27,11 @@ _LIBRARY_COMMANDS: tuple[str, ...] = (
 )
 
 
+_OWN_PACKAGES = frozenset({"kinemetric", "service", "worker"})
+#: The extra that brings a third-party package (``service`` for any other).
+_EXTRA_OF = {"matplotlib": "eval"}
+
+
 def _load(spec: str) -> Register | None:
     module_name, _, attr = spec.partition(":")
     try:
@@ -84,7 +89,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ModuleNotFoundError as exc:
+        top = (exc.name or "").split(".")[0]
+        if not top or top in _OWN_PACKAGES:
+            raise  # a bug, not a missing extra
+        extra = _EXTRA_OF.get(top, "service")
+        print(  # noqa: T201
+            f"kinemetric {args.command}: needs {top!r}, which is not installed: "
+            f"pip install 'kinemetric[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":
