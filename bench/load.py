@@ -166,7 +166,8 @@ def _activation_history(database_url: str) -> list[tuple[int, float]]:
     return sorted(out, key=lambda x: x[1])
 
 
-def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:
+# complexity: the scenario's steps 1-4 of the module docstring, read top to bottom
+def run_load(deployment: Deployment, config: LoadConfig) -> LoadReport:  # noqa: C901
     """Run one load test against a migrated, not yet started deployment; stop it at the end.
 
     Parameters

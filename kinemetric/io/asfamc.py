@@ -550,7 +550,8 @@ def _iter_lines(data: bytes | str):
         pos = stop + 1
 
 
-def _parse_amc(
+# complexity: the AMC frame grammar in one loop: a branch per line kind and its error
+def _parse_amc(  # noqa: C901
     data: bytes | str, skeleton: ASFSkeleton, where: str
 ) -> tuple[dict[str, np.ndarray], str, list[int], list[int]]:
     """Parse an AMC's frames against its skeleton.

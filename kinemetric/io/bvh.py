@@ -238,7 +238,8 @@ def _tokenize(header: str, where: str) -> tuple[list[str], list[int]]:
     return tokens, offsets
 
 
-def _parse_hierarchy(header: str, where: str) -> _Skeleton:
+# complexity: one pass over the HIERARCHY grammar: a branch per keyword, each with its error
+def _parse_hierarchy(header: str, where: str) -> _Skeleton:  # noqa: C901
     tokens, offsets = _tokenize(header, where)
     n_tokens = len(tokens)
     last_line = header.count("\n") + 1

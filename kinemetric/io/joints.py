@@ -282,7 +282,8 @@ def _read_npy_member(
 # JSON
 
 
-def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
+# complexity: one check per JSON field, each with its message
+def _read_json_fields(data: bytes, where: str) -> dict[str, object]:  # noqa: C901
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -436,7 +437,8 @@ def _scalar_str(value: object, key: str, default: str, where: str) -> str:
     return text.strip().lower()
 
 
-def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Motion:
+# complexity: one check per field of the joint arrays, each with its message
+def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Motion:  # noqa: C901
     positions = np.asarray(fields["positions"])
     if positions.dtype.kind not in "fiu":
         raise JointArrayParseError(

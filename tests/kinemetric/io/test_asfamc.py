@@ -17,7 +17,8 @@ ASF_TEXT = TINY_ASF.decode("latin-1")
 AMC_TEXT = TINY_AMC.decode("latin-1")
 
 
-def reference_amc(asf_text: str, amc_text: str) -> dict[str, np.ndarray]:
+# complexity: an independent reference reader, written straight on purpose
+def reference_amc(asf_text: str, amc_text: str) -> dict[str, np.ndarray]:  # noqa: C901
     """Bone start points per frame, written from the CMU convention with scipy, frame by frame.
 
     Independent of the reader: its own tokenising, extrinsic scipy Euler angles for ``axis XYZ``
