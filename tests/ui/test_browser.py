@@ -9,7 +9,6 @@ Playwright runs without eval).
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import pytest
@@ -46,6 +45,27 @@ def _canvas_frames(page, selector: str) -> list[dict[str, float]]:
         selector,
         "cs => cs.map(c => ({frame: Number(c.dataset.frame), fps: Number(c.dataset.fps),"
         " frames: Number(c.dataset.frames)}))",
+    )
+
+
+def _wait_until_every_figure_moves(page, selector: str, before: list[dict[str, float]]) -> None:
+    """Wait (at most 10 s) until each canvas of ``selector`` shows another frame than ``before``."""
+    page.wait_for_function(
+        "([sel, before]) => { const cs = [...document.querySelectorAll(sel)];"
+        " return cs.length === before.length"
+        " && cs.every((c, i) => Number(c.dataset.frame) !== before[i]); }",
+        arg=[selector, [f["frame"] for f in before]],
+        timeout=10_000,
+    )
+
+
+def _let_animation_frames_pass(page, n: int = 20) -> None:
+    """Return once the page has drawn ``n`` animation frames (the clock had n chances to move)."""
+    page.evaluate(
+        "n => new Promise(done => { let k = 0;"
+        " const step = () => (++k >= n ? done() : requestAnimationFrame(step));"
+        " requestAnimationFrame(step); })",
+        n,
     )
 
 
@@ -144,9 +164,10 @@ def test_preview_animates_the_clip_and_downloads_its_file(
     clip_id = seeded.ids_with_label("kick_front")[0]
     _open(page, ui_server, f"#/library?clip={clip_id}&limit=10")  # a clip of the second page
     page.wait_for_selector("#preview-canvas[data-frame]")
-    before = _canvas_frames(page, "#preview-canvas")[0]["frame"]
+    frames = _canvas_frames(page, "#preview-canvas")
+    before = frames[0]["frame"]
     image = _canvas_images(page, "#preview-canvas")[0]
-    page.wait_for_timeout(400)
+    _wait_until_every_figure_moves(page, "#preview-canvas", frames)
     assert _canvas_frames(page, "#preview-canvas")[0]["frame"] != before
     assert _canvas_images(page, "#preview-canvas")[0] != image
     assert clip_id in page.locator("#clip-preview").inner_text()
@@ -251,7 +272,7 @@ def test_search_shows_k_animated_results_in_sync(page, ui_server: Server, seeded
     selector = "#query-canvas, .result-card canvas"
     frames_before = _canvas_frames(page, selector)
     images_before = _canvas_images(page, selector)
-    page.wait_for_timeout(500)
+    _wait_until_every_figure_moves(page, selector, frames_before)
     frames_after = _canvas_frames(page, selector)
     images_after = _canvas_images(page, selector)
     assert all(a["frame"] != b["frame"] for a, b in zip(frames_before, frames_after, strict=True))
@@ -269,7 +290,7 @@ def test_search_shows_k_animated_results_in_sync(page, ui_server: Server, seeded
     for figure in _canvas_frames(page, selector):
         assert figure["frame"] == int(1.0 * figure["fps"]) % figure["frames"]
     paused = _canvas_images(page, selector)
-    page.wait_for_timeout(300)
+    _let_animation_frames_pass(page)
     assert _canvas_images(page, selector) == paused
     page.click("#play-pause")
 
@@ -316,9 +337,9 @@ def test_search_by_an_uploaded_amc_with_its_asf(
     assert amc.stem in page.locator("#query-card").inner_text()
     squats = page.locator(".result-card .chip", has_text="squat").count()
     assert squats >= 3, "an unseen squat finds the stored squats first"
-    before = _canvas_frames(page, "#query-canvas")[0]["frame"]
-    page.wait_for_timeout(300)
-    assert _canvas_frames(page, "#query-canvas")[0]["frame"] != before
+    frames = _canvas_frames(page, "#query-canvas")
+    _wait_until_every_figure_moves(page, "#query-canvas", frames)
+    assert _canvas_frames(page, "#query-canvas")[0]["frame"] != frames[0]["frame"]
     shots(page, "search-upload")
 
 
@@ -371,10 +392,9 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     # A second model, not activated, then activated by hand.
     page.select_option("#retrain-activate", "never")
     page.click("#retrain")
-    deadline = time.monotonic() + TRAIN_TIMEOUT_MS / 1000
-    while page.locator('#models-table tr[data-version="2"] .badge', has_text="ready").count() == 0:
-        assert time.monotonic() < deadline, "model v2 did not finish training"
-        page.wait_for_timeout(500)
+    page.locator('#models-table tr[data-version="2"] .badge', has_text="ready").wait_for(
+        timeout=TRAIN_TIMEOUT_MS
+    )  # the page follows the training job by itself
     second = page.locator('#models-table tr[data-version="2"]')
     assert second.locator(".badge", has_text="active").count() == 0
     second.locator("button.activate").click()
@@ -394,7 +414,8 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
     assert used.get_attribute("data-metric") == "euclidean"
     page.click("#metric-switch [data-metric=learned]")
     assert page.locator("#metric-used").get_attribute("data-metric") == "learned"
-    page.wait_for_timeout(600)  # let the figures move into their motions
+    frames = _canvas_frames(page, "#query-canvas, .result-card canvas")
+    _wait_until_every_figure_moves(page, "#query-canvas, .result-card canvas", frames)
     shots(page, "search-learned", full_page=False)
 
 
