@@ -22,6 +22,7 @@ from service.db.migrate import upgrade
 from service.db.models import ClipFeatures, Job
 from service.db.queue import JobQueue, enqueue_ingest
 from service.db.repositories import ClipRepository
+from tests.harness import wait_for
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
 
@@ -39,10 +40,10 @@ def _run_workers(settings, handler, n_workers, until):
     threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
     for t in threads:
         t.start()
-    deadline = time.monotonic() + 60
-    while not until() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    stop.set()
+    try:
+        wait_for(until, timeout_s=60, interval_s=0.05, what="the workers' condition")
+    finally:
+        stop.set()
     for t in threads:
         t.join(timeout=30)
     assert not any(t.is_alive() for t in threads)
@@ -147,12 +148,12 @@ def test_worker_processes_share_the_queue_without_double_claims(postgres_url, tm
                     name=f"walk{i}", format="bvh", sha256=sha, size_bytes=size, now=utcnow()
                 )
                 enqueue_ingest(s, clip, now=utcnow())
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
+
+        def settled():
             statuses = _statuses(factory)
-            if statuses.get("done", 0) + statuses.get("failed", 0) == N_PROC_JOBS:
-                break
-            time.sleep(0.1)
+            return statuses.get("done", 0) + statuses.get("failed", 0) == N_PROC_JOBS
+
+        wait_for(settled, timeout_s=120, interval_s=0.1, what=f"{N_PROC_JOBS} jobs settled")
         with factory() as s:
             jobs = s.execute(sa.select(Job.status, Job.attempts, Job.worker_id)).all()
             n_features = s.scalar(sa.select(sa.func.count()).select_from(ClipFeatures))

@@ -92,9 +92,7 @@ def test_the_worker_ingests_the_single_upload_among_the_first_of_a_big_zip(
     worker = Worker(settings, None, "w-fair", handlers={"ingest": FunctionHandler(handle)})
     thread = threading.Thread(target=worker.run, args=(stop,))
     thread.start()
-    deadline = time.monotonic() + 60
-    while len(seen) < N_ZIP + 1 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: len(seen) >= N_ZIP + 1, timeout_s=60, what=f"{N_ZIP + 1} ingests")
     stop.set()
     thread.join(timeout=30)
     with session_factory() as s:
