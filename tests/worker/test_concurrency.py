@@ -89,7 +89,6 @@ def test_a_killed_workers_job_is_claimed_again(settings):
         public_id = queue.enqueue("ingest", {"i": 0})
         killed = queue.claim("killed-worker")  # claims, then dies: no heartbeat, no completion
         assert killed.public_id == public_id
-        claimed_at = utcnow()
         ran = []
 
         def handle(ctx):
@@ -104,7 +103,9 @@ def test_a_killed_workers_job_is_claimed_again(settings):
         assert len(ran) == 1
         worker_id, attempts, when = ran[0]
         assert worker_id != "killed-worker" and attempts == 2
-        assert (when - claimed_at).total_seconds() >= 0.5  # only after the lease ran out
+        # only after the lease ran out (its end, not a wall-clock gap: under load the claim itself
+        # can take longer than the gap the test once assumed)
+        assert when >= killed.lease_until
         assert queue.complete(killed) is False  # a late completion from the dead one is fenced
     finally:
         engine.dispose()
