@@ -8,13 +8,13 @@ runs them.
 from __future__ import annotations
 
 import csv
-import inspect
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from tests.harness import MOCAP_DEV, PG_ADMIN_URL, PostgresDatabase, skip_or_fail
+from tests.markers import mark_by_resources
 
 
 @pytest.fixture(scope="session")
@@ -74,33 +74,6 @@ def database_url(request, tmp_path: Path) -> str:
     return request.getfixturevalue("postgres_url")
 
 
-# ------------------------------------------------------------------------- markers by resource
-# `make test-fast` deselects `browser`, `postgres`, `server` and `slow`. Those markers are put on
-# by what a test uses, so a new test cannot forget them: the Postgres fixture (`postgres_server`,
-# which every Postgres database fixture requests), the Playwright fixtures (`browser`), and any
-# test or fixture of it whose source starts long-lived processes (`server`).
-_SERVER_CALLS = ("subprocess.Popen(", "Deployment(", "running_server(", "wait_healthy(")
-_BROWSER_FIXTURES = {"playwright_driver", "browser_context", "page"}
-
-
-def _starts_processes(func) -> bool:
-    try:
-        source = inspect.getsource(func)
-    except (OSError, TypeError):
-        return False
-    return any(call in source for call in _SERVER_CALLS)
-
-
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Mark each test ``postgres``, ``browser`` and ``server`` from the fixtures it uses."""
-    for item in items:
-        names = set(getattr(item, "fixturenames", ()))
-        if "postgres_server" in names:
-            item.add_marker(pytest.mark.postgres)
-        if names & _BROWSER_FIXTURES:
-            item.add_marker(pytest.mark.browser)
-        defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
-        funcs = [getattr(item, "function", None)]
-        funcs += [d.func for fixture_defs in defs.values() for d in fixture_defs]
-        if any(_starts_processes(f) for f in funcs if f is not None):
-            item.add_marker(pytest.mark.server)
+    """Mark each test postgres, browser and server from what it uses (tests/markers.py)."""
+    mark_by_resources(items)
