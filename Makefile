@@ -27,8 +27,8 @@ demo: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# the edit-test loop: no browser, no Postgres, no server processes, nothing slow (markers set in
-# tests/conftest.py from what each test uses); PYTEST_ARGS narrows it, e.g. PYTEST_ARGS=tests/kinemetric
+# the edit-test loop: no browser, no Postgres, no server processes, nothing slow (markers set by
+# tests/markers.py from what each test uses); PYTEST_ARGS narrows it, e.g. PYTEST_ARGS=tests/kinemetric
 FAST_MARKERS := not (browser or postgres or server or slow)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "$(FAST_MARKERS)" $(PYTEST_ARGS); rc=$$?; \
