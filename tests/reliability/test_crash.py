@@ -21,7 +21,6 @@ import re
 import sqlite3
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import httpx
@@ -30,7 +29,7 @@ import sqlalchemy as sa
 
 from service.db.engine import make_engine
 from service.modelstore import ModelStore
-from tests.harness import ADMIN_TOKEN, Deployment, synthetic_clip, upload
+from tests.harness import ADMIN_TOKEN, Deployment, synthetic_clip, upload, wait_for
 
 LEASE_S = 3.0
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
@@ -46,16 +45,6 @@ def rows(url: str, sql: str, **params) -> list[tuple]:
             return [tuple(r) for r in conn.execute(sa.text(sql), params).all()]
     finally:
         engine.dispose()
-
-
-def wait_for(what: str, check: Callable[[], object], timeout_s: float = 120.0, every_s=0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        time.sleep(every_s)
-    pytest.fail(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
 def job_of(url: str, clip_id: str) -> tuple:
@@ -153,8 +142,9 @@ def test_worker_killed_mid_ingest_the_lease_expires_and_the_clip_ends_once(
 
         first = d.start_worker("w-first")
         wait_for(
-            "the long clip's ingest to run",
             lambda: job_of(database_url, big)[::3] == ("running", "processing"),
+            timeout_s=120,
+            what="the long clip's ingest to run",
         )
         first.kill()
         status, holder, attempts, clip_status = job_of(database_url, big)
@@ -162,7 +152,12 @@ def test_worker_killed_mid_ingest_the_lease_expires_and_the_clip_ends_once(
 
         upload_small(client, 100, 2, accepted)  # accepted while no worker runs
         d.start_worker("w-second")
-        wait_for("every clip to settle", lambda: settled(database_url, accepted), every_s=0.3)
+        wait_for(
+            lambda: settled(database_url, accepted),
+            timeout_s=120,
+            what="every clip to settle",
+            interval_s=0.3,
+        )
 
     status, holder, attempts, clip_status = job_of(database_url, big)
     assert (status, holder, attempts, clip_status) == ("done", "w-second", 2, "ready")
@@ -194,7 +189,12 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
             assert r.status_code == 202, r.text
             accepted.append(r.json()["id"])
         worker = d.start_worker("w-first")
-        wait_for("the clips to be ingested", lambda: settled(database_url, accepted), every_s=0.3)
+        wait_for(
+            lambda: settled(database_url, accepted),
+            timeout_s=120,
+            what="the clips to be ingested",
+            interval_s=0.3,
+        )
 
         def train() -> tuple[str, int]:
             r = client.post("/v1/admin/retrain", json={"activate": "always"}, headers=ADMIN)
@@ -205,7 +205,9 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
             return client.get(f"/v1/jobs/{job_id}").json()
 
         job1, v1 = train()
-        wait_for("model 1", lambda: job(job1)["status"] == "done", every_s=0.3)
+        wait_for(
+            lambda: job(job1)["status"] == "done", timeout_s=120, what="model 1", interval_s=0.3
+        )
         assert client.get("/v1/models/active").json()["version"] == v1
 
         def searcher() -> None:
@@ -221,16 +223,21 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
         try:
             job2, v2 = train()
             wait_for(
-                "training 2 to be midway",
                 lambda: job(job2)["status"] == "running" and 0.1 <= job(job2)["progress"] < 0.9,
-                every_s=0.05,
+                timeout_s=120,
+                what="training 2 to be midway",
+                interval_s=0.05,
             )
             worker.kill()
             killed_at = time.time()
             assert job(job2)["status"] == "running"
             d.start_worker("w-second")
             # The reclaimed training has used its only attempt: it ends failed, never active.
-            wait_for("training 2 to be given up", lambda: job(job2)["status"] == "failed")
+            wait_for(
+                lambda: job(job2)["status"] == "failed",
+                timeout_s=120,
+                what="training 2 to be given up",
+            )
             model2 = client.get("/v1/models").json()["items"]
             model2 = next(m for m in model2 if m["version"] == v2)
             assert model2["status"] == "failed" and not model2["active"]
@@ -238,10 +245,19 @@ def test_worker_killed_mid_training_the_active_model_serves_until_a_new_one_is_d
             assert client.get("/v1/models/active").json()["version"] == v1
 
             job3, v3 = train()  # run again
-            wait_for("model 3", lambda: job(job3)["status"] in ("done", "failed"), every_s=0.3)
+            wait_for(
+                lambda: job(job3)["status"] in ("done", "failed"),
+                timeout_s=120,
+                what="model 3",
+                interval_s=0.3,
+            )
             assert job(job3)["status"] == "done"
             done_at = time.time()
-            time.sleep(0.5)
+            wait_for(
+                lambda: searches and searches[-1][2] == v3,
+                timeout_s=30,
+                what="a search answered under model 3",
+            )
         finally:
             stop.set()
             thread.join(timeout=60)
@@ -305,7 +321,9 @@ def test_api_killed_mid_upload_and_mid_ingest_loses_nothing_it_accepted(
 
     with httpx.Client(base_url=d.base_url, timeout=120) as client:
         upload_small(client, 200, 3, accepted)
-        wait_for("the first clips", lambda: settled(url, accepted), every_s=0.2)
+        wait_for(
+            lambda: settled(url, accepted), timeout_s=120, what="the first clips", interval_s=0.2
+        )
         thread = threading.Thread(target=slow_upload)
         thread.start()
         try:
@@ -315,7 +333,9 @@ def test_api_killed_mid_upload_and_mid_ingest_loses_nothing_it_accepted(
             big = r.json()["id"]
             accepted.append(big)
             wait_for(
-                "the long clip's ingest", lambda: job_of(url, big)[::3] == ("running", "processing")
+                lambda: job_of(url, big)[::3] == ("running", "processing"),
+                timeout_s=120,
+                what="the long clip's ingest",
             )
             assert thread.is_alive()  # the slow upload is still being sent
             api.kill()
@@ -325,7 +345,12 @@ def test_api_killed_mid_upload_and_mid_ingest_loses_nothing_it_accepted(
         assert job_of(url, big)[0] == "running"  # the dead process's job, lease still held
 
         d.start_api(command="serve")
-        wait_for("every accepted clip to settle", lambda: settled(url, accepted), every_s=0.3)
+        wait_for(
+            lambda: settled(url, accepted),
+            timeout_s=120,
+            what="every accepted clip to settle",
+            interval_s=0.3,
+        )
     assert job_of(url, big)[::3] == ("done", "ready")
     assert job_of(url, big)[2] == 2
     slow_sha = hashlib.sha256(slow_data).hexdigest()

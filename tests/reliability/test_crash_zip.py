@@ -15,7 +15,8 @@ import zipfile
 import httpx
 import pytest
 
-from tests.reliability.test_crash import ADMIN, rows, scan_blobs, upload_small, wait_for
+from tests.harness import wait_for
+from tests.reliability.test_crash import ADMIN, rows, scan_blobs, upload_small
 from tests.service.helpers import ASF, amc_bytes
 
 pytestmark = pytest.mark.slow
@@ -61,7 +62,11 @@ def test_api_killed_while_storing_a_big_zip_leaves_no_clip_and_gc_removes_its_bl
         thread.start()
         try:
             # Well into storing the zip's blobs, and far from its last one.
-            wait_for("the zip's blobs to be stored", lambda: _n_blob_files(d) >= before + 100)
+            wait_for(
+                lambda: _n_blob_files(d) >= before + 100,
+                timeout_s=120,
+                what="the zip's blobs to be stored",
+            )
             api.kill()
         finally:
             thread.join(timeout=60)
