@@ -20,6 +20,7 @@ from service.app import create_app
 from service.db.models import Clip, Job
 from service.db.repositories import DELETED_DURING_INGEST
 from service.inputs import ECHO_CHARS
+from tests.harness import wait_for
 from tests.service.helpers import ADMIN_TOKEN, ASF, amc_bytes, bvh_bytes, make_zip, upload
 from worker.jobs.ingest import HANDLER as INGEST
 from worker.loop import Worker
@@ -386,18 +387,17 @@ def test_stale_temporaries_are_swept_at_start_and_periodically_young_ones_kept(s
     _age(young_blob, 30 * 60)  # half an hour: maybe another replica's upload in progress
     fast = settings.model_copy(update={"stale_temp_sweep_s": 0.1})
     with TestClient(create_app(fast)) as c:
-        deadline = time.monotonic() + 30.0  # the start-up sweep runs in the sweeper's thread
-        while (old_blob.exists() or old_model.exists()) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not old_blob.exists() and not old_model.exists()
+        wait_for(  # the start-up sweep runs in the sweeper's thread
+            lambda: not old_blob.exists() and not old_model.exists(),
+            timeout_s=30,
+            what="the start-up sweep",
+        )
         assert young_blob.exists()
         later = blob_dir / ".incoming-later"
         later.write_bytes(b"half")
         _age(later, 3 * 3600)
-        deadline = time.monotonic() + 30.0  # the sweep runs every 0.1 s; a loaded CI is slow
-        while later.exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not later.exists(), "the periodic sweep did not run"
+        # the sweep runs every 0.1 s; a loaded CI is slow
+        wait_for(lambda: not later.exists(), timeout_s=30, what="the periodic sweep")
         assert young_blob.exists()
         assert upload(c, bvh_bytes(1)).status_code == 202  # the store still works
     kept = sorted(p.name for p in blob_dir.rglob("*") if p.is_file())
