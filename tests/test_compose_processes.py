@@ -12,16 +12,15 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
 
-from kinemetric.client import Client, ServerUnreachable
+from kinemetric.client import Client
 from kinemetric.synth import generate
-from tests.harness import REPO, free_port
+from tests.harness import REPO, free_port, stop_process, wait_healthy
 
 pytestmark = [pytest.mark.postgres, pytest.mark.server, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -35,13 +34,7 @@ def _spawn(cmd: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    stop_process(proc, timeout_s=30, sig=signal.SIGINT)
 
 
 @pytest.fixture
@@ -76,18 +69,9 @@ def layout(postgres_url: str, tmp_path: Path) -> Iterator[list[str]]:
         for i in range(2):
             cmd = [sys.executable, "-m", "kinemetric.cli", "worker"]
             stack.callback(_stop, _spawn(cmd, env, tmp_path / f"worker{i}.log"))
-        for i, url in enumerate(urls):
-            with Client(url, retries=0, timeout_s=5) as probe:
-                deadline = time.monotonic() + 240  # four processes start at once, on 2 cores
-                while True:
-                    try:
-                        probe.health()
-                        break
-                    except ServerUnreachable:
-                        log = (tmp_path / f"api{i}.log").read_text()
-                        if time.monotonic() > deadline or apis[i].poll() is not None:
-                            pytest.fail(f"API {i} at {url} did not start: {log}")
-                        time.sleep(0.3)
+        for i, url in enumerate(urls):  # four processes start at once, on 2 cores
+            log = tmp_path / f"api{i}.log"
+            wait_healthy(url, apis[i], timeout_s=240, log=lambda log=log: log.read_text())
         yield urls
 
 
