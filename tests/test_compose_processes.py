@@ -70,8 +70,8 @@ def layout(postgres_url: str, tmp_path: Path) -> Iterator[list[str]]:
             cmd = [sys.executable, "-m", "kinemetric.cli", "worker"]
             stack.callback(_stop, _spawn(cmd, env, tmp_path / f"worker{i}.log"))
         for i, url in enumerate(urls):  # four processes start at once, on 2 cores
-            log = tmp_path / f"api{i}.log"
-            wait_healthy(url, apis[i], timeout_s=240, log=lambda log=log: log.read_text())
+            log = (tmp_path / f"api{i}.log").read_text
+            wait_healthy(url, apis[i], timeout_s=240, log=log)
         yield urls
 
 
