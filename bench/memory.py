@@ -198,9 +198,8 @@ def _peak_rss_mb(pid: int) -> float:
 def _search_on_a_server(
     data: bytes, workdir: Path, env: dict[str, str], cap_bytes: int, timeout_s: float
 ) -> dict[str, object]:
-    import httpx
-
-    from tests.harness import free_port, wait_healthy
+    from kinemetric.client import Client, ClientError
+    from tests.harness import free_port
 
     port = free_port()
     server = subprocess.Popen(
@@ -213,20 +212,21 @@ def _search_on_a_server(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        try:
-            wait_healthy(url, server, timeout_s=60)
-        except RuntimeError as exc:
-            server.kill()  # a server that hangs at start would block communicate()
-            raise RuntimeError(f"{exc}\n{server.communicate()[1]}") from None
-        base_mb = _peak_rss_mb(server.pid)
-        started = time.perf_counter()
-        r = httpx.post(
-            f"{url}/v1/search/upload",
-            files={"file": ("bomb.bvh", data, "application/octet-stream")},
-            timeout=timeout_s,
-        )
-        seconds = time.perf_counter() - started
-        peak_mb = _peak_rss_mb(server.pid)
+        with Client(url, retries=0, timeout_s=timeout_s) as client:
+            try:
+                client.wait_until_up(timeout_s=60, poll_s=0.2, alive=lambda: server.poll() is None)
+            except ClientError as exc:
+                raise RuntimeError(
+                    f"the API server did not start ({exc.detail}):\n{server.communicate()[1]}"
+                ) from exc
+            base_mb = _peak_rss_mb(server.pid)
+            started = time.perf_counter()
+            try:
+                outcome = f"200: {json.dumps(client.search_by_file(('bomb.bvh', data)))}"
+            except ClientError as exc:
+                outcome = f"{exc.status}: {exc.detail}"
+            seconds = time.perf_counter() - started
+            peak_mb = _peak_rss_mb(server.pid)
     finally:
         server.terminate()
         try:
@@ -235,7 +235,7 @@ def _search_on_a_server(
             server.kill()
             server.wait()
     return {
-        "outcome": f"{r.status_code}: {r.text[:300]}",
+        "outcome": outcome[:300],
         "seconds": round(seconds, 2),
         "base_mb": round(base_mb, 1),
         "peak_mb": round(peak_mb, 1),

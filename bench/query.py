@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.harness import free_port, wait_healthy
+from tests.harness import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DIM = 50
@@ -160,7 +160,7 @@ def serve(n: int, port: int, workdir: Path) -> None:
 
 def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> dict[str, float]:
     """Latency (sequential) and throughput (threads) of POST /v1/search over HTTP."""
-    import httpx
+    from kinemetric.client import Client, ClientError
 
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
@@ -169,30 +169,32 @@ def bench_http(n: int, n_requests: int, n_threads: int, n_rounds: int = 3) -> di
         proc = subprocess.Popen(cmd, cwd=REPO)
         base = f"http://127.0.0.1:{port}"
         try:
-            wait_healthy(base, proc, timeout_s=300)
-            ids, _, _ = synthetic_vectors(n)
-            rng = np.random.default_rng(3)
-            picks = [ids[i] for i in rng.integers(0, n, size=n_requests)]
-            with httpx.Client(base_url=base, timeout=30) as client:
+            with Client(base, retries=0, timeout_s=30) as client:
+                client.wait_until_up(timeout_s=300, poll_s=0.2, alive=lambda: proc.poll() is None)
+                ids, _, _ = synthetic_vectors(n)
+                rng = np.random.default_rng(3)
+                picks = [ids[i] for i in rng.integers(0, n, size=n_requests)]
                 for cid in picks[:50]:  # warm up
-                    client.post("/v1/search", json={"clip_id": cid, "k": K})
+                    client.search(cid, k=K)
                 rounds = []
                 for _ in range(n_rounds):
                     times = []
                     for cid in picks:
                         t0 = time.perf_counter()
-                        r = client.post("/v1/search", json={"clip_id": cid, "k": K})
+                        answer = client.search(cid, k=K)
                         times.append(time.perf_counter() - t0)
-                        if r.status_code != 200 or len(r.json()["results"]) != K:
-                            raise RuntimeError(f"bad answer: {r.status_code} {r.text[:200]}")
+                        if len(answer["results"]) != K:
+                            raise RuntimeError(f"bad answer: {str(answer)[:200]}")
                     rounds.append(_percentiles(times))
             per_thread = n_requests // n_threads
             errors: list[str] = []
 
             def run(chunk: list[str]) -> None:
-                with httpx.Client(base_url=base, timeout=30) as c:
+                with Client(base, retries=0, timeout_s=30) as c:
                     for cid in chunk:
-                        if c.post("/v1/search", json={"clip_id": cid, "k": K}).status_code != 200:
+                        try:
+                            c.search(cid, k=K)
+                        except ClientError:
                             errors.append(cid)
 
             threads = [
@@ -276,7 +278,9 @@ def _section(results: list[dict], command: str) -> str:
         "two threads on this busy machine one 100k search took about 15 ms instead of 1.7 ms, "
         "and HTTP p50 was 20 ms; requests get their parallelism from the server's thread "
         "pool instead. Latency percentiles on a shared machine carry its noise: the p99 column "
-        "mostly measures other jobs.",
+        "mostly measures other jobs. The HTTP requests go through `kinemetric.client.Client` "
+        "(no retries), whose own cost is within the noise (`python -m bench.client_overhead`: "
+        "client / raw-httpx p50 ratios 1.009, 1.052 and 0.984 in three runs).",
         "",
     ]
     return "\n".join(lines)

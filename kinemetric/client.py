@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -27,6 +28,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypedDict
+from urllib.parse import quote, urlsplit
 
 import httpx
 
@@ -39,6 +41,7 @@ __all__ = [
     "ImportItem",
     "ImportSummary",
     "ServerUnreachable",
+    "check_url",
     "collect_items",
     "find_skeleton",
 ]
@@ -51,6 +54,9 @@ RETRY_STATUSES = frozenset({429, 502, 503, 504})
 
 JOB_DONE_STATUSES = frozenset({"done", "failed", "cancelled"})
 """Job statuses that do not change any more."""
+
+_NOT_BASE = frozenset({"v1", "ui", "docs", "redoc", "healthz"})
+"""Last path segments of a URL that is a page of the server rather than its base URL."""
 
 FileArg = str | Path | tuple[str, bytes]
 """A file to send: a path, or ``(file name, bytes)``."""
@@ -231,7 +237,7 @@ def collect_items(
     Raises
     ------
     ValueError
-        When the source does not exist or the manifest lacks a ``path`` column.
+        When the source does not exist, is not a UTF-8 CSV, or lacks a ``path`` column.
     """
     source = Path(source)
     if source.is_dir():
@@ -250,11 +256,19 @@ def collect_items(
         raise ValueError(f"{source} does not exist (give a folder of clips or a manifest CSV)")
     if not source.is_file():
         raise ValueError(f"{source} is neither a folder nor a manifest file")
-    with source.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not reader.fieldnames or "path" not in reader.fieldnames:
-            raise ValueError(f"{source}: a manifest needs a 'path' column")
-        rows = list(reader)
+    try:
+        with source.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames or "path" not in reader.fieldnames:
+                raise ValueError(f"{source}: a manifest needs a 'path' column")
+            rows = list(reader)
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{source} is not a UTF-8 text file (byte {exc.start}: {exc.reason}); a manifest is "
+            "a CSV with a 'path' column (and optional 'label', 'skeleton')"
+        ) from None
+    except csv.Error as exc:
+        raise ValueError(f"{source}: not a readable CSV manifest: {exc}") from None
     base = source.parent
     items = []
     for row in rows:
@@ -277,6 +291,57 @@ def _file_part(arg: FileArg) -> tuple[str, bytes, str]:
         return name, data, "application/octet-stream"
     path = Path(arg)
     return path.name, path.read_bytes(), "application/octet-stream"
+
+
+def check_url(url: str) -> str:
+    """Check a server base URL; return it, or raise ``ValueError`` saying what is wrong.
+
+    Parameters
+    ----------
+    url : str
+        E.g. ``"http://127.0.0.1:8000"``.
+
+    Returns
+    -------
+    str
+        The URL, unchanged.
+
+    Raises
+    ------
+    ValueError
+        When it is not ``http://`` or ``https://`` with a host, or carries a query, a fragment
+        or control characters.
+    """
+    if not isinstance(url, str) or any(ord(ch) < 32 or ord(ch) == 127 for ch in url):
+        raise ValueError(f"the server URL {url!r} holds control characters")
+    parts = urlsplit(url.strip())
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(
+            f"the server URL {url!r} is not an http:// or https:// URL with a host "
+            "(e.g. http://127.0.0.1:8000)"
+        )
+    try:
+        parts.port  # noqa: B018 (a port out of range or not a number raises here)
+    except ValueError as exc:
+        raise ValueError(f"the server URL {url!r} has a bad port: {exc}") from exc
+    if parts.query or parts.fragment:
+        raise ValueError(f"the server URL {url!r} must not carry a query or a fragment")
+    return url
+
+
+def _segment(value: object) -> str:
+    """One path segment of an id: ``?`` or ``#`` stay inside it; ``/`` or controls are refused."""
+    text = str(value)
+    if not text or "/" in text or text in (".", "..") or any(ord(c) < 32 for c in text):
+        raise ValueError(f"{text!r} is not an id (c_…, j_…, or a model version)")
+    return quote(text, safe="")
+
+
+def _check_k(k: object) -> int:
+    """Check ``k`` of a search before sending it (NaN is not even JSON)."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"k={k!r} must be a whole number >= 1")
+    return k
 
 
 def _detail(response: httpx.Response) -> str:
@@ -326,10 +391,14 @@ class Client:
         backoff_s: float = 0.5,
         http: httpx.Client | None = None,
     ) -> None:
-        if retries < 0:
-            raise ValueError(f"retries={retries} must be >= 0")
-        if timeout_s <= 0:
-            raise ValueError(f"timeout_s={timeout_s} must be > 0")
+        if not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"retries={retries!r} must be an integer >= 0")
+        if not (isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s={timeout_s!r} must be a finite number of seconds > 0")
+        if not (isinstance(backoff_s, int | float) and math.isfinite(backoff_s) and backoff_s >= 0):
+            raise ValueError(f"backoff_s={backoff_s!r} must be a finite number of seconds >= 0")
+        if http is None:
+            check_url(url)
         self.url = url.rstrip("/")
         self.api_key = api_key
         self.admin_token = admin_token
@@ -433,9 +502,15 @@ class Client:
             break
         assert response is not None  # the loop either returns, raises or sets it
         if response.status_code not in ok:
-            raise ClientError(
-                _detail(response), status=response.status_code, method=method, path=path
-            )
+            detail = _detail(response)
+            last = urlsplit(self.url).path.rstrip("/").rsplit("/", 1)[-1]
+            if response.status_code == 404 and (detail == "Not Found" or last in _NOT_BASE):
+                detail = (  # no such route at all, or a URL that names a page of the server
+                    f"{detail}: the server at {self.url or 'this URL'} has no {path}; is the "
+                    "URL the Kinemetric server's base URL, without /v1 or /ui "
+                    "(e.g. http://127.0.0.1:8000)?"
+                )
+            raise ClientError(detail, status=response.status_code, method=method, path=path)
         return response
 
     def _json(self, method: str, path: str, **kwargs: Any) -> Any:
@@ -492,6 +567,73 @@ class Client:
         """``GET /readyz``: the database answers and its schema is current (else 503, raised)."""
         return self._json("GET", "/readyz")
 
+    def wait_until_up(
+        self,
+        *,
+        ready: bool = False,
+        timeout_s: float = 120.0,
+        poll_s: float = 0.1,
+        alive: Callable[[], bool] | None = None,
+    ) -> dict[str, Any]:
+        """Wait for a server that is starting: poll until it answers ``/healthz`` (or ``/readyz``).
+
+        One try per poll, without this client's retries: a refused connection, a timeout or a
+        503 (``/readyz`` before the schema is current) means "not yet".
+
+        Parameters
+        ----------
+        ready : bool
+            Wait for ``GET /readyz`` (database reachable, schema current) instead of
+            ``GET /healthz`` (the process answers).
+        timeout_s : float
+            Give up after this many seconds.
+        poll_s : float
+            Seconds between tries.
+        alive : callable, optional
+            Whether the server's process still runs (e.g. ``lambda: proc.poll() is None``):
+            when it returns False the wait ends at once instead of at the deadline.
+
+        Returns
+        -------
+        dict
+            The answer's body.
+
+        Raises
+        ------
+        ServerUnreachable
+            When the deadline passes, or ``alive()`` says the process ended.
+        ClientError
+            When ``/healthz`` answers something that is not a Kinemetric server (see
+            :meth:`health`).
+        """
+        path = "/readyz" if ready else "/healthz"
+        deadline = time.monotonic() + timeout_s
+        probe = Client(self.url, api_key=self.api_key, retries=0, http=self._http)
+        last = "no answer yet"
+        while True:
+            if alive is not None and not alive():
+                raise ServerUnreachable(
+                    f"the server's process ended before it answered GET {path} at {self.url}",
+                    method="GET",
+                    path=path,
+                )
+            try:
+                return probe.ready() if ready else probe.health()
+            except ServerUnreachable as exc:
+                last = exc.detail
+            except ClientError as exc:
+                if not ready or exc.status != 503:
+                    raise
+                last = str(exc)
+            if time.monotonic() > deadline:
+                raise ServerUnreachable(
+                    f"the server at {self.url} did not answer GET {path} within "
+                    f"{timeout_s:g} s ({last})",
+                    method="GET",
+                    path=path,
+                )
+            self._sleep(poll_s)
+
     # ------------------------------------------------------------------------------ clips
     def upload(
         self,
@@ -528,7 +670,11 @@ class Client:
 
     def clip(self, clip_id: str) -> dict[str, Any]:
         """``GET /v1/clips/{id}``: one clip."""
-        return self._json("GET", f"/v1/clips/{clip_id}")
+        return self._json("GET", f"/v1/clips/{_segment(clip_id)}")
+
+    def download(self, clip_id: str) -> bytes:
+        """``GET /v1/clips/{id}/file``: the bytes of the file as uploaded."""
+        return self.request("GET", f"/v1/clips/{_segment(clip_id)}/file").content
 
     def find_clip(self, sha256: str) -> dict[str, Any] | None:
         """Return the clip holding the bytes with this SHA-256 (hex), or None."""
@@ -553,11 +699,11 @@ class Client:
 
     def update_clip(self, clip_id: str, **fields: str | None) -> dict[str, Any]:
         """``PATCH /v1/clips/{id}`` with ``label`` and/or ``name``."""
-        return self._json("PATCH", f"/v1/clips/{clip_id}", json=fields)
+        return self._json("PATCH", f"/v1/clips/{_segment(clip_id)}", json=fields)
 
     def delete_clip(self, clip_id: str) -> None:
         """``DELETE /v1/clips/{id}``."""
-        self.request("DELETE", f"/v1/clips/{clip_id}", ok=(204,))
+        self.request("DELETE", f"/v1/clips/{_segment(clip_id)}", ok=(204,))
 
     def wait_for_clips(
         self,
@@ -745,7 +891,7 @@ class Client:
         exclude_self: bool = True,
     ) -> SearchAnswer:
         """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``)."""
-        body: dict[str, Any] = {"clip_id": clip_id, "k": k, "metric": metric}
+        body: dict[str, Any] = {"clip_id": clip_id, "k": _check_k(k), "metric": metric}
         if label is not None:
             body["label"] = label
         if not exclude_self:
@@ -765,7 +911,7 @@ class Client:
         files: dict[str, FileArg] = {"file": file}
         if skeleton is not None:
             files["skeleton"] = skeleton
-        data: dict[str, Any] = {"k": str(k), "metric": metric}
+        data: dict[str, Any] = {"k": str(_check_k(k)), "metric": metric}
         if label is not None:
             data["label"] = label
         return self._json("POST", "/v1/search/upload", files=files, data=data)
@@ -798,11 +944,27 @@ class Client:
 
     def activate(self, version: int) -> dict[str, Any]:
         """Make a ready model the active one (admin; for rollback)."""
-        return self._json("POST", f"/v1/admin/models/{version}/activate")
+        return self._json("POST", f"/v1/admin/models/{_segment(version)}/activate")
+
+    def collect_blobs(self, *, grace_s: float | None = None) -> dict[str, Any]:
+        """Delete stored files no live clip references (admin, ``POST /v1/admin/blobs/gc``).
+
+        Parameters
+        ----------
+        grace_s : float, optional
+            Keep files younger than this many seconds (the server's default when None).
+
+        Returns
+        -------
+        dict
+            ``{"checked", "deleted", "bytes_freed", "kept_young"}``.
+        """
+        params = {} if grace_s is None else {"grace_s": grace_s}
+        return self._json("POST", "/v1/admin/blobs/gc", params=params)
 
     def job(self, job_id: str) -> Job:
         """``GET /v1/jobs/{id}``: one job."""
-        return self._json("GET", f"/v1/jobs/{job_id}")
+        return self._json("GET", f"/v1/jobs/{_segment(job_id)}")
 
     def jobs(
         self, *, kind: str | None = None, status: str | None = None, limit: int = 20

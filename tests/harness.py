@@ -25,9 +25,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import NoReturn, TypeVar
+from typing import Any, NoReturn, TypeVar
 
-import httpx
+from kinemetric.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
@@ -104,11 +104,15 @@ def wait_healthy(
     base_url: str,
     process: subprocess.Popen | None = None,
     *,
-    path: str = "/healthz",
+    ready: bool = False,
     timeout_s: float = 120.0,
+    poll_s: float = 0.1,
     log: Callable[[], str] | None = None,
 ) -> None:
-    """Poll ``GET base_url + path`` until it answers 200.
+    """Wait until the server starting at ``base_url`` answers ``/healthz`` (``/readyz``).
+
+    One implementation, :meth:`kinemetric.client.Client.wait_until_up`, for every test and
+    benchmark that starts a server.
 
     Parameters
     ----------
@@ -116,10 +120,10 @@ def wait_healthy(
         ``http://127.0.0.1:PORT``.
     process : subprocess.Popen, optional
         The server's process: its exit ends the wait at once.
-    path : str
-        ``/healthz`` (alive) or ``/readyz`` (database reachable too).
-    timeout_s : float
-        Deadline in seconds.
+    ready : bool
+        Wait for ``/readyz`` (database reachable, schema current) instead of ``/healthz``.
+    timeout_s, poll_s : float
+        Deadline and pause between tries, in seconds.
     log : callable, optional
         Returns the server's output so far; its tail goes into the error.
 
@@ -128,19 +132,40 @@ def wait_healthy(
     RuntimeError
         When the process exits or the deadline passes first.
     """
-    deadline = time.monotonic() + timeout_s
-    while True:
+    from kinemetric.client import Client, ServerUnreachable
+
+    alive = (lambda: process.poll() is None) if process is not None else None
+    with Client(base_url, retries=0, timeout_s=2.0) as probe:
         try:
-            if httpx.get(f"{base_url}{path}", timeout=2.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        tail = (log() if log is not None else "")[-3000:]
-        if process is not None and process.poll() is not None:
-            raise RuntimeError(f"the server exited with {process.returncode} at start:\n{tail}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the server did not answer {path} in {timeout_s} s:\n{tail}")
-        time.sleep(0.1)
+            probe.wait_until_up(ready=ready, timeout_s=timeout_s, poll_s=poll_s, alive=alive)
+        except ServerUnreachable as exc:
+            tail = (log() if log is not None else "")[-3000:]
+            raise RuntimeError(f"{exc.detail}:\n{tail}") from exc
+
+
+def wait_for_server(url: str, process, log: Path, timeout_s: float = 120.0) -> None:
+    """Wait until the server process at ``url`` answers ``GET /healthz``, or fail the test.
+
+    Parameters
+    ----------
+    url : str
+        The server's base URL.
+    process : subprocess.Popen
+        Its process (the wait ends at once when it exits).
+    log : Path
+        Where it writes its output, shown on failure.
+    timeout_s : float
+        Seconds before giving up.
+    """
+    import pytest
+
+    def tail() -> str:
+        return log.read_text(errors="replace") if log.exists() else ""
+
+    try:
+        wait_healthy(url, process, timeout_s=timeout_s, log=tail)
+    except RuntimeError as exc:
+        pytest.fail(str(exc), pytrace=False)
 
 
 def stop_process(
@@ -293,8 +318,15 @@ class Deployment:
             raise ValueError(f"command={command!r}: use 'uvicorn' or 'serve'")
         proc = self._spawn(f"api-{command}", argv)
         self._base_url = f"http://127.0.0.1:{port}"
-        wait_healthy(self._base_url, proc.popen, path="/readyz", timeout_s=120, log=proc.log)
+        wait_healthy(self._base_url, proc.popen, ready=True, timeout_s=120, log=proc.log)
         return proc
+
+    def client(self, *, retries: int = 0, timeout_s: float = 60.0) -> Client:
+        """A :class:`~kinemetric.client.Client` of the API, with the admin token.
+
+        No retries by default: the load and crash tests count every failed request.
+        """
+        return Client(self.base_url, admin_token=ADMIN_TOKEN, retries=retries, timeout_s=timeout_s)
 
     def start_worker(self, worker_id: str | None = None) -> Process:
         """Start one ``python -m worker`` process."""
@@ -325,13 +357,23 @@ def synthetic_clip(index: int, *, label_every: int = 2) -> tuple[str, bytes, str
     return f"{kind}_{index:05d}.bvh", motion.to_bvh().encode(), label
 
 
-def upload(client: httpx.Client, name: str, data: bytes, label: str | None) -> httpx.Response:
-    """POST one clip."""
-    return client.post(
-        "/v1/clips",
-        files={"file": (name, data, "application/octet-stream")},
-        data={"label": label} if label else {},
-    )
+def upload(client: Client, name: str, data: bytes, label: str | None) -> dict[str, Any]:
+    """Upload one clip; return the server's ``Clip`` (``"duplicate": true`` for known bytes)."""
+    return client.upload((name, data), label=label)
+
+
+def upload_new(client: Client, name: str, data: bytes, label: str | None) -> str:
+    """Upload bytes the server has not seen before; return the new clip's id.
+
+    Raises
+    ------
+    RuntimeError
+        When the server already held the bytes (its answer was a duplicate, not a 202).
+    """
+    clip = upload(client, name, data, label)
+    if clip.get("duplicate"):
+        raise RuntimeError(f"{name}: the server already holds these bytes as {clip['id']}")
+    return clip["id"]
 
 
 class PostgresDatabase:

@@ -15,7 +15,13 @@ from typing import Any
 import pytest
 
 #: Calls that start a long-lived process (a server, workers).
-SERVER_CALLS = ("subprocess.Popen(", "Deployment(", "running_server(", "wait_healthy(")
+SERVER_CALLS = (
+    "subprocess.Popen(",
+    "Deployment(",
+    "running_server(",
+    "wait_healthy(",
+    "wait_for_server(",
+)
 BROWSER_FIXTURES = frozenset({"playwright_driver", "browser_context", "page"})
 POSTGRES_FIXTURE = "postgres_server"
 

@@ -20,9 +20,9 @@ import pytest
 
 from kinemetric.client import Client
 from kinemetric.synth import generate
-from tests.harness import REPO, free_port, stop_process, wait_healthy
+from tests.harness import REPO, free_port, wait_for_server
 
-pytestmark = [pytest.mark.postgres, pytest.mark.server, pytest.mark.slow, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
 
 ADMIN = "compose-test-admin-token-0123456789"
 KINDS = ("walk", "squat", "wave", "jump")
@@ -34,7 +34,13 @@ def _spawn(cmd: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    stop_process(proc, timeout_s=30, sig=signal.SIGINT)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 @pytest.fixture
@@ -70,8 +76,7 @@ def layout(postgres_url: str, tmp_path: Path) -> Iterator[list[str]]:
             cmd = [sys.executable, "-m", "kinemetric.cli", "worker"]
             stack.callback(_stop, _spawn(cmd, env, tmp_path / f"worker{i}.log"))
         for i, url in enumerate(urls):  # four processes start at once, on 2 cores
-            log = (tmp_path / f"api{i}.log").read_text
-            wait_healthy(url, apis[i], timeout_s=240, log=log)
+            wait_for_server(url, apis[i], tmp_path / f"api{i}.log", timeout_s=240)
         yield urls
 
 

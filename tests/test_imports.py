@@ -72,7 +72,7 @@ def test_bench_takes_its_server_and_database_helpers_from_the_harness():
     copies = []
     for path in _python_files("bench"):
         text = path.read_text(encoding="utf-8")
-        if "/healthz" in text and "wait_healthy" not in text:
+        if "/healthz" in text and "wait_until_up" not in text and "wait_healthy" not in text:
             copies.append(f"{path.relative_to(REPO)} polls /healthz by hand")
         if "CREATE DATABASE" in text:
             copies.append(f"{path.relative_to(REPO)} creates a database by hand")

@@ -26,7 +26,7 @@ import pytest
 
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
-from tests.harness import free_port, stop_process, wait_for, wait_healthy
+from tests.harness import free_port, wait_for, wait_for_server
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
 from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
 from tests.service.helpers import make_ready
@@ -191,15 +191,17 @@ def server(tmp_path_factory):
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        try:
-            wait_healthy(base, proc, timeout_s=60)
-        except RuntimeError as exc:
-            log.seek(0)
-            pytest.fail(f"{exc}\n{log.read()}")
+        wait_for_server(base, proc, tmp / "server.log", timeout_s=60)
         token = (tmp / "data" / "admin_token").read_text().strip()
         yield base, tmp, token, port
     finally:
-        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         log.close()
 
 

@@ -18,7 +18,7 @@ import pytest
 
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
-from tests.harness import free_port, stop_process, wait_healthy
+from tests.harness import free_port, wait_for_server
 
 ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
@@ -41,14 +41,16 @@ def server(tmp_path_factory):
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        try:
-            wait_healthy(base, proc, timeout_s=60)
-        except RuntimeError as exc:
-            log.seek(0)
-            pytest.fail(f"{exc}\n{log.read()}")
+        wait_for_server(base, proc, tmp / "server.log", timeout_s=60)
         yield base, proc, tmp
     finally:
-        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         log.close()
 
 

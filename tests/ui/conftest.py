@@ -18,7 +18,6 @@ import secrets
 import shutil
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.harness import REPO, free_port, skip_or_fail, stop_process, wait_healthy
+from kinemetric.client import Client
+from tests.harness import REPO, free_port, skip_or_fail, wait_for_server
 
 CHROMIUM = Path(os.environ.get("KINEMETRIC_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -114,13 +114,15 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
         )
     server = Server(f"http://127.0.0.1:{port}", token, log, root, process)
     try:
-        try:
-            wait_healthy(server.url, process, timeout_s=SERVER_START_S, log=server.log_tail)
-        except RuntimeError as exc:
-            pytest.fail(str(exc))
+        wait_for_server(server.url, process, log, timeout_s=SERVER_START_S)
         yield server
     finally:
-        stop_process(process)
+        process.terminate()
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=5)
 
 
 @pytest.fixture(scope="session")
@@ -146,37 +148,18 @@ def upload_clip(
     client: httpx.Client, row: dict[str, str], *, label: str | None
 ) -> dict[str, object]:
     """Upload one manifest row (with its ASF for an AMC) and return the server's ``Clip``."""
-    path = Path(row["path"])
-    files = [("file", (path.name, path.read_bytes(), "application/octet-stream"))]
-    if row.get("skeleton"):
-        asf = Path(row["skeleton"])
-        files.append(("skeleton", (asf.name, asf.read_bytes(), "application/octet-stream")))
-    data = {"label": label} if label else {}
-    response = client.post("/v1/clips", files=files, data=data)
-    assert response.status_code in (200, 202), response.text
-    return response.json()
+    km = Client(http=client)
+    return km.upload(row["path"], label=label, skeleton=row.get("skeleton") or None)
 
 
 def wait_until_done(
     client: httpx.Client, clip_ids: list[str], server: Server, timeout_s: float = INGEST_TIMEOUT_S
 ) -> dict[str, dict[str, object]]:
     """Poll the clips until none is queued or processing; return them by id."""
-    deadline = time.monotonic() + timeout_s
-    pending = set(clip_ids)
-    done: dict[str, dict[str, object]] = {}
-    while pending:
-        for clip_id in sorted(pending):
-            clip = client.get(f"/v1/clips/{clip_id}").json()
-            if clip["status"] in ("ready", "failed"):
-                done[clip_id] = clip
-                pending.discard(clip_id)
-        if pending and time.monotonic() > deadline:
-            pytest.fail(
-                f"{len(pending)} clips still not ingested after {timeout_s} s:\n{server.log_tail()}"
-            )
-        if pending:
-            time.sleep(0.5)
-    return done
+    try:
+        return Client(http=client).wait_for_clips(clip_ids, timeout_s=timeout_s)
+    except TimeoutError as exc:
+        pytest.fail(f"{exc} after {timeout_s} s:\n{server.log_tail()}")
 
 
 def _shortest(rows: list[dict[str, str]], label: str, n: int) -> list[dict[str, str]]:
