@@ -265,6 +265,7 @@ def features_from_canonical(
                 "inconsistent",
                 path=where,
             )
+    assert stats.sketch is not None  # frame_statistics keeps the sketch unless told not to
     return ClipFeatures(
         descriptor=desc.key,
         vector=vector,
