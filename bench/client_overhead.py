@@ -18,9 +18,9 @@ import time
 
 import httpx
 
-from bench.load import free_port
 from bench.query import REPO, K, synthetic_vectors
 from kinemetric.client import Client
+from tests.harness import free_port
 
 
 def measure(n: int, n_requests: int) -> dict[str, float]:

@@ -198,8 +198,8 @@ def _peak_rss_mb(pid: int) -> float:
 def _search_on_a_server(
     data: bytes, workdir: Path, env: dict[str, str], cap_bytes: int, timeout_s: float
 ) -> dict[str, object]:
-    from bench.load import free_port
     from kinemetric.client import Client, ClientError
+    from tests.harness import free_port
 
     port = free_port()
     server = subprocess.Popen(

@@ -27,6 +27,11 @@ _LIBRARY_COMMANDS: tuple[str, ...] = (
 )
 
 
+_OWN_PACKAGES = frozenset({"kinemetric", "service", "worker"})
+#: The extra that brings a third-party package (``service`` for any other).
+_EXTRA_OF = {"matplotlib": "eval"}
+
+
 def _load(spec: str) -> Register | None:
     module_name, _, attr = spec.partition(":")
     try:
@@ -50,8 +55,29 @@ def build_parser() -> argparse.ArgumentParser:
         if register is not None:
             register(sub)
     for ep in sorted(entry_points(group="kinemetric.commands"), key=lambda e: e.name):
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except ModuleNotFoundError as exc:  # the library installed without the [service] extra
+            _register_missing(sub, ep.name, exc)
+            continue
+        register(sub)
     return parser
+
+
+def _register_missing(sub: argparse._SubParsersAction, name: str, exc: ModuleNotFoundError) -> None:
+    """Add command ``name`` that only says which extra it needs (its module did not import)."""
+    message = (
+        f"kinemetric {name}: needs {exc.name!r}, which is not installed: "
+        "pip install 'kinemetric[service]'"
+    )
+    parser = sub.add_parser(name, help="(needs the [service] extra)", add_help=False)
+    parser.add_argument("rest", nargs=argparse.REMAINDER)
+
+    def run(_args: argparse.Namespace) -> int:
+        print(message, file=sys.stderr)  # noqa: T201
+        return 2
+
+    parser.set_defaults(func=run)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -63,7 +89,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except ModuleNotFoundError as exc:
+        top = (exc.name or "").split(".")[0]
+        if not top or top in _OWN_PACKAGES:
+            raise  # a bug, not a missing extra
+        extra = _EXTRA_OF.get(top, "service")
+        print(  # noqa: T201
+            f"kinemetric {args.command}: needs {top!r}, which is not installed: "
+            f"pip install 'kinemetric[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

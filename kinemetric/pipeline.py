@@ -265,6 +265,7 @@ def features_from_canonical(
                 "inconsistent",
                 path=where,
             )
+    assert stats.sketch is not None  # frame_statistics keeps the sketch unless told not to
     return ClipFeatures(
         descriptor=desc.key,
         vector=vector,
@@ -353,8 +354,9 @@ def _load_canonical(
     max_frames: int | None = None,
 ) -> CanonicalMotion:
     if max_frames is not None:
-        data = source if isinstance(source, bytes | bytearray | memoryview) else None
-        if data is None:
+        if isinstance(source, bytes | bytearray | memoryview):
+            data = source
+        else:
             with open(source, "rb") as fh:
                 data = fh.read()
             name = name or os.path.basename(os.fspath(source))  # messages keep the file name

@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 from sqlalchemy import JSON, TextClause, bindparam, text
 from sqlalchemy.engine import URL, make_url
@@ -53,6 +53,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from service.db.base import UTCDateTime, new_public_id
 from service.db.engine import make_engine, normalize_url
+from service.fsutil import AtomicFile, fsync_dir, sha256_file
 from service.installation import INSTALLATION_FILE, read_database_id, write_installation_file
 from service.settings import Settings
 
@@ -268,23 +269,6 @@ def _entry_from(doc: dict[str, Any]) -> ArchiveEntry:
     return ArchiveEntry(path=str(doc["path"]), size=size, sha256=sha)
 
 
-def _hash_file(path: Path) -> tuple[str, int]:
-    digest, size = hashlib.sha256(), 0
-    with path.open("rb") as fh:
-        while chunk := fh.read(_CHUNK_BYTES):
-            digest.update(chunk)
-            size += len(chunk)
-    return digest.hexdigest(), size
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _safe_url(url: str | URL) -> str:
     return normalize_url(url).render_as_string(hide_password=True)
 
@@ -465,13 +449,13 @@ def _database_is_empty(settings: Settings) -> bool:
         path = _sqlite_file(url)
         if not path.exists() or path.stat().st_size == 0:
             return True
-        conn = _sqlite_connect(path)
+        db = _sqlite_connect(path)
         try:
-            n = conn.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()
+            n = db.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()
         except sqlite3.DatabaseError as exc:
             raise BackupError(f"{path} exists and is not a SQLite database: {exc}") from exc
         finally:
-            conn.close()
+            db.close()
         return int(n[0]) == 0
     engine = make_engine(url)
     try:
@@ -616,11 +600,11 @@ def _data_files(settings: Settings) -> Iterator[tuple[str, Path]]:
                 yield name, path
 
 
-def _add_member(tar: tarfile.TarFile, name: str, fh: BinaryIO, size: int) -> None:
+def _add_member(tar: tarfile.TarFile, name: str, fh: BinaryIO | _Checked, size: int) -> None:
     info = tarfile.TarInfo(name)
     info.size, info.mode = size, 0o644
     info.mtime = int(datetime.now(UTC).timestamp())
-    tar.addfile(info, fh)
+    tar.addfile(info, cast(BinaryIO, fh))  # tarfile only calls read(), which _Checked has
 
 
 def create_backup(
@@ -674,10 +658,10 @@ def create_backup(
     ):
         dump = Path(work) / "database"
         member, counts, revision = _dump_database(settings, dump)
-        db_sha, db_size = _hash_file(dump)
+        db_sha, db_size = sha256_file(dump)
         files = []
         for name, path in _data_files(settings):
-            sha, size = _hash_file(path)
+            sha, size = sha256_file(path)
             if name.startswith("data/blobs/") and sha != path.name:
                 raise BackupError(
                     f"blob {path} does not hold the content its name says (sha256 {sha}): the "
@@ -693,27 +677,16 @@ def create_backup(
             files=tuple(entry for entry, _ in files),
             counts=counts,
         )
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent)
-        tmp = Path(tmp_name)
-        try:
-            with os.fdopen(fd, "wb") as raw:
-                with tarfile.open(fileobj=raw, mode="w:gz", compresslevel=6) as tar:
-                    doc = manifest.to_json()
-                    _add_member(tar, MANIFEST_NAME, io.BytesIO(doc), len(doc))
-                    with dump.open("rb") as fh:
-                        _add_member(tar, member, fh, db_size)
-                    for entry, path in files:
-                        with path.open("rb") as fh:
-                            _add_member(tar, entry.path, _Checked(fh, entry), entry.size)
-                raw.flush()
-                os.fsync(raw.fileno())
-            os.chmod(tmp, 0o600)  # the database holds the clips' labels and names
-            os.replace(tmp, out)
-            _fsync_dir(out.parent)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            raise
+        with AtomicFile(out.parent, prefix=f".{out.name}.", suffix=".partial") as tmp:
+            with tarfile.open(fileobj=tmp.file, mode="w:gz", compresslevel=6) as tar:
+                doc = manifest.to_json()
+                _add_member(tar, MANIFEST_NAME, io.BytesIO(doc), len(doc))
+                with dump.open("rb") as fh:
+                    _add_member(tar, member, fh, db_size)
+                for entry, path in files:
+                    with path.open("rb") as fh:
+                        _add_member(tar, entry.path, _Checked(fh, entry), entry.size)
+            tmp.commit(out, mode=0o600)  # the database holds the clips' labels and names
     summary = BackupSummary(path=out, size_bytes=out.stat().st_size, manifest=manifest)
     log.info(
         "backup %s: %s database, %d blobs, %d models, %d bytes",
@@ -829,15 +802,15 @@ def verify_archive(
         for member in tar:
             if member.name == MANIFEST_NAME:
                 continue
-            entry = expected.get(member.name)
-            if entry is None:
+            listed = expected.get(member.name)
+            if listed is None:
                 raise BackupError(f"{archive}: member {member.name!r} is not in the manifest")
             if member.name in seen:
                 raise BackupError(f"{archive}: member {member.name!r} appears twice")
             if not member.isfile():
                 raise BackupError(f"{archive}: member {member.name!r} is not a regular file")
             seen.add(member.name)
-            _check_member(tar, member, entry, archive, staging)
+            _check_member(tar, member, listed, archive, staging)
         missing = sorted(set(expected) - seen)
         if missing:
             shown = ", ".join(missing[:5]) + (" …" if len(missing) > 5 else "")
@@ -968,7 +941,7 @@ def restore_backup(
             *((settings.data_dir / e.path.removeprefix("data/")).parent for e in manifest.files),
         }:
             if folder.is_dir():
-                _fsync_dir(folder)
+                fsync_dir(folder)
     log.info(
         "restored %s (%s, %d files) into %s and %s",
         archive,

@@ -10,21 +10,26 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import tempfile
 from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from service.fsutil import AtomicFile
+
 __all__ = [
     "ADMIN_TOKEN_FILE",
     "DATABASE_FILE",
+    "MAX_SEARCH_K",
     "MIN_SECRET_LENGTH",
     "Settings",
     "default_database_url",
     "ensure_admin_token",
 ]
+
+#: Ceiling of ``k`` in a search: the schema's maximum; ``search_max_k`` may only lower it.
+MAX_SEARCH_K = 1000
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +106,8 @@ class Settings(BaseSettings):
         the default, means every kind. The embedded worker ignores it: it always runs two lanes,
         one for training and one for every other kind.
     search_default_k, search_max_k : int
-        Default and largest ``k`` of a search.
+        ``k`` of a search that names none, and the largest ``k`` accepted (a larger one is a 422
+        naming this cap); at most ``MAX_SEARCH_K`` (1000), the ceiling the API schema states.
     train_min_labeled : int
         Labeled ready clips needed before a training job is accepted.
     train_min_classes : int
@@ -162,8 +168,8 @@ class Settings(BaseSettings):
     job_timeout_s: float = Field(default=3600.0, gt=0)
     worker_kinds: Annotated[tuple[str, ...], NoDecode] = ()
 
-    search_default_k: int = Field(default=10, ge=1)
-    search_max_k: int = Field(default=1000, ge=1)
+    search_default_k: int = Field(default=10, ge=1, le=MAX_SEARCH_K)
+    search_max_k: int = Field(default=MAX_SEARCH_K, ge=1, le=MAX_SEARCH_K)
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
@@ -205,6 +211,11 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _resolve_and_check(self) -> Settings:
+        if self.search_default_k > self.search_max_k:
+            raise ValueError(
+                f"search_default_k={self.search_default_k} exceeds search_max_k="
+                f"{self.search_max_k} (KINEMETRIC_SEARCH_DEFAULT_K / KINEMETRIC_SEARCH_MAX_K)"
+            )
         if not self.database_url.strip():
             self.database_url = default_database_url(self.data_dir)
         if self.embedded_worker is None:
@@ -339,18 +350,12 @@ def ensure_admin_token(settings: Settings) -> tuple[str, Path | None]:
         token = secrets.token_urlsafe(32)
         # Written whole under a temporary name, then linked to the final name: link fails when
         # another process got there first, and that process's token is read back instead.
-        fd, tmp = tempfile.mkstemp(prefix=f".{ADMIN_TOKEN_FILE}-", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(token + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
+        with AtomicFile(path.parent, prefix=f".{ADMIN_TOKEN_FILE}-") as tmp:
+            tmp.file.write(f"{token}\n".encode())
             try:
-                os.link(tmp, path)
+                tmp.commit(path, mode=0o600, replace=False)
             except FileExistsError:
                 continue
-        finally:
-            os.unlink(tmp)
         log.warning("generated the admin token; it is stored in %s", path)
         return token, path
     raise RuntimeError(f"could not create or read the admin token file {path}")

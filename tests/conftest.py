@@ -8,30 +8,13 @@ runs them.
 from __future__ import annotations
 
 import csv
-import os
-import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
-MOCAP_DEV = SHARED / "data" / "mocap-dev"
-PG_ADMIN_URL = os.environ.get(
-    "KINEMETRIC_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
-
-
-def in_ci() -> bool:
-    """Whether the suite runs under CI, where missing data or services are failures."""
-    return os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
-
-
-def skip_or_fail(reason: str) -> None:
-    """Skip with ``reason``, or fail under CI."""
-    if in_ci():
-        pytest.fail(f"CI=true and {reason}", pytrace=False)
-    pytest.skip(reason)
+from tests.harness import MOCAP_DEV, PG_ADMIN_URL, PostgresDatabase, skip_or_fail
+from tests.markers import mark_by_resources
 
 
 @pytest.fixture(scope="session")
@@ -77,28 +60,10 @@ def postgres_server() -> str:
 
 
 @pytest.fixture
-def postgres_url(postgres_server: str):
+def postgres_url(postgres_server: str) -> Iterator[str]:
     """A fresh, empty Postgres database for one test, dropped afterwards."""
-    import sqlalchemy as sa
-
-    name = f"kinemetric_test_{uuid.uuid4().hex[:12]}"
-    admin = sa.create_engine(postgres_server, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    url = sa.engine.make_url(postgres_server).set(database=name)
-    try:
-        yield url.render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(
-                sa.text(
-                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
-                    "WHERE datname = :n AND pid <> pg_backend_pid()"
-                ),
-                {"n": name},
-            )
-            conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}"'))
-        admin.dispose()
+    with PostgresDatabase(postgres_server) as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -109,25 +74,6 @@ def database_url(request, tmp_path: Path) -> str:
     return request.getfixturevalue("postgres_url")
 
 
-def wait_for_server(url: str, process, log: Path, timeout_s: float = 120.0) -> None:
-    """Wait until the server process at ``url`` answers ``GET /healthz``, or fail with its log.
-
-    Parameters
-    ----------
-    url : str
-        The server's base URL.
-    process : subprocess.Popen
-        Its process (the wait ends at once when it exits).
-    log : Path
-        Where it writes its output, shown on failure.
-    timeout_s : float
-        Seconds before giving up.
-    """
-    from kinemetric.client import Client, ServerUnreachable
-
-    with Client(url, retries=0, timeout_s=2.0) as probe:
-        try:
-            probe.wait_until_up(timeout_s=timeout_s, alive=lambda: process.poll() is None)
-        except ServerUnreachable as exc:
-            tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
-            pytest.fail(f"{exc.detail}:\n{tail}", pytrace=False)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark each test postgres, browser and server from what it uses (tests/markers.py)."""
+    mark_by_resources(items)

@@ -18,10 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from bench.load import free_port
 from kinemetric.client import Client
 from kinemetric.synth import generate
-from tests.conftest import REPO, wait_for_server
+from tests.harness import REPO, free_port, wait_for_server
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
 

@@ -275,14 +275,15 @@ def _read_npy_member(
             f"NPZ array {key!r} is truncated: {len(raw)} of {need} bytes", path=where
         )
     order = "F" if fortran else "C"
-    return np.frombuffer(raw, dtype=dtype, count=n_items).reshape(shape, order=order).copy()
+    return np.frombuffer(raw, dtype=dtype, count=n_items).reshape(shape, order=order)  # type: ignore[call-overload]  # numpy stubs: order is a Literal.copy()
 
 
 # --------------------------------------------------------------------------------------------
 # JSON
 
 
-def _read_json_fields(data: bytes, where: str) -> dict[str, object]:
+# complexity: one check per JSON field, each with its message
+def _read_json_fields(data: bytes, where: str) -> dict[str, object]:  # noqa: C901
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -436,7 +437,8 @@ def _scalar_str(value: object, key: str, default: str, where: str) -> str:
     return text.strip().lower()
 
 
-def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Motion:
+# complexity: one check per field of the joint arrays, each with its message
+def _build_motion(fields: dict[str, object], where: str, path: str | None) -> Motion:  # noqa: C901
     positions = np.asarray(fields["positions"])
     if positions.dtype.kind not in "fiu":
         raise JointArrayParseError(
@@ -580,7 +582,7 @@ def _check_shape(shape: tuple[int, ...], where: str) -> None:
 def _topological_order(parents: tuple[int, ...], names: tuple[str, ...], where: str) -> list[int]:
     """Return joint indices with parents first (stable), or raise on a cycle."""
     children: list[list[int]] = [[] for _ in parents]
-    roots = []
+    roots: list[int] = []
     for j, p in enumerate(parents):
         (roots if p < 0 else children[p]).append(j)
     order: list[int] = []

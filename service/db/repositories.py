@@ -860,7 +860,7 @@ class ModelRepository:
 
     def next_version(self) -> int:
         """Return the version a new model gets (1 for the first)."""
-        return int(self.session.scalar(select(func.coalesce(func.max(Model.version), 0)))) + 1
+        return int(self.session.scalar(select(func.coalesce(func.max(Model.version), 0))) or 0) + 1
 
     def create(
         self,

@@ -9,10 +9,9 @@ import sys
 
 import pytest
 
-from bench.load import free_port
 from kinemetric.commands.demo import write_library
 from kinemetric.synth import MOTION_KINDS
-from tests.conftest import REPO
+from tests.harness import REPO, free_port
 
 
 def test_write_library_lists_labeled_and_unlabeled_clips(tmp_path):
@@ -29,6 +28,7 @@ def test_write_library_lists_labeled_and_unlabeled_clips(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.server  # the demo starts an API server
 @pytest.mark.timeout(600)
 def test_demo_starts_a_server_imports_trains_and_searches(tmp_path):
     port = free_port()

@@ -24,13 +24,12 @@ import httpx
 import numpy as np
 import pytest
 
-from bench.load import free_port
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
-from tests.conftest import wait_for_server
-from tests.reliability.conftest import ADMIN_TOKEN, API_KEY, running_service
+from tests.harness import free_port, wait_for, wait_for_server
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
-from tests.service.conftest import make_ready
+from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
+from tests.service.helpers import make_ready
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -65,7 +64,10 @@ def open_service(tmp_path):
 # ------------------------------------------------------------------------------- credentials
 
 
-ADMIN_CALLS = [("POST", "/v1/admin/retrain", {}), ("POST", "/v1/admin/models/1/activate", None)]
+ADMIN_CALLS: list[tuple[str, str, dict | None]] = [
+    ("POST", "/v1/admin/retrain", {}),
+    ("POST", "/v1/admin/models/1/activate", None),
+]
 
 
 @pytest.mark.parametrize(("method", "path", "body"), ADMIN_CALLS)
@@ -276,8 +278,10 @@ def test_tokens_never_reach_the_server_log(server):
         httpx.post(f"{base}/v1/clips", files={"file": ("x.bvh", b"\x00junk")}, headers=admin),
     ]
     assert [c.status_code for c in calls] == [422, 401, 404, 200, 401, 415]
-    time.sleep(0.3)  # let the access log flush
-    text = (tmp / "server.log").read_text()
+    access_line = '"POST /v1/admin/retrain HTTP/1.1" 422'
+    log = tmp / "server.log"
+    wait_for(lambda: access_line in log.read_text(), timeout_s=10, what="the access log line")
+    text = log.read_text()
     assert '"POST /v1/admin/retrain HTTP/1.1" 422' in text  # the access log is there
     assert token not in text and API_KEY not in text
     assert "admin_token" in text  # the generated token's path is logged, not its value
@@ -362,7 +366,9 @@ ALLOWED_DYNAMIC_SQL = {
 }
 
 
-def _dynamic_sql_calls(root: Path, folders=("service", "worker")) -> list[tuple[str, int, str]]:
+def _dynamic_sql_calls(
+    root: Path, folders=("service", "worker")
+) -> list[tuple[str, int, str | None]]:
     """``(file, line, source)`` of SQL sinks whose first argument is built from strings."""
     found = []
     for folder in folders:

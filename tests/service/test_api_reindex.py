@@ -10,8 +10,7 @@ from kinemetric.synth import generate
 from service.db.base import utcnow
 from service.db.queue import enqueue_training
 from service.db.repositories import CatalogRepository, ClipRepository
-
-from .conftest import install_model
+from tests.service.helpers import install_model
 
 NEW = get_descriptor(DEFAULT_DESCRIPTOR)
 

@@ -25,9 +25,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from bench.load import free_port
 from kinemetric.client import Client
-from tests.conftest import REPO, skip_or_fail, wait_for_server
+from tests.harness import REPO, free_port, skip_or_fail, wait_for_server
 
 CHROMIUM = Path(os.environ.get("KINEMETRIC_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [

@@ -32,7 +32,10 @@ def reference_fk(text: str) -> tuple[list[str], np.ndarray]:
     the listed order (scipy's upper-case sequence). End Sites are skipped. Units as in the file.
     """
     tokens = text.split()
-    names, parents, offsets, channels = [], [], [], []
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[np.ndarray] = []
+    channels: list[list[str]] = []
     stack: list[int] = []
     i = 1
     while tokens[i] != "MOTION":
@@ -40,7 +43,7 @@ def reference_fk(text: str) -> tuple[list[str], np.ndarray]:
         if tok in ("ROOT", "JOINT"):
             names.append(tokens[i + 1])
             parents.append(stack[-1] if stack else -1)
-            offsets.append(None)
+            offsets.append(np.zeros(3))  # set by the joint's OFFSET line
             channels.append([])
             stack.append(len(names) - 1)
             i += 3

@@ -19,7 +19,7 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-from tests.conftest import REPO, skip_or_fail
+from tests.harness import REPO, skip_or_fail
 
 #: main at the last commit whose schema is revision 0001 (before per-descriptor vectors).
 REV0001_COMMIT = "e9271e4dc760e7b7cdc3dc2043d72261ece1bb74"
