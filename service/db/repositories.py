@@ -10,11 +10,12 @@ from __future__ import annotations
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import numpy as np
 from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
 from service.db.base import is_public_id, new_public_id
@@ -1007,9 +1008,12 @@ class CatalogRepository:
         )
         if only_if_unset:
             stmt = stmt.where(CatalogState.descriptor.is_(None))
-        result = self.session.execute(
-            stmt.values(descriptor=descriptor).execution_options(synchronize_session=False)
-        )
+        result = cast(
+            "CursorResult[Any]",
+            self.session.execute(
+                stmt.values(descriptor=descriptor).execution_options(synchronize_session=False)
+            ),
+        )  # an UPDATE's result: it has the rows matched
         return bool(result.rowcount)
 
     def bump(self, *, now: datetime) -> int:

@@ -88,4 +88,5 @@ def write_old_vector(
         .values(vector=blob, n_features=int(np.asarray(vector).size))
         .execution_options(synchronize_session=False)
     )
-    assert session.execute(stmt).rowcount == 1
+    result = session.execute(stmt)
+    assert getattr(result, "rowcount", None) == 1

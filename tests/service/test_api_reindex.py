@@ -74,6 +74,7 @@ def _give_new_vectors(app, public_ids, rng) -> dict[str, np.ndarray]:
         repo = ClipRepository(session)
         for pid in public_ids:
             clip = repo.get_by_public_id(pid)
+            assert clip is not None, pid
             out[pid] = rng.random(NEW.n_features)
             repo.upsert_vector(clip.id, NEW.key, out[pid], now=utcnow())
         CatalogRepository(session).bump(now=utcnow())
