@@ -116,6 +116,7 @@ class ScaleCache:
         self.frame_sketches = frame_sketches
         self.frame_counts = frame_counts
         self._scales: dict[str, NDArray[np.float64]] = {}
+        self._scaled: dict[str, NDArray[np.float64]] = {}
 
     def fit_inputs(self, learner: str, params: Mapping[str, Any]) -> FitInputs:
         """Return what to fit ``learner`` with ``params`` on, for these clips.
@@ -137,7 +138,9 @@ class ScaleCache:
         if not isinstance(norm, str):
             return FitInputs(self.X, dict(params), self.frame_sketches, self.frame_counts, None)
         scale = self.scale(norm)
-        return FitInputs(self.X * scale, {**params, "norm": "none"}, None, None, scale)
+        if norm not in self._scaled:  # one array per norm: fits on it can share their terms
+            self._scaled[norm] = self.X * scale
+        return FitInputs(self._scaled[norm], {**params, "norm": "none"}, None, None, scale)
 
     def scale(self, norm: str) -> NDArray[np.float64]:
         """Return the scale of ``norm`` for these clips (computed on first use).

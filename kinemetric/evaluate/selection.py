@@ -38,7 +38,8 @@ from kinemetric.errors import KinemetricError
 from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
 from kinemetric.features.descriptor import get_descriptor
-from kinemetric.learn import make_learner
+from kinemetric.learn import SemiSupervisedTraceRatio, make_learner
+from kinemetric.learn.trace_ratio import SharedTerms
 
 __all__ = [
     "DEFAULT_GRID",
@@ -296,15 +297,26 @@ def fit_with_validation(
         descriptor,
     )
 
-    def _fit_and_score(name: str, cfg: dict[str, Any], step: int) -> tuple[RetrievalScores, float]:
+    # What does not depend on the beta weights (span, pair scatters, reconstructions) is
+    # computed once for the grid's fits on the same clips (issue 13 item 1).
+    shared = SharedTerms()
+
+    def _fit_and_score(
+        name: str, cfg: dict[str, Any], step: int, what: str
+    ) -> tuple[RetrievalScores, float]:
         start = time.perf_counter()
         fit_in = scales.fit_inputs(name, cfg)
-        est_params = _with_progress(name, fit_in.params, report, step / n_steps, 1 / n_steps)
-        est = make_learner(name, **est_params).fit(
+        est_params = _with_progress(
+            name, fit_in.params, report, step / n_steps, 1 / n_steps, prefix=what
+        )
+        est = make_learner(name, **est_params)
+        extra = {"shared": shared} if isinstance(est, SemiSupervisedTraceRatio) else {}
+        est.fit(
             fit_in.X,
             y[fit_idx],
             frame_sketches=fit_in.frame_sketches,
             frame_counts=fit_in.frame_counts,
+            **extra,
         )
         scores = evaluate_retrieval(
             est.transform(fit_in.prepare(X[val_idx])),
@@ -315,7 +327,7 @@ def fit_with_validation(
         return scores, time.perf_counter() - start
 
     baseline_cfg = {"norm": user["norm"]} if "norm" in user else {}
-    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0)
+    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0, "euclidean baseline")
     report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
     if rule not in SELECTION_RULES:
         raise ValueError(f"rule={rule!r} must be one of {SELECTION_RULES}")
@@ -323,7 +335,9 @@ def fit_with_validation(
     per_query: list[NDArray[np.float64]] = []
     for i, entry in enumerate(grid):
         cfg = {**dict(entry), **user}
-        scores, seconds = _fit_and_score(learner, cfg, i + 1)
+        scores, seconds = _fit_and_score(
+            learner, cfg, i + 1, f"configuration {i + 1} of {len(grid)}"
+        )
         per_query.append(scores.query_r_precision)
         rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
         report(
@@ -342,7 +356,10 @@ def fit_with_validation(
             best = 0
     chosen = {**dict(grid[best]), **user}
     start = time.perf_counter()
-    refit_params = _with_progress(learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps)
+    report((n_steps - 1) / n_steps, f"refit of {_describe(chosen)} on all {y.size} clips")
+    refit_params = _with_progress(
+        learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps, prefix="refit"
+    )
     # The refit on every clip: the same pre-scaling, then the scale moves into the model.
     final = ScaleCache(X, sketches, counts, descriptor).fit_inputs(learner, refit_params)
     estimator = make_learner(learner, **final.params).fit(final.X, y)
@@ -400,14 +417,25 @@ def _monotone(progress: Progress | None) -> Progress:
 
 
 def _with_progress(
-    name: str, params: Mapping[str, Any], report: Progress, start: float, width: float
+    name: str,
+    params: Mapping[str, Any],
+    report: Progress,
+    start: float,
+    width: float,
+    *,
+    prefix: str = "",
 ) -> dict[str, Any]:
-    """Pass a sub-range of the progress to learners that report their own fit's progress."""
+    """Pass a sub-range of the progress to learners that report their own fit's progress.
+
+    The learner's messages are prefixed with ``prefix`` (the step: "configuration 3 of 12",
+    "refit"), so a job's progress says where in the selection it is.
+    """
     params = dict(params)
     if "progress" in make_learner(name).get_params() and params.get("progress") is None:
 
         def forward(fraction: float, message: str) -> None:
-            report(start + width * min(max(fraction, 0.0), 1.0), message)
+            text = f"{prefix}: {message}" if prefix else message
+            report(start + width * min(max(fraction, 0.0), 1.0), text)
 
         params["progress"] = forward
     return params

@@ -15,11 +15,15 @@ import logging
 import numbers
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
 from sklearn.exceptions import ConvergenceWarning
+from sklearn.utils import check_random_state
+from sklearn.utils.extmath import randomized_svd
 from sklearn.utils.validation import validate_data
 
 from kinemetric.learn import _linalg
@@ -34,6 +38,7 @@ from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
 
 __all__ = [
     "SemiSupervisedTraceRatio",
+    "SharedTerms",
     "TraceRatioResult",
     "add_ridge",
     "reduce_to_span",
@@ -80,7 +85,9 @@ class TraceRatioResult:
     converged: bool
 
 
-def reduce_to_span(X: np.ndarray, rtol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+def reduce_to_span(
+    X: np.ndarray, rtol: float = 1e-10, *, max_rank: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal basis of the span of the training clips, by thin SVD of the uncentred data.
 
     Parameters
@@ -90,14 +97,22 @@ def reduce_to_span(X: np.ndarray, rtol: float = 1e-10) -> tuple[np.ndarray, np.n
         invariant, so the whole data span is kept).
     rtol : float, default=1e-10
         Singular values at most ``rtol * sigma_1`` are dropped.
+    max_rank : int or None, default=None
+        Keep at most this many directions, the leading ones (uncentred PCA). When it is below
+        ``min(n_clips, n_features)`` they come from a randomized SVD (Halko et al. 2011; two
+        power iterations, fixed seed): at 3634 x 3655 it takes 4 s for 512 directions where
+        the exact SVD takes about a minute (docs/BENCHMARKS.md, "Training").
 
     Returns
     -------
     basis : ndarray of shape (n_features, r)
-        ``P``, orthonormal columns, ``r <= min(n_clips, n_features)``.
+        ``P``, orthonormal columns, ``r <= min(n_clips, n_features, max_rank)``.
     singular_values : ndarray of shape (r,)
     """
-    _, s, vt = np.linalg.svd(X, full_matrices=False)  # gesdd; 3x faster here than scipy's
+    if max_rank is not None and max_rank < min(X.shape):
+        _, s, vt = randomized_svd(X, max_rank, n_oversamples=10, n_iter=2, random_state=0)
+    else:
+        _, s, vt = np.linalg.svd(X, full_matrices=False)  # gesdd; 3x faster here than scipy's
     if s.size == 0 or s[0] <= 0.0:
         return np.zeros((X.shape[1], 0)), s[:0]
     r = int(np.count_nonzero(s > rtol * s[0]))
@@ -266,6 +281,7 @@ def trace_ratio(
     B_unreg: np.ndarray | None = None,
     data: np.ndarray | None = None,
     nullspace_first: bool = False,
+    start: float | None = None,
 ) -> TraceRatioResult:
     """Solve ``max_{W'W = I} tr(W'AW) / tr(W'BW)`` by Newton (ITR) iteration.
 
@@ -293,6 +309,10 @@ def trace_ratio(
     nullspace_first : bool, default=False
         If ``B_unreg`` has a null space of dimension at least ``d'``, return the top-``d'``
         eigenvectors of ``A`` restricted to it (the "ratio = inf" regime).
+    start : float, optional
+        Warm start: the first ``lam``, in place of ``init`` (for example the ratio of a nearby
+        problem). From above the root the first step lands below it, then Newton rises
+        monotonically; the root, and so the result, does not depend on it.
 
     Returns
     -------
@@ -334,7 +354,9 @@ def trace_ratio(
             )
             return TraceRatioResult(W, np.inf, 0, np.zeros(0), "nullspace", np.nan, True)
 
-    if init == "zero":
+    if start is not None and np.isfinite(start):
+        lam = float(start)
+    elif init == "zero":
         lam = 0.0
     else:
         vals, vecs = _linalg.eigh(A, B)
@@ -462,6 +484,20 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         Also drop from the sparse-coding targets the unlabeled clips used by the group lasso.
     positive : bool, default=False
         Non-negative sparse codes.
+    max_rank : int or None, default=512
+        Cap on ``r``: the fit works in the leading ``max_rank`` directions of the uncentred
+        training data (a PCA pre-reduction) instead of their whole span. ``None`` keeps the whole
+        span (``r`` up to ``min(n_clips, n_features)``). Every step after the span costs
+        ``O(r^3)`` or ``O(N r)``: at N = 3634 clips of the 3655-value ``motion@1`` descriptor the
+        whole span (r = 3634) took 371 s per fit, the cap 512 about 30 s
+        (docs/BENCHMARKS.md); below ``max_rank`` clips (the dev set) it changes nothing. The
+        evaluation that it costs no R-precision is in docs/RESULTS.md ("Training cost").
+    max_unlabeled : int or None, default=2000
+        Cap on the unlabeled clips the reconstructions use: beyond it, the group lasso's atoms
+        and the sparse coding's targets and atoms are a fixed random subset (seed 0) of this
+        many unlabeled clips, so their cost (one working-set solve per target, a Gram matrix of
+        the atoms) stops growing with N. ``None`` uses every unlabeled clip. The residual
+        scatters are means over their targets, so a subset estimates the same terms.
     nullspace_first : bool, default=False
         When the unregularised ``B~`` has a null space of dimension ``>= d'``, take the top
         directions of ``A`` inside it (``ratio_ = inf``).
@@ -536,6 +572,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         sr_dictionary="unlabeled",
         sr_exclude_group_atoms=False,
         positive=False,
+        max_rank=512,
+        max_unlabeled=2000,
         nullspace_first=False,
         init="zero",
         tol=1e-10,
@@ -555,6 +593,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         self.sr_dictionary = sr_dictionary
         self.sr_exclude_group_atoms = sr_exclude_group_atoms
         self.positive = positive
+        self.max_rank = max_rank
+        self.max_unlabeled = max_unlabeled
         self.nullspace_first = nullspace_first
         self.init = init
         self.tol = tol
@@ -591,6 +631,12 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         n = self.n_components
         if n is not None and (isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1):
             raise ValueError(f"n_components={n!r} must be a positive integer or None")
+        m = self.max_rank
+        if m is not None and (isinstance(m, bool) or not isinstance(m, numbers.Integral) or m < 2):
+            raise ValueError(f"max_rank={m!r} must be an integer >= 2 or None")
+        m = self.max_unlabeled
+        if m is not None and (isinstance(m, bool) or not isinstance(m, numbers.Integral) or m < 2):
+            raise ValueError(f"max_unlabeled={m!r} must be an integer >= 2 or None")
         if not (isinstance(self.max_iter, numbers.Integral) and self.max_iter >= 1):
             raise ValueError(f"max_iter={self.max_iter!r} must be a positive integer")
         if not (isinstance(self.tol, numbers.Real) and self.tol > 0):
@@ -598,7 +644,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         if self.progress is not None and not callable(self.progress):
             raise ValueError(f"progress={self.progress!r} must be callable or None")
 
-    def fit(self, X, y, frame_sketches=None, frame_counts=None):
+    def fit(self, X, y, frame_sketches=None, frame_counts=None, shared=None):
         """Learn the metric from labeled and unlabeled training clips.
 
         Parameters
@@ -611,6 +657,12 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             Per-clip quantile sketches of the raw GPD, for the normalisation.
         frame_counts : ndarray of shape (n_clips,), optional
             Frames behind each sketch.
+        shared : SharedTerms, optional
+            Work that does not depend on the ``beta`` weights (normalisation, span, pair
+            scatters, group-lasso and sparse-coding residual scatters), kept from earlier fits
+            on the same ``X``, ``y`` and sketches and reused; this fit adds what it computes.
+            The result is the same, to round-off, as without it; the Newton iteration then
+            starts from the ratio of the previous fit (the root is unique).
 
         Returns
         -------
@@ -621,7 +673,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         ------
         ValueError
             For invalid hyper-parameters, non-finite ``X``, fewer than two labeled classes, no
-            same-class pair, or ``n_components`` not below the rank of the data.
+            same-class pair, ``n_components`` not below the rank of the data, or ``shared``
+            holding another training set.
 
         Warns
         -----
@@ -633,6 +686,10 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         """
         self._validate_params()
         X, y = validate_data(self, X, y, ensure_min_samples=2, dtype=np.float64)
+        if shared is not None and not isinstance(shared, SharedTerms):
+            raise ValueError(f"shared={shared!r} must be a SharedTerms or None")
+        warm = shared is not None
+        cache = (shared if warm else SharedTerms())._bind(X, y, frame_sketches)
         progress = self.progress
         timings: dict[str, float] = {}
         clock = time.perf_counter()
@@ -665,99 +722,121 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             semi = False
 
         report(progress, 0.0, "normalising features")
-        scale = fit_feature_scale(X, self.norm, frame_sketches, frame_counts)
-        Xn = X * scale  # (n_clips, n_features)
+        scale_key = ("scale", self.norm)
+        scale = cache.get(
+            scale_key, lambda: fit_feature_scale(X, self.norm, frame_sketches, frame_counts)
+        )
         timings["normalise"] = time.perf_counter() - clock
 
         report(progress, 0.02, "reducing to the data span")
         clock = time.perf_counter()
-        basis, _ = reduce_to_span(Xn)  # (n_features, r)
-        r = basis.shape[1]
-        reduced = Xn @ basis  # (n_clips, r): the clips in the span's coordinates
+        Xn = cache.get((*scale_key, "X"), lambda: X * scale)  # (n_clips, n_features)
+        span_key = (*scale_key, "span", self.max_rank)
+        basis, reduced = cache.get(span_key, lambda: _span(Xn, self.max_rank))
+        r = basis.shape[1]  # reduced: (n_clips, r), the clips in the span's coordinates
         timings["svd"] = time.perf_counter() - clock
         n_components = self._resolve_n_components(X.shape[1], r, n_labeled)
 
         lab_idx, unl_idx = np.flatnonzero(labeled), np.flatnonzero(~labeled)
         lab_codes = codes[lab_idx]
+        cap = self.max_unlabeled
+        if cap is not None and len(unl_idx) > cap:
+            # a fixed random subset (seed 0): the reconstructions' cost stops growing with N
+            unl_idx = np.sort(check_random_state(0).choice(unl_idx, cap, replace=False))
         self.n_nonzero_ = {}
         clock = time.perf_counter()
-        group_codes = None
+        group = None
         if use_g:
             report(progress, 0.1, "group lasso over the unlabeled clips")
-            result = group_lasso_codes(
-                Xn[unl_idx],
-                Xn[lab_idx],
-                lab_codes,
-                rho=self.rho_g,
-                residuals=self.residuals,
-                progress=_sub_progress(progress, 0.1, 0.4, "group lasso"),
+            group_key = (*span_key, "group", self.rho_g, self.residuals, cap)
+            group = cache.get(
+                group_key,
+                lambda: _group_term(
+                    Xn,
+                    basis,
+                    lab_idx,
+                    unl_idx,
+                    lab_codes,
+                    self.rho_g,
+                    self.residuals,
+                    _sub_progress(progress, 0.1, 0.4, "group lasso"),
+                ),
             )
-            group_codes = result.codes  # (n_unlabeled, n_labeled)
-            self.n_nonzero_["group_rows"] = result.nnz
-            self.n_nonzero_["group_rows_mean"] = float(result.nnz.mean())
+            nnz = group.result.nnz
+            self.n_nonzero_["group_rows"] = nnz
+            self.n_nonzero_["group_rows_mean"] = float(nnz.mean())
             log.info(
                 "group lasso: %d classes, non-zero rows per class mean %.1f (min %d, max %d)",
-                len(result.nnz),
-                result.nnz.mean(),
-                result.nnz.min(),
-                result.nnz.max(),
+                len(nnz),
+                nnz.mean(),
+                nnz.min(),
+                nnz.max(),
             )
         timings["group_lasso"] = time.perf_counter() - clock
 
         clock = time.perf_counter()
-        sparse_result = None
+        sparse = None
         if use_sr:
             report(progress, 0.4, "sparse coding")
             if self.sr_dictionary == "all":
-                atom_idx = np.arange(X.shape[0])
+                atom_idx = np.union1d(lab_idx, unl_idx)
                 target_idx = atom_idx
             else:
                 atom_idx = unl_idx
                 keep = np.ones(len(unl_idx), dtype=bool)
-                if self.sr_exclude_group_atoms and group_codes is not None:
-                    keep = np.diff(group_codes.tocsr().indptr) == 0  # unused atoms
+                if self.sr_exclude_group_atoms and group is not None:
+                    keep = np.diff(group.result.codes.tocsr().indptr) == 0  # unused atoms
                 target_idx = unl_idx[keep]
-            self_atom = np.searchsorted(atom_idx, target_idx)
-            sparse_result = sparse_codes(
-                Xn[atom_idx],
-                Xn[target_idx],
-                self_atom,
-                rho=self.rho_s,
-                residuals=self.residuals,
-                positive=self.positive,
-                progress=_sub_progress(progress, 0.4, 0.8, "sparse coding"),
+            exclude = bool(self.sr_exclude_group_atoms and group is not None)
+            sparse_key = (
+                *span_key,
+                "sparse",
+                self.rho_s,
+                self.residuals,
+                self.positive,
+                self.sr_dictionary,
+                (self.rho_g if exclude else None),
+                cap,
             )
-            nnz_mean = float(sparse_result.nnz.mean()) if len(target_idx) else 0.0
+            sparse = cache.get(
+                sparse_key,
+                lambda: _sparse_term(
+                    Xn,
+                    basis,
+                    atom_idx,
+                    target_idx,
+                    self.rho_s,
+                    self.residuals,
+                    self.positive,
+                    _sub_progress(progress, 0.4, 0.8, "sparse coding"),
+                ),
+            )
+            nnz_mean = float(sparse.result.nnz.mean()) if sparse.n_targets else 0.0
             self.n_nonzero_["sparse_nnz_mean"] = nnz_mean
-            self.n_nonzero_["sparse_targets"] = int(len(target_idx))
-            log.info("sparse coding: %d targets, mean nnz %.1f", len(target_idx), nnz_mean)
+            self.n_nonzero_["sparse_targets"] = sparse.n_targets
+            log.info("sparse coding: %d targets, mean nnz %.1f", sparse.n_targets, nnz_mean)
         timings["sparse_coding"] = time.perf_counter() - clock
 
         report(progress, 0.8, "building A and B")
         clock = time.perf_counter()
         mean = self.term_scaling == "mean"
-        lab = reduced[lab_idx]  # (n_labeled, r)
-        centred = lab - _class_means(lab, lab_codes, len(classes))[lab_codes]
-        f_sim = np.sqrt(class_sizes[lab_codes])[:, None] * centred  # (n_labeled, r)
-        f_tot = np.sqrt(n_labeled) * (lab - lab.mean(axis=0))
-        s_sim = f_sim.T @ f_sim  # (r, r)
-        s_dis = f_tot.T @ f_tot - s_sim
+        s_sim, s_dis, data = cache.get(
+            (*span_key, "pairs"), lambda: _pair_scatters(reduced, lab_idx, lab_codes, classes)
+        )
         n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
         A = s_dis / n_diff_pairs if mean else s_dis
         terms = {"S_sim": self.beta_s * (s_sim / n_same_pairs if mean else s_sim)}
-        if group_codes is not None:
-            res_g = lab - group_codes.T @ reduced[unl_idx]  # (n_labeled, r)
-            terms["S_G"] = self.beta_g * (res_g.T @ res_g) / (n_labeled if mean else 1)
-        if sparse_result is not None and len(target_idx):
-            res_s = reduced[target_idx] - sparse_result.codes.T @ reduced[atom_idx]
-            terms["S_Sr"] = self.beta_sr * (res_s.T @ res_s) / (len(target_idx) if mean else 1)
+        if group is not None:
+            terms["S_G"] = self.beta_g * group.scatter / (n_labeled if mean else 1)
+        if sparse is not None and sparse.n_targets:
+            terms["S_Sr"] = self.beta_sr * sparse.scatter / (sparse.n_targets if mean else 1)
         B_unreg = sum(terms.values())
         B, mu = add_ridge(B_unreg, self.ridge)
         timings["products"] = time.perf_counter() - clock
 
         report(progress, 0.85, "solving the trace ratio")
         clock = time.perf_counter()
-        data = reduced - reduced.mean(axis=0)
+        start = cache.last_ratio.get(span_key) if warm else None
         result = trace_ratio(
             A,
             B,
@@ -768,7 +847,10 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             B_unreg=B_unreg,
             data=data,
             nullspace_first=self.nullspace_first,
+            start=start,
         )
+        if np.isfinite(result.ratio):
+            cache.last_ratio[span_key] = result.ratio
         timings["trace_ratio"] = time.perf_counter() - clock
         W = result.components  # (r, n_components)
 
@@ -836,3 +918,151 @@ def _sub_progress(progress, start: float, stop: float, what: str):
         report(progress, start + (stop - start) * fraction, message)
 
     return forward
+
+
+# --------------------------------------------------------------------------------------------
+# Work that does not depend on the beta weights
+# --------------------------------------------------------------------------------------------
+
+
+class SharedTerms:
+    """What fits of :class:`SemiSupervisedTraceRatio` on one training set have in common.
+
+    Only ``B``'s weights (``beta_s``, ``beta_g``, ``beta_sr``), the ridge and the solver's
+    settings leave the normalisation, the span, the pair scatters and the group-lasso and
+    sparse-coding residual scatters unchanged: a model-selection grid over the weights computes
+    them once (docs/BENCHMARKS.md, "Training job"). Pass one instance as ``shared`` to every
+    ``fit`` on the same ``X``, ``y`` and sketches; entries are keyed by the parameters they
+    depend on, so fits with other ``norm``, ``max_rank``, ``rho_g``... add their own.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> X = np.abs(rng.normal(size=(60, 8))) + np.repeat(np.eye(3, 8) * 3, 20, axis=0)
+    >>> y = np.repeat([0, 1, 2], 20); y[::2] = -1
+    >>> shared = SharedTerms()
+    >>> a = SemiSupervisedTraceRatio(2, norm="none").fit(X, y, shared=shared)
+    >>> len(shared.keys())  # scale, span, group lasso, sparse coding, pair scatters
+    5
+    >>> b = SemiSupervisedTraceRatio(2, norm="none", beta_sr=0.3).fit(X, y, shared=shared)
+    >>> len(shared.keys())  # b reused all five
+    5
+    """
+
+    def __init__(self) -> None:
+        self._store: dict[tuple, Any] = {}
+        self._data: tuple[np.ndarray, np.ndarray, Any] | None = None
+        self.last_ratio: dict[tuple, float] = {}
+
+    def keys(self) -> list[tuple]:
+        """Return the keys of the terms held so far.
+
+        Returns
+        -------
+        list of tuple
+        """
+        return list(self._store)
+
+    def _bind(self, X: np.ndarray, y: np.ndarray, frame_sketches: Any) -> SharedTerms:
+        if self._data is None:
+            self._data = (X, np.asarray(y), frame_sketches)
+            return self
+        X0, y0, sk0 = self._data
+        same = (
+            X is X0 or (X.shape == X0.shape and np.array_equal(X, X0))
+        ) and np.array_equal(np.asarray(y), y0)
+        if not same or frame_sketches is not sk0:
+            raise ValueError(
+                "shared holds the terms of another training set (X, y or frame_sketches "
+                "differ): use one SharedTerms per training set"
+            )
+        return self
+
+    def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
+        """Return the entry of ``key``, computing it on first use.
+
+        Parameters
+        ----------
+        key : tuple
+            What the entry depends on.
+        compute : callable
+            Builds the entry.
+
+        Returns
+        -------
+        object
+        """
+        if key not in self._store:
+            self._store[key] = compute()
+        return self._store[key]
+
+
+@dataclass(frozen=True, eq=False)
+class _ResidualTerm:
+    """Codes of one reconstruction and the unweighted scatter of its residuals.
+
+    Attributes
+    ----------
+    result : ReconstructionCodes
+    scatter : ndarray of shape (r, r)
+        ``R'R`` for the residuals ``R`` (n_targets, r) in the span's coordinates.
+    n_targets : int
+    """
+
+    result: Any
+    scatter: np.ndarray
+    n_targets: int
+
+
+def _span(Xn: np.ndarray, max_rank: int | None) -> tuple[np.ndarray, np.ndarray]:
+    basis, _ = reduce_to_span(Xn, max_rank=max_rank)  # (n_features, r)
+    return basis, Xn @ basis  # (n_clips, r)
+
+
+def _group_term(
+    Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress
+) -> _ResidualTerm:
+    # The codes are those of the whole normalised vectors; only their residuals are projected
+    # on the (possibly capped) span. Coding in the capped span instead made the dictionary
+    # overcomplete (2500 atoms in 512 dimensions) and the solvers 2.5x slower (measured).
+    result = group_lasso_codes(
+        Xn[unl_idx],
+        Xn[lab_idx],
+        lab_codes,
+        rho=rho,
+        residuals=residuals,
+        progress=progress,
+    )
+    res = (Xn[lab_idx] - result.codes.T @ Xn[unl_idx]) @ basis  # (n_labeled, r)
+    return _ResidualTerm(result, res.T @ res, len(lab_idx))
+
+
+def _sparse_term(
+    Xn, basis, atom_idx, target_idx, rho, residuals, positive, progress
+) -> _ResidualTerm:
+    self_atom = np.searchsorted(atom_idx, target_idx)
+    result = sparse_codes(
+        Xn[atom_idx],
+        Xn[target_idx],
+        self_atom,
+        rho=rho,
+        residuals=residuals,
+        positive=positive,
+        progress=progress,
+    )
+    res = (Xn[target_idx] - result.codes.T @ Xn[atom_idx]) @ basis  # (n_targets, r)
+    return _ResidualTerm(result, res.T @ res, len(target_idx))
+
+
+def _pair_scatters(reduced, lab_idx, lab_codes, classes):
+    """Unweighted same-class and different-class pair scatters, and the centred data."""
+    lab = reduced[lab_idx]  # (n_labeled, r)
+    n_labeled = len(lab_idx)
+    class_sizes = np.bincount(lab_codes, minlength=len(classes))
+    centred = lab - _class_means(lab, lab_codes, len(classes))[lab_codes]
+    f_sim = np.sqrt(class_sizes[lab_codes])[:, None] * centred  # (n_labeled, r)
+    f_tot = np.sqrt(n_labeled) * (lab - lab.mean(axis=0))
+    s_sim = f_sim.T @ f_sim  # (r, r)
+    s_dis = f_tot.T @ f_tot - s_sim
+    return s_sim, s_dis, reduced - reduced.mean(axis=0)
