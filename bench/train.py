@@ -1,6 +1,7 @@
 """Training benchmark: fit time, peak memory and time per step of the metric learners vs N.
 
-Run ``.venv/bin/python -m bench.train`` (``--help`` for options). Every fit runs in its own
+Run ``.venv/bin/python -m bench.train`` (``--help`` for options); ``--job`` times the whole
+training job instead (see :func:`_job_child`). Every fit runs in its own
 subprocess, which generates its synthetic data, fits, and reports its wall time and its peak
 resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of that process, so the
 interpreter, the libraries and the data are included; the RSS before the fit is reported beside
@@ -107,6 +108,154 @@ def _child(spec: dict) -> dict:
     return out
 
 
+def resampled_dev(
+    n_clips: int, descriptor: str, cache: Path, *, labeled_fraction: float = 0.25, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A library of ``n_clips`` from the dev clips, as in RESULTS.md, "Cost of model selection".
+
+    Clips are drawn with replacement from the dev set; each vector gets multiplicative
+    log-normal noise (sigma 0.3) per feature; the sketch and frame count are the source clip's;
+    a random ``labeled_fraction`` keeps its label, the rest are unlabeled (``"-1"``).
+
+    Returns
+    -------
+    X : ndarray of shape (n_clips, n_features)
+    y : ndarray of str, shape (n_clips,)
+    sketches : ndarray of shape (n_clips, n_levels, 1683), float32 as the worker stores them
+    counts : ndarray of shape (n_clips,)
+    """
+    from kinemetric.commands.evaluate import load_feature_set
+
+    manifest = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
+    manifest = manifest / "data" / "mocap-dev" / "manifest.csv"
+    data = load_feature_set(
+        manifest, cache, feature_options={"descriptor": descriptor}, progress=False
+    )
+    rng = np.random.default_rng(seed)
+    src = rng.integers(0, data.n_clips, size=n_clips)
+    X = data.X[src] * np.exp(0.3 * rng.standard_normal((n_clips, data.X.shape[1])))
+    y = np.where(rng.random(n_clips) < labeled_fraction, data.labels[src], "-1").astype(str)
+    return X, y, np.ascontiguousarray(data.sketch[src]), data.n_frames[src].copy()
+
+
+def _job_child(spec: dict) -> dict:
+    """Run the training job's selection and refit, as ``worker.jobs.train`` calls it."""
+    from threadpoolctl import threadpool_limits
+
+    from kinemetric.evaluate.selection import fit_with_validation
+    from kinemetric.features.descriptor import get_descriptor
+
+    X, y, sketches, counts = resampled_dev(spec["n"], spec["descriptor"], Path(spec["cache"]))
+    rss_before = _vm_hwm_mib()
+    steps: list[tuple[float, str]] = []
+    start = time.perf_counter()
+    cpu = time.process_time()
+
+    def progress(fraction: float, message: str) -> None:
+        steps.append((time.perf_counter() - start, message))
+
+    with threadpool_limits(limits=spec.get("blas_threads") or None, user_api="blas"):
+        result = fit_with_validation(
+            X,
+            y,
+            sketches,
+            counts,
+            progress=progress,
+            descriptor=get_descriptor(spec["descriptor"]).key,
+        )
+    seconds = time.perf_counter() - start
+    m = result.metrics
+    refit_at = next((t for t, msg in steps if msg.startswith("refit")), seconds)
+    return {
+        "seconds": seconds,
+        "cpu_seconds": time.process_time() - cpu,
+        "selection_seconds": refit_at,
+        "refit_seconds": m["refit_seconds"],
+        "rss_before_mib": rss_before,
+        "peak_rss_mib": _vm_hwm_mib(),
+        "n_labeled": m["n_labeled"],
+        "n_validation": m["n_validation"],
+        "n_features": int(X.shape[1]),
+        "validation_r_precision": m["validation"]["r_precision"],
+        "euclidean_r_precision": m["euclidean_baseline"]["r_precision"],
+        "chosen": m["validation"]["params"],
+        "grid_fit_seconds": [row["fit_seconds"] for row in m["grid"]],
+        "n_components": int(result.estimator.n_components_),
+        "rank": int(result.estimator.rank_),
+    }
+
+
+def _vm_hwm_mib() -> float:
+    """Peak resident set size of this process (``VmHWM``), MiB; ``ru_maxrss`` elsewhere."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_job(n: int, descriptor: str, cache: Path, blas_threads: int | None) -> dict:
+    """Time one whole training job in a fresh subprocess."""
+    spec = {"n": n, "descriptor": descriptor, "cache": str(cache), "blas_threads": blas_threads}
+    return _run_child("--job-child", spec, dict(os.environ))
+
+
+def _run_child(flag: str, spec: dict, env: dict) -> dict:
+    """Run ``python -m bench.train FLAG SPEC`` and return the JSON of its last line."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.train", flag, json.dumps(spec)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"{flag} {spec} failed:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def render_job(results: list[dict], command: str, descriptor: str) -> str:
+    """Markdown table of ``--job`` runs, with the growth exponents."""
+    lines = [
+        f"Command: `{command}` (one run; {platform.machine()}, {_cpu_count()} cores shared "
+        f"with other work, numpy {np.__version__}). Descriptor `{descriptor}`; the dev clips "
+        "resampled with multiplicative log-normal noise (sigma 0.3) per feature, a quarter "
+        "labeled; `fit_with_validation` with the worker's arguments (12-configuration grid, "
+        "one-SE rule, sketches for the normalisation), one BLAS thread; each job in its own "
+        "process; memory is its peak RSS (`VmHWM`, data and sketches included; before the job "
+        "in brackets).",
+        "",
+        "| N | labeled | validation queries | r | d' | whole job s (CPU s) | selection s | "
+        "refit s | peak RSS MiB | validation R-prec (Euclidean) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['n']} | {r['n_labeled']} | {r['n_validation']} | {r['rank']} | "
+            f"{r['n_components']} | {r['seconds']:.1f} ({r['cpu_seconds']:.1f}) | "
+            f"{r['selection_seconds']:.1f} | {r['refit_seconds']:.1f} | "
+            f"{r['peak_rss_mib']:.0f} ({r['rss_before_mib']:.0f}) | "
+            f"{r['validation_r_precision']:.3f} ({r['euclidean_r_precision']:.3f}) |"
+        )
+    ns = [r["n"] for r in results]
+    if len(ns) >= 2:
+        lines += [
+            "",
+            f"Growth exponent b of time ~ N^b over N = {min(ns)}..{max(ns)}: wall "
+            f"{_slope(ns, [r['seconds'] for r in results]):.2f}, CPU "
+            f"{_slope(ns, [r['cpu_seconds'] for r in results]):.2f}.",
+        ]
+    loads = [x for r in results for x in r.get("load", ())]
+    if loads:
+        lines.append(
+            f"1-minute load average during the runs: {min(loads):.1f} to {max(loads):.1f}."
+        )
+    return "\n".join(lines) + "\n"
+
+
 def run_fit(
     n: int,
     learner: str,
@@ -120,17 +269,7 @@ def run_fit(
     env = dict(os.environ)
     if blas_threads is not None:
         env.update({k: str(blas_threads) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")})
-    proc = subprocess.run(
-        [sys.executable, "-m", "bench.train", "--child", json.dumps(spec)],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"fit {spec} failed:\n{proc.stderr}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return _run_child("--child", spec, env)
 
 
 def _slope(ns: list[int], values: list[float]) -> float:
@@ -258,10 +397,46 @@ def main(argv: list[str] | None = None) -> int:
         help=f"length of the clip vectors (default {N_FEATURES}, the VGPD; 3655 is motion@1)",
     )
     parser.add_argument("--write-docs", action="store_true", help=f"update {DOCS.name}")
+    parser.add_argument(
+        "--job",
+        action="store_true",
+        help="time the whole training job (selection + refit) on resampled dev clips at "
+        "--sizes (default 1000 3634 10000); prints a table, --write-docs does not apply",
+    )
+    parser.add_argument("--descriptor", default="motion", help="--job: the clip descriptor")
+    parser.add_argument(
+        "--features-cache",
+        type=Path,
+        default=REPO / "var" / "bench-train-dev.npz",
+        help="--job: NPZ cache of the dev clips' features",
+    )
     parser.add_argument("--child", help=argparse.SUPPRESS)
+    parser.add_argument("--job-child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(_child(json.loads(args.child))))
+        return 0
+    if args.job_child:
+        print(json.dumps(_job_child(json.loads(args.job_child))))
+        return 0
+    if args.job:
+        sizes = args.sizes if args.sizes != list(DEFAULT_SIZES) else [1000, 3634, 10000]
+        args.features_cache.parent.mkdir(parents=True, exist_ok=True)
+        jobs = []
+        for n in sizes:
+            load_before = os.getloadavg()[0]
+            res = run_job(n, args.descriptor, args.features_cache, args.blas_threads or 1)
+            res.update(n=n, load=(load_before, os.getloadavg()[0]))
+            jobs.append(res)
+            print(
+                f"N={n:6d} job {res['seconds']:8.1f} s (CPU {res['cpu_seconds']:.1f} s; "
+                f"selection {res['selection_seconds']:.1f} s, refit {res['refit_seconds']:.1f} s)"
+                f"  peak RSS {res['peak_rss_mib']:7.0f} MiB  r={res['rank']} d'="
+                f"{res['n_components']}  chosen {res['chosen']}",
+                flush=True,
+            )
+        command = ".venv/bin/python -m bench.train " + " ".join(argv or sys.argv[1:])
+        print(render_job(jobs, command.strip(), args.descriptor))
         return 0
     results = []
     for n in args.sizes:

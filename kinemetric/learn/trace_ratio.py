@@ -969,9 +969,9 @@ class SharedTerms:
             self._data = (X, np.asarray(y), frame_sketches)
             return self
         X0, y0, sk0 = self._data
-        same = (
-            X is X0 or (X.shape == X0.shape and np.array_equal(X, X0))
-        ) and np.array_equal(np.asarray(y), y0)
+        same = (X is X0 or (X.shape == X0.shape and np.array_equal(X, X0))) and np.array_equal(
+            np.asarray(y), y0
+        )
         if not same or frame_sketches is not sk0:
             raise ValueError(
                 "shared holds the terms of another training set (X, y or frame_sketches "
@@ -1020,9 +1020,7 @@ def _span(Xn: np.ndarray, max_rank: int | None) -> tuple[np.ndarray, np.ndarray]
     return basis, Xn @ basis  # (n_clips, r)
 
 
-def _group_term(
-    Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress
-) -> _ResidualTerm:
+def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress) -> _ResidualTerm:
     # The codes are those of the whole normalised vectors; only their residuals are projected
     # on the (possibly capped) span. Coding in the capped span instead made the dictionary
     # overcomplete (2500 atoms in 512 dimensions) and the solvers 2.5x slower (measured).

@@ -77,6 +77,23 @@ def _work(settings, session_factory, handler=FAST, stop=None):
         pass
 
 
+def _reporting(on_report) -> TrainHandler:
+    """A FAST handler that calls ``on_report(fraction, message)`` before each progress report."""
+
+    class Reporting(TrainHandler):
+        def run(self, ctx):
+            progress = ctx.progress
+
+            def report(fraction, message=None):
+                on_report(fraction, message)
+                progress(fraction, message)
+
+            ctx.progress = report
+            return super().run(ctx)
+
+    return Reporting(grid=FAST.grid)
+
+
 def _model(session_factory, version) -> Model:
     with session_factory() as s:
         return ModelRepository(s).get(version)
@@ -282,21 +299,13 @@ def test_a_training_cancelled_mid_fit_stops_and_its_model_ends_failed(
     job_id, version = _retrain(session_factory)
     reports = []
 
-    class CancelDuringFit(TrainHandler):
-        def run(self, ctx):
-            progress = ctx.progress
+    def cancel_during_fit(fraction, message):
+        reports.append(fraction)
+        if len(reports) == 2:  # the admin cancels once the fit has begun
+            with session_factory() as s:
+                cancel_job(s, job_id)
 
-            def report(fraction, message=None):
-                reports.append(fraction)
-                if len(reports) == 2:  # the admin cancels once the fit has begun
-                    with session_factory() as s:
-                        cancel_job(s, job_id)
-                progress(fraction, message)
-
-            ctx.progress = report
-            return super().run(ctx)
-
-    handler = CancelDuringFit(grid=FAST.grid)
+    handler = _reporting(cancel_during_fit)
     Worker(settings, session_factory, "w1", handlers={"train": handler}).run_once()
     job, model = _job(session_factory, job_id), _model(session_factory, version)
     assert (job.status, job.last_error) == ("cancelled", "cancelled by an admin")
@@ -337,3 +346,19 @@ def test_a_clip_with_unusable_features_is_left_out_of_training(
     assert model.status == "ready" and model.active
     assert (model.n_labeled, model.n_unlabeled) == (13, 7)  # the poisoned clip is not counted
     assert "left out 1 clip(s)" in job.progress_message and bad_id in job.progress_message
+
+
+def test_training_progress_names_each_step(settings, session_factory, ready_library):
+    """Issue 13 item 5: snapshot, configuration i of n, refit, writing."""
+    job_id, version = _retrain(session_factory)
+    messages = []
+    _work(
+        settings,
+        session_factory,
+        handler=_reporting(lambda fraction, message: messages.append(message or "")),
+    )
+    assert _job(session_factory, job_id).status == "done"
+    n = len(FAST.grid)
+    steps = ["snapshot: ", f"configuration 1 of {n}: ", "refit", f"writing model {version}"]
+    firsts = [next(i for i, m in enumerate(messages) if m.startswith(s)) for s in steps]
+    assert firsts == sorted(firsts), messages

@@ -202,6 +202,7 @@ class TrainHandler:
         scale = np.asarray(
             getattr(estimator, "feature_scale_", np.ones(X.shape[1])), dtype=np.float64
         )
+        ctx.progress(_FIT_END, f"writing model {version}")
         path = ctx.models.save(
             version, components=components, feature_scale=scale, params=result.params
         )

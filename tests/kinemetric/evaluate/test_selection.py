@@ -150,3 +150,42 @@ def test_two_classes_of_two_clips_keep_a_same_class_pair_for_fitting():
     assert val_idx.size == 1
     fit_labels = y[fit_idx][y[fit_idx] >= 0]
     assert np.max(np.bincount(fit_labels)) == 2
+
+
+def test_selection_with_shared_terms_scores_every_configuration_as_independent_fits():
+    """Issue 13 item 1: computing the beta-independent terms once changes no result."""
+    from kinemetric.evaluate._prescale import ScaleCache
+    from kinemetric.evaluate.metrics import evaluate_retrieval
+    from kinemetric.evaluate.selection import _codes
+    from kinemetric.learn import make_learner
+
+    X, y, _ = _noisy_problem(seed=2)
+    result = fit_with_validation(X, y)
+    fit_idx, val_idx = validation_split(y)
+    codes = _codes(y)
+    known = fit_idx[codes[fit_idx] >= 0]
+    fit_in = ScaleCache(X[fit_idx], None, None).fit_inputs("semi_supervised", {})
+    for row, cfg in zip(result.metrics["grid"], DEFAULT_GRID, strict=True):
+        est = make_learner("semi_supervised", **{**fit_in.params, **cfg}).fit(fit_in.X, y[fit_idx])
+        scores = evaluate_retrieval(
+            est.transform(fit_in.prepare(X[val_idx])),
+            codes[val_idx],
+            est.transform(fit_in.prepare(X[known])),
+            codes[known],
+        )
+        assert row["r_precision"] == pytest.approx(scores.r_precision, abs=1e-12)
+        assert row["map"] == pytest.approx(scores.map, abs=1e-12)
+    chosen = {k: result.params[k] for k in ("beta_g", "beta_sr")}
+    alone = make_learner("semi_supervised", **chosen).fit(X, y)
+    np.testing.assert_allclose(result.estimator.transform(X), alone.transform(X), atol=1e-8)
+
+
+def test_selection_progress_names_the_step():
+    X, y, _ = _noisy_problem(seed=1)
+    messages = []
+    fit_with_validation(X, y, progress=lambda f, m: messages.append(m))
+    n = len(DEFAULT_GRID)
+    for i in range(1, n + 1):
+        assert any(m.startswith(f"configuration {i} of {n}: ") for m in messages), i
+    assert any(m.startswith("refit: ") for m in messages)
+    assert any(m.startswith("euclidean baseline") for m in messages)
