@@ -87,11 +87,13 @@ def _child(spec: dict) -> dict:
     model = make_learner(spec["learner"], **spec["params"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         model.fit(X, y)
         seconds = time.perf_counter() - start
+        cpu = time.process_time() - cpu
     out = {
         "seconds": seconds,
+        "cpu_seconds": cpu,
         "rss_before_mib": rss_before / 1024,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "n_components": int(getattr(model, "n_components_", 0)),
@@ -454,7 +456,8 @@ def main(argv: list[str] | None = None) -> int:
                 d_prime = res["n_components"]
             results.append(res)
             print(
-                f"N={n:5d} {learner:16s} {res['seconds']:8.2f} s  peak RSS "
+                f"N={n:5d} {learner:16s} {res['seconds']:8.2f} s (CPU {res['cpu_seconds']:.2f} s)"
+                f"  peak RSS "
                 f"{res['peak_rss_mib']:7.0f} MiB  d'={res['n_components']}  "
                 f"n_iter={res.get('n_iter_', float('nan')):.0f}  "
                 + " ".join(f"{k}={v:.2f}" for k, v in res.get("timings_", {}).items()),
