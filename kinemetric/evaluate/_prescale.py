@@ -117,6 +117,25 @@ class ScaleCache:
         self.frame_counts = frame_counts
         self._scales: dict[str, NDArray[np.float64]] = {}
         self._scaled: dict[str, NDArray[np.float64]] = {}
+        self._parent: ScaleCache | None = None
+
+    def subset(self, index: NDArray[np.intp]) -> ScaleCache:
+        """Return the cache of some of these clips that uses these clips' scales.
+
+        Parameters
+        ----------
+        index : ndarray of int
+            Rows of ``X`` to fit on.
+
+        Returns
+        -------
+        ScaleCache
+            Its ``X`` is ``X[index]``; its scales are this cache's (fitted on every clip, once),
+            so no sketch is copied.
+        """
+        child = ScaleCache(self.X[index], None, None, self.descriptor)
+        child._parent = self
+        return child
 
     def fit_inputs(self, learner: str, params: Mapping[str, Any]) -> FitInputs:
         """Return what to fit ``learner`` with ``params`` on, for these clips.
@@ -154,6 +173,8 @@ class ScaleCache:
         -------
         ndarray of shape (n_features,)
         """
+        if self._parent is not None:
+            return self._parent.scale(norm)
         if norm not in self._scales:
             if self.descriptor is None:
                 scale = fit_feature_scale(self.X, norm, self.frame_sketches, self.frame_counts)

@@ -12,7 +12,10 @@ Validation protocol:
 - per labeled class with ``n_c >= 2`` clips, ``min(n_c - 1, max(1, round(f n_c)))`` clips are held
   back (``f = validation_fraction``); classes with one clip keep it for fitting; if no class would
   keep two clips (the learner needs a same-class pair), the largest class keeps two;
-- every configuration is fitted on the other clips (labeled and unlabeled) and embeds them;
+- every configuration is fitted on the other clips (labeled and unlabeled) and embeds them; the
+  normalisation scale is fitted once on every clip (it uses no label) and the work that does not
+  depend on the β weights (span, pair scatters, group lasso, sparse coding) once for the grid
+  (:class:`kinemetric.learn.trace_ratio.SharedTerms`), then once more for the refit;
 - each held-back clip queries the fitted clips. The unlabeled clips are ranked too, but their
   relevance is unknown, so they are dropped from the ranked list before scoring (a condensed list):
   counting an unlabeled clip of the right class as a miss would penalise exactly the methods that
@@ -232,9 +235,10 @@ def fit_with_validation(
     y : array-like, shape (n_clips,)
         Labels, ``-1`` (or ``"-1"``) for unlabeled clips.
     frame_sketches : array-like of shape (n_clips, n_levels, 1683), optional
-        Per-clip GPD quantile sketches; when given, the normalisation scale is fitted on the
-        clips each model is fitted on (``global_robust``); when None, the GPD blocks of ``X`` are
-        taken as normalised.
+        Per-clip GPD quantile sketches; when given, the normalisation scale
+        (``global_robust``) is fitted once on every clip (it uses no label) and serves the
+        validation fits and the refit; when None, the GPD blocks of ``X`` are taken as
+        normalised.
     frame_counts : array-like of shape (n_clips,), optional
         Frames behind each sketch (weights of the merged percentiles).
     params : mapping, optional
@@ -289,13 +293,11 @@ def fit_with_validation(
     n_steps = len(grid) + 2  # baseline, every configuration, the final refit
     report(0.0, f"model selection: {len(grid)} configurations, {val_idx.size} validation clips")
 
-    # The candidates share one normalisation scale of the fitted clips (see _prescale).
-    scales = ScaleCache(
-        X[fit_idx],
-        None if sketches is None else sketches[fit_idx],
-        None if counts is None else counts[fit_idx],
-        descriptor,
-    )
+    # One normalisation scale, fitted on every clip (it uses no label), serves the candidates
+    # and the refit, as the evaluation's `selected` does (see _prescale): the merge of the
+    # sketches runs once, and the fit clips' sketches (2.2 GB at 10,000 clips) are not copied.
+    final_scales = ScaleCache(X, sketches, counts, descriptor)
+    scales = final_scales.subset(fit_idx)
 
     # What does not depend on the beta weights (span, pair scatters, reconstructions) is
     # computed once for the grid's fits on the same clips (issue 13 item 1).
@@ -361,7 +363,7 @@ def fit_with_validation(
         learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps, prefix="refit"
     )
     # The refit on every clip: the same pre-scaling, then the scale moves into the model.
-    final = ScaleCache(X, sketches, counts, descriptor).fit_inputs(learner, refit_params)
+    final = final_scales.fit_inputs(learner, refit_params)
     estimator = make_learner(learner, **final.params).fit(final.X, y)
     final.adopt(estimator, refit_params.get("norm", make_learner(learner).get_params()["norm"]))
     if "progress" in refit_params:

@@ -37,3 +37,16 @@ def test_scale_is_computed_once_per_norm():
     sketches = np.sort(rng.random((6, len(SKETCH_LEVELS), 1683)), axis=1)
     cache = ScaleCache(X, sketches, np.full(6, 50))
     assert cache.scale("global_robust") is cache.scale("global_robust")
+
+
+def test_a_subset_uses_the_scale_of_every_clip_and_copies_no_sketch():
+    rng = np.random.default_rng(2)
+    X = rng.random((8, 1683))
+    sketches = np.sort(rng.random((8, len(SKETCH_LEVELS), 1683)), axis=1)
+    cache = ScaleCache(X, sketches, np.full(8, 50))
+    part = cache.subset(np.array([0, 2, 5]))
+    assert part.frame_sketches is None
+    assert part.scale("global_robust") is cache.scale("global_robust")
+    fit_in = part.fit_inputs("semi_supervised", {})
+    np.testing.assert_array_equal(fit_in.X, X[[0, 2, 5]] * cache.scale("global_robust"))
+    assert part.fit_inputs("semi_supervised", {}).X is fit_in.X  # one scaled array per norm
