@@ -13,14 +13,16 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
+import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from urllib.parse import urlsplit
 
 from kinemetric.client import Client, ClientError, ServerUnreachable, collect_items
+from kinemetric.commands.common import positive_int, server_url
 from kinemetric.commands.remote import follow_job, report_training, resolve_admin_token
 
 __all__ = ["register", "write_library"]
@@ -75,6 +77,22 @@ def write_library(folder: Path, *, n_labeled: int = N_LABELED, seed: int = 0) ->
     return manifest
 
 
+def command_name() -> str:
+    """How to type the ``kinemetric`` command that runs this code, from the current folder.
+
+    ``kinemetric`` when it is the one on ``PATH`` (an activated environment), else its path, e.g.
+    ``.venv/bin/kinemetric`` after ``make demo`` in the clone.
+    """
+    script = Path(sys.executable).parent / "kinemetric"
+    found = shutil.which("kinemetric")
+    if found is not None and Path(found).resolve() == script.resolve():
+        return "kinemetric"
+    if not script.exists():
+        return f"{sys.executable} -m kinemetric.cli"
+    relative = os.path.relpath(script)
+    return relative if not relative.startswith("..") else str(script)
+
+
 def _start_server(url: str, log_path: Path) -> subprocess.Popen:
     parts = urlsplit(url)
     host, port = parts.hostname or "127.0.0.1", parts.port or 8000
@@ -88,16 +106,15 @@ def _start_server(url: str, log_path: Path) -> subprocess.Popen:
 
 
 def _wait_until_up(client: Client, proc: subprocess.Popen, log_path: Path) -> str | None:
-    deadline = time.monotonic() + _START_TIMEOUT_S
-    while time.monotonic() < deadline:
+    try:
+        client.wait_until_up(
+            timeout_s=_START_TIMEOUT_S, poll_s=0.3, alive=lambda: proc.poll() is None
+        )
+    except ClientError as exc:
         if proc.poll() is not None:
             return f"the server exited (code {proc.returncode}):\n{log_path.read_text()}"
-        try:
-            client.health()
-            return None
-        except ServerUnreachable:
-            time.sleep(0.3)
-    return f"the server did not answer within {_START_TIMEOUT_S:.0f} s (log: {log_path})"
+        return f"{exc.detail} (log: {log_path})"
+    return None
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -135,7 +152,14 @@ def _main_demo(args: argparse.Namespace) -> int:
             _out(f"kinemetric demo: {problem}", err=True)
             return 1
     except ClientError as exc:
-        _out(f"kinemetric demo: {exc.detail}", err=True)
+        parts = urlsplit(args.url)
+        other = (parts.port or 8000) + 1
+        _out(
+            f"kinemetric demo: {exc.detail}; to run the demo on a port of its own: "
+            f"kinemetric demo --url {parts.scheme}://{parts.hostname}:{other} "
+            f"(make demo PORT={other})",
+            err=True,
+        )
         return 1
     finally:
         probe.close()
@@ -210,7 +234,7 @@ def _run(args: argparse.Namespace, items: list, *, started: bool) -> int:
     base = args.url.rstrip("/")
     _out("")
     _out(f"open {base}/ui/ to search by example (and {base}/docs for the HTTP API)")
-    _out(f"try:  kinemetric search {query['id']} --url {base}")
+    _out(f"try:  {command_name()} search {query['id']} --url {base}")
     if not started:
         _out("(the server was already running; it keeps running)")
     return 0
@@ -233,13 +257,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "open. A server it started keeps running until Ctrl-C (--exit stops it).",
     )
     parser.add_argument(
-        "--url", default="http://127.0.0.1:8000", help="server (default http://127.0.0.1:8000)"
+        "--url",
+        type=server_url,
+        default="http://127.0.0.1:8000",
+        help="server (default http://127.0.0.1:8000)",
     )
     parser.add_argument(
         "--dir", type=Path, default=Path("var/demo"), help="where the clips go (var/demo)"
     )
     parser.add_argument(
-        "--per-kind", type=int, default=N_LABELED, help=f"labeled clips per kind ({N_LABELED})"
+        "--per-kind",
+        type=positive_int,
+        default=N_LABELED,
+        help=f"labeled clips per kind ({N_LABELED})",
     )
     parser.add_argument("--token", help="admin token of an already running server")
     parser.add_argument("--api-key", help="X-API-Key of an already running server")
