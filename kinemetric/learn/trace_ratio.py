@@ -943,11 +943,11 @@ class SharedTerms:
     >>> y = np.repeat([0, 1, 2], 20); y[::2] = -1
     >>> shared = SharedTerms()
     >>> a = SemiSupervisedTraceRatio(2, norm="none").fit(X, y, shared=shared)
-    >>> len(shared.keys())  # scale, span, group lasso, sparse coding, pair scatters
-    5
+    >>> len(shared.keys())  # scale, scaled X, span, group lasso, sparse coding, pair scatters
+    6
     >>> b = SemiSupervisedTraceRatio(2, norm="none", beta_sr=0.3).fit(X, y, shared=shared)
-    >>> len(shared.keys())  # b reused all five
-    5
+    >>> len(shared.keys())  # b reused all six
+    6
     """
 
     def __init__(self) -> None:
