@@ -730,7 +730,9 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
 
         report(progress, 0.02, "reducing to the data span")
         clock = time.perf_counter()
-        Xn = cache.get((*scale_key, "X"), lambda: X * scale)  # (n_clips, n_features)
+        Xn = cache.get(  # (n_clips, n_features); a pre-scaled X (norm "none") is not copied
+            (*scale_key, "X"), lambda: X if np.all(scale == 1.0) else X * scale
+        )
         span_key = (*scale_key, "span", self.max_rank)
         basis, reduced = cache.get(span_key, lambda: _span(Xn, self.max_rank))
         r = basis.shape[1]  # reduced: (n_clips, r), the clips in the span's coordinates
