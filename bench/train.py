@@ -135,7 +135,10 @@ def resampled_dev(
     )
     rng = np.random.default_rng(seed)
     src = rng.integers(0, data.n_clips, size=n_clips)
-    X = data.X[src] * np.exp(0.3 * rng.standard_normal((n_clips, data.X.shape[1])))
+    X = data.X[src]  # (n_clips, n_features)
+    for start in range(0, n_clips, 1024):  # in blocks: no N x d temporaries (same numbers)
+        block = X[start : start + 1024]
+        block *= np.exp(0.3 * rng.standard_normal(block.shape))
     y = np.where(rng.random(n_clips) < labeled_fraction, data.labels[src], "-1").astype(str)
     return X, y, np.ascontiguousarray(data.sketch[src]), data.n_frames[src].copy()
 
