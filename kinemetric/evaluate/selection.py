@@ -71,6 +71,7 @@ DEFAULT_GRID: tuple[dict[str, float], ...] = (
     ),
 )
 SELECTION_RULES = ("one_se", "best")
+_CAPS = ("max_rank", "max_unlabeled")  # learner parameters recorded in metrics["fitted"]
 MIN_LABELED_CLASSES = 2
 MIN_CLIPS_PER_CLASS = 2
 
@@ -115,7 +116,9 @@ class SelectionResult:
         ``loses_to_euclidean`` (below it: do not activate), ``margin_over_euclidean``, the
         selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
         over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
-        ``n_fit`` counts, and the ``descriptor`` key. Plain Python values, JSON-ready.
+        ``n_fit`` counts, the ``descriptor`` key, and ``fitted``: the refitted model's ``rank``
+        and ``n_components`` and the caps it was fitted with (``max_rank``, ``max_unlabeled``).
+        Plain Python values, JSON-ready.
     descriptor : str or None
         Key (``"name@version"``) of the descriptor the estimator embeds (None: other features).
     """
@@ -398,6 +401,16 @@ def fit_with_validation(
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
     }
+    # What the stored model is: its span and caps (transform needs only components_ and scale).
+    fitted = {
+        k: getattr(estimator, k + "_")
+        for k in ("rank", "n_components")
+        if hasattr(estimator, k + "_")
+    }
+    fitted.update({k: v for k, v in estimator.get_params().items() if k in _CAPS})
+    metrics["fitted"] = _jsonable(
+        {k: (int(v) if isinstance(v, np.integer) else v) for k, v in fitted.items()}
+    )
     key = None if descriptor is None else get_descriptor(descriptor).key
     metrics["descriptor"] = key
     return SelectionResult(

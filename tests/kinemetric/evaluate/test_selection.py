@@ -175,6 +175,13 @@ def test_selection_with_shared_terms_scores_every_configuration_as_independent_f
         )
         assert row["r_precision"] == pytest.approx(scores.r_precision, abs=1e-12)
         assert row["map"] == pytest.approx(scores.map, abs=1e-12)
+    fitted = result.metrics["fitted"]
+    assert fitted == {
+        "rank": result.estimator.rank_,
+        "n_components": result.estimator.n_components_,
+        "max_rank": 512,
+        "max_unlabeled": 2000,
+    }
     chosen = {k: result.params[k] for k in ("beta_g", "beta_sr")}
     alone = make_learner("semi_supervised", **chosen).fit(X, y)
     np.testing.assert_allclose(result.estimator.transform(X), alone.transform(X), atol=1e-8)
