@@ -30,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from bench.features.common import MOCAP_DEV
-from bench.load import free_port
+from tests.harness import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DEV_MANIFEST = MOCAP_DEV / "manifest.csv"
@@ -49,6 +49,7 @@ def _items(manifest: Path | None, synthetic: int, workdir: Path):
             kind = MOTION_KINDS[i % len(MOTION_KINDS)]
             (folder / f"{kind}_{i:04d}.bvh").write_text(generate(kind, seed=i).to_bvh())
         return collect_items(folder)
+    assert manifest is not None  # the caller passes one of manifest and synthetic
     return collect_items(manifest)
 
 

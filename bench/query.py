@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.load import free_port
+from tests.harness import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DIM = 50

@@ -32,6 +32,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
 from collections import defaultdict  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -116,8 +117,8 @@ def _interleaved_s(cases: dict, repeat: int) -> dict[str, tuple[np.ndarray, np.n
     """
     for fn in cases.values():
         fn()  # warm up
-    wall = {k: [] for k in cases}
-    cpu = {k: [] for k in cases}
+    wall: dict[str, list[float]] = {k: [] for k in cases}
+    cpu: dict[str, list[float]] = {k: [] for k in cases}
     for _ in range(repeat):
         for k, fn in cases.items():
             c0, t0 = time.process_time(), time.perf_counter()
@@ -199,7 +200,7 @@ def main() -> None:
 
     p600 = generate("walk", seed=0, fps=30.0, n_frames=600).canonical_positions()
     canonical600 = to_canonical(generate("walk", seed=0, fps=30.0, n_frames=600).to_motion())
-    cases = {
+    cases: dict[str, Callable[[], object]] = {
         "GPD": lambda: compute_gpd(p600),
         "GPD + VGPD": lambda: compute_vgpd(compute_gpd(p600)),
     }
@@ -209,11 +210,11 @@ def main() -> None:
         cases[
             f"descriptor {config.descriptor_key} ({n_values} values; GPD statistics, blocks, "
             "sketch and checks, from the canonical joints)"
-        ] = lambda c=config: features_from_canonical(canonical600, c)
+        ] = functools.partial(features_from_canonical, canonical600, config)
         cases[
             f"descriptor {config.descriptor_key} vector alone (GPD statistics without the "
             "sketch, blocks)"
-        ] = lambda n=name: descriptor_vector(canonical600.positions, n)
+        ] = functools.partial(descriptor_vector, canonical600.positions, name)
     rounds = _interleaved_s(cases, args.repeat)
     base = rounds["GPD + VGPD"]
     for label, (wall, cpu) in rounds.items():
@@ -272,8 +273,10 @@ def main() -> None:
                 ["features", "--manifest", str(manifest), "--out", str(Path(tmp) / "f.npz"),
                  "--jobs", "2", "--no-progress"]
             )  # fmt: skip
-            wall = time.perf_counter() - t0
-        print(f"kinemetric features --manifest (262 clips) --jobs 2: {wall:.1f} s, exit {code}")
+            elapsed_s = time.perf_counter() - t0
+        print(
+            f"kinemetric features --manifest (262 clips) --jobs 2: {elapsed_s:.1f} s, exit {code}"
+        )
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS of this process: {rss_mb:.0f} MB")
     print("load average at end (1, 5, 15 min): " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))

@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlsplit
 
 from kinemetric.client import Client, ClientError, ServerUnreachable, collect_items
@@ -205,6 +206,7 @@ def _run(args: argparse.Namespace, items: list, *, started: bool) -> int:
                 "Euclidean metric"
             )
         else:
+            queued: dict[str, Any] | None
             try:
                 queued = km.retrain()
             except ClientError as exc:

@@ -20,19 +20,19 @@ import subprocess
 import sys
 import tarfile
 from pathlib import Path
+from typing import Any
 
 import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from bench.load import PostgresDatabase, synthetic_clip, upload_new
 from kinemetric.client import Client
 from service.app import create_app
 from service.backup import MANIFEST_NAME, read_manifest
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.settings import Settings
-from tests.conftest import PG_ADMIN_URL
+from tests.harness import PG_ADMIN_URL, PostgresDatabase, synthetic_clip, upload_new
 from worker.loop import Worker
 
 pytestmark = pytest.mark.slow
@@ -130,7 +130,7 @@ def _json(value):
     return json.loads(value) if isinstance(value, str) else value
 
 
-def searches(client: TestClient, clip_ids: list[str]) -> list[dict]:
+def searches(client: TestClient, clip_ids: list[str]) -> list[Any]:
     km = Client(http=client)
     return [
         km.search(clip_id, k=8, metric=metric)
@@ -139,7 +139,9 @@ def searches(client: TestClient, clip_ids: list[str]) -> list[dict]:
     ]
 
 
-def build_installation(url: str, data_dir: Path, rows: list[dict[str, str]]) -> tuple[list, dict]:
+def build_installation(
+    url: str, data_dir: Path, rows: list[dict[str, str]]
+) -> tuple[list, list[Any]]:
     """Ingest ``rows`` and train two models (the first active); return the clip ids, searches."""
     upgrade(url)
     settings = settings_for(url, data_dir)
@@ -302,7 +304,9 @@ def test_restore_detects_a_member_whose_hash_differs_from_the_manifest(
     with tarfile.open(archive) as src, tarfile.open(tampered, "w:gz") as dst:
         changed = None
         for member in src:
-            content = src.extractfile(member).read()
+            fh = src.extractfile(member)
+            assert fh is not None, member.name
+            content = fh.read()
             if changed is None and member.name.startswith("data/blobs/"):
                 content = content.replace(b"Frame Time", b"Frame time", 1)  # same size, other hash
                 changed = member.name
@@ -472,7 +476,9 @@ def test_restore_queues_again_a_clip_the_archive_left_without_its_ingest_job(
 def _rewrite(archive: Path, out: Path, edit_manifest=None, extra: dict[str, bytes] | None = None):
     with tarfile.open(archive) as src, tarfile.open(out, "w:gz") as dst:
         for member in src:
-            content = src.extractfile(member).read()
+            fh = src.extractfile(member)
+            assert fh is not None, member.name
+            content = fh.read()
             if member.name == MANIFEST_NAME and edit_manifest is not None:
                 doc = json.loads(content)
                 edit_manifest(doc)

@@ -16,10 +16,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from bench.load import free_port
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
-from tests.conftest import wait_for_server
+from tests.harness import free_port, wait_for_server
 
 ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
