@@ -116,6 +116,26 @@ class ScaleCache:
         self.frame_sketches = frame_sketches
         self.frame_counts = frame_counts
         self._scales: dict[str, NDArray[np.float64]] = {}
+        self._scaled: dict[str, NDArray[np.float64]] = {}
+        self._parent: ScaleCache | None = None
+
+    def subset(self, index: NDArray[np.intp]) -> ScaleCache:
+        """Return the cache of some of these clips that uses these clips' scales.
+
+        Parameters
+        ----------
+        index : ndarray of int
+            Rows of ``X`` to fit on.
+
+        Returns
+        -------
+        ScaleCache
+            Its ``X`` is ``X[index]``; its scales are this cache's (fitted on every clip, once),
+            so no sketch is copied.
+        """
+        child = ScaleCache(self.X[index], None, None, self.descriptor)
+        child._parent = self
+        return child
 
     def fit_inputs(self, learner: str, params: Mapping[str, Any]) -> FitInputs:
         """Return what to fit ``learner`` with ``params`` on, for these clips.
@@ -137,7 +157,9 @@ class ScaleCache:
         if not isinstance(norm, str):
             return FitInputs(self.X, dict(params), self.frame_sketches, self.frame_counts, None)
         scale = self.scale(norm)
-        return FitInputs(self.X * scale, {**params, "norm": "none"}, None, None, scale)
+        if norm not in self._scaled:  # one array per norm: fits on it can share their terms
+            self._scaled[norm] = self.X * scale
+        return FitInputs(self._scaled[norm], {**params, "norm": "none"}, None, None, scale)
 
     def scale(self, norm: str) -> NDArray[np.float64]:
         """Return the scale of ``norm`` for these clips (computed on first use).
@@ -151,6 +173,8 @@ class ScaleCache:
         -------
         ndarray of shape (n_features,)
         """
+        if self._parent is not None:
+            return self._parent.scale(norm)
         if norm not in self._scales:
             if self.descriptor is None:
                 scale = fit_feature_scale(self.X, norm, self.frame_sketches, self.frame_counts)

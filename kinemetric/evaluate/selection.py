@@ -12,7 +12,10 @@ Validation protocol:
 - per labeled class with ``n_c >= 2`` clips, ``min(n_c - 1, max(1, round(f n_c)))`` clips are held
   back (``f = validation_fraction``); classes with one clip keep it for fitting; if no class would
   keep two clips (the learner needs a same-class pair), the largest class keeps two;
-- every configuration is fitted on the other clips (labeled and unlabeled) and embeds them;
+- every configuration is fitted on the other clips (labeled and unlabeled) and embeds them; the
+  normalisation scale is fitted once on every clip (it uses no label) and the work that does not
+  depend on the β weights (span, pair scatters, group lasso, sparse coding) once for the grid
+  (:class:`kinemetric.learn.trace_ratio.SharedTerms`), then once more for the refit;
 - each held-back clip queries the fitted clips. The unlabeled clips are ranked too, but their
   relevance is unknown, so they are dropped from the ranked list before scoring (a condensed list):
   counting an unlabeled clip of the right class as a miss would penalise exactly the methods that
@@ -38,7 +41,8 @@ from kinemetric.errors import KinemetricError
 from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
 from kinemetric.features.descriptor import get_descriptor
-from kinemetric.learn import make_learner
+from kinemetric.learn import SemiSupervisedTraceRatio, make_learner
+from kinemetric.learn.trace_ratio import SharedTerms
 
 __all__ = [
     "DEFAULT_GRID",
@@ -67,6 +71,7 @@ DEFAULT_GRID: tuple[dict[str, float], ...] = (
     ),
 )
 SELECTION_RULES = ("one_se", "best")
+_CAPS = ("max_rank", "max_unlabeled")  # learner parameters recorded in metrics["fitted"]
 MIN_LABELED_CLASSES = 2
 MIN_CLIPS_PER_CLASS = 2
 
@@ -111,7 +116,9 @@ class SelectionResult:
         ``loses_to_euclidean`` (below it: do not activate), ``margin_over_euclidean``, the
         selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
         over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
-        ``n_fit`` counts, and the ``descriptor`` key. Plain Python values, JSON-ready.
+        ``n_fit`` counts, the ``descriptor`` key, and ``fitted``: the refitted model's ``rank``
+        and ``n_components`` and the caps it was fitted with (``max_rank``, ``max_unlabeled``).
+        Plain Python values, JSON-ready.
     descriptor : str or None
         Key (``"name@version"``) of the descriptor the estimator embeds (None: other features).
     """
@@ -231,9 +238,10 @@ def fit_with_validation(
     y : array-like, shape (n_clips,)
         Labels, ``-1`` (or ``"-1"``) for unlabeled clips.
     frame_sketches : array-like of shape (n_clips, n_levels, 1683), optional
-        Per-clip GPD quantile sketches; when given, the normalisation scale is fitted on the
-        clips each model is fitted on (``global_robust``); when None, the GPD blocks of ``X`` are
-        taken as normalised.
+        Per-clip GPD quantile sketches; when given, the normalisation scale
+        (``global_robust``) is fitted once on every clip (it uses no label) and serves the
+        validation fits and the refit; when None, the GPD blocks of ``X`` are taken as
+        normalised.
     frame_counts : array-like of shape (n_clips,), optional
         Frames behind each sketch (weights of the merged percentiles).
     params : mapping, optional
@@ -288,23 +296,32 @@ def fit_with_validation(
     n_steps = len(grid) + 2  # baseline, every configuration, the final refit
     report(0.0, f"model selection: {len(grid)} configurations, {val_idx.size} validation clips")
 
-    # The candidates share one normalisation scale of the fitted clips (see _prescale).
-    scales = ScaleCache(
-        X[fit_idx],
-        None if sketches is None else sketches[fit_idx],
-        None if counts is None else counts[fit_idx],
-        descriptor,
-    )
+    # One normalisation scale, fitted on every clip (it uses no label), serves the candidates
+    # and the refit, as the evaluation's `selected` does (see _prescale): the merge of the
+    # sketches runs once, and the fit clips' sketches (2.2 GB at 10,000 clips) are not copied.
+    final_scales = ScaleCache(X, sketches, counts, descriptor)
+    scales = final_scales.subset(fit_idx)
 
-    def _fit_and_score(name: str, cfg: dict[str, Any], step: int) -> tuple[RetrievalScores, float]:
+    # What does not depend on the beta weights (span, pair scatters, reconstructions) is
+    # computed once for the grid's fits on the same clips (issue 13 item 1).
+    shared = SharedTerms()
+
+    def _fit_and_score(
+        name: str, cfg: dict[str, Any], step: int, what: str
+    ) -> tuple[RetrievalScores, float]:
         start = time.perf_counter()
         fit_in = scales.fit_inputs(name, cfg)
-        est_params = _with_progress(name, fit_in.params, report, step / n_steps, 1 / n_steps)
-        est = make_learner(name, **est_params).fit(
+        est_params = _with_progress(
+            name, fit_in.params, report, step / n_steps, 1 / n_steps, prefix=what
+        )
+        est = make_learner(name, **est_params)
+        extra = {"shared": shared} if isinstance(est, SemiSupervisedTraceRatio) else {}
+        est.fit(
             fit_in.X,
             y[fit_idx],
             frame_sketches=fit_in.frame_sketches,
             frame_counts=fit_in.frame_counts,
+            **extra,
         )
         scores = evaluate_retrieval(
             est.transform(fit_in.prepare(X[val_idx])),
@@ -315,7 +332,7 @@ def fit_with_validation(
         return scores, time.perf_counter() - start
 
     baseline_cfg = {"norm": user["norm"]} if "norm" in user else {}
-    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0)
+    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0, "euclidean baseline")
     report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
     if rule not in SELECTION_RULES:
         raise ValueError(f"rule={rule!r} must be one of {SELECTION_RULES}")
@@ -323,7 +340,9 @@ def fit_with_validation(
     per_query: list[NDArray[np.float64]] = []
     for i, entry in enumerate(grid):
         cfg = {**dict(entry), **user}
-        scores, seconds = _fit_and_score(learner, cfg, i + 1)
+        scores, seconds = _fit_and_score(
+            learner, cfg, i + 1, f"configuration {i + 1} of {len(grid)}"
+        )
         per_query.append(scores.query_r_precision)
         rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
         report(
@@ -342,9 +361,12 @@ def fit_with_validation(
             best = 0
     chosen = {**dict(grid[best]), **user}
     start = time.perf_counter()
-    refit_params = _with_progress(learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps)
+    report((n_steps - 1) / n_steps, f"refit of {_describe(chosen)} on all {y.size} clips")
+    refit_params = _with_progress(
+        learner, chosen, report, (n_steps - 1) / n_steps, 1 / n_steps, prefix="refit"
+    )
     # The refit on every clip: the same pre-scaling, then the scale moves into the model.
-    final = ScaleCache(X, sketches, counts, descriptor).fit_inputs(learner, refit_params)
+    final = final_scales.fit_inputs(learner, refit_params)
     estimator = make_learner(learner, **final.params).fit(final.X, y)
     final.adopt(estimator, refit_params.get("norm", make_learner(learner).get_params()["norm"]))
     if "progress" in refit_params:
@@ -379,6 +401,16 @@ def fit_with_validation(
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
     }
+    # What the stored model is: its span and caps (transform needs only components_ and scale).
+    fitted = {
+        k: getattr(estimator, k + "_")
+        for k in ("rank", "n_components")
+        if hasattr(estimator, k + "_")
+    }
+    fitted.update({k: v for k, v in estimator.get_params().items() if k in _CAPS})
+    metrics["fitted"] = _jsonable(
+        {k: (int(v) if isinstance(v, np.integer) else v) for k, v in fitted.items()}
+    )
     key = None if descriptor is None else get_descriptor(descriptor).key
     metrics["descriptor"] = key
     return SelectionResult(
@@ -400,14 +432,25 @@ def _monotone(progress: Progress | None) -> Progress:
 
 
 def _with_progress(
-    name: str, params: Mapping[str, Any], report: Progress, start: float, width: float
+    name: str,
+    params: Mapping[str, Any],
+    report: Progress,
+    start: float,
+    width: float,
+    *,
+    prefix: str = "",
 ) -> dict[str, Any]:
-    """Pass a sub-range of the progress to learners that report their own fit's progress."""
+    """Pass a sub-range of the progress to learners that report their own fit's progress.
+
+    The learner's messages are prefixed with ``prefix`` (the step: "configuration 3 of 12",
+    "refit"), so a job's progress says where in the selection it is.
+    """
     params = dict(params)
     if "progress" in make_learner(name).get_params() and params.get("progress") is None:
 
         def forward(fraction: float, message: str) -> None:
-            report(start + width * min(max(fraction, 0.0), 1.0), message)
+            text = f"{prefix}: {message}" if prefix else message
+            report(start + width * min(max(fraction, 0.0), 1.0), text)
 
         params["progress"] = forward
     return params
