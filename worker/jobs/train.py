@@ -185,8 +185,8 @@ class TrainHandler:
             )
         ctx.progress(
             _SNAPSHOT,
-            f"snapshot on {descriptor}: {n_labeled} labeled clips in {n_classes} classes, "
-            f"{n_unlabeled} unlabeled{note}",
+            f"snapshot: {n_labeled} labeled clips in {n_classes} classes, {n_unlabeled} "
+            f"unlabeled, on {descriptor}{note}",
         )
 
         def report(fraction: float, message: str) -> None:
