@@ -94,7 +94,13 @@ def test_a_bvh_clip_becomes_ready_with_its_features(settings, session_factory, w
         assert feats.n_frames_used == expected.n_frames_used
         assert feats.body_size_m == pytest.approx(expected.body_size_m)
         assert feats.config_version == ingest.feature_config_version()
-    assert _job(session_factory, job_id).status == "done"
+    job = _job(session_factory, job_id)
+    assert job.status == "done"
+    # its last message says what it did, not its first step ("reading the file")
+    assert job.progress_message == (
+        f"features computed: {expected.n_frames_used:,} frames at 30 fps, "
+        f"{', '.join(sorted([settings.descriptor, 'vgpd@1']))}"
+    )
     assert _catalog(session_factory) == before + 1
 
 

@@ -254,7 +254,13 @@ class IngestHandler:
             else:
                 vectors[key] = other.vector
         check_storable(features, name, vectors)
-        ctx.check_interrupted()
+        # The job's last word is what it did, not its first step ("reading the file" beside
+        # "done 100%" in `kinemetric jobs` read as stuck).
+        ctx.progress(
+            0.95,
+            f"features computed: {features.n_frames_used:,} frames at 30 fps, "
+            f"{', '.join(sorted({*vectors, VGPD_KEY}))}",  # the VGPD is always stored
+        )
         return _writer(clip_id, features, vectors, ctx.settings.descriptor)
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
