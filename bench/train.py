@@ -3,10 +3,10 @@
 Run ``.venv/bin/python -m bench.train`` (``--help`` for options); ``--job`` times the whole
 training job instead (see :func:`_job_child`). Every fit runs in its own
 subprocess, which generates its synthetic data, fits, and reports its wall time and its peak
-resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of that process, so the
-interpreter, the libraries and the data are included; the RSS before the fit is reported beside
-it). ``--write-docs`` replaces the "## Training" section of docs/BENCHMARKS.md with the results,
-leaving the other sections as they are.
+resident set size (``VmHWM`` of that process, so the interpreter, the libraries and the data are
+included; not ``ru_maxrss``, which Linux carries over fork + exec from the parent; the RSS before
+the fit is reported beside it). ``--write-docs`` replaces the "## Training" section of
+docs/BENCHMARKS.md with the results, leaving the other sections as they are.
 
 The synthetic data imitate normalised VGPD: non-negative, highly correlated vectors (pairwise
 cosine above 0.9) from a low-rank non-negative mixture with class structure plus non-negative
@@ -83,7 +83,7 @@ def _child(spec: dict) -> dict:
     from kinemetric.learn import make_learner
 
     X, y, _ = synthetic_vgpd(spec["n"], spec.get("n_features", N_FEATURES), seed=spec["seed"])
-    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss_before = _vm_hwm_mib()
     model = make_learner(spec["learner"], **spec["params"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -94,8 +94,8 @@ def _child(spec: dict) -> dict:
     out = {
         "seconds": seconds,
         "cpu_seconds": cpu,
-        "rss_before_mib": rss_before / 1024,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_before_mib": rss_before,
+        "peak_rss_mib": _vm_hwm_mib(),
         "n_components": int(getattr(model, "n_components_", 0)),
         "n_labeled": int(np.sum(y != -1)),
         "warnings": sorted({f"{w.category.__name__}: {w.message}"[:160] for w in caught}),
@@ -303,7 +303,7 @@ def render(
         f"{_cpu_count()} cores shared with other work, numpy {np.__version__}, BLAS threads "
         f"{blas_threads or 'default'}). "
         "Each fit runs in its own subprocess; memory is that process's peak resident set "
-        "size (`getrusage` `ru_maxrss`: interpreter, libraries and data included; the RSS "
+        "size (`VmHWM`: interpreter, libraries and data included; the RSS "
         f"before the fit is in brackets). Synthetic VGPD-like data at d = {n_features} (see "
         "`bench/train.py`: non-negative low-rank mixture with class structure plus noise, "
         "pairwise cosine > 0.9), 52 classes, 40 of them 40% labeled (about 30% of the clips "
