@@ -34,6 +34,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from bench.procmem import peak_rss_mib
+
 REPO = Path(__file__).resolve().parents[1]
 LIMIT_MB = 512
 DEFAULT_CAP_GIB = 1.25
@@ -47,22 +49,11 @@ from kinemetric.errors import MotionParseError
 from kinemetric.pipeline import extract_features
 from service.settings import Settings
 from worker.jobs.ingest import feature_config
+from bench.procmem import peak_rss_mib
 data = Path(path).read_bytes()
 config = feature_config(Settings(_env_file=None))  # the ingest job's, KINEMETRIC_MAX_FRAMES
 out = {}
-
-def peak_mb():
-    # VmHWM is this process's own high-water mark. ru_maxrss is not: Linux carries the parent's
-    # peak over fork + exec, so under a large pytest process it reported the parent's RSS.
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-base_mb = peak_mb()
+base_mb = peak_rss_mib()  # the child's own peak, not its parent's
 started = time.perf_counter()
 try:
     f = extract_features(data, format="bvh", name="bomb", config=config)
@@ -73,7 +64,7 @@ except MemoryError as exc:
     out["outcome"] = f"MemoryError: {exc}"
 out["seconds"] = round(time.perf_counter() - started, 2)
 out["base_mb"] = round(base_mb, 1)
-out["peak_mb"] = round(peak_mb(), 1)
+out["peak_mb"] = round(peak_rss_mib(), 1)
 print(json.dumps(out))
 """
 
@@ -187,14 +178,6 @@ CASES: dict[str, tuple[Callable[[], bytes], str]] = {
 """Case name -> (builder of the file, expected start of the extraction outcome)."""
 
 
-def _peak_rss_mb(pid: int) -> float:
-    """Peak resident set of a live process (``VmHWM`` of ``/proc/<pid>/status``), MB."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmHWM for process {pid}")
-
-
 def _search_on_a_server(
     data: bytes, workdir: Path, env: dict[str, str], cap_bytes: int, timeout_s: float
 ) -> dict[str, object]:
@@ -219,14 +202,14 @@ def _search_on_a_server(
                 raise RuntimeError(
                     f"the API server did not start ({exc.detail}):\n{server.communicate()[1]}"
                 ) from exc
-            base_mb = _peak_rss_mb(server.pid)
+            base_mb = peak_rss_mib(server.pid)
             started = time.perf_counter()
             try:
                 outcome = f"200: {json.dumps(client.search_by_file(('bomb.bvh', data)))}"
             except ClientError as exc:
                 outcome = f"{exc.status}: {exc.detail}"
             seconds = time.perf_counter() - started
-            peak_mb = _peak_rss_mb(server.pid)
+            peak_mb = peak_rss_mib(server.pid)
     finally:
         server.terminate()
         try:

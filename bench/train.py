@@ -22,13 +22,14 @@ import json
 import os
 import platform
 import re
-import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.procmem import peak_rss_mib
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "BENCHMARKS.md"
@@ -83,7 +84,7 @@ def _child(spec: dict) -> dict:
     from kinemetric.learn import make_learner
 
     X, y, _ = synthetic_vgpd(spec["n"], spec.get("n_features", N_FEATURES), seed=spec["seed"])
-    rss_before = _vm_hwm_mib()
+    rss_before = peak_rss_mib()
     model = make_learner(spec["learner"], **spec["params"])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -95,7 +96,7 @@ def _child(spec: dict) -> dict:
         "seconds": seconds,
         "cpu_seconds": cpu,
         "rss_before_mib": rss_before,
-        "peak_rss_mib": _vm_hwm_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "n_components": int(getattr(model, "n_components_", 0)),
         "n_labeled": int(np.sum(y != -1)),
         "warnings": sorted({f"{w.category.__name__}: {w.message}"[:160] for w in caught}),
@@ -151,7 +152,7 @@ def _job_child(spec: dict) -> dict:
     from kinemetric.features.descriptor import get_descriptor
 
     X, y, sketches, counts = resampled_dev(spec["n"], spec["descriptor"], Path(spec["cache"]))
-    rss_before = _vm_hwm_mib()
+    rss_before = peak_rss_mib()
     steps: list[tuple[float, str]] = []
     start = time.perf_counter()
     cpu = time.process_time()
@@ -177,7 +178,7 @@ def _job_child(spec: dict) -> dict:
         "selection_seconds": refit_at,
         "refit_seconds": m["refit_seconds"],
         "rss_before_mib": rss_before,
-        "peak_rss_mib": _vm_hwm_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "n_labeled": m["n_labeled"],
         "n_validation": m["n_validation"],
         "n_features": int(X.shape[1]),
@@ -188,17 +189,6 @@ def _job_child(spec: dict) -> dict:
         "n_components": int(result.estimator.n_components_),
         "rank": int(result.estimator.rank_),
     }
-
-
-def _vm_hwm_mib() -> float:
-    """Peak resident set size of this process (``VmHWM``), MiB; ``ru_maxrss`` elsewhere."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_job(n: int, descriptor: str, cache: Path, blas_threads: int | None) -> dict:
