@@ -30,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from bench.features.common import MOCAP_DEV
-from tests.harness import free_port
+from tests.harness import free_port, stop_process
 
 REPO = Path(__file__).resolve().parents[1]
 DEV_MANIFEST = MOCAP_DEV / "manifest.csv"
@@ -51,16 +51,6 @@ def _items(manifest: Path | None, synthetic: int, workdir: Path):
         return collect_items(folder)
     assert manifest is not None  # the caller passes one of manifest and synthetic
     return collect_items(manifest)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[str, float]:
@@ -125,7 +115,7 @@ def run(manifest: Path | None, synthetic: int, workers: int, jobs: int) -> dict[
             failed = sum(1 for i in ids if statuses.get(i) == "failed")
         finally:
             for proc in reversed(procs):
-                _stop(proc)
+                stop_process(proc, timeout_s=60, sig=signal.SIGINT)
     n = len(ids)
     return {
         "clips": n,

@@ -209,14 +209,7 @@ class Process:
 
     def stop(self, timeout_s: float = 30.0) -> int | None:
         """Ask it to stop (SIGTERM), SIGKILL after ``timeout_s``; return its exit code."""
-        if self.alive:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(timeout=30)
-        return self.popen.returncode
+        return stop_process(self.popen, timeout_s=timeout_s)
 
     def log(self) -> str:
         """Return what it wrote so far."""

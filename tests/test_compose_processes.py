@@ -20,7 +20,7 @@ import pytest
 
 from kinemetric.client import Client
 from kinemetric.synth import generate
-from tests.harness import REPO, free_port, wait_for_server
+from tests.harness import REPO, free_port, stop_process, wait_for_server
 
 pytestmark = [pytest.mark.postgres, pytest.mark.slow, pytest.mark.timeout(900)]
 
@@ -31,16 +31,6 @@ KINDS = ("walk", "squat", "wave", "jump")
 def _spawn(cmd: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     with log.open("w") as out:
         return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.fixture
@@ -69,12 +59,13 @@ def layout(postgres_url: str, tmp_path: Path) -> Iterator[list[str]]:
             port = free_port()
             cmd = [sys.executable, "-m", "kinemetric.cli", "serve", "--port", str(port)]
             proc = _spawn(cmd + ["--log-level", "warning"], env, tmp_path / f"api{i}.log")
-            stack.callback(_stop, proc)
+            stack.callback(stop_process, proc, timeout_s=30, sig=signal.SIGINT)
             urls.append(f"http://127.0.0.1:{port}")
             apis.append(proc)
         for i in range(2):
             cmd = [sys.executable, "-m", "kinemetric.cli", "worker"]
-            stack.callback(_stop, _spawn(cmd, env, tmp_path / f"worker{i}.log"))
+            worker = _spawn(cmd, env, tmp_path / f"worker{i}.log")
+            stack.callback(stop_process, worker, timeout_s=30, sig=signal.SIGINT)
         for i, url in enumerate(urls):  # four processes start at once, on 2 cores
             wait_for_server(url, apis[i], tmp_path / f"api{i}.log", timeout_s=240)
         yield urls

@@ -26,7 +26,7 @@ import pytest
 
 from kinemetric import synth
 from service.uploads import ZipLimits, read_amc_zip
-from tests.harness import free_port, wait_for, wait_for_server
+from tests.harness import free_port, stop_process, wait_for, wait_for_server
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
 from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
 from tests.service.helpers import make_ready
@@ -201,13 +201,7 @@ def server(tmp_path_factory):
         token = (tmp / "data" / "admin_token").read_text().strip()
         yield base, tmp, token, port
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
         log.close()
 
 

@@ -18,7 +18,7 @@ import pytest
 
 from kinemetric.synth import generate
 from service.cli import collect_items, import_items
-from tests.harness import free_port, wait_for_server
+from tests.harness import free_port, stop_process, wait_for_server
 
 ADMIN = "uvicorn-test-admin-token-0123456789"
 LIMIT = 200_000
@@ -44,13 +44,7 @@ def server(tmp_path_factory):
         wait_for_server(base, proc, tmp / "server.log", timeout_s=60)
         yield base, proc, tmp
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc, timeout_s=20, sig=signal.SIGINT)
         log.close()
 
 
