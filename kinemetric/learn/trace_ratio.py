@@ -1026,33 +1026,34 @@ def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress
     # The codes are those of the whole normalised vectors; only their residuals are projected
     # on the (possibly capped) span. Coding in the capped span instead made the dictionary
     # overcomplete (2500 atoms in 512 dimensions) and the solvers 2.5x slower (measured).
+    atoms, targets = Xn[unl_idx], Xn[lab_idx]
     result = group_lasso_codes(
-        Xn[unl_idx],
-        Xn[lab_idx],
-        lab_codes,
-        rho=rho,
-        residuals=residuals,
-        progress=progress,
+        atoms, targets, lab_codes, rho=rho, residuals=residuals, progress=progress
     )
-    res = (Xn[lab_idx] - result.codes.T @ Xn[unl_idx]) @ basis  # (n_labeled, r)
-    return _ResidualTerm(result, res.T @ res, len(lab_idx))
+    return _residual_term(result, atoms, targets, basis)
 
 
 def _sparse_term(
     Xn, basis, atom_idx, target_idx, rho, residuals, positive, progress
 ) -> _ResidualTerm:
     self_atom = np.searchsorted(atom_idx, target_idx)
+    atoms, targets = Xn[atom_idx], Xn[target_idx]
     result = sparse_codes(
-        Xn[atom_idx],
-        Xn[target_idx],
+        atoms,
+        targets,
         self_atom,
         rho=rho,
         residuals=residuals,
         positive=positive,
         progress=progress,
     )
-    res = (Xn[target_idx] - result.codes.T @ Xn[atom_idx]) @ basis  # (n_targets, r)
-    return _ResidualTerm(result, res.T @ res, len(target_idx))
+    return _residual_term(result, atoms, targets, basis)
+
+
+def _residual_term(result, atoms, targets, basis) -> _ResidualTerm:
+    """Return the scatter of the residuals ``targets - codes.T @ atoms``, projected on the span."""
+    res = (targets - result.codes.T @ atoms) @ basis  # (n_targets, r)
+    return _ResidualTerm(result, res.T @ res, len(targets))
 
 
 def _pair_scatters(reduced, lab_idx, lab_codes, classes):
