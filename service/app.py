@@ -21,7 +21,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from service.blobstore import BlobStore
 from service.bodylimit import BodyLimitMiddleware, multipart_operations
 from service.db.engine import make_engine, make_session_factory
-from service.db.models import JOB_KINDS
+from service.db.enums import JOB_KINDS, JobKind
 from service.deps import refuse_control_characters, require_api_key
 from service.docs_pages import install_docs
 from service.errors import install_error_handlers
@@ -33,6 +33,7 @@ from service.openapi import document_errors
 from service.routes import admin, clips, health, jobs, models, search, skeleton, ui
 from service.services.ops import read_catalog_stats, remove_stale_temporaries
 from service.settings import Settings, ensure_admin_token
+from service.state import AppState, app_state
 
 __all__ = ["API_DESCRIPTION", "TRAIN_LANE", "create_app", "embedded_lanes"]
 
@@ -114,7 +115,7 @@ def _limit_blas_threads() -> Any | None:
 
 
 #: The embedded worker's lanes: training alone, and every other kind (ingest…) beside it.
-TRAIN_LANE = ("train",)
+TRAIN_LANE: tuple[str, ...] = (JobKind.TRAIN,)
 
 
 def embedded_lanes() -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -123,7 +124,7 @@ def embedded_lanes() -> tuple[tuple[str, ...], tuple[str, ...]]:
     Returns
     -------
     train, other : tuple of str
-        ``("train",)``, and every other kind of :data:`service.db.models.JOB_KINDS`.
+        ``("train",)``, and every other kind of :data:`service.db.enums.JOB_KINDS`.
     """
     return TRAIN_LANE, tuple(kind for kind in JOB_KINDS if kind not in TRAIN_LANE)
 
@@ -136,7 +137,7 @@ def _start_worker(
     stop = threading.Event()
     threads = []
     for lane in embedded_lanes():
-        worker = Worker(settings, session_factory=app.state.session_factory, kinds=lane)
+        worker = Worker(settings, session_factory=app_state(app).session_factory, kinds=lane)
         thread = threading.Thread(
             target=worker.run,
             args=(stop,),
@@ -153,11 +154,13 @@ def _start_sweeper(app: FastAPI, settings: Settings) -> tuple[threading.Thread, 
     """Remove stale store temporaries now and every ``stale_temp_sweep_s`` seconds after."""
     stop = threading.Event()
 
+    state = app_state(app)
+
     def sweep() -> None:
         while True:
             try:
                 remove_stale_temporaries(
-                    app.state.blobs, app.state.models, older_than_s=settings.stale_temp_age_s
+                    state.blobs, state.models, older_than_s=settings.stale_temp_age_s
                 )
             except OSError:  # a store folder gone or unreadable: try again next time
                 log.warning("sweeping stale temporaries failed", exc_info=True)
@@ -175,13 +178,14 @@ def create_app(settings: Settings) -> FastAPI:
     The database and the data folder are first checked to belong together
     (:func:`service.installation.bind_installation`; at first start they are tied). The engine,
     session factory, blob and model stores, search index, metrics registry and the admin token
-    go on ``app.state``. The lifespan runs BLAS single-threaded (see
-    :func:`_limit_blas_threads`), starts a thread that removes stale store temporaries (at start
-    and every ``stale_temp_sweep_s``), starts the embedded worker when ``settings.embedded_worker``
-    is on (two threads: a training lane and a lane for every other kind, so that uploads are
-    ingested while a model trains; see :func:`embedded_lanes`), and stops them (and disposes of
-    the engine) on shutdown. Every ``/v1`` route refuses control characters in its query and path
-    parameters, and every body that is not a multipart upload is limited to ``max_json_bytes``.
+    go on ``app.state``, a typed :class:`service.state.AppState`. The lifespan runs BLAS
+    single-threaded (see :func:`_limit_blas_threads`), starts a thread that removes stale store
+    temporaries (at start and every ``stale_temp_sweep_s``), starts the embedded worker when
+    ``settings.embedded_worker`` is on (two threads: a training lane and a lane for every other
+    kind, so that uploads are ingested while a model trains; see :func:`embedded_lanes`), and
+    stops them (and disposes of the engine) on shutdown. Every ``/v1`` route refuses control
+    characters in its query and path parameters, and every body that is not a multipart upload
+    is limited to ``max_json_bytes``.
 
     Parameters
     ----------
@@ -222,7 +226,7 @@ def create_app(settings: Settings) -> FastAPI:
                             thread.name,
                             _WORKER_STOP_TIMEOUT_S,
                         )
-            app.state.engine.dispose()
+            app_state(app).engine.dispose()
 
     app = FastAPI(
         title="Kinemetric",
@@ -249,16 +253,19 @@ def create_app(settings: Settings) -> FastAPI:
     if token_path is not None:
         log.warning("admin token: see %s", token_path)
 
-    app.state.settings = settings
-    app.state.installation_id = app_installation
-    app.state.engine = engine
-    app.state.session_factory = session_factory
-    app.state.blobs = BlobStore(settings.blob_dir)
-    app.state.models = model_store
-    app.state.index = index
-    app.state.admin_token = token
-    app.state.admin_token_path = token_path
-    app.state.metrics = ServiceMetrics(lambda: read_catalog_stats(session_factory, index))
+    state = AppState(
+        settings=settings,
+        installation_id=app_installation,
+        engine=engine,
+        session_factory=session_factory,
+        blobs=BlobStore(settings.blob_dir),
+        models=model_store,
+        index=index,
+        admin_token=token,
+        admin_token_path=token_path,
+        metrics=ServiceMetrics(lambda: read_catalog_stats(session_factory, index)),
+    )
+    app.state = state
 
     install_error_handlers(app)
     app.include_router(health.router)
@@ -289,7 +296,7 @@ def create_app(settings: Settings) -> FastAPI:
         max_bytes=settings.max_json_bytes,
         uploads=lambda: multipart_operations(app.openapi()),
     )
-    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)  # outermost: counts a 413
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics)  # outermost: counts a 413
     return app
 
 

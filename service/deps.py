@@ -5,7 +5,8 @@ them on the event loop instead of handing each one to the thread pool (a thread 
 dependency cost milliseconds per request on a busy machine).
 
 Routes declare what they need with the ``Annotated`` aliases below (``SessionDep``, ``IndexDep``…);
-everything lives on ``app.state`` (built by :func:`service.app.create_app`), so tests that build
+everything lives on ``app.state``, a typed :class:`~service.state.AppState` (built by
+:func:`service.app.create_app`, read through :func:`~service.state.state_of`), so tests that build
 their own app with their own :class:`~service.settings.Settings` get their own objects.
 """
 
@@ -20,11 +21,13 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.auth import API_KEY_HEADER, check_admin_token, check_api_key
 from service.blobstore import BlobStore
-from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.db.queue import JobRepository
+from service.db.repositories import ClipRepository, ModelRepository
 from service.errors import UnprocessableEntity
 from service.index import SearchIndex
 from service.inputs import has_control_characters, shown
 from service.settings import Settings
+from service.state import state_of
 
 __all__ = [
     "AdminDep",
@@ -45,28 +48,28 @@ __all__ = [
 
 async def get_settings(request: Request) -> Settings:
     """Return the app's settings."""
-    return request.app.state.settings
+    return state_of(request).settings
 
 
 async def get_session_factory(request: Request) -> sessionmaker[Session]:
     """Return the app's session factory."""
-    return request.app.state.session_factory
+    return state_of(request).session_factory
 
 
 def get_session(request: Request) -> Iterator[Session]:
     """Open a session for one request and close it afterwards (the use case commits)."""
-    with request.app.state.session_factory() as session:
+    with state_of(request).session_factory() as session:
         yield session
 
 
 async def get_index(request: Request) -> SearchIndex:
     """Return the app's search index."""
-    return request.app.state.index
+    return state_of(request).index
 
 
 async def get_blobs(request: Request) -> BlobStore:
     """Return the app's blob store."""
-    return request.app.state.blobs
+    return state_of(request).blobs
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
@@ -114,7 +117,7 @@ async def require_api_key(
     request: Request, _key: Annotated[str | None, Security(_api_key_scheme)] = None
 ) -> None:
     """Refuse the call when API keys are configured and ``X-API-Key`` holds none of them."""
-    check_api_key(request, request.app.state.settings.api_keys)
+    check_api_key(request, state_of(request).settings.api_keys)
 
 
 async def require_admin(
@@ -122,7 +125,7 @@ async def require_admin(
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Security(_admin_scheme)] = None,
 ) -> None:
     """Refuse the call without ``Authorization: Bearer <admin token>``."""
-    check_admin_token(request.headers.get("authorization"), request.app.state.admin_token)
+    check_admin_token(request.headers.get("authorization"), state_of(request).admin_token)
 
 
 AdminDep = Annotated[None, Depends(require_admin)]

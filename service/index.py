@@ -26,11 +26,10 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.base import utcnow
-from service.db.models import Clip, ClipFeatures, ClipVector
+from service.db.enums import ClipStatus
 from service.db.queue import begin_write
 from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 
@@ -505,47 +504,6 @@ class IndexSnapshot:
 ModelLoader = Callable[[Any], LoadedModel]
 """``load(model_row) -> LoadedModel``: reads the arrays of an active :class:`Model` row."""
 
-_FETCH_CHUNK = 500
-
-
-def _vectors_by_clip_id(
-    session: Session, descriptor: str, clip_ids: Sequence[int]
-) -> dict[int, np.ndarray]:
-    """Raw vectors of ``descriptor`` of the given clips (internal ids), read in chunks."""
-    out: dict[int, np.ndarray] = {}
-    for start in range(0, len(clip_ids), _FETCH_CHUNK):
-        chunk = list(clip_ids[start : start + _FETCH_CHUNK])
-        stmt = select(ClipVector.clip_id, ClipVector.vector).where(
-            ClipVector.descriptor == descriptor, ClipVector.clip_id.in_(chunk)
-        )
-        for cid, blob in session.execute(stmt):
-            out[int(cid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
-    return out
-
-
-def _ready_rows(
-    session: Session, descriptor: str, n_features: int
-) -> list[tuple[int, str, str, str | None]]:
-    """``(id, public_id, name, label)`` of every live ready clip with a vector of ``descriptor``.
-
-    Vectors of another length than ``n_features`` (which one descriptor never stores) are left
-    out with the clips that have none.
-    """
-    stmt = (
-        select(Clip.id, Clip.public_id, Clip.name, Clip.label)
-        .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
-        .join(
-            ClipVector,
-            (ClipVector.clip_id == Clip.id)
-            & (ClipVector.descriptor == descriptor)
-            & (ClipVector.n_features == n_features),
-        )
-        .where(Clip.status == "ready", Clip.deleted_at.is_(None))
-        .order_by(Clip.id)
-    )
-    return [(int(i), str(p), str(n), lab) for i, p, n, lab in session.execute(stmt)]
-
-
 _SCALE_SAMPLE_CLIPS = 512
 """Ready clips whose sketches fit the no-model scale; a larger library uses an even sample."""
 _SCALE_REFIT_GROWTH = 1.25
@@ -572,27 +530,13 @@ def _fit_scale_on_ready(session: Session, descriptor: str, clip_ids: Sequence[in
     if len(ids) > _SCALE_SAMPLE_CLIPS:
         ids = ids[np.unique(np.linspace(0, len(ids) - 1, _SCALE_SAMPLE_CLIPS).round().astype(int))]
     vectors, sketches, counts = [], [], []
-    for start in range(0, len(ids), _FETCH_CHUNK):
-        chunk = [int(i) for i in ids[start : start + _FETCH_CHUNK]]
-        stmt = (
-            select(
-                ClipVector.vector,
-                ClipFeatures.sketch,
-                ClipFeatures.n_levels,
-                ClipFeatures.n_features,
-                ClipFeatures.n_frames_used,
-            )
-            .join(ClipVector, ClipVector.clip_id == ClipFeatures.clip_id)
-            .where(ClipVector.descriptor == descriptor, ClipFeatures.clip_id.in_(chunk))
-            .order_by(ClipFeatures.clip_id)
-        )
-        for vector, blob, n_levels, n_features, n_frames in session.execute(stmt):
-            sketch = np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features)
-            if not np.isfinite(sketch).all():  # one inf would zero the scale of its features
-                continue
-            vectors.append(np.frombuffer(vector, dtype="<f8"))
-            sketches.append(sketch)
-            counts.append(int(n_frames))
+    rows = ClipRepository(session).vectors_and_sketches(descriptor, [int(i) for i in ids])
+    for vector, sketch, n_frames in rows:
+        if not np.isfinite(sketch).all():  # one inf would zero the scale of its features
+            continue
+        vectors.append(vector)
+        sketches.append(sketch)
+        counts.append(n_frames)
     if not sketches:
         return np.zeros(spec.n_features, dtype=np.float64)
     scale = fit_descriptor_scale(
@@ -690,17 +634,8 @@ class SearchIndex:
         factory = self._session_factory
 
         def load(public_ids: Sequence[str]) -> np.ndarray:
-            found: dict[str, np.ndarray] = {}
             with factory() as session:
-                for start in range(0, len(public_ids), _FETCH_CHUNK):
-                    chunk = list(public_ids[start : start + _FETCH_CHUNK])
-                    stmt = (
-                        select(Clip.public_id, ClipVector.vector)
-                        .join(ClipVector, ClipVector.clip_id == Clip.id)
-                        .where(ClipVector.descriptor == descriptor, Clip.public_id.in_(chunk))
-                    )
-                    for pid, blob in session.execute(stmt):
-                        found[str(pid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+                found = ClipRepository(session).vectors_by_public_id(descriptor, public_ids)
             return np.stack([found[p] for p in public_ids])
 
         return load
@@ -769,9 +704,9 @@ class SearchIndex:
         from kinemetric.features.descriptor import get_descriptor
 
         n_features = get_descriptor(descriptor).n_features
-        rows = _ready_rows(session, descriptor, n_features)
+        rows = ClipRepository(session).searchable_rows(descriptor, n_features)
         n_missing = ClipRepository(session).count_ready() - len(rows)
-        raw = _vectors_by_clip_id(session, descriptor, [r[0] for r in rows])
+        raw = ClipRepository(session).vectors_by_id(descriptor, [r[0] for r in rows])
         block = (
             np.stack([raw[r[0]] for r in rows]) if rows else np.empty((0, n_features))
         )  # (n_clips, n_features)
@@ -819,7 +754,7 @@ class SearchIndex:
     ) -> IndexSnapshot:
         model = self._model_for(active)
         descriptor = model.descriptor
-        rows = _ready_rows(session, descriptor, int(model.components.shape[1]))
+        rows = ClipRepository(session).searchable_rows(descriptor, int(model.components.shape[1]))
         n_missing = ClipRepository(session).count_ready() - len(rows)
         reuse = (
             previous is not None
@@ -838,7 +773,7 @@ class SearchIndex:
                 vectors[row_no] = old
         keep = np.ones(len(rows), dtype=bool)
         if missing:
-            raw = _vectors_by_clip_id(session, descriptor, [rows[m][0] for m in missing])
+            raw = ClipRepository(session).vectors_by_id(descriptor, [rows[m][0] for m in missing])
             todo = np.asarray(missing, dtype=np.intp)
             block = np.stack([raw[rows[m][0]] for m in missing])
             stages = (
@@ -894,10 +829,10 @@ class SearchIndex:
                 failed = 0
                 for item in left_out:
                     clip = repo.get(item.clip_id)
-                    stored = session.get(ClipVector, (item.clip_id, item.descriptor))
+                    stored = repo.get_vector_row(item.clip_id, item.descriptor)
                     if (
                         clip is None
-                        or clip.status != "ready"
+                        or clip.status != ClipStatus.READY
                         or stored is None
                         or bytes(stored.vector) != item.vector
                     ):

@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _kinds(option: str | None, setting: tuple[str, ...]) -> tuple[str, ...] | None | str:
     """Return the kinds a worker takes (None: every kind), or a message naming a bad one."""
-    from service.db.models import JOB_KINDS
+    from service.db.enums import JOB_KINDS
 
     if option is not None:
         kinds = tuple(k.strip() for k in option.split(",") if k.strip())

@@ -16,8 +16,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.base import utcnow
 from service.db.engine import make_engine, make_session_factory
-from service.db.queue import Apply, ClaimedJob, Clock, JobQueue
-from service.db.repositories import JobRepository
+from service.db.enums import JobStatus
+from service.db.queue import Apply, ClaimedJob, Clock, JobQueue, JobRepository
 from service.settings import Settings
 from worker.heartbeat import Heartbeat
 from worker.jobs import (
@@ -291,7 +291,7 @@ class Worker:
                 status = None if row is None else row.status
         except Exception:  # only for the log line
             status = None
-        if status == "cancelled":
+        if status == JobStatus.CANCELLED:
             log.warning("job %s was cancelled; its work is dropped", job.public_id)
         else:
             log.warning("job %s: lease lost; its work is dropped", job.public_id)

@@ -27,12 +27,17 @@ from sqlalchemy import (
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.db.base import Base, new_public_id, utcnow
+from service.db.enums import (
+    CLIP_STATUSES,
+    JOB_KINDS,
+    JOB_STATUSES,
+    MODEL_STATUSES,
+    ClipStatus,
+    JobStatus,
+    ModelStatus,
+)
 
 __all__ = [
-    "CLIP_STATUSES",
-    "JOB_KINDS",
-    "JOB_STATUSES",
-    "MODEL_STATUSES",
     "CatalogState",
     "Clip",
     "ClipFeatures",
@@ -40,11 +45,6 @@ __all__ = [
     "Job",
     "Model",
 ]
-
-CLIP_STATUSES = ("queued", "processing", "ready", "failed")
-JOB_KINDS = ("ingest", "train", "reindex")
-JOB_STATUSES = ("queued", "running", "done", "failed", "cancelled")
-MODEL_STATUSES = ("training", "ready", "failed")
 
 
 def _in(column: str, values: tuple[str, ...]) -> str:
@@ -90,7 +90,9 @@ class Clip(Base):
     sha256: Mapped[str] = mapped_column(String(64))
     size_bytes: Mapped[int] = mapped_column(Integer)
     skeleton_sha256: Mapped[str | None] = mapped_column(String(64))
-    status: Mapped[str] = mapped_column(String(16), default="queued", server_default="queued")
+    status: Mapped[str] = mapped_column(
+        String(16), default=ClipStatus.QUEUED.value, server_default=ClipStatus.QUEUED.value
+    )
     error: Mapped[str | None] = mapped_column(Text)
     frames: Mapped[int | None] = mapped_column(Integer)
     fps: Mapped[float | None] = mapped_column(Float)
@@ -229,7 +231,9 @@ class Job(Base):
     public_id: Mapped[str] = mapped_column(String(32), unique=True, default=_new_job_id)
     kind: Mapped[str] = mapped_column(String(16))
     payload: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    status: Mapped[str] = mapped_column(String(16), default="queued", server_default="queued")
+    status: Mapped[str] = mapped_column(
+        String(16), default=JobStatus.QUEUED.value, server_default=JobStatus.QUEUED.value
+    )
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     max_attempts: Mapped[int] = mapped_column(Integer, default=3, server_default="3")
     run_after: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
@@ -275,7 +279,9 @@ class Model(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     version: Mapped[int] = mapped_column(Integer, unique=True)
-    status: Mapped[str] = mapped_column(String(16), default="training", server_default="training")
+    status: Mapped[str] = mapped_column(
+        String(16), default=ModelStatus.TRAINING.value, server_default=ModelStatus.TRAINING.value
+    )
     active: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
     descriptor: Mapped[str] = mapped_column(String(64))
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

@@ -1,7 +1,9 @@
 """The job queue as use cases: each call is one transaction of its own.
 
-:class:`JobQueue` is what a worker talks to: claim, heartbeat, progress, and the three ways a
-claimed job ends (complete, retry, fail) or is given back (release). Every call after the claim is
+:class:`JobRepository` holds the queue's statements on the caller's session (enqueue, claim,
+the fenced updates, cancel, listings). :class:`JobQueue` is what a worker talks to: claim,
+heartbeat, progress, and the three ways a claimed job ends (complete, retry, fail) or is given
+back (release). Every call after the claim is
 fenced by the worker id, so a worker whose lease expired and was taken over changes nothing: its
 completion, with the results written in the same transaction, is dropped.
 
@@ -16,15 +18,17 @@ import contextlib
 import logging
 from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any, Literal
 
+from sqlalchemy import and_, case, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db.base import utcnow
+from service.db.base import is_public_id, new_public_id, utcnow
 from service.db.engine import SQLITE_BEGIN_OPTION
+from service.db.enums import PENDING_JOB_STATUSES, JobKind, JobStatus
 from service.db.models import Clip, Job, Model
-from service.db.repositories import JobRepository, ModelRepository
+from service.db.repositories import ModelRepository
 
 __all__ = [
     "ACTIVATE_RULES",
@@ -32,6 +36,7 @@ __all__ = [
     "ClaimedJob",
     "Clock",
     "JobQueue",
+    "JobRepository",
     "begin_write",
     "enqueue_ingest",
     "enqueue_reindex",
@@ -126,6 +131,294 @@ class ClaimedJob:
             lease_until=job.lease_until,
             clip_id=job.clip_id,
         )
+
+
+class JobRepository:
+    """Statements of the job queue (STYLE.md sec. 7).
+
+    Every state change after the claim is fenced by ``worker_id``: it changes 0 rows, and
+    returns False, when the job's lease went to another worker.
+
+    Parameters
+    ----------
+    session : Session
+        The caller's session (the caller commits).
+    """
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+
+    def enqueue(
+        self,
+        kind: str,
+        payload: Mapping[str, Any],
+        *,
+        now: datetime,
+        max_attempts: int = 3,
+        run_after: datetime | None = None,
+        clip_id: int | None = None,
+        batch_id: str | None = None,
+        batch_rank: int | None = None,
+    ) -> Job:
+        """Insert a ``queued`` job and flush it, so its ids are set.
+
+        Parameters
+        ----------
+        kind : str
+            ``"ingest"`` or ``"train"``.
+        payload : mapping
+            What the job is about.
+        now : datetime
+            The current time.
+        max_attempts : int
+            Attempt budget.
+        run_after : datetime, optional
+            Not claimed before (default ``now``).
+        clip_id : int, optional
+            The clip of an ingest job.
+        batch_id : str, optional
+            The request that queued the job (one id for all the clips of a zip); a new id when
+            left out (the job is a request of its own).
+        batch_rank : int, optional
+            Its place in the fair order; :meth:`next_rank` when left out. A request of several
+            jobs passes ``next_rank() + i`` for its ``i``-th job.
+
+        Raises
+        ------
+        sqlalchemy.exc.IntegrityError
+            For a ``train`` job while another is queued or running.
+        """
+        job = Job(
+            kind=kind,
+            payload=dict(payload),
+            status=JobStatus.QUEUED,
+            attempts=0,
+            max_attempts=max_attempts,
+            run_after=run_after or now,
+            clip_id=clip_id,
+            progress=0.0,
+            created_at=now,
+            batch_id=batch_id or new_public_id("b"),
+            batch_rank=self.next_rank(now=now) if batch_rank is None else int(batch_rank),
+        )
+        self.session.add(job)
+        self.session.flush()
+        return job
+
+    def next_rank(self, *, now: datetime) -> int:
+        """Return the rank the first job of a new request gets: the lowest rank still waiting.
+
+        The claim takes jobs by ``(batch_rank, run_after, id)``. A request of ``n`` jobs takes
+        ranks ``r, r + 1, …, r + n - 1`` from ``r = next_rank()``, so a request queued behind a
+        large one is interleaved with it, one job each, instead of waiting for all of it
+        (start-time fair queuing with one unit per job). With nothing waiting the rank is 0.
+
+        Parameters
+        ----------
+        now : datetime
+            The current time: jobs waiting for a retry later than this do not count.
+
+        Returns
+        -------
+        int
+            The lowest ``batch_rank`` of the due ``queued`` jobs, or 0 when there are none.
+        """
+        stmt = select(func.min(Job.batch_rank)).where(
+            Job.status == JobStatus.QUEUED, Job.run_after <= now
+        )
+        value = self.session.scalar(stmt)
+        return int(value) if value is not None else 0
+
+    def get(self, job_id: int) -> Job | None:
+        """Return the job of primary key ``job_id``, or None."""
+        return self.session.get(Job, job_id)
+
+    def get_by_public_id(self, public_id: str) -> Job | None:
+        """Return the job whose public id is ``public_id`` (``"j_…"``), or None.
+
+        A value that is not of the public-id form names no job and is not sent to the database.
+        """
+        if not is_public_id(public_id, "j"):
+            return None
+        return self.session.scalars(select(Job).where(Job.public_id == public_id)).one_or_none()
+
+    def recent(
+        self, *, limit: int, kind: str | None = None, status: str | None = None
+    ) -> list[Job]:
+        """Return the newest ``limit`` jobs, newest first, optionally of one kind and status."""
+        stmt = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
+        if kind is not None:
+            stmt = stmt.where(Job.kind == kind)
+        if status is not None:
+            stmt = stmt.where(Job.status == status)
+        return list(self.session.scalars(stmt))
+
+    def pending_train(self) -> Job | None:
+        """Return the training job that is queued or running, if any."""
+        return self.pending(JobKind.TRAIN)
+
+    def pending(self, kind: str) -> Job | None:
+        """Return the job of ``kind`` that is queued or running, if any (train, reindex)."""
+        stmt = select(Job).where(Job.kind == kind, Job.status.in_(PENDING_JOB_STATUSES))
+        return self.session.scalars(stmt).first()
+
+    def claim(
+        self,
+        worker_id: str,
+        *,
+        now: datetime,
+        lease_s: float,
+        kinds: Collection[str] | None = None,
+    ) -> Job | None:
+        """Claim the next due job, or reclaim one whose lease expired, in one statement.
+
+        On Postgres the candidate row is locked ``FOR UPDATE SKIP LOCKED``; on SQLite the
+        caller must run this first in a ``BEGIN IMMEDIATE`` transaction (see
+        :class:`service.db.queue.JobQueue`), which serialises writers.
+
+        Parameters
+        ----------
+        worker_id : str
+            The claiming worker.
+        now : datetime
+            The current time.
+        lease_s : float
+            Length of the lease.
+        kinds : collection of str, optional
+            Claim only jobs of these kinds (a worker lane); every kind when None.
+
+        Returns
+        -------
+        Job or None
+            The claimed job (``running``, attempts incremented), or None when nothing is due.
+        """
+        due = or_(
+            and_(Job.status == JobStatus.QUEUED, Job.run_after <= now),
+            and_(Job.status == JobStatus.RUNNING, Job.lease_until < now),
+        )
+        if kinds is not None:  # the worker's lane (see worker.loop.Worker)
+            due = and_(due, Job.kind.in_(tuple(kinds)))
+        # Lowest rank first (round-robin across requests, see next_rank), then the old order.
+        pick = select(Job.id).where(due).order_by(Job.batch_rank, Job.run_after, Job.id).limit(1)
+        if self.session.get_bind().dialect.name == "postgresql":
+            pick = pick.with_for_update(skip_locked=True)
+        stmt = (
+            update(Job)
+            .where(Job.id == pick.scalar_subquery())
+            .values(
+                status=JobStatus.RUNNING,
+                worker_id=worker_id,
+                attempts=Job.attempts + 1,
+                lease_until=now + timedelta(seconds=lease_s),
+                started_at=now,
+                last_error=case(
+                    (Job.status == JobStatus.RUNNING, "lease expired"), else_=Job.last_error
+                ),
+            )
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none()
+
+    def _fenced(self, job_id: int, holder: str, **values: Any) -> bool:
+        stmt = (
+            update(Job)
+            .where(Job.id == job_id, Job.worker_id == holder, Job.status == JobStatus.RUNNING)
+            .values(**values)
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none() is not None
+
+    def heartbeat(self, job_id: int, worker_id: str, *, now: datetime, lease_s: float) -> bool:
+        """Extend the lease of a job this worker holds; False when the lease was lost."""
+        return self._fenced(job_id, worker_id, lease_until=now + timedelta(seconds=lease_s))
+
+    def set_progress(
+        self, job_id: int, worker_id: str, progress: float, message: str | None = None
+    ) -> bool:
+        """Record progress (clipped to 0..1) of a job this worker holds."""
+        value = min(max(float(progress), 0.0), 1.0)
+        return self._fenced(job_id, worker_id, progress=value, progress_message=message)
+
+    def complete(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
+        """Mark the job ``done``; False (and nothing changed) when the lease was lost."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status=JobStatus.DONE,
+            progress=1.0,
+            lease_until=None,
+            finished_at=now,
+        )
+
+    def retry(
+        self, job_id: int, worker_id: str, error: str, *, now: datetime, delay_s: float
+    ) -> bool:
+        """Queue the job again after ``delay_s`` seconds, keeping its error."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status=JobStatus.QUEUED,
+            worker_id=None,
+            lease_until=None,
+            last_error=error,
+            run_after=now + timedelta(seconds=delay_s),
+        )
+
+    def fail(self, job_id: int, worker_id: str, error: str, *, now: datetime) -> bool:
+        """End the job ``failed`` with its error."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status=JobStatus.FAILED,
+            lease_until=None,
+            last_error=error,
+            finished_at=now,
+        )
+
+    def release(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
+        """Give a job back to the queue at once, not counting the interrupted attempt."""
+        return self._fenced(
+            job_id,
+            worker_id,
+            status=JobStatus.QUEUED,
+            worker_id=None,
+            lease_until=None,
+            run_after=now,
+            attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
+        )
+
+    def cancel(self, job_id: int, error: str, *, now: datetime) -> Job | None:
+        """End a queued or running job ``cancelled``, whoever holds it.
+
+        The worker running it notices at its next heartbeat or progress report (every fenced
+        update needs ``status = 'running'``), stops, and writes nothing.
+
+        Returns
+        -------
+        Job or None
+            The cancelled job, or None when it was not queued or running (any more).
+        """
+        stmt = (
+            update(Job)
+            .where(Job.id == job_id, Job.status.in_((JobStatus.QUEUED, JobStatus.RUNNING)))
+            .values(status=JobStatus.CANCELLED, lease_until=None, last_error=error, finished_at=now)
+            .returning(Job)
+        )
+        result = self.session.execute(
+            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
+        )
+        return result.scalars().one_or_none()
+
+    def counts(self) -> dict[tuple[str, str], int]:
+        """Return the number of jobs per ``(kind, status)``."""
+        stmt = select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status)
+        return {(kind, status): int(n) for kind, status, n in self.session.execute(stmt)}
 
 
 class JobQueue:
@@ -300,7 +593,7 @@ def enqueue_ingest(
     requests round-robin; left out, the job is a request of its own.
     """
     return JobRepository(session).enqueue(
-        "ingest",
+        JobKind.INGEST,
         {"clip_id": clip.id},
         now=now,
         max_attempts=max_attempts,
@@ -368,7 +661,7 @@ def enqueue_training(
     models = ModelRepository(session)
     version = models.next_version()
     job = JobRepository(session).enqueue(
-        "train",
+        JobKind.TRAIN,
         {"model_version": version, "params": dict(params or {}), "activate": activate},
         now=now,
         max_attempts=max_attempts,
@@ -393,5 +686,5 @@ def enqueue_reindex(
         When a reindex job is already queued or running (a partial unique index).
     """
     return JobRepository(session).enqueue(
-        "reindex", {"descriptor": descriptor}, now=now, max_attempts=max_attempts
+        JobKind.REINDEX, {"descriptor": descriptor}, now=now, max_attempts=max_attempts
     )

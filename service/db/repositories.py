@@ -9,25 +9,26 @@ from __future__ import annotations
 
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any, Final, cast
 
 import numpy as np
-from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
-from service.db.base import is_public_id, new_public_id
+from service.db.base import is_public_id
+from service.db.enums import ClipStatus, JobStatus, ModelStatus
 from service.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
 
 __all__ = [
     "DELETED_DURING_INGEST",
+    "FETCH_CHUNK",
     "UNSET",
     "CatalogRepository",
     "ClipRepository",
     "ClipUpdate",
-    "JobRepository",
     "ModelRepository",
     "ReadyClip",
     "TrainingCounts",
@@ -37,6 +38,10 @@ __all__ = [
 #: Key of the VGPD descriptor: every ingested clip stores this vector (extraction computes VGPD
 #: whatever the descriptor), and every vector of revision 0001 was one.
 VGPD_KEY: Final = "vgpd@1"
+
+
+FETCH_CHUNK: Final = 500
+"""Ids per ``IN (...)`` statement when reading vectors or sketches of many clips."""
 
 
 class _Unset:
@@ -184,7 +189,7 @@ class ClipRepository:
             sha256=sha256,
             size_bytes=size_bytes,
             skeleton_sha256=skeleton_sha256,
-            status="queued",
+            status=ClipStatus.QUEUED,
             created_at=now,
             updated_at=now,
         )
@@ -239,7 +244,7 @@ class ClipRepository:
 
     def mark_processing(self, clip: Clip, *, now: datetime) -> None:
         """Set ``clip`` to ``processing`` (clearing an earlier error)."""
-        clip.status, clip.error, clip.updated_at = "processing", None, now
+        clip.status, clip.error, clip.updated_at = ClipStatus.PROCESSING, None, now
 
     def mark_ready(
         self,
@@ -252,14 +257,14 @@ class ClipRepository:
         now: datetime,
     ) -> None:
         """Set ``clip`` to ``ready`` with what its file told."""
-        clip.status, clip.error = "ready", None
+        clip.status, clip.error = ClipStatus.READY, None
         clip.frames, clip.fps, clip.duration_s = int(frames), float(fps), float(duration_s)
         clip.skeleton = dict(skeleton)
         clip.updated_at = now
 
     def mark_failed(self, clip: Clip, error: str, *, now: datetime) -> None:
         """Set ``clip`` to ``failed`` with a message a person can act on."""
-        clip.status, clip.error, clip.updated_at = "failed", error, now
+        clip.status, clip.error, clip.updated_at = ClipStatus.FAILED, error, now
 
     def update(
         self,
@@ -302,9 +307,9 @@ class ClipRepository:
         bool
             Whether the status changed.
         """
-        if not clip.is_deleted or clip.status not in ("queued", "processing"):
+        if not clip.is_deleted or clip.status not in (ClipStatus.QUEUED, ClipStatus.PROCESSING):
             return False
-        clip.status, clip.error, clip.updated_at = "failed", DELETED_DURING_INGEST, now
+        clip.status, clip.error, clip.updated_at = ClipStatus.FAILED, DELETED_DURING_INGEST, now
         return True
 
     def referenced_blobs(self, candidates: Collection[str] | None = None) -> set[str]:
@@ -326,7 +331,9 @@ class ClipRepository:
         set of str
             The referenced hashes (among ``candidates`` when given).
         """
-        reading = select(Job.clip_id).where(Job.status == "running", Job.clip_id.is_not(None))
+        reading = select(Job.clip_id).where(
+            Job.status == JobStatus.RUNNING, Job.clip_id.is_not(None)
+        )
         needed = or_(Clip.deleted_at.is_(None), Clip.id.in_(reading))
         if candidates is None:
             files = select(Clip.sha256).where(needed)
@@ -477,6 +484,104 @@ class ClipRepository:
         stmt = select(ClipVector.descriptor).where(ClipVector.clip_id == clip_id)
         return sorted(str(d) for d in self.session.scalars(stmt))
 
+    def get_vector_row(self, clip_id: int, descriptor: str) -> ClipVector | None:
+        """Return a clip's stored ``clip_vector`` row of ``descriptor`` (its bytes as stored)."""
+        return self.session.get(ClipVector, (clip_id, descriptor))
+
+    def public_ids_of(self, clip_ids: Collection[int]) -> dict[int, str]:
+        """Return ``{internal id: public id}`` of the given clips (deleted ones too)."""
+        if not clip_ids:
+            return {}
+        stmt = select(Clip.id, Clip.public_id).where(Clip.id.in_(list(clip_ids)))
+        return {int(i): str(p) for i, p in self.session.execute(stmt)}
+
+    def vectors_by_id(self, descriptor: str, clip_ids: Sequence[int]) -> dict[int, np.ndarray]:
+        """Return the raw vectors of ``descriptor`` of the given clips, by internal id.
+
+        Read ``FETCH_CHUNK`` ids per statement; a clip without such a vector is absent. Each
+        vector is a writable float64 copy of shape (n_features,).
+        """
+        out: dict[int, np.ndarray] = {}
+        for start in range(0, len(clip_ids), FETCH_CHUNK):
+            chunk = list(clip_ids[start : start + FETCH_CHUNK])
+            stmt = select(ClipVector.clip_id, ClipVector.vector).where(
+                ClipVector.descriptor == descriptor, ClipVector.clip_id.in_(chunk)
+            )
+            for cid, blob in self.session.execute(stmt):
+                out[int(cid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+        return out
+
+    def vectors_by_public_id(
+        self, descriptor: str, public_ids: Sequence[str]
+    ) -> dict[str, np.ndarray]:
+        """Return the raw vectors of ``descriptor`` of the given clips, by public id.
+
+        As :meth:`vectors_by_id` (chunks of ``FETCH_CHUNK``; float64 copies, (n_features,)).
+        """
+        found: dict[str, np.ndarray] = {}
+        for start in range(0, len(public_ids), FETCH_CHUNK):
+            chunk = list(public_ids[start : start + FETCH_CHUNK])
+            stmt = (
+                select(Clip.public_id, ClipVector.vector)
+                .join(ClipVector, ClipVector.clip_id == Clip.id)
+                .where(ClipVector.descriptor == descriptor, Clip.public_id.in_(chunk))
+            )
+            for pid, blob in self.session.execute(stmt):
+                found[str(pid)] = np.frombuffer(blob, dtype="<f8").astype(np.float64)
+        return found
+
+    def searchable_rows(
+        self, descriptor: str, n_features: int
+    ) -> list[tuple[int, str, str, str | None]]:
+        """Return ``(id, public_id, name, label)`` of the live ready clips with such a vector.
+
+        In id order. Only clips with features count, and vectors of another length than
+        ``n_features`` (which one descriptor never stores) are left out with the clips that have
+        none.
+        """
+        stmt = (
+            select(Clip.id, Clip.public_id, Clip.name, Clip.label)
+            .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
+            .join(
+                ClipVector,
+                (ClipVector.clip_id == Clip.id)
+                & (ClipVector.descriptor == descriptor)
+                & (ClipVector.n_features == n_features),
+            )
+            .where(Clip.status == ClipStatus.READY, Clip.deleted_at.is_(None))
+            .order_by(Clip.id)
+        )
+        return [(int(i), str(p), str(n), lab) for i, p, n, lab in self.session.execute(stmt)]
+
+    def vectors_and_sketches(
+        self, descriptor: str, clip_ids: Sequence[int]
+    ) -> list[tuple[np.ndarray, np.ndarray, int]]:
+        """Return ``(vector, sketch, n_frames_used)`` of the given clips, in id order.
+
+        ``vector`` is the raw vector of ``descriptor`` (float64, (n_features,)), ``sketch`` the
+        stored quantiles (float32, (n_levels, 1683)), both read-only views of the stored bytes;
+        a clip without either row is absent. Read ``FETCH_CHUNK`` ids per statement.
+        """
+        out: list[tuple[np.ndarray, np.ndarray, int]] = []
+        for start in range(0, len(clip_ids), FETCH_CHUNK):
+            chunk = [int(i) for i in clip_ids[start : start + FETCH_CHUNK]]
+            stmt = (
+                select(
+                    ClipVector.vector,
+                    ClipFeatures.sketch,
+                    ClipFeatures.n_levels,
+                    ClipFeatures.n_features,
+                    ClipFeatures.n_frames_used,
+                )
+                .join(ClipVector, ClipVector.clip_id == ClipFeatures.clip_id)
+                .where(ClipVector.descriptor == descriptor, ClipFeatures.clip_id.in_(chunk))
+                .order_by(ClipFeatures.clip_id)
+            )
+            for vector, blob, n_levels, n_features, n_frames in self.session.execute(stmt):
+                sketch = np.frombuffer(blob, dtype="<f4").reshape(n_levels, n_features)
+                out.append((np.frombuffer(vector, dtype="<f8"), sketch, int(n_frames)))
+        return out
+
     def ready_clips(self, *, descriptor: str, label: str | None = None) -> list[ReadyClip]:
         """Return every live ``ready`` clip that has a vector of ``descriptor``, in id order.
 
@@ -490,7 +595,7 @@ class ClipRepository:
                 ClipVector,
                 and_(ClipVector.clip_id == Clip.id, ClipVector.descriptor == descriptor),
             )
-            .where(Clip.status == "ready", Clip.deleted_at.is_(None))
+            .where(Clip.status == ClipStatus.READY, Clip.deleted_at.is_(None))
             .order_by(Clip.id)
         )
         if label is not None:
@@ -509,7 +614,7 @@ class ClipRepository:
         ]
 
     def _ready(self) -> Any:
-        return and_(Clip.status == "ready", Clip.deleted_at.is_(None))
+        return and_(Clip.status == ClipStatus.READY, Clip.deleted_at.is_(None))
 
     def _lacking(self, descriptor: str) -> Any:
         has = select(ClipVector.clip_id).where(
@@ -569,282 +674,9 @@ class ClipRepository:
             func.count(Clip.label),
             func.count() - func.count(Clip.label),
             func.count(func.distinct(Clip.label)),
-        ).where(Clip.status == "ready", Clip.deleted_at.is_(None))
+        ).where(Clip.status == ClipStatus.READY, Clip.deleted_at.is_(None))
         n_labeled, n_unlabeled, n_classes = self.session.execute(stmt).one()
         return TrainingCounts(int(n_labeled), int(n_unlabeled), int(n_classes))
-
-
-class JobRepository:
-    """Statements of the job queue (STYLE.md sec. 7).
-
-    Every state change after the claim is fenced by ``worker_id``: it changes 0 rows, and
-    returns False, when the job's lease went to another worker.
-
-    Parameters
-    ----------
-    session : Session
-        The caller's session (the caller commits).
-    """
-
-    def __init__(self, session: Session) -> None:
-        self.session = session
-
-    def enqueue(
-        self,
-        kind: str,
-        payload: Mapping[str, Any],
-        *,
-        now: datetime,
-        max_attempts: int = 3,
-        run_after: datetime | None = None,
-        clip_id: int | None = None,
-        batch_id: str | None = None,
-        batch_rank: int | None = None,
-    ) -> Job:
-        """Insert a ``queued`` job and flush it, so its ids are set.
-
-        Parameters
-        ----------
-        kind : str
-            ``"ingest"`` or ``"train"``.
-        payload : mapping
-            What the job is about.
-        now : datetime
-            The current time.
-        max_attempts : int
-            Attempt budget.
-        run_after : datetime, optional
-            Not claimed before (default ``now``).
-        clip_id : int, optional
-            The clip of an ingest job.
-        batch_id : str, optional
-            The request that queued the job (one id for all the clips of a zip); a new id when
-            left out (the job is a request of its own).
-        batch_rank : int, optional
-            Its place in the fair order; :meth:`next_rank` when left out. A request of several
-            jobs passes ``next_rank() + i`` for its ``i``-th job.
-
-        Raises
-        ------
-        sqlalchemy.exc.IntegrityError
-            For a ``train`` job while another is queued or running.
-        """
-        job = Job(
-            kind=kind,
-            payload=dict(payload),
-            status="queued",
-            attempts=0,
-            max_attempts=max_attempts,
-            run_after=run_after or now,
-            clip_id=clip_id,
-            progress=0.0,
-            created_at=now,
-            batch_id=batch_id or new_public_id("b"),
-            batch_rank=self.next_rank(now=now) if batch_rank is None else int(batch_rank),
-        )
-        self.session.add(job)
-        self.session.flush()
-        return job
-
-    def next_rank(self, *, now: datetime) -> int:
-        """Return the rank the first job of a new request gets: the lowest rank still waiting.
-
-        The claim takes jobs by ``(batch_rank, run_after, id)``. A request of ``n`` jobs takes
-        ranks ``r, r + 1, …, r + n - 1`` from ``r = next_rank()``, so a request queued behind a
-        large one is interleaved with it, one job each, instead of waiting for all of it
-        (start-time fair queuing with one unit per job). With nothing waiting the rank is 0.
-
-        Parameters
-        ----------
-        now : datetime
-            The current time: jobs waiting for a retry later than this do not count.
-
-        Returns
-        -------
-        int
-            The lowest ``batch_rank`` of the due ``queued`` jobs, or 0 when there are none.
-        """
-        stmt = select(func.min(Job.batch_rank)).where(Job.status == "queued", Job.run_after <= now)
-        value = self.session.scalar(stmt)
-        return int(value) if value is not None else 0
-
-    def get(self, job_id: int) -> Job | None:
-        """Return the job of primary key ``job_id``, or None."""
-        return self.session.get(Job, job_id)
-
-    def get_by_public_id(self, public_id: str) -> Job | None:
-        """Return the job whose public id is ``public_id`` (``"j_…"``), or None.
-
-        A value that is not of the public-id form names no job and is not sent to the database.
-        """
-        if not is_public_id(public_id, "j"):
-            return None
-        return self.session.scalars(select(Job).where(Job.public_id == public_id)).one_or_none()
-
-    def pending_train(self) -> Job | None:
-        """Return the training job that is queued or running, if any."""
-        return self.pending("train")
-
-    def pending(self, kind: str) -> Job | None:
-        """Return the job of ``kind`` that is queued or running, if any (train, reindex)."""
-        stmt = select(Job).where(Job.kind == kind, Job.status.in_(("queued", "running")))
-        return self.session.scalars(stmt).first()
-
-    def claim(
-        self,
-        worker_id: str,
-        *,
-        now: datetime,
-        lease_s: float,
-        kinds: Collection[str] | None = None,
-    ) -> Job | None:
-        """Claim the next due job, or reclaim one whose lease expired, in one statement.
-
-        On Postgres the candidate row is locked ``FOR UPDATE SKIP LOCKED``; on SQLite the
-        caller must run this first in a ``BEGIN IMMEDIATE`` transaction (see
-        :class:`service.db.queue.JobQueue`), which serialises writers.
-
-        Parameters
-        ----------
-        worker_id : str
-            The claiming worker.
-        now : datetime
-            The current time.
-        lease_s : float
-            Length of the lease.
-        kinds : collection of str, optional
-            Claim only jobs of these kinds (a worker lane); every kind when None.
-
-        Returns
-        -------
-        Job or None
-            The claimed job (``running``, attempts incremented), or None when nothing is due.
-        """
-        due = or_(
-            and_(Job.status == "queued", Job.run_after <= now),
-            and_(Job.status == "running", Job.lease_until < now),
-        )
-        if kinds is not None:  # the worker's lane (see worker.loop.Worker)
-            due = and_(due, Job.kind.in_(tuple(kinds)))
-        # Lowest rank first (round-robin across requests, see next_rank), then the old order.
-        pick = select(Job.id).where(due).order_by(Job.batch_rank, Job.run_after, Job.id).limit(1)
-        if self.session.get_bind().dialect.name == "postgresql":
-            pick = pick.with_for_update(skip_locked=True)
-        stmt = (
-            update(Job)
-            .where(Job.id == pick.scalar_subquery())
-            .values(
-                status="running",
-                worker_id=worker_id,
-                attempts=Job.attempts + 1,
-                lease_until=now + timedelta(seconds=lease_s),
-                started_at=now,
-                last_error=case((Job.status == "running", "lease expired"), else_=Job.last_error),
-            )
-            .returning(Job)
-        )
-        result = self.session.execute(
-            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
-        )
-        return result.scalars().one_or_none()
-
-    def _fenced(self, job_id: int, holder: str, **values: Any) -> bool:
-        stmt = (
-            update(Job)
-            .where(Job.id == job_id, Job.worker_id == holder, Job.status == "running")
-            .values(**values)
-            .returning(Job)
-        )
-        result = self.session.execute(
-            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
-        )
-        return result.scalars().one_or_none() is not None
-
-    def heartbeat(self, job_id: int, worker_id: str, *, now: datetime, lease_s: float) -> bool:
-        """Extend the lease of a job this worker holds; False when the lease was lost."""
-        return self._fenced(job_id, worker_id, lease_until=now + timedelta(seconds=lease_s))
-
-    def set_progress(
-        self, job_id: int, worker_id: str, progress: float, message: str | None = None
-    ) -> bool:
-        """Record progress (clipped to 0..1) of a job this worker holds."""
-        value = min(max(float(progress), 0.0), 1.0)
-        return self._fenced(job_id, worker_id, progress=value, progress_message=message)
-
-    def complete(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
-        """Mark the job ``done``; False (and nothing changed) when the lease was lost."""
-        return self._fenced(
-            job_id,
-            worker_id,
-            status="done",
-            progress=1.0,
-            lease_until=None,
-            finished_at=now,
-        )
-
-    def retry(
-        self, job_id: int, worker_id: str, error: str, *, now: datetime, delay_s: float
-    ) -> bool:
-        """Queue the job again after ``delay_s`` seconds, keeping its error."""
-        return self._fenced(
-            job_id,
-            worker_id,
-            status="queued",
-            worker_id=None,
-            lease_until=None,
-            last_error=error,
-            run_after=now + timedelta(seconds=delay_s),
-        )
-
-    def fail(self, job_id: int, worker_id: str, error: str, *, now: datetime) -> bool:
-        """End the job ``failed`` with its error."""
-        return self._fenced(
-            job_id,
-            worker_id,
-            status="failed",
-            lease_until=None,
-            last_error=error,
-            finished_at=now,
-        )
-
-    def release(self, job_id: int, worker_id: str, *, now: datetime) -> bool:
-        """Give a job back to the queue at once, not counting the interrupted attempt."""
-        return self._fenced(
-            job_id,
-            worker_id,
-            status="queued",
-            worker_id=None,
-            lease_until=None,
-            run_after=now,
-            attempts=case((Job.attempts > 0, Job.attempts - 1), else_=0),
-        )
-
-    def cancel(self, job_id: int, error: str, *, now: datetime) -> Job | None:
-        """End a queued or running job ``cancelled``, whoever holds it.
-
-        The worker running it notices at its next heartbeat or progress report (every fenced
-        update needs ``status = 'running'``), stops, and writes nothing.
-
-        Returns
-        -------
-        Job or None
-            The cancelled job, or None when it was not queued or running (any more).
-        """
-        stmt = (
-            update(Job)
-            .where(Job.id == job_id, Job.status.in_(("queued", "running")))
-            .values(status="cancelled", lease_until=None, last_error=error, finished_at=now)
-            .returning(Job)
-        )
-        result = self.session.execute(
-            stmt, execution_options={"synchronize_session": False, "populate_existing": True}
-        )
-        return result.scalars().one_or_none()
-
-    def counts(self) -> dict[tuple[str, str], int]:
-        """Return the number of jobs per ``(kind, status)``."""
-        stmt = select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status)
-        return {(kind, status): int(n) for kind, status, n in self.session.execute(stmt)}
 
 
 class ModelRepository:
@@ -883,7 +715,7 @@ class ModelRepository:
         """
         model = Model(
             version=version if version is not None else self.next_version(),
-            status="training",
+            status=ModelStatus.TRAINING,
             active=False,
             descriptor=descriptor,
             params=dict(params or {}),
@@ -902,6 +734,17 @@ class ModelRepository:
         """Return every model, newest version first."""
         return list(self.session.scalars(select(Model).order_by(Model.version.desc())))
 
+    def of_job(self, job_id: int) -> Model | None:
+        """Return the model a train job (internal id) trains, or None."""
+        return self.session.scalars(select(Model).where(Model.job_id == job_id)).first()
+
+    def of_jobs(self, job_ids: Collection[int]) -> dict[int, Model]:
+        """Return ``{job id: model}`` of the given train jobs (internal ids) that have one."""
+        if not job_ids:
+            return {}
+        stmt = select(Model).where(Model.job_id.in_(list(job_ids)))
+        return {m.job_id: m for m in self.session.scalars(stmt) if m.job_id is not None}
+
     def active(self) -> Model | None:
         """Return the active model, or None when search is Euclidean."""
         return self.session.scalars(select(Model).where(Model.active.is_(True))).one_or_none()
@@ -919,14 +762,14 @@ class ModelRepository:
         now: datetime,
     ) -> None:
         """Record a finished training."""
-        model.status, model.error = "ready", None
+        model.status, model.error = ModelStatus.READY, None
         model.params, model.metrics = dict(params), dict(metrics)
         model.n_labeled, model.n_unlabeled, model.n_classes = n_labeled, n_unlabeled, n_classes
         model.file_path, model.finished_at = file_path, now
 
     def mark_failed(self, model: Model, error: str, *, now: datetime) -> None:
         """Record a failed training; the model never becomes active."""
-        model.status, model.error, model.finished_at = "failed", error, now
+        model.status, model.error, model.finished_at = ModelStatus.FAILED, error, now
         model.active = False
 
     def activate(self, model: Model, *, now: datetime, note: str | None = None) -> bool:
@@ -942,7 +785,7 @@ class ModelRepository:
         ValueError
             When the model is not ``ready``.
         """
-        if model.status != "ready":
+        if model.status != ModelStatus.READY:
             raise ValueError(f"model {model.version} is {model.status}, not ready: cannot activate")
         # Serialise activations on the catalog row (Postgres; SQLite writers are serial anyway):
         # a concurrent activation waits here, then sees this one's result instead of tripping

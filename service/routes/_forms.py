@@ -6,6 +6,7 @@ from typing import Any
 
 from fastapi import Request
 
+from service.state import state_of
 from service.uploads import MultipartForm, read_multipart
 
 __all__ = ["multipart_body", "read_form"]
@@ -17,7 +18,7 @@ async def read_form(request: Request) -> MultipartForm:
         request.headers.get("content-type"),
         request.headers.get("content-length"),
         request.stream(),
-        max_file_bytes=request.app.state.settings.max_upload_bytes,
+        max_file_bytes=state_of(request).settings.max_upload_bytes,
     )
 
 

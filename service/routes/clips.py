@@ -15,6 +15,7 @@ from service.inputs import AsciiInt
 from service.routes._forms import multipart_body, read_form
 from service.schemas import ClipItems, ClipOut, ClipPatch, Page
 from service.services import clips
+from service.state import state_of
 
 __all__ = ["router"]
 
@@ -84,7 +85,8 @@ async def upload_clip(request: Request) -> Response:
     """
     form = await read_form(request)
     form.reject_unknown(("file", "skeleton", "label", "name"))
-    settings = request.app.state.settings
+    state = state_of(request)
+    settings = state.settings
     limits = clips.zip_limits(settings)
     uploads, from_zip = await run_in_threadpool(  # sniffing and unzipping are CPU work
         partial(
@@ -98,8 +100,8 @@ async def upload_clip(request: Request) -> Response:
     )
 
     def store() -> list[tuple[ClipOut, bool]]:  # all the clips of a zip, or none
-        with request.app.state.session_factory() as session:
-            return clips.store_uploads(session, request.app.state.blobs, settings, uploads)
+        with state.session_factory() as session:
+            return clips.store_uploads(session, state.blobs, settings, uploads)
 
     stored = await run_in_threadpool(store)
     if not from_zip:

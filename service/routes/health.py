@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse, Response
 from service.metrics import CONTENT_TYPE_LATEST
 from service.schemas import HealthOut, ReadyOut
 from service.services.ops import check_ready
+from service.state import state_of
 
 __all__ = ["router"]
 
@@ -39,7 +40,7 @@ async def readyz(request: Request) -> ReadyOut:
 
     Otherwise 503 with the reason (database unreachable, schema not created or behind).
     """
-    ready, reason, revision = await run_in_threadpool(check_ready, request.app.state.engine)
+    ready, reason, revision = await run_in_threadpool(check_ready, state_of(request).engine)
     if not ready:
         return JSONResponse(status_code=503, content={"detail": reason})  # type: ignore[return-value]
     return ReadyOut(schema_revision=revision)
@@ -57,5 +58,5 @@ async def metrics(request: Request) -> Response:
     Requests by route and status, latency histograms per route, jobs by kind and status, clips
     by status, the active model version and this replica's index size.
     """
-    body = await run_in_threadpool(request.app.state.metrics.render)
+    body = await run_in_threadpool(state_of(request).metrics.render)
     return Response(content=body, media_type=CONTENT_TYPE_LATEST)

@@ -26,12 +26,14 @@ from starlette.concurrency import run_in_threadpool
 
 from kinemetric.errors import ClipTooLongError
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
+from service.db.enums import ClipStatus
 from service.db.repositories import ClipRepository
 from service.deps import BlobsDep, SessionDep, require_api_key
 from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.inputs import AsciiFloat, AsciiInt, parse_ascii_float, parse_ascii_int, shown
 from service.routes._forms import multipart_body, read_form
 from service.services.clips import prepare_upload
+from service.state import state_of
 
 __all__ = [
     "DEFAULT_FPS",
@@ -252,8 +254,8 @@ def read_clip_skeleton(
         clip = ClipRepository(session).get_by_public_id(clip_id)
         if clip is None:
             raise NotFound(f"no clip {shown(clip_id)}")
-        if clip.status != "ready":
-            hint = f": {clip.error}" if clip.status == "failed" and clip.error else ""
+        if clip.status != ClipStatus.READY:
+            hint = f": {clip.error}" if clip.status == ClipStatus.FAILED and clip.error else ""
             raise Conflict(
                 f"clip {shown(clip_id)} is {clip.status!r}{hint}; its motion can be drawn once "
                 "it is 'ready'"
@@ -278,7 +280,7 @@ def read_clip_skeleton(
             fps=fps,
             max_frames=max_frames,
             name=name,
-            max_clip_frames=request.app.state.settings.max_frames,
+            max_clip_frames=state_of(request).settings.max_frames,
         )
         frames = _Frames(positions, used_fps, duration_s)
         cache.put(key, frames)
@@ -364,6 +366,6 @@ async def read_upload_skeleton(request: Request) -> SkeletonFramesOut:
         fps=fps,
         max_frames=int(max_frames_value),
         name=upload.name,
-        max_clip_frames=request.app.state.settings.max_frames,
+        max_clip_frames=state_of(request).settings.max_frames,
     )
     return _answer(_Frames(positions, used_fps, duration_s), clip_id=None, name=upload.name)

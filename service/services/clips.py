@@ -24,9 +24,10 @@ from kinemetric.errors import FormatError
 from kinemetric.io import sniff_format
 from service.blobstore import BlobNotFound, BlobStore
 from service.db.base import new_public_id, utcnow
+from service.db.enums import ClipStatus
 from service.db.models import Clip
-from service.db.queue import begin_write, enqueue_ingest
-from service.db.repositories import UNSET, CatalogRepository, ClipRepository, JobRepository
+from service.db.queue import JobRepository, begin_write, enqueue_ingest
+from service.db.repositories import UNSET, CatalogRepository, ClipRepository
 from service.errors import (
     Conflict,
     NotFound,
@@ -466,7 +467,7 @@ def _insert_clips(
                 if clip.skeleton_sha256 is not None:
                     replaced.append(clip.skeleton_sha256)
                 clip.skeleton_sha256 = p.skeleton_sha256
-                clip.status, clip.error, clip.updated_at = "queued", None, now
+                clip.status, clip.error, clip.updated_at = ClipStatus.QUEUED, None, now
             else:
                 results.append((existing, False))
                 continue
@@ -500,9 +501,9 @@ def _is_retry(clip: Clip, p: _Planned) -> bool:
     """
     if p.skeleton_sha256 is None or p.skeleton_sha256 == clip.skeleton_sha256:
         return False
-    if clip.status == "failed":
+    if clip.status == ClipStatus.FAILED:
         return True
-    if clip.status in ("queued", "processing"):
+    if clip.status in (ClipStatus.QUEUED, ClipStatus.PROCESSING):
         raise Conflict(
             f"clip {clip.public_id} ({clip.name!r}) holds the AMC {p.upload.name!r} with "
             f"another skeleton (ASF sha256 {clip.skeleton_sha256}) and is still {clip.status}: "
@@ -644,7 +645,7 @@ def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
             label=patch.label if "label" in fields else UNSET,
             name=patch.name if "name" in fields and patch.name is not None else UNSET,
         )
-        if change.affects_search and clip.status == "ready":
+        if change.affects_search and clip.status == ClipStatus.READY:
             CatalogRepository(session).bump(now=now)
         session.flush()
         return ClipOut.from_row(clip)
@@ -671,7 +672,7 @@ def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) 
     with begin_write(session):
         clip = _get_live(session, clip_id)
         now = utcnow()
-        was_ready = clip.status == "ready"
+        was_ready = clip.status == ClipStatus.READY
         shas = [sha for sha in (clip.sha256, clip.skeleton_sha256) if sha is not None]
         ClipRepository(session).soft_delete(clip, now=now)
         if was_ready:

@@ -6,10 +6,11 @@ only adds a module; it reuses :func:`service.services.training.job_out` for the 
 
 from __future__ import annotations
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.db.models import JOB_KINDS, JOB_STATUSES, Clip, Job, Model
+from service.db.enums import JOB_KINDS, JOB_STATUSES, JobKind
+from service.db.queue import JobRepository
+from service.db.repositories import ClipRepository, ModelRepository
 from service.errors import UnprocessableEntity
 from service.schemas import JobOut
 from service.services.training import job_out
@@ -50,23 +51,11 @@ def list_jobs(
             f"status: must be one of {', '.join(JOB_STATUSES)}, got {status!r}"
         )
     with session.begin():
-        query = select(Job).order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
-        if kind is not None:
-            query = query.where(Job.kind == kind)
-        if status is not None:
-            query = query.where(Job.status == status)
-        rows = list(session.scalars(query))
+        rows = JobRepository(session).recent(limit=limit, kind=kind, status=status)
         clip_ids = {j.clip_id for j in rows if j.clip_id is not None}
-        clips: dict[int | None, str] = {}  # a job without a clip finds None
-        if clip_ids:
-            for clip_id, public_id in session.execute(
-                select(Clip.id, Clip.public_id).where(Clip.id.in_(clip_ids))
-            ):
-                clips[clip_id] = public_id
-        train_ids = [j.id for j in rows if j.kind == "train"]
-        models = (
-            {m.job_id: m for m in session.scalars(select(Model).where(Model.job_id.in_(train_ids)))}
-            if train_ids
-            else {}
-        )
-        return [job_out(j, clips.get(j.clip_id), models.get(j.id)) for j in rows]
+        clips = ClipRepository(session).public_ids_of(clip_ids)
+        models = ModelRepository(session).of_jobs([j.id for j in rows if j.kind == JobKind.TRAIN])
+        return [
+            job_out(j, None if j.clip_id is None else clips.get(j.clip_id), models.get(j.id))
+            for j in rows
+        ]

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import logging
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.db.base import utcnow
-from service.db.models import Clip, Model
-from service.db.queue import begin_write
-from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.db.enums import ClipStatus, ModelStatus
+from service.db.queue import JobRepository, begin_write
+from service.db.repositories import ClipRepository, ModelRepository
 from service.errors import Conflict, NotFound
 from service.schemas import JobOut
 from service.services.training import job_out
@@ -69,15 +68,15 @@ def cancel_job(session: Session, job_id: str) -> JobOut:
                 f"job {job_id} is already {job.status}: only a queued or running job can be "
                 "cancelled"
             )
-        model = session.scalars(select(Model).where(Model.job_id == job.id)).first()
-        if model is not None and model.status == "training":
+        model = ModelRepository(session).of_job(job.id)
+        if model is not None and model.status == ModelStatus.TRAINING:
             ModelRepository(session).mark_failed(model, CANCELLED_BY_ADMIN, now=now)
         clip_pid = None
         if cancelled.clip_id is not None:
-            clip = session.get(Clip, cancelled.clip_id)
+            clip = ClipRepository(session).get(cancelled.clip_id, include_deleted=True)
             if clip is not None:
                 clip_pid = clip.public_id
-                if clip.status != "ready" and clip.deleted_at is None:
+                if clip.status != ClipStatus.READY and clip.deleted_at is None:
                     ClipRepository(session).mark_failed(clip, CANCELLED_BY_ADMIN, now=now)
         out = job_out(cancelled, clip_pid, model)
     log.warning("job %s (%s, was %s) cancelled by an admin", job_id, out.kind, was)

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.blobstore import BlobStore
 from service.db.migrate import head_revision
-from service.db.repositories import ClipRepository, JobRepository, ModelRepository
+from service.db.queue import JobRepository
+from service.db.repositories import ClipRepository, ModelRepository
 from service.index import IndexSnapshot, SearchIndex
 from service.metrics import CatalogStats
 from service.modelstore import ModelStore

@@ -12,6 +12,7 @@ from collections.abc import Collection
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.db.enums import ClipStatus
 from service.db.repositories import ClipRepository
 from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.index import IndexSnapshot, SearchIndex, row_problem
@@ -83,8 +84,12 @@ def search_by_clip(
             if clip is None:
                 raise NotFound(f"no clip {shown(request.clip_id)}")
             status, error = clip.status, clip.error
-        if status != "ready":
-            hint = f": {error}" if status == "failed" and error else "; retry once it is ready"
+        if status != ClipStatus.READY:
+            hint = (
+                f": {error}"
+                if status == ClipStatus.FAILED and error
+                else "; retry once it is ready"
+            )
             raise Conflict(f"clip {shown(request.clip_id)} is {status}, not ready{hint}")
         snapshot = index.current()  # it became ready after the snapshot was taken
         if request.clip_id not in snapshot:

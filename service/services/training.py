@@ -13,25 +13,21 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.db.base import utcnow
-from service.db.models import Clip, Job, Model
+from service.db.enums import JobKind, JobStatus, ModelStatus
+from service.db.models import Job, Model
 from service.db.queue import (
     MIN_CLIPS_PER_CLASS,
+    JobRepository,
     begin_write,
     enqueue_reindex,
     enqueue_training,
     training_shortfall,
 )
-from service.db.repositories import (
-    CatalogRepository,
-    ClipRepository,
-    JobRepository,
-    ModelRepository,
-)
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.errors import Conflict, NotFound, UnprocessableEntity
 from service.inputs import shown
 from service.schemas import JobOut, ModelOut, ReindexIn, ReindexOut, RetrainIn, RetrainOut
@@ -228,7 +224,7 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
                     f"training job {pending.public_id} is already {pending.status}; wait for it "
                     f"(GET /v1/jobs/{pending.public_id})"
                 )
-            reindex = jobs.pending("reindex")
+            reindex = jobs.pending(JobKind.REINDEX)
             if reindex is not None:
                 raise Conflict(
                     f"reindex job {reindex.public_id} is {reindex.status}: it queues a training "
@@ -271,7 +267,7 @@ def request_reindex(
     try:
         with begin_write(session):
             jobs = JobRepository(session)
-            pending = jobs.pending("reindex")
+            pending = jobs.pending(JobKind.REINDEX)
             if pending is not None:
                 raise Conflict(
                     f"reindex job {pending.public_id} is already {pending.status}; follow it "
@@ -330,7 +326,7 @@ def activate_model(session: Session, version: int) -> ModelOut:
         model = repo.get(version)
         if model is None:
             raise NotFound(f"no model version {version}")
-        if model.status != "ready":
+        if model.status != ModelStatus.READY:
             raise Conflict(f"model {version} is {model.status}, only a ready model can be active")
         now = utcnow()
         if repo.activate(model, now=now, note="activated by an admin"):
@@ -348,7 +344,7 @@ def job_out(job: Job, clip_public_id: str | None, model: Model | None) -> JobOut
         kind=job.kind,  # type: ignore[arg-type]
         status=job.status,  # type: ignore[arg-type]
         attempts=job.attempts,
-        error=job.last_error if job.status != "done" else None,
+        error=job.last_error if job.status != JobStatus.DONE else None,
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
@@ -358,7 +354,7 @@ def job_out(job: Job, clip_public_id: str | None, model: Model | None) -> JobOut
         model_version=model.version if model is not None else None,
         descriptor=(
             (job.payload or {}).get("descriptor")
-            if job.kind == "reindex"
+            if job.kind == JobKind.REINDEX
             else (model.descriptor if model is not None else None)
         ),
     )
@@ -378,8 +374,8 @@ def get_job(session: Session, job_id: str) -> JobOut:
             raise NotFound(f"no job {shown(job_id)}")
         clip_pid = None
         if job.clip_id is not None:
-            clip_pid = session.scalar(select(Clip.public_id).where(Clip.id == job.clip_id))
+            clip_pid = ClipRepository(session).public_ids_of([job.clip_id]).get(job.clip_id)
         model = None
-        if job.kind == "train":
-            model = session.scalars(select(Model).where(Model.job_id == job.id)).first()
+        if job.kind == JobKind.TRAIN:
+            model = ModelRepository(session).of_job(job.id)
         return job_out(job, clip_pid, model)

@@ -36,9 +36,11 @@ def test_learned_search_ranks_by_the_model_embedding(client, app, ready_clips):
 
 
 def test_euclidean_search_uses_the_models_scale(client, app, ready_clips, monkeypatch):
-    import service.index
+    import service.db.repositories
 
-    monkeypatch.setattr(service.index, "_FETCH_CHUNK", 4)  # features read in several chunks
+    monkeypatch.setattr(
+        service.db.repositories, "FETCH_CHUNK", 4
+    )  # features read in several chunks
     ids, vgpd, _ = ready_clips
     rng = np.random.default_rng(1)
     scale = rng.random(1683)

@@ -8,8 +8,7 @@ import time
 from fastapi.testclient import TestClient
 
 from service.app import create_app, embedded_lanes
-from service.db.queue import JobQueue
-from service.db.repositories import JobRepository
+from service.db.queue import JobQueue, JobRepository
 from worker.jobs import FunctionHandler
 
 

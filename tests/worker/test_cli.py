@@ -189,8 +189,7 @@ def test_sigterm_during_training_gives_the_job_back(tmp_path):
 def test_kinds_limits_what_the_worker_takes_and_unknown_kinds_are_refused(
     tmp_path, monkeypatch, caplog
 ):
-    from service.db.queue import JobQueue
-    from service.db.repositories import JobRepository
+    from service.db.queue import JobQueue, JobRepository
     from worker.cli import main
 
     url = f"sqlite:///{tmp_path / 'k.db'}"

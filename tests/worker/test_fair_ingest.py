@@ -127,7 +127,7 @@ def test_workers_never_claim_a_job_twice_across_batches(settings, session_factor
     queue = JobQueue(session_factory)
     for batch in range(3):
         with session_factory() as s, s.begin():
-            from service.db.repositories import JobRepository
+            from service.db.queue import JobRepository
 
             repo = JobRepository(s)
             base = repo.next_rank(now=queue.clock())

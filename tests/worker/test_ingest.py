@@ -201,7 +201,7 @@ def test_real_clips_ingest(settings, session_factory, dev_manifest):
 def test_a_job_cancelled_right_after_its_claim_leaves_its_clip_failed_not_processing(
     settings, session_factory, walk_bvh
 ):
-    from service.db.repositories import JobRepository
+    from service.db.queue import JobRepository
     from worker.jobs import FunctionHandler
 
     clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk")

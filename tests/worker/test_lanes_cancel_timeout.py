@@ -8,8 +8,7 @@ import sqlalchemy as sa
 
 from service.db.base import utcnow
 from service.db.models import Clip
-from service.db.queue import JobQueue
-from service.db.repositories import JobRepository
+from service.db.queue import JobQueue, JobRepository
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
 

@@ -6,8 +6,7 @@ import threading
 import sqlalchemy as sa
 
 from service.db.models import Clip, Job
-from service.db.queue import JobQueue
-from service.db.repositories import JobRepository
+from service.db.queue import JobQueue, JobRepository
 from tests.harness import wait_for
 from worker.jobs import FatalJobError, FunctionHandler, JobInterrupted, RetryLater
 from worker.loop import Worker

@@ -23,6 +23,7 @@ from typing import Protocol
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.blobstore import BlobStore
+from service.db.enums import JobKind
 from service.db.queue import Apply, ClaimedJob, Clock, JobQueue
 from service.modelstore import ModelStore
 from service.settings import Settings
@@ -183,4 +184,8 @@ def default_handlers() -> dict[str, Handler]:
     """Return the handlers of the product's job kinds (imported here, on first use)."""
     from worker.jobs import ingest, reindex, train
 
-    return {"ingest": ingest.HANDLER, "train": train.HANDLER, "reindex": reindex.HANDLER}
+    return {
+        JobKind.INGEST: ingest.HANDLER,
+        JobKind.TRAIN: train.HANDLER,
+        JobKind.REINDEX: reindex.HANDLER,
+    }

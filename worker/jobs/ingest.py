@@ -34,15 +34,10 @@ from sqlalchemy.orm import Session
 from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
 from service.blobstore import BlobNotFound
+from service.db.enums import ClipStatus
 from service.db.models import Clip
-from service.db.queue import Apply, ClaimedJob, begin_write
-from service.db.repositories import (
-    VGPD_KEY,
-    CatalogRepository,
-    ClipRepository,
-    JobRepository,
-    ModelRepository,
-)
+from service.db.queue import Apply, ClaimedJob, JobRepository, begin_write
+from service.db.repositories import VGPD_KEY, CatalogRepository, ClipRepository, ModelRepository
 from service.features import FEATURE_CONFIG
 from service.features import feature_config as descriptor_config
 from service.index import row_problem
@@ -215,7 +210,8 @@ class IngestHandler:
                 return None
             clip_id, name, fmt = clip.id, clip.name, clip.format
             sha256, skeleton_sha = clip.sha256, clip.skeleton_sha256
-            if clip.status in ("queued", "failed"):  # a ready clip stays searchable meanwhile
+            # a ready clip stays searchable meanwhile
+            if clip.status in (ClipStatus.QUEUED, ClipStatus.FAILED):
                 ClipRepository(session).mark_processing(clip, now=ctx.clock())
             descriptors = descriptors_needed(session, ctx.settings)
         try:
@@ -266,7 +262,7 @@ class IngestHandler:
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the clip ``failed`` with the error, unless it is ready from an earlier run."""
         clip = _clip_for(session, job, include_deleted=True)
-        if clip is not None and clip.status != "ready":
+        if clip is not None and clip.status != ClipStatus.READY:
             ClipRepository(session).mark_failed(clip, error, now=now)
 
 

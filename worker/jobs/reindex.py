@@ -37,14 +37,17 @@ from sqlalchemy.orm import Session
 from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import extract_features
 from service.blobstore import BlobNotFound
+from service.db.enums import ClipStatus
 from service.db.models import Clip, Job
-from service.db.queue import Apply, ClaimedJob, begin_write, enqueue_training, training_shortfall
-from service.db.repositories import (
-    CatalogRepository,
-    ClipRepository,
+from service.db.queue import (
+    Apply,
+    ClaimedJob,
     JobRepository,
-    ModelRepository,
+    begin_write,
+    enqueue_training,
+    training_shortfall,
 )
+from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.features import feature_config
 from service.index import row_problem
 from worker.jobs import FatalJobError, JobContext, LeaseLost
@@ -182,7 +185,8 @@ class ReindexHandler:
             failed = 0
             for clip_id, result in results.items():
                 clip = clips.get(clip_id)
-                if clip is None or clip.status != "ready":  # deleted or re-queued meanwhile
+                # deleted or re-queued meanwhile
+                if clip is None or clip.status != ClipStatus.READY:
                     continue
                 if isinstance(result, str):
                     failed += 1

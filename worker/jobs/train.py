@@ -34,6 +34,7 @@ from kinemetric.evaluate.selection import (
     SelectionResult,
     fit_with_validation,
 )
+from service.db.enums import ModelStatus
 from service.db.models import Model
 from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob
 from service.db.repositories import (
@@ -146,7 +147,7 @@ class TrainHandler:
             model = ModelRepository(session).get(version)
             if model is None:
                 raise FatalJobError(f"model {version} does not exist")
-            if model.status != "training":
+            if model.status != ModelStatus.TRAINING:
                 log.info("model %d is already %s; nothing to train", version, model.status)
                 return None
             descriptor = model.descriptor
@@ -245,7 +246,7 @@ class TrainHandler:
             return
         models = ModelRepository(session)
         model = models.get(int(version))
-        if model is not None and model.status == "training":
+        if model is not None and model.status == ModelStatus.TRAINING:
             models.mark_failed(model, error, now=now)
 
 
@@ -277,7 +278,7 @@ def _writer(
     def apply(session: Session, now: datetime) -> None:
         models = ModelRepository(session)
         model = models.get(version)
-        if model is None or model.status != "training":
+        if model is None or model.status != ModelStatus.TRAINING:
             log.warning("model %d vanished or was settled meanwhile; result dropped", version)
             return
         models.mark_ready(

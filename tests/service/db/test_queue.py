@@ -9,8 +9,7 @@ from sqlalchemy.exc import IntegrityError
 from service.db.engine import make_engine, make_session_factory
 from service.db.migrate import upgrade
 from service.db.models import Clip, Job
-from service.db.queue import JobQueue, begin_write, enqueue_training
-from service.db.repositories import JobRepository
+from service.db.queue import JobQueue, JobRepository, begin_write, enqueue_training
 
 
 @pytest.fixture

@@ -8,14 +8,8 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError, StatementError
 
 from service.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
-from service.db.queue import begin_write
-from service.db.repositories import (
-    UNSET,
-    CatalogRepository,
-    ClipRepository,
-    JobRepository,
-    ModelRepository,
-)
+from service.db.queue import JobRepository, begin_write
+from service.db.repositories import UNSET, CatalogRepository, ClipRepository, ModelRepository
 
 NOW = datetime(2026, 12, 13, 21, 0, tzinfo=UTC)
 
