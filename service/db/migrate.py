@@ -10,6 +10,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy.engine import URL
 
+import service
 from service.db.engine import make_engine
 
 __all__ = [
@@ -22,7 +23,9 @@ __all__ = [
     "upgrade",
 ]
 
-_REPO = Path(__file__).resolve().parents[2]
+# The checkout (or image folder) holding the ``service`` package: alembic.ini and migrations/ sit
+# beside it, wherever inside ``service`` this module lives.
+_REPO = Path(service.__file__).resolve().parent.parent
 #: Folder of the Alembic environment and revisions.
 MIGRATIONS_DIR = _REPO / "migrations"
 
