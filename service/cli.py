@@ -108,8 +108,8 @@ def _prepare_database(settings: Any) -> str | None:
         return (
             f"the database schema is at revision {current or 'none'} but this version needs "
             f"{head}; run the migrations first (the 'migrate' service of docker-compose.yml, or "
-            "python -c 'from service.db.migrate import upgrade; from service.settings import "
-            "Settings; upgrade(Settings().database_url)')"
+            "python -c 'from service.db.migrate import upgrade; "
+            "from service.settings import Settings; upgrade(Settings().database_url)')"
         )
     return None
 

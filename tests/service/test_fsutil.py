@@ -1,4 +1,4 @@
-"""service/fsutil.py: atomic writes leave the old file or the whole new one, hashing by chunks."""
+"""fsutil: atomic writes leave the old file or the whole new one; hashing by chunks."""
 
 from __future__ import annotations
 
