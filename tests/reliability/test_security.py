@@ -354,7 +354,7 @@ SQL_SINKS = {"text", "execute", "exec_driver_sql", "executescript", "executemany
 # Reviewed interpolations of constants only (never of request data), with the reason.
 ALLOWED_DYNAMIC_SQL = {
     ("service/db/engine.py", "PRAGMA busy_timeout"),  # a module constant (int)
-    ("service/db/engine.py", "BEGIN {mode}"),  # checked against {DEFERRED, IMMEDIATE, EXCLUSIVE}
+    ("service/db/engine.py", "BEGIN {mode}"),  # one of DEFERRED, IMMEDIATE, EXCLUSIVE
     ("service/backup.py", "PRAGMA busy_timeout"),  # a module constant (int)
     ("service/backup.py", "SELECT count(*) FROM"),  # table names from a literal tuple
 }

@@ -38,7 +38,7 @@ from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import extract_features
 from service.blobstore import BlobNotFound
 from service.db.enums import ClipStatus
-from service.db.models import Clip, Job
+from service.db.models import Clip
 from service.db.queue import (
     Apply,
     ClaimedJob,
@@ -246,7 +246,7 @@ def _finisher(job_id: int, key: str, tally: _Tally, settings: Any) -> Apply:
             notes.append(f"the active model {active.version} already uses {key}")
         else:
             notes.append(_queue_training(session, key, settings, now))
-        job = session.get(Job, job_id)
+        job = JobRepository(session).get(job_id)
         if job is not None:
             job.progress_message = "; ".join(notes)
         log.info("reindex to %s done: %s", key, "; ".join(notes))
