@@ -385,6 +385,17 @@ class JobOut(_Out):
         description="The descriptor (`name@version`) a reindex job computes, or a train job "
         "trains on.",
     )
+    trigger: Literal["admin", "reindex", "auto"] | None = Field(
+        default=None,
+        description="Who queued a train job: `admin` (`POST /v1/admin/retrain`), `reindex` (the "
+        "end of a reindex) or `auto` (the worker's auto-retrain policy); null for other kinds "
+        "and for train jobs queued before this field existed.",
+    )
+    reason: str | None = Field(
+        default=None,
+        description="Why a train job was queued, when its trigger said "
+        "(`auto: 12 labels changed since model 3`).",
+    )
 
 
 class JobItems(_Out):

@@ -42,6 +42,10 @@ _WEAK_SECRETS = frozenset(
 )
 
 
+_ON = frozenset({"on", "true", "yes", "1"})
+_OFF = frozenset({"off", "false", "no", "0"})
+
+
 def _is_weak(secret: str) -> bool:
     return len(secret) < MIN_SECRET_LENGTH or secret.strip().lower() in _WEAK_SECRETS
 
@@ -112,6 +116,26 @@ class Settings(BaseSettings):
         Labeled ready clips needed before a training job is accepted.
     train_min_classes : int
         Distinct labels needed before a training job is accepted.
+    auto_retrain : bool
+        Let the worker queue a training by itself (``KINEMETRIC_AUTO_RETRAIN=on``; off by
+        default): when labels changed or the library grew since the newest trained model (see
+        :mod:`worker.retrain_policy`). The API ignores it; the workers that claim ``train`` jobs
+        apply it.
+    auto_retrain_growth : float
+        Growth of the live ready clips, as a fraction of those the newest model's training saw,
+        that queues a training (0.10: 10 % more clips).
+    auto_retrain_min_label_changes : int
+        Clips whose label changed (relabeled, added or deleted with a label) since the newest
+        model's training that queue a training.
+    auto_retrain_debounce_s : float
+        Seconds the library must have been quiet (no label change, no clip becoming ready)
+        before the policy queues a training, so that a labeling session or a bulk upload ends
+        first.
+    auto_retrain_check_s : float
+        Seconds between two looks of an idle worker at the policy (a few cheap counts).
+    auto_retrain_min_labeled : int or None
+        Labeled ready clips needed before the policy trains at all; ``train_min_labeled`` when
+        unset, and never below it.
     cors_origins : tuple of str
         Browser origins allowed to call the API from other sites (CORS); empty, the default,
         sends no ``Access-Control-Allow-Origin`` at all. Comma-separated in the environment.
@@ -172,6 +196,12 @@ class Settings(BaseSettings):
     search_max_k: int = Field(default=MAX_SEARCH_K, ge=1, le=MAX_SEARCH_K)
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
+    auto_retrain: bool = False
+    auto_retrain_growth: float = Field(default=0.10, gt=0, le=100, allow_inf_nan=False)
+    auto_retrain_min_label_changes: int = Field(default=1, ge=1)
+    auto_retrain_debounce_s: float = Field(default=600.0, ge=0, allow_inf_nan=False)
+    auto_retrain_check_s: float = Field(default=60.0, gt=0, allow_inf_nan=False)
+    auto_retrain_min_labeled: int | None = Field(default=None, ge=2)
     cors_origins: Annotated[tuple[str, ...], NoDecode] = ()
     descriptor: str = Field(default_factory=lambda: _default_descriptor())
 
@@ -195,6 +225,21 @@ class Settings(BaseSettings):
     blob_gc_grace_s: float = Field(default=3600.0, ge=0)
     """A full collection keeps younger unreferenced blobs (``KINEMETRIC_BLOB_GC_GRACE_S``)."""
 
+    @field_validator("auto_retrain", mode="before")
+    @classmethod
+    def _on_or_off(cls, value: object) -> object:
+        if isinstance(value, str):
+            word = value.strip().lower()
+            if word in _ON:
+                return True
+            if word in _OFF:
+                return False
+            raise ValueError(
+                f"auto_retrain={value!r}: use on or off (KINEMETRIC_AUTO_RETRAIN; also "
+                "true/false, yes/no, 1/0)"
+            )
+        return value
+
     @field_validator("api_keys", "cors_origins", "worker_kinds", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
@@ -215,6 +260,13 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"search_default_k={self.search_default_k} exceeds search_max_k="
                 f"{self.search_max_k} (KINEMETRIC_SEARCH_DEFAULT_K / KINEMETRIC_SEARCH_MAX_K)"
+            )
+        floor = self.auto_retrain_min_labeled
+        if floor is not None and floor < self.train_min_labeled:
+            raise ValueError(
+                f"auto_retrain_min_labeled={floor} is below train_min_labeled="
+                f"{self.train_min_labeled}, which every training needs "
+                "(KINEMETRIC_AUTO_RETRAIN_MIN_LABELED / KINEMETRIC_TRAIN_MIN_LABELED)"
             )
         if not self.database_url.strip():
             self.database_url = default_database_url(self.data_dir)
@@ -240,6 +292,12 @@ class Settings(BaseSettings):
     def is_sqlite(self) -> bool:
         """Whether ``database_url`` names a SQLite database."""
         return self.database_url.split(":", 1)[0].split("+", 1)[0] == "sqlite"
+
+    @property
+    def auto_retrain_labeled(self) -> int:
+        """Labeled ready clips the auto-retrain policy needs before it trains."""
+        floor = self.auto_retrain_min_labeled
+        return self.train_min_labeled if floor is None else max(floor, self.train_min_labeled)
 
     @property
     def blob_dir(self) -> Path:

@@ -9,7 +9,7 @@ import threading
 import time
 import uuid
 from collections.abc import Collection, Mapping
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -29,6 +29,7 @@ from worker.jobs import (
     RetryLater,
     default_handlers,
 )
+from worker.retrain_policy import PolicyDecision, check_retrain_policy
 
 __all__ = ["Worker", "default_worker_id"]
 
@@ -77,6 +78,11 @@ class Worker:
 
     Notes
     -----
+    With ``auto_retrain`` on, a worker whose lane claims ``train`` jobs looks at the
+    auto-retrain policy (:mod:`worker.retrain_policy`) when it finds the queue empty, at most
+    every ``auto_retrain_check_s`` seconds of its clock; a failing look is logged and the loop
+    goes on.
+
     Each job's handler runs in a thread of its own while the worker's thread watches it: when
     the job has run longer than its kind's timeout (``Settings.timeout_s``), or when it was
     cancelled or taken over (the heartbeat's fenced update fails), the worker settles it (a
@@ -114,6 +120,9 @@ class Worker:
         self.stop_event = threading.Event()
         #: Handler threads left running after their job was settled without them.
         self.abandoned: list[threading.Thread] = []
+        self._next_policy_look: datetime | None = None
+        #: What the last look at the auto-retrain policy found (None before the first).
+        self.last_policy_decision: PolicyDecision | None = None
 
     @property
     def handlers(self) -> dict[str, Handler]:
@@ -145,6 +154,7 @@ class Worker:
                     log.exception("worker %s: turn failed; waiting", self.worker_id)
                     worked = False
                 if not worked:
+                    self._look_at_policy()
                     stop.wait(self.settings.worker_poll_s)
         finally:
             log.info("worker %s stopped", self.worker_id)
@@ -155,6 +165,59 @@ class Worker:
         if self._engine is not None:
             self._engine.dispose()
             self._engine = None
+
+    @property
+    def applies_retrain_policy(self) -> bool:
+        """Whether this worker looks at the auto-retrain policy: it is on, and we claim training."""
+        return self.settings.auto_retrain and (self.kinds is None or "train" in self.kinds)
+
+    def check_retrain_policy(self) -> PolicyDecision | None:
+        """Look at the auto-retrain policy when a look is due; None when it is not.
+
+        A look is due when :attr:`applies_retrain_policy` holds and ``auto_retrain_check_s``
+        seconds of :attr:`clock` have passed since the last one (the first look is due at
+        once). A look that raises still counts, so a database outage is not hammered.
+
+        Returns
+        -------
+        PolicyDecision or None
+            What the look found (``outcome="queued"`` with the job when it queued a training).
+        """
+        if not self.applies_retrain_policy:
+            return None
+        now = self.clock()
+        if self._next_policy_look is not None and now < self._next_policy_look:
+            return None
+        self._next_policy_look = now + timedelta(seconds=self.settings.auto_retrain_check_s)
+        decision = check_retrain_policy(self.session_factory, self.settings, now=now)
+        last = self.last_policy_decision
+        changed = last is None or decision.outcome != last.outcome
+        self.last_policy_decision = decision
+        if decision.outcome == "queued":
+            log.info(
+                "auto-retrain: train job %s queued for model %s: %s",
+                decision.job_id,
+                decision.model_version,
+                decision.reason,
+            )
+        else:  # the same answer every minute is noise; a new one is news
+            log.log(
+                logging.INFO if changed else logging.DEBUG,
+                "auto-retrain: nothing queued (%s): %s",
+                decision.outcome,
+                decision.reason,
+            )
+        return decision
+
+    def _look_at_policy(self) -> None:
+        try:
+            self.check_retrain_policy()
+        except Exception:  # the policy is an extra: it never ends the loop
+            log.exception(
+                "worker %s: auto-retrain look failed; next in %g s",
+                self.worker_id,
+                self.settings.auto_retrain_check_s,
+            )
 
     def run_once(self, stop: threading.Event | None = None) -> bool:
         """Claim one job and run it to its end.

@@ -67,6 +67,9 @@ class Clip(Base):
     ``{"source_joints": int, "mapped": {canonical name: source joint}}`` once the clip is ready.
     A deleted clip keeps its row with ``deleted_at`` set and leaves every listing and search; the
     same bytes may then be uploaded again as a new clip (the hash is unique among live clips).
+    ``label_changed_at`` is when the clip last entered, left or changed the labeled training set
+    (relabeled, became ready with a label, deleted with one): what the auto-retrain policy
+    compares with a model's ``snapshot_at``.
     """
 
     __tablename__ = "clip"
@@ -80,6 +83,7 @@ class Clip(Base):
             postgresql_where=text("deleted_at IS NULL"),
         ),
         Index("ix_clip_status_label", "status", "label"),
+        Index("ix_clip_label_changed_at", "label_changed_at"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -101,6 +105,7 @@ class Clip(Base):
         default=utcnow, onupdate=utcnow, server_default=func.now()
     )
     deleted_at: Mapped[datetime | None]
+    label_changed_at: Mapped[datetime | None]
 
     features: Mapped[ClipFeatures | None] = relationship(
         back_populates="clip", cascade="all, delete-orphan", passive_deletes=True
@@ -257,7 +262,10 @@ class Model(Base):
     ``version`` counts from 1. At most one model is active (a partial unique index on
     ``active``). ``activation_note`` says why the train job did or did not activate it.
     ``descriptor`` is the key of the descriptor it was trained on (``"vgpd@1"``…): search under
-    the model reads only the clips' vectors of that descriptor.
+    the model reads only the clips' vectors of that descriptor. ``snapshot_at`` is when its
+    training read the clips (until then, when it was queued) and ``snapshot_clips`` how many
+    live ready clips there were then: the auto-retrain policy measures label changes and growth
+    from there.
     """
 
     __tablename__ = "model"
@@ -290,6 +298,8 @@ class Model(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
     finished_at: Mapped[datetime | None]
     activated_at: Mapped[datetime | None]
+    snapshot_at: Mapped[datetime | None]
+    snapshot_clips: Mapped[int | None] = mapped_column(Integer)
 
     def __repr__(self) -> str:
         return f"Model(version={self.version}, status={self.status!r}, active={self.active})"

@@ -24,10 +24,11 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.db.base import utcnow
 from service.db.engine import SQLITE_BEGIN_OPTION
 from service.db.models import Clip, Job, Model
-from service.db.repositories import JobRepository, ModelRepository
+from service.db.repositories import ClipRepository, JobRepository, ModelRepository
 
 __all__ = [
     "ACTIVATE_RULES",
+    "TRAIN_TRIGGERS",
     "Apply",
     "ClaimedJob",
     "Clock",
@@ -50,6 +51,8 @@ Clock = Callable[[], datetime]
 Apply = Callable[[Session, datetime], None]
 
 ACTIVATE_RULES = ("auto", "always", "never")
+#: Who queued a train job (its payload's ``trigger``).
+TRAIN_TRIGGERS = ("admin", "reindex", "auto")
 
 
 @contextlib.contextmanager
@@ -349,33 +352,52 @@ def enqueue_training(
     params: Mapping[str, Any] | None = None,
     activate: Literal["auto", "always", "never"] = "auto",
     max_attempts: int = 1,
+    trigger: str = "admin",
+    reason: str | None = None,
 ) -> tuple[Job, Model]:
     """Create the next model row (``training``) and its train job, in the caller's transaction.
 
-    The payload is ``{"model_version": int, "params": {...}, "activate": rule}``; the model row
-    records ``descriptor`` (a key, ``"motion@1"``), the descriptor the job trains on.
+    The payload is ``{"model_version": int, "params": {...}, "activate": rule, "trigger": who}``
+    (and ``"reason"`` when given, also the queued job's message); the model row records
+    ``descriptor`` (a key, ``"motion@1"``), the descriptor the job trains on, and, until the
+    job takes its snapshot, ``snapshot_at = now`` with the live ready clips counted now.
+
+    Parameters
+    ----------
+    trigger : {"admin", "reindex", "auto"}
+        Who queued it: ``POST /v1/admin/retrain``, the end of a reindex, or the worker's
+        auto-retrain policy (``GET /v1/jobs`` shows it).
+    reason : str, optional
+        Why, in words (the policy's ``"auto: 12 labels changed since model 3"``).
 
     Raises
     ------
     ValueError
-        For an unknown ``activate`` rule.
+        For an unknown ``activate`` rule or ``trigger``.
     sqlalchemy.exc.IntegrityError
         When a training job is already queued or running (the partial unique index): the
         caller rolls back and answers 409.
     """
     if activate not in ACTIVATE_RULES:
         raise ValueError(f"activate={activate!r}: use one of {', '.join(ACTIVATE_RULES)}")
+    if trigger not in TRAIN_TRIGGERS:
+        raise ValueError(f"trigger={trigger!r}: use one of {', '.join(TRAIN_TRIGGERS)}")
     models = ModelRepository(session)
     version = models.next_version()
-    job = JobRepository(session).enqueue(
-        "train",
-        {"model_version": version, "params": dict(params or {}), "activate": activate},
-        now=now,
-        max_attempts=max_attempts,
-    )
+    payload: dict[str, Any] = {
+        "model_version": version,
+        "params": dict(params or {}),
+        "activate": activate,
+        "trigger": trigger,
+    }
+    if reason is not None:
+        payload["reason"] = reason
+    job = JobRepository(session).enqueue("train", payload, now=now, max_attempts=max_attempts)
+    job.progress_message = reason
     model = models.create(
         now=now, descriptor=descriptor, params=params, job_id=job.id, version=version
     )
+    model.snapshot_at, model.snapshot_clips = now, ClipRepository(session).count_ready()
     return job, model
 
 

@@ -251,11 +251,13 @@ class ClipRepository:
         skeleton: Mapping[str, Any],
         now: datetime,
     ) -> None:
-        """Set ``clip`` to ``ready`` with what its file told."""
+        """Set ``clip`` to ``ready`` with what its file told; a labeled one joins training."""
         clip.status, clip.error = "ready", None
         clip.frames, clip.fps, clip.duration_s = int(frames), float(fps), float(duration_s)
         clip.skeleton = dict(skeleton)
         clip.updated_at = now
+        if clip.label is not None:
+            clip.label_changed_at = now
 
     def mark_failed(self, clip: Clip, error: str, *, now: datetime) -> None:
         """Set ``clip`` to ``failed`` with a message a person can act on."""
@@ -274,6 +276,7 @@ class ClipRepository:
         name_changed = not isinstance(name, _Unset) and name != clip.name
         if label_changed:
             clip.label = label  # type: ignore[assignment]
+            clip.label_changed_at = now
         if name_changed:
             clip.name = name  # type: ignore[assignment]
         if label_changed or name_changed:
@@ -284,9 +287,12 @@ class ClipRepository:
         """Mark ``clip`` deleted; it leaves listings and search, its blob stays (shared).
 
         A clip still ``queued`` or ``processing`` is settled at once (see
-        :meth:`settle_deleted`), so a deleted row never keeps a status that promises work.
+        :meth:`settle_deleted`), so a deleted row never keeps a status that promises work. A
+        labeled ready clip leaves the training set (``label_changed_at``).
         """
         clip.deleted_at, clip.updated_at = now, now
+        if clip.label is not None and clip.status == "ready":
+            clip.label_changed_at = now
         self.settle_deleted(clip, now=now)
 
     def settle_deleted(self, clip: Clip, *, now: datetime) -> bool:
@@ -562,6 +568,39 @@ class ClipRepository:
         if descriptor is not None:
             stmt = stmt.where(~self._lacking(descriptor))
         return {str(label): int(n) for label, n in self.session.execute(stmt)}
+
+    def label_changes(self, *, since: datetime | None) -> tuple[int, datetime | None]:
+        """Count the clips whose label changed after ``since``; return the newest change too.
+
+        A change is what sets ``label_changed_at``: a relabel, a labeled clip becoming ready or
+        a labeled ready clip deleted (deleted clips count: they left the training set).
+
+        Parameters
+        ----------
+        since : datetime or None
+            Count changes strictly after it; None counts every clip that ever had one.
+
+        Returns
+        -------
+        n_changed : int
+            Clips changed after ``since``.
+        last : datetime or None
+            The newest ``label_changed_at`` of any clip, None when there is none.
+        """
+        changed = (
+            func.count(Clip.id)
+            if since is None
+            else func.count(case((Clip.label_changed_at > since, 1)))
+        )
+        stmt = select(changed, func.max(Clip.label_changed_at)).where(
+            Clip.label_changed_at.is_not(None)
+        )
+        n_changed, last = self.session.execute(stmt).one()
+        return int(n_changed or 0), last
+
+    def last_ready_at(self) -> datetime | None:
+        """Return when the newest change to a live ready clip was written (its ``updated_at``)."""
+        return self.session.scalar(select(func.max(Clip.updated_at)).where(self._ready()))
 
     def training_counts(self) -> TrainingCounts:
         """Count the labeled and unlabeled ready clips and the distinct labels among them."""
@@ -923,6 +962,28 @@ class ModelRepository:
         model.params, model.metrics = dict(params), dict(metrics)
         model.n_labeled, model.n_unlabeled, model.n_classes = n_labeled, n_unlabeled, n_classes
         model.file_path, model.finished_at = file_path, now
+
+    def latest_trained(self) -> Model | None:
+        """Return the newest model whose training ended (``ready`` or ``failed``), or None."""
+        stmt = (
+            select(Model).where(Model.status != "training").order_by(Model.version.desc()).limit(1)
+        )
+        return self.session.scalars(stmt).first()
+
+    def record_snapshot(self, version: int, *, at: datetime, n_clips: int) -> bool:
+        """Record when the training of ``version`` read its clips and how many were ready.
+
+        Returns
+        -------
+        bool
+            False when the model is not ``training`` any more (nothing written).
+        """
+        stmt = (
+            update(Model)
+            .where(Model.version == version, Model.status == "training")
+            .values(snapshot_at=at, snapshot_clips=int(n_clips))
+        )
+        return bool(cast(CursorResult[Any], self.session.execute(stmt)).rowcount)
 
     def mark_failed(self, model: Model, error: str, *, now: datetime) -> None:
         """Record a failed training; the model never becomes active."""

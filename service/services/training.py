@@ -21,6 +21,7 @@ from service.db.base import utcnow
 from service.db.models import Clip, Job, Model
 from service.db.queue import (
     MIN_CLIPS_PER_CLASS,
+    TRAIN_TRIGGERS,
     begin_write,
     enqueue_reindex,
     enqueue_training,
@@ -361,7 +362,18 @@ def job_out(job: Job, clip_public_id: str | None, model: Model | None) -> JobOut
             if job.kind == "reindex"
             else (model.descriptor if model is not None else None)
         ),
+        **_train_origin(job),
     )
+
+
+def _train_origin(job: Job) -> dict[str, Any]:
+    """Return the ``trigger`` and ``reason`` of a train job's payload (none for older jobs)."""
+    payload = job.payload or {}
+    trigger = payload.get("trigger") if job.kind == "train" else None
+    if trigger not in TRAIN_TRIGGERS:
+        return {}
+    reason = payload.get("reason")
+    return {"trigger": trigger, "reason": reason if isinstance(reason, str) else None}
 
 
 def get_job(session: Session, job_id: str) -> JobOut:

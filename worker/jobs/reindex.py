@@ -267,7 +267,14 @@ def _queue_training(session: Session, key: str, settings: Any, now: datetime) ->
         return f"no training queued: {shortfall}"
     try:
         with session.begin_nested():
-            job, model = enqueue_training(session, now=now, descriptor=key, activate="auto")
+            job, model = enqueue_training(
+                session,
+                now=now,
+                descriptor=key,
+                activate="auto",
+                trigger="reindex",
+                reason=f"queued by the reindex to {key}",
+            )
     except IntegrityError:  # another replica queued a train job just now
         return "no training queued: another train job was queued meanwhile"
     return (

@@ -35,7 +35,7 @@ from kinemetric.evaluate.selection import (
     fit_with_validation,
 )
 from service.db.models import Model
-from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob
+from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob, begin_write
 from service.db.repositories import (
     CatalogRepository,
     ClipRepository,
@@ -142,6 +142,7 @@ class TrainHandler:
         if rule not in ACTIVATE_RULES:
             raise FatalJobError(f"activate={rule!r}: use one of {', '.join(ACTIVATE_RULES)}")
 
+        taken_at = ctx.clock()  # before any read: what commits later counts as a change after
         with ctx.session_factory() as session:
             model = ModelRepository(session).get(version)
             if model is None:
@@ -153,6 +154,7 @@ class TrainHandler:
             repo = ClipRepository(session)
             clips = repo.ready_clips(descriptor=descriptor)
             n_without = repo.count_ready_without(descriptor)
+        _record_snapshot(ctx, version, taken_at, n_clips=len(clips) + n_without)
         clips, dropped = _trainable(clips)
         if not clips:
             raise FatalJobError(
@@ -247,6 +249,16 @@ class TrainHandler:
         model = models.get(int(version))
         if model is not None and model.status == "training":
             models.mark_failed(model, error, now=now)
+
+
+def _record_snapshot(ctx: JobContext, version: int, at: datetime, *, n_clips: int) -> None:
+    """Record when the snapshot was read and how many ready clips it saw.
+
+    The auto-retrain policy measures changes from there; until now the model held the time it
+    was queued.
+    """
+    with ctx.session_factory() as session, begin_write(session):
+        ModelRepository(session).record_snapshot(version, at=at, n_clips=n_clips)
 
 
 def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:

@@ -152,8 +152,14 @@ def test_release_gives_the_job_back_without_counting_the_attempt(queue, session_
 def test_only_one_training_job_can_be_pending(session_factory, clock):
     with session_factory() as s, s.begin():
         job, model = enqueue_training(s, now=clock.now, descriptor="vgpd@1", params={"beta_g": 0.3})
-        assert job.payload == {"model_version": 1, "params": {"beta_g": 0.3}, "activate": "auto"}
+        assert job.payload == {
+            "model_version": 1,
+            "params": {"beta_g": 0.3},
+            "activate": "auto",
+            "trigger": "admin",
+        }
         assert (model.version, model.status, model.job_id) == (1, "training", job.id)
+        assert (model.snapshot_at, model.snapshot_clips) == (clock.now, 0)
     with pytest.raises(IntegrityError), session_factory() as s, s.begin():
         enqueue_training(s, now=clock.now, descriptor="vgpd@1")
     with session_factory() as s, s.begin():  # once it ends, the next one is accepted

@@ -353,3 +353,34 @@ def test_concurrent_activations_serialise_instead_of_failing(session_factory):
 def test_a_page_needs_a_positive_limit(session_factory):
     with pytest.raises(ValueError, match="limit=0"), session_factory() as s:
         ClipRepository(s).page(limit=0)
+
+
+def _mark_ready(session, clip, now):
+    ClipRepository(session).mark_ready(
+        clip, frames=10, fps=30.0, duration_s=0.3, skeleton={"source_joints": 1}, now=now
+    )
+
+
+def test_label_changed_at_follows_the_labeled_training_set(session_factory):
+    later = [NOW + timedelta(minutes=m) for m in range(6)]
+    with session_factory() as s, s.begin():
+        repo = ClipRepository(s)
+        labeled, plain = _add(s, 1, label="walk"), _add(s, 2)
+        assert labeled.label_changed_at is None  # queued: not trainable yet
+        _mark_ready(s, labeled, later[1])
+        _mark_ready(s, plain, later[1])
+        assert (labeled.label_changed_at, plain.label_changed_at) == (later[1], None)
+        repo.update(plain, now=later[2], name="renamed")  # a rename is no label change
+        repo.update(labeled, now=later[2], label="walk")  # nor is the same label
+        assert (labeled.label_changed_at, plain.label_changed_at) == (later[1], None)
+        repo.update(plain, now=later[3], label="jump")
+        assert plain.label_changed_at == later[3]
+        assert repo.label_changes(since=later[1]) == (1, later[3])
+        assert repo.label_changes(since=None) == (2, later[3])
+        repo.soft_delete(labeled, now=later[4])  # a deleted labeled clip left the training set
+        unlabeled = _add(s, 3)
+        _mark_ready(s, unlabeled, later[4])
+        repo.soft_delete(unlabeled, now=later[5])  # an unlabeled one changed no label
+        assert repo.label_changes(since=later[1]) == (2, later[4])
+        assert repo.label_changes(since=later[4]) == (0, later[4])
+        assert repo.last_ready_at() == later[3]  # the newest write to a live ready clip
