@@ -310,6 +310,8 @@ def _main_jobs(args: argparse.Namespace) -> int:
         target = job.get("clip_id") or (
             f"model {job['model_version']}" if job.get("model_version") is not None else ""
         )
+        if job.get("trigger"):  # who queued a training: admin, reindex or auto
+            target = f"{target} ({job['trigger']})".strip()
         rows.append(
             [
                 job["id"],

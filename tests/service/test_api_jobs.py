@@ -69,6 +69,8 @@ def test_cancel_a_queued_train_job_fails_its_model_and_allows_a_new_retrain(clie
         )
     again = client.post("/v1/admin/retrain", json={"activate": "never"}, headers=admin)
     assert again.status_code == 202  # the cancelled job no longer blocks a retrain
+    listed = client.get("/v1/jobs", params={"kind": "train"}).json()["items"]
+    assert [(j["trigger"], j["reason"]) for j in listed] == [("admin", None)] * 2
 
 
 def test_cancel_a_running_job_ends_it_and_fences_its_worker_out(client, app, admin):

@@ -122,6 +122,7 @@ def test_import_retrain_wait_then_search_jobs_models(app, settings, wired, folde
         assert main(["jobs", "--url", "http://km", "--kind", "train"]) == 0
         lines = capsys.readouterr().out.splitlines()
         assert len(lines) == 2 and "train" in lines[1] and "done" in lines[1]
+        assert "model 1 (admin)" in lines[1]  # queued by a retrain, not by the auto policy
 
         query = str(folder / "wave" / "wave_1.bvh")
         assert main(["search", query, "-k", "3", "--url", "http://km"]) == 0

@@ -101,3 +101,48 @@ def test_0002_allows_cancelled_and_keeps_the_model_job_links(database_url):
             assert conn.execute(sa.text("SELECT job_id FROM model")).scalar() == 1
     finally:
         engine.dispose()
+
+
+def test_0005_backfills_label_changes_and_model_snapshots(database_url):
+    migrate.upgrade(database_url, "0004_reindex")
+    engine = make_engine(database_url)
+    created, updated = "2026-12-01 10:00:00", "2026-12-02 11:00:00"
+    try:
+        with engine.begin() as conn:
+            for i, label in enumerate(["walk", None]):
+                conn.execute(
+                    sa.text(
+                        "INSERT INTO clip (id, public_id, name, label, format, sha256, size_bytes,"
+                        " status, updated_at) VALUES (:i, :pid, 'c', :label, 'bvh', :sha, 1,"
+                        " 'ready', :updated)"
+                    ),
+                    {"i": i + 1, "pid": f"c_{i}", "label": label, "sha": f"{i:064x}",
+                     "updated": updated},
+                )  # fmt: skip
+            conn.execute(
+                sa.text(
+                    "INSERT INTO model (id, version, params, descriptor, status, n_labeled,"
+                    " n_unlabeled, created_at) VALUES (1, 1, '{}', 'vgpd@1', 'ready', 6, 4,"
+                    " :created)"
+                ),
+                {"created": created},
+            )
+        migrate.upgrade(database_url)
+        with engine.connect() as conn:
+            changed = conn.execute(
+                sa.text("SELECT label, label_changed_at IS NOT NULL FROM clip ORDER BY id")
+            ).all()
+            assert [(lab, bool(has)) for lab, has in changed] == [("walk", True), (None, False)]
+            stamp = conn.execute(
+                sa.text("SELECT label_changed_at FROM clip WHERE label IS NOT NULL")
+            ).scalar()
+            assert str(stamp)[:19] == updated
+            snap = conn.execute(sa.text("SELECT snapshot_at, snapshot_clips FROM model")).one()
+            assert (str(snap[0])[:19], snap[1]) == (created, 10)
+        migrate.downgrade(database_url, "0004_reindex")
+        with engine.connect() as conn:
+            assert conn.execute(sa.text("SELECT count(*) FROM clip")).scalar() == 2
+            columns = {c["name"] for c in sa.inspect(conn).get_columns("model")}
+            assert "snapshot_at" not in columns and "snapshot_clips" not in columns
+    finally:
+        engine.dispose()
