@@ -79,6 +79,8 @@ class Job(TypedDict, total=False):
     created_at: str
     started_at: str | None
     finished_at: str | None
+    trigger: str | None  # a train job's: "admin", "reindex" or "auto"
+    reason: str | None
 
 
 class SearchHit(TypedDict):
