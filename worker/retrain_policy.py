@@ -179,8 +179,8 @@ def _evaluate(session: Session, settings: Settings, now: datetime) -> PolicyDeci
         since = (base.snapshot_at or base.created_at) - timedelta(seconds=margin_s)
         n_changed, last_label = clips.label_changes(since=since)
         seen = base.snapshot_clips
-        if seen is None:
-            seen = (base.n_labeled or 0) + (base.n_unlabeled or 0)
+        if seen is None:  # a model from before revision 0005 that failed: growth unknown
+            seen = n_ready
         growth = (n_ready - seen) / seen if seen > 0 else (math.inf if n_ready else 0.0)
         found = []
         if base.descriptor != key:
