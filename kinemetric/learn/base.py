@@ -16,6 +16,7 @@ import numpy as np
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 __all__ = [
+    "EXTRA_COMPONENTS",
     "NORM_MODES",
     "MahalanobisMixin",
     "fit_feature_scale",
@@ -25,6 +26,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 NORM_MODES = ("global_robust", "theoretical", "none")
+EXTRA_COMPONENTS = 40
+"""Components past ``N_L - 1`` in a learner's default ``d'`` (METHOD.md 7.5, ``N_L`` labeled
+clips): the trace ratio's ``min(N_L - 1 + 40, r // 2)``, capped (docs/RESULTS.md), and NCA's
+``min(N_L - 1 + 40, n_inputs)``."""
 UNLABELED = -1  # the label of an unlabeled clip; the string "-1" is accepted too
 
 

@@ -24,7 +24,13 @@ from sklearn.linear_model import Ridge
 from sklearn.neighbors import NeighborhoodComponentsAnalysis
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from kinemetric.learn.base import NORM_MODES, MahalanobisMixin, fit_feature_scale, split_labeled
+from kinemetric.learn.base import (
+    EXTRA_COMPONENTS,
+    NORM_MODES,
+    MahalanobisMixin,
+    fit_feature_scale,
+    split_labeled,
+)
 
 __all__ = [
     "JJ_D_BLOCK",
@@ -38,7 +44,6 @@ __all__ = [
 
 JJ_D_BLOCK = (45, 150)  # joint-joint distances: JRD, 105 values (METHOD.md 2.5)
 RELATIONAL_BLOCKS = ((1248, 1368), (1368, 1638))  # JP_d and LP_a (METHOD.md 2.5)
-_EXTRA_COMPONENTS = 40
 
 
 def _check_norm(norm) -> None:
@@ -466,7 +471,7 @@ class LabeledNCA(MahalanobisMixin, TransformerMixin, BaseEstimator):
             XL = pre.transform(XL)
         n_inputs = XL.shape[1]
         if self.n_components is None:
-            n_components = min(len(codes) - 1 + _EXTRA_COMPONENTS, n_inputs)
+            n_components = min(len(codes) - 1 + EXTRA_COMPONENTS, n_inputs)
         elif self.n_components > n_inputs:
             raise ValueError(
                 f"n_components={self.n_components} exceeds the NCA input dimension {n_inputs} "

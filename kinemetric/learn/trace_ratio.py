@@ -1,12 +1,10 @@
-"""The trace-ratio problem ``max_{W'W = I} tr(W'AW) / tr(W'BW)`` (METHOD.md sec 7).
+"""The semi-supervised trace-ratio metric learner of [LS14] (METHOD.md secs 5-7).
 
-The optimum ``rho*`` is the root of ``f(lam) = sum of the d' largest eigenvalues of A - lam B``,
-which falls strictly when ``B`` is positive definite; Newton's method on ``f`` is the iterative
-trace-ratio (ITR) update ``lam <- tr(W'AW) / tr(W'BW)`` of Wang et al. (CVPR 2007). Bisection on
-the sign of ``f`` is the fallback when Newton does not settle. The optimal ``W`` spans the top
-``d'`` eigenvectors of ``A - rho* B``; inside a degenerate eigenspace the basis is made
-deterministic (ordered by the unregularised ``B`` form, then by the data variance), so rankings do
-not depend on the LAPACK path or the number of BLAS threads.
+:class:`SemiSupervisedTraceRatio` is the estimator: it normalises the training clips, reduces them
+to their span, builds ``A`` and ``B`` from the terms of :mod:`kinemetric.learn.terms` and solves
+the trace-ratio problem with :func:`kinemetric.learn.solver.trace_ratio`. The solver's and the
+terms' public names are importable from here too (``from kinemetric.learn.trace_ratio import
+SharedTerms, trace_ratio``), where they lived before the split.
 """
 
 from __future__ import annotations
@@ -15,19 +13,17 @@ import logging
 import numbers
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
-from sklearn.exceptions import ConvergenceWarning
 from sklearn.utils import check_random_state
-from sklearn.utils.extmath import randomized_svd
 from sklearn.utils.validation import validate_data
 
-from kinemetric.learn import _linalg
 from kinemetric.learn.base import (
+    EXTRA_COMPONENTS,
     NORM_MODES,
     MahalanobisMixin,
     fit_feature_scale,
@@ -35,6 +31,14 @@ from kinemetric.learn.base import (
     split_labeled,
 )
 from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
+from kinemetric.learn.solver import INITS, TraceRatioResult, add_ridge, reduce_to_span, trace_ratio
+from kinemetric.learn.terms import (
+    ResidualTerm,
+    SharedTerms,
+    pair_scatters,
+    residual_term,
+    span_coordinates,
+)
 
 __all__ = [
     "SemiSupervisedTraceRatio",
@@ -47,393 +51,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_INITS = ("zero", "ratio_trace")
-_TIE_RTOL = 1e-9  # eigenvalues closer than this (relative to the spectrum) form one eigenspace
-_NULL_RTOL = 1e-10  # eigenvalues of B below this (relative) count as its null space
-_ROOT_RTOL = 1e-8  # |f(rho*)| must be below this times tr(W'AW)
-_EXTRA_EIGS = 16  # eigenpairs computed past d' to see a degenerate eigenspace crossing the cut
-
-
-@dataclass(frozen=True, eq=False)
-class TraceRatioResult:
-    """Solution of one trace-ratio problem.
-
-    Attributes
-    ----------
-    components : ndarray of shape (r, n_components)
-        ``W`` with orthonormal columns, best direction first.
-    ratio : float
-        ``rho* = tr(W'AW) / tr(W'BW)``; ``inf`` for the null-space solution.
-    n_iter : int
-        Newton (ITR) iterations, plus bisection steps when the fallback ran.
-    lambdas : ndarray of shape (n_lambdas,)
-        The Newton iterates, starting with the initial value.
-    method : {"newton", "bisection", "nullspace"}
-        How the root was found.
-    f_root : float
-        ``f(rho*)``, the sum of the top ``n_components`` eigenvalues of ``A - rho* B``.
-    converged : bool
-        Whether the stopping rule was met and ``|f(rho*)|`` passed its check.
-    """
-
-    components: np.ndarray
-    ratio: float
-    n_iter: int
-    lambdas: np.ndarray
-    method: str
-    f_root: float
-    converged: bool
-
-
-def reduce_to_span(
-    X: np.ndarray, rtol: float = 1e-10, *, max_rank: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Orthonormal basis of the span of the training clips, by thin SVD of the uncentred data.
-
-    Parameters
-    ----------
-    X : ndarray of shape (n_clips, n_features)
-        Normalised training clips, not centred (the residual terms are not translation
-        invariant, so the whole data span is kept).
-    rtol : float, default=1e-10
-        Singular values at most ``rtol * sigma_1`` are dropped.
-    max_rank : int or None, default=None
-        Keep at most this many directions, the leading ones (uncentred PCA). When it is below
-        ``min(n_clips, n_features)`` they come from a randomized SVD (Halko et al. 2011; two
-        power iterations, fixed seed): at 3634 x 3655 it takes 4 s for 512 directions where
-        the exact SVD takes about a minute (docs/BENCHMARKS.md, "Training").
-
-    Returns
-    -------
-    basis : ndarray of shape (n_features, r)
-        ``P``, orthonormal columns, ``r <= min(n_clips, n_features, max_rank)``.
-    singular_values : ndarray of shape (r,)
-    """
-    if max_rank is not None and max_rank < min(X.shape):
-        _, s, vt = randomized_svd(X, max_rank, n_oversamples=10, n_iter=2, random_state=0)
-    else:
-        _, s, vt = np.linalg.svd(X, full_matrices=False)  # gesdd; 3x faster here than scipy's
-    if s.size == 0 or s[0] <= 0.0:
-        return np.zeros((X.shape[1], 0)), s[:0]
-    r = int(np.count_nonzero(s > rtol * s[0]))
-    return vt[:r].T.copy(), s[:r]
-
-
-def add_ridge(B: np.ndarray, gamma: float) -> tuple[np.ndarray, float]:
-    """Return ``B + mu I`` with ``mu = gamma * tr(B) / r`` (METHOD.md 7.3).
-
-    Parameters
-    ----------
-    B : ndarray of shape (r, r)
-    gamma : float
-        Relative ridge; ``gamma=0`` returns ``B`` unchanged.
-
-    Returns
-    -------
-    regularised : ndarray of shape (r, r)
-    mu : float
-    """
-    mu = gamma * float(np.trace(B)) / B.shape[0]
-    return B + mu * np.eye(B.shape[0]), mu
-
-
-def _top_eigh(M: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Top ``k`` eigenpairs of symmetric ``M``, in descending order."""
-    r = M.shape[0]
-    if k > r // 2:  # measured: beyond about half the spectrum a full decomposition is cheaper
-        vals, vecs = _linalg.eigh(M, driver="evr")
-        return vals[::-1][:k], vecs[:, ::-1][:, :k]
-    vals, vecs = _linalg.eigh(M, subset_by_index=[r - k, r - 1], driver="evr")
-    return vals[::-1], vecs[:, ::-1]
-
-
-def _f(A: np.ndarray, B: np.ndarray, lam: float, k: int) -> float:
-    r = A.shape[0]
-    M = A - lam * B
-    if k <= r // 2:
-        vals = _linalg.eigh(M, eigvals_only=True, subset_by_index=[r - k, r - 1])
-        return float(vals.sum())
-    # the top k are the trace minus the bottom r - k: fewer eigenvalues to compute
-    vals = _linalg.eigh(M, eigvals_only=True, subset_by_index=[0, r - k - 1])
-    return float(np.trace(M) - vals.sum())
-
-
-def _top_traces(A: np.ndarray, B: np.ndarray, lam: float, k: int) -> tuple[float, float]:
-    """``tr(W'AW)`` and ``tr(W'BW)`` for ``W`` the top-``k`` eigenvectors of ``A - lam B``.
-
-    For ``k > r/2`` it uses the bottom ``r - k`` eigenvectors ``V`` and the complement:
-    ``tr(W'AW) = tr(A) - tr(V'AV)``, as the two subspaces are orthogonal complements.
-    """
-    r = A.shape[0]
-    if k <= r // 2:
-        _, W = _top_eigh(A - lam * B, k)
-        return float(np.sum(W * (A @ W))), float(np.sum(W * (B @ W)))
-    _, V = _linalg.eigh(A - lam * B, subset_by_index=[0, r - k - 1], driver="evr")
-    return (
-        float(np.trace(A) - np.sum(V * (A @ V))),
-        float(np.trace(B) - np.sum(V * (B @ V))),
-    )
-
-
-def _ratio(A: np.ndarray, B: np.ndarray, W: np.ndarray) -> float:
-    return float(np.sum(W * (A @ W)) / np.sum(W * (B @ W)))
-
-
-def _clusters(vals: np.ndarray, scale: float) -> list[np.ndarray]:
-    """Split descending ``vals`` into runs of neighbours at most ``_TIE_RTOL * scale`` apart."""
-    if vals.size == 0:
-        return []
-    breaks = np.flatnonzero(np.abs(np.diff(vals)) > _TIE_RTOL * scale) + 1
-    return np.split(np.arange(vals.size), breaks)
-
-
-def _order_within(V: np.ndarray, B_unreg: np.ndarray | None, data: np.ndarray | None):
-    """Deterministic basis of span(V): ascending ``B_unreg`` form, then descending data variance."""
-    if B_unreg is not None:
-        scale_b = max(float(np.max(np.abs(np.diag(B_unreg)))), np.finfo(float).tiny)
-        h_vals, h_vecs = _linalg.eigh(V.T @ B_unreg @ V)  # ascending
-        V = V @ h_vecs
-        groups = _clusters(h_vals, scale_b)
-    else:
-        groups = [np.arange(V.shape[1])]
-    if data is not None:
-        pieces = []
-        for g in groups:
-            block = V[:, g]
-            if len(g) > 1:
-                projected = data @ block  # (n_clips, len(g)), centred data
-                v_vals, v_vecs = _linalg.eigh(projected.T @ projected)
-                block = block @ v_vecs[:, ::-1]  # descending variance
-            pieces.append(block)
-        V = np.hstack(pieces)
-    return V
-
-
-def _fix_signs(W: np.ndarray) -> np.ndarray:
-    """Make the largest-magnitude entry of each column positive (distances are unaffected)."""
-    if W.size == 0:
-        return W
-    idx = np.argmax(np.abs(W), axis=0)
-    signs = np.sign(W[idx, np.arange(W.shape[1])])
-    signs[signs == 0] = 1.0
-    return W * signs
-
-
-def _deterministic_top(
-    M: np.ndarray, k: int, B_unreg: np.ndarray | None, data: np.ndarray | None
-) -> np.ndarray:
-    """Top-``k`` eigenvectors of ``M`` with a deterministic basis inside tied eigenspaces."""
-    r = M.shape[0]
-    n_eigs = min(r, k + _EXTRA_EIGS)
-    if n_eigs > r // 2:
-        n_eigs = r  # _top_eigh computes all of them anyway
-    vals, vecs = _top_eigh(M, n_eigs)
-    scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
-    groups = _clusters(vals, scale)
-    crossing = next(g for g in groups if g[-1] >= k - 1)
-    if crossing[-1] == n_eigs - 1 and n_eigs < r:
-        # The eigenspace at the cut may continue past the computed eigenpairs: take them all.
-        vals, vecs = _linalg.eigh(M)
-        vals, vecs = vals[::-1], vecs[:, ::-1]
-        scale = max(float(np.max(np.abs(vals))), np.finfo(float).tiny)
-        groups = _clusters(vals, scale)
-    columns = []
-    for g in groups:
-        if g[0] >= k:
-            break
-        block = vecs[:, g]
-        if len(g) > 1:
-            block = _order_within(block, B_unreg, data)
-        columns.append(block)
-    W = np.hstack(columns)[:, :k]
-    return _fix_signs(W)
-
-
-def _check(A: np.ndarray, B: np.ndarray, n_components: int) -> None:
-    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape != B.shape:
-        raise ValueError(f"A and B must be square and of one shape, got {A.shape} and {B.shape}")
-    r = A.shape[0]
-    if not 0 < n_components < r:
-        raise ValueError(
-            f"n_components={n_components} must satisfy 0 < n_components < r={r} "
-            "(the dimension of the reduced problem)"
-        )
-
-
-def _nullspace_solution(A, B_unreg, n_components, data) -> np.ndarray | None:
-    vals, vecs = _linalg.eigh(B_unreg)
-    null = vals <= _NULL_RTOL * max(float(vals[-1]), np.finfo(float).tiny)
-    if np.count_nonzero(null) < n_components:
-        return None
-    N = vecs[:, null]  # (r, n_null)
-    inner = _deterministic_top(N.T @ A @ N, n_components, None, None if data is None else data @ N)
-    return _fix_signs(N @ inner)
-
-
-def trace_ratio(
-    A: np.ndarray,
-    B: np.ndarray,
-    n_components: int,
-    *,
-    init: str = "zero",
-    tol: float = 1e-10,
-    max_iter: int = 100,
-    B_unreg: np.ndarray | None = None,
-    data: np.ndarray | None = None,
-    nullspace_first: bool = False,
-    start: float | None = None,
-) -> TraceRatioResult:
-    """Solve ``max_{W'W = I} tr(W'AW) / tr(W'BW)`` by Newton (ITR) iteration.
-
-    Parameters
-    ----------
-    A : ndarray of shape (r, r)
-        Symmetric positive semi-definite numerator matrix.
-    B : ndarray of shape (r, r)
-        Symmetric positive definite denominator matrix (already regularised).
-    n_components : int
-        ``d'``, with ``0 < d' < r``.
-    init : {"zero", "ratio_trace"}, default="zero"
-        Start from ``lam = 0``, or from the ratio of the orthonormalised top-``d'`` generalised
-        eigenvectors of ``(A, B)``. The optimum does not depend on it.
-    tol : float, default=1e-10
-        Stop when ``|lam_new - lam| <= tol * max(1, |lam_new|)``.
-    max_iter : int, default=100
-        Newton iterations before the bisection fallback.
-    B_unreg : ndarray of shape (r, r), optional
-        ``B`` without its ridge: orders the basis inside degenerate eigenspaces (ascending), and
-        defines the null space for ``nullspace_first``.
-    data : ndarray of shape (n_clips, r), optional
-        Centred training data in the reduced coordinates: breaks remaining ties by descending
-        variance.
-    nullspace_first : bool, default=False
-        If ``B_unreg`` has a null space of dimension at least ``d'``, return the top-``d'``
-        eigenvectors of ``A`` restricted to it (the "ratio = inf" regime).
-    start : float, optional
-        Warm start: the first ``lam``, in place of ``init`` (for example the ratio of a nearby
-        problem). From above the root the first step lands below it, then Newton rises
-        monotonically; the root, and so the result, does not depend on it.
-
-    Returns
-    -------
-    TraceRatioResult
-
-    Warns
-    -----
-    RuntimeWarning
-        When ``lam`` decreases after the first step (only round-off can cause it).
-    ConvergenceWarning
-        When ``|f(rho*)|`` fails its check.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> A = np.diag([3.0, 2.0, 1.0]); B = np.eye(3)
-    >>> res = trace_ratio(A, B, 1)
-    >>> round(res.ratio, 12), res.method
-    (3.0, 'newton')
-    """
-    _check(A, B, n_components)
-    if init not in _INITS:
-        raise ValueError(f"init={init!r} must be one of {_INITS}")
-    A = 0.5 * (A + A.T)
-    B = 0.5 * (B + B.T)
-    b_min = _linalg.eigh(B, eigvals_only=True, subset_by_index=[0, 0])[0]
-    if not b_min > 0.0:
-        raise ValueError(
-            f"B must be positive definite on the search space, its smallest eigenvalue is "
-            f"{b_min:.3g}; increase the ridge"
-        )
-    if nullspace_first:
-        if B_unreg is None:
-            raise ValueError("nullspace_first=True needs B_unreg, the unregularised B")
-        W = _nullspace_solution(A, 0.5 * (B_unreg + B_unreg.T), n_components, data)
-        if W is not None:
-            log.info(
-                "trace ratio: null space of B holds d'=%d directions: ratio = inf", n_components
-            )
-            return TraceRatioResult(W, np.inf, 0, np.zeros(0), "nullspace", np.nan, True)
-
-    if start is not None and np.isfinite(start):
-        lam = float(start)
-    elif init == "zero":
-        lam = 0.0
-    else:
-        vals, vecs = _linalg.eigh(A, B)
-        W0, _ = np.linalg.qr(vecs[:, ::-1][:, :n_components])
-        lam = _ratio(A, B, W0)
-    lambdas = [lam]
-    converged = False
-    non_monotone = 0
-    n_iter = 0
-    for t in range(1, max_iter + 1):
-        n_iter = t
-        num, den = _top_traces(A, B, lam, n_components)
-        lam_new = num / den
-        lambdas.append(lam_new)
-        if abs(lam_new - lam) <= tol * max(1.0, abs(lam_new)):
-            lam = lam_new
-            converged = True
-            break
-        if t >= 2 and lam_new < lam - 1e-12 * abs(lam):
-            non_monotone += 1
-            warnings.warn(
-                f"trace-ratio iteration is non-monotone at step {t}: {lam_new!r} < {lam!r}",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            if non_monotone >= 2:
-                break
-        lam = lam_new
-    method = "newton"
-    if not converged:
-        log.info(
-            "trace ratio: Newton did not settle after %d steps (%d non-monotone); bisection",
-            n_iter,
-            non_monotone,
-        )
-        a_max = _linalg.eigh(A, eigvals_only=True, subset_by_index=[len(A) - 1, len(A) - 1])
-        lam, steps = _bisection(A, B, n_components, 0.0, max(float(a_max[0]), 0.0) / b_min, tol)
-        n_iter += steps
-        method = "bisection"
-        converged = True
-
-    W = _deterministic_top(A - lam * B, n_components, B_unreg, data)
-    ratio = _ratio(A, B, W)
-    f_root = _f(A, B, ratio, n_components)
-    scale = abs(float(np.sum(W * (A @ W))))
-    if abs(f_root) > _ROOT_RTOL * max(scale, np.finfo(float).tiny):
-        converged = False
-        warnings.warn(
-            f"trace ratio: f(rho*)={f_root:.3g} is not ~0 (tr(W'AW)={scale:.3g})",
-            ConvergenceWarning,
-            stacklevel=2,
-        )
-    return TraceRatioResult(W, ratio, n_iter, np.asarray(lambdas), method, f_root, converged)
-
-
-def _bisection(
-    A: np.ndarray, B: np.ndarray, k: int, lo: float, hi: float, tol: float
-) -> tuple[float, int]:
-    """Root of ``f`` in ``[lo, hi]`` by bisection on its sign (``f(lo) >= 0 >= f(hi)``)."""
-    steps = 0
-    while hi - lo > tol * max(1.0, abs(hi)) and steps < 200:
-        mid = 0.5 * (lo + hi)
-        if _f(A, B, mid, k) > 0.0:
-            lo = mid
-        else:
-            hi = mid
-        steps += 1
-    return 0.5 * (lo + hi), steps
-
-
-# --------------------------------------------------------------------------------------------
-# The estimator
-# --------------------------------------------------------------------------------------------
-
 _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
-_EXTRA_COMPONENTS = 40  # default d' = min(N_L - 1 + 40, r // 2): METHOD.md 7.5, capped (RESULTS.md)
 
 
 class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
@@ -623,7 +242,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             "term_scaling": _TERM_SCALINGS,
             "norm": NORM_MODES,
             "sr_dictionary": _SR_DICTIONARIES,
-            "init": _INITS,
+            "init": INITS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -684,147 +303,196 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         ConvergenceWarning
             When a reconstruction or the trace-ratio solver does not converge.
         """
+        X, y, cache = self._validate_inputs(X, y, frame_sketches, shared)
+        progress = self.progress
+        timings: dict[str, float] = {}
+        with _timed(timings, "normalise"):
+            labels = _Labels.of(y)
+            use_g, use_sr, semi = self._active_terms(labels.n_unlabeled)
+            report(progress, 0.0, "normalising features")
+            scale_key = ("scale", self.norm)
+            scale = cache.get(
+                scale_key, lambda: fit_feature_scale(X, self.norm, frame_sketches, frame_counts)
+            )
+
+        report(progress, 0.02, "reducing to the data span")
+        with _timed(timings, "svd"):
+            Xn = cache.get(  # (n_clips, n_features); a pre-scaled X (norm "none") is not copied
+                (*scale_key, "X"), lambda: X if np.all(scale == 1.0) else X * scale
+            )
+            span_key = (*scale_key, "span", self.max_rank)
+            basis, reduced = cache.get(span_key, lambda: span_coordinates(Xn, self.max_rank))
+        r = basis.shape[1]  # reduced: (n_clips, r), the clips in the span's coordinates
+        n_components = self._resolve_n_components(X.shape[1], r, labels.n_labeled)
+
+        lab_idx, unl_idx = self._clip_subsets(labels)
+        self.n_nonzero_ = {}
+        with _timed(timings, "group_lasso"):
+            group = None
+            if use_g:
+                group = self._group_lasso_term(cache, span_key, Xn, basis, labels, lab_idx, unl_idx)
+        with _timed(timings, "sparse_coding"):
+            sparse = None
+            if use_sr:
+                sparse = self._sparse_coding_term(
+                    cache, span_key, Xn, basis, lab_idx, unl_idx, group
+                )
+
+        report(progress, 0.8, "building A and B")
+        with _timed(timings, "products"):
+            A, terms, data = self._scatter_terms(
+                cache, span_key, reduced, labels, lab_idx, group, sparse
+            )
+            B_unreg = sum(terms.values())
+            B, mu = add_ridge(B_unreg, self.ridge)
+
+        report(progress, 0.85, "solving the trace ratio")
+        with _timed(timings, "trace_ratio"):
+            start = cache.last_ratio.get(span_key) if shared is not None else None
+            result = self._solve(A, B, B_unreg, data, n_components, start)
+            if np.isfinite(result.ratio):
+                cache.last_ratio[span_key] = result.ratio
+
+        self._set_fitted(result, A, terms, mu, basis, scale, labels.classes, semi, timings)
+        report(progress, 1.0, "done")
+        return self
+
+    def _validate_inputs(
+        self, X, y, frame_sketches, shared
+    ) -> tuple[np.ndarray, np.ndarray, SharedTerms]:
+        """Check the parameters, ``X`` and ``y``, and bind the shared terms to this training set.
+
+        Returns
+        -------
+        X : ndarray of shape (n_clips, n_features)
+        y : ndarray of shape (n_clips,)
+        cache : SharedTerms
+            ``shared``, or a fresh one for this fit alone.
+        """
         self._validate_params()
         X, y = validate_data(self, X, y, ensure_min_samples=2, dtype=np.float64)
         if shared is not None and not isinstance(shared, SharedTerms):
             raise ValueError(f"shared={shared!r} must be a SharedTerms or None")
-        warm = shared is not None
-        cache = (shared if warm else SharedTerms())._bind(X, y, frame_sketches)
-        progress = self.progress
-        timings: dict[str, float] = {}
-        clock = time.perf_counter()
-        labeled, codes, classes = split_labeled(y)
-        n_labeled = int(labeled.sum())
-        n_unlabeled = X.shape[0] - n_labeled
-        if len(classes) < 2:
-            raise ValueError(
-                f"y holds {len(classes)} labeled class(es); the different-class term needs "
-                "at least 2"
-            )
-        class_sizes = np.bincount(codes[labeled], minlength=len(classes))
-        n_same_pairs = int(np.sum(class_sizes * (class_sizes - 1) // 2))
-        if n_same_pairs == 0:
-            raise ValueError(
-                f"too few labeled clips: the {n_labeled} labeled clips are all in different "
-                "classes, so there is no same-class pair"
-            )
+        return X, y, (shared if shared is not None else SharedTerms())._bind(X, y, frame_sketches)
+
+    def _active_terms(self, n_unlabeled: int) -> tuple[bool, bool, bool]:
+        """Which residual terms this fit builds: ``(use_g, use_sr, semi_supervised)``.
+
+        The group lasso, and the sparse coding over unlabeled clips, need at least two unlabeled
+        clips; without them the fit falls back to the supervised-only metric, with a warning.
+        """
         use_g, use_sr = self.beta_g > 0, self.beta_sr > 0
-        semi = True
         if (use_g or (use_sr and self.sr_dictionary == "unlabeled")) and n_unlabeled < 2:
             warnings.warn(
                 f"beta_g={self.beta_g} and beta_sr={self.beta_sr} need unlabeled clips, but "
                 f"y has {n_unlabeled}; fitting the supervised-only metric instead",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=3,  # the caller of fit
             )
-            use_g = False
-            use_sr = use_sr and self.sr_dictionary == "all"
-            semi = False
+            return False, use_sr and self.sr_dictionary == "all", False
+        return use_g, use_sr, True
 
-        report(progress, 0.0, "normalising features")
-        scale_key = ("scale", self.norm)
-        scale = cache.get(
-            scale_key, lambda: fit_feature_scale(X, self.norm, frame_sketches, frame_counts)
-        )
-        timings["normalise"] = time.perf_counter() - clock
-
-        report(progress, 0.02, "reducing to the data span")
-        clock = time.perf_counter()
-        Xn = cache.get(  # (n_clips, n_features); a pre-scaled X (norm "none") is not copied
-            (*scale_key, "X"), lambda: X if np.all(scale == 1.0) else X * scale
-        )
-        span_key = (*scale_key, "span", self.max_rank)
-        basis, reduced = cache.get(span_key, lambda: _span(Xn, self.max_rank))
-        r = basis.shape[1]  # reduced: (n_clips, r), the clips in the span's coordinates
-        timings["svd"] = time.perf_counter() - clock
-        n_components = self._resolve_n_components(X.shape[1], r, n_labeled)
-
-        lab_idx, unl_idx = np.flatnonzero(labeled), np.flatnonzero(~labeled)
-        lab_codes = codes[lab_idx]
+    def _clip_subsets(self, labels: _Labels) -> tuple[np.ndarray, np.ndarray]:
+        """Return the indices of the labeled clips and of the unlabeled clips the codings use."""
+        lab_idx, unl_idx = np.flatnonzero(labels.labeled), np.flatnonzero(~labels.labeled)
         cap = self.max_unlabeled
         if cap is not None and len(unl_idx) > cap:
             # a fixed random subset (seed 0): the reconstructions' cost stops growing with N
             unl_idx = np.sort(check_random_state(0).choice(unl_idx, cap, replace=False))
-        self.n_nonzero_ = {}
-        clock = time.perf_counter()
-        group = None
-        if use_g:
-            report(progress, 0.1, "group lasso over the unlabeled clips")
-            group_key = (*span_key, "group", self.rho_g, self.residuals, cap)
-            group = cache.get(
-                group_key,
-                lambda: _group_term(
-                    Xn,
-                    basis,
-                    lab_idx,
-                    unl_idx,
-                    lab_codes,
-                    self.rho_g,
-                    self.residuals,
-                    _sub_progress(progress, 0.1, 0.4, "group lasso"),
-                ),
-            )
-            nnz = group.result.nnz
-            self.n_nonzero_["group_rows"] = nnz
-            self.n_nonzero_["group_rows_mean"] = float(nnz.mean())
-            log.info(
-                "group lasso: %d classes, non-zero rows per class mean %.1f (min %d, max %d)",
-                len(nnz),
-                nnz.mean(),
-                nnz.min(),
-                nnz.max(),
-            )
-        timings["group_lasso"] = time.perf_counter() - clock
+        return lab_idx, unl_idx
 
-        clock = time.perf_counter()
-        sparse = None
-        if use_sr:
-            report(progress, 0.4, "sparse coding")
-            if self.sr_dictionary == "all":
-                atom_idx = np.union1d(lab_idx, unl_idx)
-                target_idx = atom_idx
-            else:
-                atom_idx = unl_idx
-                keep = np.ones(len(unl_idx), dtype=bool)
-                if self.sr_exclude_group_atoms and group is not None:
-                    keep = np.diff(group.result.codes.tocsr().indptr) == 0  # unused atoms
-                target_idx = unl_idx[keep]
-            exclude = bool(self.sr_exclude_group_atoms and group is not None)
-            sparse_key = (
-                *span_key,
-                "sparse",
+    def _group_lasso_term(
+        self, cache, span_key, Xn, basis, labels, lab_idx, unl_idx
+    ) -> ResidualTerm:
+        """Group-lasso residual scatter of the labeled classes rebuilt from unlabeled clips."""
+        report(self.progress, 0.1, "group lasso over the unlabeled clips")
+        key = (*span_key, "group", self.rho_g, self.residuals, self.max_unlabeled)
+        group = cache.get(
+            key,
+            lambda: _group_term(
+                Xn,
+                basis,
+                lab_idx,
+                unl_idx,
+                labels.codes[lab_idx],
+                self.rho_g,
+                self.residuals,
+                _sub_progress(self.progress, 0.1, 0.4, "group lasso"),
+            ),
+        )
+        nnz = group.result.nnz
+        self.n_nonzero_["group_rows"] = nnz
+        self.n_nonzero_["group_rows_mean"] = float(nnz.mean())
+        log.info(
+            "group lasso: %d classes, non-zero rows per class mean %.1f (min %d, max %d)",
+            len(nnz),
+            nnz.mean(),
+            nnz.min(),
+            nnz.max(),
+        )
+        return group
+
+    def _sparse_coding_term(
+        self, cache, span_key, Xn, basis, lab_idx, unl_idx, group
+    ) -> ResidualTerm:
+        """Sparse-coding residual scatter of the targets rebuilt from the other clips."""
+        report(self.progress, 0.4, "sparse coding")
+        if self.sr_dictionary == "all":
+            atom_idx = np.union1d(lab_idx, unl_idx)
+            target_idx = atom_idx
+        else:
+            atom_idx = unl_idx
+            keep = np.ones(len(unl_idx), dtype=bool)
+            if self.sr_exclude_group_atoms and group is not None:
+                keep = np.diff(group.result.codes.tocsr().indptr) == 0  # unused atoms
+            target_idx = unl_idx[keep]
+        exclude = bool(self.sr_exclude_group_atoms and group is not None)
+        key = (
+            *span_key,
+            "sparse",
+            self.rho_s,
+            self.residuals,
+            self.positive,
+            self.sr_dictionary,
+            (self.rho_g if exclude else None),
+            self.max_unlabeled,
+        )
+        sparse = cache.get(
+            key,
+            lambda: _sparse_term(
+                Xn,
+                basis,
+                atom_idx,
+                target_idx,
                 self.rho_s,
                 self.residuals,
                 self.positive,
-                self.sr_dictionary,
-                (self.rho_g if exclude else None),
-                cap,
-            )
-            sparse = cache.get(
-                sparse_key,
-                lambda: _sparse_term(
-                    Xn,
-                    basis,
-                    atom_idx,
-                    target_idx,
-                    self.rho_s,
-                    self.residuals,
-                    self.positive,
-                    _sub_progress(progress, 0.4, 0.8, "sparse coding"),
-                ),
-            )
-            nnz_mean = float(sparse.result.nnz.mean()) if sparse.n_targets else 0.0
-            self.n_nonzero_["sparse_nnz_mean"] = nnz_mean
-            self.n_nonzero_["sparse_targets"] = sparse.n_targets
-            log.info("sparse coding: %d targets, mean nnz %.1f", sparse.n_targets, nnz_mean)
-        timings["sparse_coding"] = time.perf_counter() - clock
-
-        report(progress, 0.8, "building A and B")
-        clock = time.perf_counter()
-        mean = self.term_scaling == "mean"
-        s_sim, s_dis, data = cache.get(
-            (*span_key, "pairs"), lambda: _pair_scatters(reduced, lab_idx, lab_codes, classes)
+                _sub_progress(self.progress, 0.4, 0.8, "sparse coding"),
+            ),
         )
+        nnz_mean = float(sparse.result.nnz.mean()) if sparse.n_targets else 0.0
+        self.n_nonzero_["sparse_nnz_mean"] = nnz_mean
+        self.n_nonzero_["sparse_targets"] = sparse.n_targets
+        log.info("sparse coding: %d targets, mean nnz %.1f", sparse.n_targets, nnz_mean)
+        return sparse
+
+    def _scatter_terms(self, cache, span_key, reduced, labels, lab_idx, group, sparse):
+        """Return ``A`` and the weighted terms of ``B`` (without the ridge), each (r, r).
+
+        Returns
+        -------
+        A : ndarray of shape (r, r)
+        terms : dict of str to ndarray of shape (r, r)
+            ``"S_sim"``, and ``"S_G"``, ``"S_Sr"`` when the fit builds them.
+        data : ndarray of shape (n_clips, r)
+            The centred training clips in the span's coordinates (the solver's tie-break).
+        """
+        s_sim, s_dis, data = cache.get(
+            (*span_key, "pairs"),
+            lambda: pair_scatters(reduced, lab_idx, labels.codes[lab_idx], labels.classes),
+        )
+        mean = self.term_scaling == "mean"
+        n_labeled, n_same_pairs = labels.n_labeled, labels.n_same_pairs
         n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
         A = s_dis / n_diff_pairs if mean else s_dis
         terms = {"S_sim": self.beta_s * (s_sim / n_same_pairs if mean else s_sim)}
@@ -832,14 +500,11 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             terms["S_G"] = self.beta_g * group.scatter / (n_labeled if mean else 1)
         if sparse is not None and sparse.n_targets:
             terms["S_Sr"] = self.beta_sr * sparse.scatter / (sparse.n_targets if mean else 1)
-        B_unreg = sum(terms.values())
-        B, mu = add_ridge(B_unreg, self.ridge)
-        timings["products"] = time.perf_counter() - clock
+        return A, terms, data
 
-        report(progress, 0.85, "solving the trace ratio")
-        clock = time.perf_counter()
-        start = cache.last_ratio.get(span_key) if warm else None
-        result = trace_ratio(
+    def _solve(self, A, B, B_unreg, data, n_components, start) -> TraceRatioResult:
+        """Solve the trace-ratio problem with this estimator's solver settings."""
+        return trace_ratio(
             A,
             B,
             n_components,
@@ -851,11 +516,11 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             nullspace_first=self.nullspace_first,
             start=start,
         )
-        if np.isfinite(result.ratio):
-            cache.last_ratio[span_key] = result.ratio
-        timings["trace_ratio"] = time.perf_counter() - clock
-        W = result.components  # (r, n_components)
 
+    def _set_fitted(self, result, A, terms, mu, basis, scale, classes, semi, timings) -> None:
+        """Set the fitted attributes from the solution ``W`` (r, n_components) and the terms."""
+        W = result.components  # (r, n_components)
+        r, n_components = W.shape
         self.components_ = (basis @ W).T  # (n_components, n_features)
         self.feature_scale_ = scale
         self.n_components_ = n_components
@@ -883,8 +548,6 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             result.method,
             ", ".join(f"{k} {v:.3g}s" for k, v in timings.items()),
         )
-        report(progress, 1.0, "done")
-        return self
 
     def _resolve_n_components(self, n_features: int, r: int, n_labeled: int) -> int:
         if r < 2:
@@ -893,7 +556,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
                 "metric needs r >= 2"
             )
         if self.n_components is None:
-            return int(max(1, min(n_labeled - 1 + _EXTRA_COMPONENTS, r // 2)))
+            return int(max(1, min(n_labeled - 1 + EXTRA_COMPONENTS, r // 2)))
         if self.n_components > n_features:
             raise ValueError(f"n_components={self.n_components} exceeds n_features={n_features}")
         if self.n_components >= r:
@@ -904,11 +567,54 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         return int(self.n_components)
 
 
-def _class_means(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
-    """Per-class means of the rows of ``X``; shape (n_classes, n_columns)."""
-    sums = np.zeros((n_classes, X.shape[1]))
-    np.add.at(sums, codes, X)
-    return sums / np.bincount(codes, minlength=n_classes)[:, None]
+@dataclass(frozen=True, eq=False)
+class _Labels:
+    """The labeled clips of ``y`` and their classes.
+
+    Attributes
+    ----------
+    labeled : ndarray of shape (n_clips,)
+        Boolean, True for a labeled clip.
+    codes : ndarray of shape (n_clips,)
+        Class index of each labeled clip into ``classes``, ``-1`` for an unlabeled one.
+    classes : ndarray of shape (n_classes,)
+    n_labeled, n_unlabeled, n_same_pairs : int
+        Counts of clips and of same-class pairs of labeled clips.
+    """
+
+    labeled: np.ndarray
+    codes: np.ndarray
+    classes: np.ndarray
+    n_labeled: int
+    n_unlabeled: int
+    n_same_pairs: int
+
+    @classmethod
+    def of(cls, y: np.ndarray) -> _Labels:
+        """Split ``y``; raise when there are fewer than two classes or no same-class pair."""
+        labeled, codes, classes = split_labeled(y)
+        n_labeled = int(labeled.sum())
+        if len(classes) < 2:
+            raise ValueError(
+                f"y holds {len(classes)} labeled class(es); the different-class term needs "
+                "at least 2"
+            )
+        class_sizes = np.bincount(codes[labeled], minlength=len(classes))
+        n_same_pairs = int(np.sum(class_sizes * (class_sizes - 1) // 2))
+        if n_same_pairs == 0:
+            raise ValueError(
+                f"too few labeled clips: the {n_labeled} labeled clips are all in different "
+                "classes, so there is no same-class pair"
+            )
+        return cls(labeled, codes, classes, n_labeled, len(y) - n_labeled, n_same_pairs)
+
+
+@contextmanager
+def _timed(timings: dict[str, float], step: str) -> Iterator[None]:
+    """Record the wall seconds of the ``with`` block as ``timings[step]``."""
+    clock = time.perf_counter()
+    yield
+    timings[step] = time.perf_counter() - clock
 
 
 def _sub_progress(progress, start: float, stop: float, what: str):
@@ -922,107 +628,7 @@ def _sub_progress(progress, start: float, stop: float, what: str):
     return forward
 
 
-# --------------------------------------------------------------------------------------------
-# Work that does not depend on the beta weights
-# --------------------------------------------------------------------------------------------
-
-
-class SharedTerms:
-    """What fits of :class:`SemiSupervisedTraceRatio` on one training set have in common.
-
-    Only ``B``'s weights (``beta_s``, ``beta_g``, ``beta_sr``), the ridge and the solver's
-    settings leave the normalisation, the span, the pair scatters and the group-lasso and
-    sparse-coding residual scatters unchanged: a model-selection grid over the weights computes
-    them once (docs/BENCHMARKS.md, "Training job"). Pass one instance as ``shared`` to every
-    ``fit`` on the same ``X``, ``y`` and sketches; entries are keyed by the parameters they
-    depend on, so fits with other ``norm``, ``max_rank``, ``rho_g``... add their own.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> rng = np.random.default_rng(0)
-    >>> X = np.abs(rng.normal(size=(60, 8))) + np.repeat(np.eye(3, 8) * 3, 20, axis=0)
-    >>> y = np.repeat([0, 1, 2], 20); y[::2] = -1
-    >>> shared = SharedTerms()
-    >>> a = SemiSupervisedTraceRatio(2, norm="none").fit(X, y, shared=shared)
-    >>> len(shared.keys())  # scale, scaled X, span, group lasso, sparse coding, pair scatters
-    6
-    >>> b = SemiSupervisedTraceRatio(2, norm="none", beta_sr=0.3).fit(X, y, shared=shared)
-    >>> len(shared.keys())  # b reused all six
-    6
-    """
-
-    def __init__(self) -> None:
-        self._store: dict[tuple, Any] = {}
-        self._data: tuple[np.ndarray, np.ndarray, Any] | None = None
-        self.last_ratio: dict[tuple, float] = {}
-
-    def keys(self) -> list[tuple]:
-        """Return the keys of the terms held so far.
-
-        Returns
-        -------
-        list of tuple
-        """
-        return list(self._store)
-
-    def _bind(self, X: np.ndarray, y: np.ndarray, frame_sketches: Any) -> SharedTerms:
-        if self._data is None:
-            self._data = (X, np.asarray(y), frame_sketches)
-            return self
-        X0, y0, sk0 = self._data
-        same = (X is X0 or (X.shape == X0.shape and np.array_equal(X, X0))) and np.array_equal(
-            np.asarray(y), y0
-        )
-        if not same or frame_sketches is not sk0:
-            raise ValueError(
-                "shared holds the terms of another training set (X, y or frame_sketches "
-                "differ): use one SharedTerms per training set"
-            )
-        return self
-
-    def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
-        """Return the entry of ``key``, computing it on first use.
-
-        Parameters
-        ----------
-        key : tuple
-            What the entry depends on.
-        compute : callable
-            Builds the entry.
-
-        Returns
-        -------
-        object
-        """
-        if key not in self._store:
-            self._store[key] = compute()
-        return self._store[key]
-
-
-@dataclass(frozen=True, eq=False)
-class _ResidualTerm:
-    """Codes of one reconstruction and the unweighted scatter of its residuals.
-
-    Attributes
-    ----------
-    result : ReconstructionCodes
-    scatter : ndarray of shape (r, r)
-        ``R'R`` for the residuals ``R`` (n_targets, r) in the span's coordinates.
-    n_targets : int
-    """
-
-    result: Any
-    scatter: np.ndarray
-    n_targets: int
-
-
-def _span(Xn: np.ndarray, max_rank: int | None) -> tuple[np.ndarray, np.ndarray]:
-    basis, _ = reduce_to_span(Xn, max_rank=max_rank)  # (n_features, r)
-    return basis, Xn @ basis  # (n_clips, r)
-
-
-def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress) -> _ResidualTerm:
+def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress) -> ResidualTerm:
     # The codes are those of the whole normalised vectors; only their residuals are projected
     # on the (possibly capped) span. Coding in the capped span instead made the dictionary
     # overcomplete (2500 atoms in 512 dimensions) and the solvers 2.5x slower (measured).
@@ -1030,12 +636,12 @@ def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress
     result = group_lasso_codes(
         atoms, targets, lab_codes, rho=rho, residuals=residuals, progress=progress
     )
-    return _residual_term(result, atoms, targets, basis)
+    return residual_term(result, atoms, targets, basis)
 
 
 def _sparse_term(
     Xn, basis, atom_idx, target_idx, rho, residuals, positive, progress
-) -> _ResidualTerm:
+) -> ResidualTerm:
     self_atom = np.searchsorted(atom_idx, target_idx)
     atoms, targets = Xn[atom_idx], Xn[target_idx]
     result = sparse_codes(
@@ -1047,23 +653,4 @@ def _sparse_term(
         positive=positive,
         progress=progress,
     )
-    return _residual_term(result, atoms, targets, basis)
-
-
-def _residual_term(result, atoms, targets, basis) -> _ResidualTerm:
-    """Return the scatter of the residuals ``targets - codes.T @ atoms``, projected on the span."""
-    res = (targets - result.codes.T @ atoms) @ basis  # (n_targets, r)
-    return _ResidualTerm(result, res.T @ res, len(targets))
-
-
-def _pair_scatters(reduced, lab_idx, lab_codes, classes):
-    """Unweighted same-class and different-class pair scatters, and the centred data."""
-    lab = reduced[lab_idx]  # (n_labeled, r)
-    n_labeled = len(lab_idx)
-    class_sizes = np.bincount(lab_codes, minlength=len(classes))
-    centred = lab - _class_means(lab, lab_codes, len(classes))[lab_codes]
-    f_sim = np.sqrt(class_sizes[lab_codes])[:, None] * centred  # (n_labeled, r)
-    f_tot = np.sqrt(n_labeled) * (lab - lab.mean(axis=0))
-    s_sim = f_sim.T @ f_sim  # (r, r)
-    s_dis = f_tot.T @ f_tot - s_sim
-    return s_sim, s_dis, reduced - reduced.mean(axis=0)
+    return residual_term(result, atoms, targets, basis)
