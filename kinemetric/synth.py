@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import io
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -840,177 +840,247 @@ def _gait(pose: _Pose, c: np.ndarray, a: float, run: bool) -> None:
     pose.add("Spine", "flex", (9 if run else 2) * _DEG)
 
 
-def _program(kind: str, prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
-    """Fill ``pose`` for one motion kind; return forward travel (m) and lift (m) per frame."""
-    a, s, o, h = prog.amp, prog.side, prog.other, prog.height
+def _locomotion(prog: _Program, pose: _Pose, run: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Walk or run forward: the gait cycle, and a flight phase when running."""
+    a, h = prog.amp, prog.height
+    freq = (1.45 if run else 0.9) * prog.speed
+    c = 2 * np.pi * freq * prog.t + prog.phase
+    _gait(pose, c, a, run)
+    velocity = (3.0 if run else 1.3) * prog.speed * h / 1.75
+    travel = velocity * prog.t
+    lift = np.zeros(len(prog.t))
+    if run:
+        lift = 0.05 * a * h / 1.75 * np.maximum(0.0, np.sin(2 * c)) ** 2
+    return travel, lift
+
+
+def _walk(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Walk forward at 1.3 m/s times ``speed`` (for a 1.75 m body)."""
+    return _locomotion(prog, pose, run=False)
+
+
+def _run(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Run forward at 3 m/s times ``speed`` (for a 1.75 m body)."""
+    return _locomotion(prog, pose, run=True)
+
+
+def _in_place(prog: _Program) -> tuple[np.ndarray, np.ndarray]:
+    """No forward travel and no lift: a motion on the spot."""
     n = len(prog.t)
-    travel, lift = np.zeros(n), np.zeros(n)
-    if kind in ("walk", "run"):
-        run = kind == "run"
-        freq = (1.45 if run else 0.9) * prog.speed
-        c = 2 * np.pi * freq * prog.t + prog.phase
-        _gait(pose, c, a, run)
-        velocity = (3.0 if run else 1.3) * prog.speed * h / 1.75
-        travel = velocity * prog.t
-        if run:
-            lift = 0.05 * a * h / 1.75 * np.maximum(0.0, np.sin(2 * c)) ** 2
-    elif kind == "jump":
-        u = prog.cycle(1.4)
-        pose.add(
-            "LeftLeg",
-            "flex",
-            _keyed(
-                u,
-                [
-                    (0, 5),
-                    (0.25, 70 * a),
-                    (0.38, 8),
-                    (0.45, 15),
-                    (0.72, 25),
-                    (0.82, 55 * a),
-                    (0.92, 12),
-                ],
-            ),
-        )
-        pose.add(
-            "LeftUpLeg",
-            "flex",
-            _keyed(
-                u,
-                [
-                    (0, 5),
-                    (0.25, 55 * a),
-                    (0.38, 0),
-                    (0.45, 12),
-                    (0.72, 20),
-                    (0.82, 45 * a),
-                    (0.92, 8),
-                ],
-            ),
-        )
-        pose.add(
-            "LeftFoot",
-            "flex",
-            _keyed(u, [(0, 0), (0.25, 22), (0.38, -35), (0.6, -15), (0.82, 20), (0.92, 4)]),
-        )
-        for part in ("Leg", "UpLeg", "Foot"):  # both legs alike
-            pose.add(f"Right{part}", "flex", pose.angles[(f"Left{part}", "flex")])
-        pose.add(
-            "Spine", "flex", _keyed(u, [(0, 0), (0.25, 25 * a), (0.4, -4), (0.82, 20), (0.92, 4)])
-        )
-        arms = _keyed(
+    return np.zeros(n), np.zeros(n)
+
+
+def _jump(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Jump: crouch, take off with the arms swung up, fly and land (a 1.4 s cycle)."""
+    a, h = prog.amp, prog.height
+    u = prog.cycle(1.4)
+    pose.add(
+        "LeftLeg",
+        "flex",
+        _keyed(
             u,
             [
-                (0, 0),
-                (0.25, -45 * a),
-                (0.4, 120),
-                (0.55, 165 * a),
-                (0.75, 140),
-                (0.85, 25),
-                (0.95, 0),
+                (0, 5),
+                (0.25, 70 * a),
+                (0.38, 8),
+                (0.45, 15),
+                (0.72, 25),
+                (0.82, 55 * a),
+                (0.92, 12),
             ],
-        )
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Arm", "flex", arms)
-            pose.add(f"{side}ForeArm", "flex", 12 * _DEG)
-        frac = np.mod(u, 1.0)
-        flight = (frac > 0.42) & (frac < 0.76)
-        lift = np.where(flight, 0.28 * a * h / 1.75 * np.sin(np.pi * (frac - 0.42) / 0.34), 0.0)
-    elif kind == "squat":
-        u = prog.cycle(2.6)
-        down = _keyed(u, [(0, 0), (0.1, 0), (0.45, 1), (0.55, 1), (0.9, 0)]) / _DEG
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Leg", "flex", (5 + 115 * a * down) * _DEG)
-            pose.add(f"{side}UpLeg", "flex", (5 + 85 * a * down) * _DEG)
-            pose.add(f"{side}Foot", "flex", 28 * a * down * _DEG)
-            pose.add(f"{side}Arm", "flex", 85 * down * _DEG)
-        pose.add("Spine", "flex", 18 * a * down * _DEG)
-        pose.add("Hips", "flex", 15 * a * down * _DEG)
-        for side in ("Left", "Right"):  # the thighs follow the pelvis tilt back to forward
-            pose.add(f"{side}UpLeg", "flex", 15 * a * down * _DEG)
-    elif kind == "kick":
-        u = prog.cycle(1.6)
-        pose.add(
-            f"{s}UpLeg",
-            "flex",
-            _keyed(u, [(0, 0), (0.2, -15), (0.4, 60 * a), (0.5, 85 * a), (0.6, 50), (0.8, 0)]),
-        )
-        pose.add(
-            f"{s}Leg",
-            "flex",
-            _keyed(u, [(0, 5), (0.2, 60), (0.4, 90), (0.5, 4), (0.6, 40), (0.8, 5)]),
-        )
-        pose.add(f"{s}Foot", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -30), (0.7, 0)]))
-        pose.add(f"{o}Leg", "flex", _keyed(u, [(0, 8), (0.4, 20), (0.6, 15), (0.9, 8)]))
-        pose.add(f"{o}UpLeg", "flex", _keyed(u, [(0, 5), (0.4, 12), (0.6, 10), (0.9, 5)]))
-        pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -15 * a), (0.7, -4)]))
-        pose.add(f"{o}Arm", "flex", _keyed(u, [(0, 10), (0.5, 45), (0.8, 10)]))
-        pose.add(f"{s}Arm", "abd", _keyed(u, [(0, 10), (0.5, 40 * a), (0.8, 10)]))
-        pose.add(f"{o}ForeArm", "flex", 35 * _DEG)
-        pose.add(f"{s}ForeArm", "flex", 25 * _DEG)
-    elif kind == "wave":
-        u = prog.cycle(3.0)
-        up = _keyed(u, [(0, 0), (0.15, 1), (0.85, 1), (0.97, 0)]) / _DEG
-        pose.add(f"{s}Arm", "abd", (150 * a * up) * _DEG)
-        pose.add(f"{s}Arm", "flex", 15 * up * _DEG)
-        pose.add(f"{s}ForeArm", "flex", (20 + 25 * up) * _DEG)
-        wave = 28 * a * np.sin(2 * np.pi * 2.2 * prog.speed * prog.t + prog.phase)
-        pose.add(f"{s}ForeArm", "abd", wave * up * _DEG)
-        pose.add(f"{s}Hand", "abd", 0.5 * wave * up * _DEG)
-        pose.add("Neck", "twist", (12 if s == "Left" else -12) * up * _DEG)
-        pose.add(f"{o}Arm", "abd", 5 * _DEG)
-    elif kind == "punch":
-        u = prog.cycle(0.9)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Arm", "flex", 40 * _DEG)
-            pose.add(f"{side}Arm", "abd", 12 * _DEG)
-            pose.add(f"{side}ForeArm", "flex", 115 * _DEG)
-        strike = _keyed(u, [(0, 0), (0.3, 0), (0.45, 1), (0.6, 0)]) / _DEG
-        pose.add(f"{s}Arm", "flex", 50 * a * strike * _DEG)
-        pose.add(f"{s}Arm", "abd", -10 * strike * _DEG)
-        pose.add(f"{s}ForeArm", "flex", -110 * strike * _DEG)
-        turn = -20 if s == "Left" else 20
-        pose.add("Spine1", "twist", turn * a * strike * _DEG)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Leg", "flex", 15 * _DEG)
-            pose.add(f"{side}UpLeg", "flex", 10 * _DEG)
-    elif kind == "bow":
-        u = prog.cycle(3.5)
-        down = _keyed(u, [(0, 0), (0.15, 0), (0.45, 1), (0.6, 1), (0.9, 0)]) / _DEG
-        pose.add("Hips", "flex", 25 * a * down * _DEG)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}UpLeg", "flex", 25 * a * down * _DEG)
-            pose.add(f"{side}Arm", "flex", 12 * down * _DEG)
-        pose.add("Spine", "flex", 18 * a * down * _DEG)
-        pose.add("Spine1", "flex", 15 * a * down * _DEG)
-        pose.add("Neck", "flex", 12 * down * _DEG)
-    elif kind == "raise_hand":
-        u = prog.cycle(4.0)
-        up = _keyed(u, [(0, 0), (0.2, 0), (0.4, 1), (0.7, 1), (0.9, 0)]) / _DEG
-        pose.add(f"{s}Arm", "flex", 165 * a * up * _DEG)
-        pose.add(f"{s}Arm", "abd", 12 * up * _DEG)
-        pose.add(f"{s}ForeArm", "flex", (12 - 8 * up) * _DEG)
-        pose.add("Neck", "flex", -10 * up * _DEG)
-        pose.add("Spine1", "abd", (-6 if s == "Left" else 6) * up * _DEG)
-    elif kind == "turn":
-        total = (130 + 50 * (a - 1.0) / 0.3) * _DEG * (1.0 if s == "Left" else -1.0)
-        duration = prog.t[-1] if prog.t[-1] > 0 else 1.0
-        x = np.clip(prog.t / duration, 0.0, 1.0)
-        yaw = total * (3 * x**2 - 2 * x**3)  # smoothstep
-        pose.add("Hips", "twist", yaw)
-        step = 2 * np.pi * 1.8 * prog.speed * prog.t + prog.phase
-        envelope = np.sin(np.pi * x)
-        for side, shift in (("Left", 0.0), ("Right", np.pi)):
-            lift_leg = np.maximum(0.0, np.sin(step + shift)) * envelope
-            pose.add(f"{side}UpLeg", "flex", 25 * a * lift_leg * _DEG)
-            pose.add(f"{side}Leg", "flex", (5 + 45 * a * lift_leg) * _DEG)
-            pose.add(f"{side}Arm", "abd", 8 * _DEG)
-            pose.add(f"{side}ForeArm", "flex", 20 * _DEG)
-        lead = np.clip((prog.t + 0.3) / duration, 0.0, 1.0)  # the head looks 0.3 s ahead
-        pose.add("Neck", "twist", 0.5 * (total * (3 * lead**2 - 2 * lead**3) - yaw))
-    else:  # pragma: no cover - generate() validates kind first
-        raise ValueError(kind)
-    return travel, lift
+        ),
+    )
+    pose.add(
+        "LeftUpLeg",
+        "flex",
+        _keyed(
+            u,
+            [
+                (0, 5),
+                (0.25, 55 * a),
+                (0.38, 0),
+                (0.45, 12),
+                (0.72, 20),
+                (0.82, 45 * a),
+                (0.92, 8),
+            ],
+        ),
+    )
+    pose.add(
+        "LeftFoot",
+        "flex",
+        _keyed(u, [(0, 0), (0.25, 22), (0.38, -35), (0.6, -15), (0.82, 20), (0.92, 4)]),
+    )
+    for part in ("Leg", "UpLeg", "Foot"):  # both legs alike
+        pose.add(f"Right{part}", "flex", pose.angles[(f"Left{part}", "flex")])
+    pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.25, 25 * a), (0.4, -4), (0.82, 20), (0.92, 4)]))
+    arms = _keyed(
+        u,
+        [
+            (0, 0),
+            (0.25, -45 * a),
+            (0.4, 120),
+            (0.55, 165 * a),
+            (0.75, 140),
+            (0.85, 25),
+            (0.95, 0),
+        ],
+    )
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Arm", "flex", arms)
+        pose.add(f"{side}ForeArm", "flex", 12 * _DEG)
+    frac = np.mod(u, 1.0)
+    flight = (frac > 0.42) & (frac < 0.76)
+    lift = np.where(flight, 0.28 * a * h / 1.75 * np.sin(np.pi * (frac - 0.42) / 0.34), 0.0)
+    return np.zeros(len(prog.t)), lift
+
+
+def _squat(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Squat: knees and hips bend down and back up, arms forward (a 2.6 s cycle)."""
+    a = prog.amp
+    u = prog.cycle(2.6)
+    down = _keyed(u, [(0, 0), (0.1, 0), (0.45, 1), (0.55, 1), (0.9, 0)]) / _DEG
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Leg", "flex", (5 + 115 * a * down) * _DEG)
+        pose.add(f"{side}UpLeg", "flex", (5 + 85 * a * down) * _DEG)
+        pose.add(f"{side}Foot", "flex", 28 * a * down * _DEG)
+        pose.add(f"{side}Arm", "flex", 85 * down * _DEG)
+    pose.add("Spine", "flex", 18 * a * down * _DEG)
+    pose.add("Hips", "flex", 15 * a * down * _DEG)
+    for side in ("Left", "Right"):  # the thighs follow the pelvis tilt back to forward
+        pose.add(f"{side}UpLeg", "flex", 15 * a * down * _DEG)
+    return _in_place(prog)
+
+
+def _kick(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Kick: the active leg swings forward and the knee snaps straight (a 1.6 s cycle)."""
+    a, s, o = prog.amp, prog.side, prog.other
+    u = prog.cycle(1.6)
+    pose.add(
+        f"{s}UpLeg",
+        "flex",
+        _keyed(u, [(0, 0), (0.2, -15), (0.4, 60 * a), (0.5, 85 * a), (0.6, 50), (0.8, 0)]),
+    )
+    pose.add(
+        f"{s}Leg",
+        "flex",
+        _keyed(u, [(0, 5), (0.2, 60), (0.4, 90), (0.5, 4), (0.6, 40), (0.8, 5)]),
+    )
+    pose.add(f"{s}Foot", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -30), (0.7, 0)]))
+    pose.add(f"{o}Leg", "flex", _keyed(u, [(0, 8), (0.4, 20), (0.6, 15), (0.9, 8)]))
+    pose.add(f"{o}UpLeg", "flex", _keyed(u, [(0, 5), (0.4, 12), (0.6, 10), (0.9, 5)]))
+    pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -15 * a), (0.7, -4)]))
+    pose.add(f"{o}Arm", "flex", _keyed(u, [(0, 10), (0.5, 45), (0.8, 10)]))
+    pose.add(f"{s}Arm", "abd", _keyed(u, [(0, 10), (0.5, 40 * a), (0.8, 10)]))
+    pose.add(f"{o}ForeArm", "flex", 35 * _DEG)
+    pose.add(f"{s}ForeArm", "flex", 25 * _DEG)
+    return _in_place(prog)
+
+
+def _wave(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Wave: the active arm goes up and the forearm waves, head turned to it (3 s)."""
+    a, s, o = prog.amp, prog.side, prog.other
+    u = prog.cycle(3.0)
+    up = _keyed(u, [(0, 0), (0.15, 1), (0.85, 1), (0.97, 0)]) / _DEG
+    pose.add(f"{s}Arm", "abd", (150 * a * up) * _DEG)
+    pose.add(f"{s}Arm", "flex", 15 * up * _DEG)
+    pose.add(f"{s}ForeArm", "flex", (20 + 25 * up) * _DEG)
+    wave = 28 * a * np.sin(2 * np.pi * 2.2 * prog.speed * prog.t + prog.phase)
+    pose.add(f"{s}ForeArm", "abd", wave * up * _DEG)
+    pose.add(f"{s}Hand", "abd", 0.5 * wave * up * _DEG)
+    pose.add("Neck", "twist", (12 if s == "Left" else -12) * up * _DEG)
+    pose.add(f"{o}Arm", "abd", 5 * _DEG)
+    return _in_place(prog)
+
+
+def _punch(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Punch: from a guard the active arm strikes forward, the torso turning (0.9 s)."""
+    a, s = prog.amp, prog.side
+    u = prog.cycle(0.9)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Arm", "flex", 40 * _DEG)
+        pose.add(f"{side}Arm", "abd", 12 * _DEG)
+        pose.add(f"{side}ForeArm", "flex", 115 * _DEG)
+    strike = _keyed(u, [(0, 0), (0.3, 0), (0.45, 1), (0.6, 0)]) / _DEG
+    pose.add(f"{s}Arm", "flex", 50 * a * strike * _DEG)
+    pose.add(f"{s}Arm", "abd", -10 * strike * _DEG)
+    pose.add(f"{s}ForeArm", "flex", -110 * strike * _DEG)
+    turn = -20 if s == "Left" else 20
+    pose.add("Spine1", "twist", turn * a * strike * _DEG)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Leg", "flex", 15 * _DEG)
+        pose.add(f"{side}UpLeg", "flex", 10 * _DEG)
+    return _in_place(prog)
+
+
+def _bow(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Bow: hips, spine and neck flex forward and return (a 3.5 s cycle)."""
+    a = prog.amp
+    u = prog.cycle(3.5)
+    down = _keyed(u, [(0, 0), (0.15, 0), (0.45, 1), (0.6, 1), (0.9, 0)]) / _DEG
+    pose.add("Hips", "flex", 25 * a * down * _DEG)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}UpLeg", "flex", 25 * a * down * _DEG)
+        pose.add(f"{side}Arm", "flex", 12 * down * _DEG)
+    pose.add("Spine", "flex", 18 * a * down * _DEG)
+    pose.add("Spine1", "flex", 15 * a * down * _DEG)
+    pose.add("Neck", "flex", 12 * down * _DEG)
+    return _in_place(prog)
+
+
+def _raise_hand(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Raise a hand: the active arm goes up overhead and down (a 4 s cycle)."""
+    a, s = prog.amp, prog.side
+    u = prog.cycle(4.0)
+    up = _keyed(u, [(0, 0), (0.2, 0), (0.4, 1), (0.7, 1), (0.9, 0)]) / _DEG
+    pose.add(f"{s}Arm", "flex", 165 * a * up * _DEG)
+    pose.add(f"{s}Arm", "abd", 12 * up * _DEG)
+    pose.add(f"{s}ForeArm", "flex", (12 - 8 * up) * _DEG)
+    pose.add("Neck", "flex", -10 * up * _DEG)
+    pose.add("Spine1", "abd", (-6 if s == "Left" else 6) * up * _DEG)
+    return _in_place(prog)
+
+
+def _turn(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Turn on the spot by 130 +- 50 degrees, stepping, the head leading by 0.3 s."""
+    a, s = prog.amp, prog.side
+    total = (130 + 50 * (a - 1.0) / 0.3) * _DEG * (1.0 if s == "Left" else -1.0)
+    duration = prog.t[-1] if prog.t[-1] > 0 else 1.0
+    x = np.clip(prog.t / duration, 0.0, 1.0)
+    yaw = total * (3 * x**2 - 2 * x**3)  # smoothstep
+    pose.add("Hips", "twist", yaw)
+    step = 2 * np.pi * 1.8 * prog.speed * prog.t + prog.phase
+    envelope = np.sin(np.pi * x)
+    for side, shift in (("Left", 0.0), ("Right", np.pi)):
+        lift_leg = np.maximum(0.0, np.sin(step + shift)) * envelope
+        pose.add(f"{side}UpLeg", "flex", 25 * a * lift_leg * _DEG)
+        pose.add(f"{side}Leg", "flex", (5 + 45 * a * lift_leg) * _DEG)
+        pose.add(f"{side}Arm", "abd", 8 * _DEG)
+        pose.add(f"{side}ForeArm", "flex", 20 * _DEG)
+    lead = np.clip((prog.t + 0.3) / duration, 0.0, 1.0)  # the head looks 0.3 s ahead
+    pose.add("Neck", "twist", 0.5 * (total * (3 * lead**2 - 2 * lead**3) - yaw))
+    return _in_place(prog)
+
+
+#: A motion program fills ``pose`` with one kind's joint angles (radians) over ``prog.t`` and
+#: returns the forward travel (m) and the lift of the root (m) per frame.
+_KindProgram = Callable[[_Program, _Pose], tuple[np.ndarray, np.ndarray]]
+
+#: Motion kind -> its program; the keys are :data:`MOTION_KINDS`, in order.
+_PROGRAMS: dict[str, _KindProgram] = {
+    "walk": _walk,
+    "run": _run,
+    "jump": _jump,
+    "squat": _squat,
+    "kick": _kick,
+    "wave": _wave,
+    "punch": _punch,
+    "bow": _bow,
+    "raise_hand": _raise_hand,
+    "turn": _turn,
+}
+if tuple(_PROGRAMS) != MOTION_KINDS:  # pragma: no cover - a kind added to one list only
+    raise ImportError(f"motion programs {tuple(_PROGRAMS)} differ from MOTION_KINDS {MOTION_KINDS}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -1091,7 +1161,7 @@ def generate(
     t = np.arange(n_frames) / fps
     prog = _Program(t, speed, 1.0 + 0.3 * style, phase, side, body_height_m)
     pose = _Pose(n_frames)
-    travel, lift = _program(kind, prog, pose)
+    travel, lift = _PROGRAMS[kind](prog, pose)
     rotations = pose.matrices()  # (n_frames, n_joints, 3, 3)
     if noise > 0:
         sigma = max(1.0, 0.12 * fps)
