@@ -30,7 +30,7 @@ from kinemetric.evaluate.protocol import PAPER_SEEDS, Split, encode_labels, stra
 from kinemetric.evaluate.report import SeedResult
 from kinemetric.evaluate.selection import DEFAULT_LEARNER, fit_with_validation
 from kinemetric.features.normalize import per_clip_vgpd
-from kinemetric.learn import MahalanobisMixin, make_learner
+from kinemetric.learn import LEARNERS, MahalanobisMixin, make_learner
 
 __all__ = [
     "METHODS",
@@ -45,16 +45,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-METHODS: tuple[str, ...] = (
-    "euclidean",
-    "b1_relational",
-    "vjrd_afs",
-    "supervised",
-    "rdsr",
-    "semi_supervised",
-    "nca",
-    "lda",
-)
+METHODS: tuple[str, ...] = tuple(LEARNERS)  # the learner registry's names, in its order
 SELECTED = "selected"  # the training job's choice: fit_with_validation, Euclidean if it loses
 #: Baselines defined on GPD feature blocks: they always run on the VGPD.
 VGPD_ONLY: frozenset[str] = frozenset({"b1_relational", "vjrd_afs"})

@@ -15,6 +15,8 @@ from collections.abc import Callable
 import numpy as np
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from kinemetric.features.normalize import NORM_MODES, fit_scale
+
 __all__ = [
     "EXTRA_COMPONENTS",
     "NORM_MODES",
@@ -25,7 +27,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-NORM_MODES = ("global_robust", "theoretical", "none")
 EXTRA_COMPONENTS = 40
 """Components past ``N_L - 1`` in a learner's default ``d'`` (METHOD.md 7.5, ``N_L`` labeled
 clips): the trace ratio's ``min(N_L - 1 + 40, r // 2)``, capped (docs/RESULTS.md), and NCA's
@@ -103,8 +104,6 @@ def fit_feature_scale(
         raise ValueError(f"norm={norm!r} must be one of {NORM_MODES}")
     if norm == "none":
         return np.ones(n_features)
-    from kinemetric.features.normalize import fit_scale  # lazy: features is another part
-
     if frame_sketches is None:
         if norm == "global_robust":
             log.info("norm='global_robust' without frame_sketches: X is taken as normalised")
