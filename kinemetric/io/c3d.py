@@ -47,7 +47,7 @@ from kinemetric.io.limits import (
     position_problem,
     sanitize_name,
 )
-from kinemetric.io.markersets import MARKER_SETS, closest_marker_set, match_marker_set
+from kinemetric.io.markersets import closest_marker_set, match_marker_set
 from kinemetric.io.motion import Motion
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 
@@ -93,7 +93,7 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
         ``positions`` of shape (n_frames, 15, 3): canonical joint centres in metres, Y-up,
         right-handed; ``joint_names`` the canonical names, ``parents`` the canonical parents,
         ``format == "c3d"``; ``diagnostics`` record the marker set, the guessed up axis and every
-        filled gap.
+        filled gap; ``marker_groups`` name the marker group of each joint (the set's ``groups``).
 
     Raises
     ------
@@ -183,6 +183,7 @@ def read_c3d(data: bytes, *, path: str | None = None, max_gap_frames: int = 10) 
         up_axis=up_axis,
         diagnostics=tuple(diagnostics),
         name=os.path.basename(path) if path else None,
+        marker_groups=dict(marker_set.groups),
     )
 
 
@@ -284,14 +285,10 @@ def marker_set_mapping(motion: Motion) -> dict[str, str] | None:
     Returns
     -------
     dict of str to str or None
-        The ``groups`` of the marker set named in the motion's diagnostics, or ``None`` when the
+        The motion's ``marker_groups`` (the ``groups`` of its marker set), or ``None`` when the
         motion did not come from :func:`read_c3d`.
     """
-    for note in motion.diagnostics:
-        for marker_set in MARKER_SETS:
-            if note == f"marker set {marker_set.name!r}":
-                return dict(marker_set.groups)
-    return None
+    return dict(motion.marker_groups) if motion.marker_groups else None
 
 
 def _open(data: bytes, where: str):

@@ -35,6 +35,10 @@ class Motion:
         Guesses the parser made (a default fps, an assumed unit) for a person to check.
     name : str, optional
         The file name without its directory, when known.
+    marker_groups : dict of str to str
+        Joint name -> the marker group its position is computed from (``"Harrington hip
+        centre from LASI RASI LPSI RPSI"``), for a motion whose joints are marker-set joint
+        centres (C3D); empty when the file stores the joints themselves.
     """
 
     positions: np.ndarray
@@ -47,6 +51,7 @@ class Motion:
     channel_orders: dict[str, str] = field(default_factory=dict)
     diagnostics: tuple[str, ...] = ()
     name: str | None = None
+    marker_groups: dict[str, str] = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:

@@ -287,10 +287,6 @@ def to_canonical(motion: Motion, mapping: Mapping[str, str] | None = None) -> Ca
     index = {n: i for i, n in enumerate(motion.joint_names)}
     columns = [index[result[c]] for c in CANONICAL_JOINTS]
     positions = np.ascontiguousarray(motion.positions[:, columns, :])  # (n_frames, 15, 3)
-    if motion.format == "c3d" and mapping is None:
-        from kinemetric.io.c3d import marker_set_mapping  # C3D joints are marker-group centres
-
-        groups = marker_set_mapping(motion)
-        if groups:
-            result = {c: groups.get(c, s) for c, s in result.items()}
+    if motion.marker_groups and mapping is None:  # C3D joints are marker-group centres
+        result = {c: motion.marker_groups.get(c, s) for c, s in result.items()}
     return CanonicalMotion(positions=positions, fps=motion.fps, mapping=result, source=motion)
