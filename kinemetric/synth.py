@@ -41,8 +41,6 @@ Examples
 
 from __future__ import annotations
 
-import io
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -52,6 +50,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
+from kinemetric.io.asfamc import write_asf_amc
+from kinemetric.io.bvh import CHANNEL_ORDERS, write_bvh
 from kinemetric.io.motion import Motion
 
 __all__ = [
@@ -159,8 +159,6 @@ ASF_BONES = {
 
 _DEG = np.pi / 180.0
 _ANKLE_HEIGHT = 0.039  # ankle centre above the sole, fraction of body height
-_INCH_M = 0.0254
-_BVH_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 _DURATION_S = {
     "walk": 4.0, "run": 3.0, "jump": 3.5, "squat": 4.0, "kick": 3.2,
     "wave": 3.0, "punch": 3.0, "bow": 4.0, "raise_hand": 4.0, "turn": 4.0,
@@ -313,20 +311,6 @@ def _forward_kinematics(
     return world_pos, world_rot
 
 
-def _euler(matrices: np.ndarray, order: str) -> np.ndarray:
-    """Angles (n, 3) in radians with ``R = R(order[0]) @ R(order[1]) @ R(order[2])``."""
-    with warnings.catch_warnings():  # gimbal lock still gives an exact decomposition
-        warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_matrix(matrices).as_euler(order.upper())
-
-
-def _extrinsic_xyz(matrices: np.ndarray) -> np.ndarray:
-    """Angles (n, 3) [rx, ry, rz] in radians with ``R = Rz @ Ry @ Rx`` (ASF order ``XYZ``)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_matrix(matrices).as_euler("xyz")
-
-
 # --------------------------------------------------------------------------------------------
 # The motion value object
 
@@ -468,53 +452,17 @@ class SyntheticMotion:
         str
             A BVH file; angles in degrees, ``Frame Time`` = 1 / fps.
         """
-        scale = {"cm": 100.0, "m": 1.0}.get(units)
-        if scale is None:
-            raise ValueError(f"units={units!r}: expected 'cm' or 'm'")
-        orders = _channel_orders(channel_order, seed)
-        lines = ["HIERARCHY"]
-        children: dict[int, list[int]] = {j: [] for j in range(len(JOINT_NAMES))}
-        for j, p in enumerate(JOINT_PARENTS):
-            if p >= 0:
-                children[p].append(j)
-
-        def fmt(v: np.ndarray) -> str:
-            return " ".join(f"{x * scale:.9f}" for x in v)
-
-        def emit(j: int, depth: int) -> None:
-            pad = "  " * depth
-            name = JOINT_NAMES[j]
-            rot = " ".join(f"{a}rotation" for a in orders[name])
-            if JOINT_PARENTS[j] < 0:
-                lines.append(f"{pad}ROOT {name}")
-                lines.append(f"{pad}{{")
-                lines.append(f"{pad}  OFFSET {fmt(np.zeros(3))}")
-                lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition {rot}")
-            else:
-                lines.append(f"{pad}JOINT {name}")
-                lines.append(f"{pad}{{")
-                lines.append(f"{pad}  OFFSET {fmt(self.skeleton.offsets[j])}")
-                lines.append(f"{pad}  CHANNELS 3 {rot}")
-            for c in children[j]:
-                emit(c, depth + 1)
-            if name in _LEAVES:
-                lines.append(f"{pad}  End Site")
-                lines.append(f"{pad}  {{")
-                lines.append(f"{pad}    OFFSET {fmt(self.skeleton.end_site(name))}")
-                lines.append(f"{pad}  }}")
-            lines.append(f"{pad}}}")
-
-        emit(0, 0)
-        angles = [
-            np.rad2deg(_euler(self.rotations[:, j], orders[n])) for j, n in enumerate(JOINT_NAMES)
-        ]  # per joint (n_frames, 3), degrees, in channel order
-        table = np.concatenate([self.root_position * scale, *angles], axis=1)
-        lines.append("MOTION")
-        lines.append(f"Frames: {self.n_frames}")
-        lines.append(f"Frame Time: {1.0 / self.fps:.10f}")
-        buf = io.StringIO()
-        np.savetxt(buf, table, fmt="%.9f")
-        return "\n".join(lines) + "\n" + buf.getvalue()
+        return write_bvh(
+            JOINT_NAMES,
+            JOINT_PARENTS,
+            self.skeleton.offsets,
+            self.rotations,
+            self.root_position,
+            self.fps,
+            channel_orders=_channel_orders(channel_order, seed),
+            end_sites={name: self.skeleton.end_site(name) for name in _LEAVES},
+            units=units,
+        )
 
     # ----------------------------------------------------------------------------------------
     # ASF/AMC
@@ -540,79 +488,29 @@ class SyntheticMotion:
         asf_text, amc_text : str
             ``:units angle deg``; AMC ``:FULLY-SPECIFIED`` and ``:DEGREES``, frames from 1.
         """
-        if not length_unit > 0:
-            raise ValueError(f"length_unit={length_unit} must be > 0")
-        to_file = length_unit / _INCH_M  # metres -> file length units
         rng = np.random.default_rng(seed)
-        bones = list(ASF_BONES)
         axes = {
-            b: (rng.uniform(-np.pi, np.pi, size=3) if random_axes else np.zeros(3)) for b in bones
+            b: (rng.uniform(-np.pi, np.pi, size=3) if random_axes else np.zeros(3))
+            for b in ASF_BONES
         }
-        asf = [
-            "# ASF written by kinemetric.synth",
-            ":version 1.10",
-            f":name synthetic_{self.kind}",
-            ":units",
-            "  mass 1.0",
-            f"  length {length_unit:.10g}",
-            "  angle deg",
-            ":documentation",
-            f"  kinemetric synthetic motion {self.kind}, params {self.params}",
-            ":root",
-            "   order TX TY TZ RX RY RZ",
-            "   axis XYZ",
-            "   position 0 0 0",
-            "   orientation 0 0 0",
-            ":bonedata",
-        ]
-        rotating: dict[str, int | None] = {}
-        for i, bone in enumerate(bones, start=1):
-            end, parent_bone = ASF_BONES[bone]
+        bones, rotating = {}, {}
+        for bone, (end, parent_bone) in ASF_BONES.items():
             vector, start_joint = self._segment(end)
-            length = float(np.linalg.norm(vector))
-            direction = vector / length
-            rotating[bone] = None if parent_bone == "root" else start_joint
-            ax = np.rad2deg(axes[bone])
-            asf += [
-                "  begin",
-                f"     id {i}",
-                f"     name {bone}",
-                f"     direction {direction[0]:.12f} {direction[1]:.12f} {direction[2]:.12f}",
-                f"     length {length * to_file:.12f}",
-                f"     axis {ax[0]:.12f} {ax[1]:.12f} {ax[2]:.12f} XYZ",
-            ]
-            if rotating[bone] is not None:
-                asf += ["     dof rx ry rz", "     limits (-180.0 180.0)", "     (-180.0 180.0)"]
-                asf += ["     (-180.0 180.0)"]
-            asf.append("  end")
-        asf.append(":hierarchy")
-        asf.append("  begin")
-        kids: dict[str, list[str]] = {"root": []}
-        for bone in bones:
-            kids.setdefault(ASF_BONES[bone][1], []).append(bone)
-        for parent in ["root", *bones]:
-            if kids.get(parent):
-                asf.append(f"    {parent} {' '.join(kids[parent])}")
-        asf.append("  end")
-
-        root_t = self.root_position * to_file
-        root_r = np.rad2deg(_extrinsic_xyz(self.rotations[:, 0]))
-        per_bone = {}
-        for bone in bones:
-            joint = rotating[bone]
-            if joint is None:
-                continue
-            c = Rotation.from_euler("xyz", axes[bone]).as_matrix()
-            local = np.swapaxes(c, 0, 1)[None] @ self.rotations[:, joint] @ c[None]  # C^-1 L C
-            per_bone[bone] = np.rad2deg(_extrinsic_xyz(local))
-        amc = ["#!OML:ASF synthetic", ":FULLY-SPECIFIED", ":DEGREES"]
-        for f in range(self.n_frames):
-            amc.append(str(f + 1))
-            values = (*root_t[f], *root_r[f])
-            amc.append("root " + " ".join(f"{v:.9f}" for v in values))
-            for bone, angles in per_bone.items():
-                amc.append(f"{bone} " + " ".join(f"{v:.9f}" for v in angles[f]))
-        return "\n".join(asf) + "\n", "\n".join(amc) + "\n"
+            bones[bone] = (parent_bone, vector)
+            if parent_bone != "root":  # the root carries its children
+                rotating[bone] = self.rotations[:, start_joint]
+        return write_asf_amc(
+            bones,
+            self.root_position,
+            self.rotations[:, 0],
+            rotating,
+            axes_rad=axes,
+            length_unit=length_unit,
+            name=f"synthetic_{self.kind}",
+            documentation=f"kinemetric synthetic motion {self.kind}, params {self.params}",
+            comment="ASF written by kinemetric.synth",
+            asf_reference="synthetic",
+        )
 
     # ----------------------------------------------------------------------------------------
     # Markers and C3D
@@ -741,12 +639,12 @@ def _channel_orders(channel_order: str | dict[str, str], seed: int | None) -> di
         orders = {n: channel_order.get(n, "ZXY").upper() for n in JOINT_NAMES}
     elif channel_order == "random":
         rng = np.random.default_rng(seed)
-        orders = {n: _BVH_ORDERS[int(rng.integers(len(_BVH_ORDERS)))] for n in JOINT_NAMES}
+        orders = {n: CHANNEL_ORDERS[int(rng.integers(len(CHANNEL_ORDERS)))] for n in JOINT_NAMES}
     else:
         orders = {n: str(channel_order).upper() for n in JOINT_NAMES}
     for name, order in orders.items():
-        if order not in _BVH_ORDERS:
-            raise ValueError(f"channel order {order!r} of {name}: expected one of {_BVH_ORDERS}")
+        if order not in CHANNEL_ORDERS:
+            raise ValueError(f"channel order {order!r} of {name}: expected one of {CHANNEL_ORDERS}")
     return orders
 
 

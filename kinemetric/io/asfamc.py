@@ -1,4 +1,7 @@
-"""Acclaim ASF skeletons and AMC motions (HDM05, CMU), with forward kinematics.
+"""Acclaim ASF skeletons and AMC motions (HDM05, CMU), with forward kinematics, and a writer.
+
+:func:`write_asf_amc` writes a bone hierarchy with local rotations in these conventions, as
+:mod:`kinemetric.synth` exports its motions; the reader reads it back to the same positions.
 
 Conventions (the ASF-CMU ones)
 ------------------------------
@@ -30,7 +33,7 @@ endings mixed freely.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import PurePath
 
@@ -51,9 +54,9 @@ from kinemetric.io.limits import (
     values_within_bounds,
 )
 from kinemetric.io.motion import Motion
-from kinemetric.io.rotations import euler_matrices
+from kinemetric.io.rotations import euler_angles, euler_matrices
 
-__all__ = ["ASFBone", "ASFSkeleton", "DEFAULT_AMC_FPS", "read_amc", "read_asf"]
+__all__ = ["ASFBone", "ASFSkeleton", "DEFAULT_AMC_FPS", "read_amc", "read_asf", "write_asf_amc"]
 
 DEFAULT_AMC_FPS = 120.0
 """Frame rate assumed for an AMC when none is given (the HDM05 and CMU rate)."""
@@ -782,3 +785,125 @@ def _amc_forward_kinematics(
             local = local + t @ c.T
         ends[bone.name] = starts[:, j] + (rot @ local[..., None])[..., 0]
     return starts
+
+
+def write_asf_amc(
+    bones: Mapping[str, tuple[str, np.ndarray]],
+    root_position: np.ndarray,
+    root_rotation: np.ndarray,
+    bone_rotations: Mapping[str, np.ndarray],
+    *,
+    axes_rad: Mapping[str, np.ndarray] | None = None,
+    length_unit: float = 0.45,
+    name: str = "motion",
+    documentation: str = "",
+    comment: str = "ASF written by kinemetric",
+    asf_reference: str = "skeleton.asf",
+) -> tuple[str, str]:
+    """Write a bone hierarchy and its rotations as an ASF skeleton and an AMC motion.
+
+    Parameters
+    ----------
+    bones : mapping of str to (str, ndarray of shape (3,))
+        Bone name -> (parent bone or ``"root"``, the bone's rest vector in metres, global
+        coordinates), parents before children: the ASF ``direction`` and ``length``.
+    root_position : ndarray of shape (n_frames, 3)
+        World position of the root in metres (the AMC ``TX TY TZ``).
+    root_rotation : ndarray of shape (n_frames, 3, 3)
+        World orientation of the root (the AMC ``RX RY RZ``, axis order ``XYZ``).
+    bone_rotations : mapping of str to ndarray of shape (n_frames, 3, 3)
+        Local rotation ``L`` of each bone that rotates (``dof rx ry rz``), in global axes at
+        rest; a bone not listed has no dofs (its parent carries it).
+    axes_rad : mapping of str to ndarray of shape (3,), optional
+        The ``axis`` angles (about X, Y, Z, order ``XYZ``) of each bone's local frame ``C``,
+        radians; zero for a bone not listed. The AMC angles are those of ``C^-1 L C``.
+    length_unit : float, default 0.45
+        The ``:units length`` value: file lengths are inches times it (0.45 as HDM05).
+    name : str, default "motion"
+        The skeleton's ``:name``.
+    documentation : str, default ""
+        The ``:documentation`` line.
+    comment : str, default "ASF written by kinemetric"
+        The ASF's first line, after ``#``.
+    asf_reference : str, default "skeleton.asf"
+        The skeleton the AMC's ``#!OML:ASF`` line names.
+
+    Returns
+    -------
+    asf_text, amc_text : str
+        ``:units angle deg``, every dof limited to (-180, 180); AMC ``:FULLY-SPECIFIED`` and
+        ``:DEGREES``, frames from 1, nine decimals.
+
+    Raises
+    ------
+    ValueError
+        For ``length_unit <= 0``, or a bone of zero length.
+    """
+    from scipy.spatial.transform import Rotation  # lazy: the readers never need it
+
+    if not length_unit > 0:
+        raise ValueError(f"length_unit={length_unit} must be > 0")
+    to_file = length_unit / _INCH_M  # metres -> file length units
+    axes = axes_rad or {}
+    asf = [
+        f"# {comment}",
+        ":version 1.10",
+        f":name {name}",
+        ":units",
+        "  mass 1.0",
+        f"  length {length_unit:.10g}",
+        "  angle deg",
+        ":documentation",
+        f"  {documentation}",
+        ":root",
+        "   order TX TY TZ RX RY RZ",
+        "   axis XYZ",
+        "   position 0 0 0",
+        "   orientation 0 0 0",
+        ":bonedata",
+    ]
+    for i, (bone, (_, vector)) in enumerate(bones.items(), start=1):
+        length = float(np.linalg.norm(vector))
+        if not length > 0:
+            raise ValueError(f"bone {bone!r} has zero length")
+        direction = vector / length
+        ax = np.rad2deg(axes.get(bone, np.zeros(3)))
+        asf += [
+            "  begin",
+            f"     id {i}",
+            f"     name {bone}",
+            f"     direction {direction[0]:.12f} {direction[1]:.12f} {direction[2]:.12f}",
+            f"     length {length * to_file:.12f}",
+            f"     axis {ax[0]:.12f} {ax[1]:.12f} {ax[2]:.12f} XYZ",
+        ]
+        if bone in bone_rotations:
+            asf += ["     dof rx ry rz", "     limits (-180.0 180.0)", "     (-180.0 180.0)"]
+            asf += ["     (-180.0 180.0)"]
+        asf.append("  end")
+    asf.append(":hierarchy")
+    asf.append("  begin")
+    kids: dict[str, list[str]] = {"root": []}
+    for bone, (parent, _) in bones.items():
+        kids.setdefault(parent, []).append(bone)
+    for parent in ["root", *bones]:
+        if kids.get(parent):
+            asf.append(f"    {parent} {' '.join(kids[parent])}")
+    asf.append("  end")
+
+    root_t = root_position * to_file
+    root_r = np.rad2deg(euler_angles(root_rotation, "xyz"))
+    per_bone = {}
+    for bone in bones:
+        if bone not in bone_rotations:
+            continue
+        c = Rotation.from_euler("xyz", axes.get(bone, np.zeros(3))).as_matrix()
+        local = np.swapaxes(c, 0, 1)[None] @ bone_rotations[bone] @ c[None]  # C^-1 L C
+        per_bone[bone] = np.rad2deg(euler_angles(local, "xyz"))
+    amc = [f"#!OML:ASF {asf_reference}", ":FULLY-SPECIFIED", ":DEGREES"]
+    for f in range(len(root_position)):
+        amc.append(str(f + 1))
+        values = (*root_t[f], *root_r[f])
+        amc.append("root " + " ".join(f"{v:.9f}" for v in values))
+        for bone, angles in per_bone.items():
+            amc.append(f"{bone} " + " ".join(f"{v:.9f}" for v in angles[f]))
+    return "\n".join(asf) + "\n", "\n".join(amc) + "\n"

@@ -1,4 +1,7 @@
-"""BVH reader: hierarchy, channels, motion block and forward kinematics.
+"""BVH reader (hierarchy, channels, motion block and forward kinematics) and writer.
+
+:func:`write_bvh` writes a skeleton with local joint rotations, as :mod:`kinemetric.synth` exports
+its motions; what it writes, the reader reads back to the same joint positions.
 
 What this reader decides
 ------------------------
@@ -35,8 +38,10 @@ What this reader decides
 
 from __future__ import annotations
 
+import io
 import math
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import PurePath
 
 import numpy as np
@@ -58,12 +63,16 @@ from kinemetric.io.limits import (
     values_within_bounds,
 )
 from kinemetric.io.motion import Motion
-from kinemetric.io.rotations import euler_matrices
+from kinemetric.io.rotations import euler_angles, euler_matrices
 
-__all__ = ["UNIT_SCALES_M", "read_bvh", "read_bvh_text"]
+__all__ = ["CHANNEL_ORDERS", "UNIT_SCALES_M", "read_bvh", "read_bvh_text", "write_bvh"]
 
 UNIT_SCALES_M: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 """Metres per file unit for each accepted ``units=`` value."""
+
+CHANNEL_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+"""The rotation channel orders :func:`write_bvh` writes (the reader takes any subset and order)."""
+_WRITE_SCALES = {"cm": 100.0, "m": 1.0}  # file units per metre of the writer's ``units=``
 
 _CHANNEL_NAMES = {
     "xposition": "Xposition",
@@ -694,3 +703,107 @@ def _guess_up_axis(positions: np.ndarray, parents: list[int], diagnostics: list[
         )
         return "z"
     return "y"
+
+
+def write_bvh(
+    joint_names: Sequence[str],
+    parents: Sequence[int],
+    offsets: np.ndarray,
+    rotations: np.ndarray,
+    root_position: np.ndarray,
+    fps: float,
+    *,
+    channel_orders: Mapping[str, str] | None = None,
+    end_sites: Mapping[str, np.ndarray] | None = None,
+    units: str = "cm",
+) -> str:
+    """Write a skeleton and its local joint rotations as BVH text.
+
+    Parameters
+    ----------
+    joint_names : sequence of str
+        Names of the ``n_joints`` joints, parents before children.
+    parents : sequence of int
+        Parent index of each joint; joint 0 is the root (``-1``), the only one.
+    offsets : ndarray of shape (n_joints, 3)
+        Rest offset of each joint from its parent, metres. A root's ``OFFSET`` is written as zero:
+        ``root_position`` places it.
+    rotations : ndarray of shape (n_frames, n_joints, 3, 3)
+        Local rotation of each joint relative to its parent (a root's is its world orientation).
+    root_position : ndarray of shape (n_frames, 3)
+        World position of the root in metres; the ``Xposition Yposition Zposition`` channels.
+    fps : float
+        Frames per second; ``Frame Time`` is ``1 / fps``.
+    channel_orders : mapping of str to str, optional
+        Rotation channel order per joint name, one of :data:`CHANNEL_ORDERS`; ``"ZXY"`` for a
+        joint not listed.
+    end_sites : mapping of str to ndarray of shape (3,), optional
+        Joint name -> offset of its ``End Site`` in metres, for the leaves that have one.
+    units : {"cm", "m"}, default "cm"
+        Length unit of the offsets and root positions in the file.
+
+    Returns
+    -------
+    str
+        The BVH file: one ``ROOT``/``JOINT`` per joint, angles in degrees, nine decimals.
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``units`` or channel order, or a skeleton whose one root is not joint 0.
+    """
+    scale = _WRITE_SCALES.get(units)
+    if scale is None:
+        raise ValueError(f"units={units!r}: expected 'cm' or 'm'")
+    given = channel_orders or {}
+    orders = {name: given.get(name, "ZXY") for name in joint_names}
+    for name, order in orders.items():
+        if order not in CHANNEL_ORDERS:
+            raise ValueError(f"channel order {order!r} of {name}: expected one of {CHANNEL_ORDERS}")
+    roots = [j for j, p in enumerate(parents) if p < 0]
+    if roots != [0]:
+        raise ValueError(f"joint 0 must be the one root (parent -1), got roots at {roots}")
+    sites = end_sites or {}
+    lines = ["HIERARCHY"]
+    children: dict[int, list[int]] = {j: [] for j in range(len(joint_names))}
+    for j, p in enumerate(parents):
+        if p >= 0:
+            children[p].append(j)
+
+    def fmt(v: np.ndarray) -> str:
+        return " ".join(f"{x * scale:.9f}" for x in v)
+
+    def emit(j: int, depth: int) -> None:
+        pad = "  " * depth
+        name = joint_names[j]
+        rot = " ".join(f"{a}rotation" for a in orders[name])
+        if parents[j] < 0:
+            lines.append(f"{pad}ROOT {name}")
+            lines.append(f"{pad}{{")
+            lines.append(f"{pad}  OFFSET {fmt(np.zeros(3))}")
+            lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition {rot}")
+        else:
+            lines.append(f"{pad}JOINT {name}")
+            lines.append(f"{pad}{{")
+            lines.append(f"{pad}  OFFSET {fmt(offsets[j])}")
+            lines.append(f"{pad}  CHANNELS 3 {rot}")
+        for c in children[j]:
+            emit(c, depth + 1)
+        if name in sites:
+            lines.append(f"{pad}  End Site")
+            lines.append(f"{pad}  {{")
+            lines.append(f"{pad}    OFFSET {fmt(sites[name])}")
+            lines.append(f"{pad}  }}")
+        lines.append(f"{pad}}}")
+
+    emit(0, 0)
+    angles = [
+        np.rad2deg(euler_angles(rotations[:, j], orders[n])) for j, n in enumerate(joint_names)
+    ]  # per joint (n_frames, 3), degrees, in channel order
+    table = np.concatenate([root_position * scale, *angles], axis=1)
+    lines.append("MOTION")
+    lines.append(f"Frames: {len(rotations)}")
+    lines.append(f"Frame Time: {1.0 / fps:.10f}")
+    buf = io.StringIO()
+    np.savetxt(buf, table, fmt="%.9f")
+    return "\n".join(lines) + "\n" + buf.getvalue()

@@ -1,4 +1,4 @@
-"""Rotation matrices built for all frames at once, shared by the BVH and ASF/AMC readers.
+"""Rotation matrices for all frames at once, shared by the BVH and ASF/AMC readers and writers.
 
 Conventions: column vectors, right-handed axes, angles in radians. A rotation "order" is a string
 of axis letters such as ``"ZXY"``; :func:`euler_matrices` returns the product of the per-axis
@@ -9,9 +9,11 @@ caller reverses it (see :mod:`kinemetric.io.asfamc`).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
-__all__ = ["axis_rotation", "euler_matrices"]
+__all__ = ["axis_rotation", "euler_angles", "euler_matrices"]
 
 _AXIS_INDEX = {"X": 0, "Y": 1, "Z": 2}
 
@@ -93,6 +95,39 @@ def euler_matrices(angles_rad: np.ndarray, order: str) -> np.ndarray:
         for j in range(3):
             out[..., i, j] = product[i][j]
     return out
+
+
+def euler_angles(matrices: np.ndarray, order: str) -> np.ndarray:
+    """Decompose rotation matrices into angles about the axes of ``order``, for the writers.
+
+    Parameters
+    ----------
+    matrices : ndarray of shape (n, 3, 3)
+        Rotation matrices.
+    order : str
+        Three axis letters; upper case gives ``R = R(order[0]) @ R(order[1]) @ R(order[2])``
+        (the inverse of :func:`euler_matrices`, BVH channels), lower case the extrinsic
+        decomposition ``R = R(order[2]) @ R(order[1]) @ R(order[0])`` with the angles in the
+        order of ``order`` (an ASF ``XYZ`` axis order is ``"xyz"``).
+
+    Returns
+    -------
+    ndarray of shape (n, 3)
+        Angles in radians, column ``i`` about ``order[i]``; at gimbal lock one of the valid
+        decompositions.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> r = euler_matrices(np.array([[0.1, 0.2, 0.3]]), "ZXY")
+    >>> np.round(euler_angles(r, "ZXY"), 12).tolist()
+    [[0.1, 0.2, 0.3]]
+    """
+    from scipy.spatial.transform import Rotation  # lazy: the readers never need it
+
+    with warnings.catch_warnings():  # gimbal lock still gives an exact decomposition
+        warnings.simplefilter("ignore", UserWarning)
+        return Rotation.from_matrix(matrices).as_euler(order)
 
 
 def _axis_entries(axis: str, angle: np.ndarray) -> list[list[np.ndarray | float]]:

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kinemetric.errors import AMCParseError, ASFParseError
-from kinemetric.io.asfamc import DEFAULT_AMC_FPS, read_amc, read_asf
+from kinemetric.io.asfamc import DEFAULT_AMC_FPS, read_amc, read_asf, write_asf_amc
 
 from .conftest import TINY_AMC, TINY_ASF
 
@@ -303,3 +303,40 @@ def test_hdm05_matches_independent_fk(hdm05_squat):
     assert n == 10
     for k, name in enumerate(motion.joint_names):
         np.testing.assert_allclose(motion.positions[:n, k], ref[name], atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("length_unit", [0.45, 1.0])
+def test_written_asf_amc_reads_back_to_the_bone_starts(length_unit):
+    rng = np.random.default_rng(5)
+    n = 4
+    v_hip, v_femur, v_tibia = (
+        np.array([0.1, -0.05, 0.0]),
+        np.array([0, -0.4, 0.02]),
+        np.array([0, -0.4, 0]),
+    )
+    bones = {"hip": ("root", v_hip), "femur": ("hip", v_femur), "tibia": ("femur", v_tibia)}
+    root_rot = Rotation.random(n, random_state=1).as_matrix()
+    femur_rot = Rotation.random(n, random_state=2).as_matrix()
+    root = rng.uniform(-1.0, 1.0, size=(n, 3))
+    asf_text, amc_text = write_asf_amc(
+        bones,
+        root,
+        root_rot,
+        {"femur": femur_rot, "tibia": Rotation.random(n, random_state=3).as_matrix()},
+        axes_rad={"femur": rng.uniform(-np.pi, np.pi, size=3)},
+        length_unit=length_unit,
+        name="chain",
+    )
+    motion = read_amc(amc_text, read_asf(asf_text), fps=60.0)
+    assert motion.joint_names == ("root", "hip", "femur", "tibia")
+    knee = root + root_rot @ v_hip + root_rot @ femur_rot @ v_femur
+    expected = np.stack([root, root, root + root_rot @ v_hip, knee], axis=1)
+    np.testing.assert_allclose(motion.positions, expected, atol=1e-6)
+
+
+def test_write_asf_amc_refuses_a_bad_length_unit_and_a_zero_bone():
+    args = (np.zeros((1, 3)), np.eye(3)[None], {})
+    with pytest.raises(ValueError, match="length_unit=0"):
+        write_asf_amc({"a": ("root", np.ones(3))}, *args, length_unit=0)
+    with pytest.raises(ValueError, match="bone 'a' has zero length"):
+        write_asf_amc({"a": ("root", np.zeros(3))}, *args)

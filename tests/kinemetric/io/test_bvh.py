@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from kinemetric.errors import BVHParseError
-from kinemetric.io.bvh import read_bvh, read_bvh_text
+from kinemetric.io.bvh import read_bvh, read_bvh_text, write_bvh
 
 from .conftest import (
     ROOT6,
@@ -445,3 +445,54 @@ def test_one_megabyte_file_parses_fast(record_property):
     # fails for a per-frame Python loop (over a second here).
     record_property("bvh_1mb_parse_fk_ms", round(float(np.median(times)) * 1e3, 1))
     assert np.median(times) < 0.2, times
+
+
+def _chain_fk(offsets, rotations, root):
+    """World positions of a chain 0 -> 1 -> 2, frame by frame with numpy: (n_frames, 3, 3)."""
+    out = []
+    for rot, r0 in zip(rotations, root, strict=True):
+        world, pos = [rot[0]], [r0]
+        for j in (1, 2):
+            pos.append(pos[j - 1] + world[j - 1] @ offsets[j])
+            world.append(world[j - 1] @ rot[j])
+        out.append(pos)
+    return np.array(out)
+
+
+@pytest.mark.parametrize(("units", "order"), [("cm", "ZXY"), ("m", "YZX"), ("cm", "XYZ")])
+def test_written_bvh_reads_back_to_the_forward_kinematics(units, order):
+    rng = np.random.default_rng(3)
+    offsets = np.array([[0.0, 0.0, 0.0], [0.0, 0.45, 0.0], [0.1, 0.4, 0.05]])
+    rotations = Rotation.random(5 * 3, random_state=4).as_matrix().reshape(5, 3, 3, 3)
+    root = rng.uniform(-1.0, 1.0, size=(5, 3))
+    text = write_bvh(
+        ("a", "b", "c"),
+        (-1, 0, 1),
+        offsets,
+        rotations,
+        root,
+        50.0,
+        channel_orders={"a": order, "b": order},
+        end_sites={"c": np.array([0.0, 0.2, 0.0])},
+        units=units,
+    )
+    motion = read_bvh_text(text, path="written.bvh", units=units, up_axis="y")
+    assert motion.joint_names == ("a", "b", "c") and motion.fps == 50.0
+    assert motion.channel_orders == {"a": order, "b": order, "c": "ZXY"}
+    np.testing.assert_allclose(motion.positions, _chain_fk(offsets, rotations, root), atol=1e-6)
+
+
+def test_write_bvh_refuses_bad_units_orders_and_roots():
+    args = (
+        ("a", "b"),
+        (-1, 0),
+        np.zeros((2, 3)),
+        np.tile(np.eye(3), (1, 2, 1, 1)),
+        np.zeros((1, 3)),
+    )
+    with pytest.raises(ValueError, match="units='mm'"):
+        write_bvh(*args, 30.0, units="mm")
+    with pytest.raises(ValueError, match="channel order 'XXY' of b"):
+        write_bvh(*args, 30.0, channel_orders={"b": "XXY"})
+    with pytest.raises(ValueError, match="one root"):
+        write_bvh(("a", "b"), (-1, -1), *args[2:], 30.0)
