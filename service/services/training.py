@@ -17,8 +17,6 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from kinemetric.features.gpd import N_GPD_FEATURES
-from kinemetric.features.normalize import NORM_MODES
 from service.db.base import utcnow
 from service.db.models import Clip, Job, Model
 from service.db.queue import (
@@ -58,6 +56,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+_FEATURES = 1683
+_NORMS = ("global_robust", "theoretical", "none")
+
 MAX_ITER = 1000
 """Largest ``max_iter`` a retrain accepts: beyond it a fit only burns the training lane."""
 MIN_TOL = 1e-12
@@ -66,7 +67,7 @@ every fit would run to ``max_iter``."""
 
 # name -> (kind, low, high) for numbers, or ("enum", choices) for strings.
 PARAM_RULES: dict[str, tuple[Any, ...]] = {
-    "n_components": ("int", 1, N_GPD_FEATURES - 1, True),
+    "n_components": ("int", 1, _FEATURES - 1, True),
     "beta_s": ("float", 0.0, 1e3, False),
     "beta_g": ("float", 0.0, 1e3, False),
     "beta_sr": ("float", 0.0, 1e3, False),
@@ -75,7 +76,7 @@ PARAM_RULES: dict[str, tuple[Any, ...]] = {
     "rho_s": ("float", 0.0, 1.0, False),
     "max_iter": ("int", 1, MAX_ITER, False),
     "tol": ("float", MIN_TOL, 1.0, False),
-    "norm": ("enum", NORM_MODES),
+    "norm": ("enum", _NORMS),
     "residuals": ("enum", ("debiased", "paper")),
     "term_scaling": ("enum", ("mean", "sum")),
     "positive": ("bool",),
