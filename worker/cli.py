@@ -66,7 +66,11 @@ def run(args: argparse.Namespace) -> int:
     from service.settings import Settings
     from worker.loop import Worker
 
-    settings = Settings()
+    try:
+        settings = Settings()
+    except ValueError as exc:  # pydantic's ValidationError names each setting and its value
+        log.error("invalid configuration: %s", exc)
+        return 2
     if args.poll_s is not None:
         settings = settings.model_copy(update={"worker_poll_s": args.poll_s})
     kinds = _kinds(args.kinds, settings.worker_kinds)

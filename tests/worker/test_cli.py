@@ -215,3 +215,15 @@ def test_kinds_limits_what_the_worker_takes_and_unknown_kinds_are_refused(
         assert "KINEMETRIC_WORKER_KINDS: unknown job kind(s) 'nope'" in caplog.text
     finally:
         engine.dispose()
+
+
+def test_an_invalid_setting_stops_the_worker_naming_it(tmp_path, monkeypatch, caplog):
+    from worker.cli import main
+
+    for name, value in _env(f"sqlite:///{tmp_path / 'k.db'}", tmp_path / "var").items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("KINEMETRIC_AUTO_RETRAIN", "maybe")
+    assert main(["--once"]) == 2
+    assert "invalid configuration" in caplog.text
+    assert "auto_retrain='maybe': use on or off" in caplog.text
+    assert "Traceback" not in caplog.text
