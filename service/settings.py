@@ -132,7 +132,8 @@ class Settings(BaseSettings):
         before the policy queues a training, so that a labeling session or a bulk upload ends
         first.
     auto_retrain_check_s : float
-        Seconds between two looks of an idle worker at the policy (a few cheap counts).
+        Seconds between two looks of an idle worker at the policy (a few counts: about 90 ms
+        at 10,000 ready clips on SQLite or Postgres, docs/API.md).
     auto_retrain_min_labeled : int or None
         Labeled ready clips needed before the policy trains at all; ``train_min_labeled`` when
         unset, and never below it.
