@@ -45,7 +45,12 @@ def _rows(url: str, sql: str) -> list[tuple]:
 def _state(url: str) -> dict[str, list[tuple]]:
     """Every row the upgrade must keep, read with plain SQL (column lists of revision 0001)."""
     return {
-        "clip": _rows(url, "SELECT * FROM clip ORDER BY id"),
+        "clip": _rows(
+            url,
+            "SELECT id, public_id, name, label, format, sha256, size_bytes, skeleton_sha256, "
+            "status, error, frames, fps, duration_s, skeleton, created_at, updated_at, "
+            "deleted_at FROM clip ORDER BY id",
+        ),
         "features": _rows(
             url,
             "SELECT clip_id, sketch, n_levels, n_features, n_frames_used, body_size_m, "
@@ -186,6 +191,11 @@ def test_reindex_switches_search_only_once_a_model_on_the_new_descriptor_is_acti
         assert job["progress"] == 1.0 and job["descriptor"] == new
         assert f"{len(made['ids'])}/{len(made['ids'])} ready clips have {new}" in job["message"]
         assert "train job" in job["message"] and "queued for model 2" in job["message"]
+        trains = client.get("/v1/jobs", params={"kind": "train"}).json()["items"]
+        assert [(t["model_version"], t["trigger"], t["reason"]) for t in trains] == [
+            (2, "reindex", f"queued by the reindex to {new}"),
+            (1, None, None),  # queued before the jobs said who queued them
+        ]
         for clip_id in made["ids"]:
             assert client.get(f"/v1/clips/{clip_id}").json()["descriptors"] == sorted(
                 [new, "vgpd@1"]
