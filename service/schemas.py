@@ -24,8 +24,15 @@ __all__ = [
     "JobItems",
     "JobOut",
     "MetricName",
+    "ClassCount",
+    "FittedConfig",
+    "LeftOutClass",
     "ModelItems",
     "ModelOut",
+    "ModelReport",
+    "PairedDifference",
+    "TrainingSet",
+    "ValidationReport",
     "Page",
     "ReadyOut",
     "ReindexIn",
@@ -255,6 +262,100 @@ class SearchOut(BaseModel):
     results: list[SearchHit]
 
 
+class FittedConfig(_Out):
+    """The configuration the stored model was actually fitted with."""
+
+    params: dict[str, Any] = Field(
+        description="The parameters asked for (grid entry, then the retrain's overrides)."
+    )
+    applied: dict[str, Any] = Field(
+        default_factory=dict,
+        description="What the fit applied (the learner's `fitted_config_`): β weights as used "
+        "(0 for a term that was off), `semi_supervised`, `n_components`, `rank`, clip counts, "
+        "`fallback`, and the caps `max_rank`, `max_unlabeled`.",
+    )
+    semi_supervised: bool | None = Field(
+        default=None, description="False when the fit fell back to supervised-only."
+    )
+    fallback: str | None = Field(
+        default=None,
+        description="Why a requested term was dropped (e.g. no unlabeled clips), None if none.",
+    )
+
+
+class ClassCount(_Out):
+    """Labeled clips of one class in the training snapshot."""
+
+    label: str
+    n_clips: int = Field(description="Labeled clips of the class the training used.")
+    n_fit: int = Field(description="Of them, fitted during model selection.")
+    n_validation: int = Field(description="Of them, held back as validation queries.")
+
+
+class LeftOutClass(_Out):
+    """A class the training could not use fully, and why."""
+
+    label: str
+    n_clips: int = Field(description="Labeled ready clips of the class.")
+    reason: str
+
+
+class PairedDifference(_Out):
+    """Mean per-query difference of validation R-precision (new minus other), same queries."""
+
+    mean: float
+    se: float | None = Field(
+        description="Standard error `std(d, ddof=1) / sqrt(n)`; None below two queries."
+    )
+    n_queries: int
+    tie_se: float = Field(description="A tie when `|mean| <= tie_se * se` (METHOD.md sec 5.4).")
+    verdict: Literal["better", "worse", "tie"]
+
+
+class ValidationReport(_Out):
+    """Validation R-precision of the new model, the active one and Euclidean on the same queries.
+
+    Every figure is measured on labeled clips held back from the fits, never on training clips.
+    """
+
+    n_queries: int = Field(description="Held-back labeled clips scored.")
+    new: float = Field(description="R-precision of the new model's configuration.")
+    euclidean: float = Field(description="R-precision of Euclidean on the same queries.")
+    active: float | None = Field(
+        default=None, description="R-precision of the active model's configuration (see basis)."
+    )
+    active_version: int | None = None
+    active_basis: str | None = Field(
+        default=None,
+        description="How `active` was measured: the active model's configuration refitted on "
+        "the same clips (the stored model was fitted on these queries, so its own score on them "
+        "would be a training-set figure), or why there is no paired comparison.",
+    )
+    new_minus_euclidean: PairedDifference
+    new_minus_active: PairedDifference | None = None
+
+
+class TrainingSet(_Out):
+    """Which clips the model was fitted on, as a fingerprint."""
+
+    sha256: str = Field(description="Hash of the sorted (clip, label) pairs fitted.")
+    n_labeled: int
+    n_unlabeled: int
+    n_classes: int
+
+
+class ModelReport(_Out):
+    """What a training run fitted and measured (API.md ``ModelReport``)."""
+
+    fitted: FittedConfig
+    classes: list[ClassCount] = Field(description="Per-class label counts, by label.")
+    left_out: list[LeftOutClass] = Field(
+        description="Classes without a validation query, or left out of the training, and why."
+    )
+    validation: ValidationReport
+    training_set: TrainingSet
+
+
 class ModelOut(_Out):
     """One trained metric (API.md ``Model``)."""
 
@@ -278,6 +379,11 @@ class ModelOut(_Out):
     error: str | None
     activation_note: str | None = Field(
         default=None, description="Why the training job did or did not activate this model."
+    )
+    report: ModelReport | None = Field(
+        default=None,
+        description="What the training fitted and measured on held-back clips; None for a "
+        "model still training, failed, or trained before reports were recorded.",
     )
 
 

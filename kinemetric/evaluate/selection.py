@@ -22,7 +22,12 @@ Validation protocol:
   pull unlabeled clips towards their class;
 - the chosen configuration is refitted on all clips: the first (preferred) grid entry unless the
   best one (highest R-precision, then mAP, then earliest) beats it by more than one standard error
-  of the per-query differences (``rule="one_se"``), or simply the best (``rule="best"``).
+  of the per-query differences (``rule="one_se"``), or simply the best (``rule="best"``);
+- the chosen configuration is compared, query by query on the same held-back clips, with the
+  Euclidean baseline and (``compare``: the active model's parameters) with another configuration
+  fitted on the same clips; each comparison gives the mean of the paired differences and its
+  standard error ``std(d, ddof=1) / sqrt(n)`` (:func:`paired_difference`), so the caller can tell
+  a difference from noise.
 """
 
 from __future__ import annotations
@@ -48,10 +53,12 @@ __all__ = [
     "DEFAULT_GRID",
     "DEFAULT_LEARNER",
     "PREFERRED",
+    "TIE_SE",
     "InsufficientLabelsError",
     "SelectionResult",
     "fit_with_validation",
     "is_unlabeled",
+    "paired_difference",
     "validation_split",
 ]
 
@@ -74,6 +81,9 @@ SELECTION_RULES = ("one_se", "best")
 _CAPS = ("max_rank", "max_unlabeled")  # learner parameters recorded in metrics["fitted"]
 MIN_LABELED_CLASSES = 2
 MIN_CLIPS_PER_CLASS = 2
+TIE_SE = 2.0
+"""A paired difference whose mean is within this many standard errors of 0 is a tie (about a
+95 % two-sided band under the normal approximation; METHOD.md sec 5.4)."""
 
 Progress = Callable[[float, str], None]
 
@@ -117,7 +127,15 @@ class SelectionResult:
         selection ``rule`` with ``chosen_index``/``best_index`` and the best configuration's gain
         over the preferred one with its standard error, and ``n_labeled``/``n_validation``/
         ``n_fit`` counts, the ``descriptor`` key, and ``fitted``: the refitted model's ``rank``
-        and ``n_components`` and the caps it was fitted with (``max_rank``, ``max_unlabeled``).
+        and ``n_components``, the caps it was fitted with (``max_rank``, ``max_unlabeled``) and,
+        for a learner that records it, the configuration it actually applied
+        (``fitted_config_``: effective β weights, ``semi_supervised``, ``fallback``).
+        ``classes``: per labeled class ``{"n_clips", "n_fit", "n_validation"}``; ``left_out``:
+        ``[{"label", "n_clips", "reason"}]`` for classes that give no validation query.
+        ``paired``: ``{"euclidean": ..., "compare": ... or None}``, each the
+        :func:`paired_difference` of the chosen configuration minus the other on the same
+        queries; ``compare`` (when asked) also holds the other configuration's ``params``, scores
+        and ``grid_index`` (the grid row it equals, which is then not fitted again).
         Plain Python values, JSON-ready.
     descriptor : str or None
         Key (``"name@version"``) of the descriptor the estimator embeds (None: other features).
@@ -228,6 +246,7 @@ def fit_with_validation(
     learner: str = DEFAULT_LEARNER,
     rule: str = "one_se",
     descriptor: str | None = None,
+    compare: Mapping[str, Any] | None = None,
 ) -> SelectionResult:
     """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
 
@@ -266,6 +285,12 @@ def fit_with_validation(
         (:func:`kinemetric.features.descriptor.fit_descriptor_scale` gives the scale); None for
         other features, which the learner's own ``norm`` scales (VGPD-sized ``X`` with sketches,
         or features taken as normalised).
+    compare : mapping, optional
+        Parameters of another configuration of ``learner`` (the active model's) to fit on the
+        same clips and compare with the chosen one on the same queries (``metrics["paired"]
+        ["compare"]``); a grid row with the same parameters is reused, not fitted again.
+        Parameters the learner refuses are recorded as ``error`` instead of failing the
+        selection.
 
     Returns
     -------
@@ -293,7 +318,11 @@ def fit_with_validation(
     )
     codes = _codes(y)
     fit_known = fit_idx[codes[fit_idx] >= 0]  # labeled fitted clips: the condensed database
-    n_steps = len(grid) + 2  # baseline, every configuration, the final refit
+    cfgs = [_jsonable({**dict(entry), **user}) for entry in grid]
+    compare_cfg = None if compare is None else _jsonable(dict(compare))
+    compare_row = None if compare_cfg is None else _index(cfgs, compare_cfg)
+    extra_fit = compare_cfg is not None and compare_row is None
+    n_steps = len(grid) + 2 + extra_fit  # baseline, every configuration, [compare], the refit
     report(0.0, f"model selection: {len(grid)} configurations, {val_idx.size} validation clips")
 
     # One normalisation scale, fitted on every clip (it uses no label), serves the candidates
@@ -308,7 +337,7 @@ def fit_with_validation(
 
     def _fit_and_score(
         name: str, cfg: dict[str, Any], step: int, what: str
-    ) -> tuple[RetrievalScores, float]:
+    ) -> tuple[RetrievalScores, float, dict[str, Any] | None]:
         start = time.perf_counter()
         fit_in = scales.fit_inputs(name, cfg)
         est_params = _with_progress(
@@ -329,22 +358,24 @@ def fit_with_validation(
             est.transform(fit_in.prepare(X[fit_known])),
             codes[fit_known],
         )
-        return scores, time.perf_counter() - start
+        return scores, time.perf_counter() - start, _fitted_config(est)
 
     baseline_cfg = {"norm": user["norm"]} if "norm" in user else {}
-    baseline, base_s = _fit_and_score("euclidean", baseline_cfg, 0, "euclidean baseline")
+    baseline, base_s, _ = _fit_and_score("euclidean", baseline_cfg, 0, "euclidean baseline")
     report(1 / n_steps, f"euclidean baseline: R-precision {baseline.r_precision:.3f}")
     if rule not in SELECTION_RULES:
         raise ValueError(f"rule={rule!r} must be one of {SELECTION_RULES}")
     rows: list[dict[str, Any]] = []
     per_query: list[NDArray[np.float64]] = []
-    for i, entry in enumerate(grid):
-        cfg = {**dict(entry), **user}
-        scores, seconds = _fit_and_score(
+    for i, cfg in enumerate(cfgs):
+        scores, seconds, fitted_cfg = _fit_and_score(
             learner, cfg, i + 1, f"configuration {i + 1} of {len(grid)}"
         )
         per_query.append(scores.query_r_precision)
-        rows.append({"params": _jsonable(cfg), **_scores_json(scores), "fit_seconds": seconds})
+        row = {"params": cfg, **_scores_json(scores), "fit_seconds": seconds}
+        if fitted_cfg is not None:  # what the fit applied (a fallback shows here)
+            row["fitted"] = fitted_cfg
+        rows.append(row)
         report(
             (i + 2) / n_steps,
             f"configuration {i + 1}/{len(grid)} {_describe(cfg)}: "
@@ -360,6 +391,13 @@ def fit_with_validation(
         if gain <= se:
             best = 0
     chosen = {**dict(grid[best]), **user}
+    compared = None
+    if compare_cfg is not None:
+        compared, compare_scores = _compare(
+            compare_cfg, compare_row, rows, per_query, n_steps, _fit_and_score, learner
+        )
+        if compare_scores is not None:
+            compared.update(paired_difference(per_query[best], compare_scores))
     start = time.perf_counter()
     report((n_steps - 1) / n_steps, f"refit of {_describe(chosen)} on all {y.size} clips")
     refit_params = _with_progress(
@@ -400,6 +438,11 @@ def fit_with_validation(
         "n_validation": int(val_idx.size),
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
+        **_class_counts(y, codes, fit_idx, val_idx),
+        "paired": {
+            "euclidean": paired_difference(per_query[best], baseline.query_r_precision),
+            "compare": compared,
+        },
     }
     # What the stored model is: its span and caps (transform needs only components_ and scale).
     fitted = {
@@ -408,6 +451,7 @@ def fit_with_validation(
         if hasattr(estimator, k + "_")
     }
     fitted.update({k: v for k, v in estimator.get_params().items() if k in _CAPS})
+    fitted.update(_fitted_config(estimator) or {})
     metrics["fitted"] = _jsonable(
         {k: (int(v) if isinstance(v, np.integer) else v) for k, v in fitted.items()}
     )
@@ -416,6 +460,99 @@ def fit_with_validation(
     return SelectionResult(
         estimator=estimator, params=_jsonable(chosen), metrics=metrics, descriptor=key
     )
+
+
+def paired_difference(a: ArrayLike, b: ArrayLike) -> dict[str, Any]:
+    """Compare two methods query by query: the mean difference, its standard error, a verdict.
+
+    Parameters
+    ----------
+    a, b : array-like of shape (n_queries,)
+        Per-query scores (R-precision) of two methods on the same queries, NaN where a query
+        was not scored; only queries scored by both count.
+
+    Returns
+    -------
+    dict
+        ``mean`` (mean of ``a - b``), ``se`` (``std(a - b, ddof=1) / sqrt(n)``, None below two
+        queries), ``n_queries`` (n), ``tie_se`` (:data:`TIE_SE`) and ``verdict``: ``"better"``
+        when ``mean > TIE_SE * se``, ``"worse"`` when ``mean < -TIE_SE * se``, otherwise (and
+        below two queries, where noise cannot be measured) ``"tie"``.
+
+    Examples
+    --------
+    >>> out = paired_difference([0.5, 0.7, 0.6], [0.5, 0.6, 0.7])
+    >>> out["verdict"], out["n_queries"], round(out["mean"], 3), round(out["se"], 3)
+    ('tie', 3, 0.0, 0.058)
+    """
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)  # (n_queries,)
+    d = d[np.isfinite(d)]
+    n = int(d.size)
+    mean = float(d.mean()) if n else 0.0
+    se = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else None
+    verdict = "tie"
+    if se is not None and mean > TIE_SE * se:
+        verdict = "better"
+    elif se is not None and mean < -TIE_SE * se:
+        verdict = "worse"
+    return {"mean": mean, "se": se, "n_queries": n, "tie_se": TIE_SE, "verdict": verdict}
+
+
+def _compare(
+    cfg: dict[str, Any],
+    row: int | None,
+    rows: Sequence[Mapping[str, Any]],
+    per_query: Sequence[NDArray[np.float64]],
+    n_steps: int,
+    fit_and_score: Callable[..., tuple[RetrievalScores, float, Any]],
+    learner: str,
+) -> tuple[dict[str, Any], NDArray[np.float64] | None]:
+    """Scores of the ``compare`` configuration: its grid row, or a fit of its own."""
+    if row is not None:
+        scores = {k: rows[row][k] for k in ("r_precision", "map", "nn1", "n_queries")}
+        return {"params": cfg, "grid_index": row, **scores}, per_query[row]
+    try:
+        fitted, seconds, _ = fit_and_score(
+            learner, cfg, n_steps - 2, "active model's configuration"
+        )
+    except (ValueError, TypeError) as exc:  # e.g. a parameter this learner no longer takes
+        log.warning("the configuration %s to compare with cannot be fitted: %s", cfg, exc)
+        return {"params": cfg, "grid_index": None, "error": str(exc)}, None
+    out = {"params": cfg, "grid_index": None, **_scores_json(fitted), "fit_seconds": seconds}
+    return out, fitted.query_r_precision
+
+
+def _index(cfgs: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> int | None:
+    return next((i for i, c in enumerate(cfgs) if dict(c) == dict(cfg)), None)
+
+
+def _fitted_config(estimator: Any) -> dict[str, Any] | None:
+    """Return the learner's ``fitted_config_`` (what the fit applied), JSON-ready, or None."""
+    cfg = getattr(estimator, "fitted_config_", None)
+    return None if cfg is None else _jsonable(dict(cfg))
+
+
+def _class_counts(
+    y: NDArray, codes: NDArray[np.int64], fit_idx: NDArray[np.intp], val_idx: NDArray[np.intp]
+) -> dict[str, Any]:
+    """Per labeled class: clips, fitted and held back; and the classes with no query, and why."""
+    labels = np.unique(y[codes >= 0].astype(str))  # code k names labels[k]
+    n_fit = np.bincount(codes[fit_idx][codes[fit_idx] >= 0], minlength=labels.size)
+    n_val = np.bincount(codes[val_idx], minlength=labels.size)
+    classes, left_out = {}, []
+    for k, label in enumerate(labels.tolist()):
+        n = int(n_fit[k] + n_val[k])
+        classes[label] = {"n_clips": n, "n_fit": int(n_fit[k]), "n_validation": int(n_val[k])}
+        if n_val[k] == 0:
+            reason = (
+                "1 labeled clip: it is fitted (as a different-class example) but gives no "
+                "same-class pair and no validation query"
+                if n == 1
+                else f"{n} labeled clips, all kept for fitting (the fit needs a same-class "
+                "pair): no validation query"
+            )
+            left_out.append({"label": label, "n_clips": n, "reason": reason})
+    return {"classes": classes, "left_out": left_out}
 
 
 def _monotone(progress: Progress | None) -> Progress:

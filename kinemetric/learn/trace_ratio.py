@@ -532,6 +532,13 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         The ridge ``mu`` added to ``B~``.
     semi_supervised_ : bool
         False when the fit fell back to supervised-only (no unlabeled clips).
+    fitted_config_ : dict
+        The configuration the fit actually used, which may differ from the parameters:
+        ``beta_s``, ``beta_g`` and ``beta_sr`` as applied (0 for a term that was off, e.g.
+        ``beta_g`` with fewer than two unlabeled clips, or ``beta_sr`` with no sparse-coding
+        target), ``semi_supervised`` (bool), ``n_components`` (d'), ``rank`` (r), ``n_labeled``,
+        ``n_unlabeled`` (clips the fit saw) and ``fallback``: None, or why a requested term was
+        dropped (the same text as the ``UserWarning``). Plain Python values, JSON-ready.
     term_traces_ : dict of str to float
         Traces of the weighted terms of ``A`` and ``B`` in the reduced space (``"A"``,
         ``"S_sim"``, ``"S_G"``, ``"S_Sr"``, ``"ridge"``).
@@ -709,14 +716,13 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
                 "classes, so there is no same-class pair"
             )
         use_g, use_sr = self.beta_g > 0, self.beta_sr > 0
-        semi = True
+        semi, fallback = True, None
         if (use_g or (use_sr and self.sr_dictionary == "unlabeled")) and n_unlabeled < 2:
-            warnings.warn(
+            fallback = (
                 f"beta_g={self.beta_g} and beta_sr={self.beta_sr} need unlabeled clips, but "
-                f"y has {n_unlabeled}; fitting the supervised-only metric instead",
-                UserWarning,
-                stacklevel=2,
+                f"y has {n_unlabeled}; fitting the supervised-only metric instead"
             )
+            warnings.warn(fallback, UserWarning, stacklevel=2)
             use_g = False
             use_sr = use_sr and self.sr_dictionary == "all"
             semi = False
@@ -866,6 +872,17 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         self.rank_ = r
         self.ridge_mu_ = mu
         self.semi_supervised_ = semi
+        self.fitted_config_ = {
+            "beta_s": float(self.beta_s),
+            "beta_g": float(self.beta_g) if "S_G" in terms else 0.0,
+            "beta_sr": float(self.beta_sr) if "S_Sr" in terms else 0.0,
+            "semi_supervised": bool(semi),
+            "n_components": int(n_components),
+            "rank": int(r),
+            "n_labeled": n_labeled,
+            "n_unlabeled": int(n_unlabeled),
+            "fallback": fallback,
+        }
         self.timings_ = timings
         self.term_traces_ = {"A": float(np.trace(A))}
         self.projected_traces_ = {"A": float(np.sum(W * (A @ W)))}

@@ -257,7 +257,10 @@ class Model(Base):
     ``version`` counts from 1. At most one model is active (a partial unique index on
     ``active``). ``activation_note`` says why the train job did or did not activate it.
     ``descriptor`` is the key of the descriptor it was trained on (``"vgpd@1"``…): search under
-    the model reads only the clips' vectors of that descriptor.
+    the model reads only the clips' vectors of that descriptor. ``report`` is what the train job
+    measured (the configuration fitted, label counts, the paired validation comparison with the
+    active model and Euclidean, the activation verdict; API.md ``ModelReport``), NULL for a model
+    trained before it was recorded.
     """
 
     __tablename__ = "model"
@@ -280,6 +283,7 @@ class Model(Base):
     descriptor: Mapped[str] = mapped_column(String(64))
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     metrics: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    report: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     n_labeled: Mapped[int | None] = mapped_column(Integer)
     n_unlabeled: Mapped[int | None] = mapped_column(Integer)
     n_classes: Mapped[int | None] = mapped_column(Integer)

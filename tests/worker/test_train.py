@@ -10,7 +10,7 @@ import sqlalchemy as sa
 from kinemetric import synth
 from kinemetric.pipeline import extract_features
 from service.db.base import utcnow
-from service.db.models import Job, Model
+from service.db.models import Clip, Job, Model
 from service.db.queue import enqueue_training
 from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.modelstore import ModelStore
@@ -161,22 +161,116 @@ def test_never_keeps_the_previous_model_active(settings, session_factory, ready_
     assert "activate='never'" in model.activation_note
 
 
-def test_auto_does_not_replace_a_better_active_model(settings, session_factory, ready_library):
+def _auto_after_always(settings, session_factory, between=None) -> tuple[int, Model, int]:
+    """Train model 1 (activated), run ``between(session, model_1)``, then an auto retrain.
+
+    Returns the first version, the second model and the catalog version before the retrain.
+    """
     _, first = _retrain(session_factory, activate="always")
     _work(settings, session_factory)
-    with session_factory() as s, s.begin():  # pretend the active model scored higher
-        m = ModelRepository(s).get(first)
-        m.metrics = {**m.metrics, "validation": {**m.metrics["validation"], "r_precision": 1.5}}
+    if between is not None:
+        with session_factory() as s, s.begin():
+            between(s, ModelRepository(s).get(first))
     with session_factory() as s:
         catalog_before = CatalogRepository(s).version()
     _, second = _retrain(session_factory, activate="auto")
     _work(settings, session_factory)
+    return first, _model(session_factory, second), catalog_before
+
+
+def test_auto_does_not_replace_a_better_active_model(settings, session_factory, ready_library):
+    """Without a comparison on the same queries, the recorded figure decides, and says so."""
+
+    def other_descriptor_scoring_higher(s, m):
+        m.metrics = {**m.metrics, "validation": {**m.metrics["validation"], "r_precision": 1.5}}
+        m.descriptor = "motion@1"
+
+    first, model, catalog_before = _auto_after_always(
+        settings, session_factory, other_descriptor_scoring_higher
+    )
     assert _model(session_factory, first).active is True
-    model = _model(session_factory, second)
     assert model.status == "ready" and model.active is False
     assert f"below that of the active model {first}" in model.activation_note
+    assert "recorded on its own validation clips" in model.activation_note
+    assert f"model {first} is on motion@1" in model.activation_note
+    validation = model.report["validation"]
+    assert validation["active_version"] == first and validation["new_minus_active"] is None
     with session_factory() as s:
         assert CatalogRepository(s).version() == catalog_before  # search did not change
+
+
+def test_a_tie_on_the_same_clips_keeps_the_active_model(settings, session_factory, ready_library):
+    """Issue 13 item 3: a retrain within noise of the active model keeps it, and says so."""
+    first, model, catalog_before = _auto_after_always(settings, session_factory)
+    assert _model(session_factory, first).active is True
+    assert (model.status, model.active) == ("ready", False)
+    note = model.activation_note
+    assert note.startswith("tie: ") and note.endswith("so kept the active model"), note
+    validation = model.report["validation"]
+    paired = validation["new_minus_active"]
+    assert validation["active_version"] == first and paired["verdict"] == "tie"
+    assert paired["n_queries"] == validation["n_queries"] > 1
+    assert f"on {paired['n_queries']} queries" in note and "(2 se)" in note
+    assert validation["active"] == validation["new"]  # the same configuration on the same clips
+    assert "refitted on the same clips" in validation["active_basis"]
+    assert model.report["training_set"] == _model(session_factory, first).report["training_set"]
+    with session_factory() as s:
+        assert CatalogRepository(s).version() == catalog_before
+
+
+def test_a_tie_after_new_labels_activates_the_model_fitted_on_them(
+    settings, session_factory, ready_library
+):
+    def label_one_more_clip(s, _):
+        row = s.scalars(sa.select(Clip).where(Clip.label.is_(None)).order_by(Clip.id)).first()
+        ClipRepository(s).update(row, now=utcnow(), label=row.name.split("_")[0])
+
+    first, model, _ = _auto_after_always(settings, session_factory, label_one_more_clip)
+    assert model.active is True and _model(session_factory, first).active is False
+    assert model.activation_note.startswith("tie: "), model.activation_note
+    assert "activated: the clips changed since model" in model.activation_note
+    assert model.report["validation"]["new_minus_active"]["verdict"] == "tie"
+    before = _model(session_factory, first).report["training_set"]
+    assert model.report["training_set"]["n_labeled"] == before["n_labeled"] + 1
+    assert model.report["training_set"]["sha256"] != before["sha256"]
+
+
+def test_the_report_records_what_was_fitted_and_measured(settings, session_factory, ready_library):
+    from service.schemas import ModelOut
+
+    now = utcnow()
+    with session_factory() as s, s.begin():  # a labeled ready clip without the vector trained on
+        clips = ClipRepository(s)
+        lone = clips.add(
+            name="lone", format="bvh", sha256="e" * 64, size_bytes=1, label="cartwheel", now=now
+        )
+        clips.mark_ready(lone, frames=40, fps=30.0, duration_s=1.0, skeleton={}, now=now)
+    _, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    model = _model(session_factory, version)
+    assert model.status == "ready", model.error
+    report = model.report
+    fitted = report["fitted"]
+    assert fitted["params"] == model.params == {"beta_g": 0.3, "beta_sr": 0.03}
+    assert fitted["semi_supervised"] is True and fitted["fallback"] is None
+    assert fitted["applied"]["beta_g"] == 0.3 and fitted["applied"]["rank"] >= 1
+    classes = {c["label"]: c for c in report["classes"]}
+    assert set(classes) == set(KINDS)
+    assert sum(c["n_clips"] for c in classes.values()) == model.n_labeled
+    assert all(c["n_fit"] + c["n_validation"] == c["n_clips"] for c in classes.values())
+    assert [c["label"] for c in report["left_out"]] == ["cartwheel"]
+    assert "no vgpd@1 vector" in report["left_out"][0]["reason"]
+    validation = report["validation"]
+    assert validation["new"] == model.metrics["validation"]["r_precision"]
+    assert validation["euclidean"] == model.metrics["euclidean_baseline"]["r_precision"]
+    assert validation["n_queries"] == sum(c["n_validation"] for c in classes.values())
+    assert validation["new_minus_euclidean"]["mean"] == pytest.approx(
+        validation["new"] - validation["euclidean"]
+    )
+    assert validation["active"] is None and validation["new_minus_active"] is None
+    assert report["training_set"]["n_unlabeled"] == model.n_unlabeled
+    out = ModelOut.model_validate(model)  # the API's typed view reads it
+    assert out.report is not None and out.report.validation.n_queries == validation["n_queries"]
 
 
 def test_too_few_labels_fails_the_model_with_the_reason(settings, session_factory, library):
@@ -252,7 +346,7 @@ def test_a_lost_lease_writes_no_model_row(settings, session_factory, ready_libra
     ("rule", "val", "base", "active_val", "expected"),
     [
         ("auto", 0.6, 0.5, None, True),
-        ("auto", 0.6, 0.5, 0.6, True),  # "not below" the active model: a tie activates
+        ("auto", 0.6, 0.5, 0.6, True),  # no paired comparison, "not below" the recorded figure
         ("auto", 0.6, 0.5, 0.7, False),
         ("auto", 0.49, 0.5, None, False),  # loses to Euclidean: never
         ("always", 0.1, 0.5, 0.9, True),
@@ -269,6 +363,54 @@ def test_activation_rules(rule, val, base, active_val, expected):
     assert note.startswith("activated" if expected else "not activated")
     if rule == "auto" and val < base:
         assert "Euclidean baseline" in note
+
+
+def _paired(mean, se, verdict, n=72):
+    return {"mean": mean, "se": se, "n_queries": n, "tie_se": 2.0, "verdict": verdict}
+
+
+@pytest.mark.parametrize(
+    ("verdict", "same_clips", "expected", "start"),
+    [
+        ("better", True, True, "activated: "),
+        ("worse", False, False, "not activated: "),
+        ("tie", True, False, "tie: "),
+        ("tie", False, True, "tie: "),
+    ],
+)
+def test_auto_decides_on_the_paired_difference_with_the_active_model(
+    verdict, same_clips, expected, start
+):
+    mean = {"better": 0.05, "worse": -0.05, "tie": -0.003}[verdict]
+    metrics = {"validation": {"r_precision": 0.712}, "euclidean_baseline": {"r_precision": 0.6}}
+    report = {
+        "validation": {
+            "active": 0.715,
+            "active_version": 3,
+            "new_minus_active": _paired(mean, 0.0055, verdict),
+            "new_minus_euclidean": _paired(0.112, 0.02, "better"),
+        },
+        "training_set": {"sha256": "a", "n_labeled": 80, "n_unlabeled": 20, "n_classes": 4},
+    }
+    fingerprint = "a" if same_clips else "b"
+    active = Model(
+        version=3,
+        metrics={"validation": {"r_precision": 0.1}},  # the recorded figure no longer decides
+        report={"training_set": {"sha256": fingerprint}},
+        n_labeled=80,
+        n_unlabeled=20,
+        n_classes=4,
+    )
+    activate, note = decide_activation("auto", metrics, active, report)
+    assert activate is expected and note.startswith(start), note
+    assert "new 0.712 vs 0.715" in note and "on 72 queries" in note
+    band = f"{mean:+.3f} ± 0.011 (2 se)"
+    assert band in note, note
+    if verdict == "tie":
+        assert note.endswith("kept the active model") if same_clips else "clips changed" in note
+    other = Model(version=4, metrics={"validation": {"r_precision": 0.9}})  # not the one compared
+    activate, note = decide_activation("auto", metrics, other, report)
+    assert activate is False and "recorded on its own validation clips" in note
 
 
 @pytest.mark.slow

@@ -8,11 +8,15 @@ the ``training`` model row of that version exists already (see
    (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
    job's message, and so are (named) those whose features are not finite or beyond float32;
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
-   the job (which also stops the work when the worker is stopping or lost its lease);
+   the job (which also stops the work when the worker is stopping or lost its lease), with the
+   active model's configuration (same descriptor) as the one to compare with on the same
+   held-back queries;
 3. writes ``models/<version>.npz`` (components, feature scale, descriptor, params) atomically;
 4. returns the write that the worker runs with the job's completion: the model row ``ready``
-   with params, metrics and counts, then the activation decision (:func:`decide_activation`),
-   recorded in ``activation_note``, and a catalog version bump when the active model changed.
+   with params, metrics, counts and ``report`` (:func:`build_report`: what was fitted, label
+   counts, the paired validation comparison), then the activation decision
+   (:func:`decide_activation`), recorded in ``activation_note``, and a catalog version bump
+   when the active model changed.
 
 The previously active model keeps serving until that transaction commits. When the job fails,
 the model row ends ``failed`` with the error and never becomes active.
@@ -20,6 +24,7 @@ the model row ends ``failed`` with the error and never becomes active.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from collections.abc import Mapping, Sequence
 from datetime import datetime
@@ -45,7 +50,7 @@ from service.db.repositories import (
 from service.index import finite_rows
 from worker.jobs import FatalJobError, JobContext
 
-__all__ = ["HANDLER", "TrainHandler", "decide_activation"]
+__all__ = ["HANDLER", "TrainHandler", "build_report", "decide_activation"]
 
 log = logging.getLogger(__name__)
 
@@ -55,21 +60,34 @@ _SNAPSHOT, _FIT_END = 0.05, 0.9
 
 
 def decide_activation(
-    rule: str, metrics: Mapping[str, Any], active: Model | None
+    rule: str,
+    metrics: Mapping[str, Any],
+    active: Model | None,
+    report: Mapping[str, Any] | None = None,
 ) -> tuple[bool, str]:
     """Decide whether a freshly trained model becomes active, and say why.
 
     Parameters
     ----------
     rule : {"auto", "always", "never"}
-        The retrain request's ``activate``. ``"auto"`` activates when the validation
-        R-precision is not below the active model's and, per METHOD.md sec. 5.4, not below the
-        Euclidean baseline measured on the same validation clips.
+        The retrain request's ``activate``. ``"auto"`` (METHOD.md sec 5.4): never when the
+        validation R-precision is below the Euclidean baseline on the same clips; otherwise, with
+        an active model, by the paired comparison with the active model's configuration on the
+        same held-back queries (``report["validation"]["new_minus_active"]``): activated when
+        better by more than ``TIE_SE`` standard errors, not when worse by as much; a difference
+        within that band is a tie, which keeps the active model when it was fitted on the same
+        clips (nothing was learned that it lacks) and activates the new one when the library
+        changed since (the same-scoring configuration, fitted on the current clips). Without a
+        paired comparison (another descriptor, a configuration that no longer fits), the recorded
+        validation R-precision of the active model decides, and the note says it was measured on
+        other clips.
     metrics : mapping
         The new model's metrics (``validation`` and ``euclidean_baseline`` with
         ``r_precision``).
     active : Model or None
         The model active now.
+    report : mapping, optional
+        The new model's report (:func:`build_report`).
 
     Returns
     -------
@@ -86,24 +104,156 @@ def decide_activation(
         raise ValueError(f"activate={rule!r}: use one of {', '.join(ACTIVATE_RULES)}")
     val = float(metrics["validation"]["r_precision"])
     base = float(metrics["euclidean_baseline"]["r_precision"])
+    validation = dict((report or {}).get("validation") or {})
     if val < base:
+        paired = validation.get("new_minus_euclidean")
         return False, (
             f"not activated: validation R-precision {val:.4f} is below the Euclidean baseline "
-            f"{base:.4f} on the same clips, so the learned metric would make search worse"
+            f"{base:.4f} on the same clips{_pm(paired)}, so the learned metric would make "
+            "search worse"
         )
-    if active is not None:
-        current = ((active.metrics or {}).get("validation") or {}).get("r_precision")
-        if current is not None and val < float(current):
+    if active is None:
+        return True, f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f})"
+    paired = validation.get("new_minus_active")
+    if paired is not None and validation.get("active_version") == active.version:
+        other = float(validation["active"])
+        text = (
+            f"new {val:.3f} vs {other:.3f} for the configuration of active model "
+            f"{active.version} refitted on the same clips{_pm(paired)}"
+        )
+        if paired["verdict"] == "better":
+            return True, f"activated: {text}"
+        if paired["verdict"] == "worse":
             return False, (
-                f"not activated: validation R-precision {val:.4f} is below that of the active "
-                f"model {active.version} ({float(current):.4f})"
+                f"not activated: {text}; retrain with model {active.version}'s params to refit "
+                "it on the current clips"
+            )
+        if _same_training_set(report, active):
+            return False, (
+                f"tie: {text}; model {active.version} was fitted on the same clips, so kept "
+                "the active model"
             )
         return True, (
-            f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f}; "
-            f"model {active.version} had "
-            f"{'none' if current is None else format(float(current), '.4f')})"
+            f"tie: {text}; activated: the clips changed since model {active.version} was fitted "
+            f"({_counts(active)} then), and on a tie the model fitted on the current clips is "
+            "the better bet"
         )
-    return True, f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f})"
+    current = ((active.metrics or {}).get("validation") or {}).get("r_precision")
+    why = validation.get("active_basis") or "no comparison on the same queries"
+    if current is not None and val < float(current):
+        return False, (
+            f"not activated: validation R-precision {val:.4f} is below that of the active "
+            f"model {active.version} ({float(current):.4f}, recorded on its own validation "
+            f"clips: {why})"
+        )
+    return True, (
+        f"activated: validation R-precision {val:.4f} (Euclidean {base:.4f}; "
+        f"model {active.version} had "
+        f"{'none' if current is None else format(float(current), '.4f')}, recorded on its own "
+        f"validation clips: {why})"
+    )
+
+
+def _pm(paired: Mapping[str, Any] | None) -> str:
+    """``", difference -0.003 ± 0.011 (2 se) on 72 queries"``, or nothing without a comparison."""
+    if not paired:
+        return ""
+    se = paired.get("se")
+    band = "" if se is None else f" ± {paired['tie_se'] * se:.3f} ({paired['tie_se']:g} se)"
+    return f", difference {paired['mean']:+.3f}{band} on {paired['n_queries']} queries"
+
+
+def _counts(model: Model) -> str:
+    return (
+        f"{model.n_labeled} labeled clips in {model.n_classes} classes, "
+        f"{model.n_unlabeled} unlabeled"
+    )
+
+
+def _same_training_set(report: Mapping[str, Any] | None, active: Model) -> bool:
+    """Whether ``active`` was fitted on the clips (and labels) the new model was fitted on.
+
+    By the fingerprint of both reports; for an active model trained before reports, by its
+    counts (equal counts of labeled, unlabeled clips and classes are taken as the same clips).
+    """
+    new = (report or {}).get("training_set") or {}
+    old = (active.report or {}).get("training_set") or {}
+    if old.get("sha256") and new.get("sha256"):
+        return bool(old["sha256"] == new["sha256"])
+    if active.n_labeled is None or not new:
+        return False
+    return (active.n_labeled, active.n_unlabeled, active.n_classes) == (
+        new.get("n_labeled"),
+        new.get("n_unlabeled"),
+        new.get("n_classes"),
+    )
+
+
+def training_fingerprint(clips: Sequence[ReadyClip]) -> str:
+    """SHA-256 of the sorted ``(clip id, label)`` pairs of a training snapshot (hex)."""
+    pairs = sorted((c.id, c.label or "") for c in clips)
+    return hashlib.sha256(repr(pairs).encode()).hexdigest()
+
+
+def build_report(
+    result: SelectionResult,
+    *,
+    training_set: Mapping[str, Any],
+    left_out: Sequence[Mapping[str, Any]] = (),
+    active: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Build the model's ``report`` (API.md ``ModelReport``), JSON-ready.
+
+    Parameters
+    ----------
+    result : SelectionResult
+        The model selection, run with ``compare`` set to the active model's params when there
+        was an active model on the same descriptor.
+    training_set : mapping
+        ``sha256`` (:func:`training_fingerprint`), ``n_labeled``, ``n_unlabeled``, ``n_classes``.
+    left_out : sequence of mappings
+        Classes the snapshot left out before the selection (``label``, ``n_clips``, ``reason``).
+    active : mapping, optional
+        ``version`` and ``basis`` (how it was compared, or why not) of the model active at the
+        snapshot; None when there was none.
+    """
+    metrics = result.metrics
+    fitted = dict(metrics.get("fitted") or {})
+    classes = [{"label": k, **v} for k, v in sorted((metrics.get("classes") or {}).items())]
+    paired = metrics.get("paired") or {}
+    compared = paired.get("compare")
+    validation: dict[str, Any] = {
+        "n_queries": int(metrics["validation"]["n_queries"]),
+        "new": float(metrics["validation"]["r_precision"]),
+        "euclidean": float(metrics["euclidean_baseline"]["r_precision"]),
+        "new_minus_euclidean": paired.get("euclidean"),
+        "active": None,
+        "active_version": None if active is None else int(active["version"]),
+        "active_basis": None if active is None else str(active["basis"]),
+        "new_minus_active": None,
+    }
+    if compared is not None and "verdict" in compared:
+        validation["active"] = float(compared["r_precision"])
+        validation["new_minus_active"] = {
+            k: compared[k] for k in ("mean", "se", "n_queries", "tie_se", "verdict")
+        }
+    elif compared is not None and active is not None:
+        validation["active_basis"] = (
+            f"not compared: model {active['version']}'s configuration cannot be fitted now "
+            f"({compared.get('error')})"
+        )
+    return {
+        "fitted": {
+            "params": dict(result.params),
+            "applied": fitted,
+            "semi_supervised": fitted.get("semi_supervised"),
+            "fallback": fitted.get("fallback"),
+        },
+        "classes": classes,
+        "left_out": [*left_out, *(metrics.get("left_out") or [])],
+        "validation": validation,
+        "training_set": dict(training_set),
+    }
 
 
 class TrainHandler:
@@ -153,7 +303,11 @@ class TrainHandler:
             repo = ClipRepository(session)
             clips = repo.ready_clips(descriptor=descriptor)
             n_without = repo.count_ready_without(descriptor)
+            all_labels = repo.label_counts()
+            compare, active = _active_to_compare(ModelRepository(session).active(), descriptor)
+        with_vector = _label_counts(clips)
         clips, dropped = _trainable(clips)
+        left_out = _left_out_classes(all_labels, with_vector, _label_counts(clips), descriptor)
         if not clips:
             raise FatalJobError(
                 f"no ready clips with a {descriptor} vector to train on ({n_without} ready clips "
@@ -204,6 +358,7 @@ class TrainHandler:
                 validation_fraction=self.validation_fraction,
                 random_state=self.random_state,
                 progress=report,
+                compare=compare,
             )
         except InsufficientLabelsError as exc:
             raise FatalJobError(str(exc)) from exc
@@ -233,10 +388,16 @@ class TrainHandler:
             "n_unlabeled": n_unlabeled,
             "n_classes": n_classes,
         }
+        model_report = build_report(
+            result,
+            training_set={"sha256": training_fingerprint(clips), **counts_by_kind},
+            left_out=left_out,
+            active=active,
+        )
         # Recorded relative to the data folder (as the API and restore read it), so a relative
         # KINEMETRIC_DATA_DIR (the default ./var) is not applied twice.
         recorded = path.relative_to(ctx.settings.data_dir).as_posix()
-        return _writer(version, rule, result, recorded, counts_by_kind)
+        return _writer(version, rule, result, recorded, counts_by_kind, model_report)
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the model ``failed`` with the error (it never becomes active)."""
@@ -271,8 +432,67 @@ def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
     return kept, dropped
 
 
+def _active_to_compare(
+    active: Model | None, descriptor: str
+) -> tuple[dict[str, Any] | None, dict[str, Any] | None]:
+    """Return the params to compare with (the active model's, same descriptor) and its record.
+
+    The stored active model is not scored itself: it was refitted on every clip, the new
+    validation queries included, so its scores on them would be training-set figures. Its
+    configuration refitted on the same clips as the new candidates is scored instead.
+    """
+    if active is None:
+        return None, None
+    if active.descriptor != descriptor:
+        basis = f"not compared: model {active.version} is on {active.descriptor}, not {descriptor}"
+        return None, {"version": active.version, "basis": basis}
+    basis = (
+        f"the configuration of model {active.version} refitted on the same clips and scored on "
+        "the same queries (the stored model was fitted on every clip, these queries included, "
+        "so its own scores on them would be training-set figures)"
+    )
+    return dict(active.params or {}), {"version": active.version, "basis": basis}
+
+
+def _label_counts(clips: Sequence[ReadyClip]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for c in clips:
+        if c.label is not None:
+            counts[c.label] = counts.get(c.label, 0) + 1
+    return counts
+
+
+def _left_out_classes(
+    ready: Mapping[str, int],
+    with_vector: Mapping[str, int],
+    kept: Mapping[str, int],
+    descriptor: str,
+) -> list[dict[str, Any]]:
+    """Labeled classes of the library with no clip in the training snapshot, and why."""
+    out = []
+    for label in sorted(set(ready) - set(kept)):
+        n = int(ready[label])
+        if with_vector.get(label):
+            reason = (
+                f"its {n} labeled clip(s) have stored features that are not finite or beyond "
+                "float32: ingest them again"
+            )
+        else:
+            reason = (
+                f"its {n} labeled clip(s) have no {descriptor} vector yet: run POST "
+                "/v1/admin/reindex"
+            )
+        out.append({"label": label, "n_clips": n, "reason": reason})
+    return out
+
+
 def _writer(
-    version: int, rule: str, result: SelectionResult, path: str, counts: Mapping[str, int]
+    version: int,
+    rule: str,
+    result: SelectionResult,
+    path: str,
+    counts: Mapping[str, int],
+    report: Mapping[str, Any],
 ) -> Apply:
     def apply(session: Session, now: datetime) -> None:
         models = ModelRepository(session)
@@ -288,7 +508,8 @@ def _writer(
             now=now,
             **counts,
         )
-        activate, note = decide_activation(rule, result.metrics, models.active())
+        model.report = dict(report)
+        activate, note = decide_activation(rule, result.metrics, models.active(), report)
         model.activation_note = note
         log.info("model %d: %s", version, note)
         if activate and models.activate(model, now=now):

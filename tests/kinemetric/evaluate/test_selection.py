@@ -181,6 +181,7 @@ def test_selection_with_shared_terms_scores_every_configuration_as_independent_f
         "n_components": result.estimator.n_components_,
         "max_rank": 512,
         "max_unlabeled": 2000,
+        **result.estimator.fitted_config_,
     }
     chosen = {k: result.params[k] for k in ("beta_g", "beta_sr")}
     alone = make_learner("semi_supervised", **chosen).fit(X, y)
@@ -196,3 +197,72 @@ def test_selection_progress_names_the_step():
         assert any(m.startswith(f"configuration {i} of {n}: ") for m in messages), i
     assert any(m.startswith("refit: ") for m in messages)
     assert any(m.startswith("euclidean baseline") for m in messages)
+
+
+def test_paired_difference_calls_a_difference_within_two_standard_errors_a_tie():
+    from kinemetric.evaluate.selection import TIE_SE, paired_difference
+
+    rng = np.random.default_rng(0)
+    a = rng.random(72)
+    noise = a + rng.normal(scale=0.05, size=72)
+    out = paired_difference(a - 0.003, a)  # a constant shift: se 0, clearly worse
+    assert out["verdict"] == "worse" and out["se"] == pytest.approx(0.0, abs=1e-12)
+    out = paired_difference(noise, a)
+    d = noise - a
+    assert out["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(72))
+    assert out["n_queries"] == 72 and out["tie_se"] == TIE_SE
+    assert (abs(out["mean"]) <= TIE_SE * out["se"]) == (out["verdict"] == "tie")
+    assert paired_difference(a + 0.2 + rng.normal(scale=0.05, size=72), a)["verdict"] == "better"
+    nan = np.array([np.nan, 0.5, 0.7])
+    assert paired_difference(nan, [0.1, 0.5, 0.5])["n_queries"] == 2  # unscored queries drop
+    single = paired_difference([0.9], [0.1])
+    assert (single["verdict"], single["se"]) == ("tie", None)  # one query measures no noise
+
+
+def test_selection_compares_with_another_configuration_on_the_same_queries():
+    X, y, _ = _noisy_problem(seed=2)
+    grid = [{"beta_g": 0.0, "beta_sr": 0.0}, {"beta_g": 0.03, "beta_sr": 0.1}]
+    in_grid = fit_with_validation(X, y, grid=grid, compare=grid[1], rule="best")
+    cmp = in_grid.metrics["paired"]["compare"]
+    assert cmp["grid_index"] == 1 and "fit_seconds" not in cmp  # reused, not fitted again
+    assert cmp["r_precision"] == in_grid.metrics["grid"][1]["r_precision"]
+    assert cmp["n_queries"] == in_grid.metrics["n_validation"]
+    if in_grid.metrics["chosen_index"] == 1:
+        assert (cmp["mean"], cmp["se"], cmp["verdict"]) == (0.0, 0.0, "tie")
+    messages = []
+    other = fit_with_validation(
+        X,
+        y,
+        grid=grid[:1],
+        compare={"beta_g": 0.3, "beta_sr": 0.3},
+        progress=lambda f, m: messages.append(m),
+    )
+    cmp = other.metrics["paired"]["compare"]
+    assert cmp["grid_index"] is None and cmp["fit_seconds"] > 0
+    assert cmp["verdict"] in ("better", "worse", "tie") and cmp["n_queries"] > 1
+    assert any(m.startswith("active model's configuration") for m in messages)
+    euclid = other.metrics["paired"]["euclidean"]
+    assert euclid["mean"] == pytest.approx(
+        other.metrics["validation"]["r_precision"]
+        - other.metrics["euclidean_baseline"]["r_precision"]
+    )
+    bad = fit_with_validation(X, y, grid=grid[:1], compare={"no_such_param": 1})
+    assert "no_such_param" in bad.metrics["paired"]["compare"]["error"]
+
+
+def test_selection_records_the_fallback_to_supervised_only_and_the_classes_left_out():
+    X, y, labels = _noisy_problem(seed=1, label_share=1.1)  # every clip labeled
+    y = labels.copy()
+    y[-1] = 7  # a class of one clip
+    with pytest.warns(UserWarning, match="supervised-only"):
+        result = fit_with_validation(X, y, grid=[{"beta_g": 0.03, "beta_sr": 0.1}])
+    fitted = result.metrics["fitted"]
+    assert fitted["semi_supervised"] is False and "supervised-only" in fitted["fallback"]
+    assert (fitted["beta_g"], fitted["beta_sr"]) == (0.0, 0.0)
+    assert result.metrics["grid"][0]["fitted"]["semi_supervised"] is False
+    assert result.params["beta_g"] == 0.03  # what was asked stays recorded beside it
+    classes = result.metrics["classes"]
+    assert classes["7"] == {"n_clips": 1, "n_fit": 1, "n_validation": 0}
+    assert sum(c["n_validation"] for c in classes.values()) == result.metrics["n_validation"]
+    assert [c["label"] for c in result.metrics["left_out"]] == ["7"]
+    assert "1 labeled clip" in result.metrics["left_out"][0]["reason"]
