@@ -408,8 +408,10 @@ class RetrainIn(BaseModel):
     )
     activate: ActivateMode = Field(
         default="auto",
-        description="`auto`: activate when training succeeds and validation R-precision is not "
-        "below the active model's; `always`; `never`.",
+        description="`auto`: activate when training succeeds, validation R-precision is not "
+        "below Euclidean's, and it beats the active model's configuration on the same held-back "
+        "queries by more than 2 standard errors (a tie keeps the active model unless the clips "
+        "changed since it was fitted; see `activation_note`); `always`; `never`.",
     )
     descriptor: str | None = Field(
         default=None,

@@ -41,6 +41,60 @@ def test_models_list_and_active(client, app):
     )
 
 
+REPORT = {
+    "fitted": {
+        "params": {"beta_g": 0.03, "beta_sr": 0.1},
+        "applied": {"beta_g": 0.0, "beta_sr": 0.0, "semi_supervised": False, "rank": 3},
+        "semi_supervised": False,
+        "fallback": "beta_g=0.03 and beta_sr=0.1 need unlabeled clips, but y has 0; ...",
+    },
+    "classes": [
+        {"label": "run", "n_clips": 2, "n_fit": 1, "n_validation": 1},
+        {"label": "walk", "n_clips": 2, "n_fit": 2, "n_validation": 0},
+    ],
+    "left_out": [{"label": "walk", "n_clips": 2, "reason": "all kept for fitting"}],
+    "validation": {
+        "n_queries": 72,
+        "new": 0.712,
+        "euclidean": 0.6,
+        "active": 0.715,
+        "active_version": 1,
+        "active_basis": "the configuration of model 1 refitted on the same clips",
+        "new_minus_euclidean": {
+            "mean": 0.112,
+            "se": 0.02,
+            "n_queries": 72,
+            "tie_se": 2.0,
+            "verdict": "better",
+        },
+        "new_minus_active": {
+            "mean": -0.003,
+            "se": 0.0055,
+            "n_queries": 72,
+            "tie_se": 2.0,
+            "verdict": "tie",
+        },
+    },
+    "training_set": {"sha256": "ab" * 32, "n_labeled": 4, "n_unlabeled": 0, "n_classes": 2},
+}
+
+
+def test_models_carry_the_training_report(client, app):
+    """Issue 13 item 3: the report is typed in the API; a model without one says null."""
+    legacy = install_model(app, np.ones((2, 1683)), np.ones(1683))
+    version = install_model(app, np.ones((2, 1683)), np.ones(1683), activate=False)
+    with app.state.session_factory() as s, s.begin():
+        ModelRepository(s).get(version).report = REPORT
+    by_version = {m["version"]: m for m in client.get("/v1/models").json()["items"]}
+    assert by_version[legacy]["report"] is None
+    report = by_version[version]["report"]
+    assert report == REPORT
+    schema = client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"ModelReport", "PairedDifference", "ValidationReport"} <= set(schema)
+    verdict = schema["PairedDifference"]["properties"]["verdict"]
+    assert verdict["enum"] == ["better", "worse", "tie"]
+
+
 @pytest.mark.parametrize(
     "headers",
     [{}, {"Authorization": "Bearer wrong-token"}, {"Authorization": "Basic abc"}],

@@ -389,6 +389,10 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     row.wait_for()
     assert row.locator(".badge", has_text="active").count() == 1
     assert row.locator('.score[data-score="r_precision"] strong').inner_text() != "—"
+    # issue 13: the held-back comparison, the activation reason and the last step are shown
+    assert "queries" in row.locator('.paired[data-paired="euclidean"]').inner_text()
+    assert "activate='always'" in row.locator(".activation-note").inner_text()
+    assert page.locator("#job-step").inner_text().startswith("model 1 written")
     page.locator("#model-status", has_text="model v1").wait_for()
     shots(page, "models")
 
@@ -400,6 +404,8 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     )  # the page follows the training job by itself
     second = page.locator('#models-table tr[data-version="2"]')
     assert second.locator(".badge", has_text="active").count() == 0
+    versus = second.locator('.paired[data-paired="active"]')  # v1's configuration, same queries
+    assert versus.get_attribute("data-verdict") == "tie" and "vs v1" in versus.inner_text()
     second.locator("button.activate").click()
     page.locator('#models-table tr[data-version="2"] .badge', has_text="active").wait_for()
     page.locator("#model-status", has_text="model v2").wait_for()
@@ -412,7 +418,8 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
     used = page.locator("#metric-used")
     assert used.get_attribute("data-metric") == "learned"
     assert "model v2" in used.inner_text()
-    assert "learned" in page.locator("#label-score").inner_text()
+    score = page.locator("#label-score").inner_text()
+    assert "learned" in score and score.startswith("Training fit")  # not presented as quality
     page.click("#metric-switch [data-metric=euclidean]")
     assert used.get_attribute("data-metric") == "euclidean"
     page.click("#metric-switch [data-metric=learned]")
@@ -423,6 +430,23 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
 
 
 # ----- the page's own logic, run in the browser -----
+
+
+def test_a_training_jobs_step_is_read_from_its_message(page, ui_server: Server):
+    _open(page, ui_server, "#/models")
+    steps = page.evaluate(
+        """async () => {
+            const { stepOf } = await import('/ui/views/models.js');
+            return [
+                'snapshot: 40 labeled clips in 22 classes',
+                'configuration 3 of 12: sparse coding: 400/2000',
+                'refit: solving the trace ratio',
+                'writing model 4',
+                null,
+            ].map(stepOf);
+        }"""
+    )
+    assert steps == ["snapshot", "configuration 3 of 12", "refit", "writing model 4", ""]
 
 
 def test_amc_files_find_their_asf_by_folder_then_name(page, ui_server: Server):

@@ -1,5 +1,7 @@
 // Models: every trained metric with its validation scores beside the Euclidean baseline, which
 // one is active, and (with the admin token) retraining, with the job's progress, and activation.
+// Every score shown is measured on labeled clips held back from the fits (the model's `report`,
+// API.md ModelReport); nothing measured on training clips is shown as quality.
 
 import { api, credentials } from "../api.js";
 import { badge, fmtNumber, fmtTime, h, notice, replace, sleep } from "../dom.js";
@@ -11,6 +13,13 @@ const SCORES = [
   ["map", "mAP"],
   ["nn1", "1-NN"],
 ];
+
+/** The step a training job's message names: the text before its first ": ", or all of it. */
+export function stepOf(message) {
+  const text = String(message ?? "");
+  const cut = text.indexOf(": ");
+  return cut > 0 ? text.slice(0, cut) : text;
+}
 
 /** Mount the models view; returns its cleanup function. */
 export function mount(container) {
@@ -106,7 +115,7 @@ export function mount(container) {
             h("th", { scope: "col", text: "Version" }),
             h("th", { scope: "col", text: "Status" }),
             h("th", { scope: "col", text: "Clips" }),
-            h("th", { scope: "col", text: "Validation (learned vs Euclidean)" }),
+            h("th", { scope: "col", text: "Validation on held-back clips (learned vs Euclidean)" }),
             h("th", { scope: "col", text: "Parameters" }),
             h("th", { scope: "col", text: "Trained" }),
             h("th", { scope: "col", text: "" }),
@@ -118,7 +127,10 @@ export function mount(container) {
         "p.muted.footnote",
         null,
         "Scores are measured on labeled clips held back from training, each a query against the " +
-          "others; the Euclidean baseline ranks the same clips by the normalised features alone.",
+          "others; the Euclidean baseline ranks the same clips by the normalised features alone. " +
+          "Differences are paired over the same held-back queries, ± two standard errors; a " +
+          "difference within that band is a tie. The active model is compared through its " +
+          "configuration refitted on the same clips, since the stored model was trained on them.",
       ),
     ),
   );
@@ -165,6 +177,88 @@ export function mount(container) {
     return rows.length ? h("div.scores", null, rows) : h("span.muted", { text: "—" });
   }
 
+  function signed(value) {
+    return `${value >= 0 ? "+" : "−"}${fmtNumber(Math.abs(value), 3)}`;
+  }
+
+  // One paired comparison: "vs Euclidean: +0.112 ± 0.040 on 72 queries · better".
+  function pairedLine(name, paired, key) {
+    if (!paired) return null;
+    const band = paired.se == null ? "" : ` ± ${fmtNumber(paired.tie_se * paired.se, 3)}`;
+    return h(
+      "div.paired",
+      { dataset: { paired: key, verdict: paired.verdict } },
+      h("span.score-name", { text: `vs ${name}` }),
+      ` ${signed(paired.mean)}${band} on ${paired.n_queries} queries · `,
+      h(`span.verdict.verdict-${paired.verdict}`, { text: paired.verdict }),
+    );
+  }
+
+  function comparison(report) {
+    const validation = report?.validation;
+    if (!validation) return null;
+    const lines = [pairedLine("Euclidean", validation.new_minus_euclidean, "euclidean")];
+    if (validation.new_minus_active) {
+      lines.push(
+        pairedLine(
+          `v${validation.active_version} (${fmtNumber(validation.active, 3)})`,
+          validation.new_minus_active,
+          "active",
+        ),
+      );
+    } else if (validation.active_version != null) {
+      lines.push(h("div.paired.muted", { dataset: { paired: "active" }, text: validation.active_basis }));
+    }
+    return h("div.comparison", null, lines);
+  }
+
+  function fittedSummary(report) {
+    const fitted = report?.fitted;
+    if (!fitted) return null;
+    const applied = fitted.applied ?? {};
+    const terms = ["beta_s", "beta_g", "beta_sr"]
+      .filter((k) => k in applied)
+      .map((k) => `${k}=${fmtNumber(applied[k], 4)}`);
+    return h(
+      "div.fitted",
+      null,
+      terms.length ? h("div.muted", { text: `applied: ${terms.join(" ")}` }) : null,
+      fitted.fallback ? h("div.notice.notice-info.fallback", { text: fitted.fallback }) : null,
+    );
+  }
+
+  function classesDetail(report) {
+    if (!report?.classes?.length && !report?.left_out?.length) return null;
+    return h(
+      "details.classes",
+      null,
+      h("summary", { text: "per class" }),
+      h(
+        "table.class-counts",
+        null,
+        h(
+          "tr",
+          null,
+          h("th", { text: "label" }),
+          h("th", { text: "clips" }),
+          h("th", { text: "held back" }),
+        ),
+        (report.classes ?? []).map((c) =>
+          h(
+            "tr",
+            { dataset: { label: c.label } },
+            h("td", { text: c.label }),
+            h("td", { text: fmtNumber(c.n_clips, 0) }),
+            h("td", { text: fmtNumber(c.n_validation, 0) }),
+          ),
+        ),
+      ),
+      (report.left_out ?? []).map((c) =>
+        h("div.left-out", { dataset: { label: c.label } }, h("strong", { text: c.label }), `: ${c.reason}`),
+      ),
+    );
+  }
+
   function bar(kind, value) {
     const el = h(`span.bar.bar-${kind}`, { title: `${kind}: ${fmtNumber(value, 3)}` });
     el.style.width = `${Math.max(0, Math.min(1, Number(value) || 0)) * 100}%`;
@@ -200,7 +294,15 @@ export function mount(container) {
           `tr${model.active ? ".active" : ""}`,
           { dataset: { version: model.version } },
           h("td", null, h("strong", { text: `v${model.version}` }), model.active ? [" ", badge("active")] : null),
-          h("td", null, badge(model.status), model.error ? h("div.clip-error", { text: model.error }) : null),
+          h(
+            "td",
+            null,
+            badge(model.status),
+            model.error ? h("div.clip-error", { text: model.error }) : null,
+            model.activation_note
+              ? h("div.activation-note.muted", { text: model.activation_note })
+              : null,
+          ),
           h(
             "td.clips-count",
             null,
@@ -209,9 +311,10 @@ export function mount(container) {
             `${fmtNumber(model.n_unlabeled, 0)} unlabeled`,
             h("br"),
             `${fmtNumber(model.n_classes, 0)} classes`,
+            classesDetail(model.report),
           ),
-          h("td", null, scoreBars(model.metrics)),
-          h("td", null, paramsSummary(model.params)),
+          h("td", null, scoreBars(model.metrics), comparison(model.report)),
+          h("td", null, paramsSummary(model.params), fittedSummary(model.report)),
           h("td.muted", { text: fmtTime(model.finished_at ?? model.created_at) }),
           h(
             "td.actions",
@@ -289,11 +392,13 @@ export function mount(container) {
   async function followJob({ job_id: jobId, model_version: version }) {
     retrainButton.disabled = true;
     const progress = h("progress", { max: 1, value: 0, id: "job-progress" });
+    const step = h("span.job-step", { id: "job-step" });
     const status = h("span.job-status", { id: "job-status" });
     replace(
       jobBox,
       h("div.job-title", null, `Training model v${version} `, h("code.muted", { text: jobId })),
       progress,
+      step,
       status,
     );
     while (!stop.signal.aborted) {
@@ -311,7 +416,11 @@ export function mount(container) {
         continue;
       }
       progress.value = job.progress ?? 0;
-      const note = job.progress_message ? ` · ${job.progress_message}` : "";
+      // The job's message starts with its step: "snapshot: …", "configuration 3 of 12: …",
+      // "refit: …", "writing model 4" (API.md, GET /v1/jobs/{id}).
+      const message = job.message ?? "";
+      replace(step, stepOf(message));
+      const note = message ? ` · ${message}` : "";
       replace(status, badge(job.status), ` ${Math.round((job.progress ?? 0) * 100)} %${note}`);
       jobBox.dataset.status = job.status;
       if (job.status === "done" || job.status === "failed") {

@@ -365,13 +365,26 @@ export function mount(container, params, { navigate }) {
     if (queryLabel && !fellBack) {
       const l = labelScore(state.answers.learned.results, queryLabel);
       const e = labelScore(state.answers.euclidean.results, queryLabel);
+      // A training fit, not a quality figure: a library clip's label, and its neighbours', were
+      // used to train the model. Held-back scores are on the Models page.
       summary.push(
-        h("span.label-score", { id: "label-score" }, [
-          "Same label as the query (",
-          h("span.chip", { text: queryLabel }),
-          `): learned ${l}/${state.answers.learned.results.length}, `,
-          `Euclidean ${e}/${state.answers.euclidean.results.length}`,
-        ]),
+        h(
+          "span.label-score",
+          {
+            id: "label-score",
+            title:
+              "Training fit, not quality: the labels of library clips were used to train the " +
+              "model, so agreement among them is expected. The Models page shows scores on " +
+              "labeled clips held back from training.",
+          },
+          [
+            "Training fit, same label as the query (",
+            h("span.chip", { text: queryLabel }),
+            `): learned ${l}/${state.answers.learned.results.length}, `,
+            `Euclidean ${e}/${state.answers.euclidean.results.length} · `,
+            h("a", { href: "#/models", text: "held-back scores" }),
+          ],
+        ),
       );
     }
     replace(
