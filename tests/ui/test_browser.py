@@ -383,6 +383,9 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     page.select_option("#retrain-activate", "always")
     page.click("#retrain")
     page.wait_for_selector("#job-progress")
+    steps = ("snapshot", "model selection", "euclidean baseline", "configuration ", "refit")
+    running = ", ".join(f'#job[data-step^="{step}"]' for step in steps)
+    page.locator(running).wait_for(timeout=TRAIN_TIMEOUT_MS)  # a step, not only a percentage
     shots(page, "models-training")
     page.wait_for_selector("#job[data-status=done]", timeout=TRAIN_TIMEOUT_MS)
     row = page.locator('#models-table tr[data-version="1"]')
@@ -392,7 +395,7 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     # issue 13: the held-back comparison, the activation reason and the last step are shown
     assert "queries" in row.locator('.paired[data-paired="euclidean"]').inner_text()
     assert "activate='always'" in row.locator(".activation-note").inner_text()
-    assert page.locator("#job-step").inner_text().startswith("model 1 written")
+    assert page.locator("#job").get_attribute("data-step").startswith("model 1 written")
     page.locator("#model-status", has_text="model v1").wait_for()
     shots(page, "models")
 

@@ -332,3 +332,24 @@ def test_registry_builds_every_learner():
     assert isinstance(clone(make_learner("nca")), LabeledNCA)
     with pytest.raises(ValueError, match="name='lmnn' is not a learner"):
         make_learner("lmnn")
+
+
+def test_fitted_config_records_the_fallback_to_supervised_only():
+    """Issue 13: the configuration actually fitted is an attribute, not only a warning."""
+    from kinemetric.learn import SemiSupervisedTraceRatio
+
+    rng = np.random.default_rng(0)
+    X = np.abs(rng.normal(size=(60, 8))) + np.repeat(np.eye(3, 8) * 3, 20, axis=0)
+    labels = np.repeat([0, 1, 2], 20)
+    semi = labels.copy()
+    semi[::2] = -1
+    est = SemiSupervisedTraceRatio(n_components=2, norm="none", beta_g=0.03, beta_sr=0.1)
+    cfg = est.fit(X, semi).fitted_config_
+    assert (cfg["beta_g"], cfg["beta_sr"], cfg["fallback"]) == (0.03, 0.1, None)
+    assert cfg["semi_supervised"] is True and (cfg["n_labeled"], cfg["n_unlabeled"]) == (30, 30)
+    assert cfg["n_components"] == est.n_components_ and cfg["rank"] == est.rank_
+    with pytest.warns(UserWarning, match="supervised-only") as record:
+        cfg = est.fit(X, labels).fitted_config_
+    assert (cfg["beta_g"], cfg["beta_sr"], cfg["semi_supervised"]) == (0.0, 0.0, False)
+    assert cfg["fallback"] == str(record[0].message)
+    assert est.get_params()["beta_g"] == 0.03  # the parameter itself is left as given

@@ -419,7 +419,9 @@ export function mount(container) {
       // The job's message starts with its step: "snapshot: …", "configuration 3 of 12: …",
       // "refit: …", "writing model 4" (API.md, GET /v1/jobs/{id}).
       const message = job.message ?? "";
-      replace(step, stepOf(message));
+      const current = stepOf(message);
+      replace(step, current === message ? "" : current); // a message without a step: once
+      jobBox.dataset.step = current;
       const note = message ? ` · ${message}` : "";
       replace(status, badge(job.status), ` ${Math.round((job.progress ?? 0) * 100)} %${note}`);
       jobBox.dataset.status = job.status;
