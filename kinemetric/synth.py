@@ -41,9 +41,7 @@ Examples
 
 from __future__ import annotations
 
-import io
-import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -52,6 +50,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
+from kinemetric.io.asfamc import write_asf_amc
+from kinemetric.io.bvh import CHANNEL_ORDERS, write_bvh
 from kinemetric.io.motion import Motion
 
 __all__ = [
@@ -159,8 +159,6 @@ ASF_BONES = {
 
 _DEG = np.pi / 180.0
 _ANKLE_HEIGHT = 0.039  # ankle centre above the sole, fraction of body height
-_INCH_M = 0.0254
-_BVH_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 _DURATION_S = {
     "walk": 4.0, "run": 3.0, "jump": 3.5, "squat": 4.0, "kick": 3.2,
     "wave": 3.0, "punch": 3.0, "bow": 4.0, "raise_hand": 4.0, "turn": 4.0,
@@ -313,20 +311,6 @@ def _forward_kinematics(
     return world_pos, world_rot
 
 
-def _euler(matrices: np.ndarray, order: str) -> np.ndarray:
-    """Angles (n, 3) in radians with ``R = R(order[0]) @ R(order[1]) @ R(order[2])``."""
-    with warnings.catch_warnings():  # gimbal lock still gives an exact decomposition
-        warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_matrix(matrices).as_euler(order.upper())
-
-
-def _extrinsic_xyz(matrices: np.ndarray) -> np.ndarray:
-    """Angles (n, 3) [rx, ry, rz] in radians with ``R = Rz @ Ry @ Rx`` (ASF order ``XYZ``)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return Rotation.from_matrix(matrices).as_euler("xyz")
-
-
 # --------------------------------------------------------------------------------------------
 # The motion value object
 
@@ -468,53 +452,17 @@ class SyntheticMotion:
         str
             A BVH file; angles in degrees, ``Frame Time`` = 1 / fps.
         """
-        scale = {"cm": 100.0, "m": 1.0}.get(units)
-        if scale is None:
-            raise ValueError(f"units={units!r}: expected 'cm' or 'm'")
-        orders = _channel_orders(channel_order, seed)
-        lines = ["HIERARCHY"]
-        children: dict[int, list[int]] = {j: [] for j in range(len(JOINT_NAMES))}
-        for j, p in enumerate(JOINT_PARENTS):
-            if p >= 0:
-                children[p].append(j)
-
-        def fmt(v: np.ndarray) -> str:
-            return " ".join(f"{x * scale:.9f}" for x in v)
-
-        def emit(j: int, depth: int) -> None:
-            pad = "  " * depth
-            name = JOINT_NAMES[j]
-            rot = " ".join(f"{a}rotation" for a in orders[name])
-            if JOINT_PARENTS[j] < 0:
-                lines.append(f"{pad}ROOT {name}")
-                lines.append(f"{pad}{{")
-                lines.append(f"{pad}  OFFSET {fmt(np.zeros(3))}")
-                lines.append(f"{pad}  CHANNELS 6 Xposition Yposition Zposition {rot}")
-            else:
-                lines.append(f"{pad}JOINT {name}")
-                lines.append(f"{pad}{{")
-                lines.append(f"{pad}  OFFSET {fmt(self.skeleton.offsets[j])}")
-                lines.append(f"{pad}  CHANNELS 3 {rot}")
-            for c in children[j]:
-                emit(c, depth + 1)
-            if name in _LEAVES:
-                lines.append(f"{pad}  End Site")
-                lines.append(f"{pad}  {{")
-                lines.append(f"{pad}    OFFSET {fmt(self.skeleton.end_site(name))}")
-                lines.append(f"{pad}  }}")
-            lines.append(f"{pad}}}")
-
-        emit(0, 0)
-        angles = [
-            np.rad2deg(_euler(self.rotations[:, j], orders[n])) for j, n in enumerate(JOINT_NAMES)
-        ]  # per joint (n_frames, 3), degrees, in channel order
-        table = np.concatenate([self.root_position * scale, *angles], axis=1)
-        lines.append("MOTION")
-        lines.append(f"Frames: {self.n_frames}")
-        lines.append(f"Frame Time: {1.0 / self.fps:.10f}")
-        buf = io.StringIO()
-        np.savetxt(buf, table, fmt="%.9f")
-        return "\n".join(lines) + "\n" + buf.getvalue()
+        return write_bvh(
+            JOINT_NAMES,
+            JOINT_PARENTS,
+            self.skeleton.offsets,
+            self.rotations,
+            self.root_position,
+            self.fps,
+            channel_orders=_channel_orders(channel_order, seed),
+            end_sites={name: self.skeleton.end_site(name) for name in _LEAVES},
+            units=units,
+        )
 
     # ----------------------------------------------------------------------------------------
     # ASF/AMC
@@ -540,79 +488,29 @@ class SyntheticMotion:
         asf_text, amc_text : str
             ``:units angle deg``; AMC ``:FULLY-SPECIFIED`` and ``:DEGREES``, frames from 1.
         """
-        if not length_unit > 0:
-            raise ValueError(f"length_unit={length_unit} must be > 0")
-        to_file = length_unit / _INCH_M  # metres -> file length units
         rng = np.random.default_rng(seed)
-        bones = list(ASF_BONES)
         axes = {
-            b: (rng.uniform(-np.pi, np.pi, size=3) if random_axes else np.zeros(3)) for b in bones
+            b: (rng.uniform(-np.pi, np.pi, size=3) if random_axes else np.zeros(3))
+            for b in ASF_BONES
         }
-        asf = [
-            "# ASF written by kinemetric.synth",
-            ":version 1.10",
-            f":name synthetic_{self.kind}",
-            ":units",
-            "  mass 1.0",
-            f"  length {length_unit:.10g}",
-            "  angle deg",
-            ":documentation",
-            f"  kinemetric synthetic motion {self.kind}, params {self.params}",
-            ":root",
-            "   order TX TY TZ RX RY RZ",
-            "   axis XYZ",
-            "   position 0 0 0",
-            "   orientation 0 0 0",
-            ":bonedata",
-        ]
-        rotating: dict[str, int | None] = {}
-        for i, bone in enumerate(bones, start=1):
-            end, parent_bone = ASF_BONES[bone]
+        bones, rotating = {}, {}
+        for bone, (end, parent_bone) in ASF_BONES.items():
             vector, start_joint = self._segment(end)
-            length = float(np.linalg.norm(vector))
-            direction = vector / length
-            rotating[bone] = None if parent_bone == "root" else start_joint
-            ax = np.rad2deg(axes[bone])
-            asf += [
-                "  begin",
-                f"     id {i}",
-                f"     name {bone}",
-                f"     direction {direction[0]:.12f} {direction[1]:.12f} {direction[2]:.12f}",
-                f"     length {length * to_file:.12f}",
-                f"     axis {ax[0]:.12f} {ax[1]:.12f} {ax[2]:.12f} XYZ",
-            ]
-            if rotating[bone] is not None:
-                asf += ["     dof rx ry rz", "     limits (-180.0 180.0)", "     (-180.0 180.0)"]
-                asf += ["     (-180.0 180.0)"]
-            asf.append("  end")
-        asf.append(":hierarchy")
-        asf.append("  begin")
-        kids: dict[str, list[str]] = {"root": []}
-        for bone in bones:
-            kids.setdefault(ASF_BONES[bone][1], []).append(bone)
-        for parent in ["root", *bones]:
-            if kids.get(parent):
-                asf.append(f"    {parent} {' '.join(kids[parent])}")
-        asf.append("  end")
-
-        root_t = self.root_position * to_file
-        root_r = np.rad2deg(_extrinsic_xyz(self.rotations[:, 0]))
-        per_bone = {}
-        for bone in bones:
-            joint = rotating[bone]
-            if joint is None:
-                continue
-            c = Rotation.from_euler("xyz", axes[bone]).as_matrix()
-            local = np.swapaxes(c, 0, 1)[None] @ self.rotations[:, joint] @ c[None]  # C^-1 L C
-            per_bone[bone] = np.rad2deg(_extrinsic_xyz(local))
-        amc = ["#!OML:ASF synthetic", ":FULLY-SPECIFIED", ":DEGREES"]
-        for f in range(self.n_frames):
-            amc.append(str(f + 1))
-            values = (*root_t[f], *root_r[f])
-            amc.append("root " + " ".join(f"{v:.9f}" for v in values))
-            for bone, angles in per_bone.items():
-                amc.append(f"{bone} " + " ".join(f"{v:.9f}" for v in angles[f]))
-        return "\n".join(asf) + "\n", "\n".join(amc) + "\n"
+            bones[bone] = (parent_bone, vector)
+            if parent_bone != "root":  # the root carries its children
+                rotating[bone] = self.rotations[:, start_joint]
+        return write_asf_amc(
+            bones,
+            self.root_position,
+            self.rotations[:, 0],
+            rotating,
+            axes_rad=axes,
+            length_unit=length_unit,
+            name=f"synthetic_{self.kind}",
+            documentation=f"kinemetric synthetic motion {self.kind}, params {self.params}",
+            comment="ASF written by kinemetric.synth",
+            asf_reference="synthetic",
+        )
 
     # ----------------------------------------------------------------------------------------
     # Markers and C3D
@@ -741,12 +639,12 @@ def _channel_orders(channel_order: str | dict[str, str], seed: int | None) -> di
         orders = {n: channel_order.get(n, "ZXY").upper() for n in JOINT_NAMES}
     elif channel_order == "random":
         rng = np.random.default_rng(seed)
-        orders = {n: _BVH_ORDERS[int(rng.integers(len(_BVH_ORDERS)))] for n in JOINT_NAMES}
+        orders = {n: CHANNEL_ORDERS[int(rng.integers(len(CHANNEL_ORDERS)))] for n in JOINT_NAMES}
     else:
         orders = {n: str(channel_order).upper() for n in JOINT_NAMES}
     for name, order in orders.items():
-        if order not in _BVH_ORDERS:
-            raise ValueError(f"channel order {order!r} of {name}: expected one of {_BVH_ORDERS}")
+        if order not in CHANNEL_ORDERS:
+            raise ValueError(f"channel order {order!r} of {name}: expected one of {CHANNEL_ORDERS}")
     return orders
 
 
@@ -840,177 +738,247 @@ def _gait(pose: _Pose, c: np.ndarray, a: float, run: bool) -> None:
     pose.add("Spine", "flex", (9 if run else 2) * _DEG)
 
 
-def _program(kind: str, prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
-    """Fill ``pose`` for one motion kind; return forward travel (m) and lift (m) per frame."""
-    a, s, o, h = prog.amp, prog.side, prog.other, prog.height
+def _locomotion(prog: _Program, pose: _Pose, run: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Walk or run forward: the gait cycle, and a flight phase when running."""
+    a, h = prog.amp, prog.height
+    freq = (1.45 if run else 0.9) * prog.speed
+    c = 2 * np.pi * freq * prog.t + prog.phase
+    _gait(pose, c, a, run)
+    velocity = (3.0 if run else 1.3) * prog.speed * h / 1.75
+    travel = velocity * prog.t
+    lift = np.zeros(len(prog.t))
+    if run:
+        lift = 0.05 * a * h / 1.75 * np.maximum(0.0, np.sin(2 * c)) ** 2
+    return travel, lift
+
+
+def _walk(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Walk forward at 1.3 m/s times ``speed`` (for a 1.75 m body)."""
+    return _locomotion(prog, pose, run=False)
+
+
+def _run(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Run forward at 3 m/s times ``speed`` (for a 1.75 m body)."""
+    return _locomotion(prog, pose, run=True)
+
+
+def _in_place(prog: _Program) -> tuple[np.ndarray, np.ndarray]:
+    """No forward travel and no lift: a motion on the spot."""
     n = len(prog.t)
-    travel, lift = np.zeros(n), np.zeros(n)
-    if kind in ("walk", "run"):
-        run = kind == "run"
-        freq = (1.45 if run else 0.9) * prog.speed
-        c = 2 * np.pi * freq * prog.t + prog.phase
-        _gait(pose, c, a, run)
-        velocity = (3.0 if run else 1.3) * prog.speed * h / 1.75
-        travel = velocity * prog.t
-        if run:
-            lift = 0.05 * a * h / 1.75 * np.maximum(0.0, np.sin(2 * c)) ** 2
-    elif kind == "jump":
-        u = prog.cycle(1.4)
-        pose.add(
-            "LeftLeg",
-            "flex",
-            _keyed(
-                u,
-                [
-                    (0, 5),
-                    (0.25, 70 * a),
-                    (0.38, 8),
-                    (0.45, 15),
-                    (0.72, 25),
-                    (0.82, 55 * a),
-                    (0.92, 12),
-                ],
-            ),
-        )
-        pose.add(
-            "LeftUpLeg",
-            "flex",
-            _keyed(
-                u,
-                [
-                    (0, 5),
-                    (0.25, 55 * a),
-                    (0.38, 0),
-                    (0.45, 12),
-                    (0.72, 20),
-                    (0.82, 45 * a),
-                    (0.92, 8),
-                ],
-            ),
-        )
-        pose.add(
-            "LeftFoot",
-            "flex",
-            _keyed(u, [(0, 0), (0.25, 22), (0.38, -35), (0.6, -15), (0.82, 20), (0.92, 4)]),
-        )
-        for part in ("Leg", "UpLeg", "Foot"):  # both legs alike
-            pose.add(f"Right{part}", "flex", pose.angles[(f"Left{part}", "flex")])
-        pose.add(
-            "Spine", "flex", _keyed(u, [(0, 0), (0.25, 25 * a), (0.4, -4), (0.82, 20), (0.92, 4)])
-        )
-        arms = _keyed(
+    return np.zeros(n), np.zeros(n)
+
+
+def _jump(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Jump: crouch, take off with the arms swung up, fly and land (a 1.4 s cycle)."""
+    a, h = prog.amp, prog.height
+    u = prog.cycle(1.4)
+    pose.add(
+        "LeftLeg",
+        "flex",
+        _keyed(
             u,
             [
-                (0, 0),
-                (0.25, -45 * a),
-                (0.4, 120),
-                (0.55, 165 * a),
-                (0.75, 140),
-                (0.85, 25),
-                (0.95, 0),
+                (0, 5),
+                (0.25, 70 * a),
+                (0.38, 8),
+                (0.45, 15),
+                (0.72, 25),
+                (0.82, 55 * a),
+                (0.92, 12),
             ],
-        )
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Arm", "flex", arms)
-            pose.add(f"{side}ForeArm", "flex", 12 * _DEG)
-        frac = np.mod(u, 1.0)
-        flight = (frac > 0.42) & (frac < 0.76)
-        lift = np.where(flight, 0.28 * a * h / 1.75 * np.sin(np.pi * (frac - 0.42) / 0.34), 0.0)
-    elif kind == "squat":
-        u = prog.cycle(2.6)
-        down = _keyed(u, [(0, 0), (0.1, 0), (0.45, 1), (0.55, 1), (0.9, 0)]) / _DEG
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Leg", "flex", (5 + 115 * a * down) * _DEG)
-            pose.add(f"{side}UpLeg", "flex", (5 + 85 * a * down) * _DEG)
-            pose.add(f"{side}Foot", "flex", 28 * a * down * _DEG)
-            pose.add(f"{side}Arm", "flex", 85 * down * _DEG)
-        pose.add("Spine", "flex", 18 * a * down * _DEG)
-        pose.add("Hips", "flex", 15 * a * down * _DEG)
-        for side in ("Left", "Right"):  # the thighs follow the pelvis tilt back to forward
-            pose.add(f"{side}UpLeg", "flex", 15 * a * down * _DEG)
-    elif kind == "kick":
-        u = prog.cycle(1.6)
-        pose.add(
-            f"{s}UpLeg",
-            "flex",
-            _keyed(u, [(0, 0), (0.2, -15), (0.4, 60 * a), (0.5, 85 * a), (0.6, 50), (0.8, 0)]),
-        )
-        pose.add(
-            f"{s}Leg",
-            "flex",
-            _keyed(u, [(0, 5), (0.2, 60), (0.4, 90), (0.5, 4), (0.6, 40), (0.8, 5)]),
-        )
-        pose.add(f"{s}Foot", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -30), (0.7, 0)]))
-        pose.add(f"{o}Leg", "flex", _keyed(u, [(0, 8), (0.4, 20), (0.6, 15), (0.9, 8)]))
-        pose.add(f"{o}UpLeg", "flex", _keyed(u, [(0, 5), (0.4, 12), (0.6, 10), (0.9, 5)]))
-        pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -15 * a), (0.7, -4)]))
-        pose.add(f"{o}Arm", "flex", _keyed(u, [(0, 10), (0.5, 45), (0.8, 10)]))
-        pose.add(f"{s}Arm", "abd", _keyed(u, [(0, 10), (0.5, 40 * a), (0.8, 10)]))
-        pose.add(f"{o}ForeArm", "flex", 35 * _DEG)
-        pose.add(f"{s}ForeArm", "flex", 25 * _DEG)
-    elif kind == "wave":
-        u = prog.cycle(3.0)
-        up = _keyed(u, [(0, 0), (0.15, 1), (0.85, 1), (0.97, 0)]) / _DEG
-        pose.add(f"{s}Arm", "abd", (150 * a * up) * _DEG)
-        pose.add(f"{s}Arm", "flex", 15 * up * _DEG)
-        pose.add(f"{s}ForeArm", "flex", (20 + 25 * up) * _DEG)
-        wave = 28 * a * np.sin(2 * np.pi * 2.2 * prog.speed * prog.t + prog.phase)
-        pose.add(f"{s}ForeArm", "abd", wave * up * _DEG)
-        pose.add(f"{s}Hand", "abd", 0.5 * wave * up * _DEG)
-        pose.add("Neck", "twist", (12 if s == "Left" else -12) * up * _DEG)
-        pose.add(f"{o}Arm", "abd", 5 * _DEG)
-    elif kind == "punch":
-        u = prog.cycle(0.9)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Arm", "flex", 40 * _DEG)
-            pose.add(f"{side}Arm", "abd", 12 * _DEG)
-            pose.add(f"{side}ForeArm", "flex", 115 * _DEG)
-        strike = _keyed(u, [(0, 0), (0.3, 0), (0.45, 1), (0.6, 0)]) / _DEG
-        pose.add(f"{s}Arm", "flex", 50 * a * strike * _DEG)
-        pose.add(f"{s}Arm", "abd", -10 * strike * _DEG)
-        pose.add(f"{s}ForeArm", "flex", -110 * strike * _DEG)
-        turn = -20 if s == "Left" else 20
-        pose.add("Spine1", "twist", turn * a * strike * _DEG)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}Leg", "flex", 15 * _DEG)
-            pose.add(f"{side}UpLeg", "flex", 10 * _DEG)
-    elif kind == "bow":
-        u = prog.cycle(3.5)
-        down = _keyed(u, [(0, 0), (0.15, 0), (0.45, 1), (0.6, 1), (0.9, 0)]) / _DEG
-        pose.add("Hips", "flex", 25 * a * down * _DEG)
-        for side in ("Left", "Right"):
-            pose.add(f"{side}UpLeg", "flex", 25 * a * down * _DEG)
-            pose.add(f"{side}Arm", "flex", 12 * down * _DEG)
-        pose.add("Spine", "flex", 18 * a * down * _DEG)
-        pose.add("Spine1", "flex", 15 * a * down * _DEG)
-        pose.add("Neck", "flex", 12 * down * _DEG)
-    elif kind == "raise_hand":
-        u = prog.cycle(4.0)
-        up = _keyed(u, [(0, 0), (0.2, 0), (0.4, 1), (0.7, 1), (0.9, 0)]) / _DEG
-        pose.add(f"{s}Arm", "flex", 165 * a * up * _DEG)
-        pose.add(f"{s}Arm", "abd", 12 * up * _DEG)
-        pose.add(f"{s}ForeArm", "flex", (12 - 8 * up) * _DEG)
-        pose.add("Neck", "flex", -10 * up * _DEG)
-        pose.add("Spine1", "abd", (-6 if s == "Left" else 6) * up * _DEG)
-    elif kind == "turn":
-        total = (130 + 50 * (a - 1.0) / 0.3) * _DEG * (1.0 if s == "Left" else -1.0)
-        duration = prog.t[-1] if prog.t[-1] > 0 else 1.0
-        x = np.clip(prog.t / duration, 0.0, 1.0)
-        yaw = total * (3 * x**2 - 2 * x**3)  # smoothstep
-        pose.add("Hips", "twist", yaw)
-        step = 2 * np.pi * 1.8 * prog.speed * prog.t + prog.phase
-        envelope = np.sin(np.pi * x)
-        for side, shift in (("Left", 0.0), ("Right", np.pi)):
-            lift_leg = np.maximum(0.0, np.sin(step + shift)) * envelope
-            pose.add(f"{side}UpLeg", "flex", 25 * a * lift_leg * _DEG)
-            pose.add(f"{side}Leg", "flex", (5 + 45 * a * lift_leg) * _DEG)
-            pose.add(f"{side}Arm", "abd", 8 * _DEG)
-            pose.add(f"{side}ForeArm", "flex", 20 * _DEG)
-        lead = np.clip((prog.t + 0.3) / duration, 0.0, 1.0)  # the head looks 0.3 s ahead
-        pose.add("Neck", "twist", 0.5 * (total * (3 * lead**2 - 2 * lead**3) - yaw))
-    else:  # pragma: no cover - generate() validates kind first
-        raise ValueError(kind)
-    return travel, lift
+        ),
+    )
+    pose.add(
+        "LeftUpLeg",
+        "flex",
+        _keyed(
+            u,
+            [
+                (0, 5),
+                (0.25, 55 * a),
+                (0.38, 0),
+                (0.45, 12),
+                (0.72, 20),
+                (0.82, 45 * a),
+                (0.92, 8),
+            ],
+        ),
+    )
+    pose.add(
+        "LeftFoot",
+        "flex",
+        _keyed(u, [(0, 0), (0.25, 22), (0.38, -35), (0.6, -15), (0.82, 20), (0.92, 4)]),
+    )
+    for part in ("Leg", "UpLeg", "Foot"):  # both legs alike
+        pose.add(f"Right{part}", "flex", pose.angles[(f"Left{part}", "flex")])
+    pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.25, 25 * a), (0.4, -4), (0.82, 20), (0.92, 4)]))
+    arms = _keyed(
+        u,
+        [
+            (0, 0),
+            (0.25, -45 * a),
+            (0.4, 120),
+            (0.55, 165 * a),
+            (0.75, 140),
+            (0.85, 25),
+            (0.95, 0),
+        ],
+    )
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Arm", "flex", arms)
+        pose.add(f"{side}ForeArm", "flex", 12 * _DEG)
+    frac = np.mod(u, 1.0)
+    flight = (frac > 0.42) & (frac < 0.76)
+    lift = np.where(flight, 0.28 * a * h / 1.75 * np.sin(np.pi * (frac - 0.42) / 0.34), 0.0)
+    return np.zeros(len(prog.t)), lift
+
+
+def _squat(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Squat: knees and hips bend down and back up, arms forward (a 2.6 s cycle)."""
+    a = prog.amp
+    u = prog.cycle(2.6)
+    down = _keyed(u, [(0, 0), (0.1, 0), (0.45, 1), (0.55, 1), (0.9, 0)]) / _DEG
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Leg", "flex", (5 + 115 * a * down) * _DEG)
+        pose.add(f"{side}UpLeg", "flex", (5 + 85 * a * down) * _DEG)
+        pose.add(f"{side}Foot", "flex", 28 * a * down * _DEG)
+        pose.add(f"{side}Arm", "flex", 85 * down * _DEG)
+    pose.add("Spine", "flex", 18 * a * down * _DEG)
+    pose.add("Hips", "flex", 15 * a * down * _DEG)
+    for side in ("Left", "Right"):  # the thighs follow the pelvis tilt back to forward
+        pose.add(f"{side}UpLeg", "flex", 15 * a * down * _DEG)
+    return _in_place(prog)
+
+
+def _kick(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Kick: the active leg swings forward and the knee snaps straight (a 1.6 s cycle)."""
+    a, s, o = prog.amp, prog.side, prog.other
+    u = prog.cycle(1.6)
+    pose.add(
+        f"{s}UpLeg",
+        "flex",
+        _keyed(u, [(0, 0), (0.2, -15), (0.4, 60 * a), (0.5, 85 * a), (0.6, 50), (0.8, 0)]),
+    )
+    pose.add(
+        f"{s}Leg",
+        "flex",
+        _keyed(u, [(0, 5), (0.2, 60), (0.4, 90), (0.5, 4), (0.6, 40), (0.8, 5)]),
+    )
+    pose.add(f"{s}Foot", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -30), (0.7, 0)]))
+    pose.add(f"{o}Leg", "flex", _keyed(u, [(0, 8), (0.4, 20), (0.6, 15), (0.9, 8)]))
+    pose.add(f"{o}UpLeg", "flex", _keyed(u, [(0, 5), (0.4, 12), (0.6, 10), (0.9, 5)]))
+    pose.add("Spine", "flex", _keyed(u, [(0, 0), (0.4, -10), (0.5, -15 * a), (0.7, -4)]))
+    pose.add(f"{o}Arm", "flex", _keyed(u, [(0, 10), (0.5, 45), (0.8, 10)]))
+    pose.add(f"{s}Arm", "abd", _keyed(u, [(0, 10), (0.5, 40 * a), (0.8, 10)]))
+    pose.add(f"{o}ForeArm", "flex", 35 * _DEG)
+    pose.add(f"{s}ForeArm", "flex", 25 * _DEG)
+    return _in_place(prog)
+
+
+def _wave(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Wave: the active arm goes up and the forearm waves, head turned to it (3 s)."""
+    a, s, o = prog.amp, prog.side, prog.other
+    u = prog.cycle(3.0)
+    up = _keyed(u, [(0, 0), (0.15, 1), (0.85, 1), (0.97, 0)]) / _DEG
+    pose.add(f"{s}Arm", "abd", (150 * a * up) * _DEG)
+    pose.add(f"{s}Arm", "flex", 15 * up * _DEG)
+    pose.add(f"{s}ForeArm", "flex", (20 + 25 * up) * _DEG)
+    wave = 28 * a * np.sin(2 * np.pi * 2.2 * prog.speed * prog.t + prog.phase)
+    pose.add(f"{s}ForeArm", "abd", wave * up * _DEG)
+    pose.add(f"{s}Hand", "abd", 0.5 * wave * up * _DEG)
+    pose.add("Neck", "twist", (12 if s == "Left" else -12) * up * _DEG)
+    pose.add(f"{o}Arm", "abd", 5 * _DEG)
+    return _in_place(prog)
+
+
+def _punch(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Punch: from a guard the active arm strikes forward, the torso turning (0.9 s)."""
+    a, s = prog.amp, prog.side
+    u = prog.cycle(0.9)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Arm", "flex", 40 * _DEG)
+        pose.add(f"{side}Arm", "abd", 12 * _DEG)
+        pose.add(f"{side}ForeArm", "flex", 115 * _DEG)
+    strike = _keyed(u, [(0, 0), (0.3, 0), (0.45, 1), (0.6, 0)]) / _DEG
+    pose.add(f"{s}Arm", "flex", 50 * a * strike * _DEG)
+    pose.add(f"{s}Arm", "abd", -10 * strike * _DEG)
+    pose.add(f"{s}ForeArm", "flex", -110 * strike * _DEG)
+    turn = -20 if s == "Left" else 20
+    pose.add("Spine1", "twist", turn * a * strike * _DEG)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}Leg", "flex", 15 * _DEG)
+        pose.add(f"{side}UpLeg", "flex", 10 * _DEG)
+    return _in_place(prog)
+
+
+def _bow(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Bow: hips, spine and neck flex forward and return (a 3.5 s cycle)."""
+    a = prog.amp
+    u = prog.cycle(3.5)
+    down = _keyed(u, [(0, 0), (0.15, 0), (0.45, 1), (0.6, 1), (0.9, 0)]) / _DEG
+    pose.add("Hips", "flex", 25 * a * down * _DEG)
+    for side in ("Left", "Right"):
+        pose.add(f"{side}UpLeg", "flex", 25 * a * down * _DEG)
+        pose.add(f"{side}Arm", "flex", 12 * down * _DEG)
+    pose.add("Spine", "flex", 18 * a * down * _DEG)
+    pose.add("Spine1", "flex", 15 * a * down * _DEG)
+    pose.add("Neck", "flex", 12 * down * _DEG)
+    return _in_place(prog)
+
+
+def _raise_hand(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Raise a hand: the active arm goes up overhead and down (a 4 s cycle)."""
+    a, s = prog.amp, prog.side
+    u = prog.cycle(4.0)
+    up = _keyed(u, [(0, 0), (0.2, 0), (0.4, 1), (0.7, 1), (0.9, 0)]) / _DEG
+    pose.add(f"{s}Arm", "flex", 165 * a * up * _DEG)
+    pose.add(f"{s}Arm", "abd", 12 * up * _DEG)
+    pose.add(f"{s}ForeArm", "flex", (12 - 8 * up) * _DEG)
+    pose.add("Neck", "flex", -10 * up * _DEG)
+    pose.add("Spine1", "abd", (-6 if s == "Left" else 6) * up * _DEG)
+    return _in_place(prog)
+
+
+def _turn(prog: _Program, pose: _Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Turn on the spot by 130 +- 50 degrees, stepping, the head leading by 0.3 s."""
+    a, s = prog.amp, prog.side
+    total = (130 + 50 * (a - 1.0) / 0.3) * _DEG * (1.0 if s == "Left" else -1.0)
+    duration = prog.t[-1] if prog.t[-1] > 0 else 1.0
+    x = np.clip(prog.t / duration, 0.0, 1.0)
+    yaw = total * (3 * x**2 - 2 * x**3)  # smoothstep
+    pose.add("Hips", "twist", yaw)
+    step = 2 * np.pi * 1.8 * prog.speed * prog.t + prog.phase
+    envelope = np.sin(np.pi * x)
+    for side, shift in (("Left", 0.0), ("Right", np.pi)):
+        lift_leg = np.maximum(0.0, np.sin(step + shift)) * envelope
+        pose.add(f"{side}UpLeg", "flex", 25 * a * lift_leg * _DEG)
+        pose.add(f"{side}Leg", "flex", (5 + 45 * a * lift_leg) * _DEG)
+        pose.add(f"{side}Arm", "abd", 8 * _DEG)
+        pose.add(f"{side}ForeArm", "flex", 20 * _DEG)
+    lead = np.clip((prog.t + 0.3) / duration, 0.0, 1.0)  # the head looks 0.3 s ahead
+    pose.add("Neck", "twist", 0.5 * (total * (3 * lead**2 - 2 * lead**3) - yaw))
+    return _in_place(prog)
+
+
+#: A motion program fills ``pose`` with one kind's joint angles (radians) over ``prog.t`` and
+#: returns the forward travel (m) and the lift of the root (m) per frame.
+_KindProgram = Callable[[_Program, _Pose], tuple[np.ndarray, np.ndarray]]
+
+#: Motion kind -> its program; the keys are :data:`MOTION_KINDS`, in order.
+_PROGRAMS: dict[str, _KindProgram] = {
+    "walk": _walk,
+    "run": _run,
+    "jump": _jump,
+    "squat": _squat,
+    "kick": _kick,
+    "wave": _wave,
+    "punch": _punch,
+    "bow": _bow,
+    "raise_hand": _raise_hand,
+    "turn": _turn,
+}
+if tuple(_PROGRAMS) != MOTION_KINDS:  # pragma: no cover - a kind added to one list only
+    raise ImportError(f"motion programs {tuple(_PROGRAMS)} differ from MOTION_KINDS {MOTION_KINDS}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -1091,7 +1059,7 @@ def generate(
     t = np.arange(n_frames) / fps
     prog = _Program(t, speed, 1.0 + 0.3 * style, phase, side, body_height_m)
     pose = _Pose(n_frames)
-    travel, lift = _program(kind, prog, pose)
+    travel, lift = _PROGRAMS[kind](prog, pose)
     rotations = pose.matrices()  # (n_frames, n_joints, 3, 3)
     if noise > 0:
         sigma = max(1.0, 0.12 * fps)
