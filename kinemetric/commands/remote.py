@@ -332,6 +332,17 @@ def _score(metrics: dict[str, Any] | None, key: str) -> str:
     return f"{value:.3f}" if isinstance(value, int | float) else "-"
 
 
+def _versus_active(report: dict[str, Any] | None) -> str:
+    """``"-0.003±0.011 tie"``: the paired difference with the active model, ± 2 se, or ``-``."""
+    validation = (report or {}).get("validation") or {}
+    paired = validation.get("new_minus_active")
+    if not paired:
+        return "-"
+    se = paired.get("se")
+    band = "" if se is None else f"±{paired['tie_se'] * se:.3f}"
+    return f"{paired['mean']:+.3f}{band} {paired['verdict']} (v{validation.get('active_version')})"
+
+
 def _main_models(args: argparse.Namespace) -> int:
     try:
         with make_client(args) as client:
@@ -351,6 +362,7 @@ def _main_models(args: argparse.Namespace) -> int:
             str(m.get("descriptor") or "-"),
             _score(m.get("metrics"), "validation"),
             _score(m.get("metrics"), "euclidean_baseline"),
+            _versus_active(m.get("report")),
             f"{m.get('n_labeled') or 0}/{m.get('n_unlabeled') or 0}/{m.get('n_classes') or 0}",
             str(m.get("created_at", ""))[:19],
             (m.get("error") or m.get("activation_note") or "")[:70],
@@ -359,9 +371,23 @@ def _main_models(args: argparse.Namespace) -> int:
     ]
     _table(
         rows,
-        ["version", "status", "descriptor", "R-prec", "Euclid", "lab/unl/cls", "created", "note"],
+        [
+            "version",
+            "status",
+            "descriptor",
+            "R-prec",
+            "Euclid",
+            "vs active",
+            "lab/unl/cls",
+            "created",
+            "note",
+        ],
     )
-    _out("(* active; R-prec: validation R-precision, Euclid: the Euclidean baseline's)")
+    _out(
+        "(* active; R-prec: validation R-precision on held-back clips, Euclid: the Euclidean "
+        "baseline's; vs active: paired difference with the then active model's configuration "
+        "on the same queries, ± 2 standard errors, and the verdict)"
+    )
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import http.server
+import re
 import threading
 import time
 
@@ -149,6 +150,9 @@ def test_import_retrain_wait_then_search_jobs_models(app, settings, wired, folde
         assert lines[0].split()[:3] == ["version", "status", "descriptor"]
         assert [line.split()[0] for line in lines[1:4]] == ["3", "2", "1"]
         assert "motion@1" in lines[1] and "vgpd@1" in lines[3]
+        assert " tie (v1)" in lines[2]  # model 2: the same clips as model 1, within noise
+        # model 1 had no active model to compare with: "R-prec Euclid - lab/unl/cls"
+        assert re.search(r"\d\.\d{3} +\d\.\d{3} +- +\d+/\d+/\d+", lines[3]), lines[3]
     finally:
         stop.set()
         thread.join(timeout=30)
