@@ -9,6 +9,8 @@ builds an error response, so the mapping stays consistent and a bad input never 
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -29,6 +31,7 @@ __all__ = [
     "Unauthorized",
     "UnprocessableEntity",
     "UnsupportedFormat",
+    "format_errors",
     "install_error_handlers",
 ]
 
@@ -124,14 +127,27 @@ def _is_json(content_type: str | None) -> bool:
     return media == "application/json" or media.endswith("+json")
 
 
-def _format_validation(exc: RequestValidationError, content_type: str | None = None) -> str:
+def format_errors(errors: Sequence[Any], content_type: str | None = None) -> str:
     """One readable sentence from pydantic's error list: ``body.k: Input should be ...``.
 
     A JSON body sent without a JSON ``Content-Type`` is read as bytes and fails as "not an
     object"; the sentence then says what to send instead.
+
+    Parameters
+    ----------
+    errors : sequence of dict
+        ``ValidationError.errors()`` of a request body or a multipart form model.
+    content_type : str, optional
+        The request's ``Content-Type``, for that hint.
+
+    Returns
+    -------
+    str
+        ``"<field>: <message>"`` per error, joined by ``"; "``; a validator's own message that
+        already names its field is kept as it is.
     """
     parts = []
-    for err in exc.errors():
+    for err in errors:
         loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body") or "body"
         msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
         # a validator's own message already names its field: "label must not be empty"
@@ -176,7 +192,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return _json(422, _format_validation(exc, request.headers.get("content-type")))
+        return _json(422, format_errors(exc.errors(), request.headers.get("content-type")))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -20,12 +20,15 @@ import math
 import re
 from typing import Annotated, Any
 
-from pydantic import BeforeValidator
+from pydantic import BeforeValidator, ValidationInfo
 
 __all__ = [
     "AsciiFloat",
+    "ASCII_FORM_INT",
     "AsciiInt",
     "ECHO_CHARS",
+    "FormFloat",
+    "FormInt",
     "MAX_DETAIL_CHARS",
     "has_control_characters",
     "parse_ascii_float",
@@ -183,3 +186,24 @@ takes ``1_0`` and ``3.0``)."""
 
 AsciiFloat = Annotated[float, BeforeValidator(_ascii_float_param)]
 """A ``float`` query parameter that must be a decimal number in ASCII (not ``1_0`` or ``inf``)."""
+
+
+def _form_int(value: Any, info: ValidationInfo) -> Any:
+    return parse_ascii_int(value, info.field_name or "value") if isinstance(value, str) else value
+
+
+def _form_float(value: Any, info: ValidationInfo) -> Any:
+    return parse_ascii_float(value, info.field_name or "value") if isinstance(value, str) else value
+
+
+ASCII_FORM_INT = BeforeValidator(_form_int)
+"""The validator of :data:`FormInt`, to put after a field's own constraints
+(``Annotated[int, Field(ge=1), ASCII_FORM_INT]`` keeps ``minimum`` in the JSON schema)."""
+
+FormInt = Annotated[int, ASCII_FORM_INT]
+"""An ``int`` multipart form field written in ASCII digits; a bad one is refused with
+:func:`parse_ascii_int`'s message, which names the field ("k must be an integer in ASCII …")."""
+
+FormFloat = Annotated[float, BeforeValidator(_form_float)]
+"""A ``float`` multipart form field: a finite decimal number in ASCII
+(:func:`parse_ascii_float`)."""

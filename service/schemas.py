@@ -7,12 +7,29 @@ Output models read ORM rows with ``from_attributes=True``; public ids are the op
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Generic, Literal, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
+import annotated_types
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    InstanceOf,
+    ValidationError,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    WithJsonSchema,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
-from service.inputs import has_control_characters
+from kinemetric.features import N_GPD_FEATURES
+from kinemetric.learn.trace_ratio import PARAM_CHOICES
+from service.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.settings import MAX_SEARCH_K
+from service.uploads import UploadedFile
 
 __all__ = [
     "ActivateMode",
@@ -20,6 +37,9 @@ __all__ = [
     "ClipOut",
     "ClipPatch",
     "ClipItems",
+    "ClipUploadForm",
+    "FilePart",
+    "FormModel",
     "HealthOut",
     "JobItems",
     "JobOut",
@@ -36,7 +56,9 @@ __all__ = [
     "SearchIn",
     "SearchOut",
     "SearchQuery",
+    "SearchUploadForm",
     "SkeletonOut",
+    "TrainingParams",
 ]
 
 T = TypeVar("T")
@@ -44,6 +66,14 @@ MetricName = Literal["learned", "euclidean"]
 ActivateMode = Literal["auto", "always", "never"]
 MAX_K = MAX_SEARCH_K
 MAX_TEXT = 255
+_K_RULE = Field(
+    ge=1,
+    le=MAX_K,
+    description=f"Number of results, 1..{MAX_K}; default `KINEMETRIC_SEARCH_DEFAULT_K` (10), "
+    f"at most `KINEMETRIC_SEARCH_MAX_K` ({MAX_K}, the schema's bound; the setting may only "
+    "lower it).",
+)
+"""The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
 
 
 class _Out(BaseModel):
@@ -195,13 +225,7 @@ class SearchIn(BaseModel):
     )
 
     clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
-    k: int = Field(
-        default=10,
-        ge=1,
-        le=MAX_K,
-        description="Number of results, 1..1000; default `KINEMETRIC_SEARCH_DEFAULT_K` (10), at "
-        "most `KINEMETRIC_SEARCH_MAX_K` (1000).",
-    )
+    k: Annotated[int, _K_RULE] = 10
     metric: MetricName = Field(
         default="learned",
         description="`learned`: the active model (falls back to `euclidean` when none exists); "
@@ -214,6 +238,78 @@ class SearchIn(BaseModel):
     @classmethod
     def _text(cls, value: str | None, info: Any) -> str | None:
         return _printable(value, info.field_name)
+
+
+# ------------------------------------------------------------------------- multipart forms
+
+FilePart = Annotated[
+    InstanceOf[UploadedFile], WithJsonSchema({"type": "string", "format": "binary"})
+]
+"""A file part of a multipart form (read under the upload limit by :mod:`service.uploads`)."""
+
+
+def _form_text(value: str, info: ValidationInfo) -> str:
+    return _clean_text(value, info.field_name or "value") or value
+
+
+def _form_printable(value: str, info: ValidationInfo) -> str:
+    return _printable(value, info.field_name or "value") or value
+
+
+FormText = Annotated[str, AfterValidator(_form_text)]
+"""A label or name: at most ``MAX_TEXT`` characters (the column's size), no control character."""
+
+PrintableText = Annotated[str, AfterValidator(_form_printable)]
+"""A filter value: no control character, any length (a long one matches nothing)."""
+
+
+class FormModel(BaseModel):
+    """Base of the model of a multipart form: its files and text fields, by part name.
+
+    The route reads the body itself, under the upload limit
+    (:func:`service.routes._forms.read_form`), and validates the parts with the model; a blank
+    text field counts as absent, and the ``/docs`` body is generated from the model
+    (:func:`service.routes._forms.multipart_body`).
+    With ``extra="forbid"`` a part the model does not name is refused with 422.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strip(cls, value: Any) -> Any:
+        return value.strip() if isinstance(value, str) else value
+
+
+class ClipUploadForm(FormModel):
+    """The multipart form of ``POST /v1/clips``."""
+
+    file: FilePart = Field(
+        description="The motion: BVH, AMC (with `skeleton`), C3D, joint arrays (NPZ/JSON), "
+        "or a zip of one .asf and its .amc files."
+    )
+    skeleton: FilePart | None = Field(
+        default=None, description="The .asf skeleton of an AMC `file`."
+    )
+    label: FormText | None = Field(default=None, description="Class label (optional).")
+    name: FormText | None = Field(
+        default=None, description="Display name (default: the file name)."
+    )
+
+
+class SearchUploadForm(FormModel):
+    """The multipart form of ``POST /v1/search/upload``."""
+
+    file: FilePart = Field(description="The query motion.")
+    skeleton: FilePart | None = Field(default=None, description="ASF of an AMC.")
+    k: Annotated[int, _K_RULE, ASCII_FORM_INT] = 10
+    metric: MetricName = Field(default="learned", description="As for `POST /v1/search`.")
+    label: PrintableText | None = Field(
+        default=None, description="Only return clips with this label."
+    )
+    name: FormText | None = Field(
+        default=None, description="Name echoed in `query` (default: file name)."
+    )
 
 
 class SearchHit(BaseModel):
@@ -287,6 +383,136 @@ class ModelItems(_Out):
     items: list[ModelOut]
 
 
+MAX_ITER = 1000
+"""Largest ``max_iter`` a retrain accepts: beyond it a fit only burns the training lane."""
+MIN_TOL = 1e-12
+"""Smallest ``tol`` a retrain accepts: below it the stopping test cannot pass in float64, so
+every fit would run to ``max_iter``."""
+MAX_BETA = 1e3
+"""Largest weight of a term (``beta_s``, ``beta_g``, ``beta_sr``) a retrain accepts."""
+MAX_RIDGE = 10.0
+"""Largest ``ridge`` (the γ of METHOD.md sec 7.3) a retrain accepts."""
+
+if TYPE_CHECKING:  # the choices are the library's data; a type checker sees plain strings
+    _Residuals = str
+    _TermScaling = str
+    _Norm = str
+    _SrDictionary = str
+    _Init = str
+else:
+    _Residuals = Literal[PARAM_CHOICES["residuals"]]
+    _TermScaling = Literal[PARAM_CHOICES["term_scaling"]]
+    _Norm = Literal[PARAM_CHOICES["norm"]]
+    _SrDictionary = Literal[PARAM_CHOICES["sr_dictionary"]]
+    _Init = Literal[PARAM_CHOICES["init"]]
+
+_Beta = Annotated[float, Field(ge=0.0, le=MAX_BETA)]
+_Share = Annotated[float, Field(gt=0.0, lt=1.0)]
+
+_BOUNDS = (
+    (annotated_types.Gt, "gt", ">"),
+    (annotated_types.Ge, "ge", ">="),
+    (annotated_types.Lt, "lt", "<"),
+    (annotated_types.Le, "le", "<="),
+)
+_TYPE_RULES = {
+    "int_type": "must be an integer",
+    "float_type": "must be a finite number",
+    "finite_number": "must be a finite number",
+    "bool_type": "must be true or false",
+}
+
+
+class TrainingParams(BaseModel):
+    """Learner parameters of a retrain: the arguments of ``SemiSupervisedTraceRatio``.
+
+    Types, lower bounds and string choices are the learner's (its ``_validate_params``; the
+    choices come from :data:`kinemetric.learn.trace_ratio.PARAM_CHOICES`). The service adds only
+    caps on what one request may cost or ask: ``max_iter`` <= :data:`MAX_ITER`, ``tol`` >=
+    :data:`MIN_TOL`, the term weights <= :data:`MAX_BETA`, ``ridge`` in (0, :data:`MAX_RIDGE`]
+    and ``n_components`` below the GPD length. A bad value is refused with one message naming
+    the parameter, the value and the rule: ``params.max_iter=10000 is out of range (must be >= 1
+    and <= 1000)``.
+    """
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+    n_components: int | None = Field(
+        default=None,
+        ge=1,
+        le=N_GPD_FEATURES - 1,
+        description="Dimension of the learned space; null: chosen from the data.",
+    )
+    beta_s: Annotated[float, Field(gt=0.0, le=MAX_BETA)] = Field(
+        default=1.0, description="Weight of the same-class term (B needs it: > 0)."
+    )
+    beta_g: _Beta = Field(default=0.03, description="Weight of the group-lasso term.")
+    beta_sr: _Beta = Field(default=0.1, description="Weight of the sparse-coding term.")
+    rho_g: _Share = Field(default=0.1, description="Group-lasso penalty share, in (0, 1).")
+    rho_s: _Share = Field(default=0.1, description="Sparse-coding penalty share, in (0, 1).")
+    ridge: Annotated[float, Field(gt=0.0, le=MAX_RIDGE)] = Field(
+        default=1e-2, description="Ridge γ added to B (METHOD.md sec 7.3)."
+    )
+    residuals: _Residuals = "debiased"
+    term_scaling: _TermScaling = "mean"
+    norm: _Norm = "global_robust"
+    sr_dictionary: _SrDictionary = "unlabeled"
+    sr_exclude_group_atoms: bool = False
+    positive: bool = False
+    max_rank: int | None = Field(
+        default=512, ge=2, description="Rank of the reduced span; null: full."
+    )
+    max_unlabeled: int | None = Field(
+        default=2000, ge=2, description="Unlabeled clips sampled into the terms; null: all."
+    )
+    nullspace_first: bool = False
+    init: _Init = "zero"
+    tol: Annotated[float, Field(ge=MIN_TOL, le=1.0)] = Field(
+        default=1e-10, description="Stopping tolerance of the trace-ratio iteration."
+    )
+    max_iter: Annotated[int, Field(ge=1, le=MAX_ITER)] = Field(
+        default=100, description="Most trace-ratio iterations."
+    )
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_message(cls, data: Any, handler: ValidatorFunctionWrapHandler) -> TrainingParams:
+        if isinstance(data, dict):
+            unknown = sorted(set(data) - set(cls.model_fields), key=str)
+            if unknown:
+                raise ValueError(
+                    f"params.{unknown[0]}: unknown training parameter {shown(unknown[0])}; "
+                    f"known: {', '.join(cls.model_fields)}"
+                )
+        try:
+            return handler(data)
+        except ValidationError as exc:
+            raise ValueError(cls._message(exc.errors()[0], data)) from None
+
+    @classmethod
+    def _message(cls, error: Any, data: Any) -> str:
+        """Say what is wrong with one parameter in the words of the rule it broke."""
+        if not error["loc"] or not isinstance(data, dict):
+            return f"params: {error['msg']}"
+        name = str(error["loc"][0])
+        where = f"params.{name}={shown(data.get(name))}"
+        kind = error["type"]
+        if kind == "literal_error":
+            choices = PARAM_CHOICES.get(name, ())
+            return f"{where} is not one of {', '.join(choices)}"
+        if kind in _TYPE_RULES:
+            return f"{where} {_TYPE_RULES[kind]}"
+        if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+            bounds = [
+                f"{sign} {getattr(rule, attr)}"
+                for rule in cls.model_fields[name].metadata
+                for rule_type, attr, sign in _BOUNDS
+                if isinstance(rule, rule_type)
+            ]
+            return f"{where} is out of range (must be {' and '.join(bounds)})"
+        return f"{where}: {error['msg']}"
+
+
 class RetrainIn(BaseModel):
     """Options of a training run."""
 
@@ -295,10 +521,10 @@ class RetrainIn(BaseModel):
         json_schema_extra={"examples": [{"params": {"n_components": 50}, "activate": "auto"}]},
     )
 
-    params: dict[str, Any] | None = Field(
+    params: TrainingParams | None = Field(
         default=None,
-        description="Learner parameters overriding the model-selection grid; unknown names and "
-        "out-of-range values are refused with 422.",
+        description="Learner parameters overriding the model-selection grid (only the ones "
+        "sent count); unknown names and out-of-range values are refused with 422.",
     )
     activate: ActivateMode = Field(
         default="auto",
@@ -319,9 +545,9 @@ class RetrainIn(BaseModel):
     def _descriptor_text(cls, value: str | None) -> str | None:
         return _printable(value, "descriptor")
 
-    @field_validator("params")
+    @field_validator("params", mode="before")
     @classmethod
-    def _params_text(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+    def _params_text(cls, value: Any) -> Any:
         _printable_json(value, "params")
         return value
 

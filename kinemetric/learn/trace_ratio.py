@@ -15,8 +15,9 @@ import logging
 import numbers
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,7 @@ from kinemetric.learn.base import (
 from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
 
 __all__ = [
+    "PARAM_CHOICES",
     "SemiSupervisedTraceRatio",
     "SharedTerms",
     "TraceRatioResult",
@@ -435,6 +437,18 @@ _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
 _EXTRA_COMPONENTS = 40  # default d' = min(N_L - 1 + 40, r // 2): METHOD.md 7.5, capped (RESULTS.md)
 
+PARAM_CHOICES: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "residuals": ("debiased", "paper"),
+        "term_scaling": _TERM_SCALINGS,
+        "norm": NORM_MODES,
+        "sr_dictionary": _SR_DICTIONARIES,
+        "init": _INITS,
+    }
+)
+"""The string parameters of :class:`SemiSupervisedTraceRatio` and the values each accepts (the
+service types its retrain params from this)."""
+
 
 class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
     """Semi-supervised trace-ratio metric on VGPD vectors ([LS14], METHOD.md secs 5-7).
@@ -618,14 +632,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and 0 < value < 1):
                 raise ValueError(f"{name}={value!r} must lie in (0, 1)")
-        choices = {
-            "residuals": ("debiased", "paper"),
-            "term_scaling": _TERM_SCALINGS,
-            "norm": NORM_MODES,
-            "sr_dictionary": _SR_DICTIONARIES,
-            "init": _INITS,
-        }
-        for name, allowed in choices.items():
+        for name, allowed in PARAM_CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
         n = self.n_components

@@ -12,8 +12,8 @@ from fastapi.responses import JSONResponse, Response
 
 from service.deps import BlobsDep, SessionDep
 from service.inputs import AsciiInt
-from service.routes._forms import multipart_body, read_form
-from service.schemas import ClipItems, ClipOut, ClipPatch, Page
+from service.routes._forms import multipart_body, parse_form, read_form
+from service.schemas import ClipItems, ClipOut, ClipPatch, ClipUploadForm, Page
 from service.services import clips
 
 __all__ = ["router"]
@@ -21,25 +21,6 @@ __all__ = ["router"]
 router = APIRouter(prefix="/clips", tags=["clips"])
 
 _NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"description": "No such clip."}}
-
-_UPLOAD_BODY = multipart_body(
-    {
-        "file": {
-            "type": "string",
-            "format": "binary",
-            "description": "The motion: BVH, AMC (with `skeleton`), C3D, joint arrays (NPZ/JSON), "
-            "or a zip of one .asf and its .amc files.",
-        },
-        "skeleton": {
-            "type": "string",
-            "format": "binary",
-            "description": "The .asf skeleton of an AMC `file`.",
-        },
-        "label": {"type": "string", "description": "Class label (optional)."},
-        "name": {"type": "string", "description": "Display name (default: the file name)."},
-    },
-    ["file"],
-)
 
 
 def _clip_response(clip: ClipOut, created: bool) -> JSONResponse:
@@ -54,7 +35,7 @@ def _clip_response(clip: ClipOut, created: bool) -> JSONResponse:
     summary="Upload a clip",
     status_code=202,
     response_model=ClipOut,
-    openapi_extra=_UPLOAD_BODY,
+    openapi_extra=multipart_body(ClipUploadForm),
     responses={
         200: {"model": ClipOut, "description": "The same bytes were stored before (`duplicate`)."},
         202: {
@@ -82,17 +63,16 @@ async def upload_clip(request: Request) -> Response:
     answer is then `{"items": [...]}`). Uploading bytes that are already stored answers 200 with
     that clip and `"duplicate": true`.
     """
-    form = await read_form(request)
-    form.reject_unknown(("file", "skeleton", "label", "name"))
+    form = parse_form(ClipUploadForm, await read_form(request))
     settings = request.app.state.settings
     limits = clips.zip_limits(settings)
     uploads, from_zip = await run_in_threadpool(  # sniffing and unzipping are CPU work
         partial(
             clips.prepare_uploads,
-            form.file("file", required=True),
-            form.file("skeleton"),
-            label=form.text("label"),
-            name=form.text("name"),
+            form.file,
+            form.skeleton,
+            label=form.label,
+            name=form.name,
             zip_limits=limits,
         )
     )

@@ -6,8 +6,8 @@ from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
 from service.deps import IndexDep, SessionFactoryDep, SettingsDep
-from service.routes._forms import multipart_body, read_form
-from service.schemas import MAX_K, SearchIn, SearchOut
+from service.routes._forms import multipart_body, parse_form, read_form
+from service.schemas import SearchIn, SearchOut, SearchUploadForm
 from service.services import clips, search
 
 __all__ = ["router"]
@@ -39,23 +39,10 @@ def search_clip(
     return search.search_by_clip(index, session_factory, body)
 
 
-_SEARCH_UPLOAD_BODY = multipart_body(
-    {
-        "file": {"type": "string", "format": "binary", "description": "The query motion."},
-        "skeleton": {"type": "string", "format": "binary", "description": "ASF of an AMC."},
-        "k": {"type": "integer", "minimum": 1, "maximum": MAX_K, "default": 10},
-        "metric": {"type": "string", "enum": ["learned", "euclidean"], "default": "learned"},
-        "label": {"type": "string", "description": "Only return clips with this label."},
-        "name": {"type": "string", "description": "Name echoed in `query` (default: file name)."},
-    },
-    ["file"],
-)
-
-
 @router.post(
     "/upload",
     summary="Search by an uploaded file",
-    openapi_extra=_SEARCH_UPLOAD_BODY,
+    openapi_extra=multipart_body(SearchUploadForm),
     responses={
         413: {
             "description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES, more frames than "
@@ -70,25 +57,19 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
 
     Same answer as `POST /v1/search`, with `"query": {"name": …}`.
     """
-    form = await read_form(request)
-    form.reject_unknown(("file", "skeleton", "k", "metric", "label", "name"))
-    k, metric, label = search.parse_search_form(
-        form.text("k"),
-        form.text("metric"),
-        form.text("label"),
-        default_k=settings.search_default_k,
-        max_k=settings.search_max_k,
-    )
-    file, skeleton, name = (
-        form.file("file", required=True),
-        form.file("skeleton"),
-        form.text("name"),
-    )
+    form = parse_form(SearchUploadForm, await read_form(request))
+    k = form.k if "k" in form.model_fields_set else settings.search_default_k
+    search.check_k(k, settings.search_max_k)
 
     def run() -> SearchOut:
-        upload = clips.prepare_upload(file, skeleton, label=None, name=name)
+        upload = clips.prepare_upload(form.file, form.skeleton, label=None, name=form.name)
         return search.search_by_upload(
-            index, upload, k=k, metric=metric, label=label, max_frames=settings.max_frames
+            index,
+            upload,
+            k=k,
+            metric=form.metric,
+            label=form.label,
+            max_frames=settings.max_frames,
         )
 
     return await run_in_threadpool(run)

@@ -21,16 +21,17 @@ from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from kinemetric.errors import ClipTooLongError
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from service.db.repositories import ClipRepository
 from service.deps import BlobsDep, SessionDep, require_api_key
-from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
-from service.inputs import AsciiFloat, AsciiInt, parse_ascii_float, parse_ascii_int, shown
-from service.routes._forms import multipart_body, read_form
+from service.errors import Conflict, NotFound, PayloadTooLarge
+from service.inputs import AsciiFloat, AsciiInt, FormFloat, FormInt, shown
+from service.routes._forms import multipart_body, parse_form, read_form
+from service.schemas import FilePart, FormModel
 from service.services.clips import prepare_upload
 
 __all__ = [
@@ -285,52 +286,31 @@ def read_clip_skeleton(
     return _answer(frames, clip_id=clip_id, name=name)
 
 
-def _form_number(value: str | None, field: str, default: float, low: float, high: float) -> float:
-    if value is None or not value.strip():
-        return default
-    try:
-        number = parse_ascii_float(value, field)
-    except ValueError as exc:
-        raise UnprocessableEntity(f"{exc} (a number in ({low}, {high}])") from exc
-    if not low < number <= high:
-        raise UnprocessableEntity(f"{field} must be a number in ({low}, {high}], got {number}")
-    return number
+class SkeletonUploadForm(FormModel):
+    """The multipart form of ``POST /v1/skeleton``; other parts are ignored, as they always were."""
 
+    model_config = ConfigDict(extra="ignore")
 
-def _form_int(value: str | None, field: str, default: int) -> int:
-    if value is None or not value.strip():
-        return default
-    try:
-        return parse_ascii_int(value, field)
-    except ValueError as exc:
-        raise UnprocessableEntity(f"{exc} (in 2..{MAX_FRAMES_LIMIT})") from exc
-
-
-_UPLOAD_BODY = multipart_body(
-    {
-        "file": {
-            "type": "string",
-            "format": "binary",
-            "description": "The motion: BVH, AMC (with `skeleton`), C3D or joint arrays.",
-        },
-        "skeleton": {
-            "type": "string",
-            "format": "binary",
-            "description": "The .asf skeleton of an AMC `file`.",
-        },
-        "fps": {"type": "number", "description": f"Frame rate (default {DEFAULT_FPS:g})."},
-        "max_frames": {
-            "type": "integer",
-            "description": f"Most frames to send (default {DEFAULT_MAX_FRAMES}).",
-        },
-    },
-    ["file"],
-)
+    file: FilePart = Field(
+        description="The motion: BVH, AMC (with `skeleton`), C3D or joint arrays."
+    )
+    skeleton: FilePart | None = Field(
+        default=None, description="The .asf skeleton of an AMC `file`."
+    )
+    fps: FormFloat = Field(
+        default=DEFAULT_FPS, gt=0, le=MAX_FPS, description="Frame rate to resample the motion to."
+    )
+    max_frames: FormInt = Field(
+        default=DEFAULT_MAX_FRAMES,
+        ge=2,
+        le=MAX_FRAMES_LIMIT,
+        description="Most frames to send; longer clips are thinned.",
+    )
 
 
 @router.post(
     "/skeleton",
-    openapi_extra=_UPLOAD_BODY,
+    openapi_extra=multipart_body(SkeletonUploadForm),
     responses={
         413: {
             "description": "The upload is too large, has more frames than "
@@ -346,23 +326,15 @@ async def read_upload_skeleton(request: Request) -> SkeletonFramesOut:
     Multipart form: ``file`` (required), ``skeleton`` (the ASF of an AMC), ``fps`` (default 30),
     ``max_frames`` (default 900).
     """
-    form = await read_form(request)
-    fps = _form_number(form.text("fps"), "fps", DEFAULT_FPS, 0.0, MAX_FPS)
-    max_frames_value = _form_int(form.text("max_frames"), "max_frames", DEFAULT_MAX_FRAMES)
-    if not 2 <= max_frames_value <= MAX_FRAMES_LIMIT:
-        raise UnprocessableEntity(
-            f"max_frames must be an integer in 2..{MAX_FRAMES_LIMIT}, got {max_frames_value}"
-        )
-    upload = prepare_upload(
-        form.file("file", required=True), form.file("skeleton"), label=None, name=None
-    )
+    form = parse_form(SkeletonUploadForm, await read_form(request))
+    upload = prepare_upload(form.file, form.skeleton, label=None, name=None)
     positions, used_fps, duration_s = await run_in_threadpool(
         skeleton_frames,
         upload.data,
         format=upload.format,
         skeleton=upload.skeleton,
-        fps=fps,
-        max_frames=int(max_frames_value),
+        fps=form.fps,
+        max_frames=form.max_frames,
         name=upload.name,
         max_clip_frames=request.app.state.settings.max_frames,
     )

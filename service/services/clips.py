@@ -35,7 +35,7 @@ from service.errors import (
     UnsupportedFormat,
 )
 from service.inputs import has_control_characters, shown
-from service.schemas import ClipOut, ClipPatch
+from service.schemas import MAX_TEXT, ClipOut, ClipPatch
 from service.services.blobs import collect_blobs, ensure_blobs, lock_blobs
 from service.settings import Settings
 from service.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
@@ -66,7 +66,7 @@ _EXTENSIONS = {"bvh": ".bvh", "amc": ".amc", "c3d": ".c3d", "joints": ".npz"}
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _CURSOR_PREFIX = "k1:"
 _MAX_ID = 2**31 - 1  # clip.id is a 32-bit INTEGER column
-MAX_NAME_CHARS = 255  # clip.name and clip.label columns
+MAX_NAME_CHARS = MAX_TEXT  # clip.name and clip.label columns
 
 
 @dataclass(frozen=True)
@@ -87,23 +87,6 @@ class StoredFile:
     data: bytes
     filename: str
     filename_utf8: str = ""  # the name with its non-ASCII letters, for ``filename*``
-
-
-def clean_label(value: str | None) -> str | None:
-    """Normalise a form ``label``: blank means none; control characters are refused."""
-    if value is None or not value.strip():
-        return None
-    return _checked_text(value.strip(), "label")
-
-
-def _checked_text(value: str, field: str) -> str:
-    if len(value) > MAX_NAME_CHARS:
-        raise UnprocessableEntity(
-            f"{field} may hold at most {MAX_NAME_CHARS} characters, got {len(value)}"
-        )
-    if has_control_characters(value):
-        raise UnprocessableEntity(f"{field} must not contain control characters")
-    return value
 
 
 def _default_name(filename: str | None, fmt: str) -> str:
@@ -150,7 +133,8 @@ def prepare_upload(
     skeleton : UploadedFile or None
         The ``skeleton`` part (an ASF), needed by an AMC.
     label, name : str or None
-        The form fields.
+        The form fields, already checked (:class:`~service.schemas.ClipUploadForm`): stripped,
+        at most ``MAX_TEXT`` characters, no control character; None when not given.
 
     Returns
     -------
@@ -166,8 +150,6 @@ def prepare_upload(
         with a format that has its skeleton inside.
     """
     fmt = _sniff(file.data, "file")
-    label = clean_label(label)
-    display = _checked_text(name.strip(), "name") if name and name.strip() else None
     if fmt == "asf":
         raise UnprocessableEntity(
             "an ASF file is a skeleton, not a clip: send the .amc as 'file' and the .asf as "
@@ -195,7 +177,7 @@ def prepare_upload(
     return ClipUpload(
         data=file.data,
         format=fmt,
-        name=display or _default_name(file.filename, fmt),
+        name=name or _default_name(file.filename, fmt),
         label=label,
         skeleton=skel_bytes,
     )
@@ -228,7 +210,7 @@ def prepare_uploads(
                 raise UnprocessableEntity(
                     "a zip upload carries its own .asf: leave out the 'skeleton' part"
                 )
-            if name is not None and name.strip():
+            if name is not None:
                 raise UnprocessableEntity(
                     "'name' cannot be given for a zip upload: each clip is named after its .amc"
                 )
@@ -247,7 +229,6 @@ def prepare_zip_upload(data: bytes, *, label: str | None, limits: ZipLimits) -> 
     PayloadTooLarge
         When the archive exceeds ``limits``.
     """
-    label = clean_label(label)
     members = read_amc_zip(data, limits)
     asf_fmt = _sniff(members[0].asf, f"zip member {members[0].asf_name!r}")
     if asf_fmt != "asf":

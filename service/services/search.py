@@ -15,14 +15,14 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.db.repositories import ClipRepository
 from service.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.index import IndexSnapshot, SearchIndex, row_problem
-from service.inputs import has_control_characters, parse_ascii_int, shown
+from service.inputs import shown
 from service.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.services.clips import ClipUpload
 
 __all__ = [
+    "check_k",
     "effective_metric",
     "out_of_memory_message",
-    "parse_search_form",
     "search_by_clip",
     "search_by_upload",
 ]
@@ -113,41 +113,6 @@ def check_k(k: int, max_k: int) -> None:
     if not 1 <= k <= max_k:
         cap = f" (KINEMETRIC_SEARCH_MAX_K={max_k})" if max_k != MAX_K else ""
         raise UnprocessableEntity(f"k must be an integer in 1..{max_k}{cap}, got {k}")
-
-
-def parse_search_form(
-    k: str | None,
-    metric: str | None,
-    label: str | None,
-    *,
-    default_k: int = 10,
-    max_k: int = MAX_K,
-) -> tuple[int, str, str | None]:
-    """Validate the text fields of ``POST /v1/search/upload``.
-
-    Raises
-    ------
-    UnprocessableEntity
-        When ``k`` is not an integer in 1..``max_k`` written in ASCII digits, ``metric`` is unknown,
-        or ``label`` holds a control character.
-    """
-    if k is None or not k.strip():
-        k_value = default_k
-    else:
-        try:
-            k_value = parse_ascii_int(k, "k")
-        except ValueError as exc:
-            raise UnprocessableEntity(f"{exc} (an integer in 1..{max_k})") from exc
-        check_k(k_value, max_k)
-    metric_value = (metric or "learned").strip()
-    if metric_value not in ("learned", "euclidean"):
-        raise UnprocessableEntity(
-            f"metric must be 'learned' or 'euclidean', got {shown(metric_value)}"
-        )
-    label_value = label.strip() if label and label.strip() else None
-    if label_value is not None and has_control_characters(label_value):
-        raise UnprocessableEntity("label must not contain control characters")
-    return k_value, metric_value, label_value
 
 
 def out_of_memory_message(upload: ClipUpload) -> str:

@@ -9,9 +9,7 @@ keeps at most one train job queued or running, so two replicas cannot both accep
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Mapping
-from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
@@ -38,10 +36,7 @@ from service.schemas import JobOut, ModelOut, ReindexIn, ReindexOut, RetrainIn, 
 from service.settings import Settings
 
 __all__ = [
-    "MAX_ITER",
     "MIN_CLIPS_PER_CLASS",
-    "MIN_TOL",
-    "PARAM_RULES",
     "activate_model",
     "active_model",
     "get_job",
@@ -50,118 +45,9 @@ __all__ = [
     "descriptor_key",
     "request_reindex",
     "request_retrain",
-    "validate_params",
 ]
 
 log = logging.getLogger(__name__)
-
-
-_FEATURES = 1683
-_NORMS = ("global_robust", "theoretical", "none")
-
-MAX_ITER = 1000
-"""Largest ``max_iter`` a retrain accepts: beyond it a fit only burns the training lane."""
-MIN_TOL = 1e-12
-"""Smallest ``tol`` a retrain accepts: below it the stopping test cannot pass in float64, so
-every fit would run to ``max_iter``."""
-
-# name -> (kind, low, high) for numbers, or ("enum", choices) for strings.
-PARAM_RULES: dict[str, tuple[Any, ...]] = {
-    "n_components": ("int", 1, _FEATURES - 1, True),
-    "beta_s": ("float", 0.0, 1e3, False),
-    "beta_g": ("float", 0.0, 1e3, False),
-    "beta_sr": ("float", 0.0, 1e3, False),
-    "ridge": ("float", 0.0, 10.0, False),
-    "rho_g": ("float", 0.0, 1.0, False),
-    "rho_s": ("float", 0.0, 1.0, False),
-    "max_iter": ("int", 1, MAX_ITER, False),
-    "tol": ("float", MIN_TOL, 1.0, False),
-    "norm": ("enum", _NORMS),
-    "residuals": ("enum", ("debiased", "paper")),
-    "term_scaling": ("enum", ("mean", "sum")),
-    "positive": ("bool",),
-    "sr_dictionary": ("enum", ("unlabeled", "all")),
-    "sr_exclude_group_atoms": ("bool",),
-    "nullspace_first": ("bool",),
-    "init": ("enum", ("zero", "ratio_trace")),
-}
-"""Learner parameters a retrain accepts, with their types and ranges (exclusive lower bound
-for positive floats such as ``ridge``, the γ of METHOD.md sec 7.3; ``max_iter`` and ``tol`` are
-bounded so that one request cannot hold the training lane for hours)."""
-
-_POSITIVE = {"ridge", "rho_g", "rho_s"}
-_NOT_PARAMS = {"progress"}  # learner arguments a client cannot set
-
-
-def _known_names() -> set[str]:
-    names = set(PARAM_RULES)
-    try:  # the learner's own parameter names, when the library provides it
-        from kinemetric.learn import SemiSupervisedTraceRatio
-    except ImportError:
-        return names
-    return (names | set(SemiSupervisedTraceRatio().get_params())) - _NOT_PARAMS
-
-
-def validate_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Check training parameters by name, type and range.
-
-    Parameters
-    ----------
-    params : mapping or None
-        As sent in ``POST /v1/admin/retrain``.
-
-    Returns
-    -------
-    dict
-        The parameters, numbers normalised (``1.0`` for an int-valued float is kept as float).
-
-    Raises
-    ------
-    UnprocessableEntity
-        Naming the parameter and the value it got.
-    """
-    if not params:
-        return {}
-    known = _known_names()
-    out: dict[str, Any] = {}
-    for name, value in params.items():
-        if name not in known:
-            raise UnprocessableEntity(
-                f"unknown training parameter {name!r}; known: {', '.join(sorted(known))}"
-            )
-        rule = PARAM_RULES.get(name)
-        if rule is None:  # a learner parameter without a rule here: plain scalars only
-            if value is not None and not isinstance(value, str | int | float | bool):
-                raise UnprocessableEntity(f"params.{name} must be a number, string or boolean")
-            out[name] = value
-            continue
-        kind = rule[0]
-        if kind == "enum":
-            if value not in rule[1]:
-                raise UnprocessableEntity(
-                    f"params.{name}={value!r} is not one of {', '.join(rule[1])}"
-                )
-        elif kind == "bool":
-            if not isinstance(value, bool):
-                raise UnprocessableEntity(f"params.{name}={value!r} must be true or false")
-        else:
-            _, low, high, nullable = rule
-            if value is None and nullable:
-                out[name] = None
-                continue
-            is_number = isinstance(value, int | float) and not isinstance(value, bool)
-            if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
-                raise UnprocessableEntity(f"params.{name}={value!r} must be an integer")
-            if not is_number or not math.isfinite(value):
-                raise UnprocessableEntity(f"params.{name}={value!r} must be a finite number")
-            low_ok = value > low if name in _POSITIVE else value >= low
-            if not low_ok or value > high:
-                bound = f"> {low}" if name in _POSITIVE else f">= {low}"
-                raise UnprocessableEntity(
-                    f"params.{name}={value!r} is out of range (must be {bound} and <= {high})"
-                )
-        out[name] = value
-    return out
 
 
 def _label_counts(session: Session, descriptor: str) -> dict[str, int]:
@@ -213,11 +99,12 @@ def request_retrain(session: Session, settings: Settings, request: RetrainIn) ->
     Raises
     ------
     UnprocessableEntity
-        Bad params, or too few labeled clips (the message says how many are needed).
+        An unknown descriptor, or too few labeled clips (the message says how many are needed).
     Conflict
         When a training job is already queued or running.
     """
-    params = validate_params(request.params)
+    # checked by name, type and range when the body was read (schemas.TrainingParams)
+    params = request.params.model_dump(exclude_unset=True) if request.params is not None else {}
     key = descriptor_key(request.descriptor, settings)
     try:
         with begin_write(session):

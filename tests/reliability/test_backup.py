@@ -399,7 +399,7 @@ def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
     database_url, target_url, deployments, kin, tmp_path, monkeypatch
 ):
     """Uploads commit inside the backup's snapshot, at a point fixed by a hook (no timing)."""
-    import service.backup as backup
+    import service.backup.database as backup
 
     d = deployments(database_url, embedded_worker=True, poll_s=0.05)
     d.start_api()

@@ -355,8 +355,8 @@ SQL_SINKS = {"text", "execute", "exec_driver_sql", "executescript", "executemany
 ALLOWED_DYNAMIC_SQL = {
     ("service/db/engine.py", "PRAGMA busy_timeout"),  # a module constant (int)
     ("service/db/engine.py", "BEGIN {mode}"),  # checked against {DEFERRED, IMMEDIATE, EXCLUSIVE}
-    ("service/backup.py", "PRAGMA busy_timeout"),  # a module constant (int)
-    ("service/backup.py", "SELECT count(*) FROM"),  # table names from a literal tuple
+    ("service/backup/database.py", "PRAGMA busy_timeout"),  # a module constant (int)
+    ("service/backup/database.py", "SELECT count(*) FROM"),  # table names from a literal tuple
 }
 
 

@@ -153,26 +153,48 @@ def test_ingest_job_view_and_unknown_job(client, app):
     assert client.get("/v1/jobs/j_unknown").status_code == 404
 
 
-def test_every_retrain_rule_names_a_learner_parameter():
-    # A rule for a name the learner does not take would pass validation and then fail the job.
+def test_the_retrain_params_are_the_learners_parameters():
+    # A rule for a name the learner does not take would pass validation and then fail the job;
+    # a learner parameter without a rule could not be set at all.
     from kinemetric.learn import SemiSupervisedTraceRatio
-    from service.services.training import PARAM_RULES
+    from kinemetric.learn.trace_ratio import PARAM_CHOICES
+    from service.schemas import TrainingParams
 
-    learner_params = set(SemiSupervisedTraceRatio().get_params())
-    assert set(PARAM_RULES) <= learner_params
+    learner = SemiSupervisedTraceRatio()
+    assert set(TrainingParams.model_fields) == set(learner.get_params()) - {"progress"}
+    defaults = TrainingParams().model_dump()  # the documented defaults are the learner's
+    assert defaults == {name: learner.get_params()[name] for name in defaults}
     rng = np.random.default_rng(0)
     X = rng.random((24, 1683))
     y = np.array([0] * 6 + [1] * 6 + [2] * 6 + [-1] * 6)
-    for name, rule in PARAM_RULES.items():
-        if rule[0] == "enum":  # every allowed value is one the learner's fit accepts
-            for value in rule[1]:
-                SemiSupervisedTraceRatio(n_components=4, **{name: value}).fit(X, y)
+    for name, choices in PARAM_CHOICES.items():  # every allowed value is one fit accepts
+        schema = TrainingParams.model_json_schema()["properties"][name]
+        assert tuple(schema["enum"]) == choices, name
+        for value in choices:
+            SemiSupervisedTraceRatio(n_components=4, **{name: value}).fit(X, y)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [{"rho_g": 1.0}, {"rho_s": 0.0}, {"beta_s": 0.0}, {"max_rank": 1}, {"n_components": None}],
+)
+def test_what_the_params_accept_the_learner_accepts(params):
+    from pydantic import ValidationError
+
+    from kinemetric.learn import SemiSupervisedTraceRatio
+    from service.schemas import TrainingParams
+
+    try:
+        checked = TrainingParams.model_validate(params).model_dump(exclude_unset=True)
+    except ValidationError:
+        with pytest.raises(ValueError, match=next(iter(params))):
+            SemiSupervisedTraceRatio(**params)._validate_params()
+    else:
+        SemiSupervisedTraceRatio(**checked)._validate_params()
 
 
 def test_training_parameters_at_their_bounds_are_accepted():
-    from service.services.training import MAX_ITER, MIN_TOL, validate_params
+    from service.schemas import MAX_ITER, MIN_TOL, TrainingParams
 
-    assert validate_params({"max_iter": MAX_ITER, "tol": MIN_TOL}) == {
-        "max_iter": 1000,
-        "tol": 1e-12,
-    }
+    checked = TrainingParams.model_validate({"max_iter": MAX_ITER, "tol": MIN_TOL})
+    assert checked.model_dump(exclude_unset=True) == {"max_iter": 1000, "tol": 1e-12}

@@ -115,6 +115,38 @@ def test_openapi_documents_every_endpoint(client):
     assert client.get("/docs").status_code == 200
 
 
+def test_openapi_documents_every_form_field_and_training_parameter(client):
+    """The multipart bodies and the retrain params are generated from their models (issue 11)."""
+    from kinemetric.learn import SemiSupervisedTraceRatio
+
+    spec = client.get("/openapi.json").json()
+    paths = spec["paths"]
+
+    def form(path: str) -> dict:
+        return paths[path]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+
+    forms = {
+        "/v1/clips": {"file", "skeleton", "label", "name"},
+        "/v1/search/upload": {"file", "skeleton", "k", "metric", "label", "name"},
+        "/v1/skeleton": {"file", "skeleton", "fps", "max_frames"},
+    }
+    for path, fields in forms.items():
+        schema = form(path)
+        assert set(schema["properties"]) == fields and schema["required"] == ["file"], path
+        for name in ("file", "skeleton"):
+            prop = schema["properties"][name]
+            assert (prop["type"], prop["format"]) == ("string", "binary"), (path, name)
+        assert all(p.get("description") for p in schema["properties"].values()), path
+    k = form("/v1/search/upload")["properties"]["k"]
+    assert (k["type"], k["minimum"], k["maximum"], k["default"]) == ("integer", 1, 1000, 10)
+    assert form("/v1/search/upload")["properties"]["metric"]["enum"] == ["learned", "euclidean"]
+    assert form("/v1/skeleton")["properties"]["fps"]["exclusiveMinimum"] == 0
+    params = spec["components"]["schemas"]["TrainingParams"]["properties"]
+    assert set(params) == set(SemiSupervisedTraceRatio().get_params()) - {"progress"}
+    assert params["max_iter"]["maximum"] == 1000 and params["tol"]["minimum"] == 1e-12
+    assert params["norm"]["enum"] == ["global_robust", "theoretical", "none"]
+
+
 def test_cors_is_off_by_default(client):
     r = client.get("/healthz", headers={"Origin": "https://evil.example"})
     assert "access-control-allow-origin" not in {k.lower() for k in r.headers}
