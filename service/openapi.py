@@ -15,16 +15,12 @@ from typing import Any
 
 from fastapi import FastAPI
 
+from service.schemas import ErrorOut
+
 __all__ = ["ERROR_SCHEMA", "document_errors"]
 
-ERROR_SCHEMA: dict[str, Any] = {
-    "title": "Error",
-    "type": "object",
-    "properties": {
-        "detail": {"type": "string", "title": "Detail", "description": "What went wrong, where."}
-    },
-    "required": ["detail"],
-}
+ERROR_SCHEMA: dict[str, Any] = ErrorOut.model_json_schema()
+"""``{"detail": str}``, the body of every 4xx and 5xx answer (:mod:`service.errors`)."""
 _ERROR_REF = {"$ref": "#/components/schemas/Error"}
 _API_KEY_401 = "Missing or wrong `X-API-Key` (only when the server sets KINEMETRIC_API_KEYS)."
 _BAD_JSON_400 = "The body is not valid JSON."

@@ -38,6 +38,7 @@ __all__ = [
     "ClipPatch",
     "ClipItems",
     "ClipUploadForm",
+    "ErrorOut",
     "FilePart",
     "FormModel",
     "HealthOut",
@@ -74,6 +75,14 @@ _K_RULE = Field(
     "lower it).",
 )
 """The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
+
+
+class ErrorOut(BaseModel):
+    """Every error answer: one message a person can act on (API.md)."""
+
+    model_config = ConfigDict(title="Error")
+
+    detail: str = Field(description="What went wrong, where.")
 
 
 class _Out(BaseModel):
