@@ -433,17 +433,16 @@ _TYPE_RULES = {
 
 
 class TrainingParams(BaseModel):
-    """Learner parameters of a retrain: the arguments of ``SemiSupervisedTraceRatio``.
+    """Learner parameters of a retrain (METHOD.md secs 5-7); only the ones sent override the grid.
 
-    Types, lower bounds and string choices are the learner's (its ``_validate_params``; the
-    choices come from :data:`kinemetric.learn.trace_ratio.PARAM_CHOICES`). The service adds only
-    caps on what one request may cost or ask: ``max_iter`` <= :data:`MAX_ITER`, ``tol`` >=
-    :data:`MIN_TOL`, the term weights <= :data:`MAX_BETA`, ``ridge`` in (0, :data:`MAX_RIDGE`]
-    and ``n_components`` below the GPD length. A bad value is refused with one message naming
-    the parameter, the value and the rule: ``params.max_iter=10000 is out of range (must be >= 1
-    and <= 1000)``.
+    A bad value is 422 naming the parameter, the value and the rule, e.g.
+    `params.max_iter=10000 is out of range (must be >= 1 and <= 1000)`.
     """
 
+    # Types, lower bounds and string choices are the learner's (SemiSupervisedTraceRatio.
+    # _validate_params; the choices are kinemetric.learn.trace_ratio.PARAM_CHOICES). The service
+    # adds only caps on what one request may cost or ask: max_iter <= MAX_ITER, tol >= MIN_TOL,
+    # the term weights <= MAX_BETA, ridge in (0, MAX_RIDGE], n_components below the GPD length.
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     n_components: int | None = Field(

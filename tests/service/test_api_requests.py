@@ -171,6 +171,24 @@ def test_fps_must_be_an_ascii_decimal_number(client, ready_clips, quiet_log, bad
     assert r.status_code == 422, r.text
 
 
+@pytest.mark.parametrize(
+    ("path", "field", "value"),
+    [
+        ("/v1/search/upload", "k", "0"),
+        ("/v1/search/upload", "k", "1001"),
+        ("/v1/search/upload", "metric", "cosine"),
+        ("/v1/skeleton", "fps", "0"),
+        ("/v1/skeleton", "fps", "121"),
+        ("/v1/skeleton", "max_frames", "1"),
+        ("/v1/clips", "name", "n" * 256),
+    ],
+)
+def test_a_form_value_out_of_its_range_is_422_naming_the_field(client, path, field, value):
+    query = synth.generate("walk", seed=3, n_frames=40).to_bvh().encode()
+    r = client.post(path, files={"file": ("q.bvh", query)}, data={field: value})
+    assert r.status_code == 422 and r.json()["detail"].startswith(f"{field}"), r.text
+
+
 def test_ascii_numbers_still_work(client, ready_clips):
     query = synth.generate("walk", seed=3, n_frames=40).to_bvh().encode()
     r = client.post("/v1/search/upload", files={"file": ("q.bvh", query)}, data={"k": " 3 "})
