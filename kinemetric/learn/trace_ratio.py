@@ -13,9 +13,10 @@ import logging
 import numbers
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
@@ -41,6 +42,7 @@ from kinemetric.learn.terms import (
 )
 
 __all__ = [
+    "PARAM_CHOICES",
     "SemiSupervisedTraceRatio",
     "SharedTerms",
     "TraceRatioResult",
@@ -53,6 +55,18 @@ log = logging.getLogger(__name__)
 
 _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
+
+PARAM_CHOICES: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "residuals": ("debiased", "paper"),
+        "term_scaling": _TERM_SCALINGS,
+        "norm": NORM_MODES,
+        "sr_dictionary": _SR_DICTIONARIES,
+        "init": INITS,
+    }
+)
+"""The string parameters of :class:`SemiSupervisedTraceRatio` and the values each accepts (the
+service types its retrain params from this)."""
 
 
 class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
@@ -244,14 +258,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and 0 < value < 1):
                 raise ValueError(f"{name}={value!r} must lie in (0, 1)")
-        choices = {
-            "residuals": ("debiased", "paper"),
-            "term_scaling": _TERM_SCALINGS,
-            "norm": NORM_MODES,
-            "sr_dictionary": _SR_DICTIONARIES,
-            "init": INITS,
-        }
-        for name, allowed in choices.items():
+        for name, allowed in PARAM_CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
         n = self.n_components
