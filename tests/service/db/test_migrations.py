@@ -103,8 +103,8 @@ def test_0002_allows_cancelled_and_keeps_the_model_job_links(database_url):
         engine.dispose()
 
 
-def test_0005_backfills_label_changes_and_model_snapshots(database_url):
-    migrate.upgrade(database_url, "0004_reindex")
+def test_0006_backfills_label_changes_and_model_snapshots(database_url):
+    migrate.upgrade(database_url, "0005_model_report")
     engine = make_engine(database_url)
     created, updated = "2026-12-01 10:00:00", "2026-12-02 11:00:00"
     try:
@@ -139,7 +139,7 @@ def test_0005_backfills_label_changes_and_model_snapshots(database_url):
             assert str(stamp)[:19] == updated
             snap = conn.execute(sa.text("SELECT snapshot_at, snapshot_clips FROM model")).one()
             assert (str(snap[0])[:19], snap[1]) == (created, 10)
-        migrate.downgrade(database_url, "0004_reindex")
+        migrate.downgrade(database_url, "0005_model_report")
         with engine.connect() as conn:
             assert conn.execute(sa.text("SELECT count(*) FROM clip")).scalar() == 2
             columns = {c["name"] for c in sa.inspect(conn).get_columns("model")}

@@ -1,7 +1,7 @@
 """What the auto-retrain policy compares: when labels changed, what each model's snapshot saw.
 
-Revision ID: 0005_auto_retrain
-Revises: 0004_reindex
+Revision ID: 0006_auto_retrain
+Revises: 0005_model_report
 Create Date: 2026-12-17 11:10:00 UTC
 
 - ``clip.label_changed_at``: when the clip last entered, left or changed the labeled training set
@@ -23,8 +23,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0005_auto_retrain"
-down_revision: str | None = "0004_reindex"
+revision: str = "0006_auto_retrain"
+down_revision: str | None = "0005_model_report"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
