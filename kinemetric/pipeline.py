@@ -127,9 +127,10 @@ class ClipFeatures:
     vgpd : ndarray of shape (n_features,)
         float64 population variance over time of the raw GPD (body-size scaled when
         ``config.body_scale``), after resampling to ``config.fps``.
-    sketch : ndarray of shape (n_levels, n_features)
+    sketch : ndarray of shape (n_levels, n_features) or None
         float32 per-feature quantiles of the raw GPD over the kept frames at ``SKETCH_LEVELS``
-        (level 0 = min, last = max).
+        (level 0 = min, last = max); None when computed with ``with_sketch=False`` (a query,
+        which is never stored: :meth:`require_sketch` refuses it where a sketch is needed).
     n_frames_used : int
         Frames after resampling (the clip's weight in merged percentiles).
     frames : int
@@ -149,7 +150,7 @@ class ClipFeatures:
     descriptor: str
     vector: np.ndarray
     vgpd: np.ndarray
-    sketch: np.ndarray
+    sketch: np.ndarray | None
     n_frames_used: int
     frames: int
     fps: float
@@ -157,6 +158,26 @@ class ClipFeatures:
     mapping: dict[str, str]
     source_joints: int
     body_size_m: float
+
+    def require_sketch(self) -> np.ndarray:
+        """Return :attr:`sketch`, which storing or fitting a normalisation needs.
+
+        Returns
+        -------
+        ndarray of shape (n_levels, n_features)
+            The float32 sketch.
+
+        Raises
+        ------
+        ValueError
+            When the features were computed with ``with_sketch=False``.
+        """
+        if self.sketch is None:
+            raise ValueError(
+                "these features were computed with with_sketch=False (a query's): they have no "
+                "frame sketch to store or fit a normalisation on"
+            )
+        return self.sketch
 
 
 def resample_indices(n_frames: int, fps: float, target_fps: float = 30.0) -> np.ndarray:
@@ -197,7 +218,7 @@ def _resampled(canonical: CanonicalMotion, fps: float, target_fps: float) -> np.
 
 
 def features_from_canonical(
-    canonical: CanonicalMotion, config: FeatureConfig = FeatureConfig()
+    canonical: CanonicalMotion, config: FeatureConfig = FeatureConfig(), *, with_sketch: bool = True
 ) -> ClipFeatures:
     """Compute a clip's stored features from its canonical joints.
 
@@ -207,11 +228,15 @@ def features_from_canonical(
         The clip on the 15 canonical joints (from :func:`kinemetric.io.to_canonical`).
     config : FeatureConfig, optional
         Resampling, body-size scaling, descriptor and frame budget.
+    with_sketch : bool, default True
+        Compute the frame sketch. Every stored clip needs it (the normalisation is fitted on the
+        sketches); a query does not, and skipping it saves the per-feature sort of its frames
+        (about a sixth of a 600-frame clip's time, docs/BENCHMARKS.md).
 
     Returns
     -------
     ClipFeatures
-        Descriptor vector, VGPD, sketch and the clip's metadata.
+        Descriptor vector, VGPD, sketch (None without ``with_sketch``) and the clip's metadata.
 
     Raises
     ------
@@ -252,7 +277,7 @@ def features_from_canonical(
         )
     _check_moves(positions, where)
     scale = body_size if config.body_scale else 1.0
-    stats = frame_statistics(positions, length_scale_m=scale)
+    stats = frame_statistics(positions, length_scale_m=scale, with_sketch=with_sketch)
     kept_fps = min(float(canonical.fps), float(config.fps))
     desc = get_descriptor(config.descriptor)
     vector = compute_descriptor(desc, stats, positions, scale, kept_fps)
@@ -265,7 +290,6 @@ def features_from_canonical(
                 "inconsistent",
                 path=where,
             )
-    assert stats.sketch is not None  # frame_statistics keeps the sketch unless told not to
     return ClipFeatures(
         descriptor=desc.key,
         vector=vector,
@@ -383,6 +407,7 @@ def extract_features(
     name: str | None = None,
     fps: float | None = None,
     config: FeatureConfig = FeatureConfig(),
+    with_sketch: bool = True,
 ) -> ClipFeatures:
     """Parse a clip and compute what ingestion stores for it.
 
@@ -402,6 +427,8 @@ def extract_features(
         The file's frame rate, when the file has none (AMC: 120 is assumed) or it is wrong.
     config : FeatureConfig, optional
         Resampling and body-size scaling.
+    with_sketch : bool, default True
+        Compute the frame sketch (:func:`features_from_canonical`); a query passes False.
 
     Returns
     -------
@@ -425,7 +452,7 @@ def extract_features(
         fps=fps,
         max_frames=config.max_frames,
     )
-    return features_from_canonical(canonical, config)
+    return features_from_canonical(canonical, config, with_sketch=with_sketch)
 
 
 def canonical_positions(

@@ -464,7 +464,7 @@ def _extract(manifest: Path, options: Mapping[str, Any], *, progress: bool) -> d
             raise KinemetricError(f"{manifest}: clip {clip.path}: {exc}") from exc
         vgpd.append(feats.vgpd)
         vectors.append(feats.vector)
-        sketch.append(feats.sketch)
+        sketch.append(feats.require_sketch())
         n_frames.append(feats.n_frames_used)
     return {
         "vgpd": np.stack(vgpd).astype(np.float64),

@@ -351,7 +351,7 @@ def _write_npz(out: Path, rows, feats, config, errors: dict[int, str], all_rows)
         "descriptor": np.array(config.descriptor_key),
         "vgpd": np.stack([f.vgpd for f in feats]) if n else np.zeros((0, N_GPD_FEATURES)),
         "sketch": (
-            np.stack([f.sketch for f in feats])
+            np.stack([f.require_sketch() for f in feats])
             if n
             else np.zeros((0, len(SKETCH_LEVELS), N_GPD_FEATURES), dtype=np.float32)
         ),

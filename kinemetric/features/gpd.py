@@ -381,10 +381,25 @@ def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _angle(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
-    """``atan2(|u x v|, u . v)`` into ``out``; 0 when either vector is zero."""
+    """``atan2(|u x v|, u . v)`` into ``out``; 0 when either vector is zero.
+
+    Evaluated as ``atan(|u x v| / (u . v))``, plus pi where the dot product is negative: the
+    cross norm is never negative, so this is atan2's own quadrant rule, and the quotient's rounding
+    moves the angle by at most one ulp (``test_gpd.py`` pins it to ``np.arctan2``). ``np.arctan``
+    with the division and the fix-ups costs about 0.45 of ``np.arctan2`` on this host's libm
+    (26k angles: 1.20 ms against 0.44 + 0.05 ms; both are scalar libm loops, no SIMD), and the
+    angles are half of GPD's time. The fix-ups are plain arithmetic: a masked ``np.add(...,
+    where=)`` costs 0.33 ms, as much as the arctangent saves.
+    """
     dot = _dot(u, v)
-    dot += 0.0  # -0.0 (a zero vector against negative components) would give atan2(0, -0) = pi
-    np.arctan2(_cross_norm(u, v), dot, out=out)
+    dot += 0.0  # -0.0 (a zero vector against negative components) would give -inf below
+    tangent = _cross_norm(u, v)
+    with np.errstate(divide="ignore", invalid="ignore"):  # u . v = 0: +inf, or nan for 0 / 0
+        np.divide(tangent, dot, out=tangent)
+    np.arctan(tangent, out=out)  # in (-pi/2, pi/2], nan where a vector is zero
+    np.multiply(np.less(dot, 0.0), np.pi, out=dot)
+    out += dot  # the obtuse angles: atan of a negative tangent, plus pi
+    np.fmax(out, 0.0, out=out)  # nan (a zero vector) -> 0; every other angle is >= 0 already
 
 
 def _plane_normals(P: np.ndarray) -> np.ndarray:
@@ -423,11 +438,12 @@ def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, in
     d_line = P[:, t["line_b"]] - P[:, t["line_a"]]  # (3, 29, chunk)
     U = _unit(d_line, _norm(d_line))
     # Every joint against every line by broadcasting (29 x 15 = 435 pairs, no gathers), then the
-    # 377 pairs without the line's own joints are picked from the distances.
+    # 377 pairs without the line's own joints are picked from the distances. The distance is
+    # |w x u| for the unit direction u, 18 element-wise passes where the orthogonal part
+    # w - (w . u) u took 22 (measured 1.3 ms of 28 for a 600-frame GPD; the two agree to a few
+    # 1e-16 m, the rounding of either, and |w|^2 - (w . u)^2 would lose digits near the line).
     w = P[:, None, :, :] - P[:, t["line_a"], None, :]  # (3, 29, 15, chunk)
-    u = U[:, :, None, :]
-    w -= _dot(w, u)[None] * u  # the part of w orthogonal to the line
-    dist_jl = _norm(w).reshape(-1, w.shape[-1])  # (435, chunk)
+    dist_jl = _cross_norm(w, U[:, :, None, :]).reshape(-1, w.shape[-1])  # (435, chunk)
     np.take(dist_jl, t["jl_flat"], axis=0, out=out[_SL["JL_d"]])
     if inv != 1.0:
         out[_SL["JL_d"]] *= inv
@@ -510,7 +526,9 @@ def compute_gpd(positions: np.ndarray, *, length_scale_m: float = 1.0) -> np.nda
         sl = slice(start, min(start + _CHUNK, n_frames))
         _fill_chunk(out[:, sl], P[:, :, sl], Q[:, :, sl], N[:, :, sl], inv)
 
-    bad = ~np.isfinite(out)
-    if bad.any():  # cannot happen for finite input; kept as the spec's last guard
-        out[bad] = 0.0
+    # Cannot happen for finite input; kept as the spec's last guard. A finite sum proves every
+    # value finite in one pass (a nan or inf would carry into it); only an overflowing sum or a
+    # bad value pays for the element-wise test (3 passes and a 1 MB mask: 1.5 ms of 600 frames).
+    if not np.isfinite(out.sum()):
+        out[~np.isfinite(out)] = 0.0
     return out.T

@@ -217,6 +217,7 @@ def search_by_upload(
             skeleton=upload.skeleton,
             name=upload.name,
             config=config,
+            with_sketch=False,  # a query is never stored: its sketch would go unused
         )
     except MemoryError:
         out_of_memory = True  # answered below, once the failed attempt's arrays are freed

@@ -85,6 +85,19 @@ def test_extract_features_decimates_body_scales_and_sketches(walk120):
     np.testing.assert_allclose(f.sketch, compute_sketch(gpd), rtol=1e-4, atol=1e-6)
 
 
+def test_a_query_skips_the_sketch_and_keeps_every_other_value(walk120):
+    _, bvh = walk120
+    stored = extract_features(bvh)
+    query = extract_features(bvh, with_sketch=False)
+    assert query.sketch is None and stored.sketch is not None
+    np.testing.assert_array_equal(query.vector, stored.vector)
+    np.testing.assert_array_equal(query.vgpd, stored.vgpd)
+    assert (query.n_frames_used, query.body_size_m) == (stored.n_frames_used, stored.body_size_m)
+    assert stored.require_sketch() is stored.sketch
+    with pytest.raises(ValueError, match="with_sketch=False"):
+        query.require_sketch()
+
+
 def test_the_same_clip_as_asf_amc_gives_the_same_features(walk120):
     motion, bvh = walk120
     asf, amc = motion.to_asf_amc()

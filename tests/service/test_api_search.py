@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from kinemetric.synth import generate
 from service.db.base import utcnow
@@ -202,6 +203,30 @@ def test_search_upload_embeds_the_query_without_storing_it(client, app, ready_cl
     want = sorted(range(6), key=lambda i: (d[i], ids[i]))
     assert [h["clip_id"] for h in body["results"]] == [ids[i] for i in want]
     np.testing.assert_allclose([h["distance"] for h in body["results"]], d[want], rtol=1e-4)
+
+
+def test_search_upload_computes_no_sketch_and_answers_the_same(client, ready_clips, monkeypatch):
+    import kinemetric.features.stats as stats
+    from kinemetric.pipeline import extract_features
+
+    query = generate("walk", seed=3).to_bvh().encode()
+
+    def search():
+        files = {"file": ("query.bvh", query, "application/octet-stream")}
+        r = client.post("/v1/search/upload", files=files, data={"k": "6"})
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    before = search()
+
+    def no_sketch(*args, **kwargs):
+        raise AssertionError("search by upload computed the frame sketch")
+
+    monkeypatch.setattr(stats, "_sketch_block", no_sketch)  # the whole clip's sketch
+    monkeypatch.setattr(stats, "compute_sketch", no_sketch)  # a long clip's sampled frames
+    with pytest.raises(AssertionError, match="frame sketch"):  # the patch bites: ingestion's call
+        extract_features(query, format="bvh")
+    assert search() == before
 
 
 def test_search_upload_errors(client, ready_clips):

@@ -304,12 +304,13 @@ def check_storable(
                 f"{name}: the clip's {what} cannot be searched: {problem}; the file most likely "
                 "holds an absurd coordinate or offset"
             )
+    stored = features.require_sketch()  # ingestion always computes it
     with np.errstate(over="ignore", invalid="ignore"):
-        sketch = np.asarray(features.sketch, dtype=np.float32)
+        sketch = np.asarray(stored, dtype=np.float32)
     if not np.isfinite(sketch).all():
         raise FatalJobError(
             f"{name}: the clip's frame sketch is not finite in float32 (its features reach "
-            f"{float(np.nanmax(np.abs(np.asarray(features.sketch, dtype=np.float64)))):.3g}); "
+            f"{float(np.nanmax(np.abs(np.asarray(stored, dtype=np.float64)))):.3g}); "
             "the file most likely holds an absurd coordinate or offset"
         )
 
@@ -327,7 +328,7 @@ def _writer(
         clips.upsert_features(
             clip_id,
             vgpd=features.vgpd,
-            sketch=features.sketch,
+            sketch=features.require_sketch(),
             n_frames_used=features.n_frames_used,
             body_size_m=features.body_size_m,
             config_version=feature_config_version(),

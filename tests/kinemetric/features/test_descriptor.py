@@ -11,6 +11,7 @@ are measured on normalised vectors, relative to the median distance between diff
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def library():
 def _fitted(descriptor: str, clips):
     feats = [features_from_canonical(c, FeatureConfig(descriptor=descriptor)) for c in clips]
     X = np.stack([f.vector for f in feats])
-    sketches = np.stack([f.sketch for f in feats])
+    sketches = np.stack([f.require_sketch() for f in feats])
     counts = np.array([f.n_frames_used for f in feats])
     scale = fit_descriptor_scale(descriptor, X, sketches, counts)
     typical = float(np.median(pdist(X * scale)))
@@ -271,6 +272,30 @@ def test_statistics_of_one_piece_are_the_direct_ones(n_frames):
     chunked = frame_statistics(p, 1.7, chunk_frames=2, with_sketch=False)
     assert chunked.sketch is None
     np.testing.assert_allclose(chunked.variance, stats.variance, rtol=1e-9, atol=1e-12)
+
+
+GOLDEN = Path(__file__).with_name("walk180_golden.npz")
+
+
+def test_statistics_and_descriptor_keep_the_values_of_the_reference_implementation():
+    # walk180_golden.npz was written by the implementation before the speed-up (commit 13b8bb8:
+    # np.arctan2 angles, projection distances, float64 sort for the sketch, one pass per summary)
+    # from a 180-frame synthetic walk (seed 0, 30 fps; positions stored as float32): its motion@1
+    # vector (whose first 1683 values are the vgpd@1 vector) and every 11th feature's sketch.
+    # Only round-off may move them: values of order 1 by a few 1e-16, a float32 sketch value by
+    # at most one float32 ulp of its feature's largest value.
+    ref = np.load(GOLDEN)
+    p = ref["positions"].astype(np.float64)
+    body = float(ref["body_size_m"])
+    stats = frame_statistics(p, body)
+    motion = compute_descriptor("motion", stats, p, body, 30.0)
+    np.testing.assert_allclose(motion, ref["motion"], rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(compute_descriptor("vgpd", stats, p, body, 30.0), motion[:1683])
+    sketch = stats.sketch[:, ref["sketch_columns"]].astype(np.float64)
+    want = ref["sketch"].astype(np.float64)
+    ulp = np.spacing(np.abs(ref["sketch"]).max(axis=0)).astype(np.float64)
+    assert np.all(np.abs(sketch - want) <= ulp)
+    np.testing.assert_array_equal(sketch[[0, -1]], want[[0, -1]])  # minimum and maximum exactly
 
 
 def test_pyramid_edges_cover_the_clip_once_per_level():

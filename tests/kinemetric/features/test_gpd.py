@@ -16,6 +16,7 @@ from kinemetric.features.gpd import (
     LINES,
     N_GPD_FEATURES,
     PLANES,
+    _angle,  # the fast arctangent, pinned to np.arctan2
     block_slice,
     compute_gpd,
     estimate_body_size,
@@ -352,6 +353,26 @@ def test_rejects_bad_shapes_non_finite_values_and_bad_scale():
         compute_gpd(np.zeros((2, 15, 3)), length_scale_m=0.0)
     with pytest.raises(ValueError, match="block"):
         block_slice("XX")
+
+
+def test_angles_are_arctan2_of_the_cross_norm_and_dot_within_one_ulp(rng):
+    # _angle evaluates atan(|u x v| / u.v) plus pi for obtuse pairs; np.arctan2 is the definition.
+    u = rng.normal(size=(3, 4000)) * rng.choice([1e-6, 1.0, 1e6], size=4000)
+    v = rng.normal(size=(3, 4000))
+    v[:, :500] = u[:, :500] * rng.uniform(-2, 2, size=500)  # parallel and antiparallel
+    v[:, 500:1000] = np.cross(u[:, 500:1000].T, rng.normal(size=(500, 3))).T  # orthogonal
+    u[:, 1000:1100] = 0.0  # a zero vector: angle 0
+    u[:, 1100:1200] = -0.0
+    v[:, 1100:1200] = -np.abs(v[:, 1100:1200])  # -0.0 against negative components: still 0
+    u[:, 1200:1300] = rng.choice([-1.0, 1.0], size=(3, 100))  # exactly opposite: pi
+    v[:, 1200:1300] = -u[:, 1200:1300]
+    got = np.empty(4000)
+    _angle(u, v, got)
+    want = np.arctan2(np.linalg.norm(np.cross(u.T, v.T), axis=1), np.einsum("ij,ij->j", u, v))
+    want[1000:1200] = 0.0
+    assert np.all(np.abs(got - want) <= np.spacing(want) + 1e-300)
+    assert np.all(got[1000:1200] == 0.0) and np.all(got[1200:1300] == np.pi)
+    assert np.all((got >= 0.0) & (got <= np.pi))
 
 
 # --- hostile geometry -------------------------------------------------------------------------

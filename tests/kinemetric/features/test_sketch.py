@@ -37,6 +37,26 @@ def test_sketch_is_float32_numpy_linear_quantiles_with_exact_extremes(rng):
     assert np.all(np.diff(s, axis=0) >= 0)
 
 
+@pytest.mark.parametrize("n_frames", [1, 2, 3, 180, 600, 601])
+def test_sketch_is_the_float64_quantile_to_one_float32_ulp_of_its_frames(rng, n_frames):
+    # The frames are sorted in float32: each level may differ from the float64 quantile by the
+    # rounding of its two frames and of the result, at most one float32 ulp of the larger frame.
+    scales = np.logspace(-6, 6, 300)
+    g = (rng.normal(size=(n_frames, 300)) + rng.normal(size=300)) * scales
+    g[:, :3] = [0.0, 1.0, 3e38]  # constant columns, one near the top of float32's range
+    got = compute_sketch(g).astype(np.float64)
+    want = np.quantile(g, SKETCH_LEVELS, axis=0)
+    pos = SKETCH_LEVELS * (n_frames - 1)
+    lo = np.floor(pos).astype(int)
+    frames = np.sort(g, axis=0)
+    larger = np.maximum(np.abs(frames[lo]), np.abs(frames[np.minimum(lo + 1, n_frames - 1)]))
+    assert np.all(np.abs(got - want) <= np.spacing(larger.astype(np.float32)))
+    exact = pos == lo  # a level on one frame is that frame rounded to float32
+    np.testing.assert_array_equal(got[exact], frames[lo[exact]].astype(np.float32))
+    # Blocks of 128 features: any column subset gives the same values.
+    np.testing.assert_array_equal(compute_sketch(g[:, 100:237]), got[:, 100:237])
+
+
 def test_single_frame_sketch_repeats_the_frame():
     s = compute_sketch(np.array([[1.5, -2.0]]))
     assert np.all(s == np.array([1.5, -2.0], dtype=np.float32))
