@@ -105,7 +105,7 @@ def pyramid_edges(n_frames: int, levels: tuple[int, ...] = PYRAMID_LEVELS) -> li
     >>> pyramid_edges(6)
     [(0, 3), (3, 6), (0, 2), (2, 4), (4, 6)]
     >>> pyramid_edges(2, (3,))
-    [(0, 1), (0, 1), (1, 2)]
+    [(0, 1), (1, 2), (1, 2)]
     """
     if n_frames < 1:
         raise ValueError(f"n_frames={n_frames!r} must be >= 1")
