@@ -419,9 +419,12 @@ def _plane_normals(P: np.ndarray) -> np.ndarray:
     return filled
 
 
-# Frames per block of work: keeps each temporary (3, 435, chunk) in the L2 cache (measured:
-# 64 frames is about 1.7x faster than one 600-frame block, and blocks of 16 pay Python overhead).
-_CHUNK = 64
+# Frames per block of work: keeps the temporaries of a block in cache. Measured on the first host
+# (Intel Xeon): 64 frames about 1.7x faster than one 600-frame block, blocks of 16 pay Python
+# overhead. On today's (AMD EPYC, 512 KB L2 per core, 32 MB L3 shared), interleaved over 40
+# rounds of a 600-frame GPD: 64 -> 27.0 ms, 96 -> 26.7, 128 -> 25.6, 160 -> 26.6, and 200 or more
+# 35-50 ms (the block no longer fits); 128 is the best here and well short of that cliff.
+_CHUNK = 128
 
 
 def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, inv: float) -> None:
