@@ -102,36 +102,6 @@ def _check_levels(levels: np.ndarray | Sequence[float]) -> np.ndarray:
 #: Features sorted at a time by :func:`compute_sketch` (a 600-frame block is 300 KB of float32).
 _BLOCK = 128
 
-# Per level: the frame at or below its position, the next frame, and the weight of the next one.
-_Plan = tuple[np.ndarray, np.ndarray, np.ndarray]
-
-
-def _quantile_plan(n_frames: int, q: np.ndarray) -> _Plan:
-    """Ranks and weights of numpy's linear quantiles at levels ``q`` for ``n_frames`` values."""
-    pos = q * (n_frames - 1)
-    lo = np.floor(pos).astype(np.intp)
-    hi = np.minimum(lo + 1, n_frames - 1)
-    return lo, hi, pos - lo
-
-
-def _sketch_block(cols: np.ndarray, plan: _Plan, buf: np.ndarray, out: np.ndarray) -> None:
-    """Write the sketch of ``cols`` (n_frames, k) into ``out`` (n_levels, k), float32.
-
-    ``buf`` is a float32 work array of at least ``(k, n_frames)``; any split of the features
-    into blocks gives the same values.
-    """
-    lo, hi, frac = plan
-    k = cols.shape[1]
-    frames = buf[:k]  # (k, n_frames), one feature per row
-    np.copyto(frames, cols.T, casting="same_kind")
-    frames.sort(axis=1)
-    a = frames[:, lo].astype(np.float64)  # (k, n_levels)
-    b = frames[:, hi]
-    vals = a + frac * (b - a)
-    # Where both frames round to the same value take it as it is: a feature beyond float32's
-    # range is inf in both, and inf - inf would make the interpolation nan.
-    out[...] = np.where(b == a, a, vals).T
-
 
 def compute_sketch(
     gpd: np.ndarray, levels: np.ndarray | Sequence[float] = SKETCH_LEVELS
@@ -150,28 +120,39 @@ def compute_sketch(
     ndarray of shape (n_levels, n_features)
         float32 quantiles, numpy's ``"linear"`` method, non-decreasing along the levels. A level
         that falls on one frame (the minimum, the maximum) is that frame's value rounded to
-        float32, exactly; a level between two frames is within one float32 ulp of the two frames'
-        magnitude from the float64 quantile rounded to float32 (the frames are rounded to float32
-        before the interpolation, see Notes).
+        float32, exactly; a level between two frames is within one float32 ulp of the larger of
+        the two from the float64 quantile (the frames are rounded to float32 before the
+        interpolation, see Notes).
 
     Notes
     -----
-    The frames are sorted in float32, 128 features at a time in one reused
-    buffer: rounding is monotone, so the sorted float32 values are the rounded float64 order
-    statistics, and numpy sorts float32 about 1.7x faster than float64 on this host (x86-simd-sort,
-    AVX2: 4.1 against 6.8 ms for 1683 x 600 values), without the 8 MB copy of the whole clip.
+    The frames are sorted in float32, 128 features at a time in one reused buffer: rounding is
+    monotone, so the sorted float32 values are the float64 order statistics rounded, and numpy
+    sorts float32 about 1.7x faster than float64 on this host (x86-simd-sort, AVX2: 4.1 against
+    6.8 ms for 1683 x 600 values), without an 8 MB copy of the whole clip.
     """
     q = _check_levels(levels)
     g = np.asarray(gpd, dtype=np.float64)
     if g.ndim != 2 or g.shape[0] < 1:
         raise ValueError(f"gpd has shape {g.shape}, expected (n_frames >= 1, n_features)")
     n_frames, n_features = g.shape
-    plan = _quantile_plan(n_frames, q)
+    pos = q * (n_frames - 1)
+    lo = np.floor(pos).astype(np.intp)
+    hi = np.minimum(lo + 1, n_frames - 1)
+    frac = pos - lo
     out = np.empty((len(q), n_features), dtype=np.float32)
     buf = np.empty((min(_BLOCK, n_features), n_frames), dtype=np.float32)
     for start in range(0, n_features, _BLOCK):
         stop = min(start + _BLOCK, n_features)
-        _sketch_block(g[:, start:stop], plan, buf, out[:, start:stop])
+        frames = buf[: stop - start]  # (k, n_frames), one feature per row
+        np.copyto(frames, g[:, start:stop].T, casting="same_kind")
+        frames.sort(axis=1)
+        a = frames[:, lo].astype(np.float64)  # (k, n_levels)
+        b = frames[:, hi]
+        vals = a + frac * (b - a)
+        # Where both frames round to the same value take it as it is: a feature beyond float32's
+        # range is inf in both, and inf - inf would make the interpolation nan.
+        out[:, start:stop] = np.where(b == a, a, vals).T
     return out
 
 

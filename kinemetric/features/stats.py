@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinemetric.features.gpd import N_GPD_FEATURES, compute_gpd
-from kinemetric.features.sketch import SKETCH_LEVELS, _quantile_plan, _sketch_block, compute_sketch
-from kinemetric.features.vgpd import _BLOCK, _centred_squares, compute_vgpd
+from kinemetric.features.sketch import compute_sketch
+from kinemetric.features.vgpd import _variance_about, compute_vgpd
 
 __all__ = [
     "CHUNK_FRAMES",
@@ -118,61 +118,21 @@ def pyramid_edges(n_frames: int, levels: tuple[int, ...] = PYRAMID_LEVELS) -> li
     return out
 
 
-def _pieces(segments: list[tuple[int, int]]) -> list[int]:
-    """Frame cuts of all the segments' edges: each piece between two cuts is summed once."""
-    return sorted({e for seg in segments for e in seg})
+def _segment_means(gpd: np.ndarray, segments: list[tuple[int, int]]) -> np.ndarray:
+    """Mean of ``gpd`` (n_frames, 1683) over each ``[start, stop)`` of ``segments``.
 
-
-def _segment_means_from(
-    sums: np.ndarray, cuts: list[int], segments: list[tuple[int, int]]
-) -> np.ndarray:
-    """Segment means from the sums (n_pieces, n_features) of the pieces between ``cuts``.
-
-    A pyramid of halves and thirds reads the frames once this way instead of 2.5 times (the two
-    differ by round-off only).
+    The segments' edges cut the clip into pieces; each piece is summed once and a segment adds
+    its pieces, so a pyramid of halves and thirds reads the frames once instead of 2.5 times
+    (the two differ by round-off only).
     """
+    cuts = sorted({e for seg in segments for e in seg})
+    sums = np.stack([gpd[a:b].sum(axis=0) for a, b in zip(cuts[:-1], cuts[1:], strict=True)])
     where = {e: i for i, e in enumerate(cuts)}
-    out = np.empty((len(segments), sums.shape[1]))
+    out = np.empty((len(segments), gpd.shape[1]))
     for i, (a, b) in enumerate(segments):
         np.sum(sums[where[a] : where[b]], axis=0, out=out[i])
         out[i] /= b - a
     return out
-
-
-def _one_piece(
-    gpd: np.ndarray, segments: list[tuple[int, int]], with_sketch: bool
-) -> FrameStatistics:
-    """Every summary of a whole clip's GPD (n_frames, 1683), in one pass over its columns.
-
-    The columns go a block at a time through the mean, the centred squares, the pieces' sums and
-    the sketch while the block is in cache, instead of four passes over the whole array (measured
-    on a 600-frame clip: 5.0 against 6.9 ms with the sketch). Each column's values are those of
-    ``gpd.mean(axis=0)``, :func:`~kinemetric.features.vgpd.compute_vgpd` and
-    :func:`~kinemetric.features.sketch.compute_sketch` bit for bit: every step is per column.
-    """
-    n, n_features = gpd.shape
-    cuts = _pieces(segments)
-    mean = np.empty(n_features)
-    m2 = np.zeros(n_features)
-    sums = np.empty((len(cuts) - 1, n_features))
-    centred = np.empty((n, _BLOCK), order="F")
-    sketch, plan, frames = None, None, None
-    if with_sketch:
-        sketch = np.empty((len(SKETCH_LEVELS), n_features), dtype=np.float32)
-        plan = _quantile_plan(n, SKETCH_LEVELS)
-        frames = np.empty((_BLOCK, n), dtype=np.float32)
-    for start in range(0, n_features, _BLOCK):
-        cols = slice(start, min(start + _BLOCK, n_features))
-        block = gpd[:, cols]  # (n, <= _BLOCK), contiguous columns
-        np.mean(block, axis=0, out=mean[cols])
-        if n >= 2:
-            _centred_squares(block, mean[cols], centred, m2[cols])
-        for i, (a, b) in enumerate(zip(cuts[:-1], cuts[1:], strict=True)):
-            np.sum(block[a:b], axis=0, out=sums[i, cols])
-        if sketch is not None and plan is not None and frames is not None:
-            _sketch_block(block, plan, frames, sketch[:, cols])
-    m2 /= n
-    return FrameStatistics(n, mean, m2, _segment_means_from(sums, cuts, segments), sketch)
 
 
 def frame_statistics(
@@ -215,7 +175,11 @@ def frame_statistics(
         raise ValueError("chunk_frames and sketch_frames must be >= 1")
     segments = pyramid_edges(n, levels)
     if n <= chunk_frames:  # one piece: exactly compute_vgpd and compute_sketch
-        return _one_piece(compute_gpd(p, length_scale_m=length_scale_m), segments, with_sketch)
+        gpd = compute_gpd(p, length_scale_m=length_scale_m)
+        mean = gpd.mean(axis=0)
+        variance = _variance_about(gpd, mean) if n >= 2 else np.zeros(N_GPD_FEATURES)
+        seg = _segment_means(gpd, segments)
+        return FrameStatistics(n, mean, variance, seg, compute_sketch(gpd) if with_sketch else None)
 
     mean = np.zeros(N_GPD_FEATURES)
     m2 = np.zeros(N_GPD_FEATURES)

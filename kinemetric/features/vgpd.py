@@ -63,16 +63,7 @@ def _variance_about(g: np.ndarray, mean: np.ndarray) -> np.ndarray:
     buf = np.empty((n_frames, _BLOCK), order="F")
     for start in range(0, n_features, _BLOCK):
         stop = min(start + _BLOCK, n_features)
-        _centred_squares(g[:, start:stop], mean[start:stop], buf, out[start:stop])
+        centred = np.subtract(g[:, start:stop], mean[start:stop], out=buf[:, : stop - start])
+        out[start:stop] = np.einsum("ij,ij->j", centred, centred)
     out /= n_frames
     return out
-
-
-def _centred_squares(g: np.ndarray, mean: np.ndarray, buf: np.ndarray, out: np.ndarray) -> None:
-    """``sum over frames of (g - mean)^2`` of a block of columns into ``out``.
-
-    ``g`` is (n_frames, k), ``mean`` (k,), ``buf`` a float64 work array of at least
-    (n_frames, k), Fortran-ordered; each column's value is the same whatever the block.
-    """
-    centred = np.subtract(g, mean, out=buf[:, : g.shape[1]])
-    out[...] = np.einsum("ij,ij->j", centred, centred)

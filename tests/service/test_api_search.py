@@ -222,8 +222,7 @@ def test_search_upload_computes_no_sketch_and_answers_the_same(client, ready_cli
     def no_sketch(*args, **kwargs):
         raise AssertionError("search by upload computed the frame sketch")
 
-    monkeypatch.setattr(stats, "_sketch_block", no_sketch)  # the whole clip's sketch
-    monkeypatch.setattr(stats, "compute_sketch", no_sketch)  # a long clip's sampled frames
+    monkeypatch.setattr(stats, "compute_sketch", no_sketch)  # what frame_statistics calls
     with pytest.raises(AssertionError, match="frame sketch"):  # the patch bites: ingestion's call
         extract_features(query, format="bvh")
     assert search() == before
