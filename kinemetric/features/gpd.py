@@ -385,11 +385,12 @@ def _angle(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
 
     Evaluated as ``atan(|u x v| / (u . v))``, plus pi where the dot product is negative: the
     cross norm is never negative, so this is atan2's own quadrant rule, and the quotient's rounding
-    moves the angle by at most one ulp (``test_gpd.py`` pins it to ``np.arctan2``). ``np.arctan``
-    with the division and the fix-ups costs about 0.45 of ``np.arctan2`` on this host's libm
-    (26k angles: 1.20 ms against 0.44 + 0.05 ms; both are scalar libm loops, no SIMD), and the
-    angles are half of GPD's time. The fix-ups are plain arithmetic: a masked ``np.add(...,
-    where=)`` costs 0.33 ms, as much as the arctangent saves.
+    moves the angle by at most one ulp (``test_gpd.py`` pins it to ``np.arctan2``). Both are
+    scalar libm loops here (no SIMD); for 26k angles ``np.arctan2`` took 1.20 ms against 0.44 ms
+    for ``np.arctan`` on random directions, and 1.26 against 0.86 ms on a walk's line pairs (larger
+    tangents), plus about 0.08 ms for the division and the fix-ups; ``np.arctan2`` was about a
+    third of GPD's time. The fix-ups are plain arithmetic: a masked ``np.add(..., where=)`` took
+    0.33 ms, as much as the arctangent saves.
     """
     dot = _dot(u, v)
     dot += 0.0  # -0.0 (a zero vector against negative components) would give -inf below
