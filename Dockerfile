@@ -24,7 +24,7 @@ RUN mkdir -p kinemetric service worker \
     && pip uninstall -y kinemetric
 
 # The code, installed in place: migrations/ and alembic.ini stay beside the packages, where
-# service.db.migrate and `alembic upgrade head` look for them.
+# service.core.db.migrate and `alembic upgrade head` look for them.
 COPY alembic.ini ./
 COPY migrations ./migrations
 COPY kinemetric ./kinemetric

@@ -38,7 +38,7 @@ ADMIN = "bench-ingest-admin-token-0123456789"
 
 
 def _items(manifest: Path | None, synthetic: int, workdir: Path):
-    from service.cli import collect_items
+    from service.api.cli import collect_items
 
     if synthetic:
         from kinemetric.synth import MOTION_KINDS, generate

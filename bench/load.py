@@ -2,7 +2,7 @@
 
 Run ``.venv/bin/python -m bench.load`` (``--help`` for the options; the defaults are the figures
 of docs/RELIABILITY.md "## Load"). It creates a fresh Postgres database (or a SQLite file with
-``--sqlite``), migrates it, starts ``uvicorn service.app:app`` on 127.0.0.1 and ``--workers``
+``--sqlite``), migrates it, starts ``uvicorn service.api.app:app`` on 127.0.0.1 and ``--workers``
 separate ``python -m worker`` processes, then
 
 1. uploads ``--seed-clips`` labeled clips and waits until they are ready (the search queries);
@@ -163,7 +163,7 @@ def _activation_history(database_url: str) -> list[tuple[int, float]]:
     """``(version, activated_at epoch seconds)`` of every model ever activated, in order."""
     from sqlalchemy import text
 
-    from service.db.engine import make_engine
+    from service.core.db.engine import make_engine
 
     engine = make_engine(database_url)
     try:

@@ -47,7 +47,7 @@ resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 from pathlib import Path
 from kinemetric.errors import MotionParseError
 from kinemetric.pipeline import extract_features
-from service.settings import Settings
+from service.core.settings import Settings
 from worker.jobs.ingest import feature_config
 from bench.procmem import peak_rss_mib
 data = Path(path).read_bytes()
@@ -74,9 +74,9 @@ cap, workdir, port = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 from pathlib import Path
 import uvicorn
-from service.app import create_app
-from service.db.migrate import upgrade
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db.migrate import upgrade
+from service.core.settings import Settings
 settings = Settings(
     database_url=f"sqlite:///{workdir}/kinemetric.db", data_dir=Path(workdir) / "data",
     embedded_worker=False, env="test", admin_token="memory-bench-admin-token-0123456789",

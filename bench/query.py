@@ -3,7 +3,7 @@
 Run ``.venv/bin/python -m bench.query`` (``--help`` for options). For each N (default 10k and
 100k synthetic clips, d' = 50):
 
-1. **in process**: :class:`service.index.ExactIndex` answers queries (stored clips, k = 10,
+1. **in process**: :class:`service.core.index.ExactIndex` answers queries (stored clips, k = 10,
    exclude self) one at a time; per-query wall time p50 / p99 / mean;
 2. **faiss** ``IndexFlatL2`` on the same float32 vectors, one query per call (k + 1, self
    dropped), when ``faiss`` imports (install it apart, never as a project dependency:
@@ -72,7 +72,7 @@ def bench_in_process(ids, vectors, labels, n_queries: int) -> dict[str, float]:
     """Per-query time of ExactIndex (k=10, exclude self), BLAS limited to one thread."""
     from threadpoolctl import threadpool_limits
 
-    from service.index import ExactIndex
+    from service.core.index import ExactIndex
 
     with threadpool_limits(1):
         return _bench_in_process(ExactIndex, ids, vectors, labels, n_queries)
@@ -122,11 +122,11 @@ def serve(n: int, port: int, workdir: Path) -> None:
     """Run the API on 127.0.0.1:port with a synthetic index of n clips (``--serve`` mode)."""
     import uvicorn
 
-    from service.app import create_app
-    from service.db.migrate import upgrade
-    from service.db.repositories import CatalogRepository
-    from service.index import ExactIndex, IndexSnapshot, LoadedModel
-    from service.settings import Settings
+    from service.api.app import create_app
+    from service.core.db.migrate import upgrade
+    from service.core.db.repositories import CatalogRepository
+    from service.core.index import ExactIndex, IndexSnapshot, LoadedModel
+    from service.core.settings import Settings
 
     url = f"sqlite:///{workdir / 'bench.db'}"
     upgrade(url)
@@ -278,7 +278,7 @@ def _section(results: list[dict], command: str) -> str:
         "",
         "Notes. The index keeps its matrix column-major, `(d', N)`: the product then streams "
         "each coordinate over contiguous memory, about 1.5× faster than row-major at N = 100k. "
-        "The API process runs BLAS single-threaded (`service.app`): with OpenBLAS's default "
+        "The API process runs BLAS single-threaded (`service.api.app`): with OpenBLAS's default "
         "two threads on this busy machine one 100k search took about 15 ms instead of 1.7 ms, "
         "and HTTP p50 was 20 ms; requests get their parallelism from the server's thread "
         "pool instead. Latency percentiles on a shared machine carry its noise: the p99 column "

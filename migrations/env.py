@@ -1,8 +1,8 @@
 """Alembic environment: the service's metadata, and the URL from the caller or the settings.
 
 The URL comes, in order, from ``config.attributes["connection"]`` (an open connection, for
-tests), ``config.attributes["url"]`` (what :mod:`service.db.migrate` passes), ``-x url=...`` on the
-command line, and finally ``Settings().database_url`` (the ``DATABASE_URL`` variable).
+tests), ``config.attributes["url"]`` (what :mod:`service.core.db.migrate` passes), ``-x url=...`` on
+the command line, and finally ``Settings().database_url`` (the ``DATABASE_URL`` variable).
 
 On SQLite the foreign keys are turned off while the migrations run on a connection this file
 opens: a batch operation rebuilds a table by copying it and dropping the original, and with
@@ -18,9 +18,9 @@ from logging.config import fileConfig
 from alembic import context
 from sqlalchemy.engine import Connection
 
-from service.db import models  # noqa: F401  (registers the tables on Base.metadata)
-from service.db.base import Base
-from service.db.engine import make_engine
+from service.core.db import models  # noqa: F401  (registers the tables on Base.metadata)
+from service.core.db.base import Base
+from service.core.db.engine import make_engine
 
 config = context.config
 if config.config_file_name is not None and config.attributes.get("configure_logger", True):
@@ -33,7 +33,7 @@ def _url() -> str:
     url = config.attributes.get("url") or context.get_x_argument(as_dictionary=True).get("url")
     if url:
         return str(url)
-    from service.settings import Settings
+    from service.core.settings import Settings
 
     return Settings().database_url
 

@@ -279,7 +279,7 @@ class Deployment:
 
     def migrate(self) -> None:
         """Upgrade the database to the newest migration."""
-        from service.db.migrate import upgrade
+        from service.core.db.migrate import upgrade
 
         upgrade(self.database_url)
 
@@ -295,14 +295,14 @@ class Deployment:
         return proc
 
     def start_api(self, *, command: str = "uvicorn", port: int | None = None) -> Process:
-        """Start the API (``uvicorn service.app:app`` or ``kinemetric serve``) and wait for it.
+        """Start the API (``uvicorn service.api.app:app`` or ``kinemetric serve``) and wait for it.
 
         The port of the previous API is reused by default, so clients keep their base URL.
         """
         if port is None:
             port = int(self._base_url.rsplit(":", 1)[1]) if self._base_url else free_port()
         if command == "uvicorn":
-            argv = [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1"]
+            argv = [sys.executable, "-m", "uvicorn", "service.api.app:app", "--host", "127.0.0.1"]
             argv += ["--port", str(port), "--log-level", "warning", "--no-access-log"]
         elif command == "serve":
             argv = [sys.executable, "-m", "kinemetric.cli", "serve", "--port", str(port)]

@@ -62,8 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the worker with parsed arguments; return the exit code."""
-    from service.db import migrate
-    from service.settings import Settings
+    from service.core.db import migrate
+    from service.core.settings import Settings
     from worker.loop import Worker
 
     try:
@@ -89,8 +89,8 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
 
-    from service.db.engine import make_engine
-    from service.installation import InstallationMismatch, bind_installation
+    from service.core.db.engine import make_engine
+    from service.core.installation import InstallationMismatch, bind_installation
 
     engine = make_engine(settings.database_url)
     try:
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _kinds(option: str | None, setting: tuple[str, ...]) -> tuple[str, ...] | None | str:
     """Return the kinds a worker takes (None: every kind), or a message naming a bad one."""
-    from service.db.enums import JOB_KINDS
+    from service.core.db.enums import JOB_KINDS
 
     if option is not None:
         kinds = tuple(k.strip() for k in option.split(",") if k.strip())

@@ -6,7 +6,7 @@ import logging
 import threading
 from types import TracebackType
 
-from service.db.queue import ClaimedJob, JobQueue
+from service.core.db.queue import ClaimedJob, JobQueue
 
 __all__ = ["Heartbeat"]
 

@@ -14,11 +14,11 @@ from datetime import datetime, timedelta
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db.base import utcnow
-from service.db.engine import make_engine, make_session_factory
-from service.db.enums import JobKind, JobStatus
-from service.db.queue import Apply, ClaimedJob, Clock, JobQueue, JobRepository
-from service.settings import Settings
+from service.core.db.base import utcnow
+from service.core.db.engine import make_engine, make_session_factory
+from service.core.db.enums import JobKind, JobStatus
+from service.core.db.queue import Apply, ClaimedJob, Clock, JobQueue, JobRepository
+from service.core.settings import Settings
 from worker.heartbeat import Heartbeat
 from worker.jobs import (
     FatalJobError,

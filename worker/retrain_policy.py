@@ -38,10 +38,10 @@ from typing import Literal
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db.enums import JobKind
-from service.db.queue import JobRepository, begin_write, enqueue_training, training_shortfall
-from service.db.repositories import ClipRepository, ModelRepository
-from service.settings import Settings
+from service.core.db.enums import JobKind
+from service.core.db.queue import JobRepository, begin_write, enqueue_training, training_shortfall
+from service.core.db.repositories import ClipRepository, ModelRepository
+from service.core.settings import Settings
 
 __all__ = ["SNAPSHOT_MARGIN_S", "Outcome", "PolicyDecision", "check_retrain_policy"]
 

@@ -14,7 +14,7 @@ Two small changes, both from issue 10:
   written back after the rebuild.
 - ``catalog_state.installation_id``: written at first start beside the file
   ``$KINEMETRIC_DATA_DIR/installation_id``; a start whose two ids differ is refused
-  (``service/installation.py``). Nullable: an installation created before this revision gets
+  (``service/core/installation.py``). Nullable: an installation created before this revision gets
   its id at its next start.
 """
 

@@ -5,7 +5,7 @@ Revises: 0002_worker
 Create Date: 2026-12-17 05:30:00 UTC
 
 Every job carries the request (batch) that queued it and its rank in the round-robin order
-across requests; the claim takes the lowest rank first (``service/db/repositories.py``). Jobs
+across requests; the claim takes the lowest rank first (``service/core/db/repositories.py``). Jobs
 queued before this revision get rank 0, so they are claimed first, in their old order.
 """
 

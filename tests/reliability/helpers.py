@@ -12,10 +12,10 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from kinemetric import synth
-from service.app import create_app
-from service.db.base import Base
-from service.db.migrate import upgrade
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db.base import Base
+from service.core.db.migrate import upgrade
+from service.core.settings import Settings
 from worker.loop import Worker
 
 ADMIN_TOKEN = "reliability-admin-token-6f1c9a2e0b7d4e3f"

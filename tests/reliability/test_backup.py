@@ -27,11 +27,11 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from kinemetric.client import Client
-from service.app import create_app
-from service.backup import MANIFEST_NAME, read_manifest
-from service.db.engine import make_engine
-from service.db.migrate import upgrade
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db.engine import make_engine
+from service.core.db.migrate import upgrade
+from service.core.settings import Settings
+from service.ops.backup import MANIFEST_NAME, read_manifest
 from tests.harness import PG_ADMIN_URL, PostgresDatabase, synthetic_clip, upload_new
 from worker.loop import Worker
 
@@ -399,7 +399,7 @@ def test_backup_taken_while_uploads_run_restores_a_consistent_installation(
     database_url, target_url, deployments, kin, tmp_path, monkeypatch
 ):
     """Uploads commit inside the backup's snapshot, at a point fixed by a hook (no timing)."""
-    import service.backup.database as backup
+    import service.ops.backup.database as backup
 
     d = deployments(database_url, embedded_worker=True, poll_s=0.05)
     d.start_api()

@@ -1,6 +1,6 @@
 """Crashes of real processes: SIGKILL of the worker (mid-ingest, mid-training) and of the API.
 
-Each test runs the service as separate processes (``uvicorn service.app:app`` or ``kinemetric
+Each test runs the service as separate processes (``uvicorn service.api.app:app`` or ``kinemetric
 serve``, ``python -m worker``) with a 3 s lease, kills one with SIGKILL at a moment read from the
 database (the job row says ``running``, the clip ``processing``, the training's progress has
 moved), restarts it and checks what must survive any crash:
@@ -28,8 +28,8 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric.client import Client, ClientError
-from service.db.engine import make_engine
-from service.modelstore import ModelStore
+from service.core.db.engine import make_engine
+from service.core.modelstore import ModelStore
 from tests.harness import Deployment, synthetic_clip, upload_new, wait_for
 
 LEASE_S = 3.0

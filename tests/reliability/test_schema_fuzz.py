@@ -26,8 +26,8 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from service.app import create_app
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.settings import Settings
 from tests.harness import PostgresDatabase
 from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, make_settings
 from tests.service.helpers import bvh_bytes, make_ready

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from kinemetric import synth
-from service.uploads import ZipLimits, read_amc_zip
+from service.api.uploads import ZipLimits, read_amc_zip
 from tests.harness import free_port, stop_process, wait_for, wait_for_server
 from tests.reliability.corpus import BOUNDARY, kick_asf_amc, multipart, zip_bytes
 from tests.reliability.helpers import ADMIN_TOKEN, API_KEY, running_service
@@ -353,10 +353,10 @@ def test_zip_reading_is_capped_and_stays_in_memory(open_service, tmp_path):
 SQL_SINKS = {"text", "execute", "exec_driver_sql", "executescript", "executemany"}
 # Reviewed interpolations of constants only (never of request data), with the reason.
 ALLOWED_DYNAMIC_SQL = {
-    ("service/db/engine.py", "PRAGMA busy_timeout"),  # a module constant (int)
-    ("service/db/engine.py", "BEGIN {mode}"),  # one of DEFERRED, IMMEDIATE, EXCLUSIVE
-    ("service/backup/database.py", "PRAGMA busy_timeout"),  # a module constant (int)
-    ("service/backup/database.py", "SELECT count(*) FROM"),  # table names from a literal tuple
+    ("service/core/db/engine.py", "PRAGMA busy_timeout"),  # a module constant (int)
+    ("service/core/db/engine.py", "BEGIN {mode}"),  # one of DEFERRED, IMMEDIATE, EXCLUSIVE
+    ("service/ops/backup/database.py", "PRAGMA busy_timeout"),  # a module constant (int)
+    ("service/ops/backup/database.py", "SELECT count(*) FROM"),  # table names from a literal tuple
 }
 
 
@@ -529,7 +529,7 @@ def test_cors_is_off_by_default(open_service):
 
 def test_cors_allows_only_the_configured_origins(tmp_path, monkeypatch):
     monkeypatch.setenv("KINEMETRIC_CORS_ORIGINS", "https://app.example, https://b.example")
-    from service.settings import Settings
+    from service.core.settings import Settings
 
     assert Settings().cors_origins == ("https://app.example", "https://b.example")
     url = f"sqlite:///{tmp_path / 'k.db'}"

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.db.migrate import upgrade
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db.migrate import upgrade
+from service.core.settings import Settings
 from tests.service.helpers import (
     ADMIN_TOKEN,
     N_FEATURES,

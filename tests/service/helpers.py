@@ -9,8 +9,8 @@ import numpy as np
 from fastapi.testclient import TestClient
 
 from kinemetric.features.sketch import SKETCH_LEVELS
-from service.db.base import utcnow
-from service.db.repositories import CatalogRepository, ClipRepository
+from service.core.db.base import utcnow
+from service.core.db.repositories import CatalogRepository, ClipRepository
 from tests.service.poison import write_old_vector
 
 ADMIN_TOKEN = "test-admin-token-0123456789abcdef"
@@ -105,7 +105,7 @@ def install_model(
     descriptor: str = "vgpd@1",
 ) -> int:
     """Do what a finished train job does: write the model file and a ready row (and activate)."""
-    from service.db.repositories import ModelRepository
+    from service.core.db.repositories import ModelRepository
 
     with app.state.session_factory() as session, session.begin():
         repo = ModelRepository(session)

@@ -14,8 +14,8 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from kinemetric import synth
-from service.db.models import ClipVector
-from service.db.repositories import VGPD_KEY
+from service.core.db.models import ClipVector
+from service.core.db.repositories import VGPD_KEY
 
 DEV_BVH = "bandai_namco/bow/dataset-1_bow_active_001.bvh"
 """The dev clip the poisoned copies are made from (128 frames at 30 fps, 6 root channels)."""

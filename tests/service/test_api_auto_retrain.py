@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.db.base import utcnow
+from service.core.db.base import utcnow
 from tests.harness import wait_for
 from tests.service.helpers import bvh_bytes, make_ready, upload
 from worker.retrain_policy import check_retrain_policy

@@ -7,7 +7,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from service.db.models import Job
+from service.core.db.models import Job
 from tests.service.helpers import AMC, ASF, amc_bytes, bvh_bytes, make_ready, make_zip, upload
 
 
@@ -232,7 +232,7 @@ def test_file_download_returns_original_bytes_with_safe_name(client):
 
 
 def test_concurrent_upload_of_the_same_bytes_answers_the_winner_as_duplicate(client, monkeypatch):
-    from service.db.repositories import ClipRepository
+    from service.core.db.repositories import ClipRepository
 
     data = bvh_bytes(70)
     first = upload(client, data).json()

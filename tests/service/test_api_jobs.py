@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.db.models import Clip, Job
-from service.db.queue import JobQueue
-from service.db.repositories import ModelRepository
+from service.core.db.models import Clip, Job
+from service.core.db.queue import JobQueue
+from service.core.db.repositories import ModelRepository
 from tests.service.helpers import bvh_bytes, make_ready, upload
 
 

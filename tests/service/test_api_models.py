@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.db.base import utcnow
-from service.db.repositories import ModelRepository
+from service.core.db.base import utcnow
+from service.core.db.repositories import ModelRepository
 from tests.service.helpers import bvh_bytes, install_model, make_ready, upload
 
 
@@ -187,7 +187,7 @@ def test_activating_a_model_that_is_not_ready_is_409(client, app, admin):
 
 def test_ingest_job_view_and_unknown_job(client, app):
     clip = upload(client, bvh_bytes(700)).json()
-    from service.db.models import Job
+    from service.core.db.models import Job
 
     with app.state.session_factory() as session:
         job_id = session.query(Job).one().public_id
@@ -212,7 +212,7 @@ def test_the_retrain_params_are_the_learners_parameters():
     # a learner parameter without a rule could not be set at all.
     from kinemetric.learn import SemiSupervisedTraceRatio
     from kinemetric.learn.trace_ratio import PARAM_CHOICES
-    from service.schemas import TrainingParams
+    from service.api.schemas import TrainingParams
 
     learner = SemiSupervisedTraceRatio()
     assert set(TrainingParams.model_fields) == set(learner.get_params()) - {"progress"}
@@ -236,7 +236,7 @@ def test_what_the_params_accept_the_learner_accepts(params):
     from pydantic import ValidationError
 
     from kinemetric.learn import SemiSupervisedTraceRatio
-    from service.schemas import TrainingParams
+    from service.api.schemas import TrainingParams
 
     try:
         checked = TrainingParams.model_validate(params).model_dump(exclude_unset=True)
@@ -248,7 +248,7 @@ def test_what_the_params_accept_the_learner_accepts(params):
 
 
 def test_training_parameters_at_their_bounds_are_accepted():
-    from service.schemas import MAX_ITER, MIN_TOL, TrainingParams
+    from service.api.schemas import MAX_ITER, MIN_TOL, TrainingParams
 
     checked = TrainingParams.model_validate({"max_iter": MAX_ITER, "tol": MIN_TOL})
     assert checked.model_dump(exclude_unset=True) == {"max_iter": 1000, "tol": 1e-12}

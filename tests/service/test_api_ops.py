@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.settings import Settings
 from tests.service.helpers import ADMIN_TOKEN, bvh_bytes, upload
 
 
@@ -163,7 +163,7 @@ def test_admin_token_never_reaches_the_log(client, app, admin, caplog):
 
 
 def test_generated_admin_token_is_written_0600(tmp_path, database_url):
-    from service.db.migrate import upgrade
+    from service.core.db.migrate import upgrade
 
     upgrade(database_url)
     settings = Settings(database_url=database_url, data_dir=tmp_path / "d", embedded_worker=False)
@@ -203,7 +203,7 @@ def test_bad_input_never_gives_500(client, ready_clips):
 
 
 def test_module_app_is_built_on_first_access_from_the_environment(tmp_path, monkeypatch):
-    import service.app as app_module
+    import service.api.app as app_module
 
     monkeypatch.setenv("DATABASE_URL", f"sqlite:///{tmp_path / 'lazy.db'}")
     monkeypatch.setenv("KINEMETRIC_DATA_DIR", str(tmp_path / "lazy"))
@@ -260,7 +260,7 @@ def test_blas_runs_single_threaded_while_the_app_runs(settings, monkeypatch):
 
 
 def test_cors_answers_only_configured_origins(settings):
-    # Settings has no cors_origins field yet: the app reads it when present (see service.app).
+    # Settings has no cors_origins field yet: the app reads it when present (see service.api.app).
     configured = settings.model_copy(
         update={"cors_origins": "https://ui.example, https://b.example"}
     )

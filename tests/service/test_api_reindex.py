@@ -7,9 +7,9 @@ import sqlalchemy as sa
 
 from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, get_descriptor
 from kinemetric.synth import generate
-from service.db.base import utcnow
-from service.db.queue import enqueue_training
-from service.db.repositories import CatalogRepository, ClipRepository
+from service.core.db.base import utcnow
+from service.core.db.queue import enqueue_training
+from service.core.db.repositories import CatalogRepository, ClipRepository
 from tests.service.helpers import install_model
 
 NEW = get_descriptor(DEFAULT_DESCRIPTOR)

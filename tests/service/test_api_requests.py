@@ -16,10 +16,10 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from kinemetric import synth
-from service.app import create_app
-from service.db.models import Clip, Job
-from service.db.repositories import DELETED_DURING_INGEST
-from service.inputs import ECHO_CHARS
+from service.api.app import create_app
+from service.api.inputs import ECHO_CHARS
+from service.core.db.models import Clip, Job
+from service.core.db.repositories import DELETED_DURING_INGEST
 from tests.harness import wait_for
 from tests.service.helpers import ADMIN_TOKEN, ASF, amc_bytes, bvh_bytes, make_zip, upload
 from worker.jobs.ingest import HANDLER as INGEST
@@ -423,7 +423,7 @@ def test_stale_temporaries_are_swept_at_start_and_periodically_young_ones_kept(s
 
 
 def test_blob_store_sweep_by_age(tmp_path):
-    from service.blobstore import BlobStore
+    from service.core.blobstore import BlobStore
 
     store = BlobStore(tmp_path)
     old, young = tmp_path / ".incoming-a", tmp_path / ".incoming-b"

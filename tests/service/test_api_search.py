@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from kinemetric.synth import generate
-from service.db.base import utcnow
-from service.db.repositories import CatalogRepository, ModelRepository
+from service.core.db.base import utcnow
+from service.core.db.repositories import CatalogRepository, ModelRepository
 from tests.service.helpers import TINY_BVH, bvh_bytes, install_model, upload
 
 
@@ -37,10 +37,10 @@ def test_learned_search_ranks_by_the_model_embedding(client, app, ready_clips):
 
 
 def test_euclidean_search_uses_the_models_scale(client, app, ready_clips, monkeypatch):
-    import service.db.repositories
+    import service.core.db.repositories
 
     monkeypatch.setattr(
-        service.db.repositories, "FETCH_CHUNK", 4
+        service.core.db.repositories, "FETCH_CHUNK", 4
     )  # features read in several chunks
     ids, vgpd, _ = ready_clips
     rng = np.random.default_rng(1)
@@ -120,7 +120,7 @@ def test_delete_and_relabel_show_in_search_at_once(client, app, ready_clips):
 def test_a_second_replica_on_the_same_database_agrees(client, app, settings, ready_clips):
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
+    from service.api.app import create_app
 
     ids, _, _ = ready_clips
     other = create_app(settings)

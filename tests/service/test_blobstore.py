@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from service.blobstore import BlobNotFound, BlobStore, BlobTooLarge
+from service.core.blobstore import BlobNotFound, BlobStore, BlobTooLarge
 
 
 def _files(root):
@@ -110,7 +110,7 @@ def test_blob_collection_deletes_nothing_while_a_backup_runs(tmp_path):
     import os
     import time
 
-    from service.services.blobs import BACKUP_MARKER_MAX_AGE_S, backup_running, collect_blobs
+    from service.core.blobgc import BACKUP_MARKER_MAX_AGE_S, backup_running, collect_blobs
 
     store = BlobStore(tmp_path / "blobs")
     sha, _ = store.put_bytes(b"an unreferenced upload")
@@ -126,7 +126,7 @@ def test_blob_collection_deletes_nothing_while_a_backup_runs(tmp_path):
         assert store.exists(sha)
         old = time.time() - BACKUP_MARKER_MAX_AGE_S - 1
         os.utime(marker, (old, old))  # a marker left by a backup that died no longer defers
-        from service.services.blobs import backups_running
+        from service.core.blobgc import backups_running
 
         assert backups_running(store) == []
     assert not marker.exists()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 
 from kinemetric.cli import main
-from service.blobstore import BlobStore
-from service.services.clips import ClipUpload, store_upload
+from service.api.services.clips import ClipUpload, store_upload
+from service.core.blobstore import BlobStore
 from tests.service.helpers import bvh_bytes
 
 

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from kinemetric.cli import build_parser
 from kinemetric.synth import generate
-from service.cli import ImportItem, collect_items, import_items, main_import
+from service.api.cli import ImportItem, collect_items, import_items, main_import
 from worker.loop import Worker
 
 

@@ -14,7 +14,7 @@ import kinemetric.commands.remote as remote
 from kinemetric.cli import build_parser, main
 from kinemetric.client import Client
 from kinemetric.synth import generate
-from service.cli import main_import
+from service.api.cli import main_import
 from tests.service.helpers import ADMIN_TOKEN
 from worker.loop import Worker
 
@@ -83,7 +83,7 @@ def wired(app, monkeypatch):
             return Client(url, **kw)
 
         monkeypatch.setattr(remote, "Client", make)
-        monkeypatch.setattr("service.cli.Client", make)
+        monkeypatch.setattr("service.api.cli.Client", make)
         yield http
 
 

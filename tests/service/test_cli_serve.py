@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from kinemetric.cli import build_parser
-from service.cli import _prepare_database, main_serve
-from service.db.migrate import current_revision, head_revision, upgrade
-from service.settings import Settings
+from service.api.cli import _prepare_database, main_serve
+from service.core.db.migrate import current_revision, head_revision, upgrade
+from service.core.settings import Settings
 
 
 def test_embedded_sqlite_is_created_and_migrated(tmp_path):

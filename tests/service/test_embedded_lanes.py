@@ -7,8 +7,8 @@ import time
 
 from fastapi.testclient import TestClient
 
-from service.app import create_app, embedded_lanes
-from service.db.queue import JobQueue, JobRepository
+from service.api.app import create_app, embedded_lanes
+from service.core.db.queue import JobQueue, JobRepository
 from worker.jobs import FunctionHandler
 
 

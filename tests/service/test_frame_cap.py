@@ -11,9 +11,9 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric import synth
-from service.db.models import Job
-from service.db.repositories import ClipRepository
-from service.settings import Settings
+from service.core.db.models import Job
+from service.core.db.repositories import ClipRepository
+from service.core.settings import Settings
 from tests.service.helpers import ADMIN_TOKEN
 from worker.jobs import ingest
 from worker.loop import Worker
@@ -23,7 +23,7 @@ CAP = 100
 
 @pytest.fixture
 def settings(database_url, tmp_path) -> Settings:
-    from service.db.migrate import upgrade
+    from service.core.db.migrate import upgrade
 
     upgrade(database_url)
     return Settings(

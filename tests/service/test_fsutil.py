@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from service.fsutil import AtomicFile, sha256_file
+from service.core.fsutil import AtomicFile, sha256_file
 
 
 def test_commit_replaces_the_final_file_whole_and_leaves_no_temporary(tmp_path):

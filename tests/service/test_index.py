@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.index import ExactIndex, IndexSnapshot, LoadedModel, VectorIndex
+from service.core.index import ExactIndex, IndexSnapshot, LoadedModel, VectorIndex
 
 
 def _ids(n: int) -> list[str]:
@@ -136,8 +136,8 @@ def test_scale_without_model_matches_fit_scale_and_samples_a_large_library(
     app, ready_clips, monkeypatch
 ):
     from kinemetric.features.normalize import fit_scale
-    from service import index as index_module
-    from service.db.repositories import ClipRepository
+    from service.core import index as index_module
+    from service.core.db.repositories import ClipRepository
 
     with app.state.session_factory() as session:
         clips = ClipRepository(session).ready_clips(descriptor="vgpd@1")
@@ -159,7 +159,7 @@ def test_no_model_scale_is_kept_while_the_library_grows_a_little(
 ):
     # Refitting on every newly ready clip made each search during a bulk import pay a whole
     # sketch merge; the scale is refitted only once the ready set has grown by 25 %.
-    from service import index as index_module
+    from service.core import index as index_module
     from tests.service.helpers import bvh_bytes, make_ready, upload
 
     fits = []
@@ -189,10 +189,10 @@ def test_no_model_scale_is_kept_while_the_library_grows_a_little(
 
 
 def test_finite_rows_keeps_what_float32_distances_can_rank(monkeypatch):
-    import service.index
-    from service.index import FLOAT32_MAX, finite_rows, row_problem
+    import service.core.index
+    from service.core.index import FLOAT32_MAX, finite_rows, row_problem
 
-    monkeypatch.setattr(service.index, "_CHECK_ROWS", 2)  # several chunks
+    monkeypatch.setattr(service.core.index, "_CHECK_ROWS", 2)  # several chunks
     x = np.random.default_rng(0).random((7, 5))
     x[1, 3] = np.nan
     x[2, 0] = np.inf

@@ -8,11 +8,11 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.db.engine import make_engine
-from service.db.migrate import upgrade
-from service.installation import INSTALLATION_FILE, InstallationMismatch
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db.engine import make_engine
+from service.core.db.migrate import upgrade
+from service.core.installation import INSTALLATION_FILE, InstallationMismatch
+from service.core.settings import Settings
 from tests.service.helpers import ADMIN_TOKEN, bvh_bytes, upload
 
 

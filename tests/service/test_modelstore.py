@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.modelstore import ModelFileError, ModelStore
+from service.core.modelstore import ModelFileError, ModelStore
 
 
 def test_save_then_load_round_trips(tmp_path):

@@ -14,7 +14,7 @@ import re
 import numpy as np
 import pytest
 
-from service.db.repositories import CatalogRepository
+from service.core.db.repositories import CatalogRepository
 from tests.service.helpers import N_FEATURES, bvh_bytes, install_model, make_ready, upload
 from tests.service.poison import dev_bvh, poison_bvh, synth_bvh
 from worker.jobs import ingest
@@ -156,7 +156,7 @@ def test_a_vector_whose_embedding_overflows_is_left_out_under_that_model(client,
 
 
 def test_a_second_replica_does_not_fail_the_clip_twice(client, app, settings, ready_clips):
-    from service.app import create_app
+    from service.api.app import create_app
 
     ids, _vgpd, _labels = ready_clips
     bad_id = upload(client, bvh_bytes(902), filename="old.bvh").json()["id"]
@@ -172,22 +172,22 @@ def test_a_second_replica_does_not_fail_the_clip_twice(client, app, settings, re
 
 def test_a_clip_reingested_meanwhile_is_not_failed(app, client, ready_clips, monkeypatch):
     """The failing write rechecks that the stored vector is still the one judged."""
-    import service.index
+    import service.core.index
 
     ids, vgpd, _labels = ready_clips
     bad_id = upload(client, bvh_bytes(903), filename="fixed.bvh").json()["id"]
     make_ready(app, bad_id, _bad_vgpd("beyond_float32"))
-    settle = service.index.SearchIndex._settle_left_out
+    settle = service.core.index.SearchIndex._settle_left_out
 
     def reingest_first(self, snapshot, left_out):
         make_ready(app, bad_id, vgpd[0] + 0.5)  # a corrected copy lands in between
         settle(self, snapshot, left_out)
 
-    monkeypatch.setattr(service.index.SearchIndex, "_settle_left_out", reingest_first)
+    monkeypatch.setattr(service.core.index.SearchIndex, "_settle_left_out", reingest_first)
     r = client.post("/v1/search", json={"clip_id": ids[0], "k": 50})
     assert r.status_code == 200
     assert client.get(f"/v1/clips/{bad_id}").json()["status"] == "ready"
-    monkeypatch.setattr(service.index.SearchIndex, "_settle_left_out", settle)
+    monkeypatch.setattr(service.core.index.SearchIndex, "_settle_left_out", settle)
     r = client.post("/v1/search", json={"clip_id": ids[0], "k": 50})
     assert bad_id in {h["clip_id"] for h in r.json()["results"]}
 

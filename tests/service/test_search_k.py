@@ -9,7 +9,7 @@ import pytest
 from pydantic import ValidationError
 
 from kinemetric.synth import generate
-from service.settings import Settings
+from service.core.settings import Settings
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import threading
 import pytest
 from pydantic import ValidationError
 
-from service.settings import Settings, ensure_admin_token
+from service.core.settings import Settings, ensure_admin_token
 
 STRONG = "k3Yq8v0XgP2mZ7tLw9Rb"
 

@@ -6,9 +6,9 @@ import pytest
 from fastapi import FastAPI, Request
 from fastapi.testclient import TestClient
 
-from service.blobstore import BlobStore
-from service.index import SearchIndex
-from service.state import AppState, app_state, state_of
+from service.api.state import AppState, app_state, state_of
+from service.core.blobstore import BlobStore
+from service.core.index import SearchIndex
 
 
 def test_create_app_puts_a_typed_state_on_the_app(app, settings):

@@ -17,10 +17,10 @@ import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.db import migrate
-from service.db.engine import make_engine
-from service.settings import Settings
+from service.api.app import create_app
+from service.core.db import migrate
+from service.core.db.engine import make_engine
+from service.core.settings import Settings
 from tests.service.db.rev0001 import ADMIN_TOKEN, OLD_VERSIONS, build_old_database
 from worker.jobs import ingest
 from worker.jobs.reindex import ReindexHandler

@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from kinemetric.synth import generate
-from service.cli import collect_items, import_items
+from service.api.cli import collect_items, import_items
 from tests.harness import free_port, stop_process, wait_for_server
 
 ADMIN = "uvicorn-test-admin-token-0123456789"

@@ -12,12 +12,12 @@ import time
 import pytest
 import sqlalchemy as sa
 
-from service.app import create_app
-from service.db.models import Clip, Job
-from service.db.queue import begin_write
-from service.db.repositories import ClipRepository
-from service.services import clips as clip_service
-from service.services.blobs import collect_blobs, lock_blobs
+from service.api.app import create_app
+from service.api.services import clips as clip_service
+from service.core.blobgc import collect_blobs, lock_blobs
+from service.core.db.models import Clip, Job
+from service.core.db.queue import begin_write
+from service.core.db.repositories import ClipRepository
 from tests.service.helpers import ASF, amc_bytes, bvh_bytes, make_zip, upload
 
 ASF2 = ASF.replace(b"length 7", b"length 9")  # another skeleton, same shape

@@ -88,7 +88,7 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
         "PYTHONUNBUFFERED": "1",
         **settings,
     }
-    from service.db.migrate import upgrade
+    from service.core.db.migrate import upgrade
 
     upgrade(database_url)
     port = free_port()
@@ -99,7 +99,7 @@ def running_server(root: Path, **settings: str) -> Iterator[Server]:
                 sys.executable,
                 "-m",
                 "uvicorn",
-                "service.app:app",  # the real entry point: create_app(Settings()) from the env
+                "service.api.app:app",  # the real entry point: create_app(Settings()) from the env
                 "--host",
                 "127.0.0.1",
                 "--port",

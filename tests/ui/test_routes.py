@@ -231,9 +231,9 @@ def test_uploaded_file_that_does_not_parse_is_422_with_the_parser_message(
 def test_skeleton_routes_need_the_api_key_when_keys_are_set(tmp_path: Path) -> None:
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
-    from service.db.migrate import upgrade
-    from service.settings import Settings
+    from service.api.app import create_app
+    from service.core.db.migrate import upgrade
+    from service.core.settings import Settings
 
     url = f"sqlite:///{tmp_path / 'keys.db'}"
     upgrade(url)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from service.db.engine import make_engine, make_session_factory
-from service.db.migrate import upgrade
-from service.settings import Settings
+from service.core.db.engine import make_engine, make_session_factory
+from service.core.db.migrate import upgrade
+from service.core.settings import Settings
 from tests.harness import FrozenClock
 
 

@@ -13,13 +13,13 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric import synth
-from service.blobstore import BlobStore
-from service.db.base import utcnow
-from service.db.engine import make_engine, make_session_factory
-from service.db.migrate import upgrade
-from service.db.models import Clip
-from service.db.queue import enqueue_ingest
-from service.db.repositories import ClipRepository
+from service.core.blobstore import BlobStore
+from service.core.db.base import utcnow
+from service.core.db.engine import make_engine, make_session_factory
+from service.core.db.migrate import upgrade
+from service.core.db.models import Clip
+from service.core.db.queue import enqueue_ingest
+from service.core.db.repositories import ClipRepository
 from worker.cli import register
 
 REPO = Path(__file__).resolve().parents[2]
@@ -123,8 +123,8 @@ def test_kinemetric_command_finds_the_worker_through_its_entry_point():
 
 def test_sigterm_during_training_gives_the_job_back(tmp_path):
     from kinemetric.pipeline import extract_features
-    from service.db.models import Job, Model
-    from service.db.queue import enqueue_training
+    from service.core.db.models import Job, Model
+    from service.core.db.queue import enqueue_training
 
     url = f"sqlite:///{tmp_path / 'k.db'}"
     upgrade(url)
@@ -189,7 +189,7 @@ def test_sigterm_during_training_gives_the_job_back(tmp_path):
 def test_kinds_limits_what_the_worker_takes_and_unknown_kinds_are_refused(
     tmp_path, monkeypatch, caplog
 ):
-    from service.db.queue import JobQueue, JobRepository
+    from service.core.db.queue import JobQueue, JobRepository
     from worker.cli import main
 
     url = f"sqlite:///{tmp_path / 'k.db'}"

@@ -15,13 +15,13 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric import synth
-from service.blobstore import BlobStore
-from service.db.base import utcnow
-from service.db.engine import make_engine, make_session_factory
-from service.db.migrate import upgrade
-from service.db.models import ClipFeatures, Job
-from service.db.queue import JobQueue, enqueue_ingest
-from service.db.repositories import ClipRepository
+from service.core.blobstore import BlobStore
+from service.core.db.base import utcnow
+from service.core.db.engine import make_engine, make_session_factory
+from service.core.db.migrate import upgrade
+from service.core.db.models import ClipFeatures, Job
+from service.core.db.queue import JobQueue, enqueue_ingest
+from service.core.db.repositories import ClipRepository
 from tests.harness import wait_for
 from worker.jobs import FunctionHandler
 from worker.loop import Worker

@@ -13,10 +13,10 @@ import time
 
 import sqlalchemy as sa
 
-from service.blobstore import BlobStore
-from service.db.models import Job
-from service.db.queue import JobQueue
-from service.services.clips import ClipUpload, store_upload, store_uploads
+from service.api.services.clips import ClipUpload, store_upload, store_uploads
+from service.core.blobstore import BlobStore
+from service.core.db.models import Job
+from service.core.db.queue import JobQueue
 from tests.harness import wait_for
 from tests.service.helpers import ASF, amc_bytes, bvh_bytes
 from worker.jobs import FunctionHandler
@@ -50,7 +50,7 @@ def _store(settings, session_factory, uploads):
 
 def _claim_names(queue: JobQueue, session_factory, n: int) -> list[str]:
     """Claim ``n`` jobs and return their clips' names, in claim order."""
-    from service.db.models import Clip
+    from service.core.db.models import Clip
 
     names = []
     for _ in range(n):
@@ -77,7 +77,7 @@ def test_the_worker_ingests_the_single_upload_among_the_first_of_a_big_zip(
     settings, session_factory
 ):
     """Through the real worker loop: the order in which the handler sees the clips."""
-    from service.db.models import Clip
+    from service.core.db.models import Clip
 
     _store(settings, session_factory, _zip_uploads(N_ZIP))
     blobs = BlobStore(settings.blob_dir)
@@ -127,7 +127,7 @@ def test_workers_never_claim_a_job_twice_across_batches(settings, session_factor
     queue = JobQueue(session_factory)
     for batch in range(3):
         with session_factory() as s, s.begin():
-            from service.db.queue import JobRepository
+            from service.core.db.queue import JobRepository
 
             repo = JobRepository(s)
             base = repo.next_rank(now=queue.clock())

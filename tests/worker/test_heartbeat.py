@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from service.db.base import utcnow
-from service.db.queue import ClaimedJob
+from service.core.db.base import utcnow
+from service.core.db.queue import ClaimedJob
 from worker.heartbeat import Heartbeat
 
 

@@ -9,11 +9,11 @@ import sqlalchemy as sa
 
 from kinemetric import synth
 from kinemetric.pipeline import FeatureConfig, extract_features
-from service.blobstore import BlobStore
-from service.db.base import utcnow
-from service.db.models import Clip, ClipFeatures, ClipVector, Job
-from service.db.queue import enqueue_ingest
-from service.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
+from service.core.blobstore import BlobStore
+from service.core.db.base import utcnow
+from service.core.db.models import Clip, ClipFeatures, ClipVector, Job
+from service.core.db.queue import enqueue_ingest
+from service.core.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
 from worker.jobs import ingest
 from worker.loop import Worker
 
@@ -201,7 +201,7 @@ def test_real_clips_ingest(settings, session_factory, dev_manifest):
 def test_a_job_cancelled_right_after_its_claim_leaves_its_clip_failed_not_processing(
     settings, session_factory, walk_bvh
 ):
-    from service.db.queue import JobRepository
+    from service.core.db.queue import JobRepository
     from worker.jobs import FunctionHandler
 
     clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk")

@@ -6,9 +6,9 @@ import threading
 
 import sqlalchemy as sa
 
-from service.db.base import utcnow
-from service.db.models import Clip
-from service.db.queue import JobQueue, JobRepository
+from service.core.db.base import utcnow
+from service.core.db.models import Clip
+from service.core.db.queue import JobQueue, JobRepository
 from worker.jobs import FunctionHandler
 from worker.loop import Worker
 

@@ -5,8 +5,8 @@ import threading
 
 import sqlalchemy as sa
 
-from service.db.models import Clip, Job
-from service.db.queue import JobQueue, JobRepository
+from service.core.db.models import Clip, Job
+from service.core.db.queue import JobQueue, JobRepository
 from tests.harness import wait_for
 from worker.jobs import FatalJobError, FunctionHandler, JobInterrupted, RetryLater
 from worker.loop import Worker
@@ -198,7 +198,7 @@ def test_reclaimed_job_with_no_attempts_left_fails_instead_of_running(
 def test_heartbeat_keeps_a_long_job_leased(settings, session_factory):
     settings = settings.model_copy(update={"worker_lease_s": 0.3})
     public_id = _enqueue(
-        session_factory, clock=None or __import__("service.db.base").db.base.utcnow
+        session_factory, clock=None or __import__("service.core.db.base").core.db.base.utcnow
     )
     leases = []
 

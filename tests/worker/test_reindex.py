@@ -8,12 +8,12 @@ import sqlalchemy as sa
 
 from kinemetric import synth
 from kinemetric.pipeline import FeatureConfig, extract_features
-from service.blobstore import BlobStore
-from service.db.base import utcnow
-from service.db.models import Clip, ClipVector, Job
-from service.db.queue import enqueue_ingest, enqueue_reindex
-from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
-from service.index import LoadedModel, SearchIndex
+from service.core.blobstore import BlobStore
+from service.core.db.base import utcnow
+from service.core.db.models import Clip, ClipVector, Job
+from service.core.db.queue import enqueue_ingest, enqueue_reindex
+from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.core.index import LoadedModel, SearchIndex
 from worker.jobs import ingest
 from worker.jobs import reindex as reindex_module
 from worker.jobs.ingest import descriptors_needed

@@ -13,12 +13,12 @@ from pydantic import ValidationError
 
 from kinemetric import synth
 from kinemetric.pipeline import extract_features
-from service.db.base import utcnow
-from service.db.models import Clip, Job, Model
-from service.db.queue import JobRepository, enqueue_training
-from service.db.repositories import ClipRepository, ModelRepository
-from service.services.job_listing import list_jobs
-from service.settings import Settings
+from service.api.services.job_listing import list_jobs
+from service.core.db.base import utcnow
+from service.core.db.models import Clip, Job, Model
+from service.core.db.queue import JobRepository, enqueue_training
+from service.core.db.repositories import ClipRepository, ModelRepository
+from service.core.settings import Settings
 from tests.harness import FrozenClock, wait_for
 from tests.worker.test_train import _add_ready_clips
 from worker import loop

@@ -9,11 +9,11 @@ import sqlalchemy as sa
 
 from kinemetric import synth
 from kinemetric.pipeline import extract_features
-from service.db.base import utcnow
-from service.db.models import Clip, Job, Model
-from service.db.queue import enqueue_training
-from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
-from service.modelstore import ModelStore
+from service.core.db.base import utcnow
+from service.core.db.models import Clip, Job, Model
+from service.core.db.queue import enqueue_training
+from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.core.modelstore import ModelStore
 from tests.service.poison import write_old_vector
 from worker.jobs import FunctionHandler
 from worker.jobs.train import TrainHandler, decide_activation
@@ -137,7 +137,7 @@ def test_relative_data_dir_model_loads_through_the_app(
 ):
     # The default KINEMETRIC_DATA_DIR is the relative ./var: the recorded file path must not
     # carry it a second time (it once read var/var/models/1.npz and every search was a 500).
-    from service.app import _model_loader
+    from service.api.app import _model_loader
 
     monkeypatch.chdir(tmp_path)
     relative = settings.model_copy(update={"data_dir": Path("var")})
@@ -236,7 +236,7 @@ def test_a_tie_after_new_labels_activates_the_model_fitted_on_them(
 
 
 def test_the_report_records_what_was_fitted_and_measured(settings, session_factory, ready_library):
-    from service.schemas import ModelOut
+    from service.api.schemas import ModelOut
 
     now = utcnow()
     with session_factory() as s, s.begin():  # a labeled ready clip without the vector trained on
@@ -416,9 +416,9 @@ def test_auto_decides_on_the_paired_difference_with_the_active_model(
 @pytest.mark.slow
 def test_the_default_grid_trains_too(tmp_path, library):
     from kinemetric.evaluate.selection import DEFAULT_GRID
-    from service.db.engine import make_engine, make_session_factory
-    from service.db.migrate import upgrade
-    from service.settings import Settings
+    from service.core.db.engine import make_engine, make_session_factory
+    from service.core.db.migrate import upgrade
+    from service.core.settings import Settings
     from worker.jobs.train import HANDLER
 
     url = f"sqlite:///{tmp_path / 'k.db'}"  # one backend is enough for the full grid
@@ -441,7 +441,7 @@ def test_the_default_grid_trains_too(tmp_path, library):
 def test_a_training_cancelled_mid_fit_stops_and_its_model_ends_failed(
     settings, session_factory, ready_library
 ):
-    from service.services.jobs import cancel_job
+    from service.api.services.jobs import cancel_job
 
     job_id, version = _retrain(session_factory)
     reports = []

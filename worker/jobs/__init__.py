@@ -1,7 +1,7 @@
 """Job handlers and what they share: the context they run in and the errors they raise.
 
 A handler has two methods. ``run(ctx)`` does the work outside any transaction (parse, extract,
-fit) and returns an :data:`~service.db.queue.Apply`, ``apply(session, now)``, that writes the
+fit) and returns an :data:`~service.core.db.queue.Apply`, ``apply(session, now)``, that writes the
 results; the worker runs it in the transaction that marks the job done, fenced by the lease, so a
 worker that lost its job writes nothing. ``on_failed(session, job, error, now)`` records the
 consequences when the job ends ``failed`` (the clip or the model is marked failed with the error).
@@ -22,11 +22,11 @@ from typing import Protocol
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.blobstore import BlobStore
-from service.db.enums import JobKind
-from service.db.queue import Apply, ClaimedJob, Clock, JobQueue
-from service.modelstore import ModelStore
-from service.settings import Settings
+from service.core.blobstore import BlobStore
+from service.core.db.enums import JobKind
+from service.core.db.queue import Apply, ClaimedJob, Clock, JobQueue
+from service.core.modelstore import ModelStore
+from service.core.settings import Settings
 
 __all__ = [
     "FatalJobError",

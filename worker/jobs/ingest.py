@@ -33,15 +33,20 @@ from sqlalchemy.orm import Session
 
 from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
-from service.blobstore import BlobNotFound
-from service.db.enums import ClipStatus
-from service.db.models import Clip
-from service.db.queue import Apply, ClaimedJob, JobRepository, begin_write
-from service.db.repositories import VGPD_KEY, CatalogRepository, ClipRepository, ModelRepository
-from service.features import FEATURE_CONFIG
-from service.features import feature_config as descriptor_config
-from service.index import row_problem
-from service.settings import Settings
+from service.core.blobstore import BlobNotFound
+from service.core.db.enums import ClipStatus
+from service.core.db.models import Clip
+from service.core.db.queue import Apply, ClaimedJob, JobRepository, begin_write
+from service.core.db.repositories import (
+    VGPD_KEY,
+    CatalogRepository,
+    ClipRepository,
+    ModelRepository,
+)
+from service.core.features import FEATURE_CONFIG
+from service.core.features import feature_config as descriptor_config
+from service.core.index import row_problem
+from service.core.settings import Settings
 from worker.jobs import FatalJobError, JobContext, LeaseLost
 
 __all__ = [
@@ -94,7 +99,7 @@ def feature_config(settings: Settings, descriptor: str | None = None) -> Feature
     Returns
     -------
     FeatureConfig
-        :func:`service.features.feature_config` of that descriptor and
+        :func:`service.core.features.feature_config` of that descriptor and
         ``max_frames=settings.max_frames``.
     """
     return descriptor_config(descriptor or settings.descriptor, max_frames=settings.max_frames)
@@ -273,7 +278,7 @@ def check_storable(
 
     A vector outside float32 range (a root coordinate of ``1e25`` in one frame gives a VGPD of
     about ``1e43``, finite in float64) would otherwise be stored ``ready`` and break every
-    search; :func:`service.index.finite_rows` gives the bounds.
+    search; :func:`service.core.index.finite_rows` gives the bounds.
 
     Parameters
     ----------

@@ -1,7 +1,7 @@
 """Reindex job: every ready clip gets its vector of a descriptor, recomputed from its stored file.
 
 Payload: ``{"descriptor": key}`` (``"motion@1"``), queued by ``POST /v1/admin/reindex`` with the
-configured descriptor (:func:`service.db.queue.enqueue_reindex`). The handler works in batches
+configured descriptor (:func:`service.core.db.queue.enqueue_reindex`). The handler works in batches
 of :data:`BATCH_CLIPS` clips, taken in id order among the live ready clips that still lack a
 vector of the descriptor: it reads each clip's blob (and ASF skeleton), extracts its features
 under the descriptor, and commits the batch's vectors together with the job's progress, in one
@@ -36,10 +36,10 @@ from sqlalchemy.orm import Session
 
 from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.pipeline import extract_features
-from service.blobstore import BlobNotFound
-from service.db.enums import ClipStatus
-from service.db.models import Clip
-from service.db.queue import (
+from service.core.blobstore import BlobNotFound
+from service.core.db.enums import ClipStatus
+from service.core.db.models import Clip
+from service.core.db.queue import (
     Apply,
     ClaimedJob,
     JobRepository,
@@ -47,9 +47,9 @@ from service.db.queue import (
     enqueue_training,
     training_shortfall,
 )
-from service.db.repositories import CatalogRepository, ClipRepository, ModelRepository
-from service.features import feature_config
-from service.index import row_problem
+from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.core.features import feature_config
+from service.core.index import row_problem
 from worker.jobs import FatalJobError, JobContext, LeaseLost
 
 __all__ = ["BATCH_CLIPS", "HANDLER", "REINDEX_ERROR_PREFIX", "ReindexHandler"]

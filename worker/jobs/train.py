@@ -2,7 +2,7 @@
 
 Payload: ``{"model_version": int, "params": {...}, "activate": "auto" | "always" | "never"}``;
 the ``training`` model row of that version exists already (see
-:func:`service.db.queue.enqueue_training`) and names the descriptor to train on. The handler
+:func:`service.core.db.queue.enqueue_training`) and names the descriptor to train on. The handler
 
 1. snapshots every live ready clip, labeled and unlabeled, that has a vector of that descriptor
    (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
@@ -39,16 +39,16 @@ from kinemetric.evaluate.selection import (
     SelectionResult,
     fit_with_validation,
 )
-from service.db.enums import ModelStatus
-from service.db.models import Model
-from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob, begin_write
-from service.db.repositories import (
+from service.core.db.enums import ModelStatus
+from service.core.db.models import Model
+from service.core.db.queue import ACTIVATE_RULES, Apply, ClaimedJob, begin_write
+from service.core.db.repositories import (
     CatalogRepository,
     ClipRepository,
     ModelRepository,
     ReadyClip,
 )
-from service.index import finite_rows
+from service.core.index import finite_rows
 from worker.jobs import FatalJobError, JobContext
 
 __all__ = ["HANDLER", "TrainHandler", "build_report", "decide_activation"]
@@ -427,7 +427,7 @@ def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
     """Split the snapshot into clips fit to train on and the public ids of the others.
 
     A clip is left out when its descriptor vector is not finite or beyond float32 (see
-    :func:`service.index.finite_rows`) or its sketch is not finite: one such row makes the
+    :func:`service.core.index.finite_rows`) or its sketch is not finite: one such row makes the
     training data rank-deficient ("the training data span has rank r=1") and the fit fails.
     Written by an older version, such a clip is marked ``failed`` by the search index build.
     """

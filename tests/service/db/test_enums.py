@@ -8,7 +8,8 @@ from typing import get_args
 import pytest
 import sqlalchemy as sa
 
-from service.db.enums import (
+from service.api.schemas import ClipOut, JobOut, ModelOut
+from service.core.db.enums import (
     CLIP_STATUSES,
     JOB_KINDS,
     JOB_STATUSES,
@@ -18,9 +19,8 @@ from service.db.enums import (
     JobStatus,
     ModelStatus,
 )
-from service.db.models import Base, Clip
-from service.db.repositories import ClipRepository
-from service.schemas import ClipOut, JobOut, ModelOut
+from service.core.db.models import Base, Clip
+from service.core.db.repositories import ClipRepository
 
 NOW = datetime(2026, 12, 17, 11, 0, tzinfo=UTC)
 

@@ -5,9 +5,9 @@ import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
-from service.db import migrate
-from service.db.base import Base
-from service.db.engine import make_engine
+from service.core.db import migrate
+from service.core.db.base import Base
+from service.core.db.engine import make_engine
 
 TABLES = {"catalog_state", "clip", "clip_features", "clip_vector", "job", "model"}
 

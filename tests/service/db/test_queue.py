@@ -6,10 +6,10 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 
-from service.db.engine import make_engine, make_session_factory
-from service.db.migrate import upgrade
-from service.db.models import Clip, Job
-from service.db.queue import JobQueue, JobRepository, begin_write, enqueue_training
+from service.core.db.engine import make_engine, make_session_factory
+from service.core.db.migrate import upgrade
+from service.core.db.models import Clip, Job
+from service.core.db.queue import JobQueue, JobRepository, begin_write, enqueue_training
 
 
 @pytest.fixture

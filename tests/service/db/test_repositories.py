@@ -7,9 +7,9 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError, StatementError
 
-from service.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
-from service.db.queue import JobRepository, begin_write
-from service.db.repositories import UNSET, CatalogRepository, ClipRepository, ModelRepository
+from service.core.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
+from service.core.db.queue import JobRepository, begin_write
+from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository, ModelRepository
 
 NOW = datetime(2026, 12, 13, 21, 0, tzinfo=UTC)
 
@@ -278,8 +278,8 @@ def test_catalog_version_bumps_in_the_callers_transaction(session_factory):
 
 
 def test_catalog_row_is_created_when_a_schema_lacks_it(tmp_path):
-    from service.db.base import Base
-    from service.db.engine import make_engine, make_session_factory
+    from service.core.db.base import Base
+    from service.core.db.engine import make_engine, make_session_factory
 
     engine = make_engine(f"sqlite:///{tmp_path / 'k.db'}")
     Base.metadata.create_all(engine)

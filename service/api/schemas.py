@@ -1,0 +1,773 @@
+"""Pydantic models of the HTTP API (API.md): what goes in and what comes out.
+
+Output models read ORM rows with ``from_attributes=True``; public ids are the opaque strings
+(``c_…``, ``j_…``) the tables carry in ``public_id``, never the integer keys.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import TYPE_CHECKING, Annotated, Any, Generic, Literal, TypeVar
+
+import annotated_types
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    InstanceOf,
+    ValidationError,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    WithJsonSchema,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
+
+from kinemetric.features import N_GPD_FEATURES
+from kinemetric.learn.trace_ratio import PARAM_CHOICES
+from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
+from service.api.uploads import UploadedFile
+from service.core.settings import MAX_SEARCH_K
+
+__all__ = [
+    "ActivateMode",
+    "BlobCollectionOut",
+    "ClipOut",
+    "ClipPatch",
+    "ClipItems",
+    "ClipUploadForm",
+    "ErrorOut",
+    "FilePart",
+    "FormModel",
+    "HealthOut",
+    "JobItems",
+    "JobOut",
+    "MetricName",
+    "ClassCount",
+    "FittedConfig",
+    "LeftOutClass",
+    "ModelItems",
+    "ModelOut",
+    "ModelReport",
+    "PairedDifference",
+    "TrainingSet",
+    "ValidationReport",
+    "Page",
+    "ReadyOut",
+    "ReindexIn",
+    "ReindexOut",
+    "RetrainIn",
+    "RetrainOut",
+    "SearchHit",
+    "SearchIn",
+    "SearchOut",
+    "SearchQuery",
+    "SearchUploadForm",
+    "SkeletonOut",
+    "TrainingParams",
+]
+
+T = TypeVar("T")
+MetricName = Literal["learned", "euclidean"]
+ActivateMode = Literal["auto", "always", "never"]
+MAX_K = MAX_SEARCH_K
+MAX_TEXT = 255
+_K_RULE = Field(
+    ge=1,
+    le=MAX_K,
+    description=f"Number of results, 1..{MAX_K}; default `KINEMETRIC_SEARCH_DEFAULT_K` (10), "
+    f"at most `KINEMETRIC_SEARCH_MAX_K` ({MAX_K}, the schema's bound; the setting may only "
+    "lower it).",
+)
+"""The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
+
+
+class ErrorOut(BaseModel):
+    """Every error answer: one message a person can act on (API.md)."""
+
+    model_config = ConfigDict(title="Error")
+
+    detail: str = Field(description="What went wrong, where.")
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class SkeletonOut(_Out):
+    """How the file's skeleton maps onto the 15 canonical joints."""
+
+    source_joints: int = Field(description="Joints (or marker groups) of the file's own skeleton.")
+    mapped: dict[str, str] = Field(description="Canonical joint name -> source joint name.")
+
+
+class ClipOut(_Out):
+    """One uploaded motion file (API.md ``Clip``)."""
+
+    id: str = Field(description="Opaque clip id, `c_…`.", examples=["c_3k9x0q1v7m2a8d4f"])
+    name: str = Field(description="Display name; by default the uploaded file name.")
+    label: str | None = Field(description="Class label used for training, or null.")
+    format: str = Field(description="`bvh`, `amc`, `c3d` or `joints` (sniffed from content).")
+    sha256: str = Field(description="SHA-256 of the uploaded bytes (hex).")
+    status: Literal["queued", "processing", "ready", "failed"]
+    error: str | None = Field(
+        description="When `failed`: what is wrong and where (line or frame). On a `ready` clip: "
+        "why a reindex could not compute its vector of the configured descriptor (the clip "
+        "stays searchable under the descriptor it has)."
+    )
+    frames: int | None = Field(description="Frames in the file, once ingested.")
+    fps: float | None = Field(description="Frame rate of the file, once ingested.")
+    duration_s: float | None = Field(description="Duration in seconds, once ingested.")
+    skeleton: SkeletonOut | None = Field(description="Skeleton mapping, once ingested.")
+    created_at: datetime
+    updated_at: datetime
+    duplicate: bool = Field(
+        default=False,
+        description="True when the upload's bytes were already stored: this is the earlier clip.",
+    )
+    descriptors: list[str] | None = Field(
+        default=None,
+        description="Descriptors (`name@version`) the clip has vectors of; given by "
+        "`GET /v1/clips/{id}`, null in listings.",
+    )
+
+    @classmethod
+    def from_row(
+        cls, row: Any, *, duplicate: bool = False, descriptors: list[str] | None = None
+    ) -> ClipOut:
+        """Build from a :class:`service.core.db.models.Clip` row."""
+        return cls(
+            id=row.public_id,
+            name=row.name,
+            label=row.label,
+            format=row.format,
+            sha256=row.sha256,
+            status=row.status,
+            error=row.error,
+            frames=row.frames,
+            fps=row.fps,
+            duration_s=row.duration_s,
+            skeleton=SkeletonOut.model_validate(row.skeleton) if row.skeleton else None,
+            created_at=row.created_at,
+            updated_at=row.updated_at,
+            duplicate=duplicate,
+            descriptors=descriptors,
+        )
+
+
+class Page(_Out, Generic[T]):
+    """One page of a listing."""
+
+    items: list[T]
+    next_cursor: str | None = Field(
+        description="Pass as `cursor` to get the next page; null on the last page."
+    )
+
+
+class ClipItems(_Out):
+    """The clips created from one zip upload."""
+
+    items: list[ClipOut]
+
+
+def _clean_text(value: str | None, field: str) -> str | None:
+    if value is None:
+        return None
+    value = value.strip()
+    if not value:
+        raise ValueError(f"{field} must not be empty or blank")
+    if len(value) > MAX_TEXT:
+        raise ValueError(f"{field} may hold at most {MAX_TEXT} characters, got {len(value)}")
+    if has_control_characters(value):
+        raise ValueError(f"{field} must not contain control characters")
+    return value
+
+
+def _printable(value: str | None, field: str) -> str | None:
+    """Refuse text with a control character (NUL breaks Postgres; see service.api.inputs)."""
+    if value is not None and has_control_characters(value):
+        raise ValueError(f"{field} must not contain control characters (NUL, tabs, line breaks…)")
+    return value
+
+
+def _printable_json(value: Any, where: str) -> None:
+    """Refuse a control character in any key or string of a JSON value, naming where it is."""
+    if isinstance(value, str):
+        _printable(value, where)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _printable(str(key), f"{where} key")
+            _printable_json(item, f"{where}.{key}")
+    elif isinstance(value, list):
+        for pos, item in enumerate(value):
+            _printable_json(item, f"{where}[{pos}]")
+
+
+class ClipPatch(BaseModel):
+    """Fields of a clip a client may change; absent fields stay as they are."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label: str | None = Field(
+        default=None, description="New label, or null to remove it. Feeds the next training."
+    )
+    name: str | None = Field(default=None, description="New display name (not null).")
+
+    @field_validator("label")
+    @classmethod
+    def _label(cls, value: str | None) -> str | None:
+        return _clean_text(value, "label")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        if value is None:
+            raise ValueError("name cannot be null; leave it out to keep the current name")
+        return _clean_text(value, "name")
+
+
+class SearchIn(BaseModel):
+    """A k-NN search by a stored clip."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None}
+            ]
+        },
+    )
+
+    clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
+    k: Annotated[int, _K_RULE] = 10
+    metric: MetricName = Field(
+        default="learned",
+        description="`learned`: the active model (falls back to `euclidean` when none exists); "
+        "`euclidean`: identity metric on the same normalised VGPD vectors.",
+    )
+    label: str | None = Field(default=None, description="Only return clips with this label.")
+    exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+
+    @field_validator("clip_id", "label")
+    @classmethod
+    def _text(cls, value: str | None, info: Any) -> str | None:
+        return _printable(value, info.field_name)
+
+
+# ------------------------------------------------------------------------- multipart forms
+
+FilePart = Annotated[
+    InstanceOf[UploadedFile], WithJsonSchema({"type": "string", "format": "binary"})
+]
+"""A file part of a multipart form (read under the upload limit by :mod:`service.api.uploads`)."""
+
+
+def _form_text(value: str, info: ValidationInfo) -> str:
+    return _clean_text(value, info.field_name or "value") or value
+
+
+def _form_printable(value: str, info: ValidationInfo) -> str:
+    return _printable(value, info.field_name or "value") or value
+
+
+FormText = Annotated[str, AfterValidator(_form_text)]
+"""A label or name: at most ``MAX_TEXT`` characters (the column's size), no control character."""
+
+PrintableText = Annotated[str, AfterValidator(_form_printable)]
+"""A filter value: no control character, any length (a long one matches nothing)."""
+
+
+class FormModel(BaseModel):
+    """Base of the model of a multipart form: its files and text fields, by part name.
+
+    The route reads the body itself, under the upload limit
+    (:func:`service.api.routes._forms.read_form`), and validates the parts with the model; a blank
+    text field counts as absent, and the ``/docs`` body is generated from the model
+    (:func:`service.api.routes._forms.multipart_body`).
+    With ``extra="forbid"`` a part the model does not name is refused with 422.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strip(cls, value: Any) -> Any:
+        return value.strip() if isinstance(value, str) else value
+
+
+class ClipUploadForm(FormModel):
+    """The multipart form of ``POST /v1/clips``."""
+
+    file: FilePart = Field(
+        description="The motion: BVH, AMC (with `skeleton`), C3D, joint arrays (NPZ/JSON), "
+        "or a zip of one .asf and its .amc files."
+    )
+    skeleton: FilePart | None = Field(
+        default=None, description="The .asf skeleton of an AMC `file`."
+    )
+    label: FormText | None = Field(default=None, description="Class label (optional).")
+    name: FormText | None = Field(
+        default=None, description="Display name (default: the file name)."
+    )
+
+
+class SearchUploadForm(FormModel):
+    """The multipart form of ``POST /v1/search/upload``."""
+
+    file: FilePart = Field(description="The query motion.")
+    skeleton: FilePart | None = Field(default=None, description="ASF of an AMC.")
+    k: Annotated[int, _K_RULE, ASCII_FORM_INT] = 10
+    metric: MetricName = Field(default="learned", description="As for `POST /v1/search`.")
+    label: PrintableText | None = Field(
+        default=None, description="Only return clips with this label."
+    )
+    name: FormText | None = Field(
+        default=None, description="Name echoed in `query` (default: file name)."
+    )
+
+
+class SearchHit(BaseModel):
+    """One result of a search."""
+
+    clip_id: str
+    distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
+    label: str | None
+    name: str
+
+
+class SearchQuery(BaseModel):
+    """What the answer was computed for: ``{"clip_id": …}`` or ``{"name": …}`` of an upload."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"clip_id": "c_3k9x0q1v7m2a8d4f"}]})
+
+    clip_id: str | None = Field(default=None, description="The stored query clip.")
+    name: str | None = Field(default=None, description="The uploaded query file's name.")
+
+    @model_serializer(mode="wrap")
+    def _drop_unset(self, handler: Any) -> dict[str, Any]:
+        return {k: v for k, v in handler(self).items() if v is not None}
+
+
+class SearchOut(BaseModel):
+    """A search answer, computed wholly under the model version it names."""
+
+    model_version: int | None = Field(
+        description="The model whose scale (and W for `learned`) was used; null when no model "
+        "exists yet (then the scale is fitted on all ready clips)."
+    )
+    descriptor: str = Field(
+        description="The clip descriptor (`name@version`) of every vector compared: the model's, "
+        "or without one the library's Euclidean descriptor.",
+        examples=["vgpd@1"],
+    )
+    metric: MetricName = Field(description="The metric actually used.")
+    query: SearchQuery
+    results: list[SearchHit]
+
+
+class FittedConfig(_Out):
+    """The configuration the stored model was actually fitted with."""
+
+    params: dict[str, Any] = Field(
+        description="The parameters asked for (grid entry, then the retrain's overrides)."
+    )
+    applied: dict[str, Any] = Field(
+        default_factory=dict,
+        description="What the fit applied (the learner's `fitted_config_`): β weights as used "
+        "(0 for a term that was off), `semi_supervised`, `n_components`, `rank`, clip counts, "
+        "`fallback`, and the caps `max_rank`, `max_unlabeled`.",
+    )
+    semi_supervised: bool | None = Field(
+        default=None, description="False when the fit fell back to supervised-only."
+    )
+    fallback: str | None = Field(
+        default=None,
+        description="Why a requested term was dropped (e.g. no unlabeled clips), None if none.",
+    )
+
+
+class ClassCount(_Out):
+    """Labeled clips of one class in the training snapshot."""
+
+    label: str
+    n_clips: int = Field(description="Labeled clips of the class the training used.")
+    n_fit: int = Field(description="Of them, fitted during model selection.")
+    n_validation: int = Field(description="Of them, held back as validation queries.")
+
+
+class LeftOutClass(_Out):
+    """A class the training could not use fully, and why."""
+
+    label: str
+    n_clips: int = Field(description="Labeled ready clips of the class.")
+    reason: str
+
+
+class PairedDifference(_Out):
+    """Mean per-query difference of validation R-precision (new minus other), same queries."""
+
+    mean: float
+    se: float | None = Field(
+        description="Standard error `std(d, ddof=1) / sqrt(n)`; None below two queries."
+    )
+    n_queries: int
+    tie_se: float = Field(description="A tie when `|mean| <= tie_se * se` (METHOD.md sec 5.4).")
+    verdict: Literal["better", "worse", "tie"]
+
+
+class ValidationReport(_Out):
+    """Validation R-precision of the new model, the active one and Euclidean on the same queries.
+
+    Every figure is measured on labeled clips held back from the fits, never on training clips.
+    """
+
+    n_queries: int = Field(description="Held-back labeled clips scored.")
+    new: float = Field(description="R-precision of the new model's configuration.")
+    euclidean: float = Field(description="R-precision of Euclidean on the same queries.")
+    active: float | None = Field(
+        default=None, description="R-precision of the active model's configuration (see basis)."
+    )
+    active_version: int | None = None
+    active_basis: str | None = Field(
+        default=None,
+        description="How `active` was measured: the active model's configuration refitted on "
+        "the same clips (the stored model was fitted on these queries, so its own score on them "
+        "would be a training-set figure), or why there is no paired comparison.",
+    )
+    new_minus_euclidean: PairedDifference
+    new_minus_active: PairedDifference | None = None
+
+
+class TrainingSet(_Out):
+    """Which clips the model was fitted on, as a fingerprint."""
+
+    sha256: str = Field(description="Hash of the sorted (clip, label) pairs fitted.")
+    n_labeled: int
+    n_unlabeled: int
+    n_classes: int
+
+
+class ModelReport(_Out):
+    """What a training run fitted and measured (API.md ``ModelReport``)."""
+
+    fitted: FittedConfig
+    classes: list[ClassCount] = Field(description="Per-class label counts, by label.")
+    left_out: list[LeftOutClass] = Field(
+        description="Classes without a validation query, or left out of the training, and why."
+    )
+    validation: ValidationReport
+    training_set: TrainingSet
+
+
+class ModelOut(_Out):
+    """One trained metric (API.md ``Model``)."""
+
+    version: int
+    status: Literal["training", "ready", "failed"]
+    active: bool
+    descriptor: str = Field(
+        description="The clip descriptor (`name@version`) the model was trained on; searches "
+        "under it use the clips' vectors of that descriptor only.",
+        examples=["vgpd@1"],
+    )
+    created_at: datetime
+    finished_at: datetime | None
+    params: dict[str, Any]
+    n_labeled: int | None
+    n_unlabeled: int | None
+    n_classes: int | None
+    metrics: dict[str, Any] | None = Field(
+        description="`validation` and `euclidean_baseline` scores (R-precision, mAP, 1-NN)."
+    )
+    error: str | None
+    activation_note: str | None = Field(
+        default=None, description="Why the training job did or did not activate this model."
+    )
+    report: ModelReport | None = Field(
+        default=None,
+        description="What the training fitted and measured on held-back clips; None for a "
+        "model still training, failed, or trained before reports were recorded.",
+    )
+
+
+class ModelItems(_Out):
+    """Every model, newest first."""
+
+    items: list[ModelOut]
+
+
+MAX_ITER = 1000
+"""Largest ``max_iter`` a retrain accepts: beyond it a fit only burns the training lane."""
+MIN_TOL = 1e-12
+"""Smallest ``tol`` a retrain accepts: below it the stopping test cannot pass in float64, so
+every fit would run to ``max_iter``."""
+MAX_BETA = 1e3
+"""Largest weight of a term (``beta_s``, ``beta_g``, ``beta_sr``) a retrain accepts."""
+MAX_RIDGE = 10.0
+"""Largest ``ridge`` (the γ of METHOD.md sec 7.3) a retrain accepts."""
+
+if TYPE_CHECKING:  # the choices are the library's data; a type checker sees plain strings
+    _Residuals = str
+    _TermScaling = str
+    _Norm = str
+    _SrDictionary = str
+    _Init = str
+else:
+    _Residuals = Literal[PARAM_CHOICES["residuals"]]
+    _TermScaling = Literal[PARAM_CHOICES["term_scaling"]]
+    _Norm = Literal[PARAM_CHOICES["norm"]]
+    _SrDictionary = Literal[PARAM_CHOICES["sr_dictionary"]]
+    _Init = Literal[PARAM_CHOICES["init"]]
+
+_Beta = Annotated[float, Field(ge=0.0, le=MAX_BETA)]
+_Share = Annotated[float, Field(gt=0.0, lt=1.0)]
+
+_BOUNDS = (
+    (annotated_types.Gt, "gt", ">"),
+    (annotated_types.Ge, "ge", ">="),
+    (annotated_types.Lt, "lt", "<"),
+    (annotated_types.Le, "le", "<="),
+)
+_TYPE_RULES = {
+    "int_type": "must be an integer",
+    "float_type": "must be a finite number",
+    "finite_number": "must be a finite number",
+    "bool_type": "must be true or false",
+}
+
+
+class TrainingParams(BaseModel):
+    """Learner parameters of a retrain (METHOD.md secs 5-7); only the ones sent override the grid.
+
+    A bad value is 422 naming the parameter, the value and the rule, e.g.
+    `params.max_iter=10000 is out of range (must be >= 1 and <= 1000)`.
+    """
+
+    # Types, lower bounds and string choices are the learner's (SemiSupervisedTraceRatio.
+    # _validate_params; the choices are kinemetric.learn.trace_ratio.PARAM_CHOICES). The service
+    # adds only caps on what one request may cost or ask: max_iter <= MAX_ITER, tol >= MIN_TOL,
+    # the term weights <= MAX_BETA, ridge in (0, MAX_RIDGE], n_components below the GPD length.
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+    n_components: int | None = Field(
+        default=None,
+        ge=1,
+        le=N_GPD_FEATURES - 1,
+        description="Dimension of the learned space; null: chosen from the data.",
+    )
+    beta_s: Annotated[float, Field(gt=0.0, le=MAX_BETA)] = Field(
+        default=1.0, description="Weight of the same-class term (B needs it: > 0)."
+    )
+    beta_g: _Beta = Field(default=0.03, description="Weight of the group-lasso term.")
+    beta_sr: _Beta = Field(default=0.1, description="Weight of the sparse-coding term.")
+    rho_g: _Share = Field(default=0.1, description="Group-lasso penalty share, in (0, 1).")
+    rho_s: _Share = Field(default=0.1, description="Sparse-coding penalty share, in (0, 1).")
+    ridge: Annotated[float, Field(gt=0.0, le=MAX_RIDGE)] = Field(
+        default=1e-2, description="Ridge γ added to B (METHOD.md sec 7.3)."
+    )
+    residuals: _Residuals = "debiased"
+    term_scaling: _TermScaling = "mean"
+    norm: _Norm = "global_robust"
+    sr_dictionary: _SrDictionary = "unlabeled"
+    sr_exclude_group_atoms: bool = False
+    positive: bool = False
+    max_rank: int | None = Field(
+        default=512, ge=2, description="Rank of the reduced span; null: full."
+    )
+    max_unlabeled: int | None = Field(
+        default=2000, ge=2, description="Unlabeled clips sampled into the terms; null: all."
+    )
+    nullspace_first: bool = False
+    init: _Init = "zero"
+    tol: Annotated[float, Field(ge=MIN_TOL, le=1.0)] = Field(
+        default=1e-10, description="Stopping tolerance of the trace-ratio iteration."
+    )
+    max_iter: Annotated[int, Field(ge=1, le=MAX_ITER)] = Field(
+        default=100, description="Most trace-ratio iterations."
+    )
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_message(cls, data: Any, handler: ValidatorFunctionWrapHandler) -> TrainingParams:
+        if isinstance(data, dict):
+            unknown = sorted(set(data) - set(cls.model_fields), key=str)
+            if unknown:
+                raise ValueError(
+                    f"params.{unknown[0]}: unknown training parameter {shown(unknown[0])}; "
+                    f"known: {', '.join(cls.model_fields)}"
+                )
+        try:
+            return handler(data)
+        except ValidationError as exc:
+            raise ValueError(cls._message(exc.errors()[0], data)) from None
+
+    @classmethod
+    def _message(cls, error: Any, data: Any) -> str:
+        """Say what is wrong with one parameter in the words of the rule it broke."""
+        if not error["loc"] or not isinstance(data, dict):
+            return f"params: {error['msg']}"
+        name = str(error["loc"][0])
+        where = f"params.{name}={shown(data.get(name))}"
+        kind = error["type"]
+        if kind == "literal_error":
+            choices = PARAM_CHOICES.get(name, ())
+            return f"{where} is not one of {', '.join(choices)}"
+        if kind in _TYPE_RULES:
+            return f"{where} {_TYPE_RULES[kind]}"
+        if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
+            bounds = [
+                f"{sign} {getattr(rule, attr)}"
+                for rule in cls.model_fields[name].metadata
+                for rule_type, attr, sign in _BOUNDS
+                if isinstance(rule, rule_type)
+            ]
+            return f"{where} is out of range (must be {' and '.join(bounds)})"
+        return f"{where}: {error['msg']}"
+
+
+class RetrainIn(BaseModel):
+    """Options of a training run."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"params": {"n_components": 50}, "activate": "auto"}]},
+    )
+
+    params: TrainingParams | None = Field(
+        default=None,
+        description="Learner parameters overriding the model-selection grid (only the ones "
+        "sent count); unknown names and out-of-range values are refused with 422.",
+    )
+    activate: ActivateMode = Field(
+        default="auto",
+        description="`auto`: activate when training succeeds, validation R-precision is not "
+        "below Euclidean's, and it beats the active model's configuration on the same held-back "
+        "queries by more than 2 standard errors (a tie keeps the active model unless the clips "
+        "changed since it was fitted; see `activation_note`); `always`; `never`.",
+    )
+    descriptor: str | None = Field(
+        default=None,
+        max_length=64,
+        description="The clip descriptor to train on, a name (`motion`, `vgpd`) or `name@version`; "
+        "by default the configured one (`KINEMETRIC_DESCRIPTOR`). The ready clips need vectors "
+        "of it (`POST /v1/admin/reindex`).",
+        examples=["motion"],
+    )
+
+    @field_validator("descriptor")
+    @classmethod
+    def _descriptor_text(cls, value: str | None) -> str | None:
+        return _printable(value, "descriptor")
+
+    @field_validator("params", mode="before")
+    @classmethod
+    def _params_text(cls, value: Any) -> Any:
+        _printable_json(value, "params")
+        return value
+
+
+class RetrainOut(BaseModel):
+    """The accepted training job and the version it will write."""
+
+    job_id: str
+    model_version: int
+
+
+class ReindexIn(BaseModel):
+    """Options of a reindex."""
+
+    model_config = ConfigDict(
+        extra="forbid", json_schema_extra={"examples": [{"descriptor": "motion"}]}
+    )
+
+    descriptor: str | None = Field(
+        default=None,
+        max_length=64,
+        description="The clip descriptor to compute, a name (`motion`, `vgpd`) or `name@version`; "
+        "by default the configured one (`KINEMETRIC_DESCRIPTOR`). An unknown name is refused "
+        "with 422 naming the known ones.",
+        examples=["motion"],
+    )
+
+    @field_validator("descriptor")
+    @classmethod
+    def _descriptor_text(cls, value: str | None) -> str | None:
+        return _printable(value, "descriptor")
+
+
+class ReindexOut(BaseModel):
+    """The accepted reindex job."""
+
+    job_id: str
+    descriptor: str = Field(description="The descriptor (`name@version`) the job computes.")
+    clips: int = Field(
+        description="Ready clips without a vector of that descriptor, which the job computes."
+    )
+
+
+class JobOut(_Out):
+    """A background job (ingest, train or reindex)."""
+
+    id: str
+    kind: Literal["ingest", "train", "reindex"]
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    attempts: int
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    progress: float = Field(ge=0.0, le=1.0)
+    message: str | None = Field(default=None, description="What the job is doing now.")
+    clip_id: str | None = Field(default=None, description="The clip an ingest job reads.")
+    model_version: int | None = Field(default=None, description="The model a train job writes.")
+    descriptor: str | None = Field(
+        default=None,
+        description="The descriptor (`name@version`) a reindex job computes, or a train job "
+        "trains on.",
+    )
+    trigger: Literal["admin", "reindex", "auto"] | None = Field(
+        default=None,
+        description="Who queued a train job: `admin` (`POST /v1/admin/retrain`), `reindex` (the "
+        "end of a reindex) or `auto` (the worker's auto-retrain policy); null for other kinds "
+        "and for train jobs queued before this field existed.",
+    )
+    reason: str | None = Field(
+        default=None,
+        description="Why a train job was queued, when its trigger said "
+        "(`auto: 12 labels changed since model 3`).",
+    )
+
+
+class JobItems(_Out):
+    """The newest jobs, newest first."""
+
+    items: list[JobOut]
+
+
+class HealthOut(BaseModel):
+    """Liveness."""
+
+    status: Literal["ok"] = "ok"
+    version: str | None = Field(
+        default=None, description="The server's package version (`kinemetric` on PyPI terms)."
+    )
+
+
+class ReadyOut(BaseModel):
+    """Readiness: the database answers and its schema is at the newest migration."""
+
+    status: Literal["ready"] = "ready"
+    schema_revision: str | None = None
+
+
+class BlobCollectionOut(BaseModel):
+    """What one collection of unreferenced blobs did (``POST /v1/admin/blobs/gc``)."""
+
+    checked: int = Field(ge=0, description="Blobs looked at.")
+    deleted: int = Field(ge=0, description="Blobs removed: no live clip or running job names them.")
+    bytes_freed: int = Field(ge=0, description="Their total size in bytes.")
+    kept_young: int = Field(
+        ge=0, description="Unreferenced blobs kept because they are younger than `grace_s`."
+    )

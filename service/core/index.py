@@ -1,0 +1,891 @@
+"""In-memory exact k-NN search over clip embeddings.
+
+The service keeps one immutable :class:`ExactIndex` per (model version, metric). An index is built
+once from ``(ids, vectors, labels)`` and never mutated afterwards, so a request that holds a
+reference to it computes its whole answer under one consistent state, whatever a concurrent refresh
+does. :class:`VectorIndex` is the small interface the rest of the service relies on, so a different
+implementation (an approximate index, a GPU one) can replace the exact search without touching the
+routes.
+
+Ranking rule (API.md, METHOD.md sec 9): increasing Euclidean distance, ties broken by increasing id.
+
+Which vectors a snapshot holds: those of the active model's descriptor (a model is never applied
+to the vectors of another descriptor); without a model, those of the catalog's Euclidean
+descriptor (``catalog_state.descriptor``, or the configured one while unset). Ready clips without
+a vector of that descriptor (a reindex has not reached them, or failed on them) are left out of
+search and counted in :attr:`IndexSnapshot.n_missing`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Collection, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.core.db.base import utcnow
+from service.core.db.enums import ClipStatus
+from service.core.db.queue import begin_write
+from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+
+__all__ = [
+    "FLOAT32_MAX",
+    "ExactIndex",
+    "IndexSnapshot",
+    "LoadedModel",
+    "ModelLoader",
+    "SearchIndex",
+    "VectorIndex",
+    "finite_rows",
+    "row_problem",
+]
+
+log = logging.getLogger(__name__)
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+"""Largest float32 (about 3.4e38): the index stores and multiplies vectors in float32."""
+_MAX_SQ_NORM = FLOAT32_MAX / 4
+"""Largest squared norm of an indexed vector. Two vectors within it have ``|x - q|^2 <=
+2 |x|^2 + 2 |q|^2 <= FLOAT32_MAX / 2``: every term of the ranking stays finite in float32."""
+_CHECK_ROWS = 4096  # rows checked at a time: the temporaries stay small whatever the library size
+
+
+def finite_rows(vectors: np.ndarray) -> np.ndarray:
+    """Tell which rows the float32 index can hold.
+
+    A row is kept when every value is finite, within float32 range, and its squared norm is at
+    most ``FLOAT32_MAX / 4`` (so the distances of any two kept rows are finite in float32). A
+    real clip's vectors are many orders of magnitude inside these bounds; a row outside them
+    comes from an absurd coordinate in its file (one root position of ``1e25`` gives a VGPD of
+    ``1e43``), and would make every distance of every search ``inf`` or ``nan``.
+
+    Parameters
+    ----------
+    vectors : ndarray of shape (n_clips, dim) or (dim,)
+        Raw, scaled or embedded vectors, any float dtype.
+
+    Returns
+    -------
+    ndarray of shape (n_clips,)
+        bool, True for a row the index can hold (a 1-D input is one row).
+    """
+    x = np.asarray(vectors)
+    if x.ndim == 1:
+        x = x[None, :]
+    ok = np.ones(x.shape[0], dtype=bool)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for start in range(0, x.shape[0], _CHECK_ROWS):
+            block = np.asarray(x[start : start + _CHECK_ROWS], dtype=np.float64)
+            sq = np.einsum("ij,ij->i", block, block)  # inf or nan when a value is
+            ok[start : start + block.shape[0]] = np.isfinite(sq) & (sq <= _MAX_SQ_NORM)
+    return ok
+
+
+def row_problem(vector: np.ndarray) -> str | None:
+    """Say why one vector cannot be indexed (see :func:`finite_rows`), or ``None`` when it can.
+
+    Parameters
+    ----------
+    vector : ndarray of shape (dim,)
+        The vector.
+
+    Returns
+    -------
+    str or None
+        For example ``"feature 7 is nan"`` or ``"feature 12 is 4.76e+43, beyond float32
+        (3.4e+38)"``.
+    """
+    x = np.asarray(vector, dtype=np.float64).reshape(-1)
+    if bool(finite_rows(x)[0]):
+        return None
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        return f"feature {int(bad[0])} is {x[bad[0]]} ({bad.size} value(s) not finite)"
+    big = np.flatnonzero(np.abs(x) > FLOAT32_MAX)
+    if big.size:
+        return (
+            f"feature {int(big[0])} is {x[big[0]]:.3g}, beyond float32 ({FLOAT32_MAX:.2g}; "
+            f"{big.size} value(s) out of range)"
+        )
+    peak = int(np.argmax(np.abs(x)))
+    return (
+        f"its norm is {float(np.sqrt(np.sum(x * x))):.3g} (feature {peak} is {x[peak]:.3g}), "
+        f"too large for float32 distances (at most {np.sqrt(_MAX_SQ_NORM):.2g})"
+    )
+
+
+@runtime_checkable
+class VectorIndex(Protocol):
+    """What the search routes need from a k-NN index."""
+
+    @property
+    def size(self) -> int:
+        """Number of vectors in the index."""
+        ...
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the vectors."""
+        ...
+
+    def build(
+        self, ids: Sequence[str], vectors: np.ndarray, labels: Sequence[str | None]
+    ) -> VectorIndex:
+        """Load ``vectors`` (n_clips, dim) under ``ids`` with their ``labels``; return ``self``."""
+        ...
+
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        label: str | None = None,
+        exclude: Collection[str] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Return the ids and distances of the ``k`` nearest vectors to ``query``."""
+        ...
+
+
+class ExactIndex:
+    """Exact float32 Euclidean k-NN with precomputed squared norms.
+
+    Distances are ranked with ``|x|^2 - 2 x.q + |q|^2`` (one matrix-vector product over the
+    index), the ``k`` best found with :func:`numpy.argpartition` and only those sorted. Every
+    vector tied with the k-th distance is kept before sorting, so ties are broken by id exactly,
+    and the distances returned are recomputed directly as ``|x - q|`` in float64 for the few
+    results, so they do not carry the cancellation error of the expanded form.
+
+    Rows are stored sorted by id: position order is id order, which makes "ties by id" a
+    property of the position. The matrix is kept column-major, ``(dim, n_clips)``: the
+    matrix-vector product then streams each coordinate once over contiguous memory, which
+    measured about 1.5x faster than the row-major product at N = 100k, d = 50.
+    """
+
+    def __init__(self) -> None:
+        self._ids: np.ndarray = np.empty(0, dtype=np.str_)
+        self._pos: dict[str, int] = {}
+        self._columns = np.empty((0, 0), dtype=np.float32)  # (dim, n_clips)
+        self._sq_norms = np.empty(0, dtype=np.float32)
+        self._labels: tuple[str | None, ...] = ()
+        self._label_rows: dict[str | None, np.ndarray] = {}
+
+    @property
+    def size(self) -> int:
+        """Number of vectors in the index."""
+        return int(self._ids.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the vectors (0 for an empty index)."""
+        return int(self._columns.shape[0])
+
+    @property
+    def ids(self) -> np.ndarray:
+        """The ids in index order (increasing), str array of shape (n_clips,)."""
+        return self._ids
+
+    def build(
+        self, ids: Sequence[str], vectors: np.ndarray, labels: Sequence[str | None]
+    ) -> ExactIndex:
+        """Load the vectors; replaces whatever the index held.
+
+        Parameters
+        ----------
+        ids : sequence of str
+            Unique public clip ids (``c_…``), one per row of ``vectors``.
+        vectors : ndarray of shape (n_clips, dim)
+            Embedded clips; copied to C-contiguous float32.
+        labels : sequence of str or None
+            The label of each clip (``None`` when unlabeled), used by the ``label`` filter.
+
+        Returns
+        -------
+        ExactIndex
+            ``self``, for chaining.
+
+        Raises
+        ------
+        ValueError
+            When the lengths disagree, ``vectors`` is not 2-D or not finite, or ids repeat.
+        """
+        ids_arr = np.asarray(list(ids), dtype=np.str_).reshape(-1)
+        vecs = np.asarray(vectors)
+        if vecs.ndim != 2:
+            raise ValueError(f"vectors must be 2-D (n_clips, dim), got shape {vecs.shape}")
+        if vecs.shape[0] != ids_arr.shape[0] or len(labels) != ids_arr.shape[0]:
+            raise ValueError(
+                f"ids ({ids_arr.shape[0]}), vectors ({vecs.shape[0]}) and labels "
+                f"({len(labels)}) must have the same length"
+            )
+        order = np.argsort(ids_arr, kind="stable")
+        ids_sorted = ids_arr[order]
+        if ids_sorted.size > 1 and bool(np.any(ids_sorted[1:] == ids_sorted[:-1])):
+            raise ValueError("ids must be unique")
+        vecs32 = np.ascontiguousarray(vecs[order], dtype=np.float32)
+        if not np.all(np.isfinite(vecs32)):
+            raise ValueError("vectors must be finite")
+        labels_sorted = tuple(labels[i] for i in order)
+        by_label: dict[str | None, list[int]] = {}
+        for row, lab in enumerate(labels_sorted):
+            by_label.setdefault(lab, []).append(row)
+        self._ids = ids_sorted
+        self._pos = {str(clip_id): row for row, clip_id in enumerate(ids_sorted.tolist())}
+        self._columns = np.ascontiguousarray(vecs32.T)  # (dim, n_clips)
+        self._sq_norms = np.einsum("ij,ij->i", vecs32, vecs32)  # (n_clips,)
+        self._labels = labels_sorted
+        self._label_rows = {lab: np.asarray(r, dtype=np.int64) for lab, r in by_label.items()}
+        return self
+
+    def position(self, clip_id: str) -> int | None:
+        """Row of ``clip_id`` in the index, or ``None`` when it is not indexed."""
+        return self._pos.get(clip_id)
+
+    def vector(self, clip_id: str) -> np.ndarray | None:
+        """Return the stored vector of ``clip_id`` (a read-only view), or ``None``."""
+        pos = self.position(clip_id)
+        if pos is None:
+            return None
+        vector = self._columns[:, pos].copy()
+        vector.flags.writeable = False
+        return vector
+
+    def label_of(self, clip_id: str) -> str | None:
+        """Return the label held for ``clip_id`` (``None`` when unlabeled or absent)."""
+        pos = self.position(clip_id)
+        return None if pos is None else self._labels[pos]
+
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        label: str | None = None,
+        exclude: Collection[str] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Find the ``k`` nearest indexed vectors to ``query``.
+
+        Parameters
+        ----------
+        query : ndarray of shape (dim,)
+            The embedded query.
+        k : int
+            How many results at most (``k >= 1``).
+        label : str, optional
+            Only consider clips with this label.
+        exclude : collection of str, optional
+            Clip ids never returned (the query clip itself for ``exclude_self``).
+
+        Returns
+        -------
+        ids : ndarray of shape (n_results,)
+            Public clip ids (str), nearest first, ties by increasing id;
+            ``n_results = min(k, candidates)``.
+        distances : ndarray of shape (n_results,)
+            Euclidean distances, float64, non-decreasing.
+
+        Raises
+        ------
+        ValueError
+            When ``k < 1`` or the query has the wrong dimension.
+        """
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got k={k}")
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        if self.size and q.shape[0] != self.dim:
+            raise ValueError(f"query has dimension {q.shape[0]}, the index holds {self.dim}")
+        rows = None
+        if label is not None:
+            rows = self._label_rows.get(label)
+            if rows is None:
+                return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        cols = self._columns if rows is None else self._columns[:, rows]
+        norms = self._sq_norms if rows is None else self._sq_norms[rows]
+        if cols.shape[1] == 0:
+            return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        d2 = q @ cols  # (n_candidates,) x.q, one pass over the column-major matrix
+        d2 *= -2.0
+        d2 += norms  # |x|^2 - 2 x.q; |q|^2 is the same for every candidate
+        n_excluded = 0
+        if exclude:
+            ex = sorted({p for p in (self.position(str(c)) for c in exclude) if p is not None})
+            if rows is not None:
+                ex = [int(i) for i in np.flatnonzero(np.isin(rows, ex))]
+            d2[ex] = np.inf
+            n_excluded = len(ex)
+        kk = min(k, d2.shape[0] - n_excluded)
+        if kk == 0:
+            return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        if kk < d2.shape[0]:
+            part = np.argpartition(d2, kk - 1)[:kk]
+            kth = d2[part].max()
+            cand = np.flatnonzero(d2 <= kth)  # every vector tied with the k-th, in row order
+        else:
+            cand = np.flatnonzero(np.isfinite(d2))
+        diff = cols[:, cand].T.astype(np.float64) - q.astype(np.float64)
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # exact distances of the candidates
+        order = np.lexsort((cand, dist))[:kk]  # by distance, then row (= id order)
+        best = cand[order]
+        global_rows = best if rows is None else rows[best]
+        return self._ids[global_rows].copy(), dist[order]
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedModel:
+    """The arrays of one trained metric.
+
+    Parameters
+    ----------
+    version : int
+        Model version.
+    descriptor : str
+        Key of the descriptor it was trained on (``"vgpd@1"``): it embeds only vectors of it.
+    components : ndarray of shape (n_components, n_features)
+        W transposed: ``y = (vector * feature_scale) @ components.T``.
+    feature_scale : ndarray of shape (n_features,)
+        Per-feature scale of the raw descriptor vector (METHOD.md sec 3).
+    """
+
+    version: int
+    descriptor: str
+    components: np.ndarray
+    feature_scale: np.ndarray
+
+
+class IndexSnapshot:
+    """Everything one search answer needs, frozen at one catalog version.
+
+    A snapshot is never modified after it is published (the Euclidean index is built on first
+    use, once, under the snapshot's own lock, from features that do not change), so a request
+    that took a reference answers wholly under the model version it names.
+
+    Parameters
+    ----------
+    catalog_version : int
+        The catalog counter the snapshot reflects.
+    descriptor : str
+        Key of the descriptor of every vector in the snapshot (the model's, when there is one).
+    model : LoadedModel or None
+        The active model, or None (then search is Euclidean with ``feature_scale`` fitted on the
+        ready clips).
+    feature_scale : ndarray of shape (n_features,)
+        The scale of both metrics: the model's, or the fitted one.
+    learned : ExactIndex or None
+        Clips embedded by the model (``None`` without a model).
+    euclidean : ExactIndex or None
+        Clips as ``vector * feature_scale``, when already built.
+    names, labels : dict of str to str
+        Name and label of each indexed clip (by public id).
+    load_vectors : callable, optional
+        ``load_vectors(public_ids) -> ndarray (n, n_features)``, raw vectors of ``descriptor``,
+        used to build the Euclidean index lazily.
+    scale_clips : int, default=0
+        Without a model: how many ready clips there were when ``feature_scale`` was fitted
+        (0 with a model).
+    n_missing : int, default=0
+        Ready clips left out because they have no vector of ``descriptor``.
+    """
+
+    def __init__(
+        self,
+        *,
+        catalog_version: int,
+        descriptor: str,
+        model: LoadedModel | None,
+        feature_scale: np.ndarray,
+        learned: ExactIndex | None,
+        euclidean: ExactIndex | None,
+        names: dict[str, str],
+        labels: dict[str, str | None],
+        load_vectors: Callable[[Sequence[str]], np.ndarray] | None = None,
+        scale_clips: int = 0,
+        n_missing: int = 0,
+    ) -> None:
+        if model is not None and model.descriptor != descriptor:
+            raise ValueError(
+                f"model {model.version} was trained on {model.descriptor}, not on the "
+                f"snapshot's {descriptor}: a model is never applied to another descriptor"
+            )
+        self.catalog_version = catalog_version
+        self.descriptor = descriptor
+        self.scale_clips = int(scale_clips)
+        self.n_missing = int(n_missing)
+        self.model = model
+        self.feature_scale = np.asarray(feature_scale, dtype=np.float64)
+        self.learned = learned
+        self._euclidean = euclidean
+        self.names = names
+        self.labels = labels
+        self._load_vectors = load_vectors
+        self._lock = threading.Lock()
+
+    @property
+    def model_version(self) -> int | None:
+        """Version of the model the snapshot uses, ``None`` without one."""
+        return None if self.model is None else self.model.version
+
+    @property
+    def size(self) -> int:
+        """Number of ready clips indexed."""
+        return len(self.names)
+
+    def __contains__(self, clip_id: object) -> bool:
+        return clip_id in self.names
+
+    def euclidean(self) -> ExactIndex:
+        """Return the Euclidean index (``vector * feature_scale``), built on first use."""
+        if self._euclidean is not None:
+            return self._euclidean
+        with self._lock:
+            if self._euclidean is None:
+                ids = list(self.names)
+                if self._load_vectors is None:
+                    raise RuntimeError("snapshot has no Euclidean index and no way to build it")
+                raw = self._load_vectors(ids) if ids else np.empty((0, self.feature_scale.shape[0]))
+                with np.errstate(over="ignore", invalid="ignore"):  # screened next
+                    vectors = raw * self.feature_scale  # (n_clips, n_features)
+                ok = finite_rows(vectors)
+                if not ok.all():  # screened at the rebuild already: only a safety net
+                    log.warning(
+                        "%d clip(s) left out of the Euclidean index: scaled %s vector not finite",
+                        int((~ok).sum()),
+                        self.descriptor,
+                    )
+                    ids = [i for i, good in zip(ids, ok, strict=True) if good]
+                    vectors = vectors[ok]
+                self._euclidean = ExactIndex().build(ids, vectors, [self.labels[i] for i in ids])
+            return self._euclidean
+
+    def embed(self, vector: np.ndarray, metric: str) -> np.ndarray:
+        """Embed raw vectors of the snapshot's descriptor under ``metric``.
+
+        Parameters
+        ----------
+        vector : ndarray of shape (n_features,) or (n_clips, n_features)
+            Raw vectors of :attr:`descriptor`.
+        metric : {"learned", "euclidean"}
+            ``learned`` needs a model; callers fall back to ``euclidean`` without one.
+
+        Returns
+        -------
+        ndarray of shape (dim,) or (n_clips, dim)
+            float32 vectors comparable with the index of that metric.
+
+        Raises
+        ------
+        ValueError
+            When the vectors do not have the descriptor's length (another descriptor's).
+        """
+        raw = np.asarray(vector, dtype=np.float64)
+        if raw.shape[-1] != self.feature_scale.shape[0]:
+            raise ValueError(
+                f"vectors of {raw.shape[-1]} features cannot be embedded by a snapshot of "
+                f"{self.descriptor} ({self.feature_scale.shape[0]} features)"
+            )
+        x = raw * self.feature_scale
+        if metric == "learned":
+            if self.model is None:
+                raise ValueError("no model: the learned metric is not available")
+            x = x @ self.model.components.T
+        return x.astype(np.float32)
+
+    def index_for(self, metric: str) -> ExactIndex:
+        """Return the index of ``metric`` (``learned`` needs a model)."""
+        if metric == "learned":
+            if self.learned is None:
+                raise ValueError("no model: the learned metric is not available")
+            return self.learned
+        return self.euclidean()
+
+
+ModelLoader = Callable[[Any], LoadedModel]
+"""``load(model_row) -> LoadedModel``: reads the arrays of an active :class:`Model` row."""
+
+_SCALE_SAMPLE_CLIPS = 512
+"""Ready clips whose sketches fit the no-model scale; a larger library uses an even sample."""
+_SCALE_REFIT_GROWTH = 1.25
+"""The no-model scale is refitted once the ready set has grown or shrunk by this factor."""
+
+
+def _fit_scale_on_ready(session: Session, descriptor: str, clip_ids: Sequence[int]) -> np.ndarray:
+    """Fit the ``global_robust`` scale of ``descriptor`` on the ready clips (no model yet).
+
+    Up to ``_SCALE_SAMPLE_CLIPS`` clips are used as they are; a larger library uses that many
+    clips evenly spaced in id order (upload order), so the cost of a fit stays bounded (about
+    2.5 s for 512 clips on one core) whatever the size of the library. The no-model scale only
+    sets the Euclidean metric shown before the first training: a sample of 512 clips' percentiles
+    is close to that of all, and the first model refits the scale on its training clips anyway.
+    The clips' sketches and their vectors of ``descriptor`` go to
+    :func:`kinemetric.features.descriptor.fit_descriptor_scale`.
+    """
+    from kinemetric.features.descriptor import fit_descriptor_scale, get_descriptor
+
+    spec = get_descriptor(descriptor)
+    ids = np.asarray(clip_ids, dtype=np.int64)
+    if len(ids) == 0:
+        return np.zeros(spec.n_features, dtype=np.float64)
+    if len(ids) > _SCALE_SAMPLE_CLIPS:
+        ids = ids[np.unique(np.linspace(0, len(ids) - 1, _SCALE_SAMPLE_CLIPS).round().astype(int))]
+    vectors, sketches, counts = [], [], []
+    rows = ClipRepository(session).vectors_and_sketches(descriptor, [int(i) for i in ids])
+    for vector, sketch, n_frames in rows:
+        if not np.isfinite(sketch).all():  # one inf would zero the scale of its features
+            continue
+        vectors.append(vector)
+        sketches.append(sketch)
+        counts.append(n_frames)
+    if not sketches:
+        return np.zeros(spec.n_features, dtype=np.float64)
+    scale = fit_descriptor_scale(
+        spec, np.stack(vectors), np.stack(sketches), np.asarray(counts), norm="global_robust"
+    )
+    return np.asarray(scale, dtype=np.float64)
+
+
+def _reusable_scale(
+    previous: IndexSnapshot | None, n_clips: int, descriptor: str
+) -> np.ndarray | None:
+    """Return the previous no-model scale while the ready set is about the same size."""
+    if previous is None or previous.model is not None or previous.scale_clips == 0:
+        return None
+    if previous.descriptor != descriptor:
+        return None
+    ratio = n_clips / previous.scale_clips
+    if 1 / _SCALE_REFIT_GROWTH <= ratio <= _SCALE_REFIT_GROWTH:
+        return previous.feature_scale
+    return None
+
+
+class SearchIndex:
+    """The replica's current :class:`IndexSnapshot`, kept in step with the database.
+
+    Every call of :meth:`current` reads the catalog version (one indexed single-row query) and,
+    when it differs from the snapshot's, builds a new snapshot and swaps it in atomically; so
+    replicas agree, and a deleted or relabeled clip leaves results at once. A rebuild reuses the
+    embedded vectors of clips already indexed under the same model and reads the features of
+    the new clips only.
+
+    Parameters
+    ----------
+    session_factory : sessionmaker
+        Opens sessions on the service database.
+    load_model : callable
+        Reads the arrays of an active model row (see :data:`ModelLoader`).
+    descriptor : str, default="vgpd@1"
+        The configured descriptor (``Settings.descriptor``): the no-model Euclidean search uses
+        it while the catalog has not pinned one.
+    """
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        load_model: ModelLoader,
+        descriptor: str = "vgpd@1",
+    ) -> None:
+        self._session_factory = session_factory
+        self._load_model = load_model
+        self._descriptor = descriptor
+        self._snapshot: IndexSnapshot | None = None
+        self._lock = threading.Lock()
+        self._model_cache: LoadedModel | None = None
+        self._excluded: set[int] = set()
+
+    def peek(self) -> IndexSnapshot | None:
+        """Return the snapshot in use without checking the database (``None`` at first)."""
+        return self._snapshot
+
+    def install(self, snapshot: IndexSnapshot) -> None:
+        """Publish ``snapshot`` as the current one (benchmarks, tests)."""
+        with self._lock:
+            self._snapshot = snapshot
+
+    def current(self) -> IndexSnapshot:
+        """Return a snapshot at the database's current catalog version, rebuilding if needed."""
+        with self._session_factory() as session:
+            version = CatalogRepository(session).version()
+        snap = self._snapshot
+        if snap is not None and snap.catalog_version == version:
+            return snap
+        with self._lock:
+            snap = self._snapshot
+            if snap is not None and snap.catalog_version >= version:
+                return snap
+            snap = self._rebuild(snap)
+            self._snapshot = snap
+            return snap
+
+    def _model_for(self, row: Any) -> LoadedModel:
+        cached = self._model_cache
+        if cached is not None and cached.version == row.version:
+            return cached
+        loaded = self._load_model(row)
+        if loaded.descriptor != row.descriptor:
+            raise ValueError(
+                f"the file of model {row.version} holds a model of {loaded.descriptor}, its row "
+                f"says {row.descriptor}: refusing to apply it"
+            )
+        self._model_cache = loaded
+        return loaded
+
+    def _loader(self, descriptor: str) -> Callable[[Sequence[str]], np.ndarray]:
+        factory = self._session_factory
+
+        def load(public_ids: Sequence[str]) -> np.ndarray:
+            with factory() as session:
+                found = ClipRepository(session).vectors_by_public_id(descriptor, public_ids)
+            return np.stack([found[p] for p in public_ids])
+
+        return load
+
+    @property
+    def excluded_clips(self) -> int:
+        """Distinct clips this replica has left out of its index because of their vectors."""
+        return len(self._excluded)
+
+    def _euclidean_descriptor(self, catalog: CatalogRepository) -> str:
+        """Return the descriptor of the no-model search: the catalog's, else the configured one."""
+        from kinemetric.features.descriptor import get_descriptor
+
+        pinned = catalog.descriptor()
+        if pinned is None:
+            return self._descriptor
+        try:
+            get_descriptor(pinned)
+        except ValueError:
+            log.error(
+                "the catalog's Euclidean descriptor %s is not one this library computes; "
+                "searching with %s instead (run POST /v1/admin/reindex)",
+                pinned,
+                self._descriptor,
+            )
+            return self._descriptor
+        return pinned
+
+    def _rebuild(self, previous: IndexSnapshot | None) -> IndexSnapshot:
+        started = time.perf_counter()
+        left_out: list[_LeftOut] = []
+        with self._session_factory() as session, session.begin():
+            if session.get_bind().dialect.name == "postgresql":
+                session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+            catalog = CatalogRepository(session)
+            version = catalog.version()  # read first: data is at least this new
+            active = ModelRepository(session).active()
+            if active is None:
+                snapshot = self._euclidean_snapshot(
+                    session, version, self._euclidean_descriptor(catalog), previous, left_out
+                )
+            else:
+                snapshot = self._model_snapshot(session, version, active, previous, left_out)
+        if left_out:
+            self._settle_left_out(snapshot, left_out)
+        log.info(
+            "search index at catalog version %d: %d clips of %s (%d ready clips without one), "
+            "model %s, built in %.3f s",
+            snapshot.catalog_version,
+            snapshot.size,
+            snapshot.descriptor,
+            snapshot.n_missing,
+            snapshot.model_version,
+            time.perf_counter() - started,
+        )
+        return snapshot
+
+    def _euclidean_snapshot(
+        self,
+        session: Session,
+        version: int,
+        descriptor: str,
+        previous: IndexSnapshot | None,
+        left_out: list[_LeftOut],
+    ) -> IndexSnapshot:
+        from kinemetric.features.descriptor import get_descriptor
+
+        n_features = get_descriptor(descriptor).n_features
+        rows = ClipRepository(session).searchable_rows(descriptor, n_features)
+        n_missing = ClipRepository(session).count_ready() - len(rows)
+        raw = ClipRepository(session).vectors_by_id(descriptor, [r[0] for r in rows])
+        block = (
+            np.stack([raw[r[0]] for r in rows]) if rows else np.empty((0, n_features))
+        )  # (n_clips, n_features)
+        ok = _screen(rows, block, f"its stored {descriptor} vector", descriptor, raw, left_out)
+        rows, block = [r for r, good in zip(rows, ok, strict=True) if good], block[ok]
+        # Refitting the scale on every newly ready clip made each search of a library being
+        # ingested pay a full sketch merge (minutes past a few hundred clips).
+        scale = _reusable_scale(previous, len(rows), descriptor)
+        scale_clips = previous.scale_clips if scale is not None else len(rows)  # type: ignore[union-attr]
+        if scale is None:
+            scale = _fit_scale_on_ready(session, descriptor, [r[0] for r in rows])
+        with np.errstate(over="ignore", invalid="ignore"):  # screened next
+            vectors = block * scale
+        ok = _screen(
+            rows,
+            vectors,
+            f"its {descriptor} vector scaled for the Euclidean metric",
+            descriptor,
+            raw,
+            left_out,
+        )
+        rows, vectors = [r for r, good in zip(rows, ok, strict=True) if good], vectors[ok]
+        ids, names, labels = _catalog_of(rows)
+        return IndexSnapshot(
+            catalog_version=version,
+            descriptor=descriptor,
+            model=None,
+            feature_scale=scale,
+            learned=None,
+            euclidean=ExactIndex().build(ids, vectors, [labels[i] for i in ids]),
+            names=names,
+            labels=labels,
+            load_vectors=self._loader(descriptor),
+            scale_clips=scale_clips,
+            n_missing=n_missing,
+        )
+
+    def _model_snapshot(
+        self,
+        session: Session,
+        version: int,
+        active: Any,
+        previous: IndexSnapshot | None,
+        left_out: list[_LeftOut],
+    ) -> IndexSnapshot:
+        model = self._model_for(active)
+        descriptor = model.descriptor
+        rows = ClipRepository(session).searchable_rows(descriptor, int(model.components.shape[1]))
+        n_missing = ClipRepository(session).count_ready() - len(rows)
+        reuse = (
+            previous is not None
+            and previous.model is not None
+            and previous.model.version == model.version
+            and previous.learned is not None
+        )
+        dim = model.components.shape[0]
+        vectors = np.empty((len(rows), dim), dtype=np.float32)
+        missing: list[int] = []
+        for row_no, (_cid, pid, _name, _label) in enumerate(rows):
+            old = previous.learned.vector(pid) if reuse else None  # type: ignore[union-attr]
+            if old is None:
+                missing.append(row_no)
+            else:
+                vectors[row_no] = old
+        keep = np.ones(len(rows), dtype=bool)
+        if missing:
+            raw = ClipRepository(session).vectors_by_id(descriptor, [rows[m][0] for m in missing])
+            todo = np.asarray(missing, dtype=np.intp)
+            block = np.stack([raw[rows[m][0]] for m in missing])
+            stages = (
+                (f"its stored {descriptor} vector", lambda b: b),
+                (
+                    f"its {descriptor} vector scaled by model {model.version}",
+                    lambda b: b * model.feature_scale,
+                ),
+                (
+                    f"its embedding under model {model.version}",
+                    lambda b: b @ model.components.T,
+                ),
+            )
+            for what, step in stages:
+                with np.errstate(over="ignore", invalid="ignore"):  # screened next
+                    block = step(block)
+                ok = _screen([rows[m] for m in todo], block, what, descriptor, raw, left_out)
+                keep[todo[~ok]] = False
+                todo, block = todo[ok], block[ok]
+            vectors[todo] = block
+        rows = [r for r, good in zip(rows, keep, strict=True) if good]
+        ids, names, labels = _catalog_of(rows)
+        return IndexSnapshot(
+            catalog_version=version,
+            descriptor=descriptor,
+            model=model,
+            feature_scale=model.feature_scale,
+            learned=ExactIndex().build(ids, vectors[keep], [labels[i] for i in ids]),
+            euclidean=None,
+            names=names,
+            labels=labels,
+            load_vectors=self._loader(descriptor),
+            n_missing=n_missing,
+        )
+
+    def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:
+        """Mark the clips left out of ``snapshot`` ``failed``, in a short transaction of its own.
+
+        A clip is failed only while it is still ready with the very vector that was judged (a
+        clip re-ingested or reindexed meanwhile keeps its new state), and the catalog is bumped
+        so every replica drops it. When that bump is the only change since the snapshot's
+        version, the snapshot already shows the new catalog and is relabelled rather than
+        rebuilt. A failure to write is logged: the snapshot serves anyway, without the clips.
+        """
+        self._excluded.update(item.clip_id for item in left_out)
+        for item in left_out:
+            log.warning(
+                "clip %s (%s) left out of search: %s", item.public_id, item.name, item.reason
+            )
+        try:
+            with self._session_factory() as session, begin_write(session):
+                repo = ClipRepository(session)
+                failed = 0
+                for item in left_out:
+                    clip = repo.get(item.clip_id)
+                    stored = repo.get_vector_row(item.clip_id, item.descriptor)
+                    if (
+                        clip is None
+                        or clip.status != ClipStatus.READY
+                        or stored is None
+                        or bytes(stored.vector) != item.vector
+                    ):
+                        continue
+                    repo.mark_failed(clip, f"{item.name}: {item.reason}", now=utcnow())
+                    failed += 1
+                if failed:
+                    new_version = CatalogRepository(session).bump(now=utcnow())
+                    if new_version == snapshot.catalog_version + 1:
+                        snapshot.catalog_version = new_version
+        except Exception:  # the database may be read-only or down: search still answers
+            log.exception("could not mark %d clip(s) left out of search failed", len(left_out))
+
+
+@dataclass(frozen=True)
+class _LeftOut:
+    """A ready clip whose vector the index cannot hold, and why."""
+
+    clip_id: int
+    public_id: str
+    name: str
+    descriptor: str  # the key of the vector that was judged
+    vector: bytes  # its stored bytes
+    reason: str
+
+
+def _catalog_of(
+    rows: Sequence[tuple[int, str, str, str | None]],
+) -> tuple[list[str], dict[str, str], dict[str, str | None]]:
+    """Public ids, names and labels of the indexed rows."""
+    return [r[1] for r in rows], {r[1]: r[2] for r in rows}, {r[1]: r[3] for r in rows}
+
+
+def _screen(
+    rows: Sequence[tuple[int, str, str, str | None]],
+    vectors: np.ndarray,
+    what: str,
+    descriptor: str,
+    raw: dict[int, np.ndarray],
+    left_out: list[_LeftOut],
+) -> np.ndarray:
+    """Check ``vectors`` (n_rows, dim) with :func:`finite_rows`; record the rows that fail.
+
+    ``raw`` holds the stored ``descriptor`` vectors by internal clip id (what was judged).
+    Returns the bool mask of the rows kept, shape (n_rows,).
+    """
+    ok = finite_rows(vectors)
+    for i in np.flatnonzero(~ok):
+        cid, pid, name, _label = rows[int(i)]
+        reason = (
+            f"left out of search: {what} cannot be indexed ({row_problem(vectors[i])}); the "
+            "file most likely holds an absurd coordinate: correct it and upload it again"
+        )
+        stored = np.ascontiguousarray(raw[cid], dtype="<f8").tobytes()
+        left_out.append(_LeftOut(cid, pid, name, descriptor, stored, reason))
+    return ok
