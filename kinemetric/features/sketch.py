@@ -16,10 +16,15 @@ with ``F_c`` the piecewise-linear interpolation of ``(v_i, q_i)``: the number of
 ``x`` as numpy's linear-interpolation quantile sees it (``F_c(x_(r)) = r / (T_c - 1)`` at the
 ``r``-th order statistic). The merged count is ``G = sum_c G_c``: a sum, so merging is associative
 and commutative, and weighting is by frame count. The global ``p``-quantile is the smallest ``x``
-with ``G(x) >= p (N - 1) + 1``, ``N = sum_c T_c``, numpy's convention for the pooled frames; it is
-found by a vectorised bisection over all features at once. For one clip the merge returns the
-clip's own (interpolated) quantiles; a feature that is the same constant in every clip merges to
-that constant exactly.
+with ``G(x) >= p (N - 1) + 1``, ``N = sum_c T_c``, numpy's convention for the pooled frames. ``G``
+is piecewise linear between the sorted sketch values, with jumps at each clip's minimum and at
+equal neighbouring values, so the quantile is solved exactly by sweeping the sorted breakpoints
+from the nearer end; a tail quantile (the normalisation's 0.1st and 99.9th percentiles) needs
+only the few breakpoints beyond it, a few per tail frame, picked with ``np.partition`` in blocks
+of features (the former 30-step bisection over every breakpoint took 140 s at 3634 clips, this
+sweep 4 to 7 s; the two agree to that bisection's resolution, 2**-30 of the feature's range).
+For one clip the merge returns the clip's own (interpolated) quantiles; a feature that is the
+same constant in every clip merges to that constant exactly.
 
 Examples
 --------
@@ -34,6 +39,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -49,12 +55,6 @@ __all__ = [
 
 #: Number of levels of a stored sketch (chosen on the dev set: see docs/FEATURES.md).
 N_SKETCH_LEVELS = 33
-
-# Work arrays of the bisection hold at most this many elements (about 8 MB of float64).
-_MAX_WORK = 1 << 20
-# Bisection steps: the bracket shrinks to 2**-30 of the feature's range (float32 sketch values
-# carry 24 bits), then one linear-interpolation step lands on the merged count function.
-_BISECTION_STEPS = 30
 
 
 def sketch_levels(n_levels: int) -> np.ndarray:
@@ -149,49 +149,234 @@ def _check_sketches(
         raise ValueError(f"n_frames has {t.size} entries for {s.shape[0]} sketches")
     if np.any(t < 1) or np.any(t != np.round(t)):
         raise ValueError("n_frames must hold positive integer frame counts")
-    if not np.isfinite(s).all():
-        raise ValueError("sketches hold non-finite values")
     return s, t
 
 
-class _Counter:
-    """Evaluates the merged count ``G(x)`` of frames at or below ``x`` for a block of features.
+# A block of features holds about this many sketch values (16 MB of float32), and at least
+# _MIN_BLOCK features, so that copying it out of the (n_clips, n_levels, n_features) sketches
+# reads whole cache lines.
+_MAX_WORK = 1 << 22
+_MIN_BLOCK = 16
 
-    ``s32`` is (n_clips, n_levels, f) float32 (the stored sketch values, compared exactly), ``t``
-    (n_clips,) frame counts and ``q`` (n_levels,) the levels. ``__call__(x)`` takes ``x`` of shape
-    (n_q, f) and returns ``G(x)`` of the same shape.
+
+# The sweep's end is found among the first (last) _END_LEVELS levels of every clip, where the
+# tails' breakpoints are: a quarter of the data to partition instead of all of it.
+_END_LEVELS = 8
+
+
+def _first_events(n_candidates: int, n_frames_target: float) -> int:
+    """Breakpoints before the first sweep's end, for a tail that ``n_frames_target`` frames decide.
+
+    Every clip with a breakpoint beyond the answer adds at least one frame there, and a clip adds
+    its next level's breakpoint after a few more frames, so a few breakpoints per tail frame
+    suffice (the dev clips resampled to 3634: at most 1.9 below the 0.1st percentile and 2.8
+    above the 99.9th, medians 0.8 and 0.9); a feature that needs more is redone with four times
+    as many.
     """
+    return int(min(n_candidates, 3 * math.ceil(n_frames_target) + 64))
 
-    def __init__(self, s32: np.ndarray, t: np.ndarray, q: np.ndarray) -> None:
-        n_clips, n_levels, f = s32.shape
-        self.s32, self.q, self.n_levels = s32, q, n_levels
-        self.flat = s32.astype(np.float64).ravel()
-        # flat index of (clip, level 0, feature); level k adds k * f
-        self.base = (np.arange(n_clips)[:, None] * n_levels * f + np.arange(f)[None, :])[None]
-        self.f = f
-        self.tc = t[None, :, None]  # (1, n_clips, 1)
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        # s <= x for float32 s and float64 x  <=>  s <= the largest float32 not above x
-        x32 = x.astype(np.float32)
-        x32 = np.where(x32.astype(np.float64) > x, np.nextafter(x32, np.float32(-np.inf)), x32)
-        le = self.s32[None] <= x32[:, None, None, :]  # (n_q, n_clips, n_levels, f)
-        below = le.view(np.int8).sum(axis=2, dtype=np.int16)  # (n_q, n_clips, f)
-        k = np.clip(below - 1, 0, self.n_levels - 2)
-        idx = self.base + k * self.f
-        v0 = np.take(self.flat, idx)
-        v1 = np.take(self.flat, idx + self.f)
-        width = v1 - v0
-        ok = width > 0
-        frac = np.where(ok, (x[:, None] - v0) / np.where(ok, width, 1.0), 0.0)
-        q0 = self.q[k]
-        level = q0 + np.clip(frac, 0.0, 1.0) * (self.q[k + 1] - q0)
-        counts = np.where(
-            below == 0,
-            0.0,
-            np.where(below == self.n_levels, self.tc, 1.0 + (self.tc - 1.0) * level),
-        )
-        return counts.sum(axis=1)
+def _events(
+    v: np.ndarray,
+    t: np.ndarray,
+    q: np.ndarray,
+    col: np.ndarray,
+    clip: np.ndarray,
+    level: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Value, jump and slope change of the merged count at some breakpoints of a block.
+
+    Parameters
+    ----------
+    v : ndarray of shape (n_clips, n_levels, f)
+        float32 sketch values of a block of ``f`` features.
+    t : ndarray of shape (n_clips,)
+        Frame counts.
+    q : ndarray of shape (n_levels,)
+        The levels.
+    col, clip, level : ndarray of int, same shape
+        Feature (column of ``v``), clip and level of each breakpoint.
+
+    Returns
+    -------
+    value, jump, dslope : ndarray, the shape of ``col``
+        float64. ``G`` jumps by ``jump`` frames at ``value`` (1 at a clip's minimum; the frames
+        between two equal sketch values) and its slope (frames per unit) grows by ``dslope``.
+    """
+    n_levels = v.shape[1]
+    x = v[clip, level, col].astype(np.float64)
+    tm1 = t[clip] - 1.0
+    nxt, prv = np.minimum(level + 1, n_levels - 1), np.maximum(level - 1, 0)
+    w_next = v[clip, nxt, col].astype(np.float64) - x  # 0 at the last level
+    w_prev = x - v[clip, prv, col].astype(np.float64)  # 0 at level 0
+    dq_next, dq_prev = q[nxt] - q[level], q[level] - q[prv]
+    after = np.where(w_next > 0, tm1 * dq_next / np.where(w_next > 0, w_next, 1.0), 0.0)
+    before = np.where(w_prev > 0, tm1 * dq_prev / np.where(w_prev > 0, w_prev, 1.0), 0.0)
+    jump = (level == 0) + np.where(w_next == 0, tm1 * dq_next, 0.0)  # dq_next 0 at the top
+    return x, jump, after - before
+
+
+def _jump_at(v: np.ndarray, t: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Total jump of the merged count at ``x`` (f,) float32 for each feature of the block ``v``."""
+    eq = v == x[None, None, :]  # (n_clips, n_levels, f)
+    flat_pair = eq[:, :-1] & (v[:, 1:] == v[:, :-1])  # zero-width segments at x
+    weight = (t[:, None] - 1.0) * np.diff(q)[None, :]  # (n_clips, n_levels - 1) frames
+    return eq[:, 0].sum(axis=0) + np.einsum("clf,cl->f", flat_pair, weight)
+
+
+def _crossing(
+    key: np.ndarray, jump: np.ndarray, dslope: np.ndarray, target: float, strict: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where a piecewise-linear count given by its sorted events first reaches ``target``.
+
+    ``key`` (r, k) is sorted along each row, ``jump`` and ``dslope`` are the events' jumps and
+    slope changes; the count is 0 before the first event. Returns the smallest point where the
+    count is ``>= target`` (``> target`` when ``strict``) and whether the row reaches it.
+    """
+    slope = np.maximum(np.cumsum(dslope, axis=1), 0.0)  # slope right after each event
+    slope_before = np.zeros_like(slope)
+    slope_before[:, 1:] = slope[:, :-1]
+    gap = np.zeros_like(key)
+    gap[:, 1:] = np.diff(key, axis=1)
+    after = np.cumsum(slope_before * gap + jump, axis=1)  # count right after each event
+    before = after - jump
+    hit = after > target if strict else after >= target
+    k = np.argmax(hit, axis=1)[:, None]
+    km1 = np.maximum(k - 1, 0)
+    b_k = np.take_along_axis(key, k, axis=1)[:, 0]
+    b_prev = np.take_along_axis(key, km1, axis=1)[:, 0]
+    in_gap = np.take_along_axis(before > target if strict else before >= target, k, axis=1)[:, 0]
+    s = np.take_along_axis(slope_before, k, axis=1)[:, 0]
+    g_prev = np.take_along_axis(after, km1, axis=1)[:, 0]
+    step = (target - g_prev) / np.where(in_gap, s, 1.0)
+    x = np.where(in_gap, np.clip(b_prev + step, b_prev, b_k), b_k)
+    return x, hit[:, -1]
+
+
+def _sweep(
+    v: np.ndarray,
+    t: np.ndarray,
+    q: np.ndarray,
+    cols: np.ndarray,
+    thr: np.ndarray,
+    targets: np.ndarray,
+    upper: bool,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Quantiles of some features of a block from their breakpoints up to ``thr``.
+
+    ``thr`` (r,) float32 is a sketch value of each feature ``cols`` (r,) of ``v``
+    (n_clips, n_levels, f); the sweep runs from the bottom (from the top when ``upper``) to it.
+    Returns the quantile of each target for every feature, and whether each feature reaches all
+    of its targets by ``thr`` (the others need a farther ``thr``).
+    """
+    n = cols.size
+    # A clip has breakpoints before thr only if its minimum (maximum) is: a sketch is sorted.
+    ends = v[:, -1 if upper else 0][:, cols]  # (n_clips, r)
+    clip_i, r_i = np.nonzero(ends > thr if upper else ends < thr)
+    vals = v[clip_i, :, cols[r_i]]  # (n_pairs, n_levels)
+    pair, level = np.nonzero(vals > thr[r_i, None] if upper else vals < thr[r_i, None])
+    r_loc, clip = r_i[pair], clip_i[pair]
+    order = np.argsort(r_loc, kind="stable")
+    r_loc, clip, level = r_loc[order], clip[order], level[order]
+    counts = np.bincount(r_loc, minlength=n)
+    k = int(counts.max(initial=0)) + 1  # a pad at thr closes every row
+    pos = np.arange(r_loc.size) - (np.cumsum(counts) - counts)[r_loc]
+    sign = -1.0 if upper else 1.0  # the upper sweep runs on -x
+    key = np.repeat(sign * thr.astype(np.float64)[:, None], k, axis=1)  # pads at thr
+    jump = np.zeros((n, k))
+    dslope = np.zeros((n, k))
+    x, jmp, ds = _events(v, t, q, cols[r_loc], clip, level)
+    key[r_loc, pos] = sign * x
+    jump[r_loc, pos] = jmp
+    dslope[r_loc, pos] = sign * ds  # W's slope in -x is G's in x
+    order = np.argsort(key, axis=1)
+    key = np.take_along_axis(key, order, axis=1)
+    jump = np.take_along_axis(jump, order, axis=1)
+    dslope = np.take_along_axis(dslope, order, axis=1)
+    # The last column is a pad at thr. Without thr's own jumps the count is exact below thr;
+    # the rows that do not reach a target there get those jumps and a second look.
+    answers, ok = [], np.ones(n, dtype=bool)
+    for target in targets:
+        ans, found = _crossing(key, jump, dslope, float(target), strict=upper)
+        answers.append(ans)
+        ok &= found
+    if not ok.all():
+        miss = np.flatnonzero(~ok)
+        jump[miss, -1] = _jump_at(v[:, :, cols[miss]], t, q, thr[miss])
+        ok[miss] = True
+        for i, target in enumerate(targets):
+            ans, found = _crossing(key[miss], jump[miss], dslope[miss], float(target), upper)
+            answers[i][miss] = ans
+            ok[miss] &= found
+    return [sign * a for a in answers], ok
+
+
+def _block_quantiles(v: np.ndarray, t: np.ndarray, q: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """Return the merged quantiles of one block of features, exact on the merged count.
+
+    Parameters
+    ----------
+    v : ndarray of shape (n_clips, n_levels, f)
+        float32 sketch values, non-decreasing along the levels.
+    t : ndarray of shape (n_clips,)
+        Frame counts.
+    q : ndarray of shape (n_levels,)
+        The levels.
+    probs : ndarray of shape (n_q,)
+        Probabilities in [0, 1].
+
+    Returns
+    -------
+    ndarray of shape (n_q, f)
+        float64 quantiles.
+
+    Notes
+    -----
+    ``G`` is piecewise linear between the sorted breakpoints (all sketch values of a feature),
+    so its crossing of the target is found exactly from the breakpoints on one side of it: a
+    quantile at ``p <= 0.5`` sweeps up from the minimum, counting ``G`` itself; one above sweeps
+    down from the maximum, counting the frames at or above ``x``, ``W(x) = N - G(x^-)``, on
+    ``-x`` (where the answer is the smallest ``-x`` with ``W > N - target``). Only the
+    breakpoints before the ``k``-th value of the clips' first (last) levels from the end
+    (``np.partition``) are gathered; a feature whose crossing lies beyond is redone with
+    ``4 k``.
+    """
+    n_clips, n_levels, f = v.shape
+    total = float(t.sum())
+    out = np.empty((len(probs), f))
+    for upper in (False, True):
+        which = np.flatnonzero((probs > 0.5) == upper)
+        if which.size == 0:
+            continue
+        if upper:  # W(x) = N - G(x^-) > N - target, on -x
+            targets = (1.0 - probs[which]) * (total - 1.0)
+            need = float(targets.max()) + 1.0
+        else:
+            targets = probs[which] * (total - 1.0) + 1.0
+            need = float(targets.max())
+        n_end = min(n_levels, _END_LEVELS)
+        ends = v[:, n_levels - n_end :] if upper else v[:, :n_end]  # (n_clips, n_end, f)
+        n_cand = n_clips * n_end
+        pending = [(np.arange(f), _first_events(n_cand, need))]
+        while pending:
+            cols_all, k = pending.pop()
+            group = max(1, _MAX_WORK // (n_levels * k))  # a sweep of up to n_levels k events
+            for g in range(0, cols_all.size, group):
+                cols = cols_all[g : g + group]
+                if k == n_cand:  # the whole feature, up to its far extreme
+                    thr = v[:, 0, cols].min(axis=0) if upper else v[:, -1, cols].max(axis=0)
+                else:  # the k-th value of the end levels from the end: at least k before it
+                    e = ends[:, :, cols].reshape(n_cand, cols.size)
+                    kth = n_cand - k if upper else k - 1
+                    thr = np.partition(e, kth, axis=0)[kth]
+                ans, ok = _sweep(v, t, q, cols, thr, targets, upper)
+                if k == n_cand:  # G reaches N there: found up to round-off
+                    ok[:] = True
+                for j, a in zip(which, ans, strict=True):
+                    out[j, cols[ok]] = a[ok]
+                if not ok.all():
+                    pending.append((cols[~ok], min(n_cand, 4 * k)))
+    return out
 
 
 def sketch_quantiles(
@@ -206,7 +391,7 @@ def sketch_quantiles(
     Parameters
     ----------
     sketches : ndarray of shape (n_clips, n_levels, n_features)
-        Sketches of :func:`compute_sketch`.
+        Sketches of :func:`compute_sketch`: finite, non-decreasing along the levels.
     n_frames : array_like of shape (n_clips,)
         Frames behind each sketch (its weight).
     q : array_like of shape (n_q,)
@@ -225,36 +410,17 @@ def sketch_quantiles(
     if np.any((probs < 0) | (probs > 1)):
         raise ValueError(f"q must lie in [0, 1], got {probs.tolist()}")
     n_clips, n_levels, n_features = s_all.shape
-    target = probs[:, None] * (t.sum() - 1.0) + 1.0  # (n_q, 1) frames at or below the answer
     out = np.empty((len(probs), n_features))
-    step = max(1, _MAX_WORK // (n_clips * n_levels * max(1, len(probs))))
+    step = max(_MIN_BLOCK, _MAX_WORK // (n_clips * n_levels))
     for start in range(0, n_features, step):
         cols = slice(start, min(start + step, n_features))
-        s = np.ascontiguousarray(s_all[:, :, cols], dtype=np.float32)  # (n_clips, n_levels, f)
-        count = _Counter(s, t, lv)
-        lo = np.broadcast_to(s[:, 0].min(axis=0).astype(np.float64), (len(probs), s.shape[2]))
-        lo = lo.copy()
-        hi = np.broadcast_to(s[:, -1].max(axis=0).astype(np.float64), lo.shape).copy()
-        g_lo = count(lo)
-        g_hi = np.full(lo.shape, t.sum())
-        done = g_lo >= target  # the minimum already holds enough frames
-        ans = lo.copy()
-        for _ in range(_BISECTION_STEPS):
-            if np.all(done | (hi - lo <= 0)):
-                break
-            mid = 0.5 * (lo + hi)
-            g_mid = count(mid)
-            up = g_mid >= target
-            hi, g_hi = np.where(up, mid, hi), np.where(up, g_mid, g_hi)
-            lo, g_lo = np.where(up, lo, mid), np.where(up, g_lo, g_mid)
-        # G is linear inside the final bracket unless a knot (a jump) lies in it: interpolate,
-        # and where the interpolated point falls short of the target (a jump), take the upper end,
-        # which is still the exact maximum when the answer is the largest value.
-        span = g_hi - g_lo
-        frac = np.where(span > 0, (target - g_lo) / np.where(span > 0, span, 1.0), 1.0)
-        interp = lo + np.clip(frac, 0.0, 1.0) * (hi - lo)
-        short = count(interp) < target - 1e-9 * t.sum()
-        out[:, cols] = np.where(done, ans, np.where(short, hi, interp))
+        # (f, n_clips, n_levels): each feature's breakpoints contiguous, float32 as stored
+        v = np.ascontiguousarray(s_all[:, :, cols], dtype=np.float32)  # (n_clips, n_levels, f)
+        if not np.isfinite(v).all():
+            raise ValueError("sketches hold non-finite values")
+        if np.any(v[:, 1:] < v[:, :-1]):
+            raise ValueError("sketch values must not decrease along the levels")
+        out[:, cols] = _block_quantiles(v, t, lv, probs)
     return out
 
 

@@ -13,6 +13,7 @@ from kinemetric.features.sketch import (
     sketch_levels,
     sketch_quantiles,
 )
+from tests.kinemetric.features._bisection_reference import bisection_quantiles
 
 
 def test_levels_run_from_zero_to_one_densely_in_both_tails():
@@ -110,3 +111,90 @@ def test_merge_rejects_mismatched_inputs(rng):
         sketch_quantiles(s, [5], [1.5])
     with pytest.raises(ValueError, match="n_frames >= 1"):
         compute_sketch(np.zeros((0, 3)))
+
+
+def _pinned(sketches, n, q, *, levels=SKETCH_LEVELS):
+    """The merge agrees with the former bisection to its own resolution (2**-30 of the range)."""
+    got = sketch_quantiles(sketches, n, q, levels=levels)
+    want = bisection_quantiles(sketches, n, q, levels=levels)
+    width = sketches[:, -1].max(axis=0).astype(np.float64) - sketches[:, 0].min(axis=0)
+    excess = np.abs(got - want) / (4e-9 * width + 1e-12)
+    assert excess.max() <= 1.0, f"off by {excess.max():.3g} x the bisection's resolution"
+    return got
+
+
+def _sketches(clips):
+    return np.stack([compute_sketch(c) for c in clips]), np.array([len(c) for c in clips])
+
+
+@pytest.mark.parametrize(
+    "q", [[0.001, 0.999], [0.0, 1e-5, 0.01, 0.3, 0.5, 0.7, 0.99, 0.99999, 1.0]]
+)
+def test_merge_matches_the_bisection_on_random_clips(rng, q):
+    scale = rng.uniform(0.01, 100.0, size=12)
+    clips = [rng.gamma(2.0, size=(int(rng.integers(2, 300)), 12)) * scale for _ in range(150)]
+    _pinned(*_sketches(clips), q)
+
+
+def test_merge_matches_the_bisection_on_ties_and_point_masses(rng):
+    quantised = [
+        np.round(rng.normal(size=(int(rng.integers(2, 80)), 8)) * 2) / 2 for _ in range(120)
+    ]
+    _pinned(*_sketches(quantised), [0.0, 0.001, 0.5, 0.999, 1.0])
+    masses = [
+        np.column_stack([np.full(m, 0.25), (rng.random(m) < 0.02).astype(float), np.zeros(m)])
+        for m in rng.integers(1, 60, size=80)
+    ]
+    got = _pinned(*_sketches(masses), [0.0, 0.001, 0.5, 0.999, 1.0])
+    assert np.all(got[:, 0] == 0.25) and np.all(got[:, 2] == 0.0)  # constants stay exact
+
+
+def test_merge_matches_the_bisection_on_short_long_and_single_clips(rng):
+    _pinned(*_sketches([rng.normal(size=(2, 10)) for _ in range(400)]), [0.001, 0.999])
+    _pinned(*_sketches([rng.normal(size=(1, 5)) for _ in range(40)]), [0.0, 0.001, 0.999, 1.0])
+    long = [rng.normal(size=(m, 4)) for m in (200_000, 3, 50_000, 10)]
+    sketches, n = _sketches(long)
+    _pinned(sketches, n, [0.0, 1e-6, 0.001, 0.5, 0.999, 1.0])
+    _pinned(sketches, [10**9, 2, 10**7, 5], [0.001, 0.999])  # huge frame counts
+    one = _pinned(sketches[:1], n[:1], SKETCH_LEVELS)  # one clip: its own sketch values
+    np.testing.assert_allclose(one, sketches[0], rtol=1e-6)
+    levels = np.array([0.0, 0.3, 0.9, 1.0])  # other (asymmetric) levels
+    few = np.stack([compute_sketch(c, levels) for c in long])
+    _pinned(few, n, [0.001, 0.2, 0.95, 0.999], levels=levels)
+
+
+def test_a_feature_whose_tail_needs_more_breakpoints_is_redone(rng, monkeypatch):
+    import kinemetric.features.sketch as sketch_module
+
+    sketches, n = _sketches([rng.gamma(1.0, size=(int(rng.integers(2, 50)), 6)) for _ in range(90)])
+    monkeypatch.setattr(sketch_module, "_first_events", lambda n_candidates, target: 1)
+    _pinned(sketches, n, [0.001, 0.02, 0.98, 0.999])
+
+
+def test_merge_works_in_blocks_of_features(rng, monkeypatch):
+    import tracemalloc
+
+    import kinemetric.features.sketch as sketch_module
+
+    monkeypatch.setattr(sketch_module, "_MAX_WORK", 1 << 19)  # blocks of 16 features, 2 MB
+    sketches = np.sort(rng.random((1000, len(SKETCH_LEVELS), 600), dtype=np.float32), axis=1)
+    n = rng.integers(2, 400, size=1000)
+    tracemalloc.start()
+    try:
+        sketch_quantiles(sketches, n, [0.001, 0.999])
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 0.2 * sketches.nbytes  # 79 MB of sketches; no full-size temporaries
+
+
+def test_merge_rejects_unsorted_or_non_finite_sketches(rng):
+    s = np.stack([compute_sketch(rng.normal(size=(20, 3))) for _ in range(3)])
+    bad = s.copy()
+    bad[1, [4, 5], 2] = bad[1, [5, 4], 2] + np.float32([0.0, 1.0])
+    with pytest.raises(ValueError, match="must not decrease"):
+        sketch_quantiles(bad, [20] * 3, [0.5])
+    bad = s.copy()
+    bad[2, 7, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        sketch_quantiles(bad, [20] * 3, [0.5])
