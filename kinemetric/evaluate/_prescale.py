@@ -137,6 +137,12 @@ class ScaleCache:
         child._parent = self
         return child
 
+    def clear(self) -> None:
+        """Drop the clips' arrays (raw, scaled, sketches) held here; the fitted scales stay."""
+        self.X = self.X[:0]
+        self.frame_sketches = self.frame_counts = None
+        self._scaled.clear()
+
     def fit_inputs(self, learner: str, params: Mapping[str, Any]) -> FitInputs:
         """Return what to fit ``learner`` with ``params`` on, for these clips.
 

@@ -360,6 +360,10 @@ def fit_with_validation(
         if gain <= se:
             best = 0
     chosen = {**dict(grid[best]), **user}
+    # The grid's copies of the fit clips (their raw and scaled rows, the shared terms' scaled X
+    # and span: about 0.8 GB at 10,000 clips) are not needed by the refit: free them before it.
+    shared.clear()
+    scales.clear()
     start = time.perf_counter()
     report((n_steps - 1) / n_steps, f"refit of {_describe(chosen)} on all {y.size} clips")
     refit_params = _with_progress(

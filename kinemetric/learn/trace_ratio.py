@@ -966,6 +966,12 @@ class SharedTerms:
         """
         return list(self._store)
 
+    def clear(self) -> None:
+        """Drop every term and the training set they belong to (to free their memory)."""
+        self._store.clear()
+        self._data = None
+        self.last_ratio.clear()
+
     def _bind(self, X: np.ndarray, y: np.ndarray, frame_sketches: Any) -> SharedTerms:
         if self._data is None:
             self._data = (X, np.asarray(y), frame_sketches)

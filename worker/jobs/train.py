@@ -167,13 +167,10 @@ class TrainHandler:
             raise FatalJobError(
                 f"ready clips have {descriptor} vectors of different lengths {sorted(lengths)}"
             )
-        X = np.stack([c.vector for c in clips])  # (n_clips, n_features)
-        sketches = np.stack([c.sketch for c in clips])  # (n_clips, n_levels, n_features)
-        counts = np.array([c.n_frames_used for c in clips], dtype=np.int64)
-        y = np.array([UNLABELED if c.label is None else c.label for c in clips], dtype=str)
-        labeled = [c.label for c in clips if c.label is not None]
-        n_labeled, n_classes = len(labeled), len(set(labeled))
-        n_unlabeled = len(clips) - n_labeled
+        X, sketches, counts, y = _snapshot_arrays(clips)  # empties clips: one copy in memory
+        labeled = y[y != UNLABELED]
+        n_labeled, n_classes = int(labeled.size), int(np.unique(labeled).size)
+        n_unlabeled = int(y.size) - n_labeled
         note = (
             f"; {n_without} ready clips left out (no {descriptor} vector yet)" if n_without else ""
         )
@@ -247,6 +244,40 @@ class TrainHandler:
         model = models.get(int(version))
         if model is not None and model.status == "training":
             models.mark_failed(model, error, now=now)
+
+
+def _snapshot_arrays(
+    clips: list[ReadyClip],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Stack the snapshot into the training arrays, emptying ``clips`` as it goes.
+
+    Returns
+    -------
+    X : ndarray of shape (n_clips, n_features)
+        Raw descriptor vectors, float64.
+    sketches : ndarray of shape (n_clips, n_levels, 1683)
+        float32 frame sketches.
+    counts : ndarray of shape (n_clips,)
+        Frames behind each sketch.
+    y : ndarray of str, shape (n_clips,)
+        Labels, :data:`UNLABELED` for unlabeled clips.
+
+    Notes
+    -----
+    At 10,000 clips the sketches take 2.2 GB: stacking them beside the clips' own arrays held two
+    copies at the job's peak (and two of X), so each clip is dropped once its row is copied.
+    """
+    n = len(clips)
+    X = np.empty((n, clips[0].vector.size))
+    sketches = np.empty((n, *clips[0].sketch.shape), dtype=np.float32)
+    counts = np.empty(n, dtype=np.int64)
+    labels = [UNLABELED] * n
+    for i in range(n - 1, -1, -1):
+        clip = clips.pop()
+        X[i], sketches[i], counts[i] = clip.vector, clip.sketch, clip.n_frames_used
+        if clip.label is not None:
+            labels[i] = clip.label
+    return X, sketches, counts, np.array(labels, dtype=str)
 
 
 def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:

@@ -50,3 +50,16 @@ def test_a_subset_uses_the_scale_of_every_clip_and_copies_no_sketch():
     fit_in = part.fit_inputs("semi_supervised", {})
     np.testing.assert_array_equal(fit_in.X, X[[0, 2, 5]] * cache.scale("global_robust"))
     assert part.fit_inputs("semi_supervised", {}).X is fit_in.X  # one scaled array per norm
+
+
+def test_a_cleared_cache_drops_its_arrays_and_keeps_its_scales():
+    rng = np.random.default_rng(3)
+    X = rng.random((8, 1683))
+    sketches = np.sort(rng.random((8, len(SKETCH_LEVELS), 1683)), axis=1)
+    cache = ScaleCache(X, sketches, np.full(8, 50))
+    part = cache.subset(np.array([1, 3, 4]))
+    scale = part.fit_inputs("semi_supervised", {}).scale
+    part.clear()
+    cache.clear()
+    assert part.X.size == 0 and cache.X.size == 0 and cache.frame_sketches is None
+    assert part.scale("global_robust") is scale

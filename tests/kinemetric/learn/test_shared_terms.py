@@ -67,6 +67,15 @@ def test_shared_terms_refuse_another_training_set(semi_data):
         SemiSupervisedTraceRatio(norm="none").fit(X, y, shared={})
 
 
+def test_cleared_shared_terms_hold_nothing_and_serve_another_training_set(semi_data):
+    X, y, _ = semi_data
+    shared = SharedTerms()
+    _fit(X, y, shared)
+    shared.clear()
+    assert shared.keys() == [] and not shared.last_ratio
+    _assert_same_model(_fit(X * 2.0, y, shared), _fit(X * 2.0, y))
+
+
 def test_max_rank_caps_the_span_and_keeps_components_in_feature_space():
     X, classes = vgpd_like(n_clips=120, n_features=60, n_classes=6, seed=3)
     y = hide_labels(classes, labeled_classes=[0, 1, 2, 3])
