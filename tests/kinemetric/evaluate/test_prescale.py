@@ -39,11 +39,15 @@ def test_scale_is_computed_once_per_norm():
     assert cache.scale("global_robust") is cache.scale("global_robust")
 
 
-def test_a_subset_uses_the_scale_of_every_clip_and_copies_no_sketch():
-    rng = np.random.default_rng(2)
+def _cache_of_8(seed):
+    rng = np.random.default_rng(seed)
     X = rng.random((8, 1683))
     sketches = np.sort(rng.random((8, len(SKETCH_LEVELS), 1683)), axis=1)
-    cache = ScaleCache(X, sketches, np.full(8, 50))
+    return X, ScaleCache(X, sketches, np.full(8, 50))
+
+
+def test_a_subset_uses_the_scale_of_every_clip_and_copies_no_sketch():
+    X, cache = _cache_of_8(2)
     part = cache.subset(np.array([0, 2, 5]))
     assert part.frame_sketches is None
     assert part.scale("global_robust") is cache.scale("global_robust")
@@ -53,10 +57,7 @@ def test_a_subset_uses_the_scale_of_every_clip_and_copies_no_sketch():
 
 
 def test_a_cleared_cache_drops_its_arrays_and_keeps_its_scales():
-    rng = np.random.default_rng(3)
-    X = rng.random((8, 1683))
-    sketches = np.sort(rng.random((8, len(SKETCH_LEVELS), 1683)), axis=1)
-    cache = ScaleCache(X, sketches, np.full(8, 50))
+    _, cache = _cache_of_8(3)
     part = cache.subset(np.array([1, 3, 4]))
     scale = part.fit_inputs("semi_supervised", {}).scale
     part.clear()
