@@ -21,8 +21,9 @@ is piecewise linear between the sorted sketch values, with jumps at each clip's 
 equal neighbouring values, so the quantile is solved exactly by sweeping the sorted breakpoints
 from the nearer end; a tail quantile (the normalisation's 0.1st and 99.9th percentiles) needs
 only the few breakpoints beyond it, a few per tail frame, picked with ``np.partition`` in blocks
-of features (the former 30-step bisection over every breakpoint took 140 s at 3634 clips, this
-sweep 4 to 7 s; the two agree to that bisection's resolution, 2**-30 of the feature's range).
+of features (the former 30-step bisection over every breakpoint took 136 s of CPU at 3634 clips,
+this sweep 7.5 s wall at load 8; the two agree to the bisection's resolution, 2**-30 of the
+feature's range).
 For one clip the merge returns the clip's own (interpolated) quantiles; a feature that is the
 same constant in every clip merges to that constant exactly.
 
