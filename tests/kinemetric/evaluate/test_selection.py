@@ -196,3 +196,24 @@ def test_selection_progress_names_the_step():
         assert any(m.startswith(f"configuration {i} of {n}: ") for m in messages), i
     assert any(m.startswith("refit: ") for m in messages)
     assert any(m.startswith("euclidean baseline") for m in messages)
+
+
+def test_the_job_merges_the_sketches_once_for_the_grid_and_the_refit(monkeypatch):
+    """The normalisation scale uses no label: one merge of every clip's sketch serves all fits."""
+    import kinemetric.features.normalize as normalize
+    from kinemetric.features.sketch import SKETCH_LEVELS
+
+    X, y, _ = _noisy_problem(seed=3, n_features=1683)
+    rng = np.random.default_rng(3)
+    sketches = np.sort(rng.random((len(X), len(SKETCH_LEVELS), 1683)), axis=1)
+    counts = rng.integers(20, 200, size=len(X))
+    calls = []
+    real = normalize.sketch_quantiles
+
+    def counted(s, n, q, **kw):
+        calls.append(len(s))
+        return real(s, n, q, **kw)
+
+    monkeypatch.setattr(normalize, "sketch_quantiles", counted)
+    fit_with_validation(X, y, sketches, counts, grid=[{}])  # baseline, one fit, the refit
+    assert calls == [len(X)]  # once, on every clip
