@@ -368,3 +368,29 @@ def test_training_progress_names_each_step(settings, session_factory, ready_libr
     steps = ["snapshot: ", f"configuration 1 of {n}: ", "refit", f"writing model {version}"]
     firsts = [next(i for i, m in enumerate(messages) if m.startswith(s)) for s in steps]
     assert firsts == sorted(firsts), messages
+
+
+def test_the_snapshot_is_stacked_while_its_clips_are_dropped():
+    from service.db.repositories import ReadyClip
+    from worker.jobs.train import UNLABELED, _snapshot_arrays
+
+    rng = np.random.default_rng(0)
+    clips = [
+        ReadyClip(
+            id=i,
+            public_id=f"c_{i}",
+            name=f"clip {i}",
+            label=None if i % 2 else f"class {i % 3}",
+            vector=rng.random(7),
+            sketch=np.sort(rng.random((5, 4)), axis=0).astype(np.float32),
+            n_frames_used=10 + i,
+        )
+        for i in range(6)
+    ]
+    want = list(clips)
+    X, sketches, counts, y = _snapshot_arrays(clips)
+    assert clips == []  # no clip keeps its arrays alive beside the stacked ones
+    np.testing.assert_array_equal(X, np.stack([c.vector for c in want]))
+    np.testing.assert_array_equal(sketches, np.stack([c.sketch for c in want]))
+    assert sketches.dtype == np.float32 and counts.tolist() == [10, 11, 12, 13, 14, 15]
+    assert y.tolist() == [UNLABELED if c.label is None else c.label for c in want]
