@@ -158,6 +158,9 @@ def _check_sketches(
 # reads whole cache lines.
 _MAX_WORK = 1 << 22
 _MIN_BLOCK = 16
+# Segments narrower than this share of the feature's range are jumps (see _events): it moves a
+# quantile by at most 2**-36 of the range, far below the bisection's 2**-30 that it replaced.
+_NARROW = 2.0**-36
 
 
 # The sweep's end is found among the first (last) _END_LEVELS levels of every clip, where the
@@ -184,6 +187,7 @@ def _events(
     col: np.ndarray,
     clip: np.ndarray,
     level: np.ndarray,
+    tol: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Value, jump and slope change of the merged count at some breakpoints of a block.
 
@@ -197,6 +201,8 @@ def _events(
         The levels.
     col, clip, level : ndarray of int, same shape
         Feature (column of ``v``), clip and level of each breakpoint.
+    tol : ndarray, same shape
+        Width below which a segment counts as a jump (``_NARROW`` of the feature's range).
 
     Returns
     -------
@@ -211,16 +217,23 @@ def _events(
     w_next = v[clip, nxt, col].astype(np.float64) - x  # 0 at the last level
     w_prev = x - v[clip, prv, col].astype(np.float64)  # 0 at level 0
     dq_next, dq_prev = q[nxt] - q[level], q[level] - q[prv]
-    after = np.where(w_next > 0, tm1 * dq_next / np.where(w_next > 0, w_next, 1.0), 0.0)
-    before = np.where(w_prev > 0, tm1 * dq_prev / np.where(w_prev > 0, w_prev, 1.0), 0.0)
-    jump = (level == 0) + np.where(w_next == 0, tm1 * dq_next, 0.0)  # dq_next 0 at the top
+    # A segment narrower than tol (of the feature's range) is a jump at its start: its slope
+    # would be so steep that adding and later removing it in a running sum leaves round-off of
+    # whole frames (seen at 1e-9-wide segments of a feature with values near 1e-9).
+    wide_next, wide_prev = w_next > tol, w_prev > tol
+    after = np.where(wide_next, tm1 * dq_next / np.where(wide_next, w_next, 1.0), 0.0)
+    before = np.where(wide_prev, tm1 * dq_prev / np.where(wide_prev, w_prev, 1.0), 0.0)
+    jump = (level == 0) + np.where(wide_next, 0.0, tm1 * dq_next)  # dq_next 0 at the top
     return x, jump, after - before
 
 
-def _jump_at(v: np.ndarray, t: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
+def _jump_at(
+    v: np.ndarray, t: np.ndarray, q: np.ndarray, x: np.ndarray, tol: np.ndarray
+) -> np.ndarray:
     """Total jump of the merged count at ``x`` (f,) float32 for each feature of the block ``v``."""
     eq = v == x[None, None, :]  # (n_clips, n_levels, f)
-    flat_pair = eq[:, :-1] & (v[:, 1:] == v[:, :-1])  # zero-width segments at x
+    width = v[:, 1:].astype(np.float64) - v[:, :-1]
+    flat_pair = eq[:, :-1] & (width <= tol[None, None, :])  # narrow segments starting at x
     weight = (t[:, None] - 1.0) * np.diff(q)[None, :]  # (n_clips, n_levels - 1) frames
     return eq[:, 0].sum(axis=0) + np.einsum("clf,cl->f", flat_pair, weight)
 
@@ -262,6 +275,7 @@ def _sweep(
     thr: np.ndarray,
     targets: np.ndarray,
     upper: bool,
+    tol: np.ndarray,
 ) -> tuple[list[np.ndarray], np.ndarray]:
     """Quantiles of some features of a block from their breakpoints up to ``thr``.
 
@@ -286,7 +300,7 @@ def _sweep(
     key = np.repeat(sign * thr.astype(np.float64)[:, None], k, axis=1)  # pads at thr
     jump = np.zeros((n, k))
     dslope = np.zeros((n, k))
-    x, jmp, ds = _events(v, t, q, cols[r_loc], clip, level)
+    x, jmp, ds = _events(v, t, q, cols[r_loc], clip, level, tol[cols[r_loc]])
     key[r_loc, pos] = sign * x
     jump[r_loc, pos] = jmp
     dslope[r_loc, pos] = sign * ds  # W's slope in -x is G's in x
@@ -303,7 +317,7 @@ def _sweep(
         ok &= found
     if not ok.all():
         miss = np.flatnonzero(~ok)
-        jump[miss, -1] = _jump_at(v[:, :, cols[miss]], t, q, thr[miss])
+        jump[miss, -1] = _jump_at(v[:, :, cols[miss]], t, q, thr[miss], tol[cols[miss]])
         ok[miss] = True
         for i, target in enumerate(targets):
             ans, found = _crossing(key[miss], jump[miss], dslope[miss], float(target), upper)
@@ -344,6 +358,7 @@ def _block_quantiles(v: np.ndarray, t: np.ndarray, q: np.ndarray, probs: np.ndar
     """
     n_clips, n_levels, f = v.shape
     total = float(t.sum())
+    tol = _NARROW * (v[:, -1].max(axis=0).astype(np.float64) - v[:, 0].min(axis=0))  # (f,)
     out = np.empty((len(probs), f))
     for upper in (False, True):
         which = np.flatnonzero((probs > 0.5) == upper)
@@ -370,7 +385,7 @@ def _block_quantiles(v: np.ndarray, t: np.ndarray, q: np.ndarray, probs: np.ndar
                     e = ends[:, :, cols].reshape(n_cand, cols.size)
                     kth = n_cand - k if upper else k - 1
                     thr = np.partition(e, kth, axis=0)[kth]
-                ans, ok = _sweep(v, t, q, cols, thr, targets, upper)
+                ans, ok = _sweep(v, t, q, cols, thr, targets, upper, tol)
                 if k == n_cand:  # G reaches N there: found up to round-off
                     ok[:] = True
                 for j, a in zip(which, ans, strict=True):

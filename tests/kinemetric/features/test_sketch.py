@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -198,3 +200,15 @@ def test_merge_rejects_unsorted_or_non_finite_sketches(rng):
     bad[2, 7, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         sketch_quantiles(bad, [20] * 3, [0.5])
+
+
+def test_merge_keeps_count_exact_where_segments_are_ulps_wide():
+    """A dev-set GPD feature (262 clips) with values near 1e-9 and segments 1e-12 wide.
+
+    Summing their slopes (1e11 frames per unit) and subtracting them again left whole frames of
+    round-off in the running count (the 3.8 % quantile was 6e-4 of the range off); such a
+    segment is now a jump.
+    """
+    data = np.load(Path(__file__).parents[2] / "data" / "sketch_narrow_segments.npz")
+    sketches, n = data["sketch"][:, :, None], data["n_frames"]
+    _pinned(sketches, n, SKETCH_LEVELS[:9])
