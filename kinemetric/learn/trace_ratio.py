@@ -13,9 +13,10 @@ import logging
 import numbers
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 from sklearn.base import BaseEstimator, TransformerMixin
@@ -41,6 +42,7 @@ from kinemetric.learn.terms import (
 )
 
 __all__ = [
+    "PARAM_CHOICES",
     "SemiSupervisedTraceRatio",
     "SharedTerms",
     "TraceRatioResult",
@@ -53,6 +55,18 @@ log = logging.getLogger(__name__)
 
 _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
+
+PARAM_CHOICES: Mapping[str, tuple[str, ...]] = MappingProxyType(
+    {
+        "residuals": ("debiased", "paper"),
+        "term_scaling": _TERM_SCALINGS,
+        "norm": NORM_MODES,
+        "sr_dictionary": _SR_DICTIONARIES,
+        "init": INITS,
+    }
+)
+"""The string parameters of :class:`SemiSupervisedTraceRatio` and the values each accepts (the
+service types its retrain params from this)."""
 
 
 class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator):
@@ -151,6 +165,13 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         The ridge ``mu`` added to ``B~``.
     semi_supervised_ : bool
         False when the fit fell back to supervised-only (no unlabeled clips).
+    fitted_config_ : dict
+        The configuration the fit actually used, which may differ from the parameters:
+        ``beta_s``, ``beta_g`` and ``beta_sr`` as applied (0 for a term that was off, e.g.
+        ``beta_g`` with fewer than two unlabeled clips, or ``beta_sr`` with no sparse-coding
+        target), ``semi_supervised`` (bool), ``n_components`` (d'), ``rank`` (r), ``n_labeled``,
+        ``n_unlabeled`` (clips the fit saw) and ``fallback``: None, or why a requested term was
+        dropped (the same text as the ``UserWarning``). Plain Python values, JSON-ready.
     term_traces_ : dict of str to float
         Traces of the weighted terms of ``A`` and ``B`` in the reduced space (``"A"``,
         ``"S_sim"``, ``"S_G"``, ``"S_Sr"``, ``"ridge"``).
@@ -237,14 +258,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and 0 < value < 1):
                 raise ValueError(f"{name}={value!r} must lie in (0, 1)")
-        choices = {
-            "residuals": ("debiased", "paper"),
-            "term_scaling": _TERM_SCALINGS,
-            "norm": NORM_MODES,
-            "sr_dictionary": _SR_DICTIONARIES,
-            "init": INITS,
-        }
-        for name, allowed in choices.items():
+        for name, allowed in PARAM_CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
         n = self.n_components
@@ -308,7 +322,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         timings: dict[str, float] = {}
         with _timed(timings, "normalise"):
             labels = _Labels.of(y)
-            use_g, use_sr, semi = self._active_terms(labels.n_unlabeled)
+            use_g, use_sr, semi, fallback = self._active_terms(labels.n_unlabeled)
             report(progress, 0.0, "normalising features")
             scale_key = ("scale", self.norm)
             scale = cache.get(
@@ -353,7 +367,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             if np.isfinite(result.ratio):
                 cache.last_ratio[span_key] = result.ratio
 
-        self._set_fitted(result, A, terms, mu, basis, scale, labels.classes, semi, timings)
+        self._set_fitted(result, A, terms, mu, basis, scale, labels, fallback, timings)
         report(progress, 1.0, "done")
         return self
 
@@ -375,22 +389,22 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             raise ValueError(f"shared={shared!r} must be a SharedTerms or None")
         return X, y, (shared if shared is not None else SharedTerms())._bind(X, y, frame_sketches)
 
-    def _active_terms(self, n_unlabeled: int) -> tuple[bool, bool, bool]:
-        """Which residual terms this fit builds: ``(use_g, use_sr, semi_supervised)``.
+    def _active_terms(self, n_unlabeled: int) -> tuple[bool, bool, bool, str | None]:
+        """Which residual terms this fit builds: ``(use_g, use_sr, semi_supervised, fallback)``.
 
         The group lasso, and the sparse coding over unlabeled clips, need at least two unlabeled
-        clips; without them the fit falls back to the supervised-only metric, with a warning.
+        clips; without them the fit falls back to the supervised-only metric, with a warning
+        whose text is ``fallback`` (None when nothing was dropped).
         """
         use_g, use_sr = self.beta_g > 0, self.beta_sr > 0
         if (use_g or (use_sr and self.sr_dictionary == "unlabeled")) and n_unlabeled < 2:
-            warnings.warn(
+            fallback = (
                 f"beta_g={self.beta_g} and beta_sr={self.beta_sr} need unlabeled clips, but "
-                f"y has {n_unlabeled}; fitting the supervised-only metric instead",
-                UserWarning,
-                stacklevel=3,  # the caller of fit
+                f"y has {n_unlabeled}; fitting the supervised-only metric instead"
             )
-            return False, use_sr and self.sr_dictionary == "all", False
-        return use_g, use_sr, True
+            warnings.warn(fallback, UserWarning, stacklevel=3)  # the caller of fit
+            return False, use_sr and self.sr_dictionary == "all", False, fallback
+        return use_g, use_sr, True, None
 
     def _clip_subsets(self, labels: _Labels) -> tuple[np.ndarray, np.ndarray]:
         """Return the indices of the labeled clips and of the unlabeled clips the codings use."""
@@ -517,8 +531,9 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             start=start,
         )
 
-    def _set_fitted(self, result, A, terms, mu, basis, scale, classes, semi, timings) -> None:
+    def _set_fitted(self, result, A, terms, mu, basis, scale, labels, fallback, timings) -> None:
         """Set the fitted attributes from the solution ``W`` (r, n_components) and the terms."""
+        semi = fallback is None
         W = result.components  # (r, n_components)
         r, n_components = W.shape
         self.components_ = (basis @ W).T  # (n_components, n_features)
@@ -527,10 +542,21 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         self.ratio_ = result.ratio
         self.n_iter_ = result.n_iter
         self.solver_ = result.method
-        self.classes_ = classes
+        self.classes_ = labels.classes
         self.rank_ = r
         self.ridge_mu_ = mu
         self.semi_supervised_ = semi
+        self.fitted_config_ = {
+            "beta_s": float(self.beta_s),
+            "beta_g": float(self.beta_g) if "S_G" in terms else 0.0,
+            "beta_sr": float(self.beta_sr) if "S_Sr" in terms else 0.0,
+            "semi_supervised": bool(semi),
+            "n_components": int(n_components),
+            "rank": int(r),
+            "n_labeled": int(labels.n_labeled),
+            "n_unlabeled": int(labels.n_unlabeled),
+            "fallback": fallback,
+        }
         self.timings_ = timings
         self.term_traces_ = {"A": float(np.trace(A))}
         self.projected_traces_ = {"A": float(np.sum(W * (A @ W)))}
