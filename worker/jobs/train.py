@@ -321,6 +321,7 @@ class TrainHandler:
             raise FatalJobError(
                 f"ready clips have {descriptor} vectors of different lengths {sorted(lengths)}"
             )
+        fingerprint = training_fingerprint(clips)
         X, sketches, counts, y = _snapshot_arrays(clips)  # empties clips: one copy in memory
         labeled = y[y != UNLABELED]
         n_labeled, n_classes = int(labeled.size), int(np.unique(labeled).size)
@@ -387,7 +388,7 @@ class TrainHandler:
         }
         model_report = build_report(
             result,
-            training_set={"sha256": training_fingerprint(clips), **counts_by_kind},
+            training_set={"sha256": fingerprint, **counts_by_kind},
             left_out=left_out,
             active=active,
         )
