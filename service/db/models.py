@@ -67,6 +67,9 @@ class Clip(Base):
     ``{"source_joints": int, "mapped": {canonical name: source joint}}`` once the clip is ready.
     A deleted clip keeps its row with ``deleted_at`` set and leaves every listing and search; the
     same bytes may then be uploaded again as a new clip (the hash is unique among live clips).
+    ``label_changed_at`` is when the clip last entered, left or changed the labeled training set
+    (relabeled, became ready with a label, deleted with one): what the auto-retrain policy
+    compares with a model's ``snapshot_at``.
     """
 
     __tablename__ = "clip"
@@ -80,6 +83,7 @@ class Clip(Base):
             postgresql_where=text("deleted_at IS NULL"),
         ),
         Index("ix_clip_status_label", "status", "label"),
+        Index("ix_clip_label_changed_at", "label_changed_at"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -101,6 +105,7 @@ class Clip(Base):
         default=utcnow, onupdate=utcnow, server_default=func.now()
     )
     deleted_at: Mapped[datetime | None]
+    label_changed_at: Mapped[datetime | None]
 
     features: Mapped[ClipFeatures | None] = relationship(
         back_populates="clip", cascade="all, delete-orphan", passive_deletes=True
@@ -260,7 +265,9 @@ class Model(Base):
     the model reads only the clips' vectors of that descriptor. ``report`` is what the train job
     measured (the configuration fitted, label counts, the paired validation comparison with the
     active model and Euclidean, the activation verdict; API.md ``ModelReport``), NULL for a model
-    trained before it was recorded.
+    trained before it was recorded. ``snapshot_at`` is when its training read the clips (until
+    then, when it was queued) and ``snapshot_clips`` how many live ready clips there were then:
+    the auto-retrain policy measures label changes and growth from there.
     """
 
     __tablename__ = "model"
@@ -294,6 +301,8 @@ class Model(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
     finished_at: Mapped[datetime | None]
     activated_at: Mapped[datetime | None]
+    snapshot_at: Mapped[datetime | None]
+    snapshot_clips: Mapped[int | None] = mapped_column(Integer)
 
     def __repr__(self) -> str:
         return f"Model(version={self.version}, status={self.status!r}, active={self.active})"

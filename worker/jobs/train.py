@@ -40,7 +40,7 @@ from kinemetric.evaluate.selection import (
     fit_with_validation,
 )
 from service.db.models import Model
-from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob
+from service.db.queue import ACTIVATE_RULES, Apply, ClaimedJob, begin_write
 from service.db.repositories import (
     CatalogRepository,
     ClipRepository,
@@ -292,6 +292,7 @@ class TrainHandler:
         if rule not in ACTIVATE_RULES:
             raise FatalJobError(f"activate={rule!r}: use one of {', '.join(ACTIVATE_RULES)}")
 
+        taken_at = ctx.clock()  # before any read: what commits later counts as a change after
         with ctx.session_factory() as session:
             model = ModelRepository(session).get(version)
             if model is None:
@@ -305,6 +306,7 @@ class TrainHandler:
             n_without = repo.count_ready_without(descriptor)
             all_labels = repo.label_counts()
             compare, active = _active_to_compare(ModelRepository(session).active(), descriptor)
+        _record_snapshot(ctx, version, taken_at, n_clips=len(clips) + n_without)
         with_vector = _label_counts(clips)
         clips, dropped = _trainable(clips)
         left_out = _left_out_classes(all_labels, with_vector, _label_counts(clips), descriptor)
@@ -440,6 +442,16 @@ def _snapshot_arrays(
         if clip.label is not None:
             labels[i] = clip.label
     return X, sketches, counts, np.array(labels, dtype=str)
+
+
+def _record_snapshot(ctx: JobContext, version: int, at: datetime, *, n_clips: int) -> None:
+    """Record when the snapshot was read and how many ready clips it saw.
+
+    The auto-retrain policy measures changes from there; until now the model held the time it
+    was queued.
+    """
+    with ctx.session_factory() as session, begin_write(session):
+        ModelRepository(session).record_snapshot(version, at=at, n_clips=n_clips)
 
 
 def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
