@@ -398,6 +398,10 @@ def fit_with_validation(
         )
         if compare_scores is not None:
             compared.update(paired_difference(per_query[best], compare_scores))
+    # The grid's copies of the fit clips (their raw and scaled rows, the shared terms' scaled X
+    # and span: about 0.8 GB at 10,000 clips) are not needed by the refit: free them before it.
+    shared.clear()
+    scales.clear()
     start = time.perf_counter()
     report((n_steps - 1) / n_steps, f"refit of {_describe(chosen)} on all {y.size} clips")
     refit_params = _with_progress(

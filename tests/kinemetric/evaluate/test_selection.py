@@ -266,3 +266,24 @@ def test_selection_records_the_fallback_to_supervised_only_and_the_classes_left_
     assert sum(c["n_validation"] for c in classes.values()) == result.metrics["n_validation"]
     assert [c["label"] for c in result.metrics["left_out"]] == ["7"]
     assert "1 labeled clip" in result.metrics["left_out"][0]["reason"]
+
+
+def test_the_job_merges_the_sketches_once_for_the_grid_and_the_refit(monkeypatch):
+    """The normalisation scale uses no label: one merge of every clip's sketch serves all fits."""
+    import kinemetric.features.normalize as normalize
+    from kinemetric.features.sketch import SKETCH_LEVELS
+
+    X, y, _ = _noisy_problem(seed=3, n_features=1683)
+    rng = np.random.default_rng(3)
+    sketches = np.sort(rng.random((len(X), len(SKETCH_LEVELS), 1683)), axis=1)
+    counts = rng.integers(20, 200, size=len(X))
+    calls = []
+    real = normalize.sketch_quantiles
+
+    def counted(s, n, q, **kw):
+        calls.append(len(s))
+        return real(s, n, q, **kw)
+
+    monkeypatch.setattr(normalize, "sketch_quantiles", counted)
+    fit_with_validation(X, y, sketches, counts, grid=[{}])  # baseline, one fit, the refit
+    assert calls == [len(X)]  # once, on every clip
