@@ -513,7 +513,7 @@ def test_training_progress_names_each_step(settings, session_factory, ready_libr
 
 
 def test_the_snapshot_is_stacked_while_its_clips_are_dropped():
-    from service.db.repositories import ReadyClip
+    from service.core.db.repositories import ReadyClip
     from worker.jobs.train import UNLABELED, _snapshot_arrays
 
     rng = np.random.default_rng(0)
