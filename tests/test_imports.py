@@ -3,7 +3,7 @@
 ``tests/harness.py`` is the one module that spawns servers and makes Postgres databases for the
 tests and the benchmarks: ``bench/`` may import it, it never imports ``bench/``. Tests take their
 helpers from ``tests/harness.py`` or a ``helpers`` module, never from ``bench/`` and never from
-the ``conftest`` of another folder. The two tests that run a benchmark's own code in CI
+a ``conftest`` module. The two tests that run a benchmark's own code in CI
 (``BENCH_TESTS``) are the declared exceptions.
 """
 
@@ -51,13 +51,13 @@ def test_tests_do_not_import_bench_except_the_tests_of_a_benchmark():
     assert bad == []
 
 
-def test_no_test_imports_the_conftest_of_another_folder():
+def test_no_module_imports_a_conftest():
+    """Fixtures come from pytest; helpers from a ``helpers`` module or the harness."""
     bad = []
     for path in _python_files("tests"):
         rel = path.relative_to(REPO)
-        own = ".".join(rel.parts[:-1]) + ".conftest"
         for line, module in _imports(path):
-            if module.endswith("conftest") and module != own:
+            if module.split(".")[-1] == "conftest":
                 bad.append(f"{rel}:{line} imports {module}")
     assert bad == []
 

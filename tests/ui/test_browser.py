@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ui.conftest import API_KEY, Seed, Server, truncated_bvh
+from tests.ui.helpers import API_KEY, Seed, Server, truncated_bvh
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 

@@ -11,7 +11,7 @@ from urllib.parse import urlsplit
 
 import pytest
 
-from tests.ui.conftest import Server
+from tests.ui.helpers import Server
 
 pytestmark = [pytest.mark.slow]
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
-from tests.ui.conftest import Seed, Server, truncated_bvh
+from tests.ui.helpers import Seed, Server, truncated_bvh
 
 # ----- static files -----
 

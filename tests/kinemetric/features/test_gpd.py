@@ -24,7 +24,7 @@ from kinemetric.features.gpd import (
     lines_in_plane,
 )
 
-from .conftest import random_poses, rotation
+from .helpers import random_poses, rotation
 
 BODY_FRAME_BLOCKS = ("J_c", "JJ_o")
 LENGTH_BLOCKS = ("J_c", "JJ_d", "JL_d", "JP_d")

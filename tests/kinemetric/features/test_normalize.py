@@ -22,7 +22,7 @@ from kinemetric.features.normalize import (
 from kinemetric.features.sketch import compute_sketch
 from kinemetric.features.vgpd import compute_vgpd
 
-from .conftest import random_poses
+from .helpers import random_poses
 
 # --- VGPD -------------------------------------------------------------------------------------
 

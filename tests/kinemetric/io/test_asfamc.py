@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from kinemetric.errors import AMCParseError, ASFParseError
 from kinemetric.io.asfamc import DEFAULT_AMC_FPS, read_amc, read_asf, write_asf_amc
 
-from .conftest import TINY_AMC, TINY_ASF
+from .helpers import TINY_AMC, TINY_ASF
 
 ASF_TEXT = TINY_ASF.decode("latin-1")
 AMC_TEXT = TINY_AMC.decode("latin-1")

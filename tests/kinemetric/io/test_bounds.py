@@ -33,7 +33,7 @@ from kinemetric.io.c3d import read_c3d
 from kinemetric.io.joints import read_joint_array
 from kinemetric.io.limits import MAX_ABS_POSITION_M, MAX_FPS, MAX_JOINTS, MIN_FPS
 
-from .conftest import TINY_AMC, TINY_ASF, TINY_BVH
+from .helpers import TINY_AMC, TINY_ASF, TINY_BVH
 from .synth_files import STANDING_PIG, moving, write_c3d
 
 pytestmark = pytest.mark.timeout(60)

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from kinemetric.errors import BVHParseError
 from kinemetric.io.bvh import read_bvh, read_bvh_text, write_bvh
 
-from .conftest import (
+from .helpers import (
     ROOT6,
     ROT_XYZ,
     TINY_BVH,

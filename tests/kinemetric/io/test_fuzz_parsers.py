@@ -23,7 +23,7 @@ from kinemetric.io.asfamc import read_amc, read_asf
 from kinemetric.io.bvh import read_bvh
 from kinemetric.io.sniff import sniff_format
 
-from .conftest import BANDAI_DASH, HDM05_SQUAT, HDM05_SQUAT_ASF, TINY_AMC, TINY_ASF, TINY_BVH
+from .helpers import BANDAI_DASH, HDM05_SQUAT, HDM05_SQUAT_ASF, TINY_AMC, TINY_ASF, TINY_BVH
 
 pytestmark = pytest.mark.timeout(120)  # a hang is a failure, not a stuck run
 

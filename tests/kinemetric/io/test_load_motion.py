@@ -11,7 +11,7 @@ from kinemetric.io.joints import write_joint_array_json, write_joint_array_npz
 from kinemetric.io.motion import Motion
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS, to_canonical
 
-from .conftest import DATA, TINY_AMC, TINY_ASF, TINY_BVH
+from .helpers import DATA, TINY_AMC, TINY_ASF, TINY_BVH
 from .synth_files import STANDING_PIG, moving, write_c3d
 
 

@@ -18,7 +18,7 @@ from kinemetric.io.skeleton import (
     to_canonical,
 )
 
-from .conftest import NAMINGS, body_bvh, expected_body_mapping
+from .helpers import NAMINGS, body_bvh, expected_body_mapping
 
 
 def test_contract_constants():

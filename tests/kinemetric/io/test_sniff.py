@@ -14,7 +14,7 @@ from kinemetric.io.joints import write_joint_array_json, write_joint_array_npz
 from kinemetric.io.motion import Motion
 from kinemetric.io.sniff import sniff_format
 
-from .conftest import TINY_AMC, TINY_ASF, TINY_BVH
+from .helpers import TINY_AMC, TINY_ASF, TINY_BVH
 from .synth_files import STANDING_PIG, moving, write_c3d
 
 MOTION = Motion(np.zeros((2, 2, 3)), ("a", "b"), (-1, 0), 30.0, "joints")

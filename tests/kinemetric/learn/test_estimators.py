@@ -18,7 +18,7 @@ from kinemetric.learn import (
     split_labeled,
 )
 
-from .conftest import hide_labels, vgpd_like
+from .helpers import hide_labels, vgpd_like
 
 
 def r_precision(Q, q_labels, D, d_labels):

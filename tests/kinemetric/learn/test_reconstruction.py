@@ -6,7 +6,7 @@ from sklearn.linear_model import Lasso, MultiTaskLasso
 
 from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes, unit_norm_atoms
 
-from .conftest import vgpd_like
+from .helpers import vgpd_like
 
 
 @pytest.fixture

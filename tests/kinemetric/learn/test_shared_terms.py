@@ -11,7 +11,7 @@ from kinemetric.evaluate.selection import DEFAULT_GRID
 from kinemetric.learn import SemiSupervisedTraceRatio, trace_ratio
 from kinemetric.learn.trace_ratio import SharedTerms, reduce_to_span
 
-from .conftest import hide_labels, vgpd_like
+from .helpers import hide_labels, vgpd_like
 
 
 def _fit(X, y, shared=None, **params):
