@@ -274,7 +274,7 @@ def test_statistics_of_one_piece_are_the_direct_ones(n_frames):
     np.testing.assert_allclose(chunked.variance, stats.variance, rtol=1e-9, atol=1e-12)
 
 
-GOLDEN = Path(__file__).with_name("walk180_golden.npz")
+GOLDEN = Path(__file__).resolve().parents[2] / "data" / "walk180_golden.npz"
 
 
 def test_statistics_and_descriptor_keep_the_values_of_the_reference_implementation():
