@@ -383,9 +383,9 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     page.select_option("#retrain-activate", "always")
     page.click("#retrain")
     page.wait_for_selector("#job-progress")
-    steps = ("snapshot", "model selection", "euclidean baseline", "configuration ", "refit")
-    running = ", ".join(f'#job[data-step^="{step}"]' for step in steps)
-    page.locator(running).wait_for(timeout=TRAIN_TIMEOUT_MS)  # a step, not only a percentage
+    # No wait for a running step here: this job takes under a second (no poll need see it
+    # running); test_a_training_jobs_step_is_read_from_its_message pins the step reading, and
+    # the last step shown below is read from the finished job's message.
     shots(page, "models-training")
     page.wait_for_selector("#job[data-status=done]", timeout=TRAIN_TIMEOUT_MS)
     row = page.locator('#models-table tr[data-version="1"]')
