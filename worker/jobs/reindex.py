@@ -146,8 +146,13 @@ class ReindexHandler:
             skeleton = ctx.blobs.read_bytes(ref.skeleton_sha256) if ref.skeleton_sha256 else None
             if ref.format == "amc" and skeleton is None:
                 return f"{ref.name}: an AMC clip needs its ASF skeleton, and none was stored"
-            features = extract_features(
-                data, format=ref.format, skeleton=skeleton, name=ref.name, config=config
+            features = extract_features(  # the clip's sketch was stored at ingest: no new one
+                data,
+                format=ref.format,
+                skeleton=skeleton,
+                name=ref.name,
+                config=config,
+                with_sketch=False,
             )
         except BlobNotFound as exc:
             return f"the stored file of clip {ref.name!r} is missing: {exc}"
