@@ -6,7 +6,7 @@ Output models read ORM rows with ``from_attributes=True``; public ids are the op
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any, Generic, Literal, TypeVar
 
 import annotated_types
@@ -29,6 +29,7 @@ from kinemetric.features import N_GPD_FEATURES
 from kinemetric.learn.trace_ratio import PARAM_CHOICES
 from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.api.uploads import UploadedFile
+from service.core.filters import ClipFilter
 from service.core.settings import MAX_SEARCH_K
 
 __all__ = [
@@ -60,6 +61,9 @@ __all__ = [
     "ReindexOut",
     "RetrainIn",
     "RetrainOut",
+    "SearchBatchIn",
+    "SearchBatchOut",
+    "SearchFilter",
     "SearchHit",
     "SearchIn",
     "SearchOut",
@@ -82,6 +86,20 @@ _K_RULE = Field(
     "lower it).",
 )
 """The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
+MAX_SEARCH_WINDOW = 10_000
+"""Deepest rank a search pages to: ``offset + k`` at most this (as Elasticsearch's window)."""
+MAX_FILTER_VALUES = 256
+"""Most values of one list of a filter (``labels``, ``formats``, ``source_joints``)."""
+MAX_BATCH_QUERIES = 100
+"""Most queries of one ``POST /v1/search/batch``."""
+CLIP_FORMATS = ("bvh", "amc", "c3d", "joints")
+_OFFSET_RULE = Field(
+    ge=0,
+    le=MAX_SEARCH_WINDOW - 1,
+    description="Skip this many of the nearest first (0-based rank of the first result): "
+    "`offset: k` gives the next page of the same ranking. `offset + k` at most "
+    f"{MAX_SEARCH_WINDOW:,}.",
+)
 
 
 class ErrorOut(BaseModel):
@@ -228,6 +246,127 @@ class ClipPatch(BaseModel):
         return _clean_text(value, "name")
 
 
+class SearchFilter(BaseModel):
+    """Conditions on the clips a search (or listing) may return; all must hold.
+
+    A field left out (or null) does not filter. Lists match any of their values (Qdrant's
+    `match any`); ranges are inclusive, times strict. A clip whose value is unknown (a clip
+    without a recorded fps, say) matches no condition on that value.
+    """
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [{"labels": ["walk", "run"], "formats": ["bvh"], "max_duration_s": 5.0}]
+        },
+    )
+
+    labels: list[str] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_FILTER_VALUES,
+        description="The clip's label is one of these; a label no searchable clip has is 422 "
+        "naming the closest existing ones.",
+    )
+    unlabeled: bool | None = Field(
+        default=None, description="`true`: only clips without a label; `false`: only labeled ones."
+    )
+    formats: list[Literal["bvh", "amc", "c3d", "joints"]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=len(CLIP_FORMATS),
+        description="The clip's format is one of these.",
+    )
+    source_joints: list[Annotated[int, Field(ge=1, le=100_000)]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_FILTER_VALUES,
+        description="The clip's own skeleton has one of these numbers of joints "
+        "(`skeleton.source_joints` of the clip: 31 for an HDM05 ASF, for example): selects "
+        "clips by skeleton, that is by capture source.",
+    )
+    min_duration_s: float | None = Field(default=None, ge=0, description="Duration ≥ this (s).")
+    max_duration_s: float | None = Field(default=None, ge=0, description="Duration ≤ this (s).")
+    min_fps: float | None = Field(default=None, ge=0, description="Frame rate ≥ this (fps).")
+    max_fps: float | None = Field(default=None, ge=0, description="Frame rate ≤ this (fps).")
+    name_contains: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_TEXT,
+        description="The clip's name contains this text, ignoring case.",
+    )
+    created_after: datetime | None = Field(
+        default=None, description="Uploaded strictly after this time (no zone: UTC)."
+    )
+    created_before: datetime | None = Field(
+        default=None, description="Uploaded strictly before this time (no zone: UTC)."
+    )
+
+    @field_validator("labels")
+    @classmethod
+    def _labels(cls, value: list[str] | None) -> list[str] | None:
+        for pos, label in enumerate(value or ()):
+            _printable(label, f"labels[{pos}]")
+            if not label.strip():
+                raise ValueError(f"labels[{pos}] must not be empty or blank")
+        return value
+
+    @field_validator("name_contains")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        return _printable(value, "name_contains")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SearchFilter:
+        for low, high in (
+            ("min_duration_s", "max_duration_s"),
+            ("min_fps", "max_fps"),
+            ("created_after", "created_before"),
+        ):
+            a, b = getattr(self, low), getattr(self, high)
+            if isinstance(a, datetime) and isinstance(b, datetime):
+                a, b = _utc(a), _utc(b)
+            if a is not None and b is not None and a > b:
+                raise ValueError(f"{low}={a} > {high}={b}: the range is reversed")
+        if self.unlabeled and self.labels is not None:
+            raise ValueError("labels and unlabeled=true exclude each other: send one of them")
+        return self
+
+    def to_core(self) -> ClipFilter:
+        """Return the service-core filter (lists become sorted tuples: equal filters match)."""
+        return ClipFilter(
+            labels=None if self.labels is None else tuple(sorted(set(self.labels))),
+            unlabeled=self.unlabeled,
+            formats=None if self.formats is None else tuple(sorted(set(self.formats))),
+            source_joints=(
+                None if self.source_joints is None else tuple(sorted(set(self.source_joints)))
+            ),
+            min_duration_s=self.min_duration_s,
+            max_duration_s=self.max_duration_s,
+            min_fps=self.min_fps,
+            max_fps=self.max_fps,
+            name_contains=self.name_contains,
+            created_after=None if self.created_after is None else _utc(self.created_after),
+            created_before=None if self.created_before is None else _utc(self.created_before),
+        )
+
+
+def _filter_problem(exc: ValidationError) -> str:
+    """Say what is wrong with a filter sent as JSON text, each ``filter.<field>: <what>``."""
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(["filter", *(str(p) for p in err.get("loc", ()))])
+        msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def _utc(when: datetime) -> datetime:
+    """Return a filter time as an aware UTC datetime (a naive one is read as UTC)."""
+    return when.replace(tzinfo=UTC) if when.tzinfo is None else when.astimezone(UTC)
+
+
 class SearchIn(BaseModel):
     """A k-NN search by a stored clip."""
 
@@ -247,13 +386,57 @@ class SearchIn(BaseModel):
         description="`learned`: the active model (falls back to `euclidean` when none exists); "
         "`euclidean`: identity metric on the same normalised VGPD vectors.",
     )
-    label: str | None = Field(default=None, description="Only return clips with this label.")
+    label: str | None = Field(
+        default=None,
+        description="Only return clips with this label (v1; an unknown one matches nothing). "
+        "ANDed with `filter`.",
+    )
     exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+    filter: SearchFilter | None = Field(
+        default=None, description="Only return clips meeting every condition (see SearchFilter)."
+    )
+    offset: Annotated[int, _OFFSET_RULE] = 0
+    cursor: str | None = Field(
+        default=None,
+        max_length=512,
+        description="`next_cursor` of the previous page of this same query (instead of "
+        "`offset`): 409 when the model changed since that page.",
+    )
 
-    @field_validator("clip_id", "label")
+    @field_validator("clip_id", "label", "cursor")
     @classmethod
     def _text(cls, value: str | None, info: Any) -> str | None:
         return _printable(value, info.field_name)
+
+    @model_validator(mode="after")
+    def _one_position(self) -> SearchIn:
+        if self.cursor is not None and "offset" in self.model_fields_set:
+            raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+
+class SearchBatchIn(BaseModel):
+    """Several searches by stored clips, answered together under one model version."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "queries": [
+                        {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 5},
+                        {"clip_id": "c_8d4f3k9x0q1v7m2a", "k": 5, "filter": {"labels": ["run"]}},
+                    ]
+                }
+            ]
+        },
+    )
+
+    queries: list[SearchIn] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_QUERIES,
+        description=f"1..{MAX_BATCH_QUERIES} searches, each as the body of `POST /v1/search`.",
+    )
 
 
 # ------------------------------------------------------------------------- multipart forms
@@ -326,6 +509,34 @@ class SearchUploadForm(FormModel):
     name: FormText | None = Field(
         default=None, description="Name echoed in `query` (default: file name)."
     )
+    filter: PrintableText | None = Field(
+        default=None,
+        description='The JSON of a SearchFilter, as in `POST /v1/search` (`{"labels": ["walk"]}`).',
+    )
+    offset: Annotated[int, _OFFSET_RULE, ASCII_FORM_INT] = 0
+    cursor: PrintableText | None = Field(
+        default=None, description="`next_cursor` of the previous page of this query and file."
+    )
+
+    @field_validator("filter")
+    @classmethod
+    def _filter_json(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                SearchFilter.model_validate_json(value)
+            except ValidationError as exc:
+                raise ValueError(_filter_problem(exc)) from None
+        return value
+
+    @model_validator(mode="after")
+    def _one_position(self) -> SearchUploadForm:
+        if self.cursor is not None and "offset" in self.model_fields_set:
+            raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+    def search_filter(self) -> SearchFilter | None:
+        """Return the parsed ``filter`` field."""
+        return None if self.filter is None else SearchFilter.model_validate_json(self.filter)
 
 
 class SearchHit(BaseModel):
@@ -365,6 +576,20 @@ class SearchOut(BaseModel):
     metric: MetricName = Field(description="The metric actually used.")
     query: SearchQuery
     results: list[SearchHit]
+    offset: int = Field(default=0, description="Rank (0-based) of the first result.")
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as `cursor` (with the same query) for the next page; null when this "
+        "page was not full or the next would pass the paging window.",
+    )
+
+
+class SearchBatchOut(BaseModel):
+    """The answers of a batch, in the order of its queries, all under one model version."""
+
+    model_version: int | None = Field(description="As in `SearchOut`: the same for every answer.")
+    descriptor: str = Field(description="As in `SearchOut`.")
+    answers: list[SearchOut]
 
 
 class FittedConfig(_Out):

@@ -32,6 +32,7 @@ from service.core.db.base import utcnow
 from service.core.db.enums import ClipStatus
 from service.core.db.queue import begin_write
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.core.filters import ClipFilter, ClipMetadata, filter_mask
 
 __all__ = [
     "FLOAT32_MAX",
@@ -54,6 +55,9 @@ _MAX_SQ_NORM = FLOAT32_MAX / 4
 """Largest squared norm of an indexed vector. Two vectors within it have ``|x - q|^2 <=
 2 |x|^2 + 2 |q|^2 <= FLOAT32_MAX / 2``: every term of the ranking stays finite in float32."""
 _CHECK_ROWS = 4096  # rows checked at a time: the temporaries stay small whatever the library size
+_UNIT_ROUNDOFF = 2.0**-24  # float32
+_MASK_CACHE = 64  # filters whose matching rows an index remembers
+_BATCH_ROWS = 32  # queries per matrix-matrix product of search_many (bounds the temporary)
 
 
 def finite_rows(vectors: np.ndarray) -> np.ndarray:
@@ -146,6 +150,9 @@ class VectorIndex(Protocol):
         k: int,
         label: str | None = None,
         exclude: Collection[str] | None = None,
+        *,
+        where: ClipFilter | None = None,
+        offset: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Return the ids and distances of the ``k`` nearest vectors to ``query``."""
         ...
@@ -173,6 +180,10 @@ class ExactIndex:
         self._sq_norms = np.empty(0, dtype=np.float32)
         self._labels: tuple[str | None, ...] = ()
         self._label_rows: dict[str | None, np.ndarray] = {}
+        self._meta = ClipMetadata.build(labels=[])
+        self._max_sq_norm = 0.0
+        self._mask_cache: dict[ClipFilter, np.ndarray] = {}
+        self._mask_lock = threading.Lock()
 
     @property
     def size(self) -> int:
@@ -190,7 +201,11 @@ class ExactIndex:
         return self._ids
 
     def build(
-        self, ids: Sequence[str], vectors: np.ndarray, labels: Sequence[str | None]
+        self,
+        ids: Sequence[str],
+        vectors: np.ndarray,
+        labels: Sequence[str | None],
+        meta: ClipMetadata | None = None,
     ) -> ExactIndex:
         """Load the vectors; replaces whatever the index held.
 
@@ -202,6 +217,9 @@ class ExactIndex:
             Embedded clips; copied to C-contiguous float32.
         labels : sequence of str or None
             The label of each clip (``None`` when unlabeled), used by the ``label`` filter.
+        meta : ClipMetadata, optional
+            The metadata of each clip, aligned with ``ids`` (its labels are ``labels``'), used by
+            ``where`` filters; without it only the label conditions can match.
 
         Returns
         -------
@@ -217,10 +235,15 @@ class ExactIndex:
         vecs = np.asarray(vectors)
         if vecs.ndim != 2:
             raise ValueError(f"vectors must be 2-D (n_clips, dim), got shape {vecs.shape}")
-        if vecs.shape[0] != ids_arr.shape[0] or len(labels) != ids_arr.shape[0]:
+        n_meta = ids_arr.shape[0] if meta is None else meta.size
+        if (
+            vecs.shape[0] != ids_arr.shape[0]
+            or len(labels) != ids_arr.shape[0]
+            or n_meta != ids_arr.shape[0]
+        ):
             raise ValueError(
-                f"ids ({ids_arr.shape[0]}), vectors ({vecs.shape[0]}) and labels "
-                f"({len(labels)}) must have the same length"
+                f"ids ({ids_arr.shape[0]}), vectors ({vecs.shape[0]}), labels "
+                f"({len(labels)}) and metadata ({n_meta}) must have the same length"
             )
         order = np.argsort(ids_arr, kind="stable")
         ids_sorted = ids_arr[order]
@@ -239,7 +262,57 @@ class ExactIndex:
         self._sq_norms = np.einsum("ij,ij->i", vecs32, vecs32)  # (n_clips,)
         self._labels = labels_sorted
         self._label_rows = {lab: np.asarray(r, dtype=np.int64) for lab, r in by_label.items()}
+        self._meta = ClipMetadata.build(labels=labels_sorted) if meta is None else meta.take(order)
+        self._max_sq_norm = float(self._sq_norms.max()) if self._sq_norms.size else 0.0
+        self._mask_cache = {}
         return self
+
+    @property
+    def meta(self) -> ClipMetadata:
+        """The clips' metadata in index order (what ``where`` filters test)."""
+        return self._meta
+
+    def matching_rows(self, where: ClipFilter) -> np.ndarray:
+        """Return the rows (increasing int64 positions) of the clips that meet ``where``.
+
+        The answer of the last ``_MASK_CACHE`` distinct filters is remembered: a client paging
+        through a filtered ranking, or repeating a filter, tests the metadata once.
+        """
+        with self._mask_lock:
+            rows = self._mask_cache.get(where)
+        if rows is not None:
+            return rows
+        rows = np.flatnonzero(filter_mask(self._meta, where)).astype(np.int64)
+        rows.flags.writeable = False
+        with self._mask_lock:
+            if len(self._mask_cache) >= _MASK_CACHE:
+                self._mask_cache.pop(next(iter(self._mask_cache)))
+            self._mask_cache[where] = rows
+        return rows
+
+    def _rows(self, label: str | None, where: ClipFilter | None) -> np.ndarray | None:
+        """Candidate rows of a search: ``None`` for all, else increasing positions."""
+        if where is None or where.is_empty:
+            if label is None:
+                return None
+            return self._label_rows.get(label, np.empty(0, dtype=np.int64))
+        return self.matching_rows(where.with_label(label))
+
+    def _slack(self, q: np.ndarray) -> float:
+        """Bound of the float32 error of ``|x|^2 - 2 x.q`` over the rows, for query ``q``.
+
+        Higham's bound of a float32 dot product of length d is ``gamma_d |x| |q|`` with
+        ``gamma_d = d u / (1 - d u)``; the squared norm, the scaling and the sum add three
+        roundings. Every row within twice this of the k-th computed value is re-ranked on its
+        exact distance, so the answer does not depend on how the products were computed (one
+        matrix-vector product, or a matrix-matrix product for a batch).
+        """
+        n = self.dim + 3
+        gamma = n * _UNIT_ROUNDOFF / (1 - n * _UNIT_ROUNDOFF)
+        q64 = q.astype(np.float64)
+        q_norm = float(np.sqrt(q64 @ q64))
+        x_norm = float(np.sqrt(self._max_sq_norm))
+        return gamma * (x_norm * x_norm + 2.0 * x_norm * q_norm)
 
     def position(self, clip_id: str) -> int | None:
         """Row of ``clip_id`` in the index, or ``None`` when it is not indexed."""
@@ -265,6 +338,9 @@ class ExactIndex:
         k: int,
         label: str | None = None,
         exclude: Collection[str] | None = None,
+        *,
+        where: ClipFilter | None = None,
+        offset: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Find the ``k`` nearest indexed vectors to ``query``.
 
@@ -278,56 +354,152 @@ class ExactIndex:
             Only consider clips with this label.
         exclude : collection of str, optional
             Clip ids never returned (the query clip itself for ``exclude_self``).
+        where : ClipFilter, optional
+            Only consider clips meeting it (ANDed with ``label``); distances are computed over
+            the matching clips only, so the answer is the exact ``k`` best among them.
+        offset : int, default=0
+            Skip the ``offset`` nearest first: the answer is ranks ``offset .. offset + k - 1``
+            of the same ranking (page 2 of size k is ``offset=k``).
 
         Returns
         -------
         ids : ndarray of shape (n_results,)
             Public clip ids (str), nearest first, ties by increasing id;
-            ``n_results = min(k, candidates)``.
+            ``n_results = min(k, candidates - offset)`` (0 when ``offset`` passes the end).
         distances : ndarray of shape (n_results,)
             Euclidean distances, float64, non-decreasing.
 
         Raises
         ------
         ValueError
-            When ``k < 1`` or the query has the wrong dimension.
+            When ``k < 1``, ``offset < 0`` or the query has the wrong dimension.
         """
-        if k < 1:
-            raise ValueError(f"k must be at least 1, got k={k}")
-        q = np.asarray(query, dtype=np.float32).reshape(-1)
-        if self.size and q.shape[0] != self.dim:
-            raise ValueError(f"query has dimension {q.shape[0]}, the index holds {self.dim}")
-        rows = None
-        if label is not None:
-            rows = self._label_rows.get(label)
-            if rows is None:
-                return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
+        q = self._check(query, k, offset)
+        rows = self._rows(label, where)
         cols = self._columns if rows is None else self._columns[:, rows]
-        norms = self._sq_norms if rows is None else self._sq_norms[rows]
         if cols.shape[1] == 0:
             return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
         d2 = q @ cols  # (n_candidates,) x.q, one pass over the column-major matrix
-        d2 *= -2.0
-        d2 += norms  # |x|^2 - 2 x.q; |q|^2 is the same for every candidate
+        return self._select(d2, q, cols, rows, k, offset, exclude)
+
+    def search_many(
+        self,
+        queries: np.ndarray,
+        k: Sequence[int],
+        *,
+        label: str | None = None,
+        where: ClipFilter | None = None,
+        excludes: Sequence[Collection[str] | None] | None = None,
+        offsets: Sequence[int] | None = None,
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Answer several queries under one filter with matrix-matrix products.
+
+        Each answer equals ``search(queries[i], k[i], label, excludes[i], where=where,
+        offset=offsets[i])`` exactly: the candidates within the float32 error bound of the cut
+        are re-ranked on their float64 distances either way.
+
+        Parameters
+        ----------
+        queries : ndarray of shape (n_queries, dim)
+            The embedded queries.
+        k : sequence of int
+            Results wanted per query.
+        label, where
+            As for :meth:`search`, the same for every query.
+        excludes : sequence of collections of str, optional
+            Ids never returned, per query.
+        offsets : sequence of int, optional
+            Ranks skipped, per query (default 0).
+
+        Returns
+        -------
+        list of (ids, distances)
+            One pair per query, as :meth:`search` returns it.
+
+        Raises
+        ------
+        ValueError
+            As :meth:`search`, or when the per-query sequences have another length.
+        """
+        qs = np.asarray(queries, dtype=np.float32)
+        if qs.ndim != 2:
+            raise ValueError(f"queries must be 2-D (n_queries, dim), got shape {qs.shape}")
+        m = qs.shape[0]
+        excl = list(excludes) if excludes is not None else [None] * m
+        offs = list(offsets) if offsets is not None else [0] * m
+        if len(k) != m or len(excl) != m or len(offs) != m:
+            raise ValueError(
+                f"{m} queries but {len(k)} k, {len(excl)} excludes and {len(offs)} offsets"
+            )
+        for i in range(m):
+            self._check(qs[i], int(k[i]), int(offs[i]))
+        rows = self._rows(label, where)
+        cols = self._columns if rows is None else self._columns[:, rows]
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        if cols.shape[1] == 0:
+            return [(self._ids[:0].copy(), np.empty(0, dtype=np.float64)) for _ in range(m)]
+        for start in range(0, m, _BATCH_ROWS):
+            block = qs[start : start + _BATCH_ROWS]
+            d2_block = block @ cols  # (n_block, n_candidates), one pass over the matrix
+            for j in range(block.shape[0]):
+                i = start + j
+                out.append(
+                    self._select(
+                        d2_block[j], block[j], cols, rows, int(k[i]), int(offs[i]), excl[i]
+                    )
+                )
+        return out
+
+    def _check(self, query: np.ndarray, k: int, offset: int) -> np.ndarray:
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got k={k}")
+        if offset < 0:
+            raise ValueError(f"offset must be at least 0, got offset={offset}")
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        if self.size and q.shape[0] != self.dim:
+            raise ValueError(f"query has dimension {q.shape[0]}, the index holds {self.dim}")
+        return q
+
+    def _select(
+        self,
+        xq: np.ndarray,
+        q: np.ndarray,
+        cols: np.ndarray,
+        rows: np.ndarray | None,
+        k: int,
+        offset: int,
+        exclude: Collection[str] | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Rank one query's candidates from their products ``xq`` (n_candidates,) with it."""
+        d2 = xq * np.float32(-2.0)  # a new array: a batch's block stays intact
+        d2 += self._sq_norms if rows is None else self._sq_norms[rows]  # |x|^2 - 2 x.q
         n_excluded = 0
         if exclude:
-            ex = sorted({p for p in (self.position(str(c)) for c in exclude) if p is not None})
-            if rows is not None:
-                ex = [int(i) for i in np.flatnonzero(np.isin(rows, ex))]
+            ex = np.asarray(
+                sorted({p for p in (self.position(str(c)) for c in exclude) if p is not None}),
+                dtype=np.int64,
+            )
+            if rows is not None and ex.size:  # rows are increasing: find ex among them
+                at = np.searchsorted(rows, ex)
+                inside = at < rows.shape[0]
+                inside[inside] = rows[at[inside]] == ex[inside]
+                ex = at[inside]
             d2[ex] = np.inf
-            n_excluded = len(ex)
-        kk = min(k, d2.shape[0] - n_excluded)
-        if kk == 0:
+            n_excluded = int(ex.size)
+        wanted = offset + k
+        kk = min(wanted, d2.shape[0] - n_excluded)
+        if kk <= offset:
             return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
         if kk < d2.shape[0]:
             part = np.argpartition(d2, kk - 1)[:kk]
-            kth = d2[part].max()
-            cand = np.flatnonzero(d2 <= kth)  # every vector tied with the k-th, in row order
+            kth = float(d2[part].max())
+            # every vector tied with the k-th or within the float32 error bound of it
+            cand = np.flatnonzero(d2 <= kth + 2.0 * self._slack(q))
         else:
             cand = np.flatnonzero(np.isfinite(d2))
         diff = cols[:, cand].T.astype(np.float64) - q.astype(np.float64)
         dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # exact distances of the candidates
-        order = np.lexsort((cand, dist))[:kk]  # by distance, then row (= id order)
+        order = np.lexsort((cand, dist))[offset:kk]  # by distance, then row (= id order)
         best = cand[order]
         global_rows = best if rows is None else rows[best]
         return self._ids[global_rows].copy(), dist[order]
@@ -387,6 +559,9 @@ class IndexSnapshot:
         (0 with a model).
     n_missing : int, default=0
         Ready clips left out because they have no vector of ``descriptor``.
+    meta : ClipMetadata, optional
+        Metadata of the indexed clips aligned with ``names`` (in its order), what ``where``
+        filters test; without it only label conditions can match.
     """
 
     def __init__(
@@ -403,6 +578,7 @@ class IndexSnapshot:
         load_vectors: Callable[[Sequence[str]], np.ndarray] | None = None,
         scale_clips: int = 0,
         n_missing: int = 0,
+        meta: ClipMetadata | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -419,6 +595,13 @@ class IndexSnapshot:
         self._euclidean = euclidean
         self.names = names
         self.labels = labels
+        self.meta = (
+            meta
+            if meta is not None
+            else ClipMetadata.build(labels=[labels[i] for i in names], names=list(names.values()))
+        )
+        if self.meta.size != len(names):
+            raise ValueError(f"meta describes {self.meta.size} clips, names {len(names)}")
         self._load_vectors = load_vectors
         self._lock = threading.Lock()
 
@@ -448,6 +631,7 @@ class IndexSnapshot:
                 with np.errstate(over="ignore", invalid="ignore"):  # screened next
                     vectors = raw * self.feature_scale  # (n_clips, n_features)
                 ok = finite_rows(vectors)
+                meta = self.meta
                 if not ok.all():  # screened at the rebuild already: only a safety net
                     log.warning(
                         "%d clip(s) left out of the Euclidean index: scaled %s vector not finite",
@@ -456,7 +640,10 @@ class IndexSnapshot:
                     )
                     ids = [i for i, good in zip(ids, ok, strict=True) if good]
                     vectors = vectors[ok]
-                self._euclidean = ExactIndex().build(ids, vectors, [self.labels[i] for i in ids])
+                    meta = meta.take(np.flatnonzero(ok))
+                self._euclidean = ExactIndex().build(
+                    ids, vectors, [self.labels[i] for i in ids], meta
+                )
             return self._euclidean
 
     def embed(self, vector: np.ndarray, metric: str) -> np.ndarray:
@@ -730,18 +917,20 @@ class SearchIndex:
         )
         rows, vectors = [r for r, good in zip(rows, ok, strict=True) if good], vectors[ok]
         ids, names, labels = _catalog_of(rows)
+        meta = _metadata_of(session, rows)
         return IndexSnapshot(
             catalog_version=version,
             descriptor=descriptor,
             model=None,
             feature_scale=scale,
             learned=None,
-            euclidean=ExactIndex().build(ids, vectors, [labels[i] for i in ids]),
+            euclidean=ExactIndex().build(ids, vectors, [labels[i] for i in ids], meta),
             names=names,
             labels=labels,
             load_vectors=self._loader(descriptor),
             scale_clips=scale_clips,
             n_missing=n_missing,
+            meta=meta,
         )
 
     def _model_snapshot(
@@ -796,17 +985,19 @@ class SearchIndex:
             vectors[todo] = block
         rows = [r for r, good in zip(rows, keep, strict=True) if good]
         ids, names, labels = _catalog_of(rows)
+        meta = _metadata_of(session, rows)
         return IndexSnapshot(
             catalog_version=version,
             descriptor=descriptor,
             model=model,
             feature_scale=model.feature_scale,
-            learned=ExactIndex().build(ids, vectors[keep], [labels[i] for i in ids]),
+            learned=ExactIndex().build(ids, vectors[keep], [labels[i] for i in ids], meta),
             euclidean=None,
             names=names,
             labels=labels,
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
+            meta=meta,
         )
 
     def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:
@@ -864,6 +1055,23 @@ def _catalog_of(
 ) -> tuple[list[str], dict[str, str], dict[str, str | None]]:
     """Public ids, names and labels of the indexed rows."""
     return [r[1] for r in rows], {r[1]: r[2] for r in rows}, {r[1]: r[3] for r in rows}
+
+
+def _metadata_of(
+    session: Session, rows: Sequence[tuple[int, str, str, str | None]]
+) -> ClipMetadata:
+    """Metadata of the indexed rows, in their order (one query over the ready clips)."""
+    found = ClipRepository(session).search_metadata()
+    values = [found.get(r[0]) for r in rows]  # a row is ready: it is there, unless raced
+    return ClipMetadata.build(
+        labels=[r[3] for r in rows],
+        names=[r[2] for r in rows],
+        formats=[None if v is None else v[0] for v in values],
+        fps=[None if v is None else v[1] for v in values],
+        duration_s=[None if v is None else v[2] for v in values],
+        source_joints=[None if v is None else v[3] for v in values],
+        created_at=[None if v is None else v[4] for v in values],
+    )
 
 
 def _screen(

@@ -6,8 +6,15 @@ from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
 from service.api.deps import IndexDep, SessionFactoryDep, SettingsDep
+from service.api.errors import UnprocessableEntity
 from service.api.routes._forms import multipart_body, parse_form, read_form
-from service.api.schemas import SearchIn, SearchOut, SearchUploadForm
+from service.api.schemas import (
+    SearchBatchIn,
+    SearchBatchOut,
+    SearchIn,
+    SearchOut,
+    SearchUploadForm,
+)
 from service.api.services import clips, search
 
 __all__ = ["router"]
@@ -20,8 +27,15 @@ router = APIRouter(prefix="/search", tags=["search"])
     summary="Search by a stored clip",
     responses={
         404: {"description": "Unknown clip."},
-        409: {"description": "The query clip is not `ready`."},
-        422: {"description": "Bad body."},
+        409: {
+            "description": "The query clip is not `ready`, or the `cursor` was made under "
+            "another model."
+        },
+        422: {
+            "description": "Bad body: a bad field, a filter naming an unknown label (the "
+            "message names the closest ones), `offset + k` past 10,000, a cursor of another "
+            "query."
+        },
     },
 )
 def search_clip(
@@ -31,12 +45,50 @@ def search_clip(
 
     `metric: learned` uses the active model; with none yet, the answer says
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
-    the `model_version` it names.
+    the `model_version` it names. `filter` keeps only the clips meeting it (the exact k best
+    among them); `offset` or `cursor` pages through the same ranking.
     """
-    if "k" not in body.model_fields_set:
-        body = body.model_copy(update={"k": settings.search_default_k})
+    body = _with_default_k(body, settings.search_default_k)
     search.check_k(body.k, settings.search_max_k)
     return search.search_by_clip(index, session_factory, body)
+
+
+def _with_default_k(body: SearchIn, default_k: int) -> SearchIn:
+    if "k" not in body.model_fields_set:
+        return body.model_copy(update={"k": default_k})
+    return body
+
+
+@router.post(
+    "/batch",
+    summary="Search by several stored clips at once",
+    responses={
+        404: {"description": "A query's clip is unknown (the message names its position)."},
+        409: {"description": "A query's clip is not `ready`, or its cursor is of another model."},
+        422: {
+            "description": "Bad body, more than 100 queries, or a bad query (named by position)."
+        },
+    },
+)
+def search_batch(
+    body: SearchBatchIn, index: IndexDep, session_factory: SessionFactoryDep, settings: SettingsDep
+) -> SearchBatchOut:
+    """Answer up to 100 searches by stored clips together, under one model version.
+
+    Each query is the body of `POST /v1/search` (its own `k`, `metric`, `filter`, `offset`...)
+    and its answer is exactly what that endpoint would answer; queries sharing a metric and a
+    filter are ranked in one pass over the index. One bad query fails the whole batch with the
+    status it would get alone, its message starting with its position (`queries[3]: …`).
+    """
+    queries = []
+    for pos, query in enumerate(body.queries):
+        query = _with_default_k(query, settings.search_default_k)
+        try:
+            search.check_k(query.k, settings.search_max_k)
+        except UnprocessableEntity as exc:
+            raise UnprocessableEntity(f"queries[{pos}]: {exc.detail}") from None
+        queries.append(query)
+    return search.search_batch(index, session_factory, SearchBatchIn(queries=queries))
 
 
 @router.post(
@@ -44,12 +96,16 @@ def search_clip(
     summary="Search by an uploaded file",
     openapi_extra=multipart_body(SearchUploadForm),
     responses={
+        409: {"description": "The `cursor` was made under another model."},
         413: {
             "description": "Larger than KINEMETRIC_MAX_UPLOAD_BYTES, more frames than "
             "KINEMETRIC_MAX_FRAMES, or more memory than the server gives one request."
         },
         415: {"description": "Not a recognised motion format."},
-        422: {"description": "The file does not parse (the parser's message), or bad fields."},
+        422: {
+            "description": "The file does not parse (the parser's message), or bad fields "
+            "(a bad `filter`, an unknown label in it, a page past the window)."
+        },
     },
 )
 async def search_upload(request: Request, index: IndexDep, settings: SettingsDep) -> SearchOut:
@@ -70,6 +126,9 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
             metric=form.metric,
             label=form.label,
             max_frames=settings.max_frames,
+            flt=form.search_filter(),
+            offset=form.offset,
+            cursor=form.cursor,
         )
 
     return await run_in_threadpool(run)

@@ -7,26 +7,55 @@ whatever model switch happens meanwhile.
 
 from __future__ import annotations
 
-from collections.abc import Collection
+import base64
+import binascii
+import difflib
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
+from service.api.errors import (
+    Conflict,
+    NotFound,
+    PayloadTooLarge,
+    ServiceError,
+    UnprocessableEntity,
+)
 from service.api.inputs import shown
-from service.api.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
+from service.api.schemas import (
+    MAX_K,
+    MAX_SEARCH_WINDOW,
+    SearchBatchIn,
+    SearchBatchOut,
+    SearchFilter,
+    SearchHit,
+    SearchIn,
+    SearchOut,
+    SearchQuery,
+)
 from service.api.services.clips import ClipUpload
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
+from service.core.filters import ClipFilter
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
 
 __all__ = [
     "check_k",
+    "check_known_labels",
     "effective_metric",
     "out_of_memory_message",
+    "search_batch",
     "search_by_clip",
     "search_by_upload",
 ]
+
+_CURSOR_VERSION = 1
+_MAX_SUGGESTIONS = 3
 
 
 def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
@@ -36,17 +65,146 @@ def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
     return requested
 
 
-def _answer(
+def check_known_labels(labels: Sequence[str], known: Sequence[str], where: str) -> None:
+    """Refuse with 422 any of ``labels`` not in ``known``, naming the closest known labels.
+
+    Raises
+    ------
+    UnprocessableEntity
+        ``"filter.labels: no searchable clip is labeled 'wlak'; closest labels: 'walk', …"``.
+    """
+    have = set(known)
+    for label in labels:
+        if label in have:
+            continue
+        if not known:
+            raise UnprocessableEntity(
+                f"{where}: no clip is labeled {shown(label)}: no clip has a label yet"
+            )
+        close = difflib.get_close_matches(label, list(known), n=_MAX_SUGGESTIONS, cutoff=0.6)
+        if not close:  # never an empty suggestion: the most similar ones, however far
+            close = difflib.get_close_matches(label, list(known), n=_MAX_SUGGESTIONS, cutoff=0)
+        raise UnprocessableEntity(
+            f"{where}: no clip is labeled {shown(label)}; closest labels: "
+            + ", ".join(shown(c) for c in close)
+        )
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """One query resolved against a snapshot: what to rank, under which filter, from where."""
+
+    metric: str
+    vector: np.ndarray
+    k: int
+    offset: int
+    where: ClipFilter | None
+    exclude: frozenset[str] | None
+    query: SearchQuery
+    fingerprint: str
+
+
+def _fingerprint(identity: dict[str, Any]) -> str:
+    """Hash what makes two page requests the same query (not ``k``, not the page)."""
+    text = json.dumps(identity, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def _encode_cursor(fingerprint: str, model_version: int | None, offset: int) -> str:
+    raw = json.dumps(
+        {"v": _CURSOR_VERSION, "q": fingerprint, "m": model_version, "o": offset},
+        separators=(",", ":"),
+    ).encode("ascii")
+    return base64.urlsafe_b64encode(raw).decode("ascii").rstrip("=")
+
+
+def _decode_cursor(cursor: str, fingerprint: str, model_version: int | None) -> int:
+    """Return the offset a cursor holds, after checking it belongs to this query and model.
+
+    Raises
+    ------
+    UnprocessableEntity
+        When the cursor was not made by this server, or for another query.
+    Conflict
+        When the model changed since the cursor's page (the ranking is another one).
+    """
+    try:
+        data = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+    except (binascii.Error, UnicodeDecodeError, ValueError):
+        data = None
+    valid = (
+        isinstance(data, dict)
+        and data.get("v") == _CURSOR_VERSION
+        and isinstance(data.get("q"), str)
+        and (data.get("m") is None or type(data.get("m")) is int)
+        and type(data.get("o")) is int
+        and 0 <= data["o"] < MAX_SEARCH_WINDOW
+    )
+    if not valid:
+        raise UnprocessableEntity("cursor is not valid: pass the next_cursor of a previous page")
+    if data["q"] != fingerprint:
+        raise UnprocessableEntity(
+            "cursor was made for another query (clip, metric, label, filter or exclude_self "
+            "differ): send it with the query of its page"
+        )
+    if data["m"] != model_version:
+        raise Conflict(
+            f"the model changed since the previous page (model {data['m']}, now "
+            f"{model_version}): the ranking is another one; start again without a cursor"
+        )
+    return int(data["o"])
+
+
+def check_window(k: int, offset: int) -> None:
+    """Refuse a page that reaches past rank ``MAX_SEARCH_WINDOW`` with a 422 naming the cap."""
+    if offset + k > MAX_SEARCH_WINDOW:
+        raise UnprocessableEntity(
+            f"offset + k must be at most {MAX_SEARCH_WINDOW:,} (the paging window), got "
+            f"{offset} + {k} = {offset + k}"
+        )
+
+
+def _resolve_filter(snapshot: IndexSnapshot, flt: SearchFilter | None) -> ClipFilter | None:
+    """Return the core filter of a request, its labels checked against the snapshot's."""
+    if flt is None:
+        return None
+    core = flt.to_core()
+    if core.labels is not None:
+        check_known_labels(flt.labels or [], snapshot.meta.label_vocab, "filter.labels")
+    return None if core.is_empty else core
+
+
+def _plan(
     snapshot: IndexSnapshot,
+    *,
     metric: str,
     vector: np.ndarray,
-    *,
     k: int,
+    offset: int,
+    cursor: str | None,
     label: str | None,
-    exclude: Collection[str] | None,
+    flt: SearchFilter | None,
+    exclude: frozenset[str] | None,
     query: SearchQuery,
-) -> SearchOut:
-    ids, distances = snapshot.index_for(metric).search(vector, k, label=label, exclude=exclude)
+    identity: dict[str, Any],
+) -> _Plan:
+    where = _resolve_filter(snapshot, flt)
+    if label is not None:  # the v1 filter: ANDed, and an unknown label matches nothing
+        where = (where or ClipFilter()).with_label(label)
+    fingerprint = _fingerprint(
+        {
+            **identity,
+            "label": label,
+            "filter": None if flt is None else flt.model_dump(mode="json", exclude_none=True),
+        }
+    )
+    if cursor is not None:
+        offset = _decode_cursor(cursor, fingerprint, snapshot.model_version)
+    check_window(k, offset)
+    return _Plan(metric, vector, k, offset, where, exclude, query, fingerprint)
+
+
+def _out(snapshot: IndexSnapshot, plan: _Plan, ids: np.ndarray, distances: np.ndarray) -> SearchOut:
     hits = [
         SearchHit(
             clip_id=str(cid),
@@ -56,12 +214,84 @@ def _answer(
         )
         for cid, dist in zip(ids, distances, strict=True)
     ]
+    next_offset = plan.offset + plan.k
+    full = len(hits) == plan.k and next_offset < MAX_SEARCH_WINDOW
     return SearchOut(
         model_version=snapshot.model_version,
         descriptor=snapshot.descriptor,
-        metric=metric,  # type: ignore[arg-type]
-        query=query,
+        metric=plan.metric,  # type: ignore[arg-type]
+        query=plan.query,
         results=hits,
+        offset=plan.offset,
+        next_cursor=(
+            _encode_cursor(plan.fingerprint, snapshot.model_version, next_offset) if full else None
+        ),
+    )
+
+
+def _answer(snapshot: IndexSnapshot, plan: _Plan) -> SearchOut:
+    ids, distances = snapshot.index_for(plan.metric).search(
+        plan.vector, plan.k, exclude=plan.exclude, where=plan.where, offset=plan.offset
+    )
+    return _out(snapshot, plan, ids, distances)
+
+
+def _indexed_snapshot(
+    index: SearchIndex,
+    session_factory: sessionmaker[Session],
+    snapshot: IndexSnapshot,
+    clip_id: str,
+) -> IndexSnapshot:
+    """Return a snapshot holding ``clip_id`` (``snapshot`` itself, or a newer one).
+
+    Raises
+    ------
+    NotFound
+        When no live clip has the id.
+    Conflict
+        When the clip exists but is not ``ready``, or has no vector of the search's descriptor.
+    """
+    if clip_id in snapshot:
+        return snapshot
+    with session_factory() as session, session.begin():
+        clip = ClipRepository(session).get_by_public_id(clip_id)
+        if clip is None:
+            raise NotFound(f"no clip {shown(clip_id)}")
+        status, error = clip.status, clip.error
+    if status != ClipStatus.READY:
+        hint = f": {error}" if status == ClipStatus.FAILED and error else "; retry once it is ready"
+        raise Conflict(f"clip {shown(clip_id)} is {status}, not ready{hint}")
+    snapshot = index.current()  # it became ready after the snapshot was taken
+    if clip_id not in snapshot:
+        raise Conflict(
+            f"clip {shown(clip_id)} is ready but has no {snapshot.descriptor} "
+            "vector, the descriptor search uses now (a reindex has not reached it, or failed "
+            "on it: see the clip's error); retry later"
+        )
+    return snapshot
+
+
+def _clip_plan(snapshot: IndexSnapshot, request: SearchIn) -> _Plan:
+    metric = effective_metric(snapshot, request.metric)
+    vector = snapshot.index_for(metric).vector(request.clip_id)
+    if vector is None:  # pragma: no cover - names and indexes are built from the same rows
+        raise Conflict(f"clip {shown(request.clip_id)} is not indexed; retry")
+    return _plan(
+        snapshot,
+        metric=metric,
+        vector=vector,
+        k=request.k,
+        offset=request.offset,
+        cursor=request.cursor,
+        label=request.label,
+        flt=request.filter,
+        exclude=frozenset({request.clip_id}) if request.exclude_self else None,
+        query=SearchQuery(clip_id=request.clip_id),
+        identity={
+            "clip_id": request.clip_id,
+            "metric": request.metric,
+            "exclude_self": request.exclude_self,
+        },
     )
 
 
@@ -75,41 +305,62 @@ def search_by_clip(
     NotFound
         When no live clip has the id.
     Conflict
-        When the clip exists but is not ``ready`` (queued, processing or failed).
+        When the clip exists but is not ``ready`` (queued, processing or failed), or the
+        request's cursor was made under another model.
+    UnprocessableEntity
+        When the filter names a label no searchable clip has, or the page is past the window.
+    """
+    snapshot = _indexed_snapshot(index, session_factory, index.current(), request.clip_id)
+    return _answer(snapshot, _clip_plan(snapshot, request))
+
+
+def search_batch(
+    index: SearchIndex, session_factory: sessionmaker[Session], request: SearchBatchIn
+) -> SearchBatchOut:
+    """Answer several searches by stored clips under one snapshot, in one pass per filter.
+
+    Queries with the same metric and filter are ranked together by matrix-matrix products over
+    the matching columns (:meth:`service.core.index.ExactIndex.search_many`); each answer equals
+    the one ``POST /v1/search`` gives for the same query and snapshot.
+
+    Raises
+    ------
+    NotFound, Conflict, UnprocessableEntity
+        What the first failing query would raise alone, its message starting with its
+        position: ``"queries[3]: no clip 'c_…'"``. Nothing is answered then.
     """
     snapshot = index.current()
-    if request.clip_id not in snapshot:
-        with session_factory() as session, session.begin():
-            clip = ClipRepository(session).get_by_public_id(request.clip_id)
-            if clip is None:
-                raise NotFound(f"no clip {shown(request.clip_id)}")
-            status, error = clip.status, clip.error
-        if status != ClipStatus.READY:
-            hint = (
-                f": {error}"
-                if status == ClipStatus.FAILED and error
-                else "; retry once it is ready"
-            )
-            raise Conflict(f"clip {shown(request.clip_id)} is {status}, not ready{hint}")
-        snapshot = index.current()  # it became ready after the snapshot was taken
-        if request.clip_id not in snapshot:
-            raise Conflict(
-                f"clip {shown(request.clip_id)} is ready but has no {snapshot.descriptor} "
-                "vector, the descriptor search uses now (a reindex has not reached it, or failed "
-                "on it: see the clip's error); retry later"
-            )
-    metric = effective_metric(snapshot, request.metric)
-    vector = snapshot.index_for(metric).vector(request.clip_id)
-    if vector is None:  # pragma: no cover - names and indexes are built from the same rows
-        raise Conflict(f"clip {shown(request.clip_id)} is not indexed; retry")
-    return _answer(
-        snapshot,
-        metric,
-        vector,
-        k=request.k,
-        label=request.label,
-        exclude={request.clip_id} if request.exclude_self else None,
-        query=SearchQuery(clip_id=request.clip_id),
+    for pos, query in enumerate(request.queries):
+        try:
+            snapshot = _indexed_snapshot(index, session_factory, snapshot, query.clip_id)
+        except ServiceError as exc:
+            raise type(exc)(f"queries[{pos}]: {exc.detail}") from None
+    plans: list[_Plan] = []
+    for pos, query in enumerate(request.queries):
+        try:
+            if query.clip_id not in snapshot:  # a newer snapshot no longer holds it
+                raise Conflict(f"clip {shown(query.clip_id)} left the index meanwhile; retry")
+            plans.append(_clip_plan(snapshot, query))
+        except ServiceError as exc:
+            raise type(exc)(f"queries[{pos}]: {exc.detail}") from None
+    groups: dict[tuple[str, ClipFilter | None], list[int]] = {}
+    for pos, plan in enumerate(plans):
+        groups.setdefault((plan.metric, plan.where), []).append(pos)
+    answers: list[SearchOut | None] = [None] * len(plans)
+    for (metric, where), members in groups.items():
+        found = snapshot.index_for(metric).search_many(
+            np.stack([plans[i].vector for i in members]),
+            [plans[i].k for i in members],
+            where=where,
+            excludes=[plans[i].exclude for i in members],
+            offsets=[plans[i].offset for i in members],
+        )
+        for i, (ids, distances) in zip(members, found, strict=True):
+            answers[i] = _out(snapshot, plans[i], ids, distances)
+    return SearchBatchOut(
+        model_version=snapshot.model_version,
+        descriptor=snapshot.descriptor,
+        answers=[a for a in answers if a is not None],
     )
 
 
@@ -136,6 +387,9 @@ def search_by_upload(
     metric: str,
     label: str | None,
     max_frames: int | None = None,
+    flt: SearchFilter | None = None,
+    offset: int = 0,
+    cursor: str | None = None,
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
@@ -153,6 +407,13 @@ def search_by_upload(
         As for :func:`search_by_clip`.
     max_frames : int, optional
         Most frames after resampling to 30 fps (``KINEMETRIC_MAX_FRAMES``); None: no cap.
+    flt : SearchFilter, optional
+        Only clips meeting it.
+    offset : int, default=0
+        Ranks skipped (the page).
+    cursor : str, optional
+        ``next_cursor`` of the previous page of the same file and fields (instead of
+        ``offset``).
 
     Raises
     ------
@@ -202,12 +463,23 @@ def search_by_upload(
             f"{upload.name}: the motion's features cannot be searched ({problem}); the file "
             "most likely holds an absurd coordinate"
         )
-    return _answer(
+    plan = _plan(
         snapshot,
-        used,
-        vector,
+        metric=used,
+        vector=vector,
         k=k,
+        offset=offset,
+        cursor=cursor,
         label=label,
+        flt=flt,
         exclude=None,
         query=SearchQuery(name=upload.name),
+        identity={
+            "upload_sha256": hashlib.sha256(upload.data).hexdigest(),
+            "skeleton_sha256": (
+                None if upload.skeleton is None else hashlib.sha256(upload.skeleton).hexdigest()
+            ),
+            "metric": metric,
+        },
     )
+    return _answer(snapshot, plan)

@@ -559,6 +559,23 @@ class ClipRepository:
         )
         return [(int(i), str(p), str(n), lab) for i, p, n, lab in self.session.execute(stmt)]
 
+    def search_metadata(
+        self,
+    ) -> dict[int, tuple[str, float | None, float | None, int | None, datetime]]:
+        """Return what search filters test of every live ready clip, by internal id.
+
+        Each value is ``(format, fps, duration_s, source_joints, created_at)``; ``source_joints``
+        is ``skeleton.source_joints`` (None when the clip has no skeleton recorded).
+        """
+        joints = Clip.skeleton["source_joints"].as_integer()
+        stmt = select(
+            Clip.id, Clip.format, Clip.fps, Clip.duration_s, joints, Clip.created_at
+        ).where(self._ready())
+        return {
+            int(cid): (str(fmt), fps, dur, None if n is None else int(n), created)
+            for cid, fmt, fps, dur, n, created in self.session.execute(stmt)
+        }
+
     def vectors_and_sketches(
         self, descriptor: str, clip_ids: Sequence[int]
     ) -> list[tuple[np.ndarray, np.ndarray, int]]:
