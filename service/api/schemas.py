@@ -64,6 +64,7 @@ __all__ = [
     "SearchBatchIn",
     "SearchBatchOut",
     "SearchFilter",
+    "filter_problems",
     "SearchHit",
     "SearchIn",
     "SearchOut",
@@ -352,13 +353,22 @@ class SearchFilter(BaseModel):
         )
 
 
-def _filter_problem(exc: ValidationError) -> str:
-    """Say what is wrong with a filter sent as JSON text, each ``filter.<field>: <what>``."""
+def filter_problems(exc: ValidationError, prefix: str | None = None) -> str:
+    """Say what is wrong with a filter: ``<prefix>.<field>: <what>`` per problem, by ``; ``.
+
+    Parameters
+    ----------
+    exc : ValidationError
+        The error of :class:`SearchFilter`.
+    prefix : str, optional
+        Where the filter was (``"filter"`` for the upload form's JSON field); none for the
+        listing's query parameters, which are the filter's fields themselves.
+    """
     parts = []
     for err in exc.errors():
-        loc = ".".join(["filter", *(str(p) for p in err.get("loc", ()))])
+        loc = ".".join([*([prefix] if prefix else []), *(str(p) for p in err.get("loc", ()))])
         msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
-        parts.append(f"{loc}: {msg}")
+        parts.append(f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
@@ -525,7 +535,7 @@ class SearchUploadForm(FormModel):
             try:
                 SearchFilter.model_validate_json(value)
             except ValidationError as exc:
-                raise ValueError(_filter_problem(exc)) from None
+                raise ValueError(filter_problems(exc, "filter")) from None
         return value
 
     @model_validator(mode="after")

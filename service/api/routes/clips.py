@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import datetime
 from functools import partial
 from typing import Annotated, Any, Literal
 from urllib.parse import quote
@@ -9,11 +10,21 @@ from urllib.parse import quote
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
 
 from service.api.deps import BlobsDep, SessionDep
-from service.api.inputs import AsciiInt
+from service.api.errors import UnprocessableEntity
+from service.api.inputs import AsciiFloat, AsciiInt
 from service.api.routes._forms import multipart_body, parse_form, read_form
-from service.api.schemas import ClipItems, ClipOut, ClipPatch, ClipUploadForm, Page
+from service.api.schemas import (
+    ClipItems,
+    ClipOut,
+    ClipPatch,
+    ClipUploadForm,
+    Page,
+    SearchFilter,
+    filter_problems,
+)
 from service.api.services import clips
 from service.api.state import state_of
 
@@ -105,10 +116,68 @@ def read_clips(
         str | None,
         Query(description="Only the clip holding these bytes (hex digest); for resumable imports."),
     ] = None,
+    labels: Annotated[
+        list[str] | None,
+        Query(description="Label is one of these (repeat the parameter: `labels=a&labels=b`)."),
+    ] = None,
+    unlabeled: Annotated[
+        bool | None, Query(description="`true`: only clips without a label; `false`: labeled.")
+    ] = None,
+    formats: Annotated[
+        list[str] | None, Query(description="Format is one of these (repeat the parameter).")
+    ] = None,
+    source_joints: Annotated[
+        list[AsciiInt] | None,
+        Query(description="The clip's skeleton has one of these numbers of joints (repeat)."),
+    ] = None,
+    min_duration_s: Annotated[AsciiFloat | None, Query(description="Duration ≥ (s).")] = None,
+    max_duration_s: Annotated[AsciiFloat | None, Query(description="Duration ≤ (s).")] = None,
+    min_fps: Annotated[AsciiFloat | None, Query(description="Frame rate ≥ (fps).")] = None,
+    max_fps: Annotated[AsciiFloat | None, Query(description="Frame rate ≤ (fps).")] = None,
+    name_contains: Annotated[
+        str | None, Query(description="Name contains this text, ignoring case.")
+    ] = None,
+    created_after: Annotated[
+        datetime | None, Query(description="Uploaded strictly after (no zone: UTC).")
+    ] = None,
+    created_before: Annotated[
+        datetime | None, Query(description="Uploaded strictly before (no zone: UTC).")
+    ] = None,
 ) -> Page[ClipOut]:
-    """Return clips in upload order, one page at a time; follow `next_cursor` until null."""
+    """Return clips in upload order, one page at a time; follow `next_cursor` until null.
+
+    The filter parameters are those of search's `filter` object (all must hold); they are
+    applied in the query, so every page is full until the last.
+    """
+    given = {
+        name: value
+        for name, value in (
+            ("labels", labels),
+            ("unlabeled", unlabeled),
+            ("formats", formats),
+            ("source_joints", source_joints),
+            ("min_duration_s", min_duration_s),
+            ("max_duration_s", max_duration_s),
+            ("min_fps", min_fps),
+            ("max_fps", max_fps),
+            ("name_contains", name_contains),
+            ("created_after", created_after),
+            ("created_before", created_before),
+        )
+        if value is not None
+    }
+    try:
+        where = SearchFilter.model_validate(given) if given else None
+    except ValidationError as exc:
+        raise UnprocessableEntity(filter_problems(exc)) from None
     items, next_cursor = clips.list_clips(
-        session, limit=limit, cursor=cursor, label=label, status=status, sha256=sha256
+        session,
+        limit=limit,
+        cursor=cursor,
+        label=label,
+        status=status,
+        sha256=sha256,
+        where=where,
     )
     return Page[ClipOut](items=items, next_cursor=next_cursor)
 

@@ -30,7 +30,8 @@ from service.api.errors import (
     UnsupportedFormat,
 )
 from service.api.inputs import has_control_characters, shown
-from service.api.schemas import MAX_TEXT, ClipOut, ClipPatch
+from service.api.schemas import MAX_TEXT, ClipOut, ClipPatch, SearchFilter
+from service.api.services.filters import check_known_labels
 from service.api.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
 from service.core.blobgc import collect_blobs, ensure_blobs, lock_blobs
 from service.core.blobstore import BlobNotFound, BlobStore
@@ -39,6 +40,7 @@ from service.core.db.enums import ClipStatus
 from service.core.db.models import Clip
 from service.core.db.queue import JobRepository, begin_write, enqueue_ingest
 from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository
+from service.core.filters import ClipFilter, ClipMetadata, filter_mask
 from service.core.settings import Settings
 
 __all__ = [
@@ -565,6 +567,7 @@ def list_clips(
     label: str | None = None,
     status: str | None = None,
     sha256: str | None = None,
+    where: SearchFilter | None = None,
 ) -> tuple[list[ClipOut], str | None]:
     """Return one page of live clips in upload order.
 
@@ -580,6 +583,8 @@ def list_clips(
         Filters.
     sha256 : str, optional
         Only the clip holding these bytes (what ``kinemetric import`` uses to resume).
+    where : SearchFilter, optional
+        Metadata conditions (as search's ``filter``), applied in the SQL query.
 
     Returns
     -------
@@ -589,8 +594,11 @@ def list_clips(
         Cursor of the next page, None on the last.
     """
     after_id = decode_cursor(cursor) if cursor else None
+    core = None if where is None else where.to_core()
     with session.begin():
         repo = ClipRepository(session)
+        if core is not None and core.labels is not None:
+            check_known_labels(core.labels, repo.live_labels(), "labels")
         if sha256 is not None:
             digest = sha256.strip().lower()
             if not _SHA256.fullmatch(digest):
@@ -601,11 +609,28 @@ def list_clips(
                 and (label is None or clip.label == label)
                 and (status is None or clip.status == status)
                 and (after_id is None or clip.id > after_id)
+                and (core is None or _meets(clip, core))
             )
             return ([ClipOut.from_row(clip)] if keep else []), None
-        rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
+        rows, next_after = repo.page(
+            limit=limit, after_id=after_id, label=label, status=status, where=core
+        )
         items = [ClipOut.from_row(row) for row in rows]
     return items, (encode_cursor(next_after) if next_after is not None else None)
+
+
+def _meets(clip: Clip, where: ClipFilter) -> bool:
+    """Whether one clip meets a filter (what the SQL conditions would say of its row)."""
+    meta = ClipMetadata.build(
+        labels=[clip.label],
+        names=[clip.name],
+        formats=[clip.format],
+        source_joints=[(clip.skeleton or {}).get("source_joints")],
+        duration_s=[clip.duration_s],
+        fps=[clip.fps],
+        created_at=[clip.created_at],
+    )
+    return bool(filter_mask(meta, where)[0])
 
 
 def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import base64
 import binascii
-import difflib
 import hashlib
 import json
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +37,7 @@ from service.api.schemas import (
     SearchQuery,
 )
 from service.api.services.clips import ClipUpload
+from service.api.services.filters import check_known_labels
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
 from service.core.filters import ClipFilter
@@ -46,7 +45,6 @@ from service.core.index import IndexSnapshot, SearchIndex, row_problem
 
 __all__ = [
     "check_k",
-    "check_known_labels",
     "effective_metric",
     "out_of_memory_message",
     "search_batch",
@@ -55,7 +53,6 @@ __all__ = [
 ]
 
 _CURSOR_VERSION = 1
-_MAX_SUGGESTIONS = 3
 
 
 def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
@@ -63,31 +60,6 @@ def effective_metric(snapshot: IndexSnapshot, requested: str) -> str:
     if requested == "learned" and snapshot.model is None:
         return "euclidean"
     return requested
-
-
-def check_known_labels(labels: Sequence[str], known: Sequence[str], where: str) -> None:
-    """Refuse with 422 any of ``labels`` not in ``known``, naming the closest known labels.
-
-    Raises
-    ------
-    UnprocessableEntity
-        ``"filter.labels: no searchable clip is labeled 'wlak'; closest labels: 'walk', …"``.
-    """
-    have = set(known)
-    for label in labels:
-        if label in have:
-            continue
-        if not known:
-            raise UnprocessableEntity(
-                f"{where}: no clip is labeled {shown(label)}: no clip has a label yet"
-            )
-        close = difflib.get_close_matches(label, list(known), n=_MAX_SUGGESTIONS, cutoff=0.6)
-        if not close:  # never an empty suggestion: the most similar ones, however far
-            close = difflib.get_close_matches(label, list(known), n=_MAX_SUGGESTIONS, cutoff=0)
-        raise UnprocessableEntity(
-            f"{where}: no clip is labeled {shown(label)}; closest labels: "
-            + ", ".join(shown(c) for c in close)
-        )
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from service.core.db.base import is_public_id
 from service.core.db.enums import ClipStatus, JobStatus, ModelStatus
 from service.core.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
+from service.core.filters import ClipFilter
 
 __all__ = [
     "DELETED_DURING_INGEST",
@@ -33,6 +34,7 @@ __all__ = [
     "ReadyClip",
     "TrainingCounts",
     "VGPD_KEY",
+    "filter_conditions",
 ]
 
 #: Key of the VGPD descriptor: every ingested clip stores this vector (extraction computes VGPD
@@ -42,6 +44,39 @@ VGPD_KEY: Final = "vgpd@1"
 
 FETCH_CHUNK: Final = 500
 """Ids per ``IN (...)`` statement when reading vectors or sketches of many clips."""
+
+
+def filter_conditions(where: ClipFilter) -> list[Any]:
+    """Return the SQL conditions (to AND) of a metadata filter on :class:`Clip`.
+
+    The same meaning as :func:`service.core.filters.filter_mask` on the index, with one
+    difference: on SQLite ``name_contains`` ignores the case of ASCII letters only (SQLite's
+    ``lower``), where Postgres (``ILIKE``) and search fold every letter.
+    """
+    out: list[Any] = []
+    if where.labels is not None:
+        out.append(Clip.label.in_(where.labels))
+    if where.unlabeled is not None:
+        out.append(Clip.label.is_(None) if where.unlabeled else Clip.label.is_not(None))
+    if where.formats is not None:
+        out.append(Clip.format.in_(where.formats))
+    if where.source_joints is not None:
+        out.append(Clip.skeleton["source_joints"].as_integer().in_(where.source_joints))
+    for column, low, high in (
+        (Clip.duration_s, where.min_duration_s, where.max_duration_s),
+        (Clip.fps, where.min_fps, where.max_fps),
+    ):
+        if low is not None:
+            out.append(column >= low)
+        if high is not None:
+            out.append(column <= high)
+    if where.created_after is not None:
+        out.append(Clip.created_at > where.created_after)
+    if where.created_before is not None:
+        out.append(Clip.created_at < where.created_before)
+    if where.name_contains is not None:
+        out.append(Clip.name.icontains(where.name_contains, autoescape=True))
+    return out
 
 
 class _Unset:
@@ -204,6 +239,7 @@ class ClipRepository:
         after_id: int | None = None,
         label: str | None = None,
         status: str | None = None,
+        where: ClipFilter | None = None,
     ) -> tuple[list[Clip], int | None]:
         """Return one page of live clips in creation order.
 
@@ -215,6 +251,9 @@ class ClipRepository:
             Internal id of the last clip of the previous page (decoded from the cursor).
         label, status : str, optional
             Filters.
+        where : ClipFilter, optional
+            Metadata conditions, applied in the query (:func:`filter_conditions`), so pages
+            stay full and the cursor keeps its meaning.
 
         Returns
         -------
@@ -237,10 +276,22 @@ class ClipRepository:
             stmt = stmt.where(Clip.label == label)
         if status is not None:
             stmt = stmt.where(Clip.status == status)
+        if where is not None:
+            stmt = stmt.where(*filter_conditions(where))
         rows = list(self.session.scalars(stmt.order_by(Clip.id).limit(limit + 1)))
         if len(rows) > limit:
             return rows[:limit], rows[limit - 1].id
         return rows, None
+
+    def live_labels(self) -> list[str]:
+        """Return the distinct labels of the live clips (any status), sorted."""
+        stmt = (
+            select(Clip.label)
+            .where(Clip.deleted_at.is_(None), Clip.label.is_not(None))
+            .group_by(Clip.label)
+            .order_by(Clip.label)
+        )
+        return [str(label) for label in self.session.scalars(stmt)]
 
     def mark_processing(self, clip: Clip, *, now: datetime) -> None:
         """Set ``clip`` to ``processing`` (clearing an earlier error)."""
