@@ -84,6 +84,10 @@ class ClipFilter:
         return ClipFilter(**{**self.__dict__, "labels": labels})
 
 
+_FEW_ROWS = 2048
+"""Below this many candidate rows ``name_contains`` tests each name; above, it scans them all."""
+_SEPARATOR = "\x00"
+"""Between the names of :meth:`ClipMetadata.joined_names` (no name holds a control character)."""
 _UNKNOWN_TIME = int(np.iinfo(np.int64).min)
 """``created_us`` of a clip whose upload time is unknown: it matches no time bound."""
 
@@ -136,6 +140,22 @@ class ClipMetadata:
     def size(self) -> int:
         """Number of clips described."""
         return int(self.label_codes.shape[0])
+
+    def joined_names(self) -> tuple[str, np.ndarray]:
+        """Return every folded name followed by a NUL, as one string, and where each starts.
+
+        Built on first use and kept (the metadata never changes): ``starts`` is int64 of shape
+        (n_clips,), the offset of each row's name in the string.
+        """
+        cached = self.__dict__.get("_joined")
+        if cached is None:
+            lengths = np.fromiter(
+                (len(x) + 1 for x in self.names_folded), dtype=np.int64, count=self.size
+            )
+            starts = np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
+            cached = (_SEPARATOR.join(self.names_folded) + _SEPARATOR, starts)
+            object.__setattr__(self, "_joined", cached)
+        return cached
 
     @classmethod
     def build(
@@ -276,10 +296,26 @@ def filter_mask(meta: ClipMetadata, where: ClipFilter) -> np.ndarray:
             meta.created_us != _UNKNOWN_TIME
         )
     if where.name_contains is not None:
-        needle = where.name_contains.casefold()
-        rows = np.flatnonzero(mask)  # only the rows still in: the other tests are cheaper
+        mask &= _name_mask(meta, where.name_contains.casefold(), mask)
+    return mask
+
+
+def _name_mask(meta: ClipMetadata, needle: str, mask: np.ndarray) -> np.ndarray:
+    """Rows whose folded name contains ``needle``, among the True rows of ``mask``."""
+    rows = np.flatnonzero(mask)
+    out = np.zeros(meta.size, dtype=bool)
+    if rows.size <= _FEW_ROWS or _SEPARATOR in needle:  # few rows left: test each
         hits = np.fromiter(
             (needle in meta.names_folded[i] for i in rows.tolist()), dtype=bool, count=rows.size
         )
-        mask[rows[~hits]] = False
-    return mask
+        out[rows[hits]] = True
+        return out
+    text, starts = meta.joined_names()  # every name once, SEPARATOR after each
+    at = text.find(needle)
+    while at >= 0:  # one C-level scan; a Python step per matching name only
+        row = int(np.searchsorted(starts, at, side="right")) - 1
+        out[row] = True
+        if row + 1 >= starts.shape[0]:
+            break
+        at = text.find(needle, int(starts[row + 1]))
+    return out

@@ -169,7 +169,7 @@ def test_bad_filters_are_422_naming_the_problem(client, library, flt, words):
 def test_nan_and_inf_in_a_filter_are_422(client, library):
     ids, _ = library
     for value in ("NaN", "Infinity", "-Infinity"):
-        body = '{"clip_id": "%s", "filter": {"max_duration_s": %s}}' % (ids[0], value)
+        body = f'{{"clip_id": "{ids[0]}", "filter": {{"max_duration_s": {value}}}}}'
         r = client.post("/v1/search", content=body, headers={"Content-Type": "application/json"})
         assert r.status_code == 422 and "max_duration_s" in r.json()["detail"], value
 

@@ -157,7 +157,9 @@ def test_an_index_without_metadata_filters_on_labels_and_matches_nothing_else():
     ids, vectors, values = _library(3)
     index = ExactIndex().build(ids, vectors, values["labels"])
     got, _ = index.search(vectors[0], N, where=ClipFilter(labels=("walk",)))
-    assert sorted(got) == sorted(i for i, lab in zip(ids, values["labels"]) if lab == "walk")
+    assert sorted(got) == sorted(
+        i for i, lab in zip(ids, values["labels"], strict=True) if lab == "walk"
+    )
     assert index.search(vectors[0], N, where=ClipFilter(min_fps=0.0))[0].size == 0
 
 
@@ -215,3 +217,15 @@ def test_the_cut_is_exact_when_float32_distances_nearly_tie():
         got, _ = index.search(query, k)
         want, _ = _brute(vectors, ids, query, range(200), k)
         assert list(got) == want
+
+
+@pytest.mark.parametrize("needle", ["kick", "KICK_1", "öä", "9", "_", "zzz", "walk_"])
+def test_name_filter_on_a_large_library_scans_the_joined_names_like_the_oracle(needle):
+    ids, _, values = _library(8, n=6000)  # above the per-row threshold: the joined scan
+    values["names"][5] = "kickkick_kick"  # several hits in one name
+    values["names"][-1] = "last_KICK"  # a hit in the last name
+    where = ClipFilter(name_contains=needle)
+    got = filter_mask(_meta(values), where)
+    np.testing.assert_array_equal(got, _oracle(values, where))
+    combined = ClipFilter(name_contains=needle, formats=("bvh",))
+    np.testing.assert_array_equal(filter_mask(_meta(values), combined), _oracle(values, combined))
