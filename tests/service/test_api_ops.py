@@ -96,6 +96,7 @@ def test_openapi_documents_every_endpoint(client):
         ("/v1/clips/{clip_id}/file", "get"),
         ("/v1/search", "post"),
         ("/v1/search/upload", "post"),
+        ("/v1/search/batch", "post"),
         ("/v1/models", "get"),
         ("/v1/models/active", "get"),
         ("/v1/admin/retrain", "post"),
@@ -127,7 +128,17 @@ def test_openapi_documents_every_form_field_and_training_parameter(client):
 
     forms = {
         "/v1/clips": {"file", "skeleton", "label", "name"},
-        "/v1/search/upload": {"file", "skeleton", "k", "metric", "label", "name"},
+        "/v1/search/upload": {
+            "file",
+            "skeleton",
+            "k",
+            "metric",
+            "label",
+            "name",
+            "filter",
+            "offset",
+            "cursor",
+        },
         "/v1/skeleton": {"file", "skeleton", "fps", "max_frames"},
     }
     for path, fields in forms.items():
