@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.query import DIM, REPO, K, synthetic_vectors, write_docs
+from bench.query import DIM, REPO, K, report, synthetic_app, synthetic_vectors, write_docs
 
 HEADING = "## Filters and batches"
 _LABELS = ("class_07", "class_08", "class_09", "class_10")  # 4 of 40 classes, x 10 % c3d
@@ -145,56 +145,14 @@ def bench_batch(index, ids, vectors) -> dict[str, dict[str, float]]:
     return out
 
 
-def _app(n: int, workdir: Path):
-    """An API app whose snapshot is the synthetic index (as bench.query's server)."""
-    from service.api.app import create_app
-    from service.core.db.migrate import upgrade
-    from service.core.db.repositories import CatalogRepository
-    from service.core.index import IndexSnapshot, LoadedModel
-    from service.core.settings import Settings
-
-    url = f"sqlite:///{workdir / 'bench.db'}"
-    upgrade(url)
-    settings = Settings(
-        database_url=url,
-        data_dir=workdir / "data",
-        admin_token="bench-admin-token-0123456789",
-        embedded_worker=False,
-    )
-    app = create_app(settings)
-    index, ids, _vectors, labels, meta = build_index(n)
-    with app.state.session_factory() as session:
-        version = CatalogRepository(session).version()
-    rng = np.random.default_rng(2)
-    model = LoadedModel(
-        version=1,
-        descriptor="vgpd@1",
-        components=rng.standard_normal((DIM, 1683)),
-        feature_scale=np.ones(1683),
-    )
-    app.state.index.install(
-        IndexSnapshot(
-            catalog_version=version,
-            descriptor=model.descriptor,
-            model=model,
-            feature_scale=model.feature_scale,
-            learned=index,
-            euclidean=None,
-            names={i: i for i in ids},
-            labels=dict(zip(ids, labels, strict=True)),
-            meta=meta,
-        )
-    )
-    return app, ids
-
-
 def bench_http(n: int, n_rounds: int) -> dict[str, dict[str, float]]:
     """100 POST /v1/search against one POST /v1/search/batch, through TestClient."""
     from fastapi.testclient import TestClient
 
     out: dict[str, list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        app, ids = _app(n, Path(tmp))
+        index, ids, _vectors, labels, meta = build_index(n)
+        app = synthetic_app(Path(tmp), ids, labels, index, meta)
         rng = np.random.default_rng(3)
         picks = [ids[i] for i in rng.integers(0, n, size=BATCH)]
         with TestClient(app) as client:
@@ -230,7 +188,7 @@ def _section(result: dict, command: str) -> str:
         f"Command: `{command}`",
         "",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPUs shared with other jobs (load "
-        f"average {os.getloadavg()[0]:.1f} when the run ended), Python "
+        f"average {result['load_average']:.1f} when the run ended), Python "
         f"{platform.python_version()}, numpy {np.__version__}, BLAS on one thread. N = {n:,} "
         f"synthetic clustered vectors (bench.query's), d' = {DIM}, k = {K}, stored-clip "
         "queries with exclude_self, synthetic metadata; medians over "
@@ -260,7 +218,28 @@ def _section(result: dict, command: str) -> str:
                 f"| {where} | {name} | {row['single_ms']:.1f} | {row['batch_ms']:.1f} | "
                 f"{row['single_ms'] / row['batch_ms']:.2f}× |"
             )
-    lines += [""]
+    lines += [
+        "",
+        "Target: at N = 100k, a filter keeping 1 % of the clips no slower (p50) than an "
+        "unfiltered search. The index tests the filter on metadata arrays held with it (label "
+        "and format codes by a lookup table, ranges by comparisons: well under 1 ms at 100k), "
+        "then computes distances over the matching columns only. `name_contains` is the "
+        "costly test when cold: one regular-expression scan of all N folded names joined in "
+        "one string, plus a Python step per matching name, so it costs more than an "
+        "unfiltered search the first time and the cached rows afterwards (the next page, the "
+        "same filter again; the last 64 distinct filters per index are kept).",
+        "",
+        "The batch ranks each group of queries sharing a filter with matrix-matrix products "
+        "(blocks of 32 queries), so the index matrix is read once per block instead of once "
+        "per query; each query still selects its own k best among the candidates "
+        "(argpartition over N, about half the cost of an unfiltered search at 100k), which "
+        "bounds the in-process gain. Over HTTP most of the time of 100 single requests is "
+        "per request (validation, the catalog-version check in SQLite, JSON encoding), which "
+        "the batch pays once. Absolute figures on this shared machine move with its load "
+        "(compare the unfiltered p50 with the Query section's); each round runs every case, "
+        "so ratios within one run are the meaningful figures.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -275,7 +254,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-http", action="store_true", help="skip the HTTP part")
     parser.add_argument("--write-docs", action="store_true", help="update docs/BENCHMARKS.md")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "filters.json")
+    parser.add_argument(
+        "--report",
+        metavar="COMMAND",
+        help="only rewrite the docs section from --out, saying it was measured by COMMAND",
+    )
     args = parser.parse_args(argv)
+    if args.report:
+        write_docs(_section(json.loads(args.out.read_text()), args.report), heading=HEADING)
+        return 0
     with threadpool_limits(1):
         index, ids, vectors, _labels, _meta = build_index(args.n)
         filtered = [bench_filtered(index, ids, vectors, args.queries) for _ in range(args.rounds)]
@@ -288,17 +275,12 @@ def main(argv: list[str] | None = None) -> int:
         "filtered": {key: _median([r[key] for r in filtered]) for key in filtered[0]},
         "batch": {key: _median([r[key] for r in batch]) for key in batch[0]},
         "http": http,
+        "load_average": os.getloadavg()[0],
     }
     print(json.dumps(result, indent=2))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
-    command = "python -m bench.filters " + " ".join(
-        a for a in (argv if argv is not None else sys.argv[1:]) if a != "--write-docs"
+    report(
+        result, args.out, "bench.filters", argv, _section, write=args.write_docs, heading=HEADING
     )
-    section = _section(result, command.strip())
-    print(section)
-    if args.write_docs:
-        write_docs(section, heading=HEADING)
     return 0
 
 

@@ -31,7 +31,9 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -118,14 +120,17 @@ def bench_faiss(vectors, n_queries: int) -> dict[str, float] | str:
 
 
 # --------------------------------------------------------------------------------- HTTP server
-def serve(n: int, port: int, workdir: Path) -> None:
-    """Run the API on 127.0.0.1:port with a synthetic index of n clips (``--serve`` mode)."""
-    import uvicorn
+def synthetic_app(workdir: Path, ids, labels, learned, meta=None):
+    """An API app on a fresh SQLite database whose snapshot serves ``learned`` (an ExactIndex).
 
+    The snapshot names model 1 (random W, unit scale) and holds ``ids`` with their ``labels``
+    (and the clips' ``meta``, a ClipMetadata, for filters); every request still checks the
+    catalog version against the database.
+    """
     from service.api.app import create_app
     from service.core.db.migrate import upgrade
     from service.core.db.repositories import CatalogRepository
-    from service.core.index import ExactIndex, IndexSnapshot, LoadedModel
+    from service.core.index import IndexSnapshot, LoadedModel
     from service.core.settings import Settings
 
     url = f"sqlite:///{workdir / 'bench.db'}"
@@ -137,7 +142,6 @@ def serve(n: int, port: int, workdir: Path) -> None:
         embedded_worker=False,
     )
     app = create_app(settings)
-    ids, vectors, labels = synthetic_vectors(n)
     with app.state.session_factory() as session:
         version = CatalogRepository(session).version()
     rng = np.random.default_rng(2)
@@ -153,12 +157,24 @@ def serve(n: int, port: int, workdir: Path) -> None:
             descriptor=model.descriptor,
             model=model,
             feature_scale=model.feature_scale,
-            learned=ExactIndex().build(ids, vectors, labels),
+            learned=learned,
             euclidean=None,
             names={i: i for i in ids},
             labels=dict(zip(ids, labels, strict=True)),
+            meta=meta,
         )
     )
+    return app
+
+
+def serve(n: int, port: int, workdir: Path) -> None:
+    """Run the API on 127.0.0.1:port with a synthetic index of n clips (``--serve`` mode)."""
+    import uvicorn
+
+    from service.core.index import ExactIndex
+
+    ids, vectors, labels = synthetic_vectors(n)
+    app = synthetic_app(workdir, ids, labels, ExactIndex().build(ids, vectors, labels))
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
 
 
@@ -307,6 +323,32 @@ def write_docs(section: str, heading: str = "## Query") -> None:
     path.write_text(new, encoding="utf-8")
 
 
+def report(
+    results: Any,
+    out: Path,
+    module: str,
+    argv: list[str] | None,
+    section: Callable[[Any, str], str],
+    *,
+    write: bool,
+    heading: str = "## Query",
+) -> None:
+    """Save ``results`` as JSON in ``out``, print their docs section, and write it if asked.
+
+    The section is ``section(results, command)``, ``command`` being ``python -m <module>``
+    with the arguments of the run (without ``--write-docs``).
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2))
+    command = f"python -m {module} " + " ".join(
+        a for a in (argv if argv is not None else sys.argv[1:]) if a != "--write-docs"
+    )
+    text = section(results, command.strip())
+    print(text)
+    if write:
+        write_docs(text, heading)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark (or, with ``--serve``, the benchmark server)."""
     parser = argparse.ArgumentParser(prog="python -m bench.query", description=__doc__)
@@ -343,15 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             row["http"] = bench_http(n, args.requests, args.threads, args.rounds)
         results.append(row)
         print(json.dumps(row))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
-    command = "python -m bench.query " + " ".join(
-        a for a in (argv if argv is not None else sys.argv[1:]) if a != "--write-docs"
-    )
-    section = _section(results, command.strip())
-    print(section)
-    if args.write_docs:
-        write_docs(section)
+    report(results, args.out, "bench.query", argv, _section, write=args.write_docs)
     return 0
 
 
