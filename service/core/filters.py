@@ -85,6 +85,13 @@ class ClipFilter:
         return ClipFilter(**{**self.__dict__, "labels": labels})
 
 
+def _epoch_s(when: datetime | None) -> float:
+    """Return seconds since the Unix epoch (naive means UTC), nan for None."""
+    if when is None:
+        return float("nan")
+    return (when if when.tzinfo is not None else when.replace(tzinfo=UTC)).timestamp()
+
+
 _FEW_ROWS = 2048
 """Below this many candidate rows ``name_contains`` tests each name; above, it scans them all."""
 _SEPARATOR = "\x00"
@@ -212,13 +219,14 @@ class ClipMetadata:
             [np.nan if f is None else float(f) for f in column(fps, "fps")],  # type: ignore[arg-type]
             dtype=np.float64,
         ).reshape(n)
-        created = np.asarray(
-            [
-                _UNKNOWN_TIME if c is None else to_epoch_us(c)  # type: ignore[arg-type]
-                for c in column(created_at, "created_at")
-            ],
-            dtype=np.int64,
-        ).reshape(n)
+        times = np.fromiter(  # float s since the epoch: exact to 0.25 us until 2106
+            (_epoch_s(c) for c in column(created_at, "created_at")),  # type: ignore[arg-type]
+            dtype=np.float64,
+            count=n,
+        )
+        with np.errstate(invalid="ignore"):  # nan (unknown) becomes INT64_MIN below
+            created = np.rint(times * 1e6).astype(np.int64)
+        created[np.isnan(times)] = _UNKNOWN_TIME
         folded = tuple("" if x is None else str(x).casefold() for x in column(names, "names"))
         return cls(
             label_codes=label_codes,
