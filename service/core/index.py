@@ -379,8 +379,9 @@ class ExactIndex:
         cols = self._columns if rows is None else self._columns[:, rows]
         if cols.shape[1] == 0:
             return self._ids[:0].copy(), np.empty(0, dtype=np.float64)
-        d2 = q @ cols  # (n_candidates,) x.q, one pass over the column-major matrix
-        return self._select(d2, q, cols, rows, k, offset, exclude)
+        xq = q @ cols  # (n_candidates,) x.q, one pass over the column-major matrix
+        xq *= np.float32(-2.0)  # in place: this product is the search's own
+        return self._select(xq, q, cols, rows, k, offset, exclude)
 
     def search_many(
         self,
@@ -441,6 +442,7 @@ class ExactIndex:
         for start in range(0, m, _BATCH_ROWS):
             block = qs[start : start + _BATCH_ROWS]
             d2_block = block @ cols  # (n_block, n_candidates), one pass over the matrix
+            d2_block *= np.float32(-2.0)
             for j in range(block.shape[0]):
                 i = start + j
                 out.append(
@@ -462,7 +464,7 @@ class ExactIndex:
 
     def _select(
         self,
-        xq: np.ndarray,
+        minus_2xq: np.ndarray,
         q: np.ndarray,
         cols: np.ndarray,
         rows: np.ndarray | None,
@@ -470,8 +472,8 @@ class ExactIndex:
         offset: int,
         exclude: Collection[str] | None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Rank one query's candidates from their products ``xq`` (n_candidates,) with it."""
-        d2 = xq * np.float32(-2.0)  # a new array: a batch's block stays intact
+        """Rank one query's candidates from ``minus_2xq`` = -2 x.q (n_candidates,), in place."""
+        d2 = minus_2xq
         d2 += self._sq_norms if rows is None else self._sq_norms[rows]  # |x|^2 - 2 x.q
         n_excluded = 0
         if exclude:
