@@ -377,3 +377,34 @@ def test_listing_filter_errors_are_422(client, library):
         r = client.get("/v1/clips", params=params)
         assert r.status_code == 422, (params, r.text)
         assert words in r.json()["detail"], (params, r.json())
+
+
+def test_renames_relabels_and_deletes_show_in_filters_at_once(client, library):
+    ids, _ = library
+    assert client.patch(f"/v1/clips/{ids[7]}", json={"name": "Cartwheel"}).status_code == 200
+    hits = client.post(
+        "/v1/search", json={"clip_id": ids[0], "filter": {"name_contains": "cartWHEEL"}}
+    ).json()["results"]
+    assert [h["clip_id"] for h in hits] == [ids[7]]
+    client.patch(f"/v1/clips/{ids[8]}", json={"label": "cartwheel"})
+    body = {"clip_id": ids[0], "filter": {"labels": ["cartwheel"]}}
+    assert [h["clip_id"] for h in client.post("/v1/search", json=body).json()["results"]] == [
+        ids[8]
+    ]
+    assert client.delete(f"/v1/clips/{ids[8]}").status_code == 204
+    r = client.post("/v1/search", json=body)  # the label left with its only clip
+    assert r.status_code == 422 and "closest labels" in r.json()["detail"]
+    assert _listed(client, name_contains="WHEEL") == [ids[7]]
+
+
+def test_label_suggestions_are_never_empty():
+    from service.api.errors import UnprocessableEntity
+    from service.api.services.filters import check_known_labels
+
+    check_known_labels(["walk"], ["run", "walk"], "labels")  # known: nothing raised
+    with pytest.raises(UnprocessableEntity, match="'walks'; closest labels: 'walk'$"):
+        check_known_labels(["walks"], ["run", "walk"], "filter.labels")
+    with pytest.raises(UnprocessableEntity, match=r"'qqqq'; closest labels: '\w+'"):
+        check_known_labels(["qqqq"], ["run", "walk"], "filter.labels")  # far from every label
+    with pytest.raises(UnprocessableEntity, match="no clip has a label yet"):
+        check_known_labels(["walk"], [], "filter.labels")
