@@ -229,3 +229,21 @@ def test_name_filter_on_a_large_library_scans_the_joined_names_like_the_oracle(n
     np.testing.assert_array_equal(got, _oracle(values, where))
     combined = ClipFilter(name_contains=needle, formats=("bvh",))
     np.testing.assert_array_equal(filter_mask(_meta(values), combined), _oracle(values, combined))
+
+
+@pytest.mark.parametrize("k", [1, 10, 64, 200])
+def test_the_sampled_kth_bound_keeps_large_searches_exact(k):
+    # Large enough that the k-th smallest is found from a 1/16 sample's bound (k <= n / 256),
+    # with ties (repeated vectors) and excluded rows (inf) inside the sample.
+    rng = np.random.default_rng(9)
+    n = 60_000
+    vectors = rng.standard_normal((n, 6)).astype(np.float32)
+    vectors[::3] = vectors[0]  # a third of the rows tie exactly
+    ids = [f"c_{i:06d}" for i in range(n)]
+    index = ExactIndex().build(ids, vectors, [None] * n)
+    for q in (vectors[0], vectors[1], vectors[2] * 3):
+        exclude = {ids[i] for i in range(0, 3000, 16)}
+        got, dist = index.search(q, k, exclude=exclude)
+        want, want_d = _brute(vectors, ids, q, range(n), k, exclude=exclude)
+        assert list(got) == want
+        np.testing.assert_allclose(dist, want_d, rtol=1e-12, atol=1e-12)
