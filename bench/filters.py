@@ -118,6 +118,31 @@ def bench_filtered(index, ids, vectors, n_queries: int) -> dict[str, dict[str, f
     return out
 
 
+def bench_selection(index, vectors, n_queries: int) -> dict[str, float]:
+    """Per-query time of finding the k-th smallest of N values: sampled bound against a full
+    partition (what the index did before), on the same |x|^2 - 2 x.q vectors."""
+    from service.core.index import _kth_smallest
+
+    rng = np.random.default_rng(4)
+    sampled, full = [], []
+    norms = np.einsum("ij,ij->i", vectors, vectors)
+    for p in rng.integers(0, vectors.shape[0], size=n_queries):
+        d2 = norms - 2.0 * (vectors @ vectors[p])
+        t0 = time.perf_counter()
+        a = _kth_smallest(d2, K + 1)
+        t1 = time.perf_counter()
+        b = float(np.partition(d2, K)[K])
+        t2 = time.perf_counter()
+        if a != b:
+            raise RuntimeError("the sampled k-th smallest differs from the partition's")
+        sampled.append(t1 - t0)
+        full.append(t2 - t1)
+    return {
+        "sampled_p50_ms": float(np.median(sampled) * 1e3),
+        "partition_p50_ms": float(np.median(full) * 1e3),
+    }
+
+
 def bench_batch(index, ids, vectors) -> dict[str, dict[str, float]]:
     """Wall time of 100 queries one by one and as one search_many, with and without filter."""
     rng = np.random.default_rng(2)
@@ -220,6 +245,12 @@ def _section(result: dict, command: str) -> str:
             )
     lines += [
         "",
+        f"Selecting the k-th smallest of the N = {n:,} values of an unfiltered search, per "
+        f"query: {result['selection']['sampled_p50_ms']:.3f} ms from a 1/16 sample's bound "
+        f"(`_kth_smallest`) against {result['selection']['partition_p50_ms']:.3f} ms for a "
+        "`numpy.partition` of all N (the index used `argpartition` of all N before issue 14, "
+        "slower still), the same value checked for each query.",
+        "",
         "Target: at N = 100k, a filter keeping 1 % of the clips no slower (p50) than an "
         "unfiltered search. The index tests the filter on metadata arrays held with it (label "
         "and format codes by a lookup table, ranges by comparisons: well under 1 ms at 100k), "
@@ -231,9 +262,9 @@ def _section(result: dict, command: str) -> str:
         "",
         "The batch ranks each group of queries sharing a filter with matrix-matrix products "
         "(blocks of 32 queries), so the index matrix is read once per block instead of once "
-        "per query; each query still selects its own k best among the candidates "
-        "(argpartition over N, about half the cost of an unfiltered search at 100k), which "
-        "bounds the in-process gain. Over HTTP most of the time of 100 single requests is "
+        "per query; each query still adds the norms, selects its own k best among the N "
+        "values and recomputes its candidates' exact distances, which bounds the in-process "
+        "gain. Over HTTP most of the time of 100 single requests is "
         "per request (validation, the catalog-version check in SQLite, JSON encoding), which "
         "the batch pays once. Absolute figures on this shared machine move with its load "
         "(compare the unfiltered p50 with the Query section's); each round runs every case, "
@@ -267,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         index, ids, vectors, _labels, _meta = build_index(args.n)
         filtered = [bench_filtered(index, ids, vectors, args.queries) for _ in range(args.rounds)]
         batch = [bench_batch(index, ids, vectors) for _ in range(args.rounds)]
+        selection = [bench_selection(index, vectors, args.queries) for _ in range(args.rounds)]
         del index
         http = {} if args.no_http else bench_http(args.n, args.rounds)
     result = {
@@ -274,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         "rounds": args.rounds,
         "filtered": {key: _median([r[key] for r in filtered]) for key in filtered[0]},
         "batch": {key: _median([r[key] for r in batch]) for key in batch[0]},
+        "selection": _median(selection),
         "http": http,
         "load_average": os.getloadavg()[0],
     }
