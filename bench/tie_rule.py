@@ -15,16 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import warnings
-from pathlib import Path
 from unittest import mock
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 import kinemetric.evaluate.selection as selection
-from kinemetric.commands.evaluate import load_feature_set
+from bench._devset import add_dev_arguments, load_dev_features
 
 
 def _one_seed(data, seed: int) -> dict:
@@ -85,16 +83,11 @@ def _summary(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the seeds and print their lines and the summary."""
-    shared = Path(os.environ.get("KINEMETRIC_SHARED", "../shared"))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20, help="splits 0..N-1 (default 20)")
-    parser.add_argument(
-        "--manifest", type=Path, default=shared / "data" / "mocap-dev" / "manifest.csv"
-    )
-    parser.add_argument("--features-cache", type=Path, default=Path("var/dev-features.npz"))
+    add_dev_arguments(parser)
     args = parser.parse_args(argv)
-    args.features_cache.parent.mkdir(parents=True, exist_ok=True)
-    data = load_feature_set(args.manifest, args.features_cache, progress=False)
+    data = load_dev_features(args)
     rows = []
     with threadpool_limits(1), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence chatter of the grid's fits

@@ -27,6 +27,7 @@ from pydantic import (
 
 from kinemetric.features import N_GPD_FEATURES
 from kinemetric.learn.trace_ratio import PARAM_CHOICES
+from kinemetric.rocchio import DEFAULT_NEGATIVE_WEIGHT
 from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.api.uploads import UploadedFile
 from service.core.settings import MAX_SEARCH_K
@@ -44,6 +45,9 @@ __all__ = [
     "HealthOut",
     "JobItems",
     "JobOut",
+    "LabelCount",
+    "LabelItems",
+    "MAX_EXAMPLES",
     "MetricName",
     "ClassCount",
     "FittedConfig",
@@ -228,19 +232,74 @@ class ClipPatch(BaseModel):
         return _clean_text(value, "name")
 
 
+MAX_EXAMPLES = 100
+"""Most clip ids in ``positive``, and in ``negative``, of one search."""
+MAX_NEGATIVE_WEIGHT = 10.0
+"""Largest ``negative_weight`` a search accepts."""
+
+
+def _example_ids(value: list[str] | None, field: str) -> list[str] | None:
+    """Check a list of example clip ids: 1..MAX_EXAMPLES printable ids, none twice."""
+    if value is None:
+        return None
+    if len(value) > MAX_EXAMPLES:
+        raise ValueError(f"{field} may hold at most {MAX_EXAMPLES} clip ids, got {len(value)}")
+    seen: set[str] = set()
+    for pos, clip_id in enumerate(value):
+        where = f"{field}[{pos}]"
+        if not clip_id:
+            raise ValueError(f"{where} must not be empty")
+        _printable(clip_id, where)
+        if clip_id in seen:
+            raise ValueError(f"{where}: {shown(clip_id)} is listed twice in {field}")
+        seen.add(clip_id)
+    return value
+
+
 class SearchIn(BaseModel):
-    """A k-NN search by a stored clip."""
+    """A k-NN search by a stored clip (``clip_id`` or ``clip_name``) or by examples."""
 
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
             "examples": [
-                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None}
+                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None},
+                {"positive": ["c_3k9x0q1v7m2a8d4f", "c_8d4f3k9x0q1v7m2a"], "negative": []},
+                {"clip_name": "HDM_bd_squat1Reps_001_120"},
             ]
         },
     )
 
-    clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
+    clip_id: str | None = Field(
+        default=None,
+        description="The query clip; it must be `ready`. Exactly one of `clip_id`, `clip_name` "
+        "and `positive` is given.",
+        min_length=1,
+    )
+    clip_name: str | None = Field(
+        default=None,
+        description="The query clip by its name, when exactly one live clip has it (404 when "
+        "none does, 422 listing the candidates when several do).",
+    )
+    positive: list[str] | None = Field(
+        default=None,
+        description=f"More like these: 1..{MAX_EXAMPLES} ready clip ids, combined into one "
+        "query in the space of the metric (the mean of their embeddings).",
+    )
+    negative: list[str] | None = Field(
+        default=None,
+        description=f"With `positive`: 0..{MAX_EXAMPLES} ready clip ids the results should not "
+        "resemble; the query moves away from their mean by `negative_weight`.",
+    )
+    negative_weight: float = Field(
+        default=DEFAULT_NEGATIVE_WEIGHT,
+        ge=0.0,
+        le=MAX_NEGATIVE_WEIGHT,
+        allow_inf_nan=False,
+        description="With `negative`: the query is `(1 + w) mean(positive) - w mean(negative)` "
+        f"in the embedding; 0..{MAX_NEGATIVE_WEIGHT:g}, default {DEFAULT_NEGATIVE_WEIGHT} "
+        "(measured, RESULTS.md).",
+    )
     k: Annotated[int, _K_RULE] = 10
     metric: MetricName = Field(
         default="learned",
@@ -248,12 +307,45 @@ class SearchIn(BaseModel):
         "`euclidean`: identity metric on the same normalised VGPD vectors.",
     )
     label: str | None = Field(default=None, description="Only return clips with this label.")
-    exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+    exclude_self: bool = Field(
+        default=True,
+        description="Leave the query clip out (with `positive`: every positive and negative).",
+    )
 
     @field_validator("clip_id", "label")
     @classmethod
     def _text(cls, value: str | None, info: Any) -> str | None:
         return _printable(value, info.field_name)
+
+    @field_validator("clip_name")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        return _clean_text(value, "clip_name")
+
+    @field_validator("positive", "negative")
+    @classmethod
+    def _examples(cls, value: list[str] | None, info: Any) -> list[str] | None:
+        return _example_ids(value, info.field_name)
+
+    @model_validator(mode="after")
+    def _one_query(self) -> SearchIn:
+        given = [f for f in ("clip_id", "clip_name", "positive") if getattr(self, f) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of clip_id, clip_name and positive (the query), got "
+                + (" and ".join(given) if given else "none")
+            )
+        if self.positive is not None and not self.positive:
+            raise ValueError("positive must hold at least one clip id")
+        if self.negative is not None and self.positive is None:
+            raise ValueError("negative goes with positive (more like these), not with " + given[0])
+        both = sorted(set(self.positive or ()) & set(self.negative or ()))
+        if both:
+            raise ValueError(
+                f"clip {shown(both[0])} is both positive and negative"
+                + (f" ({len(both)} clips are)" if len(both) > 1 else "")
+            )
+        return self
 
 
 # ------------------------------------------------------------------------- multipart forms
@@ -338,12 +430,23 @@ class SearchHit(BaseModel):
 
 
 class SearchQuery(BaseModel):
-    """What the answer was computed for: ``{"clip_id": …}`` or ``{"name": …}`` of an upload."""
+    """What the answer was computed for: a stored clip, an upload's name, or the examples.
+
+    ``{"clip_id": …}``; ``{"name": …}`` of an upload; ``{"clip_id": …, "clip_name": …}`` for a
+    search by name; ``{"positive": […], "negative": […]}`` for one by examples.
+    """
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"clip_id": "c_3k9x0q1v7m2a8d4f"}]})
 
     clip_id: str | None = Field(default=None, description="The stored query clip.")
     name: str | None = Field(default=None, description="The uploaded query file's name.")
+    clip_name: str | None = Field(
+        default=None, description="The name searched by (`clip_id` is the clip it names)."
+    )
+    positive: list[str] | None = Field(default=None, description="The positive examples.")
+    negative: list[str] | None = Field(
+        default=None, description="The negative examples, when any were given."
+    )
 
     @model_serializer(mode="wrap")
     def _drop_unset(self, handler: Any) -> dict[str, Any]:
@@ -771,3 +874,17 @@ class BlobCollectionOut(BaseModel):
     kept_young: int = Field(
         ge=0, description="Unreferenced blobs kept because they are younger than `grace_s`."
     )
+
+
+class LabelCount(BaseModel):
+    """One label and how many live clips carry it."""
+
+    label: str
+    n_clips: int = Field(ge=0, description="Live clips with this label, whatever their status.")
+    n_ready: int = Field(ge=0, description="Of them, `ready` (searchable and used by training).")
+
+
+class LabelItems(BaseModel):
+    """Every label of the live clips, sorted by label (code point order)."""
+
+    items: list[LabelCount]

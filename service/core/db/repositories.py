@@ -674,6 +674,53 @@ class ClipRepository:
             stmt = stmt.where(~self._lacking(descriptor))
         return {str(label): int(n) for label, n in self.session.execute(stmt)}
 
+    def label_summary(self) -> list[tuple[str, int, int]]:
+        """Return every label of the live clips with its clip counts, sorted by label.
+
+        One ``GROUP BY`` over the live labeled clips; sorted here in code point order, so both
+        backends agree whatever the database's collation.
+
+        Returns
+        -------
+        list of (str, int, int)
+            ``(label, n_clips, n_ready)``: live clips with the label (any status), and of them
+            the ``ready`` ones.
+        """
+        stmt = (
+            select(
+                Clip.label,
+                func.count(),
+                func.count(case((Clip.status == ClipStatus.READY, 1))),
+            )
+            .where(Clip.deleted_at.is_(None), Clip.label.is_not(None))
+            .group_by(Clip.label)
+        )
+        rows = [(str(lab), int(n), int(ready)) for lab, n, ready in self.session.execute(stmt)]
+        return sorted(rows)
+
+    def live_named(self, name: str, *, limit: int) -> tuple[list[Clip], int]:
+        """Return the live clips named ``name`` (the first ``limit``, by id) and how many there are.
+
+        Parameters
+        ----------
+        name : str
+            The exact name (case and spaces count).
+        limit : int
+            Most clips returned (the count is exact whatever it is).
+
+        Returns
+        -------
+        clips : list of Clip
+            At most ``limit``, oldest first.
+        n_named : int
+            How many live clips have the name.
+        """
+        live = and_(Clip.name == name, Clip.deleted_at.is_(None))
+        clips = list(self.session.scalars(select(Clip).where(live).order_by(Clip.id).limit(limit)))
+        if len(clips) < limit:
+            return clips, len(clips)
+        return clips, int(self.session.scalar(select(func.count()).where(live)) or 0)
+
     def label_changes(self, *, since: datetime | None) -> tuple[int, datetime | None]:
         """Count the clips whose label changed after ``since``; return the newest change too.
 
