@@ -96,6 +96,7 @@ def test_openapi_documents_every_endpoint(client):
         ("/v1/clips/{clip_id}/file", "get"),
         ("/v1/search", "post"),
         ("/v1/search/upload", "post"),
+        ("/v1/labels", "get"),
         ("/v1/models", "get"),
         ("/v1/models/active", "get"),
         ("/v1/admin/retrain", "post"),

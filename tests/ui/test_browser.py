@@ -323,6 +323,39 @@ def test_query_clip_can_be_typed_by_name(page, ui_server: Server, seeded: Seed):
     assert f"clip={clip_id}" in page.url
 
 
+def test_a_typed_name_is_resolved_by_the_server_and_labels_are_offered(
+    page, ui_server: Server, seeded: Seed
+):
+    clip_id = seeded.ids_with_label("bow")[0]
+    name = str(seeded.clips[clip_id]["name"])
+    sent: list[dict] = []
+    page.on(
+        "request",
+        lambda r: sent.append(r.post_data_json) if r.url.endswith("/v1/search") else None,
+    )
+    _open(page, ui_server, "#/search")  # no wait for the clip list: the server finds the name
+    page.fill("#query-clip", name)
+    page.fill("#k", "2")
+    page.click("#search-button")
+    _wait_for_results(page, 2)
+    assert sent and all(b.get("clip_name") == name and "clip_id" not in b for b in sent)
+    assert f"clip={clip_id}" in page.url and clip_id in page.locator("#query-card").inner_text()
+
+    page.fill("#query-clip", "no clip has this name")
+    page.click("#search-button")
+    error = page.locator(".search-main .notice-error")
+    error.wait_for()
+    assert "no live clip is named 'no clip has this name'" in error.inner_text()
+
+    options = page.eval_on_selector_all(
+        "#label-options option", "os => os.map(o => [o.value, o.textContent])"
+    )
+    with ui_server.client() as client:  # earlier tests uploaded labeled clips too
+        items = client.get("/v1/labels").json()["items"]
+    assert options == [[i["label"], f"{i['label']} ({i['n_ready']} ready)"] for i in items]
+    assert set(seeded.labels.values()) <= {i["label"] for i in items}
+
+
 def test_search_by_an_uploaded_amc_with_its_asf(
     page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], shots
 ):

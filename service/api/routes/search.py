@@ -19,15 +19,18 @@ router = APIRouter(prefix="/search", tags=["search"])
     "",
     summary="Search by a stored clip",
     responses={
-        404: {"description": "Unknown clip."},
-        409: {"description": "The query clip is not `ready`."},
-        422: {"description": "Bad body."},
+        404: {"description": "Unknown clip (`clip_id`, `clip_name` or an example, named)."},
+        409: {"description": "The query clip (or an example, named) is not `ready`."},
+        422: {"description": "Bad body; a `clip_name` several clips have (listed)."},
     },
 )
 def search_clip(
     body: SearchIn, index: IndexDep, session_factory: SessionFactoryDep, settings: SettingsDep
 ) -> SearchOut:
     """Return the `k` nearest ready clips, by increasing distance (ties by id).
+
+    The query is a clip (`clip_id`, or `clip_name` when one live clip has it) or examples:
+    `positive` (and `negative`) clips combined in the metric's space (API.md, "More like these").
 
     `metric: learned` uses the active model; with none yet, the answer says
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under

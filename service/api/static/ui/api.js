@@ -187,6 +187,7 @@ export const api = {
   skeleton: (id, fps = 30, signal) =>
     request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),
+  labels: () => request("GET", "/v1/labels"),
   search: (body) => request("POST", "/v1/search", { body }),
   searchUpload: (form) => request("POST", "/v1/search/upload", { form }),
   listModels: () => request("GET", "/v1/models"),

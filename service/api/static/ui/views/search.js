@@ -12,6 +12,7 @@ const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
 const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
+const CLIP_ID = /^c_[0-9a-z]{16}$/; // the form of a public clip id (service/core/db/base.py)
 
 /** Mount the search view; returns its cleanup function. */
 export function mount(container, params, { navigate }) {
@@ -56,7 +57,9 @@ export function mount(container, params, { navigate }) {
     id: "only-label",
     placeholder: "any",
     autocomplete: "off",
+    list: "label-options",
   });
+  const labelOptions = h("datalist", { id: "label-options" });
   const excludeSelf = h("input", { type: "checkbox", id: "exclude-self", checked: true });
   const metricButtons = METRICS.map((m) =>
     h("button.segment", {
@@ -97,7 +100,13 @@ export function mount(container, params, { navigate }) {
       "div.field-row",
       null,
       h("div.field", null, h("label", { for: "k", text: "Results (k)" }), kInput),
-      h("div.field", null, h("label", { for: "only-label", text: "Only label" }), labelInput),
+      h(
+        "div.field",
+        null,
+        h("label", { for: "only-label", text: "Only label" }),
+        labelInput,
+        labelOptions,
+      ),
     ),
     h("label.check", null, excludeSelf, " leave the query clip out"),
     h(
@@ -226,13 +235,11 @@ export function mount(container, params, { navigate }) {
     chooseFiles(await filesFromDrop(event.dataTransfer));
   });
 
-  /** The clip id typed or picked: an id as such, or the id of a ready clip with that name. */
-  function resolveClipId() {
+  /** The query typed or picked: `{clip_id}` for an id, else `{clip_name}` (the server resolves it). */
+  function clipReference() {
     const typed = clipInput.value.trim();
-    const option = Array.from(readyClips.options).find(
-      (o) => o.value === typed || o.dataset.name === typed,
-    );
-    return option ? option.dataset.id : typed;
+    if (!typed) return null;
+    return CLIP_ID.test(typed) ? { clip_id: typed } : { clip_name: typed };
   }
 
   form.addEventListener("submit", (event) => {
@@ -249,24 +256,19 @@ export function mount(container, params, { navigate }) {
     replace(message);
     let requests;
     let queryMotion;
+    let queryClip = Promise.resolve(null);
     if (state.mode === "clip") {
-      const clipId = resolveClipId();
-      if (!clipId) {
+      const ref = clipReference();
+      if (!ref) {
         replace(message, notice("error", "Pick a clip to search with, or switch to a file."));
         return;
       }
-      state.clipId = clipId;
-      const query = new URLSearchParams({ clip: clipId, metric: state.metric, k });
-      history.replaceState(null, "", `#/search?${query}`);
-      try {
-        state.queryClip = await api.getClip(clipId);
-      } catch (err) {
-        replace(message, notice("error", `No such clip: ${err.message}`));
-        return;
-      }
-      const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
+      const body = { ...ref, k, label, exclude_self: excludeSelf.checked };
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
-      queryMotion = loadSkeleton(clipId, (id) => api.skeleton(id));
+      // The answer names the clip a clip_name found (404 when none, 422 listing several).
+      const clipId = requests[0].then((answer) => answer.query.clip_id);
+      queryClip = clipId.then((id) => api.getClip(id));
+      queryMotion = clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
     } else {
       if (!state.upload) {
         replace(message, notice("error", "Drop or choose a motion file to search with."));
@@ -286,11 +288,19 @@ export function mount(container, params, { navigate }) {
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
+    queryClip.catch(() => {}); // as is that of the search it waits for
     searchButton.disabled = true;
     container.querySelector(".search-main").classList.add("loading");
     try {
       const [learned, euclidean] = await Promise.all(requests);
+      const clip = await queryClip;
       if (mine !== generation) return;
+      state.queryClip = clip;
+      if (clip) {
+        state.clipId = clip.id;
+        const query = new URLSearchParams({ clip: clip.id, metric: state.metric, k });
+        history.replaceState(null, "", `#/search?${query}`);
+      }
       state.answers = { learned, euclidean };
       renderQuery(queryMotion);
       renderResults();
@@ -521,8 +531,21 @@ export function mount(container, params, { navigate }) {
     }
   }
 
+  /** The label picker: every label with its ready clips (GET /v1/labels). */
+  async function loadLabels() {
+    try {
+      const { items } = await api.labels();
+      for (const { label, n_ready: ready } of items) {
+        labelOptions.append(h("option", { value: label, text: `${label} (${ready} ready)` }));
+      }
+    } catch {
+      // The picker only helps typing; any label can still be typed.
+    }
+  }
+
   setMode(state.mode);
   loadReadyClips();
+  loadLabels();
   if (state.mode === "clip" && state.clipId) run();
   else if (!state.answers) {
     replace(
