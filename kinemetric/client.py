@@ -893,12 +893,60 @@ class Client:
         exclude_self: bool = True,
     ) -> SearchAnswer:
         """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``)."""
-        body: dict[str, Any] = {"clip_id": clip_id, "k": _check_k(k), "metric": metric}
+        return self._search({"clip_id": clip_id}, k, metric, label, exclude_self)
+
+    def search_by_name(
+        self,
+        name: str,
+        *,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        exclude_self: bool = True,
+    ) -> SearchAnswer:
+        """Search by the one live clip named ``name`` (``clip_name``; 422 when several are)."""
+        return self._search({"clip_name": name}, k, metric, label, exclude_self)
+
+    def search_like(
+        self,
+        positive: Sequence[str],
+        negative: Sequence[str] = (),
+        *,
+        negative_weight: float | None = None,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        exclude_self: bool = True,
+    ) -> SearchAnswer:
+        """More like these: clips near the ``positive`` ids and away from the ``negative`` ones.
+
+        ``negative_weight`` None leaves the server's default (API.md, "More like these").
+        """
+        query: dict[str, Any] = {"positive": list(positive)}
+        if negative:
+            query["negative"] = list(negative)
+        if negative_weight is not None:
+            query["negative_weight"] = negative_weight
+        return self._search(query, k, metric, label, exclude_self)
+
+    def _search(
+        self,
+        query: dict[str, Any],
+        k: int,
+        metric: Metric,
+        label: str | None,
+        exclude_self: bool,
+    ) -> SearchAnswer:
+        body: dict[str, Any] = {**query, "k": _check_k(k), "metric": metric}
         if label is not None:
             body["label"] = label
         if not exclude_self:
             body["exclude_self"] = False
         return self._json("POST", "/v1/search", json=body)
+
+    def labels(self) -> list[dict[str, Any]]:
+        """Every label with its live and ready clip counts, sorted (``GET /v1/labels``)."""
+        return self._json("GET", "/v1/labels")["items"]
 
     def search_by_file(
         self,

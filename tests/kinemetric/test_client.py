@@ -346,3 +346,33 @@ def test_collect_blobs_is_an_admin_call_with_the_grace():
 
     assert _client(handler, admin_token="tok").collect_blobs(grace_s=0)["deleted"] == 1
     assert seen == [("/v1/admin/blobs/gc", {"grace_s": "0"}, "Bearer tok")]
+
+
+def test_search_by_name_and_by_examples_send_their_fields():
+    import json
+
+    bodies = []
+
+    def handler(request):
+        if request.url.path == "/v1/labels":
+            return httpx.Response(200, json={"items": [{"label": "a", "n_clips": 2, "n_ready": 1}]})
+        bodies.append(json.loads(request.content))
+        return httpx.Response(200, json={"results": []})
+
+    client = _client(handler)
+    client.search_by_name("walk 1", k=3)
+    client.search_like(["c_1", "c_2"], k=4, label="run")
+    client.search_like(["c_1"], ["c_3"], negative_weight=0.5, exclude_self=False)
+    assert bodies == [
+        {"clip_name": "walk 1", "k": 3, "metric": "learned"},
+        {"positive": ["c_1", "c_2"], "k": 4, "metric": "learned", "label": "run"},
+        {
+            "positive": ["c_1"],
+            "negative": ["c_3"],
+            "negative_weight": 0.5,
+            "k": 10,
+            "metric": "learned",
+            "exclude_self": False,
+        },
+    ]
+    assert client.labels() == [{"label": "a", "n_clips": 2, "n_ready": 1}]

@@ -49,6 +49,14 @@ def test_upload_retrain_search_through_the_client(app, settings, km, tmp_path):
     assert answer["model_version"] is None and len(answer["results"]) == 3
     by_file = km.search_by_file(tmp_path / "wave_1.bvh", k=2, label="wave")
     assert {h["label"] for h in by_file["results"]} == {"wave"}
+    by_name = km.search_by_name("wave_0", k=3, metric="euclidean")
+    assert by_name["query"]["clip_name"] == "wave_0" and len(by_name["results"]) == 3
+    waves = [i for i, k in ids.items() if k == "wave"]
+    walk = next(i for i, k in ids.items() if k == "walk")
+    like = km.search_like(waves[:2], [walk], k=2, metric="euclidean")
+    assert like["query"] == {"positive": waves[:2], "negative": [walk]}
+    assert not {h["clip_id"] for h in like["results"]} & {*waves[:2], walk}
+    assert {c["label"]: c["n_ready"] for c in km.labels()} == dict.fromkeys(KINDS, 3)
 
     queued = km.retrain(activate="always")
     assert queued["model_version"] == 1
