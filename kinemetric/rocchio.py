@@ -1,4 +1,4 @@
-"""Query by several examples: the Rocchio combination of embedded clips (METHOD.md sec 9.2).
+"""Query by several examples: the Rocchio combination of embedded clips (METHOD.md sec 9.3).
 
 "More like these" turns one or more positive examples, and optionally negative ones, into one
 query vector in the space the distance is Euclidean in (the learned embedding ``y = W^T x`` or the
