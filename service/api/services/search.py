@@ -11,12 +11,14 @@ import base64
 import binascii
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
+from kinemetric.rocchio import combine_examples
 from service.api.errors import (
     Conflict,
     NotFound,
@@ -44,12 +46,15 @@ from service.core.filters import ClipFilter
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
 
 __all__ = [
+    "MAX_NAME_CANDIDATES",
     "check_k",
+    "clip_id_of_name",
     "effective_metric",
     "out_of_memory_message",
     "search_batch",
     "search_by_clip",
     "search_by_upload",
+    "searchable_snapshot",
 ]
 
 _CURSOR_VERSION = 1
@@ -208,46 +213,162 @@ def _answer(snapshot: IndexSnapshot, plan: _Plan) -> SearchOut:
     return _out(snapshot, plan, ids, distances)
 
 
-def _indexed_snapshot(
+def searchable_snapshot(
     index: SearchIndex,
     session_factory: sessionmaker[Session],
-    snapshot: IndexSnapshot,
-    clip_id: str,
+    clip_ids: Sequence[str],
+    *,
+    places: Sequence[str] | None = None,
 ) -> IndexSnapshot:
-    """Return a snapshot holding ``clip_id`` (``snapshot`` itself, or a newer one).
+    """Return a snapshot that holds every clip of ``clip_ids``, or say why one cannot be searched.
+
+    The clips absent from the current snapshot are read from the database in one query; the
+    first of them (in the order given) that is unknown or not ready decides the answer.
+
+    Parameters
+    ----------
+    index : SearchIndex
+        The replica's index.
+    session_factory : sessionmaker
+        Opens sessions on the service database.
+    clip_ids : sequence of str
+        The query clips.
+    places : sequence of str, optional
+        Where each id is in the request (``"positive[2]"``), to begin its messages with.
 
     Raises
     ------
     NotFound
-        When no live clip has the id.
+        When no live clip has one of the ids.
     Conflict
-        When the clip exists but is not ``ready``, or has no vector of the search's descriptor.
+        When one exists but is not ``ready``, or is ready without a vector of the descriptor
+        searches use now.
     """
-    if clip_id in snapshot:
+    snapshot = index.current()
+    absent = [c for c in clip_ids if c not in snapshot]
+    if not absent:
         return snapshot
+    prefixes = [f"{p}: " for p in places] if places else [""] * len(clip_ids)
+    where: dict[str, str] = {}
+    for clip_id, prefix in zip(clip_ids, prefixes, strict=True):
+        where.setdefault(clip_id, prefix)  # a clip named twice: its first place
     with session_factory() as session, session.begin():
-        clip = ClipRepository(session).get_by_public_id(clip_id)
-        if clip is None:
-            raise NotFound(f"no clip {shown(clip_id)}")
-        status, error = clip.status, clip.error
-    if status != ClipStatus.READY:
-        hint = f": {error}" if status == ClipStatus.FAILED and error else "; retry once it is ready"
-        raise Conflict(f"clip {shown(clip_id)} is {status}, not ready{hint}")
-    snapshot = index.current()  # it became ready after the snapshot was taken
-    if clip_id not in snapshot:
-        raise Conflict(
-            f"clip {shown(clip_id)} is ready but has no {snapshot.descriptor} "
-            "vector, the descriptor search uses now (a reindex has not reached it, or failed "
-            "on it: see the clip's error); retry later"
-        )
+        found = ClipRepository(session).get_many_by_public_id(absent)
+        states = {c: (clip.status, clip.error) for c, clip in found.items()}
+    for clip_id in absent:
+        if clip_id not in states:
+            raise NotFound(f"{where[clip_id]}no clip {shown(clip_id)}")
+        status, error = states[clip_id]
+        if status != ClipStatus.READY:
+            hint = (
+                f": {error}"
+                if status == ClipStatus.FAILED and error
+                else "; retry once it is ready"
+            )
+            raise Conflict(f"{where[clip_id]}clip {shown(clip_id)} is {status}, not ready{hint}")
+    snapshot = index.current()  # they became ready after the snapshot was taken
+    for clip_id in absent:
+        if clip_id not in snapshot:
+            raise Conflict(
+                f"{where[clip_id]}clip {shown(clip_id)} is ready but has no "
+                f"{snapshot.descriptor} vector, the descriptor search uses now (a reindex has not "
+                "reached it, or failed on it: see the clip's error); retry later"
+            )
     return snapshot
 
 
-def _clip_plan(snapshot: IndexSnapshot, request: SearchIn) -> _Plan:
-    metric = effective_metric(snapshot, request.metric)
-    vector = snapshot.index_for(metric).vector(request.clip_id)
+MAX_NAME_CANDIDATES = 10
+"""Most clips a 422 for an ambiguous ``clip_name`` lists."""
+
+
+def clip_id_of_name(session_factory: sessionmaker[Session], name: str) -> str:
+    """Return the public id of the one live clip named ``name``.
+
+    Raises
+    ------
+    NotFound
+        When no live clip has the name.
+    UnprocessableEntity
+        When several have it; the message lists the first :data:`MAX_NAME_CANDIDATES` (id,
+        status and label) and how many there are.
+    """
+    with session_factory() as session, session.begin():
+        clips, n_named = ClipRepository(session).live_named(name, limit=MAX_NAME_CANDIDATES)
+        listed = [(c.public_id, c.status, c.label) for c in clips]
+    if n_named == 0:
+        raise NotFound(f"no live clip is named {shown(name)}")
+    if n_named == 1:
+        return listed[0][0]
+    shown_ids = ", ".join(
+        f"{pid} ({status}{f', label {shown(label)}' if label else ''})"
+        for pid, status, label in listed
+    )
+    more = f", and {n_named - len(listed)} more" if n_named > len(listed) else ""
+    raise UnprocessableEntity(
+        f"clip_name {shown(name)} names {n_named} live clips: {shown_ids}{more}; search by "
+        "clip_id, or rename them apart"
+    )
+
+
+def _indexed(vector: np.ndarray | None, clip_id: str) -> np.ndarray:
     if vector is None:  # pragma: no cover - names and indexes are built from the same rows
-        raise Conflict(f"clip {shown(request.clip_id)} is not indexed; retry")
+        raise Conflict(f"clip {shown(clip_id)} is not indexed; retry")
+    return vector
+
+
+def _query_clips(
+    request: SearchIn, clip_id: str | None, where: str = ""
+) -> tuple[list[str], list[str]]:
+    """Return the stored clips a request's query needs, and where each is in the request."""
+    if request.positive is not None:
+        positive, negative = list(request.positive), list(request.negative or ())
+        places = [f"{where}positive[{i}]" for i in range(len(positive))]
+        places += [f"{where}negative[{i}]" for i in range(len(negative))]
+        return positive + negative, places
+    return [str(clip_id)], [where.removesuffix(".")]
+
+
+def _request_plan(snapshot: IndexSnapshot, request: SearchIn, clip_id: str | None) -> _Plan:
+    """Plan a search by a stored clip (``clip_id``, resolved from ``clip_name``) or examples.
+
+    More like these: the ``positive`` (and ``negative``) clips are read from the index of the
+    answer's metric (their learned embeddings, or their scaled vectors for ``euclidean``) and
+    combined by :func:`kinemetric.rocchio.combine_examples` with ``negative_weight``; with
+    ``exclude_self`` none of them is returned.
+
+    Raises
+    ------
+    UnprocessableEntity
+        When the combined query is not finite in float32 (a huge ``negative_weight`` on far
+        apart examples), or the filter or page is bad (:func:`_plan`).
+    """
+    metric = effective_metric(snapshot, request.metric)
+    vectors = snapshot.index_for(metric)
+    identity: dict[str, Any] = {"metric": request.metric, "exclude_self": request.exclude_self}
+    if request.positive is not None:
+        positive, negative = list(request.positive), list(request.negative or ())
+        pos = np.stack([_indexed(vectors.vector(c), c) for c in positive])  # (n_positive, dim)
+        neg = np.stack([_indexed(vectors.vector(c), c) for c in negative]) if negative else None
+        combined = combine_examples(pos, neg, negative_weight=request.negative_weight)
+        problem = row_problem(combined)
+        if problem is not None:
+            raise UnprocessableEntity(
+                f"the combined query cannot be searched ({problem}); lower negative_weight"
+            )
+        vector = combined.astype(np.float32)
+        exclude = frozenset({*positive, *negative}) if request.exclude_self else None
+        query = SearchQuery(positive=positive, negative=negative or None)
+        identity |= {
+            "positive": positive,
+            "negative": negative,
+            "negative_weight": request.negative_weight if negative else None,
+        }
+    else:
+        cid = str(clip_id)
+        vector = _indexed(vectors.vector(cid), cid)
+        exclude = frozenset({cid}) if request.exclude_self else None
+        query = SearchQuery(clip_id=cid, clip_name=request.clip_name)
+        identity["clip_id"] = cid
     return _plan(
         snapshot,
         metric=metric,
@@ -257,39 +378,47 @@ def _clip_plan(snapshot: IndexSnapshot, request: SearchIn) -> _Plan:
         cursor=request.cursor,
         label=request.label,
         flt=request.filter,
-        exclude=frozenset({request.clip_id}) if request.exclude_self else None,
-        query=SearchQuery(clip_id=request.clip_id),
-        identity={
-            "clip_id": request.clip_id,
-            "metric": request.metric,
-            "exclude_self": request.exclude_self,
-        },
+        exclude=exclude,
+        query=query,
+        identity=identity,
     )
+
+
+def _query_clip_id(session_factory: sessionmaker[Session], request: SearchIn) -> str | None:
+    """Return the request's query clip id (``clip_name`` resolved), None for examples."""
+    if request.clip_name is not None:
+        return clip_id_of_name(session_factory, request.clip_name)
+    return request.clip_id
 
 
 def search_by_clip(
     index: SearchIndex, session_factory: sessionmaker[Session], request: SearchIn
 ) -> SearchOut:
-    """Find the clips nearest to a stored, ready clip.
+    """Find the clips nearest to a stored, ready clip, or to examples (more like these).
 
     Raises
     ------
     NotFound
-        When no live clip has the id.
+        When no live clip has the id (or the name, or an example's id: named with its place).
     Conflict
-        When the clip exists but is not ``ready`` (queued, processing or failed), or the
+        When a query clip exists but is not ``ready`` (queued, processing or failed), or the
         request's cursor was made under another model.
     UnprocessableEntity
-        When the filter names a label no searchable clip has, or the page is past the window.
+        When several live clips have the name, the filter names a label no searchable clip
+        has, or the page is past the window.
     """
-    snapshot = _indexed_snapshot(index, session_factory, index.current(), request.clip_id)
-    return _answer(snapshot, _clip_plan(snapshot, request))
+    clip_id = _query_clip_id(session_factory, request)
+    ids, places = _query_clips(request, clip_id)
+    snapshot = searchable_snapshot(
+        index, session_factory, ids, places=places if request.positive is not None else None
+    )
+    return _answer(snapshot, _request_plan(snapshot, request, clip_id))
 
 
 def search_batch(
     index: SearchIndex, session_factory: sessionmaker[Session], request: SearchBatchIn
 ) -> SearchBatchOut:
-    """Answer several searches by stored clips under one snapshot, in one pass per filter.
+    """Answer several searches under one snapshot, in one pass per metric and filter.
 
     Queries with the same metric and filter are ranked together by matrix-matrix products over
     the matching columns (:meth:`service.core.index.ExactIndex.search_many`); each answer equals
@@ -301,18 +430,23 @@ def search_batch(
         What the first failing query would raise alone, its message starting with its
         position: ``"queries[3]: no clip 'c_…'"``. Nothing is answered then.
     """
-    snapshot = index.current()
+    clip_ids: list[str | None] = []
     for pos, query in enumerate(request.queries):
         try:
-            snapshot = _indexed_snapshot(index, session_factory, snapshot, query.clip_id)
+            clip_ids.append(_query_clip_id(session_factory, query))
         except ServiceError as exc:
             raise type(exc)(f"queries[{pos}]: {exc.detail}") from None
+    needed: list[str] = []
+    places: list[str] = []
+    for pos, (query, clip_id) in enumerate(zip(request.queries, clip_ids, strict=True)):
+        query_clips, query_places = _query_clips(query, clip_id, f"queries[{pos}].")
+        needed += query_clips
+        places += query_places
+    snapshot = searchable_snapshot(index, session_factory, needed, places=places)
     plans: list[_Plan] = []
-    for pos, query in enumerate(request.queries):
+    for pos, (query, clip_id) in enumerate(zip(request.queries, clip_ids, strict=True)):
         try:
-            if query.clip_id not in snapshot:  # a newer snapshot no longer holds it
-                raise Conflict(f"clip {shown(query.clip_id)} left the index meanwhile; retry")
-            plans.append(_clip_plan(snapshot, query))
+            plans.append(_request_plan(snapshot, query, clip_id))
         except ServiceError as exc:
             raise type(exc)(f"queries[{pos}]: {exc.detail}") from None
     groups: dict[tuple[str, ClipFilter | None], list[int]] = {}
