@@ -57,6 +57,7 @@ _MAX_SQ_NORM = FLOAT32_MAX / 4
 _CHECK_ROWS = 4096  # rows checked at a time: the temporaries stay small whatever the library size
 _UNIT_ROUNDOFF = 2.0**-24  # float32
 _MASK_CACHE = 64  # filters whose matching rows an index remembers
+_MASK_CACHE_BYTES = 16 << 20  # ... holding at most 16 MiB of rows (2M rows; broad filters evict)
 _BATCH_ROWS = 32  # queries per matrix-matrix product of search_many (bounds the temporary)
 _SAMPLE_STEP = 16  # every 16th candidate bounds the k-th smallest (_kth_smallest)
 _SAMPLE_MIN_RATIO = 16  # ... when the sample holds at least 16 k values
@@ -277,8 +278,9 @@ class ExactIndex:
     def matching_rows(self, where: ClipFilter) -> np.ndarray:
         """Return the rows (increasing int64 positions) of the clips that meet ``where``.
 
-        The answer of the last ``_MASK_CACHE`` distinct filters is remembered: a client paging
-        through a filtered ranking, or repeating a filter, tests the metadata once.
+        The answer of the last ``_MASK_CACHE`` distinct filters is remembered, within
+        ``_MASK_CACHE_BYTES`` of rows: a client paging through a filtered ranking, or repeating a
+        filter, tests the metadata once.
         """
         with self._mask_lock:
             rows = self._mask_cache.get(where)
@@ -287,9 +289,13 @@ class ExactIndex:
         rows = np.flatnonzero(filter_mask(self._meta, where)).astype(np.int64)
         rows.flags.writeable = False
         with self._mask_lock:
-            if len(self._mask_cache) >= _MASK_CACHE:
-                self._mask_cache.pop(next(iter(self._mask_cache)))
             self._mask_cache[where] = rows
+            held = sum(r.nbytes for r in self._mask_cache.values())
+            while len(self._mask_cache) > 1 and (
+                len(self._mask_cache) > _MASK_CACHE or held > _MASK_CACHE_BYTES
+            ):
+                oldest = self._mask_cache.pop(next(iter(self._mask_cache)))
+                held -= oldest.nbytes
         return rows
 
     def _rows(self, label: str | None, where: ClipFilter | None) -> np.ndarray | None:

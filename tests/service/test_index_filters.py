@@ -247,3 +247,20 @@ def test_the_sampled_kth_bound_keeps_large_searches_exact(k):
         want, want_d = _brute(vectors, ids, q, range(n), k, exclude=exclude)
         assert list(got) == want
         np.testing.assert_allclose(dist, want_d, rtol=1e-12, atol=1e-12)
+
+
+def test_the_cache_of_matching_rows_is_bounded(monkeypatch):
+    import service.core.index as index_module
+
+    ids, vectors, values = _library(10)
+    index = ExactIndex().build(ids, vectors, values["labels"], _meta(values))
+    monkeypatch.setattr(index_module, "_MASK_CACHE_BYTES", 3 * N * 8)  # three full filters
+    for i in range(10):
+        index.matching_rows(ClipFilter(min_duration_s=0.0 + i * 1e-9))  # most rows match
+    assert len(index._mask_cache) == 3
+    monkeypatch.setattr(index_module, "_MASK_CACHE", 4)
+    for i in range(10):
+        index.matching_rows(ClipFilter(min_duration_s=9.9 + i * 1e-3))  # few rows match
+    assert len(index._mask_cache) == 4
+    rows = index.matching_rows(ClipFilter(min_duration_s=9.9 + 9e-3))  # cached: the same object
+    assert rows is index.matching_rows(ClipFilter(min_duration_s=9.9 + 9e-3))
