@@ -20,14 +20,15 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import json
 import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypedDict
+from typing import Any, Literal, NotRequired, TypedDict
 from urllib.parse import quote, urlsplit
 
 import httpx
@@ -99,6 +100,8 @@ class SearchAnswer(TypedDict):
     metric: str
     query: dict[str, Any]
     results: list[SearchHit]
+    offset: NotRequired[int]  # rank of the first result (servers since issue 14)
+    next_cursor: NotRequired[str | None]  # pass as ``cursor`` for the next page
 
 
 class ClientError(KinemetricError):
@@ -344,6 +347,31 @@ def _check_k(k: object) -> int:
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"k={k!r} must be a whole number >= 1")
     return k
+
+
+def _search_body(
+    clip_id: str,
+    k: int,
+    metric: str,
+    label: str | None,
+    exclude_self: bool,
+    flt: Mapping[str, Any] | None,
+    offset: int,
+    cursor: str | None,
+) -> dict[str, Any]:
+    """Build the body of ``POST /v1/search``, sending only what differs from the defaults."""
+    body: dict[str, Any] = {"clip_id": clip_id, "k": _check_k(k), "metric": metric}
+    if label is not None:
+        body["label"] = label
+    if not exclude_self:
+        body["exclude_self"] = False
+    if flt is not None:
+        body["filter"] = dict(flt)
+    if offset:
+        body["offset"] = offset
+    if cursor is not None:
+        body["cursor"] = cursor
+    return body
 
 
 def _detail(response: httpx.Response) -> str:
@@ -891,14 +919,30 @@ class Client:
         metric: Metric = "learned",
         label: str | None = None,
         exclude_self: bool = True,
+        filter: Mapping[str, Any] | None = None,  # noqa: A002 - the API's name
+        offset: int = 0,
+        cursor: str | None = None,
     ) -> SearchAnswer:
-        """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``)."""
-        body: dict[str, Any] = {"clip_id": clip_id, "k": _check_k(k), "metric": metric}
-        if label is not None:
-            body["label"] = label
-        if not exclude_self:
-            body["exclude_self"] = False
-        return self._json("POST", "/v1/search", json=body)
+        """Find the ``k`` stored clips nearest to a stored clip (``POST /v1/search``).
+
+        ``filter`` is the API's filter object (``{"labels": ["walk"], "max_fps": 60}``, API.md
+        "Filters, pages and batches"); ``offset`` or ``cursor`` (an answer's ``next_cursor``)
+        ask for a later page of the same ranking.
+        """
+        return self._json(
+            "POST",
+            "/v1/search",
+            json=_search_body(clip_id, k, metric, label, exclude_self, filter, offset, cursor),
+        )
+
+    def search_batch(self, queries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """Answer up to 100 searches together (``POST /v1/search/batch``).
+
+        Each query is a ``POST /v1/search`` body (``{"clip_id": …, "k": 5, "filter": …}``);
+        the answer is ``{"model_version", "descriptor", "answers": [SearchAnswer, …]}`` in the
+        order of ``queries``, all under one model version.
+        """
+        return self._json("POST", "/v1/search/batch", json={"queries": [dict(q) for q in queries]})
 
     def search_by_file(
         self,
@@ -908,14 +952,26 @@ class Client:
         metric: Metric = "learned",
         label: str | None = None,
         skeleton: FileArg | None = None,
+        filter: Mapping[str, Any] | None = None,  # noqa: A002 - the API's name
+        offset: int = 0,
+        cursor: str | None = None,
     ) -> SearchAnswer:
-        """Find the ``k`` stored clips nearest to a file not stored (``/v1/search/upload``)."""
+        """Find the ``k`` stored clips nearest to a file not stored (``/v1/search/upload``).
+
+        ``filter``, ``offset`` and ``cursor`` as for :meth:`search`.
+        """
         files: dict[str, FileArg] = {"file": file}
         if skeleton is not None:
             files["skeleton"] = skeleton
         data: dict[str, Any] = {"k": str(_check_k(k)), "metric": metric}
         if label is not None:
             data["label"] = label
+        if filter is not None:
+            data["filter"] = json.dumps(dict(filter))
+        if offset:
+            data["offset"] = str(offset)
+        if cursor is not None:
+            data["cursor"] = cursor
         return self._json("POST", "/v1/search/upload", files=files, data=data)
 
     # ------------------------------------------------------------------ models and jobs

@@ -85,3 +85,29 @@ def test_client_errors_carry_the_service_detail(km):
     with pytest.raises(ClientError) as info:
         tokenless.retrain()
     assert info.value.status == 401 and "Bearer" in info.value.detail
+
+
+def test_the_client_sends_filters_pages_and_batches(app, settings, km, tmp_path):
+    ids: dict[str, str] = {}
+    for kind in ("walk", "wave"):
+        for seed in range(3):
+            path = tmp_path / f"{kind}_{seed}.bvh"
+            path.write_text(generate(kind, seed=seed, n_frames=40).to_bvh())
+            ids[km.upload(path, label=kind)["id"]] = kind
+    _drain(app, settings)
+    km.wait_for_clips(list(ids), poll_s=0.0)
+    query = next(iter(ids))
+    waves = {i for i, k in ids.items() if k == "wave"}
+    answer = km.search(query, k=2, filter={"labels": ["wave"]})
+    assert {h["clip_id"] for h in answer["results"]} <= waves and answer["offset"] == 0
+    page2 = km.search(query, k=2, filter={"labels": ["wave"]}, cursor=answer["next_cursor"])
+    assert page2["offset"] == 2 and len(page2["results"]) == 1
+    assert km.search(query, k=2, filter={"labels": ["wave"]}, offset=2) == page2
+    by_file = km.search_by_file(tmp_path / "walk_1.bvh", k=5, filter={"labels": ["wave"]})
+    assert {h["clip_id"] for h in by_file["results"]} == waves
+    batch = km.search_batch([{"clip_id": c, "k": 2} for c in ids])
+    assert [a["query"]["clip_id"] for a in batch["answers"]] == list(ids)
+    assert batch["answers"][0] == km.search(query, k=2)
+    with pytest.raises(ClientError) as info:
+        km.search(query, filter={"labels": ["wve"]})
+    assert info.value.status == 422 and "closest labels: 'wave'" in info.value.detail
