@@ -39,6 +39,7 @@ __all__ = [
     "ClipItems",
     "ClipUploadForm",
     "ErrorOut",
+    "ExplainShare",
     "FilePart",
     "FormModel",
     "HealthOut",
@@ -82,6 +83,21 @@ _K_RULE = Field(
     "lower it).",
 )
 """The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
+DEFAULT_EXPLAIN_TOP = 3
+MAX_EXPLAIN_TOP = 200
+_EXPLAIN_RULE = Field(
+    default=False,
+    description="Give each hit `explain`: the feature groups that contribute most to its "
+    'distance, with their exact signed shares of the squared distance (API.md, "Why a hit '
+    'is near").',
+)
+_EXPLAIN_TOP_RULE = Field(
+    ge=1,
+    le=MAX_EXPLAIN_TOP,
+    description="How many groups `explain` lists per hit, largest share first, "
+    f"1..{MAX_EXPLAIN_TOP} (default {DEFAULT_EXPLAIN_TOP}); more than the descriptor has lists "
+    "them all (their shares then sum to 1). Used only with `explain`.",
+)
 
 
 class ErrorOut(BaseModel):
@@ -249,6 +265,8 @@ class SearchIn(BaseModel):
     )
     label: str | None = Field(default=None, description="Only return clips with this label.")
     exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE] = DEFAULT_EXPLAIN_TOP
 
     @field_validator("clip_id", "label")
     @classmethod
@@ -326,6 +344,34 @@ class SearchUploadForm(FormModel):
     name: FormText | None = Field(
         default=None, description="Name echoed in `query` (default: file name)."
     )
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE, ASCII_FORM_INT] = DEFAULT_EXPLAIN_TOP
+
+
+class ExplainShare(BaseModel):
+    """One feature group's part of a hit's distance (``explain``)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "group": "left arm angles (variation)",
+                    "share": 0.41,
+                    "block": "vgpd",
+                    "key": "vgpd.angles.left_arm",
+                }
+            ]
+        }
+    )
+
+    group: str = Field(description="The group's readable name, unique within the descriptor.")
+    share: float = Field(
+        description="Its signed share of the squared distance: c_g / d^2 with "
+        "c_g = delta_g^T M delta; the shares of all the descriptor's groups sum to 1, and a "
+        "negative one pulls the clips together under the learned metric."
+    )
+    block: str = Field(description="The descriptor block of its features (`vgpd`, `pose_mean`, …).")
+    key: str = Field(description="Stable identifier of the group (`vgpd.angles.left_arm`).")
 
 
 class SearchHit(BaseModel):
@@ -335,6 +381,18 @@ class SearchHit(BaseModel):
     distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
     label: str | None
     name: str
+    explain: list[ExplainShare] | None = Field(
+        default=None,
+        description="Only with `explain`: the `explain_top` groups of largest share, largest "
+        "first; empty when the distance is 0.",
+    )
+
+    @model_serializer(mode="wrap")
+    def _drop_unasked_explain(self, handler: Any) -> dict[str, Any]:
+        out: dict[str, Any] = handler(self)
+        if out.get("explain") is None:
+            out.pop("explain", None)
+        return out
 
 
 class SearchQuery(BaseModel):

@@ -387,6 +387,10 @@ class IndexSnapshot:
         (0 with a model).
     n_missing : int, default=0
         Ready clips left out because they have no vector of ``descriptor``.
+    read_vectors : callable, optional
+        ``read_vectors(public_ids) -> {public_id: ndarray (n_features,)}``, the raw vectors of
+        ``descriptor`` of the clips that still have one (the explanation of a few hits,
+        :meth:`raw_vectors`); without it :meth:`raw_vectors` uses ``load_vectors``.
     """
 
     def __init__(
@@ -403,6 +407,7 @@ class IndexSnapshot:
         load_vectors: Callable[[Sequence[str]], np.ndarray] | None = None,
         scale_clips: int = 0,
         n_missing: int = 0,
+        read_vectors: Callable[[Sequence[str]], dict[str, np.ndarray]] | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -420,6 +425,7 @@ class IndexSnapshot:
         self.names = names
         self.labels = labels
         self._load_vectors = load_vectors
+        self._read_vectors = read_vectors
         self._lock = threading.Lock()
 
     @property
@@ -458,6 +464,43 @@ class IndexSnapshot:
                     vectors = vectors[ok]
                 self._euclidean = ExactIndex().build(ids, vectors, [self.labels[i] for i in ids])
             return self._euclidean
+
+    def raw_vectors(self, public_ids: Sequence[str]) -> dict[str, np.ndarray]:
+        """Read the raw vectors of :attr:`descriptor` of a few clips (the hits to explain).
+
+        The index holds embedded vectors only (float32, ``n_components`` wide); a raw vector is
+        ``n_features`` float64 values, so the few that an explanation needs are read from the
+        database, one query, rather than kept for every clip (docs/BENCHMARKS.md, "Explain").
+
+        Parameters
+        ----------
+        public_ids : sequence of str
+            Clip ids.
+
+        Returns
+        -------
+        dict of str to ndarray of shape (n_features,)
+            float64, by public id; a clip whose vector is gone (collected since the snapshot
+            was built) is left out.
+        """
+        ids = list(dict.fromkeys(public_ids))
+        if not ids:
+            return {}
+        if self._read_vectors is not None:
+            return self._read_vectors(ids)
+        if self._load_vectors is None:
+            raise RuntimeError("snapshot has no way to read raw vectors")
+        try:
+            block = self._load_vectors(ids)
+        except KeyError:  # one is gone: read them one by one
+            found = {}
+            for clip_id in ids:
+                try:
+                    found[clip_id] = self._load_vectors([clip_id])[0]
+                except KeyError:
+                    continue
+            return found
+        return {clip_id: np.asarray(block[i], dtype=np.float64) for i, clip_id in enumerate(ids)}
 
     def embed(self, vector: np.ndarray, metric: str) -> np.ndarray:
         """Embed raw vectors of the snapshot's descriptor under ``metric``.
@@ -640,6 +683,15 @@ class SearchIndex:
 
         return load
 
+    def _reader(self, descriptor: str) -> Callable[[Sequence[str]], dict[str, np.ndarray]]:
+        factory = self._session_factory
+
+        def read(public_ids: Sequence[str]) -> dict[str, np.ndarray]:
+            with factory() as session:
+                return ClipRepository(session).vectors_by_public_id(descriptor, public_ids)
+
+        return read
+
     @property
     def excluded_clips(self) -> int:
         """Distinct clips this replica has left out of its index because of their vectors."""
@@ -742,6 +794,7 @@ class SearchIndex:
             load_vectors=self._loader(descriptor),
             scale_clips=scale_clips,
             n_missing=n_missing,
+            read_vectors=self._reader(descriptor),
         )
 
     def _model_snapshot(
@@ -807,6 +860,7 @@ class SearchIndex:
             labels=labels,
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
+            read_vectors=self._reader(descriptor),
         )
 
     def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:

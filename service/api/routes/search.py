@@ -70,6 +70,7 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
             metric=form.metric,
             label=form.label,
             max_frames=settings.max_frames,
+            explain_top=form.explain_top if form.explain else None,
         )
 
     return await run_in_threadpool(run)

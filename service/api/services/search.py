@@ -16,6 +16,7 @@ from service.api.errors import Conflict, NotFound, PayloadTooLarge, Unprocessabl
 from service.api.inputs import shown
 from service.api.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.api.services.clips import ClipUpload
+from service.api.services.explain import explain_hits
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
@@ -45,7 +46,14 @@ def _answer(
     label: str | None,
     exclude: Collection[str] | None,
     query: SearchQuery,
+    explain_top: int | None = None,
+    query_vector: np.ndarray | None = None,
 ) -> SearchOut:
+    """Rank, then (with ``explain_top``) explain each hit from its raw vector and the query's.
+
+    ``query_vector`` is the raw query vector of an upload; a stored query clip's is read with
+    the hits' (``query.clip_id``).
+    """
     ids, distances = snapshot.index_for(metric).search(vector, k, label=label, exclude=exclude)
     hits = [
         SearchHit(
@@ -56,6 +64,16 @@ def _answer(
         )
         for cid, dist in zip(ids, distances, strict=True)
     ]
+    if explain_top is not None:
+        why = explain_hits(
+            snapshot,
+            metric,
+            [h.clip_id for h in hits],
+            top=explain_top,
+            query_vector=query_vector,
+            query_clip=query.clip_id,
+        )
+        hits = [h.model_copy(update={"explain": w}) for h, w in zip(hits, why, strict=True)]
     return SearchOut(
         model_version=snapshot.model_version,
         descriptor=snapshot.descriptor,
@@ -110,6 +128,7 @@ def search_by_clip(
         label=request.label,
         exclude={request.clip_id} if request.exclude_self else None,
         query=SearchQuery(clip_id=request.clip_id),
+        explain_top=request.explain_top if request.explain else None,
     )
 
 
@@ -136,6 +155,7 @@ def search_by_upload(
     metric: str,
     label: str | None,
     max_frames: int | None = None,
+    explain_top: int | None = None,
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
@@ -153,6 +173,8 @@ def search_by_upload(
         As for :func:`search_by_clip`.
     max_frames : int, optional
         Most frames after resampling to 30 fps (``KINEMETRIC_MAX_FRAMES``); None: no cap.
+    explain_top : int, optional
+        Explain each hit with this many feature groups (``explain``); None: no explanation.
 
     Raises
     ------
@@ -210,4 +232,6 @@ def search_by_upload(
         label=label,
         exclude=None,
         query=SearchQuery(name=upload.name),
+        explain_top=explain_top,
+        query_vector=features.vector,
     )
