@@ -432,6 +432,43 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
     shots(page, "search-learned", full_page=False)
 
 
+def test_why_shows_the_groups_of_a_hits_distance(page, ui_server: Server, seeded: Seed, shots):
+    query = seeded.ids_with_label("walk")[1]
+    _open(page, ui_server, f"#/search?clip={query}&metric=learned&k=4")
+    _wait_for_results(page, 4)
+    metric = page.locator("#metric-used").get_attribute("data-metric")
+    with ui_server.client() as client:
+        body = {"clip_id": query, "k": 4, "metric": "learned", "explain": True, "explain_top": 5}
+        want = client.post("/v1/search", json=body).json()
+    assert want["metric"] == metric
+    hit = want["results"][1]
+    card = page.locator(f'.result-card[data-clip-id="{hit["clip_id"]}"]')
+    toggle, panel = card.locator(".why-toggle"), card.locator(".why")
+    assert panel.is_hidden() and toggle.get_attribute("aria-expanded") == "false"
+    toggle.click()
+    assert panel.is_visible() and toggle.get_attribute("aria-expanded") == "true"
+    rows = panel.locator(".why-row")
+    assert rows.count() == 5
+    assert rows.locator(".why-name").all_inner_texts() == [e["group"] for e in hit["explain"]]
+    assert [r.get_attribute("data-key") for r in rows.all()] == [e["key"] for e in hit["explain"]]
+    widths = rows.locator(".why-bar").evaluate_all("bs => bs.map(b => b.offsetWidth)")
+    tracks = rows.locator(".why-track").evaluate_all("ts => ts.map(t => t.offsetWidth)")
+    largest = max(abs(e["share"]) for e in hit["explain"])  # the full bar
+    for width, track, e in zip(widths, tracks, hit["explain"], strict=True):
+        assert width == pytest.approx(abs(e["share"]) / largest * track, abs=1.5)
+    assert max(widths) == max(tracks)
+    rest = 1 - sum(e["share"] for e in hit["explain"])
+    shown = panel.locator(".why-rest").inner_text().replace("\u2212", "-")
+    assert float(shown.split()[-2]) == pytest.approx(rest * 100, abs=0.6), shown
+    shots(page, "search-why")
+    # the metric switch keeps it open on the same clip; the toggle closes it
+    page.click("#metric-switch [data-metric=euclidean]")
+    assert card.locator(".why").is_visible()
+    card.locator(".why-toggle").click()
+    assert card.locator(".why").is_hidden()
+    assert all(p.is_hidden() for p in page.locator(".result-card .why").all())
+
+
 # ----- the page's own logic, run in the browser -----
 
 

@@ -12,6 +12,7 @@ const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
 const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
+const WHY_GROUPS = 5; // feature groups listed under a card's "why" (explain_top)
 
 /** Mount the search view; returns its cleanup function. */
 export function mount(container, params, { navigate }) {
@@ -22,6 +23,7 @@ export function mount(container, params, { navigate }) {
     upload: null, // {file, skeleton, path} when searching with a file
     metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
     answers: null, // {learned, euclidean}
+    whyOpen: new Set(), // clip ids whose "why" is shown (kept across the metric switch)
   };
   const cleanups = [];
 
@@ -264,7 +266,14 @@ export function mount(container, params, { navigate }) {
         replace(message, notice("error", `No such clip: ${err.message}`));
         return;
       }
-      const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
+      const body = {
+        clip_id: clipId,
+        k,
+        label,
+        exclude_self: excludeSelf.checked,
+        explain: true,
+        explain_top: WHY_GROUPS,
+      };
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
       queryMotion = loadSkeleton(clipId, (id) => api.skeleton(id));
     } else {
@@ -282,7 +291,8 @@ export function mount(container, params, { navigate }) {
         for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
         return data;
       };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label })));
+      const explain = { explain: "true", explain_top: WHY_GROUPS };
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...explain })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
@@ -292,6 +302,7 @@ export function mount(container, params, { navigate }) {
       const [learned, euclidean] = await Promise.all(requests);
       if (mine !== generation) return;
       state.answers = { learned, euclidean };
+      state.whyOpen.clear();
       renderQuery(queryMotion);
       renderResults();
     } catch (err) {
@@ -453,6 +464,7 @@ export function mount(container, params, { navigate }) {
         "div.card-foot",
         null,
         move,
+        whyButton(result),
         h("button.link.small", {
           type: "button",
           text: "similar →",
@@ -460,6 +472,7 @@ export function mount(container, params, { navigate }) {
           onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
         }),
       ),
+      whyPanel(result),
     );
     loadSkeleton(result.clip_id, (id) => api.skeleton(id))
       .then((motion) => {
@@ -467,6 +480,67 @@ export function mount(container, params, { navigate }) {
       })
       .catch((err) => replace(box, h("div.figure-placeholder", { text: err.message })));
     return card;
+  }
+
+  // ----- why a hit is near: its distance split among feature groups (API.md "explain") -----
+  function whyButton(result) {
+    const open = state.whyOpen.has(result.clip_id);
+    return h("button.link.small.why-toggle", {
+      type: "button",
+      text: "why",
+      title: "Which feature groups make up this distance",
+      "aria-expanded": String(open),
+      onclick: (event) => {
+        const card = event.target.closest(".result-card");
+        const panel = card.querySelector(".why");
+        const show = panel.hidden;
+        panel.hidden = !show;
+        event.target.setAttribute("aria-expanded", String(show));
+        if (show) state.whyOpen.add(result.clip_id);
+        else state.whyOpen.delete(result.clip_id);
+      },
+    });
+  }
+
+  function whyPanel(result) {
+    const groups = result.explain ?? [];
+    const panel = h("div.why", { hidden: !state.whyOpen.has(result.clip_id) });
+    if (!groups.length) {
+      replace(panel, h("div.muted", { text: "Distance 0: the same features as the query." }));
+      return panel;
+    }
+    const listed = groups.reduce((sum, g) => sum + g.share, 0);
+    const largest = Math.max(...groups.map((g) => Math.abs(g.share))); // the full bar
+    const rows = groups.map((g) => {
+      const bar = h(`span.why-bar${g.share < 0 ? ".negative" : ""}`);
+      bar.style.width = `${(Math.abs(g.share) / largest) * 100}%`;
+      return h(
+        "li.why-row",
+        { dataset: { key: g.key, share: String(g.share) }, title: g.key },
+        h("span.why-name", { text: g.group }),
+        h("span.why-track", null, bar),
+        h("span.why-share", { text: fmtShare(g.share) }),
+      );
+    });
+    replace(
+      panel,
+      h("div.why-head", {
+        text: "Share of the squared distance",
+        title:
+          "Each group's exact part of d² under this metric; all groups together make 100 %. " +
+          "A negative share pulls the clips together (learned metric). Bars are drawn " +
+          "relative to the largest share listed.",
+      }),
+      h("ol.why-list", null, rows),
+      h("div.why-rest.muted", { text: `other groups ${fmtShare(1 - listed)}` }),
+    );
+    return panel;
+  }
+
+  function fmtShare(share) {
+    const pct = share * 100;
+    const text = Math.abs(pct) >= 10 ? pct.toFixed(0) : pct.toFixed(1);
+    return `${text.replace("-", "−")} %`;
   }
 
   // ----- the player -----
