@@ -157,3 +157,46 @@ def test_explain_is_in_the_openapi_schema(client):
     body = spec["paths"]["/v1/search/upload"]["post"]["requestBody"]["content"]
     props = body["multipart/form-data"]["schema"]["properties"]
     assert props["explain"]["type"] == "boolean" and props["explain_top"]["default"] == 3
+
+
+def test_a_hit_whose_vector_is_gone_has_an_empty_explain(client, app, ready_clips):
+    from sqlalchemy import delete
+
+    from service.core.db.models import Clip, ClipVector
+
+    ids, _, _ = ready_clips
+    first = _search(client, clip_id=ids[0], explain=True)["results"]  # the snapshot is built
+    gone = first[1]["clip_id"]
+    with app.state.session_factory() as session, session.begin():
+        clip = session.query(Clip).filter_by(public_id=gone).one()
+        session.execute(delete(ClipVector).where(ClipVector.clip_id == clip.id))
+    hits = _search(client, clip_id=ids[0], explain=True)["results"]  # same catalog version
+    assert [h["clip_id"] for h in hits] == [h["clip_id"] for h in first]
+    assert {h["clip_id"]: h["explain"] == [] for h in hits} == {
+        h["clip_id"]: h["clip_id"] == gone for h in first
+    }
+
+
+def test_snapshot_raw_vectors_without_a_reader_falls_back_to_the_loader():
+    from service.core.index import ExactIndex, IndexSnapshot
+
+    store = {"c_a": np.arange(3.0), "c_b": np.ones(3)}
+
+    def load(public_ids):
+        return np.stack([store[p] for p in public_ids])  # KeyError for a missing one
+
+    snap = IndexSnapshot(
+        catalog_version=1,
+        descriptor="vgpd@1",
+        model=None,
+        feature_scale=np.ones(3),
+        learned=None,
+        euclidean=ExactIndex().build(["c_a", "c_b"], np.eye(2, 3), [None, None]),
+        names={"c_a": "a", "c_b": "b"},
+        labels={"c_a": None, "c_b": None},
+        load_vectors=load,
+    )
+    got = snap.raw_vectors(["c_b", "c_a", "c_b"])
+    assert list(got) == ["c_b", "c_a"] and np.array_equal(got["c_a"], store["c_a"])
+    assert list(snap.raw_vectors(["c_a", "c_gone"])) == ["c_a"]
+    assert snap.raw_vectors([]) == {}
