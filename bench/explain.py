@@ -133,7 +133,8 @@ def bench(database_url: str, data_dir: Path, n: int, n_components: int, n_querie
     with threadpool_limits(1):
         for metric in ("learned", "euclidean"):
             for k in (10, 100):
-                off, on = [], []
+                off: list[float] = []
+                on: list[float] = []
                 for q in queries:  # interleaved: the machine's load hits both alike
                     for explain, sink in ((False, off), (True, on)):
                         body = SearchIn(clip_id=q, k=k, metric=metric, explain=explain)

@@ -383,16 +383,10 @@ class SearchHit(BaseModel):
     name: str
     explain: list[ExplainShare] | None = Field(
         default=None,
-        description="Only with `explain`: the `explain_top` groups of largest share, largest "
-        "first; empty when the distance is 0.",
+        exclude_if=lambda value: value is None,  # absent unless the search asked for it
+        description="Only with `explain` (absent otherwise): the `explain_top` groups of largest "
+        "share, largest first; empty when the distance is 0.",
     )
-
-    @model_serializer(mode="wrap")
-    def _drop_unasked_explain(self, handler: Any) -> dict[str, Any]:
-        out: dict[str, Any] = handler(self)
-        if out.get("explain") is None:
-            out.pop("explain", None)
-        return out
 
 
 class SearchQuery(BaseModel):

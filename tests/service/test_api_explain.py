@@ -154,6 +154,8 @@ def test_explain_is_in_the_openapi_schema(client):
     schemas = spec["components"]["schemas"]
     assert {"explain", "explain_top"} <= set(schemas["SearchIn"]["properties"])
     assert "ExplainShare" in schemas
+    hit = schemas.get("SearchHit") or schemas["SearchHit-Output"]  # the answer's fields are listed
+    assert {"clip_id", "distance", "label", "name", "explain"} <= set(hit["properties"])
     body = spec["paths"]["/v1/search/upload"]["post"]["requestBody"]["content"]
     props = body["multipart/form-data"]["schema"]["properties"]
     assert props["explain"]["type"] == "boolean" and props["explain_top"]["default"] == 3
