@@ -31,7 +31,8 @@ def search_clip(
 
     `metric: learned` uses the active model; with none yet, the answer says
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
-    the `model_version` it names.
+    the `model_version` it names. With `explain: true` each hit lists the `explain_top` (3)
+    feature groups of largest exact share of its squared distance.
     """
     if "k" not in body.model_fields_set:
         body = body.model_copy(update={"k": settings.search_default_k})
