@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.api.inputs import shown
-from service.api.schemas import MAX_K, ExplainShare, SearchHit, SearchIn, SearchOut, SearchQuery
+from service.api.schemas import MAX_K, SearchHit, SearchIn, SearchOut, SearchQuery
 from service.api.services.clips import ClipUpload
 from service.api.services.explain import explain_hits
 from service.core.db.enums import ClipStatus
@@ -55,29 +55,26 @@ def _answer(
     the hits' (``query.clip_id``).
     """
     ids, distances = snapshot.index_for(metric).search(vector, k, label=label, exclude=exclude)
-    hit_ids = [str(cid) for cid in ids]
-    why: list[list[ExplainShare] | None] = [None] * len(hit_ids)
-    if explain_top is not None:
-        why = list(
-            explain_hits(
-                snapshot,
-                metric,
-                hit_ids,
-                top=explain_top,
-                query_vector=query_vector,
-                query_clip=query.clip_id,
-            )
-        )
     hits = [
         SearchHit(
-            clip_id=cid,
+            clip_id=str(cid),
             distance=float(dist),
-            label=snapshot.labels.get(cid),
-            name=snapshot.names.get(cid, ""),
-            explain=groups,
+            label=snapshot.labels.get(str(cid)),
+            name=snapshot.names.get(str(cid), ""),
         )
-        for cid, dist, groups in zip(hit_ids, distances, why, strict=True)
+        for cid, dist in zip(ids, distances, strict=True)
     ]
+    if explain_top is not None:
+        why = explain_hits(
+            snapshot,
+            metric,
+            [h.clip_id for h in hits],
+            top=explain_top,
+            query_vector=query_vector,
+            query_clip=query.clip_id,
+        )
+        for hit, groups in zip(hits, why, strict=True):
+            hit.explain = groups  # the hits are this answer's own
     return SearchOut(
         model_version=snapshot.model_version,
         descriptor=snapshot.descriptor,
