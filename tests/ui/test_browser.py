@@ -434,14 +434,18 @@ def test_search_uses_the_trained_model(page, ui_server: Server, seeded: Seed, sh
 
 def test_why_shows_the_groups_of_a_hits_distance(page, ui_server: Server, seeded: Seed, shots):
     query = seeded.ids_with_label("walk")[1]
-    _open(page, ui_server, f"#/search?clip={query}&metric=learned&k=4")
-    _wait_for_results(page, 4)
+    _open(page, ui_server, f"#/search?clip={query}&metric=learned&k=10")
+    _wait_for_results(page, 10)
     metric = page.locator("#metric-used").get_attribute("data-metric")
     with ui_server.client() as client:
-        body = {"clip_id": query, "k": 4, "metric": "learned", "explain": True, "explain_top": 5}
-        want = client.post("/v1/search", json=body).json()
+        body = {"clip_id": query, "k": 10, "explain": True, "explain_top": 5}
+        want = client.post("/v1/search", json=body | {"metric": "learned"}).json()
+        other = client.post("/v1/search", json=body | {"metric": "euclidean"}).json()
     assert want["metric"] == metric
-    hit = want["results"][1]
+    # a hit both metrics return (the other walks are near under either), so the switch below
+    # shows its card again
+    both = {h["clip_id"] for h in other["results"]}
+    hit = next(h for h in want["results"] if h["clip_id"] in both)
     card = page.locator(f'.result-card[data-clip-id="{hit["clip_id"]}"]')
     toggle, panel = card.locator(".why-toggle"), card.locator(".why")
     assert panel.is_hidden() and toggle.get_attribute("aria-expanded") == "false"
