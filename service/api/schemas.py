@@ -41,6 +41,7 @@ __all__ = [
     "ClipItems",
     "ClipUploadForm",
     "ErrorOut",
+    "ExplainShare",
     "FilePart",
     "FormModel",
     "HealthOut",
@@ -104,6 +105,21 @@ _OFFSET_RULE = Field(
     description="Skip this many of the nearest first (0-based rank of the first result): "
     "`offset: k` gives the next page of the same ranking. `offset + k` at most "
     f"{MAX_SEARCH_WINDOW:,}.",
+)
+DEFAULT_EXPLAIN_TOP = 3
+MAX_EXPLAIN_TOP = 200
+_EXPLAIN_RULE = Field(
+    default=False,
+    description="Give each hit `explain`: the feature groups that contribute most to its "
+    'distance, with their exact signed shares of the squared distance (API.md, "Why a hit '
+    'is near").',
+)
+_EXPLAIN_TOP_RULE = Field(
+    ge=1,
+    le=MAX_EXPLAIN_TOP,
+    description="How many groups `explain` lists per hit, largest share first, "
+    f"1..{MAX_EXPLAIN_TOP} (default {DEFAULT_EXPLAIN_TOP}); more than the descriptor has lists "
+    "them all (their shares then sum to 1). Used only with `explain`.",
 )
 
 
@@ -474,6 +490,8 @@ class SearchIn(BaseModel):
         description="`next_cursor` of the previous page of this same query (instead of "
         "`offset`): 409 when the model changed since that page.",
     )
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE] = DEFAULT_EXPLAIN_TOP
 
     @field_validator("clip_id", "label", "cursor")
     @classmethod
@@ -640,6 +658,35 @@ class SearchUploadForm(FormModel):
         """Return the parsed ``filter`` field."""
         return None if self.filter is None else SearchFilter.model_validate_json(self.filter)
 
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE, ASCII_FORM_INT] = DEFAULT_EXPLAIN_TOP
+
+
+class ExplainShare(BaseModel):
+    """One feature group's part of a hit's distance (``explain``)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "group": "left arm angles (variation)",
+                    "share": 0.41,
+                    "block": "vgpd",
+                    "key": "vgpd.angles.left_arm",
+                }
+            ]
+        }
+    )
+
+    group: str = Field(description="The group's readable name, unique within the descriptor.")
+    share: float = Field(
+        description="Its signed share of the squared distance: c_g / d^2 with "
+        "c_g = delta_g^T M delta; the shares of all the descriptor's groups sum to 1, and a "
+        "negative one pulls the clips together under the learned metric."
+    )
+    block: str = Field(description="The descriptor block of its features (`vgpd`, `pose_mean`, …).")
+    key: str = Field(description="Stable identifier of the group (`vgpd.angles.left_arm`).")
+
 
 class SearchHit(BaseModel):
     """One result of a search."""
@@ -648,6 +695,12 @@ class SearchHit(BaseModel):
     distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
     label: str | None
     name: str
+    explain: list[ExplainShare] | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,  # absent unless the search asked for it
+        description="Only with `explain` (absent otherwise): the `explain_top` groups of largest "
+        "share, largest first; empty when the distance is 0.",
+    )
 
 
 class SearchQuery(BaseModel):

@@ -587,6 +587,10 @@ class IndexSnapshot:
     meta : ClipMetadata, optional
         Metadata of the indexed clips aligned with ``names`` (in its order), what ``where``
         filters test; without it only label conditions can match.
+    read_vectors : callable, optional
+        ``read_vectors(public_ids) -> {public_id: ndarray (n_features,)}``, the raw vectors of
+        ``descriptor`` of the clips that still have one (the explanation of a few hits,
+        :meth:`raw_vectors`); without it :meth:`raw_vectors` uses ``load_vectors``.
     """
 
     def __init__(
@@ -604,6 +608,7 @@ class IndexSnapshot:
         scale_clips: int = 0,
         n_missing: int = 0,
         meta: ClipMetadata | None = None,
+        read_vectors: Callable[[Sequence[str]], dict[str, np.ndarray]] | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -628,6 +633,7 @@ class IndexSnapshot:
         if self.meta.size != len(names):
             raise ValueError(f"meta describes {self.meta.size} clips, names {len(names)}")
         self._load_vectors = load_vectors
+        self._read_vectors = read_vectors
         self._lock = threading.Lock()
 
     @property
@@ -670,6 +676,43 @@ class IndexSnapshot:
                     ids, vectors, [self.labels[i] for i in ids], meta
                 )
             return self._euclidean
+
+    def raw_vectors(self, public_ids: Sequence[str]) -> dict[str, np.ndarray]:
+        """Read the raw vectors of :attr:`descriptor` of a few clips (the hits to explain).
+
+        The index holds embedded vectors only (float32, ``n_components`` wide); a raw vector is
+        ``n_features`` float64 values, so the few that an explanation needs are read from the
+        database, one query, rather than kept for every clip (docs/BENCHMARKS.md, "Explain").
+
+        Parameters
+        ----------
+        public_ids : sequence of str
+            Clip ids.
+
+        Returns
+        -------
+        dict of str to ndarray of shape (n_features,)
+            float64, by public id; a clip whose vector is gone (collected since the snapshot
+            was built) is left out.
+        """
+        ids = list(dict.fromkeys(public_ids))
+        if not ids:
+            return {}
+        if self._read_vectors is not None:
+            return self._read_vectors(ids)
+        if self._load_vectors is None:
+            raise RuntimeError("snapshot has no way to read raw vectors")
+        try:
+            block = self._load_vectors(ids)
+        except KeyError:  # one is gone: read them one by one
+            found = {}
+            for clip_id in ids:
+                try:
+                    found[clip_id] = self._load_vectors([clip_id])[0]
+                except KeyError:
+                    continue
+            return found
+        return {clip_id: np.asarray(block[i], dtype=np.float64) for i, clip_id in enumerate(ids)}
 
     def embed(self, vector: np.ndarray, metric: str) -> np.ndarray:
         """Embed raw vectors of the snapshot's descriptor under ``metric``.
@@ -852,6 +895,15 @@ class SearchIndex:
 
         return load
 
+    def _reader(self, descriptor: str) -> Callable[[Sequence[str]], dict[str, np.ndarray]]:
+        factory = self._session_factory
+
+        def read(public_ids: Sequence[str]) -> dict[str, np.ndarray]:
+            with factory() as session:
+                return ClipRepository(session).vectors_by_public_id(descriptor, public_ids)
+
+        return read
+
     @property
     def excluded_clips(self) -> int:
         """Distinct clips this replica has left out of its index because of their vectors."""
@@ -956,6 +1008,7 @@ class SearchIndex:
             scale_clips=scale_clips,
             n_missing=n_missing,
             meta=meta,
+            read_vectors=self._reader(descriptor),
         )
 
     def _model_snapshot(
@@ -1023,6 +1076,7 @@ class SearchIndex:
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
             meta=meta,
+            read_vectors=self._reader(descriptor),
         )
 
     def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:

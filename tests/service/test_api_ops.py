@@ -139,6 +139,8 @@ def test_openapi_documents_every_form_field_and_training_parameter(client):
             "filter",
             "offset",
             "cursor",
+            "explain",
+            "explain_top",
         },
         "/v1/skeleton": {"file", "skeleton", "fps", "max_frames"},
     }

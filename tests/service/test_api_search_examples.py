@@ -221,9 +221,9 @@ def test_examples_and_names_take_filters_pages_and_batches(client, model, ready_
         "/v1/search", json={"positive": pos, "k": 8, "filter": {"unlabeled": True}}
     ).json()["results"]
     assert all(h["label"] is None for h in unlabeled)
-    assert [h["clip_id"] for h in unlabeled] == [
-        h["clip_id"] for h in full if h["label"] is None
-    ][: len(unlabeled)]
+    assert [h["clip_id"] for h in unlabeled] == [h["clip_id"] for h in full if h["label"] is None][
+        : len(unlabeled)
+    ]
     name = client.get(f"/v1/clips/{ids[2]}").json()["name"]
     batch = client.post(
         "/v1/search/batch",

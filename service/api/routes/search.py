@@ -50,6 +50,8 @@ def search_clip(
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
     the `model_version` it names. `filter` keeps only the clips meeting it (the exact k best
     among them); `offset` or `cursor` pages through the same ranking.
+    With `explain: true` each hit lists the `explain_top` (3) feature groups of largest exact
+    share of its squared distance.
     """
     body = _with_default_k(body, settings.search_default_k)
     search.check_k(body.k, settings.search_max_k)
@@ -132,6 +134,7 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
             flt=form.search_filter(),
             offset=form.offset,
             cursor=form.cursor,
+            explain_top=form.explain_top if form.explain else None,
         )
 
     return await run_in_threadpool(run)

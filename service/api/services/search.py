@@ -39,6 +39,7 @@ from service.api.schemas import (
     SearchQuery,
 )
 from service.api.services.clips import ClipUpload
+from service.api.services.explain import explain_hits
 from service.api.services.filters import check_known_labels
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
@@ -79,6 +80,12 @@ class _Plan:
     exclude: frozenset[str] | None
     query: SearchQuery
     fingerprint: str
+    explain_top: int | None = None
+    """Explain each hit with this many feature groups (``explain``); None: no explanation."""
+    query_vector: np.ndarray | None = None
+    """The raw query vector of an uploaded file (a stored query clip's is read to explain)."""
+    examples: tuple[tuple[str, ...], tuple[str, ...], float] | None = None
+    """More like these: the positive and negative clips and ``negative_weight``."""
 
 
 def _fingerprint(identity: dict[str, Any]) -> str:
@@ -164,6 +171,9 @@ def _plan(
     exclude: frozenset[str] | None,
     query: SearchQuery,
     identity: dict[str, Any],
+    explain_top: int | None = None,
+    query_vector: np.ndarray | None = None,
+    examples: tuple[tuple[str, ...], tuple[str, ...], float] | None = None,
 ) -> _Plan:
     where = _resolve_filter(snapshot, flt)
     if label is not None:  # the v1 filter: ANDed, and an unknown label matches nothing
@@ -178,7 +188,50 @@ def _plan(
     if cursor is not None:
         offset = _decode_cursor(cursor, fingerprint, snapshot.model_version)
     check_window(k, offset)
-    return _Plan(metric, vector, k, offset, where, exclude, query, fingerprint)
+    return _Plan(
+        metric,
+        vector,
+        k,
+        offset,
+        where,
+        exclude,
+        query,
+        fingerprint,
+        explain_top=explain_top,
+        query_vector=query_vector,
+        examples=examples,
+    )
+
+
+def _explain(snapshot: IndexSnapshot, plan: _Plan, hits: list[SearchHit]) -> None:
+    """Set each hit's ``explain`` from its raw vector and the query's (with ``explain_top``).
+
+    The raw query of examples is their Rocchio combination in the raw space, which the linear
+    embedding maps exactly onto the combined query that was ranked; a hit (or an example) whose
+    vector is gone since the snapshot is left unexplained.
+    """
+    if plan.explain_top is None:
+        return
+    query_vector = plan.query_vector
+    if plan.examples is not None:
+        positive, negative, weight = plan.examples
+        raw = snapshot.raw_vectors([*positive, *negative])
+        if all(c in raw for c in (*positive, *negative)):
+            query_vector = combine_examples(
+                np.stack([raw[c] for c in positive]),
+                np.stack([raw[c] for c in negative]) if negative else None,
+                negative_weight=weight,
+            )
+    why = explain_hits(
+        snapshot,
+        plan.metric,
+        [h.clip_id for h in hits],
+        top=plan.explain_top,
+        query_vector=query_vector,
+        query_clip=None if plan.examples is not None else plan.query.clip_id,
+    )
+    for hit, groups in zip(hits, why, strict=True):
+        hit.explain = groups  # the hits are this answer's own
 
 
 def _out(snapshot: IndexSnapshot, plan: _Plan, ids: np.ndarray, distances: np.ndarray) -> SearchOut:
@@ -191,6 +244,7 @@ def _out(snapshot: IndexSnapshot, plan: _Plan, ids: np.ndarray, distances: np.nd
         )
         for cid, dist in zip(ids, distances, strict=True)
     ]
+    _explain(snapshot, plan, hits)
     next_offset = plan.offset + plan.k
     full = len(hits) == plan.k and next_offset < MAX_SEARCH_WINDOW
     return SearchOut(
@@ -381,6 +435,12 @@ def _request_plan(snapshot: IndexSnapshot, request: SearchIn, clip_id: str | Non
         exclude=exclude,
         query=query,
         identity=identity,
+        explain_top=request.explain_top if request.explain else None,
+        examples=(
+            (tuple(request.positive), tuple(request.negative or ()), request.negative_weight)
+            if request.positive is not None
+            else None
+        ),
     )
 
 
@@ -496,6 +556,7 @@ def search_by_upload(
     flt: SearchFilter | None = None,
     offset: int = 0,
     cursor: str | None = None,
+    explain_top: int | None = None,
 ) -> SearchOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest clips.
 
@@ -520,6 +581,8 @@ def search_by_upload(
     cursor : str, optional
         ``next_cursor`` of the previous page of the same file and fields (instead of
         ``offset``).
+    explain_top : int, optional
+        Explain each hit with this many feature groups (``explain``); None: no explanation.
 
     Raises
     ------
@@ -587,5 +650,7 @@ def search_by_upload(
             ),
             "metric": metric,
         },
+        explain_top=explain_top,
+        query_vector=features.vector,
     )
     return _answer(snapshot, plan)
