@@ -34,9 +34,14 @@ from service.core.settings import MAX_SEARCH_K
 __all__ = [
     "ActivateMode",
     "BlobCollectionOut",
+    "MAX_LABEL_BATCH",
+    "ClipLabelBatch",
+    "ClipLabelItem",
+    "ClipLabelResult",
     "ClipOut",
     "ClipPatch",
     "ClipItems",
+    "ToLabelOut",
     "ClipUploadForm",
     "ErrorOut",
     "FilePart",
@@ -55,6 +60,7 @@ __all__ = [
     "TrainingSet",
     "ValidationReport",
     "Page",
+    "PrintableText",
     "ReadyOut",
     "ReindexIn",
     "ReindexOut",
@@ -132,12 +138,45 @@ class ClipOut(_Out):
         description="Descriptors (`name@version`) the clip has vectors of; given by "
         "`GET /v1/clips/{id}`, null in listings.",
     )
+    label_source: Literal["human", "accepted_suggestion"] | None = Field(
+        default=None,
+        description="How the last label change was made through the API: `human` (PATCH, or a "
+        "batch item that differs from the suggestion) or `accepted_suggestion`; null when not "
+        "recorded (a label given at upload, or set before this was recorded).",
+    )
+    labeled_by: str | None = Field(
+        default=None,
+        description="Who made the last label change (`X-Kinemetric-User` header, else "
+        "`api-key:<n>`), null when unknown.",
+    )
+    labeled_at: datetime | None = Field(default=None, description="When the label last changed.")
+    suggested_label: str | None = Field(
+        default=None,
+        description="For a ready unlabeled clip: the label the metric suggests (nearest labeled "
+        "clips' vote), null otherwise or while nothing is labeled.",
+    )
+    suggestion_confidence: float | None = Field(
+        default=None,
+        description="Calibrated probability that `suggested_label` is right, in [0, 1].",
+    )
+    suggestion_model_version: int | None = Field(
+        default=None,
+        description="Model whose metric made the suggestion; null with a suggestion means the "
+        "Euclidean metric (no active model).",
+    )
 
     @classmethod
     def from_row(
-        cls, row: Any, *, duplicate: bool = False, descriptors: list[str] | None = None
+        cls,
+        row: Any,
+        *,
+        duplicate: bool = False,
+        descriptors: list[str] | None = None,
+        suggestion: Any = None,
     ) -> ClipOut:
-        """Build from a :class:`service.core.db.models.Clip` row."""
+        """Build from a :class:`service.core.db.models.Clip` row (and its suggestion, if any)."""
+        if row.label is not None:
+            suggestion = None  # a suggestion is only ever for an unlabeled clip
         return cls(
             id=row.public_id,
             name=row.name,
@@ -154,6 +193,12 @@ class ClipOut(_Out):
             updated_at=row.updated_at,
             duplicate=duplicate,
             descriptors=descriptors,
+            label_source=row.label_source,
+            labeled_by=row.labeled_by,
+            labeled_at=row.labeled_at,
+            suggested_label=None if suggestion is None else suggestion.label,
+            suggestion_confidence=None if suggestion is None else suggestion.confidence,
+            suggestion_model_version=None if suggestion is None else suggestion.model_version,
         )
 
 
@@ -226,6 +271,71 @@ class ClipPatch(BaseModel):
         if value is None:
             raise ValueError("name cannot be null; leave it out to keep the current name")
         return _clean_text(value, "name")
+
+
+MAX_LABEL_BATCH = 1000
+"""Most items of one ``POST /v1/clips/labels``."""
+
+
+class ClipLabelItem(BaseModel):
+    """One clip to label in a batch."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(description="Clip id, `c_…`.", examples=["c_3k9x0q1v7m2a8d4f"])
+    label: str = Field(description="The label (1-255 characters, no control character).")
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, value: str) -> str:
+        return _printable(value, "id") or value
+
+    @field_validator("label")
+    @classmethod
+    def _label(cls, value: str) -> str:
+        return _clean_text(value, "label") or value  # never None for a str
+
+
+class ClipLabelBatch(BaseModel):
+    """Labels for many clips, applied all together or not at all."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    items: list[ClipLabelItem] = Field(
+        description=f"1 to {MAX_LABEL_BATCH} clips, each at most once.",
+        min_length=1,
+        max_length=MAX_LABEL_BATCH,
+    )
+
+    @field_validator("items")
+    @classmethod
+    def _unique(cls, items: list[ClipLabelItem]) -> list[ClipLabelItem]:
+        seen: set[str] = set()
+        for item in items:
+            if item.id in seen:
+                raise ValueError(f"clip {shown(item.id)} appears more than once in items")
+            seen.add(item.id)
+        return items
+
+
+class ClipLabelResult(_Out):
+    """What a label batch did."""
+
+    items: list[ClipOut] = Field(description="The clips after the change, in request order.")
+    n_changed: int = Field(description="Clips whose label changed (the others had it already).")
+    n_accepted_suggestions: int = Field(
+        description="Changed clips whose new label was their suggestion (`accepted_suggestion`)."
+    )
+
+
+class ToLabelOut(_Out):
+    """The "to label" queue: unlabeled ready clips, the most useful to label first."""
+
+    items: list[ClipOut] = Field(description="Clips with their suggestions, best first.")
+    n_unlabeled: int = Field(description="Unlabeled ready clips in the search index.")
+    model_version: int | None = Field(
+        description="Model whose metric ordered the queue; null: Euclidean."
+    )
 
 
 class SearchIn(BaseModel):

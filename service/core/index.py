@@ -241,6 +241,18 @@ class ExactIndex:
         self._label_rows = {lab: np.asarray(r, dtype=np.int64) for lab, r in by_label.items()}
         return self
 
+    def matrix(self) -> np.ndarray:
+        """Return every stored vector, row ``i`` for ``ids[i]`` (a read-only view).
+
+        Returns
+        -------
+        ndarray of shape (n_clips, dim)
+            float32; a transposed view of the column-major store, so no copy is made.
+        """
+        view = self._columns.T
+        view.flags.writeable = False
+        return view
+
     def position(self, clip_id: str) -> int | None:
         """Row of ``clip_id`` in the index, or ``None`` when it is not indexed."""
         return self._pos.get(clip_id)

@@ -13,9 +13,21 @@ from fastapi.responses import JSONResponse, Response
 from service.api.deps import BlobsDep, SessionDep
 from service.api.inputs import AsciiInt
 from service.api.routes._forms import multipart_body, parse_form, read_form
-from service.api.schemas import ClipItems, ClipOut, ClipPatch, ClipUploadForm, Page
-from service.api.services import clips
+from service.api.schemas import (
+    MAX_LABEL_BATCH,
+    ClipItems,
+    ClipLabelBatch,
+    ClipLabelResult,
+    ClipOut,
+    ClipPatch,
+    ClipUploadForm,
+    Page,
+    PrintableText,
+    ToLabelOut,
+)
+from service.api.services import clips, labeling
 from service.api.state import state_of
+from service.core.suggestions import MAX_QUEUE
 
 __all__ = ["router"]
 
@@ -93,6 +105,7 @@ async def upload_clip(request: Request) -> Response:
 
 @router.get("", summary="List clips")
 def read_clips(
+    request: Request,
     session: SessionDep,
     label: Annotated[str | None, Query(description="Only clips with this label.")] = None,
     status: Annotated[
@@ -105,27 +118,88 @@ def read_clips(
         str | None,
         Query(description="Only the clip holding these bytes (hex digest); for resumable imports."),
     ] = None,
+    suggested_label: Annotated[
+        PrintableText | None,
+        Query(description="Only unlabeled ready clips with this suggested label."),
+    ] = None,
+    min_confidence: Annotated[
+        float | None,
+        Query(ge=0.0, le=1.0, description="Only clips whose suggestion is at least this sure."),
+    ] = None,
 ) -> Page[ClipOut]:
-    """Return clips in upload order, one page at a time; follow `next_cursor` until null."""
+    """Return clips in upload order, one page at a time; follow `next_cursor` until null.
+
+    Each unlabeled ready clip carries its suggested label and confidence; `suggested_label` and
+    `min_confidence` keep only the clips whose suggestion passes them.
+    """
     items, next_cursor = clips.list_clips(
-        session, limit=limit, cursor=cursor, label=label, status=status, sha256=sha256
+        session,
+        limit=limit,
+        cursor=cursor,
+        label=label,
+        status=status,
+        sha256=sha256,
+        suggestions=labeling.current_suggestions(request),
+        suggested_label=suggested_label,
+        min_confidence=min_confidence,
     )
     return Page[ClipOut](items=items, next_cursor=next_cursor)
 
 
+@router.get("/to-label", summary="Clips to label next")
+def read_to_label(
+    request: Request,
+    session: SessionDep,
+    n: Annotated[AsciiInt, Query(ge=1, le=MAX_QUEUE, description="How many clips (1-200).")] = 20,
+) -> ToLabelOut:
+    """Return unlabeled ready clips, the ones whose label would help most first.
+
+    The order weighs how unsure the suggestion is, how many unlabeled clips lie close by, and how
+    few labels the suggested class has, and spreads one page over the library (METHOD.md
+    sec 12). Each clip carries its suggestion, to accept or correct with `POST /v1/clips/labels`.
+    """
+    return labeling.to_label(session, labeling.current_suggestions(request), n)
+
+
+@router.post(
+    "/labels",
+    summary="Label many clips",
+    responses={
+        404: {"description": "An id names no live clip (the message names it); nothing changed."},
+        422: {
+            "description": f"No items, more than {MAX_LABEL_BATCH}, an id twice, or a label "
+            "empty, too long or with a control character."
+        },
+    },
+)
+def label_clips(request: Request, batch: ClipLabelBatch, session: SessionDep) -> ClipLabelResult:
+    """Set the labels of up to 1000 clips at once: all of them, or none on any error.
+
+    An item whose label is the clip's current suggestion is recorded as `accepted_suggestion`,
+    any other as `human`, with `labeled_by` (the `X-Kinemetric-User` header) and `labeled_at`.
+    Search and the next training see the labels at once, as with `PATCH`.
+    """
+    who = labeling.labeled_by(request)
+    return labeling.label_clips(
+        session, batch, suggestions=labeling.current_suggestions(request), who=who
+    )
+
+
 @router.get("/{clip_id}", summary="Get a clip", responses=_NOT_FOUND)
-def read_clip(clip_id: str, session: SessionDep) -> ClipOut:
-    """Return one clip: status, error (when failed), frames, fps and skeleton mapping."""
-    return clips.get_clip(session, clip_id)
+def read_clip(request: Request, clip_id: str, session: SessionDep) -> ClipOut:
+    """Return one clip: status, error (when failed), frames, fps, skeleton mapping, suggestion."""
+    return clips.get_clip(session, clip_id, labeling.current_suggestions(request))
 
 
 @router.patch("/{clip_id}", summary="Relabel or rename a clip", responses=_NOT_FOUND)
-def update_clip(clip_id: str, patch: ClipPatch, session: SessionDep) -> ClipOut:
+def update_clip(request: Request, clip_id: str, patch: ClipPatch, session: SessionDep) -> ClipOut:
     """Change `label` (null removes it) and/or `name`.
 
     Labels feed the next training; search results and the `label` filter see the change at once.
+    A label change is recorded as `human`, with `labeled_by` (the `X-Kinemetric-User` header)
+    and `labeled_at`.
     """
-    return clips.patch_clip(session, clip_id, patch)
+    return clips.patch_clip(session, clip_id, patch, labeled_by=labeling.labeled_by(request))
 
 
 @router.delete("/{clip_id}", status_code=204, summary="Delete a clip", responses=_NOT_FOUND)

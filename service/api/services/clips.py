@@ -16,6 +16,7 @@ import logging
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
@@ -35,11 +36,12 @@ from service.api.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
 from service.core.blobgc import collect_blobs, ensure_blobs, lock_blobs
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.base import new_public_id, utcnow
-from service.core.db.enums import ClipStatus
+from service.core.db.enums import ClipStatus, LabelSource
 from service.core.db.models import Clip
 from service.core.db.queue import JobRepository, begin_write, enqueue_ingest
 from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository
 from service.core.settings import Settings
+from service.core.suggestions import Suggestion, SuggestionSet
 
 __all__ = [
     "CLIP_FORMATS",
@@ -511,8 +513,8 @@ def _get_live(session: Session, clip_id: str) -> Clip:
     return clip
 
 
-def get_clip(session: Session, clip_id: str) -> ClipOut:
-    """Return one live clip, with the descriptors it has vectors of.
+def get_clip(session: Session, clip_id: str, suggestions: SuggestionSet | None = None) -> ClipOut:
+    """Return one live clip, with the descriptors it has vectors of (and its suggestion).
 
     Raises
     ------
@@ -522,7 +524,8 @@ def get_clip(session: Session, clip_id: str) -> ClipOut:
     with session.begin():
         clip = _get_live(session, clip_id)
         descriptors = ClipRepository(session).descriptors_of(clip.id)
-        return ClipOut.from_row(clip, descriptors=descriptors)
+        hint = None if suggestions is None else suggestions.get(clip.public_id)
+        return ClipOut.from_row(clip, descriptors=descriptors, suggestion=hint)
 
 
 def encode_cursor(after_id: int) -> str:
@@ -565,6 +568,9 @@ def list_clips(
     label: str | None = None,
     status: str | None = None,
     sha256: str | None = None,
+    suggestions: SuggestionSet | None = None,
+    suggested_label: str | None = None,
+    min_confidence: float | None = None,
 ) -> tuple[list[ClipOut], str | None]:
     """Return one page of live clips in upload order.
 
@@ -580,6 +586,10 @@ def list_clips(
         Filters.
     sha256 : str, optional
         Only the clip holding these bytes (what ``kinemetric import`` uses to resume).
+    suggestions : SuggestionSet, optional
+        Suggestions to show on the clips (and to filter by).
+    suggested_label, min_confidence : optional
+        Only clips with this suggestion / a suggestion at least this confident (both: both).
 
     Returns
     -------
@@ -602,14 +612,76 @@ def list_clips(
                 and (status is None or clip.status == status)
                 and (after_id is None or clip.id > after_id)
             )
-            return ([ClipOut.from_row(clip)] if keep else []), None
-        rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
-        items = [ClipOut.from_row(row) for row in rows]
+            hint = None if clip is None or suggestions is None else suggestions.get(clip.public_id)
+            if clip is None or not keep or not _matches(hint, suggested_label, min_confidence):
+                return [], None
+            return [ClipOut.from_row(clip, suggestion=hint)], None
+        if suggested_label is None and min_confidence is None:
+            rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
+            hints = [None if suggestions is None else suggestions.get(r.public_id) for r in rows]
+        else:
+            rows, hints, next_after = _page_by_suggestion(
+                repo, suggestions, limit, after_id, label, status, suggested_label, min_confidence
+            )
+        items = [ClipOut.from_row(row, suggestion=h) for row, h in zip(rows, hints, strict=True)]
     return items, (encode_cursor(next_after) if next_after is not None else None)
 
 
-def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
+def _matches(
+    hint: Suggestion | None, suggested_label: str | None, min_confidence: float | None
+) -> bool:
+    if suggested_label is None and min_confidence is None:
+        return True
+    if hint is None:
+        return False
+    return (suggested_label is None or hint.label == suggested_label) and (
+        min_confidence is None or hint.confidence >= min_confidence
+    )
+
+
+_SCAN_ROWS = 1000  # rows read per query while filtering a page by suggestion
+
+
+def _page_by_suggestion(
+    repo: ClipRepository,
+    suggestions: SuggestionSet | None,
+    limit: int,
+    after_id: int | None,
+    label: str | None,
+    status: str | None,
+    suggested_label: str | None,
+    min_confidence: float | None,
+) -> tuple[list[Any], list[Suggestion | None], int | None]:
+    """One page of the clips whose suggestion passes the filters, in upload order.
+
+    Suggestions live in memory (by public id), so the live clips are read in id order, a
+    thousand at a time, and filtered until the page is full: at most one pass over the library.
+    """
+    rows: list[Any] = []
+    hints: list[Suggestion | None] = []
+    if suggestions is None or not suggestions.by_id:
+        return rows, hints, None
+    cursor = after_id
+    while True:
+        batch, more = repo.page(limit=_SCAN_ROWS, after_id=cursor, label=label, status=status)
+        for row in batch:
+            hint = suggestions.get(row.public_id)
+            if row.label is None and _matches(hint, suggested_label, min_confidence):
+                if len(rows) == limit:  # one more match exists: the page ends before it
+                    return rows, hints, rows[-1].id
+                rows.append(row)
+                hints.append(hint)
+        if more is None:
+            return rows, hints, None
+        cursor = more
+
+
+def patch_clip(
+    session: Session, clip_id: str, patch: ClipPatch, *, labeled_by: str | None = None
+) -> ClipOut:
     """Change a clip's label and/or name; search sees the change at once.
+
+    A label change is recorded as ``human``, by ``labeled_by``, now.
 
     Raises
     ------
@@ -625,6 +697,8 @@ def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
             now=now,
             label=patch.label if "label" in fields else UNSET,
             name=patch.name if "name" in fields and patch.name is not None else UNSET,
+            label_source=LabelSource.HUMAN,
+            labeled_by=labeled_by,
         )
         if change.affects_search and clip.status == ClipStatus.READY:
             CatalogRepository(session).bump(now=now)

@@ -18,10 +18,18 @@ __all__ = [
     "MODEL_STATUSES",
     "PENDING_JOB_STATUSES",
     "ClipStatus",
+    "LabelSource",
     "JobKind",
     "JobStatus",
     "ModelStatus",
 ]
+
+
+class LabelSource(StrEnum):
+    """How a clip's last label change was made through the API (``clip.label_source``)."""
+
+    HUMAN = "human"
+    ACCEPTED_SUGGESTION = "accepted_suggestion"
 
 
 class ClipStatus(StrEnum):

@@ -69,7 +69,9 @@ class Clip(Base):
     same bytes may then be uploaded again as a new clip (the hash is unique among live clips).
     ``label_changed_at`` is when the clip last entered, left or changed the labeled training set
     (relabeled, became ready with a label, deleted with one): what the auto-retrain policy
-    compares with a model's ``snapshot_at``.
+    compares with a model's ``snapshot_at``. ``label_source`` (``human`` or
+    ``accepted_suggestion``), ``labeled_by`` and ``labeled_at`` record the last label change made
+    through the API (null: not recorded, e.g. a label given at upload).
     """
 
     __tablename__ = "clip"
@@ -108,6 +110,9 @@ class Clip(Base):
     )
     deleted_at: Mapped[datetime | None]
     label_changed_at: Mapped[datetime | None]
+    label_source: Mapped[str | None] = mapped_column(String(32))
+    labeled_by: Mapped[str | None] = mapped_column(String(255))
+    labeled_at: Mapped[datetime | None]
 
     features: Mapped[ClipFeatures | None] = relationship(
         back_populates="clip", cascade="all, delete-orphan", passive_deletes=True

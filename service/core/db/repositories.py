@@ -275,13 +275,20 @@ class ClipRepository:
         now: datetime,
         label: str | None | _Unset = UNSET,
         name: str | _Unset = UNSET,
+        label_source: str | None = None,
+        labeled_by: str | None = None,
     ) -> ClipUpdate:
-        """Change the label and/or the name of ``clip``; an argument left out is kept."""
+        """Change the label and/or the name of ``clip``; an argument left out is kept.
+
+        A label change also records ``label_source``, ``labeled_by`` and ``labeled_at = now``
+        (who made it and how; None when the caller does not say).
+        """
         label_changed = not isinstance(label, _Unset) and label != clip.label
         name_changed = not isinstance(name, _Unset) and name != clip.name
         if label_changed:
             clip.label = label  # type: ignore[assignment]
             clip.label_changed_at = now
+            clip.label_source, clip.labeled_by, clip.labeled_at = label_source, labeled_by, now
         if name_changed:
             clip.name = name  # type: ignore[assignment]
         if label_changed or name_changed:

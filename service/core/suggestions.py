@@ -1,0 +1,175 @@
+"""Suggested labels of unlabeled clips and the "to label" queue, computed from an index snapshot.
+
+Where they are computed (METHOD.md sec 12): lazily, by the process that answers, from the
+search index's :class:`~service.core.index.IndexSnapshot`, and cached per snapshot. A snapshot
+already holds every ready clip's embedding under the active model (or its scaled vector without
+one) and its label, at one catalog version, and the catalog version moves on every label change,
+deletion, ingestion and model activation, so a new snapshot means exactly "suggestions may have
+changed". Computing them in the worker would need a job per label change, a write of every
+unlabeled clip's row and a window in which the stored suggestions describe an older catalog;
+here they are never older than the snapshot a search would use, and every replica derives the
+same ones from the same rows. Cost at 10,000 clips (4,000 labeled, 50 dimensions):
+about 0.6 s for the suggestions and 0.6 s for the queue on an idle core (BENCHMARKS.md), paid
+once per catalog version by the first request that needs them.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinemetric.labeling import (
+    EUCLIDEAN_CALIBRATION,
+    LEARNED_CALIBRATION,
+    labeling_priority,
+    suggest_labels,
+)
+from service.core.index import IndexSnapshot
+
+__all__ = ["MAX_QUEUE", "Suggestion", "SuggestionSet", "Suggester"]
+
+log = logging.getLogger(__name__)
+
+MAX_QUEUE = 200
+"""Longest "to label" queue computed (``GET /v1/clips/to-label?n=`` is capped by it)."""
+
+
+@dataclass(frozen=True)
+class Suggestion:
+    """The suggested label of one unlabeled ready clip.
+
+    Attributes
+    ----------
+    label : str
+        The suggested class.
+    confidence : float
+        Calibrated probability that it is right, in [0, 1].
+    model_version : int or None
+        The model whose metric made it (None: Euclidean, no active model).
+    """
+
+    label: str
+    confidence: float
+    model_version: int | None
+
+
+@dataclass(frozen=True, eq=False)
+class SuggestionSet:
+    """Every suggestion of one snapshot, and its "to label" queue.
+
+    Attributes
+    ----------
+    catalog_version : int
+        The snapshot's catalog version.
+    model_version : int or None
+        The snapshot's model (None: Euclidean).
+    by_id : dict of str to Suggestion
+        By public clip id; only unlabeled indexed clips have one.
+    queue : tuple of str
+        Public ids of unlabeled indexed clips, the most useful to label first (at most
+        :data:`MAX_QUEUE`).
+    n_unlabeled : int
+        Unlabeled indexed clips.
+    seconds : float
+        Time the computation took.
+    """
+
+    catalog_version: int
+    model_version: int | None
+    by_id: dict[str, Suggestion]
+    queue: tuple[str, ...]
+    n_unlabeled: int
+    seconds: float
+
+    def get(self, clip_id: str) -> Suggestion | None:
+        """Return the suggestion of ``clip_id``, or None."""
+        return self.by_id.get(clip_id)
+
+
+def compute_suggestions(snapshot: IndexSnapshot) -> SuggestionSet:
+    """Suggest a label for every unlabeled clip of ``snapshot`` and order the queue.
+
+    Parameters
+    ----------
+    snapshot : IndexSnapshot
+        The search index's snapshot; its learned index when it has a model, else its Euclidean.
+
+    Returns
+    -------
+    SuggestionSet
+        With no suggestion when nothing (or everything) is labeled; the queue then orders
+        the unlabeled clips by density alone.
+    """
+    start = time.perf_counter()
+    metric = "learned" if snapshot.model is not None else "euclidean"
+    index = snapshot.index_for(metric)
+    ids = [str(i) for i in index.ids.tolist()]
+    labels = [snapshot.labels.get(i) for i in ids]
+    classes = sorted({lab for lab in labels if lab is not None})
+    code_of = {lab: c for c, lab in enumerate(classes)}
+    codes = np.array([-1 if lab is None else code_of[lab] for lab in labels], dtype=np.int64)
+    vectors = index.matrix()  # (n_clips, dim) float32
+    calibration = LEARNED_CALIBRATION if metric == "learned" else EUCLIDEAN_CALIBRATION
+    by_id: dict[str, Suggestion] = {}
+    n_unlabeled = int(np.count_nonzero(codes < 0))
+    conf = np.zeros(n_unlabeled)
+    suggested = np.zeros(n_unlabeled, dtype=np.int64)
+    if classes and n_unlabeled:
+        s = suggest_labels(vectors, codes, n_classes=len(classes))
+        conf = calibration(s.score)
+        suggested = s.code
+        for row, code, c in zip(s.index.tolist(), s.code.tolist(), conf.tolist(), strict=True):
+            by_id[ids[row]] = Suggestion(classes[code], float(c), snapshot.model_version)
+    order = labeling_priority(vectors, codes, conf, suggested, n=MAX_QUEUE)
+    seconds = time.perf_counter() - start
+    log.info(
+        "label suggestions at catalog version %d: %d unlabeled clips, %d classes, %.2f s",
+        snapshot.catalog_version,
+        n_unlabeled,
+        len(classes),
+        seconds,
+    )
+    return SuggestionSet(
+        catalog_version=snapshot.catalog_version,
+        model_version=snapshot.model_version,
+        by_id=by_id,
+        queue=tuple(ids[i] for i in order.tolist()),
+        n_unlabeled=n_unlabeled,
+        seconds=seconds,
+    )
+
+
+class Suggester:
+    """Keeps the suggestions of the newest snapshot it was asked about (one entry).
+
+    Concurrent requests for the same snapshot compute it once: the others wait on the lock and
+    take the result.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._snapshot: IndexSnapshot | None = None
+        self._set: SuggestionSet | None = None
+
+    def for_snapshot(self, snapshot: IndexSnapshot) -> SuggestionSet:
+        """Return the suggestions of ``snapshot``, computing them on first use.
+
+        Parameters
+        ----------
+        snapshot : IndexSnapshot
+            A snapshot of :meth:`service.core.index.SearchIndex.current`.
+
+        Returns
+        -------
+        SuggestionSet
+        """
+        with self._lock:
+            if self._snapshot is snapshot and self._set is not None:
+                return self._set
+            result = compute_suggestions(snapshot)
+            self._snapshot, self._set = snapshot, result
+            return result
