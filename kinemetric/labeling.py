@@ -1,14 +1,16 @@
 """Help a person label a library: suggested labels with calibrated confidences, and a queue.
 
 Everything here works on embedded clips (rows of ``Z``, Euclidean after the learned metric's
-``transform``) and integer class codes, ``-1`` for an unlabeled clip (METHOD.md sec 12).
+``transform``) and integer class codes, ``-1`` for an unlabeled clip (METHOD.md, "Label
+suggestions").
 
 - :func:`suggest_labels`: for each unlabeled clip, the class of a distance-weighted vote of its
   ``k`` nearest labeled clips and the vote's share (its raw score);
 - :class:`Calibration` / :func:`fit_calibration`: Platt scaling from raw score to the probability
   that the suggestion is right, fitted on dev-set seeds whose hidden labels are known
   (:data:`LEARNED_CALIBRATION`, :data:`EUCLIDEAN_CALIBRATION`; held-out folds of a library's own
-  labels do not work under a learned metric, which was fitted on them: METHOD.md sec 12);
+  labels do not work under a learned metric, which was fitted on them: METHOD.md, "Label
+  suggestions");
 - :func:`labeling_priority`: which unlabeled clips a label would help most: uncertain (low
   calibrated confidence), in dense regions (many unlabeled neighbours would follow), of poorly
   covered classes, spread out within one batch.
@@ -45,6 +47,8 @@ __all__ = [
 DEFAULT_K = 5
 """Neighbours that vote (RESULTS.md, "Label suggestions": k = 5 to 15 are within noise)."""
 _BLOCK_ROWS = 1024  # query rows per distance block: a block is 1024 x n_clips float32
+_VOTE_ROWS = 256  # rows per block of the vote: 256 x n_labeled float32 stays in cache
+_DENSITY_SAMPLE = 2000  # unlabeled clips the density is measured against, at most
 _EPS = 1e-12
 _SCORE_FLOOR = 1e-6  # raw scores are clipped to [floor, 1 - floor] before the logit
 
@@ -122,8 +126,8 @@ class Suggestions:
 
 def _distances(q: NDArray[np.float32], D: NDArray[np.float32], d_sq: NDArray) -> NDArray:
     """Euclidean distances of a block of rows to ``D``, float32 (n_block, n_db)."""
-    d = d_sq[None, :] - 2.0 * (q @ D.T) + np.einsum("ij,ij->i", q, q)[:, None]
-    return np.sqrt(np.maximum(d, 0.0, out=d), out=d)
+    d = _sq_distances(q, D, d_sq)
+    return np.sqrt(d, out=d)
 
 
 def suggest_labels(
@@ -174,25 +178,36 @@ def suggest_labels(
     labeled = labeled[np.argsort(codes[labeled], kind="stable")]  # columns grouped by class
     lab_codes = codes[labeled]
     present, starts = np.unique(lab_codes, return_index=True)  # classes with a label
-    onehot = np.zeros((labeled.size, present.size), dtype=np.float32)
-    onehot[np.arange(labeled.size), np.searchsorted(present, lab_codes)] = 1.0
+    lab_class = np.searchsorted(present, lab_codes)  # (n_labeled,) position in `present`
     L = np.ascontiguousarray(Z[labeled], dtype=np.float32)
     l_sq = np.einsum("ij,ij->i", L, L)  # (n_labeled,)
     k = min(k, labeled.size)
     code = np.zeros(unlabeled.size, dtype=np.int64)
     score = np.zeros(unlabeled.size)
-    for start in range(0, unlabeled.size, _BLOCK_ROWS):
-        q = np.ascontiguousarray(Z[unlabeled[start : start + _BLOCK_ROWS]], dtype=np.float32)
-        d = _distances(q, L, l_sq)  # (n_block, n_labeled)
-        kth = np.partition(d, k - 1, axis=1)[:, k - 1 : k]  # (n_block, 1)
-        w = np.where(d <= kth, np.exp(-0.5 * (d / (kth + _EPS)) ** 2), 0.0)
-        votes = w.astype(np.float32) @ onehot  # (n_block, n_present)
+    for start in range(0, unlabeled.size, _VOTE_ROWS):
+        q = np.ascontiguousarray(Z[unlabeled[start : start + _VOTE_ROWS]], dtype=np.float32)
+        d2 = _sq_distances(q, L, l_sq)  # (n_block, n_labeled), squared
+        kth = np.partition(d2, k - 1, axis=1)[:, k - 1 : k]  # (n_block, 1)
+        rows, cols = np.nonzero(d2 <= kth)  # the k nearest of each row, ties included
+        w = np.exp(-0.5 * d2[rows, cols] / (kth[rows, 0] + _EPS))  # exp(-(d / d_k)^2 / 2)
+        votes = np.bincount(
+            rows * present.size + lab_class[cols], weights=w, minlength=q.shape[0] * present.size
+        ).reshape(q.shape[0], present.size)
         win = np.argmax(votes, axis=1)
-        cmin = np.minimum.reduceat(d, starts, axis=1)  # nearest labeled clip of each class
+        cmin = np.sqrt(np.minimum.reduceat(d2, starts, axis=1).astype(np.float64))  # per class
         block = slice(start, start + q.shape[0])
         code[block] = present[win]
-        score[block] = _margin(cmin.astype(np.float64), win)
+        score[block] = _margin(cmin, win)
     return Suggestions(unlabeled, code, score)
+
+
+def _sq_distances(q: NDArray[np.float32], D: NDArray[np.float32], d_sq: NDArray) -> NDArray:
+    """Squared Euclidean distances of a block of rows to ``D``, float32 (n_block, n_db)."""
+    d = q @ D.T
+    d *= -2.0
+    d += d_sq[None, :]
+    d += np.einsum("ij,ij->i", q, q)[:, None]
+    return np.maximum(d, 0.0, out=d)
 
 
 def _margin(cmin: NDArray[np.float64], win: NDArray[np.intp]) -> NDArray[np.float64]:
@@ -370,10 +385,11 @@ def labeling_priority(
     calibrated confidence (uncertain clips first), ``rho_i`` its density (the mean Gaussian
     similarity to its ``k`` nearest unlabeled clips, ``exp(-(d / m)^2 / 2)`` with ``m`` the
     median neighbour distance of the library: a clip in a crowd carries its neighbours' labels
-    with it), and ``n_s`` the labeled clips of its suggested class (``w = coverage_weight``: a
-    thinly labeled class comes first). The batch is then chosen greedily: after each pick the
-    score of the pick's ``k`` nearest unlabeled neighbours is halved, so one batch does not
-    spend ten labels on one crowd.
+    with it; beyond 2,000 unlabeled clips the neighbours are looked for among 2,000 of them,
+    evenly spread, so the cost grows linearly), and ``n_s`` the labeled clips of its suggested
+    class (``w = coverage_weight``: a thinly labeled class comes first). The batch is then chosen
+    greedily: after each pick the score of the pick's ``k`` nearest unlabeled neighbours is
+    halved, so one batch does not spend ten labels on one crowd.
 
     Parameters
     ----------
@@ -398,7 +414,7 @@ def labeling_priority(
     ndarray of int, shape (min(n, n_unlabeled),)
         Rows of ``Z``, the best first.
     """
-    Z = np.asarray(Z, dtype=np.float64)
+    Z = np.asarray(Z)
     codes = np.asarray(codes, dtype=np.int64)
     unlabeled = np.flatnonzero(codes < 0)
     conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
@@ -415,13 +431,20 @@ def labeling_priority(
     u_sq = np.einsum("ij,ij->i", U, U)  # (n_unlabeled,)
     k = int(min(k, unlabeled.size - 1))
     density = np.ones(unlabeled.size)
-    if k > 0:
-        near = np.empty((unlabeled.size, k))  # distances to the k nearest other unlabeled clips
+    # the density is measured against at most _DENSITY_SAMPLE unlabeled clips, evenly spread
+    sample = np.unique(np.linspace(0, unlabeled.size - 1, _DENSITY_SAMPLE).astype(np.intp))
+    sample = sample if sample.size < unlabeled.size else np.arange(unlabeled.size)
+    k_density = int(min(k, sample.size - 1))
+    if k_density > 0:
+        S, s_sq = U[sample], u_sq[sample]
+        near = np.empty((unlabeled.size, k_density))  # distances to the nearest other clips
         for start in range(0, unlabeled.size, _BLOCK_ROWS):
-            d = _distances(U[start : start + _BLOCK_ROWS], U, u_sq)  # (n_block, n_unlabeled)
-            rows = np.arange(d.shape[0])
-            d[rows, start + rows] = np.inf  # not its own neighbour
-            near[start : start + d.shape[0]] = np.partition(d, k - 1, axis=1)[:, :k]
+            d = _distances(U[start : start + _BLOCK_ROWS], S, s_sq)  # (n_block, n_sample)
+            rows, cols = np.nonzero(
+                sample[None, :] == np.arange(start, start + d.shape[0])[:, None]
+            )
+            d[rows, cols] = np.inf  # not its own neighbour
+            near[start : start + d.shape[0]] = np.partition(d, k_density - 1, axis=1)[:, :k_density]
         m = float(np.median(near)) + _EPS
         density = np.exp(-0.5 * (near / m) ** 2).mean(axis=1)
     per_class = np.bincount(codes[codes >= 0], minlength=int(max(sugg.max(initial=0), 0)) + 1)

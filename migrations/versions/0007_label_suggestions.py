@@ -14,8 +14,8 @@ Create Date: 2026-12-17 14:15:00 UTC
 
 Existing labeled rows get ``labeled_at = label_changed_at`` (when their label last changed); their
 source and author stay null (unknown). Suggestions themselves are not stored: the API computes
-them from the search index's snapshot (METHOD.md sec 12). Columns are only added and dropped in
-place (no table is rebuilt on SQLite).
+them from the search index's snapshot (METHOD.md, "Label suggestions"). Columns are only added
+and dropped in place (no table is rebuilt on SQLite).
 """
 
 from __future__ import annotations

@@ -1,16 +1,16 @@
 """Suggested labels of unlabeled clips and the "to label" queue, computed from an index snapshot.
 
-Where they are computed (METHOD.md sec 12): lazily, by the process that answers, from the
-search index's :class:`~service.core.index.IndexSnapshot`, and cached per snapshot. A snapshot
-already holds every ready clip's embedding under the active model (or its scaled vector without
-one) and its label, at one catalog version, and the catalog version moves on every label change,
-deletion, ingestion and model activation, so a new snapshot means exactly "suggestions may have
-changed". Computing them in the worker would need a job per label change, a write of every
-unlabeled clip's row and a window in which the stored suggestions describe an older catalog;
-here they are never older than the snapshot a search would use, and every replica derives the
-same ones from the same rows. Cost at 10,000 clips (4,000 labeled, 50 dimensions):
-about 0.6 s for the suggestions and 0.6 s for the queue on an idle core (BENCHMARKS.md), paid
-once per catalog version by the first request that needs them.
+Where they are computed (METHOD.md, "Label suggestions"): lazily, by the process that answers,
+from the search index's :class:`~service.core.index.IndexSnapshot`, cached per snapshot. A
+snapshot already holds every ready clip's embedding under the active model (or its scaled vector
+without one) and its label, at one catalog version, and the catalog version moves on every label
+change, deletion, ingestion and model activation: a new snapshot means exactly "suggestions may
+have changed". Computing them in the worker would need a job per label change, a write of every
+unlabeled clip's row, and a window in which the stored suggestions describe an older catalog;
+here they are never older than the snapshot a search uses, and every replica derives the same
+ones from the same rows. The cost is paid once per catalog version, by the first request that
+needs them (BENCHMARKS.md, "Label suggestions": about 5 s at 10,000 clips on the loaded shared
+host, a fifth of that on an idle core).
 """
 
 from __future__ import annotations

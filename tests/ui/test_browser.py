@@ -579,3 +579,57 @@ def test_the_page_asks_for_the_api_key_and_sends_it_everywhere(
     with page.expect_download() as info:
         page.click("#clip-preview button:text('Download')")
     assert info.value.suggested_filename == f"{bvh.stem}.bvh"
+
+
+# ----- to label (runs last: it labels the unlabeled clips) -----
+
+
+def test_to_label_shows_animated_suggestions_to_accept_or_correct(
+    page, ui_server: Server, seeded: Seed, shots
+):
+    _open(page, ui_server, "#/to-label")
+    page.wait_for_selector("#to-label-grid .to-label-card")
+    assert page.locator(".tabs a[aria-current=page]").inner_text() == "To label"
+    with ui_server.client() as client:
+        queue = client.get("/v1/clips/to-label", params={"n": 20}).json()["items"]
+    cards = page.locator("#to-label-grid .to-label-card")
+    ids = page.eval_on_selector_all(
+        "#to-label-grid .to-label-card", "cs => cs.map(c => c.dataset.clipId)"
+    )
+    assert ids == [c["id"] for c in queue]  # the queue's order
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#to-label-grid canvas')].every(c => c.dataset.frames)"
+    )
+    before = _canvas_frames(page, "#to-label-grid canvas")
+    _wait_until_every_figure_moves(page, "#to-label-grid canvas", before)
+    first = queue[0]
+    assert first["suggested_label"] is not None
+    card = cards.first
+    assert first["suggested_label"] in card.locator(".suggestion").inner_text()
+    shots(page, "to-label")
+
+    card.locator("button.accept").click()
+    page.wait_for_function(
+        "id => ![...document.querySelectorAll('#to-label-grid .to-label-card')]"
+        ".some(c => c.dataset.clipId === id)",
+        arg=first["id"],
+    )
+    accepted = _api_clip(ui_server, first["id"])
+    assert accepted["label"] == first["suggested_label"]
+    assert accepted["label_source"] == "accepted_suggestion" and accepted["labeled_at"]
+    assert "label(s) changed" in page.locator("#to-label-status").inner_text()
+
+    remaining = page.eval_on_selector_all(
+        "#to-label-grid .to-label-card", "cs => cs.map(c => c.dataset.clipId)"
+    )
+    if remaining:  # correct the next one by typing its label
+        other = page.locator(f'#to-label-grid .to-label-card[data-clip-id="{remaining[0]}"]')
+        other.locator("input").fill("corrected by hand")
+        other.locator("button[type=submit]").click()
+        page.wait_for_function(
+            "id => ![...document.querySelectorAll('#to-label-grid .to-label-card')]"
+            ".some(c => c.dataset.clipId === id)",
+            arg=remaining[0],
+        )
+        fixed = _api_clip(ui_server, remaining[0])
+        assert fixed["label"] == "corrected by hand" and fixed["label_source"] == "human"

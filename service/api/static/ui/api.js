@@ -184,6 +184,8 @@ export const api = {
     request("PATCH", `/v1/clips/${encodeURIComponent(id)}`, { body: changes }),
   clipFile: (id) => download(`/v1/clips/${encodeURIComponent(id)}/file`),
   deleteClip: (id) => request("DELETE", `/v1/clips/${encodeURIComponent(id)}`),
+  toLabel: (n) => request("GET", "/v1/clips/to-label", { query: { n } }),
+  labelClips: (items) => request("POST", "/v1/clips/labels", { body: { items } }),
   skeleton: (id, fps = 30, signal) =>
     request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),

@@ -5,10 +5,17 @@ import { h, replace } from "./dom.js";
 import * as library from "./views/library.js";
 import * as models from "./views/models.js";
 import * as search from "./views/search.js";
+import * as tolabel from "./views/tolabel.js";
 import * as upload from "./views/upload.js";
 
-const VIEWS = { library, upload, search, models };
-const TITLES = { library: "Library", upload: "Upload", search: "Search", models: "Models" };
+const VIEWS = { library, upload, search, "to-label": tolabel, models };
+const TITLES = {
+  library: "Library",
+  upload: "Upload",
+  search: "Search",
+  "to-label": "To label",
+  models: "Models",
+};
 
 let unmount = null;
 
