@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 DEFAULT_K = 5
-"""Neighbours that vote (RESULTS.md, "Label suggestions": k = 5 to 15 are within noise)."""
+"""Neighbours that vote (RESULTS.md, "Label suggestions": k = 1, 3, 5 tie, 10 loses)."""
 _BLOCK_ROWS = 1024  # query rows per distance block: a block is 1024 x n_clips float32
 _VOTE_ROWS = 256  # rows per block of the vote: 256 x n_labeled float32 stays in cache
 _DENSITY_SAMPLE = 2000  # unlabeled clips the density is measured against, at most

@@ -9,8 +9,8 @@ have changed". Computing them in the worker would need a job per label change, a
 unlabeled clip's row, and a window in which the stored suggestions describe an older catalog;
 here they are never older than the snapshot a search uses, and every replica derives the same
 ones from the same rows. The cost is paid once per catalog version, by the first request that
-needs them (BENCHMARKS.md, "Label suggestions": about 5 s at 10,000 clips on the loaded shared
-host, a fifth of that on an idle core).
+needs them (BENCHMARKS.md, "Label suggestions": about 5 s at 10,000 clips and 28 dimensions on
+the shared, loaded host).
 """
 
 from __future__ import annotations
