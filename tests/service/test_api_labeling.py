@@ -194,3 +194,28 @@ def test_to_label_and_suggestions_on_an_empty_library(client):
         "model_version": None,
     }
     assert client.get("/v1/clips", params={"suggested_label": "a"}).json()["items"] == []
+
+
+def test_labeled_by_names_the_api_key_by_position_never_the_key(settings):
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+
+    keyed = create_app(settings.model_copy(update={"api_keys": ("first-key", "second-key")}))
+    with TestClient(keyed) as client:
+        headers = {"X-API-Key": "second-key"}
+        clip = upload_with(client, headers)
+        r = client.post(
+            "/v1/clips/labels", json={"items": [{"id": clip, "label": "walk"}]}, headers=headers
+        )
+        assert r.status_code == 200, r.text
+        assert r.json()["items"][0]["labeled_by"] == "api-key:2"
+        assert "second-key" not in r.text
+        assert client.post("/v1/clips/labels", json={"items": []}).status_code == 401
+
+
+def upload_with(client, headers) -> str:
+    files = {"file": ("k.bvh", bvh_bytes(392), "application/octet-stream")}
+    r = client.post("/v1/clips", files=files, headers=headers)
+    assert r.status_code == 202, r.text
+    return r.json()["id"]
