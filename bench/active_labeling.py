@@ -191,7 +191,13 @@ def _summary(curves: dict[str, list[list[float]]], args) -> dict:
     out["random_final"] = target
     out["queue_rounds_to_reach_random_final"] = reached[0] if reached else None
     q, r = np.asarray(curves["queue"]), np.asarray(curves["random"])
-    diff = q - r  # paired by seed
+    n = min(q.shape[1], r.shape[1])
+    diff = q[:, :n] - r[:, :n]  # paired by seed, over the rounds both ran
+    per_seed = []
+    for qs, rs in zip(q, r, strict=True):  # per seed: first queue round at random's last value
+        hit = np.flatnonzero(qs >= rs[-1])
+        per_seed.append(int(hit[0]) if hit.size else None)
+    out["per_seed_rounds_to_reach"] = per_seed
     out["paired_gain"] = {
         "mean": np.round(diff.mean(axis=0), 4).tolist(),
         "se": np.round(diff.std(axis=0, ddof=1) / np.sqrt(diff.shape[0]), 4).tolist(),
