@@ -5,7 +5,9 @@ Everything here works on embedded clips (rows of ``Z``, Euclidean after the lear
 suggestions").
 
 - :func:`suggest_labels`: for each unlabeled clip, the class of a distance-weighted vote of its
-  ``k`` nearest labeled clips and the vote's share (its raw score);
+  ``k`` nearest labeled clips, and a raw score: the distance margin between the nearest labeled
+  clip of that class and of any other (:func:`propagate_labels`, label spreading, is the
+  alternative measured against it);
 - :class:`Calibration` / :func:`fit_calibration`: Platt scaling from raw score to the probability
   that the suggestion is right, fitted on dev-set seeds whose hidden labels are known
   (:data:`LEARNED_CALIBRATION`, :data:`EUCLIDEAN_CALIBRATION`; held-out folds of a library's own
