@@ -139,7 +139,7 @@ def read_clips(
         label=label,
         status=status,
         sha256=sha256,
-        suggestions=labeling.current_suggestions(request),
+        hints=lambda: labeling.current_suggestions(request),
         suggested_label=suggested_label,
         min_confidence=min_confidence,
     )
@@ -180,6 +180,7 @@ def label_clips(request: Request, batch: ClipLabelBatch, session: SessionDep) ->
     Search and the next training see the labels at once, as with `PATCH`.
     """
     who = labeling.labeled_by(request)
+    labeling.check_ids(batch)  # a malformed id is a 404 before anything is read
     return labeling.label_clips(
         session, batch, suggestions=labeling.current_suggestions(request), who=who
     )
@@ -188,7 +189,7 @@ def label_clips(request: Request, batch: ClipLabelBatch, session: SessionDep) ->
 @router.get("/{clip_id}", summary="Get a clip", responses=_NOT_FOUND)
 def read_clip(request: Request, clip_id: str, session: SessionDep) -> ClipOut:
     """Return one clip: status, error (when failed), frames, fps, skeleton mapping, suggestion."""
-    return clips.get_clip(session, clip_id, labeling.current_suggestions(request))
+    return clips.get_clip(session, clip_id, lambda: labeling.current_suggestions(request))
 
 
 @router.patch("/{clip_id}", summary="Relabel or rename a clip", responses=_NOT_FOUND)

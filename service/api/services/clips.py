@@ -14,7 +14,7 @@ import binascii
 import hashlib
 import logging
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -513,8 +513,15 @@ def _get_live(session: Session, clip_id: str) -> Clip:
     return clip
 
 
-def get_clip(session: Session, clip_id: str, suggestions: SuggestionSet | None = None) -> ClipOut:
+def get_clip(
+    session: Session,
+    clip_id: str,
+    suggestions: Callable[[], SuggestionSet | None] | None = None,
+) -> ClipOut:
     """Return one live clip, with the descriptors it has vectors of (and its suggestion).
+
+    ``suggestions`` is called only for a ready unlabeled clip, after the read: a bad id never
+    builds the search index.
 
     Raises
     ------
@@ -524,8 +531,21 @@ def get_clip(session: Session, clip_id: str, suggestions: SuggestionSet | None =
     with session.begin():
         clip = _get_live(session, clip_id)
         descriptors = ClipRepository(session).descriptors_of(clip.id)
-        hint = None if suggestions is None else suggestions.get(clip.public_id)
-        return ClipOut.from_row(clip, descriptors=descriptors, suggestion=hint)
+        out = ClipOut.from_row(clip, descriptors=descriptors)
+        wants_hint = clip.label is None and clip.status == ClipStatus.READY
+    if not wants_hint or suggestions is None:
+        return out
+    found = suggestions()
+    hint = None if found is None else found.get(out.id)
+    if hint is None:
+        return out
+    return out.model_copy(
+        update={
+            "suggested_label": hint.label,
+            "suggestion_confidence": hint.confidence,
+            "suggestion_model_version": hint.model_version,
+        }
+    )
 
 
 def encode_cursor(after_id: int) -> str:
@@ -568,7 +588,7 @@ def list_clips(
     label: str | None = None,
     status: str | None = None,
     sha256: str | None = None,
-    suggestions: SuggestionSet | None = None,
+    hints: Callable[[], SuggestionSet | None] | None = None,
     suggested_label: str | None = None,
     min_confidence: float | None = None,
 ) -> tuple[list[ClipOut], str | None]:
@@ -586,8 +606,9 @@ def list_clips(
         Filters.
     sha256 : str, optional
         Only the clip holding these bytes (what ``kinemetric import`` uses to resume).
-    suggestions : SuggestionSet, optional
-        Suggestions to show on the clips (and to filter by).
+    hints : callable, optional
+        Returns the suggestions to show on the clips (and to filter by); called once the
+        cursor and hash are known to be valid.
     suggested_label, min_confidence : optional
         Only clips with this suggestion / a suggestion at least this confident (both: both).
 
@@ -599,12 +620,13 @@ def list_clips(
         Cursor of the next page, None on the last.
     """
     after_id = decode_cursor(cursor) if cursor else None
+    digest = None if sha256 is None else sha256.strip().lower()
+    if digest is not None and not _SHA256.fullmatch(digest):
+        raise UnprocessableEntity("sha256 must be 64 hexadecimal digits")
+    suggestions = None if hints is None else hints()  # once the request is known to be valid
     with session.begin():
         repo = ClipRepository(session)
-        if sha256 is not None:
-            digest = sha256.strip().lower()
-            if not _SHA256.fullmatch(digest):
-                raise UnprocessableEntity("sha256 must be 64 hexadecimal digits")
+        if digest is not None:
             clip = repo.get_by_sha256(digest)
             keep = (
                 clip is not None
@@ -618,12 +640,12 @@ def list_clips(
             return [ClipOut.from_row(clip, suggestion=hint)], None
         if suggested_label is None and min_confidence is None:
             rows, next_after = repo.page(limit=limit, after_id=after_id, label=label, status=status)
-            hints = [None if suggestions is None else suggestions.get(r.public_id) for r in rows]
+            found = [None if suggestions is None else suggestions.get(r.public_id) for r in rows]
         else:
-            rows, hints, next_after = _page_by_suggestion(
+            rows, found, next_after = _page_by_suggestion(
                 repo, suggestions, limit, after_id, label, status, suggested_label, min_confidence
             )
-        items = [ClipOut.from_row(row, suggestion=h) for row, h in zip(rows, hints, strict=True)]
+        items = [ClipOut.from_row(row, suggestion=h) for row, h in zip(rows, found, strict=True)]
     return items, (encode_cursor(next_after) if next_after is not None else None)
 
 

@@ -18,7 +18,7 @@ from service.api.errors import NotFound, UnprocessableEntity
 from service.api.inputs import has_control_characters, shown
 from service.api.schemas import MAX_TEXT, ClipLabelBatch, ClipLabelResult, ClipOut, ToLabelOut
 from service.api.state import state_of
-from service.core.db.base import utcnow
+from service.core.db.base import is_public_id, utcnow
 from service.core.db.enums import ClipStatus, LabelSource
 from service.core.db.queue import begin_write
 from service.core.db.repositories import CatalogRepository, ClipRepository
@@ -26,6 +26,7 @@ from service.core.suggestions import MAX_QUEUE, Suggester, SuggestionSet
 
 __all__ = [
     "USER_HEADER",
+    "check_ids",
     "current_suggestions",
     "label_clips",
     "labeled_by",
@@ -80,6 +81,19 @@ def labeled_by(request: Request) -> str | None:
     if keys and given is not None and given in keys:
         return f"api-key:{keys.index(given) + 1}"
     return None
+
+
+def check_ids(batch: ClipLabelBatch) -> None:
+    """Refuse a batch naming an id that cannot be a clip's, before the database is read.
+
+    Raises
+    ------
+    NotFound
+        Naming the first such id; nothing is changed.
+    """
+    for item in batch.items:
+        if not is_public_id(item.id, "c"):
+            raise NotFound(f"no clip {shown(item.id)}: no label was changed")
 
 
 def label_clips(
