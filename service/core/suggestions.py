@@ -143,20 +143,37 @@ def compute_suggestions(snapshot: IndexSnapshot) -> SuggestionSet:
     )
 
 
-class Suggester:
-    """Keeps the suggestions of the newest snapshot it was asked about (one entry).
+WAIT_S = 2.0
+"""How long a request waits for the suggestions of a new snapshot before it answers with the
+previous ones (the computation goes on in the background; a labeled clip never shows a stale
+suggestion, since a suggestion is only shown on a clip that is still unlabeled)."""
 
-    Concurrent requests for the same snapshot compute it once: the others wait on the lock and
-    take the result.
+
+class Suggester:
+    """Keeps the suggestions of the newest snapshot computed, and computes the next one.
+
+    One computation runs at a time, in a background thread, for the newest snapshot asked about;
+    a request waits for it at most ``wait_s`` seconds, then takes the newest finished set (which
+    may describe an older catalog version), so a large library never holds a listing for the
+    whole computation. Concurrent requests for one snapshot share one computation.
+
+    Parameters
+    ----------
+    wait_s : float, default=WAIT_S
+        Longest wait of a request for a computation in progress.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, wait_s: float = WAIT_S) -> None:
+        self.wait_s = wait_s
         self._lock = threading.Lock()
-        self._snapshot: IndexSnapshot | None = None
+        self._snapshot: IndexSnapshot | None = None  # what self._set was computed from
         self._set: SuggestionSet | None = None
+        self._wanted: IndexSnapshot | None = None  # the newest snapshot asked about
+        self._running = False
+        self._changed = threading.Condition(self._lock)
 
-    def for_snapshot(self, snapshot: IndexSnapshot) -> SuggestionSet:
-        """Return the suggestions of ``snapshot``, computing them on first use.
+    def for_snapshot(self, snapshot: IndexSnapshot) -> SuggestionSet | None:
+        """Return the suggestions of ``snapshot``, or the newest older ones after ``wait_s``.
 
         Parameters
         ----------
@@ -165,11 +182,37 @@ class Suggester:
 
         Returns
         -------
-        SuggestionSet
+        SuggestionSet or None
+            None only when nothing was ever computed and the first computation is still
+            running after ``wait_s``.
         """
-        with self._lock:
-            if self._snapshot is snapshot and self._set is not None:
+        with self._changed:
+            if self._snapshot is snapshot:
                 return self._set
-            result = compute_suggestions(snapshot)
-            self._snapshot, self._set = snapshot, result
-            return result
+            self._wanted = snapshot
+            if not self._running:
+                self._running = True
+                threading.Thread(target=self._work, name="suggestions", daemon=True).start()
+            self._changed.wait_for(lambda: self._snapshot is snapshot, timeout=self.wait_s)
+            return self._set
+
+    def _work(self) -> None:
+        while True:
+            with self._changed:
+                target = self._wanted
+                if target is None or target is self._snapshot:
+                    self._running = False
+                    return
+            try:
+                result = compute_suggestions(target)
+            except Exception:  # an aid only: log, keep the previous set, stop for now
+                log.exception("label suggestions could not be computed")
+                with self._changed:
+                    self._running = False
+                    if self._wanted is target:
+                        self._wanted = None
+                    self._changed.notify_all()
+                return
+            with self._changed:
+                self._snapshot, self._set = target, result
+                self._changed.notify_all()
