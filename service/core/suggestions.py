@@ -8,9 +8,9 @@ change, deletion, ingestion and model activation: a new snapshot means exactly "
 have changed". Computing them in the worker would need a job per label change, a write of every
 unlabeled clip's row, and a window in which the stored suggestions describe an older catalog;
 here they are never older than the snapshot a search uses, and every replica derives the same
-ones from the same rows. The cost is paid once per catalog version, by the first request that
-needs them (BENCHMARKS.md, "Label suggestions": about 5 s at 10,000 clips and 28 dimensions on
-the shared, loaded host).
+ones from the same rows. The cost is paid once per catalog version, in a background thread
+(:class:`Suggester`; BENCHMARKS.md, "Label suggestions": about 5 s at 10,000 clips and 28
+dimensions on the shared, loaded host); a request waits for it at most :data:`WAIT_S`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from kinemetric.labeling import (
 )
 from service.core.index import IndexSnapshot
 
-__all__ = ["MAX_QUEUE", "Suggestion", "SuggestionSet", "Suggester"]
+__all__ = ["MAX_QUEUE", "WAIT_S", "Suggester", "Suggestion", "SuggestionSet", "compute_suggestions"]
 
 log = logging.getLogger(__name__)
 
