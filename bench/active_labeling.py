@@ -187,21 +187,26 @@ def _summary(curves: dict[str, list[list[float]]], args) -> dict:
             "se": np.round(a.std(axis=0, ddof=1) / np.sqrt(a.shape[0]), 4).tolist(),
         }
     target = out["random"]["mean"][-1]
-    reached = [i for i, v in enumerate(out["queue"]["mean"]) if v >= target]
     out["random_final"] = target
-    out["queue_rounds_to_reach_random_final"] = reached[0] if reached else None
-    q, r = np.asarray(curves["queue"]), np.asarray(curves["random"])
-    n = min(q.shape[1], r.shape[1])
-    diff = q[:, :n] - r[:, :n]  # paired by seed, over the rounds both ran
-    per_seed = []
-    for qs, rs in zip(q, r, strict=True):  # per seed: first queue round at random's last value
-        hit = np.flatnonzero(qs >= rs[-1])
-        per_seed.append(int(hit[0]) if hit.size else None)
-    out["per_seed_rounds_to_reach"] = per_seed
-    out["paired_gain"] = {
-        "mean": np.round(diff.mean(axis=0), 4).tolist(),
-        "se": np.round(diff.std(axis=0, ddof=1) / np.sqrt(diff.shape[0]), 4).tolist(),
-    }
+    r = np.asarray(curves["random"])
+    for strategy in curves:
+        if strategy == "random":
+            continue
+        q = np.asarray(curves[strategy])
+        reached = [i for i, v in enumerate(out[strategy]["mean"]) if v >= target]
+        n = min(q.shape[1], r.shape[1])
+        diff = q[:, :n] - r[:, :n]  # paired by seed, over the rounds both ran
+        per_seed = []
+        for qs, rs in zip(q, r, strict=True):  # per seed: first round at random's last value
+            hit = np.flatnonzero(qs >= rs[-1])
+            per_seed.append(int(hit[0]) if hit.size else None)
+        prefix = "" if strategy == "queue" else f"{strategy}_"
+        out[f"{strategy}_rounds_to_reach_random_final"] = reached[0] if reached else None
+        out[f"{prefix}per_seed_rounds_to_reach"] = per_seed
+        out[f"{prefix}paired_gain"] = {
+            "mean": np.round(diff.mean(axis=0), 4).tolist(),
+            "se": np.round(diff.std(axis=0, ddof=1) / np.sqrt(diff.shape[0]), 4).tolist(),
+        }
     return out
 
 
