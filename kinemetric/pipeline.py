@@ -36,6 +36,7 @@ from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, compute_descriptor, get_descriptor
 from kinemetric.features.gpd import estimate_body_size
 from kinemetric.features.stats import frame_statistics
+from kinemetric.features.windows import DEFAULT_WINDOWS, Windows, WindowSpec, compute_windows
 from kinemetric.io import CanonicalMotion, load_motion, sniff_format, to_canonical
 
 __all__ = [
@@ -45,9 +46,12 @@ __all__ = [
     "FeatureConfig",
     "canonical_positions",
     "extract_features",
+    "features_and_windows",
     "features_from_canonical",
     "frames_upper_bound",
     "resample_indices",
+    "window_features",
+    "windows_from_canonical",
 ]
 
 Source = str | os.PathLike | bytes | bytearray | memoryview
@@ -217,35 +221,13 @@ def _resampled(canonical: CanonicalMotion, fps: float, target_fps: float) -> np.
     return canonical.positions[resample_indices(canonical.n_frames, fps, target_fps)]
 
 
-def features_from_canonical(
-    canonical: CanonicalMotion, config: FeatureConfig = FeatureConfig(), *, with_sketch: bool = True
-) -> ClipFeatures:
-    """Compute a clip's stored features from its canonical joints.
+def _prepared(
+    canonical: CanonicalMotion, config: FeatureConfig
+) -> tuple[np.ndarray, float, float, float]:
+    """Resample and check a clip: ``(positions, body_size_m, length_scale, kept_fps)``.
 
-    Parameters
-    ----------
-    canonical : CanonicalMotion
-        The clip on the 15 canonical joints (from :func:`kinemetric.io.to_canonical`).
-    config : FeatureConfig, optional
-        Resampling, body-size scaling, descriptor and frame budget.
-    with_sketch : bool, default True
-        Compute the frame sketch. Every stored clip needs it (the normalisation is fitted on the
-        sketches); a query does not, and skipping it saves the per-feature sort of its frames
-        (about a sixth of a 600-frame clip's time, docs/BENCHMARKS.md).
-
-    Returns
-    -------
-    ClipFeatures
-        Descriptor vector, VGPD, sketch (None without ``with_sketch``) and the clip's metadata.
-
-    Raises
-    ------
-    ClipTooLongError
-        When the clip has more than ``config.max_frames`` frames after resampling.
-    MotionParseError
-        When the clip has fewer than 2 frames after resampling (a single pose has no motion), its
-        frames are all the same pose, a joint position is not finite or absurdly far (naming the
-        frame), its joints collapse to a point (no body size), or its vector leaves float32 range.
+    Raises what :func:`features_from_canonical` documents (frame budget, too few frames,
+    non-finite or absurd positions, no body size, no motion).
     """
     source = canonical.source
     where = source.name or "<clip>"
@@ -277,8 +259,44 @@ def features_from_canonical(
         )
     _check_moves(positions, where)
     scale = body_size if config.body_scale else 1.0
-    stats = frame_statistics(positions, length_scale_m=scale, with_sketch=with_sketch)
     kept_fps = min(float(canonical.fps), float(config.fps))
+    return positions, float(body_size), float(scale), kept_fps
+
+
+def features_from_canonical(
+    canonical: CanonicalMotion, config: FeatureConfig = FeatureConfig(), *, with_sketch: bool = True
+) -> ClipFeatures:
+    """Compute a clip's stored features from its canonical joints.
+
+    Parameters
+    ----------
+    canonical : CanonicalMotion
+        The clip on the 15 canonical joints (from :func:`kinemetric.io.to_canonical`).
+    config : FeatureConfig, optional
+        Resampling, body-size scaling, descriptor and frame budget.
+    with_sketch : bool, default True
+        Compute the frame sketch. Every stored clip needs it (the normalisation is fitted on the
+        sketches); a query does not, and skipping it saves the per-feature sort of its frames
+        (about a sixth of a 600-frame clip's time, docs/BENCHMARKS.md).
+
+    Returns
+    -------
+    ClipFeatures
+        Descriptor vector, VGPD, sketch (None without ``with_sketch``) and the clip's metadata.
+
+    Raises
+    ------
+    ClipTooLongError
+        When the clip has more than ``config.max_frames`` frames after resampling.
+    MotionParseError
+        When the clip has fewer than 2 frames after resampling (a single pose has no motion), its
+        frames are all the same pose, a joint position is not finite or absurdly far (naming the
+        frame), its joints collapse to a point (no body size), or its vector leaves float32 range.
+    """
+    positions, body_size, scale, kept_fps = _prepared(canonical, config)
+    where = canonical.source.name or "<clip>"
+    source = canonical.source
+    stats = frame_statistics(positions, length_scale_m=scale, with_sketch=with_sketch)
     desc = get_descriptor(config.descriptor)
     vector = compute_descriptor(desc, stats, positions, scale, kept_fps)
     for name, values in (("descriptor", vector), ("VGPD", stats.variance)):
@@ -303,6 +321,50 @@ def features_from_canonical(
         source_joints=source.n_joints,
         body_size_m=float(body_size),
     )
+
+
+def _check_vectors(values: np.ndarray, what: str, where: str) -> None:
+    """Refuse values that are not finite or leave float32 range (the index holds float32)."""
+    bad = ~(np.abs(values) <= _MAX_ABS_FEATURE)  # also catches NaN
+    if bad.any():
+        raise MotionParseError(
+            f"the clip's {what} has {int(bad.sum())} value(s) that are not finite or beyond "
+            f"{_MAX_ABS_FEATURE:g}: the joint positions are inconsistent",
+            path=where,
+        )
+
+
+def windows_from_canonical(
+    canonical: CanonicalMotion,
+    config: FeatureConfig = FeatureConfig(),
+    spec: WindowSpec = DEFAULT_WINDOWS,
+) -> Windows:
+    """Compute the window vectors of a take from its canonical joints (segment search).
+
+    Parameters
+    ----------
+    canonical : CanonicalMotion
+        The take on the 15 canonical joints.
+    config : FeatureConfig, optional
+        Resampling, body-size scaling, descriptor and frame budget, exactly as for
+        :func:`features_from_canonical` (the same checks and errors).
+    spec : WindowSpec, default DEFAULT_WINDOWS
+        Window scales and stride (:mod:`kinemetric.features.windows`).
+
+    Returns
+    -------
+    Windows
+        Times in seconds of the resampled take, raw descriptor vectors.
+
+    Raises
+    ------
+    ClipTooLongError, MotionParseError
+        As :func:`features_from_canonical`.
+    """
+    positions, _, scale, kept_fps = _prepared(canonical, config)
+    windows = compute_windows(positions, scale, kept_fps, config.descriptor, spec)
+    _check_vectors(windows.vectors, "window descriptors", canonical.source.name or "<clip>")
+    return windows
 
 
 def _check_finite_positions(positions: np.ndarray, kept: np.ndarray, where: str) -> None:
@@ -491,3 +553,82 @@ def canonical_positions(
     return dataclasses.replace(
         canonical, positions=np.ascontiguousarray(positions), fps=float(kept_fps)
     )
+
+
+def window_features(
+    source: Source,
+    *,
+    format: str | None = None,
+    skeleton: Source | None = None,
+    mapping: Mapping[str, str] | None = None,
+    name: str | None = None,
+    fps: float | None = None,
+    config: FeatureConfig = FeatureConfig(),
+    spec: WindowSpec = DEFAULT_WINDOWS,
+) -> Windows:
+    """Parse a take and compute its window vectors (segment search).
+
+    Parameters
+    ----------
+    source, format, skeleton, mapping, name, fps, config
+        As for :func:`extract_features` (the same frame budget: ``config.max_frames`` is checked
+        before parsing a text file and after resampling).
+    spec : WindowSpec, default DEFAULT_WINDOWS
+        Window scales and stride.
+
+    Returns
+    -------
+    Windows
+        :func:`windows_from_canonical` of the parsed take.
+    """
+    canonical = _load_canonical(
+        source,
+        format=format,
+        skeleton=skeleton,
+        mapping=mapping,
+        name=name,
+        fps=fps,
+        max_frames=config.max_frames,
+    )
+    return windows_from_canonical(canonical, config, spec)
+
+
+def features_and_windows(
+    source: Source,
+    *,
+    format: str | None = None,
+    skeleton: Source | None = None,
+    mapping: Mapping[str, str] | None = None,
+    name: str | None = None,
+    fps: float | None = None,
+    config: FeatureConfig = FeatureConfig(),
+    spec: WindowSpec = DEFAULT_WINDOWS,
+    with_sketch: bool = True,
+) -> tuple[ClipFeatures, Windows]:
+    """Parse a take once and compute both its clip features and its window vectors.
+
+    Parameters
+    ----------
+    source, format, skeleton, mapping, name, fps, config, with_sketch
+        As for :func:`extract_features`.
+    spec : WindowSpec, default DEFAULT_WINDOWS
+        Window scales and stride.
+
+    Returns
+    -------
+    ClipFeatures
+        What :func:`extract_features` returns.
+    Windows
+        What :func:`window_features` returns.
+    """
+    canonical = _load_canonical(
+        source,
+        format=format,
+        skeleton=skeleton,
+        mapping=mapping,
+        name=name,
+        fps=fps,
+        max_frames=config.max_frames,
+    )
+    clip = features_from_canonical(canonical, config, with_sketch=with_sketch)
+    return clip, windows_from_canonical(canonical, config, spec)

@@ -1,0 +1,149 @@
+"""Windows of a take (segment search): frames, vectors, IoU and non-maximum suppression."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinemetric.features.descriptor import compute_descriptor, get_descriptor
+from kinemetric.features.gpd import estimate_body_size
+from kinemetric.features.stats import frame_statistics
+from kinemetric.features.windows import (
+    DEFAULT_WINDOWS,
+    WindowSpec,
+    compute_windows,
+    non_max_suppression,
+    temporal_iou,
+    window_frames,
+)
+from kinemetric.synth import generate
+
+FPS = 30.0
+
+
+def _take(n_frames: int, seed: int = 3, kind: str = "walk") -> np.ndarray:
+    return generate(kind, seed=seed, n_frames=n_frames).canonical_positions()
+
+
+def _reference(p: np.ndarray, a: int, b: int, body: float, desc: str = "motion") -> np.ndarray:
+    """compute_descriptor on the window's frames alone."""
+    stats = frame_statistics(p[a:b], length_scale_m=body, with_sketch=False)
+    return compute_descriptor(desc, stats, p[a:b], body, FPS)
+
+
+def _assert_blockwise_close(got: np.ndarray, want: np.ndarray, rtol: float) -> None:
+    """Each block within ``rtol`` of the block's largest value (a relative, per-block bound)."""
+    desc = get_descriptor("motion")
+    for name, cols in desc.block_slices().items():
+        ref = np.abs(want[cols]).max()
+        err = np.abs(got[cols] - want[cols]).max()
+        assert err <= rtol * ref + 1e-300, f"block {name}: error {err:.3g} vs scale {ref:.3g}"
+
+
+def test_window_frames_cover_the_take_and_stay_inside() -> None:
+    for n in (2, 29, 30, 31, 95, 361, 1000):
+        starts, stops, scales = window_frames(n, FPS)
+        assert (starts >= 0).all() and (stops <= n).all() and (stops > starts).all()
+        for scale in np.unique(scales):
+            sel = scales == scale
+            covered = np.zeros(n, bool)
+            for a, b in zip(starts[sel], stops[sel], strict=True):
+                covered[a:b] = True
+            assert covered.all(), (n, scale)
+
+
+def test_short_take_gives_one_window_of_the_whole_take() -> None:
+    p = _take(20)
+    body = estimate_body_size(p)
+    w = compute_windows(p, body, FPS)
+    assert len(w) == 1
+    assert w.start_s[0] == 0.0 and w.end_s[0] == pytest.approx(20 / FPS)
+    assert w.scale_s[0] == pytest.approx(20 / FPS)
+    np.testing.assert_allclose(w.vectors[0], _reference(p, 0, 20, body), rtol=1e-9, atol=0)
+
+
+def test_scales_longer_than_the_take_are_left_out() -> None:
+    starts, stops, scales = window_frames(90, FPS, WindowSpec((1.0, 2.0, 4.0), 0.25))
+    assert set(scales.tolist()) == {1.0, 2.0}
+    assert (stops - starts).max() == 60
+
+
+def test_each_window_is_the_descriptor_of_its_own_frames() -> None:
+    p = _take(400, seed=5)
+    body = estimate_body_size(p)
+    w = compute_windows(p, body, FPS, spec=WindowSpec((1.0, 2.5), 0.3))
+    starts = np.rint(w.start_s * FPS).astype(int)
+    stops = np.rint(w.end_s * FPS).astype(int)
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(w), size=12, replace=False).tolist() + [0, len(w) - 1]:
+        want = _reference(p, starts[i], stops[i], body)
+        _assert_blockwise_close(w.vectors[i], want, 1e-9)
+
+
+def test_windows_never_read_frames_outside_their_take() -> None:
+    # Two takes glued: the windows of the first take alone never change when frames are added
+    # after it, and those of the joined take that lie inside the first equal them.
+    a, b = _take(150, seed=1), _take(150, seed=2, kind="squat")
+    body = estimate_body_size(a)
+    alone = compute_windows(a, body, FPS)
+    joined = compute_windows(np.concatenate([a, b]), body, FPS)
+    inside = joined.end_s <= 150 / FPS + 1e-12
+    keys = {
+        (round(s, 9), round(e, 9)): i
+        for i, (s, e) in enumerate(zip(alone.start_s, alone.end_s, strict=True))
+    }
+    matched = 0
+    for j in np.flatnonzero(inside):
+        i = keys.get((round(joined.start_s[j], 9), round(joined.end_s[j], 9)))
+        if i is not None:
+            _assert_blockwise_close(joined.vectors[j], alone.vectors[i], 1e-9)
+            matched += 1
+    assert matched >= 10
+
+
+def test_temporal_iou() -> None:
+    iou = temporal_iou(np.array([0.0, 0.0, 0.0, 5.0]), np.array([2.0, 2.0, 1.0, 5.0]),
+                       np.array([1.0, 2.0, 0.0, 5.0]), np.array([3.0, 4.0, 1.0, 6.0]))  # fmt: skip
+    np.testing.assert_allclose(iou, [1 / 3, 0.0, 1.0, 0.0])
+
+
+def _nms_brute(clip, s0, s1, d, k, thr):
+    order = sorted((i for i in range(len(d)) if not np.isnan(d[i])), key=lambda i: (d[i], i))
+    kept: list[int] = []
+    for i in order:
+        if len(kept) == k:
+            break
+        if any(clip[j] == clip[i] and temporal_iou(s0[i], s1[i], s0[j], s1[j]) > thr for j in kept):
+            continue
+        kept.append(i)
+    return kept
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_nms_matches_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 300))
+    clip = rng.integers(0, 4, size=n)
+    s0 = rng.uniform(0, 20, size=n).round(1)
+    s1 = s0 + rng.choice([1.0, 2.0, 4.0], size=n)
+    d = rng.integers(0, 40, size=n).astype(float)  # many ties
+    d[rng.random(n) < 0.05] = np.nan
+    for k in (0, 1, 5, 50):
+        for thr in (0.0, 0.3, 0.5, 1.0):
+            got = non_max_suppression(clip, s0, s1, d, k, iou=thr).tolist()
+            assert got == _nms_brute(clip, s0, s1, d, k, thr)
+
+
+def test_nms_refuses_mismatched_inputs() -> None:
+    with pytest.raises(ValueError, match="lengths"):
+        non_max_suppression(np.zeros(3), np.zeros(3), np.ones(2), np.zeros(3), 2)
+    with pytest.raises(ValueError, match="iou"):
+        non_max_suppression(np.zeros(1), np.zeros(1), np.ones(1), np.zeros(1), 1, iou=2.0)
+
+
+def test_window_spec_validation() -> None:
+    with pytest.raises(ValueError, match="stride_frac"):
+        WindowSpec((1.0,), 0.0)
+    with pytest.raises(ValueError, match="scales_s"):
+        WindowSpec((), 0.5)
+    assert DEFAULT_WINDOWS.scales_s == tuple(sorted(DEFAULT_WINDOWS.scales_s))
