@@ -35,8 +35,14 @@ import numpy as np
 from kinemetric.errors import ClipTooLongError, MotionParseError
 from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, compute_descriptor, get_descriptor
 from kinemetric.features.gpd import estimate_body_size
-from kinemetric.features.stats import frame_statistics
-from kinemetric.features.windows import DEFAULT_WINDOWS, Windows, WindowSpec, compute_windows
+from kinemetric.features.stats import FrameStatistics, frame_statistics
+from kinemetric.features.windows import (
+    DEFAULT_WINDOWS,
+    Windows,
+    WindowSpec,
+    compute_clip_and_windows,
+    compute_windows,
+)
 from kinemetric.io import CanonicalMotion, load_motion, sniff_format, to_canonical
 
 __all__ = [
@@ -47,6 +53,7 @@ __all__ = [
     "canonical_positions",
     "extract_features",
     "features_and_windows",
+    "features_and_windows_from_canonical",
     "features_from_canonical",
     "frames_upper_bound",
     "resample_indices",
@@ -294,9 +301,22 @@ def features_from_canonical(
         frame), its joints collapse to a point (no body size), or its vector leaves float32 range.
     """
     positions, body_size, scale, kept_fps = _prepared(canonical, config)
+    stats = frame_statistics(positions, length_scale_m=scale, with_sketch=with_sketch)
+    return _clip_features(canonical, config, positions, body_size, scale, kept_fps, stats)
+
+
+def _clip_features(
+    canonical: CanonicalMotion,
+    config: FeatureConfig,
+    positions: np.ndarray,
+    body_size: float,
+    scale: float,
+    kept_fps: float,
+    stats: FrameStatistics,
+) -> ClipFeatures:
+    """Assemble and check a clip's :class:`ClipFeatures` from its frame statistics."""
     where = canonical.source.name or "<clip>"
     source = canonical.source
-    stats = frame_statistics(positions, length_scale_m=scale, with_sketch=with_sketch)
     desc = get_descriptor(config.descriptor)
     vector = compute_descriptor(desc, stats, positions, scale, kept_fps)
     for name, values in (("descriptor", vector), ("VGPD", stats.variance)):
@@ -630,5 +650,40 @@ def features_and_windows(
         fps=fps,
         max_frames=config.max_frames,
     )
-    clip = features_from_canonical(canonical, config, with_sketch=with_sketch)
-    return clip, windows_from_canonical(canonical, config, spec)
+    return features_and_windows_from_canonical(canonical, config, spec, with_sketch=with_sketch)
+
+
+def features_and_windows_from_canonical(
+    canonical: CanonicalMotion,
+    config: FeatureConfig = FeatureConfig(),
+    spec: WindowSpec = DEFAULT_WINDOWS,
+    *,
+    with_sketch: bool = True,
+    dtype: type[np.floating] = np.float64,
+) -> tuple[ClipFeatures, Windows]:
+    """Compute the clip features and window vectors of a take in one GPD pass over its frames.
+
+    Parameters
+    ----------
+    canonical : CanonicalMotion
+        The take on the 15 canonical joints.
+    config, spec, with_sketch
+        As for :func:`features_and_windows`.
+    dtype : {np.float64, np.float32}, default np.float64
+        Type of the window vectors.
+
+    Returns
+    -------
+    ClipFeatures
+        As :func:`features_from_canonical` gives them, to round-off (the take's statistics come
+        from the same chunks; :func:`kinemetric.features.windows.compute_clip_and_windows`).
+    Windows
+        As :func:`windows_from_canonical`.
+    """
+    positions, body_size, scale, kept_fps = _prepared(canonical, config)
+    stats, windows = compute_clip_and_windows(
+        positions, scale, kept_fps, config.descriptor, spec, with_sketch=with_sketch, dtype=dtype
+    )
+    clip = _clip_features(canonical, config, positions, body_size, scale, kept_fps, stats)
+    _check_vectors(windows.vectors, "window descriptors", canonical.source.name or "<clip>")
+    return clip, windows

@@ -310,23 +310,30 @@ def _body_axes(positions: np.ndarray, pairs: tuple[tuple[int, int], ...] | None 
     return ax, az, -az, ax
 
 
-def _travel_direction(v: np.ndarray, positions: np.ndarray) -> tuple[float, float]:
+def _travel_direction(v: np.ndarray, chest: _Axes) -> tuple[np.ndarray, np.ndarray]:
     """Cosine and sine of the mean horizontal velocity's angle to the chest's facing, faded.
 
     The chest (shoulder line) rather than the hips: a walk to one side with the chest kept to the
     front, as actors play it, travels 26 +- 3 degrees off the shoulder line's facing but only
     14 +- 4 off the hip line's (dev set, ``walk_left``; ``walk`` 1 +- 3 either way), since the hips
-    turn with the legs.
+    turn with the legs. ``v`` is ``(..., n_frames, 3)``, ``chest`` the shoulder-line axes
+    (:func:`_body_axes` with ``_SHOULDERS_FIRST``), each ``(..., n_frames)``; the results have the
+    leading shape.
     """
-    ax, az, fx, fz = _body_axes(positions, _SHOULDERS_FIRST)
-    mean_f = float((v[:, 0] * fx + v[:, 2] * fz).mean())
-    mean_l = float((v[:, 0] * ax + v[:, 2] * az).mean())
-    travel = math.hypot(mean_f, mean_l)
+    ax, az, fx, fz = chest
+    mean_f = (v[..., 0] * fx + v[..., 2] * fz).mean(axis=-1)
+    mean_l = (v[..., 0] * ax + v[..., 2] * az).mean(axis=-1)
+    return _faded_direction(mean_f, mean_l)
+
+
+def _faded_direction(mean_f: np.ndarray, mean_l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cosine and sine of the mean velocity ``(mean_f, mean_l)``, faded in by its speed."""
+    travel = np.hypot(mean_f, mean_l)
     lo, hi = _TRAVEL_FADE_SPEEDS
-    fade = min(max((travel - lo) / (hi - lo), 0.0), 1.0)
-    if fade == 0.0:
-        return 0.0, 0.0
-    return mean_f / travel * fade, mean_l / travel * fade
+    fade = np.clip((travel - lo) / (hi - lo), 0.0, 1.0)
+    moving = fade > 0.0
+    ratio = np.where(moving, fade / np.where(moving, travel, 1.0), 0.0)
+    return mean_f * ratio, mean_l * ratio
 
 
 def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np.ndarray:
@@ -351,50 +358,59 @@ def root_motion_block(positions: np.ndarray, body_size: float, fps: float) -> np
     return _root_motion(p, body_size, fps, _body_axes(p))
 
 
-def _root_motion(p: np.ndarray, body_size: float, fps: float, axes: _Axes) -> np.ndarray:
-    """:func:`root_motion_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`)."""
-    n = p.shape[0]
+def _root_motion(
+    p: np.ndarray, body_size: float, fps: float, axes: _Axes, chest: _Axes | None = None
+) -> np.ndarray:
+    """:func:`root_motion_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`).
+
+    ``p`` may have leading batch axes, ``(..., n_frames, 15, 3)``, with ``axes`` and ``chest``
+    (the shoulder-line axes, computed from ``p`` when None; a batch must pass them) each
+    ``(..., n_frames)``: the result is then ``(..., 19)``, every clip of the batch computed on its
+    own frames (the windows of :mod:`kinemetric.features.windows`).
+    """
+    n = p.shape[-3]
     ax, az, fx, fz = axes
-    root = p[:, _ROOT]
-    v = np.gradient(root, axis=0) * (fps / body_size)  # (n, 3) body sizes / s
-    forward = v[:, 0] * fx + v[:, 2] * fz
-    lateral = v[:, 0] * ax + v[:, 2] * az
-    vertical = v[:, 1]
-    yaw = np.unwrap(np.arctan2(az, ax))
-    yaw_rate = np.gradient(yaw) * fps
-    feet = np.minimum(p[:, _LANK, 1], p[:, _RANK, 1])
-    height = (root[:, 1] - feet) / body_size
+    root = p[..., _ROOT, :]  # (..., n, 3)
+    v = np.gradient(root, axis=-2) * (fps / body_size)  # (..., n, 3) body sizes / s
+    forward = v[..., 0] * fx + v[..., 2] * fz
+    lateral = v[..., 0] * ax + v[..., 2] * az
+    vertical = v[..., 1]
+    yaw = np.unwrap(np.arctan2(az, ax), axis=-1)
+    yaw_rate = np.gradient(yaw, axis=-1) * fps
+    feet = np.minimum(p[..., _LANK, 1], p[..., _RANK, 1])
+    height = (root[..., 1] - feet) / body_size
     duration = n / fps
-    d = root[-1] - root[0]
-    net_forward = (d[0] * fx[0] + d[2] * fz[0]) / body_size / duration
-    net_lateral = (d[0] * ax[0] + d[2] * az[0]) / body_size / duration
+    d = root[..., -1, :] - root[..., 0, :]
+    net_forward = (d[..., 0] * fx[..., 0] + d[..., 2] * fz[..., 0]) / body_size / duration
+    net_lateral = (d[..., 0] * ax[..., 0] + d[..., 2] * az[..., 0]) / body_size / duration
     speed = np.hypot(forward, lateral)
-    mean_f, mean_l = forward.mean(), lateral.mean()
-    cos_t, sin_t = _travel_direction(v, p)
-    path = speed.sum() / fps
-    turn = yaw[-1] - yaw[0]
-    return np.array(
+    mean_f, mean_l = forward.mean(axis=-1), lateral.mean(axis=-1)
+    cos_t, sin_t = _travel_direction(v, _body_axes(p, _SHOULDERS_FIRST) if chest is None else chest)
+    path = speed.sum(axis=-1) / fps
+    turn = yaw[..., -1] - yaw[..., 0]
+    return np.stack(
         [
             mean_f,
             mean_l,
-            vertical.mean(),
-            yaw_rate.mean(),
-            height.mean(),
-            forward.std(),
-            lateral.std(),
-            vertical.std(),
-            yaw_rate.std(),
-            height.std(),
+            vertical.mean(axis=-1),
+            yaw_rate.mean(axis=-1),
+            height.mean(axis=-1),
+            forward.std(axis=-1),
+            lateral.std(axis=-1),
+            vertical.std(axis=-1),
+            yaw_rate.std(axis=-1),
+            height.std(axis=-1),
             net_forward,
             net_lateral,
             turn / duration,
-            speed.mean(),
-            np.abs(yaw_rate).mean(),
-            height.max() - height.min(),
+            speed.mean(axis=-1),
+            np.abs(yaw_rate).mean(axis=-1),
+            height.max(axis=-1) - height.min(axis=-1),
             cos_t,
             sin_t,
-            turn / max(path, _MIN_PATH),
-        ]
+            turn / np.maximum(path, _MIN_PATH),
+        ],
+        axis=-1,
     )
 
 
@@ -422,21 +438,33 @@ def joint_speed_block(positions: np.ndarray, body_size: float, fps: float) -> np
 
 
 def _joint_speed(p: np.ndarray, body_size: float, fps: float, axes: _Axes) -> np.ndarray:
-    """:func:`joint_speed_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`)."""
+    """:func:`joint_speed_block` of float64 ``p`` with its hip-line axes (:func:`_body_axes`).
+
+    As :func:`_root_motion`, ``p`` may have leading batch axes (result ``(..., 45)``).
+    """
+    return _joint_speed_of_body(_body_coordinates(p, axes), body_size, fps)
+
+
+def _body_coordinates(p: np.ndarray, axes: _Axes) -> np.ndarray:
+    """Joints relative to the root in each frame's own body frame, ``(..., n_frames, 15, 3)``."""
     ax, az, fx, fz = axes
-    q = p - p[:, :1]
-    body = np.stack(
+    q = p - p[..., :1, :]
+    return np.stack(
         [
-            q[..., 0] * ax[:, None] + q[..., 2] * az[:, None],
+            q[..., 0] * ax[..., None] + q[..., 2] * az[..., None],
             q[..., 1],
-            q[..., 0] * fx[:, None] + q[..., 2] * fz[:, None],
+            q[..., 0] * fx[..., None] + q[..., 2] * fz[..., None],
         ],
         axis=-1,
-    )  # (n, 15, 3) body-frame coordinates
-    vel = np.gradient(body, axis=0) * (fps / body_size)
-    speed = np.linalg.norm(vel, axis=-1)  # (n, 15)
-    acc = np.linalg.norm(np.gradient(vel, axis=0) * fps, axis=-1)
-    return np.concatenate([speed.mean(axis=0), speed.std(axis=0), acc.mean(axis=0)])
+    )  # (..., n, 15, 3) body-frame coordinates
+
+
+def _joint_speed_of_body(body: np.ndarray, body_size: float, fps: float) -> np.ndarray:
+    """Compute the ``joint_speed`` values of body-frame joints ``(..., n_frames, 15, 3)``."""
+    vel = np.gradient(body, axis=-3) * (fps / body_size)
+    speed = np.linalg.norm(vel, axis=-1)  # (..., n, 15)
+    acc = np.linalg.norm(np.gradient(vel, axis=-3) * fps, axis=-1)
+    return np.concatenate([speed.mean(axis=-2), speed.std(axis=-2), acc.mean(axis=-2)], axis=-1)
 
 
 def compute_descriptor(

@@ -44,6 +44,7 @@ __all__ = [
     "SKETCH_FRAMES",
     "FrameStatistics",
     "frame_statistics",
+    "merge_moments",
     "pyramid_edges",
 ]
 
@@ -135,6 +136,34 @@ def _segment_means(gpd: np.ndarray, segments: list[tuple[int, int]]) -> np.ndarr
     return out
 
 
+def merge_moments(
+    mean: np.ndarray, m2: np.ndarray, seen: int, part_mean: np.ndarray, part_m2: np.ndarray, k: int
+) -> int:
+    """Fold a part's mean and centred sum of squares into running ones (Chan's update).
+
+    Parameters
+    ----------
+    mean, m2 : ndarray of shape (n_features,)
+        Running mean and centred sum of squares of ``seen`` frames, updated in place.
+    seen : int
+        Frames behind them so far.
+    part_mean, part_m2 : ndarray of shape (n_features,)
+        The same of the part's ``k`` frames.
+    k : int
+        Frames in the part, ``>= 1``.
+
+    Returns
+    -------
+    int
+        ``seen + k``.
+    """
+    delta = part_mean - mean
+    total = seen + k
+    mean += delta * (k / total)
+    m2 += part_m2 + delta * delta * (seen * k / total)
+    return total
+
+
 def frame_statistics(
     positions: np.ndarray,
     length_scale_m: float = 1.0,
@@ -194,11 +223,7 @@ def frame_statistics(
         k = stop - start
         chunk_mean = gpd.mean(axis=0)
         chunk_m2 = compute_vgpd(gpd) * k
-        delta = chunk_mean - mean
-        total = seen + k
-        mean += delta * (k / total)
-        m2 += chunk_m2 + delta * delta * (seen * k / total)
-        seen = total
+        seen = merge_moments(mean, m2, seen, chunk_mean, chunk_m2, k)
         for i, (a, b) in enumerate(segments):
             lo, hi = max(a, start), min(b, stop)
             if lo < hi:

@@ -33,19 +33,39 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinemetric.features.descriptor import (
+    _J_C,
+    _MIN_PATH,
+    _SHOULDERS_FIRST,
     DEFAULT_DESCRIPTOR,
+    ROOT_MOTION_FEATURES,
     Descriptor,
-    compute_descriptor,
+    _body_axes,
+    _body_coordinates,
+    _faded_direction,
+    _joint_speed_of_body,
+    _root_motion,
     get_descriptor,
 )
-from kinemetric.features.gpd import N_GPD_FEATURES, compute_gpd
-from kinemetric.features.stats import FrameStatistics, _segment_means, pyramid_edges
-from kinemetric.features.vgpd import _variance_about
+from kinemetric.features.descriptor import _LANK as _LANK_JOINT
+from kinemetric.features.descriptor import _RANK as _RANK_JOINT
+from kinemetric.features.descriptor import _ROOT as _ROOT_JOINT
+from kinemetric.features.gpd import N_GPD_FEATURES, N_JOINTS, compute_gpd
+from kinemetric.features.sketch import compute_sketch
+from kinemetric.features.stats import (
+    CHUNK_FRAMES,
+    LOOKBACK_FRAMES,
+    PYRAMID_LEVELS,
+    SKETCH_FRAMES,
+    FrameStatistics,
+    merge_moments,
+    pyramid_edges,
+)
 
 __all__ = [
     "DEFAULT_WINDOWS",
     "WindowSpec",
     "Windows",
+    "compute_clip_and_windows",
     "compute_windows",
     "non_max_suppression",
     "temporal_iou",
@@ -91,6 +111,12 @@ class WindowSpec:
 
 #: The windows the library and the service use unless told otherwise.
 DEFAULT_WINDOWS = WindowSpec()
+
+_SMALL_SIZES = {
+    "root_motion": len(ROOT_MOTION_FEATURES),
+    "joint_speed": 3 * N_JOINTS,
+    "order": (_J_C.stop - _J_C.start) * sum(PYRAMID_LEVELS),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,6 +199,8 @@ def compute_windows(
     fps: float,
     descriptor: str | Descriptor = DEFAULT_DESCRIPTOR,
     spec: WindowSpec = DEFAULT_WINDOWS,
+    *,
+    dtype: type[np.floating] = np.float64,
 ) -> Windows:
     """Raw descriptor vectors of a take's windows.
 
@@ -190,28 +218,521 @@ def compute_windows(
         Which descriptor.
     spec : WindowSpec, default DEFAULT_WINDOWS
         Scales and stride (:func:`window_frames`).
+    dtype : {np.float64, np.float32}, default np.float64
+        Type of the returned vectors (computed in float64 either way).
 
     Returns
     -------
     Windows
         One row per window of :func:`window_frames`; row ``i`` equals
         ``compute_descriptor(descriptor, stats, positions[a:b], body_size, fps)`` with ``stats``
-        the frame statistics of ``positions[a:b]``.
+        the frame statistics of ``positions[a:b]`` alone, to round-off (module docstring,
+        "Exactness").
+    """
+    return compute_clip_and_windows(
+        positions, body_size, fps, descriptor, spec, with_sketch=False, dtype=dtype
+    )[1]
+
+
+def compute_clip_and_windows(
+    positions: np.ndarray,
+    body_size: float,
+    fps: float,
+    descriptor: str | Descriptor = DEFAULT_DESCRIPTOR,
+    spec: WindowSpec = DEFAULT_WINDOWS,
+    *,
+    with_sketch: bool = True,
+    dtype: type[np.floating] = np.float64,
+    chunk_frames: int = CHUNK_FRAMES,
+    sketch_frames: int = SKETCH_FRAMES,
+) -> tuple[FrameStatistics, Windows]:
+    """Compute the take's own frame statistics and its windows' vectors in one GPD pass.
+
+    Parameters
+    ----------
+    positions, body_size, fps, descriptor, spec, dtype
+        As for :func:`compute_windows`.
+    with_sketch : bool, default True
+        Compute the take's frame sketch (what storing a clip needs).
+    chunk_frames : int, default CHUNK_FRAMES
+        Frames of GPD held at a time (raised to the longest window when shorter).
+    sketch_frames : int, default SKETCH_FRAMES
+        Most frames behind the sketch of a longer take (evenly spaced, as
+        :func:`~kinemetric.features.stats.frame_statistics`).
+
+    Returns
+    -------
+    FrameStatistics
+        What :func:`~kinemetric.features.stats.frame_statistics` gives for the whole take (to
+        round-off; see the module docstring for the sketch of a take longer than
+        ``chunk_frames``): ``compute_descriptor`` of it is the take's clip vector.
+    Windows
+        As :func:`compute_windows`.
     """
     desc = get_descriptor(descriptor)
     p = np.asarray(positions, dtype=np.float64)
-    starts, stops, scales = window_frames(p.shape[0], fps, spec)
-    gpd = compute_gpd(p, length_scale_m=body_size)
-    vectors = np.empty((starts.shape[0], desc.n_features))
-    for i, (a, b) in enumerate(zip(starts.tolist(), stops.tolist(), strict=True)):
-        g = gpd[a:b]
-        mean = g.mean(axis=0)
-        variance = _variance_about(g, mean) if b - a >= 2 else np.zeros(N_GPD_FEATURES)
-        stats = FrameStatistics(
-            b - a, mean, variance, _segment_means(g, pyramid_edges(b - a)), None
+    if p.ndim != 3 or p.shape[1:] != (N_JOINTS, 3):
+        raise ValueError(f"positions has shape {p.shape}, expected (n_frames, {N_JOINTS}, 3)")
+    if not (math.isfinite(body_size) and body_size > 0):
+        raise ValueError(f"body_size={body_size!r} must be a positive finite number")
+    n = p.shape[0]
+    starts, stops, scales = window_frames(n, fps, spec)
+    chunk = max(int(chunk_frames), int((stops - starts).max()))
+    pass_ = _gpd_pass(p, body_size, starts, stops, chunk, with_sketch, sketch_frames)
+    vectors = np.empty((starts.shape[0], desc.n_features), dtype=dtype)
+    small = _small_blocks(desc, p, body_size, fps, starts, stops, pass_.j_c)
+    for block, cols in zip(desc.blocks, desc.block_slices().values(), strict=True):
+        if block.name == "vgpd":
+            vectors[:, cols] = pass_.variance
+        elif block.name == "pose_mean":
+            vectors[:, cols] = pass_.mean
+        else:
+            vectors[:, cols] = small[block.name]
+    windows = Windows(starts / fps, stops / fps, scales, vectors)
+    return pass_.clip, windows
+
+
+@dataclass(frozen=True, eq=False)
+class _Pass:
+    """What one chunked GPD pass over a take keeps (:func:`_gpd_pass`)."""
+
+    clip: FrameStatistics
+    mean: np.ndarray  # (n_windows, 1683) window means
+    variance: np.ndarray  # (n_windows, 1683) window population variances
+    j_c: np.ndarray  # (n_frames, 45) the J_c columns of every frame
+
+
+@dataclass(frozen=True, eq=False)
+class _ChunkSums:
+    """Prefix sums of one chunk's GPD about the chunk's mean, at the window boundaries in it."""
+
+    pos: np.ndarray  # (n_pos,) absolute frames, ascending, the chunk's first and end included
+    s1: np.ndarray  # (n_pos, 1683) sum over [chunk start, pos) of (g - centre)
+    s2: np.ndarray  # (n_pos, 1683) ... of (g - centre)^2
+    centre: np.ndarray  # (1683,) the chunk's mean
+
+    def at(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i = np.searchsorted(self.pos, frames)
+        return self.s1[i], self.s2[i]
+
+
+def _gpd_pass(
+    p: np.ndarray,
+    scale: float,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    chunk: int,
+    with_sketch: bool,
+    sketch_frames: int,
+) -> _Pass:
+    """GPD once per frame, in chunks, kept only as sums at the window boundaries.
+
+    A window lies in one chunk or straddles two (no window is longer than a chunk): its sums are
+    the difference of two prefix sums of its chunk, or the remainder of the first chunk and the
+    start of the next merged by Chan's update. Prefix sums restart at each chunk about the chunk's
+    own mean, so their round-off grows with the chunk's length, not the take's.
+    """
+    n = p.shape[0]
+    n_win = starts.shape[0]
+    segments = pyramid_edges(n)
+    bounds = np.unique(
+        np.concatenate(
+            [starts, stops, np.ravel(segments), np.arange(0, n, chunk), np.array([n])]
+        ).astype(np.int64)
+    )
+    mean_w = np.empty((n_win, N_GPD_FEATURES))
+    var_w = np.empty((n_win, N_GPD_FEATURES))
+    j_c = np.empty((n, _J_C.stop - _J_C.start))
+    chunk_of_end = (stops - 1) // chunk
+    seg_sum = np.zeros((len(segments), N_GPD_FEATURES))
+    clip_mean = np.zeros(N_GPD_FEATURES)
+    clip_m2 = np.zeros(N_GPD_FEATURES)
+    seen = 0
+    sketch_rows: np.ndarray | None = None
+    keep = np.zeros(0, dtype=np.intp)
+    if with_sketch and n > chunk:
+        spaced = np.floor(np.linspace(0, n - 1, min(n, sketch_frames)) + 0.5).astype(np.intp)
+        keep = np.unique(spaced)
+        sketch_rows = np.empty((keep.shape[0], N_GPD_FEATURES), order="F")
+    sketch = None
+    buffer = np.empty((min(chunk, n), _COLUMNS), order="F")
+    previous: _ChunkSums | None = None
+    for k, start in enumerate(range(0, n, chunk)):
+        stop = min(start + chunk, n)
+        first = max(start - LOOKBACK_FRAMES, 0)
+        gpd = compute_gpd(p[first:stop], length_scale_m=scale)[start - first :]
+        m = stop - start
+        j_c[start:stop] = gpd[:, _J_C]
+        if with_sketch:
+            if sketch_rows is None:  # the take is one chunk: exactly frame_statistics
+                sketch = compute_sketch(gpd)
+            else:
+                sel = (keep >= start) & (keep < stop)
+                sketch_rows[sel] = gpd[keep[sel] - start]
+        centre = gpd.mean(axis=0)
+        cuts = bounds[(bounds >= start) & (bounds < stop)] - start  # starts with 0
+        sums = _ChunkSums(
+            np.append(cuts + start, stop), *_prefix_at(gpd, centre, cuts, buffer), centre
         )
-        vectors[i] = compute_descriptor(desc, stats, p[a:b], body_size, fps)
-    return Windows(starts / fps, stops / fps, scales, vectors)
+        del gpd
+        # The whole take (Chan's update over chunks, as frame_statistics).
+        total1, total2 = sums.s1[-1], sums.s2[-1]
+        chunk_mean = centre + total1 / m
+        chunk_m2 = total2 - total1 * total1 / m
+        seen = merge_moments(clip_mean, clip_m2, seen, chunk_mean, chunk_m2, m)
+        for i, (seg_lo, seg_hi) in enumerate(segments):
+            lo, hi = max(seg_lo, start), min(seg_hi, stop)
+            if lo < hi:
+                ends, _ = sums.at(np.array([lo, hi]))
+                seg_sum[i] += ends[1] - ends[0] + centre * (hi - lo)
+        # The windows that end in this chunk.
+        done = np.flatnonzero(chunk_of_end == k)
+        a, b = starts[done], stops[done]
+        inside = a >= start
+        if inside.any():
+            w = (b[inside] - a[inside]).astype(np.float64)[:, None]
+            (a1, a2), (b1, b2) = sums.at(a[inside]), sums.at(b[inside])
+            s1w, s2w = b1 - a1, b2 - a2
+            mean_w[done[inside]] = centre + s1w / w
+            var_w[done[inside]] = np.maximum(s2w - s1w * s1w / w, 0.0) / w
+        if not inside.all():
+            assert previous is not None  # a window that starts before this chunk
+            out = ~inside
+            ma = (start - a[out]).astype(np.float64)[:, None]
+            mb = (b[out] - start).astype(np.float64)[:, None]
+            (a1, a2) = previous.at(a[out])
+            t1, t2 = previous.s1[-1], previous.s2[-1]
+            sa1, sa2 = t1 - a1, t2 - a2
+            (sb1, sb2) = sums.at(b[out])
+            mean_a, mean_b = previous.centre + sa1 / ma, centre + sb1 / mb
+            m2 = (sa2 - sa1 * sa1 / ma) + (sb2 - sb1 * sb1 / mb)
+            delta_ab = mean_b - mean_a
+            w = ma + mb
+            m2 += delta_ab * delta_ab * (ma * mb / w)
+            mean_w[done[out]] = mean_a + delta_ab * (mb / w)
+            var_w[done[out]] = np.maximum(m2, 0.0) / w
+        previous = sums
+    if sketch_rows is not None:
+        sketch = compute_sketch(sketch_rows)
+    sizes = np.array([b - a for a, b in segments], dtype=np.float64)
+    variance = np.maximum(clip_m2, 0.0) / n if n >= 2 else np.zeros(N_GPD_FEATURES)
+    clip = FrameStatistics(n, clip_mean, variance, seg_sum / sizes[:, None], sketch)
+    return _Pass(clip, mean_w, var_w, j_c)
+
+
+# GPD features centred, squared and summed at a time (a block of a chunk stays in cache: 32
+# columns of 4096 frames, 1 MB).
+_COLUMNS = 32
+
+
+def _prefix_at(
+    g: np.ndarray, centre: np.ndarray, cuts: np.ndarray, buffer: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prefix sums of ``g - centre`` and its square at the frame offsets ``cuts`` and the end.
+
+    ``g`` is one chunk's GPD, ``(m, 1683)`` with each feature's frames contiguous (as
+    ``compute_gpd`` returns it), ``cuts`` ascending offsets starting with 0, ``buffer`` a
+    Fortran-ordered ``(>= m, _COLUMNS)`` scratch array. Returns two ``(len(cuts) + 1, 1683)``
+    arrays: row ``i`` sums frames ``[0, cuts[i])`` (row 0 is zero, the last row the whole chunk).
+    A running sum over the frames, read at the cuts, is a few times faster than summing the
+    segments between cuts (``np.add.reduceat``), which are a few frames long.
+    """
+    m, n_features = g.shape
+    rows = np.append(cuts[1:], m) - 1  # the running sum's frame at each cut after the first
+    t1 = np.zeros((cuts.shape[0] + 1, n_features))
+    t2 = np.zeros((cuts.shape[0] + 1, n_features))
+    x = buffer[:m]
+    for lo in range(0, n_features, _COLUMNS):
+        hi = min(lo + _COLUMNS, n_features)
+        xb = np.subtract(g[:, lo:hi], centre[lo:hi], out=x[:, : hi - lo])
+        t1[1:, lo:hi] = np.cumsum(xb, axis=0)[rows]
+        np.multiply(xb, xb, out=xb)
+        t2[1:, lo:hi] = np.cumsum(xb, axis=0)[rows]
+    return t1, t2
+
+
+# Windows of one scale handled at a time by the gathered small blocks (bounds their frames).
+_WINDOW_BATCH = 256
+# Windows shorter than this take the gathered path for the small blocks (their edge frames
+# overlap); longer ones the prefix sums.
+_MIN_PREFIX_FRAMES = 8
+
+
+def _small_blocks(
+    desc: Descriptor,
+    p: np.ndarray,
+    scale: float,
+    fps: float,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    j_c: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Compute the ``root_motion``, ``joint_speed`` and ``order`` values of every window.
+
+    Windows of at least ``_MIN_PREFIX_FRAMES`` frames use prefix sums over the take's per-frame
+    values (:func:`_small_blocks_prefix`); shorter ones gather their frames and call the clip
+    descriptor's own functions (:func:`_small_blocks_gathered`).
+    """
+    names = {b.name for b in desc.blocks} & set(_SMALL_SIZES)
+    out = {name: np.empty((starts.shape[0], _SMALL_SIZES[name])) for name in names}
+    if not names:
+        return out
+    take = _TakeFrames.of(p, scale, fps, j_c)
+    short = (stops - starts) < _MIN_PREFIX_FRAMES
+    for rows, fn in ((np.flatnonzero(short), _small_blocks_gathered),
+                     (np.flatnonzero(~short), _small_blocks_prefix)):  # fmt: skip
+        if rows.size:
+            part = fn(names, take, starts[rows], stops[rows])
+            for name in names:
+                out[name][rows] = part[name]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _TakeFrames:
+    """Per-frame values of a take that the small blocks read (hip-line and chest axes, ...)."""
+
+    p: np.ndarray  # (n, 15, 3) float64 joints
+    scale: float
+    fps: float
+    axes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # hip line, each (n,)
+    chest: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # shoulder line
+    body: np.ndarray  # (n, 15, 3) body-frame joints relative to the root
+    j_c: np.ndarray  # (n, 45) GPD J_c
+
+    @classmethod
+    def of(cls, p: np.ndarray, scale: float, fps: float, j_c: np.ndarray) -> _TakeFrames:
+        axes = _body_axes(p)
+        return cls(
+            p, scale, fps, axes, _body_axes(p, _SHOULDERS_FIRST), _body_coordinates(p, axes), j_c
+        )
+
+
+def _small_blocks_gathered(
+    names: set[str], take: _TakeFrames, starts: np.ndarray, stops: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Compute the small blocks of each window from its gathered frames (the clip functions)."""
+    out = {name: np.empty((starts.shape[0], _SMALL_SIZES[name])) for name in names}
+    lengths = stops - starts
+    for w in np.unique(lengths).tolist():
+        rows_all = np.flatnonzero(lengths == w)
+        cuts = pyramid_edges(w)
+        for at in range(0, rows_all.shape[0], _WINDOW_BATCH):
+            rows = rows_all[at : at + _WINDOW_BATCH]
+            idx = starts[rows, None] + np.arange(w)  # (batch, w) frames
+            if "root_motion" in names:
+                out["root_motion"][rows] = _root_motion(
+                    take.p[idx], take.scale, take.fps, _gather(take.axes, idx),
+                    _gather(take.chest, idx),
+                )  # fmt: skip
+            if "joint_speed" in names:
+                out["joint_speed"][rows] = _joint_speed_of_body(
+                    take.body[idx], take.scale, take.fps
+                )
+            if "order" in names:
+                jc = take.j_c[idx]  # (batch, w, 45)
+                seg = np.stack([jc[:, a:b].mean(axis=1) for a, b in cuts], axis=1)
+                out["order"][rows] = (seg - jc.mean(axis=1)[:, None, :]).reshape(len(rows), -1)
+    return out
+
+
+def _gather(
+    axes: tuple[np.ndarray, ...], idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ax, az, fx, fz = (a[idx] for a in axes)
+    return ax, az, fx, fz
+
+
+class _Prefix:
+    """Prefix sums of per-frame values and their squares, about the take's mean, extended precision.
+
+    ``np.longdouble`` (80-bit on x86-64) keeps the round-off of a difference of two prefix sums
+    about ``1e-19 * n_frames`` of the take's spread, far below the window's own values.
+    """
+
+    def __init__(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
+        self.centre = x.mean(axis=0)
+        d = (x - self.centre).astype(np.longdouble)
+        zero = np.zeros((1, x.shape[1]), dtype=np.longdouble)
+        self.s1 = np.concatenate([zero, np.cumsum(d, axis=0)])
+        self.s2 = np.concatenate([zero, np.cumsum(d * d, axis=0)])
+
+    def window(
+        self, a: np.ndarray, b: np.ndarray, first: np.ndarray, last: np.ndarray, w: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and population variance over ``[a, b)`` with frames ``a`` and ``b - 1`` replaced.
+
+        ``first``, ``last`` (n_windows, k) are the window's own values at its first and last
+        frames (its one-sided differences); the frames between are the take's.
+        """
+        c = self.centre
+        f = (first - c).astype(np.longdouble)
+        g = (last - c).astype(np.longdouble)
+        t1 = self.s1[b - 1] - self.s1[a + 1] + f + g
+        t2 = self.s2[b - 1] - self.s2[a + 1] + f * f + g * g
+        wl = w.astype(np.longdouble)[:, None]
+        m = t1 / wl
+        var = np.maximum(t2 / wl - m * m, 0.0)
+        return (c + m).astype(np.float64), var.astype(np.float64)
+
+    def plain(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and population variance over ``[a, b)`` of the take's own values."""
+        t1 = self.s1[b] - self.s1[a]
+        t2 = self.s2[b] - self.s2[a]
+        wl = (b - a).astype(np.longdouble)[:, None]
+        m = t1 / wl
+        var = np.maximum(t2 / wl - m * m, 0.0)
+        return (self.centre + m).astype(np.float64), var.astype(np.float64)
+
+
+def _range_max(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``max(x[a:b])`` for every window, from a sparse table (exact)."""
+    table = [x]
+    longest = int((b - a).max())
+    while 2 ** len(table) <= longest:
+        prev, half = table[-1], 2 ** (len(table) - 1)
+        table.append(np.maximum(prev[:-half], prev[half:]))
+    level = np.floor(np.log2(b - a)).astype(np.intp)
+    out = np.empty(a.shape[0])
+    for k in np.unique(level).tolist():
+        sel = level == k
+        out[sel] = np.maximum(table[k][a[sel]], table[k][b[sel] - 2**k])
+    return out
+
+
+def _small_blocks_prefix(
+    names: set[str], take: _TakeFrames, a: np.ndarray, b: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Compute the small blocks of windows of >= ``_MIN_PREFIX_FRAMES`` frames, O(1) per window.
+
+    Every mean and spread is a prefix-sum difference over the take's per-frame values (central
+    differences, as the window's own ``np.gradient`` gives them between its second and its
+    second-to-last frame), with the window's own one-sided differences put in at its edges: the
+    result is the window's own value to round-off.
+    """
+    out: dict[str, np.ndarray] = {}
+    w = b - a
+    fps, scale = take.fps, take.scale
+    if "root_motion" in names:
+        out["root_motion"] = _root_motion_prefix(take, a, b)
+    if "joint_speed" in names:
+        k = fps / scale
+        body = take.body
+        vel = np.gradient(body, axis=0) * k  # (n, 15, 3), central inside the take
+        speed = np.linalg.norm(vel, axis=-1)  # (n, 15)
+        acc = np.linalg.norm(np.gradient(vel, axis=0) * fps, axis=-1)
+        v_first = (body[a + 1] - body[a]) * k  # the window's own one-sided differences
+        v_last = (body[b - 1] - body[b - 2]) * k
+        s_mean, s_var = _Prefix(speed).window(
+            a, b, np.linalg.norm(v_first, axis=-1), np.linalg.norm(v_last, axis=-1), w
+        )
+        # Acceleration: the take's inside [a + 2, b - 2), the window's own at its two first and
+        # two last frames (where its one-sided edge velocity enters).
+        acc_p = _Prefix(acc)
+        edges = (
+            np.linalg.norm(vel[a + 1] - v_first, axis=-1) * fps
+            + np.linalg.norm((vel[a + 2] - v_first) / 2, axis=-1) * fps
+            + np.linalg.norm((v_last - vel[b - 3]) / 2, axis=-1) * fps
+            + np.linalg.norm(v_last - vel[b - 2], axis=-1) * fps
+        )
+        inner = acc_p.s1[b - 2] - acc_p.s1[a + 2]  # about the centre
+        acc_mean = (
+            (inner + (edges - 4 * acc_p.centre).astype(np.longdouble))
+            / w.astype(np.longdouble)[:, None]
+        ).astype(np.float64) + acc_p.centre
+        out["joint_speed"] = np.concatenate([s_mean, np.sqrt(s_var), acc_mean], axis=1)
+    if "order" in names:
+        jc = _Prefix(take.j_c)
+        mean, _ = jc.plain(a, b)
+        parts = []
+        for lo_frac, hi_frac in _PYRAMID_FRACTIONS:
+            lo, hi = _pyramid_cut(w, lo_frac), _pyramid_cut(w, hi_frac)
+            seg, _ = jc.plain(a + lo, a + np.maximum(hi, lo + 1))
+            parts.append(seg - mean)
+        out["order"] = np.stack(parts, axis=1).reshape(a.shape[0], -1)
+    return out
+
+
+# Each pyramid segment as (level count, index): its cuts are pyramid_edges' for any length.
+_PYRAMID_FRACTIONS = tuple(
+    ((count, i), (count, i + 1)) for count in PYRAMID_LEVELS for i in range(count)
+)
+
+
+def _pyramid_cut(w: np.ndarray, frac: tuple[int, int]) -> np.ndarray:
+    """:func:`pyramid_edges`' cut ``index / count`` of windows of ``w`` frames (w >= count)."""
+    count, index = frac
+    return np.floor(w * (index / count) + 0.5).astype(np.int64)
+
+
+def _root_motion_prefix(take: _TakeFrames, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``root_motion`` of every window from prefix sums (see :func:`_small_blocks_prefix`)."""
+    p, fps, scale = take.p, take.fps, take.scale
+    k = fps / scale
+    w = (b - a).astype(np.float64)
+    ax, az, fx, fz = take.axes
+    cax, caz, cfx, cfz = take.chest
+    root = p[:, _ROOT_JOINT]
+    yaw = np.unwrap(np.arctan2(az, ax))
+
+    def series(v: np.ndarray, yaw_rate: np.ndarray, t: np.ndarray | slice) -> np.ndarray:
+        forward = v[:, 0] * fx[t] + v[:, 2] * fz[t]
+        lateral = v[:, 0] * ax[t] + v[:, 2] * az[t]
+        return np.stack(
+            [
+                forward,
+                lateral,
+                v[:, 1],
+                yaw_rate,
+                np.hypot(forward, lateral),
+                np.abs(yaw_rate),
+                v[:, 0] * cfx[t] + v[:, 2] * cfz[t],
+                v[:, 0] * cax[t] + v[:, 2] * caz[t],
+            ],
+            axis=1,
+        )  # (frames, 8): forward, lateral, vertical, yaw rate, speed, |yaw rate|, chest f / l
+
+    take_series = series(np.gradient(root, axis=0) * k, np.gradient(yaw) * fps, slice(None))
+    first = series((root[a + 1] - root[a]) * k, (yaw[a + 1] - yaw[a]) * fps, a)
+    last = series((root[b - 1] - root[b - 2]) * k, (yaw[b - 1] - yaw[b - 2]) * fps, b - 1)
+    mean, var = _Prefix(take_series).window(a, b, first, last, b - a)
+    std = np.sqrt(var)
+    feet = np.minimum(p[:, _LANK_JOINT, 1], p[:, _RANK_JOINT, 1])
+    height = (root[:, 1] - feet) / scale
+    h_mean, h_var = _Prefix(height[:, None]).plain(a, b)
+    h_range = _range_max(height, a, b) + _range_max(-height, a, b)
+    duration = w / fps
+    d = root[b - 1] - root[a]
+    net_forward = (d[:, 0] * fx[a] + d[:, 2] * fz[a]) / scale / duration
+    net_lateral = (d[:, 0] * ax[a] + d[:, 2] * az[a]) / scale / duration
+    cos_t, sin_t = _faded_direction(mean[:, 6], mean[:, 7])
+    path = mean[:, 4] * w / fps
+    turn = yaw[b - 1] - yaw[a]
+    return np.stack(
+        [
+            mean[:, 0],
+            mean[:, 1],
+            mean[:, 2],
+            mean[:, 3],
+            h_mean[:, 0],
+            std[:, 0],
+            std[:, 1],
+            std[:, 2],
+            std[:, 3],
+            np.sqrt(h_var[:, 0]),
+            net_forward,
+            net_lateral,
+            turn / duration,
+            mean[:, 4],
+            mean[:, 5],
+            h_range,
+            cos_t,
+            sin_t,
+            turn / np.maximum(path, _MIN_PATH),
+        ],
+        axis=1,
+    )
 
 
 def temporal_iou(

@@ -14,8 +14,10 @@ from kinemetric.pipeline import (
     FeatureConfig,
     canonical_positions,
     extract_features,
+    features_and_windows,
     features_from_canonical,
     resample_indices,
+    window_features,
 )
 from kinemetric.synth import generate
 
@@ -189,3 +191,23 @@ def test_real_clips_have_the_left_hip_on_plus_x_of_the_body_frame(dev_manifest, 
     jc = compute_gpd(c.positions)[:, block_slice("J_c")].reshape(-1, 15, 3)
     assert np.all(jc[:, 9, 0] > 0) and np.all(jc[:, 12, 0] < 0)  # lhip +x, rhip -x
     assert np.all(jc[:, 2, 1] > jc[:, 0, 1])  # the head above the root
+
+
+def test_features_and_windows_match_the_separate_entry_points() -> None:
+    data = generate("wave", seed=11, n_frames=200).to_bvh().encode()
+    clip, windows = features_and_windows(data, format="bvh", name="take.bvh")
+    alone = extract_features(data, format="bvh", name="take.bvh")
+    scale = np.abs(alone.vector).max()
+    assert np.abs(clip.vector - alone.vector).max() <= 1e-9 * scale
+    np.testing.assert_array_equal(clip.sketch, alone.sketch)
+    only = window_features(data, format="bvh", name="take.bvh")
+    np.testing.assert_allclose(windows.vectors, only.vectors, rtol=0, atol=1e-12 * scale)
+    assert windows.end_s.max() <= clip.n_frames_used / 30.0 + 1e-12
+
+
+def test_window_features_honour_the_frame_budget() -> None:
+    from kinemetric.errors import ClipTooLongError
+
+    data = generate("walk", seed=2, n_frames=120).to_bvh().encode()
+    with pytest.raises(ClipTooLongError, match="at most 100"):
+        window_features(data, format="bvh", config=FeatureConfig(max_frames=100))

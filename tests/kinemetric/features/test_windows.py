@@ -11,6 +11,7 @@ from kinemetric.features.stats import frame_statistics
 from kinemetric.features.windows import (
     DEFAULT_WINDOWS,
     WindowSpec,
+    compute_clip_and_windows,
     compute_windows,
     non_max_suppression,
     temporal_iou,
@@ -59,7 +60,7 @@ def test_short_take_gives_one_window_of_the_whole_take() -> None:
     assert len(w) == 1
     assert w.start_s[0] == 0.0 and w.end_s[0] == pytest.approx(20 / FPS)
     assert w.scale_s[0] == pytest.approx(20 / FPS)
-    np.testing.assert_allclose(w.vectors[0], _reference(p, 0, 20, body), rtol=1e-9, atol=0)
+    _assert_blockwise_close(w.vectors[0], _reference(p, 0, 20, body), 1e-9)
 
 
 def test_scales_longer_than_the_take_are_left_out() -> None:
@@ -147,3 +148,59 @@ def test_window_spec_validation() -> None:
     with pytest.raises(ValueError, match="scales_s"):
         WindowSpec((), 0.5)
     assert DEFAULT_WINDOWS.scales_s == tuple(sorted(DEFAULT_WINDOWS.scales_s))
+
+
+def test_windows_across_chunks_equal_their_own_frames() -> None:
+    # Small chunks: many windows straddle two chunks (sums merged by Chan's update).
+    p = _take(700, seed=8, kind="run")
+    body = estimate_body_size(p)
+    _, w = compute_clip_and_windows(p, body, FPS, chunk_frames=100, with_sketch=False)
+    starts = np.rint(w.start_s * FPS).astype(int)
+    stops = np.rint(w.end_s * FPS).astype(int)
+    crossing = np.flatnonzero(starts // 120 != (stops - 1) // 120)  # chunk = longest window
+    assert crossing.size > 10
+    for i in crossing[:: max(1, crossing.size // 10)].tolist():
+        _assert_blockwise_close(w.vectors[i], _reference(p, starts[i], stops[i], body), 1e-9)
+
+
+@pytest.mark.parametrize("n_frames", [150, 900])
+def test_take_statistics_equal_frame_statistics(n_frames: int) -> None:
+    # One chunk (150) and several (900 frames in chunks of 256, the sketch from sampled frames).
+    p = _take(n_frames, seed=4)
+    body = estimate_body_size(p)
+    stats, _ = compute_clip_and_windows(p, body, FPS, chunk_frames=256, sketch_frames=400)
+    want = frame_statistics(p, length_scale_m=body, chunk_frames=256, sketch_frames=400)
+    assert stats.n_frames == want.n_frames
+    np.testing.assert_allclose(stats.mean, want.mean, rtol=1e-9, atol=1e-12)
+    scale = np.abs(want.variance).max()
+    assert np.abs(stats.variance - want.variance).max() <= 1e-9 * scale
+    np.testing.assert_allclose(stats.segment_means, want.segment_means, rtol=1e-9, atol=1e-12)
+    assert stats.sketch is not None and want.sketch is not None
+    np.testing.assert_array_equal(stats.sketch, want.sketch)
+    got = compute_descriptor("motion", stats, p, body, FPS)
+    _assert_blockwise_close(got, compute_descriptor("motion", want, p, body, FPS), 1e-9)
+
+
+def test_prefix_and_gathered_small_blocks_agree() -> None:
+    from kinemetric.features.windows import (
+        _small_blocks_gathered,
+        _small_blocks_prefix,
+        _TakeFrames,
+    )
+
+    p = _take(500, seed=6, kind="turn")
+    body = estimate_body_size(p)
+    stats = frame_statistics(p, length_scale_m=body, with_sketch=False)
+    assert stats.n_frames == 500
+    from kinemetric.features.gpd import compute_gpd
+
+    take = _TakeFrames.of(p, body, FPS, compute_gpd(p, length_scale_m=body)[:, :45])
+    rng = np.random.default_rng(2)
+    a = rng.integers(0, 480, size=60)
+    b = np.minimum(a + rng.integers(8, 130, size=60), 500)
+    names = {"root_motion", "joint_speed", "order"}
+    fast = _small_blocks_prefix(names, take, a, b)
+    slow = _small_blocks_gathered(names, take, a, b)
+    for name in names:
+        ref = np.abs(slow[name]).max(axis=1, keepdims=True)
+        assert (np.abs(fast[name] - slow[name]) <= 1e-9 * ref + 1e-12).all(), name
