@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from kinemetric.features.descriptor import (
     _J_C,
@@ -62,12 +63,14 @@ from kinemetric.features.stats import (
 )
 
 __all__ = [
+    "DEFAULT_MATCH",
     "DEFAULT_WINDOWS",
     "WindowSpec",
     "Windows",
     "compute_clip_and_windows",
     "compute_windows",
     "non_max_suppression",
+    "scale_mask",
     "temporal_iou",
     "window_frames",
 ]
@@ -735,8 +738,52 @@ def _root_motion_prefix(take: _TakeFrames, a: np.ndarray, b: np.ndarray) -> np.n
     )
 
 
+#: The ``max_ratio`` of :func:`scale_mask` the service searches with (docs/RESULTS.md).
+DEFAULT_MATCH = 1.5
+
+
+def scale_mask(scale_s: np.ndarray, query_s: float, max_ratio: float = DEFAULT_MATCH) -> np.ndarray:
+    """Which windows have a scale close to a query's duration.
+
+    A query clip of ``query_s`` seconds is best matched by windows about as long: a window much
+    shorter covers a part of the motion, a longer one adds what comes before and after.
+
+    Parameters
+    ----------
+    scale_s : ndarray of shape (n_windows,)
+        Each window's scale (:attr:`Windows.scale_s`).
+    query_s : float
+        The query's duration in seconds, ``> 0``.
+    max_ratio : float, default DEFAULT_MATCH
+        Keep windows whose scale is within this factor of ``query_s`` either way (``>= 1``).
+        When none is, the windows of the scale nearest to ``query_s`` (in ratio) are kept.
+
+    Returns
+    -------
+    ndarray of shape (n_windows,)
+        bool mask, never all False for a non-empty ``scale_s``.
+
+    Examples
+    --------
+    >>> scale_mask(np.array([1.0, 2.0, 4.0, 8.0]), 3.0).tolist()
+    [False, True, True, False]
+    >>> scale_mask(np.array([1.0, 1.0, 2.0]), 10.0).tolist()
+    [False, False, True]
+    """
+    if not (math.isfinite(query_s) and query_s > 0):
+        raise ValueError(f"query_s={query_s!r} must be a positive number of seconds")
+    if not (math.isfinite(max_ratio) and max_ratio >= 1):
+        raise ValueError(f"max_ratio={max_ratio!r} must be >= 1")
+    scales = np.asarray(scale_s, dtype=np.float64)
+    ratio = np.abs(np.log(scales / query_s))
+    mask = ratio <= math.log(max_ratio) + 1e-12
+    if scales.size and not mask.any():
+        mask = ratio <= ratio.min() + 1e-12
+    return mask
+
+
 def temporal_iou(
-    a_start: np.ndarray, a_end: np.ndarray, b_start: np.ndarray, b_end: np.ndarray
+    a_start: ArrayLike, a_end: ArrayLike, b_start: ArrayLike, b_end: ArrayLike
 ) -> np.ndarray:
     """Intersection over union of time ranges ``[start, end)``, broadcast.
 
@@ -757,6 +804,28 @@ def temporal_iou(
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
     return np.asarray(out, dtype=np.float64)
+
+
+# Hits sorted first by non_max_suppression (more when fewer than k survive).
+_NMS_FIRST = 64
+
+
+def _greedy(
+    order: np.ndarray, clip: np.ndarray, s0: np.ndarray, s1: np.ndarray, k: int, iou: float
+) -> list[int]:
+    """Greedy suppression over hits already sorted best first; at most ``k`` kept."""
+    kept: list[int] = []
+    by_clip: dict[object, list[int]] = {}
+    for i in order.tolist():
+        key = clip[i].item()
+        same = by_clip.get(key)
+        if same and (temporal_iou(s0[i], s1[i], s0[same], s1[same]) > iou).any():
+            continue
+        kept.append(i)
+        by_clip.setdefault(key, []).append(i)
+        if len(kept) >= k:
+            break
+    return kept
 
 
 def non_max_suppression(
@@ -804,16 +873,22 @@ def non_max_suppression(
         raise ValueError(f"k={k!r} must be an integer >= 0")
     if not (math.isfinite(iou) and 0.0 <= iou <= 1.0):
         raise ValueError(f"iou={iou!r} must be in [0, 1]")
-    order = np.lexsort((np.arange(n), d))
-    order = order[~np.isnan(d[order])]
-    kept: list[int] = []
-    by_clip: dict[object, list[int]] = {}
-    for i in order.tolist():
-        same = by_clip.get(clip[i].item())
-        if same and (temporal_iou(s0[i], s1[i], s0[same], s1[same]) > iou).any():
-            continue
-        kept.append(i)
-        by_clip.setdefault(clip[i].item(), []).append(i)
-        if len(kept) >= k:
+    nan = np.isnan(d)
+    has_nan = bool(nan.any())
+    if k == 0 or (has_nan and nan.all()):
+        return np.zeros(0, dtype=np.int64)
+    key = np.where(nan, np.inf, d) if has_nan else d
+    # Greedy NMS only ever reads the best hits in order, so sort a growing prefix of them: the
+    # m best (every hit tied with the m-th included, so ties still go by index) until k are kept
+    # or every hit was seen. A search over a million windows sorts a few hundred.
+    m = min(n, max(_NMS_FIRST, 8 * int(k)))
+    while True:
+        cand = np.flatnonzero(key <= np.partition(key, m - 1)[m - 1]) if m < n else np.arange(n)
+        if has_nan:
+            cand = cand[~nan[cand]]
+        order = cand[np.lexsort((cand, d[cand]))]
+        kept = _greedy(order, clip, s0, s1, int(k), iou)
+        if len(kept) >= k or m >= n:
             break
+        m = min(n, 4 * m)
     return np.array(kept[:k], dtype=np.int64)

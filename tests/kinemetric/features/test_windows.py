@@ -204,3 +204,28 @@ def test_prefix_and_gathered_small_blocks_agree() -> None:
     for name in names:
         ref = np.abs(slow[name]).max(axis=1, keepdims=True)
         assert (np.abs(fast[name] - slow[name]) <= 1e-9 * ref + 1e-12).all(), name
+
+
+def test_nms_over_many_hits_matches_brute_force() -> None:
+    # More hits than the first sorted prefix, heavy overlaps: the prefix must grow.
+    rng = np.random.default_rng(9)
+    n = 3000
+    clip = rng.integers(0, 2, size=n)
+    s0 = rng.uniform(0, 5, size=n).round(2)
+    s1 = s0 + 4.0
+    d = rng.integers(0, 500, size=n).astype(float)
+    for k in (1, 3, 10):
+        got = non_max_suppression(clip, s0, s1, d, k, iou=0.1).tolist()
+        assert got == _nms_brute(clip, s0, s1, d, k, 0.1)
+
+
+def test_scale_mask_keeps_scales_near_the_query_and_never_none() -> None:
+    from kinemetric.features.windows import scale_mask
+
+    scales = np.array([1.0, 2.0, 4.0, 8.0, 16.0, 2.0])
+    assert scale_mask(scales, 2.0, 1.5).tolist() == [False, True, False, False, False, True]
+    assert scale_mask(scales, 3.0, 1.5).tolist() == [False, True, True, False, False, True]
+    assert scale_mask(scales, 100.0, 1.5).tolist() == [False] * 4 + [True, False]
+    assert scale_mask(scales, 0.1, 1.0).tolist() == [True] + [False] * 5
+    with pytest.raises(ValueError, match="query_s"):
+        scale_mask(scales, 0.0)

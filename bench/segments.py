@@ -1,0 +1,506 @@
+"""Segment search: find a motion inside long takes (quality, latency, ingest cost).
+
+    nice -n 10 .venv/bin/python -m bench.segments                  # quality, seeds 0-4
+    nice -n 10 .venv/bin/python -m bench.segments --spec 1,2,4:0.25 --spec 2,4:0.5
+    nice -n 10 .venv/bin/python -m bench.segments --latency        # ten hours of windows
+    nice -n 10 .venv/bin/python -m bench.segments --ingest         # a 10-minute take
+
+**Quality** (in process, real dev clips, ``$KINEMETRIC_SHARED/data/mocap-dev``). Per seed, the
+project protocol's split (:func:`kinemetric.evaluate.stratified_split`): the default learner
+(``semi_supervised``, with the ``motion@1`` scale fitted on the training clips, as
+``kinemetric evaluate`` fits it) is trained on the training clips; the held-out database clips
+are chained into takes of :data:`PIECES_PER_TAKE` clips, never two of a class in a row
+(:func:`kinemetric.synth_takes.chain_clips`: root-aligned, cross-faded over 0.3-0.5 s, every clip
+rescaled to the take's first actor's body size, as one actor plays a take); the query clips
+(held out too, in no take) search every window of every take, embedded by the same scale and W,
+nearest first, with non-maximum suppression (temporal IoU 0.5, per take). A window's class is
+that of the piece it overlaps most. Reported per query and averaged:
+
+- ``p5``: precision of the 5 hits kept after suppression (hit's class = query's class);
+- ``rprec``: precision of the first R hits, R = the pieces of the query's class in the takes:
+  the segment search's R-precision, comparable with the whole-clip one;
+- ``iou_ok``: of the correct hits among the 5, the fraction whose range has IoU >= 0.5 with
+  the range of the piece it overlaps most;
+- whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips.
+
+**Latency**: the embedded windows of seed 0's takes are replicated (with a little noise) to
+``--hours`` of takes at 30 fps; a query is the exact float32 ``|x|^2 - 2 x.q`` over all of them
+(matrix kept column-major, as ``service/core/index.py``'s ``ExactIndex``), then
+:func:`~kinemetric.features.windows.non_max_suppression` for the 10 best. p50 / p95 over the
+queries, one thread (``OMP_NUM_THREADS=1`` unless set), and the bytes per indexed hour.
+
+**Ingest**: a 10-minute take (18,000 frames at 30 fps, dev clips chained; procedural motions
+without the dev data) through :func:`kinemetric.features.windows.compute_clip_and_windows`
+(GPD once, the take's clip statistics with its sketch, every window), CPU seconds, against the
+GPD alone.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as one API worker serves a query
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from bench.features.common import dev_rows, load_canonical  # noqa: E402
+from kinemetric.evaluate import stratified_split  # noqa: E402
+from kinemetric.evaluate._prescale import ScaleCache  # noqa: E402
+from kinemetric.evaluate.protocol import encode_labels  # noqa: E402
+from kinemetric.evaluate.selection import DEFAULT_LEARNER  # noqa: E402
+from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
+from kinemetric.features.windows import (  # noqa: E402
+    DEFAULT_MATCH,
+    DEFAULT_WINDOWS,
+    WindowSpec,
+    compute_clip_and_windows,
+    compute_windows,
+    non_max_suppression,
+    scale_mask,
+    temporal_iou,
+)
+from kinemetric.learn import make_learner  # noqa: E402
+from kinemetric.pipeline import FeatureConfig, features_from_canonical, resample_indices  # noqa: E402
+from kinemetric.synth_takes import Take, chain_clips, synthetic_take  # noqa: E402
+
+FPS = 30.0
+#: Clips chained into one take.
+PIECES_PER_TAKE = 8
+#: Hits kept per query (precision at 5).
+K = 5
+#: Temporal IoU above which a hit suppresses another of the same take.
+NMS_IOU = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class DevClips:
+    """The dev clips, resampled to 30 fps, with their clip features."""
+
+    positions: list[np.ndarray]
+    labels: np.ndarray
+    X: np.ndarray  # (n_clips, n_features) raw motion@1 vectors
+    sketch: np.ndarray
+    n_frames: np.ndarray
+    paths: list[str]
+
+
+def load_dev() -> DevClips:
+    """Parse every dev clip once: canonical joints at 30 fps and its ``motion@1`` features."""
+    positions, labels, X, sketches, counts, paths = [], [], [], [], [], []
+    config = FeatureConfig()
+    for row in dev_rows():
+        canon = load_canonical(row)
+        feats = features_from_canonical(canon, config)
+        keep = resample_indices(canon.n_frames, canon.fps, FPS)
+        positions.append(np.ascontiguousarray(canon.positions[keep]))
+        labels.append(row["label"])
+        X.append(feats.vector)
+        sketches.append(feats.require_sketch())
+        counts.append(feats.n_frames_used)
+        paths.append(row["path"])
+    return DevClips(
+        positions, np.array(labels), np.array(X), np.array(sketches), np.array(counts), paths
+    )
+
+
+def _same_body(clips: list[np.ndarray]) -> list[np.ndarray]:
+    """Rescale every clip to the first one's body size (one actor per take)."""
+    target = estimate_body_size(clips[0])
+    out = []
+    for c in clips:
+        f = target / estimate_body_size(c)
+        origin = np.array([c[0, 0, 0], 0.0, c[0, 0, 2]])
+        out.append((c - origin) * f + origin)
+    return out
+
+
+def build_takes(dev: DevClips, members: np.ndarray, seed: int) -> tuple[list[Take], list[int]]:
+    """Chain the clips ``members`` into takes, no two of one class in a row.
+
+    Returns the takes and, per piece in take order, the clip index it came from.
+    """
+    rng = np.random.default_rng(seed + 7919)
+    pool = list(rng.permutation(members))
+    order: list[int] = []
+    while pool:  # greedy: the next clip of another class than the last one
+        j = next((i for i, c in enumerate(pool) if not order or
+                  dev.labels[c] != dev.labels[order[-1]]), 0)  # fmt: skip
+        order.append(int(pool.pop(j)))
+    takes, pieces = [], []
+    for t, at in enumerate(range(0, len(order), PIECES_PER_TAKE)):
+        chunk = order[at : at + PIECES_PER_TAKE]
+        clips = _same_body([dev.positions[i] for i in chunk])
+        takes.append(
+            chain_clips(clips, [str(dev.labels[i]) for i in chunk], FPS, seed=seed * 100 + t,
+                        sources=[dev.paths[i] for i in chunk])
+        )  # fmt: skip
+        pieces.extend(chunk)
+    return takes, pieces
+
+
+@dataclass(frozen=True, eq=False)
+class TakeWindows:
+    """Every window of a set of takes, with its take, range and ground-truth piece."""
+
+    take: np.ndarray  # (n_windows,) take index
+    start_s: np.ndarray
+    end_s: np.ndarray
+    scale_s: np.ndarray
+    piece: np.ndarray  # (n_windows,) global piece index it overlaps most
+    vectors: np.ndarray  # raw descriptor vectors
+    piece_start: np.ndarray  # (n_pieces,) per piece
+    piece_end: np.ndarray
+    piece_label: np.ndarray
+
+
+def take_windows(takes: list[Take], spec: WindowSpec) -> TakeWindows:
+    """Compute the windows of every take and label each with the piece it overlaps most."""
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("take", "s", "e", "c", "piece", "v")}
+    p_s: list[np.ndarray] = []
+    p_e: list[np.ndarray] = []
+    p_l: list[str] = []
+    offset = 0
+    for t, take in enumerate(takes):
+        body = estimate_body_size(take.positions)
+        w = compute_windows(take.positions, body, take.fps, spec=spec)
+        ps = np.array([p.start_s for p in take.pieces])
+        pe = np.array([p.end_s for p in take.pieces])
+        overlap = np.minimum(w.end_s[:, None], pe) - np.maximum(w.start_s[:, None], ps)
+        parts["take"].append(np.full(len(w), t))
+        parts["s"].append(w.start_s)
+        parts["e"].append(w.end_s)
+        parts["c"].append(w.scale_s)
+        parts["piece"].append(offset + np.argmax(overlap, axis=1))
+        parts["v"].append(w.vectors)
+        p_s.append(ps)
+        p_e.append(pe)
+        p_l.extend(p.label for p in take.pieces)
+        offset += len(take.pieces)
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return TakeWindows(
+        cat["take"], cat["s"], cat["e"], cat["c"], cat["piece"], cat["v"], np.concatenate(p_s),
+        np.concatenate(p_e), np.array(p_l),
+    )  # fmt: skip
+
+
+def _rprec_whole(q: np.ndarray, db: np.ndarray, q_lab: np.ndarray, db_lab: np.ndarray) -> tuple:
+    d = ((q[:, None, :] - db[None, :, :]) ** 2).sum(axis=-1)
+    rp, p5 = [], []
+    for i in range(len(q)):
+        order = np.lexsort((np.arange(len(db)), d[i]))
+        rel = db_lab[order] == q_lab[i]
+        r = int(rel.sum())
+        rp.append(rel[:r].mean() if r else np.nan)
+        p5.append(rel[:K].mean())
+    return np.array(rp), np.array(p5)
+
+
+def segment_scores(
+    q: np.ndarray,
+    q_lab: np.ndarray,
+    q_dur: np.ndarray,
+    tw: TakeWindows,
+    emb_windows: np.ndarray,
+    match: float | None,
+) -> dict[str, np.ndarray]:
+    """Per-query precision at 5 and at R, and the IoU of the correct hits.
+
+    ``match``: None searches every window; a ratio keeps the windows whose scale is within it of
+    the query's duration (:func:`~kinemetric.features.windows.scale_mask`).
+    """
+    win_label = tw.piece_label[tw.piece]
+    sq = (emb_windows * emb_windows).sum(axis=1)
+    out: dict[str, list[float]] = {k: [] for k in ("p5", "p5_pieces", "rprec", "iou", "ok")}
+    for i in range(len(q)):
+        d = sq - 2.0 * emb_windows @ q[i]
+        if match is not None:
+            d[~scale_mask(tw.scale_s, float(q_dur[i]), match)] = np.nan
+        r = int((tw.piece_label == q_lab[i]).sum())
+        keep = non_max_suppression(tw.take, tw.start_s, tw.end_s, d, max(K, r), iou=NMS_IOU)
+        hits = win_label[keep] == q_lab[i]
+        first = np.zeros(keep.size, dtype=bool)  # a hit on a piece no earlier hit found
+        _, at = np.unique(tw.piece[keep], return_index=True)
+        first[at] = True
+        out["p5"].append(hits[:K].mean())
+        out["p5_pieces"].append((hits & first)[:K].mean())
+        out["rprec"].append((hits & first)[:r].mean() if r else np.nan)
+        ok = keep[:K][hits[:K]]
+        if ok.size:
+            piece = tw.piece[ok]
+            iou = temporal_iou(tw.start_s[ok], tw.end_s[ok], tw.piece_start[piece],
+                               tw.piece_end[piece])  # fmt: skip
+            out["iou"].append(float((iou >= 0.5).sum()))
+            out["ok"].append(float(ok.size))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def _mean_se(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=np.float64)
+    se = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
+    return {"mean": float(v.mean()), "se": se}
+
+
+@dataclass(frozen=True)
+class Setting:
+    """Windows and how a query picks among them."""
+
+    spec: WindowSpec
+    match: float | None  # None: every window; else scale_mask's max_ratio
+
+    @property
+    def name(self) -> str:
+        scales = ",".join(f"{s:g}" for s in self.spec.scales_s)
+        tail = "" if self.match is None else f"@{self.match:g}"
+        return f"{scales}:{self.spec.stride_frac:g}{tail}"
+
+
+def parse_setting(text: str) -> Setting:
+    """``"1,2,4:0.25"`` (every window) or ``"1,2,4,8:0.25@1.5"`` (scales within 1.5x)."""
+    head, _, match = text.partition("@")
+    scales, _, stride = head.partition(":")
+    spec = WindowSpec(tuple(float(s) for s in scales.split(",")), float(stride or 0.25))
+    return Setting(spec, float(match) if match else None)
+
+
+#: The setting the library and the service use (the default windows, duration-matched).
+DEFAULT_SETTING = Setting(DEFAULT_WINDOWS, DEFAULT_MATCH)
+
+
+def quality(dev: DevClips, seeds: list[int], settings: list[Setting]) -> dict:
+    """Run the quality evaluation for every seed and setting."""
+    classes, codes = encode_labels(dev.labels)
+    per: dict[str, dict[str, list[float]]] = {st.name: {} for st in settings}
+    whole: dict[str, list[float]] = {"rprec": [], "p5": []}
+    durations = np.array([p.shape[0] / FPS for p in dev.positions])
+    for seed in seeds:
+        t0 = time.perf_counter()
+        split = stratified_split(dev.labels, seed)
+        train = split.training_indices()
+        y = split.training_targets(codes)
+        cache = ScaleCache(dev.X[train], dev.sketch[train], dev.n_frames[train], "motion")
+        fit_in = cache.fit_inputs(DEFAULT_LEARNER, {})
+        est = make_learner(DEFAULT_LEARNER, **fit_in.params).fit(fit_in.X, y)
+
+        def embed(raw: np.ndarray, est=est, fit_in=fit_in) -> np.ndarray:
+            return np.asarray(est.transform(fit_in.prepare(raw)), dtype=np.float64)
+
+        q_idx, db_idx = split.query, split.database
+        q = embed(dev.X[q_idx])
+        q_lab = dev.labels[q_idx]
+        rp, p5 = _rprec_whole(q, embed(dev.X[db_idx]), q_lab, dev.labels[db_idx])
+        whole["rprec"].append(float(np.nanmean(rp)))
+        whole["p5"].append(float(p5.mean()))
+        takes, _ = build_takes(dev, db_idx, seed)
+        hours = sum(t.duration_s for t in takes) / 3600
+        cached: dict[WindowSpec, tuple[TakeWindows, np.ndarray]] = {}
+        for st in settings:
+            if st.spec not in cached:
+                tw = take_windows(takes, st.spec)
+                cached[st.spec] = (tw, embed(tw.vectors))
+            tw, emb = cached[st.spec]
+            sc = segment_scores(q, q_lab, durations[q_idx], tw, emb, st.match)
+            row = per[st.name]
+            for key in ("p5", "p5_pieces"):
+                row.setdefault(key, []).append(float(sc[key].mean()))
+            row.setdefault("rprec", []).append(float(np.nanmean(sc["rprec"])))
+            row.setdefault("iou_ok", []).append(float(sc["iou"].sum() / max(1, sc["ok"].sum())))
+            row.setdefault("windows_per_hour", []).append(len(tw.take) / hours)
+        print(
+            f"seed {seed}: {len(takes)} takes, {hours * 60:.1f} min, {len(q_idx)} queries, "
+            f"whole rprec {whole['rprec'][-1]:.3f} p5 {whole['p5'][-1]:.3f}; "
+            + "; ".join(
+                f"{n} p5 {r['p5'][-1]:.3f} p5p {r['p5_pieces'][-1]:.3f} rprec {r['rprec'][-1]:.3f}"
+                f" iou {r['iou_ok'][-1]:.3f}"
+                for n, r in per.items()
+            )
+            + f" ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+    return {
+        "seeds": seeds,
+        "whole_clip": {k: _mean_se(v) for k, v in whole.items()},
+        "settings": {n: {k: _mean_se(v) for k, v in r.items()} for n, r in per.items()},
+    }
+
+
+def latency(dev: DevClips | None, hours: float, n_queries: int, setting: Setting) -> dict:
+    """Exact float32 search over ``hours`` of windows, then NMS; p50 / p95 and bytes per hour.
+
+    Two searches per query: over every window, and (with ``setting.match``) over the windows of
+    the scales matched to the query's duration only, the columns of a scale being contiguous.
+    """
+    rng = np.random.default_rng(0)
+    spec = setting.spec
+    if dev is not None:
+        split = stratified_split(dev.labels, 0)
+        _, codes = encode_labels(dev.labels)
+        train = split.training_indices()
+        cache = ScaleCache(dev.X[train], dev.sketch[train], dev.n_frames[train], "motion")
+        fit_in = cache.fit_inputs(DEFAULT_LEARNER, {})
+        est = make_learner(DEFAULT_LEARNER, **fit_in.params).fit(
+            fit_in.X, split.training_targets(codes)
+        )
+        takes, _ = build_takes(dev, split.database, 0)
+        tw = take_windows(takes, spec)
+        base = np.asarray(est.transform(fit_in.prepare(tw.vectors)), dtype=np.float32)
+        queries = np.asarray(est.transform(fit_in.prepare(dev.X[split.query])), np.float32)
+        q_dur = np.array([dev.positions[i].shape[0] / FPS for i in split.query])
+        source = "dev takes (seed 0), the default learner's embedding"
+    else:
+        takes = [synthetic_take(s) for s in range(4)]
+        tw = take_windows(takes, spec)
+        base = rng.normal(size=(len(tw.take), 64)).astype(np.float32)
+        queries = rng.normal(size=(n_queries, 64)).astype(np.float32)
+        q_dur = rng.uniform(1.0, 8.0, size=n_queries)
+        source = "synthetic takes, random 64-d embedding"
+    base_hours = sum(t.duration_s for t in takes) / 3600
+    reps = max(1, int(math.ceil(hours / base_hours)))
+    order = np.argsort(np.tile(tw.scale_s, reps), kind="stable")  # each scale contiguous
+    n = len(base) * reps
+    spread = float(np.abs(base).mean())
+    rows = np.concatenate(
+        [base + rng.normal(scale=0.01 * spread, size=base.shape).astype(np.float32)
+         for _ in range(reps)]
+    )[order]  # fmt: skip
+    cols = np.ascontiguousarray(rows.T)  # (dim, n): column-major, as ExactIndex
+    del rows
+    sq = np.einsum("ij,ij->j", cols, cols)
+    take_id = (np.arange(reps)[:, None] * (tw.take.max() + 1) + tw.take[None, :]).ravel()[order]
+    start = np.tile(tw.start_s, reps)[order]
+    end = np.tile(tw.end_s, reps)[order]
+    scale = np.tile(tw.scale_s, reps)[order]
+    bounds = {
+        float(c): (int(np.searchsorted(scale, c, "left")), int(np.searchsorted(scale, c, "right")))
+        for c in np.unique(scale)
+    }
+    t_all, t_match, searched = [], [], []
+    for i in range(n_queries):
+        qv = queries[i % len(queries)]
+        t0 = time.perf_counter()
+        d = sq - 2.0 * (qv @ cols)
+        keep = non_max_suppression(take_id, start, end, d, 10, iou=NMS_IOU)
+        t_all.append(time.perf_counter() - t0)
+        assert keep.size == 10
+        if setting.match is not None:
+            t0 = time.perf_counter()
+            chosen = np.array(list(bounds))
+            mask = scale_mask(chosen, float(q_dur[i % len(q_dur)]), setting.match)
+            parts = [bounds[float(c)] for c in chosen[mask]]
+            sel = np.concatenate([np.arange(a, b) for a, b in parts])
+            d = sq[sel] - 2.0 * (qv @ cols[:, sel])
+            keep = non_max_suppression(take_id[sel], start[sel], end[sel], d, 10, iou=NMS_IOU)
+            t_match.append(time.perf_counter() - t0)
+            searched.append(sel.size)
+    per_window = cols.shape[0] * 4 + 4 + 4 + 8 + 8  # vector, |x|^2, take id, start, end
+    indexed_hours = reps * base_hours
+    out = {
+        "source": source,
+        "hours": indexed_hours,
+        "windows": n,
+        "dim": int(cols.shape[0]),
+        "all_p50_ms": float(np.percentile(np.array(t_all[3:]) * 1e3, 50)),
+        "all_p95_ms": float(np.percentile(np.array(t_all[3:]) * 1e3, 95)),
+        "windows_per_hour": n / indexed_hours,
+        "index_mb_per_hour": per_window * n / indexed_hours / 2**20,
+        "raw_float32_mb_per_hour": 3655 * 4 * n / indexed_hours / 2**20,
+    }
+    if t_match:
+        out["matched_p50_ms"] = float(np.percentile(np.array(t_match[3:]) * 1e3, 50))
+        out["matched_p95_ms"] = float(np.percentile(np.array(t_match[3:]) * 1e3, 95))
+        out["matched_windows_mean"] = float(np.mean(searched))
+    return out
+
+
+def ten_minute_take(dev: DevClips | None) -> Take:
+    """A 10-minute take (18,000 frames): dev clips chained, or procedural motions."""
+    target = 18000
+    if dev is not None:
+        rng = np.random.default_rng(1)
+        order: list[int] = []
+        frames = 0
+        while frames < target + 600:
+            i = int(rng.integers(len(dev.positions)))
+            if order and dev.labels[i] == dev.labels[order[-1]]:
+                continue
+            order.append(i)
+            frames += dev.positions[i].shape[0] - 12
+        clips = _same_body([dev.positions[i] for i in order])
+        take = chain_clips(clips, [str(dev.labels[i]) for i in order], FPS, seed=1)
+    else:
+        take = synthetic_take(1, piece_s=(20.0, 30.0))
+        while take.n_frames < target:
+            reps = int(math.ceil(target / take.n_frames))
+            take = Take(np.concatenate([take.positions] * reps), take.fps, take.pieces)
+    return Take(take.positions[:target], take.fps, take.pieces)
+
+
+def ingest(dev: DevClips | None, spec: WindowSpec, repeats: int = 3) -> dict:
+    """CPU seconds of one take's clip statistics (with sketch) and windows, and of GPD alone."""
+    take = ten_minute_take(dev)
+    body = estimate_body_size(take.positions)
+    full, no_sketch, gpd = [], [], []
+    for _ in range(repeats):
+        t0 = time.process_time()
+        _, w = compute_clip_and_windows(take.positions, body, FPS, spec=spec)
+        full.append(time.process_time() - t0)
+        t0 = time.process_time()
+        compute_clip_and_windows(take.positions, body, FPS, spec=spec, with_sketch=False)
+        no_sketch.append(time.process_time() - t0)
+        t0 = time.process_time()
+        for s in range(0, take.n_frames, 4096):
+            compute_gpd(take.positions[max(0, s - 256) : s + 4096], length_scale_m=body)
+        gpd.append(time.process_time() - t0)
+    return {
+        "frames": take.n_frames,
+        "windows": len(w),
+        "source": "dev clips chained" if dev is not None else "procedural motions",
+        "cpu_s_with_sketch": float(np.median(full)),
+        "cpu_s_without_sketch": float(np.median(no_sketch)),
+        "cpu_s_gpd_alone": float(np.median(gpd)),
+        "load_avg_1min": os.getloadavg()[0],
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument(
+        "--spec", action="append", help="scales:stride[@match], e.g. 1,2,4:0.25 or 1,2,4,8:0.25@1.5"
+    )
+    parser.add_argument("--latency", action="store_true", help="search latency and memory")
+    parser.add_argument("--ingest", action="store_true", help="CPU of a 10-minute take")
+    parser.add_argument("--hours", type=float, default=10.0)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--synthetic", action="store_true", help="no dev data (procedural)")
+    parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = parser.parse_args(argv)
+    settings = [parse_setting(s) for s in args.spec] if args.spec else [DEFAULT_SETTING]
+    spec = settings[0].spec
+    dev = None if args.synthetic else load_dev()
+    result: dict = {}
+    if args.ingest:
+        result["ingest"] = ingest(dev, spec)
+        print(json.dumps(result["ingest"], indent=1), flush=True)
+    if args.latency:
+        result["latency"] = latency(dev, args.hours, args.queries, settings[0])
+        print(json.dumps(result["latency"], indent=1), flush=True)
+    if not (args.ingest or args.latency):
+        if dev is None:
+            parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
+        result["quality"] = quality(dev, args.seeds, settings)
+        print(json.dumps(result["quality"], indent=1))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

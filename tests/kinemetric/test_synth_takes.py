@@ -1,0 +1,102 @@
+"""Chained takes: ground truth, alignment and blends; segment search finds each clip in its take."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinemetric.features.descriptor import compute_descriptor, fit_descriptor_scale
+from kinemetric.features.gpd import estimate_body_size
+from kinemetric.features.stats import frame_statistics
+from kinemetric.features.windows import (
+    WindowSpec,
+    compute_windows,
+    non_max_suppression,
+    temporal_iou,
+)
+from kinemetric.synth import generate
+from kinemetric.synth_takes import chain_clips, synthetic_take
+
+FPS = 30.0
+
+
+def _clip(kind: str, seed: int, n: int) -> np.ndarray:
+    return generate(kind, seed=seed, n_frames=n).canonical_positions()
+
+
+def test_pieces_tile_the_take_with_their_blends() -> None:
+    clips = [_clip("walk", 1, 90), _clip("squat", 2, 60), _clip("wave", 3, 120)]
+    take = chain_clips(clips, ["walk", "squat", "wave"], FPS, seed=4)
+    pieces = take.pieces
+    assert [p.label for p in pieces] == ["walk", "squat", "wave"]
+    assert pieces[0].start_s == 0.0 and pieces[-1].end_s == pytest.approx(take.duration_s)
+    for p, c in zip(pieces, clips, strict=True):
+        assert p.end_s - p.start_s == pytest.approx(c.shape[0] / FPS)  # every frame of the clip
+    for a, b in zip(pieces[:-1], pieces[1:], strict=True):
+        blend = a.end_s - b.start_s
+        assert 0.3 - 1e-9 <= blend <= 0.5 + 1e-9  # the cross-fade
+    assert take.n_frames == sum(c.shape[0] for c in clips) - round(
+        sum(a.end_s - b.start_s for a, b in zip(pieces[:-1], pieces[1:], strict=True)) * FPS
+    )
+
+
+def test_outside_the_blends_each_piece_is_its_clip_rigidly_moved() -> None:
+    clips = [_clip("walk", 1, 90), _clip("jump", 2, 90)]
+    take = chain_clips(clips, ["walk", "jump"], FPS, seed=0)
+    a, b = take.pieces
+    np.testing.assert_array_equal(take.positions[: round(b.start_s * FPS)],
+                                  clips[0][: round(b.start_s * FPS)])  # fmt: skip
+    # The second clip after the blend: a turn about +Y and a horizontal move, so every
+    # pairwise joint distance and every height is kept.
+    start, blend = round(b.start_s * FPS), round((a.end_s - b.start_s) * FPS)
+    moved = take.positions[start + blend :]
+    orig = clips[1][blend:]
+    np.testing.assert_allclose(moved[..., 1], orig[..., 1], atol=1e-12)
+    d_moved = np.linalg.norm(moved[:, :, None] - moved[:, None], axis=-1)
+    d_orig = np.linalg.norm(orig[:, :, None] - orig[:, None], axis=-1)
+    np.testing.assert_allclose(d_moved, d_orig, atol=1e-9)
+    # Root-aligned: no jump of the root where the new clip takes over.
+    step = np.linalg.norm(np.diff(take.positions[:, 0, [0, 2]], axis=0), axis=1)
+    assert step.max() < 0.2
+
+
+def test_synthetic_take_is_seeded() -> None:
+    a, b = (
+        synthetic_take(3, kinds=("walk", "bow", "kick")),
+        synthetic_take(3, kinds=("walk", "bow", "kick")),
+    )
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert a.pieces == b.pieces
+    assert sorted(p.label for p in a.pieces) == ["bow", "kick", "walk"]
+
+
+def test_chain_refuses_bad_input() -> None:
+    with pytest.raises(ValueError, match="empty"):
+        chain_clips([], [], FPS)
+    with pytest.raises(ValueError, match="labels"):
+        chain_clips([_clip("walk", 1, 30)], ["a", "b"], FPS)
+    with pytest.raises(ValueError, match="shape"):
+        chain_clips([np.zeros((1, 15, 3))], ["a"], FPS)
+
+
+def test_each_clip_finds_its_own_range_in_the_take() -> None:
+    # Library-level segment search: each clip's own descriptor (computed on the clip alone, before
+    # it was moved into the take) must find, as its best hit after suppression, a window of the
+    # right piece with IoU >= 0.5 against the piece's range.
+    kinds = ("walk", "squat", "wave", "jump", "bow", "kick", "punch", "raise_hand")
+    clips = [_clip(kind, 10 + i, 120) for i, kind in enumerate(kinds)]
+    take = chain_clips(clips, list(kinds), FPS, seed=1)
+    body = estimate_body_size(take.positions)
+    spec = WindowSpec((2.0, 4.0), 0.25)
+    w = compute_windows(take.positions, body, FPS, spec=spec)
+    queries = []
+    for c in clips:
+        stats = frame_statistics(c, length_scale_m=body, with_sketch=False)
+        queries.append(compute_descriptor("motion", stats, c, body, FPS))
+    scale = fit_descriptor_scale("motion", np.vstack([w.vectors, queries]), None, None)
+    emb = w.vectors * scale
+    for piece, q in zip(take.pieces, queries, strict=True):
+        d = ((emb - q * scale) ** 2).sum(axis=1)
+        best = non_max_suppression(np.zeros(len(w)), w.start_s, w.end_s, d, 1)[0]
+        iou = temporal_iou(w.start_s[best], w.end_s[best], piece.start_s, piece.end_s)
+        assert iou >= 0.5, (piece.label, w.start_s[best], w.end_s[best], piece)
