@@ -56,7 +56,9 @@ from kinemetric.evaluate import stratified_split  # noqa: E402
 from kinemetric.evaluate._prescale import ScaleCache  # noqa: E402
 from kinemetric.evaluate.protocol import encode_labels  # noqa: E402
 from kinemetric.evaluate.selection import DEFAULT_LEARNER  # noqa: E402
+from kinemetric.features.descriptor import compute_descriptor  # noqa: E402
 from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
+from kinemetric.features.stats import frame_statistics  # noqa: E402
 from kinemetric.features.windows import (  # noqa: E402
     DEFAULT_MATCH,
     DEFAULT_WINDOWS,
@@ -191,6 +193,28 @@ def take_windows(takes: list[Take], spec: WindowSpec) -> TakeWindows:
     )  # fmt: skip
 
 
+def piece_windows(takes: list[Take]) -> TakeWindows:
+    """One "window" per piece, exactly its range in the take: the oracle of the window grid."""
+    parts: dict[str, list] = {k: [] for k in ("take", "s", "e", "v", "l")}
+    for t, take in enumerate(takes):
+        body = estimate_body_size(take.positions)
+        for piece in take.pieces:
+            a, b = round(piece.start_s * take.fps), round(piece.end_s * take.fps)
+            frames = take.positions[a:b]
+            stats = frame_statistics(frames, length_scale_m=body, with_sketch=False)
+            parts["v"].append(compute_descriptor("motion", stats, frames, body, take.fps))
+            parts["take"].append(t)
+            parts["s"].append(piece.start_s)
+            parts["e"].append(piece.end_s)
+            parts["l"].append(piece.label)
+    n = len(parts["take"])
+    s0, s1 = np.array(parts["s"]), np.array(parts["e"])
+    return TakeWindows(
+        np.array(parts["take"]), s0, s1, s1 - s0, np.arange(n), np.array(parts["v"]), s0, s1,
+        np.array(parts["l"]),
+    )  # fmt: skip
+
+
 def _rprec_whole(q: np.ndarray, db: np.ndarray, q_lab: np.ndarray, db_lab: np.ndarray) -> tuple:
     d = ((q[:, None, :] - db[None, :, :]) ** 2).sum(axis=-1)
     rp, p5 = [], []
@@ -274,7 +298,7 @@ def parse_setting(text: str) -> Setting:
 DEFAULT_SETTING = Setting(DEFAULT_WINDOWS, DEFAULT_MATCH)
 
 
-def quality(dev: DevClips, seeds: list[int], settings: list[Setting]) -> dict:
+def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bool = False) -> dict:
     """Run the quality evaluation for every seed and setting."""
     classes, codes = encode_labels(dev.labels)
     per: dict[str, dict[str, list[float]]] = {st.name: {} for st in settings}
@@ -301,6 +325,12 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting]) -> dict:
         takes, _ = build_takes(dev, db_idx, seed)
         hours = sum(t.duration_s for t in takes) / 3600
         cached: dict[WindowSpec, tuple[TakeWindows, np.ndarray]] = {}
+        if oracle:
+            tw = piece_windows(takes)
+            sc = segment_scores(q, q_lab, durations[q_idx], tw, embed(tw.vectors), None)
+            row = per.setdefault("oracle: the pieces themselves", {})
+            row.setdefault("p5_pieces", []).append(float(sc["p5_pieces"].mean()))
+            row.setdefault("rprec", []).append(float(np.nanmean(sc["rprec"])))
         for st in settings:
             if st.spec not in cached:
                 tw = take_windows(takes, st.spec)
@@ -317,8 +347,8 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting]) -> dict:
             f"seed {seed}: {len(takes)} takes, {hours * 60:.1f} min, {len(q_idx)} queries, "
             f"whole rprec {whole['rprec'][-1]:.3f} p5 {whole['p5'][-1]:.3f}; "
             + "; ".join(
-                f"{n} p5 {r['p5'][-1]:.3f} p5p {r['p5_pieces'][-1]:.3f} rprec {r['rprec'][-1]:.3f}"
-                f" iou {r['iou_ok'][-1]:.3f}"
+                f"{n} "
+                + " ".join(f"{k} {v[-1]:.3f}" for k, v in r.items() if k != "windows_per_hour")
                 for n, r in per.items()
             )
             + f" ({time.perf_counter() - t0:.0f} s)",
@@ -479,6 +509,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--ingest", action="store_true", help="CPU of a 10-minute take")
     parser.add_argument("--hours", type=float, default=10.0)
     parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument(
+        "--oracle", action="store_true", help="also score one window per piece (its exact range)"
+    )
     parser.add_argument("--synthetic", action="store_true", help="no dev data (procedural)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
@@ -495,7 +528,7 @@ def main(argv: list[str] | None = None) -> None:
     if not (args.ingest or args.latency):
         if dev is None:
             parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
-        result["quality"] = quality(dev, args.seeds, settings)
+        result["quality"] = quality(dev, args.seeds, settings, args.oracle)
         print(json.dumps(result["quality"], indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,20 +1,48 @@
 """Segment search: descriptors of time windows inside a long take.
 
 A clip is one descriptor vector (:mod:`kinemetric.features.descriptor`). To find a motion inside a
-long take, the take is cut into overlapping windows at a few time scales
-(:class:`WindowSpec`), and each window gets the vector that
-:func:`~kinemetric.features.descriptor.compute_descriptor` would give for the window's frames
-alone, with the take's body size. The vectors are raw (unscaled) values of the same blocks, so a
-model's ``feature_scale`` and ``components`` apply to them unchanged, and a query clip's embedding
-can be compared with every window's.
+long take, the take is cut into overlapping windows at a few time scales (:class:`WindowSpec`),
+and each window gets the vector that
+:func:`~kinemetric.features.descriptor.compute_descriptor` gives for the window's frames alone,
+with the take's body size. The vectors are raw (unscaled) values of the same blocks, so a model's
+``feature_scale`` and ``components`` apply to them unchanged, and a query clip's embedding is
+compared with every window's.
 
-Windows of one scale start every ``stride`` frames; a last window is aligned to the take's end
-when the stride does not land on it, so every frame is covered at every scale that fits. A take
-shorter than the smallest window gives one window covering it. A window never leaves the frames
-it is computed on: :func:`compute_windows` of one clip's frames only describes that clip.
-
-:func:`non_max_suppression` keeps the best of overlapping hits of one clip (greedy by distance,
+**Windows** (:func:`window_frames`). A scale of ``s`` seconds is ``round(s * fps)`` frames; its
+windows start every ``round(stride_frac * length)`` frames, and a last window is aligned to the
+take's end when the stride does not land on it, so every frame is covered at every scale that
+fits. A scale longer than the take gives no window; a take shorter than every scale gives one
+window covering it. A window never leaves the frames it is computed on: the windows of one clip's
+frames describe that clip only. :func:`scale_mask` picks the windows whose scale is near a query's
+duration (a search compares a query with windows about as long as itself), and
+:func:`non_max_suppression` keeps the best of overlapping hits of one take (greedy by distance,
 temporal IoU, :func:`temporal_iou`).
+
+**Computation** (:func:`compute_clip_and_windows`): the GPD of every frame once, in chunks of
+``CHUNK_FRAMES`` (with the lookback of :mod:`kinemetric.features.stats`), and then O(1) work per
+window and feature:
+
+- ``vgpd`` and ``pose_mean``: per chunk, prefix sums of ``g - c`` and ``(g - c)^2`` about the
+  chunk's own mean ``c``, read at the window boundaries only; a window's mean and variance are a
+  difference of two of them, or, for a window that straddles two chunks, the two pieces merged by
+  Chan's update. The sums restart at every chunk, so their round-off grows with the chunk
+  (4096 frames), not with the take. The take's own statistics (the clip vector and its sketch)
+  come from the same chunks.
+- ``root_motion``, ``joint_speed``, ``order``: prefix sums over the take's per-frame values (the
+  root's velocity in the body frame, the yaw rate, the height; every joint's speed and
+  acceleration; the ``J_c`` coordinates), in extended precision. ``np.gradient`` of a window's own
+  frames is the take's central difference everywhere but at the window's ends, where it is
+  one-sided: those one or two edge frames are recomputed per window and put in place of the
+  take's. Height range is a sparse-table range maximum. Windows shorter than 8 frames gather their
+  frames and call the descriptor's own functions.
+
+**Exactness.** Every block of a window equals ``compute_descriptor`` of the window's frames alone
+to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py``), with one
+difference by construction: where a frame's hip heading or a plane's normal is degenerate, GPD and
+the body axes fall back to the previous usable frame's, and for the window's first frames that
+frame may lie before the window (the take's), where the window alone would take the first usable
+frame after it. A take of normal motion capture has no such frame (a degenerate hip line is
+vertical hips).
 
 Examples
 --------
@@ -65,6 +93,7 @@ from kinemetric.features.stats import (
 __all__ = [
     "DEFAULT_MATCH",
     "DEFAULT_WINDOWS",
+    "SCALES_S",
     "WindowSpec",
     "Windows",
     "compute_clip_and_windows",
@@ -76,20 +105,26 @@ __all__ = [
 ]
 
 
+#: The default scales: 1 to 16 s in steps of sqrt(2) (1, 1.41, 2, 2.83, 4, 5.66, 8, 11.31, 16).
+#: Chosen on the dev takes with :data:`DEFAULT_MATCH` (docs/RESULTS.md, "Segment search"):
+#: against 1, 2, 4, 8, 16 s, +0.024 +- 0.006 precision at 5 of distinct pieces, 1.7x the windows.
+SCALES_S: tuple[float, ...] = tuple(round(2 ** (k / 2), 2) for k in range(9))
+
+
 @dataclass(frozen=True)
 class WindowSpec:
     """The time scales and stride of a take's windows.
 
     Parameters
     ----------
-    scales_s : tuple of float, default (1.0, 2.0, 4.0)
+    scales_s : tuple of float, default SCALES_S
         Window lengths in seconds (each rounded to whole frames, at least 2).
     stride_frac : float, default 0.25
         Step between window starts, as a fraction of the window's length (rounded to whole frames,
         at least 1).
     """
 
-    scales_s: tuple[float, ...] = (1.0, 2.0, 4.0)
+    scales_s: tuple[float, ...] = SCALES_S
     stride_frac: float = 0.25
 
     def __post_init__(self) -> None:
@@ -281,16 +316,16 @@ def compute_clip_and_windows(
     n = p.shape[0]
     starts, stops, scales = window_frames(n, fps, spec)
     chunk = max(int(chunk_frames), int((stops - starts).max()))
-    pass_ = _gpd_pass(p, body_size, starts, stops, chunk, with_sketch, sketch_frames)
     vectors = np.empty((starts.shape[0], desc.n_features), dtype=dtype)
+    cols = desc.block_slices()
+    pass_ = _gpd_pass(
+        p, body_size, starts, stops, chunk, with_sketch, sketch_frames,
+        vectors[:, cols["pose_mean"]] if "pose_mean" in cols else None,
+        vectors[:, cols["vgpd"]] if "vgpd" in cols else None,
+    )  # fmt: skip
     small = _small_blocks(desc, p, body_size, fps, starts, stops, pass_.j_c)
-    for block, cols in zip(desc.blocks, desc.block_slices().values(), strict=True):
-        if block.name == "vgpd":
-            vectors[:, cols] = pass_.variance
-        elif block.name == "pose_mean":
-            vectors[:, cols] = pass_.mean
-        else:
-            vectors[:, cols] = small[block.name]
+    for name, values in small.items():
+        vectors[:, cols[name]] = values
     windows = Windows(starts / fps, stops / fps, scales, vectors)
     return pass_.clip, windows
 
@@ -300,8 +335,6 @@ class _Pass:
     """What one chunked GPD pass over a take keeps (:func:`_gpd_pass`)."""
 
     clip: FrameStatistics
-    mean: np.ndarray  # (n_windows, 1683) window means
-    variance: np.ndarray  # (n_windows, 1683) window population variances
     j_c: np.ndarray  # (n_frames, 45) the J_c columns of every frame
 
 
@@ -327,6 +360,8 @@ def _gpd_pass(
     chunk: int,
     with_sketch: bool,
     sketch_frames: int,
+    out_mean: np.ndarray | None,
+    out_var: np.ndarray | None,
 ) -> _Pass:
     """GPD once per frame, in chunks, kept only as sums at the window boundaries.
 
@@ -343,8 +378,10 @@ def _gpd_pass(
             [starts, stops, np.ravel(segments), np.arange(0, n, chunk), np.array([n])]
         ).astype(np.int64)
     )
-    mean_w = np.empty((n_win, N_GPD_FEATURES))
-    var_w = np.empty((n_win, N_GPD_FEATURES))
+    if out_mean is None:
+        out_mean = np.empty((n_win, N_GPD_FEATURES))
+    if out_var is None:
+        out_var = np.empty((n_win, N_GPD_FEATURES))
     j_c = np.empty((n, _J_C.stop - _J_C.start))
     chunk_of_end = (stops - 1) // chunk
     seg_sum = np.zeros((len(segments), N_GPD_FEATURES))
@@ -358,7 +395,7 @@ def _gpd_pass(
         keep = np.unique(spaced)
         sketch_rows = np.empty((keep.shape[0], N_GPD_FEATURES), order="F")
     sketch = None
-    buffer = np.empty((min(chunk, n), _COLUMNS), order="F")
+    buffer = np.empty((min(chunk, n), 2 * _COLUMNS), order="F")
     previous: _ChunkSums | None = None
     for k, start in enumerate(range(0, n, chunk)):
         stop = min(start + chunk, n)
@@ -366,16 +403,17 @@ def _gpd_pass(
         gpd = compute_gpd(p[first:stop], length_scale_m=scale)[start - first :]
         m = stop - start
         j_c[start:stop] = gpd[:, _J_C]
+        sample = None
         if with_sketch:
             if sketch_rows is None:  # the take is one chunk: exactly frame_statistics
                 sketch = compute_sketch(gpd)
             else:
-                sel = (keep >= start) & (keep < stop)
-                sketch_rows[sel] = gpd[keep[sel] - start]
+                sel = np.flatnonzero((keep >= start) & (keep < stop))
+                sample = (keep[sel] - start, sel, sketch_rows)
         centre = gpd.mean(axis=0)
         cuts = bounds[(bounds >= start) & (bounds < stop)] - start  # starts with 0
         sums = _ChunkSums(
-            np.append(cuts + start, stop), *_prefix_at(gpd, centre, cuts, buffer), centre
+            np.append(cuts + start, stop), *_prefix_at(gpd, centre, cuts, buffer, sample), centre
         )
         del gpd
         # The whole take (Chan's update over chunks, as frame_statistics).
@@ -390,37 +428,80 @@ def _gpd_pass(
                 seg_sum[i] += ends[1] - ends[0] + centre * (hi - lo)
         # The windows that end in this chunk.
         done = np.flatnonzero(chunk_of_end == k)
-        a, b = starts[done], stops[done]
-        inside = a >= start
-        if inside.any():
-            w = (b[inside] - a[inside]).astype(np.float64)[:, None]
-            (a1, a2), (b1, b2) = sums.at(a[inside]), sums.at(b[inside])
-            s1w, s2w = b1 - a1, b2 - a2
-            mean_w[done[inside]] = centre + s1w / w
-            var_w[done[inside]] = np.maximum(s2w - s1w * s1w / w, 0.0) / w
+        inside = starts[done] >= start
+        _finish_inside(sums, starts, stops, done[inside], out_mean, out_var)
         if not inside.all():
             assert previous is not None  # a window that starts before this chunk
-            out = ~inside
-            ma = (start - a[out]).astype(np.float64)[:, None]
-            mb = (b[out] - start).astype(np.float64)[:, None]
-            (a1, a2) = previous.at(a[out])
-            t1, t2 = previous.s1[-1], previous.s2[-1]
-            sa1, sa2 = t1 - a1, t2 - a2
-            (sb1, sb2) = sums.at(b[out])
-            mean_a, mean_b = previous.centre + sa1 / ma, centre + sb1 / mb
-            m2 = (sa2 - sa1 * sa1 / ma) + (sb2 - sb1 * sb1 / mb)
-            delta_ab = mean_b - mean_a
-            w = ma + mb
-            m2 += delta_ab * delta_ab * (ma * mb / w)
-            mean_w[done[out]] = mean_a + delta_ab * (mb / w)
-            var_w[done[out]] = np.maximum(m2, 0.0) / w
+            _finish_across(previous, sums, starts, stops, done[~inside], out_mean, out_var)
         previous = sums
     if sketch_rows is not None:
         sketch = compute_sketch(sketch_rows)
     sizes = np.array([b - a for a, b in segments], dtype=np.float64)
     variance = np.maximum(clip_m2, 0.0) / n if n >= 2 else np.zeros(N_GPD_FEATURES)
     clip = FrameStatistics(n, clip_mean, variance, seg_sum / sizes[:, None], sketch)
-    return _Pass(clip, mean_w, var_w, j_c)
+    return _Pass(clip, j_c)
+
+
+# Windows finished at a time (their temporaries stay in cache: 128 x 1683 float64, 1.7 MB).
+_ROWS = 128
+
+
+def _finish_inside(
+    sums: _ChunkSums,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    rows: np.ndarray,
+    out_mean: np.ndarray,
+    out_var: np.ndarray,
+) -> None:
+    """Mean and variance of the windows ``rows``, which lie inside the chunk of ``sums``."""
+    for lo in range(0, rows.shape[0], _ROWS):
+        r = rows[lo : lo + _ROWS]
+        ia = np.searchsorted(sums.pos, starts[r])
+        ib = np.searchsorted(sums.pos, stops[r])
+        w = (stops[r] - starts[r]).astype(np.float64)[:, None]
+        s1 = sums.s1[ib]
+        s1 -= sums.s1[ia]
+        s2 = sums.s2[ib]
+        s2 -= sums.s2[ia]
+        s1 /= w  # the mean about the centre
+        out_mean[r] = s1 + sums.centre
+        s1 *= s1
+        s1 *= w  # (sum of g - c)^2 / w
+        s2 -= s1
+        np.maximum(s2, 0.0, out=s2)
+        s2 /= w
+        out_var[r] = s2
+
+
+def _finish_across(
+    previous: _ChunkSums,
+    sums: _ChunkSums,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    rows: np.ndarray,
+    out_mean: np.ndarray,
+    out_var: np.ndarray,
+) -> None:
+    """Mean and variance of windows that start in ``previous``'s chunk and end in ``sums``'."""
+    edge = int(sums.pos[0])
+    for lo in range(0, rows.shape[0], _ROWS):
+        r = rows[lo : lo + _ROWS]
+        a, b = starts[r], stops[r]
+        ma = (edge - a).astype(np.float64)[:, None]
+        mb = (b - edge).astype(np.float64)[:, None]
+        ia = np.searchsorted(previous.pos, a)
+        ib = np.searchsorted(sums.pos, b)
+        sa1 = previous.s1[-1] - previous.s1[ia]
+        sa2 = previous.s2[-1] - previous.s2[ia]
+        sb1, sb2 = sums.s1[ib], sums.s2[ib]
+        mean_a, mean_b = previous.centre + sa1 / ma, sums.centre + sb1 / mb
+        m2 = (sa2 - sa1 * sa1 / ma) + (sb2 - sb1 * sb1 / mb)
+        delta = mean_b - mean_a
+        w = ma + mb
+        m2 += delta * delta * (ma * mb / w)
+        out_mean[r] = mean_a + delta * (mb / w)
+        out_var[r] = np.maximum(m2, 0.0) / w
 
 
 # GPD features centred, squared and summed at a time (a block of a chunk stays in cache: 32
@@ -429,28 +510,38 @@ _COLUMNS = 32
 
 
 def _prefix_at(
-    g: np.ndarray, centre: np.ndarray, cuts: np.ndarray, buffer: np.ndarray
+    g: np.ndarray,
+    centre: np.ndarray,
+    cuts: np.ndarray,
+    buffer: np.ndarray,
+    sample: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Prefix sums of ``g - centre`` and its square at the frame offsets ``cuts`` and the end.
 
     ``g`` is one chunk's GPD, ``(m, 1683)`` with each feature's frames contiguous (as
     ``compute_gpd`` returns it), ``cuts`` ascending offsets starting with 0, ``buffer`` a
-    Fortran-ordered ``(>= m, _COLUMNS)`` scratch array. Returns two ``(len(cuts) + 1, 1683)``
+    Fortran-ordered ``(>= m, 2 * _COLUMNS)`` scratch array. Returns two ``(len(cuts) + 1, 1683)``
     arrays: row ``i`` sums frames ``[0, cuts[i])`` (row 0 is zero, the last row the whole chunk).
     A running sum over the frames, read at the cuts, is a few times faster than summing the
-    segments between cuts (``np.add.reduceat``), which are a few frames long.
+    segments between cuts (``np.add.reduceat``), which are a few frames long. ``sample``,
+    ``(frames, rows, out)``, copies the raw values of the chunk's ``frames`` into ``out[rows]``
+    on the way (the sketch's frames of a long take), while each block of columns is in cache.
     """
     m, n_features = g.shape
     rows = np.append(cuts[1:], m) - 1  # the running sum's frame at each cut after the first
     t1 = np.zeros((cuts.shape[0] + 1, n_features))
     t2 = np.zeros((cuts.shape[0] + 1, n_features))
-    x = buffer[:m]
+    x, run = buffer[:m, :_COLUMNS], buffer[:m, _COLUMNS:]
     for lo in range(0, n_features, _COLUMNS):
         hi = min(lo + _COLUMNS, n_features)
-        xb = np.subtract(g[:, lo:hi], centre[lo:hi], out=x[:, : hi - lo])
-        t1[1:, lo:hi] = np.cumsum(xb, axis=0)[rows]
+        k = hi - lo
+        if sample is not None:
+            frames, at, out = sample
+            out[at, lo:hi] = g[frames, lo:hi]
+        xb = np.subtract(g[:, lo:hi], centre[lo:hi], out=x[:, :k])
+        t1[1:, lo:hi] = np.cumsum(xb, axis=0, out=run[:, :k])[rows]
         np.multiply(xb, xb, out=xb)
-        t2[1:, lo:hi] = np.cumsum(xb, axis=0)[rows]
+        t2[1:, lo:hi] = np.cumsum(xb, axis=0, out=run[:, :k])[rows]
     return t1, t2
 
 
@@ -553,11 +644,11 @@ class _Prefix:
     about ``1e-19 * n_frames`` of the take's spread, far below the window's own values.
     """
 
-    def __init__(self, x: np.ndarray) -> None:
+    def __init__(self, x: np.ndarray, dtype: type[np.floating] = np.longdouble) -> None:
         x = np.asarray(x, dtype=np.float64).reshape(x.shape[0], -1)
         self.centre = x.mean(axis=0)
-        d = (x - self.centre).astype(np.longdouble)
-        zero = np.zeros((1, x.shape[1]), dtype=np.longdouble)
+        d = (x - self.centre).astype(dtype)
+        zero = np.zeros((1, x.shape[1]), dtype=dtype)
         self.s1 = np.concatenate([zero, np.cumsum(d, axis=0)])
         self.s2 = np.concatenate([zero, np.cumsum(d * d, axis=0)])
 
@@ -583,10 +674,15 @@ class _Prefix:
         """Mean and population variance over ``[a, b)`` of the take's own values."""
         t1 = self.s1[b] - self.s1[a]
         t2 = self.s2[b] - self.s2[a]
-        wl = (b - a).astype(np.longdouble)[:, None]
+        wl = (b - a).astype(self.s1.dtype)[:, None]
         m = t1 / wl
         var = np.maximum(t2 / wl - m * m, 0.0)
         return (self.centre + m).astype(np.float64), var.astype(np.float64)
+
+    def mean(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Mean over ``[a, b)`` of the take's own values."""
+        m = (self.s1[b] - self.s1[a]) / (b - a).astype(self.s1.dtype)[:, None]
+        return (self.centre + m).astype(np.float64)
 
 
 def _range_max(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -646,13 +742,14 @@ def _small_blocks_prefix(
         ).astype(np.float64) + acc_p.centre
         out["joint_speed"] = np.concatenate([s_mean, np.sqrt(s_var), acc_mean], axis=1)
     if "order" in names:
-        jc = _Prefix(take.j_c)
-        mean, _ = jc.plain(a, b)
+        # Means only (no spread): float64 sums about the take's mean lose ~1e-16 * n_frames of
+        # the coordinates' spread, far below a window's segment means.
+        jc = _Prefix(take.j_c, np.float64)
+        mean = jc.mean(a, b)
         parts = []
         for lo_frac, hi_frac in _PYRAMID_FRACTIONS:
             lo, hi = _pyramid_cut(w, lo_frac), _pyramid_cut(w, hi_frac)
-            seg, _ = jc.plain(a + lo, a + np.maximum(hi, lo + 1))
-            parts.append(seg - mean)
+            parts.append(jc.mean(a + lo, a + np.maximum(hi, lo + 1)) - mean)
         out["order"] = np.stack(parts, axis=1).reshape(a.shape[0], -1)
     return out
 
@@ -738,8 +835,9 @@ def _root_motion_prefix(take: _TakeFrames, a: np.ndarray, b: np.ndarray) -> np.n
     )
 
 
-#: The ``max_ratio`` of :func:`scale_mask` the service searches with (docs/RESULTS.md).
-DEFAULT_MATCH = 1.5
+#: The ``max_ratio`` of :func:`scale_mask` a search uses by default (docs/RESULTS.md): with
+#: :data:`SCALES_S` a query meets the one or two scales within 1.25x of its duration.
+DEFAULT_MATCH = 1.25
 
 
 def scale_mask(scale_s: np.ndarray, query_s: float, max_ratio: float = DEFAULT_MATCH) -> np.ndarray:
@@ -765,7 +863,7 @@ def scale_mask(scale_s: np.ndarray, query_s: float, max_ratio: float = DEFAULT_M
 
     Examples
     --------
-    >>> scale_mask(np.array([1.0, 2.0, 4.0, 8.0]), 3.0).tolist()
+    >>> scale_mask(np.array([1.0, 2.0, 4.0, 8.0]), 3.0, max_ratio=1.5).tolist()
     [False, True, True, False]
     >>> scale_mask(np.array([1.0, 1.0, 2.0]), 10.0).tolist()
     [False, False, True]
