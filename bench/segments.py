@@ -421,14 +421,16 @@ def latency(dev: DevClips | None, hours: float, n_queries: int, setting: Setting
         assert keep.size == 10
         if setting.match is not None:
             t0 = time.perf_counter()
-            chosen = np.array(list(bounds))
+            chosen = np.array(list(bounds))  # ascending scales
             mask = scale_mask(chosen, float(q_dur[i % len(q_dur)]), setting.match)
-            parts = [bounds[float(c)] for c in chosen[mask]]
-            sel = np.concatenate([np.arange(a, b) for a, b in parts])
-            d = sq[sel] - 2.0 * (qv @ cols[:, sel])
-            keep = non_max_suppression(take_id[sel], start[sel], end[sel], d, 10, iou=NMS_IOU)
+            # The matched scales are adjacent (a band of ratios): one slice of the columns.
+            lo, hi = bounds[float(chosen[mask][0])][0], bounds[float(chosen[mask][-1])][1]
+            d = sq[lo:hi] - 2.0 * (qv @ cols[:, lo:hi])
+            keep = lo + non_max_suppression(
+                take_id[lo:hi], start[lo:hi], end[lo:hi], d, 10, iou=NMS_IOU
+            )
             t_match.append(time.perf_counter() - t0)
-            searched.append(sel.size)
+            searched.append(hi - lo)
     per_window = cols.shape[0] * 4 + 4 + 4 + 8 + 8  # vector, |x|^2, take id, start, end
     indexed_hours = reps * base_hours
     out = {
