@@ -100,3 +100,37 @@ def test_each_clip_finds_its_own_range_in_the_take() -> None:
         best = non_max_suppression(np.zeros(len(w)), w.start_s, w.end_s, d, 1)[0]
         iou = temporal_iou(w.start_s[best], w.end_s[best], piece.start_s, piece.end_s)
         assert iou >= 0.5, (piece.label, w.start_s[best], w.end_s[best], piece)
+
+
+def test_real_clips_find_their_own_range_in_a_take(dev_manifest) -> None:
+    # The same on real dev clips (one BVH clip of each of 8 classes, 2-6 s), with the default
+    # windows and the default duration matching of a search.
+    from kinemetric.features.windows import DEFAULT_WINDOWS, scale_mask
+    from kinemetric.pipeline import canonical_positions
+
+    chosen, clips, labels = set(), [], []
+    for row in dev_manifest:
+        if row["format"] != "bvh" or row["label"] in chosen:
+            continue
+        if not 2.0 <= int(row["frames"]) / float(row["fps"]) <= 6.0:
+            continue
+        chosen.add(row["label"])
+        clips.append(canonical_positions(row["path"]).positions)
+        labels.append(row["label"])
+        if len(clips) == 8:
+            break
+    take = chain_clips(clips, labels, FPS, seed=2)
+    body = estimate_body_size(take.positions)
+    w = compute_windows(take.positions, body, FPS, spec=DEFAULT_WINDOWS)
+    queries = []
+    for c in clips:
+        stats = frame_statistics(c, length_scale_m=body, with_sketch=False)
+        queries.append(compute_descriptor("motion", stats, c, body, FPS))
+    scale = fit_descriptor_scale("motion", np.vstack([w.vectors, queries]), None, None)
+    emb = w.vectors * scale
+    for piece, q, c in zip(take.pieces, queries, clips, strict=True):
+        d = ((emb - q * scale) ** 2).sum(axis=1)
+        d[~scale_mask(w.scale_s, c.shape[0] / FPS)] = np.nan
+        best = non_max_suppression(np.zeros(len(w)), w.start_s, w.end_s, d, 1)[0]
+        iou = temporal_iou(w.start_s[best], w.end_s[best], piece.start_s, piece.end_s)
+        assert iou >= 0.5, (piece.label, w.start_s[best], w.end_s[best], piece)
