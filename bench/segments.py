@@ -17,11 +17,18 @@ nearest first, with non-maximum suppression (temporal IoU 0.5, per take). A wind
 that of the piece it overlaps most. Reported per query and averaged:
 
 - ``p5``: precision of the 5 hits kept after suppression (hit's class = query's class);
-- ``rprec``: precision of the first R hits, R = the pieces of the query's class in the takes:
-  the segment search's R-precision, comparable with the whole-clip one;
+- ``p5_pieces``: the same, a piece counted once (a later hit on a piece already found counts as
+  wrong);
+- ``rprec``: precision of distinct pieces among the first R hits, R = the pieces of the query's
+  class in the takes: the segment search's R-precision, comparable with the whole-clip one;
 - ``iou_ok``: of the correct hits among the 5, the fraction whose range has IoU >= 0.5 with
   the range of the piece it overlaps most;
-- whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips.
+- whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips;
+- ``--oracle``: one "window" per piece, exactly its range (what the window grid costs).
+
+A search keeps only the windows whose scale is within ``@ratio`` of the query's duration
+(``--spec 1,2,4:0.25@1.5``; :func:`~kinemetric.features.windows.scale_mask`); without ``@`` every
+window competes. The default is the library's (``DEFAULT_WINDOWS``, ``DEFAULT_MATCH``).
 
 **Latency**: the embedded windows of seed 0's takes are replicated (with a little noise) to
 ``--hours`` of takes at 30 fps; a query is the exact float32 ``|x|^2 - 2 x.q`` over all of them

@@ -37,12 +37,19 @@ window and feature:
   frames and call the descriptor's own functions.
 
 **Exactness.** Every block of a window equals ``compute_descriptor`` of the window's frames alone
-to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py``), with one
-difference by construction: where a frame's hip heading or a plane's normal is degenerate, GPD and
-the body axes fall back to the previous usable frame's, and for the window's first frames that
-frame may lie before the window (the take's), where the window alone would take the first usable
-frame after it. A take of normal motion capture has no such frame (a degenerate hip line is
-vertical hips).
+to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py``), except in
+windows whose *first* frame has a degenerate plane or hip heading. GPD gives a degenerate plane
+(nearly collinear joints: a straight leg or arm) the last valid normal before the frame, and a
+clip's leading degenerate frames the first valid one after them (none valid: normal 0). The
+windows use the take's per-frame GPD, so in such a window the frames before the plane's first
+valid frame keep the take's earlier normal instead of the window's own; the plane's ``JP_d``,
+``LP_a`` and ``PP_a`` features of those frames differ. Measured on 20 dev clips chained (1,883
+frames, 793 windows): the left-leg plane (hip, knee, ankle) is degenerate in 5.3 % of frames, 27
+windows (3.4 %) start in such a run, and their ``vgpd`` / ``pose_mean`` blocks differ by up to 0.9
+of the block's largest value (a window on a straight-legged stance has no valid normal of its own:
+0); the other 766 agree to 1e-11. On another take (8 BVH clips) 44 of 345 windows start so. An
+exact fix (prefix sums of the per-frame differences between the two fallbacks, per plane and
+plane pair) is not done.
 
 Examples
 --------

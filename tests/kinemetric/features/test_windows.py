@@ -229,3 +229,36 @@ def test_scale_mask_keeps_scales_near_the_query_and_never_none() -> None:
     assert scale_mask(scales, 0.1, 1.0).tolist() == [True] + [False] * 5
     with pytest.raises(ValueError, match="query_s"):
         scale_mask(scales, 0.0)
+
+
+def _plane_valid(p: np.ndarray) -> np.ndarray:
+    """Per plane and frame, whether GPD's plane guard accepts the frame's normal (10, n)."""
+    from kinemetric.features.gpd import _T, PLANE_MIN_SINE, _cross, _norm
+
+    P = np.ascontiguousarray(p.transpose(2, 1, 0))
+    e1 = P[:, _T["plane_b"]] - P[:, _T["plane_a"]]
+    e2 = P[:, _T["plane_c"]] - P[:, _T["plane_a"]]
+    return _norm(_cross(e1, e2)) >= PLANE_MIN_SINE * _norm(e1) * _norm(e2)
+
+
+def test_windows_of_a_real_take_equal_their_own_frames(dev_manifest) -> None:
+    # Real clips chained: every window whose first frame has all ten planes valid equals the
+    # descriptor of its own frames (the documented exception: a window starting on a degenerate
+    # plane keeps the take's earlier normal for its leading frames).
+    from kinemetric.pipeline import canonical_positions
+    from kinemetric.synth_takes import chain_clips
+
+    rows = [r for r in dev_manifest if r["format"] == "bvh"][::12][:8]
+    clips = [canonical_positions(r["path"]).positions for r in rows]
+    take = chain_clips(clips, [r["label"] for r in rows], FPS, seed=0)
+    p = take.positions
+    body = estimate_body_size(p)
+    w = compute_windows(p, body, FPS)
+    starts = np.rint(w.start_s * FPS).astype(int)
+    stops = np.rint(w.end_s * FPS).astype(int)
+    valid = _plane_valid(p)
+    clean = np.flatnonzero(valid[:, starts].all(axis=0))
+    assert clean.size >= 0.5 * len(w)  # 301 of 345 windows here
+    rng = np.random.default_rng(1)
+    for i in rng.choice(clean, size=40, replace=False).tolist():
+        _assert_blockwise_close(w.vectors[i], _reference(p, starts[i], stops[i], body), 1e-9)
