@@ -453,7 +453,17 @@ def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, in
         out[_SL["JL_d"]] *= inv
     _angle(U[:, t["ll_l"]], U[:, t["ll_m"]], out[_SL["LL_a"]])
 
-    # Planes.
+    _fill_planes(out, P, U, N, inv)
+
+
+def _fill_planes(out: np.ndarray, P: np.ndarray, U: np.ndarray, N: np.ndarray, inv: float) -> None:
+    """Write the plane families (``JP_d``, ``LP_a``, ``PP_a``) of a block of frames.
+
+    ``out`` is ``(1683, chunk)`` (only the plane rows are written), ``P`` the joints
+    ``(3, 15, chunk)``, ``U`` the unit line directions ``(3, 29, chunk)``, ``N`` the plane normals
+    ``(3, 10, chunk)`` (after the degenerate-plane guard), all frames-last.
+    """
+    t = _T
     rel = P[:, None, :, :] - P[:, t["plane_a"], None, :]  # (3, 10, 15, chunk), all pairs
     jp = _dot(rel, N[:, :, None, :]).reshape(-1, rel.shape[-1])  # (150, chunk)
     np.take(jp, t["jp_flat"], axis=0, out=out[_SL["JP_d"]])
@@ -463,6 +473,21 @@ def _fill_chunk(out: np.ndarray, P: np.ndarray, Q: np.ndarray, N: np.ndarray, in
     _angle(U[:, :, None, :], N[:, None, :, :], lp)
     np.take(lp.reshape(-1, U.shape[-1]), t["lp_flat"], axis=0, out=out[_SL["LP_a"]])
     _angle(N[:, t["pp_k"]], N[:, t["pp_m"]], out[_SL["PP_a"]])
+
+
+def _plane_validity(P: np.ndarray) -> np.ndarray:
+    """Whether each plane's normal passes the guard in each frame, ``(10, n_frames)`` bool."""
+    t = _T
+    e1 = P[:, t["plane_b"]] - P[:, t["plane_a"]]  # (3, 10, n_frames)
+    e2 = P[:, t["plane_c"]] - P[:, t["plane_a"]]
+    cn, n1, n2 = _norm(_cross(e1, e2)), _norm(e1), _norm(e2)
+    return np.asarray((cn >= PLANE_MIN_SINE * n1 * n2) & (n1 >= ZERO_LENGTH) & (n2 >= ZERO_LENGTH))
+
+
+def _line_units(P: np.ndarray) -> np.ndarray:
+    """Compute the unit directions of the 29 lines, ``(3, 29, n_frames)`` (0 if zero-length)."""
+    d_line = P[:, _T["line_b"]] - P[:, _T["line_a"]]
+    return _unit(d_line, _norm(d_line))
 
 
 def compute_gpd(positions: np.ndarray, *, length_scale_m: float = 1.0) -> np.ndarray:

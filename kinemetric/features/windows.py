@@ -37,19 +37,17 @@ window and feature:
   frames and call the descriptor's own functions.
 
 **Exactness.** Every block of a window equals ``compute_descriptor`` of the window's frames alone
-to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py``), except in
-windows whose *first* frame has a degenerate plane or hip heading. GPD gives a degenerate plane
-(nearly collinear joints: a straight leg or arm) the last valid normal before the frame, and a
-clip's leading degenerate frames the first valid one after them (none valid: normal 0). The
-windows use the take's per-frame GPD, so in such a window the frames before the plane's first
-valid frame keep the take's earlier normal instead of the window's own; the plane's ``JP_d``,
-``LP_a`` and ``PP_a`` features of those frames differ. Measured on 20 dev clips chained (1,883
-frames, 793 windows): the left-leg plane (hip, knee, ankle) is degenerate in 5.3 % of frames, 27
-windows (3.4 %) start in such a run, and their ``vgpd`` / ``pose_mean`` blocks differ by up to 0.9
-of the block's largest value (a window on a straight-legged stance has no valid normal of its own:
-0); the other 766 agree to 1e-11. On another take (8 BVH clips) 44 of 345 windows start so. An
-exact fix (prefix sums of the per-frame differences between the two fallbacks, per plane and
-plane pair) is not done.
+to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py``; 3e-11 on real
+takes). GPD gives a degenerate plane (nearly collinear joints: a straight leg or arm) the last valid
+normal before the frame, and a clip's leading degenerate frames the first valid one after them
+(none valid: normal 0); the take's per-frame GPD would give a window starting on a degenerate plane
+the take's earlier normal instead. :func:`_fix_degenerate_starts` recomputes those leading frames'
+plane features (``JP_d``, ``LP_a``, ``PP_a``) with the window's own normal and swaps them into the
+window's sums (a plane never valid in the window: its features are 0). On 20 dev clips chained
+(1,883 frames, 793 windows) the left-leg plane is degenerate in 5.3 % of the frames and 27 windows
+start so; without the fix their GPD blocks were off by up to 0.9 of the block's largest value. Not
+handled the same way: a degenerate *hip heading* (hips and shoulders both vertical) at a window's
+first frames, which takes the take's earlier heading; normal capture has none.
 
 Examples
 --------
@@ -85,7 +83,20 @@ from kinemetric.features.descriptor import (
 from kinemetric.features.descriptor import _LANK as _LANK_JOINT
 from kinemetric.features.descriptor import _RANK as _RANK_JOINT
 from kinemetric.features.descriptor import _ROOT as _ROOT_JOINT
-from kinemetric.features.gpd import N_GPD_FEATURES, N_JOINTS, compute_gpd
+from kinemetric.features.gpd import (
+    _T as _GPD_TABLES,
+)
+from kinemetric.features.gpd import (
+    N_GPD_FEATURES,
+    N_JOINTS,
+    _angle,
+    _fill_planes,
+    _line_units,
+    _plane_normals,
+    _plane_validity,
+    block_slice,
+    compute_gpd,
+)
 from kinemetric.features.sketch import compute_sketch
 from kinemetric.features.stats import (
     CHUNK_FRAMES,
@@ -325,11 +336,17 @@ def compute_clip_and_windows(
     chunk = max(int(chunk_frames), int((stops - starts).max()))
     vectors = np.empty((starts.shape[0], desc.n_features), dtype=dtype)
     cols = desc.block_slices()
+    # The window means are needed (for the degenerate-start fix) even when not in the vector.
+    means = (
+        vectors[:, cols["pose_mean"]]
+        if "pose_mean" in cols
+        else np.empty((starts.shape[0], N_GPD_FEATURES))
+    )
+    variances = vectors[:, cols["vgpd"]] if "vgpd" in cols else None
     pass_ = _gpd_pass(
-        p, body_size, starts, stops, chunk, with_sketch, sketch_frames,
-        vectors[:, cols["pose_mean"]] if "pose_mean" in cols else None,
-        vectors[:, cols["vgpd"]] if "vgpd" in cols else None,
-    )  # fmt: skip
+        p, body_size, starts, stops, chunk, with_sketch, sketch_frames, means, variances
+    )
+    _fix_degenerate_starts(p, body_size, starts, stops, chunk, means, variances)
     small = _small_blocks(desc, p, body_size, fps, starts, stops, pass_.j_c)
     for name, values in small.items():
         vectors[:, cols[name]] = values
@@ -509,6 +526,132 @@ def _finish_across(
         m2 += delta * delta * (ma * mb / w)
         out_mean[r] = mean_a + delta * (mb / w)
         out_var[r] = np.maximum(m2, 0.0) / w
+
+
+# The GPD columns that depend on plane normals: JP_d, LP_a and PP_a, contiguous.
+_PLANE_COLUMNS = slice(block_slice("JP_d").start, block_slice("PP_a").stop)
+
+
+def _fix_degenerate_starts(
+    p: np.ndarray,
+    scale: float,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    chunk: int,
+    out_mean: np.ndarray,
+    out_var: np.ndarray | None,
+) -> None:
+    """Give windows that start on a degenerate plane the plane features of their own frames.
+
+    GPD gives a degenerate plane the last valid normal before the frame; a clip's leading
+    degenerate frames take the first valid one after them, or 0 when the clip has none. The pass
+    used the take's per-frame GPD, so a window starting on a degenerate plane ``k`` holds, for its
+    frames before the plane's first valid frame ``f`` in the window, the take's earlier normal.
+    Here those frames' plane features (``JP_d``, ``LP_a``, ``PP_a``) are recomputed with the
+    window's normal (``N[f]``) and swapped into the window's sums; a plane never valid in the
+    window has normal 0, so its features are 0 throughout (set directly, O(1) per window).
+    """
+    P = np.ascontiguousarray(p.transpose(2, 1, 0))  # (3, 15, n)
+    valid = _plane_validity(P)  # (10, n)
+    bad_start = ~valid[:, starts]  # (10, n_windows)
+    rows = np.flatnonzero(bad_start.any(axis=0))
+    if rows.size == 0:
+        return
+    # The take's normals after the guard, chunk by chunk with the lookback, exactly as the pass
+    # computed its GPD: (3, 10, n).
+    normals = np.empty((3, len(_GPD_TABLES["plane_a"]), p.shape[0]))
+    for start in range(0, p.shape[0], chunk):
+        stop = min(start + chunk, p.shape[0])
+        first = max(start - LOOKBACK_FRAMES, 0)
+        normals[:, :, start:stop] = _plane_normals(P[:, :, first:stop])[:, :, start - first :]
+    inv = 1.0 / scale
+    # Next valid frame at or after each frame, per plane (n where none).
+    n = p.shape[0]
+    nxt = np.where(valid, np.arange(n), n)
+    nxt = np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1]  # (10, n)
+    jp_planes = _GPD_TABLES["jp_plane"]
+    lp_planes = _GPD_TABLES["lp_plane"]
+    pp_k, pp_m = _GPD_TABLES["pp_k"], _GPD_TABLES["pp_m"]
+    # Every frame that some affected window recomputes: their plane features with the take's
+    # normals, and with each degenerate plane's next valid normal (the window's fallback), once.
+    frames_needed = np.zeros(n, dtype=bool)
+    for i in rows.tolist():
+        a, b = int(starts[i]), int(stops[i])
+        first = np.minimum(nxt[bad_start[:, i], a], b)
+        if (first < b).any():
+            frames_needed[a : int(first[first < b].max())] = True
+    idx = np.flatnonzero(frames_needed)
+    pos = np.full(n, -1)
+    pos[idx] = np.arange(idx.size)
+    f_take = np.empty((N_GPD_FEATURES, idx.size))
+    f_next = np.empty((N_GPD_FEATURES, idx.size))
+    n_next = normals[:, :, idx].copy()
+    if idx.size:
+        ahead = nxt[:, idx]  # (10, k) the next valid frame of each plane
+        usable = ahead < n
+        n_next = np.where(usable[None], normals[:, np.arange(normals.shape[1])[:, None],
+                                                 np.minimum(ahead, n - 1)], 0.0)  # fmt: skip
+        u = _line_units(P[:, :, idx])
+        _fill_planes(f_take, P[:, :, idx], u, normals[:, :, idx], inv)
+        _fill_planes(f_next, P[:, :, idx], u, n_next, inv)
+    single = {  # plane -> its JP_d and LP_a columns (relative to _PLANE_COLUMNS' start)
+        k: np.concatenate(
+            [
+                block_slice("JP_d").start + np.flatnonzero(jp_planes == k),
+                block_slice("LP_a").start + np.flatnonzero(lp_planes == k),
+            ]
+        )
+        for k in range(len(_GPD_TABLES["plane_a"]))
+    }
+    pp = block_slice("PP_a")
+    zeroed = {  # plane -> every column that is 0 when the plane has normal 0
+        k: np.concatenate([cols, pp.start + np.flatnonzero((pp_k == k) | (pp_m == k))])
+        for k, cols in single.items()
+    }
+    for i in rows.tolist():
+        a, b = int(starts[i]), int(stops[i])
+        w = b - a
+        planes = np.flatnonzero(bad_start[:, i])
+        first = np.minimum(nxt[planes, a], b)  # first valid frame in the window, or b
+        lead = first < b
+        if lead.any():
+            e = int(first[lead].max())
+            sel = pos[a:e]  # rows of f_take / f_next
+            d1 = np.zeros(N_GPD_FEATURES)
+            d2 = np.zeros(N_GPD_FEATURES)
+            win_n = normals[:, :, a:e].copy()
+            for k, f in zip(planes[lead].tolist(), first[lead].tolist(), strict=True):
+                cols_k = single[k]
+                run = sel[: f - a]
+                at = np.ix_(cols_k, run)
+                new_v, old_v = f_next[at], f_take[at]
+                d1[cols_k] = (new_v - old_v).sum(axis=1)
+                d2[cols_k] = (new_v * new_v - old_v * old_v).sum(axis=1)
+                win_n[:, k, : f - a] = n_next[:, k, run]
+            new_pp = np.empty((pp.stop - pp.start, e - a))
+            _angle(win_n[:, pp_k], win_n[:, pp_m], new_pp)
+            old_pp = f_take[pp][:, sel]
+            d1[pp] = (new_pp - old_pp).sum(axis=1)
+            d2[pp] = (new_pp * new_pp - old_pp * old_pp).sum(axis=1)
+            d1, d2 = d1[_PLANE_COLUMNS] / w, d2[_PLANE_COLUMNS] / w
+            mean = _read(out_mean, i)
+            if out_var is not None:
+                second = _read(out_var, i) + mean * mean  # the mean of the squares
+                mean += d1
+                out_var[i, _PLANE_COLUMNS] = np.maximum(second + d2 - mean * mean, 0.0)
+            else:
+                mean += d1
+            out_mean[i, _PLANE_COLUMNS] = mean
+        never = planes[~lead]
+        if never.size:  # normal 0 throughout the window: these features are 0
+            zero = np.concatenate([zeroed[k] for k in never.tolist()])
+            out_mean[i, zero] = 0.0
+            if out_var is not None:
+                out_var[i, zero] = 0.0
+
+
+def _read(out: np.ndarray, i: int) -> np.ndarray:
+    return np.asarray(out[i, _PLANE_COLUMNS], dtype=np.float64).copy()
 
 
 # GPD features centred, squared and summed at a time (a block of a chunk stays in cache: 32

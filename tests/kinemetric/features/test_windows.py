@@ -242,9 +242,9 @@ def _plane_valid(p: np.ndarray) -> np.ndarray:
 
 
 def test_windows_of_a_real_take_equal_their_own_frames(dev_manifest) -> None:
-    # Real clips chained: every window whose first frame has all ten planes valid equals the
-    # descriptor of its own frames (the documented exception: a window starting on a degenerate
-    # plane keeps the take's earlier normal for its leading frames).
+    # Real clips chained: every window equals the descriptor of its own frames, including the
+    # windows whose first frame has a degenerate plane (a straight leg: they take the window's own
+    # fallback normal, not the take's earlier one).
     from kinemetric.pipeline import canonical_positions
     from kinemetric.synth_takes import chain_clips
 
@@ -256,9 +256,36 @@ def test_windows_of_a_real_take_equal_their_own_frames(dev_manifest) -> None:
     w = compute_windows(p, body, FPS)
     starts = np.rint(w.start_s * FPS).astype(int)
     stops = np.rint(w.end_s * FPS).astype(int)
-    valid = _plane_valid(p)
-    clean = np.flatnonzero(valid[:, starts].all(axis=0))
-    assert clean.size >= 0.5 * len(w)  # 301 of 345 windows here
+    degenerate = ~_plane_valid(p)[:, starts].all(axis=0)
+    assert 10 <= degenerate.sum() <= 0.5 * len(w)  # 44 of 345 windows here
     rng = np.random.default_rng(1)
-    for i in rng.choice(clean, size=40, replace=False).tolist():
+    picked = np.concatenate(
+        [np.flatnonzero(degenerate), rng.choice(np.flatnonzero(~degenerate), 30, replace=False)]
+    )
+    for i in picked.tolist():
         _assert_blockwise_close(w.vectors[i], _reference(p, starts[i], stops[i], body), 1e-9)
+
+
+def test_windows_starting_on_a_straight_leg_take_their_own_fallback() -> None:
+    # The left leg held straight (hip, knee, ankle collinear: plane (9, 10, 11) degenerate) over
+    # frames 40-99 and 200-259: windows starting there see the plane's next valid normal, or none
+    # at all (normal 0) when the leg stays straight to their end, as the window alone would.
+    p = _take(360, seed=12).copy()
+    for lo, hi in ((40, 100), (200, 260)):
+        p[lo:hi, 10] = 0.5 * (p[lo:hi, 9] + p[lo:hi, 11])
+    assert not _plane_valid(p)[2, 40:100].any()
+    body = estimate_body_size(p)
+    for dtype in (np.float64, np.float32):
+        w = compute_windows(p, body, FPS, spec=WindowSpec((1.0, 3.0), 0.25), dtype=dtype)
+        starts = np.rint(w.start_s * FPS).astype(int)
+        stops = np.rint(w.end_s * FPS).astype(int)
+        inside = np.flatnonzero(
+            ((starts >= 40) & (starts < 100)) | ((starts >= 200) & (starts < 260))
+        )
+        never = inside[stops[inside] <= 100]  # the leg straight to the window's end
+        assert inside.size >= 10 and never.size >= 2
+        rtol = 1e-9 if dtype is np.float64 else 1e-6
+        for i in inside.tolist():
+            _assert_blockwise_close(
+                w.vectors[i].astype(np.float64), _reference(p, starts[i], stops[i], body), rtol
+            )
