@@ -676,6 +676,11 @@ def test_to_label_shows_animated_suggestions_to_accept_or_correct(
     )
     before = _canvas_frames(page, "#to-label-grid canvas")
     _wait_until_every_figure_moves(page, "#to-label-grid canvas", before)
+    overflowing = page.eval_on_selector_all(  # a card wider than its track covers the next one
+        "#to-label-grid .to-label-card",
+        "cs => cs.filter(c => c.scrollWidth > c.clientWidth + 1).map(c => c.dataset.clipId)",
+    )
+    assert overflowing == []
     first = queue[0]
     assert first["suggested_label"] is not None
     card = cards.first
