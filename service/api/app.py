@@ -246,8 +246,12 @@ def create_app(settings: Settings) -> FastAPI:
         raise
     session_factory = make_session_factory(engine)
     model_store = ModelStore(settings.model_dir)
+    blobs = BlobStore(settings.blob_dir)
     index = SearchIndex(
-        session_factory, _model_loader(model_store, settings.data_dir), settings.descriptor
+        session_factory,
+        _model_loader(model_store, settings.data_dir),
+        settings.descriptor,
+        blobs=blobs,  # the window vectors of segment search (issue 16)
     )
     token, token_path = ensure_admin_token(settings)
     if token_path is not None:
@@ -258,7 +262,7 @@ def create_app(settings: Settings) -> FastAPI:
         installation_id=app_installation,
         engine=engine,
         session_factory=session_factory,
-        blobs=BlobStore(settings.blob_dir),
+        blobs=blobs,
         models=model_store,
         index=index,
         admin_token=token,

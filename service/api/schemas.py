@@ -64,6 +64,9 @@ __all__ = [
     "SearchIn",
     "SearchOut",
     "SearchQuery",
+    "SearchSegmentHit",
+    "SearchSegmentsOut",
+    "SearchTarget",
     "SearchUploadForm",
     "SkeletonOut",
     "TrainingParams",
@@ -71,6 +74,7 @@ __all__ = [
 
 T = TypeVar("T")
 MetricName = Literal["learned", "euclidean"]
+SearchTarget = Literal["clips", "segments"]
 ActivateMode = Literal["auto", "always", "never"]
 MAX_K = MAX_SEARCH_K
 MAX_TEXT = 255
@@ -249,11 +253,43 @@ class SearchIn(BaseModel):
     )
     label: str | None = Field(default=None, description="Only return clips with this label.")
     exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+    target: SearchTarget = Field(
+        default="clips",
+        description="`clips`: the nearest clips; `segments`: the nearest time ranges inside "
+        "the clips (windows of long takes), one per moment (added with issue 16).",
+    )
+    start_s: float | None = Field(
+        default=None,
+        allow_inf_nan=False,
+        description="With `end_s` and `target: segments`: query by this time range of the "
+        "clip, seconds from its first frame.",
+    )
+    end_s: float | None = Field(
+        default=None,
+        allow_inf_nan=False,
+        description="End of the query range (exclusive), seconds; after `start_s`, within the "
+        "clip.",
+    )
 
     @field_validator("clip_id", "label")
     @classmethod
     def _text(cls, value: str | None, info: Any) -> str | None:
         return _printable(value, info.field_name)
+
+    @model_validator(mode="after")
+    def _range(self) -> SearchIn:
+        if (self.start_s is None) != (self.end_s is None):
+            raise ValueError("start_s and end_s go together: give both, or neither")
+        if self.start_s is not None and self.target != "segments":
+            raise ValueError("start_s/end_s: a query range needs target 'segments'")
+        if self.start_s is not None and self.end_s is not None:
+            if self.start_s < 0:
+                raise ValueError(f"start_s: must be >= 0, got {self.start_s:g}")
+            if self.end_s <= self.start_s:
+                raise ValueError(
+                    f"end_s: must be after start_s ({self.start_s:g}), got {self.end_s:g}"
+                )
+        return self
 
 
 # ------------------------------------------------------------------------- multipart forms
@@ -326,6 +362,9 @@ class SearchUploadForm(FormModel):
     name: FormText | None = Field(
         default=None, description="Name echoed in `query` (default: file name)."
     )
+    target: SearchTarget = Field(
+        default="clips", description="As for `POST /v1/search` (added with issue 16)."
+    )
 
 
 class SearchHit(BaseModel):
@@ -344,6 +383,8 @@ class SearchQuery(BaseModel):
 
     clip_id: str | None = Field(default=None, description="The stored query clip.")
     name: str | None = Field(default=None, description="The uploaded query file's name.")
+    start_s: float | None = Field(default=None, description="Start of the query range, s.")
+    end_s: float | None = Field(default=None, description="End of the query range, s.")
 
     @model_serializer(mode="wrap")
     def _drop_unset(self, handler: Any) -> dict[str, Any]:
@@ -365,6 +406,37 @@ class SearchOut(BaseModel):
     metric: MetricName = Field(description="The metric actually used.")
     query: SearchQuery
     results: list[SearchHit]
+
+
+class SearchSegmentHit(BaseModel):
+    """One result of a segment search: a time range of a clip (added with issue 16)."""
+
+    clip_id: str
+    start_s: float = Field(description="Start of the range, seconds from the clip's first frame.")
+    end_s: float = Field(description="End of the range (exclusive), seconds.")
+    distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
+    label: str | None = Field(description="The clip's label.")
+    name: str = Field(description="The clip's name.")
+
+
+class SearchSegmentsOut(BaseModel):
+    """A segment search answer, computed wholly under the model version it names."""
+
+    model_version: int | None = Field(
+        description="The model whose scale (and W for `learned`) embedded the query and every "
+        "window; null when no model exists yet."
+    )
+    descriptor: str = Field(description="The clip descriptor of the query and the windows.")
+    metric: MetricName = Field(description="The metric actually used.")
+    target: Literal["segments"] = "segments"
+    query: SearchQuery
+    results: list[SearchSegmentHit]
+    windows: int = Field(description="Windows searched (of the clips that have windows).")
+    clips_without_windows: int = Field(
+        description="Indexed clips whose windows are not computed yet (ingested before "
+        "segment search, or made under another window layout): `POST /v1/admin/reindex` "
+        "computes them."
+    )
 
 
 class FittedConfig(_Out):
@@ -704,6 +776,11 @@ class ReindexOut(BaseModel):
     descriptor: str = Field(description="The descriptor (`name@version`) the job computes.")
     clips: int = Field(
         description="Ready clips without a vector of that descriptor, which the job computes."
+    )
+    windows: int = Field(
+        default=0,
+        description="Ready clips without windows of that descriptor (segment search), which "
+        "the job computes too (added with issue 16).",
     )
 
 

@@ -18,12 +18,13 @@ search and counted in :attr:`IndexSnapshot.n_missing`.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
@@ -32,6 +33,10 @@ from service.core.db.base import utcnow
 from service.core.db.enums import ClipStatus
 from service.core.db.queue import begin_write
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
+from service.core.window_index import RawWindows, WindowIndex, WindowLoader, build_window_index
+
+if TYPE_CHECKING:
+    from service.core.blobstore import BlobStore
 
 __all__ = [
     "FLOAT32_MAX",
@@ -387,6 +392,12 @@ class IndexSnapshot:
         (0 with a model).
     n_missing : int, default=0
         Ready clips left out because they have no vector of ``descriptor``.
+    load_windows : WindowLoader, optional
+        Reads the indexed clips' stored windows of ``descriptor`` (segment search); without it
+        the snapshot has no window index.
+    window_seed : mapping of str to WindowIndex, optional
+        Window indexes of the previous snapshot by metric, under the same embedding: clips whose
+        windows did not change reuse their embedded rows.
     """
 
     def __init__(
@@ -403,6 +414,8 @@ class IndexSnapshot:
         load_vectors: Callable[[Sequence[str]], np.ndarray] | None = None,
         scale_clips: int = 0,
         n_missing: int = 0,
+        load_windows: WindowLoader | None = None,
+        window_seed: dict[str, WindowIndex] | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -421,6 +434,10 @@ class IndexSnapshot:
         self.labels = labels
         self._load_vectors = load_vectors
         self._lock = threading.Lock()
+        self._load_windows = load_windows
+        self._window_seed = dict(window_seed or {})
+        self._windows: dict[str, WindowIndex] = {}
+        self._windows_lock = threading.Lock()
 
     @property
     def model_version(self) -> int | None:
@@ -491,6 +508,53 @@ class IndexSnapshot:
                 raise ValueError("no model: the learned metric is not available")
             x = x @ self.model.components.T
         return x.astype(np.float32)
+
+    def windows(self, metric: str) -> WindowIndex:
+        """Return the window index of ``metric`` (segment search), built on first use.
+
+        The windows are embedded as the clips are (:meth:`embed`), so the snapshot's model
+        version names every distance of a segment answer too.
+
+        Raises
+        ------
+        ValueError
+            For ``learned`` without a model.
+        RuntimeError
+            When the snapshot was built without a window loader.
+        """
+        if metric == "learned" and self.model is None:
+            raise ValueError("no model: the learned metric is not available")
+        built = self._windows.get(metric)
+        if built is not None:
+            return built
+        with self._windows_lock:
+            built = self._windows.get(metric)
+            if built is None:
+                if self._load_windows is None:
+                    raise RuntimeError("snapshot has no window index and no way to build it")
+                started = time.perf_counter()
+                built = build_window_index(
+                    list(self.names),
+                    self._load_windows,
+                    lambda raw: self.embed(raw, metric),
+                    seed=self._window_seed.pop(metric, None),
+                )
+                self._windows[metric] = built
+                log.info(
+                    "window index (%s) at catalog version %d: %d windows of %d clips, %.1f MB, "
+                    "built in %.3f s",
+                    metric,
+                    self.catalog_version,
+                    built.size,
+                    len(built.clip_ids),
+                    built.nbytes / 1e6,
+                    time.perf_counter() - started,
+                )
+            return built
+
+    def built_windows(self) -> dict[str, WindowIndex]:
+        """Return the window indexes built so far, by metric (to seed the next snapshot)."""
+        return dict(self._windows)
 
     def index_for(self, metric: str) -> ExactIndex:
         """Return the index of ``metric`` (``learned`` needs a model)."""
@@ -584,7 +648,10 @@ class SearchIndex:
         session_factory: sessionmaker[Session],
         load_model: ModelLoader,
         descriptor: str = "vgpd@1",
+        *,
+        blobs: BlobStore | None = None,
     ) -> None:
+        self._blobs = blobs
         self._session_factory = session_factory
         self._load_model = load_model
         self._descriptor = descriptor
@@ -639,6 +706,43 @@ class SearchIndex:
             return np.stack([found[p] for p in public_ids])
 
         return load
+
+    def _window_loader(self, descriptor: str) -> WindowLoader | None:
+        """Read the stored windows of ``descriptor`` of clips (None without a blob store)."""
+        from service.core.windows import WINDOWS_KEY
+
+        blobs, factory = self._blobs, self._session_factory
+        if blobs is None:
+            return None
+
+        def load(public_ids: Sequence[str]) -> dict[str, RawWindows]:
+            with factory() as session:
+                repo = ClipRepository(session)
+                ids = repo.internal_ids(public_ids)
+                sets = repo.window_sets(descriptor, list(ids.values()))
+            out: dict[str, RawWindows] = {}
+            for pid, cid in ids.items():
+                found = sets.get(cid)
+                if found is None or found.sha256 is None or found.windows != WINDOWS_KEY:
+                    continue  # none yet, or of another layout: a reindex computes them
+
+                read = functools.partial(
+                    _read_windows, blobs, found.sha256, found.n_windows, found.n_features
+                )
+                out[pid] = RawWindows(found.sha256, found.start_s, found.end_s, read)
+            return out
+
+        return load
+
+    def _window_seed(
+        self, previous: IndexSnapshot | None, descriptor: str, model: LoadedModel | None
+    ) -> dict[str, WindowIndex]:
+        """The previous snapshot's window indexes when the embedding did not change."""
+        if previous is None or previous.descriptor != descriptor:
+            return {}
+        if previous.model_version != (None if model is None else model.version):
+            return {}
+        return previous.built_windows()
 
     @property
     def excluded_clips(self) -> int:
@@ -742,6 +846,12 @@ class SearchIndex:
             load_vectors=self._loader(descriptor),
             scale_clips=scale_clips,
             n_missing=n_missing,
+            load_windows=self._window_loader(descriptor),
+            window_seed=(
+                self._window_seed(previous, descriptor, None)
+                if previous is not None and np.array_equal(previous.feature_scale, scale)
+                else None
+            ),
         )
 
     def _model_snapshot(
@@ -807,6 +917,8 @@ class SearchIndex:
             labels=labels,
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
+            load_windows=self._window_loader(descriptor),
+            window_seed=self._window_seed(previous, descriptor, model),
         )
 
     def _settle_left_out(self, snapshot: IndexSnapshot, left_out: Sequence[_LeftOut]) -> None:
@@ -845,6 +957,13 @@ class SearchIndex:
                         snapshot.catalog_version = new_version
         except Exception:  # the database may be read-only or down: search still answers
             log.exception("could not mark %d clip(s) left out of search failed", len(left_out))
+
+
+def _read_windows(blobs: BlobStore, sha256: str, n_windows: int, n_features: int) -> np.ndarray:
+    """Read one clip's window vectors from the blob store, float32 (n_windows, n_features)."""
+    from service.core.windows import decode_vectors
+
+    return decode_vectors(blobs.read_bytes(sha256), n_windows=n_windows, n_features=n_features)
 
 
 @dataclass(frozen=True)

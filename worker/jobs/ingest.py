@@ -32,8 +32,15 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from kinemetric.errors import ClipTooLongError, MotionParseError
-from kinemetric.pipeline import ClipFeatures, FeatureConfig, extract_features
-from service.core.blobstore import BlobNotFound
+from kinemetric.pipeline import (
+    ClipFeatures,
+    FeatureConfig,
+    extract_features,
+    features_and_windows,
+    window_features,
+)
+from service.core.blobgc import ensure_blobs, lock_blobs
+from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.enums import ClipStatus
 from service.core.db.models import Clip
 from service.core.db.queue import Apply, ClaimedJob, JobRepository, begin_write
@@ -47,6 +54,14 @@ from service.core.features import FEATURE_CONFIG
 from service.core.features import feature_config as descriptor_config
 from service.core.index import row_problem
 from service.core.settings import Settings
+from service.core.windows import (
+    WINDOW_SPEC,
+    WINDOWS_KEY,
+    EncodedWindows,
+    blob_contents,
+    encode_windows,
+    store_windows,
+)
 from worker.jobs import FatalJobError, JobContext, LeaseLost
 
 __all__ = [
@@ -56,6 +71,8 @@ __all__ = [
     "check_storable",
     "descriptors_needed",
     "extract_vectors",
+    "extract_windows",
+    "store_clip_windows",
     "feature_config",
     "feature_config_version",
 ]
@@ -185,6 +202,118 @@ def extract_vectors(
     return first, others
 
 
+def extract_windows(
+    data: bytes,
+    *,
+    format: str,
+    skeleton: bytes | None,
+    name: str,
+    descriptors: list[str],
+    max_frames: int | None = None,
+    with_features: bool = True,
+    with_sketch: bool = True,
+) -> tuple[dict[str, ClipFeatures | str], dict[str, EncodedWindows | str]]:
+    """Compute a clip's windows for each descriptor, and its features, parsing once per key.
+
+    Parameters
+    ----------
+    data, skeleton, format, name, max_frames
+        As for :func:`extract_vectors`.
+    descriptors : list of str
+        Descriptor keys; the first is the one that must succeed.
+    with_features : bool, default True
+        Also compute the clip's features (:func:`kinemetric.pipeline.features_and_windows`),
+        else only its windows (a reindex of a clip whose vector is stored).
+    with_sketch : bool, default True
+        Compute the frame sketch with the first descriptor's features (ingestion stores it).
+
+    Returns
+    -------
+    features : dict of str to ClipFeatures or str
+        Per descriptor key, its features or why they could not be computed (empty without
+        ``with_features``).
+    windows : dict of str to EncodedWindows or str
+        Per descriptor key, its encoded windows (not stored yet), or why they could not be
+        computed (the clip is then left out of segment searches under it).
+
+    Raises
+    ------
+    MotionParseError, ClipTooLongError
+        When the first descriptor's computation refuses the file.
+    ValueError
+        For an unknown first descriptor.
+    """
+    features: dict[str, ClipFeatures | str] = {}
+    windows: dict[str, EncodedWindows | str] = {}
+    for i, key in enumerate(descriptors):
+        try:
+            config = descriptor_config(key, max_frames=max_frames)
+            if with_features:
+                clip, found = features_and_windows(
+                    data,
+                    format=format,
+                    skeleton=skeleton,
+                    name=name,
+                    config=config,
+                    spec=WINDOW_SPEC,
+                    with_sketch=with_sketch and i == 0,
+                )
+                features[clip.descriptor] = clip
+            else:
+                found = window_features(
+                    data,
+                    format=format,
+                    skeleton=skeleton,
+                    name=name,
+                    config=config,
+                    spec=WINDOW_SPEC,
+                )
+        except (ValueError, MotionParseError) as exc:
+            if i == 0:
+                raise  # the clip itself cannot be read: the caller fails it
+            features[key] = windows[key] = f"{type(exc).__name__}: {exc}"
+            continue
+        try:
+            windows[config.descriptor_key] = encode_windows(config.descriptor_key, found)
+        except ValueError as exc:  # a window not finite in float32: no windows, the clip stays
+            windows[config.descriptor_key] = str(exc)
+    return features, windows
+
+
+def store_clip_windows(
+    session: Session,
+    blobs: BlobStore,
+    clip_id: int,
+    windows: dict[str, EncodedWindows],
+    *,
+    now: datetime,
+) -> None:
+    """Record a clip's stored windows in the caller's write transaction.
+
+    The blobs were written before the transaction; under the blob lock (shared) any that the
+    collector removed meanwhile is written again (:func:`service.core.blobgc.ensure_blobs`), so
+    a committed reference always names a file.
+    """
+    if not windows:
+        return
+    lock_blobs(session, exclusive=False)
+    ensure_blobs(blobs, blob_contents(windows))
+    clips = ClipRepository(session)
+    for key, enc in windows.items():
+        clips.replace_windows(
+            clip_id,
+            key,
+            windows=WINDOWS_KEY,
+            sha256=enc.sha256,
+            n_features=enc.n_features,
+            size_bytes=enc.size_bytes,
+            start_s=enc.start_s,
+            end_s=enc.end_s,
+            scale_s=enc.scale_s,
+            now=now,
+        )
+
+
 def _clip_for(session: Session, job: ClaimedJob, *, include_deleted: bool = False) -> Clip | None:
     ref = job.payload.get("clip_id", job.clip_id)
     repo = ClipRepository(session)
@@ -228,7 +357,7 @@ class IngestHandler:
             raise FatalJobError(f"{name}: an AMC clip needs its ASF skeleton, and none was stored")
         out_of_memory = False
         try:
-            features, others = extract_vectors(
+            features, others, windows = _extract_all(
                 data,
                 format=fmt,
                 skeleton=skeleton,
@@ -255,14 +384,21 @@ class IngestHandler:
             else:
                 vectors[key] = other.vector
         check_storable(features, name, vectors)
+        stored: dict[str, EncodedWindows] = {}
+        for key, found in windows.items():
+            if isinstance(found, str):
+                log.warning("clip %s: no %s windows: %s", name, key, found)
+            elif key in vectors or key == VGPD_KEY:
+                stored[key] = store_windows(ctx.blobs, found)
         # The job's last word is what it did, not its first step ("reading the file" beside
         # "done 100%" in `kinemetric jobs` read as stuck).
         ctx.progress(
             0.95,
             f"features computed: {features.n_frames_used:,} frames at 30 fps, "
-            f"{', '.join(sorted({*vectors, VGPD_KEY}))}",  # the VGPD is always stored
+            f"{', '.join(sorted({*vectors, VGPD_KEY}))}"  # the VGPD is always stored
+            + _windows_note(stored),
         )
-        return _writer(clip_id, features, vectors, ctx.settings.descriptor)
+        return _writer(clip_id, features, vectors, ctx.settings.descriptor, stored, ctx.blobs)
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Mark the clip ``failed`` with the error, unless it is ready from an earlier run."""
@@ -316,8 +452,46 @@ def check_storable(
         )
 
 
+def _extract_all(
+    data: bytes,
+    *,
+    format: str,
+    skeleton: bytes | None,
+    name: str,
+    descriptors: list[str],
+    max_frames: int | None,
+) -> tuple[ClipFeatures, dict[str, ClipFeatures | str], dict[str, EncodedWindows | str]]:
+    """Features of the first descriptor, of the others, and windows of each (one parse each)."""
+    found, windows = extract_windows(
+        data,
+        format=format,
+        skeleton=skeleton,
+        name=name,
+        descriptors=descriptors,
+        max_frames=max_frames,
+    )
+    first = found[next(iter(found))]
+    if isinstance(first, str):  # pragma: no cover - the first descriptor raises instead
+        raise FatalJobError(first)
+    others = {k: v for k, v in found.items() if k not in (first.descriptor, VGPD_KEY)}
+    return first, others, windows
+
+
+def _windows_note(stored: dict[str, EncodedWindows]) -> str:
+    if not stored:
+        return "; no windows"
+    n = max(e.n_windows for e in stored.values())
+    size = sum(e.size_bytes for e in stored.values())
+    return f"; {n:,} windows ({size / 1e6:.1f} MB)"
+
+
 def _writer(
-    clip_id: int, features: ClipFeatures, vectors: dict[str, np.ndarray], configured: str
+    clip_id: int,
+    features: ClipFeatures,
+    vectors: dict[str, np.ndarray],
+    configured: str,
+    windows: dict[str, EncodedWindows] | None = None,
+    blobs: BlobStore | None = None,
 ) -> Apply:
     def apply(session: Session, now: datetime) -> None:
         clips = ClipRepository(session)
@@ -336,6 +510,8 @@ def _writer(
             now=now,
             vectors=vectors,
         )
+        if windows and blobs is not None:
+            store_clip_windows(session, blobs, clip_id, windows, now=now)
         # The first clip pins the Euclidean descriptor; later, only a reindex moves it.
         CatalogRepository(session).set_descriptor(configured, only_if_unset=True)
         clips.mark_ready(

@@ -35,7 +35,6 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from kinemetric.errors import ClipTooLongError, MotionParseError
-from kinemetric.pipeline import extract_features
 from service.core.blobstore import BlobNotFound
 from service.core.db.enums import ClipStatus
 from service.core.db.models import Clip
@@ -50,7 +49,9 @@ from service.core.db.queue import (
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.features import feature_config
 from service.core.index import row_problem
+from service.core.windows import WINDOWS_KEY, EncodedWindows, store_windows
 from worker.jobs import FatalJobError, JobContext, LeaseLost
+from worker.jobs.ingest import extract_windows, store_clip_windows
 
 __all__ = ["BATCH_CLIPS", "HANDLER", "REINDEX_ERROR_PREFIX", "ReindexHandler"]
 
@@ -58,6 +59,9 @@ log = logging.getLogger(__name__)
 
 BATCH_CLIPS = 32
 """Clips per committed batch: a crash repeats at most this many extractions."""
+
+BATCH_BYTES = 256 << 20
+"""A batch is committed early once its window vectors pass this many bytes (long takes)."""
 
 REINDEX_ERROR_PREFIX = "reindex to "
 """Start of the error a reindex records on a ready clip it could not compute."""
@@ -70,6 +74,15 @@ class _ClipRef:
     format: str
     sha256: str
     skeleton_sha256: str | None
+    needs_vector: bool = True
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Result:
+    """What the reindex computed for one clip: its vector (None: it had one) and windows."""
+
+    vector: np.ndarray | None
+    windows: EncodedWindows | str
 
 
 @dataclasses.dataclass
@@ -110,24 +123,31 @@ class ReindexHandler:
         with ctx.session_factory() as session:
             clips = ClipRepository(session)
             tally.total = clips.count_ready()
-            tally.done = tally.total - clips.count_ready_without(key)
+            tally.done = tally.total - clips.count_ready_lacking(key, WINDOWS_KEY)
         ctx.progress(_fraction(tally), _message(key, tally))
         cursor = 0
         while True:
             ctx.check_interrupted()
             with ctx.session_factory() as session:
                 batch = [
-                    _ClipRef(c.id, c.name, c.format, c.sha256, c.skeleton_sha256)
-                    for c in ClipRepository(session).ready_without(
-                        key, after_id=cursor, limit=self.batch_size
+                    _ClipRef(c.id, c.name, c.format, c.sha256, c.skeleton_sha256, needs)
+                    for c, needs in ClipRepository(session).ready_lacking(
+                        key, WINDOWS_KEY, after_id=cursor, limit=self.batch_size
                     )
                 ]
             if not batch:
                 break
-            results = {}
+            results: dict[int, _Result | str] = {}
+            pending_bytes = 0
             for ref in batch:
                 ctx.check_interrupted()
-                results[ref.id] = self._extract(ctx, ref, config, key)
+                result = self._extract(ctx, ref, config, key)
+                results[ref.id] = result
+                if isinstance(result, _Result) and not isinstance(result.windows, str):
+                    pending_bytes += result.windows.size_bytes
+                if pending_bytes > BATCH_BYTES:  # long takes: bound the memory held
+                    self._commit(ctx, key, results, tally)
+                    results, pending_bytes = {}, 0
             cursor = batch[-1].id
             self._commit(ctx, key, results, tally)
         log.info(
@@ -139,19 +159,21 @@ class ReindexHandler:
         )
         return _finisher(ctx.job.id, key, tally, ctx.settings)
 
-    def _extract(self, ctx: JobContext, ref: _ClipRef, config: Any, key: str) -> np.ndarray | str:
-        """Return the clip's vector of ``key``, or why it could not be computed."""
+    def _extract(self, ctx: JobContext, ref: _ClipRef, config: Any, key: str) -> _Result | str:
+        """Return the clip's vector of ``key`` (when it lacks one) and windows, or why not."""
         try:
             data = ctx.blobs.read_bytes(ref.sha256)
             skeleton = ctx.blobs.read_bytes(ref.skeleton_sha256) if ref.skeleton_sha256 else None
             if ref.format == "amc" and skeleton is None:
                 return f"{ref.name}: an AMC clip needs its ASF skeleton, and none was stored"
-            features = extract_features(  # the clip's sketch was stored at ingest: no new one
+            found, windows = extract_windows(  # the clip's sketch was stored at ingest
                 data,
                 format=ref.format,
                 skeleton=skeleton,
                 name=ref.name,
-                config=config,
+                descriptors=[key],
+                max_frames=config.max_frames,
+                with_features=ref.needs_vector,
                 with_sketch=False,
             )
         except BlobNotFound as exc:
@@ -165,21 +187,29 @@ class ReindexHandler:
                 f"{ref.name}: ran out of memory computing its {key} features (not retried; "
                 f"KINEMETRIC_MAX_FRAMES is {ctx.settings.max_frames:,})"
             )
-        if features.descriptor != key:
-            return f"extraction gave a {features.descriptor} vector, not {key}"
-        problem = row_problem(features.vector)
-        if problem is not None:  # it would be left out of search, and the clip failed, at once
-            return (
-                f"{ref.name}: its {key} vector cannot be searched: {problem}; the file most "
-                "likely holds an absurd coordinate or offset"
-            )
-        return features.vector
+        vector = None
+        if ref.needs_vector:
+            features = found.get(key)
+            if features is None or isinstance(features, str):
+                got = ", ".join(found) or "nothing"
+                return f"extraction gave {got}, not a {key} vector"
+            problem = row_problem(features.vector)
+            if problem is not None:  # it would be left out of search, and the clip failed
+                return (
+                    f"{ref.name}: its {key} vector cannot be searched: {problem}; the file most "
+                    "likely holds an absurd coordinate or offset"
+                )
+            vector = features.vector
+        win = windows.get(key, f"no {key} windows computed")
+        if not isinstance(win, str):
+            win = store_windows(ctx.blobs, win)  # before the transaction that names it
+        return _Result(vector=vector, windows=win)
 
     def _commit(
         self,
         ctx: JobContext,
         key: str,
-        results: Mapping[int, np.ndarray | str],
+        results: Mapping[int, _Result | str],
         tally: _Tally,
     ) -> None:
         """Write one batch and the job's progress in one transaction, fenced by the lease."""
@@ -198,16 +228,23 @@ class ReindexHandler:
                     clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: {result}"
                     log.warning("reindex to %s: clip %s: %s", key, clip.public_id, result)
                     continue
-                try:
-                    clips.upsert_vector(clip_id, key, result, now=now)
-                except ValueError as exc:  # not finite: it would poison every distance
+                if result.vector is not None:
+                    try:
+                        clips.upsert_vector(clip_id, key, result.vector, now=now)
+                    except ValueError as exc:  # not finite: it would poison every distance
+                        failed += 1
+                        clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: {exc}"
+                        continue
+                if isinstance(result.windows, str):  # its vector is stored, its windows not
                     failed += 1
-                    clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: {exc}"
+                    clip.error = f"{REINDEX_ERROR_PREFIX}{key} failed: windows: {result.windows}"
+                    log.warning("reindex to %s: clip %s windows: %s", key, clip.public_id, result)
                     continue
+                store_clip_windows(session, ctx.blobs, clip_id, {key: result.windows}, now=now)
                 if _is_reindex_error(clip):
                     clip.error = None
             tally.total = clips.count_ready()
-            tally.done = tally.total - clips.count_ready_without(key)
+            tally.done = tally.total - clips.count_ready_lacking(key, WINDOWS_KEY)
             tally.failed += failed
             if _serving_descriptor(session, ctx.settings.descriptor) == key:
                 CatalogRepository(session).bump(now=now)  # search reads these very vectors
@@ -236,7 +273,7 @@ def _fraction(tally: _Tally) -> float:
 
 def _message(key: str, tally: _Tally) -> str:
     failed = f", {tally.failed} failed (see each clip's error)" if tally.failed else ""
-    return f"{tally.done}/{tally.total} ready clips have {key} vectors{failed}"
+    return f"{tally.done}/{tally.total} ready clips have {key} vectors and windows{failed}"
 
 
 def _finisher(job_id: int, key: str, tally: _Tally, settings: Any) -> Apply:

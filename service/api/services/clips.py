@@ -655,6 +655,7 @@ def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) 
         now = utcnow()
         was_ready = clip.status == ClipStatus.READY
         shas = [sha for sha in (clip.sha256, clip.skeleton_sha256) if sha is not None]
+        shas += ClipRepository(session).window_blobs_of(clip.id)  # its window vectors
         ClipRepository(session).soft_delete(clip, now=now)
         if was_ready:
             CatalogRepository(session).bump(now=now)

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from service.api.errors import Conflict, NotFound, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import JobOut, ModelOut, ReindexIn, ReindexOut, RetrainIn, RetrainOut
+from service.core.windows import WINDOWS_KEY
 from service.core.db.base import utcnow
 from service.core.db.enums import JobKind, JobStatus, ModelStatus
 from service.core.db.models import Job, Model
@@ -169,10 +170,13 @@ def request_reindex(
                     f"(GET /v1/jobs/{train.public_id})"
                 )
             n_clips = ClipRepository(session).count_ready_without(key)
+            n_windows = ClipRepository(session).count_ready_without_windows(key, WINDOWS_KEY)
             job = enqueue_reindex(
                 session, now=utcnow(), descriptor=key, max_attempts=settings.job_max_attempts
             )
-            out = ReindexOut(job_id=job.public_id, descriptor=key, clips=n_clips)
+            out = ReindexOut(
+                job_id=job.public_id, descriptor=key, clips=n_clips, windows=n_windows
+            )
     except IntegrityError as exc:  # another replica enqueued a reindex meanwhile
         raise Conflict("a reindex job is already queued or running; wait for it") from exc
     log.info("reindex job %s queued: %d clips to %s", out.job_id, out.clips, key)

@@ -42,6 +42,8 @@ __all__ = [
     "Clip",
     "ClipFeatures",
     "ClipVector",
+    "ClipWindow",
+    "ClipWindowSet",
     "Job",
     "Model",
 ]
@@ -194,6 +196,54 @@ class ClipVector(Base):
             float64 copy of the stored vector.
         """
         return np.frombuffer(self.vector, dtype="<f8").astype(np.float64)
+
+
+class ClipWindowSet(Base):
+    """One clip's time windows under one descriptor: where the raw window vectors are stored.
+
+    The vectors (``n_windows`` x ``n_features`` little-endian float32, C order, as one ``.npy``
+    file) are a blob of the blob store named ``sha256`` (content-addressed like the uploads, so
+    the collector keeps it while a live clip names it); ``sha256`` is NULL when the clip has no
+    window (shorter than the shortest window). The windows' times are the :class:`ClipWindow`
+    rows of the same clip and descriptor, ``position`` 0 to ``n_windows - 1`` in the order of
+    the vectors. ``windows`` names the library's window layout (``WindowSpec``) that made them:
+    a set made under another layout is computed again by a reindex. One row per clip and
+    descriptor: computing a clip's windows again replaces it and its rows.
+    """
+
+    __tablename__ = "clip_window_set"
+    __table_args__ = (Index("ix_clip_window_set_descriptor", "descriptor", "clip_id"),)
+
+    clip_id: Mapped[int] = mapped_column(
+        ForeignKey("clip.id", ondelete="CASCADE"), primary_key=True
+    )
+    descriptor: Mapped[str] = mapped_column(String(64), primary_key=True)
+    windows: Mapped[str] = mapped_column(String(64))
+    sha256: Mapped[str | None] = mapped_column(String(64), index=True)
+    n_windows: Mapped[int] = mapped_column(Integer)
+    n_features: Mapped[int] = mapped_column(Integer)
+    size_bytes: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+
+
+class ClipWindow(Base):
+    """One time window of a clip under one descriptor: its range and its scale, in seconds.
+
+    ``start_s`` and ``end_s`` are seconds from the clip's first frame (``end_s`` exclusive),
+    ``scale_s`` the nominal length of the window family it belongs to. Its vector is row
+    ``position`` of the set's blob (:class:`ClipWindowSet`).
+    """
+
+    __tablename__ = "clip_window"
+
+    clip_id: Mapped[int] = mapped_column(
+        ForeignKey("clip.id", ondelete="CASCADE"), primary_key=True
+    )
+    descriptor: Mapped[str] = mapped_column(String(64), primary_key=True)
+    position: Mapped[int] = mapped_column(Integer, primary_key=True)
+    start_s: Mapped[float] = mapped_column(Float)
+    end_s: Mapped[float] = mapped_column(Float)
+    scale_s: Mapped[float] = mapped_column(Float)
 
 
 class Job(Base):

@@ -20,7 +20,16 @@ from sqlalchemy.orm import Session
 
 from service.core.db.base import is_public_id
 from service.core.db.enums import ClipStatus, JobStatus, ModelStatus
-from service.core.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
+from service.core.db.models import (
+    CatalogState,
+    Clip,
+    ClipFeatures,
+    ClipVector,
+    ClipWindow,
+    ClipWindowSet,
+    Job,
+    Model,
+)
 
 __all__ = [
     "DELETED_DURING_INGEST",
@@ -31,6 +40,7 @@ __all__ = [
     "ClipUpdate",
     "ModelRepository",
     "ReadyClip",
+    "StoredWindowSet",
     "TrainingCounts",
     "VGPD_KEY",
 ]
@@ -102,6 +112,38 @@ class ReadyClip:
     vector: np.ndarray
     sketch: np.ndarray
     n_frames_used: int
+
+
+@dataclass(frozen=True, eq=False)
+class StoredWindowSet:
+    """The stored windows of one clip under one descriptor (times here, vectors in a blob).
+
+    Attributes
+    ----------
+    clip_id : int
+        Internal id of the clip.
+    windows : str
+        Key of the window layout that made them.
+    sha256 : str or None
+        Blob of the raw vectors (``.npy``, float32, (n_windows, n_features)); None without any.
+    n_features : int
+        Length of each vector.
+    start_s, end_s, scale_s : ndarray of shape (n_windows,)
+        float64 seconds from the clip's first frame, in the order of the blob's rows.
+    """
+
+    clip_id: int
+    windows: str
+    sha256: str | None
+    n_features: int
+    start_s: np.ndarray
+    end_s: np.ndarray
+    scale_s: np.ndarray
+
+    @property
+    def n_windows(self) -> int:
+        """Number of windows."""
+        return int(self.start_s.shape[0])
 
 
 @dataclass(frozen=True)
@@ -341,12 +383,23 @@ class ClipRepository:
             Job.status == JobStatus.RUNNING, Job.clip_id.is_not(None)
         )
         needed = or_(Clip.deleted_at.is_(None), Clip.id.in_(reading))
+        # the window vectors of a clip (issue 16): needed while the clip is; a reindex
+        # replacing them runs under a job without clip_id, and stores the new blob first
+        windows = (
+            select(ClipWindowSet.sha256)
+            .join(Clip, Clip.id == ClipWindowSet.clip_id)
+            .where(needed, ClipWindowSet.sha256.is_not(None))
+        )
         if candidates is None:
             files = select(Clip.sha256).where(needed)
             skeletons = select(Clip.skeleton_sha256).where(
                 needed, Clip.skeleton_sha256.is_not(None)
             )
-            return set(self.session.scalars(files)) | set(self.session.scalars(skeletons))
+            return (
+                set(self.session.scalars(files))
+                | set(self.session.scalars(skeletons))
+                | {str(s) for s in self.session.scalars(windows)}
+            )
         found: set[str] = set()
         wanted = sorted(set(candidates))
         for start in range(0, len(wanted), 500):  # bounded IN lists
@@ -359,7 +412,182 @@ class ClipRepository:
                     select(Clip.skeleton_sha256).where(needed, Clip.skeleton_sha256.in_(part))
                 )
             )
+            found.update(
+                str(s) for s in self.session.scalars(windows.where(ClipWindowSet.sha256.in_(part)))
+            )
         return found
+
+    def internal_ids(self, public_ids: Sequence[str]) -> dict[str, int]:
+        """Return ``{public id: internal id}`` of the given clips (deleted ones too)."""
+        out: dict[str, int] = {}
+        wanted = [p for p in public_ids if is_public_id(p, "c")]
+        for start in range(0, len(wanted), FETCH_CHUNK):
+            chunk = wanted[start : start + FETCH_CHUNK]
+            stmt = select(Clip.public_id, Clip.id).where(Clip.public_id.in_(chunk))
+            out.update({str(p): int(i) for p, i in self.session.execute(stmt)})
+        return out
+
+    def window_blobs_of(self, clip_id: int) -> list[str]:
+        """Return the blobs of a clip's window vectors, every descriptor (for its deletion)."""
+        stmt = select(ClipWindowSet.sha256).where(
+            ClipWindowSet.clip_id == clip_id, ClipWindowSet.sha256.is_not(None)
+        )
+        return sorted({str(s) for s in self.session.scalars(stmt)})
+
+    def replace_windows(
+        self,
+        clip_id: int,
+        descriptor: str,
+        *,
+        windows: str,
+        sha256: str | None,
+        n_features: int,
+        size_bytes: int,
+        start_s: np.ndarray,
+        end_s: np.ndarray,
+        scale_s: np.ndarray,
+        now: datetime,
+    ) -> str | None:
+        """Store a clip's windows of ``descriptor``, replacing any it had.
+
+        Parameters
+        ----------
+        clip_id : int
+            Internal id of the clip.
+        descriptor : str
+            The descriptor's key.
+        windows : str
+            Key of the window layout.
+        sha256 : str or None
+            Blob of the vectors, already stored; None when there is no window.
+        n_features, size_bytes : int
+            Length of each vector, size of the blob.
+        start_s, end_s, scale_s : ndarray of shape (n_windows,)
+            The windows' times in seconds.
+        now : datetime
+            Time of the write.
+
+        Returns
+        -------
+        str or None
+            The blob the clip named before under this descriptor when it differs (the caller
+            may collect it), else None.
+
+        Raises
+        ------
+        ValueError
+            When the times disagree in length, are not finite, or a window does not end after
+            it starts.
+        """
+        starts = np.asarray(start_s, dtype=np.float64).reshape(-1)
+        ends = np.asarray(end_s, dtype=np.float64).reshape(-1)
+        scales = np.asarray(scale_s, dtype=np.float64).reshape(-1)
+        if not starts.shape == ends.shape == scales.shape:
+            raise ValueError(
+                f"window times of clip {clip_id} disagree in length: {starts.shape[0]} starts, "
+                f"{ends.shape[0]} ends, {scales.shape[0]} scales"
+            )
+        times = np.concatenate([starts, ends, scales])
+        if not np.all(np.isfinite(times)) or bool(np.any(ends <= starts)):
+            raise ValueError(f"the window times of clip {clip_id} are not finite or reversed")
+        if (sha256 is None) != (starts.size == 0):
+            raise ValueError(f"clip {clip_id}: a blob is named exactly when there are windows")
+        old = self.session.get(ClipWindowSet, (clip_id, descriptor))
+        previous = None if old is None or old.sha256 == sha256 else old.sha256
+        self.session.execute(
+            ClipWindow.__table__.delete().where(
+                ClipWindow.clip_id == clip_id, ClipWindow.descriptor == descriptor
+            )
+        )
+        values = {
+            "clip_id": clip_id,
+            "descriptor": descriptor,
+            "windows": windows,
+            "sha256": sha256,
+            "n_windows": int(starts.size),
+            "n_features": int(n_features),
+            "size_bytes": int(size_bytes),
+            "created_at": now,
+        }
+        self._upsert(ClipWindowSet, values, [ClipWindowSet.clip_id, ClipWindowSet.descriptor])
+        self._forget(ClipWindowSet, (clip_id, descriptor))
+        if starts.size:
+            self.session.execute(
+                ClipWindow.__table__.insert(),
+                [
+                    {
+                        "clip_id": clip_id,
+                        "descriptor": descriptor,
+                        "position": i,
+                        "start_s": float(a),
+                        "end_s": float(b),
+                        "scale_s": float(c),
+                    }
+                    for i, (a, b, c) in enumerate(
+                        zip(starts.tolist(), ends.tolist(), scales.tolist(), strict=True)
+                    )
+                ],
+            )
+        return previous
+
+    def window_sets(
+        self, descriptor: str, clip_ids: Sequence[int]
+    ) -> dict[int, StoredWindowSet]:
+        """Return the stored windows of ``descriptor`` of the given clips, by internal id.
+
+        A clip without windows of that descriptor is absent. Read ``FETCH_CHUNK`` ids per
+        statement.
+        """
+        out: dict[int, StoredWindowSet] = {}
+        for start in range(0, len(clip_ids), FETCH_CHUNK):
+            chunk = [int(i) for i in clip_ids[start : start + FETCH_CHUNK]]
+            sets = self.session.execute(
+                select(
+                    ClipWindowSet.clip_id,
+                    ClipWindowSet.windows,
+                    ClipWindowSet.sha256,
+                    ClipWindowSet.n_features,
+                    ClipWindowSet.n_windows,
+                ).where(ClipWindowSet.descriptor == descriptor, ClipWindowSet.clip_id.in_(chunk))
+            ).all()
+            times: dict[int, list[tuple[int, float, float, float]]] = {}
+            stmt = select(
+                ClipWindow.clip_id,
+                ClipWindow.position,
+                ClipWindow.start_s,
+                ClipWindow.end_s,
+                ClipWindow.scale_s,
+            ).where(ClipWindow.descriptor == descriptor, ClipWindow.clip_id.in_(chunk))
+            for cid, pos, a, b, c in self.session.execute(stmt):
+                times.setdefault(int(cid), []).append((int(pos), float(a), float(b), float(c)))
+            for cid, windows, sha, n_features, n_windows in sets:
+                rows = sorted(times.get(int(cid), []))
+                if len(rows) != int(n_windows):  # written in one transaction: never
+                    continue
+                arr = np.asarray([r[1:] for r in rows], dtype=np.float64).reshape(-1, 3)
+                out[int(cid)] = StoredWindowSet(
+                    clip_id=int(cid),
+                    windows=str(windows),
+                    sha256=None if sha is None else str(sha),
+                    n_features=int(n_features),
+                    start_s=arr[:, 0].copy(),
+                    end_s=arr[:, 1].copy(),
+                    scale_s=arr[:, 2].copy(),
+                )
+        return out
+
+    def count_ready_without_windows(self, descriptor: str, windows: str) -> int:
+        """Count the live ready clips without windows of ``descriptor`` under layout ``windows``."""
+        stmt = select(func.count()).where(self._ready(), self._lacking_windows(descriptor, windows))
+        return int(self.session.scalar(stmt) or 0)
+
+    def _lacking_windows(self, descriptor: str, windows: str) -> Any:
+        has = select(ClipWindowSet.clip_id).where(
+            ClipWindowSet.clip_id == Clip.id,
+            ClipWindowSet.descriptor == descriptor,
+            ClipWindowSet.windows == windows,
+        )
+        return ~has.exists()
 
     def count_by_status(self) -> dict[str, int]:
         """Return the number of live clips per status."""
@@ -656,6 +884,33 @@ class ClipRepository:
             .limit(limit)
         )
         return list(self.session.scalars(stmt))
+
+    def count_ready_lacking(self, descriptor: str, windows: str) -> int:
+        """Count the live ready clips lacking the vector or the windows of ``descriptor``."""
+        lacking = or_(self._lacking(descriptor), self._lacking_windows(descriptor, windows))
+        return int(self.session.scalar(select(func.count()).where(self._ready(), lacking)) or 0)
+
+    def ready_lacking(
+        self, descriptor: str, windows: str, *, after_id: int = 0, limit: int = 32
+    ) -> list[tuple[Clip, bool]]:
+        """Return live ready clips lacking the vector or the windows of ``descriptor``.
+
+        As :meth:`ready_without`, for the reindex that also computes windows (issue 16): each
+        clip comes with whether it lacks the vector (else only its windows are missing, or were
+        made under another layout than ``windows``).
+        """
+        lacking_vector = self._lacking(descriptor)
+        stmt = (
+            select(Clip, lacking_vector)
+            .where(
+                self._ready(),
+                or_(lacking_vector, self._lacking_windows(descriptor, windows)),
+                Clip.id > after_id,
+            )
+            .order_by(Clip.id)
+            .limit(limit)
+        )
+        return [(clip, bool(needs)) for clip, needs in self.session.execute(stmt)]
 
     def label_counts(self, *, descriptor: str | None = None) -> dict[str, int]:
         """Return the number of live ready labeled clips per label.

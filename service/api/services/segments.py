@@ -1,0 +1,288 @@
+"""Use cases of segment search (issue 16): the nearest time ranges inside the stored clips.
+
+A query is a stored clip (its embedding, as clip search uses it), a time range of a stored clip
+(the window vector of exactly that range, computed from the clip's stored file as its windows
+were), or an uploaded file (its clip vector). The query and every window are embedded under one
+:class:`~service.core.index.IndexSnapshot` (its model's scale and ``W``, or the Euclidean scale),
+so the answer names one model version, as clip search does. The window index ranks the windows
+exactly and suppresses the overlapping windows of one moment of one clip
+(:meth:`service.core.window_index.WindowIndex.search`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
+from service.api.inputs import shown
+from service.api.schemas import SearchIn, SearchQuery, SearchSegmentHit, SearchSegmentsOut
+from service.api.services.clips import ClipUpload
+from service.api.services.search import effective_metric, out_of_memory_message
+from service.core.blobstore import BlobNotFound, BlobStore
+from service.core.db.enums import ClipStatus
+from service.core.db.repositories import ClipRepository
+from service.core.index import IndexSnapshot, SearchIndex, row_problem
+
+__all__ = ["NMS_IOU", "search_segments_by_clip", "search_segments_by_upload"]
+
+NMS_IOU = 0.5
+"""Temporal IoU above which a window is suppressed by a better hit of the same clip."""
+
+_END_SLACK_S = 1.0 / 30.0
+"""A query range may end this much past the clip's duration (one frame at 30 fps)."""
+
+
+@dataclass(frozen=True)
+class _QueryClip:
+    public_id: str
+    name: str
+    format: str
+    sha256: str
+    skeleton_sha256: str | None
+    duration_s: float
+
+
+def _ready_clip(
+    index: SearchIndex, session_factory: sessionmaker[Session], clip_id: str
+) -> tuple[IndexSnapshot, _QueryClip]:
+    """Read the query clip and a snapshot that indexes it; 404 / 409 as clip search answers."""
+    snapshot = index.current()
+    with session_factory() as session, session.begin():
+        clip = ClipRepository(session).get_by_public_id(clip_id)
+        if clip is None:
+            raise NotFound(f"no clip {shown(clip_id)}")
+        if clip.status != ClipStatus.READY:
+            hint = f": {clip.error}" if clip.status == ClipStatus.FAILED and clip.error else ""
+            raise Conflict(f"clip {shown(clip_id)} is {clip.status}, not ready{hint or '; retry'}")
+        ref = _QueryClip(
+            clip.public_id,
+            clip.name,
+            clip.format,
+            clip.sha256,
+            clip.skeleton_sha256,
+            float(clip.duration_s or 0.0),
+        )
+    if clip_id not in snapshot:
+        snapshot = index.current()  # it became ready after the snapshot was taken
+        if clip_id not in snapshot:
+            raise Conflict(
+                f"clip {shown(clip_id)} is ready but has no {snapshot.descriptor} vector, the "
+                "descriptor search uses now (a reindex has not reached it); retry later"
+            )
+    return snapshot, ref
+
+
+def _check_range(clip: _QueryClip, start_s: float, end_s: float) -> None:
+    """Refuse a query range outside the clip (422 naming the field and the clip's duration)."""
+    for name, value in (("start_s", start_s), ("end_s", end_s)):
+        if not math.isfinite(value):
+            raise UnprocessableEntity(f"{name}: must be a finite number of seconds, got {value}")
+    if start_s < 0:
+        raise UnprocessableEntity(f"start_s: must be >= 0, got {start_s:g}")
+    if end_s <= start_s:
+        raise UnprocessableEntity(f"end_s: must be after start_s ({start_s:g}), got {end_s:g}")
+    if start_s >= clip.duration_s:
+        raise UnprocessableEntity(
+            f"start_s: {start_s:g} s is not inside clip {clip.public_id}, which lasts "
+            f"{clip.duration_s:.3f} s"
+        )
+    if end_s > clip.duration_s + _END_SLACK_S:
+        raise UnprocessableEntity(
+            f"end_s: {end_s:g} s is past the end of clip {clip.public_id}, which lasts "
+            f"{clip.duration_s:.3f} s"
+        )
+
+
+def _range_query(
+    snapshot: IndexSnapshot,
+    blobs: BlobStore,
+    clip: _QueryClip,
+    metric: str,
+    start_s: float,
+    end_s: float,
+    max_frames: int | None,
+) -> np.ndarray:
+    """Embed the window vector of one range of a stored clip, computed from its file."""
+    from kinemetric.errors import MotionParseError
+    from service.core.windows import range_vector
+
+    _check_range(clip, start_s, end_s)
+    try:
+        data = blobs.read_bytes(clip.sha256)
+        skeleton = blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
+    except BlobNotFound as exc:
+        raise NotFound(f"the file of clip {clip.public_id} is missing from the store") from exc
+    try:
+        raw = range_vector(
+            data,
+            format=clip.format,
+            skeleton=skeleton,
+            name=clip.name,
+            descriptor=snapshot.descriptor,
+            start_s=start_s,
+            end_s=min(end_s, clip.duration_s),
+            max_frames=max_frames,
+        )
+    except MotionParseError:
+        raise  # mapped to 422 with the parser's message
+    except ValueError as exc:  # too short a range, or a descriptor this version cannot compute
+        raise UnprocessableEntity(f"start_s/end_s: {exc}") from exc
+    return _embedded(snapshot, raw, metric, f"the range {start_s:g}-{end_s:g} s of {clip.name}")
+
+
+def _embedded(snapshot: IndexSnapshot, raw: np.ndarray, metric: str, what: str) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+        vector = snapshot.embed(raw, metric)
+    problem = row_problem(raw) or row_problem(vector)
+    if problem is not None:
+        raise UnprocessableEntity(f"{what}: the motion's features cannot be searched ({problem})")
+    return vector
+
+
+def _answer(
+    snapshot: IndexSnapshot,
+    metric: str,
+    vector: np.ndarray,
+    *,
+    k: int,
+    label: str | None,
+    exclude: tuple[str, float, float] | None,
+    query: SearchQuery,
+) -> SearchSegmentsOut:
+    windows = snapshot.windows(metric)
+    allowed = None
+    if label is not None:
+        allowed = np.asarray([snapshot.labels.get(c) == label for c in windows.clip_ids], bool)
+    hits = windows.search(vector, k, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU)
+    results = [
+        SearchSegmentHit(
+            clip_id=cid,
+            start_s=round(float(a), 4),
+            end_s=round(float(b), 4),
+            distance=float(d),
+            label=snapshot.labels.get(cid),
+            name=snapshot.names.get(cid, ""),
+        )
+        for cid, a, b, d in zip(hits.clip_ids, hits.start_s, hits.end_s, hits.distances, strict=True)
+    ]
+    return SearchSegmentsOut(
+        model_version=snapshot.model_version,
+        descriptor=snapshot.descriptor,
+        metric=metric,  # type: ignore[arg-type]
+        query=query,
+        results=results,
+        windows=windows.size,
+        clips_without_windows=snapshot.size - len(windows.clip_ids),
+    )
+
+
+def search_segments_by_clip(
+    index: SearchIndex,
+    session_factory: sessionmaker[Session],
+    blobs: BlobStore,
+    request: SearchIn,
+    *,
+    max_frames: int | None = None,
+) -> SearchSegmentsOut:
+    """Find the time ranges nearest to a stored clip, or to a range of it.
+
+    Parameters
+    ----------
+    index : SearchIndex
+        The replica's index.
+    session_factory : sessionmaker
+        Opens sessions on the service database.
+    blobs : BlobStore
+        The blob store (the clip's file, for a range query).
+    request : SearchIn
+        ``clip_id``, ``k``, ``metric``, ``label``, ``exclude_self``, and ``start_s`` /
+        ``end_s`` for a range query.
+    max_frames : int, optional
+        ``KINEMETRIC_MAX_FRAMES``.
+
+    Returns
+    -------
+    SearchSegmentsOut
+        At most ``k`` ranges, nearest first, one per moment of a clip.
+
+    Raises
+    ------
+    NotFound
+        No live clip has the id (or its stored file is missing, for a range query).
+    Conflict
+        The clip is not ``ready``, or has no vector of the descriptor search uses.
+    UnprocessableEntity
+        The range is outside the clip, reversed, too short, or its features cannot be ranked.
+    """
+    snapshot, clip = _ready_clip(index, session_factory, request.clip_id)
+    metric = effective_metric(snapshot, request.metric)
+    if request.start_s is not None and request.end_s is not None:
+        start_s, end_s = float(request.start_s), float(request.end_s)
+        vector = _range_query(snapshot, blobs, clip, metric, start_s, end_s, max_frames)
+        query = SearchQuery(clip_id=clip.public_id, start_s=start_s, end_s=end_s)
+    else:
+        found = snapshot.index_for(metric).vector(clip.public_id)
+        if found is None:  # pragma: no cover - names and indexes come from the same rows
+            raise Conflict(f"clip {shown(clip.public_id)} is not indexed; retry")
+        vector = found
+        start_s, end_s = -math.inf, math.inf  # the whole clip
+        query = SearchQuery(clip_id=clip.public_id)
+    return _answer(
+        snapshot,
+        metric,
+        vector,
+        k=request.k,
+        label=request.label,
+        exclude=(clip.public_id, start_s, end_s) if request.exclude_self else None,
+        query=query,
+    )
+
+
+def search_segments_by_upload(
+    index: SearchIndex,
+    upload: ClipUpload,
+    *,
+    k: int,
+    metric: str,
+    label: str | None,
+    max_frames: int | None = None,
+) -> SearchSegmentsOut:
+    """Embed an uploaded clip on the fly (it is not stored) and find its nearest time ranges.
+
+    Raises what :func:`service.api.services.search.search_by_upload` raises, for the same
+    reasons.
+    """
+    from kinemetric.pipeline import extract_features
+    from service.core.features import feature_config
+
+    snapshot = index.current()
+    try:
+        config = feature_config(snapshot.descriptor, max_frames=max_frames)
+    except ValueError as exc:
+        raise Conflict(
+            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
+            f"for an uploaded file ({exc}); reindex and retrain"
+        ) from exc
+    out_of_memory = False
+    try:
+        features = extract_features(
+            upload.data,
+            format=upload.format,
+            skeleton=upload.skeleton,
+            name=upload.name,
+            config=config,
+            with_sketch=False,
+        )
+    except MemoryError:
+        out_of_memory = True  # answered below, once the failed attempt's arrays are freed
+    if out_of_memory:
+        raise PayloadTooLarge(out_of_memory_message(upload))
+    used = effective_metric(snapshot, metric)
+    vector = _embedded(snapshot, features.vector, used, upload.name)
+    return _answer(
+        snapshot, used, vector, k=k, label=label, exclude=None, query=SearchQuery(name=upload.name)
+    )

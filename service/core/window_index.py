@@ -1,0 +1,316 @@
+"""In-memory exact k-NN over the embedded time windows of the indexed clips (segment search).
+
+A :class:`WindowIndex` belongs to one :class:`~service.core.index.IndexSnapshot` and one metric:
+it holds every stored window of the snapshot's clips, embedded exactly as the clips are (the
+model's ``feature_scale`` and ``W`` for ``learned``, the scale alone for ``euclidean``), so a
+query clip's embedding and a window's are comparable. Each row knows its clip and its time range;
+:meth:`WindowIndex.search` ranks the windows exactly and applies the library's greedy
+non-maximum suppression (:func:`kinemetric.features.windows.non_max_suppression`) so that one
+take does not fill the answer with overlapping windows of one moment.
+
+The index is built lazily, on the first segment search of a snapshot and metric, from the
+clips' window blobs; a snapshot that follows one with the same model (or, without a model, the
+same scale) reuses the embedded windows of every clip whose blob did not change.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RawWindows", "WindowHits", "WindowIndex", "WindowLoader", "build_window_index"]
+
+log = logging.getLogger(__name__)
+
+_EMBED_ROWS = 1024  # windows embedded at a time: the float64 temporaries stay small
+_FIRST_CANDIDATES = 256  # windows ranked exactly before the suppression, at least
+
+
+@dataclass(frozen=True, eq=False)
+class RawWindows:
+    """One clip's stored windows of the snapshot's descriptor, as recorded in the database.
+
+    Attributes
+    ----------
+    sha256 : str
+        The blob of the vectors (a later snapshot reuses an embedding while it is unchanged).
+    start_s, end_s : ndarray of shape (n_windows,)
+        float64 seconds.
+    read : callable
+        ``read() -> ndarray (n_windows, n_features)``, the float32 raw vectors from the blob
+        store; raises ``OSError`` or ``ValueError`` for a missing or damaged blob.
+    """
+
+    sha256: str
+    start_s: np.ndarray
+    end_s: np.ndarray
+    read: Callable[[], np.ndarray]
+
+
+WindowLoader = Callable[[Sequence[str]], Mapping[str, RawWindows]]
+"""``load(public_ids) -> {public_id: RawWindows}``; a clip without windows is absent."""
+
+
+@dataclass(frozen=True, eq=False)
+class WindowHits:
+    """The answer of :meth:`WindowIndex.search`, nearest first.
+
+    Attributes
+    ----------
+    clip_ids : list of str
+        Public id of each hit's clip.
+    start_s, end_s : ndarray of shape (n_hits,)
+        float64 time range of each hit, seconds.
+    distances : ndarray of shape (n_hits,)
+        float64 exact Euclidean distances, non-decreasing.
+    """
+
+    clip_ids: list[str]
+    start_s: np.ndarray
+    end_s: np.ndarray
+    distances: np.ndarray
+
+
+class WindowIndex:
+    """Exact float32 Euclidean k-NN over embedded windows, with window -> (clip, start, end).
+
+    Rows are grouped by clip, clips in the order given (the snapshot's, increasing public id),
+    windows of a clip by start then end: position order is the tie order. The matrix is kept
+    column-major, ``(dim, n_windows)``, as :class:`~service.core.index.ExactIndex` does.
+
+    Parameters
+    ----------
+    clip_ids : sequence of str
+        Public ids of the clips that have windows, one per block.
+    shas : sequence of str
+        The blob of each clip's windows.
+    offsets : ndarray of shape (n_clips + 1,)
+        Rows ``offsets[i]:offsets[i + 1]`` are the windows of ``clip_ids[i]``.
+    start_s, end_s : ndarray of shape (n_windows,)
+        float64 time range of each window.
+    vectors : ndarray of shape (n_windows, dim)
+        Embedded windows; stored float32.
+    """
+
+    def __init__(
+        self,
+        clip_ids: Sequence[str],
+        shas: Sequence[str],
+        offsets: np.ndarray,
+        start_s: np.ndarray,
+        end_s: np.ndarray,
+        vectors: np.ndarray,
+    ) -> None:
+        vecs = np.asarray(vectors, dtype=np.float32)
+        if vecs.ndim != 2 or vecs.shape[0] != start_s.shape[0] != end_s.shape[0]:
+            raise ValueError(f"window vectors of shape {vecs.shape} do not match the times")
+        self.clip_ids = list(clip_ids)
+        self.shas = list(shas)
+        self.offsets = np.asarray(offsets, dtype=np.int64)
+        self.start_s = np.asarray(start_s, dtype=np.float64)
+        self.end_s = np.asarray(end_s, dtype=np.float64)
+        counts = np.diff(self.offsets)
+        self.clip_rows = np.repeat(np.arange(len(self.clip_ids), dtype=np.int32), counts)
+        self._columns = np.ascontiguousarray(vecs.T)  # (dim, n_windows)
+        self._sq_norms = np.einsum("ij,ij->i", vecs, vecs)  # (n_windows,)
+        self._pos = {cid: i for i, cid in enumerate(self.clip_ids)}
+
+    @property
+    def size(self) -> int:
+        """Number of windows indexed."""
+        return int(self.start_s.shape[0])
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the embedded windows."""
+        return int(self._columns.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the index's arrays (the matrix, norms, times and clip rows)."""
+        arrays = (self._columns, self._sq_norms, self.start_s, self.end_s, self.clip_rows)
+        return int(sum(a.nbytes for a in arrays) + self.offsets.nbytes)
+
+    def block(self, clip_id: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Return ``(sha256, start_s, end_s, vectors (n, dim))`` of one clip, or None."""
+        i = self._pos.get(clip_id)
+        if i is None:
+            return None
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return self.shas[i], self.start_s[a:b], self.end_s[a:b], self._columns[:, a:b].T
+
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        *,
+        allowed_clips: np.ndarray | None = None,
+        exclude: tuple[str, float, float] | None = None,
+        iou: float = 0.5,
+    ) -> WindowHits:
+        """Find the ``k`` nearest windows to ``query`` after non-maximum suppression.
+
+        Parameters
+        ----------
+        query : ndarray of shape (dim,)
+            The embedded query.
+        k : int
+            Most hits, ``>= 1``.
+        allowed_clips : ndarray of shape (n_clips,), optional
+            bool per clip block (the ``label`` filter); None allows every clip.
+        exclude : tuple of (str, float, float), optional
+            ``(clip_id, start_s, end_s)``: windows of that clip overlapping that range are never
+            returned (``exclude_self``).
+        iou : float, default 0.5
+            Suppression threshold: a window whose temporal IoU with a better hit of the same
+            clip exceeds it is dropped.
+
+        Returns
+        -------
+        WindowHits
+            At most ``k`` hits, nearest first (ties by row: clip id, then start).
+        """
+        from kinemetric.features.windows import non_max_suppression
+
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got k={k}")
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        if self.size and q.shape[0] != self.dim:
+            raise ValueError(f"query has dimension {q.shape[0]}, the index holds {self.dim}")
+        if self.size == 0:
+            return _no_hits()
+        d2 = q @ self._columns  # (n_windows,) x.q
+        d2 *= -2.0
+        d2 += self._sq_norms  # |x|^2 - 2 x.q, ranked; |q|^2 is common
+        if allowed_clips is not None:
+            d2[~np.asarray(allowed_clips, dtype=bool)[self.clip_rows]] = np.inf
+        if exclude is not None:
+            i = self._pos.get(exclude[0])
+            if i is not None:
+                a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+                overlap = (self.end_s[a:b] > exclude[1]) & (self.start_s[a:b] < exclude[2])
+                d2[a:b][overlap] = np.inf
+        n_valid = int(np.isfinite(d2).sum())
+        if n_valid == 0:
+            return _no_hits()
+        m = min(n_valid, max(_FIRST_CANDIDATES, 16 * k))
+        while True:
+            # Greedy suppression keeps a hit only for better hits, so running it on the m best
+            # windows gives the answer of all windows once it keeps k (or m is all of them).
+            if m < d2.shape[0]:
+                part = np.argpartition(d2, m - 1)[:m]
+                kth = d2[part].max()
+                cand = np.flatnonzero(d2 <= kth)  # every window tied with the m-th, row order
+            else:
+                cand = np.flatnonzero(np.isfinite(d2))
+            diff = self._columns[:, cand].T.astype(np.float64) - q.astype(np.float64)
+            dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))  # exact, float64
+            order = np.lexsort((cand, dist))
+            cand, dist = cand[order], dist[order]
+            kept = non_max_suppression(
+                self.clip_rows[cand], self.start_s[cand], self.end_s[cand], dist, k, iou=iou
+            )
+            if kept.shape[0] >= k or m >= n_valid:
+                break
+            m = min(n_valid, m * 4)
+        rows = cand[kept]
+        return WindowHits(
+            clip_ids=[self.clip_ids[int(c)] for c in self.clip_rows[rows]],
+            start_s=self.start_s[rows].copy(),
+            end_s=self.end_s[rows].copy(),
+            distances=dist[kept].copy(),
+        )
+
+
+def _no_hits() -> WindowHits:
+    empty = np.empty(0, dtype=np.float64)
+    return WindowHits(clip_ids=[], start_s=empty, end_s=empty.copy(), distances=empty.copy())
+
+
+def build_window_index(
+    clip_ids: Sequence[str],
+    load: WindowLoader,
+    embed: Callable[[np.ndarray], np.ndarray],
+    *,
+    seed: WindowIndex | None = None,
+) -> WindowIndex:
+    """Build the window index of a snapshot's clips under one metric.
+
+    Parameters
+    ----------
+    clip_ids : sequence of str
+        The snapshot's indexed clips, in its order.
+    load : WindowLoader
+        Reads the stored windows of clips (those not reused from ``seed``).
+    embed : callable
+        ``embed(raw (n, n_features) float32) -> (n, dim)``: the snapshot's embedding of the
+        metric; rows that come out not finite are left out (logged).
+    seed : WindowIndex, optional
+        An index under the same embedding (the previous snapshot's): clips whose blob did not
+        change reuse its rows.
+
+    Returns
+    -------
+    WindowIndex
+        Every finite window of every clip that has windows.
+    """
+    from service.core.index import finite_rows
+
+    stored = load(list(clip_ids))
+    ids: list[str] = []
+    shas: list[str] = []
+    starts: list[np.ndarray] = []
+    ends: list[np.ndarray] = []
+    blocks: list[np.ndarray] = []
+    dropped = n_reused = 0
+    for cid in clip_ids:
+        ref = stored.get(cid)
+        if ref is None:
+            continue
+        old = seed.block(cid) if seed is not None else None
+        if old is not None and old[0] == ref.sha256:
+            _, s0, s1, emb = old
+            n_reused += 1
+        else:
+            try:
+                raw = ref.read()
+            except (OSError, ValueError) as exc:
+                log.error("clip %s left out of segment search: its windows: %s", cid, exc)
+                continue
+            s0, s1 = ref.start_s, ref.end_s
+            emb = _embed_rows(raw, embed)
+            ok = finite_rows(emb) if emb.shape[0] else np.ones(0, dtype=bool)
+            if not ok.all():
+                dropped += int((~ok).sum())
+                s0, s1, emb = s0[ok], s1[ok], emb[ok]
+        if emb.shape[0] == 0:
+            continue
+        ids.append(cid)
+        shas.append(ref.sha256)
+        starts.append(np.asarray(s0, dtype=np.float64))
+        ends.append(np.asarray(s1, dtype=np.float64))
+        blocks.append(np.asarray(emb, dtype=np.float32))
+    if dropped:
+        log.warning("%d window(s) left out of the window index: embedding not finite", dropped)
+    counts = [b.shape[0] for b in blocks]
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    if blocks:
+        vectors = np.concatenate(blocks)
+        return WindowIndex(ids, shas, offsets, np.concatenate(starts), np.concatenate(ends), vectors)
+    dim = seed.dim if seed is not None else 0
+    empty = np.empty(0, dtype=np.float64)
+    return WindowIndex([], [], offsets, empty, empty.copy(), np.empty((0, dim), dtype=np.float32))
+
+
+def _embed_rows(raw: np.ndarray, embed: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """Embed ``raw`` (n, n_features) by chunks of rows; return float32 (n, dim)."""
+    parts = []
+    with np.errstate(over="ignore", invalid="ignore"):  # screened by the caller
+        for start in range(0, raw.shape[0], _EMBED_ROWS):
+            parts.append(np.asarray(embed(raw[start : start + _EMBED_ROWS]), dtype=np.float32))
+    if not parts:
+        return np.empty((0, 0), dtype=np.float32)
+    return np.concatenate(parts)

@@ -1,0 +1,265 @@
+"""Segment search (issue 16): windows stored at ingestion, searched through /v1/search.
+
+A take is chained from known synthetic motions (one skeleton, written as one BVH); the same
+motions are also stored as clips of their own. Searching segments with one of them must return
+its own range of the take as the best hit, under the Euclidean metric and under a model.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from kinemetric import synth
+from service.api.app import create_app
+from service.core.db.base import utcnow
+from service.core.db.migrate import upgrade
+from service.core.db.models import Clip, ClipWindow, ClipWindowSet
+from service.core.db.repositories import CatalogRepository
+from service.core.settings import Settings
+from tests.service.helpers import ADMIN_TOKEN, install_model, upload
+from worker.jobs import ingest, reindex
+from worker.loop import Worker
+
+KINDS = ("walk", "squat", "wave", "jump", "kick")
+PIECE_S = 4.0  # each motion's length in the take: a multiple of every window stride
+FPS = 30.0
+
+
+def _pieces() -> list[synth.SyntheticMotion]:
+    n = int(PIECE_S * FPS)
+    return [synth.generate(k, seed=5, n_frames=n, proportion_jitter=0.0) for k in KINDS]
+
+
+def _take(pieces: list[synth.SyntheticMotion]) -> bytes:
+    take = synth.SyntheticMotion(
+        kind="take",
+        skeleton=pieces[0].skeleton,
+        rotations=np.concatenate([p.rotations for p in pieces]),
+        root_position=np.concatenate([p.root_position for p in pieces]),
+        fps=FPS,
+    )
+    return take.to_bvh().encode()
+
+
+@pytest.fixture
+def settings(database_url: str, tmp_path: Path) -> Settings:
+    upgrade(database_url)
+    return Settings(
+        database_url=database_url,
+        data_dir=tmp_path / "data",
+        admin_token=ADMIN_TOKEN,
+        embedded_worker=False,
+        env="test",
+        max_upload_bytes=8 << 20,
+    )
+
+
+@pytest.fixture
+def app(settings: Settings):
+    return create_app(settings)
+
+
+@pytest.fixture
+def client(app) -> TestClient:
+    with TestClient(app) as c:
+        yield c
+
+
+def _work(app, handlers=None) -> None:
+    worker = Worker(
+        app.state.settings,
+        app.state.session_factory,
+        "w1",
+        handlers=handlers or {"ingest": ingest.HANDLER},
+    )
+    while worker.run_once():
+        pass
+
+
+@pytest.fixture
+def library(client, app):
+    """The take and its five pieces stored as clips; returns (take id, piece ids)."""
+    pieces = _pieces()
+    take = upload(client, _take(pieces), filename="take.bvh").json()["id"]
+    ids = [
+        upload(client, p.to_bvh().encode(), filename=f"{k}.bvh", label=k).json()["id"]
+        for k, p in zip(KINDS, pieces, strict=True)
+    ]
+    _work(app)
+    for cid in (take, *ids):
+        assert client.get(f"/v1/clips/{cid}").json()["status"] == "ready"
+    return take, ids
+
+
+def _segments(client, **body):
+    r = client.post("/v1/search", json={"target": "segments", **body})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_ingestion_stores_windows_that_stay_inside_their_clip(app, library):
+    take, ids = library
+    with app.state.session_factory() as session:
+        sets = session.query(ClipWindowSet).all()
+        rows = session.query(ClipWindow).all()
+        durations = {c.id: c.duration_s for c in session.query(Clip).all()}
+    by_clip = {s.clip_id for s in sets}
+    assert len(by_clip) == 6  # every clip, the take and the pieces
+    for s in sets:
+        assert s.sha256 is not None and app.state.blobs.exists(s.sha256)
+        assert s.n_windows == sum(1 for r in rows if r.clip_id == s.clip_id)
+    for r in rows:  # a window never spans two clips: it lies inside its own
+        assert 0.0 <= r.start_s < r.end_s <= durations[r.clip_id] + 1e-9
+    take_windows = [r for r in rows if durations[r.clip_id] == pytest.approx(PIECE_S * 5)]
+    assert {round(r.scale_s, 3) for r in take_windows} == {1.0, 2.0, 4.0}
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "learned"])
+def test_each_piece_finds_its_own_range_of_the_take(client, app, library, metric):
+    take, ids = library
+    if metric == "learned":
+        # the Euclidean scale and a random projection that keeps distances (64 dims)
+        scale = app.state.index.current().feature_scale
+        w = np.random.default_rng(0).standard_normal((64, scale.shape[0])) / 8.0
+        install_model(app, w, scale, descriptor="motion@1")
+    for i, cid in enumerate(ids):
+        body = _segments(client, clip_id=cid, k=5, metric=metric)
+        assert body["target"] == "segments" and body["metric"] == metric
+        assert body["query"] == {"clip_id": cid}
+        assert body["clips_without_windows"] == 0 and body["windows"] > 0
+        best = body["results"][0]
+        assert best["clip_id"] == take, (KINDS[i], body["results"][:3])
+        assert best["start_s"] == pytest.approx(i * PIECE_S, abs=0.05)
+        assert best["end_s"] == pytest.approx((i + 1) * PIECE_S, abs=0.05)
+        assert best["distance"] < body["results"][1]["distance"]
+        assert cid not in {h["clip_id"] for h in body["results"]}  # exclude_self
+        if metric == "learned":
+            assert body["model_version"] == 1
+
+
+def test_hits_of_one_take_do_not_overlap_much(client, library):
+    take, ids = library
+    from kinemetric.features.windows import temporal_iou
+
+    body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True)
+    hits = body["results"]
+    assert len(hits) == 20
+    d = [h["distance"] for h in hits]
+    assert d == sorted(d)
+    for i, a in enumerate(hits):
+        for b in hits[:i]:
+            if a["clip_id"] == b["clip_id"]:
+                iou = temporal_iou(a["start_s"], a["end_s"], b["start_s"], b["end_s"])
+                assert float(iou) <= 0.5
+
+
+def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):
+    take, ids = library
+    start, end = 2 * PIECE_S, 3 * PIECE_S  # the wave
+    body = _segments(client, clip_id=take, start_s=start, end_s=end, k=3, exclude_self=False)
+    assert body["query"] == {"clip_id": take, "start_s": start, "end_s": end}
+    # the range itself and the wave stored alone: the same frames, the same vector
+    print(body["results"]); best = {(h["clip_id"], h["start_s"], h["end_s"]) for h in body["results"][:2]}
+    assert best == {(take, start, end), (ids[2], 0.0, PIECE_S)}
+    assert body["results"][1]["distance"] == pytest.approx(0.0, abs=1e-3)
+    body = _segments(client, clip_id=take, start_s=start, end_s=end, k=3)  # exclude_self
+    assert body["results"][0]["clip_id"] == ids[2]
+    for h in body["results"]:
+        if h["clip_id"] == take:
+            assert h["end_s"] <= start or h["start_s"] >= end
+
+
+def test_label_filter_and_upload_query(client, library):
+    take, ids = library
+    body = _segments(client, clip_id=ids[0], label="squat", k=3)
+    assert {h["clip_id"] for h in body["results"]} == {ids[1]}
+    piece = _pieces()[3].to_bvh().encode()
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("jump.bvh", piece, "application/octet-stream")},
+        data={"target": "segments", "k": "2", "metric": "euclidean"},
+    )
+    assert r.status_code == 200, r.text
+    hits = r.json()["results"]
+    assert r.json()["query"] == {"name": "jump"}
+    assert {hits[0]["clip_id"], hits[1]["clip_id"]} == {take, ids[3]}
+    take_hit = next(h for h in hits if h["clip_id"] == take)
+    assert take_hit["start_s"] == pytest.approx(3 * PIECE_S, abs=0.05)
+
+
+def test_deleting_a_clip_removes_its_windows_from_answers_and_its_blob(client, app, library):
+    take, ids = library
+    with app.state.session_factory() as session:
+        clip = session.query(Clip).filter_by(public_id=take).one()
+        sha = session.get(ClipWindowSet, (clip.id, "motion@1")).sha256
+    assert app.state.blobs.exists(sha)
+    assert client.delete(f"/v1/clips/{take}").status_code == 204
+    body = _segments(client, clip_id=ids[0], k=10)
+    assert take not in {h["clip_id"] for h in body["results"]}
+    assert not app.state.blobs.exists(sha)
+
+
+def test_clips_without_windows_are_counted_and_a_reindex_computes_them(client, app, library):
+    take, ids = library
+    with app.state.session_factory() as session, session.begin():
+        session.query(ClipWindow).delete()
+        session.query(ClipWindowSet).delete()  # as a database upgraded from before issue 16
+        CatalogRepository(session).bump(now=utcnow())
+    body = _segments(client, clip_id=ids[0])
+    assert body["results"] == [] and body["clips_without_windows"] == 6
+    assert client.post("/v1/search", json={"clip_id": ids[0]}).status_code == 200  # clips ok
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    r = client.post("/v1/admin/reindex", headers=admin)
+    assert r.status_code == 202, r.text
+    assert r.json()["clips"] == 0 and r.json()["windows"] == 6
+    _work(app, {"reindex": reindex.HANDLER, "ingest": ingest.HANDLER})
+    job = client.get(f"/v1/jobs/{r.json()['job_id']}").json()
+    assert job["status"] == "done", job
+    assert job["message"].startswith("6/6 ready clips have motion@1 vectors and windows")
+    body = _segments(client, clip_id=ids[0])
+    assert body["clips_without_windows"] == 0 and body["results"][0]["clip_id"] == take
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        ({"start_s": 1.0}, "start_s and end_s go together"),
+        ({"start_s": 3.0, "end_s": 2.0}, "end_s: must be after start_s"),
+        ({"start_s": -1.0, "end_s": 2.0}, "start_s: must be >= 0"),
+        ({"start_s": 0.0, "end_s": 500.0}, "past the end of clip"),
+        ({"start_s": 30.0, "end_s": 31.0}, "not inside clip"),
+        ({"start_s": 0.0, "end_s": 1e300}, "past the end of clip"),
+        ({"start_s": 1.0, "end_s": 1.01}, "needs at least 2"),
+        ({"start_s": 0.0, "end_s": "soon"}, "end_s"),
+    ],
+)
+def test_bad_ranges_are_422(client, library, extra, needle):
+    take, _ = library
+    r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
+    assert r.status_code == 422, r.text
+    assert needle in r.json()["detail"]
+
+
+def test_non_finite_range_and_unknown_target_are_422(client, library):
+    take, _ = library
+    for raw in (
+        b'{"clip_id": "%s", "target": "segments", "start_s": NaN, "end_s": 2}',
+        b'{"clip_id": "%s", "target": "segments", "start_s": 0, "end_s": Infinity}',
+        b'{"clip_id": "%s", "target": "segments", "start_s": 0, "end_s": 1e999}',
+        b'{"clip_id": "%s", "target": "moments"}',
+        b'{"clip_id": "%s", "start_s": 0, "end_s": 2}',
+    ):
+        body = raw % take.encode()
+        r = client.post("/v1/search", content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422, (body, r.text)
+        assert isinstance(r.json()["detail"], str)
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("a.bvh", _pieces()[0].to_bvh().encode(), "application/octet-stream")},
+        data={"target": "everything"},
+    )
+    assert r.status_code == 422 and "target" in r.json()["detail"]
