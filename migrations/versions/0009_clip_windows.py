@@ -50,9 +50,7 @@ def upgrade() -> None:
         ),
         sa.PrimaryKeyConstraint("clip_id", "descriptor", name=op.f("pk_clip_window_set")),
     )
-    op.create_index(
-        "ix_clip_window_set_descriptor", "clip_window_set", ["descriptor", "clip_id"]
-    )
+    op.create_index("ix_clip_window_set_descriptor", "clip_window_set", ["descriptor", "clip_id"])
     op.create_index(op.f("ix_clip_window_set_sha256"), "clip_window_set", ["sha256"])
     op.create_table(
         "clip_window",
@@ -65,9 +63,7 @@ def upgrade() -> None:
         sa.ForeignKeyConstraint(
             ["clip_id"], ["clip.id"], name=op.f("fk_clip_window_clip_id_clip"), ondelete="CASCADE"
         ),
-        sa.PrimaryKeyConstraint(
-            "clip_id", "descriptor", "position", name=op.f("pk_clip_window")
-        ),
+        sa.PrimaryKeyConstraint("clip_id", "descriptor", "position", name=op.f("pk_clip_window")),
     )
 
 

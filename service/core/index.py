@@ -737,7 +737,7 @@ class SearchIndex:
     def _window_seed(
         self, previous: IndexSnapshot | None, descriptor: str, model: LoadedModel | None
     ) -> dict[str, WindowIndex]:
-        """The previous snapshot's window indexes when the embedding did not change."""
+        """Return the previous snapshot's window indexes when the embedding did not change."""
         if previous is None or previous.descriptor != descriptor:
             return {}
         if previous.model_version != (None if model is None else model.version):

@@ -299,7 +299,9 @@ def build_window_index(
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     if blocks:
         vectors = np.concatenate(blocks)
-        return WindowIndex(ids, shas, offsets, np.concatenate(starts), np.concatenate(ends), vectors)
+        return WindowIndex(
+            ids, shas, offsets, np.concatenate(starts), np.concatenate(ends), vectors
+        )
     dim = seed.dim if seed is not None else 0
     empty = np.empty(0, dtype=np.float64)
     return WindowIndex([], [], offsets, empty, empty.copy(), np.empty((0, dim), dtype=np.float32))

@@ -276,10 +276,22 @@ def range_vector(
             f"the range {start_s:g}-{end_s:g} s holds {b - a} frame(s) at {canonical.fps:g} fps; "
             f"a query range needs at least {MIN_RANGE_FRAMES}"
         )
-    # the take's body size, as every stored window of it (not the range's own)
+    # The take's body size, and the take's frames up to the range's end, exactly as its stored
+    # windows were computed: the library computes the frame features once per take, so a
+    # window's values may depend on the frames before it. With one scale as long as the range,
+    # the last window of frames [0, b) is [a, b) (the layout aligns a last window to the end).
     scale = estimate_body_size(positions) if config.body_scale else 1.0
     one = WindowSpec(scales_s=((b - a) / canonical.fps,), stride_frac=1.0)
-    windows = compute_windows(positions[a:b], scale, canonical.fps, config.descriptor, one)
-    if len(windows) != 1:  # pragma: no cover - one scale as long as the frames: one window
-        raise ValueError(f"expected one window of {b - a} frames, got {len(windows)}")
-    return np.asarray(windows.vectors[0], dtype=np.float64)
+    windows = compute_windows(positions[:b], scale, canonical.fps, config.descriptor, one)
+    return _window_at(windows, a / canonical.fps, b / canonical.fps)
+
+
+def _window_at(windows: Windows, start_s: float, end_s: float) -> np.ndarray:
+    """Return the vector of the window of ``windows`` with exactly the range given."""
+    hit = np.flatnonzero(
+        np.isclose(windows.start_s, start_s, rtol=0, atol=1e-9)
+        & np.isclose(windows.end_s, end_s, rtol=0, atol=1e-9)
+    )
+    if hit.size == 0:  # the library's layout ends a last window on the take's last frame
+        raise RuntimeError(f"the window layout has no window {start_s:g}-{end_s:g} s")
+    return np.asarray(windows.vectors[int(hit[0])], dtype=np.float64)

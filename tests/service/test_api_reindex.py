@@ -52,7 +52,12 @@ def test_reindex_counts_the_clips_to_compute_and_waits_for_a_training(
         session.execute(sa.text("UPDATE job SET status = 'done' WHERE kind = 'train'"))
     r = client.post("/v1/admin/reindex", headers=admin)
     assert r.status_code == 202, r.text
-    assert r.json() | {"job_id": None} == {"job_id": None, "descriptor": NEW.key, "clips": 6}
+    assert r.json() | {"job_id": None} == {
+        "job_id": None,
+        "descriptor": NEW.key,
+        "clips": 6,
+        "windows": 6,  # hand-made ready clips: no windows either (issue 16)
+    }
 
 
 def test_models_and_clips_say_which_descriptor(client, app, ready_clips):
@@ -164,7 +169,12 @@ def test_reindex_and_retrain_take_a_descriptor_by_name(client, admin, ready_clip
     assert r.status_code == 422 and "known descriptors" in r.json()["detail"]
     r = client.post("/v1/admin/reindex", json={"descriptor": NEW.name}, headers=admin)
     assert r.status_code == 202, r.text
-    assert r.json() | {"job_id": None} == {"job_id": None, "descriptor": NEW.key, "clips": 6}
+    assert r.json() | {"job_id": None} == {
+        "job_id": None,
+        "descriptor": NEW.key,
+        "clips": 6,
+        "windows": 6,  # hand-made ready clips: no windows either (issue 16)
+    }
     job = client.get(f"/v1/jobs/{r.json()['job_id']}").json()
     assert job["kind"] == "reindex" and job["descriptor"] == NEW.key
     with client.app.state.session_factory() as session, session.begin():

@@ -7,6 +7,7 @@ its own range of the take as the best hit, under the Euclidean metric and under 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +65,7 @@ def app(settings: Settings):
 
 
 @pytest.fixture
-def client(app) -> TestClient:
+def client(app) -> Iterator[TestClient]:
     with TestClient(app) as c:
         yield c
 
@@ -162,10 +163,10 @@ def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):
     start, end = 2 * PIECE_S, 3 * PIECE_S  # the wave
     body = _segments(client, clip_id=take, start_s=start, end_s=end, k=3, exclude_self=False)
     assert body["query"] == {"clip_id": take, "start_s": start, "end_s": end}
-    # the range itself and the wave stored alone: the same frames, the same vector
-    print(body["results"]); best = {(h["clip_id"], h["start_s"], h["end_s"]) for h in body["results"][:2]}
-    assert best == {(take, start, end), (ids[2], 0.0, PIECE_S)}
-    assert body["results"][1]["distance"] == pytest.approx(0.0, abs=1e-3)
+    # the range's own window, computed as the stored ones were
+    best = body["results"][0]
+    assert (best["clip_id"], best["start_s"], best["end_s"]) == (take, start, end)
+    assert best["distance"] == pytest.approx(0.0, abs=1e-4)
     body = _segments(client, clip_id=take, start_s=start, end_s=end, k=3)  # exclude_self
     assert body["results"][0]["clip_id"] == ids[2]
     for h in body["results"]:
@@ -224,28 +225,26 @@ def test_clips_without_windows_are_counted_and_a_reindex_computes_them(client, a
     assert body["clips_without_windows"] == 0 and body["results"][0]["clip_id"] == take
 
 
-@pytest.mark.parametrize(
-    ("extra", "needle"),
-    [
-        ({"start_s": 1.0}, "start_s and end_s go together"),
-        ({"start_s": 3.0, "end_s": 2.0}, "end_s: must be after start_s"),
-        ({"start_s": -1.0, "end_s": 2.0}, "start_s: must be >= 0"),
-        ({"start_s": 0.0, "end_s": 500.0}, "past the end of clip"),
-        ({"start_s": 30.0, "end_s": 31.0}, "not inside clip"),
-        ({"start_s": 0.0, "end_s": 1e300}, "past the end of clip"),
-        ({"start_s": 1.0, "end_s": 1.01}, "needs at least 2"),
-        ({"start_s": 0.0, "end_s": "soon"}, "end_s"),
-    ],
-)
-def test_bad_ranges_are_422(client, library, extra, needle):
-    take, _ = library
-    r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
-    assert r.status_code == 422, r.text
-    assert needle in r.json()["detail"]
+BAD_RANGES = [
+    ({"start_s": 1.0}, "start_s and end_s go together"),
+    ({"start_s": 3.0, "end_s": 2.0}, "end_s: must be after start_s"),
+    ({"start_s": 2.0, "end_s": 2.0}, "end_s: must be after start_s"),
+    ({"start_s": -1.0, "end_s": 2.0}, "start_s: must be >= 0"),
+    ({"start_s": 0.0, "end_s": 500.0}, "past the end of clip"),
+    ({"start_s": 30.0, "end_s": 31.0}, "not inside clip"),
+    ({"start_s": 0.0, "end_s": 1e300}, "past the end of clip"),
+    ({"start_s": 1e300, "end_s": 1e301}, "not inside clip"),
+    ({"start_s": 1.0, "end_s": 1.01}, "needs at least 2"),
+    ({"start_s": 0.0, "end_s": "soon"}, "end_s"),
+]
 
 
-def test_non_finite_range_and_unknown_target_are_422(client, library):
+def test_bad_ranges_non_finite_values_and_unknown_targets_are_422(client, library):
     take, _ = library
+    for extra, needle in BAD_RANGES:
+        r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
+        assert r.status_code == 422, (extra, r.text)
+        assert needle in r.json()["detail"], (extra, r.json()["detail"])
     for raw in (
         b'{"clip_id": "%s", "target": "segments", "start_s": NaN, "end_s": 2}',
         b'{"clip_id": "%s", "target": "segments", "start_s": 0, "end_s": Infinity}',

@@ -11,7 +11,7 @@ from kinemetric import synth
 from kinemetric.pipeline import FeatureConfig, extract_features
 from service.core.blobstore import BlobStore
 from service.core.db.base import utcnow
-from service.core.db.models import Clip, ClipFeatures, ClipVector, Job
+from service.core.db.models import Clip, ClipFeatures, ClipVector, ClipWindowSet, Job
 from service.core.db.queue import enqueue_ingest
 from service.core.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
 from worker.jobs import ingest
@@ -97,9 +97,12 @@ def test_a_bvh_clip_becomes_ready_with_its_features(settings, session_factory, w
     job = _job(session_factory, job_id)
     assert job.status == "done"
     # its last message says what it did, not its first step ("reading the file")
-    assert job.progress_message == (
+    with session_factory() as s:
+        n_windows = s.get(ClipWindowSet, (clip_id, settings.descriptor)).n_windows
+    assert n_windows == 6  # 2 s: five 1-s windows a quarter apart (the last ends the clip), one 2-s
+    assert job.progress_message.startswith(
         f"features computed: {expected.n_frames_used:,} frames at 30 fps, "
-        f"{', '.join(sorted([settings.descriptor, 'vgpd@1']))}"
+        f"{', '.join(sorted([settings.descriptor, 'vgpd@1']))}; {n_windows} windows ("
     )
     assert _catalog(session_factory) == before + 1
 
@@ -238,19 +241,19 @@ def test_features_the_index_cannot_hold_fail_the_clip_with_the_reason(
     """The ingest job double-checks what it stores, whatever the library let through."""
     import dataclasses
 
-    real = ingest.extract_features
+    real = ingest.features_and_windows  # features and windows of a clip, parsed once
 
     def poisoned(*args, **kwargs):
-        features = real(*args, **kwargs)
+        features, windows = real(*args, **kwargs)
         if what in ("vgpd", "vector"):
             vector = getattr(features, what).copy()
             vector[42] = value
-            return dataclasses.replace(features, **{what: vector})
+            return dataclasses.replace(features, **{what: vector}), windows
         sketch = features.sketch.astype(np.float64)
         sketch[-1, 42] = value
-        return dataclasses.replace(features, sketch=sketch)
+        return dataclasses.replace(features, sketch=sketch), windows
 
-    monkeypatch.setattr(ingest, "extract_features", poisoned)
+    monkeypatch.setattr(ingest, "features_and_windows", poisoned)
     clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="walk_bad")
     before = _catalog(session_factory)
     _work(settings, session_factory)
@@ -270,7 +273,7 @@ def test_running_out_of_memory_fails_the_clip_at_once(
     def too_big(*args, **kwargs):
         raise MemoryError("Unable to allocate 5.02 GiB for an array with shape (400000, 1683)")
 
-    monkeypatch.setattr(ingest, "extract_features", too_big)
+    monkeypatch.setattr(ingest, "features_and_windows", too_big)
     clip_id, job_id = _store(settings, session_factory, walk_bvh, fmt="bvh", name="bomb")
     _work(settings, session_factory)
     clip, job = _clip(session_factory, clip_id), _job(session_factory, job_id)

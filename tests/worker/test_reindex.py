@@ -15,7 +15,6 @@ from service.core.db.queue import enqueue_ingest, enqueue_reindex
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.index import LoadedModel, SearchIndex
 from worker.jobs import ingest
-from worker.jobs import reindex as reindex_module
 from worker.jobs.ingest import descriptors_needed
 from worker.jobs.reindex import ReindexHandler
 from worker.loop import Worker
@@ -83,13 +82,13 @@ def _with_vector(session_factory, descriptor) -> list[int]:
 
 def _count_extractions(monkeypatch) -> list[str]:
     calls: list[str] = []
-    real = reindex_module.extract_features
+    real = ingest.features_and_windows  # the reindex parses each clip once (vector, windows)
 
     def counting(data, **kw):
         calls.append(kw["name"])
         return real(data, **kw)
 
-    monkeypatch.setattr(reindex_module, "extract_features", counting)
+    monkeypatch.setattr(ingest, "features_and_windows", counting)
     return calls
 
 
@@ -314,17 +313,17 @@ def test_a_vector_the_index_cannot_hold_is_not_stored_by_the_reindex(
     with session_factory() as s:
         poisoned = s.get(Clip, vgpd_library[1])
         name, public_id = poisoned.name, poisoned.public_id
-    real = reindex_module.extract_features
+    real = ingest.features_and_windows
 
     def poisoning(data, **kw):
-        features = real(data, **kw)
+        features, windows = real(data, **kw)
         if kw["name"] != name:
-            return features
+            return features, windows
         vector = features.vector.copy()
         vector[5] = 4.76e43  # finite in float64, beyond float32: what a 1e25 coordinate gives
-        return dataclasses.replace(features, vector=vector)
+        return dataclasses.replace(features, vector=vector), windows
 
-    monkeypatch.setattr(reindex_module, "extract_features", poisoning)
+    monkeypatch.setattr(ingest, "features_and_windows", poisoning)
     job_id = _queue(session_factory, settings.descriptor)
     Worker(settings, session_factory, "w1", handlers={"reindex": ReindexHandler()}).run_once()
     job = _job(session_factory, job_id)
@@ -344,13 +343,13 @@ def test_ingest_extracts_once_when_search_uses_vgpd(
 ):
     """Every extraction gives the VGPD: a clip needing motion@1 and vgpd@1 is parsed once."""
     calls: list[str] = []
-    real = ingest.extract_features
+    real = ingest.features_and_windows
 
     def counting(data, **kw):
         calls.append(kw["config"].descriptor)
         return real(data, **kw)
 
-    monkeypatch.setattr(ingest, "extract_features", counting)
+    monkeypatch.setattr(ingest, "features_and_windows", counting)
     new_ids = _ingest_all(settings, session_factory, BlobStore(settings.blob_dir), n=1, start=7)
     assert calls == [settings.descriptor.split("@")[0]]
     with session_factory() as s:

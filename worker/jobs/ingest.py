@@ -32,6 +32,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from kinemetric.errors import ClipTooLongError, MotionParseError
+from kinemetric.features.windows import Windows
 from kinemetric.pipeline import (
     ClipFeatures,
     FeatureConfig,
@@ -245,7 +246,13 @@ def extract_windows(
     """
     features: dict[str, ClipFeatures | str] = {}
     windows: dict[str, EncodedWindows | str] = {}
+    first: Windows | None = None
     for i, key in enumerate(descriptors):
+        if i > 0 and key == VGPD_KEY and first is not None:
+            derived = _vgpd_windows(descriptors[0], first)  # no parse: a block of the first
+            if derived is not None:
+                windows[key] = encode_windows(key, derived)
+                continue
         try:
             config = descriptor_config(key, max_frames=max_frames)
             if with_features:
@@ -273,11 +280,31 @@ def extract_windows(
                 raise  # the clip itself cannot be read: the caller fails it
             features[key] = windows[key] = f"{type(exc).__name__}: {exc}"
             continue
+        if i == 0:
+            first = found
         try:
             windows[config.descriptor_key] = encode_windows(config.descriptor_key, found)
         except ValueError as exc:  # a window not finite in float32: no windows, the clip stays
             windows[config.descriptor_key] = str(exc)
     return features, windows
+
+
+def _vgpd_windows(first_key: str, first: Windows) -> Windows | None:
+    """Return the ``vgpd@1`` windows as the ``vgpd`` block of another descriptor's, if any.
+
+    ``vgpd@1`` is the VGPD alone, and descriptors that start with a ``vgpd`` block (``motion@1``)
+    hold exactly those values there, so a clip needing both is parsed once.
+    """
+    from kinemetric.features.descriptor import get_descriptor
+
+    try:
+        spec = get_descriptor(first_key)
+    except ValueError:
+        return None
+    block = spec.block_slices().get("vgpd")
+    if block is None or block.stop - block.start != get_descriptor(VGPD_KEY).n_features:
+        return None
+    return Windows(first.start_s, first.end_s, first.scale_s, first.vectors[:, block])
 
 
 def store_clip_windows(

@@ -14,6 +14,7 @@ change), in memory and through ``ETag``.
 from __future__ import annotations
 
 import hashlib
+import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -27,7 +28,7 @@ from starlette.concurrency import run_in_threadpool
 from kinemetric.errors import ClipTooLongError
 from kinemetric.io.skeleton import CANONICAL_JOINTS, CANONICAL_PARENTS
 from service.api.deps import BlobsDep, SessionDep, require_api_key
-from service.api.errors import Conflict, NotFound, PayloadTooLarge
+from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.api.inputs import AsciiFloat, AsciiInt, FormFloat, FormInt, shown
 from service.api.routes._forms import multipart_body, parse_form, read_form
 from service.api.schemas import FilePart, FormModel
@@ -73,6 +74,16 @@ class SkeletonFramesOut(BaseModel):
     frames: list[list[list[float]]] = Field(
         description="(n_frames, 15, 3): joint positions in metres, Y-up, rounded to millimetres."
     )
+    start_s: float = Field(
+        default=0.0,
+        description="Time of the first frame in the clip, seconds: the `start_s` asked for "
+        "(a segment), else 0 (added with issue 16).",
+    )
+    clip_duration_s: float | None = Field(
+        default=None,
+        description="Duration of the whole clip, seconds (differs from `duration_s` for a "
+        "segment; added with issue 16).",
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +91,8 @@ class _Frames:
     positions: np.ndarray  # (n_frames, 15, 3) float32, metres, rounded
     fps: float
     duration_s: float
+    start_s: float = 0.0
+    clip_duration_s: float | None = None
 
 
 def skeleton_frames(
@@ -91,6 +104,7 @@ def skeleton_frames(
     max_frames: int,
     name: str | None = None,
     max_clip_frames: int | None = None,
+    segment: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, float, float]:
     """Compute the canonical joint positions of a motion file, ready to send.
 
@@ -111,6 +125,9 @@ def skeleton_frames(
     max_clip_frames : int, optional
         Most frames the clip may have after resampling to 30 fps (``KINEMETRIC_MAX_FRAMES``, as
         for ingestion); None: no cap.
+    segment : tuple of (float, float), optional
+        ``(start_s, end_s)``: only the frames of that time range (checked by the caller
+        against the clip's duration), before any thinning.
 
     Returns
     -------
@@ -154,6 +171,9 @@ def skeleton_frames(
         )
     positions = canonical.positions  # (n_frames, 15, 3); a slower clip keeps its own rate
     fps = float(canonical.fps)
+    if segment is not None:  # the frames of one time range only (a segment search hit)
+        a, b = segment_frames(segment, fps, int(positions.shape[0]))
+        positions = positions[a:b]
     n_frames = int(positions.shape[0])
     duration_s = n_frames / fps if fps > 0 else 0.0
     if n_frames > max_frames:
@@ -210,12 +230,54 @@ def _key(*parts: object) -> str:
     return hashlib.sha256(":".join(str(p) for p in (_VERSION, *parts)).encode()).hexdigest()
 
 
+def segment_frames(segment: tuple[float, float], fps: float, n_frames: int) -> tuple[int, int]:
+    """Return the frames ``[a, b)`` of a time range at ``fps`` (at least 2 frames).
+
+    Raises
+    ------
+    UnprocessableEntity
+        When the range holds fewer than 2 frames of the clip.
+    """
+    from service.core.windows import range_frames
+
+    a, b = range_frames(segment[0], segment[1], fps, n_frames)
+    if b - a < 2:
+        raise UnprocessableEntity(
+            f"start_s/end_s: the range {segment[0]:g}-{segment[1]:g} s holds {max(b - a, 0)} "
+            f"frame(s) at {fps:g} fps; a motion needs at least 2"
+        )
+    return a, b
+
+
+def _check_segment(start_s: float | None, end_s: float | None, duration_s: float) -> None:
+    """Refuse a range that is half given, reversed or outside the clip (422 naming it)."""
+    if start_s is None and end_s is None:
+        return
+    if start_s is None or end_s is None:
+        raise UnprocessableEntity("start_s and end_s go together: give both, or neither")
+    if not (math.isfinite(start_s) and math.isfinite(end_s)):
+        raise UnprocessableEntity("start_s/end_s: must be finite numbers of seconds")
+    if start_s < 0 or end_s <= start_s:
+        raise UnprocessableEntity(
+            f"start_s/end_s: need 0 <= start_s < end_s, got {start_s:g} and {end_s:g}"
+        )
+    if start_s >= duration_s or end_s > duration_s + 1 / 30:
+        raise UnprocessableEntity(
+            f"start_s/end_s: {start_s:g}-{end_s:g} s is not inside the clip, which lasts "
+            f"{duration_s:.3f} s"
+        )
+
+
 def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> SkeletonFramesOut:
     return SkeletonFramesOut(
         clip_id=clip_id,
         name=name,
         fps=round(frames.fps, 6),
         duration_s=round(frames.duration_s, 6),
+        start_s=round(frames.start_s, 6),
+        clip_duration_s=(
+            None if frames.clip_duration_s is None else round(frames.clip_duration_s, 6)
+        ),
         joints=list(CANONICAL_JOINTS),
         parents=list(CANONICAL_PARENTS),
         # float32 keeps the cache small; back in float64 each value prints with 3 decimals
@@ -223,6 +285,10 @@ def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> Skelet
     )
 
 
+SecondsQuery = Annotated[
+    AsciiFloat | None,
+    Query(description="With the other: only the frames of this time range, seconds (issue 16)."),
+]
 FpsQuery = Annotated[
     AsciiFloat, Query(gt=0, le=MAX_FPS, description="Frame rate to resample the motion to.")
 ]
@@ -249,8 +315,13 @@ def read_clip_skeleton(
     blobs: BlobsDep,
     fps: FpsQuery = DEFAULT_FPS,
     max_frames: MaxFramesQuery = DEFAULT_MAX_FRAMES,
+    start_s: SecondsQuery = None,
+    end_s: SecondsQuery = None,
 ) -> SkeletonFramesOut | Response:
-    """Return the clip's 15 canonical joints per frame, computed from its stored file."""
+    """Return the clip's 15 canonical joints per frame, computed from its stored file.
+
+    With `start_s` and `end_s`, only the frames of that time range (a segment search hit).
+    """
     with session.begin():
         clip = ClipRepository(session).get_by_public_id(clip_id)
         if clip is None:
@@ -263,7 +334,11 @@ def read_clip_skeleton(
             )
         sha256, skeleton_sha256 = clip.sha256, clip.skeleton_sha256
         fmt, name = clip.format, clip.name
-    key = _key(sha256, skeleton_sha256, fps, max_frames)  # the frames: fixed by the bytes
+        clip_duration_s = float(clip.duration_s or 0.0)
+    _check_segment(start_s, end_s, clip_duration_s)
+    segment = None if start_s is None or end_s is None else (start_s, end_s)
+    # the frames: fixed by the bytes (and the range)
+    key = _key(sha256, skeleton_sha256, fps, max_frames, *(segment or ()))
     etag = _key(key, name)[:32]  # the answer: the name can change (PATCH)
     caching = {"ETag": f'"{etag}"', "Cache-Control": "private, no-cache"}
     response.headers.update(caching)
@@ -282,8 +357,10 @@ def read_clip_skeleton(
             max_frames=max_frames,
             name=name,
             max_clip_frames=state_of(request).settings.max_frames,
+            segment=segment,
         )
-        frames = _Frames(positions, used_fps, duration_s)
+        start = 0.0 if segment is None else segment[0]
+        frames = _Frames(positions, used_fps, duration_s, start, clip_duration_s)
         cache.put(key, frames)
     return _answer(frames, clip_id=clip_id, name=name)
 

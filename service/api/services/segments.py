@@ -167,7 +167,9 @@ def _answer(
             label=snapshot.labels.get(cid),
             name=snapshot.names.get(cid, ""),
         )
-        for cid, a, b, d in zip(hits.clip_ids, hits.start_s, hits.end_s, hits.distances, strict=True)
+        for cid, a, b, d in zip(
+            hits.clip_ids, hits.start_s, hits.end_s, hits.distances, strict=True
+        )
     ]
     return SearchSegmentsOut(
         model_version=snapshot.model_version,

@@ -18,7 +18,6 @@ from sqlalchemy.orm import Session
 from service.api.errors import Conflict, NotFound, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import JobOut, ModelOut, ReindexIn, ReindexOut, RetrainIn, RetrainOut
-from service.core.windows import WINDOWS_KEY
 from service.core.db.base import utcnow
 from service.core.db.enums import JobKind, JobStatus, ModelStatus
 from service.core.db.models import Job, Model
@@ -33,6 +32,7 @@ from service.core.db.queue import (
 )
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.settings import Settings
+from service.core.windows import WINDOWS_KEY
 
 __all__ = [
     "MIN_CLIPS_PER_CLASS",
@@ -174,9 +174,7 @@ def request_reindex(
             job = enqueue_reindex(
                 session, now=utcnow(), descriptor=key, max_attempts=settings.job_max_attempts
             )
-            out = ReindexOut(
-                job_id=job.public_id, descriptor=key, clips=n_clips, windows=n_windows
-            )
+            out = ReindexOut(job_id=job.public_id, descriptor=key, clips=n_clips, windows=n_windows)
     except IntegrityError as exc:  # another replica enqueued a reindex meanwhile
         raise Conflict("a reindex job is already queued or running; wait for it") from exc
     log.info("reindex job %s queued: %d clips to %s", out.job_id, out.clips, key)

@@ -13,7 +13,7 @@ from datetime import datetime
 from typing import Any, Final, cast
 
 import numpy as np
-from sqlalchemy import and_, case, func, or_, select, update
+from sqlalchemy import and_, case, delete, func, insert, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
@@ -395,11 +395,10 @@ class ClipRepository:
             skeletons = select(Clip.skeleton_sha256).where(
                 needed, Clip.skeleton_sha256.is_not(None)
             )
-            return (
-                set(self.session.scalars(files))
-                | set(self.session.scalars(skeletons))
-                | {str(s) for s in self.session.scalars(windows)}
-            )
+            found_all = set(self.session.scalars(files))
+            found_all.update(str(s) for s in self.session.scalars(skeletons))
+            found_all.update(str(s) for s in self.session.scalars(windows))
+            return found_all
         found: set[str] = set()
         wanted = sorted(set(candidates))
         for start in range(0, len(wanted), 500):  # bounded IN lists
@@ -495,7 +494,7 @@ class ClipRepository:
         old = self.session.get(ClipWindowSet, (clip_id, descriptor))
         previous = None if old is None or old.sha256 == sha256 else old.sha256
         self.session.execute(
-            ClipWindow.__table__.delete().where(
+            delete(ClipWindow).where(
                 ClipWindow.clip_id == clip_id, ClipWindow.descriptor == descriptor
             )
         )
@@ -513,7 +512,7 @@ class ClipRepository:
         self._forget(ClipWindowSet, (clip_id, descriptor))
         if starts.size:
             self.session.execute(
-                ClipWindow.__table__.insert(),
+                insert(ClipWindow),
                 [
                     {
                         "clip_id": clip_id,
@@ -530,9 +529,7 @@ class ClipRepository:
             )
         return previous
 
-    def window_sets(
-        self, descriptor: str, clip_ids: Sequence[int]
-    ) -> dict[int, StoredWindowSet]:
+    def window_sets(self, descriptor: str, clip_ids: Sequence[int]) -> dict[int, StoredWindowSet]:
         """Return the stored windows of ``descriptor`` of the given clips, by internal id.
 
         A clip without windows of that descriptor is absent. Read ``FETCH_CHUNK`` ids per

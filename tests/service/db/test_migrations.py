@@ -9,7 +9,16 @@ from service.core.db import migrate
 from service.core.db.base import Base
 from service.core.db.engine import make_engine
 
-TABLES = {"catalog_state", "clip", "clip_features", "clip_vector", "job", "model"}
+TABLES = {
+    "catalog_state",
+    "clip",
+    "clip_features",
+    "clip_vector",
+    "clip_window",
+    "clip_window_set",
+    "job",
+    "model",
+}
 
 
 def _tables(url: str) -> set[str]:

@@ -184,8 +184,11 @@ export const api = {
     request("PATCH", `/v1/clips/${encodeURIComponent(id)}`, { body: changes }),
   clipFile: (id) => download(`/v1/clips/${encodeURIComponent(id)}/file`),
   deleteClip: (id) => request("DELETE", `/v1/clips/${encodeURIComponent(id)}`),
-  skeleton: (id, fps = 30, signal) =>
-    request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),
+  skeleton: (id, fps = 30, signal, range = null) =>
+    request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, {
+      query: { fps, start_s: range?.start_s, end_s: range?.end_s },
+      signal,
+    }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),
   search: (body) => request("POST", "/v1/search", { body }),
   searchUpload: (form) => request("POST", "/v1/search/upload", { form }),

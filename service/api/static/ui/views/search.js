@@ -1,7 +1,8 @@
 // Search by example: a stored clip (POST /v1/search) or a dropped file (POST /v1/search/upload);
 // the k nearest clips as stick figures playing in sync with the query, under the learned or the
 // Euclidean metric. Both answers are fetched, so the switch is instant and each result says
-// where the other metric ranks it.
+// where the other metric ranks it. With "Segments in takes" (issue 16) the answers are time
+// ranges inside the clips: each card shows its range on the clip's timeline and plays only it.
 
 import { api } from "../api.js";
 import { fmtNumber, h, notice, replace } from "../dom.js";
@@ -12,6 +13,29 @@ const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
 const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
+const TARGETS = ["clips", "segments"];
+const TARGET_NAMES = { clips: "Whole clips", segments: "Segments in takes" };
+
+/** "12.00–16.00 s" */
+function fmtRange(start, end) {
+  return `${start.toFixed(2)}–${end.toFixed(2)} s`;
+}
+
+/** A clip's timeline with the range [start, end) of it marked (a segment hit, or the query). */
+function timeline(start, end, duration) {
+  const total = Math.max(duration || end, end, 1e-6);
+  const bar = h("div.timeline-hit");
+  bar.style.left = `${(100 * start) / total}%`;
+  bar.style.width = `${Math.max((100 * (end - start)) / total, 0.5)}%`;
+  return h(
+    "div.timeline",
+    {
+      title: `${fmtRange(start, end)} of ${total.toFixed(2)} s`,
+      dataset: { start, end, duration: total },
+    },
+    bar,
+  );
+}
 
 /** Mount the search view; returns its cleanup function. */
 export function mount(container, params, { navigate }) {
@@ -21,6 +45,8 @@ export function mount(container, params, { navigate }) {
     queryClip: null,
     upload: null, // {file, skeleton, path} when searching with a file
     metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
+    target: TARGETS.includes(params.get("target")) ? params.get("target") : "clips",
+    range: null, // {start_s, end_s} of the query clip, for a segment search
     answers: null, // {learned, euclidean}
   };
   const cleanups = [];
@@ -58,6 +84,38 @@ export function mount(container, params, { navigate }) {
     autocomplete: "off",
   });
   const excludeSelf = h("input", { type: "checkbox", id: "exclude-self", checked: true });
+  const targetButtons = TARGETS.map((t) =>
+    h("button.segment", {
+      type: "button",
+      role: "radio",
+      dataset: { target: t },
+      "aria-checked": String(t === state.target),
+      text: TARGET_NAMES[t],
+      onclick: () => setTarget(t),
+    }),
+  );
+  const rangeStart = h("input", {
+    type: "number",
+    id: "range-start",
+    min: 0,
+    step: "any",
+    placeholder: "start",
+    value: params.get("start_s") ?? "",
+  });
+  const rangeEnd = h("input", {
+    type: "number",
+    id: "range-end",
+    min: 0,
+    step: "any",
+    placeholder: "end",
+    value: params.get("end_s") ?? "",
+  });
+  const rangeField = h(
+    "div.field",
+    { id: "range-field" },
+    h("span.field-label", { text: "Only this range of the query clip (s, optional)" }),
+    h("div.field-row", null, rangeStart, rangeEnd),
+  );
   const metricButtons = METRICS.map((m) =>
     h("button.segment", {
       type: "button",
@@ -93,6 +151,17 @@ export function mount(container, params, { navigate }) {
     h("div.segmented", { role: "radiogroup", "aria-label": "Query" }, modeButtons),
     clipField,
     fileField,
+    h(
+      "div.field",
+      null,
+      h("span.field-label", { id: "target-label", text: "Find" }),
+      h(
+        "div.segmented",
+        { role: "radiogroup", "aria-labelledby": "target-label", id: "target-switch" },
+        targetButtons,
+      ),
+    ),
+    rangeField,
     h(
       "div.field-row",
       null,
@@ -181,6 +250,22 @@ export function mount(container, params, { navigate }) {
     clipField.hidden = mode !== "clip";
     fileField.hidden = mode !== "file";
     excludeSelf.closest("label").hidden = mode !== "clip";
+    rangeField.hidden = mode !== "clip" || state.target !== "segments";
+  }
+
+  function setTarget(target) {
+    state.target = target;
+    for (const b of targetButtons) b.setAttribute("aria-checked", String(b.dataset.target === target));
+    rangeField.hidden = state.mode !== "clip" || target !== "segments";
+  }
+
+  /** The query range typed (both ends), null when none; throws a message when half given. */
+  function typedRange() {
+    const a = rangeStart.value.trim();
+    const b = rangeEnd.value.trim();
+    if (!a && !b) return null;
+    if (!a || !b) throw new Error("Give both ends of the range, or neither.");
+    return { start_s: Number(a), end_s: Number(b) };
   }
 
   function setMetric(metric) {
@@ -256,7 +341,18 @@ export function mount(container, params, { navigate }) {
         return;
       }
       state.clipId = clipId;
+      try {
+        state.range = state.target === "segments" ? typedRange() : null;
+      } catch (err) {
+        replace(message, notice("error", err.message));
+        return;
+      }
       const query = new URLSearchParams({ clip: clipId, metric: state.metric, k });
+      if (state.target !== "clips") query.set("target", state.target);
+      if (state.range) {
+        query.set("start_s", state.range.start_s);
+        query.set("end_s", state.range.end_s);
+      }
       history.replaceState(null, "", `#/search?${query}`);
       try {
         state.queryClip = await api.getClip(clipId);
@@ -265,14 +361,23 @@ export function mount(container, params, { navigate }) {
         return;
       }
       const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
+      if (state.target === "segments") {
+        body.target = "segments";
+        if (state.range) Object.assign(body, state.range);
+      }
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
-      queryMotion = loadSkeleton(clipId, (id) => api.skeleton(id));
+      queryMotion = state.range
+        ? loadSkeleton(`${clipId}@${state.range.start_s}-${state.range.end_s}`, () =>
+            api.skeleton(clipId, 30, undefined, state.range),
+          )
+        : loadSkeleton(clipId, (id) => api.skeleton(id));
     } else {
       if (!state.upload) {
         replace(message, notice("error", "Drop or choose a motion file to search with."));
         return;
       }
       state.queryClip = null;
+      state.range = null;
       const makeForm = (extra) => {
         const data = new FormData();
         data.append("file", state.upload.file, state.upload.file.name);
@@ -282,7 +387,8 @@ export function mount(container, params, { navigate }) {
         for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
         return data;
       };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label })));
+      const target = state.target === "segments" ? "segments" : null;
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, target })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
@@ -326,6 +432,12 @@ export function mount(container, params, { navigate }) {
           clip?.label ? h("span.chip", { text: clip.label }) : h("span.muted", { text: "no label" }),
           clip ? h("code.muted", { text: clip.id }) : h("span.muted", { text: "uploaded file" }),
         ),
+        state.range && clip
+          ? [
+              timeline(state.range.start_s, state.range.end_s, clip.duration_s),
+              h("div.segment-range", { text: fmtRange(state.range.start_s, state.range.end_s) }),
+            ]
+          : null,
         box,
       ),
     );
@@ -347,10 +459,16 @@ export function mount(container, params, { navigate }) {
     return results.filter((r) => r.label === label).length;
   }
 
+  /** A segment hit's key (clip and range): the other metric's rank, the motion cache. */
+  function hitKey(r) {
+    return `${r.clip_id}@${r.start_s}-${r.end_s}`;
+  }
+
   function renderResults() {
     const answer = state.answers[state.metric];
     const other = state.answers[state.metric === "learned" ? "euclidean" : "learned"];
-    const otherRank = new Map(other.results.map((r, i) => [r.clip_id, i + 1]));
+    const keyOf = (r) => (r.start_s !== undefined ? hitKey(r) : r.clip_id);
+    const otherRank = new Map(other.results.map((r, i) => [keyOf(r), i + 1]));
     const queryLabel = state.queryClip?.label ?? null;
     const fellBack = state.metric === "learned" && answer.metric !== "learned";
 
@@ -359,9 +477,21 @@ export function mount(container, params, { navigate }) {
       h("span.metric-used", { id: "metric-used", dataset: { metric: answer.metric } }, [
         `${METRIC_NAMES[answer.metric] ?? answer.metric} metric`,
         answer.model_version != null ? ` · model v${answer.model_version}` : "",
-        ` · ${answer.results.length} result${answer.results.length === 1 ? "" : "s"}`,
+        ` · ${answer.results.length} ${answer.target === "segments" ? "segment" : "result"}${
+          answer.results.length === 1 ? "" : "s"
+        }`,
+        answer.target === "segments" ? ` among ${answer.windows} windows` : "",
       ]),
     );
+    if (answer.target === "segments" && answer.clips_without_windows) {
+      summary.push(
+        notice(
+          "info",
+          `${answer.clips_without_windows} clip(s) have no windows yet (ingested before segment ` +
+            "search): an admin's reindex computes them.",
+        ),
+      );
+    }
     if (queryLabel && !fellBack) {
       const l = labelScore(state.answers.learned.results, queryLabel);
       const e = labelScore(state.answers.euclidean.results, queryLabel);
@@ -413,7 +543,8 @@ export function mount(container, params, { navigate }) {
   function resultCard(result, rank, otherRank, queryLabel) {
     const canvas = h("canvas.figure", { width: 170, height: 200 });
     const box = h("div.figure-box", null, canvas);
-    const other = otherRank.get(result.clip_id);
+    const segment = result.start_s !== undefined;
+    const other = otherRank.get(segment ? hitKey(result) : result.clip_id);
     const otherName = state.metric === "learned" ? "Euclidean" : "learned";
     let move = null;
     if (state.answers.learned.metric === state.answers.euclidean.metric) {
@@ -429,9 +560,15 @@ export function mount(container, params, { navigate }) {
         title: `The ${otherName} metric ranks this clip #${other}`,
       });
     }
+    const span = segment ? h("div.segment-range", { text: fmtRange(result.start_s, result.end_s) }) : null;
+    const line = segment ? h("div.timeline-slot") : null;
     const card = h(
-      "article.card.result-card",
-      { dataset: { clipId: result.clip_id, rank } },
+      `article.card.result-card${segment ? ".segment-card" : ""}`,
+      {
+        dataset: segment
+          ? { clipId: result.clip_id, rank, start: result.start_s, end: result.end_s }
+          : { clipId: result.clip_id, rank },
+      },
       h(
         "div.card-title",
         null,
@@ -448,6 +585,8 @@ export function mount(container, params, { navigate }) {
           : h("span.muted", { text: "no label" }),
         h("span.distance", { title: "Distance to the query", text: `d = ${fmtNumber(result.distance, 3)}` }),
       ),
+      line,
+      span,
       box,
       h(
         "div.card-foot",
@@ -457,13 +596,26 @@ export function mount(container, params, { navigate }) {
           type: "button",
           text: "similar →",
           title: "Search with this clip as the query",
-          onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
+          onclick: () =>
+            navigate(
+              "search",
+              segment
+                ? { clip: result.clip_id, metric: state.metric, target: "segments", ...range }
+                : { clip: result.clip_id, metric: state.metric },
+            ),
         }),
       ),
     );
-    loadSkeleton(result.clip_id, (id) => api.skeleton(id))
-      .then((motion) => {
-        if (canvas.isConnected) clock.add(new StickFigure(canvas, motion));
+    const range = segment ? { start_s: result.start_s, end_s: result.end_s } : null;
+    const motion = segment
+      ? loadSkeleton(hitKey(result), () => api.skeleton(result.clip_id, 30, undefined, range))
+      : loadSkeleton(result.clip_id, (id) => api.skeleton(id));
+    motion
+      .then((frames) => {
+        if (line && line.isConnected) {
+          replace(line, timeline(result.start_s, result.end_s, frames.clip_duration_s));
+        }
+        if (canvas.isConnected) clock.add(new StickFigure(canvas, frames));
       })
       .catch((err) => replace(box, h("div.figure-placeholder", { text: err.message })));
     return card;
@@ -522,6 +674,7 @@ export function mount(container, params, { navigate }) {
   }
 
   setMode(state.mode);
+  setTarget(state.target);
   loadReadyClips();
   if (state.mode === "clip" && state.clipId) run();
   else if (!state.answers) {
