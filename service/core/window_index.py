@@ -26,7 +26,7 @@ __all__ = ["RawWindows", "WindowHits", "WindowIndex", "WindowLoader", "build_win
 log = logging.getLogger(__name__)
 
 _EMBED_ROWS = 1024  # windows embedded at a time: the float64 temporaries stay small
-_FIRST_CANDIDATES = 256  # windows ranked exactly before the suppression, at least
+_FIRST_CANDIDATES = 64  # windows ranked exactly before the suppression, at least
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 
 from kinemetric import synth
 from service.api.app import create_app
+from service.api.services.segments import NMS_IOU
 from service.core.db.base import utcnow
 from service.core.db.migrate import upgrade
 from service.core.db.models import Clip, ClipWindow, ClipWindowSet
@@ -155,7 +156,7 @@ def test_hits_of_one_take_do_not_overlap_much(client, library):
         for b in hits[:i]:
             if a["clip_id"] == b["clip_id"]:
                 iou = temporal_iou(a["start_s"], a["end_s"], b["start_s"], b["end_s"])
-                assert float(iou) <= 0.5
+                assert float(iou) <= NMS_IOU
 
 
 def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):

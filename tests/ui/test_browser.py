@@ -579,3 +579,91 @@ def test_the_page_asks_for_the_api_key_and_sends_it_everywhere(
     with page.expect_download() as info:
         page.click("#clip-preview button:text('Download')")
     assert info.value.suggested_filename == f"{bvh.stem}.bvh"
+
+
+# ----- segment search (issue 16) -----
+
+
+def _segment_take() -> tuple[bytes, bytes]:
+    """A 16 s take chained from four synthetic motions, and its second motion (a squat) alone."""
+    import numpy as np
+
+    from kinemetric import synth
+
+    pieces = [
+        synth.generate(k, seed=11, n_frames=120, proportion_jitter=0.0)
+        for k in ("walk", "squat", "wave", "jump")
+    ]
+    take = synth.SyntheticMotion(
+        kind="take",
+        skeleton=pieces[0].skeleton,
+        rotations=np.concatenate([p.rotations for p in pieces]),
+        root_position=np.concatenate([p.root_position for p in pieces]),
+        fps=30.0,
+    )
+    return take.to_bvh().encode(), pieces[1].to_bvh().encode()
+
+
+def test_segment_hits_show_their_range_and_play_only_it(
+    page, ui_server: Server, seeded: Seed, shots
+):
+    from tests.ui.helpers import wait_until_done
+
+    take_bvh, squat_bvh = _segment_take()
+    with ui_server.client() as client:
+        ids = []
+        for name, data in (("segment-take.bvh", take_bvh), ("segment-squat.bvh", squat_bvh)):
+            r = client.post("/v1/clips", files={"file": (name, data, "application/octet-stream")})
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        clips = wait_until_done(client, ids, ui_server)
+    assert all(c["status"] == "ready" for c in clips.values()), clips
+    take, squat = ids
+    _open(page, ui_server, f"#/search?clip={squat}&target=segments&metric=euclidean&k=6")
+    page.wait_for_function(
+        "() => document.querySelectorAll('.segment-card canvas[data-frame]').length === 6"
+        " && document.querySelectorAll('.segment-card .timeline').length === 6"
+        " && document.querySelector('#query-canvas[data-frame]') !== null",
+        timeout=60_000,
+    )
+    assert page.locator("#target-switch [data-target=segments]").get_attribute("aria-checked") == (
+        "true"
+    )
+    cards = page.eval_on_selector_all(
+        ".segment-card",
+        "cs => cs.map(c => ({clip: c.dataset.clipId, start: Number(c.dataset.start),"
+        " end: Number(c.dataset.end), frames: Number(c.querySelector('canvas').dataset.frames),"
+        " left: c.querySelector('.timeline-hit').style.left,"
+        " width: c.querySelector('.timeline-hit').style.width}))",
+    )
+    assert squat not in {c["clip"] for c in cards}  # exclude_self
+    best = next(c for c in cards if c["clip"] == take)
+    assert (best["start"], best["end"]) == (4.0, 8.0), cards
+    assert best["frames"] == 120  # only the segment's frames are played: 4 s at 30 fps
+    assert float(best["left"].rstrip("%")) == 25.0 and float(best["width"].rstrip("%")) == 25.0
+    assert "4.00–8.00 s" in page.locator(f'.segment-card[data-clip-id="{take}"]').first.inner_text()
+    frames = _canvas_frames(page, "#query-canvas, .segment-card canvas")
+    _wait_until_every_figure_moves(page, "#query-canvas, .segment-card canvas", frames)
+    shots(page, "search-segments")
+
+    # A range of the take as the query: its timeline on the query card, its own frames played.
+    _open(page, ui_server, f"#/search?clip={take}&target=segments&metric=euclidean&k=3")
+    page.wait_for_function(
+        "() => document.querySelectorAll('.segment-card canvas[data-frame]').length === 3",
+        timeout=60_000,
+    )
+    page.fill("#range-start", "8")
+    page.fill("#range-end", "12")
+    page.click("#search-button")
+    page.wait_for_function(
+        "() => document.querySelector('#query-card .timeline') !== null"
+        " && Number(document.querySelector('#query-canvas').dataset.frames) === 120"
+        " && document.querySelectorAll('.segment-card canvas[data-frame]').length === 3",
+        timeout=60_000,
+    )
+    hits = page.eval_on_selector_all(
+        ".segment-card",
+        "cs => cs.map(c => [c.dataset.clipId, Number(c.dataset.start), Number(c.dataset.end)])",
+    )
+    for clip_id, start, end in hits:  # exclude_self: nothing overlapping the query range
+        assert clip_id != take or end <= 8.0 or start >= 12.0, hits

@@ -86,9 +86,13 @@ def test_a_bvh_clip_becomes_ready_with_its_features(settings, session_factory, w
         feats = s.get(ClipFeatures, clip_id)
         repo = ClipRepository(s)
         assert repo.descriptors_of(clip_id) == sorted([settings.descriptor, "vgpd@1"])
-        np.testing.assert_array_equal(repo.get_vector(clip_id, "vgpd@1"), expected.vgpd)
-        np.testing.assert_array_equal(
-            repo.get_vector(clip_id, settings.descriptor), expected.vector
+        # one pass computes the clip statistics and the windows (features_and_windows): the
+        # same values as extract_features up to the summation order (about 1e-15)
+        np.testing.assert_allclose(
+            repo.get_vector(clip_id, "vgpd@1"), expected.vgpd, rtol=1e-12, atol=1e-14
+        )
+        np.testing.assert_allclose(
+            repo.get_vector(clip_id, settings.descriptor), expected.vector, rtol=1e-12, atol=1e-14
         )
         np.testing.assert_array_equal(feats.sketch_array(), expected.sketch.astype(np.float32))
         assert feats.n_frames_used == expected.n_frames_used

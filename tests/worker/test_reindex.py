@@ -112,7 +112,9 @@ def test_reindex_computes_every_ready_clip_from_its_blob(
         blob = BlobStore(settings.blob_dir).read_bytes(clip.sha256)
         config = FeatureConfig(descriptor=settings.descriptor.split("@")[0])
         want = extract_features(blob, format="bvh", name=clip.name, config=config).vector
-        np.testing.assert_array_equal(repo.get_vector(clip.id, settings.descriptor), want)
+        np.testing.assert_allclose(  # features_and_windows: up to the summation order
+            repo.get_vector(clip.id, settings.descriptor), want, rtol=1e-12, atol=1e-14
+        )
         assert repo.get_vector(clip.id, "vgpd@1") is not None  # the old vectors stay
         assert CatalogRepository(s).descriptor() == settings.descriptor  # Euclidean moves now
 
@@ -358,4 +360,6 @@ def test_ingest_extracts_once_when_search_uses_vgpd(
         clip = repo.get(new_ids[0])
         blob = BlobStore(settings.blob_dir).read_bytes(clip.sha256)
         want = extract_features(blob, format="bvh", config=FeatureConfig(descriptor="vgpd")).vgpd
-        np.testing.assert_array_equal(repo.get_vector(clip.id, "vgpd@1"), want)
+        np.testing.assert_allclose(  # features_and_windows: up to the summation order
+            repo.get_vector(clip.id, "vgpd@1"), want, rtol=1e-12, atol=1e-14
+        )

@@ -29,7 +29,7 @@ from service.core.index import IndexSnapshot, SearchIndex, row_problem
 
 __all__ = ["NMS_IOU", "search_segments_by_clip", "search_segments_by_upload"]
 
-NMS_IOU = 0.5
+NMS_IOU = 0.3
 """Temporal IoU above which a window is suppressed by a better hit of the same clip."""
 
 _END_SLACK_S = 1.0 / 30.0

@@ -1,0 +1,198 @@
+"""Segment search end to end: the ingest job of a long take, its stored windows, the window index.
+
+Run ``.venv/bin/python -m bench.segment_ingest`` (``--help`` for options). It chains synthetic
+motions (one skeleton) into a take of ``--minutes`` minutes at 30 fps, written as one BVH, stores
+it as an upload in a fresh SQLite database, and runs the ingest job through the worker
+(:class:`worker.loop.Worker`, the service's handler: parse once, features and windows, blobs,
+rows), ``--rounds`` times on fresh databases. It measures, each round:
+
+- **job**: the worker's time for the whole ingest job (claim to completion);
+- **features only**: :func:`kinemetric.pipeline.extract_features` of the same bytes (what the job
+  computed before segment search: parse, features, sketch);
+- **windows**: job minus features only, the worker time segment search adds (the windows'
+  computation, their encoding, the blob and the ``clip_window`` rows);
+
+and once: the number of windows, the blob's size (disk per hour of takes), and the memory of the
+window index of the take under the Euclidean metric (raw scaled vectors, ``n_features`` wide) and
+under a model of ``--components`` components, per indexed hour, with the time to build them and
+the latency of a segment search (median of 20 queries).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+KINDS = ("walk", "squat", "wave", "jump", "kick", "run", "punch", "bow")
+PIECE_FRAMES = 300  # 10 s per motion
+
+
+def take_bvh(minutes: float) -> bytes:
+    """A take of ``minutes`` chained from synthetic motions of one skeleton, as BVH bytes."""
+    from kinemetric import synth
+
+    n = max(1, round(minutes * 60 * 30 / PIECE_FRAMES))
+    parts = [
+        synth.generate(KINDS[i % len(KINDS)], seed=i, n_frames=PIECE_FRAMES, proportion_jitter=0)
+        for i in range(n)
+    ]
+    take = synth.SyntheticMotion(
+        kind="take",
+        skeleton=parts[0].skeleton,
+        rotations=np.concatenate([p.rotations for p in parts]),
+        root_position=np.concatenate([p.root_position for p in parts]),
+        fps=30.0,
+    )
+    return take.to_bvh().encode()
+
+
+def _ingest_once(data: bytes, workdir: Path) -> tuple[float, object, object]:
+    """Store ``data`` as a clip and run its ingest job; return (seconds, settings, factory)."""
+    from service.core.blobstore import BlobStore
+    from service.core.db.base import utcnow
+    from service.core.db.engine import make_engine, make_session_factory
+    from service.core.db.migrate import upgrade
+    from service.core.db.queue import enqueue_ingest
+    from service.core.db.repositories import ClipRepository
+    from service.core.settings import Settings
+    from worker.jobs import ingest
+    from worker.loop import Worker
+
+    url = f"sqlite:///{workdir / 'k.db'}"
+    upgrade(url)
+    settings = Settings(database_url=url, data_dir=workdir / "data", worker_poll_s=0.01)
+    factory = make_session_factory(make_engine(url))
+    sha, size = BlobStore(settings.blob_dir).put_bytes(data)
+    with factory() as s, s.begin():
+        clip = ClipRepository(s).add(
+            name="take", format="bvh", sha256=sha, size_bytes=size, now=utcnow()
+        )
+        enqueue_ingest(s, clip, now=clip.created_at, max_attempts=1)
+    worker = Worker(settings, factory, "bench", handlers={"ingest": ingest.HANDLER})
+    started = time.perf_counter()
+    assert worker.run_once()
+    took = time.perf_counter() - started
+    with factory() as s:
+        clip = ClipRepository(s).get_by_public_id(clip.public_id)
+        assert clip is not None and clip.status == "ready", clip and clip.error
+    return took, settings, factory
+
+
+def _index_figures(settings, factory, components: int, hours: float) -> dict[str, float]:
+    from service.core.blobstore import BlobStore
+    from service.core.index import LoadedModel, SearchIndex
+
+    index = SearchIndex(
+        factory,
+        lambda row: None,  # type: ignore[arg-type,return-value]  # no model row in this bench
+        settings.descriptor,
+        blobs=BlobStore(settings.blob_dir),
+    )
+    snap = index.current()
+    out: dict[str, float] = {}
+    started = time.perf_counter()
+    euclid = snap.windows("euclidean")
+    out["euclidean_build_s"] = time.perf_counter() - started
+    out["euclidean_mb_per_hour"] = euclid.nbytes / 1e6 / hours
+    out["n_features"] = float(snap.feature_scale.shape[0])
+    rng = np.random.default_rng(0)
+    model = LoadedModel(
+        version=1,
+        descriptor=snap.descriptor,
+        components=rng.standard_normal((components, snap.feature_scale.shape[0])),
+        feature_scale=snap.feature_scale,
+    )
+    from service.core.index import IndexSnapshot
+
+    learned_snap = IndexSnapshot(
+        catalog_version=snap.catalog_version,
+        descriptor=snap.descriptor,
+        model=model,
+        feature_scale=model.feature_scale,
+        learned=None,
+        euclidean=None,
+        names=snap.names,
+        labels=snap.labels,
+        load_windows=index._window_loader(snap.descriptor),
+    )
+    started = time.perf_counter()
+    learned = learned_snap.windows("learned")
+    out["learned_build_s"] = time.perf_counter() - started
+    out["learned_mb_per_hour"] = learned.nbytes / 1e6 / hours
+    times = []
+    for i in range(20):
+        q = np.asarray(learned.block(learned.clip_ids[0])[3][i * 37 % learned.size])
+        started = time.perf_counter()
+        learned.search(q, 10)
+        times.append(time.perf_counter() - started)
+    out["learned_search_ms"] = statistics.median(times) * 1e3
+    times = []
+    for i in range(20):
+        q = np.asarray(euclid.block(euclid.clip_ids[0])[3][i * 37 % euclid.size])
+        started = time.perf_counter()
+        euclid.search(q, 10)
+        times.append(time.perf_counter() - started)
+    out["euclidean_search_ms"] = statistics.median(times) * 1e3
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark and print its figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0, help="length of the take")
+    parser.add_argument("--rounds", type=int, default=3, help="ingest jobs timed")
+    parser.add_argument("--components", type=int, default=64, help="model dims for memory")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from kinemetric.pipeline import extract_features
+    from service.core.db.models import ClipWindowSet
+    from service.core.features import feature_config
+
+    data = take_bvh(args.minutes)
+    hours = args.minutes / 60.0
+    jobs, bases = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            workdir = Path(tmp) / f"r{r}"
+            workdir.mkdir()
+            took, settings, factory = _ingest_once(data, workdir)
+            jobs.append(took)
+            config = feature_config(settings.descriptor, max_frames=settings.max_frames)
+            started = time.perf_counter()
+            extract_features(data, format="bvh", name="take", config=config)
+            bases.append(time.perf_counter() - started)
+            print(f"round {r}: job {took:.2f} s, features only {bases[-1]:.2f} s", flush=True)
+        with factory() as s:
+            row = s.query(ClipWindowSet).one()
+            n_windows, blob_mb = row.n_windows, row.size_bytes / 1e6
+        figures = _index_figures(settings, factory, args.components, hours)
+    windows = [j - b for j, b in zip(jobs, bases, strict=True)]
+    print(
+        f"take: {args.minutes:g} min, {len(data) / 1e6:.1f} MB BVH, {n_windows} windows, "
+        f"blob {blob_mb:.1f} MB ({blob_mb / hours:.0f} MB per hour of takes)"
+    )
+    print(
+        f"ingest job: median {statistics.median(jobs):.2f} s (rounds {', '.join(f'{j:.2f}' for j in jobs)}); "
+        f"features only: median {statistics.median(bases):.2f} s; "
+        f"windows: median {statistics.median(windows):.2f} s "
+        f"(rounds {', '.join(f'{w:.2f}' for w in windows)})"
+    )
+    print(
+        f"window index per indexed hour: euclidean ({figures['n_features']:.0f} dims) "
+        f"{figures['euclidean_mb_per_hour']:.0f} MB, built in {figures['euclidean_build_s']:.2f} s; "
+        f"learned ({args.components} dims) {figures['learned_mb_per_hour']:.1f} MB, built in "
+        f"{figures['learned_build_s']:.2f} s; segment search k=10 median: euclidean "
+        f"{figures['euclidean_search_ms']:.1f} ms, learned {figures['learned_search_ms']:.2f} ms "
+        f"(over {args.minutes:g} min of windows)"
+    )
+
+
+if __name__ == "__main__":
+    main()
