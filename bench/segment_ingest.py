@@ -26,8 +26,12 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from service.core.window_index import WindowIndex
 
 KINDS = ("walk", "squat", "wave", "jump", "kick", "run", "punch", "bow")
 PIECE_FRAMES = 300  # 10 s per motion
@@ -52,7 +56,7 @@ def take_bvh(minutes: float) -> bytes:
     return take.to_bvh().encode()
 
 
-def _ingest_once(data: bytes, workdir: Path) -> tuple[float, object, object]:
+def _ingest_once(data: bytes, workdir: Path) -> tuple[float, Any, Any]:
     """Store ``data`` as a clip and run its ingest job; return (seconds, settings, factory)."""
     from service.core.blobstore import BlobStore
     from service.core.db.base import utcnow
@@ -79,8 +83,8 @@ def _ingest_once(data: bytes, workdir: Path) -> tuple[float, object, object]:
     assert worker.run_once()
     took = time.perf_counter() - started
     with factory() as s:
-        clip = ClipRepository(s).get_by_public_id(clip.public_id)
-        assert clip is not None and clip.status == "ready", clip and clip.error
+        done = ClipRepository(s).get_by_public_id(clip.public_id)
+        assert done is not None and done.status == "ready", done and done.error
     return took, settings, factory
 
 
@@ -125,21 +129,22 @@ def _index_figures(settings, factory, components: int, hours: float) -> dict[str
     learned = learned_snap.windows("learned")
     out["learned_build_s"] = time.perf_counter() - started
     out["learned_mb_per_hour"] = learned.nbytes / 1e6 / hours
-    times = []
-    for i in range(20):
-        q = np.asarray(learned.block(learned.clip_ids[0])[3][i * 37 % learned.size])
-        started = time.perf_counter()
-        learned.search(q, 10)
-        times.append(time.perf_counter() - started)
-    out["learned_search_ms"] = statistics.median(times) * 1e3
-    times = []
-    for i in range(20):
-        q = np.asarray(euclid.block(euclid.clip_ids[0])[3][i * 37 % euclid.size])
-        started = time.perf_counter()
-        euclid.search(q, 10)
-        times.append(time.perf_counter() - started)
-    out["euclidean_search_ms"] = statistics.median(times) * 1e3
+    out["learned_search_ms"] = _search_ms(learned)
+    out["euclidean_search_ms"] = _search_ms(euclid)
     return out
+
+
+def _search_ms(index: WindowIndex, rounds: int = 20) -> float:
+    """Median milliseconds of a k=10 segment search by one of the index's own windows."""
+    block = index.block(index.clip_ids[0])
+    assert block is not None
+    times = []
+    for i in range(rounds):
+        q = np.asarray(block[3][i * 37 % block[3].shape[0]])
+        started = time.perf_counter()
+        index.search(q, 10)
+        times.append(time.perf_counter() - started)
+    return statistics.median(times) * 1e3
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -178,15 +183,17 @@ def main(argv: list[str] | None = None) -> None:
         f"take: {args.minutes:g} min, {len(data) / 1e6:.1f} MB BVH, {n_windows} windows, "
         f"blob {blob_mb:.1f} MB ({blob_mb / hours:.0f} MB per hour of takes)"
     )
+    rounds = ", ".join(f"{j:.2f}" for j in jobs)
     print(
-        f"ingest job: median {statistics.median(jobs):.2f} s (rounds {', '.join(f'{j:.2f}' for j in jobs)}); "
+        f"ingest job: median {statistics.median(jobs):.2f} s (rounds {rounds}); "
         f"features only: median {statistics.median(bases):.2f} s; "
         f"windows: median {statistics.median(windows):.2f} s "
         f"(rounds {', '.join(f'{w:.2f}' for w in windows)})"
     )
+    euclid_mb, euclid_s = figures["euclidean_mb_per_hour"], figures["euclidean_build_s"]
     print(
         f"window index per indexed hour: euclidean ({figures['n_features']:.0f} dims) "
-        f"{figures['euclidean_mb_per_hour']:.0f} MB, built in {figures['euclidean_build_s']:.2f} s; "
+        f"{euclid_mb:.0f} MB, built in {euclid_s:.2f} s; "
         f"learned ({args.components} dims) {figures['learned_mb_per_hour']:.1f} MB, built in "
         f"{figures['learned_build_s']:.2f} s; segment search k=10 median: euclidean "
         f"{figures['euclidean_search_ms']:.1f} ms, learned {figures['learned_search_ms']:.2f} ms "
