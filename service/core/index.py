@@ -729,7 +729,7 @@ class SearchIndex:
                 read = functools.partial(
                     _read_windows, blobs, found.sha256, found.n_windows, found.n_features
                 )
-                out[pid] = RawWindows(found.sha256, found.start_s, found.end_s, read)
+                out[pid] = RawWindows(found.sha256, found.start_s, found.end_s, found.scale_s, read)
             return out
 
         return load

@@ -37,8 +37,8 @@ class RawWindows:
     ----------
     sha256 : str
         The blob of the vectors (a later snapshot reuses an embedding while it is unchanged).
-    start_s, end_s : ndarray of shape (n_windows,)
-        float64 seconds.
+    start_s, end_s, scale_s : ndarray of shape (n_windows,)
+        float64 seconds: each window's range and the nominal length of its scale.
     read : callable
         ``read() -> ndarray (n_windows, n_features)``, the float32 raw vectors from the blob
         store; raises ``OSError`` or ``ValueError`` for a missing or damaged blob.
@@ -47,6 +47,7 @@ class RawWindows:
     sha256: str
     start_s: np.ndarray
     end_s: np.ndarray
+    scale_s: np.ndarray
     read: Callable[[], np.ndarray]
 
 
@@ -93,6 +94,8 @@ class WindowIndex:
         float64 time range of each window.
     vectors : ndarray of shape (n_windows, dim)
         Embedded windows; stored float32.
+    scale_s : ndarray of shape (n_windows,), optional
+        The nominal length of each window's scale (``end_s - start_s`` when not given).
     """
 
     def __init__(
@@ -103,6 +106,7 @@ class WindowIndex:
         start_s: np.ndarray,
         end_s: np.ndarray,
         vectors: np.ndarray,
+        scale_s: np.ndarray | None = None,
     ) -> None:
         vecs = np.asarray(vectors, dtype=np.float32)
         if vecs.ndim != 2 or vecs.shape[0] != start_s.shape[0] != end_s.shape[0]:
@@ -112,6 +116,9 @@ class WindowIndex:
         self.offsets = np.asarray(offsets, dtype=np.int64)
         self.start_s = np.asarray(start_s, dtype=np.float64)
         self.end_s = np.asarray(end_s, dtype=np.float64)
+        scales = self.end_s - self.start_s if scale_s is None else scale_s
+        self.scale_s = np.asarray(scales, dtype=np.float64)
+        self._scales, self._scale_of = np.unique(self.scale_s, return_inverse=True)
         counts = np.diff(self.offsets)
         self.clip_rows = np.repeat(np.arange(len(self.clip_ids), dtype=np.int32), counts)
         self._columns = np.ascontiguousarray(vecs.T)  # (dim, n_windows)
@@ -131,16 +138,20 @@ class WindowIndex:
     @property
     def nbytes(self) -> int:
         """Bytes held by the index's arrays (the matrix, norms, times and clip rows)."""
-        arrays = (self._columns, self._sq_norms, self.start_s, self.end_s, self.clip_rows)
+        arrays: list[np.ndarray] = [self._columns, self._sq_norms, self.start_s, self.end_s]
+        arrays += [self.scale_s, self.clip_rows, self._scale_of]
         return int(sum(a.nbytes for a in arrays) + self.offsets.nbytes)
 
-    def block(self, clip_id: str) -> tuple[str, np.ndarray, np.ndarray, np.ndarray] | None:
-        """Return ``(sha256, start_s, end_s, vectors (n, dim))`` of one clip, or None."""
+    def block(
+        self, clip_id: str
+    ) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Return ``(sha256, start_s, end_s, vectors (n, dim), scale_s)`` of a clip, or None."""
         i = self._pos.get(clip_id)
         if i is None:
             return None
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
-        return self.shas[i], self.start_s[a:b], self.end_s[a:b], self._columns[:, a:b].T
+        vectors = self._columns[:, a:b].T
+        return self.shas[i], self.start_s[a:b], self.end_s[a:b], vectors, self.scale_s[a:b]
 
     def search(
         self,
@@ -150,6 +161,8 @@ class WindowIndex:
         allowed_clips: np.ndarray | None = None,
         exclude: tuple[str, float, float] | None = None,
         iou: float = 0.5,
+        query_s: float | None = None,
+        match: float | None = None,
     ) -> WindowHits:
         """Find the ``k`` nearest windows to ``query`` after non-maximum suppression.
 
@@ -167,13 +180,19 @@ class WindowIndex:
         iou : float, default 0.5
             Suppression threshold: a window whose temporal IoU with a better hit of the same
             clip exceeds it is dropped.
+        query_s : float, optional
+            The query's duration in seconds: only windows whose scale is within ``match`` of it
+            either way are ranked (:func:`kinemetric.features.windows.scale_mask`; the nearest
+            scale when none is). None ranks every window.
+        match : float, optional
+            The ratio of ``scale_mask`` (its default, ``DEFAULT_MATCH``, when None).
 
         Returns
         -------
         WindowHits
             At most ``k`` hits, nearest first (ties by row: clip id, then start).
         """
-        from kinemetric.features.windows import non_max_suppression
+        from kinemetric.features.windows import DEFAULT_MATCH, non_max_suppression, scale_mask
 
         if k < 1:
             raise ValueError(f"k must be at least 1, got k={k}")
@@ -187,6 +206,10 @@ class WindowIndex:
         d2 += self._sq_norms  # |x|^2 - 2 x.q, ranked; |q|^2 is common
         if allowed_clips is not None:
             d2[~np.asarray(allowed_clips, dtype=bool)[self.clip_rows]] = np.inf
+        if query_s is not None and self._scales.size:
+            ratio = DEFAULT_MATCH if match is None else match
+            near = scale_mask(self._scales, float(query_s), ratio)
+            d2[~near[self._scale_of]] = np.inf  # windows much shorter or longer than the query
         if exclude is not None:
             i = self._pos.get(exclude[0])
             if i is not None:
@@ -264,6 +287,7 @@ def build_window_index(
     shas: list[str] = []
     starts: list[np.ndarray] = []
     ends: list[np.ndarray] = []
+    scales: list[np.ndarray] = []
     blocks: list[np.ndarray] = []
     dropped = n_reused = 0
     for cid in clip_ids:
@@ -272,7 +296,7 @@ def build_window_index(
             continue
         old = seed.block(cid) if seed is not None else None
         if old is not None and old[0] == ref.sha256:
-            _, s0, s1, emb = old
+            _, s0, s1, emb, sc = old
             n_reused += 1
         else:
             try:
@@ -280,18 +304,19 @@ def build_window_index(
             except (OSError, ValueError) as exc:
                 log.error("clip %s left out of segment search: its windows: %s", cid, exc)
                 continue
-            s0, s1 = ref.start_s, ref.end_s
+            s0, s1, sc = ref.start_s, ref.end_s, ref.scale_s
             emb = _embed_rows(raw, embed)
             ok = finite_rows(emb) if emb.shape[0] else np.ones(0, dtype=bool)
             if not ok.all():
                 dropped += int((~ok).sum())
-                s0, s1, emb = s0[ok], s1[ok], emb[ok]
+                s0, s1, sc, emb = s0[ok], s1[ok], sc[ok], emb[ok]
         if emb.shape[0] == 0:
             continue
         ids.append(cid)
         shas.append(ref.sha256)
         starts.append(np.asarray(s0, dtype=np.float64))
         ends.append(np.asarray(s1, dtype=np.float64))
+        scales.append(np.asarray(sc, dtype=np.float64))
         blocks.append(np.asarray(emb, dtype=np.float32))
     if dropped:
         log.warning("%d window(s) left out of the window index: embedding not finite", dropped)
@@ -300,7 +325,13 @@ def build_window_index(
     if blocks:
         vectors = np.concatenate(blocks)
         return WindowIndex(
-            ids, shas, offsets, np.concatenate(starts), np.concatenate(ends), vectors
+            ids,
+            shas,
+            offsets,
+            np.concatenate(starts),
+            np.concatenate(ends),
+            vectors,
+            np.concatenate(scales),
         )
     dim = seed.dim if seed is not None else 0
     empty = np.empty(0, dtype=np.float64)

@@ -149,7 +149,9 @@ def test_hits_of_one_take_do_not_overlap_much(client, library):
 
     body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True)
     hits = body["results"]
-    assert len(hits) == 20
+    # a 4 s query meets the windows of a near scale only (4 s), one per moment: fewer than k
+    assert 5 <= len(hits) < 20
+    assert all(h["end_s"] - h["start_s"] == pytest.approx(PIECE_S) for h in hits)
     d = [h["distance"] for h in hits]
     assert d == sorted(d)
     for i, a in enumerate(hits):

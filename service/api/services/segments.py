@@ -5,7 +5,9 @@ A query is a stored clip (its embedding, as clip search uses it), a time range o
 were), or an uploaded file (its clip vector). The query and every window are embedded under one
 :class:`~service.core.index.IndexSnapshot` (its model's scale and ``W``, or the Euclidean scale),
 so the answer names one model version, as clip search does. The window index ranks the windows
-exactly and suppresses the overlapping windows of one moment of one clip
+exactly among the windows of a scale near the query's duration
+(:func:`kinemetric.features.windows.scale_mask`: a 4 s query meets the 4 s windows, not a 1 s part
+of its motion) and suppresses the overlapping windows of one moment of one clip
 (:meth:`service.core.window_index.WindowIndex.search`).
 """
 
@@ -152,12 +154,15 @@ def _answer(
     label: str | None,
     exclude: tuple[str, float, float] | None,
     query: SearchQuery,
+    query_s: float,
 ) -> SearchSegmentsOut:
     windows = snapshot.windows(metric)
     allowed = None
     if label is not None:
         allowed = np.asarray([snapshot.labels.get(c) == label for c in windows.clip_ids], bool)
-    hits = windows.search(vector, k, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU)
+    hits = windows.search(
+        vector, k, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU, query_s=query_s
+    )
     results = [
         SearchSegmentHit(
             clip_id=cid,
@@ -226,6 +231,7 @@ def search_segments_by_clip(
         start_s, end_s = float(request.start_s), float(request.end_s)
         vector = _range_query(snapshot, blobs, clip, metric, start_s, end_s, max_frames)
         query = SearchQuery(clip_id=clip.public_id, start_s=start_s, end_s=end_s)
+        query_s = min(end_s, clip.duration_s) - start_s
     else:
         found = snapshot.index_for(metric).vector(clip.public_id)
         if found is None:  # pragma: no cover - names and indexes come from the same rows
@@ -233,6 +239,7 @@ def search_segments_by_clip(
         vector = found
         start_s, end_s = -math.inf, math.inf  # the whole clip
         query = SearchQuery(clip_id=clip.public_id)
+        query_s = clip.duration_s
     return _answer(
         snapshot,
         metric,
@@ -241,6 +248,7 @@ def search_segments_by_clip(
         label=request.label,
         exclude=(clip.public_id, start_s, end_s) if request.exclude_self else None,
         query=query,
+        query_s=max(query_s, 1e-3),
     )
 
 
@@ -286,5 +294,12 @@ def search_segments_by_upload(
     used = effective_metric(snapshot, metric)
     vector = _embedded(snapshot, features.vector, used, upload.name)
     return _answer(
-        snapshot, used, vector, k=k, label=label, exclude=None, query=SearchQuery(name=upload.name)
+        snapshot,
+        used,
+        vector,
+        k=k,
+        label=label,
+        exclude=None,
+        query=SearchQuery(name=upload.name),
+        query_s=max(features.frames / features.fps if features.fps > 0 else 0.0, 1e-3),
     )
