@@ -56,8 +56,11 @@ def take_bvh(minutes: float) -> bytes:
     return take.to_bvh().encode()
 
 
-def _ingest_once(data: bytes, workdir: Path) -> tuple[float, Any, Any]:
-    """Store ``data`` as a clip and run its ingest job; return (seconds, settings, factory)."""
+def _ingest_once(data: bytes, workdir: Path) -> tuple[float, float, Any, Any]:
+    """Store ``data`` as a clip and run its ingest job; return (wall s, CPU s, settings, factory).
+
+    The CPU time is the process's (every thread: the worker runs the handler in one of its own).
+    """
     from service.core.blobstore import BlobStore
     from service.core.db.base import utcnow
     from service.core.db.engine import make_engine, make_session_factory
@@ -79,13 +82,13 @@ def _ingest_once(data: bytes, workdir: Path) -> tuple[float, Any, Any]:
         )
         enqueue_ingest(s, clip, now=clip.created_at, max_attempts=1)
     worker = Worker(settings, factory, "bench", handlers={"ingest": ingest.HANDLER})
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     assert worker.run_once()
-    took = time.perf_counter() - started
+    took, cpu = time.perf_counter() - started, time.process_time() - cpu
     with factory() as s:
         done = ClipRepository(s).get_by_public_id(clip.public_id)
         assert done is not None and done.status == "ready", done and done.error
-    return took, settings, factory
+    return took, cpu, settings, factory
 
 
 def _index_figures(settings, factory, components: int, hours: float) -> dict[str, float]:
@@ -162,23 +165,30 @@ def main(argv: list[str] | None = None) -> None:
 
     data = take_bvh(args.minutes)
     hours = args.minutes / 60.0
-    jobs, bases = [], []
+    jobs, bases, job_cpu, base_cpu = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             workdir = Path(tmp) / f"r{r}"
             workdir.mkdir()
-            took, settings, factory = _ingest_once(data, workdir)
+            took, cpu, settings, factory = _ingest_once(data, workdir)
             jobs.append(took)
+            job_cpu.append(cpu)
             config = feature_config(settings.descriptor, max_frames=settings.max_frames)
-            started = time.perf_counter()
+            started, cpu = time.perf_counter(), time.process_time()
             extract_features(data, format="bvh", name="take", config=config)
             bases.append(time.perf_counter() - started)
-            print(f"round {r}: job {took:.2f} s, features only {bases[-1]:.2f} s", flush=True)
+            base_cpu.append(time.process_time() - cpu)
+            print(
+                f"round {r}: job {took:.2f} s ({job_cpu[-1]:.2f} s CPU), features only "
+                f"{bases[-1]:.2f} s ({base_cpu[-1]:.2f} s CPU)",
+                flush=True,
+            )
         with factory() as s:
             row = s.query(ClipWindowSet).one()
             n_windows, blob_mb = row.n_windows, row.size_bytes / 1e6
         figures = _index_figures(settings, factory, args.components, hours)
     windows = [j - b for j, b in zip(jobs, bases, strict=True)]
+    windows_cpu = [j - b for j, b in zip(job_cpu, base_cpu, strict=True)]
     print(
         f"take: {args.minutes:g} min, {len(data) / 1e6:.1f} MB BVH, {n_windows} windows, "
         f"blob {blob_mb:.1f} MB ({blob_mb / hours:.0f} MB per hour of takes)"
@@ -189,6 +199,11 @@ def main(argv: list[str] | None = None) -> None:
         f"features only: median {statistics.median(bases):.2f} s; "
         f"windows: median {statistics.median(windows):.2f} s "
         f"(rounds {', '.join(f'{w:.2f}' for w in windows)})"
+    )
+    print(
+        f"CPU: job median {statistics.median(job_cpu):.2f} s, features only "
+        f"{statistics.median(base_cpu):.2f} s, windows {statistics.median(windows_cpu):.2f} s "
+        f"(rounds {', '.join(f'{w:.2f}' for w in windows_cpu)})"
     )
     euclid_mb, euclid_s = figures["euclidean_mb_per_hour"], figures["euclidean_build_s"]
     print(

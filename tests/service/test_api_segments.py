@@ -201,6 +201,10 @@ def test_deleting_a_clip_removes_its_windows_from_answers_and_its_blob(client, a
         clip = session.query(Clip).filter_by(public_id=take).one()
         sha = session.get(ClipWindowSet, (clip.id, "motion@1")).sha256
     assert app.state.blobs.exists(sha)
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    r = client.post("/v1/admin/blobs/gc?grace_s=0", headers=admin)
+    assert r.status_code == 200 and r.json()["deleted"] == 0, r.text  # a live clip's windows
+    assert app.state.blobs.exists(sha)
     assert client.delete(f"/v1/clips/{take}").status_code == 204
     body = _segments(client, clip_id=ids[0], k=10)
     assert take not in {h["clip_id"] for h in body["results"]}

@@ -10,7 +10,7 @@ from kinemetric import synth
 from kinemetric.pipeline import FeatureConfig, extract_features
 from service.core.blobstore import BlobStore
 from service.core.db.base import utcnow
-from service.core.db.models import Clip, ClipVector, Job
+from service.core.db.models import Clip, ClipVector, ClipWindowSet, Job
 from service.core.db.queue import enqueue_ingest, enqueue_reindex
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.index import LoadedModel, SearchIndex
@@ -106,6 +106,11 @@ def test_reindex_computes_every_ready_clip_from_its_blob(
     assert job.progress_message.startswith(f"{N_CLIPS}/{N_CLIPS} ready clips have")
     assert len(calls) == N_CLIPS
     assert _with_vector(session_factory, settings.descriptor) == sorted(vgpd_library)
+    with session_factory() as s:  # and their windows of the new descriptor (issue 16)
+        stmt = sa.select(ClipWindowSet.clip_id).where(
+            ClipWindowSet.descriptor == settings.descriptor, ClipWindowSet.n_windows > 0
+        )
+        assert sorted(s.scalars(stmt)) == sorted(vgpd_library)
     with session_factory() as s:
         repo = ClipRepository(s)
         clip = repo.get(vgpd_library[0])
