@@ -269,3 +269,25 @@ def test_bad_ranges_non_finite_values_and_unknown_targets_are_422(client, librar
         data={"target": "everything"},
     )
     assert r.status_code == 422 and "target" in r.json()["detail"]
+
+
+def test_skeleton_frames_of_a_segment(client, library):
+    take, _ = library
+    whole = client.get(f"/v1/clips/{take}/skeleton").json()
+    assert whole["start_s"] == 0.0 and whole["clip_duration_s"] == pytest.approx(5 * PIECE_S)
+    r = client.get(f"/v1/clips/{take}/skeleton", params={"start_s": 4, "end_s": 8})
+    assert r.status_code == 200, r.text
+    seg = r.json()
+    assert seg["start_s"] == 4.0 and seg["duration_s"] == pytest.approx(PIECE_S)
+    assert seg["clip_duration_s"] == pytest.approx(5 * PIECE_S)
+    assert len(seg["frames"]) == int(PIECE_S * FPS)
+    assert seg["frames"][0] == whole["frames"][int(4 * FPS)]  # the take's frame at 4 s
+    for params, needle in (
+        ({"start_s": 4}, "go together"),
+        ({"start_s": 8, "end_s": 4}, "start_s < end_s"),
+        ({"start_s": 0, "end_s": 50}, "not inside the clip"),
+        ({"start_s": 0, "end_s": "inf"}, "end_s"),
+        ({"start_s": 1, "end_s": 1.02}, "at least 2"),
+    ):
+        r = client.get(f"/v1/clips/{take}/skeleton", params=params)
+        assert r.status_code == 422 and needle in r.json()["detail"], (params, r.text)
