@@ -274,9 +274,9 @@ def _answer(frames: _Frames, *, clip_id: str | None, name: str | None) -> Skelet
         name=name,
         fps=round(frames.fps, 6),
         duration_s=round(frames.duration_s, 6),
-        start_s=round(frames.start_s, 6),
+        start_s=round(frames.start_s, DECIMALS),  # milliseconds, as the positions' millimetres
         clip_duration_s=(
-            None if frames.clip_duration_s is None else round(frames.clip_duration_s, 6)
+            None if frames.clip_duration_s is None else round(frames.clip_duration_s, DECIMALS)
         ),
         joints=list(CANONICAL_JOINTS),
         parents=list(CANONICAL_PARENTS),
