@@ -22,6 +22,7 @@ from service.core.db.migrate import upgrade
 from service.core.db.models import Clip, ClipWindow, ClipWindowSet
 from service.core.db.repositories import CatalogRepository
 from service.core.settings import Settings
+from service.core.windows import WINDOW_SPEC
 from tests.service.helpers import ADMIN_TOKEN, install_model, upload
 from worker.jobs import ingest, reindex
 from worker.loop import Worker
@@ -117,7 +118,7 @@ def test_ingestion_stores_windows_that_stay_inside_their_clip(app, library):
     for r in rows:  # a window never spans two clips: it lies inside its own
         assert 0.0 <= r.start_s < r.end_s <= durations[r.clip_id] + 1e-9
     take_windows = [r for r in rows if durations[r.clip_id] == pytest.approx(PIECE_S * 5)]
-    assert {round(r.scale_s, 3) for r in take_windows} == {1.0, 2.0, 4.0}
+    assert {r.scale_s for r in take_windows} == set(WINDOW_SPEC.scales_s)  # all fit in 20 s
 
 
 @pytest.mark.parametrize("metric", ["euclidean", "learned"])

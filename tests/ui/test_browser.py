@@ -647,11 +647,10 @@ def test_segment_hits_show_their_range_and_play_only_it(
     shots(page, "search-segments")
 
     # A range of the take as the query: its timeline on the query card, its own frames played.
+    # (the whole take as the query first: only windows about as long as it compete, and its own
+    # are left out, so there may be none; the answer is shown either way)
     _open(page, ui_server, f"#/search?clip={take}&target=segments&metric=euclidean&k=3")
-    page.wait_for_function(
-        "() => document.querySelectorAll('.segment-card canvas[data-frame]').length === 3",
-        timeout=60_000,
-    )
+    page.wait_for_function("() => document.querySelector('#metric-used') !== null", timeout=60_000)
     page.fill("#range-start", "8")
     page.fill("#range-end", "12")
     page.click("#search-button")
@@ -661,6 +660,7 @@ def test_segment_hits_show_their_range_and_play_only_it(
         " && document.querySelectorAll('.segment-card canvas[data-frame]').length === 3",
         timeout=60_000,
     )
+    assert "start_s=8" in page.url and "end_s=12" in page.url
     hits = page.eval_on_selector_all(
         ".segment-card",
         "cs => cs.map(c => [c.dataset.clipId, Number(c.dataset.start), Number(c.dataset.end)])",

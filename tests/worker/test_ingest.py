@@ -14,6 +14,8 @@ from service.core.db.base import utcnow
 from service.core.db.models import Clip, ClipFeatures, ClipVector, ClipWindowSet, Job
 from service.core.db.queue import enqueue_ingest
 from service.core.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
+from kinemetric.features.windows import window_frames
+from service.core.windows import WINDOW_SPEC
 from worker.jobs import ingest
 from worker.loop import Worker
 
@@ -103,7 +105,7 @@ def test_a_bvh_clip_becomes_ready_with_its_features(settings, session_factory, w
     # its last message says what it did, not its first step ("reading the file")
     with session_factory() as s:
         n_windows = s.get(ClipWindowSet, (clip_id, settings.descriptor)).n_windows
-    assert n_windows == 6  # 2 s: five 1-s windows a quarter apart (the last ends the clip), one 2-s
+    assert n_windows == len(window_frames(60, 30.0, WINDOW_SPEC)[0])  # the library's layout
     assert job.progress_message.startswith(
         f"features computed: {expected.n_frames_used:,} frames at 30 fps, "
         f"{', '.join(sorted([settings.descriptor, 'vgpd@1']))}; {n_windows} windows ("

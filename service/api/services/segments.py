@@ -31,8 +31,9 @@ from service.core.index import IndexSnapshot, SearchIndex, row_problem
 
 __all__ = ["NMS_IOU", "search_segments_by_clip", "search_segments_by_upload"]
 
-NMS_IOU = 0.3
-"""Temporal IoU above which a window is suppressed by a better hit of the same clip."""
+NMS_IOU = 0.5
+"""Temporal IoU above which a window is suppressed by a better hit of the same clip (the
+setting of the segment evaluation, docs/RESULTS.md "Segment search")."""
 
 _END_SLACK_S = 1.0 / 30.0
 """A query range may end this much past the clip's duration (one frame at 30 fps)."""
