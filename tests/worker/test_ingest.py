@@ -8,13 +8,13 @@ import pytest
 import sqlalchemy as sa
 
 from kinemetric import synth
+from kinemetric.features.windows import window_frames
 from kinemetric.pipeline import FeatureConfig, extract_features
 from service.core.blobstore import BlobStore
 from service.core.db.base import utcnow
 from service.core.db.models import Clip, ClipFeatures, ClipVector, ClipWindowSet, Job
 from service.core.db.queue import enqueue_ingest
 from service.core.db.repositories import DELETED_DURING_INGEST, CatalogRepository, ClipRepository
-from kinemetric.features.windows import window_frames
 from service.core.windows import WINDOW_SPEC
 from worker.jobs import ingest
 from worker.loop import Worker
