@@ -109,13 +109,20 @@ def state(url: str, data_dir: Path) -> dict:
                 )
             ).all()
             catalog = conn.execute(sa.text("SELECT version FROM catalog_state")).scalar()
+            windows = conn.execute(  # each clip's window vectors (issue 16), blobs too
+                sa.text(
+                    "SELECT c.public_id, w.descriptor, w.windows, w.sha256, w.n_windows "
+                    "FROM clip_window_set w JOIN clip c ON c.id = w.clip_id "
+                    "ORDER BY c.id, w.descriptor"
+                )
+            ).all()
     finally:
         engine.dispose()
     blobs = {}
-    for c in clips:
-        for sha in (c.sha256, c.skeleton_sha256):
-            if sha:
-                blobs[sha] = hashlib.sha256((data_dir / "blobs" / sha[:2] / sha).read_bytes())
+    shas = [sha for c in clips for sha in (c.sha256, c.skeleton_sha256)]
+    for sha in shas + [w.sha256 for w in windows]:
+        if sha:
+            blobs[sha] = hashlib.sha256((data_dir / "blobs" / sha[:2] / sha).read_bytes())
     model_files = {
         p.name: hashlib.sha256(p.read_bytes()).hexdigest()
         for p in sorted((data_dir / "models").glob("*.npz"))
@@ -123,6 +130,7 @@ def state(url: str, data_dir: Path) -> dict:
     return {
         "clips": [tuple(c) for c in clips],
         "vectors": [tuple(v) for v in vectors],
+        "windows": [tuple(w) for w in windows],
         "models": [
             (
                 m.version,
