@@ -292,3 +292,19 @@ def test_skeleton_frames_of_a_segment(client, library):
     ):
         r = client.get(f"/v1/clips/{take}/skeleton", params=params)
         assert r.status_code == 422 and needle in r.json()["detail"], (params, r.text)
+
+
+def test_clip_search_features_segment_search_does_not_take_are_422(client, library):
+    take, ids = library
+    for extra in (
+        {"clip_name": "take"},
+        {"positive": [ids[0]]},
+        {"clip_id": take, "filter": {"labels": ["walk"]}},
+        {"clip_id": take, "offset": 10},
+        {"clip_id": take, "explain": True},
+    ):
+        r = client.post("/v1/search", json={"target": "segments", **extra})
+        assert r.status_code == 422, (extra, r.text)
+        assert "segments" in r.json()["detail"] or "clip_id" in r.json()["detail"], r.text
+    r = client.post("/v1/search/batch", json={"queries": [{"clip_id": take, "target": "segments"}]})
+    assert r.status_code == 422 and "queries[0]" in r.json()["detail"], r.text

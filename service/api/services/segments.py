@@ -226,6 +226,8 @@ def search_segments_by_clip(
     UnprocessableEntity
         The range is outside the clip, reversed, too short, or its features cannot be ranked.
     """
+    if request.clip_id is None:  # SearchIn refuses clip_name and positive with segments
+        raise UnprocessableEntity("target 'segments' takes a clip_id query")
     snapshot, clip = _ready_clip(index, session_factory, request.clip_id)
     metric = effective_metric(snapshot, request.metric)
     if request.start_s is not None and request.end_s is not None:

@@ -190,6 +190,7 @@ export const api = {
       signal,
     }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),
+  labels: () => request("GET", "/v1/labels"),
   search: (body) => request("POST", "/v1/search", { body }),
   searchUpload: (form) => request("POST", "/v1/search/upload", { form }),
   listModels: () => request("GET", "/v1/models"),
