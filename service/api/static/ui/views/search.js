@@ -350,50 +350,51 @@ export function mount(container, params, { navigate }) {
         replace(message, notice("error", "Pick a clip to search with, or switch to a file."));
         return;
       }
-      state.clipId = clipId;
       try {
         state.range = state.target === "segments" ? typedRange() : null;
       } catch (err) {
         replace(message, notice("error", err.message));
         return;
       }
-      const query = new URLSearchParams({ clip: clipId, metric: state.metric, k });
-      if (state.target !== "clips") query.set("target", state.target);
-      if (state.range) {
-        query.set("start_s", state.range.start_s);
-        query.set("end_s", state.range.end_s);
+      const segments = state.target === "segments";
+      if (segments && !ref.clip_id) {
+        const option = Array.from(readyClips.options).find((o) => o.dataset.name === ref.clip_name);
+        if (!option) {
+          replace(message, notice("error", "Segment search takes a clip id: pick the clip from the list."));
+          return;
+        }
+        ref.clip_id = option.dataset.id;
+        delete ref.clip_name;
       }
-      history.replaceState(null, "", `#/search?${query}`);
-      try {
-        state.queryClip = await api.getClip(clipId);
-      } catch (err) {
-        replace(message, notice("error", `No such clip: ${err.message}`));
-        return;
-      }
-      const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
-      if (state.target === "segments") {
-        body.target = "segments";
-        if (state.range) Object.assign(body, state.range);
-      }
-      requests = METRICS.map((metric) => api.search({ ...body, metric }));
-      queryMotion = state.range
-        ? loadSkeleton(`${clipId}@${state.range.start_s}-${state.range.end_s}`, () =>
-            api.skeleton(clipId, 30, undefined, state.range),
-          )
-        : loadSkeleton(clipId, (id) => api.skeleton(id));
-      const body = {
-        ...ref,
-        k,
-        label,
-        exclude_self: excludeSelf.checked,
-        explain: true,
-        explain_top: WHY_GROUPS,
-      };
+      const body = segments
+        ? {
+            clip_id: ref.clip_id,
+            k,
+            label,
+            exclude_self: excludeSelf.checked,
+            target: "segments",
+            ...(state.range ?? {}),
+          }
+        : {
+            ...ref,
+            k,
+            label,
+            exclude_self: excludeSelf.checked,
+            explain: true,
+            explain_top: WHY_GROUPS,
+          };
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
       // The answer names the clip a clip_name found (404 when none, 422 listing several).
       const clipId = requests[0].then((answer) => answer.query.clip_id);
       queryClip = clipId.then((id) => api.getClip(id));
-      queryMotion = clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
+      const range = state.range;
+      queryMotion = range
+        ? clipId.then((id) =>
+            loadSkeleton(`${id}@${range.start_s}-${range.end_s}`, () =>
+              api.skeleton(id, 30, undefined, range),
+            ),
+          )
+        : clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
     } else {
       if (!state.upload) {
         replace(message, notice("error", "Drop or choose a motion file to search with."));
@@ -410,10 +411,11 @@ export function mount(container, params, { navigate }) {
         for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
         return data;
       };
-      const target = state.target === "segments" ? "segments" : null;
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, target })));
-      const explain = { explain: "true", explain_top: WHY_GROUPS };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...explain })));
+      const extra =
+        state.target === "segments"
+          ? { target: "segments" } // a segment hit has no explanation
+          : { explain: "true", explain_top: WHY_GROUPS };
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...extra })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
@@ -428,6 +430,11 @@ export function mount(container, params, { navigate }) {
       if (clip) {
         state.clipId = clip.id;
         const query = new URLSearchParams({ clip: clip.id, metric: state.metric, k });
+        if (state.target !== "clips") query.set("target", state.target);
+        if (state.range) {
+          query.set("start_s", state.range.start_s);
+          query.set("end_s", state.range.end_s);
+        }
         history.replaceState(null, "", `#/search?${query}`);
       }
       state.answers = { learned, euclidean };
@@ -626,7 +633,7 @@ export function mount(container, params, { navigate }) {
         "div.card-foot",
         null,
         move,
-        whyButton(result),
+        segment ? null : whyButton(result),
         h("button.link.small", {
           type: "button",
           text: "similar →",
@@ -640,7 +647,7 @@ export function mount(container, params, { navigate }) {
             ),
         }),
       ),
-      whyPanel(result),
+      segment ? null : whyPanel(result),
     );
     const range = segment ? { start_s: result.start_s, end_s: result.end_s } : null;
     const motion = segment
