@@ -80,6 +80,9 @@ __all__ = [
     "SearchIn",
     "SearchOut",
     "SearchQuery",
+    "SearchSegmentHit",
+    "SearchSegmentsOut",
+    "SearchTarget",
     "SearchUploadForm",
     "SkeletonOut",
     "TrainingParams",
@@ -87,6 +90,7 @@ __all__ = [
 
 T = TypeVar("T")
 MetricName = Literal["learned", "euclidean"]
+SearchTarget = Literal["clips", "segments"]
 ActivateMode = Literal["auto", "always", "never"]
 MAX_K = MAX_SEARCH_K
 MAX_TEXT = 255
@@ -602,6 +606,23 @@ class SearchIn(BaseModel):
     )
     explain: bool = _EXPLAIN_RULE
     explain_top: Annotated[int, _EXPLAIN_TOP_RULE] = DEFAULT_EXPLAIN_TOP
+    target: SearchTarget = Field(
+        default="clips",
+        description="`clips`: the nearest clips; `segments`: the nearest time ranges inside "
+        "the clips (windows of long takes), one per moment (added with issue 16).",
+    )
+    start_s: float | None = Field(
+        default=None,
+        allow_inf_nan=False,
+        description="With `end_s` and `target: segments`: query by this time range of the "
+        "clip, seconds from its first frame.",
+    )
+    end_s: float | None = Field(
+        default=None,
+        allow_inf_nan=False,
+        description="End of the query range (exclusive), seconds; after `start_s`, within the "
+        "clip.",
+    )
 
     @field_validator("clip_id", "label", "cursor")
     @classmethod
@@ -642,6 +663,34 @@ class SearchIn(BaseModel):
     def _one_position(self) -> SearchIn:
         if self.cursor is not None and "offset" in self.model_fields_set:
             raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+    @model_validator(mode="after")
+    def _range(self) -> SearchIn:
+        if (self.start_s is None) != (self.end_s is None):
+            raise ValueError("start_s and end_s go together: give both, or neither")
+        if self.start_s is not None and self.target != "segments":
+            raise ValueError("start_s/end_s: a query range needs target 'segments'")
+        if self.target == "segments":
+            unsupported = [
+                f
+                for f in ("clip_name", "positive", "filter", "cursor", "explain")
+                if getattr(self, f) not in (None, False)
+            ]
+            if "offset" in self.model_fields_set and self.offset:
+                unsupported.append("offset")
+            if unsupported:
+                raise ValueError(
+                    f"target 'segments' takes a clip_id query (with label, k, metric, "
+                    f"exclude_self, start_s/end_s), not {', '.join(unsupported)}"
+                )
+        if self.start_s is not None and self.end_s is not None:
+            if self.start_s < 0:
+                raise ValueError(f"start_s: must be >= 0, got {self.start_s:g}")
+            if self.end_s <= self.start_s:
+                raise ValueError(
+                    f"end_s: must be after start_s ({self.start_s:g}), got {self.end_s:g}"
+                )
         return self
 
 
@@ -739,6 +788,9 @@ class SearchUploadForm(FormModel):
     name: FormText | None = Field(
         default=None, description="Name echoed in `query` (default: file name)."
     )
+    target: SearchTarget = Field(
+        default="clips", description="As for `POST /v1/search` (added with issue 16)."
+    )
     filter: PrintableText | None = Field(
         default=None,
         description='The JSON of a SearchFilter, as in `POST /v1/search` (`{"labels": ["walk"]}`).',
@@ -824,6 +876,8 @@ class SearchQuery(BaseModel):
 
     clip_id: str | None = Field(default=None, description="The stored query clip.")
     name: str | None = Field(default=None, description="The uploaded query file's name.")
+    start_s: float | None = Field(default=None, description="Start of the query range, s.")
+    end_s: float | None = Field(default=None, description="End of the query range, s.")
     clip_name: str | None = Field(
         default=None, description="The name searched by (`clip_id` is the clip it names)."
     )
@@ -866,6 +920,37 @@ class SearchBatchOut(BaseModel):
     model_version: int | None = Field(description="As in `SearchOut`: the same for every answer.")
     descriptor: str = Field(description="As in `SearchOut`.")
     answers: list[SearchOut]
+
+
+class SearchSegmentHit(BaseModel):
+    """One result of a segment search: a time range of a clip (added with issue 16)."""
+
+    clip_id: str
+    start_s: float = Field(description="Start of the range, seconds from the clip's first frame.")
+    end_s: float = Field(description="End of the range (exclusive), seconds.")
+    distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
+    label: str | None = Field(description="The clip's label.")
+    name: str = Field(description="The clip's name.")
+
+
+class SearchSegmentsOut(BaseModel):
+    """A segment search answer, computed wholly under the model version it names."""
+
+    model_version: int | None = Field(
+        description="The model whose scale (and W for `learned`) embedded the query and every "
+        "window; null when no model exists yet."
+    )
+    descriptor: str = Field(description="The clip descriptor of the query and the windows.")
+    metric: MetricName = Field(description="The metric actually used.")
+    target: Literal["segments"] = "segments"
+    query: SearchQuery
+    results: list[SearchSegmentHit]
+    windows: int = Field(description="Windows searched (of the clips that have windows).")
+    clips_without_windows: int = Field(
+        description="Indexed clips whose windows are not computed yet (ingested before "
+        "segment search, or made under another window layout): `POST /v1/admin/reindex` "
+        "computes them."
+    )
 
 
 class FittedConfig(_Out):
@@ -1205,6 +1290,11 @@ class ReindexOut(BaseModel):
     descriptor: str = Field(description="The descriptor (`name@version`) the job computes.")
     clips: int = Field(
         description="Ready clips without a vector of that descriptor, which the job computes."
+    )
+    windows: int = Field(
+        default=0,
+        description="Ready clips without windows of that descriptor (segment search), which "
+        "the job computes too (added with issue 16).",
     )
 
 

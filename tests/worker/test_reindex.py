@@ -10,12 +10,11 @@ from kinemetric import synth
 from kinemetric.pipeline import FeatureConfig, extract_features
 from service.core.blobstore import BlobStore
 from service.core.db.base import utcnow
-from service.core.db.models import Clip, ClipVector, Job
+from service.core.db.models import Clip, ClipVector, ClipWindowSet, Job
 from service.core.db.queue import enqueue_ingest, enqueue_reindex
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.index import LoadedModel, SearchIndex
 from worker.jobs import ingest
-from worker.jobs import reindex as reindex_module
 from worker.jobs.ingest import descriptors_needed
 from worker.jobs.reindex import ReindexHandler
 from worker.loop import Worker
@@ -83,13 +82,13 @@ def _with_vector(session_factory, descriptor) -> list[int]:
 
 def _count_extractions(monkeypatch) -> list[str]:
     calls: list[str] = []
-    real = reindex_module.extract_features
+    real = ingest.features_and_windows  # the reindex parses each clip once (vector, windows)
 
     def counting(data, **kw):
         calls.append(kw["name"])
         return real(data, **kw)
 
-    monkeypatch.setattr(reindex_module, "extract_features", counting)
+    monkeypatch.setattr(ingest, "features_and_windows", counting)
     return calls
 
 
@@ -107,13 +106,20 @@ def test_reindex_computes_every_ready_clip_from_its_blob(
     assert job.progress_message.startswith(f"{N_CLIPS}/{N_CLIPS} ready clips have")
     assert len(calls) == N_CLIPS
     assert _with_vector(session_factory, settings.descriptor) == sorted(vgpd_library)
+    with session_factory() as s:  # and their windows of the new descriptor (issue 16)
+        stmt = sa.select(ClipWindowSet.clip_id).where(
+            ClipWindowSet.descriptor == settings.descriptor, ClipWindowSet.n_windows > 0
+        )
+        assert sorted(s.scalars(stmt)) == sorted(vgpd_library)
     with session_factory() as s:
         repo = ClipRepository(s)
         clip = repo.get(vgpd_library[0])
         blob = BlobStore(settings.blob_dir).read_bytes(clip.sha256)
         config = FeatureConfig(descriptor=settings.descriptor.split("@")[0])
         want = extract_features(blob, format="bvh", name=clip.name, config=config).vector
-        np.testing.assert_array_equal(repo.get_vector(clip.id, settings.descriptor), want)
+        np.testing.assert_allclose(  # features_and_windows: up to the summation order
+            repo.get_vector(clip.id, settings.descriptor), want, rtol=1e-12, atol=1e-14
+        )
         assert repo.get_vector(clip.id, "vgpd@1") is not None  # the old vectors stay
         assert CatalogRepository(s).descriptor() == settings.descriptor  # Euclidean moves now
 
@@ -314,17 +320,17 @@ def test_a_vector_the_index_cannot_hold_is_not_stored_by_the_reindex(
     with session_factory() as s:
         poisoned = s.get(Clip, vgpd_library[1])
         name, public_id = poisoned.name, poisoned.public_id
-    real = reindex_module.extract_features
+    real = ingest.features_and_windows
 
     def poisoning(data, **kw):
-        features = real(data, **kw)
+        features, windows = real(data, **kw)
         if kw["name"] != name:
-            return features
+            return features, windows
         vector = features.vector.copy()
         vector[5] = 4.76e43  # finite in float64, beyond float32: what a 1e25 coordinate gives
-        return dataclasses.replace(features, vector=vector)
+        return dataclasses.replace(features, vector=vector), windows
 
-    monkeypatch.setattr(reindex_module, "extract_features", poisoning)
+    monkeypatch.setattr(ingest, "features_and_windows", poisoning)
     job_id = _queue(session_factory, settings.descriptor)
     Worker(settings, session_factory, "w1", handlers={"reindex": ReindexHandler()}).run_once()
     job = _job(session_factory, job_id)
@@ -344,13 +350,13 @@ def test_ingest_extracts_once_when_search_uses_vgpd(
 ):
     """Every extraction gives the VGPD: a clip needing motion@1 and vgpd@1 is parsed once."""
     calls: list[str] = []
-    real = ingest.extract_features
+    real = ingest.features_and_windows
 
     def counting(data, **kw):
         calls.append(kw["config"].descriptor)
         return real(data, **kw)
 
-    monkeypatch.setattr(ingest, "extract_features", counting)
+    monkeypatch.setattr(ingest, "features_and_windows", counting)
     new_ids = _ingest_all(settings, session_factory, BlobStore(settings.blob_dir), n=1, start=7)
     assert calls == [settings.descriptor.split("@")[0]]
     with session_factory() as s:
@@ -359,4 +365,6 @@ def test_ingest_extracts_once_when_search_uses_vgpd(
         clip = repo.get(new_ids[0])
         blob = BlobStore(settings.blob_dir).read_bytes(clip.sha256)
         want = extract_features(blob, format="bvh", config=FeatureConfig(descriptor="vgpd")).vgpd
-        np.testing.assert_array_equal(repo.get_vector(clip.id, "vgpd@1"), want)
+        np.testing.assert_allclose(  # features_and_windows: up to the summation order
+            repo.get_vector(clip.id, "vgpd@1"), want, rtol=1e-12, atol=1e-14
+        )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
-from service.api.deps import IndexDep, SessionFactoryDep, SettingsDep
+from service.api.deps import BlobsDep, IndexDep, SessionFactoryDep, SettingsDep
 from service.api.errors import UnprocessableEntity
 from service.api.routes._forms import multipart_body, parse_form, read_form
 from service.api.schemas import (
@@ -13,9 +13,10 @@ from service.api.schemas import (
     SearchBatchOut,
     SearchIn,
     SearchOut,
+    SearchSegmentsOut,
     SearchUploadForm,
 )
-from service.api.services import clips, search
+from service.api.services import clips, search, segments
 
 __all__ = ["router"]
 
@@ -39,8 +40,12 @@ router = APIRouter(prefix="/search", tags=["search"])
     },
 )
 def search_clip(
-    body: SearchIn, index: IndexDep, session_factory: SessionFactoryDep, settings: SettingsDep
-) -> SearchOut:
+    body: SearchIn,
+    index: IndexDep,
+    session_factory: SessionFactoryDep,
+    settings: SettingsDep,
+    blobs: BlobsDep,
+) -> SearchOut | SearchSegmentsOut:
     """Return the `k` nearest ready clips, by increasing distance (ties by id).
 
     The query is a clip (`clip_id`, or `clip_name` when one live clip has it) or examples:
@@ -49,12 +54,18 @@ def search_clip(
     `metric: learned` uses the active model; with none yet, the answer says
     `"metric": "euclidean"` and `model_version` is null. The answer is computed wholly under
     the `model_version` it names. `filter` keeps only the clips meeting it (the exact k best
-    among them); `offset` or `cursor` pages through the same ranking.
+    among them); `offset` or `cursor` pages through the same ranking. `target: segments`
+    returns time ranges inside the clips instead (`SearchSegmentsOut`), optionally for a range
+    `start_s`..`end_s` of the query clip.
     With `explain: true` each hit lists the `explain_top` (3) feature groups of largest exact
     share of its squared distance.
     """
     body = _with_default_k(body, settings.search_default_k)
     search.check_k(body.k, settings.search_max_k)
+    if body.target == "segments":
+        return segments.search_segments_by_clip(
+            index, session_factory, blobs, body, max_frames=settings.max_frames
+        )
     return search.search_by_clip(index, session_factory, body)
 
 
@@ -87,6 +98,10 @@ def search_batch(
     """
     queries = []
     for pos, query in enumerate(body.queries):
+        if query.target == "segments":  # a batch answers clips: one segment search per request
+            raise UnprocessableEntity(
+                f"queries[{pos}]: target 'segments' is not batched; send it to POST /v1/search"
+            )
         query = _with_default_k(query, settings.search_default_k)
         try:
             search.check_k(query.k, settings.search_max_k)
@@ -113,7 +128,9 @@ def search_batch(
         },
     },
 )
-async def search_upload(request: Request, index: IndexDep, settings: SettingsDep) -> SearchOut:
+async def search_upload(
+    request: Request, index: IndexDep, settings: SettingsDep
+) -> SearchOut | SearchSegmentsOut:
     """Parse and embed the uploaded motion on the fly (it is not stored), then search.
 
     Same answer as `POST /v1/search`, with `"query": {"name": …}`.
@@ -122,8 +139,24 @@ async def search_upload(request: Request, index: IndexDep, settings: SettingsDep
     k = form.k if "k" in form.model_fields_set else settings.search_default_k
     search.check_k(k, settings.search_max_k)
 
-    def run() -> SearchOut:
+    def run() -> SearchOut | SearchSegmentsOut:
         upload = clips.prepare_upload(form.file, form.skeleton, label=None, name=form.name)
+        if form.target == "segments":
+            unsupported = [f for f in ("filter", "cursor") if getattr(form, f) is not None]
+            unsupported += [f for f in ("offset", "explain") if getattr(form, f)]
+            if unsupported:
+                raise UnprocessableEntity(
+                    "target 'segments' takes k, metric, label and name, not "
+                    + ", ".join(unsupported)
+                )
+            return segments.search_segments_by_upload(
+                index,
+                upload,
+                k=k,
+                metric=form.metric,
+                label=form.label,
+                max_frames=settings.max_frames,
+            )
         return search.search_by_upload(
             index,
             upload,

@@ -32,6 +32,7 @@ from service.core.db.queue import (
 )
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
 from service.core.settings import Settings
+from service.core.windows import WINDOWS_KEY
 
 __all__ = [
     "MIN_CLIPS_PER_CLASS",
@@ -169,10 +170,11 @@ def request_reindex(
                     f"(GET /v1/jobs/{train.public_id})"
                 )
             n_clips = ClipRepository(session).count_ready_without(key)
+            n_windows = ClipRepository(session).count_ready_without_windows(key, WINDOWS_KEY)
             job = enqueue_reindex(
                 session, now=utcnow(), descriptor=key, max_attempts=settings.job_max_attempts
             )
-            out = ReindexOut(job_id=job.public_id, descriptor=key, clips=n_clips)
+            out = ReindexOut(job_id=job.public_id, descriptor=key, clips=n_clips, windows=n_windows)
     except IntegrityError as exc:  # another replica enqueued a reindex meanwhile
         raise Conflict("a reindex job is already queued or running; wait for it") from exc
     log.info("reindex job %s queued: %d clips to %s", out.job_id, out.clips, key)

@@ -186,8 +186,11 @@ export const api = {
   deleteClip: (id) => request("DELETE", `/v1/clips/${encodeURIComponent(id)}`),
   toLabel: (n) => request("GET", "/v1/clips/to-label", { query: { n } }),
   labelClips: (items) => request("POST", "/v1/clips/labels", { body: { items } }),
-  skeleton: (id, fps = 30, signal) =>
-    request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),
+  skeleton: (id, fps = 30, signal, range = null) =>
+    request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, {
+      query: { fps, start_s: range?.start_s, end_s: range?.end_s },
+      signal,
+    }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),
   labels: () => request("GET", "/v1/labels"),
   search: (body) => request("POST", "/v1/search", { body }),

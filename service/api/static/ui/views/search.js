@@ -1,7 +1,8 @@
 // Search by example: a stored clip (POST /v1/search) or a dropped file (POST /v1/search/upload);
 // the k nearest clips as stick figures playing in sync with the query, under the learned or the
 // Euclidean metric. Both answers are fetched, so the switch is instant and each result says
-// where the other metric ranks it.
+// where the other metric ranks it. With "Segments in takes" (issue 16) the answers are time
+// ranges inside the clips: each card shows its range on the clip's timeline and plays only it.
 
 import { api } from "../api.js";
 import { fmtNumber, h, notice, replace } from "../dom.js";
@@ -12,6 +13,29 @@ const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
 const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
+const TARGETS = ["clips", "segments"];
+const TARGET_NAMES = { clips: "Whole clips", segments: "Segments in takes" };
+
+/** "12.00–16.00 s" */
+function fmtRange(start, end) {
+  return `${start.toFixed(2)}–${end.toFixed(2)} s`;
+}
+
+/** A clip's timeline with the range [start, end) of it marked (a segment hit, or the query). */
+function timeline(start, end, duration) {
+  const total = Math.max(duration || end, end, 1e-6);
+  const bar = h("div.timeline-hit");
+  bar.style.left = `${(100 * start) / total}%`;
+  bar.style.width = `${Math.max((100 * (end - start)) / total, 0.5)}%`;
+  return h(
+    "div.timeline",
+    {
+      title: `${fmtRange(start, end)} of ${total.toFixed(2)} s`,
+      dataset: { start, end, duration: total },
+    },
+    bar,
+  );
+}
 const CLIP_ID = /^c_[0-9a-z]{16}$/; // the form of a public clip id (service/core/db/base.py)
 const WHY_GROUPS = 5; // feature groups listed under a card's "why" (explain_top)
 
@@ -23,6 +47,8 @@ export function mount(container, params, { navigate }) {
     queryClip: null,
     upload: null, // {file, skeleton, path} when searching with a file
     metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
+    target: TARGETS.includes(params.get("target")) ? params.get("target") : "clips",
+    range: null, // {start_s, end_s} of the query clip, for a segment search
     answers: null, // {learned, euclidean}
     whyOpen: new Set(), // clip ids whose "why" is shown (kept across the metric switch)
   };
@@ -63,6 +89,38 @@ export function mount(container, params, { navigate }) {
   });
   const labelOptions = h("datalist", { id: "label-options" });
   const excludeSelf = h("input", { type: "checkbox", id: "exclude-self", checked: true });
+  const targetButtons = TARGETS.map((t) =>
+    h("button.segment", {
+      type: "button",
+      role: "radio",
+      dataset: { target: t },
+      "aria-checked": String(t === state.target),
+      text: TARGET_NAMES[t],
+      onclick: () => setTarget(t),
+    }),
+  );
+  const rangeStart = h("input", {
+    type: "number",
+    id: "range-start",
+    min: 0,
+    step: "any",
+    placeholder: "start",
+    value: params.get("start_s") ?? "",
+  });
+  const rangeEnd = h("input", {
+    type: "number",
+    id: "range-end",
+    min: 0,
+    step: "any",
+    placeholder: "end",
+    value: params.get("end_s") ?? "",
+  });
+  const rangeField = h(
+    "div.field",
+    { id: "range-field" },
+    h("span.field-label", { text: "Only this range of the query clip (s, optional)" }),
+    h("div.field-row", null, rangeStart, rangeEnd),
+  );
   const metricButtons = METRICS.map((m) =>
     h("button.segment", {
       type: "button",
@@ -98,6 +156,17 @@ export function mount(container, params, { navigate }) {
     h("div.segmented", { role: "radiogroup", "aria-label": "Query" }, modeButtons),
     clipField,
     fileField,
+    h(
+      "div.field",
+      null,
+      h("span.field-label", { id: "target-label", text: "Find" }),
+      h(
+        "div.segmented",
+        { role: "radiogroup", "aria-labelledby": "target-label", id: "target-switch" },
+        targetButtons,
+      ),
+    ),
+    rangeField,
     h(
       "div.field-row",
       null,
@@ -192,6 +261,22 @@ export function mount(container, params, { navigate }) {
     clipField.hidden = mode !== "clip";
     fileField.hidden = mode !== "file";
     excludeSelf.closest("label").hidden = mode !== "clip";
+    rangeField.hidden = mode !== "clip" || state.target !== "segments";
+  }
+
+  function setTarget(target) {
+    state.target = target;
+    for (const b of targetButtons) b.setAttribute("aria-checked", String(b.dataset.target === target));
+    rangeField.hidden = state.mode !== "clip" || target !== "segments";
+  }
+
+  /** The query range typed (both ends), null when none; throws a message when half given. */
+  function typedRange() {
+    const a = rangeStart.value.trim();
+    const b = rangeEnd.value.trim();
+    if (!a && !b) return null;
+    if (!a || !b) throw new Error("Give both ends of the range, or neither.");
+    return { start_s: Number(a), end_s: Number(b) };
   }
 
   function setMetric(metric) {
@@ -265,25 +350,58 @@ export function mount(container, params, { navigate }) {
         replace(message, notice("error", "Pick a clip to search with, or switch to a file."));
         return;
       }
-      const body = {
-        ...ref,
-        k,
-        label,
-        exclude_self: excludeSelf.checked,
-        explain: true,
-        explain_top: WHY_GROUPS,
-      };
+      try {
+        state.range = state.target === "segments" ? typedRange() : null;
+      } catch (err) {
+        replace(message, notice("error", err.message));
+        return;
+      }
+      const segments = state.target === "segments";
+      if (segments && !ref.clip_id) {
+        const option = Array.from(readyClips.options).find((o) => o.dataset.name === ref.clip_name);
+        if (!option) {
+          replace(message, notice("error", "Segment search takes a clip id: pick the clip from the list."));
+          return;
+        }
+        ref.clip_id = option.dataset.id;
+        delete ref.clip_name;
+      }
+      const body = segments
+        ? {
+            clip_id: ref.clip_id,
+            k,
+            label,
+            exclude_self: excludeSelf.checked,
+            target: "segments",
+            ...(state.range ?? {}),
+          }
+        : {
+            ...ref,
+            k,
+            label,
+            exclude_self: excludeSelf.checked,
+            explain: true,
+            explain_top: WHY_GROUPS,
+          };
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
       // The answer names the clip a clip_name found (404 when none, 422 listing several).
       const clipId = requests[0].then((answer) => answer.query.clip_id);
       queryClip = clipId.then((id) => api.getClip(id));
-      queryMotion = clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
+      const range = state.range;
+      queryMotion = range
+        ? clipId.then((id) =>
+            loadSkeleton(`${id}@${range.start_s}-${range.end_s}`, () =>
+              api.skeleton(id, 30, undefined, range),
+            ),
+          )
+        : clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
     } else {
       if (!state.upload) {
         replace(message, notice("error", "Drop or choose a motion file to search with."));
         return;
       }
       state.queryClip = null;
+      state.range = null;
       const makeForm = (extra) => {
         const data = new FormData();
         data.append("file", state.upload.file, state.upload.file.name);
@@ -293,8 +411,11 @@ export function mount(container, params, { navigate }) {
         for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
         return data;
       };
-      const explain = { explain: "true", explain_top: WHY_GROUPS };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...explain })));
+      const extra =
+        state.target === "segments"
+          ? { target: "segments" } // a segment hit has no explanation
+          : { explain: "true", explain_top: WHY_GROUPS };
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...extra })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
@@ -309,6 +430,11 @@ export function mount(container, params, { navigate }) {
       if (clip) {
         state.clipId = clip.id;
         const query = new URLSearchParams({ clip: clip.id, metric: state.metric, k });
+        if (state.target !== "clips") query.set("target", state.target);
+        if (state.range) {
+          query.set("start_s", state.range.start_s);
+          query.set("end_s", state.range.end_s);
+        }
         history.replaceState(null, "", `#/search?${query}`);
       }
       state.answers = { learned, euclidean };
@@ -347,6 +473,12 @@ export function mount(container, params, { navigate }) {
           clip?.label ? h("span.chip", { text: clip.label }) : h("span.muted", { text: "no label" }),
           clip ? h("code.muted", { text: clip.id }) : h("span.muted", { text: "uploaded file" }),
         ),
+        state.range && clip
+          ? [
+              timeline(state.range.start_s, state.range.end_s, clip.duration_s),
+              h("div.segment-range", { text: fmtRange(state.range.start_s, state.range.end_s) }),
+            ]
+          : null,
         box,
       ),
     );
@@ -368,10 +500,16 @@ export function mount(container, params, { navigate }) {
     return results.filter((r) => r.label === label).length;
   }
 
+  /** A segment hit's key (clip and range): the other metric's rank, the motion cache. */
+  function hitKey(r) {
+    return `${r.clip_id}@${r.start_s}-${r.end_s}`;
+  }
+
   function renderResults() {
     const answer = state.answers[state.metric];
     const other = state.answers[state.metric === "learned" ? "euclidean" : "learned"];
-    const otherRank = new Map(other.results.map((r, i) => [r.clip_id, i + 1]));
+    const keyOf = (r) => (r.start_s !== undefined ? hitKey(r) : r.clip_id);
+    const otherRank = new Map(other.results.map((r, i) => [keyOf(r), i + 1]));
     const queryLabel = state.queryClip?.label ?? null;
     const fellBack = state.metric === "learned" && answer.metric !== "learned";
 
@@ -380,9 +518,21 @@ export function mount(container, params, { navigate }) {
       h("span.metric-used", { id: "metric-used", dataset: { metric: answer.metric } }, [
         `${METRIC_NAMES[answer.metric] ?? answer.metric} metric`,
         answer.model_version != null ? ` · model v${answer.model_version}` : "",
-        ` · ${answer.results.length} result${answer.results.length === 1 ? "" : "s"}`,
+        ` · ${answer.results.length} ${answer.target === "segments" ? "segment" : "result"}${
+          answer.results.length === 1 ? "" : "s"
+        }`,
+        answer.target === "segments" ? ` among ${answer.windows} windows` : "",
       ]),
     );
+    if (answer.target === "segments" && answer.clips_without_windows) {
+      summary.push(
+        notice(
+          "info",
+          `${answer.clips_without_windows} clip(s) have no windows yet (ingested before segment ` +
+            "search): an admin's reindex computes them.",
+        ),
+      );
+    }
     if (queryLabel && !fellBack) {
       const l = labelScore(state.answers.learned.results, queryLabel);
       const e = labelScore(state.answers.euclidean.results, queryLabel);
@@ -434,7 +584,8 @@ export function mount(container, params, { navigate }) {
   function resultCard(result, rank, otherRank, queryLabel) {
     const canvas = h("canvas.figure", { width: 170, height: 200 });
     const box = h("div.figure-box", null, canvas);
-    const other = otherRank.get(result.clip_id);
+    const segment = result.start_s !== undefined;
+    const other = otherRank.get(segment ? hitKey(result) : result.clip_id);
     const otherName = state.metric === "learned" ? "Euclidean" : "learned";
     let move = null;
     if (state.answers.learned.metric === state.answers.euclidean.metric) {
@@ -450,9 +601,15 @@ export function mount(container, params, { navigate }) {
         title: `The ${otherName} metric ranks this clip #${other}`,
       });
     }
+    const span = segment ? h("div.segment-range", { text: fmtRange(result.start_s, result.end_s) }) : null;
+    const line = segment ? h("div.timeline-slot") : null;
     const card = h(
-      "article.card.result-card",
-      { dataset: { clipId: result.clip_id, rank } },
+      `article.card.result-card${segment ? ".segment-card" : ""}`,
+      {
+        dataset: segment
+          ? { clipId: result.clip_id, rank, start: result.start_s, end: result.end_s }
+          : { clipId: result.clip_id, rank },
+      },
       h(
         "div.card-title",
         null,
@@ -469,24 +626,39 @@ export function mount(container, params, { navigate }) {
           : h("span.muted", { text: "no label" }),
         h("span.distance", { title: "Distance to the query", text: `d = ${fmtNumber(result.distance, 3)}` }),
       ),
+      line,
+      span,
       box,
       h(
         "div.card-foot",
         null,
         move,
-        whyButton(result),
+        segment ? null : whyButton(result),
         h("button.link.small", {
           type: "button",
           text: "similar →",
           title: "Search with this clip as the query",
-          onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
+          onclick: () =>
+            navigate(
+              "search",
+              segment
+                ? { clip: result.clip_id, metric: state.metric, target: "segments", ...range }
+                : { clip: result.clip_id, metric: state.metric },
+            ),
         }),
       ),
-      whyPanel(result),
+      segment ? null : whyPanel(result),
     );
-    loadSkeleton(result.clip_id, (id) => api.skeleton(id))
-      .then((motion) => {
-        if (canvas.isConnected) clock.add(new StickFigure(canvas, motion));
+    const range = segment ? { start_s: result.start_s, end_s: result.end_s } : null;
+    const motion = segment
+      ? loadSkeleton(hitKey(result), () => api.skeleton(result.clip_id, 30, undefined, range))
+      : loadSkeleton(result.clip_id, (id) => api.skeleton(id));
+    motion
+      .then((frames) => {
+        if (line && line.isConnected) {
+          replace(line, timeline(result.start_s, result.end_s, frames.clip_duration_s));
+        }
+        if (canvas.isConnected) clock.add(new StickFigure(canvas, frames));
       })
       .catch((err) => replace(box, h("div.figure-placeholder", { text: err.message })));
     return card;
@@ -618,6 +790,7 @@ export function mount(container, params, { navigate }) {
   }
 
   setMode(state.mode);
+  setTarget(state.target);
   loadReadyClips();
   loadLabels();
   if (state.mode === "clip" && state.clipId) run();
