@@ -47,6 +47,7 @@ from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import RetrievalScores, evaluate_retrieval
 from kinemetric.features.descriptor import get_descriptor
 from kinemetric.learn import SemiSupervisedTraceRatio, make_learner
+from kinemetric.learn.terms import FeedbackPairs
 from kinemetric.learn.trace_ratio import SharedTerms
 
 __all__ = [
@@ -247,6 +248,8 @@ def fit_with_validation(
     rule: str = "one_se",
     descriptor: str | None = None,
     compare: Mapping[str, Any] | None = None,
+    must_link: ArrayLike | None = None,
+    cannot_link: ArrayLike | None = None,
 ) -> SelectionResult:
     """Fit each configuration of ``grid``, pick the best on held-back labels, refit it on all.
 
@@ -291,6 +294,13 @@ def fit_with_validation(
         ["compare"]``); a grid row with the same parameters is reused, not fitted again.
         Parameters the learner refuses are recorded as ``error`` instead of failing the
         selection.
+    must_link, cannot_link : array-like of shape (n_pairs, 2), optional
+        Feedback pairs, row indices into ``X`` (see
+        :meth:`~kinemetric.learn.SemiSupervisedTraceRatio.fit`), given to every fit of a
+        learner that takes them. The validation fits get only the pairs whose two clips are
+        both fitted (a pair touching a held-back query would tell the fit that query's
+        neighbours, and inflate its score); the refit gets them all. ``metrics["feedback"]``
+        counts both.
 
     Returns
     -------
@@ -316,6 +326,11 @@ def fit_with_validation(
     fit_idx, val_idx = validation_split(
         y, validation_fraction=validation_fraction, random_state=random_state
     )
+    links = FeedbackPairs.of(must_link, cannot_link, X.shape[0])
+    fit_links = {
+        "must_link": _pairs_within(links.must_link, fit_idx),
+        "cannot_link": _pairs_within(links.cannot_link, fit_idx),
+    }
     codes = _codes(y)
     fit_known = fit_idx[codes[fit_idx] >= 0]  # labeled fitted clips: the condensed database
     cfgs = [_jsonable({**dict(entry), **user}) for entry in grid]
@@ -344,7 +359,7 @@ def fit_with_validation(
             name, fit_in.params, report, step / n_steps, 1 / n_steps, prefix=what
         )
         est = make_learner(name, **est_params)
-        extra = {"shared": shared} if isinstance(est, SemiSupervisedTraceRatio) else {}
+        extra = {"shared": shared, **fit_links} if isinstance(est, SemiSupervisedTraceRatio) else {}
         est.fit(
             fit_in.X,
             y[fit_idx],
@@ -409,7 +424,11 @@ def fit_with_validation(
     )
     # The refit on every clip: the same pre-scaling, then the scale moves into the model.
     final = final_scales.fit_inputs(learner, refit_params)
-    estimator = make_learner(learner, **final.params).fit(final.X, y)
+    estimator = make_learner(learner, **final.params)
+    if isinstance(estimator, SemiSupervisedTraceRatio):
+        estimator.fit(final.X, y, must_link=links.must_link, cannot_link=links.cannot_link)
+    else:
+        estimator.fit(final.X, y)
     final.adopt(estimator, refit_params.get("norm", make_learner(learner).get_params()["norm"]))
     if "progress" in refit_params:
         estimator.set_params(progress=None)  # the stored model keeps no callback
@@ -442,6 +461,12 @@ def fit_with_validation(
         "n_validation": int(val_idx.size),
         "n_fit": int(fit_idx.size),
         "refit_seconds": refit_s,
+        "feedback": {
+            "n_must_link": int(len(links.must_link)),
+            "n_cannot_link": int(len(links.cannot_link)),
+            "n_must_link_validation_fits": int(len(fit_links["must_link"])),
+            "n_cannot_link_validation_fits": int(len(fit_links["cannot_link"])),
+        },
         **_class_counts(y, codes, fit_idx, val_idx),
         "paired": {
             "euclidean": paired_difference(per_query[best], baseline.query_r_precision),
@@ -524,6 +549,13 @@ def _compare(
         return {"params": cfg, "grid_index": None, "error": str(exc)}, None
     out = {"params": cfg, "grid_index": None, **_scores_json(fitted), "fit_seconds": seconds}
     return out, fitted.query_r_precision
+
+
+def _pairs_within(pairs: NDArray, subset: NDArray) -> NDArray[np.int64]:
+    """Keep the pairs with both clips in the sorted ``subset``, as row indices into it."""
+    pos = np.searchsorted(subset, pairs)  # (n_pairs, 2)
+    inside = (pos < subset.size) & (subset[np.minimum(pos, subset.size - 1)] == pairs)
+    return pos[inside.all(axis=1)].astype(np.int64)
 
 
 def _index(cfgs: Sequence[Mapping[str, Any]], cfg: Mapping[str, Any]) -> int | None:

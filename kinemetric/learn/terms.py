@@ -9,6 +9,7 @@ the span's coordinates. :class:`SharedTerms` keeps them across the fits of a mod
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -18,8 +19,10 @@ import numpy as np
 from kinemetric.learn.solver import reduce_to_span
 
 __all__ = [
+    "FeedbackPairs",
     "ResidualTerm",
     "SharedTerms",
+    "link_scatter",
     "pair_scatters",
     "residual_term",
     "span_coordinates",
@@ -166,3 +169,111 @@ def _class_means(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray
     sums = np.zeros((n_classes, X.shape[1]))
     np.add.at(sums, codes, X)
     return sums / np.bincount(codes, minlength=n_classes)[:, None]
+
+
+@dataclass(frozen=True, eq=False)
+class FeedbackPairs:
+    """Checked must-link and cannot-link pairs of one fit (METHOD.md sec 5.7).
+
+    Attributes
+    ----------
+    must_link, cannot_link : ndarray of shape (n_pairs, 2)
+        Row indices into the training ``X``, int64, each row ``i < j``, sorted, no repeats.
+    """
+
+    must_link: np.ndarray
+    cannot_link: np.ndarray
+
+    @classmethod
+    def of(cls, must_link, cannot_link, n_clips: int) -> FeedbackPairs:
+        """Check and normalise the pairs given to ``fit``.
+
+        Parameters
+        ----------
+        must_link, cannot_link : array-like of shape (n_pairs, 2) or None
+            Index pairs into the ``n_clips`` training rows.
+        n_clips : int
+
+        Returns
+        -------
+        FeedbackPairs
+
+        Raises
+        ------
+        ValueError
+            For a shape other than (n_pairs, 2), a non-integer or out-of-range index, a clip
+            paired with itself, or a pair that is both must-link and cannot-link.
+        """
+        ml = _normalised_pairs(must_link, "must_link", n_clips)
+        cl = _normalised_pairs(cannot_link, "cannot_link", n_clips)
+        if len(ml) and len(cl):
+            both = _common_rows(ml, cl)
+            if len(both):
+                i, j = (int(v) for v in both[0])
+                raise ValueError(
+                    f"{len(both)} pair(s) are both must_link and cannot_link, e.g. ({i}, {j}): "
+                    "decide which before fitting"
+                )
+        return cls(ml, cl)
+
+    def applied(self, weight: float) -> dict[str, float | int]:
+        """Return the counts and weight the fit used, for ``fitted_config_`` (0: unused)."""
+        used = float(weight) > 0 and bool(len(self.must_link) or len(self.cannot_link))
+        return {
+            "feedback_weight": float(weight) if used else 0.0,
+            "n_must_link": int(len(self.must_link)) if used else 0,
+            "n_cannot_link": int(len(self.cannot_link)) if used else 0,
+        }
+
+
+def link_scatter(reduced: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Unweighted scatter of the differences of the given pairs of clips.
+
+    Parameters
+    ----------
+    reduced : ndarray of shape (n_clips, r)
+        The training clips in the span's coordinates.
+    pairs : ndarray of shape (n_pairs, 2)
+        Row indices into ``reduced``.
+
+    Returns
+    -------
+    ndarray of shape (r, r)
+        ``sum over (i, j) of (x_i - x_j)(x_i - x_j)'``.
+    """
+    diff = reduced[pairs[:, 0]] - reduced[pairs[:, 1]]  # (n_pairs, r)
+    return diff.T @ diff
+
+
+def _normalised_pairs(pairs, name: str, n_clips: int) -> np.ndarray:
+    """Return ``pairs`` as sorted unique ``(i, j)`` rows with ``i < j``; check every index."""
+    if pairs is None:
+        return np.empty((0, 2), dtype=np.int64)
+    arr = np.asarray(pairs)
+    if arr.size == 0:
+        return np.empty((0, 2), dtype=np.int64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"{name} must have shape (n_pairs, 2), got {arr.shape}")
+    if arr.dtype.kind not in "iu" and (
+        arr.dtype.kind == "b" or not all(isinstance(v, numbers.Integral) for v in arr.flat)
+    ):
+        raise ValueError(f"{name} must hold integer row indices, got dtype {arr.dtype}")
+    arr = arr.astype(np.int64)
+    bad = (arr < 0) | (arr >= n_clips)
+    if bad.any():
+        row = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise ValueError(
+            f"{name}[{row}]={arr[row].tolist()} is out of range for X with {n_clips} rows"
+        )
+    same = arr[:, 0] == arr[:, 1]
+    if same.any():
+        row = int(np.flatnonzero(same)[0])
+        raise ValueError(f"{name}[{row}] pairs clip {int(arr[row, 0])} with itself")
+    return np.unique(np.sort(arr, axis=1), axis=0)
+
+
+def _common_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rows present in both ``(n, 2)`` arrays."""
+    joined = np.concatenate([a, b])
+    rows, counts = np.unique(joined, axis=0, return_counts=True)
+    return rows[counts > 1]  # each array holds unique rows, so a repeat is in both

@@ -34,14 +34,17 @@ from kinemetric.learn.base import (
 from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
 from kinemetric.learn.solver import INITS, TraceRatioResult, add_ridge, reduce_to_span, trace_ratio
 from kinemetric.learn.terms import (
+    FeedbackPairs,
     ResidualTerm,
     SharedTerms,
+    link_scatter,
     pair_scatters,
     residual_term,
     span_coordinates,
 )
 
 __all__ = [
+    "FEEDBACK_WEIGHT",
     "PARAM_CHOICES",
     "SemiSupervisedTraceRatio",
     "SharedTerms",
@@ -52,6 +55,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+FEEDBACK_WEIGHT = 1.0
+"""Default ``feedback_weight``: one feedback pair counts as this many labeled pairs."""
 
 _TERM_SCALINGS = ("mean", "sum")
 _SR_DICTIONARIES = ("unlabeled", "all")
@@ -140,6 +146,12 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         Relative stopping tolerance of the Newton iteration.
     max_iter : int, default=100
         Newton iterations before the bisection fallback.
+    feedback_weight : float, default=FEEDBACK_WEIGHT
+        ``w``: weight of one feedback pair (``must_link`` / ``cannot_link`` of ``fit``) relative
+        to one pair of labeled clips. Must-link pairs join the same-class pair scatter and
+        cannot-link pairs the different-class one, each counted ``w`` times in the sum and in
+        the pair count of the mean (METHOD.md sec 5.7); ``0`` ignores the pairs. The default
+        comes from ``bench.feedback`` (docs/RESULTS.md, "Relevance feedback").
     progress : callable or None, default=None
         ``progress(fraction, message)`` is called as the fit advances.
 
@@ -218,6 +230,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         init="zero",
         tol=1e-10,
         max_iter=100,
+        feedback_weight=FEEDBACK_WEIGHT,
         progress=None,
     ):
         self.n_components = n_components
@@ -239,6 +252,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         self.init = init
         self.tol = tol
         self.max_iter = max_iter
+        self.feedback_weight = feedback_weight
         self.progress = progress
 
     def __sklearn_tags__(self):
@@ -248,7 +262,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         return tags
 
     def _validate_params(self) -> None:
-        for name in ("beta_s", "beta_g", "beta_sr", "ridge"):
+        for name in ("beta_s", "beta_g", "beta_sr", "ridge", "feedback_weight"):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}={value!r} must be a finite number >= 0")
@@ -277,7 +291,17 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         if self.progress is not None and not callable(self.progress):
             raise ValueError(f"progress={self.progress!r} must be callable or None")
 
-    def fit(self, X, y, frame_sketches=None, frame_counts=None, shared=None):
+    def fit(
+        self,
+        X,
+        y,
+        frame_sketches=None,
+        frame_counts=None,
+        shared=None,
+        *,
+        must_link=None,
+        cannot_link=None,
+    ):
         """Learn the metric from labeled and unlabeled training clips.
 
         Parameters
@@ -296,6 +320,15 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             on the same ``X``, ``y`` and sketches and reused; this fit adds what it computes.
             The result is the same, to round-off, as without it; the Newton iteration then
             starts from the ratio of the previous fit (the root is unique).
+        must_link : array-like of shape (n_pairs, 2), optional
+            Row indices into ``X`` of pairs of clips known to be alike (relevance feedback:
+            "this hit is relevant to that query"), labeled or not. Their differences join the
+            same-class pair scatter of ``B`` with weight ``feedback_weight`` (METHOD.md sec 5.7).
+            Each unordered pair counts once (``(i, j)`` and ``(j, i)`` are one pair, repeats are
+            dropped). None or empty: the fit is exactly the fit without the argument.
+        cannot_link : array-like of shape (n_pairs, 2), optional
+            Pairs known to differ ("not relevant"); their differences join the different-class
+            pair scatter ``A`` in the same way.
 
         Returns
         -------
@@ -306,8 +339,9 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         ------
         ValueError
             For invalid hyper-parameters, non-finite ``X``, fewer than two labeled classes, no
-            same-class pair, ``n_components`` not below the rank of the data, or ``shared``
-            holding another training set.
+            same-class pair, ``n_components`` not below the rank of the data, ``shared``
+            holding another training set, or pairs that are not index pairs into ``X``, pair a
+            clip with itself, or are both must-link and cannot-link.
 
         Warns
         -----
@@ -318,6 +352,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             When a reconstruction or the trace-ratio solver does not converge.
         """
         X, y, cache = self._validate_inputs(X, y, frame_sketches, shared)
+        links = FeedbackPairs.of(must_link, cannot_link, len(X))
         progress = self.progress
         timings: dict[str, float] = {}
         with _timed(timings, "normalise"):
@@ -355,7 +390,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         report(progress, 0.8, "building A and B")
         with _timed(timings, "products"):
             A, terms, data = self._scatter_terms(
-                cache, span_key, reduced, labels, lab_idx, group, sparse
+                cache, span_key, reduced, labels, lab_idx, group, sparse, links
             )
             B_unreg = sum(terms.values())
             B, mu = add_ridge(B_unreg, self.ridge)
@@ -368,6 +403,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
                 cache.last_ratio[span_key] = result.ratio
 
         self._set_fitted(result, A, terms, mu, basis, scale, labels, fallback, timings)
+        self.fitted_config_.update(links.applied(self.feedback_weight))
         report(progress, 1.0, "done")
         return self
 
@@ -490,8 +526,11 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         log.info("sparse coding: %d targets, mean nnz %.1f", sparse.n_targets, nnz_mean)
         return sparse
 
-    def _scatter_terms(self, cache, span_key, reduced, labels, lab_idx, group, sparse):
+    def _scatter_terms(self, cache, span_key, reduced, labels, lab_idx, group, sparse, links):
         """Return ``A`` and the weighted terms of ``B`` (without the ridge), each (r, r).
+
+        Feedback pairs (``links``) are added to the pair scatters before the means, counted
+        ``feedback_weight`` times each (METHOD.md sec 5.7); without any, nothing changes.
 
         Returns
         -------
@@ -508,6 +547,21 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         mean = self.term_scaling == "mean"
         n_labeled, n_same_pairs = labels.n_labeled, labels.n_same_pairs
         n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
+        w = float(self.feedback_weight)
+        if w > 0 and len(links.must_link):
+            s_ml = cache.get(
+                (*span_key, "must_link", links.must_link.tobytes()),
+                lambda: link_scatter(reduced, links.must_link),
+            )
+            s_sim = s_sim + w * s_ml
+            n_same_pairs = n_same_pairs + w * len(links.must_link)
+        if w > 0 and len(links.cannot_link):
+            s_cl = cache.get(
+                (*span_key, "cannot_link", links.cannot_link.tobytes()),
+                lambda: link_scatter(reduced, links.cannot_link),
+            )
+            s_dis = s_dis + w * s_cl
+            n_diff_pairs = n_diff_pairs + w * len(links.cannot_link)
         A = s_dis / n_diff_pairs if mean else s_dis
         terms = {"S_sim": self.beta_s * (s_sim / n_same_pairs if mean else s_sim)}
         if group is not None:

@@ -24,7 +24,7 @@ from service.api.docs_pages import install_docs
 from service.api.errors import install_error_handlers
 from service.api.metrics import MetricsMiddleware, ServiceMetrics
 from service.api.openapi import document_errors
-from service.api.routes import admin, clips, health, jobs, models, search, skeleton, ui
+from service.api.routes import admin, clips, feedback, health, jobs, models, search, skeleton, ui
 from service.api.services.ops import read_catalog_stats, remove_stale_temporaries
 from service.api.state import AppState, app_state
 from service.core.blobstore import BlobStore
@@ -66,6 +66,10 @@ _TAGS = [
     {"name": "clips", "description": "Upload and manage motion clips."},
     {"name": "search", "description": "k-nearest-neighbour search under the learned metric."},
     {"name": "models", "description": "Trained metrics and the active one."},
+    {
+        "name": "feedback",
+        "description": "Relevant / not relevant judgements of search hits, used by training.",
+    },
     {"name": "admin", "description": "Training and activation (admin token)."},
     {"name": "jobs", "description": "Background ingest and train jobs."},
     {"name": "operations", "description": "Health, readiness and Prometheus metrics."},
@@ -273,7 +277,7 @@ def create_app(settings: Settings) -> FastAPI:
     # query parameters (422): ids, filters and cursors with NUL were 500s on Postgres.
     text_check = Depends(refuse_control_characters)
     v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_api_key), text_check])
-    for module in (clips, search, models, admin, jobs):
+    for module in (clips, search, feedback, models, admin, jobs):
         v1.include_router(module.router)
     app.include_router(v1)
     # /v1/clips/{id}/skeleton and /v1/skeleton (with their own API-key dependency)

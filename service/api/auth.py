@@ -6,6 +6,7 @@ reveal how much of a guess was right, and neither credential is ever logged or e
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 from collections.abc import Iterable
 
@@ -19,6 +20,7 @@ __all__ = [
     "check_api_key",
     "constant_time_in",
     "parse_bearer",
+    "principal_of",
 ]
 
 API_KEY_HEADER = "X-API-Key"
@@ -105,3 +107,31 @@ def check_admin_token(authorization: str | None, admin_token: str) -> None:
         )
     if not constant_time_in(token, (admin_token,)):
         raise Unauthorized("the admin token is wrong", headers=challenge)
+
+
+def principal_of(request: Request, api_keys: tuple[str, ...], admin_token: str) -> str:
+    """Name who makes a call, for records such as feedback pairs; never the secret itself.
+
+    Parameters
+    ----------
+    request : Request
+        The incoming request (its credentials were already checked by the route's guards).
+    api_keys : tuple of str
+        The configured API keys.
+    admin_token : str
+        The admin token.
+
+    Returns
+    -------
+    str
+        ``"admin"`` for a valid admin bearer token; ``"key:<12 hex digits>"``, the start of the
+        SHA-256 of the valid API key sent (it tells keys apart without revealing one); otherwise
+        ``"anonymous"`` (a server without API keys).
+    """
+    token = parse_bearer(request.headers.get("authorization"))
+    if token is not None and constant_time_in(token, (admin_token,)):
+        return "admin"
+    given = request.headers.get(API_KEY_HEADER)
+    if given is not None and api_keys and constant_time_in(given, api_keys):
+        return "key:" + hashlib.sha256(given.encode("utf-8")).hexdigest()[:12]
+    return "anonymous"

@@ -29,7 +29,7 @@ from kinemetric.features import N_GPD_FEATURES
 from kinemetric.learn.trace_ratio import PARAM_CHOICES
 from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.api.uploads import UploadedFile
-from service.core.settings import MAX_SEARCH_K
+from service.core.settings import DEFAULT_FEEDBACK_WEIGHT, MAX_SEARCH_K
 
 __all__ = [
     "ActivateMode",
@@ -39,6 +39,12 @@ __all__ = [
     "ClipItems",
     "ClipUploadForm",
     "ErrorOut",
+    "FeedbackIn",
+    "FeedbackItemIn",
+    "FeedbackOut",
+    "FeedbackPostOut",
+    "FeedbackReport",
+    "FeedbackRecorded",
     "FilePart",
     "FormModel",
     "HealthOut",
@@ -449,6 +455,18 @@ class TrainingSet(_Out):
     n_classes: int
 
 
+class FeedbackReport(_Out):
+    """What a training did with the stored feedback pairs (METHOD.md sec 5.7)."""
+
+    n_must_link: int = Field(description="Must-link pairs used (both clips in the snapshot).")
+    n_cannot_link: int = Field(description="Cannot-link pairs used.")
+    n_skipped: int = Field(
+        description="Pairs left out: a clip not in the training snapshot (not ready, deleted "
+        "since, no vector of the descriptor, or unusable features)."
+    )
+    weight: float = Field(description="`feedback_weight` applied (0: the pairs were ignored).")
+
+
 class ModelReport(_Out):
     """What a training run fitted and measured (API.md ``ModelReport``)."""
 
@@ -459,6 +477,11 @@ class ModelReport(_Out):
     )
     validation: ValidationReport
     training_set: TrainingSet
+    feedback: FeedbackReport | None = Field(
+        default=None,
+        description="The feedback pairs the training used and skipped; None for a model trained "
+        "before feedback existed.",
+    )
 
 
 class ModelOut(_Out):
@@ -586,6 +609,12 @@ class TrainingParams(BaseModel):
     )
     max_iter: Annotated[int, Field(ge=1, le=MAX_ITER)] = Field(
         default=100, description="Most trace-ratio iterations."
+    )
+    feedback_weight: _Beta = Field(
+        default=DEFAULT_FEEDBACK_WEIGHT,
+        description="Weight of one feedback pair against one pair of labeled clips "
+        "(METHOD.md sec 5.7); 0 ignores the feedback. When not sent, the server's "
+        "`KINEMETRIC_FEEDBACK_WEIGHT`.",
     )
 
     @model_validator(mode="wrap")
@@ -771,3 +800,130 @@ class BlobCollectionOut(BaseModel):
     kept_young: int = Field(
         ge=0, description="Unreferenced blobs kept because they are younger than `grace_s`."
     )
+
+
+# ------------------------------------------------------------------------- relevance feedback
+
+MAX_FEEDBACK_ITEMS = 200
+"""Most judged hits one ``POST /v1/feedback`` may carry (a search answer has at most
+``MAX_SEARCH_K`` hits; a UI posts one or a page of them)."""
+MAX_ID_CHARS = 64
+"""Longest clip id a feedback body may name (public ids are 18 characters)."""
+
+
+class FeedbackItemIn(BaseModel):
+    """One judged hit of a search answer."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    clip_id: str = Field(
+        min_length=1, max_length=MAX_ID_CHARS, description="The hit (a stored clip)."
+    )
+    relevant: bool = Field(
+        strict=True,
+        description="true: relevant to the query (a must-link pair); false: not relevant (a "
+        "cannot-link pair).",
+    )
+
+    @field_validator("clip_id")
+    @classmethod
+    def _text(cls, value: str) -> str:
+        return _printable(value, "clip_id") or value
+
+
+class FeedbackIn(BaseModel):
+    """Relevance judgements on the hits of one search answer by a stored clip."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "query_clip_id": "c_3k9x0q1v7m2a8d4f",
+                    "model_version": 3,
+                    "items": [
+                        {"clip_id": "c_8w1m0c5t2z9y4e7r", "relevant": True},
+                        {"clip_id": "c_0p4n7s2k6v1b9q3x", "relevant": False},
+                    ],
+                }
+            ]
+        },
+    )
+
+    query_clip_id: str = Field(
+        min_length=1,
+        max_length=MAX_ID_CHARS,
+        description="The stored query clip of the answer (an uploaded query has no stored clip, "
+        "so it cannot be judged).",
+    )
+    model_version: int | None = Field(
+        default=None,
+        ge=1,
+        description="The answer's `model_version` (null for a Euclidean answer without a model).",
+    )
+    items: list[FeedbackItemIn] = Field(
+        min_length=1,
+        max_length=MAX_FEEDBACK_ITEMS,
+        description=f"The judged hits, 1..{MAX_FEEDBACK_ITEMS}; a clip at most once.",
+    )
+
+    @field_validator("query_clip_id")
+    @classmethod
+    def _query_text(cls, value: str) -> str:
+        return _printable(value, "query_clip_id") or value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> FeedbackIn:
+        seen: dict[str, bool] = {}
+        for pos, item in enumerate(self.items):
+            if item.clip_id == self.query_clip_id:
+                raise ValueError(
+                    f"items[{pos}].clip_id {shown(item.clip_id)} is the query clip itself: a "
+                    "clip cannot be paired with itself"
+                )
+            if seen.get(item.clip_id, item.relevant) != item.relevant:
+                raise ValueError(
+                    f"items[{pos}]: clip {shown(item.clip_id)} is marked both relevant and not "
+                    "relevant in one call"
+                )
+            seen[item.clip_id] = item.relevant
+        return self
+
+
+class FeedbackOut(BaseModel):
+    """One stored feedback pair (API.md "Feedback")."""
+
+    id: str = Field(description="`f_…`; `DELETE /v1/feedback/{id}` removes the pair.")
+    query_clip_id: str = Field(description="The clip that was the query.")
+    clip_id: str = Field(description="The judged hit.")
+    relevant: bool
+    kind: Literal["must_link", "cannot_link"] = Field(
+        description="How training uses the pair: `must_link` (relevant) joins the same-class "
+        "pairs, `cannot_link` the different-class pairs (METHOD.md sec 5.7)."
+    )
+    model_version: int | None = Field(description="The model of the answer judged.")
+    principal: str = Field(
+        description="Who judged: `admin`, `key:<first 12 hex digits of the API key's SHA-256>`, "
+        "or `anonymous` on a server without API keys."
+    )
+    created_at: datetime = Field(description="When the pair was first judged.")
+    updated_at: datetime = Field(description="When its current judgement was recorded.")
+
+
+class FeedbackRecorded(FeedbackOut):
+    """A stored pair and what this call did to it."""
+
+    outcome: Literal["created", "replaced", "unchanged"] = Field(
+        description="`created`: a new pair; `replaced`: the pair was stored with the opposite "
+        "judgement, which this one replaced (the newest wins); `unchanged`: stored already with "
+        "the same judgement (a repeat changes nothing)."
+    )
+
+
+class FeedbackPostOut(BaseModel):
+    """What ``POST /v1/feedback`` stored, item by item in the order sent."""
+
+    items: list[FeedbackRecorded]
+    created: int
+    replaced: int
+    unchanged: int

@@ -21,6 +21,7 @@ from service.core.fsutil import AtomicFile
 __all__ = [
     "ADMIN_TOKEN_FILE",
     "DATABASE_FILE",
+    "DEFAULT_FEEDBACK_WEIGHT",
     "MAX_SEARCH_K",
     "MIN_SECRET_LENGTH",
     "Settings",
@@ -30,6 +31,9 @@ __all__ = [
 
 #: Ceiling of ``k`` in a search: the schema's maximum; ``search_max_k`` may only lower it.
 MAX_SEARCH_K = 1000
+#: Default of ``feedback_weight``: the library's ``FEEDBACK_WEIGHT`` (a test checks), written
+#: here so that reading the settings does not import the learners.
+DEFAULT_FEEDBACK_WEIGHT = 1.0
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +120,10 @@ class Settings(BaseSettings):
         Labeled ready clips needed before a training job is accepted.
     train_min_classes : int
         Distinct labels needed before a training job is accepted.
+    feedback_weight : float
+        ``KINEMETRIC_FEEDBACK_WEIGHT``: how much one relevance-feedback pair weighs in training
+        against one pair of labeled clips (METHOD.md sec 5.7), the learner's
+        ``feedback_weight`` whenever a retrain does not send one; 0 ignores the feedback.
     auto_retrain : bool
         Let the worker queue a training by itself (``KINEMETRIC_AUTO_RETRAIN=on``; off by
         default): when labels changed or the library grew since the newest trained model (see
@@ -197,6 +205,9 @@ class Settings(BaseSettings):
     search_max_k: int = Field(default=MAX_SEARCH_K, ge=1, le=MAX_SEARCH_K)
     train_min_labeled: int = Field(default=8, ge=2)
     train_min_classes: int = Field(default=2, ge=2)
+    feedback_weight: float = Field(
+        default=DEFAULT_FEEDBACK_WEIGHT, ge=0, le=1e3, allow_inf_nan=False
+    )
     auto_retrain: bool = False
     auto_retrain_growth: float = Field(default=0.10, gt=0, le=100, allow_inf_nan=False)
     auto_retrain_min_label_changes: int = Field(default=1, ge=1)

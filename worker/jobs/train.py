@@ -6,7 +6,9 @@ the ``training`` model row of that version exists already (see
 
 1. snapshots every live ready clip, labeled and unlabeled, that has a vector of that descriptor
    (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
-   job's message, and so are (named) those whose features are not finite or beyond float32;
+   job's message, and so are (named) those whose features are not finite or beyond float32; and
+   the stored feedback pairs, mapped onto the snapshot's rows (a pair with a clip outside it is
+   skipped and counted in the report's ``feedback``; METHOD.md sec 5.7);
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
    the job (which also stops the work when the worker is stopping or lost its lease), with the
    active model's configuration (same descriptor) as the one to compare with on the same
@@ -40,6 +42,7 @@ from kinemetric.evaluate.selection import (
     fit_with_validation,
 )
 from service.core.db.enums import ModelStatus
+from service.core.db.feedback import FeedbackRepository, pair_indices
 from service.core.db.models import Model
 from service.core.db.queue import ACTIVATE_RULES, Apply, ClaimedJob, begin_write
 from service.core.db.repositories import (
@@ -190,10 +193,18 @@ def _same_training_set(report: Mapping[str, Any] | None, active: Model) -> bool:
     )
 
 
-def training_fingerprint(clips: Sequence[ReadyClip]) -> str:
-    """SHA-256 of the sorted ``(clip id, label)`` pairs of a training snapshot (hex)."""
+def training_fingerprint(
+    clips: Sequence[ReadyClip], feedback: Sequence[tuple[int, int, bool]] = ()
+) -> str:
+    """SHA-256 of the sorted ``(clip id, label)`` pairs of a training snapshot (hex).
+
+    The feedback pairs used (``(clip id, clip id, relevant)``), when there are any, are hashed
+    too: a model fitted on other feedback was not fitted on the same training set. Without
+    feedback the fingerprint is the one of the clips alone, as before feedback existed.
+    """
     pairs = sorted((c.id, c.label or "") for c in clips)
-    return hashlib.sha256(repr(pairs).encode()).hexdigest()
+    text = repr(pairs) if not feedback else repr((pairs, sorted(feedback)))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def build_report(
@@ -306,6 +317,7 @@ class TrainHandler:
             clips = repo.ready_clips(descriptor=descriptor)
             n_without = repo.count_ready_without(descriptor)
             all_labels = repo.label_counts()
+            stored_pairs = FeedbackRepository(session).for_training()
             compare, active = _active_to_compare(ModelRepository(session).active(), descriptor)
         _record_snapshot(ctx, version, taken_at, n_clips=len(clips) + n_without)
         with_vector = _label_counts(clips)
@@ -324,7 +336,25 @@ class TrainHandler:
             raise FatalJobError(
                 f"ready clips have {descriptor} vectors of different lengths {sorted(lengths)}"
             )
-        fingerprint = training_fingerprint(clips)
+        row_of = {c.id: row for row, c in enumerate(clips)}
+        must_link, cannot_link, n_skipped = pair_indices(stored_pairs, row_of)
+        weight = float(params.get("feedback_weight", ctx.settings.feedback_weight))
+        if must_link or cannot_link:
+            params.setdefault("feedback_weight", weight)
+        used = [
+            (p.clip_lo_id, p.clip_hi_id, p.relevant)
+            for p in stored_pairs
+            if p.clip_lo_id in row_of and p.clip_hi_id in row_of
+        ]
+        fingerprint = training_fingerprint(
+            clips, used if (must_link or cannot_link) and weight > 0 else ()
+        )
+        feedback_report = {
+            "n_must_link": len(must_link),
+            "n_cannot_link": len(cannot_link),
+            "n_skipped": n_skipped,
+            "weight": weight if (must_link or cannot_link) else 0.0,
+        }
         X, sketches, counts, y = _snapshot_arrays(clips)  # empties clips: one copy in memory
         labeled = y[y != UNLABELED]
         n_labeled, n_classes = int(labeled.size), int(np.unique(labeled).size)
@@ -332,6 +362,11 @@ class TrainHandler:
         note = (
             f"; {n_without} ready clips left out (no {descriptor} vector yet)" if n_without else ""
         )
+        if must_link or cannot_link or n_skipped:
+            note += (
+                f"; feedback: {len(must_link)} must-link and {len(cannot_link)} cannot-link "
+                f"pairs (weight {weight:g}), {n_skipped} skipped (a clip not in the snapshot)"
+            )
         if dropped:
             shown = ", ".join(dropped[:5]) + (" …" if len(dropped) > 5 else "")
             note += (
@@ -360,6 +395,8 @@ class TrainHandler:
                 random_state=self.random_state,
                 progress=report,
                 compare=compare,
+                must_link=np.array(must_link, dtype=np.int64).reshape(-1, 2),
+                cannot_link=np.array(cannot_link, dtype=np.int64).reshape(-1, 2),
             )
         except InsufficientLabelsError as exc:
             raise FatalJobError(str(exc)) from exc
@@ -395,6 +432,7 @@ class TrainHandler:
             left_out=left_out,
             active=active,
         )
+        model_report["feedback"] = feedback_report
         # Recorded relative to the data folder (as the API and restore read it), so a relative
         # KINEMETRIC_DATA_DIR (the default ./var) is not applied twice.
         recorded = path.relative_to(ctx.settings.data_dir).as_posix()

@@ -36,6 +36,7 @@ from service.core.blobgc import collect_blobs, ensure_blobs, lock_blobs
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.base import new_public_id, utcnow
 from service.core.db.enums import ClipStatus
+from service.core.db.feedback import FeedbackRepository
 from service.core.db.models import Clip
 from service.core.db.queue import JobRepository, begin_write, enqueue_ingest
 from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository
@@ -656,6 +657,7 @@ def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) 
         was_ready = clip.status == ClipStatus.READY
         shas = [sha for sha in (clip.sha256, clip.skeleton_sha256) if sha is not None]
         ClipRepository(session).soft_delete(clip, now=now)
+        FeedbackRepository(session).delete_for_clip(clip.id)  # its pairs go with it
         if was_ready:
             CatalogRepository(session).bump(now=now)
     log.info("clip %s deleted", clip_id)

@@ -40,6 +40,7 @@ from service.core.db.enums import (
 __all__ = [
     "CatalogState",
     "Clip",
+    "FeedbackPair",
     "ClipFeatures",
     "ClipVector",
     "Job",
@@ -57,6 +58,10 @@ def _new_clip_id() -> str:
 
 def _new_job_id() -> str:
     return new_public_id("j")
+
+
+def _new_feedback_id() -> str:
+    return new_public_id("f")
 
 
 class Clip(Base):
@@ -338,3 +343,41 @@ class CatalogState(Base):
     descriptor: Mapped[str | None] = mapped_column(String(64))
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
     installation_id: Mapped[str | None] = mapped_column(String(64))
+
+
+class FeedbackPair(Base):
+    """One relevance judgement on a search answer: a must-link or cannot-link pair of clips.
+
+    The pair is unordered and stored normalised, ``clip_lo_id < clip_hi_id``, and unique: a newer
+    judgement of the same two clips replaces the older one (API.md, "Feedback"). ``relevant``
+    True is a must-link pair (the hit is relevant to the query), False a cannot-link pair.
+    ``query_clip_id`` is the one of the two that was the query; ``model_version`` the model of the
+    answer judged (None for a Euclidean answer without a model); ``principal`` who judged
+    (:func:`service.api.auth.principal_of`). Deleting a clip removes its pairs; a train job uses
+    the pairs whose two clips are in its snapshot (METHOD.md sec 5.7).
+    """
+
+    __tablename__ = "feedback_pair"
+    __table_args__ = (
+        CheckConstraint("clip_lo_id < clip_hi_id", name="ordered"),
+        CheckConstraint(
+            "query_clip_id = clip_lo_id OR query_clip_id = clip_hi_id", name="query_in_pair"
+        ),
+        Index("uq_feedback_pair", "clip_lo_id", "clip_hi_id", unique=True),
+        Index("ix_feedback_pair_hi", "clip_hi_id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    public_id: Mapped[str] = mapped_column(String(32), unique=True, default=_new_feedback_id)
+    clip_lo_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    clip_hi_id: Mapped[int] = mapped_column(ForeignKey("clip.id", ondelete="CASCADE"))
+    query_clip_id: Mapped[int] = mapped_column(Integer)
+    relevant: Mapped[bool] = mapped_column(Boolean)
+    model_version: Mapped[int | None] = mapped_column(Integer)
+    principal: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, server_default=func.now())
+
+    def __repr__(self) -> str:
+        kind = "must_link" if self.relevant else "cannot_link"
+        return f"FeedbackPair({self.public_id!r}, {self.clip_lo_id}-{self.clip_hi_id}, {kind})"

@@ -135,7 +135,7 @@ def _run_pg_tool(args: list[str], env: dict[str, str], what: str) -> None:
         raise BackupError(f"{what}: {tool} failed: {message}")
 
 
-_COUNTED_TABLES = ("clip", "clip_features", "clip_vector", "job", "model")
+_COUNTED_TABLES = ("clip", "clip_features", "clip_vector", "job", "model", "feedback_pair")
 
 
 def _counts(scalar: Callable[[TextClause], Any]) -> tuple[dict[str, int], str | None]:
