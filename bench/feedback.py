@@ -1,6 +1,9 @@
 """Simulated relevance feedback on the dev set: does retraining with feedback pairs help search?
 
-    nice -n 10 .venv/bin/python -m bench.feedback --seeds 20 --out var/bench-feedback.json
+    nice -n 10 .venv/bin/python -m bench.feedback --seeds 20 --out var/bench-feedback.jsonl
+
+or split over two processes (``--first-seed 0 --seeds 10`` and ``--first-seed 10 --seeds 10``
+with two ``--out`` files), then ``--summarise A.jsonl B.jsonl`` prints the table of both.
 
 Per seed, the project protocol's split (:func:`kinemetric.evaluate.protocol.stratified_split`,
 METHOD.md sec 10.3) gives queries, a search database and training clips, 40 % of the labeled
@@ -20,7 +23,7 @@ Round 0 is that model without feedback. Each feedback round then
 Each model is scored on the protocol's queries against the database (R-precision, mAP): none of
 them gave feedback. Reported per weight and round: the mean over seeds and the paired difference
 to round 0 of the same seed (mean ± standard error, ``std(d, ddof=1) / sqrt(n_seeds)``).
-Prints a markdown table; ``--out`` also writes every per-seed figure as JSON.
+Prints a markdown table; ``--out`` also appends every seed's figures as one JSON line.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ from kinemetric.learn import SemiSupervisedTraceRatio
 from kinemetric.learn.trace_ratio import SharedTerms
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_WEIGHTS = (1.0, 3.0, 10.0, 30.0, 100.0)
+DEFAULT_WEIGHTS = (3.0, 10.0, 30.0)
 
 
 def _shared_dir() -> Path:
@@ -182,46 +185,53 @@ def summarise(runs: list[dict[str, Any]], weights: tuple[float, ...], rounds: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the simulation and print its table."""
+    """Run the simulation (or summarise earlier runs) and print its table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=20, help="seeds 0..N-1 (default 20)")
+    parser.add_argument("--seeds", type=int, default=20, help="how many seeds (default 20)")
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds start here (default 0)")
     parser.add_argument("--weights", type=float, nargs="+", default=list(DEFAULT_WEIGHTS))
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--queries-per-round", type=int, default=10)
     parser.add_argument("--hits", type=int, default=10, help="marked hits per answer")
     parser.add_argument("--features-cache", type=Path, default=REPO / "var" / "dev-features.npz")
-    parser.add_argument("--out", type=Path, default=None, help="JSON of every per-seed figure")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="JSON lines, one per seed, appended as each ends"
+    )
+    parser.add_argument(
+        "--summarise",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="only print the table of these --out files (runs split over processes)",
+    )
     args = parser.parse_args(argv)
     weights = tuple(args.weights)
+    if args.summarise:
+        runs = [json.loads(line) for f in args.summarise for line in f.read_text().splitlines()]
+        runs.sort(key=lambda r: r["seed"])
+        print(summarise(runs, weights, args.rounds))
+        return 0
     data = load_dev(args.features_cache)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
     runs = []
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         run = run_seed(data, seed, weights, args.rounds, args.queries_per_round, args.hits)
         runs.append(run)
+        if args.out is not None:
+            with args.out.open("a") as fh:
+                fh.write(json.dumps(run) + "\n")
         print(
             f"seed {seed}: round 0 {run['round0']['r_precision']:.4f}; "
             + ", ".join(f"w={w:g} {run['weights'][str(w)][-1]['r_precision']:.4f}" for w in weights)
             + f" ({run['seconds']:.0f} s)",
             flush=True,
         )
-    table = summarise(runs, weights, args.rounds)
     print(
         f"\n{data.n_clips} clips, descriptor {data.descriptor}, {args.rounds} rounds of "
         f"{args.queries_per_round} queries x {args.hits} hits; {platform.node()}\n"
     )
-    print(table)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(
-            json.dumps(
-                {
-                    "args": vars(args)
-                    | {"features_cache": str(args.features_cache), "out": str(args.out)},
-                    "runs": runs,
-                },
-                indent=1,
-            )
-        )
+    print(summarise(runs, weights, args.rounds))
     return 0
 
 

@@ -548,20 +548,19 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         n_labeled, n_same_pairs = labels.n_labeled, labels.n_same_pairs
         n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
         w = float(self.feedback_weight)
-        if w > 0 and len(links.must_link):
-            s_ml = cache.get(
-                (*span_key, "must_link", links.must_link.tobytes()),
-                lambda: link_scatter(reduced, links.must_link),
+        if w > 0:  # without pairs, or at weight 0, nothing below changes a bit
+            s_sim, n_same_pairs = _add_links(
+                cache, (*span_key, "must_link"), reduced, links.must_link, w, s_sim, n_same_pairs
             )
-            s_sim = s_sim + w * s_ml
-            n_same_pairs = n_same_pairs + w * len(links.must_link)
-        if w > 0 and len(links.cannot_link):
-            s_cl = cache.get(
-                (*span_key, "cannot_link", links.cannot_link.tobytes()),
-                lambda: link_scatter(reduced, links.cannot_link),
+            s_dis, n_diff_pairs = _add_links(
+                cache,
+                (*span_key, "cannot_link"),
+                reduced,
+                links.cannot_link,
+                w,
+                s_dis,
+                n_diff_pairs,
             )
-            s_dis = s_dis + w * s_cl
-            n_diff_pairs = n_diff_pairs + w * len(links.cannot_link)
         A = s_dis / n_diff_pairs if mean else s_dis
         terms = {"S_sim": self.beta_s * (s_sim / n_same_pairs if mean else s_sim)}
         if group is not None:
@@ -706,6 +705,18 @@ def _sub_progress(progress, start: float, stop: float, what: str):
         report(progress, start + (stop - start) * fraction, message)
 
     return forward
+
+
+def _add_links(cache, key, reduced, pairs, weight, scatter, count):
+    """Return ``scatter + weight * S_pairs`` and ``count + weight * n_pairs`` (sec 5.7).
+
+    Without pairs, ``scatter`` and ``count`` themselves (the same objects), so a fit without
+    feedback is bit-identical to one before feedback existed.
+    """
+    if not len(pairs):
+        return scatter, count
+    s_pairs = cache.get((*key, pairs.tobytes()), lambda: link_scatter(reduced, pairs))
+    return scatter + weight * s_pairs, count + weight * len(pairs)
 
 
 def _group_term(Xn, basis, lab_idx, unl_idx, lab_codes, rho, residuals, progress) -> ResidualTerm:

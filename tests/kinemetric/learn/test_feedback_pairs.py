@@ -167,7 +167,11 @@ def test_selection_keeps_pairs_of_held_back_queries_out_of_the_validation_fits()
     cl = np.array([[q, int(fit_idx[2])]])
     grid = [{"beta_g": 0.0, "beta_sr": 0.0}]
     result = fit_with_validation(
-        X, y, grid=grid, params={"norm": "none", "feedback_weight": 4.0}, must_link=ml,
+        X,
+        y,
+        grid=grid,
+        params={"norm": "none", "feedback_weight": 4.0},
+        must_link=ml,
         cannot_link=cl,
     )
     assert result.metrics["feedback"] == {

@@ -9,7 +9,7 @@ from service.core.db import migrate
 from service.core.db.base import Base
 from service.core.db.engine import make_engine
 
-TABLES = {"catalog_state", "clip", "clip_features", "clip_vector", "job", "model"}
+TABLES = {"catalog_state", "clip", "clip_features", "clip_vector", "feedback_pair", "job", "model"}
 
 
 def _tables(url: str) -> set[str]:
