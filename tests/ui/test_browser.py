@@ -323,6 +323,57 @@ def test_query_clip_can_be_typed_by_name(page, ui_server: Server, seeded: Seed):
     assert f"clip={clip_id}" in page.url
 
 
+def _feedback_of(server: Server, clip_id: str) -> dict[str, bool]:
+    """The stored judgements of one query clip's hits, by hit id, from the API."""
+    with server.client() as client:
+        items = client.get("/v1/feedback", params={"clip_id": clip_id}).json()["items"]
+    return {i["clip_id"]: i["relevant"] for i in items if i["query_clip_id"] == clip_id}
+
+
+def _pressed(card) -> list[str]:
+    return [
+        b.get_attribute("data-feedback")
+        for b in card.locator(".feedback-button").all()
+        if b.get_attribute("aria-pressed") == "true"
+    ]
+
+
+def test_relevant_and_not_relevant_buttons_record_feedback_with_a_visible_state(
+    page, ui_server: Server, seeded: Seed, shots
+):
+    query = seeded.ids_with_label("walk")[1]
+    _open(page, ui_server, f"#/search?clip={query}&k=4")
+    _wait_for_results(page, 4)
+    cards = page.locator(".result-card")
+    first, second = cards.nth(0), cards.nth(1)
+    hit1, hit2 = first.get_attribute("data-clip-id"), second.get_attribute("data-clip-id")
+    assert _pressed(first) == [] and _pressed(second) == []
+
+    first.locator("[data-feedback=relevant]").click()
+    page.wait_for_function(
+        "() => document.querySelector('.result-card .feedback').dataset.state === 'relevant'"
+    )
+    second.locator("[data-feedback=not-relevant]").click()
+    second.locator(".feedback-status", has_text="saved").wait_for()
+    assert _pressed(first) == ["relevant"] and _pressed(second) == ["not-relevant"]
+    assert _feedback_of(ui_server, query) == {hit1: True, hit2: False}
+    shots(page, "search-feedback")
+
+    page.reload()  # the state shown comes from the server
+    _wait_for_results(page, 4)
+    assert _pressed(page.locator(f'.result-card[data-clip-id="{hit1}"]')) == ["relevant"]
+    card2 = page.locator(f'.result-card[data-clip-id="{hit2}"]')
+    assert _pressed(card2) == ["not-relevant"]
+
+    card2.locator("[data-feedback=relevant]").click()  # the newest judgement replaces the older
+    card2.locator(".feedback-status", has_text="saved").wait_for()
+    assert _pressed(card2) == ["relevant"]
+    card2.locator("[data-feedback=relevant]").click()  # the lit button takes it back
+    card2.locator(".feedback-status", has_text="removed").wait_for()
+    assert _pressed(card2) == []
+    assert _feedback_of(ui_server, query) == {hit1: True}
+
+
 def test_search_by_an_uploaded_amc_with_its_asf(
     page, ui_server: Server, seeded: Seed, dev_manifest: list[dict[str, str]], shots
 ):
@@ -337,6 +388,7 @@ def test_search_by_an_uploaded_amc_with_its_asf(
     assert amc.stem in page.locator("#query-card").inner_text()
     squats = page.locator(".result-card .chip", has_text="squat").count()
     assert squats >= 3, "an unseen squat finds the stored squats first"
+    assert page.locator(".result-card .feedback").count() == 0  # no stored query: no feedback
     frames = _canvas_frames(page, "#query-canvas")
     _wait_until_every_figure_moves(page, "#query-canvas", frames)
     assert _canvas_frames(page, "#query-canvas")[0]["frame"] != frames[0]["frame"]

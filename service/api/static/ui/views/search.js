@@ -1,7 +1,8 @@
 // Search by example: a stored clip (POST /v1/search) or a dropped file (POST /v1/search/upload);
 // the k nearest clips as stick figures playing in sync with the query, under the learned or the
 // Euclidean metric. Both answers are fetched, so the switch is instant and each result says
-// where the other metric ranks it.
+// where the other metric ranks it. With a stored query clip, each result has relevant / not
+// relevant buttons (POST /v1/feedback; pressing the lit one again removes the judgement).
 
 import { api } from "../api.js";
 import { fmtNumber, h, notice, replace } from "../dom.js";
@@ -22,6 +23,7 @@ export function mount(container, params, { navigate }) {
     upload: null, // {file, skeleton, path} when searching with a file
     metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
     answers: null, // {learned, euclidean}
+    judged: new Map(), // hit clip id -> {id, relevant}: the stored feedback on this query
   };
   const cleanups = [];
 
@@ -291,6 +293,8 @@ export function mount(container, params, { navigate }) {
     try {
       const [learned, euclidean] = await Promise.all(requests);
       if (mine !== generation) return;
+      state.judged = state.queryClip ? await loadJudgements(state.queryClip.id) : new Map();
+      if (mine !== generation) return;
       state.answers = { learned, euclidean };
       renderQuery(queryMotion);
       renderResults();
@@ -341,6 +345,82 @@ export function mount(container, params, { navigate }) {
         clock.restart();
       })
       .catch((err) => replace(box, notice("error", `No motion to show: ${err.message}`)));
+  }
+
+  /** The stored judgements of a query's hits, by hit clip id (empty when they cannot be read). */
+  async function loadJudgements(queryId) {
+    const judged = new Map();
+    try {
+      let cursor = null;
+      do {
+        const page = await api.listFeedback({ clip_id: queryId, limit: 1000, cursor });
+        for (const item of page.items) {
+          const other = item.query_clip_id === queryId ? item.clip_id : item.query_clip_id;
+          judged.set(other, { id: item.id, relevant: item.relevant });
+        }
+        cursor = page.next_cursor;
+      } while (cursor && judged.size < 10000);
+    } catch {
+      // Without them the buttons start unlit; pressing one still records the judgement.
+    }
+    return judged;
+  }
+
+  /** Relevant / not relevant buttons of one hit, lit by the stored judgement. */
+  function feedbackButtons(result, answer) {
+    const status = h("span.feedback-status", { role: "status" });
+    const buttons = [true, false].map((relevant) =>
+      h("button.small.feedback-button", {
+        type: "button",
+        dataset: { feedback: relevant ? "relevant" : "not-relevant" },
+        title: relevant
+          ? "Relevant to the query: the next training pulls the two together"
+          : "Not relevant to the query: the next training pushes the two apart",
+        text: relevant ? "👍 Relevant" : "👎 Not relevant",
+        onclick: () => judge(relevant),
+      }),
+    );
+    const show = () => {
+      const mark = state.judged.get(result.clip_id);
+      for (const b of buttons) {
+        const pressed = mark !== undefined && (b.dataset.feedback === "relevant") === mark.relevant;
+        b.setAttribute("aria-pressed", String(pressed));
+      }
+      group.dataset.state = mark === undefined ? "none" : mark.relevant ? "relevant" : "not-relevant";
+    };
+    async function judge(relevant) {
+      const mark = state.judged.get(result.clip_id);
+      for (const b of buttons) b.disabled = true;
+      replace(status);
+      try {
+        if (mark !== undefined && mark.relevant === relevant) {
+          await api.deleteFeedback(mark.id); // pressing the lit button takes the judgement back
+          state.judged.delete(result.clip_id);
+          replace(status, "removed");
+        } else {
+          const out = await api.feedback({
+            query_clip_id: state.queryClip.id,
+            model_version: answer.model_version,
+            items: [{ clip_id: result.clip_id, relevant }],
+          });
+          state.judged.set(result.clip_id, { id: out.items[0].id, relevant });
+          replace(status, "saved");
+        }
+      } catch (err) {
+        replace(status, h("span.feedback-error", { text: `not saved: ${err.message}` }));
+      } finally {
+        for (const b of buttons) b.disabled = false;
+        show();
+      }
+    }
+    const group = h(
+      "div.feedback",
+      { role: "group", "aria-label": "Is this result relevant to the query?" },
+      buttons,
+      status,
+    );
+    show();
+    return group;
   }
 
   function labelScore(results, label) {
@@ -460,6 +540,7 @@ export function mount(container, params, { navigate }) {
           onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
         }),
       ),
+      state.queryClip ? feedbackButtons(result, state.answers[state.metric]) : null,
     );
     loadSkeleton(result.clip_id, (id) => api.skeleton(id))
       .then((motion) => {
