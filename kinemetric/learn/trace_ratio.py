@@ -56,7 +56,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FEEDBACK_WEIGHT = 1.0
+FEEDBACK_WEIGHT = 10.0
 """Default ``feedback_weight``: one feedback pair counts as this many labeled pairs."""
 
 _TERM_SCALINGS = ("mean", "sum")

@@ -479,9 +479,16 @@ class ModelReport(_Out):
     training_set: TrainingSet
     feedback: FeedbackReport | None = Field(
         default=None,
-        description="The feedback pairs the training used and skipped; None for a model trained "
-        "before feedback existed.",
+        description="The feedback pairs the training used and skipped; absent for a model "
+        "trained before feedback existed (its report is answered as it was stored).",
     )
+
+    @model_serializer(mode="wrap")
+    def _drop_missing_feedback(self, handler: Any) -> dict[str, Any]:
+        out = handler(self)
+        if out.get("feedback") is None:
+            out.pop("feedback", None)
+        return out
 
 
 class ModelOut(_Out):

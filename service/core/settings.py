@@ -33,7 +33,7 @@ __all__ = [
 MAX_SEARCH_K = 1000
 #: Default of ``feedback_weight``: the library's ``FEEDBACK_WEIGHT`` (a test checks), written
 #: here so that reading the settings does not import the learners.
-DEFAULT_FEEDBACK_WEIGHT = 1.0
+DEFAULT_FEEDBACK_WEIGHT = 10.0
 
 log = logging.getLogger(__name__)
 
