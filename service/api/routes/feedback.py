@@ -46,7 +46,11 @@ def post_feedback(body: FeedbackIn, request: Request, session: SessionDep) -> Fe
     return feedback.record_feedback(session, body, who)
 
 
-@router.get("", summary="List feedback pairs")
+@router.get(
+    "",
+    summary="List feedback pairs",
+    responses={404: {"description": "`clip_id` names no live clip."}},
+)
 def read_feedback(
     session: SessionDep,
     clip_id: Annotated[
