@@ -232,3 +232,31 @@ def test_listing_filters_are_checked(client, ready_clips):
     assert client.get("/v1/feedback", params={"cursor": "bogus"}).status_code == 422
     assert client.get("/v1/feedback", params={"clip_id": "a\x00"}).status_code == 422
     assert client.get("/v1/feedback", params={"limit": 0}).status_code == 422
+
+
+@pytest.mark.parametrize(("collisions", "status"), [(1, 200), (2, 409)])
+def test_a_concurrent_insert_of_the_same_pair_is_retried_once(
+    client, ready_clips, settings, monkeypatch, collisions, status
+):
+    from sqlalchemy.exc import IntegrityError
+
+    from service.core.db.feedback import FeedbackRepository
+
+    ids, _, _ = ready_clips
+    real = FeedbackRepository.record
+    calls = {"n": 0}
+
+    def racing(self, **kwargs):
+        calls["n"] += 1
+        if calls["n"] <= collisions:  # another transaction inserted the pair first
+            raise IntegrityError("INSERT", {}, Exception("uq_feedback_pair"))
+        return real(self, **kwargs)
+
+    monkeypatch.setattr(FeedbackRepository, "record", racing)
+    r = _post(client, ids[0], [{"clip_id": ids[1], "relevant": True}])
+    assert r.status_code == status, r.text
+    if status == 409:
+        assert "send the feedback again" in r.json()["detail"]
+        assert _rows(settings.database_url) == []
+    else:
+        assert r.json()["created"] == 1 and len(_rows(settings.database_url)) == 1

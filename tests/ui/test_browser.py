@@ -372,6 +372,9 @@ def test_relevant_and_not_relevant_buttons_record_feedback_with_a_visible_state(
     card2.locator(".feedback-status", has_text="removed").wait_for()
     assert _pressed(card2) == []
     assert _feedback_of(ui_server, query) == {hit1: True}
+    with ui_server.client() as client:  # leave no judgement for the training tests below
+        for item in client.get("/v1/feedback").json()["items"]:
+            assert client.delete(f"/v1/feedback/{item['id']}").status_code == 204
 
 
 def test_search_by_an_uploaded_amc_with_its_asf(

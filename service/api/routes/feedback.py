@@ -24,6 +24,7 @@ router = APIRouter(prefix="/feedback", tags=["feedback"])
     summary="Judge the hits of a search answer",
     responses={
         404: {"description": "The query clip or a hit is unknown or deleted (named)."},
+        409: {"description": "A concurrent call kept writing the same pairs; send it again."},
         413: {"description": "A body larger than KINEMETRIC_MAX_JSON_BYTES."},
         422: {
             "description": "Bad body: no items or more than 200, a hit that is the query clip, "

@@ -12,9 +12,10 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.api.errors import NotFound, UnprocessableEntity
+from service.api.errors import Conflict, NotFound, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import FeedbackIn, FeedbackOut, FeedbackPostOut, FeedbackRecorded
 from service.api.services.clips import decode_cursor, encode_cursor
@@ -56,6 +57,10 @@ def _out(pair: FeedbackPair, public: Mapping[int, str]) -> FeedbackOut:
 def record_feedback(session: Session, body: FeedbackIn, principal: str) -> FeedbackPostOut:
     """Store the judgements of one answer, all or none, in one transaction.
 
+    Two calls judging the same new pair at once on Postgres meet the pair's unique index: the
+    loser's transaction is rolled back and run again once, when the pair exists (so it is then
+    ``unchanged`` or ``replaced``, as if it had come second).
+
     Parameters
     ----------
     session : Session
@@ -72,7 +77,25 @@ def record_feedback(session: Session, body: FeedbackIn, principal: str) -> Feedb
         When the query clip or a hit is unknown or deleted (the message names it).
     UnprocessableEntity
         When ``model_version`` names no model.
+    Conflict
+        When the same pairs were still being written concurrently after the retry.
     """
+    last: IntegrityError | None = None
+    for attempt in (1, 2):
+        try:
+            return _record(session, body, principal)
+        except IntegrityError as exc:
+            session.rollback()
+            log.info(
+                "feedback on %s met a concurrent write (attempt %d)", body.query_clip_id, attempt
+            )
+            last = exc
+    raise Conflict(
+        "another call was judging the same pairs at the same moment; send the feedback again"
+    ) from last
+
+
+def _record(session: Session, body: FeedbackIn, principal: str) -> FeedbackPostOut:
     with begin_write(session):
         clips = ClipRepository(session)
         query = _live_clip(clips, body.query_clip_id, "query clip")
