@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from kinemetric import synth
-from tests.harness import Deployment, PostgresDatabase
+from tests.harness import PG_ADMIN_URL, Deployment, PostgresDatabase
 from tests.reliability.helpers import (
     Service,
     running_service,
@@ -54,6 +54,16 @@ def deployments(tmp_path: Path):
     finally:
         for deployment in made:
             deployment.close()
+
+
+@pytest.fixture
+def target_url(database_url, tmp_path):
+    """A second, empty database of the same kind as ``database_url`` (a restore's target)."""
+    if database_url.startswith("sqlite"):
+        yield f"sqlite:///{tmp_path / 'restored' / 'kinemetric.db'}"
+        return
+    with PostgresDatabase(PG_ADMIN_URL) as url:
+        yield url
 
 
 @pytest.fixture(scope="session")

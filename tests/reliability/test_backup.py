@@ -32,7 +32,7 @@ from service.core.db.engine import make_engine
 from service.core.db.migrate import upgrade
 from service.core.settings import Settings
 from service.ops.backup import MANIFEST_NAME, read_manifest
-from tests.harness import PG_ADMIN_URL, PostgresDatabase, synthetic_clip, upload_new
+from tests.harness import PG_ADMIN_URL, synthetic_clip, upload_new
 from worker.loop import Worker
 
 pytestmark = pytest.mark.slow
@@ -183,16 +183,6 @@ def build_installation(
         answers = searches(client, ids[::4])
     assert all(a["model_version"] == 1 for a in answers if a["metric"] == "learned")
     return ids, answers
-
-
-@pytest.fixture
-def target_url(database_url, tmp_path):
-    """A second, empty database of the same kind as ``database_url``."""
-    if database_url.startswith("sqlite"):
-        yield f"sqlite:///{tmp_path / 'restored' / 'kinemetric.db'}"
-        return
-    with PostgresDatabase(PG_ADMIN_URL) as url:
-        yield url
 
 
 @pytest.mark.realdata

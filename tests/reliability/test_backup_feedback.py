@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
 import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
@@ -14,7 +13,7 @@ from service.core.db.engine import make_engine
 from service.core.db.migrate import upgrade
 from service.core.settings import Settings
 from service.ops.backup import read_manifest
-from tests.harness import PG_ADMIN_URL, PostgresDatabase, synthetic_clip, upload_new
+from tests.harness import synthetic_clip, upload_new
 from worker.loop import Worker
 
 ADMIN = "backup-feedback-admin-token-0123456789"
@@ -44,16 +43,6 @@ def _pairs(url: str) -> list[tuple]:
             ]
     finally:
         engine.dispose()
-
-
-@pytest.fixture
-def target_url(database_url, tmp_path):
-    """A second, empty database of the same kind as ``database_url``."""
-    if database_url.startswith("sqlite"):
-        yield f"sqlite:///{tmp_path / 'restored' / 'kinemetric.db'}"
-        return
-    with PostgresDatabase(PG_ADMIN_URL) as url:
-        yield url
 
 
 def test_feedback_pairs_round_trip_through_backup_and_restore(database_url, target_url, tmp_path):
