@@ -11,10 +11,11 @@ auto``, the default grid, ``trigger: auto`` and the reason in the payload, both 
 3. there are enough labels to train (``train_min_classes`` and ``auto_retrain_min_labeled``);
 4. since the snapshot of the newest *trained* model (``ready`` or ``failed``, activated or not),
    at least ``auto_retrain_min_label_changes`` clips changed label (``clip.label_changed_at``),
-   or the live ready clips grew by ``auto_retrain_growth`` of those it saw, or it was trained on
-   another descriptor; with no model at all, enough labels suffice;
-5. the library has been quiet for ``auto_retrain_debounce_s``: no label change and no write to a
-   ready clip (an ingest finishing, a rename) more recent than that.
+   or as many feedback pairs were judged (``feedback_pair.updated_at``: created, or replaced by
+   the opposite judgement), or the live ready clips grew by ``auto_retrain_growth`` of those it
+   saw, or it was trained on another descriptor; with no model at all, enough labels suffice;
+5. the library has been quiet for ``auto_retrain_debounce_s``: no label change, no feedback
+   judgement and no write to a ready clip (an ingest finishing, a rename) more recent than that.
 
 Measuring from the newest trained model rather than the active one is what stops a loop: a
 model that was not activated (it lost to the active one) or failed has seen the same changes,
@@ -39,6 +40,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.core.db.enums import JobKind
+from service.core.db.feedback import FeedbackRepository
 from service.core.db.queue import JobRepository, begin_write, enqueue_training, training_shortfall
 from service.core.db.repositories import ClipRepository, ModelRepository
 from service.core.settings import Settings
@@ -172,6 +174,7 @@ def _evaluate(session: Session, settings: Settings, now: datetime) -> PolicyDeci
     n_ready = clips.count_ready()
     if base is None:
         _, last_label = clips.label_changes(since=None)
+        last_judged = None
         reason = f"auto: no model yet; {sum(counts.values())} labeled clips in {len(counts)} labels"
     else:
         # Never more than the debounce: an automatic training starts at least that long after
@@ -179,6 +182,7 @@ def _evaluate(session: Session, settings: Settings, now: datetime) -> PolicyDeci
         margin_s = min(SNAPSHOT_MARGIN_S, settings.auto_retrain_debounce_s)
         since = (base.snapshot_at or base.created_at) - timedelta(seconds=margin_s)
         n_changed, last_label = clips.label_changes(since=since)
+        n_judged, last_judged = FeedbackRepository(session).changes(since=since)
         seen = base.snapshot_clips
         if seen is None:  # a model from before revision 0006 that failed: growth unknown
             seen = n_ready
@@ -188,6 +192,8 @@ def _evaluate(session: Session, settings: Settings, now: datetime) -> PolicyDeci
             found.append(f"it was trained on {base.descriptor}, the descriptor is {key}")
         if n_changed >= settings.auto_retrain_min_label_changes:
             found.append(f"{n_changed} labels changed")
+        if n_judged >= settings.auto_retrain_min_label_changes:
+            found.append(f"{n_judged} feedback pairs judged")
         if growth >= settings.auto_retrain_growth:
             found.append(f"the library grew {_percent(growth)} ({seen} -> {n_ready} ready clips)")
         if not found:
@@ -200,7 +206,7 @@ def _evaluate(session: Session, settings: Settings, now: datetime) -> PolicyDeci
             )
         reason = f"auto: {' and '.join(found)} since model {base.version}"
 
-    changes = [t for t in (last_label, clips.last_ready_at()) if t is not None]
+    changes = [t for t in (last_label, last_judged, clips.last_ready_at()) if t is not None]
     if changes:
         quiet_s = (now - max(changes)).total_seconds()
         if quiet_s < settings.auto_retrain_debounce_s:

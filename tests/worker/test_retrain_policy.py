@@ -212,6 +212,38 @@ def test_label_changes_since_the_model_queue_a_retrain_after_the_debounce(
     assert out.model_version == version + 1
 
 
+def test_feedback_judged_since_the_model_queues_a_retrain_after_the_debounce(
+    policy, session_factory, clock
+):
+    from service.core.db.feedback import FeedbackRepository
+
+    ids = _labeled_library(session_factory, clock())
+    version = _trained_model(session_factory, clock.advance(10))
+
+    def judge(pairs, now):
+        with session_factory() as s, s.begin():
+            for query, hit, relevant in pairs:
+                FeedbackRepository(s).record(
+                    query_clip_id=query,
+                    clip_id=hit,
+                    relevant=relevant,
+                    model_version=version,
+                    principal="test",
+                    now=now,
+                )
+
+    judge([(ids[0], ids[2], True)], clock.advance(60))
+    stricter = policy.model_copy(update={"auto_retrain_min_label_changes": 2})
+    decision = check_retrain_policy(session_factory, stricter, now=clock.advance(DEBOUNCE_S))
+    assert decision.outcome == "up_to_date"  # 1 judgement, 2 needed
+    judge([(ids[1], ids[3], False)], clock.advance(60))
+    decision = check_retrain_policy(session_factory, stricter, now=clock.advance(DEBOUNCE_S / 2))
+    assert decision.outcome == "debounce"  # the last judgement is 300 s old
+    decision = check_retrain_policy(session_factory, stricter, now=clock.advance(DEBOUNCE_S / 2))
+    assert decision.outcome == "queued"
+    assert decision.reason == f"auto: 2 feedback pairs judged since model {version}"
+
+
 def test_growth_by_the_set_fraction_queues_a_retrain(policy, session_factory, clock):
     _labeled_library(session_factory, clock())
     version = _trained_model(session_factory, clock.advance(10))

@@ -164,6 +164,18 @@ class FeedbackRepository:
         )
         return [TrainingPair(int(lo), int(hi), bool(rel)) for lo, hi, rel in rows]
 
+    def changes(self, *, since: datetime | None) -> tuple[int, datetime | None]:
+        """Count the pairs judged (created or replaced) after ``since``; the newest such time.
+
+        What the auto-retrain policy compares with a model's snapshot (a removed pair leaves no
+        trace, so a removal alone does not count).
+        """
+        stmt = select(func.count(), func.max(FeedbackPair.updated_at))
+        if since is not None:
+            stmt = stmt.where(FeedbackPair.updated_at > since)
+        n, newest = self.session.execute(stmt).one()
+        return int(n or 0), newest
+
     def count(self) -> int:
         """Return the number of stored pairs."""
         return int(self.session.scalar(select(func.count()).select_from(FeedbackPair)) or 0)
