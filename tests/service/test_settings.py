@@ -148,3 +148,16 @@ def test_an_unknown_descriptor_is_refused_naming_the_known_ones():
         Settings(descriptor="nosuch")
     with pytest.raises(ValidationError, match="descriptor='vgpd@99'"):
         Settings(descriptor="vgpd@99")
+
+
+@pytest.mark.parametrize(("value", "expected"), [("3", 3.0), ("0", 0.0), ("1000", 1000.0)])
+def test_feedback_weight_is_read_from_the_environment(monkeypatch, value, expected):
+    monkeypatch.setenv("KINEMETRIC_FEEDBACK_WEIGHT", value)
+    assert Settings().feedback_weight == expected
+
+
+@pytest.mark.parametrize("value", ["-1", "1001", "nan", "inf", "heavy"])
+def test_a_bad_feedback_weight_is_refused_naming_it(monkeypatch, value):
+    monkeypatch.setenv("KINEMETRIC_FEEDBACK_WEIGHT", value)
+    with pytest.raises(ValidationError, match="feedback_weight"):
+        Settings()
