@@ -23,7 +23,7 @@ import hashlib
 import math
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -917,6 +917,42 @@ class Client:
         if label is not None:
             data["label"] = label
         return self._json("POST", "/v1/search/upload", files=files, data=data)
+
+    def feedback(
+        self,
+        query_clip_id: str,
+        judgements: Mapping[str, bool],
+        *,
+        model_version: int | None = None,
+    ) -> dict[str, Any]:
+        """Judge hits of an answer by a stored clip: ``{hit id: relevant}`` (``POST /v1/feedback``).
+
+        Returns the server's answer: every stored pair with its ``outcome`` (``created``,
+        ``replaced``, ``unchanged``) and the three counts.
+        """
+        items = [{"clip_id": c, "relevant": bool(r)} for c, r in judgements.items()]
+        body: dict[str, Any] = {"query_clip_id": query_clip_id, "items": items}
+        if model_version is not None:
+            body["model_version"] = model_version
+        return self._json("POST", "/v1/feedback", json=body)
+
+    def feedback_pairs(
+        self, *, clip_id: str | None = None, page_size: int = 500
+    ) -> Iterator[dict[str, Any]]:
+        """Every stored feedback pair (of one clip), oldest first, page by page."""
+        params: dict[str, Any] = {"limit": page_size}
+        if clip_id is not None:
+            params["clip_id"] = clip_id
+        while True:
+            page = self._json("GET", "/v1/feedback", params=params)
+            yield from page["items"]
+            if not page.get("next_cursor"):
+                return
+            params["cursor"] = page["next_cursor"]
+
+    def delete_feedback(self, feedback_id: str) -> None:
+        """``DELETE /v1/feedback/{id}``."""
+        self.request("DELETE", f"/v1/feedback/{_segment(feedback_id)}", ok=(204,))
 
     # ------------------------------------------------------------------ models and jobs
     def models(self) -> list[dict[str, Any]]:

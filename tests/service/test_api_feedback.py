@@ -260,3 +260,19 @@ def test_a_concurrent_insert_of_the_same_pair_is_retried_once(
         assert _rows(settings.database_url) == []
     else:
         assert r.json()["created"] == 1 and len(_rows(settings.database_url)) == 1
+
+
+def test_the_python_client_judges_lists_and_removes_pairs(client, ready_clips):
+    from kinemetric.client import Client
+
+    ids, _, _ = ready_clips
+    km = Client(http=client)
+    out = km.feedback(ids[0], {ids[1]: True, ids[3]: False})
+    assert out["created"] == 2
+    pairs = list(km.feedback_pairs(clip_id=ids[0], page_size=1))  # two pages
+    assert [(p["clip_id"], p["kind"]) for p in pairs] == [
+        (ids[1], "must_link"),
+        (ids[3], "cannot_link"),
+    ]
+    km.delete_feedback(pairs[0]["id"])
+    assert [p["clip_id"] for p in km.feedback_pairs()] == [ids[3]]
