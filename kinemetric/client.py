@@ -692,12 +692,16 @@ class Client:
             params["label"] = label
         if status is not None:
             params["status"] = status
+        return self._pages("/v1/clips", params)
+
+    def _pages(self, path: str, params: dict[str, Any]) -> Iterator[dict[str, Any]]:
+        """Every item of a paged listing, following ``next_cursor``."""
         while True:
-            page = self._json("GET", "/v1/clips", params=params)
+            page = self._json("GET", path, params=params)
             yield from page["items"]
             if not page.get("next_cursor"):
                 return
-            params["cursor"] = page["next_cursor"]
+            params = {**params, "cursor": page["next_cursor"]}
 
     def update_clip(self, clip_id: str, **fields: str | None) -> dict[str, Any]:
         """``PATCH /v1/clips/{id}`` with ``label`` and/or ``name``."""
@@ -943,12 +947,7 @@ class Client:
         params: dict[str, Any] = {"limit": page_size}
         if clip_id is not None:
             params["clip_id"] = clip_id
-        while True:
-            page = self._json("GET", "/v1/feedback", params=params)
-            yield from page["items"]
-            if not page.get("next_cursor"):
-                return
-            params["cursor"] = page["next_cursor"]
+        return self._pages("/v1/feedback", params)
 
     def delete_feedback(self, feedback_id: str) -> None:
         """``DELETE /v1/feedback/{id}``."""
