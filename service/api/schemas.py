@@ -6,7 +6,7 @@ Output models read ORM rows with ``from_attributes=True``; public ids are the op
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Annotated, Any, Generic, Literal, TypeVar
 
 import annotated_types
@@ -27,8 +27,10 @@ from pydantic import (
 
 from kinemetric.features import N_GPD_FEATURES
 from kinemetric.learn.trace_ratio import PARAM_CHOICES
+from kinemetric.rocchio import DEFAULT_NEGATIVE_WEIGHT
 from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.api.uploads import UploadedFile
+from service.core.filters import ClipFilter
 from service.core.settings import DEFAULT_FEEDBACK_WEIGHT, MAX_SEARCH_K
 
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "ClipItems",
     "ClipUploadForm",
     "ErrorOut",
+    "ExplainShare",
     "FeedbackIn",
     "FeedbackItemIn",
     "FeedbackOut",
@@ -50,6 +53,9 @@ __all__ = [
     "HealthOut",
     "JobItems",
     "JobOut",
+    "LabelCount",
+    "LabelItems",
+    "MAX_EXAMPLES",
     "MetricName",
     "ClassCount",
     "FittedConfig",
@@ -66,6 +72,10 @@ __all__ = [
     "ReindexOut",
     "RetrainIn",
     "RetrainOut",
+    "SearchBatchIn",
+    "SearchBatchOut",
+    "SearchFilter",
+    "filter_problems",
     "SearchHit",
     "SearchIn",
     "SearchOut",
@@ -88,6 +98,35 @@ _K_RULE = Field(
     "lower it).",
 )
 """The one rule of a search's ``k`` (JSON body and upload form); the route applies the settings."""
+MAX_SEARCH_WINDOW = 10_000
+"""Deepest rank a search pages to: ``offset + k`` at most this (as Elasticsearch's window)."""
+MAX_FILTER_VALUES = 256
+"""Most values of one list of a filter (``labels``, ``formats``, ``source_joints``)."""
+MAX_BATCH_QUERIES = 100
+"""Most queries of one ``POST /v1/search/batch``."""
+CLIP_FORMATS = ("bvh", "amc", "c3d", "joints")
+_OFFSET_RULE = Field(
+    ge=0,
+    le=MAX_SEARCH_WINDOW - 1,
+    description="Skip this many of the nearest first (0-based rank of the first result): "
+    "`offset: k` gives the next page of the same ranking. `offset + k` at most "
+    f"{MAX_SEARCH_WINDOW:,}.",
+)
+DEFAULT_EXPLAIN_TOP = 3
+MAX_EXPLAIN_TOP = 200
+_EXPLAIN_RULE = Field(
+    default=False,
+    description="Give each hit `explain`: the feature groups that contribute most to its "
+    'distance, with their exact signed shares of the squared distance (API.md, "Why a hit '
+    'is near").',
+)
+_EXPLAIN_TOP_RULE = Field(
+    ge=1,
+    le=MAX_EXPLAIN_TOP,
+    description="How many groups `explain` lists per hit, largest share first, "
+    f"1..{MAX_EXPLAIN_TOP} (default {DEFAULT_EXPLAIN_TOP}); more than the descriptor has lists "
+    "them all (their shares then sum to 1). Used only with `explain`.",
+)
 
 
 class ErrorOut(BaseModel):
@@ -234,32 +273,296 @@ class ClipPatch(BaseModel):
         return _clean_text(value, "name")
 
 
+class SearchFilter(BaseModel):
+    """Conditions on the clips a search (or listing) may return; all must hold.
+
+    A field left out (or null) does not filter. Lists match any of their values (Qdrant's
+    `match any`); ranges are inclusive, times strict. A clip whose value is unknown (a clip
+    without a recorded fps, say) matches no condition on that value.
+    """
+
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        json_schema_extra={
+            "examples": [{"labels": ["walk", "run"], "formats": ["bvh"], "max_duration_s": 5.0}]
+        },
+    )
+
+    labels: list[str] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_FILTER_VALUES,
+        description="The clip's label is one of these; a label no searchable clip has is 422 "
+        "naming the closest existing ones.",
+    )
+    unlabeled: bool | None = Field(
+        default=None, description="`true`: only clips without a label; `false`: only labeled ones."
+    )
+    formats: list[Literal["bvh", "amc", "c3d", "joints"]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=len(CLIP_FORMATS),
+        description="The clip's format is one of these.",
+    )
+    source_joints: list[Annotated[int, Field(ge=1, le=100_000)]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_FILTER_VALUES,
+        description="The clip's own skeleton has one of these numbers of joints "
+        "(`skeleton.source_joints` of the clip: 31 for an HDM05 ASF, for example): selects "
+        "clips by skeleton, that is by capture source.",
+    )
+    min_duration_s: float | None = Field(default=None, ge=0, description="Duration ≥ this (s).")
+    max_duration_s: float | None = Field(default=None, ge=0, description="Duration ≤ this (s).")
+    min_fps: float | None = Field(default=None, ge=0, description="Frame rate ≥ this (fps).")
+    max_fps: float | None = Field(default=None, ge=0, description="Frame rate ≤ this (fps).")
+    name_contains: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_TEXT,
+        description="The clip's name contains this text, ignoring case.",
+    )
+    created_after: datetime | None = Field(
+        default=None, description="Uploaded strictly after this time (no zone: UTC)."
+    )
+    created_before: datetime | None = Field(
+        default=None, description="Uploaded strictly before this time (no zone: UTC)."
+    )
+
+    @field_validator("labels")
+    @classmethod
+    def _labels(cls, value: list[str] | None) -> list[str] | None:
+        for pos, label in enumerate(value or ()):
+            _printable(label, f"labels[{pos}]")
+            if not label.strip():
+                raise ValueError(f"labels[{pos}] must not be empty or blank")
+        return value
+
+    @field_validator("name_contains")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        return _printable(value, "name_contains")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SearchFilter:
+        for low, high in (
+            ("min_duration_s", "max_duration_s"),
+            ("min_fps", "max_fps"),
+            ("created_after", "created_before"),
+        ):
+            a, b = getattr(self, low), getattr(self, high)
+            if isinstance(a, datetime) and isinstance(b, datetime):
+                a, b = _utc(a), _utc(b)
+            if a is not None and b is not None and a > b:
+                raise ValueError(f"{low}={a} > {high}={b}: the range is reversed")
+        if self.unlabeled and self.labels is not None:
+            raise ValueError("labels and unlabeled=true exclude each other: send one of them")
+        return self
+
+    def to_core(self) -> ClipFilter:
+        """Return the service-core filter (lists become sorted tuples: equal filters match)."""
+        return ClipFilter(
+            labels=None if self.labels is None else tuple(sorted(set(self.labels))),
+            unlabeled=self.unlabeled,
+            formats=None if self.formats is None else tuple(sorted(set(self.formats))),
+            source_joints=(
+                None if self.source_joints is None else tuple(sorted(set(self.source_joints)))
+            ),
+            min_duration_s=self.min_duration_s,
+            max_duration_s=self.max_duration_s,
+            min_fps=self.min_fps,
+            max_fps=self.max_fps,
+            name_contains=self.name_contains,
+            created_after=None if self.created_after is None else _utc(self.created_after),
+            created_before=None if self.created_before is None else _utc(self.created_before),
+        )
+
+
+def filter_problems(exc: ValidationError, prefix: str | None = None) -> str:
+    """Say what is wrong with a filter: ``<prefix>.<field>: <what>`` per problem, by ``; ``.
+
+    Parameters
+    ----------
+    exc : ValidationError
+        The error of :class:`SearchFilter`.
+    prefix : str, optional
+        Where the filter was (``"filter"`` for the upload form's JSON field); none for the
+        listing's query parameters, which are the filter's fields themselves.
+    """
+    parts = []
+    for err in exc.errors():
+        loc = ".".join([*([prefix] if prefix else []), *(str(p) for p in err.get("loc", ()))])
+        msg = str(err.get("msg", "invalid value")).removeprefix("Value error, ")
+        parts.append(f"{loc}: {msg}" if loc else msg)
+    return "; ".join(parts)
+
+
+def _utc(when: datetime) -> datetime:
+    """Return a filter time as an aware UTC datetime (a naive one is read as UTC)."""
+    return when.replace(tzinfo=UTC) if when.tzinfo is None else when.astimezone(UTC)
+
+
+MAX_EXAMPLES = 100
+"""Most clip ids in ``positive``, and in ``negative``, of one search."""
+MAX_NEGATIVE_WEIGHT = 10.0
+"""Largest ``negative_weight`` a search accepts."""
+
+
+def _example_ids(value: list[str] | None, field: str) -> list[str] | None:
+    """Check a list of example clip ids: 1..MAX_EXAMPLES printable ids, none twice."""
+    if value is None:
+        return None
+    if len(value) > MAX_EXAMPLES:
+        raise ValueError(f"{field} may hold at most {MAX_EXAMPLES} clip ids, got {len(value)}")
+    seen: set[str] = set()
+    for pos, clip_id in enumerate(value):
+        where = f"{field}[{pos}]"
+        if not clip_id:
+            raise ValueError(f"{where} must not be empty")
+        _printable(clip_id, where)
+        if clip_id in seen:
+            raise ValueError(f"{where}: {shown(clip_id)} is listed twice in {field}")
+        seen.add(clip_id)
+    return value
+
+
 class SearchIn(BaseModel):
-    """A k-NN search by a stored clip."""
+    """A k-NN search by a stored clip (``clip_id`` or ``clip_name``) or by examples."""
 
     model_config = ConfigDict(
         extra="forbid",
         json_schema_extra={
             "examples": [
-                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None}
+                {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 10, "metric": "learned", "label": None},
+                {"positive": ["c_3k9x0q1v7m2a8d4f", "c_8d4f3k9x0q1v7m2a"], "negative": []},
+                {"clip_name": "HDM_bd_squat1Reps_001_120"},
             ]
         },
     )
 
-    clip_id: str = Field(description="The query clip; it must be `ready`.", min_length=1)
+    clip_id: str | None = Field(
+        default=None,
+        description="The query clip; it must be `ready`. Exactly one of `clip_id`, `clip_name` "
+        "and `positive` is given.",
+        min_length=1,
+    )
+    clip_name: str | None = Field(
+        default=None,
+        description="The query clip by its name, when exactly one live clip has it (404 when "
+        "none does, 422 listing the candidates when several do).",
+    )
+    positive: list[str] | None = Field(
+        default=None,
+        description=f"More like these: 1..{MAX_EXAMPLES} ready clip ids, combined into one "
+        "query in the space of the metric (the mean of their embeddings).",
+    )
+    negative: list[str] | None = Field(
+        default=None,
+        description=f"With `positive`: 0..{MAX_EXAMPLES} ready clip ids the results should not "
+        "resemble; the query moves away from their mean by `negative_weight`.",
+    )
+    negative_weight: float = Field(
+        default=DEFAULT_NEGATIVE_WEIGHT,
+        ge=0.0,
+        le=MAX_NEGATIVE_WEIGHT,
+        allow_inf_nan=False,
+        description="With `negative`: the query is `(1 + w) mean(positive) - w mean(negative)` "
+        f"in the embedding; 0..{MAX_NEGATIVE_WEIGHT:g}, default {DEFAULT_NEGATIVE_WEIGHT} "
+        "(measured, RESULTS.md).",
+    )
     k: Annotated[int, _K_RULE] = 10
     metric: MetricName = Field(
         default="learned",
         description="`learned`: the active model (falls back to `euclidean` when none exists); "
         "`euclidean`: identity metric on the same normalised VGPD vectors.",
     )
-    label: str | None = Field(default=None, description="Only return clips with this label.")
-    exclude_self: bool = Field(default=True, description="Leave the query clip out.")
+    label: str | None = Field(
+        default=None,
+        description="Only return clips with this label (v1; an unknown one matches nothing). "
+        "ANDed with `filter`.",
+    )
+    exclude_self: bool = Field(
+        default=True,
+        description="Leave the query clip out (with `positive`: every positive and negative).",
+    )
+    filter: SearchFilter | None = Field(
+        default=None, description="Only return clips meeting every condition (see SearchFilter)."
+    )
+    offset: Annotated[int, _OFFSET_RULE] = 0
+    cursor: str | None = Field(
+        default=None,
+        max_length=512,
+        description="`next_cursor` of the previous page of this same query (instead of "
+        "`offset`): 409 when the model changed since that page.",
+    )
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE] = DEFAULT_EXPLAIN_TOP
 
-    @field_validator("clip_id", "label")
+    @field_validator("clip_id", "label", "cursor")
     @classmethod
     def _text(cls, value: str | None, info: Any) -> str | None:
         return _printable(value, info.field_name)
+
+    @field_validator("clip_name")
+    @classmethod
+    def _name(cls, value: str | None) -> str | None:
+        return _clean_text(value, "clip_name")
+
+    @field_validator("positive", "negative")
+    @classmethod
+    def _examples(cls, value: list[str] | None, info: Any) -> list[str] | None:
+        return _example_ids(value, info.field_name)
+
+    @model_validator(mode="after")
+    def _one_query(self) -> SearchIn:
+        given = [f for f in ("clip_id", "clip_name", "positive") if getattr(self, f) is not None]
+        if len(given) != 1:
+            raise ValueError(
+                "give exactly one of clip_id, clip_name and positive (the query), got "
+                + (" and ".join(given) if given else "none")
+            )
+        if self.positive is not None and not self.positive:
+            raise ValueError("positive must hold at least one clip id")
+        if self.negative is not None and self.positive is None:
+            raise ValueError("negative goes with positive (more like these), not with " + given[0])
+        both = sorted(set(self.positive or ()) & set(self.negative or ()))
+        if both:
+            raise ValueError(
+                f"clip {shown(both[0])} is both positive and negative"
+                + (f" ({len(both)} clips are)" if len(both) > 1 else "")
+            )
+        return self
+
+    @model_validator(mode="after")
+    def _one_position(self) -> SearchIn:
+        if self.cursor is not None and "offset" in self.model_fields_set:
+            raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+
+class SearchBatchIn(BaseModel):
+    """Several searches by stored clips, answered together under one model version."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "queries": [
+                        {"clip_id": "c_3k9x0q1v7m2a8d4f", "k": 5},
+                        {"clip_id": "c_8d4f3k9x0q1v7m2a", "k": 5, "filter": {"labels": ["run"]}},
+                    ]
+                }
+            ]
+        },
+    )
+
+    queries: list[SearchIn] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_QUERIES,
+        description=f"1..{MAX_BATCH_QUERIES} searches, each as the body of `POST /v1/search`.",
+    )
 
 
 # ------------------------------------------------------------------------- multipart forms
@@ -332,6 +635,63 @@ class SearchUploadForm(FormModel):
     name: FormText | None = Field(
         default=None, description="Name echoed in `query` (default: file name)."
     )
+    filter: PrintableText | None = Field(
+        default=None,
+        description='The JSON of a SearchFilter, as in `POST /v1/search` (`{"labels": ["walk"]}`).',
+    )
+    offset: Annotated[int, _OFFSET_RULE, ASCII_FORM_INT] = 0
+    cursor: PrintableText | None = Field(
+        default=None, description="`next_cursor` of the previous page of this query and file."
+    )
+
+    @field_validator("filter")
+    @classmethod
+    def _filter_json(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                SearchFilter.model_validate_json(value)
+            except ValidationError as exc:
+                raise ValueError(filter_problems(exc, "filter")) from None
+        return value
+
+    @model_validator(mode="after")
+    def _one_position(self) -> SearchUploadForm:
+        if self.cursor is not None and "offset" in self.model_fields_set:
+            raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+    def search_filter(self) -> SearchFilter | None:
+        """Return the parsed ``filter`` field."""
+        return None if self.filter is None else SearchFilter.model_validate_json(self.filter)
+
+    explain: bool = _EXPLAIN_RULE
+    explain_top: Annotated[int, _EXPLAIN_TOP_RULE, ASCII_FORM_INT] = DEFAULT_EXPLAIN_TOP
+
+
+class ExplainShare(BaseModel):
+    """One feature group's part of a hit's distance (``explain``)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "group": "left arm angles (variation)",
+                    "share": 0.41,
+                    "block": "vgpd",
+                    "key": "vgpd.angles.left_arm",
+                }
+            ]
+        }
+    )
+
+    group: str = Field(description="The group's readable name, unique within the descriptor.")
+    share: float = Field(
+        description="Its signed share of the squared distance: c_g / d^2 with "
+        "c_g = delta_g^T M delta; the shares of all the descriptor's groups sum to 1, and a "
+        "negative one pulls the clips together under the learned metric."
+    )
+    block: str = Field(description="The descriptor block of its features (`vgpd`, `pose_mean`, …).")
+    key: str = Field(description="Stable identifier of the group (`vgpd.angles.left_arm`).")
 
 
 class SearchHit(BaseModel):
@@ -341,15 +701,32 @@ class SearchHit(BaseModel):
     distance: float = Field(description="Distance under the answer's metric; non-decreasing.")
     label: str | None
     name: str
+    explain: list[ExplainShare] | None = Field(
+        default=None,
+        exclude_if=lambda value: value is None,  # absent unless the search asked for it
+        description="Only with `explain` (absent otherwise): the `explain_top` groups of largest "
+        "share, largest first; empty when the distance is 0.",
+    )
 
 
 class SearchQuery(BaseModel):
-    """What the answer was computed for: ``{"clip_id": …}`` or ``{"name": …}`` of an upload."""
+    """What the answer was computed for: a stored clip, an upload's name, or the examples.
+
+    ``{"clip_id": …}``; ``{"name": …}`` of an upload; ``{"clip_id": …, "clip_name": …}`` for a
+    search by name; ``{"positive": […], "negative": […]}`` for one by examples.
+    """
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"clip_id": "c_3k9x0q1v7m2a8d4f"}]})
 
     clip_id: str | None = Field(default=None, description="The stored query clip.")
     name: str | None = Field(default=None, description="The uploaded query file's name.")
+    clip_name: str | None = Field(
+        default=None, description="The name searched by (`clip_id` is the clip it names)."
+    )
+    positive: list[str] | None = Field(default=None, description="The positive examples.")
+    negative: list[str] | None = Field(
+        default=None, description="The negative examples, when any were given."
+    )
 
     @model_serializer(mode="wrap")
     def _drop_unset(self, handler: Any) -> dict[str, Any]:
@@ -371,6 +748,20 @@ class SearchOut(BaseModel):
     metric: MetricName = Field(description="The metric actually used.")
     query: SearchQuery
     results: list[SearchHit]
+    offset: int = Field(default=0, description="Rank (0-based) of the first result.")
+    next_cursor: str | None = Field(
+        default=None,
+        description="Pass as `cursor` (with the same query) for the next page; null when this "
+        "page was not full or the next would pass the paging window.",
+    )
+
+
+class SearchBatchOut(BaseModel):
+    """The answers of a batch, in the order of its queries, all under one model version."""
+
+    model_version: int | None = Field(description="As in `SearchOut`: the same for every answer.")
+    descriptor: str = Field(description="As in `SearchOut`.")
+    answers: list[SearchOut]
 
 
 class FittedConfig(_Out):
@@ -934,3 +1325,17 @@ class FeedbackPostOut(BaseModel):
     created: int
     replaced: int
     unchanged: int
+
+
+class LabelCount(BaseModel):
+    """One label and how many live clips carry it."""
+
+    label: str
+    n_clips: int = Field(ge=0, description="Live clips with this label, whatever their status.")
+    n_ready: int = Field(ge=0, description="Of them, `ready` (searchable and used by training).")
+
+
+class LabelItems(BaseModel):
+    """Every label of the live clips, sorted by label (code point order)."""
+
+    items: list[LabelCount]

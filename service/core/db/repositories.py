@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from service.core.db.base import is_public_id
 from service.core.db.enums import ClipStatus, JobStatus, ModelStatus
 from service.core.db.models import CatalogState, Clip, ClipFeatures, ClipVector, Job, Model
+from service.core.filters import ClipFilter
 
 __all__ = [
     "DELETED_DURING_INGEST",
@@ -33,6 +34,7 @@ __all__ = [
     "ReadyClip",
     "TrainingCounts",
     "VGPD_KEY",
+    "filter_conditions",
 ]
 
 #: Key of the VGPD descriptor: every ingested clip stores this vector (extraction computes VGPD
@@ -42,6 +44,39 @@ VGPD_KEY: Final = "vgpd@1"
 
 FETCH_CHUNK: Final = 500
 """Ids per ``IN (...)`` statement when reading vectors or sketches of many clips."""
+
+
+def filter_conditions(where: ClipFilter) -> list[Any]:
+    """Return the SQL conditions (to AND) of a metadata filter on :class:`Clip`.
+
+    The same meaning as :func:`service.core.filters.filter_mask` on the index, with one
+    difference: on SQLite ``name_contains`` ignores the case of ASCII letters only (SQLite's
+    ``lower``), where Postgres (``ILIKE``) and search fold every letter.
+    """
+    out: list[Any] = []
+    if where.labels is not None:
+        out.append(Clip.label.in_(where.labels))
+    if where.unlabeled is not None:
+        out.append(Clip.label.is_(None) if where.unlabeled else Clip.label.is_not(None))
+    if where.formats is not None:
+        out.append(Clip.format.in_(where.formats))
+    if where.source_joints is not None:
+        out.append(Clip.skeleton["source_joints"].as_integer().in_(where.source_joints))
+    for column, low, high in (
+        (Clip.duration_s, where.min_duration_s, where.max_duration_s),
+        (Clip.fps, where.min_fps, where.max_fps),
+    ):
+        if low is not None:
+            out.append(column >= low)
+        if high is not None:
+            out.append(column <= high)
+    if where.created_after is not None:
+        out.append(Clip.created_at > where.created_after)
+    if where.created_before is not None:
+        out.append(Clip.created_at < where.created_before)
+    if where.name_contains is not None:
+        out.append(Clip.name.icontains(where.name_contains, autoescape=True))
+    return out
 
 
 class _Unset:
@@ -204,6 +239,7 @@ class ClipRepository:
         after_id: int | None = None,
         label: str | None = None,
         status: str | None = None,
+        where: ClipFilter | None = None,
     ) -> tuple[list[Clip], int | None]:
         """Return one page of live clips in creation order.
 
@@ -215,6 +251,9 @@ class ClipRepository:
             Internal id of the last clip of the previous page (decoded from the cursor).
         label, status : str, optional
             Filters.
+        where : ClipFilter, optional
+            Metadata conditions, applied in the query (:func:`filter_conditions`), so pages
+            stay full and the cursor keeps its meaning.
 
         Returns
         -------
@@ -237,10 +276,22 @@ class ClipRepository:
             stmt = stmt.where(Clip.label == label)
         if status is not None:
             stmt = stmt.where(Clip.status == status)
+        if where is not None:
+            stmt = stmt.where(*filter_conditions(where))
         rows = list(self.session.scalars(stmt.order_by(Clip.id).limit(limit + 1)))
         if len(rows) > limit:
             return rows[:limit], rows[limit - 1].id
         return rows, None
+
+    def live_labels(self) -> list[str]:
+        """Return the distinct labels of the live clips (any status), sorted."""
+        stmt = (
+            select(Clip.label)
+            .where(Clip.deleted_at.is_(None), Clip.label.is_not(None))
+            .group_by(Clip.label)
+            .order_by(Clip.label)
+        )
+        return [str(label) for label in self.session.scalars(stmt)]
 
     def mark_processing(self, clip: Clip, *, now: datetime) -> None:
         """Set ``clip`` to ``processing`` (clearing an earlier error)."""
@@ -559,6 +610,23 @@ class ClipRepository:
         )
         return [(int(i), str(p), str(n), lab) for i, p, n, lab in self.session.execute(stmt)]
 
+    def search_metadata(
+        self,
+    ) -> dict[int, tuple[str, float | None, float | None, int | None, datetime]]:
+        """Return what search filters test of every live ready clip, by internal id.
+
+        Each value is ``(format, fps, duration_s, source_joints, created_at)``; ``source_joints``
+        is ``skeleton.source_joints`` (None when the clip has no skeleton recorded).
+        """
+        joints = Clip.skeleton["source_joints"].as_integer()
+        stmt = select(
+            Clip.id, Clip.format, Clip.fps, Clip.duration_s, joints, Clip.created_at
+        ).where(self._ready())
+        return {
+            int(cid): (str(fmt), fps, dur, None if n is None else int(n), created)
+            for cid, fmt, fps, dur, n, created in self.session.execute(stmt)
+        }
+
     def vectors_and_sketches(
         self, descriptor: str, clip_ids: Sequence[int]
     ) -> list[tuple[np.ndarray, np.ndarray, int]]:
@@ -673,6 +741,53 @@ class ClipRepository:
         if descriptor is not None:
             stmt = stmt.where(~self._lacking(descriptor))
         return {str(label): int(n) for label, n in self.session.execute(stmt)}
+
+    def label_summary(self) -> list[tuple[str, int, int]]:
+        """Return every label of the live clips with its clip counts, sorted by label.
+
+        One ``GROUP BY`` over the live labeled clips; sorted here in code point order, so both
+        backends agree whatever the database's collation.
+
+        Returns
+        -------
+        list of (str, int, int)
+            ``(label, n_clips, n_ready)``: live clips with the label (any status), and of them
+            the ``ready`` ones.
+        """
+        stmt = (
+            select(
+                Clip.label,
+                func.count(),
+                func.count(case((Clip.status == ClipStatus.READY, 1))),
+            )
+            .where(Clip.deleted_at.is_(None), Clip.label.is_not(None))
+            .group_by(Clip.label)
+        )
+        rows = [(str(lab), int(n), int(ready)) for lab, n, ready in self.session.execute(stmt)]
+        return sorted(rows)
+
+    def live_named(self, name: str, *, limit: int) -> tuple[list[Clip], int]:
+        """Return the live clips named ``name`` (the first ``limit``, by id) and how many there are.
+
+        Parameters
+        ----------
+        name : str
+            The exact name (case and spaces count).
+        limit : int
+            Most clips returned (the count is exact whatever it is).
+
+        Returns
+        -------
+        clips : list of Clip
+            At most ``limit``, oldest first.
+        n_named : int
+            How many live clips have the name.
+        """
+        live = and_(Clip.name == name, Clip.deleted_at.is_(None))
+        clips = list(self.session.scalars(select(Clip).where(live).order_by(Clip.id).limit(limit)))
+        if len(clips) < limit:
+            return clips, len(clips)
+        return clips, int(self.session.scalar(select(func.count()).where(live)) or 0)
 
     def label_changes(self, *, since: datetime | None) -> tuple[int, datetime | None]:
         """Count the clips whose label changed after ``since``; return the newest change too.

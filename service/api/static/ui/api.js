@@ -187,6 +187,7 @@ export const api = {
   skeleton: (id, fps = 30, signal) =>
     request("GET", `/v1/clips/${encodeURIComponent(id)}/skeleton`, { query: { fps }, signal }),
   skeletonUpload: (form) => request("POST", "/v1/skeleton", { form }),
+  labels: () => request("GET", "/v1/labels"),
   search: (body) => request("POST", "/v1/search", { body }),
   feedback: (body) => request("POST", "/v1/feedback", { body }),
   listFeedback: (query) => request("GET", "/v1/feedback", { query }),

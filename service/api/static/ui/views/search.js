@@ -13,6 +13,8 @@ const METRICS = ["learned", "euclidean"];
 const METRIC_NAMES = { learned: "Learned", euclidean: "Euclidean" };
 const SPEEDS = [0.25, 0.5, 1, 2];
 const MAX_K = 100; // figures drawn at once; the API itself allows up to 1000
+const CLIP_ID = /^c_[0-9a-z]{16}$/; // the form of a public clip id (service/core/db/base.py)
+const WHY_GROUPS = 5; // feature groups listed under a card's "why" (explain_top)
 
 /** Mount the search view; returns its cleanup function. */
 export function mount(container, params, { navigate }) {
@@ -24,6 +26,7 @@ export function mount(container, params, { navigate }) {
     metric: METRICS.includes(params.get("metric")) ? params.get("metric") : "learned",
     answers: null, // {learned, euclidean}
     judged: new Map(), // hit clip id -> {id, relevant}: the stored feedback on this query
+    whyOpen: new Set(), // clip ids whose "why" is shown (kept across the metric switch)
   };
   const cleanups = [];
 
@@ -58,7 +61,9 @@ export function mount(container, params, { navigate }) {
     id: "only-label",
     placeholder: "any",
     autocomplete: "off",
+    list: "label-options",
   });
+  const labelOptions = h("datalist", { id: "label-options" });
   const excludeSelf = h("input", { type: "checkbox", id: "exclude-self", checked: true });
   const metricButtons = METRICS.map((m) =>
     h("button.segment", {
@@ -99,7 +104,13 @@ export function mount(container, params, { navigate }) {
       "div.field-row",
       null,
       h("div.field", null, h("label", { for: "k", text: "Results (k)" }), kInput),
-      h("div.field", null, h("label", { for: "only-label", text: "Only label" }), labelInput),
+      h(
+        "div.field",
+        null,
+        h("label", { for: "only-label", text: "Only label" }),
+        labelInput,
+        labelOptions,
+      ),
     ),
     h("label.check", null, excludeSelf, " leave the query clip out"),
     h(
@@ -228,13 +239,11 @@ export function mount(container, params, { navigate }) {
     chooseFiles(await filesFromDrop(event.dataTransfer));
   });
 
-  /** The clip id typed or picked: an id as such, or the id of a ready clip with that name. */
-  function resolveClipId() {
+  /** The query typed or picked: `{clip_id}` for an id, else `{clip_name}` (the server resolves it). */
+  function clipReference() {
     const typed = clipInput.value.trim();
-    const option = Array.from(readyClips.options).find(
-      (o) => o.value === typed || o.dataset.name === typed,
-    );
-    return option ? option.dataset.id : typed;
+    if (!typed) return null;
+    return CLIP_ID.test(typed) ? { clip_id: typed } : { clip_name: typed };
   }
 
   form.addEventListener("submit", (event) => {
@@ -251,24 +260,26 @@ export function mount(container, params, { navigate }) {
     replace(message);
     let requests;
     let queryMotion;
+    let queryClip = Promise.resolve(null);
     if (state.mode === "clip") {
-      const clipId = resolveClipId();
-      if (!clipId) {
+      const ref = clipReference();
+      if (!ref) {
         replace(message, notice("error", "Pick a clip to search with, or switch to a file."));
         return;
       }
-      state.clipId = clipId;
-      const query = new URLSearchParams({ clip: clipId, metric: state.metric, k });
-      history.replaceState(null, "", `#/search?${query}`);
-      try {
-        state.queryClip = await api.getClip(clipId);
-      } catch (err) {
-        replace(message, notice("error", `No such clip: ${err.message}`));
-        return;
-      }
-      const body = { clip_id: clipId, k, label, exclude_self: excludeSelf.checked };
+      const body = {
+        ...ref,
+        k,
+        label,
+        exclude_self: excludeSelf.checked,
+        explain: true,
+        explain_top: WHY_GROUPS,
+      };
       requests = METRICS.map((metric) => api.search({ ...body, metric }));
-      queryMotion = loadSkeleton(clipId, (id) => api.skeleton(id));
+      // The answer names the clip a clip_name found (404 when none, 422 listing several).
+      const clipId = requests[0].then((answer) => answer.query.clip_id);
+      queryClip = clipId.then((id) => api.getClip(id));
+      queryMotion = clipId.then((id) => loadSkeleton(id, (i) => api.skeleton(i)));
     } else {
       if (!state.upload) {
         replace(message, notice("error", "Drop or choose a motion file to search with."));
@@ -284,18 +295,28 @@ export function mount(container, params, { navigate }) {
         for (const [key, value] of Object.entries(extra)) if (value !== null) data.append(key, value);
         return data;
       };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label })));
+      const explain = { explain: "true", explain_top: WHY_GROUPS };
+      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...explain })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
+    queryClip.catch(() => {}); // as is that of the search it waits for
     searchButton.disabled = true;
     container.querySelector(".search-main").classList.add("loading");
     try {
       const [learned, euclidean] = await Promise.all(requests);
+      const clip = await queryClip;
       if (mine !== generation) return;
+      state.queryClip = clip;
+      if (clip) {
+        state.clipId = clip.id;
+        const query = new URLSearchParams({ clip: clip.id, metric: state.metric, k });
+        history.replaceState(null, "", `#/search?${query}`);
+      }
       state.judged = state.queryClip ? await loadJudgements(state.queryClip.id) : new Map();
       if (mine !== generation) return;
       state.answers = { learned, euclidean };
+      state.whyOpen.clear();
       renderQuery(queryMotion);
       renderResults();
     } catch (err) {
@@ -533,6 +554,7 @@ export function mount(container, params, { navigate }) {
         "div.card-foot",
         null,
         move,
+        whyButton(result),
         h("button.link.small", {
           type: "button",
           text: "similar →",
@@ -540,6 +562,7 @@ export function mount(container, params, { navigate }) {
           onclick: () => navigate("search", { clip: result.clip_id, metric: state.metric }),
         }),
       ),
+      whyPanel(result),
       state.queryClip ? feedbackButtons(result, state.answers[state.metric]) : null,
     );
     loadSkeleton(result.clip_id, (id) => api.skeleton(id))
@@ -548,6 +571,67 @@ export function mount(container, params, { navigate }) {
       })
       .catch((err) => replace(box, h("div.figure-placeholder", { text: err.message })));
     return card;
+  }
+
+  // ----- why a hit is near: its distance split among feature groups (API.md "explain") -----
+  function whyButton(result) {
+    const open = state.whyOpen.has(result.clip_id);
+    return h("button.link.small.why-toggle", {
+      type: "button",
+      text: "why",
+      title: "Which feature groups make up this distance",
+      "aria-expanded": String(open),
+      onclick: (event) => {
+        const card = event.target.closest(".result-card");
+        const panel = card.querySelector(".why");
+        const show = panel.hidden;
+        panel.hidden = !show;
+        event.target.setAttribute("aria-expanded", String(show));
+        if (show) state.whyOpen.add(result.clip_id);
+        else state.whyOpen.delete(result.clip_id);
+      },
+    });
+  }
+
+  function whyPanel(result) {
+    const groups = result.explain ?? [];
+    const panel = h("div.why", { hidden: !state.whyOpen.has(result.clip_id) });
+    if (!groups.length) {
+      replace(panel, h("div.muted", { text: "Distance 0: the same features as the query." }));
+      return panel;
+    }
+    const listed = groups.reduce((sum, g) => sum + g.share, 0);
+    const largest = Math.max(...groups.map((g) => Math.abs(g.share))); // the full bar
+    const rows = groups.map((g) => {
+      const bar = h(`span.why-bar${g.share < 0 ? ".negative" : ""}`);
+      bar.style.width = `${(Math.abs(g.share) / largest) * 100}%`;
+      return h(
+        "li.why-row",
+        { dataset: { key: g.key, share: String(g.share) }, title: g.key },
+        h("span.why-name", { text: g.group }),
+        h("span.why-track", null, bar),
+        h("span.why-share", { text: fmtShare(g.share) }),
+      );
+    });
+    replace(
+      panel,
+      h("div.why-head", {
+        text: "Share of the squared distance",
+        title:
+          "Each group's exact part of d² under this metric; all groups together make 100 %. " +
+          "A negative share pulls the clips together (learned metric). Bars are drawn " +
+          "relative to the largest share listed.",
+      }),
+      h("ol.why-list", null, rows),
+      h("div.why-rest.muted", { text: `other groups ${fmtShare(1 - listed)}` }),
+    );
+    return panel;
+  }
+
+  function fmtShare(share) {
+    const pct = share * 100;
+    const text = Math.abs(pct) >= 10 ? pct.toFixed(0) : pct.toFixed(1);
+    return `${text.replace("-", "−")} %`;
   }
 
   // ----- the player -----
@@ -602,8 +686,21 @@ export function mount(container, params, { navigate }) {
     }
   }
 
+  /** The label picker: every label with its ready clips (GET /v1/labels). */
+  async function loadLabels() {
+    try {
+      const { items } = await api.labels();
+      for (const { label, n_ready: ready } of items) {
+        labelOptions.append(h("option", { value: label, text: `${label} (${ready} ready)` }));
+      }
+    } catch {
+      // The picker only helps typing; any label can still be typed.
+    }
+  }
+
   setMode(state.mode);
   loadReadyClips();
+  loadLabels();
   if (state.mode === "clip" && state.clipId) run();
   else if (!state.answers) {
     replace(
