@@ -1,7 +1,7 @@
 """``feedback_pair``: relevance judgements on search answers, as must-link / cannot-link pairs.
 
 Revision ID: 0008_feedback
-Revises: 0006_auto_retrain
+Revises: 0007_suggestions
 Create Date: 2026-12-17 14:30:00 UTC
 
 One row per unordered pair of clips, stored normalised (``clip_lo_id < clip_hi_id``, a CHECK and
@@ -19,7 +19,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0008_feedback"
-down_revision: str | None = "0006_auto_retrain"
+down_revision: str | None = "0007_suggestions"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

@@ -322,6 +322,18 @@ class ExactIndex:
         x_norm = float(np.sqrt(self._max_sq_norm))
         return gamma * (x_norm * x_norm + 2.0 * x_norm * q_norm)
 
+    def matrix(self) -> np.ndarray:
+        """Return every stored vector, row ``i`` for ``ids[i]`` (a read-only view).
+
+        Returns
+        -------
+        ndarray of shape (n_clips, dim)
+            float32; a transposed view of the column-major store, so no copy is made.
+        """
+        view = self._columns.T
+        view.flags.writeable = False
+        return view
+
     def position(self, clip_id: str) -> int | None:
         """Row of ``clip_id`` in the index, or ``None`` when it is not indexed."""
         return self._pos.get(clip_id)

@@ -14,8 +14,9 @@ import binascii
 import hashlib
 import logging
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.exc import IntegrityError, SQLAlchemyError
 from sqlalchemy.orm import Session
@@ -36,13 +37,14 @@ from service.api.uploads import UploadedFile, ZipLimits, is_zip, read_amc_zip
 from service.core.blobgc import collect_blobs, ensure_blobs, lock_blobs
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.base import new_public_id, utcnow
-from service.core.db.enums import ClipStatus
+from service.core.db.enums import ClipStatus, LabelSource
 from service.core.db.feedback import FeedbackRepository
 from service.core.db.models import Clip
 from service.core.db.queue import JobRepository, begin_write, enqueue_ingest
 from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository
 from service.core.filters import ClipFilter, ClipMetadata, filter_mask
 from service.core.settings import Settings
+from service.core.suggestions import Suggestion, SuggestionSet
 
 __all__ = [
     "CLIP_FORMATS",
@@ -514,8 +516,15 @@ def _get_live(session: Session, clip_id: str) -> Clip:
     return clip
 
 
-def get_clip(session: Session, clip_id: str) -> ClipOut:
-    """Return one live clip, with the descriptors it has vectors of.
+def get_clip(
+    session: Session,
+    clip_id: str,
+    suggestions: Callable[[], SuggestionSet | None] | None = None,
+) -> ClipOut:
+    """Return one live clip, with the descriptors it has vectors of (and its suggestion).
+
+    ``suggestions`` is called only for a ready unlabeled clip, after the read: a bad id never
+    builds the search index.
 
     Raises
     ------
@@ -525,7 +534,21 @@ def get_clip(session: Session, clip_id: str) -> ClipOut:
     with session.begin():
         clip = _get_live(session, clip_id)
         descriptors = ClipRepository(session).descriptors_of(clip.id)
-        return ClipOut.from_row(clip, descriptors=descriptors)
+        out = ClipOut.from_row(clip, descriptors=descriptors)
+        wants_hint = clip.label is None and clip.status == ClipStatus.READY
+    if not wants_hint or suggestions is None:
+        return out
+    found = suggestions()
+    hint = None if found is None else found.get(out.id)
+    if hint is None:
+        return out
+    return out.model_copy(
+        update={
+            "suggested_label": hint.label,
+            "suggestion_confidence": hint.confidence,
+            "suggestion_model_version": hint.model_version,
+        }
+    )
 
 
 def encode_cursor(after_id: int) -> str:
@@ -569,6 +592,9 @@ def list_clips(
     status: str | None = None,
     sha256: str | None = None,
     where: SearchFilter | None = None,
+    hints: Callable[[], SuggestionSet | None] | None = None,
+    suggested_label: str | None = None,
+    min_confidence: float | None = None,
 ) -> tuple[list[ClipOut], str | None]:
     """Return one page of live clips in upload order.
 
@@ -586,6 +612,11 @@ def list_clips(
         Only the clip holding these bytes (what ``kinemetric import`` uses to resume).
     where : SearchFilter, optional
         Metadata conditions (as search's ``filter``), applied in the SQL query.
+    hints : callable, optional
+        Returns the suggestions to show on the clips (and to filter by); called once the
+        cursor and hash are known to be valid.
+    suggested_label, min_confidence : optional
+        Only clips with this suggestion / a suggestion at least this confident (both: both).
 
     Returns
     -------
@@ -595,15 +626,17 @@ def list_clips(
         Cursor of the next page, None on the last.
     """
     after_id = decode_cursor(cursor) if cursor else None
+    digest = None if sha256 is None else sha256.strip().lower()
+    if digest is not None and not _SHA256.fullmatch(digest):
+        raise UnprocessableEntity("sha256 must be 64 hexadecimal digits")
     core = None if where is None else where.to_core()
+    if core is not None and core.labels is not None:
+        with session.begin():
+            check_known_labels(core.labels, ClipRepository(session).live_labels(), "labels")
+    suggestions = None if hints is None else hints()  # once the request is known to be valid
     with session.begin():
         repo = ClipRepository(session)
-        if core is not None and core.labels is not None:
-            check_known_labels(core.labels, repo.live_labels(), "labels")
-        if sha256 is not None:
-            digest = sha256.strip().lower()
-            if not _SHA256.fullmatch(digest):
-                raise UnprocessableEntity("sha256 must be 64 hexadecimal digits")
+        if digest is not None:
             clip = repo.get_by_sha256(digest)
             keep = (
                 clip is not None
@@ -612,12 +645,81 @@ def list_clips(
                 and (after_id is None or clip.id > after_id)
                 and (core is None or _meets(clip, core))
             )
-            return ([ClipOut.from_row(clip)] if keep else []), None
-        rows, next_after = repo.page(
-            limit=limit, after_id=after_id, label=label, status=status, where=core
-        )
-        items = [ClipOut.from_row(row) for row in rows]
+            hint = None if clip is None or suggestions is None else suggestions.get(clip.public_id)
+            if clip is None or not keep or not _matches(hint, suggested_label, min_confidence):
+                return [], None
+            return [ClipOut.from_row(clip, suggestion=hint)], None
+        if suggested_label is None and min_confidence is None:
+            rows, next_after = repo.page(
+                limit=limit, after_id=after_id, label=label, status=status, where=core
+            )
+            found = [None if suggestions is None else suggestions.get(r.public_id) for r in rows]
+        else:
+            rows, found, next_after = _page_by_suggestion(
+                repo,
+                suggestions,
+                limit,
+                after_id,
+                label,
+                status,
+                core,
+                suggested_label,
+                min_confidence,
+            )
+        items = [ClipOut.from_row(row, suggestion=h) for row, h in zip(rows, found, strict=True)]
     return items, (encode_cursor(next_after) if next_after is not None else None)
+
+
+def _matches(
+    hint: Suggestion | None, suggested_label: str | None, min_confidence: float | None
+) -> bool:
+    if suggested_label is None and min_confidence is None:
+        return True
+    if hint is None:
+        return False
+    return (suggested_label is None or hint.label == suggested_label) and (
+        min_confidence is None or hint.confidence >= min_confidence
+    )
+
+
+_SCAN_ROWS = 1000  # rows read per query while filtering a page by suggestion
+
+
+def _page_by_suggestion(
+    repo: ClipRepository,
+    suggestions: SuggestionSet | None,
+    limit: int,
+    after_id: int | None,
+    label: str | None,
+    status: str | None,
+    where: ClipFilter | None,
+    suggested_label: str | None,
+    min_confidence: float | None,
+) -> tuple[list[Any], list[Suggestion | None], int | None]:
+    """One page of the clips whose suggestion passes the filters, in upload order.
+
+    Suggestions live in memory (by public id), so the live clips are read in id order, a
+    thousand at a time, and filtered until the page is full: at most one pass over the library.
+    """
+    rows: list[Any] = []
+    hints: list[Suggestion | None] = []
+    if suggestions is None or not suggestions.by_id:
+        return rows, hints, None
+    cursor = after_id
+    while True:
+        batch, more = repo.page(
+            limit=_SCAN_ROWS, after_id=cursor, label=label, status=status, where=where
+        )
+        for row in batch:
+            hint = suggestions.get(row.public_id)
+            if row.label is None and _matches(hint, suggested_label, min_confidence):
+                if len(rows) == limit:  # one more match exists: the page ends before it
+                    return rows, hints, rows[-1].id
+                rows.append(row)
+                hints.append(hint)
+        if more is None:
+            return rows, hints, None
+        cursor = more
 
 
 def _meets(clip: Clip, where: ClipFilter) -> bool:
@@ -634,8 +736,12 @@ def _meets(clip: Clip, where: ClipFilter) -> bool:
     return bool(filter_mask(meta, where)[0])
 
 
-def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
+def patch_clip(
+    session: Session, clip_id: str, patch: ClipPatch, *, labeled_by: str | None = None
+) -> ClipOut:
     """Change a clip's label and/or name; search sees the change at once.
+
+    A label change is recorded as ``human``, by ``labeled_by``, now.
 
     Raises
     ------
@@ -651,6 +757,8 @@ def patch_clip(session: Session, clip_id: str, patch: ClipPatch) -> ClipOut:
             now=now,
             label=patch.label if "label" in fields else UNSET,
             name=patch.name if "name" in fields and patch.name is not None else UNSET,
+            label_source=LabelSource.HUMAN,
+            labeled_by=labeled_by,
         )
         if change.affects_search and clip.status == ClipStatus.READY:
             CatalogRepository(session).bump(now=now)
