@@ -720,12 +720,16 @@ class Client:
             params["label"] = label
         if status is not None:
             params["status"] = status
+        return self._pages("/v1/clips", params)
+
+    def _pages(self, path: str, params: dict[str, Any]) -> Iterator[dict[str, Any]]:
+        """Every item of a paged listing, following ``next_cursor``."""
         while True:
-            page = self._json("GET", "/v1/clips", params=params)
+            page = self._json("GET", path, params=params)
             yield from page["items"]
             if not page.get("next_cursor"):
                 return
-            params["cursor"] = page["next_cursor"]
+            params = {**params, "cursor": page["next_cursor"]}
 
     def update_clip(self, clip_id: str, **fields: str | None) -> dict[str, Any]:
         """``PATCH /v1/clips/{id}`` with ``label`` and/or ``name``."""
@@ -1024,6 +1028,37 @@ class Client:
         if cursor is not None:
             data["cursor"] = cursor
         return self._json("POST", "/v1/search/upload", files=files, data=data)
+
+    def feedback(
+        self,
+        query_clip_id: str,
+        judgements: Mapping[str, bool],
+        *,
+        model_version: int | None = None,
+    ) -> dict[str, Any]:
+        """Judge hits of an answer by a stored clip: ``{hit id: relevant}`` (``POST /v1/feedback``).
+
+        Returns the server's answer: every stored pair with its ``outcome`` (``created``,
+        ``replaced``, ``unchanged``) and the three counts.
+        """
+        items = [{"clip_id": c, "relevant": bool(r)} for c, r in judgements.items()]
+        body: dict[str, Any] = {"query_clip_id": query_clip_id, "items": items}
+        if model_version is not None:
+            body["model_version"] = model_version
+        return self._json("POST", "/v1/feedback", json=body)
+
+    def feedback_pairs(
+        self, *, clip_id: str | None = None, page_size: int = 500
+    ) -> Iterator[dict[str, Any]]:
+        """Every stored feedback pair (of one clip), oldest first, page by page."""
+        params: dict[str, Any] = {"limit": page_size}
+        if clip_id is not None:
+            params["clip_id"] = clip_id
+        return self._pages("/v1/feedback", params)
+
+    def delete_feedback(self, feedback_id: str) -> None:
+        """``DELETE /v1/feedback/{id}``."""
+        self.request("DELETE", f"/v1/feedback/{_segment(feedback_id)}", ok=(204,))
 
     # ------------------------------------------------------------------ models and jobs
     def models(self) -> list[dict[str, Any]]:

@@ -1,7 +1,7 @@
 """Time windows of each clip, for segment search inside long takes (issue 16).
 
 Revision ID: 0009_windows
-Revises: 0007_suggestions
+Revises: 0008_feedback
 Create Date: 2026-12-17 14:10:00 UTC
 
 - ``clip_window_set(clip_id, descriptor, windows, sha256, n_windows, n_features, size_bytes,
@@ -24,7 +24,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0009_windows"
-down_revision: str | None = "0007_suggestions"
+down_revision: str | None = "0008_feedback"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 

@@ -38,6 +38,7 @@ from service.core.blobgc import collect_blobs, ensure_blobs, lock_blobs
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.base import new_public_id, utcnow
 from service.core.db.enums import ClipStatus, LabelSource
+from service.core.db.feedback import FeedbackRepository
 from service.core.db.models import Clip
 from service.core.db.queue import JobRepository, begin_write, enqueue_ingest
 from service.core.db.repositories import UNSET, CatalogRepository, ClipRepository
@@ -790,6 +791,7 @@ def delete_clip(session: Session, clip_id: str, blobs: BlobStore | None = None) 
         shas = [sha for sha in (clip.sha256, clip.skeleton_sha256) if sha is not None]
         shas += ClipRepository(session).window_blobs_of(clip.id)  # its window vectors
         ClipRepository(session).soft_delete(clip, now=now)
+        FeedbackRepository(session).delete_for_clip(clip.id)  # its pairs go with it
         if was_ready:
             CatalogRepository(session).bump(now=now)
     log.info("clip %s deleted", clip_id)

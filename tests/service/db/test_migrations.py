@@ -16,6 +16,7 @@ TABLES = {
     "clip_vector",
     "clip_window",
     "clip_window_set",
+    "feedback_pair",
     "job",
     "model",
 }

@@ -3,6 +3,8 @@
 // Euclidean metric. Both answers are fetched, so the switch is instant and each result says
 // where the other metric ranks it. With "Segments in takes" (issue 16) the answers are time
 // ranges inside the clips: each card shows its range on the clip's timeline and plays only it.
+// With a stored query clip, each whole-clip result has relevant / not relevant buttons
+// (POST /v1/feedback; pressing the lit one again removes the judgement).
 
 import { api } from "../api.js";
 import { fmtNumber, h, notice, replace } from "../dom.js";
@@ -50,6 +52,7 @@ export function mount(container, params, { navigate }) {
     target: TARGETS.includes(params.get("target")) ? params.get("target") : "clips",
     range: null, // {start_s, end_s} of the query clip, for a segment search
     answers: null, // {learned, euclidean}
+    judged: new Map(), // hit clip id -> {id, relevant}: the stored feedback on this query
     whyOpen: new Set(), // clip ids whose "why" is shown (kept across the metric switch)
   };
   const cleanups = [];
@@ -437,6 +440,8 @@ export function mount(container, params, { navigate }) {
         }
         history.replaceState(null, "", `#/search?${query}`);
       }
+      state.judged = state.queryClip ? await loadJudgements(state.queryClip.id) : new Map();
+      if (mine !== generation) return;
       state.answers = { learned, euclidean };
       state.whyOpen.clear();
       renderQuery(queryMotion);
@@ -494,6 +499,82 @@ export function mount(container, params, { navigate }) {
         clock.restart();
       })
       .catch((err) => replace(box, notice("error", `No motion to show: ${err.message}`)));
+  }
+
+  /** The stored judgements of a query's hits, by hit clip id (empty when they cannot be read). */
+  async function loadJudgements(queryId) {
+    const judged = new Map();
+    try {
+      let cursor = null;
+      do {
+        const page = await api.listFeedback({ clip_id: queryId, limit: 1000, cursor });
+        for (const item of page.items) {
+          const other = item.query_clip_id === queryId ? item.clip_id : item.query_clip_id;
+          judged.set(other, { id: item.id, relevant: item.relevant });
+        }
+        cursor = page.next_cursor;
+      } while (cursor && judged.size < 10000);
+    } catch {
+      // Without them the buttons start unlit; pressing one still records the judgement.
+    }
+    return judged;
+  }
+
+  /** Relevant / not relevant buttons of one hit, lit by the stored judgement. */
+  function feedbackButtons(result, answer) {
+    const status = h("span.feedback-status", { role: "status" });
+    const buttons = [true, false].map((relevant) =>
+      h("button.small.feedback-button", {
+        type: "button",
+        dataset: { feedback: relevant ? "relevant" : "not-relevant" },
+        title: relevant
+          ? "Relevant to the query: the next training pulls the two together"
+          : "Not relevant to the query: the next training pushes the two apart",
+        text: relevant ? "👍 Relevant" : "👎 Not relevant",
+        onclick: () => judge(relevant),
+      }),
+    );
+    const show = () => {
+      const mark = state.judged.get(result.clip_id);
+      for (const b of buttons) {
+        const pressed = mark !== undefined && (b.dataset.feedback === "relevant") === mark.relevant;
+        b.setAttribute("aria-pressed", String(pressed));
+      }
+      group.dataset.state = mark === undefined ? "none" : mark.relevant ? "relevant" : "not-relevant";
+    };
+    async function judge(relevant) {
+      const mark = state.judged.get(result.clip_id);
+      for (const b of buttons) b.disabled = true;
+      replace(status);
+      try {
+        if (mark !== undefined && mark.relevant === relevant) {
+          await api.deleteFeedback(mark.id); // pressing the lit button takes the judgement back
+          state.judged.delete(result.clip_id);
+          replace(status, "removed");
+        } else {
+          const out = await api.feedback({
+            query_clip_id: state.queryClip.id,
+            model_version: answer.model_version,
+            items: [{ clip_id: result.clip_id, relevant }],
+          });
+          state.judged.set(result.clip_id, { id: out.items[0].id, relevant });
+          replace(status, "saved");
+        }
+      } catch (err) {
+        replace(status, h("span.feedback-error", { text: `not saved: ${err.message}` }));
+      } finally {
+        for (const b of buttons) b.disabled = false;
+        show();
+      }
+    }
+    const group = h(
+      "div.feedback",
+      { role: "group", "aria-label": "Is this result relevant to the query?" },
+      buttons,
+      status,
+    );
+    show();
+    return group;
   }
 
   function labelScore(results, label) {
@@ -648,6 +729,7 @@ export function mount(container, params, { navigate }) {
         }),
       ),
       segment ? null : whyPanel(result),
+      state.queryClip && !segment ? feedbackButtons(result, state.answers[state.metric]) : null,
     );
     const range = segment ? { start_s: result.start_s, end_s: result.end_s } : null;
     const motion = segment
