@@ -141,6 +141,7 @@ def test_openapi_documents_every_form_field_and_training_parameter(client):
             "cursor",
             "explain",
             "explain_top",
+            "target",
         },
         "/v1/skeleton": {"file", "skeleton", "fps", "max_frames"},
     }
