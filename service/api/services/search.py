@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
+from kinemetric.pipeline import ClipFeatures
 from kinemetric.rocchio import combine_examples
 from service.api.errors import (
     Conflict,
@@ -56,6 +57,7 @@ __all__ = [
     "search_by_clip",
     "search_by_upload",
     "searchable_snapshot",
+    "upload_features",
 ]
 
 _CURSOR_VERSION = 1
@@ -545,6 +547,44 @@ def out_of_memory_message(upload: ClipUpload) -> str:
     )
 
 
+def upload_features(
+    snapshot: IndexSnapshot, upload: ClipUpload, *, max_frames: int | None
+) -> ClipFeatures:
+    """Compute an uploaded query's features for the descriptor of ``snapshot`` (no sketch).
+
+    Raises
+    ------
+    kinemetric.errors.ClipTooLongError, kinemetric.errors.MotionParseError
+        When the clip is too long or does not parse.
+    PayloadTooLarge
+        When computing its features runs out of memory.
+    Conflict
+        When search uses a descriptor this version of the library cannot compute.
+    """
+    from kinemetric.pipeline import extract_features
+    from service.core.features import feature_config
+
+    try:
+        config = feature_config(snapshot.descriptor, max_frames=max_frames)
+    except ValueError as exc:
+        raise Conflict(
+            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
+            f"for an uploaded file ({exc}); search by a stored clip, or reindex and retrain"
+        ) from exc
+    try:
+        return extract_features(
+            upload.data,
+            format=upload.format,
+            skeleton=upload.skeleton,
+            name=upload.name,
+            config=config,
+            with_sketch=False,  # a query is never stored: its sketch would go unused
+        )
+    except MemoryError:
+        pass  # answered below, once the failed attempt's arrays are freed
+    raise PayloadTooLarge(out_of_memory_message(upload))
+
+
 def search_by_upload(
     index: SearchIndex,
     upload: ClipUpload,
@@ -598,31 +638,8 @@ def search_by_upload(
         When search uses a descriptor this version of the library cannot compute (a model
         trained by an older version: reindex and retrain).
     """
-    from kinemetric.pipeline import extract_features
-    from service.core.features import feature_config
-
     snapshot = index.current()
-    try:
-        config = feature_config(snapshot.descriptor, max_frames=max_frames)
-    except ValueError as exc:
-        raise Conflict(
-            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
-            f"for an uploaded file ({exc}); search by a stored clip, or reindex and retrain"
-        ) from exc
-    out_of_memory = False
-    try:
-        features = extract_features(
-            upload.data,
-            format=upload.format,
-            skeleton=upload.skeleton,
-            name=upload.name,
-            config=config,
-            with_sketch=False,  # a query is never stored: its sketch would go unused
-        )
-    except MemoryError:
-        out_of_memory = True  # answered below, once the failed attempt's arrays are freed
-    if out_of_memory:
-        raise PayloadTooLarge(out_of_memory_message(upload))
+    features = upload_features(snapshot, upload, max_frames=max_frames)
     used = effective_metric(snapshot, metric)
     with np.errstate(over="ignore", invalid="ignore"):  # checked just below
         vector = snapshot.embed(features.vector, used)

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
+from service.api.errors import Conflict, NotFound, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import SearchIn, SearchQuery, SearchSegmentHit, SearchSegmentsOut
 from service.api.services.clips import ClipUpload
-from service.api.services.search import effective_metric, out_of_memory_message
+from service.api.services.search import effective_metric, upload_features
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
@@ -269,31 +269,8 @@ def search_segments_by_upload(
     Raises what :func:`service.api.services.search.search_by_upload` raises, for the same
     reasons.
     """
-    from kinemetric.pipeline import extract_features
-    from service.core.features import feature_config
-
     snapshot = index.current()
-    try:
-        config = feature_config(snapshot.descriptor, max_frames=max_frames)
-    except ValueError as exc:
-        raise Conflict(
-            f"search uses descriptor {snapshot.descriptor}, which this version cannot compute "
-            f"for an uploaded file ({exc}); reindex and retrain"
-        ) from exc
-    out_of_memory = False
-    try:
-        features = extract_features(
-            upload.data,
-            format=upload.format,
-            skeleton=upload.skeleton,
-            name=upload.name,
-            config=config,
-            with_sketch=False,
-        )
-    except MemoryError:
-        out_of_memory = True  # answered below, once the failed attempt's arrays are freed
-    if out_of_memory:
-        raise PayloadTooLarge(out_of_memory_message(upload))
+    features = upload_features(snapshot, upload, max_frames=max_frames)
     used = effective_metric(snapshot, metric)
     vector = _embedded(snapshot, features.vector, used, upload.name)
     return _answer(
