@@ -77,6 +77,7 @@ from kinemetric.features.windows import (  # noqa: E402
     temporal_iou,
 )
 from kinemetric.learn import make_learner  # noqa: E402
+from kinemetric.learn.terms import AUGMENT_TERMS  # noqa: E402
 from kinemetric.pipeline import FeatureConfig, features_from_canonical, resample_indices  # noqa: E402
 from kinemetric.synth_takes import Take, chain_clips, synthetic_take  # noqa: E402
 
@@ -222,6 +223,113 @@ def piece_windows(takes: list[Take]) -> TakeWindows:
     )  # fmt: skip
 
 
+#: ``--augment`` modes: which parts of the labeled training clips become extra samples.
+AUGMENT_MODES = ("none", "crops", "takes", "iou", "pieces")
+#: Where they go: the learner's ``augment_terms``, or ``"unlabeled"``: extra unlabeled rows.
+AUGMENT_AS = (*AUGMENT_TERMS, "unlabeled")
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Train-time augmentation from the labeled training clips (METHOD.md sec 5.8).
+
+    ``mode`` (every window of the library's :data:`DEFAULT_WINDOWS`):
+
+    - ``"none"``: the default fit;
+    - ``"crops"``: the windows of each clip alone covering at least ``cover`` of it (not the
+      whole clip): what the service stores for every clip at ingest;
+    - ``"takes"``: the windows of takes chained from the clips (as the database takes are, with
+      another seed) lying at least ``cover`` inside one piece and covering at least ``cover`` of
+      it, of that piece's clip;
+    - ``"iou"``: the same windows with temporal IoU >= ``cover`` with their piece;
+    - ``"pieces"``: each piece of those takes, exactly its range (blends and body size of the
+      take, as the oracle's windows).
+
+    ``weight`` and ``terms`` are the learner's ``augment_weight`` and ``augment_terms``;
+    ``terms="unlabeled"`` instead appends the windows of every training clip (labeled or not)
+    to ``X`` as unlabeled clips.
+    """
+
+    mode: str = "none"
+    cover: float = 0.6
+    weight: float = 0.3
+    terms: str = "within"
+
+
+def crop_windows(dev: DevClips, clips: np.ndarray, cover: float) -> tuple[np.ndarray, np.ndarray]:
+    """Windows of each clip alone covering at least ``cover`` of it (not the whole clip).
+
+    Returns the raw vectors and, per window, the position in ``clips`` of its clip.
+    """
+    vectors, source = [], []
+    for k, i in enumerate(clips):
+        pos = dev.positions[i]
+        w = compute_windows(pos, estimate_body_size(pos), FPS)
+        length = w.end_s - w.start_s
+        keep = (length >= cover * pos.shape[0] / FPS) & (length < pos.shape[0] / FPS - 1e-9)
+        vectors.append(w.vectors[keep])
+        source.append(np.full(int(keep.sum()), k))
+    return np.concatenate(vectors), np.concatenate(source)
+
+
+def chained_windows(
+    dev: DevClips, clips: np.ndarray, aug: Augment, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Windows (``aug.mode`` takes / iou / pieces) of takes chained from ``clips``.
+
+    Returns the raw vectors and, per window, the position in ``clips`` of its piece's clip.
+    """
+    takes, pieces = build_takes(dev, clips, seed + 50_000)
+    at = {int(c): k for k, c in enumerate(clips)}
+    position = np.array([at[c] for c in pieces], dtype=np.int64)
+    if aug.mode == "pieces":
+        return piece_windows(takes).vectors, position
+    tw = take_windows(takes, DEFAULT_WINDOWS)
+    p_s, p_e = tw.piece_start[tw.piece], tw.piece_end[tw.piece]
+    if aug.mode == "iou":
+        keep = temporal_iou(tw.start_s, tw.end_s, p_s, p_e) >= aug.cover
+    else:
+        inside = np.minimum(tw.end_s, p_e) - np.maximum(tw.start_s, p_s)
+        keep = (inside >= aug.cover * (tw.end_s - tw.start_s)) & (inside >= aug.cover * (p_e - p_s))
+    return tw.vectors[keep], position[tw.piece[keep]]
+
+
+def augmented_samples(
+    dev: DevClips, train: np.ndarray, y: np.ndarray, aug: Augment, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The raw augmented samples of a seed's training clips and their rows in ``train``.
+
+    Only training clips are augmented (the labeled ones unless ``aug.terms == "unlabeled"``):
+    the queries and the database clips are never seen.
+    """
+    rows = np.flatnonzero(y != -1) if aug.terms != "unlabeled" else np.arange(len(y))
+    if aug.mode == "crops":
+        vectors, at = crop_windows(dev, train[rows], aug.cover)
+    else:
+        vectors, at = chained_windows(dev, train[rows], aug, seed)
+    return vectors, rows[at]
+
+
+def fit_default(dev: DevClips, train: np.ndarray, y: np.ndarray, aug: Augment, seed: int):
+    """Fit the default learner on the training clips as ``kinemetric evaluate`` does, augmented.
+
+    Returns the estimator and its :class:`~kinemetric.evaluate._prescale.FitInputs`.
+    """
+    cache = ScaleCache(dev.X[train], dev.sketch[train], dev.n_frames[train], "motion")
+    fit_in = cache.fit_inputs(DEFAULT_LEARNER, {})
+    if aug.mode == "none":
+        return make_learner(DEFAULT_LEARNER, **fit_in.params).fit(fit_in.X, y), fit_in
+    vectors, rows = augmented_samples(dev, train, y, aug, seed)
+    print(f"seed {seed}: {len(rows)} augmented samples of {len(np.unique(rows))} clips", flush=True)
+    if aug.terms == "unlabeled":
+        X = np.concatenate([fit_in.X, fit_in.prepare(vectors)])
+        y = np.concatenate([y, np.full(len(rows), -1)])
+        return make_learner(DEFAULT_LEARNER, **fit_in.params).fit(X, y), fit_in
+    params = {**fit_in.params, "augment_weight": aug.weight, "augment_terms": aug.terms}
+    est = make_learner(DEFAULT_LEARNER, **params)
+    return est.fit(fit_in.X, y, augment=fit_in.prepare(vectors), augment_of=rows), fit_in
+
+
 def _rprec_whole(q: np.ndarray, db: np.ndarray, q_lab: np.ndarray, db_lab: np.ndarray) -> tuple:
     d = ((q[:, None, :] - db[None, :, :]) ** 2).sum(axis=-1)
     rp, p5 = [], []
@@ -305,8 +413,14 @@ def parse_setting(text: str) -> Setting:
 DEFAULT_SETTING = Setting(DEFAULT_WINDOWS, DEFAULT_MATCH)
 
 
-def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bool = False) -> dict:
-    """Run the quality evaluation for every seed and setting."""
+def quality(
+    dev: DevClips,
+    seeds: list[int],
+    settings: list[Setting],
+    oracle: bool = False,
+    aug: Augment = Augment(),
+) -> dict:
+    """Run the quality evaluation for every seed and setting (``aug``: train-time augmentation)."""
     classes, codes = encode_labels(dev.labels)
     per: dict[str, dict[str, list[float]]] = {st.name: {} for st in settings}
     whole: dict[str, list[float]] = {"rprec": [], "p5": []}
@@ -316,9 +430,7 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
         split = stratified_split(dev.labels, seed)
         train = split.training_indices()
         y = split.training_targets(codes)
-        cache = ScaleCache(dev.X[train], dev.sketch[train], dev.n_frames[train], "motion")
-        fit_in = cache.fit_inputs(DEFAULT_LEARNER, {})
-        est = make_learner(DEFAULT_LEARNER, **fit_in.params).fit(fit_in.X, y)
+        est, fit_in = fit_default(dev, train, np.asarray(y), aug, seed)
 
         def embed(raw: np.ndarray, est=est, fit_in=fit_in) -> np.ndarray:
             return np.asarray(est.transform(fit_in.prepare(raw)), dtype=np.float64)
@@ -363,6 +475,8 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
         )
     return {
         "seeds": seeds,
+        "augment": vars(aug),
+        "per_seed": {"whole_clip": whole, "settings": per},
         "whole_clip": {k: _mean_se(v) for k, v in whole.items()},
         "settings": {n: {k: _mean_se(v) for k, v in r.items()} for n, r in per.items()},
     }
@@ -521,6 +635,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--oracle", action="store_true", help="also score one window per piece (its exact range)"
     )
+    parser.add_argument(
+        "--augment",
+        choices=AUGMENT_MODES,
+        default="none",
+        help="train-time augmentation with windows of the labeled training clips (Augment)",
+    )
+    parser.add_argument("--augment-cover", type=float, default=0.6)
+    parser.add_argument("--augment-weight", type=float, default=0.3)
+    parser.add_argument(
+        "--augment-terms",
+        choices=AUGMENT_AS,
+        default="within",
+    )
     parser.add_argument("--synthetic", action="store_true", help="no dev data (procedural)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
@@ -537,7 +664,8 @@ def main(argv: list[str] | None = None) -> None:
     if not (args.ingest or args.latency):
         if dev is None:
             parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
-        result["quality"] = quality(dev, args.seeds, settings, args.oracle)
+        aug = Augment(args.augment, args.augment_cover, args.augment_weight, args.augment_terms)
+        result["quality"] = quality(dev, args.seeds, settings, args.oracle, aug)
         print(json.dumps(result["quality"], indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

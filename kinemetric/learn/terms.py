@@ -16,14 +16,20 @@ from typing import Any
 
 import numpy as np
 
+from kinemetric.learn.base import split_labeled
 from kinemetric.learn.solver import reduce_to_span
 
 __all__ = [
+    "AUGMENT_TERMS",
+    "AugmentedPoints",
+    "AugmentedSamples",
     "FeedbackPairs",
+    "augmented_pair_scatters",
     "ResidualTerm",
     "SharedTerms",
     "link_scatter",
     "pair_scatters",
+    "weighted_pair_scatters",
     "residual_term",
     "span_coordinates",
 ]
@@ -164,6 +170,48 @@ def pair_scatters(reduced, lab_idx, lab_codes, classes):
     return s_sim, s_dis, reduced - reduced.mean(axis=0)
 
 
+def weighted_pair_scatters(
+    points: np.ndarray, codes: np.ndarray, weights: np.ndarray, n_classes: int
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Same-class and different-class pair scatters of weighted labeled points, and pair counts.
+
+    A pair ``(i, j)`` counts ``v_i v_j`` times: ``S_sim = sum over i < j of one class of
+    v_i v_j (x_i - x_j)(x_i - x_j)'``, which is ``V_c sum_i v_i (x_i - m_c)(x_i - m_c)'`` per
+    class (``V_c`` the class's weight, ``m_c`` its weighted mean), and ``S_dis`` the same over
+    pairs of two classes. With every weight 1 these are :func:`pair_scatters`' (to round-off).
+
+    Parameters
+    ----------
+    points : ndarray of shape (n_points, r)
+        Labeled points in the span's coordinates (clips, then augmented samples).
+    codes : ndarray of int of shape (n_points,)
+        Class of each point, in ``[0, n_classes)``.
+    weights : ndarray of shape (n_points,)
+        Non-negative weight of each point.
+    n_classes : int
+
+    Returns
+    -------
+    s_sim, s_dis : ndarray of shape (r, r)
+    n_same, n_diff : float
+        Weighted pair counts ``sum v_i v_j`` over the same-class and different-class pairs.
+    """
+    v = np.asarray(weights, dtype=np.float64)
+    class_w = np.bincount(codes, weights=v, minlength=n_classes)  # V_c
+    sums = np.zeros((n_classes, points.shape[1]))
+    np.add.at(sums, codes, v[:, None] * points)
+    means = sums / np.where(class_w > 0, class_w, 1.0)[:, None]
+    f_sim = np.sqrt(v * class_w[codes])[:, None] * (points - means[codes])
+    total = v.sum()
+    f_tot = np.sqrt(v * total)[:, None] * (points - (v @ points) / total)
+    s_sim = f_sim.T @ f_sim
+    s_dis = f_tot.T @ f_tot - s_sim
+    sq = np.bincount(codes, weights=v * v, minlength=n_classes)
+    n_same = float(np.sum(class_w**2 - sq) / 2)
+    n_diff = float((total**2 - np.sum(v * v)) / 2 - n_same)
+    return s_sim, s_dis, n_same, n_diff
+
+
 def _class_means(X: np.ndarray, codes: np.ndarray, n_classes: int) -> np.ndarray:
     """Per-class means of the rows of ``X``; shape (n_classes, n_columns)."""
     sums = np.zeros((n_classes, X.shape[1]))
@@ -277,3 +325,170 @@ def _common_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     joined = np.concatenate([a, b])
     rows, counts = np.unique(joined, axis=0, return_counts=True)
     return rows[counts > 1]  # each array holds unique rows, so a repeat is in both
+
+
+AUGMENT_TERMS = ("within", "pairs", "between", "source")
+"""Where augmented samples enter the pair scatters (``augment_terms``, METHOD.md sec 5.8)."""
+
+
+@dataclass(frozen=True, eq=False)
+class AugmentedPoints:
+    """Augmented samples of one fit in the span's coordinates.
+
+    Attributes
+    ----------
+    coords : ndarray of shape (n_augmented, r)
+    codes : ndarray of int64 of shape (n_augmented,)
+        Class code of each sample.
+    weights : ndarray of shape (n_augmented,)
+        Weight of each sample.
+    lab_row : ndarray of int64 of shape (n_augmented,)
+        Position of each sample's clip among the labeled clips.
+    """
+
+    coords: np.ndarray
+    codes: np.ndarray
+    weights: np.ndarray
+    lab_row: np.ndarray
+
+
+def augmented_pair_scatters(
+    lab_points: np.ndarray,
+    lab_codes: np.ndarray,
+    n_classes: int,
+    points: AugmentedPoints,
+    clips_only: tuple[np.ndarray, np.ndarray, float, float],
+    terms: str,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Pair scatters and pair counts of the labeled clips with augmented samples (sec 5.8).
+
+    Parameters
+    ----------
+    lab_points : ndarray of shape (n_labeled, r)
+        The labeled clips in the span's coordinates.
+    lab_codes : ndarray of int of shape (n_labeled,)
+    n_classes : int
+    points : AugmentedPoints
+    clips_only : tuple
+        ``(S_sim, S_dis, P_s, P_d)`` of the clips alone.
+    terms : {"within", "pairs", "between", "source"}
+        ``"within"``: the samples join the same-class scatter (with every clip and sample of
+        their class), ``S_dis`` stays the clips'; ``"pairs"``: both; ``"between"``: the
+        different-class one only; ``"source"``: ``S_sim`` gains ``v_k (a_k - x_k)(a_k - x_k)'``
+        for each sample ``a_k`` and its own clip ``x_k``, and ``P_s`` the weights.
+
+    Returns
+    -------
+    s_sim, s_dis : ndarray of shape (r, r)
+    n_same, n_diff : float
+    """
+    if terms not in AUGMENT_TERMS:
+        raise ValueError(f"augment_terms={terms!r} must be one of {AUGMENT_TERMS}")
+    s_sim0, s_dis0, n_same0, n_diff0 = clips_only
+    if terms == "source":
+        diff = points.coords - lab_points[points.lab_row]
+        s_sim = s_sim0 + (points.weights[:, None] * diff).T @ diff
+        return s_sim, s_dis0, n_same0 + float(points.weights.sum()), n_diff0
+    s_sim, s_dis, n_same, n_diff = weighted_pair_scatters(
+        np.concatenate([lab_points, points.coords]),
+        np.concatenate([lab_codes, points.codes]),
+        np.concatenate([np.ones(len(lab_points)), points.weights]),
+        n_classes,
+    )
+    if terms == "pairs":
+        return s_sim, s_dis, n_same, n_diff
+    if terms == "between":
+        return s_sim0, s_dis, n_same0, n_diff
+    return s_sim, s_dis0, n_same, n_diff0
+
+
+@dataclass(frozen=True, eq=False)
+class AugmentedSamples:
+    """Checked augmented samples of one fit: parts of labeled clips (METHOD.md sec 5.8).
+
+    Attributes
+    ----------
+    vectors : ndarray of shape (n_augmented, n_features)
+        Raw descriptor vectors, float64.
+    source : ndarray of int64 of shape (n_augmented,)
+        Row of the training ``X`` (a labeled clip) each sample comes from.
+    codes : ndarray of int64 of shape (n_augmented,)
+        Class code of each sample (its clip's, as :func:`~kinemetric.learn.base.split_labeled`
+        numbers the classes).
+    lab_row : ndarray of int64 of shape (n_augmented,)
+        Position of each sample's clip among the labeled clips (in row order).
+    """
+
+    vectors: np.ndarray
+    source: np.ndarray
+    codes: np.ndarray
+    lab_row: np.ndarray
+
+    @classmethod
+    def of(cls, augment, augment_of, X: np.ndarray, y) -> AugmentedSamples:
+        """Check the samples given to ``fit`` against its ``X`` and ``y``.
+
+        Raises
+        ------
+        ValueError
+            For samples without ``augment_of`` (or the reverse), another width than ``X``,
+            non-finite values, a length mismatch, or a source row out of range or unlabeled.
+        """
+        n_features = X.shape[1]
+        none = np.empty(0, np.int64)
+        empty = cls(np.empty((0, n_features)), none, none, none)
+        if augment is None and augment_of is None:
+            return empty
+        if augment is None or augment_of is None:
+            raise ValueError("augment and augment_of go together: give both or neither")
+        vectors = np.asarray(augment, dtype=np.float64)
+        source = np.asarray(augment_of)
+        if vectors.size == 0 and source.size == 0:
+            return empty
+        if vectors.ndim != 2 or vectors.shape[1] != n_features:
+            raise ValueError(
+                f"augment has shape {vectors.shape}, expected (n_augmented, {n_features})"
+            )
+        if not np.all(np.isfinite(vectors)):
+            raise ValueError("augment holds non-finite values")
+        if source.shape != (len(vectors),) or source.dtype.kind not in "iu":
+            raise ValueError(
+                f"augment_of must be {len(vectors)} integer rows of X, got shape {source.shape} "
+                f"and dtype {source.dtype}"
+            )
+        source = source.astype(np.int64)
+        if source.min() < 0 or source.max() >= len(X):
+            raise ValueError(f"augment_of holds rows outside X's {len(X)} rows")
+        labeled, codes, _ = split_labeled(y)
+        if not labeled[source].all():
+            row = int(source[~labeled[source]][0])
+            raise ValueError(
+                f"augment_of names row {row}, an unlabeled clip: augmented samples take their "
+                "clip's class"
+            )
+        lab_row = np.cumsum(labeled) - 1  # a labeled clip's position among the labeled
+        return cls(vectors, source, codes[source], lab_row[source])
+
+    def used(self, weight: float) -> bool:
+        """Whether the fit uses the samples (some, at a positive weight)."""
+        return bool(len(self.vectors)) and float(weight) > 0
+
+    def points(self, scale: np.ndarray, basis: np.ndarray, weight: float) -> AugmentedPoints:
+        """Return the samples in the span's coordinates, with their classes and weights.
+
+        The samples of one clip share ``weight`` (each ``weight / n`` for ``n`` samples).
+        """
+        per_clip = np.bincount(self.source)[self.source]
+        return AugmentedPoints(
+            (self.vectors * scale) @ basis, self.codes, float(weight) / per_clip, self.lab_row
+        )
+
+    def applied(self, weight: float, terms: str) -> dict[str, object]:
+        """Return what the fit used, for ``fitted_config_`` (0 samples: unused)."""
+        used = self.used(weight)
+        return {
+            "augment_weight": float(weight) if used else 0.0,
+            "augment_terms": terms if used else None,
+            "n_augmented": int(len(self.vectors)) if used else 0,
+            "n_augmented_clips": int(len(np.unique(self.source))) if used else 0,
+        }

@@ -34,9 +34,12 @@ from kinemetric.learn.base import (
 from kinemetric.learn.reconstruction import group_lasso_codes, sparse_codes
 from kinemetric.learn.solver import INITS, TraceRatioResult, add_ridge, reduce_to_span, trace_ratio
 from kinemetric.learn.terms import (
+    AUGMENT_TERMS,
+    AugmentedSamples,
     FeedbackPairs,
     ResidualTerm,
     SharedTerms,
+    augmented_pair_scatters,
     link_scatter,
     pair_scatters,
     residual_term,
@@ -146,6 +149,17 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         Relative stopping tolerance of the Newton iteration.
     max_iter : int, default=100
         Newton iterations before the bisection fallback.
+    augment_weight : float, default=0.3
+        Weight of the augmented samples of ``fit`` (``augment``: descriptors of parts of labeled
+        clips, METHOD.md sec 5.8): together, the samples of one clip weigh ``augment_weight``
+        labeled clips (each ``augment_weight / n`` for a clip with ``n`` samples). ``0`` ignores
+        them. Unused without ``augment`` (the default fit has none).
+    augment_terms : {"within", "pairs", "between", "source"}, default="within"
+        Where the augmented samples go: ``"within"``, the same-class pair scatter of ``B`` only
+        (a part of a clip should lie near its class); ``"pairs"``, both pair scatters, as extra
+        labeled clips; ``"between"``, the different-class scatter ``A`` only (a part should lie
+        far from other classes); ``"source"``, ``B``'s same-class scatter, each sample paired
+        with its own clip only (a part should lie near its clip).
     feedback_weight : float, default=FEEDBACK_WEIGHT
         ``w``: weight of one feedback pair (``must_link`` / ``cannot_link`` of ``fit``) relative
         to one pair of labeled clips. Must-link pairs join the same-class pair scatter and
@@ -230,6 +244,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         init="zero",
         tol=1e-10,
         max_iter=100,
+        augment_weight=0.3,
+        augment_terms="within",
         feedback_weight=FEEDBACK_WEIGHT,
         progress=None,
     ):
@@ -252,6 +268,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         self.init = init
         self.tol = tol
         self.max_iter = max_iter
+        self.augment_weight = augment_weight
+        self.augment_terms = augment_terms
         self.feedback_weight = feedback_weight
         self.progress = progress
 
@@ -262,7 +280,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         return tags
 
     def _validate_params(self) -> None:
-        for name in ("beta_s", "beta_g", "beta_sr", "ridge", "feedback_weight"):
+        for name in ("beta_s", "beta_g", "beta_sr", "ridge", "augment_weight", "feedback_weight"):
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}={value!r} must be a finite number >= 0")
@@ -272,7 +290,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             value = getattr(self, name)
             if not (isinstance(value, numbers.Real) and 0 < value < 1):
                 raise ValueError(f"{name}={value!r} must lie in (0, 1)")
-        for name, allowed in PARAM_CHOICES.items():
+        for name, allowed in (*PARAM_CHOICES.items(), ("augment_terms", AUGMENT_TERMS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
         n = self.n_components
@@ -301,6 +319,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         *,
         must_link=None,
         cannot_link=None,
+        augment=None,
+        augment_of=None,
     ):
         """Learn the metric from labeled and unlabeled training clips.
 
@@ -329,6 +349,15 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         cannot_link : array-like of shape (n_pairs, 2), optional
             Pairs known to differ ("not relevant"); their differences join the different-class
             pair scatter ``A`` in the same way.
+        augment : array-like of shape (n_augmented, n_features), optional
+            Extra labeled samples, raw like ``X``: descriptors of parts of labeled training clips
+            (their time windows, METHOD.md sec 5.8), each of the class of its clip. They join the
+            pair scatters (``augment_terms``) with weight ``augment_weight``; they are not
+            clips (the normalisation, the span, ``d'`` and the reconstructions stay the clips').
+            None or empty: the fit is exactly the fit without the argument.
+        augment_of : array-like of int of shape (n_augmented,), optional
+            Row of ``X`` (a labeled clip) each augmented sample comes from; required with
+            ``augment``.
 
         Returns
         -------
@@ -341,7 +370,8 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
             For invalid hyper-parameters, non-finite ``X``, fewer than two labeled classes, no
             same-class pair, ``n_components`` not below the rank of the data, ``shared``
             holding another training set, or pairs that are not index pairs into ``X``, pair a
-            clip with itself, or are both must-link and cannot-link.
+            clip with itself, or are both must-link and cannot-link, or augmented samples
+            without ``augment_of``, of another width than ``X`` or of an unlabeled clip.
 
         Warns
         -----
@@ -353,6 +383,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         """
         X, y, cache = self._validate_inputs(X, y, frame_sketches, shared)
         links = FeedbackPairs.of(must_link, cannot_link, len(X))
+        aug = AugmentedSamples.of(augment, augment_of, X, y)
         progress = self.progress
         timings: dict[str, float] = {}
         with _timed(timings, "normalise"):
@@ -389,8 +420,13 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
 
         report(progress, 0.8, "building A and B")
         with _timed(timings, "products"):
+            points = (
+                aug.points(scale, basis, self.augment_weight)
+                if aug.used(self.augment_weight)
+                else None
+            )
             A, terms, data = self._scatter_terms(
-                cache, span_key, reduced, labels, lab_idx, group, sparse, links
+                cache, span_key, reduced, labels, lab_idx, group, sparse, links, points
             )
             B_unreg = sum(terms.values())
             B, mu = add_ridge(B_unreg, self.ridge)
@@ -404,6 +440,7 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
 
         self._set_fitted(result, A, terms, mu, basis, scale, labels, fallback, timings)
         self.fitted_config_.update(links.applied(self.feedback_weight))
+        self.fitted_config_.update(aug.applied(self.augment_weight, self.augment_terms))
         report(progress, 1.0, "done")
         return self
 
@@ -526,9 +563,13 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         log.info("sparse coding: %d targets, mean nnz %.1f", sparse.n_targets, nnz_mean)
         return sparse
 
-    def _scatter_terms(self, cache, span_key, reduced, labels, lab_idx, group, sparse, links):
+    def _scatter_terms(
+        self, cache, span_key, reduced, labels, lab_idx, group, sparse, links, points=None
+    ):
         """Return ``A`` and the weighted terms of ``B`` (without the ridge), each (r, r).
 
+        Augmented samples (``points``, or None) join the pair scatters as weighted labeled
+        points (:func:`~kinemetric.learn.terms.augmented_pair_scatters`, METHOD.md sec 5.8).
         Feedback pairs (``links``) are added to the pair scatters before the means, counted
         ``feedback_weight`` times each (METHOD.md sec 5.7); without any, nothing changes.
 
@@ -547,6 +588,15 @@ class SemiSupervisedTraceRatio(MahalanobisMixin, TransformerMixin, BaseEstimator
         mean = self.term_scaling == "mean"
         n_labeled, n_same_pairs = labels.n_labeled, labels.n_same_pairs
         n_diff_pairs = n_labeled * (n_labeled - 1) // 2 - n_same_pairs
+        if points is not None:
+            s_sim, s_dis, n_same_pairs, n_diff_pairs = augmented_pair_scatters(
+                reduced[lab_idx],
+                labels.codes[lab_idx],
+                len(labels.classes),
+                points,
+                (s_sim, s_dis, n_same_pairs, n_diff_pairs),
+                self.augment_terms,
+            )
         w = float(self.feedback_weight)
         if w > 0:  # without pairs, or at weight 0, nothing below changes a bit
             s_sim, n_same_pairs = _add_links(

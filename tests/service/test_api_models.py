@@ -215,7 +215,10 @@ def test_the_retrain_params_are_the_learners_parameters():
     from service.api.schemas import TrainingParams
 
     learner = SemiSupervisedTraceRatio()
-    assert set(TrainingParams.model_fields) == set(learner.get_params()) - {"progress"}
+    # The train job has no augmented samples to give (docs/RESULTS.md, "Train-time
+    # augmentation"), so their weight and terms are not retrain parameters.
+    not_sent = {"progress", "augment_weight", "augment_terms"}
+    assert set(TrainingParams.model_fields) == set(learner.get_params()) - not_sent
     defaults = TrainingParams().model_dump()  # the documented defaults are the learner's
     assert defaults == {name: learner.get_params()[name] for name in defaults}
     rng = np.random.default_rng(0)
