@@ -4,6 +4,7 @@
     nice -n 10 .venv/bin/python -m bench.segments --spec 1,2,4:0.25 --spec 2,4:0.5
     nice -n 10 .venv/bin/python -m bench.segments --latency        # ten hours of windows
     nice -n 10 .venv/bin/python -m bench.segments --ingest         # a 10-minute take
+    nice -n 10 .venv/bin/python -m bench.segments --oracle --augment crops  # augmented fit
 
 **Quality** (in process, real dev clips, ``$KINEMETRIC_SHARED/data/mocap-dev``). Per seed, the
 project protocol's split (:func:`kinemetric.evaluate.stratified_split`): the default learner
@@ -25,6 +26,13 @@ that of the piece it overlaps most. Reported per query and averaged:
   the range of the piece it overlaps most;
 - whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips;
 - ``--oracle``: one "window" per piece, exactly its range (what the window grid costs).
+
+``--augment`` (:class:`Augment`; METHOD.md sec 5.8) fits the learner with extra samples made from
+the **labeled training clips only** (the queries and the database clips stay unseen): the windows
+of each clip alone (``crops``), or windows or exact pieces of takes chained from them (``takes``,
+``iou``, ``pieces``), with ``--augment-cover``, ``--augment-weight`` and ``--augment-terms`` (the
+learner's ``augment_terms``, or ``unlabeled``: every training clip's windows as unlabeled clips).
+The JSON's ``per_seed`` holds every seed's figures, for paired deltas.
 
 A search keeps only the windows whose scale is within ``@ratio`` of the query's duration
 (``--spec 1,2,4:0.25@1.5``; :func:`~kinemetric.features.windows.scale_mask`); without ``@`` every
