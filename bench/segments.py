@@ -33,6 +33,8 @@ of each clip alone (``crops``), or windows or exact pieces of takes chained from
 ``iou``, ``pieces``), with ``--augment-cover``, ``--augment-weight`` and ``--augment-terms`` (the
 learner's ``augment_terms``, or ``unlabeled``: every training clip's windows as unlabeled clips).
 The JSON's ``per_seed`` holds every seed's figures, for paired deltas.
+``--length-prior λ`` multiplies a window's squared distance by ``1 + λ |ln(length / query
+duration)|`` (a soft duration match on top of ``@ratio``).
 
 A search keeps only the windows whose scale is within ``@ratio`` of the query's duration
 (``--spec 1,2,4:0.25@1.5``; :func:`~kinemetric.features.windows.scale_mask`); without ``@`` every
@@ -357,17 +359,22 @@ def segment_scores(
     tw: TakeWindows,
     emb_windows: np.ndarray,
     match: float | None,
+    length_prior: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Per-query precision at 5 and at R, and the IoU of the correct hits.
 
     ``match``: None searches every window; a ratio keeps the windows whose scale is within it of
-    the query's duration (:func:`~kinemetric.features.windows.scale_mask`).
+    the query's duration (:func:`~kinemetric.features.windows.scale_mask`). ``length_prior``
+    ``λ > 0`` ranks by the squared distance times ``1 + λ |ln(window length / query duration)|``.
     """
     win_label = tw.piece_label[tw.piece]
     sq = (emb_windows * emb_windows).sum(axis=1)
     out: dict[str, list[float]] = {k: [] for k in ("p5", "p5_pieces", "rprec", "iou", "ok")}
     for i in range(len(q)):
         d = sq - 2.0 * emb_windows @ q[i]
+        if length_prior > 0:
+            ratio = np.abs(np.log((tw.end_s - tw.start_s) / float(q_dur[i])))
+            d = np.maximum(d + q[i] @ q[i], 0.0) * (1.0 + length_prior * ratio)
         if match is not None:
             d[~scale_mask(tw.scale_s, float(q_dur[i]), match)] = np.nan
         r = int((tw.piece_label == q_lab[i]).sum())
@@ -427,6 +434,7 @@ def quality(
     settings: list[Setting],
     oracle: bool = False,
     aug: Augment = Augment(),
+    length_prior: float = 0.0,
 ) -> dict:
     """Run the quality evaluation for every seed and setting (``aug``: train-time augmentation)."""
     classes, codes = encode_labels(dev.labels)
@@ -463,7 +471,7 @@ def quality(
                 tw = take_windows(takes, st.spec)
                 cached[st.spec] = (tw, embed(tw.vectors))
             tw, emb = cached[st.spec]
-            sc = segment_scores(q, q_lab, durations[q_idx], tw, emb, st.match)
+            sc = segment_scores(q, q_lab, durations[q_idx], tw, emb, st.match, length_prior)
             row = per[st.name]
             for key in ("p5", "p5_pieces"):
                 row.setdefault(key, []).append(float(sc[key].mean()))
@@ -656,6 +664,12 @@ def main(argv: list[str] | None = None) -> None:
         choices=AUGMENT_AS,
         default="within",
     )
+    parser.add_argument(
+        "--length-prior",
+        type=float,
+        default=0.0,
+        help="rank windows by distance x (1 + λ |ln(length / query duration)|) (segment_scores)",
+    )
     parser.add_argument("--synthetic", action="store_true", help="no dev data (procedural)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
@@ -673,7 +687,7 @@ def main(argv: list[str] | None = None) -> None:
         if dev is None:
             parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
         aug = Augment(args.augment, args.augment_cover, args.augment_weight, args.augment_terms)
-        result["quality"] = quality(dev, args.seeds, settings, args.oracle, aug)
+        result["quality"] = quality(dev, args.seeds, settings, args.oracle, aug, args.length_prior)
         print(json.dumps(result["quality"], indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
