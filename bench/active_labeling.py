@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import warnings
 from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from kinemetric.commands.evaluate import load_feature_set
+from bench._devset import add_dev_arguments, load_dev_features
 from kinemetric.evaluate._prescale import ScaleCache
 from kinemetric.evaluate.metrics import evaluate_retrieval
 from kinemetric.evaluate.protocol import encode_labels, stratified_split
@@ -33,7 +32,6 @@ from kinemetric.evaluate.selection import DEFAULT_LEARNER, PREFERRED
 from kinemetric.labeling import LEARNED_CALIBRATION, labeling_priority, suggest_labels
 from kinemetric.learn import make_learner
 
-REPO = Path(__file__).resolve().parents[1]
 STRATEGIES = ("queue", "random", "uncertainty")  # uncertainty: the queue's first factor alone
 DEFAULT_STRATEGIES = ("queue", "random")
 
@@ -88,7 +86,7 @@ _WORKER: dict = {}
 
 
 def _init_worker(args) -> None:
-    data = load_feature_set(args.manifest, args.features_cache, progress=False)
+    data = load_dev_features(args)
     classes, codes = encode_labels(data.labels)
     _WORKER.update(data=data, codes=codes, n_classes=classes.size, args=args)
 
@@ -107,7 +105,6 @@ def _task(seed: int, strategy: str) -> list[float]:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the sessions, print their curves and the summary, write the figure."""
-    shared = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1 (default 10)")
     parser.add_argument("--rounds", type=int, default=10, help="labeling rounds (default 10)")
@@ -127,16 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         "--strategies", nargs="+", choices=STRATEGIES, default=list(DEFAULT_STRATEGIES)
     )
     parser.add_argument("--start", type=int, default=2, help="labels per class at start")
-    parser.add_argument(
-        "--manifest", type=Path, default=shared / "data" / "mocap-dev" / "manifest.csv"
-    )
-    parser.add_argument("--features-cache", type=Path, default=REPO / "var/dev-features.npz")
-    parser.add_argument("--out", type=Path, default=REPO / "docs" / "results")
+    add_dev_arguments(parser, out=True)
     args = parser.parse_args(argv)
-    if not args.manifest.is_file():
-        raise SystemExit(f"dev clips not found at {args.manifest} (set KINEMETRIC_SHARED)")
-    args.features_cache.parent.mkdir(parents=True, exist_ok=True)
-    load_feature_set(args.manifest, args.features_cache, progress=False)  # fills the cache
+    load_dev_features(args)  # fills the cache for the worker processes
     done: dict[tuple[int, str], list[float]] = {}
     if args.resume is not None and args.resume.is_file():
         for line in args.resume.read_text().splitlines():

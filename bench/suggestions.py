@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -27,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from kinemetric.commands.evaluate import load_feature_set
+from bench._devset import add_dev_arguments, load_dev_features
 from kinemetric.evaluate.protocol import encode_labels, round_half_up
 from kinemetric.evaluate.selection import fit_with_validation
 from kinemetric.labeling import (
@@ -41,7 +40,6 @@ from kinemetric.labeling import (
 )
 from kinemetric.learn import make_learner
 
-REPO = Path(__file__).resolve().parents[1]
 HIDDEN_FRACTION = 0.4
 COVERAGES = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 BINS = np.linspace(0.0, 1.0, 11)
@@ -237,7 +235,6 @@ def _plot(summary: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the seeds, print one JSON line per seed and the summary, write the figures."""
-    shared = Path(os.environ.get("KINEMETRIC_SHARED", REPO.parent / "shared"))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--seeds",
@@ -251,16 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="fit the Platt constants on --seeds (use --seeds 0 1 2 3 4 5) and print them",
     )
-    parser.add_argument(
-        "--manifest", type=Path, default=shared / "data" / "mocap-dev" / "manifest.csv"
-    )
-    parser.add_argument("--features-cache", type=Path, default=REPO / "var/dev-features.npz")
-    parser.add_argument("--out", type=Path, default=REPO / "docs" / "results")
+    add_dev_arguments(parser, out=True)
     args = parser.parse_args(argv)
-    if not args.manifest.is_file():
-        raise SystemExit(f"dev clips not found at {args.manifest} (set KINEMETRIC_SHARED)")
-    args.features_cache.parent.mkdir(parents=True, exist_ok=True)
-    data = load_feature_set(args.manifest, args.features_cache, progress=False)
+    data = load_dev_features(args)
     classes, codes = encode_labels(data.labels)
     rows = []
     with threadpool_limits(1), warnings.catch_warnings():
