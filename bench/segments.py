@@ -24,6 +24,9 @@ that of the piece it overlaps most. Reported per query and averaged:
 - ``iou_ok``: of the correct hits among the 5, the fraction whose range has IoU >= 0.5 with
   the range of the piece it overlaps most;
 - whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips;
+- ``*_k_pieces``: the same measures over the queries whose class has at least :data:`K` pieces
+  in the takes, the only ones whose p@5 can reach 1 (a class with 2 pieces caps a query's
+  whole-clip p@5 at 0.4, so p@5 and R-precision measure different things there);
 - ``--oracle``: one "window" per piece, exactly its range (what the window grid costs).
 
 A search keeps only the windows whose scale is within ``@ratio`` of the query's duration
@@ -329,6 +332,10 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
         rp, p5 = _rprec_whole(q, embed(dev.X[db_idx]), q_lab, dev.labels[db_idx])
         whole["rprec"].append(float(np.nanmean(rp)))
         whole["p5"].append(float(p5.mean()))
+        # The queries whose class has at least K pieces in the takes: there p@5 can reach 1.
+        full = np.array([(dev.labels[db_idx] == lab).sum() >= K for lab in q_lab])
+        whole.setdefault("rprec_k_pieces", []).append(float(np.nanmean(rp[full])))
+        whole.setdefault("p5_k_pieces", []).append(float(p5[full].mean()))
         takes, _ = build_takes(dev, db_idx, seed)
         hours = sum(t.duration_s for t in takes) / 3600
         cached: dict[WindowSpec, tuple[TakeWindows, np.ndarray]] = {}
@@ -347,6 +354,7 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
             row = per[st.name]
             for key in ("p5", "p5_pieces"):
                 row.setdefault(key, []).append(float(sc[key].mean()))
+                row.setdefault(f"{key}_k_pieces", []).append(float(sc[key][full].mean()))
             row.setdefault("rprec", []).append(float(np.nanmean(sc["rprec"])))
             row.setdefault("iou_ok", []).append(float(sc["iou"].sum() / max(1, sc["ok"].sum())))
             row.setdefault("windows_per_hour", []).append(len(tw.take) / hours)
@@ -365,6 +373,17 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
         "seeds": seeds,
         "whole_clip": {k: _mean_se(v) for k, v in whole.items()},
         "settings": {n: {k: _mean_se(v) for k, v in r.items()} for n, r in per.items()},
+        "p5_minus_whole_rprec": {  # the target, paired by seed
+            n: {
+                scope: _mean_se([a - b for a, b in zip(r[p5], whole[rp], strict=True)])
+                for scope, p5, rp in (
+                    ("all queries", "p5", "rprec"),
+                    (f"classes with >= {K} pieces", "p5_k_pieces", "rprec_k_pieces"),
+                )
+            }
+            for n, r in per.items()
+            if "p5_k_pieces" in r
+        },
     }
 
 
