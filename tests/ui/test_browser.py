@@ -9,6 +9,7 @@ Playwright runs without eval).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -484,6 +485,7 @@ def test_retrain_needs_the_token_and_shows_the_jobs_progress(
     assert "queries" in row.locator('.paired[data-paired="euclidean"]').inner_text()
     assert "activate='always'" in row.locator(".activation-note").inner_text()
     assert page.locator("#job").get_attribute("data-step").startswith("model 1 written")
+    assert row.locator(".model-trigger").inner_text() == "retrained by an admin"
     page.locator("#model-status", has_text="model v1").wait_for()
     shots(page, "models")
 
@@ -579,6 +581,53 @@ def test_a_training_jobs_step_is_read_from_its_message(page, ui_server: Server):
         }"""
     )
     assert steps == ["snapshot", "configuration 3 of 12", "refit", "writing model 4", ""]
+
+
+def test_who_queued_a_training_is_read_from_its_job(page, ui_server: Server):
+    _open(page, ui_server, "#/models")
+    texts = page.evaluate(
+        """async () => {
+            const { triggerText } = await import('/ui/views/models.js');
+            return [
+                { trigger: 'auto', reason: 'auto: 12 labels changed since model 3' },
+                { trigger: 'admin', reason: null },
+                { trigger: 'reindex', reason: '' },
+                { trigger: null, reason: 'x' },
+                null,
+            ].map(triggerText);
+        }"""
+    )
+    assert texts == [
+        "auto-retrain: 12 labels changed since model 3",
+        "retrained by an admin",
+        "after a reindex",
+        None,
+        None,
+    ]
+
+
+def test_the_page_follows_a_training_it_did_not_start(page, ui_server: Server):
+    # The worker's auto-retrain queued this one: the page shows it, and why, without a click.
+    job = {
+        "id": "job-auto", "kind": "train", "status": "running", "attempts": 1, "error": None,
+        "created_at": "2026-12-17T10:00:00Z", "started_at": "2026-12-17T10:00:01Z",
+        "finished_at": None, "progress": 0.4, "message": "refit: solving the trace ratio",
+        "clip_id": None, "model_version": 7, "descriptor": "motion@1", "trigger": "auto",
+        "reason": "auto: 12 labels changed since model 3",
+    }  # fmt: skip
+    page.route(re.compile(r"/v1/jobs\?"), lambda route: route.fulfill(json={"items": [job]}))
+    page.route(re.compile(r"/v1/jobs/job-auto$"), lambda route: route.fulfill(json=job))
+    _open(page, ui_server, "#/models")
+    why = page.locator("#job-trigger", has_text="auto-retrain: 12 labels changed since model 3")
+    why.wait_for()
+    assert "Training model v7" in page.locator("#job .job-title").inner_text()
+    page.locator("#job[data-step=refit]").wait_for()
+    page.fill("#admin-token", ui_server.admin_token)
+    page.click("#token-form button[type=submit]")
+    assert page.locator("#retrain").is_disabled()  # one training at a time
+    job.update(status="done", progress=1.0, message="model 7 written")
+    page.locator("#job[data-status=done]").wait_for()
+    assert not page.locator("#retrain").is_disabled()
 
 
 def test_amc_files_find_their_asf_by_folder_then_name(page, ui_server: Server):

@@ -203,4 +203,5 @@ export const api = {
   activate: (version) =>
     request("POST", `/v1/admin/models/${encodeURIComponent(version)}/activate`, { admin: true }),
   job: (id) => request("GET", `/v1/jobs/${encodeURIComponent(id)}`),
+  listJobs: (query) => request("GET", "/v1/jobs", { query }),
 };

@@ -8,6 +8,7 @@ import { badge, fmtNumber, fmtTime, h, notice, replace, sleep } from "../dom.js"
 
 const JOB_STORE = "kinemetric.trainJob";
 const JOB_POLL_MS = 1000;
+const TRAIN_JOBS_SHOWN = 100; // the models table names who queued the newest ones
 const SCORES = [
   ["r_precision", "R-precision"],
   ["map", "mAP"],
@@ -21,9 +22,20 @@ export function stepOf(message) {
   return cut > 0 ? text.slice(0, cut) : text;
 }
 
+/** Who queued a train job, for people: "admin", "auto: 12 labels changed since model 3". */
+export function triggerText(job) {
+  if (!job?.trigger) return null;
+  const names = { admin: "retrained by an admin", reindex: "after a reindex", auto: "auto-retrain" };
+  const who = names[job.trigger] ?? job.trigger;
+  const reason = String(job.reason ?? "").replace(/^auto:\s*/, "");
+  return reason ? `${who}: ${reason}` : who;
+}
+
 /** Mount the models view; returns its cleanup function. */
 export function mount(container) {
   const stop = new AbortController();
+  let triggers = new Map(); // model version -> who queued its training
+  let following = null; // the id of the train job the page follows
 
   const tokenInput = h("input", {
     type: "password",
@@ -139,7 +151,7 @@ export function mount(container) {
     const has = Boolean(credentials.adminToken);
     replace(tokenState, has ? "kept for this tab" : "needed to retrain or activate");
     tokenState.classList.toggle("ok", has);
-    retrainButton.disabled = !has || Boolean(sessionStorage.getItem(JOB_STORE));
+    retrainButton.disabled = !has || following !== null || Boolean(sessionStorage.getItem(JOB_STORE));
     for (const button of tbody.querySelectorAll("button.activate")) button.disabled = !has;
   }
 
@@ -315,7 +327,14 @@ export function mount(container) {
           ),
           h("td", null, scoreBars(model.metrics), comparison(model.report)),
           h("td", null, paramsSummary(model.params), fittedSummary(model.report)),
-          h("td.muted", { text: fmtTime(model.finished_at ?? model.created_at) }),
+          h(
+            "td.muted.trained",
+            null,
+            fmtTime(model.finished_at ?? model.created_at),
+            triggers.has(model.version)
+              ? h("div.model-trigger", { text: triggers.get(model.version) })
+              : null,
+          ),
           h(
             "td.actions",
             null,
@@ -333,7 +352,24 @@ export function mount(container) {
     );
   }
 
+  // The newest train jobs: who queued each model's training, and one the page did not start
+  // (the worker's auto-retrain, the end of a reindex, another tab) to follow.
+  async function loadTrainJobs() {
+    try {
+      const { items } = await api.listJobs({ kind: "train", limit: TRAIN_JOBS_SHOWN });
+      triggers = new Map(
+        items
+          .filter((job) => job.model_version != null && triggerText(job))
+          .map((job) => [job.model_version, triggerText(job)]),
+      );
+      return items.find((job) => job.status === "queued" || job.status === "running") ?? null;
+    } catch {
+      return null; // the table still shows without the triggers
+    }
+  }
+
   async function loadModels() {
+    const open = await loadTrainJobs();
     try {
       const { items } = await api.listModels();
       replace(message);
@@ -342,6 +378,9 @@ export function mount(container) {
       replace(message, notice("error", `Could not list the models: ${err.message}`));
     }
     window.dispatchEvent(new Event("kinemetric:models-changed"));
+    if (open && following === null && !sessionStorage.getItem(JOB_STORE)) {
+      followJob({ job_id: open.id, model_version: open.model_version, trigger: triggerText(open) });
+    }
   }
 
   function adminError(err) {
@@ -389,14 +428,17 @@ export function mount(container) {
     }
   });
 
-  async function followJob({ job_id: jobId, model_version: version }) {
+  async function followJob({ job_id: jobId, model_version: version, trigger = null }) {
     retrainButton.disabled = true;
+    following = jobId;
     const progress = h("progress", { max: 1, value: 0, id: "job-progress" });
     const step = h("span.job-step", { id: "job-step" });
     const status = h("span.job-status", { id: "job-status" });
+    const why = h("div.job-trigger.muted", { id: "job-trigger", text: trigger ?? "" });
     replace(
       jobBox,
       h("div.job-title", null, `Training model v${version} `, h("code.muted", { text: jobId })),
+      why,
       progress,
       step,
       status,
@@ -407,6 +449,7 @@ export function mount(container) {
         job = await api.job(jobId);
       } catch (err) {
         if (err.status === 404) {
+          following = null;
           sessionStorage.removeItem(JOB_STORE);
           replace(jobBox);
           break;
@@ -416,6 +459,7 @@ export function mount(container) {
         continue;
       }
       progress.value = job.progress ?? 0;
+      replace(why, triggerText(job) ?? "");
       // The job's message starts with its step: "snapshot: …", "configuration 3 of 12: …",
       // "refit: …", "writing model 4" (API.md, GET /v1/jobs/{id}).
       const message = job.message ?? "";
@@ -425,7 +469,8 @@ export function mount(container) {
       const note = message ? ` · ${message}` : "";
       replace(status, badge(job.status), ` ${Math.round((job.progress ?? 0) * 100)} %${note}`);
       jobBox.dataset.status = job.status;
-      if (job.status === "done" || job.status === "failed") {
+      if (job.status === "done" || job.status === "failed" || job.status === "cancelled") {
+        following = null; // loadModels below may follow the next queued one
         sessionStorage.removeItem(JOB_STORE);
         if (job.status === "failed") {
           status.append(h("div.clip-error", { text: job.error ?? "training failed" }));
