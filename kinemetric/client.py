@@ -41,6 +41,8 @@ __all__ = [
     "ClientError",
     "ImportItem",
     "ImportSummary",
+    "SearchAnswer",
+    "SegmentAnswer",
     "ServerUnreachable",
     "check_url",
     "collect_items",
@@ -102,6 +104,29 @@ class SearchAnswer(TypedDict):
     results: list[SearchHit]
     offset: NotRequired[int]  # rank of the first result (servers since issue 14)
     next_cursor: NotRequired[str | None]  # pass as ``cursor`` for the next page
+
+
+class SegmentHit(TypedDict):
+    """One moment of a stored clip found by a segment search (seconds from its first frame)."""
+
+    clip_id: str
+    start_s: float
+    end_s: float
+    distance: float
+    label: str | None
+    name: str
+
+
+class SegmentAnswer(TypedDict):
+    """A segment search answer (``"target": "segments"``): the moments nearest first."""
+
+    model_version: int | None
+    metric: str
+    target: str
+    query: dict[str, Any]
+    results: list[SegmentHit]
+    windows: int  # how many windows were searched
+    clips_without_windows: int  # indexed clips whose windows are not computed yet
 
 
 class ClientError(KinemetricError):
@@ -372,6 +397,14 @@ def _search_body(
     if cursor is not None:
         body["cursor"] = cursor
     return body
+
+
+def _upload_fields(k: int, metric: str, label: str | None) -> dict[str, str]:
+    """Return the form fields every ``POST /v1/search/upload`` sends."""
+    data = {"k": str(_check_k(k)), "metric": metric}
+    if label is not None:
+        data["label"] = label
+    return data
 
 
 def _detail(response: httpx.Response) -> str:
@@ -995,6 +1028,30 @@ class Client:
         body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
         return self._json("POST", "/v1/search", json=body)
 
+    def search_segments(
+        self,
+        clip_id: str,
+        *,
+        start_s: float | None = None,
+        end_s: float | None = None,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        exclude_self: bool = True,
+    ) -> SegmentAnswer:
+        """Find the ``k`` moments inside stored clips nearest to a stored clip or a range of it.
+
+        ``start_s`` to ``end_s`` (seconds; both or neither) queries that time range of the clip
+        (``"target": "segments"``; API.md "Segment search").
+        """
+        if (start_s is None) != (end_s is None):
+            raise ValueError("start_s and end_s go together: give both or neither")
+        query: dict[str, Any] = {"clip_id": clip_id, "target": "segments"}
+        if start_s is not None:
+            query.update(start_s=float(start_s), end_s=float(end_s))  # type: ignore[arg-type]
+        body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
+        return self._json("POST", "/v1/search", json=body)
+
     def labels(self) -> list[dict[str, Any]]:
         """Every label with its live and ready clip counts, sorted (``GET /v1/labels``)."""
         return self._json("GET", "/v1/labels")["items"]
@@ -1015,18 +1072,35 @@ class Client:
 
         ``filter``, ``offset`` and ``cursor`` as for :meth:`search`.
         """
-        files: dict[str, FileArg] = {"file": file}
-        if skeleton is not None:
-            files["skeleton"] = skeleton
-        data: dict[str, Any] = {"k": str(_check_k(k)), "metric": metric}
-        if label is not None:
-            data["label"] = label
+        data = _upload_fields(k, metric, label)
         if filter is not None:
             data["filter"] = json.dumps(dict(filter))
         if offset:
             data["offset"] = str(offset)
         if cursor is not None:
             data["cursor"] = cursor
+        return self._upload_search(file, skeleton, data)
+
+    def search_segments_by_file(
+        self,
+        file: FileArg,
+        *,
+        k: int = 10,
+        metric: Metric = "learned",
+        label: str | None = None,
+        skeleton: FileArg | None = None,
+    ) -> SegmentAnswer:
+        """Find the ``k`` moments inside stored clips nearest to a file not stored.
+
+        ``/v1/search/upload`` with ``target=segments``, as :meth:`search_segments`.
+        """
+        data = {**_upload_fields(k, metric, label), "target": "segments"}
+        return self._upload_search(file, skeleton, data)
+
+    def _upload_search(self, file: FileArg, skeleton: FileArg | None, data: dict[str, str]) -> Any:
+        files: dict[str, FileArg] = {"file": file}
+        if skeleton is not None:
+            files["skeleton"] = skeleton
         return self._json("POST", "/v1/search/upload", files=files, data=data)
 
     def feedback(

@@ -14,6 +14,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -147,6 +148,13 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 
 
 # -------------------------------------------------------------------------------- search
+def _hit_row(rank: int, hit: Mapping[str, Any], segments: bool) -> list[str]:
+    """One line of the search table; a segment hit shows its time range."""
+    times = [f"{hit['start_s']:.2f}", f"{hit['end_s']:.2f}"] if segments else []
+    return [str(rank), f"{hit['distance']:.4f}", hit.get("label") or "-", hit["name"], *times,
+            hit["clip_id"]]  # fmt: skip
+
+
 def _main_search(args: argparse.Namespace) -> int:
     query = Path(args.query)
     skeleton = args.skeleton
@@ -160,17 +168,33 @@ def _main_search(args: argparse.Namespace) -> int:
             )
             return 2
         _out(f"skeleton: {skeleton} (found beside the AMC; --skeleton to choose)", err=True)
+    ranged = args.start is not None or args.end is not None
+    if ranged and (args.start is None or args.end is None):
+        _out("kinemetric search: --start and --end go together", err=True)
+        return 2
+    if ranged and (not args.segments or query.is_file()):
+        _out(
+            "kinemetric search: --start/--end take a time range of a stored clip with "
+            "--segments (kinemetric search c_… --segments --start 12 --end 16)",
+            err=True,
+        )
+        return 2
+    common = {"k": args.k, "metric": args.metric, "label": args.label}
     try:
         with make_client(args) as client:
             if query.is_file():
-                answer = client.search_by_file(
-                    query, k=args.k, metric=args.metric, label=args.label, skeleton=skeleton
-                )
+                find = client.search_segments_by_file if args.segments else client.search_by_file
+                answer = find(query, skeleton=skeleton, **common)
             elif args.query.startswith("c_"):
                 if args.skeleton is not None:
                     _out("kinemetric search: --skeleton goes with a query FILE", err=True)
                     return 2
-                answer = client.search(args.query, k=args.k, metric=args.metric, label=args.label)
+                if args.segments:
+                    answer = client.search_segments(
+                        args.query, start_s=args.start, end_s=args.end, **common
+                    )
+                else:
+                    answer = client.search(args.query, **common)
             else:
                 what = (
                     "a folder: give one motion file, or a clip id (c_…)"
@@ -185,16 +209,19 @@ def _main_search(args: argparse.Namespace) -> int:
         _out(json.dumps(answer, indent=2))
         return 0
     version = answer["model_version"]
+    what = "moments" if args.segments else "clips"
     _out(
-        f"{len(answer['results'])} nearest clips, metric {answer['metric']}, "
+        f"{len(answer['results'])} nearest {what}, metric {answer['metric']}, "
         f"model version {version if version is not None else 'none (no model trained yet)'}"
     )
-    rows = [
-        [str(i), f"{hit['distance']:.4f}", hit.get("label") or "-", hit["name"], hit["clip_id"]]
-        for i, hit in enumerate(answer["results"], start=1)
-    ]
+    rows = [_hit_row(i, hit, args.segments) for i, hit in enumerate(answer["results"], start=1)]
     if rows:
-        _table(rows, ["#", "distance", "label", "name", "clip"])
+        times = ["from s", "to s"] if args.segments else []
+        _table(rows, ["#", "distance", "label", "name", *times, "clip"])
+    missing = answer.get("clips_without_windows") if args.segments else None
+    if missing:
+        _out(f"({missing} clip(s) have no windows yet and were not searched: "
+             "kinemetric reindex computes them)")  # fmt: skip
     return 0
 
 
@@ -405,13 +432,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "search",
         help="the clips nearest to a stored clip or to a file, on a running server",
         description="Ask a running server for the k clips nearest to QUERY: a stored clip's id "
-        "(c_…) or a motion file (not stored; an AMC needs --skeleton).",
+        "(c_…) or a motion file (not stored; an AMC needs --skeleton). With --segments, the k "
+        "moments inside stored clips (long takes) nearest to it, as time ranges.",
     )
     search.add_argument("query", metavar="CLIP_ID|FILE")
     search.add_argument("-k", type=positive_int, default=10, help="how many clips (default 10)")
     search.add_argument("--metric", choices=("learned", "euclidean"), default="learned")
     search.add_argument("--label", help="only clips with this label")
     search.add_argument("--skeleton", type=Path, help="the ASF of an AMC query file")
+    search.add_argument(
+        "--segments",
+        action="store_true",
+        help="find moments inside long takes (time ranges) instead of whole clips",
+    )
+    search.add_argument(
+        "--start", type=float, metavar="S", help="with --segments: query this range of the clip"
+    )
+    search.add_argument("--end", type=float, metavar="S", help="the range's end, in seconds")
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)
     search.set_defaults(func=_main_search)

@@ -376,3 +376,32 @@ def test_search_by_name_and_by_examples_send_their_fields():
         },
     ]
     assert client.labels() == [{"label": "a", "n_clips": 2, "n_ready": 1}]
+
+
+def test_segment_searches_send_the_target_and_the_range():
+    import json
+
+    sent = []
+
+    def handler(request):
+        if request.url.path == "/v1/search/upload":
+            sent.append(request.content)
+        else:
+            sent.append(json.loads(request.content))
+        return httpx.Response(200, json={"results": [], "target": "segments"})
+
+    client = _client(handler)
+    client.search_segments("c_1", k=3)
+    client.search_segments("c_1", start_s=12, end_s=16.5, metric="euclidean")
+    client.search_segments_by_file(("kick.bvh", b"HIERARCHY"), k=4, label="kick")
+    assert sent[:2] == [
+        {"clip_id": "c_1", "target": "segments", "k": 3, "metric": "learned"},
+        {"clip_id": "c_1", "target": "segments", "start_s": 12.0, "end_s": 16.5, "k": 10,
+         "metric": "euclidean"},
+    ]  # fmt: skip
+    form = sent[2].decode()
+    for name, value in (("target", "segments"), ("k", "4"), ("label", "kick")):
+        assert f'name="{name}"\r\n\r\n{value}\r\n' in form
+    with pytest.raises(ValueError, match="start_s and end_s go together"):
+        client.search_segments("c_1", start_s=1.0)
+    assert len(sent) == 3  # refused before sending

@@ -7,6 +7,7 @@ import re
 import threading
 import time
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -240,3 +241,61 @@ def test_a_url_with_v1_says_to_give_the_base_url(not_kinemetric, capsys):
 def test_search_on_a_folder_says_it_is_a_folder(folder, capsys):
     assert main(["search", str(folder), "--url", "http://127.0.0.1:9"]) == 2
     assert "is a folder: give one motion file, or a clip id" in capsys.readouterr().err
+
+
+def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_path, capsys):
+    # A take of three 4 s motions, and the middle one as a file of its own: its best moment is
+    # its own range of the take (4-8 s), printed with the time range.
+    n = int(4.0 * 30)
+    pieces = [generate(k, seed=5, n_frames=n, proportion_jitter=0.0)
+              for k in ("walk", "squat", "wave")]  # fmt: skip
+    take = type(pieces[0])(
+        kind="take",
+        skeleton=pieces[0].skeleton,
+        rotations=np.concatenate([p.rotations for p in pieces]),
+        root_position=np.concatenate([p.root_position for p in pieces]),
+        fps=30.0,
+    )
+    (tmp_path / "takes").mkdir()
+    (tmp_path / "takes" / "take.bvh").write_text(take.to_bvh())
+    query = tmp_path / "squat.bvh"
+    query.write_text(pieces[1].to_bvh())
+    stop = threading.Event()
+    thread = _drain_in_background(app, settings, stop)
+    try:
+        assert main(["import", str(tmp_path / "takes"), "--url", "http://km", "--wait",
+                     "--no-progress"]) == 0  # fmt: skip
+        capsys.readouterr()
+        assert main(["search", str(query), "--segments", "-k", "2", "--metric", "euclidean",
+                     "--url", "http://km"]) == 0  # fmt: skip
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0].startswith("2 nearest moments, metric euclidean, model version none")
+        header = ["#", "distance", "label", "name", "from", "s", "to", "s", "clip"]
+        assert lines[1].split() == header
+        first = lines[2].split()
+        assert first[3] == "take" and (float(first[4]), float(first[5])) == (4.0, 8.0)
+        take_id = first[6]
+
+        # A range of the take: its other moments (the query's own range left out)
+        assert main(["search", take_id, "--segments", "--start", "4", "--end", "8",
+                     "--metric", "euclidean", "--url", "http://km"]) == 0  # fmt: skip
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0].startswith(f"{len(lines) - 2} nearest moments") and len(lines) > 2
+        for line in lines[2:]:
+            start, end = (float(v) for v in line.split()[4:6])
+            assert end <= 4.0 or start >= 8.0, line
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["search", "c_x", "--segments", "--start", "1"], "--start and --end go together"),
+        (["search", "c_x", "--start", "1", "--end", "2"], "--start/--end take a time range"),
+    ],
+)
+def test_a_time_range_needs_both_ends_and_segments(argv, message, capsys):
+    assert main([*argv, "--url", "http://127.0.0.1:9"]) == 2
+    assert message in capsys.readouterr().err
