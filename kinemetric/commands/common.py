@@ -44,6 +44,23 @@ def seconds(text: str) -> float:
     return value
 
 
+def time_s(text: str) -> float:
+    """Argument type: a finite time in seconds >= 0 (``--start``, ``--end``).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        For ``nan``, ``inf``, negative numbers and non-numbers.
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number of seconds >= 0")
+    return value
+
+
 def server_url(text: str) -> str:
     """Argument type: a server base URL, ``http://`` or ``https://`` with a host (``--url``).
 

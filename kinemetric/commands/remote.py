@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from kinemetric.client import Client, ClientError, Job
-from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url
+from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url, time_s
 from kinemetric.errors import KinemetricError
 
 __all__ = [
@@ -446,9 +446,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="find moments inside long takes (time ranges) instead of whole clips",
     )
     search.add_argument(
-        "--start", type=float, metavar="S", help="with --segments: query this range of the clip"
+        "--start", type=time_s, metavar="S", help="with --segments: query this range of the clip"
     )
-    search.add_argument("--end", type=float, metavar="S", help="the range's end, in seconds")
+    search.add_argument("--end", type=time_s, metavar="S", help="the range's end, in seconds")
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)
     search.set_defaults(func=_main_search)

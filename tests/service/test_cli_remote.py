@@ -211,6 +211,11 @@ def test_search_by_an_amc_file_finds_its_asf_as_import_does(
         (["search", "c_x", "-k", "nan"], "argument -k: 'nan' is not a whole number"),
         (["search", "c_x", "--timeout", "inf"], "argument --timeout: 'inf' is not a finite"),
         (["search", "c_x", "--timeout", "-1"], "argument --timeout: '-1' is not a finite"),
+        (
+            ["search", "c_x", "--segments", "--start", "nan", "--end", "1"],
+            "argument --start: 'nan'",
+        ),
+        (["search", "c_x", "--segments", "--start", "0", "--end", "-1"], "argument --end: '-1' is"),
         (["models", "--url", "127.0.0.1:8000"], "argument --url: the server URL '127.0.0.1:8000'"),
         (["jobs", "--limit", "-2"], "argument --limit: -2 is not >= 1"),
         (["import", "x", "--jobs", "0"], "argument --jobs: 0 is not >= 1"),
