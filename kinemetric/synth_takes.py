@@ -5,8 +5,13 @@ Segment search (:mod:`kinemetric.features.windows`) is evaluated on takes whose 
 clip is *root-aligned* to the take so far: turned about the vertical axis so that its hip line's
 heading at its first frame equals the take's at the frame where the blend starts, and moved
 horizontally so that its root lies on the take's root there (its height is kept). The two then
-cross-fade over a blend of ``blend_s`` seconds (drawn per joint in ``[0.3, 0.5]`` by default):
-positions are mixed linearly, the previous clip's weight going from 1 to 0. A
+cross-fade over a blend of ``blend_s`` seconds (drawn per joint in ``[0.3, 0.5]`` by default),
+the previous clip's weight going from 1 to 0: the root's height is mixed linearly and it travels
+by the mixed steps of the two clips (the new clip going on from where the blend ends), and each bone
+(joint minus parent, :data:`~kinemetric.io.skeleton.CANONICAL_PARENTS`) mixes its direction
+(normalised) and its length, so limbs keep their length through the blend as a body's do. (Mixing
+the joints' positions instead shrinks a limb that swings the other way: on the dev set's takes the
+1st percentile of bone lengths in the blends was under half their median, a body no actor has.) A
 :class:`TakePiece` gives each clip's range in the take, its frames including both blends.
 
 :func:`synthetic_take` chains procedural motions of :mod:`kinemetric.synth` (every kind once,
@@ -30,9 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinemetric.io.skeleton import CANONICAL_PARENTS
 from kinemetric.synth import MOTION_KINDS, generate
 
-__all__ = ["BLEND_S", "Take", "TakePiece", "chain_clips", "synthetic_take"]
+__all__ = ["BLEND_S", "Take", "TakePiece", "blend_poses", "chain_clips", "synthetic_take"]
 
 #: Range of a blend's length in seconds (drawn uniformly per joint between two clips).
 BLEND_S: tuple[float, float] = (0.3, 0.5)
@@ -113,6 +119,43 @@ def _aligned(clip: np.ndarray, target: np.ndarray) -> np.ndarray:
     return out
 
 
+def blend_poses(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Mix two pose sequences bone by bone: ``b``'s weight is ``w`` at each frame.
+
+    Parameters
+    ----------
+    a, b : ndarray of shape (n_frames, 15, 3)
+        Canonical joints.
+    w : ndarray of shape (n_frames,)
+        Weight of ``b``, in [0, 1].
+
+    Returns
+    -------
+    ndarray of shape (n_frames, 15, 3)
+        The root mixed linearly; each bone's direction mixed and normalised, its length mixed
+        linearly, joints placed from the root outwards. Where a bone points exactly the other
+        way in ``b`` (no direction between), its mixed offset is used as it is.
+    """
+    wc = np.asarray(w, dtype=np.float64).reshape(-1, 1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.float64)
+    out[:, 0] = (1.0 - wc) * a[:, 0] + wc * b[:, 0]
+    for j, parent in enumerate(CANONICAL_PARENTS):
+        if parent < 0:
+            continue  # parents come before their children in the canonical order
+        da, db = a[:, j] - a[:, parent], b[:, j] - b[:, parent]
+        la = np.linalg.norm(da, axis=1, keepdims=True)
+        lb = np.linalg.norm(db, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = (1.0 - wc) * np.where(la > 0, da / la, 0.0) + wc * np.where(lb > 0, db / lb, 0.0)
+        nu = np.linalg.norm(u, axis=1, keepdims=True)
+        length = (1.0 - wc) * la + wc * lb
+        mixed = (1.0 - wc) * da + wc * db
+        ok = nu > 1e-9
+        offset = np.where(ok, u / np.where(ok, nu, 1.0) * length, mixed)
+        out[:, j] = out[:, parent] + offset
+    return out
+
+
 def chain_clips(
     clips: Sequence[np.ndarray],
     labels: Sequence[str],
@@ -172,8 +215,21 @@ def chain_clips(
         at = take.shape[0] - blend  # first frame of the blend
         moved = _aligned(nxt, take[at] if blend else take[-1])
         if blend:
-            w = ((np.arange(blend) + 1) / (blend + 1))[:, None, None]  # the new clip's weight
-            take[at:] = (1.0 - w) * take[at:] + w * moved[:blend]
+            w = (np.arange(blend) + 1) / (blend + 1)  # the new clip's weight
+            mixed = blend_poses(take[at:], moved[:blend], w)
+            # The root travels by the mixed steps of the two (a mix of two positions running
+            # apart would add their gap's change to the speed), and the new clip goes on from
+            # where the blend left it.
+            steps = (
+                np.diff(take[at:, _ROOT, ::2], axis=0),
+                np.diff(moved[:blend, _ROOT, ::2], axis=0),
+            )
+            path = np.zeros((blend, 2))
+            path[1:] = np.cumsum((1.0 - w[1:, None]) * steps[0] + w[1:, None] * steps[1], axis=0)
+            mixed[..., ::2] += (take[at, _ROOT, ::2] + path - mixed[:, _ROOT, ::2])[:, None, :]
+            take[at:] = mixed
+            moved = moved.copy()
+            moved[..., ::2] += mixed[-1, _ROOT, ::2] - moved[blend - 1, _ROOT, ::2]
         take = np.concatenate([take, moved[blend:]])
         pieces.append(TakePiece(str(labels[i]), at / fps, take.shape[0] / fps, names[i]))
     return Take(take, float(fps), tuple(pieces))

@@ -134,3 +134,41 @@ def test_real_clips_find_their_own_range_in_a_take(dev_manifest) -> None:
         best = non_max_suppression(np.zeros(len(w)), w.start_s, w.end_s, d, 1)[0]
         iou = temporal_iou(w.start_s[best], w.end_s[best], piece.start_s, piece.end_s)
         assert iou >= 0.5, (piece.label, w.start_s[best], w.end_s[best], piece)
+
+
+def test_blends_keep_every_bone_between_its_two_lengths() -> None:
+    # A linear mix of positions shrinks a limb swinging the other way; the bone-wise blend keeps
+    # each bone's length between the two clips' and its direction a unit mix of theirs.
+    from kinemetric.io.skeleton import CANONICAL_PARENTS
+    from kinemetric.synth_takes import blend_poses
+
+    rng = np.random.default_rng(0)
+    a = _clip("walk", 1, 40)
+    b = _clip("kick", 2, 40) * 1.1  # another body size
+    b[:, 4:6] = 2 * b[:, 3:4] - b[:, 4:6]  # the left arm pointing the other way
+    w = np.sort(rng.uniform(size=40))
+    out = blend_poses(a, b, w)
+    np.testing.assert_allclose(out[:, 0], (1 - w[:, None]) * a[:, 0] + w[:, None] * b[:, 0])
+    for j, p in enumerate(CANONICAL_PARENTS):
+        if p < 0:
+            continue
+        la, lb, lo = (np.linalg.norm(x[:, j] - x[:, p], axis=1) for x in (a, b, out))
+        np.testing.assert_allclose(lo, (1 - w) * la + w * lb, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(blend_poses(a, b, np.zeros(40)), a, atol=1e-12)
+    np.testing.assert_allclose(blend_poses(a, b, np.ones(40)), b, atol=1e-12)
+    # In a take: no bone in a blend shorter than that bone ever is in either clip.
+    clips = [_clip("walk", 1, 90), _clip("kick", 2, 90)]
+    take = chain_clips(clips, ["walk", "kick"], FPS, seed=0)
+    blend = slice(round(take.pieces[1].start_s * FPS), round(take.pieces[0].end_s * FPS))
+    for j, p in enumerate(CANONICAL_PARENTS):
+        if p >= 0:
+            shortest = min(np.linalg.norm(c[:, j] - c[:, p], axis=1).min() for c in clips)
+            got = np.linalg.norm(take.positions[blend, j] - take.positions[blend, p], axis=1)
+            assert got.min() >= shortest - 1e-9, (j, got.min(), shortest)
+    # The root travels by mixed steps: never faster than the faster of the two clips (a mix of
+    # two positions running apart, one clip standing and one running, would overshoot).
+    clips = [_clip("bow", 1, 90), _clip("run", 2, 90)]
+    take = chain_clips(clips, ["bow", "run"], FPS, seed=0)
+    speed = [np.linalg.norm(np.diff(x[:, 0, ::2], axis=0), axis=1).max() for x in clips]
+    steps = np.linalg.norm(np.diff(take.positions[:, 0, ::2], axis=0), axis=1)
+    assert steps.max() <= max(speed) + 1e-9
