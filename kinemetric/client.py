@@ -47,6 +47,7 @@ __all__ = [
     "check_url",
     "collect_items",
     "find_skeleton",
+    "nearby_skeleton",
 ]
 
 MOTION_EXTENSIONS = (".bvh", ".amc", ".c3d", ".npz", ".json")
@@ -127,6 +128,10 @@ class SegmentAnswer(TypedDict):
     results: list[SegmentHit]
     windows: int  # how many windows were searched
     clips_without_windows: int  # indexed clips whose windows are not computed yet
+
+
+class MissingSkeleton(OSError):
+    """An AMC file of an import has no ASF: it is not sent (the server would refuse it)."""
 
 
 class ClientError(KinemetricError):
@@ -243,6 +248,33 @@ def find_skeleton(amc: Path, candidates: Sequence[Path]) -> Path | None:
     return max(matches, key=lambda p: (len(p.stem), str(p)))
 
 
+def nearby_skeleton(amc: Path) -> Path | None:
+    """Find the ASF of an AMC file the way a folder import does.
+
+    The candidates are the ASF files of the AMC's folder, of its parent folder and of that
+    parent's subfolders (the HDM05 layout ``asf/HDM_bd.asf`` beside ``kick/HDM_bd_….amc``);
+    :func:`find_skeleton` chooses: the only one of the AMC's folder, else the longest whose name
+    begins the AMC's.
+
+    Parameters
+    ----------
+    amc : Path
+        The motion file.
+
+    Returns
+    -------
+    Path or None
+        The skeleton found, or None.
+    """
+    folder = amc.resolve().parent
+    candidates: set[Path] = set()
+    for pattern_root, pattern in ((folder, "*"), (folder.parent, "*"), (folder.parent, "*/*")):
+        candidates.update(
+            p for p in pattern_root.glob(pattern) if p.is_file() and p.suffix.lower() == ".asf"
+        )
+    return find_skeleton(amc.resolve(), sorted(candidates))
+
+
 def collect_items(
     source: Path, *, label: str | None = None, label_from_folder: bool = False
 ) -> list[ImportItem]:
@@ -252,8 +284,9 @@ def collect_items(
     ----------
     source : Path
         A folder (every motion file below it; an AMC takes its ASF by :func:`find_skeleton`),
-        or a CSV manifest with a ``path`` column (and optional ``label``, ``skeleton``; paths
-        relative to the manifest).
+        one motion file (an AMC takes its ASF by :func:`nearby_skeleton`), or a CSV manifest
+        with a ``path`` column (and optional ``label``, ``skeleton``; paths relative to the
+        manifest).
     label : str, optional
         Label for every clip (overrides the manifest's).
     label_from_folder : bool
@@ -286,6 +319,12 @@ def collect_items(
         raise ValueError(f"{source} does not exist (give a folder of clips or a manifest CSV)")
     if not source.is_file():
         raise ValueError(f"{source} is neither a folder nor a manifest file")
+    if source.suffix.lower() in MOTION_EXTENSIONS:  # one clip
+        amc = source.suffix.lower() == ".amc"
+        lab = label or (source.resolve().parent.name if label_from_folder else None)
+        return [
+            ImportItem(path=source, label=lab, skeleton=nearby_skeleton(source) if amc else None)
+        ]
     try:
         with source.open(newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
@@ -929,6 +968,11 @@ class Client:
             return "skipped", existing["id"], False
         if item.skeleton is not None and not item.skeleton.is_file():
             raise FileNotFoundError(f"skeleton {item.skeleton} not found")
+        if item.skeleton is None and item.path.suffix.lower() == ".amc":
+            raise MissingSkeleton(
+                "an AMC needs its ASF and none was found for it: put the .asf in its folder (or "
+                "its parent's), or list it in a manifest's 'skeleton' column"
+            )
         body = self.upload(item.path, label=item.label, skeleton=item.skeleton)
         if "items" in body:  # a zip: several clips
             new = any(not c.get("duplicate") for c in body["items"])
@@ -1030,8 +1074,9 @@ class Client:
 
     def search_segments(
         self,
-        clip_id: str,
+        clip_id: str | None = None,
         *,
+        clip_name: str | None = None,
         start_s: float | None = None,
         end_s: float | None = None,
         k: int = 10,
@@ -1041,12 +1086,16 @@ class Client:
     ) -> SegmentAnswer:
         """Find the ``k`` moments inside stored clips nearest to a stored clip or a range of it.
 
-        ``start_s`` to ``end_s`` (seconds; both or neither) queries that time range of the clip
+        The clip is ``clip_id`` or the one live clip named ``clip_name``; ``start_s`` to
+        ``end_s`` (seconds; both or neither) queries that time range of it
         (``"target": "segments"``; API.md "Segment search").
         """
+        if (clip_id is None) == (clip_name is None):
+            raise ValueError("give the query clip's clip_id or its clip_name (one of them)")
         if (start_s is None) != (end_s is None):
             raise ValueError("start_s and end_s go together: give both or neither")
-        query: dict[str, Any] = {"clip_id": clip_id, "target": "segments"}
+        query: dict[str, Any] = {"target": "segments"}
+        query.update({"clip_id": clip_id} if clip_id is not None else {"clip_name": clip_name})
         if start_s is not None:
             query.update(start_s=float(start_s), end_s=float(end_s))  # type: ignore[arg-type]
         body = _search_body(query, k, metric, label, exclude_self, None, 0, None)

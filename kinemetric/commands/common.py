@@ -118,29 +118,7 @@ def as_flags(message: str) -> str:
 
 
 def nearby_skeleton(amc: Path) -> Path | None:
-    """Find the ASF of an AMC file the way ``kinemetric import`` does for a folder.
+    """Find the ASF of an AMC file (:func:`kinemetric.client.nearby_skeleton`)."""
+    from kinemetric.client import nearby_skeleton as find  # httpx only when a command needs it
 
-    The candidates are the ASF files of the AMC's folder, of its parent folder and of that
-    parent's subfolders (the HDM05 layout ``asf/HDM_bd.asf`` beside ``kick/HDM_bd_….amc``);
-    :func:`kinemetric.client.find_skeleton` chooses: the only one of the AMC's folder, else the
-    longest whose name begins the AMC's.
-
-    Parameters
-    ----------
-    amc : Path
-        The motion file.
-
-    Returns
-    -------
-    Path or None
-        The skeleton found, or None.
-    """
-    from kinemetric.client import find_skeleton
-
-    folder = amc.resolve().parent
-    candidates: set[Path] = set()
-    for pattern_root, pattern in ((folder, "*"), (folder.parent, "*"), (folder.parent, "*/*")):
-        candidates.update(
-            p for p in pattern_root.glob(pattern) if p.is_file() and p.suffix.lower() == ".asf"
-        )
-    return find_skeleton(amc.resolve(), sorted(candidates))
+    return find(amc)

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from kinemetric.client import Client, ClientError, Job
+from kinemetric.client import MOTION_EXTENSIONS, Client, ClientError, Job
 from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url, time_s
 from kinemetric.errors import KinemetricError
 
@@ -185,24 +185,27 @@ def _main_search(args: argparse.Namespace) -> int:
             if query.is_file():
                 find = client.search_segments_by_file if args.segments else client.search_by_file
                 answer = find(query, skeleton=skeleton, **common)
-            elif args.query.startswith("c_"):
+            elif query.is_dir():
+                _out(f"kinemetric search: {args.query!r} is a folder: give one motion file, "
+                     "or a clip id (c_…) or name", err=True)  # fmt: skip
+                return 2
+            elif query.suffix.lower() in MOTION_EXTENSIONS or "/" in args.query:
+                _out(f"kinemetric search: no file {args.query!r} (a stored clip is searched by "
+                     "its id, c_…, or its name)", err=True)  # fmt: skip
+                return 2
+            else:  # a stored clip: its id, else its name (404 / 422 listing the candidates)
                 if args.skeleton is not None:
                     _out("kinemetric search: --skeleton goes with a query FILE", err=True)
                     return 2
+                by = {"clip_id" if args.query.startswith("c_") else "clip_name": args.query}
                 if args.segments:
                     answer = client.search_segments(
-                        args.query, start_s=args.start, end_s=args.end, **common
+                        **by, start_s=args.start, end_s=args.end, **common
                     )
-                else:
+                elif "clip_id" in by:
                     answer = client.search(args.query, **common)
-            else:
-                what = (
-                    "a folder: give one motion file, or a clip id (c_…)"
-                    if query.is_dir()
-                    else "neither a clip id (c_…) nor a file"
-                )
-                _out(f"kinemetric search: {args.query!r} is {what}", err=True)
-                return 2
+                else:
+                    answer = client.search_by_name(args.query, **common)
     except (ClientError, OSError, ValueError) as exc:
         return _fail("search", exc)
     if args.json:
@@ -432,10 +435,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "search",
         help="the clips nearest to a stored clip or to a file, on a running server",
         description="Ask a running server for the k clips nearest to QUERY: a stored clip's id "
-        "(c_…) or a motion file (not stored; an AMC needs --skeleton). With --segments, the k "
-        "moments inside stored clips (long takes) nearest to it, as time ranges.",
+        "(c_…) or name, or a motion file (not stored; an AMC's ASF is looked for beside it). "
+        "With --segments, the k moments inside stored clips (long takes) nearest to it, as time "
+        "ranges.",
     )
-    search.add_argument("query", metavar="CLIP_ID|FILE")
+    search.add_argument("query", metavar="CLIP_ID|NAME|FILE")
     search.add_argument("-k", type=positive_int, default=10, help="how many clips (default 10)")
     search.add_argument("--metric", choices=("learned", "euclidean"), default="learned")
     search.add_argument("--label", help="only clips with this label")

@@ -195,16 +195,17 @@ def register_import(subparsers: argparse._SubParsersAction) -> None:
     """
     parser = subparsers.add_parser(
         "import",
-        help="upload a folder or a manifest of clips to a running server",
+        help="upload a folder, a file or a manifest of clips to a running server",
         description="Upload clips to a Kinemetric server. SOURCE is a folder (every .bvh, .amc, "
         ".c3d, .npz and .json file below it; an AMC takes the only .asf of its folder, else the "
-        ".asf whose name begins the AMC's, as HDM_bd.asf for HDM_bd_*.amc) or a CSV "
-        "manifest with columns path, label and skeleton (paths relative to the manifest). "
+        ".asf whose name begins the AMC's, as HDM_bd.asf for HDM_bd_*.amc), one motion file, "
+        "or a CSV manifest with columns path, label and skeleton (paths relative to the "
+        "manifest). "
         "Clips the server already holds (same SHA-256) are skipped, so an interrupted import "
         "can simply be run again. The server is checked first (GET /healthz), and the import "
         "stops after a few files in a row find it unreachable.",
     )
-    parser.add_argument("source", type=Path, metavar="DIR|MANIFEST")
+    parser.add_argument("source", type=Path, metavar="DIR|FILE|MANIFEST")
     add_connection_args(parser, admin=True)
     parser.add_argument("--label", help="label every clip (a folder import has no labels)")
     parser.add_argument(

@@ -680,15 +680,15 @@ class SearchIn(BaseModel):
         if self.target == "segments":
             unsupported = [
                 f
-                for f in ("clip_name", "positive", "filter", "cursor", "explain")
+                for f in ("positive", "filter", "cursor", "explain")
                 if getattr(self, f) not in (None, False)
             ]
             if "offset" in self.model_fields_set and self.offset:
                 unsupported.append("offset")
             if unsupported:
                 raise ValueError(
-                    f"target 'segments' takes a clip_id query (with label, k, metric, "
-                    f"exclude_self, start_s/end_s), not {', '.join(unsupported)}"
+                    f"target 'segments' takes a clip_id or clip_name query (with label, k, "
+                    f"metric, exclude_self, start_s/end_s), not {', '.join(unsupported)}"
                 )
         if self.start_s is not None and self.end_s is not None:
             if self.start_s < 0:

@@ -405,3 +405,35 @@ def test_segment_searches_send_the_target_and_the_range():
     with pytest.raises(ValueError, match="start_s and end_s go together"):
         client.search_segments("c_1", start_s=1.0)
     assert len(sent) == 3  # refused before sending
+
+
+def test_one_motion_file_is_an_import_of_one_clip(tmp_path):
+    walk = tmp_path / "walk" / "walk_01.bvh"
+    walk.parent.mkdir()
+    walk.write_text("HIERARCHY")
+    (item,) = collect_items(walk, label_from_folder=True)
+    assert (item.path, item.label, item.skeleton) == (walk, "walk", None)
+    amc = tmp_path / "kick" / "HDM_bd_kick_01.amc"  # the HDM05 layout: the ASF in a sibling
+    amc.parent.mkdir()
+    amc.write_text(":FULLY-SPECIFIED")
+    (tmp_path / "asf").mkdir()
+    (tmp_path / "asf" / "HDM_bd.asf").write_text(":version 1.10")
+    (item,) = collect_items(amc, label="kick")
+    assert item.skeleton == (tmp_path / "asf" / "HDM_bd.asf").resolve() and item.label == "kick"
+
+
+def test_an_amc_without_its_asf_fails_before_sending(tmp_path):
+    amc = tmp_path / "HDM_xx_kick_01.amc"
+    amc.write_text(":FULLY-SPECIFIED")
+    sent = []
+
+    def handler(request):
+        sent.append(request.method)
+        return httpx.Response(200, json={"items": [], "next_cursor": None})
+
+    (item,) = collect_items(amc)
+    assert item.skeleton is None
+    summary = _client(handler).import_items([item])
+    ((path, reason),) = summary.failed
+    assert path == str(amc) and "an AMC needs its ASF and none was found" in reason
+    assert "POST" not in sent  # the duplicate check only

@@ -297,7 +297,6 @@ def test_skeleton_frames_of_a_segment(client, library):
 def test_clip_search_features_segment_search_does_not_take_are_422(client, library):
     take, ids = library
     for extra in (
-        {"clip_name": "take"},
         {"positive": [ids[0]]},
         {"clip_id": take, "filter": {"labels": ["walk"]}},
         {"clip_id": take, "offset": 10},
@@ -308,3 +307,16 @@ def test_clip_search_features_segment_search_does_not_take_are_422(client, libra
         assert "segments" in r.json()["detail"] or "clip_id" in r.json()["detail"], r.text
     r = client.post("/v1/search/batch", json={"queries": [{"clip_id": take, "target": "segments"}]})
     assert r.status_code == 422 and "queries[0]" in r.json()["detail"], r.text
+
+
+def test_a_segment_search_takes_the_query_clip_by_name(client, library):
+    take, _ = library
+    body = {"target": "segments", "start_s": 4, "end_s": 8, "metric": "euclidean"}
+    by_id = client.post("/v1/search", json={**body, "clip_id": take})
+    by_name = client.post("/v1/search", json={**body, "clip_name": "take"})
+    assert by_name.status_code == 200, by_name.text
+    assert by_name.json()["results"] == by_id.json()["results"]
+    query = {"clip_id": take, "clip_name": "take", "start_s": 4.0, "end_s": 8.0}
+    assert by_name.json()["query"] == query
+    r = client.post("/v1/search", json={"target": "segments", "clip_name": "no such take"})
+    assert r.status_code == 404 and "no live clip is named" in r.json()["detail"], r.text

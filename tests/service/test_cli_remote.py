@@ -281,10 +281,21 @@ def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_
         assert first[3] == "take" and (float(first[4]), float(first[5])) == (4.0, 8.0)
         take_id = first[6]
 
-        # A range of the take: its other moments (the query's own range left out)
+        # A range of the take, named by its id or by its name: its other moments (the query's
+        # own range left out)
         assert main(["search", take_id, "--segments", "--start", "4", "--end", "8",
                      "--metric", "euclidean", "--url", "http://km"]) == 0  # fmt: skip
-        lines = capsys.readouterr().out.splitlines()
+        by_id = capsys.readouterr().out
+        assert main(["search", "take", "--segments", "--start", "4", "--end", "8",
+                     "--metric", "euclidean", "--url", "http://km"]) == 0  # fmt: skip
+        assert capsys.readouterr().out == by_id
+        assert main(["search", "take", "-k", "1", "--url", "http://km"]) == 0  # clips, by name
+        assert capsys.readouterr().out.startswith("0 nearest clips")  # the take is alone
+        assert main(["search", "no such take", "--url", "http://km"]) == 1
+        assert "no live clip is named 'no such take'" in capsys.readouterr().err
+        assert main(["search", "missing.bvh", "--url", "http://km"]) == 2
+        assert "no file 'missing.bvh'" in capsys.readouterr().err
+        lines = by_id.splitlines()
         assert lines[0].startswith(f"{len(lines) - 2} nearest moments") and len(lines) > 2
         for line in lines[2:]:
             start, end = (float(v) for v in line.split()[4:6])

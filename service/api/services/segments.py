@@ -23,7 +23,7 @@ from service.api.errors import Conflict, NotFound, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import SearchIn, SearchQuery, SearchSegmentHit, SearchSegmentsOut
 from service.api.services.clips import ClipUpload
-from service.api.services.search import effective_metric, upload_features
+from service.api.services.search import clip_id_of_name, effective_metric, upload_features
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
@@ -226,14 +226,19 @@ def search_segments_by_clip(
     UnprocessableEntity
         The range is outside the clip, reversed, too short, or its features cannot be ranked.
     """
-    if request.clip_id is None:  # SearchIn refuses clip_name and positive with segments
-        raise UnprocessableEntity("target 'segments' takes a clip_id query")
-    snapshot, clip = _ready_clip(index, session_factory, request.clip_id)
+    clip_id = request.clip_id
+    if clip_id is None and request.clip_name is not None:
+        clip_id = clip_id_of_name(session_factory, request.clip_name)
+    if clip_id is None:  # SearchIn refuses positive with segments
+        raise UnprocessableEntity("target 'segments' takes a clip_id or clip_name query")
+    snapshot, clip = _ready_clip(index, session_factory, clip_id)
     metric = effective_metric(snapshot, request.metric)
     if request.start_s is not None and request.end_s is not None:
         start_s, end_s = float(request.start_s), float(request.end_s)
         vector = _range_query(snapshot, blobs, clip, metric, start_s, end_s, max_frames)
-        query = SearchQuery(clip_id=clip.public_id, start_s=start_s, end_s=end_s)
+        query = SearchQuery(
+            clip_id=clip.public_id, clip_name=request.clip_name, start_s=start_s, end_s=end_s
+        )
         query_s = min(end_s, clip.duration_s) - start_s
     else:
         found = snapshot.index_for(metric).vector(clip.public_id)
@@ -241,7 +246,7 @@ def search_segments_by_clip(
             raise Conflict(f"clip {shown(clip.public_id)} is not indexed; retry")
         vector = found
         start_s, end_s = -math.inf, math.inf  # the whole clip
-        query = SearchQuery(clip_id=clip.public_id)
+        query = SearchQuery(clip_id=clip.public_id, clip_name=request.clip_name)
         query_s = clip.duration_s
     return _answer(
         snapshot,
