@@ -183,7 +183,8 @@ class WindowIndex:
         query_s : float, optional
             The query's duration in seconds: only windows whose scale is within ``match`` of it
             either way are ranked (:func:`kinemetric.features.windows.scale_mask`; the nearest
-            scale when none is). None ranks every window.
+            scale when none is, among the windows ``allowed_clips`` and ``exclude`` leave).
+            None ranks every window.
         match : float, optional
             The ratio of ``scale_mask`` (its default, ``DEFAULT_MATCH``, when None).
 
@@ -206,16 +207,21 @@ class WindowIndex:
         d2 += self._sq_norms  # |x|^2 - 2 x.q, ranked; |q|^2 is common
         if allowed_clips is not None:
             d2[~np.asarray(allowed_clips, dtype=bool)[self.clip_rows]] = np.inf
-        if query_s is not None and self._scales.size:
-            ratio = DEFAULT_MATCH if match is None else match
-            near = scale_mask(self._scales, float(query_s), ratio)
-            d2[~near[self._scale_of]] = np.inf  # windows much shorter or longer than the query
         if exclude is not None:
             i = self._pos.get(exclude[0])
             if i is not None:
                 a, b = int(self.offsets[i]), int(self.offsets[i + 1])
                 overlap = (self.end_s[a:b] > exclude[1]) & (self.start_s[a:b] < exclude[2])
                 d2[a:b][overlap] = np.inf
+        if query_s is not None and self._scales.size:
+            # The scales of the windows the filters left: the nearest one is chosen among them
+            # (a label or exclude_self may leave none of the scale nearest to the query).
+            present = np.zeros(self._scales.shape[0], dtype=bool)
+            present[self._scale_of[np.isfinite(d2)]] = True
+            near = np.zeros_like(present)
+            ratio = DEFAULT_MATCH if match is None else match
+            near[present] = scale_mask(self._scales[present], float(query_s), ratio)
+            d2[~near[self._scale_of]] = np.inf  # windows much shorter or longer than the query
         n_valid = int(np.isfinite(d2).sum())
         if n_valid == 0:
             return _no_hits()

@@ -308,3 +308,66 @@ def test_clip_search_features_segment_search_does_not_take_are_422(client, libra
         assert "segments" in r.json()["detail"] or "clip_id" in r.json()["detail"], r.text
     r = client.post("/v1/search/batch", json={"queries": [{"clip_id": take, "target": "segments"}]})
     assert r.status_code == 422 and "queries[0]" in r.json()["detail"], r.text
+
+
+def test_a_filter_or_exclude_self_meets_the_nearest_scale_the_other_windows_have(
+    client, app, library
+):
+    """The scale nearest to the query is chosen among the windows the filters leave.
+
+    A 20 s take meets the 16 s windows, which only the take has: with ``label`` keeping the 4 s
+    walk, the answer must be the walk's nearest scale, not nothing. Likewise a clip shorter than
+    every scale is the only clip of its own scale: ``exclude_self`` must not leave it empty.
+    """
+    take, ids = library
+    body = _segments(client, clip_id=take, label="walk", k=3)
+    assert [h["clip_id"] for h in body["results"]] == [ids[0]], body
+    hit = body["results"][0]
+    assert (hit["start_s"], hit["end_s"]) == (0.0, PIECE_S)  # its longest window, the whole
+    short = synth.generate("wave", seed=7, n_frames=10, proportion_jitter=0.0).to_bvh().encode()
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("wave.bvh", short, "application/octet-stream")},
+        data={"target": "segments", "k": "3", "metric": "euclidean", "label": "kick"},
+    )
+    assert r.status_code == 200, r.text
+    assert {h["clip_id"] for h in r.json()["results"]} == {ids[4]}, r.text
+    short_id = upload(client, short, filename="wave_short.bvh").json()["id"]
+    _work(app)
+    body = _segments(client, clip_id=short_id, k=3)  # 0.33 s: one window, of its own length
+    assert len(body["results"]) == 3, body
+    assert short_id not in {h["clip_id"] for h in body["results"]}
+    assert all(h["end_s"] - h["start_s"] == pytest.approx(1.0) for h in body["results"])
+
+
+def test_a_segment_hit_whose_file_is_gone_is_404_not_500(client, app, library):
+    """The player's request for a hit's frames, when the clip's file is missing (or the clip is
+    being deleted between reading its row and its file), is a 404 naming the clip."""
+    take, ids = library
+    with app.state.session_factory() as session:
+        sha = session.query(Clip).filter_by(public_id=take).one().sha256
+    app.state.blobs.delete(sha)
+    for params in ({"start_s": 4, "end_s": 8}, {}):
+        r = client.get(f"/v1/clips/{take}/skeleton", params=params)
+        assert r.status_code == 404, r.text
+        assert take in r.json()["detail"] and "missing" in r.json()["detail"], r.text
+    r = client.post(
+        "/v1/search", json={"clip_id": take, "target": "segments", "start_s": 4, "end_s": 8}
+    )
+    assert r.status_code == 404 and "missing" in r.json()["detail"], r.text
+    assert _segments(client, clip_id=ids[0])["results"]  # the stored windows still answer
+
+
+def test_a_range_query_that_runs_out_of_memory_is_413(client, library, monkeypatch):
+    take, _ = library
+    import kinemetric.features.windows as windows
+
+    def too_big(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(windows, "compute_windows", too_big)  # what range_vector calls
+    r = client.post(
+        "/v1/search", json={"clip_id": take, "target": "segments", "start_s": 0, "end_s": 16}
+    )
+    assert r.status_code == 413, r.text
+    assert "memory" in r.json()["detail"] and "shorter range" in r.json()["detail"], r.text

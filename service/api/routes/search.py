@@ -32,6 +32,10 @@ router = APIRouter(prefix="/search", tags=["search"])
             "description": "The query clip (or an example, named) is not `ready`, or the "
             "`cursor` was made under another model."
         },
+        413: {
+            "description": "A `target: segments` range whose features ran out of the memory "
+            "the server gives one request."
+        },
         422: {
             "description": "Bad body: a bad field, a `clip_name` several clips have (listed), a "
             "filter naming an unknown label (the message names the closest ones), `offset + k` "

@@ -14,6 +14,7 @@ change), in memory and through ``ETag``.
 from __future__ import annotations
 
 import hashlib
+import logging
 import math
 import threading
 from collections import OrderedDict
@@ -34,6 +35,7 @@ from service.api.routes._forms import multipart_body, parse_form, read_form
 from service.api.schemas import FilePart, FormModel
 from service.api.services.clips import prepare_upload
 from service.api.state import state_of
+from service.core.blobstore import BlobNotFound
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
 
@@ -55,6 +57,8 @@ MAX_FRAMES_LIMIT = 3600
 DECIMALS = 3
 CACHE_ENTRIES = 64
 _VERSION = "1"  # bump when the answer for the same bytes changes, to invalidate ETags
+
+log = logging.getLogger(__name__)
 
 router = APIRouter(prefix="/v1", tags=["clips"], dependencies=[Depends(require_api_key)])
 
@@ -303,7 +307,7 @@ MaxFramesQuery = Annotated[
     response_model=SkeletonFramesOut,
     responses={
         304: {"description": "Not modified (the `ETag` matched)."},
-        404: {"description": "No such clip."},
+        404: {"description": "No such clip, or its stored file is missing."},
         409: {"description": "The clip is not `ready`."},
     },
 )
@@ -347,8 +351,12 @@ def read_clip_skeleton(
     cache = _cache(request)
     frames = cache.get(key)
     if frames is None:
-        data = blobs.read_bytes(sha256)
-        skeleton = blobs.read_bytes(skeleton_sha256) if skeleton_sha256 else None
+        try:
+            data = blobs.read_bytes(sha256)
+            skeleton = blobs.read_bytes(skeleton_sha256) if skeleton_sha256 else None
+        except BlobNotFound as exc:  # lost, or the clip was deleted since its row was read
+            log.error("clip %s: its file is missing from the store: %s", clip_id, exc)
+            raise NotFound(f"the file of clip {shown(clip_id)} is missing from the store") from exc
         positions, used_fps, duration_s = skeleton_frames(
             data,
             format=fmt,

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.api.errors import Conflict, NotFound, UnprocessableEntity
+from service.api.errors import Conflict, NotFound, PayloadTooLarge, UnprocessableEntity
 from service.api.inputs import shown
 from service.api.schemas import SearchIn, SearchQuery, SearchSegmentHit, SearchSegmentsOut
 from service.api.services.clips import ClipUpload
@@ -134,6 +134,13 @@ def _range_query(
         raise  # mapped to 422 with the parser's message
     except ValueError as exc:  # too short a range, or a descriptor this version cannot compute
         raise UnprocessableEntity(f"start_s/end_s: {exc}") from exc
+    except MemoryError:
+        raw = None  # answered below, once the failed attempt's arrays are freed
+    if raw is None:
+        raise PayloadTooLarge(
+            f"start_s/end_s: computing the range {start_s:g}-{end_s:g} s of clip "
+            f"{clip.public_id} ran out of memory on the server; send a shorter range"
+        )
     return _embedded(snapshot, raw, metric, f"the range {start_s:g}-{end_s:g} s of {clip.name}")
 
 
