@@ -9,6 +9,7 @@ builds an error response, so the mapping stays consistent and a bad input never 
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -164,6 +165,37 @@ def format_errors(errors: Sequence[Any], content_type: str | None = None) -> str
     return "; ".join(parts) or "invalid request"
 
 
+_UNPARSED_BODY = "There was an error parsing the body"  # FastAPI's 400 when json.loads raises
+
+
+def unreadable_json(cause: BaseException) -> str:
+    """Say why a JSON body under the size limit could not be read (FastAPI's 400 names nothing).
+
+    Parameters
+    ----------
+    cause : BaseException
+        What reading the body raised (not a ``JSONDecodeError``: that one is a 422).
+
+    Returns
+    -------
+    str
+        The message of the 400.
+    """
+    if isinstance(cause, RecursionError):
+        return "the JSON body nests arrays or objects too deeply to be read; send a flat object"
+    if isinstance(cause, UnicodeDecodeError):
+        return (
+            f"the JSON body is not UTF-8 text: byte 0x{cause.object[cause.start]:02x} at "
+            f"position {cause.start}"
+        )
+    if isinstance(cause, ValueError) and "digits" in str(cause):
+        return (
+            f"the JSON body holds a number of more than {sys.get_int_max_str_digits()} digits, "
+            "more than can be read"
+        )
+    return f"the JSON body could not be read: {type(cause).__name__}"
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers that map every known error to its status code.
 
@@ -196,7 +228,10 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return _json(exc.status_code, exc.detail, getattr(exc, "headers", None))
+        detail = exc.detail
+        if exc.status_code == 400 and detail == _UNPARSED_BODY and exc.__cause__ is not None:
+            detail = unreadable_json(exc.__cause__)
+        return _json(exc.status_code, detail, getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -235,6 +235,25 @@ def test_a_json_body_over_the_limit_is_413_naming_it(small_json_client, quiet_lo
     assert upload(c, big_bvh).status_code == 202
 
 
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [
+        (b'{"clip_id": "c_0123456789abcdef", "k": ' + b"[" * 50_000 + b"]" * 50_000 + b"}", "nest"),
+        (b'{"clip_id": "c_0123456789abcdef", "k": ' + b"1" * 5000 + b"}", "digits"),
+        (b'{"clip_id": "c_0123456789abcdef\xff"}', "UTF-8"),
+    ],
+    ids=["deep", "long-number", "not-utf8"],
+)
+def test_a_json_body_python_cannot_read_is_4xx_naming_why(client, quiet_log, body, needle):
+    """Under the size limit, yet unreadable: the answer says why, not just 'error parsing'."""
+    as_json = {"Content-Type": "application/json"}
+    for path in ("/v1/search", "/v1/search/batch"):
+        r = client.post(path, content=body, headers=as_json)
+        assert r.status_code == 400, r.text
+        assert needle in r.json()["detail"] and "JSON body" in r.json()["detail"], r.text
+        assert len(r.content) < 400
+
+
 def test_the_default_json_limit_is_one_mebibyte(client, settings):
     assert settings.max_json_bytes == 1 << 20
     r = client.post(
