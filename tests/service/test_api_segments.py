@@ -371,3 +371,29 @@ def test_a_range_query_that_runs_out_of_memory_is_413(client, library, monkeypat
     )
     assert r.status_code == 413, r.text
     assert "memory" in r.json()["detail"] and "shorter range" in r.json()["detail"], r.text
+
+
+def test_a_reindex_computes_again_the_windows_whose_blob_is_lost(client, app, settings, library):
+    """A window blob lost from the store (a disk restored without it) leaves its clip out of
+    segment answers, counted in ``clips_without_windows``; the reindex, which that count names as
+    the remedy, computes those windows again from the clip's file."""
+    take, ids = library
+    with app.state.session_factory() as session:
+        clip = session.query(Clip).filter_by(public_id=take).one()
+        sha = session.get(ClipWindowSet, (clip.id, "motion@1")).sha256
+    assert app.state.blobs.delete(sha)
+    with TestClient(create_app(settings)) as fresh:  # a restarted replica reads the blobs again
+        body = _segments(fresh, clip_id=ids[0])
+        assert body["clips_without_windows"] == 1 and take not in {
+            h["clip_id"] for h in body["results"]
+        }
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    r = client.post("/v1/admin/reindex", headers=admin)
+    assert r.status_code == 202, r.text
+    _work(app, {"reindex": reindex.HANDLER, "ingest": ingest.HANDLER})
+    job = client.get(f"/v1/jobs/{r.json()['job_id']}").json()
+    assert job["status"] == "done", job
+    assert app.state.blobs.exists(sha)  # the same vectors, so the same content address
+    with TestClient(create_app(settings)) as fresh:
+        body = _segments(fresh, clip_id=ids[0])
+        assert body["clips_without_windows"] == 0 and body["results"][0]["clip_id"] == take

@@ -119,6 +119,7 @@ class ReindexHandler:
             raise FatalJobError(f"cannot reindex to {raw_key!r}: {exc}") from exc
         key = spec.key
         config = feature_config(key, max_frames=ctx.settings.max_frames)
+        _forget_lost_windows(ctx, key)
         tally = _Tally()
         with ctx.session_factory() as session:
             clips = ClipRepository(session)
@@ -257,6 +258,20 @@ class ReindexHandler:
 
     def on_failed(self, session: Session, job: ClaimedJob, error: str, now: datetime) -> None:
         """Nothing to undo: the vectors written so far are kept, and search never used them."""
+
+
+def _forget_lost_windows(ctx: JobContext, key: str) -> None:
+    """Drop the window rows of ``key`` whose blob is gone, so that this reindex computes them.
+
+    A blob lost from the store (a disk restored without it) leaves its clip out of segment
+    search, counted in ``clips_without_windows``; its rows would still say it has windows.
+    """
+    with ctx.session_factory() as session, begin_write(session):
+        clips = ClipRepository(session)
+        for clip_id, sha256 in clips.window_blobs(key):
+            if not ctx.blobs.exists(sha256):
+                log.warning("reindex to %s: clip %d: window blob %s is lost", key, clip_id, sha256)
+                clips.drop_windows(clip_id, key)
 
 
 def _serving_descriptor(session: Session, configured: str) -> str:

@@ -587,6 +587,28 @@ class ClipRepository:
             )
         return previous
 
+    def window_blobs(self, descriptor: str) -> list[tuple[int, str]]:
+        """Return ``(clip id, blob)`` of the windows of ``descriptor`` of live ready clips."""
+        stmt = (
+            select(ClipWindowSet.clip_id, ClipWindowSet.sha256)
+            .join(Clip, Clip.id == ClipWindowSet.clip_id)
+            .where(
+                self._ready(),
+                ClipWindowSet.descriptor == descriptor,
+                ClipWindowSet.sha256.is_not(None),
+            )
+            .order_by(ClipWindowSet.clip_id)
+        )
+        return [(int(cid), str(sha)) for cid, sha in self.session.execute(stmt)]
+
+    def drop_windows(self, clip_id: int, descriptor: str) -> None:
+        """Delete a clip's windows of ``descriptor`` (its rows; the blob is the caller's)."""
+        for model in (ClipWindow, ClipWindowSet):
+            self.session.execute(
+                delete(model).where(model.clip_id == clip_id, model.descriptor == descriptor)
+            )
+        self._forget(ClipWindowSet, (clip_id, descriptor))
+
     def window_sets(self, descriptor: str, clip_ids: Sequence[int]) -> dict[int, StoredWindowSet]:
         """Return the stored windows of ``descriptor`` of the given clips, by internal id.
 
