@@ -65,6 +65,12 @@ from kinemetric.evaluate.protocol import encode_labels  # noqa: E402
 from kinemetric.evaluate.selection import DEFAULT_LEARNER  # noqa: E402
 from kinemetric.features.descriptor import compute_descriptor  # noqa: E402
 from kinemetric.features.gpd import compute_gpd, estimate_body_size  # noqa: E402
+from kinemetric.features.refine import (  # noqa: E402
+    REFINE_STEP_FRAC,
+    REFINE_STEPS,
+    RefineGrid,
+    refine_hit,
+)
 from kinemetric.features.stats import frame_statistics  # noqa: E402
 from kinemetric.features.windows import (  # noqa: E402
     DEFAULT_MATCH,
@@ -247,30 +253,200 @@ def segment_scores(
     ``match``: None searches every window; a ratio keeps the windows whose scale is within it of
     the query's duration (:func:`~kinemetric.features.windows.scale_mask`).
     """
-    win_label = tw.piece_label[tw.piece]
     sq = (emb_windows * emb_windows).sum(axis=1)
-    out: dict[str, list[float]] = {k: [] for k in ("p5", "p5_pieces", "rprec", "iou", "ok")}
+    out: dict[str, list[float]] = {k: [] for k in _SCORES}
     for i in range(len(q)):
-        d = sq - 2.0 * emb_windows @ q[i]
-        if match is not None:
-            d[~scale_mask(tw.scale_s, float(q_dur[i]), match)] = np.nan
         r = int((tw.piece_label == q_lab[i]).sum())
-        keep = non_max_suppression(tw.take, tw.start_s, tw.end_s, d, max(K, r), iou=NMS_IOU)
-        hits = win_label[keep] == q_lab[i]
-        first = np.zeros(keep.size, dtype=bool)  # a hit on a piece no earlier hit found
-        _, at = np.unique(tw.piece[keep], return_index=True)
-        first[at] = True
-        out["p5"].append(hits[:K].mean())
-        out["p5_pieces"].append((hits & first)[:K].mean())
-        out["rprec"].append((hits & first)[:r].mean() if r else np.nan)
-        ok = keep[:K][hits[:K]]
-        if ok.size:
-            piece = tw.piece[ok]
-            iou = temporal_iou(tw.start_s[ok], tw.end_s[ok], tw.piece_start[piece],
-                               tw.piece_end[piece])  # fmt: skip
-            out["iou"].append(float((iou >= 0.5).sum()))
-            out["ok"].append(float(ok.size))
+        keep = _first_pass(q[i], float(q_dur[i]), tw, emb_windows, sq, match, max(K, r))
+        _record(out, tw, q_lab[i], r, tw.piece[keep], tw.start_s[keep], tw.end_s[keep])
     return {k: np.array(v) for k, v in out.items()}
+
+
+_SCORES = ("p5", "p5_pieces", "rprec", "iou", "ok")
+
+
+def _first_pass(
+    qv: np.ndarray,
+    q_s: float,
+    tw: TakeWindows,
+    emb_windows: np.ndarray,
+    sq: np.ndarray,
+    match: float | None,
+    k: int,
+) -> np.ndarray:
+    """The ``k`` best windows after suppression (indices into ``tw``), nearest first."""
+    d = sq - 2.0 * emb_windows @ qv
+    if match is not None:
+        d[~scale_mask(tw.scale_s, q_s, match)] = np.nan
+    return non_max_suppression(tw.take, tw.start_s, tw.end_s, d, k, iou=NMS_IOU)
+
+
+def _record(
+    out: dict[str, list[float]],
+    tw: TakeWindows,
+    label: str,
+    r: int,
+    piece: np.ndarray,
+    start_s: np.ndarray,
+    end_s: np.ndarray,
+) -> None:
+    """Score one query's hits (each a piece it overlaps most and a range), nearest first."""
+    hits = tw.piece_label[piece] == label
+    first = np.zeros(piece.size, dtype=bool)  # a hit on a piece no earlier hit found
+    _, at = np.unique(piece, return_index=True)
+    first[at] = True
+    out["p5"].append(hits[:K].mean())
+    out["p5_pieces"].append((hits & first)[:K].mean())
+    out["rprec"].append((hits & first)[:r].mean() if r else np.nan)
+    ok = np.flatnonzero(hits[:K])
+    if ok.size:
+        p = piece[ok]
+        iou = temporal_iou(start_s[ok], end_s[ok], tw.piece_start[p], tw.piece_end[p])
+        out["iou"].append(float((iou >= 0.5).sum()))
+        out["ok"].append(float(ok.size))
+
+
+@dataclass(frozen=True)
+class Refine:
+    """A second stage over the first pass's best hits (``--refine``).
+
+    ``mode``: ``"frames"`` refines each hit's start and end from the take's frames
+    (:func:`kinemetric.features.refine.refine_hit`); ``"pairs"`` needs no frames: each hit is
+    also compared as the mean of its embedded window and each overlapping window (IoU >= 0.5,
+    a scale the query matches) of its take, with the mean range, and keeps the nearest.
+    """
+
+    ns: tuple[int, ...]  # hits refined (the first N of the first pass), each scored
+    mode: str = "frames"
+    steps: int = REFINE_STEPS
+    step_frac: float = REFINE_STEP_FRAC
+    max_ratio: float | None = None  # refined lengths at most this times the query's
+
+    @property
+    def name(self) -> str:
+        extra = "" if self.mode != "frames" else f" steps {self.steps} x {self.step_frac:g}"
+        extra += "" if self.max_ratio is None else f" <= {self.max_ratio:g}x query"
+        return f"{self.mode}{extra}"
+
+
+def refined_scores(
+    refine: Refine,
+    queries: tuple[np.ndarray, np.ndarray, np.ndarray],
+    tw: TakeWindows,
+    emb_windows: np.ndarray,
+    match: float | None,
+    takes: list[Take],
+    embed,
+) -> dict[int, dict[str, np.ndarray]]:
+    """Per-query scores after refining the first pass's ``N`` best hits, for each ``N``.
+
+    ``queries``: the embedded queries, their labels and durations, as for
+    :func:`segment_scores`.
+
+    The refined hits are ranked by their refined distance and suppressed again (IoU
+    :data:`NMS_IOU`, per take); the first pass's later hits follow in their order. Also per
+    query: ``ms`` (wall time of the second stage), ``frames`` (GPD frames it read).
+    """
+    q, q_lab, q_dur = queries
+    sq = (emb_windows * emb_windows).sum(axis=1)
+    bodies = [estimate_body_size(t.positions) for t in takes]
+    piece_at = np.cumsum([0] + [len(t.pieces) for t in takes])
+    n_max = max(refine.ns)
+    out: dict[int, dict[str, list[float]]] = {
+        n: {k: [] for k in (*_SCORES, "ms", "frames")} for n in refine.ns
+    }
+    for i in range(len(q)):
+        r = int((tw.piece_label == q_lab[i]).sum())
+        keep = _first_pass(q[i], float(q_dur[i]), tw, emb_windows, sq, match, max(K, r, n_max))
+        t0 = time.perf_counter()
+        if refine.mode == "frames":
+            ranges, dist, frames = _refine_frames(q[i], float(q_dur[i]), tw, keep[:n_max], takes,
+                                                  bodies, embed, refine)  # fmt: skip
+        else:
+            ranges, dist = _refine_pairs(q[i], float(q_dur[i]), tw, emb_windows, match,
+                                         keep[:n_max])  # fmt: skip
+            frames = np.zeros(len(dist), dtype=np.int64)
+        elapsed = time.perf_counter() - t0
+        for n in refine.ns:
+            m = min(n, keep.size)
+            t_id = np.concatenate([tw.take[keep[:m]], tw.take[keep[m:]]])
+            s0 = np.concatenate([ranges[:m, 0], tw.start_s[keep[m:]]])
+            s1 = np.concatenate([ranges[:m, 1], tw.end_s[keep[m:]]])
+            # The refined hits by refined distance, then the rest in their first-pass order.
+            after = (dist[:m].max() if m else 0.0) + 1.0 + np.arange(keep.size - m)
+            rank = np.concatenate([dist[:m], after])
+            kept = non_max_suppression(t_id, s0, s1, rank, keep.size, iou=NMS_IOU)
+            piece = np.array([_piece_of(tw, piece_at, int(t_id[j]), s0[j], s1[j]) for j in kept])
+            row = out[n]
+            _record(row, tw, q_lab[i], r, piece.astype(np.int64), s0[kept], s1[kept])
+            row["ms"].append(elapsed * 1e3 * m / max(1, min(n_max, keep.size)))
+            row["frames"].append(float(frames[:m].sum()))
+    return {n: {k: np.array(v) for k, v in row.items()} for n, row in out.items()}
+
+
+def _piece_of(tw: TakeWindows, piece_at: np.ndarray, t: int, s0: float, s1: float) -> int:
+    """The global piece of take ``t`` that the range overlaps most."""
+    lo, hi = int(piece_at[t]), int(piece_at[t + 1])
+    overlap = np.minimum(s1, tw.piece_end[lo:hi]) - np.maximum(s0, tw.piece_start[lo:hi])
+    return lo + int(np.argmax(overlap))
+
+
+def _refine_frames(
+    qv: np.ndarray,
+    q_s: float,
+    tw: TakeWindows,
+    hits: np.ndarray,
+    takes: list[Take],
+    bodies: list[float],
+    embed,
+    refine: Refine,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each hit's best range near it from the take's frames: ranges (s), distances, frames."""
+    ranges = np.empty((hits.size, 2))
+    dist = np.empty(hits.size)
+    frames = np.empty(hits.size, dtype=np.int64)
+
+    def score(raw: np.ndarray) -> np.ndarray:
+        e = embed(raw)
+        return np.sqrt(((e - qv) ** 2).sum(axis=1))
+
+    longest = None if refine.max_ratio is None else int(round(refine.max_ratio * q_s * FPS))
+    for j, w in enumerate(hits.tolist()):
+        take = takes[int(tw.take[w])]
+        a, b = round(tw.start_s[w] * FPS), round(tw.end_s[w] * FPS)
+        best = refine_hit(take.positions, bodies[int(tw.take[w])], FPS, a, b, score,
+                          grid=RefineGrid(refine.steps, refine.step_frac),
+                          max_frames=longest)  # fmt: skip
+        ranges[j] = best.start / FPS, best.stop / FPS
+        dist[j] = best.distance
+        frames[j] = best.frames
+    return ranges, dist, frames
+
+
+def _refine_pairs(
+    qv: np.ndarray,
+    q_s: float,
+    tw: TakeWindows,
+    emb_windows: np.ndarray,
+    match: float | None,
+    hits: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each hit as the best of itself and its mean with each overlapping matched window."""
+    allowed = (np.ones(len(tw.take), dtype=bool) if match is None
+               else scale_mask(tw.scale_s, q_s, match))  # fmt: skip
+    ranges = np.empty((hits.size, 2))
+    dist = np.empty(hits.size)
+    for j, w in enumerate(hits.tolist()):
+        same = np.flatnonzero((tw.take == tw.take[w]) & allowed)
+        near = same[temporal_iou(tw.start_s[same], tw.end_s[same], tw.start_s[w],
+                                 tw.end_s[w]) >= 0.5]  # fmt: skip
+        vec = (emb_windows[near] + emb_windows[w]) / 2.0  # near includes w itself
+        d = np.sqrt(((vec - qv) ** 2).sum(axis=1))
+        best = int(np.argmin(d))
+        ranges[j] = ((tw.start_s[near[best]] + tw.start_s[w]) / 2,
+                     (tw.end_s[near[best]] + tw.end_s[w]) / 2)  # fmt: skip
+        dist[j] = d[best]
+    return ranges, dist
 
 
 def _mean_se(values: list[float]) -> dict[str, float]:
@@ -305,7 +481,13 @@ def parse_setting(text: str) -> Setting:
 DEFAULT_SETTING = Setting(DEFAULT_WINDOWS, DEFAULT_MATCH)
 
 
-def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bool = False) -> dict:
+def quality(
+    dev: DevClips,
+    seeds: list[int],
+    settings: list[Setting],
+    oracle: bool = False,
+    refines: list[Refine] | None = None,
+) -> dict:
     """Run the quality evaluation for every seed and setting."""
     classes, codes = encode_labels(dev.labels)
     per: dict[str, dict[str, list[float]]] = {st.name: {} for st in settings}
@@ -350,6 +532,16 @@ def quality(dev: DevClips, seeds: list[int], settings: list[Setting], oracle: bo
             row.setdefault("rprec", []).append(float(np.nanmean(sc["rprec"])))
             row.setdefault("iou_ok", []).append(float(sc["iou"].sum() / max(1, sc["ok"].sum())))
             row.setdefault("windows_per_hour", []).append(len(tw.take) / hours)
+            for rf in refines or []:
+                scored = refined_scores(rf, (q, q_lab, durations[q_idx]), tw, emb, st.match,
+                                        takes, embed)  # fmt: skip
+                for n, sc in scored.items():
+                    row = per.setdefault(f"{st.name} + refine {n} {rf.name}", {})
+                    for key in ("p5", "p5_pieces", "ms", "frames"):
+                        row.setdefault(key, []).append(float(sc[key].mean()))
+                    row.setdefault("rprec", []).append(float(np.nanmean(sc["rprec"])))
+                    iou_ok = float(sc["iou"].sum() / max(1, sc["ok"].sum()))
+                    row.setdefault("iou_ok", []).append(iou_ok)
         print(
             f"seed {seed}: {len(takes)} takes, {hours * 60:.1f} min, {len(q_idx)} queries, "
             f"whole rprec {whole['rprec'][-1]:.3f} p5 {whole['p5'][-1]:.3f}; "
@@ -458,6 +650,45 @@ def latency(dev: DevClips | None, hours: float, n_queries: int, setting: Setting
     return out
 
 
+def refine_latency(dev: DevClips | None, ns: list[int], repeats: int = 20) -> dict:
+    """Wall time of refining one hit (:func:`kinemetric.features.refine.refine_hit`), by length.
+
+    Hits of 1, 2, 3, 4 and 8 s at random places of seed 0's takes (procedural takes without the
+    dev data), scored by a random 64-d projection of the raw vector (the embedding's cost). The
+    cost does not depend on the library's size: a query pays it once per refined candidate.
+    """
+    rng = np.random.default_rng(0)
+    if dev is not None:
+        takes, _ = build_takes(dev, stratified_split(dev.labels, 0).database, 0)
+    else:
+        takes = [synthetic_take(s) for s in range(4)]
+    bodies = [estimate_body_size(t.positions) for t in takes]
+    w = rng.normal(size=(3655, 64)) / 60.0
+    q = rng.normal(size=64)
+
+    def score(raw: np.ndarray) -> np.ndarray:
+        return np.sqrt((((raw @ w) - q) ** 2).sum(axis=1))
+
+    out: dict = {"load_avg_1min": os.getloadavg()[0], "by_length_s": {}}
+    for length_s in (1.0, 2.0, 3.0, 4.0, 8.0):
+        n = int(round(length_s * FPS))
+        times, frames = [], []
+        for _ in range(repeats):
+            t = int(rng.integers(len(takes)))
+            a = int(rng.integers(0, takes[t].n_frames - n))
+            t0 = time.perf_counter()
+            best = refine_hit(takes[t].positions, bodies[t], FPS, a, a + n, score)
+            times.append(time.perf_counter() - t0)
+            frames.append(best.frames)
+        per = float(np.median(times) * 1e3)
+        out["by_length_s"][f"{length_s:g}"] = {
+            "ms_per_candidate_p50": per,
+            "frames_per_candidate": float(np.mean(frames)),
+            **{f"ms_per_query_{k}": per * k for k in ns},
+        }
+    return out
+
+
 def ten_minute_take(dev: DevClips | None) -> Take:
     """A 10-minute take (18,000 frames): dev clips chained, or procedural motions."""
     target = 18000
@@ -521,6 +752,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--oracle", action="store_true", help="also score one window per piece (its exact range)"
     )
+    parser.add_argument(
+        "--refine", type=int, nargs="+", metavar="N",
+        help="also refine the first pass's N best hits (several N: each scored)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--refine-mode", action="append", choices=["frames", "pairs"],
+        help="frames: exact descriptors of ranges near each hit; pairs: no frames (repeatable)",
+    )  # fmt: skip
+    parser.add_argument("--refine-steps", type=int, default=REFINE_STEPS)
+    parser.add_argument("--refine-step-frac", type=float, default=REFINE_STEP_FRAC)
+    parser.add_argument(
+        "--refine-max-ratio", type=float, help="refined ranges at most this times the query"
+    )
     parser.add_argument("--synthetic", action="store_true", help="no dev data (procedural)")
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args(argv)
@@ -534,10 +778,18 @@ def main(argv: list[str] | None = None) -> None:
     if args.latency:
         result["latency"] = latency(dev, args.hours, args.queries, settings[0])
         print(json.dumps(result["latency"], indent=1), flush=True)
+        if args.refine:
+            result["refine_latency"] = refine_latency(dev, args.refine)
+            print(json.dumps(result["refine_latency"], indent=1), flush=True)
     if not (args.ingest or args.latency):
         if dev is None:
             parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
-        result["quality"] = quality(dev, args.seeds, settings, args.oracle)
+        refines = [
+            Refine(tuple(args.refine), mode, args.refine_steps, args.refine_step_frac,
+                   args.refine_max_ratio)
+            for mode in (args.refine_mode or ["frames"])
+        ] if args.refine else []  # fmt: skip
+        result["quality"] = quality(dev, args.seeds, settings, args.oracle, refines)
         print(json.dumps(result["quality"], indent=1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

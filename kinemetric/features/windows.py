@@ -117,6 +117,7 @@ __all__ = [
     "compute_clip_and_windows",
     "compute_windows",
     "non_max_suppression",
+    "range_vectors",
     "scale_mask",
     "temporal_iou",
     "window_frames",
@@ -352,6 +353,62 @@ def compute_clip_and_windows(
         vectors[:, cols[name]] = values
     windows = Windows(starts / fps, stops / fps, scales, vectors)
     return pass_.clip, windows
+
+
+def range_vectors(
+    positions: np.ndarray,
+    body_size: float,
+    fps: float,
+    starts: ArrayLike,
+    stops: ArrayLike,
+    descriptor: str | Descriptor = DEFAULT_DESCRIPTOR,
+) -> np.ndarray:
+    """Raw descriptor vectors of arbitrary frame ranges of one take, from one GPD pass.
+
+    What :func:`compute_windows` does for the windows of a :class:`WindowSpec`, for any ranges
+    ``[starts[i], stops[i])`` (a query-time refinement of a hit's boundaries,
+    :mod:`kinemetric.features.refine`, asks for many overlapping ranges of a few seconds).
+
+    Parameters
+    ----------
+    positions : ndarray of shape (n_frames, 15, 3)
+        Canonical joints in metres, Y-up, at ``fps``.
+    body_size : float
+        Length scale in metres, as for :func:`compute_windows`.
+    fps : float
+        Frame rate of ``positions``.
+    starts, stops : array_like of int, shape (n_ranges,)
+        Frame ranges, ``0 <= start``, ``start + 2 <= stop <= n_frames``.
+    descriptor : str or Descriptor, default DEFAULT_DESCRIPTOR
+        Which descriptor.
+
+    Returns
+    -------
+    ndarray of shape (n_ranges, n_features)
+        float64; row ``i`` is ``compute_descriptor`` of ``positions[starts[i]:stops[i]]`` alone,
+        to round-off (module docstring, "Exactness").
+    """
+    desc = get_descriptor(descriptor)
+    take = np.asarray(positions, dtype=np.float64)
+    a = np.asarray(starts, dtype=np.int64).reshape(-1)
+    b = np.asarray(stops, dtype=np.int64).reshape(-1)
+    if take.ndim != 3 or take.shape[1:] != (N_JOINTS, 3):
+        raise ValueError(f"positions has shape {take.shape}, expected (n_frames, {N_JOINTS}, 3)")
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(f"starts and stops have shapes {a.shape}, {b.shape}: give equal, >= 1")
+    if (a < 0).any() or (b - a < 2).any() or (b > take.shape[0]).any():
+        raise ValueError(f"ranges must satisfy 0 <= start, start + 2 <= stop <= {take.shape[0]}")
+    blocks = {
+        "pose_mean": np.empty((a.shape[0], N_GPD_FEATURES)),
+        "vgpd": np.empty((a.shape[0], N_GPD_FEATURES)),
+    }
+    longest = max(CHUNK_FRAMES, int((b - a).max()))
+    gpd = _gpd_pass(
+        take, body_size, a, b, longest, False, SKETCH_FRAMES, blocks["pose_mean"], blocks["vgpd"]
+    )
+    _fix_degenerate_starts(take, body_size, a, b, longest, blocks["pose_mean"], blocks["vgpd"])
+    blocks.update(_small_blocks(desc, take, body_size, fps, a, b, gpd.j_c))
+    return np.concatenate([blocks[block.name] for block in desc.blocks], axis=1)
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,6 +31,8 @@ from kinemetric.rocchio import DEFAULT_NEGATIVE_WEIGHT
 from service.api.inputs import ASCII_FORM_INT, has_control_characters, shown
 from service.api.uploads import UploadedFile
 from service.core.filters import ClipFilter
+from service.core.refine import DEFAULT_CANDIDATES as DEFAULT_REFINE_CANDIDATES
+from service.core.refine import MAX_CANDIDATES as MAX_REFINE_CANDIDATES
 from service.core.settings import DEFAULT_FEEDBACK_WEIGHT, MAX_SEARCH_K
 
 __all__ = [
@@ -124,6 +126,18 @@ _OFFSET_RULE = Field(
 )
 DEFAULT_EXPLAIN_TOP = 3
 MAX_EXPLAIN_TOP = 200
+_REFINE_RULE = Field(
+    default=None,
+    description="With `target: segments`: refine the best hits' start and end from their "
+    "clips' frames and rank them again (the second stage; default true, docs/API.md "
+    '"Refining segment hits"). `false`: the window grid\'s ranges only.',
+)
+_REFINE_CANDIDATES_RULE = Field(
+    ge=1,
+    le=MAX_REFINE_CANDIDATES,
+    description=f"With `refine`: how many of the first pass's hits are refined, "
+    f"1..{MAX_REFINE_CANDIDATES} (default {DEFAULT_REFINE_CANDIDATES}).",
+)
 _EXPLAIN_RULE = Field(
     default=False,
     description="Give each hit `explain`: the feature groups that contribute most to its "
@@ -629,6 +643,8 @@ class SearchIn(BaseModel):
         description="End of the query range (exclusive), seconds; after `start_s`, within the "
         "clip.",
     )
+    refine: bool | None = _REFINE_RULE
+    refine_candidates: Annotated[int, _REFINE_CANDIDATES_RULE] | None = None
 
     @field_validator("clip_id", "label", "cursor")
     @classmethod
@@ -677,6 +693,8 @@ class SearchIn(BaseModel):
             raise ValueError("start_s and end_s go together: give both, or neither")
         if self.start_s is not None and self.target != "segments":
             raise ValueError("start_s/end_s: a query range needs target 'segments'")
+        if self.target != "segments":
+            _refine_needs_segments(self.refine, self.refine_candidates)
         if self.target == "segments":
             unsupported = [
                 f
@@ -781,6 +799,12 @@ class ClipUploadForm(FormModel):
     )
 
 
+def _refine_needs_segments(refine: bool | None, candidates: int | None) -> None:
+    if refine is not None or candidates is not None:
+        name = "refine" if refine is not None else "refine_candidates"
+        raise ValueError(f"{name}: refining hits needs target 'segments'")
+
+
 class SearchUploadForm(FormModel):
     """The multipart form of ``POST /v1/search/upload``."""
 
@@ -797,6 +821,8 @@ class SearchUploadForm(FormModel):
     target: SearchTarget = Field(
         default="clips", description="As for `POST /v1/search` (added with issue 16)."
     )
+    refine: bool | None = _REFINE_RULE
+    refine_candidates: Annotated[int, _REFINE_CANDIDATES_RULE, ASCII_FORM_INT] | None = None
     filter: PrintableText | None = Field(
         default=None,
         description='The JSON of a SearchFilter, as in `POST /v1/search` (`{"labels": ["walk"]}`).',
@@ -820,6 +846,12 @@ class SearchUploadForm(FormModel):
     def _one_position(self) -> SearchUploadForm:
         if self.cursor is not None and "offset" in self.model_fields_set:
             raise ValueError("send offset or cursor, not both (the cursor holds the offset)")
+        return self
+
+    @model_validator(mode="after")
+    def _refine_target(self) -> SearchUploadForm:
+        if self.target != "segments":
+            _refine_needs_segments(self.refine, self.refine_candidates)
         return self
 
     def search_filter(self) -> SearchFilter | None:
@@ -956,6 +988,12 @@ class SearchSegmentsOut(BaseModel):
         description="Indexed clips whose windows are not computed yet (ingested before "
         "segment search, or made under another window layout): `POST /v1/admin/reindex` "
         "computes them."
+    )
+    refined: int = Field(
+        default=0,
+        description="First-pass hits whose range was refined from their clip's frames (0 with "
+        "`refine: false`; fewer than `refine_candidates` when the frame budget ran out, or a "
+        "clip's file could not be read).",
     )
 
 

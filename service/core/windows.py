@@ -23,6 +23,7 @@ import numpy as np
 
 from kinemetric.features.windows import DEFAULT_WINDOWS, Windows, WindowSpec
 from service.core.blobstore import BlobStore
+from service.core.refine import TakeFrames
 
 __all__ = [
     "MIN_RANGE_FRAMES",
@@ -34,6 +35,7 @@ __all__ = [
     "range_frames",
     "range_vector",
     "store_windows",
+    "take_frames",
     "window_layout_key",
 ]
 
@@ -260,8 +262,56 @@ def range_vector(
     kinemetric.errors.MotionParseError
         When the stored file no longer parses.
     """
-    from kinemetric.features.gpd import estimate_body_size
     from kinemetric.features.windows import compute_windows
+
+    take = take_frames(
+        data, format=format, skeleton=skeleton, name=name, descriptor=descriptor,
+        max_frames=max_frames,
+    )  # fmt: skip
+    positions = take.positions  # (n_frames, 15, 3) at the take's resampled rate
+    a, b = range_frames(start_s, end_s, take.fps, positions.shape[0])
+    if b - a < MIN_RANGE_FRAMES:
+        raise ValueError(
+            f"the range {start_s:g}-{end_s:g} s holds {b - a} frame(s) at {take.fps:g} fps; "
+            f"a query range needs at least {MIN_RANGE_FRAMES}"
+        )
+    # The take's body size, and the take's frames up to the range's end, exactly as its stored
+    # windows were computed: the library computes the frame features once per take, so a
+    # window's values may depend on the frames before it. With one scale as long as the range,
+    # the last window of frames [0, b) is [a, b) (the layout aligns a last window to the end).
+    one = WindowSpec(scales_s=((b - a) / take.fps,), stride_frac=1.0)
+    windows = compute_windows(positions[:b], take.scale, take.fps, descriptor, one)
+    return _window_at(windows, a / take.fps, b / take.fps)
+
+
+def take_frames(
+    data: bytes,
+    *,
+    format: str,
+    skeleton: bytes | None,
+    name: str,
+    descriptor: str,
+    max_frames: int | None = None,
+) -> TakeFrames:
+    """Parse a stored clip's file into the frames its windows were computed from.
+
+    Parameters
+    ----------
+    data, skeleton, format, name, descriptor, max_frames
+        As for :func:`range_vector`.
+
+    Returns
+    -------
+    TakeFrames
+        The canonical joints resampled to the service's rate and the windows' length scale (the
+        take's body size when the configuration scales by it).
+
+    Raises
+    ------
+    kinemetric.errors.MotionParseError
+        When the stored file no longer parses.
+    """
+    from kinemetric.features.gpd import estimate_body_size
     from kinemetric.pipeline import canonical_positions
     from service.core.features import feature_config
 
@@ -269,21 +319,9 @@ def range_vector(
     canonical = canonical_positions(
         data, format=format, skeleton=skeleton, name=name, fps=config.fps
     )
-    positions = canonical.positions  # (n_frames, 15, 3) at the take's resampled rate
-    a, b = range_frames(start_s, end_s, canonical.fps, positions.shape[0])
-    if b - a < MIN_RANGE_FRAMES:
-        raise ValueError(
-            f"the range {start_s:g}-{end_s:g} s holds {b - a} frame(s) at {canonical.fps:g} fps; "
-            f"a query range needs at least {MIN_RANGE_FRAMES}"
-        )
-    # The take's body size, and the take's frames up to the range's end, exactly as its stored
-    # windows were computed: the library computes the frame features once per take, so a
-    # window's values may depend on the frames before it. With one scale as long as the range,
-    # the last window of frames [0, b) is [a, b) (the layout aligns a last window to the end).
+    positions = np.asarray(canonical.positions, dtype=np.float64)
     scale = estimate_body_size(positions) if config.body_scale else 1.0
-    one = WindowSpec(scales_s=((b - a) / canonical.fps,), stride_frac=1.0)
-    windows = compute_windows(positions[:b], scale, canonical.fps, config.descriptor, one)
-    return _window_at(windows, a / canonical.fps, b / canonical.fps)
+    return TakeFrames(positions, float(canonical.fps), float(scale))
 
 
 def _window_at(windows: Windows, start_s: float, end_s: float) -> np.ndarray:

@@ -83,16 +83,21 @@ def _work(app, handlers=None) -> None:
         pass
 
 
-@pytest.fixture
-def library(client, app):
-    """The take and its five pieces stored as clips; returns (take id, piece ids)."""
-    pieces = _pieces()
-    take = upload(client, _take(pieces), filename="take.bvh").json()["id"]
+def _store(client, app, pieces: list[synth.SyntheticMotion], prefix: str = "") -> tuple:
+    """Store the take of ``pieces`` and each piece as a clip; return (take id, piece ids)."""
+    take = upload(client, _take(pieces), filename=f"{prefix}take.bvh").json()["id"]
     ids = [
-        upload(client, p.to_bvh().encode(), filename=f"{k}.bvh", label=k).json()["id"]
+        upload(client, p.to_bvh().encode(), filename=f"{prefix}{k}.bvh", label=k).json()["id"]
         for k, p in zip(KINDS, pieces, strict=True)
     ]
     _work(app)
+    return take, ids
+
+
+@pytest.fixture
+def library(client, app):
+    """The take and its five pieces stored as clips; returns (take id, piece ids)."""
+    take, ids = _store(client, app, _pieces())
     for cid in (take, *ids):
         assert client.get(f"/v1/clips/{cid}").json()["status"] == "ready"
     return take, ids
@@ -148,7 +153,7 @@ def test_hits_of_one_take_do_not_overlap_much(client, library):
     take, ids = library
     from kinemetric.features.windows import temporal_iou
 
-    body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True)
+    body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True, refine=False)
     hits = body["results"]
     # a 4 s query meets the windows of a near scale only (4 s), one per moment: fewer than k
     assert 5 <= len(hits) < 20
@@ -308,3 +313,96 @@ def test_clip_search_features_segment_search_does_not_take_are_422(client, libra
         assert "segments" in r.json()["detail"] or "clip_id" in r.json()["detail"], r.text
     r = client.post("/v1/search/batch", json={"queries": [{"clip_id": take, "target": "segments"}]})
     assert r.status_code == 422 and "queries[0]" in r.json()["detail"], r.text
+
+
+# A take whose pieces are off the window grid: 3.7 s and 3.4 s long, so the second piece starts
+# at frame 111 (the 2.83 s windows start every 21 frames, the 4 s ones every 30).
+OFF_S = (3.7, 3.4, 3.7, 3.4, 3.7)
+
+
+def _off_grid_pieces() -> list[synth.SyntheticMotion]:
+    return [
+        synth.generate(k, seed=7, n_frames=int(round(s * FPS)), proportion_jitter=0.0)
+        for k, s in zip(KINDS, OFF_S, strict=True)
+    ]
+
+
+@pytest.fixture
+def off_grid(client, app):
+    """The off-grid take and its pieces as clips of their own; returns (take id, piece ids)."""
+    return _store(client, app, _off_grid_pieces(), prefix="off_")
+
+
+def test_refined_hits_are_closer_to_the_true_range_than_the_grid(client, off_grid):
+    from kinemetric.features.windows import temporal_iou
+
+    take, ids = off_grid
+    bounds = np.concatenate([[0.0], np.cumsum(OFF_S)])
+
+    def best_iou(hits: list[dict], true: tuple[float, float]) -> float:
+        ious = [float(temporal_iou(h["start_s"], h["end_s"], *true))
+                for h in hits if h["clip_id"] == take]  # fmt: skip
+        return max(ious, default=0.0)
+
+    grid_iou, fine_iou = [], []
+    for i, cid in enumerate(ids):
+        grid = _segments(client, clip_id=cid, k=5, refine=False)
+        fine = _segments(client, clip_id=cid, k=5, refine=True, refine_candidates=5)
+        assert grid["refined"] == 0 and 1 <= fine["refined"] <= 5
+        true = (bounds[i], bounds[i + 1])
+        grid_iou.append(best_iou(grid["results"], true))
+        fine_iou.append(best_iou(fine["results"], true))
+        assert fine_iou[-1] >= grid_iou[-1] - 1e-9, (KINDS[i], grid["results"], fine["results"])
+        assert fine["results"][0]["distance"] <= grid["results"][0]["distance"] + 1e-6
+        d = [h["distance"] for h in fine["results"]]
+        assert d == sorted(d)
+    # Off the grid, the refined ranges are clearly closer (measured: mean best IoU 0.64 -> 0.75).
+    assert np.mean(fine_iou) > np.mean(grid_iou) + 0.05, (grid_iou, fine_iou)
+    assert sum(f > g + 0.1 for f, g in zip(fine_iou, grid_iou, strict=True)) >= 2
+
+
+def test_refine_works_for_ranges_and_uploads_and_keeps_out_of_the_query_range(client, off_grid):
+    take, ids = off_grid
+    start, end = 3.7, 7.1  # the squat's range of the take
+    body = _segments(client, clip_id=take, start_s=start, end_s=end, k=5, refine=True)
+    assert body["refined"] >= 1
+    for h in body["results"]:  # exclude_self: no refined range reaches into the query range
+        if h["clip_id"] == take:
+            assert h["end_s"] <= start + 1e-9 or h["start_s"] >= end - 1e-9, h
+    piece = _off_grid_pieces()[1].to_bvh().encode()
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("squat.bvh", piece, "application/octet-stream")},
+        data={"target": "segments", "k": "3", "metric": "euclidean", "refine": "true",
+              "refine_candidates": "4"},
+    )  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert 1 <= r.json()["refined"] <= 4
+    hit = next(h for h in r.json()["results"] if h["clip_id"] == take)
+    assert hit["start_s"] == pytest.approx(start, abs=0.15)
+    assert hit["end_s"] == pytest.approx(end, abs=0.15)
+
+
+def test_bad_refine_values_are_422(client, off_grid):
+    take, _ = off_grid
+    for extra, needle in (
+        ({"refine": "maybe"}, "refine"),
+        ({"refine_candidates": 0}, "refine_candidates"),
+        ({"refine_candidates": 51}, "refine_candidates"),
+        ({"refine_candidates": 2.5}, "refine_candidates"),
+        ({"refine": True, "target": "clips"}, "needs target 'segments'"),
+        ({"refine_candidates": 5, "target": "clips"}, "needs target 'segments'"),
+    ):
+        r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
+        assert r.status_code == 422, (extra, r.text)
+        assert needle in r.json()["detail"], (extra, r.json()["detail"])
+    for data, needle in (
+        ({"target": "segments", "refine_candidates": "99"}, "refine_candidates"),
+        ({"target": "clips", "refine": "true"}, "needs target 'segments'"),
+    ):
+        r = client.post(
+            "/v1/search/upload",
+            files={"file": ("a.bvh", _pieces()[0].to_bvh().encode(), "application/octet-stream")},
+            data=data,
+        )
+        assert r.status_code == 422 and needle in r.json()["detail"], (data, r.text)

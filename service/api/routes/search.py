@@ -129,7 +129,11 @@ def search_batch(
     },
 )
 async def search_upload(
-    request: Request, index: IndexDep, settings: SettingsDep
+    request: Request,
+    index: IndexDep,
+    settings: SettingsDep,
+    session_factory: SessionFactoryDep,
+    blobs: BlobsDep,
 ) -> SearchOut | SearchSegmentsOut:
     """Parse and embed the uploaded motion on the fly (it is not stored), then search.
 
@@ -146,8 +150,8 @@ async def search_upload(
             unsupported += [f for f in ("offset", "explain") if getattr(form, f)]
             if unsupported:
                 raise UnprocessableEntity(
-                    "target 'segments' takes k, metric, label and name, not "
-                    + ", ".join(unsupported)
+                    "target 'segments' takes k, metric, label, name, refine and "
+                    "refine_candidates, not " + ", ".join(unsupported)
                 )
             return segments.search_segments_by_upload(
                 index,
@@ -156,6 +160,10 @@ async def search_upload(
                 metric=form.metric,
                 label=form.label,
                 max_frames=settings.max_frames,
+                refine=form.refine,
+                refine_candidates=form.refine_candidates,
+                session_factory=session_factory,
+                blobs=blobs,
             )
         return search.search_by_upload(
             index,

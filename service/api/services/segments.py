@@ -13,6 +13,7 @@ of its motion) and suppresses the overlapping windows of one moment of one clip
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -28,12 +29,29 @@ from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
+from service.core.refine import DEFAULT_CANDIDATES, FramesCache, TakeFrames, refine_hits
+from service.core.window_index import WindowHits
 
-__all__ = ["NMS_IOU", "search_segments_by_clip", "search_segments_by_upload"]
+__all__ = [
+    "NMS_IOU",
+    "REFINE_DEFAULT",
+    "Refine",
+    "search_segments_by_clip",
+    "search_segments_by_upload",
+]
+
+log = logging.getLogger(__name__)
 
 NMS_IOU = 0.5
 """Temporal IoU above which a window is suppressed by a better hit of the same clip (the
 setting of the segment evaluation, docs/RESULTS.md "Segment search")."""
+
+REFINE_DEFAULT = True
+"""Whether a segment search refines its best hits unless the request says (docs/RESULTS.md,
+"Refining segment hits")."""
+
+_FRAMES = FramesCache()
+"""Parsed frames of recently refined clips, by file hash (this process's)."""
 
 _END_SLACK_S = 1.0 / 30.0
 """A query range may end this much past the clip's duration (one frame at 30 fps)."""
@@ -146,6 +164,75 @@ def _embedded(snapshot: IndexSnapshot, raw: np.ndarray, metric: str, what: str) 
     return vector
 
 
+@dataclass(frozen=True)
+class Refine:
+    """The second stage of a segment search: refine the first ``candidates`` hits' ranges.
+
+    ``session_factory`` and ``blobs`` read the hits' clips and stored files; ``max_frames`` is
+    ``KINEMETRIC_MAX_FRAMES`` (a stored file is parsed as at ingestion).
+    """
+
+    candidates: int
+    session_factory: sessionmaker[Session]
+    blobs: BlobStore
+    max_frames: int | None = None
+
+
+def _refined(
+    snapshot: IndexSnapshot,
+    metric: str,
+    vector: np.ndarray,
+    hits: WindowHits,
+    refine: Refine,
+    k: int,
+    exclude: tuple[str, float, float] | None,
+) -> tuple[WindowHits, int]:
+    """Refine the first pass's best hits from their clips' frames (:mod:`service.core.refine`)."""
+    from kinemetric.errors import MotionParseError
+    from service.core.windows import take_frames
+
+    wanted = list(dict.fromkeys(hits.clip_ids[: refine.candidates]))
+    with refine.session_factory() as session, session.begin():
+        clips = {
+            cid: _QueryClip(c.public_id, c.name, c.format, c.sha256, c.skeleton_sha256, 0.0)
+            for cid, c in ClipRepository(session).get_many_by_public_id(wanted).items()
+        }
+
+    def frames_of(clip_id: str) -> TakeFrames | None:
+        clip = clips.get(clip_id)
+        if clip is None:  # deleted since the snapshot: its hit stays as it is
+            return None
+
+        def load() -> TakeFrames:
+            data = refine.blobs.read_bytes(clip.sha256)
+            skeleton = (
+                refine.blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
+            )
+            return take_frames(
+                data, format=clip.format, skeleton=skeleton, name=clip.name,
+                descriptor=snapshot.descriptor, max_frames=refine.max_frames,
+            )  # fmt: skip
+
+        try:
+            return _FRAMES.get((clip.sha256, clip.skeleton_sha256), load)
+        except (BlobNotFound, MotionParseError, ValueError) as exc:
+            log.warning("segment hit of clip %s not refined: %s", clip_id, exc)
+            return None
+
+    q = np.asarray(vector, dtype=np.float64)
+
+    def score(raw: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):
+            emb = np.asarray(snapshot.embed(raw, metric), dtype=np.float64)
+        return np.sqrt(((emb - q) ** 2).sum(axis=1))
+
+    out = refine_hits(
+        hits, frames_of, score, k=k, candidates=refine.candidates,
+        descriptor=snapshot.descriptor, iou=NMS_IOU, exclude=exclude,
+    )  # fmt: skip
+    return out.hits, out.refined
+
+
 def _answer(
     snapshot: IndexSnapshot,
     metric: str,
@@ -156,14 +243,19 @@ def _answer(
     exclude: tuple[str, float, float] | None,
     query: SearchQuery,
     query_s: float,
+    refine: Refine | None = None,
 ) -> SearchSegmentsOut:
     windows = snapshot.windows(metric)
     allowed = None
     if label is not None:
         allowed = np.asarray([snapshot.labels.get(c) == label for c in windows.clip_ids], bool)
+    first = k if refine is None else max(k, refine.candidates)
     hits = windows.search(
-        vector, k, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU, query_s=query_s
+        vector, first, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU, query_s=query_s
     )
+    refined = 0
+    if refine is not None and len(hits.clip_ids):
+        hits, refined = _refined(snapshot, metric, vector, hits, refine, k, exclude)
     results = [
         SearchSegmentHit(
             clip_id=cid,
@@ -185,6 +277,7 @@ def _answer(
         results=results,
         windows=windows.size,
         clips_without_windows=snapshot.size - len(windows.clip_ids),
+        refined=refined,
     )
 
 
@@ -207,8 +300,9 @@ def search_segments_by_clip(
     blobs : BlobStore
         The blob store (the clip's file, for a range query).
     request : SearchIn
-        ``clip_id``, ``k``, ``metric``, ``label``, ``exclude_self``, and ``start_s`` /
-        ``end_s`` for a range query.
+        ``clip_id``, ``k``, ``metric``, ``label``, ``exclude_self``, ``start_s`` /
+        ``end_s`` for a range query, and ``refine`` / ``refine_candidates`` (the second stage,
+        :mod:`service.core.refine`).
     max_frames : int, optional
         ``KINEMETRIC_MAX_FRAMES``.
 
@@ -252,7 +346,24 @@ def search_segments_by_clip(
         exclude=(clip.public_id, start_s, end_s) if request.exclude_self else None,
         query=query,
         query_s=max(query_s, 1e-3),
+        refine=_refine_of(
+            request.refine, request.refine_candidates, session_factory, blobs, max_frames
+        ),
     )
+
+
+def _refine_of(
+    refine: bool | None,
+    candidates: int | None,
+    session_factory: sessionmaker[Session] | None,
+    blobs: BlobStore | None,
+    max_frames: int | None,
+) -> Refine | None:
+    """Return the second stage a request asks for (None: the first pass only)."""
+    on = REFINE_DEFAULT if refine is None else refine
+    if not on or session_factory is None or blobs is None:
+        return None
+    return Refine(candidates or DEFAULT_CANDIDATES, session_factory, blobs, max_frames)
 
 
 def search_segments_by_upload(
@@ -263,11 +374,17 @@ def search_segments_by_upload(
     metric: str,
     label: str | None,
     max_frames: int | None = None,
+    refine: bool | None = None,
+    refine_candidates: int | None = None,
+    session_factory: sessionmaker[Session] | None = None,
+    blobs: BlobStore | None = None,
 ) -> SearchSegmentsOut:
     """Embed an uploaded clip on the fly (it is not stored) and find its nearest time ranges.
 
-    Raises what :func:`service.api.services.search.search_by_upload` raises, for the same
-    reasons.
+    ``refine`` (None: :data:`REFINE_DEFAULT`) and ``refine_candidates`` as for a stored-clip
+    query; refining reads the hits' clips through ``session_factory`` and ``blobs`` (without
+    them, no refinement). Raises what :func:`service.api.services.search.search_by_upload`
+    raises, for the same reasons.
     """
     snapshot = index.current()
     features = upload_features(snapshot, upload, max_frames=max_frames)
@@ -282,4 +399,5 @@ def search_segments_by_upload(
         exclude=None,
         query=SearchQuery(name=upload.name),
         query_s=max(features.frames / features.fps if features.fps > 0 else 0.0, 1e-3),
+        refine=_refine_of(refine, refine_candidates, session_factory, blobs, max_frames),
     )
