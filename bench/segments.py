@@ -4,6 +4,8 @@
     nice -n 10 .venv/bin/python -m bench.segments --spec 1,2,4:0.25 --spec 2,4:0.5
     nice -n 10 .venv/bin/python -m bench.segments --latency        # ten hours of windows
     nice -n 10 .venv/bin/python -m bench.segments --ingest         # a 10-minute take
+    nice -n 10 .venv/bin/python -m bench.segments --refine 10 20   # a second stage, each N
+    nice -n 10 .venv/bin/python -m bench.segments --latency --refine 10 20  # its cost
 
 **Quality** (in process, real dev clips, ``$KINEMETRIC_SHARED/data/mocap-dev``). Per seed, the
 project protocol's split (:func:`kinemetric.evaluate.stratified_split`): the default learner
@@ -25,6 +27,17 @@ that of the piece it overlaps most. Reported per query and averaged:
   the range of the piece it overlaps most;
 - whole-clip ``rprec`` and ``p5``: the same queries ranking the same database clips as clips;
 - ``--oracle``: one "window" per piece, exactly its range (what the window grid costs).
+
+``--refine N [N ...]``: a second stage over the first pass's ``N`` best hits (after
+suppression; every ``N`` scored from one refinement of the largest): ``--refine-mode frames``
+(the default) moves each hit's start and end by up to ``--refine-steps`` steps of
+``--refine-step-frac`` of its length and takes the range whose exact descriptor, computed from
+the take's frames (:func:`kinemetric.features.refine.refine_hit`), is nearest the query;
+``pairs`` and ``prior`` need no frames (:class:`Refine`). The refined hits are ranked by their
+new distance and suppressed again, the first pass's later hits follow; a refined hit's class is
+the piece its new range overlaps most. ``ms`` is the second stage's wall time per query,
+``frames`` the frames its GPD read. With ``--latency``, :func:`refine_latency` times one
+candidate by hit length.
 
 A search keeps only the windows whose scale is within ``@ratio`` of the query's duration
 (``--spec 1,2,4:0.25@1.5``; :func:`~kinemetric.features.windows.scale_mask`); without ``@`` every
@@ -313,7 +326,9 @@ class Refine:
     ``mode``: ``"frames"`` refines each hit's start and end from the take's frames
     (:func:`kinemetric.features.refine.refine_hit`); ``"pairs"`` needs no frames: each hit is
     also compared as the mean of its embedded window and each overlapping window (IoU >= 0.5,
-    a scale the query matches) of its take, with the mean range, and keeps the nearest.
+    a scale the query matches) of its take, with the mean range, and keeps the nearest;
+    ``"prior"`` needs no frames either: a length prior, each hit's distance times
+    ``1 + prior * |log(length / query's duration)|``.
     """
 
     ns: tuple[int, ...]  # hits refined (the first N of the first pass), each scored
@@ -321,10 +336,12 @@ class Refine:
     steps: int = REFINE_STEPS
     step_frac: float = REFINE_STEP_FRAC
     max_ratio: float | None = None  # refined lengths at most this times the query's
+    prior: float = 0.5  # "prior": distance x (1 + prior |log(length / query's)|)
 
     @property
     def name(self) -> str:
         extra = "" if self.mode != "frames" else f" steps {self.steps} x {self.step_frac:g}"
+        extra += "" if self.mode != "prior" else f" {self.prior:g}"
         extra += "" if self.max_ratio is None else f" <= {self.max_ratio:g}x query"
         return f"{self.mode}{extra}"
 
@@ -362,6 +379,11 @@ def refined_scores(
         if refine.mode == "frames":
             ranges, dist, frames = _refine_frames(q[i], float(q_dur[i]), tw, keep[:n_max], takes,
                                                   bodies, embed, refine)  # fmt: skip
+        elif refine.mode == "prior":
+            ranges = np.stack([tw.start_s[keep[:n_max]], tw.end_s[keep[:n_max]]], axis=1)
+            d = np.sqrt(((emb_windows[keep[:n_max]] - q[i]) ** 2).sum(axis=1))
+            off = np.abs(np.log((ranges[:, 1] - ranges[:, 0]) / float(q_dur[i])))
+            dist, frames = d * (1.0 + refine.prior * off), np.zeros(len(d), dtype=np.int64)
         else:
             ranges, dist = _refine_pairs(q[i], float(q_dur[i]), tw, emb_windows, match,
                                          keep[:n_max])  # fmt: skip
@@ -757,9 +779,12 @@ def main(argv: list[str] | None = None) -> None:
         help="also refine the first pass's N best hits (several N: each scored)",
     )  # fmt: skip
     parser.add_argument(
-        "--refine-mode", action="append", choices=["frames", "pairs"],
-        help="frames: exact descriptors of ranges near each hit; pairs: no frames (repeatable)",
+        "--refine-mode", action="append", choices=["frames", "pairs", "prior"],
+        help="frames: exact descriptors of ranges near each hit; pairs, prior: no frames "
+        "(repeatable)",
     )  # fmt: skip
+    parser.add_argument("--refine-prior", type=float, action="append",
+                        help="the prior's weight(s) (mode prior; default 0.5)")  # fmt: skip
     parser.add_argument("--refine-steps", type=int, default=REFINE_STEPS)
     parser.add_argument("--refine-step-frac", type=float, default=REFINE_STEP_FRAC)
     parser.add_argument(
@@ -786,8 +811,9 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("the quality evaluation needs the dev clips (drop --synthetic)")
         refines = [
             Refine(tuple(args.refine), mode, args.refine_steps, args.refine_step_frac,
-                   args.refine_max_ratio)
+                   args.refine_max_ratio, prior)
             for mode in (args.refine_mode or ["frames"])
+            for prior in (args.refine_prior or [0.5] if mode == "prior" else [0.5])
         ] if args.refine else []  # fmt: skip
         result["quality"] = quality(dev, args.seeds, settings, args.oracle, refines)
         print(json.dumps(result["quality"], indent=1))

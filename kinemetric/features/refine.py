@@ -4,8 +4,8 @@ The stored windows of a take (:mod:`kinemetric.features.windows`) sit on a grid:
 starts a quarter of a window apart. A motion rarely starts on the grid or lasts exactly one scale,
 so the best window of a piece holds some of its neighbours' frames and misses some of its own.
 :func:`refine_hit` searches the ranges around one hit, start and end each moved by
-``-steps..steps`` times ``step_frac`` of the hit's length (:class:`RefineGrid`; by default a
-step of 1/16 of the hit, so up to a quarter of it either way: the grid's stride), computes the
+``-steps..steps`` times ``step_frac`` of the hit's length (:class:`RefineGrid`; by default 3
+steps of 1/16 of the hit, so up to 3/16 of it either way, most of the grid's stride), computes the
 exact descriptor of every such range from the take's frames in one GPD pass over the frames they
 span (:func:`~kinemetric.features.windows.range_vectors`), and keeps the range nearest to the
 query. The hit's own range is among them, so a refined distance is never larger than the hit's.
@@ -41,9 +41,13 @@ __all__ = [
     "refine_hit",
 ]
 
-#: Offsets tried either way, for the start and for the end (``(2 * steps + 1) ** 2`` ranges).
-REFINE_STEPS = 4
-#: Step of an offset, as a fraction of the hit's length (1/16: 4 steps are the grid's stride).
+#: Offsets tried either way, for the start and for the end (``(2 * steps + 1) ** 2`` ranges):
+#: 3 steps of 1/16, up to 3/16 of the hit (three quarters of the windows' stride). Chosen on the
+#: dev takes (docs/RESULTS.md, "Refining segment hits"), refining 20 hits: R-precision of distinct
+#: pieces +0.036 +- 0.009 (every seed), against +0.027 with 2 steps (3 steps gain more on every
+#: seed) and +0.048 +- 0.014 with 4 (one seed lower, and -0.05 in the hits' IoU on every seed).
+REFINE_STEPS = 3
+#: Step of an offset, as a fraction of the hit's length.
 REFINE_STEP_FRAC = 1.0 / 16.0
 #: Fewest frames of a refined range.
 MIN_FRAMES = 8

@@ -129,7 +129,7 @@ MAX_EXPLAIN_TOP = 200
 _REFINE_RULE = Field(
     default=None,
     description="With `target: segments`: refine the best hits' start and end from their "
-    "clips' frames and rank them again (the second stage; default true, docs/API.md "
+    "clips' frames and rank them again (the second stage; default false, docs/API.md "
     '"Refining segment hits"). `false`: the window grid\'s ranges only.',
 )
 _REFINE_CANDIDATES_RULE = Field(

@@ -3,14 +3,14 @@
 The window index (:mod:`service.core.window_index`) ranks the stored windows, which sit on a grid
 (scales sqrt(2) apart, starts a quarter of a window apart). :func:`refine_hits` takes the first
 ``candidates`` hits of that first pass and, for each, compares the ranges around it (start and
-end each moved by up to a quarter of the hit, :func:`kinemetric.features.refine.refine_hit`)
+end each moved by up to 3/16 of the hit, :func:`kinemetric.features.refine.refine_hit`)
 by the exact descriptor of their frames, computed from the clip's stored file as its windows
 were (:func:`service.core.windows.take_frames`), embedded under the same snapshot as the query.
 Each refined hit takes its best range and distance; the refined hits are ranked by distance and
 suppressed again (temporal IoU per clip), and the first pass's later hits follow unrefined.
 A refined distance is never larger than the hit's own, so the answer stays sorted.
 
-Cost is per candidate, not per indexed hour: the GPD of about 1.5 times the hit's frames
+Cost is per candidate, not per indexed hour: the GPD of about 1.4 times the hit's frames
 (docs/RESULTS.md, "Refining segment hits"). :data:`FRAME_BUDGET` bounds the frames one query
 reads; the parsed frames of recent clips are kept in a byte-bounded cache (:class:`FramesCache`)
 keyed by the file's content hash, so a take searched again is not parsed again.
@@ -46,9 +46,10 @@ DEFAULT_CANDIDATES = 20
 MAX_CANDIDATES = 50
 """Most first-pass hits one request may refine."""
 
-FRAME_BUDGET = 20_000
-"""Most frames one query's refinement reads (the GPD of its candidates' neighbourhoods, at
-30 fps; about 1.3 s of one core): later candidates stay unrefined. 20 hits of 16 s fit."""
+FRAME_BUDGET = 9_000
+"""Most frames one query's refinement reads (the GPD of its candidates' neighbourhoods, 1.375
+times each hit's frames at 30 fps; about 0.5-1.5 s of one core): later candidates stay
+unrefined. 20 hits of 10 s fit."""
 
 CACHE_BYTES = 256 << 20
 """Bytes of parsed clip frames kept between queries (float64 joints: 360 bytes a frame, about

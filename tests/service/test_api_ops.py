@@ -142,6 +142,8 @@ def test_openapi_documents_every_form_field_and_training_parameter(client):
             "explain",
             "explain_top",
             "target",
+            "refine",
+            "refine_candidates",
         },
         "/v1/skeleton": {"file", "skeleton", "fps", "max_frames"},
     }

@@ -356,7 +356,7 @@ def test_refined_hits_are_closer_to_the_true_range_than_the_grid(client, off_gri
         assert fine["results"][0]["distance"] <= grid["results"][0]["distance"] + 1e-6
         d = [h["distance"] for h in fine["results"]]
         assert d == sorted(d)
-    # Off the grid, the refined ranges are clearly closer (measured: mean best IoU 0.64 -> 0.75).
+    # Off the grid, the refined ranges are clearly closer (measured: mean best IoU 0.64 -> 0.74).
     assert np.mean(fine_iou) > np.mean(grid_iou) + 0.05, (grid_iou, fine_iou)
     assert sum(f > g + 0.1 for f, g in zip(fine_iou, grid_iou, strict=True)) >= 2
 

@@ -40,7 +40,7 @@ def test_range_vectors_refuse_bad_ranges() -> None:
 
 
 def test_neighbourhood_holds_the_hit_and_stays_inside() -> None:
-    a, b = neighbourhood(10, 74, 80)
+    a, b = neighbourhood(10, 74, 80, RefineGrid(steps=4))
     assert ((a == 10) & (b == 74)).any()
     assert a.min() >= 0 and b.max() <= 80 and (b - a >= 8).all()
     assert len(set(zip(a.tolist(), b.tolist(), strict=True))) == a.size  # distinct
@@ -68,5 +68,5 @@ def test_refine_hit_finds_the_range_a_query_was_cut_from() -> None:
     best = refine_hit(p, body, FPS, *hit, score)
     assert (best.start, best.stop) == true
     assert best.distance == pytest.approx(0.0, abs=1e-6)
-    assert best.ranges == 81 and best.frames == 90 + 2 * 24
+    assert best.ranges == 49 and best.frames == 90 + 2 * 18  # 3 steps of 6 frames either way
     assert best.distance < float(score(range_vectors(p, body, FPS, [hit[0]], [hit[1]]))[0])
