@@ -1038,17 +1038,22 @@ class Client:
         metric: Metric = "learned",
         label: str | None = None,
         exclude_self: bool = True,
+        refine: bool | None = None,
     ) -> SegmentAnswer:
         """Find the ``k`` moments inside stored clips nearest to a stored clip or a range of it.
 
         ``start_s`` to ``end_s`` (seconds; both or neither) queries that time range of the clip
-        (``"target": "segments"``; API.md "Segment search").
+        (``"target": "segments"``; API.md "Segment search"). ``refine``: refine the best hits'
+        ranges from their clips' frames (None: the server's default; API.md "Refining segment
+        hits").
         """
         if (start_s is None) != (end_s is None):
             raise ValueError("start_s and end_s go together: give both or neither")
         query: dict[str, Any] = {"clip_id": clip_id, "target": "segments"}
         if start_s is not None:
             query.update(start_s=float(start_s), end_s=float(end_s))  # type: ignore[arg-type]
+        if refine is not None:
+            query["refine"] = bool(refine)
         body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
         return self._json("POST", "/v1/search", json=body)
 
@@ -1089,12 +1094,15 @@ class Client:
         metric: Metric = "learned",
         label: str | None = None,
         skeleton: FileArg | None = None,
+        refine: bool | None = None,
     ) -> SegmentAnswer:
         """Find the ``k`` moments inside stored clips nearest to a file not stored.
 
         ``/v1/search/upload`` with ``target=segments``, as :meth:`search_segments`.
         """
         data = {**_upload_fields(k, metric, label), "target": "segments"}
+        if refine is not None:
+            data["refine"] = "true" if refine else "false"
         return self._upload_search(file, skeleton, data)
 
     def _upload_search(self, file: FileArg, skeleton: FileArg | None, data: dict[str, str]) -> Any:

@@ -179,19 +179,27 @@ def _main_search(args: argparse.Namespace) -> int:
             err=True,
         )
         return 2
+    if args.refine and not args.segments:
+        _out("kinemetric search: --refine goes with --segments", err=True)
+        return 2
     common = {"k": args.k, "metric": args.metric, "label": args.label}
+    refine = True if args.refine else None  # None: the server's default
+    answer: Any
     try:
         with make_client(args) as client:
-            if query.is_file():
-                find = client.search_segments_by_file if args.segments else client.search_by_file
-                answer = find(query, skeleton=skeleton, **common)
+            if query.is_file() and args.segments:
+                answer = client.search_segments_by_file(
+                    query, skeleton=skeleton, refine=refine, **common
+                )
+            elif query.is_file():
+                answer = client.search_by_file(query, skeleton=skeleton, **common)
             elif args.query.startswith("c_"):
                 if args.skeleton is not None:
                     _out("kinemetric search: --skeleton goes with a query FILE", err=True)
                     return 2
                 if args.segments:
                     answer = client.search_segments(
-                        args.query, start_s=args.start, end_s=args.end, **common
+                        args.query, start_s=args.start, end_s=args.end, refine=refine, **common
                     )
                 else:
                     answer = client.search(args.query, **common)
@@ -449,6 +457,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--start", type=time_s, metavar="S", help="with --segments: query this range of the clip"
     )
     search.add_argument("--end", type=time_s, metavar="S", help="the range's end, in seconds")
+    search.add_argument(
+        "--refine",
+        action="store_true",
+        help="with --segments: refine the best moments' ranges from their clips' frames (slower)",
+    )
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)
     search.set_defaults(func=_main_search)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import http.server
+import json
 import re
 import threading
 import time
@@ -289,6 +290,14 @@ def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_
         for line in lines[2:]:
             start, end = (float(v) for v in line.split()[4:6])
             assert end <= 4.0 or start >= 8.0, line
+
+        # Refined, the file's best moment is still its own range, and the answer says so
+        assert main(["search", str(query), "--segments", "--refine", "-k", "2", "--metric",
+                     "euclidean", "--json", "--url", "http://km"]) == 0  # fmt: skip
+        answer = json.loads(capsys.readouterr().out)
+        assert answer["refined"] >= 1
+        best = answer["results"][0]
+        assert (best["start_s"], best["end_s"]) == pytest.approx((4.0, 8.0), abs=0.05)
     finally:
         stop.set()
         thread.join(timeout=30)
@@ -299,6 +308,7 @@ def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_
     [
         (["search", "c_x", "--segments", "--start", "1"], "--start and --end go together"),
         (["search", "c_x", "--start", "1", "--end", "2"], "--start/--end take a time range"),
+        (["search", "c_x", "--refine"], "--refine goes with --segments"),
     ],
 )
 def test_a_time_range_needs_both_ends_and_segments(argv, message, capsys):
