@@ -50,8 +50,7 @@ REFINE_DEFAULT = False
 """Whether a segment search refines its best hits unless the request says. Off: on the dev takes
 refining 20 hits raises the R-precision of distinct pieces (+0.036 +- 0.009) and precision at 5
 hardly (+0.011 +- 0.006), at 10-40 ms of one core per refined hit against a few ms for the whole
-first pass
-(docs/RESULTS.md, "Refining segment hits")."""
+first pass (docs/RESULTS.md, "Refining segment hits")."""
 
 _FRAMES = FramesCache()
 """Parsed frames of recently refined clips, by file hash (this process's)."""
