@@ -846,6 +846,24 @@ def test_segment_hits_show_their_range_and_play_only_it(
     for clip_id, start, end in hits:  # exclude_self: nothing overlapping the query range
         assert clip_id != take or end <= 8.0 or start >= 12.0, hits
 
+    # Refining the hits (the second stage): the summary says how many were, the URL keeps it,
+    # and no refined range reaches into the query range.
+    assert page.locator("#refine-field").is_visible()
+    page.check("#refine-hits")
+    page.click("#search-button")
+    page.wait_for_function(
+        "() => / refined/.test(document.querySelector('#metric-used')?.textContent ?? '')",
+        timeout=60_000,
+    )
+    assert "refine=true" in page.url
+    hits = page.eval_on_selector_all(
+        ".segment-card",
+        "cs => cs.map(c => [c.dataset.clipId, Number(c.dataset.start), Number(c.dataset.end)])",
+    )
+    assert hits
+    for clip_id, start, end in hits:
+        assert clip_id != take or end <= 8.0 + 1e-6 or start >= 12.0 - 1e-6, hits
+
 
 # ----- to label (runs last: it labels the unlabeled clips) -----
 

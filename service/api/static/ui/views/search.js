@@ -124,6 +124,18 @@ export function mount(container, params, { navigate }) {
     h("span.field-label", { text: "Only this range of the query clip (s, optional)" }),
     h("div.field-row", null, rangeStart, rangeEnd),
   );
+  // The second stage of segment search (API.md "Refining segment hits"): slower, off by default.
+  const refineHits = h("input", {
+    type: "checkbox",
+    id: "refine-hits",
+    checked: params.get("refine") === "true",
+  });
+  const refineField = h(
+    "label.check",
+    { id: "refine-field", title: "Move the best hits' ends off the windows' grid (from the frames)" },
+    refineHits,
+    " refine the hits' ranges (slower)",
+  );
   const metricButtons = METRICS.map((m) =>
     h("button.segment", {
       type: "button",
@@ -170,6 +182,7 @@ export function mount(container, params, { navigate }) {
       ),
     ),
     rangeField,
+    refineField,
     h(
       "div.field-row",
       null,
@@ -271,6 +284,7 @@ export function mount(container, params, { navigate }) {
     state.target = target;
     for (const b of targetButtons) b.setAttribute("aria-checked", String(b.dataset.target === target));
     rangeField.hidden = state.mode !== "clip" || target !== "segments";
+    refineField.hidden = target !== "segments";
   }
 
   /** The query range typed (both ends), null when none; throws a message when half given. */
@@ -377,6 +391,7 @@ export function mount(container, params, { navigate }) {
             exclude_self: excludeSelf.checked,
             target: "segments",
             ...(state.range ?? {}),
+            ...(refineHits.checked ? { refine: true } : {}),
           }
         : {
             ...ref,
@@ -416,7 +431,7 @@ export function mount(container, params, { navigate }) {
       };
       const extra =
         state.target === "segments"
-          ? { target: "segments" } // a segment hit has no explanation
+          ? { target: "segments", refine: refineHits.checked ? "true" : null } // no explanation
           : { explain: "true", explain_top: WHY_GROUPS };
       requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...extra })));
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
@@ -434,6 +449,7 @@ export function mount(container, params, { navigate }) {
         state.clipId = clip.id;
         const query = new URLSearchParams({ clip: clip.id, metric: state.metric, k });
         if (state.target !== "clips") query.set("target", state.target);
+        if (state.target === "segments" && refineHits.checked) query.set("refine", "true");
         if (state.range) {
           query.set("start_s", state.range.start_s);
           query.set("end_s", state.range.end_s);
@@ -603,6 +619,7 @@ export function mount(container, params, { navigate }) {
           answer.results.length === 1 ? "" : "s"
         }`,
         answer.target === "segments" ? ` among ${answer.windows} windows` : "",
+        answer.refined ? ` · ${answer.refined} refined` : "",
       ]),
     );
     if (answer.target === "segments" && answer.clips_without_windows) {
