@@ -330,6 +330,7 @@ class Refine:
     (:func:`kinemetric.features.refine.refine_hit`); ``"pairs"`` needs no frames: each hit is
     also compared as the mean of its embedded window and each overlapping window (IoU >= 0.5,
     a scale the query matches) of its take, with the mean range, and keeps the nearest;
+    ``"smooth"`` scores each hit by the mean distance of itself and those windows;
     ``"prior"`` needs no frames either: a length prior, each hit's distance times
     ``1 + prior * |log(length / query's duration)|``.
     """
@@ -382,6 +383,10 @@ def refined_scores(
         if refine.mode == "frames":
             ranges, dist, frames = _refine_frames(q[i], float(q_dur[i]), tw, keep[:n_max], takes,
                                                   bodies, embed, refine)  # fmt: skip
+        elif refine.mode == "smooth":
+            ranges, dist = _refine_pairs(q[i], float(q_dur[i]), tw, emb_windows, match,
+                                         keep[:n_max], smooth=True)  # fmt: skip
+            frames = np.zeros(len(dist), dtype=np.int64)
         elif refine.mode == "prior":
             ranges = np.stack([tw.start_s[keep[:n_max]], tw.end_s[keep[:n_max]]], axis=1)
             d = np.sqrt(((emb_windows[keep[:n_max]] - q[i]) ** 2).sum(axis=1))
@@ -455,8 +460,13 @@ def _refine_pairs(
     emb_windows: np.ndarray,
     match: float | None,
     hits: np.ndarray,
+    smooth: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Each hit as the best of itself and its mean with each overlapping matched window."""
+    """Each hit as the best of itself and its mean with each overlapping matched window.
+
+    ``smooth``: instead, each hit keeps its range and scores the mean distance of itself and
+    every overlapping matched window of its take.
+    """
     allowed = (np.ones(len(tw.take), dtype=bool) if match is None
                else scale_mask(tw.scale_s, q_s, match))  # fmt: skip
     ranges = np.empty((hits.size, 2))
@@ -465,6 +475,10 @@ def _refine_pairs(
         same = np.flatnonzero((tw.take == tw.take[w]) & allowed)
         near = same[temporal_iou(tw.start_s[same], tw.end_s[same], tw.start_s[w],
                                  tw.end_s[w]) >= 0.5]  # fmt: skip
+        if smooth:
+            ranges[j] = tw.start_s[w], tw.end_s[w]
+            dist[j] = np.sqrt(((emb_windows[near] - qv) ** 2).sum(axis=1)).mean()
+            continue
         vec = (emb_windows[near] + emb_windows[w]) / 2.0  # near includes w itself
         d = np.sqrt(((vec - qv) ** 2).sum(axis=1))
         best = int(np.argmin(d))
@@ -798,8 +812,8 @@ def main(argv: list[str] | None = None) -> None:
         help="also refine the first pass's N best hits (several N: each scored)",
     )  # fmt: skip
     parser.add_argument(
-        "--refine-mode", action="append", choices=["frames", "pairs", "prior"],
-        help="frames: exact descriptors of ranges near each hit; pairs, prior: no frames "
+        "--refine-mode", action="append", choices=["frames", "pairs", "smooth", "prior"],
+        help="frames: exact descriptors of ranges near each hit; pairs, smooth, prior: no frames "
         "(repeatable)",
     )  # fmt: skip
     parser.add_argument("--refine-prior", type=float, action="append",
