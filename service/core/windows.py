@@ -34,6 +34,7 @@ __all__ = [
     "encode_windows",
     "range_frames",
     "range_vector",
+    "range_vector_of",
     "store_windows",
     "take_frames",
     "window_layout_key",
@@ -262,12 +263,40 @@ def range_vector(
     kinemetric.errors.MotionParseError
         When the stored file no longer parses.
     """
-    from kinemetric.features.windows import compute_windows
-
     take = take_frames(
         data, format=format, skeleton=skeleton, name=name, descriptor=descriptor,
         max_frames=max_frames,
     )  # fmt: skip
+    return range_vector_of(take, descriptor=descriptor, start_s=start_s, end_s=end_s)
+
+
+def range_vector_of(
+    take: TakeFrames, *, descriptor: str, start_s: float, end_s: float
+) -> np.ndarray:
+    """Compute the window vector of one time range of a parsed take (:func:`take_frames`).
+
+    Parameters
+    ----------
+    take : TakeFrames
+        The clip's frames as its windows were computed from them.
+    descriptor, start_s, end_s
+        As for :func:`range_vector`.
+
+    Returns
+    -------
+    ndarray of shape (n_features,)
+        float64 raw window vector of the range: the range's frames only, with the take's body
+        size, as the take's own windows are (a window's vector is that of its frames alone, to
+        round-off: ``tests/kinemetric/features/test_windows.py``), so the cost is the range's,
+        not the take's up to it.
+
+    Raises
+    ------
+    ValueError
+        When the range holds fewer than :data:`MIN_RANGE_FRAMES` frames of the take.
+    """
+    from kinemetric.features.windows import compute_windows
+
     positions = take.positions  # (n_frames, 15, 3) at the take's resampled rate
     a, b = range_frames(start_s, end_s, take.fps, positions.shape[0])
     if b - a < MIN_RANGE_FRAMES:
@@ -275,13 +304,9 @@ def range_vector(
             f"the range {start_s:g}-{end_s:g} s holds {b - a} frame(s) at {take.fps:g} fps; "
             f"a query range needs at least {MIN_RANGE_FRAMES}"
         )
-    # The take's body size, and the take's frames up to the range's end, exactly as its stored
-    # windows were computed: the library computes the frame features once per take, so a
-    # window's values may depend on the frames before it. With one scale as long as the range,
-    # the last window of frames [0, b) is [a, b) (the layout aligns a last window to the end).
-    one = WindowSpec(scales_s=((b - a) / take.fps,), stride_frac=1.0)
-    windows = compute_windows(positions[:b], take.scale, take.fps, descriptor, one)
-    return _window_at(windows, a / take.fps, b / take.fps)
+    one = WindowSpec(scales_s=((b - a) / take.fps,), stride_frac=1.0)  # one window: all of them
+    windows = compute_windows(positions[a:b], take.scale, take.fps, descriptor, one)
+    return _window_at(windows, 0.0, (b - a) / take.fps)
 
 
 def take_frames(

@@ -183,6 +183,34 @@ def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):
             assert h["end_s"] <= start or h["start_s"] >= end
 
 
+def test_range_queries_parse_a_take_once_and_compute_only_their_frames(
+    client, library, monkeypatch
+):
+    import service.api.services.segments as segments
+    import service.core.windows as windows
+    from service.core.refine import FramesCache
+
+    take, _ = library
+    parsed, computed = [], []
+    real_parse, real_compute = windows.take_frames, windows.range_vector_of
+
+    def parse(*args, **kwargs):
+        parsed.append(kwargs["name"])
+        return real_parse(*args, **kwargs)
+
+    def compute(frames, **kwargs):
+        computed.append(frames.positions.shape[0])
+        return real_compute(frames, **kwargs)
+
+    monkeypatch.setattr(segments, "_FRAMES", FramesCache())
+    monkeypatch.setattr(windows, "take_frames", parse)
+    monkeypatch.setattr(windows, "range_vector_of", compute)
+    first = _segments(client, clip_id=take, start_s=16.0, end_s=20.0, k=3)
+    second = _segments(client, clip_id=take, start_s=4.0, end_s=8.0, k=3)
+    assert parsed == ["take"]  # the second range reads the parsed frames kept from the first
+    assert len(computed) == 2 and first["results"] and second["results"]
+
+
 def test_label_filter_and_upload_query(client, library):
     take, ids = library
     body = _segments(client, clip_id=ids[0], label="squat", k=3)

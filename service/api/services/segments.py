@@ -131,25 +131,30 @@ def _range_query(
 ) -> np.ndarray:
     """Embed the window vector of one range of a stored clip, computed from its file."""
     from kinemetric.errors import MotionParseError
-    from service.core.windows import range_vector
+    from service.core.windows import range_vector_of, take_frames
 
     _check_range(clip, start_s, end_s)
-    try:
+
+    def load() -> TakeFrames:
         data = blobs.read_bytes(clip.sha256)
         skeleton = blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
+        return take_frames(
+            data, format=clip.format, skeleton=skeleton, name=clip.name,
+            descriptor=snapshot.descriptor, max_frames=max_frames,
+        )  # fmt: skip
+
+    try:
+        if not blobs.exists(clip.sha256):  # lost from the store: kept frames do not hide it
+            raise BlobNotFound(clip.sha256)
+        # Parsed once per file and kept (the refine stage reads the same cache): the next range
+        # of the same take costs only its own frames.
+        take = _FRAMES.get((clip.sha256, clip.skeleton_sha256), load)
+        raw = range_vector_of(
+            take, descriptor=snapshot.descriptor, start_s=start_s,
+            end_s=min(end_s, clip.duration_s),
+        )  # fmt: skip
     except BlobNotFound as exc:
         raise NotFound(f"the file of clip {clip.public_id} is missing from the store") from exc
-    try:
-        raw = range_vector(
-            data,
-            format=clip.format,
-            skeleton=skeleton,
-            name=clip.name,
-            descriptor=snapshot.descriptor,
-            start_s=start_s,
-            end_s=min(end_s, clip.duration_s),
-            max_frames=max_frames,
-        )
     except MotionParseError:
         raise  # mapped to 422 with the parser's message
     except ValueError as exc:  # too short a range, or a descriptor this version cannot compute
