@@ -14,11 +14,12 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from kinemetric.client import Client, ClientError, Job
-from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url
+from kinemetric.client import MOTION_EXTENSIONS, Client, ClientError, Job
+from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url, time_s
 from kinemetric.errors import KinemetricError
 
 __all__ = [
@@ -147,6 +148,13 @@ def _table(rows: list[list[str]], header: list[str]) -> None:
 
 
 # -------------------------------------------------------------------------------- search
+def _hit_row(rank: int, hit: Mapping[str, Any], segments: bool) -> list[str]:
+    """One line of the search table; a segment hit shows its time range."""
+    times = [f"{hit['start_s']:.2f}", f"{hit['end_s']:.2f}"] if segments else []
+    return [str(rank), f"{hit['distance']:.4f}", hit.get("label") or "-", hit["name"], *times,
+            hit["clip_id"]]  # fmt: skip
+
+
 def _main_search(args: argparse.Namespace) -> int:
     query = Path(args.query)
     skeleton = args.skeleton
@@ -160,41 +168,71 @@ def _main_search(args: argparse.Namespace) -> int:
             )
             return 2
         _out(f"skeleton: {skeleton} (found beside the AMC; --skeleton to choose)", err=True)
+    ranged = args.start is not None or args.end is not None
+    if ranged and (args.start is None or args.end is None):
+        _out("kinemetric search: --start and --end go together", err=True)
+        return 2
+    if ranged and (not args.segments or query.is_file()):
+        _out(
+            "kinemetric search: --start/--end take a time range of a stored clip with "
+            "--segments (kinemetric search c_… --segments --start 12 --end 16)",
+            err=True,
+        )
+        return 2
+    if args.refine and not args.segments:
+        _out("kinemetric search: --refine goes with --segments", err=True)
+        return 2
+    common = {"k": args.k, "metric": args.metric, "label": args.label}
+    refine = True if args.refine else None  # None: the server's default
+    answer: Any
     try:
         with make_client(args) as client:
-            if query.is_file():
-                answer = client.search_by_file(
-                    query, k=args.k, metric=args.metric, label=args.label, skeleton=skeleton
+            if query.is_file() and args.segments:
+                answer = client.search_segments_by_file(
+                    query, skeleton=skeleton, refine=refine, **common
                 )
-            elif args.query.startswith("c_"):
+            elif query.is_file():
+                answer = client.search_by_file(query, skeleton=skeleton, **common)
+            elif query.is_dir():
+                _out(f"kinemetric search: {args.query!r} is a folder: give one motion file, "
+                     "or a clip id (c_…) or name", err=True)  # fmt: skip
+                return 2
+            elif query.suffix.lower() in MOTION_EXTENSIONS or "/" in args.query:
+                _out(f"kinemetric search: no file {args.query!r} (a stored clip is searched by "
+                     "its id, c_…, or its name)", err=True)  # fmt: skip
+                return 2
+            else:  # a stored clip: its id, else its name (404 / 422 listing the candidates)
                 if args.skeleton is not None:
                     _out("kinemetric search: --skeleton goes with a query FILE", err=True)
                     return 2
-                answer = client.search(args.query, k=args.k, metric=args.metric, label=args.label)
-            else:
-                what = (
-                    "a folder: give one motion file, or a clip id (c_…)"
-                    if query.is_dir()
-                    else "neither a clip id (c_…) nor a file"
-                )
-                _out(f"kinemetric search: {args.query!r} is {what}", err=True)
-                return 2
+                by = {"clip_id" if args.query.startswith("c_") else "clip_name": args.query}
+                if args.segments:
+                    answer = client.search_segments(
+                        **by, start_s=args.start, end_s=args.end, refine=refine, **common
+                    )
+                elif "clip_id" in by:
+                    answer = client.search(args.query, **common)
+                else:
+                    answer = client.search_by_name(args.query, **common)
     except (ClientError, OSError, ValueError) as exc:
         return _fail("search", exc)
     if args.json:
         _out(json.dumps(answer, indent=2))
         return 0
     version = answer["model_version"]
+    what = "moments" if args.segments else "clips"
     _out(
-        f"{len(answer['results'])} nearest clips, metric {answer['metric']}, "
+        f"{len(answer['results'])} nearest {what}, metric {answer['metric']}, "
         f"model version {version if version is not None else 'none (no model trained yet)'}"
     )
-    rows = [
-        [str(i), f"{hit['distance']:.4f}", hit.get("label") or "-", hit["name"], hit["clip_id"]]
-        for i, hit in enumerate(answer["results"], start=1)
-    ]
+    rows = [_hit_row(i, hit, args.segments) for i, hit in enumerate(answer["results"], start=1)]
     if rows:
-        _table(rows, ["#", "distance", "label", "name", "clip"])
+        times = ["from s", "to s"] if args.segments else []
+        _table(rows, ["#", "distance", "label", "name", *times, "clip"])
+    missing = answer.get("clips_without_windows") if args.segments else None
+    if missing:
+        _out(f"({missing} clip(s) have no windows yet and were not searched: "
+             "kinemetric reindex computes them)")  # fmt: skip
     return 0
 
 
@@ -405,13 +443,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "search",
         help="the clips nearest to a stored clip or to a file, on a running server",
         description="Ask a running server for the k clips nearest to QUERY: a stored clip's id "
-        "(c_…) or a motion file (not stored; an AMC needs --skeleton).",
+        "(c_…) or name, or a motion file (not stored; an AMC's ASF is looked for beside it). "
+        "With --segments, the k moments inside stored clips (long takes) nearest to it, as time "
+        "ranges.",
     )
-    search.add_argument("query", metavar="CLIP_ID|FILE")
+    search.add_argument("query", metavar="CLIP_ID|NAME|FILE")
     search.add_argument("-k", type=positive_int, default=10, help="how many clips (default 10)")
     search.add_argument("--metric", choices=("learned", "euclidean"), default="learned")
     search.add_argument("--label", help="only clips with this label")
     search.add_argument("--skeleton", type=Path, help="the ASF of an AMC query file")
+    search.add_argument(
+        "--segments",
+        action="store_true",
+        help="find moments inside long takes (time ranges) instead of whole clips",
+    )
+    search.add_argument(
+        "--start", type=time_s, metavar="S", help="with --segments: query this range of the clip"
+    )
+    search.add_argument("--end", type=time_s, metavar="S", help="the range's end, in seconds")
+    search.add_argument(
+        "--refine",
+        action="store_true",
+        help="with --segments: refine the best moments' ranges from their clips' frames (slower)",
+    )
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)
     search.set_defaults(func=_main_search)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import http.server
+import json
 import re
 import threading
 import time
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -210,6 +212,11 @@ def test_search_by_an_amc_file_finds_its_asf_as_import_does(
         (["search", "c_x", "-k", "nan"], "argument -k: 'nan' is not a whole number"),
         (["search", "c_x", "--timeout", "inf"], "argument --timeout: 'inf' is not a finite"),
         (["search", "c_x", "--timeout", "-1"], "argument --timeout: '-1' is not a finite"),
+        (
+            ["search", "c_x", "--segments", "--start", "nan", "--end", "1"],
+            "argument --start: 'nan'",
+        ),
+        (["search", "c_x", "--segments", "--start", "0", "--end", "-1"], "argument --end: '-1' is"),
         (["models", "--url", "127.0.0.1:8000"], "argument --url: the server URL '127.0.0.1:8000'"),
         (["jobs", "--limit", "-2"], "argument --limit: -2 is not >= 1"),
         (["import", "x", "--jobs", "0"], "argument --jobs: 0 is not >= 1"),
@@ -240,3 +247,81 @@ def test_a_url_with_v1_says_to_give_the_base_url(not_kinemetric, capsys):
 def test_search_on_a_folder_says_it_is_a_folder(folder, capsys):
     assert main(["search", str(folder), "--url", "http://127.0.0.1:9"]) == 2
     assert "is a folder: give one motion file, or a clip id" in capsys.readouterr().err
+
+
+def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_path, capsys):
+    # A take of three 4 s motions, and the middle one as a file of its own: its best moment is
+    # its own range of the take (4-8 s), printed with the time range.
+    n = int(4.0 * 30)
+    pieces = [generate(k, seed=5, n_frames=n, proportion_jitter=0.0)
+              for k in ("walk", "squat", "wave")]  # fmt: skip
+    take = type(pieces[0])(
+        kind="take",
+        skeleton=pieces[0].skeleton,
+        rotations=np.concatenate([p.rotations for p in pieces]),
+        root_position=np.concatenate([p.root_position for p in pieces]),
+        fps=30.0,
+    )
+    (tmp_path / "takes").mkdir()
+    (tmp_path / "takes" / "take.bvh").write_text(take.to_bvh())
+    query = tmp_path / "squat.bvh"
+    query.write_text(pieces[1].to_bvh())
+    stop = threading.Event()
+    thread = _drain_in_background(app, settings, stop)
+    try:
+        assert main(["import", str(tmp_path / "takes"), "--url", "http://km", "--wait",
+                     "--no-progress"]) == 0  # fmt: skip
+        capsys.readouterr()
+        assert main(["search", str(query), "--segments", "-k", "2", "--metric", "euclidean",
+                     "--url", "http://km"]) == 0  # fmt: skip
+        lines = capsys.readouterr().out.splitlines()
+        assert lines[0].startswith("2 nearest moments, metric euclidean, model version none")
+        header = ["#", "distance", "label", "name", "from", "s", "to", "s", "clip"]
+        assert lines[1].split() == header
+        first = lines[2].split()
+        assert first[3] == "take" and (float(first[4]), float(first[5])) == (4.0, 8.0)
+        take_id = first[6]
+
+        # A range of the take, named by its id or by its name: its other moments (the query's
+        # own range left out)
+        assert main(["search", take_id, "--segments", "--start", "4", "--end", "8",
+                     "--metric", "euclidean", "--url", "http://km"]) == 0  # fmt: skip
+        by_id = capsys.readouterr().out
+        assert main(["search", "take", "--segments", "--start", "4", "--end", "8",
+                     "--metric", "euclidean", "--url", "http://km"]) == 0  # fmt: skip
+        assert capsys.readouterr().out == by_id
+        assert main(["search", "take", "-k", "1", "--url", "http://km"]) == 0  # clips, by name
+        assert capsys.readouterr().out.startswith("0 nearest clips")  # the take is alone
+        assert main(["search", "no such take", "--url", "http://km"]) == 1
+        assert "no live clip is named 'no such take'" in capsys.readouterr().err
+        assert main(["search", "missing.bvh", "--url", "http://km"]) == 2
+        assert "no file 'missing.bvh'" in capsys.readouterr().err
+        lines = by_id.splitlines()
+        assert lines[0].startswith(f"{len(lines) - 2} nearest moments") and len(lines) > 2
+        for line in lines[2:]:
+            start, end = (float(v) for v in line.split()[4:6])
+            assert end <= 4.0 or start >= 8.0, line
+
+        # Refined, the file's best moment is still its own range, and the answer says so
+        assert main(["search", str(query), "--segments", "--refine", "-k", "2", "--metric",
+                     "euclidean", "--json", "--url", "http://km"]) == 0  # fmt: skip
+        answer = json.loads(capsys.readouterr().out)
+        assert answer["refined"] >= 1
+        best = answer["results"][0]
+        assert (best["start_s"], best["end_s"]) == pytest.approx((4.0, 8.0), abs=0.05)
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["search", "c_x", "--segments", "--start", "1"], "--start and --end go together"),
+        (["search", "c_x", "--start", "1", "--end", "2"], "--start/--end take a time range"),
+        (["search", "c_x", "--refine"], "--refine goes with --segments"),
+    ],
+)
+def test_a_time_range_needs_both_ends_and_segments(argv, message, capsys):
+    assert main([*argv, "--url", "http://127.0.0.1:9"]) == 2
+    assert message in capsys.readouterr().err
