@@ -345,6 +345,11 @@ def _clip_features(
 
 def _check_vectors(values: np.ndarray, what: str, where: str) -> None:
     """Refuse values that are not finite or leave float32 range (the index holds float32)."""
+    # Two reductions prove every value in range (a NaN makes max and min NaN, which compare
+    # False); only a bad array pays for the element-wise mask (228 MB of float64 windows in a
+    # 10-minute take: 0.08 s against 0.02).
+    if values.size == 0 or (values.max() <= _MAX_ABS_FEATURE and values.min() >= -_MAX_ABS_FEATURE):
+        return
     bad = ~(np.abs(values) <= _MAX_ABS_FEATURE)  # also catches NaN
     if bad.any():
         raise MotionParseError(
@@ -358,6 +363,8 @@ def windows_from_canonical(
     canonical: CanonicalMotion,
     config: FeatureConfig = FeatureConfig(),
     spec: WindowSpec = DEFAULT_WINDOWS,
+    *,
+    dtype: type[np.floating] = np.float64,
 ) -> Windows:
     """Compute the window vectors of a take from its canonical joints (segment search).
 
@@ -370,6 +377,8 @@ def windows_from_canonical(
         :func:`features_from_canonical` (the same checks and errors).
     spec : WindowSpec, default DEFAULT_WINDOWS
         Window scales and stride (:mod:`kinemetric.features.windows`).
+    dtype : {np.float64, np.float32}, default np.float64
+        Type of the window vectors (computed in float64 and rounded once either way).
 
     Returns
     -------
@@ -382,7 +391,7 @@ def windows_from_canonical(
         As :func:`features_from_canonical`.
     """
     positions, _, scale, kept_fps = _prepared(canonical, config)
-    windows = compute_windows(positions, scale, kept_fps, config.descriptor, spec)
+    windows = compute_windows(positions, scale, kept_fps, config.descriptor, spec, dtype=dtype)
     _check_vectors(windows.vectors, "window descriptors", canonical.source.name or "<clip>")
     return windows
 
@@ -585,6 +594,7 @@ def window_features(
     fps: float | None = None,
     config: FeatureConfig = FeatureConfig(),
     spec: WindowSpec = DEFAULT_WINDOWS,
+    dtype: type[np.floating] = np.float64,
 ) -> Windows:
     """Parse a take and compute its window vectors (segment search).
 
@@ -595,6 +605,8 @@ def window_features(
         before parsing a text file and after resampling).
     spec : WindowSpec, default DEFAULT_WINDOWS
         Window scales and stride.
+    dtype : {np.float64, np.float32}, default np.float64
+        Type of the window vectors (:func:`windows_from_canonical`).
 
     Returns
     -------
@@ -610,7 +622,7 @@ def window_features(
         fps=fps,
         max_frames=config.max_frames,
     )
-    return windows_from_canonical(canonical, config, spec)
+    return windows_from_canonical(canonical, config, spec, dtype=dtype)
 
 
 def features_and_windows(
@@ -624,6 +636,7 @@ def features_and_windows(
     config: FeatureConfig = FeatureConfig(),
     spec: WindowSpec = DEFAULT_WINDOWS,
     with_sketch: bool = True,
+    dtype: type[np.floating] = np.float64,
 ) -> tuple[ClipFeatures, Windows]:
     """Parse a take once and compute both its clip features and its window vectors.
 
@@ -633,6 +646,8 @@ def features_and_windows(
         As for :func:`extract_features`.
     spec : WindowSpec, default DEFAULT_WINDOWS
         Window scales and stride.
+    dtype : {np.float64, np.float32}, default np.float64
+        Type of the window vectors (:func:`windows_from_canonical`).
 
     Returns
     -------
@@ -650,7 +665,9 @@ def features_and_windows(
         fps=fps,
         max_frames=config.max_frames,
     )
-    return features_and_windows_from_canonical(canonical, config, spec, with_sketch=with_sketch)
+    return features_and_windows_from_canonical(
+        canonical, config, spec, with_sketch=with_sketch, dtype=dtype
+    )
 
 
 def features_and_windows_from_canonical(
@@ -670,7 +687,7 @@ def features_and_windows_from_canonical(
     config, spec, with_sketch
         As for :func:`features_and_windows`.
     dtype : {np.float64, np.float32}, default np.float64
-        Type of the window vectors.
+        Type of the window vectors (computed in float64 and rounded once either way).
 
     Returns
     -------

@@ -41,9 +41,12 @@ to round-off (tests: within 1e-9 of the block's largest value, ``test_windows.py
 takes). GPD gives a degenerate plane (nearly collinear joints: a straight leg or arm) the last valid
 normal before the frame, and a clip's leading degenerate frames the first valid one after them
 (none valid: normal 0); the take's per-frame GPD would give a window starting on a degenerate plane
-the take's earlier normal instead. :func:`_fix_degenerate_starts` recomputes those leading frames'
-plane features (``JP_d``, ``LP_a``, ``PP_a``) with the window's own normal and swaps them into the
-window's sums (a plane never valid in the window: its features are 0). On 20 dev clips chained
+the take's earlier normal instead. :func:`_plane_fix` corrects those windows' sums, before the
+pass, from prefix sums over the frames of such leading runs of each frame's plane features
+(``JP_d``, ``LP_a``, ``PP_a``) with the plane's next valid normal minus those with the take's
+(computed once per frame, not per window); the pass adds the correction to the window's float64
+mean and variance before it stores them, so a float32 output is rounded once (a plane never valid
+in the window: its features are 0). On 20 dev clips chained
 (1,883 frames, 793 windows) the left-leg plane is degenerate in 5.3 % of the frames and 27 windows
 start so; without the fix their GPD blocks were off by up to 0.9 of the block's largest value. Not
 handled the same way: a degenerate *hip heading* (hips and shoulders both vertical) at a window's
@@ -90,7 +93,7 @@ from kinemetric.features.gpd import (
     N_GPD_FEATURES,
     N_JOINTS,
     _angle,
-    _fill_planes,
+    _dot,
     _line_units,
     _plane_normals,
     _plane_validity,
@@ -336,17 +339,17 @@ def compute_clip_and_windows(
     chunk = max(int(chunk_frames), int((stops - starts).max()))
     vectors = np.empty((starts.shape[0], desc.n_features), dtype=dtype)
     cols = desc.block_slices()
-    # The window means are needed (for the degenerate-start fix) even when not in the vector.
+    # The pass computes the window means and variances even when the vector holds only one.
     means = (
         vectors[:, cols["pose_mean"]]
         if "pose_mean" in cols
         else np.empty((starts.shape[0], N_GPD_FEATURES))
     )
     variances = vectors[:, cols["vgpd"]] if "vgpd" in cols else None
+    fix = _plane_fix(p, body_size, starts, stops, chunk)
     pass_ = _gpd_pass(
-        p, body_size, starts, stops, chunk, with_sketch, sketch_frames, means, variances
+        p, body_size, starts, stops, chunk, with_sketch, sketch_frames, means, variances, fix
     )
-    _fix_degenerate_starts(p, body_size, starts, stops, chunk, means, variances)
     small = _small_blocks(desc, p, body_size, fps, starts, stops, pass_.j_c)
     for name, values in small.items():
         vectors[:, cols[name]] = values
@@ -386,6 +389,7 @@ def _gpd_pass(
     sketch_frames: int,
     out_mean: np.ndarray | None,
     out_var: np.ndarray | None,
+    fix: _PlaneFix | None = None,
 ) -> _Pass:
     """GPD once per frame, in chunks, kept only as sums at the window boundaries.
 
@@ -419,7 +423,7 @@ def _gpd_pass(
         keep = np.unique(spaced)
         sketch_rows = np.empty((keep.shape[0], N_GPD_FEATURES), order="F")
     sketch = None
-    buffer = np.empty((min(chunk, n), 2 * _COLUMNS), order="F")
+    buffer = np.empty((2, _FRAMES, N_GPD_FEATURES))
     previous: _ChunkSums | None = None
     for k, start in enumerate(range(0, n, chunk)):
         stop = min(start + chunk, n)
@@ -453,10 +457,10 @@ def _gpd_pass(
         # The windows that end in this chunk.
         done = np.flatnonzero(chunk_of_end == k)
         inside = starts[done] >= start
-        _finish_inside(sums, starts, stops, done[inside], out_mean, out_var)
+        _finish_inside(sums, starts, stops, done[inside], out_mean, out_var, fix)
         if not inside.all():
             assert previous is not None  # a window that starts before this chunk
-            _finish_across(previous, sums, starts, stops, done[~inside], out_mean, out_var)
+            _finish_across(previous, sums, starts, stops, done[~inside], out_mean, out_var, fix)
         previous = sums
     if sketch_rows is not None:
         sketch = compute_sketch(sketch_rows)
@@ -477,6 +481,7 @@ def _finish_inside(
     rows: np.ndarray,
     out_mean: np.ndarray,
     out_var: np.ndarray,
+    fix: _PlaneFix | None,
 ) -> None:
     """Mean and variance of the windows ``rows``, which lie inside the chunk of ``sums``."""
     for lo in range(0, rows.shape[0], _ROWS):
@@ -489,13 +494,13 @@ def _finish_inside(
         s2 = sums.s2[ib]
         s2 -= sums.s2[ia]
         s1 /= w  # the mean about the centre
-        out_mean[r] = s1 + sums.centre
+        mean = s1 + sums.centre
         s1 *= s1
         s1 *= w  # (sum of g - c)^2 / w
         s2 -= s1
         np.maximum(s2, 0.0, out=s2)
         s2 /= w
-        out_var[r] = s2
+        _store(out_mean, out_var, r, mean, s2, w, fix)
 
 
 def _finish_across(
@@ -506,6 +511,7 @@ def _finish_across(
     rows: np.ndarray,
     out_mean: np.ndarray,
     out_var: np.ndarray,
+    fix: _PlaneFix | None,
 ) -> None:
     """Mean and variance of windows that start in ``previous``'s chunk and end in ``sums``'."""
     edge = int(sums.pos[0])
@@ -524,139 +530,208 @@ def _finish_across(
         delta = mean_b - mean_a
         w = ma + mb
         m2 += delta * delta * (ma * mb / w)
-        out_mean[r] = mean_a + delta * (mb / w)
-        out_var[r] = np.maximum(m2, 0.0) / w
+        _store(out_mean, out_var, r, mean_a + delta * (mb / w), np.maximum(m2, 0.0) / w, w, fix)
+
+
+def _store(
+    out_mean: np.ndarray,
+    out_var: np.ndarray,
+    r: np.ndarray,
+    mean: np.ndarray,
+    var: np.ndarray,
+    w: np.ndarray,
+    fix: _PlaneFix | None,
+) -> None:
+    """Write windows ``r``'s float64 mean and variance, corrected first where ``fix`` says."""
+    if fix is not None:
+        at = fix.slot[r]
+        here = np.flatnonzero(at >= 0)
+        if here.size:
+            fix.apply(mean, var, here, at[here], w[here])
+    out_mean[r] = mean
+    out_var[r] = var
 
 
 # The GPD columns that depend on plane normals: JP_d, LP_a and PP_a, contiguous.
 _PLANE_COLUMNS = slice(block_slice("JP_d").start, block_slice("PP_a").stop)
+_N_PLANES = len(_GPD_TABLES["plane_a"])
+_PP = slice(
+    block_slice("PP_a").start - _PLANE_COLUMNS.start, _PLANE_COLUMNS.stop - _PLANE_COLUMNS.start
+)
+# Each JP_d and LP_a column's plane (relative to _PLANE_COLUMNS' start), grouped by plane.
+_SINGLE_PLANE = np.concatenate([_GPD_TABLES["jp_plane"], _GPD_TABLES["lp_plane"]])
+_SINGLE_ORDER = np.argsort(_SINGLE_PLANE, kind="stable")
+_SINGLE_EDGES = np.searchsorted(_SINGLE_PLANE[_SINGLE_ORDER], np.arange(_N_PLANES + 1))
+# Which plane columns are 0 when a plane has normal 0: its JP_d and LP_a, and every PP_a with it.
+_PLANE_OF_COLUMN = np.zeros((_N_PLANES, _PLANE_COLUMNS.stop - _PLANE_COLUMNS.start), dtype=bool)
+_PLANE_OF_COLUMN[_SINGLE_PLANE, np.arange(_SINGLE_PLANE.shape[0])] = True
+_PLANE_OF_COLUMN[_GPD_TABLES["pp_k"], _PP.start + np.arange(_PP.stop - _PP.start)] = True
+_PLANE_OF_COLUMN[_GPD_TABLES["pp_m"], _PP.start + np.arange(_PP.stop - _PP.start)] = True
+_PLANE_OF_COLUMN = _PLANE_OF_COLUMN.astype(np.float64)  # (10, 435) 0 / 1, for a BLAS product
 
 
-def _fix_degenerate_starts(
-    p: np.ndarray,
-    scale: float,
-    starts: np.ndarray,
-    stops: np.ndarray,
-    chunk: int,
-    out_mean: np.ndarray,
-    out_var: np.ndarray | None,
-) -> None:
-    """Give windows that start on a degenerate plane the plane features of their own frames.
+@dataclass(frozen=True, eq=False)
+class _PlaneFix:
+    """What windows starting on a degenerate plane change in their plane features' sums.
+
+    ``d1`` and ``d2`` are, per such window and plane column (``_PLANE_COLUMNS``), the sums over
+    the window's frames of ``new - old`` and ``new^2 - old^2``, where ``old`` is the take's value
+    and ``new`` the window's own; ``zero`` marks the columns that are 0 throughout the window.
+    """
+
+    slot: np.ndarray  # (n_windows,) row in d1 / d2 / zero of each window, -1 for none
+    d1: np.ndarray  # (n_fixed, 435)
+    d2: np.ndarray  # (n_fixed, 435)
+    zero: np.ndarray  # (n_fixed, 435) bool
+
+    def apply(
+        self, mean: np.ndarray, var: np.ndarray, here: np.ndarray, at: np.ndarray, w: np.ndarray
+    ) -> None:
+        """Correct rows ``here`` of a block's mean and variance (rows ``at`` of the sums)."""
+        m = mean[here, _PLANE_COLUMNS]
+        d1 = self.d1[at] / w
+        d2 = self.d2[at] / w
+        second = var[here, _PLANE_COLUMNS] + m * m  # the mean of the squares
+        m += d1
+        v = np.maximum(second + d2 - m * m, 0.0)
+        zero = self.zero[at]
+        m[zero] = 0.0
+        v[zero] = 0.0
+        mean[here, _PLANE_COLUMNS] = m
+        var[here, _PLANE_COLUMNS] = v
+
+
+def _plane_fix(
+    p: np.ndarray, scale: float, starts: np.ndarray, stops: np.ndarray, chunk: int
+) -> _PlaneFix | None:
+    """Correct windows that start on a degenerate plane to the plane features of their own frames.
 
     GPD gives a degenerate plane the last valid normal before the frame; a clip's leading
     degenerate frames take the first valid one after them, or 0 when the clip has none. The pass
-    used the take's per-frame GPD, so a window starting on a degenerate plane ``k`` holds, for its
-    frames before the plane's first valid frame ``f`` in the window, the take's earlier normal.
-    Here those frames' plane features (``JP_d``, ``LP_a``, ``PP_a``) are recomputed with the
-    window's normal (``N[f]``) and swapped into the window's sums; a plane never valid in the
-    window has normal 0, so its features are 0 throughout (set directly, O(1) per window).
+    uses the take's per-frame GPD, so a window starting on a degenerate plane ``k`` holds, for its
+    frames before the plane's first valid frame ``f`` in the window, the take's earlier normal;
+    alone, the window gives them ``N[f]``, which is the plane's next valid normal at each of those
+    frames. So each frame's plane features with the next valid normals (``new``) and with the
+    take's (``old``) are computed once, for the frames that some window's leading run covers, and
+    a window's change is a difference of prefix sums of ``new - old`` over its run: for ``JP_d``
+    and ``LP_a`` of plane ``k`` over ``[a, f_k)``; for ``PP_a`` of planes ``k`` and ``m`` over
+    ``[a, min f)`` with both replaced and over ``[min f, max f)`` with the later one only. A plane
+    never valid in the window has normal 0, so its features are 0 throughout (``zero``). Returns
+    None when no window starts on a degenerate plane.
     """
     P = np.ascontiguousarray(p.transpose(2, 1, 0))  # (3, 15, n)
     valid = _plane_validity(P)  # (10, n)
     bad_start = ~valid[:, starts]  # (10, n_windows)
     rows = np.flatnonzero(bad_start.any(axis=0))
     if rows.size == 0:
-        return
-    # The take's normals after the guard, chunk by chunk with the lookback, exactly as the pass
-    # computed its GPD: (3, 10, n).
-    normals = np.empty((3, len(_GPD_TABLES["plane_a"]), p.shape[0]))
-    for start in range(0, p.shape[0], chunk):
-        stop = min(start + chunk, p.shape[0])
-        first = max(start - LOOKBACK_FRAMES, 0)
-        normals[:, :, start:stop] = _plane_normals(P[:, :, first:stop])[:, :, start - first :]
-    inv = 1.0 / scale
-    # Next valid frame at or after each frame, per plane (n where none).
+        return None
     n = p.shape[0]
+    a, b = starts[rows], stops[rows]
+    # Next valid frame at or after each frame, per plane (n where none).
     nxt = np.where(valid, np.arange(n), n)
     nxt = np.minimum.accumulate(nxt[:, ::-1], axis=1)[:, ::-1]  # (10, n)
-    jp_planes = _GPD_TABLES["jp_plane"]
-    lp_planes = _GPD_TABLES["lp_plane"]
-    pp_k, pp_m = _GPD_TABLES["pp_k"], _GPD_TABLES["pp_m"]
-    # Every frame that some affected window recomputes: their plane features with the take's
-    # normals, and with each degenerate plane's next valid normal (the window's fallback), once.
-    frames_needed = np.zeros(n, dtype=bool)
-    for i in rows.tolist():
-        a, b = int(starts[i]), int(stops[i])
-        first = np.minimum(nxt[bad_start[:, i], a], b)
-        if (first < b).any():
-            frames_needed[a : int(first[first < b].max())] = True
-    idx = np.flatnonzero(frames_needed)
-    pos = np.full(n, -1)
-    pos[idx] = np.arange(idx.size)
-    f_take = np.empty((N_GPD_FEATURES, idx.size))
-    f_next = np.empty((N_GPD_FEATURES, idx.size))
-    n_next = normals[:, :, idx].copy()
+    first = np.where(bad_start[:, rows], nxt[:, a], a)  # (10, n_fixed) a where valid at a
+    never = first >= b  # the plane is not valid anywhere in the window
+    end = np.where(never, a, first)  # each plane's leading run is [a, end)
+    zero = (never.T.astype(np.float64) @ _PLANE_OF_COLUMN) > 0  # (n_fixed, 435)
+    # The frames some leading run covers: [a, max end).
+    reach = end.max(axis=0)
+    cover = np.bincount(a, minlength=n + 1) - np.bincount(reach, minlength=n + 1)
+    idx = np.flatnonzero(np.cumsum(cover[:n]) > 0)
+    n_cols = _PLANE_COLUMNS.stop - _PLANE_COLUMNS.start
+    d1 = np.zeros((rows.shape[0], n_cols))
+    d2 = np.zeros((rows.shape[0], n_cols))
+    slot = np.full(starts.shape[0], -1, dtype=np.intp)
+    slot[rows] = np.arange(rows.shape[0])
     if idx.size:
-        ahead = nxt[:, idx]  # (10, k) the next valid frame of each plane
-        usable = ahead < n
-        n_next = np.where(usable[None], normals[:, np.arange(normals.shape[1])[:, None],
-                                                 np.minimum(ahead, n - 1)], 0.0)  # fmt: skip
-        u = _line_units(P[:, :, idx])
-        _fill_planes(f_take, P[:, :, idx], u, normals[:, :, idx], inv)
-        _fill_planes(f_next, P[:, :, idx], u, n_next, inv)
-    single = {  # plane -> its JP_d and LP_a columns (relative to _PLANE_COLUMNS' start)
-        k: np.concatenate(
-            [
-                block_slice("JP_d").start + np.flatnonzero(jp_planes == k),
-                block_slice("LP_a").start + np.flatnonzero(lp_planes == k),
-            ]
-        )
-        for k in range(len(_GPD_TABLES["plane_a"]))
-    }
-    pp = block_slice("PP_a")
-    zeroed = {  # plane -> every column that is 0 when the plane has normal 0
-        k: np.concatenate([cols, pp.start + np.flatnonzero((pp_k == k) | (pp_m == k))])
-        for k, cols in single.items()
-    }
-    for i in rows.tolist():
-        a, b = int(starts[i]), int(stops[i])
-        w = b - a
-        planes = np.flatnonzero(bad_start[:, i])
-        first = np.minimum(nxt[planes, a], b)  # first valid frame in the window, or b
-        lead = first < b
-        if lead.any():
-            e = int(first[lead].max())
-            sel = pos[a:e]  # rows of f_take / f_next
-            d1 = np.zeros(N_GPD_FEATURES)
-            d2 = np.zeros(N_GPD_FEATURES)
-            win_n = normals[:, :, a:e].copy()
-            for k, f in zip(planes[lead].tolist(), first[lead].tolist(), strict=True):
-                cols_k = single[k]
-                run = sel[: f - a]
-                at = np.ix_(cols_k, run)
-                new_v, old_v = f_next[at], f_take[at]
-                d1[cols_k] = (new_v - old_v).sum(axis=1)
-                d2[cols_k] = (new_v * new_v - old_v * old_v).sum(axis=1)
-                win_n[:, k, : f - a] = n_next[:, k, run]
-            new_pp = np.empty((pp.stop - pp.start, e - a))
-            _angle(win_n[:, pp_k], win_n[:, pp_m], new_pp)
-            old_pp = f_take[pp][:, sel]
-            d1[pp] = (new_pp - old_pp).sum(axis=1)
-            d2[pp] = (new_pp * new_pp - old_pp * old_pp).sum(axis=1)
-            d1, d2 = d1[_PLANE_COLUMNS] / w, d2[_PLANE_COLUMNS] / w
-            mean = _read(out_mean, i)
-            if out_var is not None:
-                second = _read(out_var, i) + mean * mean  # the mean of the squares
-                mean += d1
-                out_var[i, _PLANE_COLUMNS] = np.maximum(second + d2 - mean * mean, 0.0)
-            else:
-                mean += d1
-            out_mean[i, _PLANE_COLUMNS] = mean
-        never = planes[~lead]
-        if never.size:  # normal 0 throughout the window: these features are 0
-            zero = np.concatenate([zeroed[k] for k in never.tolist()])
-            out_mean[i, zero] = 0.0
-            if out_var is not None:
-                out_var[i, zero] = 0.0
+        c1, c2 = _plane_prefix(P, scale, chunk, valid, nxt, idx)
+        ja = np.searchsorted(idx, a)  # (n_fixed,)
+        je = np.searchsorted(idx, end)  # (10, n_fixed): the run's frames are idx[ja:je]
+        singles = _SINGLE_ORDER
+        for k in np.flatnonzero((je > ja).any(axis=1)).tolist():
+            lo, hi = _SINGLE_EDGES[k], _SINGLE_EDGES[k + 1]
+            cols = singles[lo:hi]
+            d1[:, cols] = (c1[lo:hi, je[k]] - c1[lo:hi, ja]).T
+            d2[:, cols] = (c2[lo:hi, je[k]] - c2[lo:hi, ja]).T
+        jk, jm = je[_GPD_TABLES["pp_k"]].T, je[_GPD_TABLES["pp_m"]].T  # (n_fixed, 45)
+        j_lo, j_hi = np.minimum(jk, jm), np.maximum(jk, jm)
+        n_pp = _PP.stop - _PP.start
+        both = _SINGLE_PLANE.shape[0] + np.arange(n_pp)  # rows of c1 / c2: both replaced
+        later = np.where(jk > jm, both + n_pp, both + 2 * n_pp)  # k only, m only
+        for out, c in ((d1, c1), (d2, c2)):
+            out[:, _PP] = c[both, j_lo] - c[both, ja[:, None]] + c[later, j_hi] - c[later, j_lo]
+    return _PlaneFix(slot, d1, d2, zero)
 
 
-def _read(out: np.ndarray, i: int) -> np.ndarray:
-    return np.asarray(out[i, _PLANE_COLUMNS], dtype=np.float64).copy()
+def _plane_prefix(
+    P: np.ndarray,
+    scale: float,
+    chunk: int,
+    valid: np.ndarray,
+    nxt: np.ndarray,
+    idx: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prefix sums over the frames ``idx`` of the plane features' changes (see :func:`_plane_fix`).
+
+    Returns two ``(525, idx.size + 1)`` arrays, of ``new - old`` and ``new^2 - old^2``: column
+    ``j`` sums frames ``idx[:j]``. Rows: the ``JP_d`` and ``LP_a`` columns grouped by plane
+    (``_SINGLE_ORDER``), then ``PP_a`` with both planes' normals replaced, with the first plane's
+    only, with the second's only. A plane's own columns change only in its degenerate frames, so
+    they are computed there only, as GPD computes them (``_dot``, ``_angle``).
+    """
+    n = P.shape[2]
+    n_planes = valid.shape[0]
+    # The take's normals after the guard, chunk by chunk with the lookback, exactly as the pass
+    # computed its GPD: (3, 10, n).
+    normals = np.empty((3, n_planes, n))
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        lead = max(start - LOOKBACK_FRAMES, 0)
+        normals[:, :, start:stop] = _plane_normals(P[:, :, lead:stop])[:, :, start - lead :]
+    inv = 1.0 / scale
+    t = _GPD_TABLES
+    pp_k, pp_m = t["pp_k"], t["pp_m"]
+    n_pp = pp_k.shape[0]
+    c1 = np.zeros((_SINGLE_PLANE.shape[0] + 3 * n_pp, idx.size + 1))
+    c2 = np.zeros_like(c1)
+    units = _line_units(P[:, :, idx])  # (3, 29, k)
+    ahead = nxt[:, idx]  # (10, k) each plane's next valid frame (the frame itself when valid)
+    plane = np.arange(n_planes)[:, None]
+    n_old = normals[:, :, idx]
+    n_new = np.where(ahead < n, normals[:, plane, np.minimum(ahead, n - 1)], 0.0)
+    for k in np.flatnonzero((~valid[:, idx]).any(axis=1)).tolist():
+        at = np.flatnonzero(~valid[k, idx])  # rows of idx where plane k is degenerate
+        f = idx[at]
+        rel = P[:, t["jp_joint"][t["jp_plane"] == k]][:, :, f] - P[:, t["plane_a"][k]][:, None, f]
+        u = units[:, t["lp_line"][t["lp_plane"] == k]][:, :, at]  # (3, 27, m)
+        lo, hi = _SINGLE_EDGES[k], _SINGLE_EDGES[k + 1]
+        values = []
+        for normal in (n_old[:, k][:, None, at], n_new[:, k][:, None, at]):
+            jp = _dot(rel, normal)
+            jp *= inv
+            lp = np.empty(u.shape[1:])
+            _angle(u, normal, lp)
+            values.append(np.concatenate([jp, lp]))  # (39, m): JP_d then LP_a, as grouped
+        was, now = values
+        c1[lo:hi, 1 + at] = now - was
+        c2[lo:hi, 1 + at] = now * now - was * was
+    angles = np.empty((4, n_pp, idx.size))
+    for i, (u, v) in enumerate(((n_old, n_old), (n_new, n_new), (n_new, n_old), (n_old, n_new))):
+        _angle(u[:, pp_k], v[:, pp_m], angles[i])
+    base = _SINGLE_PLANE.shape[0]
+    for i in range(3):  # both replaced, the first plane's only, the second's only
+        cols = slice(base + i * n_pp, base + (i + 1) * n_pp)
+        c1[cols, 1:] = angles[1 + i] - angles[0]
+        c2[cols, 1:] = angles[1 + i] * angles[1 + i] - angles[0] * angles[0]
+    np.cumsum(c1, axis=1, out=c1)
+    np.cumsum(c2, axis=1, out=c2)
+    return c1, c2
 
 
-# GPD features centred, squared and summed at a time (a block of a chunk stays in cache: 32
-# columns of 4096 frames, 1 MB).
-_COLUMNS = 32
+# Frames centred, squared and summed at a time, frame-major (two 256 x 1683 float64 blocks, 6.9
+# MB), copied from the feature-major GPD 64 features at a time.
+_FRAMES = 256
+_COLUMNS = 64
 
 
 def _prefix_at(
@@ -670,28 +745,44 @@ def _prefix_at(
 
     ``g`` is one chunk's GPD, ``(m, 1683)`` with each feature's frames contiguous (as
     ``compute_gpd`` returns it), ``cuts`` ascending offsets starting with 0, ``buffer`` a
-    Fortran-ordered ``(>= m, 2 * _COLUMNS)`` scratch array. Returns two ``(len(cuts) + 1, 1683)``
-    arrays: row ``i`` sums frames ``[0, cuts[i])`` (row 0 is zero, the last row the whole chunk).
-    A running sum over the frames, read at the cuts, is a few times faster than summing the
-    segments between cuts (``np.add.reduceat``), which are a few frames long. ``sample``,
+    ``(2, _FRAMES, 1683)`` scratch array. Returns two ``(len(cuts) + 1, 1683)`` arrays: row ``i``
+    sums frames ``[0, cuts[i])`` (row 0 is zero, the last row the whole chunk). ``sample``,
     ``(frames, rows, out)``, copies the raw values of the chunk's ``frames`` into ``out[rows]``
-    on the way (the sketch's frames of a long take), while each block of columns is in cache.
+    (the sketch's frames of a long take).
+
+    The running sums go frame by frame over ``_FRAMES`` frames at a time, copied frame-major
+    (``_COLUMNS`` features at a time, so that neither side's strides thrash the cache), each
+    frame's row added to the previous one's in one vectorised add: the same additions in the same
+    order as ``np.cumsum`` over each feature (so the same values), whose scalar loop along a
+    feature took 1.6x as long (82 against 50 ms for a 4096-frame chunk), and a few times faster
+    than summing the few-frame segments between cuts (``np.add.reduceat``).
     """
     m, n_features = g.shape
-    rows = np.append(cuts[1:], m) - 1  # the running sum's frame at each cut after the first
+    if sample is not None:  # 32 features at a time: 4x faster than one gather of all
+        frames, at, out = sample
+        for c in range(0, n_features, 32):
+            out[at, c : c + 32] = g[frames, c : c + 32]
+    ends = np.append(cuts[1:], m)  # row i + 1 sums the frames before ends[i]
     t1 = np.zeros((cuts.shape[0] + 1, n_features))
     t2 = np.zeros((cuts.shape[0] + 1, n_features))
-    x, run = buffer[:m, :_COLUMNS], buffer[:m, _COLUMNS:]
-    for lo in range(0, n_features, _COLUMNS):
-        hi = min(lo + _COLUMNS, n_features)
-        k = hi - lo
-        if sample is not None:
-            frames, at, out = sample
-            out[at, lo:hi] = g[frames, lo:hi]
-        xb = np.subtract(g[:, lo:hi], centre[lo:hi], out=x[:, :k])
-        t1[1:, lo:hi] = np.cumsum(xb, axis=0, out=run[:, :k])[rows]
-        np.multiply(xb, xb, out=xb)
-        t2[1:, lo:hi] = np.cumsum(xb, axis=0, out=run[:, :k])[rows]
+    g_t = g.T  # (1683, m), C-ordered
+    carry1, carry2 = np.zeros(n_features), np.zeros(n_features)  # sums of the frames before
+    for lo in range(0, m, _FRAMES):
+        hi = min(lo + _FRAMES, m)
+        x, x2 = buffer[0, : hi - lo], buffer[1, : hi - lo]
+        for c in range(0, n_features, _COLUMNS):
+            c_hi = min(c + _COLUMNS, n_features)
+            np.subtract(g_t[c:c_hi, lo:hi].T, centre[c:c_hi], out=x[:, c:c_hi])
+        np.multiply(x, x, out=x2)
+        x[0] += carry1
+        x2[0] += carry2
+        for i in range(1, hi - lo):
+            x[i] += x[i - 1]
+            x2[i] += x2[i - 1]
+        sel = np.flatnonzero((ends > lo) & (ends <= hi))
+        t1[1 + sel] = x[ends[sel] - 1 - lo]
+        t2[1 + sel] = x2[ends[sel] - 1 - lo]
+        carry1[:], carry2[:] = x[-1], x2[-1]
     return t1, t2
 
 

@@ -267,6 +267,7 @@ def create_app(settings: Settings) -> FastAPI:
         _model_loader(model_store, settings.data_dir),
         settings.descriptor,
         blobs=blobs,  # the window vectors of segment search (issue 16)
+        max_euclidean_window_bytes=settings.max_euclidean_window_bytes,
     )
     token, token_path = ensure_admin_token(settings)
     if token_path is not None:

@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from kinemetric.errors import ClipTooLongError, FormatError, MotionParseError
 from service.api.inputs import MAX_DETAIL_CHARS, shorten, shown
+from service.core.window_index import WindowIndexTooLarge
 
 __all__ = [
     "BadRequest",
@@ -189,6 +190,17 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(MotionParseError)
     async def _parse_error(request: Request, exc: MotionParseError) -> JSONResponse:
         return _json(422, str(exc))
+
+    @app.exception_handler(WindowIndexTooLarge)
+    async def _windows_too_large(request: Request, exc: WindowIndexTooLarge) -> JSONResponse:
+        # Segment search without a model: the raw windows would not fit the process's bound.
+        return _json(
+            409,
+            f"segment search under the Euclidean metric is refused: {exc}. Train and activate "
+            f'a model (POST /v1/admin/retrain) and search segments with "metric": "learned" '
+            f"(its window index holds the model's few dimensions per window, not {exc.dim:,}), "
+            f"or raise {exc.setting}",
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -33,7 +33,13 @@ from service.core.db.base import utcnow
 from service.core.db.enums import ClipStatus
 from service.core.db.queue import begin_write
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
-from service.core.window_index import RawWindows, WindowIndex, WindowLoader, build_window_index
+from service.core.window_index import (
+    RawWindows,
+    WindowIndex,
+    WindowIndexTooLarge,
+    WindowLoader,
+    build_window_index,
+)
 
 if TYPE_CHECKING:
     from service.core.blobstore import BlobStore
@@ -607,6 +613,10 @@ class IndexSnapshot:
     window_seed : mapping of str to WindowIndex, optional
         Window indexes of the previous snapshot by metric, under the same embedding: clips whose
         windows did not change reuse their embedded rows.
+    max_euclidean_window_bytes : int, optional
+        Most bytes of the Euclidean window index (``KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES``): over
+        it, :meth:`windows` raises :class:`~service.core.window_index.WindowIndexTooLarge` for
+        ``euclidean`` instead of building it. None: no bound.
     meta : ClipMetadata, optional
         Metadata of the indexed clips aligned with ``names`` (in its order), what ``where``
         filters test; without it only label conditions can match.
@@ -634,6 +644,7 @@ class IndexSnapshot:
         window_seed: dict[str, WindowIndex] | None = None,
         meta: ClipMetadata | None = None,
         read_vectors: Callable[[Sequence[str]], dict[str, np.ndarray]] | None = None,
+        max_euclidean_window_bytes: int | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -664,6 +675,8 @@ class IndexSnapshot:
         self._window_seed = dict(window_seed or {})
         self._windows: dict[str, WindowIndex] = {}
         self._windows_lock = threading.Lock()
+        self._max_euclidean_window_bytes = max_euclidean_window_bytes
+        self._windows_refused: dict[str, WindowIndexTooLarge] = {}
 
     @property
     def model_version(self) -> int | None:
@@ -788,6 +801,9 @@ class IndexSnapshot:
             For ``learned`` without a model.
         RuntimeError
             When the snapshot was built without a window loader.
+        WindowIndexTooLarge
+            For ``euclidean`` when its windows exceed ``max_euclidean_window_bytes`` (the
+            snapshot remembers it: the windows are not read again until the catalog changes).
         """
         if metric == "learned" and self.model is None:
             raise ValueError("no model: the learned metric is not available")
@@ -796,16 +812,28 @@ class IndexSnapshot:
             return built
         with self._windows_lock:
             built = self._windows.get(metric)
+            refused = self._windows_refused.get(metric)
+            if refused is not None:
+                raise refused
             if built is None:
                 if self._load_windows is None:
                     raise RuntimeError("snapshot has no window index and no way to build it")
                 started = time.perf_counter()
-                built = build_window_index(
-                    list(self.names),
-                    self._load_windows,
-                    lambda raw: self.embed(raw, metric),
-                    seed=self._window_seed.pop(metric, None),
-                )
+                bound = self._max_euclidean_window_bytes if metric == "euclidean" else None
+                try:
+                    built = build_window_index(
+                        list(self.names),
+                        self._load_windows,
+                        lambda raw: self.embed(raw, metric),
+                        seed=self._window_seed.pop(metric, None),
+                        max_bytes=bound,
+                        dim=int(self.feature_scale.shape[0]),
+                        setting="KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES",
+                    )
+                except WindowIndexTooLarge as exc:
+                    log.warning("window index (%s) refused: %s", metric, exc)
+                    self._windows_refused[metric] = exc
+                    raise
                 self._windows[metric] = built
                 log.info(
                     "window index (%s) at catalog version %d: %d windows of %d clips, %.1f MB, "
@@ -908,6 +936,11 @@ class SearchIndex:
     descriptor : str, default="vgpd@1"
         The configured descriptor (``Settings.descriptor``): the no-model Euclidean search uses
         it while the catalog has not pinned one.
+    blobs : BlobStore, optional
+        Where the window vectors are (segment search); without it no snapshot has windows.
+    max_euclidean_window_bytes : int, optional
+        Bound of every snapshot's Euclidean window index
+        (``Settings.max_euclidean_window_bytes``); None: no bound.
     """
 
     def __init__(
@@ -917,8 +950,10 @@ class SearchIndex:
         descriptor: str = "vgpd@1",
         *,
         blobs: BlobStore | None = None,
+        max_euclidean_window_bytes: int | None = None,
     ) -> None:
         self._blobs = blobs
+        self._max_euclidean_window_bytes = max_euclidean_window_bytes
         self._session_factory = session_factory
         self._load_model = load_model
         self._descriptor = descriptor
@@ -1124,6 +1159,7 @@ class SearchIndex:
             scale_clips=scale_clips,
             n_missing=n_missing,
             load_windows=self._window_loader(descriptor),
+            max_euclidean_window_bytes=self._max_euclidean_window_bytes,
             window_seed=(
                 self._window_seed(previous, descriptor, None)
                 if previous is not None and np.array_equal(previous.feature_scale, scale)
@@ -1198,6 +1234,7 @@ class SearchIndex:
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
             load_windows=self._window_loader(descriptor),
+            max_euclidean_window_bytes=self._max_euclidean_window_bytes,
             window_seed=self._window_seed(previous, descriptor, model),
             meta=meta,
             read_vectors=self._reader(descriptor),

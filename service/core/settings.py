@@ -96,6 +96,13 @@ class Settings(BaseSettings):
         Memory and time grow with the frames, not the bytes: a one-channel BVH holds a frame in 2
         bytes. A longer clip is refused (413 on the upload
         routes, a ``failed`` clip for a stored upload) with a message naming the limit.
+    max_euclidean_window_bytes : int
+        Most bytes the Euclidean window index of segment search may hold in each API process
+        (1 GiB). That index, used while no model is active (or with ``"metric": "euclidean"``),
+        keeps every window's raw descriptor: about 684 MB per indexed hour of takes under
+        ``motion@1``, against 14 MB under a 64-component model. Over the bound a segment search
+        under it answers 409 naming the sizes and the fix (train and activate a model), instead
+        of filling the process's memory; 0 refuses it always. Clip search is not affected.
     embedded_worker : bool
         Run the job worker inside the API process. Defaults to on with SQLite, off otherwise.
     worker_poll_s : float
@@ -189,6 +196,8 @@ class Settings(BaseSettings):
     stale_temp_age_s: float = Field(default=3600.0, ge=60)
     stale_temp_sweep_s: float = Field(default=900.0, gt=0)
     max_frames: int = Field(default=36_000, ge=2)  # after resampling to 30 fps: 20 min
+    max_euclidean_window_bytes: int = Field(default=1 << 30, ge=0)
+    """Most bytes of the Euclidean window index (``KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES``)."""
     embedded_worker: bool | None = None
 
     worker_poll_s: float = Field(default=1.0, gt=0)

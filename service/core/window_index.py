@@ -11,6 +11,13 @@ take does not fill the answer with overlapping windows of one moment.
 The index is built lazily, on the first segment search of a snapshot and metric, from the
 clips' window blobs; a snapshot that follows one with the same model (or, without a model, the
 same scale) reuses the embedded windows of every clip whose blob did not change.
+
+**Memory.** An index holds ``4 * dim + ROW_OVERHEAD_BYTES`` bytes per window
+(:func:`window_index_bytes`): about 0.3 kB under a 64-component model, but 14.7 kB under the
+Euclidean metric, which keeps the descriptor's raw width (3,655 values of ``motion@1``: 684 MB per
+indexed hour of takes). :func:`build_window_index` refuses, before reading any blob, to build an
+index over ``max_bytes`` (:class:`WindowIndexTooLarge`); the search index gives the Euclidean one
+the bound ``KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES``.
 """
 
 from __future__ import annotations
@@ -21,12 +28,66 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RawWindows", "WindowHits", "WindowIndex", "WindowLoader", "build_window_index"]
+__all__ = [
+    "ROW_OVERHEAD_BYTES",
+    "RawWindows",
+    "WindowHits",
+    "WindowIndex",
+    "WindowIndexTooLarge",
+    "WindowLoader",
+    "build_window_index",
+    "window_index_bytes",
+]
 
 log = logging.getLogger(__name__)
 
 _EMBED_ROWS = 1024  # windows embedded at a time: the float64 temporaries stay small
 _FIRST_CANDIDATES = 64  # windows ranked exactly before the suppression, at least
+
+#: Bytes of a window index per window besides its ``dim`` float32 values: the squared norm
+#: (float32), start, end and scale (float64), clip row (int32) and scale index (int64).
+ROW_OVERHEAD_BYTES = 4 + 3 * 8 + 4 + 8
+
+
+def window_index_bytes(n_windows: int, dim: int) -> int:
+    """Return the bytes a :class:`WindowIndex` of ``n_windows`` windows of ``dim`` values holds.
+
+    Parameters
+    ----------
+    n_windows : int
+        Windows indexed.
+    dim : int
+        Dimension of each embedded window.
+
+    Returns
+    -------
+    int
+        ``n_windows * (4 * dim + ROW_OVERHEAD_BYTES)``, what :attr:`WindowIndex.nbytes` reports
+        (less the per-clip offsets).
+    """
+    return int(n_windows) * (4 * int(dim) + ROW_OVERHEAD_BYTES)
+
+
+class WindowIndexTooLarge(Exception):
+    """A window index would hold more bytes than its bound allows.
+
+    Attributes
+    ----------
+    n_windows, dim : int
+        The windows it would index and their dimension.
+    nbytes, limit : int
+        The bytes it would hold and the bound.
+    setting : str
+        The setting of the bound, for the message.
+    """
+
+    def __init__(self, *, n_windows: int, dim: int, nbytes: int, limit: int, setting: str) -> None:
+        self.n_windows, self.dim, self.nbytes, self.limit = n_windows, dim, nbytes, limit
+        self.setting = setting
+        super().__init__(
+            f"a window index of {n_windows:,} windows of {dim:,} values would hold "
+            f"{nbytes / 1e6:,.0f} MB, over the limit of {limit / 1e6:,.0f} MB ({setting})"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -259,6 +320,9 @@ def build_window_index(
     embed: Callable[[np.ndarray], np.ndarray],
     *,
     seed: WindowIndex | None = None,
+    max_bytes: int | None = None,
+    dim: int | None = None,
+    setting: str = "max_bytes",
 ) -> WindowIndex:
     """Build the window index of a snapshot's clips under one metric.
 
@@ -274,15 +338,36 @@ def build_window_index(
     seed : WindowIndex, optional
         An index under the same embedding (the previous snapshot's): clips whose blob did not
         change reuse its rows.
+    max_bytes : int, optional
+        Most bytes the index may hold (:func:`window_index_bytes` of every stored window at
+        ``dim``), checked from the windows' rows before any blob is read; None: no bound.
+    dim : int, optional
+        Dimension of the embedding (needed with ``max_bytes``).
+    setting : str, default "max_bytes"
+        What the bound is called in the error.
 
     Returns
     -------
     WindowIndex
         Every finite window of every clip that has windows.
+
+    Raises
+    ------
+    WindowIndexTooLarge
+        When the windows at ``dim`` exceed ``max_bytes``.
     """
     from service.core.index import finite_rows
 
     stored = load(list(clip_ids))
+    if max_bytes is not None:
+        if dim is None:
+            raise ValueError("max_bytes needs the embedding's dim")
+        n_windows = sum(int(ref.start_s.shape[0]) for ref in stored.values())
+        need = window_index_bytes(n_windows, dim)
+        if need > max_bytes:
+            raise WindowIndexTooLarge(
+                n_windows=n_windows, dim=dim, nbytes=need, limit=max_bytes, setting=setting
+            )
     ids: list[str] = []
     shas: list[str] = []
     starts: list[np.ndarray] = []

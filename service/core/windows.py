@@ -136,10 +136,10 @@ def encode_windows(descriptor: str, windows: Windows) -> EncodedWindows:
             "has a vector that is not finite in float32"
         )
     data = None
-    if v32.shape[0]:
+    if v32.shape[0]:  # the .npy header, then the values copied once (np.save copies them twice)
         buf = io.BytesIO()
-        np.save(buf, v32, allow_pickle=False)
-        data = buf.getvalue()
+        np.lib.format.write_array_header_1_0(buf, np.lib.format.header_data_from_array_1_0(v32))
+        data = b"".join([buf.getvalue(), v32.data.cast("B")])
     return EncodedWindows(
         descriptor=descriptor,
         data=data,

@@ -264,6 +264,7 @@ def extract_windows(
                     config=config,
                     spec=WINDOW_SPEC,
                     with_sketch=with_sketch and i == 0,
+                    dtype=np.float32,  # what the blob stores: no float64 copy of the windows
                 )
                 features[clip.descriptor] = clip
             else:
@@ -274,6 +275,7 @@ def extract_windows(
                     name=name,
                     config=config,
                     spec=WINDOW_SPEC,
+                    dtype=np.float32,
                 )
         except (ValueError, MotionParseError) as exc:
             if i == 0:

@@ -13,7 +13,7 @@ from datetime import datetime
 from typing import Any, Final, cast
 
 import numpy as np
-from sqlalchemy import and_, case, delete, func, insert, or_, select, update
+from sqlalchemy import Table, and_, case, delete, func, insert, or_, select, update
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
@@ -569,8 +569,8 @@ class ClipRepository:
         self._upsert(ClipWindowSet, values, [ClipWindowSet.clip_id, ClipWindowSet.descriptor])
         self._forget(ClipWindowSet, (clip_id, descriptor))
         if starts.size:
-            self.session.execute(
-                insert(ClipWindow),
+            self.session.execute(  # Core executemany: the ORM's bulk insert took 3x longer
+                insert(cast(Table, ClipWindow.__table__)),
                 [
                     {
                         "clip_id": clip_id,
