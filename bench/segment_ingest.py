@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> None:
 
     data = take_bvh(args.minutes)
     hours = args.minutes / 60.0
+    load_before = os.getloadavg()
     jobs, bases, job_cpu, base_cpu = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
@@ -205,6 +206,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{statistics.median(base_cpu):.2f} s, windows {statistics.median(windows_cpu):.2f} s "
         f"(rounds {', '.join(f'{w:.2f}' for w in windows_cpu)})"
     )
+    loads = " -> ".join(f"{a:.2f} {b:.2f} {c:.2f}" for a, b, c in (load_before, os.getloadavg()))
+    print(f"load average (1, 5, 15 min) at the start -> at the end: {loads}")
     euclid_mb, euclid_s = figures["euclidean_mb_per_hour"], figures["euclidean_build_s"]
     print(
         f"window index per indexed hour: euclidean ({figures['n_features']:.0f} dims) "
