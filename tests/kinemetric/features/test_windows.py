@@ -289,3 +289,23 @@ def test_windows_starting_on_a_straight_leg_take_their_own_fallback() -> None:
             _assert_blockwise_close(
                 w.vectors[i].astype(np.float64), _reference(p, starts[i], stops[i], body), rtol
             )
+
+
+def test_windows_starting_on_two_straight_legs_take_their_own_fallbacks() -> None:
+    # Both legs straight over overlapping frames (left 40-99, right 60-129): a window starting at
+    # 60-99 has two degenerate planes whose leading runs end apart, so the angle between the two
+    # legs' planes takes both windows' normals up to frame 100 and the right leg's alone after it.
+    p = _take(300, seed=4).copy()
+    for (hip, knee, ankle), (lo, hi) in (((9, 10, 11), (40, 100)), ((12, 13, 14), (60, 130))):
+        p[lo:hi, knee] = 0.5 * (p[lo:hi, hip] + p[lo:hi, ankle])
+    valid = _plane_valid(p)
+    assert not valid[2, 40:100].any() and not valid[3, 60:130].any()
+    body = estimate_body_size(p)
+    w = compute_windows(p, body, FPS, spec=WindowSpec((1.0, 1.5, 3.0), 0.25))
+    starts = np.rint(w.start_s * FPS).astype(int)
+    stops = np.rint(w.end_s * FPS).astype(int)
+    inside = np.flatnonzero((starts >= 40) & (starts < 130))
+    both = inside[(starts[inside] >= 60) & (starts[inside] < 100)]
+    assert both.size >= 4 and (stops[both] > 130).any() and (stops[both] <= 130).any()
+    for i in inside.tolist():
+        _assert_blockwise_close(w.vectors[i], _reference(p, starts[i], stops[i], body), 1e-9)
