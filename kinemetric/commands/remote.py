@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from kinemetric.client import Client, ClientError, Job
+from kinemetric.client import MOTION_EXTENSIONS, Client, ClientError, Job
 from kinemetric.commands.common import nearby_skeleton, positive_int, seconds, server_url, time_s
 from kinemetric.errors import KinemetricError
 
@@ -179,30 +179,41 @@ def _main_search(args: argparse.Namespace) -> int:
             err=True,
         )
         return 2
+    if args.refine and not args.segments:
+        _out("kinemetric search: --refine goes with --segments", err=True)
+        return 2
     common = {"k": args.k, "metric": args.metric, "label": args.label}
+    refine = True if args.refine else None  # None: the server's default
+    answer: Any
     try:
         with make_client(args) as client:
-            if query.is_file():
-                find = client.search_segments_by_file if args.segments else client.search_by_file
-                answer = find(query, skeleton=skeleton, **common)
-            elif args.query.startswith("c_"):
+            if query.is_file() and args.segments:
+                answer = client.search_segments_by_file(
+                    query, skeleton=skeleton, refine=refine, **common
+                )
+            elif query.is_file():
+                answer = client.search_by_file(query, skeleton=skeleton, **common)
+            elif query.is_dir():
+                _out(f"kinemetric search: {args.query!r} is a folder: give one motion file, "
+                     "or a clip id (c_…) or name", err=True)  # fmt: skip
+                return 2
+            elif query.suffix.lower() in MOTION_EXTENSIONS or "/" in args.query:
+                _out(f"kinemetric search: no file {args.query!r} (a stored clip is searched by "
+                     "its id, c_…, or its name)", err=True)  # fmt: skip
+                return 2
+            else:  # a stored clip: its id, else its name (404 / 422 listing the candidates)
                 if args.skeleton is not None:
                     _out("kinemetric search: --skeleton goes with a query FILE", err=True)
                     return 2
+                by = {"clip_id" if args.query.startswith("c_") else "clip_name": args.query}
                 if args.segments:
                     answer = client.search_segments(
-                        args.query, start_s=args.start, end_s=args.end, **common
+                        **by, start_s=args.start, end_s=args.end, refine=refine, **common
                     )
-                else:
+                elif "clip_id" in by:
                     answer = client.search(args.query, **common)
-            else:
-                what = (
-                    "a folder: give one motion file, or a clip id (c_…)"
-                    if query.is_dir()
-                    else "neither a clip id (c_…) nor a file"
-                )
-                _out(f"kinemetric search: {args.query!r} is {what}", err=True)
-                return 2
+                else:
+                    answer = client.search_by_name(args.query, **common)
     except (ClientError, OSError, ValueError) as exc:
         return _fail("search", exc)
     if args.json:
@@ -432,10 +443,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "search",
         help="the clips nearest to a stored clip or to a file, on a running server",
         description="Ask a running server for the k clips nearest to QUERY: a stored clip's id "
-        "(c_…) or a motion file (not stored; an AMC needs --skeleton). With --segments, the k "
-        "moments inside stored clips (long takes) nearest to it, as time ranges.",
+        "(c_…) or name, or a motion file (not stored; an AMC's ASF is looked for beside it). "
+        "With --segments, the k moments inside stored clips (long takes) nearest to it, as time "
+        "ranges.",
     )
-    search.add_argument("query", metavar="CLIP_ID|FILE")
+    search.add_argument("query", metavar="CLIP_ID|NAME|FILE")
     search.add_argument("-k", type=positive_int, default=10, help="how many clips (default 10)")
     search.add_argument("--metric", choices=("learned", "euclidean"), default="learned")
     search.add_argument("--label", help="only clips with this label")
@@ -449,6 +461,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--start", type=time_s, metavar="S", help="with --segments: query this range of the clip"
     )
     search.add_argument("--end", type=time_s, metavar="S", help="the range's end, in seconds")
+    search.add_argument(
+        "--refine",
+        action="store_true",
+        help="with --segments: refine the best moments' ranges from their clips' frames (slower)",
+    )
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)
     search.set_defaults(func=_main_search)
