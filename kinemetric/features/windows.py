@@ -406,10 +406,19 @@ def range_vectors(
         "vgpd": np.empty((a.shape[0], N_GPD_FEATURES)),
     }
     longest = max(CHUNK_FRAMES, int((b - a).max()))
+    fix = _plane_fix(take, body_size, a, b, longest)
     gpd = _gpd_pass(
-        take, body_size, a, b, longest, False, SKETCH_FRAMES, blocks["pose_mean"], blocks["vgpd"]
+        take,
+        body_size,
+        a,
+        b,
+        longest,
+        False,
+        SKETCH_FRAMES,
+        blocks["pose_mean"],
+        blocks["vgpd"],
+        fix,
     )
-    _fix_degenerate_starts(take, body_size, a, b, longest, blocks["pose_mean"], blocks["vgpd"])
     blocks.update(_small_blocks(desc, take, body_size, fps, a, b, gpd.j_c))
     return np.concatenate([blocks[block.name] for block in desc.blocks], axis=1)
 
