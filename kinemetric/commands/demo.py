@@ -222,14 +222,16 @@ def _run(args: argparse.Namespace, items: list, *, started: bool) -> int:
                 job = follow_job(km, queued["job_id"], bar=not args.no_progress)
                 if report_training(km, job) != 0:
                     return 1
+        unlabeled = [c for c in final.values() if not c.get("label")]
         query = next(
-            (c for c in final.values() if not c.get("label") and c["name"].startswith("kick")),
-            next(iter(final.values())),
-        )
+            (c for c in unlabeled if c["name"].startswith("kick")),
+            unlabeled[0] if unlabeled else next(iter(final.values())),
+        )  # the demo's clips may have been labeled since (kinemetric import --label-from-folder)
         answer = km.search(query["id"], k=5)
+        which = f"label {query['label']!r}" if query.get("label") else "unlabeled"
         _out(
-            f"5/5 the 5 clips nearest to the unlabeled {query['name']!r} "
-            f"({answer['metric']} metric, model version {answer['model_version']}):"
+            f"5/5 the 5 clips nearest to {query['name']!r} ({which}; "
+            f"{answer['metric']} metric, model version {answer['model_version']}):"
         )
         for hit in answer["results"]:
             _out(f"      {hit['distance']:8.4f}  {hit.get('label') or '-':<11} {hit['name']}")

@@ -41,7 +41,7 @@ def test_demo_starts_a_server_imports_trains_and_searches(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "3/5 imported: 30 new, 0 already there; 30 clips ready" in out.stdout
     assert "training done: model version 1" in out.stdout
-    assert "(learned metric, model version 1)" in out.stdout
+    assert "(unlabeled; learned metric, model version 1):" in out.stdout
     assert f"open http://127.0.0.1:{port}/ui/" in out.stdout
     assert (tmp_path / "var" / "kinemetric.db").is_file()  # the default settings, in the cwd
 

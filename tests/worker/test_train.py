@@ -536,3 +536,18 @@ def test_the_snapshot_is_stacked_while_its_clips_are_dropped():
     np.testing.assert_array_equal(sketches, np.stack([c.sketch for c in want]))
     assert sketches.dtype == np.float32 and counts.tolist() == [10, 11, 12, 13, 14, 15]
     assert y.tolist() == [UNLABELED if c.label is None else c.label for c in want]
+
+
+def test_the_log_filter_matches_the_learners_fallback_warning():
+    # The train job keeps this warning out of the server's log (the report records it): the
+    # filter's pattern must match the text the learner really warns with.
+    import re
+
+    from kinemetric.learn import make_learner
+    from worker.jobs.train import FALLBACK_WARNING
+
+    rng = np.random.default_rng(0)
+    X, y = rng.normal(size=(12, 20)), np.repeat([0, 1, 2], 4)  # no unlabeled clip
+    with pytest.warns(UserWarning, match="need unlabeled clips") as seen:
+        make_learner("semi_supervised").fit(X, y)
+    assert any(re.match(FALLBACK_WARNING, str(w.message)) for w in seen)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import warnings
 from collections.abc import Mapping, Sequence
 from datetime import datetime
 from typing import Any
@@ -57,6 +58,14 @@ from worker.jobs import FatalJobError, JobContext
 __all__ = ["HANDLER", "TrainHandler", "build_report", "decide_activation"]
 
 log = logging.getLogger(__name__)
+
+# A fit without unlabeled clips falls back to the supervised-only metric with a UserWarning; a
+# training job's grid meets it in every validation fit (a library with no unlabeled clip), which
+# filled the server's log. The model's report records it (``fitted.fallback``, shown on the
+# Models page), so the job does not print it.
+FALLBACK_WARNING = r".* need unlabeled clips, but y has "
+"""The start of the supervised-only fallback's warning (``re.match``), kept out of the log."""
+warnings.filterwarnings("ignore", message=FALLBACK_WARNING, category=UserWarning)
 
 UNLABELED = "-1"
 # Share of the job's progress bar: snapshot, model selection, writing the file.
