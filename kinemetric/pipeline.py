@@ -44,6 +44,7 @@ from kinemetric.features.windows import (
     compute_windows,
 )
 from kinemetric.io import CanonicalMotion, load_motion, sniff_format, to_canonical
+from kinemetric.io.joints import npz_frame_count
 
 __all__ = [
     "MAX_ABS_POSITION_M",
@@ -439,9 +440,10 @@ def frames_upper_bound(data: bytes, format: str | None = None) -> int | None:
     -------
     int or None
         For BVH the lines after the ``Frame Time`` line (after ``MOTION`` when it is missing),
-        for AMC the file's lines (every frame starts a line): at least the number of frames.
-        None for the binary and array formats, whose frames cost at least a float per coordinate
-        of every joint.
+        for AMC the file's lines (every frame starts a line): at least the number of frames. For
+        an NPZ joint array the frames its ``positions`` header declares (a compressed array can
+        declare far more than its bytes: read without inflating it). None for C3D and JSON,
+        whose frames cost at least two bytes per coordinate of every point.
     """
     fmt = format or sniff_format(data)
     if fmt == "bvh":
@@ -455,6 +457,8 @@ def frames_upper_bound(data: bytes, format: str | None = None) -> int | None:
         return data.count(b"\n", start + 1) + (0 if data.endswith(b"\n") else 1)
     if fmt == "amc":
         return data.count(b"\n") + 1
+    if fmt == "joints":
+        return npz_frame_count(data)
     return None
 
 

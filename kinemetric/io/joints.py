@@ -55,6 +55,7 @@ from kinemetric.io.motion import Motion
 __all__ = [
     "MAX_JSON_VALUES",
     "MAX_MEMBER_BYTES",
+    "npz_frame_count",
     "read_joint_array",
     "write_joint_array_json",
     "write_joint_array_npz",
@@ -185,6 +186,35 @@ def write_joint_array_json(motion: Motion) -> bytes:
 
 # --------------------------------------------------------------------------------------------
 # NPZ
+
+
+def npz_frame_count(data: bytes) -> int | None:
+    """Frames of an NPZ joint array, read from its ``positions`` header without loading it.
+
+    Returns None when ``data`` is not a readable NPZ with a ``positions`` array of at least
+    one dimension (the reader then says what is wrong).
+    """
+    if not data.startswith(_ZIP_MAGIC):
+        return None
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            info = next(
+                (i for i in archive.infolist() if i.filename in ("positions", "positions.npy")),
+                None,
+            )
+            if info is None:
+                return None
+            with archive.open(info) as fh:  # inflates the header's bytes only
+                version = np.lib.format.read_magic(fh)
+                read = (
+                    np.lib.format.read_array_header_1_0
+                    if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0
+                )
+                shape = read(fh)[0]
+    except _ZIP_ERRORS:
+        return None
+    return int(shape[0]) if len(shape) >= 1 else None
 
 
 def _read_npz_fields(data: bytes, where: str) -> dict[str, object]:

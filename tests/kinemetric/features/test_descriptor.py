@@ -371,3 +371,26 @@ def test_a_text_file_with_too_many_frames_is_refused_before_parsing(monkeypatch)
         extract_features(bvh, name="walk.bvh", config=FeatureConfig(max_frames=29))
     monkeypatch.undo()
     assert extract_features(bvh, config=FeatureConfig(max_frames=120)).n_frames_used == 120
+
+
+def test_an_npz_declaring_too_many_frames_is_refused_before_loading(monkeypatch):
+    # A compressed NPZ can declare far more frames than its bytes: the header says how many,
+    # and the cap is applied before the array is inflated (an attack sent 1.5 h at 120 fps in
+    # 38 MB, refused only after 11.6 s and 820 MB).
+    from kinemetric import pipeline
+    from kinemetric.io.joints import npz_frame_count, write_joint_array_npz
+    from kinemetric.pipeline import extract_features, frames_upper_bound
+
+    motion = synth.generate("walk", seed=11, fps=30.0, n_frames=120).to_motion()
+    npz = write_joint_array_npz(motion)
+    assert npz_frame_count(npz) == frames_upper_bound(npz) == 120
+    assert npz_frame_count(b"PK\x03\x04 not a zip") is None and npz_frame_count(b"{}") is None
+
+    def no_parse(*args, **kwargs):
+        raise AssertionError("the reader must not run")
+
+    monkeypatch.setattr(pipeline, "load_motion", no_parse)
+    with pytest.raises(ClipTooLongError, match="up to 120 frames"):
+        extract_features(npz, name="walk.npz", config=FeatureConfig(max_frames=29))
+    monkeypatch.undo()
+    assert extract_features(npz, config=FeatureConfig(max_frames=120)).n_frames_used == 120
