@@ -22,6 +22,7 @@ __all__ = [
     "ADMIN_TOKEN_FILE",
     "DATABASE_FILE",
     "DEFAULT_FEEDBACK_WEIGHT",
+    "MAX_FRAMES_LIMIT",
     "MAX_SEARCH_K",
     "MIN_SECRET_LENGTH",
     "Settings",
@@ -31,6 +32,9 @@ __all__ = [
 
 #: Ceiling of ``k`` in a search: the schema's maximum; ``search_max_k`` may only lower it.
 MAX_SEARCH_K = 1000
+#: Ceiling of ``max_frames``: 2 hours at 30 fps (a longer take's window blob nears the 2 GiB
+#: of its 32-bit size column).
+MAX_FRAMES_LIMIT = 216_000
 #: Default of ``feedback_weight``: the library's ``FEEDBACK_WEIGHT`` (a test checks), written
 #: here so that reading the settings does not import the learners.
 DEFAULT_FEEDBACK_WEIGHT = 10.0
@@ -95,7 +99,10 @@ class Settings(BaseSettings):
         upload (36,000: 20 minutes at 30 fps; a 120 fps file may then hold 144,000 frames).
         Memory and time grow with the frames, not the bytes: a one-channel BVH holds a frame in 2
         bytes. A longer clip is refused (413 on the upload
-        routes, a ``failed`` clip for a stored upload) with a message naming the limit.
+        routes, a ``failed`` clip for a stored upload) with a message naming the limit. At most
+        :data:`MAX_FRAMES_LIMIT` (2 hours): a clip's window blob grows with its length (about
+        640 MB an hour under ``motion@1``) and its size is a 32-bit column, and ingesting a
+        20-minute take already takes about 1 GB of the worker's memory at its peak.
     max_euclidean_window_bytes : int
         Most bytes the Euclidean window index of segment search may hold in each API process
         (1 GiB). That index, used while no model is active (or with ``"metric": "euclidean"``),
@@ -195,7 +202,7 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(default=1 << 20, gt=0)
     stale_temp_age_s: float = Field(default=3600.0, ge=60)
     stale_temp_sweep_s: float = Field(default=900.0, gt=0)
-    max_frames: int = Field(default=36_000, ge=2)  # after resampling to 30 fps: 20 min
+    max_frames: int = Field(default=36_000, ge=2, le=MAX_FRAMES_LIMIT)  # at 30 fps: 20 min
     max_euclidean_window_bytes: int = Field(default=1 << 30, ge=0)
     """Most bytes of the Euclidean window index (``KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES``)."""
     embedded_worker: bool | None = None

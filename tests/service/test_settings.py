@@ -134,6 +134,22 @@ def test_upload_limit_must_fit_the_stored_size():
     assert Settings(max_upload_bytes=2**31 - 1).max_upload_bytes == 2**31 - 1
 
 
+def test_the_frame_cap_keeps_a_takes_window_blob_within_its_stored_size(monkeypatch):
+    from service.core.settings import MAX_FRAMES_LIMIT
+    from service.core.windows import WINDOW_SPEC
+
+    monkeypatch.setenv("KINEMETRIC_MAX_FRAMES", str(MAX_FRAMES_LIMIT + 1))
+    with pytest.raises(ValidationError, match="max_frames"):
+        Settings()
+    monkeypatch.setenv("KINEMETRIC_MAX_FRAMES", str(MAX_FRAMES_LIMIT))
+    assert Settings().max_frames == MAX_FRAMES_LIMIT
+    # The longest take's windows under motion@1 (3,655 float32) fit the 32-bit size column.
+    from kinemetric.features.windows import window_frames
+
+    starts, _, _ = window_frames(MAX_FRAMES_LIMIT, 30.0, WINDOW_SPEC)
+    assert starts.size * 3655 * 4 < 2**31 - 1
+
+
 def test_descriptor_defaults_to_the_librarys_and_is_stored_as_its_key(monkeypatch):
     from kinemetric.features.descriptor import DEFAULT_DESCRIPTOR, get_descriptor
 
