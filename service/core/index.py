@@ -863,6 +863,12 @@ class IndexSnapshot:
 ModelLoader = Callable[[Any], LoadedModel]
 """``load(model_row) -> LoadedModel``: reads the arrays of an active :class:`Model` row."""
 
+WARM_MIN_WINDOWS = 50_000
+"""A new snapshot builds in the background the window indexes its predecessor had built, when
+they held at least this many windows (about an hour of takes, 3 s of building under a model):
+the first segment search after a model change, or after the first clip's ingest, does not wait
+for them. Smaller ones are built by that search, as before."""
+
 _SCALE_SAMPLE_CLIPS = 512
 """Ready clips whose sketches fit the no-model scale; a larger library uses an even sample."""
 _SCALE_REFIT_GROWTH = 1.25
@@ -961,6 +967,7 @@ class SearchIndex:
         self._lock = threading.Lock()
         self._model_cache: LoadedModel | None = None
         self._excluded: set[int] = set()
+        self.warming: threading.Thread | None = None  # the last window warm-up started (tests)
 
     def peek(self) -> IndexSnapshot | None:
         """Return the snapshot in use without checking the database (``None`` at first)."""
@@ -982,9 +989,44 @@ class SearchIndex:
             snap = self._snapshot
             if snap is not None and snap.catalog_version >= version:
                 return snap
-            snap = self._rebuild(snap)
+            previous = snap
+            snap = self._rebuild(previous)
             self._snapshot = snap
-            return snap
+        self._warm_windows(previous, snap)
+        return snap
+
+    def _warm_windows(self, previous: IndexSnapshot | None, snapshot: IndexSnapshot) -> None:
+        """Build ``snapshot``'s window indexes in the background when ``previous`` had large ones.
+
+        Segment search builds a snapshot's window index on first use
+        (:meth:`IndexSnapshot.windows`); under a new model that is every window embedded again,
+        seconds per indexed hour. A daemon thread builds those the last snapshot had built
+        (:data:`WARM_MIN_WINDOWS` windows or more), unless a newer snapshot replaces this one
+        first; a search arriving meanwhile waits on the same lock instead of building twice.
+        Failures are the search's to report (logged).
+        """
+        if previous is None:
+            return
+        has_model = snapshot.model is not None
+        wanted = [
+            metric
+            for metric, built in previous.built_windows().items()
+            if built.size >= WARM_MIN_WINDOWS and (metric != "learned" or has_model)
+        ]
+        if not wanted:
+            return
+
+        def warm() -> None:
+            for metric in wanted:
+                if self._snapshot is not snapshot:
+                    return  # superseded: the next snapshot warms its own
+                try:
+                    snapshot.windows(metric)
+                except Exception as exc:  # noqa: BLE001 - the next search reports it
+                    log.warning("window index (%s) not warmed: %s", metric, exc)
+
+        self.warming = threading.Thread(target=warm, name="window-index-warm", daemon=True)
+        self.warming.start()
 
     def _model_for(self, row: Any) -> LoadedModel:
         cached = self._model_cache

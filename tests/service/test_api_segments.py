@@ -535,3 +535,29 @@ def test_bad_refine_values_are_422(client, off_grid):
             data=data,
         )
         assert r.status_code == 422 and needle in r.json()["detail"], (data, r.text)
+
+
+def test_a_new_snapshot_warms_the_window_index_its_predecessor_had(
+    client, app, library, monkeypatch
+):
+    import service.core.index as index_module
+
+    take, ids = library
+    monkeypatch.setattr(index_module, "WARM_MIN_WINDOWS", 1)  # the library's windows count
+    index = app.state.index
+    _segments(client, clip_id=ids[0], metric="euclidean")  # builds this snapshot's windows
+    before = index.peek()
+    assert "euclidean" in before.built_windows()
+    r = client.patch(f"/v1/clips/{ids[1]}", json={"label": "squat2"})  # a new catalog version
+    assert r.status_code == 200, r.text
+    client.post("/v1/search", json={"clip_id": ids[0], "metric": "euclidean"})  # clip search
+    after = index.peek()
+    assert after is not before and index.warming is not None
+    index.warming.join(timeout=60)
+    assert "euclidean" in after.built_windows()  # built without a segment search asking
+    assert _segments(client, clip_id=ids[0], metric="euclidean")["results"]
+    monkeypatch.setattr(index_module, "WARM_MIN_WINDOWS", 10**9)  # small indexes: on demand
+    client.patch(f"/v1/clips/{ids[1]}", json={"label": "squat"})
+    index.warming = None
+    client.post("/v1/search", json={"clip_id": ids[0], "metric": "euclidean"})
+    assert index.warming is None and "euclidean" not in index.peek().built_windows()
