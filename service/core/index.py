@@ -33,7 +33,13 @@ from service.core.db.base import utcnow
 from service.core.db.enums import ClipStatus
 from service.core.db.queue import begin_write
 from service.core.db.repositories import CatalogRepository, ClipRepository, ModelRepository
-from service.core.window_index import RawWindows, WindowIndex, WindowLoader, build_window_index
+from service.core.window_index import (
+    RawWindows,
+    WindowIndex,
+    WindowIndexTooLarge,
+    WindowLoader,
+    build_window_index,
+)
 
 if TYPE_CHECKING:
     from service.core.blobstore import BlobStore
@@ -607,6 +613,10 @@ class IndexSnapshot:
     window_seed : mapping of str to WindowIndex, optional
         Window indexes of the previous snapshot by metric, under the same embedding: clips whose
         windows did not change reuse their embedded rows.
+    max_euclidean_window_bytes : int, optional
+        Most bytes of the Euclidean window index (``KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES``): over
+        it, :meth:`windows` raises :class:`~service.core.window_index.WindowIndexTooLarge` for
+        ``euclidean`` instead of building it. None: no bound.
     meta : ClipMetadata, optional
         Metadata of the indexed clips aligned with ``names`` (in its order), what ``where``
         filters test; without it only label conditions can match.
@@ -634,6 +644,7 @@ class IndexSnapshot:
         window_seed: dict[str, WindowIndex] | None = None,
         meta: ClipMetadata | None = None,
         read_vectors: Callable[[Sequence[str]], dict[str, np.ndarray]] | None = None,
+        max_euclidean_window_bytes: int | None = None,
     ) -> None:
         if model is not None and model.descriptor != descriptor:
             raise ValueError(
@@ -664,6 +675,8 @@ class IndexSnapshot:
         self._window_seed = dict(window_seed or {})
         self._windows: dict[str, WindowIndex] = {}
         self._windows_lock = threading.Lock()
+        self._max_euclidean_window_bytes = max_euclidean_window_bytes
+        self._windows_refused: dict[str, WindowIndexTooLarge] = {}
 
     @property
     def model_version(self) -> int | None:
@@ -788,6 +801,9 @@ class IndexSnapshot:
             For ``learned`` without a model.
         RuntimeError
             When the snapshot was built without a window loader.
+        WindowIndexTooLarge
+            For ``euclidean`` when its windows exceed ``max_euclidean_window_bytes`` (the
+            snapshot remembers it: the windows are not read again until the catalog changes).
         """
         if metric == "learned" and self.model is None:
             raise ValueError("no model: the learned metric is not available")
@@ -796,16 +812,28 @@ class IndexSnapshot:
             return built
         with self._windows_lock:
             built = self._windows.get(metric)
+            refused = self._windows_refused.get(metric)
+            if refused is not None:
+                raise refused
             if built is None:
                 if self._load_windows is None:
                     raise RuntimeError("snapshot has no window index and no way to build it")
                 started = time.perf_counter()
-                built = build_window_index(
-                    list(self.names),
-                    self._load_windows,
-                    lambda raw: self.embed(raw, metric),
-                    seed=self._window_seed.pop(metric, None),
-                )
+                bound = self._max_euclidean_window_bytes if metric == "euclidean" else None
+                try:
+                    built = build_window_index(
+                        list(self.names),
+                        self._load_windows,
+                        lambda raw: self.embed(raw, metric),
+                        seed=self._window_seed.pop(metric, None),
+                        max_bytes=bound,
+                        dim=int(self.feature_scale.shape[0]),
+                        setting="KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES",
+                    )
+                except WindowIndexTooLarge as exc:
+                    log.warning("window index (%s) refused: %s", metric, exc)
+                    self._windows_refused[metric] = exc
+                    raise
                 self._windows[metric] = built
                 log.info(
                     "window index (%s) at catalog version %d: %d windows of %d clips, %.1f MB, "
@@ -834,6 +862,12 @@ class IndexSnapshot:
 
 ModelLoader = Callable[[Any], LoadedModel]
 """``load(model_row) -> LoadedModel``: reads the arrays of an active :class:`Model` row."""
+
+WARM_MIN_WINDOWS = 50_000
+"""A new snapshot builds in the background the window indexes its predecessor had built, when
+they held at least this many windows (about an hour of takes, 3 s of building under a model):
+the first segment search after a model change, or after the first clip's ingest, does not wait
+for them. Smaller ones are built by that search, as before."""
 
 _SCALE_SAMPLE_CLIPS = 512
 """Ready clips whose sketches fit the no-model scale; a larger library uses an even sample."""
@@ -908,6 +942,11 @@ class SearchIndex:
     descriptor : str, default="vgpd@1"
         The configured descriptor (``Settings.descriptor``): the no-model Euclidean search uses
         it while the catalog has not pinned one.
+    blobs : BlobStore, optional
+        Where the window vectors are (segment search); without it no snapshot has windows.
+    max_euclidean_window_bytes : int, optional
+        Bound of every snapshot's Euclidean window index
+        (``Settings.max_euclidean_window_bytes``); None: no bound.
     """
 
     def __init__(
@@ -917,8 +956,10 @@ class SearchIndex:
         descriptor: str = "vgpd@1",
         *,
         blobs: BlobStore | None = None,
+        max_euclidean_window_bytes: int | None = None,
     ) -> None:
         self._blobs = blobs
+        self._max_euclidean_window_bytes = max_euclidean_window_bytes
         self._session_factory = session_factory
         self._load_model = load_model
         self._descriptor = descriptor
@@ -926,6 +967,7 @@ class SearchIndex:
         self._lock = threading.Lock()
         self._model_cache: LoadedModel | None = None
         self._excluded: set[int] = set()
+        self.warming: threading.Thread | None = None  # the last window warm-up started (tests)
 
     def peek(self) -> IndexSnapshot | None:
         """Return the snapshot in use without checking the database (``None`` at first)."""
@@ -947,9 +989,44 @@ class SearchIndex:
             snap = self._snapshot
             if snap is not None and snap.catalog_version >= version:
                 return snap
-            snap = self._rebuild(snap)
+            previous = snap
+            snap = self._rebuild(previous)
             self._snapshot = snap
-            return snap
+        self._warm_windows(previous, snap)
+        return snap
+
+    def _warm_windows(self, previous: IndexSnapshot | None, snapshot: IndexSnapshot) -> None:
+        """Build ``snapshot``'s window indexes in the background when ``previous`` had large ones.
+
+        Segment search builds a snapshot's window index on first use
+        (:meth:`IndexSnapshot.windows`); under a new model that is every window embedded again,
+        seconds per indexed hour. A daemon thread builds those the last snapshot had built
+        (:data:`WARM_MIN_WINDOWS` windows or more), unless a newer snapshot replaces this one
+        first; a search arriving meanwhile waits on the same lock instead of building twice.
+        Failures are the search's to report (logged).
+        """
+        if previous is None:
+            return
+        has_model = snapshot.model is not None
+        wanted = [
+            metric
+            for metric, built in previous.built_windows().items()
+            if built.size >= WARM_MIN_WINDOWS and (metric != "learned" or has_model)
+        ]
+        if not wanted:
+            return
+
+        def warm() -> None:
+            for metric in wanted:
+                if self._snapshot is not snapshot:
+                    return  # superseded: the next snapshot warms its own
+                try:
+                    snapshot.windows(metric)
+                except Exception as exc:  # noqa: BLE001 - the next search reports it
+                    log.warning("window index (%s) not warmed: %s", metric, exc)
+
+        self.warming = threading.Thread(target=warm, name="window-index-warm", daemon=True)
+        self.warming.start()
 
     def _model_for(self, row: Any) -> LoadedModel:
         cached = self._model_cache
@@ -1124,6 +1201,7 @@ class SearchIndex:
             scale_clips=scale_clips,
             n_missing=n_missing,
             load_windows=self._window_loader(descriptor),
+            max_euclidean_window_bytes=self._max_euclidean_window_bytes,
             window_seed=(
                 self._window_seed(previous, descriptor, None)
                 if previous is not None and np.array_equal(previous.feature_scale, scale)
@@ -1198,6 +1276,7 @@ class SearchIndex:
             load_vectors=self._loader(descriptor),
             n_missing=n_missing,
             load_windows=self._window_loader(descriptor),
+            max_euclidean_window_bytes=self._max_euclidean_window_bytes,
             window_seed=self._window_seed(previous, descriptor, model),
             meta=meta,
             read_vectors=self._reader(descriptor),
