@@ -1053,6 +1053,23 @@ class FeedbackReport(_Out):
     weight: float = Field(description="`feedback_weight` applied (0: the pairs were ignored).")
 
 
+class LongTakesReport(_Out):
+    """Unlabeled clips the training left out for their length (METHOD.md sec 5.8)."""
+
+    n_clips: int = Field(
+        description="Unlabeled clips longer than `threshold_s` left out of the training (long "
+        "takes: searched by their segments, never an atom of the semi-supervised terms)."
+    )
+    clips: list[str] = Field(description="Their public ids (at most 20).")
+    threshold_s: float | None = Field(
+        description="`factor` x `longest_labeled_s`: an unlabeled clip longer than this is left "
+        "out; null without labeled clips (nothing is left out)."
+    )
+    longest_labeled_s: float | None = Field(description="The longest labeled clip, seconds.")
+    factor: float = Field(description="The rule's factor (2.5).")
+    note: str | None = Field(description="What was left out and why; null when nothing was.")
+
+
 class ModelReport(_Out):
     """What a training run fitted and measured (API.md ``ModelReport``)."""
 
@@ -1068,12 +1085,18 @@ class ModelReport(_Out):
         description="The feedback pairs the training used and skipped; absent for a model "
         "trained before feedback existed (its report is answered as it was stored).",
     )
+    long_takes: LongTakesReport | None = Field(
+        default=None,
+        description="The unlabeled clips left out for their length (long takes); absent for a "
+        "model trained before the rule existed.",
+    )
 
     @model_serializer(mode="wrap")
     def _drop_missing_feedback(self, handler: Any) -> dict[str, Any]:
         out = handler(self)
-        if out.get("feedback") is None:
-            out.pop("feedback", None)
+        for key in ("feedback", "long_takes"):
+            if out.get(key) is None:
+                out.pop(key, None)
         return out
 
 

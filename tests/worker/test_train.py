@@ -536,3 +536,105 @@ def test_the_snapshot_is_stacked_while_its_clips_are_dropped():
     np.testing.assert_array_equal(sketches, np.stack([c.sketch for c in want]))
     assert sketches.dtype == np.float32 and counts.tolist() == [10, 11, 12, 13, 14, 15]
     assert y.tolist() == [UNLABELED if c.label is None else c.label for c in want]
+
+
+def _add_take(session_factory, library, *, duration_s, label=None) -> str:
+    """A ready clip of ``duration_s`` seconds, unlabeled unless ``label``: a long take."""
+    _, _, f = library[1]
+    now = utcnow()
+    with session_factory() as s, s.begin():
+        clips = ClipRepository(s)
+        take = clips.add(
+            name="take", format="bvh", sha256="a" * 64, size_bytes=1, label=label, now=now
+        )
+        clips.upsert_features(
+            take.id,
+            vgpd=f.vgpd * 1.5,  # not a copy of a library clip
+            sketch=f.sketch,
+            n_frames_used=int(30 * duration_s),
+            body_size_m=f.body_size_m,
+            config_version="fc-test",
+            now=now,
+        )
+        clips.mark_ready(
+            take, frames=int(30 * duration_s), fps=30.0, duration_s=duration_s, skeleton={},
+            now=now,
+        )  # fmt: skip
+        return take.public_id
+
+
+def test_a_long_unlabeled_take_is_left_out_of_training_and_said_so(
+    settings, session_factory, ready_library
+):
+    """Issue 16: a take among the unlabeled clips became a hub of clip search after a retrain."""
+    from service.api.schemas import ModelOut
+
+    take_id = _add_take(session_factory, ready_library, duration_s=120.0)
+    job_id, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    job, model = _job(session_factory, job_id), _model(session_factory, version)
+    assert job.status == "done", job.last_error
+    assert (model.n_labeled, model.n_unlabeled) == (13, 7)  # the take is not counted
+    takes = model.report["long_takes"]
+    assert takes["n_clips"] == 1 and takes["clips"] == [take_id]
+    assert takes["longest_labeled_s"] == 1.0 and takes["threshold_s"] == 2.5
+    assert takes["note"] == (
+        "left out of training: 1 unlabeled clip(s) longer than 2.5 s (2.5 x the longest labeled "
+        "clip, 1.0 s): long takes are searched by their segments"
+    )
+    assert takes["note"] in job.progress_message
+    out = ModelOut.model_validate(model)
+    assert out.report is not None and out.report.long_takes is not None
+    assert out.report.long_takes.clips == [take_id]
+
+
+def _components(settings, session_factory) -> tuple[np.ndarray, dict | None]:
+    _, version = _retrain(session_factory, activate="never")
+    _work(settings, session_factory)
+    model = _model(session_factory, version)
+    assert model.status == "ready", model.error
+    stored = ModelStore(settings.model_dir).load(settings.data_dir / model.file_path)
+    return stored.components, model.report
+
+
+def test_without_long_clips_the_fit_is_unchanged(
+    settings, session_factory, ready_library, monkeypatch
+):
+    """A clip as long as a labeled one (or a labeled take) is kept: the same model, to the bit."""
+    import worker.jobs.train as train
+
+    _add_take(session_factory, ready_library, duration_s=2.5)  # not longer than 2.5 x 1 s
+    with_rule, report = _components(settings, session_factory)
+    assert report is not None
+    assert report["long_takes"]["n_clips"] == 0 and report["long_takes"]["note"] is None
+    monkeypatch.setattr(train, "_without_long_takes", lambda clips: (clips, {"n_clips": 0}))
+    without_rule, _ = _components(settings, session_factory)
+    np.testing.assert_array_equal(without_rule, with_rule)
+
+
+def test_a_labeled_take_sets_the_bar_and_is_kept(settings, session_factory, ready_library):
+    _add_take(session_factory, ready_library, duration_s=120.0, label="walk")
+    _, version = _retrain(session_factory)
+    _work(settings, session_factory)
+    model = _model(session_factory, version)
+    assert model.status == "ready", model.error
+    assert (model.n_labeled, model.n_unlabeled) == (14, 7)
+    assert model.report["long_takes"]["threshold_s"] == 300.0
+    assert model.report["long_takes"]["n_clips"] == 0
+
+
+def test_the_long_take_rule_returns_the_same_snapshot_when_nothing_qualifies():
+    from service.core.db.repositories import ReadyClip
+    from worker.jobs.train import _without_long_takes
+
+    def clip(i, label, duration_s):
+        return ReadyClip(
+            id=i, public_id=f"c_{i}", name=f"clip {i}", label=label, vector=np.zeros(3),
+            sketch=np.zeros((2, 3), np.float32), n_frames_used=30, duration_s=duration_s,
+        )  # fmt: skip
+
+    clips = [clip(1, "a", 4.0), clip(2, None, 10.0), clip(3, None, None), clip(4, "b", 2.0)]
+    kept, report = _without_long_takes(clips)
+    assert kept is clips and report["n_clips"] == 0 and report["threshold_s"] == 10.0
+    kept, report = _without_long_takes([*clips, clip(5, None, 10.5)])
+    assert [c.id for c in kept] == [1, 2, 3, 4] and report["clips"] == ["c_5"]

@@ -41,6 +41,7 @@ from kinemetric.evaluate.selection import (
     SelectionResult,
     fit_with_validation,
 )
+from kinemetric.evaluate.snapshot import long_unlabeled
 from service.core.db.enums import ModelStatus
 from service.core.db.feedback import FeedbackRepository, pair_indices
 from service.core.db.models import Model
@@ -59,6 +60,7 @@ __all__ = ["HANDLER", "TrainHandler", "build_report", "decide_activation"]
 log = logging.getLogger(__name__)
 
 UNLABELED = "-1"
+_MAX_NAMED = 20  # clips named in the report's long_takes
 # Share of the job's progress bar: snapshot, model selection, writing the file.
 _SNAPSHOT, _FIT_END = 0.05, 0.9
 
@@ -322,6 +324,7 @@ class TrainHandler:
         _record_snapshot(ctx, version, taken_at, n_clips=len(clips) + n_without)
         with_vector = _label_counts(clips)
         clips, dropped = _trainable(clips)
+        clips, takes = _without_long_takes(clips)
         left_out = _left_out_classes(all_labels, with_vector, _label_counts(clips), descriptor)
         if not clips:
             raise FatalJobError(
@@ -367,6 +370,8 @@ class TrainHandler:
                 f"; feedback: {len(must_link)} must-link and {len(cannot_link)} cannot-link "
                 f"pairs (weight {weight:g}), {n_skipped} skipped (a clip not in the snapshot)"
             )
+        if takes["n_clips"]:
+            note += f"; {takes['note']}"
         if dropped:
             shown = ", ".join(dropped[:5]) + (" …" if len(dropped) > 5 else "")
             note += (
@@ -433,6 +438,7 @@ class TrainHandler:
             active=active,
         )
         model_report["feedback"] = feedback_report
+        model_report["long_takes"] = takes
         # Recorded relative to the data folder (as the API and restore read it), so a relative
         # KINEMETRIC_DATA_DIR (the default ./var) is not applied twice.
         recorded = path.relative_to(ctx.settings.data_dir).as_posix()
@@ -513,6 +519,48 @@ def _trainable(clips: Sequence[ReadyClip]) -> tuple[list[ReadyClip], list[str]]:
             "training leaves out %d clip(s) with unusable features: %s", len(dropped), dropped
         )
     return kept, dropped
+
+
+def _without_long_takes(clips: list[ReadyClip]) -> tuple[list[ReadyClip], dict[str, Any]]:
+    """Leave out the unlabeled clips much longer than every labeled one (long takes).
+
+    The rule is :func:`kinemetric.evaluate.snapshot.long_unlabeled` (METHOD.md sec 5.8): an
+    unlabeled clip longer than ``LONG_TAKE_FACTOR`` times the longest labeled clip would serve
+    the semi-supervised terms as an atom that rebuilds every class, and become a hub of clip
+    search; a take is searched by its segments. When no clip qualifies, the snapshot is
+    unchanged (the same list), so the fit is too.
+
+    Returns
+    -------
+    kept : list of ReadyClip
+        The snapshot without them.
+    report : dict
+        The model report's ``long_takes``: ``n_clips``, ``clips`` (public ids, at most
+        :data:`_MAX_NAMED`), ``threshold_s``, ``longest_labeled_s``, ``factor`` and ``note``
+        (None when none was left out).
+    """
+    durations = [np.nan if c.duration_s is None else float(c.duration_s) for c in clips]
+    labels = [UNLABELED if c.label is None else c.label for c in clips]
+    rule = long_unlabeled(np.array(durations), np.array(labels, dtype=str))
+    report: dict[str, Any] = {
+        "n_clips": rule.n_left_out,
+        "clips": [],
+        "threshold_s": rule.threshold_s,
+        "longest_labeled_s": rule.longest_labeled_s,
+        "factor": rule.factor,
+        "note": None,
+    }
+    if not rule.n_left_out:
+        return clips, report
+    out = [c for c, long in zip(clips, rule.mask, strict=True) if long]
+    report["clips"] = [c.public_id for c in out[:_MAX_NAMED]]
+    report["note"] = (
+        f"left out of training: {len(out)} unlabeled clip(s) longer than {rule.threshold_s:.1f} s "
+        f"({rule.factor:g} x the longest labeled clip, {rule.longest_labeled_s:.1f} s): long "
+        "takes are searched by their segments"
+    )
+    log.info("training %s: %s", report["note"], report["clips"])
+    return [c for c, long in zip(clips, rule.mask, strict=True) if not long], report
 
 
 def _active_to_compare(

@@ -138,6 +138,9 @@ class ReadyClip:
         Frame sketch of the raw GPD, float32.
     n_frames_used : int
         Frames after resampling (weight in merged percentiles).
+    duration_s : float or None
+        The clip's duration in seconds (None when unknown); the training snapshot leaves out the
+        unlabeled clips much longer than every labeled one (long takes).
     """
 
     id: int
@@ -147,6 +150,7 @@ class ReadyClip:
     vector: np.ndarray
     sketch: np.ndarray
     n_frames_used: int
+    duration_s: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -895,7 +899,15 @@ class ClipRepository:
         descriptor are left out (:meth:`count_ready_without` counts them).
         """
         stmt = (
-            select(Clip.id, Clip.public_id, Clip.name, Clip.label, ClipFeatures, ClipVector.vector)
+            select(
+                Clip.id,
+                Clip.public_id,
+                Clip.name,
+                Clip.label,
+                ClipFeatures,
+                ClipVector.vector,
+                Clip.duration_s,
+            )
             .join(ClipFeatures, ClipFeatures.clip_id == Clip.id)
             .join(
                 ClipVector,
@@ -915,8 +927,9 @@ class ClipRepository:
                 vector=np.frombuffer(blob, dtype="<f8").astype(np.float64),
                 sketch=feat.sketch_array(),
                 n_frames_used=feat.n_frames_used,
+                duration_s=duration,
             )
-            for cid, pid, name, lab, feat, blob in self.session.execute(stmt)
+            for cid, pid, name, lab, feat, blob, duration in self.session.execute(stmt)
         ]
 
     def _ready(self) -> Any:
