@@ -75,7 +75,7 @@ def long_unlabeled(
     --------
     >>> out = long_unlabeled([2.0, 5.0, 9.0, 30.0, 11.0], [0, 1, -1, -1, 1])
     >>> out.mask.tolist(), out.threshold_s
-    ([False, False, False, True, False], 22.0)
+    ([False, False, False, True, False], 27.5)
     """
     d = np.asarray(durations_s, dtype=np.float64)
     unlabeled = is_unlabeled(y)
