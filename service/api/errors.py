@@ -9,6 +9,7 @@ builds an error response, so the mapping stays consistent and a bad input never 
 from __future__ import annotations
 
 import logging
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -19,6 +20,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from kinemetric.errors import ClipTooLongError, FormatError, MotionParseError
 from service.api.inputs import MAX_DETAIL_CHARS, shorten, shown
+from service.core.window_index import WindowIndexTooLarge
 
 __all__ = [
     "BadRequest",
@@ -164,6 +166,37 @@ def format_errors(errors: Sequence[Any], content_type: str | None = None) -> str
     return "; ".join(parts) or "invalid request"
 
 
+_UNPARSED_BODY = "There was an error parsing the body"  # FastAPI's 400 when json.loads raises
+
+
+def unreadable_json(cause: BaseException) -> str:
+    """Say why a JSON body under the size limit could not be read (FastAPI's 400 names nothing).
+
+    Parameters
+    ----------
+    cause : BaseException
+        What reading the body raised (not a ``JSONDecodeError``: that one is a 422).
+
+    Returns
+    -------
+    str
+        The message of the 400.
+    """
+    if isinstance(cause, RecursionError):
+        return "the JSON body nests arrays or objects too deeply to be read; send a flat object"
+    if isinstance(cause, UnicodeDecodeError):
+        return (
+            f"the JSON body is not UTF-8 text: byte 0x{cause.object[cause.start]:02x} at "
+            f"position {cause.start}"
+        )
+    if isinstance(cause, ValueError) and "digits" in str(cause):
+        return (
+            f"the JSON body holds a number of more than {sys.get_int_max_str_digits()} digits, "
+            "more than can be read"
+        )
+    return f"the JSON body could not be read: {type(cause).__name__}"
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers that map every known error to its status code.
 
@@ -190,13 +223,27 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _parse_error(request: Request, exc: MotionParseError) -> JSONResponse:
         return _json(422, str(exc))
 
+    @app.exception_handler(WindowIndexTooLarge)
+    async def _windows_too_large(request: Request, exc: WindowIndexTooLarge) -> JSONResponse:
+        # Segment search without a model: the raw windows would not fit the process's bound.
+        return _json(
+            409,
+            f"segment search under the Euclidean metric is refused: {exc}. Train and activate "
+            f'a model (POST /v1/admin/retrain) and search segments with "metric": "learned" '
+            f"(its window index holds the model's few dimensions per window, not {exc.dim:,}), "
+            f"or raise {exc.setting}",
+        )
+
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         return _json(422, format_errors(exc.errors(), request.headers.get("content-type")))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return _json(exc.status_code, exc.detail, getattr(exc, "headers", None))
+        detail = exc.detail
+        if exc.status_code == 400 and detail == _UNPARSED_BODY and exc.__cause__ is not None:
+            detail = unreadable_json(exc.__cause__)
+        return _json(exc.status_code, detail, getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -83,16 +83,21 @@ def _work(app, handlers=None) -> None:
         pass
 
 
-@pytest.fixture
-def library(client, app):
-    """The take and its five pieces stored as clips; returns (take id, piece ids)."""
-    pieces = _pieces()
-    take = upload(client, _take(pieces), filename="take.bvh").json()["id"]
+def _store(client, app, pieces: list[synth.SyntheticMotion], prefix: str = "") -> tuple:
+    """Store the take of ``pieces`` and each piece as a clip; return (take id, piece ids)."""
+    take = upload(client, _take(pieces), filename=f"{prefix}take.bvh").json()["id"]
     ids = [
-        upload(client, p.to_bvh().encode(), filename=f"{k}.bvh", label=k).json()["id"]
+        upload(client, p.to_bvh().encode(), filename=f"{prefix}{k}.bvh", label=k).json()["id"]
         for k, p in zip(KINDS, pieces, strict=True)
     ]
     _work(app)
+    return take, ids
+
+
+@pytest.fixture
+def library(client, app):
+    """The take and its five pieces stored as clips; returns (take id, piece ids)."""
+    take, ids = _store(client, app, _pieces())
     for cid in (take, *ids):
         assert client.get(f"/v1/clips/{cid}").json()["status"] == "ready"
     return take, ids
@@ -148,7 +153,7 @@ def test_hits_of_one_take_do_not_overlap_much(client, library):
     take, ids = library
     from kinemetric.features.windows import temporal_iou
 
-    body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True)
+    body = _segments(client, clip_id=ids[1], k=20, label=None, exclude_self=True, refine=False)
     hits = body["results"]
     # a 4 s query meets the windows of a near scale only (4 s), one per moment: fewer than k
     assert 5 <= len(hits) < 20
@@ -176,6 +181,34 @@ def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):
     for h in body["results"]:
         if h["clip_id"] == take:
             assert h["end_s"] <= start or h["start_s"] >= end
+
+
+def test_range_queries_parse_a_take_once_and_compute_only_their_frames(
+    client, library, monkeypatch
+):
+    import service.api.services.segments as segments
+    import service.core.windows as windows
+    from service.core.refine import FramesCache
+
+    take, _ = library
+    parsed, computed = [], []
+    real_parse, real_compute = windows.take_frames, windows.range_vector_of
+
+    def parse(*args, **kwargs):
+        parsed.append(kwargs["name"])
+        return real_parse(*args, **kwargs)
+
+    def compute(frames, **kwargs):
+        computed.append(frames.positions.shape[0])
+        return real_compute(frames, **kwargs)
+
+    monkeypatch.setattr(segments, "_FRAMES", FramesCache())
+    monkeypatch.setattr(windows, "take_frames", parse)
+    monkeypatch.setattr(windows, "range_vector_of", compute)
+    first = _segments(client, clip_id=take, start_s=16.0, end_s=20.0, k=3)
+    second = _segments(client, clip_id=take, start_s=4.0, end_s=8.0, k=3)
+    assert parsed == ["take"]  # the second range reads the parsed frames kept from the first
+    assert len(computed) == 2 and first["results"] and second["results"]
 
 
 def test_label_filter_and_upload_query(client, library):
@@ -320,3 +353,185 @@ def test_a_segment_search_takes_the_query_clip_by_name(client, library):
     assert by_name.json()["query"] == query
     r = client.post("/v1/search", json={"target": "segments", "clip_name": "no such take"})
     assert r.status_code == 404 and "no live clip is named" in r.json()["detail"], r.text
+
+
+def test_a_filter_or_exclude_self_meets_the_nearest_scale_the_other_windows_have(
+    client, app, library
+):
+    """The scale nearest to the query is chosen among the windows the filters leave.
+
+    A 20 s take meets the 16 s windows, which only the take has: with ``label`` keeping the 4 s
+    walk, the answer must be the walk's nearest scale, not nothing. Likewise a clip shorter than
+    every scale is the only clip of its own scale: ``exclude_self`` must not leave it empty.
+    """
+    take, ids = library
+    body = _segments(client, clip_id=take, label="walk", k=3)
+    assert [h["clip_id"] for h in body["results"]] == [ids[0]], body
+    hit = body["results"][0]
+    assert (hit["start_s"], hit["end_s"]) == (0.0, PIECE_S)  # its longest window, the whole
+    short = synth.generate("wave", seed=7, n_frames=10, proportion_jitter=0.0).to_bvh().encode()
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("wave.bvh", short, "application/octet-stream")},
+        data={"target": "segments", "k": "3", "metric": "euclidean", "label": "kick"},
+    )
+    assert r.status_code == 200, r.text
+    assert {h["clip_id"] for h in r.json()["results"]} == {ids[4]}, r.text
+    short_id = upload(client, short, filename="wave_short.bvh").json()["id"]
+    _work(app)
+    body = _segments(client, clip_id=short_id, k=3)  # 0.33 s: one window, of its own length
+    assert len(body["results"]) == 3, body
+    assert short_id not in {h["clip_id"] for h in body["results"]}
+    assert all(h["end_s"] - h["start_s"] == pytest.approx(1.0) for h in body["results"])
+
+
+def test_a_segment_hit_whose_file_is_gone_is_404_not_500(client, app, library):
+    """The player's request for a hit's frames, when the clip's file is missing (or the clip is
+    being deleted between reading its row and its file), is a 404 naming the clip."""
+    take, ids = library
+    with app.state.session_factory() as session:
+        sha = session.query(Clip).filter_by(public_id=take).one().sha256
+    app.state.blobs.delete(sha)
+    for params in ({"start_s": 4, "end_s": 8}, {}):
+        r = client.get(f"/v1/clips/{take}/skeleton", params=params)
+        assert r.status_code == 404, r.text
+        assert take in r.json()["detail"] and "missing" in r.json()["detail"], r.text
+    r = client.post(
+        "/v1/search", json={"clip_id": take, "target": "segments", "start_s": 4, "end_s": 8}
+    )
+    assert r.status_code == 404 and "missing" in r.json()["detail"], r.text
+    assert _segments(client, clip_id=ids[0])["results"]  # the stored windows still answer
+
+
+def test_a_range_query_that_runs_out_of_memory_is_413(client, library, monkeypatch):
+    take, _ = library
+    import kinemetric.features.windows as windows
+
+    def too_big(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(windows, "compute_windows", too_big)  # what range_vector calls
+    r = client.post(
+        "/v1/search", json={"clip_id": take, "target": "segments", "start_s": 0, "end_s": 16}
+    )
+    assert r.status_code == 413, r.text
+    assert "memory" in r.json()["detail"] and "shorter range" in r.json()["detail"], r.text
+
+
+def test_a_reindex_computes_again_the_windows_whose_blob_is_lost(client, app, settings, library):
+    """A window blob lost from the store (a disk restored without it) leaves its clip out of
+    segment answers, counted in ``clips_without_windows``; the reindex, which that count names as
+    the remedy, computes those windows again from the clip's file."""
+    take, ids = library
+    with app.state.session_factory() as session:
+        clip = session.query(Clip).filter_by(public_id=take).one()
+        sha = session.get(ClipWindowSet, (clip.id, "motion@1")).sha256
+    assert app.state.blobs.delete(sha)
+    with TestClient(create_app(settings)) as fresh:  # a restarted replica reads the blobs again
+        body = _segments(fresh, clip_id=ids[0])
+        assert body["clips_without_windows"] == 1 and take not in {
+            h["clip_id"] for h in body["results"]
+        }
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    r = client.post("/v1/admin/reindex", headers=admin)
+    assert r.status_code == 202, r.text
+    _work(app, {"reindex": reindex.HANDLER, "ingest": ingest.HANDLER})
+    job = client.get(f"/v1/jobs/{r.json()['job_id']}").json()
+    assert job["status"] == "done", job
+    assert app.state.blobs.exists(sha)  # the same vectors, so the same content address
+    with TestClient(create_app(settings)) as fresh:
+        body = _segments(fresh, clip_id=ids[0])
+        assert body["clips_without_windows"] == 0 and body["results"][0]["clip_id"] == take
+
+
+# A take whose pieces are off the window grid: 3.7 s and 3.4 s long, so the second piece starts
+# at frame 111 (the 2.83 s windows start every 21 frames, the 4 s ones every 30).
+OFF_S = (3.7, 3.4, 3.7, 3.4, 3.7)
+
+
+def _off_grid_pieces() -> list[synth.SyntheticMotion]:
+    return [
+        synth.generate(k, seed=7, n_frames=int(round(s * FPS)), proportion_jitter=0.0)
+        for k, s in zip(KINDS, OFF_S, strict=True)
+    ]
+
+
+@pytest.fixture
+def off_grid(client, app):
+    """The off-grid take and its pieces as clips of their own; returns (take id, piece ids)."""
+    return _store(client, app, _off_grid_pieces(), prefix="off_")
+
+
+def test_refined_hits_are_closer_to_the_true_range_than_the_grid(client, off_grid):
+    from kinemetric.features.windows import temporal_iou
+
+    take, ids = off_grid
+    bounds = np.concatenate([[0.0], np.cumsum(OFF_S)])
+
+    def best_iou(hits: list[dict], true: tuple[float, float]) -> float:
+        ious = [float(temporal_iou(h["start_s"], h["end_s"], *true))
+                for h in hits if h["clip_id"] == take]  # fmt: skip
+        return max(ious, default=0.0)
+
+    grid_iou, fine_iou = [], []
+    for i, cid in enumerate(ids):
+        grid = _segments(client, clip_id=cid, k=5, refine=False)
+        fine = _segments(client, clip_id=cid, k=5, refine=True, refine_candidates=5)
+        assert grid["refined"] == 0 and 1 <= fine["refined"] <= 5
+        true = (bounds[i], bounds[i + 1])
+        grid_iou.append(best_iou(grid["results"], true))
+        fine_iou.append(best_iou(fine["results"], true))
+        assert fine_iou[-1] >= grid_iou[-1] - 1e-9, (KINDS[i], grid["results"], fine["results"])
+        assert fine["results"][0]["distance"] <= grid["results"][0]["distance"] + 1e-6
+        d = [h["distance"] for h in fine["results"]]
+        assert d == sorted(d)
+    # Off the grid, the refined ranges are clearly closer (measured: mean best IoU 0.64 -> 0.74).
+    assert np.mean(fine_iou) > np.mean(grid_iou) + 0.05, (grid_iou, fine_iou)
+    assert sum(f > g + 0.1 for f, g in zip(fine_iou, grid_iou, strict=True)) >= 2
+
+
+def test_refine_works_for_ranges_and_uploads_and_keeps_out_of_the_query_range(client, off_grid):
+    take, ids = off_grid
+    start, end = 3.7, 7.1  # the squat's range of the take
+    body = _segments(client, clip_id=take, start_s=start, end_s=end, k=5, refine=True)
+    assert body["refined"] >= 1
+    for h in body["results"]:  # exclude_self: no refined range reaches into the query range
+        if h["clip_id"] == take:
+            assert h["end_s"] <= start + 1e-9 or h["start_s"] >= end - 1e-9, h
+    piece = _off_grid_pieces()[1].to_bvh().encode()
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("squat.bvh", piece, "application/octet-stream")},
+        data={"target": "segments", "k": "3", "metric": "euclidean", "refine": "true",
+              "refine_candidates": "4"},
+    )  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert 1 <= r.json()["refined"] <= 4
+    hit = next(h for h in r.json()["results"] if h["clip_id"] == take)
+    assert hit["start_s"] == pytest.approx(start, abs=0.15)
+    assert hit["end_s"] == pytest.approx(end, abs=0.15)
+
+
+def test_bad_refine_values_are_422(client, off_grid):
+    take, _ = off_grid
+    for extra, needle in (
+        ({"refine": "maybe"}, "refine"),
+        ({"refine_candidates": 0}, "refine_candidates"),
+        ({"refine_candidates": 51}, "refine_candidates"),
+        ({"refine_candidates": 2.5}, "refine_candidates"),
+        ({"refine": True, "target": "clips"}, "needs target 'segments'"),
+        ({"refine_candidates": 5, "target": "clips"}, "needs target 'segments'"),
+    ):
+        r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
+        assert r.status_code == 422, (extra, r.text)
+        assert needle in r.json()["detail"], (extra, r.json()["detail"])
+    for data, needle in (
+        ({"target": "segments", "refine_candidates": "99"}, "refine_candidates"),
+        ({"target": "clips", "refine": "true"}, "needs target 'segments'"),
+    ):
+        r = client.post(
+            "/v1/search/upload",
+            files={"file": ("a.bvh", _pieces()[0].to_bvh().encode(), "application/octet-stream")},
+            data=data,
+        )
+        assert r.status_code == 422 and needle in r.json()["detail"], (data, r.text)

@@ -638,3 +638,18 @@ def test_the_long_take_rule_returns_the_same_snapshot_when_nothing_qualifies():
     assert kept is clips and report["n_clips"] == 0 and report["threshold_s"] == 10.0
     kept, report = _without_long_takes([*clips, clip(5, None, 10.5)])
     assert [c.id for c in kept] == [1, 2, 3, 4] and report["clips"] == ["c_5"]
+
+
+def test_the_log_filter_matches_the_learners_fallback_warning():
+    # The train job keeps this warning out of the server's log (the report records it): the
+    # filter's pattern must match the text the learner really warns with.
+    import re
+
+    from kinemetric.learn import make_learner
+    from worker.jobs.train import FALLBACK_WARNING
+
+    rng = np.random.default_rng(0)
+    X, y = rng.normal(size=(12, 20)), np.repeat([0, 1, 2], 4)  # no unlabeled clip
+    with pytest.warns(UserWarning, match="need unlabeled clips") as seen:
+        make_learner("semi_supervised").fit(X, y)
+    assert any(re.match(FALLBACK_WARNING, str(w.message)) for w in seen)
