@@ -6,7 +6,10 @@ the ``training`` model row of that version exists already (see
 
 1. snapshots every live ready clip, labeled and unlabeled, that has a vector of that descriptor
    (raw vectors, sketches, frame counts); ready clips without one are left out and counted in the
-   job's message, and so are (named) those whose features are not finite or beyond float32; and
+   job's message, and so are (named) those whose features are not finite or beyond float32, and
+   the unlabeled clips longer than 2.5 x the longest labeled one (long takes, searched by their
+   segments: as training atoms they become hubs of clip search; METHOD.md sec 5.8), named in the
+   report's ``long_takes``; and
    the stored feedback pairs, mapped onto the snapshot's rows (a pair with a clip outside it is
    skipped and counted in the report's ``feedback``; METHOD.md sec 5.7);
 2. runs :func:`kinemetric.evaluate.selection.fit_with_validation`, reporting its progress into
