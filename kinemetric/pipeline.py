@@ -559,6 +559,7 @@ def canonical_positions(
     name: str | None = None,
     fps: float = 30.0,
     file_fps: float | None = None,
+    max_frames: int | None = None,
 ) -> CanonicalMotion:
     """Load the 15 canonical joints of a clip, decimated to ``fps``: what a viewer draws.
 
@@ -572,16 +573,31 @@ def canonical_positions(
         Rate to decimate to (slower clips keep every frame).
     file_fps : float, optional
         The file's frame rate, when the file has none or it is wrong.
+    max_frames : int, optional
+        Most frames after decimation (``FeatureConfig.max_frames``); a text or NPZ file that
+        can hold more than ``MAX_DECIMATION`` times as many is refused before parsing.
 
     Returns
     -------
     CanonicalMotion
         ``positions`` (n_kept, 15, 3) in metres, Y-up, and the resulting ``fps``.
+
+    Raises
+    ------
+    ClipTooLongError
+        Over ``max_frames``.
     """
     canonical = _load_canonical(
-        source, format=format, skeleton=skeleton, mapping=mapping, name=name, fps=file_fps
-    )
+        source, format=format, skeleton=skeleton, mapping=mapping, name=name, fps=file_fps,
+        max_frames=max_frames,
+    )  # fmt: skip
     positions = _resampled(canonical, canonical.fps, fps)
+    if max_frames is not None and positions.shape[0] > max_frames:
+        raise ClipTooLongError(
+            f"the clip has {positions.shape[0]} frames at {fps:g} fps; at most {max_frames} are "
+            "accepted: cut it into shorter clips",
+            path=name or "<bytes>",
+        )
     kept_fps = min(canonical.fps, fps) if canonical.n_frames > 1 else canonical.fps
     return dataclasses.replace(
         canonical, positions=np.ascontiguousarray(positions), fps=float(kept_fps)

@@ -674,7 +674,8 @@ class IndexSnapshot:
         self._load_windows = load_windows
         self._window_seed = dict(window_seed or {})
         self._windows: dict[str, WindowIndex] = {}
-        self._windows_lock = threading.Lock()
+        # One lock per metric: building one metric's window index does not hold up the other's.
+        self._windows_locks = {"learned": threading.Lock(), "euclidean": threading.Lock()}
         self._max_euclidean_window_bytes = max_euclidean_window_bytes
         self._windows_refused: dict[str, WindowIndexTooLarge] = {}
 
@@ -810,11 +811,14 @@ class IndexSnapshot:
         built = self._windows.get(metric)
         if built is not None:
             return built
-        with self._windows_lock:
+        lock = self._windows_locks.get(metric)
+        if lock is None:
+            raise ValueError(f"metric={metric!r} must be 'learned' or 'euclidean'")
+        with lock:
             built = self._windows.get(metric)
             refused = self._windows_refused.get(metric)
             if refused is not None:
-                raise refused
+                raise refused.again()
             if built is None:
                 if self._load_windows is None:
                     raise RuntimeError("snapshot has no window index and no way to build it")
@@ -825,16 +829,17 @@ class IndexSnapshot:
                         list(self.names),
                         self._load_windows,
                         lambda raw: self.embed(raw, metric),
-                        seed=self._window_seed.pop(metric, None),
+                        seed=self._window_seed.get(metric),
                         max_bytes=bound,
                         dim=int(self.feature_scale.shape[0]),
                         setting="KINEMETRIC_MAX_EUCLIDEAN_WINDOW_BYTES",
                     )
                 except WindowIndexTooLarge as exc:
                     log.warning("window index (%s) refused: %s", metric, exc)
-                    self._windows_refused[metric] = exc
+                    self._windows_refused[metric] = exc.again()  # kept without a traceback
                     raise
                 self._windows[metric] = built
+                self._window_seed.pop(metric, None)  # kept while building: a successor reuses it
                 log.info(
                     "window index (%s) at catalog version %d: %d windows of %d clips, %.1f MB, "
                     "built in %.3f s",
@@ -850,6 +855,10 @@ class IndexSnapshot:
     def built_windows(self) -> dict[str, WindowIndex]:
         """Return the window indexes built so far, by metric (to seed the next snapshot)."""
         return dict(self._windows)
+
+    def unused_window_seed(self) -> dict[str, WindowIndex]:
+        """Return the seeds this snapshot was given and has not built from, by metric."""
+        return dict(self._window_seed)  # no lock: a build in progress holds it for seconds
 
     def index_for(self, metric: str) -> ExactIndex:
         """Return the index of ``metric`` (``learned`` needs a model)."""
@@ -1086,7 +1095,9 @@ class SearchIndex:
             return {}
         if previous.model_version != (None if model is None else model.version):
             return {}
-        return previous.built_windows()
+        # What it built, else the seed it had not used yet (a snapshot replaced before its
+        # first segment search, or while its warm-up was building): reuse is not lost.
+        return {**previous.unused_window_seed(), **previous.built_windows()}
 
     def _reader(self, descriptor: str) -> Callable[[Sequence[str]], dict[str, np.ndarray]]:
         factory = self._session_factory

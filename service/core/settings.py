@@ -101,7 +101,7 @@ class Settings(BaseSettings):
         bytes. A longer clip is refused (413 on the upload
         routes, a ``failed`` clip for a stored upload) with a message naming the limit. At most
         :data:`MAX_FRAMES_LIMIT` (2 hours): a clip's window blob grows with its length (about
-        640 MB an hour under ``motion@1``) and its size is a 32-bit column, and ingesting a
+        680 MB an hour under ``motion@1``) and its size is a 32-bit column, and ingesting a
         20-minute take already takes about 1 GB of the worker's memory at its peak.
     max_euclidean_window_bytes : int
         Most bytes the Euclidean window index of segment search may hold in each API process

@@ -89,6 +89,13 @@ class WindowIndexTooLarge(Exception):
             f"{nbytes / 1e6:,.0f} MB, over the limit of {limit / 1e6:,.0f} MB ({setting})"
         )
 
+    def again(self) -> WindowIndexTooLarge:
+        """Return a fresh copy to raise (raising one instance again grows its traceback)."""
+        return WindowIndexTooLarge(
+            n_windows=self.n_windows, dim=self.dim, nbytes=self.nbytes, limit=self.limit,
+            setting=self.setting,
+        )  # fmt: skip
+
 
 @dataclass(frozen=True, eq=False)
 class RawWindows:

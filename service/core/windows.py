@@ -342,8 +342,9 @@ def take_frames(
 
     config = feature_config(descriptor, max_frames=max_frames)
     canonical = canonical_positions(
-        data, format=format, skeleton=skeleton, name=name, fps=config.fps
-    )
+        data, format=format, skeleton=skeleton, name=name, fps=config.fps,
+        max_frames=config.max_frames,
+    )  # fmt: skip
     positions = np.asarray(canonical.positions, dtype=np.float64)
     scale = estimate_body_size(positions) if config.body_scale else 1.0
     return TakeFrames(positions, float(canonical.fps), float(scale))

@@ -186,29 +186,31 @@ def test_a_range_of_the_take_finds_itself_and_its_clip(client, library):
 def test_range_queries_parse_a_take_once_and_compute_only_their_frames(
     client, library, monkeypatch
 ):
+    import kinemetric.features.windows as library_windows
     import service.api.services.segments as segments
     import service.core.windows as windows
     from service.core.refine import FramesCache
 
     take, _ = library
     parsed, computed = [], []
-    real_parse, real_compute = windows.take_frames, windows.range_vector_of
+    real_parse, real_compute = windows.take_frames, library_windows.compute_windows
 
     def parse(*args, **kwargs):
         parsed.append(kwargs["name"])
         return real_parse(*args, **kwargs)
 
-    def compute(frames, **kwargs):
-        computed.append(frames.positions.shape[0])
-        return real_compute(frames, **kwargs)
+    def compute(positions, *args, **kwargs):
+        computed.append(positions.shape[0])
+        return real_compute(positions, *args, **kwargs)
 
     monkeypatch.setattr(segments, "_FRAMES", FramesCache())
     monkeypatch.setattr(windows, "take_frames", parse)
-    monkeypatch.setattr(windows, "range_vector_of", compute)
+    monkeypatch.setattr(library_windows, "compute_windows", compute)
     first = _segments(client, clip_id=take, start_s=16.0, end_s=20.0, k=3)
     second = _segments(client, clip_id=take, start_s=4.0, end_s=8.0, k=3)
     assert parsed == ["take"]  # the second range reads the parsed frames kept from the first
-    assert len(computed) == 2 and first["results"] and second["results"]
+    assert computed == [int(4 * FPS)] * 2  # the range's frames, not the take's up to its end
+    assert first["results"] and second["results"]
 
 
 def test_label_filter_and_upload_query(client, library):
@@ -561,3 +563,30 @@ def test_a_new_snapshot_warms_the_window_index_its_predecessor_had(
     index.warming = None
     client.post("/v1/search", json={"clip_id": ids[0], "metric": "euclidean"})
     assert index.warming is None and "euclidean" not in index.peek().built_windows()
+
+
+def test_a_window_index_is_reused_across_snapshots_no_segment_search_used(client, app, library):
+    # Two catalog changes between segment searches: the second new snapshot gets the first's
+    # unused seed (before, it got nothing and embedded every window again).
+    take, ids = library
+    index = app.state.index
+    _segments(client, clip_id=ids[0], metric="euclidean")
+    built = index.peek().built_windows()["euclidean"]
+    for label in ("squat2", "squat"):
+        assert client.patch(f"/v1/clips/{ids[1]}", json={"label": label}).status_code == 200
+        client.post("/v1/search", json={"clip_id": ids[0], "metric": "euclidean"})
+        assert index.peek().unused_window_seed()["euclidean"] is built
+    assert _segments(client, clip_id=ids[0], metric="euclidean")["results"]
+
+
+def test_a_query_range_longer_than_four_longest_windows_is_422(client, library, monkeypatch):
+    import service.api.services.segments as segments
+
+    take, _ = library
+    assert segments.MAX_RANGE_S == 4 * 16.0
+    monkeypatch.setattr(segments, "MAX_RANGE_S", 6.0)  # the library's take lasts 20 s
+    r = client.post("/v1/search", json={"target": "segments", "clip_id": take, "start_s": 0,
+                                        "end_s": 8})  # fmt: skip
+    assert r.status_code == 422, r.text
+    assert "a query range lasts at most 6 s" in r.json()["detail"], r.text
+    assert _segments(client, clip_id=take, start_s=0, end_s=6)["results"]

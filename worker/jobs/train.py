@@ -63,13 +63,13 @@ __all__ = ["HANDLER", "TrainHandler", "build_report", "decide_activation"]
 
 log = logging.getLogger(__name__)
 
-# A fit without unlabeled clips falls back to the supervised-only metric with a UserWarning; a
-# training job's grid meets it in every validation fit (a library with no unlabeled clip), which
-# filled the server's log. The model's report records it (``fitted.fallback``, shown on the
-# Models page), so the job does not print it.
 FALLBACK_WARNING = r".* need unlabeled clips, but y has "
-"""The start of the supervised-only fallback's warning (``re.match``), kept out of the log."""
-warnings.filterwarnings("ignore", message=FALLBACK_WARNING, category=UserWarning)
+"""The start of the supervised-only fallback's warning (``re.match``), kept out of the log.
+
+A fit without unlabeled clips falls back to the supervised-only metric with a UserWarning; a
+training job's grid meets it in every validation fit of a library with no unlabeled clip, which
+filled the server's log. The model's report records it (``fitted.fallback``, shown on the Models
+page), so the job ignores it while it fits."""
 
 UNLABELED = "-1"
 _MAX_NAMED = 20  # clips named in the report's long_takes
@@ -400,21 +400,23 @@ class TrainHandler:
             ctx.progress(_SNAPSHOT + (_FIT_END - _SNAPSHOT) * float(fraction), message)
 
         try:
-            result = fit_with_validation(
-                X,
-                y,
-                sketches,
-                counts,
-                descriptor=descriptor,
-                params=params,
-                grid=self.grid,
-                validation_fraction=self.validation_fraction,
-                random_state=self.random_state,
-                progress=report,
-                compare=compare,
-                must_link=np.array(must_link, dtype=np.int64).reshape(-1, 2),
-                cannot_link=np.array(cannot_link, dtype=np.int64).reshape(-1, 2),
-            )
+            with warnings.catch_warnings():  # the fit's scope only (the filters are per process)
+                warnings.filterwarnings("ignore", message=FALLBACK_WARNING, category=UserWarning)
+                result = fit_with_validation(
+                    X,
+                    y,
+                    sketches,
+                    counts,
+                    descriptor=descriptor,
+                    params=params,
+                    grid=self.grid,
+                    validation_fraction=self.validation_fraction,
+                    random_state=self.random_state,
+                    progress=report,
+                    compare=compare,
+                    must_link=np.array(must_link, dtype=np.int64).reshape(-1, 2),
+                    cannot_link=np.array(cannot_link, dtype=np.int64).reshape(-1, 2),
+                )
         except InsufficientLabelsError as exc:
             raise FatalJobError(str(exc)) from exc
         except (ValueError, TypeError) as exc:  # bad params: the same data fails the same way

@@ -31,8 +31,10 @@ from service.core.db.repositories import ClipRepository
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
 from service.core.refine import DEFAULT_CANDIDATES, FramesCache, TakeFrames, refine_hits
 from service.core.window_index import WindowHits
+from service.core.windows import WINDOW_SPEC
 
 __all__ = [
+    "MAX_RANGE_S",
     "NMS_IOU",
     "REFINE_DEFAULT",
     "Refine",
@@ -57,6 +59,9 @@ _FRAMES = FramesCache()
 
 _END_SLACK_S = 1.0 / 30.0
 """A query range may end this much past the clip's duration (one frame at 30 fps)."""
+MAX_RANGE_S = 4.0 * max(WINDOW_SPEC.scales_s)
+"""Longest query range (64 s): duration matching compares a longer one with the 16 s windows
+only, and its frames are computed per query (GPD of the range)."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,13 @@ def _check_range(clip: _QueryClip, start_s: float, end_s: float) -> None:
         raise UnprocessableEntity(
             f"end_s: {end_s:g} s is past the end of clip {clip.public_id}, which lasts "
             f"{clip.duration_s:.3f} s"
+        )
+    if min(end_s, clip.duration_s) - start_s > MAX_RANGE_S:
+        raise UnprocessableEntity(
+            f"end_s: a query range lasts at most {MAX_RANGE_S:g} s (4 x the longest window, "
+            f"{max(WINDOW_SPEC.scales_s):g} s), got {min(end_s, clip.duration_s) - start_s:g} s; "
+            "a range that long meets only the longest windows: query a shorter part, or the "
+            "whole clip with no range"
         )
 
 

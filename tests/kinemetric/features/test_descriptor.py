@@ -394,3 +394,16 @@ def test_an_npz_declaring_too_many_frames_is_refused_before_loading(monkeypatch)
         extract_features(npz, name="walk.npz", config=FeatureConfig(max_frames=29))
     monkeypatch.undo()
     assert extract_features(npz, config=FeatureConfig(max_frames=120)).n_frames_used == 120
+
+
+def test_canonical_positions_applies_the_frame_cap(monkeypatch):
+    # What range queries and refinement parse a stored take with: the service's cap holds there
+    # too (before, its max_frames reached no reader).
+    from kinemetric.pipeline import canonical_positions
+
+    bvh = synth.generate("walk", seed=11, fps=120.0, n_frames=480).to_bvh().encode()
+    assert canonical_positions(bvh, max_frames=120).positions.shape[0] == 120  # 4 s at 30 fps
+    with pytest.raises(ClipTooLongError, match="at most 119"):
+        canonical_positions(bvh, max_frames=119)
+    with pytest.raises(ClipTooLongError, match="up to 480 frames"):  # before parsing
+        canonical_positions(bvh, max_frames=100)
