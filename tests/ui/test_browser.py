@@ -630,6 +630,22 @@ def test_the_page_follows_a_training_it_did_not_start(page, ui_server: Server):
     assert not page.locator("#retrain").is_disabled()
 
 
+def test_a_models_long_takes_left_out_of_training_are_shown(page, ui_server: Server):
+    note = "left out of training: 2 unlabeled clip(s) longer than 20 s: long takes are searched"
+    model = {
+        "version": 3, "active": True, "status": "ready", "error": None, "activation_note": None,
+        "n_labeled": 12, "n_unlabeled": 4, "n_classes": 3, "metrics": {}, "params": {},
+        "created_at": "2026-12-17T10:00:00Z", "finished_at": "2026-12-17T10:01:00Z",
+        "report": {"fitted": {"applied": {"beta_g": 0.03}, "fallback": None},
+                   "long_takes": {"n_clips": 2, "note": note}},
+    }  # fmt: skip
+    page.route(re.compile(r"/v1/models$"), lambda route: route.fulfill(json={"items": [model]}))
+    _open(page, ui_server, "#/models")
+    shown = page.locator('#models-table tr[data-version="3"] .long-takes')
+    shown.wait_for()
+    assert shown.inner_text() == note
+
+
 def test_amc_files_find_their_asf_by_folder_then_name(page, ui_server: Server):
     _open(page, ui_server, "#/upload")
     plan = page.evaluate(

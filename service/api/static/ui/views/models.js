@@ -236,6 +236,9 @@ export function mount(container) {
       null,
       terms.length ? h("div.muted", { text: `applied: ${terms.join(" ")}` }) : null,
       fitted.fallback ? h("div.notice.notice-info.fallback", { text: fitted.fallback }) : null,
+      report?.long_takes?.note
+        ? h("div.notice.notice-info.long-takes", { text: report.long_takes.note })
+        : null,
     );
   }
 
