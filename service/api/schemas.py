@@ -36,6 +36,7 @@ from service.core.refine import MAX_CANDIDATES as MAX_REFINE_CANDIDATES
 from service.core.settings import DEFAULT_FEEDBACK_WEIGHT, MAX_SEARCH_K
 
 __all__ = [
+    "NOT_TRAINING_PARAMS",
     "ActivateMode",
     "BlobCollectionOut",
     "MAX_LABEL_BATCH",
@@ -1213,6 +1214,11 @@ _TYPE_RULES = {
     "finite_number": "must be a finite number",
     "bool_type": "must be true or false",
 }
+
+
+NOT_TRAINING_PARAMS = frozenset({"progress", "augment_weight", "augment_terms"})
+"""Learner parameters a retrain cannot set: the job's progress callback, and the weight and terms
+of augmented samples, which the train job has none of (RESULTS.md, "Train-time augmentation")."""
 
 
 class TrainingParams(BaseModel):

@@ -212,13 +212,10 @@ def test_the_retrain_params_are_the_learners_parameters():
     # a learner parameter without a rule could not be set at all.
     from kinemetric.learn import SemiSupervisedTraceRatio
     from kinemetric.learn.trace_ratio import PARAM_CHOICES
-    from service.api.schemas import TrainingParams
+    from service.api.schemas import NOT_TRAINING_PARAMS, TrainingParams
 
     learner = SemiSupervisedTraceRatio()
-    # The train job has no augmented samples to give (docs/RESULTS.md, "Train-time
-    # augmentation"), so their weight and terms are not retrain parameters.
-    not_sent = {"progress", "augment_weight", "augment_terms"}
-    assert set(TrainingParams.model_fields) == set(learner.get_params()) - not_sent
+    assert set(TrainingParams.model_fields) == set(learner.get_params()) - NOT_TRAINING_PARAMS
     defaults = TrainingParams().model_dump()  # the documented defaults are the learner's
     assert defaults == {name: learner.get_params()[name] for name in defaults}
     rng = np.random.default_rng(0)

@@ -120,6 +120,7 @@ def test_openapi_documents_every_endpoint(client):
 def test_openapi_documents_every_form_field_and_training_parameter(client):
     """The multipart bodies and the retrain params are generated from their models (issue 11)."""
     from kinemetric.learn import SemiSupervisedTraceRatio
+    from service.api.schemas import NOT_TRAINING_PARAMS
 
     spec = client.get("/openapi.json").json()
     paths = spec["paths"]
@@ -159,7 +160,7 @@ def test_openapi_documents_every_form_field_and_training_parameter(client):
     assert form("/v1/search/upload")["properties"]["metric"]["enum"] == ["learned", "euclidean"]
     assert form("/v1/skeleton")["properties"]["fps"]["exclusiveMinimum"] == 0
     params = spec["components"]["schemas"]["TrainingParams"]["properties"]
-    assert set(params) == set(SemiSupervisedTraceRatio().get_params()) - {"progress"}
+    assert set(params) == set(SemiSupervisedTraceRatio().get_params()) - NOT_TRAINING_PARAMS
     assert params["max_iter"]["maximum"] == 1000 and params["tol"]["minimum"] == 1e-12
     assert params["norm"]["enum"] == ["global_robust", "theoretical", "none"]
 
