@@ -32,6 +32,7 @@ __all__ = [
     "DEFAULT_CANDIDATES",
     "FRAME_BUDGET",
     "MAX_CANDIDATES",
+    "PARSE_BUDGET",
     "FramesCache",
     "Refinement",
     "TakeFrames",
@@ -50,6 +51,11 @@ FRAME_BUDGET = 9_000
 """Most frames one query's refinement reads (the GPD of its candidates' neighbourhoods, 1.375
 times each hit's frames at 30 fps; about 0.5-1.5 s of one core): later candidates stay
 unrefined. 20 hits of 10 s fit."""
+
+PARSE_BUDGET = 300_000
+"""Most frames of uncached files one query's refinement parses (as the clip rows count them:
+about 1.5 s of one core, one 37-minute 120 fps BVH take or four 10-minute ones): the candidates
+after the first whose take would pass it stay unrefined, unparsed."""
 
 CACHE_BYTES = 256 << 20
 """Bytes of parsed clip frames kept between queries (float64 joints: 360 bytes a frame, about
@@ -95,6 +101,11 @@ class FramesCache:
         self._bytes = 0
         self._lock = threading.Lock()
 
+    def __contains__(self, key: object) -> bool:
+        """Whether frames are kept under ``key``."""
+        with self._lock:
+            return key in self._items
+
     def get(self, key: tuple[object, ...], load: Callable[[], TakeFrames]) -> TakeFrames:
         """Return the frames under ``key``, loading (and keeping) them when absent."""
         with self._lock:
@@ -122,8 +133,8 @@ class Refinement:
     hits : WindowHits
         At most ``k`` hits, nearest first.
     refined : int
-        First-pass hits refined (the budget or a clip's unreadable file may stop short of the
-        candidates asked for).
+        Hits of the answer whose range was refined (the budgets, a clip's unreadable file or the
+        second suppression may leave fewer than the candidates asked for).
     frames : int
         Frames their GPD read.
     """
@@ -144,17 +155,21 @@ def refine_hits(
     iou: float,
     exclude: tuple[str, float, float] | None = None,
     frame_budget: int = FRAME_BUDGET,
+    fps: float | None = None,
+    parse_cost: Callable[[str], int] | None = None,
+    parse_budget: int = PARSE_BUDGET,
 ) -> Refinement:
     """Refine the first ``candidates`` of a first pass's hits and rank the answer again.
 
     Parameters
     ----------
     hits : WindowHits
-        The first pass, nearest first, already suppressed (at least ``max(k, candidates)`` of
-        them when there are that many).
+        The first pass, nearest first, already suppressed (at least ``k + candidates`` of them
+        when there are that many, so that the second suppression still finds ``k``).
     frames_of : callable
         ``frames_of(clip_id)``: the clip's :class:`TakeFrames`, or None when its file cannot be
-        read (its hits stay unrefined).
+        read (its hits stay unrefined). A MemoryError while refining a hit leaves it unrefined
+        (logged).
     score : callable
         ``score(raw (n, n_features)) -> (n,)`` distances to the query, as the first pass's.
     k : int
@@ -170,6 +185,15 @@ def refine_hits(
     frame_budget : int, default FRAME_BUDGET
         Most frames read; the candidates after the first one that would exceed it stay
         unrefined.
+    fps : float, optional
+        The rate of the frames ``frames_of`` returns: a hit's need is then estimated from its
+        length before its take is read, so a hit past the budget is not parsed.
+    parse_cost : callable, optional
+        ``parse_cost(clip_id)``: frames a parse of the clip's file reads, 0 when its frames are
+        cached.
+    parse_budget : int, default PARSE_BUDGET
+        Most frames ``frames_of`` parses (by ``parse_cost``); the candidates after the first one
+        that would exceed it stay unrefined.
 
     Returns
     -------
@@ -182,8 +206,19 @@ def refine_hits(
     start = hits.start_s.copy()
     end = hits.end_s.copy()
     dist = hits.distances.copy()
-    refined = used = considered = 0
+    used = parsed = considered = 0
+    refined = np.zeros(n, dtype=bool)  # (n,) hits whose range was refined
     for i in range(min(candidates, n)):
+        if fps is not None:  # the need before the take is read (an upper bound: no clipping)
+            a = max(0, int(round(hits.start_s[i] * fps)))
+            b = max(a + 1, int(round(hits.end_s[i] * fps)))
+            starts, stops = neighbourhood(a, b, 2 * b)
+            if used + int(stops.max() - starts.min()) > frame_budget:
+                break
+        cost = 0 if parse_cost is None else parse_cost(hits.clip_ids[i])
+        if parsed + cost > parse_budget:
+            break
+        parsed += cost
         frames = frames_of(hits.clip_ids[i])
         if frames is not None:
             total = frames.positions.shape[0]
@@ -196,13 +231,19 @@ def refine_hits(
             avoid = None
             if exclude is not None and exclude[0] == hits.clip_ids[i]:
                 avoid = (exclude[1] * frames.fps, exclude[2] * frames.fps)
-            best = refine_hit(frames.positions, frames.scale, frames.fps, a, b, score,
-                              descriptor=descriptor, avoid=avoid)  # fmt: skip
-            used += best.frames
-            refined += 1
-            if best.distance < dist[i]:
-                start[i], end[i] = best.start / frames.fps, best.stop / frames.fps
-                dist[i] = best.distance
+            try:
+                best = refine_hit(frames.positions, frames.scale, frames.fps, a, b, score,
+                                  descriptor=descriptor, avoid=avoid)  # fmt: skip
+            except MemoryError:
+                best = None  # logged below, once the failed attempt's arrays are freed
+            if best is None:
+                log.warning("segment hit of clip %s not refined: out of memory", hits.clip_ids[i])
+            else:
+                used += best.frames
+                refined[i] = True
+                if best.distance < dist[i]:
+                    start[i], end[i] = best.start / frames.fps, best.stop / frames.fps
+                    dist[i] = best.distance
         considered += 1
     # The hits considered by their (refined) distance, then the first pass's later ones in order:
     # a refined distance is at most the hit's own, so the distances stay non-decreasing.
@@ -218,4 +259,4 @@ def refine_hits(
         end_s=end[kept],
         distances=dist[kept],
     )
-    return Refinement(answer, refined, used)
+    return Refinement(answer, int(refined[kept].sum()), used)

@@ -561,3 +561,67 @@ def test_a_new_snapshot_warms_the_window_index_its_predecessor_had(
     index.warming = None
     client.post("/v1/search", json={"clip_id": ids[0], "metric": "euclidean"})
     assert index.warming is None and "euclidean" not in index.peek().built_windows()
+
+
+def test_refine_fetches_k_plus_candidates_and_survives_lost_or_scarce_frames(
+    client, off_grid, monkeypatch, caplog
+):
+    import service.api.services.segments as segments
+    import service.core.windows as windows
+    from service.core.db.repositories import ClipRepository
+    from service.core.refine import FramesCache
+    from service.core.window_index import WindowIndex
+
+    take, ids = off_grid
+    asked: list[int] = []
+    real_search = WindowIndex.search
+
+    def search(self, vector, k, **kwargs):
+        asked.append(k)
+        return real_search(self, vector, k, **kwargs)
+
+    monkeypatch.setattr(WindowIndex, "search", search)
+    _segments(client, clip_id=ids[1], k=5, refine=True, refine_candidates=7)
+    assert asked == [12]  # k + candidates: the second suppression still finds k
+
+    def scarce(*args, **kwargs):
+        raise MemoryError
+
+    monkeypatch.setattr(segments, "_FRAMES", FramesCache())
+    monkeypatch.setattr(windows, "take_frames", scarce)
+    with caplog.at_level("WARNING", logger="service.api.services.segments"):
+        body = _segments(client, clip_id=ids[1], k=5, refine=True)
+    assert body["refined"] == 0 and len(body["results"]) == 5
+    assert "out of memory" in caplog.text
+    caplog.clear()
+    monkeypatch.setattr(ClipRepository, "get_many_by_public_id", lambda self, ids: {})
+    with caplog.at_level("WARNING", logger="service.api.services.segments"):
+        body = _segments(client, clip_id=ids[1], k=5, refine=True)
+    assert body["refined"] == 0 and "the clip was deleted" in caplog.text
+
+
+def test_refine_candidates_without_refine_is_422(client, off_grid):
+    take, _ = off_grid
+    for extra in ({"refine_candidates": 5}, {"refine": False, "refine_candidates": 5}):
+        r = client.post("/v1/search", json={"clip_id": take, "target": "segments", **extra})
+        assert r.status_code == 422, (extra, r.text)
+        assert "refine_candidates" in r.json()["detail"] and "refine: true" in r.json()["detail"]
+    r = client.post(
+        "/v1/search/upload",
+        files={"file": ("a.bvh", _pieces()[0].to_bvh().encode(), "application/octet-stream")},
+        data={"target": "segments", "refine_candidates": "5"},
+    )
+    assert r.status_code == 422 and "refine_candidates" in r.json()["detail"], r.text
+
+
+def test_a_lost_skeleton_file_is_found_before_kept_frames_hide_it() -> None:
+    from service.api.services.segments import _QueryClip, _take_of
+    from service.core.blobstore import BlobNotFound
+
+    class Store:
+        def exists(self, sha: str) -> bool:
+            return sha != "asf"
+
+    clip = _QueryClip("c_1", "walk", "amc", "amc", "asf", 1.0)
+    with pytest.raises(BlobNotFound):
+        _take_of(Store(), clip, "motion@1", None)  # type: ignore[arg-type]

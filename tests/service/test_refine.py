@@ -85,3 +85,36 @@ def test_frames_cache_is_bounded_in_bytes() -> None:
     for name in ("a", "b", "a", "c", "a", "b"):
         assert cache.get((name,), load(name)) is take
     assert loads == ["a", "b", "c", "b"]  # b was the least recently used when c came
+
+
+def test_budgets_are_checked_before_a_take_is_parsed() -> None:
+    take, hits, score = _setup()
+    hits = WindowHits(["c_a", "c_b", "c_c", "c_d"], hits.start_s, hits.end_s, hits.distances)
+    parsed: list[str] = []
+
+    def frames_of(cid: str) -> TakeFrames:
+        parsed.append(cid)
+        return take
+
+    out = refine_hits(hits, frames_of, score, k=4, candidates=4, descriptor="motion@1",
+                      iou=0.5, frame_budget=130, fps=FPS)  # fmt: skip
+    assert parsed == ["c_a"] and out.refined == 1  # the second hit's 126 frames would pass 130
+    parsed.clear()
+    out = refine_hits(hits, frames_of, score, k=4, candidates=4, descriptor="motion@1",
+                      iou=0.5, parse_cost=lambda cid: 1000, parse_budget=2500)  # fmt: skip
+    assert parsed == ["c_a", "c_b"] and out.refined == 2
+
+
+def test_out_of_memory_leaves_a_hit_unrefined_and_refined_counts_kept_hits() -> None:
+    take, hits, score = _setup()
+
+    def scarce(raw: np.ndarray) -> np.ndarray:
+        raise MemoryError
+
+    out = refine_hits(hits, lambda cid: take, scarce, k=4, candidates=4, descriptor="motion@1",
+                      iou=0.5)  # fmt: skip
+    assert out.refined == 0 and out.frames == 0
+    np.testing.assert_array_equal(out.hits.distances, hits.distances)
+    one = refine_hits(hits, lambda cid: take, score, k=1, candidates=4, descriptor="motion@1",
+                      iou=0.5)  # fmt: skip
+    assert len(one.hits.clip_ids) == 1 and one.refined == 1  # 4 refined, 1 kept

@@ -28,6 +28,7 @@ from service.api.services.search import clip_id_of_name, effective_metric, uploa
 from service.core.blobstore import BlobNotFound, BlobStore
 from service.core.db.enums import ClipStatus
 from service.core.db.repositories import ClipRepository
+from service.core.features import feature_config
 from service.core.index import IndexSnapshot, SearchIndex, row_problem
 from service.core.refine import DEFAULT_CANDIDATES, FramesCache, TakeFrames, refine_hits
 from service.core.window_index import WindowHits
@@ -49,7 +50,7 @@ setting of the segment evaluation, docs/RESULTS.md "Segment search")."""
 REFINE_DEFAULT = False
 """Whether a segment search refines its best hits unless the request says. Off: on the dev takes
 refining 20 hits raises the R-precision of distinct pieces (+0.036 +- 0.009) and precision at 5
-hardly (+0.011 +- 0.006), at 10-40 ms of one core per refined hit against a few ms for the whole
+hardly (+0.011 +- 0.006), at 12-30 ms of one core per refined hit against a few ms for the whole
 first pass (docs/RESULTS.md, "Refining segment hits")."""
 
 _FRAMES = FramesCache()
@@ -67,6 +68,7 @@ class _QueryClip:
     sha256: str
     skeleton_sha256: str | None
     duration_s: float
+    frames: int = 0
 
 
 def _ready_clip(
@@ -120,6 +122,33 @@ def _check_range(clip: _QueryClip, start_s: float, end_s: float) -> None:
         )
 
 
+def _take_of(
+    blobs: BlobStore, clip: _QueryClip, descriptor: str, max_frames: int | None
+) -> TakeFrames:
+    """Return the clip's parsed frames, from the cache or its stored file.
+
+    Raises BlobNotFound when the motion file or the ASF is lost from the store (kept frames do
+    not hide it).
+    """
+    from service.core.windows import take_frames
+
+    for sha in (clip.sha256, clip.skeleton_sha256):
+        if sha is not None and not blobs.exists(sha):
+            raise BlobNotFound(sha)
+
+    def load() -> TakeFrames:
+        data = blobs.read_bytes(clip.sha256)
+        skeleton = blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
+        return take_frames(
+            data, format=clip.format, skeleton=skeleton, name=clip.name,
+            descriptor=descriptor, max_frames=max_frames,
+        )  # fmt: skip
+
+    # Parsed once per file and kept (the range query and the refine stage read the same cache):
+    # the next range of the same take costs only its own frames.
+    return _FRAMES.get((clip.sha256, clip.skeleton_sha256), load)
+
+
 def _range_query(
     snapshot: IndexSnapshot,
     blobs: BlobStore,
@@ -131,24 +160,11 @@ def _range_query(
 ) -> np.ndarray:
     """Embed the window vector of one range of a stored clip, computed from its file."""
     from kinemetric.errors import MotionParseError
-    from service.core.windows import range_vector_of, take_frames
+    from service.core.windows import range_vector_of
 
     _check_range(clip, start_s, end_s)
-
-    def load() -> TakeFrames:
-        data = blobs.read_bytes(clip.sha256)
-        skeleton = blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
-        return take_frames(
-            data, format=clip.format, skeleton=skeleton, name=clip.name,
-            descriptor=snapshot.descriptor, max_frames=max_frames,
-        )  # fmt: skip
-
     try:
-        if not blobs.exists(clip.sha256):  # lost from the store: kept frames do not hide it
-            raise BlobNotFound(clip.sha256)
-        # Parsed once per file and kept (the refine stage reads the same cache): the next range
-        # of the same take costs only its own frames.
-        take = _FRAMES.get((clip.sha256, clip.skeleton_sha256), load)
+        take = _take_of(blobs, clip, snapshot.descriptor, max_frames)
         raw = range_vector_of(
             take, descriptor=snapshot.descriptor, start_s=start_s,
             end_s=min(end_s, clip.duration_s),
@@ -203,35 +219,42 @@ def _refined(
 ) -> tuple[WindowHits, int]:
     """Refine the first pass's best hits from their clips' frames (:mod:`service.core.refine`)."""
     from kinemetric.errors import MotionParseError
-    from service.core.windows import take_frames
 
     wanted = list(dict.fromkeys(hits.clip_ids[: refine.candidates]))
     with refine.session_factory() as session, session.begin():
         clips = {
-            cid: _QueryClip(c.public_id, c.name, c.format, c.sha256, c.skeleton_sha256, 0.0)
+            cid: _QueryClip(
+                c.public_id,
+                c.name,
+                c.format,
+                c.sha256,
+                c.skeleton_sha256,
+                float(c.duration_s or 0.0),
+                _source_frames(c.frames, c.duration_s),
+            )
             for cid, c in ClipRepository(session).get_many_by_public_id(wanted).items()
         }
+
+    def parse_cost(clip_id: str) -> int:
+        clip = clips.get(clip_id)
+        if clip is None or (clip.sha256, clip.skeleton_sha256) in _FRAMES:
+            return 0
+        return clip.frames
 
     def frames_of(clip_id: str) -> TakeFrames | None:
         clip = clips.get(clip_id)
         if clip is None:  # deleted since the snapshot: its hit stays as it is
+            log.warning("segment hit of clip %s not refined: the clip was deleted", clip_id)
             return None
-
-        def load() -> TakeFrames:
-            data = refine.blobs.read_bytes(clip.sha256)
-            skeleton = (
-                refine.blobs.read_bytes(clip.skeleton_sha256) if clip.skeleton_sha256 else None
-            )
-            return take_frames(
-                data, format=clip.format, skeleton=skeleton, name=clip.name,
-                descriptor=snapshot.descriptor, max_frames=refine.max_frames,
-            )  # fmt: skip
-
+        problem = "out of memory"
         try:
-            return _FRAMES.get((clip.sha256, clip.skeleton_sha256), load)
+            return _take_of(refine.blobs, clip, snapshot.descriptor, refine.max_frames)
         except (BlobNotFound, MotionParseError, ValueError) as exc:
-            log.warning("segment hit of clip %s not refined: %s", clip_id, exc)
-            return None
+            problem = str(exc)
+        except MemoryError:
+            pass  # logged below, once the failed attempt's arrays are freed
+        log.warning("segment hit of clip %s not refined: %s", clip_id, problem)
+        return None
 
     q = np.asarray(vector, dtype=np.float64)
 
@@ -243,8 +266,14 @@ def _refined(
     out = refine_hits(
         hits, frames_of, score, k=k, candidates=refine.candidates,
         descriptor=snapshot.descriptor, iou=NMS_IOU, exclude=exclude,
+        fps=feature_config(snapshot.descriptor).fps, parse_cost=parse_cost,
     )  # fmt: skip
     return out.hits, out.refined
+
+
+def _source_frames(frames: int | None, duration_s: float | None) -> int:
+    """Frames a parse of a clip's file reads, from its row (120 fps when only its length is)."""
+    return int(frames) if frames else int(math.ceil((duration_s or 0.0) * 120))
 
 
 def _answer(
@@ -263,7 +292,7 @@ def _answer(
     allowed = None
     if label is not None:
         allowed = np.asarray([snapshot.labels.get(c) == label for c in windows.clip_ids], bool)
-    first = k if refine is None else max(k, refine.candidates)
+    first = k if refine is None else k + refine.candidates  # k left after suppressing again
     hits = windows.search(
         vector, first, allowed_clips=allowed, exclude=exclude, iou=NMS_IOU, query_s=query_s
     )
@@ -380,6 +409,10 @@ def _refine_of(
 ) -> Refine | None:
     """Return the second stage a request asks for (None: the first pass only)."""
     on = REFINE_DEFAULT if refine is None else refine
+    if candidates is not None and not on:
+        raise UnprocessableEntity(
+            "refine_candidates: goes with refine: true (without it no hit is refined)"
+        )
     if not on or session_factory is None or blobs is None:
         return None
     return Refine(candidates or DEFAULT_CANDIDATES, session_factory, blobs, max_frames)
