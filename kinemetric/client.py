@@ -128,6 +128,7 @@ class SegmentAnswer(TypedDict):
     results: list[SegmentHit]
     windows: int  # how many windows were searched
     clips_without_windows: int  # indexed clips whose windows are not computed yet
+    refined: int  # hits of the answer whose range was refined (0 without refine)
 
 
 class MissingSkeleton(OSError):
@@ -1084,6 +1085,7 @@ class Client:
         label: str | None = None,
         exclude_self: bool = True,
         refine: bool | None = None,
+        refine_candidates: int | None = None,
     ) -> SegmentAnswer:
         """Find the ``k`` moments inside stored clips nearest to a stored clip or a range of it.
 
@@ -1091,7 +1093,8 @@ class Client:
         ``end_s`` (seconds; both or neither) queries that time range of it
         (``"target": "segments"``; API.md "Segment search"). ``refine``: refine the best hits'
         ranges from their clips' frames (None: the server's default; API.md "Refining segment
-        hits").
+        hits"), the first ``refine_candidates`` of them (None: the server's default; it goes
+        with ``refine=True``, else the server answers 422).
         """
         if (clip_id is None) == (clip_name is None):
             raise ValueError("give the query clip's clip_id or its clip_name (one of them)")
@@ -1103,6 +1106,8 @@ class Client:
             query.update(start_s=float(start_s), end_s=float(end_s))  # type: ignore[arg-type]
         if refine is not None:
             query["refine"] = bool(refine)
+        if refine_candidates is not None:
+            query["refine_candidates"] = int(refine_candidates)
         body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
         return self._json("POST", "/v1/search", json=body)
 
@@ -1144,6 +1149,7 @@ class Client:
         label: str | None = None,
         skeleton: FileArg | None = None,
         refine: bool | None = None,
+        refine_candidates: int | None = None,
     ) -> SegmentAnswer:
         """Find the ``k`` moments inside stored clips nearest to a file not stored.
 
@@ -1152,6 +1158,8 @@ class Client:
         data = {**_upload_fields(k, metric, label), "target": "segments"}
         if refine is not None:
             data["refine"] = "true" if refine else "false"
+        if refine_candidates is not None:
+            data["refine_candidates"] = str(int(refine_candidates))
         return self._upload_search(file, skeleton, data)
 
     def _upload_search(self, file: FileArg, skeleton: FileArg | None, data: dict[str, str]) -> Any:

@@ -182,8 +182,13 @@ def _main_search(args: argparse.Namespace) -> int:
     if args.refine and not args.segments:
         _out("kinemetric search: --refine goes with --segments", err=True)
         return 2
+    if args.refine_candidates is not None and not args.refine:
+        _out("kinemetric search: --refine-candidates goes with --refine", err=True)
+        return 2
     common = {"k": args.k, "metric": args.metric, "label": args.label}
     refine = True if args.refine else None  # None: the server's default
+    if args.refine:
+        common["refine_candidates"] = args.refine_candidates
     answer: Any
     try:
         with make_client(args) as client:
@@ -465,6 +470,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--refine",
         action="store_true",
         help="with --segments: refine the best moments' ranges from their clips' frames (slower)",
+    )
+    search.add_argument(
+        "--refine-candidates",
+        type=int,
+        metavar="N",
+        help="with --refine: how many of the best moments are refined (1..50; server default 20)",
     )
     search.add_argument("--json", action="store_true", help="print the server's answer")
     add_connection_args(search)

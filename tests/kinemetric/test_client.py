@@ -393,21 +393,26 @@ def test_segment_searches_send_the_target_and_the_range():
     client = _client(handler)
     client.search_segments("c_1", k=3)
     client.search_segments("c_1", start_s=12, end_s=16.5, metric="euclidean")
-    client.search_segments_by_file(("kick.bvh", b"HIERARCHY"), k=4, label="kick", refine=True)
+    client.search_segments_by_file(("kick.bvh", b"HIERARCHY"), k=4, label="kick", refine=True,
+                                   refine_candidates=7)  # fmt: skip
     client.search_segments("c_1", k=2, refine=False)
+    client.search_segments("c_1", k=2, refine=True, refine_candidates=3)
     assert sent[:2] == [
         {"clip_id": "c_1", "target": "segments", "k": 3, "metric": "learned"},
         {"clip_id": "c_1", "target": "segments", "start_s": 12.0, "end_s": 16.5, "k": 10,
          "metric": "euclidean"},
     ]  # fmt: skip
     form = sent[2].decode()
-    for name, value in (("target", "segments"), ("k", "4"), ("label", "kick"), ("refine", "true")):
+    for name, value in (("target", "segments"), ("k", "4"), ("label", "kick"), ("refine", "true"),
+                        ("refine_candidates", "7")):  # fmt: skip
         assert f'name="{name}"\r\n\r\n{value}\r\n' in form
     assert sent[3] == {"clip_id": "c_1", "target": "segments", "refine": False, "k": 2,
                        "metric": "learned"}  # fmt: skip
+    assert sent[4] == {"clip_id": "c_1", "target": "segments", "refine": True,
+                       "refine_candidates": 3, "k": 2, "metric": "learned"}  # fmt: skip
     with pytest.raises(ValueError, match="start_s and end_s go together"):
         client.search_segments("c_1", start_s=1.0)
-    assert len(sent) == 4  # refused before sending
+    assert len(sent) == 5  # refused before sending
 
 
 def test_one_motion_file_is_an_import_of_one_clip(tmp_path):

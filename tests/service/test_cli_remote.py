@@ -303,10 +303,11 @@ def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_
             assert end <= 4.0 or start >= 8.0, line
 
         # Refined, the file's best moment is still its own range, and the answer says so
-        assert main(["search", str(query), "--segments", "--refine", "-k", "2", "--metric",
-                     "euclidean", "--json", "--url", "http://km"]) == 0  # fmt: skip
+        argv = ["search", str(query), "--segments", "--refine", "--refine-candidates", "1", "-k",
+                "2", "--metric", "euclidean", "--json", "--url", "http://km"]  # fmt: skip
+        assert main(argv) == 0
         answer = json.loads(capsys.readouterr().out)
-        assert answer["refined"] >= 1
+        assert answer["refined"] == 1
         best = answer["results"][0]
         assert (best["start_s"], best["end_s"]) == pytest.approx((4.0, 8.0), abs=0.05)
     finally:
@@ -320,6 +321,7 @@ def test_search_segments_finds_a_moment_inside_a_take(app, settings, wired, tmp_
         (["search", "c_x", "--segments", "--start", "1"], "--start and --end go together"),
         (["search", "c_x", "--start", "1", "--end", "2"], "--start/--end take a time range"),
         (["search", "c_x", "--refine"], "--refine goes with --segments"),
+        (["search", "c_x", "--segments", "--refine-candidates", "3"], "goes with --refine"),
     ],
 )
 def test_a_time_range_needs_both_ends_and_segments(argv, message, capsys):
