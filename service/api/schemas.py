@@ -991,9 +991,9 @@ class SearchSegmentsOut(BaseModel):
     )
     refined: int = Field(
         default=0,
-        description="First-pass hits whose range was refined from their clip's frames (0 with "
-        "`refine: false`; fewer than `refine_candidates` when the frame budget ran out, or a "
-        "clip's file could not be read).",
+        description="Hits of the answer whose range was refined from their clip's frames (0 "
+        "with `refine: false`; fewer than `refine_candidates` when a budget ran out, a clip's "
+        "file could not be read, or the second suppression dropped a refined hit).",
     )
 
 

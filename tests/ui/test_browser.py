@@ -9,6 +9,7 @@ Playwright runs without eval).
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -848,6 +849,14 @@ def test_segment_hits_show_their_range_and_play_only_it(
 
     # Refining the hits (the second stage): the summary says how many were, the URL keeps it,
     # and no refined range reaches into the query range.
+    # Only the request of the metric shown refines (one refine stage a search).
+    sent: list[dict] = []
+
+    def record(request) -> None:
+        if request.method == "POST" and request.url.endswith("/v1/search"):
+            sent.append(json.loads(request.post_data or "{}"))
+
+    page.on("request", record)
     assert page.locator("#refine-field").is_visible()
     page.check("#refine-hits")
     page.click("#search-button")
@@ -856,6 +865,10 @@ def test_segment_hits_show_their_range_and_play_only_it(
         timeout=60_000,
     )
     assert "refine=true" in page.url
+    assert sorted((b["metric"], b.get("refine", False)) for b in sent) == [
+        ("euclidean", True),
+        ("learned", False),
+    ], sent
     hits = page.eval_on_selector_all(
         ".segment-card",
         "cs => cs.map(c => [c.dataset.clipId, Number(c.dataset.start), Number(c.dataset.end)])",
@@ -863,6 +876,22 @@ def test_segment_hits_show_their_range_and_play_only_it(
     assert hits
     for clip_id, start, end in hits:
         assert clip_id != take or end <= 8.0 + 1e-6 or start >= 12.0 - 1e-6, hits
+
+    # A clip name is sent as typed (segment search resolves it as clip search does).
+    with ui_server.client() as client:
+        name = client.get(f"/v1/clips/{squat}").json()["name"]
+    sent.clear()
+    page.uncheck("#refine-hits")
+    page.fill("#range-start", "")
+    page.fill("#range-end", "")
+    page.fill("#query-clip", name)
+    page.click("#search-button")
+    page.wait_for_function(
+        f"() => location.hash.includes('clip={squat}')"
+        " && document.querySelectorAll('.segment-card canvas[data-frame]').length > 0",
+        timeout=60_000,
+    )
+    assert sent and all(b.get("clip_name") == name and "clip_id" not in b for b in sent), sent
 
 
 # ----- to label (runs last: it labels the unlabeled clips) -----

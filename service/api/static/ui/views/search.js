@@ -351,6 +351,10 @@ export function mount(container, params, { navigate }) {
     run();
   });
 
+  // Whether the request of this metric refines its hits: only the shown one's, for segments.
+  const refineFor = (metric) =>
+    state.target === "segments" && refineHits.checked && metric === state.metric;
+
   let generation = 0;
   async function run() {
     const mine = ++generation;
@@ -374,24 +378,14 @@ export function mount(container, params, { navigate }) {
         return;
       }
       const segments = state.target === "segments";
-      if (segments && !ref.clip_id) {
-        const option = Array.from(readyClips.options).find((o) => o.dataset.name === ref.clip_name);
-        if (!option) {
-          replace(message, notice("error", "Segment search takes a clip id: pick the clip from the list."));
-          return;
-        }
-        ref.clip_id = option.dataset.id;
-        delete ref.clip_name;
-      }
       const body = segments
         ? {
-            clip_id: ref.clip_id,
+            ...ref,
             k,
             label,
             exclude_self: excludeSelf.checked,
             target: "segments",
             ...(state.range ?? {}),
-            ...(refineHits.checked ? { refine: true } : {}),
           }
         : {
             ...ref,
@@ -401,7 +395,10 @@ export function mount(container, params, { navigate }) {
             explain: true,
             explain_top: WHY_GROUPS,
           };
-      requests = METRICS.map((metric) => api.search({ ...body, metric }));
+      // Only the metric shown is refined: one refine stage a search, the other answer as found.
+      requests = METRICS.map((metric) =>
+        api.search({ ...body, metric, ...(refineFor(metric) ? { refine: true } : {}) }),
+      );
       // The answer names the clip a clip_name found (404 when none, 422 listing several).
       const clipId = requests[0].then((answer) => answer.query.clip_id);
       queryClip = clipId.then((id) => api.getClip(id));
@@ -431,9 +428,13 @@ export function mount(container, params, { navigate }) {
       };
       const extra =
         state.target === "segments"
-          ? { target: "segments", refine: refineHits.checked ? "true" : null } // no explanation
+          ? { target: "segments" } // no explanation
           : { explain: "true", explain_top: WHY_GROUPS };
-      requests = METRICS.map((metric) => api.searchUpload(makeForm({ k, metric, label, ...extra })));
+      requests = METRICS.map((metric) =>
+        api.searchUpload(
+          makeForm({ k, metric, label, ...extra, refine: refineFor(metric) ? "true" : null }),
+        ),
+      );
       queryMotion = api.skeletonUpload(makeForm({ fps: 30 }));
     }
     queryMotion.catch(() => {}); // its failure is shown in the query card, once it is drawn
