@@ -7,9 +7,9 @@ window vectors as one ``.npy`` blob per clip and descriptor (little-endian float
 ``(n_windows, n_features)``) and the windows' times as ``clip_window`` rows. The search index
 reads them back (:func:`decode_vectors`) and embeds them under the model of its snapshot.
 
-A query by a time range of a stored clip (:func:`range_vector`) is the window vector of exactly
-that range, computed from the clip's stored file as a window of the take is: the take's frames
-resampled to 30 fps, its body size, the range's frames only.
+A query by a time range of a stored clip (:func:`range_vector_of` of its :func:`take_frames`) is
+the window vector of exactly that range, computed from the clip's stored file as a window of the
+take is: the take's frames resampled to 30 fps, its body size, the range's frames only.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ __all__ = [
     "decode_vectors",
     "encode_windows",
     "range_frames",
-    "range_vector",
     "range_vector_of",
     "store_windows",
     "take_frames",
@@ -225,51 +224,6 @@ def range_frames(start_s: float, end_s: float, fps: float, n_frames: int) -> tup
     return a, b
 
 
-def range_vector(
-    data: bytes,
-    *,
-    format: str,
-    skeleton: bytes | None,
-    name: str,
-    descriptor: str,
-    start_s: float,
-    end_s: float,
-    max_frames: int | None = None,
-) -> np.ndarray:
-    """Compute the window vector of one time range of a stored clip, as its windows were.
-
-    Parameters
-    ----------
-    data, skeleton : bytes
-        The clip's stored file, and the ASF of an AMC.
-    format, name : str
-        Its format and name (for messages).
-    descriptor : str
-        The descriptor's key.
-    start_s, end_s : float
-        The range, seconds from the clip's first frame; already checked against the clip.
-    max_frames : int, optional
-        The frame cap (``KINEMETRIC_MAX_FRAMES``).
-
-    Returns
-    -------
-    ndarray of shape (n_features,)
-        float64 raw window vector of the range.
-
-    Raises
-    ------
-    ValueError
-        When the range holds fewer than :data:`MIN_RANGE_FRAMES` frames of the resampled take.
-    kinemetric.errors.MotionParseError
-        When the stored file no longer parses.
-    """
-    take = take_frames(
-        data, format=format, skeleton=skeleton, name=name, descriptor=descriptor,
-        max_frames=max_frames,
-    )  # fmt: skip
-    return range_vector_of(take, descriptor=descriptor, start_s=start_s, end_s=end_s)
-
-
 def range_vector_of(
     take: TakeFrames, *, descriptor: str, start_s: float, end_s: float
 ) -> np.ndarray:
@@ -279,8 +233,10 @@ def range_vector_of(
     ----------
     take : TakeFrames
         The clip's frames as its windows were computed from them.
-    descriptor, start_s, end_s
-        As for :func:`range_vector`.
+    descriptor : str
+        The descriptor's key.
+    start_s, end_s : float
+        The range, seconds from the clip's first frame; already checked against the clip.
 
     Returns
     -------
@@ -295,7 +251,7 @@ def range_vector_of(
     ValueError
         When the range holds fewer than :data:`MIN_RANGE_FRAMES` frames of the take.
     """
-    from kinemetric.features.windows import compute_windows
+    from kinemetric.features.windows import range_vectors
 
     positions = take.positions  # (n_frames, 15, 3) at the take's resampled rate
     a, b = range_frames(start_s, end_s, take.fps, positions.shape[0])
@@ -304,9 +260,7 @@ def range_vector_of(
             f"the range {start_s:g}-{end_s:g} s holds {b - a} frame(s) at {take.fps:g} fps; "
             f"a query range needs at least {MIN_RANGE_FRAMES}"
         )
-    one = WindowSpec(scales_s=((b - a) / take.fps,), stride_frac=1.0)  # one window: all of them
-    windows = compute_windows(positions[a:b], take.scale, take.fps, descriptor, one)
-    return _window_at(windows, 0.0, (b - a) / take.fps)
+    return range_vectors(positions[a:b], take.scale, take.fps, [0], [b - a], descriptor)[0]
 
 
 def take_frames(
@@ -322,8 +276,14 @@ def take_frames(
 
     Parameters
     ----------
-    data, skeleton, format, name, descriptor, max_frames
-        As for :func:`range_vector`.
+    data, skeleton : bytes
+        The clip's stored file, and the ASF of an AMC.
+    format, name : str
+        Its format and name (for messages).
+    descriptor : str
+        The descriptor's key.
+    max_frames : int, optional
+        The frame cap (``KINEMETRIC_MAX_FRAMES``): a longer take is refused.
 
     Returns
     -------
@@ -348,14 +308,3 @@ def take_frames(
     positions = np.asarray(canonical.positions, dtype=np.float64)
     scale = estimate_body_size(positions) if config.body_scale else 1.0
     return TakeFrames(positions, float(canonical.fps), float(scale))
-
-
-def _window_at(windows: Windows, start_s: float, end_s: float) -> np.ndarray:
-    """Return the vector of the window of ``windows`` with exactly the range given."""
-    hit = np.flatnonzero(
-        np.isclose(windows.start_s, start_s, rtol=0, atol=1e-9)
-        & np.isclose(windows.end_s, end_s, rtol=0, atol=1e-9)
-    )
-    if hit.size == 0:  # the library's layout ends a last window on the take's last frame
-        raise RuntimeError(f"the window layout has no window {start_s:g}-{end_s:g} s")
-    return np.asarray(windows.vectors[int(hit[0])], dtype=np.float64)

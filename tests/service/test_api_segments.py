@@ -193,7 +193,7 @@ def test_range_queries_parse_a_take_once_and_compute_only_their_frames(
 
     take, _ = library
     parsed, computed = [], []
-    real_parse, real_compute = windows.take_frames, library_windows.compute_windows
+    real_parse, real_compute = windows.take_frames, library_windows.range_vectors
 
     def parse(*args, **kwargs):
         parsed.append(kwargs["name"])
@@ -205,7 +205,7 @@ def test_range_queries_parse_a_take_once_and_compute_only_their_frames(
 
     monkeypatch.setattr(segments, "_FRAMES", FramesCache())
     monkeypatch.setattr(windows, "take_frames", parse)
-    monkeypatch.setattr(library_windows, "compute_windows", compute)
+    monkeypatch.setattr(library_windows, "range_vectors", compute)
     first = _segments(client, clip_id=take, start_s=16.0, end_s=20.0, k=3)
     second = _segments(client, clip_id=take, start_s=4.0, end_s=8.0, k=3)
     assert parsed == ["take"]  # the second range reads the parsed frames kept from the first
@@ -412,7 +412,7 @@ def test_a_range_query_that_runs_out_of_memory_is_413(client, library, monkeypat
     def too_big(*args, **kwargs):
         raise MemoryError
 
-    monkeypatch.setattr(windows, "compute_windows", too_big)  # what range_vector calls
+    monkeypatch.setattr(windows, "range_vectors", too_big)  # what range_vector_of calls
     r = client.post(
         "/v1/search", json={"clip_id": take, "target": "segments", "start_s": 0, "end_s": 16}
     )
