@@ -1069,7 +1069,7 @@ class Client:
         metric: Metric,
         label: str | None,
         exclude_self: bool,
-    ) -> SearchAnswer:
+    ) -> Any:  # a SearchAnswer, or a SegmentAnswer for "target": "segments"
         body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
         return self._json("POST", "/v1/search", json=body)
 
@@ -1108,8 +1108,7 @@ class Client:
             query["refine"] = bool(refine)
         if refine_candidates is not None:
             query["refine_candidates"] = int(refine_candidates)
-        body = _search_body(query, k, metric, label, exclude_self, None, 0, None)
-        return self._json("POST", "/v1/search", json=body)
+        return self._search(query, k, metric, label, exclude_self)
 
     def labels(self) -> list[dict[str, Any]]:
         """Every label with its live and ready clip counts, sorted (``GET /v1/labels``)."""

@@ -199,7 +199,7 @@ def refine_hits(
     -------
     Refinement
     """
-    from kinemetric.features.refine import neighbourhood, refine_hit
+    from kinemetric.features.refine import refine_hit
     from kinemetric.features.windows import non_max_suppression
 
     n = len(hits.clip_ids)
@@ -209,23 +209,16 @@ def refine_hits(
     used = parsed = considered = 0
     refined = np.zeros(n, dtype=bool)  # (n,) hits whose range was refined
     for i in range(min(candidates, n)):
-        if fps is not None:  # the need before the take is read (an upper bound: no clipping)
-            a = max(0, int(round(hits.start_s[i] * fps)))
-            b = max(a + 1, int(round(hits.end_s[i] * fps)))
-            starts, stops = neighbourhood(a, b, 2 * b)
-            if used + int(stops.max() - starts.min()) > frame_budget:
-                break
+        # The need before the take is read: an upper bound, as if the take went on past the hit.
+        if fps is not None and used + _hit_frames(hits, i, fps, None)[2] > frame_budget:
+            break
         cost = 0 if parse_cost is None else parse_cost(hits.clip_ids[i])
         if parsed + cost > parse_budget:
             break
         parsed += cost
         frames = frames_of(hits.clip_ids[i])
         if frames is not None:
-            total = frames.positions.shape[0]
-            a = max(0, min(total - 1, int(round(hits.start_s[i] * frames.fps))))
-            b = max(a + 1, min(total, int(round(hits.end_s[i] * frames.fps))))
-            starts, stops = neighbourhood(a, b, total)
-            need = int(stops.max() - starts.min())
+            a, b, need = _hit_frames(hits, i, frames.fps, frames.positions.shape[0])
             if used + need > frame_budget:
                 break
             avoid = None
@@ -260,3 +253,20 @@ def refine_hits(
         distances=dist[kept],
     )
     return Refinement(answer, int(refined[kept].sum()), used)
+
+
+def _hit_frames(hits: WindowHits, i: int, fps: float, total: int | None) -> tuple[int, int, int]:
+    """Hit ``i``'s frames ``[a, b)`` at ``fps`` and the frames refining it reads.
+
+    ``total``: the take's frames (the range is clipped to them); None before the take is read,
+    when the neighbourhood is bounded as if the take went on past the hit.
+    """
+    from kinemetric.features.refine import neighbourhood
+
+    a, b = int(round(hits.start_s[i] * fps)), int(round(hits.end_s[i] * fps))
+    if total is not None:
+        a, b = min(total - 1, a), min(total, b)
+    a = max(0, a)
+    b = max(a + 1, b)
+    starts, stops = neighbourhood(a, b, 2 * b if total is None else total)
+    return a, b, int(stops.max() - starts.min())
