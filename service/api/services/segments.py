@@ -125,10 +125,11 @@ def _check_range(clip: _QueryClip, start_s: float, end_s: float) -> None:
             f"end_s: {end_s:g} s is past the end of clip {clip.public_id}, which lasts "
             f"{clip.duration_s:.3f} s"
         )
-    if min(end_s, clip.duration_s) - start_s > MAX_RANGE_S:
+    length = min(end_s, clip.duration_s) - start_s
+    if length > MAX_RANGE_S:
         raise UnprocessableEntity(
             f"end_s: a query range lasts at most {MAX_RANGE_S:g} s (4 x the longest window, "
-            f"{max(WINDOW_SPEC.scales_s):g} s), got {min(end_s, clip.duration_s) - start_s:g} s; "
+            f"{max(WINDOW_SPEC.scales_s):g} s), got {length:g} s; "
             "a range that long meets only the longest windows: query a shorter part, or the "
             "whole clip with no range"
         )
