@@ -171,6 +171,13 @@ def test_preview_animates_the_clip_and_downloads_its_file(
     image = _canvas_images(page, "#preview-canvas")[0]
     _wait_until_every_figure_moves(page, "#preview-canvas", frames)
     assert _canvas_frames(page, "#preview-canvas")[0]["frame"] != before
+    # The next frame drawn may be the same still pose (a clip that starts standing): wait for a
+    # drawing that differs, as the frame number did (10 s at most).
+    page.wait_for_function(
+        "([sel, first]) => document.querySelector(sel).toDataURL() !== first",
+        arg=["#preview-canvas", image],
+        timeout=10_000,
+    )
     assert _canvas_images(page, "#preview-canvas")[0] != image
     assert clip_id in page.locator("#clip-preview").inner_text()
     assert _row(page, clip_id).count() == 0  # shown though it is not on this page
